@@ -1,0 +1,286 @@
+"""The one volume type: a CT slice stack with its voxel-to-patient geometry in millimetres.
+
+Index order is ``(slice, row, col)`` everywhere in needlect:
+
+* ``slice`` runs along the slice normal ``n = r x c`` in ascending position (never by
+  InstanceNumber or file name);
+* ``row`` increases down the image, along the DICOM *column* direction cosine
+  (ImageOrientationPatient[3:6]);
+* ``col`` increases across the image, along the DICOM *row* direction cosine
+  (ImageOrientationPatient[0:3]).
+
+Patient coordinates are DICOM LPS millimetres.  ``patient_from_voxel`` maps homogeneous
+``(slice, row, col, 1)`` to LPS mm.  Its slice column is built from the slice positions (first to
+last ImagePositionPatient), not from SliceThickness, so a gantry-tilted stack (positions sheared
+relative to the orientation) keeps correct millimetre coordinates.  When the spacing is uneven the
+matrix is only a least-squares summary; :meth:`CTVolume.voxel_to_patient` and
+:meth:`CTVolume.patient_to_voxel` use the per-slice origins and stay exact either way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SeriesIdentity:
+    """Who a volume is: the DICOM series it was assembled from and where it was found."""
+
+    series_uid: str
+    series_number: int | None = None
+    frame_of_reference_uid: str | None = None
+    folder: str = ""
+    description: str = ""
+
+
+def _unit(v: FloatArray) -> FloatArray:
+    norm = float(np.linalg.norm(v))
+    if norm == 0.0:
+        raise ValueError("zero-length direction vector")
+    return v / norm
+
+
+@dataclass(frozen=True, eq=False)
+class CTVolume:
+    """A CT volume in Hounsfield units with its geometry.
+
+    Attributes
+    ----------
+    hu:
+        float32 array ``(slice, row, col)`` in HU; read-only.  Padding voxels
+        (PixelPaddingValue) are already replaced by air (-1024 HU or the rescaled minimum).
+    slice_origins_mm:
+        ``(n_slices, 3)`` ImagePositionPatient of every slice (LPS mm), in slice order.
+    row_axis:
+        unit vector (LPS) along which the *row index* increases (IOP[3:6]).
+    col_axis:
+        unit vector (LPS) along which the *column index* increases (IOP[0:3]).
+    pixel_spacing_mm:
+        ``(row_spacing, col_spacing)``: DICOM PixelSpacing, the distance between rows and
+        between columns.
+    slice_thickness_mm:
+        nominal reconstructed thickness (SliceThickness), or ``None`` when not recorded.  Not
+        used for geometry.
+    identity:
+        the series this volume came from.
+    source_files:
+        the file each slice came from (one entry per slice; repeated for multi-frame files).
+    warnings:
+        human-readable warnings raised while loading (gaps, skipped scouts, tilt, ...).
+    """
+
+    hu: NDArray[np.float32]
+    slice_origins_mm: FloatArray
+    row_axis: FloatArray
+    col_axis: FloatArray
+    pixel_spacing_mm: tuple[float, float]
+    slice_thickness_mm: float | None
+    identity: SeriesIdentity
+    source_files: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        hu = np.asarray(self.hu)
+        if hu.ndim != 3:
+            raise ValueError(f"hu must be 3-D (slice, row, col), got shape {hu.shape}")
+        if hu.dtype != np.float32:
+            hu = hu.astype(np.float32)
+        if hu.flags.writeable:
+            hu = hu.view()
+            hu.flags.writeable = False
+        origins = np.asarray(self.slice_origins_mm, dtype=np.float64).reshape(-1, 3)
+        if origins.shape[0] != hu.shape[0]:
+            raise ValueError(
+                f"slice_origins_mm has {origins.shape[0]} rows for {hu.shape[0]} slices"
+            )
+        row_axis = _unit(np.asarray(self.row_axis, dtype=np.float64).reshape(3))
+        col_axis = _unit(np.asarray(self.col_axis, dtype=np.float64).reshape(3))
+        if abs(float(row_axis @ col_axis)) > 1e-3:
+            raise ValueError("row_axis and col_axis are not orthogonal")
+        if self.source_files and len(self.source_files) != hu.shape[0]:
+            raise ValueError(
+                f"source_files has {len(self.source_files)} entries for {hu.shape[0]} slices"
+            )
+        sr, sc = (float(s) for s in self.pixel_spacing_mm)
+        if not (sr > 0 and sc > 0):
+            raise ValueError(f"pixel spacing must be positive, got {self.pixel_spacing_mm}")
+        origins.flags.writeable = False
+        row_axis.flags.writeable = False
+        col_axis.flags.writeable = False
+        object.__setattr__(self, "hu", hu)
+        object.__setattr__(self, "slice_origins_mm", origins)
+        object.__setattr__(self, "row_axis", row_axis)
+        object.__setattr__(self, "col_axis", col_axis)
+        object.__setattr__(self, "pixel_spacing_mm", (sr, sc))
+        object.__setattr__(self, "warnings", tuple(self.warnings))
+        object.__setattr__(self, "source_files", tuple(self.source_files))
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        s, r, c = self.hu.shape
+        return int(s), int(r), int(c)
+
+    @property
+    def n_slices(self) -> int:
+        return self.shape[0]
+
+    @property
+    def slice_normal(self) -> FloatArray:
+        """Unit normal of the slice planes: DICOM row cosine x column cosine (``col x row``)."""
+        return _unit(np.cross(self.col_axis, self.row_axis))
+
+    @property
+    def slice_positions_mm(self) -> FloatArray:
+        """ImagePositionPatient of each slice projected on the slice normal (ascending)."""
+        return np.asarray(self.slice_origins_mm @ self.slice_normal, dtype=np.float64)
+
+    @property
+    def slice_spacing_mm(self) -> float:
+        """Median distance between neighbouring slices along the normal (0 for one slice)."""
+        pos = self.slice_positions_mm
+        if pos.size < 2:
+            return 0.0
+        return float(np.median(np.diff(pos)))
+
+    @property
+    def uniform_spacing(self) -> bool:
+        """True when every slice step matches the median within 1 % (and 0.01 mm)."""
+        pos = self.slice_positions_mm
+        if pos.size < 3:
+            return True
+        steps = np.diff(pos)
+        tol = max(0.01, 0.01 * abs(self.slice_spacing_mm))
+        return bool(np.all(np.abs(steps - self.slice_spacing_mm) <= tol))
+
+    @property
+    def slice_step_mm(self) -> FloatArray:
+        """Mean step in LPS mm from one slice origin to the next (includes any gantry shear)."""
+        o = self.slice_origins_mm
+        if o.shape[0] < 2:
+            return self.slice_normal * float(self.slice_thickness_mm or 1.0)
+        return np.asarray((o[-1] - o[0]) / (o.shape[0] - 1), dtype=np.float64)
+
+    @property
+    def gantry_tilt_deg(self) -> float:
+        """Angle between the slice step and the slice normal (0 for an ordinary axial stack)."""
+        if self.n_slices < 2:
+            return 0.0
+        step = _unit(self.slice_step_mm)
+        cosang = float(np.clip(abs(step @ self.slice_normal), -1.0, 1.0))
+        return float(np.degrees(np.arccos(cosang)))
+
+    @property
+    def patient_from_voxel(self) -> FloatArray:
+        """4x4 matrix taking homogeneous ``(slice, row, col, 1)`` to LPS mm.
+
+        Exact for evenly spaced stacks (including gantry tilt); for uneven spacing it is the
+        least-squares affine through the slice origins and :attr:`uniform_spacing` is False.
+        """
+        sr, sc = self.pixel_spacing_mm
+        m = np.eye(4)
+        o = self.slice_origins_mm
+        if o.shape[0] >= 2:
+            idx = np.arange(o.shape[0], dtype=np.float64)
+            design = np.stack([idx, np.ones_like(idx)], axis=1)
+            coef, *_ = np.linalg.lstsq(design, o, rcond=None)
+            step, origin = coef[0], coef[1]
+        else:
+            step, origin = self.slice_step_mm, o[0]
+        m[:3, 0] = step
+        m[:3, 1] = self.row_axis * sr
+        m[:3, 2] = self.col_axis * sc
+        m[:3, 3] = origin
+        return m
+
+    def _origin_at(self, s: FloatArray) -> FloatArray:
+        """Slice origin (LPS mm) at fractional slice indices ``s``, linear between slices."""
+        o = self.slice_origins_mm
+        n = o.shape[0]
+        if n == 1:
+            return o[0] + np.outer(s, self.slice_step_mm)
+        s = np.asarray(s, dtype=np.float64)
+        i0 = np.clip(np.floor(s).astype(np.int64), 0, n - 2)
+        frac = (s - i0)[:, None]
+        return np.asarray(o[i0] + frac * (o[i0 + 1] - o[i0]), dtype=np.float64)
+
+    def voxel_to_patient(self, ijk: ArrayLike) -> FloatArray:
+        """Map ``(..., 3)`` voxel coordinates ``(slice, row, col)`` (fractional) to LPS mm."""
+        v = np.asarray(ijk, dtype=np.float64)
+        flat = v.reshape(-1, 3)
+        sr, sc = self.pixel_spacing_mm
+        out = (
+            self._origin_at(flat[:, 0])
+            + np.outer(flat[:, 1] * sr, self.row_axis)
+            + np.outer(flat[:, 2] * sc, self.col_axis)
+        )
+        return out.reshape(v.shape)
+
+    def patient_to_voxel(self, xyz: ArrayLike) -> FloatArray:
+        """Map ``(..., 3)`` LPS mm points to fractional voxel coordinates ``(slice, row, col)``."""
+        p = np.asarray(xyz, dtype=np.float64)
+        flat = p.reshape(-1, 3)
+        pos = self.slice_positions_mm
+        d = flat @ self.slice_normal
+        n = pos.size
+        if n == 1:
+            step = float(self.slice_step_mm @ self.slice_normal)
+            s = (d - pos[0]) / step
+        else:
+            i0 = np.clip(np.searchsorted(pos, d) - 1, 0, n - 2)
+            s = i0 + (d - pos[i0]) / (pos[i0 + 1] - pos[i0])
+        rel = flat - self._origin_at(s)
+        sr, sc = self.pixel_spacing_mm
+        r = rel @ self.row_axis / sr
+        c = rel @ self.col_axis / sc
+        return np.stack([s, r, c], axis=-1).reshape(p.shape)
+
+    def with_warnings(self, *extra: str) -> CTVolume:
+        """A copy with more loading warnings appended."""
+        from dataclasses import replace
+
+        return replace(self, warnings=(*self.warnings, *extra))
+
+
+def from_affine(
+    hu: ArrayLike,
+    patient_from_voxel: ArrayLike,
+    identity: SeriesIdentity,
+    *,
+    slice_thickness_mm: float | None = None,
+    source_files: tuple[str, ...] = (),
+    warnings: tuple[str, ...] = (),
+) -> CTVolume:
+    """Build a :class:`CTVolume` from an HU array and a 4x4 voxel->patient matrix.
+
+    The matrix's row and column columns must be orthogonal; the slice column may be sheared
+    (gantry tilt) and sets the slice spacing.
+    """
+    m = np.asarray(patient_from_voxel, dtype=np.float64)
+    if m.shape != (4, 4):
+        raise ValueError(f"patient_from_voxel must be 4x4, got {m.shape}")
+    arr = np.asarray(hu)
+    n = arr.shape[0]
+    row_vec, col_vec = m[:3, 1], m[:3, 2]
+    sr, sc = float(np.linalg.norm(row_vec)), float(np.linalg.norm(col_vec))
+    origins = m[:3, 3][None, :] + np.arange(n, dtype=np.float64)[:, None] * m[:3, 0][None, :]
+    row_axis, col_axis = row_vec / sr, col_vec / sc
+    normal = np.cross(col_axis, row_axis)
+    if float(m[:3, 0] @ normal) < 0:
+        raise ValueError("the slice column of patient_from_voxel points against col x row")
+    return CTVolume(
+        hu=np.asarray(arr, dtype=np.float32),
+        slice_origins_mm=origins,
+        row_axis=row_axis,
+        col_axis=col_axis,
+        pixel_spacing_mm=(sr, sc),
+        slice_thickness_mm=slice_thickness_mm,
+        identity=identity,
+        source_files=source_files,
+        warnings=warnings,
+    )
