@@ -1,0 +1,448 @@
+"""The study manifest: ``study.toml`` -> :class:`Study`, validation, and scan -> series resolution.
+
+A study is a folder holding ``study.toml`` and DICOM files in any layout under it::
+
+    kind = "offset-sweep"            # or "position-check", "posture-check"
+    description = "optional free text"
+    tolerance_mm = 2.5               # optional (verification kinds), default 2.5
+    tolerance_deg = 1.43             # optional (verification kinds), default asin(2.5/100)
+
+    [[scan]]
+    path = "scan_00"                 # exactly one of: path (a folder relative to the study),
+    # series_uid = "1.2.…"           #   series_uid,
+    # series_number = 3              #   series_number
+    y_w_mm = 0.0                     # robot y_W position (offset-sweep: required)
+    ideal_direction_ct = [0.0, 1.0, 0.0]  # optional ideal needle direction, root->tip, LPS
+    commanded_d_mm = [0.0, 20.0, 0.0]     # position-check: doctor-frame commanded position
+    phi_a_deg = 0.0                  # posture-check: commanded angles (doctor frame)
+    phi_b_deg = 0.0
+    label = "optional name"
+
+Every field is validated (type, unit, range); a bad one is reported with its ``[[scan]]`` index
+(1-based, as a person counts them in the file) and its line in ``study.toml``.  A ``path`` must stay
+inside the study folder (no ``..`` escape, no absolute path, no symlink that leaves it), and every
+scan must match exactly one series.  ``truth.json`` (written by ``needlect synth``) is never read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from needlect.errors import InvalidInputError, ManifestError
+
+MANIFEST_NAME = "study.toml"
+KINDS = ("offset-sweep", "position-check", "posture-check")
+DEFAULT_TOLERANCE_MM = 2.5
+DEFAULT_TOLERANCE_DEG = math.degrees(math.asin(2.5 / 100.0))  # eq. 25: 1.4325...
+
+_TOP_KEYS = {"kind", "description", "tolerance_mm", "tolerance_deg", "scan"}
+_SCAN_KEYS = {
+    "path",
+    "series_uid",
+    "series_number",
+    "y_w_mm",
+    "ideal_direction_ct",
+    "commanded_d_mm",
+    "phi_a_deg",
+    "phi_b_deg",
+    "label",
+}
+_SELECTORS = ("path", "series_uid", "series_number")
+# Plausibility limits for numbers (mm and degrees).  Wider than any real robot travel.
+_MAX_ABS_MM = 5000.0
+_MAX_ABS_ANGLE_DEG = 90.0
+
+
+@dataclass(frozen=True)
+class Scan:
+    """One ``[[scan]]`` entry.  ``index`` is 0-based; messages show ``index + 1``."""
+
+    index: int
+    line: int | None
+    path: str | None = None
+    series_uid: str | None = None
+    series_number: int | None = None
+    y_w_mm: float | None = None
+    ideal_direction_ct: tuple[float, float, float] | None = None
+    commanded_d_mm: tuple[float, float, float] | None = None
+    phi_a_deg: float | None = None
+    phi_b_deg: float | None = None
+    label: str | None = None
+
+    @property
+    def key(self) -> str:
+        """How the manifest names this scan's series, for messages."""
+        if self.path is not None:
+            return f"path = {self.path!r}"
+        if self.series_uid is not None:
+            return f"series_uid = {self.series_uid!r}"
+        return f"series_number = {self.series_number}"
+
+    @property
+    def where(self) -> str:
+        line = f", line {self.line}" if self.line is not None else ""
+        return f"[[scan]] #{self.index + 1}{line}"
+
+
+@dataclass(frozen=True)
+class Study:
+    """A validated study manifest."""
+
+    root: Path
+    manifest_path: Path
+    manifest_sha256: str
+    kind: str
+    scans: tuple[Scan, ...]
+    description: str = ""
+    tolerance_mm: float = DEFAULT_TOLERANCE_MM
+    tolerance_deg: float = DEFAULT_TOLERANCE_DEG
+
+
+class SeriesLike(Protocol):
+    """What resolution needs to know of a series (``needlect.dicom.SeriesInfo`` fits)."""
+
+    @property
+    def series_uid(self) -> str: ...
+    @property
+    def series_number(self) -> int | None: ...
+    @property
+    def files(self) -> tuple[str, ...]: ...
+
+
+@dataclass(frozen=True)
+class ResolvedScan:
+    """A manifest scan and the one series it names."""
+
+    scan: Scan
+    series: Any  # needlect.dicom.SeriesInfo (kept loose to avoid an import cycle)
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+def _scan_lines(text: str) -> list[tuple[int, dict[str, int]]]:
+    """For each ``[[scan]]`` table: its header line and the line of each key in it (1-based)."""
+    tables: list[tuple[int, dict[str, int]]] = []
+    current: dict[str, int] | None = None
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if line.startswith("[[") and line.split("#", 1)[0].strip().replace(" ", "") == "[[scan]]":
+            current = {}
+            tables.append((lineno, current))
+        elif line.startswith("["):
+            current = None
+        elif current is not None and "=" in line and not line.startswith("#"):
+            key = line.split("=", 1)[0].strip().strip('"').strip("'")
+            current.setdefault(key, lineno)
+    return tables
+
+
+def _top_lines(text: str) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if line.startswith("["):
+            break
+        if "=" in line and not line.startswith("#"):
+            out.setdefault(line.split("=", 1)[0].strip().strip('"').strip("'"), lineno)
+    return out
+
+
+class _Ctx:
+    """Formats messages that point at a manifest entry and line."""
+
+    def __init__(self, manifest: Path, where: str, lines: dict[str, int]) -> None:
+        self.manifest = manifest
+        self.where = where
+        self.lines = lines
+
+    def fail(self, key: str, problem: str) -> ManifestError:
+        line = self.lines.get(key)
+        at = f", line {line}" if line is not None else ""
+        prefix = f"{self.where}: " if self.where else ""
+        return ManifestError(f"{self.manifest}{at}: {prefix}{key}: {problem}")
+
+    def number(
+        self, table: dict[str, Any], key: str, *, limit: float, required: bool = False
+    ) -> float | None:
+        if key not in table:
+            if required:
+                raise self.fail(key, "is required here")
+            return None
+        value = table[key]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(key, f"must be a number, got {type(value).__name__} {value!r}")
+        x = float(value)
+        if not math.isfinite(x):
+            raise self.fail(key, f"must be finite, got {value!r}")
+        if abs(x) > limit:
+            raise self.fail(key, f"{x:g} is outside the plausible range [-{limit:g}, {limit:g}]")
+        return x
+
+    def vector(
+        self, table: dict[str, Any], key: str, *, unit: bool
+    ) -> tuple[float, float, float] | None:
+        if key not in table:
+            return None
+        value = table[key]
+        if not isinstance(value, list) or len(value) != 3:
+            raise self.fail(key, f"must be a list of 3 numbers, got {value!r}")
+        out: list[float] = []
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise self.fail(key, f"must hold 3 finite numbers, got {value!r}")
+            if abs(float(v)) > _MAX_ABS_MM:
+                raise self.fail(key, f"component {v!r} is outside ±{_MAX_ABS_MM:g}")
+            out.append(float(v))
+        if unit:
+            norm = math.sqrt(sum(v * v for v in out))
+            if norm < 1e-9:
+                raise self.fail(key, "must not be the zero vector")
+            if abs(norm - 1.0) > 1e-3:
+                raise self.fail(key, f"must be a unit vector (its length is {norm:.6g})")
+            out = [v / norm for v in out]
+        return (out[0], out[1], out[2])
+
+
+def _confined_path(root: Path, rel: str, ctx: _Ctx) -> str:
+    p = Path(rel)
+    if rel.strip() == "":
+        raise ctx.fail("path", "must not be empty")
+    if p.is_absolute() or rel.startswith(("/", "\\")) or (len(rel) > 1 and rel[1] == ":"):
+        raise ctx.fail("path", f"{rel!r} is absolute; give a folder relative to the study")
+    if ".." in p.parts:
+        raise ctx.fail("path", f"{rel!r} leaves the study folder (it contains '..')")
+    resolved_root = root.resolve()
+    target = (root / p).resolve()
+    if target != resolved_root and resolved_root not in target.parents:
+        raise ctx.fail("path", f"{rel!r} resolves to {target}, outside the study (a symlink?)")
+    if not target.exists():
+        raise ctx.fail("path", f"{rel!r} does not exist under {root}")
+    if not target.is_dir():
+        raise ctx.fail("path", f"{rel!r} is not a folder")
+    return p.as_posix()
+
+
+def _parse_scan(
+    root: Path, manifest: Path, index: int, table: Any, lines: tuple[int, dict[str, int]] | None
+) -> Scan:
+    header_line, key_lines = lines if lines is not None else (None, {})
+    where = f"[[scan]] #{index + 1}"
+    ctx = _Ctx(manifest, where, key_lines)
+    if not isinstance(table, dict):
+        raise ManifestError(f"{manifest}: {where}: must be a table, got {table!r}")
+    unknown = sorted(set(table) - _SCAN_KEYS)
+    if unknown:
+        raise ctx.fail(
+            unknown[0],
+            f"unknown key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} "
+            f"(allowed: {', '.join(sorted(_SCAN_KEYS))})",
+        )
+    given = [k for k in _SELECTORS if k in table]
+    if len(given) != 1:
+        at = f", line {header_line}" if header_line else ""
+        got = ", ".join(given) if given else "none"
+        raise ManifestError(
+            f"{manifest}{at}: {where}: give exactly one of path, series_uid, series_number "
+            f"(got {got})"
+        )
+    path = series_uid = None
+    series_number = None
+    if "path" in table:
+        if not isinstance(table["path"], str):
+            raise ctx.fail("path", f"must be a string, got {table['path']!r}")
+        path = _confined_path(root, table["path"], ctx)
+    if "series_uid" in table:
+        uid = table["series_uid"]
+        if not isinstance(uid, str) or not uid.strip():
+            raise ctx.fail("series_uid", f"must be a non-empty string, got {uid!r}")
+        series_uid = uid.strip()
+    if "series_number" in table:
+        num = table["series_number"]
+        if isinstance(num, bool) or not isinstance(num, int):
+            raise ctx.fail("series_number", f"must be an integer, got {num!r}")
+        series_number = num
+    label = table.get("label")
+    if label is not None and not isinstance(label, str):
+        raise ctx.fail("label", f"must be a string, got {label!r}")
+    return Scan(
+        index=index,
+        line=header_line,
+        path=path,
+        series_uid=series_uid,
+        series_number=series_number,
+        y_w_mm=ctx.number(table, "y_w_mm", limit=_MAX_ABS_MM),
+        ideal_direction_ct=ctx.vector(table, "ideal_direction_ct", unit=True),
+        commanded_d_mm=ctx.vector(table, "commanded_d_mm", unit=False),
+        phi_a_deg=ctx.number(table, "phi_a_deg", limit=_MAX_ABS_ANGLE_DEG),
+        phi_b_deg=ctx.number(table, "phi_b_deg", limit=_MAX_ABS_ANGLE_DEG),
+        label=label,
+    )
+
+
+def parse_study(root: Path, text: str, manifest: Path | None = None) -> Study:
+    """Validate manifest ``text`` for the study folder ``root`` (see the module docstring)."""
+    manifest = manifest if manifest is not None else root / MANIFEST_NAME
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ManifestError(f"{manifest}: malformed TOML: {exc}") from None
+    top = _Ctx(manifest, "", _top_lines(text))
+    unknown = sorted(set(data) - _TOP_KEYS)
+    if unknown:
+        raise top.fail(
+            unknown[0],
+            f"unknown top-level key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} "
+            f"(allowed: {', '.join(sorted(_TOP_KEYS))})",
+        )
+    kind = data.get("kind")
+    if kind is None:
+        raise ManifestError(f"{manifest}: kind: is required (one of {', '.join(KINDS)})")
+    if kind not in KINDS:
+        raise top.fail("kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise top.fail("description", f"must be a string, got {description!r}")
+    tol_mm = top.number(data, "tolerance_mm", limit=1000.0)
+    tol_deg = top.number(data, "tolerance_deg", limit=90.0)
+    for key, tol in (("tolerance_mm", tol_mm), ("tolerance_deg", tol_deg)):
+        if tol is not None and tol <= 0:
+            raise top.fail(key, f"must be positive, got {tol:g}")
+    raw_scans = data.get("scan")
+    if raw_scans is None:
+        raise ManifestError(f"{manifest}: no [[scan]] entries")
+    if not isinstance(raw_scans, list):
+        raise top.fail("scan", "must be an array of tables written as [[scan]]")
+    line_info = _scan_lines(text)
+    scans = tuple(
+        _parse_scan(root, manifest, i, t, line_info[i] if i < len(line_info) else None)
+        for i, t in enumerate(raw_scans)
+    )
+    _check_kind_fields(manifest, kind, scans)
+    _check_duplicates(manifest, scans)
+    return Study(
+        root=root,
+        manifest_path=manifest,
+        manifest_sha256=hashlib.sha256(text.encode("utf-8")).hexdigest(),
+        kind=kind,
+        scans=scans,
+        description=description,
+        tolerance_mm=tol_mm if tol_mm is not None else DEFAULT_TOLERANCE_MM,
+        tolerance_deg=tol_deg if tol_deg is not None else DEFAULT_TOLERANCE_DEG,
+    )
+
+
+def _check_kind_fields(manifest: Path, kind: str, scans: Sequence[Scan]) -> None:
+    for s in scans:
+        if kind == "offset-sweep" and s.y_w_mm is None:
+            raise ManifestError(f"{manifest}: {s.where}: y_w_mm: is required for an offset-sweep")
+        if kind == "position-check" and s.commanded_d_mm is None:
+            raise ManifestError(
+                f"{manifest}: {s.where}: commanded_d_mm: is required for a position-check"
+            )
+        if kind == "posture-check":
+            has_angles = s.phi_a_deg is not None and s.phi_b_deg is not None
+            if not has_angles and s.ideal_direction_ct is None:
+                raise ManifestError(
+                    f"{manifest}: {s.where}: a posture-check scan needs phi_a_deg and phi_b_deg "
+                    "or ideal_direction_ct"
+                )
+            if (s.phi_a_deg is None) != (s.phi_b_deg is None):
+                raise ManifestError(
+                    f"{manifest}: {s.where}: give both phi_a_deg and phi_b_deg, or neither"
+                )
+
+
+def _check_duplicates(manifest: Path, scans: Sequence[Scan]) -> None:
+    seen: dict[tuple[str, str], Scan] = {}
+    for s in scans:
+        sel = (
+            ("path", str(Path(s.path)))
+            if s.path is not None
+            else ("series_uid", s.series_uid or "")
+            if s.series_uid is not None
+            else ("series_number", str(s.series_number))
+        )
+        if sel in seen:
+            first = seen[sel]
+            raise ManifestError(
+                f"{manifest}: {s.where}: duplicate scan: {s.key} is also {first.where}"
+            )
+        seen[sel] = s
+
+
+def load_study(folder: str | Path) -> Study:
+    """Read and validate ``folder/study.toml``."""
+    root = Path(folder)
+    if not root.exists():
+        raise InvalidInputError(f"{root}: no such folder")
+    if not root.is_dir():
+        raise InvalidInputError(f"{root}: is not a folder")
+    manifest = root / MANIFEST_NAME
+    if not manifest.is_file():
+        raise ManifestError(f"{root}: no {MANIFEST_NAME} (a study folder needs one)")
+    try:
+        raw = manifest.read_bytes()
+    except OSError as exc:
+        raise ManifestError(f"{manifest}: cannot be read: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ManifestError(
+            f"{manifest}: is not UTF-8 text ({exc.reason} at byte {exc.start})"
+        ) from None
+    return parse_study(root, text, manifest)
+
+
+# --------------------------------------------------------------------------- resolution
+
+
+def _under(folder: Path, file: str) -> bool:
+    try:
+        Path(file).resolve().relative_to(folder)
+    except ValueError:
+        return False
+    return True
+
+
+def resolve_scans(study: Study, series: Sequence[SeriesLike]) -> list[ResolvedScan]:
+    """Match every manifest scan to exactly one series (else :class:`ManifestError`).
+
+    ``path`` matches the series with at least one file under that folder; ``series_uid`` and
+    ``series_number`` match the series' tags.  Two scans may not name the same series.
+    """
+    out: list[ResolvedScan] = []
+    used: dict[str, Scan] = {}
+    for s in study.scans:
+        if s.path is not None:
+            folder = (study.root / s.path).resolve()
+            matches = [x for x in series if any(_under(folder, f) for f in x.files)]
+        elif s.series_uid is not None:
+            matches = [x for x in series if x.series_uid == s.series_uid]
+        else:
+            matches = [x for x in series if x.series_number == s.series_number]
+        if not matches:
+            raise ManifestError(
+                f"{study.manifest_path}: {s.where}: {s.key} matches no CT series in the study"
+            )
+        if len(matches) > 1:
+            names = ", ".join(f"#{m.series_number} {m.series_uid}" for m in matches)
+            raise ManifestError(
+                f"{study.manifest_path}: {s.where}: {s.key} matches {len(matches)} series "
+                f"({names}); name one by series_uid"
+            )
+        match = matches[0]
+        if match.series_uid in used:
+            raise ManifestError(
+                f"{study.manifest_path}: {s.where}: {s.key} names the same series "
+                f"({match.series_uid}) as {used[match.series_uid].where}"
+            )
+        used[match.series_uid] = s
+        out.append(ResolvedScan(scan=s, series=match))
+    return out
