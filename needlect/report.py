@@ -1,0 +1,148 @@
+"""Result files: atomic writes, JSON encoding and provenance.
+
+Every result is written to a temporary file in the destination folder, flushed and fsynced, then
+renamed over the destination (``os.replace``), so an interrupted run or a full disk never leaves a
+half-written result: either the old file or the complete new one is there.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import sys
+import tempfile
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from needlect import __version__
+from needlect.errors import InvalidInputError
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Convert numpy scalars/arrays, tuples and paths into plain JSON values (NaN -> null)."""
+    if isinstance(obj, Mapping):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return [to_jsonable(v) for v in obj.tolist()]
+    if isinstance(obj, np.bool_ | bool):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating | float):
+        x = float(obj)
+        return x if math.isfinite(x) else None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def dumps(obj: Any) -> str:
+    """Stable, human-readable JSON text of ``obj`` (ends with a newline)."""
+    return json.dumps(to_jsonable(obj), indent=2, allow_nan=False) + "\n"
+
+
+@contextlib.contextmanager
+def atomic_path(destination: str | Path) -> Iterator[Path]:
+    """Yield a temporary path next to ``destination``; on success it replaces ``destination``.
+
+    The caller writes the whole file to the yielded path.  If the block raises, the temporary
+    file is removed and ``destination`` is left as it was.
+    """
+    dest = Path(destination)
+    folder = dest.parent if str(dest.parent) else Path()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise InvalidInputError(
+            f"{folder}: cannot write results there: {exc.strerror or exc}"
+        ) from None
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        yield tmp
+        with tmp.open("rb+") as fh:
+            os.fsync(fh.fileno())
+        tmp.replace(dest)
+        _fsync_dir(folder)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise InvalidInputError(f"{dest}: cannot write result: {exc.strerror or exc}") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _fsync_dir(folder: Path) -> None:
+    if sys.platform.startswith("win"):  # pragma: no cover
+        return
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def write_text_atomic(destination: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``destination`` atomically and return the path."""
+    dest = Path(destination)
+    with atomic_path(dest) as tmp, tmp.open("w", encoding="utf-8") as fh:
+        fh.write(text)
+        fh.flush()
+    return dest
+
+
+def write_json_atomic(destination: str | Path, obj: Any) -> Path:
+    """Write ``obj`` as JSON to ``destination`` atomically and return the path."""
+    return write_text_atomic(destination, dumps(obj))
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    """SHA-256 hex digest of a file (read-only)."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def provenance(
+    *,
+    argv: Iterable[str],
+    options: Mapping[str, Any],
+    manifest_path: str | Path | None,
+    manifest_sha256: str | None,
+    input_files: Iterable[str | Path],
+    root: str | Path | None = None,
+) -> dict[str, Any]:
+    """What a result needs to be audited and reproduced later.
+
+    Records the needlect version, the exact command and options, the manifest's hash and the
+    SHA-256 of every input file (paths relative to ``root`` when given).
+    """
+    base = Path(root).resolve() if root is not None else None
+    files: dict[str, str] = {}
+    for f in sorted({str(Path(p)) for p in input_files}):
+        key = f
+        if base is not None:
+            with contextlib.suppress(ValueError):
+                key = Path(f).resolve().relative_to(base).as_posix()
+        files[key] = sha256_file(f)
+    return {
+        "needlect_version": __version__,
+        "command": ["needlect", *argv],
+        "options": dict(options),
+        "python": sys.version.split()[0],
+        "manifest": str(manifest_path) if manifest_path is not None else None,
+        "manifest_sha256": manifest_sha256,
+        "input_sha256": files,
+    }

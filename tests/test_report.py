@@ -1,0 +1,87 @@
+"""Atomic result writing and provenance."""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from needlect.errors import InvalidInputError
+from needlect.report import atomic_path, dumps, provenance, write_json_atomic
+
+
+def test_json_encoding_of_numpy_and_nan() -> None:
+    text = dumps({"a": np.float32(1.5), "b": np.arange(3), "c": float("nan"), "d": (1, 2)})
+    assert json.loads(text) == {"a": 1.5, "b": [0, 1, 2], "c": None, "d": [1, 2]}
+
+
+def test_atomic_write_replaces_whole_file(tmp_path: Path) -> None:
+    dest = tmp_path / "out" / "calibration.json"
+    write_json_atomic(dest, {"x": 1})
+    write_json_atomic(dest, {"x": 2})
+    assert json.loads(dest.read_text()) == {"x": 2}
+    assert [p.name for p in dest.parent.iterdir()] == ["calibration.json"]
+
+
+def test_failure_midway_leaves_old_file_and_no_temp(tmp_path: Path) -> None:
+    dest = tmp_path / "calibration.json"
+    dest.write_text('{"old": true}\n')
+    with pytest.raises(RuntimeError), atomic_path(dest) as tmp:
+        tmp.write_text('{"half": ')
+        raise RuntimeError("interrupted")
+    assert dest.read_text() == '{"old": true}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["calibration.json"]
+
+
+def test_disk_full_is_a_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    dest = tmp_path / "calibration.json"
+
+    def full(*_args: object, **_kw: object) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(InvalidInputError, match=r"calibration\.json.*No space left"):
+        write_json_atomic(dest, {"x": 1})
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(
+    os.geteuid() == 0 if hasattr(os, "geteuid") else True, reason="root ignores folder permissions"
+)
+def test_unwritable_folder(tmp_path: Path) -> None:
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        with pytest.raises(InvalidInputError, match="cannot write"):
+            write_json_atomic(ro / "x.json", {})
+    finally:
+        ro.chmod(0o700)
+
+
+def test_unwritable_destination_is_a_clear_error(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(InvalidInputError, match="cannot write"):
+        write_json_atomic(blocker / "x.json", {})
+
+
+def test_provenance_hashes_inputs(tmp_path: Path) -> None:
+    f = tmp_path / "scan" / "a"
+    f.parent.mkdir()
+    f.write_bytes(b"abc")
+    prov = provenance(
+        argv=["calibrate", str(tmp_path)],
+        options={"method": "subslice"},
+        manifest_path=tmp_path / "study.toml",
+        manifest_sha256="0" * 64,
+        input_files=[f],
+        root=tmp_path,
+    )
+    assert prov["input_sha256"] == {"scan/a": hashlib.sha256(b"abc").hexdigest()}
+    assert prov["command"][:2] == ["needlect", "calibrate"]
