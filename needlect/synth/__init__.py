@@ -1,0 +1,1 @@
+"""Synthetic phantoms: geometry, needle rendering, DICOM writing, digital-twin experiments."""
