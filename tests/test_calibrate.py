@@ -1,0 +1,113 @@
+"""The sweep fit (eqs. 17-18), its interval and outlier check, and eq. 24."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from needlect.calibrate import angle_error_deg, fit_sweep
+from needlect.errors import FitError
+
+Y_W = np.arange(0.0, 201.0, 20.0)  # the paper's protocol: 0..200 mm in 20 mm steps
+
+
+def test_paper_slope_gives_paper_angle() -> None:
+    # §V.A: z_CT = 0.175 y_W  ->  θ_r = -10.08°
+    fit = fit_sweep(Y_W, 0.175 * Y_W)
+    assert fit.theta_r_deg == pytest.approx(-10.08, abs=0.005)
+    assert fit.slope == pytest.approx(0.175)
+    assert fit.r2 == pytest.approx(1.0)
+    assert fit.residual_rms_mm == pytest.approx(0.0, abs=1e-9)
+
+
+@given(theta=st.floats(-30.0, 30.0), b=st.floats(-500.0, 500.0))
+def test_exact_line_recovers_theta(theta: float, b: float) -> None:
+    z = -math.sin(math.radians(theta)) * Y_W + b
+    fit = fit_sweep(Y_W, z)
+    assert fit.theta_r_deg == pytest.approx(theta, abs=1e-7)
+    assert fit.intercept_mm == pytest.approx(b, abs=1e-6)
+
+
+def test_hand_computed_three_points() -> None:
+    # y = 0, 10, 20 ; z = 0, 1, 3 -> slope = 0.15, intercept = -1/6 (hand computed)
+    fit = fit_sweep([0, 10, 20], [0, 1, 3])
+    assert fit.slope == pytest.approx(0.15)
+    assert fit.intercept_mm == pytest.approx(-1.0 / 6.0)
+    assert fit.residuals_mm == pytest.approx((1 / 6, -1 / 3, 1 / 6))
+    # se(a) = sqrt(SSR/(n-2)/Sxx) = sqrt((1/6)/1/200)
+    assert fit.slope_se == pytest.approx(math.sqrt((1 / 6) / 200))
+
+
+def test_ci95_covers_truth_about_95_percent() -> None:
+    rng = np.random.default_rng(1)
+    theta = -10.08
+    a = -math.sin(math.radians(theta))
+    hits = 0
+    trials = 400
+    for _ in range(trials):
+        z = a * Y_W + 12.0 + rng.normal(0.0, 0.3, Y_W.size)
+        lo, hi = fit_sweep(Y_W, z).theta_r_ci95_deg
+        assert lo <= hi
+        hits += lo <= theta <= hi
+    assert 0.91 <= hits / trials <= 0.985
+
+
+def test_outlier_is_flagged_and_only_removed_when_asked() -> None:
+    rng = np.random.default_rng(2)
+    z = 0.1 * Y_W + rng.normal(0, 0.05, Y_W.size)
+    z[4] += 3.0
+    fit = fit_sweep(Y_W, z)
+    assert fit.outliers == (4,)
+    assert all(fit.used)
+    refit = fit_sweep(Y_W, z, exclude_outliers=True)
+    assert refit.used[4] is False and refit.n_used == 10
+    assert abs(refit.slope - 0.1) < abs(fit.slope - 0.1)
+    assert refit.residuals_mm[4] == pytest.approx(3.0, abs=0.3)
+
+
+def test_small_scatter_is_not_an_outlier() -> None:
+    rng = np.random.default_rng(3)
+    z = 0.1 * Y_W + rng.normal(0, 0.01, Y_W.size)
+    z[5] += 0.08  # statistically odd but far below min_outlier_mm
+    assert fit_sweep(Y_W, z).outliers == ()
+
+
+@pytest.mark.parametrize(
+    ("y", "z", "match"),
+    [
+        ([0, 20], [0, 1], "at least 3"),
+        ([20, 20, 20], [0, 1, 2], "same y_W"),
+        ([0, 1, 2], [0, 2, 4], r"\|a\| >= 1"),
+        ([0, 1, float("nan")], [0, 1, 2], "non-finite"),
+    ],
+)
+def test_unfittable_sweeps_are_refused(y: list[float], z: list[float], match: str) -> None:
+    with pytest.raises(FitError, match=match):
+        fit_sweep(y, z)
+
+
+def test_angle_error_eq24() -> None:
+    ideal = [0.0, 1.0, 0.0]
+    one_deg = [math.sin(math.radians(1.0)), math.cos(math.radians(1.0)), 0.0]
+    assert angle_error_deg(one_deg, ideal) == pytest.approx(1.0, abs=1e-12)
+    assert angle_error_deg(ideal, ideal) == pytest.approx(0.0, abs=1e-12)
+    assert angle_error_deg([0, -1, 0], ideal) == pytest.approx(180.0)
+    assert angle_error_deg([0, 0, 2], ideal) == pytest.approx(90.0)
+
+
+@settings(max_examples=200)
+@given(
+    a=st.lists(st.floats(-1, 1), min_size=3, max_size=3),
+    b=st.lists(st.floats(-1, 1), min_size=3, max_size=3),
+)
+def test_angle_error_matches_acos_of_dot(a: list[float], b: list[float]) -> None:
+    va, vb = np.array(a), np.array(b)
+    if np.linalg.norm(va) < 1e-3 or np.linalg.norm(vb) < 1e-3:
+        return
+    ua, ub = va / np.linalg.norm(va), vb / np.linalg.norm(vb)
+    expected = math.degrees(math.acos(float(np.clip(ua @ ub, -1, 1))))
+    assert angle_error_deg(va, vb) == pytest.approx(expected, abs=1e-5)
