@@ -73,6 +73,68 @@ def _new_command(
 _SUBCOMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], None]] = []
 
 
+# --- compensate (needlect.compensation) ---
+def _add_compensate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = _new_command(
+        sub,
+        "compensate",
+        "Turn a doctor-frame needle target into a compensated robot world target and joint "
+        "values q1..q6 (paper eqs. 19-23 and 12-16).",
+        _run_compensate,
+    )
+    p.add_argument(
+        "--theta-r", type=float, required=True, metavar="DEG", help="installation angle (deg)"
+    )
+    p.add_argument(
+        "--target-d",
+        type=float,
+        nargs=5,
+        required=True,
+        metavar=("X", "Y", "Z", "PHI_A", "PHI_B"),
+        help="doctor-frame tip target in mm and physical posture angles in deg",
+    )
+    p.add_argument("--robot", metavar="FILE", help="robot description TOML (default: placeholder)")
+    p.add_argument("--q6", type=float, default=0.0, metavar="MM", help="puncture axis q6 (mm)")
+    p.add_argument("--json", metavar="PATH", help="write the result as JSON ('-' for stdout)")
+
+
+def _run_compensate(args: argparse.Namespace) -> int:
+    import math
+
+    from needlect.compensation import NeedleTarget, compensate
+    from needlect.errors import InvalidInputError
+    from needlect.report import dumps, write_json_atomic
+    from needlect.robot import load_robot
+
+    values = [args.theta_r, *args.target_d, args.q6]
+    if not all(math.isfinite(v) for v in values):
+        raise InvalidInputError("--theta-r, --target-d and --q6 must be finite numbers")
+    robot = load_robot(args.robot)
+    x, y, z, phi_a, phi_b = args.target_d
+    target = NeedleTarget.from_degrees([x, y, z], phi_a, phi_b, "doctor")
+    motion = compensate(robot, target, math.radians(args.theta_r), args.q6)
+    result = {"robot": robot.source, **motion.to_dict()}
+    if args.json == "-":
+        sys.stdout.write(dumps(result))
+        return 0
+    if args.json:
+        write_json_atomic(args.json, result)
+    d, w = motion.target_d.to_dict(), motion.target_w.to_dict()
+    print(f"theta_r = {args.theta_r:.4f} deg   robot: {robot.source}")
+    print(f"{'':8}{'x_mm':>11}{'y_mm':>11}{'z_mm':>11}{'phi_a_deg':>11}{'phi_b_deg':>11}")
+    for label, t, f in (("doctor", d, "d"), ("world", w, "w")):
+        cells = [t[f"x_{f}_mm"], t[f"y_{f}_mm"], t[f"z_{f}_mm"], t["phi_a_deg"], t["phi_b_deg"]]
+        print(f"{label:8}" + "".join(f"{c:11.4f}" for c in cells))
+    for name, val in motion.joints.to_dict().items():
+        joint, unit = name.split("_")
+        print(f"{joint} = {val:10.4f} {unit}")
+    return 0
+
+
+_SUBCOMMANDS.append(_add_compensate)
+# --- end compensate ---
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI with ``argv`` (default ``sys.argv[1:]``) and return the exit code."""
     parser = _build_parser()
