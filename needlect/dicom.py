@@ -1,0 +1,1088 @@
+"""Find CT series in a folder from their headers and assemble them into :class:`CTVolume`.
+
+Two steps, so that listing a folder stays cheap and only the series asked for is decoded:
+
+1. :func:`index_folder` walks a folder recursively and reads every file's header only
+   (``stop_before_pixels``).  Files may have any name, any order, any InstanceNumber; several
+   series may be mixed with non-DICOM files.  It groups images by SeriesInstanceUID, keeps CT
+   images by SOP Class UID (CT Image Storage, Enhanced CT, Legacy Converted Enhanced CT; not by
+   Modality, since consoles export dose screenshots with Modality CT), and skips DICOMDIR and
+   vendor directory files, localizers/scouts (ImageType LOCALIZER, DERIVED\\SECONDARY, or an
+   orientation, size or pixel spacing that differs from the series' majority), with a reason.
+   Slices are sorted by ImagePositionPatient projected on the slice normal (row cosine x column
+   cosine), never by InstanceNumber or file name; duplicates are dropped, gaps, uneven spacing
+   and gantry tilt are reported in the series' warnings.
+2. :func:`load_series` decodes the pixels of one series into a float32 HU volume: padding
+   (PixelPaddingValue, PixelPaddingRangeLimit) is masked to air before the per-slice
+   RescaleSlope/RescaleIntercept is applied.  Uncompressed pixel data is read straight from the
+   file at the offset found while indexing; compressed transfer syntaxes (JPEG lossless, JPEG-LS,
+   JPEG 2000, RLE, deflate) go through pydicom's decoders.  A slice whose file is truncated,
+   corrupt or whose pixel data is shorter than its header says is dropped with a warning naming
+   the file, and the gap it leaves is reported.
+
+Limits: a file whose header claims more than :data:`MAX_PIXEL_BYTES_PER_FILE` bytes of pixel
+data, or a series of more than :data:`MAX_VOLUME_VOXELS` voxels, is refused before anything is
+allocated.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from needlect.errors import DicomError, InvalidInputError
+from needlect.volume import CTVolume, SeriesIdentity
+
+#: Largest pixel data (rows x columns x frames x bytes per sample) a single file may claim in its
+#: header; bigger files are skipped before any memory is allocated (a 512x512x16-bit slice is
+#: 0.5 MiB, an Enhanced CT of 2000 such frames 1 GiB).
+MAX_PIXEL_BYTES_PER_FILE: int = 1 << 30
+
+#: Largest series (slices x rows x columns) :func:`load_series` assembles (4 GiB as float32).
+MAX_VOLUME_VOXELS: int = 1 << 30
+
+CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
+ENHANCED_CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2.1"
+LEGACY_CONVERTED_ENHANCED_CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2.2"
+MEDIA_STORAGE_DIRECTORY_STORAGE = "1.2.840.10008.1.3.10"
+
+CT_SOP_CLASSES: dict[str, str] = {
+    CT_IMAGE_STORAGE: "CT Image Storage",
+    ENHANCED_CT_IMAGE_STORAGE: "Enhanced CT Image Storage",
+    LEGACY_CONVERTED_ENHANCED_CT_IMAGE_STORAGE: "Legacy Converted Enhanced CT Image Storage",
+}
+
+_NATIVE_SYNTAXES: dict[str, tuple[bool, str]] = {
+    # transfer syntax -> (explicit VR, byte order)
+    "1.2.840.10008.1.2": (False, "<"),
+    "1.2.840.10008.1.2.1": (True, "<"),
+    "1.2.840.10008.1.2.2": (True, ">"),
+}
+
+DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN = "1.2.840.10008.1.2.1.99"
+_PIXEL_TAG_LE = b"\xe0\x7f\x10\x00"
+_PIXEL_TAG_BE = b"\x7f\xe0\x00\x10"
+
+_VENDOR_DIRECTORY_NAMES = {"DICOMDIR", "DIRFILE", "LOCKFILE", "VERSION"}
+_AIR_HU = -1024.0
+_ORIENTATION_TOL = 1e-3
+_POSITION_TOL_MM = 0.01
+
+
+# ----------------------------------------------------------------------------- result types
+@dataclass(frozen=True)
+class SkippedFile:
+    """A file :func:`index_folder` did not use, and why."""
+
+    file: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class SliceHeader:
+    """One image plane as its header describes it (internal to the loader, but inspectable)."""
+
+    file: str
+    frame: int | None
+    position_mm: tuple[float, float, float]
+    orientation: tuple[float, float, float, float, float, float]
+    rows: int
+    columns: int
+    pixel_spacing_mm: tuple[float, float]
+    slice_thickness_mm: float | None
+    rescale_slope: float
+    rescale_intercept: float
+    bits_allocated: int
+    bits_stored: int
+    pixel_representation: int
+    n_frames: int
+    padding_value: int | None
+    padding_limit: int | None
+    transfer_syntax: str
+    pixel_offset: int | None  # byte offset of the native Pixel Data element, else None
+    instance_number: int | None
+
+
+@dataclass(frozen=True, eq=False)
+class SeriesInfo:
+    """One CT series as found from its headers (no pixels decoded).
+
+    Geometry attributes follow :class:`~needlect.volume.CTVolume`: ``row_axis`` is the LPS
+    direction along which the row index grows (ImageOrientationPatient[3:6]), ``col_axis`` the
+    one along which the column index grows (ImageOrientationPatient[0:3]).  ``files`` and
+    ``frames`` have one entry per slice in ascending position along the slice normal.
+
+    ``error`` is set when the series cannot be trusted (e.g. mixed orientations);
+    :func:`load_series` then raises :class:`~needlect.errors.DicomError` with it.
+    """
+
+    series_uid: str
+    series_number: int | None
+    frame_of_reference_uid: str | None
+    folder: str
+    description: str
+    modality: str
+    files: tuple[str, ...]
+    frames: tuple[int | None, ...]
+    rows: int
+    columns: int
+    pixel_spacing_mm: tuple[float, float]
+    slice_origins_mm: NDArray[np.float64]
+    row_axis: NDArray[np.float64]
+    col_axis: NDArray[np.float64]
+    slice_positions_mm: tuple[float, ...]
+    slice_thickness_mm: float | None
+    gantry_tilt_deg: float
+    uniform_spacing: bool
+    patient_from_voxel: NDArray[np.float64] | None
+    warnings: tuple[str, ...]
+    error: str | None = None
+    slice_headers: tuple[SliceHeader, ...] = field(default=(), repr=False)
+
+    @property
+    def n_slices(self) -> int:
+        return len(self.files)
+
+    def to_json(self) -> dict[str, Any]:
+        """The series entry of the ``needlect inspect --json`` contract (issue 2)."""
+        pfv = self.patient_from_voxel
+        return {
+            "series_uid": self.series_uid,
+            "series_number": self.series_number,
+            "frame_of_reference_uid": self.frame_of_reference_uid,
+            "folder": self.folder,
+            "description": self.description,
+            "modality": self.modality,
+            "n_slices": self.n_slices,
+            "rows": self.rows,
+            "columns": self.columns,
+            "pixel_spacing_mm": [float(v) for v in self.pixel_spacing_mm],
+            "slice_positions_mm": [float(v) for v in self.slice_positions_mm],
+            "slice_thickness_mm": self.slice_thickness_mm,
+            "gantry_tilt_deg": float(self.gantry_tilt_deg),
+            "uniform_spacing": self.uniform_spacing,
+            "patient_from_voxel": None if pfv is None else [[float(v) for v in r] for r in pfv],
+            "warnings": list(self.warnings),
+            "error": self.error,
+        }
+
+
+@dataclass(frozen=True)
+class SeriesIndex:
+    """Every CT series found under ``root`` (sorted by SeriesNumber, then UID) and the files
+    that were not used."""
+
+    root: str
+    series: tuple[SeriesInfo, ...]
+    skipped: tuple[SkippedFile, ...]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "series": [s.to_json() for s in self.series],
+            "skipped": [{"file": s.file, "reason": s.reason} for s in self.skipped],
+        }
+
+
+class _Skip(Exception):
+    """A file is not usable; the message is the reason."""
+
+
+# ----------------------------------------------------------------------------- header parsing
+def _get(ds: Any, keyword: str, default: Any = None) -> Any:
+    try:
+        value = ds.get(keyword, default)
+    except Exception as exc:  # pydicom raises on malformed values only when accessed
+        raise _Skip(f"unreadable {keyword} ({exc})") from exc
+    return default if value is None or value == "" else value
+
+
+def _floats(value: Any, keyword: str, n: int) -> tuple[float, ...]:
+    try:
+        seq = list(value) if not isinstance(value, str | bytes) else [value]
+        out = tuple(float(v) for v in seq)
+    except (TypeError, ValueError) as exc:
+        raise _Skip(f"{keyword} is not numeric ({value!r})") from exc
+    if len(out) != n:
+        raise _Skip(f"{keyword} has {len(out)} values, expected {n}")
+    if not all(np.isfinite(out)):
+        raise _Skip(f"{keyword} has a non-finite value ({value!r})")
+    return out
+
+
+def _opt_float(value: Any, keyword: str) -> float | None:
+    if value is None:
+        return None
+    try:
+        f = float(value)
+    except (TypeError, ValueError) as exc:
+        raise _Skip(f"{keyword} is not numeric ({value!r})") from exc
+    if not np.isfinite(f):
+        raise _Skip(f"{keyword} is not finite ({value!r})")
+    return f
+
+
+def _int(value: Any, keyword: str) -> int:
+    try:
+        return int(value)
+    except (TypeError, ValueError) as exc:
+        raise _Skip(f"{keyword} is not an integer ({value!r})") from exc
+
+
+def _first_item(ds: Any, keyword: str) -> Any:
+    seq = _get(ds, keyword)
+    if seq is None or len(seq) == 0:
+        return None
+    return seq[0]
+
+
+def _group_value(groups: Sequence[Any], seq_kw: str, kw: str) -> Any:
+    """A value from the first functional group (per-frame first, then shared) that has it."""
+    for g in groups:
+        if g is None:
+            continue
+        item = _first_item(g, seq_kw)
+        if item is not None:
+            v = _get(item, kw)
+            if v is not None:
+                return v
+    return None
+
+
+def _image_type_problem(image_type: Any) -> str | None:
+    if image_type is None:
+        return None
+    values = [
+        str(v).strip().upper()
+        for v in (image_type if not isinstance(image_type, str) else image_type.split("\\"))
+    ]
+    if "LOCALIZER" in values:
+        return "localizer/scout image (ImageType " + "\\".join(values) + ")"
+    if len(values) >= 2 and values[0] == "DERIVED" and values[1] == "SECONDARY":
+        return (
+            "derived secondary image, e.g. a reformat or screenshot (ImageType "
+            + "\\".join(values)
+            + ")"
+        )
+    return None
+
+
+def _slices_from_header(ds: Any, path: str, pixel_offset: int | None) -> list[SliceHeader]:
+    """Every image plane a CT file describes; raises :class:`_Skip` when it is unusable."""
+    samples = _int(_get(ds, "SamplesPerPixel", 1), "SamplesPerPixel")
+    if samples != 1:
+        raise _Skip(f"not a greyscale image (SamplesPerPixel {samples})")
+    rows = _int(_get(ds, "Rows"), "Rows")
+    cols = _int(_get(ds, "Columns"), "Columns")
+    n_frames = _int(_get(ds, "NumberOfFrames", 1), "NumberOfFrames")
+    bits_alloc = _int(_get(ds, "BitsAllocated", 16), "BitsAllocated")
+    bits_stored = _int(_get(ds, "BitsStored", bits_alloc), "BitsStored")
+    pixel_rep = _int(_get(ds, "PixelRepresentation", 0), "PixelRepresentation")
+    if rows <= 0 or cols <= 0 or n_frames <= 0:
+        raise _Skip(f"empty image (Rows {rows}, Columns {cols}, NumberOfFrames {n_frames})")
+    if bits_alloc not in (8, 16, 32):
+        raise _Skip(f"unsupported BitsAllocated {bits_alloc}")
+    if not 1 <= bits_stored <= bits_alloc:
+        raise _Skip(f"BitsStored {bits_stored} does not fit BitsAllocated {bits_alloc}")
+    n_bytes = rows * cols * n_frames * (bits_alloc // 8)
+    if n_bytes > MAX_PIXEL_BYTES_PER_FILE:
+        raise _Skip(
+            f"header claims {rows}x{cols}x{n_frames} pixels of {bits_alloc} bits "
+            f"({n_bytes / 2**20:.0f} MiB), over the limit of "
+            f"{MAX_PIXEL_BYTES_PER_FILE / 2**20:.0f} MiB per file"
+        )
+    ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "")
+    padding = _get(ds, "PixelPaddingValue")
+    padding_limit = _get(ds, "PixelPaddingRangeLimit")
+    instance = _get(ds, "InstanceNumber")
+    try:
+        instance_number: int | None = int(instance) if instance is not None else None
+    except (TypeError, ValueError):
+        instance_number = None
+
+    shared = _first_item(ds, "SharedFunctionalGroupsSequence")
+    per_frame = _get(ds, "PerFrameFunctionalGroupsSequence")
+    out: list[SliceHeader] = []
+    if per_frame is not None or shared is not None:
+        if per_frame is None or len(per_frame) != n_frames:
+            n_fg = 0 if per_frame is None else len(per_frame)
+            raise _Skip(f"PerFrameFunctionalGroupsSequence has {n_fg} items for {n_frames} frames")
+        frame_type = _group_value([shared], "CTImageFrameTypeSequence", "FrameType")
+        problem = _image_type_problem(frame_type)
+        if problem:
+            raise _Skip(problem)
+        for i, fg in enumerate(per_frame):
+            groups = [fg, shared]
+            ipp = _group_value(groups, "PlanePositionSequence", "ImagePositionPatient")
+            iop = _group_value(groups, "PlaneOrientationSequence", "ImageOrientationPatient")
+            ps = _group_value(groups, "PixelMeasuresSequence", "PixelSpacing")
+            th = _group_value(groups, "PixelMeasuresSequence", "SliceThickness")
+            slope = _group_value(groups, "PixelValueTransformationSequence", "RescaleSlope")
+            icpt = _group_value(groups, "PixelValueTransformationSequence", "RescaleIntercept")
+            for kw, v in (
+                ("ImagePositionPatient", ipp),
+                ("ImageOrientationPatient", iop),
+                ("PixelSpacing", ps),
+            ):
+                if v is None:
+                    raise _Skip(f"frame {i}: no {kw} in the functional groups")
+            out.append(
+                _make_slice(
+                    path,
+                    i,
+                    ipp,
+                    iop,
+                    ps,
+                    th,
+                    slope,
+                    icpt,
+                    rows,
+                    cols,
+                    bits_alloc,
+                    bits_stored,
+                    pixel_rep,
+                    n_frames,
+                    padding,
+                    padding_limit,
+                    ts,
+                    pixel_offset,
+                    instance_number,
+                )
+            )
+        return out
+
+    ipp = _get(ds, "ImagePositionPatient")
+    iop = _get(ds, "ImageOrientationPatient")
+    ps = _get(ds, "PixelSpacing")
+    for kw, v in (
+        ("ImagePositionPatient", ipp),
+        ("ImageOrientationPatient", iop),
+        ("PixelSpacing", ps),
+    ):
+        if v is None:
+            raise _Skip(f"no {kw} (not a positioned CT slice, or a truncated header)")
+    if n_frames != 1:
+        raise _Skip(f"a {n_frames}-frame CT Image without per-frame positions")
+    th = _get(ds, "SliceThickness")
+    slope = _get(ds, "RescaleSlope")
+    icpt = _get(ds, "RescaleIntercept")
+    out.append(
+        _make_slice(
+            path,
+            None,
+            ipp,
+            iop,
+            ps,
+            th,
+            slope,
+            icpt,
+            rows,
+            cols,
+            bits_alloc,
+            bits_stored,
+            pixel_rep,
+            n_frames,
+            padding,
+            padding_limit,
+            ts,
+            pixel_offset,
+            instance_number,
+        )
+    )
+    return out
+
+
+def _make_slice(
+    path: str,
+    frame: int | None,
+    ipp: Any,
+    iop: Any,
+    ps: Any,
+    th: Any,
+    slope: Any,
+    icpt: Any,
+    rows: int,
+    cols: int,
+    bits_alloc: int,
+    bits_stored: int,
+    pixel_rep: int,
+    n_frames: int,
+    padding: Any,
+    padding_limit: Any,
+    ts: str,
+    pixel_offset: int | None,
+    instance_number: int | None,
+) -> SliceHeader:
+    pos = _floats(ipp, "ImagePositionPatient", 3)
+    ori = _floats(iop, "ImageOrientationPatient", 6)
+    r, c = np.asarray(ori[:3]), np.asarray(ori[3:])
+    nr, nc = float(np.linalg.norm(r)), float(np.linalg.norm(c))
+    if not (0.9 < nr < 1.1 and 0.9 < nc < 1.1) or abs(float(r @ c)) > 0.01:
+        raise _Skip(f"ImageOrientationPatient {list(ori)} is not two orthogonal unit vectors")
+    unit = (*(r / nr), *(c / nc))
+    spacing = _floats(ps, "PixelSpacing", 2)
+    if not (spacing[0] > 0 and spacing[1] > 0):
+        raise _Skip(f"PixelSpacing {list(spacing)} is not positive")
+    thickness = _opt_float(th, "SliceThickness")
+    if thickness is not None and thickness <= 0:
+        thickness = None
+    slope_f = _opt_float(slope, "RescaleSlope")
+    icpt_f = _opt_float(icpt, "RescaleIntercept")
+    if slope_f == 0.0:
+        raise _Skip("RescaleSlope is 0")
+    try:
+        pad = int(padding) if padding is not None else None
+        pad_limit = int(padding_limit) if padding_limit is not None else None
+    except (TypeError, ValueError) as exc:
+        raise _Skip(f"PixelPaddingValue is not an integer ({padding!r})") from exc
+    return SliceHeader(
+        file=path,
+        frame=frame,
+        position_mm=(pos[0], pos[1], pos[2]),
+        orientation=(
+            float(unit[0]),
+            float(unit[1]),
+            float(unit[2]),
+            float(unit[3]),
+            float(unit[4]),
+            float(unit[5]),
+        ),
+        rows=rows,
+        columns=cols,
+        pixel_spacing_mm=(spacing[0], spacing[1]),
+        slice_thickness_mm=thickness,
+        rescale_slope=1.0 if slope_f is None else slope_f,
+        rescale_intercept=0.0 if icpt_f is None else icpt_f,
+        bits_allocated=bits_alloc,
+        bits_stored=bits_stored,
+        pixel_representation=pixel_rep,
+        n_frames=n_frames,
+        padding_value=pad,
+        padding_limit=pad_limit,
+        transfer_syntax=ts,
+        pixel_offset=pixel_offset,
+        instance_number=instance_number,
+    )
+
+
+@dataclass
+class _FileResult:
+    slices: list[SliceHeader]
+    series_uid: str | None
+    skip: str | None
+    meta: dict[str, Any]
+
+
+def _read_header(path: str) -> _FileResult:
+    """Read one file's header; never raises for a bad file."""
+    from pydicom import dcmread
+    from pydicom.errors import InvalidDicomError
+
+    name = Path(path).name
+    if name.upper() in _VENDOR_DIRECTORY_NAMES:
+        return _FileResult([], None, f"directory/vendor index file ({name}), not an image", {})
+    try:
+        size = Path(path).stat().st_size
+    except OSError as exc:
+        return _FileResult([], None, f"cannot read ({exc.strerror or exc})", {})
+    if size < 132:
+        return _FileResult([], None, f"not a DICOM file ({size} bytes)", {})
+    series_uid: str | None = None
+    try:
+        with warnings.catch_warnings(record=True), Path(path).open("rb") as fp:
+            warnings.simplefilter("always")
+            ds = dcmread(fp, stop_before_pixels=True)
+            end = fp.tell()
+            fp.seek(end)
+            head = fp.read(4)
+        series_uid = str(_get(ds, "SeriesInstanceUID", "") or "") or None
+        meta = getattr(ds, "file_meta", None)
+        media_class = str(getattr(meta, "MediaStorageSOPClassUID", "") or "")
+        sop_class = str(_get(ds, "SOPClassUID", "") or media_class)
+        if media_class == MEDIA_STORAGE_DIRECTORY_STORAGE or "DirectoryRecordSequence" in ds:
+            return _FileResult([], None, "DICOMDIR (media directory), not an image", {})
+        modality = str(_get(ds, "Modality", "") or "")
+        if sop_class not in CT_SOP_CLASSES:
+            cls = _sop_class_name(sop_class)
+            return _FileResult(
+                [], series_uid, f"not a CT image: SOP class {cls} (Modality {modality or '?'})", {}
+            )
+        if series_uid is None:
+            return _FileResult([], None, "no SeriesInstanceUID", {})
+        problem = _image_type_problem(_get(ds, "ImageType"))
+        if problem:
+            return _FileResult([], series_uid, problem, {})
+        # Offset of the Pixel Data element, for reading native pixels straight into the
+        # volume (not meaningful in a deflated stream, where the offset is compressed)
+        ts = str(getattr(meta, "TransferSyntaxUID", "") or "")
+        pixel_offset: int | None = None
+        if ts != DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN:
+            if head not in (_PIXEL_TAG_LE, _PIXEL_TAG_BE):
+                return _FileResult([], series_uid, "no Pixel Data element (truncated file?)", {})
+            pixel_offset = end
+        slices = _slices_from_header(ds, path, pixel_offset)
+        info = {
+            "series_number": _get(ds, "SeriesNumber"),
+            "frame_of_reference_uid": _get(ds, "FrameOfReferenceUID"),
+            "description": str(_get(ds, "SeriesDescription", "") or ""),
+            "modality": modality,
+        }
+        return _FileResult(slices, series_uid, None, info)
+    except _Skip as exc:
+        return _FileResult([], series_uid, str(exc), {})
+    except InvalidDicomError:
+        return _FileResult([], None, "not a DICOM file (no DICM preamble)", {})
+    except Exception as exc:  # any parser failure on an untrusted file
+        return _FileResult(
+            [], series_uid, f"unreadable DICOM header ({type(exc).__name__}: {exc})", {}
+        )
+
+
+def _sop_class_name(uid: str) -> str:
+    from pydicom.uid import UID
+
+    if not uid:
+        return "(none)"
+    name = UID(uid).name
+    return f"{name} ({uid})" if name != uid else uid
+
+
+# ----------------------------------------------------------------------------- assembly
+@dataclass
+class _Geometry:
+    slices: list[SliceHeader]
+    volume: CTVolume  # pixel-less (broadcast zeros) carrier of the geometry
+    warnings: list[str]
+    dropped: list[SkippedFile]
+    error: str | None
+
+
+def _orientation_key(o: Sequence[float]) -> tuple[float, ...]:
+    return tuple(round(float(v) / _ORIENTATION_TOL) * _ORIENTATION_TOL for v in o)
+
+
+def _majority(
+    slices: list[SliceHeader], key: Any, what: str, describe: Any
+) -> tuple[list[SliceHeader], list[SkippedFile], str | None]:
+    counts = Counter(key(s) for s in slices)
+    if len(counts) <= 1:
+        return slices, [], None
+    (best, n_best), (_, n_second) = counts.most_common(2)
+    if n_best == n_second:
+        listing = ", ".join(f"{describe(k)} ({n} slices)" for k, n in counts.most_common())
+        return slices, [], f"mixed {what}s with no majority: {listing}"
+    keep = [s for s in slices if key(s) == best]
+    dropped = [
+        SkippedFile(
+            s.file,
+            f"{what} {describe(key(s))} differs from the series' majority {describe(best)} "
+            "(scout or localizer?)",
+        )
+        for s in slices
+        if key(s) != best
+    ]
+    return keep, dropped, None
+
+
+def _fmt_mm(x: float) -> str:
+    return f"{x:.2f}"
+
+
+def _assemble(slices: list[SliceHeader]) -> _Geometry:
+    """Sort, de-duplicate and check slices of one series; build its geometry."""
+    warn: list[str] = []
+    dropped: list[SkippedFile] = []
+    error: str | None = None
+    keep, d, err = _majority(
+        slices,
+        lambda s: _orientation_key(s.orientation),
+        "orientation",
+        lambda k: "[" + ", ".join(f"{v:g}" for v in k) + "]",
+    )
+    dropped += d
+    error = error or err
+    keep, d, err = _majority(
+        keep, lambda s: (s.rows, s.columns), "image size", lambda k: f"{k[0]}x{k[1]}"
+    )
+    dropped += d
+    error = error or err
+    keep, d, err = _majority(
+        keep,
+        lambda s: tuple(round(v, 4) for v in s.pixel_spacing_mm),
+        "pixel spacing",
+        lambda k: f"{k[0]:g}x{k[1]:g} mm",
+    )
+    dropped += d
+    error = error or err
+
+    o = np.asarray(keep[0].orientation, dtype=np.float64)
+    col_axis, row_axis = o[:3], o[3:]
+    normal = np.cross(col_axis, row_axis)
+    normal /= np.linalg.norm(normal)
+    keep.sort(key=lambda s: (float(np.asarray(s.position_mm) @ normal), s.file, s.frame or 0))
+    pos = np.array([float(np.asarray(s.position_mm) @ normal) for s in keep])
+
+    # duplicates: the same position along the normal
+    unique: list[SliceHeader] = [keep[0]]
+    upos = [pos[0]]
+    dup_files: list[str] = []
+    for s, p in zip(keep[1:], pos[1:], strict=True):
+        if abs(p - upos[-1]) <= _POSITION_TOL_MM:
+            dup_files.append(_slice_name(s))
+            dropped.append(
+                SkippedFile(
+                    s.file,
+                    f"duplicate slice at {_fmt_mm(p)} mm along the "
+                    f"normal (kept {_slice_name(unique[-1])})",
+                )
+            )
+            continue
+        unique.append(s)
+        upos.append(p)
+    if dup_files:
+        warn.append(
+            f"dropped {len(dup_files)} duplicate slice(s) at an already present "
+            f"position: {', '.join(dup_files[:5])}" + (" ..." if len(dup_files) > 5 else "")
+        )
+    keep = unique
+    positions = np.asarray(upos)
+
+    first = keep[0]
+    origins = np.array([s.position_mm for s in keep], dtype=np.float64)
+    thicknesses = [s.slice_thickness_mm for s in keep if s.slice_thickness_mm is not None]
+    thickness = float(np.median(thicknesses)) if thicknesses else None
+    carrier = CTVolume(
+        hu=np.broadcast_to(np.zeros((), np.float32), (len(keep), first.rows, first.columns)),
+        slice_origins_mm=origins,
+        row_axis=row_axis,
+        col_axis=col_axis,
+        pixel_spacing_mm=first.pixel_spacing_mm,
+        slice_thickness_mm=thickness,
+        identity=SeriesIdentity(series_uid=""),
+        source_files=tuple(s.file for s in keep),
+    )
+    if len(keep) == 1:
+        warn.append("single slice: no slice spacing can be measured")
+    else:
+        steps = np.diff(positions)
+        ref = float(np.min(steps))
+        regular = steps[steps <= 1.5 * ref]
+        ref = float(np.median(regular))
+        tol = max(_POSITION_TOL_MM, 0.01 * ref)
+        for i in np.nonzero(steps > 1.5 * ref)[0]:
+            missing = round(float(steps[i]) / ref) - 1
+            warn.append(
+                f"gap of {steps[i]:.2f} mm between slices at {_fmt_mm(positions[i])} and "
+                f"{_fmt_mm(positions[i + 1])} mm along the normal (spacing {ref:.2f} mm, "
+                f"about {missing} slice(s) missing)"
+            )
+        uneven = np.abs(regular - ref) > tol
+        if uneven.any():
+            warn.append(
+                f"uneven slice spacing: steps from {float(regular.min()):.3f} to "
+                f"{float(regular.max()):.3f} mm"
+            )
+        tilt = carrier.gantry_tilt_deg
+        if tilt > 0.01:
+            warn.append(
+                f"gantry tilt of {tilt:.2f} deg (slice origins sheared against the "
+                "image normal; coordinates in mm stay exact)"
+            )
+        # origins should lie on one line (a tilt is a linear shear)
+        idx = np.arange(len(keep), dtype=np.float64)
+        design = np.stack([idx, np.ones_like(idx)], axis=1)
+        ortho = origins - np.outer(positions, normal)
+        coef, *_ = np.linalg.lstsq(design, ortho, rcond=None)
+        resid = ortho - design @ coef
+        # rough check, only meaningful when positions are evenly spaced
+        if carrier.uniform_spacing and float(np.max(np.linalg.norm(resid, axis=1))) > 0.5 * min(
+            first.pixel_spacing_mm
+        ):
+            warn.append(
+                "slice origins do not lie on a line (in-plane offsets vary between "
+                "slices); per-slice origins are used"
+            )
+    slopes = {(s.rescale_slope, s.rescale_intercept) for s in keep}
+    if len(slopes) > 1:
+        warn.append(
+            f"rescale varies between slices ({len(slopes)} slope/intercept pairs); "
+            "applied per slice"
+        )
+    return _Geometry(keep, carrier, warn, dropped, error)
+
+
+def _slice_name(s: SliceHeader) -> str:
+    return s.file if s.frame is None else f"{s.file} [frame {s.frame}]"
+
+
+def _common_folder(files: Iterable[str]) -> str:
+    dirs = sorted({str(Path(f).parent) for f in files})
+    if not dirs:
+        return ""
+    return os.path.commonpath(dirs)
+
+
+def _series_info(
+    uid: str, slices: list[SliceHeader], meta: dict[str, Any], notes: list[SkippedFile]
+) -> tuple[SeriesInfo, list[SkippedFile]]:
+    geom = _assemble(slices)
+    vol = geom.volume
+    warn: list[str] = []
+    dropped_all = [*notes, *geom.dropped]
+    if dropped_all:
+        reasons = Counter(_short_reason(d.reason) for d in dropped_all)
+        listing = "; ".join(f"{n} {r}" for r, n in reasons.most_common())
+        warn.append(f"skipped {len(dropped_all)} file(s) of this series: {listing}")
+    warn += geom.warnings
+    sn = meta.get("series_number")
+    try:
+        series_number = int(sn) if sn is not None else None
+    except (TypeError, ValueError):
+        series_number = None
+    uniform = vol.uniform_spacing
+    info = SeriesInfo(
+        series_uid=uid,
+        series_number=series_number,
+        frame_of_reference_uid=(
+            str(meta["frame_of_reference_uid"]) if meta.get("frame_of_reference_uid") else None
+        ),
+        folder=_common_folder(s.file for s in geom.slices),
+        description=str(meta.get("description", "")),
+        modality=str(meta.get("modality", "")),
+        files=tuple(s.file for s in geom.slices),
+        frames=tuple(s.frame for s in geom.slices),
+        rows=geom.slices[0].rows,
+        columns=geom.slices[0].columns,
+        pixel_spacing_mm=vol.pixel_spacing_mm,
+        slice_origins_mm=np.array(vol.slice_origins_mm),
+        row_axis=np.array(vol.row_axis),
+        col_axis=np.array(vol.col_axis),
+        slice_positions_mm=tuple(float(p) for p in vol.slice_positions_mm),
+        slice_thickness_mm=vol.slice_thickness_mm,
+        gantry_tilt_deg=vol.gantry_tilt_deg,
+        uniform_spacing=uniform,
+        patient_from_voxel=vol.patient_from_voxel if uniform else None,
+        warnings=tuple(warn),
+        error=geom.error,
+        slice_headers=tuple(geom.slices),
+    )
+    for a in (info.slice_origins_mm, info.row_axis, info.col_axis):
+        a.flags.writeable = False
+    if info.patient_from_voxel is not None:
+        info.patient_from_voxel.flags.writeable = False
+    return info, geom.dropped
+
+
+def _short_reason(reason: str) -> str:
+    return reason.split(" (")[0]
+
+
+def _walk(root: Path) -> tuple[list[str], list[SkippedFile]]:
+    files: list[str] = []
+    skipped: list[SkippedFile] = []
+    real_root = os.path.realpath(root)
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        dirnames.sort()
+        for name in sorted(filenames):
+            path = Path(dirpath) / name
+            p = str(path)
+            if path.is_symlink():
+                target = os.path.realpath(p)
+                if os.path.commonpath([real_root, target]) != real_root:
+                    skipped.append(SkippedFile(p, "symbolic link leading out of the folder"))
+                    continue
+            if path.is_file():
+                files.append(p)
+    return files, skipped
+
+
+def index_folder(folder: str | Path) -> SeriesIndex:
+    """List every CT series under ``folder`` (recursively) from the file headers only.
+
+    Parameters
+    ----------
+    folder:
+        a folder; its files may have any name and layout.
+
+    Returns
+    -------
+    SeriesIndex
+        the series (sorted by SeriesNumber, then UID) and every file not used, with the reason.
+
+    Raises
+    ------
+    InvalidInputError
+        when ``folder`` does not exist, is not a folder, or holds no files at all.
+    """
+    root = Path(folder).absolute()
+    if not root.exists():
+        raise InvalidInputError(f"{folder}: folder does not exist")
+    if not root.is_dir():
+        raise InvalidInputError(f"{folder}: not a folder")
+    files, skipped = _walk(root)
+    if not files:
+        raise InvalidInputError(f"{folder}: folder is empty (no files found)")
+
+    by_series: dict[str, list[SliceHeader]] = {}
+    meta: dict[str, dict[str, Any]] = {}
+    notes: dict[str, list[SkippedFile]] = {}
+    for f in files:
+        res = _read_header(f)
+        if res.skip is not None:
+            sk = SkippedFile(f, res.skip)
+            skipped.append(sk)
+            if res.series_uid is not None:
+                notes.setdefault(res.series_uid, []).append(sk)
+            continue
+        assert res.series_uid is not None
+        by_series.setdefault(res.series_uid, []).extend(res.slices)
+        meta.setdefault(res.series_uid, res.meta)
+
+    series: list[SeriesInfo] = []
+    for uid, slices in by_series.items():
+        info, dropped = _series_info(uid, slices, meta[uid], notes.get(uid, []))
+        series.append(info)
+        skipped.extend(dropped)
+    series.sort(key=lambda s: (s.series_number is None, s.series_number or 0, s.series_uid))
+    skipped.sort(key=lambda s: s.file)
+    return SeriesIndex(root=str(root), series=tuple(series), skipped=tuple(skipped))
+
+
+# ----------------------------------------------------------------------------- pixel decoding
+class _BadSlice(Exception):
+    """A slice's pixels cannot be read; the message says why."""
+
+
+def _native_dtype(h: SliceHeader, order: str) -> np.dtype[Any]:
+    kind = "i" if h.pixel_representation == 1 else "u"
+    return np.dtype(f"{order}{kind}{h.bits_allocated // 8}")
+
+
+def _read_native(h: SliceHeader) -> NDArray[Any] | None:
+    """Read uncompressed pixels straight from the file; None when not applicable."""
+    if h.pixel_offset is None or h.transfer_syntax not in _NATIVE_SYNTAXES:
+        return None
+    explicit, order = _NATIVE_SYNTAXES[h.transfer_syntax]
+    dtype = _native_dtype(h, order)
+    frame_bytes = h.rows * h.columns * dtype.itemsize
+    with Path(h.file).open("rb") as fp:
+        fp.seek(h.pixel_offset)
+        head = fp.read(12)
+        if len(head) < 8 or head[:4] != (_PIXEL_TAG_BE if order == ">" else _PIXEL_TAG_LE):
+            raise _BadSlice("Pixel Data element not where the header was (file changed?)")
+        if explicit and head[4:6] in (b"OB", b"OW"):
+            if len(head) < 12:
+                raise _BadSlice("file ends inside the Pixel Data element header")
+            length = int.from_bytes(head[8:12], "big" if order == ">" else "little")
+            start = h.pixel_offset + 12
+        elif not explicit:
+            length = int.from_bytes(head[4:8], "little")
+            start = h.pixel_offset + 8
+        else:
+            return None
+        if length == 0xFFFFFFFF:
+            return None  # encapsulated although the syntax says native: let pydicom try
+        expected = frame_bytes * h.n_frames
+        if length < expected:
+            raise _BadSlice(
+                f"Pixel Data is {length} bytes, the header needs {expected} "
+                f"({h.rows}x{h.columns}x{h.n_frames} x {dtype.itemsize} bytes)"
+            )
+        frame = h.frame or 0
+        fp.seek(start + frame * frame_bytes)
+        buf = fp.read(frame_bytes)
+    if len(buf) < frame_bytes:
+        raise _BadSlice(
+            f"file is truncated: {len(buf)} of {frame_bytes} pixel bytes of "
+            f"{'frame ' + str(frame) if h.frame is not None else 'the slice'} present"
+        )
+    raw = np.frombuffer(buf, dtype=dtype).reshape(h.rows, h.columns)
+    return _mask_bits(raw.astype(dtype.newbyteorder("="), copy=False), h)
+
+
+def _mask_bits(raw: NDArray[Any], h: SliceHeader) -> NDArray[Any]:
+    """Keep the BitsStored low bits (sign-extended for signed data), as a reader must."""
+    if h.bits_stored >= h.bits_allocated:
+        return raw
+    shift = h.bits_allocated - h.bits_stored
+    if h.pixel_representation == 1:
+        return np.asarray((raw << shift) >> shift, dtype=raw.dtype)
+    return np.asarray(raw & ((1 << h.bits_stored) - 1), dtype=raw.dtype)
+
+
+def _read_pydicom(h: SliceHeader, cache: dict[str, NDArray[Any]]) -> NDArray[Any]:
+    """Decode through pydicom (compressed/deflated syntaxes); caches multi-frame files."""
+    from pydicom import dcmread
+
+    arr = cache.get(h.file)
+    if arr is None:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            ds = dcmread(h.file)
+            arr = np.asarray(ds.pixel_array)
+        problems = [str(w.message) for w in caught if "pixel" in str(w.message).lower()]
+        if problems and "short" in " ".join(problems).lower():
+            raise _BadSlice(f"pixel data shorter than the header says ({problems[0]})")
+        if h.n_frames > 1:
+            cache.clear()
+            cache[h.file] = arr
+    if h.n_frames > 1:
+        if arr.ndim != 3 or arr.shape[0] != h.n_frames:
+            raise _BadSlice(
+                f"decoded pixel array has shape {arr.shape}, expected "
+                f"({h.n_frames}, {h.rows}, {h.columns})"
+            )
+        arr = arr[h.frame or 0]
+    if arr.shape != (h.rows, h.columns):
+        raise _BadSlice(
+            f"decoded pixel array has shape {arr.shape}, header says {h.rows}x{h.columns}"
+        )
+    return arr
+
+
+def _to_hu(raw: NDArray[Any], h: SliceHeader, out: NDArray[np.float32]) -> None:
+    """Mask padding to air and apply the rescale into ``out`` (float32)."""
+    np.multiply(raw, np.float32(h.rescale_slope), out=out, dtype=np.float32, casting="unsafe")
+    out += np.float32(h.rescale_intercept)
+    if h.padding_value is not None:
+        # compare in the stored type: PixelPaddingValue's VR (US/SS) may disagree with the
+        # PixelRepresentation, so reinterpret its bit pattern in the pixel dtype
+        bits = raw.dtype.itemsize * 8
+        pad = _as_stored(h.padding_value, raw.dtype, bits)
+        if h.padding_limit is None:
+            mask = raw == pad
+        else:
+            lim = _as_stored(h.padding_limit, raw.dtype, bits)
+            lo, hi = min(pad, lim), max(pad, lim)
+            mask = (raw >= lo) & (raw <= hi)
+        out[mask] = np.float32(_AIR_HU)
+
+
+def _as_stored(value: int, dtype: np.dtype[Any], bits: int) -> int:
+    if dtype.kind not in "iu":
+        return value
+    pattern = np.array(value & ((1 << bits) - 1), dtype=np.dtype(f"u{bits // 8}"))
+    return int(pattern.view(np.dtype(f"{dtype.kind}{bits // 8}")))
+
+
+def load_series(info: SeriesInfo) -> CTVolume:
+    """Decode the pixels of one series into a float32 HU :class:`CTVolume`.
+
+    Slices whose pixels cannot be read (truncated, corrupt, pixel data shorter than the header
+    says) are dropped with a warning naming the file; the gap they leave is reported.
+
+    Raises
+    ------
+    DicomError
+        when the series cannot be trusted (``info.error``), is too large, or no slice is
+        readable.
+    """
+    if info.error is not None:
+        raise DicomError(f"series {info.series_uid} in {info.folder}: {info.error}")
+    headers = list(info.slice_headers)
+    if not headers:
+        raise DicomError(f"series {info.series_uid} in {info.folder}: no slices")
+    n_vox = len(headers) * info.rows * info.columns
+    if n_vox > MAX_VOLUME_VOXELS:
+        raise DicomError(
+            f"series {info.series_uid} in {info.folder}: {len(headers)}x{info.rows}x"
+            f"{info.columns} voxels is over the limit of {MAX_VOLUME_VOXELS} voxels"
+        )
+    hu = np.empty((len(headers), info.rows, info.columns), dtype=np.float32)
+    good: list[int] = []
+    problems: list[str] = []
+    cache: dict[str, NDArray[Any]] = {}
+    for i, h in enumerate(headers):
+        try:
+            try:
+                raw = _read_native(h)
+            except OSError as exc:
+                raise _BadSlice(f"cannot read ({exc.strerror or exc})") from exc
+            if raw is None:
+                raw = _read_pydicom(h, cache)
+            _to_hu(raw, h, hu[i])
+        except _BadSlice as exc:
+            problems.append(f"dropped slice {_slice_name(h)}: {exc}")
+            continue
+        except Exception as exc:  # decoder failures on untrusted data
+            problems.append(
+                f"dropped slice {_slice_name(h)}: cannot decode pixel data "
+                f"({type(exc).__name__}: {exc})"
+            )
+            continue
+        good.append(i)
+    cache.clear()
+    if not good:
+        raise DicomError(
+            f"series {info.series_uid} in {info.folder}: no slice could be decoded; "
+            + "; ".join(problems[:3])
+        )
+    warn = list(info.warnings)
+    if len(good) < len(headers):
+        kept = [headers[i] for i in good]
+        hu = hu[good]
+        geom = _assemble(kept)
+        # keep the index-time warnings that do not concern geometry, recompute the rest
+        warn = [w for w in warn if w.startswith("skipped ")] + problems + geom.warnings
+        origins = geom.volume.slice_origins_mm
+        source = tuple(s.file for s in geom.slices)
+    else:
+        origins = info.slice_origins_mm
+        source = info.files
+    return CTVolume(
+        hu=hu,
+        slice_origins_mm=origins,
+        row_axis=info.row_axis,
+        col_axis=info.col_axis,
+        pixel_spacing_mm=info.pixel_spacing_mm,
+        slice_thickness_mm=info.slice_thickness_mm,
+        identity=SeriesIdentity(
+            series_uid=info.series_uid,
+            series_number=info.series_number,
+            frame_of_reference_uid=info.frame_of_reference_uid,
+            folder=info.folder,
+            description=info.description,
+        ),
+        source_files=source,
+        warnings=tuple(warn),
+    )
+
+
+def load_volume(path: str | Path) -> CTVolume:
+    """Load a ``.npz`` volume file, or the one CT series in a folder.
+
+    Raises
+    ------
+    InvalidInputError
+        when ``path`` does not exist, is neither a ``.npz`` file nor a folder, or the folder
+        holds no CT series or more than one (they are listed).
+    """
+    p = Path(path)
+    if p.is_file() and p.suffix.lower() == ".npz":
+        from needlect.npz import load_npz
+
+        return load_npz(p)
+    if p.exists() and not p.is_dir():
+        raise InvalidInputError(f"{path}: not a folder of DICOM files nor a .npz volume")
+    index = index_folder(p)
+    if not index.series:
+        reasons = Counter(_short_reason(s.reason) for s in index.skipped)
+        listing = "; ".join(f"{n} {r}" for r, n in reasons.most_common(5))
+        raise InvalidInputError(
+            f"{path}: no CT series found ({len(index.skipped)} file(s) skipped: {listing})"
+        )
+    if len(index.series) > 1:
+        listing = "; ".join(
+            f"series {s.series_number} {s.series_uid} ({s.n_slices} slices)" for s in index.series
+        )
+        raise InvalidInputError(
+            f"{path}: holds {len(index.series)} CT series, expected one: {listing}"
+        )
+    return load_series(index.series[0])
