@@ -1086,3 +1086,54 @@ def load_volume(path: str | Path) -> CTVolume:
             f"{path}: holds {len(index.series)} CT series, expected one: {listing}"
         )
     return load_series(index.series[0])
+
+
+# ----------------------------------------------------------------------------- terminal table
+def _uid_tail(uid: str, n: int = 14) -> str:
+    return uid if len(uid) <= n else "…" + uid[-(n - 1) :]
+
+
+def format_index(index: SeriesIndex, *, max_skipped: int = 20) -> str:
+    """A readable table of the series in ``index``, their warnings and the skipped files."""
+    lines = [f"{index.root}: {len(index.series)} CT series, {len(index.skipped)} file(s) skipped"]
+    if index.series:
+        lines.append("")
+        header = (
+            f"{'#':>5}  {'series UID':<14}  {'slices':>6}  {'size':>9}  "
+            f"{'spacing mm (r x c x s)':<24}  {'position range mm':<21}  {'tilt':>6}  warn"
+        )
+        lines.append(header)
+        for s in index.series:
+            pos = s.slice_positions_mm
+            steps = np.diff(pos) if len(pos) > 1 else np.array([])
+            step = f"{float(np.median(steps)):.3g}" if steps.size else "-"
+            spacing = f"{s.pixel_spacing_mm[0]:.3g} x {s.pixel_spacing_mm[1]:.3g} x {step}"
+            prange = f"{pos[0]:.2f} .. {pos[-1]:.2f}"
+            number = "-" if s.series_number is None else str(s.series_number)
+            lines.append(
+                f"{number:>5}  {_uid_tail(s.series_uid):<14}  {s.n_slices:>6}  "
+                f"{s.rows:>4}x{s.columns:<4}  {spacing:<24}  {prange:<21}  "
+                f"{s.gantry_tilt_deg:>5.1f}°  {len(s.warnings) + (s.error is not None):>4}"
+            )
+        for s in index.series:
+            if not s.warnings and s.error is None:
+                continue
+            number = "-" if s.series_number is None else str(s.series_number)
+            lines.append("")
+            lines.append(f"series {number} ({s.series_uid}):")
+            if s.error is not None:
+                lines.append(f"  ERROR: {s.error}")
+            lines.extend(f"  warning: {w}" for w in s.warnings)
+    if index.skipped:
+        lines.append("")
+        lines.append("skipped files:")
+        for sk in index.skipped[:max_skipped]:
+            rel = (
+                os.path.relpath(sk.file, index.root) if sk.file.startswith(index.root) else sk.file
+            )
+            lines.append(f"  {rel}: {sk.reason}")
+        if len(index.skipped) > max_skipped:
+            lines.append(
+                f"  ... and {len(index.skipped) - max_skipped} more (see --json - for all)"
+            )
+    return "\n".join(lines)
