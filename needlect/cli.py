@@ -135,6 +135,52 @@ _SUBCOMMANDS.append(_add_compensate)
 # --- end compensate ---
 
 
+# --- inspect (needlect.dicom) ---
+def _add_inspect(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = _new_command(
+        sub,
+        "inspect",
+        "List the CT series found under a folder (headers only), the files skipped and why, "
+        "and for a study how its scans map onto the series.",
+        _run_inspect,
+    )
+    p.add_argument("folder", metavar="DIR", help="folder to scan recursively")
+    p.add_argument(
+        "--json",
+        metavar="PATH",
+        help="write the listing as JSON ('-': to stdout, and nothing else is printed)",
+    )
+
+
+def _inspect_scans(folder: str, index: object) -> list[dict[str, object]]:
+    """The ``scans`` part of ``needlect inspect``: how a study's manifest maps onto series.
+
+    LEAD: plug the study mapping in here (``needlect.manifest.load_study`` +
+    ``resolve_scans(study, index.series)``) when ``folder/study.toml`` exists.  Until then the
+    contract's ``scans`` list is empty.
+    """
+    return []
+
+
+def _run_inspect(args: argparse.Namespace) -> int:
+    from needlect.dicom import format_index, index_folder
+    from needlect.report import dumps, write_json_atomic
+
+    index = index_folder(args.folder)
+    result = {**index.to_json(), "scans": _inspect_scans(args.folder, index)}
+    if args.json == "-":
+        sys.stdout.write(dumps(result))
+        return 0
+    if args.json:
+        write_json_atomic(args.json, result)
+    print(format_index(index))
+    return 0
+
+
+_SUBCOMMANDS.append(_add_inspect)
+# --- end inspect ---
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI with ``argv`` (default ``sys.argv[1:]``) and return the exit code."""
     parser = _build_parser()
