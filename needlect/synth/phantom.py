@@ -1,0 +1,409 @@
+"""Phantom geometry (pure): the needle, the clutter around it, and the scan that images them.
+
+All coordinates are DICOM patient coordinates (LPS mm: +x patient left, +y posterior, +z
+superior).  A supine patient's "up" is ``-y``.
+
+Needle
+    A finite straight cylinder from ``root_mm`` to ``tip_mm`` with flat caps, diameter from the
+    gauge (:data:`GAUGE_DIAMETER_MM`), filled with :data:`METAL_HU`.  The default metal value is
+    chosen so that, with the default render options (Gaussian SSP, 0.8 mm pixels, 0.35 mm kernel
+    blur), a 1.27 mm (18 G) needle in soft tissue (40 HU), lying in the axial plane midway between
+    two 5 mm slices, peaks near 2000 HU in each of them when its axis is centred on a pixel
+    column (~1450 HU when it straddles two columns), while a 1 mm slice through its axis
+    reaches ~14000 HU and is clipped at 3071 (in air the same needle peaks near 1000 HU); see
+    ``tests/test_synth_render.py::test_metal_hu_calibration``.  Real
+    stainless steel is far denser than that; the value stands for what a scanner reconstructs.
+
+Clutter
+    Bright things that are not a needle: a body outline (fat shell around soft tissue), a spine
+    (cortical ring, cancellous core, spinous process), ribs, the patient bed (a carbon-fibre
+    sandwich below the body) - all prisms along z described by 2-D shapes in the (x, y) plane -
+    plus optional small metal specks (spheres) that are compact, not long.
+
+Scan geometry
+    :class:`ScanGeometry` builds the slice planes of an axial or gantry-tilted stack.  The table
+    moves along +z by ``slice_spacing_mm`` per slice; with a gantry tilt ``tau`` the image plane
+    is rotated about the x axis: ``row_axis = (0, cos tau, sin tau)``, ``col_axis = (1, 0, 0)``,
+    so the stack is sheared (positions step along z, the plane normal is
+    ``(0, -sin tau, cos tau)``), and the distance between planes along their normal is
+    ``slice_spacing_mm * cos tau``.  A positive tilt makes the slice step lean along +row_axis,
+    which is also the sign the DICOM writer puts in GantryDetectorTilt.  Slice thickness (the
+    SSP's FWHM along the normal) is independent of the spacing, so overlapping (spacing <
+    thickness) and gapped (spacing > thickness) stacks exist.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+Vec3 = tuple[float, float, float]
+
+#: Nominal outer diameter (mm) of hypodermic/biopsy needles by Birmingham gauge.
+GAUGE_DIAMETER_MM: dict[int, float] = {
+    14: 2.108,
+    15: 1.829,
+    16: 1.651,
+    17: 1.473,
+    18: 1.270,
+    19: 1.067,
+    20: 0.908,
+    21: 0.819,
+    22: 0.718,
+    23: 0.642,
+    25: 0.515,
+}
+
+#: Default needle HU (see the module docstring for how it was chosen).
+METAL_HU = 20000.0
+
+#: HU of air (outside the body).
+AIR_HU = -1000.0
+
+
+def _vec3(v: object, name: str) -> Vec3:
+    arr = np.asarray(v, dtype=np.float64).reshape(-1)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be three finite numbers (LPS mm), got {v!r}")
+    return (float(arr[0]), float(arr[1]), float(arr[2]))
+
+
+def gauge_diameter_mm(gauge: int) -> float:
+    """Outer diameter of a needle of the given gauge (e.g. 18 -> 1.27 mm)."""
+    try:
+        return GAUGE_DIAMETER_MM[int(gauge)]
+    except KeyError:
+        known = ", ".join(str(g) for g in sorted(GAUGE_DIAMETER_MM))
+        raise ValueError(f"unknown needle gauge {gauge!r}; known gauges: {known}") from None
+
+
+@dataclass(frozen=True)
+class Needle:
+    """A straight metal needle: a finite cylinder from ``root_mm`` to ``tip_mm`` (LPS mm)."""
+
+    tip_mm: Vec3
+    root_mm: Vec3
+    diameter_mm: float = GAUGE_DIAMETER_MM[18]
+    hu: float = METAL_HU
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tip_mm", _vec3(self.tip_mm, "tip_mm"))
+        object.__setattr__(self, "root_mm", _vec3(self.root_mm, "root_mm"))
+        if not (np.isfinite(self.diameter_mm) and self.diameter_mm > 0):
+            raise ValueError(f"needle diameter_mm must be positive, got {self.diameter_mm!r}")
+        if self.length_mm <= 0:
+            raise ValueError("needle tip_mm and root_mm coincide")
+
+    @classmethod
+    def from_gauge(
+        cls, tip_mm: object, root_mm: object, gauge: int = 18, hu: float = METAL_HU
+    ) -> Needle:
+        """A needle whose diameter comes from its gauge."""
+        return cls(
+            tip_mm=_vec3(tip_mm, "tip_mm"),
+            root_mm=_vec3(root_mm, "root_mm"),
+            diameter_mm=gauge_diameter_mm(gauge),
+            hu=hu,
+        )
+
+    @classmethod
+    def from_tip_direction(
+        cls,
+        tip_mm: object,
+        direction: object,
+        length_mm: float,
+        diameter_mm: float = GAUGE_DIAMETER_MM[18],
+        hu: float = METAL_HU,
+    ) -> Needle:
+        """A needle with its tip at ``tip_mm`` pointing along ``direction`` (root -> tip)."""
+        d = np.asarray(_vec3(direction, "direction"))
+        d = d / np.linalg.norm(d)
+        tip = np.asarray(_vec3(tip_mm, "tip_mm"))
+        root = tip - float(length_mm) * d
+        return cls(_vec3(tip, "tip_mm"), _vec3(root, "root_mm"), diameter_mm, hu)
+
+    @property
+    def tip(self) -> FloatArray:
+        return np.asarray(self.tip_mm, dtype=np.float64)
+
+    @property
+    def root(self) -> FloatArray:
+        return np.asarray(self.root_mm, dtype=np.float64)
+
+    @property
+    def length_mm(self) -> float:
+        return float(np.linalg.norm(self.tip - self.root))
+
+    @property
+    def radius_mm(self) -> float:
+        return 0.5 * float(self.diameter_mm)
+
+    @property
+    def direction(self) -> FloatArray:
+        """Unit vector root -> tip."""
+        return (self.tip - self.root) / self.length_mm
+
+    @property
+    def midpoint_mm(self) -> FloatArray:
+        """The point of the axis midway between root and tip."""
+        return 0.5 * (self.tip + self.root)
+
+    @property
+    def volume_mm3(self) -> float:
+        return float(np.pi * self.radius_mm**2 * self.length_mm)
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A small sphere (e.g. a metal speck, a surgical clip) of uniform HU."""
+
+    center_mm: Vec3
+    radius_mm: float
+    hu: float = METAL_HU
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center_mm", _vec3(self.center_mm, "center_mm"))
+        if not (np.isfinite(self.radius_mm) and self.radius_mm > 0):
+            raise ValueError(f"sphere radius_mm must be positive, got {self.radius_mm!r}")
+
+    @property
+    def center(self) -> FloatArray:
+        return np.asarray(self.center_mm, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Ellipse2D:
+    """A filled ellipse in the (x, y) plane, extruded along z (a prism)."""
+
+    center_xy_mm: tuple[float, float]
+    semi_axes_mm: tuple[float, float]
+    hu: float
+    angle_deg: float = 0.0
+    name: str = ""
+
+    def inside(self, x: FloatArray, y: FloatArray) -> NDArray[np.bool_]:
+        a, b = self.semi_axes_mm
+        ang = np.radians(self.angle_deg)
+        dx, dy = x - self.center_xy_mm[0], y - self.center_xy_mm[1]
+        u = dx * np.cos(ang) + dy * np.sin(ang)
+        v = -dx * np.sin(ang) + dy * np.cos(ang)
+        return np.asarray((u / a) ** 2 + (v / b) ** 2 <= 1.0)
+
+
+@dataclass(frozen=True)
+class Rect2D:
+    """An axis-aligned filled rectangle in the (x, y) plane, extruded along z."""
+
+    x_range_mm: tuple[float, float]
+    y_range_mm: tuple[float, float]
+    hu: float
+    name: str = ""
+
+    def inside(self, x: FloatArray, y: FloatArray) -> NDArray[np.bool_]:
+        (x0, x1), (y0, y1) = self.x_range_mm, self.y_range_mm
+        return np.asarray((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))
+
+
+Shape2D = Ellipse2D | Rect2D
+
+
+@dataclass(frozen=True)
+class Clutter:
+    """Everything in the scan that is not a needle.
+
+    ``shapes`` are painted in order over ``background_hu`` (later shapes cover earlier ones);
+    ``specks`` are small 3-D spheres rendered with the same exact partial-volume integration as
+    the needle.
+    """
+
+    shapes: tuple[Shape2D, ...] = ()
+    specks: tuple[Sphere, ...] = ()
+    background_hu: float = AIR_HU
+    body_top_y_mm: float | None = None
+
+    def hu_at(self, x: FloatArray, y: FloatArray) -> FloatArray:
+        """HU of the z-invariant clutter at LPS ``(x, y)`` (point samples)."""
+        out = np.full(np.broadcast(x, y).shape, self.background_hu, dtype=np.float64)
+        for shape in self.shapes:
+            out[shape.inside(x, y)] = shape.hu
+        return out
+
+
+EMPTY_CLUTTER = Clutter()
+
+
+def body_clutter(
+    center_xy_mm: tuple[float, float] = (0.0, 0.0),
+    half_width_mm: float = 150.0,
+    half_height_mm: float = 105.0,
+    *,
+    fat_mm: float = 15.0,
+    bone: bool = True,
+    bed: bool = True,
+    specks: tuple[Sphere, ...] = (),
+) -> Clutter:
+    """A supine torso: fat shell (-100 HU) around soft tissue (40 HU), a liver-like organ
+    (60 HU), spine (cortical ring 1300 HU around a 300 HU core, spinous process 1000 HU), four
+    ribs (1100 HU) and the bed (a 3 mm carbon skin of 500 HU around -900 HU foam) below.
+
+    The body's top surface (smallest y) is recorded in ``body_top_y_mm``.
+    """
+    cx, cy = center_xy_mm
+    a, b = float(half_width_mm), float(half_height_mm)
+    if not (fat_mm >= 0 and min(a, b) > fat_mm + 12.0):
+        raise ValueError(
+            f"body half width/height ({a}, {b}) mm must exceed the fat layer ({fat_mm} mm) "
+            "by more than 12 mm"
+        )
+    shapes: list[Shape2D] = [
+        Ellipse2D((cx, cy), (a, b), -100.0, name="fat"),
+        Ellipse2D((cx, cy), (a - fat_mm, b - fat_mm), 40.0, name="soft tissue"),
+        Ellipse2D((cx - 0.3 * a, cy - 0.05 * b), (0.35 * a, 0.45 * b), 60.0, 20.0, "liver"),
+    ]
+    if bone:
+        sx, sy = cx, cy + 0.55 * b
+        rv = 0.12 * b + 6.0
+        shapes += [
+            Ellipse2D((sx, sy), (rv, 0.85 * rv), 1300.0, name="vertebral cortex"),
+            Ellipse2D((sx, sy), (rv - 2.5, 0.85 * rv - 2.5), 300.0, name="vertebral core"),
+            Ellipse2D((sx, sy + 0.85 * rv + 8.0), (4.0, 9.0), 1000.0, name="spinous process"),
+        ]
+        ra, rb = a - fat_mm - 9.0, b - fat_mm - 9.0
+        for phi_deg in (25.0, 155.0, -35.0, -145.0):
+            # ribs just inside the fat: two posterior-lateral, two anterior-lateral
+            phi = np.radians(phi_deg)
+            rx, ry = cx + ra * np.cos(phi), cy + rb * np.sin(phi)
+            shapes.append(
+                Ellipse2D((float(rx), float(ry)), (8.0, 4.5), 1100.0, phi_deg + 90.0, "rib")
+            )
+    if bed:
+        top = cy + b + 1.0
+        shapes += [
+            Rect2D((cx - 1.4 * a, cx + 1.4 * a), (top, top + 20.0), 500.0, "bed skin"),
+            Rect2D((cx - 1.4 * a + 3, cx + 1.4 * a - 3), (top + 3.0, top + 17.0), -900.0, "bed"),
+        ]
+    return Clutter(tuple(shapes), tuple(specks), AIR_HU, body_top_y_mm=cy - b)
+
+
+@dataclass(frozen=True)
+class ScanGeometry:
+    """An axial or gantry-tilted slice stack (see the module docstring for the frame).
+
+    Attributes
+    ----------
+    rows, cols:
+        image size in pixels.
+    pixel_mm:
+        ``(row_spacing, col_spacing)`` in mm (DICOM PixelSpacing order).
+    slice_thickness_mm:
+        nominal thickness: the FWHM of the slice sensitivity profile along the plane normal.
+    slice_spacing_mm:
+        table increment along +z between consecutive slices (defaults to the thickness).
+    n_slices:
+        number of slices.
+    z_start_mm:
+        z of the first slice's image centre.
+    gantry_tilt_deg:
+        rotation of the image plane about the x axis (0 for an axial stack).
+    center_xy_mm:
+        LPS (x, y) of the image centre (the isocentre).
+    """
+
+    rows: int = 512
+    cols: int = 512
+    pixel_mm: tuple[float, float] = (0.8, 0.8)
+    slice_thickness_mm: float = 2.5
+    slice_spacing_mm: float | None = None
+    n_slices: int = 16
+    z_start_mm: float = 0.0
+    gantry_tilt_deg: float = 0.0
+    center_xy_mm: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        px = np.broadcast_to(np.asarray(self.pixel_mm, dtype=np.float64), (2,))
+        object.__setattr__(self, "pixel_mm", (float(px[0]), float(px[1])))
+        if self.slice_spacing_mm is None:
+            object.__setattr__(self, "slice_spacing_mm", float(self.slice_thickness_mm))
+        checks: list[tuple[bool, str]] = [
+            (int(self.rows) >= 1 and int(self.cols) >= 1, f"rows/cols {self.rows}x{self.cols}"),
+            (bool(np.all(px > 0)) and bool(np.all(np.isfinite(px))), f"pixel_mm {self.pixel_mm}"),
+            (self.slice_thickness_mm > 0, f"slice_thickness_mm {self.slice_thickness_mm}"),
+            (self.spacing_mm > 0, f"slice_spacing_mm {self.slice_spacing_mm}"),
+            (int(self.n_slices) >= 1, f"n_slices {self.n_slices}"),
+            (abs(self.gantry_tilt_deg) < 45.0, f"gantry_tilt_deg {self.gantry_tilt_deg}"),
+        ]
+        for ok, what in checks:
+            if not ok:
+                raise ValueError(f"invalid scan geometry: {what}")
+
+    @property
+    def spacing_mm(self) -> float:
+        """Table increment along z between slices (never None after construction)."""
+        return float(self.slice_spacing_mm or self.slice_thickness_mm)
+
+    @property
+    def normal_spacing_mm(self) -> float:
+        """Distance between neighbouring slice planes along their normal."""
+        return self.spacing_mm * float(np.cos(np.radians(self.gantry_tilt_deg)))
+
+    @property
+    def col_axis(self) -> FloatArray:
+        return np.array([1.0, 0.0, 0.0])
+
+    @property
+    def row_axis(self) -> FloatArray:
+        t = np.radians(self.gantry_tilt_deg)
+        return np.array([0.0, np.cos(t), np.sin(t)])
+
+    @property
+    def normal(self) -> FloatArray:
+        """Unit slice normal ``col_axis x row_axis`` (points towards +z)."""
+        return np.cross(self.col_axis, self.row_axis)
+
+    @property
+    def fov_mm(self) -> tuple[float, float]:
+        """Field of view (height along rows, width along cols) in mm."""
+        return self.rows * self.pixel_mm[0], self.cols * self.pixel_mm[1]
+
+    @property
+    def slice_centers_mm(self) -> FloatArray:
+        """``(n, 3)`` image centre of every slice (LPS mm)."""
+        z = self.z_start_mm + self.spacing_mm * np.arange(self.n_slices, dtype=np.float64)
+        cx, cy = self.center_xy_mm
+        return np.stack([np.full_like(z, cx), np.full_like(z, cy), z], axis=1)
+
+    @property
+    def slice_origins_mm(self) -> FloatArray:
+        """``(n, 3)`` ImagePositionPatient (centre of the first pixel) of every slice."""
+        sr, sc = self.pixel_mm
+        half = ((self.cols - 1) / 2.0) * sc * self.col_axis + (
+            (self.rows - 1) / 2.0
+        ) * sr * self.row_axis
+        return self.slice_centers_mm - half[None, :]
+
+    @property
+    def z_range_mm(self) -> tuple[float, float]:
+        """z of the first and last slice centres."""
+        return self.z_start_mm, self.z_start_mm + self.spacing_mm * (self.n_slices - 1)
+
+    def pixel_xy_mm(self, supersample: int = 1) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """LPS (x, y, z - z_centre) of sub-pixel sample points of one slice.
+
+        Returns three arrays of shape ``(rows * s, cols * s)`` (``s = supersample``): sample
+        centres on a regular ``s x s`` grid inside each pixel.  Because the tilt is about x,
+        (x, y) are the same for every slice; only z shifts by the slice's table position.
+        """
+        s = int(supersample)
+        sr, sc = self.pixel_mm
+        sub = (np.arange(s) + 0.5) / s - 0.5
+        r = (np.arange(self.rows)[:, None] + sub[None, :]).reshape(-1) - (self.rows - 1) / 2.0
+        c = (np.arange(self.cols)[:, None] + sub[None, :]).reshape(-1) - (self.cols - 1) / 2.0
+        rr, cc = np.meshgrid(r * sr, c * sc, indexing="ij")
+        cx, cy = self.center_xy_mm
+        x = cx + cc * self.col_axis[0]
+        y = cy + rr * self.row_axis[1]
+        dz = rr * self.row_axis[2]
+        return x, y, dz
