@@ -116,6 +116,24 @@ class ScanObservation:
         )
 
 
+def observation(
+    scan_id: str,
+    tip_ct_mm: ArrayLike | None = None,
+    direction_ct: ArrayLike | None = None,
+    commanded_d_mm: ArrayLike | None = None,
+    ideal_direction_ct: ArrayLike | None = None,
+) -> ScanObservation:
+    """Build a :class:`ScanObservation` from arrays or sequences (validated and normalised)."""
+    s = scan_id
+    return ScanObservation(
+        scan_id,
+        _vec3(tip_ct_mm, f"scan {s}: tip_ct_mm"),
+        _vec3(direction_ct, f"scan {s}: direction_ct", unit=True),
+        _vec3(commanded_d_mm, f"scan {s}: commanded_d_mm"),
+        _vec3(ideal_direction_ct, f"scan {s}: ideal_direction_ct", unit=True),
+    )
+
+
 @dataclass(frozen=True)
 class ScanVerification:
     """The verification of one scan (``None`` where a check does not apply)."""

@@ -164,3 +164,17 @@ def test_cli_compensate_text_and_errors(capsys, tmp_path):
     rc = main([*args, "--json", str(dest)])
     assert rc == 0
     assert json.loads(dest.read_text())["joints"]["q6_mm"] == 0.0
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_physical_phi_a_is_made_by_q5(sign):
+    # docs/frames.md: with Σ_W = Σ_0 and X_D along the table, a physical CT-plane tilt φ_A
+    # (φ_B = 0, θ_r = 0) is produced by q5 = -S_α3·φ_A with q4 = 0, and a gantry tilt by q4.
+    robot = ROBOTS[sign]
+    home = rb.forward(robot, rb.Joints(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)).tip_mm
+    m = cp.compensate(robot, cp.NeedleTarget(home, math.radians(30.0), 0.0), 0.0)
+    assert m.joints.q4_rad == pytest.approx(0.0, abs=1e-12)
+    assert m.joints.q5_rad == pytest.approx(-sign * math.radians(30.0))
+    m = cp.compensate(robot, cp.NeedleTarget(home, 0.0, math.radians(10.0)), 0.0)
+    assert m.joints.q5_rad == pytest.approx(0.0, abs=1e-12)
+    assert m.joints.q4_rad == pytest.approx(sign * math.radians(10.0))

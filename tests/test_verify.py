@@ -167,3 +167,12 @@ def test_bad_values_are_domain_errors():
         vf.verify("position-check", _pos_obs(), tolerance_mm=-1.0)
     with pytest.raises(InvalidInputError, match="tolerance_deg"):
         vf.verify("position-check", _pos_obs(), tolerance_deg=float("inf"))
+
+
+def test_observation_builder_accepts_arrays_and_normalises():
+    o = vf.observation("a", np.array([1.0, 2.0, 3.0]), np.array([0.0, 3.0, 4.0]))
+    assert o.tip_ct_mm == (1.0, 2.0, 3.0)
+    assert o.direction_ct == pytest.approx((0.0, 0.6, 0.8))
+    assert o.commanded_d_mm is None
+    with pytest.raises(InvalidInputError, match="scan a: commanded_d_mm"):
+        vf.observation("a", commanded_d_mm=[1.0, 2.0])
