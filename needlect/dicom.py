@@ -1073,10 +1073,11 @@ def load_volume(path: str | Path) -> CTVolume:
         raise InvalidInputError(f"{path}: not a folder of DICOM files nor a .npz volume")
     index = index_folder(p)
     if not index.series:
-        reasons = Counter(_short_reason(s.reason) for s in index.skipped)
-        listing = "; ".join(f"{n} {r}" for r, n in reasons.most_common(5))
+        shown = index.skipped[:3]
+        listing = "; ".join(f"{os.path.relpath(s.file, index.root)}: {s.reason}" for s in shown)
+        more = f"; and {len(index.skipped) - 3} more" if len(index.skipped) > 3 else ""
         raise InvalidInputError(
-            f"{path}: no CT series found ({len(index.skipped)} file(s) skipped: {listing})"
+            f"{path}: no CT series found ({len(index.skipped)} file(s) skipped: {listing}{more})"
         )
     if len(index.series) > 1:
         listing = "; ".join(

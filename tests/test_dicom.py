@@ -1,0 +1,416 @@
+"""The DICOM loader on series written by our writer, checked against the truth volume."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dicom_factory import (
+    copy_dicomdir,
+    rewrite,
+    truth_volume,
+    write_dose_screenshot,
+    write_junk,
+)
+from pydicom import dcmread
+
+from needlect.cli import main
+from needlect.dicom import (
+    MAX_PIXEL_BYTES_PER_FILE,
+    SeriesInfo,
+    index_folder,
+    load_series,
+    load_volume,
+)
+from needlect.errors import DicomError, InvalidInputError
+from needlect.synth.dicom_writer import (
+    DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
+    JPEG_2000_LOSSLESS,
+    JPEG_LS_LOSSLESS,
+    RLE_LOSSLESS,
+    DicomWriteOptions,
+    write_ct_series,
+    write_scout,
+)
+from needlect.volume import CTVolume
+
+
+def _only(folder: Path) -> SeriesInfo:
+    index = index_folder(folder)
+    assert len(index.series) == 1, [s.series_uid for s in index.series]
+    return index.series[0]
+
+
+def _assert_matches(vol: CTVolume, truth: CTVolume, tol_hu: float = 0.5) -> None:
+    assert vol.shape == truth.shape
+    np.testing.assert_allclose(vol.slice_origins_mm, truth.slice_origins_mm, atol=1e-4)
+    np.testing.assert_allclose(vol.row_axis, truth.row_axis, atol=1e-5)
+    np.testing.assert_allclose(vol.col_axis, truth.col_axis, atol=1e-5)
+    np.testing.assert_allclose(vol.pixel_spacing_mm, truth.pixel_spacing_mm)
+    assert float(np.max(np.abs(vol.hu - truth.hu))) <= tol_hu + 1e-4
+
+
+# ----------------------------------------------------------------------------- ordering
+def test_shuffled_names_and_instance_numbers_sorted_by_position(tmp_path: Path) -> None:
+    truth = truth_volume(n=10)
+    files = write_ct_series(truth, tmp_path, DicomWriteOptions(seed=4))
+    inst = [int(dcmread(f, stop_before_pixels=True).InstanceNumber) for f in files]
+    assert inst != sorted(inst)  # InstanceNumber does not follow z
+    assert [f.name for f in files] != sorted(f.name for f in files)  # nor do the names
+    info = _only(tmp_path)
+    assert info.files == tuple(str(f) for f in files)
+    np.testing.assert_allclose(info.slice_positions_mm, truth.slice_positions_mm, atol=1e-4)
+    assert info.uniform_spacing and info.warnings == ()
+    assert info.patient_from_voxel is not None
+    np.testing.assert_allclose(info.patient_from_voxel, truth.patient_from_voxel, atol=1e-4)
+    vol = load_series(info)
+    _assert_matches(vol, truth)
+    assert vol.identity.series_uid == info.series_uid
+    assert vol.source_files == info.files
+    # the bright marker of slice i sits where the truth put it
+    for i in range(truth.n_slices):
+        assert vol.hu[i, i % 32, (2 * i) % 40] == pytest.approx(2500.0, abs=0.5)
+
+
+def test_descending_axis_sorted_along_normal(tmp_path: Path) -> None:
+    # feet-first-like orientation: the normal points to -z, so ascending position = falling z
+    base = truth_volume(n=5)
+    truth = CTVolume(
+        hu=base.hu,
+        slice_origins_mm=base.slice_origins_mm[::-1] * np.array([1, 1, 1]),
+        row_axis=[0.0, 1.0, 0.0],
+        col_axis=[-1.0, 0.0, 0.0],
+        pixel_spacing_mm=base.pixel_spacing_mm,
+        slice_thickness_mm=2.5,
+        identity=base.identity,
+    )
+    assert np.all(np.diff(truth.slice_origins_mm[:, 2]) < 0)
+    write_ct_series(truth, tmp_path)
+    info = _only(tmp_path)
+    assert np.all(np.diff(info.slice_positions_mm) > 0)
+    _assert_matches(load_series(info), truth)
+
+
+# ----------------------------------------------------------------------------- messy folders
+def test_flat_mixed_folder_with_junk_scout_dicomdir_and_dose_screenshot(tmp_path: Path) -> None:
+    t1 = truth_volume(n=6, seed=1)
+    t2 = truth_volume(n=4, seed=2, origin_mm=(-14.0, -11.0, 100.0), step_mm=5.0)
+    t3 = truth_volume(n=5, seed=3, tilt_deg=-20.0)
+    f1 = write_ct_series(t1, tmp_path, DicomWriteOptions(series_number=3, seed=9))
+    write_ct_series(t2, tmp_path, DicomWriteOptions(series_number=1, seed=9))
+    write_ct_series(t3, tmp_path, DicomWriteOptions(series_number=2, seed=9, storage="uint16"))
+    junk = write_junk(tmp_path)
+    dicomdir = copy_dicomdir(tmp_path)
+    scout = write_scout(tmp_path, f1[0])
+    dose = write_dose_screenshot(tmp_path, f1[0])
+
+    index = index_folder(tmp_path)
+    assert [s.series_number for s in index.series] == [1, 2, 3]
+    assert [s.n_slices for s in index.series] == [4, 5, 6]
+    reasons = {Path(s.file).name: s.reason for s in index.skipped}
+    for j in junk:
+        assert "not a DICOM file" in reasons[j.name]
+    assert "DICOMDIR" in reasons[dicomdir.name]
+    assert "localizer" in reasons[scout.name]
+    assert "Secondary Capture" in reasons[dose.name] and "Modality CT" in reasons[dose.name]
+    s3 = index.series[2]
+    assert any("skipped 2 file(s) of this series" in w for w in s3.warnings), s3.warnings
+    for info, truth in zip(index.series, (t2, t3, t1), strict=True):
+        _assert_matches(load_series(info), truth)
+    assert index.series[1].gantry_tilt_deg == pytest.approx(20.0, abs=1e-3)
+    with pytest.raises(InvalidInputError, match="holds 3 CT series"):
+        load_volume(tmp_path)
+
+
+def test_scout_with_series_orientation_minority_is_skipped(tmp_path: Path) -> None:
+    truth = truth_volume(n=6)
+    files = write_ct_series(truth, tmp_path)
+    # an image that claims ORIGINAL\PRIMARY\AXIAL but is coronal: a scout by its orientation
+    odd = tmp_path / "odd"
+    shutil.copyfile(files[0], odd)
+    rewrite(odd, ImageOrientationPatient=[1, 0, 0, 0, 0, -1], SOPInstanceUID="1.2.3.4.5")
+    info = _only(tmp_path)
+    assert info.n_slices == 6 and str(odd) not in info.files
+    skipped = {s.file: s.reason for s in index_folder(tmp_path).skipped}
+    assert "differs from the series' majority" in skipped[str(odd)]
+    _assert_matches(load_series(info), truth)
+
+
+def test_mixed_orientations_without_majority_are_refused(tmp_path: Path) -> None:
+    truth = truth_volume(n=4)
+    files = write_ct_series(truth, tmp_path)
+    for f in files[:2]:
+        rewrite(f, ImageOrientationPatient=[1, 0, 0, 0, 0, -1])
+    info = _only(tmp_path)
+    assert info.error is not None and "mixed orientation" in info.error
+    with pytest.raises(DicomError, match="mixed orientation"):
+        load_series(info)
+
+
+# ----------------------------------------------------------------------------- pixel storage
+@pytest.mark.parametrize(
+    ("storage", "bits", "slope"),
+    [("int16", 16, 1.0), ("uint16", 16, 1.0), ("uint16", 12, 1.0), ("int16", 12, 0.5)],
+)
+def test_signed_unsigned_bits_stored_and_slope(
+    tmp_path: Path, storage: str, bits: int, slope: float
+) -> None:
+    truth = truth_volume(n=4)
+    opts = DicomWriteOptions(storage=storage, bits_stored=bits, rescale_slope=slope)  # type: ignore[arg-type]
+    write_ct_series(truth, tmp_path, opts)
+    vol = load_volume(tmp_path)
+    assert vol.hu.dtype == np.float32
+    # the truth spans -940..2500 HU: storable everywhere in these settings except the 12-bit
+    # signed case with slope 0.5 (-1024..1023.5 HU), where the writer clips
+    lo, hi = (-1024.0, 1023.5) if (bits, slope) == (12, 0.5) else (-3000.0, 3071.0)
+    expected = np.clip(truth.hu, lo, hi)
+    assert float(np.max(np.abs(vol.hu - expected))) <= 0.5 * slope + 1e-4
+
+
+def test_unsigned_high_bits_are_masked(tmp_path: Path) -> None:
+    truth = truth_volume(n=3)
+    files = write_ct_series(truth, tmp_path, DicomWriteOptions(storage="uint16", bits_stored=12))
+    ds = dcmread(files[1])
+    raw = ds.pixel_array.copy()
+    ds.PixelData = (raw | 0xF000).astype("<u2").tobytes()  # garbage above BitsStored
+    ds.save_as(files[1], enforce_file_format=True)
+    vol = load_volume(tmp_path)
+    np.testing.assert_allclose(vol.hu[1], raw.astype(np.float64) - 1024.0)
+
+
+def test_padding_value_becomes_air(tmp_path: Path) -> None:
+    truth = truth_volume(n=3, rows=32, cols=32)
+    write_ct_series(truth, tmp_path, DicomWriteOptions(pixel_padding_value=-2000))
+    vol = load_volume(tmp_path)
+    r = (np.arange(32) - 15.5)[:, None]
+    c = (np.arange(32) - 15.5)[None, :]
+    outside = r * r + c * c > 16.0**2
+    assert np.all(vol.hu[:, outside] == -1024.0)
+    assert float(np.max(np.abs(vol.hu[:, ~outside] - truth.hu[:, ~outside]))) <= 0.5 + 1e-4
+
+
+def test_padding_range_limit(tmp_path: Path) -> None:
+    truth = truth_volume(n=3)
+    files = write_ct_series(truth, tmp_path, DicomWriteOptions(file_names="sequential"))
+    ds = dcmread(files[0])
+    raw = ds.pixel_array.copy()
+    raw[:4, :] = -3000  # padding written as a range -3000..-2500
+    raw[4, :] = -2600
+    ds.PixelData = raw.astype("<i2").tobytes()
+    ds.add_new(0x00280120, "SS", -3000)  # PixelPaddingValue
+    ds.add_new(0x00280121, "SS", -2500)  # PixelPaddingRangeLimit
+    ds.save_as(files[0], enforce_file_format=True)
+    vol = load_volume(tmp_path)
+    assert np.all(vol.hu[0, :5] == -1024.0)
+    np.testing.assert_allclose(vol.hu[0, 5:], truth.hu[0, 5:], atol=0.5)
+
+
+@pytest.mark.parametrize(
+    "ts", [RLE_LOSSLESS, DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN, JPEG_LS_LOSSLESS, JPEG_2000_LOSSLESS]
+)
+def test_compressed_transfer_syntaxes(tmp_path: Path, ts: str) -> None:
+    # the writer refuses (InvalidInputError) when an encoder is missing; all are installed here
+    truth = truth_volume(n=4, tilt_deg=7.0)
+    write_ct_series(truth, tmp_path, DicomWriteOptions(transfer_syntax=ts, storage="uint16"))
+    info = _only(tmp_path)
+    assert dcmread(info.files[0], stop_before_pixels=True).file_meta.TransferSyntaxUID == ts
+    _assert_matches(load_series(info), truth)
+
+
+# ----------------------------------------------------------------------------- geometry
+@pytest.mark.parametrize("tilt", [20.0, -20.0])
+def test_gantry_tilt(tmp_path: Path, tilt: float) -> None:
+    truth = truth_volume(n=6, tilt_deg=tilt)
+    write_ct_series(truth, tmp_path)
+    info = _only(tmp_path)
+    assert info.gantry_tilt_deg == pytest.approx(20.0, abs=1e-3)
+    assert any("gantry tilt of 20.00 deg" in w for w in info.warnings)
+    assert info.patient_from_voxel is not None
+    # slice step in mm is straight along +z (the table), not along the tilted normal
+    np.testing.assert_allclose(info.patient_from_voxel[:3, 0], [0.0, 0.0, 2.5], atol=1e-5)
+    vol = load_series(info)
+    _assert_matches(vol, truth)
+    # a voxel maps to the same patient point as in the truth
+    ijk = np.array([[3.0, 10.0, 17.0], [5.0, 31.0, 0.0]])
+    np.testing.assert_allclose(vol.voxel_to_patient(ijk), truth.voxel_to_patient(ijk), atol=1e-4)
+
+
+def test_gap_is_reported_with_its_size(tmp_path: Path) -> None:
+    truth = truth_volume(n=8, step_mm=2.5)
+    files = write_ct_series(truth, tmp_path)
+    files[3].unlink()
+    files[4].unlink()
+    info = _only(tmp_path)
+    assert info.n_slices == 6
+    gap = [w for w in info.warnings if w.startswith("gap of")]
+    assert len(gap) == 1 and "gap of 7.50 mm" in gap[0] and "about 2 slice(s) missing" in gap[0]
+    assert not info.uniform_spacing and info.patient_from_voxel is None
+    assert info.to_json()["patient_from_voxel"] is None
+    vol = load_series(info)
+    keep = [0, 1, 2, 5, 6, 7]
+    np.testing.assert_allclose(vol.slice_origins_mm, truth.slice_origins_mm[keep], atol=1e-4)
+    np.testing.assert_allclose(vol.hu, truth.hu[keep], atol=0.5)
+
+
+def test_uneven_spacing_is_reported(tmp_path: Path) -> None:
+    base = truth_volume(n=5)
+    z = np.array([0.0, 2.5, 5.2, 7.5, 10.0])
+    origins = np.array([[-14.0, -11.0, -30.0 + v] for v in z])
+    truth = CTVolume(
+        hu=base.hu,
+        slice_origins_mm=origins,
+        row_axis=base.row_axis,
+        col_axis=base.col_axis,
+        pixel_spacing_mm=base.pixel_spacing_mm,
+        slice_thickness_mm=2.5,
+        identity=base.identity,
+    )
+    write_ct_series(truth, tmp_path)
+    info = _only(tmp_path)
+    assert any(w.startswith("uneven slice spacing") for w in info.warnings), info.warnings
+    assert info.patient_from_voxel is None
+    _assert_matches(load_series(info), truth)
+
+
+def test_duplicates_are_dropped(tmp_path: Path) -> None:
+    truth = truth_volume(n=5)
+    files = write_ct_series(truth, tmp_path)
+    dup = tmp_path / "copy_of_slice"
+    shutil.copyfile(files[2], dup)
+    rewrite(dup, SOPInstanceUID="1.2.3.4.5.6", InstanceNumber=77)
+    info = _only(tmp_path)
+    assert info.n_slices == 5
+    assert any("duplicate" in w for w in info.warnings)
+    assert info.uniform_spacing
+    _assert_matches(load_series(info), truth)
+
+
+# ----------------------------------------------------------------------------- bad files
+def test_truncated_pixel_data_drops_the_slice_and_reports_the_gap(tmp_path: Path) -> None:
+    truth = truth_volume(n=6)
+    files = write_ct_series(truth, tmp_path)
+    data = files[2].read_bytes()
+    files[2].write_bytes(data[: len(data) - 1000])  # cut inside the pixel data
+    before = files[2].read_bytes()
+    info = _only(tmp_path)
+    assert info.n_slices == 6  # the header is intact
+    vol = load_series(info)
+    assert files[2].read_bytes() == before  # inputs are never modified
+    assert vol.n_slices == 5
+    assert any(str(files[2]) in w and "dropped slice" in w for w in vol.warnings), vol.warnings
+    assert any(w.startswith("gap of 5.00 mm") for w in vol.warnings), vol.warnings
+    keep = [0, 1, 3, 4, 5]
+    np.testing.assert_allclose(vol.hu, truth.hu[keep], atol=0.5)
+    np.testing.assert_allclose(vol.slice_origins_mm, truth.slice_origins_mm[keep], atol=1e-4)
+
+
+def test_truncated_header_is_skipped_with_its_name(tmp_path: Path) -> None:
+    truth = truth_volume(n=5)
+    files = write_ct_series(truth, tmp_path)
+    files[4].write_bytes(files[4].read_bytes()[:400])
+    index = index_folder(tmp_path)
+    assert index.series[0].n_slices == 4
+    assert str(files[4]) in {s.file for s in index.skipped}
+
+
+def test_pixel_data_shorter_than_header(tmp_path: Path) -> None:
+    truth = truth_volume(n=4)
+    files = write_ct_series(truth, tmp_path)
+    ds = dcmread(files[1])
+    ds.PixelData = ds.PixelData[: len(ds.PixelData) // 2]
+    ds.save_as(files[1], enforce_file_format=True)
+    vol = load_volume(tmp_path)
+    assert vol.n_slices == 3
+    msg = next(w for w in vol.warnings if str(files[1]) in w)
+    assert "Pixel Data is 1280 bytes, the header needs 2560" in msg
+
+
+def test_absurd_dimensions_refused_before_decoding(tmp_path: Path) -> None:
+    truth = truth_volume(n=3)
+    files = write_ct_series(truth, tmp_path)
+    rewrite(files[0], Rows=60000, Columns=60000)
+    assert MAX_PIXEL_BYTES_PER_FILE < 60000 * 60000 * 2
+    index = index_folder(tmp_path)
+    reason = {s.file: s.reason for s in index.skipped}[str(files[0])]
+    assert "60000x60000" in reason and "over the limit" in reason
+    assert index.series[0].n_slices == 2
+    # alone in a folder, the file makes the folder unusable, and the message names it
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    shutil.copyfile(files[0], alone / "big")
+    with pytest.raises(InvalidInputError, match="no CT series") as exc:
+        load_volume(alone)
+    assert "big" in str(exc.value) and "60000x60000" in str(exc.value)
+
+
+def test_nothing_usable_left_is_an_error(tmp_path: Path) -> None:
+    truth = truth_volume(n=2)
+    files = write_ct_series(truth, tmp_path)
+    info = _only(tmp_path)
+    for f in files:
+        f.write_bytes(f.read_bytes()[:-200])
+    with pytest.raises(DicomError, match="no slice could be decoded"):
+        load_series(info)
+
+
+def test_missing_and_empty_folders(tmp_path: Path) -> None:
+    with pytest.raises(InvalidInputError, match="does not exist"):
+        index_folder(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InvalidInputError, match="empty"):
+        index_folder(tmp_path / "empty")
+    write_junk(tmp_path / "junk")
+    with pytest.raises(InvalidInputError, match="no CT series found"):
+        load_volume(tmp_path / "junk")
+
+
+# ----------------------------------------------------------------------------- CLI
+def test_inspect_json_contract(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    truth = truth_volume(n=4, tilt_deg=20.0)
+    write_ct_series(truth, tmp_path / "a", DicomWriteOptions(series_number=7))
+    write_junk(tmp_path)
+    assert main(["inspect", str(tmp_path), "--json", "-"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"series", "skipped", "scans"} and out["scans"] == []
+    (s,) = out["series"]
+    for key in (
+        "series_uid",
+        "series_number",
+        "folder",
+        "n_slices",
+        "rows",
+        "columns",
+        "pixel_spacing_mm",
+        "slice_positions_mm",
+        "slice_thickness_mm",
+        "gantry_tilt_deg",
+        "patient_from_voxel",
+        "warnings",
+    ):
+        assert key in s
+    assert s["series_number"] == 7 and s["n_slices"] == 4
+    assert (s["rows"], s["columns"]) == (32, 40)
+    assert s["pixel_spacing_mm"] == [0.7, 0.8]
+    assert s["folder"] == str(tmp_path / "a")
+    np.testing.assert_allclose(s["slice_positions_mm"], truth.slice_positions_mm, atol=1e-4)
+    np.testing.assert_allclose(s["patient_from_voxel"], truth.patient_from_voxel, atol=1e-4)
+    assert s["gantry_tilt_deg"] == pytest.approx(20.0, abs=1e-3)
+    assert {Path(k["file"]).name for k in out["skipped"]} == {
+        "README.txt",
+        "empty",
+        ".DS_Store",
+        "noise.bin",
+    }
+
+
+def test_inspect_table_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    write_ct_series(truth_volume(n=3), tmp_path, DicomWriteOptions(series_number=12))
+    assert main(["inspect", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "1 CT series" in out and "32x40" in out
+    assert main(["inspect", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err
+    assert "missing" in err and "does not exist" in err and "Traceback" not in err
