@@ -113,3 +113,18 @@ def test_bad_plans_are_domain_errors():
         _setup(None, render_length_mm=0.0)
     with pytest.raises(InvalidInputError, match="q"):
         twin.position_check_plan(_setup(None), "y_d", stop_mm=2000.0)
+
+
+@pytest.mark.parametrize("est", [None, THETA])
+def test_offset_sweep_recovers_theta_by_eq18(est):
+    plan = twin.offset_sweep_plan(_setup(est))
+    assert [s.y_w_mm for s in plan] == pytest.approx(list(range(0, 201, 20)))
+    y = np.array([s.y_w_mm for s in plan])
+    z = np.array([s.tip_ct_mm[2] for s in plan])
+    slope = np.polyfit(y, z, 1)[0]
+    assert -math.degrees(math.asin(slope)) == pytest.approx(THETA, abs=1e-9)  # eq. 18
+    x = np.array([s.tip_ct_mm[0] for s in plan])
+    assert np.polyfit(y, x, 1)[0] == pytest.approx(-math.cos(math.radians(THETA)))
+    # only q2 moves; the needle stays parallel to itself
+    assert all(np.allclose(s.direction_ct, plan[0].direction_ct) for s in plan)
+    assert {k for s in plan for k in s.manifest_fields()} == {"label", "y_w_mm"}

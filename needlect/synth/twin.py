@@ -12,7 +12,9 @@ The real pose comes from the kinematics, as on the real robot:
    them in the CT, with the doctor frame's origin at ``doctor_origin_ct_mm``.
 
 So an uncompensated plan (or a wrong estimate) leaves tolerance exactly as in the paper, and a
-compensated plan with the right θ_r stays inside.  Rendering the poses into DICOM is the job of
+compensated plan with the right θ_r stays inside.  :func:`offset_sweep_plan` plans the §IV.B sweep
+the same way (q2 = y_W moved alone), so the whole loop sweep -> θ_r -> compensation -> verification
+runs on one kinematic model.  Rendering the poses into DICOM is the job of
 the phantom renderer; this module only plans.
 """
 
@@ -20,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -234,6 +236,68 @@ def posture_check_plan(
     return scans
 
 
-def needles_ct(plan: Sequence[TwinScan]) -> list[tuple[Vec3, Vec3]]:
+@dataclass(frozen=True)
+class SweepScan:
+    """One planned scan of the offset sweep (§IV.B): the robot's own y_W axis moved by y_w_mm."""
+
+    label: str
+    y_w_mm: float
+    joints: rb.Joints
+    tip_ct_mm: Vec3
+    root_ct_mm: Vec3
+    direction_ct: Vec3
+
+    def manifest_fields(self) -> dict[str, Any]:
+        """The ``[[scan]]`` fields of ``study.toml`` (without the series selector)."""
+        return {"label": self.label, "y_w_mm": self.y_w_mm}
+
+    def truth(self) -> dict[str, Any]:
+        """Ground truth for ``truth.json``."""
+        return {
+            "label": self.label,
+            "tip_ct_mm": list(self.tip_ct_mm),
+            "root_ct_mm": list(self.root_ct_mm),
+            "direction_ct": list(self.direction_ct),
+            "joints": self.joints.to_dict(),
+        }
+
+
+def offset_sweep_plan(
+    setup: TwinSetup,
+    *,
+    stop_mm: float = 200.0,
+    step_mm: float = 20.0,
+    phi_a_deg: float = 0.0,
+    phi_b_deg: float = 0.0,
+) -> list[SweepScan]:
+    """The installation-offset sweep of §IV.B / Fig. 12: q2 (the robot's y_W) 0 -> 200 per 20 mm.
+
+    The start pose is ``home_d_mm`` (compensated with the estimate if the setup has one); every
+    scan adds ``y_w_mm`` to q2 alone, so the CT sees ``Δz_CT = -sin θ_true · y_w_mm`` (eq. 18).
+    """
+    start = plan_scan(setup, setup.home_d_mm, phi_a_deg, phi_b_deg, "start")
+    ct_from_w = frames.ct_from_world(math.radians(setup.theta_r_true_deg))
+    origin = setup.doctor_origin_ct_mm
+    scans = []
+    for y in _steps(0.0, stop_mm, step_mm, "y_w"):
+        q = replace(start.joints, q2_mm=start.joints.q2_mm + y)
+        rb.check_joint_limits(setup.robot, q)
+        pose = rb.forward(setup.robot, q)
+        tip_ct = origin + ct_from_w @ pose.tip_mm
+        dir_ct = ct_from_w @ pose.direction
+        scans.append(
+            SweepScan(
+                label=f"y_w_{y:+07.1f}mm",
+                y_w_mm=float(y),
+                joints=q,
+                tip_ct_mm=_v3(tip_ct),
+                root_ct_mm=_v3(tip_ct - setup.render_length_mm * dir_ct),
+                direction_ct=_v3(dir_ct),
+            )
+        )
+    return scans
+
+
+def needles_ct(plan: Sequence[TwinScan] | Sequence[SweepScan]) -> list[tuple[Vec3, Vec3]]:
     """``(tip_ct_mm, root_ct_mm)`` of every planned scan, for the renderer."""
     return [(s.tip_ct_mm, s.root_ct_mm) for s in plan]
