@@ -29,6 +29,7 @@ different parametrisation of the same vector (see :mod:`needlect.robot`).
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import numpy as np
@@ -151,6 +152,8 @@ def direction_from_angles(
     or ``"ct"`` (``[sin φ_A, cos φ_A cos φ_B, cos φ_A sin φ_B]``, the same vector in LPS when the
     world frame is the doctor frame).
     """
+    if not (math.isfinite(phi_a_rad) and math.isfinite(phi_b_rad)):
+        raise InvalidInputError(f"needle angles must be finite, got ({phi_a_rad}, {phi_b_rad})")
     sa, ca = float(np.sin(phi_a_rad)), float(np.cos(phi_a_rad))
     sb, cb = float(np.sin(phi_b_rad)), float(np.cos(phi_b_rad))
     if frame in ("doctor", "world"):

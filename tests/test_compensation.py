@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from needlect import compensation as cp
@@ -34,6 +34,7 @@ def doctor_targets(draw: st.DrawFn) -> cp.NeedleTarget:
     return cp.NeedleTarget(home + offset, draw(phi_a), draw(phi_b), "doctor")
 
 
+@settings(deadline=None)
 @given(doctor_targets(), theta, st.sampled_from([1, -1]), st.floats(0.0, 100.0))
 def test_round_trip_lands_on_doctor_target(target, th, sign, q6):
     robot = ROBOTS[sign]
@@ -46,6 +47,7 @@ def test_round_trip_lands_on_doctor_target(target, th, sign, q6):
     assert got == pytest.approx((target.phi_a_rad, target.phi_b_rad), abs=1e-9)
 
 
+@settings(deadline=None)
 @given(doctor_targets())
 def test_theta_zero_is_identity(target):
     w = cp.world_target_from_doctor(target, 0.0)
@@ -54,6 +56,7 @@ def test_theta_zero_is_identity(target):
     assert w.phi_b_rad == pytest.approx(target.phi_b_rad, abs=1e-12)
 
 
+@settings(deadline=None)
 @given(doctor_targets(), theta)
 def test_world_and_doctor_targets_invert(target, th):
     back = cp.doctor_target_from_world(cp.world_target_from_doctor(target, th), th)

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from needlect import frames
@@ -34,6 +34,7 @@ def test_constant_is_not_shared():
     assert frames.doctor_from_ct()[0, 0] == 0.0
 
 
+@settings(deadline=None)
 @given(thetas)
 def test_world_doctor_rotations_are_proper_and_inverse(theta):
     d_w = frames.doctor_from_world(theta)
@@ -53,6 +54,7 @@ def test_eq19_hand_computed():
     assert np.allclose(frames.world_from_doctor(th), [[c, s, 0], [-s, c, 0], [0, 0, 1]])
 
 
+@settings(deadline=None)
 @given(thetas, st.floats(min_value=-300, max_value=300))
 def test_y_w_step_moves_needle_in_ct_as_eq18(theta, dy_w):
     # The synth/calibrate contract: a step Δy_W moves the needle by
@@ -89,6 +91,7 @@ def test_phi_b_is_gantry_tilt_towards_plus_z_ct():
     assert math.degrees(math.asin(n[0])) == pytest.approx(40.0)
 
 
+@settings(deadline=None)
 @given(angles, angles)
 def test_ct_and_doctor_formulas_are_the_same_vector(pa, pb):
     n_ct = frames.direction_from_angles(pa, pb, "ct")
@@ -97,6 +100,7 @@ def test_ct_and_doctor_formulas_are_the_same_vector(pa, pb):
     assert np.linalg.norm(n_d) == pytest.approx(1.0)
 
 
+@settings(deadline=None)
 @given(angles, angles, st.sampled_from(["ct", "doctor", "world"]), st.floats(0.1, 50.0))
 def test_angles_round_trip(pa, pb, frame, scale):
     n = frames.direction_from_angles(pa, pb, frame) * scale
@@ -131,3 +135,8 @@ def test_rotate_vectors_rejects_bad_shapes():
         frames.rotate_vectors(np.eye(3), [1.0, 0.0])
     with pytest.raises(InvalidInputError, match="frame"):
         frames.direction_from_angles(0.0, 0.0, "robot")  # type: ignore[arg-type]
+
+
+def test_non_finite_angles_are_domain_errors():
+    with pytest.raises(InvalidInputError, match="finite"):
+        frames.direction_from_angles(float("nan"), 0.0)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from needlect import robot as rb
@@ -65,12 +65,14 @@ def test_dh_transform_is_craig_modified():
     assert np.allclose(rb.dh_transform(alpha, a, theta, d), rx @ dx @ rz @ dz)
 
 
+@settings(deadline=None)
 @given(joints(), signs)
 def test_dh_product_equals_closed_form_eq1_eq6(q, sign):
     robot = ROBOTS[sign]
     assert np.allclose(rb.world_from_needle_dh(robot, q), rb.world_from_needle(robot, q), atol=1e-9)
 
 
+@settings(deadline=None)
 @given(joints(), signs, st.floats(-30, 30), st.floats(-30, 30))
 def test_dh_product_equals_closed_form_with_offsets(q, sign, l7, l9):
     robot = replace(ROBOTS[sign], l7_mm=l7, l9_mm=l9)
@@ -86,6 +88,7 @@ def test_eq6_hand_computed_vertical_needle():
     assert pose.phi_a_eq3_rad == 0.0 and pose.phi_b_eq3_rad == 0.0
 
 
+@settings(deadline=None)
 @given(rot, rot, signs)
 def test_eq2_and_eq3_directions_agree(q4, q5, sign):
     n2 = rb.needle_direction_eq2(ROBOTS[sign], q4, q5)
@@ -97,6 +100,7 @@ def test_eq2_and_eq3_directions_agree(q4, q5, sign):
     assert np.allclose(rb.world_from_needle_dh(ROBOTS[sign], q)[:3, 2], n2)
 
 
+@settings(deadline=None)
 @given(st.floats(-80, 80).map(math.radians), st.floats(-80, 80).map(math.radians), signs)
 def test_eq3_right_hand_side_as_printed(phi_a, phi_b, sign):
     # eq. 3's printed right-hand side, evaluated independently.
@@ -111,6 +115,7 @@ def test_eq3_right_hand_side_as_printed(phi_a, phi_b, sign):
     assert back == pytest.approx((phi_a, phi_b), abs=1e-9)
 
 
+@settings(deadline=None)
 @given(joints(), signs)
 def test_ik_of_fk_is_identity(q, sign):
     robot = ROBOTS[sign]
@@ -121,6 +126,7 @@ def test_ik_of_fk_is_identity(q, sign):
     assert np.allclose(back2.as_array(), q.as_array(), atol=1e-7)
 
 
+@settings(deadline=None)
 @given(joints(), signs, st.floats(-30, 30), st.floats(-30, 30))
 def test_ik_of_fk_with_offsets(q, sign, l7, l9):
     robot = replace(ROBOTS[sign], l7_mm=l7, l9_mm=l9)
