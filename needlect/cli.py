@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from needlect import __version__
 from needlect.errors import EXIT_INVALID_INPUT, NeedlectError
@@ -71,6 +72,136 @@ def _new_command(
 
 
 _SUBCOMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], None]] = []
+
+
+# --------------------------------------------------------------------------- calibrate
+
+
+def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = _new_command(
+        sub,
+        "calibrate",
+        "Measure the needle in every scan of an offset-sweep study and derive the robot's "
+        "installation offset θ_r (paper eqs. 17-18), with needle angle errors (eq. 24).",
+        _run_calibrate,
+    )
+    p.add_argument("study", metavar="STUDY_DIR", help="folder with study.toml and the DICOM files")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="where calibration.json (and the .rrd) go (default: STUDY_DIR/needlect/)",
+    )
+    p.add_argument(
+        "--json",
+        metavar="PATH|-",
+        help="also write the JSON to PATH; '-' prints it to stdout and nothing else there",
+    )
+    p.add_argument(
+        "--rrd",
+        metavar="PATH",
+        nargs="?",
+        const="",
+        help="save a Rerun recording (default path: OUT/calibration.rrd); no viewer needed",
+    )
+    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording")
+    p.add_argument(
+        "--method",
+        choices=("subslice", "paper"),
+        default="subslice",
+        help="fit the sub-slice z (default) or the paper's chosen-slice z",
+    )
+    p.add_argument(
+        "--exclude-outliers",
+        action="store_true",
+        help="refit without the scans the outlier check flags (they are always reported)",
+    )
+
+
+def _progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    bar: list[Any] = []
+
+    def update(done: int, total: int, what: str) -> None:
+        if not bar:
+            bar.append(tqdm(total=total, desc="scans", unit="scan", file=sys.stderr, leave=False))
+        b = bar[0]
+        b.set_postfix_str(what[:40])
+        b.n = done
+        b.refresh()
+        if done >= total:
+            b.close()
+
+    return update
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK
+    from needlect.pipeline import calibrate_study, input_files
+    from needlect.report import dumps, provenance, write_text_atomic
+    from needlect.summary import format_calibration
+
+    study_dir = Path(args.study)
+    out_dir = Path(args.out) if args.out else study_dir / "needlect"
+    json_to_stdout = args.json == "-"
+    recording = None
+    rrd_path: Path | None = None
+    if args.rrd is not None or args.spawn:
+        from needlect.review import CalibrationRecording
+
+        if args.rrd is not None:
+            rrd_path = Path(args.rrd) if args.rrd else out_dir / "calibration.rrd"
+        recording = CalibrationRecording(rrd_path=rrd_path, spawn=args.spawn)
+    result = calibrate_study(
+        study_dir,
+        method=args.method,
+        exclude_outliers=args.exclude_outliers,
+        observer=recording.observe if recording is not None else None,
+        progress=_progress_printer(sys.stderr.isatty()),
+    )
+    options = {
+        "method": args.method,
+        "exclude_outliers": args.exclude_outliers,
+        "out": str(out_dir),
+        "rrd": str(rrd_path) if rrd_path else None,
+    }
+    from dataclasses import replace
+
+    result = replace(
+        result,
+        provenance=provenance(
+            argv=args._argv,
+            options=options,
+            manifest_path=result.study.manifest_path,
+            manifest_sha256=result.study.manifest_sha256,
+            input_files=input_files(result),
+            root=result.study.root,
+        ),
+    )
+    if recording is not None:
+        recording.finish(result)
+    doc = result.to_dict()
+    text = dumps(doc)
+    out_json = write_text_atomic(out_dir / "calibration.json", text)
+    if args.json and not json_to_stdout:
+        write_text_atomic(Path(args.json), text)
+    summary = format_calibration(result)
+    summary += f"\n\nwrote {out_json}"
+    if rrd_path is not None:
+        summary += f"\nwrote {rrd_path}"
+    if json_to_stdout:
+        sys.stdout.write(text)
+        print(summary, file=sys.stderr)
+    else:
+        print(summary)
+    return EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK
+
+
+_SUBCOMMANDS.append(_add_calibrate)
 
 
 # --- compensate (needlect.compensation) ---
@@ -152,14 +283,66 @@ def _add_inspect(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     )
 
 
-def _inspect_scans(folder: str, index: object) -> list[dict[str, object]]:
+def _inspect_scans(folder: str, index: Any) -> list[dict[str, object]]:
     """The ``scans`` part of ``needlect inspect``: how a study's manifest maps onto series.
 
-    LEAD: plug the study mapping in here (``needlect.manifest.load_study`` +
-    ``resolve_scans(study, index.series)``) when ``folder/study.toml`` exists.  Until then the
-    contract's ``scans`` list is empty.
+    Empty when ``folder`` has no ``study.toml``.  A scan that matches no series or several
+    carries the reason in ``error`` (the listing still works); a malformed manifest is an error.
     """
-    return []
+    from pathlib import Path
+
+    from needlect.errors import ManifestError
+    from needlect.manifest import MANIFEST_NAME, load_study, resolve_scan
+
+    if not (Path(folder) / MANIFEST_NAME).is_file():
+        return []
+    study = load_study(folder)
+    rows: list[dict[str, object]] = []
+    seen: dict[str, int] = {}
+    for scan in study.scans:
+        row: dict[str, object] = {
+            "index": scan.index,
+            "line": scan.line,
+            "key": scan.key,
+            "path": scan.path,
+            "y_w_mm": scan.y_w_mm,
+            "ideal_direction_ct": scan.ideal_direction_ct,
+            "commanded_d_mm": scan.commanded_d_mm,
+            "phi_a_deg": scan.phi_a_deg,
+            "phi_b_deg": scan.phi_b_deg,
+            "series_uid": None,
+            "series_number": None,
+            "error": None,
+        }
+        try:
+            series = resolve_scan(study, scan, index.series)
+        except ManifestError as exc:
+            row["error"] = str(exc)
+        else:
+            row["series_uid"] = series.series_uid
+            row["series_number"] = series.series_number
+            if series.series_uid in seen:
+                row["error"] = f"names the same series as [[scan]] #{seen[series.series_uid] + 1}"
+            seen.setdefault(series.series_uid, scan.index)
+        rows.append(row)
+    return rows
+
+
+def _format_scans(rows: list[dict[str, object]]) -> str:
+    from needlect.summary import table
+
+    body = [
+        [
+            str(int(str(r["index"])) + 1),
+            str(r["key"]),
+            "-" if r["y_w_mm"] is None else f"{r['y_w_mm']:.1f}",
+            "-" if r["series_number"] is None else str(r["series_number"]),
+            str(r["series_uid"] or "-"),
+            "" if r["error"] is None else f"ERROR: {r['error']}",
+        ]
+        for r in rows
+    ]
+    return table(["scan", "manifest key", "y_W mm", "series", "series UID", ""], body)
 
 
 def _run_inspect(args: argparse.Namespace) -> int:
@@ -174,10 +357,130 @@ def _run_inspect(args: argparse.Namespace) -> int:
     if args.json:
         write_json_atomic(args.json, result)
     print(format_index(index))
+    if result["scans"]:
+        print()
+        print(f"study.toml scans -> series ({len(result['scans'])} scans):")
+        print(_format_scans(result["scans"]))
     return 0
 
 
 _SUBCOMMANDS.append(_add_inspect)
+
+
+# --------------------------------------------------------------------------- synth
+#: Transfer syntax short names accepted by ``needlect synth --transfer-syntax`` (or a UID).
+_SYNTH_TRANSFER_SYNTAXES = {
+    "explicit": "1.2.840.10008.1.2.1",
+    "deflate": "1.2.840.10008.1.2.1.99",
+    "rle": "1.2.840.10008.1.2.5",
+    "jpeg-ls": "1.2.840.10008.1.2.4.80",
+    "jpeg2000": "1.2.840.10008.1.2.4.90",
+}
+#: Study kinds ``needlect synth`` can plan; each maps to a ``needlect.synth`` plan builder.
+_SYNTH_KINDS = ["offset-sweep"]
+
+
+def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = _new_command(
+        sub,
+        "synth",
+        "Write a synthetic phantom study (DICOM CT series, study.toml, truth.json) with a "
+        "partial-volume needle in clutter, e.g. the paper's installation-offset sweep.",
+        _run_synth,
+    )
+    p.add_argument("out_dir", metavar="OUT_DIR", help="study folder to create")
+    p.add_argument("--kind", choices=_SYNTH_KINDS, default="offset-sweep", help="experiment")
+    p.add_argument("--theta-r-deg", type=float, default=-10.08, help="true θ_r (deg)")
+    p.add_argument("--rows", type=int, default=512, help="image rows")
+    p.add_argument("--cols", type=int, default=512, help="image columns")
+    p.add_argument("--pixel-mm", type=float, default=0.8, help="pixel spacing (mm)")
+    p.add_argument("--thickness-mm", type=float, default=2.5, help="slice thickness: SSP FWHM")
+    p.add_argument(
+        "--spacing-mm",
+        type=float,
+        default=None,
+        help="table step between slices (default: "
+        "the thickness; smaller overlaps, larger leaves gaps)",
+    )
+    p.add_argument("--slices", type=int, default=16, help="slices per scan")
+    p.add_argument("--ssp", choices=["gaussian", "rect", "triangle"], default="gaussian")
+    p.add_argument("--noise-hu", type=float, default=20.0, help="noise sigma (HU)")
+    clip = p.add_mutually_exclusive_group()
+    clip.add_argument("--no-clip", action="store_true", help="do not clip HU at 3071")
+    clip.add_argument("--extended-hu", action="store_true", help="clip at 32767 (extended HU)")
+    p.add_argument("--streaks", action="store_true", help="add metal streak artefacts")
+    p.add_argument("--tilt-deg", type=float, default=0.0, help="gantry tilt (deg)")
+    p.add_argument("--specks", type=int, default=0, help="small metal specks in the clutter")
+    p.add_argument("--no-clutter", action="store_true", help="needle in air, no body or bed")
+    p.add_argument(
+        "--layout",
+        choices=["folders", "flat"],
+        default="folders",
+        help="one folder per scan, or every series mixed in one folder",
+    )
+    p.add_argument(
+        "--flat-key",
+        choices=["series_uid", "series_number"],
+        default="series_uid",
+        help="how study.toml names a scan in the flat layout",
+    )
+    p.add_argument("--scouts", action="store_true", help="put a scout image inside each series")
+    p.add_argument(
+        "--transfer-syntax",
+        default="explicit",
+        help=f"{', '.join(_SYNTH_TRANSFER_SYNTAXES)} or a transfer syntax UID",
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed (output is deterministic)")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty OUT_DIR")
+
+
+def _run_synth(args: argparse.Namespace) -> int:
+    from needlect.errors import InvalidInputError
+    from needlect.synth.render import RenderOptions
+    from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
+
+    ts = _SYNTH_TRANSFER_SYNTAXES.get(args.transfer_syntax, args.transfer_syntax)
+    try:
+        render = RenderOptions(
+            ssp=args.ssp,
+            noise_hu=args.noise_hu,
+            clip="none" if args.no_clip else ("extended" if args.extended_hu else "12bit"),
+            streaks=args.streaks,
+        )
+    except ValueError as exc:
+        raise InvalidInputError(f"needlect synth: {exc}") from exc
+    plan = offset_sweep_plan(
+        args.theta_r_deg,
+        rows=args.rows,
+        cols=args.cols,
+        pixel_mm=args.pixel_mm,
+        thickness_mm=args.thickness_mm,
+        spacing_mm=args.spacing_mm,
+        n_slices=args.slices,
+        tilt_deg=args.tilt_deg,
+        n_specks=args.specks,
+        clutter=not args.no_clutter,
+        seed=args.seed,
+    )
+    options = StudyWriteOptions(
+        render=render,
+        layout=args.layout,
+        flat_key=args.flat_key,
+        scouts=args.scouts,
+        transfer_syntax=ts,
+        seed=args.seed,
+        force=args.force,
+    )
+    written = write_study(plan, args.out_dir, options)
+    n_files = sum(len(f) for f in written.series_files)
+    print(
+        f"wrote {plan.kind} study with {len(plan.scans)} scans ({n_files} files) to "
+        f"{written.root}\n  manifest: {written.manifest}\n  truth:    {written.truth}"
+    )
+    return 0
+
+
+_SUBCOMMANDS.append(_add_synth)
 # --- end inspect ---
 
 
@@ -188,6 +491,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(list(argv) if argv is not None else None)
     except SystemExit as exc:  # argparse exits 2 on bad usage and 0 for --help/--version
         return int(exc.code or 0)
+    args._argv = list(argv) if argv is not None else sys.argv[1:]
     runner: Runner | None = getattr(args, "_runner", None)
     if runner is None:
         parser.print_help(sys.stderr)
