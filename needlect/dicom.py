@@ -481,7 +481,17 @@ class _FileResult:
 
 
 def _read_header(path: str) -> _FileResult:
-    """Read one file's header; never raises for a bad file."""
+    """Read one file's header; never raises for a bad file.
+
+    pydicom's warnings about non-conforming values (common in real exports) are silenced here:
+    a value that matters and cannot be used makes the file skipped with a reason instead.
+    """
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        return _read_header_quiet(path)
+
+
+def _read_header_quiet(path: str) -> _FileResult:
     from pydicom import dcmread
     from pydicom.errors import InvalidDicomError
 
@@ -496,8 +506,7 @@ def _read_header(path: str) -> _FileResult:
         return _FileResult([], None, f"not a DICOM file ({size} bytes)", {})
     series_uid: str | None = None
     try:
-        with warnings.catch_warnings(record=True), Path(path).open("rb") as fp:
-            warnings.simplefilter("always")
+        with Path(path).open("rb") as fp:
             ds = dcmread(fp, stop_before_pixels=True)
             end = fp.tell()
             fp.seek(end)

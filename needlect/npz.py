@@ -85,9 +85,18 @@ def load_npz(path: str | Path) -> CTVolume:
     """
     p = Path(path)
     try:
-        npz = np.load(p, allow_pickle=False)
+        fh = p.open("rb")
     except FileNotFoundError as exc:
         raise InvalidInputError(f"{p}: file does not exist") from exc
+    except OSError as exc:
+        raise InvalidInputError(f"{p}: cannot be read ({exc.strerror or exc})") from exc
+    with fh:
+        return _load_open(fh, p)
+
+
+def _load_open(fh: Any, p: Path) -> CTVolume:
+    try:
+        npz = np.load(fh, allow_pickle=False)
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise InvalidInputError(f"{p}: not a readable .npz file ({exc})") from exc
     if not isinstance(npz, np.lib.npyio.NpzFile):
