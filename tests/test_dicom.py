@@ -414,3 +414,18 @@ def test_inspect_table_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert main(["inspect", str(tmp_path / "missing")]) == 2
     err = capsys.readouterr().err
     assert "missing" in err and "does not exist" in err and "Traceback" not in err
+
+
+def test_inspect_subprocess_bad_input_exit_code(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    (tmp_path / "empty").mkdir()
+    proc = subprocess.run(
+        [sys.executable, "-m", "needlect", "inspect", str(tmp_path / "empty")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 2
+    assert "empty" in proc.stderr and "Traceback" not in proc.stderr
