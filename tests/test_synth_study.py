@@ -1,0 +1,163 @@
+"""Synthetic studies: the sweep plan's geometry, the written study (manifest, truth, DICOM) and
+`needlect synth`, checked against the loader, tomllib and hand-computed geometry."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from needlect.cli import main
+from needlect.dicom import index_folder, load_volume
+from needlect.manifest import load_study
+from needlect.synth.render import RenderOptions
+from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
+
+SMALL = {"rows": 160, "cols": 160, "pixel_mm": 1.6, "n_slices": 8, "y_w_mm": (0.0, 100.0, 200.0)}
+
+
+def _digest(folder: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(folder)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_sweep_plan_moves_the_needle_as_eq_18_says() -> None:
+    theta = -10.08
+    plan = offset_sweep_plan(theta, **SMALL)  # type: ignore[arg-type]
+    mids = np.array([s.needles[0].midpoint_mm for s in plan.scans])
+    y_w = np.array([s.manifest["y_w_mm"] for s in plan.scans], dtype=float)
+    # hand-computed: Δz = -sin θ Δy_W, Δx = -cos θ Δy_W, y unchanged
+    t = math.radians(theta)
+    np.testing.assert_allclose(mids[:, 2] - mids[0, 2], -math.sin(t) * y_w, atol=1e-9)
+    np.testing.assert_allclose(mids[:, 0] - mids[0, 0], -math.cos(t) * y_w, atol=1e-9)
+    np.testing.assert_allclose(mids[:, 1], mids[0, 1])
+    # eq. 18 recovers θ_r from the truth
+    slope = np.polyfit(y_w, mids[:, 2], 1)[0]
+    assert math.degrees(-math.asin(slope)) == pytest.approx(theta, abs=1e-9)
+    for s in plan.scans:
+        np.testing.assert_allclose(s.needles[0].direction, [0.0, 1.0, 0.0], atol=1e-12)
+        lo, hi = s.geometry.z_range_mm
+        assert lo < s.needles[0].midpoint_mm[2] < hi  # each scan covers the needle
+    starts = {round(s.geometry.z_start_mm - s.needles[0].midpoint_mm[2], 6) for s in plan.scans}
+    assert len(starts) == len(plan.scans)  # different slice phase in every scan
+
+
+def test_sweep_that_leaves_the_fov_is_refused() -> None:
+    from needlect.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="field of view"):
+        offset_sweep_plan(rows=128, cols=128, pixel_mm=0.8)
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("sweep") / "study"
+    plan = offset_sweep_plan(-7.5, **SMALL)  # type: ignore[arg-type]
+    write_study(plan, root, StudyWriteOptions(render=RenderOptions(noise_hu=10.0), seed=3))
+    return root
+
+
+def test_manifest_parses_and_has_the_contract_fields(written: Path) -> None:
+    doc = tomllib.loads((written / "study.toml").read_text(encoding="utf-8"))
+    assert doc["kind"] == "offset-sweep"
+    assert [s["path"] for s in doc["scan"]] == ["scan_00", "scan_01", "scan_02"]
+    assert [s["y_w_mm"] for s in doc["scan"]] == [0.0, 100.0, 200.0]
+    for s in doc["scan"]:
+        assert s["ideal_direction_ct"] == pytest.approx([0.0, 1.0, 0.0], abs=1e-12)
+    # the project's manifest reader accepts it and needs nothing else (truth.json moved away)
+    moved = written.parent / "truth_elsewhere.json"
+    (written / "truth.json").rename(moved)
+    try:
+        study = load_study(written)
+        assert [s.y_w_mm for s in study.scans] == [0.0, 100.0, 200.0]
+    finally:
+        moved.rename(written / "truth.json")
+
+
+def test_written_series_load_back_with_the_planned_geometry_and_truth(written: Path) -> None:
+    truth = json.loads((written / "truth.json").read_text(encoding="utf-8"))
+    assert truth["theta_r_deg"] == -7.5
+    uids = set()
+    for rec in truth["scans"]:
+        vol = load_volume(written / rec["path"])
+        uids.add(vol.identity.series_uid)
+        assert vol.identity.series_uid == rec["series_uid"]
+        assert vol.shape == (8, 160, 160)
+        assert vol.pixel_spacing_mm == pytest.approx((1.6, 1.6))
+        np.testing.assert_allclose(
+            vol.slice_positions_mm, rec["geometry"]["slice_positions_mm"], atol=1e-4
+        )
+        # the needle's in-plane position: along the row through its midpoint (in air above the
+        # body, so nothing else is bright there) the brightest column is the needle's
+        tip, root = np.array(rec["tip_mm"]), np.array(rec["root_mm"])
+        mid = 0.5 * (tip + root)
+        _, r, c = vol.patient_to_voxel(np.array([[mid[0], mid[1], mid[2]]]))[0]
+        rows = vol.hu[:, round(float(r))]
+        k = int(np.argmax(rows.max(axis=1)))
+        assert abs(int(np.argmax(rows[k])) - c) <= 1.0
+        assert rows[k].max() > -500  # metal partial volume, far above the air around it
+        # z truth: the two brightest slices bracket the needle's z
+        assert rec["z_ct_mm"] == pytest.approx(mid[2])
+        peaks = rows.max(axis=1)
+        best = np.argsort(peaks)[-2:]
+        assert vol.slice_positions_mm[best].min() - 1e-6 <= rec["z_ct_mm"]
+        assert rec["z_ct_mm"] <= vol.slice_positions_mm[best].max() + 1e-6
+    assert len(uids) == 3  # each scan is its own series
+
+
+def test_study_is_deterministic_and_refuses_to_overwrite(written: Path, tmp_path: Path) -> None:
+    from needlect.errors import InvalidInputError
+
+    plan = offset_sweep_plan(-7.5, **SMALL)  # type: ignore[arg-type]
+    opts = StudyWriteOptions(render=RenderOptions(noise_hu=10.0), seed=3)
+    again = tmp_path / "again"
+    write_study(plan, again, opts)
+    assert _digest(again) == _digest(written)
+    with pytest.raises(InvalidInputError, match="not empty"):
+        write_study(plan, again, opts)
+    other = tmp_path / "other"
+    write_study(plan, other, StudyWriteOptions(render=RenderOptions(noise_hu=10.0), seed=4))
+    assert _digest(other) != _digest(written)
+
+
+def test_flat_layout_with_scouts_resolves_by_series_number(tmp_path: Path) -> None:
+    plan = offset_sweep_plan(5.0, **SMALL)  # type: ignore[arg-type]
+    root = tmp_path / "flat"
+    opts = StudyWriteOptions(layout="flat", flat_key="series_number", scouts=True, seed=1)
+    write_study(plan, root, opts)
+    doc = tomllib.loads((root / "study.toml").read_text(encoding="utf-8"))
+    assert [s["series_number"] for s in doc["scan"]] == [1, 2, 3]
+    assert all("path" not in s for s in doc["scan"])
+    files = [p for p in (root / "dicom").iterdir()]
+    assert len(files) == 3 * 8 + 3  # every series' slices plus one scout each, one folder
+    index = index_folder(root)
+    assert sorted(s.series_number for s in index.series) == [1, 2, 3]
+    assert all(s.n_slices == 8 for s in index.series)  # the scouts are skipped
+
+
+def test_cli_synth_writes_a_loadable_study_and_exit_codes(tmp_path: Path) -> None:
+    out = tmp_path / "cli"
+    args = [
+        "synth", str(out), "--rows", "160", "--cols", "160", "--pixel-mm", "1.6",
+        "--slices", "6", "--thickness-mm", "5", "--spacing-mm", "4", "--ssp", "triangle",
+        "--tilt-deg", "10", "--transfer-syntax", "rle", "--seed", "2",
+    ]  # fmt: skip
+    assert main(args) == 0
+    truth = json.loads((out / "truth.json").read_text(encoding="utf-8"))
+    assert len(truth["scans"]) == 11
+    assert truth["write"]["render"]["ssp"] == "triangle"
+    vol = load_volume(out / "scan_05")
+    assert vol.gantry_tilt_deg == pytest.approx(10.0, abs=1e-3)
+    assert vol.slice_thickness_mm == pytest.approx(5.0)
+    assert main(args) == 2  # non-empty OUT_DIR without --force
+    assert main([*args, "--force"]) == 0
+    assert main(["synth", str(tmp_path / "bad"), "--thickness-mm", "-1"]) == 2
