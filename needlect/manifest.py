@@ -411,33 +411,41 @@ def _under(folder: Path, file: str) -> bool:
     return True
 
 
+def resolve_scan(study: Study, scan: Scan, series: Sequence[SeriesLike]) -> SeriesLike:
+    """The one series ``scan`` names (else :class:`ManifestError` naming the scan).
+
+    ``path`` matches the series with at least one file under that folder; ``series_uid`` and
+    ``series_number`` match the series' tags.
+    """
+    if scan.path is not None:
+        folder = (study.root / scan.path).resolve()
+        matches = [x for x in series if any(_under(folder, f) for f in x.files)]
+    elif scan.series_uid is not None:
+        matches = [x for x in series if x.series_uid == scan.series_uid]
+    else:
+        matches = [x for x in series if x.series_number == scan.series_number]
+    if not matches:
+        raise ManifestError(
+            f"{study.manifest_path}: {scan.where}: {scan.key} matches no CT series in the study"
+        )
+    if len(matches) > 1:
+        names = ", ".join(f"#{m.series_number} {m.series_uid}" for m in matches)
+        raise ManifestError(
+            f"{study.manifest_path}: {scan.where}: {scan.key} matches {len(matches)} series "
+            f"({names}); name one by series_uid"
+        )
+    return matches[0]
+
+
 def resolve_scans(study: Study, series: Sequence[SeriesLike]) -> list[ResolvedScan]:
     """Match every manifest scan to exactly one series (else :class:`ManifestError`).
 
-    ``path`` matches the series with at least one file under that folder; ``series_uid`` and
-    ``series_number`` match the series' tags.  Two scans may not name the same series.
+    See :func:`resolve_scan`; in addition two scans may not name the same series.
     """
     out: list[ResolvedScan] = []
     used: dict[str, Scan] = {}
     for s in study.scans:
-        if s.path is not None:
-            folder = (study.root / s.path).resolve()
-            matches = [x for x in series if any(_under(folder, f) for f in x.files)]
-        elif s.series_uid is not None:
-            matches = [x for x in series if x.series_uid == s.series_uid]
-        else:
-            matches = [x for x in series if x.series_number == s.series_number]
-        if not matches:
-            raise ManifestError(
-                f"{study.manifest_path}: {s.where}: {s.key} matches no CT series in the study"
-            )
-        if len(matches) > 1:
-            names = ", ".join(f"#{m.series_number} {m.series_uid}" for m in matches)
-            raise ManifestError(
-                f"{study.manifest_path}: {s.where}: {s.key} matches {len(matches)} series "
-                f"({names}); name one by series_uid"
-            )
-        match = matches[0]
+        match = resolve_scan(study, s, series)
         if match.series_uid in used:
             raise ManifestError(
                 f"{study.manifest_path}: {s.where}: {s.key} names the same series "

@@ -1,0 +1,660 @@
+"""Needle detection on a :class:`~needlect.volume.CTVolume` (pure functions, no I/O).
+
+The pipeline, for one scan:
+
+1. **Candidates.**  Metal is the brightest thing in a CT, but how bright depends on the slice
+   thickness (partial volume), the scanner's HU range (clipped at 3071 or extended) and the needle
+   gauge, so the threshold comes from the data: ``peak`` is a robust maximum of the volume (the
+   10th-largest voxel), the *floor* is what tissue and bone reach (the 99th percentile plus five
+   noise sigmas, at least 200 HU), and candidates are tried at ``0.5, 0.35, 0.25 x peak`` (never
+   below the floor).  Voxels above the level are grouped into 3-D connected components
+   (26-connectivity), and components that continue each other along one line (a needle in a
+   gantry-tilted stack crosses many sheared slices) are merged in patient millimetres.
+2. **Choice by shape.**  Each component's voxels, in LPS mm and weighted by HU, give a principal
+   axis: a needle is long (``>= min_length_mm``) and thin (length / RMS width >= 8).  Bone, the
+   bed, streaks and small metal specks fail one or the other.  No needle-shaped component at any
+   level raises :class:`~needlect.errors.NeedleNotFoundError`; two needle-shaped components whose
+   scores are within 30 % of each other are ambiguous and raise it too.
+3. **Axis, sub-voxel.**  Around the coarse axis, a tube (in-plane half-width a few mm, through-plane
+   half-width widened by 1.5 slice thicknesses) holds the needle's partial-volume signal.  It is cut
+   into sections along the axis; in each section the background is the median of a shell around
+   the tube and the weights are ``HU - background``.  The weighted centroid of every section gives a
+   point of the axis and a weighted line fit through them gives the direction.  Along the slice
+   normal this centroid is the first moment of the needle's sampled slice-sensitivity profile:
+   exact for any symmetric profile up to the sampling error (which vanishes for rectangular and
+   triangular profiles at contiguous spacing and is a few hundredths of a millimetre for a
+   Gaussian), whatever its shape and whether the top is clipped at 3071 (clipping keeps a profile
+   symmetric).
+4. **Ends.**  The longitudinal profile (section weights) falls to half its plateau at each end of
+   the needle: those half-maximum crossings are the root and the tip.
+5. **Which end is the tip.**  If an ideal direction is given (the manifest's
+   ``ideal_direction_ct``) the axis is oriented to agree with it.  Otherwise the tip is the end
+   deeper inside the body: the end whose surroundings (a shell 3-8 mm around it, excluding the
+   needle) have the higher median HU; if both ends are equally surrounded, the more posterior end
+   (larger LPS y: downwards for a supine patient) is the tip.
+6. **The paper's slice rule** (§V.A, Fig. 11).  The needle slices are the slices in which the
+   chosen component shows.  The brightest needle slice is chosen; when the number of needle slices
+   is even, of the two brightest the one with the longer needle part is chosen.  Its index is
+   ``slice_index`` and the z of the needle axis in that slice's plane is ``z_ct_slice_mm``.
+
+``z_ct_mm`` is the LPS z of the fitted axis midway between root and tip.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from needlect.errors import NeedleNotFoundError
+from needlect.volume import CTVolume
+
+FloatArray = NDArray[np.float64]
+
+LEVEL_FRACTIONS = (0.5, 0.35, 0.25)
+MIN_LENGTH_MM = 10.0
+MIN_ASPECT = 8.0
+AMBIGUITY_RATIO = 0.7
+IN_PLANE_HALF_WIDTH_MM = 2.5
+SSP_HALF_WIDTHS = 1.5
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A connected group of bright voxels and its shape."""
+
+    voxels: NDArray[np.int64]  # (N, 3) voxel indices (slice, row, col)
+    points_mm: FloatArray  # (N, 3) LPS mm
+    hu: FloatArray  # (N,)
+    centre_mm: FloatArray
+    axis: FloatArray  # unit principal direction (sign arbitrary)
+    length_mm: float
+    width_mm: float  # RMS distance from the principal axis
+
+    @property
+    def aspect(self) -> float:
+        return self.length_mm / max(self.width_mm, 1e-6)
+
+    @property
+    def is_needle_like(self) -> bool:
+        return self.length_mm >= MIN_LENGTH_MM and self.aspect >= MIN_ASPECT
+
+    @property
+    def score(self) -> float:
+        return self.length_mm * min(self.aspect, 100.0)
+
+
+@dataclass(frozen=True)
+class NeedleMeasurement:
+    """Everything measured of the needle in one scan (LPS mm, unit root->tip direction)."""
+
+    slice_index: int
+    z_ct_slice_mm: float
+    z_ct_mm: float
+    z_ct_se_mm: float
+    tip_mm: FloatArray
+    root_mm: FloatArray
+    direction: FloatArray
+    direction_se_deg: float
+    length_mm: float
+    needle_slices: tuple[int, ...]
+    slice_signal_hu: tuple[float, ...]  # per needle slice: summed HU above background
+    slice_part_length_mm: tuple[float, ...]
+    threshold_hu: float
+    needle_voxels_mm: FloatArray
+    tip_decided_by: str
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def n_needle_slices(self) -> int:
+        return len(self.needle_slices)
+
+    @property
+    def centre_mm(self) -> FloatArray:
+        return np.asarray(0.5 * (self.tip_mm + self.root_mm), dtype=np.float64)
+
+
+# --------------------------------------------------------------------------- thresholds
+
+
+def _robust_peak(hu: NDArray[np.float32], k: int = 10) -> float:
+    flat = hu.reshape(-1)
+    k = min(k, flat.size)
+    return float(np.partition(flat, flat.size - k)[flat.size - k])
+
+
+def _noise_sigma(hu: NDArray[np.float32]) -> float:
+    """Noise sigma from the median absolute difference of horizontal neighbours."""
+    step = max(1, hu.shape[0] // 8)
+    d = np.diff(hu[::step, ::2, :], axis=2).reshape(-1)
+    if d.size == 0:
+        return 0.0
+    mad = float(np.median(np.abs(d - np.median(d))))
+    return 1.4826 * mad / np.sqrt(2.0)
+
+
+def threshold_levels(hu: NDArray[np.float32]) -> tuple[list[float], float]:
+    """Candidate HU levels (descending) chosen from the data, and the tissue floor."""
+    sample = hu[:: max(1, hu.shape[0] // 16), ::2, ::2]
+    tissue_high = float(np.percentile(sample, 99.0))
+    floor = max(200.0, tissue_high + 5.0 * _noise_sigma(hu))
+    peak = _robust_peak(hu)
+    levels = [f * peak for f in LEVEL_FRACTIONS if f * peak >= floor]
+    if not levels and peak > floor:
+        levels = [0.5 * (peak + floor)]
+    return levels, floor
+
+
+# --------------------------------------------------------------------------- candidates
+
+
+def _principal(
+    points: FloatArray, weights: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    w = np.clip(weights, 1e-6, None)
+    centre = (points * w[:, None]).sum(axis=0) / w.sum()
+    d = points - centre
+    cov = (d * w[:, None]).T @ d / w.sum()
+    evals, evecs = np.linalg.eigh(cov)
+    return centre, evecs[:, -1], evals[::-1]
+
+
+def _make_candidate(volume: CTVolume, voxels: NDArray[np.int64]) -> Candidate:
+    points = volume.voxel_to_patient(voxels.astype(np.float64))
+    hu = volume.hu[voxels[:, 0], voxels[:, 1], voxels[:, 2]].astype(np.float64)
+    centre, axis, _ = _principal(points, hu)
+    t = (points - centre) @ axis
+    perp = points - centre - np.outer(t, axis)
+    width = float(np.sqrt(np.mean(np.sum(perp**2, axis=1))))
+    voxel_len = float(min(volume.pixel_spacing_mm))
+    length = float(t.max() - t.min()) + voxel_len
+    return Candidate(voxels, points, hu, centre, axis, length, width)
+
+
+def _merge_collinear(cands: list[Candidate], volume: CTVolume) -> list[Candidate]:
+    """Merge components that continue each other along one line (gap < 2 slice spacings)."""
+    gap_limit = 2.0 * max(volume.slice_spacing_mm, *volume.pixel_spacing_mm) + 1.0
+    merged = True
+    while merged and len(cands) > 1:
+        merged = False
+        cands.sort(key=lambda c: -c.length_mm)
+        for i in range(len(cands)):
+            a = cands[i]
+            if a.length_mm < 3.0:
+                continue
+            for j in range(i + 1, len(cands)):
+                b = cands[j]
+                # b's points must lie close to a's axis and the gap along it must be small
+                rel = b.points_mm - a.centre_mm
+                t = rel @ a.axis
+                off = np.linalg.norm(rel - np.outer(t, a.axis), axis=1)
+                if float(np.median(off)) > 2.0 + volume.slice_spacing_mm:
+                    continue
+                ta = (a.points_mm - a.centre_mm) @ a.axis
+                gap = max(float(t.min() - ta.max()), float(ta.min() - t.max()), 0.0)
+                if gap > gap_limit:
+                    continue
+                vox = np.concatenate([a.voxels, b.voxels])
+                cands[i] = _make_candidate(volume, vox)
+                del cands[j]
+                merged = True
+                break
+            if merged:
+                break
+    return cands
+
+
+def find_candidates(volume: CTVolume, level: float) -> list[Candidate]:
+    """Connected components of voxels at or above ``level`` HU, merged along lines."""
+    mask = volume.hu >= level
+    labels, n = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
+    if n == 0:
+        return []
+    idx = np.argwhere(labels > 0)
+    lab = labels[idx[:, 0], idx[:, 1], idx[:, 2]]
+    order = np.argsort(lab, kind="stable")
+    idx, lab = idx[order], lab[order]
+    splits = np.flatnonzero(np.diff(lab)) + 1
+    groups = np.split(idx, splits)
+    cands = [_make_candidate(volume, g.astype(np.int64)) for g in groups if len(g) >= 2]
+    return _merge_collinear(cands, volume)
+
+
+def choose_needle(volume: CTVolume) -> tuple[Candidate, float]:
+    """The needle-shaped candidate and the level it was found at (or NeedleNotFoundError)."""
+    levels, floor = threshold_levels(volume.hu)
+    name = _name(volume)
+    if not levels:
+        raise NeedleNotFoundError(
+            f"{name}: no needle: nothing in the volume is brighter than tissue and bone "
+            f"(floor {floor:.0f} HU)"
+        )
+    best_rejected: Candidate | None = None
+    for level in levels:
+        cands = find_candidates(volume, level)
+        needles = sorted((c for c in cands if c.is_needle_like), key=lambda c: -c.score)
+        if needles:
+            if len(needles) > 1 and needles[1].score >= AMBIGUITY_RATIO * needles[0].score:
+                a, b = needles[0], needles[1]
+                raise NeedleNotFoundError(
+                    f"{name}: two needle-like objects, {a.length_mm:.0f} mm at "
+                    f"{_fmt(a.centre_mm)} and {b.length_mm:.0f} mm at {_fmt(b.centre_mm)}; "
+                    "cannot tell which is the needle"
+                )
+            return needles[0], level
+        if cands:
+            top = max(cands, key=lambda c: c.score)
+            if best_rejected is None or top.score > best_rejected.score:
+                best_rejected = top
+    detail = ""
+    if best_rejected is not None:
+        detail = (
+            f"; the most needle-like bright object is {best_rejected.length_mm:.1f} mm long and "
+            f"{best_rejected.width_mm:.1f} mm wide at {_fmt(best_rejected.centre_mm)}"
+        )
+    raise NeedleNotFoundError(
+        f"{name}: no needle: no long thin bright object (>= {MIN_LENGTH_MM:.0f} mm, "
+        f"length/width >= {MIN_ASPECT:.0f}) at thresholds "
+        f"{', '.join(f'{lv:.0f}' for lv in levels)} HU{detail}"
+    )
+
+
+def _name(volume: CTVolume) -> str:
+    ident = volume.identity
+    num = f"series {ident.series_number} " if ident.series_number is not None else ""
+    where = ident.folder or ident.series_uid
+    return f"{num}({where})" if num else where
+
+
+def _fmt(p: FloatArray) -> str:
+    return "(" + ", ".join(f"{v:.1f}" for v in p) + ") mm"
+
+
+# --------------------------------------------------------------------------- axis refinement
+
+
+def _perp_basis(axis: FloatArray, normal: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Unit e1 (the slice normal's part perpendicular to the axis) and e2 = axis x e1."""
+    e1 = normal - (normal @ axis) * axis
+    if float(np.linalg.norm(e1)) < 1e-6:  # axis along the normal
+        e1 = np.cross(axis, [1.0, 0.0, 0.0])
+        if float(np.linalg.norm(e1)) < 1e-6:
+            e1 = np.cross(axis, [0.0, 1.0, 0.0])
+    e1 = e1 / np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    return e1, e2
+
+
+@dataclass(frozen=True)
+class _Box:
+    points_mm: FloatArray  # (M, 3)
+    hu: FloatArray  # (M,)
+    voxels: NDArray[np.int64]
+
+
+def _box(volume: CTVolume, cand: Candidate, margin_mm: float) -> _Box:
+    lo_mm = cand.points_mm.min(axis=0) - margin_mm
+    hi_mm = cand.points_mm.max(axis=0) + margin_mm
+    corners = np.array(
+        [
+            [x, y, z]
+            for x in (lo_mm[0], hi_mm[0])
+            for y in (lo_mm[1], hi_mm[1])
+            for z in (lo_mm[2], hi_mm[2])
+        ]
+    )
+    vox = volume.patient_to_voxel(corners)
+    shape = np.array(volume.shape)
+    lo = np.clip(np.floor(vox.min(axis=0)).astype(int) - 1, 0, shape - 1)
+    hi = np.clip(np.ceil(vox.max(axis=0)).astype(int) + 1, 0, shape - 1)
+    # always include every candidate voxel
+    lo = np.minimum(lo, cand.voxels.min(axis=0))
+    hi = np.maximum(hi, cand.voxels.max(axis=0))
+    grid = np.stack(
+        np.meshgrid(
+            np.arange(lo[0], hi[0] + 1),
+            np.arange(lo[1], hi[1] + 1),
+            np.arange(lo[2], hi[2] + 1),
+            indexing="ij",
+        ),
+        axis=-1,
+    ).reshape(-1, 3)
+    pts = volume.voxel_to_patient(grid.astype(np.float64))
+    hu = volume.hu[lo[0] : hi[0] + 1, lo[1] : hi[1] + 1, lo[2] : hi[2] + 1].reshape(-1)
+    return _Box(pts, hu.astype(np.float64), grid.astype(np.int64))
+
+
+@dataclass(frozen=True)
+class _AxisFit:
+    point: FloatArray
+    direction: FloatArray
+    t_lo: float
+    t_hi: float
+    point_cov: FloatArray  # covariance of the axis point at t=0 (3x3)
+    direction_se_rad: float
+    weights: FloatArray  # per box voxel, HU - background (0 outside the tube)
+
+
+def _planar_background(
+    hu: FloatArray,
+    bins: NDArray[np.intp],
+    n_bins: int,
+    shell: NDArray[np.bool_],
+    u: FloatArray,
+    v: FloatArray,
+) -> FloatArray:
+    """Per-voxel background: in every section a plane ``c0 + c1 u + c2 v`` fitted to the shell.
+
+    A plane rather than a median, so that a tissue/air boundary crossing the needle obliquely
+    does not push the section's centroid sideways.  Sections with too few shell voxels take
+    their neighbours' coefficients.
+    """
+    coef = np.full((n_bins, 3), np.nan)
+    order = np.argsort(bins[shell], kind="stable")
+    sb = bins[shell][order]
+    sh, su, sv = hu[shell][order], u[shell][order], v[shell][order]
+    starts = np.searchsorted(sb, np.arange(n_bins))
+    ends = np.searchsorted(sb, np.arange(n_bins), side="right")
+    for b in range(n_bins):
+        lo, hi = starts[b], ends[b]
+        if hi - lo < 8:
+            continue
+        design = np.stack([np.ones(hi - lo), su[lo:hi], sv[lo:hi]], axis=1)
+        c, *_ = np.linalg.lstsq(design, sh[lo:hi], rcond=None)
+        coef[b] = c
+    good = np.isfinite(coef[:, 0])
+    if not good.any():
+        return np.zeros_like(hu)
+    if not good.all():
+        idx = np.arange(n_bins)
+        for k in range(3):
+            coef[:, k] = np.interp(idx, idx[good], coef[good, k])
+    c = coef[bins]
+    return np.asarray(c[:, 0] + c[:, 1] * u + c[:, 2] * v, dtype=np.float64)
+
+
+def saturation_level(volume: CTVolume, min_voxels: int = 5) -> float | None:
+    """The HU at which the scanner clipped the image, if it did (else None).
+
+    A reconstructed float image almost never attains its maximum in several voxels; a clipped one
+    (12-bit 3071, or any other ceiling) does.
+    """
+    top = float(volume.hu.max())
+    n_top = int(np.count_nonzero(volume.hu >= top - 0.5))
+    return top if n_top >= min_voxels else None
+
+
+def _refine_axis(
+    volume: CTVolume,
+    box: _Box,
+    point: FloatArray,
+    direction: FloatArray,
+    iterations: int = 4,
+    clip_top_hu: float | None = None,
+) -> _AxisFit:
+    normal = volume.slice_normal
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    spacing = max(volume.slice_spacing_mm, 1e-3)
+    pix = float(max(volume.pixel_spacing_mm))
+    a_in = IN_PLANE_HALF_WIDTH_MM + pix
+    through = SSP_HALF_WIDTHS * max(thickness, spacing) + 0.5 * spacing + 1.0
+    section = max(pix, 1.0)
+    weights = np.zeros_like(box.hu)
+    fit_point, fit_dir = point.copy(), direction.copy()
+    t_lo = t_hi = 0.0
+    cov = np.eye(3)
+    dir_se = 0.0
+    for _ in range(iterations):
+        e1, e2 = _perp_basis(fit_dir, normal)
+        rel = box.points_mm - fit_point
+        t = rel @ fit_dir
+        u = rel @ e1
+        v = rel @ e2
+        sin_n = float(np.sqrt(max(0.0, 1.0 - float(normal @ fit_dir) ** 2)))
+        half_u = a_in + (through - a_in) * sin_n if through > a_in else a_in
+        half_v = a_in
+        r2 = (u / half_u) ** 2 + (v / half_v) ** 2
+        tube = r2 <= 1.0
+        shell = (r2 > 1.5) & (r2 <= 4.0)
+        # sections along the axis
+        t_min, t_max = float(t[tube].min()), float(t[tube].max())
+        edges = np.arange(t_min, t_max + section, section)
+        bins = np.clip(np.digitize(t, edges) - 1, 0, len(edges) - 2)
+        n_bins = len(edges) - 1
+        bg_vox = _planar_background(box.hu, bins, n_bins, shell, u, v)
+        excess = box.hu - bg_vox
+        if clip_top_hu is not None:
+            # A clipped scanner caps the needle's excess at (clip - background), which differs
+            # between the air and the tissue the needle crosses; cap it everywhere at the lowest
+            # of those so every section's profile has the same shape (and the same small
+            # sampling bias): otherwise the bias changes along the needle and tilts the axis.
+            excess = np.minimum(excess, clip_top_hu - float(np.percentile(bg_vox[tube], 75.0)))
+        w = np.where(tube, excess, 0.0)
+        sw = np.asarray(np.bincount(bins, weights=w, minlength=n_bins), dtype=np.float64)
+        swu = np.bincount(bins, weights=w * u, minlength=n_bins)
+        swv = np.bincount(bins, weights=w * v, minlength=n_bins)
+        swt = np.bincount(bins, weights=w * t, minlength=n_bins)
+        n_in = np.bincount(bins[tube], minlength=n_bins)
+        t_sec = np.bincount(bins[tube], weights=t[tube], minlength=n_bins) / np.maximum(n_in, 1)
+        plateau = float(np.median(sw[sw > 0])) if np.any(sw > 0) else 0.0
+        ok = sw > 0.25 * plateau
+        if ok.sum() < 2:
+            break
+        tc = swt[ok] / sw[ok]
+        uc = swu[ok] / sw[ok]
+        vc = swv[ok] / sw[ok]
+        ww = sw[ok]
+        # weighted line fits u = u0 + su t, v = v0 + sv t
+        design = np.stack([np.ones_like(tc), tc], axis=1)
+        sqw = np.sqrt(ww)
+        coef_u, *_ = np.linalg.lstsq(design * sqw[:, None], uc * sqw, rcond=None)
+        coef_v, *_ = np.linalg.lstsq(design * sqw[:, None], vc * sqw, rcond=None)
+        new_dir = fit_dir + coef_u[1] * e1 + coef_v[1] * e2
+        new_dir /= np.linalg.norm(new_dir)
+        new_point = fit_point + coef_u[0] * e1 + coef_v[0] * e2
+        # uncertainty from the residual scatter of the section centroids
+        res_u = uc - design @ coef_u
+        res_v = vc - design @ coef_v
+        dof = max(1, len(tc) - 2)
+        wn = ww / ww.mean()
+        xtwx_inv = np.linalg.inv((design * wn[:, None]).T @ design)
+        var_u = float(np.sum(wn * res_u**2) / dof)
+        var_v = float(np.sum(wn * res_v**2) / dof)
+        cov = var_u * xtwx_inv[0, 0] * np.outer(e1, e1) + var_v * xtwx_inv[0, 0] * np.outer(e2, e2)
+        dir_se = float(np.sqrt((var_u + var_v) * xtwx_inv[1, 1] / 2.0))
+        # longitudinal ends at half of the plateau
+        t_lo, t_hi = _half_max_ends(t_sec, sw, plateau)
+        shift = float(np.linalg.norm(new_point - fit_point)) + float(
+            np.linalg.norm(new_dir - fit_dir)
+        )
+        fit_point, fit_dir = new_point, new_dir
+        weights = w
+        if shift < 1e-4:
+            break
+    # express the ends relative to the final point
+    return _AxisFit(fit_point, fit_dir, t_lo, t_hi, cov, dir_se, weights)
+
+
+def _half_max_ends(centres: FloatArray, sw: FloatArray, plateau: float) -> tuple[float, float]:
+    """Where the longitudinal profile ``sw`` (at section positions ``centres``) crosses half of
+    its plateau, at each end, by linear interpolation."""
+    half = 0.5 * plateau
+    above = np.flatnonzero(sw >= half)
+    if above.size == 0:
+        return float(centres[0]), float(centres[-1])
+    i, j = int(above[0]), int(above[-1])
+
+    def cross(k_out: int, k_in: int) -> float:
+        if k_out < 0 or k_out >= len(sw):
+            return float(centres[k_in])
+        y0, y1 = sw[k_out], sw[k_in]
+        if y1 == y0:
+            return float(centres[k_in])
+        f = (half - y0) / (y1 - y0)
+        return float(centres[k_out] + f * (centres[k_in] - centres[k_out]))
+
+    return cross(i - 1, i), cross(j + 1, j)
+
+
+# --------------------------------------------------------------------------- tip, slice rule
+
+
+def _end_surroundings_hu(volume: CTVolume, end: FloatArray, axis: FloatArray) -> float:
+    """Median HU in a shell 3-8 mm around ``end``, outside the needle's tube."""
+    radius = 8.0
+    vox = volume.patient_to_voxel(end[None, :])[0]
+    sr, sc = volume.pixel_spacing_mm
+    ds = radius / max(volume.slice_spacing_mm, 1e-3)
+    reach = np.array([ds, radius / sr, radius / sc])
+    lo = np.floor(vox - reach).astype(int)
+    hi = np.ceil(vox + reach).astype(int)
+    shape = np.array(volume.shape)
+    lo = np.clip(lo, 0, shape - 1)
+    hi = np.clip(hi, 0, shape - 1)
+    grid = np.stack(
+        np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(lo, hi, strict=True)), indexing="ij"),
+        axis=-1,
+    ).reshape(-1, 3)
+    pts = volume.voxel_to_patient(grid.astype(np.float64))
+    rel = pts - end
+    dist = np.linalg.norm(rel, axis=1)
+    t = rel @ axis
+    off = np.linalg.norm(rel - np.outer(t, axis), axis=1)
+    sel = (dist >= 3.0) & (dist <= radius) & (off >= 3.0)
+    if not sel.any():
+        return float("nan")
+    return float(np.median(volume.hu[grid[sel, 0], grid[sel, 1], grid[sel, 2]]))
+
+
+def _slice_rule(
+    volume: CTVolume, cand: Candidate, direction: FloatArray, box: _Box, weights: FloatArray
+) -> tuple[int, tuple[int, ...], tuple[float, ...], tuple[float, ...]]:
+    """The paper's slice rule (§V.A, Fig. 11); returns the chosen slice, the needle slices, and
+    per needle slice its brightness (summed HU above background) and needle-part length (mm).
+
+    Brightness is the needle's integrated signal in the slice, not its maximum: a clipped scanner
+    saturates the needle's core at 3071 HU in several slices, and the maximum can no longer tell
+    them apart.
+    """
+    slices = np.unique(cand.voxels[:, 0])
+    signal = np.bincount(
+        box.voxels[:, 0], weights=np.clip(weights, 0.0, None), minlength=volume.n_slices
+    )
+    pix = float(min(volume.pixel_spacing_mm))
+    brightness: list[float] = []
+    lengths: list[float] = []
+    for s in slices:
+        sel = cand.voxels[:, 0] == s
+        brightness.append(float(signal[s]))
+        t = cand.points_mm[sel] @ direction
+        lengths.append(float(t.max() - t.min()) + pix)
+    order = np.argsort(brightness)[::-1]
+    if len(slices) % 2 == 1:
+        chosen = int(order[0])
+    else:
+        a, b = int(order[0]), int(order[1])
+        chosen = b if lengths[b] > lengths[a] + pix else a
+    return int(slices[chosen]), tuple(int(s) for s in slices), tuple(brightness), tuple(lengths)
+
+
+def _slice_plane_z(volume: CTVolume, index: int, point: FloatArray) -> float:
+    """LPS z of ``point`` moved along the slice normal onto the centre plane of slice ``index``.
+
+    For an axial stack this is the slice's z position; for a tilted stack it is the z of the
+    chosen slice plane at the needle.
+    """
+    normal = volume.slice_normal
+    offset = float((volume.slice_origins_mm[index] - point) @ normal)
+    return float((point + offset * normal)[2])
+
+
+def measure_needle(
+    volume: CTVolume, ideal_direction: FloatArray | None = None
+) -> NeedleMeasurement:
+    """Find the needle in ``volume`` and measure it (see the module docstring).
+
+    Parameters
+    ----------
+    volume:
+        the CT volume.
+    ideal_direction:
+        optional ideal root->tip unit vector (LPS); the measured axis is oriented to agree.
+
+    Raises
+    ------
+    NeedleNotFoundError
+        no needle-shaped object, or two equally needle-like objects.
+    """
+    cand, level = choose_needle(volume)
+    warnings: list[str] = []
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
+    box = _box(volume, cand, margin)
+    clip_top = saturation_level(volume)
+    fit = _refine_axis(volume, box, cand.centre_mm, cand.axis, clip_top_hu=clip_top)
+    p_lo = fit.point + fit.t_lo * fit.direction
+    p_hi = fit.point + fit.t_hi * fit.direction
+    direction = fit.direction
+    # orientation
+    if ideal_direction is not None:
+        ideal = np.asarray(ideal_direction, dtype=np.float64)
+        if float(direction @ ideal) < 0:
+            direction = -direction
+            p_lo, p_hi = p_hi, p_lo
+        decided = "ideal direction"
+        root, tip = p_lo, p_hi
+    else:
+        hu_lo = _end_surroundings_hu(volume, p_lo, direction)
+        hu_hi = _end_surroundings_hu(volume, p_hi, direction)
+        if np.isfinite(hu_lo) and np.isfinite(hu_hi) and abs(hu_lo - hu_hi) > 100.0:
+            tip_is_hi = hu_hi > hu_lo
+            decided = "deeper in the body"
+        else:
+            tip_is_hi = bool(p_hi[1] >= p_lo[1])
+            decided = "posterior end (no body contrast between the ends)"
+        root, tip = (p_lo, p_hi) if tip_is_hi else (p_hi, p_lo)
+        direction = (tip - root) / max(float(np.linalg.norm(tip - root)), 1e-9)
+    mid = 0.5 * (root + tip)
+    z_se = float(np.sqrt(max(fit.point_cov[2, 2], 0.0)))
+    slice_index, needle_slices, peaks, parts = _slice_rule(
+        volume, cand, direction, box, fit.weights
+    )
+    z_slice = _slice_plane_z(volume, slice_index, mid)
+    # warnings
+    shape = np.array(volume.shape)
+    vx = cand.voxels
+    if (
+        np.any(vx[:, 1:] == 0)
+        or np.any(vx[:, 1] == shape[1] - 1)
+        or np.any(vx[:, 2] == shape[2] - 1)
+    ):
+        warnings.append("needle touches the edge of the field of view: its end there is the edge")
+    if np.any(vx[:, 0] == 0) or np.any(vx[:, 0] == shape[0] - 1):
+        warnings.append(
+            "needle signal reaches the first or last slice: the scan may not cover it fully "
+            "and z may be biased"
+        )
+    if clip_top is not None:
+        n_sat = int(np.sum(cand.hu >= clip_top - 0.5))
+        if n_sat:
+            warnings.append(f"{n_sat} needle voxels saturated at {clip_top:.0f} HU (clipped)")
+    return NeedleMeasurement(
+        slice_index=slice_index,
+        z_ct_slice_mm=z_slice,
+        z_ct_mm=float(mid[2]),
+        z_ct_se_mm=z_se,
+        tip_mm=np.asarray(tip, dtype=np.float64),
+        root_mm=np.asarray(root, dtype=np.float64),
+        direction=np.asarray(direction, dtype=np.float64),
+        direction_se_deg=float(np.degrees(fit.direction_se_rad)),
+        length_mm=float(np.linalg.norm(tip - root)),
+        needle_slices=needle_slices,
+        slice_signal_hu=peaks,
+        slice_part_length_mm=parts,
+        threshold_hu=float(level),
+        needle_voxels_mm=cand.points_mm,
+        tip_decided_by=decided,
+        warnings=tuple(warnings),
+    )

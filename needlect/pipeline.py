@@ -1,0 +1,266 @@
+"""Running a study: manifest -> series -> one volume at a time -> measurements -> result.
+
+This is the seam between the file formats (manifest, DICOM) and the pure middle (detect,
+calibrate).  Scans are loaded and measured one at a time, so only one volume is in memory; an
+optional observer sees each volume while it is alive (the Rerun recording uses it).
+
+A scan whose needle cannot be measured is a per-scan result carrying its error, not a crash: the
+sweep is fitted from the scans that were measured (if at least three), and the command's exit code
+says that a measurement failed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from needlect import __version__
+from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep
+from needlect.detect import NeedleMeasurement, measure_needle
+from needlect.errors import FitError, MeasurementError
+from needlect.manifest import ResolvedScan, Scan, Study, load_study, resolve_scans
+from needlect.volume import CTVolume
+
+Method = Literal["subslice", "paper"]
+METHODS: tuple[Method, ...] = ("subslice", "paper")
+#: The commanded needle of an offset sweep: vertical, root above, tip below (+y in LPS).
+SWEEP_IDEAL_DIRECTION_CT = (0.0, 1.0, 0.0)
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """One manifest scan: its series, its measurement (or the reason there is none)."""
+
+    scan: Scan
+    series: Any  # needlect.dicom.SeriesInfo
+    measurement: NeedleMeasurement | None
+    error: str | None
+    ideal_direction: tuple[float, float, float] | None
+    angle_error_deg: float | None
+    load_warnings: tuple[str, ...] = ()
+    residual_mm: float | None = None
+    outlier: bool = False
+    used_in_fit: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return self.measurement is not None
+
+    def z_for(self, method: Method) -> float | None:
+        if self.measurement is None:
+            return None
+        m = self.measurement
+        return m.z_ct_mm if method == "subslice" else m.z_ct_slice_mm
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """A whole offset-sweep calibration."""
+
+    study: Study
+    method: Method
+    scans: tuple[ScanResult, ...]
+    fit: SweepFit | None  # its outliers index into ``scans``; residuals/used follow measured scans
+    fit_error: str | None
+    exclude_outliers: bool
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def failed(self) -> bool:
+        """True when any scan could not be measured or the sweep could not be fitted."""
+        return self.fit is None or any(not s.ok for s in self.scans)
+
+    @property
+    def angle_tolerance_deg(self) -> float:
+        return self.study.tolerance_deg
+
+    def to_dict(self) -> dict[str, Any]:
+        """The calibration JSON contract (see the README)."""
+        fit = self.fit
+        scans = []
+        for s in self.scans:
+            m = s.measurement
+            series = s.series
+            scans.append(
+                {
+                    "series_uid": getattr(series, "series_uid", None),
+                    "series_number": getattr(series, "series_number", None),
+                    "path": s.scan.path,
+                    "label": s.scan.label,
+                    "y_w_mm": s.scan.y_w_mm,
+                    "slice_index": m.slice_index if m else None,
+                    "z_ct_slice_mm": m.z_ct_slice_mm if m else None,
+                    "z_ct_mm": m.z_ct_mm if m else None,
+                    "z_ct_se_mm": m.z_ct_se_mm if m else None,
+                    "n_needle_slices": m.n_needle_slices if m else None,
+                    "needle_slices": list(m.needle_slices) if m else None,
+                    "length_mm": m.length_mm if m else None,
+                    "tip_mm": m.tip_mm if m else None,
+                    "root_mm": m.root_mm if m else None,
+                    "direction": m.direction if m else None,
+                    "direction_se_deg": m.direction_se_deg if m else None,
+                    "tip_decided_by": m.tip_decided_by if m else None,
+                    "threshold_hu": m.threshold_hu if m else None,
+                    "ideal_direction": s.ideal_direction,
+                    "angle_error_deg": s.angle_error_deg,
+                    "within_angle_tolerance": (
+                        None
+                        if s.angle_error_deg is None
+                        else bool(s.angle_error_deg <= self.angle_tolerance_deg)
+                    ),
+                    "residual_mm": s.residual_mm,
+                    "outlier": s.outlier,
+                    "used_in_fit": s.used_in_fit,
+                    "warnings": [*s.load_warnings, *(m.warnings if m else ())],
+                    "error": s.error,
+                }
+            )
+        return {
+            "kind": "offset-sweep",
+            "method": self.method,
+            "theta_r_deg": fit.theta_r_deg if fit else None,
+            "theta_r_ci95_deg": list(fit.theta_r_ci95_deg) if fit else None,
+            "slope": fit.slope if fit else None,
+            "slope_se": fit.slope_se if fit else None,
+            "intercept_mm": fit.intercept_mm if fit else None,
+            "r2": fit.r2 if fit else None,
+            "residual_rms_mm": fit.residual_rms_mm if fit else None,
+            "n_scans": len(self.scans),
+            "n_used": fit.n_used if fit else 0,
+            "outliers": [self.scans[i].scan.index for i in fit.outliers] if fit else [],
+            "exclude_outliers": self.exclude_outliers,
+            "angle_tolerance_deg": self.angle_tolerance_deg,
+            "fit_error": self.fit_error,
+            "ok": not self.failed,
+            "needlect_version": __version__,
+            "study": str(self.study.root),
+            "scans": scans,
+            "provenance": self.provenance,
+        }
+
+
+Observer = Callable[[int, ScanResult, CTVolume | None], None]
+
+
+def _ideal_direction(study: Study, scan: Scan) -> tuple[float, float, float] | None:
+    if scan.ideal_direction_ct is not None:
+        return scan.ideal_direction_ct
+    if study.kind == "offset-sweep":
+        return SWEEP_IDEAL_DIRECTION_CT
+    return None
+
+
+def measure_scan(
+    study: Study, resolved: ResolvedScan, loader: Callable[[Any], CTVolume]
+) -> tuple[ScanResult, CTVolume | None]:
+    """Load one scan's series and measure its needle; a failed measurement is a result."""
+    scan = resolved.scan
+    ideal = _ideal_direction(study, scan)
+    volume = loader(resolved.series)
+    warnings = tuple(volume.warnings)
+    try:
+        m = measure_needle(volume, ideal_direction=np.asarray(ideal) if ideal is not None else None)
+    except MeasurementError as exc:
+        return (
+            ScanResult(scan, resolved.series, None, f"{scan.where}: {exc}", ideal, None, warnings),
+            volume,
+        )
+    angle = angle_error_deg(m.direction, ideal) if ideal is not None else None
+    return ScanResult(scan, resolved.series, m, None, ideal, angle, warnings), volume
+
+
+def _with_fit(scans: list[ScanResult], fit: SweepFit, ok_index: list[int]) -> list[ScanResult]:
+    out = list(scans)
+    for k, i in enumerate(ok_index):
+        out[i] = replace(
+            out[i],
+            residual_mm=fit.residuals_mm[k],
+            outlier=k in fit.outliers,
+            used_in_fit=fit.used[k],
+        )
+    return out
+
+
+def fit_results(
+    scans: list[ScanResult], method: Method, exclude_outliers: bool
+) -> tuple[list[ScanResult], SweepFit | None, str | None]:
+    """Fit the sweep over the measured scans; returns updated scans, the fit or its error."""
+    ok_index = [i for i, s in enumerate(scans) if s.ok]
+    y = np.array([scans[i].scan.y_w_mm for i in ok_index], dtype=np.float64)
+    z = np.array([scans[i].z_for(method) for i in ok_index], dtype=np.float64)
+    try:
+        fit = fit_sweep(y, z, exclude_outliers=exclude_outliers)
+    except FitError as exc:
+        failed = len(scans) - len(ok_index)
+        why = f" ({failed} of {len(scans)} scans had no measurement)" if failed else ""
+        return scans, None, f"{exc}{why}"
+    # map outlier indices (into the measured subset) back to the scan list
+    out = _with_fit(scans, fit, ok_index)
+    fit_all = replace(fit, outliers=tuple(ok_index[k] for k in fit.outliers))
+    return out, fit_all, None
+
+
+def calibrate_study(
+    study_dir: str | Path,
+    *,
+    method: Method = "subslice",
+    exclude_outliers: bool = False,
+    observer: Observer | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> CalibrationResult:
+    """Calibrate the offset sweep in ``study_dir`` (see the module docstring)."""
+    from needlect.dicom import index_folder, load_series
+
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    study = load_study(study_dir)
+    if study.kind != "offset-sweep":
+        from needlect.errors import ManifestError
+
+        raise ManifestError(
+            f"{study.manifest_path}: kind: is {study.kind!r}; `needlect calibrate` needs an "
+            "offset-sweep (use `needlect verify` for verification studies)"
+        )
+    index = index_folder(study.root)
+    resolved = resolve_scans(study, index.series)
+    results: list[ScanResult] = []
+    for i, r in enumerate(resolved):
+        if progress is not None:
+            progress(i, len(resolved), r.scan.key)
+        result, volume = measure_scan(study, r, load_series)
+        results.append(result)
+        if observer is not None:
+            observer(i, result, volume)
+        del volume
+    if progress is not None:
+        progress(len(resolved), len(resolved), "fit")
+    scans, fit, fit_error = fit_results(results, method, exclude_outliers)
+    return CalibrationResult(
+        study=study,
+        method=method,
+        scans=tuple(scans),
+        fit=fit,
+        fit_error=fit_error,
+        exclude_outliers=exclude_outliers,
+    )
+
+
+def input_files(result: CalibrationResult) -> list[str]:
+    """Every DICOM file the calibration read, for provenance."""
+    files: set[str] = set()
+    for s in result.scans:
+        files.update(getattr(s.series, "files", ()))
+    return sorted(files)
+
+
+def z_values(result: CalibrationResult, method: Method) -> NDArray[np.float64]:
+    """z_CT of every measured scan by ``method`` (NaN where there is no measurement)."""
+    return np.array(
+        [np.nan if s.z_for(method) is None else s.z_for(method) for s in result.scans],
+        dtype=np.float64,
+    )

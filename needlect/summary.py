@@ -1,0 +1,115 @@
+"""Readable terminal summaries of results (plain text, no colours, fits in 110 columns)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from needlect.pipeline import CalibrationResult
+
+
+def _f(x: float | None, fmt: str = "{:+.3f}", missing: str = "-") -> str:
+    return missing if x is None else fmt.format(x)
+
+
+def table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A left/right aligned text table (numbers right-aligned)."""
+    widths = [
+        max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)
+    ]
+
+    def fmt_row(cells: Sequence[str]) -> str:
+        out = []
+        for cell, w in zip(cells, widths, strict=True):
+            numeric = cell[:1] in "+-0123456789" and cell not in ("-",)
+            out.append(cell.rjust(w) if numeric or cell == "-" else cell.ljust(w))
+        return "  ".join(out).rstrip()
+
+    lines = [fmt_row(headers), "  ".join("-" * w for w in widths)]
+    lines += [fmt_row(r) for r in rows]
+    return "\n".join(lines)
+
+
+def format_calibration(result: CalibrationResult) -> str:
+    """The per-scan table and θ_r with its interval."""
+    tol = result.angle_tolerance_deg
+    rows = []
+    notes: list[str] = []
+    for s in result.scans:
+        m = s.measurement
+        flags = []
+        if s.outlier:
+            flags.append("OUTLIER" + ("" if s.used_in_fit else " (excluded)"))
+        if s.angle_error_deg is not None and s.angle_error_deg > tol:
+            flags.append("ANGLE>TOL")
+        warns = [*s.load_warnings, *(m.warnings if m else ())]
+        if warns:
+            flags.append(f"{len(warns)} warning{'s' if len(warns) > 1 else ''}")
+            notes += [f"  scan {s.scan.index + 1}: {w}" for w in warns]
+        if s.error:
+            flags.append("NO MEASUREMENT")
+            notes.append(f"  scan {s.scan.index + 1}: {s.error}")
+        rows.append(
+            [
+                str(s.scan.index + 1),
+                _f(s.scan.y_w_mm, "{:.1f}"),
+                str(getattr(s.series, "series_number", "") or "-"),
+                str(m.slice_index) if m else "-",
+                str(m.n_needle_slices) if m else "-",
+                _f(m.z_ct_slice_mm if m else None, "{:+.2f}"),
+                _f(m.z_ct_mm if m else None, "{:+.3f}"),
+                _f(m.z_ct_se_mm if m else None, "{:.3f}"),
+                _f(s.residual_mm, "{:+.3f}"),
+                _f(s.angle_error_deg, "{:.3f}"),
+                ", ".join(flags),
+            ]
+        )
+    headers = [
+        "#",
+        "y_W mm",
+        "series",
+        "slice",
+        "n_sl",
+        "z_slice mm",
+        "z_sub mm",
+        "±se",
+        "resid mm",
+        "angle°",
+        "flags",
+    ]
+    lines = [
+        f"needlect calibrate: {result.study.root}  (method: {result.method}, "
+        f"{len(result.scans)} scans)",
+        "",
+        table(headers, rows),
+        "",
+    ]
+    fit = result.fit
+    if fit is None:
+        lines.append(f"θ_r: not determined: {result.fit_error}")
+    else:
+        lo, hi = fit.theta_r_ci95_deg
+        lines.append(
+            f"θ_r = {fit.theta_r_deg:+.3f}°   95% CI [{lo:+.3f}°, {hi:+.3f}°]   "
+            f"(eq. 18 from z_CT = {fit.slope:+.5f}·y_W {fit.intercept_mm:+.3f} mm, "
+            f"R² = {fit.r2:.6f}, residual RMS {fit.residual_rms_mm:.3f} mm, "
+            f"{fit.n_used} scans)"
+        )
+        if fit.outliers:
+            which = ", ".join(str(result.scans[i].scan.index + 1) for i in fit.outliers)
+            action = (
+                "excluded from the fit"
+                if result.exclude_outliers
+                else "kept in the fit; rerun with --exclude-outliers to refit without"
+            )
+            lines.append(f"outlier scan(s): {which} ({action})")
+        angles = [s.angle_error_deg for s in result.scans if s.angle_error_deg is not None]
+        if angles:
+            worst = max(angles)
+            verdict = "within" if worst <= tol else "OUTSIDE"
+            lines.append(
+                f"needle angle error (eq. 24): max {worst:.3f}° — {verdict} the {tol:.2f}° "
+                "tolerance (eq. 25)"
+            )
+    if notes:
+        lines += ["", "warnings and errors:", *notes]
+    return "\n".join(lines)

@@ -1,0 +1,192 @@
+"""The needle detector against the synthetic phantom's ground truth.
+
+These pin looser versions of the accuracy targets (benchmarks/accuracy.py measures the real
+figures), so a change that breaks accuracy fails CI.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from needlect.calibrate import angle_error_deg
+from needlect.detect import measure_needle
+from needlect.errors import NeedleNotFoundError
+from needlect.synth.phantom import Needle, ScanGeometry, Sphere, body_clutter
+from needlect.synth.render import RenderOptions, render_volume
+
+CLUTTER = body_clutter(half_width_mm=70.0, half_height_mm=55.0, fat_mm=8.0)
+DOWN = np.array([0.0, 1.0, 0.0])  # root -> tip of the sweep's vertical needle (LPS +y)
+
+
+def vertical_needle(x: float, z: float) -> Needle:
+    # root in the air above the body (body top at y = -55), tip 20 mm inside
+    return Needle.from_gauge((x, -15.0, z), (x, -75.0, z), 18)
+
+
+def geometry(
+    thickness: float,
+    z_start: float,
+    *,
+    spacing: float | None = None,
+    n: int | None = None,
+    tilt: float = 0.0,
+) -> ScanGeometry:
+    spacing = spacing or thickness
+    return ScanGeometry(
+        rows=160,
+        cols=160,
+        pixel_mm=(1.0, 1.0),
+        slice_thickness_mm=thickness,
+        slice_spacing_mm=spacing,
+        n_slices=n or math.ceil(26.0 / spacing),
+        z_start_mm=z_start,
+        gantry_tilt_deg=tilt,
+    )
+
+
+@pytest.mark.parametrize(
+    ("thickness", "ssp", "z_tol"),
+    [
+        (1.0, "gaussian", 0.05),
+        (2.5, "gaussian", 0.2),
+        (2.5, "triangle", 0.3),
+        (5.0, "gaussian", 0.4),
+    ],
+)
+def test_vertical_needle_z_tip_and_direction(thickness: float, ssp: str, z_tol: float) -> None:
+    rng = np.random.default_rng(int(thickness * 10))
+    errors = []
+    for k in range(4):
+        z_true = rng.uniform(-2.0, 2.0)
+        needle = vertical_needle(rng.uniform(-20, 20), z_true)
+        vol = render_volume(
+            geometry(thickness, -13.0 + rng.uniform(0, thickness)),
+            needle,
+            CLUTTER,
+            RenderOptions(ssp=ssp, noise_hu=20.0, seed=k),  # type: ignore[arg-type]
+        )
+        m = measure_needle(vol, ideal_direction=DOWN)
+        errors.append(m.z_ct_mm - z_true)
+        assert np.linalg.norm(m.tip_mm - needle.tip) < 0.6
+        assert np.linalg.norm(m.root_mm - needle.root) < 0.6
+        assert angle_error_deg(m.direction, needle.direction) < 0.1
+        assert m.length_mm == pytest.approx(needle.length_mm, abs=1.0)
+    assert float(np.sqrt(np.mean(np.square(errors)))) < z_tol
+
+
+def test_overlapping_slices_are_subslice_exact() -> None:
+    # 5 mm slices every 2.5 mm: the sampled profile's centroid is essentially exact
+    errors = []
+    for k, z_true in enumerate(np.linspace(-1.2, 1.2, 5)):
+        vol = render_volume(
+            geometry(5.0, -14.0, spacing=2.5, n=12),
+            vertical_needle(5.0, float(z_true)),
+            CLUTTER,
+            RenderOptions(noise_hu=10.0, seed=k),
+        )
+        errors.append(measure_needle(vol, ideal_direction=DOWN).z_ct_mm - z_true)
+    assert max(abs(e) for e in errors) < 0.06
+
+
+def test_paper_slice_rule_picks_nearest_slice() -> None:
+    rng = np.random.default_rng(7)
+    for k in range(6):
+        thickness = (1.0, 2.5, 5.0)[k % 3]
+        geo = geometry(thickness, -13.0 + rng.uniform(0, thickness))
+        centres = geo.slice_origins_mm[:, 2]
+        z_true = rng.uniform(-2.0, 2.0)
+        dist = np.abs(centres - z_true)
+        order = np.sort(dist)
+        if order[1] - order[0] < 0.2 * thickness:  # nearly midway: ambiguous, skip
+            continue
+        vol = render_volume(geo, vertical_needle(0.0, z_true), CLUTTER, RenderOptions(seed=k))
+        m = measure_needle(vol, ideal_direction=DOWN)
+        assert m.slice_index == int(np.argmin(dist))
+        assert m.z_ct_slice_mm == pytest.approx(centres[m.slice_index], abs=1e-6)
+        assert m.n_needle_slices >= 1
+
+
+@pytest.mark.parametrize(
+    ("phi_a", "phi_b", "tol_deg"),
+    # clipped thin slices with an almost in-plane needle are the hardest case (see README)
+    [(60.0, 0.0, 0.15), (-80.0, 5.0, 0.3), (20.0, 10.0, 0.1)],
+)
+def test_oblique_needle_crossing_slices(phi_a: float, phi_b: float, tol_deg: float) -> None:
+    a, b = math.radians(phi_a), math.radians(phi_b)
+    direction = np.array([math.sin(a), math.cos(a) * math.cos(b), math.cos(a) * math.sin(b)])
+    tip = np.array([0.0, -10.0, 0.0])
+    needle = Needle.from_tip_direction(tip, direction, 60.0)
+    vol = render_volume(
+        geometry(1.25, -30.0, n=48), needle, CLUTTER, RenderOptions(noise_hu=15.0, seed=3)
+    )
+    m = measure_needle(vol, ideal_direction=direction)
+    assert angle_error_deg(m.direction, direction) < tol_deg
+    assert np.linalg.norm(m.tip_mm - tip) < 0.6
+
+
+@pytest.mark.parametrize("tilt", [-20.0, 20.0])
+def test_gantry_tilted_stack(tilt: float) -> None:
+    needle = vertical_needle(0.0, 0.7)
+    vol = render_volume(
+        geometry(2.5, -40.0, n=32, tilt=tilt), needle, CLUTTER, RenderOptions(noise_hu=15.0, seed=1)
+    )
+    assert vol.gantry_tilt_deg == pytest.approx(abs(tilt), abs=0.01)
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert m.n_needle_slices > 5  # the vertical needle crosses many tilted slices
+    assert angle_error_deg(m.direction, DOWN) < 0.1
+    assert m.z_ct_mm == pytest.approx(0.7, abs=0.1)
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.6
+
+
+def test_tip_is_the_end_inside_the_body_without_ideal_direction() -> None:
+    needle = vertical_needle(10.0, 0.0)
+    vol = render_volume(geometry(2.5, -12.0), needle, CLUTTER, RenderOptions(noise_hu=20, seed=2))
+    m = measure_needle(vol)
+    assert m.tip_decided_by == "deeper in the body"
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.6
+    assert float(m.direction @ DOWN) > 0.999
+
+
+def test_unclipped_extended_hu_needle() -> None:
+    needle = Needle.from_gauge((0.0, -15.0, 0.3), (0.0, -75.0, 0.3), 18)
+    vol = render_volume(
+        geometry(1.0, -12.0), needle, CLUTTER, RenderOptions(clip="extended", noise_hu=20, seed=4)
+    )
+    assert float(vol.hu.max()) > 3071.0
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert m.z_ct_mm == pytest.approx(0.3, abs=0.05)
+
+
+def test_no_needle_is_a_clear_error() -> None:
+    vol = render_volume(geometry(2.5, -12.0), (), CLUTTER, RenderOptions(noise_hu=20, seed=5))
+    with pytest.raises(NeedleNotFoundError, match="no needle"):
+        measure_needle(vol)
+
+
+def test_metal_speck_and_bone_are_not_the_needle() -> None:
+    speck = Sphere(center_mm=(30.0, 10.0, 0.0), radius_mm=1.5, hu=16000.0)
+    clutter = body_clutter(half_width_mm=70.0, half_height_mm=55.0, fat_mm=8.0, specks=(speck,))
+    needle = vertical_needle(-20.0, 0.5)
+    vol = render_volume(geometry(2.5, -12.0), needle, clutter, RenderOptions(noise_hu=20, seed=6))
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.6
+    only_speck = render_volume(geometry(2.5, -12.0), (), clutter, RenderOptions(seed=6))
+    with pytest.raises(NeedleNotFoundError, match="no needle"):
+        measure_needle(only_speck)
+
+
+def test_two_needles_are_ambiguous() -> None:
+    needles = [vertical_needle(-30.0, 0.0), vertical_needle(30.0, 1.0)]
+    vol = render_volume(geometry(2.5, -12.0), needles, CLUTTER, RenderOptions(seed=8))
+    with pytest.raises(NeedleNotFoundError, match="two needle-like objects"):
+        measure_needle(vol)
+
+
+def test_needle_leaving_the_field_of_view_is_warned() -> None:
+    needle = Needle.from_gauge((0.0, -15.0, 0.0), (0.0, -140.0, 0.0), 18)  # root beyond the FOV
+    vol = render_volume(geometry(2.5, -12.0), needle, CLUTTER, RenderOptions(seed=9))
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert any("field of view" in w for w in m.warnings)
