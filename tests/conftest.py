@@ -1,0 +1,43 @@
+"""Session-wide fixtures: small synthetic studies generated once per test session.
+
+Tests that change a study copy it first (:func:`copy_study`); the session copies are never
+modified.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from needlect.synth.study import StudyWriteOptions, WrittenStudy, offset_sweep_plan, write_study
+
+#: y_W of the small hardening sweep (5 scans: fast, and still a fit with 2 degrees of freedom).
+SMALL_SWEEP_Y_W_MM = (0.0, 50.0, 100.0, 150.0, 200.0)
+
+
+def _small_sweep(root: Path, *, seed: int = 0) -> WrittenStudy:
+    plan = offset_sweep_plan(
+        -10.08,
+        rows=128,
+        cols=128,
+        pixel_mm=1.8,
+        n_slices=10,
+        y_w_mm=SMALL_SWEEP_Y_W_MM,
+        seed=seed,
+    )
+    return write_study(plan, root, StudyWriteOptions(seed=seed))
+
+
+@pytest.fixture(scope="session")
+def small_sweep(tmp_path_factory: pytest.TempPathFactory) -> WrittenStudy:
+    """A 5-scan offset sweep, 128x128 px of 1.8 mm, 10 slices per scan (read-only: copy it)."""
+    return _small_sweep(tmp_path_factory.mktemp("small_sweep") / "study")
+
+
+def copy_study(study: WrittenStudy | Path, dest: Path) -> Path:
+    """Copy a study folder to ``dest`` (which must not exist) and return ``dest``."""
+    src = study.root if isinstance(study, WrittenStudy) else Path(study)
+    shutil.copytree(src, dest, symlinks=True)
+    return dest
