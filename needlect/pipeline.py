@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from needlect import __version__
 from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep
 from needlect.detect import NeedleMeasurement, measure_needle
-from needlect.errors import FitError, MeasurementError
+from needlect.errors import DicomError, FitError, MeasurementError
 from needlect.manifest import ResolvedScan, Scan, Study, load_study, resolve_scans
 from needlect.volume import CTVolume
 
@@ -82,44 +82,17 @@ class CalibrationResult:
     def to_dict(self) -> dict[str, Any]:
         """The calibration JSON contract (see the README)."""
         fit = self.fit
-        scans = []
-        for s in self.scans:
-            m = s.measurement
-            series = s.series
-            scans.append(
-                {
-                    "series_uid": getattr(series, "series_uid", None),
-                    "series_number": getattr(series, "series_number", None),
-                    "path": s.scan.path,
-                    "label": s.scan.label,
-                    "y_w_mm": s.scan.y_w_mm,
-                    "slice_index": m.slice_index if m else None,
-                    "z_ct_slice_mm": m.z_ct_slice_mm if m else None,
-                    "z_ct_mm": m.z_ct_mm if m else None,
-                    "z_ct_se_mm": m.z_ct_se_mm if m else None,
-                    "n_needle_slices": m.n_needle_slices if m else None,
-                    "needle_slices": list(m.needle_slices) if m else None,
-                    "length_mm": m.length_mm if m else None,
-                    "tip_mm": m.tip_mm if m else None,
-                    "root_mm": m.root_mm if m else None,
-                    "direction": m.direction if m else None,
-                    "direction_se_deg": m.direction_se_deg if m else None,
-                    "tip_decided_by": m.tip_decided_by if m else None,
-                    "threshold_hu": m.threshold_hu if m else None,
-                    "ideal_direction": s.ideal_direction,
-                    "angle_error_deg": s.angle_error_deg,
-                    "within_angle_tolerance": (
-                        None
-                        if s.angle_error_deg is None
-                        else bool(s.angle_error_deg <= self.angle_tolerance_deg)
-                    ),
-                    "residual_mm": s.residual_mm,
-                    "outlier": s.outlier,
-                    "used_in_fit": s.used_in_fit,
-                    "warnings": [*s.load_warnings, *(m.warnings if m else ())],
-                    "error": s.error,
-                }
-            )
+        scans = [
+            {
+                **scan_record(s, self.angle_tolerance_deg),
+                "residual_mm": s.residual_mm,
+                "outlier": s.outlier,
+                "used_in_fit": s.used_in_fit,
+                "warnings": scan_warnings(s),
+                "error": s.error,
+            }
+            for s in self.scans
+        ]
         return {
             "kind": "offset-sweep",
             "method": self.method,
@@ -144,12 +117,54 @@ class CalibrationResult:
         }
 
 
+def scan_warnings(s: ScanResult) -> list[str]:
+    """The load and measurement warnings of one scan."""
+    m = s.measurement
+    return [*s.load_warnings, *(m.warnings if m else ())]
+
+
+def scan_record(s: ScanResult, angle_tolerance_deg: float) -> dict[str, Any]:
+    """The per-scan measurement fields shared by the calibration and verification JSON."""
+    m = s.measurement
+    series = s.series
+    return {
+        "series_uid": getattr(series, "series_uid", None),
+        "series_number": getattr(series, "series_number", None),
+        "path": s.scan.path,
+        "label": s.scan.label,
+        "y_w_mm": s.scan.y_w_mm,
+        "slice_index": m.slice_index if m else None,
+        "z_ct_slice_mm": m.z_ct_slice_mm if m else None,
+        "z_ct_mm": m.z_ct_mm if m else None,
+        "z_ct_se_mm": m.z_ct_se_mm if m else None,
+        "n_needle_slices": m.n_needle_slices if m else None,
+        "needle_slices": list(m.needle_slices) if m else None,
+        "length_mm": m.length_mm if m else None,
+        "tip_mm": m.tip_mm if m else None,
+        "root_mm": m.root_mm if m else None,
+        "direction": m.direction if m else None,
+        "direction_se_deg": m.direction_se_deg if m else None,
+        "tip_decided_by": m.tip_decided_by if m else None,
+        "threshold_hu": m.threshold_hu if m else None,
+        "ideal_direction": s.ideal_direction,
+        "angle_error_deg": s.angle_error_deg,
+        "within_angle_tolerance": (
+            None if s.angle_error_deg is None else bool(s.angle_error_deg <= angle_tolerance_deg)
+        ),
+    }
+
+
 Observer = Callable[[int, ScanResult, CTVolume | None], None]
 
 
 def _ideal_direction(study: Study, scan: Scan) -> tuple[float, float, float] | None:
     if scan.ideal_direction_ct is not None:
         return scan.ideal_direction_ct
+    if scan.phi_a_deg is not None and scan.phi_b_deg is not None:
+        from needlect.verify import ideal_direction_ct
+
+        d = ideal_direction_ct(scan.phi_a_deg, scan.phi_b_deg)
+        return (float(d[0]), float(d[1]), float(d[2]))
     if study.kind == "offset-sweep":
         return SWEEP_IDEAL_DIRECTION_CT
     return None
@@ -161,6 +176,13 @@ def measure_scan(
     """Load one scan's series and measure its needle; a failed measurement is a result."""
     scan = resolved.scan
     ideal = _ideal_direction(study, scan)
+    files = tuple(getattr(resolved.series, "files", ()))
+    if len(files) == 1:
+        raise DicomError(
+            f"{study.manifest_path}: {scan.where}: {scan.key} names series "
+            f"{getattr(resolved.series, 'series_uid', '?')}, which has a single slice "
+            f"({files[0]}): measuring a needle needs a stack of slices"
+        )
     volume = loader(resolved.series)
     warnings = tuple(volume.warnings)
     try:
@@ -227,7 +249,7 @@ def calibrate_study(
             "offset-sweep (use `needlect verify` for verification studies)"
         )
     index = index_folder(study.root)
-    resolved = resolve_scans(study, index.series)
+    resolved = resolve_scans(study, index.series, index.skipped)
     results: list[ScanResult] = []
     for i, r in enumerate(resolved):
         if progress is not None:
@@ -264,3 +286,203 @@ def z_values(result: CalibrationResult, method: Method) -> NDArray[np.float64]:
         [np.nan if s.z_for(method) is None else s.z_for(method) for s in result.scans],
         dtype=np.float64,
     )
+
+
+# --------------------------------------------------------------------------- verification
+@dataclass(frozen=True)
+class VerificationResult:
+    """A whole verification study (``position-check`` or ``posture-check``).
+
+    ``verification`` is computed from the scans that were measured; a scan without a measurement
+    carries its error and makes :attr:`failed` true (exit 3).  The position reference is the
+    first *measured* scan with ``commanded_d_mm``.  ``verification`` is ``None`` (with
+    ``verify_error``) when no scan could be measured.
+    """
+
+    study: Study
+    scans: tuple[ScanResult, ...]
+    verification: Any  # needlect.verify.Verification | None
+    verify_error: str | None
+    tolerance_mm: float
+    tolerance_deg: float
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def failed(self) -> bool:
+        """True when a scan could not be measured or nothing could be verified."""
+        return self.verification is None or any(not s.ok for s in self.scans)
+
+    @property
+    def within_tolerance(self) -> bool:
+        """The verdict: every measured scan within tolerance, and no scan failed."""
+        return bool(
+            self.verification is not None and self.verification.within_tolerance and not self.failed
+        )
+
+    def scan_verifications(self) -> list[Any]:
+        """Per manifest scan its :class:`~needlect.verify.ScanVerification`, or ``None``."""
+        v = self.verification
+        by_id = {sv.scan_id: sv for sv in v.scans} if v is not None else {}
+        return [by_id.get(_scan_id(s.scan)) for s in self.scans]
+
+    def to_dict(self) -> dict[str, Any]:
+        """The verification JSON contract (see the README)."""
+        v = self.verification
+        scans = []
+        for s, sv in zip(self.scans, self.scan_verifications(), strict=True):
+            rec = {
+                **scan_record(s, self.tolerance_deg),
+                "phi_a_deg": s.scan.phi_a_deg,
+                "phi_b_deg": s.scan.phi_b_deg,
+                "commanded_d_mm": list(s.scan.commanded_d_mm) if s.scan.commanded_d_mm else None,
+                "measured_d_mm": None,
+                "position_error_d_mm": None,
+                "position_error_mm": None,
+                "within_position_tolerance": None,
+                "within_tolerance": None,
+            }
+            if sv is not None:
+                rec["measured_d_mm"] = _opt_list(sv.measured_d_mm)
+                rec["position_error_d_mm"] = _opt_list(sv.position_error_d_mm)
+                rec["position_error_mm"] = sv.position_error_mm
+                rec["within_position_tolerance"] = (
+                    None
+                    if sv.position_error_mm is None
+                    else bool(sv.position_error_mm <= self.tolerance_mm)
+                )
+                rec["within_tolerance"] = sv.within_tolerance
+            rec["warnings"] = scan_warnings(s)
+            rec["error"] = s.error
+            scans.append(rec)
+        return {
+            "kind": self.study.kind,
+            "max_position_error_mm": v.max_position_error_mm if v is not None else None,
+            "max_angle_error_deg": v.max_angle_error_deg if v is not None else None,
+            "tolerance_mm": self.tolerance_mm,
+            "tolerance_deg": self.tolerance_deg,
+            "within_tolerance": self.within_tolerance,
+            "reference_scan": v.reference_scan if v is not None else None,
+            "n_scans": len(self.scans),
+            "n_measured": sum(s.ok for s in self.scans),
+            "verify_error": self.verify_error,
+            "notes": list(v.notes) if v is not None else [],
+            "ok": not self.failed,
+            "needlect_version": __version__,
+            "study": str(self.study.root),
+            "scans": scans,
+            "provenance": self.provenance,
+        }
+
+
+def _opt_list(v: tuple[float, ...] | None) -> list[float] | None:
+    return None if v is None else [float(x) for x in v]
+
+
+def _scan_id(scan: Scan) -> str:
+    return f"#{scan.index + 1} {scan.label or scan.path or scan.key}"
+
+
+def verify_results(
+    study: Study,
+    results: list[ScanResult],
+    *,
+    tolerance_mm: float | None = None,
+    tolerance_deg: float | None = None,
+) -> VerificationResult:
+    """Verify measured scans (pure): commanded vs measured positions and angles.
+
+    ``tolerance_mm``/``tolerance_deg`` override the manifest's (which default to 2.5 mm and
+    eq. 25's 1.43°).
+
+    Raises
+    ------
+    InvalidInputError
+        for a bad tolerance (the message names the option).
+    """
+    from needlect import verify as vf
+    from needlect.errors import InvalidInputError
+
+    tol_mm = study.tolerance_mm if tolerance_mm is None else tolerance_mm
+    tol_deg = study.tolerance_deg if tolerance_deg is None else tolerance_deg
+    for name, tol in (("--tolerance-mm", tol_mm), ("--tolerance-deg", tol_deg)):
+        if not (np.isfinite(tol) and tol > 0):
+            raise InvalidInputError(f"{name}: must be a positive number, got {tol!r}")
+    observations = [
+        vf.observation(
+            _scan_id(s.scan),
+            tip_ct_mm=s.measurement.tip_mm,
+            direction_ct=s.measurement.direction,
+            commanded_d_mm=s.scan.commanded_d_mm,
+            ideal_direction_ct=s.ideal_direction,
+        )
+        for s in results
+        if s.measurement is not None
+    ]
+    verification = None
+    error = None
+    if observations:
+        verification = vf.verify(
+            study.kind, observations, tolerance_mm=tol_mm, tolerance_deg=tol_deg
+        )
+    else:
+        error = f"none of the {len(results)} scans could be measured"
+    return VerificationResult(
+        study=study,
+        scans=tuple(results),
+        verification=verification,
+        verify_error=error,
+        tolerance_mm=float(tol_mm),
+        tolerance_deg=float(tol_deg),
+    )
+
+
+def verify_study(
+    study_dir: str | Path,
+    *,
+    tolerance_mm: float | None = None,
+    tolerance_deg: float | None = None,
+    observer: Observer | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> VerificationResult:
+    """Measure every scan of a ``position-check``/``posture-check`` study and verify it.
+
+    Per scan: the measured tip displacement in Σ_D relative to the reference scan against the
+    commanded one, and the eq. 24 angle between the measured and the ideal needle direction
+    (``ideal_direction_ct``, or from ``phi_a_deg``/``phi_b_deg``); see :mod:`needlect.verify`.
+
+    Raises
+    ------
+    ManifestError
+        when the study is not a verification kind (or its manifest is invalid).
+    """
+    from needlect.dicom import index_folder, load_series
+    from needlect.errors import ManifestError
+
+    study = load_study(study_dir)
+    if study.kind not in ("position-check", "posture-check"):
+        raise ManifestError(
+            f"{study.manifest_path}: kind: is {study.kind!r}; `needlect verify` needs a "
+            "position-check or posture-check (use `needlect calibrate` for an offset-sweep)"
+        )
+    index = index_folder(study.root)
+    resolved = resolve_scans(study, index.series, index.skipped)
+    results: list[ScanResult] = []
+    for i, r in enumerate(resolved):
+        if progress is not None:
+            progress(i, len(resolved), r.scan.key)
+        result, volume = measure_scan(study, r, load_series)
+        results.append(result)
+        if observer is not None:
+            observer(i, result, volume)
+        del volume
+    if progress is not None:
+        progress(len(resolved), len(resolved), "verify")
+    return verify_results(study, results, tolerance_mm=tolerance_mm, tolerance_deg=tolerance_deg)
+
+
+def verification_input_files(result: VerificationResult) -> list[str]:
+    """Every DICOM file the verification read, for provenance."""
+    files: set[str] = set()
+    for s in result.scans:
+        files.update(getattr(s.series, "files", ()))
+    return sorted(files)
