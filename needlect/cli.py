@@ -204,6 +204,143 @@ def _run_calibrate(args: argparse.Namespace) -> int:
 _SUBCOMMANDS.append(_add_calibrate)
 
 
+# --- verify (needlect.pipeline.verify_study) ---
+_VERIFY_EPILOG = """\
+exit codes:
+  0    every scan was measured; the verdict (within_tolerance) is in the output, so a
+       motion outside tolerance is a successful measurement and still exits 0
+  2    invalid input (the message names the file, manifest entry or field)
+  3    a scan's needle could not be measured (the others are still verified and reported)
+  130  interrupted
+"""
+
+
+def _add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "verify",
+        help="Verify commanded robot motions from CT: tip displacement against the command "
+        "(position-check) and needle angle errors (eq. 24) against tolerances (eq. 25).",
+        description="Measure the needle in every scan of a position-check or posture-check "
+        "study; per scan compare the measured tip displacement in the doctor frame (relative to "
+        "the first scan) with the commanded one, and the measured needle direction with the "
+        "ideal one (eq. 24); overall verdict against the tolerances.",
+        epilog=_VERIFY_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.set_defaults(_runner=_run_verify)
+    p.add_argument("study", metavar="STUDY_DIR", help="folder with study.toml and the DICOM files")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="where verification.json (and the .rrd) go (default: STUDY_DIR/needlect/)",
+    )
+    p.add_argument(
+        "--json",
+        metavar="PATH|-",
+        help="also write the JSON to PATH; '-' prints it to stdout and nothing else there",
+    )
+    p.add_argument(
+        "--rrd",
+        metavar="PATH",
+        nargs="?",
+        const="",
+        help="save a Rerun recording (default path: OUT/verification.rrd); no viewer needed",
+    )
+    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording")
+    p.add_argument(
+        "--tolerance-mm",
+        type=float,
+        default=None,
+        metavar="X",
+        help="position tolerance (default: the manifest's tolerance_mm, else 2.5 mm)",
+    )
+    p.add_argument(
+        "--tolerance-deg",
+        type=float,
+        default=None,
+        metavar="Y",
+        help="angle tolerance (default: the manifest's tolerance_deg, else 1.43°, eq. 25)",
+    )
+
+
+def _run_verify(args: argparse.Namespace) -> int:
+    import math
+    from dataclasses import replace
+    from pathlib import Path
+
+    from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK, InvalidInputError
+    from needlect.pipeline import verification_input_files, verify_study
+    from needlect.report import dumps, provenance, write_text_atomic
+    from needlect.summary import format_verification
+
+    for name in ("tolerance_mm", "tolerance_deg"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise InvalidInputError(
+                f"--{name.replace('_', '-')}: must be a positive number, got {value}"
+            )
+    study_dir = Path(args.study)
+    out_dir = Path(args.out) if args.out else study_dir / "needlect"
+    json_to_stdout = args.json == "-"
+    recording = None
+    rrd_path: Path | None = None
+    if args.rrd is not None or args.spawn:
+        from needlect.review_verify import VerificationRecording
+
+        if args.rrd is not None:
+            rrd_path = Path(args.rrd) if args.rrd else out_dir / "verification.rrd"
+        recording = VerificationRecording(rrd_path=rrd_path, spawn=args.spawn)
+    try:
+        result = verify_study(
+            study_dir,
+            tolerance_mm=args.tolerance_mm,
+            tolerance_deg=args.tolerance_deg,
+            observer=recording.observe if recording is not None else None,
+            progress=_progress_printer(sys.stderr.isatty()),
+        )
+        options = {
+            "tolerance_mm": args.tolerance_mm,
+            "tolerance_deg": args.tolerance_deg,
+            "out": str(out_dir),
+            "rrd": str(rrd_path) if rrd_path else None,
+        }
+        result = replace(
+            result,
+            provenance=provenance(
+                argv=args._argv,
+                options=options,
+                manifest_path=result.study.manifest_path,
+                manifest_sha256=result.study.manifest_sha256,
+                input_files=verification_input_files(result),
+                root=result.study.root,
+            ),
+        )
+        if recording is not None:
+            recording.finish(result)
+    except BaseException:
+        if recording is not None:
+            recording.abort()
+        raise
+    text = dumps(result.to_dict())
+    out_json = write_text_atomic(out_dir / "verification.json", text)
+    if args.json and not json_to_stdout:
+        write_text_atomic(Path(args.json), text)
+    summary = format_verification(result)
+    summary += f"\n\nwrote {out_json}"
+    if rrd_path is not None:
+        summary += f"\nwrote {rrd_path}"
+    if json_to_stdout:
+        sys.stdout.write(text)
+        print(summary, file=sys.stderr)
+    else:
+        print(summary)
+    return EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK
+
+
+_SUBCOMMANDS.append(_add_verify)
+# --- end verify ---
+
+
 # --- compensate (needlect.compensation) ---
 def _add_compensate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = _new_command(
@@ -377,7 +514,7 @@ _SYNTH_TRANSFER_SYNTAXES = {
     "jpeg2000": "1.2.840.10008.1.2.4.90",
 }
 #: Study kinds ``needlect synth`` can plan; each maps to a ``needlect.synth`` plan builder.
-_SYNTH_KINDS = ["offset-sweep"]
+_SYNTH_KINDS = ["offset-sweep", "position-check", "posture-check"]
 
 
 def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -391,6 +528,49 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("out_dir", metavar="OUT_DIR", help="study folder to create")
     p.add_argument("--kind", choices=_SYNTH_KINDS, default="offset-sweep", help="experiment")
     p.add_argument("--theta-r-deg", type=float, default=-10.08, help="true θ_r (deg)")
+    # verification kinds (position-check, posture-check): the digital twin (needlect.synth.checks)
+    p.add_argument(
+        "--axis",
+        choices=["y_d", "x_d", "phi_a", "phi_b"],
+        default=None,
+        help="position-check: move along y_d (default) or x_d; posture-check: rotate phi_a "
+        "(default) or phi_b",
+    )
+    p.add_argument(
+        "--theta-r-est-deg",
+        type=float,
+        default=None,
+        help="estimated θ_r used to compensate the motion (default: the true θ_r)",
+    )
+    comp = p.add_mutually_exclusive_group()
+    comp.add_argument(
+        "--compensated",
+        dest="compensated",
+        action="store_true",
+        default=True,
+        help="compensate the motion with --theta-r-est-deg (default)",
+    )
+    comp.add_argument(
+        "--uncompensated",
+        dest="compensated",
+        action="store_false",
+        help="command the doctor-frame motion as if the robot were not rotated",
+    )
+    p.add_argument(
+        "--stop",
+        type=float,
+        default=None,
+        help="verification kinds: distance in mm (position) or ± limit in deg (posture) "
+        "instead of the paper's",
+    )
+    p.add_argument("--step", type=float, default=None, help="verification kinds: step in mm or deg")
+    p.add_argument(
+        "--needle-length-mm",
+        type=float,
+        default=80.0,
+        help="verification kinds: rendered needle length (the field of view must hold it)",
+    )
+    p.add_argument("--robot", metavar="FILE", help="robot description TOML (default: placeholder)")
     p.add_argument("--rows", type=int, default=512, help="image rows")
     p.add_argument("--cols", type=int, default=512, help="image columns")
     p.add_argument("--pixel-mm", type=float, default=0.8, help="pixel spacing (mm)")
@@ -437,7 +617,7 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 def _run_synth(args: argparse.Namespace) -> int:
     from needlect.errors import InvalidInputError
     from needlect.synth.render import RenderOptions
-    from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
+    from needlect.synth.study import StudyWriteOptions, write_study
 
     ts = _SYNTH_TRANSFER_SYNTAXES.get(args.transfer_syntax, args.transfer_syntax)
     try:
@@ -449,19 +629,7 @@ def _run_synth(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise InvalidInputError(f"needlect synth: {exc}") from exc
-    plan = offset_sweep_plan(
-        args.theta_r_deg,
-        rows=args.rows,
-        cols=args.cols,
-        pixel_mm=args.pixel_mm,
-        thickness_mm=args.thickness_mm,
-        spacing_mm=args.spacing_mm,
-        n_slices=args.slices,
-        tilt_deg=args.tilt_deg,
-        n_specks=args.specks,
-        clutter=not args.no_clutter,
-        seed=args.seed,
-    )
+    plan = _synth_check_plan(args) if args.kind != "offset-sweep" else _synth_sweep_plan(args)
     options = StudyWriteOptions(
         render=render,
         layout=args.layout,
@@ -478,6 +646,68 @@ def _run_synth(args: argparse.Namespace) -> int:
         f"{written.root}\n  manifest: {written.manifest}\n  truth:    {written.truth}"
     )
     return 0
+
+
+def _synth_check_plan(args: argparse.Namespace) -> Any:
+    """The digital twin's position-check / posture-check plan for ``needlect synth``."""
+    import math
+
+    from needlect.errors import InvalidInputError
+    from needlect.robot import load_robot
+    from needlect.synth.checks import CHECK_AXES, CheckGeometry, verification_plan
+    from needlect.synth.twin import TwinSetup
+
+    axis = args.axis or CHECK_AXES[args.kind][0]
+    if axis not in CHECK_AXES[args.kind]:
+        raise InvalidInputError(
+            f"--axis: a {args.kind} moves {' or '.join(CHECK_AXES[args.kind])}, got {axis!r}"
+        )
+    for name in ("theta_r_deg", "theta_r_est_deg", "needle_length_mm", "stop", "step"):
+        value = getattr(args, name)
+        if value is not None and not math.isfinite(value):
+            raise InvalidInputError(f"--{name.replace('_', '-')}: must be finite, got {value}")
+    est = args.theta_r_est_deg if args.theta_r_est_deg is not None else args.theta_r_deg
+    setup = TwinSetup(
+        theta_r_true_deg=args.theta_r_deg,
+        theta_r_est_deg=est if args.compensated else None,
+        robot=load_robot(args.robot),
+        render_length_mm=args.needle_length_mm,
+    )
+    geometry = CheckGeometry(
+        rows=args.rows,
+        cols=args.cols,
+        pixel_mm=args.pixel_mm,
+        thickness_mm=args.thickness_mm,
+        spacing_mm=args.spacing_mm,
+        min_slices=args.slices,
+        clutter=not args.no_clutter,
+    )
+    if args.tilt_deg or args.specks:
+        raise InvalidInputError(
+            f"--tilt-deg and --specks are not supported for {args.kind} (offset-sweep only)"
+        )
+    return verification_plan(
+        setup, args.kind, axis, geometry, stop=args.stop, step=args.step, seed=args.seed
+    )
+
+
+def _synth_sweep_plan(args: argparse.Namespace) -> Any:
+    """The offset-sweep plan for ``needlect synth``."""
+    from needlect.synth.study import offset_sweep_plan
+
+    return offset_sweep_plan(
+        args.theta_r_deg,
+        rows=args.rows,
+        cols=args.cols,
+        pixel_mm=args.pixel_mm,
+        thickness_mm=args.thickness_mm,
+        spacing_mm=args.spacing_mm,
+        n_slices=args.slices,
+        tilt_deg=args.tilt_deg,
+        n_specks=args.specks,
+        clutter=not args.no_clutter,
+        seed=args.seed,
+    )
 
 
 _SUBCOMMANDS.append(_add_synth)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from needlect.pipeline import CalibrationResult
+from needlect.pipeline import CalibrationResult, VerificationResult
 
 
 def _f(x: float | None, fmt: str = "{:+.3f}", missing: str = "-") -> str:
@@ -110,6 +110,91 @@ def format_calibration(result: CalibrationResult) -> str:
                 f"needle angle error (eq. 24): max {worst:.3f}° — {verdict} the {tol:.2f}° "
                 "tolerance (eq. 25)"
             )
+    if notes:
+        lines += ["", "warnings and errors:", *notes]
+    return "\n".join(lines)
+
+
+def _vec(v: Sequence[float] | None, fmt: str = "{:+.2f}") -> str:
+    return "-" if v is None else " ".join(fmt.format(x) for x in v)
+
+
+def format_verification(result: VerificationResult) -> str:
+    """The per-scan table of a verification (commanded vs measured, errors) and the verdict."""
+    tol_mm, tol_deg = result.tolerance_mm, result.tolerance_deg
+    rows = []
+    notes: list[str] = []
+    for s, sv in zip(result.scans, result.scan_verifications(), strict=True):
+        m = s.measurement
+        flags = []
+        pos = sv.position_error_mm if sv is not None else None
+        ang = sv.angle_error_deg if sv is not None else None
+        if pos is not None and pos > tol_mm:
+            flags.append("POS>TOL")
+        if ang is not None and ang > tol_deg:
+            flags.append("ANGLE>TOL")
+        warns = [*s.load_warnings, *(m.warnings if m else ())]
+        if warns:
+            flags.append(f"{len(warns)} warning{'s' if len(warns) > 1 else ''}")
+            notes += [f"  scan {s.scan.index + 1}: {w}" for w in warns]
+        if s.error:
+            flags.append("NO MEASUREMENT")
+            notes.append(f"  scan {s.scan.index + 1}: {s.error}")
+        sc = s.scan
+        rows.append(
+            [
+                str(sc.index + 1),
+                sc.label or sc.path or sc.key,
+                _f(sc.phi_a_deg, "{:+.1f}"),
+                _f(sc.phi_b_deg, "{:+.1f}"),
+                _vec(sc.commanded_d_mm, "{:+.1f}"),
+                _vec(sv.measured_d_mm if sv is not None else None),
+                _f(pos, "{:.3f}"),
+                _f(ang, "{:.3f}"),
+                ", ".join(flags),
+            ]
+        )
+    headers = [
+        "#",
+        "scan",
+        "φ_A°",
+        "φ_B°",
+        "commanded X Y Z_D mm",
+        "measured X Y Z_D mm",
+        "pos err mm",
+        "angle°",
+        "flags",
+    ]
+    lines = [
+        f"needlect verify: {result.study.root}  ({result.study.kind}, {len(result.scans)} scans)",
+        "",
+        table(headers, rows),
+        "",
+    ]
+    v = result.verification
+    if v is None:
+        lines.append(f"not verified: {result.verify_error}")
+    else:
+        if v.reference_scan is not None:
+            lines.append(f"positions relative to scan {v.reference_scan}")
+        if v.max_position_error_mm is not None:
+            ok = v.max_position_error_mm <= tol_mm
+            lines.append(
+                f"position error: max {v.max_position_error_mm:.3f} mm — "
+                f"{'within' if ok else 'OUTSIDE'} the {tol_mm:.2f} mm tolerance"
+            )
+        if v.max_angle_error_deg is not None:
+            ok = v.max_angle_error_deg <= tol_deg
+            lines.append(
+                f"angle error (eq. 24): max {v.max_angle_error_deg:.3f}° — "
+                f"{'within' if ok else 'OUTSIDE'} the {tol_deg:.2f}° tolerance (eq. 25)"
+            )
+        lines += [f"note: {n}" for n in v.notes]
+        failed = sum(not s.ok for s in result.scans)
+        verdict = "WITHIN TOLERANCE" if result.within_tolerance else "OUTSIDE TOLERANCE"
+        if failed:
+            verdict = f"INCOMPLETE ({failed} scan(s) not measured)"
+        lines.append(f"verdict: {verdict}")
     if notes:
         lines += ["", "warnings and errors:", *notes]
     return "\n".join(lines)
