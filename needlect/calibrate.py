@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import stats
 
 from needlect.errors import FitError
 
@@ -90,6 +89,8 @@ def studentized_outliers(y: FloatArray, z: FloatArray, min_outlier_mm: float) ->
     if n < 4:
         return []
     flagged: list[int] = []
+    from scipy import stats  # lazy: scipy.stats costs ~0.7 s to import
+
     crit = float(stats.t.ppf(1.0 - 0.025 / n, n - 3))
     for i in range(n):
         keep = np.arange(n) != i
@@ -143,6 +144,8 @@ def fit_sweep(
     r2 = 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0
     dof = n - 2
     slope_se = math.sqrt(ss_res / dof / sxx) if dof > 0 else float("inf")
+    from scipy import stats
+
     tcrit = float(stats.t.ppf(0.975, dof)) if dof > 0 else float("inf")
     lo_a = max(-1.0, slope - tcrit * slope_se)
     hi_a = min(1.0, slope + tcrit * slope_se)

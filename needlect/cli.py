@@ -452,7 +452,7 @@ def _inspect_scans(folder: str, index: Any) -> list[dict[str, object]]:
             "error": None,
         }
         try:
-            series = resolve_scan(study, scan, index.series)
+            series = resolve_scan(study, scan, index.series, index.skipped)
         except ManifestError as exc:
             row["error"] = str(exc)
         else:

@@ -739,7 +739,11 @@ def _common_folder(files: Iterable[str]) -> str:
 
 
 def _series_info(
-    uid: str, slices: list[SliceHeader], meta: dict[str, Any], notes: list[SkippedFile]
+    uid: str,
+    slices: list[SliceHeader],
+    meta: dict[str, Any],
+    notes: list[SkippedFile],
+    beside: Sequence[SkippedFile] = (),
 ) -> tuple[SeriesInfo, list[SkippedFile]]:
     geom = _assemble(slices)
     vol = geom.volume
@@ -748,7 +752,15 @@ def _series_info(
     if dropped_all:
         reasons = Counter(_short_reason(d.reason) for d in dropped_all)
         listing = "; ".join(f"{n} {r}" for r, n in reasons.most_common())
-        warn.append(f"skipped {len(dropped_all)} file(s) of this series: {listing}")
+        names = _name_files(d.file for d in dropped_all)
+        warn.append(f"skipped {len(dropped_all)} file(s) of this series: {listing} ({names})")
+    if beside:
+        listing = "; ".join(f"{d.file}: {d.reason}" for d in beside[:3])
+        more = f"; and {len(beside) - 3} more" if len(beside) > 3 else ""
+        warn.append(
+            f"{len(beside)} unreadable file(s) beside this series' slices (its own slices?): "
+            f"{listing}{more}"
+        )
     warn += geom.warnings
     sn = meta.get("series_number")
     try:
@@ -791,6 +803,23 @@ def _series_info(
 
 def _short_reason(reason: str) -> str:
     return reason.split(" (")[0]
+
+
+#: Skip reasons of files that are not (attributable) DICOM images and need no warning.
+_BENIGN_SKIP_REASONS = (
+    "not a DICOM file",
+    "directory/vendor index file",
+    "DICOMDIR",
+    "symbolic link",
+    "localizer/scout",
+    "derived secondary",
+)
+
+
+def _name_files(files: Iterable[str], n: int = 5) -> str:
+    names = sorted(set(files))
+    more = f" and {len(names) - n} more" if len(names) > n else ""
+    return ", ".join(names[:n]) + more
 
 
 def _walk(root: Path) -> tuple[list[str], list[SkippedFile]]:
@@ -842,6 +871,9 @@ def index_folder(folder: str | Path) -> SeriesIndex:
     by_series: dict[str, list[SliceHeader]] = {}
     meta: dict[str, dict[str, Any]] = {}
     notes: dict[str, list[SkippedFile]] = {}
+    # DICOM files that cannot be attributed to a series (e.g. a corrupt header) are reported in
+    # the warnings of every series with slices in the same folder: they may be its slices
+    orphans: dict[str, list[SkippedFile]] = {}
     for f in files:
         res = _read_header(f)
         if res.skip is not None:
@@ -849,6 +881,8 @@ def index_folder(folder: str | Path) -> SeriesIndex:
             skipped.append(sk)
             if res.series_uid is not None:
                 notes.setdefault(res.series_uid, []).append(sk)
+            elif not res.skip.startswith(_BENIGN_SKIP_REASONS):
+                orphans.setdefault(str(Path(f).parent), []).append(sk)
             continue
         assert res.series_uid is not None
         by_series.setdefault(res.series_uid, []).extend(res.slices)
@@ -856,7 +890,9 @@ def index_folder(folder: str | Path) -> SeriesIndex:
 
     series: list[SeriesInfo] = []
     for uid, slices in by_series.items():
-        info, dropped = _series_info(uid, slices, meta[uid], notes.get(uid, []))
+        dirs = sorted({str(Path(s.file).parent) for s in slices})
+        beside = [sk for d in dirs for sk in orphans.get(d, [])]
+        info, dropped = _series_info(uid, slices, meta[uid], notes.get(uid, []), beside)
         series.append(info)
         skipped.extend(dropped)
     series.sort(key=lambda s: (s.series_number is None, s.series_number or 0, s.series_uid))

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -411,11 +412,15 @@ def _under(folder: Path, file: str) -> bool:
     return True
 
 
-def resolve_scan(study: Study, scan: Scan, series: Sequence[SeriesLike]) -> SeriesLike:
+def resolve_scan(
+    study: Study, scan: Scan, series: Sequence[SeriesLike], skipped: Sequence[Any] = ()
+) -> SeriesLike:
     """The one series ``scan`` names (else :class:`ManifestError` naming the scan).
 
     ``path`` matches the series with at least one file under that folder; ``series_uid`` and
-    ``series_number`` match the series' tags.
+    ``series_number`` match the series' tags.  ``skipped`` (the index's skipped files, with
+    ``file`` and ``reason``) explains a scan that matches nothing: the files skipped under its
+    ``path`` (or in the whole study) are named with their reasons.
     """
     if scan.path is not None:
         folder = (study.root / scan.path).resolve()
@@ -427,6 +432,7 @@ def resolve_scan(study: Study, scan: Scan, series: Sequence[SeriesLike]) -> Seri
     if not matches:
         raise ManifestError(
             f"{study.manifest_path}: {scan.where}: {scan.key} matches no CT series in the study"
+            + _skipped_note(study, scan, skipped)
         )
     if len(matches) > 1:
         names = ", ".join(f"#{m.series_number} {m.series_uid}" for m in matches)
@@ -437,7 +443,27 @@ def resolve_scan(study: Study, scan: Scan, series: Sequence[SeriesLike]) -> Seri
     return matches[0]
 
 
-def resolve_scans(study: Study, series: Sequence[SeriesLike]) -> list[ResolvedScan]:
+def _skipped_note(study: Study, scan: Scan, skipped: Sequence[Any]) -> str:
+    """Why no series matched: the skipped files under the scan's folder (or the study)."""
+    if scan.path is not None:
+        folder = (study.root / scan.path).resolve()
+        files = [k for k in skipped if _under(folder, str(k.file))]
+        where = f"under {scan.path!r}"
+    else:
+        files = [
+            k for k in skipped if not str(k.reason).startswith(("not a DICOM file", "DICOMDIR"))
+        ]
+        where = "in the study"
+    if not files:
+        return ""
+    shown = "; ".join(f"{os.path.relpath(k.file, study.root)}: {k.reason}" for k in files[:3])
+    more = f"; and {len(files) - 3} more" if len(files) > 3 else ""
+    return f" ({len(files)} file(s) {where} were skipped: {shown}{more})"
+
+
+def resolve_scans(
+    study: Study, series: Sequence[SeriesLike], skipped: Sequence[Any] = ()
+) -> list[ResolvedScan]:
     """Match every manifest scan to exactly one series (else :class:`ManifestError`).
 
     See :func:`resolve_scan`; in addition two scans may not name the same series.
@@ -445,7 +471,7 @@ def resolve_scans(study: Study, series: Sequence[SeriesLike]) -> list[ResolvedSc
     out: list[ResolvedScan] = []
     used: dict[str, Scan] = {}
     for s in study.scans:
-        match = resolve_scan(study, s, series)
+        match = resolve_scan(study, s, series, skipped)
         if match.series_uid in used:
             raise ManifestError(
                 f"{study.manifest_path}: {s.where}: {s.key} names the same series "
