@@ -39,10 +39,11 @@ plot is static, so every view shows its data wherever the time cursor is.
 Size budget, per scan: the volume is cropped to the needle's bounding box plus
 :data:`CROP_MARGIN_MM` (the whole volume when there is no needle), then max-pooled (so a thin
 needle survives) by integer factors until it holds at most :data:`MAX_VOLUME_VOXELS` voxels
-(2 MiB as float16); the 2-D slice is at most 512x512 uint8 (the scan's own matrix, 256 KiB);
-the 3-D quad's texture at most :data:`MAX_TEXTURE_PX` square RGB (192 KiB); at most
-:data:`MAX_NEEDLE_POINTS` needle voxels (240 KiB).  About 2.7 MiB per scan at most, before
-rerun's own compression; an 11-scan sweep stays under 30 MiB.
+(512 KiB as float16); the 2-D slice is the scan's own matrix as uint8 (256 KiB at 512x512); the
+3-D quad's texture at most :data:`MAX_TEXTURE_PX` pixels a side, RGB (108 KiB); at most
+:data:`MAX_NEEDLE_POINTS` needle voxels (240 KiB).  At most about 1.1 MiB per scan before
+rerun's own compression (an 11-scan 512x512 sweep from ``needlect synth`` makes a 3.7 MB file).
+Smaller files also load faster in the viewer, which matters for headless screenshots.
 
 The blueprint opens on: the 3-D CT view (all scans' needles; the volume and slice quad of one
 reference scan, the measured one with the median y_W; the others' volumes can be switched on in
@@ -83,10 +84,10 @@ WINDOW_LEVEL_HU = 400.0
 WINDOW_WIDTH_HU = 2000.0
 #: Crop margin around the needle's voxels for the 3-D volume (mm, every direction).
 CROP_MARGIN_MM = 40.0
-#: At most this many voxels per scan volume (float16: 2 MiB).
-MAX_VOLUME_VOXELS = 1 << 20
+#: At most this many voxels per scan volume (float16: 512 KiB).
+MAX_VOLUME_VOXELS = 1 << 18
 #: At most this many pixels along each side of the 3-D quad's texture.
-MAX_TEXTURE_PX = 256
+MAX_TEXTURE_PX = 192
 #: At most this many needle voxels logged as points per scan (evenly subsampled beyond).
 MAX_NEEDLE_POINTS = 20_000
 #: HU mapped to the Volume3D's transparent..opaque range: only bone and metal are dense.
@@ -392,6 +393,18 @@ def _port_open(port: int) -> bool:
         return sock.connect_ex(("127.0.0.1", port)) == 0
 
 
+def viewer_command(port: int = DEFAULT_VIEWER_PORT) -> list[str]:
+    """The command line of a viewer that listens on ``127.0.0.1:port`` only."""
+    return [
+        str(rerun_cli_binary()),
+        "--bind",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--hide-welcome-screen",
+    ]
+
+
 def spawn_local_viewer(port: int = DEFAULT_VIEWER_PORT, timeout_s: float = 15.0) -> str:
     """Start a rerun viewer bound to 127.0.0.1 (unless one already listens there); its gRPC URL.
 
@@ -403,14 +416,7 @@ def spawn_local_viewer(port: int = DEFAULT_VIEWER_PORT, timeout_s: float = 15.0)
     if _port_open(port):
         return url
     env = {**os.environ, "RERUN_APP_ONLY": "true"}
-    cmd = [
-        str(rerun_cli_binary()),
-        "--bind",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--hide-welcome-screen",
-    ]
+    cmd = viewer_command(port)
     subprocess.Popen(
         cmd,
         env=env,
@@ -444,6 +450,7 @@ class _ScanInfo:
     slice_index: int | None
     bounds_px: tuple[tuple[float, float], tuple[float, float]] | None
     centre_mm: tuple[float, ...] | None
+    extent_mm: float | None
     y_w_mm: float | None
 
 
@@ -556,10 +563,11 @@ class CalibrationRecording:
         m = result.measurement
         colour = _PALETTE[index % len(_PALETTE)]
         has_volume = has_quad = has_slice = False
+        extent: float | None = None
         slice_index: int | None = None
         bounds: tuple[tuple[float, float], tuple[float, float]] | None = None
         if volume is not None:
-            self._log_volume(f"{base}/volume", volume, m)
+            extent = self._log_volume(f"{base}/volume", volume, m)
             has_volume = True
             slice_index = m.slice_index if m is not None else _brightest_slice(volume)
             image = window_to_uint8(volume.hu[slice_index])
@@ -594,10 +602,12 @@ class CalibrationRecording:
             slice_index=slice_index,
             bounds_px=bounds,
             centre_mm=None if m is None else tuple(float(v) for v in m.centre_mm),
+            extent_mm=extent,
             y_w_mm=result.scan.y_w_mm,
         )
 
-    def _log_volume(self, path: str, volume: CTVolume, m: NeedleMeasurement | None) -> None:
+    def _log_volume(self, path: str, volume: CTVolume, m: NeedleMeasurement | None) -> float:
+        """Log the cropped, pooled volume; returns the diagonal of its box in mm."""
         import rerun as rr
 
         box = crop_box(volume, None if m is None else _needle_extent(m))
@@ -620,6 +630,7 @@ class CalibrationRecording:
             ),
             static=True,
         )
+        return float(np.linalg.norm(mat @ np.asarray(pooled.shape[::-1], dtype=np.float64)))
 
     def _log_quad(
         self, path: str, volume: CTVolume, slice_index: int, image: NDArray[np.uint8]
@@ -853,11 +864,14 @@ class CalibrationRecording:
         centres = [np.array(i.centre_mm) for i in infos if i.centre_mm is not None]
         if centres:
             target = np.mean(centres, axis=0)
+            extents = [i.extent_mm for i in infos if i.extent_mm is not None]
+            distance = 1.3 * (max(extents) if extents else 2.0 * CROP_MARGIN_MM + 50.0)
             # from the feet, a little anterior and to the patient's left, anterior up: the
             # radiological view of an axial slice, tilted so the needle's depth shows
+            view_dir = np.array([0.35, -0.45, -1.0])
             eye = rrb.EyeControls3D(
                 kind=rrb.Eye3DKind.Orbital,
-                position=target + np.array([120.0, -150.0, -320.0]),
+                position=target + distance * view_dir / np.linalg.norm(view_dir),
                 look_target=target,
                 eye_up=[0.0, -1.0, 0.0],
             )
@@ -866,6 +880,7 @@ class CalibrationRecording:
             contents=contents,
             name="CT, patient LPS (mm)",
             eye_controls=eye,
+            line_grid=rrb.LineGrid3D(visible=False),
         )
         slice_views: list[rrb.View] = []
         for info in infos:
@@ -881,9 +896,28 @@ class CalibrationRecording:
                 rrb.Spatial2DView(origin=f"slices/{info.name}", name=title, visual_bounds=bounds)
             )
         axis_unit = "mm" if self.timeline == TIMELINE_MM else "µm"
+        z_range, res_range, t_range = _plot_ranges(result, self.timeline)
+        x_axis = None
+        if t_range is not None:
+            x_axis = rrb.TimeAxis(
+                view_range=rrb.TimeRange(
+                    start=rrb.TimeRangeBoundary.absolute(seq=t_range[0]),
+                    end=rrb.TimeRangeBoundary.absolute(seq=t_range[1]),
+                )
+            )
         plots = rrb.Horizontal(
-            rrb.TimeSeriesView(origin="sweep", name=f"z_CT (mm) vs y_W ({axis_unit})"),
-            rrb.TimeSeriesView(origin="residuals", name="residual (mm)"),
+            rrb.TimeSeriesView(
+                origin="sweep",
+                name=f"z_CT (mm) vs y_W ({axis_unit})",
+                axis_x=x_axis,
+                axis_y=None if z_range is None else rrb.ScalarAxis(range=z_range),
+            ),
+            rrb.TimeSeriesView(
+                origin="residuals",
+                name="residual (mm)",
+                axis_x=x_axis,
+                axis_y=None if res_range is None else rrb.ScalarAxis(range=res_range),
+            ),
             column_shares=[3, 2],
         )
         left = rrb.Vertical(view3d, plots, row_shares=[3, 2])
@@ -895,12 +929,47 @@ class CalibrationRecording:
         right = rrb.Vertical(*right_parts, row_shares=[3, 2] if slice_views else None)
         return rrb.Blueprint(
             rrb.Horizontal(left, right, column_shares=[3, 2]),
-            rrb.TimePanel(timeline=self.timeline, state="collapsed"),
+            rrb.TimePanel(timeline=self.timeline, state="collapsed", play_state="paused"),
             rrb.SelectionPanel(state="collapsed"),
             rrb.BlueprintPanel(state="collapsed"),
             auto_layout=False,
             auto_views=False,
         )
+
+
+def _plot_ranges(
+    result: CalibrationResult, timeline: str
+) -> tuple[tuple[float, float] | None, tuple[float, float] | None, tuple[int, int] | None]:
+    """Fixed axis ranges for the sweep plot, the residual plot and the y_W axis.
+
+    Fixed rather than left to the viewer, which may open on a default range before it has seen
+    the data (so a z of 100 mm would sit off screen).
+    """
+    fit = result.fit
+    per_mm = 1.0 if timeline == TIMELINE_MM else 1000.0
+    ys = [float(s.scan.y_w_mm) for s in result.scans if s.scan.y_w_mm is not None]
+    zs: list[float] = []
+    for s in result.scans:
+        m = s.measurement
+        if m is not None:
+            zs += [m.z_ct_mm, m.z_ct_slice_mm]
+    if fit is not None:
+        zs += [fit.slope * y + fit.intercept_mm for y in ys]
+    zs = [z for z in zs if math.isfinite(z)]
+    z_range = None
+    if zs:
+        pad = max(0.5, 0.08 * (max(zs) - min(zs)))
+        z_range = (min(zs) - pad, max(zs) + pad)
+    res = [abs(s.residual_mm) for s in result.scans if s.residual_mm is not None]
+    res_range = None
+    if res:
+        half = max(0.05, 1.3 * max(res))
+        res_range = (-half, half)
+    t_range = None
+    if ys:
+        pad = max(1.0, 0.05 * (max(ys) - min(ys)))
+        t_range = (round((min(ys) - pad) * per_mm), round((max(ys) + pad) * per_mm))
+    return z_range, res_range, t_range
 
 
 def _reference_scan(infos: Sequence[_ScanInfo]) -> _ScanInfo | None:

@@ -415,3 +415,47 @@ def test_pooled_grid_transform_matches_block_centres() -> None:
 def test_sweep_timeline_choice() -> None:
     assert sweep_timeline([0.0, 20.0, -40.0]) == (TIMELINE_MM, 1.0)
     assert sweep_timeline([0.0, 2.5]) == (TIMELINE_UM, 1000.0)
+
+
+# --------------------------------------------------------------------------- end to end
+
+
+def test_real_small_sweep_end_to_end(small_sweep: Any, tmp_path: Path) -> None:
+    """The pipeline drives the recording as its observer on a synthetic DICOM study."""
+    from needlect.pipeline import calibrate_study
+
+    path = tmp_path / "cal.rrd"
+    with CalibrationRecording(rrd_path=path) as rec:
+        result = calibrate_study(small_sweep.root, observer=rec.observe)
+        rec.finish(result)
+    assert result.fit is not None
+    ents = _read(path)
+    assert _one(ents["/summary"], "theta_r_deg") == pytest.approx(result.fit.theta_r_deg)
+    assert result.fit.theta_r_deg == pytest.approx(-10.08, abs=0.2)  # the study's truth
+    n = len(result.scans)
+    assert len(_column(ents["/sweep/z_ct_mm"], "Scalars:scalars")) == n
+    for i, s in enumerate(result.scans):
+        assert s.measurement is not None
+        (pts,) = _column(ents[f"/ct/scan_{i:02d}/needle/voxels"], "Points3D:positions")
+        assert len(pts) == min(len(s.measurement.needle_voxels_mm), 20_000)
+        values = _one(ents[f"/ct/scan_{i:02d}/volume"], "Volume3D:values")
+        assert int(np.prod(values["shape"])) <= MAX_VOLUME_VOXELS
+        assert max(values["buffer"]) > 1000.0  # the needle survived cropping and pooling
+    assert path.stat().st_size < n * 2 * 1024 * 1024
+
+
+def test_viewer_binds_loopback_only() -> None:
+    import socket
+
+    from needlect.review import spawn_local_viewer, viewer_command
+
+    cmd = viewer_command(9999)
+    assert cmd[cmd.index("--bind") + 1] == "127.0.0.1"
+    assert cmd[cmd.index("--port") + 1] == "9999"
+    assert Path(cmd[0]).is_file() and Path(cmd[0]).name.startswith("rerun")
+    # something already listening on the port: reuse it, start nothing
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        port = srv.getsockname()[1]
+        assert spawn_local_viewer(port) == f"rerun+http://127.0.0.1:{port}/proxy"
