@@ -11,8 +11,10 @@ The pipeline, for one scan:
    (26-connectivity), and components that continue each other along one line (a needle in a
    gantry-tilted stack crosses many sheared slices) are merged in patient millimetres.
 2. **Choice by shape.**  Each component's voxels, in LPS mm and weighted by HU, give a principal
-   axis: a needle is long (``>= min_length_mm``) and thin (length / RMS width >= 8).  Bone, the
-   bed, streaks and small metal specks fail one or the other.  No needle-shaped component at any
+   axis: a needle is long (``>= min_length_mm``), thin (length / RMS width >= 8) and thin in both
+   directions across its axis (a plate such as the bed's skin is not).  Bone, the bed, streaks and
+   small metal specks fail one of these.  Candidates are ranked by their total excess times their
+   aspect ratio (capped at 20).  No needle-shaped component at any
    level raises :class:`~needlect.errors.NeedleNotFoundError`; two needle-shaped components whose
    scores are within 30 % of each other are ambiguous and raise it too.
 3. **Axis, sub-voxel.**  Around the coarse axis, a tube (in-plane half-width a few mm, through-plane
@@ -53,7 +55,9 @@ from needlect.volume import CTVolume
 
 FloatArray = NDArray[np.float64]
 
-LEVEL_FRACTIONS = (0.5, 0.35, 0.25)
+LEVEL_FRACTIONS = (0.5, 0.35, 0.25, 0.15)
+THIN_MAX_MM = 6.0
+IN_PLANE_RMS_MM = 2.5
 MIN_LENGTH_MM = 10.0
 MIN_ASPECT = 8.0
 AMBIGUITY_RATIO = 0.7
@@ -67,11 +71,12 @@ class Candidate:
 
     voxels: NDArray[np.int64]  # (N, 3) voxel indices (slice, row, col)
     points_mm: FloatArray  # (N, 3) LPS mm
-    hu: FloatArray  # (N,)
+    excess: FloatArray  # (N,) thin-structure excess (HU above the in-plane surroundings)
     centre_mm: FloatArray
     axis: FloatArray  # unit principal direction (sign arbitrary)
     length_mm: float
     width_mm: float  # RMS distance from the principal axis
+    width_limit_ok: bool = True  # thin enough across the axis in both directions (see below)
 
     @property
     def aspect(self) -> float:
@@ -79,11 +84,13 @@ class Candidate:
 
     @property
     def is_needle_like(self) -> bool:
-        return self.length_mm >= MIN_LENGTH_MM and self.aspect >= MIN_ASPECT
+        return self.length_mm >= MIN_LENGTH_MM and self.aspect >= MIN_ASPECT and self.width_limit_ok
 
     @property
     def score(self) -> float:
-        return self.length_mm * min(self.aspect, 100.0)
+        """How needle-like: the total excess (metal signal) times the capped aspect ratio, so a
+        strong long line beats faint edges of anatomy that happen to be straight."""
+        return float(np.sum(np.clip(self.excess, 0.0, None))) * min(self.aspect, 20.0)
 
 
 @dataclass(frozen=True)
@@ -135,12 +142,38 @@ def _noise_sigma(hu: NDArray[np.float32]) -> float:
     return 1.4826 * mad / np.sqrt(2.0)
 
 
-def threshold_levels(hu: NDArray[np.float32]) -> tuple[list[float], float]:
-    """Candidate HU levels (descending) chosen from the data, and the tissue floor."""
-    sample = hu[:: max(1, hu.shape[0] // 16), ::2, ::2]
-    tissue_high = float(np.percentile(sample, 99.0))
-    floor = max(200.0, tissue_high + 5.0 * _noise_sigma(hu))
-    peak = _robust_peak(hu)
+def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> NDArray[np.float32]:
+    """How far each voxel stands above its in-plane surroundings, for structures thinner than
+    ``width_mm``: the per-slice white top-hat (image minus its morphological opening) with an
+    elliptical element ``width_mm`` across.
+
+    A needle is a thin line in every slice it crosses, so its excess is kept whole (on a smooth
+    background the opening is the background under it), while bone, organs, the bed and the body
+    outline, all wider than the element, are removed.  Partial volume stays linear: the excess of a
+    voxel is what the needle adds to it.
+    """
+    import cv2
+
+    sr, sc = volume.pixel_spacing_mm
+    ky = max(3, 2 * round(0.5 * width_mm / sr) + 1)
+    kx = max(3, 2 * round(0.5 * width_mm / sc) + 1)
+    element = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kx, ky))
+    out = np.empty(volume.shape, dtype=np.float32)
+    for k in range(volume.n_slices):
+        out[k] = cv2.morphologyEx(
+            volume.hu[k], cv2.MORPH_TOPHAT, element, borderType=cv2.BORDER_REPLICATE
+        )
+    return out
+
+
+def threshold_levels(excess: NDArray[np.float32]) -> tuple[list[float], float]:
+    """Candidate levels (descending) of thin-structure excess chosen from the data, and the floor.
+
+    ``peak`` is the 10th-largest excess; levels are fixed fractions of it, never below a floor of
+    eight noise sigmas (and 100 HU).
+    """
+    floor = max(100.0, 8.0 * _noise_sigma(excess))
+    peak = _robust_peak(excess)
     levels = [f * peak for f in LEVEL_FRACTIONS if f * peak >= floor]
     if not levels and peak > floor:
         levels = [0.5 * (peak + floor)]
@@ -161,19 +194,44 @@ def _principal(
     return centre, evecs[:, -1], evals[::-1]
 
 
-def _make_candidate(volume: CTVolume, voxels: NDArray[np.int64]) -> Candidate:
+def _make_candidate(
+    volume: CTVolume, excess: NDArray[np.float32], voxels: NDArray[np.int64]
+) -> Candidate:
     points = volume.voxel_to_patient(voxels.astype(np.float64))
-    hu = volume.hu[voxels[:, 0], voxels[:, 1], voxels[:, 2]].astype(np.float64)
-    centre, axis, _ = _principal(points, hu)
+    ex = excess[voxels[:, 0], voxels[:, 1], voxels[:, 2]].astype(np.float64)
+    centre, axis, _ = _principal(points, ex)
     t = (points - centre) @ axis
     perp = points - centre - np.outer(t, axis)
     width = float(np.sqrt(np.mean(np.sum(perp**2, axis=1))))
     voxel_len = float(min(volume.pixel_spacing_mm))
     length = float(t.max() - t.min()) + voxel_len
-    return Candidate(voxels, points, hu, centre, axis, length, width)
+    # Thin in both directions across the axis: in the image plane a needle is blurred by the
+    # kernel only (RMS <= 2.5 mm), across the slices by the slice profile and its sampling.  A
+    # plate (the bed's carbon skin, a table edge) is long and thin in one direction only.
+    e1, e2 = _perp_basis(axis, volume.slice_normal)
+    rms1 = float(np.sqrt(np.mean((perp @ e1) ** 2)))
+    rms2 = float(np.sqrt(np.mean((perp @ e2) ** 2)))
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    through = 0.5 * thickness + 0.85 * volume.slice_spacing_mm + 1.0
+    sin_n = float(np.linalg.norm(np.cross(axis, volume.slice_normal)))
+    limit1 = IN_PLANE_RMS_MM + max(0.0, through - IN_PLANE_RMS_MM) * sin_n
+    thin = rms1 <= limit1 and rms2 <= IN_PLANE_RMS_MM
+    # A straight bright line running through the whole stack close to the slice normal, from the
+    # first slice to the last, has no end inside the scan: it is an edge of something extruded
+    # along the table (a bone or table edge), and a needle there would have no tip to measure.
+    n = volume.n_slices
+    through_stack = (
+        n >= 3
+        and int(voxels[:, 0].min()) == 0
+        and int(voxels[:, 0].max()) == n - 1
+        and abs(float(axis @ volume.slice_normal)) > np.cos(np.radians(45.0))
+    )
+    return Candidate(voxels, points, ex, centre, axis, length, width, thin and not through_stack)
 
 
-def _merge_collinear(cands: list[Candidate], volume: CTVolume) -> list[Candidate]:
+def _merge_collinear(
+    cands: list[Candidate], volume: CTVolume, excess: NDArray[np.float32]
+) -> list[Candidate]:
     """Merge components that continue each other along one line (gap < 2 slice spacings)."""
     gap_limit = 2.0 * max(volume.slice_spacing_mm, *volume.pixel_spacing_mm) + 1.0
     merged = True
@@ -197,7 +255,7 @@ def _merge_collinear(cands: list[Candidate], volume: CTVolume) -> list[Candidate
                 if gap > gap_limit:
                     continue
                 vox = np.concatenate([a.voxels, b.voxels])
-                cands[i] = _make_candidate(volume, vox)
+                cands[i] = _make_candidate(volume, excess, vox)
                 del cands[j]
                 merged = True
                 break
@@ -206,9 +264,14 @@ def _merge_collinear(cands: list[Candidate], volume: CTVolume) -> list[Candidate
     return cands
 
 
-def find_candidates(volume: CTVolume, level: float) -> list[Candidate]:
-    """Connected components of voxels at or above ``level`` HU, merged along lines."""
-    mask = volume.hu >= level
+def find_candidates(
+    volume: CTVolume, level: float, excess: NDArray[np.float32] | None = None
+) -> list[Candidate]:
+    """Connected components of voxels whose thin-structure excess is at least ``level`` HU,
+    merged along lines."""
+    if excess is None:
+        excess = thin_structure_excess(volume)
+    mask = excess >= level
     labels, n = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
     if n == 0:
         return []
@@ -218,22 +281,26 @@ def find_candidates(volume: CTVolume, level: float) -> list[Candidate]:
     idx, lab = idx[order], lab[order]
     splits = np.flatnonzero(np.diff(lab)) + 1
     groups = np.split(idx, splits)
-    cands = [_make_candidate(volume, g.astype(np.int64)) for g in groups if len(g) >= 2]
-    return _merge_collinear(cands, volume)
+    cands = [_make_candidate(volume, excess, g.astype(np.int64)) for g in groups if len(g) >= 2]
+    return _merge_collinear(cands, volume, excess)
 
 
-def choose_needle(volume: CTVolume) -> tuple[Candidate, float]:
+def choose_needle(
+    volume: CTVolume, excess: NDArray[np.float32] | None = None
+) -> tuple[Candidate, float]:
     """The needle-shaped candidate and the level it was found at (or NeedleNotFoundError)."""
-    levels, floor = threshold_levels(volume.hu)
+    if excess is None:
+        excess = thin_structure_excess(volume)
+    levels, floor = threshold_levels(excess)
     name = _name(volume)
     if not levels:
         raise NeedleNotFoundError(
-            f"{name}: no needle: nothing in the volume is brighter than tissue and bone "
-            f"(floor {floor:.0f} HU)"
+            f"{name}: no needle: no thin structure stands out of its surroundings by more than "
+            f"the noise floor ({floor:.0f} HU)"
         )
     best_rejected: Candidate | None = None
     for level in levels:
-        cands = find_candidates(volume, level)
+        cands = find_candidates(volume, level, excess)
         needles = sorted((c for c in cands if c.is_needle_like), key=lambda c: -c.score)
         if needles:
             if len(needles) > 1 and needles[1].score >= AMBIGUITY_RATIO * needles[0].score:
@@ -291,10 +358,11 @@ def _perp_basis(axis: FloatArray, normal: FloatArray) -> tuple[FloatArray, Float
 class _Box:
     points_mm: FloatArray  # (M, 3)
     hu: FloatArray  # (M,)
+    excess: FloatArray  # (M,) thin-structure excess
     voxels: NDArray[np.int64]
 
 
-def _box(volume: CTVolume, cand: Candidate, margin_mm: float) -> _Box:
+def _box(volume: CTVolume, excess: NDArray[np.float32], cand: Candidate, margin_mm: float) -> _Box:
     lo_mm = cand.points_mm.min(axis=0) - margin_mm
     hi_mm = cand.points_mm.max(axis=0) + margin_mm
     corners = np.array(
@@ -322,8 +390,10 @@ def _box(volume: CTVolume, cand: Candidate, margin_mm: float) -> _Box:
         axis=-1,
     ).reshape(-1, 3)
     pts = volume.voxel_to_patient(grid.astype(np.float64))
-    hu = volume.hu[lo[0] : hi[0] + 1, lo[1] : hi[1] + 1, lo[2] : hi[2] + 1].reshape(-1)
-    return _Box(pts, hu.astype(np.float64), grid.astype(np.int64))
+    region = (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1), slice(lo[2], hi[2] + 1))
+    hu = volume.hu[region].reshape(-1).astype(np.float64)
+    ex = excess[region].reshape(-1).astype(np.float64)
+    return _Box(pts, hu, ex, grid.astype(np.int64))
 
 
 @dataclass(frozen=True)
@@ -391,6 +461,7 @@ def _refine_axis(
     box: _Box,
     point: FloatArray,
     direction: FloatArray,
+    cand_points_mm: FloatArray,
     iterations: int = 4,
     clip_top_hu: float | None = None,
 ) -> _AxisFit:
@@ -423,14 +494,15 @@ def _refine_axis(
         edges = np.arange(t_min, t_max + section, section)
         bins = np.clip(np.digitize(t, edges) - 1, 0, len(edges) - 2)
         n_bins = len(edges) - 1
-        bg_vox = _planar_background(box.hu, bins, n_bins, shell, u, v)
-        excess = box.hu - bg_vox
+        # the top-hat leaves a small smooth residual (noise floor, edges): remove it per section
+        excess = box.excess - _planar_background(box.excess, bins, n_bins, shell, u, v)
         if clip_top_hu is not None:
             # A clipped scanner caps the needle's excess at (clip - background), which differs
             # between the air and the tissue the needle crosses; cap it everywhere at the lowest
             # of those so every section's profile has the same shape (and the same small
             # sampling bias): otherwise the bias changes along the needle and tilts the axis.
-            excess = np.minimum(excess, clip_top_hu - float(np.percentile(bg_vox[tube], 75.0)))
+            under = (box.hu - box.excess)[tube]
+            excess = np.minimum(excess, clip_top_hu - float(np.percentile(under, 75.0)))
         w = np.where(tube, excess, 0.0)
         sw = np.asarray(np.bincount(bins, weights=w, minlength=n_bins), dtype=np.float64)
         swu = np.bincount(bins, weights=w * u, minlength=n_bins)
@@ -465,7 +537,10 @@ def _refine_axis(
         cov = var_u * xtwx_inv[0, 0] * np.outer(e1, e1) + var_v * xtwx_inv[0, 0] * np.outer(e2, e2)
         dir_se = float(np.sqrt((var_u + var_v) * xtwx_inv[1, 1] / 2.0))
         # longitudinal ends at half of the plateau
-        t_lo, t_hi = _half_max_ends(t_sec, sw, plateau)
+        t_cand = (cand_points_mm - fit_point) @ fit_dir
+        t_lo, t_hi = _half_max_ends(
+            t_sec, sw, plateau, (float(t_cand.min()) - 3.0, float(t_cand.max()) + 3.0)
+        )
         shift = float(np.linalg.norm(new_point - fit_point)) + float(
             np.linalg.norm(new_dir - fit_dir)
         )
@@ -477,14 +552,27 @@ def _refine_axis(
     return _AxisFit(fit_point, fit_dir, t_lo, t_hi, cov, dir_se, weights)
 
 
-def _half_max_ends(centres: FloatArray, sw: FloatArray, plateau: float) -> tuple[float, float]:
+def _half_max_ends(
+    centres: FloatArray, sw: FloatArray, plateau: float, t_range: tuple[float, float]
+) -> tuple[float, float]:
     """Where the longitudinal profile ``sw`` (at section positions ``centres``) crosses half of
-    its plateau, at each end, by linear interpolation."""
+    its plateau at each end, by linear interpolation.
+
+    Only the longest run of sections above half within ``t_range`` (the thresholded needle's own
+    extent plus a margin) counts, so anatomy touching the tip (a rib edge) does not lengthen it.
+    """
     half = 0.5 * plateau
-    above = np.flatnonzero(sw >= half)
-    if above.size == 0:
+    inside = (centres >= t_range[0]) & (centres <= t_range[1])
+    above = (sw >= half) & inside
+    if not above.any():
         return float(centres[0]), float(centres[-1])
-    i, j = int(above[0]), int(above[-1])
+    # longest run of consecutive sections above half
+    idx = np.flatnonzero(above)
+    breaks = np.flatnonzero(np.diff(idx) > 1)
+    starts = np.concatenate([[0], breaks + 1])
+    stops = np.concatenate([breaks, [idx.size - 1]])
+    longest = int(np.argmax(stops - starts))
+    i, j = int(idx[starts[longest]]), int(idx[stops[longest]])
 
     def cross(k_out: int, k_in: int) -> float:
         if k_out < 0 or k_out >= len(sw):
@@ -587,13 +675,14 @@ def measure_needle(
     NeedleNotFoundError
         no needle-shaped object, or two equally needle-like objects.
     """
-    cand, level = choose_needle(volume)
+    excess = thin_structure_excess(volume)
+    cand, level = choose_needle(volume, excess)
     warnings: list[str] = []
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
-    box = _box(volume, cand, margin)
+    box = _box(volume, excess, cand, margin)
     clip_top = saturation_level(volume)
-    fit = _refine_axis(volume, box, cand.centre_mm, cand.axis, clip_top_hu=clip_top)
+    fit = _refine_axis(volume, box, cand.centre_mm, cand.axis, cand.points_mm, clip_top_hu=clip_top)
     p_lo = fit.point + fit.t_lo * fit.direction
     p_hi = fit.point + fit.t_hi * fit.direction
     direction = fit.direction
@@ -637,7 +726,8 @@ def measure_needle(
             "and z may be biased"
         )
     if clip_top is not None:
-        n_sat = int(np.sum(cand.hu >= clip_top - 0.5))
+        vx = cand.voxels
+        n_sat = int(np.sum(volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]] >= clip_top - 0.5))
         if n_sat:
             warnings.append(f"{n_sat} needle voxels saturated at {clip_top:.0f} HU (clipped)")
     return NeedleMeasurement(

@@ -48,15 +48,17 @@ def geometry(
 
 
 @pytest.mark.parametrize(
-    ("thickness", "ssp", "z_tol"),
+    ("thickness", "ssp", "z_tol", "dir_tol"),
     [
-        (1.0, "gaussian", 0.05),
-        (2.5, "gaussian", 0.2),
-        (2.5, "triangle", 0.3),
-        (5.0, "gaussian", 0.4),
+        (1.0, "gaussian", 0.05, 0.1),
+        (2.5, "gaussian", 0.2, 0.1),
+        (2.5, "triangle", 0.3, 0.1),
+        (5.0, "gaussian", 0.4, 0.2),
     ],
 )
-def test_vertical_needle_z_tip_and_direction(thickness: float, ssp: str, z_tol: float) -> None:
+def test_vertical_needle_z_tip_and_direction(
+    thickness: float, ssp: str, z_tol: float, dir_tol: float
+) -> None:
     rng = np.random.default_rng(int(thickness * 10))
     errors = []
     for k in range(4):
@@ -72,7 +74,7 @@ def test_vertical_needle_z_tip_and_direction(thickness: float, ssp: str, z_tol: 
         errors.append(m.z_ct_mm - z_true)
         assert np.linalg.norm(m.tip_mm - needle.tip) < 0.6
         assert np.linalg.norm(m.root_mm - needle.root) < 0.6
-        assert angle_error_deg(m.direction, needle.direction) < 0.1
+        assert angle_error_deg(m.direction, needle.direction) < dir_tol
         assert m.length_mm == pytest.approx(needle.length_mm, abs=1.0)
     assert float(np.sqrt(np.mean(np.square(errors)))) < z_tol
 

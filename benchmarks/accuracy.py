@@ -1,0 +1,257 @@
+"""Accuracy of the detector and the calibrator on synthetic sweeps (prints a table).
+
+Each row is one offset sweep (11 scans, y_W = 0..200 mm) rendered by needlect's phantom with
+known truth, measured by ``needlect.detect.measure_needle`` and fitted by
+``needlect.calibrate.fit_sweep`` with both methods:
+
+* ``θ sub`` / ``θ paper``: |θ_r error| in degrees of the sub-slice and the paper's slice rule;
+* ``z rms``: RMS of ``z_ct_mm`` − truth over the scans (mm);
+* ``dir max``: worst axis direction error (degrees); ``tip max``: worst tip error (mm);
+* ``eq24 max``: worst |eq. 24 angle error − true angle error| (degrees);
+* ``rule``: scans where the paper's rule picked the slice nearest the true z, of those where
+  that is unambiguous (the two nearest slices differ by more than 20 % of the spacing).
+
+Then 100 random phantoms with clutter (random geometry, needle pose, specks, noise, clipping,
+streaks) count detector failures.
+
+Rendering happens in memory (no DICOM round trip, which only adds HU quantisation of 1 HU).
+
+    .venv/bin/python benchmarks/accuracy.py            # the full matrix (a few minutes)
+    .venv/bin/python benchmarks/accuracy.py --quick    # a handful of rows
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from needlect.calibrate import angle_error_deg, fit_sweep
+from needlect.detect import measure_needle
+from needlect.errors import NeedleNotFoundError
+from needlect.synth.phantom import Needle, ScanGeometry, Sphere, body_clutter
+from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.study import offset_sweep_plan
+
+DOWN = np.array([0.0, 1.0, 0.0])
+
+
+@dataclass(frozen=True)
+class Case:
+    theta_r_deg: float
+    thickness_mm: float
+    spacing_mm: float
+    noise_hu: float = 20.0
+    clip: str = "12bit"
+    ssp: str = "gaussian"
+    streaks: bool = False
+    tilt_deg: float = 0.0
+    rows: int = 256
+    pixel_mm: float = 1.0
+    seed: int = 0
+
+    @property
+    def label(self) -> str:
+        extra = []
+        if self.clip != "12bit":
+            extra.append("unclipped")
+        if self.streaks:
+            extra.append("streaks")
+        if self.tilt_deg:
+            extra.append(f"tilt {self.tilt_deg:+.0f}°")
+        if self.rows != 256:
+            extra.append(f"{self.rows}px@{self.pixel_mm}")
+        return (
+            f"θ={self.theta_r_deg:+6.2f} T={self.thickness_mm:.1f} Δ={self.spacing_mm:.2f} "
+            f"{self.ssp[:5]:5s} σ={self.noise_hu:2.0f} {' '.join(extra)}"
+        )
+
+
+def run_case(case: Case) -> dict[str, float]:
+    n_slices = max(8, math.ceil(24.0 / case.spacing_mm))
+    if case.tilt_deg:
+        n_slices = max(n_slices, math.ceil(60.0 / case.spacing_mm))
+    plan = offset_sweep_plan(
+        case.theta_r_deg,
+        rows=case.rows,
+        cols=case.rows,
+        pixel_mm=case.pixel_mm,
+        thickness_mm=case.thickness_mm,
+        spacing_mm=case.spacing_mm,
+        n_slices=n_slices,
+        tilt_deg=case.tilt_deg,
+        seed=case.seed,
+    )
+    opts = RenderOptions(
+        ssp=case.ssp,  # type: ignore[arg-type]
+        noise_hu=case.noise_hu,
+        clip=case.clip,  # type: ignore[arg-type]
+        streaks=case.streaks,
+    )
+    y, z_sub, z_paper, z_err, dir_err, tip_err, eq24_err = [], [], [], [], [], [], []
+    rule_ok = rule_n = 0
+    for k, scan in enumerate(plan.scans):
+        needle = scan.needles[0]
+        vol = render_volume(
+            scan.geometry,
+            needle,
+            plan.clutter,
+            RenderOptions(**{**opts.__dict__, "seed": case.seed * 100 + k}),
+        )
+        m = measure_needle(vol, ideal_direction=DOWN)
+        z_true = float(needle.midpoint_mm[2])
+        y.append(float(scan.manifest["y_w_mm"]))  # type: ignore[arg-type]
+        z_sub.append(m.z_ct_mm)
+        z_paper.append(m.z_ct_slice_mm)
+        z_err.append(m.z_ct_mm - z_true)
+        dir_err.append(angle_error_deg(m.direction, needle.direction))
+        tip_err.append(float(np.linalg.norm(m.tip_mm - needle.tip)))
+        eq24_err.append(
+            abs(angle_error_deg(m.direction, DOWN) - angle_error_deg(needle.direction, DOWN))
+        )
+        # the paper's rule: nearest slice plane (along z at the needle) where unambiguous
+        if not case.tilt_deg:
+            centres = vol.slice_origins_mm[:, 2]
+            dist = np.sort(np.abs(centres - z_true))
+            if dist[1] - dist[0] > 0.2 * case.spacing_mm:
+                rule_n += 1
+                rule_ok += int(m.slice_index == int(np.argmin(np.abs(centres - z_true))))
+    truth = case.theta_r_deg
+    sub = fit_sweep(y, z_sub)
+    paper = fit_sweep(y, z_paper)
+    return {
+        "theta_sub": abs(sub.theta_r_deg - truth),
+        "theta_paper": abs(paper.theta_r_deg - truth),
+        "z_rms": float(np.sqrt(np.mean(np.square(z_err)))),
+        "dir_max": max(dir_err),
+        "tip_max": max(tip_err),
+        "eq24_max": max(eq24_err),
+        "rule_ok": rule_ok,
+        "rule_n": rule_n,
+    }
+
+
+def matrix(quick: bool) -> list[Case]:
+    if quick:
+        return [
+            Case(-10.08, 1.0, 1.0),
+            Case(-10.08, 2.5, 2.5),
+            Case(-10.08, 5.0, 5.0),
+            Case(0.3, 2.5, 2.5, seed=1),
+        ]
+    cases: list[Case] = []
+    thetas = [-15.0, -10.08, -3.0, -0.2, 0.05, 4.0, 15.0]
+    seed = 0
+    for t in (1.0, 2.5, 5.0):
+        for spacing in (t, 0.5 * t, 1.25 * t):  # contiguous, overlapping, gapped
+            for ssp in ("gaussian", "triangle"):
+                seed += 1
+                theta = thetas[seed % len(thetas)]
+                noise = (10.0, 20.0, 40.0)[seed % 3]
+                cases.append(Case(theta, t, spacing, noise_hu=noise, ssp=ssp, seed=seed))
+        cases.append(Case(thetas[seed % 7], t, t, clip="none", seed=seed + 50))
+        cases.append(Case(thetas[(seed + 3) % 7], t, t, streaks=True, seed=seed + 60))
+        cases.append(Case(-10.08, t, t, ssp="rect", seed=seed + 70))
+    for tilt in (-20.0, 20.0):
+        cases.append(Case(-10.08, 2.5, 2.5, tilt_deg=tilt, seed=90 + int(tilt)))
+    cases.append(Case(-10.08, 2.5, 2.5, rows=512, pixel_mm=0.8, seed=99))
+    return cases
+
+
+def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str]]:
+    rng = np.random.default_rng(seed)
+    failures: list[str] = []
+    for i in range(n):
+        thickness = float(rng.choice([1.0, 1.25, 2.5, 3.0, 5.0]))
+        spacing = thickness * float(rng.choice([0.5, 1.0, 1.0, 1.2]))
+        tilt = float(rng.choice([0.0, 0.0, 0.0, rng.uniform(-20, 20)]))
+        geo = ScanGeometry(
+            rows=192,
+            cols=192,
+            pixel_mm=(1.0, 1.0),
+            slice_thickness_mm=thickness,
+            slice_spacing_mm=spacing,
+            n_slices=math.ceil(40.0 / spacing),
+            z_start_mm=-20.0,
+            gantry_tilt_deg=tilt,
+        )
+        phi_a = math.radians(rng.uniform(-80, 80))
+        phi_b = math.radians(rng.uniform(-10, 10))
+        direction = np.array(
+            [math.sin(phi_a), math.cos(phi_a) * math.cos(phi_b), math.cos(phi_a) * math.sin(phi_b)]
+        )
+        tip = np.array([rng.uniform(-25, 25), rng.uniform(-20, 10), rng.uniform(-3, 3)])
+        length = float(rng.uniform(40, 70))
+        needle = Needle.from_tip_direction(
+            tip, direction, length, diameter_mm=float(rng.choice([0.9, 1.27, 1.65]))
+        )
+        specks = tuple(
+            Sphere(
+                (
+                    float(rng.uniform(-50, 50)),
+                    float(rng.uniform(-30, 40)),
+                    float(rng.uniform(-8, 8)),
+                ),
+                float(rng.uniform(0.5, 2.0)),
+            )
+            for _ in range(int(rng.integers(0, 4)))
+        )
+        clutter = body_clutter(half_width_mm=85.0, half_height_mm=65.0, fat_mm=10.0, specks=specks)
+        opts = RenderOptions(
+            ssp=str(rng.choice(["gaussian", "triangle"])),  # type: ignore[arg-type]
+            noise_hu=float(rng.uniform(10, 40)),
+            clip=str(rng.choice(["12bit", "12bit", "extended"])),  # type: ignore[arg-type]
+            streaks=bool(rng.random() < 0.3),
+            seed=i,
+        )
+        vol = render_volume(geo, needle, clutter, opts)
+        try:
+            m = measure_needle(vol, ideal_direction=direction)
+        except NeedleNotFoundError as exc:
+            failures.append(f"phantom {i}: {exc}")
+            continue
+        err = angle_error_deg(m.direction, direction)
+        tip_err = float(np.linalg.norm(m.tip_mm - needle.tip))
+        if err > 1.0 or tip_err > 3.0:
+            failures.append(
+                f"phantom {i}: wrong needle (direction {err:.2f}°, tip {tip_err:.1f} mm)"
+            )
+    return n - len(failures), failures
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="a handful of rows")
+    parser.add_argument("--phantoms", type=int, default=100, help="random phantoms (0: skip)")
+    args = parser.parse_args(argv)
+    header = (
+        f"{'case':58s} {'θ sub°':>7s} {'θ paper°':>8s} {'z rms':>6s} {'dir max°':>8s} "
+        f"{'tip max':>7s} {'eq24 max':>8s} {'rule':>6s}"
+    )
+    print(header)
+    print("-" * len(header))
+    t0 = time.time()
+    for case in matrix(args.quick):
+        r = run_case(case)
+        print(
+            f"{case.label:58s} {r['theta_sub']:7.4f} {r['theta_paper']:8.4f} {r['z_rms']:6.3f} "
+            f"{r['dir_max']:8.4f} {r['tip_max']:7.2f} {r['eq24_max']:8.4f} "
+            f"{int(r['rule_ok']):>2d}/{int(r['rule_n']):<2d}",
+            flush=True,
+        )
+    if args.phantoms:
+        ok, failures = random_phantoms(args.phantoms if not args.quick else 10)
+        total = ok + len(failures)
+        print(f"\nrandom phantoms with clutter: {ok}/{total} measured correctly")
+        for f in failures:
+            print(f"  {f}")
+    print(f"\n({time.time() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
