@@ -25,7 +25,7 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 venv: $(VENV)/.installed-run
 
 demo: $(VENV)/.installed-run
-	$(BIN)/needlect inspect $(DEMO_STUDY)
+	$(BIN)/needlect calibrate $(DEMO_STUDY) --out $(DEMO_OUT) --rrd $(DEMO_OUT)/calibration.rrd
 
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .

@@ -67,6 +67,11 @@ def atomic_path(destination: str | Path) -> Iterator[Path]:
         ) from None
     os.close(fd)
     tmp = Path(tmp_name)
+    # mkstemp creates the file 0600; a result file gets the ordinary permissions (umask applies)
+    umask = os.umask(0)
+    os.umask(umask)
+    with contextlib.suppress(OSError):
+        tmp.chmod(0o666 & ~umask)
     try:
         yield tmp
         with tmp.open("rb+") as fh:

@@ -85,3 +85,12 @@ def test_provenance_hashes_inputs(tmp_path: Path) -> None:
     )
     assert prov["input_sha256"] == {"scan/a": hashlib.sha256(b"abc").hexdigest()}
     assert prov["command"][:2] == ["needlect", "calibrate"]
+
+
+def test_result_files_get_ordinary_permissions(tmp_path: Path) -> None:
+    umask = os.umask(0o022)
+    try:
+        dest = write_json_atomic(tmp_path / "r.json", {})
+    finally:
+        os.umask(umask)
+    assert dest.stat().st_mode & 0o777 == 0o644
