@@ -905,10 +905,14 @@ class CalibrationRecording:
                     end=rrb.TimeRangeBoundary.absolute(seq=t_range[1]),
                 )
             )
+        # the legend in the corner the fitted line stays away from
+        rising = result.fit is None or result.fit.slope >= 0.0
+        legend = rrb.Corner2D.RightBottom if rising else rrb.Corner2D.RightTop
         plots = rrb.Horizontal(
             rrb.TimeSeriesView(
                 origin="sweep",
                 name=f"z_CT (mm) vs y_W ({axis_unit})",
+                plot_legend=legend,
                 axis_x=x_axis,
                 axis_y=None if z_range is None else rrb.ScalarAxis(range=z_range),
             ),
