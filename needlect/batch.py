@@ -1,0 +1,676 @@
+"""Reprocess a whole archive of studies: find them, run each one, write a summary table.
+
+:func:`find_studies` finds every study (a folder holding ``study.toml``) under a root; a study's
+sub-folders belong to it and are not searched further.  :func:`run_batch` runs every study on an
+executor (in this process, a pool of worker processes, or a Dask distributed cluster) and
+calls back as each one finishes; :func:`write_summary` writes the table (CSV and Parquet).
+
+Layout of the output folder ``OUT`` (default ``ROOT/needlect-batch``)::
+
+    OUT/summary.csv, OUT/summary.parquet     one row per study (see SUMMARY_COLUMNS)
+    OUT/<study path under ROOT>/calibration.json   (offset-sweep; or verification.json)
+    OUT/<study path under ROOT>/calibration.rrd    (with --rrd)
+    OUT/<study path under ROOT>/batch-state.json   fingerprint of the inputs and the summary row
+
+A study that fails (invalid input, a needle that cannot be measured, even an unexpected error)
+does not stop the batch: its row carries the error.  Every file is written atomically
+(:mod:`needlect.report`) and ``batch-state.json`` last, so a batch killed half way leaves no
+half-written file and the next run redoes only the studies without a complete state.
+
+**Resuming.**  A study is skipped when ``batch-state.json`` holds the same *fingerprint* as now:
+the needlect version, the options that change the result, the manifest's SHA-256, and the size
+and modification time (ns) of every file under the study folder (except the study's own
+``needlect/`` output folder of ``needlect calibrate`` and the batch output folder).  A study
+that crashed with an unexpected error gets no state and is rerun.  ``force=True`` reruns all.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import time
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Literal
+
+from needlect import __version__
+from needlect.errors import (
+    EXIT_INVALID_INPUT,
+    EXIT_MEASUREMENT_FAILED,
+    EXIT_OK,
+    InvalidInputError,
+    NeedlectError,
+)
+from needlect.manifest import MANIFEST_NAME
+
+DEFAULT_OUT_NAME = "needlect-batch"
+STATE_NAME = "batch-state.json"
+#: The single-study commands' default output folder inside a study; not an input.
+STUDY_OUTPUT_NAME = "needlect"
+#: Exit code of a study that raised an unexpected (non-needlect) error: a bug, please report it.
+EXIT_INTERNAL_ERROR = 1
+#: How long to try to reach a Dask scheduler before giving up (seconds).
+DASK_CONNECT_TIMEOUT_S = 10.0
+
+Status = Literal["ok", "failed", "invalid", "error"]
+_STATUS_OF_EXIT = {
+    EXIT_OK: "ok",
+    EXIT_MEASUREMENT_FAILED: "failed",
+    EXIT_INVALID_INPUT: "invalid",
+}
+
+
+# --------------------------------------------------------------------------- discovery
+
+
+def find_studies(root: str | Path, *, exclude: Sequence[str | Path] = ()) -> list[Path]:
+    """Every folder under ``root`` (``root`` included) holding a ``study.toml``, sorted.
+
+    Parameters
+    ----------
+    root:
+        the archive folder.
+    exclude:
+        folders not to search (e.g. the batch's own output folder).
+
+    Returns
+    -------
+    list of Path
+        study folders, sorted by their path relative to ``root``.  The folders inside a study
+        are its scans, so the search does not descend into a study.
+
+    Raises
+    ------
+    InvalidInputError
+        when ``root`` is not a folder.
+    """
+    base = Path(root)
+    if not base.is_dir():
+        raise InvalidInputError(f"{base}: no such folder")
+    skip = {Path(e).resolve() for e in exclude}
+    found: list[Path] = []
+    for here, dirs, files in os.walk(base, followlinks=False):
+        path = Path(here)
+        if MANIFEST_NAME in files:
+            found.append(path)
+            dirs[:] = []
+            continue
+        dirs[:] = sorted(
+            d for d in dirs if not d.startswith(".") and (path / d).resolve() not in skip
+        )
+    return sorted(found, key=lambda p: p.relative_to(base).as_posix())
+
+
+def study_key(root: Path, study: Path) -> str:
+    """The study's path relative to ``root`` (POSIX), or its folder name for ``root`` itself."""
+    rel = study.resolve().relative_to(root.resolve()).as_posix()
+    return study.resolve().name if rel == "." else rel
+
+
+# --------------------------------------------------------------------------- fingerprint
+
+
+def input_fingerprint(
+    study_dir: Path, *, options: dict[str, Any], exclude: Sequence[Path] = ()
+) -> dict[str, Any]:
+    """What a study's result depends on: version, options, manifest hash, file sizes/mtimes.
+
+    Files are listed relative to ``study_dir``; the study's ``needlect/`` output folder and the
+    folders in ``exclude`` are left out.
+    """
+    from needlect.report import sha256_file
+
+    skip = {p.resolve() for p in exclude} | {(study_dir / STUDY_OUTPUT_NAME).resolve()}
+    files: dict[str, list[int]] = {}
+    for here, dirs, names in os.walk(study_dir, followlinks=False):
+        path = Path(here)
+        dirs[:] = sorted(d for d in dirs if (path / d).resolve() not in skip)
+        for name in names:
+            f = path / name
+            try:
+                st = f.stat()
+            except OSError:
+                continue
+            files[f.relative_to(study_dir).as_posix()] = [st.st_size, st.st_mtime_ns]
+    manifest = study_dir / MANIFEST_NAME
+    return {
+        "needlect_version": __version__,
+        "options": dict(sorted(options.items())),
+        "manifest_sha256": sha256_file(manifest) if manifest.is_file() else None,
+        "files": dict(sorted(files.items())),
+    }
+
+
+# --------------------------------------------------------------------------- one study
+
+
+@dataclass(frozen=True)
+class StudyJob:
+    """One study to run: where it is, where its results go, and how to run it."""
+
+    key: str
+    study_dir: str
+    out_dir: str
+    method: str = "subslice"
+    exclude_outliers: bool = False
+    rrd: bool = False
+    force: bool = False
+    exclude: tuple[str, ...] = ()
+    argv: tuple[str, ...] = ()
+
+    @property
+    def options(self) -> dict[str, Any]:
+        """The options that change a study's result (part of its fingerprint)."""
+        return {"method": self.method, "exclude_outliers": self.exclude_outliers, "rrd": self.rrd}
+
+
+#: Columns of the summary table, in order.
+SUMMARY_COLUMNS = (
+    "path",
+    "kind",
+    "status",
+    "exit_code",
+    "theta_r_deg",
+    "theta_r_ci95_lo_deg",
+    "theta_r_ci95_hi_deg",
+    "max_angle_error_deg",
+    "max_position_error_mm",
+    "verdict",
+    "n_scans",
+    "n_failed_scans",
+    "n_warnings",
+    "error",
+    "skipped",
+    "seconds",
+    "result",
+)
+
+
+@dataclass(frozen=True)
+class StudyOutcome:
+    """One row of the batch summary (see :data:`SUMMARY_COLUMNS`).
+
+    ``status`` is ``ok``, ``failed`` (valid input, a measurement or the fit failed: exit 3),
+    ``invalid`` (the input cannot be used: exit 2) or ``error`` (an unexpected error: exit 1).
+    ``verdict`` is ``pass``/``fail`` against the study's tolerances (eq. 24/25), or empty when
+    nothing could be judged.  ``result`` is the result JSON relative to the batch output folder.
+    """
+
+    path: str
+    kind: str | None
+    status: Status
+    exit_code: int
+    theta_r_deg: float | None = None
+    theta_r_ci95_lo_deg: float | None = None
+    theta_r_ci95_hi_deg: float | None = None
+    max_angle_error_deg: float | None = None
+    max_position_error_mm: float | None = None
+    verdict: str | None = None
+    n_scans: int | None = None
+    n_failed_scans: int | None = None
+    n_warnings: int = 0
+    error: str | None = None
+    skipped: bool = False
+    seconds: float = 0.0
+    result: str | None = None
+
+    def to_row(self) -> dict[str, Any]:
+        """The summary row (plain Python values)."""
+        return {name: getattr(self, name) for name in SUMMARY_COLUMNS}
+
+    @classmethod
+    def from_row(cls, row: dict[str, Any]) -> StudyOutcome:
+        """Inverse of :meth:`to_row` (unknown keys ignored)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in row.items() if k in names})
+
+
+def _max(values: Sequence[Any]) -> float | None:
+    vals = [float(v) for v in values if v is not None]
+    return max(vals) if vals else None
+
+
+def outcome_from_result(
+    key: str, doc: dict[str, Any], exit_code: int, seconds: float, result: str | None
+) -> StudyOutcome:
+    """The summary row of a finished study from its result JSON (calibration or verification)."""
+    scans = doc.get("scans") or []
+    n_failed = sum(1 for s in scans if s.get("error"))
+    n_warn = sum(len(s.get("warnings") or []) for s in scans) + len(doc.get("warnings") or [])
+    ci = doc.get("theta_r_ci95_deg") or [None, None]
+    errors = [s.get("error") for s in scans if s.get("error")]
+    if doc.get("fit_error"):
+        errors.append(doc["fit_error"])
+    if doc.get("error"):
+        errors.append(doc["error"])
+    max_angle = doc.get("max_angle_error_deg")
+    if max_angle is None:
+        max_angle = _max([s.get("angle_error_deg") for s in scans])
+    verdict: str | None = None
+    if "within_tolerance" in doc and doc["within_tolerance"] is not None:
+        verdict = "pass" if doc["within_tolerance"] else "fail"
+    else:
+        judged = [s.get("within_angle_tolerance") for s in scans]
+        judged = [j for j in judged if j is not None]
+        if judged and exit_code == EXIT_OK:
+            verdict = "pass" if all(judged) else "fail"
+        elif judged and not all(judged):
+            verdict = "fail"
+    return StudyOutcome(
+        path=key,
+        kind=doc.get("kind"),
+        status=_STATUS_OF_EXIT.get(exit_code, "error"),  # type: ignore[arg-type]
+        exit_code=exit_code,
+        theta_r_deg=doc.get("theta_r_deg"),
+        theta_r_ci95_lo_deg=ci[0],
+        theta_r_ci95_hi_deg=ci[1],
+        max_angle_error_deg=max_angle,
+        max_position_error_mm=doc.get("max_position_error_mm"),
+        verdict=verdict,
+        n_scans=len(scans) if scans else doc.get("n_scans"),
+        n_failed_scans=n_failed,
+        n_warnings=n_warn,
+        error="; ".join(errors) if errors else None,
+        seconds=round(seconds, 3),
+        result=result,
+    )
+
+
+def _read_state(path: Path) -> dict[str, Any] | None:
+    import json
+
+    try:
+        state = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return state if isinstance(state, dict) else None
+
+
+def _kind_of(study_dir: Path) -> str | None:
+    from needlect.manifest import load_study
+
+    try:
+        return load_study(study_dir).kind
+    except NeedlectError:
+        return None
+
+
+def _run_calibration(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
+    from dataclasses import replace
+
+    from needlect.pipeline import calibrate_study, input_files
+    from needlect.report import dumps, provenance, write_text_atomic
+
+    rrd_path = out_dir / "calibration.rrd" if job.rrd else None
+    recording = None
+    if rrd_path is not None:
+        from needlect.review import CalibrationRecording
+
+        recording = CalibrationRecording(rrd_path=rrd_path)
+    try:
+        result = calibrate_study(
+            job.study_dir,
+            method=job.method,  # type: ignore[arg-type]
+            exclude_outliers=job.exclude_outliers,
+            observer=recording.observe if recording is not None else None,
+        )
+        options = {**job.options, "out": str(out_dir), "rrd": str(rrd_path) if rrd_path else None}
+        result = replace(
+            result,
+            provenance=provenance(
+                argv=job.argv,
+                options=options,
+                manifest_path=result.study.manifest_path,
+                manifest_sha256=result.study.manifest_sha256,
+                input_files=input_files(result),
+                root=result.study.root,
+            ),
+        )
+        if recording is not None:
+            recording.finish(result)
+    except BaseException:
+        if recording is not None:
+            recording.abort()
+        raise
+    doc = result.to_dict()
+    write_text_atomic(out_dir / "calibration.json", dumps(doc))
+    written = ["calibration.json"] + (["calibration.rrd"] if rrd_path else [])
+    return doc, EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
+
+
+def _run_verification(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
+    from needlect import pipeline
+
+    verify_study = getattr(pipeline, "verify_study", None)
+    if verify_study is None:
+        raise InvalidInputError(
+            f"{job.study_dir}: verification studies are not supported by `needlect batch` yet "
+            "(needlect.pipeline.verify_study is missing)"
+        )
+    raise InvalidInputError("unreachable")  # pragma: no cover  (switched on with verify_study)
+
+
+def run_study(job: StudyJob) -> StudyOutcome:
+    """Run one study (calibrate or verify by its kind), write its results, return its row.
+
+    Never raises for a study's own failure: invalid input, a failed measurement and even an
+    unexpected exception become the row's ``status``/``error``.  Skips the study (returning its
+    stored row with ``skipped=True``) when its fingerprint is unchanged and ``job.force`` is off.
+    """
+    t0 = time.perf_counter()
+    study_dir = Path(job.study_dir)
+    out_dir = Path(job.out_dir)
+    state_path = out_dir / STATE_NAME
+    try:
+        fingerprint = input_fingerprint(
+            study_dir, options=job.options, exclude=[Path(e) for e in job.exclude]
+        )
+    except OSError as exc:
+        return StudyOutcome(
+            job.key, None, "invalid", EXIT_INVALID_INPUT, error=f"{study_dir}: {exc}"
+        )
+    if not job.force:
+        state = _read_state(state_path)
+        if state is not None and state.get("fingerprint") == fingerprint:
+            try:
+                stored = StudyOutcome.from_row(dict(state.get("outcome") or {}))
+            except TypeError:  # a state from another version of the row: rerun
+                stored = None
+            written_before = state.get("written") or []
+            if stored is not None and all((out_dir / f).is_file() for f in written_before):
+                return StudyOutcome(**{**asdict(stored), "skipped": True})
+    kind = _kind_of(study_dir)
+    written: list[str] = []
+    try:
+        if kind in (None, "offset-sweep"):
+            doc, code, written = _run_calibration(job, out_dir)
+        else:
+            doc, code, written = _run_verification(job, out_dir)
+        rel = (Path(job.key) / written[0]).as_posix() if written else None
+        outcome = outcome_from_result(job.key, doc, code, time.perf_counter() - t0, rel)
+    except NeedlectError as exc:
+        outcome = StudyOutcome(
+            job.key,
+            kind,
+            _STATUS_OF_EXIT.get(exc.exit_code, "error"),  # type: ignore[arg-type]
+            exc.exit_code,
+            error=str(exc),
+            seconds=round(time.perf_counter() - t0, 3),
+        )
+    except Exception as exc:  # a bug: record it, do not store a state (rerun next time)
+        tb = traceback.format_exception_only(type(exc), exc)[-1].strip()
+        return StudyOutcome(
+            job.key,
+            kind,
+            "error",
+            EXIT_INTERNAL_ERROR,
+            error=f"unexpected error: {tb}",
+            seconds=round(time.perf_counter() - t0, 3),
+        )
+    from needlect.report import write_json_atomic
+
+    try:
+        write_json_atomic(
+            state_path,
+            {"fingerprint": fingerprint, "outcome": outcome.to_row(), "written": written},
+        )
+    except InvalidInputError as exc:
+        outcome = StudyOutcome(**{**asdict(outcome), "error": f"{outcome.error or ''} {exc}"})
+    return outcome
+
+
+# --------------------------------------------------------------------------- executors
+
+
+@dataclass
+class BatchResult:
+    """Every study's row (in the order of the studies) and the batch's exit code."""
+
+    outcomes: list[StudyOutcome] = field(default_factory=list)
+
+    @property
+    def exit_code(self) -> int:
+        """1 if any study hit an unexpected error, else 2 if any was invalid input, else 3 if
+        any measurement failed, else 0."""
+        codes = {o.exit_code for o in self.outcomes}
+        for code in (EXIT_INTERNAL_ERROR, EXIT_INVALID_INPUT, EXIT_MEASUREMENT_FAILED):
+            if code in codes:
+                return code
+        return EXIT_OK
+
+    @property
+    def failed(self) -> list[StudyOutcome]:
+        """The rows of the studies that did not succeed."""
+        return [o for o in self.outcomes if o.exit_code != EXIT_OK]
+
+
+def plan_jobs(
+    root: str | Path,
+    out: str | Path | None = None,
+    *,
+    method: str = "subslice",
+    exclude_outliers: bool = False,
+    rrd: bool = False,
+    force: bool = False,
+    argv: Sequence[str] = (),
+) -> tuple[Path, list[StudyJob]]:
+    """The output folder (default ``ROOT/needlect-batch``) and one job per study under ``root``."""
+    base = Path(root)
+    out_dir = Path(out) if out is not None else base / DEFAULT_OUT_NAME
+    studies = find_studies(base, exclude=[out_dir])
+    jobs: list[StudyJob] = []
+    for s in studies:
+        key = study_key(base, s)
+        jobs.append(
+            StudyJob(
+                key=key,
+                study_dir=str(s),
+                out_dir=str(out_dir / key),
+                method=method,
+                exclude_outliers=exclude_outliers,
+                rrd=rrd,
+                force=force,
+                exclude=(str(out_dir),),
+                argv=tuple(argv),
+            )
+        )
+    return out_dir, jobs
+
+
+def default_jobs() -> int:
+    """The number of cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover  (not Linux)
+        return max(1, os.cpu_count() or 1)
+
+
+def _iter_local(jobs: Sequence[StudyJob], n_jobs: int) -> Iterator[tuple[int, StudyOutcome]]:
+    if n_jobs <= 1 or len(jobs) <= 1:
+        for i, job in enumerate(jobs):
+            yield i, run_study(job)
+        return
+    import multiprocessing as mp
+
+    methods = mp.get_all_start_methods()
+    ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+    with ProcessPoolExecutor(max_workers=min(n_jobs, len(jobs)), mp_context=ctx) as pool:
+        futures: dict[Future[StudyOutcome], int] = {
+            pool.submit(run_study, job): i for i, job in enumerate(jobs)
+        }
+        try:
+            for fut in as_completed(futures):
+                yield futures[fut], _outcome_of(fut, jobs[futures[fut]])
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
+def _outcome_of(fut: Any, job: StudyJob) -> StudyOutcome:
+    """A finished future's row; a worker that died (or a lost Dask task) is an error row."""
+    try:
+        result: StudyOutcome = fut.result()
+    except Exception as exc:
+        return StudyOutcome(
+            job.key,
+            None,
+            "error",
+            EXIT_INTERNAL_ERROR,
+            error=f"worker failed: {type(exc).__name__}: {exc}",
+        )
+    return result
+
+
+def _iter_dask(jobs: Sequence[StudyJob], scheduler: str) -> Iterator[tuple[int, StudyOutcome]]:
+    try:
+        from distributed import Client
+        from distributed import as_completed as dask_as_completed
+    except ImportError as exc:  # pragma: no cover  (dask is an optional extra)
+        raise InvalidInputError(
+            "--scheduler needs Dask distributed: pip install 'needlect[dask]'"
+        ) from exc
+    try:
+        client = Client(scheduler, timeout=DASK_CONNECT_TIMEOUT_S, set_as_default=False)
+    except (OSError, TimeoutError) as exc:
+        raise InvalidInputError(
+            f"{scheduler}: cannot connect to the Dask scheduler: {exc}"
+        ) from None
+    with client:
+        futures = {
+            client.submit(run_study, job, key=f"needlect-{i}-{job.key}", pure=False): i
+            for i, job in enumerate(jobs)
+        }
+        by_key = {f.key: i for f, i in futures.items()}
+        for fut in dask_as_completed(list(futures), loop=client.loop):
+            i = by_key[fut.key]
+            yield i, _outcome_of(fut, jobs[i])
+
+
+def run_batch(
+    jobs: Sequence[StudyJob],
+    *,
+    n_jobs: int | None = None,
+    scheduler: str | None = None,
+    on_done: Callable[[StudyOutcome], None] | None = None,
+) -> BatchResult:
+    """Run every job and return the rows in the jobs' order.
+
+    Parameters
+    ----------
+    jobs:
+        from :func:`plan_jobs`.
+    n_jobs:
+        worker processes (default: the machine's cores); 1 runs the studies in this process.
+    scheduler:
+        a Dask distributed scheduler address (``tcp://HOST:PORT``): the studies run as Dask
+        futures on its workers (which need needlect installed and the files visible at the same
+        paths) instead of local processes.
+    on_done:
+        called with every row as its study finishes (in completion order), e.g. a progress bar.
+    """
+    n = default_jobs() if n_jobs is None else max(1, int(n_jobs))
+    it = _iter_dask(jobs, scheduler) if scheduler else _iter_local(jobs, n)
+    rows: dict[int, StudyOutcome] = {}
+    for i, outcome in it:
+        rows[i] = outcome
+        if on_done is not None:
+            on_done(outcome)
+    return BatchResult([rows[i] for i in range(len(jobs))])
+
+
+# --------------------------------------------------------------------------- summary
+
+
+def summary_csv(outcomes: Sequence[StudyOutcome]) -> str:
+    """The summary table as CSV text (header row, then one row per study; empty = missing)."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(SUMMARY_COLUMNS), lineterminator="\n")
+    writer.writeheader()
+    for o in outcomes:
+        writer.writerow({k: "" if v is None else v for k, v in o.to_row().items()})
+    return buf.getvalue()
+
+
+def _arrow_table(outcomes: Sequence[StudyOutcome]) -> Any:
+    import pyarrow as pa
+
+    types = {
+        "path": pa.string(),
+        "kind": pa.string(),
+        "status": pa.string(),
+        "exit_code": pa.int32(),
+        "verdict": pa.string(),
+        "n_scans": pa.int32(),
+        "n_failed_scans": pa.int32(),
+        "n_warnings": pa.int32(),
+        "error": pa.string(),
+        "skipped": pa.bool_(),
+        "result": pa.string(),
+    }
+    schema = pa.schema([(c, types.get(c, pa.float64())) for c in SUMMARY_COLUMNS])
+    rows = [o.to_row() for o in outcomes]
+    return pa.Table.from_pylist(rows, schema=schema)
+
+
+def write_summary(out_dir: str | Path, outcomes: Sequence[StudyOutcome]) -> tuple[Path, Path]:
+    """Write ``summary.csv`` and ``summary.parquet`` into ``out_dir`` (atomically)."""
+    import pyarrow.parquet as pq
+
+    from needlect.report import atomic_path, write_text_atomic
+
+    out = Path(out_dir)
+    csv_path = write_text_atomic(out / "summary.csv", summary_csv(outcomes))
+    pq_path = out / "summary.parquet"
+    with atomic_path(pq_path) as tmp:
+        pq.write_table(_arrow_table(outcomes), tmp)
+    return csv_path, pq_path
+
+
+def format_outcomes(outcomes: Sequence[StudyOutcome]) -> str:
+    """A terminal table of the batch (one line per study)."""
+    from needlect.summary import table
+
+    def num(x: float | None, digits: int = 3) -> str:
+        return "-" if x is None else f"{x:.{digits}f}"
+
+    body = []
+    for o in outcomes:
+        ci = (
+            f"[{num(o.theta_r_ci95_lo_deg)}, {num(o.theta_r_ci95_hi_deg)}]"
+            if o.theta_r_ci95_lo_deg is not None
+            else "-"
+        )
+        body.append(
+            [
+                o.path,
+                o.kind or "-",
+                o.status + (" (skipped)" if o.skipped else ""),
+                num(o.theta_r_deg),
+                ci,
+                num(o.max_angle_error_deg),
+                num(o.max_position_error_mm),
+                o.verdict or "-",
+                str(o.n_warnings),
+                (o.error or "")[:80],
+            ]
+        )
+    return table(
+        [
+            "study",
+            "kind",
+            "status",
+            "θ_r °",
+            "95% CI °",
+            "max ang °",
+            "max pos mm",
+            "verdict",
+            "warn",
+            "error",
+        ],
+        body,
+    )

@@ -1,0 +1,277 @@
+"""``needlect batch``: discovery, per-study results, summary table, failures, resume, executors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from needlect import batch
+from needlect.batch import (
+    STATE_NAME,
+    StudyOutcome,
+    find_studies,
+    plan_jobs,
+    run_batch,
+    write_summary,
+)
+from needlect.cli import main
+from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
+
+THETA_R_DEG = (-6.0, -12.0)
+
+
+def _tiny_sweep(root: Path, theta_r_deg: float, seed: int) -> Path:
+    """A 3-scan offset sweep, 128x128 px of 1.8 mm, 8 slices (fast to write and to calibrate)."""
+    plan = offset_sweep_plan(
+        theta_r_deg,
+        rows=128,
+        cols=128,
+        pixel_mm=1.8,
+        n_slices=8,
+        y_w_mm=(0.0, 60.0, 120.0),
+        seed=seed,
+    )
+    return write_study(plan, root, StudyWriteOptions(seed=seed)).root
+
+
+@pytest.fixture(scope="module")
+def archive_src(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An archive: two good sweeps (nested), one invalid manifest, one unfittable sweep."""
+    root = tmp_path_factory.mktemp("archive") / "archive"
+    _tiny_sweep(root / "site_a" / "sweep_1", THETA_R_DEG[0], 1)
+    _tiny_sweep(root / "site_b" / "sweep_2", THETA_R_DEG[1], 2)
+    bad = root / "site_b" / "broken"
+    bad.mkdir(parents=True)
+    (bad / "study.toml").write_text('kind = "offset-sweep"\n', encoding="utf-8")
+    # every scan at the same y_W: valid input, but the sweep cannot be fitted (exit 3)
+    flat = shutil.copytree(root / "site_a" / "sweep_1", root / "site_c" / "flat_sweep")
+    text = (flat / "study.toml").read_text(encoding="utf-8")
+    lines = ["y_w_mm = 0.0" if line.startswith("y_w_mm") else line for line in text.splitlines()]
+    (flat / "study.toml").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return root
+
+
+@pytest.fixture(scope="module")
+def ran(archive_src: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
+    """The archive copied and batched once in-process (``--jobs 1``); returns (root, exit)."""
+    root = tmp_path_factory.mktemp("ran") / "archive"
+    shutil.copytree(archive_src, root)
+    code = main(["batch", str(root), "--jobs", "1"])
+    return root, code
+
+
+def _rows(out: Path) -> dict[str, dict[str, str]]:
+    with (out / "summary.csv").open(encoding="utf-8") as fh:
+        return {r["path"]: r for r in csv.DictReader(fh)}
+
+
+def test_find_studies_prunes_studies_hidden_and_excluded(tmp_path: Path) -> None:
+    for d in ("a", "a/inner", "b/c", ".hidden/d", "out/e"):
+        (tmp_path / d).mkdir(parents=True)
+        (tmp_path / d / "study.toml").write_text("", encoding="utf-8")
+    found = find_studies(tmp_path, exclude=[tmp_path / "out"])
+    assert [p.relative_to(tmp_path).as_posix() for p in found] == ["a", "b/c"]
+
+
+def test_find_studies_root_itself_and_missing(tmp_path: Path) -> None:
+    (tmp_path / "study.toml").write_text("", encoding="utf-8")
+    assert find_studies(tmp_path) == [tmp_path]
+    assert batch.study_key(tmp_path, tmp_path) == tmp_path.name
+    assert main(["batch", str(tmp_path / "nope")]) == 2
+
+
+def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
+    root, code = ran
+    out = root / "needlect-batch"
+    assert code == 2  # one invalid study (exit 2 wins over the failed fit's 3)
+    rows = _rows(out)
+    assert sorted(rows) == [
+        "site_a/sweep_1",
+        "site_b/broken",
+        "site_b/sweep_2",
+        "site_c/flat_sweep",
+    ]
+    for key, truth in zip(("site_a/sweep_1", "site_b/sweep_2"), THETA_R_DEG, strict=True):
+        r = rows[key]
+        assert r["status"] == "ok" and r["exit_code"] == "0" and r["error"] == ""
+        theta = float(r["theta_r_deg"])
+        lo, hi = float(r["theta_r_ci95_lo_deg"]), float(r["theta_r_ci95_hi_deg"])
+        assert lo <= theta <= hi
+        assert abs(theta - truth) < 0.5
+        assert r["verdict"] in ("pass", "fail") and r["kind"] == "offset-sweep"
+        assert r["n_scans"] == "3" and r["n_failed_scans"] == "0"
+        assert r["result"] == f"{key}/calibration.json"
+    assert rows["site_b/broken"]["status"] == "invalid"
+    assert "no [[scan]]" in rows["site_b/broken"]["error"]
+    flat = rows["site_c/flat_sweep"]
+    assert flat["status"] == "failed" and flat["exit_code"] == "3"
+    assert flat["theta_r_deg"] == "" and "y_W" in flat["error"]
+
+
+def test_batch_result_is_the_calibrate_json(ran: tuple[Path, int]) -> None:
+    from needlect.pipeline import calibrate_study
+
+    root, _ = ran
+    doc = json.loads((root / "needlect-batch/site_a/sweep_1/calibration.json").read_text())
+    direct = calibrate_study(root / "site_a" / "sweep_1").to_dict()
+    assert doc["theta_r_deg"] == pytest.approx(direct["theta_r_deg"], abs=1e-12)
+    assert set(doc) == set(direct)
+    assert [s["z_ct_mm"] for s in doc["scans"]] == pytest.approx(
+        [s["z_ct_mm"] for s in direct["scans"]]
+    )
+    assert doc["provenance"]["input_sha256"]  # every DICOM input hashed
+    assert len(doc["provenance"]["input_sha256"]) == 3 * 8
+
+
+def test_parquet_matches_csv(ran: tuple[Path, int]) -> None:
+    import pyarrow.parquet as pq
+
+    root, _ = ran
+    out = root / "needlect-batch"
+    table = pq.read_table(out / "summary.parquet").to_pylist()
+    assert [r["path"] for r in table] == sorted(_rows(out))
+    by = {r["path"]: r for r in table}
+    assert by["site_b/broken"]["theta_r_deg"] is None
+    assert by["site_a/sweep_1"]["theta_r_deg"] == pytest.approx(
+        float(_rows(out)["site_a/sweep_1"]["theta_r_deg"])
+    )
+    assert by["site_c/flat_sweep"]["exit_code"] == 3
+
+
+def test_resume_skips_unchanged_and_reruns_changed(
+    archive_src: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = tmp_path / "archive"
+    shutil.copytree(archive_src / "site_a", root / "site_a")
+    shutil.copytree(archive_src / "site_b" / "sweep_2", root / "site_b" / "sweep_2")
+    out = tmp_path / "results"
+    _, jobs = plan_jobs(root, out)
+    first = run_batch(jobs, n_jobs=1)
+    assert first.exit_code == 0 and not any(o.skipped for o in first.outcomes)
+    result_json = out / "site_a/sweep_1/calibration.json"
+    mtime = result_json.stat().st_mtime_ns
+
+    again = run_batch(plan_jobs(root, out)[1], n_jobs=1)
+    assert [o.skipped for o in again.outcomes] == [True, True]
+    assert again.outcomes[0].theta_r_deg == first.outcomes[0].theta_r_deg
+    assert result_json.stat().st_mtime_ns == mtime  # not rewritten
+
+    # touching one DICOM file of sweep_2 (new mtime) reruns that study only
+    dcm = next(p for p in (root / "site_b/sweep_2").rglob("*") if p.is_file() and not p.suffix)
+    st = dcm.stat()
+    os.utime(dcm, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    third = run_batch(plan_jobs(root, out)[1], n_jobs=1)
+    assert [o.skipped for o in third.outcomes] == [True, False]
+
+    # a killed batch leaves no state for the study it was on: it is redone
+    (out / "site_a/sweep_1" / STATE_NAME).unlink()
+    fourth = run_batch(plan_jobs(root, out)[1], n_jobs=1)
+    assert [o.skipped for o in fourth.outcomes] == [False, True]
+
+    # another needlect version or other options rerun; --force reruns everything
+    monkeypatch.setattr(batch, "__version__", "999.0")
+    assert not any(o.skipped for o in run_batch(plan_jobs(root, out)[1], n_jobs=1).outcomes)
+    forced = run_batch(plan_jobs(root, out, force=True)[1], n_jobs=1)
+    assert not any(o.skipped for o in forced.outcomes)
+    by_method = run_batch(plan_jobs(root, out, method="paper")[1], n_jobs=1)
+    assert not any(o.skipped for o in by_method.outcomes)
+
+
+def test_unexpected_error_is_a_row_and_is_retried(
+    archive_src: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import needlect.pipeline
+
+    root = tmp_path / "archive"
+    shutil.copytree(archive_src / "site_a", root / "site_a")
+
+    def boom(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(needlect.pipeline, "calibrate_study", boom)
+    res = run_batch(plan_jobs(root)[1], n_jobs=1)
+    (row,) = res.outcomes
+    assert row.status == "error" and res.exit_code == 1 and "disk on fire" in (row.error or "")
+    assert not (root / "needlect-batch/site_a/sweep_1" / STATE_NAME).exists()
+
+
+def test_verification_kind_dispatch(archive_src: Path, tmp_path: Path) -> None:
+    import needlect.pipeline
+
+    study = shutil.copytree(archive_src / "site_a" / "sweep_1", tmp_path / "a" / "check")
+    text = (study / "study.toml").read_text(encoding="utf-8")
+    text = text.replace('kind = "offset-sweep"', 'kind = "posture-check"')
+    (study / "study.toml").write_text(text, encoding="utf-8")
+    (row,) = run_batch(plan_jobs(tmp_path / "a")[1], n_jobs=1).outcomes
+    assert row.kind == "posture-check"
+    if not hasattr(needlect.pipeline, "verify_study"):
+        assert row.status == "invalid" and "not supported" in (row.error or "")
+    else:  # pragma: no cover  (once verify_study has landed)
+        assert row.status in ("ok", "failed", "invalid")
+
+
+def test_process_pool_matches_in_process(ran: tuple[Path, int], tmp_path: Path) -> None:
+    root, _ = ran
+    out = tmp_path / "pool"
+    code = main(["batch", str(root), "--out", str(out), "--jobs", "2"])
+    assert code == 2
+    pooled, inline = _rows(out), _rows(root / "needlect-batch")
+    assert sorted(pooled) == sorted(inline)
+    for key in pooled:
+        assert pooled[key]["theta_r_deg"] == inline[key]["theta_r_deg"]
+        assert pooled[key]["status"] == inline[key]["status"]
+
+
+def test_dask_local_cluster(ran: tuple[Path, int], tmp_path: Path) -> None:
+    distributed = pytest.importorskip("distributed")
+    root, _ = ran
+    out = tmp_path / "dask"
+    _, jobs = plan_jobs(root, out)
+    with distributed.LocalCluster(
+        n_workers=1,
+        threads_per_worker=1,
+        processes=False,
+        dashboard_address=None,
+        host="127.0.0.1",
+        protocol="tcp",  # a real tcp:// address, as --scheduler takes (not inproc://)
+    ) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        seen: list[str] = []
+        res = run_batch(
+            jobs, scheduler=cluster.scheduler_address, on_done=lambda o: seen.append(o.path)
+        )
+    assert sorted(seen) == sorted(j.key for j in jobs)
+    assert res.exit_code == 2
+    inline = _rows(root / "needlect-batch")
+    for o in res.outcomes:
+        assert o.status == inline[o.path]["status"]
+        assert ("" if o.theta_r_deg is None else repr(o.theta_r_deg)) == inline[o.path][
+            "theta_r_deg"
+        ] or float(inline[o.path]["theta_r_deg"]) == o.theta_r_deg
+
+
+def test_bad_scheduler_is_invalid_input(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(batch, "DASK_CONNECT_TIMEOUT_S", 0.5)
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "study.toml").write_text("", encoding="utf-8")
+    assert main(["batch", str(tmp_path), "--scheduler", "tcp://127.0.0.1:9"]) == 2
+
+
+def test_summary_roundtrip_and_exit_precedence(tmp_path: Path) -> None:
+    rows = [
+        StudyOutcome("a", "offset-sweep", "ok", 0, theta_r_deg=-1.5),
+        StudyOutcome("b", None, "failed", 3, error="no needle"),
+    ]
+    csv_path, pq_path = write_summary(tmp_path, rows)
+    assert csv_path.read_text().splitlines()[0].split(",") == list(batch.SUMMARY_COLUMNS)
+    assert pq_path.is_file()
+    assert StudyOutcome.from_row(rows[1].to_row()) == rows[1]
+    assert batch.BatchResult(rows).exit_code == 3
+    assert batch.BatchResult([*rows, StudyOutcome("c", None, "invalid", 2)]).exit_code == 2
+    assert batch.BatchResult(rows[:1]).exit_code == 0
+    assert not list(tmp_path.glob(".*.tmp"))
