@@ -58,6 +58,7 @@ import math
 import os
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -499,6 +500,30 @@ class CalibrationRecording:
         rec = rr.RecordingStream(application_id, make_default=False, make_thread_default=False)
         rec.set_log_tick_enabled(False)
         rec.set_log_time_enabled(False)
+        if recording_name:
+            rec.send_recording_name(recording_name)
+        rec.log("ct", rr.ViewCoordinates.LBU, static=True)
+        self._stream: rr.RecordingStream = rec
+        self._spawn = spawn
+        self._viewer_port = viewer_port
+        self._sinks_open = False
+
+    @property
+    def _rec(self) -> rr.RecordingStream:
+        """The stream, its sinks opened on first use.
+
+        The file (and the viewer) are opened only when there is something to record, so a study
+        that fails before its first scan (e.g. an invalid manifest) leaves no file behind and
+        starts no viewer; what was logged before is buffered by rerun and forwarded.
+        """
+        if not self._sinks_open and not self._finished:
+            self._open_sinks()
+        return self._stream
+
+    def _open_sinks(self) -> None:
+        import rerun as rr
+
+        self._sinks_open = True
         sinks: list[Any] = []
         try:
             if self.rrd_path is not None:
@@ -506,16 +531,14 @@ class CalibrationRecording:
 
                 tmp = self._stack.enter_context(atomic_path(self.rrd_path))
                 sinks.append(rr.FileSink(str(tmp)))
-            if spawn:
-                sinks.append(rr.GrpcSink(spawn_local_viewer(viewer_port)))
-            rec.set_sinks(*sinks)
+            if self._spawn:
+                sinks.append(rr.GrpcSink(spawn_local_viewer(self._viewer_port)))
+            self._stream.set_sinks(*sinks)
         except BaseException:
-            self._stack.close()
+            self._finished = True
+            # the atomic write's failure path: the temporary file goes, the destination stays
+            self._stack.__exit__(*sys.exc_info())
             raise
-        self._rec: rr.RecordingStream = rec
-        if recording_name:
-            rec.send_recording_name(recording_name)
-        rec.log("ct", rr.ViewCoordinates.LBU, static=True)
 
     # ------------------------------------------------------------------ context manager
     def __enter__(self) -> CalibrationRecording:
@@ -536,7 +559,7 @@ class CalibrationRecording:
             return
         self._finished = True
         with contextlib.suppress(Exception):
-            self._rec.disconnect()
+            self._stream.disconnect()
         # leave the destination untouched: the atomic write's cleanup path removes the temp file
         self._stack.__exit__(RuntimeError, RuntimeError("recording aborted"), None)
 

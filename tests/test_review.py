@@ -342,6 +342,13 @@ def test_abort_leaves_no_file(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+def test_failure_before_first_scan_creates_nothing(tmp_path: Path) -> None:
+    path = tmp_path / "out" / "x.rrd"
+    with pytest.raises(KeyError), CalibrationRecording(rrd_path=path):
+        raise KeyError("invalid manifest")  # the pipeline failed before any scan
+    assert list(tmp_path.iterdir()) == []  # not even the output folder
+
+
 def test_needs_a_sink() -> None:
     with pytest.raises(ValueError, match="rrd_path"):
         CalibrationRecording(rrd_path=None)
@@ -459,3 +466,18 @@ def test_viewer_binds_loopback_only() -> None:
         srv.listen(1)
         port = srv.getsockname()[1]
         assert spawn_local_viewer(port) == f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def test_viewer_failure_commits_no_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import needlect.review as review
+
+    def no_viewer(port: int) -> str:
+        raise RuntimeError("the rerun viewer did not start")
+
+    monkeypatch.setattr(review, "spawn_local_viewer", no_viewer)
+    result, vols = _sweep(tmp_path)
+    rec = CalibrationRecording(rrd_path=tmp_path / "x.rrd", spawn=True)
+    with pytest.raises(RuntimeError, match="did not start"):
+        rec.observe(0, result.scans[0], vols[0])
+    assert not (tmp_path / "x.rrd").exists()
+    assert not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
