@@ -198,6 +198,12 @@ def _run_calibrate(args: argparse.Namespace) -> int:
         print(summary, file=sys.stderr)
     else:
         print(summary)
+    # a failed measurement is also said on stderr, whatever went to stdout
+    for s in result.scans:
+        if s.error is not None:
+            print(f"needlect calibrate: error: {s.error}", file=sys.stderr)
+    if result.fit_error is not None:
+        print(f"needlect calibrate: error: θ_r not determined: {result.fit_error}", file=sys.stderr)
     return EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK
 
 

@@ -7,17 +7,30 @@ modified.
 from __future__ import annotations
 
 import shutil
+from collections.abc import Callable, Mapping
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from needlect.synth.study import StudyWriteOptions, WrittenStudy, offset_sweep_plan, write_study
+from needlect.synth.study import (
+    PlannedScan,
+    StudyWriteOptions,
+    WrittenStudy,
+    offset_sweep_plan,
+    write_study,
+)
 
 #: y_W of the small hardening sweep (5 scans: fast, and still a fit with 2 degrees of freedom).
 SMALL_SWEEP_Y_W_MM = (0.0, 50.0, 100.0, 150.0, 200.0)
 
 
-def _small_sweep(root: Path, *, seed: int = 0) -> WrittenStudy:
+def _small_sweep(
+    root: Path,
+    *,
+    seed: int = 0,
+    edits: Mapping[int, Callable[[PlannedScan], PlannedScan]] | None = None,
+) -> WrittenStudy:
     plan = offset_sweep_plan(
         -10.08,
         rows=128,
@@ -27,7 +40,17 @@ def _small_sweep(root: Path, *, seed: int = 0) -> WrittenStudy:
         y_w_mm=SMALL_SWEEP_Y_W_MM,
         seed=seed,
     )
+    if edits:
+        scans = tuple(edits[i](sc) if i in edits else sc for i, sc in enumerate(plan.scans))
+        plan = replace(plan, scans=scans)
     return write_study(plan, root, StudyWriteOptions(seed=seed))
+
+
+def small_sweep_with(
+    root: Path, edits: Mapping[int, Callable[[PlannedScan], PlannedScan]]
+) -> WrittenStudy:
+    """The small sweep with some planned scans changed (e.g. their needles) before rendering."""
+    return _small_sweep(root, edits=edits)
 
 
 @pytest.fixture(scope="session")
