@@ -8,8 +8,9 @@ calls back as each one finishes; :func:`write_summary` writes the table (CSV and
 Layout of the output folder ``OUT`` (default ``ROOT/needlect-batch``)::
 
     OUT/summary.csv, OUT/summary.parquet     one row per study (see SUMMARY_COLUMNS)
-    OUT/<study path under ROOT>/calibration.json   (offset-sweep; or verification.json)
-    OUT/<study path under ROOT>/calibration.rrd    (with --rrd)
+    OUT/<study path under ROOT>/calibration.json   (offset-sweep: as `needlect calibrate`)
+    OUT/<study path under ROOT>/verification.json  (position-/posture-check: as `needlect verify`)
+    OUT/<study path under ROOT>/calibration.rrd    (or verification.rrd, with --rrd)
     OUT/<study path under ROOT>/batch-state.json   fingerprint of the inputs and the summary row
 
 A study that fails (invalid input, a needle that cannot be measured, even an unexpected error)
@@ -17,16 +18,18 @@ does not stop the batch: its row carries the error.  Every file is written atomi
 (:mod:`needlect.report`) and ``batch-state.json`` last, so a batch killed half way leaves no
 half-written file and the next run redoes only the studies without a complete state.
 
-**Resuming.**  A study is skipped when ``batch-state.json`` holds the same *fingerprint* as now:
-the needlect version, the options that change the result, the manifest's SHA-256, and the size
-and modification time (ns) of every file under the study folder (except the study's own
-``needlect/`` output folder of ``needlect calibrate`` and the batch output folder).  A study
-that crashed with an unexpected error gets no state and is rerun.  ``force=True`` reruns all.
+**Resuming.**  A study is skipped when ``batch-state.json`` holds the same *fingerprint* as
+now: the needlect version and a hash of its source code, the options that change the result,
+the manifest's SHA-256, and the size and modification time (ns) of every file under the study
+folder (except the study's own ``needlect/`` output folder of ``needlect calibrate`` and the
+batch output folder).  A study that crashed with an unexpected error gets no state and is
+rerun.  ``force=True`` reruns all.
 """
 
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import os
 import time
@@ -114,6 +117,21 @@ def study_key(root: Path, study: Path) -> str:
 # --------------------------------------------------------------------------- fingerprint
 
 
+@functools.cache
+def code_fingerprint() -> str:
+    """SHA-256 over needlect's own source files, so that an edited (unreleased) detector also
+    invalidates old results, not only a new version number."""
+    import hashlib
+
+    h = hashlib.sha256()
+    package = Path(__file__).resolve().parent
+    for f in sorted(package.rglob("*")):
+        if f.suffix in (".py", ".toml") and "__pycache__" not in f.parts:
+            h.update(f.relative_to(package).as_posix().encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 def input_fingerprint(
     study_dir: Path, *, options: dict[str, Any], exclude: Sequence[Path] = ()
 ) -> dict[str, Any]:
@@ -139,6 +157,7 @@ def input_fingerprint(
     manifest = study_dir / MANIFEST_NAME
     return {
         "needlect_version": __version__,
+        "needlect_code_sha256": code_fingerprint(),
         "options": dict(sorted(options.items())),
         "manifest_sha256": sha256_file(manifest) if manifest.is_file() else None,
         "files": dict(sorted(files.items())),
@@ -245,14 +264,17 @@ def outcome_from_result(
     errors = [s.get("error") for s in scans if s.get("error")]
     if doc.get("fit_error"):
         errors.append(doc["fit_error"])
-    if doc.get("error"):
-        errors.append(doc["error"])
+    for name in ("verify_error", "error"):
+        if doc.get(name):
+            errors.append(doc[name])
     max_angle = doc.get("max_angle_error_deg")
     if max_angle is None:
         max_angle = _max([s.get("angle_error_deg") for s in scans])
     verdict: str | None = None
-    if "within_tolerance" in doc and doc["within_tolerance"] is not None:
-        verdict = "pass" if doc["within_tolerance"] else "fail"
+    if "within_tolerance" in doc:  # a verification
+        judged_any = max_angle is not None or doc.get("max_position_error_mm") is not None
+        if doc["within_tolerance"] is not None and judged_any:
+            verdict = "pass" if doc["within_tolerance"] else "fail"
     else:
         judged = [s.get("within_angle_tolerance") for s in scans]
         judged = [j for j in judged if j is not None]
@@ -343,15 +365,48 @@ def _run_calibration(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int,
 
 
 def _run_verification(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
-    from needlect import pipeline
+    from dataclasses import replace
 
-    verify_study = getattr(pipeline, "verify_study", None)
-    if verify_study is None:
-        raise InvalidInputError(
-            f"{job.study_dir}: verification studies are not supported by `needlect batch` yet "
-            "(needlect.pipeline.verify_study is missing)"
+    from needlect.pipeline import verification_input_files, verify_study
+    from needlect.report import dumps, provenance, write_text_atomic
+
+    rrd_path = out_dir / "verification.rrd" if job.rrd else None
+    recording = None
+    if rrd_path is not None:
+        from needlect.review_verify import VerificationRecording
+
+        recording = VerificationRecording(rrd_path=rrd_path)
+    try:
+        result = verify_study(
+            job.study_dir, observer=recording.observe if recording is not None else None
         )
-    raise InvalidInputError("unreachable")  # pragma: no cover  (switched on with verify_study)
+        options = {
+            "tolerance_mm": None,
+            "tolerance_deg": None,
+            "out": str(out_dir),
+            "rrd": str(rrd_path) if rrd_path else None,
+        }
+        result = replace(
+            result,
+            provenance=provenance(
+                argv=job.argv,
+                options=options,
+                manifest_path=result.study.manifest_path,
+                manifest_sha256=result.study.manifest_sha256,
+                input_files=verification_input_files(result),
+                root=result.study.root,
+            ),
+        )
+        if recording is not None:
+            recording.finish(result)
+    except BaseException:
+        if recording is not None:
+            recording.abort()
+        raise
+    doc = result.to_dict()
+    write_text_atomic(out_dir / "verification.json", dumps(doc))
+    written = ["verification.json"] + (["verification.rrd"] if rrd_path else [])
+    return doc, EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
 
 
 def run_study(job: StudyJob) -> StudyOutcome:

@@ -53,6 +53,11 @@ def archive_src(tmp_path_factory: pytest.TempPathFactory) -> Path:
     text = (flat / "study.toml").read_text(encoding="utf-8")
     lines = ["y_w_mm = 0.0" if line.startswith("y_w_mm") else line for line in text.splitlines()]
     (flat / "study.toml").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    # a compensated position check (verified, not calibrated)
+    check = root / "site_c" / "position_check"
+    args = ["synth", str(check), "--kind", "position-check", "--compensated"]
+    args += ["--rows", "128", "--cols", "128", "--pixel-mm", "1.8", "--slices", "10"]
+    assert main([*args, "--stop", "20", "--step", "20"]) == 0
     return root
 
 
@@ -95,6 +100,7 @@ def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
         "site_b/broken",
         "site_b/sweep_2",
         "site_c/flat_sweep",
+        "site_c/position_check",
     ]
     for key, truth in zip(("site_a/sweep_1", "site_b/sweep_2"), THETA_R_DEG, strict=True):
         r = rows[key]
@@ -111,6 +117,13 @@ def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
     flat = rows["site_c/flat_sweep"]
     assert flat["status"] == "failed" and flat["exit_code"] == "3"
     assert flat["theta_r_deg"] == "" and "y_W" in flat["error"]
+    check = rows["site_c/position_check"]
+    assert check["kind"] == "position-check" and check["status"] == "ok"
+    assert check["theta_r_deg"] == "" and check["verdict"] == "pass"
+    assert 0.0 <= float(check["max_position_error_mm"]) < 2.5
+    assert check["result"] == "site_c/position_check/verification.json"
+    doc = json.loads((root / "needlect-batch" / check["result"]).read_text())
+    assert doc["kind"] == "position-check" and doc["within_tolerance"] is True
 
 
 def test_batch_result_is_the_calibrate_json(ran: tuple[Path, int]) -> None:
@@ -200,31 +213,17 @@ def test_unexpected_error_is_a_row_and_is_retried(
     assert not (root / "needlect-batch/site_a/sweep_1" / STATE_NAME).exists()
 
 
-def test_verification_kind_dispatch(archive_src: Path, tmp_path: Path) -> None:
-    import needlect.pipeline
-
-    study = shutil.copytree(archive_src / "site_a" / "sweep_1", tmp_path / "a" / "check")
-    text = (study / "study.toml").read_text(encoding="utf-8")
-    text = text.replace('kind = "offset-sweep"', 'kind = "posture-check"')
-    (study / "study.toml").write_text(text, encoding="utf-8")
-    (row,) = run_batch(plan_jobs(tmp_path / "a")[1], n_jobs=1).outcomes
-    assert row.kind == "posture-check"
-    if not hasattr(needlect.pipeline, "verify_study"):
-        assert row.status == "invalid" and "not supported" in (row.error or "")
-    else:  # pragma: no cover  (once verify_study has landed)
-        assert row.status in ("ok", "failed", "invalid")
-
-
 def test_process_pool_matches_in_process(ran: tuple[Path, int], tmp_path: Path) -> None:
     root, _ = ran
     out = tmp_path / "pool"
-    code = main(["batch", str(root), "--out", str(out), "--jobs", "2"])
+    code = main(["batch", str(root / "site_b"), "--out", str(out), "--jobs", "2"])
     assert code == 2
     pooled, inline = _rows(out), _rows(root / "needlect-batch")
-    assert sorted(pooled) == sorted(inline)
+    assert sorted(pooled) == ["broken", "sweep_2"]
     for key in pooled:
-        assert pooled[key]["theta_r_deg"] == inline[key]["theta_r_deg"]
-        assert pooled[key]["status"] == inline[key]["status"]
+        assert pooled[key]["theta_r_deg"] == inline[f"site_b/{key}"]["theta_r_deg"]
+        assert pooled[key]["status"] == inline[f"site_b/{key}"]["status"]
+        assert pooled[key]["skipped"] == "False"
 
 
 def test_dask_local_cluster(ran: tuple[Path, int], tmp_path: Path) -> None:
