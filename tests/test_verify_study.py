@@ -346,3 +346,15 @@ def test_rerun_recording_has_errors_and_tolerance(cli_study: Path, tmp_path: Pat
         (ideal,) = column(f"/ct/scan_{i:02d}/ideal", "LineStrips3D:strips")
         np.testing.assert_allclose(ideal[0][1], s["tip_mm"], atol=1e-4)
     assert column("/summary", "TextDocument:text")
+
+
+def test_twin_sweep_recovers_theta_r(tmp_path: Path) -> None:
+    from needlect.pipeline import calibrate_study
+    from needlect.synth.checks import twin_sweep_plan
+
+    plan = twin_sweep_plan(_setup(None), GEOMETRY, stop_mm=200.0, step_mm=100.0, seed=2)
+    assert [s.manifest["y_w_mm"] for s in plan.scans] == [0.0, 100.0, 200.0]
+    write_study(plan, tmp_path / "sweep", WRITE)
+    fit = calibrate_study(tmp_path / "sweep").fit
+    assert fit is not None
+    assert fit.theta_r_deg == pytest.approx(THETA, abs=0.1)

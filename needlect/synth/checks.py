@@ -47,7 +47,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 
@@ -56,7 +56,13 @@ from needlect import verify as vf
 from needlect.errors import InvalidInputError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, body_clutter, gauge_diameter_mm
 from needlect.synth.study import ManifestValue, PlannedScan, ScanPlan, _seed_int
-from needlect.synth.twin import TwinScan, TwinSetup, position_check_plan, posture_check_plan
+from needlect.synth.twin import (
+    TwinScan,
+    TwinSetup,
+    offset_sweep_plan,
+    position_check_plan,
+    posture_check_plan,
+)
 
 CheckKind = Literal["position-check", "posture-check"]
 #: The axes/angles each kind can move (``needlect synth --axis``).
@@ -64,6 +70,17 @@ CHECK_AXES: dict[str, tuple[str, ...]] = {
     "position-check": ("y_d", "x_d"),
     "posture-check": ("phi_a", "phi_b"),
 }
+
+
+class _Posed(Protocol):
+    """A planned scan with a needle pose in CT (a twin scan or a sweep scan)."""
+
+    @property
+    def label(self) -> str: ...
+    @property
+    def tip_ct_mm(self) -> tuple[float, float, float]: ...
+    @property
+    def root_ct_mm(self) -> tuple[float, float, float]: ...
 
 
 @dataclass(frozen=True)
@@ -126,7 +143,7 @@ def _check_geometry(g: CheckGeometry) -> None:
             raise InvalidInputError(f"needlect synth: {what}")
 
 
-def _body(scans: Sequence[TwinScan], geometry: CheckGeometry) -> Clutter:
+def _body(scans: Sequence[_Posed], geometry: CheckGeometry) -> Clutter:
     tips = np.array([s.tip_ct_mm for s in scans])
     x_lo, x_hi = float(tips[:, 0].min()), float(tips[:, 0].max())
     half_height = 105.0
@@ -135,9 +152,7 @@ def _body(scans: Sequence[TwinScan], geometry: CheckGeometry) -> Clutter:
     return body_clutter((0.5 * (x_lo + x_hi), top + half_height), half_width, half_height)
 
 
-def _scan_geometry(
-    scan: TwinScan, geometry: CheckGeometry, rng: np.random.Generator
-) -> ScanGeometry:
+def _scan_geometry(scan: _Posed, geometry: CheckGeometry, rng: np.random.Generator) -> ScanGeometry:
     tip = np.asarray(scan.tip_ct_mm)
     root = np.asarray(scan.root_ct_mm)
     lo, hi = np.minimum(tip, root), np.maximum(tip, root)
@@ -313,5 +328,59 @@ def verification_plan(
         description=(
             f"needlect synthetic {kind} along {axis}, true theta_r = "
             f"{setup.theta_r_true_deg:g} deg, {how}"
+        ),
+    )
+
+
+def twin_sweep_plan(
+    setup: TwinSetup,
+    geometry: CheckGeometry | None = None,
+    *,
+    stop_mm: float = 200.0,
+    step_mm: float = 20.0,
+    seed: int = 0,
+) -> ScanPlan:
+    """The §IV.B offset sweep on the twin's kinematics, as a renderable ``offset-sweep`` plan.
+
+    Unlike :func:`needlect.synth.study.offset_sweep_plan` (one fixed field of view, the needle
+    placed by eq. 18 directly), the poses come from :func:`needlect.synth.twin.offset_sweep_plan`
+    (FK of the start pose with q2 moved, true installation rotation into the CT), imaged like
+    the verification scans (see the module docstring), so sweep -> θ_r -> compensation ->
+    verification runs on one kinematic model.  Manifest fields: ``y_w_mm`` and the start pose's
+    ``ideal_direction_ct``.
+    """
+    g = geometry or CheckGeometry()
+    _check_geometry(g)
+    scans = offset_sweep_plan(setup, stop_mm=stop_mm, step_mm=step_mm)
+    rng = np.random.default_rng(_seed_int(seed, 5))
+    try:
+        diameter = gauge_diameter_mm(g.gauge)
+    except ValueError as exc:
+        raise InvalidInputError(f"needlect synth: {exc}") from exc
+    scene = _body(scans, g) if g.clutter else Clutter()
+    planned: list[PlannedScan] = []
+    for i, s in enumerate(scans):
+        manifest: dict[str, ManifestValue] = {
+            **s.manifest_fields(),
+            "ideal_direction_ct": [float(v) for v in scans[0].direction_ct],
+        }
+        needle = Needle(s.tip_ct_mm, s.root_ct_mm, diameter)
+        planned.append(
+            PlannedScan(f"scan_{i:02d}", _scan_geometry(s, g, rng), (needle,), manifest, s.truth())
+        )
+    return ScanPlan(
+        kind="offset-sweep",
+        scans=tuple(planned),
+        clutter=scene,
+        truth={
+            "theta_r_deg": setup.theta_r_true_deg,
+            "theta_r_est_deg": setup.theta_r_est_deg,
+            "robot": setup.robot.source,
+            "home_d_mm": list(setup.home_d_mm),
+            "plan": {"rows": g.rows, "cols": g.cols, "pixel_mm": g.pixel_mm, "seed": int(seed)},
+        },
+        description=(
+            f"needlect synthetic offset sweep on the digital twin, true theta_r = "
+            f"{setup.theta_r_true_deg:g} deg"
         ),
     )
