@@ -89,9 +89,11 @@ def studentized_outliers(y: FloatArray, z: FloatArray, min_outlier_mm: float) ->
     if n < 4:
         return []
     flagged: list[int] = []
-    from scipy import stats  # lazy: scipy.stats costs ~0.7 s to import
+    # Student-t quantile via scipy.special (already loaded by scipy.ndimage): scipy.stats
+    # would cost ~0.7 s of import; stdtrit(df, p) == stats.t.ppf(p, df)
+    from scipy.special import stdtrit
 
-    crit = float(stats.t.ppf(1.0 - 0.025 / n, n - 3))
+    crit = float(stdtrit(n - 3, 1.0 - 0.025 / n))
     for i in range(n):
         keep = np.arange(n) != i
         yk, zk = y[keep], z[keep]
@@ -144,9 +146,9 @@ def fit_sweep(
     r2 = 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0
     dof = n - 2
     slope_se = math.sqrt(ss_res / dof / sxx) if dof > 0 else float("inf")
-    from scipy import stats
+    from scipy.special import stdtrit
 
-    tcrit = float(stats.t.ppf(0.975, dof)) if dof > 0 else float("inf")
+    tcrit = float(stdtrit(dof, 0.975)) if dof > 0 else float("inf")
     lo_a = max(-1.0, slope - tcrit * slope_se)
     hi_a = min(1.0, slope + tcrit * slope_se)
     theta = -math.degrees(math.asin(slope))

@@ -272,11 +272,19 @@ def find_candidates(
     if excess is None:
         excess = thin_structure_excess(volume)
     mask = excess >= level
-    labels, n = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
+    # label only the bounding box of the mask (same components, a fraction of the work)
+    box = []
+    for axis in range(3):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
+        if hit.size == 0:
+            return []
+        box.append(slice(int(hit[0]), int(hit[-1]) + 1))
+    labels, n = ndimage.label(mask[tuple(box)], structure=np.ones((3, 3, 3), dtype=bool))
     if n == 0:
         return []
     idx = np.argwhere(labels > 0)
     lab = labels[idx[:, 0], idx[:, 1], idx[:, 2]]
+    idx += np.array([b.start for b in box])
     order = np.argsort(lab, kind="stable")
     idx, lab = idx[order], lab[order]
     splits = np.flatnonzero(np.diff(lab)) + 1
