@@ -9,7 +9,6 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 from pydicom import dcmread
 
 
@@ -73,17 +72,3 @@ def scan_files(root: Path, folder: str) -> list[Path]:
     return sorted(
         files, key=lambda p: float(dcmread(p, stop_before_pixels=True).ImagePositionPatient[2])
     )
-
-
-def edit_pixels(path: Path, edit: object) -> None:
-    """Rewrite the stored pixels of one native-syntax file through ``edit(hu) -> hu``."""
-    ds = dcmread(path)
-    slope = float(getattr(ds, "RescaleSlope", 1.0))
-    icpt = float(getattr(ds, "RescaleIntercept", 0.0))
-    raw = ds.pixel_array.astype(np.float64)
-    hu = raw * slope + icpt
-    new = edit(hu)  # type: ignore[operator]
-    stored = np.round((np.asarray(new) - icpt) / slope)
-    info = np.iinfo(ds.pixel_array.dtype)
-    ds.PixelData = np.clip(stored, info.min, info.max).astype(ds.pixel_array.dtype).tobytes()
-    ds.save_as(path)
