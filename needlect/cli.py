@@ -5,6 +5,7 @@ Exit codes (also in ``needlect --help`` and the README):
 * 0 success;
 * 2 the input is invalid (the message names the file, manifest entry or field);
 * 3 the input is valid but the measurement failed (no needle in a scan, fit impossible);
+* 4 ``calibrate --check``: the recorded result does not reproduce;
 * 130 interrupted.
 
 Each subcommand is a pair of functions: ``_add_<name>(subparsers)`` declares its options and
@@ -20,13 +21,14 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from needlect import __version__
-from needlect.errors import EXIT_INVALID_INPUT, NeedlectError
+from needlect.errors import EXIT_INVALID_INPUT, EXIT_NOT_REPRODUCED, NeedlectError
 
 EPILOG = """\
 exit codes:
   0    success
   2    invalid input (the message names the file, manifest entry or field)
   3    valid input but the measurement failed (no needle found, sweep cannot be fitted)
+  4    calibrate --check: the recorded result does not reproduce
   130  interrupted
 """
 
@@ -85,7 +87,19 @@ def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         "installation offset θ_r (paper eqs. 17-18), with needle angle errors (eq. 24).",
         _run_calibrate,
     )
-    p.add_argument("study", metavar="STUDY_DIR", help="folder with study.toml and the DICOM files")
+    p.add_argument(
+        "study",
+        metavar="STUDY_DIR",
+        nargs="?",
+        help="folder with study.toml and the DICOM files (with --check: default, the recorded one)",
+    )
+    p.add_argument(
+        "--check",
+        metavar="RESULT.json",
+        help="re-run the calibration recorded in RESULT.json (same study, same options) and say "
+        "whether it reproduces: input hashes unchanged, θ_r and every scan's z equal; exit 0 if "
+        f"it does, {EXIT_NOT_REPRODUCED} if not; nothing is written",
+    )
     p.add_argument(
         "--out",
         metavar="DIR",
@@ -140,11 +154,15 @@ def _progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
 def _run_calibrate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK
+    from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK, InvalidInputError
     from needlect.pipeline import calibrate_study, input_files
     from needlect.report import dumps, provenance, write_text_atomic
     from needlect.summary import format_calibration
 
+    if args.check:
+        return _check_calibration(args)
+    if args.study is None:
+        raise InvalidInputError("needlect calibrate: give STUDY_DIR (or --check RESULT.json)")
     study_dir = Path(args.study)
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     json_to_stdout = args.json == "-"
@@ -166,6 +184,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     options = {
         "method": args.method,
         "exclude_outliers": args.exclude_outliers,
+        "study_root": str(result.study.root.resolve()),
         "out": str(out_dir),
         "rrd": str(rrd_path) if rrd_path else None,
     }
@@ -205,6 +224,19 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     if result.fit_error is not None:
         print(f"needlect calibrate: error: θ_r not determined: {result.fit_error}", file=sys.stderr)
     return EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK
+
+
+def _check_calibration(args: argparse.Namespace) -> int:
+    """``needlect calibrate --check RESULT.json [STUDY_DIR]``: 0 reproduces, 4 does not."""
+    from needlect.reproduce import check_calibration
+
+    check = check_calibration(args.check, args.study)
+    print(check.format())
+    if not check.reproduces:
+        for problem in check.problems:
+            print(f"needlect calibrate --check: {problem}", file=sys.stderr)
+        return EXIT_NOT_REPRODUCED
+    return 0
 
 
 _SUBCOMMANDS.append(_add_calibrate)
@@ -812,6 +844,72 @@ def _run_batch(args: argparse.Namespace) -> int:
 
 _SUBCOMMANDS.append(_add_batch)
 # --- end batch ---
+
+
+# --- snapshot (needlect.snapshot) ---
+_SNAPSHOT_EPILOG = """\
+needs Vulkan (no X server): on a machine without a GPU, Mesa's software driver
+(apt-get install mesa-vulkan-drivers).
+
+exit codes:
+  0    the PNG is written and no view reported an error
+  2    the recording is missing or not an .rrd file, or an option is invalid
+  4    the renderer is unavailable (no viewer binary, no Vulkan driver, the viewer crashed or
+       timed out); the message names what is missing
+  5    the PNG is written but some view reported an error (listed)
+  130  interrupted
+"""
+
+
+def _add_snapshot(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "snapshot",
+        help="Render a Rerun recording (e.g. from calibrate --rrd) to a PNG with rerun's own "
+        "viewer, headless.",
+        description="Render REC.rrd to OUT.png with rerun's own viewer running headless "
+        "(loopback only) and report every view's errors.",
+        epilog=_SNAPSHOT_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.set_defaults(_runner=_run_snapshot)
+    p.add_argument("rrd", metavar="REC.rrd", help="the recording")
+    p.add_argument("out_png", metavar="OUT.png", help="the picture to write (atomically)")
+    p.add_argument("--width", type=int, default=1600, help="picture width in px (default 1600)")
+    p.add_argument("--height", type=int, default=1000, help="picture height in px (default 1000)")
+    p.add_argument(
+        "--time-y-w-mm",
+        type=float,
+        default=None,
+        metavar="Y",
+        help="put the time cursor on this y_W (mm); default: the middle of the timeline",
+    )
+    p.add_argument("--view", metavar="NAME", help="shoot only this view (its name or origin)")
+    p.add_argument(
+        "--timeout", type=float, default=120.0, metavar="S", help="give up after S seconds"
+    )
+
+
+def _run_snapshot(args: argparse.Namespace) -> int:
+    from needlect.snapshot import ViewErrorsError, format_snapshot, render_snapshot
+
+    snap = render_snapshot(
+        args.rrd,
+        args.out_png,
+        width=args.width,
+        height=args.height,
+        time_y_w_mm=args.time_y_w_mm,
+        view=args.view,
+        timeout_s=args.timeout,
+    )
+    print(format_snapshot(snap))
+    if snap.errors:
+        listed = "; ".join(f"view {name!r}: {r.summary}" for name, r in snap.errors)
+        raise ViewErrorsError(f"{len(snap.errors)} view error(s) in {args.rrd}: {listed}")
+    return 0
+
+
+_SUBCOMMANDS.append(_add_snapshot)
+# --- end snapshot ---
 
 
 def main(argv: Sequence[str] | None = None) -> int:
