@@ -26,6 +26,7 @@ scan must match exactly one series.  ``truth.json`` (written by ``needlect synth
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
@@ -404,9 +405,15 @@ def load_study(folder: str | Path) -> Study:
 # --------------------------------------------------------------------------- resolution
 
 
+@functools.lru_cache(maxsize=1 << 16)
+def _resolved(file: str) -> Path:
+    # every scan of a study tests every series' files: resolve each file once, not per scan
+    return Path(file).resolve()
+
+
 def _under(folder: Path, file: str) -> bool:
     try:
-        Path(file).resolve().relative_to(folder)
+        _resolved(file).relative_to(folder)
     except ValueError:
         return False
     return True
