@@ -17,7 +17,8 @@ Entity paths (``NN`` is the scan's 0-based position in the manifest)::
     ct/scan_NN                      AnyValues: y_w_mm, z_ct_mm, z_ct_slice_mm, slice_index, error
     ct/scan_NN/volume               Volume3D (float16 HU, cropped, max-pooled) + Transform3D
                                     whose 3x3 and translation place the grid in patient mm
-    ct/scan_NN/slice                the chosen slice as a textured quad (Mesh3D) in its plane
+    ct/scan_NN/slice                the chosen slice as a half-transparent textured quad (Mesh3D)
+                                    in its plane (opaque, it would hide the needles behind it)
     ct/scan_NN/needle/voxels        Points3D: the needle's voxels (``needle_voxels_mm``)
     ct/scan_NN/needle/axis          LineStrips3D: the fitted axis, root -> tip
     ct/scan_NN/needle/tip, /root    labelled Points3D
@@ -451,6 +452,7 @@ class _ScanInfo:
     slice_index: int | None
     bounds_px: tuple[tuple[float, float], tuple[float, float]] | None
     centre_mm: tuple[float, ...] | None
+    ends_mm: tuple[float, ...] | None  # root then tip, LPS mm
     extent_mm: float | None
     y_w_mm: float | None
 
@@ -625,6 +627,7 @@ class CalibrationRecording:
             slice_index=slice_index,
             bounds_px=bounds,
             centre_mm=None if m is None else tuple(float(v) for v in m.centre_mm),
+            ends_mm=None if m is None else (*map(float, m.root_mm), *map(float, m.tip_mm)),
             extent_mm=extent,
             y_w_mm=result.scan.y_w_mm,
         )
@@ -683,6 +686,7 @@ class CalibrationRecording:
                 triangle_indices=[[0, 2, 1], [0, 3, 2]],
                 albedo_texture=rgb,
                 face_rendering=rr.components.MeshFaceRendering.DoubleSided,
+                albedo_factor=[255, 255, 255, 110],
             ),
             static=True,
         )
@@ -874,6 +878,7 @@ class CalibrationRecording:
 
     def blueprint(self, result: CalibrationResult) -> rrb.Blueprint:
         """The layout the recording opens on (3-D CT, slices, sweep plot, residuals, summary)."""
+        import rerun as rr
         import rerun.blueprint as rrb
 
         infos = [self._scans[i] for i in sorted(self._scans)]
@@ -884,24 +889,36 @@ class CalibrationRecording:
                 continue
             contents += [f"- ct/{info.name}/volume/**", f"- ct/{info.name}/slice/**"]
         eye = None
-        centres = [np.array(i.centre_mm) for i in infos if i.centre_mm is not None]
-        if centres:
-            target = np.mean(centres, axis=0)
-            extents = [i.extent_mm for i in infos if i.extent_mm is not None]
-            distance = 1.3 * (max(extents) if extents else 2.0 * CROP_MARGIN_MM + 50.0)
-            # from the feet, a little anterior and to the patient's left, anterior up: the
-            # radiological view of an axial slice, tilted so the needle's depth shows
-            view_dir = np.array([0.35, -0.45, -1.0])
+        ends = [np.reshape(i.ends_mm, (2, 3)) for i in infos if i.ends_mm is not None]
+        if ends:
+            pts = np.vstack(ends)
+            lo, hi = pts.min(axis=0), pts.max(axis=0)
+            target = 0.5 * (lo + hi)
+            # far enough to hold every scan's needle and some of its surroundings
+            distance = 1.4 * (float(np.linalg.norm(hi - lo)) + CROP_MARGIN_MM)
+            # from the feet, anterior up, patient's left on the right: the radiological view of
+            # an axial slice, so a sweep's needles stand side by side; a slight tilt shows depth
+            view_dir = np.array([0.15, -0.3, -1.0])
             eye = rrb.EyeControls3D(
                 kind=rrb.Eye3DKind.Orbital,
                 position=target + distance * view_dir / np.linalg.norm(view_dir),
                 look_target=target,
                 eye_up=[0.0, -1.0, 0.0],
             )
+        # "tip"/"root" labels on the reference scan's needle only: eleven pairs of labels hide
+        # the needles they name (the points stay; a click on one shows its label)
+        quiet = rr.Points3D.from_fields(show_labels=False)
+        overrides: dict[Any, Any] = {
+            f"/ct/{info.name}/needle/{end}": quiet.visualizer()
+            for info in infos
+            if info.measured and (ref is None or info.index != ref.index)
+            for end in ("tip", "root")
+        }
         view3d = rrb.Spatial3DView(
             origin="ct",
             contents=contents,
             name="CT, patient LPS (mm)",
+            overrides=overrides or None,
             eye_controls=eye,
             line_grid=rrb.LineGrid3D(visible=False),
         )
