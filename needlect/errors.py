@@ -13,6 +13,8 @@ from __future__ import annotations
 EXIT_OK = 0
 EXIT_INVALID_INPUT = 2
 EXIT_MEASUREMENT_FAILED = 3
+#: ``needlect calibrate --check``: the recorded result does not reproduce.
+EXIT_NOT_REPRODUCED = 4
 
 
 class NeedlectError(Exception):

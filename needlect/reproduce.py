@@ -1,0 +1,272 @@
+"""``needlect calibrate --check RESULT.json``: does a recorded calibration still reproduce?
+
+A calibration result records its provenance (:func:`needlect.report.provenance`): the needlect
+version, the command and options, the manifest's SHA-256 and the SHA-256 of every input file.
+:func:`check_calibration` reads such a result, compares the recorded hashes with the files as they
+are now, re-runs the calibration with the recorded options on the same study, and compares
+θ_r and every scan's z (sub-slice and chosen-slice) within a tight tolerance.
+
+It reproduces when the manifest and every input file are unchanged (none missing, none added to
+the scans' series) and the re-run gives the same scans, the same success or failure, and θ_r and
+every z within :data:`THETA_TOL_DEG` / :data:`Z_TOL_MM`.  A different needlect version is noted,
+not a failure.  Nothing is written: the result file and the study are only read.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from needlect import __version__
+from needlect.errors import InvalidInputError
+
+#: How far θ_r may move (degrees) and a scan's z (mm) for a result to count as reproduced.  The
+#: computation is deterministic, so these only absorb floating-point differences between
+#: platforms and library versions.
+THETA_TOL_DEG = 1e-6
+Z_TOL_MM = 1e-6
+
+_Z_FIELDS = ("z_ct_mm", "z_ct_slice_mm")
+
+
+@dataclass(frozen=True)
+class ReproductionCheck:
+    """What :func:`check_calibration` found."""
+
+    result_path: Path
+    study: Path
+    reproduces: bool
+    problems: tuple[str, ...]
+    notes: tuple[str, ...] = ()
+    theta_r_deg_recorded: float | None = None
+    theta_r_deg_now: float | None = None
+    n_files_checked: int = 0
+    rerun: Any = field(default=None, repr=False)  # the new CalibrationResult, if re-run
+
+    def format(self) -> str:
+        """A readable report: verdict first, then every problem and note."""
+        verdict = "REPRODUCES" if self.reproduces else "DOES NOT REPRODUCE"
+        lines = [f"needlect calibrate --check {self.result_path}: {verdict}"]
+        lines.append(f"  study: {self.study}")
+        lines.append(f"  input files checked: {self.n_files_checked} (SHA-256)")
+        lines.append(
+            f"  θ_r recorded {_fmt(self.theta_r_deg_recorded)}°, now {_fmt(self.theta_r_deg_now)}°"
+        )
+        lines.extend(f"  problem: {p}" for p in self.problems)
+        lines.extend(f"  note: {n}" for n in self.notes)
+        return "\n".join(lines)
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.6f}"
+
+
+def load_result(path: str | Path) -> dict[str, Any]:
+    """Read a calibration result JSON (else :class:`InvalidInputError` naming the file)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InvalidInputError(f"{p}: no such result file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{p}: cannot be read: {exc}") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidInputError(
+            f"{p}: not JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
+        ) from None
+    if not isinstance(doc, dict) or doc.get("kind") != "offset-sweep":
+        raise InvalidInputError(f"{p}: not a needlect calibration result (no kind offset-sweep)")
+    prov = doc.get("provenance")
+    if not isinstance(prov, dict) or not isinstance(prov.get("input_sha256"), dict):
+        raise InvalidInputError(f"{p}: has no provenance (input_sha256); cannot be checked")
+    if not isinstance(doc.get("scans"), list):
+        raise InvalidInputError(f"{p}: has no scans list")
+    return doc
+
+
+def _recorded_study(doc: dict[str, Any], result_path: Path) -> Path:
+    options = doc["provenance"].get("options") or {}
+    for candidate in (options.get("study_root"), doc.get("study")):
+        if isinstance(candidate, str) and candidate:
+            return Path(candidate)
+    raise InvalidInputError(f"{result_path}: does not record its study folder; give STUDY_DIR")
+
+
+def _close(a: Any, b: Any, tol: float) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    try:
+        x, y = float(a), float(b)
+    except (TypeError, ValueError):
+        return False
+    return math.isfinite(x) and math.isfinite(y) and abs(x - y) <= tol
+
+
+def _hash_problems(root: Path, recorded: dict[str, Any]) -> tuple[list[str], int]:
+    from needlect.report import sha256_file
+
+    problems: list[str] = []
+    changed: list[str] = []
+    missing: list[str] = []
+    for rel, digest in sorted(recorded.items()):
+        f = Path(rel) if Path(rel).is_absolute() else root / rel
+        try:
+            now = sha256_file(f)
+        except FileNotFoundError:
+            missing.append(rel)
+            continue
+        except OSError as exc:
+            problems.append(f"input file {rel}: cannot be read ({exc.strerror or exc})")
+            continue
+        if now != digest:
+            changed.append(rel)
+    for what, names in (("changed since the run", changed), ("missing", missing)):
+        if names:
+            shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+            problems.append(f"{len(names)} input file(s) {what}: {shown}")
+    return problems, len(recorded)
+
+
+def check_calibration(
+    result_path: str | Path,
+    study_dir: str | Path | None = None,
+    *,
+    theta_tol_deg: float = THETA_TOL_DEG,
+    z_tol_mm: float = Z_TOL_MM,
+) -> ReproductionCheck:
+    """Check whether the calibration recorded in ``result_path`` still reproduces.
+
+    Parameters
+    ----------
+    result_path:
+        a ``calibration.json`` written by ``needlect calibrate``.
+    study_dir:
+        the study folder (default: the one the result records).
+    theta_tol_deg, z_tol_mm:
+        how far θ_r and every scan's z may move.
+
+    Returns
+    -------
+    ReproductionCheck
+        the verdict, with every difference found.
+
+    Raises
+    ------
+    InvalidInputError
+        when the result file is unreadable or not a calibration result, or the study is
+        unusable now (its manifest malformed, a scan matching no series, ...).
+    """
+    from needlect.errors import NeedlectError
+    from needlect.manifest import load_study
+    from needlect.pipeline import METHODS, calibrate_study, input_files
+
+    rpath = Path(result_path)
+    doc = load_result(rpath)
+    prov = doc["provenance"]
+    root = Path(study_dir) if study_dir is not None else _recorded_study(doc, rpath)
+    options = prov.get("options") or {}
+    method = options.get("method", doc.get("method", "subslice"))
+    if method not in METHODS:
+        raise InvalidInputError(f"{rpath}: unknown method {method!r} in provenance.options")
+    exclude = bool(options.get("exclude_outliers", doc.get("exclude_outliers", False)))
+
+    problems: list[str] = []
+    notes: list[str] = []
+    if prov.get("needlect_version") != __version__:
+        notes.append(
+            f"recorded with needlect {prov.get('needlect_version')}, checked with {__version__}"
+        )
+    study = load_study(root)
+    if study.manifest_sha256 != prov.get("manifest_sha256"):
+        problems.append(f"{study.manifest_path}: manifest changed since the run (SHA-256 differs)")
+    hash_problems, n_checked = _hash_problems(study.root, prov["input_sha256"])
+    problems += hash_problems
+
+    try:
+        new = calibrate_study(root, method=method, exclude_outliers=exclude)
+    except NeedlectError as exc:
+        problems.append(f"the re-run fails: {exc}")
+        return ReproductionCheck(
+            rpath,
+            root,
+            False,
+            tuple(problems),
+            tuple(notes),
+            doc.get("theta_r_deg"),
+            None,
+            n_checked,
+        )
+    recorded_files = set(prov["input_sha256"])
+    base = study.root.resolve()
+    now_files = set()
+    for f in input_files(new):
+        try:
+            now_files.add(Path(f).resolve().relative_to(base).as_posix())
+        except ValueError:
+            now_files.add(str(f))
+    added = sorted(now_files - recorded_files)
+    if added:
+        problems.append(
+            f"{len(added)} input file(s) now in the scans' series but not in the run: "
+            + ", ".join(added[:5])
+            + (f" and {len(added) - 5} more" if len(added) > 5 else "")
+        )
+    new_doc = new.to_dict()
+    problems += _compare(doc, new_doc, theta_tol_deg, z_tol_mm)
+    return ReproductionCheck(
+        result_path=rpath,
+        study=root,
+        reproduces=not problems,
+        problems=tuple(problems),
+        notes=tuple(notes),
+        theta_r_deg_recorded=doc.get("theta_r_deg"),
+        theta_r_deg_now=new_doc.get("theta_r_deg"),
+        n_files_checked=n_checked,
+        rerun=new,
+    )
+
+
+def _compare(
+    old: dict[str, Any], new: dict[str, Any], theta_tol_deg: float, z_tol_mm: float
+) -> list[str]:
+    """Differences between a recorded and a re-run calibration document."""
+    problems: list[str] = []
+    if not _close(old.get("theta_r_deg"), new.get("theta_r_deg"), theta_tol_deg):
+        problems.append(
+            f"θ_r: recorded {old.get('theta_r_deg')}°, re-run gives {new.get('theta_r_deg')}° "
+            f"(tolerance {theta_tol_deg:g}°)"
+        )
+    if old.get("ok") != new.get("ok"):
+        problems.append(f"ok: recorded {old.get('ok')}, re-run gives {new.get('ok')}")
+    if old.get("fit_error") != new.get("fit_error"):
+        problems.append(
+            f"fit_error: recorded {old.get('fit_error')!r}, re-run gives {new.get('fit_error')!r}"
+        )
+    old_scans, new_scans = old["scans"], new["scans"]
+    if len(old_scans) != len(new_scans):
+        problems.append(f"scans: recorded {len(old_scans)}, re-run has {len(new_scans)}")
+        return problems
+    for i, (a, b) in enumerate(zip(old_scans, new_scans, strict=True)):
+        if not isinstance(a, dict):
+            problems.append(f"scan {i + 1}: recorded entry is not an object")
+            continue
+        if a.get("series_uid") != b.get("series_uid"):
+            problems.append(
+                f"scan {i + 1}: series {a.get('series_uid')} recorded, {b.get('series_uid')} now"
+            )
+        for key in _Z_FIELDS:
+            if not _close(a.get(key), b.get(key), z_tol_mm):
+                problems.append(
+                    f"scan {i + 1}: {key} recorded {a.get(key)}, re-run gives {b.get(key)} "
+                    f"(tolerance {z_tol_mm:g} mm)"
+                )
+        if (a.get("error") is None) != (b.get("error") is None):  # texts hold paths
+            problems.append(
+                f"scan {i + 1}: error recorded {a.get('error')!r}, now {b.get('error')!r}"
+            )
+    return problems
