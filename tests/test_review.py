@@ -284,6 +284,7 @@ def test_blueprint_present(recorded: tuple[Path, CalibrationResult, Any]) -> Non
     (bp,) = reader.blueprints()
     views: list[tuple[str, str]] = []
     timeline: list[Any] = []
+    queries: list[Any] = []
     for chunk in reader.stream(store=bp):
         rb = chunk.to_record_batch()
         if "ViewBlueprint:class_identifier" in rb.schema.names:
@@ -292,12 +293,18 @@ def test_blueprint_present(recorded: tuple[Path, CalibrationResult, Any]) -> Non
             views += [(k[0], o[0]) for k, o in zip(kinds, origins, strict=True)]
         if "TimePanelBlueprint:timeline" in rb.schema.names:
             timeline += rb.column("TimePanelBlueprint:timeline").to_pylist()
+        if "ViewContents:query" in rb.schema.names:
+            queries += rb.column("ViewContents:query").to_pylist()
     assert ("3D", "ct") in views
     assert ("TimeSeries", "sweep") in views
     assert ("TimeSeries", "residuals") in views
     assert ("TextDocument", "summary") in views
     assert sum(k == "2D" for k, _ in views) == len(Y_W)
     assert timeline == [[TIMELINE_MM]]
+    # the 3-D view shows one reference volume (scan_01: the measured scan with the median y_W)
+    (q3d,) = [q for q in queries if any(r.startswith("- ") for r in q)]
+    assert "- ct/scan_00/volume/**" in q3d and "- ct/scan_04/volume/**" in q3d
+    assert not any("scan_01" in r for r in q3d)
 
 
 def test_rerun_rrd_verify_accepts_file(
