@@ -1,0 +1,250 @@
+"""Speed and memory of ``needlect calibrate`` vs a newcomer's pydicom loop; batch throughput.
+
+Run once (the machine is shared; do not loop it)::
+
+    .venv/bin/python benchmarks/speed.py                 # study in /tmp/needlect-bench
+    .venv/bin/python benchmarks/speed.py --skip-batch    # only the calibrate table
+
+It generates (once, outside the repo) an offset-sweep study of 11 scans of 512x512x40
+(uncompressed explicit VR little endian) with ``needlect synth``, warms the page cache, and prints:
+
+1. **calibrate vs naive read**: the naive loop (``pydicom.dcmread`` + ``pixel_array`` + rescale of
+   every file, timed inside its process after its imports) against the whole ``needlect
+   calibrate`` process (a subprocess: start-up and imports included, no ``--rrd``); the ratio
+   (target <= 1.0, goal 0.7) and each process's peak RSS (``getrusage(RUSAGE_CHILDREN)`` of a
+   helper that runs only that process);
+2. **where the time goes**: the stages of one calibration in-process (imports measured in a fresh
+   interpreter), and the top functions of a cProfile run;
+3. **batch throughput**: ``needlect batch --force`` on copies of a 256x256x40 study at
+   ``--jobs 1`` and ``--jobs 2`` (studies per minute).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import pstats
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+PY = sys.executable
+NEEDLECT = [PY, "-m", "needlect"]
+
+NAIVE = """
+import sys, time
+from pathlib import Path
+import numpy as np, pydicom
+t0 = time.perf_counter()
+n = 0
+for p in sorted(Path(sys.argv[1]).rglob("*")):
+    if not p.is_file() or p.suffix in (".toml", ".json"):
+        continue
+    ds = pydicom.dcmread(p)
+    hu = ds.pixel_array.astype(np.float32) * float(ds.RescaleSlope) + float(ds.RescaleIntercept)
+    n += 1
+print(time.perf_counter() - t0, n)
+"""
+
+# Runs one command and reports its wall time and the peak RSS of its process tree's largest
+# member (ru_maxrss of the waited-for children, KiB on Linux).
+RUNNER = """
+import json, resource, subprocess, sys, time
+t0 = time.perf_counter()
+p = subprocess.run(sys.argv[1:], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+wall = time.perf_counter() - t0
+rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+print(json.dumps({"wall": wall, "rss_kib": rss, "rc": p.returncode, "out": p.stdout[-400:],
+                  "err": p.stderr[-2000:]}))
+"""
+
+
+def run_measured(cmd: list[str]) -> dict[str, object]:
+    """Run ``cmd`` under the helper; returns wall s, peak RSS (KiB), exit code and output tails."""
+    out = subprocess.run([PY, "-c", RUNNER, *cmd], capture_output=True, text=True, check=True)
+    result: dict[str, object] = json.loads(out.stdout)
+    return result
+
+
+def ensure_study(path: Path, rows: int, slices: int, pixel_mm: float = 0.8) -> Path:
+    """Generate the benchmark study once (kept between runs)."""
+    if (path / "study.toml").is_file():
+        return path
+    cmd = [*NEEDLECT, "synth", str(path), "--rows", str(rows), "--cols", str(rows)]
+    cmd += ["--pixel-mm", str(pixel_mm)]
+    cmd += ["--slices", str(slices), "--transfer-syntax", "explicit", "--seed", "7", "--force"]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return path
+
+
+def warm(path: Path) -> None:
+    """Read every file once so both contenders see a warm page cache."""
+    for p in path.rglob("*"):
+        if p.is_file():
+            p.read_bytes()
+
+
+def table(headers: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
+    line = "  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True))
+    sep = "  ".join("-" * w for w in widths)
+    body = ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    return "\n".join([line, sep, *body])
+
+
+def bench_calibrate(study: Path, out: Path) -> None:
+    warm(study)
+    naive = run_measured([PY, "-c", NAIVE, str(study)])
+    naive_loop_s, n_files = (float(x) for x in str(naive["out"]).split())
+    cal = run_measured([*NEEDLECT, "calibrate", str(study), "--out", str(out / "calibrate")])
+    if cal["rc"] not in (0, 3):
+        raise SystemExit(f"needlect calibrate failed: {cal['err']}")
+    cal_s = float(cal["wall"])  # type: ignore[arg-type]
+    print(f"\n## needlect calibrate vs naive pydicom read ({int(n_files)} files, {study})\n")
+    print(
+        table(
+            ["what", "seconds", "ratio", "peak MB"],
+            [
+                [
+                    "naive read loop (imports excluded)",
+                    f"{naive_loop_s:.2f}",
+                    "1.00",
+                    f"{int(naive['rss_kib']) / 1024:.0f}",  # type: ignore[call-overload]
+                ],
+                [
+                    "naive read process (imports included)",
+                    f"{float(naive['wall']):.2f}",  # type: ignore[arg-type]
+                    f"{float(naive['wall']) / naive_loop_s:.2f}",  # type: ignore[arg-type]
+                    "",
+                ],
+                [
+                    "needlect calibrate process",
+                    f"{cal_s:.2f}",
+                    f"{cal_s / naive_loop_s:.2f}",
+                    f"{int(cal['rss_kib']) / 1024:.0f}",  # type: ignore[call-overload]
+                ],
+            ],
+        )
+    )
+    print("\nratio = seconds / naive read loop; target <= 1.0 (goal 0.7); peak MB <= 300")
+
+
+def bench_stages(study: Path) -> None:
+    imp = subprocess.run(
+        [
+            PY,
+            "-c",
+            "import time; t=time.perf_counter(); import needlect.cli, needlect.pipeline, "
+            "needlect.detect, needlect.dicom, needlect.report, needlect.summary; "
+            "print(time.perf_counter()-t)",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    import numpy as np
+
+    from needlect import detect, dicom, manifest
+    from needlect.calibrate import fit_sweep
+
+    stages: dict[str, float] = {"imports (fresh interpreter)": float(imp.stdout)}
+    t = time.perf_counter()
+    st = manifest.load_study(study)
+    index = dicom.index_folder(st.root)
+    stages["index headers (stop_before_pixels)"] = time.perf_counter() - t
+    t = time.perf_counter()
+    resolved = manifest.resolve_scans(st, index.series, index.skipped)
+    stages["resolve manifest scans"] = time.perf_counter() - t
+    load = det = 0.0
+    ys, zs = [], []
+    for r in resolved:
+        t = time.perf_counter()
+        vol = dicom.load_series(r.series)
+        load += time.perf_counter() - t
+        t = time.perf_counter()
+        m = detect.measure_needle(vol, ideal_direction=np.array([0.0, 1.0, 0.0]))
+        det += time.perf_counter() - t
+        ys.append(r.scan.y_w_mm)
+        zs.append(m.z_ct_mm)
+        del vol
+    stages["load volumes (pixel data -> HU)"] = load
+    stages["detect + measure needle"] = det
+    t = time.perf_counter()
+    fit_sweep(np.array(ys, dtype=float), np.array(zs, dtype=float))
+    stages["fit (eqs. 17-18)"] = time.perf_counter() - t
+    total = sum(stages.values())
+    print(f"\n## where the time goes (one calibration, {len(resolved)} scans, in-process)\n")
+    print(
+        table(
+            ["stage", "seconds", "share"],
+            [[k, f"{v:.2f}", f"{100 * v / total:.0f} %"] for k, v in stages.items()],
+        )
+    )
+    # the same again under cProfile: the top functions by own time
+    prof = cProfile.Profile()
+    prof.enable()
+    for r in resolved[:3]:
+        vol = dicom.load_series(r.series)
+        detect.measure_needle(vol, ideal_direction=np.array([0.0, 1.0, 0.0]))
+        del vol
+    prof.disable()
+    buf = io.StringIO()
+    pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(10)
+    lines = [ln for ln in buf.getvalue().splitlines() if ln.strip()]
+    start = next(i for i, ln in enumerate(lines) if ln.lstrip().startswith("ncalls"))
+    print("\ncProfile of load + detect for 3 scans (top 10 by own time):\n")
+    print("\n".join(lines[start : start + 11]))
+
+
+def bench_batch(base: Path, n_studies: int) -> None:
+    src = ensure_study(base / "batch_src", rows=256, slices=40, pixel_mm=1.6)
+    root = base / "batch_root"
+    if root.exists():
+        shutil.rmtree(root)
+    for i in range(n_studies):
+        shutil.copytree(src, root / f"study_{i:02d}")
+    warm(root)
+    rows = []
+    for jobs in (1, 2):
+        out = base / f"batch_out_{jobs}"
+        r = run_measured(
+            [*NEEDLECT, "batch", str(root), "--out", str(out), "--jobs", str(jobs), "--force"]
+        )
+        wall = float(r["wall"])  # type: ignore[arg-type]
+        rows.append(
+            [
+                str(jobs),
+                str(n_studies),
+                f"{wall:.1f}",
+                f"{60.0 * n_studies / wall:.1f}",
+                f"{int(r['rss_kib']) / 1024:.0f}",  # type: ignore[call-overload]
+                str(r["rc"]),
+            ]
+        )
+    print(f"\n## batch throughput ({n_studies} studies of 11 scans 256x256x40, --force)\n")
+    print(table(["--jobs", "studies", "seconds", "studies/min", "peak MB/proc", "exit"], rows))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--base", type=Path, default=Path("/tmp/needlect-bench"))
+    ap.add_argument("--batch-studies", type=int, default=6)
+    ap.add_argument("--skip-batch", action="store_true")
+    ap.add_argument("--skip-profile", action="store_true")
+    args = ap.parse_args()
+    study = ensure_study(args.base / "sweep_512x512x40", rows=512, slices=40)
+    print(f"python {sys.version.split()[0]}; cores: {len(__import__('os').sched_getaffinity(0))}")
+    bench_calibrate(study, args.base)
+    if not args.skip_profile:
+        bench_stages(study)
+    if not args.skip_batch:
+        bench_batch(args.base, args.batch_studies)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
