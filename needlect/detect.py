@@ -58,6 +58,7 @@ FloatArray = NDArray[np.float64]
 LEVEL_FRACTIONS = (0.5, 0.35, 0.25, 0.15)
 THIN_MAX_MM = 6.0
 IN_PLANE_RMS_MM = 2.5
+MAX_DIP_MM = 6.0
 MIN_LENGTH_MM = 10.0
 MIN_ASPECT = 8.0
 AMBIGUITY_RATIO = 0.7
@@ -574,9 +575,12 @@ def _half_max_ends(
     above = (sw >= half) & inside
     if not above.any():
         return float(centres[0]), float(centres[-1])
-    # longest run of consecutive sections above half
+    # longest run of sections above half, bridging short dips (where the needle crosses the
+    # skin or another edge, the local background is uncertain for a few sections)
     idx = np.flatnonzero(above)
-    breaks = np.flatnonzero(np.diff(idx) > 1)
+    step = float(np.median(np.diff(centres))) if centres.size > 1 else 1.0
+    bridge = max(2, int(np.ceil(MAX_DIP_MM / max(step, 1e-6))))
+    breaks = np.flatnonzero(np.diff(idx) > bridge)
     starts = np.concatenate([[0], breaks + 1])
     stops = np.concatenate([breaks, [idx.size - 1]])
     longest = int(np.argmax(stops - starts))
