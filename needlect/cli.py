@@ -854,9 +854,9 @@ needs Vulkan (no X server): on a machine without a GPU, Mesa's software driver
 exit codes:
   0    the PNG is written and no view reported an error
   2    the recording is missing or not an .rrd file, or an option is invalid
-  4    the renderer is unavailable (no viewer binary, no Vulkan driver, the viewer crashed or
+  5    the renderer is unavailable (no viewer binary, no Vulkan driver, the viewer crashed or
        timed out); the message names what is missing
-  5    the PNG is written but some view reported an error (listed)
+  6    the PNG is written but some view reported an error (listed)
   130  interrupted
 """
 

@@ -20,9 +20,9 @@ Exit codes of ``needlect snapshot``:
 
 * 0 the PNG is written and no view reported an error;
 * 2 the recording is missing or not an ``.rrd`` file, or an option is invalid;
-* 4 the renderer is unavailable (no viewer binary, no Vulkan driver, the viewer crashed or did
+* 5 the renderer is unavailable (no viewer binary, no Vulkan driver, the viewer crashed or did
   not answer in time); the message names what is missing;
-* 5 the PNG is written but some view reported an error (listed in the message).
+* 6 the PNG is written but some view reported an error (listed in the message).
 """
 
 from __future__ import annotations
@@ -43,8 +43,8 @@ from typing import Any
 
 from needlect.errors import InvalidInputError, NeedlectError
 
-EXIT_RENDERER_UNAVAILABLE = 4
-EXIT_VIEW_ERRORS = 5
+EXIT_RENDERER_UNAVAILABLE = 5
+EXIT_VIEW_ERRORS = 6
 
 #: Default picture size in logical points (the PNG has this many pixels).
 DEFAULT_WIDTH = 1600
@@ -386,7 +386,7 @@ def render_snapshot(
     -------
     Snapshot
         the picture's path and size, and every view's reports.  A view that reports an error
-        does not raise here (the CLI turns it into exit code 5).
+        does not raise here (the CLI turns it into exit code 6).
 
     Raises
     ------
