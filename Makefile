@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 DEMO_STUDY := data/phantom_synth/study
 DEMO_OUT := out/demo
 
-.PHONY: demo test venv clean
+.PHONY: demo test venv clean vulkan
 
 $(BIN)/python:
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || \
@@ -27,7 +27,20 @@ venv: $(VENV)/.installed-run
 demo: $(VENV)/.installed-run
 	$(BIN)/needlect calibrate $(DEMO_STUDY) --out $(DEMO_OUT) --rrd $(DEMO_OUT)/calibration.rrd
 
-test: $(VENV)/.installed-test
+# needlect snapshot (tests/test_snapshot.py) renders with rerun's viewer on Vulkan; without a GPU
+# that is Mesa's software driver. Installed here when running as root and missing; never fails:
+# without root or apt the snapshot tests skip and say why.
+vulkan:
+	@if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 && [ "$$(id -u)" = 0 ] && \
+	  command -v apt-get >/dev/null 2>&1; then \
+	  echo "installing mesa-vulkan-drivers (software Vulkan for the snapshot tests)"; \
+	  export DEBIAN_FRONTEND=noninteractive; \
+	  apt-get install -y -qq mesa-vulkan-drivers >/dev/null 2>&1 || \
+	  { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq mesa-vulkan-drivers >/dev/null; } || \
+	  echo "could not install mesa-vulkan-drivers: the snapshot tests will skip" >&2; \
+	fi
+
+test: $(VENV)/.installed-test vulkan
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
