@@ -174,13 +174,18 @@ def _run_calibrate(args: argparse.Namespace) -> int:
         if args.rrd is not None:
             rrd_path = Path(args.rrd) if args.rrd else out_dir / "calibration.rrd"
         recording = CalibrationRecording(rrd_path=rrd_path, spawn=args.spawn)
-    result = calibrate_study(
-        study_dir,
-        method=args.method,
-        exclude_outliers=args.exclude_outliers,
-        observer=recording.observe if recording is not None else None,
-        progress=_progress_printer(sys.stderr.isatty()),
-    )
+    try:
+        result = calibrate_study(
+            study_dir,
+            method=args.method,
+            exclude_outliers=args.exclude_outliers,
+            observer=recording.observe if recording is not None else None,
+            progress=_progress_printer(sys.stderr.isatty()),
+        )
+    except BaseException:
+        if recording is not None:
+            recording.abort()  # no half-written recording is left behind
+        raise
     options = {
         "method": args.method,
         "exclude_outliers": args.exclude_outliers,
