@@ -962,6 +962,26 @@ def _mask_bits(raw: NDArray[Any], h: SliceHeader) -> NDArray[Any]:
     return np.asarray(raw & ((1 << h.bits_stored) - 1), dtype=raw.dtype)
 
 
+#: Decoder plugins in order of preference.  GDCM is used only for a transfer syntax no other
+#: plugin decodes (JPEG lossless, process 14): on corrupt data it can abort the whole process
+#: (an uncaught C++ exception), which no ``except`` can turn into a dropped slice.
+_SAFE_DECODERS = ("pylibjpeg", "pyjpegls", "pydicom", "pillow")
+
+
+def _decoding_plugin(transfer_syntax: str) -> str:
+    """The decoder plugin to use for ``transfer_syntax`` ("" lets pydicom choose)."""
+    from pydicom.pixels import get_decoder
+
+    try:
+        available = get_decoder(transfer_syntax).available_plugins
+    except Exception:  # not a compressed syntax pydicom knows: let it say so
+        return ""
+    for name in _SAFE_DECODERS:
+        if name in available:
+            return name
+    return ""
+
+
 def _read_pydicom(h: SliceHeader, cache: dict[str, NDArray[Any]]) -> NDArray[Any]:
     """Decode through pydicom (compressed/deflated syntaxes); caches multi-frame files."""
     from pydicom import dcmread
@@ -971,6 +991,9 @@ def _read_pydicom(h: SliceHeader, cache: dict[str, NDArray[Any]]) -> NDArray[Any
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             ds = dcmread(h.file)
+            plugin = _decoding_plugin(h.transfer_syntax)
+            if plugin:
+                ds.pixel_array_options(decoding_plugin=plugin)
             arr = np.asarray(ds.pixel_array)
         problems = [str(w.message) for w in caught if "pixel" in str(w.message).lower()]
         if problems and "short" in " ".join(problems).lower():

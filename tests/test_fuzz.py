@@ -1,0 +1,455 @@
+"""Fuzzing (issue 6): the DICOM loader and the manifest parser on hostile input.
+
+Property: every input ends in a result or a domain error (:class:`NeedlectError`), never another
+exception, a hang or a memory blow-up.
+
+* DICOM: valid phantom files (explicit and implicit VR, deflate, RLE, JPEG-LS, JPEG 2000) are
+  mutated (byte flips, byte runs, truncations, splices of two files, header-field and
+  element-length overwrites) and a small series with one or more mutated files goes through
+  :func:`~needlect.dicom.index_folder` and :func:`~needlect.dicom.load_series`.  A loaded volume
+  must be finite and have the header's shape; memory is checked through the process' peak RSS.
+* Manifests: random documents over the manifest's vocabulary (any TOML value type, NaN/inf,
+  paths with ``..``, absolute, symlinks out, unicode), random mutations of a valid
+  ``study.toml`` and raw bytes go through :func:`~needlect.manifest.load_study`; a study that
+  parses has every scan confined to the study and finite numbers.
+
+The normal run is bounded (``NEEDLECT_FUZZ_EXAMPLES`` examples per test, default 600, well under a
+minute in all).  The long run (docs/hardening.md)::
+
+    NEEDLECT_FUZZ_EXAMPLES=20000 .venv/bin/pytest tests/test_fuzz.py -p no:cacheprovider
+
+A hang guard (faulthandler) kills the run with a traceback if one example takes minutes.
+"""
+
+from __future__ import annotations
+
+import faulthandler
+import io
+import math
+import os
+import resource
+import shutil
+import sys
+import tempfile
+import warnings
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from dicom_factory import truth_volume
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from pydicom import dcmread
+from pydicom.uid import ImplicitVRLittleEndian
+
+from needlect.dicom import MAX_PIXEL_BYTES_PER_FILE, index_folder, load_series
+from needlect.errors import NeedlectError
+from needlect.manifest import Study, load_study
+from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series
+
+EXAMPLES = int(os.environ.get("NEEDLECT_FUZZ_EXAMPLES", "600"))
+#: A loaded series of 4 slices of 32x36 needs kilobytes; anything near this is a blow-up.
+MAX_RSS_GROWTH_BYTES = 512 * 2**20
+HANG_GUARD_S = 300.0
+
+FUZZ = settings(
+    max_examples=EXAMPLES,
+    deadline=None,
+    derandomize=EXAMPLES <= 1000,  # the bounded run is reproducible; the long run explores
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+
+TRANSFER_SYNTAXES = {
+    "explicit": "1.2.840.10008.1.2.1",
+    "deflate": "1.2.840.10008.1.2.1.99",
+    "rle": "1.2.840.10008.1.2.5",
+    "jpeg-ls": "1.2.840.10008.1.2.4.80",
+    "jpeg2000": "1.2.840.10008.1.2.4.90",
+}
+
+#: Header fields worth overwriting with hostile values: (group, element) little endian.
+HOT_TAGS = [
+    b"\x28\x00\x10\x00",  # Rows
+    b"\x28\x00\x11\x00",  # Columns
+    b"\x28\x00\x00\x01",  # BitsAllocated
+    b"\x28\x00\x01\x01",  # BitsStored
+    b"\x28\x00\x08\x00",  # NumberOfFrames
+    b"\xe0\x7f\x10\x00",  # PixelData
+    b"\x20\x00\x32\x00",  # ImagePositionPatient
+    b"\x20\x00\x37\x00",  # ImageOrientationPatient
+    b"\x28\x00\x30\x00",  # PixelSpacing
+    b"\x28\x00\x53\x10",  # RescaleSlope
+    b"\x02\x00\x10\x00",  # TransferSyntaxUID
+]
+
+
+@pytest.fixture(autouse=True)
+def _hang_guard() -> Iterator[None]:
+    faulthandler.dump_traceback_later(HANG_GUARD_S, exit=True)
+    yield
+    faulthandler.cancel_dump_traceback_later()
+
+
+# --------------------------------------------------------------------------- DICOM
+@pytest.fixture(scope="module")
+def seed_series(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[bytes]]:
+    """Four-slice 32x36 series in every transfer syntax, as bytes."""
+    base = tmp_path_factory.mktemp("fuzz_seeds")
+    vol = truth_volume(n=4, rows=32, cols=36)
+    out: dict[str, list[bytes]] = {}
+    for i, (name, ts) in enumerate(TRANSFER_SYNTAXES.items()):
+        files = write_ct_series(
+            vol,
+            base / name,
+            DicomWriteOptions(series_number=i + 1, transfer_syntax=ts, seed=i),
+        )
+        out[name] = [f.read_bytes() for f in files]
+        if name == "explicit":  # the writer does not do implicit VR: convert with pydicom
+            implicit = []
+            for f in files:
+                ds = dcmread(f)
+                ds.file_meta.TransferSyntaxUID = ImplicitVRLittleEndian
+                buf = io.BytesIO()
+                ds.save_as(buf, implicit_vr=True, little_endian=True)
+                implicit.append(buf.getvalue())
+            out["implicit"] = implicit
+    return out
+
+
+@st.composite
+def mutations(draw: st.DrawFn, data: bytes, other: bytes) -> bytes:
+    """One file's bytes after 1-4 random mutations (some aimed at the header fields)."""
+    buf = bytearray(data)
+    for _ in range(draw(st.integers(1, 4))):
+        if not buf:
+            break
+        kind = draw(
+            st.sampled_from(["flip", "run", "truncate", "splice", "field", "length", "insert"])
+        )
+        n = len(buf)
+        if kind == "flip":
+            for _ in range(draw(st.integers(1, 16))):
+                i = draw(st.integers(0, n - 1))
+                buf[i] ^= 1 << draw(st.integers(0, 7))
+        elif kind == "run":
+            i = draw(st.integers(0, n - 1))
+            value = draw(st.sampled_from([0x00, 0xFF, 0x7F, 0x80]))
+            buf[i : i + draw(st.integers(1, 64))] = bytes([value]) * min(64, n - i)
+        elif kind == "truncate":
+            del buf[draw(st.integers(0, n - 1)) :]
+        elif kind == "splice":
+            i, j = draw(st.integers(0, n)), draw(st.integers(0, len(other)))
+            buf[i:] = other[j:]
+        elif kind == "insert":
+            i = draw(st.integers(0, n))
+            buf[i:i] = draw(st.binary(min_size=1, max_size=32))
+        else:
+            tag = draw(st.sampled_from(HOT_TAGS))
+            pos = bytes(buf).find(tag)
+            if pos < 0:
+                continue
+            if kind == "field":  # overwrite the value with a hostile one
+                start = pos + 8
+                hostile = draw(
+                    st.sampled_from(
+                        [
+                            b"\x60\xea",  # 60000
+                            b"\xff\xff",
+                            b"\x00\x00",
+                            b"\x01\x00",
+                            b"nan\\inf\\-0",
+                            b"1e308\\1e308\\1e308",
+                            b"\xff\xff\xff\xff",
+                        ]
+                    )
+                )
+                buf[start : start + len(hostile)] = hostile
+            else:  # "length": the element's length field claims something absurd
+                for off in (4, 6, 8):  # implicit (4), explicit short (6), explicit long (8)
+                    if pos + off + 4 <= len(buf):
+                        claimed = draw(st.sampled_from([0xFFFFFFF0, 0x7FFFFFFF, 0, 1, 3]))
+                        width = 2 if off == 6 else 4
+                        buf[pos + off : pos + off + width] = claimed.to_bytes(4, "little")[:width]
+                        break
+    return bytes(buf)
+
+
+def _peak_rss_bytes() -> int:
+    ru = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return ru if sys.platform == "darwin" else ru * 1024
+
+
+#: Outcomes of the DICOM fuzz run (printed at the end: ``pytest -s``).
+OUTCOMES: Counter[str] = Counter()
+
+
+def _load_everything(folder: Path) -> None:
+    """Index ``folder`` and load every series; any non-domain exception fails the test."""
+    try:
+        index = index_folder(folder)
+    except NeedlectError:
+        OUTCOMES["folder refused"] += 1
+        return
+    OUTCOMES["files skipped"] += len(index.skipped)
+    if not index.series:
+        OUTCOMES["no series"] += 1
+    for s in index.series:
+        assert s.n_slices >= 1
+        try:
+            vol = load_series(s)
+        except NeedlectError:
+            OUTCOMES["series refused"] += 1
+            continue
+        OUTCOMES["series loaded"] += 1
+        OUTCOMES["slices dropped"] += s.n_slices - vol.hu.shape[0]
+        assert vol.hu.dtype == np.float32
+        assert vol.hu.shape[1:] == (s.rows, s.columns)
+        assert 1 <= vol.hu.shape[0] <= s.n_slices
+        assert s.rows * s.columns * 4 <= MAX_PIXEL_BYTES_PER_FILE
+        assert np.isfinite(vol.hu).all()
+        assert np.isfinite(vol.slice_origins_mm).all()
+
+
+@st.composite
+def mutated_series(draw: st.DrawFn, seeds: dict[str, list[bytes]]) -> list[bytes]:
+    name = draw(st.sampled_from(sorted(seeds)))
+    files = list(seeds[name])
+    other_name = draw(st.sampled_from(sorted(seeds)))
+    for i in draw(st.sets(st.integers(0, len(files) - 1), min_size=1, max_size=len(files))):
+        other = seeds[other_name][draw(st.integers(0, len(files) - 1))]
+        files[i] = draw(mutations(files[i], other))
+    return files
+
+
+def test_fuzz_dicom_loader(seed_series: dict[str, list[bytes]]) -> None:
+    baseline = _peak_rss_bytes()
+    work = Path(tempfile.mkdtemp(prefix="needlect_fuzz_dicom_"))
+    count = 0
+
+    @FUZZ
+    @given(data=st.data())
+    def run(data: st.DataObject) -> None:
+        nonlocal count
+        files = data.draw(mutated_series(seed_series))
+        folder = work / f"case{count}"
+        count += 1
+        folder.mkdir()
+        for i, b in enumerate(files):
+            (folder / f"f{i}.dcm").write_bytes(b)
+        try:
+            with warnings.catch_warnings():
+                # pydicom warns about the non-conforming values it is fed; that is expected
+                warnings.simplefilter("ignore")
+                _load_everything(folder)
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+        assert _peak_rss_bytes() - baseline < MAX_RSS_GROWTH_BYTES
+
+    try:
+        run()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"\nDICOM fuzz: {count} inputs; " + ", ".join(f"{k}: {v}" for k, v in OUTCOMES.items()))
+    assert count >= min(EXAMPLES, 50)
+    assert OUTCOMES["series loaded"] > 0 and OUTCOMES["files skipped"] > 0
+
+
+def test_unmutated_seeds_load(seed_series: dict[str, list[bytes]], tmp_path: Path) -> None:
+    """The fuzz seeds are valid (otherwise the fuzzing proves little): every syntax loads."""
+    for name, files in seed_series.items():
+        folder = tmp_path / name
+        folder.mkdir()
+        for i, b in enumerate(files):
+            (folder / f"f{i}.dcm").write_bytes(b)
+        index = index_folder(folder)
+        assert len(index.series) == 1, (name, index.skipped)
+        vol = load_series(index.series[0])
+        assert vol.hu.shape == (4, 32, 36), name
+        assert not vol.warnings, (name, vol.warnings)
+
+
+# --------------------------------------------------------------------------- manifests
+KEYS = [
+    "kind", "description", "tolerance_mm", "tolerance_deg", "scan",
+    "path", "series_uid", "series_number", "y_w_mm", "ideal_direction_ct", "commanded_d_mm",
+    "phi_a_deg", "phi_b_deg", "label", "y_W_mm", "pathh", "",
+]  # fmt: skip
+PATHS = [
+    "scan_00", "scan_01", "./scan_00", "scan_00/", "..", "../x", "/etc", "C:\\x", "\\\\srv\\x",
+    "out_link", "in_link", "scan_00/../..", "", " ", "nope", "scan_00\x00", "ščan", ".",
+]  # fmt: skip
+
+
+def _toml_str(s: str) -> str:
+    out = []
+    for ch in s:
+        if ch in '"\\':
+            out.append("\\" + ch)
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return _toml_str(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_str(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(v)
+
+
+scalars = st.one_of(
+    st.booleans(),
+    st.integers(-(2**63), 2**63 - 1),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([0.0, 1.0, 50.0, -1e9, 1e-300]),
+    st.text(max_size=20),
+    st.sampled_from(PATHS),
+    st.sampled_from(["offset-sweep", "position-check", "posture-check"]),
+)
+values = st.recursive(
+    scalars,
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=5), inner, max_size=3)
+    ),
+    max_leaves=8,
+)
+tables = st.dictionaries(st.sampled_from(KEYS) | st.text(max_size=8), values, max_size=8)
+
+
+@st.composite
+def manifests(draw: st.DrawFn) -> str:
+    top = draw(tables)
+    top.pop("scan", None)
+    if draw(st.booleans()):
+        top["kind"] = draw(st.sampled_from(["offset-sweep", "position-check", "posture-check"]))
+    lines = [f"{_toml_str(k)} = {_toml_value(v)}" for k, v in top.items()]
+    for _ in range(draw(st.integers(0, 5))):
+        scan = draw(tables)
+        if draw(st.booleans()):
+            scan["path"] = draw(st.sampled_from(PATHS))
+        if draw(st.booleans()):
+            scan["y_w_mm"] = draw(scalars)
+        lines.append("[[scan]]")
+        lines += [f"{_toml_str(k)} = {_toml_value(v)}" for k, v in scan.items()]
+    return "\n".join(lines) + "\n"
+
+
+VALID_MANIFEST = """\
+kind = "offset-sweep"
+description = "fuzz"
+
+[[scan]]
+path = "scan_00"
+y_w_mm = 0.0
+ideal_direction_ct = [0.0, 1.0, 0.0]
+
+[[scan]]
+path = "scan_01"
+y_w_mm = 20.0
+
+[[scan]]
+series_uid = "1.2.3"
+y_w_mm = 40.0
+"""
+
+
+@st.composite
+def mutated_manifest(draw: st.DrawFn) -> bytes:
+    text = bytearray(VALID_MANIFEST.encode())
+    for _ in range(draw(st.integers(1, 6))):
+        n = len(text)
+        i = draw(st.integers(0, max(n - 1, 0)))
+        kind = draw(st.sampled_from(["replace", "delete", "insert", "dup_line", "byte"]))
+        if kind == "replace" and n:
+            text[i] = draw(st.sampled_from(list(b"\"[]=.,#\n\\ 0nix-+e'{}")))
+        elif kind == "delete" and n:
+            del text[i : i + draw(st.integers(1, 20))]
+        elif kind == "insert":
+            text[i:i] = draw(st.text(max_size=12)).encode("utf-8", "surrogatepass")
+        elif kind == "dup_line":
+            lines = bytes(text).split(b"\n")
+            j = draw(st.integers(0, len(lines) - 1))
+            lines.insert(draw(st.integers(0, len(lines))), lines[j])
+            text = bytearray(b"\n".join(lines))
+        elif n:
+            text[i] = draw(st.integers(0, 255))
+    return bytes(text)
+
+
+@pytest.fixture(scope="module")
+def study_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A study folder with two scan folders, a symlink out of it and one inside it."""
+    base = tmp_path_factory.mktemp("fuzz_study")
+    root = base / "study"
+    for d in ("scan_00", "scan_01"):
+        (root / d).mkdir(parents=True)
+    (base / "outside").mkdir()
+    (root / "out_link").symlink_to(base / "outside", target_is_directory=True)
+    (root / "in_link").symlink_to("scan_00", target_is_directory=True)
+    return root
+
+
+def _check_manifest(root: Path, raw: bytes) -> None:
+    (root / "study.toml").write_bytes(raw)
+    try:
+        study = load_study(root)
+    except NeedlectError:
+        return
+    assert isinstance(study, Study)
+    real_root = root.resolve()
+    for s in study.scans:
+        if s.path is not None:
+            target = (root / s.path).resolve()
+            assert target == real_root or real_root in target.parents, s.path
+            assert target.is_dir()
+        for x in (s.y_w_mm, s.phi_a_deg, s.phi_b_deg, *(s.ideal_direction_ct or ())):
+            assert x is None or math.isfinite(x)
+        assert sum(v is not None for v in (s.path, s.series_uid, s.series_number)) == 1
+    assert math.isfinite(study.tolerance_mm) and study.tolerance_mm > 0
+
+
+@FUZZ
+@given(text=manifests())
+def test_fuzz_random_manifests(study_root: Path, text: str) -> None:
+    _check_manifest(study_root, text.encode("utf-8", "surrogatepass"))
+
+
+@FUZZ
+@given(raw=mutated_manifest())
+def test_fuzz_mutated_manifests(study_root: Path, raw: bytes) -> None:
+    _check_manifest(study_root, raw)
+
+
+@FUZZ
+@given(raw=st.binary(max_size=300))
+def test_fuzz_raw_bytes_manifest(study_root: Path, raw: bytes) -> None:
+    _check_manifest(study_root, raw)
+
+
+def test_valid_manifest_seed_parses(study_root: Path) -> None:
+    (study_root / "study.toml").write_text(VALID_MANIFEST)
+    study = load_study(study_root)
+    assert [s.key for s in study.scans] == [
+        "path = 'scan_00'",
+        "path = 'scan_01'",
+        "series_uid = '1.2.3'",
+    ]
