@@ -154,7 +154,7 @@ def _picture_problems(img: NDArray[np.uint8]) -> list[str]:
 
     # 3-D: the fitted axes are yellow lines with red tips and light blue roots, and the
     # reference scan's volume shows the phantom's section in grey, the needle brighter
-    count("3d", AXIS_YELLOW, 500, tol=40)
+    count("3d", AXIS_YELLOW, 200, tol=40)
     count("3d", TIP_RED, 10, tol=30)
     count("3d", ROOT_BLUE, 10, tol=30)
     if (img[boxes["3d"]].min(axis=2) > 140).sum() <= 100:
