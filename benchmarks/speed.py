@@ -25,6 +25,7 @@ import argparse
 import cProfile
 import io
 import json
+import os
 import pstats
 import shutil
 import subprocess
@@ -57,9 +58,9 @@ import json, resource, subprocess, sys, time
 t0 = time.perf_counter()
 p = subprocess.run(sys.argv[1:], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 wall = time.perf_counter() - t0
-rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-print(json.dumps({"wall": wall, "rss_kib": rss, "rc": p.returncode, "out": p.stdout[-400:],
-                  "err": p.stderr[-2000:]}))
+ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+print(json.dumps({"wall": wall, "rss_kib": ru.ru_maxrss, "cpu": ru.ru_utime + ru.ru_stime,
+                  "rc": p.returncode, "out": p.stdout[-400:], "err": p.stderr[-2000:]}))
 """
 
 
@@ -107,24 +108,27 @@ def bench_calibrate(study: Path, out: Path) -> None:
     print(f"\n## needlect calibrate vs naive pydicom read ({int(n_files)} files, {study})\n")
     print(
         table(
-            ["what", "seconds", "ratio", "peak MB"],
+            ["what", "seconds", "ratio", "CPU s", "peak MB"],
             [
                 [
                     "naive read loop (imports excluded)",
                     f"{naive_loop_s:.2f}",
                     "1.00",
+                    "",
                     f"{int(naive['rss_kib']) / 1024:.0f}",  # type: ignore[call-overload]
                 ],
                 [
                     "naive read process (imports included)",
                     f"{float(naive['wall']):.2f}",  # type: ignore[arg-type]
                     f"{float(naive['wall']) / naive_loop_s:.2f}",  # type: ignore[arg-type]
+                    f"{float(naive['cpu']):.2f}",  # type: ignore[arg-type]
                     "",
                 ],
                 [
                     "needlect calibrate process",
                     f"{cal_s:.2f}",
                     f"{cal_s / naive_loop_s:.2f}",
+                    f"{float(cal['cpu']):.2f}",  # type: ignore[arg-type]
                     f"{int(cal['rss_kib']) / 1024:.0f}",  # type: ignore[call-overload]
                 ],
             ],
@@ -221,12 +225,15 @@ def bench_batch(base: Path, n_studies: int) -> None:
                 str(n_studies),
                 f"{wall:.1f}",
                 f"{60.0 * n_studies / wall:.1f}",
-                f"{int(r['rss_kib']) / 1024:.0f}",  # type: ignore[call-overload]
+                f"{float(r['cpu']):.1f}",  # type: ignore[arg-type]
                 str(r["rc"]),
             ]
         )
     print(f"\n## batch throughput ({n_studies} studies of 11 scans 256x256x40, --force)\n")
-    print(table(["--jobs", "studies", "seconds", "studies/min", "peak MB/proc", "exit"], rows))
+    print(table(["--jobs", "studies", "seconds", "studies/min", "CPU s", "exit"], rows))
+    print(
+        "(CPU s: user+sys of every process of the batch; wall time depends on the machine's load)"
+    )
 
 
 def main() -> int:
@@ -237,7 +244,8 @@ def main() -> int:
     ap.add_argument("--skip-profile", action="store_true")
     args = ap.parse_args()
     study = ensure_study(args.base / "sweep_512x512x40", rows=512, slices=40)
-    print(f"python {sys.version.split()[0]}; cores: {len(__import__('os').sched_getaffinity(0))}")
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(f"python {sys.version.split()[0]}; cores: {len(os.sched_getaffinity(0))}; load: {load}")
     bench_calibrate(study, args.base)
     if not args.skip_profile:
         bench_stages(study)

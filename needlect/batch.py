@@ -544,6 +544,10 @@ def default_jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+#: Modules the worker processes' fork server imports once, so each worker starts warm.
+_WORKER_PRELOAD = ("needlect.batch", "needlect.pipeline", "needlect.detect", "needlect.dicom")
+
+
 def _iter_local(jobs: Sequence[StudyJob], n_jobs: int) -> Iterator[tuple[int, StudyOutcome]]:
     if n_jobs <= 1 or len(jobs) <= 1:
         for i, job in enumerate(jobs):
@@ -552,7 +556,14 @@ def _iter_local(jobs: Sequence[StudyJob], n_jobs: int) -> Iterator[tuple[int, St
     import multiprocessing as mp
 
     methods = mp.get_all_start_methods()
-    ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+    # forkserver: workers fork from a clean server that has imported the pipeline once (not
+    # from this process and its threads, e.g. a progress bar's); spawn where there is none
+    ctx: Any
+    if "forkserver" in methods:
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
+    else:  # pragma: no cover  (Windows)
+        ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(n_jobs, len(jobs)), mp_context=ctx) as pool:
         futures: dict[Future[StudyOutcome], int] = {
             pool.submit(run_study, job): i for i, job in enumerate(jobs)
