@@ -962,10 +962,12 @@ def _mask_bits(raw: NDArray[Any], h: SliceHeader) -> NDArray[Any]:
     return np.asarray(raw & ((1 << h.bits_stored) - 1), dtype=raw.dtype)
 
 
-#: Decoder plugins in order of preference.  GDCM is used only for a transfer syntax no other
-#: plugin decodes (JPEG lossless, process 14): on corrupt data it can abort the whole process
-#: (an uncaught C++ exception), which no ``except`` can turn into a dropped slice.
-_SAFE_DECODERS = ("pylibjpeg", "pyjpegls", "pydicom", "pillow")
+#: Decoder plugins in order of preference (found by fuzzing, docs/hardening.md).  GDCM is used
+#: only for a transfer syntax no other plugin decodes (JPEG lossless, process 14): on corrupt data
+#: it can abort the whole process (an uncaught C++ exception), which no ``except`` can turn into a
+#: dropped slice.  RLE goes through pydicom's own decoder: pylibjpeg-rle panics (Rust) on corrupt
+#: segments, printing a Rust backtrace (the panic itself is caught in :func:`load_series`).
+_SAFE_DECODERS = ("pydicom", "pyjpegls", "pylibjpeg", "pillow")
 
 
 def _decoding_plugin(transfer_syntax: str) -> str:
@@ -1079,7 +1081,10 @@ def load_series(info: SeriesInfo) -> CTVolume:
         except _BadSlice as exc:
             problems.append(f"dropped slice {_slice_name(h)}: {exc}")
             continue
-        except Exception as exc:  # decoder failures on untrusted data
+        except BaseException as exc:  # decoder failures on untrusted data
+            # Rust decoders (pylibjpeg-rle) panic with pyo3's PanicException, a BaseException
+            if not isinstance(exc, Exception) and type(exc).__name__ != "PanicException":
+                raise
             problems.append(
                 f"dropped slice {_slice_name(h)}: cannot decode pixel data "
                 f"({type(exc).__name__}: {exc})"

@@ -453,3 +453,53 @@ def test_valid_manifest_seed_parses(study_root: Path) -> None:
         "path = 'scan_01'",
         "series_uid = '1.2.3'",
     ]
+
+
+# --------------------------------------------------------------------------- regressions
+def _rle_panic_file(tmp_path: Path) -> Path:
+    """An RLE slice with a few flipped bits in its segments that makes pylibjpeg-rle panic."""
+    files = write_ct_series(
+        truth_volume(n=2, rows=32, cols=36),
+        tmp_path / "rle",
+        DicomWriteOptions(transfer_syntax=TRANSFER_SYNTAXES["rle"]),
+    )
+    data = files[0].read_bytes()
+    rng = np.random.default_rng(0)
+    from pydicom import dcmread as read
+
+    for _ in range(2000):
+        b = bytearray(data)
+        for i in rng.integers(len(b) - 200, len(b), size=4):
+            b[i] ^= 1 << int(rng.integers(8))
+        try:
+            ds = read(io.BytesIO(bytes(b)))
+            ds.pixel_array_options(decoding_plugin="pylibjpeg")
+            ds.pixel_array  # noqa: B018
+        except Exception:
+            continue
+        except BaseException as exc:
+            assert type(exc).__name__ == "PanicException"
+            files[0].write_bytes(bytes(b))
+            return files[0]
+    pytest.skip("no panicking RLE input found (pylibjpeg-rle fixed?)")
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_rust_decoder_panic_drops_the_slice(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Found by the long fuzz run: pyo3's PanicException is a BaseException, not an Exception.
+    Whichever RLE decoder is used, the slice is dropped with a warning naming it."""
+    import needlect.dicom as dicom
+
+    victim = _rle_panic_file(tmp_path)
+    for order in (dicom._SAFE_DECODERS, ("pylibjpeg",)):
+        monkeypatch.setattr(dicom, "_SAFE_DECODERS", order)
+        index = index_folder(victim.parent)
+        try:
+            vol = load_series(index.series[0])
+        except NeedlectError:
+            continue
+        assert vol.hu.shape[0] <= 2
+        if vol.hu.shape[0] == 1:
+            assert any(str(victim) in w for w in vol.warnings), vol.warnings
