@@ -548,6 +548,16 @@ def default_jobs() -> int:
 _WORKER_PRELOAD = ("needlect.batch", "needlect.pipeline", "needlect.detect", "needlect.dicom")
 
 
+def _worker_init() -> None:
+    """One thread per worker process: the workers already fill the cores, and OpenCV's own
+    thread pool (the detector's per-slice morphology) would oversubscribe them."""
+    try:
+        import cv2
+    except ImportError:  # pragma: no cover
+        return
+    cv2.setNumThreads(1)
+
+
 def _iter_local(jobs: Sequence[StudyJob], n_jobs: int) -> Iterator[tuple[int, StudyOutcome]]:
     if n_jobs <= 1 or len(jobs) <= 1:
         for i, job in enumerate(jobs):
@@ -564,7 +574,9 @@ def _iter_local(jobs: Sequence[StudyJob], n_jobs: int) -> Iterator[tuple[int, St
         ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
     else:  # pragma: no cover  (Windows)
         ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(n_jobs, len(jobs)), mp_context=ctx) as pool:
+    with ProcessPoolExecutor(
+        max_workers=min(n_jobs, len(jobs)), mp_context=ctx, initializer=_worker_init
+    ) as pool:
         futures: dict[Future[StudyOutcome], int] = {
             pool.submit(run_study, job): i for i, job in enumerate(jobs)
         }

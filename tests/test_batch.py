@@ -274,3 +274,18 @@ def test_summary_roundtrip_and_exit_precedence(tmp_path: Path) -> None:
     assert batch.BatchResult([*rows, StudyOutcome("c", None, "invalid", 2)]).exit_code == 2
     assert batch.BatchResult(rows[:1]).exit_code == 0
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_rrd_per_study(archive_src: Path, tmp_path: Path) -> None:
+    pytest.importorskip("rerun")
+    root = tmp_path / "archive"
+    shutil.copytree(archive_src / "site_a", root / "site_a")
+    (row,) = run_batch(plan_jobs(root, rrd=True)[1], n_jobs=1).outcomes
+    rrd = root / "needlect-batch/site_a/sweep_1/calibration.rrd"
+    assert row.status == "ok" and rrd.is_file() and rrd.stat().st_size > 1000
+    state = json.loads((rrd.parent / STATE_NAME).read_text())
+    assert state["written"] == ["calibration.json", "calibration.rrd"]
+    # the recording is part of what was asked for: deleting it reruns the study
+    rrd.unlink()
+    (again,) = run_batch(plan_jobs(root, rrd=True)[1], n_jobs=1).outcomes
+    assert not again.skipped and rrd.is_file()
