@@ -296,3 +296,27 @@ def test_command_line_is_headless_and_loopback(tmp_path: Path) -> None:
     assert cmd[cmd.index("--bind") + 1] == "127.0.0.1"
     assert cmd[cmd.index("--window-size") + 1] == "640x480"
     assert cmd[-1] == str(tmp_path / "r.rrd")
+
+
+@needs_renderer
+def test_timeout_kills_the_viewer_process_group(
+    demo_rrd: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    started: list[subprocess.Popen[bytes]] = []
+    real_popen = subprocess.Popen
+
+    def recording_popen(*args: Any, **kwargs: Any) -> subprocess.Popen[bytes]:
+        proc = real_popen(*args, **kwargs)
+        started.append(proc)
+        return proc
+
+    monkeypatch.setattr(snapshot.subprocess, "Popen", recording_popen)
+    out = tmp_path / "late.png"
+    with pytest.raises(snapshot.RendererUnavailableError, match="did not finish in time"):
+        render_snapshot(demo_rrd, out, timeout_s=0.3)
+    assert len(started) == 1
+    proc = started[0]
+    assert proc.poll() is not None  # the viewer is gone ...
+    with pytest.raises(ProcessLookupError):
+        os.killpg(proc.pid, 0)  # ... and so is every process of its group
+    assert not out.exists()
