@@ -486,9 +486,18 @@ def _read_header(path: str) -> _FileResult:
     pydicom's warnings about non-conforming values (common in real exports) are silenced here:
     a value that matters and cannot be used makes the file skipped with a reason instead.
     """
-    with warnings.catch_warnings(record=True):
-        warnings.simplefilter("always")
-        return _read_header_quiet(path)
+    from pydicom import config
+
+    # pydicom's value validation only warns (and the warnings are discarded here), so skipping
+    # it changes nothing but the time: about a third of indexing a folder
+    mode = config.settings.reading_validation_mode
+    config.settings.reading_validation_mode = config.IGNORE
+    try:
+        with warnings.catch_warnings(record=True):
+            warnings.simplefilter("always")
+            return _read_header_quiet(path)
+    finally:
+        config.settings.reading_validation_mode = mode
 
 
 def _read_header_quiet(path: str) -> _FileResult:
