@@ -225,7 +225,8 @@ def bench_batch(base: Path, n_studies: int) -> None:
                 str(n_studies),
                 f"{wall:.1f}",
                 f"{60.0 * n_studies / wall:.1f}",
-                f"{float(r['cpu']):.1f}",  # type: ignore[arg-type]
+                # worker processes are reaped by the fork server, not by us: CPU only for 1 job
+                f"{float(r['cpu']):.1f}" if jobs == 1 else "-",  # type: ignore[arg-type]
                 str(r["rc"]),
             ]
         )
