@@ -220,14 +220,19 @@ def _confined_path(root: Path, rel: str, ctx: _Ctx) -> str:
         raise ctx.fail("path", f"{rel!r} is absolute; give a folder relative to the study")
     if ".." in p.parts:
         raise ctx.fail("path", f"{rel!r} leaves the study folder (it contains '..')")
-    resolved_root = root.resolve()
-    target = (root / p).resolve()
-    if target != resolved_root and resolved_root not in target.parents:
-        raise ctx.fail("path", f"{rel!r} resolves to {target}, outside the study (a symlink?)")
-    if not target.exists():
-        raise ctx.fail("path", f"{rel!r} does not exist under {root}")
-    if not target.is_dir():
-        raise ctx.fail("path", f"{rel!r} is not a folder")
+    if any(ord(ch) < 0x20 or ord(ch) == 0x7F for ch in rel):
+        raise ctx.fail("path", f"{rel!r} contains a control character")
+    try:
+        resolved_root = root.resolve()
+        target = (root / p).resolve()
+        if target != resolved_root and resolved_root not in target.parents:
+            raise ctx.fail("path", f"{rel!r} resolves to {target}, outside the study (a symlink?)")
+        if not target.exists():
+            raise ctx.fail("path", f"{rel!r} does not exist under {root}")
+        if not target.is_dir():
+            raise ctx.fail("path", f"{rel!r} is not a folder")
+    except (OSError, RuntimeError, ValueError) as exc:  # symlink loops, names too long, ...
+        raise ctx.fail("path", f"{rel!r} cannot be resolved ({exc})") from None
     return p.as_posix()
 
 

@@ -281,6 +281,7 @@ KEYS = [
 PATHS = [
     "scan_00", "scan_01", "./scan_00", "scan_00/", "..", "../x", "/etc", "C:\\x", "\\\\srv\\x",
     "out_link", "in_link", "scan_00/../..", "", " ", "nope", "scan_00\x00", "ščan", ".",
+    "loop", "loop/x", "x" * 300, "scan_00/" + "a/" * 50, "scan_00\n",
 ]  # fmt: skip
 
 
@@ -397,7 +398,7 @@ def mutated_manifest(draw: st.DrawFn) -> bytes:
 
 @pytest.fixture(scope="module")
 def study_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A study folder with two scan folders, a symlink out of it and one inside it."""
+    """A study folder with two scan folders, a symlink out of it, one inside it, a loop."""
     base = tmp_path_factory.mktemp("fuzz_study")
     root = base / "study"
     for d in ("scan_00", "scan_01"):
@@ -405,6 +406,7 @@ def study_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (base / "outside").mkdir()
     (root / "out_link").symlink_to(base / "outside", target_is_directory=True)
     (root / "in_link").symlink_to("scan_00", target_is_directory=True)
+    (root / "loop").symlink_to("loop")
     return root
 
 
