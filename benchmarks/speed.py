@@ -232,9 +232,7 @@ def bench_batch(base: Path, n_studies: int) -> None:
         )
     print(f"\n## batch throughput ({n_studies} studies of 11 scans 256x256x40, --force)\n")
     print(table(["--jobs", "studies", "seconds", "studies/min", "CPU s", "exit"], rows))
-    print(
-        "(CPU s: user+sys of every process of the batch; wall time depends on the machine's load)"
-    )
+    print("(CPU s: user+sys at --jobs 1 only; wall time depends on the machine's load)")
 
 
 def main() -> int:
