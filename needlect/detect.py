@@ -585,17 +585,56 @@ def _half_max_ends(
     stops = np.concatenate([breaks, [idx.size - 1]])
     longest = int(np.argmax(stops - starts))
     i, j = int(idx[starts[longest]]), int(idx[stops[longest]])
+    # the run may stop at the range limit while the profile is still above half: follow it out
+    # to where it drops (a few mm at most), so the crossing is interpolated, never extrapolated
+    limit_lo, limit_hi = t_range[0] - 1.5, t_range[1] + 1.5
+    while i > 0 and sw[i - 1] >= half and centres[i - 1] >= limit_lo:
+        i -= 1
+    while j < len(sw) - 1 and sw[j + 1] >= half and centres[j + 1] <= limit_hi:
+        j += 1
 
     def cross(k_out: int, k_in: int) -> float:
         if k_out < 0 or k_out >= len(sw):
             return float(centres[k_in])
         y0, y1 = sw[k_out], sw[k_in]
-        if y1 == y0:
+        if y0 >= half or y1 == y0:
             return float(centres[k_in])
         f = (half - y0) / (y1 - y0)
         return float(centres[k_out] + f * (centres[k_in] - centres[k_out]))
 
-    return cross(i - 1, i), cross(j + 1, j)
+    lo, hi = cross(i - 1, i), cross(j + 1, j)
+    return _steepest_edge(centres, sw, lo, -1), _steepest_edge(centres, sw, hi, +1)
+
+
+def _steepest_edge(centres: FloatArray, sw: FloatArray, guess: float, side: int) -> float:
+    """Refine an end of the needle to where its longitudinal profile falls fastest.
+
+    For a blurred end the steepest fall and the half-maximum coincide; when something bright
+    continues beyond the tip (a metal streak along the needle's line, a rib edge) the half-maximum
+    drifts outwards but the steepest fall stays at the end.  The search covers ``MAX_DIP_MM``
+    inwards of ``guess`` and 1.5 mm beyond it; the peak of the smoothed slope is located to a
+    fraction of a section by a parabola.
+    """
+    if centres.size < 5:
+        return guess
+    outward_fall = -np.gradient(sw, centres) * side  # > 0 where the profile falls outwards
+    smooth = np.convolve(outward_fall, [0.25, 0.5, 0.25], mode="same")
+    if side > 0:
+        window = (centres >= guess - MAX_DIP_MM) & (centres <= guess + 1.5)
+    else:
+        window = (centres >= guess - 1.5) & (centres <= guess + MAX_DIP_MM)
+    idx = np.flatnonzero(window)
+    if idx.size < 3:
+        return guess
+    k = int(idx[np.argmax(smooth[idx])])
+    if k == 0 or k == len(sw) - 1 or smooth[k] <= 0:
+        return guess
+    y0, y1, y2 = smooth[k - 1], smooth[k], smooth[k + 1]
+    denom = y0 - 2 * y1 + y2
+    offset = 0.5 * (y0 - y2) / denom if denom < 0 else 0.0
+    offset = float(np.clip(offset, -0.5, 0.5))
+    step = 0.5 * (centres[k + 1] - centres[k - 1])
+    return float(centres[k] + offset * step)
 
 
 # --------------------------------------------------------------------------- tip, slice rule
