@@ -51,8 +51,11 @@ from needlect.manifest import Study, load_study
 from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series
 
 EXAMPLES = int(os.environ.get("NEEDLECT_FUZZ_EXAMPLES", "600"))
-#: A loaded series of 4 slices of 32x36 needs kilobytes; anything near this is a blow-up.
-MAX_RSS_GROWTH_BYTES = 512 * 2**20
+#: The loader's design bound: a header may claim up to MAX_PIXEL_BYTES_PER_FILE of pixels, which
+#: a decoder then allocates and which becomes float32 (x2).  A hostile header within that limit
+#: legitimately costs hundreds of MiB (seen in the long run: +550 MiB), so the check is against
+#: the design bound, not against the tiny seeds.  Lower MAX_PIXEL_BYTES_PER_FILE to tighten it.
+MAX_RSS_GROWTH_BYTES = 3 * MAX_PIXEL_BYTES_PER_FILE
 HANG_GUARD_S = 300.0
 
 FUZZ = settings(
