@@ -93,6 +93,7 @@ def run_case(case: Case) -> dict[str, float]:
         streaks=case.streaks,
     )
     y, z_sub, z_paper, z_err, dir_err, tip_err, eq24_err = [], [], [], [], [], [], []
+    grids = []
     rule_ok = rule_n = 0
     for k, scan in enumerate(plan.scans):
         needle = scan.needles[0]
@@ -106,6 +107,7 @@ def run_case(case: Case) -> dict[str, float]:
         z_true = float(needle.midpoint_mm[2])
         y.append(float(scan.manifest["y_w_mm"]))  # type: ignore[arg-type]
         z_sub.append(m.z_ct_mm)
+        grids.append(m.slice_grid_z_mm)
         z_paper.append(m.z_ct_slice_mm)
         z_err.append(m.z_ct_mm - z_true)
         dir_err.append(angle_error_deg(m.direction, needle.direction))
@@ -121,10 +123,15 @@ def run_case(case: Case) -> dict[str, float]:
                 rule_n += 1
                 rule_ok += int(m.slice_index == int(np.argmin(np.abs(centres - z_true))))
     truth = case.theta_r_deg
-    sub = fit_sweep(y, z_sub)
+    sub = fit_sweep(y, z_sub, slice_grids=grids)
+    plain = fit_sweep(y, z_sub)
     paper = fit_sweep(y, z_paper)
+    z_true_all = np.array(z_sub) - np.array(z_err)
     return {
         "theta_sub": abs(sub.theta_r_deg - truth),
+        "theta_plain": abs(plain.theta_r_deg - truth),
+        "ci_covers": float(sub.theta_r_ci95_deg[0] <= truth <= sub.theta_r_ci95_deg[1]),
+        "z_fit_rms": float(np.sqrt(np.mean(np.square(np.array(sub.z_fit_mm) - z_true_all)))),
         "theta_paper": abs(paper.theta_r_deg - truth),
         "z_rms": float(np.sqrt(np.mean(np.square(z_err)))),
         "dir_max": max(dir_err),

@@ -8,6 +8,12 @@ Uncertainty: the slope's standard error from the residuals, a two-sided 95 % Stu
 on ``a`` with ``n − 2`` degrees of freedom, mapped through ``−asin`` (monotone, so the interval's
 ends map to the interval's ends).
 
+Slice-phase correction (sub-slice method): the sub-slice z of a scan carries a small sampling bias
+that depends only on where the needle sits between two slices and is the same odd periodic
+function of that phase for every scan of a sweep; given each scan's slice grid it is fitted
+together with the line and removed (:func:`slice_phase_correction`).  The paper's slice rule is
+fitted as it is.
+
 Outliers: each scan's externally studentised residual (its residual against the line fitted
 without it) is compared with the two-sided Bonferroni critical value at α = 0.05
 (``t(1 − 0.025/n, n − 3)``).  A scan is flagged only when it is also off the line by more than
@@ -47,6 +53,11 @@ class SweepFit:
     used: tuple[bool, ...]
     outliers: tuple[int, ...]  # indices (into the input) flagged as outliers
     n_used: int
+    #: sine coefficients (mm) of the slice-phase sampling bias removed before the fit (empty when
+    #: no correction was applied) and why / why not
+    phase_harmonics_mm: tuple[float, ...] = ()
+    phase_correction: str = "not requested"
+    z_fit_mm: tuple[float, ...] = ()  # the z actually fitted, for every input scan
 
 
 def angle_error_deg(measured: ArrayLike, ideal: ArrayLike) -> float:
@@ -110,14 +121,71 @@ def studentized_outliers(y: FloatArray, z: FloatArray, min_outlier_mm: float) ->
     return flagged
 
 
+def slice_phase_correction(
+    y: FloatArray,
+    z: FloatArray,
+    grids: Sequence[tuple[float, float] | None],
+    use: NDArray[np.bool_],
+) -> tuple[FloatArray, tuple[float, ...], str]:
+    """Estimate and remove the slice-phase sampling bias of sub-slice z across a sweep.
+
+    The centroid of a symmetric slice profile sampled at spacing Δ is off by a bias that depends
+    only on where the needle sits between slices, its phase ``φ = ((z - z_0) / Δ) mod 1``, and
+    is an odd periodic function of it, ``Σ_m b_m sin(2π m φ)``, whatever the profile's shape
+    (it vanishes at a slice centre and midway between two slices by symmetry).  The scans of one
+    sweep share scanner, protocol and needle, so they share ``b_m``; their phases differ, so the
+    ``b_m`` can be fitted together with the line, ``z = a·y + b + Σ_m b_m sin(2π m φ)``, with φ
+    taken from the corrected z (a fixed-point iteration).  One harmonic below 10 scans, two from
+    10.  Applied only when every scan has a regular axial slice grid of the same spacing, and the
+    phases are spread enough to tell the sine terms from the line.
+
+    Returns the corrected z, the coefficients (mm) and a one-line reason.
+    """
+    if any(g is None for g in grids):
+        return z, (), "not applied: a scan has no regular axial slice grid (tilt, uneven spacing)"
+    z0 = np.array([g[0] for g in grids if g is not None], dtype=np.float64)
+    dz = np.array([g[1] for g in grids if g is not None], dtype=np.float64)
+    if np.any(dz <= 0) or float(np.ptp(dz)) > 0.01 * float(np.median(dz)):
+        return z, (), "not applied: the scans' slice spacings differ"
+    n = int(use.sum())
+    harmonics = 2 if n >= 10 else 1 if n >= 6 else 0
+    if harmonics == 0:
+        return z, (), "not applied: fewer than 6 scans"
+    z_corr = z.copy()
+    coef = np.zeros(harmonics)
+    for _ in range(20):
+        phase = np.mod((z_corr - z0) / dz, 1.0)
+        sines = np.stack([np.sin(2 * np.pi * (m + 1) * phase) for m in range(harmonics)], axis=1)
+        if float(np.std(sines[use, 0])) < 0.3:
+            return z, (), "not applied: the scans' slice phases are too alike to separate"
+        design = np.column_stack([np.ones_like(y), y, sines])
+        if np.linalg.cond(design[use] / np.maximum(np.abs(design[use]).max(axis=0), 1e-12)) > 1e3:
+            return z, (), "not applied: the slice-phase terms are not separable from the line"
+        sol, *_ = np.linalg.lstsq(design[use], z[use], rcond=None)
+        new_coef = sol[2:]
+        z_corr = z - sines @ new_coef
+        if float(np.max(np.abs(new_coef - coef))) < 1e-7:
+            coef = new_coef
+            break
+        coef = new_coef
+    if float(np.max(np.abs(coef))) > 0.5 * float(np.median(dz)):
+        return z, (), "not applied: the fitted bias is implausibly large"
+    return z_corr, tuple(float(c) for c in coef), f"applied ({harmonics} harmonic(s))"
+
+
 def fit_sweep(
     y_w_mm: Sequence[float] | ArrayLike,
     z_ct_mm: Sequence[float] | ArrayLike,
     *,
     exclude_outliers: bool = False,
     min_outlier_mm: float = MIN_OUTLIER_MM,
+    slice_grids: Sequence[tuple[float, float] | None] | None = None,
 ) -> SweepFit:
     """Fit eq. 17 and derive θ_r by eq. 18 (see the module docstring).
+
+    ``slice_grids``, one ``(z of the first slice plane, slice spacing)`` per scan (or None),
+    turns on :func:`slice_phase_correction`; the interval's degrees of freedom then drop by the
+    number of harmonics fitted.
 
     Raises
     ------
@@ -132,6 +200,18 @@ def fit_sweep(
     if exclude_outliers and outliers:
         used[outliers] = False
         _check_inputs(y[used], z[used])
+    harmonics: tuple[float, ...] = ()
+    reason = "not requested"
+    if slice_grids is not None:
+        if len(slice_grids) != y.size:
+            raise FitError(f"sweep fit: {len(slice_grids)} slice grids for {y.size} scans")
+        z, harmonics, reason = slice_phase_correction(y, z, slice_grids, used)
+        if harmonics:
+            outliers = studentized_outliers(y, z, min_outlier_mm)
+            if exclude_outliers:
+                used = np.ones(y.size, dtype=bool)
+                used[outliers] = False
+                _check_inputs(y[used], z[used])
     yu, zu = y[used], z[used]
     slope, intercept, res_used = _line(yu, zu)
     if not abs(slope) < 1.0:
@@ -144,7 +224,7 @@ def fit_sweep(
     ss_res = float(np.sum(res_used**2))
     ss_tot = float(np.sum((zu - zu.mean()) ** 2))
     r2 = 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0
-    dof = n - 2
+    dof = n - 2 - len(harmonics)
     slope_se = math.sqrt(ss_res / dof / sxx) if dof > 0 else float("inf")
     from scipy.special import stdtrit
 
@@ -166,4 +246,7 @@ def fit_sweep(
         used=tuple(bool(u) for u in used),
         outliers=tuple(outliers),
         n_used=n,
+        phase_harmonics_mm=harmonics,
+        phase_correction=reason,
+        z_fit_mm=tuple(float(v) for v in z),
     )

@@ -114,6 +114,9 @@ class NeedleMeasurement:
     needle_voxels_mm: FloatArray
     tip_decided_by: str
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    #: ``(z of the first slice plane, slice spacing)`` in mm for a regular axial stack (no gantry
+    #: tilt, even spacing), else None: what the sweep fit needs to model the slice-phase bias
+    slice_grid_z_mm: tuple[float, float] | None = None
 
     @property
     def n_needle_slices(self) -> int:
@@ -781,6 +784,11 @@ def measure_needle(
         n_sat = int(np.sum(volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]] >= clip_top - 0.5))
         if n_sat:
             warnings.append(f"{n_sat} needle voxels saturated at {clip_top:.0f} HU (clipped)")
+    grid = None
+    normal_z = float(volume.slice_normal[2])
+    if volume.n_slices >= 2 and volume.uniform_spacing and abs(normal_z) > np.cos(np.radians(0.5)):
+        z_planes = volume.slice_origins_mm[:, 2]
+        grid = (float(z_planes.min()), float(abs(volume.slice_spacing_mm * normal_z)))
     return NeedleMeasurement(
         slice_index=slice_index,
         z_ct_slice_mm=z_slice,
@@ -798,4 +806,5 @@ def measure_needle(
         needle_voxels_mm=cand.points_mm,
         tip_decided_by=decided,
         warnings=tuple(warnings),
+        slice_grid_z_mm=grid,
     )

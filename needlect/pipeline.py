@@ -46,6 +46,7 @@ class ScanResult:
     residual_mm: float | None = None
     outlier: bool = False
     used_in_fit: bool = False
+    z_fit_mm: float | None = None  # the z the sweep fit used (after any slice-phase correction)
 
     @property
     def ok(self) -> bool:
@@ -85,6 +86,7 @@ class CalibrationResult:
         scans = [
             {
                 **scan_record(s, self.angle_tolerance_deg),
+                "z_ct_fit_mm": s.z_fit_mm,
                 "residual_mm": s.residual_mm,
                 "outlier": s.outlier,
                 "used_in_fit": s.used_in_fit,
@@ -103,6 +105,11 @@ class CalibrationResult:
             "intercept_mm": fit.intercept_mm if fit else None,
             "r2": fit.r2 if fit else None,
             "residual_rms_mm": fit.residual_rms_mm if fit else None,
+            "slice_phase_correction": {
+                "applied": bool(fit.phase_harmonics_mm) if fit else False,
+                "harmonics_mm": list(fit.phase_harmonics_mm) if fit else [],
+                "detail": fit.phase_correction if fit else None,
+            },
             "n_scans": len(self.scans),
             "n_used": fit.n_used if fit else 0,
             "outliers": [self.scans[i].scan.index for i in fit.outliers] if fit else [],
@@ -202,6 +209,7 @@ def _with_fit(scans: list[ScanResult], fit: SweepFit, ok_index: list[int]) -> li
         out[i] = replace(
             out[i],
             residual_mm=fit.residuals_mm[k],
+            z_fit_mm=fit.z_fit_mm[k] if fit.z_fit_mm else None,
             outlier=k in fit.outliers,
             used_in_fit=fit.used[k],
         )
@@ -215,8 +223,16 @@ def fit_results(
     ok_index = [i for i, s in enumerate(scans) if s.ok]
     y = np.array([scans[i].scan.y_w_mm for i in ok_index], dtype=np.float64)
     z = np.array([scans[i].z_for(method) for i in ok_index], dtype=np.float64)
+    # the sub-slice z carries a small slice-phase sampling bias the sweep can model (see
+    # needlect.calibrate.slice_phase_correction); the paper's slice rule is fitted as it is
+    grids: list[tuple[float, float] | None] | None = None
+    if method == "subslice":
+        grids = []
+        for i in ok_index:
+            m = scans[i].measurement
+            grids.append(m.slice_grid_z_mm if m is not None else None)
     try:
-        fit = fit_sweep(y, z, exclude_outliers=exclude_outliers)
+        fit = fit_sweep(y, z, exclude_outliers=exclude_outliers, slice_grids=grids)
     except FitError as exc:
         failed = len(scans) - len(ok_index)
         why = f" ({failed} of {len(scans)} scans had no measurement)" if failed else ""

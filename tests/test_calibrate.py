@@ -111,3 +111,46 @@ def test_angle_error_matches_acos_of_dot(a: list[float], b: list[float]) -> None
     ua, ub = va / np.linalg.norm(va), vb / np.linalg.norm(vb)
     expected = math.degrees(math.acos(float(np.clip(ua @ ub, -1, 1))))
     assert angle_error_deg(va, vb) == pytest.approx(expected, abs=1e-5)
+
+
+def _biased_sweep(theta_deg: float, spacing: float, coef: tuple[float, ...], seed: int):
+    """A sweep whose z carries an odd periodic slice-phase bias, with random table starts."""
+    rng = np.random.default_rng(seed)
+    z_true = -math.sin(math.radians(theta_deg)) * Y_W + 5.0
+    z0 = rng.uniform(-50.0, 50.0, Y_W.size)  # first slice plane of every scan
+    phase = np.mod((z_true - z0) / spacing, 1.0)
+    bias = sum(c * np.sin(2 * np.pi * (m + 1) * phase) for m, c in enumerate(coef))
+    grids = [(float(a), spacing) for a in z0]
+    return z_true, z_true + bias, grids
+
+
+def test_slice_phase_bias_is_removed() -> None:
+    # a sampling bias of 0.25 mm amplitude (what a Gaussian SSP at spacing = FWHM = 5 mm gives)
+    z_true, z_meas, grids = _biased_sweep(-10.08, 5.0, (0.25, -0.04), seed=4)
+    plain = fit_sweep(Y_W, z_meas)
+    corrected = fit_sweep(Y_W, z_meas, slice_grids=grids)
+    assert corrected.phase_harmonics_mm == pytest.approx((0.25, -0.04), abs=1e-6)
+    assert corrected.theta_r_deg == pytest.approx(-10.08, abs=1e-6)
+    assert abs(plain.theta_r_deg + 10.08) > 1e-3  # the bias does move the plain fit
+    assert np.allclose(corrected.z_fit_mm, z_true, atol=1e-6)
+    assert corrected.phase_correction.startswith("applied")
+
+
+def test_slice_phase_correction_leaves_unbiased_data_alone() -> None:
+    z_true, _, grids = _biased_sweep(4.0, 2.5, (), seed=5)
+    fit = fit_sweep(Y_W, z_true, slice_grids=grids)
+    assert fit.theta_r_deg == pytest.approx(4.0, abs=1e-9)
+    assert fit.phase_harmonics_mm == pytest.approx((0.0, 0.0), abs=1e-9)
+
+
+def test_slice_phase_correction_refuses_when_it_cannot_tell() -> None:
+    z_true, z_meas, grids = _biased_sweep(-10.08, 5.0, (0.2,), seed=6)
+    tilted = [*grids[:-1], None]
+    assert fit_sweep(Y_W, z_meas, slice_grids=tilted).phase_correction.startswith("not applied")
+    mixed = [*grids[:-1], (grids[-1][0], 2.5)]
+    assert "spacings differ" in fit_sweep(Y_W, z_meas, slice_grids=mixed).phase_correction
+    # every scan at the same phase: the sine term is a constant, indistinguishable from b
+    same = [(float(z - 1.0), 5.0) for z in z_true]
+    fit = fit_sweep(Y_W, z_meas, slice_grids=same)
+    assert "too alike" in fit.phase_correction
+    assert fit.phase_harmonics_mm == ()
