@@ -521,7 +521,9 @@ def _refine_axis(
         swv = np.bincount(bins, weights=w * v, minlength=n_bins)
         swt = np.bincount(bins, weights=w * t, minlength=n_bins)
         n_in = np.bincount(bins[tube], minlength=n_bins)
-        t_sec = np.bincount(bins[tube], weights=t[tube], minlength=n_bins) / np.maximum(n_in, 1)
+        t_sum = np.bincount(bins[tube], weights=t[tube], minlength=n_bins)
+        # a section's position is the mean t of its tube voxels (its centre when it has none)
+        t_sec = np.where(n_in > 0, t_sum / np.maximum(n_in, 1), 0.5 * (edges[:-1] + edges[1:]))
         plateau = float(np.median(sw[sw > 0])) if np.any(sw > 0) else 0.0
         ok = sw > 0.25 * plateau
         if ok.sum() < 2:
@@ -618,7 +620,7 @@ def _steepest_edge(centres: FloatArray, sw: FloatArray, guess: float, side: int)
     inwards of ``guess`` and 1.5 mm beyond it; the peak of the smoothed slope is located to a
     fraction of a section by a parabola.
     """
-    if centres.size < 5:
+    if centres.size < 5 or np.any(np.diff(centres) <= 0):
         return guess
     outward_fall = -np.gradient(sw, centres) * side  # > 0 where the profile falls outwards
     smooth = np.convolve(outward_fall, [0.25, 0.5, 0.25], mode="same")
