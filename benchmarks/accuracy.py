@@ -4,8 +4,12 @@ Each row is one offset sweep (11 scans, y_W = 0..200 mm) rendered by needlect's 
 known truth, measured by ``needlect.detect.measure_needle`` and fitted by
 ``needlect.calibrate.fit_sweep`` with both methods:
 
-* ``θ sub`` / ``θ paper``: |θ_r error| in degrees of the sub-slice and the paper's slice rule;
-* ``z rms``: RMS of ``z_ct_mm`` − truth over the scans (mm);
+* ``θ sub`` / ``θ plain`` / ``θ paper``: |θ_r error| in degrees of the sub-slice method (with the
+  sweep's slice-phase correction, the default), of the sub-slice z without that correction, and of
+  the paper's slice rule;
+* ``CI``: whether the sub-slice 95 % interval covers the true θ_r;
+* ``z rms``: RMS of the per-scan ``z_ct_mm`` − truth (mm); ``z fit``: the same for the z the sweep
+  fit used (after the slice-phase correction);
 * ``dir max``: worst axis direction error (degrees); ``tip max``: worst tip error (mm);
 * ``eq24 max``: worst |eq. 24 angle error − true angle error| (degrees);
 * ``rule``: scans where the paper's rule picked the slice nearest the true z, of those where
@@ -236,8 +240,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--phantoms", type=int, default=100, help="random phantoms (0: skip)")
     args = parser.parse_args(argv)
     header = (
-        f"{'case':58s} {'θ sub°':>7s} {'θ paper°':>8s} {'z rms':>6s} {'dir max°':>8s} "
-        f"{'tip max':>7s} {'eq24 max':>8s} {'rule':>6s}"
+        f"{'case':58s} {'θ sub°':>7s} {'θ plain°':>8s} {'θ paper°':>8s} {'CI':>3s} "
+        f"{'z rms':>6s} {'z fit':>6s} {'dir max°':>8s} {'tip max':>7s} {'eq24 max':>8s} "
+        f"{'rule':>6s}"
     )
     print(header)
     print("-" * len(header))
@@ -245,9 +250,10 @@ def main(argv: list[str] | None = None) -> int:
     for case in matrix(args.quick):
         r = run_case(case)
         print(
-            f"{case.label:58s} {r['theta_sub']:7.4f} {r['theta_paper']:8.4f} {r['z_rms']:6.3f} "
-            f"{r['dir_max']:8.4f} {r['tip_max']:7.2f} {r['eq24_max']:8.4f} "
-            f"{int(r['rule_ok']):>2d}/{int(r['rule_n']):<2d}",
+            f"{case.label:58s} {r['theta_sub']:7.4f} {r['theta_plain']:8.4f} "
+            f"{r['theta_paper']:8.4f} {'yes' if r['ci_covers'] else 'NO':>3s} "
+            f"{r['z_rms']:6.3f} {r['z_fit_rms']:6.3f} {r['dir_max']:8.4f} {r['tip_max']:7.2f} "
+            f"{r['eq24_max']:8.4f} {int(r['rule_ok']):>2d}/{int(r['rule_n']):<2d}",
             flush=True,
         )
     if args.phantoms:
