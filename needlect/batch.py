@@ -322,91 +322,28 @@ def _kind_of(study_dir: Path) -> str | None:
 
 
 def _run_calibration(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
-    from dataclasses import replace
-
-    from needlect.pipeline import calibrate_study, input_files
-    from needlect.report import dumps, provenance, write_text_atomic
+    from needlect.runs import run_calibration
 
     rrd_path = out_dir / "calibration.rrd" if job.rrd else None
-    recording = None
-    if rrd_path is not None:
-        from needlect.review import CalibrationRecording
-
-        recording = CalibrationRecording(rrd_path=rrd_path)
-    try:
-        result = calibrate_study(
-            job.study_dir,
-            method=job.method,  # type: ignore[arg-type]
-            exclude_outliers=job.exclude_outliers,
-            observer=recording.observe if recording is not None else None,
-        )
-        options = {**job.options, "out": str(out_dir), "rrd": str(rrd_path) if rrd_path else None}
-        result = replace(
-            result,
-            provenance=provenance(
-                argv=job.argv,
-                options=options,
-                manifest_path=result.study.manifest_path,
-                manifest_sha256=result.study.manifest_sha256,
-                input_files=input_files(result),
-                root=result.study.root,
-            ),
-        )
-        if recording is not None:
-            recording.finish(result)
-    except BaseException:
-        if recording is not None:
-            recording.abort()
-        raise
-    doc = result.to_dict()
-    write_text_atomic(out_dir / "calibration.json", dumps(doc))
+    result, _ = run_calibration(
+        job.study_dir,
+        out_dir,
+        argv=job.argv,
+        method=job.method,  # type: ignore[arg-type]
+        exclude_outliers=job.exclude_outliers,
+        rrd_path=rrd_path,
+    )
     written = ["calibration.json"] + (["calibration.rrd"] if rrd_path else [])
-    return doc, EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
+    return result.to_dict(), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
 
 
 def _run_verification(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
-    from dataclasses import replace
-
-    from needlect.pipeline import verification_input_files, verify_study
-    from needlect.report import dumps, provenance, write_text_atomic
+    from needlect.runs import run_verification
 
     rrd_path = out_dir / "verification.rrd" if job.rrd else None
-    recording = None
-    if rrd_path is not None:
-        from needlect.review_verify import VerificationRecording
-
-        recording = VerificationRecording(rrd_path=rrd_path)
-    try:
-        result = verify_study(
-            job.study_dir, observer=recording.observe if recording is not None else None
-        )
-        options = {
-            "tolerance_mm": None,
-            "tolerance_deg": None,
-            "out": str(out_dir),
-            "rrd": str(rrd_path) if rrd_path else None,
-        }
-        result = replace(
-            result,
-            provenance=provenance(
-                argv=job.argv,
-                options=options,
-                manifest_path=result.study.manifest_path,
-                manifest_sha256=result.study.manifest_sha256,
-                input_files=verification_input_files(result),
-                root=result.study.root,
-            ),
-        )
-        if recording is not None:
-            recording.finish(result)
-    except BaseException:
-        if recording is not None:
-            recording.abort()
-        raise
-    doc = result.to_dict()
-    write_text_atomic(out_dir / "verification.json", dumps(doc))
+    result, _ = run_verification(job.study_dir, out_dir, argv=job.argv, rrd_path=rrd_path)
     written = ["verification.json"] + (["verification.rrd"] if rrd_path else [])
-    return doc, EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
+    return result.to_dict(), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
 
 
 def run_study(job: StudyJob) -> StudyOutcome:

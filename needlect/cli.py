@@ -151,12 +151,39 @@ def _progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
     return update
 
 
+def _rrd_path(args: argparse.Namespace, out_dir: Any, default_name: str) -> Any:
+    """The recording's path: ``--rrd PATH``, ``--rrd`` alone (OUT/default_name), or None."""
+    from pathlib import Path
+
+    if args.rrd is None:
+        return None
+    return Path(args.rrd) if args.rrd else Path(out_dir) / default_name
+
+
+def _emit(args: argparse.Namespace, text: str, summary: str, out_json: Any, rrd_path: Any) -> None:
+    """Copy the JSON to ``--json PATH``, or print it alone on stdout for ``--json -`` (the
+    summary then goes to stderr); otherwise print the summary."""
+    from pathlib import Path
+
+    from needlect.report import write_text_atomic
+
+    if args.json and args.json != "-":
+        write_text_atomic(Path(args.json), text)
+    summary += f"\n\nwrote {out_json}"
+    if rrd_path is not None:
+        summary += f"\nwrote {rrd_path}"
+    if args.json == "-":
+        sys.stdout.write(text)
+        print(summary, file=sys.stderr)
+    else:
+        print(summary)
+
+
 def _run_calibrate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK, InvalidInputError
-    from needlect.pipeline import calibrate_study, input_files
-    from needlect.report import dumps, provenance, write_text_atomic
+    from needlect.runs import run_calibration
     from needlect.summary import format_calibration
 
     if args.check:
@@ -165,63 +192,18 @@ def _run_calibrate(args: argparse.Namespace) -> int:
         raise InvalidInputError("needlect calibrate: give STUDY_DIR (or --check RESULT.json)")
     study_dir = Path(args.study)
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
-    json_to_stdout = args.json == "-"
-    recording = None
-    rrd_path: Path | None = None
-    if args.rrd is not None or args.spawn:
-        from needlect.review import CalibrationRecording
-
-        if args.rrd is not None:
-            rrd_path = Path(args.rrd) if args.rrd else out_dir / "calibration.rrd"
-        recording = CalibrationRecording(rrd_path=rrd_path, spawn=args.spawn)
-    try:
-        result = calibrate_study(
-            study_dir,
-            method=args.method,
-            exclude_outliers=args.exclude_outliers,
-            observer=recording.observe if recording is not None else None,
-            progress=_progress_printer(sys.stderr.isatty()),
-        )
-    except BaseException:
-        if recording is not None:
-            recording.abort()  # no half-written recording is left behind
-        raise
-    options = {
-        "method": args.method,
-        "exclude_outliers": args.exclude_outliers,
-        "study_root": str(result.study.root.resolve()),
-        "out": str(out_dir),
-        "rrd": str(rrd_path) if rrd_path else None,
-    }
-    from dataclasses import replace
-
-    result = replace(
-        result,
-        provenance=provenance(
-            argv=args._argv,
-            options=options,
-            manifest_path=result.study.manifest_path,
-            manifest_sha256=result.study.manifest_sha256,
-            input_files=input_files(result),
-            root=result.study.root,
-        ),
+    rrd_path = _rrd_path(args, out_dir, "calibration.rrd")
+    result, text = run_calibration(
+        study_dir,
+        out_dir,
+        argv=args._argv,
+        method=args.method,
+        exclude_outliers=args.exclude_outliers,
+        rrd_path=rrd_path,
+        spawn=args.spawn,
+        progress=_progress_printer(sys.stderr.isatty()),
     )
-    if recording is not None:
-        recording.finish(result)
-    doc = result.to_dict()
-    text = dumps(doc)
-    out_json = write_text_atomic(out_dir / "calibration.json", text)
-    if args.json and not json_to_stdout:
-        write_text_atomic(Path(args.json), text)
-    summary = format_calibration(result)
-    summary += f"\n\nwrote {out_json}"
-    if rrd_path is not None:
-        summary += f"\nwrote {rrd_path}"
-    if json_to_stdout:
-        sys.stdout.write(text)
-        print(summary, file=sys.stderr)
-    else:
-        print(summary)
+    _emit(args, text, format_calibration(result), out_dir / "calibration.json", rrd_path)
     # a failed measurement is also said on stderr, whatever went to stdout
     for s in result.scans:
         if s.error is not None:
@@ -308,12 +290,10 @@ def _add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 def _run_verify(args: argparse.Namespace) -> int:
     import math
-    from dataclasses import replace
     from pathlib import Path
 
     from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK, InvalidInputError
-    from needlect.pipeline import verification_input_files, verify_study
-    from needlect.report import dumps, provenance, write_text_atomic
+    from needlect.runs import run_verification
     from needlect.summary import format_verification
 
     for name in ("tolerance_mm", "tolerance_deg"):
@@ -324,59 +304,18 @@ def _run_verify(args: argparse.Namespace) -> int:
             )
     study_dir = Path(args.study)
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
-    json_to_stdout = args.json == "-"
-    recording = None
-    rrd_path: Path | None = None
-    if args.rrd is not None or args.spawn:
-        from needlect.review_verify import VerificationRecording
-
-        if args.rrd is not None:
-            rrd_path = Path(args.rrd) if args.rrd else out_dir / "verification.rrd"
-        recording = VerificationRecording(rrd_path=rrd_path, spawn=args.spawn)
-    try:
-        result = verify_study(
-            study_dir,
-            tolerance_mm=args.tolerance_mm,
-            tolerance_deg=args.tolerance_deg,
-            observer=recording.observe if recording is not None else None,
-            progress=_progress_printer(sys.stderr.isatty()),
-        )
-        options = {
-            "tolerance_mm": args.tolerance_mm,
-            "tolerance_deg": args.tolerance_deg,
-            "out": str(out_dir),
-            "rrd": str(rrd_path) if rrd_path else None,
-        }
-        result = replace(
-            result,
-            provenance=provenance(
-                argv=args._argv,
-                options=options,
-                manifest_path=result.study.manifest_path,
-                manifest_sha256=result.study.manifest_sha256,
-                input_files=verification_input_files(result),
-                root=result.study.root,
-            ),
-        )
-        if recording is not None:
-            recording.finish(result)
-    except BaseException:
-        if recording is not None:
-            recording.abort()
-        raise
-    text = dumps(result.to_dict())
-    out_json = write_text_atomic(out_dir / "verification.json", text)
-    if args.json and not json_to_stdout:
-        write_text_atomic(Path(args.json), text)
-    summary = format_verification(result)
-    summary += f"\n\nwrote {out_json}"
-    if rrd_path is not None:
-        summary += f"\nwrote {rrd_path}"
-    if json_to_stdout:
-        sys.stdout.write(text)
-        print(summary, file=sys.stderr)
-    else:
-        print(summary)
+    rrd_path = _rrd_path(args, out_dir, "verification.rrd")
+    result, text = run_verification(
+        study_dir,
+        out_dir,
+        argv=args._argv,
+        tolerance_mm=args.tolerance_mm,
+        tolerance_deg=args.tolerance_deg,
+        rrd_path=rrd_path,
+        spawn=args.spawn,
+        progress=_progress_printer(sys.stderr.isatty()),
+    )
+    _emit(args, text, format_verification(result), out_dir / "verification.json", rrd_path)
     return EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK
 
 
