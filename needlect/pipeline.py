@@ -216,6 +216,33 @@ def _with_fit(scans: list[ScanResult], fit: SweepFit, ok_index: list[int]) -> li
     return out
 
 
+def measure_study(
+    study: Study,
+    *,
+    observer: Observer | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+    last_step: str = "done",
+) -> list[ScanResult]:
+    """Index the study's series (headers only), resolve every scan, then load and measure the
+    scans one at a time (only one volume in memory), showing each to ``observer``."""
+    from needlect.dicom import index_folder, load_series
+
+    index = index_folder(study.root)
+    resolved = resolve_scans(study, index.series, index.skipped)
+    results: list[ScanResult] = []
+    for i, r in enumerate(resolved):
+        if progress is not None:
+            progress(i, len(resolved), r.scan.key)
+        result, volume = measure_scan(study, r, load_series)
+        results.append(result)
+        if observer is not None:
+            observer(i, result, volume)
+        del volume
+    if progress is not None:
+        progress(len(resolved), len(resolved), last_step)
+    return results
+
+
 def fit_results(
     scans: list[ScanResult], method: Method, exclude_outliers: bool
 ) -> tuple[list[ScanResult], SweepFit | None, str | None]:
@@ -252,8 +279,6 @@ def calibrate_study(
     progress: Callable[[int, int, str], None] | None = None,
 ) -> CalibrationResult:
     """Calibrate the offset sweep in ``study_dir`` (see the module docstring)."""
-    from needlect.dicom import index_folder, load_series
-
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     study = load_study(study_dir)
@@ -264,19 +289,7 @@ def calibrate_study(
             f"{study.manifest_path}: kind: is {study.kind!r}; `needlect calibrate` needs an "
             "offset-sweep (use `needlect verify` for verification studies)"
         )
-    index = index_folder(study.root)
-    resolved = resolve_scans(study, index.series, index.skipped)
-    results: list[ScanResult] = []
-    for i, r in enumerate(resolved):
-        if progress is not None:
-            progress(i, len(resolved), r.scan.key)
-        result, volume = measure_scan(study, r, load_series)
-        results.append(result)
-        if observer is not None:
-            observer(i, result, volume)
-        del volume
-    if progress is not None:
-        progress(len(resolved), len(resolved), "fit")
+    results = measure_study(study, observer=observer, progress=progress, last_step="fit")
     scans, fit, fit_error = fit_results(results, method, exclude_outliers)
     return CalibrationResult(
         study=study,
@@ -471,7 +484,6 @@ def verify_study(
     ManifestError
         when the study is not a verification kind (or its manifest is invalid).
     """
-    from needlect.dicom import index_folder, load_series
     from needlect.errors import ManifestError
 
     study = load_study(study_dir)
@@ -480,19 +492,7 @@ def verify_study(
             f"{study.manifest_path}: kind: is {study.kind!r}; `needlect verify` needs a "
             "position-check or posture-check (use `needlect calibrate` for an offset-sweep)"
         )
-    index = index_folder(study.root)
-    resolved = resolve_scans(study, index.series, index.skipped)
-    results: list[ScanResult] = []
-    for i, r in enumerate(resolved):
-        if progress is not None:
-            progress(i, len(resolved), r.scan.key)
-        result, volume = measure_scan(study, r, load_series)
-        results.append(result)
-        if observer is not None:
-            observer(i, result, volume)
-        del volume
-    if progress is not None:
-        progress(len(resolved), len(resolved), "verify")
+    results = measure_study(study, observer=observer, progress=progress, last_step="verify")
     return verify_results(study, results, tolerance_mm=tolerance_mm, tolerance_deg=tolerance_deg)
 
 
