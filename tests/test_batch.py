@@ -198,7 +198,7 @@ def test_resume_skips_unchanged_and_reruns_changed(
 def test_unexpected_error_is_a_row_and_is_retried(
     archive_src: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import needlect.pipeline
+    import needlect.runs
 
     root = tmp_path / "archive"
     shutil.copytree(archive_src / "site_a", root / "site_a")
@@ -206,7 +206,7 @@ def test_unexpected_error_is_a_row_and_is_retried(
     def boom(*args: object, **kwargs: object) -> None:
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setattr(needlect.pipeline, "calibrate_study", boom)
+    monkeypatch.setattr(needlect.runs, "calibrate_study", boom)
     res = run_batch(plan_jobs(root)[1], n_jobs=1)
     (row,) = res.outcomes
     assert row.status == "error" and res.exit_code == 1 and "disk on fire" in (row.error or "")
