@@ -13,8 +13,13 @@ The pipeline, for one scan:
 2. **Choice by shape.**  Each component's voxels, in LPS mm and weighted by HU, give a principal
    axis: a needle is long (``>= min_length_mm``), thin (length / RMS width >= 8) and thin in both
    directions across its axis (a plate such as the bed's skin is not).  Bone, the bed, streaks and
-   small metal specks fail one of these.  Candidates are ranked by their total excess times their
-   aspect ratio (capped at 20).  No needle-shaped component at any
+   small metal specks fail one of these.  Candidates are ranked by their total excess above the
+   level times their aspect ratio (capped at 20), so an edge that only just passes the level (the
+   bed's skin lit by a streak) does not rival a needle.  The chosen component may be only the
+   brightest piece of a thin needle (its peak voxel changes with the axis' position on the pixel
+   and slice grid), so it is completed along its axis by hysteresis (:func:`complete_needle`:
+   voxels above half its median excess that continue it in its tube); needle-like pieces inside
+   that whole needle are the same needle.  No needle-shaped component at any
    level raises :class:`~needlect.errors.NeedleNotFoundError`; two needle-shaped components whose
    scores are within 30 % of each other are ambiguous and raise it too.
 3. **Axis, sub-voxel.**  Around the coarse axis, a tube (in-plane half-width a few mm, through-plane
@@ -78,6 +83,7 @@ class Candidate:
     length_mm: float
     width_mm: float  # RMS distance from the principal axis
     width_limit_ok: bool = True  # thin enough across the axis in both directions (see below)
+    level: float = 0.0  # the excess level the component was thresholded at
 
     @property
     def aspect(self) -> float:
@@ -89,9 +95,10 @@ class Candidate:
 
     @property
     def score(self) -> float:
-        """How needle-like: the total excess (metal signal) times the capped aspect ratio, so a
-        strong long line beats faint edges of anatomy that happen to be straight."""
-        return float(np.sum(np.clip(self.excess, 0.0, None))) * min(self.aspect, 20.0)
+        """How needle-like: the total excess above the component's level (metal signal) times the
+        capped aspect ratio, so a strong long line beats faint edges of anatomy (or of the bed lit
+        by a streak) that happen to be straight and only just pass the level."""
+        return float(np.sum(np.clip(self.excess - self.level, 0.0, None))) * min(self.aspect, 20.0)
 
 
 @dataclass(frozen=True)
@@ -199,7 +206,7 @@ def _principal(
 
 
 def _make_candidate(
-    volume: CTVolume, excess: NDArray[np.float32], voxels: NDArray[np.int64]
+    volume: CTVolume, excess: NDArray[np.float32], voxels: NDArray[np.int64], level: float = 0.0
 ) -> Candidate:
     points = volume.voxel_to_patient(voxels.astype(np.float64))
     ex = excess[voxels[:, 0], voxels[:, 1], voxels[:, 2]].astype(np.float64)
@@ -230,7 +237,9 @@ def _make_candidate(
         and int(voxels[:, 0].max()) == n - 1
         and abs(float(axis @ volume.slice_normal)) > np.cos(np.radians(45.0))
     )
-    return Candidate(voxels, points, ex, centre, axis, length, width, thin and not through_stack)
+    return Candidate(
+        voxels, points, ex, centre, axis, length, width, thin and not through_stack, level
+    )
 
 
 def _merge_collinear(
@@ -259,13 +268,86 @@ def _merge_collinear(
                 if gap > gap_limit:
                     continue
                 vox = np.concatenate([a.voxels, b.voxels])
-                cands[i] = _make_candidate(volume, excess, vox)
+                cands[i] = _make_candidate(volume, excess, vox, a.level)
                 del cands[j]
                 merged = True
                 break
             if merged:
                 break
     return cands
+
+
+def _tube_half_widths(volume: CTVolume, axis: FloatArray) -> tuple[float, float]:
+    """Half-widths (across the axis towards the slice normal, and in the image plane) of the tube
+    that holds a needle's thresholded voxels: the in-plane blur plus a pixel, widened towards the
+    slice normal by the slice profile and its sampling as the axis leaves the slice plane."""
+    pix = float(max(volume.pixel_spacing_mm))
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    through = 0.5 * thickness + 0.85 * volume.slice_spacing_mm + 1.0
+    a_in = IN_PLANE_HALF_WIDTH_MM + pix
+    sin_n = float(np.linalg.norm(np.cross(axis, volume.slice_normal)))
+    return a_in + max(0.0, through - a_in) * sin_n, a_in
+
+
+def _follow_chain(start: float, ts: FloatArray, gap: float) -> float:
+    """Walk outwards from ``start`` through the increasing positions ``ts`` while consecutive
+    positions are at most ``gap`` apart; the last position reached."""
+    steps = np.diff(np.concatenate([[start], ts]))
+    cut = np.flatnonzero(steps > gap)
+    n = int(cut[0]) if cut.size else int(ts.size)
+    return float(ts[n - 1]) if n > 0 else start
+
+
+def complete_needle(
+    volume: CTVolume, excess: NDArray[np.float32], cand: Candidate, low: float
+) -> Candidate:
+    """The whole needle of which ``cand`` is the brightest part: hysteresis along its axis.
+
+    A thin needle's brightest voxel changes along its length with the position of its axis
+    relative to the pixel and slice grid (a 0.9 mm needle centred on a pixel column in an
+    extended-HU scan peaks at twice the value of one straddling two columns), so at the level
+    that singles it out only pieces of it may pass.  Starting from ``cand``, voxels inside the
+    needle's tube whose excess is at least half of the candidate's median excess (and ``low``,
+    the noise floor) are added as long as they continue the needle along its axis with gaps of
+    at most two pixels, plus one slice spacing as far as the axis crosses the slices.  The axis
+    is refitted after every step, so a piece's coarse axis only has to hold over one gap.
+
+    Half of the needle's own typical signal, not of the level, keeps out what continues a
+    saturated needle more faintly: a metal streak along its line, the edge of a rib or of the
+    bed lit by a streak.
+    """
+    typical = float(np.median(cand.excess))
+    low = max(low, 0.5 * typical)
+    sel = excess >= low
+    idx = np.argwhere(sel)
+    if len(idx) <= len(cand.voxels):
+        return cand
+    pts = volume.voxel_to_patient(idx.astype(np.float64))
+    pix = float(max(volume.pixel_spacing_mm))
+    current = cand
+    member = np.zeros(len(idx), dtype=bool)
+    for _ in range(50):
+        half_u, half_v = _tube_half_widths(volume, current.axis)
+        # consecutive voxels of a line are a pixel or two apart in a slice, and one slice plane
+        # apart (along the axis) where it crosses the slices
+        cos_n = abs(float(current.axis @ volume.slice_normal))
+        gap = 2.0 * pix + 1.0 + volume.slice_spacing_mm * cos_n
+        e1, e2 = _perp_basis(current.axis, volume.slice_normal)
+        rel = pts - current.centre_mm
+        t = rel @ current.axis
+        inside = ((rel @ e1) / half_u) ** 2 + ((rel @ e2) / half_v) ** 2 <= 1.0
+        tc = (current.points_mm - current.centre_mm) @ current.axis
+        lo, hi = float(tc.min()), float(tc.max())
+        ts = np.sort(t[inside])
+        hi = _follow_chain(hi, ts[ts > hi], gap)
+        lo = -_follow_chain(-lo, -ts[ts < lo][::-1], gap)
+        new_member = inside & (t >= lo - 1e-9) & (t <= hi + 1e-9)
+        if np.array_equal(new_member, member):
+            break
+        member = new_member
+        vox = np.unique(np.concatenate([cand.voxels, idx[member].astype(np.int64)]), axis=0)
+        current = _make_candidate(volume, excess, vox, cand.level)
+    return current
 
 
 def find_candidates(
@@ -293,14 +375,21 @@ def find_candidates(
     idx, lab = idx[order], lab[order]
     splits = np.flatnonzero(np.diff(lab)) + 1
     groups = np.split(idx, splits)
-    cands = [_make_candidate(volume, excess, g.astype(np.int64)) for g in groups if len(g) >= 2]
+    cands = [
+        _make_candidate(volume, excess, g.astype(np.int64), level) for g in groups if len(g) >= 2
+    ]
     return _merge_collinear(cands, volume, excess)
 
 
 def choose_needle(
     volume: CTVolume, excess: NDArray[np.float32] | None = None
-) -> tuple[Candidate, float]:
-    """The needle-shaped candidate and the level it was found at (or NeedleNotFoundError)."""
+) -> tuple[Candidate, float, Candidate]:
+    """The needle-shaped candidate, the level it was found at, and the whole needle it belongs
+    to (:func:`complete_needle` at half that level), or NeedleNotFoundError.
+
+    Needle-like pieces that the whole needle contains are pieces of the same needle (split by a
+    dip of its signal between pixel or slice positions), not a second needle.
+    """
     if excess is None:
         excess = thin_structure_excess(volume)
     levels, floor = threshold_levels(excess)
@@ -315,6 +404,14 @@ def choose_needle(
         cands = find_candidates(volume, level, excess)
         needles = sorted((c for c in cands if c.is_needle_like), key=lambda c: -c.score)
         if needles:
+            whole = complete_needle(volume, excess, needles[0], floor)
+            if len(needles) > 1:
+                inside = {tuple(v) for v in whole.voxels.tolist()}
+                needles = needles[:1] + [
+                    c
+                    for c in needles[1:]
+                    if sum(tuple(v) in inside for v in c.voxels.tolist()) < 0.5 * len(c.voxels)
+                ]
             if len(needles) > 1 and needles[1].score >= AMBIGUITY_RATIO * needles[0].score:
                 a, b = needles[0], needles[1]
                 raise NeedleNotFoundError(
@@ -322,7 +419,7 @@ def choose_needle(
                     f"{_fmt(a.centre_mm)} and {b.length_mm:.0f} mm at {_fmt(b.centre_mm)}; "
                     "cannot tell which is the needle"
                 )
-            return needles[0], level
+            return needles[0], level, whole
         if cands:
             top = max(cands, key=lambda c: c.score)
             if best_rejected is None or top.score > best_rejected.score:
@@ -732,13 +829,15 @@ def measure_needle(
         no needle-shaped object, or two equally needle-like objects.
     """
     excess = thin_structure_excess(volume)
-    cand, level = choose_needle(volume, excess)
+    cand, level, whole = choose_needle(volume, excess)
     warnings: list[str] = []
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
-    box = _box(volume, excess, cand, margin)
+    box = _box(volume, excess, whole, margin)
     clip_top = saturation_level(volume)
-    fit = _refine_axis(volume, box, cand.centre_mm, cand.axis, cand.points_mm, clip_top_hu=clip_top)
+    fit = _refine_axis(
+        volume, box, whole.centre_mm, whole.axis, whole.points_mm, clip_top_hu=clip_top
+    )
     p_lo = fit.point + fit.t_lo * fit.direction
     p_hi = fit.point + fit.t_hi * fit.direction
     direction = fit.direction

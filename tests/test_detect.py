@@ -192,3 +192,79 @@ def test_needle_leaving_the_field_of_view_is_warned() -> None:
     vol = render_volume(geometry(2.5, -12.0), needle, CLUTTER, RenderOptions(seed=9))
     m = measure_needle(vol, ideal_direction=DOWN)
     assert any("field of view" in w for w in m.warnings)
+
+
+# Regression phantoms from benchmarks/accuracy.py's random phantoms with clutter (rounded):
+# 192^2 stacks of a torso with spine, ribs and bed, as in ``random_phantoms``.
+RANDOM_CLUTTER = body_clutter(half_width_mm=85.0, half_height_mm=65.0, fat_mm=10.0)
+
+
+def random_geometry(thickness: float, spacing: float) -> ScanGeometry:
+    return ScanGeometry(
+        rows=192,
+        cols=192,
+        pixel_mm=(1.0, 1.0),
+        slice_thickness_mm=thickness,
+        slice_spacing_mm=spacing,
+        n_slices=math.ceil(40.0 / spacing),
+        z_start_mm=-20.0,
+    )
+
+
+@pytest.mark.parametrize(
+    ("thickness", "spacing", "tip", "root", "ssp", "streaks", "noise", "seed"),
+    [
+        # 0.9 mm needle, extended HU, thin gapped slices: at the level that singles it out it
+        # falls apart into collinear pieces, which used to look like two needles
+        (1.0, 1.2, (-19.5, -8.85, 1.47), (-22.7, -66.7, -6.56), "gaussian", False, 29.3, 90),
+        # such a needle crossing three 2.5 mm slices (in the benchmark, with metal specks that
+        # raise the peak, only a 12 mm piece passed and the tip was 24 mm off)
+        (2.5, 2.5, (12.76, -18.11, 1.4), (28.96, -71.18, -6.35), "triangle", True, 34.47, 20),
+    ],
+)
+def test_thin_extended_hu_needle_is_found_whole(
+    thickness: float,
+    spacing: float,
+    tip: tuple[float, float, float],
+    root: tuple[float, float, float],
+    ssp: str,
+    streaks: bool,
+    noise: float,
+    seed: int,
+) -> None:
+    needle = Needle(tip, root, diameter_mm=0.9)
+    opts = RenderOptions(
+        ssp=ssp,  # type: ignore[arg-type]
+        noise_hu=noise,
+        clip="extended",
+        streaks=streaks,
+        seed=seed,
+    )
+    vol = render_volume(random_geometry(thickness, spacing), needle, RANDOM_CLUTTER, opts)
+    m = measure_needle(vol, ideal_direction=needle.direction)
+    assert angle_error_deg(m.direction, needle.direction) < 0.5
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 1.0
+    assert np.linalg.norm(m.root_mm - needle.root) < 1.0
+
+
+def test_bed_lit_by_streaks_does_not_compete_with_a_clipped_needle() -> None:
+    # streaks from the needle cross the bed's carbon skin: a thin straight line only just above
+    # the level, 60 mm long, that used to score like the needle
+    needle = Needle((-17.74, -19.71, -0.95), (-1.33, -58.82, 3.2), diameter_mm=1.65)
+    opts = RenderOptions(ssp="triangle", noise_hu=19.0, clip="12bit", streaks=True, seed=79)
+    vol = render_volume(random_geometry(1.25, 0.625), needle, RANDOM_CLUTTER, opts)
+    m = measure_needle(vol, ideal_direction=needle.direction)
+    assert angle_error_deg(m.direction, needle.direction) < 0.5
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 1.0
+
+
+def test_streak_along_the_needle_line_does_not_lengthen_it() -> None:
+    # a clipped needle whose metal streaks continue along its line beyond both ends, fainter
+    # than the needle but brighter than the lowest candidate level
+    needle = Needle((-10.85, 5.29, 2.37), (-13.51, -56.31, 0.17), diameter_mm=1.27)
+    opts = RenderOptions(noise_hu=11.0, clip="12bit", streaks=True, seed=7)
+    vol = render_volume(random_geometry(1.0, 0.5), needle, RANDOM_CLUTTER, opts)
+    m = measure_needle(vol, ideal_direction=needle.direction)
+    assert angle_error_deg(m.direction, needle.direction) < 0.5
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 1.0
+    assert np.linalg.norm(m.root_mm - needle.root) < 1.0
