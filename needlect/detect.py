@@ -138,15 +138,29 @@ class NeedleMeasurement:
 
 
 def _robust_peak(hu: NDArray[np.float32], k: int = 10) -> float:
+    """The ``k``-th largest value (exact), without partitioning the whole volume: the ``k``
+    largest values lie in the rows whose maxima are among the ``k`` largest row maxima."""
     flat = hu.reshape(-1)
     k = min(k, flat.size)
-    return float(np.partition(flat, flat.size - k)[flat.size - k])
+    if hu.ndim < 2 or k == 0:
+        return float(np.partition(flat, flat.size - k)[flat.size - k])
+    rows = hu.reshape(-1, hu.shape[-1])
+    row_max = rows.max(axis=1)
+    kr = min(k, row_max.size)
+    kth_row = row_max[np.argpartition(row_max, row_max.size - kr)[row_max.size - kr :]].min()
+    pool = rows[row_max >= kth_row].reshape(-1)
+    return float(np.partition(pool, pool.size - k)[pool.size - k])
 
 
 def _noise_sigma(hu: NDArray[np.float32]) -> float:
-    """Noise sigma from the median absolute difference of horizontal neighbours."""
+    """Noise sigma from the median absolute difference of horizontal neighbours (on about 8
+    slices and at most ~300 000 differences: a robust statistic needs no more)."""
     step = max(1, hu.shape[0] // 8)
-    d = np.diff(hu[::step, ::2, :], axis=2).reshape(-1)
+    n_slices = len(range(0, hu.shape[0], step))
+    row_step = 2
+    while n_slices * len(range(0, hu.shape[1], row_step)) * (hu.shape[2] - 1) > 300_000:
+        row_step *= 2
+    d = np.diff(hu[::step, ::row_step, :], axis=2).reshape(-1)
     if d.size == 0:
         return 0.0
     mad = float(np.median(np.abs(d - np.median(d))))
@@ -530,19 +544,27 @@ def _planar_background(
     does not push the section's centroid sideways.  Sections with too few shell voxels take
     their neighbours' coefficients.
     """
+    # the 3x3 normal equations of every section at once, from per-section sums
+    sb = bins[shell]
+    sh, su, sv = hu[shell], u[shell], v[shell]
+    terms = (np.ones_like(su), su, sv)
+    ata = np.empty((n_bins, 3, 3))
+    atb = np.empty((n_bins, 3))
+    for r in range(3):
+        atb[:, r] = np.bincount(sb, weights=terms[r] * sh, minlength=n_bins)
+        for col in range(r, 3):
+            ata[:, r, col] = ata[:, col, r] = np.bincount(
+                sb, weights=terms[r] * terms[col], minlength=n_bins
+            )
     coef = np.full((n_bins, 3), np.nan)
-    order = np.argsort(bins[shell], kind="stable")
-    sb = bins[shell][order]
-    sh, su, sv = hu[shell][order], u[shell][order], v[shell][order]
-    starts = np.searchsorted(sb, np.arange(n_bins))
-    ends = np.searchsorted(sb, np.arange(n_bins), side="right")
-    for b in range(n_bins):
-        lo, hi = starts[b], ends[b]
-        if hi - lo < 8:
-            continue
-        design = np.stack([np.ones(hi - lo), su[lo:hi], sv[lo:hi]], axis=1)
-        c, *_ = np.linalg.lstsq(design, sh[lo:hi], rcond=None)
-        coef[b] = c
+    # a section needs enough shell voxels and a well-conditioned plane (its shell voxels not on
+    # one line); what fails takes its neighbours' coefficients
+    ok = ata[:, 0, 0] >= 8
+    if ok.any():
+        cond = np.linalg.cond(ata[ok])
+        sub = np.flatnonzero(ok)[cond < 1e10]
+        if sub.size:
+            coef[sub] = np.linalg.solve(ata[sub], atb[sub][:, :, None])[:, :, 0]
     good = np.isfinite(coef[:, 0])
     if not good.any():
         return np.zeros_like(hu)

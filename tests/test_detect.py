@@ -268,3 +268,37 @@ def test_streak_along_the_needle_line_does_not_lengthen_it() -> None:
     assert angle_error_deg(m.direction, needle.direction) < 0.5
     assert np.linalg.norm(m.tip_mm - needle.tip) < 1.0
     assert np.linalg.norm(m.root_mm - needle.root) < 1.0
+
+
+def test_robust_peak_is_the_exact_kth_largest() -> None:
+    from needlect.detect import _robust_peak
+
+    rng = np.random.default_rng(11)
+    for shape in [(6, 64, 64), (2, 3, 5), (1, 1, 4)]:
+        a = rng.standard_normal(shape).astype(np.float32)
+        a.reshape(-1)[rng.integers(0, a.size, 4)] = 9.0  # ties among the largest
+        flat = a.reshape(-1)
+        k = min(10, flat.size)
+        assert _robust_peak(a) == float(np.sort(flat)[flat.size - k])
+
+
+def test_planar_background_matches_per_section_least_squares() -> None:
+    from needlect.detect import _planar_background
+
+    rng = np.random.default_rng(12)
+    n, n_bins = 4000, 12
+    u, v = rng.uniform(-6, 6, n), rng.uniform(-6, 6, n)
+    bins = rng.integers(0, n_bins, n).astype(np.intp)
+    bins[bins == 5] = 4  # an empty section takes its neighbours' plane
+    truth = rng.normal(0, 50, (n_bins, 3))
+    hu = truth[bins, 0] + truth[bins, 1] * u + truth[bins, 2] * v + rng.normal(0, 5, n)
+    shell = rng.random(n) < 0.6
+    got = _planar_background(hu, bins, n_bins, shell, u, v)
+    for b in (0, 3, 11):
+        sel = shell & (bins == b)
+        design = np.stack([np.ones(sel.sum()), u[sel], v[sel]], axis=1)
+        coef, *_ = np.linalg.lstsq(design, hu[sel], rcond=None)
+        at = bins == b
+        want = coef[0] + coef[1] * u[at] + coef[2] * v[at]
+        assert np.allclose(got[at], want, atol=1e-6)
+    assert np.all(np.isfinite(got))
