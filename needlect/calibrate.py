@@ -136,8 +136,9 @@ def slice_phase_correction(
     sweep share scanner, protocol and needle, so they share ``b_m``; their phases differ, so the
     ``b_m`` can be fitted together with the line, ``z = a·y + b + Σ_m b_m sin(2π m φ)``, with φ
     taken from the corrected z (a fixed-point iteration).  One harmonic below 10 scans, two from
-    10.  Applied only when every scan has a regular axial slice grid of the same spacing, and the
-    phases are spread enough to tell the sine terms from the line.
+    10.  Applied only when every scan has a regular axial slice grid of the same spacing, the
+    phases are spread enough to tell the sine terms from the line, and a nested-model F test
+    finds the harmonics significant (p < 0.05).
 
     Returns the corrected z, the coefficients (mm) and a one-line reason.
     """
@@ -170,6 +171,25 @@ def slice_phase_correction(
         coef = new_coef
     if float(np.max(np.abs(coef))) > 0.5 * float(np.median(dz)):
         return z, (), "not applied: the fitted bias is implausibly large"
+    # keep the correction only when the data ask for it: a nested-model F test of the line plus
+    # harmonics against the line alone (p < 0.05); otherwise the sine terms only fit noise
+    _, _, res_line = _line(y[use], z[use])
+    phase = np.mod((z_corr - z0) / dz, 1.0)
+    sines = np.stack([np.sin(2 * np.pi * (m + 1) * phase) for m in range(harmonics)], axis=1)
+    full = np.column_stack([np.ones_like(y), y, sines])[use]
+    sol, *_ = np.linalg.lstsq(full, z[use], rcond=None)
+    ss_line = float(np.sum(res_line**2))
+    ss_full = float(np.sum((z[use] - full @ sol) ** 2))
+    dof = n - 2 - harmonics
+    if dof < 1:
+        return z, (), "not applied: too few scans for the harmonics"
+    if ss_full > 0.0:
+        from scipy.special import fdtrc
+
+        f_stat = ((ss_line - ss_full) / harmonics) / (ss_full / dof)
+        p_value = float(fdtrc(harmonics, dof, max(f_stat, 0.0)))
+        if p_value >= 0.05:
+            return z, (), f"not applied: no significant slice-phase bias (F test p = {p_value:.2f})"
     return z_corr, tuple(float(c) for c in coef), f"applied ({harmonics} harmonic(s))"
 
 

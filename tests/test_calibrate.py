@@ -140,7 +140,18 @@ def test_slice_phase_correction_leaves_unbiased_data_alone() -> None:
     z_true, _, grids = _biased_sweep(4.0, 2.5, (), seed=5)
     fit = fit_sweep(Y_W, z_true, slice_grids=grids)
     assert fit.theta_r_deg == pytest.approx(4.0, abs=1e-9)
-    assert fit.phase_harmonics_mm == pytest.approx((0.0, 0.0), abs=1e-9)
+    assert all(abs(c) < 1e-9 for c in fit.phase_harmonics_mm)
+
+
+def test_slice_phase_correction_is_not_applied_to_pure_noise() -> None:
+    # noise only, no bias: the F test keeps the plain line (in most draws: p < 0.05 happens 5 %)
+    rng = np.random.default_rng(11)
+    applied = 0
+    for _ in range(40):
+        z_true, _, grids = _biased_sweep(-10.08, 2.5, (), seed=int(rng.integers(1 << 30)))
+        fit = fit_sweep(Y_W, z_true + rng.normal(0, 0.05, Y_W.size), slice_grids=grids)
+        applied += bool(fit.phase_harmonics_mm)
+    assert applied <= 8
 
 
 def test_slice_phase_correction_refuses_when_it_cannot_tell() -> None:
