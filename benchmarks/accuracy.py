@@ -30,6 +30,7 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +38,7 @@ import numpy as np
 from needlect.calibrate import angle_error_deg, fit_sweep
 from needlect.detect import measure_needle
 from needlect.errors import NeedleNotFoundError
-from needlect.synth.phantom import Needle, ScanGeometry, Sphere, body_clutter
+from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.study import offset_sweep_plan
 
@@ -173,9 +174,11 @@ def matrix(quick: bool) -> list[Case]:
     return cases
 
 
-def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str]]:
+def random_phantom_cases(
+    n: int, seed: int = 1234
+) -> Iterator[tuple[ScanGeometry, Needle, Clutter, RenderOptions]]:
+    """The random phantoms, in order (deterministic for ``seed``)."""
     rng = np.random.default_rng(seed)
-    failures: list[str] = []
     for i in range(n):
         thickness = float(rng.choice([1.0, 1.25, 2.5, 3.0, 5.0]))
         spacing = thickness * float(rng.choice([0.5, 1.0, 1.0, 1.2]))
@@ -219,13 +222,19 @@ def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str]]:
             streaks=bool(rng.random() < 0.3),
             seed=i,
         )
+        yield geo, needle, clutter, opts
+
+
+def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str]]:
+    failures: list[str] = []
+    for i, (geo, needle, clutter, opts) in enumerate(random_phantom_cases(n, seed)):
         vol = render_volume(geo, needle, clutter, opts)
         try:
-            m = measure_needle(vol, ideal_direction=direction)
+            m = measure_needle(vol, ideal_direction=needle.direction)
         except NeedleNotFoundError as exc:
             failures.append(f"phantom {i}: {exc}")
             continue
-        err = angle_error_deg(m.direction, direction)
+        err = angle_error_deg(m.direction, needle.direction)
         tip_err = float(np.linalg.norm(m.tip_mm - needle.tip))
         if err > 1.0 or tip_err > 3.0:
             failures.append(
