@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from needlect.pipeline import CalibrationResult, VerificationResult
+from needlect.pipeline import CalibrationResult, VerificationResult, scan_warnings
 
 
 def _f(x: float | None, fmt: str = "{:+.3f}", missing: str = "-") -> str:
@@ -41,7 +41,7 @@ def format_calibration(result: CalibrationResult) -> str:
             flags.append("OUTLIER" + ("" if s.used_in_fit else " (excluded)"))
         if s.angle_error_deg is not None and s.angle_error_deg > tol:
             flags.append("ANGLE>TOL")
-        warns = [*s.load_warnings, *(m.warnings if m else ())]
+        warns = scan_warnings(s)
         if warns:
             flags.append(f"{len(warns)} warning{'s' if len(warns) > 1 else ''}")
             notes += [f"  scan {s.scan.index + 1}: {w}" for w in warns]
@@ -58,6 +58,7 @@ def format_calibration(result: CalibrationResult) -> str:
                 _f(m.z_ct_slice_mm if m else None, "{:+.2f}"),
                 _f(m.z_ct_mm if m else None, "{:+.3f}"),
                 _f(m.z_ct_se_mm if m else None, "{:.3f}"),
+                _f(s.z_fit_mm, "{:+.3f}"),
                 _f(s.residual_mm, "{:+.3f}"),
                 _f(s.angle_error_deg, "{:.3f}"),
                 ", ".join(flags),
@@ -72,6 +73,7 @@ def format_calibration(result: CalibrationResult) -> str:
         "z_slice mm",
         "z_sub mm",
         "±se",
+        "z_fit mm",
         "resid mm",
         "angle°",
         "flags",
@@ -84,6 +86,14 @@ def format_calibration(result: CalibrationResult) -> str:
         "",
     ]
     fit = result.fit
+    if fit is not None and fit.phase_harmonics_mm:
+        amps = ", ".join(f"{c:+.3f}" for c in fit.phase_harmonics_mm)
+        lines.append(
+            f"slice-phase correction {fit.phase_correction}: harmonics {amps} mm; z_fit is "
+            "the corrected z the line was fitted to"
+        )
+    elif fit is not None and result.method == "subslice":
+        lines.append(f"slice-phase correction {fit.phase_correction}")
     if fit is None:
         lines.append(f"θ_r: not determined: {result.fit_error}")
     else:
@@ -125,7 +135,6 @@ def format_verification(result: VerificationResult) -> str:
     rows = []
     notes: list[str] = []
     for s, sv in zip(result.scans, result.scan_verifications(), strict=True):
-        m = s.measurement
         flags = []
         pos = sv.position_error_mm if sv is not None else None
         ang = sv.angle_error_deg if sv is not None else None
@@ -133,7 +142,7 @@ def format_verification(result: VerificationResult) -> str:
             flags.append("POS>TOL")
         if ang is not None and ang > tol_deg:
             flags.append("ANGLE>TOL")
-        warns = [*s.load_warnings, *(m.warnings if m else ())]
+        warns = scan_warnings(s)
         if warns:
             flags.append(f"{len(warns)} warning{'s' if len(warns) > 1 else ''}")
             notes += [f"  scan {s.scan.index + 1}: {w}" for w in warns]
