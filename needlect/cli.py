@@ -100,24 +100,7 @@ def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         "whether it reproduces: input hashes unchanged, θ_r and every scan's z equal; exit 0 if "
         f"it does, {EXIT_NOT_REPRODUCED} if not; nothing is written",
     )
-    p.add_argument(
-        "--out",
-        metavar="DIR",
-        help="where calibration.json (and the .rrd) go (default: STUDY_DIR/needlect/)",
-    )
-    p.add_argument(
-        "--json",
-        metavar="PATH|-",
-        help="also write the JSON to PATH; '-' prints it to stdout and nothing else there",
-    )
-    p.add_argument(
-        "--rrd",
-        metavar="PATH",
-        nargs="?",
-        const="",
-        help="save a Rerun recording (default path: OUT/calibration.rrd); no viewer needed",
-    )
-    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording")
+    _add_output_options(p, "calibration")
     p.add_argument(
         "--method",
         choices=("subslice", "paper"),
@@ -149,6 +132,28 @@ def _progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
             b.close()
 
     return update
+
+
+def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
+    """``--out``, ``--json``, ``--rrd`` and ``--spawn``, shared by calibrate and verify."""
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help=f"where {result}.json (and the .rrd) go (default: STUDY_DIR/needlect/)",
+    )
+    p.add_argument(
+        "--json",
+        metavar="PATH|-",
+        help="also write the JSON to PATH; '-' prints it to stdout and nothing else there",
+    )
+    p.add_argument(
+        "--rrd",
+        metavar="PATH",
+        nargs="?",
+        const="",
+        help=f"save a Rerun recording (default path: OUT/{result}.rrd); no viewer needed",
+    )
+    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording")
 
 
 def _rrd_path(args: argparse.Namespace, out_dir: Any, default_name: str) -> Any:
@@ -254,24 +259,7 @@ def _add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     p.set_defaults(_runner=_run_verify)
     p.add_argument("study", metavar="STUDY_DIR", help="folder with study.toml and the DICOM files")
-    p.add_argument(
-        "--out",
-        metavar="DIR",
-        help="where verification.json (and the .rrd) go (default: STUDY_DIR/needlect/)",
-    )
-    p.add_argument(
-        "--json",
-        metavar="PATH|-",
-        help="also write the JSON to PATH; '-' prints it to stdout and nothing else there",
-    )
-    p.add_argument(
-        "--rrd",
-        metavar="PATH",
-        nargs="?",
-        const="",
-        help="save a Rerun recording (default path: OUT/verification.rrd); no viewer needed",
-    )
-    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording")
+    _add_output_options(p, "verification")
     p.add_argument(
         "--tolerance-mm",
         type=float,
