@@ -53,7 +53,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from needlect.errors import NeedleNotFoundError
 from needlect.volume import CTVolume
@@ -137,15 +136,19 @@ class NeedleMeasurement:
 # --------------------------------------------------------------------------- thresholds
 
 
-def _robust_peak(hu: NDArray[np.float32], k: int = 10) -> float:
+def _robust_peak(
+    hu: NDArray[np.float32], k: int = 10, row_max: NDArray[np.float32] | None = None
+) -> float:
     """The ``k``-th largest value (exact), without partitioning the whole volume: the ``k``
-    largest values lie in the rows whose maxima are among the ``k`` largest row maxima."""
+    largest values lie in the rows whose maxima are among the ``k`` largest row maxima
+    (``row_max``: the maximum of every row of ``hu``, when already known)."""
     flat = hu.reshape(-1)
     k = min(k, flat.size)
     if hu.ndim < 2 or k == 0:
         return float(np.partition(flat, flat.size - k)[flat.size - k])
     rows = hu.reshape(-1, hu.shape[-1])
-    row_max = rows.max(axis=1)
+    if row_max is None:
+        row_max = rows.max(axis=1)
     kr = min(k, row_max.size)
     kth_row = row_max[np.argpartition(row_max, row_max.size - kr)[row_max.size - kr :]].min()
     pool = rows[row_max >= kth_row].reshape(-1)
@@ -184,21 +187,30 @@ def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> ND
     kx = max(3, 2 * round(0.5 * width_mm / sc) + 1)
     element = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kx, ky))
     out = np.empty(volume.shape, dtype=np.float32)
+    # On HU rounded to whole numbers in int16 the top-hat runs twice as fast as on float32.  CT
+    # stores integers (rescaled by a slope of 1 nearly always), so this is exact for real scans;
+    # for float volumes it quantises the excess by at most 0.5 HU, far below the noise.  A slice
+    # reaching the int16 limits (saturated by the conversion) is done in float32.
     for k in range(volume.n_slices):
-        out[k] = cv2.morphologyEx(
-            volume.hu[k], cv2.MORPH_TOPHAT, element, borderType=cv2.BORDER_REPLICATE
-        )
+        hu = volume.hu[k]
+        src = cv2.multiply(hu, 1.0, dtype=cv2.CV_16S)  # rounds to nearest and saturates
+        lo, hi, _, _ = cv2.minMaxLoc(src)
+        if lo <= -32768 or hi >= 32767:
+            src = hu
+        out[k] = cv2.morphologyEx(src, cv2.MORPH_TOPHAT, element, borderType=cv2.BORDER_REPLICATE)
     return out
 
 
-def threshold_levels(excess: NDArray[np.float32]) -> tuple[list[float], float]:
+def threshold_levels(
+    excess: NDArray[np.float32], row_max: NDArray[np.float32] | None = None
+) -> tuple[list[float], float]:
     """Candidate levels (descending) of thin-structure excess chosen from the data, and the floor.
 
     ``peak`` is the 10th-largest excess; levels are fixed fractions of it, never below a floor of
     eight noise sigmas (and 100 HU).
     """
     floor = max(100.0, 8.0 * _noise_sigma(excess))
-    peak = _robust_peak(excess)
+    peak = _robust_peak(excess, row_max=row_max)
     levels = [f * peak for f in LEVEL_FRACTIONS if f * peak >= floor]
     if not levels and peak > floor:
         levels = [0.5 * (peak + floor)]
@@ -313,7 +325,7 @@ def _follow_chain(start: float, ts: FloatArray, gap: float) -> float:
 
 
 def complete_needle(
-    volume: CTVolume, excess: NDArray[np.float32], cand: Candidate, low: float
+    volume: CTVolume, excess: NDArray[np.float32], bright: Bright, cand: Candidate, low: float
 ) -> Candidate:
     """The whole needle of which ``cand`` is the brightest part: hysteresis along its axis.
 
@@ -328,12 +340,11 @@ def complete_needle(
 
     Half of the needle's own typical signal, not of the level, keeps out what continues a
     saturated needle more faintly: a metal streak along its line, the edge of a rib or of the
-    bed lit by a streak.
+    bed lit by a streak.  ``low`` must not be below ``bright``'s floor.
     """
     typical = float(np.median(cand.excess))
     low = max(low, 0.5 * typical)
-    sel = excess >= low
-    idx = np.argwhere(sel)
+    idx = bright.voxels_at_least(low)
     if len(idx) <= len(cand.voxels):
         return cand
     pts = volume.voxel_to_patient(idx.astype(np.float64))
@@ -364,27 +375,63 @@ def complete_needle(
     return current
 
 
+@dataclass(frozen=True)
+class Bright:
+    """The voxels whose thin-structure excess reaches the noise floor, and their excess: every
+    threshold of the search (the levels, the hysteresis) is at or above the floor, so it works on
+    this list instead of passing over the whole volume again."""
+
+    flat: NDArray[np.int64]  # (N,) flat voxel indices into the volume, ascending
+    excess: NDArray[np.float32]  # (N,)
+    shape: tuple[int, int, int]
+    floor: float
+
+    @classmethod
+    def of(
+        cls, excess: NDArray[np.float32], floor: float, row_max: NDArray[np.float32] | None = None
+    ) -> Bright:
+        """The voxels of ``excess`` at or above ``floor`` (looking only into the rows whose
+        maximum ``row_max`` reaches it, when given)."""
+        n_cols = excess.shape[-1]
+        rows = excess.reshape(-1, n_cols)
+        if row_max is None:
+            flat = np.flatnonzero(rows >= floor)
+        else:
+            row_idx = np.flatnonzero(row_max >= floor)
+            r, c = np.nonzero(rows[row_idx] >= floor)
+            flat = row_idx[r].astype(np.int64) * n_cols + c
+        shape = (int(excess.shape[0]), int(excess.shape[1]), int(excess.shape[2]))
+        return cls(flat, excess.reshape(-1)[flat], shape, floor)
+
+    def voxels_at_least(self, level: float) -> NDArray[np.int64]:
+        """``(M, 3)`` (slice, row, col) of the voxels at or above ``level``, in raster order."""
+        flat = self.flat[self.excess >= level]
+        return np.stack(np.unravel_index(flat, self.shape), axis=1).astype(np.int64)
+
+
 def find_candidates(
-    volume: CTVolume, level: float, excess: NDArray[np.float32] | None = None
+    volume: CTVolume, level: float, excess: NDArray[np.float32], bright: Bright | None = None
 ) -> list[Candidate]:
     """Connected components of voxels whose thin-structure excess is at least ``level`` HU,
-    merged along lines."""
-    if excess is None:
-        excess = thin_structure_excess(volume)
-    mask = excess >= level
-    # label only the bounding box of the mask (same components, a fraction of the work)
-    box = []
-    for axis in range(3):
-        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
-        if hit.size == 0:
-            return []
-        box.append(slice(int(hit[0]), int(hit[-1]) + 1))
-    labels, n = ndimage.label(mask[tuple(box)], structure=np.ones((3, 3, 3), dtype=bool))
+    merged along lines (``bright``, when given, must hold every voxel at or above ``level``)."""
+    if bright is None or level < bright.floor:
+        bright = Bright.of(excess, level)
+    sel = bright.voxels_at_least(level)
+    if sel.size == 0:
+        return []
+    # label only the bounding box of the selected voxels (same components, a fraction of the work)
+    start = sel.min(axis=0)
+    size = sel.max(axis=0) - start + 1
+    mask = np.zeros(tuple(int(n) for n in size), dtype=bool)
+    local = sel - start
+    mask[local[:, 0], local[:, 1], local[:, 2]] = True
+    import cc3d  # imported here: needlect's start-up does not pay for it
+
+    labels, n = cc3d.connected_components(mask, connectivity=26, return_N=True)
     if n == 0:
         return []
-    idx = np.argwhere(labels > 0)
-    lab = labels[idx[:, 0], idx[:, 1], idx[:, 2]]
-    idx += np.array([b.start for b in box])
+    lab = labels[local[:, 0], local[:, 1], local[:, 2]]
+    idx = sel
     order = np.argsort(lab, kind="stable")
     idx, lab = idx[order], lab[order]
     splits = np.flatnonzero(np.diff(lab)) + 1
@@ -406,7 +453,9 @@ def choose_needle(
     """
     if excess is None:
         excess = thin_structure_excess(volume)
-    levels, floor = threshold_levels(excess)
+    row_max = excess.reshape(-1, excess.shape[-1]).max(axis=1)
+    levels, floor = threshold_levels(excess, row_max)
+    bright = Bright.of(excess, floor, row_max)
     name = _name(volume)
     if not levels:
         raise NeedleNotFoundError(
@@ -415,10 +464,10 @@ def choose_needle(
         )
     best_rejected: Candidate | None = None
     for level in levels:
-        cands = find_candidates(volume, level, excess)
+        cands = find_candidates(volume, level, excess, bright)
         needles = sorted((c for c in cands if c.is_needle_like), key=lambda c: -c.score)
         if needles:
-            whole = complete_needle(volume, excess, needles[0], floor)
+            whole = complete_needle(volume, excess, bright, needles[0], floor)
             if len(needles) > 1:
                 inside = {tuple(v) for v in whole.voxels.tolist()}
                 needles = needles[:1] + [
@@ -576,14 +625,15 @@ def _planar_background(
     return np.asarray(c[:, 0] + c[:, 1] * u + c[:, 2] * v, dtype=np.float64)
 
 
-def saturation_level(volume: CTVolume, min_voxels: int = 5) -> float | None:
-    """The HU at which the scanner clipped the image, if it did (else None).
+def saturation_level(hu: NDArray[np.floating], min_voxels: int = 5) -> float | None:
+    """The HU at which the scanner clipped ``hu`` (the needle's surroundings), if it did.
 
     A reconstructed float image almost never attains its maximum in several voxels; a clipped one
-    (12-bit 3071, or any other ceiling) does.
+    (12-bit 3071, or any other ceiling) does.  Only the region around the needle is looked at:
+    clipping elsewhere (another metal object) does not change the needle's profile.
     """
-    top = float(volume.hu.max())
-    n_top = int(np.count_nonzero(volume.hu >= top - 0.5))
+    top = float(hu.max())
+    n_top = int(np.count_nonzero(hu >= top - 0.5))
     return top if n_top >= min_voxels else None
 
 
@@ -856,7 +906,7 @@ def measure_needle(
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
     box = _box(volume, excess, whole, margin)
-    clip_top = saturation_level(volume)
+    clip_top = saturation_level(box.hu)
     fit = _refine_axis(
         volume, box, whole.centre_mm, whole.axis, whole.points_mm, clip_top_hu=clip_top
     )
