@@ -94,14 +94,20 @@ def _check_inputs(y: FloatArray, z: FloatArray) -> None:
         raise FitError(f"sweep fit: all scans have the same y_W ({y[0]:g} mm); nothing to fit")
 
 
+def import_statistics() -> None:
+    """Import the distribution functions the fit uses (scipy.special: about a sixth of a second),
+    e.g. while worker processes measure the scans."""
+    import scipy.special  # noqa: F401
+
+
 def studentized_outliers(y: FloatArray, z: FloatArray, min_outlier_mm: float) -> list[int]:
     """Indices whose externally studentised residual exceeds the Bonferroni critical value."""
     n = y.size
     if n < 4:
         return []
     flagged: list[int] = []
-    # Student-t quantile via scipy.special (already loaded by scipy.ndimage): scipy.stats
-    # would cost ~0.7 s of import; stdtrit(df, p) == stats.t.ppf(p, df)
+    # Student-t quantile via scipy.special: scipy.stats would cost ~0.7 s of import;
+    # stdtrit(df, p) == stats.t.ppf(p, df)
     from scipy.special import stdtrit
 
     crit = float(stdtrit(n - 3, 1.0 - 0.025 / n))

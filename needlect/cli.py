@@ -114,6 +114,12 @@ def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     )
 
 
+def _jobs(args: argparse.Namespace) -> int:
+    from needlect.workers import default_workers
+
+    return int(args.jobs) if args.jobs is not None else default_workers()
+
+
 def _progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
     if not enabled:
         return None
@@ -134,8 +140,27 @@ def _progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
     return update
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
-    """``--out``, ``--json``, ``--rrd`` and ``--spawn``, shared by calibrate and verify."""
+    """``--out``, ``--json``, ``--rrd``, ``--spawn`` and ``--jobs``, shared by calibrate and
+    verify."""
+    p.add_argument(
+        "--jobs",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="worker processes reading headers and measuring scans (default: the cores; 1: all "
+        "in this process; with --rrd/--spawn the scans are measured here, one at a time)",
+    )
     p.add_argument(
         "--out",
         metavar="DIR",
@@ -207,6 +232,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
         rrd_path=rrd_path,
         spawn=args.spawn,
         progress=_progress_printer(sys.stderr.isatty()),
+        workers=_jobs(args),
     )
     _emit(args, text, format_calibration(result), out_dir / "calibration.json", rrd_path)
     # a failed measurement is also said on stderr, whatever went to stdout
@@ -302,6 +328,7 @@ def _run_verify(args: argparse.Namespace) -> int:
         rrd_path=rrd_path,
         spawn=args.spawn,
         progress=_progress_printer(sys.stderr.isatty()),
+        workers=_jobs(args),
     )
     _emit(args, text, format_verification(result), out_dir / "verification.json", rrd_path)
     return EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK

@@ -50,6 +50,7 @@ The pipeline, for one scan:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,6 +59,8 @@ from needlect.errors import NeedleNotFoundError
 from needlect.volume import CTVolume
 
 FloatArray = NDArray[np.float64]
+#: thin-structure excess (HU): int16, or float32 for volumes beyond the int16 range
+ExcessArray = NDArray[Any]
 
 LEVEL_FRACTIONS = (0.5, 0.35, 0.25, 0.15)
 THIN_MAX_MM = 6.0
@@ -136,9 +139,7 @@ class NeedleMeasurement:
 # --------------------------------------------------------------------------- thresholds
 
 
-def _robust_peak(
-    hu: NDArray[np.float32], k: int = 10, row_max: NDArray[np.float32] | None = None
-) -> float:
+def _robust_peak(hu: ExcessArray, k: int = 10, row_max: ExcessArray | None = None) -> float:
     """The ``k``-th largest value (exact), without partitioning the whole volume: the ``k``
     largest values lie in the rows whose maxima are among the ``k`` largest row maxima
     (``row_max``: the maximum of every row of ``hu``, when already known)."""
@@ -155,7 +156,7 @@ def _robust_peak(
     return float(np.partition(pool, pool.size - k)[pool.size - k])
 
 
-def _noise_sigma(hu: NDArray[np.float32]) -> float:
+def _noise_sigma(hu: ExcessArray) -> float:
     """Noise sigma from the median absolute difference of horizontal neighbours (on about 8
     slices and at most ~300 000 differences: a robust statistic needs no more)."""
     step = max(1, hu.shape[0] // 8)
@@ -170,7 +171,7 @@ def _noise_sigma(hu: NDArray[np.float32]) -> float:
     return 1.4826 * mad / np.sqrt(2.0)
 
 
-def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> NDArray[np.float32]:
+def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> ExcessArray:
     """How far each voxel stands above its in-plane surroundings, for structures thinner than
     ``width_mm``: the per-slice white top-hat (image minus its morphological opening) with an
     elliptical element ``width_mm`` across.
@@ -179,6 +180,12 @@ def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> ND
     background the opening is the background under it), while bone, organs, the bed and the body
     outline, all wider than the element, are removed.  Partial volume stays linear: the excess of a
     voxel is what the needle adds to it.
+
+    The top-hat runs on HU rounded to whole numbers in int16, twice as fast as on float32, and the
+    excess is int16 too (half the memory to pass over afterwards).  CT stores integers (rescaled
+    by a slope of 1 nearly always), so this is exact for real scans; for float volumes it
+    quantises the excess by at most 0.5 HU, far below the noise.  A volume whose HU leave the int16
+    range (saturated by the conversion) is done in float32 and gives a float32 excess.
     """
     import cv2
 
@@ -186,23 +193,22 @@ def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> ND
     ky = max(3, 2 * round(0.5 * width_mm / sr) + 1)
     kx = max(3, 2 * round(0.5 * width_mm / sc) + 1)
     element = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kx, ky))
-    out = np.empty(volume.shape, dtype=np.float32)
-    # On HU rounded to whole numbers in int16 the top-hat runs twice as fast as on float32.  CT
-    # stores integers (rescaled by a slope of 1 nearly always), so this is exact for real scans;
-    # for float volumes it quantises the excess by at most 0.5 HU, far below the noise.  A slice
-    # reaching the int16 limits (saturated by the conversion) is done in float32.
+    out: ExcessArray = np.empty(volume.shape, dtype=np.int16)
     for k in range(volume.n_slices):
         hu = volume.hu[k]
-        src = cv2.multiply(hu, 1.0, dtype=cv2.CV_16S)  # rounds to nearest and saturates
-        lo, hi, _, _ = cv2.minMaxLoc(src)
-        if lo <= -32768 or hi >= 32767:
-            src = hu
+        src = hu
+        if out.dtype == np.int16:
+            src = cv2.multiply(hu, 1.0, dtype=cv2.CV_16S)  # rounds to nearest and saturates
+            lo, hi, _, _ = cv2.minMaxLoc(src)
+            if lo <= -32768 or hi >= 32767:
+                out = out.astype(np.float32)
+                src = hu
         out[k] = cv2.morphologyEx(src, cv2.MORPH_TOPHAT, element, borderType=cv2.BORDER_REPLICATE)
     return out
 
 
 def threshold_levels(
-    excess: NDArray[np.float32], row_max: NDArray[np.float32] | None = None
+    excess: ExcessArray, row_max: ExcessArray | None = None
 ) -> tuple[list[float], float]:
     """Candidate levels (descending) of thin-structure excess chosen from the data, and the floor.
 
@@ -232,7 +238,7 @@ def _principal(
 
 
 def _make_candidate(
-    volume: CTVolume, excess: NDArray[np.float32], voxels: NDArray[np.int64], level: float = 0.0
+    volume: CTVolume, excess: ExcessArray, voxels: NDArray[np.int64], level: float = 0.0
 ) -> Candidate:
     points = volume.voxel_to_patient(voxels.astype(np.float64))
     ex = excess[voxels[:, 0], voxels[:, 1], voxels[:, 2]].astype(np.float64)
@@ -269,7 +275,7 @@ def _make_candidate(
 
 
 def _merge_collinear(
-    cands: list[Candidate], volume: CTVolume, excess: NDArray[np.float32]
+    cands: list[Candidate], volume: CTVolume, excess: ExcessArray
 ) -> list[Candidate]:
     """Merge components that continue each other along one line (gap < 2 slice spacings)."""
     gap_limit = 2.0 * max(volume.slice_spacing_mm, *volume.pixel_spacing_mm) + 1.0
@@ -325,7 +331,7 @@ def _follow_chain(start: float, ts: FloatArray, gap: float) -> float:
 
 
 def complete_needle(
-    volume: CTVolume, excess: NDArray[np.float32], bright: Bright, cand: Candidate, low: float
+    volume: CTVolume, excess: ExcessArray, bright: Bright, cand: Candidate, low: float
 ) -> Candidate:
     """The whole needle of which ``cand`` is the brightest part: hysteresis along its axis.
 
@@ -382,14 +388,12 @@ class Bright:
     this list instead of passing over the whole volume again."""
 
     flat: NDArray[np.int64]  # (N,) flat voxel indices into the volume, ascending
-    excess: NDArray[np.float32]  # (N,)
+    excess: ExcessArray  # (N,)
     shape: tuple[int, int, int]
     floor: float
 
     @classmethod
-    def of(
-        cls, excess: NDArray[np.float32], floor: float, row_max: NDArray[np.float32] | None = None
-    ) -> Bright:
+    def of(cls, excess: ExcessArray, floor: float, row_max: ExcessArray | None = None) -> Bright:
         """The voxels of ``excess`` at or above ``floor`` (looking only into the rows whose
         maximum ``row_max`` reaches it, when given)."""
         n_cols = excess.shape[-1]
@@ -410,7 +414,7 @@ class Bright:
 
 
 def find_candidates(
-    volume: CTVolume, level: float, excess: NDArray[np.float32], bright: Bright | None = None
+    volume: CTVolume, level: float, excess: ExcessArray, bright: Bright | None = None
 ) -> list[Candidate]:
     """Connected components of voxels whose thin-structure excess is at least ``level`` HU,
     merged along lines (``bright``, when given, must hold every voxel at or above ``level``)."""
@@ -443,7 +447,7 @@ def find_candidates(
 
 
 def choose_needle(
-    volume: CTVolume, excess: NDArray[np.float32] | None = None
+    volume: CTVolume, excess: ExcessArray | None = None
 ) -> tuple[Candidate, float, Candidate]:
     """The needle-shaped candidate, the level it was found at, and the whole needle it belongs
     to (:func:`complete_needle` at half that level), or NeedleNotFoundError.
@@ -534,7 +538,7 @@ class _Box:
     voxels: NDArray[np.int64]
 
 
-def _box(volume: CTVolume, excess: NDArray[np.float32], cand: Candidate, margin_mm: float) -> _Box:
+def _box(volume: CTVolume, excess: ExcessArray, cand: Candidate, margin_mm: float) -> _Box:
     lo_mm = cand.points_mm.min(axis=0) - margin_mm
     hi_mm = cand.points_mm.max(axis=0) + margin_mm
     corners = np.array(

@@ -33,13 +33,16 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from needlect.errors import DicomError, InvalidInputError
 from needlect.volume import CTVolume, SeriesIdentity
+
+if TYPE_CHECKING:
+    from concurrent.futures import Executor
 
 #: Largest pixel data (rows x columns x frames x bytes per sample) a single file may claim in its
 #: header; bigger files are skipped before any memory is allocated (a 512x512x16-bit slice is
@@ -850,13 +853,19 @@ def _walk(root: Path) -> tuple[list[str], list[SkippedFile]]:
     return files, skipped
 
 
-def index_folder(folder: str | Path) -> SeriesIndex:
+def _read_headers(files: list[str]) -> list[_FileResult]:
+    return [_read_header(f) for f in files]
+
+
+def index_folder(folder: str | Path, *, pool: Executor | None = None) -> SeriesIndex:
     """List every CT series under ``folder`` (recursively) from the file headers only.
 
     Parameters
     ----------
     folder:
         a folder; its files may have any name and layout.
+    pool:
+        worker processes to read the headers in (:mod:`needlect.workers`); the result is the same.
 
     Returns
     -------
@@ -883,8 +892,14 @@ def index_folder(folder: str | Path) -> SeriesIndex:
     # DICOM files that cannot be attributed to a series (e.g. a corrupt header) are reported in
     # the warnings of every series with slices in the same folder: they may be its slices
     orphans: dict[str, list[SkippedFile]] = {}
-    for f in files:
-        res = _read_header(f)
+    if pool is None:
+        results = _read_headers(files)
+    else:
+        from needlect.workers import chunked, default_workers
+
+        chunks = chunked(files, 4 * default_workers())
+        results = [r for part in pool.map(_read_headers, chunks) for r in part]
+    for f, res in zip(files, results, strict=True):
         if res.skip is not None:
             sk = SkippedFile(f, res.skip)
             skipped.append(sk)

@@ -37,6 +37,11 @@ class ManifestError(InvalidInputError):
     """``study.toml`` is malformed or one of its fields is invalid."""
 
 
+class WorkerError(NeedlectError):
+    """A worker process died while it held part of the study (killed, e.g. by the out-of-memory
+    killer); exit code 1."""
+
+
 class MeasurementError(NeedlectError):
     """The input is valid but the measurement could not be made."""
 

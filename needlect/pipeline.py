@@ -20,10 +20,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect import __version__
-from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep
+from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep, import_statistics
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import DicomError, FitError, MeasurementError
 from needlect.manifest import ResolvedScan, Scan, Study, load_study, resolve_scans
+from needlect.report import sha256_file
 from needlect.volume import CTVolume
 
 Method = Literal["subslice", "paper"]
@@ -47,6 +48,8 @@ class ScanResult:
     outlier: bool = False
     used_in_fit: bool = False
     z_fit_mm: float | None = None  # the z the sweep fit used (after any slice-phase correction)
+    #: SHA-256 of every file the scan's series was read from, taken where it was read
+    input_sha256: tuple[tuple[str, str], ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -192,15 +195,25 @@ def measure_scan(
         )
     volume = loader(resolved.series)
     warnings = tuple(volume.warnings)
+    digests = tuple((f, sha256_file(f)) for f in sorted(set(files)))
     try:
         m = measure_needle(volume, ideal_direction=np.asarray(ideal) if ideal is not None else None)
     except MeasurementError as exc:
-        return (
-            ScanResult(scan, resolved.series, None, f"{scan.where}: {exc}", ideal, None, warnings),
-            volume,
+        failed = ScanResult(
+            scan, resolved.series, None, f"{scan.where}: {exc}", ideal, None, warnings
         )
+        return replace(failed, input_sha256=digests), volume
     angle = angle_error_deg(m.direction, ideal) if ideal is not None else None
-    return ScanResult(scan, resolved.series, m, None, ideal, angle, warnings), volume
+    result = ScanResult(scan, resolved.series, m, None, ideal, angle, warnings)
+    return replace(result, input_sha256=digests), volume
+
+
+def _measure_in_worker(job: tuple[Study, ResolvedScan]) -> ScanResult:
+    """One scan measured in a worker process: only the result travels back, not the volume."""
+    from needlect.dicom import load_series
+
+    result, _ = measure_scan(job[0], job[1], load_series)
+    return result
 
 
 def _with_fit(scans: list[ScanResult], fit: SweepFit, ok_index: list[int]) -> list[ScanResult]:
@@ -222,22 +235,45 @@ def measure_study(
     observer: Observer | None = None,
     progress: Callable[[int, int, str], None] | None = None,
     last_step: str = "done",
+    workers: int = 1,
+    while_waiting: Callable[[], None] | None = None,
 ) -> list[ScanResult]:
     """Index the study's series (headers only), resolve every scan, then load and measure the
-    scans one at a time (only one volume in memory), showing each to ``observer``."""
-    from needlect.dicom import index_folder, load_series
+    scans, showing each to ``observer``.
 
-    index = index_folder(study.root)
-    resolved = resolve_scans(study, index.series, index.skipped)
-    results: list[ScanResult] = []
-    for i, r in enumerate(resolved):
-        if progress is not None:
-            progress(i, len(resolved), r.scan.key)
-        result, volume = measure_scan(study, r, load_series)
-        results.append(result)
-        if observer is not None:
-            observer(i, result, volume)
-        del volume
+    With ``workers`` > 1 the headers are read and the scans measured in that many forked worker
+    processes (:mod:`needlect.workers`), each holding one volume at a time.  An observer needs
+    the volumes here (and the Rerun recording it feeds runs threads a fork must not copy), so
+    with one everything runs in this process, one scan at a time.  ``while_waiting`` is called
+    once the workers have their scans (to import what comes next, say), or before measuring
+    when there are none.
+    """
+    from needlect.dicom import index_folder, load_series
+    from needlect.workers import study_pool
+
+    with study_pool(workers if observer is None else 1) as pool:
+        index = index_folder(study.root, pool=pool)
+        resolved = resolve_scans(study, index.series, index.skipped)
+        results: list[ScanResult] = []
+        if pool is not None:
+            futures = [pool.submit(_measure_in_worker, (study, r)) for r in resolved]
+            if while_waiting is not None:
+                while_waiting()
+            for i, (r, fut) in enumerate(zip(resolved, futures, strict=True)):
+                if progress is not None:
+                    progress(i, len(resolved), r.scan.key)
+                results.append(fut.result())
+        else:
+            if while_waiting is not None:
+                while_waiting()
+            for i, r in enumerate(resolved):
+                if progress is not None:
+                    progress(i, len(resolved), r.scan.key)
+                result, volume = measure_scan(study, r, load_series)
+                results.append(result)
+                if observer is not None:
+                    observer(i, result, volume)
+                del volume
     if progress is not None:
         progress(len(resolved), len(resolved), last_step)
     return results
@@ -277,6 +313,7 @@ def calibrate_study(
     exclude_outliers: bool = False,
     observer: Observer | None = None,
     progress: Callable[[int, int, str], None] | None = None,
+    workers: int = 1,
 ) -> CalibrationResult:
     """Calibrate the offset sweep in ``study_dir`` (see the module docstring)."""
     if method not in METHODS:
@@ -289,7 +326,14 @@ def calibrate_study(
             f"{study.manifest_path}: kind: is {study.kind!r}; `needlect calibrate` needs an "
             "offset-sweep (use `needlect verify` for verification studies)"
         )
-    results = measure_study(study, observer=observer, progress=progress, last_step="fit")
+    results = measure_study(
+        study,
+        observer=observer,
+        progress=progress,
+        last_step="fit",
+        workers=workers,
+        while_waiting=import_statistics,
+    )
     scans, fit, fit_error = fit_results(results, method, exclude_outliers)
     return CalibrationResult(
         study=study,
@@ -307,6 +351,11 @@ def input_files(result: CalibrationResult) -> list[str]:
     for s in result.scans:
         files.update(getattr(s.series, "files", ()))
     return sorted(files)
+
+
+def input_digests(result: CalibrationResult | VerificationResult) -> dict[str, str]:
+    """The SHA-256 of the input files that were hashed while they were read (by path)."""
+    return {f: d for s in result.scans for f, d in s.input_sha256}
 
 
 def z_values(result: CalibrationResult, method: Method) -> NDArray[np.float64]:
@@ -472,6 +521,7 @@ def verify_study(
     tolerance_deg: float | None = None,
     observer: Observer | None = None,
     progress: Callable[[int, int, str], None] | None = None,
+    workers: int = 1,
 ) -> VerificationResult:
     """Measure every scan of a ``position-check``/``posture-check`` study and verify it.
 
@@ -492,7 +542,9 @@ def verify_study(
             f"{study.manifest_path}: kind: is {study.kind!r}; `needlect verify` needs a "
             "position-check or posture-check (use `needlect calibrate` for an offset-sweep)"
         )
-    results = measure_study(study, observer=observer, progress=progress, last_step="verify")
+    results = measure_study(
+        study, observer=observer, progress=progress, last_step="verify", workers=workers
+    )
     return verify_results(study, results, tolerance_mm=tolerance_mm, tolerance_deg=tolerance_deg)
 
 

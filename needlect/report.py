@@ -128,11 +128,13 @@ def provenance(
     manifest_sha256: str | None,
     input_files: Iterable[str | Path],
     root: str | Path | None = None,
+    known_sha256: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
     """What a result needs to be audited and reproduced later.
 
     Records the needlect version, the exact command and options, the manifest's hash and the
-    SHA-256 of every input file (paths relative to ``root`` when given).
+    SHA-256 of every input file (paths relative to ``root`` when given; ``known_sha256`` holds
+    digests already taken, by path, when the files were read).
     """
     base = Path(root).resolve() if root is not None else None
     files: dict[str, str] = {}
@@ -141,7 +143,8 @@ def provenance(
         if base is not None:
             with contextlib.suppress(ValueError):
                 key = Path(f).resolve().relative_to(base).as_posix()
-        files[key] = sha256_file(f)
+        known = known_sha256.get(f) if known_sha256 is not None else None
+        files[key] = known if known is not None else sha256_file(f)
     return {
         "needlect_version": __version__,
         "command": ["needlect", *argv],

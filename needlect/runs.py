@@ -18,6 +18,7 @@ from needlect.pipeline import (
     Method,
     VerificationResult,
     calibrate_study,
+    input_digests,
     input_files,
     verification_input_files,
     verify_study,
@@ -35,6 +36,7 @@ def _provenance(argv: Sequence[str], options: dict[str, Any], result: Any, files
         manifest_sha256=result.study.manifest_sha256,
         input_files=files,
         root=result.study.root,
+        known_sha256=input_digests(result),
     )
 
 
@@ -48,6 +50,7 @@ def run_calibration(
     rrd_path: Path | None = None,
     spawn: bool = False,
     progress: Progress | None = None,
+    workers: int = 1,
 ) -> tuple[CalibrationResult, str]:
     """Calibrate ``study_dir``, write ``out_dir/calibration.json``; the result and its JSON text."""
     recording = None
@@ -62,6 +65,7 @@ def run_calibration(
             exclude_outliers=exclude_outliers,
             observer=recording.observe if recording is not None else None,
             progress=progress,
+            workers=workers,
         )
         options = {
             "method": method,
@@ -92,6 +96,7 @@ def run_verification(
     rrd_path: Path | None = None,
     spawn: bool = False,
     progress: Progress | None = None,
+    workers: int = 1,
 ) -> tuple[VerificationResult, str]:
     """Verify ``study_dir``, write ``out_dir/verification.json``; the result and its JSON text."""
     recording = None
@@ -106,6 +111,7 @@ def run_verification(
             tolerance_deg=tolerance_deg,
             observer=recording.observe if recording is not None else None,
             progress=progress,
+            workers=workers,
         )
         options = {
             "tolerance_mm": tolerance_mm,

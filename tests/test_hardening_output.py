@@ -160,14 +160,22 @@ _SIGNAL_SELF = textwrap.dedent(
 
     sig = getattr(signal, sys.argv[1])
     when = sys.argv[2]
+    main_pid = os.getpid()  # the CLI's process (scans may be loaded in forked workers)
     if when.startswith("scan"):
         n = int(when[4:])
         real = dicom.load_series
-        calls = []
 
         def load_series(info):
-            calls.append(info)
-            if len(calls) == n:
+            if info.series_number == n:
+                os.kill(main_pid, sig)
+            return real(info)
+
+        dicom.load_series = load_series
+    elif when == "worker":
+        real = dicom.load_series
+
+        def load_series(info):
+            if os.getpid() != main_pid and info.series_number == 2:
                 os.kill(os.getpid(), sig)
             return real(info)
 
@@ -243,6 +251,21 @@ def test_sigkill_during_the_write_never_leaves_a_half_written_result(
     json.loads((out / "calibration.json").read_text())
 
 
+def test_a_worker_killed_mid_run_is_a_clear_error_and_leaves_nothing(
+    small_sweep: WrittenStudy, tmp_path: Path
+) -> None:
+    """The out-of-memory killer takes a worker process: exit 1 with a message that says so and
+    how to avoid it, no traceback, no result."""
+    out = tmp_path / "out"
+    proc = _signal_run(
+        tmp_path, "SIGKILL", "worker", "calibrate", small_sweep.root, "--out", out, "--jobs", "2"
+    )
+    assert proc.returncode == 1, proc.stderr
+    assert "worker process died" in proc.stderr and "--jobs 1" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists() or list(out.iterdir()) == []
+
+
 def test_sigkill_mid_run_leaves_nothing(small_sweep: WrittenStudy, tmp_path: Path) -> None:
     out = tmp_path / "out"
     proc = _signal_run(tmp_path, "SIGKILL", "scan3", "calibrate", small_sweep.root, "--out", out)
@@ -277,7 +300,9 @@ def test_inputs_are_never_opened_for_writing(
     monkeypatch.setattr(io, "open", spy_open)
     monkeypatch.setattr(os, "open", spy_os_open)
     out = tmp_path / "out"
-    code = main(["calibrate", str(study), "--out", str(out), "--json", str(tmp_path / "c.json")])
+    # --jobs 1: the spy sees this process only (workers run the same reading functions)
+    argv = ["calibrate", str(study), "--out", str(out), "--json", str(tmp_path / "c.json")]
+    code = main([*argv, "--jobs", "1"])
     assert code == 0
     in_study = [(p, m) for p, m in opened if Path(p).is_relative_to(root)]
     writes = [(p, m) for p, m in in_study if any(c in m for c in "wax+") or m == "flags:w"]
