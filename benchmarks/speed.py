@@ -51,16 +51,56 @@ for p in sorted(Path(sys.argv[1]).rglob("*")):
 print(time.perf_counter() - t0, n)
 """
 
-# Runs one command and reports its wall time and the peak RSS of its process tree's largest
-# member (ru_maxrss of the waited-for children, KiB on Linux).
+# Runs one command and reports its wall time, the peak RSS of its process tree's largest member
+# (ru_maxrss of the waited-for children, KiB on Linux) and the peak of the tree's summed PSS
+# (proportional set size: shared pages split between the processes sharing them, so forked
+# workers are not counted twice), sampled every 20 ms from /proc.
 RUNNER = """
-import json, resource, subprocess, sys, time
+import json, os, resource, subprocess, sys, threading, time
+
+def tree(root):
+    kids = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            kids.setdefault(ppid, []).append(int(d))
+    out, todo = [], [root]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo.extend(kids.get(p, []))
+    return out
+
+def pss_kib(pid):
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+peak = [0]
 t0 = time.perf_counter()
-p = subprocess.run(sys.argv[1:], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+p = subprocess.Popen(sys.argv[1:], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def sample():
+    while p.poll() is None:
+        peak[0] = max(peak[0], sum(pss_kib(q) for q in tree(p.pid)))
+        time.sleep(0.02)
+th = threading.Thread(target=sample, daemon=True)
+th.start()
+out, err = p.communicate()
 wall = time.perf_counter() - t0
+th.join()
 ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-print(json.dumps({"wall": wall, "rss_kib": ru.ru_maxrss, "cpu": ru.ru_utime + ru.ru_stime,
-                  "rc": p.returncode, "out": p.stdout[-400:], "err": p.stderr[-2000:]}))
+print(json.dumps({"wall": wall, "rss_kib": ru.ru_maxrss, "pss_kib": peak[0],
+                  "cpu": ru.ru_utime + ru.ru_stime, "rc": p.returncode, "out": out[-400:],
+                  "err": err[-2000:]}))
 """
 
 
@@ -97,44 +137,57 @@ def table(headers: list[str], rows: list[list[str]]) -> str:
     return "\n".join([line, sep, *body])
 
 
-def bench_calibrate(study: Path, out: Path) -> None:
+def _mb(kib: object) -> str:
+    return f"{int(kib) / 1024:.0f}"  # type: ignore[call-overload]
+
+
+def bench_calibrate(study: Path, out: Path, repeats: int) -> None:
+    """The naive loop and ``needlect calibrate`` (all cores, and ``--jobs 1``), each run
+    ``repeats`` times alternately; the fastest run of each is shown (the machine is shared)."""
     warm(study)
-    naive = run_measured([PY, "-c", NAIVE, str(study)])
+    runs: dict[str, list[dict[str, object]]] = {"naive": [], "cal": [], "cal1": []}
+    for _ in range(repeats):
+        runs["naive"].append(run_measured([PY, "-c", NAIVE, str(study)]))
+        for key, extra in (("cal", []), ("cal1", ["--jobs", "1"])):
+            r = run_measured([*NEEDLECT, "calibrate", str(study), "--out", str(out / key), *extra])
+            if r["rc"] not in (0, 3):
+                raise SystemExit(f"needlect calibrate failed: {r['err']}")
+            runs[key].append(r)
+    naive = min(runs["naive"], key=lambda r: float(str(r["out"]).split()[0]))
     naive_loop_s, n_files = (float(x) for x in str(naive["out"]).split())
-    cal = run_measured([*NEEDLECT, "calibrate", str(study), "--out", str(out / "calibrate")])
-    if cal["rc"] not in (0, 3):
-        raise SystemExit(f"needlect calibrate failed: {cal['err']}")
-    cal_s = float(cal["wall"])  # type: ignore[arg-type]
+    cal = min(runs["cal"], key=lambda r: float(r["wall"]))  # type: ignore[arg-type]
+    cal1 = min(runs["cal1"], key=lambda r: float(r["wall"]))  # type: ignore[arg-type]
+    cores = len(os.sched_getaffinity(0))
     print(f"\n## needlect calibrate vs naive pydicom read ({int(n_files)} files, {study})\n")
-    print(
-        table(
-            ["what", "seconds", "ratio", "CPU s", "peak MB"],
+    rows = [
+        ["naive read loop (imports excluded)", f"{naive_loop_s:.2f}", "1.00", "", "", ""],
+        [
+            "naive read process (imports included)",
+            f"{float(naive['wall']):.2f}",  # type: ignore[arg-type]
+            f"{float(naive['wall']) / naive_loop_s:.2f}",  # type: ignore[arg-type]
+            f"{float(naive['cpu']):.2f}",  # type: ignore[arg-type]
+            _mb(naive["rss_kib"]),
+            _mb(naive["pss_kib"]),
+        ],
+    ]
+    for label, r in ((f"needlect calibrate ({cores} workers)", cal), ("  ... --jobs 1", cal1)):
+        wall = float(r["wall"])  # type: ignore[arg-type]
+        rows.append(
             [
-                [
-                    "naive read loop (imports excluded)",
-                    f"{naive_loop_s:.2f}",
-                    "1.00",
-                    "",
-                    f"{int(naive['rss_kib']) / 1024:.0f}",  # type: ignore[call-overload]
-                ],
-                [
-                    "naive read process (imports included)",
-                    f"{float(naive['wall']):.2f}",  # type: ignore[arg-type]
-                    f"{float(naive['wall']) / naive_loop_s:.2f}",  # type: ignore[arg-type]
-                    f"{float(naive['cpu']):.2f}",  # type: ignore[arg-type]
-                    "",
-                ],
-                [
-                    "needlect calibrate process",
-                    f"{cal_s:.2f}",
-                    f"{cal_s / naive_loop_s:.2f}",
-                    f"{float(cal['cpu']):.2f}",  # type: ignore[arg-type]
-                    f"{int(cal['rss_kib']) / 1024:.0f}",  # type: ignore[call-overload]
-                ],
-            ],
+                label,
+                f"{wall:.2f}",
+                f"{wall / naive_loop_s:.2f}",
+                f"{float(r['cpu']):.2f}",  # type: ignore[arg-type]
+                _mb(r["rss_kib"]),
+                _mb(r["pss_kib"]),
+            ]
         )
+    print(table(["what", "seconds", "ratio", "CPU s", "peak RSS MB", "peak PSS MB"], rows))
+    print(
+        f"\nfastest of {repeats} runs each; ratio = seconds / naive read loop, target <= 1.0 "
+        "(goal 0.7); memory target <= 300 MB.\npeak RSS: the largest single process; peak PSS: "
+        "the whole process tree (workers included, shared pages split between them)"
     )
-    print("\nratio = seconds / naive read loop; target <= 1.0 (goal 0.7); peak MB <= 300")
 
 
 def bench_stages(study: Path) -> None:
@@ -143,8 +196,8 @@ def bench_stages(study: Path) -> None:
             PY,
             "-c",
             "import time; t=time.perf_counter(); import needlect.cli, needlect.pipeline, "
-            "needlect.detect, needlect.dicom, needlect.report, needlect.summary; "
-            "print(time.perf_counter()-t)",
+            "needlect.detect, needlect.dicom, needlect.report, needlect.summary, "
+            "needlect.workers, pydicom, cv2, cc3d, scipy.special; print(time.perf_counter()-t)",
         ],
         capture_output=True,
         text=True,
@@ -154,8 +207,11 @@ def bench_stages(study: Path) -> None:
 
     from needlect import detect, dicom, manifest
     from needlect.calibrate import fit_sweep
+    from needlect.report import sha256_file
 
-    stages: dict[str, float] = {"imports (fresh interpreter)": float(imp.stdout)}
+    stages: dict[str, float] = {
+        "imports (fresh interpreter; pydicom, cv2, scipy.special included)": float(imp.stdout)
+    }
     t = time.perf_counter()
     st = manifest.load_study(study)
     index = dicom.index_folder(st.root)
@@ -163,12 +219,16 @@ def bench_stages(study: Path) -> None:
     t = time.perf_counter()
     resolved = manifest.resolve_scans(st, index.series, index.skipped)
     stages["resolve manifest scans"] = time.perf_counter() - t
-    load = det = 0.0
+    load = det = digest = 0.0
     ys, zs = [], []
     for r in resolved:
         t = time.perf_counter()
         vol = dicom.load_series(r.series)
         load += time.perf_counter() - t
+        t = time.perf_counter()
+        for f in r.series.files:
+            sha256_file(f)
+        digest += time.perf_counter() - t
         t = time.perf_counter()
         m = detect.measure_needle(vol, ideal_direction=np.array([0.0, 1.0, 0.0]))
         det += time.perf_counter() - t
@@ -177,11 +237,15 @@ def bench_stages(study: Path) -> None:
         del vol
     stages["load volumes (pixel data -> HU)"] = load
     stages["detect + measure needle"] = det
+    stages["SHA-256 of the inputs (provenance)"] = digest
     t = time.perf_counter()
     fit_sweep(np.array(ys, dtype=float), np.array(zs, dtype=float))
     stages["fit (eqs. 17-18)"] = time.perf_counter() - t
     total = sum(stages.values())
-    print(f"\n## where the time goes (one calibration, {len(resolved)} scans, in-process)\n")
+    print(
+        f"\n## where the time goes (one calibration, {len(resolved)} scans, in one process: "
+        "CPU seconds; the workers share the per-scan rows)\n"
+    )
     print(
         table(
             ["stage", "seconds", "share"],
@@ -241,11 +305,12 @@ def main() -> int:
     ap.add_argument("--batch-studies", type=int, default=6)
     ap.add_argument("--skip-batch", action="store_true")
     ap.add_argument("--skip-profile", action="store_true")
+    ap.add_argument("--repeats", type=int, default=3, help="runs of each contender (fastest kept)")
     args = ap.parse_args()
     study = ensure_study(args.base / "sweep_512x512x40", rows=512, slices=40)
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"python {sys.version.split()[0]}; cores: {len(os.sched_getaffinity(0))}; load: {load}")
-    bench_calibrate(study, args.base)
+    bench_calibrate(study, args.base, args.repeats)
     if not args.skip_profile:
         bench_stages(study)
     if not args.skip_batch:

@@ -26,6 +26,7 @@ from needlect.errors import EXIT_INVALID_INPUT, EXIT_NOT_REPRODUCED, NeedlectErr
 EPILOG = """\
 exit codes:
   0    success
+  1    a worker process died (killed, e.g. out of memory); rerun with --jobs 1
   2    invalid input (the message names the file, manifest entry or field)
   3    valid input but the measurement failed (no needle found, sweep cannot be fitted)
   4    calibrate --check: the recorded result does not reproduce
@@ -265,6 +266,7 @@ _VERIFY_EPILOG = """\
 exit codes:
   0    every scan was measured; the verdict (within_tolerance) is in the output, so a
        motion outside tolerance is a successful measurement and still exits 0
+  1    a worker process died (killed, e.g. out of memory); rerun with --jobs 1
   2    invalid input (the message names the file, manifest entry or field)
   3    a scan's needle could not be measured (the others are still verified and reported)
   130  interrupted
