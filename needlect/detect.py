@@ -181,11 +181,10 @@ def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> Ex
     outline, all wider than the element, are removed.  Partial volume stays linear: the excess of a
     voxel is what the needle adds to it.
 
-    The top-hat runs on HU rounded to whole numbers in int16, twice as fast as on float32, and the
-    excess is int16 too (half the memory to pass over afterwards).  CT stores integers (rescaled
-    by a slope of 1 nearly always), so this is exact for real scans; for float volumes it
-    quantises the excess by at most 0.5 HU, far below the noise.  A volume whose HU leave the int16
-    range (saturated by the conversion) is done in float32 and gives a float32 excess.
+    For a volume of whole-number HU (``volume.integer_hu``: what a scanner stores, rescaled by an
+    integer slope and intercept) the top-hat runs in int16, twice as fast as in float32 and
+    exact, and the excess is int16 too (half the memory to pass over afterwards).  Other volumes,
+    and one whose HU leave the int16 range, are done in float32 and give a float32 excess.
     """
     import cv2
 
@@ -193,12 +192,12 @@ def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> Ex
     ky = max(3, 2 * round(0.5 * width_mm / sr) + 1)
     kx = max(3, 2 * round(0.5 * width_mm / sc) + 1)
     element = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kx, ky))
-    out: ExcessArray = np.empty(volume.shape, dtype=np.int16)
+    out: ExcessArray = np.empty(volume.shape, dtype=np.int16 if volume.integer_hu else np.float32)
     for k in range(volume.n_slices):
         hu = volume.hu[k]
         src = hu
         if out.dtype == np.int16:
-            src = cv2.multiply(hu, 1.0, dtype=cv2.CV_16S)  # rounds to nearest and saturates
+            src = cv2.multiply(hu, 1.0, dtype=cv2.CV_16S)  # exact for whole numbers; saturates
             lo, hi, _, _ = cv2.minMaxLoc(src)
             if lo <= -32768 or hi >= 32767:
                 out = out.astype(np.float32)

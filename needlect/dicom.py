@@ -1149,6 +1149,10 @@ def load_series(info: SeriesInfo) -> CTVolume:
         ),
         source_files=source,
         warnings=tuple(warn),
+        integer_hu=all(
+            float(h.rescale_slope).is_integer() and float(h.rescale_intercept).is_integer()
+            for h in headers
+        ),
     )
 
 

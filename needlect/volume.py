@@ -72,6 +72,10 @@ class CTVolume:
         the file each slice came from (one entry per slice; repeated for multi-frame files).
     warnings:
         human-readable warnings raised while loading (gaps, skipped scouts, tilt, ...).
+    integer_hu:
+        every value is a whole number of HU, as a scanner stores them (the DICOM loader sets it
+        when every slice's stored integers are rescaled by an integer slope and intercept); the
+        detector then computes in int16, which is exact for such data.
     """
 
     hu: NDArray[np.float32]
@@ -83,6 +87,7 @@ class CTVolume:
     identity: SeriesIdentity
     source_files: tuple[str, ...] = ()
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    integer_hu: bool = False
 
     def __post_init__(self) -> None:
         hu = np.asarray(self.hu)
@@ -259,7 +264,8 @@ def from_affine(
     """Build a :class:`CTVolume` from an HU array and a 4x4 voxel->patient matrix.
 
     The matrix's row and column columns must be orthogonal; the slice column may be sheared
-    (gantry tilt) and sets the slice spacing.
+    (gantry tilt) and sets the slice spacing.  An integer ``hu`` array makes an
+    ``integer_hu`` volume.
     """
     m = np.asarray(patient_from_voxel, dtype=np.float64)
     if m.shape != (4, 4):
@@ -283,4 +289,5 @@ def from_affine(
         identity=identity,
         source_files=source_files,
         warnings=warnings,
+        integer_hu=arr.dtype.kind in "iu",
     )

@@ -302,3 +302,39 @@ def test_planar_background_matches_per_section_least_squares() -> None:
         want = coef[0] + coef[1] * u[at] + coef[2] * v[at]
         assert np.allclose(got[at], want, atol=1e-6)
     assert np.all(np.isfinite(got))
+
+
+def test_whole_number_volumes_take_the_int16_path_with_the_same_result() -> None:
+    """The int16 top-hat of a whole-number volume equals the float32 one exactly, and so does the
+    whole measurement; a float volume keeps a float32 excess (no rounding)."""
+    from dataclasses import replace
+
+    from needlect.detect import thin_structure_excess
+
+    needle = vertical_needle(7.0, 0.4)
+    vol = render_volume(geometry(2.5, -12.0), needle, CLUTTER, RenderOptions(noise_hu=20.0, seed=3))
+    assert not vol.integer_hu and thin_structure_excess(vol).dtype == np.float32
+    whole = replace(vol, hu=np.rint(vol.hu))
+    as_float = thin_structure_excess(whole)
+    as_int = thin_structure_excess(replace(whole, integer_hu=True))
+    assert as_int.dtype == np.int16 and as_float.dtype == np.float32
+    assert np.array_equal(as_int.astype(np.float32), as_float)
+    a = measure_needle(whole, ideal_direction=DOWN)
+    b = measure_needle(replace(whole, integer_hu=True), ideal_direction=DOWN)
+    assert a.z_ct_mm == b.z_ct_mm and np.array_equal(a.tip_mm, b.tip_mm)
+    assert a.slice_index == b.slice_index and a.warnings == b.warnings
+
+
+def test_hu_beyond_int16_fall_back_to_float32() -> None:
+    """Extended-HU data past 32767 (impossible in int16) is not saturated: float32 excess."""
+    from dataclasses import replace
+
+    from needlect.detect import thin_structure_excess
+
+    vol = render_volume(
+        geometry(1.0, -12.0), vertical_needle(0.0, 0.0), CLUTTER, RenderOptions(seed=1)
+    )
+    hot = np.rint(vol.hu).copy()
+    hot[5, 80, 80] = 40000.0
+    ex = thin_structure_excess(replace(vol, hu=hot, integer_hu=True))
+    assert ex.dtype == np.float32 and float(ex[5, 80, 80]) > 32767.0

@@ -168,6 +168,10 @@ def test_signed_unsigned_bits_stored_and_slope(
     lo, hi = (-1024.0, 1023.5) if (bits, slope) == (12, 0.5) else (-3000.0, 3071.0)
     expected = np.clip(truth.hu, lo, hi)
     assert float(np.max(np.abs(vol.hu - expected))) <= 0.5 * slope + 1e-4
+    # whole-number HU exactly when the slope (and intercept) are whole numbers
+    assert vol.integer_hu == (slope == 1.0)
+    if vol.integer_hu:
+        assert np.array_equal(vol.hu, np.rint(vol.hu))
 
 
 def test_unsigned_high_bits_are_masked(tmp_path: Path) -> None:
