@@ -49,6 +49,7 @@ from needlect.errors import (
     NeedlectError,
 )
 from needlect.manifest import MANIFEST_NAME
+from needlect.workers import default_workers, single_threaded_opencv
 
 DEFAULT_OUT_NAME = "needlect-batch"
 STATE_NAME = "batch-state.json"
@@ -473,14 +474,6 @@ def plan_jobs(
     return out_dir, jobs
 
 
-def default_jobs() -> int:
-    """The number of cores this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover  (not Linux)
-        return max(1, os.cpu_count() or 1)
-
-
 #: Modules the worker processes' fork server imports once, so each worker starts warm.
 _WORKER_PRELOAD = ("needlect.batch", "needlect.pipeline", "needlect.detect", "needlect.dicom")
 
@@ -488,11 +481,7 @@ _WORKER_PRELOAD = ("needlect.batch", "needlect.pipeline", "needlect.detect", "ne
 def _worker_init() -> None:
     """One thread per worker process: the workers already fill the cores, and OpenCV's own
     thread pool (the detector's per-slice morphology) would oversubscribe them."""
-    try:
-        import cv2
-    except ImportError:  # pragma: no cover
-        return
-    cv2.setNumThreads(1)
+    single_threaded_opencv()
 
 
 def _iter_local(jobs: Sequence[StudyJob], n_jobs: int) -> Iterator[tuple[int, StudyOutcome]]:
@@ -588,7 +577,7 @@ def run_batch(
     on_done:
         called with every row as its study finishes (in completion order), e.g. a progress bar.
     """
-    n = default_jobs() if n_jobs is None else max(1, int(n_jobs))
+    n = default_workers() if n_jobs is None else max(1, int(n_jobs))
     it = _iter_dask(jobs, scheduler) if scheduler else _iter_local(jobs, n)
     rows: dict[int, StudyOutcome] = {}
     for i, outcome in it:

@@ -88,13 +88,18 @@ def _init_worker(parent_pid: int) -> None:
     parent is gone within half a second.  OpenCV runs single-threaded: the workers already use
     every core, and its own thread pool would oversubscribe them.
     """
-    import cv2
-
-    cv2.setNumThreads(1)
+    single_threaded_opencv()
     if not _die_with_parent():
         threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
     if os.getppid() != parent_pid:  # the parent died before the death signal was armed
         os._exit(1)
+
+
+def single_threaded_opencv() -> None:
+    """Keep OpenCV to one thread in a worker process (the workers already fill the cores)."""
+    import cv2
+
+    cv2.setNumThreads(1)
 
 
 def _die_with_parent() -> bool:

@@ -289,3 +289,91 @@ def test_rrd_per_study(archive_src: Path, tmp_path: Path) -> None:
     rrd.unlink()
     (again,) = run_batch(plan_jobs(root, rrd=True)[1], n_jobs=1).outcomes
     assert not again.skipped and rrd.is_file()
+
+
+def _run_on_a_terminal(args: list[str], *, interrupt_after: str | None = None) -> tuple[int, str]:
+    """Run the CLI with stderr on a pseudo-terminal (as a user at a console sees it); returns
+    the exit code and everything written to the terminal.  ``interrupt_after``: send SIGINT (a
+    Ctrl-C) once this text has appeared."""
+    import fcntl
+    import pty
+    import signal
+    import struct
+    import subprocess
+    import sys
+    import termios
+    import time
+
+    master, slave = pty.openpty()
+    # a terminal of 30 x 160 characters (a new pty has none, and tqdm would draw nothing)
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 30, 160, 0, 0))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "needlect", *args],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=slave,
+        start_new_session=True,  # its own process group, as a shell job has
+    )
+    os.close(slave)
+    chunks: list[bytes] = []
+    interrupted = False
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        try:
+            data = os.read(master, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not data:
+            break
+        chunks.append(data)
+        text = b"".join(chunks).decode(errors="replace")
+        if interrupt_after is not None and not interrupted and interrupt_after in text:
+            os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole job, workers too
+            interrupted = True
+    code = proc.wait(timeout=120)
+    os.close(master)
+    return code, b"".join(chunks).decode(errors="replace")
+
+
+def test_batch_shows_a_progress_bar_with_eta_on_a_terminal(
+    archive_src: Path, tmp_path: Path
+) -> None:
+    root = tmp_path / "archive"
+    shutil.copytree(archive_src / "site_a", root / "site_a")
+    shutil.copytree(archive_src / "site_b" / "sweep_2", root / "site_b" / "sweep_2")
+    code, text = _run_on_a_terminal(["batch", str(root), "--jobs", "1"])
+    assert code == 0, text
+    assert "studies:" in text and "2/2" in text and "100%" in text
+    assert "<" in text  # [elapsed<remaining]
+    assert "study/s" in text or "s/study" in text  # the rate
+
+
+def test_calibrate_shows_a_progress_bar_on_a_terminal(archive_src: Path, tmp_path: Path) -> None:
+    study = archive_src / "site_a" / "sweep_1"
+    code, text = _run_on_a_terminal(["calibrate", str(study), "--out", str(tmp_path / "o")])
+    assert code == 0, text
+    assert "scans:" in text and "3/3" in text
+
+
+def test_ctrl_c_stops_the_batch_without_half_written_results(
+    archive_src: Path, tmp_path: Path
+) -> None:
+    """Ctrl-C after the first study: exit 130, the studies done are whole, the rest have no
+    result, and the next run picks up where it stopped."""
+    root = tmp_path / "archive"
+    for i in range(8):
+        shutil.copytree(archive_src / "site_a" / "sweep_1", root / f"s{i}")
+    out = tmp_path / "out"
+    code, text = _run_on_a_terminal(
+        ["batch", str(root), "--out", str(out), "--jobs", "2"], interrupt_after="1/8"
+    )
+    assert code == 130, text
+    assert "interrupted" in text and "Traceback" not in text
+    results = sorted(out.glob("s*/calibration.json"))
+    assert 1 <= len(results) < 8
+    for r in results:
+        json.loads(r.read_text())  # whole
+    assert not [p for p in out.rglob("*.tmp")]
+    again = run_batch(plan_jobs(root, out)[1], n_jobs=1)
+    assert sum(o.skipped for o in again.outcomes) == len(results)
+    assert again.exit_code == 0
