@@ -77,7 +77,7 @@ if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
     from needlect.detect import NeedleMeasurement
-    from needlect.pipeline import CalibrationResult, ScanResult
+    from needlect.pipeline import CalibrationResult, ScanResult, VerificationResult
 
 FloatArray = NDArray[np.float64]
 
@@ -457,6 +457,14 @@ class _ScanInfo:
     y_w_mm: float | None
 
 
+def _calibration(result: CalibrationResult | VerificationResult) -> CalibrationResult:
+    from needlect.pipeline import CalibrationResult
+
+    if not isinstance(result, CalibrationResult):
+        raise TypeError(f"a calibration recording cannot record a {type(result).__name__}")
+    return result
+
+
 class CalibrationRecording:
     """A Rerun recording of one calibration (see the module docstring for what is logged).
 
@@ -758,39 +766,18 @@ class CalibrationRecording:
         )
 
     # ------------------------------------------------------------------ the end
-    def finish(self, result: CalibrationResult) -> None:
-        """Log the sweep, the fit and the summary, send the blueprint, and close the recording.
+    def finish(self, result: CalibrationResult | VerificationResult) -> None:
+        """Log the result (:meth:`_log_result`), send the blueprint, and close the recording;
+        on any failure the recording is aborted (nothing half-written is left).
 
         Scans the pipeline never passed to :meth:`observe` (e.g. because loading failed) still
         get their row in the summary and their point in the sweep plot when measured.
         """
-        import rerun as rr
-
         if self._finished:
             raise RuntimeError("finish() called twice")
         try:
-            self._log_sweep(result)
-            titles = [_scan_title(s) for s in result.scans]
-            fit = result.fit
+            self._log_result(result)
             rec = self._rec
-            rec.log(
-                "summary",
-                rr.TextDocument(summary_markdown(result, titles), media_type=rr.MediaType.MARKDOWN),
-                rr.AnyValues(
-                    method=result.method,
-                    theta_r_deg=None if fit is None else fit.theta_r_deg,
-                    theta_r_ci95_lo_deg=None if fit is None else fit.theta_r_ci95_deg[0],
-                    theta_r_ci95_hi_deg=None if fit is None else fit.theta_r_ci95_deg[1],
-                    slope=None if fit is None else fit.slope,
-                    intercept_mm=None if fit is None else fit.intercept_mm,
-                    r2=None if fit is None else fit.r2,
-                    residual_rms_mm=None if fit is None else fit.residual_rms_mm,
-                    fit_error=result.fit_error,
-                    n_scans=len(result.scans),
-                    n_measured=sum(s.ok for s in result.scans),
-                ),
-                static=True,
-            )
             rec.send_blueprint(self.blueprint(result), make_active=True, make_default=True)
             rec.flush()
             rec.disconnect()
@@ -799,6 +786,38 @@ class CalibrationRecording:
             raise
         self._finished = True
         self._stack.close()  # renames the temporary file over rrd_path
+
+    def _log_result(self, result: CalibrationResult | VerificationResult) -> None:
+        """The sweep, the fit and the summary (a subclass records its own kind of result)."""
+        import rerun as rr
+
+        result = _calibration(result)
+
+        self._log_sweep(result)
+        titles = [_scan_title(s) for s in result.scans]
+        fit = result.fit
+        self._rec.log(
+            "summary",
+            rr.TextDocument(summary_markdown(result, titles), media_type=rr.MediaType.MARKDOWN),
+            rr.AnyValues(
+                method=result.method,
+                theta_r_deg=None if fit is None else fit.theta_r_deg,
+                theta_r_ci95_lo_deg=None if fit is None else fit.theta_r_ci95_deg[0],
+                theta_r_ci95_hi_deg=None if fit is None else fit.theta_r_ci95_deg[1],
+                slope=None if fit is None else fit.slope,
+                intercept_mm=None if fit is None else fit.intercept_mm,
+                r2=None if fit is None else fit.r2,
+                residual_rms_mm=None if fit is None else fit.residual_rms_mm,
+                fit_error=result.fit_error,
+                n_scans=len(result.scans),
+                n_measured=sum(s.ok for s in result.scans),
+            ),
+            static=True,
+        )
+
+    def scan_infos(self) -> list[_ScanInfo]:
+        """What :meth:`observe` recorded of each scan, in scan order."""
+        return [self._scans[i] for i in sorted(self._scans)]
 
     def _log_sweep(self, result: CalibrationResult) -> None:
         import rerun as rr
@@ -876,12 +895,13 @@ class CalibrationRecording:
         finally:
             rec.reset_time()  # set_time is sticky: nothing after this lands on the y_W timeline
 
-    def blueprint(self, result: CalibrationResult) -> rrb.Blueprint:
+    def blueprint(self, result: CalibrationResult | VerificationResult) -> rrb.Blueprint:
         """The layout the recording opens on (3-D CT, slices, sweep plot, residuals, summary)."""
         import rerun as rr
         import rerun.blueprint as rrb
 
-        infos = [self._scans[i] for i in sorted(self._scans)]
+        result = _calibration(result)
+        infos = self.scan_infos()
         ref = _reference_scan(infos)
         contents = ["+ $origin/**"]
         for info in infos:

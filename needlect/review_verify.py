@@ -105,48 +105,35 @@ class VerificationRecording(CalibrationRecording):
     >>> rec.finish(result)  # doctest: +SKIP
     """
 
-    def finish(self, result: CalibrationResult | VerificationResult) -> None:
-        """Log the verification and the summary, send the blueprint, close the recording.
-
-        A :class:`~needlect.pipeline.CalibrationResult` is recorded as a calibration.
-        """
+    def _log_result(self, result: CalibrationResult | VerificationResult) -> None:
+        """The ideal axes, the error plots and the summary of a verification (a
+        :class:`~needlect.pipeline.CalibrationResult` is recorded as a calibration)."""
         import rerun as rr
 
         from needlect.pipeline import VerificationResult
 
         if not isinstance(result, VerificationResult):
-            super().finish(result)
+            super()._log_result(result)
             return
-        if self._finished:
-            raise RuntimeError("finish() called twice")
-        try:
-            self.timeline = TIMELINE_SCAN
-            self._log_ideal_axes(result)
-            self._log_errors(result)
-            v = result.verification
-            self._rec.log(
-                "summary",
-                rr.TextDocument(verification_markdown(result), media_type=rr.MediaType.MARKDOWN),
-                rr.AnyValues(
-                    kind=result.study.kind,
-                    max_position_error_mm=None if v is None else v.max_position_error_mm,
-                    max_angle_error_deg=None if v is None else v.max_angle_error_deg,
-                    tolerance_mm=result.tolerance_mm,
-                    tolerance_deg=result.tolerance_deg,
-                    within_tolerance=result.within_tolerance,
-                    n_scans=len(result.scans),
-                    n_measured=sum(s.ok for s in result.scans),
-                ),
-                static=True,
-            )
-            self._rec.send_blueprint(self.blueprint(result), make_active=True, make_default=True)
-            self._rec.flush()
-            self._rec.disconnect()
-        except BaseException:
-            self.abort()
-            raise
-        self._finished = True
-        self._stack.close()  # renames the temporary file over rrd_path
+        self.timeline = TIMELINE_SCAN
+        self._log_ideal_axes(result)
+        self._log_errors(result)
+        v = result.verification
+        self._rec.log(
+            "summary",
+            rr.TextDocument(verification_markdown(result), media_type=rr.MediaType.MARKDOWN),
+            rr.AnyValues(
+                kind=result.study.kind,
+                max_position_error_mm=None if v is None else v.max_position_error_mm,
+                max_angle_error_deg=None if v is None else v.max_angle_error_deg,
+                tolerance_mm=result.tolerance_mm,
+                tolerance_deg=result.tolerance_deg,
+                within_tolerance=result.within_tolerance,
+                n_scans=len(result.scans),
+                n_measured=sum(s.ok for s in result.scans),
+            ),
+            static=True,
+        )
 
     def _log_ideal_axes(self, result: VerificationResult) -> None:
         import rerun as rr
@@ -248,7 +235,7 @@ class VerificationRecording(CalibrationRecording):
 
         if not isinstance(result, VerificationResult):
             return super().blueprint(result)
-        infos = [self._scans[i] for i in sorted(self._scans)]
+        infos = self.scan_infos()
         contents = ["+ $origin/**"]
         # every scan's needle and ideal axis; the volume and quad of the first scan only
         for info in infos[1:]:
