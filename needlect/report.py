@@ -12,6 +12,8 @@ import hashlib
 import json
 import math
 import os
+import re
+import socket
 import sys
 import tempfile
 from collections.abc import Iterable, Iterator, Mapping
@@ -60,7 +62,8 @@ def atomic_path(destination: str | Path) -> Iterator[Path]:
     folder = dest.parent if str(dest.parent) else Path()
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=folder)
+        _remove_stale_temporaries(folder, dest.name)
+        fd, tmp_name = tempfile.mkstemp(prefix=_temp_prefix(dest.name), suffix=".tmp", dir=folder)
     except OSError as exc:
         raise InvalidInputError(
             f"{folder}: cannot write results there: {exc.strerror or exc}"
@@ -84,6 +87,42 @@ def atomic_path(destination: str | Path) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _temp_prefix(name: str) -> str:
+    """``.NAME.PID@HOST.``: whose temporary file it is, so a later write can tell a stale one."""
+    return f".{name}.{os.getpid()}@{socket.gethostname()}."
+
+
+def _remove_stale_temporaries(folder: Path, name: str) -> None:
+    """Remove the temporary files of earlier writes of ``name`` in ``folder`` that a process on
+    this host left behind when it was killed mid-write (SIGKILL cannot be handled); a
+    temporary file whose writer still runs, or that another host wrote, is left alone."""
+    pattern = re.compile(
+        rf"^\.{re.escape(name)}\.(\d+)@{re.escape(socket.gethostname())}\.[A-Za-z0-9_]+\.tmp$"
+    )
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return
+    for entry in entries:
+        m = pattern.match(entry.name)
+        if m is None or _process_alive(int(m.group(1))):
+            continue
+        with contextlib.suppress(OSError):
+            Path(entry.path).unlink()
+
+
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
 
 
 def _fsync_dir(folder: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -95,6 +96,24 @@ def test_descending_axis_sorted_along_normal(tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- messy folders
+def test_vendor_index_files_of_a_console_export_are_skipped_by_name(tmp_path: Path) -> None:
+    """A Philips-style export: DIRFILE, LOCKFILE and VERSION beside the image folders.  They are
+    skipped by name (a DIRFILE is a vendor index, whatever its bytes look like: here a copy of a
+    CT slice) and the series is indexed whole."""
+    truth = truth_volume(n=5, seed=4)
+    files = write_ct_series(truth, tmp_path / "DICOM" / "S0001", DicomWriteOptions(seed=4))
+    (tmp_path / "DIRFILE").write_bytes(files[0].read_bytes())
+    (tmp_path / "DICOM" / "dirfile").write_bytes(b"\x00" * 300)
+    (tmp_path / "LOCKFILE").write_bytes(b"")
+    (tmp_path / "VERSION").write_text("1.0\n")
+    index = index_folder(tmp_path)
+    assert [s.n_slices for s in index.series] == [5]
+    reasons = {os.path.relpath(s.file, tmp_path): s.reason for s in index.skipped}
+    assert set(reasons) == {"DIRFILE", "DICOM/dirfile", "LOCKFILE", "VERSION"}
+    assert all("vendor index file" in r for r in reasons.values())
+    _assert_matches(load_series(index.series[0]), truth)
+
+
 def test_flat_mixed_folder_with_junk_scout_dicomdir_and_dose_screenshot(tmp_path: Path) -> None:
     t1 = truth_volume(n=6, seed=1)
     t2 = truth_volume(n=4, seed=2, origin_mm=(-14.0, -11.0, 100.0), step_mm=5.0)

@@ -246,9 +246,10 @@ def test_sigkill_during_the_write_never_leaves_a_half_written_result(
     assert (out / "calibration.json").read_text() == OLD_RESULT
     left = _leftovers(out)
     assert all(n.startswith(".calibration.json.") and n.endswith(".tmp") for n in left), left
-    # the next run writes the result whole
+    # the next run writes the result whole, and clears the killed writer's temporary file
     assert_ok(run_cli("calibrate", small_sweep.root, "--out", out))
     json.loads((out / "calibration.json").read_text())
+    assert _leftovers(out) == []
 
 
 def test_a_worker_killed_mid_run_is_a_clear_error_and_leaves_nothing(

@@ -94,3 +94,33 @@ def test_result_files_get_ordinary_permissions(tmp_path: Path) -> None:
     finally:
         os.umask(umask)
     assert dest.stat().st_mode & 0o777 == 0o644
+
+
+def test_a_write_clears_only_the_temporaries_of_dead_writers(tmp_path: Path) -> None:
+    """A killed writer's hidden temporary file goes on the next write of the same result; one
+    of a live process, of another host or of another result stays."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from needlect.report import write_text_atomic
+
+    host = socket.gethostname()
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    dead_pid = int(dead.stdout)
+    stale = tmp_path / f".r.json.{dead_pid}@{host}.abcd1234.tmp"
+    live = tmp_path / f".r.json.{os.getppid()}@{host}.abcd1234.tmp"
+    other_host = tmp_path / f".r.json.{dead_pid}@elsewhere.example.abcd1234.tmp"
+    other_result = tmp_path / f".s.json.{dead_pid}@{host}.abcd1234.tmp"
+    for p in (stale, live, other_host, other_result):
+        p.write_text("partial")
+    write_text_atomic(tmp_path / "r.json", "{}")
+    assert (tmp_path / "r.json").read_text() == "{}"
+    assert not stale.exists()
+    assert live.exists() and other_host.exists() and other_result.exists()
