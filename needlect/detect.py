@@ -26,7 +26,9 @@ The pipeline, for one scan:
    half-width widened by 1.5 slice thicknesses) holds the needle's partial-volume signal.  It is cut
    into sections along the axis; in each section the background is the median of a shell around
    the tube and the weights are ``HU - background``.  The weighted centroid of every section gives a
-   point of the axis and a weighted line fit through them gives the direction.  Along the slice
+   point of the axis and a weighted line fit through them gives the direction (in the image
+   plane a robust one, with Huber weights, so that sections spoilt by a skin edge or a streak
+   beside the needle count less).  Along the slice
    normal this centroid is the first moment of the needle's sampled slice-sensitivity profile:
    exact for any symmetric profile up to the sampling error (which vanishes for rectangular and
    triangular profiles at contiguous spacing and is a few hundredths of a millimetre for a
@@ -704,11 +706,14 @@ def _refine_axis(
         uc = swu[ok] / sw[ok]
         vc = swv[ok] / sw[ok]
         ww = sw[ok]
-        # weighted line fits u = u0 + su t, v = v0 + sv t
+        # weighted line fits u = u0 + su t, v = v0 + sv t; in the image plane (v) robustly: a
+        # section whose background a skin edge or a metal streak beside the needle spoils is
+        # pulled off the line there, and no sampling bias is at stake.  Across the slices (u)
+        # plain: there the centroids carry the slice-phase bias, which a reweighting by residual
+        # would turn into a tilt on a needle that crosses the slices.
         design = np.stack([np.ones_like(tc), tc], axis=1)
-        sqw = np.sqrt(ww)
-        coef_u, *_ = np.linalg.lstsq(design * sqw[:, None], uc * sqw, rcond=None)
-        coef_v, *_ = np.linalg.lstsq(design * sqw[:, None], vc * sqw, rcond=None)
+        coef_u = _wls(design, uc, ww)
+        coef_v = _robust_line(design, vc, ww)
         new_dir = fit_dir + coef_u[1] * e1 + coef_v[1] * e2
         new_dir /= np.linalg.norm(new_dir)
         new_point = fit_point + coef_u[0] * e1 + coef_v[0] * e2
@@ -736,6 +741,28 @@ def _refine_axis(
             break
     # express the ends relative to the final point
     return _AxisFit(fit_point, fit_dir, t_lo, t_hi, cov, dir_se, weights)
+
+
+def _wls(design: FloatArray, y: FloatArray, w: FloatArray) -> FloatArray:
+    sqw = np.sqrt(w)
+    coef, *_ = np.linalg.lstsq(design * sqw[:, None], y * sqw, rcond=None)
+    return np.asarray(coef, dtype=np.float64)
+
+
+def _robust_line(design: FloatArray, y: FloatArray, w: FloatArray, k: float = 2.0) -> FloatArray:
+    """Weighted least squares with Huber weights (a few reweightings): sections whose centroid a
+    local background error pulls off the line (where the needle crosses the skin, say) count
+    less, while normal scatter keeps full weight."""
+    coef = _wls(design, y, w)
+    for _ in range(4):
+        r = (y - design @ coef) * np.sqrt(w / w.mean())
+        scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        if scale <= 0:
+            break
+        a = np.abs(r) / (k * scale)
+        hub = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
+        coef = _wls(design, y, w * hub)
+    return coef
 
 
 def _half_max_ends(

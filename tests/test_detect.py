@@ -338,3 +338,28 @@ def test_hu_beyond_int16_fall_back_to_float32() -> None:
     hot[5, 80, 80] = 40000.0
     ex = thin_structure_excess(replace(vol, hu=hot, integer_hu=True))
     assert ex.dtype == np.float32 and float(ex[5, 80, 80]) > 32767.0
+
+
+def test_streaks_beside_the_needle_do_not_turn_its_axis_in_the_image_plane() -> None:
+    """Two scans of a 5 mm sweep with metal streaks beside the needle, which spoil a few
+    sections' in-plane centroids: the robust in-plane fit keeps the direction within 0.08° (a
+    plain least-squares fit gave 0.12° and 0.2° here)."""
+    from needlect.synth.study import offset_sweep_plan
+
+    plan = offset_sweep_plan(
+        -15.0,
+        rows=256,
+        cols=256,
+        pixel_mm=1.0,
+        thickness_mm=5.0,
+        spacing_mm=5.0,
+        n_slices=8,
+        seed=4,
+    )
+    for k in (8, 9):
+        scan = plan.scans[k]
+        needle = scan.needles[0]
+        opts = RenderOptions(noise_hu=20.0, streaks=True, seed=400 + k)
+        vol = render_volume(scan.geometry, needle, plan.clutter, opts)
+        m = measure_needle(vol, ideal_direction=DOWN)
+        assert angle_error_deg(m.direction, needle.direction) < 0.08, k
