@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import multiprocessing
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -9,7 +13,7 @@ import pytest
 from conftest import WrittenStudy
 
 from needlect import workers
-from needlect.pipeline import calibrate_study, input_files, scan_warnings
+from needlect.pipeline import calibrate_study, input_files
 from needlect.report import sha256_file
 
 
@@ -24,22 +28,31 @@ def test_chunked_keeps_every_item_once_in_order_in_near_equal_pieces(n: int, k: 
         assert max(sizes) - min(sizes) <= 1
 
 
-def _comparable(study_dir: Path, n_workers: int) -> list[tuple[object, ...]]:
-    result = calibrate_study(study_dir, workers=n_workers)
-    assert result.fit is not None
-    rows: list[tuple[object, ...]] = [(result.fit.theta_r_deg, result.fit.slope)]
-    for s in result.scans:
-        m = s.measurement
-        assert m is not None
-        warnings = tuple(scan_warnings(s))
-        rows.append((s.scan.key, m.z_ct_mm, m.slice_index, tuple(m.tip_mm), warnings))
-    return rows
+def _calibration_json(study_dir: Path, out: Path, jobs: int) -> dict[str, object]:
+    """``needlect calibrate --jobs N`` in a fresh interpreter (no other threads there, so the
+    workers can fork whatever ran before in this test session); its JSON without provenance."""
+    args = ["calibrate", str(study_dir), "--out", str(out), "--jobs", str(jobs), "--json", "-"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "needlect", *args],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    data: dict[str, object] = json.loads(proc.stdout)
+    data.pop("provenance")
+    return data
 
 
-def test_two_workers_give_exactly_the_one_process_result(small_sweep: WrittenStudy) -> None:
-    if not workers.can_fork():
-        pytest.skip("no forked workers here (not POSIX, or other threads are running)")
-    assert _comparable(small_sweep.root, 2) == _comparable(small_sweep.root, 1)
+def test_two_workers_give_exactly_the_one_process_result(
+    small_sweep: WrittenStudy, tmp_path: Path
+) -> None:
+    if "fork" not in multiprocessing.get_all_start_methods():
+        pytest.skip("no fork on this platform: calibrate runs in one process")
+    two = _calibration_json(small_sweep.root, tmp_path / "two", 2)
+    one = _calibration_json(small_sweep.root, tmp_path / "one", 1)
+    assert two == one
+    assert len(two["scans"]) == 5  # type: ignore[arg-type]
 
 
 def test_input_hashes_taken_by_the_workers_are_the_files_sha256(small_sweep: WrittenStudy) -> None:
