@@ -4,9 +4,9 @@ A study's files are independent until their headers are grouped into series, and
 independent until the sweep is fitted, so both steps can run in parallel.  The pool is *forked*
 from the running process (numpy, pydicom and needlect are already imported, so a worker starts in
 milliseconds and holds only the scan it measures); where forking is not available (not POSIX) or
-not safe (other threads are running, whose locks a fork would copy mid-flight) the work runs in
-this process, one file and one scan at a time.  The results are the same either way: the workers
-run the same pure functions.
+not safe (macOS; other threads are running, whose locks a fork would copy mid-flight) the work
+runs in this process, one file and one scan at a time.  The results are the same either way: the
+workers run the same pure functions.
 
 ``needlect batch`` runs one study per worker and so measures each study with ``workers=1``.
 """
@@ -40,8 +40,14 @@ def default_workers() -> int:
 
 
 def can_fork() -> bool:
-    """Whether a forked worker pool is available and safe here (POSIX, no other threads)."""
-    return "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1
+    """Whether a forked worker pool is available and safe here: a POSIX system other than macOS
+    (where system frameworks, e.g. an Accelerate-backed numpy, are not safe to use after a fork
+    without exec; Python itself stopped forking there by default) and no other threads."""
+    return (
+        sys.platform != "darwin"
+        and "fork" in multiprocessing.get_all_start_methods()
+        and threading.active_count() == 1
+    )
 
 
 @contextmanager

@@ -47,8 +47,8 @@ def _calibration_json(study_dir: Path, out: Path, jobs: int) -> dict[str, object
 def test_two_workers_give_exactly_the_one_process_result(
     small_sweep: WrittenStudy, tmp_path: Path
 ) -> None:
-    if "fork" not in multiprocessing.get_all_start_methods():
-        pytest.skip("no fork on this platform: calibrate runs in one process")
+    if "fork" not in multiprocessing.get_all_start_methods() or sys.platform == "darwin":
+        pytest.skip("no forked workers on this platform: calibrate runs in one process")
     two = _calibration_json(small_sweep.root, tmp_path / "two", 2)
     one = _calibration_json(small_sweep.root, tmp_path / "one", 1)
     assert two == one
@@ -80,3 +80,10 @@ def test_with_another_thread_running_the_study_is_measured_in_this_process(
         stop.set()
         t.join()
     assert result.fit is not None and all(s.ok for s in result.scans)
+
+
+def test_macos_measures_in_one_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(sys, "platform", "darwin")
+    assert not workers.can_fork()
+    with workers.study_pool(4) as pool:
+        assert pool is None
