@@ -199,13 +199,16 @@ def measure_scan(
     try:
         m = measure_needle(volume, ideal_direction=np.asarray(ideal) if ideal is not None else None)
     except MeasurementError as exc:
+        error = f"{scan.where}: {exc}"
         failed = ScanResult(
-            scan, resolved.series, None, f"{scan.where}: {exc}", ideal, None, warnings
+            scan, resolved.series, None, error, ideal, None, warnings, input_sha256=digests
         )
-        return replace(failed, input_sha256=digests), volume
+        return failed, volume
     angle = angle_error_deg(m.direction, ideal) if ideal is not None else None
-    result = ScanResult(scan, resolved.series, m, None, ideal, angle, warnings)
-    return replace(result, input_sha256=digests), volume
+    result = ScanResult(
+        scan, resolved.series, m, None, ideal, angle, warnings, input_sha256=digests
+    )
+    return result, volume
 
 
 def _measure_in_worker(job: tuple[Study, ResolvedScan]) -> ScanResult:

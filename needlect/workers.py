@@ -19,7 +19,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
@@ -28,7 +28,6 @@ from typing import TypeVar
 from needlect.errors import WorkerError
 
 T = TypeVar("T")
-R = TypeVar("R")
 
 
 def default_workers() -> int:
@@ -139,10 +138,3 @@ def chunked(items: Sequence[T], n_chunks: int) -> list[list[T]]:
         out.append(list(items[start:stop]))
         start = stop
     return [c for c in out if c]
-
-
-def map_in(pool: Executor | None, fn: Callable[[T], R], items: Iterable[T]) -> list[R]:
-    """``[fn(x) for x in items]``, in the pool when there is one (results in order)."""
-    if pool is None:
-        return [fn(x) for x in items]
-    return list(pool.map(fn, items))

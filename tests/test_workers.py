@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing
 import subprocess
@@ -14,7 +15,6 @@ from conftest import WrittenStudy
 
 from needlect import workers
 from needlect.pipeline import calibrate_study, input_files
-from needlect.report import sha256_file
 
 
 @pytest.mark.parametrize(("n", "k"), [(0, 3), (1, 3), (5, 2), (7, 3), (10, 4), (3, 8)])
@@ -55,12 +55,12 @@ def test_two_workers_give_exactly_the_one_process_result(
     assert len(two["scans"]) == 5  # type: ignore[arg-type]
 
 
-def test_input_hashes_taken_by_the_workers_are_the_files_sha256(small_sweep: WrittenStudy) -> None:
+def test_input_hashes_taken_while_reading_are_the_files_sha256(small_sweep: WrittenStudy) -> None:
     result = calibrate_study(small_sweep.root, workers=2)
     digests = {f: d for s in result.scans for f, d in s.input_sha256}
     assert sorted(digests) == input_files(result)
     for f in list(digests)[:5]:
-        assert digests[f] == sha256_file(f)
+        assert digests[f] == hashlib.sha256(Path(f).read_bytes()).hexdigest()
 
 
 def test_with_another_thread_running_the_study_is_measured_in_this_process(
