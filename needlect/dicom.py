@@ -199,7 +199,89 @@ class _Skip(Exception):
 
 
 # ----------------------------------------------------------------------------- header parsing
+# The plain elements the index reads, by keyword: (tag, VR).  Their raw bytes are decoded here
+# (:func:`_raw_value`) rather than through pydicom's element conversion, which is about half the
+# time of reading a header; anything unusual falls back to pydicom.
+_RAW_ELEMENTS: dict[str, tuple[int, str]] = {
+    "ImageType": (0x00080008, "CS"),
+    "SOPClassUID": (0x00080016, "UI"),
+    "Modality": (0x00080060, "CS"),
+    "SeriesDescription": (0x0008103E, "LO"),
+    "SliceThickness": (0x00180050, "DS"),
+    "SeriesInstanceUID": (0x0020000E, "UI"),
+    "SeriesNumber": (0x00200011, "IS"),
+    "InstanceNumber": (0x00200013, "IS"),
+    "ImagePositionPatient": (0x00200032, "DS"),
+    "ImageOrientationPatient": (0x00200037, "DS"),
+    "FrameOfReferenceUID": (0x00200052, "UI"),
+    "SamplesPerPixel": (0x00280002, "US"),
+    "NumberOfFrames": (0x00280008, "IS"),
+    "Rows": (0x00280010, "US"),
+    "Columns": (0x00280011, "US"),
+    "PixelSpacing": (0x00280030, "DS"),
+    "BitsAllocated": (0x00280100, "US"),
+    "BitsStored": (0x00280101, "US"),
+    "PixelRepresentation": (0x00280103, "US"),
+    "RescaleIntercept": (0x00281052, "DS"),
+    "RescaleSlope": (0x00281053, "DS"),
+}
+_NOT_DECODED = object()
+
+
+def _raw_value(ds: Any, keyword: str) -> Any:
+    """The value of a plain element from its raw bytes, or ``_NOT_DECODED`` when pydicom must
+    convert it (already converted, big endian, a VR other than expected, text that is not plain
+    ASCII, a number that does not parse, several values where one is expected).  The result
+    equals pydicom's value as :func:`_get` uses it (tested): ``None`` for an absent or empty
+    element, an ``int`` (US, IS), a ``float`` or a list of them (DS), a ``str`` or a list (CS), a
+    ``str`` (UI, LO)."""
+    from pydicom.dataelem import RawDataElement
+
+    tag, vr = _RAW_ELEMENTS[keyword]
+    try:
+        el = ds.get_item(tag)
+    except Exception:
+        return _NOT_DECODED
+    if el is None:
+        return None
+    if not isinstance(el, RawDataElement) or not el.is_little_endian or el.VR not in (None, vr):
+        return _NOT_DECODED
+    raw = el.value
+    if not isinstance(raw, bytes):
+        return _NOT_DECODED
+    if not raw:
+        return None
+    if vr == "US":
+        return int.from_bytes(raw, "little") if len(raw) == 2 else _NOT_DECODED
+    if not raw.isascii():
+        return _NOT_DECODED
+    text = raw.decode("ascii")
+    if vr == "UI":
+        return text.rstrip("\x00 ") or None
+    parts = text.split("\\")
+    try:
+        if vr == "DS":
+            values: list[Any] = [float(v) for v in parts]
+        elif vr == "IS":
+            values = [int(v) for v in parts]
+        elif vr == "CS":
+            values = [v.strip(" \x00") for v in parts]
+        elif len(parts) == 1:  # LO
+            return text.strip(" \x00") or None
+        else:
+            return _NOT_DECODED
+    except ValueError:
+        return _NOT_DECODED
+    if len(values) == 1:
+        return values[0] if values[0] != "" else None
+    return values
+
+
 def _get(ds: Any, keyword: str, default: Any = None) -> Any:
+    if keyword in _RAW_ELEMENTS:
+        value = _raw_value(ds, keyword)
+        if value is not _NOT_DECODED:
+            return default if value is None else value
     try:
         value = ds.get(keyword, default)
     except Exception as exc:  # pydicom raises on malformed values only when accessed

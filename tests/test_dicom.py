@@ -452,3 +452,88 @@ def test_inspect_subprocess_bad_input_exit_code(tmp_path: Path) -> None:
     )
     assert proc.returncode == 2
     assert "empty" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("encoding", ["explicit", "implicit", "big"])
+def test_raw_header_values_equal_pydicoms(tmp_path: Path, encoding: str) -> None:
+    """The header fast path (raw bytes decoded by needlect) gives what pydicom's conversion
+    gives, for ordinary, padded, multi-valued, empty, malformed and non-ASCII values."""
+    from pydicom import config
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRBigEndian, ExplicitVRLittleEndian, ImplicitVRLittleEndian
+
+    from needlect import dicom
+
+    cases: list[dict[str, object]] = [
+        {
+            "ImageType": "ORIGINAL\\PRIMARY\\AXIAL ",
+            "SliceThickness": " 2.5 ",
+            "ImagePositionPatient": "-204.4\\-204.4\\18.158863 ",
+            "PixelSpacing": "0.8\\0.8",
+            "InstanceNumber": " 12",
+            "SeriesNumber": "3",
+            "Rows": 512,
+            "SeriesDescription": "needle sweep ",
+            "Modality": "CT",
+            "SeriesInstanceUID": "1.2.3.4",
+            "RescaleSlope": "1e0",
+            "RescaleIntercept": "-1024",
+        },
+        {
+            "ImageType": "DERIVED\\SECONDARY",
+            "SliceThickness": "",
+            "InstanceNumber": "5.0",  # IS written as a float: left to pydicom
+            "RescaleSlope": "777",  # made malformed ("abc") below: left to pydicom
+            "SeriesDescription": "Thorax\\Needle",  # multi-valued LO: left to pydicom
+            "SpecificCharacterSet": "ISO_IR 100",
+            "Modality": "CT ",
+        },
+        {"SeriesDescription": "Nadel f\xfcr Biopsie", "SpecificCharacterSet": "ISO_IR 100"},
+    ]
+    ts = {
+        "explicit": ExplicitVRLittleEndian,
+        "implicit": ImplicitVRLittleEndian,
+        "big": ExplicitVRBigEndian,
+    }[encoding]
+
+    def normal(v: object) -> object:
+        if v is None or v == "":
+            return None
+        if isinstance(v, str | bytes):
+            return str(v)
+        if isinstance(v, int | float):
+            return float(v)
+        return [normal(x) for x in v]  # type: ignore[attr-defined]
+
+    # as in needlect's header reading: pydicom's validation is off (it only warns)
+    modes = config.settings.writing_validation_mode, config.settings.reading_validation_mode
+    config.settings.writing_validation_mode = config.IGNORE
+    config.settings.reading_validation_mode = config.IGNORE
+    try:
+        for i, case in enumerate(cases):
+            ds = Dataset()
+            for kw, value in case.items():
+                setattr(ds, kw, value)
+            ds.file_meta = FileMetaDataset()
+            ds.file_meta.TransferSyntaxUID = ts
+            path = tmp_path / f"{encoding}_{i}.dcm"
+            ds.save_as(path, implicit_vr=encoding == "implicit", little_endian=encoding != "big")
+            path.write_bytes(path.read_bytes().replace(b"777", b"abc"))
+            for kw in dicom._RAW_ELEMENTS:
+                fast = dcmread(path, stop_before_pixels=True, force=True)
+                slow = dcmread(path, stop_before_pixels=True, force=True)
+                try:
+                    want: object = normal(slow.get(kw))
+                except Exception:
+                    want = "error"
+                try:
+                    got: object = normal(dicom._get(fast, kw))
+                except dicom._Skip:
+                    got = "error"
+                assert got == want, (encoding, i, kw)
+    finally:
+        config.settings.writing_validation_mode, config.settings.reading_validation_mode = modes
+    # the fast path is taken for the ordinary values (not everything left to pydicom)
+    ordinary = dcmread(tmp_path / f"{encoding}_0.dcm", stop_before_pixels=True, force=True)
+    decoded = dicom._raw_value(ordinary, "ImagePositionPatient")
+    assert (decoded is dicom._NOT_DECODED) == (encoding == "big")
