@@ -197,7 +197,8 @@ def bench_stages(study: Path) -> None:
             "-c",
             "import time; t=time.perf_counter(); import needlect.cli, needlect.pipeline, "
             "needlect.detect, needlect.dicom, needlect.report, needlect.summary, "
-            "needlect.workers, pydicom, cv2, cc3d, scipy.special; print(time.perf_counter()-t)",
+            "needlect.workers, pydicom, cv2, cc3d, xxhash, scipy.special; "
+            "print(time.perf_counter()-t)",
         ],
         capture_output=True,
         text=True,
@@ -207,7 +208,7 @@ def bench_stages(study: Path) -> None:
 
     from needlect import detect, dicom, manifest
     from needlect.calibrate import fit_sweep
-    from needlect.report import sha256_file
+    from needlect.report import digest_file
 
     stages: dict[str, float] = {
         "imports (fresh interpreter; pydicom, cv2, scipy.special included)": float(imp.stdout)
@@ -227,7 +228,7 @@ def bench_stages(study: Path) -> None:
         load += time.perf_counter() - t
         t = time.perf_counter()
         for f in r.series.files:
-            sha256_file(f)
+            digest_file(f)
         digest += time.perf_counter() - t
         t = time.perf_counter()
         m = detect.measure_needle(vol, ideal_direction=np.array([0.0, 1.0, 0.0]))
@@ -237,7 +238,7 @@ def bench_stages(study: Path) -> None:
         del vol
     stages["load volumes (pixel data -> HU)"] = load
     stages["detect + measure needle"] = det
-    stages["SHA-256 of the inputs (provenance)"] = digest
+    stages["XXH3-128 digests of the inputs (provenance)"] = digest
     t = time.perf_counter()
     fit_sweep(np.array(ys, dtype=float), np.array(zs, dtype=float))
     stages["fit (eqs. 17-18)"] = time.perf_counter() - t

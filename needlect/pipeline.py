@@ -24,7 +24,7 @@ from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep, import_stat
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import DicomError, FitError, MeasurementError
 from needlect.manifest import ResolvedScan, Scan, Study, load_study, resolve_scans
-from needlect.report import sha256_file
+from needlect.report import digest_file
 from needlect.volume import CTVolume
 
 Method = Literal["subslice", "paper"]
@@ -48,8 +48,9 @@ class ScanResult:
     outlier: bool = False
     used_in_fit: bool = False
     z_fit_mm: float | None = None  # the z the sweep fit used (after any slice-phase correction)
-    #: SHA-256 of every file the scan's series was read from, taken where it was read
-    input_sha256: tuple[tuple[str, str], ...] = ()
+    #: content digest (report.digest_file) of every file the scan's series was read from, taken
+    #: where it was read
+    input_digests: tuple[tuple[str, str], ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -195,18 +196,18 @@ def measure_scan(
         )
     volume = loader(resolved.series)
     warnings = tuple(volume.warnings)
-    digests = tuple((f, sha256_file(f)) for f in sorted(set(files)))
+    digests = tuple((f, digest_file(f)) for f in sorted(set(files)))
     try:
         m = measure_needle(volume, ideal_direction=np.asarray(ideal) if ideal is not None else None)
     except MeasurementError as exc:
         error = f"{scan.where}: {exc}"
         failed = ScanResult(
-            scan, resolved.series, None, error, ideal, None, warnings, input_sha256=digests
+            scan, resolved.series, None, error, ideal, None, warnings, input_digests=digests
         )
         return failed, volume
     angle = angle_error_deg(m.direction, ideal) if ideal is not None else None
     result = ScanResult(
-        scan, resolved.series, m, None, ideal, angle, warnings, input_sha256=digests
+        scan, resolved.series, m, None, ideal, angle, warnings, input_digests=digests
     )
     return result, volume
 
@@ -357,8 +358,8 @@ def input_files(result: CalibrationResult) -> list[str]:
 
 
 def input_digests(result: CalibrationResult | VerificationResult) -> dict[str, str]:
-    """The SHA-256 of the input files that were hashed while they were read (by path)."""
-    return {f: d for s in result.scans for f, d in s.input_sha256}
+    """The content digests of the input files taken while they were read (by path)."""
+    return {f: d for s in result.scans for f, d in s.input_digests}
 
 
 def z_values(result: CalibrationResult, method: Method) -> NDArray[np.float64]:

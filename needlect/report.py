@@ -157,6 +157,37 @@ def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+#: the content digest of input files in a result's provenance, and its JSON key
+INPUT_DIGEST = "xxh3_128"
+INPUT_DIGEST_KEY = "input_xxh3_128"
+#: what results written before needlect recorded xxh3-128 digests hold (still checked)
+LEGACY_INPUT_DIGEST_KEY = "input_sha256"
+
+
+def digest_file(path: str | Path, algorithm: str = INPUT_DIGEST, chunk: int = 1 << 20) -> str:
+    """Hex content digest of a file (read-only): ``xxh3_128`` (the input files' provenance) or
+    ``sha256``.
+
+    The input files are hashed with XXH3-128, not SHA-256: a calibration reads a few hundred
+    megabytes of DICOM, and without SHA instructions in the CPU SHA-256 costs about as much as
+    reading and decoding them (~250 MB/s against ~7 GB/s).  XXH3-128 detects any accidental
+    change of a file (its collisions are not a practical concern for that); it is not a
+    cryptographic signature, which a record of inputs kept beside them cannot be either.  The
+    ``xxhsum -H2`` tool of the xxHash project prints the same digests.
+    """
+    if algorithm == "sha256":
+        return sha256_file(path, chunk)
+    if algorithm != "xxh3_128":
+        raise ValueError(f"unknown digest {algorithm!r}")
+    import xxhash
+
+    h = xxhash.xxh3_128()
+    with Path(path).open("rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
 def provenance(
     *,
     argv: Iterable[str],
@@ -165,13 +196,14 @@ def provenance(
     manifest_sha256: str | None,
     input_files: Iterable[str | Path],
     root: str | Path | None = None,
-    known_sha256: Mapping[str, str] | None = None,
+    known_digests: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
     """What a result needs to be audited and reproduced later.
 
     Records the needlect version, the exact command and options, the manifest's hash and the
-    SHA-256 of every input file (paths relative to ``root`` when given; ``known_sha256`` holds
-    digests already taken, by path, when the files were read).
+    SHA-256, and the content digest (:func:`digest_file`, XXH3-128) of every input file (paths
+    relative to ``root`` when given; ``known_digests`` holds digests already taken, by path,
+    when the files were read).
     """
     base = Path(root).resolve() if root is not None else None
     files: dict[str, str] = {}
@@ -180,8 +212,8 @@ def provenance(
         if base is not None:
             with contextlib.suppress(ValueError):
                 key = Path(f).resolve().relative_to(base).as_posix()
-        known = known_sha256.get(f) if known_sha256 is not None else None
-        files[key] = known if known is not None else sha256_file(f)
+        known = known_digests.get(f) if known_digests is not None else None
+        files[key] = known if known is not None else digest_file(f)
     return {
         "needlect_version": __version__,
         "command": ["needlect", *argv],
@@ -189,5 +221,5 @@ def provenance(
         "python": sys.version.split()[0],
         "manifest": str(manifest_path) if manifest_path is not None else None,
         "manifest_sha256": manifest_sha256,
-        "input_sha256": files,
+        INPUT_DIGEST_KEY: files,
     }

@@ -22,6 +22,12 @@ from typing import Any
 
 from needlect import __version__
 from needlect.errors import InvalidInputError
+from needlect.report import (
+    INPUT_DIGEST,
+    INPUT_DIGEST_KEY,
+    LEGACY_INPUT_DIGEST_KEY,
+    digest_file,
+)
 
 #: How far θ_r may move (degrees) and a scan's z (mm) for a result to count as reproduced.  The
 #: computation is deterministic, so these only absorb floating-point differences between
@@ -82,8 +88,11 @@ def load_result(path: str | Path) -> dict[str, Any]:
     if not isinstance(doc, dict) or doc.get("kind") != "offset-sweep":
         raise InvalidInputError(f"{p}: not a needlect calibration result (no kind offset-sweep)")
     prov = doc.get("provenance")
-    if not isinstance(prov, dict) or not isinstance(prov.get("input_sha256"), dict):
-        raise InvalidInputError(f"{p}: has no provenance (input_sha256); cannot be checked")
+    if not isinstance(prov, dict) or _recorded_digests(prov) is None:
+        raise InvalidInputError(
+            f"{p}: has no provenance ({INPUT_DIGEST_KEY} or {LEGACY_INPUT_DIGEST_KEY}); "
+            "cannot be checked"
+        )
     if not isinstance(doc.get("scans"), list):
         raise InvalidInputError(f"{p}: has no scans list")
     return doc
@@ -107,16 +116,23 @@ def _close(a: Any, b: Any, tol: float) -> bool:
     return math.isfinite(x) and math.isfinite(y) and abs(x - y) <= tol
 
 
-def _hash_problems(root: Path, recorded: dict[str, Any]) -> tuple[list[str], int]:
-    from needlect.report import sha256_file
+def _recorded_digests(prov: dict[str, Any]) -> tuple[str, dict[str, Any]] | None:
+    """``(algorithm, digests by file)`` of a result's provenance: XXH3-128, or SHA-256 in the
+    results written before needlect recorded XXH3-128."""
+    for key, algorithm in ((INPUT_DIGEST_KEY, INPUT_DIGEST), (LEGACY_INPUT_DIGEST_KEY, "sha256")):
+        if isinstance(prov.get(key), dict):
+            return algorithm, prov[key]
+    return None
 
+
+def _hash_problems(root: Path, recorded: dict[str, Any], algorithm: str) -> tuple[list[str], int]:
     problems: list[str] = []
     changed: list[str] = []
     missing: list[str] = []
     for rel, digest in sorted(recorded.items()):
         f = Path(rel) if Path(rel).is_absolute() else root / rel
         try:
-            now = sha256_file(f)
+            now = digest_file(f, algorithm)
         except FileNotFoundError:
             missing.append(rel)
             continue
@@ -184,7 +200,10 @@ def check_calibration(
     study = load_study(root)
     if study.manifest_sha256 != prov.get("manifest_sha256"):
         problems.append(f"{study.manifest_path}: manifest changed since the run (SHA-256 differs)")
-    hash_problems, n_checked = _hash_problems(study.root, prov["input_sha256"])
+    recorded = _recorded_digests(prov)
+    assert recorded is not None  # checked when the result was read
+    algorithm, digests = recorded
+    hash_problems, n_checked = _hash_problems(study.root, digests, algorithm)
     problems += hash_problems
 
     try:
@@ -201,7 +220,7 @@ def check_calibration(
             None,
             n_checked,
         )
-    recorded_files = set(prov["input_sha256"])
+    recorded_files = set(digests)
     base = study.root.resolve()
     now_files = set()
     for f in input_files(new):

@@ -36,7 +36,7 @@ def _provenance(argv: Sequence[str], options: dict[str, Any], result: Any, files
         manifest_sha256=result.study.manifest_sha256,
         input_files=files,
         root=result.study.root,
-        known_sha256=input_digests(result),
+        known_digests=input_digests(result),
     )
 
 

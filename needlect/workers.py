@@ -82,6 +82,7 @@ def _import_worker_modules() -> None:
     import cc3d  # noqa: F401
     import cv2  # noqa: F401
     import pydicom  # noqa: F401
+    import xxhash  # noqa: F401
 
 
 def _init_worker(parent_pid: int) -> None:

@@ -137,8 +137,8 @@ def test_batch_result_is_the_calibrate_json(ran: tuple[Path, int]) -> None:
     assert [s["z_ct_mm"] for s in doc["scans"]] == pytest.approx(
         [s["z_ct_mm"] for s in direct["scans"]]
     )
-    assert doc["provenance"]["input_sha256"]  # every DICOM input hashed
-    assert len(doc["provenance"]["input_sha256"]) == 3 * 8
+    assert doc["provenance"]["input_xxh3_128"]  # every DICOM input hashed
+    assert len(doc["provenance"]["input_xxh3_128"]) == 3 * 8
 
 
 def test_parquet_matches_csv(ran: tuple[Path, int]) -> None:

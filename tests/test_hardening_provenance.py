@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import xxhash
 from conftest import copy_study
 from hardening_helpers import assert_fails, assert_ok, run_cli
 
@@ -60,12 +61,12 @@ def test_result_records_version_command_options_and_hashes(calibrated: Path) -> 
     manifest = root / "study.toml"
     assert prov["manifest_sha256"] == hashlib.sha256(manifest.read_bytes()).hexdigest()
     dicom = {
-        p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        p.relative_to(root).as_posix(): xxhash.xxh3_128_hexdigest(p.read_bytes())
         for p in root.rglob("*")
         if p.is_file() and p.parent != root
     }
     assert len(dicom) == 50
-    assert prov["input_sha256"] == dicom
+    assert prov["input_xxh3_128"] == dicom
 
 
 def test_check_reproduces_an_untouched_study(calibrated: Path) -> None:
@@ -90,6 +91,23 @@ def test_check_detects_a_changed_input_file(calibrated: Path, tmp_path: Path) ->
     run = run_cli("calibrate", "--check", result)
     assert_fails(run, EXIT_NOT_REPRODUCED, "1 input file(s) changed", f"scan_02/{victim.name}")
     assert "DOES NOT REPRODUCE" in run.stdout
+
+
+def test_check_of_a_result_that_recorded_sha256_digests(calibrated: Path, tmp_path: Path) -> None:
+    """Results written before the inputs were hashed with XXH3-128 hold SHA-256 digests
+    (``input_sha256``): they are still checked, with SHA-256."""
+    root, result = _fresh(calibrated, tmp_path)
+    doc = _doc(result)
+    recorded = doc["provenance"].pop("input_xxh3_128")
+    doc["provenance"]["input_sha256"] = {
+        rel: hashlib.sha256((root / rel).read_bytes()).hexdigest() for rel in recorded
+    }
+    result.write_text(json.dumps(doc))
+    assert_ok(run_cli("calibrate", "--check", result))
+    victim = root / sorted(recorded)[7]
+    victim.write_bytes(victim.read_bytes()[:-2] + b"\x00\x01")
+    run = run_cli("calibrate", "--check", result)
+    assert_fails(run, EXIT_NOT_REPRODUCED, "1 input file(s) changed", victim.name)
 
 
 def test_check_detects_a_missing_input_file(calibrated: Path, tmp_path: Path) -> None:

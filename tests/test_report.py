@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -83,7 +82,8 @@ def test_provenance_hashes_inputs(tmp_path: Path) -> None:
         input_files=[f],
         root=tmp_path,
     )
-    assert prov["input_sha256"] == {"scan/a": hashlib.sha256(b"abc").hexdigest()}
+    # XXH3-128 of b"abc" (the xxHash reference implementation, xxhsum -H2)
+    assert prov["input_xxh3_128"] == {"scan/a": "06b05ab6733a618578af5f94892f3950"}
     assert prov["command"][:2] == ["needlect", "calibrate"]
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import multiprocessing
 import subprocess
@@ -11,6 +10,7 @@ import threading
 from pathlib import Path
 
 import pytest
+import xxhash
 from conftest import WrittenStudy
 
 from needlect import workers
@@ -55,12 +55,12 @@ def test_two_workers_give_exactly_the_one_process_result(
     assert len(two["scans"]) == 5  # type: ignore[arg-type]
 
 
-def test_input_hashes_taken_while_reading_are_the_files_sha256(small_sweep: WrittenStudy) -> None:
+def test_input_hashes_taken_while_reading_are_the_files_digests(small_sweep: WrittenStudy) -> None:
     result = calibrate_study(small_sweep.root, workers=2)
-    digests = {f: d for s in result.scans for f, d in s.input_sha256}
+    digests = {f: d for s in result.scans for f, d in s.input_digests}
     assert sorted(digests) == input_files(result)
     for f in list(digests)[:5]:
-        assert digests[f] == hashlib.sha256(Path(f).read_bytes()).hexdigest()
+        assert digests[f] == xxhash.xxh3_128_hexdigest(Path(f).read_bytes())
 
 
 def test_with_another_thread_running_the_study_is_measured_in_this_process(
