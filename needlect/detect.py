@@ -28,14 +28,19 @@ The pipeline, for one scan:
    the tube and the weights are ``HU - background``.  The weighted centroid of every section gives a
    point of the axis and a weighted line fit through them gives the direction (in the image
    plane a robust one, with Huber weights, so that sections spoilt by a skin edge or a streak
-   beside the needle count less).  Along the slice
+   beside the needle count less; a section with more than ``OUTLIER_SECTION`` times the needle's
+   median signal holds something else, a metal speck beside the needle, and is left out).  Along
+   the slice
    normal this centroid is the first moment of the needle's sampled slice-sensitivity profile:
    exact for any symmetric profile up to the sampling error (which vanishes for rectangular and
    triangular profiles at contiguous spacing and is a few hundredths of a millimetre for a
    Gaussian), whatever its shape and whether the top is clipped at 3071 (clipping keeps a profile
    symmetric).
 4. **Ends.**  The longitudinal profile (section weights) falls to half its plateau at each end of
-   the needle: those half-maximum crossings are the root and the tip.
+   the needle.  Each end is refined to the steepest fall near that crossing (a streak continuing
+   the needle moves the half-maximum, not the fall) that leads from the needle (three sections
+   averaging ``END_LEVEL`` of the plateau or more) to what lies beyond (less): the needle's own
+   signal oscillates along it on sheared or coarsely sampled stacks, and those falls are not ends.
 5. **Which end is the tip.**  If an ideal direction is given (the manifest's
    ``ideal_direction_ct``) the axis is oriented to agree with it.  Otherwise the tip is the end
    deeper inside the body: the end whose surroundings (a shell 3-8 mm around it, excluding the
@@ -73,6 +78,12 @@ MIN_ASPECT = 8.0
 AMBIGUITY_RATIO = 0.7
 IN_PLANE_HALF_WIDTH_MM = 2.5
 SSP_HALF_WIDTHS = 1.5
+#: a section with more than this times the needle's median signal is left out of the line fits
+OUTLIER_SECTION = 2.5
+#: an end is a fall from at least END_LEVEL_INSIDE of the plateau (the mean of 3 sections; a
+#: clipped needle in air has ~0.8 of its signal in tissue) to below END_LEVEL (3 sections' mean)
+END_LEVEL_INSIDE = 0.6
+END_LEVEL = 0.8
 
 
 @dataclass(frozen=True)
@@ -699,7 +710,7 @@ def _refine_axis(
         # a section's position is the mean t of its tube voxels (its centre when it has none)
         t_sec = np.where(n_in > 0, t_sum / np.maximum(n_in, 1), 0.5 * (edges[:-1] + edges[1:]))
         plateau = float(np.median(sw[sw > 0])) if np.any(sw > 0) else 0.0
-        ok = sw > 0.25 * plateau
+        ok = (sw > 0.25 * plateau) & (sw < OUTLIER_SECTION * plateau)
         if ok.sum() < 2:
             break
         tc = swt[ok] / sw[ok]
@@ -807,10 +818,15 @@ def _half_max_ends(
         return float(centres[k_out] + f * (centres[k_in] - centres[k_out]))
 
     lo, hi = cross(i - 1, i), cross(j + 1, j)
-    return _steepest_edge(centres, sw, lo, -1), _steepest_edge(centres, sw, hi, +1)
+    return (
+        _steepest_edge(centres, sw, lo, -1, plateau),
+        _steepest_edge(centres, sw, hi, +1, plateau),
+    )
 
 
-def _steepest_edge(centres: FloatArray, sw: FloatArray, guess: float, side: int) -> float:
+def _steepest_edge(
+    centres: FloatArray, sw: FloatArray, guess: float, side: int, plateau: float | None = None
+) -> float:
     """Refine an end of the needle to where its longitudinal profile falls fastest.
 
     For a blurred end the steepest fall and the half-maximum coincide; when something bright
@@ -818,6 +834,12 @@ def _steepest_edge(centres: FloatArray, sw: FloatArray, guess: float, side: int)
     drifts outwards but the steepest fall stays at the end.  The search covers ``MAX_DIP_MM``
     inwards of ``guess`` and 1.5 mm beyond it; the peak of the smoothed slope is located to a
     fraction of a section by a parabola.
+
+    With the ``plateau`` given, only a fall from the needle to what lies beyond it counts: the
+    three sections inwards of it average at least ``END_LEVEL`` of the plateau and the three
+    outwards less.  A fall within the needle's own signal, which oscillates along a needle that
+    crosses sheared (gantry-tilted) slices or the pixel grid of an extended-HU scan, is not an
+    end.
     """
     if centres.size < 5 or np.any(np.diff(centres) <= 0):
         return guess
@@ -827,8 +849,24 @@ def _steepest_edge(centres: FloatArray, sw: FloatArray, guess: float, side: int)
         window = (centres >= guess - MAX_DIP_MM) & (centres <= guess + 1.5)
     else:
         window = (centres >= guess - 1.5) & (centres <= guess + MAX_DIP_MM)
+    if plateau is not None and plateau > 0:
+        keep = []
+        for i in np.flatnonzero(window):
+            inner = sw[max(0, i - 3) : i] if side > 0 else sw[i + 1 : i + 4]
+            outer = sw[i + 1 : i + 4] if side > 0 else sw[max(0, i - 3) : i]
+            if (
+                inner.size
+                and outer.size
+                and np.mean(inner) >= END_LEVEL_INSIDE * plateau
+                and np.mean(outer) < END_LEVEL * plateau
+            ):
+                keep.append(i)
+        window = np.zeros_like(window)
+        window[np.asarray(keep, dtype=np.int64)] = True
     idx = np.flatnonzero(window)
-    if idx.size < 3:
+    if idx.size < 3 and plateau is None:
+        return guess
+    if idx.size == 0:
         return guess
     k = int(idx[np.argmax(smooth[idx])])
     if k == 0 or k == len(sw) - 1 or smooth[k] <= 0:

@@ -14,8 +14,9 @@ import pytest
 from needlect.calibrate import angle_error_deg
 from needlect.detect import measure_needle
 from needlect.errors import NeedleNotFoundError
-from needlect.synth.phantom import Needle, ScanGeometry, Sphere, body_clutter
+from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.study import offset_sweep_plan
 
 CLUTTER = body_clutter(half_width_mm=70.0, half_height_mm=55.0, fat_mm=8.0)
 DOWN = np.array([0.0, 1.0, 0.0])  # root -> tip of the sweep's vertical needle (LPS +y)
@@ -363,3 +364,88 @@ def test_streaks_beside_the_needle_do_not_turn_its_axis_in_the_image_plane() -> 
         vol = render_volume(scan.geometry, needle, plan.clutter, opts)
         m = measure_needle(vol, ideal_direction=DOWN)
         assert angle_error_deg(m.direction, needle.direction) < 0.08, k
+
+
+def _benchmark_like_clutter(*specks: Sphere) -> Clutter:
+    return body_clutter(half_width_mm=85.0, half_height_mm=65.0, fat_mm=10.0, specks=specks)
+
+
+def test_metal_speck_beside_the_needle_in_gapped_thick_slices_does_not_tilt_it() -> None:
+    """A metal speck 9 mm beside the needle (in the next slice of a 5 mm / 6 mm stack) falls in
+    the needle's tube; its section carries five times the needle's signal and pulled the line
+    fit 4.7° off (random phantom 23 of benchmarks/accuracy.py, which this copies)."""
+    geo = ScanGeometry(
+        rows=192,
+        cols=192,
+        pixel_mm=(1.0, 1.0),
+        slice_thickness_mm=5.0,
+        slice_spacing_mm=6.0,
+        n_slices=7,
+        z_start_mm=-20.0,
+        gantry_tilt_deg=2.503,
+    )
+    direction = np.array([-0.73107999, 0.67334308, -0.11014145])
+    tip = np.array([-20.156388, 6.26227674, 1.34815644])
+    needle = Needle.from_tip_direction(tip, direction, 62.716, diameter_mm=1.27)
+    clutter = _benchmark_like_clutter(
+        Sphere((-11.5246, -2.2625, -7.0609), 1.4086), Sphere((17.7656, -22.5186, 5.2189), 1.5306)
+    )
+    vol = render_volume(
+        geo, needle, clutter, RenderOptions(noise_hu=38.67, clip="extended", seed=23)
+    )
+    m = measure_needle(vol, ideal_direction=direction)
+    assert angle_error_deg(m.direction, direction) < 1.0
+    assert np.linalg.norm(m.tip_mm - tip) < 1.0
+
+
+def test_oscillating_signal_near_the_tip_on_a_tilted_stack_does_not_cut_the_needle() -> None:
+    """On a gantry-tilted, gapped stack (3 mm / 3.6 mm) with extended HU the needle's signal per
+    section oscillates between 0.8 and 3.3 times its median near the tip (a metal speck 8 mm
+    away adds to it); the steepest of those falls was taken for the tip, 4.1 mm short (random
+    phantom 89 of benchmarks/accuracy.py, which this copies)."""
+    geo = ScanGeometry(
+        rows=192,
+        cols=192,
+        pixel_mm=(1.0, 1.0),
+        slice_thickness_mm=3.0,
+        slice_spacing_mm=3.6,
+        n_slices=12,
+        z_start_mm=-20.0,
+        gantry_tilt_deg=-12.8103,
+    )
+    direction = np.array([-0.88988238, 0.45565272, 0.02213482])
+    tip = np.array([-24.94654874, -19.97293538, -0.09976727])
+    needle = Needle.from_tip_direction(tip, direction, 60.6286, diameter_mm=1.65)
+    clutter = _benchmark_like_clutter(
+        Sphere((46.7268, 10.1676, 1.1666), 1.7149),
+        Sphere((-18.2062, -18.8520, 3.9297), 1.8617),
+        Sphere((-6.4090, 34.3692, -4.3797), 1.0342),
+    )
+    opts = RenderOptions(ssp="triangle", noise_hu=38.08, clip="extended", seed=89)
+    m = measure_needle(render_volume(geo, needle, clutter, opts), ideal_direction=direction)
+    assert np.linalg.norm(m.tip_mm - tip) < 1.0
+    assert angle_error_deg(m.direction, direction) < 1.0
+
+
+def test_end_where_the_clipped_needle_signal_is_lower_is_found() -> None:
+    """A 12-bit-clipped needle carries less excess in air than in tissue (~0.8 of it), so next
+    to one end its signal stays below the median of the whole needle: that end must still be
+    found (scan 3 of the 1 mm sweep of benchmarks/accuracy.py; an end rule that asked for 0.8
+    of the median inside the end put it 1.2 mm short)."""
+    plan = offset_sweep_plan(
+        -10.08,
+        rows=256,
+        cols=256,
+        pixel_mm=1.0,
+        thickness_mm=1.0,
+        spacing_mm=1.0,
+        n_slices=24,
+        seed=1,
+    )
+    for k in (1, 2):
+        scan = plan.scans[k]
+        needle = scan.needles[0]
+        opts = RenderOptions(noise_hu=20.0, clip="12bit", seed=100 + k)
+        m = measure_needle(render_volume(scan.geometry, needle, plan.clutter, opts), DOWN)
+        assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
+        assert np.linalg.norm(m.root_mm - needle.root) < 0.5
