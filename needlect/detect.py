@@ -29,8 +29,10 @@ The pipeline, for one scan:
    point of the axis and a weighted line fit through them gives the direction (in the image
    plane a robust one, with Huber weights, so that sections spoilt by a skin edge or a streak
    beside the needle count less; a section with more than ``OUTLIER_SECTION`` times the needle's
-   median signal holds something else, a metal speck beside the needle, and is left out).  Along
-   the slice
+   median signal holds something else, a metal speck beside the needle, and is left out).  On
+   gapped 5 mm stacks a needle that rises through part of a spacing has its depth along the line
+   fitted through a Gaussian model of the slice profile instead (:func:`_profile_line`: there
+   the centroid exaggerates the rise up to twice).  Along the slice
    normal this centroid is the first moment of the needle's sampled slice-sensitivity profile:
    exact for any symmetric profile up to the sampling error (which vanishes for rectangular and
    triangular profiles at contiguous spacing and is a few hundredths of a millimetre for a
@@ -38,9 +40,10 @@ The pipeline, for one scan:
    symmetric).
 4. **Ends.**  The longitudinal profile (section weights) falls to half its plateau at each end of
    the needle.  Each end is refined to the steepest fall near that crossing (a streak continuing
-   the needle moves the half-maximum, not the fall) that leads from the needle (three sections
-   averaging ``END_LEVEL`` of the plateau or more) to what lies beyond (less): the needle's own
-   signal oscillates along it on sheared or coarsely sampled stacks, and those falls are not ends.
+   the needle moves the half-maximum, not the fall) that leads from the needle (the three
+   sections inside averaging ``END_LEVEL_INSIDE`` of the plateau or more) to what lies beyond
+   (the three outside below ``END_LEVEL``): the needle's own signal oscillates along it on
+   sheared or coarsely sampled stacks, and those falls are not ends.
 5. **Which end is the tip.**  If an ideal direction is given (the manifest's
    ``ideal_direction_ct``) the axis is oriented to agree with it.  Otherwise the tip is the end
    deeper inside the body: the end whose surroundings (a shell 3-8 mm around it, excluding the
@@ -84,6 +87,15 @@ OUTLIER_SECTION = 2.5
 #: clipped needle in air has ~0.8 of its signal in tissue) to below END_LEVEL (3 sections' mean)
 END_LEVEL_INSIDE = 0.6
 END_LEVEL = 0.8
+#: the slice-profile model of a needle's depth in gapped thick stacks (_gapped_slice_planes,
+#: _profile_line): when it applies, and what it assumes
+SSP_MODEL = True
+SSP_MODEL_MIN_BIAS = 0.1  # of the slice spacing, for a Gaussian profile
+SSP_MODEL_MAX_ELEVATION_DEG = 20.0
+SSP_MODEL_MIN_THICKNESS_MM = 4.0
+SSP_MODEL_MIN_SECOND_SLICE = 0.25
+SSP_MODEL_MIN_RISE = 0.25  # of the spacing, over the needle's length
+SSP_MODEL_SHAPE = 2.0  # the assumed slice profile: Gaussian (see _profile_line)
 
 
 @dataclass(frozen=True)
@@ -661,6 +673,7 @@ def _refine_axis(
     cand_points_mm: FloatArray,
     iterations: int = 4,
     clip_top_hu: float | None = None,
+    planes: FloatArray | None = None,
 ) -> _AxisFit:
     normal = volume.slice_normal
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
@@ -721,15 +734,35 @@ def _refine_axis(
         # section whose background a skin edge or a metal streak beside the needle spoils is
         # pulled off the line there, and no sampling bias is at stake.  Across the slices (u)
         # plain: there the centroids carry the slice-phase bias, which a reweighting by residual
-        # would turn into a tilt on a needle that crosses the slices.
+        # would turn into a tilt on a needle that crosses the slices.  On gapped thick stacks
+        # (``planes`` given) a needle close to the slice plane has its across-slice line fitted
+        # through a model of the slice profile instead (:func:`_profile_line`).
         design = np.stack([np.ones_like(tc), tc], axis=1)
         coef_u = _wls(design, uc, ww)
+        res_u = uc - design @ coef_u
+        e1_n = float(e1 @ normal)
+        if planes is not None and abs(e1_n) > np.cos(np.radians(SSP_MODEL_MAX_ELEVATION_DEG)):
+            zeta_fp, dzeta_dt = float(fit_point @ normal), float(fit_dir @ normal)
+            # per section and slice, the needle's summed signal
+            k_vox = box.voxels[:, 0]
+            k0 = int(k_vox[tube].min())
+            n_k = int(k_vox[tube].max()) - k0 + 1
+            key = bins * n_k + np.clip(k_vox - k0, 0, n_k - 1)
+            cells = np.asarray(
+                np.bincount(key[tube], weights=w[tube], minlength=n_bins * n_k), dtype=np.float64
+            ).reshape(n_bins, n_k)[ok]
+            start = (zeta_fp + e1_n * coef_u[0], dzeta_dt + e1_n * coef_u[1])
+            modelled = _profile_line(
+                tc, cells, planes[k0 : k0 + n_k], _effective_fwhm(thickness), start, SSP_MODEL_SHAPE
+            )
+            if modelled is not None:
+                alpha, beta = modelled
+                coef_u = np.array([(alpha - zeta_fp) / e1_n, (beta - dzeta_dt) / e1_n])
         coef_v = _robust_line(design, vc, ww)
         new_dir = fit_dir + coef_u[1] * e1 + coef_v[1] * e2
         new_dir /= np.linalg.norm(new_dir)
         new_point = fit_point + coef_u[0] * e1 + coef_v[0] * e2
         # uncertainty from the residual scatter of the section centroids
-        res_u = uc - design @ coef_u
         res_v = vc - design @ coef_v
         dof = max(1, len(tc) - 2)
         wn = ww / ww.mean()
@@ -752,6 +785,128 @@ def _refine_axis(
             break
     # express the ends relative to the final point
     return _AxisFit(fit_point, fit_dir, t_lo, t_hi, cov, dir_se, weights)
+
+
+def _gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
+    """The slice planes' positions along the normal when the needle's depth across the slices
+    is to be fitted through a model of the slice profile (:func:`_profile_line`), else None.
+
+    That is for an axial stack (no gantry tilt) of slices at least ``SSP_MODEL_MIN_THICKNESS_MM``
+    thick that sample a needle so coarsely that the across-slice centroid is off by a tenth of
+    the spacing or more for a Gaussian profile of the nominal thickness (the needle's own width
+    added, :func:`_effective_fwhm`): in practice 5 mm slices with gaps between them (spacing
+    >= ~1.2 x thickness).  Everywhere else the centroid line (model-free) is kept: contiguous
+    and overlapping slices bias the centroid by a few hundredths of the spacing only, and on the
+    benchmark's random phantoms the model did not help gapped 2.5-3 mm slices (better and worse
+    about equally often: there the needle's own width and a clipped top weigh more on the
+    profile's shape) nor gantry-tilted stacks.
+    """
+    if not SSP_MODEL or volume.n_slices < 3 or not volume.uniform_spacing:
+        return None
+    if (volume.slice_thickness_mm or 0.0) < SSP_MODEL_MIN_THICKNESS_MM:
+        return None
+    if abs(float(volume.slice_normal[2])) < np.cos(np.radians(0.5)):
+        return None
+    planes = np.asarray(volume.slice_origins_mm @ volume.slice_normal, dtype=np.float64)
+    spacing = abs(float(planes[-1] - planes[0])) / (len(planes) - 1)
+    fwhm = _effective_fwhm(float(volume.slice_thickness_mm or spacing))
+    # the centroid of a needle at depths over one spacing in the middle of the stack
+    zeta = planes[len(planes) // 2] + np.linspace(0.0, spacing, 64) * np.sign(
+        planes[-1] - planes[0]
+    )
+    prof = _profile(zeta[:, None] - planes[None, :], fwhm, SSP_MODEL_SHAPE)
+    centroid = (prof @ planes) / np.maximum(prof.sum(axis=1), 1e-300)
+    if float(np.max(np.abs(centroid - zeta))) < SSP_MODEL_MIN_BIAS * spacing:
+        return None
+    return planes
+
+
+def _effective_fwhm(thickness_mm: float) -> float:
+    """The FWHM of a needle's profile across the slices: the nominal slice thickness (DICOM's
+    SliceThickness is the FWHM of the slice sensitivity profile) widened by the needle's own
+    width across, taken as 1 mm (about a 1.27 mm needle's), in quadrature."""
+    return float(np.hypot(thickness_mm, 1.0))
+
+
+def _profile(x: FloatArray, fwhm: float, shape: float) -> FloatArray:
+    """A symmetric slice profile, 1 at 0 and 1/2 at ``+-fwhm / 2``: the generalised Gaussian
+    ``exp(-ln2 |2x / fwhm|^shape)`` (``shape`` 2: a Gaussian), or a triangle for ``shape`` 0."""
+    if shape <= 0:
+        return np.asarray(np.clip(1.0 - np.abs(x) / fwhm, 0.0, None), dtype=np.float64)
+    return np.asarray(np.exp(-np.log(2.0) * np.abs(2.0 * x / fwhm) ** shape), dtype=np.float64)
+
+
+def _profile_line(
+    t: FloatArray,
+    cells: FloatArray,
+    planes: FloatArray,
+    fwhm: float,
+    start: tuple[float, float],
+    shape: float = 2.0,
+) -> tuple[float, float] | None:
+    """The needle's line ``ζ = α + β t`` (ζ along the slice normal, t along the needle) from
+    its signal in each section and slice, ``cells[j, k]`` (section ``j`` at ``t[j]``, the slice
+    at ``planes[k]``), or None when it cannot be fitted.
+
+    Across gapped slices the centroid of a section is a biased measure of the needle's depth:
+    it moves up to twice as fast as the needle near the midpoint between two planes and hardly
+    at all near a plane, so a needle that rises through part of a spacing looks up to twice as
+    steep (3 degrees out of the plane measured as 4.5), and it collects the noise of the empty
+    slices around the needle with a long lever.  Symmetry alone cannot tell the slope from that
+    bias when the needle rises by less than a spacing.  Here the signal is modelled instead:
+    the needle's signal in section ``j`` and slice ``k`` is ``A(t_j) P(α + β t_j - ζ_k)``, with
+    ``A`` linear along the needle and ``P`` the slice profile, of FWHM ``fwhm`` and the given
+    ``shape`` (:func:`_profile`).  ``(α, β)`` are fitted by Gauss-Newton from ``start`` (the
+    centroid line), ``A`` by linear least squares at every step.
+
+    The profile's shape cannot be told from the data (the fits of a triangle, a Gaussian and a
+    flat-topped profile differ by a thousandth in their residuals), but it sets the slope, so it
+    is an assumption: a Gaussian.  Where the true profile is a triangle of the same FWHM, the
+    out-of-plane rise comes out about 20 % too small; the centroid line has it 50-100 % too big.
+    """
+    if t.size < 8 or cells.shape[1] < 2:
+        return None
+    # the depth is in the ratio of the needle's signal between slices: it must show in two
+    per_slice = np.sort(np.clip(cells, 0.0, None).sum(axis=0))[::-1]
+    if per_slice[1] < SSP_MODEL_MIN_SECOND_SLICE * per_slice[0]:
+        return None
+    scale = float(np.max(np.abs(cells)))
+    if scale <= 0:
+        return None
+    y = cells / scale
+    tn = (t - t.mean()) / max(float(np.ptp(t)), 1e-6)
+
+    def residual(coef: FloatArray) -> FloatArray:
+        prof = _profile((coef[0] + coef[1] * t)[:, None] - planes[None, :], fwhm, shape)
+        basis = np.stack([prof, prof * tn[:, None]], axis=2).reshape(-1, 2)
+        a, *_ = np.linalg.lstsq(basis, y.ravel(), rcond=None)
+        return np.asarray((y - (a[0] + a[1] * tn)[:, None] * prof).ravel(), dtype=np.float64)
+
+    coef = np.array(start, dtype=np.float64)
+    r = residual(coef)
+    h = (1e-3, 1e-5)
+    for _ in range(20):
+        jac = np.stack([(residual(coef + np.eye(2)[i] * h[i]) - r) / h[i] for i in range(2)], 1)
+        step, *_ = np.linalg.lstsq(jac, -r, rcond=None)
+        step = np.clip(step, [-1.0, -0.02], [1.0, 0.02])  # mm, and about a degree
+        for _halving in range(2):
+            r_trial = residual(coef + step)
+            if float(r_trial @ r_trial) <= float(r @ r):
+                break
+            step = 0.5 * step
+        else:
+            break
+        coef, r = coef + step, r_trial
+        if abs(float(step[0])) + 50.0 * abs(float(step[1])) < 1e-6:
+            break
+    if not np.all(np.isfinite(coef)):
+        return None
+    # a needle at one depth (the offset sweep's) keeps the centroid line: its depth is the
+    # model-free first moment, whose slice-phase bias the sweep fit removes
+    spacing = float(np.median(np.abs(np.diff(planes))))
+    if abs(float(coef[1])) * float(np.ptp(t)) < SSP_MODEL_MIN_RISE * spacing:
+        return None
+    return float(coef[0]), float(coef[1])
 
 
 def _wls(design: FloatArray, y: FloatArray, w: FloatArray) -> FloatArray:
@@ -836,10 +991,10 @@ def _steepest_edge(
     fraction of a section by a parabola.
 
     With the ``plateau`` given, only a fall from the needle to what lies beyond it counts: the
-    three sections inwards of it average at least ``END_LEVEL`` of the plateau and the three
-    outwards less.  A fall within the needle's own signal, which oscillates along a needle that
-    crosses sheared (gantry-tilted) slices or the pixel grid of an extended-HU scan, is not an
-    end.
+    three sections inwards of it average at least ``END_LEVEL_INSIDE`` of the plateau and the
+    three outwards less than ``END_LEVEL``.  A fall within the needle's own signal, which
+    oscillates along a needle that crosses sheared (gantry-tilted) slices or the pixel grid of
+    an extended-HU scan, is not an end.
     """
     if centres.size < 5 or np.any(np.diff(centres) <= 0):
         return guess
@@ -975,8 +1130,15 @@ def measure_needle(
     margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
     box = _box(volume, excess, whole, margin)
     clip_top = saturation_level(box.hu)
+    planes = _gapped_slice_planes(volume)
     fit = _refine_axis(
-        volume, box, whole.centre_mm, whole.axis, whole.points_mm, clip_top_hu=clip_top
+        volume,
+        box,
+        whole.centre_mm,
+        whole.axis,
+        whole.points_mm,
+        clip_top_hu=clip_top,
+        planes=planes,
     )
     p_lo = fit.point + fit.t_lo * fit.direction
     p_hi = fit.point + fit.t_hi * fit.direction

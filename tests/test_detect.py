@@ -449,3 +449,34 @@ def test_end_where_the_clipped_needle_signal_is_lower_is_found() -> None:
         m = measure_needle(render_volume(scan.geometry, needle, plan.clutter, opts), DOWN)
         assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
         assert np.linalg.norm(m.root_mm - needle.root) < 0.5
+
+
+@pytest.mark.parametrize(
+    ("ssp", "elevation_deg", "tol_deg"),
+    [("gaussian", -3.0, 0.1), ("gaussian", 2.0, 0.15), ("triangle", 5.0, 0.6)],
+)
+def test_needle_rising_through_gapped_thick_slices(
+    ssp: str, elevation_deg: float, tol_deg: float
+) -> None:
+    """5 mm slices every 6 mm and a needle a few degrees out of the slice plane, rising by less
+    than a spacing: the across-slice centroid line makes it up to twice as steep (1.4-2.1°
+    wrong here); the fit through the Gaussian slice-profile model gets it right for a Gaussian
+    profile and within a fraction of the rise for a triangular one (the shape is assumed)."""
+    geo = ScanGeometry(
+        rows=160,
+        cols=160,
+        pixel_mm=(1.0, 1.0),
+        slice_thickness_mm=5.0,
+        slice_spacing_mm=6.0,
+        n_slices=8,
+        z_start_mm=-20.0,
+    )
+    a, b = math.radians(40.0), math.radians(elevation_deg)
+    direction = np.array([math.sin(a), math.cos(a) * math.cos(b), math.cos(a) * math.sin(b)])
+    centre = np.array([0.0, -20.0, 1.0])  # between the planes at z = -2 and 4
+    needle = Needle.from_tip_direction(centre + 30.0 * direction, direction, 60.0)
+    vol = render_volume(geo, needle, CLUTTER, RenderOptions(ssp=ssp, noise_hu=20.0, seed=1))  # type: ignore[arg-type]
+    m = measure_needle(vol, ideal_direction=direction)
+    assert angle_error_deg(m.direction, direction) < tol_deg
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
+    assert abs(m.z_ct_mm - needle.midpoint_mm[2]) < 0.05
