@@ -158,6 +158,9 @@ _SIGNAL_SELF = textwrap.dedent(
     import needlect.report as report
     from needlect.cli import main
 
+    # a Ctrl-C at a terminal: SIGINT is not ignored even when the test run itself was started
+    # in the background of a non-interactive shell (which ignores SIGINT for its children)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     sig = getattr(signal, sys.argv[1])
     when = sys.argv[2]
     main_pid = os.getpid()  # the CLI's process (scans may be loaded in forked workers)
