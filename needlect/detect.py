@@ -830,9 +830,7 @@ def _effective_fwhm(thickness_mm: float) -> float:
 
 def _profile(x: FloatArray, fwhm: float, shape: float) -> FloatArray:
     """A symmetric slice profile, 1 at 0 and 1/2 at ``+-fwhm / 2``: the generalised Gaussian
-    ``exp(-ln2 |2x / fwhm|^shape)`` (``shape`` 2: a Gaussian), or a triangle for ``shape`` 0."""
-    if shape <= 0:
-        return np.asarray(np.clip(1.0 - np.abs(x) / fwhm, 0.0, None), dtype=np.float64)
+    ``exp(-ln2 |2x / fwhm|^shape)`` (``shape`` 2: a Gaussian)."""
     return np.asarray(np.exp(-np.log(2.0) * np.abs(2.0 * x / fwhm) ** shape), dtype=np.float64)
 
 

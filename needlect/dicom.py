@@ -200,8 +200,8 @@ class _Skip(Exception):
 
 # ----------------------------------------------------------------------------- header parsing
 # The plain elements the index reads, by keyword: (tag, VR).  Their raw bytes are decoded here
-# (:func:`_raw_value`) rather than through pydicom's element conversion, which is about half the
-# time of reading a header; anything unusual falls back to pydicom.
+# (:func:`_raw_value`) rather than through pydicom's element conversion, which was about a fifth
+# of the time of reading a header; anything unusual falls back to pydicom.
 _RAW_ELEMENTS: dict[str, tuple[int, str]] = {
     "ImageType": (0x00080008, "CS"),
     "SOPClassUID": (0x00080016, "UI"),

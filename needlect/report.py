@@ -148,13 +148,17 @@ def write_json_atomic(destination: str | Path, obj: Any) -> Path:
     return write_text_atomic(destination, dumps(obj))
 
 
-def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
-    """SHA-256 hex digest of a file (read-only)."""
-    h = hashlib.sha256()
+def _hexdigest_of(h: Any, path: str | Path, chunk: int) -> str:
+    """Feed the file at ``path`` to the hash object ``h`` in chunks; its hex digest."""
     with Path(path).open("rb") as fh:
         while block := fh.read(chunk):
             h.update(block)
-    return h.hexdigest()
+    return str(h.hexdigest())
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    """SHA-256 hex digest of a file (read-only)."""
+    return _hexdigest_of(hashlib.sha256(), path, chunk)
 
 
 #: the content digest of input files in a result's provenance, and its JSON key
@@ -181,11 +185,7 @@ def digest_file(path: str | Path, algorithm: str = INPUT_DIGEST, chunk: int = 1 
         raise ValueError(f"unknown digest {algorithm!r}")
     import xxhash
 
-    h = xxhash.xxh3_128()
-    with Path(path).open("rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
+    return _hexdigest_of(xxhash.xxh3_128(), path, chunk)
 
 
 def provenance(
