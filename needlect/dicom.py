@@ -38,6 +38,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from needlect.dicomraw import ELEMENTS as RAW_ELEMENTS
+from needlect.dicomraw import NOT_DECODED, NotPlain, RawDataset, decode_value, read_raw_header
 from needlect.errors import DicomError, InvalidInputError
 from needlect.volume import CTVolume, SeriesIdentity
 
@@ -199,88 +201,40 @@ class _Skip(Exception):
 
 
 # ----------------------------------------------------------------------------- header parsing
-# The plain elements the index reads, by keyword: (tag, VR).  Their raw bytes are decoded here
-# (:func:`_raw_value`) rather than through pydicom's element conversion, which was about a fifth
-# of the time of reading a header; anything unusual falls back to pydicom.
-_RAW_ELEMENTS: dict[str, tuple[int, str]] = {
-    "ImageType": (0x00080008, "CS"),
-    "SOPClassUID": (0x00080016, "UI"),
-    "Modality": (0x00080060, "CS"),
-    "SeriesDescription": (0x0008103E, "LO"),
-    "SliceThickness": (0x00180050, "DS"),
-    "SeriesInstanceUID": (0x0020000E, "UI"),
-    "SeriesNumber": (0x00200011, "IS"),
-    "InstanceNumber": (0x00200013, "IS"),
-    "ImagePositionPatient": (0x00200032, "DS"),
-    "ImageOrientationPatient": (0x00200037, "DS"),
-    "FrameOfReferenceUID": (0x00200052, "UI"),
-    "SamplesPerPixel": (0x00280002, "US"),
-    "NumberOfFrames": (0x00280008, "IS"),
-    "Rows": (0x00280010, "US"),
-    "Columns": (0x00280011, "US"),
-    "PixelSpacing": (0x00280030, "DS"),
-    "BitsAllocated": (0x00280100, "US"),
-    "BitsStored": (0x00280101, "US"),
-    "PixelRepresentation": (0x00280103, "US"),
-    "RescaleIntercept": (0x00281052, "DS"),
-    "RescaleSlope": (0x00281053, "DS"),
-}
-_NOT_DECODED = object()
+# The plain elements the index reads are decoded from their raw bytes (needlect.dicomraw), not
+# through pydicom's element conversion: a fifth of the time of reading a header through pydicom.
+# A plain file is read without pydicom at all (read_raw_header); anything unusual goes through it.
 
 
 def _raw_value(ds: Any, keyword: str) -> Any:
-    """The value of a plain element from its raw bytes, or ``_NOT_DECODED`` when pydicom must
-    convert it (already converted, big endian, a VR other than expected, text that is not plain
-    ASCII, a number that does not parse, several values where one is expected).  The result
-    equals pydicom's value as :func:`_get` uses it (tested): ``None`` for an absent or empty
-    element, an ``int`` (US, IS), a ``float`` or a list of them (DS), a ``str`` or a list (CS), a
-    ``str`` (UI, LO)."""
+    """The value of a plain element of a pydicom dataset from its raw bytes, or
+    ``NOT_DECODED`` when pydicom must convert it (already converted, big endian, a VR other than
+    expected, or what :func:`~needlect.dicomraw.decode_value` does not decode).  The result
+    equals pydicom's value as :func:`_get` uses it (tested)."""
     from pydicom.dataelem import RawDataElement
 
-    tag, vr = _RAW_ELEMENTS[keyword]
+    tag, vr = RAW_ELEMENTS[keyword]
     try:
         el = ds.get_item(tag)
     except Exception:
-        return _NOT_DECODED
+        return NOT_DECODED
     if el is None:
         return None
     if not isinstance(el, RawDataElement) or not el.is_little_endian or el.VR not in (None, vr):
-        return _NOT_DECODED
+        return NOT_DECODED
     raw = el.value
     if not isinstance(raw, bytes):
-        return _NOT_DECODED
-    if not raw:
-        return None
-    if vr == "US":
-        return int.from_bytes(raw, "little") if len(raw) == 2 else _NOT_DECODED
-    if not raw.isascii():
-        return _NOT_DECODED
-    text = raw.decode("ascii")
-    if vr == "UI":
-        return text.rstrip("\x00 ") or None
-    parts = text.split("\\")
-    try:
-        if vr == "DS":
-            values: list[Any] = [float(v) for v in parts]
-        elif vr == "IS":
-            values = [int(v) for v in parts]
-        elif vr == "CS":
-            values = [v.strip(" \x00") for v in parts]
-        elif len(parts) == 1:  # LO
-            return text.strip(" \x00") or None
-        else:
-            return _NOT_DECODED
-    except ValueError:
-        return _NOT_DECODED
-    if len(values) == 1:
-        return values[0] if values[0] != "" else None
-    return values
+        return NOT_DECODED
+    return decode_value(raw, vr)
 
 
 def _get(ds: Any, keyword: str, default: Any = None) -> Any:
-    if keyword in _RAW_ELEMENTS:
+    if isinstance(ds, RawDataset):  # NotPlain when the value is unusual: read through pydicom
+        value = ds.get(keyword)
+        return default if value is None else value
+    if keyword in RAW_ELEMENTS:
         value = _raw_value(ds, keyword)
-        if value is not _NOT_DECODED:
+        if value is not NOT_DECODED:
             return default if value is None else value
     try:
         value = ds.get(keyword, default)
@@ -565,30 +519,14 @@ class _FileResult:
     meta: dict[str, Any]
 
 
-def _read_header(path: str) -> _FileResult:
+def _read_header(path: str, *, raw: bool = True) -> _FileResult:
     """Read one file's header; never raises for a bad file.
 
-    pydicom's warnings about non-conforming values (common in real exports) are silenced here:
-    a value that matters and cannot be used makes the file skipped with a reason instead.
+    A plain file (:mod:`needlect.dicomraw`) is read without pydicom, anything else (and, with
+    ``raw=False``, every file) through pydicom; the result is the same (tested).  pydicom's
+    warnings about non-conforming values (common in real exports) are silenced: a value that
+    matters and cannot be used makes the file skipped with a reason instead.
     """
-    from pydicom import config
-
-    # pydicom's value validation only warns (and the warnings are discarded here), so skipping
-    # it changes nothing but the time: about a third of indexing a folder
-    mode = config.settings.reading_validation_mode
-    config.settings.reading_validation_mode = config.IGNORE
-    try:
-        with warnings.catch_warnings(record=True):
-            warnings.simplefilter("always")
-            return _read_header_quiet(path)
-    finally:
-        config.settings.reading_validation_mode = mode
-
-
-def _read_header_quiet(path: str) -> _FileResult:
-    from pydicom import dcmread
-    from pydicom.errors import InvalidDicomError
-
     name = Path(path).name
     if name.upper() in _VENDOR_DIRECTORY_NAMES:
         return _FileResult([], None, f"directory/vendor index file ({name}), not an image", {})
@@ -598,13 +536,58 @@ def _read_header_quiet(path: str) -> _FileResult:
         return _FileResult([], None, f"cannot read ({exc.strerror or exc})", {})
     if size < 132:
         return _FileResult([], None, f"not a DICOM file ({size} bytes)", {})
-    series_uid: str | None = None
+    if raw:
+        try:
+            header = read_raw_header(path)
+            if header is not None:
+                return _classify(RawDataset(header), path, header.pixel_offset)
+        except Exception:  # NotPlain, or an unreadable file: pydicom says what is wrong
+            pass
+    from pydicom import config
+
+    # pydicom's value validation only warns (and the warnings are discarded here), so skipping
+    # it changes nothing but the time: about a third of reading a header through pydicom
+    mode = config.settings.reading_validation_mode
+    config.settings.reading_validation_mode = config.IGNORE
+    try:
+        with warnings.catch_warnings(record=True):
+            warnings.simplefilter("always")
+            return _read_header_pydicom(path)
+    finally:
+        config.settings.reading_validation_mode = mode
+
+
+def _read_header_pydicom(path: str) -> _FileResult:
+    from pydicom import dcmread
+    from pydicom.errors import InvalidDicomError
+
     try:
         with Path(path).open("rb") as fp:
             ds = dcmread(fp, stop_before_pixels=True)
             end = fp.tell()
             fp.seek(end)
             head = fp.read(4)
+    except InvalidDicomError:
+        return _FileResult([], None, "not a DICOM file (no DICM preamble)", {})
+    except Exception as exc:  # any parser failure on an untrusted file
+        return _FileResult([], None, f"unreadable DICOM header ({type(exc).__name__}: {exc})", {})
+    ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "")
+    # Offset of the Pixel Data element, for reading native pixels straight into the volume (not
+    # meaningful in a deflated stream, where the offset is compressed)
+    pixel_offset: int | None = None
+    if ts != DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN:
+        pixel_offset = end if head in (_PIXEL_TAG_LE, _PIXEL_TAG_BE) else -1
+    return _classify(ds, path, pixel_offset)
+
+
+def _classify(ds: Any, path: str, pixel_offset: int | None) -> _FileResult:
+    """What the header ``ds`` (a pydicom Dataset or a :class:`~needlect.dicomraw.RawDataset`)
+    describes; ``pixel_offset`` is -1 when the file has no Pixel Data element after it.
+
+    Raises :class:`~needlect.dicomraw.NotPlain` for a RawDataset whose values pydicom must read.
+    """
+    series_uid: str | None = None
+    try:
         series_uid = str(_get(ds, "SeriesInstanceUID", "") or "") or None
         meta = getattr(ds, "file_meta", None)
         media_class = str(getattr(meta, "MediaStorageSOPClassUID", "") or "")
@@ -622,14 +605,8 @@ def _read_header_quiet(path: str) -> _FileResult:
         problem = _image_type_problem(_get(ds, "ImageType"))
         if problem:
             return _FileResult([], series_uid, problem, {})
-        # Offset of the Pixel Data element, for reading native pixels straight into the
-        # volume (not meaningful in a deflated stream, where the offset is compressed)
-        ts = str(getattr(meta, "TransferSyntaxUID", "") or "")
-        pixel_offset: int | None = None
-        if ts != DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN:
-            if head not in (_PIXEL_TAG_LE, _PIXEL_TAG_BE):
-                return _FileResult([], series_uid, "no Pixel Data element (truncated file?)", {})
-            pixel_offset = end
+        if pixel_offset == -1:
+            return _FileResult([], series_uid, "no Pixel Data element (truncated file?)", {})
         slices = _slices_from_header(ds, path, pixel_offset)
         info = {
             "series_number": _get(ds, "SeriesNumber"),
@@ -640,9 +617,11 @@ def _read_header_quiet(path: str) -> _FileResult:
         return _FileResult(slices, series_uid, None, info)
     except _Skip as exc:
         return _FileResult([], series_uid, str(exc), {})
-    except InvalidDicomError:
-        return _FileResult([], None, "not a DICOM file (no DICM preamble)", {})
+    except NotPlain:
+        raise
     except Exception as exc:  # any parser failure on an untrusted file
+        if isinstance(ds, RawDataset):
+            raise NotPlain(f"{type(exc).__name__}: {exc}") from exc  # let pydicom say
         return _FileResult(
             [], series_uid, f"unreadable DICOM header ({type(exc).__name__}: {exc})", {}
         )

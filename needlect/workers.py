@@ -2,7 +2,7 @@
 
 A study's files are independent until their headers are grouped into series, and its scans are
 independent until the sweep is fitted, so both steps can run in parallel.  The pool is *forked*
-from the running process (numpy, pydicom and needlect are already imported, so a worker starts in
+from the running process (numpy, OpenCV and needlect are already imported, so a worker starts in
 milliseconds and holds only the scan it measures); where forking is not available (not POSIX) or
 not safe (macOS; other threads are running, whose locks a fork would copy mid-flight) the work
 runs in this process, one file and one scan at a time.  The results are the same either way: the
@@ -78,10 +78,10 @@ def study_pool(workers: int) -> Iterator[Executor | None]:
 
 def _import_worker_modules() -> None:
     """Import what the workers use before they are forked, so that they inherit it instead of
-    each importing it again (pydicom alone takes a fifth of a second)."""
+    each importing it again.  Not pydicom: plain files are read without it
+    (:mod:`needlect.dicomraw`), and a worker that meets another kind imports it then."""
     import cc3d  # noqa: F401
     import cv2  # noqa: F401
-    import pydicom  # noqa: F401
     import xxhash  # noqa: F401
 
 

@@ -519,7 +519,7 @@ def test_raw_header_values_equal_pydicoms(tmp_path: Path, encoding: str) -> None
             path = tmp_path / f"{encoding}_{i}.dcm"
             ds.save_as(path, implicit_vr=encoding == "implicit", little_endian=encoding != "big")
             path.write_bytes(path.read_bytes().replace(b"777", b"abc"))
-            for kw in dicom._RAW_ELEMENTS:
+            for kw in dicom.RAW_ELEMENTS:
                 fast = dcmread(path, stop_before_pixels=True, force=True)
                 slow = dcmread(path, stop_before_pixels=True, force=True)
                 try:
@@ -536,4 +536,46 @@ def test_raw_header_values_equal_pydicoms(tmp_path: Path, encoding: str) -> None
     # the fast path is taken for the ordinary values (not everything left to pydicom)
     ordinary = dcmread(tmp_path / f"{encoding}_0.dcm", stop_before_pixels=True, force=True)
     decoded = dicom._raw_value(ordinary, "ImagePositionPatient")
-    assert (decoded is dicom._NOT_DECODED) == (encoding == "big")
+    assert (decoded is dicom.NOT_DECODED) == (encoding == "big")
+
+
+@pytest.mark.parametrize("implicit", [False, True], ids=["explicit", "implicit"])
+def test_raw_header_reader_skips_large_private_data_and_nested_sequences(
+    tmp_path: Path, implicit: bool
+) -> None:
+    """A header larger than the reader's first read (a 40 kB private blob, as vendors' CSA
+    headers are) and nested sequences of undefined and defined length, before and after the
+    elements the index needs: read without pydicom, with the same result as through pydicom,
+    and the pixels still load."""
+    from pydicom.dataset import Dataset
+    from pydicom.sequence import Sequence
+    from pydicom.uid import ImplicitVRLittleEndian
+
+    from needlect.dicom import _read_header
+    from needlect.dicomraw import read_raw_header
+
+    truth = truth_volume(n=3, rows=16, cols=20)
+    files = write_ct_series(truth, tmp_path / "s", DicomWriteOptions())
+    for f in files:
+        ds = dcmread(f)
+        inner = Dataset()
+        inner.CodeValue = "123"
+        inner.ConceptNameCodeSequence = Sequence([Dataset(), Dataset()])
+        outer = Dataset()
+        outer.ReferencedSOPInstanceUID = "1.2.3"
+        outer.PurposeOfReferenceCodeSequence = Sequence([inner])
+        ds.ReferencedImageSequence = Sequence([outer, outer])  # (0008,1140): before Rows
+        block = ds.private_block(0x0029, "SIEMENS CSA HEADER", create=True)
+        block.add_new(0x10, "OB", bytes(range(256)) * 160)  # 40 kB, after the geometry
+        ds.RequestAttributesSequence = Sequence([inner])  # (0040,0275)
+        ds["ReferencedImageSequence"].is_undefined_length = True
+        outer.is_undefined_length_sequence_item = True
+        inner["ConceptNameCodeSequence"].is_undefined_length = True
+        if implicit:
+            ds.file_meta.TransferSyntaxUID = ImplicitVRLittleEndian
+        ds.save_as(f, implicit_vr=implicit, little_endian=True)
+        assert f.read_bytes().count(b"\xff\xff\xff\xff") >= 6  # undefined lengths written
+        assert read_raw_header(f) is not None, "not read the fast way"
+        assert _read_header(str(f)) == _read_header(str(f), raw=False)
+    vol = load_series(_only(tmp_path / "s"))
+    _assert_matches(vol, truth)

@@ -158,3 +158,25 @@ def test_enhanced_ct_multiframe_out_of_order(tmp_path: Path) -> None:
     np.testing.assert_allclose(vol.hu[0], _expected_hu(src, frame=1))
     np.testing.assert_allclose(vol.hu[1], _expected_hu(src, frame=0))
     assert vol.source_files == (str(folder / src.name),) * 2
+
+
+def test_raw_header_reader_agrees_with_pydicom_on_pydicoms_test_files() -> None:
+    """Every file of pydicom's own test corpus (real exports from many vendors, and files made
+    to be awkward: odd sequences, private tags, deflate, big endian, truncations) gives the
+    same index entry whether its header is read without pydicom (needlect.dicomraw: the plain
+    files) or through pydicom."""
+    import pydicom
+
+    from needlect.dicom import _read_header
+    from needlect.dicomraw import read_raw_header
+
+    corpus = Path(pydicom.__file__).parent / "data" / "test_files"
+    files = sorted(p for p in corpus.rglob("*") if p.is_file() and p.suffix not in (".py", ".pyc"))
+    assert len(files) > 100
+    raw_ct = 0
+    for f in files:
+        got, want = _read_header(str(f)), _read_header(str(f), raw=False)
+        assert got == want, f.name
+        if want.skip is None and read_raw_header(f) is not None:
+            raw_ct += 1
+    assert raw_ct >= 5  # CT_small.dcm and others go the fast way

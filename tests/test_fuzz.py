@@ -508,3 +508,33 @@ def test_rust_decoder_panic_drops_the_slice(
         assert vol.hu.shape[0] <= 2
         if vol.hu.shape[0] == 1:
             assert any(str(victim) in w for w in vol.warnings), vol.warnings
+
+
+def test_fuzz_raw_header_reader_agrees_with_pydicom(
+    seed_series: dict[str, list[bytes]], tmp_path: Path
+) -> None:
+    """The header reader that bypasses pydicom for plain files (needlect.dicomraw) gives, on
+    every mutated file, what reading it through pydicom gives: the same slices, series and skip
+    reason.  (Where it is not sure, it leaves the file to pydicom; the count shows it is not
+    simply always doing that.)"""
+    from needlect.dicom import _read_header
+
+    plain = {k: v for k, v in seed_series.items() if k in ("explicit", "implicit")}
+    path = tmp_path / "f.dcm"
+    seen: Counter[str] = Counter()
+
+    @FUZZ
+    @given(data=st.data())
+    def run(data: st.DataObject) -> None:
+        name = data.draw(st.sampled_from(sorted(plain)))
+        files = plain[name]
+        i = data.draw(st.integers(0, len(files) - 1))
+        other = seed_series[data.draw(st.sampled_from(sorted(seed_series)))][0]
+        path.write_bytes(data.draw(mutations(files[i], other)))
+        got = _read_header(str(path))
+        want = _read_header(str(path), raw=False)
+        assert got == want
+        seen["usable" if want.skip is None else "skipped"] += 1
+
+    run()
+    assert seen["usable"] >= min(EXAMPLES, 50) // 10 and seen["skipped"] > 0
