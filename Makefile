@@ -14,12 +14,17 @@ $(BIN)/python:
 	  { echo "needlect needs Python >= 3.11; run e.g. 'make PYTHON=python3.12 ...'" >&2; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 
+# An editable install leaves needlect's bytecode to be compiled on first import, which a shell
+# with PYTHONDONTWRITEBYTECODE then repeats in every process (a tenth of a second each): compile
+# it once here, as pip does for a regular install.
 $(VENV)/.installed-run: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e .
+	$(BIN)/python -m compileall -q needlect
 	touch $@
 
 $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	$(BIN)/python -m compileall -q needlect
 	touch $@ $(VENV)/.installed-run
 
 venv: $(VENV)/.installed-run

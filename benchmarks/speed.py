@@ -22,6 +22,7 @@ It generates (once, outside the repo) an offset-sweep study of 11 scans of 512x5
 from __future__ import annotations
 
 import argparse
+import compileall
 import cProfile
 import io
 import json
@@ -197,7 +198,7 @@ def bench_stages(study: Path) -> None:
             "-c",
             "import time; t=time.perf_counter(); import needlect.cli, needlect.pipeline, "
             "needlect.detect, needlect.dicom, needlect.report, needlect.summary, "
-            "needlect.workers, pydicom, cv2, cc3d, xxhash, scipy.special; "
+            "needlect.workers, cv2, cc3d, xxhash; "
             "print(time.perf_counter()-t)",
         ],
         capture_output=True,
@@ -211,12 +212,12 @@ def bench_stages(study: Path) -> None:
     from needlect.report import digest_file
 
     stages: dict[str, float] = {
-        "imports (fresh interpreter; pydicom, cv2, scipy.special included)": float(imp.stdout)
+        "imports (fresh interpreter: needlect, numpy, cv2, cc3d, xxhash)": float(imp.stdout)
     }
     t = time.perf_counter()
     st = manifest.load_study(study)
     index = dicom.index_folder(st.root)
-    stages["index headers (stop_before_pixels)"] = time.perf_counter() - t
+    stages["index headers (needlect.dicomraw)"] = time.perf_counter() - t
     t = time.perf_counter()
     resolved = manifest.resolve_scans(st, index.series, index.skipped)
     stages["resolve manifest scans"] = time.perf_counter() - t
@@ -309,6 +310,11 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="runs of each contender (fastest kept)")
     args = ap.parse_args()
     study = ensure_study(args.base / "sweep_512x512x40", rows=512, slices=40)
+    # needlect's bytecode as an installed package has it (an editable install compiles on import,
+    # and again in every process where PYTHONDONTWRITEBYTECODE is set); pydicom's is compiled
+    import needlect
+
+    compileall.compile_dir(Path(needlect.__file__).parent, quiet=1)
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"python {sys.version.split()[0]}; cores: {len(os.sched_getaffinity(0))}; load: {load}")
     bench_calibrate(study, args.base, args.repeats)

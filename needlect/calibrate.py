@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from needlect.errors import FitError
+from needlect.tdist import f_sf, t_quantile
 
 FloatArray = NDArray[np.float64]
 MIN_OUTLIER_MM = 0.2
@@ -94,23 +95,13 @@ def _check_inputs(y: FloatArray, z: FloatArray) -> None:
         raise FitError(f"sweep fit: all scans have the same y_W ({y[0]:g} mm); nothing to fit")
 
 
-def import_statistics() -> None:
-    """Import the distribution functions the fit uses (scipy.special: about a sixth of a second),
-    e.g. while worker processes measure the scans."""
-    import scipy.special  # noqa: F401
-
-
 def studentized_outliers(y: FloatArray, z: FloatArray, min_outlier_mm: float) -> list[int]:
     """Indices whose externally studentised residual exceeds the Bonferroni critical value."""
     n = y.size
     if n < 4:
         return []
     flagged: list[int] = []
-    # Student-t quantile via scipy.special: scipy.stats would cost ~0.7 s of import;
-    # stdtrit(df, p) == stats.t.ppf(p, df)
-    from scipy.special import stdtrit
-
-    crit = float(stdtrit(n - 3, 1.0 - 0.025 / n))
+    crit = t_quantile(1.0 - 0.025 / n, n - 3)
     for i in range(n):
         keep = np.arange(n) != i
         yk, zk = y[keep], z[keep]
@@ -190,10 +181,8 @@ def slice_phase_correction(
     if dof < 1:
         return z, (), "not applied: too few scans for the harmonics"
     if ss_full > 0.0:
-        from scipy.special import fdtrc
-
         f_stat = ((ss_line - ss_full) / harmonics) / (ss_full / dof)
-        p_value = float(fdtrc(harmonics, dof, max(f_stat, 0.0)))
+        p_value = f_sf(max(f_stat, 0.0), harmonics, dof)
         if p_value >= 0.05:
             return z, (), f"not applied: no significant slice-phase bias (F test p = {p_value:.2f})"
     return z_corr, tuple(float(c) for c in coef), f"applied ({harmonics} harmonic(s))"
@@ -252,9 +241,7 @@ def fit_sweep(
     r2 = 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0
     dof = n - 2 - len(harmonics)
     slope_se = math.sqrt(ss_res / dof / sxx) if dof > 0 else float("inf")
-    from scipy.special import stdtrit
-
-    tcrit = float(stdtrit(dof, 0.975)) if dof > 0 else float("inf")
+    tcrit = t_quantile(0.975, dof) if dof > 0 else float("inf")
     lo_a = max(-1.0, slope - tcrit * slope_se)
     hi_a = min(1.0, slope + tcrit * slope_se)
     theta = -math.degrees(math.asin(slope))

@@ -39,7 +39,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect.dicomraw import ELEMENTS as RAW_ELEMENTS
-from needlect.dicomraw import NOT_DECODED, NotPlain, RawDataset, decode_value, read_raw_header
+from needlect.dicomraw import (
+    NOT_DECODED,
+    NotDicom,
+    NotPlain,
+    RawDataset,
+    decode_value,
+    read_raw_header,
+)
 from needlect.errors import DicomError, InvalidInputError
 from needlect.volume import CTVolume, SeriesIdentity
 
@@ -76,6 +83,7 @@ DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN = "1.2.840.10008.1.2.1.99"
 _PIXEL_TAG_LE = b"\xe0\x7f\x10\x00"
 _PIXEL_TAG_BE = b"\x7f\xe0\x00\x10"
 
+_NOT_DICOM = "not a DICOM file (no DICM preamble)"
 _VENDOR_DIRECTORY_NAMES = {"DICOMDIR", "DIRFILE", "LOCKFILE", "VERSION"}
 _AIR_HU = -1024.0
 _ORIENTATION_TOL = 1e-3
@@ -541,6 +549,8 @@ def _read_header(path: str, *, raw: bool = True) -> _FileResult:
             header = read_raw_header(path)
             if header is not None:
                 return _classify(RawDataset(header), path, header.pixel_offset)
+        except NotDicom:  # as pydicom says (the folder's study.toml, notes, ...)
+            return _FileResult([], None, _NOT_DICOM, {})
         except Exception:  # NotPlain, or an unreadable file: pydicom says what is wrong
             pass
     from pydicom import config
@@ -568,7 +578,7 @@ def _read_header_pydicom(path: str) -> _FileResult:
             fp.seek(end)
             head = fp.read(4)
     except InvalidDicomError:
-        return _FileResult([], None, "not a DICOM file (no DICM preamble)", {})
+        return _FileResult([], None, _NOT_DICOM, {})
     except Exception as exc:  # any parser failure on an untrusted file
         return _FileResult([], None, f"unreadable DICOM header ({type(exc).__name__}: {exc})", {})
     ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "")

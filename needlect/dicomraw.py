@@ -102,6 +102,11 @@ class NotPlain(Exception):
     """The file is not the plain case this module reads; read it through pydicom."""
 
 
+class NotDicom(Exception):
+    """The file has no ``DICM`` after its 128-byte preamble: not a DICOM file (pydicom, which
+    needlect calls without ``force``, refuses it too)."""
+
+
 @dataclass(frozen=True)
 class RawHeader:
     """The top level of a DICOM file up to its Pixel Data element.
@@ -198,9 +203,12 @@ _U32 = struct.Struct("<I")
 
 
 def _parse(r: _Reader) -> RawHeader:
-    r.need(132)
+    try:
+        r.need(132)
+    except NotPlain:
+        raise NotDicom("shorter than a DICOM preamble") from None
     if r.buf[128:132] != b"DICM":
-        raise NotPlain("no DICM preamble")
+        raise NotDicom("no DICM preamble")
     pos = 132
     meta: dict[int, bytes] = {}
     while r.tag(pos) >> 16 == 0x0002:
@@ -274,7 +282,7 @@ def _text(raw: bytes) -> str:
 
 def read_raw_header(path: str | Path) -> RawHeader | None:
     """The header of the DICOM file at ``path`` if it is the plain case, else None (read it
-    through pydicom).  OSError when the file cannot be read."""
+    through pydicom).  NotDicom when it is not a DICOM file, OSError when it cannot be read."""
     with Path(path).open("rb") as fp:
         try:
             return _parse(_Reader(fp))

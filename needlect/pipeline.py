@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect import __version__
-from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep, import_statistics
+from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import DicomError, FitError, MeasurementError
 from needlect.manifest import ResolvedScan, Scan, Study, load_study, resolve_scans
@@ -240,7 +240,6 @@ def measure_study(
     progress: Callable[[int, int, str], None] | None = None,
     last_step: str = "done",
     workers: int = 1,
-    while_waiting: Callable[[], None] | None = None,
 ) -> list[ScanResult]:
     """Index the study's series (headers only), resolve every scan, then load and measure the
     scans, showing each to ``observer``.
@@ -248,9 +247,7 @@ def measure_study(
     With ``workers`` > 1 the headers are read and the scans measured in that many forked worker
     processes (:mod:`needlect.workers`), each holding one volume at a time.  An observer needs
     the volumes here (and the Rerun recording it feeds runs threads a fork must not copy), so
-    with one everything runs in this process, one scan at a time.  ``while_waiting`` is called
-    once the workers have their scans (to import what comes next, say), or before measuring
-    when there are none.
+    with one everything runs in this process, one scan at a time.
     """
     from needlect.dicom import index_folder, load_series
     from needlect.workers import study_pool
@@ -261,15 +258,11 @@ def measure_study(
         results: list[ScanResult] = []
         if pool is not None:
             futures = [pool.submit(_measure_in_worker, (study, r)) for r in resolved]
-            if while_waiting is not None:
-                while_waiting()
             for i, (r, fut) in enumerate(zip(resolved, futures, strict=True)):
                 if progress is not None:
                     progress(i, len(resolved), r.scan.key)
                 results.append(fut.result())
         else:
-            if while_waiting is not None:
-                while_waiting()
             for i, r in enumerate(resolved):
                 if progress is not None:
                     progress(i, len(resolved), r.scan.key)
@@ -336,7 +329,6 @@ def calibrate_study(
         progress=progress,
         last_step="fit",
         workers=workers,
-        while_waiting=import_statistics,
     )
     scans, fit, fit_error = fit_results(results, method, exclude_outliers)
     return CalibrationResult(
