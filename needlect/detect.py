@@ -59,6 +59,7 @@ The pipeline, for one scan:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -189,11 +190,31 @@ def _noise_sigma(hu: ExcessArray) -> float:
     row_step = 2
     while n_slices * len(range(0, hu.shape[1], row_step)) * (hu.shape[2] - 1) > 300_000:
         row_step *= 2
-    d = np.diff(hu[::step, ::row_step, :], axis=2).reshape(-1)
+    sample = hu[::step, ::row_step, :]
+    if sample.dtype.kind in "iu":
+        sample = sample.astype(np.int32)  # differences of int16 need 17 bits
+    d = np.diff(sample, axis=2).reshape(-1)
     if d.size == 0:
         return 0.0
-    mad = float(np.median(np.abs(d - np.median(d))))
+    if d.dtype.kind in "iu":
+        # the same median as numpy's, from a histogram (whole numbers): twice the values, so
+        # that a median halfway between two whole numbers stays whole
+        med2 = _median_twice(d)
+        mad = 0.5 * _median_twice(np.abs(2 * d - med2)) / 2.0
+    else:
+        mad = float(np.median(np.abs(d - np.median(d))))
     return 1.4826 * mad / np.sqrt(2.0)
+
+
+def _median_twice(values: NDArray[np.integer[Any]]) -> int:
+    """Twice ``np.median(values)`` (a whole number) for whole-number ``values``, by counting."""
+    lo = int(values.min())
+    counts = np.bincount(values - lo)
+    cum = np.cumsum(counts)
+    n = int(values.size)
+    a = int(np.searchsorted(cum, (n - 1) // 2, side="right"))  # the (n-1)//2-th smallest
+    b = int(np.searchsorted(cum, n // 2, side="right"))  # the n//2-th smallest
+    return a + b + 2 * lo
 
 
 def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> ExcessArray:
@@ -405,6 +426,14 @@ def complete_needle(
     return current
 
 
+def _at_least(values: ExcessArray, level: float) -> NDArray[np.bool_]:
+    """``values >= level``; for an integer array against the whole number ``ceil(level)``,
+    which is the same and four times faster than numpy's float64 comparison."""
+    if values.dtype.kind in "iu":
+        return np.asarray(values >= math.ceil(level))
+    return np.asarray(values >= level)
+
+
 @dataclass(frozen=True)
 class Bright:
     """The voxels whose thin-structure excess reaches the noise floor, and their excess: every
@@ -423,17 +452,24 @@ class Bright:
         n_cols = excess.shape[-1]
         rows = excess.reshape(-1, n_cols)
         if row_max is None:
-            flat = np.flatnonzero(rows >= floor)
+            flat = np.flatnonzero(_at_least(rows, floor))
+            values = excess.reshape(-1)[flat]
         else:
-            row_idx = np.flatnonzero(row_max >= floor)
-            r, c = np.nonzero(rows[row_idx] >= floor)
-            flat = row_idx[r].astype(np.int64) * n_cols + c
+            row_idx = np.flatnonzero(_at_least(row_max, floor))
+            sub = rows[row_idx]  # a copy of the rows that reach the floor (a fifth, typically)
+            mask = _at_least(sub, floor)
+            in_sub = np.flatnonzero(mask)
+            values = sub.reshape(-1)[in_sub]
+            # back to volume indices: the i-th copied row is row row_idx[i] (no integer division:
+            # numpy's is slow)
+            shift = (row_idx.astype(np.int64) - np.arange(row_idx.size)) * n_cols
+            flat = in_sub + np.repeat(shift, np.count_nonzero(mask, axis=1))
         shape = (int(excess.shape[0]), int(excess.shape[1]), int(excess.shape[2]))
-        return cls(flat, excess.reshape(-1)[flat], shape, floor)
+        return cls(flat, values, shape, floor)
 
     def voxels_at_least(self, level: float) -> NDArray[np.int64]:
         """``(M, 3)`` (slice, row, col) of the voxels at or above ``level``, in raster order."""
-        flat = self.flat[self.excess >= level]
+        flat = self.flat[_at_least(self.excess, level)]
         return np.stack(np.unravel_index(flat, self.shape), axis=1).astype(np.int64)
 
 
@@ -589,7 +625,7 @@ def _box(volume: CTVolume, excess: ExcessArray, cand: Candidate, margin_mm: floa
         ),
         axis=-1,
     ).reshape(-1, 3)
-    pts = volume.voxel_to_patient(grid.astype(np.float64))
+    pts = volume.voxel_grid_to_patient(lo, hi)
     region = (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1), slice(lo[2], hi[2] + 1))
     hu = volume.hu[region].reshape(-1).astype(np.float64)
     ex = excess[region].reshape(-1).astype(np.float64)
@@ -649,8 +685,8 @@ def _planar_background(
         idx = np.arange(n_bins)
         for k in range(3):
             coef[:, k] = np.interp(idx, idx[good], coef[good, k])
-    c = coef[bins]
-    return np.asarray(c[:, 0] + c[:, 1] * u + c[:, 2] * v, dtype=np.float64)
+    c0, c1, c2 = (np.ascontiguousarray(coef[:, k]) for k in range(3))
+    return np.asarray(c0[bins] + c1[bins] * u + c2[bins] * v, dtype=np.float64)
 
 
 def saturation_level(hu: NDArray[np.floating], min_voxels: int = 5) -> float | None:
@@ -689,10 +725,11 @@ def _refine_axis(
     dir_se = 0.0
     for _ in range(iterations):
         e1, e2 = _perp_basis(fit_dir, normal)
-        rel = box.points_mm - fit_point
-        t = rel @ fit_dir
-        u = rel @ e1
-        v = rel @ e2
+        # the voxels' coordinates along the axis (t) and across it (u, v), in one product
+        basis = np.stack([fit_dir, e1, e2], axis=1)
+        tuv = box.points_mm @ basis
+        origin = fit_point @ basis
+        t, u, v = (tuv[:, k] - origin[k] for k in range(3))
         sin_n = float(np.sqrt(max(0.0, 1.0 - float(normal @ fit_dir) ** 2)))
         half_u = a_in + (through - a_in) * sin_n if through > a_in else a_in
         half_v = a_in

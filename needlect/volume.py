@@ -226,6 +226,23 @@ class CTVolume:
         )
         return out.reshape(v.shape)
 
+    def voxel_grid_to_patient(self, lo: ArrayLike, hi: ArrayLike) -> FloatArray:
+        """LPS mm of every voxel of the block ``lo..hi`` (inclusive ``(slice, row, col)``
+        indices), ``(M, 3)`` in raster order: :meth:`voxel_to_patient` of that grid, built by
+        broadcasting (a block around a needle has a million voxels)."""
+        k0, r0, c0 = (int(v) for v in np.asarray(lo).reshape(3))
+        k1, r1, c1 = (int(v) for v in np.asarray(hi).reshape(3))
+        sr, sc = self.pixel_spacing_mm
+        rows = np.arange(r0, r1 + 1, dtype=np.float64) * sr
+        cols = np.arange(c0, c1 + 1, dtype=np.float64) * sc
+        origins = self._origin_at(np.arange(k0, k1 + 1, dtype=np.float64))
+        out = (
+            origins[:, None, None, :]
+            + rows[None, :, None, None] * self.row_axis
+            + cols[None, None, :, None] * self.col_axis
+        )
+        return out.reshape(-1, 3)
+
     def patient_to_voxel(self, xyz: ArrayLike) -> FloatArray:
         """Map ``(..., 3)`` LPS mm points to fractional voxel coordinates ``(slice, row, col)``."""
         p = np.asarray(xyz, dtype=np.float64)

@@ -283,6 +283,34 @@ def test_robust_peak_is_the_exact_kth_largest() -> None:
         assert _robust_peak(a) == float(np.sort(flat)[flat.size - k])
 
 
+def test_bright_voxels_and_noise_sigma_are_the_plain_numpy_ones() -> None:
+    """The shortcuts of the candidate search (rows whose maximum reaches the floor, whole-number
+    comparisons and medians for an int16 excess) select and estimate exactly what the plain
+    numpy expressions do."""
+    from needlect.detect import Bright, _noise_sigma
+
+    rng = np.random.default_rng(13)
+    for dtype in (np.int16, np.float32):
+        a = rng.normal(0.0, 40.0, (5, 37, 41)).round().astype(dtype)
+        a[2, 10:30, 20] = 3000  # a needle
+        a[0, 0, :] = -32768 if dtype == np.int16 else -1e4  # extremes do not overflow
+        a[4, 36, :] = 32767 if dtype == np.int16 else 1e4
+        for floor in (100.0, 100.5, 2999.9, 40000.0):
+            row_max = a.reshape(-1, a.shape[-1]).max(axis=1)
+            for b in (Bright.of(a, floor), Bright.of(a, floor, row_max)):
+                want = np.flatnonzero(a.reshape(-1).astype(np.float64) >= floor)
+                np.testing.assert_array_equal(b.flat, want)
+                np.testing.assert_array_equal(b.excess, a.reshape(-1)[want])
+                got = b.voxels_at_least(floor + 7.3)
+                keep = a.reshape(-1)[want].astype(np.float64) >= floor + 7.3
+                np.testing.assert_array_equal(
+                    got, np.stack(np.unravel_index(want[keep], a.shape), axis=1)
+                )
+        d = np.diff(a[::1, ::2, :].astype(np.float64), axis=2).reshape(-1)
+        mad = float(np.median(np.abs(d - np.median(d))))
+        assert _noise_sigma(a) == pytest.approx(1.4826 * mad / np.sqrt(2.0), rel=1e-12)
+
+
 def test_planar_background_matches_per_section_least_squares() -> None:
     from needlect.detect import _planar_background
 

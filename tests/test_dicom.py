@@ -259,6 +259,13 @@ def test_gantry_tilt(tmp_path: Path, tilt: float) -> None:
     # a voxel maps to the same patient point as in the truth
     ijk = np.array([[3.0, 10.0, 17.0], [5.0, 31.0, 0.0]])
     np.testing.assert_allclose(vol.voxel_to_patient(ijk), truth.voxel_to_patient(ijk), atol=1e-4)
+    # a block of voxels (the detector's box around the needle) maps as voxel by voxel does,
+    # the last slice included
+    lo, hi = np.array([2, 5, 7]), np.array([5, 9, 12])
+    grid = np.stack(np.meshgrid(*map(np.arange, lo, hi + 1), indexing="ij"), -1).reshape(-1, 3)
+    np.testing.assert_allclose(
+        vol.voxel_grid_to_patient(lo, hi), vol.voxel_to_patient(grid.astype(float)), atol=1e-9
+    )
 
 
 def test_gap_is_reported_with_its_size(tmp_path: Path) -> None:
