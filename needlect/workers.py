@@ -82,6 +82,7 @@ def _import_worker_modules() -> None:
     (:mod:`needlect.dicomraw`), and a worker that meets another kind imports it then."""
     import cc3d  # noqa: F401
     import cv2  # noqa: F401
+    import numpy.ma  # noqa: F401  (numpy imports it on the first np.median: 35 ms)
     import xxhash  # noqa: F401
 
 
