@@ -26,6 +26,7 @@ caller treats as "read it through pydicom" too.
 
 from __future__ import annotations
 
+import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,12 +128,16 @@ class _Reader:
 
     def __init__(self, fp: Any) -> None:
         self.fp = fp
+        self.size = os.fstat(fp.fileno()).st_size
         self.buf = fp.read(_CHUNK)
 
     def need(self, end: int) -> None:
-        """Make sure bytes up to ``end`` are read; NotPlain if the file is shorter."""
+        """Make sure bytes up to ``end`` are read; NotPlain if the file is shorter (checked
+        first: a hostile length must not make a read allocate gigabytes)."""
+        if end > self.size:
+            raise NotPlain("file ends inside the header")
         while len(self.buf) < end:
-            more = self.fp.read(max(_CHUNK, end - len(self.buf)))
+            more = self.fp.read(min(max(_CHUNK, end - len(self.buf)), self.size - len(self.buf)))
             if not more:
                 raise NotPlain("file ends inside the header")
             self.buf += more

@@ -586,3 +586,32 @@ def test_raw_header_reader_skips_large_private_data_and_nested_sequences(
         assert _read_header(str(f)) == _read_header(str(f), raw=False)
     vol = load_series(_only(tmp_path / "s"))
     _assert_matches(vol, truth)
+
+
+def test_raw_header_reader_never_reads_more_than_the_file(tmp_path: Path) -> None:
+    """An element that claims gigabytes (a hostile or corrupt length) is not read into memory:
+    the raw reader sees that the file is shorter and leaves the file to pydicom."""
+    import tracemalloc
+
+    from needlect.dicomraw import read_raw_header
+
+    files = write_ct_series(truth_volume(n=2, rows=8, cols=8), tmp_path / "s", DicomWriteOptions())
+    data = bytearray(files[0].read_bytes())
+    pos = data.find(b"\x20\x00\x32\x00DS")  # ImagePositionPatient, explicit VR
+    assert pos > 0
+    data[pos + 6 : pos + 8] = b"\xff\xff"  # claims 65535 bytes
+    bad = tmp_path / "long.dcm"
+    bad.write_bytes(bytes(data))
+    assert read_raw_header(bad) is None
+    sq = bytearray(files[0].read_bytes())
+    at = sq.find(b"\x28\x00\x30\x00DS")  # PixelSpacing -> an OB of 0xFFFFFFF0 bytes
+    sq[at + 4 : at + 12] = b"OB\x00\x00\xf0\xff\xff\xff"
+    huge = tmp_path / "huge.dcm"
+    huge.write_bytes(bytes(sq))
+    tracemalloc.start()
+    try:
+        assert read_raw_header(huge) is None
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 * 2**20, peak
