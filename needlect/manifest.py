@@ -411,17 +411,17 @@ def load_study(folder: str | Path) -> Study:
 
 
 @functools.lru_cache(maxsize=1 << 16)
-def _resolved(file: str) -> Path:
+def _resolved(file: str) -> str:
     # every scan of a study tests every series' files: resolve each file once, not per scan
-    return Path(file).resolve()
+    return str(Path(file).resolve())
 
 
 def _under(folder: Path, file: str) -> bool:
-    try:
-        _resolved(file).relative_to(folder)
-    except ValueError:
-        return False
-    return True
+    """Whether ``file`` (resolved) lies in the resolved ``folder``: ``relative_to`` on strings
+    (pathlib's costs a tenth of a second on a study of 440 files)."""
+    top = str(folder)
+    path = _resolved(file)
+    return path == top or path.startswith(top if top.endswith(os.sep) else top + os.sep)
 
 
 def resolve_scan(
