@@ -32,6 +32,7 @@ import csv
 import functools
 import io
 import os
+import signal
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -480,7 +481,15 @@ _WORKER_PRELOAD = ("needlect.batch", "needlect.pipeline", "needlect.detect", "ne
 
 def _worker_init() -> None:
     """One thread per worker process: the workers already fill the cores, and OpenCV's own
-    thread pool (the detector's per-slice morphology) would oversubscribe them."""
+    thread pool (the detector's per-slice morphology) would oversubscribe them.
+
+    Ctrl-C is the parent's: a terminal sends SIGINT to the whole job, workers included, and a
+    worker interrupted between a study's result and its batch state (or idle, waiting for work,
+    where multiprocessing prints the interrupt's traceback) would leave a result the next run
+    does not recognise as done.  The workers ignore it; the parent cancels the studies not
+    started and waits for the ones being measured, which finish and are recorded whole.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     single_threaded_opencv()
 
 

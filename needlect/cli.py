@@ -726,7 +726,7 @@ exit codes:
   1    some study hit an unexpected error (a bug: please report it)
   2    some study is invalid input (and none hit an unexpected error)
   3    some study's measurement failed (and every other study succeeded)
-  130  interrupted (finished studies keep their results; rerun to continue)
+  130  interrupted (studies being measured finish and keep their results; rerun to continue)
 """
 
 
