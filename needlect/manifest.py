@@ -411,8 +411,9 @@ def load_study(folder: str | Path) -> Study:
 
 
 @functools.lru_cache(maxsize=1 << 16)
-def _resolved(file: str) -> str:
-    # every scan of a study tests every series' files: resolve each file once, not per scan
+def resolved_path(file: str) -> str:
+    """``str(Path(file).resolve())``, once per file and process: every scan of a study tests
+    every series' files, and the provenance keys them relative to the study again."""
     return str(Path(file).resolve())
 
 
@@ -420,7 +421,7 @@ def _under(folder: Path, file: str) -> bool:
     """Whether ``file`` (resolved) lies in the resolved ``folder``: ``relative_to`` on strings
     (pathlib's costs a tenth of a second on a study of 440 files)."""
     top = str(folder)
-    path = _resolved(file)
+    path = resolved_path(file)
     return path == top or path.startswith(top if top.endswith(os.sep) else top + os.sep)
 
 

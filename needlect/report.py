@@ -205,13 +205,19 @@ def provenance(
     relative to ``root`` when given; ``known_digests`` holds digests already taken, by path,
     when the files were read).
     """
-    base = Path(root).resolve() if root is not None else None
+    from needlect.manifest import resolved_path  # cached: the scans' files were resolved
+
+    prefix = None
+    if root is not None:
+        base = resolved_path(str(root))
+        prefix = base if base.endswith(os.sep) else base + os.sep
     files: dict[str, str] = {}
     for f in sorted({str(Path(p)) for p in input_files}):
         key = f
-        if base is not None:
-            with contextlib.suppress(ValueError):
-                key = Path(f).resolve().relative_to(base).as_posix()
+        if prefix is not None:
+            full = resolved_path(f)
+            if full.startswith(prefix):  # relative to the root, '/'-separated
+                key = Path(full[len(prefix) :]).as_posix()
         known = known_digests.get(f) if known_digests is not None else None
         files[key] = known if known is not None else digest_file(f)
     return {
