@@ -1012,9 +1012,11 @@ def _read_native(h: SliceHeader) -> NDArray[Any] | None:
     explicit, order = _NATIVE_SYNTAXES[h.transfer_syntax]
     dtype = _native_dtype(h, order)
     frame_bytes = h.rows * h.columns * dtype.itemsize
-    with Path(h.file).open("rb") as fp:
+    # unbuffered: one read of the frame straight from the file (a buffered reader filled its
+    # buffer for the 12 header bytes and then copied; 40 % of reading a slice)
+    with Path(h.file).open("rb", buffering=0) as fp:
         fp.seek(h.pixel_offset)
-        head = fp.read(12)
+        head = _read_exact(fp, 12)
         if len(head) < 8 or head[:4] != (_PIXEL_TAG_BE if order == ">" else _PIXEL_TAG_LE):
             raise _BadSlice("Pixel Data element not where the header was (file changed?)")
         if explicit and head[4:6] in (b"OB", b"OW"):
@@ -1037,7 +1039,7 @@ def _read_native(h: SliceHeader) -> NDArray[Any] | None:
             )
         frame = h.frame or 0
         fp.seek(start + frame * frame_bytes)
-        buf = fp.read(frame_bytes)
+        buf = _read_exact(fp, frame_bytes)
     if len(buf) < frame_bytes:
         raise _BadSlice(
             f"file is truncated: {len(buf)} of {frame_bytes} pixel bytes of "
@@ -1045,6 +1047,22 @@ def _read_native(h: SliceHeader) -> NDArray[Any] | None:
         )
     raw = np.frombuffer(buf, dtype=dtype).reshape(h.rows, h.columns)
     return _mask_bits(raw.astype(dtype.newbyteorder("="), copy=False), h)
+
+
+def _read_exact(fp: Any, n: int) -> bytes:
+    """``n`` bytes from an unbuffered file, fewer only at its end (a raw read may be short)."""
+    data = fp.read(n)
+    if len(data) == n or not data:
+        return bytes(data)
+    parts = [data]
+    got = len(data)
+    while got < n:
+        more = fp.read(n - got)
+        if not more:
+            break
+        parts.append(more)
+        got += len(more)
+    return b"".join(parts)
 
 
 def _mask_bits(raw: NDArray[Any], h: SliceHeader) -> NDArray[Any]:
