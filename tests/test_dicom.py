@@ -615,3 +615,30 @@ def test_raw_header_reader_never_reads_more_than_the_file(tmp_path: Path) -> Non
     finally:
         tracemalloc.stop()
     assert peak < 4 * 2**20, peak
+
+
+@pytest.mark.parametrize("implicit", [False, True], ids=["explicit", "implicit"])
+def test_raw_header_reader_reads_signed_padding_as_pydicom(tmp_path: Path, implicit: bool) -> None:
+    """PixelPaddingValue is US or SS by the PixelRepresentation (implicit VR does not say which):
+    a negative padding of signed pixels is read the same way without pydicom, and masked."""
+    from pydicom.uid import ImplicitVRLittleEndian
+
+    from needlect.dicom import _read_header
+    from needlect.dicomraw import read_raw_header
+
+    truth = truth_volume(n=3, rows=32, cols=32)
+    files = write_ct_series(truth, tmp_path / "s", DicomWriteOptions(pixel_padding_value=-2000))
+    for f in files:
+        if implicit:
+            ds = dcmread(f)
+            ds.file_meta.TransferSyntaxUID = ImplicitVRLittleEndian
+            ds.save_as(f, implicit_vr=True, little_endian=True)
+        assert read_raw_header(f) is not None
+        got, want = _read_header(str(f)), _read_header(str(f), raw=False)
+        assert got == want
+        assert got.slices[0].pixel_representation == 1
+        assert got.slices[0].padding_value == -2000
+    vol = load_series(_only(tmp_path / "s"))
+    r = (np.arange(32) - 15.5)[:, None]
+    c = (np.arange(32) - 15.5)[None, :]
+    assert np.all(vol.hu[:, r * r + c * c > 16.0**2] == -1024.0)
