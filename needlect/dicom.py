@@ -30,7 +30,7 @@ from __future__ import annotations
 import os
 import warnings
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -1005,8 +1005,32 @@ def _native_dtype(h: SliceHeader, order: str) -> np.dtype[Any]:
     return np.dtype(f"{order}{kind}{h.bits_allocated // 8}")
 
 
-def _read_native(h: SliceHeader) -> NDArray[Any] | None:
-    """Read uncompressed pixels straight from the file; None when not applicable."""
+class _WholeFile:
+    """A file read whole into memory (to be hashed as well), read like the file itself."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+        self.pos = 0
+
+    def seek(self, pos: int) -> None:
+        self.pos = pos
+
+    def read(self, n: int) -> bytes:
+        out = self.data[self.pos : self.pos + n]
+        self.pos += len(out)
+        return out
+
+
+def _read_native(
+    h: SliceHeader,
+    digest: Callable[[bytes], str] | None = None,
+    digests: dict[str, str] | None = None,
+) -> NDArray[Any] | None:
+    """Read uncompressed pixels straight from the file; None when not applicable.
+
+    With ``digest`` (and ``digests`` to record into), a single-frame file is read whole and its
+    digest recorded: the provenance then describes exactly the bytes measured, read once.
+    """
     if h.pixel_offset is None or h.transfer_syntax not in _NATIVE_SYNTAXES:
         return None
     explicit, order = _NATIVE_SYNTAXES[h.transfer_syntax]
@@ -1014,7 +1038,12 @@ def _read_native(h: SliceHeader) -> NDArray[Any] | None:
     frame_bytes = h.rows * h.columns * dtype.itemsize
     # unbuffered: one read of the frame straight from the file (a buffered reader filled its
     # buffer for the 12 header bytes and then copied; 40 % of reading a slice)
-    with Path(h.file).open("rb", buffering=0) as fp:
+    with Path(h.file).open("rb", buffering=0) as raw_fp:
+        fp: Any = raw_fp
+        if digest is not None and digests is not None and h.n_frames == 1:
+            whole = _read_exact(raw_fp, os.fstat(raw_fp.fileno()).st_size)
+            digests[h.file] = digest(whole)
+            fp = _WholeFile(whole)
         fp.seek(h.pixel_offset)
         head = _read_exact(fp, 12)
         if len(head) < 8 or head[:4] != (_PIXEL_TAG_BE if order == ">" else _PIXEL_TAG_LE):
@@ -1155,11 +1184,21 @@ def _as_stored(value: int, dtype: np.dtype[Any], bits: int) -> int:
     return int(pattern.view(np.dtype(f"{dtype.kind}{bits // 8}")))
 
 
-def load_series(info: SeriesInfo) -> CTVolume:
+def load_series(
+    info: SeriesInfo,
+    *,
+    digest: Callable[[bytes], str] | None = None,
+    digests: dict[str, str] | None = None,
+) -> CTVolume:
     """Decode the pixels of one series into a float32 HU :class:`CTVolume`.
 
     Slices whose pixels cannot be read (truncated, corrupt, pixel data shorter than the header
     says) are dropped with a warning naming the file; the gap they leave is reported.
+
+    With ``digest`` (a function of a file's whole content, e.g.
+    :func:`needlect.report.digest_bytes`) the uncompressed single-frame files are read whole
+    once, and their digests recorded into ``digests`` by path (other files are not recorded:
+    hash them apart).
 
     Raises
     ------
@@ -1185,7 +1224,7 @@ def load_series(info: SeriesInfo) -> CTVolume:
     for i, h in enumerate(headers):
         try:
             try:
-                raw = _read_native(h)
+                raw = _read_native(h, digest, digests)
             except OSError as exc:
                 raise _BadSlice(f"cannot read ({exc.strerror or exc})") from exc
             if raw is None:

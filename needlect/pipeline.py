@@ -24,7 +24,7 @@ from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import DicomError, FitError, MeasurementError
 from needlect.manifest import ResolvedScan, Scan, Study, load_study, resolve_scans
-from needlect.report import digest_file
+from needlect.report import digest_bytes, digest_file
 from needlect.volume import CTVolume
 
 Method = Literal["subslice", "paper"]
@@ -182,7 +182,7 @@ def _ideal_direction(study: Study, scan: Scan) -> tuple[float, float, float] | N
 
 
 def measure_scan(
-    study: Study, resolved: ResolvedScan, loader: Callable[[Any], CTVolume]
+    study: Study, resolved: ResolvedScan, loader: Callable[..., CTVolume]
 ) -> tuple[ScanResult, CTVolume | None]:
     """Load one scan's series and measure its needle; a failed measurement is a result."""
     scan = resolved.scan
@@ -194,9 +194,10 @@ def measure_scan(
             f"{getattr(resolved.series, 'series_uid', '?')}, which has a single slice "
             f"({files[0]}): measuring a needle needs a stack of slices"
         )
-    volume = loader(resolved.series)
+    read: dict[str, str] = {}  # the digests of the files the loader read whole
+    volume = loader(resolved.series, digest=digest_bytes, digests=read)
     warnings = tuple(volume.warnings)
-    digests = tuple((f, digest_file(f)) for f in sorted(set(files)))
+    digests = tuple((f, read.get(f) or digest_file(f)) for f in sorted(set(files)))
     try:
         m = measure_needle(volume, ideal_direction=np.asarray(ideal) if ideal is not None else None)
     except MeasurementError as exc:

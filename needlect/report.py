@@ -168,6 +168,14 @@ INPUT_DIGEST_KEY = "input_xxh3_128"
 LEGACY_INPUT_DIGEST_KEY = "input_sha256"
 
 
+def digest_bytes(data: bytes) -> str:
+    """The input digest (:data:`INPUT_DIGEST`) of a file's whole content already in memory:
+    equal to :func:`digest_file` of that file (tested)."""
+    import xxhash
+
+    return str(xxhash.xxh3_128(data).hexdigest())
+
+
 def digest_file(path: str | Path, algorithm: str = INPUT_DIGEST, chunk: int = 1 << 20) -> str:
     """Hex content digest of a file (read-only): ``xxh3_128`` (the input files' provenance) or
     ``sha256``.

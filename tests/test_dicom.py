@@ -642,3 +642,27 @@ def test_raw_header_reader_reads_signed_padding_as_pydicom(tmp_path: Path, impli
     r = (np.arange(32) - 15.5)[:, None]
     c = (np.arange(32) - 15.5)[None, :]
     assert np.all(vol.hu[:, r * r + c * c > 16.0**2] == -1024.0)
+
+
+def test_load_series_records_the_digest_of_each_file_it_reads_whole(tmp_path: Path) -> None:
+    """With a digest function, the uncompressed single-frame files are read once, whole, and
+    their digests are those of the files on disk; a compressed file is left to be hashed apart;
+    the volume is the same either way."""
+    import xxhash
+
+    from needlect.report import digest_bytes
+
+    truth = truth_volume(n=3, rows=16, cols=20)
+    plain = write_ct_series(truth, tmp_path / "plain", DicomWriteOptions())
+    rle = write_ct_series(
+        truth, tmp_path / "rle", DicomWriteOptions(transfer_syntax=RLE_LOSSLESS, series_number=2)
+    )
+    for files, recorded in ((plain, True), (rle, False)):
+        info = _only(files[0].parent)
+        got: dict[str, str] = {}
+        vol = load_series(info, digest=digest_bytes, digests=got)
+        if recorded:
+            assert got == {str(f): xxhash.xxh3_128_hexdigest(f.read_bytes()) for f in files}
+        else:
+            assert got == {}
+        np.testing.assert_array_equal(vol.hu, load_series(info).hu)
