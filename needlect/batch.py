@@ -33,10 +33,12 @@ import functools
 import io
 import os
 import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
@@ -516,12 +518,38 @@ def _iter_local(jobs: Sequence[StudyJob], n_jobs: int) -> Iterator[tuple[int, St
             pool.submit(run_study, job): i for i, job in enumerate(jobs)
         }
         try:
-            for fut in as_completed(futures):
-                yield futures[fut], _outcome_of(fut, jobs[futures[fut]])
+            with _sigint_as_flag() as interrupted:
+                pending = set(futures)
+                while pending:
+                    done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                    for fut in sorted(done, key=futures.__getitem__):
+                        yield futures[fut], _outcome_of(fut, jobs[futures[fut]])
+                    if interrupted():
+                        raise KeyboardInterrupt
         except BaseException:
             for fut in futures:
                 fut.cancel()
             raise
+
+
+@contextmanager
+def _sigint_as_flag() -> Iterator[Callable[[], bool]]:
+    """While waiting for the workers, Ctrl-C only sets a flag that the loop checks.
+
+    A KeyboardInterrupt raised at an arbitrary point of a ``Condition.wait`` (what waiting for
+    futures does) can leave the condition's lock released twice, and the batch then dies with
+    "RuntimeError: release unlocked lock" instead of stopping cleanly.  Outside the main thread
+    (where no signal handler can be set) the interrupt is left as it is.
+    """
+    hits: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: hits.append(signum))
+    try:
+        yield lambda: bool(hits)
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _outcome_of(fut: Any, job: StudyJob) -> StudyOutcome:

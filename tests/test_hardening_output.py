@@ -168,19 +168,19 @@ _SIGNAL_SELF = textwrap.dedent(
         n = int(when[4:])
         real = dicom.load_series
 
-        def load_series(info):
+        def load_series(info, **kw):
             if info.series_number == n:
                 os.kill(main_pid, sig)
-            return real(info)
+            return real(info, **kw)
 
         dicom.load_series = load_series
     elif when == "worker":
         real = dicom.load_series
 
-        def load_series(info):
+        def load_series(info, **kw):
             if os.getpid() != main_pid and info.series_number == 2:
                 os.kill(os.getpid(), sig)
-            return real(info)
+            return real(info, **kw)
 
         dicom.load_series = load_series
     else:
