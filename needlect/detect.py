@@ -197,10 +197,10 @@ def _noise_sigma(hu: ExcessArray) -> float:
     if d.size == 0:
         return 0.0
     if d.dtype.kind in "iu":
-        # the same median as numpy's, from a histogram (whole numbers): twice the values, so
-        # that a median halfway between two whole numbers stays whole
+        # the same medians as numpy's, counted (whole numbers): |2d - 2 median| is twice the
+        # absolute deviation and whole, and its doubled median is four times the MAD
         med2 = _median_twice(d)
-        mad = 0.5 * _median_twice(np.abs(2 * d - med2)) / 2.0
+        mad = _median_twice(np.abs(2 * d - med2)) / 4.0
     else:
         mad = float(np.median(np.abs(d - np.median(d))))
     return 1.4826 * mad / np.sqrt(2.0)

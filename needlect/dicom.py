@@ -27,6 +27,7 @@ allocated.
 
 from __future__ import annotations
 
+import io
 import os
 import warnings
 from collections import Counter
@@ -1005,22 +1006,6 @@ def _native_dtype(h: SliceHeader, order: str) -> np.dtype[Any]:
     return np.dtype(f"{order}{kind}{h.bits_allocated // 8}")
 
 
-class _WholeFile:
-    """A file read whole into memory (to be hashed as well), read like the file itself."""
-
-    def __init__(self, data: bytes) -> None:
-        self.data = data
-        self.pos = 0
-
-    def seek(self, pos: int) -> None:
-        self.pos = pos
-
-    def read(self, n: int) -> bytes:
-        out = self.data[self.pos : self.pos + n]
-        self.pos += len(out)
-        return out
-
-
 def _read_native(
     h: SliceHeader,
     digest: Callable[[bytes], str] | None = None,
@@ -1043,7 +1028,7 @@ def _read_native(
         if digest is not None and digests is not None and h.n_frames == 1:
             whole = _read_exact(raw_fp, os.fstat(raw_fp.fileno()).st_size)
             digests[h.file] = digest(whole)
-            fp = _WholeFile(whole)
+            fp = io.BytesIO(whole)  # read on from memory, as from the file
         fp.seek(h.pixel_offset)
         head = _read_exact(fp, 12)
         if len(head) < 8 or head[:4] != (_PIXEL_TAG_BE if order == ">" else _PIXEL_TAG_LE):

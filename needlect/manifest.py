@@ -417,12 +417,20 @@ def resolved_path(file: str) -> str:
     return str(Path(file).resolve())
 
 
-def _under(folder: Path, file: str) -> bool:
-    """Whether ``file`` (resolved) lies in the resolved ``folder``: ``relative_to`` on strings
-    (pathlib's costs a tenth of a second on a study of 440 files)."""
-    top = str(folder)
+def path_within(file: str, folder: str | Path) -> str | None:
+    """``file`` (resolved) relative to the resolved ``folder``, '/'-separated ("" for the folder
+    itself), or None when it lies outside: ``relative_to`` on cached strings (pathlib's costs a
+    tenth of a second on a study of 440 files)."""
+    top = resolved_path(str(folder))
     path = resolved_path(file)
-    return path == top or path.startswith(top if top.endswith(os.sep) else top + os.sep)
+    if path == top:
+        return ""
+    prefix = top if top.endswith(os.sep) else top + os.sep
+    return Path(path[len(prefix) :]).as_posix() if path.startswith(prefix) else None
+
+
+def _under(folder: Path, file: str) -> bool:
+    return path_within(file, folder) is not None
 
 
 def resolve_scan(

@@ -213,19 +213,11 @@ def provenance(
     relative to ``root`` when given; ``known_digests`` holds digests already taken, by path,
     when the files were read).
     """
-    from needlect.manifest import resolved_path  # cached: the scans' files were resolved
+    from needlect.manifest import path_within  # cached: the scans' files were resolved
 
-    prefix = None
-    if root is not None:
-        base = resolved_path(str(root))
-        prefix = base if base.endswith(os.sep) else base + os.sep
     files: dict[str, str] = {}
     for f in sorted({str(Path(p)) for p in input_files}):
-        key = f
-        if prefix is not None:
-            full = resolved_path(f)
-            if full.startswith(prefix):  # relative to the root, '/'-separated
-                key = Path(full[len(prefix) :]).as_posix()
+        key = (path_within(f, root) if root is not None else None) or f
         known = known_digests.get(f) if known_digests is not None else None
         files[key] = known if known is not None else digest_file(f)
     return {
