@@ -27,6 +27,7 @@ allocated.
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 import warnings
@@ -1144,22 +1145,52 @@ def _read_pydicom(h: SliceHeader, cache: dict[str, NDArray[Any]]) -> NDArray[Any
     return arr
 
 
+# stored pixel types OpenCV computes on (in the machine's byte order)
+_CV2_DTYPES = frozenset(np.dtype(t) for t in (np.uint8, np.int8, np.uint16, np.int16, np.int32))
+
+
 def _to_hu(raw: NDArray[Any], h: SliceHeader, out: NDArray[np.float32]) -> None:
-    """Mask padding to air and apply the rescale into ``out`` (float32)."""
-    np.multiply(raw, np.float32(h.rescale_slope), out=out, dtype=np.float32, casting="unsafe")
-    out += np.float32(h.rescale_intercept)
+    """Mask padding to air and apply the rescale into ``out`` (float32).
+
+    Common pixel types go through OpenCV, in one pass, three times faster than numpy's multiply
+    and add: the same HU for whole-number rescales, and within float32 rounding of the exact
+    value otherwise, as numpy's (tests/test_dicom.py)."""
+    fast = raw.dtype in _CV2_DTYPES and raw.ndim == 2 and raw.flags.c_contiguous
+    slope, intercept = float(h.rescale_slope), float(h.rescale_intercept)
+    if fast:
+        import cv2
+
+        cv2.addWeighted(raw, slope, raw, 0.0, intercept, dst=out, dtype=cv2.CV_32F)
+    else:
+        np.multiply(raw, np.float32(slope), out=out, dtype=np.float32, casting="unsafe")
+        out += np.float32(intercept)
     if h.padding_value is not None:
         # compare in the stored type: PixelPaddingValue's VR (US/SS) may disagree with the
         # PixelRepresentation, so reinterpret its bit pattern in the pixel dtype
         bits = raw.dtype.itemsize * 8
         pad = _as_stored(h.padding_value, raw.dtype, bits)
         if h.padding_limit is None:
+            if fast:
+                import cv2
+
+                # (OpenCV takes a number for a scalar; its stubs only know arrays)
+                is_pad = cv2.compare(raw, pad, cv2.CMP_EQ)  # type: ignore[call-overload]
+                cv2.copyTo(_air_image(out.shape), is_pad, out)
+                return
             mask = raw == pad
         else:
             lim = _as_stored(h.padding_limit, raw.dtype, bits)
             lo, hi = min(pad, lim), max(pad, lim)
             mask = (raw >= lo) & (raw <= hi)
         out[mask] = np.float32(_AIR_HU)
+
+
+@functools.lru_cache(maxsize=4)
+def _air_image(shape: tuple[int, ...]) -> NDArray[np.float32]:
+    """A slice of air, the source padding voxels are copied from."""
+    air = np.full(shape, _AIR_HU, dtype=np.float32)
+    air.flags.writeable = False
+    return air
 
 
 def _as_stored(value: int, dtype: np.dtype[Any], bits: int) -> int:

@@ -20,6 +20,7 @@ matrix is only a least-squares summary; :meth:`CTVolume.voxel_to_patient` and
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -36,6 +37,12 @@ class SeriesIdentity:
     frame_of_reference_uid: str | None = None
     folder: str = ""
     description: str = ""
+
+
+def _read_only(a: FloatArray) -> FloatArray:
+    """``a``, made read-only: a cached geometry property hands out the same array every time."""
+    a.flags.writeable = False
+    return a
 
 
 def _unit(v: FloatArray) -> FloatArray:
@@ -126,6 +133,7 @@ class CTVolume:
         object.__setattr__(self, "source_files", tuple(self.source_files))
 
     # ------------------------------------------------------------------ geometry
+    # (the volume is immutable, so the derived geometry is computed once, on first use)
     @property
     def shape(self) -> tuple[int, int, int]:
         s, r, c = self.hu.shape
@@ -135,17 +143,17 @@ class CTVolume:
     def n_slices(self) -> int:
         return self.shape[0]
 
-    @property
+    @cached_property
     def slice_normal(self) -> FloatArray:
         """Unit normal of the slice planes: DICOM row cosine x column cosine (``col x row``)."""
-        return _unit(np.cross(self.col_axis, self.row_axis))
+        return _read_only(_unit(np.cross(self.col_axis, self.row_axis)))
 
-    @property
+    @cached_property
     def slice_positions_mm(self) -> FloatArray:
         """ImagePositionPatient of each slice projected on the slice normal (ascending)."""
-        return np.asarray(self.slice_origins_mm @ self.slice_normal, dtype=np.float64)
+        return _read_only(np.asarray(self.slice_origins_mm @ self.slice_normal, dtype=np.float64))
 
-    @property
+    @cached_property
     def slice_spacing_mm(self) -> float:
         """Median distance between neighbouring slices along the normal (0 for one slice)."""
         pos = self.slice_positions_mm
@@ -153,7 +161,7 @@ class CTVolume:
             return 0.0
         return float(np.median(np.diff(pos)))
 
-    @property
+    @cached_property
     def uniform_spacing(self) -> bool:
         """True when every slice step matches the median within 1 % (and 0.01 mm)."""
         pos = self.slice_positions_mm
@@ -163,15 +171,15 @@ class CTVolume:
         tol = max(0.01, 0.01 * abs(self.slice_spacing_mm))
         return bool(np.all(np.abs(steps - self.slice_spacing_mm) <= tol))
 
-    @property
+    @cached_property
     def slice_step_mm(self) -> FloatArray:
         """Mean step in LPS mm from one slice origin to the next (includes any gantry shear)."""
         o = self.slice_origins_mm
         if o.shape[0] < 2:
-            return self.slice_normal * float(self.slice_thickness_mm or 1.0)
-        return np.asarray((o[-1] - o[0]) / (o.shape[0] - 1), dtype=np.float64)
+            return _read_only(self.slice_normal * float(self.slice_thickness_mm or 1.0))
+        return _read_only(np.asarray((o[-1] - o[0]) / (o.shape[0] - 1), dtype=np.float64))
 
-    @property
+    @cached_property
     def gantry_tilt_deg(self) -> float:
         """Angle between the slice step and the slice normal (0 for an ordinary axial stack)."""
         if self.n_slices < 2:
@@ -180,7 +188,7 @@ class CTVolume:
         cosang = float(np.clip(abs(step @ self.slice_normal), -1.0, 1.0))
         return float(np.degrees(np.arccos(cosang)))
 
-    @property
+    @cached_property
     def patient_from_voxel(self) -> FloatArray:
         """4x4 matrix taking homogeneous ``(slice, row, col, 1)`` to LPS mm.
 
@@ -201,7 +209,7 @@ class CTVolume:
         m[:3, 1] = self.row_axis * sr
         m[:3, 2] = self.col_axis * sc
         m[:3, 3] = origin
-        return m
+        return _read_only(m)
 
     def _origin_at(self, s: FloatArray) -> FloatArray:
         """Slice origin (LPS mm) at fractional slice indices ``s``, linear between slices."""

@@ -22,6 +22,8 @@ from needlect.cli import main
 from needlect.dicom import (
     MAX_PIXEL_BYTES_PER_FILE,
     SeriesInfo,
+    SliceHeader,
+    _to_hu,
     index_folder,
     load_series,
     load_volume,
@@ -666,3 +668,85 @@ def test_load_series_records_the_digest_of_each_file_it_reads_whole(tmp_path: Pa
         else:
             assert got == {}
         np.testing.assert_array_equal(vol.hu, load_series(info).hu)
+
+
+def _header(slope: float, intercept: float, padding: int | None, limit: int | None) -> SliceHeader:
+    return SliceHeader(
+        file="x.dcm",
+        frame=None,
+        position_mm=(0.0, 0.0, 0.0),
+        orientation=(1.0, 0.0, 0.0, 0.0, 1.0, 0.0),
+        rows=24,
+        columns=40,
+        pixel_spacing_mm=(1.0, 1.0),
+        slice_thickness_mm=1.0,
+        rescale_slope=slope,
+        rescale_intercept=intercept,
+        bits_allocated=16,
+        bits_stored=16,
+        pixel_representation=1,
+        n_frames=1,
+        padding_value=padding,
+        padding_limit=limit,
+        transfer_syntax="1.2.840.10008.1.2.1",
+        pixel_offset=0,
+        instance_number=None,
+    )
+
+
+@pytest.mark.parametrize("dtype", ["u1", "i1", "<u2", "<i2", "<i4", ">u2", ">i2", "<u4"])
+@pytest.mark.parametrize(
+    ("slope", "intercept"), [(1.0, -1024.0), (2.0, -8192.0), (0.37, -1024.3), (1e-3, 0.5)]
+)
+@pytest.mark.parametrize("padding", [False, True])
+def test_rescale_to_hu_is_exact_or_within_float32_rounding_in_every_pixel_type(
+    dtype: str, slope: float, intercept: float, padding: bool
+) -> None:
+    """The loader's rescale (OpenCV for the common pixel types, numpy for the others, e.g.
+    big-endian or 32-bit unsigned) against float64 arithmetic: exact for whole-number rescales,
+    within float32 rounding otherwise; padding voxels (a value, and a range) are air."""
+    rng = np.random.default_rng(7)
+    dt = np.dtype(dtype)
+    info = np.iinfo(dt)
+    raw = rng.integers(max(info.min, -30000), min(info.max, 60000), (24, 40)).astype(dt)
+    pad = lim = None
+    if padding:
+        pad = int(info.min) if info.min < 0 else int(info.max)
+        raw[:3] = pad
+        if dt.kind == "i":
+            lim = pad + 5
+            raw[3, :8] = pad + 5  # in the range
+            raw[3, 8:] = pad + 6  # not
+    exact = raw.astype(np.float64) * slope + intercept
+    for limit in [None, lim] if lim is not None else [None]:
+        out = np.empty(raw.shape, dtype=np.float32)
+        _to_hu(raw, _header(slope, intercept, pad, limit), out)
+        is_pad = np.zeros(raw.shape, dtype=bool)
+        if pad is not None:
+            is_pad = raw == pad if limit is None else (raw >= pad) & (raw <= limit)
+            assert np.all(out[is_pad] == -1024.0)
+        err = np.abs(out[~is_pad].astype(np.float64) - exact[~is_pad])
+        whole = np.abs(exact[~is_pad]) <= 2**24  # whole numbers float32 holds exactly
+        if float(slope).is_integer() and float(intercept).is_integer():
+            assert float(err[whole].max()) == 0.0
+        # float32 arithmetic: the slope, the product and the sum are each rounded, which costs
+        # up to two rounding steps of the largest term
+        terms = np.maximum(np.abs(raw.astype(np.float64) * slope), abs(intercept))
+        terms = np.maximum(terms, np.abs(exact))
+        step = np.spacing(terms[~is_pad].astype(np.float32)).astype(np.float64)
+        assert np.all(err <= 2.0 * step)
+
+
+def test_derived_geometry_is_shared_read_only_and_right() -> None:
+    """CTVolume computes its derived geometry once; the arrays it hands out cannot be changed
+    by a caller (they are the volume's), and they still describe the slices."""
+    vol = truth_volume(n=5, tilt_deg=20.0)
+    for name in ("slice_normal", "slice_positions_mm", "slice_step_mm", "patient_from_voxel"):
+        value = getattr(vol, name)
+        assert getattr(vol, name) is value
+        with pytest.raises(ValueError, match="read-only"):
+            value[...] = 0.0
+    ijk1 = np.stack([np.arange(5), np.zeros(5), np.zeros(5), np.ones(5)], axis=1)
+    np.testing.assert_allclose((vol.patient_from_voxel @ ijk1.T).T[:, :3], vol.slice_origins_mm)
+    assert vol.gantry_tilt_deg == pytest.approx(20.0)
+    assert vol.uniform_spacing
