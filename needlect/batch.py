@@ -52,7 +52,7 @@ from needlect.errors import (
     NeedlectError,
 )
 from needlect.manifest import MANIFEST_NAME
-from needlect.workers import default_workers, single_threaded_opencv
+from needlect.workers import default_workers, reuse_freed_memory, single_threaded_opencv
 
 DEFAULT_OUT_NAME = "needlect-batch"
 STATE_NAME = "batch-state.json"
@@ -493,6 +493,7 @@ def _worker_init() -> None:
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     single_threaded_opencv()
+    reuse_freed_memory()
 
 
 def _iter_local(jobs: Sequence[StudyJob], n_jobs: int) -> Iterator[tuple[int, StudyOutcome]]:

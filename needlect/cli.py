@@ -885,6 +885,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if runner is None:
         parser.print_help(sys.stderr)
         return EXIT_INVALID_INPUT
+    from needlect.workers import reuse_freed_memory
+
+    reuse_freed_memory()  # one volume after another: reuse their pages (see the function)
     try:
         return runner(args)
     except NeedlectError as exc:

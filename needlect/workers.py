@@ -57,23 +57,43 @@ def study_pool(workers: int) -> Iterator[Executor | None]:
         yield None
         return
     _import_worker_modules()
-    pool = ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=multiprocessing.get_context("fork"),
-        initializer=_init_worker,
-        initargs=(os.getpid(),),
-    )
+    with _no_opencv_threads():
+        pool = ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=multiprocessing.get_context("fork"),
+            initializer=_init_worker,
+            initargs=(os.getpid(),),
+        )
+        try:
+            yield pool
+        except BrokenProcessPool as exc:
+            raise WorkerError(
+                "a worker process died while reading or measuring the scans (killed by a "
+                "signal, e.g. by the system when out of memory); nothing was written; rerun "
+                f"with --jobs 1 to measure in one process ({exc})"
+            ) from exc
+        finally:
+            # the results are in (or an error is on its way up): do not wait for queued work
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+@contextmanager
+def _no_opencv_threads() -> Iterator[None]:
+    """Stop OpenCV's thread pool in this process while workers may be forked from it.
+
+    OpenCV starts its own threads (not Python's: :func:`can_fork` cannot see them) the first
+    time a call here runs in parallel, e.g. a volume loaded or measured in this process before.
+    A fork copies the pool's state but not its threads, and the worker then waits forever for
+    them on its first OpenCV call.  One thread stops the pool; the previous number is restored
+    when the workers are gone (the pool forks them as work arrives, not all at the start)."""
+    import cv2
+
+    n = cv2.getNumThreads()
+    cv2.setNumThreads(1)
     try:
-        yield pool
-    except BrokenProcessPool as exc:
-        raise WorkerError(
-            "a worker process died while reading or measuring the scans (killed by a signal, "
-            f"e.g. by the system when out of memory); nothing was written; rerun with --jobs 1 "
-            f"to measure in one process ({exc})"
-        ) from exc
+        yield
     finally:
-        # the results are in (or an error is on its way up): do not wait for queued work
-        pool.shutdown(wait=True, cancel_futures=True)
+        cv2.setNumThreads(n)
 
 
 def _import_worker_modules() -> None:
@@ -107,6 +127,34 @@ def single_threaded_opencv() -> None:
     import cv2
 
     cv2.setNumThreads(1)
+
+
+def reuse_freed_memory() -> bool:
+    """Let this process reuse the memory of the arrays it frees instead of handing it back to
+    the system; True where that was set (glibc, i.e. Linux), False elsewhere (nothing changes).
+
+    glibc's malloc serves a block over its threshold (128 kB to 32 MB, adjusted as it goes) with
+    fresh pages from the kernel and unmaps them when the block is freed.  A calibration
+    allocates one volume after another (42 MB for 512x512x40 in float32, and the detector's
+    full-volume arrays), so every scan starts on untouched pages that the kernel must fault in
+    and zero: 14 ms for 42 MB on this machine, a tenth of a scan's time.  With the thresholds
+    raised to 1 GiB a freed volume stays in the heap and the next scan's volume reuses its
+    pages.  The peak memory is the same (one scan at a time); the process just keeps it until
+    it exits.  Set by needlect's own processes (the CLI and its workers), never on import.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        m_trim_threshold, m_mmap_threshold = -1, -3
+        limit = 1 << 30
+        return bool(libc.mallopt(m_mmap_threshold, limit) == 1) and bool(
+            libc.mallopt(m_trim_threshold, limit) == 1
+        )
+    except (OSError, AttributeError):  # not glibc (e.g. musl has no mallopt)
+        return False
 
 
 def _die_with_parent() -> bool:

@@ -87,3 +87,64 @@ def test_macos_measures_in_one_process(monkeypatch: pytest.MonkeyPatch) -> None:
     assert not workers.can_fork()
     with workers.study_pool(4) as pool:
         assert pool is None
+
+
+_REALLOCATE = """
+import resource, sys, numpy as np
+from needlect.workers import reuse_freed_memory
+if sys.argv[1] == "reuse":
+    assert reuse_freed_memory()
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+a = np.ones(48 << 20, np.uint8)  # a volume's worth, freed
+del a
+before = faults()
+b = np.ones(48 << 20, np.uint8)  # the next one
+del b
+print(faults() - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
+def test_a_freed_volume_is_reused_without_faulting_in_new_pages() -> None:
+    """After reuse_freed_memory the next volume-sized array lands on the freed one's pages (no
+    page faults), where by default it starts on fresh pages from the kernel (the control)."""
+
+    def faults(mode: str) -> int:
+        proc = subprocess.run(
+            [sys.executable, "-c", _REALLOCATE, mode], capture_output=True, text=True, check=True
+        )
+        return int(proc.stdout)
+
+    default, reused = faults("default"), faults("reuse")
+    assert default >= 20, f"the control faulted only {default} times: nothing to compare"
+    assert reused <= default // 10, (default, reused)
+
+
+_OPENCV_THEN_WORKERS = """
+import sys, numpy as np, cv2
+from needlect.pipeline import calibrate_study
+cv2.setNumThreads(2)
+img = np.zeros((2048, 2048), np.float32)
+for _ in range(5):  # parallel OpenCV work in this process: its thread pool is running
+    cv2.GaussianBlur(img, (31, 31), 5.0)
+result = calibrate_study(sys.argv[1], workers=2)
+assert cv2.getNumThreads() == 2  # given back afterwards
+print(len(result.scans))
+"""
+
+
+def test_workers_fork_safely_after_opencv_ran_threads_here(small_sweep: WrittenStudy) -> None:
+    """OpenCV's own thread pool, started by work in this process, is stopped while the workers
+    fork: a worker that inherited it would hang on its first OpenCV call."""
+    if not workers.can_fork():
+        pytest.skip("no forked workers on this platform")
+    proc = subprocess.run(
+        [sys.executable, "-c", _OPENCV_THEN_WORKERS, str(small_sweep.root)],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["5"]
