@@ -2,14 +2,21 @@
 
 The pipeline, for one scan:
 
-1. **Candidates.**  Metal is the brightest thing in a CT, but how bright depends on the slice
-   thickness (partial volume), the scanner's HU range (clipped at 3071 or extended) and the needle
-   gauge, so the threshold comes from the data: ``peak`` is a robust maximum of the volume (the
-   10th-largest voxel), the *floor* is what tissue and bone reach (the 99th percentile plus five
-   noise sigmas, at least 200 HU), and candidates are tried at ``0.5, 0.35, 0.25 x peak`` (never
+1. **Candidates.**  A needle is thin: every slice it crosses shows it as a line or a dot
+   narrower than 6 mm, so each voxel's *excess* over its in-plane surroundings (a per-slice white
+   top-hat, :func:`thin_structure_excess`) keeps the needle whole and removes bone, organs, the
+   bed and the body outline.  How bright the needle is depends on the slice thickness (partial
+   volume), the scanner's HU range (clipped at 3071 or extended) and the gauge, so the thresholds
+   come from the data: ``peak`` is the 10th-largest excess, the *floor* eight noise sigmas of the
+   excess (at least 100 HU), and candidates are tried at ``0.5, 0.35, 0.25, 0.15 x peak`` (never
    below the floor).  Voxels above the level are grouped into 3-D connected components
    (26-connectivity), and components that continue each other along one line (a needle in a
    gantry-tilted stack crosses many sheared slices) are merged in patient millimetres.
+   Where the slices are large and fine (at least 128 pixels each way, pixels of at most 1 mm)
+   this search runs first on a copy binned 2x2 in the image plane (:func:`binned_2x2`), then at
+   full resolution only in the block around the needle found there
+   (:func:`find_needle_near_binned`); when that does not give one needle whose measuring box lies
+   inside the block, the whole volume is searched at full resolution.
 2. **Choice by shape.**  Each component's voxels, in LPS mm and weighted by HU, give a principal
    axis: a needle is long (``>= min_length_mm``), thin (length / RMS width >= 8) and thin in both
    directions across its axis (a plate such as the bed's skin is not).  Bone, the bed, streaks and
@@ -97,6 +104,15 @@ SSP_MODEL_MIN_THICKNESS_MM = 4.0
 SSP_MODEL_MIN_SECOND_SLICE = 0.25
 SSP_MODEL_MIN_RISE = 0.25  # of the spacing, over the needle's length
 SSP_MODEL_SHAPE = 2.0  # the assumed slice profile: Gaussian (see _profile_line)
+#: The needle is first looked for on a copy of the volume binned 2x2 in the image plane (a
+#: quarter of the pixels to filter and search), when its slices have at least this many pixels
+#: each way and pixels of at most this size (binned pixels of at most 2 mm: a 0.9 mm needle still
+#: stands out, and the shortest needle, MIN_LENGTH_MM, is five of them).
+COARSE_MIN_PIXELS = 128
+COARSE_MAX_PIXEL_MM = 1.0
+#: How far beyond the measuring box (the needle's extent plus the box margin) the full-resolution
+#: search around the needle found on the binned copy reaches.
+REGION_EXTRA_MM = 10.0
 
 
 @dataclass(frozen=True)
@@ -217,7 +233,12 @@ def _median_twice(values: NDArray[np.integer[Any]]) -> int:
     return a + b + 2 * lo
 
 
-def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> ExcessArray:
+Region = tuple[slice, slice, slice]  # a block of a volume: (slices, rows, cols)
+
+
+def thin_structure_excess(
+    volume: CTVolume, width_mm: float = THIN_MAX_MM, region: Region | None = None
+) -> ExcessArray:
     """How far each voxel stands above its in-plane surroundings, for structures thinner than
     ``width_mm``: the per-slice white top-hat (image minus its morphological opening) with an
     elliptical element ``width_mm`` across.
@@ -231,6 +252,10 @@ def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> Ex
     integer slope and intercept) the top-hat runs in int16, twice as fast as in float32 and
     exact, and the excess is int16 too (half the memory to pass over afterwards).  Other volumes,
     and one whose HU leave the int16 range, are done in float32 and give a float32 excess.
+
+    With ``region`` only that block is computed (the rest of the array is 0): exactly what the
+    whole volume gives there, since the filter is run on the block widened by its reach (twice
+    the element's half-width, the erosion's and then the dilation's) where the slice has it.
     """
     import cv2
 
@@ -238,29 +263,43 @@ def thin_structure_excess(volume: CTVolume, width_mm: float = THIN_MAX_MM) -> Ex
     ky = max(3, 2 * round(0.5 * width_mm / sr) + 1)
     kx = max(3, 2 * round(0.5 * width_mm / sc) + 1)
     element = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kx, ky))
-    out: ExcessArray = np.empty(volume.shape, dtype=np.int16 if volume.integer_hu else np.float32)
-    for k in range(volume.n_slices):
-        hu = volume.hu[k]
-        src = hu
+    dtype = np.int16 if volume.integer_hu else np.float32
+    n, n_rows, n_cols = volume.shape
+    if region is None:
+        ks, rows, cols = range(n), slice(0, n_rows), slice(0, n_cols)
+        out: ExcessArray = np.empty(volume.shape, dtype=dtype)
+    else:
+        ks = range(*region[0].indices(n))
+        rows, cols = slice(*region[1].indices(n_rows)[:2]), slice(*region[2].indices(n_cols)[:2])
+        out = np.zeros(volume.shape, dtype=dtype)
+    # the block widened by the filter's reach, and the block's place in it
+    r0, r1 = max(0, rows.start - 2 * (ky // 2)), min(n_rows, rows.stop + 2 * (ky // 2))
+    c0, c1 = max(0, cols.start - 2 * (kx // 2)), min(n_cols, cols.stop + 2 * (kx // 2))
+    inner = (slice(rows.start - r0, rows.stop - r0), slice(cols.start - c0, cols.stop - c0))
+    for k in ks:
+        hu = volume.hu[k, r0:r1, c0:c1]
+        src: NDArray[Any] = hu
         if out.dtype == np.int16:
             src = cv2.multiply(hu, 1.0, dtype=cv2.CV_16S)  # exact for whole numbers; saturates
             lo, hi, _, _ = cv2.minMaxLoc(src)
             if lo <= -32768 or hi >= 32767:
                 out = out.astype(np.float32)
                 src = hu
-        out[k] = cv2.morphologyEx(src, cv2.MORPH_TOPHAT, element, borderType=cv2.BORDER_REPLICATE)
+        top = cv2.morphologyEx(src, cv2.MORPH_TOPHAT, element, borderType=cv2.BORDER_REPLICATE)
+        out[k, rows, cols] = top[inner]
     return out
 
 
 def threshold_levels(
-    excess: ExcessArray, row_max: ExcessArray | None = None
+    excess: ExcessArray, row_max: ExcessArray | None = None, region: Region | None = None
 ) -> tuple[list[float], float]:
     """Candidate levels (descending) of thin-structure excess chosen from the data, and the floor.
 
     ``peak`` is the 10th-largest excess; levels are fixed fractions of it, never below a floor of
-    eight noise sigmas (and 100 HU).
+    eight noise sigmas (and 100 HU), the noise measured in ``region`` when given (the block of
+    ``excess`` that was computed, see :func:`thin_structure_excess`).
     """
-    floor = max(100.0, 8.0 * _noise_sigma(excess))
+    floor = max(100.0, 8.0 * _noise_sigma(excess if region is None else excess[region]))
     peak = _robust_peak(excess, row_max=row_max)
     levels = [f * peak for f in LEVEL_FRACTIONS if f * peak >= floor]
     if not levels and peak > floor:
@@ -507,18 +546,24 @@ def find_candidates(
 
 
 def choose_needle(
-    volume: CTVolume, excess: ExcessArray | None = None
+    volume: CTVolume, excess: ExcessArray | None = None, region: Region | None = None
 ) -> tuple[Candidate, float, Candidate]:
     """The needle-shaped candidate, the level it was found at, and the whole needle it belongs
-    to (:func:`complete_needle` at half that level), or NeedleNotFoundError.
+    to (:func:`complete_needle` at half that level), or NeedleNotFoundError.  With ``region``
+    the search is in that block (``excess`` is computed there only).
 
     Needle-like pieces that the whole needle contains are pieces of the same needle (split by a
     dip of its signal between pixel or slice positions), not a second needle.
     """
     if excess is None:
-        excess = thin_structure_excess(volume)
-    row_max = excess.reshape(-1, excess.shape[-1]).max(axis=1)
-    levels, floor = threshold_levels(excess, row_max)
+        excess = thin_structure_excess(volume, region=region)
+    if region is None:
+        row_max = excess.reshape(-1, excess.shape[-1]).max(axis=1)
+    else:  # outside the block the excess is 0 (and a top-hat is never negative)
+        maxima = np.zeros(excess.shape[:2], dtype=excess.dtype)
+        maxima[region[:2]] = excess[region].max(axis=2)
+        row_max = maxima.reshape(-1)
+    levels, floor = threshold_levels(excess, row_max, region)
     bright = Bright.of(excess, floor, row_max)
     name = _name(volume)
     if not levels:
@@ -564,6 +609,78 @@ def choose_needle(
     )
 
 
+def binned_2x2(volume: CTVolume) -> CTVolume | None:
+    """The volume with every 2x2 block of pixels averaged into one and rounded to whole HU
+    (slices unchanged; an odd last row or column is left out), or None when it is too small or
+    too coarse for that (``COARSE_MIN_PIXELS``, ``COARSE_MAX_PIXEL_MM``).  A binned pixel sits
+    at the centre of its four: half a pixel along the rows and the columns from the first.
+
+    It is only searched, never measured, and whole HU let the search run in integers
+    (``CTVolume.integer_hu``); the rounding's noise (1/12 HU^2) is nothing beside a CT's."""
+    import cv2
+
+    n, n_rows, n_cols = volume.shape
+    sr, sc = volume.pixel_spacing_mm
+    if min(n_rows, n_cols) < COARSE_MIN_PIXELS or max(sr, sc) > COARSE_MAX_PIXEL_MM:
+        return None
+    half_rows, half_cols = n_rows // 2, n_cols // 2
+    hu = np.empty((n, half_rows, half_cols), dtype=np.float32)
+    for k in range(n):
+        # an area resize by exactly one half is the mean of each 2x2 block
+        src = volume.hu[k, : 2 * half_rows, : 2 * half_cols]
+        hu[k] = cv2.resize(src, (half_cols, half_rows), interpolation=cv2.INTER_AREA)
+    np.rint(hu, out=hu)
+    shift = 0.5 * sr * volume.row_axis + 0.5 * sc * volume.col_axis
+    return CTVolume(
+        hu=hu,
+        slice_origins_mm=volume.slice_origins_mm + shift,
+        row_axis=volume.row_axis,
+        col_axis=volume.col_axis,
+        pixel_spacing_mm=(2.0 * sr, 2.0 * sc),
+        slice_thickness_mm=volume.slice_thickness_mm,
+        identity=volume.identity,
+        integer_hu=True,
+    )
+
+
+def find_needle_near_binned(
+    volume: CTVolume, margin_mm: float
+) -> tuple[ExcessArray, Candidate, float, Candidate] | None:
+    """Find the needle on the binned volume (:func:`binned_2x2`), then at full resolution in the
+    block around it: the excess (computed in that block only), and what :func:`choose_needle`
+    gives there.  A quarter of the pixels to filter and search, then a small block.
+
+    None, and the caller searches the whole volume at full resolution, when the volume is not
+    binned, when the binned search finds no needle or two, when the full-resolution search in
+    the block finds none, or when the needle found there with ``margin_mm`` around it (the
+    measuring box) does not lie inside the block: it may go on outside it.  The block is the
+    binned needle's extent widened by ``margin_mm + REGION_EXTRA_MM``, so a needle whose
+    faint ends the binned search missed by up to ``REGION_EXTRA_MM`` is still whole there.
+    """
+    coarse = binned_2x2(volume)
+    if coarse is None:
+        return None
+    try:
+        _, _, rough = choose_needle(coarse)
+    except NeedleNotFoundError:
+        return None
+    lo, hi = _block_around(volume, rough.points_mm, margin_mm + REGION_EXTRA_MM)
+    region = (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1), slice(lo[2], hi[2] + 1))
+    excess = thin_structure_excess(volume, region=region)
+    try:
+        cand, level, whole = choose_needle(volume, excess, region)
+    except NeedleNotFoundError:
+        return None
+    box_lo, box_hi = _block_around(volume, whole.points_mm, margin_mm)
+    shape = np.array(volume.shape)
+    # inside: the box may reach the block's side only where that is the volume's own edge
+    inside_lo = (box_lo > lo) | (lo == 0)
+    inside_hi = (box_hi < hi) | (hi == shape - 1)
+    if not (np.all(inside_lo) and np.all(inside_hi)):
+        return None
+    return excess, cand, level, whole
+
+
 def _name(volume: CTVolume) -> str:
     ident = volume.identity
     num = f"series {ident.series_number} " if ident.series_number is not None else ""
@@ -598,9 +715,13 @@ class _Box:
     voxels: NDArray[np.int64]
 
 
-def _box(volume: CTVolume, excess: ExcessArray, cand: Candidate, margin_mm: float) -> _Box:
-    lo_mm = cand.points_mm.min(axis=0) - margin_mm
-    hi_mm = cand.points_mm.max(axis=0) + margin_mm
+def _block_around(
+    volume: CTVolume, points_mm: FloatArray, margin_mm: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The first and last (inclusive) voxel indices of the block holding the LPS box around
+    ``points_mm`` widened by ``margin_mm`` (and a voxel more), clipped to the volume."""
+    lo_mm = points_mm.min(axis=0) - margin_mm
+    hi_mm = points_mm.max(axis=0) + margin_mm
     corners = np.array(
         [
             [x, y, z]
@@ -611,8 +732,13 @@ def _box(volume: CTVolume, excess: ExcessArray, cand: Candidate, margin_mm: floa
     )
     vox = volume.patient_to_voxel(corners)
     shape = np.array(volume.shape)
-    lo = np.clip(np.floor(vox.min(axis=0)).astype(int) - 1, 0, shape - 1)
-    hi = np.clip(np.ceil(vox.max(axis=0)).astype(int) + 1, 0, shape - 1)
+    lo = np.clip(np.floor(vox.min(axis=0)).astype(np.int64) - 1, 0, shape - 1)
+    hi = np.clip(np.ceil(vox.max(axis=0)).astype(np.int64) + 1, 0, shape - 1)
+    return lo, hi
+
+
+def _box(volume: CTVolume, excess: ExcessArray, cand: Candidate, margin_mm: float) -> _Box:
+    lo, hi = _block_around(volume, cand.points_mm, margin_mm)
     # always include every candidate voxel
     lo = np.minimum(lo, cand.voxels.min(axis=0))
     hi = np.maximum(hi, cand.voxels.max(axis=0))
@@ -1158,11 +1284,15 @@ def measure_needle(
     NeedleNotFoundError
         no needle-shaped object, or two equally needle-like objects.
     """
-    excess = thin_structure_excess(volume)
-    cand, level, whole = choose_needle(volume, excess)
     warnings: list[str] = []
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
+    found = find_needle_near_binned(volume, margin)
+    if found is None:
+        excess = thin_structure_excess(volume)
+        cand, level, whole = choose_needle(volume, excess)
+    else:
+        excess, cand, level, whole = found
     box = _box(volume, excess, whole, margin)
     clip_top = saturation_level(box.hu)
     planes = _gapped_slice_planes(volume)

@@ -508,3 +508,118 @@ def test_needle_rising_through_gapped_thick_slices(
     assert angle_error_deg(m.direction, direction) < tol_deg
     assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
     assert abs(m.z_ct_mm - needle.midpoint_mm[2]) < 0.05
+
+
+def _whole_volume_search(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make measure_needle search the whole volume at full resolution (the reference)."""
+    import needlect.detect as detect
+
+    monkeypatch.setattr(detect, "find_needle_near_binned", lambda volume, margin_mm: None)
+
+
+@pytest.mark.parametrize("integer", [False, True])
+def test_excess_in_a_region_is_the_whole_volume_excess_there(integer: bool) -> None:
+    """The top-hat of a block (inside the slice, and reaching its edges) is exactly the whole
+    volume's top-hat there, in float32 and in int16; outside the block it is 0."""
+    from dataclasses import replace
+
+    from needlect.detect import thin_structure_excess
+
+    vol = render_volume(
+        geometry(2.5, -12.0), vertical_needle(7.0, 0.4), CLUTTER, RenderOptions(seed=4)
+    )
+    if integer:
+        vol = replace(vol, hu=np.rint(vol.hu), integer_hu=True)
+    full = thin_structure_excess(vol)
+    for region in [
+        (slice(2, 7), slice(40, 90), slice(60, 75)),  # inside
+        (slice(0, 3), slice(0, 30), slice(140, 160)),  # at the corner of the slice
+    ]:
+        part = thin_structure_excess(vol, region=region)
+        assert part.dtype == full.dtype
+        assert np.array_equal(part[region], full[region])
+        rest = np.ones(vol.shape, dtype=bool)
+        rest[region] = False
+        assert not np.any(part[rest])
+
+
+def test_binned_volume_averages_each_2x2_block_at_its_centre() -> None:
+    from needlect.detect import binned_2x2
+
+    vol = render_volume(
+        replace_geometry(geometry(2.5, -12.0), rows=161, pixel_mm=(0.8, 0.7)),
+        vertical_needle(7.0, 0.4),
+        CLUTTER,
+        RenderOptions(seed=5),
+    )
+    binned = binned_2x2(vol)
+    assert binned is not None and binned.integer_hu
+    assert binned.shape == (vol.n_slices, 80, 80)  # the odd last row is left out
+    assert binned.pixel_spacing_mm == (1.6, 1.4)
+    block = vol.hu[3, 20:22, 34:36].astype(np.float64)
+    assert abs(float(binned.hu[3, 10, 17]) - block.mean()) <= 0.5
+    centre = vol.voxel_to_patient([[3, 20.5, 34.5]])[0]
+    np.testing.assert_allclose(binned.voxel_to_patient([[3, 10, 17]])[0], centre, atol=1e-9)
+    assert binned_2x2(render_volume(geometry(2.5, -12.0, n=2), [], CLUTTER)) is not None
+    small = replace_geometry(geometry(2.5, -12.0, n=2), rows=100)
+    assert binned_2x2(render_volume(small, [], CLUTTER)) is None  # too few pixels
+    coarse = replace_geometry(geometry(2.5, -12.0, n=2), pixel_mm=(1.2, 1.2))
+    assert binned_2x2(render_volume(coarse, [], CLUTTER)) is None  # pixels too large
+
+
+def replace_geometry(g: ScanGeometry, **changes: object) -> ScanGeometry:
+    from dataclasses import replace
+
+    if "rows" in changes and "cols" not in changes:
+        changes["cols"] = 160
+    return replace(g, **changes)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("thickness", "tilt", "phi_a"), [(1.0, 0.0, 0.0), (5.0, 0.0, 30.0), (2.5, 20.0, 0.0)]
+)
+def test_searching_near_the_binned_needle_measures_what_the_whole_search_does(
+    monkeypatch: pytest.MonkeyPatch, thickness: float, tilt: float, phi_a: float
+) -> None:
+    """The needle found on the binned volume and then in the block around it is measured as
+    the whole-volume search measures it, on straight, oblique and gantry-tilted stacks, with a
+    metal speck and bone in the scan; both are near the truth."""
+    import needlect.detect as detect
+
+    a = math.radians(phi_a)
+    direction = np.array([math.sin(a), math.cos(a), 0.0])
+    needle = Needle.from_tip_direction(np.array([5.0, -35.0, 0.3]), direction, 50.0, 1.27)
+    clutter = body_clutter(
+        half_width_mm=70.0, half_height_mm=55.0, fat_mm=8.0, specks=(Sphere((-30, 10, 2), 1.5),)
+    )
+    z_start, n = (-40.0, 32) if tilt else (-20.0, math.ceil(40.0 / thickness))
+    g = geometry(thickness, z_start, n=n, tilt=tilt)
+    vol = render_volume(g, needle, clutter, RenderOptions(noise_hu=20.0, seed=6))
+    margin = 1.5 * thickness + 6.0
+    assert detect.find_needle_near_binned(vol, margin) is not None  # the binned way is taken
+    near = measure_needle(vol, ideal_direction=needle.direction)
+    _whole_volume_search(monkeypatch)
+    whole = measure_needle(vol, ideal_direction=needle.direction)
+    np.testing.assert_allclose(near.tip_mm, whole.tip_mm, atol=1e-6)
+    np.testing.assert_allclose(near.direction, whole.direction, atol=1e-9)
+    assert near.z_ct_mm == pytest.approx(whole.z_ct_mm, abs=1e-6)
+    assert near.slice_index == whole.slice_index and near.warnings == whole.warnings
+    assert float(np.linalg.norm(near.tip_mm - needle.tip)) < 1.5
+    assert angle_error_deg(near.direction, needle.direction) < 0.5
+
+
+def test_a_needle_going_on_past_the_searched_block_is_searched_for_in_the_whole_volume(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """When the needle's measuring box does not fit in the block searched at full resolution
+    (here: a block made too small), the whole volume is searched instead: same result."""
+    import needlect.detect as detect
+
+    vol = render_volume(
+        geometry(2.5, -12.0), vertical_needle(7.0, 0.4), CLUTTER, RenderOptions(seed=7)
+    )
+    expected = measure_needle(vol, ideal_direction=DOWN)
+    monkeypatch.setattr(detect, "REGION_EXTRA_MM", -8.0)
+    assert detect.find_needle_near_binned(vol, 1.5 * 2.5 + 6.0) is None
+    got = measure_needle(vol, ideal_direction=DOWN)
+    assert got.z_ct_mm == expected.z_ct_mm and np.array_equal(got.tip_mm, expected.tip_mm)

@@ -137,7 +137,7 @@ print(len(result.scans))
 def test_workers_fork_safely_after_opencv_ran_threads_here(small_sweep: WrittenStudy) -> None:
     """OpenCV's own thread pool, started by work in this process, is stopped while the workers
     fork: a worker that inherited it would hang on its first OpenCV call."""
-    if not workers.can_fork():
+    if "fork" not in multiprocessing.get_all_start_methods() or sys.platform == "darwin":
         pytest.skip("no forked workers on this platform")
     proc = subprocess.run(
         [sys.executable, "-c", _OPENCV_THEN_WORKERS, str(small_sweep.root)],
