@@ -816,8 +816,14 @@ def _slice_name(s: SliceHeader) -> str:
     return s.file if s.frame is None else f"{s.file} [frame {s.frame}]"
 
 
+def _folder_of(path: str) -> str:
+    """The folder of a file path from the walk (a string operation: building a Path for each of
+    them cost a third of indexing's own time)."""
+    return os.path.dirname(path)  # noqa: PTH120
+
+
 def _common_folder(files: Iterable[str]) -> str:
-    dirs = sorted({str(Path(f).parent) for f in files})
+    dirs = sorted({_folder_of(f) for f in files})
     if not dirs:
         return ""
     return os.path.commonpath(dirs)
@@ -908,21 +914,43 @@ def _name_files(files: Iterable[str], n: int = 5) -> str:
 
 
 def _walk(root: Path) -> tuple[list[str], list[SkippedFile]]:
+    """Every regular file under ``root`` (sorted, folder by folder, depth first), and the
+    symbolic links that lead out of it.  Linked folders are not entered; folders that cannot be
+    listed are passed over, as by ``os.walk``.  The directory entries answer the file-type
+    questions (no ``stat`` per file, except to follow a link)."""
     files: list[str] = []
     skipped: list[SkippedFile] = []
     real_root = os.path.realpath(root)
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
-        dirnames.sort()
-        for name in sorted(filenames):
-            path = Path(dirpath) / name
-            p = str(path)
-            if path.is_symlink():
+    stack = [str(root)]
+    while stack:
+        folder = stack.pop()
+        try:
+            with os.scandir(folder) as it:
+                entries = sorted(it, key=lambda e: e.name)
+        except OSError:
+            continue
+        subfolders: list[str] = []
+        for entry in entries:
+            try:
+                is_dir = entry.is_dir()
+            except OSError:
+                is_dir = False
+            if is_dir:
+                if not entry.is_symlink():
+                    subfolders.append(entry.path)
+                continue
+            p = entry.path
+            if entry.is_symlink():
                 target = os.path.realpath(p)
                 if os.path.commonpath([real_root, target]) != real_root:
                     skipped.append(SkippedFile(p, "symbolic link leading out of the folder"))
                     continue
-            if path.is_file():
-                files.append(p)
+            try:
+                if entry.is_file():
+                    files.append(p)
+            except OSError:
+                continue
+        stack.extend(reversed(subfolders))
     return files, skipped
 
 
@@ -979,7 +1007,7 @@ def index_folder(folder: str | Path, *, pool: Executor | None = None) -> SeriesI
             if res.series_uid is not None:
                 notes.setdefault(res.series_uid, []).append(sk)
             elif not res.skip.startswith(_BENIGN_SKIP_REASONS):
-                orphans.setdefault(str(Path(f).parent), []).append(sk)
+                orphans.setdefault(_folder_of(f), []).append(sk)
             continue
         assert res.series_uid is not None
         by_series.setdefault(res.series_uid, []).extend(res.slices)
@@ -987,7 +1015,7 @@ def index_folder(folder: str | Path, *, pool: Executor | None = None) -> SeriesI
 
     series: list[SeriesInfo] = []
     for uid, slices in by_series.items():
-        dirs = sorted({str(Path(s.file).parent) for s in slices})
+        dirs = sorted({_folder_of(s.file) for s in slices})
         beside = [sk for d in dirs for sk in orphans.get(d, [])]
         info, dropped = _series_info(uid, slices, meta[uid], notes.get(uid, []), beside)
         series.append(info)
