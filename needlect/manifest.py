@@ -410,11 +410,30 @@ def load_study(folder: str | Path) -> Study:
 # --------------------------------------------------------------------------- resolution
 
 
-@functools.lru_cache(maxsize=1 << 16)
 def resolved_path(file: str) -> str:
-    """``str(Path(file).resolve())``, once per file and process: every scan of a study tests
-    every series' files, and the provenance keys them relative to the study again."""
+    """``str(Path(file).resolve())``, once per (absolute) file and process: every scan of a
+    study tests every series' files, and the provenance keys them relative to the study again.
+
+    A file that is not itself a symbolic link resolves to its resolved folder plus its name, so
+    the folder is resolved once for all its files (one ``lstat`` per file instead of one per
+    component of its path).  A relative path depends on the working directory: not cached."""
+    if not os.path.isabs(file):  # noqa: PTH117
+        return str(Path(file).resolve())
+    return _resolved_absolute(file)
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def _resolved_absolute(file: str) -> str:
+    # strings and one lstat on purpose: pathlib's objects cost more than the resolving
+    head, name = os.path.split(file)
+    if head and name not in ("", ".", "..") and not os.path.islink(file):  # noqa: PTH114
+        return os.path.join(_resolved_folder(head), name)  # noqa: PTH118
     return str(Path(file).resolve())
+
+
+@functools.lru_cache(maxsize=1 << 12)
+def _resolved_folder(folder: str) -> str:
+    return str(Path(folder).resolve())
 
 
 def path_within(file: str, folder: str | Path) -> str | None:
@@ -430,7 +449,11 @@ def path_within(file: str, folder: str | Path) -> str | None:
 
 
 def _under(folder: Path, file: str) -> bool:
-    return path_within(file, folder) is not None
+    """Whether ``file`` lies in ``folder`` (or is it): :func:`path_within` without building the
+    relative path (every scan tests every series' files)."""
+    top = resolved_path(str(folder))
+    path = resolved_path(file)
+    return path == top or path.startswith(top if top.endswith(os.sep) else top + os.sep)
 
 
 def resolve_scan(

@@ -249,3 +249,29 @@ def test_random_manifests_end_in_study_or_manifest_error(
         assert "study.toml" in str(exc)
     else:
         assert study.kind == kind and len(study.scans) == 1
+
+
+def test_resolved_path_is_pathlibs_resolve_through_links_and_dots(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The per-folder shortcut of resolved_path gives what Path.resolve gives: through a linked
+    folder, for a linked file, with '..' in the path, for a relative path and a missing file."""
+    from needlect.manifest import resolved_path
+
+    real = tmp_path / "real"
+    (real / "sub").mkdir(parents=True)
+    (real / "sub" / "a.dcm").write_bytes(b"x")
+    (tmp_path / "linkdir").symlink_to(real)
+    (real / "b.dcm").symlink_to(real / "sub" / "a.dcm")
+    monkeypatch.chdir(real)
+    for p in [
+        str(tmp_path / "linkdir" / "sub" / "a.dcm"),
+        str(real / "b.dcm"),
+        str(real / "sub" / ".." / "sub" / "a.dcm"),
+        str(real / "sub" / ".."),
+        "sub/a.dcm",
+        "b.dcm",
+        str(real / "sub" / "missing.dcm"),
+        str(tmp_path / "linkdir"),
+    ]:
+        assert resolved_path(p) == str(Path(p).resolve()), p
