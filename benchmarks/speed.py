@@ -184,6 +184,22 @@ def bench_calibrate(study: Path, out: Path, repeats: int) -> None:
             ]
         )
     print(table(["what", "seconds", "ratio", "CPU s", "peak RSS MB", "peak PSS MB"], rows))
+    # the machine's speed drifts within minutes: the ratio within each round (a naive run and the
+    # calibrations right after it) is the steadier figure
+    for label, key in (("calibrate", "cal"), ("--jobs 1", "cal1")):
+        paired = sorted(
+            float(c["wall"]) / float(str(n["out"]).split()[0])  # type: ignore[arg-type]
+            for n, c in zip(runs["naive"], runs[key], strict=True)
+        )
+        median = (
+            paired[len(paired) // 2]
+            if len(paired) % 2
+            else 0.5 * sum(paired[len(paired) // 2 - 1 : len(paired) // 2 + 1])
+        )
+        print(
+            f"ratio within each round, {label}: median {median:.2f} "
+            f"(range {paired[0]:.2f}-{paired[-1]:.2f} over {len(paired)} rounds)"
+        )
     print(
         f"\nfastest of {repeats} runs each; ratio = seconds / naive read loop, target <= 1.0 "
         "(goal 0.7); memory target <= 300 MB.\npeak RSS: the largest single process; peak PSS: "

@@ -1,5 +1,5 @@
 """``python -m needlect`` runs the command-line interface."""
 
-from needlect.cli import main
+from needlect.cli import run
 
-raise SystemExit(main())
+run()

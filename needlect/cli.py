@@ -898,5 +898,35 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
+#: Modules whose exit hooks must run: Rerun flushes and closes its sinks and connections, Dask
+#: closes its client's connections.
+_NEEDS_ORDERLY_EXIT = ("rerun", "distributed", "dask")
+
+
+def run() -> None:
+    """The ``needlect`` command (and ``python -m needlect``): :func:`main`, then the exit.
+
+    A finished command has written and closed everything it writes (results are written
+    atomically, in ``with`` blocks).  Tearing the interpreter down after it, finalising numpy,
+    OpenCV and every object, only frees what the system frees anyway and takes 50-100 ms, a
+    twentieth of a calibration.  So once stdout and stderr are flushed the process leaves
+    straight away (``os._exit``), unless something may still need the orderly exit: a module
+    of ``_NEEDS_ORDERLY_EXIT`` was imported, or another thread is running.  A flush that fails
+    (stdout closed by the reader) takes the orderly exit, which reports it as Python does.
+    """
+    import os
+    import threading
+
+    code = main()
+    if threading.active_count() == 1 and not any(m in sys.modules for m in _NEEDS_ORDERLY_EXIT):
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            raise SystemExit(code) from None
+        os._exit(code)
+    raise SystemExit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
+    run()

@@ -41,3 +41,37 @@ def test_calibrating_a_plain_study_imports_neither_pydicom_nor_scipy(small_sweep
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip().splitlines()[-1] == "0 []", out.stdout + out.stderr
+
+
+def _needlect(*args, **kw):
+    return subprocess.run(
+        [sys.executable, "-m", "needlect", *args], capture_output=True, text=True, check=False, **kw
+    )
+
+
+def test_the_fast_exit_loses_no_output_and_keeps_the_exit_code(small_sweep, tmp_path):
+    """The command leaves without the interpreter's teardown (cli.run): all of stdout, all of
+    stderr and the result files are there, and the exit code is the command's."""
+    import json
+
+    proc = _needlect("calibrate", str(small_sweep.root), "--out", str(tmp_path), "--json", "-")
+    assert proc.returncode == 0, proc.stderr
+    printed = json.loads(proc.stdout)  # the whole document, flushed
+    written = json.loads((tmp_path / "calibration.json").read_text())
+    assert printed["theta_r_deg"] == written["theta_r_deg"]
+    assert len(printed["scans"]) == len(small_sweep.series_files)
+    bad = _needlect("calibrate", str(tmp_path / "missing"))
+    assert bad.returncode == 2
+    assert "missing" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_a_recording_is_complete_after_the_orderly_exit(small_sweep, tmp_path):
+    """With --rrd Rerun is imported, so the command takes Python's orderly exit (Rerun's exit
+    hooks run); the recording is whole and holds the logged θ_r."""
+    from rerun.chunk import RrdReader
+
+    rrd = tmp_path / "cal.rrd"
+    proc = _needlect("calibrate", str(small_sweep.root), "--out", str(tmp_path), "--rrd", str(rrd))
+    assert proc.returncode == 0, proc.stderr
+    paths = {chunk.entity_path for chunk in RrdReader(rrd).stream()}
+    assert "/summary" in paths, sorted(paths)
