@@ -776,8 +776,10 @@ def _planar_background(
     shell: NDArray[np.bool_],
     u: FloatArray,
     v: FloatArray,
+    at: NDArray[np.intp] | None = None,
 ) -> FloatArray:
-    """Per-voxel background: in every section a plane ``c0 + c1 u + c2 v`` fitted to the shell.
+    """Per-voxel background: in every section a plane ``c0 + c1 u + c2 v`` fitted to the shell
+    (of the voxels ``at`` only, when given).
 
     A plane rather than a median, so that a tissue/air boundary crossing the needle obliquely
     does not push the section's centroid sideways.  Sections with too few shell voxels take
@@ -805,6 +807,8 @@ def _planar_background(
         if sub.size:
             coef[sub] = np.linalg.solve(ata[sub], atb[sub][:, :, None])[:, :, 0]
     good = np.isfinite(coef[:, 0])
+    if at is not None:
+        hu, bins, u, v = hu[at], bins[at], u[at], v[at]
     if not good.any():
         return np.zeros_like(hu)
     if not good.all():
@@ -867,22 +871,28 @@ def _refine_axis(
         edges = np.arange(t_min, t_max + section, section)
         bins = np.clip(np.digitize(t, edges) - 1, 0, len(edges) - 2)
         n_bins = len(edges) - 1
+        # the weights live in the tube (0 outside it): everything below is computed on the
+        # tube's voxels only, in box order, so every sum adds the same terms in the same order
+        in_tube = np.flatnonzero(tube)
+        bins_t, t_t, u_t, v_t = bins[in_tube], t[in_tube], u[in_tube], v[in_tube]
         # the top-hat leaves a small smooth residual (noise floor, edges): remove it per section
-        excess = box.excess - _planar_background(box.excess, bins, n_bins, shell, u, v)
+        excess_t = box.excess[in_tube] - _planar_background(
+            box.excess, bins, n_bins, shell, u, v, at=in_tube
+        )
         if clip_top_hu is not None:
             # A clipped scanner caps the needle's excess at (clip - background), which differs
             # between the air and the tissue the needle crosses; cap it everywhere at the lowest
             # of those so every section's profile has the same shape (and the same small
             # sampling bias): otherwise the bias changes along the needle and tilts the axis.
-            under = (box.hu - box.excess)[tube]
-            excess = np.minimum(excess, clip_top_hu - float(np.percentile(under, 75.0)))
-        w = np.where(tube, excess, 0.0)
-        sw = np.asarray(np.bincount(bins, weights=w, minlength=n_bins), dtype=np.float64)
-        swu = np.bincount(bins, weights=w * u, minlength=n_bins)
-        swv = np.bincount(bins, weights=w * v, minlength=n_bins)
-        swt = np.bincount(bins, weights=w * t, minlength=n_bins)
-        n_in = np.bincount(bins[tube], minlength=n_bins)
-        t_sum = np.bincount(bins[tube], weights=t[tube], minlength=n_bins)
+            under = box.hu[in_tube] - box.excess[in_tube]
+            excess_t = np.minimum(excess_t, clip_top_hu - float(np.percentile(under, 75.0)))
+        w_t = excess_t
+        sw = np.asarray(np.bincount(bins_t, weights=w_t, minlength=n_bins), dtype=np.float64)
+        swu = np.bincount(bins_t, weights=w_t * u_t, minlength=n_bins)
+        swv = np.bincount(bins_t, weights=w_t * v_t, minlength=n_bins)
+        swt = np.bincount(bins_t, weights=w_t * t_t, minlength=n_bins)
+        n_in = np.bincount(bins_t, minlength=n_bins)
+        t_sum = np.bincount(bins_t, weights=t_t, minlength=n_bins)
         # a section's position is the mean t of its tube voxels (its centre when it has none)
         t_sec = np.where(n_in > 0, t_sum / np.maximum(n_in, 1), 0.5 * (edges[:-1] + edges[1:]))
         plateau = float(np.median(sw[sw > 0])) if np.any(sw > 0) else 0.0
@@ -907,12 +917,12 @@ def _refine_axis(
         if planes is not None and abs(e1_n) > np.cos(np.radians(SSP_MODEL_MAX_ELEVATION_DEG)):
             zeta_fp, dzeta_dt = float(fit_point @ normal), float(fit_dir @ normal)
             # per section and slice, the needle's summed signal
-            k_vox = box.voxels[:, 0]
-            k0 = int(k_vox[tube].min())
-            n_k = int(k_vox[tube].max()) - k0 + 1
-            key = bins * n_k + np.clip(k_vox - k0, 0, n_k - 1)
+            k_t = box.voxels[in_tube, 0]
+            k0 = int(k_t.min())
+            n_k = int(k_t.max()) - k0 + 1
+            key = bins_t * n_k + np.clip(k_t - k0, 0, n_k - 1)
             cells = np.asarray(
-                np.bincount(key[tube], weights=w[tube], minlength=n_bins * n_k), dtype=np.float64
+                np.bincount(key, weights=w_t, minlength=n_bins * n_k), dtype=np.float64
             ).reshape(n_bins, n_k)[ok]
             start = (zeta_fp + e1_n * coef_u[0], dzeta_dt + e1_n * coef_u[1])
             modelled = _profile_line(
@@ -943,7 +953,8 @@ def _refine_axis(
             np.linalg.norm(new_dir - fit_dir)
         )
         fit_point, fit_dir = new_point, new_dir
-        weights = w
+        weights = np.zeros_like(box.hu)
+        weights[in_tube] = w_t
         if shift < 1e-4:
             break
     # express the ends relative to the final point
