@@ -1036,14 +1036,12 @@ def _native_dtype(h: SliceHeader, order: str) -> np.dtype[Any]:
 
 
 def _read_native(
-    h: SliceHeader,
-    digest: Callable[[bytes], str] | None = None,
-    digests: dict[str, str] | None = None,
+    h: SliceHeader, on_whole_file: Callable[[str, bytes], None] | None = None
 ) -> NDArray[Any] | None:
     """Read uncompressed pixels straight from the file; None when not applicable.
 
-    With ``digest`` (and ``digests`` to record into), a single-frame file is read whole and its
-    digest recorded: the provenance then describes exactly the bytes measured, read once.
+    With ``on_whole_file``, a single-frame file is read whole and handed to it with its path
+    (e.g. to hash it: the provenance then describes exactly the bytes measured, read once).
     """
     if h.pixel_offset is None or h.transfer_syntax not in _NATIVE_SYNTAXES:
         return None
@@ -1054,9 +1052,9 @@ def _read_native(
     # buffer for the 12 header bytes and then copied; 40 % of reading a slice)
     with Path(h.file).open("rb", buffering=0) as raw_fp:
         fp: Any = raw_fp
-        if digest is not None and digests is not None and h.n_frames == 1:
+        if on_whole_file is not None and h.n_frames == 1:
             whole = _read_exact(raw_fp, os.fstat(raw_fp.fileno()).st_size)
-            digests[h.file] = digest(whole)
+            on_whole_file(h.file, whole)
             fp = io.BytesIO(whole)  # read on from memory, as from the file
         fp.seek(h.pixel_offset)
         head = _read_exact(fp, 12)
@@ -1229,20 +1227,16 @@ def _as_stored(value: int, dtype: np.dtype[Any], bits: int) -> int:
 
 
 def load_series(
-    info: SeriesInfo,
-    *,
-    digest: Callable[[bytes], str] | None = None,
-    digests: dict[str, str] | None = None,
+    info: SeriesInfo, *, on_whole_file: Callable[[str, bytes], None] | None = None
 ) -> CTVolume:
     """Decode the pixels of one series into a float32 HU :class:`CTVolume`.
 
     Slices whose pixels cannot be read (truncated, corrupt, pixel data shorter than the header
     says) are dropped with a warning naming the file; the gap they leave is reported.
 
-    With ``digest`` (a function of a file's whole content, e.g.
-    :func:`needlect.report.digest_bytes`) the uncompressed single-frame files are read whole
-    once, and their digests recorded into ``digests`` by path (other files are not recorded:
-    hash them apart).
+    With ``on_whole_file`` the uncompressed single-frame files are read whole, once, and each
+    is handed to it as ``(path, content)`` before its pixels are taken from that content (the
+    pipeline hashes them for the provenance; other files are not handed over: hash them apart).
 
     Raises
     ------
@@ -1268,7 +1262,7 @@ def load_series(
     for i, h in enumerate(headers):
         try:
             try:
-                raw = _read_native(h, digest, digests)
+                raw = _read_native(h, on_whole_file)
             except OSError as exc:
                 raise _BadSlice(f"cannot read ({exc.strerror or exc})") from exc
             if raw is None:

@@ -195,7 +195,11 @@ def measure_scan(
             f"({files[0]}): measuring a needle needs a stack of slices"
         )
     read: dict[str, str] = {}  # the digests of the files the loader read whole
-    volume = loader(resolved.series, digest=digest_bytes, digests=read)
+
+    def record(path: str, content: bytes) -> None:
+        read[path] = digest_bytes(content)
+
+    volume = loader(resolved.series, on_whole_file=record)
     warnings = tuple(volume.warnings)
     digests = tuple((f, read.get(f) or digest_file(f)) for f in sorted(set(files)))
     try:

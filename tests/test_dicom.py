@@ -647,9 +647,9 @@ def test_raw_header_reader_reads_signed_padding_as_pydicom(tmp_path: Path, impli
 
 
 def test_load_series_records_the_digest_of_each_file_it_reads_whole(tmp_path: Path) -> None:
-    """With a digest function, the uncompressed single-frame files are read once, whole, and
-    their digests are those of the files on disk; a compressed file is left to be hashed apart;
-    the volume is the same either way."""
+    """With ``on_whole_file``, the uncompressed single-frame files are read once, whole, and
+    handed over (their digests are those of the files on disk); a compressed file is left to
+    be hashed apart; the volume is the same either way."""
     import xxhash
 
     from needlect.report import digest_bytes
@@ -662,7 +662,11 @@ def test_load_series_records_the_digest_of_each_file_it_reads_whole(tmp_path: Pa
     for files, recorded in ((plain, True), (rle, False)):
         info = _only(files[0].parent)
         got: dict[str, str] = {}
-        vol = load_series(info, digest=digest_bytes, digests=got)
+
+        def record(path: str, content: bytes, got: dict[str, str] = got) -> None:
+            got[path] = digest_bytes(content)
+
+        vol = load_series(info, on_whole_file=record)
         if recorded:
             assert got == {str(f): xxhash.xxh3_128_hexdigest(f.read_bytes()) for f in files}
         else:
