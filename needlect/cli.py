@@ -899,8 +899,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 #: Modules whose exit hooks must run: Rerun flushes and closes its sinks and connections, Dask
-#: closes its client's connections.
-_NEEDS_ORDERLY_EXIT = ("rerun", "distributed", "dask")
+#: closes its client's connections, coverage writes its data.
+_NEEDS_ORDERLY_EXIT = ("rerun", "distributed", "dask", "coverage")
 
 
 def run() -> None:
@@ -911,14 +911,21 @@ def run() -> None:
     OpenCV and every object, only frees what the system frees anyway and takes 50-100 ms, a
     twentieth of a calibration.  So once stdout and stderr are flushed the process leaves
     straight away (``os._exit``), unless something may still need the orderly exit: a module
-    of ``_NEEDS_ORDERLY_EXIT`` was imported, or another thread is running.  A flush that fails
-    (stdout closed by the reader) takes the orderly exit, which reports it as Python does.
+    of ``_NEEDS_ORDERLY_EXIT`` was imported, another thread is running, or a profiler or tracer
+    watches the process (``python -m cProfile -o OUT -m needlect ...`` writes OUT at exit).  A
+    flush that fails (stdout closed by the reader) takes the orderly exit, which reports it as
+    Python does.
     """
     import os
     import threading
 
     code = main()
-    if threading.active_count() == 1 and not any(m in sys.modules for m in _NEEDS_ORDERLY_EXIT):
+    watched = sys.gettrace() is not None or sys.getprofile() is not None
+    if (
+        threading.active_count() == 1
+        and not watched
+        and not any(m in sys.modules for m in _NEEDS_ORDERLY_EXIT)
+    ):
         try:
             sys.stdout.flush()
             sys.stderr.flush()

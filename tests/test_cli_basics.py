@@ -75,3 +75,16 @@ def test_a_recording_is_complete_after_the_orderly_exit(small_sweep, tmp_path):
     assert proc.returncode == 0, proc.stderr
     paths = {chunk.entity_path for chunk in RrdReader(rrd).stream()}
     assert "/summary" in paths, sorted(paths)
+
+
+def test_a_profiled_command_still_writes_its_profile(tmp_path):
+    """A profiler watching the command needs the orderly exit to write its output."""
+    out = tmp_path / "cli.prof"
+    proc = subprocess.run(
+        [sys.executable, "-m", "cProfile", "-o", str(out), "-m", "needlect", "--version"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert out.is_file() and out.stat().st_size > 0
