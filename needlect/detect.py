@@ -236,6 +236,11 @@ def _median_twice(values: NDArray[np.integer[Any]]) -> int:
 Region = tuple[slice, slice, slice]  # a block of a volume: (slices, rows, cols)
 
 
+def _region(lo: NDArray[np.int64], hi: NDArray[np.int64]) -> Region:
+    """The block from voxel ``lo`` to voxel ``hi`` (both included)."""
+    return (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1), slice(lo[2], hi[2] + 1))
+
+
 def thin_structure_excess(
     volume: CTVolume, width_mm: float = THIN_MAX_MM, region: Region | None = None
 ) -> ExcessArray:
@@ -665,7 +670,7 @@ def find_needle_near_binned(
     except NeedleNotFoundError:
         return None
     lo, hi = _block_around(volume, rough.points_mm, margin_mm + REGION_EXTRA_MM)
-    region = (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1), slice(lo[2], hi[2] + 1))
+    region = _region(lo, hi)
     excess = thin_structure_excess(volume, region=region)
     try:
         cand, level, whole = choose_needle(volume, excess, region)
@@ -752,7 +757,7 @@ def _box(volume: CTVolume, excess: ExcessArray, cand: Candidate, margin_mm: floa
         axis=-1,
     ).reshape(-1, 3)
     pts = volume.voxel_grid_to_patient(lo, hi)
-    region = (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1), slice(lo[2], hi[2] + 1))
+    region = _region(lo, hi)
     hu = volume.hu[region].reshape(-1).astype(np.float64)
     ex = excess[region].reshape(-1).astype(np.float64)
     return _Box(pts, hu, ex, grid.astype(np.int64))
@@ -875,8 +880,9 @@ def _refine_axis(
         # tube's voxels only, in box order, so every sum adds the same terms in the same order
         in_tube = np.flatnonzero(tube)
         bins_t, t_t, u_t, v_t = bins[in_tube], t[in_tube], u[in_tube], v[in_tube]
-        # the top-hat leaves a small smooth residual (noise floor, edges): remove it per section
-        excess_t = box.excess[in_tube] - _planar_background(
+        # the weights: the excess above a background, for the top-hat leaves a small smooth
+        # residual (noise floor, edges), removed per section
+        w_t = box.excess[in_tube] - _planar_background(
             box.excess, bins, n_bins, shell, u, v, at=in_tube
         )
         if clip_top_hu is not None:
@@ -885,8 +891,7 @@ def _refine_axis(
             # of those so every section's profile has the same shape (and the same small
             # sampling bias): otherwise the bias changes along the needle and tilts the axis.
             under = box.hu[in_tube] - box.excess[in_tube]
-            excess_t = np.minimum(excess_t, clip_top_hu - float(np.percentile(under, 75.0)))
-        w_t = excess_t
+            w_t = np.minimum(w_t, clip_top_hu - float(np.percentile(under, 75.0)))
         sw = np.asarray(np.bincount(bins_t, weights=w_t, minlength=n_bins), dtype=np.float64)
         swu = np.bincount(bins_t, weights=w_t * u_t, minlength=n_bins)
         swv = np.bincount(bins_t, weights=w_t * v_t, minlength=n_bins)

@@ -439,21 +439,17 @@ def _resolved_folder(folder: str) -> str:
 def path_within(file: str, folder: str | Path) -> str | None:
     """``file`` (resolved) relative to the resolved ``folder``, '/'-separated ("" for the folder
     itself), or None when it lies outside: ``relative_to`` on cached strings (pathlib's costs a
-    tenth of a second on a study of 440 files)."""
+    tenth of a second on a study of 440 files; resolved paths need none of its parsing)."""
     top = resolved_path(str(folder))
     path = resolved_path(file)
     if path == top:
         return ""
     prefix = top if top.endswith(os.sep) else top + os.sep
-    return Path(path[len(prefix) :]).as_posix() if path.startswith(prefix) else None
+    return path[len(prefix) :].replace(os.sep, "/") if path.startswith(prefix) else None
 
 
 def _under(folder: Path, file: str) -> bool:
-    """Whether ``file`` lies in ``folder`` (or is it): :func:`path_within` without building the
-    relative path (every scan tests every series' files)."""
-    top = resolved_path(str(folder))
-    path = resolved_path(file)
-    return path == top or path.startswith(top if top.endswith(os.sep) else top + os.sep)
+    return path_within(file, folder) is not None
 
 
 def resolve_scan(
