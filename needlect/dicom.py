@@ -206,6 +206,13 @@ class SeriesIndex:
         }
 
 
+def same_series(a: SeriesInfo, b: SeriesInfo) -> bool:
+    """Whether two indexes found the same series: the same slices (files and frames, in the
+    same order) and the same description of it (geometry, warnings, error; everything
+    :meth:`SeriesInfo.to_json` gives)."""
+    return a.files == b.files and a.frames == b.frames and a.to_json() == b.to_json()
+
+
 class _Skip(Exception):
     """A file is not usable; the message is the reason."""
 
@@ -522,14 +529,17 @@ def _make_slice(
 
 
 @dataclass
-class _FileResult:
+class FileHeader:
+    """What the index learnt from one file's header (:func:`read_headers`): its image planes
+    (several for a multi-frame file), its series, or why it is not used (``skip``)."""
+
     slices: list[SliceHeader]
     series_uid: str | None
     skip: str | None
     meta: dict[str, Any]
 
 
-def _read_header(path: str, *, raw: bool = True) -> _FileResult:
+def _read_header(path: str, *, raw: bool = True) -> FileHeader:
     """Read one file's header; never raises for a bad file.
 
     A plain file (:mod:`needlect.dicomraw`) is read without pydicom, anything else (and, with
@@ -539,20 +549,20 @@ def _read_header(path: str, *, raw: bool = True) -> _FileResult:
     """
     name = Path(path).name
     if name.upper() in _VENDOR_DIRECTORY_NAMES:
-        return _FileResult([], None, f"directory/vendor index file ({name}), not an image", {})
+        return FileHeader([], None, f"directory/vendor index file ({name}), not an image", {})
     try:
         size = Path(path).stat().st_size
     except OSError as exc:
-        return _FileResult([], None, f"cannot read ({exc.strerror or exc})", {})
+        return FileHeader([], None, f"cannot read ({exc.strerror or exc})", {})
     if size < 132:
-        return _FileResult([], None, f"not a DICOM file ({size} bytes)", {})
+        return FileHeader([], None, f"not a DICOM file ({size} bytes)", {})
     if raw:
         try:
             header = read_raw_header(path)
             if header is not None:
                 return _classify(RawDataset(header), path, header.pixel_offset)
         except NotDicom:  # as pydicom says (the folder's study.toml, notes, ...)
-            return _FileResult([], None, _NOT_DICOM, {})
+            return FileHeader([], None, _NOT_DICOM, {})
         except Exception:  # NotPlain, or an unreadable file: pydicom says what is wrong
             pass
     from pydicom import config
@@ -569,7 +579,7 @@ def _read_header(path: str, *, raw: bool = True) -> _FileResult:
         config.settings.reading_validation_mode = mode
 
 
-def _read_header_pydicom(path: str) -> _FileResult:
+def _read_header_pydicom(path: str) -> FileHeader:
     from pydicom import dcmread
     from pydicom.errors import InvalidDicomError
 
@@ -580,9 +590,9 @@ def _read_header_pydicom(path: str) -> _FileResult:
             fp.seek(end)
             head = fp.read(4)
     except InvalidDicomError:
-        return _FileResult([], None, _NOT_DICOM, {})
+        return FileHeader([], None, _NOT_DICOM, {})
     except Exception as exc:  # any parser failure on an untrusted file
-        return _FileResult([], None, f"unreadable DICOM header ({type(exc).__name__}: {exc})", {})
+        return FileHeader([], None, f"unreadable DICOM header ({type(exc).__name__}: {exc})", {})
     ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "")
     # Offset of the Pixel Data element, for reading native pixels straight into the volume (not
     # meaningful in a deflated stream, where the offset is compressed)
@@ -592,7 +602,7 @@ def _read_header_pydicom(path: str) -> _FileResult:
     return _classify(ds, path, pixel_offset)
 
 
-def _classify(ds: Any, path: str, pixel_offset: int | None) -> _FileResult:
+def _classify(ds: Any, path: str, pixel_offset: int | None) -> FileHeader:
     """What the header ``ds`` (a pydicom Dataset or a :class:`~needlect.dicomraw.RawDataset`)
     describes; ``pixel_offset`` is -1 when the file has no Pixel Data element after it.
 
@@ -605,20 +615,20 @@ def _classify(ds: Any, path: str, pixel_offset: int | None) -> _FileResult:
         media_class = str(getattr(meta, "MediaStorageSOPClassUID", "") or "")
         sop_class = str(_get(ds, "SOPClassUID", "") or media_class)
         if media_class == MEDIA_STORAGE_DIRECTORY_STORAGE or "DirectoryRecordSequence" in ds:
-            return _FileResult([], None, "DICOMDIR (media directory), not an image", {})
+            return FileHeader([], None, "DICOMDIR (media directory), not an image", {})
         modality = str(_get(ds, "Modality", "") or "")
         if sop_class not in CT_SOP_CLASSES:
             cls = _sop_class_name(sop_class)
-            return _FileResult(
+            return FileHeader(
                 [], series_uid, f"not a CT image: SOP class {cls} (Modality {modality or '?'})", {}
             )
         if series_uid is None:
-            return _FileResult([], None, "no SeriesInstanceUID", {})
+            return FileHeader([], None, "no SeriesInstanceUID", {})
         problem = _image_type_problem(_get(ds, "ImageType"))
         if problem:
-            return _FileResult([], series_uid, problem, {})
+            return FileHeader([], series_uid, problem, {})
         if pixel_offset == -1:
-            return _FileResult([], series_uid, "no Pixel Data element (truncated file?)", {})
+            return FileHeader([], series_uid, "no Pixel Data element (truncated file?)", {})
         slices = _slices_from_header(ds, path, pixel_offset)
         info = {
             "series_number": _get(ds, "SeriesNumber"),
@@ -626,15 +636,15 @@ def _classify(ds: Any, path: str, pixel_offset: int | None) -> _FileResult:
             "description": str(_get(ds, "SeriesDescription", "") or ""),
             "modality": modality,
         }
-        return _FileResult(slices, series_uid, None, info)
+        return FileHeader(slices, series_uid, None, info)
     except _Skip as exc:
-        return _FileResult([], series_uid, str(exc), {})
+        return FileHeader([], series_uid, str(exc), {})
     except NotPlain:
         raise
     except Exception as exc:  # any parser failure on an untrusted file
         if isinstance(ds, RawDataset):
             raise NotPlain(f"{type(exc).__name__}: {exc}") from exc  # let pydicom say
-        return _FileResult(
+        return FileHeader(
             [], series_uid, f"unreadable DICOM header ({type(exc).__name__}: {exc})", {}
         )
 
@@ -954,12 +964,45 @@ def _walk(root: Path) -> tuple[list[str], list[SkippedFile]]:
     return files, skipped
 
 
-def _read_headers(files: list[str]) -> list[_FileResult]:
+def read_headers(files: Sequence[str]) -> list[FileHeader]:
+    """Each file's header, in order (never raises for a bad file: it is skipped with a reason).
+    A pure function of the files: any process may read any of them."""
     return [_read_header(f) for f in files]
+
+
+@dataclass(frozen=True)
+class FolderFiles:
+    """The files under a folder, as :func:`index_folder` walks it (see :func:`list_files`)."""
+
+    root: str
+    files: tuple[str, ...]
+    skipped: tuple[SkippedFile, ...]  # symbolic links leading out of the folder
+
+
+def list_files(folder: str | Path) -> FolderFiles:
+    """Every regular file under ``folder`` (recursively, sorted folder by folder, depth first).
+
+    Raises
+    ------
+    InvalidInputError
+        when ``folder`` does not exist, is not a folder, or holds no files at all.
+    """
+    root = Path(folder).absolute()
+    if not root.exists():
+        raise InvalidInputError(f"{folder}: folder does not exist")
+    if not root.is_dir():
+        raise InvalidInputError(f"{folder}: not a folder")
+    files, skipped = _walk(root)
+    if not files:
+        raise InvalidInputError(f"{folder}: folder is empty (no files found)")
+    return FolderFiles(str(root), tuple(files), tuple(skipped))
 
 
 def index_folder(folder: str | Path, *, pool: Executor | None = None) -> SeriesIndex:
     """List every CT series under ``folder`` (recursively) from the file headers only.
+
+    The three steps, :func:`list_files`, :func:`read_headers` and :func:`index_headers`, may be
+    taken apart (the pipeline reads each scan folder's headers in the worker that measures it).
 
     Parameters
     ----------
@@ -978,29 +1021,34 @@ def index_folder(folder: str | Path, *, pool: Executor | None = None) -> SeriesI
     InvalidInputError
         when ``folder`` does not exist, is not a folder, or holds no files at all.
     """
-    root = Path(folder).absolute()
-    if not root.exists():
-        raise InvalidInputError(f"{folder}: folder does not exist")
-    if not root.is_dir():
-        raise InvalidInputError(f"{folder}: not a folder")
-    files, skipped = _walk(root)
-    if not files:
-        raise InvalidInputError(f"{folder}: folder is empty (no files found)")
+    listing = list_files(folder)
+    files = list(listing.files)
+    if pool is None:
+        headers = read_headers(files)
+    else:
+        from needlect.workers import chunked, default_workers
 
+        chunks = chunked(files, 4 * default_workers())
+        headers = [r for part in pool.map(read_headers, chunks) for r in part]
+    return index_headers(listing.root, files, headers, listing.skipped)
+
+
+def index_headers(
+    root: str,
+    files: Sequence[str],
+    headers: Sequence[FileHeader],
+    skipped: Sequence[SkippedFile] = (),
+) -> SeriesIndex:
+    """The :class:`SeriesIndex` of ``files`` (in walk order) from their ``headers``
+    (:func:`read_headers`, one per file); ``skipped`` are files the walk already set aside."""
+    skipped = list(skipped)
     by_series: dict[str, list[SliceHeader]] = {}
     meta: dict[str, dict[str, Any]] = {}
     notes: dict[str, list[SkippedFile]] = {}
     # DICOM files that cannot be attributed to a series (e.g. a corrupt header) are reported in
     # the warnings of every series with slices in the same folder: they may be its slices
     orphans: dict[str, list[SkippedFile]] = {}
-    if pool is None:
-        results = _read_headers(files)
-    else:
-        from needlect.workers import chunked, default_workers
-
-        chunks = chunked(files, 4 * default_workers())
-        results = [r for part in pool.map(_read_headers, chunks) for r in part]
-    for f, res in zip(files, results, strict=True):
+    for f, res in zip(files, headers, strict=True):
         if res.skip is not None:
             sk = SkippedFile(f, res.skip)
             skipped.append(sk)
@@ -1022,7 +1070,7 @@ def index_folder(folder: str | Path, *, pool: Executor | None = None) -> SeriesI
         skipped.extend(dropped)
     series.sort(key=lambda s: (s.series_number is None, s.series_number or 0, s.series_uid))
     skipped.sort(key=lambda s: s.file)
-    return SeriesIndex(root=str(root), series=tuple(series), skipped=tuple(skipped))
+    return SeriesIndex(root=root, series=tuple(series), skipped=tuple(skipped))
 
 
 # ----------------------------------------------------------------------------- pixel decoding

@@ -483,6 +483,26 @@ def resolve_scan(
     return matches[0]
 
 
+def files_by_scan_folder(
+    study: Study, files: Sequence[str]
+) -> tuple[list[list[str]], list[str]] | None:
+    """``files`` split by the scan folder they lie under, as :func:`resolve_scan` decides it:
+    one list per manifest scan (in walk order) and the files under none.  None when a scan does
+    not name a folder (``path``) or a file lies under two scans' folders (nested or repeated
+    paths): then only the whole study's index can say which series a scan is."""
+    if not study.scans or any(s.path is None for s in study.scans):
+        return None
+    folders = [(study.root / s.path).resolve() for s in study.scans if s.path is not None]
+    per_scan: list[list[str]] = [[] for _ in folders]
+    rest: list[str] = []
+    for f in files:
+        hits = [k for k, d in enumerate(folders) if _under(d, f)]
+        if len(hits) > 1:
+            return None
+        (per_scan[hits[0]] if hits else rest).append(f)
+    return per_scan, rest
+
+
 def _skipped_note(study: Study, scan: Scan, skipped: Sequence[Any]) -> str:
     """Why no series matched: the skipped files under the scan's folder (or the study)."""
     if scan.path is not None:

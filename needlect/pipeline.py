@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,9 +23,19 @@ from needlect import __version__
 from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import DicomError, FitError, MeasurementError
-from needlect.manifest import ResolvedScan, Scan, Study, load_study, resolve_scans
+from needlect.manifest import (
+    ResolvedScan,
+    Scan,
+    Study,
+    files_by_scan_folder,
+    load_study,
+    resolve_scans,
+)
 from needlect.report import digest_bytes, digest_file
 from needlect.volume import CTVolume
+
+if TYPE_CHECKING:
+    from concurrent.futures import Executor, Future
 
 Method = Literal["subslice", "paper"]
 METHODS: tuple[Method, ...] = ("subslice", "paper")
@@ -250,35 +260,110 @@ def measure_study(
     scans, showing each to ``observer``.
 
     With ``workers`` > 1 the headers are read and the scans measured in that many forked worker
-    processes (:mod:`needlect.workers`), each holding one volume at a time.  An observer needs
-    the volumes here (and the Rerun recording it feeds runs threads a fork must not copy), so
-    with one everything runs in this process, one scan at a time.
+    processes (:mod:`needlect.workers`), each holding one volume at a time: when every scan
+    names a folder of its own, each worker reads a scan folder's headers and measures its
+    series straight away (:func:`_measure_by_scan_folder`), else the whole study is indexed
+    first.  An observer needs the volumes here (and the Rerun recording it feeds runs threads a
+    fork must not copy), so with one everything runs in this process, one scan at a time.
     """
     from needlect.dicom import index_folder, load_series
     from needlect.workers import study_pool
 
     with study_pool(workers if observer is None else 1) as pool:
-        index = index_folder(study.root, pool=pool)
-        resolved = resolve_scans(study, index.series, index.skipped)
-        results: list[ScanResult] = []
-        if pool is not None:
-            futures = [pool.submit(_measure_in_worker, (study, r)) for r in resolved]
-            for i, (r, fut) in enumerate(zip(resolved, futures, strict=True)):
-                if progress is not None:
-                    progress(i, len(resolved), r.scan.key)
-                results.append(fut.result())
-        else:
-            for i, r in enumerate(resolved):
-                if progress is not None:
-                    progress(i, len(resolved), r.scan.key)
-                result, volume = measure_scan(study, r, load_series)
-                results.append(result)
-                if observer is not None:
-                    observer(i, result, volume)
-                del volume
+        results = _measure_by_scan_folder(study, pool, progress) if pool is not None else None
+        if results is None:
+            index = index_folder(study.root, pool=pool)
+            resolved = resolve_scans(study, index.series, index.skipped)
+            results = []
+            if pool is not None:
+                futures = [pool.submit(_measure_in_worker, (study, r)) for r in resolved]
+                for i, (r, fut) in enumerate(zip(resolved, futures, strict=True)):
+                    if progress is not None:
+                        progress(i, len(resolved), r.scan.key)
+                    results.append(fut.result())
+            else:
+                for i, r in enumerate(resolved):
+                    if progress is not None:
+                        progress(i, len(resolved), r.scan.key)
+                    result, volume = measure_scan(study, r, load_series)
+                    results.append(result)
+                    if observer is not None:
+                        observer(i, result, volume)
+                    del volume
     if progress is not None:
-        progress(len(resolved), len(resolved), last_step)
+        progress(len(results), len(results), last_step)
     return results
+
+
+def _index_scan_folder_in_worker(job: tuple[str, list[str]]) -> tuple[list[Any], tuple[Any, ...]]:
+    """One scan folder's headers (:class:`~needlect.dicom.FileHeader`, one per file) and the
+    series they make on their own (:class:`~needlect.dicom.SeriesInfo`)."""
+    from needlect.dicom import index_headers, read_headers
+
+    root, files = job
+    headers = read_headers(files)
+    return headers, index_headers(root, files, headers).series
+
+
+def _measure_by_scan_folder(
+    study: Study, pool: Executor, progress: Callable[[int, int, str], None] | None
+) -> list[ScanResult] | None:
+    """Measure a study whose scans each name a folder of their own without a pause for the
+    whole study's index: the workers read the scan folders' headers, and each scan's
+    measurement is queued as soon as its folder is read, for the one series found there, while
+    this process reads the study's other files and indexes the whole study.
+
+    A scan is the series of the *whole* study's index that has a file under its folder
+    (:func:`~needlect.manifest.resolve_scan`), which the folder alone cannot tell: the series
+    may have files elsewhere too, or a file elsewhere may belong to it.  So the whole study is
+    indexed and resolved as always (its errors are raised before any measurement is waited
+    for), and a scan whose series differs from the one found in its folder
+    (:func:`~needlect.dicom.same_series`) is measured again with the right one.  The results,
+    warnings and errors are those of indexing first (tested).  None (index first) when a scan's
+    path is not a folder of its own (:func:`~needlect.manifest.files_by_scan_folder`) or a
+    folder does not hold exactly one series.
+    """
+    from needlect.dicom import index_headers, list_files, read_headers, same_series
+
+    listing = list_files(study.root)
+    split = files_by_scan_folder(study, listing.files)
+    if split is None or not all(split[0]):
+        return None
+    per_scan, rest = split
+    folders = [
+        pool.submit(_index_scan_folder_in_worker, (listing.root, files)) for files in per_scan
+    ]
+    measuring: list[Future[ScanResult]] = []
+    try:
+        header_of = dict(zip(rest, read_headers(rest), strict=True))
+        found: list[Any] = []
+        for scan, files, folder in zip(study.scans, per_scan, folders, strict=True):
+            headers, series = folder.result()
+            if len(series) != 1:
+                return None
+            header_of.update(zip(files, headers, strict=True))
+            found.append(series[0])
+            measuring.append(
+                pool.submit(_measure_in_worker, (study, ResolvedScan(scan, series[0])))
+            )
+        index = index_headers(
+            listing.root, listing.files, [header_of[f] for f in listing.files], listing.skipped
+        )
+        resolved = resolve_scans(study, index.series, index.skipped)
+        for i, (r, series) in enumerate(zip(resolved, found, strict=True)):
+            if not same_series(r.series, series):
+                measuring[i].cancel()
+                measuring[i] = pool.submit(_measure_in_worker, (study, r))
+        results: list[ScanResult] = []
+        for i, (r, measured) in enumerate(zip(resolved, measuring, strict=True)):
+            if progress is not None:
+                progress(i, len(resolved), r.scan.key)
+            results.append(measured.result())
+        return results
+    finally:  # an error on its way up, or the index first: no queued work left behind
+        queued: list[Future[Any]] = [*folders, *measuring]
+        for fut in queued:
+            fut.cancel()
 
 
 def fit_results(

@@ -7,13 +7,17 @@ import multiprocessing
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 import xxhash
-from conftest import WrittenStudy
+from conftest import WrittenStudy, copy_study
 
 from needlect import workers
+from needlect.manifest import files_by_scan_folder, load_study
 from needlect.pipeline import calibrate_study, input_files
 
 
@@ -148,3 +152,172 @@ def test_workers_fork_safely_after_opencv_ran_threads_here(small_sweep: WrittenS
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["5"]
+
+
+# --------------------------------------------------------------------- scan folders read apart
+# With workers, a study whose scans each name a folder is not indexed whole before measuring:
+# each worker reads a scan folder's headers and measures the series it finds there
+# (pipeline._measure_by_scan_folder).  Whatever the folders hold, the outcome must be that of
+# indexing the whole study first, which one process does.
+
+_FORKS = "fork" in multiprocessing.get_all_start_methods() and sys.platform != "darwin"
+
+
+_READ_APART = """
+import json, sys
+from needlect import pipeline
+from needlect.errors import NeedlectError
+from needlect.pipeline import calibrate_study, input_files
+from needlect.report import to_jsonable
+
+def outcome(root, n_workers):
+    # the calibration (JSON without provenance, each scan's slice files, the files read) or
+    # the error's type and message
+    try:
+        result = calibrate_study(root, workers=n_workers)
+    except NeedlectError as exc:
+        return [type(exc).__name__, str(exc)]
+    data = to_jsonable(result.to_dict())
+    data.pop("provenance")
+    return [data, [list(s.series.files) for s in result.scans], input_files(result)]
+
+taken = []  # per call: whether it measured, or that it raised
+by_folder = pipeline._measure_by_scan_folder
+
+def spy(*args):
+    try:
+        out = by_folder(*args)
+    except NeedlectError:
+        taken.append("raised")
+        raise
+    taken.append(out is not None)
+    return out
+
+one = outcome(sys.argv[1], 1)
+pipeline._measure_by_scan_folder = spy
+two = outcome(sys.argv[1], 2)
+print(json.dumps({"one": one, "two": two, "taken": taken}))
+"""
+
+
+def _both_ways(root: Path) -> tuple[Any, Any, list[object]]:
+    """The outcome in one process and with two workers, and what the folder-by-folder
+    measurement did, in a fresh interpreter (no other thread there to keep the workers from
+    forking, whatever ran before in this test session)."""
+    proc = subprocess.run(
+        [sys.executable, "-c", _READ_APART, str(root)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    return out["one"], out["two"], out["taken"]
+
+
+def _slices(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file())
+
+
+def _move_a_slice_out(root: Path) -> None:
+    """A slice of scan 2's series lies outside every scan folder: the folder alone misses it."""
+    (root / "extra").mkdir()
+    f = _slices(root / "scan_02")[4]
+    f.rename(root / "extra" / f.name)
+
+
+def _truncated_copy_out(root: Path) -> None:
+    """A truncated file of scan 2's series outside its folder: a warning the folder alone
+    would not give."""
+    (root / "extra").mkdir()
+    f = _slices(root / "scan_02")[4]
+    (root / "extra" / "cut.dcm").write_bytes(f.read_bytes()[:2000])
+
+
+def _slice_into_next_folder(root: Path) -> None:
+    """scan 3's folder holds a file of scan 2's series too: two series match scan 3."""
+    f = _slices(root / "scan_02")[4]
+    f.rename(root / "scan_03" / f"from2_{f.name}")
+
+
+def _two_scans_one_series(root: Path) -> None:
+    """Half of scan 2's series moved into a folder that scan 1 now names: both name it."""
+    for f in _slices(root / "scan_01"):
+        f.unlink()
+    for f in _slices(root / "scan_02")[5:]:
+        f.rename(root / "scan_01" / f.name)
+
+
+def _empty_folder(root: Path) -> None:
+    for f in _slices(root / "scan_01"):
+        f.unlink()
+
+
+def _no_dicom_in_folder(root: Path) -> None:
+    for f in _slices(root / "scan_01"):
+        f.unlink()
+    (root / "scan_01" / "notes.txt").write_text("the scanner was busy")
+
+
+def _single_slice(root: Path) -> None:
+    for f in _slices(root / "scan_03")[1:]:
+        f.unlink()
+
+
+@pytest.mark.skipif(not _FORKS, reason="no forked workers on this platform")
+@pytest.mark.parametrize(
+    "change",
+    [
+        None,
+        _move_a_slice_out,
+        _truncated_copy_out,
+        _slice_into_next_folder,
+        _two_scans_one_series,
+        _empty_folder,
+        _no_dicom_in_folder,
+        _single_slice,
+    ],
+    ids=lambda c: "as written" if c is None else c.__name__.strip("_"),
+)
+def test_scan_folders_read_apart_give_the_whole_index_outcome(
+    small_sweep: WrittenStudy,
+    tmp_path: Path,
+    change: Callable[[Path], None] | None,
+) -> None:
+    root = copy_study(small_sweep, tmp_path / "study")
+    if change is not None:
+        change(root)
+    one, two, taken = _both_ways(root)
+    assert two == one
+    assert len(taken) == 1  # the workers ran (no thread in the way of the fork)
+    if change in (None, _move_a_slice_out, _truncated_copy_out):
+        assert taken == [True]  # measured folder by folder (scan 2 again, with its whole series)
+    if change is _move_a_slice_out:
+        assert len(one[1][2]) == 10  # the moved slice is in scan 2's series
+    if change is _truncated_copy_out:
+        assert any("cut.dcm" in w for w in one[0]["scans"][2]["warnings"])
+    if change in (_slice_into_next_folder, _empty_folder, _no_dicom_in_folder):
+        assert one[0] == "ManifestError"
+        assert taken == [False]  # the whole study indexed first, as in one process
+    if change is _two_scans_one_series:  # found once the whole study is indexed, as always
+        assert "same series" in one[1]
+        assert taken == ["raised"]
+    if change is _single_slice:  # measuring that folder fails, in the worker
+        assert "single slice" in one[1]
+        assert taken == ["raised"]
+
+
+def test_scans_without_folders_of_their_own_are_not_split(small_sweep: WrittenStudy) -> None:
+    study = load_study(small_sweep.root)
+    files = [str(p) for p in sorted(small_sweep.root.rglob("*")) if p.is_file()]
+    split = files_by_scan_folder(study, files)
+    assert split is not None
+    per_scan, rest = split
+    assert [len(f) for f in per_scan] == [10] * 5
+    assert sorted(Path(f).name for f in rest) == ["study.toml", "truth.json"]
+    first = study.scans[0]
+    nested = replace(study, scans=(first, replace(first, path=".")))  # "." holds scan_00 too
+    assert files_by_scan_folder(nested, files) is None
+    by_number = replace(study, scans=(replace(first, path=None, series_number=1),))
+    assert files_by_scan_folder(by_number, files) is None
