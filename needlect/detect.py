@@ -366,36 +366,117 @@ def _make_candidate(
 def _merge_collinear(
     cands: list[Candidate], volume: CTVolume, excess: ExcessArray
 ) -> list[Candidate]:
-    """Merge components that continue each other along one line (gap < 2 slice spacings)."""
+    """Merge components that continue each other along one line (gap < 2 slice spacings).
+
+    Over and over, in order of decreasing length, the first candidate of at least 3 mm that has
+    a continuation (the first later candidate whose points lie close to its axis and continue it
+    along the axis, :func:`_continues`) is merged with it, until none has one.
+
+    Without testing every pair again after each merge: a thin-sliced stack can give several
+    hundred noise specks, and the pairs of those took minutes.  A candidate whose later
+    candidates were all found not to continue it is only tested again against the merged
+    candidates made since (the others are unchanged, and still after it: the sort is stable),
+    and a candidate's first test against all later ones is done at once, with bounds that set
+    aside exactly the ones that cannot pass (:func:`_first_continuation`).  The merges are those
+    of testing every pair in order after every merge.
+    """
     gap_limit = 2.0 * max(volume.slice_spacing_mm, *volume.pixel_spacing_mm) + 1.0
-    merged = True
-    while merged and len(cands) > 1:
-        merged = False
+    off_limit = 2.0 + volume.slice_spacing_mm
+    made = 0  # merges so far
+    serial: dict[int, int] = {}  # id of a merged candidate in ``cands`` -> merges when made
+    scanned: dict[int, int] = {}  # id -> merges when no later candidate continued it
+    gone: list[Candidate] = []  # merged away: held so that their ids are not reused
+    while len(cands) > 1:
         cands.sort(key=lambda c: -c.length_mm)
-        for i in range(len(cands)):
-            a = cands[i]
+        # the merged candidates by position, newest first within the test below
+        newer = sorted(
+            ((serial[id(c)], k) for k, c in enumerate(cands) if id(c) in serial), reverse=True
+        )
+        hit: tuple[int, int] | None = None
+        for i, a in enumerate(cands):
             if a.length_mm < 3.0:
                 continue
-            for j in range(i + 1, len(cands)):
-                b = cands[j]
-                # b's points must lie close to a's axis and the gap along it must be small
-                rel = b.points_mm - a.centre_mm
-                t = rel @ a.axis
-                off = np.linalg.norm(rel - np.outer(t, a.axis), axis=1)
-                if float(np.median(off)) > 2.0 + volume.slice_spacing_mm:
-                    continue
-                ta = (a.points_mm - a.centre_mm) @ a.axis
-                gap = max(float(t.min() - ta.max()), float(ta.min() - t.max()), 0.0)
-                if gap > gap_limit:
-                    continue
-                vox = np.concatenate([a.voxels, b.voxels])
-                cands[i] = _make_candidate(volume, excess, vox, a.level)
-                del cands[j]
-                merged = True
+            if id(a) in scanned:
+                since = scanned[id(a)]
+                later_new = []
+                for ser, k in newer:
+                    if ser <= since:
+                        break
+                    if k > i:
+                        later_new.append(k)
+                later_new.sort()
+                j = next(
+                    (k for k in later_new if _continues(a, cands[k], off_limit, gap_limit)), None
+                )
+            else:
+                first = _first_continuation(a, cands[i + 1 :], off_limit, gap_limit)
+                j = None if first is None else i + 1 + first
+            if j is not None:
+                hit = (i, j)
                 break
-            if merged:
-                break
+            scanned[id(a)] = made
+        if hit is None:
+            break
+        i, j = hit
+        a, b = cands[i], cands[j]
+        merged = _make_candidate(volume, excess, np.concatenate([a.voxels, b.voxels]), a.level)
+        made += 1
+        for c in (a, b):
+            serial.pop(id(c), None)
+            scanned.pop(id(c), None)
+        gone.extend((a, b))
+        serial[id(merged)] = made
+        cands[i] = merged
+        del cands[j]
     return cands
+
+
+def _continues(a: Candidate, b: Candidate, off_limit: float, gap_limit: float) -> bool:
+    """Whether ``b`` continues ``a``: its points lie close to ``a``'s axis (median distance at
+    most ``off_limit``) and the gap between them along it is at most ``gap_limit``."""
+    rel = b.points_mm - a.centre_mm
+    t = rel @ a.axis
+    ta = (a.points_mm - a.centre_mm) @ a.axis
+    if max(float(t.min() - ta.max()), float(ta.min() - t.max()), 0.0) > gap_limit:
+        return False
+    off = np.linalg.norm(rel - np.outer(t, a.axis), axis=1)
+    if 2 * int(np.count_nonzero(off <= off_limit)) < off.size:
+        return False  # fewer than half within the limit: the median is beyond it
+    return float(np.median(off)) <= off_limit
+
+
+#: How far the bounds of :func:`_first_continuation`, computed for many candidates at once, are
+#: kept from the limits (mm): far beyond the rounding by which they can differ from
+#: :func:`_continues`'s own numbers, so a candidate they set aside would fail it too.
+_BOUND_MARGIN_MM = 1e-6
+
+
+def _first_continuation(
+    a: Candidate, later: list[Candidate], off_limit: float, gap_limit: float
+) -> int | None:
+    """The index of the first of ``later`` that continues ``a`` (:func:`_continues`), or None.
+
+    Every later candidate's distances from the axis and its extent along it are computed at
+    once; one with fewer than half of its points within ``off_limit`` (so its median distance
+    is beyond it) or whose extent leaves a gap over ``gap_limit`` cannot pass, and only the
+    others are tested."""
+    if not later:
+        return None
+    sizes = np.array([len(c.points_mm) for c in later])
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    rel = np.concatenate([c.points_mm for c in later]) - a.centre_mm
+    t = rel @ a.axis
+    off = np.linalg.norm(rel - np.outer(t, a.axis), axis=1)
+    # a median within the limit needs at least half of the points within it
+    close = np.add.reduceat((off <= off_limit + _BOUND_MARGIN_MM).astype(np.int64), starts)
+    t_lo, t_hi = np.minimum.reduceat(t, starts), np.maximum.reduceat(t, starts)
+    ta = (a.points_mm - a.centre_mm) @ a.axis
+    gap = np.maximum(np.maximum(t_lo - ta.max(), ta.min() - t_hi), 0.0)
+    maybe = (2 * close >= sizes) & (gap <= gap_limit + _BOUND_MARGIN_MM)
+    for k in np.flatnonzero(maybe):
+        if _continues(a, later[int(k)], off_limit, gap_limit):
+            return int(k)
+    return None
 
 
 def _tube_half_widths(volume: CTVolume, axis: FloatArray) -> tuple[float, float]:
@@ -836,6 +917,20 @@ def saturation_level(hu: NDArray[np.floating], min_voxels: int = 5) -> float | N
     return top if n_top >= min_voxels else None
 
 
+def _section_of(t: FloatArray, edges: FloatArray, step: float) -> NDArray[np.intp]:
+    """``np.clip(np.digitize(t, edges) - 1, 0, len(edges) - 2)`` for the edges
+    ``np.arange(edges[0], ..., step)``, without digitize's search: the section from the step,
+    then moved by one where rounding put a value on the wrong side of an edge, so that the
+    edges decide exactly as the search would (tested)."""
+    n = len(edges) - 1
+    k = np.floor((t - edges[0]) / step).astype(np.intp)
+    np.clip(k, 0, n - 1, out=k)
+    k -= t < edges[k]  # below its section's lower edge
+    np.clip(k, 0, n - 1, out=k)
+    k += (t >= edges[np.minimum(k + 1, n)]) & (k < n - 1)  # at or above the next edge
+    return k
+
+
 def _refine_axis(
     volume: CTVolume,
     box: _Box,
@@ -853,11 +948,13 @@ def _refine_axis(
     a_in = IN_PLANE_HALF_WIDTH_MM + pix
     through = SSP_HALF_WIDTHS * max(thickness, spacing) + 0.5 * spacing + 1.0
     section = max(pix, 1.0)
-    weights = np.zeros_like(box.hu)
     fit_point, fit_dir = point.copy(), direction.copy()
-    t_lo = t_hi = 0.0
     cov = np.eye(3)
     dir_se = 0.0
+    # the last completed iteration's profile and weights: the ends and the weights are taken
+    # from it once, after the loop (each iteration's would be overwritten by the next)
+    last: tuple[FloatArray, FloatArray, float, tuple[float, float], NDArray[np.intp], FloatArray]
+    last_set = False
     for _ in range(iterations):
         e1, e2 = _perp_basis(fit_dir, normal)
         # the voxels' coordinates along the axis (t) and across it (u, v), in one product
@@ -874,7 +971,7 @@ def _refine_axis(
         # sections along the axis
         t_min, t_max = float(t[tube].min()), float(t[tube].max())
         edges = np.arange(t_min, t_max + section, section)
-        bins = np.clip(np.digitize(t, edges) - 1, 0, len(edges) - 2)
+        bins = _section_of(t, edges, section)
         n_bins = len(edges) - 1
         # the weights live in the tube (0 outside it): everything below is computed on the
         # tube's voxels only, in box order, so every sum adds the same terms in the same order
@@ -949,20 +1046,23 @@ def _refine_axis(
         var_v = float(np.sum(wn * res_v**2) / dof)
         cov = var_u * xtwx_inv[0, 0] * np.outer(e1, e1) + var_v * xtwx_inv[0, 0] * np.outer(e2, e2)
         dir_se = float(np.sqrt((var_u + var_v) * xtwx_inv[1, 1] / 2.0))
-        # longitudinal ends at half of the plateau
+        # longitudinal ends at half of the plateau, within the thresholded needle's extent
         t_cand = (cand_points_mm - fit_point) @ fit_dir
-        t_lo, t_hi = _half_max_ends(
-            t_sec, sw, plateau, (float(t_cand.min()) - 3.0, float(t_cand.max()) + 3.0)
-        )
+        t_range = (float(t_cand.min()) - 3.0, float(t_cand.max()) + 3.0)
+        last, last_set = (t_sec, sw, plateau, t_range, in_tube, w_t), True
         shift = float(np.linalg.norm(new_point - fit_point)) + float(
             np.linalg.norm(new_dir - fit_dir)
         )
         fit_point, fit_dir = new_point, new_dir
-        weights = np.zeros_like(box.hu)
-        weights[in_tube] = w_t
         if shift < 1e-4:
             break
-    # express the ends relative to the final point
+    weights = np.zeros_like(box.hu)
+    t_lo = t_hi = 0.0
+    if last_set:
+        t_sec, sw, plateau, t_range, in_tube, w_t = last
+        t_lo, t_hi = _half_max_ends(t_sec, sw, plateau, t_range)
+        weights[in_tube] = w_t
+    # the ends are relative to the point of the iteration they come from (t = 0 there)
     return _AxisFit(fit_point, fit_dir, t_lo, t_hi, cov, dir_se, weights)
 
 

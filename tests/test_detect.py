@@ -7,6 +7,7 @@ figures), so a change that breaks accuracy fails CI.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.study import offset_sweep_plan
+from needlect.volume import CTVolume
 
 CLUTTER = body_clutter(half_width_mm=70.0, half_height_mm=55.0, fat_mm=8.0)
 DOWN = np.array([0.0, 1.0, 0.0])  # root -> tip of the sweep's vertical needle (LPS +y)
@@ -623,3 +625,128 @@ def test_a_needle_going_on_past_the_searched_block_is_searched_for_in_the_whole_
     assert detect.find_needle_near_binned(vol, 1.5 * 2.5 + 6.0) is None
     got = measure_needle(vol, ideal_direction=DOWN)
     assert got.z_ct_mm == expected.z_ct_mm and np.array_equal(got.tip_mm, expected.tip_mm)
+
+
+def _merge_testing_every_pair_again(cands: list, volume: CTVolume) -> list:  # type: ignore[type-arg]
+    """The definition of needlect.detect._merge_collinear: after every merge, sort by length
+    and test every pair again in order, the first candidate (of at least 3 mm) with a
+    continuation merging with the first one that continues it."""
+    from needlect.detect import _make_candidate
+
+    excess = volume.hu
+    gap_limit = 2.0 * max(volume.slice_spacing_mm, *volume.pixel_spacing_mm) + 1.0
+    merged = True
+    while merged and len(cands) > 1:
+        merged = False
+        cands.sort(key=lambda c: -c.length_mm)
+        for i in range(len(cands)):
+            a = cands[i]
+            if a.length_mm < 3.0:
+                continue
+            for j in range(i + 1, len(cands)):
+                b = cands[j]
+                rel = b.points_mm - a.centre_mm
+                t = rel @ a.axis
+                off = np.linalg.norm(rel - np.outer(t, a.axis), axis=1)
+                if float(np.median(off)) > 2.0 + volume.slice_spacing_mm:
+                    continue
+                ta = (a.points_mm - a.centre_mm) @ a.axis
+                gap = max(float(t.min() - ta.max()), float(ta.min() - t.max()), 0.0)
+                if gap > gap_limit:
+                    continue
+                vox = np.concatenate([a.voxels, b.voxels])
+                cands[i] = _make_candidate(volume, excess, vox, a.level)
+                del cands[j]
+                merged = True
+                break
+            if merged:
+                break
+    return cands
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_merging_collinear_pieces_is_what_testing_every_pair_again_gives(
+    seed: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Dashed lines among a few hundred specks: the merges (which pieces, in which order, so
+    the same candidates out) are those of testing every pair again after every merge, which
+    took minutes on a thin-sliced tilted stack's noise."""
+    import needlect.detect as detect
+
+    rng = np.random.default_rng(seed)
+    vol = render_volume(geometry(1.0, -12.0, n=24, tilt=20.0 * (seed == 2)))
+    excess = np.zeros(vol.shape, dtype=np.float32)
+    for _ in range(3):  # dashed lines in random directions, pieces 3-8 voxels with 1-3 gaps
+        p = rng.uniform([4, 30, 30], [20, 130, 130])
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        s = 0.0
+        while s < 90.0:
+            piece = rng.uniform(3, 8)
+            for u in np.arange(s, s + piece, 0.5):
+                k, r, c = np.rint(p + u * d * [0.2, 1.0, 1.0]).astype(int)
+                if 0 <= k < vol.shape[0] and 0 <= r < vol.shape[1] and 0 <= c < vol.shape[2]:
+                    excess[k, r, c] = 1000.0
+            s += piece + rng.uniform(1, 3)
+    for _ in range(300):  # specks of two voxels
+        k, r, c = rng.integers([0, 0, 0], np.array(vol.shape) - [1, 0, 0])
+        excess[k : k + 2, r, c] = 800.0
+    vol = replace(vol, hu=excess)
+    pieces: list[list] = []  # type: ignore[type-arg]
+    monkeypatch.setattr(detect, "_merge_collinear", lambda c, v, e: pieces.append(list(c)) or c)
+    detect.find_candidates(vol, 500.0, excess)
+    monkeypatch.undo()
+    (before,) = pieces
+    assert len(before) > 300
+    got = detect._merge_collinear(list(before), vol, excess)
+    want = _merge_testing_every_pair_again(list(before), vol)
+    assert len(want) < len(before) - 10  # pieces were merged
+    assert [c.voxels.tolist() for c in got] == [c.voxels.tolist() for c in want]
+
+
+def test_a_piece_that_continues_a_candidate_only_once_merged_is_merged_with_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A long piece A with nothing continuing it at first; B, further along and tilted, is too
+    far from A's end, and C, between them on B's line, is too far from A's axis; once B and C
+    are one, most of their points lie close to A's axis and C's end near A's: A takes them too
+    (a candidate already tested must be tested again against the merged ones)."""
+    import needlect.detect as detect
+
+    vol = render_volume(geometry(1.0, -12.0, n=6))
+    excess = np.zeros(vol.shape, dtype=np.float32)
+    excess[3, 80, 40:82] = 1000.0  # A: x = -30..11 mm along the row
+    for x in [*range(13, 19), *range(20, 33)]:  # C: x = 13..18, B: x = 20..32, on y = (x-26)/2
+        excess[3, 80 + round(0.5 * (x - 26)), 70 + x] = 1000.0
+    (whole,) = detect.find_candidates(vol, 500.0, excess)
+    assert len(whole.voxels) == 42 + 6 + 13
+    pieces: list = []  # type: ignore[type-arg]
+    monkeypatch.setattr(detect, "_merge_collinear", lambda c, v, e: pieces.append(list(c)) or c)
+    detect.find_candidates(vol, 500.0, excess)
+    (before,) = pieces
+    assert len(before) == 3
+    want = _merge_testing_every_pair_again(list(before), vol)
+    assert [c.voxels.tolist() for c in want] == [whole.voxels.tolist()]
+
+
+def test_sections_along_the_axis_are_what_digitize_gives() -> None:
+    """The axis fit's sections from the step are digitize's, at the edges and a rounding error
+    either side of them too."""
+    from needlect.detect import _section_of
+
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        step = float(rng.choice([0.3, 1 / 3, 0.7, 0.8, 0.97, 1.0, 1.2]))
+        t_min, length = rng.uniform(-300, 300), rng.uniform(0, 400)
+        edges = np.arange(t_min, t_min + length + step, step)
+        on = edges[rng.integers(0, len(edges), 100)]
+        t = np.concatenate(
+            [
+                rng.uniform(t_min - 5, t_min + length + 5, 500),
+                on,
+                np.nextafter(on, -np.inf),
+                np.nextafter(on, np.inf),
+            ]
+        )
+        want = np.clip(np.digitize(t, edges) - 1, 0, len(edges) - 2)
+        np.testing.assert_array_equal(_section_of(t, edges, step), want)
