@@ -329,7 +329,7 @@ def _principal(
 def _make_candidate(
     volume: CTVolume, excess: ExcessArray, voxels: NDArray[np.int64], level: float = 0.0
 ) -> Candidate:
-    points = volume.voxel_to_patient(voxels.astype(np.float64))
+    points = volume.voxel_indices_to_patient(voxels)
     ex = excess[voxels[:, 0], voxels[:, 1], voxels[:, 2]].astype(np.float64)
     centre, axis, _ = _principal(points, ex)
     t = (points - centre) @ axis
@@ -523,7 +523,7 @@ def complete_needle(
     idx = bright.voxels_at_least(low)
     if len(idx) <= len(cand.voxels):
         return cand
-    pts = volume.voxel_to_patient(idx.astype(np.float64))
+    pts = volume.voxel_indices_to_patient(idx)
     pix = float(max(volume.pixel_spacing_mm))
     current = cand
     member = np.zeros(len(idx), dtype=bool)
@@ -1330,7 +1330,7 @@ def _end_surroundings_hu(volume: CTVolume, end: FloatArray, axis: FloatArray) ->
         np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(lo, hi, strict=True)), indexing="ij"),
         axis=-1,
     ).reshape(-1, 3)
-    pts = volume.voxel_to_patient(grid.astype(np.float64))
+    pts = volume.voxel_indices_to_patient(grid)
     rel = pts - end
     dist = np.linalg.norm(rel, axis=1)
     t = rel @ axis

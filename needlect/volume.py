@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -233,6 +234,24 @@ class CTVolume:
             + np.outer(flat[:, 2] * sc, self.col_axis)
         )
         return out.reshape(v.shape)
+
+    def voxel_indices_to_patient(self, ijk: NDArray[np.integer[Any]]) -> FloatArray:
+        """:meth:`voxel_to_patient` of whole voxel indices ``(M, 3)`` (the same numbers, bit for
+        bit), with each slice's origin looked up instead of interpolated per voxel."""
+        idx = np.asarray(ijk).reshape(-1, 3)
+        sr, sc = self.pixel_spacing_mm
+        return np.asarray(
+            self._slice_origin_table[idx[:, 0]]
+            + np.outer(idx[:, 1].astype(np.float64) * sr, self.row_axis)
+            + np.outer(idx[:, 2].astype(np.float64) * sc, self.col_axis),
+            dtype=np.float64,
+        )
+
+    @cached_property
+    def _slice_origin_table(self) -> FloatArray:
+        # _origin_at of every whole slice index, as voxel_to_patient computes it (the last
+        # slice's origin is interpolated from the one before it, exactly as there)
+        return _read_only(self._origin_at(np.arange(self.n_slices, dtype=np.float64)))
 
     def voxel_grid_to_patient(self, lo: ArrayLike, hi: ArrayLike) -> FloatArray:
         """LPS mm of every voxel of the block ``lo..hi`` (inclusive ``(slice, row, col)``

@@ -750,3 +750,14 @@ def test_sections_along_the_axis_are_what_digitize_gives() -> None:
         )
         want = np.clip(np.digitize(t, edges) - 1, 0, len(edges) - 2)
         np.testing.assert_array_equal(_section_of(t, edges, step), want)
+
+
+@pytest.mark.parametrize("tilt", [0.0, 20.0])
+def test_whole_voxel_indices_map_to_mm_exactly_as_fractional_ones(tilt: float) -> None:
+    vol = render_volume(geometry(2.5, -12.0, tilt=tilt))
+    rng = np.random.default_rng(5)
+    idx = rng.integers([0, 0, 0], vol.shape, size=(500, 3))
+    idx[:3, 0] = [0, vol.shape[0] - 1, vol.shape[0] - 2]  # the first and last slices too
+    np.testing.assert_array_equal(
+        vol.voxel_indices_to_patient(idx), vol.voxel_to_patient(idx.astype(np.float64))
+    )
