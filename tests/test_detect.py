@@ -698,9 +698,18 @@ def test_merging_collinear_pieces_is_what_testing_every_pair_again_gives(
     monkeypatch.undo()
     (before,) = pieces
     assert len(before) > 300
+    tests: list[int] = []
+    continues = detect._continues
+    monkeypatch.setattr(
+        detect,
+        "_continues",
+        lambda *a: tests.append(1) or continues(*a),  # type: ignore[func-returns-value]
+    )
     got = detect._merge_collinear(list(before), vol, excess)
     want = _merge_testing_every_pair_again(list(before), vol)
     assert len(want) < len(before) - 10  # pieces were merged
+    # the work: pairs tested exactly, a few per piece (every pair once would be ~n^2 / 2)
+    assert len(tests) < 3 * len(before), (len(tests), len(before))
     assert [c.voxels.tolist() for c in got] == [c.voxels.tolist() for c in want]
 
 
