@@ -59,9 +59,29 @@ def test_two_workers_give_exactly_the_one_process_result(
     assert len(two["scans"]) == 5  # type: ignore[arg-type]
 
 
+_DIGESTS = """
+import json, sys
+from needlect import workers
+from needlect.pipeline import calibrate_study
+assert workers.can_fork()
+result = calibrate_study(sys.argv[1], workers=2)
+print(json.dumps({f: d for s in result.scans for f, d in s.input_digests}))
+"""
+
+
 def test_input_hashes_taken_while_reading_are_the_files_digests(small_sweep: WrittenStudy) -> None:
-    result = calibrate_study(small_sweep.root, workers=2)
-    digests = {f: d for s in result.scans for f, d in s.input_digests}
+    """The digests the workers take of the files they read whole (in a fresh interpreter: an
+    earlier test's Dask cluster leaves threads in this one, and then no worker is forked)."""
+    proc = subprocess.run(
+        [sys.executable, "-c", _DIGESTS, str(small_sweep.root)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    digests: dict[str, str] = json.loads(proc.stdout)
+    result = calibrate_study(small_sweep.root, workers=1)
     assert sorted(digests) == input_files(result)
     for f in list(digests)[:5]:
         assert digests[f] == xxhash.xxh3_128_hexdigest(Path(f).read_bytes())
