@@ -452,6 +452,11 @@ def _under(folder: Path, file: str) -> bool:
     return path_within(file, folder) is not None
 
 
+def _scan_folder(study: Study, path: str) -> Path:
+    """The folder a scan's ``path`` names, resolved (links followed)."""
+    return (study.root / path).resolve()
+
+
 def resolve_scan(
     study: Study, scan: Scan, series: Sequence[SeriesLike], skipped: Sequence[Any] = ()
 ) -> SeriesLike:
@@ -463,7 +468,7 @@ def resolve_scan(
     ``path`` (or in the whole study) are named with their reasons.
     """
     if scan.path is not None:
-        folder = (study.root / scan.path).resolve()
+        folder = _scan_folder(study, scan.path)
         matches = [x for x in series if any(_under(folder, f) for f in x.files)]
     elif scan.series_uid is not None:
         matches = [x for x in series if x.series_uid == scan.series_uid]
@@ -492,7 +497,7 @@ def files_by_scan_folder(
     paths): then only the whole study's index can say which series a scan is."""
     if not study.scans or any(s.path is None for s in study.scans):
         return None
-    folders = [(study.root / s.path).resolve() for s in study.scans if s.path is not None]
+    folders = [_scan_folder(study, s.path) for s in study.scans if s.path is not None]
     per_scan: list[list[str]] = [[] for _ in folders]
     rest: list[str] = []
     for f in files:
@@ -506,7 +511,7 @@ def files_by_scan_folder(
 def _skipped_note(study: Study, scan: Scan, skipped: Sequence[Any]) -> str:
     """Why no series matched: the skipped files under the scan's folder (or the study)."""
     if scan.path is not None:
-        folder = (study.root / scan.path).resolve()
+        folder = _scan_folder(study, scan.path)
         files = [k for k in skipped if _under(folder, str(k.file))]
         where = f"under {scan.path!r}"
     else:

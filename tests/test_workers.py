@@ -32,18 +32,22 @@ def test_chunked_keeps_every_item_once_in_order_in_near_equal_pieces(n: int, k: 
         assert max(sizes) - min(sizes) <= 1
 
 
+def _fresh_python(*args: str, timeout: float | None = 300) -> str:
+    """The stdout of ``python ARGS`` in a fresh interpreter, which must succeed (no other
+    thread there to keep the workers from forking, whatever ran before in this test session:
+    an earlier test's Dask cluster leaves threads in this one)."""
+    proc = subprocess.run(
+        [sys.executable, *args], capture_output=True, text=True, timeout=timeout, check=False
+    )
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
 def _calibration_json(study_dir: Path, out: Path, jobs: int) -> dict[str, object]:
     """``needlect calibrate --jobs N`` in a fresh interpreter (no other threads there, so the
     workers can fork whatever ran before in this test session); its JSON without provenance."""
     args = ["calibrate", str(study_dir), "--out", str(out), "--jobs", str(jobs), "--json", "-"]
-    proc = subprocess.run(
-        [sys.executable, "-m", "needlect", *args],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    assert proc.returncode == 0, proc.stderr
-    data: dict[str, object] = json.loads(proc.stdout)
+    data: dict[str, object] = json.loads(_fresh_python("-m", "needlect", *args, timeout=None))
     data.pop("provenance")
     return data
 
@@ -70,17 +74,8 @@ print(json.dumps({f: d for s in result.scans for f, d in s.input_digests}))
 
 
 def test_input_hashes_taken_while_reading_are_the_files_digests(small_sweep: WrittenStudy) -> None:
-    """The digests the workers take of the files they read whole (in a fresh interpreter: an
-    earlier test's Dask cluster leaves threads in this one, and then no worker is forked)."""
-    proc = subprocess.run(
-        [sys.executable, "-c", _DIGESTS, str(small_sweep.root)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-    assert proc.returncode == 0, proc.stderr
-    digests: dict[str, str] = json.loads(proc.stdout)
+    """The digests the workers take of the files they read whole (see :func:`_fresh_python`)."""
+    digests: dict[str, str] = json.loads(_fresh_python("-c", _DIGESTS, str(small_sweep.root)))
     result = calibrate_study(small_sweep.root, workers=1)
     assert sorted(digests) == input_files(result)
     for f in list(digests)[:5]:
@@ -163,15 +158,8 @@ def test_workers_fork_safely_after_opencv_ran_threads_here(small_sweep: WrittenS
     fork: a worker that inherited it would hang on its first OpenCV call."""
     if "fork" not in multiprocessing.get_all_start_methods() or sys.platform == "darwin":
         pytest.skip("no forked workers on this platform")
-    proc = subprocess.run(
-        [sys.executable, "-c", _OPENCV_THEN_WORKERS, str(small_sweep.root)],
-        capture_output=True,
-        text=True,
-        timeout=240,
-        check=False,
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split() == ["5"]
+    out = _fresh_python("-c", _OPENCV_THEN_WORKERS, str(small_sweep.root), timeout=240)
+    assert out.split() == ["5"]
 
 
 # --------------------------------------------------------------------- scan folders read apart
@@ -222,17 +210,8 @@ print(json.dumps({"one": one, "two": two, "taken": taken}))
 
 def _both_ways(root: Path) -> tuple[Any, Any, list[object]]:
     """The outcome in one process and with two workers, and what the folder-by-folder
-    measurement did, in a fresh interpreter (no other thread there to keep the workers from
-    forking, whatever ran before in this test session)."""
-    proc = subprocess.run(
-        [sys.executable, "-c", _READ_APART, str(root)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-    assert proc.returncode == 0, proc.stderr
-    out = json.loads(proc.stdout)
+    measurement did (see :func:`_fresh_python`)."""
+    out = json.loads(_fresh_python("-c", _READ_APART, str(root)))
     return out["one"], out["two"], out["taken"]
 
 
