@@ -170,6 +170,9 @@ def matrix(quick: bool) -> list[Case]:
         cases.append(Case(-10.08, t, t, ssp="rect", seed=seed + 70))
     for tilt in (-20.0, 20.0):
         cases.append(Case(-10.08, 2.5, 2.5, tilt_deg=tilt, seed=90 + int(tilt)))
+    for t, base in ((1.0, 190), (5.0, 290)):
+        for tilt in (-20.0, 20.0):
+            cases.append(Case(-10.08, t, t, tilt_deg=tilt, seed=base + int(tilt)))
     cases.append(Case(-10.08, 2.5, 2.5, rows=512, pixel_mm=0.8, seed=99))
     return cases
 

@@ -45,12 +45,16 @@ The pipeline, for one scan:
    triangular profiles at contiguous spacing and is a few hundredths of a millimetre for a
    Gaussian), whatever its shape and whether the top is clipped at 3071 (clipping keeps a profile
    symmetric).
-4. **Ends.**  The longitudinal profile (section weights) falls to half its plateau at each end of
-   the needle.  Each end is refined to the steepest fall near that crossing (a streak continuing
-   the needle moves the half-maximum, not the fall) that leads from the needle (the three
-   sections inside averaging ``END_LEVEL_INSIDE`` of the plateau or more) to what lies beyond
-   (the three outside below ``END_LEVEL``): the needle's own signal oscillates along it on
-   sheared or coarsely sampled stacks, and those falls are not ends.
+4. **Ends.**  The longitudinal profile falls to half its plateau at each end of the needle.  It
+   is the tube's weights spread along the axis onto nodes one section apart, each voxel shared
+   between its two nearest nodes (:func:`_end_profile`), at the place along the axis where the
+   voxel sees the needle (:func:`_seen_along`): a voxel is narrow in the image plane and long
+   along the slice normal, so off the axis it sees a needle that crosses the slices obliquely
+   further along than it lies.  Each end is refined to the steepest fall near that crossing (a
+   streak continuing the needle moves the half-maximum, not the fall) that leads from the
+   needle (the three nodes inside averaging ``END_LEVEL_INSIDE`` of the plateau or more) to
+   what lies beyond (the three outside below ``END_LEVEL``): the needle's own signal
+   oscillates along it on sheared or coarsely sampled stacks, and those falls are not ends.
 5. **Which end is the tip.**  If an ideal direction is given (the manifest's
    ``ideal_direction_ct``) the axis is oriented to agree with it.  Otherwise the tip is the end
    deeper inside the body: the end whose surroundings (a shell 3-8 mm around it, excluding the
@@ -84,6 +88,8 @@ LEVEL_FRACTIONS = (0.5, 0.35, 0.25, 0.15)
 THIN_MAX_MM = 6.0
 IN_PLANE_RMS_MM = 2.5
 MAX_DIP_MM = 6.0
+#: the needle's width assumed where the data cannot tell it (about an 18 G needle's 1.27 mm)
+NEEDLE_WIDTH_MM = 1.0
 MIN_LENGTH_MM = 10.0
 MIN_ASPECT = 8.0
 AMBIGUITY_RATIO = 0.7
@@ -951,10 +957,9 @@ def _refine_axis(
     fit_point, fit_dir = point.copy(), direction.copy()
     cov = np.eye(3)
     dir_se = 0.0
-    # the last completed iteration's profile and weights: the ends and the weights are taken
-    # from it once, after the loop (each iteration's would be overwritten by the next)
-    last: tuple[FloatArray, FloatArray, float, tuple[float, float], NDArray[np.intp], FloatArray]
-    last_set = False
+    # the last completed iteration's tube voxels and weights: the ends and the weights are taken
+    # from them once, after the loop (each iteration's would be overwritten by the next)
+    last: tuple[NDArray[np.intp], FloatArray] | None = None
     for _ in range(iterations):
         e1, e2 = _perp_basis(fit_dir, normal)
         # the voxels' coordinates along the axis (t) and across it (u, v), in one product
@@ -993,10 +998,6 @@ def _refine_axis(
         swu = np.bincount(bins_t, weights=w_t * u_t, minlength=n_bins)
         swv = np.bincount(bins_t, weights=w_t * v_t, minlength=n_bins)
         swt = np.bincount(bins_t, weights=w_t * t_t, minlength=n_bins)
-        n_in = np.bincount(bins_t, minlength=n_bins)
-        t_sum = np.bincount(bins_t, weights=t_t, minlength=n_bins)
-        # a section's position is the mean t of its tube voxels (its centre when it has none)
-        t_sec = np.where(n_in > 0, t_sum / np.maximum(n_in, 1), 0.5 * (edges[:-1] + edges[1:]))
         plateau = float(np.median(sw[sw > 0])) if np.any(sw > 0) else 0.0
         ok = (sw > 0.25 * plateau) & (sw < OUTLIER_SECTION * plateau)
         if ok.sum() < 2:
@@ -1046,10 +1047,7 @@ def _refine_axis(
         var_v = float(np.sum(wn * res_v**2) / dof)
         cov = var_u * xtwx_inv[0, 0] * np.outer(e1, e1) + var_v * xtwx_inv[0, 0] * np.outer(e2, e2)
         dir_se = float(np.sqrt((var_u + var_v) * xtwx_inv[1, 1] / 2.0))
-        # longitudinal ends at half of the plateau, within the thresholded needle's extent
-        t_cand = (cand_points_mm - fit_point) @ fit_dir
-        t_range = (float(t_cand.min()) - 3.0, float(t_cand.max()) + 3.0)
-        last, last_set = (t_sec, sw, plateau, t_range, in_tube, w_t), True
+        last = (in_tube, w_t)
         shift = float(np.linalg.norm(new_point - fit_point)) + float(
             np.linalg.norm(new_dir - fit_dir)
         )
@@ -1058,12 +1056,91 @@ def _refine_axis(
             break
     weights = np.zeros_like(box.hu)
     t_lo = t_hi = 0.0
-    if last_set:
-        t_sec, sw, plateau, t_range, in_tube, w_t = last
-        t_lo, t_hi = _half_max_ends(t_sec, sw, plateau, t_range)
+    if last is not None:
+        in_tube, w_t = last
         weights[in_tube] = w_t
-    # the ends are relative to the point of the iteration they come from (t = 0 there)
+        # longitudinal ends at half of the plateau, within the thresholded needle's extent
+        rel = box.points_mm[in_tube] - fit_point
+        seen = _seen_along(rel, w_t, fit_dir, normal, pix, thickness)
+        centres, profile = _end_profile(rel @ seen, w_t, section)
+        t_cand = (cand_points_mm - fit_point) @ fit_dir
+        t_range = (float(t_cand.min()) - 3.0, float(t_cand.max()) + 3.0)
+        plateau = float(np.median(profile[profile > 0])) if np.any(profile > 0) else 0.0
+        t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range)
+    # the ends are along the final axis, from its point (t = 0 there)
     return _AxisFit(fit_point, fit_dir, t_lo, t_hi, cov, dir_se, weights)
+
+
+def _seen_along(
+    rel_mm: FloatArray,
+    w: FloatArray,
+    axis: FloatArray,
+    normal: FloatArray,
+    pixel_mm: float,
+    thickness_mm: float,
+) -> FloatArray:
+    """The vector ``m`` such that ``rel_mm @ m`` is where along the axis each voxel sees the
+    needle (``rel_mm``: the voxels' offsets from a point of the axis; the axis a unit vector).
+
+    A voxel's response is narrow in the image plane (a pixel and the reconstruction kernel)
+    and wide along the slice normal (the slice profile).  A needle that crosses the slices
+    obliquely passes through that elongated response away from the voxel's own position along
+    the axis: on a 20° gantry-tilted 2.5 mm stack a voxel 3 mm off the axis sees the needle
+    about 1 mm further along it than its centre lies.  Binned by their centres, the voxels
+    beyond the tip of such a needle carry its signal past the tip, and the ends come out too
+    long by up to a millimetre.
+
+    With the response and the needle's cross-section taken as Gaussian (covariance ``S``),
+    the response along the axis line peaks at ``t* = (axis' S^-1 rel) / (axis' S^-1 axis)``:
+    the generalised least-squares point of the line.  ``S`` holds, in the image plane, the
+    needle's own measured spread across the axis (the weighted variance of the voxels'
+    in-plane distance from it: pixel, kernel and needle width together, at least a box
+    pixel's ``pixel^2 / 12``), along the normal the slice profile (a Gaussian of FWHM the slice
+    thickness), and across the axis the needle's width (taken as 1 mm, as in
+    :func:`_effective_fwhm`).  For a needle in the slice plane or along the normal, and for
+    isotropic voxels, ``m`` is the axis itself.
+    """
+    in_plane = np.cross(axis, normal)
+    if float(np.linalg.norm(in_plane)) < 1e-6:  # along the normal: the slice profile places it
+        return np.asarray(axis, dtype=np.float64)
+    in_plane = in_plane / np.linalg.norm(in_plane)
+    positive = np.maximum(w, 0.0)
+    total = float(positive.sum())
+    needle_var = NEEDLE_WIDTH_MM**2 / 16.0  # a disk of diameter D: D^2 / 16 along each line
+    spread = float(positive @ (rel_mm @ in_plane) ** 2) / total if total > 0 else 0.0
+    pixel_var = max(spread - needle_var, pixel_mm**2 / 12.0)
+    slice_var = (thickness_mm / (2.0 * math.sqrt(2.0 * math.log(2.0)))) ** 2
+    eye = np.eye(3)
+    cov = (
+        pixel_var * eye
+        + (slice_var - pixel_var) * np.outer(normal, normal)
+        + needle_var * (eye - np.outer(axis, axis))
+    )
+    m = np.linalg.solve(cov, axis)
+    return np.asarray(m / float(axis @ m), dtype=np.float64)
+
+
+def _end_profile(t_seen: FloatArray, w: FloatArray, step: float) -> tuple[FloatArray, FloatArray]:
+    """The needle's longitudinal profile: the weights ``w`` spread onto nodes ``step`` apart
+    along the axis, each shared between its two nearest nodes in proportion to nearness
+    (cloud-in-cell).
+
+    Summed by section instead, a voxel counts wholly in one section or the next: where the
+    voxels' positions cluster along the axis, as on a sheared (gantry-tilted) stack, some
+    sections catch a cluster fewer and the profile dips by half, enough to stop a needle
+    several millimetres short of its tip.  Shared between nodes, a regular row of voxels ``step``
+    apart gives every node the same share.
+    Returns the nodes' positions and the profile there (both ascending along the axis).
+    """
+    origin = float(t_seen.min()) - step
+    position = (t_seen - origin) / step
+    below = np.floor(position).astype(np.intp)
+    frac = position - below
+    n_nodes = int(below.max()) + 2
+    profile = np.bincount(below, weights=w * (1.0 - frac), minlength=n_nodes) + np.bincount(
+        below + 1, weights=w * frac, minlength=n_nodes
+    )
+    return origin + step * np.arange(n_nodes, dtype=np.float64), np.asarray(profile)
 
 
 def _gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
@@ -1103,8 +1180,8 @@ def _gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
 def _effective_fwhm(thickness_mm: float) -> float:
     """The FWHM of a needle's profile across the slices: the nominal slice thickness (DICOM's
     SliceThickness is the FWHM of the slice sensitivity profile) widened by the needle's own
-    width across, taken as 1 mm (about a 1.27 mm needle's), in quadrature."""
-    return float(np.hypot(thickness_mm, 1.0))
+    width across, ``NEEDLE_WIDTH_MM``, in quadrature."""
+    return float(np.hypot(thickness_mm, NEEDLE_WIDTH_MM))
 
 
 def _profile(x: FloatArray, fwhm: float, shape: float) -> FloatArray:

@@ -482,6 +482,92 @@ def test_end_where_the_clipped_needle_signal_is_lower_is_found() -> None:
 
 
 @pytest.mark.parametrize(
+    ("theta_deg", "thickness", "tilt", "seed", "ssp", "scan"),
+    [
+        (-10.08, 2.5, -20.0, 71, "triangle", 1),
+        (-10.08, 1.0, 20.0, 111, "triangle", 5),
+        (-10.08, 5.0, 20.0, 110, "gaussian", 7),
+        (-10.08, 5.0, 20.0, 110, "gaussian", 9),
+    ],
+)
+def test_tip_on_a_gantry_tilted_sweep_is_within_a_third_of_a_millimetre(
+    theta_deg: float, thickness: float, tilt: float, seed: int, ssp: str, scan: int
+) -> None:
+    """Scans of tilted offset sweeps (as benchmarks/accuracy.py renders them) whose tip came out
+    0.86-0.90 mm long or 2.9 mm short: binned by section, the sheared voxels left a section
+    nearly empty next to the tip (a dip the end search stopped at, or a bump beyond the tip).
+    A profile shared between nodes (:func:`detect._end_profile`) mends those; on the 5 mm stack
+    the last case also needs where each voxel sees the needle (:func:`detect._seen_along`): the
+    shared profile alone puts its tip 0.93 mm long.  Both together: within 0.15 mm."""
+    plan = offset_sweep_plan(
+        theta_deg,
+        rows=256,
+        cols=256,
+        pixel_mm=1.0,
+        thickness_mm=thickness,
+        spacing_mm=thickness,
+        n_slices=math.ceil(60.0 / thickness),
+        tilt_deg=tilt,
+        seed=seed,
+    )
+    needle = plan.scans[scan].needles[0]
+    opts = RenderOptions(ssp=ssp, noise_hu=20.0, seed=seed * 100 + scan)  # type: ignore[arg-type]
+    vol = render_volume(plan.scans[scan].geometry, needle, plan.clutter, opts)
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.3
+    assert angle_error_deg(m.direction, needle.direction) < 0.2  # 0.13° at 5 mm (README)
+
+
+def test_a_voxel_sees_an_oblique_needle_where_its_slice_normal_meets_the_axis() -> None:
+    """For a voxel long along the slice normal and narrow in the image plane (a thick slice of
+    fine pixels), the needle point it sees is where the line through it along the normal
+    crosses the axis: computed here by intersecting the two lines."""
+    from needlect.detect import _seen_along
+
+    normal = np.array([0.0, 0.0, 1.0])
+    for elevation in (5.0, 20.0, 45.0, 70.0):
+        e = math.radians(elevation)
+        axis = np.array([math.cos(e), 0.0, math.sin(e)])  # rises through the slices
+        voxels = np.array([[0.0, 0.0, dz] for dz in (-3.0, -1.0, 2.0)])  # straight above/below
+        m = _seen_along(voxels, np.ones(3), axis, normal, pixel_mm=0.01, thickness_mm=40.0)
+        # the vertical line through (0, 0, dz) meets the axis x = s cos e, z = s sin e where
+        # x = 0, i.e. s = 0: every voxel sees the needle at t = 0, not at its own t = dz sin e
+        assert voxels @ m == pytest.approx([0.0, 0.0, 0.0], abs=0.02 * 3.0)
+        # a voxel offset along the axis by t sees it at t (the response is only shifted across)
+        assert float((2.5 * axis) @ m) == pytest.approx(2.5, abs=1e-9)
+
+
+def test_a_voxel_sees_a_needle_in_the_slice_plane_at_its_own_place_along_it() -> None:
+    from needlect.detect import _seen_along
+
+    normal = np.array([0.0, 0.0, 1.0])
+    axis = np.array([0.6, 0.8, 0.0])
+    rel = np.random.default_rng(0).normal(size=(50, 3))
+    m = _seen_along(rel, np.ones(50), axis, normal, pixel_mm=1.0, thickness_mm=5.0)
+    np.testing.assert_allclose(rel @ m, rel @ axis, atol=1e-12)
+
+
+def test_end_profile_shares_each_voxel_between_its_two_nearest_nodes() -> None:
+    from needlect.detect import _end_profile
+
+    # nodes 1 mm apart from the first voxel's place on; the second voxel a quarter of the way
+    # from the node at 1 to the one at 2: 3/4 and 1/4 of its weight
+    nodes, profile = _end_profile(np.array([0.0, 1.25]), np.array([1.0, 2.0]), 1.0)
+    at = {round(float(n), 9): float(p) for n, p in zip(nodes, profile, strict=True)}
+    assert at[0.0] == pytest.approx(1.0)
+    assert at[1.0] == pytest.approx(1.5) and at[2.0] == pytest.approx(0.5)
+    assert profile.sum() == pytest.approx(3.0)
+    # a row of equal voxels 1.05 steps apart: binned by whole sections one section in twenty
+    # gets none (a dip to zero); shared, every node inside the row gets 0.95-1 of one voxel
+    t = 0.3 + 1.05 * np.arange(60)
+    nodes, profile = _end_profile(t, np.ones_like(t), 1.0)
+    inside = (nodes > t[0] + 1.0) & (nodes < t[-1] - 1.0)
+    assert profile[inside].min() >= 0.95 - 1e-9 and profile[inside].max() <= 1.0 + 1e-9
+    binned = np.bincount(np.floor(t - t[0]).astype(int))
+    assert binned.min() == 0  # what the shared profile avoids
+
+
+@pytest.mark.parametrize(
     ("ssp", "elevation_deg", "tol_deg"),
     [("gaussian", -3.0, 0.1), ("gaussian", 2.0, 0.15), ("triangle", 5.0, 0.6)],
 )
