@@ -43,8 +43,18 @@ The pipeline, for one scan:
    normal this centroid is the first moment of the needle's sampled slice-sensitivity profile:
    exact for any symmetric profile up to the sampling error (which vanishes for rectangular and
    triangular profiles at contiguous spacing and is a few hundredths of a millimetre for a
-   Gaussian), whatever its shape and whether the top is clipped at 3071 (clipping keeps a profile
-   symmetric).
+   Gaussian), whatever its shape.  Clipping breaks that: where the nearest slice saturates at
+   3071 HU and the next one does not, the centroid leans to the far slice, by up to 0.3 mm on
+   2.5 mm slices and by an amount that changes with where the needle sits on the pixel grid.
+   So on untilted stacks sampled at least as finely as they are thick, the depth of the axis
+   (not its tilt, which all the voxels give with less noise) is taken from the columns, one
+   in-plane position across the slices, that hold no clipped voxel (:func:`_unclipped_columns`),
+   where they carry at least ``FLANK_MIN_SIGNAL`` of a section's signal: their centroid keeps
+   the symmetry argument, and its remaining sampling bias depends on the slice phase alone,
+   which the sweep's slice-phase correction removes.  On gapped stacks that sampling bias
+   dominates and the whole-column centroid is kept (with the clipped columns left out there,
+   the bias changed from scan to scan and the correction failed: 0.012° -> 0.041° on a
+   2.5/3.125 mm triangular sweep).
 4. **Ends.**  The longitudinal profile falls to half its plateau at each end of the needle.  It
    is the tube's weights spread along the axis onto nodes one section apart, each voxel shared
    between its two nearest nodes (:func:`_end_profile`), at the place along the axis where the
@@ -88,6 +98,9 @@ LEVEL_FRACTIONS = (0.5, 0.35, 0.25, 0.15)
 THIN_MAX_MM = 6.0
 IN_PLANE_RMS_MM = 2.5
 MAX_DIP_MM = 6.0
+#: a section's depth across the slices is taken from its unclipped columns (see _refine_axis)
+#: when they hold at least this fraction of its signal
+FLANK_MIN_SIGNAL = 0.1
 #: the needle's width assumed where the data cannot tell it (about an 18 G needle's 1.27 mm)
 NEEDLE_WIDTH_MM = 1.0
 MIN_LENGTH_MM = 10.0
@@ -937,6 +950,25 @@ def _section_of(t: FloatArray, edges: FloatArray, step: float) -> NDArray[np.int
     return k
 
 
+def _unclipped_columns(
+    box: _Box, in_tube: NDArray[np.intp], clip_top_hu: float | None
+) -> NDArray[np.bool_] | None:
+    """Which of the tube's voxels lie in a column (one row and column of the slice grid, across
+    the slices) that holds no voxel at the scanner's clip level; None when none is clipped."""
+    if clip_top_hu is None:
+        return None
+    saturated = box.hu[in_tube] >= clip_top_hu - 0.5
+    if not saturated.any():
+        return None
+    vox = box.voxels[in_tube]
+    column = (vox[:, 1] - vox[:, 1].min()) * (int(np.ptp(vox[:, 2])) + 1) + (
+        vox[:, 2] - vox[:, 2].min()
+    )
+    clipped = np.zeros(int(column.max()) + 1, dtype=bool)
+    clipped[column[saturated]] = True
+    return np.asarray(~clipped[column])
+
+
 def _refine_axis(
     volume: CTVolume,
     box: _Box,
@@ -954,6 +986,13 @@ def _refine_axis(
     a_in = IN_PLANE_HALF_WIDTH_MM + pix
     through = SSP_HALF_WIDTHS * max(thickness, spacing) + 0.5 * spacing + 1.0
     section = max(pix, 1.0)
+    # clipped columns are left out of the depth on untilted stacks sampled at least as finely as
+    # the slices are thick (see the docstring)
+    flank_depth = (
+        clip_top_hu is not None
+        and spacing <= thickness * (1.0 + 1e-6)
+        and volume.gantry_tilt_deg < 0.5
+    )
     fit_point, fit_dir = point.copy(), direction.copy()
     cov = np.eye(3)
     dir_se = 0.0
@@ -994,6 +1033,8 @@ def _refine_axis(
             # sampling bias): otherwise the bias changes along the needle and tilts the axis.
             under = box.hu[in_tube] - box.excess[in_tube]
             w_t = np.minimum(w_t, clip_top_hu - float(np.percentile(under, 75.0)))
+        # the columns (one in-plane position, across the slices) the depth is taken from
+        unclipped = _unclipped_columns(box, in_tube, clip_top_hu) if flank_depth else None
         sw = np.asarray(np.bincount(bins_t, weights=w_t, minlength=n_bins), dtype=np.float64)
         swu = np.bincount(bins_t, weights=w_t * u_t, minlength=n_bins)
         swv = np.bincount(bins_t, weights=w_t * v_t, minlength=n_bins)
@@ -1006,6 +1047,14 @@ def _refine_axis(
         uc = swu[ok] / sw[ok]
         vc = swv[ok] / sw[ok]
         ww = sw[ok]
+        flank = None
+        if unclipped is not None:
+            w_flank = np.where(unclipped, w_t, 0.0)
+            sw_f = np.bincount(bins_t, weights=w_flank, minlength=n_bins)[ok]
+            swu_f = np.bincount(bins_t, weights=w_flank * u_t, minlength=n_bins)[ok]
+            usable = sw_f > FLANK_MIN_SIGNAL * ww
+            if usable.sum() >= max(2, len(ww) // 2):
+                flank = (usable, swu_f[usable] / sw_f[usable], sw_f[usable])
         # weighted line fits u = u0 + su t, v = v0 + sv t; in the image plane (v) robustly: a
         # section whose background a skin edge or a metal streak beside the needle spoils is
         # pulled off the line there, and no sampling bias is at stake.  Across the slices (u)
@@ -1015,6 +1064,10 @@ def _refine_axis(
         # through a model of the slice profile instead (:func:`_profile_line`).
         design = np.stack([np.ones_like(tc), tc], axis=1)
         coef_u = _wls(design, uc, ww)
+        if flank is not None:
+            # the depth from the unclipped columns, the tilt from all (see the docstring)
+            usable, uc_f, w_f = flank
+            coef_u[0] = float(np.sum(w_f * (uc_f - coef_u[1] * tc[usable])) / np.sum(w_f))
         res_u = uc - design @ coef_u
         e1_n = float(e1 @ normal)
         if planes is not None and abs(e1_n) > np.cos(np.radians(SSP_MODEL_MAX_ELEVATION_DEG)):

@@ -518,6 +518,32 @@ def test_tip_on_a_gantry_tilted_sweep_is_within_a_third_of_a_millimetre(
     assert angle_error_deg(m.direction, needle.direction) < 0.2  # 0.13° at 5 mm (README)
 
 
+@pytest.mark.parametrize("phase", [0.2, 0.37, 0.63])
+def test_depth_of_a_clipped_needle_comes_from_its_unclipped_columns(phase: float) -> None:
+    """A 12-bit scanner clips the needle's nearest slice at 3071 HU and not the next one: the
+    centroid across the slices then leans to the far slice, by 0.2-0.3 mm on contiguous 2.5 mm
+    triangular slices, and by an amount that changes with where the needle sits on the pixel
+    grid, so the sweep's slice-phase correction cannot remove it.  Taken from the columns that
+    hold no clipped voxel, the depth of a triangular profile (exact when sampled at its FWHM)
+    is right to a few hundredths, and a Gaussian's sampling bias is the same wherever the needle
+    sits in-plane (a function of the slice phase alone, which the correction removes)."""
+    z_true = -12.0 + 5 * 2.5 + phase * 2.5  # slice planes at -12 + 2.5 k
+    errors = {}
+    for ssp in ("triangle", "gaussian"):
+        for x in (0.3, 0.5):  # off the pixel boundary at x = 0
+            vol = render_volume(
+                geometry(2.5, -12.0),
+                vertical_needle(x, z_true),
+                CLUTTER,
+                RenderOptions(ssp=ssp, noise_hu=0.0, seed=1),  # type: ignore[arg-type]
+            )
+            m = measure_needle(vol, ideal_direction=DOWN)
+            assert any("saturated at 3071" in w for w in m.warnings)
+            errors[ssp, x] = m.z_ct_mm - z_true
+    assert abs(errors["triangle", 0.3]) < 0.03 and abs(errors["triangle", 0.5]) < 0.03
+    assert errors["gaussian", 0.3] == pytest.approx(errors["gaussian", 0.5], abs=0.02)
+
+
 def test_a_voxel_sees_an_oblique_needle_where_its_slice_normal_meets_the_axis() -> None:
     """For a voxel long along the slice normal and narrow in the image plane (a thick slice of
     fine pixels), the needle point it sees is where the line through it along the normal
