@@ -55,7 +55,7 @@ def geometry(
     [
         (1.0, "gaussian", 0.05, 0.1),
         (2.5, "gaussian", 0.2, 0.1),
-        (2.5, "triangle", 0.3, 0.1),
+        (2.5, "triangle", 0.12, 0.1),  # 0.17 before the depth came from unclipped columns
         (5.0, "gaussian", 0.4, 0.2),
     ],
 )
