@@ -40,7 +40,7 @@ from needlect.detect import measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
-from needlect.synth.study import offset_sweep_plan
+from needlect.synth.study import ScanPlan, offset_sweep_plan
 
 DOWN = np.array([0.0, 1.0, 0.0])
 
@@ -76,11 +76,13 @@ class Case:
         )
 
 
-def run_case(case: Case) -> dict[str, float]:
+def sweep_plan(case: Case) -> ScanPlan:
+    """The offset sweep of ``case`` (a tilted stack is made 60 mm deep, for the vertical needle
+    crosses its slices)."""
     n_slices = max(8, math.ceil(24.0 / case.spacing_mm))
     if case.tilt_deg:
         n_slices = max(n_slices, math.ceil(60.0 / case.spacing_mm))
-    plan = offset_sweep_plan(
+    return offset_sweep_plan(
         case.theta_r_deg,
         rows=case.rows,
         cols=case.rows,
@@ -91,6 +93,10 @@ def run_case(case: Case) -> dict[str, float]:
         tilt_deg=case.tilt_deg,
         seed=case.seed,
     )
+
+
+def run_case(case: Case) -> dict[str, float]:
+    plan = sweep_plan(case)
     opts = RenderOptions(
         ssp=case.ssp,  # type: ignore[arg-type]
         noise_hu=case.noise_hu,

@@ -12,30 +12,18 @@ the true tip (median, 90th percentile, worst).
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 
 import numpy as np
-from accuracy import DOWN, Case, random_phantom_cases
+from accuracy import DOWN, Case, random_phantom_cases, sweep_plan
 
 from needlect.detect import measure_needle
 from needlect.synth.render import RenderOptions, render_volume
-from needlect.synth.study import offset_sweep_plan
 
 
 def tilted_sweep(case: Case) -> list[tuple[float, float]]:
-    plan = offset_sweep_plan(
-        case.theta_r_deg,
-        rows=case.rows,
-        cols=case.rows,
-        pixel_mm=case.pixel_mm,
-        thickness_mm=case.thickness_mm,
-        spacing_mm=case.spacing_mm,
-        n_slices=max(8, math.ceil(60.0 / case.spacing_mm)),
-        tilt_deg=case.tilt_deg,
-        seed=case.seed,
-    )
+    plan = sweep_plan(case)  # tilted: 60 mm deep
     out = []
     for k, scan in enumerate(plan.scans):
         needle = scan.needles[0]
