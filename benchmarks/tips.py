@@ -47,7 +47,7 @@ def groups() -> dict[str, list[tuple[float, float]]]:
                     thickness,
                     ssp=ssp,
                     tilt_deg=tilt,
-                    seed=70 + int(tilt) + 20 + s,
+                    seed=90 + int(tilt) + s,
                 )
                 rows.extend(tilted_sweep(case))
     rows = result.setdefault("random phantoms", [])

@@ -951,22 +951,16 @@ def _section_of(t: FloatArray, edges: FloatArray, step: float) -> NDArray[np.int
 
 
 def _unclipped_columns(
-    box: _Box, in_tube: NDArray[np.intp], clip_top_hu: float | None
+    columns: NDArray[np.int64], saturated: NDArray[np.bool_]
 ) -> NDArray[np.bool_] | None:
-    """Which of the tube's voxels lie in a column (one row and column of the slice grid, across
-    the slices) that holds no voxel at the scanner's clip level; None when none is clipped."""
-    if clip_top_hu is None:
-        return None
-    saturated = box.hu[in_tube] >= clip_top_hu - 0.5
+    """Which voxels lie in a column (``columns``: a key per voxel for its row and column of the
+    slice grid, across the slices) that holds none of the ``saturated`` ones; None when none is
+    saturated."""
     if not saturated.any():
         return None
-    vox = box.voxels[in_tube]
-    column = (vox[:, 1] - vox[:, 1].min()) * (int(np.ptp(vox[:, 2])) + 1) + (
-        vox[:, 2] - vox[:, 2].min()
-    )
-    clipped = np.zeros(int(column.max()) + 1, dtype=bool)
-    clipped[column[saturated]] = True
-    return np.asarray(~clipped[column])
+    clipped = np.zeros(int(columns.max()) + 1, dtype=bool)
+    clipped[columns[saturated]] = True
+    return np.asarray(~clipped[columns])
 
 
 def _refine_axis(
@@ -993,6 +987,13 @@ def _refine_axis(
         and spacing <= thickness * (1.0 + 1e-6)
         and volume.gantry_tilt_deg < 0.5
     )
+    columns = saturated = None
+    if flank_depth and clip_top_hu is not None:
+        # each box voxel's column (one row and column of the slice grid, across the slices) and
+        # whether it is clipped: the same for every iteration
+        vox = box.voxels - box.voxels.min(axis=0)
+        columns = vox[:, 1] * (int(vox[:, 2].max()) + 1) + vox[:, 2]
+        saturated = box.hu >= clip_top_hu - 0.5
     fit_point, fit_dir = point.copy(), direction.copy()
     cov = np.eye(3)
     dir_se = 0.0
@@ -1034,7 +1035,9 @@ def _refine_axis(
             under = box.hu[in_tube] - box.excess[in_tube]
             w_t = np.minimum(w_t, clip_top_hu - float(np.percentile(under, 75.0)))
         # the columns (one in-plane position, across the slices) the depth is taken from
-        unclipped = _unclipped_columns(box, in_tube, clip_top_hu) if flank_depth else None
+        unclipped = None
+        if columns is not None and saturated is not None:
+            unclipped = _unclipped_columns(columns[in_tube], saturated[in_tube])
         sw = np.asarray(np.bincount(bins_t, weights=w_t, minlength=n_bins), dtype=np.float64)
         swu = np.bincount(bins_t, weights=w_t * u_t, minlength=n_bins)
         swv = np.bincount(bins_t, weights=w_t * v_t, minlength=n_bins)
