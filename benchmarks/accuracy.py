@@ -247,7 +247,8 @@ def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str]]:
         tip_err = float(np.linalg.norm(m.tip_mm - needle.tip))
         if err > 1.0 or tip_err > 3.0:
             failures.append(
-                f"phantom {i}: wrong needle (direction {err:.2f}°, tip {tip_err:.1f} mm)"
+                f"phantom {i}: off the bounds (direction {err:.2f}° of 1°, "
+                f"tip {tip_err:.1f} mm of 3 mm)"
             )
     return n - len(failures), failures
 
@@ -277,7 +278,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.phantoms:
         ok, failures = random_phantoms(args.phantoms if not args.quick else 10)
         total = ok + len(failures)
-        print(f"\nrandom phantoms with clutter: {ok}/{total} measured correctly")
+        print(
+            f"\nrandom phantoms with clutter: {ok}/{total} measured correctly "
+            "(direction within 1°, tip within 3 mm)"
+        )
         for f in failures:
             print(f"  {f}")
     print(f"\n({time.time() - t0:.0f} s)")

@@ -31,12 +31,16 @@ The pipeline, for one scan:
    scores are within 30 % of each other are ambiguous and raise it too.
 3. **Axis, sub-voxel.**  Around the coarse axis, a tube (in-plane half-width a few mm, through-plane
    half-width widened by 1.5 slice thicknesses) holds the needle's partial-volume signal.  It is cut
-   into sections along the axis; in each section the background is the median of a shell around
+   into sections along the axis; in each section the background is a plane fitted to a shell around
    the tube and the weights are ``HU - background``.  The weighted centroid of every section gives a
    point of the axis and a weighted line fit through them gives the direction (in the image
    plane a robust one, with Huber weights, so that sections spoilt by a skin edge or a streak
    beside the needle count less; a section with more than ``OUTLIER_SECTION`` times the needle's
-   median signal holds something else, a metal speck beside the needle, and is left out).  On
+   median signal holds something else, a metal speck beside the needle, and is left out, and so
+   are the sections more than ``END_SEARCH_MM`` beyond the thresholded needle's ends).  For a
+   needle that lies along the slices (rising by less than ``TILT_MAX_RISE`` spacings) the tilt
+   across them comes from the voxels near the axis only (:func:`_near_axis_window`): its
+   sampling bias is the same in every section there, and the far voxels only add noise.  On
    gapped 5 mm stacks a needle that rises through part of a spacing has its depth along the line
    fitted through a Gaussian model of the slice profile instead (:func:`_profile_line`: there
    the centroid exaggerates the rise up to twice).  Along the slice
@@ -108,8 +112,17 @@ MIN_ASPECT = 8.0
 AMBIGUITY_RATIO = 0.7
 IN_PLANE_HALF_WIDTH_MM = 2.5
 SSP_HALF_WIDTHS = 1.5
+#: the window of the across-slice tilt of a needle along the slices (:func:`_near_axis_window`):
+#: flat to TILT_FLAT and zero from TILT_ZERO slice widths off the axis, for a needle that rises
+#: across the slices by less than TILT_MAX_RISE spacings over its length
+TILT_FLAT = 0.75
+TILT_ZERO = 1.5
+TILT_MAX_RISE = 0.25
 #: a section with more than this times the needle's median signal is left out of the line fits
 OUTLIER_SECTION = 2.5
+#: the ends are looked for, and the sections of the line fits taken, within this of the
+#: thresholded needle's extent along the axis
+END_SEARCH_MM = 3.0
 #: an end is a fall from at least END_LEVEL_INSIDE of the plateau (the mean of 3 sections; a
 #: clipped needle in air has ~0.8 of its signal in tissue) to below END_LEVEL (3 sections' mean)
 END_LEVEL_INSIDE = 0.6
@@ -963,6 +976,66 @@ def _unclipped_columns(
     return np.asarray(~clipped[columns])
 
 
+def _taper(distance: FloatArray, flat: float, zero: float) -> FloatArray:
+    """1 up to ``flat``, a raised-cosine fall to 0 at ``zero``, 0 beyond."""
+    x = np.clip((np.abs(distance) - flat) / max(zero - flat, 1e-9), 0.0, 1.0)
+    return np.asarray(0.5 * (1.0 + np.cos(np.pi * x)), dtype=np.float64)
+
+
+def _near_axis_window(
+    u: FloatArray,
+    v: FloatArray,
+    sin_n: float,
+    a_in: float,
+    half_u: float,
+    thickness: float,
+    spacing: float,
+    pix: float,
+) -> FloatArray:
+    """Weights near the axis for the across-slice tilt of a needle that lies along the slices.
+
+    The tube reaches 1.5 slice widths across the slices and several pixels in the image plane,
+    so that a section's centroid holds all of the needle's sampled slice profile, which its
+    depth needs.  The tilt does not: where the needle rises across the slices by less than a
+    quarter spacing (``TILT_MAX_RISE``), every section samples the profile at nearly the same
+    phase, so its sampling bias is the same along the needle and leaves the slope alone, while
+    the far voxels add noise with a long lever arm and no signal.  This window is flat near the
+    axis and falls smoothly to zero (:func:`_taper`; smoothly, so that a slice entering it along
+    the needle does not step the centroid): across the slices from ``TILT_FLAT`` to
+    ``TILT_ZERO`` slice widths (plus half the needle's width), in the image plane from half a
+    pixel to one and a half pixels beyond the needle's half-width.  It is centred on the
+    current axis and so follows the fit.  On 5 mm slices the slope then carries a third to a
+    half of the noise (worst direction of a σ = 40 HU triangular sweep 0.126° -> 0.049°).
+    """
+    half_needle = 0.5 * NEEDLE_WIDTH_MM
+    width = max(thickness, spacing)
+    g = _taper(v, half_needle + 0.5 * pix, half_needle + 1.5 * pix)
+    zero_u = a_in + (TILT_ZERO * width + half_needle - a_in) * sin_n
+    if zero_u < half_u:
+        g = g * _taper(u, a_in + (TILT_FLAT * width + half_needle - a_in) * sin_n, zero_u)
+    return g
+
+
+def _section_slope(
+    bins: NDArray[np.intp],
+    n_bins: int,
+    ok: NDArray[np.bool_],
+    design: FloatArray,
+    w: FloatArray,
+    u: FloatArray,
+    section_signal: FloatArray,
+) -> float | None:
+    """The slope of the weighted line through the sections' centroids of ``u`` under weights
+    ``w`` (the sections ``ok``; ``design`` their ``[1, t]`` rows), from the sections that keep at
+    least a quarter of ``section_signal``; None when fewer than two do."""
+    sw = np.asarray(np.bincount(bins, weights=w, minlength=n_bins)[ok], dtype=np.float64)
+    swu = np.bincount(bins, weights=w * u, minlength=n_bins)[ok]
+    has = sw > 0.25 * section_signal
+    if has.sum() < 2:
+        return None
+    return float(_wls(design[has], swu[has] / sw[has], sw[has])[1])
+
+
 def _refine_axis(
     volume: CTVolume,
     box: _Box,
@@ -1044,6 +1117,14 @@ def _refine_axis(
         swt = np.bincount(bins_t, weights=w_t * t_t, minlength=n_bins)
         plateau = float(np.median(sw[sw > 0])) if np.any(sw > 0) else 0.0
         ok = (sw > 0.25 * plateau) & (sw < OUTLIER_SECTION * plateau)
+        # and the sections beyond the thresholded needle's ends: what passes there is not the
+        # needle (a thin bright edge 7 mm beyond a sweep's tip, with the signal of a section and
+        # its centroid 0.6 mm off the axis, tilted it by 0.03°; noise on a faint needle)
+        t_cand = (cand_points_mm - fit_point) @ fit_dir
+        mid = 0.5 * (edges[:-1] + edges[1:])
+        ok &= (mid >= float(t_cand.min()) - END_SEARCH_MM) & (
+            mid <= float(t_cand.max()) + END_SEARCH_MM
+        )
         if ok.sum() < 2:
             break
         tc = swt[ok] / sw[ok]
@@ -1067,6 +1148,14 @@ def _refine_axis(
         # through a model of the slice profile instead (:func:`_profile_line`).
         design = np.stack([np.ones_like(tc), tc], axis=1)
         coef_u = _wls(design, uc, ww)
+        # the tilt across the slices of a needle that lies along them, from the voxels near the
+        # axis (see :func:`_near_axis_window`)
+        slope_u = None
+        if abs(float(fit_dir @ normal)) * float(tc.max() - tc.min()) < TILT_MAX_RISE * spacing:
+            near = w_t * _near_axis_window(u_t, v_t, sin_n, a_in, half_u, thickness, spacing, pix)
+            slope_u = _section_slope(bins_t, n_bins, ok, design, near, u_t, ww)
+        if slope_u is not None:
+            coef_u = np.array([float(np.sum(ww * (uc - slope_u * tc)) / np.sum(ww)), slope_u])
         if flank is not None:
             # the depth from the unclipped columns, the tilt from all (see the docstring)
             usable, uc_f, w_f = flank
@@ -1120,7 +1209,7 @@ def _refine_axis(
         seen = _seen_along(rel, w_t, fit_dir, normal, pix, thickness)
         centres, profile = _end_profile(rel @ seen, w_t, section)
         t_cand = (cand_points_mm - fit_point) @ fit_dir
-        t_range = (float(t_cand.min()) - 3.0, float(t_cand.max()) + 3.0)
+        t_range = (float(t_cand.min()) - END_SEARCH_MM, float(t_cand.max()) + END_SEARCH_MM)
         plateau = float(np.median(profile[profile > 0])) if np.any(profile > 0) else 0.0
         t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range)
     # the ends are along the final axis, from its point (t = 0 there)

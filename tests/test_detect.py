@@ -593,6 +593,86 @@ def test_end_profile_shares_each_voxel_between_its_two_nearest_nodes() -> None:
     assert binned.min() == 0  # what the shared profile avoids
 
 
+def test_taper_is_flat_then_a_raised_cosine_to_zero() -> None:
+    from needlect.detect import _taper
+
+    d = np.array([0.0, -1.0, 1.0, 1.5, -1.5, 1.25, 2.0, 3.0])
+    expected = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5 * (1 + math.cos(math.pi / 4)), 0.0, 0.0]
+    np.testing.assert_allclose(_taper(d, 1.0, 2.0), expected, atol=1e-12)
+
+
+def test_the_tilt_of_a_needle_along_the_slices_ignores_voxels_far_from_its_axis() -> None:
+    """Sections of a level needle (u = 0 across 5 mm slices at u = 0, +-5, +-10; in-plane
+    v = -3..3): a symmetric profile, plus signal that grows along the needle in voxels no
+    needle profile reaches (two slices away, or 3 pixels aside).  The centroids of the whole
+    tube tilt with it; the near-axis window leaves the slope exactly 0."""
+    from needlect.detect import _near_axis_window, _section_slope
+
+    n_sec = 40
+    t, u, v = (
+        g.ravel()
+        for g in np.meshgrid(
+            np.arange(n_sec, dtype=float),
+            [-10.0, -5.0, 0.0, 5.0, 10.0],
+            np.arange(-3.0, 4.0),
+            indexing="ij",
+        )
+    )
+    profile = np.exp(-(u**2) / 8.0) * np.exp(-(v**2) / 0.5)
+    stray = np.where((u == 10.0) | ((np.abs(v) == 3.0) & (u == 5.0)), 0.02 * t, 0.0)
+    w = 100.0 * profile + stray
+    bins = t.astype(np.intp)
+    ok = np.ones(n_sec, dtype=bool)
+    design = np.stack([np.ones(n_sec), np.arange(n_sec, dtype=float)], axis=1)
+    signal = np.bincount(bins, weights=w)
+    plain = _section_slope(bins, n_sec, ok, design, w, u, signal)
+    g = _near_axis_window(u, v, 1.0, 3.5, 11.0, thickness=5.0, spacing=5.0, pix=1.0)
+    near = _section_slope(bins, n_sec, ok, design, w * g, u, signal)
+    assert plain is not None and abs(plain) > 1e-3  # the premise: the stray signal tilts it
+    assert near == pytest.approx(0.0, abs=1e-12)
+
+
+def _accuracy_sweep_scan(
+    theta: float, thickness: float, ssp: str, noise: float, seed: int, scan: int
+) -> tuple[CTVolume, Needle]:
+    """One scan of an offset sweep as benchmarks/accuracy.py renders it (256 x 256 at 1 mm)."""
+    plan = offset_sweep_plan(
+        theta,
+        rows=256,
+        cols=256,
+        pixel_mm=1.0,
+        thickness_mm=thickness,
+        spacing_mm=thickness,
+        n_slices=max(8, math.ceil(24.0 / thickness)),
+        seed=seed,
+    )
+    needle = plan.scans[scan].needles[0]
+    opts = RenderOptions(ssp=ssp, noise_hu=noise, seed=seed * 100 + scan)  # type: ignore[arg-type]
+    return render_volume(plan.scans[scan].geometry, needle, plan.clutter, opts), needle
+
+
+def test_what_lies_beyond_the_tip_does_not_tilt_the_needle() -> None:
+    """Scan 2 of the 5 mm triangular sweep of benchmarks/accuracy.py, nearly noise-free: a thin
+    bright edge crosses the needle's line 7 mm beyond its tip, in every slice.  Its section
+    passed as needle and, 0.6 mm off the axis across the slices, tilted the axis by 0.048°;
+    left out (it lies beyond the thresholded needle), the direction is right to 0.003°."""
+    vol, needle = _accuracy_sweep_scan(-15.0, 5.0, "triangle", 2.0, 14, 2)
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert angle_error_deg(m.direction, needle.direction) < 0.01
+
+
+def test_the_tilt_of_a_needle_in_noisy_5mm_slices_comes_from_near_its_axis() -> None:
+    """The scans of the noisy (σ = 40 HU) 5 mm triangular sweep of benchmarks/accuracy.py with
+    the worst directions (0.06-0.13° from the whole tube's centroids): from near the axis they
+    are within 0.05°."""
+    worst = 0.0
+    for scan in (2, 3, 5, 8):
+        vol, needle = _accuracy_sweep_scan(-15.0, 5.0, "triangle", 40.0, 14, scan)
+        m = measure_needle(vol, ideal_direction=DOWN)
+        worst = max(worst, angle_error_deg(m.direction, needle.direction))
+    assert worst < 0.06
+
+
 @pytest.mark.parametrize(
     ("ssp", "elevation_deg", "tol_deg"),
     [("gaussian", -3.0, 0.1), ("gaussian", 2.0, 0.15), ("triangle", 5.0, 0.6)],
