@@ -37,7 +37,9 @@ The pipeline, for one scan:
    plane a robust one, with Huber weights, so that sections spoilt by a skin edge or a streak
    beside the needle count less; a section with more than ``OUTLIER_SECTION`` times the needle's
    median signal holds something else, a metal speck beside the needle, and is left out, and so
-   are the sections more than ``END_SEARCH_MM`` beyond the thresholded needle's ends).  For a
+   are the sections more than ``END_SEARCH_MM`` beyond the thresholded needle's ends and, on a
+   needle that crosses the slices, those within the shear of its ends, where one side of a
+   section sees the needle and the other sees past its end (:func:`_without_end_shear`)).  For a
    needle that lies along the slices (rising by less than ``TILT_MAX_RISE`` spacings) the tilt
    across them comes from the voxels near the axis only (:func:`_near_axis_window`): its
    sampling bias is the same in every section there, and the far voxels only add noise.  On
@@ -1036,6 +1038,36 @@ def _section_slope(
     return float(_wls(design[has], swu[has] / sw[has], sw[has])[1])
 
 
+def _without_end_shear(
+    ok: NDArray[np.bool_],
+    mid: FloatArray,
+    axis: FloatArray,
+    normal: FloatArray,
+    slice_width: float,
+    section: float,
+) -> NDArray[np.bool_]:
+    """``ok`` without the sections near the ends of a needle that crosses the slices.
+
+    A voxel is long along the slice normal, so one off the axis of a needle that crosses the
+    slices at an angle sees it further along or back, by up to ``slice_width · cot`` of the
+    angle between the needle and the normal over the needle's profile across the slices
+    (:func:`_seen_along`).  Within that distance of an end, one side of a section sees the
+    needle and the other side sees past its end, and the section's centroid leans to the
+    first: on ±20° gantry-tilted 5 mm stacks the two end sections, 1.7 and 3.1 mm off the
+    axis, tilted it by 0.08-0.13°.  Those sections are left out (while at least half of the
+    sections remain); a needle along the slices loses none.
+    """
+    cos_n = abs(float(axis @ normal))
+    sin_n = math.sqrt(max(0.0, 1.0 - cos_n * cos_n))
+    shear = slice_width * cos_n / max(sin_n, 0.1)
+    idx = np.flatnonzero(ok)
+    if shear < 0.5 * section or idx.size < 4:
+        return ok
+    reach = shear - 0.5 * section
+    keep = ok & (mid >= mid[idx[0]] + reach) & (mid <= mid[idx[-1]] - reach)
+    return keep if keep.sum() >= max(2, idx.size // 2) else ok
+
+
 def _refine_axis(
     volume: CTVolume,
     box: _Box,
@@ -1125,6 +1157,11 @@ def _refine_axis(
         ok &= (mid >= float(t_cand.min()) - END_SEARCH_MM) & (
             mid <= float(t_cand.max()) + END_SEARCH_MM
         )
+        # and, on a needle that crosses the slices, the sections within the end shear of its ends
+        # (not where the slice-profile model may give the depth line: it needs the needle's
+        # whole extent; two end sections fewer moved a gapped phantom's rise by 6 %, 0.4°)
+        if planes is None:
+            ok = _without_end_shear(ok, mid, fit_dir, normal, max(thickness, spacing), section)
         if ok.sum() < 2:
             break
         tc = swt[ok] / sw[ok]

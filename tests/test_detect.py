@@ -632,6 +632,50 @@ def test_the_tilt_of_a_needle_along_the_slices_ignores_voxels_far_from_its_axis(
     assert near == pytest.approx(0.0, abs=1e-12)
 
 
+def test_the_end_shear_of_a_needle_crossing_the_slices_is_left_out_of_its_line() -> None:
+    """A needle 20° out of the slice plane on 5 mm slices: an off-axis voxel sees it up to
+    5 mm x cot(70°) = 1.82 mm further along or back, so the sections whose centres lie within
+    1.82 - 0.5 mm of the first and last are left out; one along the slices keeps them all, and
+    none are left out when fewer than half would remain."""
+    from needlect.detect import _without_end_shear
+
+    normal = np.array([0.0, 0.0, 1.0])
+    e = math.radians(20.0)
+    crossing = np.array([math.cos(e), 0.0, math.sin(e)])
+    mid = np.arange(21, dtype=float)
+    ok = np.ones(21, dtype=bool)
+    kept = _without_end_shear(ok, mid, crossing, normal, 5.0, 1.0)
+    assert np.flatnonzero(~kept).tolist() == [0, 1, 19, 20]
+    along = np.array([0.6, 0.8, 0.0])
+    assert _without_end_shear(ok, mid, along, normal, 5.0, 1.0).all()
+    short = np.zeros(21, dtype=bool)
+    short[8:13] = True  # 5 sections: the shear would leave one
+    assert np.array_equal(_without_end_shear(short, mid, crossing, normal, 5.0, 1.0), short)
+
+
+def test_the_axis_of_a_needle_crossing_tilted_5mm_slices_is_not_bent_by_its_ends() -> None:
+    """Scans 5 and 6 of the -20° tilted 5 mm sweep of benchmarks/accuracy.py: their end
+    sections, seen past the needle's ends on one side, had the direction 0.13° and 0.12° off;
+    without them, within 0.05°."""
+    plan = offset_sweep_plan(
+        -10.08,
+        rows=256,
+        cols=256,
+        pixel_mm=1.0,
+        thickness_mm=5.0,
+        spacing_mm=5.0,
+        n_slices=12,
+        tilt_deg=-20.0,
+        seed=270,
+    )
+    for scan in (5, 6):
+        needle = plan.scans[scan].needles[0]
+        opts = RenderOptions(noise_hu=20.0, seed=270 * 100 + scan)
+        vol = render_volume(plan.scans[scan].geometry, needle, plan.clutter, opts)
+        m = measure_needle(vol, ideal_direction=DOWN)
+        assert angle_error_deg(m.direction, needle.direction) < 0.06
+
+
 def _accuracy_sweep_scan(
     theta: float, thickness: float, ssp: str, noise: float, seed: int, scan: int
 ) -> tuple[CTVolume, Needle]:
