@@ -1151,7 +1151,7 @@ def _refine_axis(
         ok = (sw > 0.25 * plateau) & (sw < OUTLIER_SECTION * plateau)
         # and the sections beyond the thresholded needle's ends: what passes there is not the
         # needle (a thin bright edge 7 mm beyond a sweep's tip, with the signal of a section and
-        # its centroid 0.6 mm off the axis, tilted it by 0.03°; noise on a faint needle)
+        # its centroid 0.6 mm off the axis, tilted it by 0.05°; noise on a faint needle)
         t_cand = (cand_points_mm - fit_point) @ fit_dir
         mid = 0.5 * (edges[:-1] + edges[1:])
         ok &= (mid >= float(t_cand.min()) - END_SEARCH_MM) & (
