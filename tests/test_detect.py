@@ -515,7 +515,9 @@ def test_tip_on_a_gantry_tilted_sweep_is_within_a_third_of_a_millimetre(
     vol = render_volume(plan.scans[scan].geometry, needle, plan.clutter, opts)
     m = measure_needle(vol, ideal_direction=DOWN)
     assert np.linalg.norm(m.tip_mm - needle.tip) < 0.3
-    assert angle_error_deg(m.direction, needle.direction) < 0.2  # 0.13° at 5 mm (README)
+    # 0.039-0.045° worst on the accuracy benchmark's tilted 5 mm sweeps (README); these 5 mm
+    # scans were 0.127° and 0.042° before the end shear was left out of the line fit
+    assert angle_error_deg(m.direction, needle.direction) < 0.1
 
 
 @pytest.mark.parametrize("phase", [0.2, 0.37, 0.63])
