@@ -499,20 +499,7 @@ def test_tip_on_a_gantry_tilted_sweep_is_within_a_third_of_a_millimetre(
     A profile shared between nodes (:func:`detect._end_profile`) mends those; on the 5 mm stack
     the last case also needs where each voxel sees the needle (:func:`detect._seen_along`): the
     shared profile alone puts its tip 0.93 mm long.  Both together: within 0.15 mm."""
-    plan = offset_sweep_plan(
-        theta_deg,
-        rows=256,
-        cols=256,
-        pixel_mm=1.0,
-        thickness_mm=thickness,
-        spacing_mm=thickness,
-        n_slices=math.ceil(60.0 / thickness),
-        tilt_deg=tilt,
-        seed=seed,
-    )
-    needle = plan.scans[scan].needles[0]
-    opts = RenderOptions(ssp=ssp, noise_hu=20.0, seed=seed * 100 + scan)  # type: ignore[arg-type]
-    vol = render_volume(plan.scans[scan].geometry, needle, plan.clutter, opts)
+    vol, needle = _accuracy_sweep_scan(theta_deg, thickness, ssp, 20.0, seed, scan, tilt=tilt)
     m = measure_needle(vol, ideal_direction=DOWN)
     assert np.linalg.norm(m.tip_mm - needle.tip) < 0.3
     # 0.039-0.045° worst on the accuracy benchmark's tilted 5 mm sweeps (README); these 5 mm
@@ -659,29 +646,20 @@ def test_the_axis_of_a_needle_crossing_tilted_5mm_slices_is_not_bent_by_its_ends
     """Scans 5 and 6 of the -20° tilted 5 mm sweep of benchmarks/accuracy.py: their end
     sections, seen past the needle's ends on one side, had the direction 0.13° and 0.12° off;
     without them, within 0.05°."""
-    plan = offset_sweep_plan(
-        -10.08,
-        rows=256,
-        cols=256,
-        pixel_mm=1.0,
-        thickness_mm=5.0,
-        spacing_mm=5.0,
-        n_slices=12,
-        tilt_deg=-20.0,
-        seed=270,
-    )
     for scan in (5, 6):
-        needle = plan.scans[scan].needles[0]
-        opts = RenderOptions(noise_hu=20.0, seed=270 * 100 + scan)
-        vol = render_volume(plan.scans[scan].geometry, needle, plan.clutter, opts)
+        vol, needle = _accuracy_sweep_scan(-10.08, 5.0, "gaussian", 20.0, 270, scan, tilt=-20.0)
         m = measure_needle(vol, ideal_direction=DOWN)
         assert angle_error_deg(m.direction, needle.direction) < 0.06
 
 
 def _accuracy_sweep_scan(
-    theta: float, thickness: float, ssp: str, noise: float, seed: int, scan: int
+    theta: float, thickness: float, ssp: str, noise: float, seed: int, scan: int, tilt: float = 0.0
 ) -> tuple[CTVolume, Needle]:
-    """One scan of an offset sweep as benchmarks/accuracy.py renders it (256 x 256 at 1 mm)."""
+    """One scan of an offset sweep as benchmarks/accuracy.py (and tips.py) render it: 256 x 256
+    at 1 mm, contiguous slices, a tilted stack 60 mm deep."""
+    n_slices = max(8, math.ceil(24.0 / thickness))
+    if tilt:
+        n_slices = max(n_slices, math.ceil(60.0 / thickness))
     plan = offset_sweep_plan(
         theta,
         rows=256,
@@ -689,7 +667,8 @@ def _accuracy_sweep_scan(
         pixel_mm=1.0,
         thickness_mm=thickness,
         spacing_mm=thickness,
-        n_slices=max(8, math.ceil(24.0 / thickness)),
+        n_slices=n_slices,
+        tilt_deg=tilt,
         seed=seed,
     )
     needle = plan.scans[scan].needles[0]
