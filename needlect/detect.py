@@ -978,6 +978,20 @@ def _unclipped_columns(
     return np.asarray(~clipped[columns])
 
 
+def _needle_span(
+    cand_points_mm: FloatArray, point: FloatArray, axis: FloatArray
+) -> tuple[float, float]:
+    """The thresholded needle's extent along the axis (from ``point``), widened by
+    ``END_SEARCH_MM`` at each end: where its ends are looked for and its sections taken."""
+    t = (cand_points_mm - point) @ axis
+    return float(t.min()) - END_SEARCH_MM, float(t.max()) + END_SEARCH_MM
+
+
+def _offset_at(slope: float, t: FloatArray, u: FloatArray, w: FloatArray) -> float:
+    """The weighted least-squares offset of the line ``u = offset + slope t`` for a given slope."""
+    return float(np.sum(w * (u - slope * t)) / np.sum(w))
+
+
 def _taper(distance: FloatArray, flat: float, zero: float) -> FloatArray:
     """1 up to ``flat``, a raised-cosine fall to 0 at ``zero``, 0 beyond."""
     x = np.clip((np.abs(distance) - flat) / max(zero - flat, 1e-9), 0.0, 1.0)
@@ -1152,11 +1166,9 @@ def _refine_axis(
         # and the sections beyond the thresholded needle's ends: what passes there is not the
         # needle (a thin bright edge 7 mm beyond a sweep's tip, with the signal of a section and
         # its centroid 0.6 mm off the axis, tilted it by 0.05°; noise on a faint needle)
-        t_cand = (cand_points_mm - fit_point) @ fit_dir
+        span_lo, span_hi = _needle_span(cand_points_mm, fit_point, fit_dir)
         mid = 0.5 * (edges[:-1] + edges[1:])
-        ok &= (mid >= float(t_cand.min()) - END_SEARCH_MM) & (
-            mid <= float(t_cand.max()) + END_SEARCH_MM
-        )
+        ok &= (mid >= span_lo) & (mid <= span_hi)
         # and, on a needle that crosses the slices, the sections within the end shear of its ends
         # (not where the slice-profile model may give the depth line: it needs the needle's
         # whole extent; two end sections fewer moved a gapped phantom's rise by 6 %, 0.4°)
@@ -1171,7 +1183,9 @@ def _refine_axis(
         flank = None
         if unclipped is not None:
             w_flank = np.where(unclipped, w_t, 0.0)
-            sw_f = np.bincount(bins_t, weights=w_flank, minlength=n_bins)[ok]
+            sw_f = np.asarray(
+                np.bincount(bins_t, weights=w_flank, minlength=n_bins)[ok], dtype=np.float64
+            )
             swu_f = np.bincount(bins_t, weights=w_flank * u_t, minlength=n_bins)[ok]
             usable = sw_f > FLANK_MIN_SIGNAL * ww
             if usable.sum() >= max(2, len(ww) // 2):
@@ -1184,7 +1198,6 @@ def _refine_axis(
         # (``planes`` given) a needle close to the slice plane has its across-slice line fitted
         # through a model of the slice profile instead (:func:`_profile_line`).
         design = np.stack([np.ones_like(tc), tc], axis=1)
-        coef_u = _wls(design, uc, ww)
         # the tilt across the slices of a needle that lies along them, from the voxels near the
         # axis (see :func:`_near_axis_window`)
         slope_u = None
@@ -1192,11 +1205,13 @@ def _refine_axis(
             near = w_t * _near_axis_window(u_t, v_t, sin_n, a_in, half_u, thickness, spacing, pix)
             slope_u = _section_slope(bins_t, n_bins, ok, design, near, u_t, ww)
         if slope_u is not None:
-            coef_u = np.array([float(np.sum(ww * (uc - slope_u * tc)) / np.sum(ww)), slope_u])
+            coef_u = np.array([_offset_at(slope_u, tc, uc, ww), slope_u])
+        else:
+            coef_u = _wls(design, uc, ww)
         if flank is not None:
             # the depth from the unclipped columns, the tilt from all (see the docstring)
             usable, uc_f, w_f = flank
-            coef_u[0] = float(np.sum(w_f * (uc_f - coef_u[1] * tc[usable])) / np.sum(w_f))
+            coef_u[0] = _offset_at(float(coef_u[1]), tc[usable], uc_f, w_f)
         res_u = uc - design @ coef_u
         e1_n = float(e1 @ normal)
         if planes is not None and abs(e1_n) > np.cos(np.radians(SSP_MODEL_MAX_ELEVATION_DEG)):
@@ -1245,8 +1260,7 @@ def _refine_axis(
         rel = box.points_mm[in_tube] - fit_point
         seen = _seen_along(rel, w_t, fit_dir, normal, pix, thickness)
         centres, profile = _end_profile(rel @ seen, w_t, section)
-        t_cand = (cand_points_mm - fit_point) @ fit_dir
-        t_range = (float(t_cand.min()) - END_SEARCH_MM, float(t_cand.max()) + END_SEARCH_MM)
+        t_range = _needle_span(cand_points_mm, fit_point, fit_dir)
         plateau = float(np.median(profile[profile > 0])) if np.any(profile > 0) else 0.0
         t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range)
     # the ends are along the final axis, from its point (t = 0 there)
