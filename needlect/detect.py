@@ -744,11 +744,12 @@ def binned_2x2(volume: CTVolume) -> CTVolume | None:
     if min(n_rows, n_cols) < COARSE_MIN_PIXELS or max(sr, sc) > COARSE_MAX_PIXEL_MM:
         return None
     half_rows, half_cols = n_rows // 2, n_cols // 2
-    hu = np.empty((n, half_rows, half_cols), dtype=np.float32)
-    for k in range(n):
-        # an area resize by exactly one half is the mean of each 2x2 block
-        src = volume.hu[k, : 2 * half_rows, : 2 * half_cols]
-        hu[k] = cv2.resize(src, (half_cols, half_rows), interpolation=cv2.INTER_AREA)
+    # an area resize by exactly one half is the mean of each 2x2 block; the slices stacked
+    # into one image of n * 2 * half_rows rows (pairs of rows never straddle two slices) are
+    # resized in one call instead of n
+    src = volume.hu[:, : 2 * half_rows, : 2 * half_cols].reshape(n * 2 * half_rows, -1)
+    resized = cv2.resize(src, (half_cols, n * half_rows), interpolation=cv2.INTER_AREA)
+    hu = np.asarray(resized, dtype=np.float32).reshape(n, half_rows, half_cols)
     np.rint(hu, out=hu)
     shift = 0.5 * sr * volume.row_axis + 0.5 * sc * volume.col_axis
     return CTVolume(
@@ -1130,21 +1131,26 @@ def _refine_axis(
         half_u = a_in + (through - a_in) * sin_n if through > a_in else a_in
         half_v = a_in
         r2 = (u / half_u) ** 2 + (v / half_v) ** 2
-        tube = r2 <= 1.0
-        shell = (r2 > 1.5) & (r2 <= 4.0)
+        # only the tube and its shell are used from here on: the voxels within r2 <= 4, in
+        # box order (so every sum adds the same terms in the same order as over the box)
+        reach = np.flatnonzero(r2 <= 4.0)
+        r2_n, t_n, u_n, v_n = r2[reach], t[reach], u[reach], v[reach]
+        tube_n = r2_n <= 1.0
+        shell_n = r2_n > 1.5
         # sections along the axis
-        t_min, t_max = float(t[tube].min()), float(t[tube].max())
+        t_min, t_max = float(t_n[tube_n].min()), float(t_n[tube_n].max())
         edges = np.arange(t_min, t_max + section, section)
-        bins = _section_of(t, edges, section)
+        bins_n = _section_of(t_n, edges, section)
         n_bins = len(edges) - 1
         # the weights live in the tube (0 outside it): everything below is computed on the
-        # tube's voxels only, in box order, so every sum adds the same terms in the same order
-        in_tube = np.flatnonzero(tube)
-        bins_t, t_t, u_t, v_t = bins[in_tube], t[in_tube], u[in_tube], v[in_tube]
+        # tube's voxels only (``in_tube``: their box indices)
+        at = np.flatnonzero(tube_n)
+        in_tube = reach[at]
+        bins_t, t_t, u_t, v_t = bins_n[at], t_n[at], u_n[at], v_n[at]
         # the weights: the excess above a background, for the top-hat leaves a small smooth
         # residual (noise floor, edges), removed per section
         w_t = box.excess[in_tube] - _planar_background(
-            box.excess, bins, n_bins, shell, u, v, at=in_tube
+            box.excess[reach], bins_n, n_bins, shell_n, u_n, v_n, at=at
         )
         if clip_top_hu is not None:
             # A clipped scanner caps the needle's excess at (clip - background), which differs

@@ -28,7 +28,6 @@ allocated.
 from __future__ import annotations
 
 import functools
-import io
 import os
 import warnings
 from collections import Counter
@@ -1099,13 +1098,19 @@ def _read_native(
     # unbuffered: one read of the frame straight from the file (a buffered reader filled its
     # buffer for the 12 header bytes and then copied; 40 % of reading a slice)
     with Path(h.file).open("rb", buffering=0) as raw_fp:
-        fp: Any = raw_fp
+        whole: bytes | None = None
         if on_whole_file is not None and h.n_frames == 1:
             whole = _read_exact(raw_fp, os.fstat(raw_fp.fileno()).st_size)
             on_whole_file(h.file, whole)
-            fp = io.BytesIO(whole)  # read on from memory, as from the file
-        fp.seek(h.pixel_offset)
-        head = _read_exact(fp, 12)
+
+        def read_at(pos: int, n: int) -> bytes | memoryview:
+            # from the whole file's bytes without a copy when they were read, else the file
+            if whole is not None:
+                return memoryview(whole)[pos : pos + n]
+            raw_fp.seek(pos)
+            return _read_exact(raw_fp, n)
+
+        head = bytes(read_at(h.pixel_offset, 12))
         if len(head) < 8 or head[:4] != (_PIXEL_TAG_BE if order == ">" else _PIXEL_TAG_LE):
             raise _BadSlice("Pixel Data element not where the header was (file changed?)")
         if explicit and head[4:6] in (b"OB", b"OW"):
@@ -1127,8 +1132,7 @@ def _read_native(
                 f"({h.rows}x{h.columns}x{h.n_frames} x {dtype.itemsize} bytes)"
             )
         frame = h.frame or 0
-        fp.seek(start + frame * frame_bytes)
-        buf = _read_exact(fp, frame_bytes)
+        buf = read_at(start + frame * frame_bytes, frame_bytes)
     if len(buf) < frame_bytes:
         raise _BadSlice(
             f"file is truncated: {len(buf)} of {frame_bytes} pixel bytes of "

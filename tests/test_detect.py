@@ -777,6 +777,11 @@ def test_binned_volume_averages_each_2x2_block_at_its_centre() -> None:
     assert binned.pixel_spacing_mm == (1.6, 1.4)
     block = vol.hu[3, 20:22, 34:36].astype(np.float64)
     assert abs(float(binned.hu[3, 10, 17]) - block.mean()) <= 0.5
+    # every block of every slice (the slices are binned in one call: no block mixes two)
+    n, rows, cols = binned.shape
+    blocks = vol.hu[:, : 2 * rows, : 2 * cols].astype(np.float64)
+    means = blocks.reshape(n, rows, 2, cols, 2).mean(axis=(2, 4))
+    assert float(np.abs(binned.hu - means).max()) <= 0.5
     centre = vol.voxel_to_patient([[3, 20.5, 34.5]])[0]
     np.testing.assert_allclose(binned.voxel_to_patient([[3, 10, 17]])[0], centre, atol=1e-9)
     assert binned_2x2(render_volume(geometry(2.5, -12.0, n=2), [], CLUTTER)) is not None
