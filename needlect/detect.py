@@ -47,9 +47,14 @@ The pipeline, for one scan:
    fitted through a Gaussian model of the slice profile instead (:func:`_profile_line`: there
    the centroid exaggerates the rise up to twice).  Along the slice
    normal this centroid is the first moment of the needle's sampled slice-sensitivity profile:
-   exact for any symmetric profile up to the sampling error (which vanishes for rectangular and
-   triangular profiles at contiguous spacing and is a few hundredths of a millimetre for a
-   Gaussian), whatever its shape.  Clipping breaks that: where the nearest slice saturates at
+   exact for any symmetric profile up to the sampling error, an odd periodic function of the
+   needle's phase between two slice planes (it vanishes for triangular profiles at contiguous
+   spacing and for overlapping slices; for a Gaussian at contiguous spacing it reaches 0.005 mm
+   on 1 mm slices, 0.13 mm on 2.5 mm ones and 0.3 mm on 5 mm ones), whatever its shape.  On a
+   needle that crosses slice planes that bias changes along it and would tilt the line, so on
+   evenly spaced stacks the line across the slices is fitted together with the bias's first
+   harmonic where the data can tell the two apart (:func:`_phase_corrected_line`).  Clipping
+   breaks the symmetry argument: where the nearest slice saturates at
    3071 HU and the next one does not, the centroid leans to the far slice, by up to 0.3 mm on
    2.5 mm slices and by an amount that changes with where the needle sits on the pixel grid.
    So on untilted stacks sampled at least as finely as they are thick, the depth of the axis
@@ -94,6 +99,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect.errors import NeedleNotFoundError
+from needlect.tdist import f_sf
 from needlect.volume import CTVolume
 
 FloatArray = NDArray[np.float64]
@@ -120,6 +126,17 @@ SSP_HALF_WIDTHS = 1.5
 TILT_FLAT = 0.75
 TILT_ZERO = 1.5
 TILT_MAX_RISE = 0.25
+#: the slice-phase bias of the across-slice centroids along a needle that crosses slice planes
+#: (:func:`_phase_corrected_line`): one harmonic, fitted with the line where the needle's phases
+#: spread enough (the harmonic's standard deviation over the sections), the fit is conditioned,
+#: the harmonic is significant (F test) and plausible, and the slope stays precise with it
+PHASE_HARMONICS = 1
+PHASE_MIN_GAUSSIAN_BIAS = 0.02  # of the spacing (see _plane_grid)
+PHASE_MIN_SPREAD = 0.3
+PHASE_MAX_COND = 1e3
+PHASE_MAX_P = 0.01
+PHASE_MAX_BIAS = 0.25  # of the spacing
+PHASE_MAX_SLOPE_SE_DEG = 0.05
 #: a section with more than this times the needle's median signal is left out of the line fits
 OUTLIER_SECTION = 2.5
 #: the ends are looked for, and the sections of the line fits taken, within this of the
@@ -1214,12 +1231,21 @@ def _refine_axis(
             coef_u = np.array([_offset_at(slope_u, tc, uc, ww), slope_u])
         else:
             coef_u = _wls(design, uc, ww)
+        e1_n = float(e1 @ normal)
+        grid = _plane_grid(volume) if slope_u is None and planes is None else None
+        if grid is not None:
+            # a needle that crosses slice planes: the centroids' slice-phase bias changes along
+            # it; fitted with the line where the data tell them apart
+            corrected = _phase_corrected_line(
+                tc, uc, ww, float(fit_point @ normal), float(fit_dir @ normal), e1_n, *grid
+            )
+            if corrected is not None:
+                coef_u = corrected
         if flank is not None:
             # the depth from the unclipped columns, the tilt from all (see the docstring)
             usable, uc_f, w_f = flank
             coef_u[0] = _offset_at(float(coef_u[1]), tc[usable], uc_f, w_f)
         res_u = uc - design @ coef_u
-        e1_n = float(e1 @ normal)
         if planes is not None and abs(e1_n) > np.cos(np.radians(SSP_MODEL_MAX_ELEVATION_DEG)):
             zeta_fp, dzeta_dt = float(fit_point @ normal), float(fit_dir @ normal)
             # per section and slice, the needle's summed signal
@@ -1366,17 +1392,112 @@ def _gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
     if abs(float(volume.slice_normal[2])) < np.cos(np.radians(0.5)):
         return None
     planes = np.asarray(volume.slice_origins_mm @ volume.slice_normal, dtype=np.float64)
+    if _gaussian_centroid_bias(planes, volume.slice_thickness_mm) < SSP_MODEL_MIN_BIAS:
+        return None
+    return planes
+
+
+def _gaussian_centroid_bias(planes: FloatArray, thickness_mm: float | None) -> float:
+    """The largest slice-phase bias, in spacings, of the across-slice centroid of a needle
+    sampled by slice planes at ``planes`` (evenly spaced, along the normal) with a Gaussian
+    profile of the nominal thickness, the needle's width added (:func:`_effective_fwhm`)."""
     spacing = abs(float(planes[-1] - planes[0])) / (len(planes) - 1)
-    fwhm = _effective_fwhm(float(volume.slice_thickness_mm or spacing))
+    fwhm = _effective_fwhm(float(thickness_mm or spacing))
     # the centroid of a needle at depths over one spacing in the middle of the stack
     zeta = planes[len(planes) // 2] + np.linspace(0.0, spacing, 64) * np.sign(
         planes[-1] - planes[0]
     )
     prof = _profile(zeta[:, None] - planes[None, :], fwhm, SSP_MODEL_SHAPE)
     centroid = (prof @ planes) / np.maximum(prof.sum(axis=1), 1e-300)
-    if float(np.max(np.abs(centroid - zeta))) < SSP_MODEL_MIN_BIAS * spacing:
+    return float(np.max(np.abs(centroid - zeta))) / spacing
+
+
+def _plane_grid(volume: CTVolume) -> tuple[float, float] | None:
+    """``(ζ of the first slice plane, step)`` along the slice normal for a stack of at least 3
+    evenly spaced slices (gantry-tilted or not) whose sampling could bias the centroid by
+    ``PHASE_MIN_GAUSSIAN_BIAS`` spacings or more (for a Gaussian profile of the nominal
+    thickness, :func:`_gaussian_centroid_bias`), else None: on 1 mm and on overlapping slices
+    the bias is a few thousandths of a millimetre, and a harmonic would only fit noise there."""
+    if volume.n_slices < 3 or not volume.uniform_spacing:
         return None
-    return planes
+    zeta = np.asarray(volume.slice_origins_mm @ volume.slice_normal, dtype=np.float64)
+    step = float(zeta[-1] - zeta[0]) / (volume.n_slices - 1)
+    if abs(step) < 1e-6:
+        return None
+    if _gaussian_centroid_bias(zeta, volume.slice_thickness_mm) < PHASE_MIN_GAUSSIAN_BIAS:
+        return None
+    return float(zeta[0]), step
+
+
+def _phase_corrected_line(
+    t: FloatArray,
+    u: FloatArray,
+    w: FloatArray,
+    zeta_at_0: float,
+    dzeta_dt: float,
+    e1_n: float,
+    plane_0: float,
+    step: float,
+    harmonics: int = PHASE_HARMONICS,
+) -> FloatArray | None:
+    """The across-slice line ``u = α + β t`` through the sections' centroids ``u`` (at ``t``,
+    weights ``w``) with their slice-phase bias fitted alongside, or None to keep the plain line.
+
+    The centroid of a symmetric slice profile sampled by the slices is off by an odd periodic
+    function of where the needle sits between two slice planes, its phase ``φ``
+    (:func:`needlect.calibrate.slice_phase_correction` fits the same bias across a sweep).  On
+    Gaussian profiles at contiguous spacing it is 0.13 mm at most on 2.5 mm slices and 0.3 mm
+    on 5 mm ones; on triangular ones it vanishes.  Along a needle that crosses slice planes the
+    phase changes, so the bias bends the centroids and the plain line fit turns it into tilt:
+    0.38° on a 48 mm needle rising 1.8 mm through 2.5 mm Gaussian slices.  Here the line is
+    fitted with ``Σ_m b_m sin(2π m φ(t))``, the phase taken from the corrected line itself (the
+    needle's depth ``ζ = zeta_at_0 + dzeta_dt t + e1_n u`` against the planes ``plane_0 + k
+    step``; a fixed-point iteration, as in the sweep).
+
+    Over part of a period the harmonic looks much like a slope, and with a CT's noise the fit
+    can trade one for the other.  So it is used only when the phases spread (the harmonic's
+    standard deviation over the sections at least ``PHASE_MIN_SPREAD``), the design is
+    conditioned (``PHASE_MAX_COND``), the harmonic is significant (F test, p <
+    ``PHASE_MAX_P``: the sections' residuals are not independent, hence the strict level) and
+    plausible (at most ``PHASE_MAX_BIAS`` spacings), and the slope's standard error with it
+    stays below ``PHASE_MAX_SLOPE_SE_DEG``.  A needle at one depth (constant phase) never
+    qualifies: its bias is a constant offset, which the sweep fit removes.
+    """
+    design = np.stack([np.ones_like(t), t], axis=1)
+    line = _wls(design, u, w)
+    coef = line.copy()
+    full = design
+    for _ in range(30):
+        zeta = zeta_at_0 + dzeta_dt * t + e1_n * (coef[0] + coef[1] * t)
+        phase = np.mod((zeta - plane_0) / step, 1.0)
+        sines = np.stack([np.sin(2.0 * np.pi * (m + 1) * phase) for m in range(harmonics)], 1)
+        full = np.column_stack([design, sines])
+        new = _wls(full, u, w)[:2]
+        moved = float(np.max(np.abs(new - coef)))
+        coef = new
+        if moved < 1e-9:
+            break
+    sines = full[:, 2:]
+    dof = len(t) - 2 - harmonics
+    if sines.shape[1] == 0 or dof < 3 or float(np.std(sines[:, 0])) < PHASE_MIN_SPREAD:
+        return None
+    if np.linalg.cond(full / np.maximum(np.abs(full).max(axis=0), 1e-12)) > PHASE_MAX_COND:
+        return None
+    sol = _wls(full, u, w)
+    if float(np.max(np.abs(sol[2:]))) > PHASE_MAX_BIAS * abs(step):
+        return None
+    wn = w / w.mean()
+    ss_line = float(np.sum(wn * (u - design @ line) ** 2))
+    ss_full = float(np.sum(wn * (u - full @ sol) ** 2))
+    if ss_full <= 0.0:
+        return None
+    f_stat = ((ss_line - ss_full) / harmonics) / (ss_full / dof)
+    if f_sf(max(f_stat, 0.0), harmonics, dof) >= PHASE_MAX_P:
+        return None
+    cov = (ss_full / dof) * np.linalg.inv((full * wn[:, None]).T @ full)
+    if math.degrees(math.sqrt(max(float(cov[1, 1]), 0.0))) > PHASE_MAX_SLOPE_SE_DEG:
+        return None
+    return np.asarray(sol[:2], dtype=np.float64)
 
 
 def _effective_fwhm(thickness_mm: float) -> float:

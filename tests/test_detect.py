@@ -652,6 +652,88 @@ def test_the_axis_of_a_needle_crossing_tilted_5mm_slices_is_not_bent_by_its_ends
         assert angle_error_deg(m.direction, needle.direction) < 0.06
 
 
+def _biased_sections(
+    slope: float, bias_mm: float, noise_mm: float, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sections of a needle 60 mm long along t whose depth across 2.5 mm slices is
+    ``u = 0.2 + slope t`` (the normal along u: ζ = u), with centroids off by
+    ``bias_mm · sin(2π φ)`` at the needle's phase φ between the planes at ζ = 0, 2.5, ...: the
+    true line, the noisy centroids, their weights and the true depth."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(-30.0, 30.0, 1.0)
+    depth = 0.2 + slope * t
+    phase = np.mod(depth / 2.5, 1.0)
+    u = depth + bias_mm * np.sin(2 * np.pi * phase) + rng.normal(0.0, noise_mm, t.size)
+    return t, u, np.full(t.size, 1000.0), depth
+
+
+def test_the_slice_phase_bias_along_a_needle_crossing_the_planes_is_fitted_out() -> None:
+    """A needle rising one spacing over its 60 mm with a 0.12 mm slice-phase bias (a Gaussian
+    profile at 2.5 mm, see the docstring) and 0.01 mm of noise: the plain line tilts by 0.19°;
+    the line fitted with the harmonic is the true one (the slope's noise is 0.004°)."""
+    from needlect.detect import _phase_corrected_line, _wls
+
+    slope = 2.5 / 60.0
+    t, u, w, _ = _biased_sections(slope, -0.12, 0.01)
+    plain = _wls(np.stack([np.ones_like(t), t], axis=1), u, w)
+    assert abs(math.degrees(math.atan(plain[1]) - math.atan(slope))) > 0.1
+    fitted = _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5)
+    assert fitted is not None
+    assert abs(math.degrees(math.atan(fitted[1]) - math.atan(slope))) < 0.01
+    assert abs(fitted[0] - 0.2) < 0.01
+
+
+def test_the_slice_phase_line_is_left_alone_where_the_data_cannot_tell_it() -> None:
+    """No correction for a needle at one depth (one phase: its bias is an offset, the sweep's
+    business), for centroids without a bias (nothing significant), and for a needle rising
+    through part of a spacing with a CT's noise (the harmonic would trade for the slope)."""
+    from needlect.detect import _phase_corrected_line
+
+    t, u, w, _ = _biased_sections(0.0, -0.12, 0.01)
+    assert _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+    t, u, w, _ = _biased_sections(7.5 / 60.0, 0.0, 0.01, seed=3)
+    assert _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+    t, u, w, _ = _biased_sections(1.8 / 60.0, -0.12, 0.07, seed=4)
+    assert _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+
+
+def test_a_slice_phase_bias_beyond_the_plausible_is_not_fitted(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A 0.3 mm bias (0.12 spacings) is fitted; with the plausible bias capped at 0.1 spacings
+    it is not (no slice profile samples that badly: something else bends the centroids)."""
+    import needlect.detect as detect
+
+    t, u, w, _ = _biased_sections(2.5 / 60.0, -0.3, 0.01)
+    assert detect._phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is not None
+    monkeypatch.setattr(detect, "PHASE_MAX_BIAS", 0.1)
+    assert detect._phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+
+
+def test_a_needle_rising_through_contiguous_gaussian_slices_is_not_tilted_by_their_phase() -> None:
+    """Random phantom 71 of benchmarks/accuracy.py on a plain 40 HU background, nearly
+    noise-free and 1 mm deeper: a 48 mm needle rising 1.8 mm through 2.5 mm Gaussian slices.
+    The centroids' slice-phase bias (±0.12 mm) bends along it, and the plain line had it
+    0.35° off across the slices; fitted with the bias, within 0.05°."""
+    geo = ScanGeometry(
+        rows=192,
+        cols=192,
+        pixel_mm=(1.0, 1.0),
+        slice_thickness_mm=2.5,
+        slice_spacing_mm=2.5,
+        n_slices=16,
+        z_start_mm=-20.0,
+    )
+    direction = np.array([-0.02597684, 0.99899807, 0.03644266])
+    needle = Needle.from_tip_direction(
+        np.array([0.69771542, 3.89626946, -1.81156997]), direction, 48.4, diameter_mm=1.27
+    )
+    opts = RenderOptions(ssp="gaussian", noise_hu=2.0, clip="extended", seed=71)
+    vol = render_volume(geo, needle, Clutter(background_hu=40.0), opts)
+    m = measure_needle(vol, ideal_direction=direction)
+    assert angle_error_deg(m.direction, needle.direction) < 0.05
+
+
 def _accuracy_sweep_scan(
     theta: float, thickness: float, ssp: str, noise: float, seed: int, scan: int, tilt: float = 0.0
 ) -> tuple[CTVolume, Needle]:
