@@ -734,6 +734,15 @@ def test_a_needle_rising_through_contiguous_gaussian_slices_is_not_tilted_by_the
     assert angle_error_deg(m.direction, needle.direction) < 0.05
 
 
+def test_the_slice_phase_bias_along_a_needle_crossing_tilted_5mm_slices_is_fitted_out() -> None:
+    """Scan 6 of the +20° tilted 5 mm sweep of benchmarks/accuracy.py: its vertical needle
+    crosses the sheared slices, and the centroids' slice-phase bias (up to 0.3 mm on 5 mm
+    Gaussian slices) bent the plain line 0.045° off; fitted with the bias, 0.023°."""
+    vol, needle = _accuracy_sweep_scan(-10.08, 5.0, "gaussian", 20.0, 310, 6, tilt=20.0)
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert angle_error_deg(m.direction, needle.direction) < 0.035
+
+
 def _accuracy_sweep_scan(
     theta: float, thickness: float, ssp: str, noise: float, seed: int, scan: int, tilt: float = 0.0
 ) -> tuple[CTVolume, Needle]:
