@@ -137,6 +137,10 @@ PHASE_MAX_COND = 1e3
 PHASE_MAX_P = 0.01
 PHASE_MAX_BIAS = 0.25  # of the spacing
 PHASE_MAX_SLOPE_SE_DEG = 0.05
+#: a needle rising through part of a slice spacing (TILT_MAX_RISE to PHASE_WARN_MAX_RISE
+#: spacings) whose bias was not fitted is warned about when that bias could tilt it this much
+PHASE_WARN_MAX_RISE = 2.0
+PHASE_WARN_MIN_DEG = 0.05
 #: a section with more than this times the needle's median signal is left out of the line fits
 OUTLIER_SECTION = 2.5
 #: the ends are looked for, and the sections of the line fits taken, within this of the
@@ -905,6 +909,8 @@ class _AxisFit:
     point_cov: FloatArray  # covariance of the axis point at t=0 (3x3)
     direction_se_rad: float
     weights: FloatArray  # per box voxel, HU - background (0 outside the tube)
+    #: the across-slice line was fitted with the slice-phase bias (:func:`_phase_corrected_line`)
+    phase_fitted: bool = False
 
 
 def _planar_background(
@@ -1137,6 +1143,7 @@ def _refine_axis(
     # the last completed iteration's tube voxels and weights: the ends and the weights are taken
     # from them once, after the loop (each iteration's would be overwritten by the next)
     last: tuple[NDArray[np.intp], FloatArray] | None = None
+    phase_fitted = False
     for _ in range(iterations):
         e1, e2 = _perp_basis(fit_dir, normal)
         # the voxels' coordinates along the axis (t) and across it (u, v), in one product
@@ -1239,6 +1246,7 @@ def _refine_axis(
             corrected = _phase_corrected_line(
                 tc, uc, ww, float(fit_point @ normal), float(fit_dir @ normal), e1_n, *grid
             )
+            phase_fitted = corrected is not None
             if corrected is not None:
                 coef_u = corrected
         if flank is not None:
@@ -1296,7 +1304,7 @@ def _refine_axis(
         plateau = float(np.median(profile[profile > 0])) if np.any(profile > 0) else 0.0
         t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range)
     # the ends are along the final axis, from its point (t = 0 there)
-    return _AxisFit(fit_point, fit_dir, t_lo, t_hi, cov, dir_se, weights)
+    return _AxisFit(fit_point, fit_dir, t_lo, t_hi, cov, dir_se, weights, phase_fitted)
 
 
 def _seen_along(
@@ -1427,6 +1435,38 @@ def _plane_grid(volume: CTVolume) -> tuple[float, float] | None:
     if _gaussian_centroid_bias(zeta, volume.slice_thickness_mm) < PHASE_MIN_GAUSSIAN_BIAS:
         return None
     return float(zeta[0]), step
+
+
+def _phase_tilt_bound_deg(
+    volume: CTVolume, direction: FloatArray, length_mm: float, fitted: bool, modelled: bool
+) -> float | None:
+    """How far the slice-phase bias could tilt a needle across the slices when its line was
+    fitted without it, or None where that is not at stake.
+
+    At stake on evenly spaced stacks whose sampling can bias the centroid (:func:`_plane_grid`)
+    for a needle that rises through part of a spacing, ``TILT_MAX_RISE`` to
+    ``PHASE_WARN_MAX_RISE`` spacings over its length (along the slices the bias is the same in
+    every section and cannot tilt it; across many spacings it averages out), when neither the
+    bias was fitted (``fitted``) nor the profile model gave the line (``modelled``).  A bias
+    within ``±B`` along a needle of length ``L`` moves a least-squares line's slope by at most
+    ``3B / L`` (the bias ``+B`` on one half, ``-B`` on the other); ``B`` is taken for a
+    Gaussian profile of the nominal thickness (:func:`_gaussian_centroid_bias`), the worst of the
+    usual profiles (a triangular one at contiguous spacing has none).  Reported only from
+    ``PHASE_WARN_MIN_DEG`` up.
+    """
+    if fitted or modelled or length_mm <= 0:
+        return None
+    grid = _plane_grid(volume)
+    if grid is None:
+        return None
+    spacing = abs(grid[1])
+    rise = abs(float(direction @ volume.slice_normal)) * length_mm
+    if not TILT_MAX_RISE * spacing <= rise <= PHASE_WARN_MAX_RISE * spacing:
+        return None
+    zeta = volume.slice_origins_mm @ volume.slice_normal
+    bias_mm = _gaussian_centroid_bias(zeta, volume.slice_thickness_mm) * spacing
+    bound = math.degrees(3.0 * bias_mm / length_mm)
+    return bound if bound >= PHASE_WARN_MIN_DEG else None
 
 
 def _phase_corrected_line(
@@ -1868,6 +1908,16 @@ def measure_needle(
         n_sat = int(np.sum(volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]] >= clip_top - 0.5))
         if n_sat:
             warnings.append(f"{n_sat} needle voxels saturated at {clip_top:.0f} HU (clipped)")
+    length = float(np.linalg.norm(tip - root))
+    bound = _phase_tilt_bound_deg(volume, direction, length, fit.phase_fitted, planes is not None)
+    if bound is not None:
+        rise = abs(float(direction @ volume.slice_normal)) * length
+        warnings.append(
+            f"the direction across the slices may be off by up to {bound:.2f}°: the needle rises "
+            f"{rise:.1f} mm through part of a {volume.slice_spacing_mm:.2f} mm slice spacing, "
+            "where the slices' sampling bias cannot be told from its tilt (not included in "
+            "direction_se_deg)"
+        )
     grid = None
     normal_z = float(volume.slice_normal[2])
     if volume.n_slices >= 2 and volume.uniform_spacing and abs(normal_z) > np.cos(np.radians(0.5)):
@@ -1882,7 +1932,7 @@ def measure_needle(
         root_mm=np.asarray(root, dtype=np.float64),
         direction=np.asarray(direction, dtype=np.float64),
         direction_se_deg=float(np.degrees(fit.direction_se_rad)),
-        length_mm=float(np.linalg.norm(tip - root)),
+        length_mm=length,
         needle_slices=needle_slices,
         slice_signal_hu=peaks,
         slice_part_length_mm=parts,

@@ -743,6 +743,55 @@ def test_the_slice_phase_bias_along_a_needle_crossing_tilted_5mm_slices_is_fitte
     assert angle_error_deg(m.direction, needle.direction) < 0.035
 
 
+def test_a_bias_within_plus_minus_b_tilts_a_line_by_at_most_three_b_over_its_length() -> None:
+    """The bound the warning of :func:`needlect.detect._phase_tilt_bound_deg` states: whatever
+    part of a spacing, and whichever phases, a needle 59 mm long rises through, a slice-phase
+    bias of ±0.12 mm moves its plain line's slope by at most 3 B / L (0.35°), and by more
+    than half of that somewhere (the bound is not loose)."""
+    from needlect.detect import _wls
+
+    t = np.arange(-30.0, 30.0, 1.0)
+    design = np.stack([np.ones_like(t), t], axis=1)
+    worst = 0.0
+    for rise in np.linspace(0.3, 5.0, 48):
+        for depth in np.linspace(0.0, 2.5, 6, endpoint=False):
+            true = depth + rise / 60.0 * t
+            u = true - 0.12 * np.sin(2 * np.pi * np.mod(true / 2.5, 1.0))
+            slope = _wls(design, u, np.ones_like(t))[1]
+            worst = max(worst, abs(math.atan(slope) - math.atan(rise / 60.0)))
+    assert 0.5 * 3 * 0.12 / 59.0 < worst <= 3 * 0.12 / 59.0
+
+
+def test_a_needle_rising_through_part_of_a_spacing_says_its_tilt_may_be_off() -> None:
+    """The same needle as above with a CT's noise (σ = 35 HU): the bias is not fitted (it would
+    trade for the slope), and the scan says how far its tilt may be off: a bound that covers
+    the actual error (0.35°).  A sweep's needle at one depth says nothing of the kind."""
+    geo = ScanGeometry(
+        rows=192,
+        cols=192,
+        pixel_mm=(1.0, 1.0),
+        slice_thickness_mm=2.5,
+        slice_spacing_mm=2.5,
+        n_slices=16,
+        z_start_mm=-20.0,
+    )
+    direction = np.array([-0.02597684, 0.99899807, 0.03644266])
+    needle = Needle.from_tip_direction(
+        np.array([0.69771542, 3.89626946, -2.81156997]), direction, 48.4, diameter_mm=1.27
+    )
+    opts = RenderOptions(ssp="gaussian", noise_hu=34.5, clip="extended", seed=71)
+    vol = render_volume(geo, needle, Clutter(background_hu=40.0), opts)
+    m = measure_needle(vol, ideal_direction=direction)
+    said = [w for w in m.warnings if "may be off by up to" in w]
+    assert len(said) == 1
+    bound = float(said[0].split("up to ")[1].split("°")[0])
+    error = angle_error_deg(m.direction, needle.direction)
+    assert error > 3 * m.direction_se_deg  # what direction_se_deg alone would not cover
+    assert error <= bound
+    level, _ = _accuracy_sweep_scan(-10.08, 2.5, "gaussian", 20.0, 1, 3)
+    assert not any("may be off" in w for w in measure_needle(level, ideal_direction=DOWN).warnings)
+
+
 def _accuracy_sweep_scan(
     theta: float, thickness: float, ssp: str, noise: float, seed: int, scan: int, tilt: float = 0.0
 ) -> tuple[CTVolume, Needle]:
