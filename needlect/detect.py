@@ -1914,9 +1914,8 @@ def measure_needle(
         rise = abs(float(direction @ volume.slice_normal)) * length
         warnings.append(
             f"the direction across the slices may be off by up to {bound:.2f}°: the needle rises "
-            f"{rise:.1f} mm through part of a {volume.slice_spacing_mm:.2f} mm slice spacing, "
-            "where the slices' sampling bias cannot be told from its tilt (not included in "
-            "direction_se_deg)"
+            f"{rise:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "
+            "the slices' sampling bias from its tilt (not included in direction_se_deg)"
         )
     grid = None
     normal_z = float(volume.slice_normal[2])
