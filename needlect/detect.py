@@ -93,7 +93,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -1115,6 +1115,7 @@ def _refine_axis(
     iterations: int = 4,
     clip_top_hu: float | None = None,
     planes: FloatArray | None = None,
+    grid: _PlaneGrid | None = None,
 ) -> _AxisFit:
     normal = volume.slice_normal
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
@@ -1239,12 +1240,18 @@ def _refine_axis(
         else:
             coef_u = _wls(design, uc, ww)
         e1_n = float(e1 @ normal)
-        grid = _plane_grid(volume) if slope_u is None and planes is None else None
-        if grid is not None:
+        if grid is not None and slope_u is None:
             # a needle that crosses slice planes: the centroids' slice-phase bias changes along
             # it; fitted with the line where the data tell them apart
             corrected = _phase_corrected_line(
-                tc, uc, ww, float(fit_point @ normal), float(fit_dir @ normal), e1_n, *grid
+                tc,
+                uc,
+                ww,
+                float(fit_point @ normal),
+                float(fit_dir @ normal),
+                e1_n,
+                grid.plane_0,
+                grid.step,
             )
             phase_fitted = corrected is not None
             if corrected is not None:
@@ -1420,52 +1427,57 @@ def _gaussian_centroid_bias(planes: FloatArray, thickness_mm: float | None) -> f
     return float(np.max(np.abs(centroid - zeta))) / spacing
 
 
-def _plane_grid(volume: CTVolume) -> tuple[float, float] | None:
-    """``(ζ of the first slice plane, step)`` along the slice normal for a stack of at least 3
-    evenly spaced slices (gantry-tilted or not) whose sampling could bias the centroid by
-    ``PHASE_MIN_GAUSSIAN_BIAS`` spacings or more (for a Gaussian profile of the nominal
-    thickness, :func:`_gaussian_centroid_bias`), else None: on 1 mm and on overlapping slices
-    the bias is a few thousandths of a millimetre, and a harmonic would only fit noise there."""
+class _PlaneGrid(NamedTuple):
+    """The slice planes along the normal: ``ζ = plane_0 + k step``, and the largest slice-phase
+    bias of a Gaussian profile of the nominal thickness sampled by them (mm)."""
+
+    plane_0: float
+    step: float
+    gaussian_bias_mm: float
+
+
+def _plane_grid(volume: CTVolume) -> _PlaneGrid | None:
+    """The slice planes of a stack of at least 3 evenly spaced slices (gantry-tilted or not)
+    whose sampling could bias the centroid by ``PHASE_MIN_GAUSSIAN_BIAS`` spacings or more (for
+    a Gaussian profile of the nominal thickness, :func:`_gaussian_centroid_bias`), else None: on
+    1 mm and on overlapping slices the bias is a few thousandths of a millimetre, and a
+    harmonic would only fit noise there."""
     if volume.n_slices < 3 or not volume.uniform_spacing:
         return None
     zeta = np.asarray(volume.slice_origins_mm @ volume.slice_normal, dtype=np.float64)
     step = float(zeta[-1] - zeta[0]) / (volume.n_slices - 1)
     if abs(step) < 1e-6:
         return None
-    if _gaussian_centroid_bias(zeta, volume.slice_thickness_mm) < PHASE_MIN_GAUSSIAN_BIAS:
+    bias = _gaussian_centroid_bias(zeta, volume.slice_thickness_mm)
+    if bias < PHASE_MIN_GAUSSIAN_BIAS:
         return None
-    return float(zeta[0]), step
+    return _PlaneGrid(float(zeta[0]), step, bias * abs(step))
 
 
 def _phase_tilt_bound_deg(
-    volume: CTVolume, direction: FloatArray, length_mm: float, fitted: bool, modelled: bool
+    grid: _PlaneGrid | None, rise_mm: float, length_mm: float, fitted: bool
 ) -> float | None:
     """How far the slice-phase bias could tilt a needle across the slices when its line was
     fitted without it, or None where that is not at stake.
 
-    At stake on evenly spaced stacks whose sampling can bias the centroid (:func:`_plane_grid`)
-    for a needle that rises through part of a spacing, ``TILT_MAX_RISE`` to
-    ``PHASE_WARN_MAX_RISE`` spacings over its length (along the slices the bias is the same in
-    every section and cannot tilt it; across many spacings it averages out), when neither the
-    bias was fitted (``fitted``) nor the profile model gave the line (``modelled``).  A bias
+    At stake on evenly spaced stacks whose sampling can bias the centroid (``grid``, from
+    :func:`_plane_grid`; None where it cannot, or where the profile model gives the line) for a
+    needle that rises (``rise_mm`` across the slices) through part of a spacing,
+    ``TILT_MAX_RISE`` to ``PHASE_WARN_MAX_RISE`` spacings over its length (along the slices the
+    bias is the same in every section and cannot tilt it; across many spacings it averages
+    out), when the bias was not fitted (``fitted``).  A bias
     within ``±B`` along a needle of length ``L`` moves a least-squares line's slope by at most
     ``3B / L`` (the bias ``+B`` on one half, ``-B`` on the other); ``B`` is taken for a
     Gaussian profile of the nominal thickness (:func:`_gaussian_centroid_bias`), the worst of the
     usual profiles (a triangular one at contiguous spacing has none).  Reported only from
     ``PHASE_WARN_MIN_DEG`` up.
     """
-    if fitted or modelled or length_mm <= 0:
+    if grid is None or fitted or length_mm <= 0:
         return None
-    grid = _plane_grid(volume)
-    if grid is None:
+    spacing = abs(grid.step)
+    if not TILT_MAX_RISE * spacing <= rise_mm <= PHASE_WARN_MAX_RISE * spacing:
         return None
-    spacing = abs(grid[1])
-    rise = abs(float(direction @ volume.slice_normal)) * length_mm
-    if not TILT_MAX_RISE * spacing <= rise <= PHASE_WARN_MAX_RISE * spacing:
-        return None
-    zeta = volume.slice_origins_mm @ volume.slice_normal
-    bias_mm = _gaussian_centroid_bias(zeta, volume.slice_thickness_mm) * spacing
-    bound = math.degrees(3.0 * bias_mm / length_mm)
+    bound = math.degrees(3.0 * grid.gaussian_bias_mm / length_mm)
     return bound if bound >= PHASE_WARN_MIN_DEG else None
 
 
@@ -1852,6 +1864,9 @@ def measure_needle(
     box = _box(volume, excess, whole, margin)
     clip_top = saturation_level(box.hu)
     planes = _gapped_slice_planes(volume)
+    # the slice-phase bias along the needle is fitted (and, where it cannot be, bounded) where
+    # the profile model does not give the line
+    plane_grid = _plane_grid(volume) if planes is None else None
     fit = _refine_axis(
         volume,
         box,
@@ -1860,6 +1875,7 @@ def measure_needle(
         whole.points_mm,
         clip_top_hu=clip_top,
         planes=planes,
+        grid=plane_grid,
     )
     p_lo = fit.point + fit.t_lo * fit.direction
     p_hi = fit.point + fit.t_hi * fit.direction
@@ -1909,9 +1925,9 @@ def measure_needle(
         if n_sat:
             warnings.append(f"{n_sat} needle voxels saturated at {clip_top:.0f} HU (clipped)")
     length = float(np.linalg.norm(tip - root))
-    bound = _phase_tilt_bound_deg(volume, direction, length, fit.phase_fitted, planes is not None)
+    rise = abs(float(direction @ volume.slice_normal)) * length
+    bound = _phase_tilt_bound_deg(plane_grid, rise, length, fit.phase_fitted)
     if bound is not None:
-        rise = abs(float(direction @ volume.slice_normal)) * length
         warnings.append(
             f"the direction across the slices may be off by up to {bound:.2f}°: the needle rises "
             f"{rise:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "

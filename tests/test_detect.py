@@ -710,11 +710,9 @@ def test_a_slice_phase_bias_beyond_the_plausible_is_not_fitted(
     assert detect._phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
 
 
-def test_a_needle_rising_through_contiguous_gaussian_slices_is_not_tilted_by_their_phase() -> None:
-    """Random phantom 71 of benchmarks/accuracy.py on a plain 40 HU background, nearly
-    noise-free and 1 mm deeper: a 48 mm needle rising 1.8 mm through 2.5 mm Gaussian slices.
-    The centroids' slice-phase bias (±0.12 mm) bends along it, and the plain line had it
-    0.35° off across the slices; fitted with the bias, within 0.05°."""
+def _phantom_71_on_a_flat_background(tip_z: float, noise: float) -> tuple[CTVolume, Needle]:
+    """Random phantom 71 of benchmarks/accuracy.py (2.5 mm contiguous Gaussian slices, a 48 mm
+    needle rising 1.8 mm across them; its tip at ``tip_z``) on a plain 40 HU background."""
     geo = ScanGeometry(
         rows=192,
         cols=192,
@@ -726,11 +724,19 @@ def test_a_needle_rising_through_contiguous_gaussian_slices_is_not_tilted_by_the
     )
     direction = np.array([-0.02597684, 0.99899807, 0.03644266])
     needle = Needle.from_tip_direction(
-        np.array([0.69771542, 3.89626946, -1.81156997]), direction, 48.4, diameter_mm=1.27
+        np.array([0.69771542, 3.89626946, tip_z]), direction, 48.4, diameter_mm=1.27
     )
-    opts = RenderOptions(ssp="gaussian", noise_hu=2.0, clip="extended", seed=71)
-    vol = render_volume(geo, needle, Clutter(background_hu=40.0), opts)
-    m = measure_needle(vol, ideal_direction=direction)
+    opts = RenderOptions(ssp="gaussian", noise_hu=noise, clip="extended", seed=71)
+    return render_volume(geo, needle, Clutter(background_hu=40.0), opts), needle
+
+
+def test_a_needle_rising_through_contiguous_gaussian_slices_is_not_tilted_by_their_phase() -> None:
+    """Random phantom 71 of benchmarks/accuracy.py on a plain 40 HU background, nearly
+    noise-free and 1 mm deeper: a 48 mm needle rising 1.8 mm through 2.5 mm Gaussian slices.
+    The centroids' slice-phase bias (±0.12 mm) bends along it, and the plain line had it
+    0.35° off across the slices; fitted with the bias, within 0.05°."""
+    vol, needle = _phantom_71_on_a_flat_background(tip_z=-1.81156997, noise=2.0)
+    m = measure_needle(vol, ideal_direction=needle.direction)
     assert angle_error_deg(m.direction, needle.direction) < 0.05
 
 
@@ -766,22 +772,8 @@ def test_a_needle_rising_through_part_of_a_spacing_says_its_tilt_may_be_off() ->
     """The same needle as above with a CT's noise (σ = 35 HU): the bias is not fitted (it would
     trade for the slope), and the scan says how far its tilt may be off: a bound that covers
     the actual error (0.35°).  A sweep's needle at one depth says nothing of the kind."""
-    geo = ScanGeometry(
-        rows=192,
-        cols=192,
-        pixel_mm=(1.0, 1.0),
-        slice_thickness_mm=2.5,
-        slice_spacing_mm=2.5,
-        n_slices=16,
-        z_start_mm=-20.0,
-    )
-    direction = np.array([-0.02597684, 0.99899807, 0.03644266])
-    needle = Needle.from_tip_direction(
-        np.array([0.69771542, 3.89626946, -2.81156997]), direction, 48.4, diameter_mm=1.27
-    )
-    opts = RenderOptions(ssp="gaussian", noise_hu=34.5, clip="extended", seed=71)
-    vol = render_volume(geo, needle, Clutter(background_hu=40.0), opts)
-    m = measure_needle(vol, ideal_direction=direction)
+    vol, needle = _phantom_71_on_a_flat_background(tip_z=-2.81156997, noise=34.5)
+    m = measure_needle(vol, ideal_direction=needle.direction)
     said = [w for w in m.warnings if "may be off by up to" in w]
     assert len(said) == 1
     bound = float(said[0].split("up to ")[1].split("°")[0])
