@@ -4,9 +4,10 @@ Each row is one offset sweep (11 scans, y_W = 0..200 mm) rendered by needlect's 
 known truth, measured by ``needlect.detect.measure_needle`` and fitted by
 ``needlect.calibrate.fit_sweep`` with both methods:
 
-* ``θ sub`` / ``θ plain`` / ``θ paper``: |θ_r error| in degrees of the sub-slice method (with the
-  sweep's slice-phase correction, the default), of the sub-slice z without that correction, and of
-  the paper's slice rule;
+* ``θ sub`` / ``θ harm`` / ``θ plain`` / ``θ paper``: |θ_r error| in degrees of the sub-slice
+  method (the default: with the sweep's slice-phase correction, through the slice-profile fit on
+  gapped thick stacks), of the sub-slice z with the harmonic correction only, of the sub-slice z
+  without any correction, and of the paper's slice rule;
 * ``CI``: whether the sub-slice 95 % interval covers the true θ_r;
 * ``z rms``: RMS of the per-scan ``z_ct_mm`` − truth (mm); ``z fit``: the same for the z the sweep
   fit used (after the slice-phase correction);
@@ -18,10 +19,14 @@ known truth, measured by ``needlect.detect.measure_needle`` and fitted by
 Then 100 random phantoms with clutter (random geometry, needle pose, specks, noise, clipping,
 streaks) count detector failures.
 
+``--gapped`` runs instead 12 sweeps on gapped thick stacks (4-5 mm slices 1.2-1.5 thicknesses
+apart, Gaussian and triangular profiles, σ = 10-40 HU): the validation of the slice-profile fit.
+
 Rendering happens in memory (no DICOM round trip, which only adds HU quantisation of 1 HU).
 
     .venv/bin/python benchmarks/accuracy.py            # the full matrix (a few minutes)
     .venv/bin/python benchmarks/accuracy.py --quick    # a handful of rows
+    .venv/bin/python benchmarks/accuracy.py --gapped   # the gapped thick stacks (8 minutes)
 """
 
 from __future__ import annotations
@@ -104,7 +109,7 @@ def run_case(case: Case) -> dict[str, float]:
         streaks=case.streaks,
     )
     y, z_sub, z_paper, z_err, dir_err, tip_err, eq24_err = [], [], [], [], [], [], []
-    grids = []
+    grids, signals = [], []
     rule_ok = rule_n = 0
     for k, scan in enumerate(plan.scans):
         needle = scan.needles[0]
@@ -119,6 +124,7 @@ def run_case(case: Case) -> dict[str, float]:
         y.append(float(scan.manifest["y_w_mm"]))  # type: ignore[arg-type]
         z_sub.append(m.z_ct_mm)
         grids.append(m.slice_grid_z_mm)
+        signals.append(m.slice_signals)
         z_paper.append(m.z_ct_slice_mm)
         z_err.append(m.z_ct_mm - z_true)
         dir_err.append(angle_error_deg(m.direction, needle.direction))
@@ -134,12 +140,14 @@ def run_case(case: Case) -> dict[str, float]:
                 rule_n += 1
                 rule_ok += int(m.slice_index == int(np.argmin(np.abs(centres - z_true))))
     truth = case.theta_r_deg
-    sub = fit_sweep(y, z_sub, slice_grids=grids)
+    sub = fit_sweep(y, z_sub, slice_grids=grids, slice_signals=signals)
+    harm = fit_sweep(y, z_sub, slice_grids=grids)
     plain = fit_sweep(y, z_sub)
     paper = fit_sweep(y, z_paper)
     z_true_all = np.array(z_sub) - np.array(z_err)
     return {
         "theta_sub": abs(sub.theta_r_deg - truth),
+        "theta_harm": abs(harm.theta_r_deg - truth),
         "theta_plain": abs(plain.theta_r_deg - truth),
         "ci_covers": float(sub.theta_r_ci95_deg[0] <= truth <= sub.theta_r_ci95_deg[1]),
         "z_fit_rms": float(np.sqrt(np.mean(np.square(np.array(sub.z_fit_mm) - z_true_all)))),
@@ -180,6 +188,20 @@ def matrix(quick: bool) -> list[Case]:
         for tilt in (-20.0, 20.0):
             cases.append(Case(-10.08, t, t, tilt_deg=tilt, seed=base + int(tilt)))
     cases.append(Case(-10.08, 2.5, 2.5, rows=512, pixel_mm=0.8, seed=99))
+    return cases
+
+
+def gapped_cases() -> list[Case]:
+    """Sweeps on gapped thick stacks, drawn at random (deterministically)."""
+    cases = []
+    for i in range(12):
+        rng = np.random.default_rng(1000 + i)
+        theta = float(rng.choice([-12.0, -5.0, 0.3, 8.0]))
+        thickness = float(rng.choice([4.0, 5.0, 5.0]))
+        noise = float(rng.choice([10.0, 20.0, 40.0]))
+        ssp = str(rng.choice(["gaussian", "triangle"]))
+        gap = float(rng.choice([1.2, 1.25, 1.5]))
+        cases.append(Case(theta, thickness, thickness * gap, noise, ssp=ssp, seed=500 + i))
     return cases
 
 
@@ -257,25 +279,27 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="a handful of rows")
     parser.add_argument("--phantoms", type=int, default=100, help="random phantoms (0: skip)")
+    parser.add_argument("--gapped", action="store_true", help="the gapped thick stacks only")
     args = parser.parse_args(argv)
     header = (
-        f"{'case':58s} {'θ sub°':>7s} {'θ plain°':>8s} {'θ paper°':>8s} {'CI':>3s} "
+        f"{'case':58s} {'θ sub°':>7s} {'θ harm°':>7s} {'θ plain°':>8s} {'θ paper°':>8s} {'CI':>3s} "
         f"{'z rms':>6s} {'z fit':>6s} {'dir max°':>8s} {'tip max':>7s} {'eq24 max':>8s} "
         f"{'rule':>6s}"
     )
     print(header)
     print("-" * len(header))
     t0 = time.time()
-    for case in matrix(args.quick):
+    for case in gapped_cases() if args.gapped else matrix(args.quick):
         r = run_case(case)
         print(
-            f"{case.label:58s} {r['theta_sub']:7.4f} {r['theta_plain']:8.4f} "
+            f"{case.label:58s} {r['theta_sub']:7.4f} {r['theta_harm']:7.4f} "
+            f"{r['theta_plain']:8.4f} "
             f"{r['theta_paper']:8.4f} {'yes' if r['ci_covers'] else 'NO':>3s} "
             f"{r['z_rms']:6.3f} {r['z_fit_rms']:6.3f} {r['dir_max']:8.4f} {r['tip_max']:7.2f} "
             f"{r['eq24_max']:8.4f} {int(r['rule_ok']):>2d}/{int(r['rule_n']):<2d}",
             flush=True,
         )
-    if args.phantoms:
+    if args.phantoms and not args.gapped:
         ok, failures = random_phantoms(args.phantoms if not args.quick else 10)
         total = ok + len(failures)
         print(

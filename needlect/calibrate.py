@@ -11,8 +11,10 @@ ends map to the interval's ends).
 Slice-phase correction (sub-slice method): the sub-slice z of a scan carries a small sampling bias
 that depends only on where the needle sits between two slices and is the same odd periodic
 function of that phase for every scan of a sweep; given each scan's slice grid it is fitted
-together with the line and removed (:func:`slice_phase_correction`).  The paper's slice rule is
-fitted as it is.
+together with the line and removed (:func:`slice_phase_correction`).  On gapped thick stacks,
+where a needle seen in one slice only gives that bias kinks no few harmonics follow, the line is
+fitted instead to the needle's signal in every slice of every scan through one slice profile
+for the whole sweep (:func:`slice_profile_fit`).  The paper's slice rule is fitted as it is.
 
 Outliers: each scan's externally studentised residual (its residual against the line fitted
 without it) is compared with the two-sided Bonferroni critical value at α = 0.05
@@ -59,6 +61,14 @@ class SweepFit:
     phase_harmonics_mm: tuple[float, ...] = ()
     phase_correction: str = "not requested"
     z_fit_mm: tuple[float, ...] = ()  # the z actually fitted, for every input scan
+    #: the FWHM (mm) of the slice profile fitted to the needle's slice signals when the line came
+    #: from :func:`slice_profile_fit` (gapped thick stacks), else None
+    slice_profile_fwhm_mm: float | None = None
+
+    @property
+    def phase_corrected(self) -> bool:
+        """Whether the fitted z were corrected for the slices' sampling (harmonics or profile)."""
+        return bool(self.phase_harmonics_mm) or self.slice_profile_fwhm_mm is not None
 
 
 def angle_error_deg(measured: ArrayLike, ideal: ArrayLike) -> float:
@@ -188,6 +198,116 @@ def slice_phase_correction(
     return z_corr, tuple(float(c) for c in coef), f"applied ({harmonics} harmonic(s))"
 
 
+PROFILE_MIN_SCANS = 6
+_FOUR_LN2 = 4.0 * math.log(2.0)
+
+
+@dataclass(frozen=True)
+class ProfileFit:
+    """The sweep's line and the slice profile, fitted together to the needle's slice signals
+    (:func:`slice_profile_fit`)."""
+
+    slope: float
+    intercept_mm: float
+    fwhm_mm: float
+    amplitude_hu_mm: float
+    z_mm: tuple[float, ...]  # every scan's depth under the fitted profile, near the line
+    detail: str
+
+
+def slice_profile_fit(
+    y: FloatArray,
+    z: FloatArray,
+    signals: Sequence[Sequence[tuple[float, float, bool]]],
+    use: NDArray[np.bool_],
+) -> ProfileFit | None:
+    """Fit the line and the slice profile together to the needle's signal in every slice of
+    every scan, or None where that cannot be done.
+
+    On gapped thick stacks (5 mm slices 6 mm apart, say) a needle that lies along the slices is
+    seen in one slice only over part of every spacing, and there one scan's centroid cannot
+    place it: it sits at that slice's plane whatever the needle's depth within 1-2 mm of it.
+    The slice-phase harmonics (:func:`slice_phase_correction`) model that bias as a smooth
+    function of the phase; it has kinks where a second slice starts to see the needle, and the
+    sweep's θ_r stayed 0.04-0.1° off on triangular profiles.  The signals hold what the
+    centroid throws away: how strongly the one slice sees the needle.  The scans of a sweep
+    share the needle, the scanner and the protocol, so the signal of scan ``i`` in the slice at
+    ``z_k`` is ``A P(a y_i + b - z_k)`` with one amplitude ``A`` and one profile ``P`` for
+    all; fitted together with the line ``a y + b``.
+
+    ``P`` is a Gaussian whose FWHM is fitted (the needle's width and the reconstruction add to
+    the nominal thickness).  The shape is assumed, as in the detector's slice-profile model; on
+    gapped 5 mm sweeps with *triangular* profiles the line came out within 0.025° of the truth
+    (10 sweeps of the benchmark and a validation set, against up to 0.1° with the harmonics; a
+    fitted shape exponent only added noise).  ``signals[i]`` holds scan ``i``'s
+    ``(slice plane z, signal, clipped)`` triples (:class:`needlect.detect.SliceSignal`; empty:
+    the scan has none, and then the whole fit is not done); ``use`` marks the scans fitted.  A
+    clipped slice's signal is a lower bound: it counts only where the model falls below it
+    (a needle at the centre of its slice, clipped there, is placed by its neighbours and by
+    how strongly it must at least be seen).  Each scan's own depth under the fitted profile is
+    then found within half a spacing of the line (a needle seen in one slice has a mirror depth
+    on the slice's other side); :func:`fit_sweep` takes the slope's standard error from those
+    depths' scatter about the line, not from the fit's Jacobian: the profile's misfit is shared
+    by a scan's slices, so its signals are not independent, and the Jacobian's error came out
+    a third of the actual one.
+    """
+    idx = [int(i) for i in np.flatnonzero(use)]
+    if len(idx) < PROFILE_MIN_SCANS or any(not signals[i] for i in idx):
+        return None
+    planes = [np.array([p for p, _, _ in sig], dtype=np.float64) for sig in signals]
+    values = [np.array([v for _, v, _ in sig], dtype=np.float64) for sig in signals]
+    bound = [np.array([c for _, _, c in sig], dtype=bool) for sig in signals]
+    steps = np.concatenate([np.diff(planes[i]) for i in idx])
+    if steps.size == 0 or np.any(steps <= 0):
+        return None
+    spacing = float(np.median(steps))
+    from scipy.optimize import least_squares  # only here: a calibration's start-up has no scipy
+
+    def misfit(i: int, depth: float, amp: float, scale: float) -> FloatArray:
+        r = amp * np.exp(-scale * (depth - planes[i]) ** 2) - values[i]
+        return np.where(bound[i], np.minimum(r, 0.0), r)
+
+    def residuals(p: FloatArray) -> FloatArray:
+        a, b, log_f, log_amp = p
+        scale = _FOUR_LN2 / math.exp(2.0 * log_f)
+        return np.concatenate([misfit(i, a * y[i] + b, math.exp(log_amp), scale) for i in idx])
+
+    slope0, intercept0, _ = _line(y[use], z[use])
+    amp0 = max(float(values[i].max()) for i in idx)  # (a clipped one is at least that)
+    if not amp0 > 0:
+        return None
+    best = None
+    for fwhm0 in (0.8 * spacing, 1.5 * spacing):
+        start = np.array([slope0, intercept0, math.log(fwhm0), math.log(amp0)])
+        sol = least_squares(residuals, start, x_scale="jac")
+        if sol.success and (best is None or sol.cost < best.cost):
+            best = sol
+    if best is None:
+        return None
+    a, b, log_f, log_amp = (float(v) for v in best.x)
+    fwhm, amp = math.exp(log_f), math.exp(log_amp)
+    m = int(best.fun.size)
+    if m <= 4 or not abs(a) < 1.0 or not 0.25 * spacing <= fwhm <= 4.0 * spacing:
+        return None
+    scale = _FOUR_LN2 / fwhm**2
+    z_fit = np.asarray(z, dtype=np.float64).copy()
+    for i in range(len(y)):
+        if planes[i].size == 0:
+            continue
+        centre = a * float(y[i]) + b
+
+        def one(q: FloatArray, i: int = i) -> FloatArray:
+            return misfit(i, float(q[0]), amp, scale)
+
+        lo, hi = centre - 0.5 * spacing, centre + 0.5 * spacing
+        z_fit[i] = float(least_squares(one, [centre], bounds=([lo], [hi])).x[0])
+    detail = (
+        f"applied (slice-profile model: a Gaussian of FWHM {fwhm:.2f} mm fitted with the line "
+        f"to the needle's signal in {m} slices of {len(idx)} scans)"
+    )
+    return ProfileFit(a, b, fwhm, amp, tuple(float(v) for v in z_fit), detail)
+
+
 def fit_sweep(
     y_w_mm: Sequence[float] | ArrayLike,
     z_ct_mm: Sequence[float] | ArrayLike,
@@ -195,12 +315,17 @@ def fit_sweep(
     exclude_outliers: bool = False,
     min_outlier_mm: float = MIN_OUTLIER_MM,
     slice_grids: Sequence[tuple[float, float] | None] | None = None,
+    slice_signals: Sequence[Sequence[tuple[float, float, bool]]] | None = None,
 ) -> SweepFit:
     """Fit eq. 17 and derive θ_r by eq. 18 (see the module docstring).
 
     ``slice_grids``, one ``(z of the first slice plane, slice spacing)`` per scan (or None),
     turns on :func:`slice_phase_correction`; the interval's degrees of freedom then drop by the
-    number of harmonics fitted.
+    number of harmonics fitted.  ``slice_signals``, the needle's
+    ``(slice plane z, signal, clipped)`` triples per scan (empty where the detector gives
+    none), turns on :func:`slice_profile_fit` when every scan has them (gapped thick stacks):
+    then the line and the fitted z are that fit's, the slope's standard error comes from the
+    fitted z's scatter about it with ``n - 4`` degrees of freedom, and no harmonics are fitted.
 
     Raises
     ------
@@ -217,7 +342,22 @@ def fit_sweep(
         _check_inputs(y[used], z[used])
     harmonics: tuple[float, ...] = ()
     reason = "not requested"
-    if slice_grids is not None:
+    profile: ProfileFit | None = None
+    if slice_signals is not None:
+        if len(slice_signals) != y.size:
+            raise FitError(f"sweep fit: {len(slice_signals)} signal lists for {y.size} scans")
+        profile = slice_profile_fit(y, z, slice_signals, used)
+        if profile is not None:
+            outliers = studentized_outliers(y, np.array(profile.z_mm), min_outlier_mm)
+            if exclude_outliers and outliers:
+                used = np.ones(y.size, dtype=bool)
+                used[outliers] = False
+                _check_inputs(y[used], z[used])
+                profile = slice_profile_fit(y, z, slice_signals, used)
+    if profile is not None:
+        z = np.array(profile.z_mm)
+        reason = profile.detail
+    elif slice_grids is not None:
         if len(slice_grids) != y.size:
             raise FitError(f"sweep fit: {len(slice_grids)} slice grids for {y.size} scans")
         z, harmonics, reason = slice_phase_correction(y, z, slice_grids, used)
@@ -229,6 +369,9 @@ def fit_sweep(
                 _check_inputs(y[used], z[used])
     yu, zu = y[used], z[used]
     slope, intercept, res_used = _line(yu, zu)
+    if profile is not None:
+        slope, intercept = profile.slope, profile.intercept_mm
+        res_used = zu - (slope * yu + intercept)
     if not abs(slope) < 1.0:
         raise FitError(
             f"sweep fit: slope {slope:.4g} has |a| >= 1, so θ_r = -asin(a) does not exist "
@@ -241,6 +384,11 @@ def fit_sweep(
     r2 = 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0
     dof = n - 2 - len(harmonics)
     slope_se = math.sqrt(ss_res / dof / sxx) if dof > 0 else float("inf")
+    if profile is not None:
+        # the scans' depths share the profile's width and amplitude, as the harmonics' z share
+        # their coefficients
+        dof = n - 4
+        slope_se = math.sqrt(ss_res / dof / sxx) if dof > 0 else float("inf")
     tcrit = t_quantile(0.975, dof) if dof > 0 else float("inf")
     lo_a = max(-1.0, slope - tcrit * slope_se)
     hi_a = min(1.0, slope + tcrit * slope_se)
@@ -262,4 +410,5 @@ def fit_sweep(
         phase_harmonics_mm=harmonics,
         phase_correction=reason,
         z_fit_mm=tuple(float(v) for v in z),
+        slice_profile_fwhm_mm=profile.fwhm_mm if profile is not None else None,
     )

@@ -86,7 +86,10 @@ The pipeline, for one scan:
    is even, of the two brightest the one with the longer needle part is chosen.  Its index is
    ``slice_index`` and the z of the needle axis in that slice's plane is ``z_ct_slice_mm``.
 
-``z_ct_mm`` is the LPS z of the fitted axis midway between root and tip.
+``z_ct_mm`` is the LPS z of the fitted axis midway between root and tip.  On gapped thick axial
+stacks a needle that lies along the slices also has its signal in every slice its tube reaches
+reported (``slice_signals``, :func:`needle_slice_signals`): a scan alone cannot place such a
+needle when one slice sees it, the sweep can (:func:`needlect.calibrate.slice_profile_fit`).
 """
 
 from __future__ import annotations
@@ -200,6 +203,14 @@ class Candidate:
         return float(np.sum(np.clip(self.excess - self.level, 0.0, None))) * min(self.aspect, 20.0)
 
 
+class SliceSignal(NamedTuple):
+    """The needle's signal in one slice (:func:`needle_slice_signals`)."""
+
+    z_mm: float  # the slice plane's z
+    signal_hu_mm: float  # per mm of the needle's length: summed excess times the pixel area
+    clipped: bool  # a voxel of it is clipped: the signal is only a lower bound
+
+
 @dataclass(frozen=True)
 class NeedleMeasurement:
     """Everything measured of the needle in one scan (LPS mm, unit root->tip direction)."""
@@ -223,6 +234,9 @@ class NeedleMeasurement:
     #: ``(z of the first slice plane, slice spacing)`` in mm for a regular axial stack (no gantry
     #: tilt, even spacing), else None: what the sweep fit needs to model the slice-phase bias
     slice_grid_z_mm: tuple[float, float] | None = None
+    #: the needle's signal in every slice its tube reaches, on the gapped thick axial stacks
+    #: where the sweep fits the slice profile (:func:`needle_slice_signals`), else empty
+    slice_signals: tuple[SliceSignal, ...] = ()
 
     @property
     def n_needle_slices(self) -> int:
@@ -911,6 +925,8 @@ class _AxisFit:
     weights: FloatArray  # per box voxel, HU - background (0 outside the tube)
     #: the across-slice line was fitted with the slice-phase bias (:func:`_phase_corrected_line`)
     phase_fitted: bool = False
+    #: the cap on the weights of a clipped scan (see the loop), None when none was applied
+    weight_cap: float | None = None
 
 
 def _planar_background(
@@ -1145,6 +1161,7 @@ def _refine_axis(
     # from them once, after the loop (each iteration's would be overwritten by the next)
     last: tuple[NDArray[np.intp], FloatArray] | None = None
     phase_fitted = False
+    weight_cap: float | None = None
     for _ in range(iterations):
         e1, e2 = _perp_basis(fit_dir, normal)
         # the voxels' coordinates along the axis (t) and across it (u, v), in one product
@@ -1183,7 +1200,8 @@ def _refine_axis(
             # of those so every section's profile has the same shape (and the same small
             # sampling bias): otherwise the bias changes along the needle and tilts the axis.
             under = box.hu[in_tube] - box.excess[in_tube]
-            w_t = np.minimum(w_t, clip_top_hu - float(np.percentile(under, 75.0)))
+            weight_cap = clip_top_hu - float(np.percentile(under, 75.0))
+            w_t = np.minimum(w_t, weight_cap)
         # the columns (one in-plane position, across the slices) the depth is taken from
         unclipped = None
         if columns is not None and saturated is not None:
@@ -1311,7 +1329,7 @@ def _refine_axis(
         plateau = float(np.median(profile[profile > 0])) if np.any(profile > 0) else 0.0
         t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range)
     # the ends are along the final axis, from its point (t = 0 there)
-    return _AxisFit(fit_point, fit_dir, t_lo, t_hi, cov, dir_se, weights, phase_fitted)
+    return _AxisFit(fit_point, fit_dir, t_lo, t_hi, cov, dir_se, weights, phase_fitted, weight_cap)
 
 
 def _seen_along(
@@ -1824,6 +1842,50 @@ def _slice_rule(
     return int(slices[chosen]), tuple(int(s) for s in slices), tuple(brightness), tuple(lengths)
 
 
+#: the part of the needle's length (its middle) whose signal :func:`needle_slice_signals` sums
+SIGNAL_MIDDLE = 0.8
+
+
+def needle_slice_signals(
+    volume: CTVolume, box: _Box, fit: _AxisFit, clip_top_hu: float | None = None
+) -> tuple[SliceSignal, ...]:
+    """The needle's signal in every slice its tube reaches: the weights (excess above the
+    section's background) of the tube's voxels in that slice over the middle ``SIGNAL_MIDDLE`` of
+    its length, times the pixel area, per mm of that length (HU mm), with the slice plane's z.
+    A slice where one of those voxels is clipped (at ``clip_top_hu``), or has its weight capped
+    by the axis fit (``fit.weight_cap``), is marked ``clipped``: its signal is only a lower
+    bound (a 1.65 mm needle at a 5 mm slice's centre peaks above 3071 HU).
+
+    For a needle that lies along the slices of an axial stack these are samples of the slice
+    profile at the needle's depth, ``A P(z_needle - z_slice)``: what the sweep fit models on
+    gapped thick stacks (:func:`needlect.calibrate.slice_profile_fit`), where one scan's
+    centroid cannot place a needle seen in one slice only.  The ends are left out: there the
+    signal falls along the needle, not across the slices.
+    """
+    length = fit.t_hi - fit.t_lo
+    margin = 0.5 * (1.0 - SIGNAL_MIDDLE) * length
+    t = (box.points_mm - fit.point) @ fit.direction
+    middle = (t >= fit.t_lo + margin) & (t <= fit.t_hi - margin) & (fit.weights != 0.0)
+    if not middle.any() or length <= 0:
+        return ()
+    k = box.voxels[middle, 0]
+    k0 = int(k.min())
+    sums = np.bincount(k - k0, weights=fit.weights[middle])
+    sr, sc = volume.pixel_spacing_mm
+    per_mm = sums * (sr * sc) / (SIGNAL_MIDDLE * length)
+    clipped = np.zeros(len(sums), dtype=bool)
+    if clip_top_hu is not None:
+        at_top = box.hu[middle] >= clip_top_hu - 0.5
+        if fit.weight_cap is not None:
+            at_top |= fit.weights[middle] >= fit.weight_cap - 1.0
+        clipped[np.unique(k[at_top] - k0)] = True
+    z_planes = volume.slice_origins_mm[k0 : k0 + len(sums), 2]
+    return tuple(
+        SliceSignal(float(z), float(s), bool(c))
+        for z, s, c in zip(z_planes, per_mm, clipped, strict=True)
+    )
+
+
 def _slice_plane_z(volume: CTVolume, index: int, point: FloatArray) -> float:
     """LPS z of ``point`` moved along the slice normal onto the centre plane of slice ``index``.
 
@@ -1933,6 +1995,9 @@ def measure_needle(
             f"{rise:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "
             "the slices' sampling bias from its tilt (not included in direction_se_deg)"
         )
+    signals: tuple[SliceSignal, ...] = ()
+    if planes is not None and rise < TILT_MAX_RISE * volume.slice_spacing_mm:
+        signals = needle_slice_signals(volume, box, fit, clip_top)
     grid = None
     normal_z = float(volume.slice_normal[2])
     if volume.n_slices >= 2 and volume.uniform_spacing and abs(normal_z) > np.cos(np.radians(0.5)):
@@ -1956,4 +2021,5 @@ def measure_needle(
         tip_decided_by=decided,
         warnings=tuple(warnings),
         slice_grid_z_mm=grid,
+        slice_signals=signals,
     )

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from needlect import __version__
 from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep
-from needlect.detect import NeedleMeasurement, measure_needle
+from needlect.detect import NeedleMeasurement, SliceSignal, measure_needle
 from needlect.errors import DicomError, FitError, MeasurementError
 from needlect.manifest import (
     ResolvedScan,
@@ -120,8 +120,9 @@ class CalibrationResult:
             "r2": fit.r2 if fit else None,
             "residual_rms_mm": fit.residual_rms_mm if fit else None,
             "slice_phase_correction": {
-                "applied": bool(fit.phase_harmonics_mm) if fit else False,
+                "applied": fit.phase_corrected if fit else False,
                 "harmonics_mm": list(fit.phase_harmonics_mm) if fit else [],
+                "profile_fwhm_mm": fit.slice_profile_fwhm_mm if fit else None,
                 "detail": fit.phase_correction if fit else None,
             },
             "n_scans": len(self.scans),
@@ -375,14 +376,20 @@ def fit_results(
     z = np.array([scans[i].z_for(method) for i in ok_index], dtype=np.float64)
     # the sub-slice z carries a small slice-phase sampling bias the sweep can model (see
     # needlect.calibrate.slice_phase_correction); the paper's slice rule is fitted as it is
+    # (and on gapped thick stacks the needle's slice signals give the line through a model of
+    # the slice profile: needlect.calibrate.slice_profile_fit)
     grids: list[tuple[float, float] | None] | None = None
+    signals: list[tuple[SliceSignal, ...]] | None = None
     if method == "subslice":
-        grids = []
+        grids, signals = [], []
         for i in ok_index:
             m = scans[i].measurement
             grids.append(m.slice_grid_z_mm if m is not None else None)
+            signals.append(m.slice_signals if m is not None else ())
     try:
-        fit = fit_sweep(y, z, exclude_outliers=exclude_outliers, slice_grids=grids)
+        fit = fit_sweep(
+            y, z, exclude_outliers=exclude_outliers, slice_grids=grids, slice_signals=signals
+        )
     except FitError as exc:
         failed = len(scans) - len(ok_index)
         why = f" ({failed} of {len(scans)} scans had no measurement)" if failed else ""

@@ -92,6 +92,11 @@ def format_calibration(result: CalibrationResult) -> str:
             f"slice-phase correction {fit.phase_correction}: harmonics {amps} mm; z_fit is "
             "the corrected z the line was fitted to"
         )
+    elif fit is not None and fit.slice_profile_fwhm_mm is not None:
+        lines.append(
+            f"slice-phase correction {fit.phase_correction}; z_fit is each scan's depth under "
+            "that profile"
+        )
     elif fit is not None and result.method == "subslice":
         lines.append(f"slice-phase correction {fit.phase_correction}")
     if fit is None:

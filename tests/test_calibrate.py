@@ -165,3 +165,103 @@ def test_slice_phase_correction_refuses_when_it_cannot_tell() -> None:
     fit = fit_sweep(Y_W, z_meas, slice_grids=same)
     assert "too alike" in fit.phase_correction
     assert fit.phase_harmonics_mm == ()
+
+
+# ----------------------------------------------------------------- the slice-profile sweep fit
+
+
+def _profile_sweep(theta_deg: float, profile, spacing: float = 6.25, seed: int = 0, noise=0.0):
+    """A gapped sweep's slice signals: the needle (at ``z = a y + 5``) sampled by each scan's
+    slices through ``profile`` (random table starts), amplitude 5000 HU mm, and the signals'
+    centroids as each scan's z (what a detector's centroid gives)."""
+    rng = np.random.default_rng(seed)
+    z_true = -math.sin(math.radians(theta_deg)) * Y_W + 5.0
+    signals, z_centroid = [], []
+    for z in z_true:
+        first = z + rng.uniform(-30.0, -20.0)
+        planes = first + spacing * np.arange(12)
+        near = planes[np.abs(planes - z) < 2.2 * spacing]
+        values = 5000.0 * profile(z - near) + rng.normal(0.0, noise, near.size)
+        signals.append(
+            tuple((p, v, False) for p, v in zip(near.tolist(), values.tolist(), strict=True))
+        )
+        z_centroid.append(float(np.sum(values * near) / np.sum(values)))
+    return z_true, np.array(z_centroid), signals
+
+
+def _gaussian(fwhm: float):
+    return lambda x: np.exp(-4.0 * math.log(2.0) * (x / fwhm) ** 2)
+
+
+def _triangle(fwhm: float):
+    return lambda x: np.clip(1.0 - np.abs(x) / fwhm, 0.0, None)
+
+
+def test_slice_profile_fit_recovers_the_line_of_a_gaussian_profile() -> None:
+    z_true, z_c, signals = _profile_sweep(-10.08, _gaussian(5.3), seed=1)
+    fit = fit_sweep(Y_W, z_c, slice_signals=signals)
+    assert fit.slice_profile_fwhm_mm == pytest.approx(5.3, abs=1e-4)
+    assert fit.theta_r_deg == pytest.approx(-10.08, abs=1e-5)
+    assert np.allclose(fit.z_fit_mm, z_true, atol=1e-4)
+    assert fit.phase_corrected and "slice-profile model" in fit.phase_correction
+    # the centroids alone are far off: one slice sees the needle over part of every spacing
+    assert np.max(np.abs(z_c - z_true)) > 0.5
+
+
+def test_slice_profile_fit_on_a_triangular_profile() -> None:
+    # the model's Gaussian shape is wrong here (a pure triangle, sharper at its apex than any
+    # slice signal, which the needle's width rounds): over eight table-start draws the line is
+    # within 0.035 degrees every time and covered by its interval, and on average three times
+    # closer than the centroids' harmonics
+    err_profile, err_harmonics = [], []
+    for seed in range(8):
+        _, z_c, signals = _profile_sweep(4.0, _triangle(5.2), seed=seed, noise=20.0)
+        grids = [(sig[0][0], 6.25) for sig in signals]
+        prof = fit_sweep(Y_W, z_c, slice_grids=grids, slice_signals=signals)
+        harm = fit_sweep(Y_W, z_c, slice_grids=grids)
+        assert prof.slice_profile_fwhm_mm is not None
+        err_profile.append(prof.theta_r_deg - 4.0)
+        err_harmonics.append(harm.theta_r_deg - 4.0)
+        lo, hi = prof.theta_r_ci95_deg
+        assert lo <= 4.0 <= hi
+    assert max(np.abs(err_profile)) < 0.035
+    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+    assert rms(err_profile) < 0.5 * rms(err_harmonics)
+
+
+def test_slice_profile_fit_needs_every_scan_and_six_of_them() -> None:
+    _, z_c, signals = _profile_sweep(-10.08, _gaussian(5.3), seed=2)
+    one_missing = [*signals[:-1], ()]
+    fit = fit_sweep(Y_W, z_c, slice_signals=one_missing)
+    assert fit.slice_profile_fwhm_mm is None and not fit.phase_corrected
+    few = fit_sweep(Y_W[:5], z_c[:5], slice_signals=signals[:5])
+    assert few.slice_profile_fwhm_mm is None
+    with pytest.raises(FitError, match="signal lists"):
+        fit_sweep(Y_W, z_c, slice_signals=signals[:-1])
+
+
+def test_slice_profile_fit_flags_and_drops_a_bad_scan() -> None:
+    _, z_c, signals = _profile_sweep(-10.08, _gaussian(5.3), seed=3, noise=5.0)
+    # scan 4's signals say the needle is a slice's third deeper than it is
+    shifted = tuple((p - 2.0, v, c) for p, v, c in signals[4])
+    bad = [*signals[:4], shifted, *signals[5:]]
+    flagged = fit_sweep(Y_W, z_c, slice_signals=bad)
+    assert flagged.outliers == (4,)
+    dropped = fit_sweep(Y_W, z_c, slice_signals=bad, exclude_outliers=True)
+    assert dropped.used[4] is False and dropped.slice_profile_fwhm_mm is not None
+    assert abs(dropped.theta_r_deg + 10.08) < abs(flagged.theta_r_deg + 10.08)
+    assert abs(dropped.theta_r_deg + 10.08) < 0.005
+
+
+def test_slice_profile_fit_takes_a_clipped_signal_as_a_lower_bound() -> None:
+    # a scanner that clips: a slice close to the needle reads at most 3500 HU mm here
+    z_true, z_c, signals = _profile_sweep(-10.08, _gaussian(5.3), seed=5)
+    capped = [tuple((p, min(v, 3500.0), v > 3500.0) for p, v, _ in sig) for sig in signals]
+    assert sum(c for sig in capped for _, _, c in sig) >= 4
+    fit = fit_sweep(Y_W, z_c, slice_signals=capped)
+    assert fit.theta_r_deg == pytest.approx(-10.08, abs=1e-4)
+    assert np.allclose(fit.z_fit_mm, z_true, atol=0.01)
+    # taken at their word, the capped signals pull the fit off
+    as_exact = [tuple((p, v, False) for p, v, _ in sig) for sig in capped]
+    naive = fit_sweep(Y_W, z_c, slice_signals=as_exact)
+    assert np.max(np.abs(np.array(naive.z_fit_mm) - z_true)) > 0.1

@@ -1124,3 +1124,100 @@ def test_whole_voxel_indices_map_to_mm_exactly_as_fractional_ones(tilt: float) -
     np.testing.assert_array_equal(
         vol.voxel_indices_to_patient(idx), vol.voxel_to_patient(idx.astype(np.float64))
     )
+
+
+# ------------------------------------------------- the needle's signal per slice (gapped stacks)
+
+
+def _gapped(z_start: float = -20.0) -> ScanGeometry:
+    return geometry(5.0, z_start, spacing=6.25, n=8)  # planes at -20 + 6.25 k
+
+
+@pytest.mark.parametrize(("z_needle", "pair"), [(-1.25 - 3.125, (2, 3)), (-7.5, (1, 3))])
+def test_slice_signals_of_a_level_needle_are_symmetric_about_it(
+    z_needle: float, pair: tuple[int, int]
+) -> None:
+    """Midway between two planes the two slices see the needle equally and most; on a plane
+    its own slice sees it most and its two neighbours equally (unclipped: the signals are
+    samples of a symmetric profile; the noise of one slice's signal is ~4 HU mm here)."""
+    opts = RenderOptions(clip="none", noise_hu=10.0, seed=3)
+    vol = render_volume(_gapped(), vertical_needle(5.0, z_needle), CLUTTER, opts)
+    m = measure_needle(vol, ideal_direction=np.array([0.0, 1.0, 0.0]))
+    planes = vol.slice_origins_mm[:, 2]
+    got = {z: v for z, v, _ in m.slice_signals}
+    assert not any(c for _, _, c in m.slice_signals)
+    assert set(got) <= set(planes.tolist()) and len(got) >= 4
+    a, b = got[planes[pair[0]]], got[planes[pair[1]]]
+    peak = max(got.values())
+    assert abs(a - b) <= 0.01 * peak + 12.0
+    assert a > 0.005 * peak
+    ranked = sorted(got, key=got.__getitem__, reverse=True)
+    if pair[1] == pair[0] + 1:  # midway: the pair sees it most
+        assert set(ranked[:2]) == {planes[pair[0]], planes[pair[1]]}
+    else:  # on the plane between the pair
+        assert ranked[0] == z_needle
+
+
+def test_slice_signals_mark_a_clipped_slice() -> None:
+    # on a plane a 1.65 mm (16 G) needle peaks above 3071 HU in its slice: that signal is capped
+    needle = Needle.from_gauge((5.0, -15.0, -7.5), (5.0, -75.0, -7.5), 16)
+    vol = render_volume(_gapped(), needle, CLUTTER, RenderOptions(noise_hu=10.0, seed=4))
+    m = measure_needle(vol, ideal_direction=np.array([0.0, 1.0, 0.0]))
+    assert any("saturated" in w for w in m.warnings)
+    clipped = {z: c for z, _, c in m.slice_signals}
+    assert clipped[-7.5] and not clipped[-13.75] and not clipped[-1.25]
+    unclipped = render_volume(_gapped(), needle, CLUTTER, RenderOptions(noise_hu=10.0, clip="none"))
+    m = measure_needle(unclipped, ideal_direction=np.array([0.0, 1.0, 0.0]))
+    assert not any(c for _, _, c in m.slice_signals)
+
+
+def test_slice_signals_only_where_the_sweep_models_the_profile() -> None:
+    down = np.array([0.0, 1.0, 0.0])
+    # contiguous 2.5 mm slices: the centroid's harmonics serve
+    opts = RenderOptions(clip="none", noise_hu=10.0, seed=5)
+    vol = render_volume(geometry(2.5, -12.0), vertical_needle(5.0, 0.4), CLUTTER, opts)
+    assert measure_needle(vol, ideal_direction=down).slice_signals == ()
+    # the same gapped stack as above, where a level needle has them, but gantry-tilted
+    level = render_volume(_gapped(), vertical_needle(5.0, -4.0), CLUTTER, opts)
+    assert measure_needle(level, ideal_direction=down).slice_signals != ()
+    tilted = replace(_gapped(), gantry_tilt_deg=15.0)
+    vol = render_volume(tilted, vertical_needle(5.0, -4.0), CLUTTER, opts)
+    assert measure_needle(vol, ideal_direction=down).slice_signals == ()
+    # a needle rising through a spacing: its slice signals mix depths
+    rising = Needle.from_gauge((5.0, -15.0, -8.0), (5.0, -75.0, 0.0), 18)
+    vol = render_volume(_gapped(), rising, CLUTTER, opts)
+    assert measure_needle(vol, ideal_direction=rising.direction).slice_signals == ()
+
+
+def test_gapped_triangular_sweep_through_the_slice_profile_fit() -> None:
+    """A gapped 5 mm sweep with a triangular slice profile (the model assumes a Gaussian): the
+    line through the slice-profile fit is within the 5 mm target, and closer than the
+    centroids' harmonics (0.065° on the benchmark's sweep of this kind)."""
+    from needlect.calibrate import fit_sweep
+
+    plan = offset_sweep_plan(
+        4.0,
+        rows=256,
+        cols=256,
+        pixel_mm=1.0,
+        thickness_mm=5.0,
+        spacing_mm=6.25,
+        n_slices=8,
+        seed=7,
+    )
+    y, z, grids, signals = [], [], [], []
+    for k, scan in enumerate(plan.scans):
+        opts = RenderOptions(ssp="triangle", noise_hu=10.0, seed=k)
+        vol = render_volume(scan.geometry, scan.needles[0], plan.clutter, opts)
+        m = measure_needle(vol, ideal_direction=np.array([0.0, 1.0, 0.0]))
+        y.append(float(scan.manifest["y_w_mm"]))  # type: ignore[arg-type]
+        z.append(m.z_ct_mm)
+        grids.append(m.slice_grid_z_mm)
+        signals.append(m.slice_signals)
+    profile = fit_sweep(y, z, slice_grids=grids, slice_signals=signals)
+    harmonics = fit_sweep(y, z, slice_grids=grids)
+    assert profile.slice_profile_fwhm_mm is not None
+    assert abs(profile.theta_r_deg - 4.0) < 0.03
+    lo, hi = profile.theta_r_ci95_deg
+    assert lo <= 4.0 <= hi
+    assert abs(profile.theta_r_deg - 4.0) < abs(harmonics.theta_r_deg - 4.0)
