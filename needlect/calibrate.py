@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -209,6 +210,7 @@ class ProfileFit:
 
     slope: float
     intercept_mm: float
+    slope_se: float  # the jackknife's (leave one scan out)
     fwhm_mm: float
     amplitude_hu_mm: float
     z_mm: tuple[float, ...]  # every scan's depth under the fitted profile, near the line
@@ -237,19 +239,22 @@ def slice_profile_fit(
 
     ``P`` is a Gaussian whose FWHM is fitted (the needle's width and the reconstruction add to
     the nominal thickness).  The shape is assumed, as in the detector's slice-profile model; on
-    gapped 5 mm sweeps with *triangular* profiles the line came out within 0.025° of the truth
-    (10 sweeps of the benchmark and a validation set, against up to 0.1° with the harmonics; a
-    fitted shape exponent only added noise).  ``signals[i]`` holds scan ``i``'s
-    ``(slice plane z, signal, clipped)`` triples (:class:`needlect.detect.SliceSignal`; empty:
-    the scan has none, and then the whole fit is not done); ``use`` marks the scans fitted.  A
-    clipped slice's signal is a lower bound: it counts only where the model falls below it
-    (a needle at the centre of its slice, clipped there, is placed by its neighbours and by
-    how strongly it must at least be seen).  Each scan's own depth under the fitted profile is
-    then found within half a spacing of the line (a needle seen in one slice has a mirror depth
-    on the slice's other side); :func:`fit_sweep` takes the slope's standard error from those
-    depths' scatter about the line, not from the fit's Jacobian: the profile's misfit is shared
-    by a scan's slices, so its signals are not independent, and the Jacobian's error came out
-    a third of the actual one.
+    gapped 4-5 mm sweeps with *triangular* profiles the line came out within 0.03° of the truth
+    (``benchmarks/accuracy.py``: its two gapped 5 mm sweeps and the 12 of ``--gapped``, against
+    up to 0.15° with the harmonics; a fitted shape exponent only added noise).
+    ``signals[i]`` holds scan ``i``'s ``(slice plane z, signal, clipped)`` triples
+    (:class:`needlect.detect.SliceSignal`; empty: the scan has none, and then the whole fit is
+    not done); ``use`` marks the scans fitted.  A clipped slice's signal is a lower bound: it
+    counts only where the model falls below it (a needle at the centre of its slice, clipped
+    there, is placed by its neighbours and by how strongly it must at least be seen).
+
+    The slope's standard error is the jackknife's: the fit repeated with each scan left out.
+    The fit's own Jacobian gave a third of the actual error (the profile's misfit is shared by a
+    scan's slices, so its signals are not independent), and the scatter of the scans' own depths
+    about the line gave intervals up to six times wider than the jackknife's on clipped
+    triangular sweeps, where a scan seen in one clipped slice cannot be placed.  Each scan's
+    own depth under the fitted profile is found by a search from the line's depth, within half
+    a spacing of it.
     """
     idx = [int(i) for i in np.flatnonzero(use)]
     if len(idx) < PROFILE_MIN_SCANS or any(not signals[i] for i in idx):
@@ -267,21 +272,31 @@ def slice_profile_fit(
         r = amp * np.exp(-scale * (depth - planes[i]) ** 2) - values[i]
         return np.where(bound[i], np.minimum(r, 0.0), r)
 
-    def residuals(p: FloatArray) -> FloatArray:
-        a, b, log_f, log_amp = p
-        scale = _FOUR_LN2 / math.exp(2.0 * log_f)
-        return np.concatenate([misfit(i, a * y[i] + b, math.exp(log_amp), scale) for i in idx])
+    def joint(scans: list[int], starts: list[FloatArray]) -> Any:
+        def residuals(p: FloatArray) -> FloatArray:
+            a, b, log_f, log_amp = p
+            scale = _FOUR_LN2 / math.exp(2.0 * log_f)
+            amp = math.exp(log_amp)
+            return np.concatenate([misfit(i, a * y[i] + b, amp, scale) for i in scans])
+
+        best = None
+        for start in starts:
+            sol = least_squares(residuals, start, x_scale="jac")
+            if sol.success and (best is None or sol.cost < best.cost):
+                best = sol
+        return best
 
     slope0, intercept0, _ = _line(y[use], z[use])
     amp0 = max(float(values[i].max()) for i in idx)  # (a clipped one is at least that)
     if not amp0 > 0:
         return None
-    best = None
-    for fwhm0 in (0.8 * spacing, 1.5 * spacing):
-        start = np.array([slope0, intercept0, math.log(fwhm0), math.log(amp0)])
-        sol = least_squares(residuals, start, x_scale="jac")
-        if sol.success and (best is None or sol.cost < best.cost):
-            best = sol
+    best = joint(
+        idx,
+        [
+            np.array([slope0, intercept0, math.log(fwhm0), math.log(amp0)])
+            for fwhm0 in (0.8 * spacing, 1.5 * spacing)
+        ],
+    )
     if best is None:
         return None
     a, b, log_f, log_amp = (float(v) for v in best.x)
@@ -289,6 +304,12 @@ def slice_profile_fit(
     m = int(best.fun.size)
     if m <= 4 or not abs(a) < 1.0 or not 0.25 * spacing <= fwhm <= 4.0 * spacing:
         return None
+    left_out = [joint([j for j in idx if j != i], [best.x]) for i in idx]
+    if any(sol is None for sol in left_out):
+        return None
+    slopes = np.array([float(sol.x[0]) for sol in left_out])
+    n = len(idx)
+    slope_se = math.sqrt((n - 1) / n * float(np.sum((slopes - slopes.mean()) ** 2)))
     scale = _FOUR_LN2 / fwhm**2
     z_fit = np.asarray(z, dtype=np.float64).copy()
     for i in range(len(y)):
@@ -305,7 +326,7 @@ def slice_profile_fit(
         f"applied (slice-profile model: a Gaussian of FWHM {fwhm:.2f} mm fitted with the line "
         f"to the needle's signal in {m} slices of {len(idx)} scans)"
     )
-    return ProfileFit(a, b, fwhm, amp, tuple(float(v) for v in z_fit), detail)
+    return ProfileFit(a, b, slope_se, fwhm, amp, tuple(float(v) for v in z_fit), detail)
 
 
 def fit_sweep(
@@ -324,8 +345,8 @@ def fit_sweep(
     number of harmonics fitted.  ``slice_signals``, the needle's
     ``(slice plane z, signal, clipped)`` triples per scan (empty where the detector gives
     none), turns on :func:`slice_profile_fit` when every scan has them (gapped thick stacks):
-    then the line and the fitted z are that fit's, the slope's standard error comes from the
-    fitted z's scatter about it with ``n - 4`` degrees of freedom, and no harmonics are fitted.
+    then the line, the slope's standard error (with ``n - 4`` degrees of freedom) and the fitted
+    z are that fit's, and no harmonics are fitted.
 
     Raises
     ------
@@ -385,10 +406,8 @@ def fit_sweep(
     dof = n - 2 - len(harmonics)
     slope_se = math.sqrt(ss_res / dof / sxx) if dof > 0 else float("inf")
     if profile is not None:
-        # the scans' depths share the profile's width and amplitude, as the harmonics' z share
-        # their coefficients
-        dof = n - 4
-        slope_se = math.sqrt(ss_res / dof / sxx) if dof > 0 else float("inf")
+        # the jackknife's, with the fit's four parameters off the degrees of freedom
+        dof, slope_se = n - 4, profile.slope_se
     tcrit = t_quantile(0.975, dof) if dof > 0 else float("inf")
     lo_a = max(-1.0, slope - tcrit * slope_se)
     hi_a = min(1.0, slope + tcrit * slope_se)

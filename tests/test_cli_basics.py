@@ -88,3 +88,28 @@ def test_a_profiled_command_still_writes_its_profile(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     assert out.is_file() and out.stat().st_size > 0
+
+
+def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path):
+    """End to end, with the workers: a gapped 5 mm study's calibration.json says the line came
+    from the slice-profile fit (its FWHM, each scan's z under it) and θ_r is within the 5 mm
+    target of the study's truth."""
+    import json
+
+    study = tmp_path / "gapped"
+    args = [
+        "synth", str(study), "--theta-r-deg", "-7.0", "--thickness-mm", "5", "--spacing-mm",
+        "6.25", "--slices", "8", "--ssp", "triangle", "--noise-hu", "10", "--seed", "3",
+    ]  # fmt: skip
+    assert main(args) == 0
+    out = tmp_path / "out"
+    assert main(["calibrate", str(study), "--out", str(out), "--jobs", "2"]) == 0
+    result = json.loads((out / "calibration.json").read_text(encoding="utf-8"))
+    correction = result["slice_phase_correction"]
+    assert correction["applied"] and correction["harmonics_mm"] == []
+    assert 4.0 < correction["profile_fwhm_mm"] < 8.0
+    assert "slice-profile model" in correction["detail"]
+    assert abs(result["theta_r_deg"] + 7.0) < 0.05
+    lo, hi = result["theta_r_ci95_deg"]
+    assert lo <= -7.0 <= hi
+    assert all(s["z_ct_fit_mm"] is not None for s in result["scans"])
