@@ -231,7 +231,7 @@ def slice_profile_fit(
     place it: it sits at that slice's plane whatever the needle's depth within 1-2 mm of it.
     The slice-phase harmonics (:func:`slice_phase_correction`) model that bias as a smooth
     function of the phase; it has kinks where a second slice starts to see the needle, and the
-    sweep's θ_r stayed 0.04-0.1° off on triangular profiles.  The signals hold what the
+    sweep's θ_r stayed 0.04-0.15° off on triangular profiles.  The signals hold what the
     centroid throws away: how strongly the one slice sees the needle.  The scans of a sweep
     share the needle, the scanner and the protocol, so the signal of scan ``i`` in the slice at
     ``z_k`` is ``A P(a y_i + b - z_k)`` with one amplitude ``A`` and one profile ``P`` for
