@@ -249,9 +249,10 @@ def slice_profile_fit(
     there, is placed by its neighbours and by how strongly it must at least be seen).
 
     The slope's standard error is the jackknife's: the fit repeated with each scan left out.
-    The fit's own Jacobian gave a third of the actual error (the profile's misfit is shared by a
-    scan's slices, so its signals are not independent), and the scatter of the scans' own depths
-    about the line gave intervals up to six times wider than the jackknife's on clipped
+    The fit's own Jacobian is too small (the profile's misfit is shared by a scan's slices, so
+    its signals are not independent: on the benchmark's noisy gapped sweep its interval was
+    ±0.008° for an error of 0.013°), and the scatter of the scans' own depths
+    about the line gave intervals up to nine times wider than the jackknife's on clipped
     triangular sweeps, where a scan seen in one clipped slice cannot be placed.  Each scan's
     own depth under the fitted profile is found by a search from the line's depth, within half
     a spacing of it.
