@@ -214,6 +214,7 @@ class ProfileFit:
     fwhm_mm: float
     amplitude_hu_mm: float
     z_mm: tuple[float, ...]  # every scan's depth under the fitted profile, near the line
+    z_se_mm: tuple[float, ...]  # its standard error (inf where the signals do not place it)
     detail: str
 
 
@@ -255,7 +256,9 @@ def slice_profile_fit(
     about the line gave intervals up to nine times wider than the jackknife's on clipped
     triangular sweeps, where a scan seen in one clipped slice cannot be placed.  Each scan's
     own depth under the fitted profile is found by a search from the line's depth, within half
-    a spacing of it.
+    a spacing of it, with its standard error from the signals' residual scatter and the
+    search's Jacobian: a scan seen in one clipped slice, or on the flat top of the profile, is
+    placed only loosely (0.2-0.4 mm against 0.04-0.06 mm on the validation sweeps).
     """
     idx = [int(i) for i in np.flatnonzero(use)]
     if len(idx) < PROFILE_MIN_SCANS or any(not signals[i] for i in idx):
@@ -312,7 +315,9 @@ def slice_profile_fit(
     n = len(idx)
     slope_se = math.sqrt((n - 1) / n * float(np.sum((slopes - slopes.mean()) ** 2)))
     scale = _FOUR_LN2 / fwhm**2
+    signal_var = 2.0 * float(best.cost) / (m - 4)
     z_fit = np.asarray(z, dtype=np.float64).copy()
+    z_se = np.full(len(y), math.inf)
     for i in range(len(y)):
         if planes[i].size == 0:
             continue
@@ -322,12 +327,38 @@ def slice_profile_fit(
             return misfit(i, float(q[0]), amp, scale)
 
         lo, hi = centre - 0.5 * spacing, centre + 0.5 * spacing
-        z_fit[i] = float(least_squares(one, [centre], bounds=([lo], [hi])).x[0])
+        sol = least_squares(one, [centre], bounds=([lo], [hi]))
+        z_fit[i] = float(sol.x[0])
+        jtj = float(np.sum(sol.jac**2))
+        if jtj > 0:
+            z_se[i] = math.sqrt(signal_var / jtj)
     detail = (
         f"applied (slice-profile model: a Gaussian of FWHM {fwhm:.2f} mm fitted with the line "
         f"to the needle's signal in {m} slices of {len(idx)} scans)"
     )
-    return ProfileFit(a, b, slope_se, fwhm, amp, tuple(float(v) for v in z_fit), detail)
+    return ProfileFit(
+        a,
+        b,
+        slope_se,
+        fwhm,
+        amp,
+        tuple(float(v) for v in z_fit),
+        tuple(float(v) for v in z_se),
+        detail,
+    )
+
+
+def _profile_outliers(y: FloatArray, profile: ProfileFit, min_outlier_mm: float) -> list[int]:
+    """The outliers among the scans' depths under the profile: studentised as any sweep's
+    (:func:`studentized_outliers`), and also more than three of their own standard errors off
+    the line.  A scan the signals place only loosely (seen in one clipped slice of a triangular
+    profile, whose tails the Gaussian gets wrong) was 0.6-0.7 mm off the line in 3 of the 12
+    validation sweeps, at about two of its standard errors, while the line was right; such a
+    scan is not flagged."""
+    z = np.array(profile.z_mm)
+    off = np.abs(z - (profile.slope * y + profile.intercept_mm))
+    se = np.array(profile.z_se_mm)
+    return [i for i in studentized_outliers(y, z, min_outlier_mm) if off[i] > 3.0 * se[i]]
 
 
 def fit_sweep(
@@ -370,7 +401,7 @@ def fit_sweep(
             raise FitError(f"sweep fit: {len(slice_signals)} signal lists for {y.size} scans")
         profile = slice_profile_fit(y, z, slice_signals, used)
         if profile is not None:
-            outliers = studentized_outliers(y, np.array(profile.z_mm), min_outlier_mm)
+            outliers = _profile_outliers(y, profile, min_outlier_mm)
             if exclude_outliers and outliers:
                 used = np.ones(y.size, dtype=bool)
                 used[outliers] = False

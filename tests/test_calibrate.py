@@ -265,3 +265,23 @@ def test_slice_profile_fit_takes_a_clipped_signal_as_a_lower_bound() -> None:
     as_exact = [tuple((p, v, False) for p, v, _ in sig) for sig in capped]
     naive = fit_sweep(Y_W, z_c, slice_signals=as_exact)
     assert np.max(np.abs(np.array(naive.z_fit_mm) - z_true)) > 0.1
+
+
+def test_a_loosely_placed_scan_is_not_flagged_as_an_outlier() -> None:
+    # a sharp triangular profile (the model's Gaussian tails are wrong) on 5 mm slices that clip
+    # at 3000 HU mm: a scan seen in one clipped slice is placed only loosely (its standard error
+    # twice the sweep's typical one), and its depth is 0.37 mm off the truth, beyond the sweep's
+    # scatter but within three of its own errors
+    from needlect.calibrate import slice_profile_fit, studentized_outliers
+
+    z_true, z_c, signals = _profile_sweep(-5.0, _triangle(4.6), seed=18, noise=40.0, spacing=5.0)
+    capped = [tuple((p, min(v, 3000.0), v > 3000.0) for p, v, _ in sig) for sig in signals]
+    profile = slice_profile_fit(Y_W, z_c, capped, np.ones(Y_W.size, dtype=bool))
+    assert profile is not None
+    loose = studentized_outliers(Y_W, np.array(profile.z_mm), 0.2)
+    assert loose == [1]
+    assert abs(profile.z_mm[1] - z_true[1]) < 3.0 * profile.z_se_mm[1]
+    assert profile.z_se_mm[1] > 2.0 * float(np.median(profile.z_se_mm))
+    fit = fit_sweep(Y_W, z_c, slice_signals=capped)
+    assert fit.outliers == ()
+    assert abs(fit.theta_r_deg + 5.0) < 0.02
