@@ -65,6 +65,9 @@ class SweepFit:
     #: the FWHM (mm) of the slice profile fitted to the needle's slice signals when the line came
     #: from :func:`slice_profile_fit` (gapped thick stacks), else None
     slice_profile_fwhm_mm: float | None = None
+    #: the standard error of every input scan's fitted z, where the slice-profile fit gives one
+    #: (inf: its signals do not place it), else empty
+    z_fit_se_mm: tuple[float, ...] = ()
 
     @property
     def phase_corrected(self) -> bool:
@@ -462,4 +465,5 @@ def fit_sweep(
         phase_correction=reason,
         z_fit_mm=tuple(float(v) for v in z),
         slice_profile_fwhm_mm=profile.fwhm_mm if profile is not None else None,
+        z_fit_se_mm=profile.z_se_mm if profile is not None else (),
     )

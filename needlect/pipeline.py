@@ -58,6 +58,8 @@ class ScanResult:
     outlier: bool = False
     used_in_fit: bool = False
     z_fit_mm: float | None = None  # the z the sweep fit used (after any slice-phase correction)
+    #: its standard error where the slice-profile fit gave it (needlect.calibrate.ProfileFit)
+    z_fit_se_mm: float | None = None
     #: content digest (report.digest_file) of every file the scan's series was read from, taken
     #: where it was read
     input_digests: tuple[tuple[str, str], ...] = ()
@@ -101,6 +103,7 @@ class CalibrationResult:
             {
                 **scan_record(s, self.angle_tolerance_deg),
                 "z_ct_fit_mm": s.z_fit_mm,
+                "z_ct_fit_se_mm": s.z_fit_se_mm,
                 "residual_mm": s.residual_mm,
                 "outlier": s.outlier,
                 "used_in_fit": s.used_in_fit,
@@ -243,6 +246,7 @@ def _with_fit(scans: list[ScanResult], fit: SweepFit, ok_index: list[int]) -> li
             out[i],
             residual_mm=fit.residuals_mm[k],
             z_fit_mm=fit.z_fit_mm[k] if fit.z_fit_mm else None,
+            z_fit_se_mm=fit.z_fit_se_mm[k] if fit.z_fit_se_mm else None,
             outlier=k in fit.outliers,
             used_in_fit=fit.used[k],
         )

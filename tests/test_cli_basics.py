@@ -113,3 +113,5 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path):
     lo, hi = result["theta_r_ci95_deg"]
     assert lo <= -7.0 <= hi
     assert all(s["z_ct_fit_mm"] is not None for s in result["scans"])
+    se = [s["z_ct_fit_se_mm"] for s in result["scans"]]
+    assert all(v is None or v > 0 for v in se) and sum(v is not None for v in se) >= 9
