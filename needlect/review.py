@@ -301,6 +301,8 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
             f" / {len(result.scans)} |",
             "",
         ]
+        if result.method == "subslice":
+            lines += [f"Slice-phase correction: {fit.phase_correction}.", ""]
     else:
         lines += [
             "## θ_r: no fit",

@@ -273,6 +273,7 @@ def test_theta_r_logged(recorded: tuple[Path, CalibrationResult, Any]) -> None:
     assert f"[{lo:.4f}°, {hi:.4f}°]" in text
     assert "no needle found" in text  # the failed scan's error
     assert "field-of-view edge" in text  # a warning
+    assert f"Slice-phase correction: {result.fit.phase_correction}." in text  # type: ignore[union-attr]
     assert _one(ents["/summary"], "TextDocument:media_type") == "text/markdown"
 
 
