@@ -269,6 +269,8 @@ def slice_profile_fit(
     planes = [np.array([p for p, _, _ in sig], dtype=np.float64) for sig in signals]
     values = [np.array([v for _, v, _ in sig], dtype=np.float64) for sig in signals]
     bound = [np.array([c for _, _, c in sig], dtype=bool) for sig in signals]
+    if not all(np.isfinite(planes[i]).all() and np.isfinite(values[i]).all() for i in idx):
+        return None
     steps = np.concatenate([np.diff(planes[i]) for i in idx])
     if steps.size == 0 or np.any(steps <= 0):
         return None

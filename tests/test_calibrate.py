@@ -238,6 +238,9 @@ def test_slice_profile_fit_needs_every_scan_and_six_of_them() -> None:
     assert few.slice_profile_fwhm_mm is None
     with pytest.raises(FitError, match="signal lists"):
         fit_sweep(Y_W, z_c, slice_signals=signals[:-1])
+    # a signal that is not a number: the harmonics' path, no exception
+    broken = [*signals[:-1], ((signals[-1][0][0], float("nan"), False), *signals[-1][1:])]
+    assert fit_sweep(Y_W, z_c, slice_signals=broken).slice_profile_fwhm_mm is None
 
 
 def test_slice_profile_fit_flags_and_drops_a_bad_scan() -> None:
