@@ -41,11 +41,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from needlect.calibrate import angle_error_deg, fit_sweep
-from needlect.detect import measure_needle
+from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
-from needlect.synth.study import ScanPlan, offset_sweep_plan
+from needlect.synth.study import PlannedScan, ScanPlan, offset_sweep_plan
+from needlect.volume import CTVolume
 
 DOWN = np.array([0.0, 1.0, 0.0])
 
@@ -100,26 +101,31 @@ def sweep_plan(case: Case) -> ScanPlan:
     )
 
 
-def run_case(case: Case) -> dict[str, float]:
+def measured_sweep(
+    case: Case,
+) -> Iterator[tuple[PlannedScan, Needle, CTVolume, NeedleMeasurement]]:
+    """Every scan of the sweep of ``case``, rendered in memory (scan ``k`` with noise seed
+    ``100 seed + k``) and measured as ``needlect calibrate`` measures it (ideal direction: down):
+    the scan, its true needle, the volume and the measurement."""
     plan = sweep_plan(case)
-    opts = RenderOptions(
-        ssp=case.ssp,  # type: ignore[arg-type]
-        noise_hu=case.noise_hu,
-        clip=case.clip,  # type: ignore[arg-type]
-        streaks=case.streaks,
-    )
+    for k, scan in enumerate(plan.scans):
+        needle = scan.needles[0]
+        opts = RenderOptions(
+            ssp=case.ssp,  # type: ignore[arg-type]
+            noise_hu=case.noise_hu,
+            clip=case.clip,  # type: ignore[arg-type]
+            streaks=case.streaks,
+            seed=case.seed * 100 + k,
+        )
+        vol = render_volume(scan.geometry, needle, plan.clutter, opts)
+        yield scan, needle, vol, measure_needle(vol, ideal_direction=DOWN)
+
+
+def run_case(case: Case) -> dict[str, float]:
     y, z_sub, z_paper, z_err, dir_err, tip_err, eq24_err = [], [], [], [], [], [], []
     grids, signals = [], []
     rule_ok = rule_n = 0
-    for k, scan in enumerate(plan.scans):
-        needle = scan.needles[0]
-        vol = render_volume(
-            scan.geometry,
-            needle,
-            plan.clutter,
-            RenderOptions(**{**opts.__dict__, "seed": case.seed * 100 + k}),
-        )
-        m = measure_needle(vol, ideal_direction=DOWN)
+    for scan, needle, vol, m in measured_sweep(case):
         z_true = float(needle.midpoint_mm[2])
         y.append(float(scan.manifest["y_w_mm"]))  # type: ignore[arg-type]
         z_sub.append(m.z_ct_mm)

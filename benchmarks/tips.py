@@ -16,19 +16,15 @@ import sys
 import time
 
 import numpy as np
-from accuracy import DOWN, Case, random_phantom_cases, sweep_plan
+from accuracy import Case, measured_sweep, random_phantom_cases
 
 from needlect.detect import measure_needle
-from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.render import render_volume
 
 
 def tilted_sweep(case: Case) -> list[tuple[float, float]]:
-    plan = sweep_plan(case)  # tilted: 60 mm deep
     out = []
-    for k, scan in enumerate(plan.scans):
-        needle = scan.needles[0]
-        opts = RenderOptions(ssp=case.ssp, noise_hu=case.noise_hu, seed=case.seed * 100 + k)  # type: ignore[arg-type]
-        m = measure_needle(render_volume(scan.geometry, needle, plan.clutter, opts), DOWN)
+    for _, needle, _, m in measured_sweep(case):  # tilted: 60 mm deep (sweep_plan)
         err = m.tip_mm - needle.tip
         out.append((float(err @ needle.direction), float(np.linalg.norm(err))))
     return out
