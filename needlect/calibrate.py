@@ -266,9 +266,11 @@ def slice_profile_fit(
     idx = [int(i) for i in np.flatnonzero(use)]
     if len(idx) < PROFILE_MIN_SCANS or any(not signals[i] for i in idx):
         return None
-    planes = [np.array([p for p, _, _ in sig], dtype=np.float64) for sig in signals]
-    values = [np.array([v for _, v, _ in sig], dtype=np.float64) for sig in signals]
-    bound = [np.array([c for _, _, c in sig], dtype=bool) for sig in signals]
+    # each scan's slices in ascending z (a stack whose normal points down lists them downwards)
+    ordered = [sorted(sig, key=lambda t: t[0]) for sig in signals]
+    planes = [np.array([p for p, _, _ in sig], dtype=np.float64) for sig in ordered]
+    values = [np.array([v for _, v, _ in sig], dtype=np.float64) for sig in ordered]
+    bound = [np.array([c for _, _, c in sig], dtype=bool) for sig in ordered]
     if not all(np.isfinite(planes[i]).all() and np.isfinite(values[i]).all() for i in idx):
         return None
     steps = np.concatenate([np.diff(planes[i]) for i in idx])

@@ -229,6 +229,15 @@ def test_slice_profile_fit_on_a_triangular_profile() -> None:
     assert rms(err_profile) < 0.5 * rms(err_harmonics)
 
 
+def test_slice_profile_fit_takes_the_slices_in_any_order() -> None:
+    # a stack whose normal points to -z (feet first, say) lists its slices downwards
+    _, z_c, signals = _profile_sweep(-10.08, _gaussian(5.3), seed=1, noise=10.0)
+    upwards = fit_sweep(Y_W, z_c, slice_signals=signals)
+    downwards = fit_sweep(Y_W, z_c, slice_signals=[tuple(reversed(sig)) for sig in signals])
+    assert downwards.slice_profile_fwhm_mm is not None
+    assert downwards.theta_r_deg == pytest.approx(upwards.theta_r_deg, abs=1e-9)
+
+
 def test_slice_profile_fit_needs_every_scan_and_six_of_them() -> None:
     _, z_c, signals = _profile_sweep(-10.08, _gaussian(5.3), seed=2)
     one_missing = [*signals[:-1], ()]
