@@ -26,7 +26,7 @@ Rendering happens in memory (no DICOM round trip, which only adds HU quantisatio
 
     .venv/bin/python benchmarks/accuracy.py            # the full matrix (a few minutes)
     .venv/bin/python benchmarks/accuracy.py --quick    # a handful of rows
-    .venv/bin/python benchmarks/accuracy.py --gapped   # the gapped thick stacks (8 minutes)
+    .venv/bin/python benchmarks/accuracy.py --gapped   # the gapped thick stacks (about 70 s)
 """
 
 from __future__ import annotations

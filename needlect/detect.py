@@ -1535,16 +1535,16 @@ def _phase_corrected_line(
     """
     design = np.stack([np.ones_like(t), t], axis=1)
     line = _wls(design, u, w)
-    coef = line.copy()
+    sol = line.copy()
     full = design
     for _ in range(30):
-        zeta = zeta_at_0 + dzeta_dt * t + e1_n * (coef[0] + coef[1] * t)
+        zeta = zeta_at_0 + dzeta_dt * t + e1_n * (sol[0] + sol[1] * t)
         phase = np.mod((zeta - plane_0) / step, 1.0)
         sines = np.stack([np.sin(2.0 * np.pi * (m + 1) * phase) for m in range(harmonics)], 1)
         full = np.column_stack([design, sines])
-        new = _wls(full, u, w)[:2]
-        moved = float(np.max(np.abs(new - coef)))
-        coef = new
+        new = _wls(full, u, w)
+        moved = float(np.max(np.abs(new[:2] - sol[:2])))
+        sol = new
         if moved < 1e-9:
             break
     sines = full[:, 2:]
@@ -1553,7 +1553,6 @@ def _phase_corrected_line(
         return None
     if np.linalg.cond(full / np.maximum(np.abs(full).max(axis=0), 1e-12)) > PHASE_MAX_COND:
         return None
-    sol = _wls(full, u, w)
     if float(np.max(np.abs(sol[2:]))) > PHASE_MAX_BIAS * abs(step):
         return None
     wn = w / w.mean()

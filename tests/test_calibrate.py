@@ -225,8 +225,10 @@ def test_slice_profile_fit_on_a_triangular_profile() -> None:
         lo, hi = prof.theta_r_ci95_deg
         assert lo <= 4.0 <= hi
     assert max(np.abs(err_profile)) < 0.035
-    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
-    assert rms(err_profile) < 0.5 * rms(err_harmonics)
+    rms_profile, rms_harmonics = (
+        float(np.sqrt(np.mean(np.square(e)))) for e in (err_profile, err_harmonics)
+    )
+    assert rms_profile < 0.5 * rms_harmonics
 
 
 def test_slice_profile_fit_takes_the_slices_in_any_order() -> None:

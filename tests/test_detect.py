@@ -713,15 +713,7 @@ def test_a_slice_phase_bias_beyond_the_plausible_is_not_fitted(
 def _phantom_71_on_a_flat_background(tip_z: float, noise: float) -> tuple[CTVolume, Needle]:
     """Random phantom 71 of benchmarks/accuracy.py (2.5 mm contiguous Gaussian slices, a 48 mm
     needle rising 1.8 mm across them; its tip at ``tip_z``) on a plain 40 HU background."""
-    geo = ScanGeometry(
-        rows=192,
-        cols=192,
-        pixel_mm=(1.0, 1.0),
-        slice_thickness_mm=2.5,
-        slice_spacing_mm=2.5,
-        n_slices=16,
-        z_start_mm=-20.0,
-    )
+    geo = random_geometry(2.5, 2.5)  # 192 x 192 px of 1 mm, 16 slices from z = -20 mm
     direction = np.array([-0.02597684, 0.99899807, 0.03644266])
     needle = Needle.from_tip_direction(
         np.array([0.69771542, 3.89626946, tip_z]), direction, 48.4, diameter_mm=1.27
