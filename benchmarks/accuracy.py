@@ -11,7 +11,10 @@ known truth, measured by ``needlect.detect.measure_needle`` and fitted by
 * ``CI``: whether the sub-slice 95 % interval covers the true θ_r;
 * ``z rms``: RMS of the per-scan ``z_ct_mm`` − truth (mm); ``z fit``: the same for the z the sweep
   fit used (after the slice-phase correction);
-* ``dir max``: worst axis direction error (degrees); ``tip max``: worst tip error (mm);
+* ``dir max``: worst axis direction error (degrees); ``tip max``: worst tip error (mm) of the
+  scans' own measurements; ``tip fit``: the same for the tips after the sweep fit
+  (``tip_fit_mm`` of calibration.json: each axis moved along z by the slice-phase correction of
+  its depth, where the fit applied one);
 * ``eq24 max``: worst |eq. 24 angle error − true angle error| (degrees);
 * ``rule``: scans where the paper's rule picked the slice nearest the true z, of those where
   that is unambiguous (the two nearest slices differ by more than 20 % of the spacing).
@@ -43,6 +46,7 @@ import numpy as np
 from needlect.calibrate import angle_error_deg, fit_sweep
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
+from needlect.pipeline import axis_after_sweep
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.study import PlannedScan, ScanPlan, offset_sweep_plan
@@ -123,12 +127,14 @@ def measured_sweep(
 
 def run_case(case: Case) -> dict[str, float]:
     y, z_sub, z_paper, z_err, dir_err, tip_err, eq24_err = [], [], [], [], [], [], []
-    grids, signals = [], []
+    grids, signals, measured, tips = [], [], [], []
     rule_ok = rule_n = 0
     for scan, needle, vol, m in measured_sweep(case):
         z_true = float(needle.midpoint_mm[2])
         y.append(float(scan.manifest["y_w_mm"]))  # type: ignore[arg-type]
         z_sub.append(m.z_ct_mm)
+        measured.append(m)
+        tips.append(needle.tip)
         grids.append(m.slice_grid_z_mm)
         signals.append(m.slice_signals)
         z_paper.append(m.z_ct_slice_mm)
@@ -151,6 +157,13 @@ def run_case(case: Case) -> dict[str, float]:
     plain = fit_sweep(y, z_sub)
     paper = fit_sweep(y, z_paper)
     z_true_all = np.array(z_sub) - np.array(z_err)
+    # the tip calibration.json gives after the sweep (tip_fit_mm where the fit corrected z)
+    tip_fit_err = [
+        float(np.linalg.norm(np.array(axis_after_sweep(m, zf)[0]) - tip))
+        if sub.phase_corrected
+        else float(np.linalg.norm(m.tip_mm - tip))
+        for m, zf, tip in zip(measured, sub.z_fit_mm, tips, strict=True)
+    ]
     return {
         "theta_sub": abs(sub.theta_r_deg - truth),
         "theta_harm": abs(harm.theta_r_deg - truth),
@@ -161,6 +174,7 @@ def run_case(case: Case) -> dict[str, float]:
         "z_rms": float(np.sqrt(np.mean(np.square(z_err)))),
         "dir_max": max(dir_err),
         "tip_max": max(tip_err),
+        "tip_fit_max": max(tip_fit_err),
         "eq24_max": max(eq24_err),
         "rule_ok": rule_ok,
         "rule_n": rule_n,
@@ -289,7 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     header = (
         f"{'case':58s} {'θ sub°':>7s} {'θ harm°':>7s} {'θ plain°':>8s} {'θ paper°':>8s} {'CI':>3s} "
-        f"{'z rms':>6s} {'z fit':>6s} {'dir max°':>8s} {'tip max':>7s} {'eq24 max':>8s} "
+        f"{'z rms':>6s} {'z fit':>6s} {'dir max°':>8s} {'tip max':>7s} {'tip fit':>7s} "
+        f"{'eq24 max':>8s} "
         f"{'rule':>6s}"
     )
     print(header)
@@ -302,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['theta_plain']:8.4f} "
             f"{r['theta_paper']:8.4f} {'yes' if r['ci_covers'] else 'NO':>3s} "
             f"{r['z_rms']:6.3f} {r['z_fit_rms']:6.3f} {r['dir_max']:8.4f} {r['tip_max']:7.2f} "
-            f"{r['eq24_max']:8.4f} {int(r['rule_ok']):>2d}/{int(r['rule_n']):<2d}",
+            f"{r['tip_fit_max']:7.2f} {r['eq24_max']:8.4f} "
+            f"{int(r['rule_ok']):>2d}/{int(r['rule_n']):<2d}",
             flush=True,
         )
     if args.phantoms and not args.gapped:

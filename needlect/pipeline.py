@@ -60,6 +60,10 @@ class ScanResult:
     z_fit_mm: float | None = None  # the z the sweep fit used (after any slice-phase correction)
     #: its standard error where the slice-profile fit gave it (needlect.calibrate.ProfileFit)
     z_fit_se_mm: float | None = None
+    #: the needle's ends moved along z by the sweep's slice-phase correction of this scan's depth
+    #: (``z_fit_mm - z_ct_mm``), where the fit applied one; else None (see axis_after_sweep)
+    tip_fit_mm: tuple[float, float, float] | None = None
+    root_fit_mm: tuple[float, float, float] | None = None
     #: content digest (report.digest_file) of every file the scan's series was read from, taken
     #: where it was read
     input_digests: tuple[tuple[str, str], ...] = ()
@@ -104,6 +108,8 @@ class CalibrationResult:
                 **scan_record(s, self.angle_tolerance_deg),
                 "z_ct_fit_mm": s.z_fit_mm,
                 "z_ct_fit_se_mm": s.z_fit_se_mm,
+                "tip_fit_mm": s.tip_fit_mm,
+                "root_fit_mm": s.root_fit_mm,
                 "residual_mm": s.residual_mm,
                 "outlier": s.outlier,
                 "used_in_fit": s.used_in_fit,
@@ -239,14 +245,38 @@ def _measure_in_worker(job: tuple[Study, ResolvedScan]) -> ScanResult:
     return result
 
 
+def axis_after_sweep(
+    m: NeedleMeasurement, z_fit_mm: float
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The scan's tip and root moved along z by the sweep's correction of its depth
+    (``z_fit_mm - m.z_ct_mm``).
+
+    The slice-phase correction (harmonics or slice-profile fit) is only applied on axial stacks,
+    whose slices are normal to z, and the sweep's needle is vertical, along the slices: there the
+    scan's depth error is common to the whole axis (on gapped 5 mm stacks 0.66 mm RMS, which the
+    detector's tip carries), so the corrected axis is the measured one shifted along z by the
+    depth correction. Direction and length are unchanged.
+    """
+    dz = float(z_fit_mm) - float(m.z_ct_mm)
+    tip = (float(m.tip_mm[0]), float(m.tip_mm[1]), float(m.tip_mm[2]) + dz)
+    root = (float(m.root_mm[0]), float(m.root_mm[1]), float(m.root_mm[2]) + dz)
+    return tip, root
+
+
 def _with_fit(scans: list[ScanResult], fit: SweepFit, ok_index: list[int]) -> list[ScanResult]:
     out = list(scans)
     for k, i in enumerate(ok_index):
+        m = out[i].measurement
+        tip_fit = root_fit = None
+        if fit.phase_corrected and fit.z_fit_mm and m is not None:
+            tip_fit, root_fit = axis_after_sweep(m, fit.z_fit_mm[k])
         out[i] = replace(
             out[i],
             residual_mm=fit.residuals_mm[k],
             z_fit_mm=fit.z_fit_mm[k] if fit.z_fit_mm else None,
             z_fit_se_mm=fit.z_fit_se_mm[k] if fit.z_fit_se_mm else None,
+            tip_fit_mm=tip_fit,
+            root_fit_mm=root_fit,
             outlier=k in fit.outliers,
             used_in_fit=fit.used[k],
         )

@@ -1,5 +1,8 @@
+import math
 import subprocess
 import sys
+
+import pytest
 
 from needlect import __version__
 from needlect.cli import main
@@ -115,3 +118,23 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path):
     assert all(s["z_ct_fit_mm"] is not None for s in result["scans"])
     se = [s["z_ct_fit_se_mm"] for s in result["scans"]]
     assert all(v is None or v > 0 for v in se) and sum(v is not None for v in se) >= 9
+    # each scan's axis after the sweep: moved along z by the correction of its depth, it is
+    # closer to the true needle than the scan's own (whose depth is off across the gap); a scan
+    # the signals place only loosely (seen in one clipped slice) says so by its z SE
+    truth = json.loads((study / "truth.json").read_text(encoding="utf-8"))["scans"]
+    own, fitted = [], []
+    for s, t in zip(result["scans"], truth, strict=True):
+        assert s["tip_fit_mm"][:2] == s["tip_mm"][:2] and s["root_fit_mm"][:2] == s["root_mm"][:2]
+        assert s["tip_fit_mm"][2] - s["tip_mm"][2] == pytest.approx(
+            s["root_fit_mm"][2] - s["root_mm"][2], abs=1e-9
+        )
+        own.append(math.dist(s["tip_mm"], t["tip_mm"]))
+        fitted.append(math.dist(s["tip_fit_mm"], t["tip_mm"]))
+        z_off = abs(s["tip_fit_mm"][2] - t["tip_mm"][2])
+        if s["z_ct_fit_se_mm"] < 0.2:
+            assert fitted[-1] < 0.3, (s["y_w_mm"], fitted[-1])
+        else:
+            assert z_off < 3.0 * s["z_ct_fit_se_mm"], (s["y_w_mm"], z_off, s["z_ct_fit_se_mm"])
+    rms = [math.sqrt(sum(e * e for e in errs) / len(errs)) for errs in (own, fitted)]
+    assert rms[0] > 0.5 and rms[1] < 0.5 * rms[0], rms
+    assert sum(s["z_ct_fit_se_mm"] < 0.2 for s in result["scans"]) >= 8

@@ -47,6 +47,15 @@ def _doc(path: Path) -> dict[str, Any]:
     return d
 
 
+def test_the_paper_method_leaves_every_axis_where_the_scan_put_it(calibrated: Path) -> None:
+    """The paper's slice rule is fitted without the slice-phase correction, so no scan's axis
+    is moved after the sweep: ``tip_fit_mm`` and ``root_fit_mm`` are null."""
+    doc = _doc(calibrated / "out" / "calibration.json")
+    assert doc["slice_phase_correction"]["applied"] is False
+    assert doc["scans"] and all(s["tip_mm"] is not None for s in doc["scans"])
+    assert all(s["tip_fit_mm"] is None and s["root_fit_mm"] is None for s in doc["scans"])
+
+
 def test_result_records_version_command_options_and_hashes(calibrated: Path) -> None:
     root, out = calibrated / "study", calibrated / "out"
     prov = _doc(out / "calibration.json")["provenance"]
