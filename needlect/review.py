@@ -27,6 +27,8 @@ Entity paths (``NN`` is the scan's 0-based position in the manifest)::
     slices/scan_NN/needle/ends      labelled Points2D: tip and root projected
     sweep/z_ct_mm                   Scalars on the y_W timeline: sub-slice z_CT per scan
     sweep/z_ct_slice_mm             Scalars: the paper's slice z_CT per scan
+    sweep/z_ct_fit_mm               Scalars: the z the line was fitted to, where the fit
+                                    corrected the scans' z (slice-phase correction) only
     sweep/fit                       Scalars: slope·y_W + intercept at every scan's y_W
     sweep/outliers                  Scalars: the fitted z of scans flagged as outliers
     residuals/residual_mm           Scalars: z_CT - fit (the fitted method's z)
@@ -828,7 +830,12 @@ class CalibrationRecording:
         ys = [s.scan.y_w_mm for s in result.scans if s.scan.y_w_mm is not None]
         self.timeline, per_mm = sweep_timeline(ys)
         fit = result.fit
+        # the z the line was fitted to: where the fit corrected the scans' own z_CT (on gapped
+        # thick stacks these scatter by up to a millimetre about the line), the corrected ones
+        corrected = fit is not None and fit.phase_corrected
         fitted_z = "z_ct_mm" if result.method == "subslice" else "z_ct_slice_mm"
+        if corrected:
+            fitted_z = "z_ct_fit_mm"
         styles: list[tuple[str, Any]] = [
             (
                 "sweep/z_ct_mm",
@@ -849,10 +856,17 @@ class CalibrationRecording:
                 ),
             ),
             (
-                "sweep/fit",
-                rr.SeriesLines(
-                    colors=[(44, 160, 44)], widths=[2.0], names=[f"fit of {fitted_z}: a·y_W + b"]
+                "sweep/z_ct_fit_mm",
+                rr.SeriesPoints(
+                    colors=[(23, 190, 207)],
+                    names=["z_CT corrected (mm)"],
+                    markers=[rr.components.MarkerShape.Up],
+                    marker_sizes=[4.0],
                 ),
+            ),
+            (
+                "sweep/fit",
+                rr.SeriesLines(colors=[(44, 160, 44)], widths=[2.0], names=[f"fit of {fitted_z}"]),
             ),
             (
                 "sweep/outliers",
@@ -877,6 +891,8 @@ class CalibrationRecording:
         for path, style in styles:
             if path == "sweep/outliers" and not has_outliers:
                 continue
+            if path == "sweep/z_ct_fit_mm" and not corrected:
+                continue
             rec.log(path, style, static=True)
         try:
             for s in result.scans:
@@ -888,12 +904,15 @@ class CalibrationRecording:
                 if m is not None:
                     rec.log("sweep/z_ct_mm", rr.Scalars([m.z_ct_mm]))
                     rec.log("sweep/z_ct_slice_mm", rr.Scalars([m.z_ct_slice_mm]))
+                if corrected and s.z_fit_mm is not None:
+                    rec.log("sweep/z_ct_fit_mm", rr.Scalars([s.z_fit_mm]))
                 if fit is not None:
                     rec.log("sweep/fit", rr.Scalars([fit.slope * y + fit.intercept_mm]))
                 if s.residual_mm is not None:
                     rec.log("residuals/residual_mm", rr.Scalars([s.residual_mm]))
                 if s.outlier and m is not None:
-                    rec.log("sweep/outliers", rr.Scalars([s.z_for(result.method) or 0.0]))
+                    z_out = s.z_fit_mm if s.z_fit_mm is not None else s.z_for(result.method)
+                    rec.log("sweep/outliers", rr.Scalars([z_out or 0.0]))
         finally:
             rec.reset_time()  # set_time is sticky: nothing after this lands on the y_W timeline
 
@@ -1019,6 +1038,8 @@ def _plot_ranges(
         m = s.measurement
         if m is not None:
             zs += [m.z_ct_mm, m.z_ct_slice_mm]
+        if s.z_fit_mm is not None:
+            zs.append(s.z_fit_mm)
     if fit is not None:
         zs += [fit.slope * y + fit.intercept_mm for y in ys]
     zs = [z for z in zs if math.isfinite(z)]

@@ -138,3 +138,26 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path):
     rms = [math.sqrt(sum(e * e for e in errs) / len(errs)) for errs in (own, fitted)]
     assert rms[0] > 0.5 and rms[1] < 0.5 * rms[0], rms
     assert sum(s["z_ct_fit_se_mm"] < 0.2 for s in result["scans"]) >= 8
+
+    # in one process with a recording: the same result, and the sweep plot shows the corrected
+    # z the line was fitted to beside the scans' own (and the residuals are of the corrected z)
+    out1 = tmp_path / "out1"
+    rrd = out1 / "r.rrd"
+    args = ["calibrate", str(study), "--out", str(out1), "--jobs", "1", "--rrd", str(rrd)]
+    assert main(args) == 0
+    again = json.loads((out1 / "calibration.json").read_text(encoding="utf-8"))
+    assert again["theta_r_deg"] == result["theta_r_deg"] and again["scans"] == result["scans"]
+    from rrd_helpers import column, read_rrd
+
+    from needlect.review import TIMELINE_MM
+
+    ents = read_rrd(rrd)
+    y = [int(s["y_w_mm"]) for s in result["scans"]]
+    for entity, key in (("/sweep/z_ct_fit_mm", "z_ct_fit_mm"), ("/sweep/z_ct_mm", "z_ct_mm")):
+        assert column(ents[entity], TIMELINE_MM) == y
+        logged = [v[0] for v in column(ents[entity], "Scalars:scalars")]
+        assert logged == pytest.approx([s[key] for s in result["scans"]], abs=1e-9)
+    res = [v[0] for v in column(ents["/residuals/residual_mm"], "Scalars:scalars")]
+    line = [result["slope"] * s["y_w_mm"] + result["intercept_mm"] for s in result["scans"]]
+    fitted_z = [s["z_ct_fit_mm"] for s in result["scans"]]
+    assert res == pytest.approx([z - zl for z, zl in zip(fitted_z, line, strict=True)])

@@ -5,12 +5,13 @@ from __future__ import annotations
 import math
 import os
 import subprocess
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from rrd_helpers import column as _column
+from rrd_helpers import read_rrd as _read
 
 from needlect.detect import NeedleMeasurement
 from needlect.manifest import Scan, Study
@@ -114,29 +115,11 @@ def _record(tmp: Path, result: CalibrationResult, vols: list[CTVolume | None]) -
     return path
 
 
-def _read(path: Path) -> dict[str, list[Any]]:
-    """entity path -> record batches of the recording store."""
-    from rerun.chunk import RrdReader
-
-    out: dict[str, list[Any]] = defaultdict(list)
-    for chunk in RrdReader(path).stream():
-        out[chunk.entity_path].append(chunk.to_record_batch())
-    return out
-
-
 def _one(batches: list[Any], name: str) -> Any:
     """The single instance of a component logged once (one row, one instance)."""
     (row,) = _column(batches, name)
     (value,) = row
     return value
-
-
-def _column(batches: list[Any], name: str) -> list[Any]:
-    values: list[Any] = []
-    for rb in batches:
-        if name in rb.schema.names:
-            values += rb.column(name).to_pylist()
-    return values
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from collections import defaultdict
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -319,21 +318,16 @@ def test_cli_invalid_input_exits_2(
 
 
 def test_rerun_recording_has_errors_and_tolerance(cli_study: Path, tmp_path: Path) -> None:
-    from rerun.chunk import RrdReader
+    from rrd_helpers import column as column_of
+    from rrd_helpers import read_rrd
 
     rrd = tmp_path / "v.rrd"
     assert main(["verify", str(cli_study), "--out", str(tmp_path), "--rrd", str(rrd)]) == 0
     doc = json.loads((tmp_path / "verification.json").read_text())
-    batches: dict[str, list[Any]] = defaultdict(list)
-    for chunk in RrdReader(rrd).stream():
-        batches[chunk.entity_path].append(chunk.to_record_batch())
+    batches = read_rrd(rrd)
 
     def column(entity: str, name: str) -> list[Any]:
-        out: list[Any] = []
-        for rb_ in batches[entity]:
-            if name in rb_.schema.names:
-                out += rb_.column(name).to_pylist()
-        return out
+        return column_of(batches[entity], name)
 
     errors = [v[0] for v in column("/position/error_mm", "Scalars:scalars")]
     np.testing.assert_allclose(errors, [s["position_error_mm"] for s in doc["scans"]], atol=1e-9)
