@@ -403,9 +403,11 @@ def fit_sweep(
     harmonics: tuple[float, ...] = ()
     reason = "not requested"
     profile: ProfileFit | None = None
+    if slice_grids is not None and len(slice_grids) != y.size:
+        raise FitError(f"sweep fit: {len(slice_grids)} slice grids for {y.size} scans")
+    if slice_signals is not None and len(slice_signals) != y.size:
+        raise FitError(f"sweep fit: {len(slice_signals)} signal lists for {y.size} scans")
     if slice_signals is not None:
-        if len(slice_signals) != y.size:
-            raise FitError(f"sweep fit: {len(slice_signals)} signal lists for {y.size} scans")
         profile = slice_profile_fit(y, z, slice_signals, used)
         if profile is not None:
             outliers = _profile_outliers(y, profile, min_outlier_mm)
@@ -418,8 +420,6 @@ def fit_sweep(
         z = np.array(profile.z_mm)
         reason = profile.detail
     elif slice_grids is not None:
-        if len(slice_grids) != y.size:
-            raise FitError(f"sweep fit: {len(slice_grids)} slice grids for {y.size} scans")
         z, harmonics, reason = slice_phase_correction(y, z, slice_grids, used)
         if harmonics:
             outliers = studentized_outliers(y, z, min_outlier_mm)

@@ -197,6 +197,18 @@ def _triangle(fwhm: float):
     return lambda x: np.clip(1.0 - np.abs(x) / fwhm, 0.0, None)
 
 
+def test_per_scan_lists_of_the_wrong_length_are_refused_whichever_correction_runs() -> None:
+    """A slice grid or signal list per scan: a list of another length is a caller's error,
+    also when the profile fit, which needs no grids, would have run."""
+    _, z_c, signals = _profile_sweep(-10.08, _gaussian(5.3), seed=1)
+    grids = [(0.0, 6.25)] * len(Y_W)
+    assert fit_sweep(Y_W, z_c, slice_grids=grids, slice_signals=signals).slice_profile_fwhm_mm
+    with pytest.raises(FitError, match=r"10 slice grids for 11 scans"):
+        fit_sweep(Y_W, z_c, slice_grids=grids[:-1], slice_signals=signals)
+    with pytest.raises(FitError, match=r"10 signal lists for 11 scans"):
+        fit_sweep(Y_W, z_c, slice_grids=grids, slice_signals=signals[:-1])
+
+
 def test_slice_profile_fit_recovers_the_line_of_a_gaussian_profile() -> None:
     z_true, z_c, signals = _profile_sweep(-10.08, _gaussian(5.3), seed=1)
     fit = fit_sweep(Y_W, z_c, slice_signals=signals)
