@@ -34,6 +34,9 @@ def format_calibration(result: CalibrationResult) -> str:
     tol = result.angle_tolerance_deg
     rows = []
     notes: list[str] = []
+    # the slice-profile fit gives each scan's depth a standard error of its own (a scan seen in
+    # one clipped slice is placed only loosely); shown beside z_fit when there is one
+    fit_se = any(s.z_fit_se_mm is not None for s in result.scans)
     for s in result.scans:
         m = s.measurement
         flags = []
@@ -59,6 +62,7 @@ def format_calibration(result: CalibrationResult) -> str:
                 _f(m.z_ct_mm if m else None, "{:+.3f}"),
                 _f(m.z_ct_se_mm if m else None, "{:.3f}"),
                 _f(s.z_fit_mm, "{:+.3f}"),
+                *([_f(s.z_fit_se_mm, "{:.3f}")] if fit_se else []),
                 _f(s.residual_mm, "{:+.3f}"),
                 _f(s.angle_error_deg, "{:.3f}"),
                 ", ".join(flags),
@@ -74,6 +78,7 @@ def format_calibration(result: CalibrationResult) -> str:
         "z_sub mm",
         "±se",
         "z_fit mm",
+        *(["±se"] if fit_se else []),
         "resid mm",
         "angle°",
         "flags",
@@ -95,7 +100,8 @@ def format_calibration(result: CalibrationResult) -> str:
     elif fit is not None and fit.slice_profile_fwhm_mm is not None:
         lines.append(
             f"slice-phase correction {fit.phase_correction}; z_fit is each scan's depth under "
-            "that profile"
+            "that profile, with its standard error (z_sub's is its noise alone, not the bias of "
+            "a centroid across the gaps)"
         )
     elif fit is not None and result.method == "subslice":
         lines.append(f"slice-phase correction {fit.phase_correction}")

@@ -93,7 +93,7 @@ def test_a_profiled_command_still_writes_its_profile(tmp_path):
     assert out.is_file() and out.stat().st_size > 0
 
 
-def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path):
+def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path, capsys):
     """End to end, with the workers: a gapped 5 mm study's calibration.json says the line came
     from the slice-profile fit (its FWHM, each scan's z under it) and θ_r is within the 5 mm
     target of the study's truth."""
@@ -106,8 +106,19 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path):
     ]  # fmt: skip
     assert main(args) == 0
     out = tmp_path / "out"
+    capsys.readouterr()
     assert main(["calibrate", str(study), "--out", str(out), "--jobs", "2"]) == 0
+    printed = capsys.readouterr().out
     result = json.loads((out / "calibration.json").read_text(encoding="utf-8"))
+    # the summary shows each scan's depth under the profile with its own standard error
+    lines = printed.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("#   y_W mm"))
+    assert "z_sub mm  ±se    z_fit mm  ±se    resid mm" in lines[header]
+    for line, s in zip(lines[header + 2 :], result["scans"], strict=False):
+        # cells: #, y_W, series, slice, n_sl, z_slice, z_sub, ±se, z_fit, ±se, resid, ...
+        row = line.split()
+        assert float(row[8]) == pytest.approx(s["z_ct_fit_mm"], abs=5e-4)
+        assert float(row[9]) == pytest.approx(s["z_ct_fit_se_mm"], abs=5e-4)
     correction = result["slice_phase_correction"]
     assert correction["applied"] and correction["harmonics_mm"] == []
     assert 4.0 < correction["profile_fwhm_mm"] < 8.0
