@@ -915,10 +915,16 @@ def run() -> None:
     watches the process (``python -m cProfile -o OUT -m needlect ...`` writes OUT at exit).  A
     flush that fails (stdout closed by the reader) takes the orderly exit, which reports it as
     Python does.
+
+    BLAS runs in one thread (:func:`needlect.workers.one_blas_thread`): numpy's OpenBLAS would
+    otherwise keep a thread per core spinning, which halved the calibration's throughput here.
     """
     import os
     import threading
 
+    from needlect.workers import one_blas_thread
+
+    one_blas_thread()  # before numpy is imported (main imports it where a command needs it)
     code = main()
     watched = sys.gettrace() is not None or sys.getprofile() is not None
     if (

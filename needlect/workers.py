@@ -30,6 +30,30 @@ from needlect.errors import WorkerError
 T = TypeVar("T")
 
 
+#: The environment variables that set how many threads a BLAS library starts when it is loaded
+#: (numpy's and SciPy's OpenBLAS, Intel MKL).
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """Have the BLAS libraries loaded from now on run in the calling thread alone, unless the
+    environment already says otherwise; call it before numpy is imported (it reads these
+    variables once, when it loads its OpenBLAS).
+
+    numpy's OpenBLAS starts a thread per core and keeps them spinning for a while after every
+    call.  needlect's linear algebra is small (3x3 systems, SVDs of a few columns, N x 3
+    products), so those threads do no useful work, and they take the cores from the scan
+    workers: on this 2-core machine a calibration of 11 scans of 512x512x40 used 2.9 CPU
+    seconds in 1.8 s with them and 1.5 CPU seconds in 1.1 s with one BLAS thread (2 workers;
+    one process, ``--jobs 1``: 1.5 s against 1.2 s).  Parallelism comes from the workers
+    (:func:`study_pool`); OpenCV's own pool is kept to one thread there as well
+    (:func:`single_threaded_opencv`).  The ``needlect`` command calls this first
+    (:func:`needlect.cli.run`); a notebook or a program that imports needlect decides for itself.
+    """
+    for name in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
+
+
 def default_workers() -> int:
     """The cores this process may run on."""
     try:

@@ -320,3 +320,55 @@ def test_scans_without_folders_of_their_own_are_not_split(small_sweep: WrittenSt
     assert files_by_scan_folder(nested, files) is None
     by_number = replace(study, scans=(replace(first, path=None, series_number=1),))
     assert files_by_scan_folder(by_number, files) is None
+
+
+_BLAS_THREADS = """
+import os, sys
+for name in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS"):
+    os.environ.pop(name, None)
+os.environ.update(dict(v.split("=", 1) for v in sys.argv[2:]))
+if sys.argv[1] == "limit":
+    from needlect.workers import one_blas_thread
+    one_blas_thread()
+import numpy as np
+np.linalg.svd(np.ones((3, 3)))  # the library is loaded and has run
+print(os.environ.get("OPENBLAS_NUM_THREADS"), len(os.listdir("/proc/self/task")))
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts threads in /proc")
+def test_one_blas_thread_keeps_numpys_blas_from_starting_threads() -> None:
+    """numpy's OpenBLAS starts a thread per core when it loads (they spun beside the scan
+    workers and halved a calibration's throughput); loaded after one_blas_thread it starts none,
+    and a setting already in the environment is kept."""
+
+    def threads(*args: str) -> tuple[str, int]:
+        out = subprocess.run(
+            [sys.executable, "-c", _BLAS_THREADS, *args], capture_output=True, text=True, check=True
+        ).stdout.split()
+        return out[0], int(out[1])
+
+    assert threads("limit") == ("1", 1)
+    if workers.default_workers() > 1:
+        assert threads("free")[1] > 1  # the default this guards against
+        assert threads("limit", "OPENBLAS_NUM_THREADS=2") == ("2", 2)
+
+
+def test_the_needlect_command_limits_blas_before_anything_imports_numpy() -> None:
+    """``needlect`` (cli.run) sets the BLAS thread count before the command runs; the command
+    here, --version, imports no numpy, so nothing has loaded a BLAS before the setting."""
+    code = (
+        "import os, sys\n"
+        "os.environ.pop('OPENBLAS_NUM_THREADS', None)\n"
+        "sys.argv = ['needlect', '--version']\n"
+        "def report(*_):\n"
+        "    print(os.environ.get('OPENBLAS_NUM_THREADS'), 'numpy' in sys.modules, flush=True)\n"
+        "os._exit = report  # run() leaves through it\n"
+        "from needlect import cli\n"
+        "try:\n"
+        "    cli.run()\n"
+        "except SystemExit:\n"
+        "    report()\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split()[-2:] == ["1", "False"]
