@@ -318,6 +318,12 @@ def bench_batch(base: Path, n_studies: int) -> None:
 
 
 def main() -> int:
+    from needlect.workers import one_blas_thread
+
+    # the stage table measures in this process what the needlect command does, so with its
+    # BLAS setting (before numpy loads); OPENBLAS_NUM_THREADS=2 in the environment measures
+    # everything, the command included, with numpy's default of a thread per core instead
+    one_blas_thread()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", type=Path, default=Path("/tmp/needlect-bench"))
     ap.add_argument("--batch-studies", type=int, default=6)

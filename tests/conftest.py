@@ -6,6 +6,12 @@ modified.
 
 from __future__ import annotations
 
+from needlect.workers import one_blas_thread
+
+# as the needlect command does (cli.run), before anything imports numpy: its OpenBLAS would
+# keep a thread per core spinning beside the tests' own worker processes
+one_blas_thread()
+
 import shutil
 from collections.abc import Callable, Mapping
 from dataclasses import replace
