@@ -338,7 +338,11 @@ def main() -> int:
 
     compileall.compile_dir(Path(needlect.__file__).parent, quiet=1)
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    print(f"python {sys.version.split()[0]}; cores: {len(os.sched_getaffinity(0))}; load: {load}")
+    blas = os.environ.get("OPENBLAS_NUM_THREADS")
+    print(
+        f"python {sys.version.split()[0]}; cores: {len(os.sched_getaffinity(0))}; load: {load}; "
+        f"OPENBLAS_NUM_THREADS={blas}"
+    )
     bench_calibrate(study, args.base, args.repeats)
     if not args.skip_profile:
         bench_stages(study)
