@@ -927,6 +927,8 @@ class _AxisFit:
     phase_fitted: bool = False
     #: the cap on the weights of a clipped scan (see the loop), None when none was applied
     weight_cap: float | None = None
+    #: the across-slice line came from the slice-profile model (:func:`_profile_line`)
+    profile_modelled: bool = False
 
 
 def _planar_background(
@@ -1161,6 +1163,7 @@ def _refine_axis(
     # from them once, after the loop (each iteration's would be overwritten by the next)
     last: tuple[NDArray[np.intp], FloatArray] | None = None
     phase_fitted = False
+    profile_modelled = False
     weight_cap: float | None = None
     for _ in range(iterations):
         e1, e2 = _perp_basis(fit_dir, normal)
@@ -1279,6 +1282,7 @@ def _refine_axis(
             usable, uc_f, w_f = flank
             coef_u[0] = _offset_at(float(coef_u[1]), tc[usable], uc_f, w_f)
         res_u = uc - design @ coef_u
+        profile_modelled = False
         if planes is not None and abs(e1_n) > np.cos(np.radians(SSP_MODEL_MAX_ELEVATION_DEG)):
             zeta_fp, dzeta_dt = float(fit_point @ normal), float(fit_dir @ normal)
             # per section and slice, the needle's summed signal
@@ -1294,6 +1298,7 @@ def _refine_axis(
                 tc, cells, planes[k0 : k0 + n_k], _effective_fwhm(thickness), start, SSP_MODEL_SHAPE
             )
             if modelled is not None:
+                profile_modelled = True
                 alpha, beta = modelled
                 coef_u = np.array([(alpha - zeta_fp) / e1_n, (beta - dzeta_dt) / e1_n])
         coef_v = _robust_line(design, vc, ww)
@@ -1329,7 +1334,18 @@ def _refine_axis(
         plateau = float(np.median(profile[profile > 0])) if np.any(profile > 0) else 0.0
         t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range)
     # the ends are along the final axis, from its point (t = 0 there)
-    return _AxisFit(fit_point, fit_dir, t_lo, t_hi, cov, dir_se, weights, phase_fitted, weight_cap)
+    return _AxisFit(
+        fit_point,
+        fit_dir,
+        t_lo,
+        t_hi,
+        cov,
+        dir_se,
+        weights,
+        phase_fitted,
+        weight_cap,
+        profile_modelled,
+    )
 
 
 def _seen_along(
@@ -1404,6 +1420,15 @@ def _end_profile(t_seen: FloatArray, w: FloatArray, step: float) -> tuple[FloatA
     return origin + step * np.arange(n_nodes, dtype=np.float64), np.asarray(profile)
 
 
+def _seen_in_one_slice(box: _Box, weights: FloatArray) -> bool:
+    """Whether the needle's signal is in one slice: the next strongest holds less than
+    ``SSP_MODEL_MIN_SECOND_SLICE`` of it (as in :func:`_profile_line`, which then cannot tell
+    the needle's depth from the ratio between slices)."""
+    k = box.voxels[:, 0] - int(box.voxels[:, 0].min())
+    per_slice = np.sort(np.bincount(k, weights=np.clip(weights, 0.0, None)))[::-1]
+    return per_slice.size < 2 or bool(per_slice[1] < SSP_MODEL_MIN_SECOND_SLICE * per_slice[0])
+
+
 def _gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
     """The slice planes' positions along the normal when the needle's depth across the slices
     is to be fitted through a model of the slice profile (:func:`_profile_line`), else None.
@@ -1473,7 +1498,11 @@ def _plane_grid(volume: CTVolume) -> _PlaneGrid | None:
 
 
 def _phase_tilt_bound_deg(
-    grid: _PlaneGrid | None, rise_mm: float, length_mm: float, fitted: bool
+    grid: _PlaneGrid | None,
+    rise_mm: float,
+    length_mm: float,
+    fitted: bool,
+    min_rise_spacings: float = TILT_MAX_RISE,
 ) -> float | None:
     """How far the slice-phase bias could tilt a needle across the slices when its line was
     fitted without it, or None where that is not at stake.
@@ -1489,11 +1518,16 @@ def _phase_tilt_bound_deg(
     Gaussian profile of the nominal thickness (:func:`_gaussian_centroid_bias`), the worst of the
     usual profiles (a triangular one at contiguous spacing has none).  Reported only from
     ``PHASE_WARN_MIN_DEG`` up.
+
+    ``min_rise_spacings`` is 0 on gapped thick stacks where the slice-profile model did not
+    give the line: there a needle near a slice plane is seen by that slice alone, whose
+    centroid stays at the plane whatever the needle's depth within about ``B`` of it, so a rise
+    of up to ``2B`` can hide entirely and a needle measured level may not be.
     """
     if grid is None or fitted or length_mm <= 0:
         return None
     spacing = abs(grid.step)
-    if not TILT_MAX_RISE * spacing <= rise_mm <= PHASE_WARN_MAX_RISE * spacing:
+    if not min_rise_spacings * spacing <= rise_mm <= PHASE_WARN_MAX_RISE * spacing:
         return None
     bound = math.degrees(3.0 * grid.gaussian_bias_mm / length_mm)
     return bound if bound >= PHASE_WARN_MIN_DEG else None
@@ -1987,8 +2021,30 @@ def measure_needle(
             warnings.append(f"{n_sat} needle voxels saturated at {clip_top:.0f} HU (clipped)")
     length = float(np.linalg.norm(tip - root))
     rise = abs(float(direction @ volume.slice_normal)) * length
-    bound = _phase_tilt_bound_deg(plane_grid, rise, length, fit.phase_fitted)
-    if bound is not None:
+    # on gapped thick stacks the bias is bounded too where the slice-profile model did not give
+    # the line and the needle shows in one slice, whatever the measured rise: a needle near a
+    # slice plane is seen by that slice alone, whose centroid does not follow its depth, so it
+    # may rise unseen
+    gapped_unmodelled = (
+        planes is not None and not fit.profile_modelled and _seen_in_one_slice(box, fit.weights)
+    )
+    bound = _phase_tilt_bound_deg(
+        _plane_grid(volume) if gapped_unmodelled else plane_grid,
+        rise,
+        length,
+        fit.phase_fitted,
+        min_rise_spacings=0.0 if gapped_unmodelled else TILT_MAX_RISE,
+    )
+    if bound is not None and gapped_unmodelled:
+        warnings.append(
+            f"the direction across the slices may be off by up to {bound:.2f}°: on these gapped "
+            f"slices ({volume.slice_spacing_mm:.2f} mm apart) a needle near a slice plane is seen "
+            "by that slice alone, whose centroid does not follow the needle's depth, so a rise "
+            f"of up to {length * math.tan(math.radians(bound)):.1f} mm over its length can go "
+            "unseen "
+            "(not included in direction_se_deg)"
+        )
+    elif bound is not None:
         warnings.append(
             f"the direction across the slices may be off by up to {bound:.2f}°: the needle rises "
             f"{rise:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "

@@ -149,6 +149,10 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path, caps
     rms = [math.sqrt(sum(e * e for e in errs) / len(errs)) for errs in (own, fitted)]
     assert rms[0] > 0.5 and rms[1] < 0.5 * rms[0], rms
     assert sum(s["z_ct_fit_se_mm"] < 0.2 for s in result["scans"]) >= 8
+    # a needle in one slice (near a plane) may rise unseen there, and its scan says by how much
+    # at most; one the next slice sees as well is placed by the ratio and is not warned of
+    unseen = ["seen by that slice alone" in " ".join(s["warnings"]) for s in result["scans"]]
+    assert 3 <= sum(unseen) <= len(unseen) - 3
 
     # in one process with a recording: the same result, and the sweep plot shows the corrected
     # z the line was fitted to beside the scans' own (and the residuals are of the corrected z)

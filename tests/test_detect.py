@@ -851,6 +851,39 @@ def test_needle_rising_through_gapped_thick_slices(
     assert angle_error_deg(m.direction, direction) < tol_deg
     assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
     assert abs(m.z_ct_mm - needle.midpoint_mm[2]) < 0.05
+    # between the planes both slices see it and the model gives the rise: nothing to warn of
+    assert not any("may be off by up to" in w for w in m.warnings)
+
+
+@pytest.mark.parametrize(("ssp", "elevation_deg"), [("gaussian", 2.5), ("triangle", 3.0)])
+def test_a_needle_rising_on_a_gapped_slice_plane_is_warned_about(
+    ssp: str, elevation_deg: float
+) -> None:
+    """5 mm slices every 6 mm and a needle centred on a slice plane, rising 2.6-3.1 mm over its
+    60 mm: that slice alone sees it, and its centroid stays at the plane, so the rise comes out
+    0.1-0.8 mm and the direction 1.3-2.0° off while its own standard error is 0.07°.  The scan
+    says so: a warning bounds the direction's error across the slices, and the bound holds."""
+    geo = ScanGeometry(
+        rows=160,
+        cols=160,
+        pixel_mm=(1.0, 1.0),
+        slice_thickness_mm=5.0,
+        slice_spacing_mm=6.0,
+        n_slices=8,
+        z_start_mm=-20.0,
+    )
+    a, b = math.radians(40.0), math.radians(elevation_deg)
+    direction = np.array([math.sin(a), math.cos(a) * math.cos(b), math.cos(a) * math.sin(b)])
+    centre = np.array([0.0, -20.0, 4.0])  # on the plane z = 4
+    needle = Needle.from_tip_direction(centre + 30.0 * direction, direction, 60.0)
+    vol = render_volume(geo, needle, CLUTTER, RenderOptions(ssp=ssp, noise_hu=20.0, seed=1))  # type: ignore[arg-type]
+    m = measure_needle(vol, ideal_direction=direction)
+    err = angle_error_deg(m.direction, direction)
+    assert err > 10 * m.direction_se_deg  # what the warning is for
+    (warning,) = [w for w in m.warnings if "may be off by up to" in w]
+    assert "seen by that slice alone" in warning
+    bound = float(warning.split("up to ")[1].split("°")[0])
+    assert err <= bound
 
 
 def _whole_volume_search(monkeypatch: pytest.MonkeyPatch) -> None:
