@@ -237,6 +237,10 @@ class NeedleMeasurement:
     #: the needle's signal in every slice its tube reaches, on the gapped thick axial stacks
     #: where the sweep fits the slice profile (:func:`needle_slice_signals`), else empty
     slice_signals: tuple[SliceSignal, ...] = ()
+    #: the most the slices' sampling bias may tilt the direction across the slices where that
+    #: is at stake and was not fitted (the "may be off by up to" warning; not in
+    #: direction_se_deg), in degrees, else None
+    direction_bias_bound_deg: float | None = None
 
     @property
     def n_needle_slices(self) -> int:
@@ -2077,4 +2081,5 @@ def measure_needle(
         warnings=tuple(warnings),
         slice_grid_z_mm=grid,
         slice_signals=signals,
+        direction_bias_bound_deg=bound,
     )

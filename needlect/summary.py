@@ -131,6 +131,19 @@ def format_calibration(result: CalibrationResult) -> str:
                 f"needle angle error (eq. 24): max {worst:.3f}° — {verdict} the {tol:.2f}° "
                 "tolerance (eq. 25)"
             )
+            bounds = [
+                s.measurement.direction_bias_bound_deg
+                for s in result.scans
+                if s.measurement is not None
+                and s.angle_error_deg is not None
+                and s.measurement.direction_bias_bound_deg is not None
+            ]
+            if bounds:
+                lines.append(
+                    f"  but {len(bounds)} of {len(angles)} scans' directions across the slices "
+                    f"are known only to within {max(bounds):.2f}° (see their warnings): the "
+                    "verdict holds for them only to that"
+                )
     if notes:
         lines += ["", "warnings and errors:", *notes]
     return "\n".join(lines)

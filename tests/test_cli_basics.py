@@ -153,6 +153,9 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path, caps
     # at most; one the next slice sees as well is placed by the ratio and is not warned of
     unseen = ["seen by that slice alone" in " ".join(s["warnings"]) for s in result["scans"]]
     assert 3 <= sum(unseen) <= len(unseen) - 3
+    bounds = [s["direction_bias_bound_deg"] for s in result["scans"]]
+    assert [b is not None for b in bounds] == unseen
+    assert f"but {sum(unseen)} of 11 scans' directions across the slices" in printed
 
     # in one process with a recording: the same result, and the sweep plot shows the corrected
     # z the line was fitted to beside the scans' own (and the residuals are of the corrected z)

@@ -853,6 +853,7 @@ def test_needle_rising_through_gapped_thick_slices(
     assert abs(m.z_ct_mm - needle.midpoint_mm[2]) < 0.05
     # between the planes both slices see it and the model gives the rise: nothing to warn of
     assert not any("may be off by up to" in w for w in m.warnings)
+    assert m.direction_bias_bound_deg is None
 
 
 @pytest.mark.parametrize(("ssp", "elevation_deg"), [("gaussian", 2.5), ("triangle", 3.0)])
@@ -884,6 +885,7 @@ def test_a_needle_rising_on_a_gapped_slice_plane_is_warned_about(
     assert "seen by that slice alone" in warning
     bound = float(warning.split("up to ")[1].split("°")[0])
     assert err <= bound
+    assert m.direction_bias_bound_deg == pytest.approx(bound, abs=0.005)
 
 
 def _whole_volume_search(monkeypatch: pytest.MonkeyPatch) -> None:
