@@ -1424,13 +1424,19 @@ def _end_profile(t_seen: FloatArray, w: FloatArray, step: float) -> tuple[FloatA
     return origin + step * np.arange(n_nodes, dtype=np.float64), np.asarray(profile)
 
 
+def _in_one_slice(per_slice: FloatArray) -> bool:
+    """Whether a needle's signal, summed per slice (``per_slice``, negative parts left out), is
+    in one slice: the next strongest holds less than ``SSP_MODEL_MIN_SECOND_SLICE`` of the
+    strongest, too little to tell the needle's depth from the ratio between slices."""
+    ranked = np.sort(per_slice)[::-1]
+    return ranked.size < 2 or bool(ranked[1] < SSP_MODEL_MIN_SECOND_SLICE * ranked[0])
+
+
 def _seen_in_one_slice(box: _Box, weights: FloatArray) -> bool:
-    """Whether the needle's signal is in one slice: the next strongest holds less than
-    ``SSP_MODEL_MIN_SECOND_SLICE`` of it (as in :func:`_profile_line`, which then cannot tell
-    the needle's depth from the ratio between slices)."""
+    """:func:`_in_one_slice` for the needle's weights over the box voxels."""
     k = box.voxels[:, 0] - int(box.voxels[:, 0].min())
-    per_slice = np.sort(np.bincount(k, weights=np.clip(weights, 0.0, None)))[::-1]
-    return per_slice.size < 2 or bool(per_slice[1] < SSP_MODEL_MIN_SECOND_SLICE * per_slice[0])
+    per_slice = np.bincount(k, weights=np.clip(weights, 0.0, None))
+    return _in_one_slice(np.asarray(per_slice, dtype=np.float64))
 
 
 def _gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
@@ -1651,8 +1657,7 @@ def _profile_line(
     if t.size < 8 or cells.shape[1] < 2:
         return None
     # the depth is in the ratio of the needle's signal between slices: it must show in two
-    per_slice = np.sort(np.clip(cells, 0.0, None).sum(axis=0))[::-1]
-    if per_slice[1] < SSP_MODEL_MIN_SECOND_SLICE * per_slice[0]:
+    if _in_one_slice(np.clip(cells, 0.0, None).sum(axis=0)):
         return None
     scale = float(np.max(np.abs(cells)))
     if scale <= 0:

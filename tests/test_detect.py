@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from needlect.calibrate import angle_error_deg
-from needlect.detect import measure_needle
+from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
@@ -822,17 +822,12 @@ def test_the_tilt_of_a_needle_in_noisy_5mm_slices_comes_from_near_its_axis() -> 
     assert worst < 0.06
 
 
-@pytest.mark.parametrize(
-    ("ssp", "elevation_deg", "tol_deg"),
-    [("gaussian", -3.0, 0.1), ("gaussian", 2.0, 0.15), ("triangle", 5.0, 0.6)],
-)
-def test_needle_rising_through_gapped_thick_slices(
-    ssp: str, elevation_deg: float, tol_deg: float
-) -> None:
-    """5 mm slices every 6 mm and a needle a few degrees out of the slice plane, rising by less
-    than a spacing: the across-slice centroid line makes it up to twice as steep (1.4-2.1°
-    wrong here); the fit through the Gaussian slice-profile model gets it right for a Gaussian
-    profile and within a fraction of the rise for a triangular one (the shape is assumed)."""
+def _rising_in_gapped_slices(
+    ssp: str, elevation_deg: float, centre_z_mm: float
+) -> tuple[Needle, NeedleMeasurement]:
+    """A 60 mm needle at 40° in the slice plane and ``elevation_deg`` out of it, centred at
+    ``z = centre_z_mm``, in 5 mm slices every 6 mm (planes at z = -20 + 6 k), σ = 20 HU; and its
+    measurement (ideal direction: its own)."""
     geo = ScanGeometry(
         rows=160,
         cols=160,
@@ -844,10 +839,25 @@ def test_needle_rising_through_gapped_thick_slices(
     )
     a, b = math.radians(40.0), math.radians(elevation_deg)
     direction = np.array([math.sin(a), math.cos(a) * math.cos(b), math.cos(a) * math.sin(b)])
-    centre = np.array([0.0, -20.0, 1.0])  # between the planes at z = -2 and 4
+    centre = np.array([0.0, -20.0, centre_z_mm])
     needle = Needle.from_tip_direction(centre + 30.0 * direction, direction, 60.0)
     vol = render_volume(geo, needle, CLUTTER, RenderOptions(ssp=ssp, noise_hu=20.0, seed=1))  # type: ignore[arg-type]
-    m = measure_needle(vol, ideal_direction=direction)
+    return needle, measure_needle(vol, ideal_direction=direction)
+
+
+@pytest.mark.parametrize(
+    ("ssp", "elevation_deg", "tol_deg"),
+    [("gaussian", -3.0, 0.1), ("gaussian", 2.0, 0.15), ("triangle", 5.0, 0.6)],
+)
+def test_needle_rising_through_gapped_thick_slices(
+    ssp: str, elevation_deg: float, tol_deg: float
+) -> None:
+    """5 mm slices every 6 mm and a needle a few degrees out of the slice plane, rising by less
+    than a spacing: the across-slice centroid line makes it up to twice as steep (1.4-2.1°
+    wrong here); the fit through the Gaussian slice-profile model gets it right for a Gaussian
+    profile and within a fraction of the rise for a triangular one (the shape is assumed)."""
+    needle, m = _rising_in_gapped_slices(ssp, elevation_deg, 1.0)  # between planes -2 and 4
+    direction = needle.direction
     assert angle_error_deg(m.direction, direction) < tol_deg
     assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
     assert abs(m.z_ct_mm - needle.midpoint_mm[2]) < 0.05
@@ -864,21 +874,8 @@ def test_a_needle_rising_on_a_gapped_slice_plane_is_warned_about(
     60 mm: that slice alone sees it, and its centroid stays at the plane, so the rise comes out
     0.1-0.8 mm and the direction 1.3-2.0° off while its own standard error is 0.07°.  The scan
     says so: a warning bounds the direction's error across the slices, and the bound holds."""
-    geo = ScanGeometry(
-        rows=160,
-        cols=160,
-        pixel_mm=(1.0, 1.0),
-        slice_thickness_mm=5.0,
-        slice_spacing_mm=6.0,
-        n_slices=8,
-        z_start_mm=-20.0,
-    )
-    a, b = math.radians(40.0), math.radians(elevation_deg)
-    direction = np.array([math.sin(a), math.cos(a) * math.cos(b), math.cos(a) * math.sin(b)])
-    centre = np.array([0.0, -20.0, 4.0])  # on the plane z = 4
-    needle = Needle.from_tip_direction(centre + 30.0 * direction, direction, 60.0)
-    vol = render_volume(geo, needle, CLUTTER, RenderOptions(ssp=ssp, noise_hu=20.0, seed=1))  # type: ignore[arg-type]
-    m = measure_needle(vol, ideal_direction=direction)
+    needle, m = _rising_in_gapped_slices(ssp, elevation_deg, 4.0)  # on the plane z = 4
+    direction = needle.direction
     err = angle_error_deg(m.direction, direction)
     assert err > 10 * m.direction_se_deg  # what the warning is for
     (warning,) = [w for w in m.warnings if "may be off by up to" in w]
