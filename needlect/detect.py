@@ -76,6 +76,8 @@ The pipeline, for one scan:
    needle (the three nodes inside averaging ``END_LEVEL_INSIDE`` of the plateau or more) to
    what lies beyond (the three outside below ``END_LEVEL``): the needle's own signal
    oscillates along it on sheared or coarsely sampled stacks, and those falls are not ends.
+   Only nodes centred on the axis in the image plane count (:func:`_off_axis_nodes`): a bright
+   ridge beside the needle's line beyond its tip is not the needle.
 5. **Which end is the tip.**  If an ideal direction is given (the manifest's
    ``ideal_direction_ct``) the axis is oriented to agree with it.  Otherwise the tip is the end
    deeper inside the body: the end whose surroundings (a shell 3-8 mm around it, excluding the
@@ -153,6 +155,9 @@ END_SEARCH_MM = 3.0
 #: clipped needle in air has ~0.8 of its signal in tissue) to below END_LEVEL (3 sections' mean)
 END_LEVEL_INSIDE = 0.6
 END_LEVEL = 0.8
+#: a node of the longitudinal profile centred further than this many pixels off the axis in the
+#: image plane is not the needle's (:func:`_off_axis_nodes`)
+ON_AXIS_MAX = 1.0
 #: the slice-profile model of a needle's depth in gapped thick stacks (_gapped_slice_planes,
 #: _profile_line): when it applies, and what it assumes
 SSP_MODEL = True
@@ -1333,10 +1338,15 @@ def _refine_axis(
         # longitudinal ends at half of the plateau, within the thresholded needle's extent
         rel = box.points_mm[in_tube] - fit_point
         seen = _seen_along(rel, w_t, fit_dir, normal, pix, thickness)
-        centres, profile = _end_profile(rel @ seen, w_t, section)
+        t_seen = rel @ seen
+        centres, profile = _end_profile(t_seen, w_t, section)
+        # what lies off the axis is not the needle (see :func:`_off_axis_nodes`)
+        _, e2_end = _perp_basis(fit_dir, normal)
+        _, moment = _end_profile(t_seen, w_t * (rel @ e2_end), section)
+        off_axis = _off_axis_nodes(profile, moment, pix)
         t_range = _needle_span(cand_points_mm, fit_point, fit_dir)
         plateau = float(np.median(profile[profile > 0])) if np.any(profile > 0) else 0.0
-        t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range)
+        t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range, off_axis)
     # the ends are along the final axis, from its point (t = 0 there)
     return _AxisFit(
         fit_point,
@@ -1422,6 +1432,22 @@ def _end_profile(t_seen: FloatArray, w: FloatArray, step: float) -> tuple[FloatA
         below + 1, weights=w * frac, minlength=n_nodes
     )
     return origin + step * np.arange(n_nodes, dtype=np.float64), np.asarray(profile)
+
+
+def _off_axis_nodes(profile: FloatArray, moment: FloatArray, pixel_mm: float) -> NDArray[np.bool_]:
+    """The nodes of a longitudinal profile whose signal is centred off the needle's axis in the
+    image plane (``moment``: the profile of the weights times their in-plane distance across
+    the axis): more than ``ON_AXIS_MAX`` pixels (at least ``NEEDLE_WIDTH_MM``) from it.
+
+    Beyond a tip that ends on an oblique skin edge, a metal streak along the needle's line can
+    leave a dark ray on the axis and a bright ridge of fat beside it, which the top-hat keeps
+    whole: as much signal as the needle's, for 4 mm past the tip, but centred 1.7 pixels off
+    the axis.  Along the needle the centroid sits on the axis to a tenth of a pixel.
+    """
+    limit = max(ON_AXIS_MAX * pixel_mm, NEEDLE_WIDTH_MM)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        offset = np.where(profile > 0, moment / profile, 0.0)
+    return np.asarray(np.abs(offset) > limit)
 
 
 def _in_one_slice(per_slice: FloatArray) -> bool:
@@ -1721,17 +1747,24 @@ def _robust_line(design: FloatArray, y: FloatArray, w: FloatArray, k: float = 2.
 
 
 def _half_max_ends(
-    centres: FloatArray, sw: FloatArray, plateau: float, t_range: tuple[float, float]
+    centres: FloatArray,
+    sw: FloatArray,
+    plateau: float,
+    t_range: tuple[float, float],
+    off_axis: NDArray[np.bool_] | None = None,
 ) -> tuple[float, float]:
     """Where the longitudinal profile ``sw`` (at section positions ``centres``) crosses half of
     its plateau at each end, by linear interpolation.
 
     Only the longest run of sections above half within ``t_range`` (the thresholded needle's own
-    extent plus a margin) counts, so anatomy touching the tip (a rib edge) does not lengthen it.
+    extent plus a margin) counts, so anatomy touching the tip (a rib edge) does not lengthen it;
+    and only sections centred on the axis (not ``off_axis``, see :func:`_off_axis_nodes`), so
+    a bright ridge beside the needle's line beyond its tip does not either.
     """
     half = 0.5 * plateau
     inside = (centres >= t_range[0]) & (centres <= t_range[1])
-    above = (sw >= half) & inside
+    on_axis = np.ones_like(inside) if off_axis is None else ~off_axis
+    above = (sw >= half) & inside & on_axis
     if not above.any():
         return float(centres[0]), float(centres[-1])
     # longest run of sections above half, bridging short dips (where the needle crosses the
@@ -1747,9 +1780,9 @@ def _half_max_ends(
     # the run may stop at the range limit while the profile is still above half: follow it out
     # to where it drops (a few mm at most), so the crossing is interpolated, never extrapolated
     limit_lo, limit_hi = t_range[0] - 1.5, t_range[1] + 1.5
-    while i > 0 and sw[i - 1] >= half and centres[i - 1] >= limit_lo:
+    while i > 0 and sw[i - 1] >= half and on_axis[i - 1] and centres[i - 1] >= limit_lo:
         i -= 1
-    while j < len(sw) - 1 and sw[j + 1] >= half and centres[j + 1] <= limit_hi:
+    while j < len(sw) - 1 and sw[j + 1] >= half and on_axis[j + 1] and centres[j + 1] <= limit_hi:
         j += 1
 
     def cross(k_out: int, k_in: int) -> float:

@@ -396,6 +396,25 @@ def test_streaks_beside_the_needle_do_not_turn_its_axis_in_the_image_plane() -> 
         assert angle_error_deg(m.direction, needle.direction) < 0.08, k
 
 
+def test_a_streak_ridge_beyond_a_tip_on_the_skin_does_not_lengthen_the_needle() -> None:
+    """The 5 mm streak sweep of benchmarks/accuracy.py, its scan at y_W = 20 mm: the tip ends on
+    an oblique skin edge, and a metal streak along the needle's line leaves a dark ray on the
+    axis beyond it with a ridge of fat beside it that the top-hat keeps whole (as much signal
+    as the needle's, centred 1.7 pixels off the axis).  The tip is within 0.5 mm of the truth
+    (3.8 mm beyond it when sections off the axis counted as needle)."""
+    plan = offset_sweep_plan(
+        -15.0, rows=256, cols=256, pixel_mm=1.0, thickness_mm=5.0, spacing_mm=5.0, n_slices=8,
+        seed=78,
+    )  # fmt: skip
+    scan = plan.scans[1]
+    needle = scan.needles[0]
+    opts = RenderOptions(noise_hu=20.0, streaks=True, seed=7801)
+    vol = render_volume(scan.geometry, needle, plan.clutter, opts)
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
+    assert abs(float((m.root_mm - needle.root) @ needle.direction)) < 0.5
+
+
 def _benchmark_like_clutter(*specks: Sphere) -> Clutter:
     return body_clutter(half_width_mm=85.0, half_height_mm=65.0, fat_mm=10.0, specks=specks)
 
