@@ -22,6 +22,10 @@ Entity paths (``NN`` is the scan's 0-based position in the manifest)::
     ct/scan_NN/needle/voxels        Points3D: the needle's voxels (``needle_voxels_mm``)
     ct/scan_NN/needle/axis          LineStrips3D: the fitted axis, root -> tip
     ct/scan_NN/needle/tip, /root    labelled Points3D
+    ct/scan_NN/needle/axis_fit      LineStrips3D: the axis after the sweep (``tip_fit_mm``,
+                                    ``root_fit_mm``: moved along z by the sweep's correction of
+                                    the scan's depth), where the fit corrected it; left out of
+                                    the opening 3-D view (switch it on in the viewer)
     slices/scan_NN                  Image: the chosen slice windowed to uint8 (L 400 / W 2000)
     slices/scan_NN/needle/axis      LineStrips2D: the axis projected on that slice (pixels)
     slices/scan_NN/needle/ends      labelled Points2D: tip and root projected
@@ -118,6 +122,8 @@ _PALETTE = (
 )
 _TIP_COLOUR = (255, 60, 60)
 _ROOT_COLOUR = (60, 200, 255)
+#: the axis after the sweep: thinner than the scan's own (yellow), so both show where they meet
+_FIT_AXIS_COLOUR = (255, 0, 200)
 
 
 # --------------------------------------------------------------------------- pure helpers
@@ -798,6 +804,17 @@ class CalibrationRecording:
         result = _calibration(result)
 
         self._log_sweep(result)
+        for index, s in enumerate(result.scans):
+            if s.tip_fit_mm is not None and s.root_fit_mm is not None:
+                self._rec.log(
+                    f"ct/scan_{index:02d}/needle/axis_fit",
+                    rr.LineStrips3D(
+                        [np.array([s.root_fit_mm, s.tip_fit_mm])],
+                        radii=0.25,
+                        colors=[_FIT_AXIS_COLOUR],
+                    ),
+                    static=True,
+                )
         titles = [_scan_title(s) for s in result.scans]
         fit = result.fit
         self._rec.log(
@@ -925,6 +942,10 @@ class CalibrationRecording:
         infos = self.scan_infos()
         ref = _reference_scan(infos)
         contents = ["+ $origin/**"]
+        # the axes after the sweep lie within a millimetre of the scans' own (on the demo's
+        # contiguous slices within 0.1 mm, where the two lines z-fight): in the recording, and
+        # switched on in the viewer's blueprint panel, not in the opening view
+        contents += [f"- ct/{info.name}/needle/axis_fit" for info in infos]
         for info in infos:
             if ref is not None and info.index == ref.index:
                 continue

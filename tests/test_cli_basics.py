@@ -2,6 +2,7 @@ import math
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from needlect import __version__
@@ -175,6 +176,12 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path, caps
         assert column(ents[entity], TIMELINE_MM) == y
         logged = [v[0] for v in column(ents[entity], "Scalars:scalars")]
         assert logged == pytest.approx([s[key] for s in result["scans"]], abs=1e-9)
+    # the 3-D view shows each scan's axis after the sweep beside its own
+    for k, s in enumerate(result["scans"]):
+        strips = column(ents[f"/ct/scan_{k:02d}/needle/axis_fit"], "LineStrips3D:strips")
+        assert np.array(strips).reshape(2, 3) == pytest.approx(
+            np.array([s["root_fit_mm"], s["tip_fit_mm"]]), abs=1e-5
+        )
     res = [v[0] for v in column(ents["/residuals/residual_mm"], "Scalars:scalars")]
     line = [result["slope"] * s["y_w_mm"] + result["intercept_mm"] for s in result["scans"]]
     fitted_z = [s["z_ct_fit_mm"] for s in result["scans"]]

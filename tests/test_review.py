@@ -288,7 +288,9 @@ def test_blueprint_present(recorded: tuple[Path, CalibrationResult, Any]) -> Non
     # the 3-D view shows one reference volume (scan_01: the measured scan with the median y_W)
     (q3d,) = [q for q in queries if any(r.startswith("- ") for r in q)]
     assert "- ct/scan_00/volume/**" in q3d and "- ct/scan_04/volume/**" in q3d
-    assert not any("scan_01" in r for r in q3d)
+    assert not any("scan_01/volume" in r or "scan_01/slice" in r for r in q3d)
+    # the axes after the sweep are in the recording, not in the opening view
+    assert all(f"- ct/scan_{k:02d}/needle/axis_fit" in q3d for k in range(len(Y_W)))
 
 
 def test_rerun_rrd_verify_accepts_file(
