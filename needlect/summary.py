@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from needlect.pipeline import CalibrationResult, VerificationResult, scan_warnings
+from needlect.pipeline import CalibrationResult, ScanResult, VerificationResult, scan_warnings
 
 
 def _f(x: float | None, fmt: str = "{:+.3f}", missing: str = "-") -> str:
@@ -131,22 +131,29 @@ def format_calibration(result: CalibrationResult) -> str:
                 f"needle angle error (eq. 24): max {worst:.3f}° — {verdict} the {tol:.2f}° "
                 "tolerance (eq. 25)"
             )
-            bounds = [
-                s.measurement.direction_bias_bound_deg
-                for s in result.scans
-                if s.measurement is not None
-                and s.angle_error_deg is not None
-                and s.measurement.direction_bias_bound_deg is not None
-            ]
-            if bounds:
-                lines.append(
-                    f"  but {len(bounds)} of {len(angles)} scans' directions across the slices "
-                    f"are known only to within {max(bounds):.2f}° (see their warnings): the "
-                    "verdict holds for them only to that"
-                )
+            checked = [s for s in result.scans if s.angle_error_deg is not None]
+            lines += _bias_bound_lines(checked)
     if notes:
         lines += ["", "warnings and errors:", *notes]
     return "\n".join(lines)
+
+
+def _bias_bound_lines(checked: Sequence[ScanResult]) -> list[str]:
+    """The note under an eq. 24 verdict when some of the scans it rests on (``checked``: those
+    whose angle error was computed) carry a bound on their direction's bias across the slices
+    (``direction_bias_bound_deg``, with a warning): the verdict holds for them only to that."""
+    bounds = [
+        s.measurement.direction_bias_bound_deg
+        for s in checked
+        if s.measurement is not None and s.measurement.direction_bias_bound_deg is not None
+    ]
+    if not bounds:
+        return []
+    return [
+        f"  but {len(bounds)} of {len(checked)} scans' directions across the slices "
+        f"are known only to within {max(bounds):.2f}° (see their warnings): the "
+        "verdict holds for them only to that"
+    ]
 
 
 def _vec(v: Sequence[float] | None, fmt: str = "{:+.2f}") -> str:
@@ -221,6 +228,13 @@ def format_verification(result: VerificationResult) -> str:
             lines.append(
                 f"angle error (eq. 24): max {v.max_angle_error_deg:.3f}° — "
                 f"{'within' if ok else 'OUTSIDE'} the {tol_deg:.2f}° tolerance (eq. 25)"
+            )
+            lines += _bias_bound_lines(
+                [
+                    s
+                    for s, sv in zip(result.scans, result.scan_verifications(), strict=True)
+                    if sv is not None and sv.angle_error_deg is not None
+                ]
             )
         lines += [f"note: {n}" for n in v.notes]
         failed = sum(not s.ok for s in result.scans)

@@ -168,6 +168,27 @@ def test_posture_check_verifies_angles_only(verified: Any) -> None:
     assert doc["scans"][2]["within_tolerance"] is True  # a vertical needle is not turned
 
 
+def test_summary_says_when_a_direction_is_known_only_to_a_bound(studies: dict[str, Path]) -> None:
+    """A scan whose direction across the slices carries a bound (a needle seen by one gapped
+    slice: ``direction_bias_bound_deg`` with its warning) qualifies the eq. 24 verdict in the
+    verification's summary as in the calibration's."""
+    from needlect.summary import format_verification
+
+    result = verify_study(studies["phia_unc"])
+    assert "known only to within" not in format_verification(result)
+    s = result.scans[1]
+    assert s.measurement is not None
+    bounded = replace(s, measurement=replace(s.measurement, direction_bias_bound_deg=1.9))
+    result = replace(result, scans=(result.scans[0], bounded, *result.scans[2:]))
+    lines = format_verification(result).splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("angle error (eq. 24)"))
+    n = len(result.scans)
+    assert lines[at + 1] == (
+        f"  but 1 of {n} scans' directions across the slices are known only to within 1.90° "
+        "(see their warnings): the verdict holds for them only to that"
+    )
+
+
 def test_json_has_the_contract_keys(verified: Any) -> None:
     for doc in verified.values():
         assert set(doc) >= VERDICT_KEYS
