@@ -511,6 +511,8 @@ _SYNTH_TRANSFER_SYNTAXES = {
     "rle": "1.2.840.10008.1.2.5",
     "jpeg-ls": "1.2.840.10008.1.2.4.80",
     "jpeg2000": "1.2.840.10008.1.2.4.90",
+    "jpeg-lossless": "1.2.840.10008.1.2.4.70",
+    "jpeg-12bit": "1.2.840.10008.1.2.4.51",  # lossy, 12-bit unsigned samples
 }
 #: Study kinds ``needlect synth`` can plan; each maps to a ``needlect.synth`` plan builder.
 _SYNTH_KINDS = ["offset-sweep", "position-check", "posture-check"]

@@ -27,6 +27,7 @@ allocated.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import warnings
@@ -1168,18 +1169,40 @@ def _mask_bits(raw: NDArray[Any], h: SliceHeader) -> NDArray[Any]:
     return np.asarray(raw & ((1 << h.bits_stored) - 1), dtype=raw.dtype)
 
 
-#: Decoder plugins in order of preference (found by fuzzing, docs/hardening.md).  GDCM is used
-#: only for a transfer syntax no other plugin decodes (JPEG lossless, process 14): on corrupt data
-#: it can abort the whole process (an uncaught C++ exception), which no ``except`` can turn into a
-#: dropped slice.  RLE goes through pydicom's own decoder: pylibjpeg-rle panics (Rust) on corrupt
-#: segments, printing a Rust backtrace (the panic itself is caught in :func:`load_series`).
-_SAFE_DECODERS = ("pydicom", "pyjpegls", "pylibjpeg", "pillow")
+#: Decoder plugins in order of preference (found by fuzzing, docs/hardening.md).  JPEG Extended
+#: (12-bit) and JPEG Lossless go through needlect's own plugin on imagecodecs' libjpeg-turbo
+#: (:mod:`needlect.jpeg_decoder`), not GDCM: GDCM refuses 12-bit JPEG Extended, and on corrupt
+#: JPEG Lossless data it can abort the whole process (an uncaught C++ exception), which no
+#: ``except`` can turn into a dropped slice; it stays a last resort.  RLE goes through pydicom's
+#: own decoder: pylibjpeg-rle panics (Rust) on corrupt segments, printing a Rust backtrace (the
+#: panic itself is caught in :func:`load_series`).
+_SAFE_DECODERS = ("pydicom", "pyjpegls", "pylibjpeg", "needlect-imagecodecs", "pillow")
+
+_jpeg_plugin_added = False
+
+
+def _add_jpeg_plugin() -> None:
+    """Register :mod:`needlect.jpeg_decoder` with pydicom's decoders for its syntaxes (once)."""
+    global _jpeg_plugin_added
+    if _jpeg_plugin_added:
+        return
+    from pydicom.pixels import get_decoder
+
+    from needlect import jpeg_decoder
+
+    for ts in jpeg_decoder.DECODER_DEPENDENCIES:
+        with contextlib.suppress(ValueError):  # already there (added by another importer)
+            get_decoder(ts).add_plugin(
+                jpeg_decoder.PLUGIN, ("needlect.jpeg_decoder", "_decode_frame")
+            )
+    _jpeg_plugin_added = True
 
 
 def _decoding_plugin(transfer_syntax: str) -> str:
     """The decoder plugin to use for ``transfer_syntax`` ("" lets pydicom choose)."""
     from pydicom.pixels import get_decoder
 
+    _add_jpeg_plugin()
     try:
         available = get_decoder(transfer_syntax).available_plugins
     except Exception:  # not a compressed syntax pydicom knows: let it say so

@@ -32,6 +32,8 @@ from needlect.errors import DicomError, InvalidInputError
 from needlect.synth.dicom_writer import (
     DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
     JPEG_2000_LOSSLESS,
+    JPEG_EXTENDED_12BIT,
+    JPEG_LOSSLESS_SV1,
     JPEG_LS_LOSSLESS,
     RLE_LOSSLESS,
     DicomWriteOptions,
@@ -234,7 +236,14 @@ def test_padding_range_limit(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    "ts", [RLE_LOSSLESS, DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN, JPEG_LS_LOSSLESS, JPEG_2000_LOSSLESS]
+    "ts",
+    [
+        RLE_LOSSLESS,
+        DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
+        JPEG_LS_LOSSLESS,
+        JPEG_2000_LOSSLESS,
+        JPEG_LOSSLESS_SV1,
+    ],
 )
 def test_compressed_transfer_syntaxes(tmp_path: Path, ts: str) -> None:
     # the writer refuses (InvalidInputError) when an encoder is missing; all are installed here
@@ -243,6 +252,31 @@ def test_compressed_transfer_syntaxes(tmp_path: Path, ts: str) -> None:
     info = _only(tmp_path)
     assert dcmread(info.files[0], stop_before_pixels=True).file_meta.TransferSyntaxUID == ts
     _assert_matches(load_series(info), truth)
+
+
+def test_jpeg_lossless_of_signed_16_bit_samples(tmp_path: Path) -> None:
+    """JPEG Lossless (process 14, selection value 1) of signed samples, coded as their 16-bit
+    two's complement: the loader reads back the HU exactly (negative HU included)."""
+    truth = truth_volume(n=3)
+    opts = DicomWriteOptions(transfer_syntax=JPEG_LOSSLESS_SV1, storage="int16")
+    write_ct_series(truth, tmp_path, opts)
+    vol = load_series(_only(tmp_path))
+    assert float(vol.hu.min()) < -900.0
+    _assert_matches(vol, truth)
+
+
+def test_jpeg_extended_12_bit(tmp_path: Path) -> None:
+    """12-bit JPEG Extended (lossy, quality 95): the HU within the coding error of the truth
+    (which GDCM refuses and pillow cannot read)."""
+    truth = truth_volume(n=4, tilt_deg=7.0)
+    opts = DicomWriteOptions(transfer_syntax=JPEG_EXTENDED_12BIT, storage="uint16", bits_stored=12)
+    write_ct_series(truth, tmp_path, opts)
+    info = _only(tmp_path)
+    assert dcmread(info.files[0], stop_before_pixels=True).BitsStored == 12
+    vol = load_series(info)
+    err = np.abs(vol.hu - truth.hu)
+    assert float(np.median(err)) < 3.0 and float(err.max()) < 30.0
+    _assert_matches(vol, truth, tol_hu=float(err.max()))
 
 
 # ----------------------------------------------------------------------------- geometry

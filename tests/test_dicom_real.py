@@ -180,3 +180,47 @@ def test_raw_header_reader_agrees_with_pydicom_on_pydicoms_test_files() -> None:
         if want.skip is None and read_raw_header(f) is not None:
             raw_ct += 1
     assert raw_ct >= 5  # CT_small.dcm and others go the fast way
+
+
+# pydicom's own reference values for its JPEG test files (pydicom's tests/pixels/
+# pixels_reference.py), decoded through needlect's imagecodecs plugin
+JPEG_REFERENCES = {
+    # JPEG Extended, 12-bit (GDCM refuses it); JPEG-lossy.dcm has an invalid scan stop value
+    "JPGExtended.dcm": [(420, 140, 141, (244,)), (230, 120, 121, (95,))],
+    "JPEG-lossy.dcm": [(420, 140, 141, (244,)), (230, 120, 121, (95,))],
+    # JPEG Lossless, selection value 1: signed 16-bit and unsigned 8-bit
+    "JPEG-LL.dcm": [(400, 124, 132, (60, 58, 61, 68, 59, 65, 64, 67)),
+                    (600, 124, 132, (3, 1, 2, 0, 2, 1, 2, 0))],
+    "JPGLosslessP14SV1_1s_1f_8b.dcm": [(300, 512, 520, (26, 26, 25, 22, 19, 16, 14, 15)),
+                                       (600, 512, 520, (45, 43, 41, 38, 33, 30, 26, 21))],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(JPEG_REFERENCES))
+def test_jpeg_extended_and_lossless_through_imagecodecs(name: str) -> None:
+    from needlect.dicom import _decoding_plugin
+    from needlect.jpeg_decoder import PLUGIN
+
+    ds = dcmread(_testfile(name))
+    assert _decoding_plugin(ds.file_meta.TransferSyntaxUID) == PLUGIN  # not GDCM
+    ds.pixel_array_options(decoding_plugin=PLUGIN)
+    arr = ds.pixel_array
+    assert arr.shape == (ds.Rows, ds.Columns)
+    assert arr.dtype.kind == ("i" if ds.PixelRepresentation else "u")
+    for row, c0, c1, expected in JPEG_REFERENCES[name]:
+        assert tuple(int(v) for v in arr[row, c0:c1]) == expected
+
+
+@pytest.mark.parametrize("name", ["JPEG-LL.dcm", "JPGLosslessP14SV1_1s_1f_8b.dcm"])
+def test_jpeg_lossless_equals_gdcm(name: str) -> None:
+    """The whole image, decoded by imagecodecs' libjpeg-turbo and by GDCM, is the same."""
+    from needlect.dicom import _decoding_plugin
+    from needlect.jpeg_decoder import PLUGIN
+
+    ds = dcmread(_testfile(name))
+    _decoding_plugin(ds.file_meta.TransferSyntaxUID)  # registers the plugin
+    ds.pixel_array_options(decoding_plugin=PLUGIN)
+    ours = ds.pixel_array.copy()
+    ref = dcmread(_testfile(name))
+    ref.pixel_array_options(decoding_plugin="gdcm")
+    np.testing.assert_array_equal(ours, ref.pixel_array)

@@ -15,6 +15,8 @@ from needlect.synth.dicom_writer import (
     DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
     EXPLICIT_VR_LITTLE_ENDIAN,
     JPEG_2000_LOSSLESS,
+    JPEG_EXTENDED_12BIT,
+    JPEG_LOSSLESS_SV1,
     JPEG_LS_LOSSLESS,
     RLE_LOSSLESS,
     DicomWriteOptions,
@@ -164,7 +166,13 @@ def test_padding_outside_fov(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     "ts",
-    [DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN, RLE_LOSSLESS, JPEG_LS_LOSSLESS, JPEG_2000_LOSSLESS],
+    [
+        DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
+        RLE_LOSSLESS,
+        JPEG_LS_LOSSLESS,
+        JPEG_2000_LOSSLESS,
+        JPEG_LOSSLESS_SV1,  # plain pydicom decodes it with GDCM here: another codec
+    ],
 )
 def test_transfer_syntaxes_lossless(tmp_path: Path, ts: str) -> None:
     vol = _volume()
@@ -175,6 +183,29 @@ def test_transfer_syntaxes_lossless(tmp_path: Path, ts: str) -> None:
         assert ds.file_meta.TransferSyntaxUID == ts
         expected = np.clip(vol.hu[i].astype(np.float64), -1024.0, 3071.0)
         assert np.max(np.abs(_raw_hu(f) - expected)) <= 0.5
+
+
+def test_jpeg_extended_12_bit_is_lossy_and_12_bit_unsigned(tmp_path: Path) -> None:
+    import imagecodecs
+    from pydicom.encaps import generate_frames
+
+    vol = _volume()
+    opts = DicomWriteOptions(transfer_syntax=JPEG_EXTENDED_12BIT, storage="uint16", bits_stored=12)
+    files = write_ct_series(vol, tmp_path, opts)
+    for i, f in enumerate(files):
+        ds = dcmread(f)
+        assert ds.file_meta.TransferSyntaxUID == JPEG_EXTENDED_12BIT
+        assert (ds.BitsStored, ds.PixelRepresentation, ds.LossyImageCompression) == (12, 0, "01")
+        (frame,) = generate_frames(ds.PixelData, number_of_frames=1)
+        assert frame[:2] == b"\xff\xd8" and b"\xff\xc1" in frame  # SOI, SOF1 (extended)
+        stored = imagecodecs.jpeg8_decode(frame).astype(np.float64)
+        hu = stored * float(ds.RescaleSlope) + float(ds.RescaleIntercept)
+        expected = np.clip(vol.hu[i].astype(np.float64), -1024.0, 3071.0)
+        # uniform noise is JPEG's worst case; the coding error stays a fraction of the range
+        assert float(np.median(np.abs(hu - expected))) < 60.0
+    # signed or 16-bit samples do not fit 12-bit JPEG Extended
+    with pytest.raises(InvalidInputError, match="storage must be 'uint16' and bits_stored 12"):
+        write_ct_series(vol, tmp_path / "x", DicomWriteOptions(transfer_syntax=JPEG_EXTENDED_12BIT))
 
 
 def test_bad_options_are_domain_errors(tmp_path: Path) -> None:

@@ -3,7 +3,8 @@
 Property: every input ends in a result or a domain error (:class:`NeedlectError`), never another
 exception, a hang or a memory blow-up.
 
-* DICOM: valid phantom files (explicit and implicit VR, deflate, RLE, JPEG-LS, JPEG 2000) are
+* DICOM: valid phantom files (explicit and implicit VR, deflate, RLE, JPEG-LS, JPEG 2000, JPEG
+  Lossless, 12-bit JPEG Extended) are
   mutated (byte flips, byte runs, truncations, splices of two files, header-field and
   element-length overwrites) and a small series with one or more mutated files goes through
   :func:`~needlect.dicom.index_folder` and :func:`~needlect.dicom.load_series`.  A loaded volume
@@ -72,7 +73,11 @@ TRANSFER_SYNTAXES = {
     "rle": "1.2.840.10008.1.2.5",
     "jpeg-ls": "1.2.840.10008.1.2.4.80",
     "jpeg2000": "1.2.840.10008.1.2.4.90",
+    "jpeg-lossless": "1.2.840.10008.1.2.4.70",
+    "jpeg-12bit": "1.2.840.10008.1.2.4.51",
 }
+#: write options a syntax needs (JPEG Extended holds 12-bit unsigned samples)
+SEED_STORAGE: dict[str, dict[str, Any]] = {"jpeg-12bit": {"storage": "uint16", "bits_stored": 12}}
 
 #: Header fields worth overwriting with hostile values: (group, element) little endian.
 HOT_TAGS = [
@@ -108,7 +113,9 @@ def seed_series(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[byte
         files = write_ct_series(
             vol,
             base / name,
-            DicomWriteOptions(series_number=i + 1, transfer_syntax=ts, seed=i),
+            DicomWriteOptions(
+                series_number=i + 1, transfer_syntax=ts, seed=i, **SEED_STORAGE.get(name, {})
+            ),
         )
         out[name] = [f.read_bytes() for f in files]
         if name == "explicit":  # the writer does not do implicit VR: convert with pydicom

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pydicom import dcmread
 
 from needlect.cli import main
 from needlect.dicom import index_folder, load_volume
@@ -161,3 +162,29 @@ def test_cli_synth_writes_a_loadable_study_and_exit_codes(tmp_path: Path) -> Non
     assert main(args) == 2  # non-empty OUT_DIR without --force
     assert main([*args, "--force"]) == 0
     assert main(["synth", str(tmp_path / "bad"), "--thickness-mm", "-1"]) == 2
+
+
+@pytest.mark.parametrize("syntax", ["jpeg-lossless", "jpeg-12bit"])
+def test_cli_synth_jpeg_study_calibrates(tmp_path: Path, syntax: str) -> None:
+    """A sweep written as JPEG Lossless or as 12-bit JPEG Extended (12-bit unsigned samples,
+    lossy) is read through imagecodecs and calibrated: θ_r within the 2.5 mm target of the
+    truth; lossless, the scans' z are those of the same study written uncompressed."""
+    common = [
+        "--rows", "160", "--cols", "160", "--pixel-mm", "1.6", "--slices", "8",
+        "--thickness-mm", "2.5", "--seed", "5",
+    ]  # fmt: skip
+    out = tmp_path / syntax
+    assert main(["synth", str(out), *common, "--transfer-syntax", syntax]) == 0
+    assert main(["calibrate", str(out), "--out", str(tmp_path / "r"), "--jobs", "1"]) == 0
+    result = json.loads((tmp_path / "r" / "calibration.json").read_text(encoding="utf-8"))
+    truth = json.loads((out / "truth.json").read_text(encoding="utf-8"))
+    assert abs(result["theta_r_deg"] - truth["theta_r_deg"]) < 0.03
+    ds = dcmread(next((out / "scan_00").iterdir()), stop_before_pixels=True)
+    if syntax == "jpeg-12bit":
+        assert (ds.BitsStored, ds.PixelRepresentation, ds.LossyImageCompression) == (12, 0, "01")
+        return
+    plain = tmp_path / "explicit"
+    assert main(["synth", str(plain), *common]) == 0
+    assert main(["calibrate", str(plain), "--out", str(tmp_path / "p"), "--jobs", "1"]) == 0
+    same = json.loads((tmp_path / "p" / "calibration.json").read_text(encoding="utf-8"))
+    assert [s["z_ct_mm"] for s in result["scans"]] == [s["z_ct_mm"] for s in same["scans"]]

@@ -40,6 +40,11 @@ RLE_LOSSLESS = "1.2.840.10008.1.2.5"
 JPEG_LS_LOSSLESS = "1.2.840.10008.1.2.4.80"
 JPEG_2000_LOSSLESS = "1.2.840.10008.1.2.4.90"
 JPEG_LOSSLESS_SV1 = "1.2.840.10008.1.2.4.70"
+JPEG_EXTENDED_12BIT = "1.2.840.10008.1.2.4.51"
+#: written through imagecodecs' libjpeg-turbo (pydicom has no encoder for them): JPEG Lossless
+#: (selection value 1) and JPEG Extended, lossy, 12-bit samples at this quality
+JPEG_EXTENDED_QUALITY = 95
+_IMAGECODECS_SYNTAXES = (JPEG_LOSSLESS_SV1, JPEG_EXTENDED_12BIT)
 
 CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
 
@@ -51,6 +56,8 @@ SUPPORTED_TRANSFER_SYNTAXES: tuple[str, ...] = (
     RLE_LOSSLESS,
     JPEG_LS_LOSSLESS,
     JPEG_2000_LOSSLESS,
+    JPEG_LOSSLESS_SV1,
+    JPEG_EXTENDED_12BIT,
 )
 
 _UID_PREFIX = "1.2.826.0.1.3680043.8.498."  # pydicom's root, as generate_uid uses by default
@@ -141,6 +148,14 @@ def _validate(options: DicomWriteOptions) -> None:
         raise InvalidInputError(
             f"DicomWriteOptions.transfer_syntax {options.transfer_syntax!r} cannot be written; "
             f"supported: {', '.join(SUPPORTED_TRANSFER_SYNTAXES)}"
+        )
+    if options.transfer_syntax == JPEG_EXTENDED_12BIT and (
+        options.storage != "uint16" or options.bits_stored != 12
+    ):
+        raise InvalidInputError(
+            "JPEG Extended (1.2.840.10008.1.2.4.51) holds 12-bit unsigned samples: "
+            "DicomWriteOptions.storage must be 'uint16' and bits_stored 12, got "
+            f"{options.storage!r} and {options.bits_stored}"
         )
     if options.pixel_padding_value is not None:
         lo, hi = _stored_range(options.storage, options.bits_stored)
@@ -383,6 +398,17 @@ def _set_padding(ds: Dataset, opts: DicomWriteOptions) -> None:
 def _check_encoder(ts: UID) -> None:
     from pydicom.pixels import get_encoder
 
+    if ts in _IMAGECODECS_SYNTAXES:
+        try:
+            import imagecodecs
+        except ImportError as exc:
+            raise InvalidInputError(f"writing transfer syntax {ts} needs imagecodecs") from exc
+        if not (imagecodecs.JPEG8.available and imagecodecs.JPEG8.all_precisions):
+            raise InvalidInputError(
+                f"writing transfer syntax {ts} needs imagecodecs with a libjpeg-turbo for "
+                "12- and 16-bit samples (3.x)"
+            )
+        return
     try:
         encoder = get_encoder(ts)
     except (NotImplementedError, ValueError) as exc:
@@ -396,6 +422,25 @@ def _check_encoder(ts: UID) -> None:
 
 def _set_pixels(ds: Dataset, stored: NDArray[np.int16] | NDArray[np.uint16], ts: UID) -> None:
     d = ds
+    if ts in _IMAGECODECS_SYNTAXES:
+        import imagecodecs
+        from pydicom.encaps import encapsulate
+
+        # the samples' bit patterns; a signed image's two's complement is coded in 16 bits
+        samples = np.ascontiguousarray(stored).view(np.uint16)
+        if ts == JPEG_LOSSLESS_SV1:
+            precision = 16 if ds.PixelRepresentation == 1 else int(ds.BitsStored)
+            frame = imagecodecs.jpeg8_encode(
+                samples, lossless=True, predictor=1, bitspersample=precision
+            )
+        else:
+            frame = imagecodecs.jpeg8_encode(samples, level=JPEG_EXTENDED_QUALITY, bitspersample=12)
+            d.LossyImageCompression = "01"
+        d.PixelData = encapsulate([bytes(frame)])
+        d["PixelData"].VR = "OB"
+        d["PixelData"].is_undefined_length = True
+        d.file_meta.TransferSyntaxUID = ts
+        return
     if ts.is_compressed:
         d.PixelData = stored.tobytes()
         d.compress(ts, stored, generate_instance_uid=False)

@@ -344,7 +344,12 @@ def write_study(plan: ScanPlan, out_dir: str | Path, options: StudyWriteOptions)
         when ``out_dir`` is a non-empty folder and ``options.force`` is False, or the options
         are invalid.
     """
-    from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series, write_scout
+    from needlect.synth.dicom_writer import (
+        JPEG_EXTENDED_12BIT,
+        DicomWriteOptions,
+        write_ct_series,
+        write_scout,
+    )
 
     if options.layout not in ("folders", "flat"):
         raise InvalidInputError(f"layout must be 'folders' or 'flat', got {options.layout!r}")
@@ -382,6 +387,9 @@ def write_study(plan: ScanPlan, out_dir: str | Path, options: StudyWriteOptions)
             seed=seed,
             transfer_syntax=options.transfer_syntax,
         )
+        if options.transfer_syntax == JPEG_EXTENDED_12BIT:
+            # 12-bit unsigned samples (a 12-bit scanner's -1024..3071 HU)
+            dicom_opts = replace(dicom_opts, storage="uint16", bits_stored=12)
         files = write_ct_series(volume, folder, dicom_opts)
         del volume
         if options.scouts:
