@@ -33,6 +33,7 @@ from needlect.synth.dicom_writer import (
     DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
     JPEG_2000_LOSSLESS,
     JPEG_EXTENDED_12BIT,
+    JPEG_LOSSLESS,
     JPEG_LOSSLESS_SV1,
     JPEG_LS_LOSSLESS,
     RLE_LOSSLESS,
@@ -243,6 +244,7 @@ def test_padding_range_limit(tmp_path: Path) -> None:
         JPEG_LS_LOSSLESS,
         JPEG_2000_LOSSLESS,
         JPEG_LOSSLESS_SV1,
+        JPEG_LOSSLESS,  # process 14 with predictor 6
     ],
 )
 def test_compressed_transfer_syntaxes(tmp_path: Path, ts: str) -> None:

@@ -40,11 +40,14 @@ RLE_LOSSLESS = "1.2.840.10008.1.2.5"
 JPEG_LS_LOSSLESS = "1.2.840.10008.1.2.4.80"
 JPEG_2000_LOSSLESS = "1.2.840.10008.1.2.4.90"
 JPEG_LOSSLESS_SV1 = "1.2.840.10008.1.2.4.70"
+JPEG_LOSSLESS = "1.2.840.10008.1.2.4.57"
 JPEG_EXTENDED_12BIT = "1.2.840.10008.1.2.4.51"
 #: written through imagecodecs' libjpeg-turbo (pydicom has no encoder for them): JPEG Lossless
-#: (selection value 1) and JPEG Extended, lossy, 12-bit samples at this quality
+#: with selection value 1, JPEG Lossless with this predictor (any of 1-7 is allowed; 6 uses
+#: all three neighbours), and JPEG Extended, lossy, 12-bit samples at this quality
+JPEG_LOSSLESS_PREDICTOR = 6
 JPEG_EXTENDED_QUALITY = 95
-_IMAGECODECS_SYNTAXES = (JPEG_LOSSLESS_SV1, JPEG_EXTENDED_12BIT)
+_IMAGECODECS_SYNTAXES = (JPEG_LOSSLESS_SV1, JPEG_LOSSLESS, JPEG_EXTENDED_12BIT)
 
 CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
 
@@ -57,6 +60,7 @@ SUPPORTED_TRANSFER_SYNTAXES: tuple[str, ...] = (
     JPEG_LS_LOSSLESS,
     JPEG_2000_LOSSLESS,
     JPEG_LOSSLESS_SV1,
+    JPEG_LOSSLESS,
     JPEG_EXTENDED_12BIT,
 )
 
@@ -428,10 +432,11 @@ def _set_pixels(ds: Dataset, stored: NDArray[np.int16] | NDArray[np.uint16], ts:
 
         # the samples' bit patterns; a signed image's two's complement is coded in 16 bits
         samples = np.ascontiguousarray(stored).view(np.uint16)
-        if ts == JPEG_LOSSLESS_SV1:
+        if ts in (JPEG_LOSSLESS_SV1, JPEG_LOSSLESS):
             precision = 16 if ds.PixelRepresentation == 1 else int(ds.BitsStored)
+            predictor = 1 if ts == JPEG_LOSSLESS_SV1 else JPEG_LOSSLESS_PREDICTOR
             frame = imagecodecs.jpeg8_encode(
-                samples, lossless=True, predictor=1, bitspersample=precision
+                samples, lossless=True, predictor=predictor, bitspersample=precision
             )
         else:
             frame = imagecodecs.jpeg8_encode(samples, level=JPEG_EXTENDED_QUALITY, bitspersample=12)
