@@ -76,8 +76,9 @@ The pipeline, for one scan:
    needle (the three nodes inside averaging ``END_LEVEL_INSIDE`` of the plateau or more) to
    what lies beyond (the three outside below ``END_LEVEL``): the needle's own signal
    oscillates along it on sheared or coarsely sampled stacks, and those falls are not ends.
-   Only nodes centred on the axis in the image plane count (:func:`_off_axis_nodes`): a bright
-   ridge beside the needle's line beyond its tip is not the needle.
+   Only nodes centred on the needle's own path in the image plane count
+   (:func:`_off_axis_nodes`): a bright ridge beside the needle's line beyond its tip is not
+   the needle.
 5. **Which end is the tip.**  If an ideal direction is given (the manifest's
    ``ideal_direction_ct``) the axis is oriented to agree with it.  Otherwise the tip is the end
    deeper inside the body: the end whose surroundings (a shell 3-8 mm around it, excluding the
@@ -155,8 +156,8 @@ END_SEARCH_MM = 3.0
 #: clipped needle in air has ~0.8 of its signal in tissue) to below END_LEVEL (3 sections' mean)
 END_LEVEL_INSIDE = 0.6
 END_LEVEL = 0.8
-#: a node of the longitudinal profile centred further than this many pixels off the axis in the
-#: image plane is not the needle's (:func:`_off_axis_nodes`)
+#: a node of the longitudinal profile centred further than this many pixels off the needle's
+#: path in the image plane is not the needle's (:func:`_off_axis_nodes`)
 ON_AXIS_MAX = 1.0
 #: the slice-profile model of a needle's depth in gapped thick stacks (_gapped_slice_planes,
 #: _profile_line): when it applies, and what it assumes
@@ -1435,19 +1436,40 @@ def _end_profile(t_seen: FloatArray, w: FloatArray, step: float) -> tuple[FloatA
 
 
 def _off_axis_nodes(profile: FloatArray, moment: FloatArray, pixel_mm: float) -> NDArray[np.bool_]:
-    """The nodes of a longitudinal profile whose signal is centred off the needle's axis in the
-    image plane (``moment``: the profile of the weights times their in-plane distance across
-    the axis): more than ``ON_AXIS_MAX`` pixels (at least ``NEEDLE_WIDTH_MM``) from it.
+    """The nodes of a longitudinal profile whose signal is centred off the needle's own path in
+    the image plane: ``moment`` is the profile of the weights times their in-plane distance
+    across the axis, so ``moment / profile`` is each node's centroid offset.  Walking out from
+    the needle's middle node to each end, a node is off the path when its offset differs by
+    more than ``ON_AXIS_MAX`` pixels (at least ``NEEDLE_WIDTH_MM``) from the median of the last
+    three nodes that carried the needle (at least half the profile's median) on the way.
 
     Beyond a tip that ends on an oblique skin edge, a metal streak along the needle's line can
     leave a dark ray on the axis and a bright ridge of fat beside it, which the top-hat keeps
     whole: as much signal as the needle's, for 4 mm past the tip, but centred 1.7 pixels off
-    the axis.  Along the needle the centroid sits on the axis to a tenth of a pixel.
+    the axis.  Along the needle the centroid moves by a tenth of a pixel from node to node, on
+    a straight needle as on a bent one (compared with the straight axis instead, the ends of a
+    needle bowed by 2 mm were cut 5-10 mm short).
     """
     limit = max(ON_AXIS_MAX * pixel_mm, NEEDLE_WIDTH_MM)
     with np.errstate(invalid="ignore", divide="ignore"):
-        offset = np.where(profile > 0, moment / profile, 0.0)
-    return np.asarray(np.abs(offset) > limit)
+        offset = np.where(profile > 0, moment / np.where(profile > 0, profile, 1.0), 0.0)
+    positive = profile[profile > 0]
+    off = np.zeros(len(profile), dtype=bool)
+    if positive.size == 0:
+        return off
+    strong = profile >= 0.5 * float(np.median(positive))
+    carrying = np.flatnonzero(strong)
+    middle = int(carrying[len(carrying) // 2])
+    for step in (1, -1):
+        recent = [float(offset[middle])]
+        k = middle + step
+        while 0 <= k < len(profile):
+            if profile[k] > 0 and abs(offset[k] - float(np.median(recent[-3:]))) > limit:
+                off[k] = True
+            elif strong[k]:
+                recent.append(float(offset[k]))
+            k += step
+    return off
 
 
 def _in_one_slice(per_slice: FloatArray) -> bool:
@@ -1758,8 +1780,9 @@ def _half_max_ends(
 
     Only the longest run of sections above half within ``t_range`` (the thresholded needle's own
     extent plus a margin) counts, so anatomy touching the tip (a rib edge) does not lengthen it;
-    and only sections centred on the axis (not ``off_axis``, see :func:`_off_axis_nodes`), so
-    a bright ridge beside the needle's line beyond its tip does not either.
+    and only sections centred on the needle's path (not ``off_axis``, see
+    :func:`_off_axis_nodes`), so a bright ridge beside the needle's line beyond its tip does not
+    either.
     """
     half = 0.5 * plateau
     inside = (centres >= t_range[0]) & (centres <= t_range[1])

@@ -415,6 +415,31 @@ def test_a_streak_ridge_beyond_a_tip_on_the_skin_does_not_lengthen_the_needle() 
     assert abs(float((m.root_mm - needle.root) @ needle.direction)) < 0.5
 
 
+def test_a_bent_needle_keeps_its_ends() -> None:
+    """A needle bowed by 2 mm in the image plane (ten straight pieces on a parabola through its
+    root and tip; needles bend in tissue): the straight axis lies off its ends by about a
+    millimetre, and the ends are still placed along it within 0.3 mm of the truth (judging the
+    sections beyond the tip by their distance from the straight axis cut them 5-10 mm short)."""
+    plan = offset_sweep_plan(
+        -10.08, rows=256, cols=256, pixel_mm=1.0, thickness_mm=2.5, spacing_mm=2.5, n_slices=10,
+        seed=3,
+    )  # fmt: skip
+    scan = plan.scans[5]
+    straight = scan.needles[0]
+    root, tip = np.array(straight.root), np.array(straight.tip)
+    along = (tip - root) / np.linalg.norm(tip - root)
+    s = np.linspace(0.0, 1.0, 11)
+    path = [root + f * (tip - root) + 2.0 * 4.0 * f * (1.0 - f) * np.array([1.0, 0, 0]) for f in s]
+    pieces = [
+        Needle(tip_mm=path[i + 1], root_mm=path[i], diameter_mm=straight.diameter_mm)
+        for i in range(10)
+    ]
+    vol = render_volume(scan.geometry, pieces, plan.clutter, RenderOptions(noise_hu=20.0, seed=5))
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert abs(float((m.tip_mm - tip) @ along)) < 0.3
+    assert abs(float((m.root_mm - root) @ along)) < 0.3
+
+
 def _benchmark_like_clutter(*specks: Sphere) -> Clutter:
     return body_clutter(half_width_mm=85.0, half_height_mm=65.0, fat_mm=10.0, specks=specks)
 
