@@ -159,6 +159,10 @@ END_LEVEL = 0.8
 #: a node of the longitudinal profile centred further than this many pixels off the needle's
 #: path in the image plane is not the needle's (:func:`_off_axis_nodes`)
 ON_AXIS_MAX = 1.0
+#: a needle whose section centroids bow at least this far (mm) from a straight line in the image
+#: plane, by at least BOW_WARN_SIGMAS of their own standard error, is warned of as bent
+BOW_WARN_MM = 0.5
+BOW_WARN_SIGMAS = 4.0
 #: the slice-profile model of a needle's depth in gapped thick stacks (_gapped_slice_planes,
 #: _profile_line): when it applies, and what it assumes
 SSP_MODEL = True
@@ -247,6 +251,11 @@ class NeedleMeasurement:
     #: is at stake and was not fitted (the "may be off by up to" warning; not in
     #: direction_se_deg), in degrees, else None
     direction_bias_bound_deg: float | None = None
+    #: how far the needle bows from a straight line in the image plane over its length (mm, the
+    #: sagitta of a parabola through its section centroids; :func:`_in_plane_bow`), and that
+    #: value's standard error
+    bow_mm: float | None = None
+    bow_se_mm: float | None = None
 
     @property
     def n_needle_slices(self) -> int:
@@ -939,6 +948,9 @@ class _AxisFit:
     weight_cap: float | None = None
     #: the across-slice line came from the slice-profile model (:func:`_profile_line`)
     profile_modelled: bool = False
+    #: the in-plane bow of the section centroids and its standard error (:func:`_in_plane_bow`)
+    bow_mm: float | None = None
+    bow_se_mm: float | None = None
 
 
 def _planar_background(
@@ -1172,6 +1184,7 @@ def _refine_axis(
     # the last completed iteration's tube voxels and weights: the ends and the weights are taken
     # from them once, after the loop (each iteration's would be overwritten by the next)
     last: tuple[NDArray[np.intp], FloatArray] | None = None
+    sections: tuple[FloatArray, FloatArray, FloatArray] | None = None
     phase_fitted = False
     profile_modelled = False
     weight_cap: float | None = None
@@ -1325,6 +1338,7 @@ def _refine_axis(
         cov = var_u * xtwx_inv[0, 0] * np.outer(e1, e1) + var_v * xtwx_inv[0, 0] * np.outer(e2, e2)
         dir_se = float(np.sqrt((var_u + var_v) * xtwx_inv[1, 1] / 2.0))
         last = (in_tube, w_t)
+        sections = (tc, vc, ww)
         shift = float(np.linalg.norm(new_point - fit_point)) + float(
             np.linalg.norm(new_dir - fit_dir)
         )
@@ -1348,6 +1362,7 @@ def _refine_axis(
         t_range = _needle_span(cand_points_mm, fit_point, fit_dir)
         plateau = float(np.median(profile[profile > 0])) if np.any(profile > 0) else 0.0
         t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range, off_axis)
+    bow = _in_plane_bow(*sections) if sections is not None else None
     # the ends are along the final axis, from its point (t = 0 there)
     return _AxisFit(
         fit_point,
@@ -1360,7 +1375,40 @@ def _refine_axis(
         phase_fitted,
         weight_cap,
         profile_modelled,
+        None if bow is None else bow[0],
+        None if bow is None else bow[1],
     )
+
+
+def _in_plane_bow(t: FloatArray, v: FloatArray, w: FloatArray) -> tuple[float, float] | None:
+    """How far a needle bows from a straight line in the image plane: the sagitta
+    ``|c| (L/2)^2`` of the parabola ``v = a + b t + c t^2`` fitted (robustly, weights ``w``) to
+    its sections' in-plane centroids ``v`` at ``t`` along the axis over their extent ``L``, and
+    its standard error from their scatter about it; None with fewer than 6 sections.
+
+    The fitted axis is a straight line: a bent needle's ends lie off it across the needle (by
+    about two thirds of the bow), and its direction is the chord's, so eq. 24 checks that.
+    Across the slices the centroids carry the slice-phase bias, so only the image plane is
+    looked at.
+    """
+    if len(t) < 6:
+        return None
+    span = float(t.max() - t.min())
+    if span <= 0:
+        return None
+    x = (t - 0.5 * (t.max() + t.min())) / (0.5 * span)  # -1..1 over the sections
+    design = np.stack([np.ones_like(x), x, x * x], axis=1)
+    coef = _robust_line(design, v, w)
+    res = v - design @ coef
+    wn = w / w.mean()
+    dof = max(1, len(t) - 3)
+    var = float(np.sum(wn * res**2) / dof)
+    try:
+        cov = var * np.linalg.inv((design * wn[:, None]).T @ design)
+    except np.linalg.LinAlgError:
+        return None
+    # with x in -1..1 the parabola's sagitta over the span is |c|
+    return abs(float(coef[2])), float(np.sqrt(max(cov[2, 2], 0.0)))
 
 
 def _seen_along(
@@ -2115,6 +2163,18 @@ def measure_needle(
             f"{rise:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "
             "the slices' sampling bias from its tilt (not included in direction_se_deg)"
         )
+    if (
+        fit.bow_mm is not None
+        and fit.bow_se_mm is not None
+        and fit.bow_mm >= BOW_WARN_MM
+        and fit.bow_mm > BOW_WARN_SIGMAS * fit.bow_se_mm
+    ):
+        warnings.append(
+            f"the needle is bent: it bows {fit.bow_mm:.1f} mm from a straight line in the image "
+            "plane; its axis is the straight line through it, with the ends up to about "
+            f"{2.0 * fit.bow_mm / 3.0:.1f} mm off it across the needle, and eq. 24 checks that "
+            "line's direction"
+        )
     signals: tuple[SliceSignal, ...] = ()
     if planes is not None and rise < TILT_MAX_RISE * volume.slice_spacing_mm:
         signals = needle_slice_signals(volume, box, fit, clip_top)
@@ -2143,4 +2203,6 @@ def measure_needle(
         slice_grid_z_mm=grid,
         slice_signals=signals,
         direction_bias_bound_deg=bound,
+        bow_mm=fit.bow_mm,
+        bow_se_mm=fit.bow_se_mm,
     )

@@ -176,6 +176,8 @@ def scan_record(s: ScanResult, angle_tolerance_deg: float) -> dict[str, Any]:
         "direction": m.direction if m else None,
         "direction_se_deg": m.direction_se_deg if m else None,
         "direction_bias_bound_deg": m.direction_bias_bound_deg if m else None,
+        "bow_mm": m.bow_mm if m else None,
+        "bow_se_mm": m.bow_se_mm if m else None,
         "tip_decided_by": m.tip_decided_by if m else None,
         "threshold_hu": m.threshold_hu if m else None,
         "ideal_direction": s.ideal_direction,

@@ -415,11 +415,12 @@ def test_a_streak_ridge_beyond_a_tip_on_the_skin_does_not_lengthen_the_needle() 
     assert abs(float((m.root_mm - needle.root) @ needle.direction)) < 0.5
 
 
-def test_a_bent_needle_keeps_its_ends() -> None:
+def test_a_bent_needle_keeps_its_ends_and_says_it_is_bent() -> None:
     """A needle bowed by 2 mm in the image plane (ten straight pieces on a parabola through its
     root and tip; needles bend in tissue): the straight axis lies off its ends by about a
     millimetre, and the ends are still placed along it within 0.3 mm of the truth (judging the
-    sections beyond the tip by their distance from the straight axis cut them 5-10 mm short)."""
+    sections beyond the tip by their distance from the straight axis cut them 5-10 mm short).
+    Its bow is measured and warned of."""
     plan = offset_sweep_plan(
         -10.08, rows=256, cols=256, pixel_mm=1.0, thickness_mm=2.5, spacing_mm=2.5, n_slices=10,
         seed=3,
@@ -438,6 +439,18 @@ def test_a_bent_needle_keeps_its_ends() -> None:
     m = measure_needle(vol, ideal_direction=DOWN)
     assert abs(float((m.tip_mm - tip) @ along)) < 0.3
     assert abs(float((m.root_mm - root) @ along)) < 0.3
+    # and it says it is bent, by how much (the parabola's sagitta: 2 mm)
+    assert m.bow_mm is not None and m.bow_se_mm is not None
+    assert abs(m.bow_mm - 2.0) < 0.3 and m.bow_se_mm < 0.1
+    (bent,) = [w for w in m.warnings if "the needle is bent" in w]
+    assert f"bows {m.bow_mm:.1f} mm" in bent
+    # the straight needle of the same scan is not
+    m = measure_needle(
+        render_volume(scan.geometry, straight, plan.clutter, RenderOptions(noise_hu=20.0, seed=5)),
+        ideal_direction=DOWN,
+    )
+    assert m.bow_mm is not None and m.bow_mm < 0.2
+    assert not any("bent" in w for w in m.warnings)
 
 
 def _benchmark_like_clutter(*specks: Sphere) -> Clutter:
