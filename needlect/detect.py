@@ -1355,7 +1355,7 @@ def _refine_axis(
         seen = _seen_along(rel, w_t, fit_dir, normal, pix, thickness)
         t_seen = rel @ seen
         centres, profile = _end_profile(t_seen, w_t, section)
-        # what lies off the axis is not the needle (see :func:`_off_axis_nodes`)
+        # what lies off the needle's path is not the needle (see :func:`_off_axis_nodes`)
         _, e2_end = _perp_basis(fit_dir, normal)
         _, moment = _end_profile(t_seen, w_t * (rel @ e2_end), section)
         off_axis = _off_axis_nodes(profile, moment, pix)
