@@ -415,6 +415,34 @@ def test_a_streak_ridge_beyond_a_tip_on_the_skin_does_not_lengthen_the_needle() 
     assert abs(float((m.root_mm - needle.root) @ needle.direction)) < 0.5
 
 
+def test_off_axis_nodes_follow_the_needles_path() -> None:
+    """Hand-made profiles (1 mm pixels): a node whose centroid jumps 1.7 mm off the path of the
+    nodes before it is off, wherever the path is; a path that drifts by 0.3 mm a node (a bent
+    needle, 6 mm off the axis at its ends) is not; weak nodes never move the path."""
+    from needlect.detect import _off_axis_nodes
+
+    n = 21
+    profile = np.full(n, 100.0)
+    offset = np.zeros(n)
+    offset[18:] = -1.7  # a ridge beside the axis beyond one end
+    off = _off_axis_nodes(profile, profile * offset, 1.0)
+    assert off.tolist() == [False] * 18 + [True] * 3
+    drift = 0.3 * (np.arange(n) - 10.0)  # bent: up to 3 mm each side of the straight axis
+    assert not _off_axis_nodes(profile, profile * drift, 1.0).any()
+    drift[18:] += 1.7  # the same ridge on the bent needle
+    assert _off_axis_nodes(profile, profile * drift, 1.0).tolist() == [False] * 18 + [True] * 3
+    weak = profile.copy()
+    weak[5] = 10.0  # a weak node 3 mm off: flagged itself, but the path goes on from the others
+    offset = np.zeros(n)
+    offset[5] = 3.0
+    assert np.flatnonzero(_off_axis_nodes(weak, weak * offset, 1.0)).tolist() == [5]
+    # a coarser pixel widens the limit to a pixel
+    offset = np.zeros(n)
+    offset[20] = 1.5
+    assert not _off_axis_nodes(profile, profile * offset, 2.0).any()
+    assert _off_axis_nodes(profile, profile * offset, 1.0)[20]
+
+
 def test_a_bent_needle_keeps_its_ends_and_says_it_is_bent() -> None:
     """A needle bowed by 2 mm in the image plane (ten straight pieces on a parabola through its
     root and tip; needles bend in tissue): the straight axis lies off its ends by about a
