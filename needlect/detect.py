@@ -163,6 +163,11 @@ ON_AXIS_MAX = 1.0
 #: plane, by at least BOW_WARN_SIGMAS of their own standard error, is warned of as bent
 BOW_WARN_MM = 0.5
 BOW_WARN_SIGMAS = 4.0
+#: a needle along the slices of a stack that is not gapped, whose next strongest slice holds
+#: less than this fraction of its strongest slice's signal, is in that slice alone: its depth
+#: within the slice is not measured (a flat-topped slice profile; a Gaussian or triangular one
+#: leaves at least 2-3 % in the next slice for an 18 G needle at a 5 mm slice's centre)
+FLAT_PROFILE_MAX_SECOND_SLICE = 0.01
 #: the slice-profile model of a needle's depth in gapped thick stacks (_gapped_slice_planes,
 #: _profile_line): when it applies, and what it assumes
 SSP_MODEL = True
@@ -1535,6 +1540,17 @@ def _seen_in_one_slice(box: _Box, weights: FloatArray) -> bool:
     return _in_one_slice(np.asarray(per_slice, dtype=np.float64))
 
 
+def _second_slice_fraction(box: _Box, weights: FloatArray) -> float:
+    """The needle's signal in its next strongest slice as a fraction of its strongest slice's
+    (0 when it shows in one slice only).  The sums are signed, so the tube's noise averages out
+    instead of adding up."""
+    k = box.voxels[:, 0] - int(box.voxels[:, 0].min())
+    ranked = np.sort(np.bincount(k, weights=weights))[::-1]
+    if ranked.size < 2 or ranked[0] <= 0:
+        return 0.0
+    return float(max(float(ranked[1]), 0.0) / float(ranked[0]))
+
+
 def _gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
     """The slice planes' positions along the normal when the needle's depth across the slices
     is to be fitted through a model of the slice profile (:func:`_profile_line`), else None.
@@ -2162,6 +2178,20 @@ def measure_needle(
             f"the direction across the slices may be off by up to {bound:.2f}°: the needle rises "
             f"{rise:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "
             "the slices' sampling bias from its tilt (not included in direction_se_deg)"
+        )
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm)
+    if (
+        planes is None
+        and rise < TILT_MAX_RISE * volume.slice_spacing_mm
+        and volume.slice_spacing_mm <= thickness * (1.0 + 1e-6)
+        and (second := _second_slice_fraction(box, fit.weights)) < FLAT_PROFILE_MAX_SECOND_SLICE
+    ):
+        warnings.append(
+            f"the needle's signal is all in slice {slice_index} (the next holds "
+            f"{100.0 * second:.1f} % of it): its depth within that {thickness:.1f} mm slice is "
+            f"not measured, so z_ct_mm may be off by up to {0.5 * thickness:.1f} mm (a "
+            "flat-topped slice profile, as of an axial step-and-shoot scan, has no tails to "
+            "place it by; reconstruct with overlapping slices)"
         )
     if (
         fit.bow_mm is not None

@@ -415,6 +415,27 @@ def test_a_streak_ridge_beyond_a_tip_on_the_skin_does_not_lengthen_the_needle() 
     assert abs(float((m.root_mm - needle.root) @ needle.direction)) < 0.5
 
 
+@pytest.mark.parametrize("ssp", ["rect", "gaussian", "triangle"])
+def test_a_needle_inside_one_flat_topped_slice_says_its_depth_is_unknown(ssp: str) -> None:
+    """A needle 1.3 mm from the centre of a 5 mm slice: with a rectangular slice profile all of
+    its signal is in that slice, z_ct_mm is the slice's centre (1.3 mm off) whatever the
+    needle's depth, and the scan says so; with a Gaussian or a triangular profile the next
+    slice holds enough to place it, and it does not warn."""
+    geo = geometry(5.0, -20.0, n=9)
+    z_needle = 1.3  # slice centres at -20, -15, ..., 0, 5: 1.3 mm from the one at 0
+    needle = Needle.from_gauge((0.0, -15.0, z_needle), (0.0, -75.0, z_needle), 18)
+    vol = render_volume(geo, needle, CLUTTER, RenderOptions(ssp=ssp, noise_hu=20.0, seed=4))
+    m = measure_needle(vol, ideal_direction=DOWN)
+    flat = [w for w in m.warnings if "signal is all in slice" in w]
+    if ssp == "rect":
+        assert abs(m.z_ct_mm - 0.0) < 0.1  # the slice's centre, not the needle's depth
+        (warning,) = flat
+        assert "may be off by up to 2.5 mm" in warning
+    else:  # placed by the next slice (to within its slice-phase bias, which the sweep fits)
+        assert abs(m.z_ct_mm - z_needle) < 0.4
+        assert not flat
+
+
 def test_off_axis_nodes_follow_the_needles_path() -> None:
     """Hand-made profiles (1 mm pixels): a node whose centroid jumps 1.7 mm off the path of the
     nodes before it is off, wherever the path is; a path that drifts by 0.3 mm a node (a bent
