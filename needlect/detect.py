@@ -1504,8 +1504,7 @@ def _off_axis_nodes(profile: FloatArray, moment: FloatArray, pixel_mm: float) ->
     needle bowed by 2 mm were cut 5-10 mm short).
     """
     limit = max(ON_AXIS_MAX * pixel_mm, NEEDLE_WIDTH_MM)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        offset = np.where(profile > 0, moment / np.where(profile > 0, profile, 1.0), 0.0)
+    offset = np.where(profile > 0, moment / np.where(profile > 0, profile, 1.0), 0.0)
     positive = profile[profile > 0]
     off = np.zeros(len(profile), dtype=bool)
     if positive.size == 0:
@@ -2179,7 +2178,6 @@ def measure_needle(
             f"{rise:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "
             "the slices' sampling bias from its tilt (not included in direction_se_deg)"
         )
-    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm)
     if (
         planes is None
         and rise < TILT_MAX_RISE * volume.slice_spacing_mm

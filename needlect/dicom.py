@@ -1178,14 +1178,10 @@ def _mask_bits(raw: NDArray[Any], h: SliceHeader) -> NDArray[Any]:
 #: panic itself is caught in :func:`load_series`).
 _SAFE_DECODERS = ("pydicom", "pyjpegls", "pylibjpeg", "needlect-imagecodecs", "pillow")
 
-_jpeg_plugin_added = False
 
-
+@functools.cache
 def _add_jpeg_plugin() -> None:
     """Register :mod:`needlect.jpeg_decoder` with pydicom's decoders for its syntaxes (once)."""
-    global _jpeg_plugin_added
-    if _jpeg_plugin_added:
-        return
     from pydicom.pixels import get_decoder
 
     from needlect import jpeg_decoder
@@ -1195,7 +1191,6 @@ def _add_jpeg_plugin() -> None:
             get_decoder(ts).add_plugin(
                 jpeg_decoder.PLUGIN, ("needlect.jpeg_decoder", "_decode_frame")
             )
-    _jpeg_plugin_added = True
 
 
 def _decoding_plugin(transfer_syntax: str) -> str:

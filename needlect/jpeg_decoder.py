@@ -52,4 +52,4 @@ def _decode_frame(src: bytes, runner: Any) -> bytes:
     runner.set_option("bits_allocated", 8 if arr.dtype.itemsize == 1 else 16)
     if arr.ndim == 3:  # colour: the samples of a pixel are interleaved
         runner.set_option("planar_configuration", 0)
-    return bytes(arr.astype(arr.dtype.newbyteorder("<"), copy=False).tobytes())
+    return arr.astype(arr.dtype.newbyteorder("<"), copy=False).tobytes()

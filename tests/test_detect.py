@@ -17,7 +17,7 @@ from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
-from needlect.synth.study import offset_sweep_plan
+from needlect.synth.study import ScanPlan, offset_sweep_plan
 from needlect.volume import CTVolume
 
 CLUTTER = body_clutter(half_width_mm=70.0, half_height_mm=55.0, fat_mm=8.0)
@@ -402,14 +402,7 @@ def test_a_streak_ridge_beyond_a_tip_on_the_skin_does_not_lengthen_the_needle() 
     axis beyond it with a ridge of fat beside it that the top-hat keeps whole (as much signal
     as the needle's, centred 1.7 pixels off the axis).  The tip is within 0.5 mm of the truth
     (3.8 mm beyond it when sections off the axis counted as needle)."""
-    plan = offset_sweep_plan(
-        -15.0, rows=256, cols=256, pixel_mm=1.0, thickness_mm=5.0, spacing_mm=5.0, n_slices=8,
-        seed=78,
-    )  # fmt: skip
-    scan = plan.scans[1]
-    needle = scan.needles[0]
-    opts = RenderOptions(noise_hu=20.0, streaks=True, seed=7801)
-    vol = render_volume(scan.geometry, needle, plan.clutter, opts)
+    vol, needle = _accuracy_sweep_scan(-15.0, 5.0, "gaussian", 20.0, 78, 1, streaks=True)
     m = measure_needle(vol, ideal_direction=DOWN)
     assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
     assert abs(float((m.root_mm - needle.root) @ needle.direction)) < 0.5
@@ -470,10 +463,7 @@ def test_a_bent_needle_keeps_its_ends_and_says_it_is_bent() -> None:
     millimetre, and the ends are still placed along it within 0.3 mm of the truth (judging the
     sections beyond the tip by their distance from the straight axis cut them 5-10 mm short).
     Its bow is measured and warned of."""
-    plan = offset_sweep_plan(
-        -10.08, rows=256, cols=256, pixel_mm=1.0, thickness_mm=2.5, spacing_mm=2.5, n_slices=10,
-        seed=3,
-    )  # fmt: skip
+    plan = _accuracy_sweep_plan(-10.08, 2.5, seed=3)
     scan = plan.scans[5]
     straight = scan.needles[0]
     root, tip = np.array(straight.root), np.array(straight.tip)
@@ -882,15 +872,13 @@ def test_a_needle_rising_through_part_of_a_spacing_says_its_tilt_may_be_off() ->
     assert not any("may be off" in w for w in measure_needle(level, ideal_direction=DOWN).warnings)
 
 
-def _accuracy_sweep_scan(
-    theta: float, thickness: float, ssp: str, noise: float, seed: int, scan: int, tilt: float = 0.0
-) -> tuple[CTVolume, Needle]:
-    """One scan of an offset sweep as benchmarks/accuracy.py (and tips.py) render it: 256 x 256
-    at 1 mm, contiguous slices, a tilted stack 60 mm deep."""
+def _accuracy_sweep_plan(theta: float, thickness: float, seed: int, tilt: float = 0.0) -> ScanPlan:
+    """An offset sweep as benchmarks/accuracy.py (and tips.py) plan it: 256 x 256 at 1 mm,
+    contiguous slices, a tilted stack 60 mm deep."""
     n_slices = max(8, math.ceil(24.0 / thickness))
     if tilt:
         n_slices = max(n_slices, math.ceil(60.0 / thickness))
-    plan = offset_sweep_plan(
+    return offset_sweep_plan(
         theta,
         rows=256,
         cols=256,
@@ -901,8 +889,27 @@ def _accuracy_sweep_scan(
         tilt_deg=tilt,
         seed=seed,
     )
+
+
+def _accuracy_sweep_scan(
+    theta: float,
+    thickness: float,
+    ssp: str,
+    noise: float,
+    seed: int,
+    scan: int,
+    tilt: float = 0.0,
+    streaks: bool = False,
+) -> tuple[CTVolume, Needle]:
+    """One scan of :func:`_accuracy_sweep_plan` rendered as benchmarks/accuracy.py does."""
+    plan = _accuracy_sweep_plan(theta, thickness, seed, tilt)
     needle = plan.scans[scan].needles[0]
-    opts = RenderOptions(ssp=ssp, noise_hu=noise, seed=seed * 100 + scan)  # type: ignore[arg-type]
+    opts = RenderOptions(
+        ssp=ssp,  # type: ignore[arg-type]
+        noise_hu=noise,
+        streaks=streaks,
+        seed=seed * 100 + scan,
+    )
     return render_volume(plan.scans[scan].geometry, needle, plan.clutter, opts), needle
 
 

@@ -214,11 +214,11 @@ def test_jpeg_extended_and_lossless_through_imagecodecs(name: str) -> None:
 @pytest.mark.parametrize("name", ["JPEG-LL.dcm", "JPGLosslessP14SV1_1s_1f_8b.dcm"])
 def test_jpeg_lossless_equals_gdcm(name: str) -> None:
     """The whole image, decoded by imagecodecs' libjpeg-turbo and by GDCM, is the same."""
-    from needlect.dicom import _decoding_plugin
+    from needlect.dicom import _add_jpeg_plugin
     from needlect.jpeg_decoder import PLUGIN
 
+    _add_jpeg_plugin()
     ds = dcmread(_testfile(name))
-    _decoding_plugin(ds.file_meta.TransferSyntaxUID)  # registers the plugin
     ds.pixel_array_options(decoding_plugin=PLUGIN)
     ours = ds.pixel_array.copy()
     ref = dcmread(_testfile(name))

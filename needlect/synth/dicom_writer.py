@@ -403,11 +403,10 @@ def _check_encoder(ts: UID) -> None:
     from pydicom.pixels import get_encoder
 
     if ts in _IMAGECODECS_SYNTAXES:
-        try:
-            import imagecodecs
-        except ImportError as exc:
-            raise InvalidInputError(f"writing transfer syntax {ts} needs imagecodecs") from exc
-        if not (imagecodecs.JPEG8.available and imagecodecs.JPEG8.all_precisions):
+        from needlect.jpeg_decoder import is_available
+
+        # the library that reads them writes them
+        if not is_available(ts):
             raise InvalidInputError(
                 f"writing transfer syntax {ts} needs imagecodecs with a libjpeg-turbo for "
                 "12- and 16-bit samples (3.x)"
