@@ -416,6 +416,8 @@ def render_snapshot(
         }
         # the viewer complains (harmlessly) without one, e.g. in a container
         env.setdefault("XDG_RUNTIME_DIR", str(tmp))
+        # it makes a scratch folder (rerun-data-PID-*) in the temp dir and leaves it behind
+        env["TMPDIR"] = str(tmp)
         log = tmp / "viewer.log"
         with log.open("wb") as log_fh:
             try:

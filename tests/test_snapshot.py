@@ -212,16 +212,21 @@ def test_one_view_and_another_time(demo_rrd: Path, tmp_path: Path) -> None:
 @needs_renderer
 def test_cli_writes_png_and_exits_0(demo_rrd: Path, tmp_path: Path) -> None:
     out = tmp_path / "sub" / "demo.png"
+    scratch = tmp_path / "tmpdir"
+    scratch.mkdir()
     proc = subprocess.run(
         [*_CLI, "snapshot", str(demo_rrd), str(out), "--width", "800", "--height", "500"],
         capture_output=True,
         text=True,
         timeout=300,
+        env={**os.environ, "TMPDIR": str(scratch)},
     )
     assert proc.returncode == 0, proc.stderr
     assert f"wrote {out} (800x500 px)" in proc.stdout
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(out.parent.glob(".*.tmp"))  # atomic write left no temporary file
+    # the viewer's own scratch folder (rerun-data-PID-*) went with needlect's temporary one
+    assert not list(scratch.iterdir())
 
 
 @needs_renderer
