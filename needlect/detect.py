@@ -1512,16 +1512,25 @@ def _off_axis_nodes(profile: FloatArray, moment: FloatArray, pixel_mm: float) ->
     strong = profile >= 0.5 * float(np.median(positive))
     carrying = np.flatnonzero(strong)
     middle = int(carrying[len(carrying) // 2])
+    # plain Python floats: a node at a time, numpy's per-call cost would be most of the time
+    offsets, signal, is_strong = offset.tolist(), profile.tolist(), strong.tolist()
     for step in (1, -1):
-        recent = [float(offset[middle])]
+        recent = [offsets[middle]]
         k = middle + step
-        while 0 <= k < len(profile):
-            if profile[k] > 0 and abs(offset[k] - float(np.median(recent[-3:]))) > limit:
+        while 0 <= k < len(signal):
+            if signal[k] > 0 and abs(offsets[k] - _median_of_few(recent[-3:])) > limit:
                 off[k] = True
-            elif strong[k]:
-                recent.append(float(offset[k]))
+            elif is_strong[k]:
+                recent.append(offsets[k])
             k += step
     return off
+
+
+def _median_of_few(values: list[float]) -> float:
+    """The median of one to three numbers, as ``np.median`` gives it (two: their mean)."""
+    ordered = sorted(values)
+    n = len(ordered)
+    return ordered[n // 2] if n % 2 else (ordered[n // 2 - 1] + ordered[n // 2]) / 2.0
 
 
 def _in_one_slice(per_slice: FloatArray) -> bool:

@@ -457,6 +457,19 @@ def test_off_axis_nodes_follow_the_needles_path() -> None:
     assert _off_axis_nodes(profile, profile * offset, 1.0)[20]
 
 
+def test_median_of_few_is_numpys_median() -> None:
+    """The off-path rule's median of the last nodes, in plain Python, equals ``np.median`` (for
+    two numbers, their mean) on random values of every scale, ties included."""
+    from needlect.detect import _median_of_few
+
+    rng = np.random.default_rng(5)
+    for _ in range(3000):
+        values = (rng.normal(size=int(rng.integers(1, 4))) * 10 ** rng.uniform(-3, 3)).tolist()
+        assert _median_of_few(values) == float(np.median(values))
+    assert _median_of_few([2.0, 2.0, -1.0]) == 2.0
+    assert _median_of_few([3.0, 1.0]) == 2.0
+
+
 def test_a_bent_needle_keeps_its_ends_and_says_it_is_bent() -> None:
     """A needle bowed by 2 mm in the image plane (ten straight pieces on a parabola through its
     root and tip; needles bend in tissue): the straight axis lies off its ends by about a
