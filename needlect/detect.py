@@ -326,6 +326,19 @@ def _median_twice(values: NDArray[np.integer[Any]]) -> int:
     return a + b + 2 * lo
 
 
+def _median(values: NDArray[np.floating[Any]]) -> float:
+    """``np.median`` of a float array without NaNs: the same number, but for the few hundred
+    values the detector takes medians of (sections, nodes, residuals) by a sort, without
+    ``np.median``'s 20-40 us of overhead a call (larger arrays: ``np.median`` itself)."""
+    flat = np.ravel(values)
+    n = flat.size
+    if n == 0 or n > 1000:
+        return float(np.median(flat))
+    ordered = np.sort(flat)
+    half = n // 2
+    return float(ordered[half]) if n % 2 else float((ordered[half - 1] + ordered[half]) / 2.0)
+
+
 Region = tuple[slice, slice, slice]  # a block of a volume: (slices, rows, cols)
 
 
@@ -535,7 +548,7 @@ def _continues(a: Candidate, b: Candidate, off_limit: float, gap_limit: float) -
     off = np.linalg.norm(rel - np.outer(t, a.axis), axis=1)
     if 2 * int(np.count_nonzero(off <= off_limit)) < off.size:
         return False  # fewer than half within the limit: the median is beyond it
-    return float(np.median(off)) <= off_limit
+    return _median(off) <= off_limit
 
 
 #: How far the bounds of :func:`_first_continuation`, computed for many candidates at once, are
@@ -611,7 +624,7 @@ def complete_needle(
     saturated needle more faintly: a metal streak along its line, the edge of a rib or of the
     bed lit by a streak.  ``low`` must not be below ``bright``'s floor.
     """
-    typical = float(np.median(cand.excess))
+    typical = _median(cand.excess)
     low = max(low, 0.5 * typical)
     idx = bright.voxels_at_least(low)
     if len(idx) <= len(cand.voxels):
@@ -1241,7 +1254,7 @@ def _refine_axis(
         swu = np.bincount(bins_t, weights=w_t * u_t, minlength=n_bins)
         swv = np.bincount(bins_t, weights=w_t * v_t, minlength=n_bins)
         swt = np.bincount(bins_t, weights=w_t * t_t, minlength=n_bins)
-        plateau = float(np.median(sw[sw > 0])) if np.any(sw > 0) else 0.0
+        plateau = _median(sw[sw > 0]) if np.any(sw > 0) else 0.0
         ok = (sw > 0.25 * plateau) & (sw < OUTLIER_SECTION * plateau)
         # and the sections beyond the thresholded needle's ends: what passes there is not the
         # needle (a thin bright edge 7 mm beyond a sweep's tip, with the signal of a section and
@@ -1365,7 +1378,7 @@ def _refine_axis(
         _, moment = _end_profile(t_seen, w_t * (rel @ e2_end), section)
         off_axis = _off_axis_nodes(profile, moment, pix)
         t_range = _needle_span(cand_points_mm, fit_point, fit_dir)
-        plateau = float(np.median(profile[profile > 0])) if np.any(profile > 0) else 0.0
+        plateau = _median(profile[profile > 0]) if np.any(profile > 0) else 0.0
         t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range, off_axis)
     bow = _in_plane_bow(*sections) if sections is not None else None
     # the ends are along the final axis, from its point (t = 0 there)
@@ -1509,7 +1522,7 @@ def _off_axis_nodes(profile: FloatArray, moment: FloatArray, pixel_mm: float) ->
     off = np.zeros(len(profile), dtype=bool)
     if positive.size == 0:
         return off
-    strong = profile >= 0.5 * float(np.median(positive))
+    strong = profile >= 0.5 * _median(positive)
     carrying = np.flatnonzero(strong)
     middle = int(carrying[len(carrying) // 2])
     # plain Python floats: a node at a time, numpy's per-call cost would be most of the time
@@ -1831,7 +1844,7 @@ def _robust_line(design: FloatArray, y: FloatArray, w: FloatArray, k: float = 2.
     coef = _wls(design, y, w)
     for _ in range(4):
         r = (y - design @ coef) * np.sqrt(w / w.mean())
-        scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        scale = 1.4826 * _median(np.abs(r - _median(r)))
         if scale <= 0:
             break
         a = np.abs(r) / (k * scale)
@@ -1865,7 +1878,7 @@ def _half_max_ends(
     # longest run of sections above half, bridging short dips (where the needle crosses the
     # skin or another edge, the local background is uncertain for a few sections)
     idx = np.flatnonzero(above)
-    step = float(np.median(np.diff(centres))) if centres.size > 1 else 1.0
+    step = _median(np.diff(centres)) if centres.size > 1 else 1.0
     bridge = max(2, int(np.ceil(MAX_DIP_MM / max(step, 1e-6))))
     breaks = np.flatnonzero(np.diff(idx) > bridge)
     starts = np.concatenate([[0], breaks + 1])
@@ -1978,7 +1991,7 @@ def _end_surroundings_hu(volume: CTVolume, end: FloatArray, axis: FloatArray) ->
     sel = (dist >= 3.0) & (dist <= radius) & (off >= 3.0)
     if not sel.any():
         return float("nan")
-    return float(np.median(volume.hu[grid[sel, 0], grid[sel, 1], grid[sel, 2]]))
+    return _median(volume.hu[grid[sel, 0], grid[sel, 1], grid[sel, 2]])
 
 
 def _slice_rule(

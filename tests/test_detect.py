@@ -470,6 +470,20 @@ def test_median_of_few_is_numpys_median() -> None:
     assert _median_of_few([3.0, 1.0]) == 2.0
 
 
+def test_median_is_numpys_median() -> None:
+    """The detector's median (a sort for small arrays) equals ``np.median`` exactly, float64 and
+    float32, odd and even sizes, small and large arrays, ties included."""
+    from needlect.detect import _median
+
+    rng = np.random.default_rng(6)
+    for n in [1, 2, 3, 4, 5, 10, 11, 99, 100, 999, 1000, 1001, 1002, 5000]:
+        for dtype in (np.float64, np.float32):
+            values = (rng.normal(size=n) * 10 ** rng.uniform(-3, 4)).astype(dtype)
+            assert _median(values) == float(np.median(values)), (n, dtype)
+            ties = np.round(values[: max(1, n // 2)])  # many equal values
+            assert _median(ties) == float(np.median(ties)), (n, dtype)
+
+
 def test_a_bent_needle_keeps_its_ends_and_says_it_is_bent() -> None:
     """A needle bowed by 2 mm in the image plane (ten straight pieces on a parabola through its
     root and tip; needles bend in tissue): the straight axis lies off its ends by about a
