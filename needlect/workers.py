@@ -19,11 +19,11 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
-from concurrent.futures import Executor, ProcessPoolExecutor
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from needlect.errors import WorkerError
 
@@ -82,7 +82,7 @@ def study_pool(workers: int) -> Iterator[Executor | None]:
         return
     _import_worker_modules()
     with _no_opencv_threads():
-        pool = ProcessPoolExecutor(
+        pool = _StudyPool(
             max_workers=workers,
             mp_context=multiprocessing.get_context("fork"),
             initializer=_init_worker,
@@ -98,7 +98,31 @@ def study_pool(workers: int) -> Iterator[Executor | None]:
             ) from exc
         finally:
             # the results are in (or an error is on its way up): do not wait for queued work
-            pool.shutdown(wait=True, cancel_futures=True)
+            pool.cancel_queued()
+            pool.shutdown(wait=True)
+
+
+class _StudyPool(ProcessPoolExecutor):
+    """A process pool that cancels its queued work itself before it shuts down.
+
+    ``shutdown(cancel_futures=True)`` would do that, but on Python 3.11 it hangs for ever after
+    a job failed to pickle (CPython issue 116685): a needlect bug that put something unpicklable
+    into a job would freeze the command instead of ending it with the error."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._submitted: list[Future[Any]] = []
+
+    def submit(self, fn: Callable[..., T], /, *args: Any, **kwargs: Any) -> Future[T]:
+        future = super().submit(fn, *args, **kwargs)
+        self._submitted.append(future)
+        return future
+
+    def cancel_queued(self) -> None:
+        """Cancel every job not yet started (the ones already handed to a worker run out)."""
+        for future in self._submitted:
+            future.cancel()
+        self._submitted.clear()
 
 
 @contextmanager

@@ -108,6 +108,32 @@ def test_macos_measures_in_one_process(monkeypatch: pytest.MonkeyPatch) -> None:
         assert pool is None
 
 
+_UNPICKLABLE_JOB = """
+import pickle
+from needlect import workers
+with workers.study_pool(2) as pool:
+    assert pool is not None
+    futures = [pool.submit(lambda: 1) for _ in range(11)]  # a lambda does not pickle
+    try:
+        futures[0].result()
+    except pickle.PicklingError:
+        print("raised")
+        raise
+"""
+
+
+def test_a_job_that_does_not_pickle_fails_instead_of_hanging() -> None:
+    """A job that cannot be sent to a worker ends the pool with its error.  Python 3.11's
+    ``shutdown(cancel_futures=True)``, which the pool used, hung there for ever in 8 runs of 12
+    (a race), so three runs in a row catch it nearly always."""
+    for _ in range(3):
+        proc = subprocess.run(
+            [sys.executable, "-c", _UNPICKLABLE_JOB], capture_output=True, text=True, timeout=30
+        )
+        assert proc.stdout.strip() == "raised"
+        assert proc.returncode == 1 and "PicklingError" in proc.stderr
+
+
 _REALLOCATE = """
 import resource, sys, numpy as np
 from needlect.workers import reuse_freed_memory
