@@ -29,10 +29,16 @@ Rendering happens in memory (no DICOM round trip, which only adds HU quantisatio
 
     .venv/bin/python benchmarks/accuracy.py            # the full matrix (a few minutes)
     .venv/bin/python benchmarks/accuracy.py --quick    # a handful of rows
-    .venv/bin/python benchmarks/accuracy.py --gapped   # the gapped thick stacks (about 70 s)
+    .venv/bin/python benchmarks/accuracy.py --gapped   # the gapped thick stacks (45-70 s)
 """
 
 from __future__ import annotations
+
+from needlect.workers import one_blas_thread
+
+# as the needlect command does (cli.run), before anything loads numpy: a BLAS thread per
+# core would spin on the other core for nothing (needlect's linear algebra is tiny)
+one_blas_thread()
 
 import argparse
 import math

@@ -12,6 +12,12 @@ the true tip (median, 90th percentile, worst).
 
 from __future__ import annotations
 
+from needlect.workers import one_blas_thread
+
+# as the needlect command does (cli.run), before anything loads numpy: a BLAS thread per
+# core would spin on the other core for nothing (needlect's linear algebra is tiny)
+one_blas_thread()
+
 import sys
 import time
 
