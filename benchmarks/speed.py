@@ -52,10 +52,14 @@ for p in sorted(Path(sys.argv[1]).rglob("*")):
 print(time.perf_counter() - t0, n)
 """
 
-# Runs one command and reports its wall time, the peak RSS of its process tree's largest member
-# (ru_maxrss of the waited-for children, KiB on Linux) and the peak of the tree's summed PSS
-# (proportional set size: shared pages split between the processes sharing them, so forked
-# workers are not counted twice), sampled every 20 ms from /proc.
+# Runs one command and reports its wall time, its CPU seconds and the peak RSS of its process
+# tree's largest member (getrusage of the waited-for children: ru_maxrss, KiB on Linux); with
+# PSS=1 in the environment also the peak of the tree's summed PSS (proportional set size: shared
+# pages split between the processes sharing them, so forked workers are not counted twice),
+# sampled every 20 ms from /proc.  The sampler walks /proc and the tree's smaps on the cores the
+# command runs on (it slowed a two-worker calibration by 0.1-0.15 s, 8-12 %, and the naive
+# single-core loop hardly at all), so the timed runs go without it and the PSS comes from runs of
+# their own.
 RUNNER = """
 import json, os, resource, subprocess, sys, threading, time
 
@@ -94,10 +98,12 @@ def sample():
         peak[0] = max(peak[0], sum(pss_kib(q) for q in tree(p.pid)))
         time.sleep(0.02)
 th = threading.Thread(target=sample, daemon=True)
-th.start()
+if os.environ.get("PSS") == "1":
+    th.start()
 out, err = p.communicate()
 wall = time.perf_counter() - t0
-th.join()
+if th.is_alive():
+    th.join()
 ru = resource.getrusage(resource.RUSAGE_CHILDREN)
 print(json.dumps({"wall": wall, "rss_kib": ru.ru_maxrss, "pss_kib": peak[0],
                   "cpu": ru.ru_utime + ru.ru_stime, "rc": p.returncode, "out": out[-400:],
@@ -105,9 +111,13 @@ print(json.dumps({"wall": wall, "rss_kib": ru.ru_maxrss, "pss_kib": peak[0],
 """
 
 
-def run_measured(cmd: list[str]) -> dict[str, object]:
-    """Run ``cmd`` under the helper; returns wall s, peak RSS (KiB), exit code and output tails."""
-    out = subprocess.run([PY, "-c", RUNNER, *cmd], capture_output=True, text=True, check=True)
+def run_measured(cmd: list[str], *, pss: bool = False) -> dict[str, object]:
+    """Run ``cmd`` under the helper; returns wall s, CPU s, peak RSS (KiB), with ``pss`` the
+    tree's peak PSS (KiB; else 0), the exit code and the output tails."""
+    env = {**os.environ, "PSS": "1" if pss else "0"}
+    out = subprocess.run(
+        [PY, "-c", RUNNER, *cmd], capture_output=True, text=True, check=True, env=env
+    )
     result: dict[str, object] = json.loads(out.stdout)
     return result
 
@@ -154,6 +164,13 @@ def bench_calibrate(study: Path, out: Path, repeats: int) -> None:
             if r["rc"] not in (0, 3):
                 raise SystemExit(f"needlect calibrate failed: {r['err']}")
             runs[key].append(r)
+    # the memory: one more run of each with the PSS sampler (not timed)
+    commands = {
+        "naive": [PY, "-c", NAIVE, str(study)],
+        "cal": [*NEEDLECT, "calibrate", str(study), "--out", str(out / "cal")],
+        "cal1": [*NEEDLECT, "calibrate", str(study), "--out", str(out / "cal1"), "--jobs", "1"],
+    }
+    pss = {key: run_measured(cmd, pss=True)["pss_kib"] for key, cmd in commands.items()}
     naive = min(runs["naive"], key=lambda r: float(str(r["out"]).split()[0]))
     naive_loop_s, n_files = (float(x) for x in str(naive["out"]).split())
     cal = min(runs["cal"], key=lambda r: float(r["wall"]))  # type: ignore[arg-type]
@@ -168,10 +185,13 @@ def bench_calibrate(study: Path, out: Path, repeats: int) -> None:
             f"{float(naive['wall']) / naive_loop_s:.2f}",  # type: ignore[arg-type]
             f"{float(naive['cpu']):.2f}",  # type: ignore[arg-type]
             _mb(naive["rss_kib"]),
-            _mb(naive["pss_kib"]),
+            _mb(pss["naive"]),
         ],
     ]
-    for label, r in ((f"needlect calibrate ({cores} workers)", cal), ("  ... --jobs 1", cal1)):
+    for label, key, r in (
+        (f"needlect calibrate ({cores} workers)", "cal", cal),
+        ("  ... --jobs 1", "cal1", cal1),
+    ):
         wall = float(r["wall"])  # type: ignore[arg-type]
         rows.append(
             [
@@ -180,7 +200,7 @@ def bench_calibrate(study: Path, out: Path, repeats: int) -> None:
                 f"{wall / naive_loop_s:.2f}",
                 f"{float(r['cpu']):.2f}",  # type: ignore[arg-type]
                 _mb(r["rss_kib"]),
-                _mb(r["pss_kib"]),
+                _mb(pss[key]),
             ]
         )
     print(table(["what", "seconds", "ratio", "CPU s", "peak RSS MB", "peak PSS MB"], rows))
@@ -203,7 +223,8 @@ def bench_calibrate(study: Path, out: Path, repeats: int) -> None:
     print(
         f"\nfastest of {repeats} runs each; ratio = seconds / naive read loop, target <= 1.0 "
         "(goal 0.7); memory target <= 300 MB.\npeak RSS: the largest single process; peak PSS: "
-        "the whole process tree (workers included, shared pages split between them)"
+        "the whole process tree (workers included, shared pages split between them), from one "
+        "more run of each (its sampler would slow the timed runs)"
     )
 
 
