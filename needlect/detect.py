@@ -102,7 +102,7 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from needlect.errors import NeedleNotFoundError
 from needlect.tdist import f_sf
@@ -339,6 +339,18 @@ def _median(values: NDArray[np.floating[Any]]) -> float:
     return float(ordered[half]) if n % 2 else float((ordered[half - 1] + ordered[half]) / 2.0)
 
 
+def _column_min(a: NDArray[Any]) -> NDArray[Any]:
+    """``a.min(axis=0)`` of an ``(N, k)`` array, column by column: the same numbers, but numpy
+    reduces over the long axis of a narrow array ten times slower (1.8 ms against 0.13 ms for
+    64 000 voxel indices)."""
+    return np.array([a[:, j].min() for j in range(a.shape[1])], dtype=a.dtype)
+
+
+def _column_max(a: NDArray[Any]) -> NDArray[Any]:
+    """``a.max(axis=0)`` of an ``(N, k)`` array, column by column (see :func:`_column_min`)."""
+    return np.array([a[:, j].max() for j in range(a.shape[1])], dtype=a.dtype)
+
+
 Region = tuple[slice, slice, slice]  # a block of a volume: (slices, rows, cols)
 
 
@@ -451,7 +463,7 @@ def _make_candidate(
     rms2 = float(np.sqrt(np.mean((perp @ e2) ** 2)))
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     through = 0.5 * thickness + 0.85 * volume.slice_spacing_mm + 1.0
-    sin_n = float(np.linalg.norm(np.cross(axis, volume.slice_normal)))
+    sin_n = float(np.linalg.norm(_cross(axis, volume.slice_normal)))
     limit1 = IN_PLANE_RMS_MM + max(0.0, through - IN_PLANE_RMS_MM) * sin_n
     thin = rms1 <= limit1 and rms2 <= IN_PLANE_RMS_MM
     # A straight bright line running through the whole stack close to the slice normal, from the
@@ -593,7 +605,7 @@ def _tube_half_widths(volume: CTVolume, axis: FloatArray) -> tuple[float, float]
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     through = 0.5 * thickness + 0.85 * volume.slice_spacing_mm + 1.0
     a_in = IN_PLANE_HALF_WIDTH_MM + pix
-    sin_n = float(np.linalg.norm(np.cross(axis, volume.slice_normal)))
+    sin_n = float(np.linalg.norm(_cross(axis, volume.slice_normal)))
     return a_in + max(0.0, through - a_in) * sin_n, a_in
 
 
@@ -715,8 +727,8 @@ def find_candidates(
     if sel.size == 0:
         return []
     # label only the bounding box of the selected voxels (same components, a fraction of the work)
-    start = sel.min(axis=0)
-    size = sel.max(axis=0) - start + 1
+    start = _column_min(sel)
+    size = _column_max(sel) - start + 1
     mask = np.zeros(tuple(int(n) for n in size), dtype=bool)
     local = sel - start
     mask[local[:, 0], local[:, 1], local[:, 2]] = True
@@ -888,24 +900,36 @@ def _fmt(p: FloatArray) -> str:
 # --------------------------------------------------------------------------- axis refinement
 
 
+def _cross(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """``np.cross`` of two 3-vectors, the same numbers (the same products and differences) without
+    its general machinery, which takes 170 us a call."""
+    a0, a1, a2 = (float(x) for x in np.asarray(a, dtype=np.float64))
+    b0, b1, b2 = (float(x) for x in np.asarray(b, dtype=np.float64))
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def _perp_basis(axis: FloatArray, normal: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Unit e1 (the slice normal's part perpendicular to the axis) and e2 = axis x e1."""
     e1 = normal - (normal @ axis) * axis
     if float(np.linalg.norm(e1)) < 1e-6:  # axis along the normal
-        e1 = np.cross(axis, [1.0, 0.0, 0.0])
+        e1 = _cross(axis, [1.0, 0.0, 0.0])
         if float(np.linalg.norm(e1)) < 1e-6:
-            e1 = np.cross(axis, [0.0, 1.0, 0.0])
+            e1 = _cross(axis, [0.0, 1.0, 0.0])
     e1 = e1 / np.linalg.norm(e1)
-    e2 = np.cross(axis, e1)
+    e2 = _cross(axis, e1)
     return e1, e2
 
 
 @dataclass(frozen=True)
 class _Box:
+    """The block of voxels around the needle that the axis is fitted in, in raster order."""
+
     points_mm: FloatArray  # (M, 3)
     hu: FloatArray  # (M,)
     excess: FloatArray  # (M,) thin-structure excess
-    voxels: NDArray[np.int64]
+    voxels: NDArray[np.int64]  # (M, 3) (slice, row, col), from lo to hi
+    lo: NDArray[np.int64]  # (3,) the block's first voxel
+    hi: NDArray[np.int64]  # (3,) and its last (inclusive)
 
 
 def _block_around(
@@ -913,8 +937,8 @@ def _block_around(
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """The first and last (inclusive) voxel indices of the block holding the LPS box around
     ``points_mm`` widened by ``margin_mm`` (and a voxel more), clipped to the volume."""
-    lo_mm = points_mm.min(axis=0) - margin_mm
-    hi_mm = points_mm.max(axis=0) + margin_mm
+    lo_mm = _column_min(points_mm) - margin_mm
+    hi_mm = _column_max(points_mm) + margin_mm
     corners = np.array(
         [
             [x, y, z]
@@ -933,8 +957,8 @@ def _block_around(
 def _box(volume: CTVolume, excess: ExcessArray, cand: Candidate, margin_mm: float) -> _Box:
     lo, hi = _block_around(volume, cand.points_mm, margin_mm)
     # always include every candidate voxel
-    lo = np.minimum(lo, cand.voxels.min(axis=0))
-    hi = np.maximum(hi, cand.voxels.max(axis=0))
+    lo = np.minimum(lo, _column_min(cand.voxels))
+    hi = np.maximum(hi, _column_max(cand.voxels))
     grid = np.stack(
         np.meshgrid(
             np.arange(lo[0], hi[0] + 1),
@@ -948,7 +972,9 @@ def _box(volume: CTVolume, excess: ExcessArray, cand: Candidate, margin_mm: floa
     region = _region(lo, hi)
     hu = volume.hu[region].reshape(-1).astype(np.float64)
     ex = excess[region].reshape(-1).astype(np.float64)
-    return _Box(pts, hu, ex, grid.astype(np.int64))
+    return _Box(
+        pts, hu, ex, grid.astype(np.int64, copy=False), lo.astype(np.int64), hi.astype(np.int64)
+    )
 
 
 @dataclass(frozen=True)
@@ -1193,8 +1219,8 @@ def _refine_axis(
     if flank_depth and clip_top_hu is not None:
         # each box voxel's column (one row and column of the slice grid, across the slices) and
         # whether it is clipped: the same for every iteration
-        vox = box.voxels - box.voxels.min(axis=0)
-        columns = vox[:, 1] * (int(vox[:, 2].max()) + 1) + vox[:, 2]
+        n_cols = int(box.hi[2] - box.lo[2]) + 1
+        columns = (box.voxels[:, 1] - box.lo[1]) * n_cols + (box.voxels[:, 2] - box.lo[2])
         saturated = box.hu >= clip_top_hu - 0.5
     fit_point, fit_dir = point.copy(), direction.copy()
     cov = np.eye(3)
@@ -1458,7 +1484,7 @@ def _seen_along(
     :func:`_effective_fwhm`).  For a needle in the slice plane or along the normal, and for
     isotropic voxels, ``m`` is the axis itself.
     """
-    in_plane = np.cross(axis, normal)
+    in_plane = _cross(axis, normal)
     if float(np.linalg.norm(in_plane)) < 1e-6:  # along the normal: the slice profile places it
         return np.asarray(axis, dtype=np.float64)
     in_plane = in_plane / np.linalg.norm(in_plane)
@@ -1556,7 +1582,7 @@ def _in_one_slice(per_slice: FloatArray) -> bool:
 
 def _seen_in_one_slice(box: _Box, weights: FloatArray) -> bool:
     """:func:`_in_one_slice` for the needle's weights over the box voxels."""
-    k = box.voxels[:, 0] - int(box.voxels[:, 0].min())
+    k = box.voxels[:, 0] - int(box.lo[0])
     per_slice = np.bincount(k, weights=np.clip(weights, 0.0, None))
     return _in_one_slice(np.asarray(per_slice, dtype=np.float64))
 
@@ -1565,7 +1591,7 @@ def _second_slice_fraction(box: _Box, weights: FloatArray) -> float:
     """The needle's signal in its next strongest slice as a fraction of its strongest slice's
     (0 when it shows in one slice only).  The sums are signed, so the tube's noise averages out
     instead of adding up."""
-    k = box.voxels[:, 0] - int(box.voxels[:, 0].min())
+    k = box.voxels[:, 0] - int(box.lo[0])
     ranked = np.sort(np.bincount(k, weights=weights))[::-1]
     if ranked.size < 2 or ranked[0] <= 0:
         return 0.0
@@ -1979,19 +2005,14 @@ def _end_surroundings_hu(volume: CTVolume, end: FloatArray, axis: FloatArray) ->
     shape = np.array(volume.shape)
     lo = np.clip(lo, 0, shape - 1)
     hi = np.clip(hi, 0, shape - 1)
-    grid = np.stack(
-        np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(lo, hi, strict=True)), indexing="ij"),
-        axis=-1,
-    ).reshape(-1, 3)
-    pts = volume.voxel_indices_to_patient(grid)
-    rel = pts - end
+    rel = volume.voxel_grid_to_patient(lo, hi) - end  # the block's voxels, in raster order
     dist = np.linalg.norm(rel, axis=1)
     t = rel @ axis
     off = np.linalg.norm(rel - np.outer(t, axis), axis=1)
     sel = (dist >= 3.0) & (dist <= radius) & (off >= 3.0)
     if not sel.any():
         return float("nan")
-    return _median(volume.hu[grid[sel, 0], grid[sel, 1], grid[sel, 2]])
+    return _median(volume.hu[_region(lo, hi)].reshape(-1)[sel])
 
 
 def _slice_rule(

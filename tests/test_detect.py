@@ -484,6 +484,23 @@ def test_median_is_numpys_median() -> None:
             assert _median(ties) == float(np.median(ties)), (n, dtype)
 
 
+def test_small_array_helpers_are_numpys_numbers() -> None:
+    """The detector's 3-vector cross product and column extremes give numpy's numbers exactly."""
+    from needlect.detect import _column_max, _column_min, _cross
+
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        a, b = rng.normal(size=3) * 10 ** rng.uniform(-6, 3), rng.normal(size=3)
+        assert np.array_equal(_cross(a, b), np.cross(a, b))
+    assert np.array_equal(_cross([0.0, 1.0, 0.0], [1.0, 0.0, 0.0]), [0.0, 0.0, -1.0])
+    voxels = rng.integers(-50, 500, size=(5000, 3))
+    points = rng.normal(size=(300, 3))
+    for arr in (voxels, points):
+        assert np.array_equal(_column_min(arr), arr.min(axis=0))
+        assert np.array_equal(_column_max(arr), arr.max(axis=0))
+        assert _column_min(arr).dtype == arr.dtype
+
+
 def test_a_bent_needle_keeps_its_ends_and_says_it_is_bent() -> None:
     """A needle bowed by 2 mm in the image plane (ten straight pieces on a parabola through its
     root and tip; needles bend in tissue): the straight axis lies off its ends by about a
