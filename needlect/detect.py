@@ -664,9 +664,19 @@ def complete_needle(
         if np.array_equal(new_member, member):
             break
         member = new_member
-        vox = np.unique(np.concatenate([cand.voxels, idx[member].astype(np.int64)]), axis=0)
+        vox = _unique_voxels(
+            np.concatenate([cand.voxels, idx[member].astype(np.int64)]), excess.shape
+        )
         current = _make_candidate(volume, excess, vox, cand.level)
     return current
+
+
+def _unique_voxels(voxels: NDArray[np.int64], shape: tuple[int, ...]) -> NDArray[np.int64]:
+    """``np.unique(voxels, axis=0)`` of ``(M, 3)`` voxel indices inside a volume of ``shape``:
+    the same rows in the same (raster) order, through their flat indices (numpy's row-wise
+    unique sorts structured records, several times slower)."""
+    flat = np.ravel_multi_index((voxels[:, 0], voxels[:, 1], voxels[:, 2]), shape)
+    return np.stack(np.unravel_index(np.unique(flat), shape), axis=1).astype(np.int64)
 
 
 def _at_least(values: ExcessArray, level: float) -> NDArray[np.bool_]:

@@ -499,6 +499,11 @@ def test_small_array_helpers_are_numpys_numbers() -> None:
         assert np.array_equal(_column_min(arr), arr.min(axis=0))
         assert np.array_equal(_column_max(arr), arr.max(axis=0))
         assert _column_min(arr).dtype == arr.dtype
+    from needlect.detect import _unique_voxels
+
+    shape = (40, 64, 64)
+    repeated = np.concatenate([voxels % np.array(shape), voxels[:1000] % np.array(shape)])
+    assert np.array_equal(_unique_voxels(repeated, shape), np.unique(repeated, axis=0))
 
 
 def test_a_bent_needle_keeps_its_ends_and_says_it_is_bent() -> None:
