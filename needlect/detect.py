@@ -326,11 +326,14 @@ def _median_twice(values: NDArray[np.integer[Any]]) -> int:
     return a + b + 2 * lo
 
 
-def _median(values: NDArray[np.floating[Any]]) -> float:
-    """``np.median`` of a float array without NaNs: the same number, but for the few hundred
+def _median(values: NDArray[Any]) -> float:
+    """``np.median`` of an array without NaNs: the same number, but for the few hundred
     values the detector takes medians of (sections, nodes, residuals) by a sort, without
-    ``np.median``'s 20-40 us of overhead a call (larger arrays: ``np.median`` itself)."""
+    ``np.median``'s 20-40 us of overhead a call (larger arrays: ``np.median`` itself).  Whole
+    numbers are averaged in float64, as numpy does (int16 would overflow)."""
     flat = np.ravel(values)
+    if flat.dtype.kind in "iub":
+        flat = flat.astype(np.float64)
     n = flat.size
     if n == 0 or n > 1000:
         return float(np.median(flat))

@@ -482,6 +482,8 @@ def test_median_is_numpys_median() -> None:
             assert _median(values) == float(np.median(values)), (n, dtype)
             ties = np.round(values[: max(1, n // 2)])  # many equal values
             assert _median(ties) == float(np.median(ties)), (n, dtype)
+        large = rng.integers(20000, 32767, size=n).astype(np.int16)  # a sum would overflow
+        assert _median(large) == float(np.median(large)), n
 
 
 def test_small_array_helpers_are_numpys_numbers() -> None:
