@@ -228,17 +228,24 @@ def test_process_pool_matches_in_process(ran: tuple[Path, int], tmp_path: Path) 
 
 def test_dask_local_cluster(ran: tuple[Path, int], tmp_path: Path) -> None:
     distributed = pytest.importorskip("distributed")
+    import dask
+
     root, _ = ran
     out = tmp_path / "dask"
     _, jobs = plan_jobs(root, out)
-    with distributed.LocalCluster(
-        n_workers=1,
-        threads_per_worker=1,
-        processes=False,
-        dashboard_address=None,
-        host="127.0.0.1",
-        protocol="tcp",  # a real tcp:// address, as --scheduler takes (not inproc://)
-    ) as cluster:
+    # Dask's scratch space (its lock files) goes to the test's folder, not /tmp/dask-scratch-space
+    scratch = dask.config.set({"temporary-directory": str(tmp_path / "dask-scratch")})
+    with (
+        scratch,
+        distributed.LocalCluster(
+            n_workers=1,
+            threads_per_worker=1,
+            processes=False,
+            dashboard_address=None,
+            host="127.0.0.1",
+            protocol="tcp",  # a real tcp:// address, as --scheduler takes (not inproc://)
+        ) as cluster,
+    ):
         assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
         seen: list[str] = []
         res = run_batch(
