@@ -34,6 +34,9 @@ def test_notebook_runs(path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPat
     figures = FIGURES if write else tmp_path / "figures"
     monkeypatch.setenv("NEEDLECT_FIGURES_DIR", str(figures))
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    scratch = tmp_path / "tmp"  # the kernel's temporary folder: a notebook must leave it empty
+    scratch.mkdir()
+    monkeypatch.setenv("TMPDIR", str(scratch))
     client = NotebookClient(
         nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}
     )
@@ -42,5 +45,6 @@ def test_notebook_runs(path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPat
         o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"
     ]
     assert not errors
+    assert not [p.name for p in scratch.iterdir() if p.name.startswith("needlect")]
     for png in figures.glob("*.png") if figures.is_dir() else ():
         assert png.read_bytes()[:8] == PNG_MAGIC
