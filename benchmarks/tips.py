@@ -7,7 +7,7 @@ at 1, 2.5 and 5 mm (two or three sweeps each, 154 scans), and the 100 random pha
 tip's error along the needle (mean and RMS: a bias shows in the mean), and the distance from
 the true tip (median, 90th percentile, worst).
 
-    .venv/bin/python benchmarks/tips.py     # about 4 minutes on one core
+    .venv/bin/python benchmarks/tips.py     # 2-4 minutes on one core
 """
 
 from __future__ import annotations
