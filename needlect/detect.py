@@ -159,6 +159,15 @@ END_LEVEL = 0.8
 #: a node of the longitudinal profile centred further than this many pixels off the needle's
 #: path in the image plane is not the needle's (:func:`_off_axis_nodes`)
 ON_AXIS_MAX = 1.0
+#: The background under a needle's end where a straight tissue edge crosses it obliquely (a tip
+#: on the skin): the edge is fitted in the end's surroundings, within EDGE_WINDOW_MM of the end
+#: (along and across the needle, in its slices), where their HU span at least EDGE_MIN_CONTRAST
+#: and a blurred straight step explains them to within EDGE_MAX_MISFIT of its contrast
+#: (see :func:`_edge_corrected_end_weights`).
+EDGE_WINDOW_MM = 6.0
+EDGE_MIN_CONTRAST = 400.0
+EDGE_MAX_MISFIT = 0.08
+EDGE_ENDS = True  # the rule is applied (off: the top-hat's background, for comparisons)
 #: a needle whose section centroids bow at least this far (mm) from a straight line in the image
 #: plane, by at least BOW_WARN_SIGMAS of their own standard error, is warned of as bent
 BOW_WARN_MM = 0.5
@@ -1419,6 +1428,14 @@ def _refine_axis(
         t_range = _needle_span(cand_points_mm, fit_point, fit_dir)
         plateau = _median(profile[profile > 0]) if np.any(profile > 0) else 0.0
         t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range, off_axis)
+        if EDGE_ENDS and abs(float(fit_dir @ normal)) < 0.1:
+            # where a tissue edge crosses an end obliquely, its background from the edge's line
+            w_end = _edge_corrected_end_weights(
+                box, in_tube, w_t, fit_point, fit_dir, e2_end, (t_lo, t_hi), a_in, pix, weight_cap
+            )
+            if not np.array_equal(w_end, w_t):
+                _, profile_end = _end_profile(t_seen, w_end, section)
+                t_lo, t_hi = _half_max_ends(centres, profile_end, plateau, t_range, off_axis)
     bow = _in_plane_bow(*sections) if sections is not None else None
     # the ends are along the final axis, from its point (t = 0 there)
     return _AxisFit(
@@ -1435,6 +1452,120 @@ def _refine_axis(
         None if bow is None else bow[0],
         None if bow is None else bow[1],
     )
+
+
+def _straight_edge(t: FloatArray, v: FloatArray, hu: FloatArray, pix: float) -> FloatArray | None:
+    """A blurred straight step ``a + b / (1 + exp(-(t cos phi + v sin phi - c) / s))`` fitted
+    (Gauss-Newton) to the HU ``hu`` at in-plane positions ``(t, v)`` (mm), as ``(a, b, phi, c,
+    s)``, or None when the values are not such a step: a contrast under EDGE_MIN_CONTRAST, a
+    misfit over EDGE_MAX_MISFIT of it, or a blur outside a twentieth of a pixel to 3 pixels."""
+    if hu.size < 30:
+        return None
+    ordered = np.sort(hu)  # the 10th and 90th percentiles (order statistics)
+    lo_v, hi_v = float(ordered[hu.size // 10]), float(ordered[hu.size - 1 - hu.size // 10])
+    if hi_v - lo_v < EDGE_MIN_CONTRAST:
+        return None
+    low, high = hu <= 0.5 * (lo_v + hi_v), hu > 0.5 * (lo_v + hi_v)
+    dt, dv = t[high].mean() - t[low].mean(), v[high].mean() - v[low].mean()
+    phi = math.atan2(dv, dt)
+    mid_t, mid_v = 0.5 * (t[high].mean() + t[low].mean()), 0.5 * (v[high].mean() + v[low].mean())
+    coef = np.array(
+        [lo_v, hi_v - lo_v, phi, mid_t * math.cos(phi) + mid_v * math.sin(phi), pix], dtype=float
+    )
+
+    def residual(c: FloatArray) -> FloatArray:
+        x = (t * math.cos(c[2]) + v * math.sin(c[2]) - c[3]) / max(c[4], 1e-3)
+        return np.asarray(c[0] + c[1] / (1.0 + np.exp(-np.clip(x, -50, 50))) - hu, dtype=float)
+
+    r = residual(coef)
+    steps = np.array([1.0, 1.0, 1e-3, 1e-3, 1e-3])
+    for _ in range(30):
+        jac = np.stack(
+            [(residual(coef + np.eye(5)[i] * steps[i]) - r) / steps[i] for i in range(5)], 1
+        )
+        step, *_ = np.linalg.lstsq(jac, -r, rcond=None)
+        for _halving in range(4):
+            trial = coef + step
+            r_trial = residual(trial)
+            if float(r_trial @ r_trial) <= float(r @ r):
+                break
+            step = 0.5 * step
+        else:
+            break
+        coef, r = trial, r_trial
+        if np.max(np.abs(step[2:])) < 1e-6 and np.max(np.abs(step[:2])) < 1e-3:
+            break
+    contrast = abs(float(coef[1]))
+    misfit = 1.4826 * _median(np.abs(r - _median(r)))
+    if (
+        not np.all(np.isfinite(coef))
+        or contrast < EDGE_MIN_CONTRAST
+        or misfit > EDGE_MAX_MISFIT * contrast
+        or not 0.05 * pix <= coef[4] <= 3.0 * pix
+    ):
+        return None
+    return coef
+
+
+def _edge_corrected_end_weights(
+    box: _Box,
+    in_tube: NDArray[np.intp],
+    w_t: FloatArray,
+    point: FloatArray,
+    axis: FloatArray,
+    across: FloatArray,
+    ends: tuple[float, float],
+    exclude_mm: float,
+    pix: float,
+    weight_cap: float | None,
+) -> FloatArray:
+    """The tube weights ``w_t`` with the background under each end's voxels taken from a straight
+    tissue edge fitted in that end's surroundings, slice by slice, where one crosses the end.
+
+    A tip that ends on an oblique skin edge has air under the needle on one side of the edge and
+    fat on the other, within a millimetre or two.  The top-hat's opening there reaches under the
+    needle from the fat beside it and takes fat for the background of pixels that lie over air:
+    the last 2-3 mm lose up to a third of their excess and the end comes out about 0.5 mm short.
+    The edge's own line, fitted beside the needle and continued under it, tells which side each
+    voxel is on.  Only for a needle along the slices (``across``: the in-plane normal to it),
+    and only in the slices that carry the end's signal (elsewhere the line would be continued
+    across the whole tube for no signal, and its small misfit summed over it); voxels within
+    ``exclude_mm`` of the axis are the needle's and left out of the fit, except beyond the end.
+    """
+    out = w_t.copy()
+    t_all = box.points_mm @ axis - float(point @ axis)
+    tube_index = np.full(len(box.hu), -1, dtype=np.intp)
+    tube_index[in_tube] = np.arange(len(in_tube))
+    for t_end, side in ((ends[0], -1.0), (ends[1], 1.0)):
+        # the end's window: within EDGE_WINDOW_MM along and across the needle
+        idx = np.flatnonzero(np.abs(t_all - t_end) <= EDGE_WINDOW_MM)
+        v = (box.points_mm[idx] - point) @ across
+        keep = np.abs(v) <= EDGE_WINDOW_MM
+        idx, v = idx[keep], v[keep]
+        t, k, tube = t_all[idx], box.voxels[idx, 0], tube_index[idx]
+        if not np.any(tube >= 0):
+            continue
+        per_slice = np.bincount(k[tube >= 0] - k.min(), weights=w_t[tube[tube >= 0]])
+        if per_slice.max() <= 0:
+            continue
+        beyond = side * (t - t_end) > 1.5
+        for kk in np.flatnonzero(per_slice >= 0.25 * per_slice.max()) + k.min():
+            in_slice = k == kk
+            fit_at = in_slice & ((np.abs(v) > exclude_mm) | beyond)
+            edge = _straight_edge(t[fit_at], v[fit_at], box.hu[idx[fit_at]], pix)
+            if edge is None:
+                continue
+            a, b, phi, c, s = (float(x) for x in edge)
+            # the edge must cross the needle near its end, not lie beside it
+            if abs(t_end * math.cos(phi) - c) > 0.5 * EDGE_WINDOW_MM * max(abs(math.cos(phi)), 0.2):
+                continue
+            mine = in_slice & (tube >= 0)
+            x = (t[mine] * math.cos(phi) + v[mine] * math.sin(phi) - c) / s
+            w_new = box.hu[idx[mine]] - (a + b / (1.0 + np.exp(-np.clip(x, -50, 50))))
+            if weight_cap is not None:
+                w_new = np.minimum(w_new, weight_cap)
+            out[tube[mine]] = w_new
+    return out
 
 
 def _in_plane_bow(t: FloatArray, v: FloatArray, w: FloatArray) -> tuple[float, float] | None:

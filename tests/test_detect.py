@@ -951,6 +951,7 @@ def _accuracy_sweep_scan(
     scan: int,
     tilt: float = 0.0,
     streaks: bool = False,
+    clip: str = "12bit",
 ) -> tuple[CTVolume, Needle]:
     """One scan of :func:`_accuracy_sweep_plan` rendered as benchmarks/accuracy.py does."""
     plan = _accuracy_sweep_plan(theta, thickness, seed, tilt)
@@ -959,6 +960,7 @@ def _accuracy_sweep_scan(
         ssp=ssp,  # type: ignore[arg-type]
         noise_hu=noise,
         streaks=streaks,
+        clip=clip,  # type: ignore[arg-type]
         seed=seed * 100 + scan,
     )
     return render_volume(plan.scans[scan].geometry, needle, plan.clutter, opts), needle
@@ -1409,3 +1411,39 @@ def test_gapped_triangular_sweep_through_the_slice_profile_fit() -> None:
     lo, hi = profile.theta_r_ci95_deg
     assert lo <= 4.0 <= hi
     assert abs(profile.theta_r_deg - 4.0) < abs(harmonics.theta_r_deg - 4.0)
+
+
+def test_straight_edge_is_fitted_or_refused() -> None:
+    """A blurred straight step of 900 HU at 40 degrees, with 20 HU of noise, is found where it
+    is; a patch of noise, and a round bright spot (not a straight edge), are refused."""
+    from needlect.detect import _straight_edge
+
+    rng = np.random.default_rng(3)
+    t, v = (a.ravel() for a in np.meshgrid(np.arange(-6.0, 6.5), np.arange(-6.0, 6.5)))
+    phi, c = math.radians(40.0), 1.3
+    dist = t * math.cos(phi) + v * math.sin(phi) - c
+    hu = -1000.0 + 900.0 / (1.0 + np.exp(-dist / 0.4)) + rng.normal(0.0, 20.0, t.size)
+    edge = _straight_edge(t, v, hu, 1.0)
+    assert edge is not None
+    a, b, phi_fit, c_fit, _ = edge
+    assert abs(a + 1000.0) < 15 and abs(b - 900.0) < 20
+    assert abs(math.degrees(phi_fit) - 40.0) < 1.0 and abs(c_fit - c) < 0.1
+    assert _straight_edge(t, v, rng.normal(-100.0, 20.0, t.size), 1.0) is None
+    spot = -100.0 + 900.0 * np.exp(-(t**2 + v**2) / 4.0) + rng.normal(0.0, 20.0, t.size)
+    assert _straight_edge(t, v, spot, 1.0) is None
+
+
+def test_a_tip_on_an_oblique_skin_edge_keeps_its_length(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Scan 1 of the unclipped 5 mm sweep of benchmarks/accuracy.py: its tip ends where the skin
+    crosses the needle at 45 degrees, air on one side of the needle and fat on the other.  The
+    top-hat's opening reached under the needle from the fat and took fat for the background of
+    pixels over air, and the tip came out 0.53 mm short; with the skin edge's own line continued
+    under the needle it is within 0.25 mm."""
+    from needlect import detect
+
+    vol, needle = _accuracy_sweep_scan(0.05, 5.0, "gaussian", 20.0, 68, 1, clip="none")
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert abs(float((m.tip_mm - needle.tip) @ needle.direction)) < 0.25
+    monkeypatch.setattr(detect, "EDGE_ENDS", False)
+    plain = measure_needle(vol, ideal_direction=DOWN)
+    assert float((plain.tip_mm - needle.tip) @ needle.direction) < -0.4
