@@ -156,20 +156,19 @@ def bench_calibrate(study: Path, out: Path, repeats: int) -> None:
     """The naive loop and ``needlect calibrate`` (all cores, and ``--jobs 1``), each run
     ``repeats`` times alternately; the fastest run of each is shown (the machine is shared)."""
     warm(study)
-    runs: dict[str, list[dict[str, object]]] = {"naive": [], "cal": [], "cal1": []}
-    for _ in range(repeats):
-        runs["naive"].append(run_measured([PY, "-c", NAIVE, str(study)]))
-        for key, extra in (("cal", []), ("cal1", ["--jobs", "1"])):
-            r = run_measured([*NEEDLECT, "calibrate", str(study), "--out", str(out / key), *extra])
-            if r["rc"] not in (0, 3):
-                raise SystemExit(f"needlect calibrate failed: {r['err']}")
-            runs[key].append(r)
-    # the memory: one more run of each with the PSS sampler (not timed)
     commands = {
         "naive": [PY, "-c", NAIVE, str(study)],
         "cal": [*NEEDLECT, "calibrate", str(study), "--out", str(out / "cal")],
         "cal1": [*NEEDLECT, "calibrate", str(study), "--out", str(out / "cal1"), "--jobs", "1"],
     }
+    runs: dict[str, list[dict[str, object]]] = {key: [] for key in commands}
+    for _ in range(repeats):
+        for key, cmd in commands.items():
+            r = run_measured(cmd)
+            if key != "naive" and r["rc"] not in (0, 3):
+                raise SystemExit(f"needlect calibrate failed: {r['err']}")
+            runs[key].append(r)
+    # the memory: one more run of each with the PSS sampler (not timed)
     pss = {key: run_measured(cmd, pss=True)["pss_kib"] for key, cmd in commands.items()}
     naive = min(runs["naive"], key=lambda r: float(str(r["out"]).split()[0]))
     naive_loop_s, n_files = (float(x) for x in str(naive["out"]).split())

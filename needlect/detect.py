@@ -1465,13 +1465,13 @@ def _straight_edge(t: FloatArray, v: FloatArray, hu: FloatArray, pix: float) -> 
     lo_v, hi_v = float(ordered[hu.size // 10]), float(ordered[hu.size - 1 - hu.size // 10])
     if hi_v - lo_v < EDGE_MIN_CONTRAST:
         return None
-    low, high = hu <= 0.5 * (lo_v + hi_v), hu > 0.5 * (lo_v + hi_v)
-    dt, dv = t[high].mean() - t[low].mean(), v[high].mean() - v[low].mean()
-    phi = math.atan2(dv, dt)
-    mid_t, mid_v = 0.5 * (t[high].mean() + t[low].mean()), 0.5 * (v[high].mean() + v[low].mean())
-    coef = np.array(
-        [lo_v, hi_v - lo_v, phi, mid_t * math.cos(phi) + mid_v * math.sin(phi), pix], dtype=float
-    )
+    # the start: the step's normal from the dark side's centroid to the bright side's, and its
+    # line through their midpoint
+    high = hu > 0.5 * (lo_v + hi_v)
+    t_lo, v_lo, t_hi, v_hi = t[~high].mean(), v[~high].mean(), t[high].mean(), v[high].mean()
+    phi = math.atan2(v_hi - v_lo, t_hi - t_lo)
+    c0 = 0.5 * ((t_lo + t_hi) * math.cos(phi) + (v_lo + v_hi) * math.sin(phi))
+    coef = np.array([lo_v, hi_v - lo_v, phi, c0, pix], dtype=float)
 
     def residual(c: FloatArray) -> FloatArray:
         x = (t * math.cos(c[2]) + v * math.sin(c[2]) - c[3]) / max(c[4], 1e-3)
