@@ -274,7 +274,7 @@ def test_streak_along_the_needle_line_does_not_lengthen_it() -> None:
 
 
 def test_robust_peak_is_the_exact_kth_largest() -> None:
-    from needlect.detect import _robust_peak
+    from needlect.detect.candidates import _robust_peak
 
     rng = np.random.default_rng(11)
     for shape in [(6, 64, 64), (2, 3, 5), (1, 1, 4)]:
@@ -289,7 +289,8 @@ def test_bright_voxels_and_noise_sigma_are_the_plain_numpy_ones() -> None:
     """The shortcuts of the candidate search (rows whose maximum reaches the floor, whole-number
     comparisons and medians for an int16 excess) select and estimate exactly what the plain
     numpy expressions do."""
-    from needlect.detect import Bright, _noise_sigma
+    from needlect.detect import Bright
+    from needlect.detect.candidates import _noise_sigma
 
     rng = np.random.default_rng(13)
     for dtype in (np.int16, np.float32):
@@ -314,7 +315,7 @@ def test_bright_voxels_and_noise_sigma_are_the_plain_numpy_ones() -> None:
 
 
 def test_planar_background_matches_per_section_least_squares() -> None:
-    from needlect.detect import _planar_background
+    from needlect.detect.axis import _planar_background
 
     rng = np.random.default_rng(12)
     n, n_bins = 4000, 12
@@ -433,7 +434,7 @@ def test_off_axis_nodes_follow_the_needles_path() -> None:
     """Hand-made profiles (1 mm pixels): a node whose centroid jumps 1.7 mm off the path of the
     nodes before it is off, wherever the path is; a path that drifts by 0.3 mm a node (a bent
     needle, 6 mm off the axis at its ends) is not; weak nodes never move the path."""
-    from needlect.detect import _off_axis_nodes
+    from needlect.detect.ends import _off_axis_nodes
 
     n = 21
     profile = np.full(n, 100.0)
@@ -460,7 +461,7 @@ def test_off_axis_nodes_follow_the_needles_path() -> None:
 def test_median_of_few_is_numpys_median() -> None:
     """The off-path rule's median of the last nodes, in plain Python, equals ``np.median`` (for
     two numbers, their mean) on random values of every scale, ties included."""
-    from needlect.detect import _median_of_few
+    from needlect.detect.common import _median_of_few
 
     rng = np.random.default_rng(5)
     for _ in range(3000):
@@ -473,7 +474,7 @@ def test_median_of_few_is_numpys_median() -> None:
 def test_median_is_numpys_median() -> None:
     """The detector's median (a sort for small arrays) equals ``np.median`` exactly, float64 and
     float32, odd and even sizes, small and large arrays, ties included."""
-    from needlect.detect import _median
+    from needlect.detect.common import _median
 
     rng = np.random.default_rng(6)
     for n in [1, 2, 3, 4, 5, 10, 11, 99, 100, 999, 1000, 1001, 1002, 5000]:
@@ -488,7 +489,7 @@ def test_median_is_numpys_median() -> None:
 
 def test_small_array_helpers_are_numpys_numbers() -> None:
     """The detector's 3-vector cross product and column extremes give numpy's numbers exactly."""
-    from needlect.detect import _column_max, _column_min, _cross
+    from needlect.detect.common import _column_max, _column_min, _cross
 
     rng = np.random.default_rng(7)
     for _ in range(2000):
@@ -501,7 +502,7 @@ def test_small_array_helpers_are_numpys_numbers() -> None:
         assert np.array_equal(_column_min(arr), arr.min(axis=0))
         assert np.array_equal(_column_max(arr), arr.max(axis=0))
         assert _column_min(arr).dtype == arr.dtype
-    from needlect.detect import _unique_voxels
+    from needlect.detect.candidates import _unique_voxels
 
     shape = (40, 64, 64)
     repeated = np.concatenate([voxels % np.array(shape), voxels[:1000] % np.array(shape)])
@@ -643,8 +644,8 @@ def test_tip_on_a_gantry_tilted_sweep_is_within_a_third_of_a_millimetre(
     """Scans of tilted offset sweeps (as benchmarks/accuracy.py renders them) whose tip came out
     0.86-0.90 mm long or 2.9 mm short: binned by section, the sheared voxels left a section
     nearly empty next to the tip (a dip the end search stopped at, or a bump beyond the tip).
-    A profile shared between nodes (:func:`detect._end_profile`) mends those; on the 5 mm stack
-    the last case also needs where each voxel sees the needle (:func:`detect._seen_along`): the
+    A profile shared between nodes (:func:`detect.ends._end_profile`) mends those; on the 5 mm stack
+    the last case also needs where each voxel sees the needle (:func:`detect.ends._seen_along`): the
     shared profile alone puts its tip 0.93 mm long.  Both together: within 0.15 mm."""
     vol, needle = _accuracy_sweep_scan(theta_deg, thickness, ssp, 20.0, seed, scan, tilt=tilt)
     m = measure_needle(vol, ideal_direction=DOWN)
@@ -684,7 +685,7 @@ def test_a_voxel_sees_an_oblique_needle_where_its_slice_normal_meets_the_axis() 
     """For a voxel long along the slice normal and narrow in the image plane (a thick slice of
     fine pixels), the needle point it sees is where the line through it along the normal
     crosses the axis: computed here by intersecting the two lines."""
-    from needlect.detect import _seen_along
+    from needlect.detect.ends import _seen_along
 
     normal = np.array([0.0, 0.0, 1.0])
     for elevation in (5.0, 20.0, 45.0, 70.0):
@@ -700,7 +701,7 @@ def test_a_voxel_sees_an_oblique_needle_where_its_slice_normal_meets_the_axis() 
 
 
 def test_a_voxel_sees_a_needle_in_the_slice_plane_at_its_own_place_along_it() -> None:
-    from needlect.detect import _seen_along
+    from needlect.detect.ends import _seen_along
 
     normal = np.array([0.0, 0.0, 1.0])
     axis = np.array([0.6, 0.8, 0.0])
@@ -710,7 +711,7 @@ def test_a_voxel_sees_a_needle_in_the_slice_plane_at_its_own_place_along_it() ->
 
 
 def test_end_profile_shares_each_voxel_between_its_two_nearest_nodes() -> None:
-    from needlect.detect import _end_profile
+    from needlect.detect.ends import _end_profile
 
     # nodes 1 mm apart from the first voxel's place on; the second voxel a quarter of the way
     # from the node at 1 to the one at 2: 3/4 and 1/4 of its weight
@@ -730,7 +731,7 @@ def test_end_profile_shares_each_voxel_between_its_two_nearest_nodes() -> None:
 
 
 def test_taper_is_flat_then_a_raised_cosine_to_zero() -> None:
-    from needlect.detect import _taper
+    from needlect.detect.sampling import _taper
 
     d = np.array([0.0, -1.0, 1.0, 1.5, -1.5, 1.25, 2.0, 3.0])
     expected = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5 * (1 + math.cos(math.pi / 4)), 0.0, 0.0]
@@ -742,7 +743,8 @@ def test_the_tilt_of_a_needle_along_the_slices_ignores_voxels_far_from_its_axis(
     v = -3..3): a symmetric profile, plus signal that grows along the needle in voxels no
     needle profile reaches (two slices away, or 3 pixels aside).  The centroids of the whole
     tube tilt with it; the near-axis window leaves the slope exactly 0."""
-    from needlect.detect import _near_axis_window, _section_slope
+    from needlect.detect.axis import _section_slope
+    from needlect.detect.sampling import _near_axis_window
 
     n_sec = 40
     t, u, v = (
@@ -773,7 +775,7 @@ def test_the_end_shear_of_a_needle_crossing_the_slices_is_left_out_of_its_line()
     5 mm x cot(70°) = 1.82 mm further along or back, so the sections whose centres lie within
     1.82 - 0.5 mm of the first and last are left out; one along the slices keeps them all, and
     none are left out when fewer than half would remain."""
-    from needlect.detect import _without_end_shear
+    from needlect.detect.axis import _without_end_shear
 
     normal = np.array([0.0, 0.0, 1.0])
     e = math.radians(20.0)
@@ -818,7 +820,8 @@ def test_the_slice_phase_bias_along_a_needle_crossing_the_planes_is_fitted_out()
     """A needle rising one spacing over its 60 mm with a 0.12 mm slice-phase bias (a Gaussian
     profile at 2.5 mm, see the docstring) and 0.01 mm of noise: the plain line tilts by 0.19°;
     the line fitted with the harmonic is the true one (the slope's noise is 0.004°)."""
-    from needlect.detect import _phase_corrected_line, _wls
+    from needlect.detect.common import _wls
+    from needlect.detect.sampling import _phase_corrected_line
 
     slope = 2.5 / 60.0
     t, u, w, _ = _biased_sections(slope, -0.12, 0.01)
@@ -834,7 +837,7 @@ def test_the_slice_phase_line_is_left_alone_where_the_data_cannot_tell_it() -> N
     """No correction for a needle at one depth (one phase: its bias is an offset, the sweep's
     business), for centroids without a bias (nothing significant), and for a needle rising
     through part of a spacing with a CT's noise (the harmonic would trade for the slope)."""
-    from needlect.detect import _phase_corrected_line
+    from needlect.detect.sampling import _phase_corrected_line
 
     t, u, w, _ = _biased_sections(0.0, -0.12, 0.01)
     assert _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
@@ -849,12 +852,12 @@ def test_a_slice_phase_bias_beyond_the_plausible_is_not_fitted(
 ) -> None:
     """A 0.3 mm bias (0.12 spacings) is fitted; with the plausible bias capped at 0.1 spacings
     it is not (no slice profile samples that badly: something else bends the centroids)."""
-    import needlect.detect as detect
+    from needlect.detect import sampling
 
     t, u, w, _ = _biased_sections(2.5 / 60.0, -0.3, 0.01)
-    assert detect._phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is not None
-    monkeypatch.setattr(detect, "PHASE_MAX_BIAS", 0.1)
-    assert detect._phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+    assert sampling._phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is not None
+    monkeypatch.setattr(sampling, "PHASE_MAX_BIAS", 0.1)
+    assert sampling._phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
 
 
 def _phantom_71_on_a_flat_background(tip_z: float, noise: float) -> tuple[CTVolume, Needle]:
@@ -889,11 +892,11 @@ def test_the_slice_phase_bias_along_a_needle_crossing_tilted_5mm_slices_is_fitte
 
 
 def test_a_bias_within_plus_minus_b_tilts_a_line_by_at_most_three_b_over_its_length() -> None:
-    """The bound the warning of :func:`needlect.detect._phase_tilt_bound_deg` states: whatever
-    part of a spacing, and whichever phases, a needle 59 mm long rises through, a slice-phase
-    bias of ±0.12 mm moves its plain line's slope by at most 3 B / L (0.35°), and by more
-    than half of that somewhere (the bound is not loose)."""
-    from needlect.detect import _wls
+    """The bound the warning of :func:`needlect.detect.sampling._phase_tilt_bound_deg` states:
+    whatever part of a spacing, and whichever phases, a needle 59 mm long rises through, a
+    slice-phase bias of ±0.12 mm moves its plain line's slope by at most 3 B / L (0.35°), and by
+    more than half of that somewhere (the bound is not loose)."""
+    from needlect.detect.common import _wls
 
     t = np.arange(-30.0, 30.0, 1.0)
     design = np.stack([np.ones_like(t), t], axis=1)
@@ -1053,9 +1056,9 @@ def test_a_needle_rising_on_a_gapped_slice_plane_is_warned_about(
 
 def _whole_volume_search(monkeypatch: pytest.MonkeyPatch) -> None:
     """Make measure_needle search the whole volume at full resolution (the reference)."""
-    import needlect.detect as detect
+    from needlect.detect import measure
 
-    monkeypatch.setattr(detect, "find_needle_near_binned", lambda volume, margin_mm: None)
+    monkeypatch.setattr(measure, "find_needle_near_binned", lambda volume, margin_mm: None)
 
 
 @pytest.mark.parametrize("integer", [False, True])
@@ -1159,23 +1162,23 @@ def test_a_needle_going_on_past_the_searched_block_is_searched_for_in_the_whole_
 ) -> None:
     """When the needle's measuring box does not fit in the block searched at full resolution
     (here: a block made too small), the whole volume is searched instead: same result."""
-    import needlect.detect as detect
+    from needlect.detect import candidates
 
     vol = render_volume(
         geometry(2.5, -12.0), vertical_needle(7.0, 0.4), CLUTTER, RenderOptions(seed=7)
     )
     expected = measure_needle(vol, ideal_direction=DOWN)
-    monkeypatch.setattr(detect, "REGION_EXTRA_MM", -8.0)
-    assert detect.find_needle_near_binned(vol, 1.5 * 2.5 + 6.0) is None
+    monkeypatch.setattr(candidates, "REGION_EXTRA_MM", -8.0)
+    assert candidates.find_needle_near_binned(vol, 1.5 * 2.5 + 6.0) is None
     got = measure_needle(vol, ideal_direction=DOWN)
     assert got.z_ct_mm == expected.z_ct_mm and np.array_equal(got.tip_mm, expected.tip_mm)
 
 
 def _merge_testing_every_pair_again(cands: list, volume: CTVolume) -> list:  # type: ignore[type-arg]
-    """The definition of needlect.detect._merge_collinear: after every merge, sort by length
-    and test every pair again in order, the first candidate (of at least 3 mm) with a
+    """The definition of needlect.detect.candidates._merge_collinear: after every merge, sort by
+    length and test every pair again in order, the first candidate (of at least 3 mm) with a
     continuation merging with the first one that continues it."""
-    from needlect.detect import _make_candidate
+    from needlect.detect.candidates import _make_candidate
 
     excess = volume.hu
     gap_limit = 2.0 * max(volume.slice_spacing_mm, *volume.pixel_spacing_mm) + 1.0
@@ -1215,7 +1218,7 @@ def test_merging_collinear_pieces_is_what_testing_every_pair_again_gives(
     """Dashed lines among a few hundred specks: the merges (which pieces, in which order, so
     the same candidates out) are those of testing every pair again after every merge, which
     took minutes on a thin-sliced tilted stack's noise."""
-    import needlect.detect as detect
+    from needlect.detect import candidates
 
     rng = np.random.default_rng(seed)
     vol = render_volume(geometry(1.0, -12.0, n=24, tilt=20.0 * (seed == 2)))
@@ -1237,19 +1240,19 @@ def test_merging_collinear_pieces_is_what_testing_every_pair_again_gives(
         excess[k : k + 2, r, c] = 800.0
     vol = replace(vol, hu=excess)
     pieces: list[list] = []  # type: ignore[type-arg]
-    monkeypatch.setattr(detect, "_merge_collinear", lambda c, v, e: pieces.append(list(c)) or c)
-    detect.find_candidates(vol, 500.0, excess)
+    monkeypatch.setattr(candidates, "_merge_collinear", lambda c, v, e: pieces.append(list(c)) or c)
+    candidates.find_candidates(vol, 500.0, excess)
     monkeypatch.undo()
     (before,) = pieces
     assert len(before) > 300
     tests: list[int] = []
-    continues = detect._continues
+    continues = candidates._continues
     monkeypatch.setattr(
-        detect,
+        candidates,
         "_continues",
         lambda *a: tests.append(1) or continues(*a),  # type: ignore[func-returns-value]
     )
-    got = detect._merge_collinear(list(before), vol, excess)
+    got = candidates._merge_collinear(list(before), vol, excess)
     want = _merge_testing_every_pair_again(list(before), vol)
     assert len(want) < len(before) - 10  # pieces were merged
     # the work: pairs tested exactly, a few per piece (every pair once would be ~n^2 / 2)
@@ -1264,18 +1267,18 @@ def test_a_piece_that_continues_a_candidate_only_once_merged_is_merged_with_it(
     far from A's end, and C, between them on B's line, is too far from A's axis; once B and C
     are one, most of their points lie close to A's axis and C's end near A's: A takes them too
     (a candidate already tested must be tested again against the merged ones)."""
-    import needlect.detect as detect
+    from needlect.detect import candidates
 
     vol = render_volume(geometry(1.0, -12.0, n=6))
     excess = np.zeros(vol.shape, dtype=np.float32)
     excess[3, 80, 40:82] = 1000.0  # A: x = -30..11 mm along the row
     for x in [*range(13, 19), *range(20, 33)]:  # C: x = 13..18, B: x = 20..32, on y = (x-26)/2
         excess[3, 80 + round(0.5 * (x - 26)), 70 + x] = 1000.0
-    (whole,) = detect.find_candidates(vol, 500.0, excess)
+    (whole,) = candidates.find_candidates(vol, 500.0, excess)
     assert len(whole.voxels) == 42 + 6 + 13
     pieces: list = []  # type: ignore[type-arg]
-    monkeypatch.setattr(detect, "_merge_collinear", lambda c, v, e: pieces.append(list(c)) or c)
-    detect.find_candidates(vol, 500.0, excess)
+    monkeypatch.setattr(candidates, "_merge_collinear", lambda c, v, e: pieces.append(list(c)) or c)
+    candidates.find_candidates(vol, 500.0, excess)
     (before,) = pieces
     assert len(before) == 3
     want = _merge_testing_every_pair_again(list(before), vol)
@@ -1285,7 +1288,7 @@ def test_a_piece_that_continues_a_candidate_only_once_merged_is_merged_with_it(
 def test_sections_along_the_axis_are_what_digitize_gives() -> None:
     """The axis fit's sections from the step are digitize's, at the edges and a rounding error
     either side of them too."""
-    from needlect.detect import _section_of
+    from needlect.detect.axis import _section_of
 
     rng = np.random.default_rng(3)
     for _ in range(300):
@@ -1416,7 +1419,7 @@ def test_gapped_triangular_sweep_through_the_slice_profile_fit() -> None:
 def test_straight_edge_is_fitted_or_refused() -> None:
     """A blurred straight step of 900 HU at 40 degrees, with 20 HU of noise, is found where it
     is; a patch of noise, and a round bright spot (not a straight edge), are refused."""
-    from needlect.detect import _straight_edge
+    from needlect.detect.ends import _straight_edge
 
     rng = np.random.default_rng(3)
     t, v = (a.ravel() for a in np.meshgrid(np.arange(-6.0, 6.5), np.arange(-6.0, 6.5)))
@@ -1439,11 +1442,11 @@ def test_a_tip_on_an_oblique_skin_edge_keeps_its_length(monkeypatch: pytest.Monk
     top-hat's opening reached under the needle from the fat and took fat for the background of
     pixels over air, and the tip came out 0.53 mm short; with the skin edge's own line continued
     under the needle it is within 0.25 mm."""
-    from needlect import detect
+    from needlect.detect import axis
 
     vol, needle = _accuracy_sweep_scan(0.05, 5.0, "gaussian", 20.0, 68, 1, clip="none")
     m = measure_needle(vol, ideal_direction=DOWN)
     assert abs(float((m.tip_mm - needle.tip) @ needle.direction)) < 0.25
-    monkeypatch.setattr(detect, "EDGE_ENDS", False)
+    monkeypatch.setattr(axis, "EDGE_ENDS", False)
     plain = measure_needle(vol, ideal_direction=DOWN)
     assert float((plain.tip_mm - needle.tip) @ needle.direction) < -0.4

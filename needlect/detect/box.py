@@ -1,0 +1,74 @@
+"""The measuring box: the block of voxels around the chosen needle that the axis is fitted in,
+copied out of the volume once with its patient coordinates, HU and excess.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from needlect.detect.common import ExcessArray, FloatArray, _column_max, _column_min, _region
+from needlect.volume import CTVolume
+
+if TYPE_CHECKING:
+    from needlect.detect.candidates import Candidate
+
+
+@dataclass(frozen=True)
+class _Box:
+    """The block of voxels around the needle that the axis is fitted in, in raster order."""
+
+    points_mm: FloatArray  # (M, 3)
+    hu: FloatArray  # (M,)
+    excess: FloatArray  # (M,) thin-structure excess
+    voxels: NDArray[np.int64]  # (M, 3) (slice, row, col), from lo to hi
+    lo: NDArray[np.int64]  # (3,) the block's first voxel
+    hi: NDArray[np.int64]  # (3,) and its last (inclusive)
+
+
+def _block_around(
+    volume: CTVolume, points_mm: FloatArray, margin_mm: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The first and last (inclusive) voxel indices of the block holding the LPS box around
+    ``points_mm`` widened by ``margin_mm`` (and a voxel more), clipped to the volume."""
+    lo_mm = _column_min(points_mm) - margin_mm
+    hi_mm = _column_max(points_mm) + margin_mm
+    corners = np.array(
+        [
+            [x, y, z]
+            for x in (lo_mm[0], hi_mm[0])
+            for y in (lo_mm[1], hi_mm[1])
+            for z in (lo_mm[2], hi_mm[2])
+        ]
+    )
+    vox = volume.patient_to_voxel(corners)
+    shape = np.array(volume.shape)
+    lo = np.clip(np.floor(vox.min(axis=0)).astype(np.int64) - 1, 0, shape - 1)
+    hi = np.clip(np.ceil(vox.max(axis=0)).astype(np.int64) + 1, 0, shape - 1)
+    return lo, hi
+
+
+def _box(volume: CTVolume, excess: ExcessArray, cand: Candidate, margin_mm: float) -> _Box:
+    lo, hi = _block_around(volume, cand.points_mm, margin_mm)
+    # always include every candidate voxel
+    lo = np.minimum(lo, _column_min(cand.voxels))
+    hi = np.maximum(hi, _column_max(cand.voxels))
+    grid = np.stack(
+        np.meshgrid(
+            np.arange(lo[0], hi[0] + 1),
+            np.arange(lo[1], hi[1] + 1),
+            np.arange(lo[2], hi[2] + 1),
+            indexing="ij",
+        ),
+        axis=-1,
+    ).reshape(-1, 3)
+    pts = volume.voxel_grid_to_patient(lo, hi)
+    region = _region(lo, hi)
+    hu = volume.hu[region].reshape(-1).astype(np.float64)
+    ex = excess[region].reshape(-1).astype(np.float64)
+    return _Box(
+        pts, hu, ex, grid.astype(np.int64, copy=False), lo.astype(np.int64), hi.astype(np.int64)
+    )

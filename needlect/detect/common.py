@@ -1,0 +1,108 @@
+"""Shared by the detector's steps: array types, the needle's assumed size, and exact shortcuts
+for the small arrays the axis fit works on (numpy's per-call overhead dominates there: a numpy
+median of a hundred numbers costs 20-40 us, ``np.cross`` of two 3-vectors 170 us), plus the
+weighted and robust line fits.  Each shortcut gives numpy's numbers (``tests/test_detect.py``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+#: thin-structure excess (HU): int16, or float32 for volumes beyond the int16 range
+ExcessArray = NDArray[Any]
+
+
+#: the needle's width assumed where the data cannot tell it (about an 18 G needle's 1.27 mm)
+NEEDLE_WIDTH_MM = 1.0
+#: the in-plane half-width (mm, plus a pixel) of the tube around the axis that holds the needle's
+#: signal: where its pieces are completed and where its axis is fitted
+IN_PLANE_HALF_WIDTH_MM = 2.5
+
+
+def _median(values: NDArray[Any]) -> float:
+    """``np.median`` of an array without NaNs: the same number, but for the few hundred
+    values the detector takes medians of (sections, nodes, residuals) by a sort, without
+    ``np.median``'s 20-40 us of overhead a call (larger arrays: ``np.median`` itself).  Whole
+    numbers are averaged in float64, as numpy does (int16 would overflow)."""
+    flat = np.ravel(values)
+    if flat.dtype.kind in "iub":
+        flat = flat.astype(np.float64)
+    n = flat.size
+    if n == 0 or n > 1000:
+        return float(np.median(flat))
+    ordered = np.sort(flat)
+    half = n // 2
+    return float(ordered[half]) if n % 2 else float((ordered[half - 1] + ordered[half]) / 2.0)
+
+
+def _column_min(a: NDArray[Any]) -> NDArray[Any]:
+    """``a.min(axis=0)`` of an ``(N, k)`` array, column by column: the same numbers, but numpy
+    reduces over the long axis of a narrow array ten times slower (1.8 ms against 0.13 ms for
+    64 000 voxel indices)."""
+    return np.array([a[:, j].min() for j in range(a.shape[1])], dtype=a.dtype)
+
+
+def _column_max(a: NDArray[Any]) -> NDArray[Any]:
+    """``a.max(axis=0)`` of an ``(N, k)`` array, column by column (see :func:`_column_min`)."""
+    return np.array([a[:, j].max() for j in range(a.shape[1])], dtype=a.dtype)
+
+
+Region = tuple[slice, slice, slice]  # a block of a volume: (slices, rows, cols)
+
+
+def _region(lo: NDArray[np.int64], hi: NDArray[np.int64]) -> Region:
+    """The block from voxel ``lo`` to voxel ``hi`` (both included)."""
+    return (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1), slice(lo[2], hi[2] + 1))
+
+
+def _cross(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """``np.cross`` of two 3-vectors, the same numbers (the same products and differences) without
+    its general machinery, which takes 170 us a call."""
+    a0, a1, a2 = (float(x) for x in np.asarray(a, dtype=np.float64))
+    b0, b1, b2 = (float(x) for x in np.asarray(b, dtype=np.float64))
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _perp_basis(axis: FloatArray, normal: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Unit e1 (the slice normal's part perpendicular to the axis) and e2 = axis x e1."""
+    e1 = normal - (normal @ axis) * axis
+    if float(np.linalg.norm(e1)) < 1e-6:  # axis along the normal
+        e1 = _cross(axis, [1.0, 0.0, 0.0])
+        if float(np.linalg.norm(e1)) < 1e-6:
+            e1 = _cross(axis, [0.0, 1.0, 0.0])
+    e1 = e1 / np.linalg.norm(e1)
+    e2 = _cross(axis, e1)
+    return e1, e2
+
+
+def _median_of_few(values: list[float]) -> float:
+    """The median of one to three numbers, as ``np.median`` gives it (two: their mean)."""
+    ordered = sorted(values)
+    n = len(ordered)
+    return ordered[n // 2] if n % 2 else (ordered[n // 2 - 1] + ordered[n // 2]) / 2.0
+
+
+def _wls(design: FloatArray, y: FloatArray, w: FloatArray) -> FloatArray:
+    sqw = np.sqrt(w)
+    coef, *_ = np.linalg.lstsq(design * sqw[:, None], y * sqw, rcond=None)
+    return np.asarray(coef, dtype=np.float64)
+
+
+def _robust_line(design: FloatArray, y: FloatArray, w: FloatArray, k: float = 2.0) -> FloatArray:
+    """Weighted least squares with Huber weights (a few reweightings): sections whose centroid a
+    local background error pulls off the line (where the needle crosses the skin, say) count
+    less, while normal scatter keeps full weight."""
+    coef = _wls(design, y, w)
+    for _ in range(4):
+        r = (y - design @ coef) * np.sqrt(w / w.mean())
+        scale = 1.4826 * _median(np.abs(r - _median(r)))
+        if scale <= 0:
+            break
+        a = np.abs(r) / (k * scale)
+        hub = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
+        coef = _wls(design, y, w * hub)
+    return coef

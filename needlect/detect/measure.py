@@ -1,0 +1,255 @@
+"""One scan measured (:func:`measure_needle`): the steps of :mod:`needlect.detect` in order, their
+warnings, and the result (:class:`NeedleMeasurement`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from needlect.detect.axis import SSP_HALF_WIDTHS, _refine_axis, saturation_level
+from needlect.detect.box import _box
+from needlect.detect.candidates import choose_needle, find_needle_near_binned, thin_structure_excess
+from needlect.detect.common import FloatArray
+from needlect.detect.ends import _end_surroundings_hu
+from needlect.detect.sampling import (
+    FLAT_PROFILE_MAX_SECOND_SLICE,
+    TILT_MAX_RISE,
+    _gapped_slice_planes,
+    _phase_tilt_bound_deg,
+    _plane_grid,
+    _second_slice_fraction,
+    _seen_in_one_slice,
+)
+from needlect.detect.slices import SliceSignal, _slice_plane_z, _slice_rule, needle_slice_signals
+from needlect.volume import CTVolume
+
+#: a needle whose section centroids bow at least this far (mm) from a straight line in the image
+#: plane, by at least BOW_WARN_SIGMAS of their own standard error, is warned of as bent
+BOW_WARN_MM = 0.5
+BOW_WARN_SIGMAS = 4.0
+
+
+@dataclass(frozen=True)
+class NeedleMeasurement:
+    """Everything measured of the needle in one scan (LPS mm, unit root->tip direction)."""
+
+    slice_index: int
+    z_ct_slice_mm: float
+    z_ct_mm: float
+    z_ct_se_mm: float
+    tip_mm: FloatArray
+    root_mm: FloatArray
+    direction: FloatArray
+    direction_se_deg: float
+    length_mm: float
+    needle_slices: tuple[int, ...]
+    slice_signal_hu: tuple[float, ...]  # per needle slice: summed HU above background
+    slice_part_length_mm: tuple[float, ...]
+    threshold_hu: float
+    needle_voxels_mm: FloatArray
+    tip_decided_by: str
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+    #: ``(z of the first slice plane, slice spacing)`` in mm for a regular axial stack (no gantry
+    #: tilt, even spacing), else None: what the sweep fit needs to model the slice-phase bias
+    slice_grid_z_mm: tuple[float, float] | None = None
+    #: the needle's signal in every slice its tube reaches, on the gapped thick axial stacks
+    #: where the sweep fits the slice profile (:func:`needle_slice_signals`), else empty
+    slice_signals: tuple[SliceSignal, ...] = ()
+    #: the most the slices' sampling bias may tilt the direction across the slices where that
+    #: is at stake and was not fitted (the "may be off by up to" warning; not in
+    #: direction_se_deg), in degrees, else None
+    direction_bias_bound_deg: float | None = None
+    #: how far the needle bows from a straight line in the image plane over its length (mm, the
+    #: sagitta of a parabola through its section centroids; :func:`_in_plane_bow`), and that
+    #: value's standard error
+    bow_mm: float | None = None
+    bow_se_mm: float | None = None
+
+    @property
+    def n_needle_slices(self) -> int:
+        return len(self.needle_slices)
+
+    @property
+    def centre_mm(self) -> FloatArray:
+        return np.asarray(0.5 * (self.tip_mm + self.root_mm), dtype=np.float64)
+
+
+def measure_needle(
+    volume: CTVolume, ideal_direction: FloatArray | None = None
+) -> NeedleMeasurement:
+    """Find the needle in ``volume`` and measure it (see the module docstring).
+
+    Parameters
+    ----------
+    volume:
+        the CT volume.
+    ideal_direction:
+        optional ideal root->tip unit vector (LPS); the measured axis is oriented to agree.
+
+    Raises
+    ------
+    NeedleNotFoundError
+        no needle-shaped object, or two equally needle-like objects.
+    """
+    warnings: list[str] = []
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
+    found = find_needle_near_binned(volume, margin)
+    if found is None:
+        excess = thin_structure_excess(volume)
+        cand, level, whole = choose_needle(volume, excess)
+    else:
+        excess, cand, level, whole = found
+    box = _box(volume, excess, whole, margin)
+    clip_top = saturation_level(box.hu)
+    planes = _gapped_slice_planes(volume)
+    # the slice-phase bias along the needle is fitted (and, where it cannot be, bounded) where
+    # the profile model does not give the line
+    plane_grid = _plane_grid(volume) if planes is None else None
+    fit = _refine_axis(
+        volume,
+        box,
+        whole.centre_mm,
+        whole.axis,
+        whole.points_mm,
+        clip_top_hu=clip_top,
+        planes=planes,
+        grid=plane_grid,
+    )
+    p_lo = fit.point + fit.t_lo * fit.direction
+    p_hi = fit.point + fit.t_hi * fit.direction
+    direction = fit.direction
+    # orientation
+    if ideal_direction is not None:
+        ideal = np.asarray(ideal_direction, dtype=np.float64)
+        if float(direction @ ideal) < 0:
+            direction = -direction
+            p_lo, p_hi = p_hi, p_lo
+        decided = "ideal direction"
+        root, tip = p_lo, p_hi
+    else:
+        hu_lo = _end_surroundings_hu(volume, p_lo, direction)
+        hu_hi = _end_surroundings_hu(volume, p_hi, direction)
+        if np.isfinite(hu_lo) and np.isfinite(hu_hi) and abs(hu_lo - hu_hi) > 100.0:
+            tip_is_hi = hu_hi > hu_lo
+            decided = "deeper in the body"
+        else:
+            tip_is_hi = bool(p_hi[1] >= p_lo[1])
+            decided = "posterior end (no body contrast between the ends)"
+        root, tip = (p_lo, p_hi) if tip_is_hi else (p_hi, p_lo)
+        direction = (tip - root) / max(float(np.linalg.norm(tip - root)), 1e-9)
+    mid = 0.5 * (root + tip)
+    z_se = float(np.sqrt(max(fit.point_cov[2, 2], 0.0)))
+    slice_index, needle_slices, peaks, parts = _slice_rule(
+        volume, cand, direction, box, fit.weights
+    )
+    z_slice = _slice_plane_z(volume, slice_index, mid)
+    # warnings
+    shape = np.array(volume.shape)
+    vx = cand.voxels
+    if (
+        np.any(vx[:, 1:] == 0)
+        or np.any(vx[:, 1] == shape[1] - 1)
+        or np.any(vx[:, 2] == shape[2] - 1)
+    ):
+        warnings.append("needle touches the edge of the field of view: its end there is the edge")
+    if np.any(vx[:, 0] == 0) or np.any(vx[:, 0] == shape[0] - 1):
+        warnings.append(
+            "needle signal reaches the first or last slice: the scan may not cover it fully "
+            "and z may be biased"
+        )
+    if clip_top is not None:
+        vx = cand.voxels
+        n_sat = int(np.sum(volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]] >= clip_top - 0.5))
+        if n_sat:
+            warnings.append(f"{n_sat} needle voxels saturated at {clip_top:.0f} HU (clipped)")
+    length = float(np.linalg.norm(tip - root))
+    rise = abs(float(direction @ volume.slice_normal)) * length
+    # on gapped thick stacks the bias is bounded too where the slice-profile model did not give
+    # the line and the needle shows in one slice, whatever the measured rise: a needle near a
+    # slice plane is seen by that slice alone, whose centroid does not follow its depth, so it
+    # may rise unseen
+    gapped_unmodelled = (
+        planes is not None and not fit.profile_modelled and _seen_in_one_slice(box, fit.weights)
+    )
+    bound = _phase_tilt_bound_deg(
+        _plane_grid(volume) if gapped_unmodelled else plane_grid,
+        rise,
+        length,
+        fit.phase_fitted,
+        min_rise_spacings=0.0 if gapped_unmodelled else TILT_MAX_RISE,
+    )
+    if bound is not None and gapped_unmodelled:
+        warnings.append(
+            f"the direction across the slices may be off by up to {bound:.2f}°: on these gapped "
+            f"slices ({volume.slice_spacing_mm:.2f} mm apart) a needle near a slice plane is seen "
+            "by that slice alone, whose centroid does not follow the needle's depth, so a rise "
+            f"of up to {length * math.tan(math.radians(bound)):.1f} mm over its length can go "
+            "unseen "
+            "(not included in direction_se_deg)"
+        )
+    elif bound is not None:
+        warnings.append(
+            f"the direction across the slices may be off by up to {bound:.2f}°: the needle rises "
+            f"{rise:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "
+            "the slices' sampling bias from its tilt (not included in direction_se_deg)"
+        )
+    if (
+        planes is None
+        and rise < TILT_MAX_RISE * volume.slice_spacing_mm
+        and volume.slice_spacing_mm <= thickness * (1.0 + 1e-6)
+        and (second := _second_slice_fraction(box, fit.weights)) < FLAT_PROFILE_MAX_SECOND_SLICE
+    ):
+        warnings.append(
+            f"the needle's signal is all in slice {slice_index} (the next holds "
+            f"{100.0 * second:.1f} % of it): its depth within that {thickness:.1f} mm slice is "
+            f"not measured, so z_ct_mm may be off by up to {0.5 * thickness:.1f} mm (a "
+            "flat-topped slice profile, as of an axial step-and-shoot scan, has no tails to "
+            "place it by; reconstruct with overlapping slices)"
+        )
+    if (
+        fit.bow_mm is not None
+        and fit.bow_se_mm is not None
+        and fit.bow_mm >= BOW_WARN_MM
+        and fit.bow_mm > BOW_WARN_SIGMAS * fit.bow_se_mm
+    ):
+        warnings.append(
+            f"the needle is bent: it bows {fit.bow_mm:.1f} mm from a straight line in the image "
+            "plane; its axis is the straight line through it, with the ends up to about "
+            f"{2.0 * fit.bow_mm / 3.0:.1f} mm off it across the needle, and eq. 24 checks that "
+            "line's direction"
+        )
+    signals: tuple[SliceSignal, ...] = ()
+    if planes is not None and rise < TILT_MAX_RISE * volume.slice_spacing_mm:
+        signals = needle_slice_signals(volume, box, fit, clip_top)
+    grid = None
+    normal_z = float(volume.slice_normal[2])
+    if volume.n_slices >= 2 and volume.uniform_spacing and abs(normal_z) > np.cos(np.radians(0.5)):
+        z_planes = volume.slice_origins_mm[:, 2]
+        grid = (float(z_planes.min()), float(abs(volume.slice_spacing_mm * normal_z)))
+    return NeedleMeasurement(
+        slice_index=slice_index,
+        z_ct_slice_mm=z_slice,
+        z_ct_mm=float(mid[2]),
+        z_ct_se_mm=z_se,
+        tip_mm=np.asarray(tip, dtype=np.float64),
+        root_mm=np.asarray(root, dtype=np.float64),
+        direction=np.asarray(direction, dtype=np.float64),
+        direction_se_deg=float(np.degrees(fit.direction_se_rad)),
+        length_mm=length,
+        needle_slices=needle_slices,
+        slice_signal_hu=peaks,
+        slice_part_length_mm=parts,
+        threshold_hu=float(level),
+        needle_voxels_mm=cand.points_mm,
+        tip_decided_by=decided,
+        warnings=tuple(warnings),
+        slice_grid_z_mm=grid,
+        slice_signals=signals,
+        direction_bias_bound_deg=bound,
+        bow_mm=fit.bow_mm,
+        bow_se_mm=fit.bow_se_mm,
+    )

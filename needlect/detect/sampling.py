@@ -1,0 +1,380 @@
+"""How the slices sample a needle across them (step 3 of :mod:`needlect.detect`): the near-axis
+window of the tilt of a needle along the slices, the slice-phase bias of the across-slice
+centroids and its harmonic fitted with the line, and the Gaussian slice-profile model of the
+depth on gapped thick stacks (with the tests of when each applies).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from needlect.detect.box import _Box
+from needlect.detect.common import NEEDLE_WIDTH_MM, FloatArray, _wls
+from needlect.tdist import f_sf
+from needlect.volume import CTVolume
+
+#: the window of the across-slice tilt of a needle along the slices (:func:`_near_axis_window`):
+#: flat to TILT_FLAT and zero from TILT_ZERO slice widths off the axis, for a needle that rises
+#: across the slices by less than TILT_MAX_RISE spacings over its length
+TILT_FLAT = 0.75
+TILT_ZERO = 1.5
+TILT_MAX_RISE = 0.25
+#: the slice-phase bias of the across-slice centroids along a needle that crosses slice planes
+#: (:func:`_phase_corrected_line`): one harmonic, fitted with the line where the needle's phases
+#: spread enough (the harmonic's standard deviation over the sections), the fit is conditioned,
+#: the harmonic is significant (F test) and plausible, and the slope stays precise with it
+PHASE_HARMONICS = 1
+PHASE_MIN_GAUSSIAN_BIAS = 0.02  # of the spacing (see _plane_grid)
+PHASE_MIN_SPREAD = 0.3
+PHASE_MAX_COND = 1e3
+PHASE_MAX_P = 0.01
+PHASE_MAX_BIAS = 0.25  # of the spacing
+PHASE_MAX_SLOPE_SE_DEG = 0.05
+#: a needle rising through part of a slice spacing (TILT_MAX_RISE to PHASE_WARN_MAX_RISE
+#: spacings) whose bias was not fitted is warned about when that bias could tilt it this much
+PHASE_WARN_MAX_RISE = 2.0
+PHASE_WARN_MIN_DEG = 0.05
+
+
+#: a needle along the slices of a stack that is not gapped, whose next strongest slice holds
+#: less than this fraction of its strongest slice's signal, is in that slice alone: its depth
+#: within the slice is not measured (a flat-topped slice profile; a Gaussian or triangular one
+#: leaves at least 2-3 % in the next slice for an 18 G needle at a 5 mm slice's centre)
+FLAT_PROFILE_MAX_SECOND_SLICE = 0.01
+#: the slice-profile model of a needle's depth in gapped thick stacks (_gapped_slice_planes,
+#: _profile_line): when it applies, and what it assumes
+SSP_MODEL = True
+SSP_MODEL_MIN_BIAS = 0.1  # of the slice spacing, for a Gaussian profile
+SSP_MODEL_MAX_ELEVATION_DEG = 20.0
+SSP_MODEL_MIN_THICKNESS_MM = 4.0
+SSP_MODEL_MIN_SECOND_SLICE = 0.25
+SSP_MODEL_MIN_RISE = 0.25  # of the spacing, over the needle's length
+SSP_MODEL_SHAPE = 2.0  # the assumed slice profile: Gaussian (see _profile_line)
+
+
+def _taper(distance: FloatArray, flat: float, zero: float) -> FloatArray:
+    """1 up to ``flat``, a raised-cosine fall to 0 at ``zero``, 0 beyond."""
+    x = np.clip((np.abs(distance) - flat) / max(zero - flat, 1e-9), 0.0, 1.0)
+    return np.asarray(0.5 * (1.0 + np.cos(np.pi * x)), dtype=np.float64)
+
+
+def _near_axis_window(
+    u: FloatArray,
+    v: FloatArray,
+    sin_n: float,
+    a_in: float,
+    half_u: float,
+    thickness: float,
+    spacing: float,
+    pix: float,
+) -> FloatArray:
+    """Weights near the axis for the across-slice tilt of a needle that lies along the slices.
+
+    The tube reaches 1.5 slice widths across the slices and several pixels in the image plane,
+    so that a section's centroid holds all of the needle's sampled slice profile, which its
+    depth needs.  The tilt does not: where the needle rises across the slices by less than a
+    quarter spacing (``TILT_MAX_RISE``), every section samples the profile at nearly the same
+    phase, so its sampling bias is the same along the needle and leaves the slope alone, while
+    the far voxels add noise with a long lever arm and no signal.  This window is flat near the
+    axis and falls smoothly to zero (:func:`_taper`; smoothly, so that a slice entering it along
+    the needle does not step the centroid): across the slices from ``TILT_FLAT`` to
+    ``TILT_ZERO`` slice widths (plus half the needle's width), in the image plane from half a
+    pixel to one and a half pixels beyond the needle's half-width.  It is centred on the
+    current axis and so follows the fit.  On 5 mm slices the slope then carries a third to a
+    half of the noise (worst direction of a σ = 40 HU triangular sweep 0.126° -> 0.049°).
+    """
+    half_needle = 0.5 * NEEDLE_WIDTH_MM
+    width = max(thickness, spacing)
+    g = _taper(v, half_needle + 0.5 * pix, half_needle + 1.5 * pix)
+    zero_u = a_in + (TILT_ZERO * width + half_needle - a_in) * sin_n
+    if zero_u < half_u:
+        g = g * _taper(u, a_in + (TILT_FLAT * width + half_needle - a_in) * sin_n, zero_u)
+    return g
+
+
+def _in_one_slice(per_slice: FloatArray) -> bool:
+    """Whether a needle's signal, summed per slice (``per_slice``, negative parts left out), is
+    in one slice: the next strongest holds less than ``SSP_MODEL_MIN_SECOND_SLICE`` of the
+    strongest, too little to tell the needle's depth from the ratio between slices."""
+    ranked = np.sort(per_slice)[::-1]
+    return ranked.size < 2 or bool(ranked[1] < SSP_MODEL_MIN_SECOND_SLICE * ranked[0])
+
+
+def _seen_in_one_slice(box: _Box, weights: FloatArray) -> bool:
+    """:func:`_in_one_slice` for the needle's weights over the box voxels."""
+    k = box.voxels[:, 0] - int(box.lo[0])
+    per_slice = np.bincount(k, weights=np.clip(weights, 0.0, None))
+    return _in_one_slice(np.asarray(per_slice, dtype=np.float64))
+
+
+def _second_slice_fraction(box: _Box, weights: FloatArray) -> float:
+    """The needle's signal in its next strongest slice as a fraction of its strongest slice's
+    (0 when it shows in one slice only).  The sums are signed, so the tube's noise averages out
+    instead of adding up."""
+    k = box.voxels[:, 0] - int(box.lo[0])
+    ranked = np.sort(np.bincount(k, weights=weights))[::-1]
+    if ranked.size < 2 or ranked[0] <= 0:
+        return 0.0
+    return float(max(float(ranked[1]), 0.0) / float(ranked[0]))
+
+
+def _gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
+    """The slice planes' positions along the normal when the needle's depth across the slices
+    is to be fitted through a model of the slice profile (:func:`_profile_line`), else None.
+
+    That is for an axial stack (no gantry tilt) of slices at least ``SSP_MODEL_MIN_THICKNESS_MM``
+    thick that sample a needle so coarsely that the across-slice centroid is off by a tenth of
+    the spacing or more for a Gaussian profile of the nominal thickness (the needle's own width
+    added, :func:`_effective_fwhm`): in practice 5 mm slices with gaps between them (spacing
+    >= ~1.2 x thickness).  Everywhere else the centroid line (model-free) is kept: contiguous
+    and overlapping slices bias the centroid by a few hundredths of the spacing only, and on the
+    benchmark's random phantoms the model did not help gapped 2.5-3 mm slices (better and worse
+    about equally often: there the needle's own width and a clipped top weigh more on the
+    profile's shape) nor gantry-tilted stacks.
+    """
+    if not SSP_MODEL or volume.n_slices < 3 or not volume.uniform_spacing:
+        return None
+    if (volume.slice_thickness_mm or 0.0) < SSP_MODEL_MIN_THICKNESS_MM:
+        return None
+    if abs(float(volume.slice_normal[2])) < np.cos(np.radians(0.5)):
+        return None
+    planes = np.asarray(volume.slice_origins_mm @ volume.slice_normal, dtype=np.float64)
+    if _gaussian_centroid_bias(planes, volume.slice_thickness_mm) < SSP_MODEL_MIN_BIAS:
+        return None
+    return planes
+
+
+def _gaussian_centroid_bias(planes: FloatArray, thickness_mm: float | None) -> float:
+    """The largest slice-phase bias, in spacings, of the across-slice centroid of a needle
+    sampled by slice planes at ``planes`` (evenly spaced, along the normal) with a Gaussian
+    profile of the nominal thickness, the needle's width added (:func:`_effective_fwhm`)."""
+    spacing = abs(float(planes[-1] - planes[0])) / (len(planes) - 1)
+    fwhm = _effective_fwhm(float(thickness_mm or spacing))
+    # the centroid of a needle at depths over one spacing in the middle of the stack
+    zeta = planes[len(planes) // 2] + np.linspace(0.0, spacing, 64) * np.sign(
+        planes[-1] - planes[0]
+    )
+    prof = _profile(zeta[:, None] - planes[None, :], fwhm, SSP_MODEL_SHAPE)
+    centroid = (prof @ planes) / np.maximum(prof.sum(axis=1), 1e-300)
+    return float(np.max(np.abs(centroid - zeta))) / spacing
+
+
+class _PlaneGrid(NamedTuple):
+    """The slice planes along the normal: ``ζ = plane_0 + k step``, and the largest slice-phase
+    bias of a Gaussian profile of the nominal thickness sampled by them (mm)."""
+
+    plane_0: float
+    step: float
+    gaussian_bias_mm: float
+
+
+def _plane_grid(volume: CTVolume) -> _PlaneGrid | None:
+    """The slice planes of a stack of at least 3 evenly spaced slices (gantry-tilted or not)
+    whose sampling could bias the centroid by ``PHASE_MIN_GAUSSIAN_BIAS`` spacings or more (for
+    a Gaussian profile of the nominal thickness, :func:`_gaussian_centroid_bias`), else None: on
+    1 mm and on overlapping slices the bias is a few thousandths of a millimetre, and a
+    harmonic would only fit noise there."""
+    if volume.n_slices < 3 or not volume.uniform_spacing:
+        return None
+    zeta = np.asarray(volume.slice_origins_mm @ volume.slice_normal, dtype=np.float64)
+    step = float(zeta[-1] - zeta[0]) / (volume.n_slices - 1)
+    if abs(step) < 1e-6:
+        return None
+    bias = _gaussian_centroid_bias(zeta, volume.slice_thickness_mm)
+    if bias < PHASE_MIN_GAUSSIAN_BIAS:
+        return None
+    return _PlaneGrid(float(zeta[0]), step, bias * abs(step))
+
+
+def _phase_tilt_bound_deg(
+    grid: _PlaneGrid | None,
+    rise_mm: float,
+    length_mm: float,
+    fitted: bool,
+    min_rise_spacings: float = TILT_MAX_RISE,
+) -> float | None:
+    """How far the slice-phase bias could tilt a needle across the slices when its line was
+    fitted without it, or None where that is not at stake.
+
+    At stake on evenly spaced stacks whose sampling can bias the centroid (``grid``, from
+    :func:`_plane_grid`; None where it cannot, or where the profile model gives the line) for a
+    needle that rises (``rise_mm`` across the slices) through part of a spacing,
+    ``TILT_MAX_RISE`` to ``PHASE_WARN_MAX_RISE`` spacings over its length (along the slices the
+    bias is the same in every section and cannot tilt it; across many spacings it averages
+    out), when the bias was not fitted (``fitted``).  A bias
+    within ``±B`` along a needle of length ``L`` moves a least-squares line's slope by at most
+    ``3B / L`` (the bias ``+B`` on one half, ``-B`` on the other); ``B`` is taken for a
+    Gaussian profile of the nominal thickness (:func:`_gaussian_centroid_bias`), the worst of the
+    usual profiles (a triangular one at contiguous spacing has none).  Reported only from
+    ``PHASE_WARN_MIN_DEG`` up.
+
+    ``min_rise_spacings`` is 0 on gapped thick stacks where the slice-profile model did not
+    give the line: there a needle near a slice plane is seen by that slice alone, whose
+    centroid stays at the plane whatever the needle's depth within about ``B`` of it, so a rise
+    of up to ``2B`` can hide entirely and a needle measured level may not be.
+    """
+    if grid is None or fitted or length_mm <= 0:
+        return None
+    spacing = abs(grid.step)
+    if not min_rise_spacings * spacing <= rise_mm <= PHASE_WARN_MAX_RISE * spacing:
+        return None
+    bound = math.degrees(3.0 * grid.gaussian_bias_mm / length_mm)
+    return bound if bound >= PHASE_WARN_MIN_DEG else None
+
+
+def _phase_corrected_line(
+    t: FloatArray,
+    u: FloatArray,
+    w: FloatArray,
+    zeta_at_0: float,
+    dzeta_dt: float,
+    e1_n: float,
+    plane_0: float,
+    step: float,
+    harmonics: int = PHASE_HARMONICS,
+) -> FloatArray | None:
+    """The across-slice line ``u = α + β t`` through the sections' centroids ``u`` (at ``t``,
+    weights ``w``) with their slice-phase bias fitted alongside, or None to keep the plain line.
+
+    The centroid of a symmetric slice profile sampled by the slices is off by an odd periodic
+    function of where the needle sits between two slice planes, its phase ``φ``
+    (:func:`needlect.calibrate.slice_phase_correction` fits the same bias across a sweep).  On
+    Gaussian profiles at contiguous spacing it is 0.13 mm at most on 2.5 mm slices and 0.3 mm
+    on 5 mm ones; on triangular ones it vanishes.  Along a needle that crosses slice planes the
+    phase changes, so the bias bends the centroids and the plain line fit turns it into tilt:
+    0.38° on a 48 mm needle rising 1.8 mm through 2.5 mm Gaussian slices.  Here the line is
+    fitted with ``Σ_m b_m sin(2π m φ(t))``, the phase taken from the corrected line itself (the
+    needle's depth ``ζ = zeta_at_0 + dzeta_dt t + e1_n u`` against the planes ``plane_0 + k
+    step``; a fixed-point iteration, as in the sweep).
+
+    Over part of a period the harmonic looks much like a slope, and with a CT's noise the fit
+    can trade one for the other.  So it is used only when the phases spread (the harmonic's
+    standard deviation over the sections at least ``PHASE_MIN_SPREAD``), the design is
+    conditioned (``PHASE_MAX_COND``), the harmonic is significant (F test, p <
+    ``PHASE_MAX_P``: the sections' residuals are not independent, hence the strict level) and
+    plausible (at most ``PHASE_MAX_BIAS`` spacings), and the slope's standard error with it
+    stays below ``PHASE_MAX_SLOPE_SE_DEG``.  A needle at one depth (constant phase) never
+    qualifies: its bias is a constant offset, which the sweep fit removes.
+    """
+    design = np.stack([np.ones_like(t), t], axis=1)
+    line = _wls(design, u, w)
+    sol = line.copy()
+    full = design
+    for _ in range(30):
+        zeta = zeta_at_0 + dzeta_dt * t + e1_n * (sol[0] + sol[1] * t)
+        phase = np.mod((zeta - plane_0) / step, 1.0)
+        sines = np.stack([np.sin(2.0 * np.pi * (m + 1) * phase) for m in range(harmonics)], 1)
+        full = np.column_stack([design, sines])
+        new = _wls(full, u, w)
+        moved = float(np.max(np.abs(new[:2] - sol[:2])))
+        sol = new
+        if moved < 1e-9:
+            break
+    sines = full[:, 2:]
+    dof = len(t) - 2 - harmonics
+    if sines.shape[1] == 0 or dof < 3 or float(np.std(sines[:, 0])) < PHASE_MIN_SPREAD:
+        return None
+    if np.linalg.cond(full / np.maximum(np.abs(full).max(axis=0), 1e-12)) > PHASE_MAX_COND:
+        return None
+    if float(np.max(np.abs(sol[2:]))) > PHASE_MAX_BIAS * abs(step):
+        return None
+    wn = w / w.mean()
+    ss_line = float(np.sum(wn * (u - design @ line) ** 2))
+    ss_full = float(np.sum(wn * (u - full @ sol) ** 2))
+    if ss_full <= 0.0:
+        return None
+    f_stat = ((ss_line - ss_full) / harmonics) / (ss_full / dof)
+    if f_sf(max(f_stat, 0.0), harmonics, dof) >= PHASE_MAX_P:
+        return None
+    cov = (ss_full / dof) * np.linalg.inv((full * wn[:, None]).T @ full)
+    if math.degrees(math.sqrt(max(float(cov[1, 1]), 0.0))) > PHASE_MAX_SLOPE_SE_DEG:
+        return None
+    return np.asarray(sol[:2], dtype=np.float64)
+
+
+def _effective_fwhm(thickness_mm: float) -> float:
+    """The FWHM of a needle's profile across the slices: the nominal slice thickness (DICOM's
+    SliceThickness is the FWHM of the slice sensitivity profile) widened by the needle's own
+    width across, ``NEEDLE_WIDTH_MM``, in quadrature."""
+    return float(np.hypot(thickness_mm, NEEDLE_WIDTH_MM))
+
+
+def _profile(x: FloatArray, fwhm: float, shape: float) -> FloatArray:
+    """A symmetric slice profile, 1 at 0 and 1/2 at ``+-fwhm / 2``: the generalised Gaussian
+    ``exp(-ln2 |2x / fwhm|^shape)`` (``shape`` 2: a Gaussian)."""
+    return np.asarray(np.exp(-np.log(2.0) * np.abs(2.0 * x / fwhm) ** shape), dtype=np.float64)
+
+
+def _profile_line(
+    t: FloatArray,
+    cells: FloatArray,
+    planes: FloatArray,
+    fwhm: float,
+    start: tuple[float, float],
+    shape: float = 2.0,
+) -> tuple[float, float] | None:
+    """The needle's line ``ζ = α + β t`` (ζ along the slice normal, t along the needle) from
+    its signal in each section and slice, ``cells[j, k]`` (section ``j`` at ``t[j]``, the slice
+    at ``planes[k]``), or None when it cannot be fitted.
+
+    Across gapped slices the centroid of a section is a biased measure of the needle's depth:
+    it moves up to twice as fast as the needle near the midpoint between two planes and hardly
+    at all near a plane, so a needle that rises through part of a spacing looks up to twice as
+    steep (3 degrees out of the plane measured as 4.5), and it collects the noise of the empty
+    slices around the needle with a long lever.  Symmetry alone cannot tell the slope from that
+    bias when the needle rises by less than a spacing.  Here the signal is modelled instead:
+    the needle's signal in section ``j`` and slice ``k`` is ``A(t_j) P(α + β t_j - ζ_k)``, with
+    ``A`` linear along the needle and ``P`` the slice profile, of FWHM ``fwhm`` and the given
+    ``shape`` (:func:`_profile`).  ``(α, β)`` are fitted by Gauss-Newton from ``start`` (the
+    centroid line), ``A`` by linear least squares at every step.
+
+    The profile's shape cannot be told from the data (the fits of a triangle, a Gaussian and a
+    flat-topped profile differ by a thousandth in their residuals), but it sets the slope, so it
+    is an assumption: a Gaussian.  Where the true profile is a triangle of the same FWHM, the
+    out-of-plane rise comes out about 20 % too small; the centroid line has it 50-100 % too big.
+    """
+    if t.size < 8 or cells.shape[1] < 2:
+        return None
+    # the depth is in the ratio of the needle's signal between slices: it must show in two
+    if _in_one_slice(np.clip(cells, 0.0, None).sum(axis=0)):
+        return None
+    scale = float(np.max(np.abs(cells)))
+    if scale <= 0:
+        return None
+    y = cells / scale
+    tn = (t - t.mean()) / max(float(np.ptp(t)), 1e-6)
+
+    def residual(coef: FloatArray) -> FloatArray:
+        prof = _profile((coef[0] + coef[1] * t)[:, None] - planes[None, :], fwhm, shape)
+        basis = np.stack([prof, prof * tn[:, None]], axis=2).reshape(-1, 2)
+        a, *_ = np.linalg.lstsq(basis, y.ravel(), rcond=None)
+        return np.asarray((y - (a[0] + a[1] * tn)[:, None] * prof).ravel(), dtype=np.float64)
+
+    coef = np.array(start, dtype=np.float64)
+    r = residual(coef)
+    h = (1e-3, 1e-5)
+    for _ in range(20):
+        jac = np.stack([(residual(coef + np.eye(2)[i] * h[i]) - r) / h[i] for i in range(2)], 1)
+        step, *_ = np.linalg.lstsq(jac, -r, rcond=None)
+        step = np.clip(step, [-1.0, -0.02], [1.0, 0.02])  # mm, and about a degree
+        for _halving in range(2):
+            r_trial = residual(coef + step)
+            if float(r_trial @ r_trial) <= float(r @ r):
+                break
+            step = 0.5 * step
+        else:
+            break
+        coef, r = coef + step, r_trial
+        if abs(float(step[0])) + 50.0 * abs(float(step[1])) < 1e-6:
+            break
+    if not np.all(np.isfinite(coef)):
+        return None
+    # a needle at one depth (the offset sweep's) keeps the centroid line: its depth is the
+    # model-free first moment, whose slice-phase bias the sweep fit removes
+    spacing = float(np.median(np.abs(np.diff(planes))))
+    if abs(float(coef[1])) * float(np.ptp(t)) < SSP_MODEL_MIN_RISE * spacing:
+        return None
+    return float(coef[0]), float(coef[1])
