@@ -513,6 +513,7 @@ _SYNTH_TRANSFER_SYNTAXES = {
     "jpeg2000": "1.2.840.10008.1.2.4.90",
     "jpeg-lossless": "1.2.840.10008.1.2.4.70",
     "jpeg-12bit": "1.2.840.10008.1.2.4.51",  # lossy, 12-bit unsigned samples
+    "htj2k": "1.2.840.10008.1.2.4.201",  # High-Throughput JPEG 2000, lossless
 }
 #: Study kinds ``needlect synth`` can plan; each maps to a ``needlect.synth`` plan builder.
 _SYNTH_KINDS = ["offset-sweep", "position-check", "posture-check"]

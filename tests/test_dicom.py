@@ -31,6 +31,7 @@ from needlect.dicom import (
 from needlect.errors import DicomError, InvalidInputError
 from needlect.synth.dicom_writer import (
     DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
+    HTJ2K_LOSSLESS,
     JPEG_2000_LOSSLESS,
     JPEG_EXTENDED_12BIT,
     JPEG_LOSSLESS,
@@ -245,6 +246,7 @@ def test_padding_range_limit(tmp_path: Path) -> None:
         JPEG_2000_LOSSLESS,
         JPEG_LOSSLESS_SV1,
         JPEG_LOSSLESS,  # process 14 with predictor 6
+        HTJ2K_LOSSLESS,  # written by OpenJPH (imagecodecs), read by pylibjpeg-openjpeg
     ],
 )
 def test_compressed_transfer_syntaxes(tmp_path: Path, ts: str) -> None:
@@ -256,11 +258,13 @@ def test_compressed_transfer_syntaxes(tmp_path: Path, ts: str) -> None:
     _assert_matches(load_series(info), truth)
 
 
-def test_jpeg_lossless_of_signed_16_bit_samples(tmp_path: Path) -> None:
+@pytest.mark.parametrize("ts", [JPEG_LOSSLESS_SV1, HTJ2K_LOSSLESS])
+def test_lossless_jpeg_of_signed_16_bit_samples(tmp_path: Path, ts: str) -> None:
     """JPEG Lossless (process 14, selection value 1) of signed samples, coded as their 16-bit
-    two's complement: the loader reads back the HU exactly (negative HU included)."""
+    two's complement, and HTJ2K of signed samples: the loader reads back the HU exactly
+    (negative HU included)."""
     truth = truth_volume(n=3)
-    opts = DicomWriteOptions(transfer_syntax=JPEG_LOSSLESS_SV1, storage="int16")
+    opts = DicomWriteOptions(transfer_syntax=ts, storage="int16")
     write_ct_series(truth, tmp_path, opts)
     vol = load_series(_only(tmp_path))
     assert float(vol.hu.min()) < -900.0

@@ -14,6 +14,7 @@ from needlect.synth.dicom_writer import (
     CT_IMAGE_STORAGE,
     DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
     EXPLICIT_VR_LITTLE_ENDIAN,
+    HTJ2K_LOSSLESS,
     JPEG_2000_LOSSLESS,
     JPEG_EXTENDED_12BIT,
     JPEG_LOSSLESS_SV1,
@@ -172,6 +173,7 @@ def test_padding_outside_fov(tmp_path: Path) -> None:
         JPEG_LS_LOSSLESS,
         JPEG_2000_LOSSLESS,
         JPEG_LOSSLESS_SV1,  # plain pydicom decodes it with GDCM here: another codec
+        HTJ2K_LOSSLESS,  # OpenJPH writes it, pylibjpeg-openjpeg reads it
     ],
 )
 def test_transfer_syntaxes_lossless(tmp_path: Path, ts: str) -> None:
@@ -183,6 +185,29 @@ def test_transfer_syntaxes_lossless(tmp_path: Path, ts: str) -> None:
         assert ds.file_meta.TransferSyntaxUID == ts
         expected = np.clip(vol.hu[i].astype(np.float64), -1024.0, 3071.0)
         assert np.max(np.abs(_raw_hu(f) - expected)) <= 0.5
+
+
+def test_htj2k_is_a_high_throughput_codestream_of_signed_samples(tmp_path: Path) -> None:
+    """HTJ2K, not plain JPEG 2000 under its name: the codestream has a CAP marker segment
+    whose Pcap says Part 15, codes signed samples as signed (SIZ's Ssiz), and
+    decodes to the stored values."""
+    import imagecodecs
+    from pydicom.encaps import generate_frames
+
+    vol = _volume()
+    files = write_ct_series(vol, tmp_path, DicomWriteOptions(transfer_syntax=HTJ2K_LOSSLESS))
+    for i, f in enumerate(files):
+        ds = dcmread(f)
+        assert (ds.file_meta.TransferSyntaxUID, ds.PixelRepresentation) == (HTJ2K_LOSSLESS, 1)
+        (frame,) = generate_frames(ds.PixelData, number_of_frames=1)
+        assert frame[:4] == b"\xff\x4f\xff\x51"  # SOC, SIZ
+        ssiz = frame[4 + 2 + 36]  # after SIZ's length, Rsiz, sizes, offsets and Csiz
+        assert ssiz & 0x80 and (ssiz & 0x7F) + 1 == 16  # signed, 16 bits
+        cap = frame.find(b"\xff\x50", 0, frame.find(b"\xff\x90"))  # in the main header
+        pcap = int.from_bytes(frame[cap + 4 : cap + 8], "big")  # bit i from the top: Part i
+        assert cap > 0 and pcap & (1 << (32 - 15))
+        stored = imagecodecs.htj2k_decode(frame)
+        np.testing.assert_array_equal(stored, np.rint(vol.hu[i]).astype(np.int16))
 
 
 def test_jpeg_extended_12_bit_is_lossy_and_12_bit_unsigned(tmp_path: Path) -> None:

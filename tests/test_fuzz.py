@@ -75,6 +75,7 @@ TRANSFER_SYNTAXES = {
     "jpeg2000": "1.2.840.10008.1.2.4.90",
     "jpeg-lossless": "1.2.840.10008.1.2.4.70",
     "jpeg-12bit": "1.2.840.10008.1.2.4.51",
+    "htj2k": "1.2.840.10008.1.2.4.201",
 }
 #: write options a syntax needs (JPEG Extended holds 12-bit unsigned samples)
 SEED_STORAGE: dict[str, dict[str, Any]] = {"jpeg-12bit": {"storage": "uint16", "bits_stored": 12}}

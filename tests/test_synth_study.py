@@ -164,11 +164,12 @@ def test_cli_synth_writes_a_loadable_study_and_exit_codes(tmp_path: Path) -> Non
     assert main(["synth", str(tmp_path / "bad"), "--thickness-mm", "-1"]) == 2
 
 
-@pytest.mark.parametrize("syntax", ["jpeg-lossless", "jpeg-12bit"])
+@pytest.mark.parametrize("syntax", ["jpeg-lossless", "jpeg-12bit", "htj2k"])
 def test_cli_synth_jpeg_study_calibrates(tmp_path: Path, syntax: str) -> None:
     """A sweep written as JPEG Lossless or as 12-bit JPEG Extended (12-bit unsigned samples,
-    lossy) is read through imagecodecs and calibrated: θ_r within the 2.5 mm target of the
-    truth; lossless, the scans' z are those of the same study written uncompressed."""
+    lossy), read through imagecodecs, or as HTJ2K, read through pylibjpeg-openjpeg, is
+    calibrated: θ_r within 0.03° of the truth; lossless, the scans' z are those of the same
+    study written uncompressed."""
     common = [
         "--rows", "160", "--cols", "160", "--pixel-mm", "1.6", "--slices", "8",
         "--thickness-mm", "2.5", "--seed", "5",

@@ -42,12 +42,15 @@ JPEG_2000_LOSSLESS = "1.2.840.10008.1.2.4.90"
 JPEG_LOSSLESS_SV1 = "1.2.840.10008.1.2.4.70"
 JPEG_LOSSLESS = "1.2.840.10008.1.2.4.57"
 JPEG_EXTENDED_12BIT = "1.2.840.10008.1.2.4.51"
+HTJ2K_LOSSLESS = "1.2.840.10008.1.2.4.201"
 #: written through imagecodecs' libjpeg-turbo (pydicom has no encoder for them): JPEG Lossless
 #: with selection value 1, JPEG Lossless with this predictor (any of 1-7 is allowed; 6 uses
 #: all three neighbours), and JPEG Extended, lossy, 12-bit samples at this quality
 JPEG_LOSSLESS_PREDICTOR = 6
 JPEG_EXTENDED_QUALITY = 95
-_IMAGECODECS_SYNTAXES = (JPEG_LOSSLESS_SV1, JPEG_LOSSLESS, JPEG_EXTENDED_12BIT)
+#: High-Throughput JPEG 2000 (lossless only) is written through imagecodecs' OpenJPH; pydicom
+#: reads it through pylibjpeg-openjpeg, another codec library
+_IMAGECODECS_SYNTAXES = (JPEG_LOSSLESS_SV1, JPEG_LOSSLESS, JPEG_EXTENDED_12BIT, HTJ2K_LOSSLESS)
 
 CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
 
@@ -62,6 +65,7 @@ SUPPORTED_TRANSFER_SYNTAXES: tuple[str, ...] = (
     JPEG_LOSSLESS_SV1,
     JPEG_LOSSLESS,
     JPEG_EXTENDED_12BIT,
+    HTJ2K_LOSSLESS,
 )
 
 _UID_PREFIX = "1.2.826.0.1.3680043.8.498."  # pydicom's root, as generate_uid uses by default
@@ -402,6 +406,12 @@ def _set_padding(ds: Dataset, opts: DicomWriteOptions) -> None:
 def _check_encoder(ts: UID) -> None:
     from pydicom.pixels import get_encoder
 
+    if ts == HTJ2K_LOSSLESS:
+        import imagecodecs
+
+        if not imagecodecs.HTJ2K.available:
+            raise InvalidInputError(f"writing transfer syntax {ts} needs imagecodecs with OpenJPH")
+        return
     if ts in _IMAGECODECS_SYNTAXES:
         from needlect.jpeg_decoder import is_available
 
@@ -431,7 +441,11 @@ def _set_pixels(ds: Dataset, stored: NDArray[np.int16] | NDArray[np.uint16], ts:
 
         # the samples' bit patterns; a signed image's two's complement is coded in 16 bits
         samples = np.ascontiguousarray(stored).view(np.uint16)
-        if ts in (JPEG_LOSSLESS_SV1, JPEG_LOSSLESS):
+        if ts == HTJ2K_LOSSLESS:
+            # signed samples are coded as signed (the codestream's sign matches the header's
+            # PixelRepresentation), reversibly: lossless
+            frame = imagecodecs.htj2k_encode(np.ascontiguousarray(stored), reversible=True)
+        elif ts in (JPEG_LOSSLESS_SV1, JPEG_LOSSLESS):
             precision = 16 if ds.PixelRepresentation == 1 else int(ds.BitsStored)
             predictor = 1 if ts == JPEG_LOSSLESS_SV1 else JPEG_LOSSLESS_PREDICTOR
             frame = imagecodecs.jpeg8_encode(
