@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
 from needlect import __version__
 from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep
@@ -486,14 +485,6 @@ def input_files(result: CalibrationResult) -> list[str]:
 def input_digests(result: CalibrationResult | VerificationResult) -> dict[str, str]:
     """The content digests of the input files taken while they were read (by path)."""
     return {f: d for s in result.scans for f, d in s.input_digests}
-
-
-def z_values(result: CalibrationResult, method: Method) -> NDArray[np.float64]:
-    """z_CT of every measured scan by ``method`` (NaN where there is no measurement)."""
-    return np.array(
-        [np.nan if s.z_for(method) is None else s.z_for(method) for s in result.scans],
-        dtype=np.float64,
-    )
 
 
 # --------------------------------------------------------------------------- verification
