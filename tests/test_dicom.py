@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -258,17 +259,26 @@ def test_compressed_transfer_syntaxes(tmp_path: Path, ts: str) -> None:
     _assert_matches(load_series(info), truth)
 
 
-@pytest.mark.parametrize("ts", [JPEG_LOSSLESS_SV1, HTJ2K_LOSSLESS])
-def test_lossless_jpeg_of_signed_16_bit_samples(tmp_path: Path, ts: str) -> None:
-    """JPEG Lossless (process 14, selection value 1) of signed samples, coded as their 16-bit
-    two's complement, and HTJ2K of signed samples: the loader reads back the HU exactly
-    (negative HU included)."""
+@pytest.mark.parametrize(
+    ("ts", "bits"), [(JPEG_LOSSLESS_SV1, 16), (JPEG_LOSSLESS_SV1, 12), (HTJ2K_LOSSLESS, 16)]
+)
+def test_lossless_jpeg_of_signed_samples(tmp_path: Path, ts: str, bits: int) -> None:
+    """JPEG Lossless (process 14, selection value 1) of signed samples, coded as their two's
+    complement in 16 bits or, as a 12-bit scanner writes them, in 12 (-940 HU is 0xC54 there:
+    the sign comes from Pixel Representation and Bits Stored), and HTJ2K of signed samples:
+    the loader reads back the HU exactly (negative HU included)."""
+    from pydicom.encaps import generate_frames
+
     truth = truth_volume(n=3)
-    opts = DicomWriteOptions(transfer_syntax=ts, storage="int16")
-    write_ct_series(truth, tmp_path, opts)
+    opts = DicomWriteOptions(transfer_syntax=ts, storage="int16", bits_stored=bits)
+    files = write_ct_series(truth, tmp_path, opts)
+    if ts == JPEG_LOSSLESS_SV1:  # the codestream's sample precision (SOF3's P) is Bits Stored
+        (frame,) = generate_frames(dcmread(files[0]).PixelData, number_of_frames=1)
+        assert frame[frame.find(b"\xff\xc3") + 4] == bits
     vol = load_series(_only(tmp_path))
     assert float(vol.hu.min()) < -900.0
-    _assert_matches(vol, truth)
+    lo, hi = -(2 ** (bits - 1)), 2 ** (bits - 1) - 1  # the stored range (its marker voxel clips)
+    _assert_matches(vol, dataclasses.replace(truth, hu=np.clip(truth.hu, lo, hi)))
 
 
 def test_jpeg_extended_12_bit(tmp_path: Path) -> None:
