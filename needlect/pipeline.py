@@ -38,6 +38,9 @@ if TYPE_CHECKING:
 
 Method = Literal["subslice", "paper"]
 METHODS: tuple[Method, ...] = ("subslice", "paper")
+#: the paper's slice rule takes the z of one slice: a needle that rises across more slice
+#: spacings than this between root and tip is not in one slice, and the rule's z is not its z
+PAPER_MAX_RISE_SPACINGS = 1.0
 #: The commanded needle of an offset sweep: vertical, root above, tip below (+y in LPS).
 SWEEP_IDEAL_DIRECTION_CT = (0.0, 1.0, 0.0)
 
@@ -99,6 +102,28 @@ class CalibrationResult:
     def angle_tolerance_deg(self) -> float:
         return self.study.tolerance_deg
 
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """Warnings about the calibration as a whole (the scans' own are in their records)."""
+        if self.method != "paper":
+            return ()
+        rises = [
+            s.measurement.rise_spacings
+            for s in self.scans
+            if s.measurement is not None and s.measurement.rise_spacings > PAPER_MAX_RISE_SPACINGS
+        ]
+        if not rises:
+            return ()
+        measured = sum(s.measurement is not None for s in self.scans)
+        lo, hi = f"{min(rises):.1f}", f"{max(rises):.1f}"
+        return (
+            f"the paper's slice rule assumes a needle along the slices, but in {len(rises)} of "
+            f"{measured} scans the needle rises across {lo if lo == hi else f'{lo}-{hi}'} "
+            "slice spacings between root and tip (a gantry-tilted stack or an oblique needle): "
+            "z_ct_slice_mm is the z of the slice it is brightest in, not the needle's, and θ_r "
+            "by --method paper is not meaningful here; use --method subslice",
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """The calibration JSON contract (see the README)."""
         fit = self.fit
@@ -139,6 +164,7 @@ class CalibrationResult:
             "exclude_outliers": self.exclude_outliers,
             "angle_tolerance_deg": self.angle_tolerance_deg,
             "fit_error": self.fit_error,
+            "warnings": list(self.warnings),
             "ok": not self.failed,
             "needlect_version": __version__,
             "study": str(self.study.root),
@@ -175,6 +201,7 @@ def scan_record(s: ScanResult, angle_tolerance_deg: float) -> dict[str, Any]:
         "direction": m.direction if m else None,
         "direction_se_deg": m.direction_se_deg if m else None,
         "direction_bias_bound_deg": m.direction_bias_bound_deg if m else None,
+        "rise_spacings": m.rise_spacings if m else None,
         "bow_mm": m.bow_mm if m else None,
         "bow_se_mm": m.bow_se_mm if m else None,
         "tip_decided_by": m.tip_decided_by if m else None,

@@ -311,6 +311,7 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
         ]
         if result.method == "subslice":
             lines += [f"Slice-phase correction: {fit.phase_correction}.", ""]
+        lines += [line for w in result.warnings for line in (f"**Warning:** {w}.", "")]
     else:
         lines += [
             "## θ_r: no fit",

@@ -133,6 +133,7 @@ def format_calibration(result: CalibrationResult) -> str:
             )
             checked = [s for s in result.scans if s.angle_error_deg is not None]
             lines += _bias_bound_lines(checked)
+    lines += [f"warning: {w}" for w in result.warnings]
     if notes:
         lines += ["", "warnings and errors:", *notes]
     return "\n".join(lines)

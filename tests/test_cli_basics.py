@@ -4,6 +4,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import copy_study
 
 from needlect import __version__
 from needlect.cli import main
@@ -186,3 +187,47 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path, caps
     line = [result["slope"] * s["y_w_mm"] + result["intercept_mm"] for s in result["scans"]]
     fitted_z = [s["z_ct_fit_mm"] for s in result["scans"]]
     assert res == pytest.approx([z - zl for z, zl in zip(fitted_z, line, strict=True)])
+
+
+def test_the_paper_rule_on_a_tilted_stack_says_it_does_not_apply(small_sweep, tmp_path, capsys):
+    """The paper's slice rule gives the z of one slice: on a gantry-tilted stack the sweep's
+    vertical needle crosses many slices (each scan's ``rise_spacings``), the rule's z jumps
+    between them, and `--method paper` says its θ_r is not meaningful there (the JSON's
+    top-level ``warnings``, the summary and the review's Markdown); the default method gives
+    θ_r and no warning, and on an untilted stack the paper's method gives no warning either."""
+    import json
+
+    study = tmp_path / "tilted"
+    args = [
+        "synth", str(study), "--rows", "160", "--cols", "160", "--pixel-mm", "1.6",
+        "--slices", "8", "--thickness-mm", "5", "--spacing-mm", "4", "--tilt-deg", "12",
+        "--seed", "4",
+    ]  # fmt: skip
+    assert main(args) == 0
+    capsys.readouterr()
+    assert main(["calibrate", str(study), "--method", "paper", "--json", "-", "--jobs", "1"]) == 0
+    paper = json.loads(capsys.readouterr().out)
+    truth = json.loads((study / "truth.json").read_text(encoding="utf-8"))
+    # the vertical needle rises L sin 12° across the slices' 4 mm spacings in every scan
+    rise = truth["plan"]["needle_length_mm"] * math.sin(math.radians(12.0)) / 4.0
+    assert all(abs(s["rise_spacings"] - rise) < 0.05 * rise for s in paper["scans"])
+    (warning,) = paper["warnings"]
+    assert "in 11 of 11 scans" in warning and "--method subslice" in warning
+    assert main(["calibrate", str(study), "--method", "paper", "--out", str(tmp_path / "p")]) == 0
+    assert "warning: the paper's slice rule assumes a needle along the slices" in (
+        capsys.readouterr().out
+    )
+    # and the review's summary (the recording's Markdown) says it too
+    from needlect.pipeline import calibrate_study
+    from needlect.review import summary_markdown
+
+    assert f"**Warning:** {warning}." in summary_markdown(calibrate_study(study, method="paper"))
+    assert main(["calibrate", str(study), "--json", "-", "--jobs", "1"]) == 0
+    subslice = json.loads(capsys.readouterr().out)
+    assert subslice["warnings"] == []
+    assert abs(subslice["theta_r_deg"] - truth["theta_r_deg"]) < 0.05
+    src = copy_study(small_sweep, tmp_path / "untilted")
+    assert main(["calibrate", str(src), "--method", "paper", "--json", "-", "--jobs", "1"]) == 0
+    untilted = json.loads(capsys.readouterr().out)
+    assert untilted["warnings"] == []
+    assert all(s["rise_spacings"] < 0.1 for s in untilted["scans"])

@@ -67,6 +67,9 @@ class NeedleMeasurement:
     #: value's standard error
     bow_mm: float | None = None
     bow_se_mm: float | None = None
+    #: how many slice spacings the axis rises across the slices between root and tip (0 for a
+    #: needle along the slices; the paper's slice rule assumes one that rises less than one)
+    rise_spacings: float = 0.0
 
     @property
     def n_needle_slices(self) -> int:
@@ -250,6 +253,7 @@ def measure_needle(
         slice_grid_z_mm=grid,
         slice_signals=signals,
         direction_bias_bound_deg=bound,
+        rise_spacings=rise / volume.slice_spacing_mm if volume.slice_spacing_mm > 0 else 0.0,
         bow_mm=fit.bow_mm,
         bow_se_mm=fit.bow_se_mm,
     )
