@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needlect.calibrate import angle_error_deg, fit_sweep
+from needlect.calibrate import angle_error_deg, fit_sweep, motion_check
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.pipeline import axis_after_sweep
@@ -133,12 +133,14 @@ def measured_sweep(
 
 def run_case(case: Case) -> dict[str, float]:
     y, z_sub, z_paper, z_err, dir_err, tip_err, eq24_err = [], [], [], [], [], [], []
+    x_ct: list[float] = []
     grids, signals, measured, tips = [], [], [], []
     rule_ok = rule_n = 0
     for scan, needle, vol, m in measured_sweep(case):
         z_true = float(needle.midpoint_mm[2])
         y.append(float(scan.manifest["y_w_mm"]))  # type: ignore[arg-type]
         z_sub.append(m.z_ct_mm)
+        x_ct.append(float(m.centre_mm[0]))
         measured.append(m)
         tips.append(needle.tip)
         grids.append(m.slice_grid_z_mm)
@@ -162,6 +164,8 @@ def run_case(case: Case) -> dict[str, float]:
     harm = fit_sweep(y, z_sub, slice_grids=grids)
     plain = fit_sweep(y, z_sub)
     paper = fit_sweep(y, z_paper)
+    motion = motion_check(y, x_ct, sub)
+    assert motion is not None
     z_true_all = np.array(z_sub) - np.array(z_err)
     # the tip calibration.json gives after the sweep (tip_fit_mm where the fit corrected z)
     tip_fit_err = [
@@ -184,6 +188,11 @@ def run_case(case: Case) -> dict[str, float]:
         "eq24_max": max(eq24_err),
         "rule_ok": rule_ok,
         "rule_n": rule_n,
+        # the motion check of calibration.json (the sweeps' steps are exact)
+        "scale_off": motion.step_scale - 1.0,
+        "scale_sigmas": abs(motion.step_scale - 1.0) / motion.step_scale_se,
+        "motion_flagged": float(bool(motion.warnings)),
+        "theta_xz": abs(motion.theta_r_deg - truth),
     }
 
 
@@ -316,8 +325,10 @@ def main(argv: list[str] | None = None) -> int:
     print(header)
     print("-" * len(header))
     t0 = time.time()
+    rows = []
     for case in gapped_cases() if args.gapped else matrix(args.quick):
         r = run_case(case)
+        rows.append(r)
         print(
             f"{case.label:58s} {r['theta_sub']:7.4f} {r['theta_harm']:7.4f} "
             f"{r['theta_plain']:8.4f} "
@@ -327,6 +338,14 @@ def main(argv: list[str] | None = None) -> int:
             f"{int(r['rule_ok']):>2d}/{int(r['rule_n']):<2d}",
             flush=True,
         )
+    off = [100.0 * r["scale_off"] for r in rows]
+    print(
+        f"\nmotion check (exact steps): step scale - 1 from {min(off):+.3f} to {max(off):+.3f} %, "
+        f"at most {max(r['scale_sigmas'] for r in rows):.1f} standard errors; flagged "
+        f"{int(sum(r['motion_flagged'] for r in rows))} of {len(rows)} sweeps; θ_r from the x "
+        f"and z slopes at most {max(r['theta_xz'] for r in rows):.4f}° off (eq. 18's: "
+        f"{max(r['theta_sub'] for r in rows):.4f}°)"
+    )
     if args.phantoms and not args.gapped:
         ok, failures = random_phantoms(args.phantoms if not args.quick else 10)
         total = ok + len(failures)

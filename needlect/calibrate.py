@@ -471,3 +471,84 @@ def fit_sweep(
         slice_profile_fwhm_mm=profile.fwhm_mm if profile is not None else None,
         z_fit_se_mm=profile.z_se_mm if profile is not None else (),
     )
+
+
+#: The motion check flags a sweep whose needle moved, per mm of y_W, more than this fraction
+#: more or less than 1 mm in the CT's horizontal plane, and by more than MOTION_SIGMAS of that
+#: length's standard error
+STEP_SCALE_TOLERANCE = 0.005
+MOTION_SIGMAS = 3.0
+
+
+@dataclass(frozen=True)
+class MotionCheck:
+    """The sweep's motion in the CT's horizontal plane, beyond the paper (which fits z alone).
+
+    A robot step Δy_W moves the needle by ``Δz_CT = −sin θ_r · Δy_W`` and ``Δx_CT = −cos θ_r ·
+    Δy_W`` (docs/frames.md).  With ``a`` the sweep fit's z slope and ``c`` the least-squares
+    slope of the needle's x_CT against y_W, the needle moves ``hypot(a, c)`` mm (the step scale,
+    1 for exact steps and pixel spacings) per mm of y_W, and ``atan2(−a, −c)`` is θ_r whatever
+    that scale.  Eq. 18 takes the steps as exact: a step scale of ``1 + ε`` moves its θ_r by
+    about ``ε · tan θ_r`` rad (0.05° at θ_r = 10° for ε = 0.5 %).
+    """
+
+    x_slope: float  # c, mm of x_CT per mm of y_W
+    x_slope_se: float
+    x_residual_rms_mm: float
+    step_scale: float
+    step_scale_se: float
+    theta_r_deg: float  # atan2(−a, −c)
+    theta_r_se_deg: float
+    warnings: tuple[str, ...]
+
+
+def motion_check(
+    y_w_mm: Sequence[float] | ArrayLike,
+    x_ct_mm: Sequence[float] | ArrayLike,
+    fit: SweepFit,
+) -> MotionCheck | None:
+    """The :class:`MotionCheck` of a sweep from every scan's needle x_CT (the same scans as
+    ``fit``'s, whose ``used`` scans it fits), or None when fewer than 3 are used."""
+    y = np.asarray(y_w_mm, dtype=np.float64)
+    x = np.asarray(x_ct_mm, dtype=np.float64)
+    use = np.asarray(fit.used, dtype=bool)
+    if y.shape != x.shape or y.shape != use.shape or int(use.sum()) < 3:
+        return None
+    yu, xu = y[use], x[use]
+    if not (np.all(np.isfinite(yu)) and np.all(np.isfinite(xu))) or float(np.ptp(yu)) == 0.0:
+        return None
+    c, _, resid = _line(yu, xu)
+    n = yu.size
+    sxx = float(np.sum((yu - yu.mean()) ** 2))
+    c_se = math.sqrt(float(resid @ resid) / (n - 2) / sxx) if n > 2 else float("inf")
+    a, a_se = fit.slope, fit.slope_se
+    scale = math.hypot(a, c)
+    scale_se = math.hypot(a * a_se, c * c_se) / scale if scale > 0 else float("inf")
+    theta = math.degrees(math.atan2(-a, -c))
+    theta_se = math.degrees(math.hypot(c * a_se, a * c_se) / scale**2) if scale > 0 else math.inf
+    warnings: list[str] = []
+    if c > 0:
+        warnings.append(
+            f"the needle moved towards +x_CT as y_W grew (x_CT slope {c:+.4f}), where a robot "
+            "standing as docs/frames.md has it moves it towards -x_CT: check the sign of the "
+            "manifest's y_W and the robot's axis (eq. 18 cannot tell; its θ_r is then off by "
+            "the angle between)"
+        )
+    off = scale - 1.0
+    if abs(off) > STEP_SCALE_TOLERANCE and abs(off) > MOTION_SIGMAS * scale_se:
+        warnings.append(
+            f"the needle moved {scale:.4f} ± {scale_se:.4f} mm in the CT's horizontal plane per "
+            f"mm of y_W: the robot's steps or the CT's pixel spacing are {100.0 * off:+.2f} % "
+            f"off nominal. Eq. 18 takes the steps as exact; from both slopes, which does not, "
+            f"θ_r = {theta:+.3f}° ± {theta_se:.3f}° (eq. 18: {fit.theta_r_deg:+.3f}°)"
+        )
+    return MotionCheck(
+        x_slope=c,
+        x_slope_se=c_se,
+        x_residual_rms_mm=math.sqrt(float(resid @ resid) / n),
+        step_scale=scale,
+        step_scale_se=scale_se,
+        theta_r_deg=theta,
+        theta_r_se_deg=theta_se,
+        warnings=tuple(warnings),
+    )

@@ -11,6 +11,8 @@ says that a measurement failed.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -19,7 +21,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from needlect import __version__
-from needlect.calibrate import SweepFit, angle_error_deg, fit_sweep
+from needlect.calibrate import MotionCheck, SweepFit, angle_error_deg, fit_sweep, motion_check
 from needlect.detect import NeedleMeasurement, SliceSignal, measure_needle
 from needlect.errors import DicomError, FitError, MeasurementError
 from needlect.manifest import (
@@ -92,6 +94,8 @@ class CalibrationResult:
     fit_error: str | None
     exclude_outliers: bool
     provenance: dict[str, Any] = field(default_factory=dict)
+    #: the sweep's motion in the CT's horizontal plane (beyond the paper; None without a fit)
+    motion: MotionCheck | None = None
 
     @property
     def failed(self) -> bool:
@@ -105,15 +109,16 @@ class CalibrationResult:
     @property
     def warnings(self) -> tuple[str, ...]:
         """Warnings about the calibration as a whole (the scans' own are in their records)."""
+        motion = self.motion.warnings if self.motion is not None else ()
         if self.method != "paper":
-            return ()
+            return motion
         rises = [
             s.measurement.rise_spacings
             for s in self.scans
             if s.measurement is not None and s.measurement.rise_spacings > PAPER_MAX_RISE_SPACINGS
         ]
         if not rises:
-            return ()
+            return motion
         measured = sum(s.measurement is not None for s in self.scans)
         lo, hi = f"{min(rises):.1f}", f"{max(rises):.1f}"
         return (
@@ -122,6 +127,7 @@ class CalibrationResult:
             "slice spacings between root and tip (a gantry-tilted stack or an oblique needle): "
             "z_ct_slice_mm is the z of the slice it is brightest in, not the needle's, and θ_r "
             "by --method paper is not meaningful here; use --method subslice",
+            *motion,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -158,6 +164,7 @@ class CalibrationResult:
                 "profile_fwhm_mm": fit.slice_profile_fwhm_mm if fit else None,
                 "detail": fit.phase_correction if fit else None,
             },
+            "motion_check": None if self.motion is None else dataclasses.asdict(self.motion),
             "n_scans": len(self.scans),
             "n_used": fit.n_used if fit else 0,
             "outliers": [self.scans[i].scan.index for i in fit.outliers] if fit else [],
@@ -491,6 +498,14 @@ def calibrate_study(
         workers=workers,
     )
     scans, fit, fit_error = fit_results(results, method, exclude_outliers)
+    motion = None
+    if fit is not None:  # over the measured scans, as the fit's ``used``
+        measured = [(s.scan.y_w_mm, s.measurement) for s in scans if s.measurement is not None]
+        motion = motion_check(
+            [math.nan if y is None else y for y, _ in measured],
+            [float(m.centre_mm[0]) for _, m in measured],
+            fit,
+        )
     return CalibrationResult(
         study=study,
         method=method,
@@ -498,6 +513,7 @@ def calibrate_study(
         fit=fit,
         fit_error=fit_error,
         exclude_outliers=exclude_outliers,
+        motion=motion,
     )
 
 

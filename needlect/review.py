@@ -307,8 +307,15 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
             f"| residual RMS (mm) | {fit.residual_rms_mm:.4f} |",
             f"| scans used / measured / total | {fit.n_used} / {sum(s.ok for s in result.scans)}"
             f" / {len(result.scans)} |",
-            "",
         ]
+        if (mc := result.motion) is not None:
+            lines += [
+                f"| needle's motion per mm of y_W (mm, x and z) | {mc.step_scale:.4f} ± "
+                f"{mc.step_scale_se:.4f} |",
+                f"| θ_r from the x and z slopes (deg) | {mc.theta_r_deg:.4f} ± "
+                f"{mc.theta_r_se_deg:.4f} |",
+            ]
+        lines.append("")
         if result.method == "subslice":
             lines += [f"Slice-phase correction: {fit.phase_correction}.", ""]
         lines += [line for w in result.warnings for line in (f"**Warning:** {w}.", "")]

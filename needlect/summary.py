@@ -133,6 +133,12 @@ def format_calibration(result: CalibrationResult) -> str:
             )
             checked = [s for s in result.scans if s.angle_error_deg is not None]
             lines += _bias_bound_lines(checked)
+        if (mc := result.motion) is not None:
+            lines.append(
+                f"motion check: the needle moved {mc.step_scale:.4f} ± {mc.step_scale_se:.4f} mm "
+                "in the CT's horizontal plane per mm of y_W (1 for exact steps); θ_r from the x "
+                f"and z slopes {mc.theta_r_deg:+.3f}° ± {mc.theta_r_se_deg:.3f}°"
+            )
     lines += [f"warning: {w}" for w in result.warnings]
     if notes:
         lines += ["", "warnings and errors:", *notes]

@@ -13,7 +13,7 @@ from needlect.workers import one_blas_thread
 one_blas_thread()
 
 import shutil
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import replace
 from pathlib import Path
 
@@ -59,10 +59,21 @@ def small_sweep_with(
     return _small_sweep(root, edits=edits)
 
 
+def _tree(root: Path) -> list[tuple[str, int, int]]:
+    return sorted(
+        (p.relative_to(root).as_posix(), p.stat().st_size, p.stat().st_mtime_ns)
+        for p in root.rglob("*")
+    )
+
+
 @pytest.fixture(scope="session")
-def small_sweep(tmp_path_factory: pytest.TempPathFactory) -> WrittenStudy:
-    """A 5-scan offset sweep, 128x128 px of 1.8 mm, 10 slices per scan (read-only: copy it)."""
-    return _small_sweep(tmp_path_factory.mktemp("small_sweep") / "study")
+def small_sweep(tmp_path_factory: pytest.TempPathFactory) -> Iterator[WrittenStudy]:
+    """A 5-scan offset sweep, 128x128 px of 1.8 mm, 10 slices per scan (read-only: copy it;
+    a test that writes into it, e.g. a calibration's default output folder, fails the run)."""
+    study = _small_sweep(tmp_path_factory.mktemp("small_sweep") / "study")
+    before = _tree(study.root)
+    yield study
+    assert _tree(study.root) == before, "a test wrote into the shared small_sweep study"
 
 
 def copy_study(study: WrittenStudy | Path, dest: Path) -> Path:

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from needlect.calibrate import angle_error_deg, fit_sweep
+from needlect.calibrate import angle_error_deg, fit_sweep, motion_check
 from needlect.errors import FitError
 
 Y_W = np.arange(0.0, 201.0, 20.0)  # the paper's protocol: 0..200 mm in 20 mm steps
@@ -311,3 +312,65 @@ def test_a_loosely_placed_scan_is_not_flagged_as_an_outlier() -> None:
     fit = fit_sweep(Y_W, z_c, slice_signals=capped)
     assert fit.outliers == ()
     assert abs(fit.theta_r_deg + 5.0) < 0.02
+
+
+def _sweep_motion(theta_deg: float, scale: float, x_sign: float = -1.0, noise_mm: float = 0.02):
+    """A sweep whose needle moves ``scale`` mm per mm of y_W, turned by θ_r (docs/frames.md:
+    Δz_CT = −sin θ_r Δy_W, Δx_CT = −cos θ_r Δy_W), with seeded noise on z and x."""
+    rng = np.random.default_rng(11)
+    t = math.radians(theta_deg)
+    z = -scale * math.sin(t) * Y_W + 4.0 + rng.normal(0.0, noise_mm, Y_W.size)
+    x = x_sign * scale * math.cos(t) * Y_W - 30.0 + rng.normal(0.0, noise_mm, Y_W.size)
+    fit = fit_sweep(Y_W, z)
+    return fit, motion_check(Y_W, x, fit)
+
+
+def test_motion_check_of_exact_steps() -> None:
+    """Steps as commanded: the needle moves 1 mm per mm of y_W, both slopes give θ_r, and
+    nothing is flagged."""
+    fit, mc = _sweep_motion(12.0, 1.0)
+    assert mc is not None and mc.warnings == ()
+    assert mc.step_scale == pytest.approx(1.0, abs=3 * mc.step_scale_se + 1e-4)
+    assert mc.theta_r_deg == pytest.approx(12.0, abs=0.01)
+    assert mc.x_slope == pytest.approx(-math.cos(math.radians(12.0)), abs=1e-3)
+    assert fit.theta_r_deg == pytest.approx(12.0, abs=0.01)
+
+
+def test_motion_check_flags_short_steps_and_gives_theta_without_them() -> None:
+    """Steps 2 % short of the manifest's y_W: eq. 18 sees a slope of 0.98 sin θ_r and is off by
+    asin(0.98 sin 12°) - 12° = -0.24°; the needle's motion in the horizontal plane shows the
+    2 %, and atan2 of the two slopes, which a scale cannot change, gives 12°."""
+    fit, mc = _sweep_motion(12.0, 0.98)
+    eq18 = math.degrees(math.asin(0.98 * math.sin(math.radians(12.0))))
+    assert fit.theta_r_deg == pytest.approx(eq18, abs=0.01)
+    assert fit.theta_r_deg - 12.0 < -0.2
+    assert mc is not None
+    assert mc.step_scale == pytest.approx(0.98, abs=5e-4)
+    assert mc.theta_r_deg == pytest.approx(12.0, abs=0.01)
+    (warning,) = mc.warnings
+    off = re.search(r"([+-]\d+\.\d+) % off nominal", warning)
+    assert off is not None and float(off.group(1)) == pytest.approx(-2.0, abs=0.05)
+    assert "θ_r = +12.00" in warning
+
+
+def test_motion_check_flags_a_needle_moving_the_wrong_way_in_x() -> None:
+    """A step along +y_W moves the needle towards −x_CT (docs/frames.md); towards +x_CT it
+    warns (a mirrored y_W, or a robot turned by about 180°, which eq. 18 cannot tell)."""
+    _, mc = _sweep_motion(-10.0, 1.0, x_sign=+1.0)
+    assert mc is not None and mc.x_slope > 0.9
+    assert any("towards +x_CT" in w for w in mc.warnings)
+
+
+def test_motion_check_does_not_flag_what_noise_can_explain() -> None:
+    """1 % short steps on a sweep measured to ±2 mm (the paper's slice rule on 5 mm slices,
+    say): the step scale's standard error covers it, and nothing is flagged."""
+    _, mc = _sweep_motion(10.0, 0.99, noise_mm=2.0)
+    assert mc is not None and mc.step_scale_se > 0.005
+    assert not any("off nominal" in w for w in mc.warnings)
+
+
+def test_motion_check_needs_three_used_scans() -> None:
+    fit = fit_sweep([0.0, 20.0, 40.0], [0.0, 3.5, 7.0])
+    assert motion_check([0.0, 20.0, 40.0], [0.0, -19.7, -39.4], fit) is not None
+    assert motion_check([0.0, 20.0], [0.0, -19.7], fit) is None  # not the fit's scans
+    assert motion_check([0.0, 20.0, 40.0], [0.0, float("nan"), -39.4], fit) is None

@@ -231,3 +231,38 @@ def test_the_paper_rule_on_a_tilted_stack_says_it_does_not_apply(small_sweep, tm
     untilted = json.loads(capsys.readouterr().out)
     assert untilted["warnings"] == []
     assert all(s["rise_spacings"] < 0.1 for s in untilted["scans"])
+
+
+def test_the_motion_check_finds_steps_that_are_not_the_manifests(small_sweep, tmp_path, capsys):
+    """A sweep whose manifest says 2 % more y_W than the robot moved: eq. 18's θ_r is off by
+    asin(sin θ_r / 1.02) - θ_r, the needle's motion in the CT's horizontal plane shows the
+    2 % (``motion_check`` in the JSON, a warning), and θ_r from its x and z slopes is the
+    truth's; the same sweep with the right y_W is not flagged."""
+    import json
+    import re
+
+    truth = json.loads((small_sweep.root / "truth.json").read_text(encoding="utf-8"))
+    theta = truth["theta_r_deg"]
+    right_study = copy_study(small_sweep, tmp_path / "right")  # the fixture is read-only
+    assert main(["calibrate", str(right_study), "--json", "-", "--jobs", "1"]) == 0
+    right = json.loads(capsys.readouterr().out)
+    assert right["warnings"] == []
+    assert abs(right["motion_check"]["step_scale"] - 1.0) < 0.005
+    assert abs(right["motion_check"]["theta_r_deg"] - theta) < 0.1
+
+    study = copy_study(small_sweep, tmp_path / "long")
+    manifest = study / "study.toml"
+    text = manifest.read_text(encoding="utf-8")
+    text = re.sub(
+        r"^y_w_mm = (\S+)$", lambda m: f"y_w_mm = {1.02 * float(m[1])!r}", text, flags=re.M
+    )
+    manifest.write_text(text, encoding="utf-8")
+    assert main(["calibrate", str(study), "--json", "-", "--jobs", "1"]) == 0
+    long = json.loads(capsys.readouterr().out)
+    eq18 = math.degrees(math.asin(math.sin(math.radians(theta)) / 1.02))
+    assert abs(long["theta_r_deg"] - eq18) < 0.1 < abs(eq18 - theta)
+    motion = long["motion_check"]
+    assert abs(motion["step_scale"] - 1.0 / 1.02) < 0.003
+    assert abs(motion["theta_r_deg"] - theta) < 0.1
+    (warning,) = long["warnings"]
+    assert "% off nominal" in warning
