@@ -45,7 +45,7 @@ import math
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -112,14 +112,15 @@ def sweep_plan(case: Case) -> ScanPlan:
 
 
 def measured_sweep(
-    case: Case,
+    case: Case, bevel_deg: float = 90.0
 ) -> Iterator[tuple[PlannedScan, Needle, CTVolume, NeedleMeasurement]]:
     """Every scan of the sweep of ``case``, rendered in memory (scan ``k`` with noise seed
-    ``100 seed + k``) and measured as ``needlect calibrate`` measures it (ideal direction: down):
-    the scan, its true needle, the volume and the measurement."""
+    ``100 seed + k``; the needle's tip cut square, or bevelled at ``bevel_deg``) and measured as
+    ``needlect calibrate`` measures it (ideal direction: down): the scan, its true needle, the
+    volume and the measurement."""
     plan = sweep_plan(case)
     for k, scan in enumerate(plan.scans):
-        needle = scan.needles[0]
+        needle = replace(scan.needles[0], bevel_deg=bevel_deg)
         opts = RenderOptions(
             ssp=case.ssp,  # type: ignore[arg-type]
             noise_hu=case.noise_hu,

@@ -3,6 +3,8 @@ sampling theory, conservation of partial volume and the generator's needle pose.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.integrate import quad
@@ -76,6 +78,7 @@ def _brute_force_occupancy(
     o = geometry.slice_origins_mm[k]
     sr, sc = geometry.pixel_mm
     e, root, length = needle.direction, needle.root, needle.length_mm
+    side = needle.point_side
     out = np.zeros((len(rows), len(cols)))
     for a, r in enumerate(rows):
         for b, c in enumerate(cols):
@@ -88,22 +91,30 @@ def _brute_force_occupancy(
                     along = w @ e
                     perp = np.linalg.norm(w - along[:, None] * e[None, :], axis=1)
                     inside = (along >= 0) & (along <= length) & (perp <= needle.radius_mm)
+                    if needle.bevel_deg < 90.0:
+                        # the face: at lateral place u towards the point (-r..r) the needle
+                        # reaches (r - u) / tan(bevel) less far than at its point
+                        u = w @ side
+                        back = (needle.radius_mm - u) / np.tan(np.radians(needle.bevel_deg))
+                        inside &= along <= length - back
                     acc += float(np.sum(pdf[inside]) * dt)
             out[a, b] = acc / (s * s)
     return out
 
 
 @pytest.mark.parametrize(
-    ("shape", "tilt", "direction"),
+    ("shape", "tilt", "direction", "bevel"),
     [
-        ("gaussian", 0.0, (0.0, 1.0, 0.0)),
-        ("rect", 0.0, (0.3, 0.2, 0.93)),
-        ("triangle", 15.0, (0.6, 0.7, 0.4)),
-        ("gaussian", -20.0, (0.0, 0.05, 1.0)),
+        ("gaussian", 0.0, (0.0, 1.0, 0.0), 90.0),
+        ("rect", 0.0, (0.3, 0.2, 0.93), 90.0),
+        ("triangle", 15.0, (0.6, 0.7, 0.4), 90.0),
+        ("gaussian", -20.0, (0.0, 0.05, 1.0), 90.0),
+        ("gaussian", 0.0, (0.0, 1.0, 0.0), 25.0),  # a bevelled tip
+        ("triangle", 15.0, (0.6, 0.7, 0.4), 15.0),
     ],
 )
 def test_analytic_chords_match_brute_force_integration(
-    shape: str, tilt: float, direction: tuple[float, float, float]
+    shape: str, tilt: float, direction: tuple[float, float, float], bevel: float
 ) -> None:
     g = ScanGeometry(
         rows=24,
@@ -115,10 +126,13 @@ def test_analytic_chords_match_brute_force_integration(
         gantry_tilt_deg=tilt,
     )
     needle = Needle.from_tip_direction((0.31, 0.17, 0.4), direction, 6.0, diameter_mm=1.27)
+    needle = replace(needle, bevel_deg=bevel)
     s = 3
     occ = needle_occupancy(g, needle, shape, supersample=s).dense()  # type: ignore[arg-type]
     k = 1
-    centre = g.slice_origins_mm[k] - needle.midpoint_mm
+    # the patch around the tip for a bevelled needle (where the face is), else the middle
+    at = needle.tip - 1.0 * needle.direction if bevel < 90.0 else needle.midpoint_mm
+    centre = g.slice_origins_mm[k] - at
     r_c = round(float(-centre @ g.row_axis) / 0.8)
     c_c = round(float(-centre @ g.col_axis) / 0.8)
     rows, cols = range(r_c - 2, r_c + 3), range(c_c - 2, c_c + 3)
@@ -149,6 +163,7 @@ def test_partial_volume_is_conserved(
     for _ in range(3):
         d = rng.normal(size=3)
         needle = Needle.from_tip_direction(rng.uniform(-2, 2, 3), d, 12.0, diameter_mm=1.27)
+        needle = replace(needle, bevel_deg=float(rng.choice([90.0, 20.0])))
         normal_spacing = spacing
         g = ScanGeometry(
             rows=48,

@@ -34,6 +34,7 @@ Scan geometry
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,12 +83,22 @@ def gauge_diameter_mm(gauge: int) -> float:
 
 @dataclass(frozen=True)
 class Needle:
-    """A straight metal needle: a finite cylinder from ``root_mm`` to ``tip_mm`` (LPS mm)."""
+    """A straight metal needle: a finite cylinder from ``root_mm`` to ``tip_mm`` (LPS mm).
+
+    Its tip end is cut square (``bevel_deg`` 90) or bevelled: a plane face at ``bevel_deg`` to
+    the axis through the needle's point, which lies on its surface at ``tip_mm``'s place along
+    the axis, on the side ``bevel_side`` (a direction across the axis; None: the one of
+    :func:`bevel_side_default`).  The face runs back ``diameter / tan(bevel_deg)`` along the
+    axis to the opposite side (2.7 mm for an 18 G needle at 25°).  ``tip_mm`` is the point's
+    place on the axis: the needle's deepest reach.
+    """
 
     tip_mm: Vec3
     root_mm: Vec3
     diameter_mm: float = GAUGE_DIAMETER_MM[18]
     hu: float = METAL_HU
+    bevel_deg: float = 90.0
+    bevel_side: Vec3 | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tip_mm", _vec3(self.tip_mm, "tip_mm"))
@@ -96,6 +107,32 @@ class Needle:
             raise ValueError(f"needle diameter_mm must be positive, got {self.diameter_mm!r}")
         if self.length_mm <= 0:
             raise ValueError("needle tip_mm and root_mm coincide")
+        if not (np.isfinite(self.bevel_deg) and 5.0 <= self.bevel_deg <= 90.0):
+            raise ValueError(f"needle bevel_deg must be within 5..90, got {self.bevel_deg!r}")
+        if self.bevel_side is not None:
+            side = np.asarray(_vec3(self.bevel_side, "bevel_side"))
+            across = side - float(side @ self.direction) * self.direction
+            if float(np.linalg.norm(across)) < 1e-6:
+                raise ValueError("needle bevel_side must not be along the needle")
+
+    @property
+    def bevel_length_mm(self) -> float:
+        """How far back along the axis the bevel's face reaches (0 for a square end)."""
+        if self.bevel_deg >= 90.0:
+            return 0.0
+        return float(self.diameter_mm / math.tan(math.radians(self.bevel_deg)))
+
+    @property
+    def point_side(self) -> FloatArray:
+        """The unit direction across the axis from the axis to the bevel's point."""
+        e = self.direction
+        side = (
+            np.asarray(self.bevel_side, dtype=np.float64)
+            if self.bevel_side is not None
+            else bevel_side_default(e)
+        )
+        across = side - float(side @ e) * e
+        return across / float(np.linalg.norm(across))
 
     @classmethod
     def from_gauge(
@@ -153,7 +190,17 @@ class Needle:
 
     @property
     def volume_mm3(self) -> float:
-        return float(np.pi * self.radius_mm**2 * self.length_mm)
+        """The cylinder's, less the half of its last ``bevel_length_mm`` that the face cuts off."""
+        return float(np.pi * self.radius_mm**2 * (self.length_mm - 0.5 * self.bevel_length_mm))
+
+
+def bevel_side_default(direction: FloatArray) -> FloatArray:
+    """The side of a bevel's point where none is given: across the needle, towards +x_CT (or
+    +z_CT for a needle along x)."""
+    e = np.asarray(direction, dtype=np.float64)
+    ref = np.array([1.0, 0.0, 0.0]) if abs(float(e[0])) < 0.9 else np.array([0.0, 0.0, 1.0])
+    across = ref - float(ref @ e) * e
+    return across / float(np.linalg.norm(across))
 
 
 @dataclass(frozen=True)

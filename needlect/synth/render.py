@@ -37,6 +37,7 @@ and around it, bright/dark streaks fanning out, as on a real scanner.  Scaled by
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -178,6 +179,22 @@ def _cylinder_chords(
     return np.maximum(t0, c0), np.minimum(t1, c1)
 
 
+def _halfspace_chords(
+    q: FloatArray, n: FloatArray, point: FloatArray, normal: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """``[t0, t1]`` where rays ``q + t n`` are in the half-space ``(p - point) . normal <= 0``."""
+    g = (q - point) @ normal
+    nm = float(n @ normal)
+    inf = np.inf
+    if abs(nm) < 1e-14:  # ray parallel to the plane
+        inside = g <= 0.0
+        return np.where(inside, -inf, inf), np.where(inside, inf, -inf)
+    t = -g / nm
+    if nm > 0.0:
+        return np.full_like(g, -inf), t
+    return t, np.full_like(g, inf)
+
+
 def _sphere_chords(
     q: FloatArray, n: FloatArray, center: FloatArray, radius: float
 ) -> tuple[FloatArray, FloatArray]:
@@ -278,9 +295,19 @@ def needle_occupancy(
     ``supersample`` x ``supersample`` midpoint rule in-plane)."""
     root, e, length, radius = needle.root, needle.direction, needle.length_mm, needle.radius_mm
     n = geometry.normal
+    bevelled = needle.bevel_deg < 90.0
+    if bevelled:  # the face through the point, at bevel_deg to the axis (see Needle)
+        side = needle.point_side
+        a = math.radians(needle.bevel_deg)
+        point = needle.tip + radius * side
+        face_normal = math.sin(a) * e - math.cos(a) * side
 
     def chords(q: FloatArray) -> tuple[FloatArray, FloatArray]:
-        return _cylinder_chords(q, n, root, e, length, radius)
+        t0, t1 = _cylinder_chords(q, n, root, e, length, radius)
+        if bevelled:
+            b0, b1 = _halfspace_chords(q, n, point, face_normal)
+            t0, t1 = np.maximum(t0, b0), np.minimum(t1, b1)
+        return t0, t1
 
     return _occupancy(geometry, needle.root, needle.tip, radius, chords, ssp, supersample)
 
