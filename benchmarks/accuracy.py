@@ -112,12 +112,13 @@ def sweep_plan(case: Case) -> ScanPlan:
 
 
 def measured_sweep(
-    case: Case, bevel_deg: float = 90.0
+    case: Case, bevel_deg: float = 90.0, bevel_known: bool = False
 ) -> Iterator[tuple[PlannedScan, Needle, CTVolume, NeedleMeasurement]]:
     """Every scan of the sweep of ``case``, rendered in memory (scan ``k`` with noise seed
     ``100 seed + k``; the needle's tip cut square, or bevelled at ``bevel_deg``) and measured as
-    ``needlect calibrate`` measures it (ideal direction: down): the scan, its true needle, the
-    volume and the measurement."""
+    ``needlect calibrate`` measures it (ideal direction: down; told the bevel, as the manifest's
+    ``needle_bevel_deg`` tells it, when ``bevel_known``): the scan, its true needle, the volume
+    and the measurement."""
     plan = sweep_plan(case)
     for k, scan in enumerate(plan.scans):
         needle = replace(scan.needles[0], bevel_deg=bevel_deg)
@@ -129,7 +130,8 @@ def measured_sweep(
             seed=case.seed * 100 + k,
         )
         vol = render_volume(scan.geometry, needle, plan.clutter, opts)
-        yield scan, needle, vol, measure_needle(vol, ideal_direction=DOWN)
+        face = needle.bevel_length_mm if bevel_known else 0.0
+        yield scan, needle, vol, measure_needle(vol, ideal_direction=DOWN, bevel_face_mm=face)
 
 
 def run_case(case: Case) -> dict[str, float]:

@@ -11,7 +11,8 @@ the true tip (median, 90th percentile, worst).
 the paper's 512 px / 0.8 mm, with the needle's tip cut square, at 25° (a 2.7 mm face on the
 18 G needle) and at 15° (4.7 mm).  The true tip is the bevel's point (the needle's deepest
 reach); the measured one is where the needle's signal falls to half, which a bevel moves back
-by about half its face.
+by about half its face, unless the detector is told the bevel (``told``: the manifest's
+``needle_bevel_deg``), which moves the tip forward by half the face.
 
     .venv/bin/python benchmarks/tips.py [--bevel]    # 2-4 minutes on one core
 """
@@ -35,9 +36,12 @@ from needlect.synth.phantom import Needle
 from needlect.synth.render import render_volume
 
 
-def tilted_sweep(case: Case, bevel_deg: float = 90.0) -> list[tuple[float, float]]:
+def tilted_sweep(
+    case: Case, bevel_deg: float = 90.0, bevel_known: bool = False
+) -> list[tuple[float, float]]:
     out = []
-    for _, needle, _, m in measured_sweep(case, bevel_deg):  # tilted: 60 mm deep (sweep_plan)
+    # tilted: 60 mm deep (sweep_plan)
+    for _, needle, _, m in measured_sweep(case, bevel_deg, bevel_known):
         err = m.tip_mm - needle.tip
         out.append((float(err @ needle.direction), float(np.linalg.norm(err))))
     return out
@@ -88,6 +92,8 @@ def bevel_groups() -> dict[str, list[tuple[float, float]]]:
             )
             name = f"T={thickness:.1f}{' 512px' if rows == 512 else ''} bevel {bevel:.0f}°"
             result[f"{name} (face {face:.1f})"] = tilted_sweep(case, bevel)
+            if bevel < 90.0:
+                result[f"{name}, told"] = tilted_sweep(case, bevel, bevel_known=True)
     return result
 
 

@@ -591,6 +591,13 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     clip.add_argument("--no-clip", action="store_true", help="do not clip HU at 3071")
     clip.add_argument("--extended-hu", action="store_true", help="clip at 32767 (extended HU)")
     p.add_argument("--streaks", action="store_true", help="add metal streak artefacts")
+    p.add_argument(
+        "--bevel-deg",
+        type=float,
+        default=None,
+        help="bevel the needle's tip at this angle of its face to the axis (90: cut square, "
+        "the default) and say so in study.toml",
+    )
     p.add_argument("--tilt-deg", type=float, default=0.0, help="gantry tilt (deg)")
     p.add_argument("--specks", type=int, default=0, help="small metal specks in the clutter")
     p.add_argument("--no-clutter", action="store_true", help="needle in air, no body or bed")
@@ -619,7 +626,7 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 def _run_synth(args: argparse.Namespace) -> int:
     from needlect.errors import InvalidInputError
     from needlect.synth.render import RenderOptions
-    from needlect.synth.study import StudyWriteOptions, write_study
+    from needlect.synth.study import StudyWriteOptions, with_bevel, write_study
 
     ts = _SYNTH_TRANSFER_SYNTAXES.get(args.transfer_syntax, args.transfer_syntax)
     try:
@@ -632,6 +639,8 @@ def _run_synth(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise InvalidInputError(f"needlect synth: {exc}") from exc
     plan = _synth_check_plan(args) if args.kind != "offset-sweep" else _synth_sweep_plan(args)
+    if args.bevel_deg is not None:
+        plan = with_bevel(plan, args.bevel_deg)
     options = StudyWriteOptions(
         render=render,
         layout=args.layout,

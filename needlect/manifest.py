@@ -6,6 +6,9 @@ A study is a folder holding ``study.toml`` and DICOM files in any layout under i
     description = "optional free text"
     tolerance_mm = 2.5               # optional (verification kinds), default 2.5
     tolerance_deg = 1.43             # optional (verification kinds), default asin(2.5/100)
+    needle_bevel_deg = 25.0          # optional: the needle's bevel (angle of its face to the
+    needle_diameter_mm = 1.27        #   axis; 90: cut square) and outer diameter (default 1.27,
+                                     #   18 G): tip_mm is then the bevel's point
 
     [[scan]]
     path = "scan_00"                 # exactly one of: path (a folder relative to the study),
@@ -43,7 +46,17 @@ KINDS = ("offset-sweep", "position-check", "posture-check")
 DEFAULT_TOLERANCE_MM = 2.5
 DEFAULT_TOLERANCE_DEG = math.degrees(math.asin(2.5 / 100.0))  # eq. 25: 1.4325...
 
-_TOP_KEYS = {"kind", "description", "tolerance_mm", "tolerance_deg", "scan"}
+_TOP_KEYS = {
+    "kind",
+    "description",
+    "tolerance_mm",
+    "tolerance_deg",
+    "needle_bevel_deg",
+    "needle_diameter_mm",
+    "scan",
+}
+#: the needle's outer diameter where the manifest gives a bevel but no diameter (18 G)
+DEFAULT_NEEDLE_DIAMETER_MM = 1.27
 _SCAN_KEYS = {
     "path",
     "series_uid",
@@ -104,6 +117,17 @@ class Study:
     description: str = ""
     tolerance_mm: float = DEFAULT_TOLERANCE_MM
     tolerance_deg: float = DEFAULT_TOLERANCE_DEG
+    #: the needle's bevel: the angle of its face to the axis (90: cut square; None: not given)
+    needle_bevel_deg: float | None = None
+    needle_diameter_mm: float = DEFAULT_NEEDLE_DIAMETER_MM
+
+    @property
+    def bevel_face_mm(self) -> float:
+        """How far back along the axis the needle's bevelled face reaches from its point
+        (diameter / tan(bevel); 0 when cut square or not given)."""
+        if self.needle_bevel_deg is None or self.needle_bevel_deg >= 90.0:
+            return 0.0
+        return self.needle_diameter_mm / math.tan(math.radians(self.needle_bevel_deg))
 
 
 class SeriesLike(Protocol):
@@ -321,6 +345,12 @@ def parse_study(root: Path, text: str, manifest: Path | None = None) -> Study:
     for key, tol in (("tolerance_mm", tol_mm), ("tolerance_deg", tol_deg)):
         if tol is not None and tol <= 0:
             raise top.fail(key, f"must be positive, got {tol:g}")
+    bevel = top.number(data, "needle_bevel_deg", limit=90.0)
+    if bevel is not None and bevel < 5.0:
+        raise top.fail("needle_bevel_deg", f"must be within 5..90 (90: cut square), got {bevel:g}")
+    diameter = top.number(data, "needle_diameter_mm", limit=10.0)
+    if diameter is not None and not 0.1 <= diameter <= 10.0:
+        raise top.fail("needle_diameter_mm", f"must be within 0.1..10 mm, got {diameter:g}")
     raw_scans = data.get("scan")
     if raw_scans is None:
         raise ManifestError(f"{manifest}: no [[scan]] entries")
@@ -342,6 +372,8 @@ def parse_study(root: Path, text: str, manifest: Path | None = None) -> Study:
         description=description,
         tolerance_mm=tol_mm if tol_mm is not None else DEFAULT_TOLERANCE_MM,
         tolerance_deg=tol_deg if tol_deg is not None else DEFAULT_TOLERANCE_DEG,
+        needle_bevel_deg=bevel,
+        needle_diameter_mm=diameter if diameter is not None else DEFAULT_NEEDLE_DIAMETER_MM,
     )
 
 

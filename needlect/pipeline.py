@@ -209,6 +209,7 @@ def scan_record(s: ScanResult, angle_tolerance_deg: float) -> dict[str, Any]:
         "direction_se_deg": m.direction_se_deg if m else None,
         "direction_bias_bound_deg": m.direction_bias_bound_deg if m else None,
         "rise_spacings": m.rise_spacings if m else None,
+        "tip_bevel_offset_mm": m.tip_bevel_offset_mm if m else None,
         "bow_mm": m.bow_mm if m else None,
         "bow_se_mm": m.bow_se_mm if m else None,
         "tip_decided_by": m.tip_decided_by if m else None,
@@ -259,7 +260,11 @@ def measure_scan(
     warnings = tuple(volume.warnings)
     digests = tuple((f, read.get(f) or digest_file(f)) for f in sorted(set(files)))
     try:
-        m = measure_needle(volume, ideal_direction=np.asarray(ideal) if ideal is not None else None)
+        m = measure_needle(
+            volume,
+            ideal_direction=np.asarray(ideal) if ideal is not None else None,
+            bevel_face_mm=study.bevel_face_mm,
+        )
     except MeasurementError as exc:
         error = f"{scan.where}: {exc}"
         failed = ScanResult(

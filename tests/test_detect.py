@@ -955,10 +955,11 @@ def _accuracy_sweep_scan(
     tilt: float = 0.0,
     streaks: bool = False,
     clip: str = "12bit",
+    bevel_deg: float = 90.0,
 ) -> tuple[CTVolume, Needle]:
     """One scan of :func:`_accuracy_sweep_plan` rendered as benchmarks/accuracy.py does."""
     plan = _accuracy_sweep_plan(theta, thickness, seed, tilt)
-    needle = plan.scans[scan].needles[0]
+    needle = replace(plan.scans[scan].needles[0], bevel_deg=bevel_deg)
     opts = RenderOptions(
         ssp=ssp,  # type: ignore[arg-type]
         noise_hu=noise,
@@ -967,6 +968,29 @@ def _accuracy_sweep_scan(
         seed=seed * 100 + scan,
     )
     return render_volume(plan.scans[scan].geometry, needle, plan.clutter, opts), needle
+
+
+@pytest.mark.parametrize(("thickness", "ssp"), [(2.5, "triangle"), (5.0, "gaussian")])
+def test_a_bevelled_tip_is_placed_at_its_point_when_the_bevel_is_known(
+    thickness: float, ssp: str
+) -> None:
+    """A needle bevelled at 25° (a 2.7 mm face on 18 G): its signal falls to half about
+    mid-face, so the end found is short of the point by more than 0.9 mm; told the face,
+    measure_needle moves the tip forward by half of it, to within 0.4 mm of the point (along
+    the needle; the truth's tip is the point), and the root stays where it was."""
+    vol, needle = _accuracy_sweep_scan(-10.08, thickness, ssp, 20.0, 41, 3, bevel_deg=25.0)
+    face = needle.bevel_length_mm
+    assert face == pytest.approx(1.27 / math.tan(math.radians(25.0)))
+    plain = measure_needle(vol, ideal_direction=DOWN)
+    known = measure_needle(vol, ideal_direction=DOWN, bevel_face_mm=face)
+    along = float((plain.tip_mm - needle.tip) @ needle.direction)
+    assert along < -0.9
+    assert abs(float((known.tip_mm - needle.tip) @ needle.direction)) < 0.4
+    assert known.tip_bevel_offset_mm == pytest.approx(face / 2) and plain.tip_bevel_offset_mm == 0
+    np.testing.assert_allclose(known.root_mm, plain.root_mm)
+    assert known.length_mm == pytest.approx(plain.length_mm + face / 2)
+    with pytest.raises(ValueError, match="bevel_face_mm"):
+        measure_needle(vol, ideal_direction=DOWN, bevel_face_mm=-1.0)
 
 
 def test_what_lies_beyond_the_tip_does_not_tilt_the_needle() -> None:

@@ -35,6 +35,22 @@ y_w_mm = 20
 """
 
 
+def test_the_needles_bevel(tmp_path: Path) -> None:
+    """The bevel's face reaches diameter / tan(bevel) back from the point: 1.27 / tan 25° =
+    2.7235 mm for the default 18 G needle, 0.9 / tan 30° = 1.5588 mm for a 20 G one; a square
+    cut or no bevel given is 0."""
+    assert load_study(_study(tmp_path / "none", GOOD)).bevel_face_mm == 0.0
+    study = load_study(_study(tmp_path / "b25", "needle_bevel_deg = 25\n" + GOOD))
+    assert study.needle_bevel_deg == 25.0 and study.needle_diameter_mm == 1.27
+    assert study.bevel_face_mm == pytest.approx(2.7235, abs=1e-4)
+    text = "needle_bevel_deg = 30.0\nneedle_diameter_mm = 0.9\n" + GOOD
+    assert load_study(_study(tmp_path / "b30", text)).bevel_face_mm == pytest.approx(
+        1.5588, abs=1e-4
+    )
+    square = load_study(_study(tmp_path / "b90", "needle_bevel_deg = 90\n" + GOOD))
+    assert square.bevel_face_mm == 0.0
+
+
 def test_good_manifest_parses(tmp_path: Path) -> None:
     study = load_study(_study(tmp_path, GOOD))
     assert study.kind == "offset-sweep"
@@ -68,6 +84,25 @@ def test_good_manifest_parses(tmp_path: Path) -> None:
         (
             'kind = "offset-sweep"\ncolour = "red"\n[[scan]]\npath = "scan_00"\ny_w_mm = 0\n',
             ["line 2", "unknown top-level key", "colour"],
+        ),
+        (
+            'kind = "offset-sweep"\nneedle_bevel_deg = 3\n[[scan]]\npath = "scan_00"\ny_w_mm = 0\n',
+            ["line 2", "needle_bevel_deg", "5..90"],
+        ),
+        (
+            'kind = "offset-sweep"\nneedle_bevel_deg = 120\n[[scan]]\npath = "scan_00"\n'
+            "y_w_mm = 0\n",
+            ["line 2", "needle_bevel_deg", "outside"],
+        ),
+        (
+            'kind = "offset-sweep"\nneedle_bevel_deg = "25"\n[[scan]]\npath = "scan_00"\n'
+            "y_w_mm = 0\n",
+            ["needle_bevel_deg", "must be a number"],
+        ),
+        (
+            'kind = "offset-sweep"\nneedle_diameter_mm = 0\n[[scan]]\npath = "scan_00"\n'
+            "y_w_mm = 0\n",
+            ["line 2", "needle_diameter_mm", "0.1..10"],
         ),
         ('kind = "sweep"\n[[scan]]\npath = "scan_00"\ny_w_mm = 0\n', ["line 1", "kind", "sweep"]),
         ('[[scan]]\npath = "scan_00"\ny_w_mm = 0\n', ["kind", "required"]),

@@ -189,3 +189,26 @@ def test_cli_synth_jpeg_study_calibrates(tmp_path: Path, syntax: str) -> None:
     assert main(["calibrate", str(plain), "--out", str(tmp_path / "p"), "--jobs", "1"]) == 0
     same = json.loads((tmp_path / "p" / "calibration.json").read_text(encoding="utf-8"))
     assert [s["z_ct_mm"] for s in result["scans"]] == [s["z_ct_mm"] for s in same["scans"]]
+
+
+def test_cli_synth_bevelled_needle_and_calibrate_places_its_point(tmp_path: Path) -> None:
+    """`needlect synth --bevel-deg 25` bevels the needle and writes the bevel into study.toml;
+    `needlect calibrate` reads it and moves every tip forward by half the 2.7 mm face, to
+    within 0.5 mm of the truth's (the point), and says so (tip_bevel_offset_mm)."""
+    out = tmp_path / "bevel"
+    args = [
+        "synth", str(out), "--rows", "256", "--cols", "256", "--pixel-mm", "1.0",
+        "--slices", "10", "--thickness-mm", "2.5", "--bevel-deg", "25", "--seed", "6",
+    ]  # fmt: skip
+    assert main(args) == 0
+    text = (out / "study.toml").read_text(encoding="utf-8")
+    assert "needle_bevel_deg = 25.0" in text and "needle_diameter_mm = 1.27" in text
+    assert main(["calibrate", str(out), "--out", str(tmp_path / "r"), "--jobs", "1"]) == 0
+    result = json.loads((tmp_path / "r" / "calibration.json").read_text(encoding="utf-8"))
+    truth = json.loads((out / "truth.json").read_text(encoding="utf-8"))
+    face = 1.27 / math.tan(math.radians(25.0))
+    for s, t in zip(result["scans"], truth["scans"], strict=True):
+        assert t["bevel_deg"] == 25.0
+        assert s["tip_bevel_offset_mm"] == pytest.approx(face / 2)
+        assert np.linalg.norm(np.subtract(s["tip_mm"], t["tip_mm"])) < 0.5
+    assert main(["synth", str(tmp_path / "bad"), "--bevel-deg", "2"]) == 2

@@ -70,6 +70,9 @@ class NeedleMeasurement:
     #: how many slice spacings the axis rises across the slices between root and tip (0 for a
     #: needle along the slices; the paper's slice rule assumes one that rises less than one)
     rise_spacings: float = 0.0
+    #: how far the tip was moved forward along the axis, from where the needle's signal falls
+    #: to half to the point of its bevel (half the bevel's face; 0 for a needle cut square)
+    tip_bevel_offset_mm: float = 0.0
 
     @property
     def n_needle_slices(self) -> int:
@@ -81,7 +84,7 @@ class NeedleMeasurement:
 
 
 def measure_needle(
-    volume: CTVolume, ideal_direction: FloatArray | None = None
+    volume: CTVolume, ideal_direction: FloatArray | None = None, *, bevel_face_mm: float = 0.0
 ) -> NeedleMeasurement:
     """Find the needle in ``volume`` and measure it (see the module docstring).
 
@@ -91,6 +94,10 @@ def measure_needle(
         the CT volume.
     ideal_direction:
         optional ideal root->tip unit vector (LPS); the measured axis is oriented to agree.
+    bevel_face_mm:
+        how far back along the axis the needle's bevelled face reaches from its point (0: cut
+        square).  The end found is where the needle's signal falls to half, about mid-face on
+        a bevelled needle, so the tip is moved forward by half the face, to the point.
 
     Raises
     ------
@@ -144,6 +151,10 @@ def measure_needle(
             decided = "posterior end (no body contrast between the ends)"
         root, tip = (p_lo, p_hi) if tip_is_hi else (p_hi, p_lo)
         direction = (tip - root) / max(float(np.linalg.norm(tip - root)), 1e-9)
+    if not (math.isfinite(bevel_face_mm) and bevel_face_mm >= 0.0):
+        raise ValueError(f"bevel_face_mm must be finite and >= 0, got {bevel_face_mm!r}")
+    tip_offset = 0.5 * bevel_face_mm
+    tip = tip + tip_offset * direction  # a bevel's point, past its half-signal mid-face
     mid = 0.5 * (root + tip)
     z_se = float(np.sqrt(max(fit.point_cov[2, 2], 0.0)))
     slice_index, needle_slices, peaks, parts = _slice_rule(
@@ -254,6 +265,7 @@ def measure_needle(
         slice_signals=signals,
         direction_bias_bound_deg=bound,
         rise_spacings=rise / volume.slice_spacing_mm if volume.slice_spacing_mm > 0 else 0.0,
+        tip_bevel_offset_mm=tip_offset,
         bow_mm=fit.bow_mm,
         bow_se_mm=fit.bow_se_mm,
     )

@@ -85,6 +85,31 @@ class ScanPlan:
     clutter: Clutter = field(default_factory=Clutter)
     truth: dict[str, object] = field(default_factory=dict)
     description: str = ""
+    #: top-level ``study.toml`` keys besides kind and description (e.g. the needle's bevel)
+    manifest_top: dict[str, ManifestValue] = field(default_factory=dict)
+
+
+def with_bevel(plan: ScanPlan, bevel_deg: float) -> ScanPlan:
+    """``plan`` with every needle's tip bevelled at ``bevel_deg`` (90: cut square) and the
+    manifest saying so (``needle_bevel_deg``, ``needle_diameter_mm``), as a lab that knows its
+    needle would write it."""
+    try:
+        scans = tuple(
+            replace(s, needles=tuple(replace(n, bevel_deg=bevel_deg) for n in s.needles))
+            for s in plan.scans
+        )
+    except ValueError as exc:
+        raise InvalidInputError(f"needlect synth: {exc}") from exc
+    diameters = {n.diameter_mm for s in scans for n in s.needles}
+    top: dict[str, ManifestValue] = {"needle_bevel_deg": float(bevel_deg)}
+    if len(diameters) == 1:
+        top["needle_diameter_mm"] = float(next(iter(diameters)))
+    return replace(
+        plan,
+        scans=scans,
+        truth={**plan.truth, "bevel_deg": float(bevel_deg)},
+        manifest_top={**plan.manifest_top, **top},
+    )
 
 
 @dataclass(frozen=True)
@@ -281,14 +306,21 @@ def _toml_value(v: object) -> str:
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
-def manifest_text(kind: str, entries: Sequence[dict[str, ManifestValue]], description: str) -> str:
-    """``study.toml`` text for ``kind`` with one ``[[scan]]`` table per entry."""
+def manifest_text(
+    kind: str,
+    entries: Sequence[dict[str, ManifestValue]],
+    description: str,
+    top: dict[str, ManifestValue] | None = None,
+) -> str:
+    """``study.toml`` text for ``kind`` (and the other top-level keys ``top``) with one
+    ``[[scan]]`` table per entry."""
     lines = [
         "# Written by needlect synth. Ground truth is in truth.json (never read by needlect).",
         f"kind = {_toml_value(kind)}",
     ]
     if description:
         lines.append(f"description = {_toml_value(description)}")
+    lines += [f"{key} = {_toml_value(value)}" for key, value in (top or {}).items()]
     for entry in entries:
         lines += ["", "[[scan]]"]
         lines += [f"{key} = {_toml_value(value)}" for key, value in entry.items()]
@@ -309,6 +341,7 @@ def _needle_truth(needle: Needle) -> dict[str, object]:
         "midpoint_mm": [float(v) for v in needle.midpoint_mm],
         "direction": [float(v) for v in needle.direction],
         "diameter_mm": float(needle.diameter_mm),
+        "bevel_deg": float(needle.bevel_deg),
         "length_mm": needle.length_mm,
         "hu": float(needle.hu),
     }
@@ -422,7 +455,9 @@ def write_study(plan: ScanPlan, out_dir: str | Path, options: StudyWriteOptions)
         truth_scans.append(record)
 
     manifest = root / "study.toml"
-    manifest.write_text(manifest_text(plan.kind, entries, plan.description), encoding="utf-8")
+    manifest.write_text(
+        manifest_text(plan.kind, entries, plan.description, plan.manifest_top), encoding="utf-8"
+    )
     truth = {
         "kind": plan.kind,
         **plan.truth,
