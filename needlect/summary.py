@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from needlect.manifest import Study
 from needlect.pipeline import CalibrationResult, ScanResult, VerificationResult, scan_warnings
 
 
@@ -86,6 +87,7 @@ def format_calibration(result: CalibrationResult) -> str:
     lines = [
         f"needlect calibrate: {result.study.root}  (method: {result.method}, "
         f"{len(result.scans)} scans)",
+        *_bevel_lines(result.study),
         "",
         table(headers, rows),
         "",
@@ -143,6 +145,19 @@ def format_calibration(result: CalibrationResult) -> str:
     if notes:
         lines += ["", "warnings and errors:", *notes]
     return "\n".join(lines)
+
+
+def _bevel_lines(study: Study) -> list[str]:
+    """Where the tips are, when the manifest gives the needle's bevel."""
+    if study.needle_bevel_deg is None:
+        return []
+    if study.bevel_face_mm == 0.0:
+        return ["needle cut square (needle_bevel_deg = 90): tips where its signal falls to half"]
+    return [
+        f"needle bevelled at {study.needle_bevel_deg:g}° ({study.needle_diameter_mm:g} mm): "
+        f"tips at the bevel's point, {study.bevel_face_mm / 2:.2f} mm beyond where the "
+        "needle's signal falls to half"
+    ]
 
 
 def _bias_bound_lines(checked: Sequence[ScanResult]) -> list[str]:
@@ -214,6 +229,7 @@ def format_verification(result: VerificationResult) -> str:
     ]
     lines = [
         f"needlect verify: {result.study.root}  ({result.study.kind}, {len(result.scans)} scans)",
+        *_bevel_lines(result.study),
         "",
         table(headers, rows),
         "",

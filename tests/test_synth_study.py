@@ -191,7 +191,9 @@ def test_cli_synth_jpeg_study_calibrates(tmp_path: Path, syntax: str) -> None:
     assert [s["z_ct_mm"] for s in result["scans"]] == [s["z_ct_mm"] for s in same["scans"]]
 
 
-def test_cli_synth_bevelled_needle_and_calibrate_places_its_point(tmp_path: Path) -> None:
+def test_cli_synth_bevelled_needle_and_calibrate_places_its_point(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """`needlect synth --bevel-deg 25` bevels the needle and writes the bevel into study.toml;
     `needlect calibrate` reads it and moves every tip forward by half the 2.7 mm face, to
     within 0.5 mm of the truth's (the point), and says so (tip_bevel_offset_mm)."""
@@ -203,7 +205,9 @@ def test_cli_synth_bevelled_needle_and_calibrate_places_its_point(tmp_path: Path
     assert main(args) == 0
     text = (out / "study.toml").read_text(encoding="utf-8")
     assert "needle_bevel_deg = 25.0" in text and "needle_diameter_mm = 1.27" in text
+    capsys.readouterr()
     assert main(["calibrate", str(out), "--out", str(tmp_path / "r"), "--jobs", "1"]) == 0
+    assert "tips at the bevel's point, 1.36 mm beyond" in capsys.readouterr().out
     result = json.loads((tmp_path / "r" / "calibration.json").read_text(encoding="utf-8"))
     truth = json.loads((out / "truth.json").read_text(encoding="utf-8"))
     face = 1.27 / math.tan(math.radians(25.0))
