@@ -200,6 +200,7 @@ SUMMARY_COLUMNS = (
     "theta_r_deg",
     "theta_r_ci95_lo_deg",
     "theta_r_ci95_hi_deg",
+    "step_scale",
     "max_angle_error_deg",
     "max_position_error_mm",
     "verdict",
@@ -230,6 +231,8 @@ class StudyOutcome:
     theta_r_deg: float | None = None
     theta_r_ci95_lo_deg: float | None = None
     theta_r_ci95_hi_deg: float | None = None
+    #: the calibration's motion check: how far the needle moved per mm of y_W (1: exact steps)
+    step_scale: float | None = None
     max_angle_error_deg: float | None = None
     max_position_error_mm: float | None = None
     verdict: str | None = None
@@ -294,6 +297,7 @@ def outcome_from_result(
         theta_r_deg=doc.get("theta_r_deg"),
         theta_r_ci95_lo_deg=ci[0],
         theta_r_ci95_hi_deg=ci[1],
+        step_scale=(doc.get("motion_check") or {}).get("step_scale"),
         max_angle_error_deg=max_angle,
         max_position_error_mm=doc.get("max_position_error_mm"),
         verdict=verdict,

@@ -112,6 +112,9 @@ def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
         assert r["verdict"] in ("pass", "fail") and r["kind"] == "offset-sweep"
         assert r["n_scans"] == "3" and r["n_failed_scans"] == "0"
         assert r["result"] == f"{key}/calibration.json"
+        doc = json.loads((out / r["result"]).read_text())
+        assert float(r["step_scale"]) == doc["motion_check"]["step_scale"]
+        assert abs(float(r["step_scale"]) - 1.0) < 0.02  # the synthetic robot's steps are exact
     assert rows["site_b/broken"]["status"] == "invalid"
     assert "no [[scan]]" in rows["site_b/broken"]["error"]
     flat = rows["site_c/flat_sweep"]
@@ -119,7 +122,8 @@ def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
     assert flat["theta_r_deg"] == "" and "y_W" in flat["error"]
     check = rows["site_c/position_check"]
     assert check["kind"] == "position-check" and check["status"] == "ok"
-    assert check["theta_r_deg"] == "" and check["verdict"] == "pass"
+    assert check["theta_r_deg"] == "" and check["step_scale"] == ""
+    assert check["verdict"] == "pass"
     assert 0.0 <= float(check["max_position_error_mm"]) < 2.5
     assert check["result"] == "site_c/position_check/verification.json"
     doc = json.loads((root / "needlect-batch" / check["result"]).read_text())
