@@ -294,6 +294,48 @@ def random_phantom_cases(
         yield geo, needle, clutter, opts
 
 
+#: in-plane angles (deg) of the --inplane rows: the needle turned off the pixel columns
+INPLANE_DEG = (0.0, 0.25, 0.5, 1.0, 2.0, 5.0)
+
+
+def inplane_rows() -> None:
+    """``--inplane``: the sweeps' vertical needle turned in the image plane by a small angle off
+    the pixel columns (about its tip), every other scan of a sweep, clipped and unclipped: the
+    direction error (eq. 24 of the measured against the true needle) by angle."""
+    cases = [
+        (Case(-10.08, 1.0, 1.0, seed=1), "12bit"),
+        (Case(-10.08, 1.0, 1.0, seed=1), "none"),
+        (Case(-15.0, 2.5, 2.5, seed=4), "12bit"),
+        (Case(-10.08, 2.5, 2.5, rows=512, pixel_mm=0.8, seed=9), "12bit"),
+    ]
+    head = f"{'case':40s} {'clip':>6s} " + " ".join(f"{a:>6.2f}°" for a in INPLANE_DEG)
+    print(head + "\n" + "-" * len(head))
+    for case, clip in cases:
+        plan = sweep_plan(case)
+        worst = []
+        for angle in INPLANE_DEG:
+            a = math.radians(angle)
+            d = np.array([math.sin(a), math.cos(a), 0.0])
+            errs = []
+            for k in range(0, len(plan.scans), 2):
+                scan = plan.scans[k]
+                needle = scan.needles[0]
+                turned = replace(needle, root_mm=tuple(needle.tip - needle.length_mm * d))
+                opts = RenderOptions(
+                    ssp=case.ssp,  # type: ignore[arg-type]
+                    noise_hu=case.noise_hu,
+                    clip=clip,  # type: ignore[arg-type]
+                    seed=case.seed * 100 + k,
+                )
+                vol = render_volume(scan.geometry, turned, plan.clutter, opts)
+                m = measure_needle(vol, ideal_direction=d)
+                errs.append(angle_error_deg(m.direction, turned.direction))
+            worst.append(max(errs))
+        label = case.label.replace(" gauss σ=20", "")
+        print(f"{label:40s} {clip:>6s} " + " ".join(f"{w:7.3f}" for w in worst), flush=True)
+    print("\n(the worst direction error in degrees over 6 scans, by in-plane angle)")
+
+
 def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str]]:
     failures: list[str] = []
     for i, (geo, needle, clutter, opts) in enumerate(random_phantom_cases(n, seed)):
@@ -318,7 +360,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="a handful of rows")
     parser.add_argument("--phantoms", type=int, default=100, help="random phantoms (0: skip)")
     parser.add_argument("--gapped", action="store_true", help="the gapped thick stacks only")
+    parser.add_argument(
+        "--inplane", action="store_true", help="needles turned slightly off the pixel columns"
+    )
     args = parser.parse_args(argv)
+    if args.inplane:
+        inplane_rows()
+        return 0
     header = (
         f"{'case':58s} {'θ sub°':>7s} {'θ harm°':>7s} {'θ plain°':>8s} {'θ paper°':>8s} {'CI':>3s} "
         f"{'z rms':>6s} {'z fit':>6s} {'dir max°':>8s} {'tip max':>7s} {'tip fit':>7s} "
