@@ -970,6 +970,23 @@ def _accuracy_sweep_scan(
     return render_volume(plan.scans[scan].geometry, needle, plan.clutter, opts), needle
 
 
+@pytest.mark.parametrize("angle", [0.25, 0.5, 2.0])
+def test_an_unclipped_needle_just_off_the_pixel_columns_keeps_its_direction(angle: float) -> None:
+    """The sweep's needle turned in the image plane by a small angle off the pixel columns,
+    unclipped: measured to 0.05° (accuracy.py --inplane: at most 0.033°).  Clipped, the same
+    needles are off by up to 0.26° (README: *Needles nearly along the pixel grid*), which this
+    does not pin."""
+    plan = _accuracy_sweep_plan(-10.08, 1.0, 1)
+    needle = plan.scans[4].needles[0]
+    a = math.radians(angle)
+    d = np.array([math.sin(a), math.cos(a), 0.0])
+    turned = replace(needle, root_mm=tuple(needle.tip - needle.length_mm * d))
+    opts = RenderOptions(ssp="gaussian", noise_hu=20.0, clip="none", seed=104)
+    vol = render_volume(plan.scans[4].geometry, turned, plan.clutter, opts)
+    m = measure_needle(vol, ideal_direction=d)
+    assert angle_error_deg(m.direction, turned.direction) < 0.05
+
+
 @pytest.mark.parametrize(("thickness", "ssp"), [(2.5, "triangle"), (5.0, "gaussian")])
 def test_a_bevelled_tip_is_placed_at_its_point_when_the_bevel_is_known(
     thickness: float, ssp: str
