@@ -285,9 +285,10 @@ def test_unmutated_seeds_load(seed_series: dict[str, list[bytes]], tmp_path: Pat
 
 # --------------------------------------------------------------------------- manifests
 KEYS = [
-    "kind", "description", "tolerance_mm", "tolerance_deg", "scan",
-    "path", "series_uid", "series_number", "y_w_mm", "ideal_direction_ct", "commanded_d_mm",
-    "phi_a_deg", "phi_b_deg", "label", "y_W_mm", "pathh", "",
+    "kind", "description", "tolerance_mm", "tolerance_deg", "needle_bevel_deg",
+    "needle_diameter_mm", "scan", "path", "series_uid", "series_number", "y_w_mm",
+    "ideal_direction_ct", "commanded_d_mm", "phi_a_deg", "phi_b_deg", "label", "y_W_mm",
+    "pathh", "",
 ]  # fmt: skip
 PATHS = [
     "scan_00", "scan_01", "./scan_00", "scan_00/", "..", "../x", "/etc", "C:\\x", "\\\\srv\\x",
