@@ -137,6 +137,7 @@ def measured_sweep(
 def run_case(case: Case) -> dict[str, float]:
     y, z_sub, z_paper, z_err, dir_err, tip_err, eq24_err = [], [], [], [], [], [], []
     x_ct: list[float] = []
+    tip_y: list[float] = []
     grids, signals, measured, tips = [], [], [], []
     rule_ok = rule_n = 0
     for scan, needle, vol, m in measured_sweep(case):
@@ -144,6 +145,7 @@ def run_case(case: Case) -> dict[str, float]:
         y.append(float(scan.manifest["y_w_mm"]))  # type: ignore[arg-type]
         z_sub.append(m.z_ct_mm)
         x_ct.append(float(m.centre_mm[0]))
+        tip_y.append(float(m.tip_mm[1]))
         measured.append(m)
         tips.append(needle.tip)
         grids.append(m.slice_grid_z_mm)
@@ -167,7 +169,7 @@ def run_case(case: Case) -> dict[str, float]:
     harm = fit_sweep(y, z_sub, slice_grids=grids)
     plain = fit_sweep(y, z_sub)
     paper = fit_sweep(y, z_paper)
-    motion = motion_check(y, x_ct, sub)
+    motion = motion_check(y, x_ct, sub, tip_y_ct_mm=tip_y)
     assert motion is not None
     z_true_all = np.array(z_sub) - np.array(z_err)
     # the tip calibration.json gives after the sweep (tip_fit_mm where the fit corrected z)
@@ -196,6 +198,8 @@ def run_case(case: Case) -> dict[str, float]:
         "scale_sigmas": abs(motion.step_scale - 1.0) / motion.step_scale_se,
         "motion_flagged": float(bool(motion.warnings)),
         "theta_xz": abs(motion.theta_r_deg - truth),
+        "pitch": abs(motion.pitch_deg or 0.0),
+        "pitch_sigmas": abs(motion.pitch_deg or 0.0) / (motion.pitch_se_deg or math.inf),
     }
 
 
@@ -395,7 +399,9 @@ def main(argv: list[str] | None = None) -> int:
         f"at most {max(r['scale_sigmas'] for r in rows):.1f} standard errors; flagged "
         f"{int(sum(r['motion_flagged'] for r in rows))} of {len(rows)} sweeps; θ_r from the x "
         f"and z slopes at most {max(r['theta_xz'] for r in rows):.4f}° off (eq. 18's: "
-        f"{max(r['theta_sub'] for r in rows):.4f}°)"
+        f"{max(r['theta_sub'] for r in rows):.4f}°); pitch (level motion) at most "
+        f"{max(r['pitch'] for r in rows):.3f}°, {max(r['pitch_sigmas'] for r in rows):.1f} "
+        "standard errors"
     )
     if args.phantoms and not args.gapped:
         ok, failures = random_phantoms(args.phantoms if not args.quick else 10)

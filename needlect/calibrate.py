@@ -478,6 +478,9 @@ def fit_sweep(
 #: length's standard error
 STEP_SCALE_TOLERANCE = 0.005
 MOTION_SIGMAS = 3.0
+#: and one whose tips rose or sank, per mm of y_W, by more than this angle (and MOTION_SIGMAS
+#: of its standard error): the robot's y_W axis is not level with the CT's horizontal plane
+PITCH_TOLERANCE_DEG = 0.5
 
 
 @dataclass(frozen=True)
@@ -490,6 +493,11 @@ class MotionCheck:
     1 for exact steps and pixel spacings) per mm of y_W, and ``atan2(−a, −c)`` is θ_r whatever
     that scale.  Eq. 18 takes the steps as exact: a step scale of ``1 + ε`` moves its θ_r by
     about ``ε · tan θ_r`` rad (0.05° at θ_r = 10° for ε = 0.5 %).
+
+    The paper's robot moves horizontally, so its tips stay at one depth; with ``e`` the slope of
+    the tips' y_CT against y_W, ``pitch_deg = atan2(e, hypot(a, c))`` is how far its y_W axis
+    dips below the CT's horizontal plane (positive: towards +y_CT, down for a supine patient),
+    None without the tips.
     """
 
     x_slope: float  # c, mm of x_CT per mm of y_W
@@ -500,15 +508,27 @@ class MotionCheck:
     theta_r_deg: float  # atan2(−a, −c)
     theta_r_se_deg: float
     warnings: tuple[str, ...]
+    pitch_deg: float | None = None
+    pitch_se_deg: float | None = None
+
+
+def _slope_se(y: FloatArray, v: FloatArray) -> tuple[float, float, FloatArray]:
+    """The least-squares slope of ``v`` against ``y``, its standard error and the residuals."""
+    slope, _, resid = _line(y, v)
+    sxx = float(np.sum((y - y.mean()) ** 2))
+    se = math.sqrt(float(resid @ resid) / (y.size - 2) / sxx) if y.size > 2 else float("inf")
+    return slope, se, resid
 
 
 def motion_check(
     y_w_mm: Sequence[float] | ArrayLike,
     x_ct_mm: Sequence[float] | ArrayLike,
     fit: SweepFit,
+    tip_y_ct_mm: Sequence[float] | ArrayLike | None = None,
 ) -> MotionCheck | None:
-    """The :class:`MotionCheck` of a sweep from every scan's needle x_CT (the same scans as
-    ``fit``'s, whose ``used`` scans it fits), or None when fewer than 3 are used."""
+    """The :class:`MotionCheck` of a sweep from every scan's needle x_CT (and, for the pitch,
+    its tip's y_CT) (the same scans as ``fit``'s, whose ``used`` scans it fits), or None when
+    fewer than 3 are used."""
     y = np.asarray(y_w_mm, dtype=np.float64)
     x = np.asarray(x_ct_mm, dtype=np.float64)
     use = np.asarray(fit.used, dtype=bool)
@@ -517,10 +537,8 @@ def motion_check(
     yu, xu = y[use], x[use]
     if not (np.all(np.isfinite(yu)) and np.all(np.isfinite(xu))) or float(np.ptp(yu)) == 0.0:
         return None
-    c, _, resid = _line(yu, xu)
+    c, c_se, resid = _slope_se(yu, xu)
     n = yu.size
-    sxx = float(np.sum((yu - yu.mean()) ** 2))
-    c_se = math.sqrt(float(resid @ resid) / (n - 2) / sxx) if n > 2 else float("inf")
     a, a_se = fit.slope, fit.slope_se
     scale = math.hypot(a, c)
     scale_se = math.hypot(a * a_se, c * c_se) / scale if scale > 0 else float("inf")
@@ -542,6 +560,20 @@ def motion_check(
             f"off nominal. Eq. 18 takes the steps as exact; from both slopes, which does not, "
             f"θ_r = {theta:+.3f}° ± {theta_se:.3f}° (eq. 18: {fit.theta_r_deg:+.3f}°)"
         )
+    pitch = pitch_se = None
+    tips = None if tip_y_ct_mm is None else np.asarray(tip_y_ct_mm, dtype=np.float64)
+    if tips is not None and tips.shape == y.shape and np.all(np.isfinite(tips[use])):
+        e, e_se, _ = _slope_se(yu, tips[use])
+        pitch = math.degrees(math.atan2(e, scale))
+        pitch_se = math.degrees(e_se / scale) if scale > 0 else math.inf
+        if abs(pitch) > PITCH_TOLERANCE_DEG and abs(pitch) > MOTION_SIGMAS * pitch_se:
+            warnings.append(
+                f"the tips {'sank' if e > 0 else 'rose'} {abs(e) * float(np.ptp(yu)):.1f} mm "
+                f"over the sweep's {float(np.ptp(yu)):.0f} mm of y_W: the robot's y_W axis "
+                f"dips {pitch:+.2f}° ± {pitch_se:.2f}° below the CT's horizontal plane "
+                "(positive: towards +y_CT), where the paper's robot moves horizontally; level "
+                "the robot or the table"
+            )
     return MotionCheck(
         x_slope=c,
         x_slope_se=c_se,
@@ -551,4 +583,6 @@ def motion_check(
         theta_r_deg=theta,
         theta_r_se_deg=theta_se,
         warnings=tuple(warnings),
+        pitch_deg=pitch,
+        pitch_se_deg=pitch_se,
     )

@@ -510,6 +510,7 @@ def calibrate_study(
             [math.nan if y is None else y for y, _ in measured],
             [float(m.centre_mm[0]) for _, m in measured],
             fit,
+            tip_y_ct_mm=[float(m.tip_mm[1]) for _, m in measured],
         )
     return CalibrationResult(
         study=study,

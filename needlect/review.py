@@ -315,6 +315,11 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
                 f"| θ_r from the x and z slopes (deg) | {mc.theta_r_deg:.4f} ± "
                 f"{mc.theta_r_se_deg:.4f} |",
             ]
+            if mc.pitch_deg is not None and mc.pitch_se_deg is not None:
+                lines.append(
+                    f"| pitch of y_W below horizontal (deg) | {mc.pitch_deg:.3f} ± "
+                    f"{mc.pitch_se_deg:.3f} |"
+                )
         lines.append("")
         if result.method == "subslice":
             lines += [f"Slice-phase correction: {fit.phase_correction}.", ""]

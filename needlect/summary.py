@@ -140,6 +140,11 @@ def format_calibration(result: CalibrationResult) -> str:
                 f"motion check: the needle moved {mc.step_scale:.4f} ± {mc.step_scale_se:.4f} mm "
                 "in the CT's horizontal plane per mm of y_W (1 for exact steps); θ_r from the x "
                 f"and z slopes {mc.theta_r_deg:+.3f}° ± {mc.theta_r_se_deg:.3f}°"
+                + (
+                    ""
+                    if mc.pitch_deg is None or mc.pitch_se_deg is None
+                    else f"; pitch {mc.pitch_deg:+.2f}° ± {mc.pitch_se_deg:.2f}°"
+                )
             )
     lines += [f"warning: {w}" for w in result.warnings]
     if notes:

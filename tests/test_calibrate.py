@@ -369,6 +369,31 @@ def test_motion_check_does_not_flag_what_noise_can_explain() -> None:
     assert not any("off nominal" in w for w in mc.warnings)
 
 
+def test_motion_check_measures_the_pitch_of_the_robots_axis() -> None:
+    """A robot whose y_W axis dips by 1° below the horizontal: its tips sink by
+    sin 1° per mm of y_W while the horizontal motion shrinks to cos 1°; the pitch comes out
+    1° and is flagged, while a level robot's (tips at one depth, seeded noise) is near 0 and
+    is not.  Without the tips there is no pitch."""
+    rng = np.random.default_rng(5)
+    b = math.radians(1.0)
+    t = math.radians(-10.0)
+    noise = rng.normal(0.0, 0.02, (3, Y_W.size))
+    z = -math.cos(b) * math.sin(t) * Y_W + noise[0]
+    x = -math.cos(b) * math.cos(t) * Y_W + noise[1]
+    tips = 80.0 + math.sin(b) * Y_W + noise[2]
+    fit = fit_sweep(Y_W, z)
+    mc = motion_check(Y_W, x, fit, tip_y_ct_mm=tips)
+    assert mc is not None and mc.pitch_deg is not None and mc.pitch_se_deg is not None
+    assert mc.pitch_deg == pytest.approx(1.0, abs=0.02)
+    assert mc.step_scale == pytest.approx(math.cos(b), abs=5e-4)
+    (warning,) = mc.warnings
+    assert "dips +1.00°" in warning and "sank 3.5 mm" in warning
+    level = motion_check(Y_W, x, fit, tip_y_ct_mm=80.0 + noise[2])
+    assert level is not None and level.pitch_deg is not None and abs(level.pitch_deg) < 0.02
+    assert level.warnings == ()
+    assert motion_check(Y_W, x, fit).pitch_deg is None  # type: ignore[union-attr]
+
+
 def test_motion_check_needs_three_used_scans() -> None:
     fit = fit_sweep([0.0, 20.0, 40.0], [0.0, 3.5, 7.0])
     assert motion_check([0.0, 20.0, 40.0], [0.0, -19.7, -39.4], fit) is not None

@@ -249,6 +249,7 @@ def test_the_motion_check_finds_steps_that_are_not_the_manifests(small_sweep, tm
     assert right["warnings"] == []
     assert abs(right["motion_check"]["step_scale"] - 1.0) < 0.005
     assert abs(right["motion_check"]["theta_r_deg"] - theta) < 0.1
+    assert abs(right["motion_check"]["pitch_deg"]) < 0.2  # the synthetic robot moves level
 
     study = copy_study(small_sweep, tmp_path / "long")
     manifest = study / "study.toml"
