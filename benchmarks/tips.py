@@ -36,9 +36,10 @@ from needlect.synth.phantom import Needle
 from needlect.synth.render import render_volume
 
 
-def tilted_sweep(
+def sweep_tip_errors(
     case: Case, bevel_deg: float = 90.0, bevel_known: bool = False
 ) -> list[tuple[float, float]]:
+    """Every scan's tip error of the sweep of ``case``: along the needle, and the distance."""
     out = []
     # tilted: 60 mm deep (sweep_plan)
     for _, needle, _, m in measured_sweep(case, bevel_deg, bevel_known):
@@ -62,7 +63,7 @@ def groups() -> dict[str, list[tuple[float, float]]]:
                     tilt_deg=tilt,
                     seed=90 + int(tilt) + s,
                 )
-                rows.extend(tilted_sweep(case))
+                rows.extend(sweep_tip_errors(case))
     rows = result.setdefault("random phantoms", [])
     for geo, needle, clutter, opts in random_phantom_cases(100):
         m = measure_needle(render_volume(geo, needle, clutter, opts), needle.direction)
@@ -91,9 +92,9 @@ def bevel_groups() -> dict[str, list[tuple[float, float]]]:
                 pixel_mm=0.8 if rows == 512 else 1.0,
             )
             name = f"T={thickness:.1f}{' 512px' if rows == 512 else ''} bevel {bevel:.0f}°"
-            result[f"{name} (face {face:.1f})"] = tilted_sweep(case, bevel)
+            result[f"{name} (face {face:.1f})"] = sweep_tip_errors(case, bevel)
             if bevel < 90.0:
-                result[f"{name}, told"] = tilted_sweep(case, bevel, bevel_known=True)
+                result[f"{name}, told"] = sweep_tip_errors(case, bevel, bevel_known=True)
     return result
 
 

@@ -11,10 +11,9 @@ says that a measurement failed.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -110,24 +109,21 @@ class CalibrationResult:
     def warnings(self) -> tuple[str, ...]:
         """Warnings about the calibration as a whole (the scans' own are in their records)."""
         motion = self.motion.warnings if self.motion is not None else ()
-        if self.method != "paper":
-            return motion
-        rises = [
-            s.measurement.rise_spacings
-            for s in self.scans
-            if s.measurement is not None and s.measurement.rise_spacings > PAPER_MAX_RISE_SPACINGS
-        ]
-        if not rises:
-            return motion
-        measured = sum(s.measurement is not None for s in self.scans)
+        return (*self._paper_rule_warnings(), *motion)
+
+    def _paper_rule_warnings(self) -> tuple[str, ...]:
+        """The paper's rule fitted to needles that cross the slices (``--method paper``)."""
+        measured = [s.measurement for s in self.scans if s.measurement is not None]
+        rises = [m.rise_spacings for m in measured if m.rise_spacings > PAPER_MAX_RISE_SPACINGS]
+        if self.method != "paper" or not rises:
+            return ()
         lo, hi = f"{min(rises):.1f}", f"{max(rises):.1f}"
         return (
             f"the paper's slice rule assumes a needle along the slices, but in {len(rises)} of "
-            f"{measured} scans the needle rises across {lo if lo == hi else f'{lo}-{hi}'} "
+            f"{len(measured)} scans the needle rises across {lo if lo == hi else f'{lo}-{hi}'} "
             "slice spacings between root and tip (a gantry-tilted stack or an oblique needle): "
             "z_ct_slice_mm is the z of the slice it is brightest in, not the needle's, and θ_r "
             "by --method paper is not meaningful here; use --method subslice",
-            *motion,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -164,7 +160,7 @@ class CalibrationResult:
                 "profile_fwhm_mm": fit.slice_profile_fwhm_mm if fit else None,
                 "detail": fit.phase_correction if fit else None,
             },
-            "motion_check": None if self.motion is None else dataclasses.asdict(self.motion),
+            "motion_check": None if self.motion is None else asdict(self.motion),
             "n_scans": len(self.scans),
             "n_used": fit.n_used if fit else 0,
             "outliers": [self.scans[i].scan.index for i in fit.outliers] if fit else [],
