@@ -1572,3 +1572,27 @@ def test_a_clipped_needle_just_off_the_pixel_columns_keeps_its_direction(
         + float((middle - modelled.root_mm) @ modelled.direction) * modelled.direction
     )
     assert abs(float((at - middle) @ across)) < 0.05
+
+
+def test_a_clipped_needle_drifting_across_the_pixel_grid_keeps_its_tilt_across_the_slices(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The 2.5 mm clipped sweep's needle turned 0.25° off the pixel columns: the clipped
+    columns' lean to the far slice changes with the needle's place on the pixel grid, so with
+    all the voxels' tilt the needle rose by more than 0.1° across the slices (it lies along
+    them); from the unclipped columns by less than 0.04°, and eq. 24 is within 0.06°."""
+    from needlect.detect import axis
+
+    plan = _accuracy_sweep_plan(-15.0, 2.5, 4)
+    needle = plan.scans[5].needles[0]
+    a = math.radians(0.25)
+    d = np.array([math.sin(a), math.cos(a), 0.0])
+    turned = replace(needle, root_mm=tuple(needle.tip - needle.length_mm * d))
+    opts = RenderOptions(ssp="gaussian", noise_hu=20.0, clip="12bit", seed=405)
+    vol = render_volume(plan.scans[5].geometry, turned, plan.clutter, opts)
+    flanks = measure_needle(vol, ideal_direction=d)
+    monkeypatch.setattr(axis, "CLIPPED_MODEL", False)
+    all_voxels = measure_needle(vol, ideal_direction=d)
+    assert abs(math.degrees(math.asin(float(all_voxels.direction[2])))) > 0.1
+    assert abs(math.degrees(math.asin(float(flanks.direction[2])))) < 0.04
+    assert angle_error_deg(flanks.direction, turned.direction) < 0.06

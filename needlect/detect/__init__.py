@@ -69,7 +69,9 @@ The pipeline, for one scan:
    image plane, towards the boundary between the two pixel columns that saturate; on a needle
    within a few degrees of a pixel row or column that drifts across it, the pull changes along
    the needle and turns the line, so there the in-plane line comes from a model of the clipped
-   cross profile instead (:mod:`~needlect.detect.clipped`).
+   cross profile instead (:mod:`~needlect.detect.clipped`), and on such a needle along the
+   slices the tilt across them comes from the unclipped columns too: the clipped columns' lean
+   to the far slice changes with the needle's place on the pixel grid.
 4. **Ends.**  The longitudinal profile falls to half its plateau at each end of the needle.  It
    is the tube's weights spread along the axis onto nodes one section apart, each voxel shared
    between its two nearest nodes (:func:`_end_profile`), at the place along the axis where the

@@ -53,8 +53,9 @@ OUTLIER_SECTION = 2.5
 END_SEARCH_MM = 3.0
 #: the background under an end from a tissue edge's line (:mod:`needlect.detect.ends`)
 EDGE_ENDS = True  # the rule is applied (off: the top-hat's background, for comparisons)
-#: a clipped needle near the pixel grid has its in-plane line from the model of its cross
-#: profile (:mod:`needlect.detect.clipped`; off: the centroids' line, for comparisons)
+#: a clipped needle near the pixel grid that drifts across it has its in-plane line from the
+#: model of its cross profile (:mod:`needlect.detect.clipped`) and its tilt across the slices
+#: from the unclipped columns (off: the centroids' line and all the voxels' tilt, for comparisons)
 CLIPPED_MODEL = True
 #: the model is fitted to the needle's voxels this far inside its ends
 CLIPPED_END_MARGIN_MM = 2.0
@@ -390,7 +391,20 @@ def _refine_axis(
         if flank is not None:
             # the depth from the unclipped columns, the tilt from all (see the docstring)
             usable, uc_f, w_f = flank
-            coef_u[0] = _offset_at(float(coef_u[1]), tc[usable], uc_f, w_f)
+            if (
+                CLIPPED_MODEL
+                and slope_u is not None
+                and near_grid(
+                    fit_dir, float(tc.max() - tc.min()), volume.row_axis, volume.col_axis, pix
+                )
+            ):
+                # and the tilt too where a needle along the slices drifts across the pixel grid:
+                # the clipped columns' lean to the far slice changes with the needle's place on
+                # that grid, so along a drifting needle it tilts the line (0.115° -> 0.031° on
+                # the 2.5 mm sweep turned 0.25° off the columns)
+                coef_u = _wls(design[usable], uc_f, w_f)
+            else:
+                coef_u[0] = _offset_at(float(coef_u[1]), tc[usable], uc_f, w_f)
         res_u = uc - design @ coef_u
         profile_modelled = False
         if planes is not None and abs(e1_n) > np.cos(np.radians(SSP_MODEL_MAX_ELEVATION_DEG)):
