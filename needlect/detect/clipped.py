@@ -34,8 +34,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
-from scipy.special import ndtr
 
 from needlect.detect.common import FloatArray
 
@@ -114,6 +112,8 @@ def _profile(
     ``∂F/∂s = φ(q/s)``), the value is
     ``(F(x+p/2+h) - F(x-p/2+h) - F(x+p/2-h) + F(x-p/2-h)) / (2 h p)``.
     """
+    from scipy.special import ndtr  # scipy only where the model is used (start-up time)
+
     half = 0.5 * pixel
     q = np.stack([x + half + h, x - half + h, x + half - h, x - half - h]) / s
     cdf = ndtr(q)
@@ -147,6 +147,8 @@ def clipped_line(
     """
     if t.size < 20 or not censored.any():
         return None
+    from scipy.optimize import least_squares  # only where the model is used (start-up time)
+
     cap = float(np.max(weights))
     if cap <= 0:
         return None
