@@ -14,7 +14,13 @@ import pytest
 
 from needlect.calibrate import angle_error_deg
 from needlect.detect import NeedleMeasurement, measure_needle
-from needlect.detect.clipped import _profile, across_pixel_mm, grid_angle_deg, near_grid
+from needlect.detect.clipped import (
+    _profile,
+    across_pixel_mm,
+    clipped_line,
+    grid_angle_deg,
+    near_grid,
+)
 from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
@@ -1523,6 +1529,17 @@ def test_the_profile_is_a_blurred_box_averaged_over_the_pixel(x: float, h: float
     ):
         numeric = (shifted(eps)[0][0] - shifted(-eps)[0][0]) / (2 * eps)
         assert got == pytest.approx(numeric, rel=1e-5, abs=1e-7)
+
+
+def test_the_clipped_model_needs_clipped_voxels() -> None:
+    """Without a censored voxel (or with too few voxels) there is nothing for the model to do."""
+    rng = np.random.default_rng(0)
+    t = np.repeat(np.arange(50.0), 5)
+    v = np.tile(np.arange(-2.0, 3.0), 50)
+    w = 1000.0 * np.exp(-0.5 * (v / 0.6) ** 2) + rng.normal(0.0, 10.0, v.size)
+    k = np.zeros(v.size, dtype=np.intp)
+    assert clipped_line(t, v, k, w, np.zeros(v.size, dtype=bool), 1.0) is None
+    assert clipped_line(t[:10], v[:10], k[:10], w[:10], np.ones(10, dtype=bool), 1.0) is None
 
 
 def test_the_angle_to_the_pixel_grid() -> None:

@@ -140,7 +140,8 @@ def clipped_line(
     """The in-plane line ``v = a + b t`` of a clipped needle's voxels (``t`` along the current
     axis, ``v`` across it in the image plane, both mm; ``weights`` their signal above the
     background, ``censored`` those at the clipping level, whose true signal is at least their
-    weight); None when the fit fails or its correction is beyond belief.
+    weight); None when the fit fails, does not converge within ``MAX_NFEV`` evaluations, or
+    its correction is beyond belief.
 
     Least squares (scipy's trust-region reflective, analytic Jacobian) of the model in the
     module's docstring; a censored voxel costs only where the model falls below it.
@@ -204,7 +205,7 @@ def clipped_line(
         )
     except (ValueError, np.linalg.LinAlgError):
         return None
-    if fit.status < 0:
+    if fit.status <= 0:  # no convergence within the budget (0), or a failure (< 0)
         return None
     a_mid, b = float(fit.x[0]), float(fit.x[1])
     offset = a_mid - b * t_mean  # the line at t = 0
