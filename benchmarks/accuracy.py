@@ -311,6 +311,8 @@ def inplane_rows() -> None:
         (Case(-10.08, 1.0, 1.0, seed=1), "none"),
         (Case(-15.0, 2.5, 2.5, seed=4), "12bit"),
         (Case(-10.08, 2.5, 2.5, rows=512, pixel_mm=0.8, seed=9), "12bit"),
+        (Case(-3.0, 1.0, 1.0, streaks=True, seed=66), "12bit"),
+        (Case(-15.0, 2.5, 2.5, streaks=True, seed=4), "12bit"),
     ]
     head = f"{'case':40s} {'clip':>6s} " + " ".join(f"{a:>6.2f}°" for a in INPLANE_DEG)
     print(head + "\n" + "-" * len(head))
@@ -329,6 +331,7 @@ def inplane_rows() -> None:
                     ssp=case.ssp,  # type: ignore[arg-type]
                     noise_hu=case.noise_hu,
                     clip=clip,  # type: ignore[arg-type]
+                    streaks=case.streaks,
                     seed=case.seed * 100 + k,
                 )
                 vol = render_volume(scan.geometry, turned, plan.clutter, opts)

@@ -341,6 +341,11 @@ def test_streaks_darken_along_the_needle_axis_beyond_the_tip() -> None:
     assert float(np.abs(streaky.hu - plain.hu).max()) > 100
 
 
+def test_streak_views_are_at_least_two() -> None:
+    with pytest.raises(ValueError, match="streak_views"):
+        RenderOptions(streak_views=1)
+
+
 def test_geometry_places_slices_where_asked() -> None:
     g = ScanGeometry(
         rows=10,

@@ -65,13 +65,7 @@ The pipeline, for one scan:
    which the sweep's slice-phase correction removes.  On gapped stacks that sampling bias
    dominates and the whole-column centroid is kept (with the clipped columns left out there,
    the bias changed from scan to scan and the correction failed: 0.012° -> 0.041° on a
-   2.5/3.125 mm triangular sweep).  Clipping also pulls the centroid across the needle in the
-   image plane, towards the boundary between the two pixel columns that saturate; on a needle
-   within a few degrees of a pixel row or column that drifts across it, the pull changes along
-   the needle and turns the line, so there the in-plane line comes from a model of the clipped
-   cross profile instead (:mod:`~needlect.detect.clipped`), and on such a needle along the
-   slices the tilt across them comes from the unclipped columns too: the clipped columns' lean
-   to the far slice changes with the needle's place on the pixel grid.
+   2.5/3.125 mm triangular sweep).
 4. **Ends.**  The longitudinal profile falls to half its plateau at each end of the needle.  It
    is the tube's weights spread along the axis onto nodes one section apart, each voxel shared
    between its two nearest nodes (:func:`_end_profile`), at the place along the axis where the
@@ -102,8 +96,7 @@ needle when one slice sees it, the sweep can (:func:`needlect.calibrate.slice_pr
 
 The steps live in the package's modules: :mod:`~needlect.detect.candidates` (1 and 2),
 :mod:`~needlect.detect.box` (the block of voxels the axis is fitted in),
-:mod:`~needlect.detect.axis` with :mod:`~needlect.detect.sampling` and
-:mod:`~needlect.detect.clipped` (3),
+:mod:`~needlect.detect.axis` with :mod:`~needlect.detect.sampling` (3),
 :mod:`~needlect.detect.ends` (4, and the surroundings of 5), :mod:`~needlect.detect.slices` (6)
 and :mod:`~needlect.detect.measure`, which runs them for one scan; :mod:`~needlect.detect.common`
 holds what they share.

@@ -13,7 +13,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect.detect.box import _Box
-from needlect.detect.clipped import across_pixel_mm, clipped_line, near_grid
 from needlect.detect.common import (
     IN_PLANE_HALF_WIDTH_MM,
     FloatArray,
@@ -53,12 +52,6 @@ OUTLIER_SECTION = 2.5
 END_SEARCH_MM = 3.0
 #: the background under an end from a tissue edge's line (:mod:`needlect.detect.ends`)
 EDGE_ENDS = True  # the rule is applied (off: the top-hat's background, for comparisons)
-#: a clipped needle near the pixel grid that drifts across it has its in-plane line from the
-#: model of its cross profile (:mod:`needlect.detect.clipped`) and its tilt across the slices
-#: from the unclipped columns (off: the centroids' line and all the voxels' tilt, for comparisons)
-CLIPPED_MODEL = True
-#: the model is fitted to the needle's voxels this far inside its ends
-CLIPPED_END_MARGIN_MM = 2.0
 
 
 @dataclass(frozen=True)
@@ -391,20 +384,7 @@ def _refine_axis(
         if flank is not None:
             # the depth from the unclipped columns, the tilt from all (see the docstring)
             usable, uc_f, w_f = flank
-            if (
-                CLIPPED_MODEL
-                and slope_u is not None
-                and near_grid(
-                    fit_dir, float(tc.max() - tc.min()), volume.row_axis, volume.col_axis, pix
-                )
-            ):
-                # and the tilt too where a needle along the slices drifts across the pixel grid:
-                # the clipped columns' lean to the far slice changes with the needle's place on
-                # that grid, so along a drifting needle it tilts the line (0.115° -> 0.031° on
-                # the 2.5 mm sweep turned 0.25° off the columns)
-                coef_u = _wls(design[usable], uc_f, w_f)
-            else:
-                coef_u[0] = _offset_at(float(coef_u[1]), tc[usable], uc_f, w_f)
+            coef_u[0] = _offset_at(float(coef_u[1]), tc[usable], uc_f, w_f)
         res_u = uc - design @ coef_u
         profile_modelled = False
         if planes is not None and abs(e1_n) > np.cos(np.radians(SSP_MODEL_MAX_ELEVATION_DEG)):
@@ -471,30 +451,6 @@ def _refine_axis(
             if not np.array_equal(w_end, w_t):
                 _, profile_end = _end_profile(t_seen, w_end, section)
                 t_lo, t_hi = _half_max_ends(centres, profile_end, plateau, t_range, off_axis)
-        if (
-            CLIPPED_MODEL
-            and clip_top_hu is not None
-            and weight_cap is not None
-            and abs(float(fit_dir @ normal)) * (t_hi - t_lo) < TILT_MAX_RISE * spacing
-            and near_grid(fit_dir, t_hi - t_lo, volume.row_axis, volume.col_axis, pix)
-        ):
-            # a clipped needle close to the pixel grid: its in-plane line from the model of its
-            # cross profile (:mod:`needlect.detect.clipped`), in its interior
-            t_in = rel @ fit_dir
-            inner = (t_in > t_lo + CLIPPED_END_MARGIN_MM) & (t_in < t_hi - CLIPPED_END_MARGIN_MM)
-            vox = in_tube[inner]
-            line = clipped_line(
-                t_in[inner],
-                rel[inner] @ e2_end,
-                box.voxels[vox, 0],
-                w_t[inner],
-                (box.hu[vox] >= clip_top_hu - 0.5) | (w_t[inner] >= weight_cap),
-                across_pixel_mm(fit_dir, volume.row_axis, volume.col_axis, volume.pixel_spacing_mm),
-            )
-            if line is not None:
-                fit_point = fit_point + line.offset_mm * e2_end
-                turned = fit_dir + line.slope * e2_end
-                fit_dir = turned / np.linalg.norm(turned)
     bow = _in_plane_bow(*sections) if sections is not None else None
     # the ends are along the final axis, from its point (t = 0 there)
     return _AxisFit(

@@ -28,7 +28,8 @@ or none).
 Metal streaks
 -------------
 For every slice the needle touches, the metal's excess attenuation is forward projected
-(``skimage.transform.radon``, at most 256 pixels wide), each line integral ``p`` passes a
+(``skimage.transform.radon``, at most 256 pixels wide, at the angular Nyquist number of
+views: :attr:`RenderOptions.streak_views`), each line integral ``p`` passes a
 beam-hardening / photon-starvation saturation ``p_meas = P (1 - exp(-p / P))``, and the
 filtered back projection of ``p_meas - p`` is added: dark bands along the needle's long axis
 and around it, bright/dark streaks fanning out, as on a real scanner.  Scaled by
@@ -95,6 +96,11 @@ class RenderOptions:
         add metal streak artefacts on slices the needle touches.
     streak_strength:
         scale of the streak image (1 = the model's nominal strength).
+    streak_views:
+        projection angles over 180° for the streak model; None: the angular Nyquist number
+        ``ceil(pi/2 * width)`` of its (at most 256 pixels wide) projection, 403, as a scanner's
+        500-1200 parallel-beam views resolve.  Fewer views make streaks follow the nearest
+        projection angle instead of the needle (a bright ridge along a needle 0.25° off one).
     seed:
         seeds the noise.
     """
@@ -107,6 +113,7 @@ class RenderOptions:
     clip: ClipMode = "12bit"
     streaks: bool = False
     streak_strength: float = 1.0
+    streak_views: int | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -116,6 +123,8 @@ class RenderOptions:
             raise ValueError(f"RenderOptions.clip must be one of {CLIP_MODES}, got {self.clip!r}")
         if int(self.supersample) < 1 or int(self.clutter_supersample) < 1:
             raise ValueError("RenderOptions.supersample and clutter_supersample must be >= 1")
+        if self.streak_views is not None and int(self.streak_views) < 2:
+            raise ValueError("RenderOptions.streak_views must be >= 2 (or None)")
         if not (self.kernel_sigma_mm >= 0 and self.noise_hu >= 0 and self.streak_strength >= 0):
             raise ValueError(
                 "RenderOptions.kernel_sigma_mm, noise_hu and streak_strength must be >= 0"
@@ -336,11 +345,16 @@ def render_clutter(geometry: ScanGeometry, clutter: Clutter, supersample: int = 
 
 # --------------------------------------------------------------------------- streaks
 def metal_streaks_hu(
-    excess_hu: FloatArray, pixel_mm: tuple[float, float], strength: float = 1.0
+    excess_hu: FloatArray,
+    pixel_mm: tuple[float, float],
+    strength: float = 1.0,
+    views: int | None = None,
 ) -> FloatArray:
     """Streak image (HU, same shape) caused by the metal excess image ``excess_hu`` of a slice.
 
-    See the module docstring for the model.  The projection runs at most 256 pixels wide.
+    See the module docstring for the model.  The projection runs at most 256 pixels wide, at
+    ``views`` angles over 180° (None: the angular Nyquist number, see
+    :attr:`RenderOptions.streak_views`).
     """
     from scipy.ndimage import map_coordinates
     from skimage.transform import iradon, radon
@@ -353,7 +367,8 @@ def metal_streaks_hu(
     small = padded.reshape(size, f, size, f).mean(axis=(1, 3))
     pix = float(np.sqrt(pixel_mm[0] * pixel_mm[1])) * f
     mu = small / 1000.0 * MU_WATER_PER_MM  # excess attenuation, 1/mm
-    theta = np.linspace(0.0, 180.0, max(90, size // 2), endpoint=False)
+    n_views = int(views) if views is not None else math.ceil(0.5 * math.pi * size)
+    theta = np.linspace(0.0, 180.0, n_views, endpoint=False)
     p = radon(mu, theta=theta, circle=False) * pix
     p_meas = STREAK_P_SAT * (1.0 - np.exp(-p / STREAK_P_SAT))
     dmu = iradon((p_meas - p) / pix, theta=theta, circle=False, output_size=size)
@@ -429,7 +444,7 @@ def render_volume(
                 img[r0 : r0 + w.shape[0], c0 : c0 + w.shape[1]] += delta
 
     for k, img in sorted(excess.items()):
-        hu[k] += metal_streaks_hu(img, geometry.pixel_mm, opts.streak_strength)
+        hu[k] += metal_streaks_hu(img, geometry.pixel_mm, opts.streak_strength, opts.streak_views)
 
     if opts.kernel_sigma_mm > 0:
         from scipy.ndimage import gaussian_filter
