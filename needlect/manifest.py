@@ -57,6 +57,17 @@ _TOP_KEYS = {
 }
 #: the needle's outer diameter where the manifest gives a bevel but no diameter (18 G)
 DEFAULT_NEEDLE_DIAMETER_MM = 1.27
+
+
+def bevel_face_mm(diameter_mm: float, bevel_deg: float | None) -> float:
+    """How far back along the axis a needle's bevelled face reaches from its point:
+    ``diameter / tan(bevel)`` (2.7 mm for an 18 G needle at 25°); 0 when cut square (90°) or
+    not given."""
+    if bevel_deg is None or bevel_deg >= 90.0:
+        return 0.0
+    return float(diameter_mm / math.tan(math.radians(bevel_deg)))
+
+
 _SCAN_KEYS = {
     "path",
     "series_uid",
@@ -124,10 +135,8 @@ class Study:
     @property
     def bevel_face_mm(self) -> float:
         """How far back along the axis the needle's bevelled face reaches from its point
-        (diameter / tan(bevel); 0 when cut square or not given)."""
-        if self.needle_bevel_deg is None or self.needle_bevel_deg >= 90.0:
-            return 0.0
-        return self.needle_diameter_mm / math.tan(math.radians(self.needle_bevel_deg))
+        (:func:`bevel_face_mm`; 0 when cut square or not given)."""
+        return bevel_face_mm(self.needle_diameter_mm, self.needle_bevel_deg)
 
 
 class SeriesLike(Protocol):

@@ -439,23 +439,25 @@ def _set_pixels(ds: Dataset, stored: NDArray[np.int16] | NDArray[np.uint16], ts:
         import imagecodecs
         from pydicom.encaps import encapsulate
 
-        # the samples' bit patterns in BitsStored bits (a signed image's two's complement in
-        # 12 bits, as a 12-bit scanner writes it, or in 16)
-        bits = int(ds.BitsStored)
-        samples = np.ascontiguousarray(stored).view(np.uint16) & np.uint16((1 << bits) - 1)
         if ts == HTJ2K_LOSSLESS:
             # signed samples are coded as signed (the codestream's sign matches the header's
             # PixelRepresentation), reversibly: lossless
             frame = imagecodecs.htj2k_encode(np.ascontiguousarray(stored), reversible=True)
-        elif ts in (JPEG_LOSSLESS_SV1, JPEG_LOSSLESS):
-            precision = bits
-            predictor = 1 if ts == JPEG_LOSSLESS_SV1 else JPEG_LOSSLESS_PREDICTOR
-            frame = imagecodecs.jpeg8_encode(
-                samples, lossless=True, predictor=predictor, bitspersample=precision
-            )
         else:
-            frame = imagecodecs.jpeg8_encode(samples, level=JPEG_EXTENDED_QUALITY, bitspersample=12)
-            d.LossyImageCompression = "01"
+            # JPEG codes the samples' bit patterns in BitsStored bits (a signed image's two's
+            # complement in 12 bits, as a 12-bit scanner writes it, or in 16)
+            bits = int(ds.BitsStored)
+            samples = np.ascontiguousarray(stored).view(np.uint16) & np.uint16((1 << bits) - 1)
+            if ts in (JPEG_LOSSLESS_SV1, JPEG_LOSSLESS):
+                predictor = 1 if ts == JPEG_LOSSLESS_SV1 else JPEG_LOSSLESS_PREDICTOR
+                frame = imagecodecs.jpeg8_encode(
+                    samples, lossless=True, predictor=predictor, bitspersample=bits
+                )
+            else:
+                frame = imagecodecs.jpeg8_encode(
+                    samples, level=JPEG_EXTENDED_QUALITY, bitspersample=12
+                )
+                d.LossyImageCompression = "01"
         d.PixelData = encapsulate([bytes(frame)])
         d["PixelData"].VR = "OB"
         d["PixelData"].is_undefined_length = True

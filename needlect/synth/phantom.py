@@ -34,11 +34,12 @@ Scan geometry
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from needlect.manifest import bevel_face_mm
 
 FloatArray = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -118,9 +119,7 @@ class Needle:
     @property
     def bevel_length_mm(self) -> float:
         """How far back along the axis the bevel's face reaches (0 for a square end)."""
-        if self.bevel_deg >= 90.0:
-            return 0.0
-        return float(self.diameter_mm / math.tan(math.radians(self.bevel_deg)))
+        return bevel_face_mm(self.diameter_mm, self.bevel_deg)
 
     @property
     def point_side(self) -> FloatArray:
