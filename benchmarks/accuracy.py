@@ -49,7 +49,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from needlect.calibrate import angle_error_deg, fit_sweep, motion_check
+from needlect.calibrate import angle_error_deg, fit_sweep, motion_check, sweep_direction
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.pipeline import axis_after_sweep
@@ -304,8 +304,11 @@ INPLANE_DEG = (0.0, 0.25, 0.5, 1.0, 2.0, 5.0)
 
 def inplane_rows() -> None:
     """``--inplane``: the sweeps' vertical needle turned in the image plane by a small angle off
-    the pixel columns (about its tip), every other scan of a sweep, clipped and unclipped: the
-    direction error (eq. 24 of the measured against the true needle) by angle."""
+    the pixel columns (about its tip), every scan of a sweep (11), clipped and unclipped: per
+    angle, the worst scan's direction error (eq. 24 of the measured against the true needle)
+    and the error of the sweep's direction (calibration.json's ``sweep_direction``: the mean
+    of the scans' directions), with the largest grid phase resultant over the angles and
+    whether any angle's sweep direction was warned of."""
     cases = [
         (Case(-10.08, 1.0, 1.0, seed=1), "12bit"),
         (Case(-10.08, 1.0, 1.0, seed=1), "none"),
@@ -313,18 +316,22 @@ def inplane_rows() -> None:
         (Case(-10.08, 2.5, 2.5, rows=512, pixel_mm=0.8, seed=9), "12bit"),
         (Case(-3.0, 1.0, 1.0, streaks=True, seed=66), "12bit"),
         (Case(-15.0, 2.5, 2.5, streaks=True, seed=4), "12bit"),
+        (Case(0.0, 1.0, 1.0, seed=1), "12bit"),
     ]
-    head = f"{'case':40s} {'clip':>6s} " + " ".join(f"{a:>6.2f}°" for a in INPLANE_DEG)
+    head = (
+        f"{'case':36s} {'clip':>5s} "
+        + " ".join(f"{f'{a:.2f}° scan/sweep':>17s}" for a in INPLANE_DEG)
+        + "  phase R  warned"
+    )
     print(head + "\n" + "-" * len(head))
     for case, clip in cases:
         plan = sweep_plan(case)
-        worst = []
+        cells, resultants, warned = [], [], 0
         for angle in INPLANE_DEG:
             a = math.radians(angle)
             d = np.array([math.sin(a), math.cos(a), 0.0])
-            errs = []
-            for k in range(0, len(plan.scans), 2):
-                scan = plan.scans[k]
+            errs, measured = [], []
+            for k, scan in enumerate(plan.scans):
                 needle = scan.needles[0]
                 turned = replace(needle, root_mm=tuple(needle.tip - needle.length_mm * d))
                 opts = RenderOptions(
@@ -337,10 +344,32 @@ def inplane_rows() -> None:
                 vol = render_volume(scan.geometry, turned, plan.clutter, opts)
                 m = measure_needle(vol, ideal_direction=d)
                 errs.append(angle_error_deg(m.direction, turned.direction))
-            worst.append(max(errs))
+                measured.append(m)
+            sd = sweep_direction(
+                [m.direction for m in measured],
+                [True] * len(measured),
+                grid_phases_px=[m.grid_phase_px for m in measured],
+                grid_angles_deg=[m.grid_angle_deg for m in measured],
+                clipped=[m.saturated_voxels > 0 for m in measured],
+            )
+            assert sd is not None
+            cells.append(f"{max(errs):.3f}/{angle_error_deg(sd.direction, d):.3f}")
+            if sd.grid_phase_resultant is not None:
+                resultants.append(sd.grid_phase_resultant)
+            warned += bool(sd.warnings)
         label = case.label.replace(" gauss σ=20", "")
-        print(f"{label:40s} {clip:>6s} " + " ".join(f"{w:7.3f}" for w in worst), flush=True)
-    print("\n(the worst direction error in degrees over 6 scans, by in-plane angle)")
+        r = f"{max(resultants):.2f}" if resultants else "-"
+        print(
+            f"{label:36s} {clip:>5s} "
+            + " ".join(f"{c:>17s}" for c in cells)
+            + f"  {r:>7s}  {warned}/{len(INPLANE_DEG)}",
+            flush=True,
+        )
+    print(
+        "\n(scan: the worst scan's direction error in degrees over the sweep's 11 scans; sweep: "
+        "the error of the mean of their directions; phase R: the largest grid phase resultant; "
+        "warned: angles whose sweep direction was warned of)"
+    )
 
 
 def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str]]:

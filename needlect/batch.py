@@ -201,6 +201,7 @@ SUMMARY_COLUMNS = (
     "theta_r_ci95_lo_deg",
     "theta_r_ci95_hi_deg",
     "step_scale",
+    "sweep_angle_error_deg",
     "max_angle_error_deg",
     "max_position_error_mm",
     "verdict",
@@ -233,6 +234,8 @@ class StudyOutcome:
     theta_r_ci95_hi_deg: float | None = None
     #: the calibration's motion check: how far the needle moved per mm of y_W (1: exact steps)
     step_scale: float | None = None
+    #: eq. 24 of the calibration's sweep direction (the mean of its scans' directions)
+    sweep_angle_error_deg: float | None = None
     max_angle_error_deg: float | None = None
     max_position_error_mm: float | None = None
     verdict: str | None = None
@@ -298,6 +301,7 @@ def outcome_from_result(
         theta_r_ci95_lo_deg=ci[0],
         theta_r_ci95_hi_deg=ci[1],
         step_scale=(doc.get("motion_check") or {}).get("step_scale"),
+        sweep_angle_error_deg=(doc.get("sweep_direction") or {}).get("angle_error_deg"),
         max_angle_error_deg=max_angle,
         max_position_error_mm=doc.get("max_position_error_mm"),
         verdict=verdict,

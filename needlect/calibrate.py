@@ -586,3 +586,130 @@ def motion_check(
         pitch_deg=pitch,
         pitch_se_deg=pitch_se,
     )
+
+
+#: the sweep's direction is warned of when its clipped needle sat near one place on the pixel
+#: grid in every scan: SweepDirection.grid_phase_resultant (the share of the pull the mean
+#: keeps: 0 for phases spread evenly, 1 for one phase) above this
+GRID_PHASE_MAX_RESULTANT = 0.5
+#: ... and when a used clipped scan's needle is at least this far (deg) off its pixel axis: one
+#: exactly along a pixel column keeps its place on the grid all along, so the pull moves it
+#: without tilting it (the pull tilts a needle by at most about its angle to the axis, and
+#: makes the measured angle smaller: 0.10-0.15° for a needle 0.25° off, on 1 mm pixels)
+GRID_PULL_MIN_ANGLE_DEG = 0.02
+
+
+@dataclass(frozen=True)
+class SweepDirection:
+    """The needle's direction over the sweep, beyond the paper (which checks each scan's).
+
+    The robot translates its needle along y_W without turning it, so every scan of a sweep sees
+    the same needle direction.  ``direction`` is the normalised mean of the used scans' unit
+    root->tip directions, ``direction_se_deg`` the standard error of that mean from their
+    scatter about it (the root of the summed variance of its two components across it), and
+    ``angle_error_deg`` eq. 24 of it against the scans' ideal direction (None unless they all
+    have the same one).
+
+    Why: a clipped needle within about a degree of a pixel axis in the image plane has its
+    in-plane centroid pulled towards the boundary between its two clipped pixel columns; along
+    a needle that drifts across the pixel grid that pull changes and tilts a scan's direction
+    by up to a few tenths of a degree, by an amount that depends on where on the grid the
+    needle sits.  The sweep moves the needle across the grid (Δx_CT = −cos θ_r · Δy_W), so the
+    pull averages out of the mean where the scans' places on the grid spread.
+    ``grid_phase_resultant`` says how far they do: the share of the pull the mean keeps, for a
+    pull shaped as a sawtooth of the grid phase φ (it flips from one clipped pair's boundary to
+    the next where the needle crosses a pixel's centre), whose k-th harmonic is 1/k of the
+    first: ``sqrt(Σ (R_k / k)² / Σ 1 / k²)`` over k = 1, 2, 3, with ``R_k = |mean exp(2πi k
+    φ)|`` over the scans' grid phases (NeedleMeasurement.grid_phase_px; None unless every used
+    scan has one); 0 for an even spread, 1 for one place.  A clipped sweep near the
+    grid with a resultant over GRID_PHASE_MAX_RESULTANT whose needle is off the pixel axis
+    (GRID_PULL_MIN_ANGLE_DEG) is warned of: its mean keeps the pull.  The phases come from the
+    measured centres, which the pull moves too (towards a pixel's centre or edge), so spread
+    phases can look less spread than they are: the warning errs towards warning.
+    """
+
+    direction: tuple[float, float, float]
+    direction_se_deg: float
+    n_scans: int
+    angle_error_deg: float | None
+    grid_phase_resultant: float | None
+    warnings: tuple[str, ...]
+
+
+def sweep_direction(
+    directions: Sequence[ArrayLike],
+    used: Sequence[bool],
+    *,
+    ideal_directions: Sequence[ArrayLike | None] | None = None,
+    grid_phases_px: Sequence[float | None] | None = None,
+    grid_angles_deg: Sequence[float | None] | None = None,
+    clipped: Sequence[bool] | None = None,
+) -> SweepDirection | None:
+    """The :class:`SweepDirection` of the scans whose ``used`` is true (the sweep fit's), or
+    None when fewer than 3 are used.
+
+    ``directions`` are unit root->tip vectors, one per scan, oriented alike (by the ideal
+    direction); ``ideal_directions``, ``grid_phases_px``, ``grid_angles_deg``
+    (NeedleMeasurement's) and ``clipped`` (whether the scan's needle has saturated voxels) are
+    per scan too."""
+    use = [bool(u) for u in used]
+    if len(directions) != len(use) or sum(use) < 3:
+        return None
+    rows = [
+        np.asarray(v, dtype=np.float64).reshape(3)
+        for v, u in zip(directions, use, strict=True)
+        if u
+    ]
+    d = np.array(rows)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    mean = d.mean(axis=0)
+    mean /= float(np.linalg.norm(mean))
+    across = d - np.outer(d @ mean, mean)  # each scan's deviation across the mean (rad)
+    n = d.shape[0]
+    se_deg = math.degrees(math.sqrt(float(np.sum(across * across)) / (n * (n - 1))))
+    error = None
+    if ideal_directions is not None and len(ideal_directions) == len(use):
+        ideals = [ideal_directions[i] for i, u in enumerate(use) if u]
+        if all(v is not None for v in ideals):
+            first = np.asarray(ideals[0], dtype=np.float64).reshape(3)
+            first = first / float(np.linalg.norm(first))
+            if all(angle_error_deg(v, first) < 1e-6 for v in ideals):  # type: ignore[arg-type]
+                error = angle_error_deg(mean, first)
+    resultant = None
+    if grid_phases_px is not None and len(grid_phases_px) == len(use):
+        phases = [grid_phases_px[i] for i, u in enumerate(use) if u]
+        if all(p is not None for p in phases):
+            phi = 2.0 * math.pi * np.array(phases, dtype=np.float64)
+            harmonics = (1, 2, 3)
+            r = [
+                abs(complex(np.mean(np.cos(k * phi)), np.mean(np.sin(k * phi)))) for k in harmonics
+            ]
+            left = sum((rk / k) ** 2 for rk, k in zip(r, harmonics, strict=True))
+            resultant = math.sqrt(left / sum(1.0 / k**2 for k in harmonics))
+    warnings: list[str] = []
+    pulled = (  # a used scan whose clipped needle is off its pixel axis
+        clipped is not None
+        and grid_angles_deg is not None
+        and len(clipped) == len(grid_angles_deg) == len(use)
+        and any(
+            u and c and a is not None and a >= GRID_PULL_MIN_ANGLE_DEG
+            for u, c, a in zip(use, clipped, grid_angles_deg, strict=True)
+        )
+    )
+    if resultant is not None and resultant > GRID_PHASE_MAX_RESULTANT and pulled:
+        warnings.append(
+            f"the clipped needle sat at about one place on the pixel grid in every scan (grid "
+            f"phase resultant {resultant:.2f}; 0 when the places spread evenly): the pull of its "
+            "clipped core towards the boundary between two pixel columns, which tilts each "
+            "scan's direction in the image plane by up to a few tenths of a degree and averages "
+            "out over a sweep whose needle crosses the pixel grid, may remain in the sweep's "
+            "direction as well (not included in its direction_se_deg)"
+        )
+    return SweepDirection(
+        direction=(float(mean[0]), float(mean[1]), float(mean[2])),
+        direction_se_deg=se_deg,
+        n_scans=n,
+        angle_error_deg=error,
+        grid_phase_resultant=resultant,
+        warnings=tuple(warnings),
+    )

@@ -20,7 +20,15 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from needlect import __version__
-from needlect.calibrate import MotionCheck, SweepFit, angle_error_deg, fit_sweep, motion_check
+from needlect.calibrate import (
+    MotionCheck,
+    SweepDirection,
+    SweepFit,
+    angle_error_deg,
+    fit_sweep,
+    motion_check,
+    sweep_direction,
+)
 from needlect.detect import NeedleMeasurement, SliceSignal, measure_needle
 from needlect.errors import DicomError, FitError, MeasurementError
 from needlect.manifest import (
@@ -95,6 +103,8 @@ class CalibrationResult:
     provenance: dict[str, Any] = field(default_factory=dict)
     #: the sweep's motion in the CT's horizontal plane (beyond the paper; None without a fit)
     motion: MotionCheck | None = None
+    #: the needle's direction over the sweep's used scans (beyond the paper; None without a fit)
+    direction: SweepDirection | None = None
 
     @property
     def failed(self) -> bool:
@@ -109,7 +119,8 @@ class CalibrationResult:
     def warnings(self) -> tuple[str, ...]:
         """Warnings about the calibration as a whole (the scans' own are in their records)."""
         motion = self.motion.warnings if self.motion is not None else ()
-        return (*self._paper_rule_warnings(), *motion)
+        direction = self.direction.warnings if self.direction is not None else ()
+        return (*self._paper_rule_warnings(), *motion, *direction)
 
     def _paper_rule_warnings(self) -> tuple[str, ...]:
         """The paper's rule fitted to needles that cross the slices (``--method paper``)."""
@@ -161,6 +172,7 @@ class CalibrationResult:
                 "detail": fit.phase_correction if fit else None,
             },
             "motion_check": None if self.motion is None else asdict(self.motion),
+            "sweep_direction": None if self.direction is None else asdict(self.direction),
             "n_scans": len(self.scans),
             "n_used": fit.n_used if fit else 0,
             "outliers": [self.scans[i].scan.index for i in fit.outliers] if fit else [],
@@ -208,6 +220,9 @@ def scan_record(s: ScanResult, angle_tolerance_deg: float) -> dict[str, Any]:
         "tip_bevel_offset_mm": m.tip_bevel_offset_mm if m else None,
         "bow_mm": m.bow_mm if m else None,
         "bow_se_mm": m.bow_se_mm if m else None,
+        "saturated_voxels": m.saturated_voxels if m else None,
+        "grid_angle_deg": m.grid_angle_deg if m else None,
+        "grid_phase_px": m.grid_phase_px if m else None,
         "tip_decided_by": m.tip_decided_by if m else None,
         "threshold_hu": m.threshold_hu if m else None,
         "ideal_direction": s.ideal_direction,
@@ -499,7 +514,7 @@ def calibrate_study(
         workers=workers,
     )
     scans, fit, fit_error = fit_results(results, method, exclude_outliers)
-    motion = None
+    motion = direction = None
     if fit is not None:  # over the measured scans, as the fit's ``used``
         measured = [(s.scan.y_w_mm, s.measurement) for s in scans if s.measurement is not None]
         motion = motion_check(
@@ -507,6 +522,14 @@ def calibrate_study(
             [float(m.centre_mm[0]) for _, m in measured],
             fit,
             tip_y_ct_mm=[float(m.tip_mm[1]) for _, m in measured],
+        )
+        direction = sweep_direction(
+            [m.direction for _, m in measured],
+            fit.used,
+            ideal_directions=[s.ideal_direction for s in scans if s.measurement is not None],
+            grid_phases_px=[m.grid_phase_px for _, m in measured],
+            grid_angles_deg=[m.grid_angle_deg for _, m in measured],
+            clipped=[m.saturated_voxels > 0 for _, m in measured],
         )
     return CalibrationResult(
         study=study,
@@ -516,6 +539,7 @@ def calibrate_study(
         fit_error=fit_error,
         exclude_outliers=exclude_outliers,
         motion=motion,
+        direction=direction,
     )
 
 

@@ -320,6 +320,14 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
                     f"| pitch of y_W below horizontal (deg) | {mc.pitch_deg:.3f} ± "
                     f"{mc.pitch_se_deg:.3f} |"
                 )
+        if (sd := result.direction) is not None:
+            x, y, z = sd.direction
+            lines.append(
+                f"| needle direction over the sweep (mean of {sd.n_scans}) | ({x:+.4f}, "
+                f"{y:+.4f}, {z:+.4f}) ± {sd.direction_se_deg:.3f}° |"
+            )
+            if sd.angle_error_deg is not None:
+                lines.append(f"| its angle error, eq. 24 (deg) | {sd.angle_error_deg:.4f} |")
         lines.append("")
         if result.method == "subslice":
             lines += [f"Slice-phase correction: {fit.phase_correction}.", ""]

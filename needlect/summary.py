@@ -146,6 +146,17 @@ def format_calibration(result: CalibrationResult) -> str:
                     else f"; pitch {mc.pitch_deg:+.2f}° ± {mc.pitch_se_deg:.2f}°"
                 )
             )
+        if (sd := result.direction) is not None:
+            x, y, z = sd.direction
+            error = (
+                ""
+                if sd.angle_error_deg is None
+                else f"; its angle error (eq. 24) {sd.angle_error_deg:.3f}°"
+            )
+            lines.append(
+                f"needle direction over the sweep ({sd.n_scans} scans, mean): ({x:+.4f}, "
+                f"{y:+.4f}, {z:+.4f}) ± {sd.direction_se_deg:.3f}°{error}"
+            )
     lines += [f"warning: {w}" for w in result.warnings]
     if notes:
         lines += ["", "warnings and errors:", *notes]

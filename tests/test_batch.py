@@ -115,6 +115,8 @@ def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
         doc = json.loads((out / r["result"]).read_text())
         assert float(r["step_scale"]) == doc["motion_check"]["step_scale"]
         assert abs(float(r["step_scale"]) - 1.0) < 0.02  # the synthetic robot's steps are exact
+        sweep = float(r["sweep_angle_error_deg"])
+        assert sweep == doc["sweep_direction"]["angle_error_deg"] and 0.0 <= sweep < 0.5
     assert rows["site_b/broken"]["status"] == "invalid"
     assert "no [[scan]]" in rows["site_b/broken"]["error"]
     flat = rows["site_c/flat_sweep"]
@@ -123,6 +125,7 @@ def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
     check = rows["site_c/position_check"]
     assert check["kind"] == "position-check" and check["status"] == "ok"
     assert check["theta_r_deg"] == "" and check["step_scale"] == ""
+    assert check["sweep_angle_error_deg"] == ""
     assert check["verdict"] == "pass"
     assert 0.0 <= float(check["max_position_error_mm"]) < 2.5
     assert check["result"] == "site_c/position_check/verification.json"

@@ -10,7 +10,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from needlect.calibrate import angle_error_deg, fit_sweep, motion_check
+from needlect.calibrate import (
+    GRID_PHASE_MAX_RESULTANT,
+    angle_error_deg,
+    fit_sweep,
+    motion_check,
+    sweep_direction,
+)
 from needlect.errors import FitError
 
 Y_W = np.arange(0.0, 201.0, 20.0)  # the paper's protocol: 0..200 mm in 20 mm steps
@@ -399,3 +405,96 @@ def test_motion_check_needs_three_used_scans() -> None:
     assert motion_check([0.0, 20.0, 40.0], [0.0, -19.7, -39.4], fit) is not None
     assert motion_check([0.0, 20.0], [0.0, -19.7], fit) is None  # not the fit's scans
     assert motion_check([0.0, 20.0, 40.0], [0.0, float("nan"), -39.4], fit) is None
+
+
+# --------------------------------------------------------------------------- sweep direction
+def _tilted(ideal: np.ndarray, across: np.ndarray, angle_deg: float) -> np.ndarray:
+    """``ideal`` turned by ``angle_deg`` towards the unit vector ``across`` (perpendicular)."""
+    a = math.radians(angle_deg)
+    return math.cos(a) * ideal + math.sin(a) * across
+
+
+def test_sweep_direction_is_the_mean_with_the_standard_error_of_its_scatter() -> None:
+    """Four scans 0.2° either side of the vertical in x and in z: the mean is the vertical
+    itself and each deviates by sin 0.2° across it, so the standard error of the mean is
+    sqrt(4 sin² 0.2° / (4 · 3)) = sin 0.2° / √3 rad; eq. 24 of the mean against the vertical
+    is 0."""
+    down, x, z = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    dirs = [
+        _tilted(down, x, 0.2),
+        _tilted(down, x, -0.2),
+        _tilted(down, z, 0.2),
+        _tilted(down, z, -0.2),
+    ]
+    sd = sweep_direction(dirs, [True] * 4, ideal_directions=[tuple(down)] * 4)
+    assert sd is not None
+    np.testing.assert_allclose(sd.direction, down, atol=1e-12)
+    se = math.degrees(math.sin(math.radians(0.2))) / math.sqrt(3.0)
+    assert sd.direction_se_deg == pytest.approx(se, rel=1e-9)
+    assert sd.angle_error_deg == pytest.approx(0.0, abs=1e-9)
+    assert sd.n_scans == 4 and sd.grid_phase_resultant is None and sd.warnings == ()
+
+
+def test_sweep_direction_uses_the_fits_scans_and_needs_three() -> None:
+    """A scan left out of the fit (an outlier excluded) is left out of the mean too; with two
+    used there is none; scans with different ideal directions give no eq. 24 error."""
+    down, x = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])
+    off = _tilted(down, x, 0.3)
+    dirs = [off, off, off, _tilted(down, x, 5.0)]
+    sd = sweep_direction(dirs, [True, True, True, False], ideal_directions=[tuple(down)] * 4)
+    assert sd is not None and sd.n_scans == 3
+    assert sd.angle_error_deg == pytest.approx(0.3, abs=1e-9)
+    assert sd.direction_se_deg == pytest.approx(0.0, abs=1e-9)
+    assert sweep_direction(dirs, [True, True, False, False]) is None
+    mixed = sweep_direction(
+        dirs[:3], [True] * 3, ideal_directions=[tuple(down), tuple(down), tuple(x)]
+    )
+    assert mixed is not None and mixed.angle_error_deg is None
+
+
+def test_sweep_direction_warns_of_a_clipped_needle_at_one_place_on_the_pixel_grid() -> None:
+    """Phases spread evenly over five scans have resultant 0 in harmonics 1-3 (no warning); a
+    clipped needle 0.1° off the pixel columns at one phase in every scan has resultant 1 and is
+    warned of; the same unclipped is not (the pull is the clipped core's), nor one exactly
+    along the columns (the pull moves it without tilting it)."""
+    down = np.array([0.0, 1.0, 0.0])
+    dirs = [down] * 5
+    even = sweep_direction(
+        dirs,
+        [True] * 5,
+        grid_phases_px=[-0.4, -0.2, 0.0, 0.2, 0.4],
+        grid_angles_deg=[0.1] * 5,
+        clipped=[True] * 5,
+    )
+    assert even is not None and even.grid_phase_resultant == pytest.approx(0.0, abs=1e-12)
+    assert even.warnings == ()
+    same = sweep_direction(
+        dirs, [True] * 5, grid_phases_px=[0.31] * 5, grid_angles_deg=[0.1] * 5, clipped=[True] * 5
+    )
+    assert same is not None and same.grid_phase_resultant == pytest.approx(1.0)
+    assert same.grid_phase_resultant > GRID_PHASE_MAX_RESULTANT
+    assert len(same.warnings) == 1 and "pixel grid" in same.warnings[0]
+    unclipped = sweep_direction(
+        dirs, [True] * 5, grid_phases_px=[0.31] * 5, grid_angles_deg=[0.1] * 5, clipped=[False] * 5
+    )
+    assert unclipped is not None and unclipped.warnings == ()
+    along = sweep_direction(
+        dirs, [True] * 5, grid_phases_px=[0.31] * 5, grid_angles_deg=[0.0] * 5, clipped=[True] * 5
+    )
+    assert along is not None and along.grid_phase_resultant == pytest.approx(1.0)
+    assert along.warnings == ()
+    # half at pixel centres, half on pixel boundaries: R_1 = R_3 = 0, R_2 = 1, so the mean keeps
+    # (1/2) / sqrt(1 + 1/4 + 1/9) = 3/7 of a sawtooth pull
+    halves = sweep_direction(
+        dirs[:4], [True] * 4, grid_phases_px=[0.0, 0.0, -0.5, -0.5], clipped=[True] * 4
+    )
+    assert halves is not None and halves.grid_phase_resultant == pytest.approx(3.0 / 7.0)
+    # a scan without a grid phase (its needle far from a pixel axis): no resultant, no warning
+    partial = sweep_direction(
+        dirs,
+        [True] * 5,
+        grid_phases_px=[0.31] * 4 + [None],
+        grid_angles_deg=[0.1] * 5,
+        clipped=[True] * 5,
+    )
+    assert partial is not None and partial.grid_phase_resultant is None and partial.warnings == ()

@@ -7,6 +7,7 @@ import pytest
 from conftest import copy_study
 
 from needlect import __version__
+from needlect.calibrate import angle_error_deg
 from needlect.cli import main
 
 
@@ -231,6 +232,36 @@ def test_the_paper_rule_on_a_tilted_stack_says_it_does_not_apply(small_sweep, tm
     untilted = json.loads(capsys.readouterr().out)
     assert untilted["warnings"] == []
     assert all(s["rise_spacings"] < 0.1 for s in untilted["scans"])
+
+
+def test_the_sweeps_needle_direction_is_in_the_json(small_sweep, tmp_path, capsys):
+    """``sweep_direction``: the mean of the used scans' directions, within 0.1° of the truth's
+    (the synthetic robot translates its needle without turning it), with its standard error,
+    eq. 24 against the commanded vertical and the scans' spread on the pixel grid."""
+    import json
+
+    truth = json.loads((small_sweep.root / "truth.json").read_text(encoding="utf-8"))
+    true_dir = np.array(truth["scans"][0]["direction"])
+    assert all(np.allclose(s["direction"], true_dir) for s in truth["scans"])
+    study = copy_study(small_sweep, tmp_path / "s")
+    assert main(["calibrate", str(study), "--json", "-", "--jobs", "1"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    sd = doc["sweep_direction"]
+    assert set(sd) == {
+        "direction",
+        "direction_se_deg",
+        "n_scans",
+        "angle_error_deg",
+        "grid_phase_resultant",
+        "warnings",
+    }
+    assert sd["n_scans"] == doc["n_used"] == len(doc["scans"])
+    assert angle_error_deg(sd["direction"], true_dir) < 0.1
+    ideal = doc["scans"][0]["ideal_direction"]
+    assert sd["angle_error_deg"] == pytest.approx(angle_error_deg(sd["direction"], ideal))
+    assert 0.0 <= sd["direction_se_deg"] < 0.1
+    # each scan says where on the pixel grid its needle sits (the sweep's needle is vertical)
+    assert all(-0.5 <= s["grid_phase_px"] < 0.5 for s in doc["scans"])
 
 
 def test_the_motion_check_finds_steps_that_are_not_the_manifests(small_sweep, tmp_path, capsys):

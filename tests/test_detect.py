@@ -12,7 +12,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from needlect.calibrate import angle_error_deg
+from needlect.calibrate import SweepDirection, angle_error_deg, sweep_direction
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
@@ -985,6 +985,91 @@ def test_an_unclipped_needle_just_off_the_pixel_columns_keeps_its_direction(angl
     vol = render_volume(plan.scans[4].geometry, turned, plan.clutter, opts)
     m = measure_needle(vol, ideal_direction=d)
     assert angle_error_deg(m.direction, turned.direction) < 0.05
+
+
+def _turned_clipped_sweep(theta: float, angle: float) -> list[tuple[NeedleMeasurement, Needle]]:
+    """The 1 mm clipped sweep of benchmarks/accuracy.py (seed 1, 11 scans) with its needle
+    turned in the image plane by ``angle`` degrees off the pixel columns about its tip."""
+    plan = _accuracy_sweep_plan(theta, 1.0, 1)
+    a = math.radians(angle)
+    d = np.array([math.sin(a), math.cos(a), 0.0])
+    out = []
+    for k, scan in enumerate(plan.scans):
+        needle = scan.needles[0]
+        turned = replace(needle, root_mm=tuple(needle.tip - needle.length_mm * d))
+        opts = RenderOptions(ssp="gaussian", noise_hu=20.0, clip="12bit", seed=100 + k)
+        vol = render_volume(scan.geometry, turned, plan.clutter, opts)
+        out.append((measure_needle(vol, ideal_direction=d), turned))
+    return out
+
+
+def _sweep_direction_of(measured: list[tuple[NeedleMeasurement, Needle]]) -> SweepDirection:
+    sd = sweep_direction(
+        [m.direction for m, _ in measured],
+        [True] * len(measured),
+        ideal_directions=[tuple(n.direction) for _, n in measured],
+        grid_phases_px=[m.grid_phase_px for m, _ in measured],
+        grid_angles_deg=[m.grid_angle_deg for m, _ in measured],
+        clipped=[m.saturated_voxels > 0 for m, _ in measured],
+    )
+    assert sd is not None
+    return sd
+
+
+def test_the_sweeps_mean_direction_averages_out_the_clipped_in_plane_pull() -> None:
+    """The 1 mm clipped sweep (θ_r = -10.08°) with its needle 0.25° off the pixel columns: the
+    clipped core's pull towards the boundary between two pixel columns tilts single scans by up
+    to 0.26° (accuracy.py --inplane), by an amount that depends on where on the pixel grid the
+    needle sits.  The sweep moves it across the grid by 19.7 mm a step (0.69 px modulo a
+    pixel), so the pull averages out of the sweep's mean direction: within 0.05° of the truth
+    (0.016° measured), with the grid phases spread (resultant under 0.5) and no warning."""
+    measured = _turned_clipped_sweep(-10.08, 0.25)
+    truth = measured[0][1].direction
+    worst = max(angle_error_deg(m.direction, n.direction) for m, n in measured)
+    assert worst > 0.15  # the pull that the mean removes
+    assert all(m.saturated_voxels > 0 and m.grid_angle_deg is not None for m, _ in measured)
+    # each scan says its direction may carry the pull
+    assert all(any("off the pixel columns" in w for w in m.warnings) for m, _ in measured)
+    sd = _sweep_direction_of(measured)
+    assert angle_error_deg(sd.direction, truth) < 0.05
+    assert sd.angle_error_deg == pytest.approx(angle_error_deg(sd.direction, truth))
+    assert sd.grid_phase_resultant is not None and sd.grid_phase_resultant < 0.5
+    assert sd.warnings == ()
+
+
+def test_a_sweep_whose_clipped_needle_keeps_its_place_on_the_pixel_grid_is_warned_of() -> None:
+    """The same at θ_r = 0: every step moves the needle by 20 mm, 20 whole pixels, so it sits at
+    one place on the pixel grid in every scan (the phases within 0.04 px of each other) and the
+    pull does not average out (the mean is off by 0.12°): the sweep direction says so."""
+    measured = _turned_clipped_sweep(0.0, 0.25)
+    phases = [m.grid_phase_px for m, _ in measured]
+    assert all(p is not None for p in phases)
+    sd = _sweep_direction_of(measured)
+    assert sd.grid_phase_resultant is not None and sd.grid_phase_resultant > 0.9
+    assert len(sd.warnings) == 1 and "one place on the pixel grid" in sd.warnings[0]
+
+
+def test_the_place_on_the_pixel_grid_is_given_only_near_a_pixel_axis() -> None:
+    """grid_phase_px is the fractional pixel index across a needle along the slices within 5°
+    of a pixel axis, so it follows the needle's true place (unclipped: to 0.05 px), and is None
+    for one turned 8° off the columns; a needle along the columns is not warned of the pull."""
+    plan = _accuracy_sweep_plan(-10.08, 1.0, 1)
+    scan = plan.scans[4]
+    needle = scan.needles[0]
+    vol = render_volume(scan.geometry, needle, plan.clutter, RenderOptions(clip="none", seed=104))
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert m.grid_angle_deg is not None and m.grid_angle_deg < 0.05
+    assert not any("off the pixel" in w for w in m.warnings)  # along them: moved, not tilted
+    col = float(vol.patient_to_voxel(needle.midpoint_mm)[2])
+    true_phase = col - math.floor(col + 0.5)
+    assert m.grid_phase_px is not None
+    assert abs((m.grid_phase_px - true_phase + 0.5) % 1.0 - 0.5) < 0.05
+    a = math.radians(8.0)
+    d = np.array([math.sin(a), math.cos(a), 0.0])
+    turned = replace(needle, root_mm=tuple(needle.tip - needle.length_mm * d))
+    vol = render_volume(scan.geometry, turned, plan.clutter, RenderOptions(clip="none", seed=104))
+    m = measure_needle(vol, ideal_direction=d)
+    assert m.grid_angle_deg is None and m.grid_phase_px is None
 
 
 @pytest.mark.parametrize(("thickness", "ssp"), [(2.5, "triangle"), (5.0, "gaussian")])

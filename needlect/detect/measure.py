@@ -30,6 +30,18 @@ from needlect.volume import CTVolume
 #: plane, by at least BOW_WARN_SIGMAS of their own standard error, is warned of as bent
 BOW_WARN_MM = 0.5
 BOW_WARN_SIGMAS = 4.0
+#: a needle along the slices within this angle (deg) of a pixel axis in the image plane has its
+#: place on the pixel grid reported (NeedleMeasurement.grid_phase_px): there a clipped needle's
+#: in-plane centroid is pulled towards the boundary between its two clipped pixel columns, a
+#: pull that depends on that place (see needlect.calibrate.sweep_direction)
+GRID_PHASE_MAX_DEG = 5.0
+#: a clipped needle measured this far (deg) off a pixel axis in the image plane is warned of:
+#: the clipped core's pull tilts one 0.25-1° off by up to 0.3° on the phantom's 1 mm pixels
+#: and one 2° off by up to 0.06° (accuracy.py --inplane); the pull makes the measured angle
+#: smaller than the true one (0.10-0.15° for 0.25°), and one exactly along the axis is moved,
+#: not tilted
+GRID_PULL_MIN_DEG = 0.02
+GRID_PULL_MAX_DEG = 2.0
 
 
 @dataclass(frozen=True)
@@ -73,6 +85,14 @@ class NeedleMeasurement:
     #: how far the tip was moved forward along the axis, from where the needle's signal falls
     #: to half to the point of its bevel (half the bevel's face; 0 for a needle cut square)
     tip_bevel_offset_mm: float = 0.0
+    #: needle voxels at the scanner's clip (the "saturated" warning), 0 on an unclipped needle
+    saturated_voxels: int = 0
+    #: for a needle along the slices within GRID_PHASE_MAX_DEG of a pixel axis in the image
+    #: plane (else None): that angle (deg), and where the needle's centre sits across it on the
+    #: pixel grid, as the fractional part of its pixel index across the needle (-0.5 to 0.5, 0
+    #: on a pixel's centre, +-0.5 on the boundary between two)
+    grid_angle_deg: float | None = None
+    grid_phase_px: float | None = None
 
     @property
     def n_needle_slices(self) -> int:
@@ -175,6 +195,7 @@ def measure_needle(
             "needle signal reaches the first or last slice: the scan may not cover it fully "
             "and z may be biased"
         )
+    n_sat = 0
     if clip_top is not None:
         vx = cand.voxels
         n_sat = int(np.sum(volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]] >= clip_top - 0.5))
@@ -244,6 +265,17 @@ def measure_needle(
     if volume.n_slices >= 2 and volume.uniform_spacing and abs(normal_z) > np.cos(np.radians(0.5)):
         z_planes = volume.slice_origins_mm[:, 2]
         grid = (float(z_planes.min()), float(abs(volume.slice_spacing_mm * normal_z)))
+    place = _pixel_grid_place(volume, mid, direction)
+    if place is not None and n_sat and GRID_PULL_MIN_DEG <= place[0] <= GRID_PULL_MAX_DEG:
+        lines = "columns" if place[2] else "rows"
+        warnings.append(
+            f"the clipped needle lies {place[0]:.2f}° off the pixel {lines}: the pull of its "
+            f"clipped core towards the boundary between two pixel {lines} "
+            "changes along a needle that drifts across them and can tilt its direction in the "
+            "image plane by a few tenths of a degree (up to 0.3° on the phantom's 1 mm pixels; "
+            "not included in direction_se_deg); the sweep's direction, the mean over its scans, "
+            "averages it out where the scans' places on the pixel grid differ"
+        )
     return NeedleMeasurement(
         slice_index=slice_index,
         z_ct_slice_mm=z_slice,
@@ -268,4 +300,30 @@ def measure_needle(
         tip_bevel_offset_mm=tip_offset,
         bow_mm=fit.bow_mm,
         bow_se_mm=fit.bow_se_mm,
+        saturated_voxels=n_sat,
+        grid_angle_deg=None if place is None else place[0],
+        grid_phase_px=None if place is None else place[1],
     )
+
+
+def _pixel_grid_place(
+    volume: CTVolume, point_mm: FloatArray, direction: FloatArray
+) -> tuple[float, float, bool] | None:
+    """For a needle through ``point_mm`` along ``direction`` that lies along the slices (its
+    slope across them under 5°) within GRID_PHASE_MAX_DEG of a pixel axis in the image plane:
+    that angle in degrees and the fractional part of the point's pixel index across the needle
+    (the column index for a needle along the pixel columns, the row index for one along the
+    rows), in [-0.5, 0.5), and whether it runs along the columns; else None."""
+    d = np.asarray(direction, dtype=np.float64)
+    along_rows = abs(float(d @ volume.row_axis))  # along a pixel column: the row index changes
+    along_cols = abs(float(d @ volume.col_axis))
+    in_plane = math.hypot(along_rows, along_cols)
+    if in_plane < math.cos(math.radians(5.0)):
+        return None
+    angle = math.degrees(math.atan2(min(along_rows, along_cols), max(along_rows, along_cols)))
+    if angle > GRID_PHASE_MAX_DEG:
+        return None
+    _, r, c = (float(v) for v in volume.patient_to_voxel(point_mm))
+    across = c if along_rows >= along_cols else r
+    phase = across - math.floor(across + 0.5)
+    return angle, phase, along_rows >= along_cols
