@@ -270,11 +270,9 @@ def measure_needle(
         lines = "columns" if place[2] else "rows"
         warnings.append(
             f"the clipped needle lies {place[0]:.2f}° off the pixel {lines}: the pull of its "
-            f"clipped core towards the boundary between two pixel {lines} "
-            "changes along a needle that drifts across them and can tilt its direction in the "
-            "image plane by a few tenths of a degree (up to 0.3° on the phantom's 1 mm pixels; "
-            "not included in direction_se_deg); the sweep's direction, the mean over its scans, "
-            "averages it out where the scans' places on the pixel grid differ"
+            f"clipped core towards the boundary between two pixel {lines} can tilt its "
+            "direction in the image plane by a few tenths of a degree (not in "
+            "direction_se_deg; the sweep direction, the mean over the scans, averages it out)"
         )
     return NeedleMeasurement(
         slice_index=slice_index,
