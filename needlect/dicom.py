@@ -124,6 +124,16 @@ class SliceHeader:
     transfer_syntax: str
     pixel_offset: int | None  # byte offset of the native Pixel Data element, else None
     instance_number: int | None
+    #: the pixels went through a lossy compression (LossyImageCompression "01", which stays
+    #: set when such pixels are stored again uncompressed, or a transfer syntax that is always
+    #: lossy: JPEG Baseline and Extended); see LOSSY_TRANSFER_SYNTAXES
+    lossy: bool = False
+
+
+#: Transfer syntaxes whose pixels are always lossy (JPEG Baseline 8-bit and Extended 12-bit);
+#: others that may be lossy (JPEG-LS near-lossless, JPEG 2000, HTJ2K) say so in
+#: LossyImageCompression, which is read too.
+LOSSY_TRANSFER_SYNTAXES = frozenset({"1.2.840.10008.1.2.4.50", "1.2.840.10008.1.2.4.51"})
 
 
 @dataclass(frozen=True, eq=False)
@@ -355,6 +365,9 @@ def _slices_from_header(ds: Any, path: str, pixel_offset: int | None) -> list[Sl
             f"{MAX_PIXEL_BYTES_PER_FILE / 2**20:.0f} MiB per file"
         )
     ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "")
+    lossy = (
+        ts in LOSSY_TRANSFER_SYNTAXES or str(_get(ds, "LossyImageCompression", "")).strip() == "01"
+    )
     padding = _get(ds, "PixelPaddingValue")
     padding_limit = _get(ds, "PixelPaddingRangeLimit")
     instance = _get(ds, "InstanceNumber")
@@ -410,6 +423,7 @@ def _slices_from_header(ds: Any, path: str, pixel_offset: int | None) -> list[Sl
                     ts,
                     pixel_offset,
                     instance_number,
+                    lossy=lossy,
                 )
             )
         return out
@@ -450,6 +464,7 @@ def _slices_from_header(ds: Any, path: str, pixel_offset: int | None) -> list[Sl
             ts,
             pixel_offset,
             instance_number,
+            lossy=lossy,
         )
     )
     return out
@@ -475,6 +490,8 @@ def _make_slice(
     ts: str,
     pixel_offset: int | None,
     instance_number: int | None,
+    *,
+    lossy: bool = False,
 ) -> SliceHeader:
     pos = _floats(ipp, "ImagePositionPatient", 3)
     ori = _floats(iop, "ImageOrientationPatient", 6)
@@ -525,6 +542,7 @@ def _make_slice(
         transfer_syntax=ts,
         pixel_offset=pixel_offset,
         instance_number=instance_number,
+        lossy=lossy,
     )
 
 
@@ -863,6 +881,15 @@ def _series_info(
             f"{listing}{more}"
         )
     warn += geom.warnings
+    n_lossy = sum(1 for h in geom.slices if h.lossy)
+    if n_lossy:
+        syntaxes = sorted({h.transfer_syntax for h in geom.slices if h.lossy})
+        warn.append(
+            f"{n_lossy} of {len(geom.slices)} slices were lossy-compressed (LossyImageCompression "
+            f"01 or transfer syntax {', '.join(syntaxes)}): their HU are approximate, and the "
+            "compression's artefacts around the needle can bias its sub-voxel position and "
+            "clipping; measure from the scanner's lossless images where they exist"
+        )
     sn = meta.get("series_number")
     try:
         series_number = int(sn) if sn is not None else None

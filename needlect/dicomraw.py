@@ -55,6 +55,7 @@ ELEMENTS: dict[str, tuple[int, str]] = {
     "PixelRepresentation": (0x00280103, "US"),
     "RescaleIntercept": (0x00281052, "DS"),
     "RescaleSlope": (0x00281053, "DS"),
+    "LossyImageCompression": (0x00282110, "CS"),
 }
 
 #: Elements whose VR is US or SS, by the PixelRepresentation (one value each).

@@ -293,6 +293,23 @@ def test_jpeg_extended_12_bit(tmp_path: Path) -> None:
     err = np.abs(vol.hu - truth.hu)
     assert float(np.median(err)) < 3.0 and float(err.max()) < 30.0
     _assert_matches(vol, truth, tol_hu=float(err.max()))
+    (lossy,) = [w for w in info.warnings if "lossy-compressed" in w]
+    assert lossy.startswith("4 of 4 slices") and JPEG_EXTENDED_12BIT in lossy
+    assert lossy in vol.warnings
+
+
+def test_a_series_once_lossy_compressed_is_warned_of(tmp_path: Path) -> None:
+    """Pixels stored uncompressed after a lossy compression keep LossyImageCompression "01"
+    (PS3.3 C.7.6.1.1.5): the one slice of four that says so is counted, read by the plain
+    header reader as by pydicom; a series without it gets no such warning."""
+    write_ct_series(truth_volume(n=4), tmp_path / "s")
+    info = _only(tmp_path / "s")
+    assert not any("lossy" in w for w in info.warnings)
+    rewrite(Path(info.files[2]), LossyImageCompression="01")
+    info = _only(tmp_path / "s")
+    (lossy,) = [w for w in info.warnings if "lossy-compressed" in w]
+    assert lossy.startswith("1 of 4 slices")
+    assert lossy in load_series(info).warnings
 
 
 # ----------------------------------------------------------------------------- geometry
