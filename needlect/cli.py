@@ -514,6 +514,7 @@ _SYNTH_TRANSFER_SYNTAXES = {
     "jpeg-lossless": "1.2.840.10008.1.2.4.70",
     "jpeg-12bit": "1.2.840.10008.1.2.4.51",  # lossy, 12-bit unsigned samples
     "htj2k": "1.2.840.10008.1.2.4.201",  # High-Throughput JPEG 2000, lossless
+    "htj2k-lossy": "1.2.840.10008.1.2.4.203",  # High-Throughput JPEG 2000, written lossy
 }
 #: Study kinds ``needlect synth`` can plan; each maps to a ``needlect.synth`` plan builder.
 _SYNTH_KINDS = ["offset-sweep", "position-check", "posture-check"]

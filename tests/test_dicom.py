@@ -32,6 +32,7 @@ from needlect.dicom import (
 from needlect.errors import DicomError, InvalidInputError
 from needlect.synth.dicom_writer import (
     DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
+    HTJ2K,
     HTJ2K_LOSSLESS,
     JPEG_2000_LOSSLESS,
     JPEG_EXTENDED_12BIT,
@@ -296,6 +297,23 @@ def test_jpeg_extended_12_bit(tmp_path: Path) -> None:
     (lossy,) = [w for w in info.warnings if "lossy-compressed" in w]
     assert lossy.startswith("4 of 4 slices") and JPEG_EXTENDED_12BIT in lossy
     assert lossy in vol.warnings
+
+
+def test_lossy_htj2k(tmp_path: Path) -> None:
+    """HTJ2K "lossless or lossy" (1.2.840.10008.1.2.4.203) written lossy by OpenJPH (signed
+    samples) and read by pylibjpeg-openjpeg: within a few HU of the truth, and warned of as
+    lossy through its LossyImageCompression (the syntax alone does not say)."""
+    truth = truth_volume(n=4, tilt_deg=7.0)
+    write_ct_series(truth, tmp_path, DicomWriteOptions(transfer_syntax=HTJ2K))
+    info = _only(tmp_path)
+    ds = dcmread(info.files[0], stop_before_pixels=True)
+    assert (ds.file_meta.TransferSyntaxUID, ds.LossyImageCompression) == (HTJ2K, "01")
+    vol = load_series(info)
+    err = np.abs(vol.hu - truth.hu)
+    assert 0.0 < float(err.max()) < 10.0  # lossy, but finely quantised
+    _assert_matches(vol, truth, tol_hu=float(err.max()))
+    (lossy,) = [w for w in info.warnings if "lossy-compressed" in w]
+    assert lossy.startswith("4 of 4 slices") and HTJ2K in lossy
 
 
 def test_a_series_once_lossy_compressed_is_warned_of(tmp_path: Path) -> None:

@@ -164,12 +164,12 @@ def test_cli_synth_writes_a_loadable_study_and_exit_codes(tmp_path: Path) -> Non
     assert main(["synth", str(tmp_path / "bad"), "--thickness-mm", "-1"]) == 2
 
 
-@pytest.mark.parametrize("syntax", ["jpeg-lossless", "jpeg-12bit", "htj2k"])
+@pytest.mark.parametrize("syntax", ["jpeg-lossless", "jpeg-12bit", "htj2k", "htj2k-lossy"])
 def test_cli_synth_jpeg_study_calibrates(tmp_path: Path, syntax: str) -> None:
     """A sweep written as JPEG Lossless or as 12-bit JPEG Extended (12-bit unsigned samples,
-    lossy), read through imagecodecs, or as HTJ2K, read through pylibjpeg-openjpeg, is
-    calibrated: θ_r within 0.03° of the truth; lossless, the scans' z are those of the same
-    study written uncompressed."""
+    lossy), read through imagecodecs, or as HTJ2K, lossless or lossy, read through
+    pylibjpeg-openjpeg, is calibrated: θ_r within 0.03° of the truth; lossless, the scans' z
+    are those of the same study written uncompressed; lossy, every scan is warned of it."""
     common = [
         "--rows", "160", "--cols", "160", "--pixel-mm", "1.6", "--slices", "8",
         "--thickness-mm", "2.5", "--seed", "5",
@@ -183,6 +183,9 @@ def test_cli_synth_jpeg_study_calibrates(tmp_path: Path, syntax: str) -> None:
     ds = dcmread(next((out / "scan_00").iterdir()), stop_before_pixels=True)
     if syntax == "jpeg-12bit":
         assert (ds.BitsStored, ds.PixelRepresentation, ds.LossyImageCompression) == (12, 0, "01")
+    if syntax in ("jpeg-12bit", "htj2k-lossy"):  # lossy: every scan says so
+        assert ds.LossyImageCompression == "01"
+        assert all(any("lossy-compressed" in w for w in s["warnings"]) for s in result["scans"])
         return
     plain = tmp_path / "explicit"
     assert main(["synth", str(plain), *common]) == 0

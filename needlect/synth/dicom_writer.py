@@ -43,6 +43,9 @@ JPEG_LOSSLESS_SV1 = "1.2.840.10008.1.2.4.70"
 JPEG_LOSSLESS = "1.2.840.10008.1.2.4.57"
 JPEG_EXTENDED_12BIT = "1.2.840.10008.1.2.4.51"
 HTJ2K_LOSSLESS = "1.2.840.10008.1.2.4.201"
+#: High-Throughput JPEG 2000 "lossless or lossy", written lossy (irreversible wavelet at
+#: OpenJPH's default quantisation: within a few HU of the truth on the phantom)
+HTJ2K = "1.2.840.10008.1.2.4.203"
 #: written through imagecodecs' libjpeg-turbo (pydicom has no encoder for them): JPEG Lossless
 #: with selection value 1, JPEG Lossless with this predictor (any of 1-7 is allowed; 6 uses
 #: all three neighbours), and JPEG Extended, lossy, 12-bit samples at this quality
@@ -50,7 +53,13 @@ JPEG_LOSSLESS_PREDICTOR = 6
 JPEG_EXTENDED_QUALITY = 95
 #: High-Throughput JPEG 2000 (lossless only) is written through imagecodecs' OpenJPH; pydicom
 #: reads it through pylibjpeg-openjpeg, another codec library
-_IMAGECODECS_SYNTAXES = (JPEG_LOSSLESS_SV1, JPEG_LOSSLESS, JPEG_EXTENDED_12BIT, HTJ2K_LOSSLESS)
+_IMAGECODECS_SYNTAXES = (
+    JPEG_LOSSLESS_SV1,
+    JPEG_LOSSLESS,
+    JPEG_EXTENDED_12BIT,
+    HTJ2K_LOSSLESS,
+    HTJ2K,
+)
 
 CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
 
@@ -66,6 +75,7 @@ SUPPORTED_TRANSFER_SYNTAXES: tuple[str, ...] = (
     JPEG_LOSSLESS,
     JPEG_EXTENDED_12BIT,
     HTJ2K_LOSSLESS,
+    HTJ2K,
 )
 
 _UID_PREFIX = "1.2.826.0.1.3680043.8.498."  # pydicom's root, as generate_uid uses by default
@@ -406,7 +416,7 @@ def _set_padding(ds: Dataset, opts: DicomWriteOptions) -> None:
 def _check_encoder(ts: UID) -> None:
     from pydicom.pixels import get_encoder
 
-    if ts == HTJ2K_LOSSLESS:
+    if ts in (HTJ2K_LOSSLESS, HTJ2K):
         import imagecodecs
 
         if not imagecodecs.HTJ2K.available:
@@ -439,10 +449,13 @@ def _set_pixels(ds: Dataset, stored: NDArray[np.int16] | NDArray[np.uint16], ts:
         import imagecodecs
         from pydicom.encaps import encapsulate
 
-        if ts == HTJ2K_LOSSLESS:
+        if ts in (HTJ2K_LOSSLESS, HTJ2K):
             # signed samples are coded as signed (the codestream's sign matches the header's
-            # PixelRepresentation), reversibly: lossless
-            frame = imagecodecs.htj2k_encode(np.ascontiguousarray(stored), reversible=True)
+            # PixelRepresentation); reversibly (lossless) for .201, irreversibly for .203
+            lossless = ts == HTJ2K_LOSSLESS
+            frame = imagecodecs.htj2k_encode(np.ascontiguousarray(stored), reversible=lossless)
+            if not lossless:
+                d.LossyImageCompression = "01"
         else:
             # JPEG codes the samples' bit patterns in BitsStored bits (a signed image's two's
             # complement in 12 bits, as a 12-bit scanner writes it, or in 16)
