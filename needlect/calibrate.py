@@ -592,10 +592,9 @@ def motion_check(
 #: grid in every scan: SweepDirection.grid_phase_resultant (the share of the pull the mean
 #: keeps: 0 for phases spread evenly, 1 for one phase) above this
 GRID_PHASE_MAX_RESULTANT = 0.5
-#: ... and when a used clipped scan's needle is at least this far (deg) off its pixel axis: one
-#: exactly along a pixel column keeps its place on the grid all along, so the pull moves it
-#: without tilting it (the pull tilts a needle by at most about its angle to the axis, and
-#: makes the measured angle smaller: 0.10-0.15° for a needle 0.25° off, on 1 mm pixels)
+#: ... and when a used clipped scan's needle is measured at least this far (deg) off its pixel
+#: axis: one exactly along a pixel column keeps its place on the grid all along, so the pull
+#: moves it without tilting it (one 0.25° off is measured 0.09-0.50° off on 1 mm pixels)
 GRID_PULL_MIN_ANGLE_DEG = 0.02
 
 

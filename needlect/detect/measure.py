@@ -37,9 +37,8 @@ BOW_WARN_SIGMAS = 4.0
 GRID_PHASE_MAX_DEG = 5.0
 #: a clipped needle measured this far (deg) off a pixel axis in the image plane is warned of:
 #: the clipped core's pull tilts one 0.25-1° off by up to 0.3° on the phantom's 1 mm pixels
-#: and one 2° off by up to 0.06° (accuracy.py --inplane); the pull makes the measured angle
-#: smaller than the true one (0.10-0.15° for 0.25°), and one exactly along the axis is moved,
-#: not tilted
+#: and one 2° off by up to 0.06° (accuracy.py --inplane), so that one 0.25° off is measured
+#: 0.09-0.50° off; one exactly along the axis is moved, not tilted
 GRID_PULL_MIN_DEG = 0.02
 GRID_PULL_MAX_DEG = 2.0
 
@@ -269,10 +268,9 @@ def measure_needle(
     if place is not None and n_sat and GRID_PULL_MIN_DEG <= place[0] <= GRID_PULL_MAX_DEG:
         lines = "columns" if place[2] else "rows"
         warnings.append(
-            f"the clipped needle lies {place[0]:.2f}° off the pixel {lines}: the pull of its "
-            f"clipped core towards the boundary between two pixel {lines} can tilt its "
-            "direction in the image plane by a few tenths of a degree (not in "
-            "direction_se_deg; the sweep direction, the mean over the scans, averages it out)"
+            f"the clipped needle lies {place[0]:.2f}° off the pixel {lines}, where its clipped "
+            "core's pull towards a pixel boundary can tilt its direction by a few tenths of a "
+            "degree (not in direction_se_deg; the sweep direction averages it out)"
         )
     return NeedleMeasurement(
         slice_index=slice_index,
