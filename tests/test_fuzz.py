@@ -270,7 +270,8 @@ def test_fuzz_dicom_loader(seed_series: dict[str, list[bytes]]) -> None:
 
 
 def test_unmutated_seeds_load(seed_series: dict[str, list[bytes]], tmp_path: Path) -> None:
-    """The fuzz seeds are valid (otherwise the fuzzing proves little): every syntax loads."""
+    """The fuzz seeds are valid (otherwise the fuzzing proves little): every syntax loads,
+    without a warning but the lossy syntax's."""
     for name, files in seed_series.items():
         folder = tmp_path / name
         folder.mkdir()
@@ -280,7 +281,10 @@ def test_unmutated_seeds_load(seed_series: dict[str, list[bytes]], tmp_path: Pat
         assert len(index.series) == 1, (name, index.skipped)
         vol = load_series(index.series[0])
         assert vol.hu.shape == (4, 32, 36), name
-        assert not vol.warnings, (name, vol.warnings)
+        # no warnings, but the lossy 12-bit JPEG seed's that it is lossy
+        lossy = [w for w in vol.warnings if "lossy-compressed" in w]
+        assert len(lossy) == (name == "jpeg-12bit"), (name, vol.warnings)
+        assert len(vol.warnings) == len(lossy), (name, vol.warnings)
 
 
 # --------------------------------------------------------------------------- manifests
