@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 
 from needlect.manifest import Study
@@ -10,6 +11,54 @@ from needlect.pipeline import CalibrationResult, ScanResult, VerificationResult,
 
 def _f(x: float | None, fmt: str = "{:+.3f}", missing: str = "-") -> str:
     return missing if x is None else fmt.format(x)
+
+
+#: a number in a warning's text (a count, an angle, a slice index, a part of a UID)
+_NUMBER = re.compile(r"\d+(?:\.\d+)?")
+#: warnings of the same kind (the same text but its numbers) in at least this many scans are
+#: listed once, with the scans and each number's range
+GROUP_MIN_SCANS = 3
+
+
+def _scan_list(numbers: Sequence[int]) -> str:
+    """``1-5, 7, 9-11`` for the scan numbers given (ascending)."""
+    runs: list[list[int]] = []
+    for n in numbers:
+        if runs and n == runs[-1][-1] + 1:
+            runs[-1].append(n)
+        else:
+            runs.append([n])
+    return ", ".join(f"{r[0]}–{r[-1]}" if len(r) > 2 else ", ".join(map(str, r)) for r in runs)
+
+
+def scan_notes(notes: Sequence[tuple[int, str]]) -> list[str]:
+    """The summary's lines for ``(scan number, warning)`` pairs: ``  scan N: text`` each, but a
+    warning of one kind (its text with the numbers taken out) that GROUP_MIN_SCANS or more
+    scans carry once, as ``  scans 1–5, 7: text`` with every number that differs between them
+    given as its range (``22–113 needle voxels saturated``), in the order the kinds first
+    appear."""
+    kinds: dict[str, list[tuple[int, list[str]]]] = {}
+    for scan, text in notes:
+        kinds.setdefault(_NUMBER.sub("\x00", text), []).append((scan, _NUMBER.findall(text)))
+    lines: list[str] = []
+    for kind, members in kinds.items():
+        scans = sorted({scan for scan, _ in members})
+        if len(scans) < GROUP_MIN_SCANS:
+            for scan, numbers in members:
+                parts = kind.split("\x00")
+                text = parts[0] + "".join(
+                    n + rest for n, rest in zip(numbers, parts[1:], strict=True)
+                )
+                lines.append(f"  scan {scan}: {text}")
+            continue
+        slots = []
+        for values in zip(*(numbers for _, numbers in members), strict=True):
+            lo, hi = min(values, key=float), max(values, key=float)
+            slots.append(lo if float(lo) == float(hi) else f"{lo}–{hi}")
+        parts = kind.split("\x00")
+        text = parts[0] + "".join(v + rest for v, rest in zip(slots, parts[1:], strict=True))
+        lines.append(f"  scans {_scan_list(scans)}: {text}")
+    return lines
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -34,7 +83,8 @@ def format_calibration(result: CalibrationResult) -> str:
     """The per-scan table and θ_r with its interval."""
     tol = result.angle_tolerance_deg
     rows = []
-    notes: list[str] = []
+    warned: list[tuple[int, str]] = []
+    errors: list[str] = []
     # the slice-profile fit gives each scan's depth a standard error of its own (a scan seen in
     # one clipped slice is placed only loosely); shown beside z_fit when there is one
     fit_se = any(s.z_fit_se_mm is not None for s in result.scans)
@@ -48,10 +98,10 @@ def format_calibration(result: CalibrationResult) -> str:
         warns = scan_warnings(s)
         if warns:
             flags.append(f"{len(warns)} warning{'s' if len(warns) > 1 else ''}")
-            notes += [f"  scan {s.scan.index + 1}: {w}" for w in warns]
+            warned += [(s.scan.index + 1, w) for w in warns]
         if s.error:
             flags.append("NO MEASUREMENT")
-            notes.append(f"  scan {s.scan.index + 1}: {s.error}")
+            errors.append(f"  scan {s.scan.index + 1}: {s.error}")
         rows.append(
             [
                 str(s.scan.index + 1),
@@ -158,7 +208,7 @@ def format_calibration(result: CalibrationResult) -> str:
                 f"{y:+.4f}, {z:+.4f}) ± {sd.direction_se_deg:.3f}°{error}"
             )
     lines += [f"warning: {w}" for w in result.warnings]
-    if notes:
+    if notes := [*scan_notes(warned), *errors]:
         lines += ["", "warnings and errors:", *notes]
     return "\n".join(lines)
 
@@ -202,7 +252,8 @@ def format_verification(result: VerificationResult) -> str:
     """The per-scan table of a verification (commanded vs measured, errors) and the verdict."""
     tol_mm, tol_deg = result.tolerance_mm, result.tolerance_deg
     rows = []
-    notes: list[str] = []
+    warned: list[tuple[int, str]] = []
+    errors: list[str] = []
     for s, sv in zip(result.scans, result.scan_verifications(), strict=True):
         flags = []
         pos = sv.position_error_mm if sv is not None else None
@@ -214,10 +265,10 @@ def format_verification(result: VerificationResult) -> str:
         warns = scan_warnings(s)
         if warns:
             flags.append(f"{len(warns)} warning{'s' if len(warns) > 1 else ''}")
-            notes += [f"  scan {s.scan.index + 1}: {w}" for w in warns]
+            warned += [(s.scan.index + 1, w) for w in warns]
         if s.error:
             flags.append("NO MEASUREMENT")
-            notes.append(f"  scan {s.scan.index + 1}: {s.error}")
+            errors.append(f"  scan {s.scan.index + 1}: {s.error}")
         sc = s.scan
         rows.append(
             [
@@ -281,6 +332,6 @@ def format_verification(result: VerificationResult) -> str:
         if failed:
             verdict = f"INCOMPLETE ({failed} scan(s) not measured)"
         lines.append(f"verdict: {verdict}")
-    if notes:
+    if notes := [*scan_notes(warned), *errors]:
         lines += ["", "warnings and errors:", *notes]
     return "\n".join(lines)

@@ -298,3 +298,29 @@ def test_the_motion_check_finds_steps_that_are_not_the_manifests(small_sweep, tm
     assert abs(motion["theta_r_deg"] - theta) < 0.1
     (warning,) = long["warnings"]
     assert "% off nominal" in warning
+
+
+def test_the_summary_lists_a_warning_that_many_scans_share_once() -> None:
+    """Warnings of one kind (their text but the numbers) in three or more scans are one line
+    with the scans and each differing number's range; fewer stay a line per scan, and the
+    kinds keep the order they first appear in."""
+    from needlect.summary import scan_notes
+
+    notes = [
+        (1, "91 needle voxels saturated at 3071 HU (clipped)"),
+        (2, "the needle touches the edge of the field of view"),
+        (2, "22 needle voxels saturated at 3071 HU (clipped)"),
+        (3, "113 needle voxels saturated at 3071 HU (clipped)"),
+        (5, "96 needle voxels saturated at 3071 HU (clipped)"),
+        (7, "the needle bows 0.6 mm"),
+        (9, "the needle bows 1.2 mm"),
+    ]
+    assert scan_notes(notes) == [
+        "  scans 1–3, 5: 22–113 needle voxels saturated at 3071 HU (clipped)",
+        "  scan 2: the needle touches the edge of the field of view",
+        "  scan 7: the needle bows 0.6 mm",
+        "  scan 9: the needle bows 1.2 mm",
+    ]
+    assert scan_notes([(k, "lies 0.10° off") for k in (1, 2, 4, 5, 6)]) == [
+        "  scans 1, 2, 4–6: lies 0.10° off"
+    ]
