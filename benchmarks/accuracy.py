@@ -92,6 +92,18 @@ class Case:
         )
 
 
+def render_options(case: Case, k: int, clip: str | None = None) -> RenderOptions:
+    """How scan ``k`` of the sweep of ``case`` is rendered (its noise seed ``100 seed + k``;
+    ``clip`` instead of the case's when given)."""
+    return RenderOptions(
+        ssp=case.ssp,  # type: ignore[arg-type]
+        noise_hu=case.noise_hu,
+        clip=(case.clip if clip is None else clip),  # type: ignore[arg-type]
+        streaks=case.streaks,
+        seed=case.seed * 100 + k,
+    )
+
+
 def sweep_plan(case: Case) -> ScanPlan:
     """The offset sweep of ``case`` (a tilted stack is made 60 mm deep, for the vertical needle
     crosses its slices)."""
@@ -122,14 +134,7 @@ def measured_sweep(
     plan = sweep_plan(case)
     for k, scan in enumerate(plan.scans):
         needle = replace(scan.needles[0], bevel_deg=bevel_deg)
-        opts = RenderOptions(
-            ssp=case.ssp,  # type: ignore[arg-type]
-            noise_hu=case.noise_hu,
-            clip=case.clip,  # type: ignore[arg-type]
-            streaks=case.streaks,
-            seed=case.seed * 100 + k,
-        )
-        vol = render_volume(scan.geometry, needle, plan.clutter, opts)
+        vol = render_volume(scan.geometry, needle, plan.clutter, render_options(case, k))
         face = needle.bevel_length_mm if bevel_known else 0.0
         yield scan, needle, vol, measure_needle(vol, ideal_direction=DOWN, bevel_face_mm=face)
 
@@ -334,13 +339,7 @@ def inplane_rows() -> None:
             for k, scan in enumerate(plan.scans):
                 needle = scan.needles[0]
                 turned = replace(needle, root_mm=tuple(needle.tip - needle.length_mm * d))
-                opts = RenderOptions(
-                    ssp=case.ssp,  # type: ignore[arg-type]
-                    noise_hu=case.noise_hu,
-                    clip=clip,  # type: ignore[arg-type]
-                    streaks=case.streaks,
-                    seed=case.seed * 100 + k,
-                )
+                opts = render_options(case, k, clip)
                 vol = render_volume(scan.geometry, turned, plan.clutter, opts)
                 m = measure_needle(vol, ideal_direction=d)
                 errs.append(angle_error_deg(m.direction, turned.direction))

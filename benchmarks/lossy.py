@@ -33,11 +33,11 @@ from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
-from accuracy import DOWN, Case, sweep_plan
+from accuracy import DOWN, Case, render_options, sweep_plan
 
 from needlect.calibrate import angle_error_deg, fit_sweep
 from needlect.detect import measure_needle
-from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.render import render_volume
 from needlect.volume import CTVolume
 
 Codec = Callable[[np.ndarray], tuple[np.ndarray, int]]  # stored slice -> (decoded, coded bytes)
@@ -113,15 +113,8 @@ def main() -> int:
         plan = sweep_plan(case)
         rendered = []
         for k, scan in enumerate(plan.scans):
-            opts = RenderOptions(
-                ssp=case.ssp,  # type: ignore[arg-type]
-                noise_hu=case.noise_hu,
-                clip=case.clip,  # type: ignore[arg-type]
-                streaks=case.streaks,
-                seed=case.seed * 100 + k,
-            )
             needle = scan.needles[0]
-            vol = render_volume(scan.geometry, needle, plan.clutter, opts)
+            vol = render_volume(scan.geometry, needle, plan.clutter, render_options(case, k))
             rendered.append((float(scan.manifest["y_w_mm"]), needle, vol))  # type: ignore[arg-type]
         label = case.label.replace(" σ=20", "")
         for name, codec in CODECS:
