@@ -391,11 +391,16 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
     ]
     if result.fit_error:
         problems.append(f"- fit: {result.fit_error}")
-    warnings = [
-        f"- scan {i}: {w}"
-        for i, s in enumerate(result.scans)
-        for w in (*s.load_warnings, *(s.measurement.warnings if s.measurement else ()))
-    ]
+    from needlect.summary import scan_notes  # one grouping of the scans' warnings
+
+    warnings = scan_notes(
+        [
+            (i, w)
+            for i, s in enumerate(result.scans)
+            for w in (*s.load_warnings, *(s.measurement.warnings if s.measurement else ()))
+        ],
+        prefix="- ",
+    )
     if problems:
         lines += ["", "## Errors", "", *problems]
     if warnings:

@@ -31,12 +31,12 @@ def _scan_list(numbers: Sequence[int]) -> str:
     return ", ".join(f"{r[0]}–{r[-1]}" if len(r) > 2 else ", ".join(map(str, r)) for r in runs)
 
 
-def scan_notes(notes: Sequence[tuple[int, str]]) -> list[str]:
-    """The summary's lines for ``(scan number, warning)`` pairs: ``  scan N: text`` each, but a
-    warning of one kind (its text with the numbers taken out) that GROUP_MIN_SCANS or more
-    scans carry once, as ``  scans 1–5, 7: text`` with every number that differs between them
-    given as its range (``22–113 needle voxels saturated``), in the order the kinds first
-    appear."""
+def scan_notes(notes: Sequence[tuple[int, str]], prefix: str = "  ") -> list[str]:
+    """The summary's lines for ``(scan number, warning)`` pairs: ``scan N: text`` each (after
+    ``prefix``), but a warning of one kind (its text with the numbers taken out) that
+    GROUP_MIN_SCANS or more scans carry once, as ``scans 1–5, 7: text`` with every number that
+    differs between them given as its range (``22–113 needle voxels saturated``), in the order
+    the kinds first appear."""
     kinds: dict[str, list[tuple[int, list[str]]]] = {}
     for scan, text in notes:
         kinds.setdefault(_NUMBER.sub("\x00", text), []).append((scan, _NUMBER.findall(text)))
@@ -49,7 +49,7 @@ def scan_notes(notes: Sequence[tuple[int, str]]) -> list[str]:
                 text = parts[0] + "".join(
                     n + rest for n, rest in zip(numbers, parts[1:], strict=True)
                 )
-                lines.append(f"  scan {scan}: {text}")
+                lines.append(f"{prefix}scan {scan}: {text}")
             continue
         slots = []
         for values in zip(*(numbers for _, numbers in members), strict=True):
@@ -57,7 +57,7 @@ def scan_notes(notes: Sequence[tuple[int, str]]) -> list[str]:
             slots.append(lo if float(lo) == float(hi) else f"{lo}–{hi}")
         parts = kind.split("\x00")
         text = parts[0] + "".join(v + rest for v, rest in zip(slots, parts[1:], strict=True))
-        lines.append(f"  scans {_scan_list(scans)}: {text}")
+        lines.append(f"{prefix}scans {_scan_list(scans)}: {text}")
     return lines
 
 
