@@ -9,7 +9,9 @@ imagecodecs at several settings, and the decoded volume is measured and fitted e
 ``needlect calibrate`` does:
 
 * HTJ2K with the irreversible 9/7 wavelet at OpenJPH's quantisation step ``q`` (the wavelet and
-  quantiser of JPEG 2000's lossy mode, which PACS use; ``q=None`` is OpenJPH's default);
+  quantiser of JPEG 2000's lossy mode; ``q=None`` is OpenJPH's default), of 16-bit samples;
+* JPEG 2000 (OpenJPEG), irreversible, of a 12-bit codestream (unsigned, a 1024 offset, as a
+  12-bit scanner stores the images; what PACS use) at a target PSNR;
 * 12-bit JPEG Extended (DCT, 8x8 blocks) at libjpeg-turbo quality ``Q``;
 * lossless (the reference: the same whole-HU storage without loss).
 
@@ -65,6 +67,20 @@ def _jpeg12(quality: int) -> Codec:
     return run
 
 
+def _jpeg2000_12(psnr: float) -> Codec:
+    """JPEG 2000, irreversible, of a 12-bit codestream (the samples unsigned with a 1024
+    offset, as a 12-bit scanner stores them) at OpenJPEG's target PSNR (dB)."""
+    import imagecodecs
+
+    def run(stored: np.ndarray) -> tuple[np.ndarray, int]:
+        unsigned = np.clip(stored.astype(np.int32) + 1024, 0, 4095).astype(np.uint16)
+        coded = imagecodecs.jpeg2k_encode(unsigned, level=psnr, reversible=False, bitspersample=12)
+        decoded = np.asarray(imagecodecs.jpeg2k_decode(coded)).astype(np.int32) - 1024
+        return decoded.astype(np.int16), len(coded)
+
+    return run
+
+
 def _lossless(stored: np.ndarray) -> tuple[np.ndarray, int]:
     return stored, stored.nbytes
 
@@ -76,6 +92,9 @@ CODECS: list[tuple[str, Codec]] = [
     ("HTJ2K q=0.0005", _htj2k(0.0005)),
     ("HTJ2K q=0.001", _htj2k(0.001)),
     ("HTJ2K q=0.002", _htj2k(0.002)),
+    ("J2K-12 PSNR 60", _jpeg2000_12(60.0)),
+    ("J2K-12 PSNR 50", _jpeg2000_12(50.0)),
+    ("J2K-12 PSNR 45", _jpeg2000_12(45.0)),
     ("JPEG-12 Q=95", _jpeg12(95)),
     ("JPEG-12 Q=85", _jpeg12(85)),
     ("JPEG-12 Q=75", _jpeg12(75)),
