@@ -987,6 +987,25 @@ def test_an_unclipped_needle_just_off_the_pixel_columns_keeps_its_direction(angl
     assert angle_error_deg(m.direction, turned.direction) < 0.05
 
 
+def test_a_needle_between_two_clipped_pixel_columns_keeps_its_depth() -> None:
+    """Scan 8 of the 1 mm clipped Gaussian sweep of benchmarks/accuracy.py: the needle sits
+    0.04 px from the boundary between two pixel columns that both clip, so its flanks hold only
+    ~2 % of its signal and its depth came from the clipped columns, whose centroid is pushed
+    across the slices (0.123 mm off).  The weak flanks' depth is taken there, for the clipped
+    columns' is 3.4 of its standard errors off it: within 0.03 mm of the truth, with a standard
+    error that says it is noisier (over 0.005 mm, against 0.0016 from the clipped columns).
+    Scan 5 of the same sweep, whose two depths differ by 1.3 standard errors, keeps the clipped
+    columns' (0.040 mm off)."""
+    vol, needle = _accuracy_sweep_scan(-10.08, 1.0, "gaussian", 20.0, 1, 8)
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert m.saturated_voxels > 200
+    assert abs(m.z_ct_mm - float(needle.midpoint_mm[2])) < 0.03
+    assert m.z_ct_se_mm > 0.005
+    vol, needle = _accuracy_sweep_scan(-10.08, 1.0, "gaussian", 20.0, 1, 5)
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert abs(m.z_ct_mm - float(needle.midpoint_mm[2])) < 0.05 and m.z_ct_se_mm < 0.003
+
+
 def _turned_clipped_sweep(theta: float, angle: float) -> list[tuple[NeedleMeasurement, Needle]]:
     """The 1 mm clipped sweep of benchmarks/accuracy.py (seed 1, 11 scans) with its needle
     turned in the image plane by ``angle`` degrees off the pixel columns about its tip."""

@@ -43,6 +43,12 @@ from needlect.volume import CTVolume
 #: a section's depth across the slices is taken from its unclipped columns (see _refine_axis)
 #: when they hold at least this fraction of its signal
 FLANK_MIN_SIGNAL = 0.1
+#: ... and from weaker ones (at least this fraction: a needle centred between two pixel columns
+#: that both clip keeps ~2 % of its signal outside them) only where the whole columns' depth is
+#: more than FLANK_WEAK_SIGMAS of the weak flanks' own standard error off theirs: the clipped
+#: columns' centroid is biased (up to 0.12 mm on 1 mm slices), the weak flanks' is noisy
+FLANK_WEAK_SIGNAL = 0.015
+FLANK_WEAK_SIGMAS = 3.0
 #: the tube's half-width across the slices, in slice thicknesses (or spacings, if larger)
 SSP_HALF_WIDTHS = 1.5
 #: a section with more than this times the needle's median signal is left out of the line fits
@@ -336,7 +342,7 @@ def _refine_axis(
         uc = swu[ok] / sw[ok]
         vc = swv[ok] / sw[ok]
         ww = sw[ok]
-        flank = None
+        flank = weak_flank = None
         if unclipped is not None:
             w_flank = np.where(unclipped, w_t, 0.0)
             sw_f = np.asarray(
@@ -346,6 +352,10 @@ def _refine_axis(
             usable = sw_f > FLANK_MIN_SIGNAL * ww
             if usable.sum() >= max(2, len(ww) // 2):
                 flank = (usable, swu_f[usable] / sw_f[usable], sw_f[usable])
+            else:
+                weak = sw_f > FLANK_WEAK_SIGNAL * ww
+                if weak.sum() >= max(2, len(ww) // 2):
+                    weak_flank = (weak, swu_f[weak] / sw_f[weak], sw_f[weak])
         # weighted line fits u = u0 + su t, v = v0 + sv t; in the image plane (v) robustly: a
         # section whose background a skin edge or a metal streak beside the needle spoils is
         # pulled off the line there, and no sampling bias is at stake.  Across the slices (u)
@@ -385,6 +395,14 @@ def _refine_axis(
             # the depth from the unclipped columns, the tilt from all (see the docstring)
             usable, uc_f, w_f = flank
             coef_u[0] = _offset_at(float(coef_u[1]), tc[usable], uc_f, w_f)
+        elif weak_flank is not None:
+            # weak flanks: their depth only where the clipped columns' is significantly off it
+            weak, uc_f, w_f = weak_flank
+            off_f = _offset_at(float(coef_u[1]), tc[weak], uc_f, w_f)
+            r_f = uc_f - (off_f + float(coef_u[1]) * tc[weak])
+            se_f = float(np.sqrt(np.sum(w_f * w_f * r_f * r_f)) / np.sum(w_f))
+            if abs(off_f - float(coef_u[0])) > FLANK_WEAK_SIGMAS * se_f:
+                coef_u[0] = off_f
         res_u = uc - design @ coef_u
         profile_modelled = False
         if planes is not None and abs(e1_n) > np.cos(np.radians(SSP_MODEL_MAX_ELEVATION_DEG)):
