@@ -55,14 +55,21 @@ def _htj2k(q: float | None) -> Codec:
     return run
 
 
+def _as_12bit(stored: np.ndarray) -> np.ndarray:
+    """Whole HU as a 12-bit scanner stores them: unsigned, offset by 1024, at most 4095."""
+    return np.clip(stored.astype(np.int32) + 1024, 0, 4095).astype(np.uint16)
+
+
+def _from_12bit(decoded: np.ndarray) -> np.ndarray:
+    return (np.asarray(decoded).astype(np.int32) - 1024).astype(np.int16)
+
+
 def _jpeg12(quality: int) -> Codec:
     import imagecodecs
 
     def run(stored: np.ndarray) -> tuple[np.ndarray, int]:
-        unsigned = np.clip(stored.astype(np.int32) + 1024, 0, 4095).astype(np.uint16)
-        coded = imagecodecs.jpeg8_encode(unsigned, level=quality, bitspersample=12)
-        decoded = np.asarray(imagecodecs.jpeg8_decode(coded)).astype(np.int32) - 1024
-        return decoded.astype(np.int16), len(coded)
+        coded = imagecodecs.jpeg8_encode(_as_12bit(stored), level=quality, bitspersample=12)
+        return _from_12bit(imagecodecs.jpeg8_decode(coded)), len(coded)
 
     return run
 
@@ -73,10 +80,10 @@ def _jpeg2000_12(psnr: float) -> Codec:
     import imagecodecs
 
     def run(stored: np.ndarray) -> tuple[np.ndarray, int]:
-        unsigned = np.clip(stored.astype(np.int32) + 1024, 0, 4095).astype(np.uint16)
-        coded = imagecodecs.jpeg2k_encode(unsigned, level=psnr, reversible=False, bitspersample=12)
-        decoded = np.asarray(imagecodecs.jpeg2k_decode(coded)).astype(np.int32) - 1024
-        return decoded.astype(np.int16), len(coded)
+        coded = imagecodecs.jpeg2k_encode(
+            _as_12bit(stored), level=psnr, reversible=False, bitspersample=12
+        )
+        return _from_12bit(imagecodecs.jpeg2k_decode(coded)), len(coded)
 
     return run
 

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from needlect.detect.measure import GRID_PULL_MIN_DEG
 from needlect.errors import FitError
 from needlect.tdist import f_sf, t_quantile
 
@@ -592,10 +593,6 @@ def motion_check(
 #: grid in every scan: SweepDirection.grid_phase_resultant (the share of the pull the mean
 #: keeps: 0 for phases spread evenly, 1 for one phase) above this
 GRID_PHASE_MAX_RESULTANT = 0.5
-#: ... and when a used clipped scan's needle is measured at least this far (deg) off its pixel
-#: axis: one exactly along a pixel column keeps its place on the grid all along, so the pull
-#: moves it without tilting it (one 0.25° off is measured 0.09-0.50° off on 1 mm pixels)
-GRID_PULL_MIN_ANGLE_DEG = 0.02
 
 
 @dataclass(frozen=True)
@@ -622,9 +619,11 @@ class SweepDirection:
     φ)|`` over the scans' grid phases (NeedleMeasurement.grid_phase_px; None unless every used
     scan has one); 0 for an even spread, 1 for one place.  A clipped sweep near the
     grid with a resultant over GRID_PHASE_MAX_RESULTANT whose needle is off the pixel axis
-    (GRID_PULL_MIN_ANGLE_DEG) is warned of: its mean keeps the pull.  The phases come from the
+    (needlect.detect.measure.GRID_PULL_MIN_DEG, the angle from which a scan is warned of the
+    pull: one exactly along a pixel column is moved by it, not tilted) is warned of: its mean
+    keeps the pull.  The phases come from the
     measured centres, which the pull moves too (towards a pixel's centre or edge), so spread
-    phases can look less spread than they are: the warning errs towards warning.
+    phases can look less spread than they are: the warning may err towards warning.
     """
 
     direction: tuple[float, float, float]
@@ -691,7 +690,7 @@ def sweep_direction(
         and grid_angles_deg is not None
         and len(clipped) == len(grid_angles_deg) == len(use)
         and any(
-            u and c and a is not None and a >= GRID_PULL_MIN_ANGLE_DEG
+            u and c and a is not None and a >= GRID_PULL_MIN_DEG
             for u, c, a in zip(use, clipped, grid_angles_deg, strict=True)
         )
     )

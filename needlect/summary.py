@@ -37,22 +37,17 @@ def scan_notes(notes: Sequence[tuple[int, str]], prefix: str = "  ") -> list[str
     GROUP_MIN_SCANS or more scans carry once, as ``scans 1–5, 7: text`` with every number that
     differs between them given as its range (``22–113 needle voxels saturated``), in the order
     the kinds first appear."""
-    kinds: dict[str, list[tuple[int, list[str]]]] = {}
+    kinds: dict[str, list[tuple[int, str]]] = {}
     for scan, text in notes:
-        kinds.setdefault(_NUMBER.sub("\x00", text), []).append((scan, _NUMBER.findall(text)))
+        kinds.setdefault(_NUMBER.sub("\x00", text), []).append((scan, text))
     lines: list[str] = []
     for kind, members in kinds.items():
         scans = sorted({scan for scan, _ in members})
         if len(scans) < GROUP_MIN_SCANS:
-            for scan, numbers in members:
-                parts = kind.split("\x00")
-                text = parts[0] + "".join(
-                    n + rest for n, rest in zip(numbers, parts[1:], strict=True)
-                )
-                lines.append(f"{prefix}scan {scan}: {text}")
+            lines += [f"{prefix}scan {scan}: {text}" for scan, text in members]
             continue
         slots = []
-        for values in zip(*(numbers for _, numbers in members), strict=True):
+        for values in zip(*(_NUMBER.findall(text) for _, text in members), strict=True):
             lo, hi = min(values, key=float), max(values, key=float)
             slots.append(lo if float(lo) == float(hi) else f"{lo}–{hi}")
         parts = kind.split("\x00")

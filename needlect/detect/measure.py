@@ -319,7 +319,7 @@ def _pixel_grid_place(
     angle = math.degrees(math.atan2(min(along_rows, along_cols), max(along_rows, along_cols)))
     if angle > GRID_PHASE_MAX_DEG:
         return None
+    along_columns = along_rows >= along_cols
     _, r, c = (float(v) for v in volume.patient_to_voxel(point_mm))
-    across = c if along_rows >= along_cols else r
-    phase = across - math.floor(across + 0.5)
-    return angle, phase, along_rows >= along_cols
+    across = c if along_columns else r
+    return angle, across - math.floor(across + 0.5), along_columns
