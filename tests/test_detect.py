@@ -974,8 +974,8 @@ def _accuracy_sweep_scan(
 def test_an_unclipped_needle_just_off_the_pixel_columns_keeps_its_direction(angle: float) -> None:
     """The sweep's needle turned in the image plane by a small angle off the pixel columns,
     unclipped: measured to 0.05° (accuracy.py --inplane: at most 0.033°).  Clipped, the same
-    needles are off by up to 0.26° (README: *Needles nearly along the pixel grid*), which this
-    does not pin."""
+    needles are off by up to 0.26° (docs/accuracy.md: *Needles nearly along the pixel grid*),
+    which this does not pin."""
     plan = _accuracy_sweep_plan(-10.08, 1.0, 1)
     needle = plan.scans[4].needles[0]
     a = math.radians(angle)
