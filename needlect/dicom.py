@@ -50,6 +50,7 @@ from needlect.dicomraw import (
     read_raw_header,
 )
 from needlect.errors import DicomError, InvalidInputError
+from needlect.frames import patient_position_note
 from needlect.volume import CTVolume, SeriesIdentity
 
 if TYPE_CHECKING:
@@ -128,6 +129,9 @@ class SliceHeader:
     #: set when such pixels are stored again uncompressed, or a transfer syntax that is always
     #: lossy: JPEG Baseline and Extended); see LOSSY_TRANSFER_SYNTAXES
     lossy: bool = False
+    #: PatientPosition (HFS, FFP, ...) as the file gives it, stripped and upper-cased; None
+    #: when absent (needlect then assumes HFS, as the synthetic studies write)
+    patient_position: str | None = None
 
 
 #: Transfer syntaxes whose pixels are always lossy (JPEG Baseline 8-bit and Extended 12-bit);
@@ -368,6 +372,7 @@ def _slices_from_header(ds: Any, path: str, pixel_offset: int | None) -> list[Sl
     lossy = (
         ts in LOSSY_TRANSFER_SYNTAXES or str(_get(ds, "LossyImageCompression", "")).strip() == "01"
     )
+    position_code = str(_get(ds, "PatientPosition", "") or "").strip().upper() or None
     padding = _get(ds, "PixelPaddingValue")
     padding_limit = _get(ds, "PixelPaddingRangeLimit")
     instance = _get(ds, "InstanceNumber")
@@ -424,6 +429,7 @@ def _slices_from_header(ds: Any, path: str, pixel_offset: int | None) -> list[Sl
                     pixel_offset,
                     instance_number,
                     lossy=lossy,
+                    patient_position=position_code,
                 )
             )
         return out
@@ -465,6 +471,7 @@ def _slices_from_header(ds: Any, path: str, pixel_offset: int | None) -> list[Sl
             pixel_offset,
             instance_number,
             lossy=lossy,
+            patient_position=position_code,
         )
     )
     return out
@@ -492,6 +499,7 @@ def _make_slice(
     instance_number: int | None,
     *,
     lossy: bool = False,
+    patient_position: str | None = None,
 ) -> SliceHeader:
     pos = _floats(ipp, "ImagePositionPatient", 3)
     ori = _floats(iop, "ImageOrientationPatient", 6)
@@ -543,6 +551,7 @@ def _make_slice(
         pixel_offset=pixel_offset,
         instance_number=instance_number,
         lossy=lossy,
+        patient_position=patient_position,
     )
 
 
@@ -890,6 +899,14 @@ def _series_info(
             "compression's artefacts around the needle can bias its sub-voxel position and "
             "clipping; measure from the scanner's lossless images where they exist"
         )
+    positions = sorted({h.patient_position for h in geom.slices if h.patient_position})
+    notes_pp = [n for n in map(patient_position_note, positions) if n is not None]
+    if len(positions) > 1:
+        warn.append(
+            f"the slices of this series give different PatientPosition values "
+            f"({', '.join(positions)}); its geometry is read from each slice's own header"
+        )
+    warn += notes_pp
     sn = meta.get("series_number")
     try:
         series_number = int(sn) if sn is not None else None

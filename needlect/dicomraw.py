@@ -39,6 +39,7 @@ ELEMENTS: dict[str, tuple[int, str]] = {
     "Modality": (0x00080060, "CS"),
     "SeriesDescription": (0x0008103E, "LO"),
     "SliceThickness": (0x00180050, "DS"),
+    "PatientPosition": (0x00185100, "CS"),
     "SeriesInstanceUID": (0x0020000E, "UI"),
     "SeriesNumber": (0x00200011, "IS"),
     "InstanceNumber": (0x00200013, "IS"),

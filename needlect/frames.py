@@ -204,3 +204,95 @@ def is_rotation(matrix: ArrayLike, atol: float = 1e-9) -> bool:
     return bool(
         np.allclose(m @ m.T, np.eye(3), atol=atol) and abs(float(np.linalg.det(m)) - 1.0) < atol
     )
+
+
+# --- Patient position --------------------------------------------------------------------------
+#
+# DICOM's patient coordinates turn with the patient.  The frames above are the paper's set-up:
+# a patient (or phantom) lying head first and supine (PatientPosition "HFS"), where LPS is also
+# the scanner's own frame (+x across the table, +y down, +z into the gantry).  For any other
+# position the patient's axes are turned against the scanner's, and with them the vertical, the
+# table axis that eq. 18 reads, and the doctor frame.  needlect measures in LPS whatever the
+# position and says so where it is not HFS (see docs/frames.md).
+
+#: The eight standard PatientPosition codes (DICOM PS3.3 C.7.3.1.1.2): head/feet first into the
+#: gantry, and supine (face up), prone (face down) or decubitus right/left (that side down).
+PATIENT_POSITIONS: dict[str, str] = {
+    "HFS": "head first, supine",
+    "HFP": "head first, prone",
+    "FFS": "feet first, supine",
+    "FFP": "feet first, prone",
+    "HFDR": "head first, lying on the right side",
+    "HFDL": "head first, lying on the left side",
+    "FFDR": "feet first, lying on the right side",
+    "FFDL": "feet first, lying on the left side",
+}
+
+
+def scanner_from_patient(patient_position: str) -> FloatArray:
+    """The rotation from a patient's LPS axes to the scanner's (the LPS axes of an HFS patient:
+    +x across the table, +y down, +z into the gantry), for a standard PatientPosition code.
+
+    Its columns are the patient's left, posterior and head directions in scanner axes: head
+    first puts the head along +z, feet first along -z; supine puts the posterior down (+y),
+    prone up; decubitus right puts the patient's right side down (left up, -y), decubitus left
+    the left side down; the third axis follows from LPS being right-handed (L × P = H).
+    """
+    code = patient_position.strip().upper()
+    if code not in PATIENT_POSITIONS:
+        raise ValueError(f"unknown PatientPosition {patient_position!r}")
+    head = np.array([0.0, 0.0, 1.0 if code.startswith("HF") else -1.0])
+    lying = code[2:]
+    down = np.array([0.0, 1.0, 0.0])
+    if lying in ("S", "P"):
+        posterior = down if lying == "S" else -down
+        left = np.cross(posterior, head)  # L = P × H
+    else:
+        left = -down if lying == "DR" else down
+        posterior = np.cross(head, left)  # P = H × L
+    return np.stack([left, posterior, head], axis=1)
+
+
+def patient_position_note(patient_position: str) -> str | None:
+    """What a PatientPosition other than HFS changes in needlect's results, or None for HFS.
+
+    Derived from :func:`scanner_from_patient`: where the vertical (the offset sweep's commanded
+    needle, the doctor frame's Z_D) lies in LPS, whether the table axis that eq. 18 reads runs
+    against the scanner's, and whether the motion check's x runs against it.
+    """
+    code = patient_position.strip().upper()
+    if code == "HFS":
+        return None
+    if code not in PATIENT_POSITIONS:
+        return (
+            f"the series gives PatientPosition {patient_position!r}, not one of the standard "
+            f"{', '.join(PATIENT_POSITIONS)}: needlect's frames assume head first supine (HFS), "
+            "the paper's set-up, and cannot say how this one differs"
+        )
+    m = scanner_from_patient(code)
+    down_lps = m.T @ np.array([0.0, 1.0, 0.0])  # the scanner's down in patient axes
+    axis = int(np.argmax(np.abs(down_lps)))
+    down_name = ("-" if down_lps[axis] < 0 else "+") + "xyz"[axis]
+    effects = []
+    if m[2, 2] < 0:
+        effects.append(
+            "the patient's z runs against the table axis, so eq. 18's θ_r comes out with its sign "
+            "flipped against the scanner's"
+        )
+    if down_name != "+y":
+        effects.append(
+            f"down is {down_name} in LPS, not +y, so the commanded vertical needle (an offset "
+            "sweep's default ideal direction, +y) and the doctor frame are turned with the "
+            "patient: tips and roots swap or eq. 24 is taken against the wrong vertical"
+        )
+    if axis == 1 and m[0, 0] < 0:
+        effects.append(
+            "the patient's x runs against the scanner's, so the motion check sees the needle "
+            "move towards +x_CT"
+        )
+    return (
+        f"the series was acquired {PATIENT_POSITIONS[code]} (PatientPosition {code}), but "
+        "needlect's frames are the paper's head first supine set-up (HFS, where LPS is the "
+        f"scanner's frame): {'; '.join(effects)}. Scan phantoms for calibration head first "
+        "supine (see docs/frames.md)"
+    )

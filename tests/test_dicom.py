@@ -330,6 +330,30 @@ def test_a_series_once_lossy_compressed_is_warned_of(tmp_path: Path) -> None:
     assert lossy in load_series(info).warnings
 
 
+@pytest.mark.parametrize("syntax", [None, RLE_LOSSLESS])
+def test_a_patient_not_head_first_supine_is_warned_of(tmp_path: Path, syntax: str | None) -> None:
+    """PatientPosition is read by the plain header reader and through pydicom (RLE): HFS and no
+    PatientPosition give no warning; FFP names the code and that eq. 18's sign flips; slices
+    that disagree are warned of too."""
+    options = DicomWriteOptions(transfer_syntax=syntax) if syntax else DicomWriteOptions()
+    write_ct_series(truth_volume(n=4), tmp_path / "s", options)
+    info = _only(tmp_path / "s")
+    assert dcmread(info.files[0], stop_before_pixels=True).PatientPosition == "HFS"
+    assert not any("PatientPosition" in w for w in info.warnings)
+    for f in info.files:
+        rewrite(Path(f), PatientPosition=None)
+    assert not any("PatientPosition" in w for w in _only(tmp_path / "s").warnings)
+    for f in info.files:
+        rewrite(Path(f), PatientPosition="FFP")
+    info = _only(tmp_path / "s")
+    (note,) = [w for w in info.warnings if "PatientPosition" in w]
+    assert "feet first, prone (PatientPosition FFP)" in note and "sign flipped" in note
+    assert note in load_series(info).warnings
+    rewrite(Path(info.files[1]), PatientPosition="HFS")
+    info = _only(tmp_path / "s")
+    assert any("different PatientPosition values (FFP, HFS)" in w for w in info.warnings)
+
+
 # ----------------------------------------------------------------------------- geometry
 @pytest.mark.parametrize("tilt", [20.0, -20.0])
 def test_gantry_tilt(tmp_path: Path, tilt: float) -> None:

@@ -77,7 +77,9 @@ def test_ge_series_instance_numbers_against_z(tmp_path: Path) -> None:
     np.testing.assert_allclose(info.slice_positions_mm, sorted(z.values()), atol=1e-6)
     assert info.slice_positions_mm[0] == pytest.approx(-1.2375)
     assert np.diff(info.slice_positions_mm) == pytest.approx([2.5] * 4)
-    assert info.uniform_spacing and info.warnings == ()
+    # a real feet-first series: the one warning is that (the frames are the paper's HFS)
+    assert info.uniform_spacing and len(info.warnings) == 1
+    assert "feet first, supine (PatientPosition FFS)" in info.warnings[0]
     vol = load_series(info)
     for i, name in enumerate(order):
         np.testing.assert_allclose(vol.hu[i], _expected_hu(folder / name))

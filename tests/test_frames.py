@@ -140,3 +140,47 @@ def test_rotate_vectors_rejects_bad_shapes():
 def test_non_finite_angles_are_domain_errors():
     with pytest.raises(InvalidInputError, match="finite"):
         frames.direction_from_angles(float("nan"), 0.0)
+
+
+# ----------------------------------------------------------------------------- patient position
+# The scanner's axes are an HFS patient's LPS: +x across the table, +y down, +z into the gantry.
+DOWN, INTO_GANTRY = Y, Z
+
+
+@pytest.mark.parametrize("code", sorted(frames.PATIENT_POSITIONS))
+def test_scanner_from_patient_follows_the_codes_words(code):
+    """Each code's words (PS3.3 C.7.3.1.1.2), checked on the patient's axes in scanner axes:
+    head first = head into the gantry; supine = face up, so the back (posterior) is down; prone
+    = face down; decubitus right = the right side (-left) down; and a proper rotation."""
+    m = frames.scanner_from_patient(code)
+    left, posterior, head = m[:, 0], m[:, 1], m[:, 2]
+    assert frames.is_rotation(m)
+    assert head @ INTO_GANTRY == (1.0 if code.startswith("HF") else -1.0)
+    lying = code[2:]
+    if lying == "S":
+        assert posterior @ DOWN == 1.0
+    elif lying == "P":
+        assert posterior @ DOWN == -1.0
+    elif lying == "DR":
+        assert -left @ DOWN == 1.0
+    else:
+        assert left @ DOWN == 1.0
+    assert frames.scanner_from_patient(code.lower() + " ") is not None
+
+
+def test_patient_position_note_hand_derived_cases():
+    """HFS changes nothing.  FFS (the patient turned 180° about the vertical): z and x run
+    against the scanner's, so eq. 18's sign flips and the motion check sees +x motion, while
+    down is still +y.  HFP (turned 180° about the table axis): down is -y and x is reversed,
+    z is not.  HFDL (left side down): down is +x_LPS."""
+    assert frames.patient_position_note("HFS") is None
+    ffs = frames.patient_position_note("FFS")
+    assert ffs is not None and "sign flipped" in ffs and "+x_CT" in ffs and "down is" not in ffs
+    hfp = frames.patient_position_note("HFP")
+    assert hfp is not None and "down is -y" in hfp and "+x_CT" in hfp and "sign" not in hfp
+    hfdl = frames.patient_position_note("HFDL")
+    assert hfdl is not None and "down is +x" in hfdl and "sign" not in hfdl
+    odd = frames.patient_position_note("SITTING")
+    assert odd is not None and "'SITTING'" in odd
+    with pytest.raises(ValueError, match="unknown PatientPosition"):
+        frames.scanner_from_patient("SITTING")
