@@ -175,6 +175,9 @@ class SeriesInfo:
     warnings: tuple[str, ...]
     error: str | None = None
     slice_headers: tuple[SliceHeader, ...] = field(default=(), repr=False)
+    #: PatientPosition (HFS, FFS, ...) when the slices give one and agree on it, else None
+    #: (absent: needlect assumes HFS; see needlect.frames.patient_position_note)
+    patient_position: str | None = None
 
     @property
     def n_slices(self) -> int:
@@ -198,6 +201,7 @@ class SeriesInfo:
             "slice_thickness_mm": self.slice_thickness_mm,
             "gantry_tilt_deg": float(self.gantry_tilt_deg),
             "uniform_spacing": self.uniform_spacing,
+            "patient_position": self.patient_position,
             "patient_from_voxel": None if pfv is None else [[float(v) for v in r] for r in pfv],
             "warnings": list(self.warnings),
             "error": self.error,
@@ -938,6 +942,7 @@ def _series_info(
         warnings=tuple(warn),
         error=geom.error,
         slice_headers=tuple(geom.slices),
+        patient_position=positions[0] if len(positions) == 1 else None,
     )
     for a in (info.slice_origins_mm, info.row_axis, info.col_axis):
         a.flags.writeable = False

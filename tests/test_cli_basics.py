@@ -324,3 +324,41 @@ def test_the_summary_lists_a_warning_that_many_scans_share_once() -> None:
     assert scan_notes([(k, "lies 0.10° off") for k in (1, 2, 4, 5, 6)]) == [
         "  scans 1, 2, 4–6: lies 0.10° off"
     ]
+
+
+def test_a_feet_first_sweep_says_its_theta_r_sign_is_flipped(small_sweep, tmp_path, capsys):
+    """The small sweep's files rewritten as a scanner writes the same scene feet first supine:
+    PatientPosition FFS and the patient's LPS, which is the scanner's frame turned 180° about
+    the vertical (x -> -x, z -> -z; written by hand here).  In those coordinates eq. 18 gives
+    the truth's θ_r with its sign flipped and the needle moves towards +x_CT; the calibration
+    says so, at the top and in every scan, and each scan names its position."""
+    import json
+
+    from dicom_factory import rewrite
+    from pydicom import dcmread
+
+    theta = json.loads((small_sweep.root / "truth.json").read_text(encoding="utf-8"))["theta_r_deg"]
+    study = copy_study(small_sweep, tmp_path / "ffs")
+    flip = np.array([-1.0, 1.0, -1.0])
+    n = 0
+    for path in sorted(
+        p for p in study.rglob("*") if p.is_file() and p.suffix not in {".toml", ".json"}
+    ):
+        ds = dcmread(path, stop_before_pixels=True)
+        ipp = np.array([float(v) for v in ds.ImagePositionPatient]) * flip
+        iop = np.array([float(v) for v in ds.ImageOrientationPatient]) * np.tile(flip, 2)
+        rewrite(
+            path,
+            PatientPosition="FFS",
+            ImagePositionPatient=[f"{v:.6f}" for v in ipp],
+            ImageOrientationPatient=[f"{v:.6f}" for v in iop],
+        )
+        n += 1
+    assert n >= 5
+    assert main(["calibrate", str(study), "--json", "-", "--jobs", "1"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert abs(doc["theta_r_deg"] + theta) < 0.1  # flipped, as the warning says
+    assert any("feet first (FFS)" in w and "sign flipped" in w for w in doc["warnings"])
+    assert all(s["patient_position"] == "FFS" for s in doc["scans"])
+    assert all(any("PatientPosition FFS" in w for w in s["warnings"]) for s in doc["scans"])
+    assert any("+x_CT" in w for w in doc["motion_check"]["warnings"])
