@@ -50,7 +50,7 @@ from needlect.dicomraw import (
     read_raw_header,
 )
 from needlect.errors import DicomError, InvalidInputError
-from needlect.frames import patient_position_note
+from needlect.frames import PATIENT_POSITIONS, patient_position_note, scanner_from_patient
 from needlect.volume import CTVolume, SeriesIdentity
 
 if TYPE_CHECKING:
@@ -130,7 +130,9 @@ class SliceHeader:
     #: lossy: JPEG Baseline and Extended); see LOSSY_TRANSFER_SYNTAXES
     lossy: bool = False
     #: PatientPosition (HFS, FFP, ...) as the file gives it, stripped and upper-cased; None
-    #: when absent (needlect then assumes HFS, as the synthetic studies write)
+    #: when absent (needlect then assumes HFS, as the synthetic studies write).  For a standard
+    #: code other than HFS, position_mm and orientation are already in the scanner's frame
+    #: (needlect.frames.scanner_from_patient), not the file's patient LPS
     patient_position: str | None = None
 
 
@@ -176,7 +178,8 @@ class SeriesInfo:
     error: str | None = None
     slice_headers: tuple[SliceHeader, ...] = field(default=(), repr=False)
     #: PatientPosition (HFS, FFS, ...) when the slices give one and agree on it, else None
-    #: (absent: needlect assumes HFS; see needlect.frames.patient_position_note)
+    #: (absent: needlect assumes HFS).  The geometry above is in the scanner's frame: the
+    #: patient's LPS for HFS, turned for the other standard codes (needlect.frames)
     patient_position: str | None = None
 
     @property
@@ -512,6 +515,11 @@ def _make_slice(
     if not (0.9 < nr < 1.1 and 0.9 < nc < 1.1) or abs(float(r @ c)) > 0.01:
         raise _Skip(f"ImageOrientationPatient {list(ori)} is not two orthogonal unit vectors")
     unit = (*(r / nr), *(c / nc))
+    if patient_position in PATIENT_POSITIONS and patient_position != "HFS":
+        # into the scanner's frame (the LPS of a head first supine patient): needlect.frames
+        turn = scanner_from_patient(patient_position)
+        pos = tuple(float(v) for v in turn @ np.asarray(pos))
+        unit = (*(turn @ np.asarray(unit[:3])), *(turn @ np.asarray(unit[3:])))
     spacing = _floats(ps, "PixelSpacing", 2)
     if not (spacing[0] > 0 and spacing[1] > 0):
         raise _Skip(f"PixelSpacing {list(spacing)} is not positive")
@@ -903,12 +911,14 @@ def _series_info(
             "compression's artefacts around the needle can bias its sub-voxel position and "
             "clipping; measure from the scanner's lossless images where they exist"
         )
-    positions = sorted({h.patient_position for h in geom.slices if h.patient_position})
+    # over every slice of the series, dropped ones too (a slice turned by another position
+    # than the rest no longer lines up with them, and is dropped for its orientation)
+    positions = sorted({h.patient_position for h in slices if h.patient_position})
     notes_pp = [n for n in map(patient_position_note, positions) if n is not None]
     if len(positions) > 1:
         warn.append(
             f"the slices of this series give different PatientPosition values "
-            f"({', '.join(positions)}); its geometry is read from each slice's own header"
+            f"({', '.join(positions)}); each slice is turned into the scanner's frame by its own"
         )
     warn += notes_pp
     sn = meta.get("series_number")

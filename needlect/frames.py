@@ -208,12 +208,12 @@ def is_rotation(matrix: ArrayLike, atol: float = 1e-9) -> bool:
 
 # --- Patient position --------------------------------------------------------------------------
 #
-# DICOM's patient coordinates turn with the patient.  The frames above are the paper's set-up:
-# a patient (or phantom) lying head first and supine (PatientPosition "HFS"), where LPS is also
-# the scanner's own frame (+x across the table, +y down, +z into the gantry).  For any other
-# position the patient's axes are turned against the scanner's, and with them the vertical, the
-# table axis that eq. 18 reads, and the doctor frame.  needlect measures in LPS whatever the
-# position and says so where it is not HFS (see docs/frames.md).
+# DICOM's patient coordinates turn with the patient.  The frames above are the paper's, fixed to
+# the scanner (the robot stands on its floor): they are the LPS axes of a patient lying head
+# first and supine (PatientPosition "HFS"): +x across the table, +y down, +z into the gantry.  A
+# series acquired in another position is turned into those axes when it is read (the scanner
+# made its LPS from the position entered on its console, so the same code turns it back,
+# whatever the patient's real position); see docs/frames.md.
 
 #: The eight standard PatientPosition codes (DICOM PS3.3 C.7.3.1.1.2): head/feet first into the
 #: gantry, and supine (face up), prone (face down) or decubitus right/left (that side down).
@@ -254,11 +254,11 @@ def scanner_from_patient(patient_position: str) -> FloatArray:
 
 
 def patient_position_note(patient_position: str) -> str | None:
-    """What a PatientPosition other than HFS changes in needlect's results, or None for HFS.
+    """What reading a series of this PatientPosition does to its coordinates, or None for HFS.
 
-    Derived from :func:`scanner_from_patient`: where the vertical (the offset sweep's commanded
-    needle, the doctor frame's Z_D) lies in LPS, whether the table axis that eq. 18 reads runs
-    against the scanner's, and whether the motion check's x runs against it.
+    A standard code other than HFS: the series' coordinates are turned into the scanner's
+    frame (:func:`scanner_from_patient`), and the note says how, in terms of the patient's LPS
+    that the console shows.  Any other code cannot be turned and is warned of.
     """
     code = patient_position.strip().upper()
     if code == "HFS":
@@ -266,33 +266,19 @@ def patient_position_note(patient_position: str) -> str | None:
     if code not in PATIENT_POSITIONS:
         return (
             f"the series gives PatientPosition {patient_position!r}, not one of the standard "
-            f"{', '.join(PATIENT_POSITIONS)}: needlect's frames assume head first supine (HFS), "
-            "the paper's set-up, and cannot say how this one differs"
+            f"{', '.join(PATIENT_POSITIONS)}: its coordinates are the patient's LPS as they are, "
+            "but needlect's frames are the scanner's (the LPS of a head first supine patient), "
+            "so θ_r, the vertical and the doctor frame may be turned against the robot's"
         )
     m = scanner_from_patient(code)
-    down_lps = m.T @ np.array([0.0, 1.0, 0.0])  # the scanner's down in patient axes
-    axis = int(np.argmax(np.abs(down_lps)))
-    down_name = ("-" if down_lps[axis] < 0 else "+") + "xyz"[axis]
-    effects = []
-    if m[2, 2] < 0:
-        effects.append(
-            "the patient's z runs against the table axis, so eq. 18's θ_r comes out with its sign "
-            "flipped against the scanner's"
-        )
-    if down_name != "+y":
-        effects.append(
-            f"down is {down_name} in LPS, not +y, so the commanded vertical needle (an offset "
-            "sweep's default ideal direction, +y) and the doctor frame are turned with the "
-            "patient: tips and roots swap or eq. 24 is taken against the wrong vertical"
-        )
-    if axis == 1 and m[0, 0] < 0:
-        effects.append(
-            "the patient's x runs against the scanner's, so the motion check sees the needle "
-            "move towards +x_CT"
-        )
+    names = []
+    for axis in range(3):
+        k = int(np.argmax(np.abs(m[axis])))
+        names.append(("-" if m[axis, k] < 0 else "") + "xyz"[k] + "_LPS")
     return (
-        f"the series was acquired {PATIENT_POSITIONS[code]} (PatientPosition {code}), but "
-        "needlect's frames are the paper's head first supine set-up (HFS, where LPS is the "
-        f"scanner's frame): {'; '.join(effects)}. Scan phantoms for calibration head first "
-        "supine (see docs/frames.md)"
+        f"the series was acquired {PATIENT_POSITIONS[code]} (PatientPosition {code}): its "
+        "coordinates are turned from the patient's LPS into the scanner's frame, the frame of "
+        "the paper's head first supine set-up in which θ_r, the vertical and the doctor frame "
+        f"are defined (x = {names[0]}, y = {names[1]}, z = {names[2]}), so tip_mm and the other "
+        "coordinates differ from the console's (see docs/frames.md)"
     )

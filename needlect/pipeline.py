@@ -120,27 +120,7 @@ class CalibrationResult:
         """Warnings about the calibration as a whole (the scans' own are in their records)."""
         motion = self.motion.warnings if self.motion is not None else ()
         direction = self.direction.warnings if self.direction is not None else ()
-        return (
-            *self._patient_position_warnings(),
-            *self._paper_rule_warnings(),
-            *motion,
-            *direction,
-        )
-
-    def _patient_position_warnings(self) -> tuple[str, ...]:
-        """Scans acquired feet first: their z runs against the scanner's table axis, so eq. 18's
-        θ_r is the robot's angle with its sign flipped (each scan's warnings say more)."""
-        codes = [getattr(s.series, "patient_position", None) for s in self.scans]
-        feet = sorted({c for c in codes if c and c.startswith("FF")})
-        if not feet:
-            return ()
-        n = sum(1 for c in codes if c in feet)
-        return (
-            f"{n} of {len(self.scans)} scans were acquired feet first ({', '.join(feet)}): in "
-            "their patient coordinates z runs against the scanner's table axis, so θ_r by eq. 18 "
-            "is the robot's installation angle with its sign flipped; needlect's frames are the "
-            "paper's head first supine set-up (see docs/frames.md)",
-        )
+        return (*self._paper_rule_warnings(), *motion, *direction)
 
     def _paper_rule_warnings(self) -> tuple[str, ...]:
         """The paper's rule fitted to needles that cross the slices (``--method paper``)."""

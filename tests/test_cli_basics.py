@@ -326,39 +326,55 @@ def test_the_summary_lists_a_warning_that_many_scans_share_once() -> None:
     ]
 
 
-def test_a_feet_first_sweep_says_its_theta_r_sign_is_flipped(small_sweep, tmp_path, capsys):
-    """The small sweep's files rewritten as a scanner writes the same scene feet first supine:
-    PatientPosition FFS and the patient's LPS, which is the scanner's frame turned 180° about
-    the vertical (x -> -x, z -> -z; written by hand here).  In those coordinates eq. 18 gives
-    the truth's θ_r with its sign flipped and the needle moves towards +x_CT; the calibration
-    says so, at the top and in every scan, and each scan names its position."""
+# The patient's LPS from the scanner's frame (an HFS patient's LPS), by hand from the codes'
+# words: feet first supine is turned 180° about the vertical, head first prone about the table
+# axis, feet first prone about the horizontal across the table; head first decubitus left has
+# the patient's left (+x_LPS) down (+y) and posterior (z × y = -x) towards -x.
+_PATIENT_FROM_SCANNER = {
+    "FFS": lambda v: (-v[0], v[1], -v[2]),
+    "HFP": lambda v: (-v[0], -v[1], v[2]),
+    "FFP": lambda v: (v[0], -v[1], -v[2]),
+    "HFDL": lambda v: (v[1], -v[0], v[2]),
+}
+
+
+@pytest.mark.parametrize("code", sorted(_PATIENT_FROM_SCANNER))
+def test_a_sweep_scanned_in_another_position_calibrates_the_same(
+    small_sweep, tmp_path, capsys, code
+):
+    """The small sweep's files rewritten as a scanner writes the same scene with the patient in
+    another position: PatientPosition and the patient's LPS (turned by hand).  Read back into
+    the scanner's frame, it calibrates as the head first supine original: the same θ_r (eq. 18
+    in the patient's LPS would flip its sign feet first), tips and directions, no motion-check
+    warning; every scan names its position and says its coordinates were turned."""
     import json
 
     from dicom_factory import rewrite
     from pydicom import dcmread
 
-    theta = json.loads((small_sweep.root / "truth.json").read_text(encoding="utf-8"))["theta_r_deg"]
-    study = copy_study(small_sweep, tmp_path / "ffs")
-    flip = np.array([-1.0, 1.0, -1.0])
-    n = 0
-    for path in sorted(
-        p for p in study.rglob("*") if p.is_file() and p.suffix not in {".toml", ".json"}
-    ):
+    hfs = copy_study(small_sweep, tmp_path / "hfs")
+    assert main(["calibrate", str(hfs), "--json", "-", "--jobs", "1"]) == 0
+    want = json.loads(capsys.readouterr().out)
+    study = copy_study(small_sweep, tmp_path / code)
+    turn = _PATIENT_FROM_SCANNER[code]
+    files = [p for p in study.rglob("*") if p.is_file() and p.suffix not in {".toml", ".json"}]
+    for path in sorted(files):
         ds = dcmread(path, stop_before_pixels=True)
-        ipp = np.array([float(v) for v in ds.ImagePositionPatient]) * flip
-        iop = np.array([float(v) for v in ds.ImageOrientationPatient]) * np.tile(flip, 2)
+        ipp = turn([float(v) for v in ds.ImagePositionPatient])
+        iop = [float(v) for v in ds.ImageOrientationPatient]
         rewrite(
             path,
-            PatientPosition="FFS",
+            PatientPosition=code,
             ImagePositionPatient=[f"{v:.6f}" for v in ipp],
-            ImageOrientationPatient=[f"{v:.6f}" for v in iop],
+            ImageOrientationPatient=[f"{v:.6f}" for v in (*turn(iop[:3]), *turn(iop[3:]))],
         )
-        n += 1
-    assert n >= 5
+    assert len(files) >= 5
     assert main(["calibrate", str(study), "--json", "-", "--jobs", "1"]) == 0
-    doc = json.loads(capsys.readouterr().out)
-    assert abs(doc["theta_r_deg"] + theta) < 0.1  # flipped, as the warning says
-    assert any("feet first (FFS)" in w and "sign flipped" in w for w in doc["warnings"])
-    assert all(s["patient_position"] == "FFS" for s in doc["scans"])
-    assert all(any("PatientPosition FFS" in w for w in s["warnings"]) for s in doc["scans"])
-    assert any("+x_CT" in w for w in doc["motion_check"]["warnings"])
+    got = json.loads(capsys.readouterr().out)
+    assert got["theta_r_deg"] == pytest.approx(want["theta_r_deg"], abs=1e-4)
+    assert got["warnings"] == want["warnings"] == []
+    for g, w in zip(got["scans"], want["scans"], strict=True):
+        assert (g["patient_position"], w["patient_position"]) == (code, "HFS")
+        np.testing.assert_allclose(g["tip_mm"], w["tip_mm"], atol=1e-3)
+        np.testing.assert_allclose(g["direction"], w["direction"], atol=1e-6)
+        assert any(f"(PatientPosition {code})" in m and "turned" in m for m in g["warnings"])

@@ -331,10 +331,12 @@ def test_a_series_once_lossy_compressed_is_warned_of(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("syntax", [None, RLE_LOSSLESS])
-def test_a_patient_not_head_first_supine_is_warned_of(tmp_path: Path, syntax: str | None) -> None:
+def test_a_patient_not_head_first_supine_is_turned_into_the_scanners_frame(
+    tmp_path: Path, syntax: str | None
+) -> None:
     """PatientPosition is read by the plain header reader and through pydicom (RLE): HFS and no
-    PatientPosition give no warning; FFP names the code and that eq. 18's sign flips; slices
-    that disagree are warned of too."""
+    PatientPosition leave the geometry as the files give it, without a note; FFP turns it into
+    the scanner's frame and says so; slices that disagree are warned of too."""
     options = DicomWriteOptions(transfer_syntax=syntax) if syntax else DicomWriteOptions()
     write_ct_series(truth_volume(n=4), tmp_path / "s", options)
     info = _only(tmp_path / "s")
@@ -343,12 +345,18 @@ def test_a_patient_not_head_first_supine_is_warned_of(tmp_path: Path, syntax: st
     for f in info.files:
         rewrite(Path(f), PatientPosition=None)
     assert not any("PatientPosition" in w for w in _only(tmp_path / "s").warnings)
+    file_origins = np.array(info.slice_origins_mm)
     for f in info.files:
         rewrite(Path(f), PatientPosition="FFP")
     info = _only(tmp_path / "s")
     (note,) = [w for w in info.warnings if "PatientPosition" in w]
-    assert "feet first, prone (PatientPosition FFP)" in note and "sign flipped" in note
-    assert note in load_series(info).warnings
+    assert "feet first, prone (PatientPosition FFP)" in note and "turned" in note
+    assert info.patient_position == "FFP"
+    # feet first prone is the scanner's frame turned 180° about x: y and z reversed
+    np.testing.assert_allclose(info.slice_origins_mm, file_origins * [1, -1, -1], atol=1e-9)
+    vol = load_series(info)
+    assert note in vol.warnings
+    np.testing.assert_allclose(vol.slice_origins_mm, file_origins * [1, -1, -1], atol=1e-9)
     rewrite(Path(info.files[1]), PatientPosition="HFS")
     info = _only(tmp_path / "s")
     assert any("different PatientPosition values (FFP, HFS)" in w for w in info.warnings)

@@ -57,7 +57,12 @@ def test_ct_small(tmp_path: Path) -> None:
     assert float(ds.RescaleIntercept) == -1024.0 and float(ds.RescaleSlope) == 1.0
     for r, c in [(0, 0), (64, 64), (100, 37)]:
         assert vol.hu[0, r, c] == pytest.approx(float(ds.pixel_array[r, c]) - 1024.0)
-    np.testing.assert_allclose(vol.slice_origins_mm[0], [float(v) for v in ds.ImagePositionPatient])
+    # a feet-first supine file: its origin in the scanner's frame has x and z reversed
+    assert ds.PatientPosition == "FFS"
+    np.testing.assert_allclose(
+        vol.slice_origins_mm[0],
+        np.multiply([float(v) for v in ds.ImagePositionPatient], [-1, 1, -1]),
+    )
     assert vol.pixel_spacing_mm == pytest.approx(tuple(float(v) for v in ds.PixelSpacing))
     assert vol.identity.series_uid == ds.SeriesInstanceUID
     assert vol.slice_thickness_mm == pytest.approx(float(ds.SliceThickness))
@@ -77,9 +82,14 @@ def test_ge_series_instance_numbers_against_z(tmp_path: Path) -> None:
     np.testing.assert_allclose(info.slice_positions_mm, sorted(z.values()), atol=1e-6)
     assert info.slice_positions_mm[0] == pytest.approx(-1.2375)
     assert np.diff(info.slice_positions_mm) == pytest.approx([2.5] * 4)
-    # a real feet-first series: the one warning is that (the frames are the paper's HFS)
+    # a real feet-first series: turned into the scanner's frame (x and z reversed), which the
+    # one note says; positions along the (turned) normal are the same
     assert info.uniform_spacing and len(info.warnings) == 1
     assert "feet first, supine (PatientPosition FFS)" in info.warnings[0]
+    ipp = {n: [float(v) for v in d.ImagePositionPatient] for n, d in by_file.items()}
+    np.testing.assert_allclose(
+        info.slice_origins_mm, [np.multiply(ipp[n], [-1, 1, -1]) for n in order], atol=1e-6
+    )
     vol = load_series(info)
     for i, name in enumerate(order):
         np.testing.assert_allclose(vol.hu[i], _expected_hu(folder / name))

@@ -169,18 +169,19 @@ def test_scanner_from_patient_follows_the_codes_words(code):
 
 
 def test_patient_position_note_hand_derived_cases():
-    """HFS changes nothing.  FFS (the patient turned 180° about the vertical): z and x run
-    against the scanner's, so eq. 18's sign flips and the motion check sees +x motion, while
-    down is still +y.  HFP (turned 180° about the table axis): down is -y and x is reversed,
-    z is not.  HFDL (left side down): down is +x_LPS."""
+    """HFS is the scanner's frame.  FFS (the patient turned 180° about the vertical): the
+    scanner's x and z are the patient's -x and -z.  HFP (turned about the table axis): -x, -y.
+    HFDL (left side down): the patient's left (+x_LPS) points down (+y), so y = x_LPS, and the
+    posterior (H × L = z × y = -x) points to -x, so x = -y_LPS.  A code outside the standard
+    eight is warned of as not turned."""
     assert frames.patient_position_note("HFS") is None
     ffs = frames.patient_position_note("FFS")
-    assert ffs is not None and "sign flipped" in ffs and "+x_CT" in ffs and "down is" not in ffs
+    assert ffs is not None and "(x = -x_LPS, y = y_LPS, z = -z_LPS)" in ffs
     hfp = frames.patient_position_note("HFP")
-    assert hfp is not None and "down is -y" in hfp and "+x_CT" in hfp and "sign" not in hfp
+    assert hfp is not None and "(x = -x_LPS, y = -y_LPS, z = z_LPS)" in hfp
     hfdl = frames.patient_position_note("HFDL")
-    assert hfdl is not None and "down is +x" in hfdl and "sign" not in hfdl
+    assert hfdl is not None and "(x = -y_LPS, y = x_LPS, z = z_LPS)" in hfdl
     odd = frames.patient_position_note("SITTING")
-    assert odd is not None and "'SITTING'" in odd
+    assert odd is not None and "'SITTING'" in odd and "as they are" in odd
     with pytest.raises(ValueError, match="unknown PatientPosition"):
         frames.scanner_from_patient("SITTING")
