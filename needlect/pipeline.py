@@ -12,7 +12,7 @@ says that a measurement failed.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -120,7 +120,8 @@ class CalibrationResult:
         """Warnings about the calibration as a whole (the scans' own are in their records)."""
         motion = self.motion.warnings if self.motion is not None else ()
         direction = self.direction.warnings if self.direction is not None else ()
-        return (*self._paper_rule_warnings(), *motion, *direction)
+        frames = frames_of_reference_warnings(self.scans, "eq. 17")
+        return (*frames, *self._paper_rule_warnings(), *motion, *direction)
 
     def _paper_rule_warnings(self) -> tuple[str, ...]:
         """The paper's rule fitted to needles that cross the slices (``--method paper``)."""
@@ -186,6 +187,42 @@ class CalibrationResult:
             "scans": scans,
             "provenance": self.provenance,
         }
+
+
+def scan_list(numbers: Sequence[int]) -> str:
+    """``1–5, 7, 9–11`` for the scan numbers given (ascending)."""
+    runs: list[list[int]] = []
+    for n in numbers:
+        if runs and n == runs[-1][-1] + 1:
+            runs[-1].append(n)
+        else:
+            runs.append([n])
+    return ", ".join(f"{r[0]}–{r[-1]}" if len(r) > 2 else ", ".join(map(str, r)) for r in runs)
+
+
+def frames_of_reference_warnings(scans: Sequence[ScanResult], moves: str) -> tuple[str, ...]:
+    """Measured scans whose series lie in more than one frame of reference (FrameOfReferenceUID).
+
+    DICOM relates positions only within one frame of reference; a new one (a new exam, the table
+    registered again) may move the origin, and every scan's position with it, which the fit or
+    the verification would take for robot motion (``moves`` says which).
+    """
+    groups: dict[str, list[int]] = {}
+    for i, s in enumerate(scans, start=1):
+        uid = getattr(s.series, "frame_of_reference_uid", None)
+        if s.measurement is not None and uid:
+            groups.setdefault(uid, []).append(i)
+    if len(groups) < 2:
+        return ()
+    listing = "; ".join(
+        f"scans {scan_list(n)}" if len(n) > 1 else f"scan {n[0]}" for n in groups.values()
+    )
+    return (
+        f"the scans lie in {len(groups)} frames of reference (FrameOfReferenceUID: {listing}): "
+        "DICOM relates positions only within one, and a table registered again between scans "
+        f"(a new exam, a new landmark) moves the needle's coordinates by its offset, which "
+        f"{moves} takes for robot motion; scan a study in one exam",
+    )
 
 
 def scan_warnings(s: ScanResult) -> list[str]:
@@ -588,6 +625,11 @@ class VerificationResult:
             self.verification is not None and self.verification.within_tolerance and not self.failed
         )
 
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """Warnings about the study as a whole (the scans' own are in their records)."""
+        return frames_of_reference_warnings(self.scans, "the position check")
+
     def scan_verifications(self) -> list[Any]:
         """Per manifest scan its :class:`~needlect.verify.ScanVerification`, or ``None``."""
         v = self.verification
@@ -635,6 +677,7 @@ class VerificationResult:
             "n_measured": sum(s.ok for s in self.scans),
             "verify_error": self.verify_error,
             "notes": list(v.notes) if v is not None else [],
+            "warnings": list(self.warnings),
             "ok": not self.failed,
             "needlect_version": __version__,
             "study": str(self.study.root),

@@ -6,7 +6,13 @@ import re
 from collections.abc import Sequence
 
 from needlect.manifest import Study
-from needlect.pipeline import CalibrationResult, ScanResult, VerificationResult, scan_warnings
+from needlect.pipeline import (
+    CalibrationResult,
+    ScanResult,
+    VerificationResult,
+    scan_list,
+    scan_warnings,
+)
 
 
 def _f(x: float | None, fmt: str = "{:+.3f}", missing: str = "-") -> str:
@@ -18,17 +24,6 @@ _NUMBER = re.compile(r"\d+(?:\.\d+)?")
 #: warnings of the same kind (the same text but its numbers) in at least this many scans are
 #: listed once, with the scans and each number's range
 GROUP_MIN_SCANS = 3
-
-
-def _scan_list(numbers: Sequence[int]) -> str:
-    """``1-5, 7, 9-11`` for the scan numbers given (ascending)."""
-    runs: list[list[int]] = []
-    for n in numbers:
-        if runs and n == runs[-1][-1] + 1:
-            runs[-1].append(n)
-        else:
-            runs.append([n])
-    return ", ".join(f"{r[0]}–{r[-1]}" if len(r) > 2 else ", ".join(map(str, r)) for r in runs)
 
 
 def scan_notes(notes: Sequence[tuple[int, str]], prefix: str = "  ") -> list[str]:
@@ -52,7 +47,7 @@ def scan_notes(notes: Sequence[tuple[int, str]], prefix: str = "  ") -> list[str
             slots.append(lo if float(lo) == float(hi) else f"{lo}–{hi}")
         parts = kind.split("\x00")
         text = parts[0] + "".join(v + rest for v, rest in zip(slots, parts[1:], strict=True))
-        lines.append(f"{prefix}scans {_scan_list(scans)}: {text}")
+        lines.append(f"{prefix}scans {scan_list(scans)}: {text}")
     return lines
 
 
@@ -322,6 +317,7 @@ def format_verification(result: VerificationResult) -> str:
                 ]
             )
         lines += [f"note: {n}" for n in v.notes]
+        lines += [f"warning: {w}" for w in result.warnings]
         failed = sum(not s.ok for s in result.scans)
         verdict = "WITHIN TOLERANCE" if result.within_tolerance else "OUTSIDE TOLERANCE"
         if failed:

@@ -378,3 +378,29 @@ def test_a_sweep_scanned_in_another_position_calibrates_the_same(
         np.testing.assert_allclose(g["tip_mm"], w["tip_mm"], atol=1e-3)
         np.testing.assert_allclose(g["direction"], w["direction"], atol=1e-6)
         assert any(f"(PatientPosition {code})" in m and "turned" in m for m in g["warnings"])
+
+
+def test_scans_in_two_frames_of_reference_are_warned_of(small_sweep, tmp_path, capsys):
+    """The small sweep with its last two scans given another FrameOfReferenceUID (as a second
+    exam would): the calibration says which scans lie in which frame, once, at the top."""
+    import json
+
+    from dicom_factory import rewrite
+    from pydicom import dcmread
+
+    study = copy_study(small_sweep, tmp_path / "s")
+    assert main(["calibrate", str(study), "--json", "-", "--jobs", "1"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    last_two = {s["series_uid"] for s in doc["scans"][-2:]}
+    files = [p for p in study.rglob("*") if p.is_file() and p.suffix not in {".toml", ".json"}]
+    n = 0
+    for path in files:
+        if dcmread(path, stop_before_pixels=True).SeriesInstanceUID in last_two:
+            rewrite(path, FrameOfReferenceUID="1.2.826.0.1.3680043.8.498.1")
+            n += 1
+    assert n >= 2
+    assert main(["calibrate", str(study), "--json", "-", "--jobs", "1"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    (warning,) = [w for w in doc["warnings"] if "frames of reference" in w]
+    assert "2 frames of reference" in warning
+    assert "scans 1–3; scans 4, 5" in warning

@@ -196,6 +196,7 @@ def test_json_has_the_contract_keys(verified: Any) -> None:
         assert doc["tolerance_deg"] == pytest.approx(math.degrees(math.asin(0.025)))
         for s in doc["scans"]:
             assert set(s) >= SCAN_KEYS
+        assert doc["warnings"] == []  # one frame of reference (the twin's study)
 
 
 # --------------------------------------------------------------------------- the plans
