@@ -91,6 +91,18 @@ def verification_markdown(result: VerificationResult) -> str:
             f"{_fmt(sv.position_error_mm if sv else None)} | "
             f"{_fmt(sv.angle_error_deg if sv else None)} | {ok} |"
         )
+    from needlect.pipeline import scan_warnings
+    from needlect.summary import scan_notes  # one grouping of the scans' warnings
+
+    notes = [f"- {n}" for n in v.notes] if v is not None else []
+    warnings = [f"- {w}" for w in result.warnings]
+    warnings += scan_notes(
+        [(s.scan.index + 1, w) for s in result.scans for w in scan_warnings(s)], prefix="- "
+    )
+    errors = [f"- scan {s.scan.index + 1}: {s.error}" for s in result.scans if s.error]
+    for title, items in (("Notes", notes), ("Errors", errors), ("Warnings", warnings)):
+        if items:
+            lines += ["", f"## {title}", "", *items]
     return "\n".join(lines) + "\n"
 
 

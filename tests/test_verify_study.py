@@ -361,7 +361,11 @@ def test_rerun_recording_has_errors_and_tolerance(cli_study: Path, tmp_path: Pat
         np.testing.assert_allclose(strips[0], [s["root_mm"], s["tip_mm"]], atol=1e-4)
         (ideal,) = column(f"/ct/scan_{i:02d}/ideal", "LineStrips3D:strips")
         np.testing.assert_allclose(ideal[0][1], s["tip_mm"], atol=1e-4)
-    assert column("/summary", "TextDocument:text")
+    (summary,) = column("/summary", "TextDocument:text")
+    text = str(summary[0]) if isinstance(summary, list) else str(summary)
+    # the study's notes and the scans' warnings are in the summary, as in the terminal's
+    assert all(n in text for n in doc["notes"])
+    assert ("## Warnings" in text) == any(s["warnings"] for s in doc["scans"])
 
 
 def test_twin_sweep_recovers_theta_r(tmp_path: Path) -> None:
