@@ -284,6 +284,8 @@ def _scan_title(result: ScanResult) -> str:
 
 def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = None) -> str:
     """The review's Markdown summary: θ_r and its interval, the fit, the per-scan table, errors."""
+    from needlect.pipeline import scan_warnings
+
     fit = result.fit
     lines = ["# needlect calibration", ""]
     lines.append(f"Study: `{result.study.root}`  ")
@@ -363,7 +365,7 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
             used = "**outlier**" + (" (excluded)" if not s.used_in_fit else "")
         else:
             used = "used" if s.used_in_fit else "—"
-        notes = [*s.load_warnings, *(m.warnings if m else ())]
+        notes = scan_warnings(s)
         if s.error:
             notes.insert(0, f"**error:** {s.error}")
         lines.append(
@@ -394,12 +396,7 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
     from needlect.summary import scan_notes  # one grouping of the scans' warnings
 
     warnings = scan_notes(
-        [
-            (i, w)
-            for i, s in enumerate(result.scans)
-            for w in (*s.load_warnings, *(s.measurement.warnings if s.measurement else ()))
-        ],
-        prefix="- ",
+        [(i, w) for i, s in enumerate(result.scans) for w in scan_warnings(s)], prefix="- "
     )
     if problems:
         lines += ["", "## Errors", "", *problems]
