@@ -262,6 +262,9 @@ def scan_record(s: ScanResult, angle_tolerance_deg: float) -> dict[str, Any]:
         "grid_angle_deg": m.grid_angle_deg if m else None,
         "grid_phase_px": m.grid_phase_px if m else None,
         "tip_decided_by": m.tip_decided_by if m else None,
+        "root_at_edge": m.root_at_edge if m else None,
+        "tip_at_edge": m.tip_at_edge if m else None,
+        "metal_excess_hu": m.metal_excess_hu if m else None,
         "threshold_hu": m.threshold_hu if m else None,
         "ideal_direction": s.ideal_direction,
         "angle_error_deg": s.angle_error_deg,
@@ -313,6 +316,7 @@ def measure_scan(
             volume,
             ideal_direction=np.asarray(ideal) if ideal is not None else None,
             bevel_face_mm=study.bevel_face_mm,
+            needle_diameter_mm=study.needle_diameter_mm,
         )
     except MeasurementError as exc:
         error = f"{scan.where}: {exc}"

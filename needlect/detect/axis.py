@@ -243,7 +243,16 @@ def _refine_axis(
     clip_top_hu: float | None = None,
     planes: FloatArray | None = None,
     grid: _PlaneGrid | None = None,
+    extent_mm: tuple[FloatArray, FloatArray] | None = None,
 ) -> _AxisFit:
+    """The needle's sub-voxel axis in ``box`` from the coarse ``point`` and ``direction``, with
+    its ends (see :mod:`needlect.detect`, steps 3 and 4).  ``cand_points_mm``: the thresholded
+    needle's points, whose span along the axis bounds the ends' search and the sections of the
+    line fits; ``extent_mm``: the ends of the needle as followed on its own signal
+    (:func:`needlect.detect.extent.needle_extent`), between which the longitudinal profile's dips
+    are bridged and which widen that span."""
+    if extent_mm is not None:
+        cand_points_mm = np.concatenate([cand_points_mm, np.stack(extent_mm)])
     normal = volume.slice_normal
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     spacing = max(volume.slice_spacing_mm, 1e-3)
@@ -459,8 +468,12 @@ def _refine_axis(
         _, moment = _end_profile(t_seen, w_t * (rel @ e2_end), section)
         off_axis = _off_axis_nodes(profile, moment, pix)
         t_range = _needle_span(cand_points_mm, fit_point, fit_dir)
+        bridge = None
+        if extent_mm is not None:
+            e_lo, e_hi = sorted(float((p - fit_point) @ fit_dir) for p in extent_mm)
+            bridge = (e_lo + 1.0, e_hi - 1.0)
         plateau = _median(profile[profile > 0]) if np.any(profile > 0) else 0.0
-        t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range, off_axis)
+        t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range, off_axis, bridge)
         if EDGE_ENDS and abs(float(fit_dir @ normal)) < 0.1:
             # where a tissue edge crosses an end obliquely, its background from the edge's line
             w_end = _edge_corrected_end_weights(
@@ -468,7 +481,9 @@ def _refine_axis(
             )
             if not np.array_equal(w_end, w_t):
                 _, profile_end = _end_profile(t_seen, w_end, section)
-                t_lo, t_hi = _half_max_ends(centres, profile_end, plateau, t_range, off_axis)
+                t_lo, t_hi = _half_max_ends(
+                    centres, profile_end, plateau, t_range, off_axis, bridge
+                )
     bow = _in_plane_bow(*sections) if sections is not None else None
     # the ends are along the final axis, from its point (t = 0 there)
     return _AxisFit(

@@ -51,8 +51,21 @@ def _block_around(
     return lo, hi
 
 
-def _box(volume: CTVolume, excess: ExcessArray, cand: Candidate, margin_mm: float) -> _Box:
-    lo, hi = _block_around(volume, cand.points_mm, margin_mm)
+def _box(
+    volume: CTVolume,
+    excess: ExcessArray,
+    cand: Candidate,
+    margin_mm: float,
+    extra_points_mm: FloatArray | None = None,
+) -> _Box:
+    """The box around ``cand`` widened by ``margin_mm`` (and around ``extra_points_mm``: the
+    ends of the needle followed beyond the candidate)."""
+    points = (
+        cand.points_mm
+        if extra_points_mm is None
+        else np.concatenate([cand.points_mm, extra_points_mm])
+    )
+    lo, hi = _block_around(volume, points, margin_mm)
     # always include every candidate voxel
     lo = np.minimum(lo, _column_min(cand.voxels))
     hi = np.maximum(hi, _column_max(cand.voxels))

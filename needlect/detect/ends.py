@@ -274,6 +274,7 @@ def _half_max_ends(
     plateau: float,
     t_range: tuple[float, float],
     off_axis: NDArray[np.bool_] | None = None,
+    bridge_range: tuple[float, float] | None = None,
 ) -> tuple[float, float]:
     """Where the longitudinal profile ``sw`` (at section positions ``centres``) crosses half of
     its plateau at each end, by linear interpolation.
@@ -282,11 +283,17 @@ def _half_max_ends(
     extent plus a margin) counts, so anatomy touching the tip (a rib edge) does not lengthen it;
     and only sections centred on the needle's path (not ``off_axis``, see
     :func:`_off_axis_nodes`), so a bright ridge beside the needle's line beyond its tip does not
-    either.
+    either.  Dips of any length that lie inside ``bridge_range`` (the needle's extent followed
+    on its own signal, :func:`needlect.detect.extent.needle_extent`) are bridged: there the
+    background under the needle changes (the skin, a skull's table) and the planar background
+    of its sections does not follow it.
     """
     half = 0.5 * plateau
     inside = (centres >= t_range[0]) & (centres <= t_range[1])
     on_axis = np.ones_like(inside) if off_axis is None else ~off_axis
+    if bridge_range is not None:
+        # the followed extent was taken on the needle's own path: what lies inside it is on it
+        on_axis = on_axis | ((centres >= bridge_range[0]) & (centres <= bridge_range[1]))
     above = (sw >= half) & inside & on_axis
     if not above.any():
         return float(centres[0]), float(centres[-1])
@@ -295,7 +302,12 @@ def _half_max_ends(
     idx = np.flatnonzero(above)
     step = _median(np.diff(centres)) if centres.size > 1 else 1.0
     bridge = max(2, int(np.ceil(MAX_DIP_MM / max(step, 1e-6))))
-    breaks = np.flatnonzero(np.diff(idx) > bridge)
+    gaps = np.diff(idx) > bridge
+    if bridge_range is not None and gaps.any():
+        # a dip that lies wholly inside the followed extent is the needle's too
+        gap_lo, gap_hi = centres[idx[:-1]], centres[idx[1:]]
+        gaps &= ~((gap_lo >= bridge_range[0]) & (gap_hi <= bridge_range[1]))
+    breaks = np.flatnonzero(gaps)
     starts = np.concatenate([[0], breaks + 1])
     stops = np.concatenate([breaks, [idx.size - 1]])
     longest = int(np.argmax(stops - starts))

@@ -14,6 +14,7 @@ from needlect.detect.box import _box
 from needlect.detect.candidates import choose_needle, find_needle_near_binned, thin_structure_excess
 from needlect.detect.common import FloatArray
 from needlect.detect.ends import _end_surroundings_hu
+from needlect.detect.extent import needle_extent, signal_end_mm
 from needlect.detect.sampling import (
     FLAT_PROFILE_MAX_SECOND_SLICE,
     TILT_MAX_RISE,
@@ -24,6 +25,7 @@ from needlect.detect.sampling import (
     _seen_in_one_slice,
 )
 from needlect.detect.slices import SliceSignal, _slice_plane_z, _slice_rule, needle_slice_signals
+from needlect.errors import NeedleNotFoundError
 from needlect.volume import CTVolume
 
 #: a needle whose section centroids bow at least this far (mm) from a straight line in the image
@@ -41,6 +43,19 @@ GRID_PHASE_MAX_DEG = 5.0
 #: 0.09-0.50° off; one exactly along the axis is moved, not tilted
 GRID_PULL_MIN_DEG = 0.02
 GRID_PULL_MAX_DEG = 2.0
+#: the axis and the ends are fitted again over the needle's followed extent where it reaches
+#: further than this (mm) beyond an end fitted from the thresholded part
+EXTENT_REFIT_MM = 1.5
+#: an end fitted from the longitudinal profile more than this (mm) inside where the needle's
+#: signal on its axis ends (:func:`needlect.detect.extent.signal_end_mm`) is moved there
+END_AGREE_MM = 1.0
+#: Not metal: what a metal needle stands above soft tissue at the least (HU), for an 18 G needle
+#: in 5 mm slices midway between two slice planes (the phantom's 18 G needle peaks at
+#: 1450-2000 HU there); :func:`expected_metal_excess_hu` scales it to other gauges and slices.
+#: An object that stands less than NOT_METAL_FRACTION of that above its surroundings is refused.
+METAL_EXCESS_5MM_HU = 1400.0
+SOFT_TISSUE_HU = 40.0
+NOT_METAL_FRACTION = 0.3
 
 
 @dataclass(frozen=True)
@@ -92,6 +107,13 @@ class NeedleMeasurement:
     #: on a pixel's centre, +-0.5 on the boundary between two)
     grid_angle_deg: float | None = None
     grid_phase_px: float | None = None
+    #: the needle's signal reaches the edge of the volume (the field of view or the stack) at
+    #: that end: ``root_mm`` / ``tip_mm`` there is the edge, not the needle's end
+    root_at_edge: bool = False
+    tip_at_edge: bool = False
+    #: the needle's median excess over its surroundings along its followed extent (HU,
+    #: :func:`needlect.detect.extent.needle_extent`)
+    metal_excess_hu: float | None = None
 
     @property
     def n_needle_slices(self) -> int:
@@ -103,7 +125,11 @@ class NeedleMeasurement:
 
 
 def measure_needle(
-    volume: CTVolume, ideal_direction: FloatArray | None = None, *, bevel_face_mm: float = 0.0
+    volume: CTVolume,
+    ideal_direction: FloatArray | None = None,
+    *,
+    bevel_face_mm: float = 0.0,
+    needle_diameter_mm: float = 1.27,
 ) -> NeedleMeasurement:
     """Find the needle in ``volume`` and measure it (see the module docstring).
 
@@ -117,6 +143,9 @@ def measure_needle(
         how far back along the axis the needle's bevelled face reaches from its point (0: cut
         square).  The end found is where the needle's signal falls to half, about mid-face on
         a bevelled needle, so the tip is moved forward by half the face, to the point.
+    needle_diameter_mm:
+        the needle's outer diameter: what it stands above its surroundings at the least, as
+        metal (:func:`expected_metal_excess_hu`).
 
     Raises
     ------
@@ -148,8 +177,42 @@ def measure_needle(
         planes=planes,
         grid=plane_grid,
     )
-    p_lo = fit.point + fit.t_lo * fit.direction
-    p_hi = fit.point + fit.t_hi * fit.direction
+    # the needle's whole extent, followed along the axis on its own signal: where the fitted
+    # ends stop short of it (an interface the thresholded part or the profile stopped at), the
+    # axis and the ends are fitted again over the whole needle
+    extent = needle_extent(volume, fit.point, fit.direction, (fit.t_lo, fit.t_hi))
+    if extent.t_lo_mm < fit.t_lo - EXTENT_REFIT_MM or extent.t_hi_mm > fit.t_hi + EXTENT_REFIT_MM:
+        ends_mm = (
+            fit.point + extent.t_lo_mm * fit.direction,
+            fit.point + extent.t_hi_mm * fit.direction,
+        )
+        box = _box(volume, excess, whole, margin, np.stack(ends_mm))
+        fit = _refine_axis(
+            volume,
+            box,
+            whole.centre_mm,
+            whole.axis,
+            whole.points_mm,
+            clip_top_hu=clip_top,
+            planes=planes,
+            grid=plane_grid,
+            extent_mm=ends_mm,
+        )
+        extent = needle_extent(volume, fit.point, fit.direction, (fit.t_lo, fit.t_hi))
+    # each end against where the needle's own signal on its axis ends: the longitudinal profile
+    # sums the needle's section over a planar background, which a bone surface or an edge that
+    # touches the needle near its end bends, and the profile then falls short of the end
+    t_ends = [fit.t_lo, fit.t_hi]
+    moved: list[tuple[int, float]] = []
+    for i, (side, at_edge) in enumerate(((-1, extent.lo_at_edge), (1, extent.hi_at_edge))):
+        if at_edge:
+            continue
+        on_signal = signal_end_mm(volume, fit.point, fit.direction, t_ends[i], side)
+        if on_signal is not None and side * (on_signal - t_ends[i]) > END_AGREE_MM:
+            moved.append((side, side * (on_signal - t_ends[i])))
+            t_ends[i] = on_signal
+    p_lo = fit.point + t_ends[0] * fit.direction
+    p_hi = fit.point + t_ends[1] * fit.direction
     direction = fit.direction
     # orientation
     if ideal_direction is not None:
@@ -181,18 +244,47 @@ def measure_needle(
     )
     z_slice = _slice_plane_z(volume, slice_index, mid)
     # warnings
+    # the extent runs along the fitted axis (fit.direction, before any turn to the ideal)
+    lo_is_root = bool(float((tip - root) @ fit.direction) > 0.0)
+    root_at_edge = extent.lo_at_edge if lo_is_root else extent.hi_at_edge
+    tip_at_edge = extent.hi_at_edge if lo_is_root else extent.lo_at_edge
     shape = np.array(volume.shape)
     vx = cand.voxels
-    if (
+    in_fov_edge = bool(
         np.any(vx[:, 1:] == 0)
         or np.any(vx[:, 1] == shape[1] - 1)
         or np.any(vx[:, 2] == shape[2] - 1)
-    ):
+    )
+    in_stack_edge = bool(np.any(vx[:, 0] == 0) or np.any(vx[:, 0] == shape[0] - 1))
+    for name, at_edge, end_point in (("root", root_at_edge, root), ("tip", tip_at_edge, tip)):
+        if at_edge:
+            where = _edge_name(volume, end_point)
+            warnings.append(
+                f"needle touches the edge of the {where} at its {name}: {name}_mm is where it "
+                f"leaves the {where}, not the needle's {name}, and the length is not the needle's"
+            )
+    if in_fov_edge and not (root_at_edge or tip_at_edge):
         warnings.append("needle touches the edge of the field of view: its end there is the edge")
-    if np.any(vx[:, 0] == 0) or np.any(vx[:, 0] == shape[0] - 1):
+    if in_stack_edge:
         warnings.append(
             "needle signal reaches the first or last slice: the scan may not cover it fully "
             "and z may be biased"
+        )
+    for side, by_mm in moved:
+        name = "tip" if (side > 0) == lo_is_root else "root"
+        warnings.append(
+            f"the needle's longitudinal profile ends {by_mm:.1f} mm short of where its signal on "
+            f"the axis ends at its {name} (the background beside it changes there: bone or an "
+            f"edge touching the needle): {name}_mm is where the signal ends"
+        )
+    expected = expected_metal_excess_hu(volume, needle_diameter_mm, clip_top)
+    if extent.plateau_hu < NOT_METAL_FRACTION * expected:
+        raise NeedleNotFoundError(
+            f"no metal needle: the most needle-like object stands {extent.plateau_hu:.0f} HU "
+            f"above its surroundings (median along it), where a {needle_diameter_mm:.2f} mm "
+            f"metal needle at {thickness:.1f} mm slices stands about {expected:.0f} HU or more "
+            f"above soft tissue (refused below {NOT_METAL_FRACTION * expected:.0f} HU; "
+            "needle_diameter_mm in study.toml sets the diameter)"
         )
     n_sat = 0
     if clip_top is not None:
@@ -299,7 +391,36 @@ def measure_needle(
         saturated_voxels=n_sat,
         grid_angle_deg=None if place is None else place[0],
         grid_phase_px=None if place is None else place[1],
+        root_at_edge=bool(root_at_edge),
+        tip_at_edge=bool(tip_at_edge),
+        metal_excess_hu=float(extent.plateau_hu),
     )
+
+
+def expected_metal_excess_hu(
+    volume: CTVolume, needle_diameter_mm: float, clip_top_hu: float | None
+) -> float:
+    """What a metal needle of ``needle_diameter_mm`` stands above soft tissue at the least in
+    ``volume``'s slices (HU): ``METAL_EXCESS_5MM_HU`` for an 18 G (1.27 mm) needle in 5 mm
+    slices, scaled with the needle's cross-section and inversely with the slice thickness (the
+    share of a slice the needle fills; at most 4x, thin slices), capped at the scanner's clip
+    above soft tissue."""
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    d = max(float(needle_diameter_mm), 0.1)
+    value = METAL_EXCESS_5MM_HU * (d / 1.27) ** 2 * min(4.0, 5.0 / max(thickness, 0.1))
+    if clip_top_hu is not None:
+        value = min(value, clip_top_hu - SOFT_TISSUE_HU)
+    return float(value)
+
+
+def _edge_name(volume: CTVolume, point_mm: FloatArray) -> str:
+    """Which edge of the volume ``point_mm`` lies at: the stack (its first or last slice) or
+    the field of view."""
+    k, r, c = (float(v) for v in volume.patient_to_voxel(point_mm))
+    n_k, n_r, n_c = volume.shape
+    to_stack = min(k, n_k - 1 - k)
+    to_fov = min(r, n_r - 1 - r, c, n_c - 1 - c)
+    return "stack" if to_stack < to_fov else "field of view"
 
 
 def _pixel_grid_place(

@@ -1,0 +1,316 @@
+"""The needle's whole extent along its axis, from the needle's own signal on that line.
+
+Thresholding finds the needle where it stands out most; where it crosses an interface (from
+the air through the skin, through a skull or a rib) or ends in bone, its excess over the
+surroundings there changes, and the thresholded component, and the longitudinal profile of
+:mod:`needlect.detect.axis`, can stop at the interface.  Once the axis is known, the needle is
+followed along the whole line instead, section by section across the axis:
+
+* in each section the needle's signal is the brightest value within the needle's core (its
+  radius and the blur, over the slices the needle's slab reaches), and the background beside it
+  the larger of the two medians of the volume 3-7 mm to either side of the axis in the image
+  plane (over the same slices).  The larger side keeps the background from being taken from the
+  dark side of an edge that crosses the needle obliquely (the skin, a bone surface): there the
+  needle's *excess* is underestimated, never overestimated, so an edge does not make a needle
+  where there is none;
+* a section holds the needle when its excess reaches ``PRESENT_FRACTION`` of the needle's
+  plateau (the median excess over the thresholded part) and the noise floor;
+* from the thresholded part the needle is followed outwards, across absences of up to
+  ``BRIDGE_MM`` (bone or a streak under the needle lowers its excess for a few millimetres) as
+  long as the signal comes back, at ``RESUME_FRACTION`` of the plateau, for at least
+  ``RESUME_MM``; it ends where the signal is gone for good, or where the line leaves the volume
+  (an *edge*, not an end).
+
+Everything is sampled by trilinear interpolation in voxel coordinates (the exact per-slice
+origins of :meth:`~needlect.volume.CTVolume.patient_to_voxel`, so tilted and unevenly spaced
+stacks are followed in millimetres).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from needlect.detect.common import FloatArray, _median
+from needlect.volume import CTVolume
+
+#: a section holds the needle when its excess over the background beside it reaches this share
+#: of the needle's plateau (a clipped needle in cortical bone keeps about a third of it)
+PRESENT_FRACTION = 0.25
+#: the longest absence (mm) along the axis bridged as still the needle (a skull's table, a rib),
+#: and how long (mm) the signal must be back beyond it for the absence to be bridged
+BRIDGE_MM = 15.0
+RESUME_MM = 4.0
+#: ... at a median excess of at least this share of the plateau (what lies beyond the needle's
+#: end, a bone edge, a streak, is fainter than the needle)
+RESUME_FRACTION = 0.5
+#: the background beside the needle: 3-7 mm from the axis in the image plane
+SHELL_INNER_MM = 3.0
+SHELL_OUTER_MM = 7.0
+#: sections along the axis this far apart (mm)
+SECTION_STEP_MM = 0.5
+#: an end's place on the needle's own signal (:func:`signal_end_mm`): sampled this finely (mm),
+#: from this far inside the end to this far beyond it
+END_STEP_MM = 0.1
+END_INSIDE_MM = 8.0
+END_BEYOND_MM = 4.0
+
+
+@dataclass(frozen=True)
+class Extent:
+    """The needle's extent along the line ``point + t * axis`` (``t`` in mm)."""
+
+    t_lo_mm: float
+    t_hi_mm: float
+    #: whether the needle's signal is still there where the line leaves the volume at that end
+    #: (the field of view or the stack): that end is the edge, not the needle's end
+    lo_at_edge: bool
+    hi_at_edge: bool
+    #: the needle's median excess over the background beside it (HU) over its extent, and the
+    #: median of its brightest value per section (HU)
+    plateau_hu: float
+    peak_hu: float
+    #: the sections: position along the axis (mm) and excess (HU), and which hold the needle
+    t_mm: FloatArray
+    excess_hu: FloatArray
+    present: NDArray[np.bool_]
+
+    @property
+    def length_mm(self) -> float:
+        return self.t_hi_mm - self.t_lo_mm
+
+
+def _trilinear(hu: NDArray[np.generic], vox: FloatArray) -> FloatArray:
+    """``hu`` at fractional voxel coordinates ``vox`` (N, 3) by trilinear interpolation; NaN
+    outside the volume."""
+    shape = np.array(hu.shape)
+    inside = np.all((vox >= 0.0) & (vox <= shape - 1), axis=1)
+    out = np.full(len(vox), np.nan)
+    if not inside.any():
+        return out
+    v = vox[inside]
+    i0 = np.minimum(np.floor(v).astype(np.int64), np.maximum(shape - 2, 0))
+    f = v - i0
+    acc = np.zeros(len(v))
+    for dk in (0, 1):
+        wk = f[:, 0] if dk else 1.0 - f[:, 0]
+        kk = np.minimum(i0[:, 0] + dk, shape[0] - 1)
+        for dr in (0, 1):
+            wr = f[:, 1] if dr else 1.0 - f[:, 1]
+            rr = np.minimum(i0[:, 1] + dr, shape[1] - 1)
+            for dc in (0, 1):
+                wc = f[:, 2] if dc else 1.0 - f[:, 2]
+                cc = np.minimum(i0[:, 2] + dc, shape[2] - 1)
+                acc += wk * wr * wc * hu[kk, rr, cc].astype(np.float64)
+    out[inside] = acc
+    return out
+
+
+def _section_basis(volume: CTVolume, axis: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Two unit vectors across ``axis``: ``across`` in the image plane and ``through`` the
+    remaining one (along the slice normal for a needle that lies along the slices)."""
+    normal = volume.slice_normal
+    across = np.cross(axis, normal)
+    if float(np.linalg.norm(across)) < 1e-6:  # along the normal: both across in the image plane
+        across = np.asarray(volume.row_axis, dtype=np.float64)
+    across = across / np.linalg.norm(across)
+    through = np.cross(axis, across)
+    return across, through / np.linalg.norm(through)
+
+
+def _line_in_volume(
+    volume: CTVolume, point: FloatArray, axis: FloatArray, step: float
+) -> tuple[float, float]:
+    """The range of ``t`` over which ``point + t * axis`` lies inside the volume (mm): the run
+    of inside samples that holds ``t = 0`` (or the nearest)."""
+    sr, sc = volume.pixel_spacing_mm
+    extent = np.array(volume.shape, dtype=np.float64) * np.array(
+        [max(volume.slice_spacing_mm, 1.0), sr, sc]
+    )
+    reach = float(np.linalg.norm(extent)) + 10.0
+    t = np.arange(-reach, reach + step, step)
+    vox = volume.patient_to_voxel(point[None, :] + t[:, None] * axis[None, :])
+    shape = np.array(volume.shape, dtype=np.float64)
+    inside = np.all((vox >= -0.5) & (vox <= shape - 0.5), axis=1)
+    if not inside.any():
+        return 0.0, 0.0
+    k0 = int(np.argmin(np.abs(t)))
+    if not inside[k0]:
+        k0 = int(np.flatnonzero(inside)[np.argmin(np.abs(t[inside]))])
+    lo = hi = k0
+    while lo > 0 and inside[lo - 1]:
+        lo -= 1
+    while hi < len(t) - 1 and inside[hi + 1]:
+        hi += 1
+    return float(t[lo]), float(t[hi])
+
+
+def section_excess(
+    volume: CTVolume,
+    point: FloatArray,
+    axis: FloatArray,
+    t_mm: FloatArray,
+    *,
+    core_mm: float | None = None,
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """For each position ``t_mm`` along ``point + t * axis``: the needle's brightest value in
+    its core (HU), its excess over the background beside it (HU), and whether the section's
+    point on the axis lies inside the volume (see the module docstring)."""
+    pix = float(max(volume.pixel_spacing_mm))
+    fine = float(min(volume.pixel_spacing_mm))
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    slab = 0.5 * max(thickness, volume.slice_spacing_mm or thickness)
+    across, through = _section_basis(volume, axis)
+    core = core_mm if core_mm is not None else 1.0 + pix
+    # across the axis in the image plane: the core and the two sides' shells
+    h = 0.5 * fine
+    u_core = np.arange(-core, core + 1e-9, h)
+    u_shell = np.arange(SHELL_INNER_MM, SHELL_OUTER_MM + 1e-9, max(h, 0.5))
+    u_all = np.concatenate([u_core, -u_shell, u_shell])
+    kind = np.concatenate(
+        [np.zeros(len(u_core), np.int8), np.ones(len(u_shell), np.int8), np.full(len(u_shell), 2)]
+    )
+    # through: the slices the needle's slab reaches, where the needle lies along them, else the
+    # core's reach in the image plane
+    tilt_through = abs(float(through @ volume.slice_normal))
+    w_reach = max(core, tilt_through * slab + (1.0 - tilt_through) * core)
+    w_step = min(max(h, 0.25 * min(thickness, volume.slice_spacing_mm or thickness)), w_reach)
+    w_all = np.arange(-w_reach, w_reach + 1e-9, w_step)
+    offsets = (
+        u_all[:, None, None] * across[None, None, :] + w_all[None, :, None] * through[None, None, :]
+    ).reshape(-1, 3)
+    kinds = np.repeat(kind, len(w_all))
+    n_off = len(offsets)
+    pts = (point[None, :] + t_mm[:, None] * axis[None, :])[:, None, :] + offsets[None, :, :]
+    values = _trilinear(volume.hu, volume.patient_to_voxel(pts.reshape(-1, 3))).reshape(
+        len(t_mm), n_off
+    )
+    # a section is inside the volume when its point on the axis is (the slab and the shells
+    # are used as far as they reach)
+    centre_vox = volume.patient_to_voxel(point[None, :] + t_mm[:, None] * axis[None, :])
+    shape = np.array(volume.shape, dtype=np.float64)
+    whole = np.all((centre_vox >= 0.0) & (centre_vox <= shape - 1), axis=1)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN sides beyond the volume
+        core_v = np.where(np.isfinite(values[:, kinds == 0]), values[:, kinds == 0], -np.inf)
+        peak = core_v.max(axis=1)
+        sides = []
+        for k in (1, 2):
+            side = values[:, kinds == k]
+            sides.append(np.nanmedian(np.where(np.isfinite(side), side, np.nan), axis=1))
+        background = np.fmax(sides[0], sides[1])
+    background = np.where(np.isfinite(background), background, peak)
+    with np.errstate(invalid="ignore"):
+        excess = np.where(whole & np.isfinite(peak), peak - background, 0.0)
+    return np.where(np.isfinite(peak), peak, np.nan), excess, whole
+
+
+def needle_extent(
+    volume: CTVolume,
+    point: FloatArray,
+    axis: FloatArray,
+    known_t_mm: tuple[float, float],
+    *,
+    floor_hu: float = 0.0,
+) -> Extent:
+    """The needle's extent along ``point + t * axis`` (``axis`` a unit vector), followed out
+    from ``known_t_mm`` (the part already known to be the needle) in both directions (see the
+    module docstring).  ``floor_hu``: the least excess that counts as the needle's (the noise
+    floor of the search)."""
+    point = np.asarray(point, dtype=np.float64)
+    axis = np.asarray(axis, dtype=np.float64) / float(np.linalg.norm(axis))
+    step = SECTION_STEP_MM
+    t_min, t_max = _line_in_volume(volume, point, axis, step)
+    t = np.arange(math.floor(t_min / step) * step, t_max + 1e-9, step)
+    peak, excess, whole = section_excess(volume, point, axis, t)
+    k_lo, k_hi = sorted(known_t_mm)
+    known = (t >= k_lo) & (t <= k_hi) & whole
+    if not known.any():
+        known = whole & (np.abs(t - 0.5 * (k_lo + k_hi)) <= 2.0)
+    plateau = _median(excess[known]) if known.any() else 0.0
+    level = max(PRESENT_FRACTION * plateau, floor_hu)
+    present = whole & (excess >= level)
+    bridge = round(BRIDGE_MM / step)
+    resume = max(1, round(RESUME_MM / step))
+    idx_known = np.flatnonzero(known)
+    if idx_known.size == 0 or plateau <= 0:
+        return Extent(k_lo, k_hi, False, False, plateau, 0.0, t, excess, present)
+
+    # runs of sections holding the needle: (first, last) indices
+    edges = np.diff(np.concatenate([[0], present.astype(np.int8), [0]]))
+    runs = list(
+        zip(
+            np.flatnonzero(edges == 1).tolist(),
+            (np.flatnonzero(edges == -1) - 1).tolist(),
+            strict=True,
+        )
+    )
+    first_whole, last_whole = int(np.flatnonzero(whole)[0]), int(np.flatnonzero(whole)[-1])
+
+    def follow(start: int, direction: int) -> tuple[int, bool]:
+        """The last section holding the needle from ``start`` outwards, and whether the needle
+        still holds where the line leaves the volume."""
+        last = start
+        ordered = runs if direction > 0 else [(b, a) for a, b in reversed(runs)]
+        for near, far in ordered:
+            if direction * (far - last) <= 0:
+                continue  # behind or inside what is already the needle
+            if direction * (near - last) <= 1:
+                last = far  # continues it
+                continue
+            gap = abs(near - last) - 1
+            reaches_edge = far in (first_whole, last_whole)
+            lo_run, hi_run = min(near, far), max(near, far)
+            strong = _median(excess[lo_run : hi_run + 1]) >= RESUME_FRACTION * plateau
+            if gap > bridge or not strong or (hi_run - lo_run + 1 < resume and not reaches_edge):
+                break
+            last = far
+        return last, abs(last - (last_whole if direction > 0 else first_whole)) <= 1
+
+    lo_idx, lo_edge = follow(int(idx_known[0]), -1)
+    hi_idx, hi_edge = follow(int(idx_known[-1]), +1)
+    span = slice(lo_idx, hi_idx + 1)
+    return Extent(
+        float(t[lo_idx]),
+        float(t[hi_idx]),
+        bool(lo_edge),
+        bool(hi_edge),
+        float(_median(excess[span][present[span]])) if present[span].any() else plateau,
+        float(_median(peak[span][present[span]])) if present[span].any() else 0.0,
+        t,
+        excess,
+        present,
+    )
+
+
+def signal_end_mm(
+    volume: CTVolume, point: FloatArray, axis: FloatArray, t_end_mm: float, side: int
+) -> float | None:
+    """Where the needle's own signal on its axis falls to half near the end at ``t_end_mm``
+    (``side`` +1: the end at larger ``t``, -1: at smaller), in mm along ``point + t * axis``:
+    the excess of :func:`section_excess`, sampled every ``END_STEP_MM`` from ``END_INSIDE_MM``
+    inside the end to ``END_BEYOND_MM`` beyond it, crosses half of its median over the
+    needle's last millimetres (2-7 mm inside); None where it does not."""
+    point = np.asarray(point, dtype=np.float64)
+    axis = np.asarray(axis, dtype=np.float64)
+    offsets = np.arange(-END_INSIDE_MM, END_BEYOND_MM + 1e-9, END_STEP_MM)
+    t = t_end_mm + side * offsets
+    _, excess, whole = section_excess(volume, point, axis, t)
+    inside = (offsets >= -7.0) & (offsets <= -2.0) & whole
+    if inside.sum() < 5:
+        return None
+    half = 0.5 * _median(excess[inside])
+    if half <= 0:
+        return None
+    start = int(np.flatnonzero(inside)[-1])
+    for a in range(start, len(t) - 1):
+        if not whole[a + 1]:
+            return None
+        if excess[a] >= half > excess[a + 1]:
+            f = (excess[a] - half) / (excess[a] - excess[a + 1])
+            return float(t[a] + f * (t[a + 1] - t[a]))
+    return None
