@@ -711,3 +711,153 @@ def sweep_direction(
         grid_phase_resultant=resultant,
         warnings=tuple(warnings),
     )
+
+
+#: The sweep checks itself (:func:`sweep_consistency`).  One needle, translated without turning:
+#: its visible length is the same in every scan and its tips and roots lie on lines in y_W.  A
+#: scan departing from the others by more than CONSISTENCY_SIGMAS of their scatter, and at least
+#: CONSISTENCY_MIN_MM, is warned of; one whose direction is more than CONTRADICT_ANGLE_DEG off
+#: the others', whose length is off by more than CONTRADICT_LENGTH_MM (or that share of it), or
+#: whose needle lies more than CONTRADICT_PLACE_MM off the others' line, measured something
+#: else than the sweep's needle and is left out of the fit.
+CONSISTENCY_SIGMAS = 4.0
+CONSISTENCY_MIN_MM = 1.0
+CONTRADICT_ANGLE_DEG = 5.0
+CONTRADICT_LENGTH_MM = 10.0
+CONTRADICT_LENGTH_SHARE = 0.2
+CONTRADICT_PLACE_MM = 10.0
+
+
+@dataclass(frozen=True)
+class SweepConsistency:
+    """How the scans of a sweep agree with each other (beyond the paper)."""
+
+    #: the sweep's needle length: the median over the scans with both ends in view (mm), the
+    #: scatter of those lengths (1.4826 MAD, mm) and how many scans gave one
+    length_mm: float | None
+    length_spread_mm: float | None
+    n_whole: int
+    #: per scan given: why it contradicts the sweep (left out of the fit), else None
+    contradictions: tuple[str | None, ...]
+    #: per scan given: where it departs from the sweep by more than its scatter
+    warnings: tuple[tuple[str, ...], ...]
+
+
+def _robust_spread(values: FloatArray) -> float:
+    return float(1.4826 * np.median(np.abs(values - np.median(values))))
+
+
+def _line_fit(y: FloatArray, points: FloatArray) -> FloatArray:
+    design = np.stack([np.ones(len(y)), y], axis=1)
+    coef, *_ = np.linalg.lstsq(design, points, rcond=None)
+    return np.asarray(coef, dtype=np.float64)
+
+
+def _line_residuals(y: FloatArray, points: FloatArray) -> FloatArray:
+    """Each point's distance (mm) from the straight line in ``y`` (each coordinate linear in
+    ``y``) through the others that lie on it: the points furthest off are trimmed one at a time
+    while they lie beyond CONSISTENCY_SIGMAS of the rest's scatter (at least 3 points stay);
+    a trimmed point is measured against the kept points' line, a kept one against the line
+    through the other kept points (leave one out)."""
+    n = len(y)
+    kept = np.ones(n, dtype=bool)
+
+    def distances(coef: FloatArray) -> FloatArray:
+        fitted = np.stack([np.ones(n), y], axis=1) @ coef
+        return np.asarray(np.linalg.norm(points - fitted, axis=1), dtype=np.float64)
+
+    while kept.sum() > 3:
+        r = distances(_line_fit(y[kept], points[kept]))
+        idx = np.flatnonzero(kept)
+        worst = int(idx[np.argmax(r[idx])])
+        rest = r[kept & (np.arange(n) != worst)]
+        if r[worst] <= max(CONSISTENCY_MIN_MM, CONSISTENCY_SIGMAS * _robust_spread(rest)):
+            break
+        kept[worst] = False
+    out = distances(_line_fit(y[kept], points[kept]))
+    for i in np.flatnonzero(kept):
+        others = kept & (np.arange(n) != i)
+        out[i] = distances(_line_fit(y[others], points[others]))[i]
+    return out
+
+
+def sweep_consistency(
+    y_w_mm: Sequence[float],
+    directions: Sequence[ArrayLike],
+    lengths_mm: Sequence[float],
+    tips_mm: Sequence[ArrayLike],
+    roots_mm: Sequence[ArrayLike],
+    tip_in_view: Sequence[bool],
+    root_in_view: Sequence[bool],
+) -> SweepConsistency:
+    """Check a sweep's measured needles against each other (see the constants above): the
+    direction against the median of the others', the length (of scans with both ends in view)
+    against the sweep's median, each end (in view) against the line in ``y_w_mm`` through the
+    others' ends.  Needs at least four scans; fewer are not checked."""
+    n = len(y_w_mm)
+    reasons: list[list[str]] = [[] for _ in range(n)]
+    notes: list[list[str]] = [[] for _ in range(n)]
+    empty = SweepConsistency(None, None, 0, (None,) * n, ((),) * n)
+    if n < 4:
+        return empty
+    y = np.asarray(y_w_mm, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64).reshape(n, 3)
+    for i in range(n):
+        others = np.delete(d, i, axis=0)
+        ref = np.median(others, axis=0)  # the needles are oriented root -> tip alike
+        if float(np.linalg.norm(ref)) < 1e-9 or float(np.linalg.norm(d[i])) < 1e-9:
+            continue
+        off = angle_error_deg(d[i], ref)
+        if off > CONTRADICT_ANGLE_DEG:
+            reasons[i].append(
+                f"its needle points {off:.1f}° away from the sweep's other needles (the robot "
+                "translates one needle without turning it): it measured something else"
+            )
+    lengths = np.asarray(lengths_mm, dtype=np.float64)
+    whole = np.asarray(tip_in_view, dtype=bool) & np.asarray(root_in_view, dtype=bool)
+    length = spread = None
+    if whole.sum() >= 3:
+        length = float(np.median(lengths[whole]))
+        spread = _robust_spread(lengths[whole])
+        for i in np.flatnonzero(whole).tolist():
+            others = lengths[whole & (np.arange(n) != i)]
+            ref_len = float(np.median(others))
+            dev = float(lengths[i] - ref_len)
+            limit = max(CONSISTENCY_MIN_MM, CONSISTENCY_SIGMAS * _robust_spread(others))
+            if abs(dev) > max(CONTRADICT_LENGTH_MM, CONTRADICT_LENGTH_SHARE * ref_len):
+                reasons[i].append(
+                    f"its needle is {lengths[i]:.1f} mm long where the sweep's other needles are "
+                    f"{ref_len:.1f} mm (median): it measured something else or a piece"
+                )
+            elif abs(dev) > limit:
+                notes[i].append(
+                    f"the needle is {lengths[i]:.1f} mm long, {abs(dev):.1f} mm "
+                    f"{'shorter' if dev < 0 else 'longer'} than the sweep's other needles "
+                    f"({ref_len:.1f} mm, median; they agree within {limit:.1f} mm): one of its "
+                    "ends is not where the others' are"
+                )
+    for name, points, in_view in (("tip", tips_mm, tip_in_view), ("root", roots_mm, root_in_view)):
+        seen = np.flatnonzero(np.asarray(in_view, dtype=bool))
+        if seen.size < 4:
+            continue
+        p = np.asarray(points, dtype=np.float64).reshape(n, 3)[seen]
+        res = _line_residuals(y[seen], p)
+        for k, i in enumerate(seen.tolist()):
+            limit = max(CONSISTENCY_MIN_MM, CONSISTENCY_SIGMAS * _robust_spread(np.delete(res, k)))
+            if res[k] > CONTRADICT_PLACE_MM:
+                reasons[i].append(
+                    f"its needle's {name} lies {res[k]:.1f} mm off the line through the other "
+                    f"scans' {name}s: it measured something else"
+                )
+            elif res[k] > limit:
+                notes[i].append(
+                    f"the needle's {name} lies {res[k]:.1f} mm off the line through the other "
+                    f"scans' {name}s (they lie within {limit:.1f} mm of theirs)"
+                )
+    return SweepConsistency(
+        length,
+        spread,
+        int(whole.sum()),
+        tuple("; ".join(r) if r else None for r in reasons),
+        tuple(tuple(x) for x in notes),
+    )

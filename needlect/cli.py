@@ -240,6 +240,8 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     for s in result.scans:
         if s.error is not None:
             print(f"needlect calibrate: error: {s.error}", file=sys.stderr)
+        if s.rejected is not None:
+            print(f"needlect calibrate: error: {s.rejected}", file=sys.stderr)
     if result.fit_error is not None:
         print(f"needlect calibrate: error: θ_r not determined: {result.fit_error}", file=sys.stderr)
     return EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK

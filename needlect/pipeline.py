@@ -23,10 +23,12 @@ from needlect import __version__
 from needlect.calibrate import (
     MotionCheck,
     SweepDirection,
+    SweepConsistency,
     SweepFit,
     angle_error_deg,
     fit_sweep,
     motion_check,
+    sweep_consistency,
     sweep_direction,
 )
 from needlect.detect import NeedleMeasurement, SliceSignal, measure_needle
@@ -78,10 +80,21 @@ class ScanResult:
     #: content digest (report.digest_file) of every file the scan's series was read from, taken
     #: where it was read
     input_digests: tuple[tuple[str, str], ...] = ()
+    #: why the scan's measurement contradicts the rest of its study (a needle pointing
+    #: elsewhere, of another length, in another place: something else was measured), so that it
+    #: is left out of the fit; None when it agrees (needlect.calibrate.sweep_consistency)
+    rejected: str | None = None
+    #: where the scan departs from the rest of its study by more than their scatter
+    consistency_warnings: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
         return self.measurement is not None
+
+    @property
+    def usable(self) -> bool:
+        """Measured, and not contradicting the rest of its study."""
+        return self.measurement is not None and self.rejected is None
 
     def z_for(self, method: Method) -> float | None:
         if self.measurement is None:
@@ -105,11 +118,14 @@ class CalibrationResult:
     motion: MotionCheck | None = None
     #: the needle's direction over the sweep's used scans (beyond the paper; None without a fit)
     direction: SweepDirection | None = None
+    #: how the scans' needles agree with each other (beyond the paper)
+    consistency: SweepConsistency | None = None
 
     @property
     def failed(self) -> bool:
-        """True when any scan could not be measured or the sweep could not be fitted."""
-        return self.fit is None or any(not s.ok for s in self.scans)
+        """True when any scan could not be measured or contradicts the sweep, or the sweep could
+        not be fitted."""
+        return self.fit is None or any(not s.usable for s in self.scans)
 
     @property
     def angle_tolerance_deg(self) -> float:
@@ -151,6 +167,7 @@ class CalibrationResult:
                 "residual_mm": s.residual_mm,
                 "outlier": s.outlier,
                 "used_in_fit": s.used_in_fit,
+                "rejected": s.rejected,
                 "warnings": scan_warnings(s),
                 "error": s.error,
             }
@@ -174,6 +191,7 @@ class CalibrationResult:
             },
             "motion_check": None if self.motion is None else asdict(self.motion),
             "sweep_direction": None if self.direction is None else asdict(self.direction),
+            "sweep_consistency": consistency_record(self.consistency),
             "n_scans": len(self.scans),
             "n_used": fit.n_used if fit else 0,
             "outliers": [self.scans[i].scan.index for i in fit.outliers] if fit else [],
@@ -226,9 +244,43 @@ def frames_of_reference_warnings(scans: Sequence[ScanResult], moves: str) -> tup
 
 
 def scan_warnings(s: ScanResult) -> list[str]:
-    """The load and measurement warnings of one scan."""
+    """The load and measurement warnings of one scan, and where it departs from its study."""
     m = s.measurement
-    return [*s.load_warnings, *(m.warnings if m else ())]
+    return [*s.load_warnings, *(m.warnings if m else ()), *s.consistency_warnings]
+
+
+def consistency_record(c: SweepConsistency | None) -> dict[str, Any] | None:
+    """The JSON of a study's consistency check (the per-scan findings are in the scans)."""
+    if c is None:
+        return None
+    return {"length_mm": c.length_mm, "length_spread_mm": c.length_spread_mm, "n_whole": c.n_whole}
+
+
+def check_consistency(scans: list[ScanResult]) -> tuple[list[ScanResult], SweepConsistency]:
+    """The measured scans checked against each other (:func:`needlect.calibrate.sweep_consistency`,
+    with the commanded y_W where there is one, else the scan order): contradicting ones are
+    marked ``rejected``, departing ones get their warnings."""
+    measured = [i for i, s in enumerate(scans) if s.measurement is not None]
+    ms = [scans[i].measurement for i in measured]
+    y = [float(k) if (yw := scans[i].scan.y_w_mm) is None else yw for k, i in enumerate(measured)]
+    c = sweep_consistency(
+        y,
+        [m.direction for m in ms if m is not None],
+        [m.length_mm for m in ms if m is not None],
+        [m.tip_mm for m in ms if m is not None],
+        [m.root_mm for m in ms if m is not None],
+        [not m.tip_at_edge for m in ms if m is not None],
+        [not m.root_at_edge for m in ms if m is not None],
+    )
+    out = list(scans)
+    for k, i in enumerate(measured):
+        reason = c.contradictions[k]
+        out[i] = replace(
+            out[i],
+            rejected=None if reason is None else f"{out[i].scan.where}: {reason}; left out",
+            consistency_warnings=c.warnings[k],
+        )
+    return out, c
 
 
 def scan_record(s: ScanResult, angle_tolerance_deg: float) -> dict[str, Any]:
@@ -499,7 +551,7 @@ def fit_results(
     scans: list[ScanResult], method: Method, exclude_outliers: bool
 ) -> tuple[list[ScanResult], SweepFit | None, str | None]:
     """Fit the sweep over the measured scans; returns updated scans, the fit or its error."""
-    ok_index = [i for i, s in enumerate(scans) if s.ok]
+    ok_index = [i for i, s in enumerate(scans) if s.usable]
     y = np.array([scans[i].scan.y_w_mm for i in ok_index], dtype=np.float64)
     z = np.array([scans[i].z_for(method) for i in ok_index], dtype=np.float64)
     # the sub-slice z carries a small slice-phase sampling bias the sweep can model (see
@@ -555,10 +607,13 @@ def calibrate_study(
         last_step="fit",
         workers=workers,
     )
+    results, consistency = check_consistency(results)
     scans, fit, fit_error = fit_results(results, method, exclude_outliers)
     motion = direction = None
-    if fit is not None:  # over the measured scans, as the fit's ``used``
-        measured = [(s.scan.y_w_mm, s.measurement) for s in scans if s.measurement is not None]
+    if fit is not None:  # over the scans the fit took, as the fit's ``used``
+        measured = [
+            (s.scan.y_w_mm, s.measurement) for s in scans if s.usable and s.measurement is not None
+        ]
         motion = motion_check(
             [math.nan if y is None else y for y, _ in measured],
             [float(m.centre_mm[0]) for _, m in measured],
@@ -568,7 +623,7 @@ def calibrate_study(
         direction = sweep_direction(
             [m.direction for _, m in measured],
             fit.used,
-            ideal_directions=[s.ideal_direction for s in scans if s.measurement is not None],
+            ideal_directions=[s.ideal_direction for s in scans if s.usable],
             grid_phases_px=[m.grid_phase_px for _, m in measured],
             grid_angles_deg=[m.grid_angle_deg for _, m in measured],
             clipped=[m.saturated_voxels > 0 for _, m in measured],
@@ -582,6 +637,7 @@ def calibrate_study(
         exclude_outliers=exclude_outliers,
         motion=motion,
         direction=direction,
+        consistency=consistency,
     )
 
 

@@ -92,6 +92,9 @@ def format_calibration(result: CalibrationResult) -> str:
         if s.error:
             flags.append("NO MEASUREMENT")
             errors.append(f"  scan {s.scan.index + 1}: {s.error}")
+        if s.rejected:
+            flags.append("LEFT OUT")
+            errors.append(f"  scan {s.scan.index + 1}: {s.rejected}")
         rows.append(
             [
                 str(s.scan.index + 1),

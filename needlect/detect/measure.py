@@ -203,11 +203,14 @@ def measure_needle(
     # sums the needle's section over a planar background, which a bone surface or an edge that
     # touches the needle near its end bends, and the profile then falls short of the end
     t_ends = [fit.t_lo, fit.t_hi]
+    followed = (extent.t_lo_mm, extent.t_hi_mm)
     moved: list[tuple[int, float]] = []
     for i, (side, at_edge) in enumerate(((-1, extent.lo_at_edge), (1, extent.hi_at_edge))):
         if at_edge:
             continue
-        on_signal = signal_end_mm(volume, fit.point, fit.direction, t_ends[i], side)
+        # near the followed end where that reaches further than the fitted one, else near this
+        start = followed[i] if side * (followed[i] - t_ends[i]) > END_AGREE_MM else t_ends[i]
+        on_signal = signal_end_mm(volume, fit.point, fit.direction, start, side)
         if on_signal is not None and side * (on_signal - t_ends[i]) > END_AGREE_MM:
             moved.append((side, side * (on_signal - t_ends[i])))
             t_ends[i] = on_signal

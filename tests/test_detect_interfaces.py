@@ -1,0 +1,163 @@
+"""The needle measured whole where it crosses an interface, its edges named, metal told from a
+ghost, and a sweep that checks itself: against the synthetic phantom's ground truth and
+hand-made sweeps."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import small_sweep_with
+from hardening_helpers import run_cli
+
+from needlect.calibrate import sweep_consistency
+from needlect.detect import measure_needle
+from needlect.errors import EXIT_MEASUREMENT_FAILED, NeedleNotFoundError
+from needlect.synth.phantom import Clutter, Ellipse2D, Needle, ScanGeometry
+from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.study import PlannedScan
+
+DOWN = np.array([0.0, 1.0, 0.0])
+# an elliptical body under a 6 mm dense (800 HU) shell whose surface is steeply inclined where
+# the vertical needle enters it from the air: the needle runs 10-20 mm inside the shell before
+# it reaches the soft tissue
+SHELL_BODY = Clutter(
+    shapes=(
+        Ellipse2D((0.0, 0.0), (90.0, 60.0), 800.0, name="shell"),
+        Ellipse2D((0.0, 0.0), (84.0, 54.0), 40.0, name="tissue"),
+    )
+)
+
+
+def _geometry(seed: int, rows: int = 256) -> ScanGeometry:
+    return ScanGeometry(
+        rows=rows,
+        cols=256,
+        pixel_mm=(0.8, 0.8),
+        slice_thickness_mm=1.0,
+        slice_spacing_mm=1.0,
+        n_slices=14,
+        z_start_mm=-7.0 + 0.37 * seed,
+    )
+
+
+@pytest.mark.parametrize(("seed", "x_mm"), [(0, 76.0), (1, 80.0), (2, -81.0), (3, 82.0)])
+def test_needle_entering_from_the_air_through_an_inclined_shell_is_whole(
+    seed: int, x_mm: float
+) -> None:
+    # root 100 mm up in the air, tip in the soft tissue under the shell: the thresholded part and
+    # the longitudinal profile used to stop where the needle passes from the shell into the
+    # tissue, 25-37 mm short of the tip, without a word
+    needle = Needle.from_gauge((x_mm, 5.0, 0.3 * seed), (x_mm, -100.0, 0.3 * seed), 18)
+    vol = render_volume(
+        _geometry(seed), needle, SHELL_BODY, RenderOptions(noise_hu=15.0, seed=seed)
+    )
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert abs(m.length_mm - needle.length_mm) < 1.0
+    assert np.linalg.norm(m.root_mm - needle.root) < 0.5
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.8
+    assert not m.root_at_edge and not m.tip_at_edge
+
+
+def test_the_end_at_the_edge_of_the_field_of_view_is_named() -> None:
+    # the root lies 40 mm above the top of the image: the needle leaves the field of view there
+    needle = Needle.from_gauge((76.0, 5.0, 0.0), (76.0, -140.0, 0.0), 18)
+    geo = replace(_geometry(0), rows=240)  # rows from y = -102.4 mm to +89.6 mm
+    vol = render_volume(geo, needle, SHELL_BODY, RenderOptions(noise_hu=15.0, seed=5))
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert m.root_at_edge and not m.tip_at_edge
+    assert any("edge of the field of view at its root" in w for w in m.warnings)
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.8
+    assert m.root_mm[1] == pytest.approx(
+        vol.voxel_to_patient(np.array([0.0, 0.0, 0.0]))[1], abs=1.5
+    )
+
+
+def test_a_faint_ghost_of_a_needle_is_not_metal() -> None:
+    # the needle erased but for a faint rim: a needle-shaped object ~150 HU above its
+    # surroundings, where a metal needle at 1 mm slices stands thousands above them
+    ghost = replace(Needle.from_gauge((76.0, 5.0, 0.0), (76.0, -100.0, 0.0), 18), hu=260.0)
+    vol = render_volume(_geometry(0), ghost, SHELL_BODY, RenderOptions(noise_hu=10.0, seed=6))
+    with pytest.raises(NeedleNotFoundError, match="no metal needle"):
+        measure_needle(vol, ideal_direction=DOWN)
+
+
+def _sweep(n: int = 11) -> dict[str, list]:  # type: ignore[type-arg]
+    """A hand-made sweep: one 120 mm vertical needle translated along y_W (x, z move with it)."""
+    y = [20.0 * k for k in range(n)]
+    root = [np.array([50.0 - 0.98 * yw, -80.0, 10.0 + 0.17 * yw]) for yw in y]
+    return {
+        "y_w_mm": y,
+        "directions": [DOWN.copy() for _ in y],
+        "lengths_mm": [120.0 for _ in y],
+        "tips_mm": [r + 120.0 * DOWN for r in root],
+        "roots_mm": root,
+        "tip_in_view": [True for _ in y],
+        "root_in_view": [True for _ in y],
+    }
+
+
+def test_a_consistent_sweep_has_nothing_to_say() -> None:
+    rng = np.random.default_rng(3)
+    s = _sweep()
+    s["lengths_mm"] = [v + rng.normal(0, 0.1) for v in s["lengths_mm"]]
+    s["tips_mm"] = [p + rng.normal(0, 0.1, 3) for p in s["tips_mm"]]
+    c = sweep_consistency(**s)
+    assert c.contradictions == (None,) * 11 and c.warnings == ((),) * 11
+    assert c.length_mm == pytest.approx(120.0, abs=0.1) and c.n_whole == 11
+
+
+def test_the_sweep_names_a_short_needle_an_end_off_its_line_and_a_contradiction() -> None:
+    s = _sweep()
+    # scan 3: a piece, 4 mm short at its tip; scan 6: its root 2.5 mm off the roots' line
+    s["lengths_mm"][2] = 116.0
+    s["tips_mm"][2] = s["tips_mm"][2] - 4.0 * DOWN
+    s["roots_mm"][5] = s["roots_mm"][5] + np.array([0.0, 0.0, 2.5])
+    # scan 9: something 30 mm long along the slice normal, 90° off the needle
+    s["directions"][8] = np.array([0.0, 0.0, 1.0])
+    s["lengths_mm"][8] = 30.0
+    c = sweep_consistency(**s)
+    assert c.contradictions[8] is not None and "90.0° away" in c.contradictions[8]
+    assert [i for i, r in enumerate(c.contradictions) if r] == [8]
+    assert any("116.0 mm long, 4.0 mm shorter" in w for w in c.warnings[2])
+    assert any("tip lies 4.0 mm off" in w for w in c.warnings[2])
+    assert any("root lies 2.5 mm off" in w for w in c.warnings[5])
+    assert not any(c.warnings[i] for i in (0, 1, 3, 4, 6, 7, 9, 10))
+
+
+def test_a_piece_at_the_edge_is_not_held_against_the_sweep() -> None:
+    s = _sweep()
+    s["lengths_mm"][4] = 90.0  # the root leaves the field of view: the length is not the needle's
+    s["roots_mm"][4] = s["roots_mm"][4] + 30.0 * DOWN
+    s["root_in_view"][4] = False
+    c = sweep_consistency(**s)
+    assert c.contradictions == (None,) * 11 and c.warnings == ((),) * 11
+    assert c.n_whole == 10
+
+
+def _turned(s: PlannedScan) -> PlannedScan:
+    """The needle turned by 30° in the image plane about its middle: not the sweep's."""
+    n = s.needles[0]
+    mid = 0.5 * (np.asarray(n.tip_mm) + np.asarray(n.root_mm))
+    half = 0.5 * float(np.linalg.norm(np.subtract(n.tip_mm, n.root_mm)))
+    d = np.array([np.sin(np.radians(30.0)), np.cos(np.radians(30.0)), 0.0])
+    return replace(
+        s, needles=(replace(n, tip_mm=tuple(mid + half * d), root_mm=tuple(mid - half * d)),)
+    )
+
+
+def test_a_scan_that_contradicts_the_sweep_is_left_out_and_the_run_is_not_ok(
+    tmp_path: Path,
+) -> None:
+    root = small_sweep_with(tmp_path / "study", {2: _turned}).root
+    run = run_cli("calibrate", root, "--out", tmp_path / "out", "--json", "-")
+    assert run.returncode == EXIT_MEASUREMENT_FAILED and "Traceback" not in run.stderr
+    assert "[[scan]] #3" in run.stderr and "away from the sweep's other needles" in run.stderr
+    doc = json.loads(run.stdout)
+    assert doc["ok"] is False and doc["n_used"] == 4
+    assert doc["scans"][2]["rejected"] and not doc["scans"][2]["used_in_fit"]
+    assert doc["theta_r_deg"] == pytest.approx(-10.08, abs=0.1)
+    assert doc["sweep_consistency"]["n_whole"] == 5
