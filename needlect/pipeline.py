@@ -22,8 +22,8 @@ import numpy as np
 from needlect import __version__
 from needlect.calibrate import (
     MotionCheck,
-    SweepDirection,
     SweepConsistency,
+    SweepDirection,
     SweepFit,
     angle_error_deg,
     fit_sweep,
