@@ -838,8 +838,8 @@ def sweep_consistency(
                 )
     for name, points, in_view in (("tip", tips_mm, tip_in_view), ("root", roots_mm, root_in_view)):
         seen = np.flatnonzero(np.asarray(in_view, dtype=bool))
-        if seen.size < 4:
-            continue
+        if seen.size < 4 or np.unique(np.round(y[seen], 3)).size < 3:
+            continue  # too few ends, or too few places along y_W to draw a line through
         p = np.asarray(points, dtype=np.float64).reshape(n, 3)[seen]
         res = _line_residuals(y[seen], p)
         for k, i in enumerate(seen.tolist()):
