@@ -504,22 +504,63 @@ def _worker_init() -> None:
     reuse_freed_memory()
 
 
+def _worker_context() -> Any:
+    """The multiprocessing context the batch's workers start from, or None to run the studies
+    in this process.
+
+    The workers fork from a fork server, a clean process that has imported the pipeline once
+    (not from this process and its threads, e.g. a progress bar's).  multiprocessing starts
+    that server, and its resource tracker, as ``python -c ...``, and Python puts the working
+    folder first on the import path of a ``-c`` command: a ``needlect/`` (or ``multiprocessing/``)
+    folder there, e.g. a study's own ``needlect/`` output folder, would be imported instead of
+    the installed code.  So they are started here, at once, with ``PYTHONSAFEPATH=1`` (Python's
+    ``-P``: nothing is put before the installed paths); the workers then take this process's
+    import path.  Where the environment is ignored (``python -E`` without ``-P``) the workers
+    are forked from this process when that is safe (:func:`needlect.workers.can_fork`), else
+    the studies run here.
+    """
+    import multiprocessing as mp
+    import sys
+
+    from needlect.workers import can_fork
+
+    if "forkserver" not in mp.get_all_start_methods():  # pragma: no cover  (Windows)
+        return mp.get_context("spawn") if sys.flags.safe_path else None
+    if sys.flags.ignore_environment and not sys.flags.safe_path:
+        return mp.get_context("fork") if can_fork() else None
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
+    _start_forkserver_safely()
+    return ctx
+
+
+def _start_forkserver_safely() -> None:
+    """Start multiprocessing's fork server (and resource tracker) now, with the working folder
+    off their import path (``PYTHONSAFEPATH=1`` in the environment they start with); a server
+    already running is kept.  See :func:`_worker_context`."""
+    from multiprocessing import forkserver
+
+    before = os.environ.get("PYTHONSAFEPATH")
+    os.environ["PYTHONSAFEPATH"] = "1"
+    try:
+        forkserver.ensure_running()
+    finally:
+        if before is None:
+            del os.environ["PYTHONSAFEPATH"]
+        else:
+            os.environ["PYTHONSAFEPATH"] = before
+
+
 def _iter_local(jobs: Sequence[StudyJob], n_jobs: int) -> Iterator[tuple[int, StudyOutcome]]:
     if n_jobs <= 1 or len(jobs) <= 1:
         for i, job in enumerate(jobs):
             yield i, run_study(job)
         return
-    import multiprocessing as mp
-
-    methods = mp.get_all_start_methods()
-    # forkserver: workers fork from a clean server that has imported the pipeline once (not
-    # from this process and its threads, e.g. a progress bar's); spawn where there is none
-    ctx: Any
-    if "forkserver" in methods:
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
-    else:  # pragma: no cover  (Windows)
-        ctx = mp.get_context("spawn")
+    ctx = _worker_context()
+    if ctx is None:  # no start method here keeps the working folder off the import path
+        for i, job in enumerate(jobs):
+            yield i, run_study(job)
+        return
     with ProcessPoolExecutor(
         max_workers=min(n_jobs, len(jobs)), mp_context=ctx, initializer=_worker_init
     ) as pool:

@@ -916,6 +916,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 _NEEDS_ORDERLY_EXIT = ("rerun", "distributed", "dask", "coverage")
 
 
+def _multiprocessing_exit() -> None:
+    """What multiprocessing does at an orderly exit, before the quick one: its finalizers
+    remove the temporary folder (``/tmp/pymp-*``) that the batch's fork server listens in,
+    which ``os._exit`` would leave behind."""
+    util = sys.modules.get("multiprocessing.util")
+    exit_function = getattr(util, "_exit_function", None)
+    if callable(exit_function):
+        exit_function()
+
+
 def run() -> None:
     """The ``needlect`` command (and ``python -m needlect``): :func:`main`, then the exit.
 
@@ -945,10 +955,11 @@ def run() -> None:
         and not watched
         and not any(m in sys.modules for m in _NEEDS_ORDERLY_EXIT)
     ):
+        _multiprocessing_exit()
         try:
             sys.stdout.flush()
             sys.stderr.flush()
-        except (OSError, ValueError):
+        except (OSError, ValueError, AttributeError):  # AttributeError: stdout closed (None)
             raise SystemExit(code) from None
         os._exit(code)
     raise SystemExit(code)
