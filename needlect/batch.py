@@ -390,6 +390,10 @@ def run_study(job: StudyJob) -> StudyOutcome:
     kind = _kind_of(study_dir)
     written: list[str] = []
     try:
+        _check_study_outputs(job, kind)
+    except InvalidInputError as exc:  # nothing is measured, nothing written (no state either)
+        return StudyOutcome(job.key, kind, "invalid", EXIT_INVALID_INPUT, error=str(exc))
+    try:
         if kind in (None, "offset-sweep"):
             doc, code, written = _run_calibration(job, out_dir)
         else:
@@ -708,6 +712,40 @@ def _arrow_table(outcomes: Sequence[StudyOutcome]) -> Any:
     return pa.Table.from_pylist(rows, schema=schema)
 
 
+#: The batch summary's files in the output folder.
+SUMMARY_NAMES = ("summary.csv", "summary.parquet")
+
+
+def check_outputs(out_dir: str | Path, jobs: Sequence[StudyJob]) -> None:
+    """Refuse, before any study runs, a batch whose summary cannot be written: the output
+    folder is not one (nor creatable), a summary's name is taken by something other than a
+    regular file (:mod:`needlect.outputs`), or a study's output folder would take it (a study
+    folder named ``summary.csv`` right under ROOT)."""
+    from needlect.outputs import check_output_file, check_output_folder
+
+    out = check_output_folder(out_dir, "--out")
+    for job in jobs:
+        top = Path(job.key).parts[0] if job.key else ""
+        if top in SUMMARY_NAMES:
+            raise InvalidInputError(
+                f"{job.study_dir}: its results would go to {out / top}, the batch summary's "
+                f"name; rename the folder or move it one level down"
+            )
+    for name in SUMMARY_NAMES:
+        check_output_file(out / name, "--out")
+
+
+def _check_study_outputs(job: StudyJob, kind: str | None) -> None:
+    """The study's own outputs may be written (before it is measured)."""
+    from needlect.outputs import check_output_file, check_output_folder
+
+    out = check_output_folder(job.out_dir, "--out")
+    base = "calibration" if kind in (None, "offset-sweep") else "verification"
+    names = [f"{base}.json", STATE_NAME] + ([f"{base}.rrd"] if job.rrd else [])
+    for name in names:
+        check_output_file(out / name, "--out")
+
+
 def write_summary(out_dir: str | Path, outcomes: Sequence[StudyOutcome]) -> tuple[Path, Path]:
     """Write ``summary.csv`` and ``summary.parquet`` into ``out_dir`` (atomically)."""
     import pyarrow.parquet as pq
@@ -715,8 +753,8 @@ def write_summary(out_dir: str | Path, outcomes: Sequence[StudyOutcome]) -> tupl
     from needlect.report import atomic_path, write_text_atomic
 
     out = Path(out_dir)
-    csv_path = write_text_atomic(out / "summary.csv", summary_csv(outcomes))
-    pq_path = out / "summary.parquet"
+    csv_path = write_text_atomic(out / SUMMARY_NAMES[0], summary_csv(outcomes))
+    pq_path = out / SUMMARY_NAMES[1]
     with atomic_path(pq_path) as tmp:
         pq.write_table(_arrow_table(outcomes), tmp)
     return csv_path, pq_path

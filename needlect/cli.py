@@ -191,11 +191,55 @@ def _rrd_path(args: argparse.Namespace, out_dir: Any, default_name: str) -> Any:
     return Path(args.rrd) if args.rrd else Path(out_dir) / default_name
 
 
+def _stdout_open() -> bool:
+    """Whether standard output can be written to (a shell's ``>&-`` closes it)."""
+    import io
+    import os
+
+    if sys.stdout is None or getattr(sys.stdout, "closed", False):
+        return False
+    try:
+        fd = sys.stdout.fileno()
+    except (io.UnsupportedOperation, AttributeError):  # not a file (captured): writable
+        return True
+    except (OSError, ValueError):
+        return False
+    try:
+        os.fstat(fd)
+    except OSError:
+        return False
+    return True
+
+
+def _check_outputs(args: argparse.Namespace, out_dir: Any, rrd_path: Any, result: str) -> None:
+    """Refuse, before anything is read or measured, outputs that would replace an input or
+    anything but a regular file (:mod:`needlect.outputs`), and ``--json -`` without stdout."""
+    from pathlib import Path
+
+    from needlect.errors import InvalidInputError
+    from needlect.outputs import check_distinct, check_output_file, check_output_folder
+
+    out_option = "--out" if args.out else "output folder"
+    check_output_folder(out_dir, out_option)
+    named = [(out_option, check_output_file(Path(out_dir) / result, out_option))]
+    if rrd_path is not None:
+        named.append(("--rrd", check_output_file(rrd_path, "--rrd")))
+    check_distinct(named)
+    if args.json == "-":
+        if not _stdout_open():
+            raise InvalidInputError("--json -: standard output is closed; give --json PATH")
+    elif args.json:
+        json_path = check_output_file(Path(args.json), "--json")
+        if rrd_path is not None:
+            check_distinct([("--rrd", Path(rrd_path)), ("--json", json_path)])
+
+
 def _emit(args: argparse.Namespace, text: str, summary: str, out_json: Any, rrd_path: Any) -> None:
     """Copy the JSON to ``--json PATH``, or print it alone on stdout for ``--json -`` (the
     summary then goes to stderr); otherwise print the summary."""
     from pathlib import Path
 
+    from needlect.errors import InvalidInputError
     from needlect.report import write_text_atomic
 
     if args.json and args.json != "-":
@@ -204,7 +248,13 @@ def _emit(args: argparse.Namespace, text: str, summary: str, out_json: Any, rrd_
     if rrd_path is not None:
         summary += f"\nwrote {rrd_path}"
     if args.json == "-":
-        sys.stdout.write(text)
+        try:
+            sys.stdout.write(text)
+            sys.stdout.flush()
+        except (OSError, ValueError, AttributeError) as exc:  # closed, or a reader gone
+            raise InvalidInputError(
+                f"--json -: cannot write to standard output ({exc}); the result is in {out_json}"
+            ) from None
         print(summary, file=sys.stderr)
     else:
         print(summary)
@@ -224,6 +274,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     study_dir = Path(args.study)
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     rrd_path = _rrd_path(args, out_dir, "calibration.rrd")
+    _check_outputs(args, out_dir, rrd_path, "calibration.json")
     result, text = run_calibration(
         study_dir,
         out_dir,
@@ -321,6 +372,7 @@ def _run_verify(args: argparse.Namespace) -> int:
     study_dir = Path(args.study)
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     rrd_path = _rrd_path(args, out_dir, "verification.rrd")
+    _check_outputs(args, out_dir, rrd_path, "verification.json")
     result, text = run_verification(
         study_dir,
         out_dir,
@@ -376,6 +428,13 @@ def _run_compensate(args: argparse.Namespace) -> int:
     values = [args.theta_r, *args.target_d, args.q6]
     if not all(math.isfinite(v) for v in values):
         raise InvalidInputError("--theta-r, --target-d and --q6 must be finite numbers")
+    if args.json and args.json != "-":
+        from pathlib import Path
+
+        from needlect.outputs import check_output_file
+
+        robot_files = [Path(args.robot)] if args.robot else []
+        check_output_file(Path(args.json), "--json", inputs=robot_files)
     robot = load_robot(args.robot)
     x, y, z, phi_a, phi_b = args.target_d
     target = NeedleTarget.from_degrees([x, y, z], phi_a, phi_b, "doctor")
@@ -485,6 +544,12 @@ def _run_inspect(args: argparse.Namespace) -> int:
     from needlect.dicom import format_index, index_folder
     from needlect.report import dumps, write_json_atomic
 
+    if args.json and args.json != "-":
+        from pathlib import Path
+
+        from needlect.outputs import check_output_file
+
+        check_output_file(Path(args.json), "--json")
     index = index_folder(args.folder)
     result = {**index.to_json(), "scans": _inspect_scans(args.folder, index)}
     if args.json == "-":
@@ -771,7 +836,7 @@ def _add_batch(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def _run_batch(args: argparse.Namespace) -> int:
-    from needlect.batch import format_outcomes, plan_jobs, run_batch, write_summary
+    from needlect.batch import check_outputs, format_outcomes, plan_jobs, run_batch, write_summary
     from needlect.errors import InvalidInputError
 
     if args.jobs is not None and args.jobs < 1:
@@ -787,6 +852,7 @@ def _run_batch(args: argparse.Namespace) -> int:
     )
     if not jobs:
         raise InvalidInputError(f"{args.root}: no study (folder with study.toml) found")
+    check_outputs(out_dir, jobs)
     bar: Any = None
     if sys.stderr.isatty():
         from tqdm import tqdm
@@ -864,8 +930,12 @@ def _add_snapshot(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 
 
 def _run_snapshot(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from needlect.outputs import check_output_file
     from needlect.snapshot import ViewErrorsError, format_snapshot, render_snapshot
 
+    check_output_file(Path(args.out_png), "OUT.png", inputs=[Path(args.rrd)])
     snap = render_snapshot(
         args.rrd,
         args.out_png,
