@@ -33,6 +33,7 @@ import functools
 import io
 import os
 import signal
+import stat
 import threading
 import time
 import traceback
@@ -163,9 +164,20 @@ def input_fingerprint(
         "needlect_version": __version__,
         "needlect_code_sha256": code_fingerprint(),
         "options": dict(sorted(options.items())),
-        "manifest_sha256": sha256_file(manifest) if manifest.is_file() else None,
+        "manifest_sha256": sha256_file(manifest) if _small_regular_file(manifest) else None,
         "files": dict(sorted(files.items())),
     }
+
+
+def _small_regular_file(path: Path) -> bool:
+    """A regular file (not a link out, a FIFO, ...) no larger than a manifest may be."""
+    from needlect.limits import MAX_MANIFEST_BYTES
+
+    try:
+        st = path.lstat()
+    except OSError:
+        return False
+    return stat.S_ISREG(st.st_mode) and st.st_size <= MAX_MANIFEST_BYTES
 
 
 # --------------------------------------------------------------------------- one study

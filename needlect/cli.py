@@ -219,6 +219,11 @@ def _check_outputs(args: argparse.Namespace, out_dir: Any, rrd_path: Any, result
     from needlect.errors import InvalidInputError
     from needlect.outputs import check_distinct, check_output_file, check_output_folder
 
+    study = Path(args.study)
+    if not study.exists():  # the study's problem first, as reading it would say
+        raise InvalidInputError(f"{study}: no such folder")
+    if not study.is_dir():
+        raise InvalidInputError(f"{study}: is not a folder")
     out_option = "--out" if args.out else "output folder"
     check_output_folder(out_dir, out_option)
     named = [(out_option, check_output_file(Path(out_dir) / result, out_option))]

@@ -51,18 +51,23 @@ from needlect.dicomraw import (
 )
 from needlect.errors import DicomError, InvalidInputError
 from needlect.frames import PATIENT_POSITIONS, patient_position_note, scanner_from_patient
+from needlect.limits import (  # the loader's limits, re-exported
+    MAX_ABS_POSITION_MM,
+    MAX_ABS_RESCALE_INTERCEPT,
+    MAX_ABS_RESCALE_SLOPE,
+    MAX_DICOM_HEADER_BYTES,
+    MAX_DICOM_TRAILING_BYTES,
+    MAX_PIXEL_BYTES_PER_FILE,
+    MAX_PIXEL_SPACING_MM,
+    MAX_SLICE_THICKNESS_MM,
+    MAX_VOLUME_VOXELS,
+    MIN_ABS_RESCALE_SLOPE,
+    MIN_PIXEL_SPACING_MM,
+)
 from needlect.volume import CTVolume, SeriesIdentity
 
 if TYPE_CHECKING:
     from concurrent.futures import Executor
-
-#: Largest pixel data (rows x columns x frames x bytes per sample) a single file may claim in its
-#: header; bigger files are skipped before any memory is allocated (a 512x512x16-bit slice is
-#: 0.5 MiB, an Enhanced CT of 2000 such frames 1 GiB).
-MAX_PIXEL_BYTES_PER_FILE: int = 1 << 30
-
-#: Largest series (slices x rows x columns) :func:`load_series` assembles (4 GiB as float32).
-MAX_VOLUME_VOXELS: int = 1 << 30
 
 CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
 ENHANCED_CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2.1"
@@ -509,6 +514,11 @@ def _make_slice(
     patient_position: str | None = None,
 ) -> SliceHeader:
     pos = _floats(ipp, "ImagePositionPatient", 3)
+    if max(abs(v) for v in pos) > MAX_ABS_POSITION_MM:
+        raise _Skip(
+            f"ImagePositionPatient {[float(f'{v:.6g}') for v in pos]} mm is beyond the limit "
+            f"of ±{MAX_ABS_POSITION_MM:g} mm"
+        )
     ori = _floats(iop, "ImageOrientationPatient", 6)
     r, c = np.asarray(ori[:3]), np.asarray(ori[3:])
     nr, nc = float(np.linalg.norm(r)), float(np.linalg.norm(c))
@@ -523,13 +533,31 @@ def _make_slice(
     spacing = _floats(ps, "PixelSpacing", 2)
     if not (spacing[0] > 0 and spacing[1] > 0):
         raise _Skip(f"PixelSpacing {list(spacing)} is not positive")
+    if not all(MIN_PIXEL_SPACING_MM <= v <= MAX_PIXEL_SPACING_MM for v in spacing):
+        raise _Skip(
+            f"PixelSpacing {[float(f'{v:.6g}') for v in spacing]} mm is outside the limits "
+            f"{MIN_PIXEL_SPACING_MM:g}..{MAX_PIXEL_SPACING_MM:g} mm"
+        )
     thickness = _opt_float(th, "SliceThickness")
     if thickness is not None and thickness <= 0:
         thickness = None
+    if thickness is not None and thickness > MAX_SLICE_THICKNESS_MM:
+        raise _Skip(
+            f"SliceThickness {thickness:.6g} mm is over the limit of {MAX_SLICE_THICKNESS_MM:g} mm"
+        )
     slope_f = _opt_float(slope, "RescaleSlope")
     icpt_f = _opt_float(icpt, "RescaleIntercept")
     if slope_f == 0.0:
         raise _Skip("RescaleSlope is 0")
+    if slope_f is not None and not MIN_ABS_RESCALE_SLOPE <= abs(slope_f) <= MAX_ABS_RESCALE_SLOPE:
+        raise _Skip(
+            f"RescaleSlope {slope_f:.6g} is outside the limits ±{MIN_ABS_RESCALE_SLOPE:g}.."
+            f"{MAX_ABS_RESCALE_SLOPE:g}"
+        )
+    if icpt_f is not None and abs(icpt_f) > MAX_ABS_RESCALE_INTERCEPT:
+        raise _Skip(
+            f"RescaleIntercept {icpt_f:.6g} is beyond the limit of ±{MAX_ABS_RESCALE_INTERCEPT:g}"
+        )
     try:
         pad = int(padding) if padding is not None else None
         pad_limit = int(padding_limit) if padding_limit is not None else None
@@ -595,6 +623,28 @@ def _read_header(path: str, *, raw: bool = True) -> FileHeader:
         return FileHeader([], None, f"cannot read ({exc.strerror or exc})", {})
     if size < 132:
         return FileHeader([], None, f"not a DICOM file ({size} bytes)", {})
+    return _within_size(_read_header_of(path, raw=raw), size)
+
+
+def _within_size(header: FileHeader, size: int) -> FileHeader:
+    """``header``, or a skip when its file is far larger than its pixels and a header: a hostile
+    tail (e.g. gigabytes of sparse zeros) is never read, decoded or hashed."""
+    if not header.slices:
+        return header
+    h = header.slices[0]
+    pixel_bytes = h.rows * h.columns * h.n_frames * (h.bits_allocated // 8)
+    if size > pixel_bytes + MAX_DICOM_HEADER_BYTES:
+        return FileHeader(
+            [],
+            header.series_uid,
+            f"file is {size / 2**20:.0f} MiB, more than its {pixel_bytes / 2**20:.1f} MiB of "
+            f"pixels and the limit of {MAX_DICOM_HEADER_BYTES / 2**20:.0f} MiB of header",
+            {},
+        )
+    return header
+
+
+def _read_header_of(path: str, *, raw: bool) -> FileHeader:
     if raw:
         try:
             header = read_raw_header(path)
@@ -1159,8 +1209,15 @@ def _read_native(
     # buffer for the 12 header bytes and then copied; 40 % of reading a slice)
     with Path(h.file).open("rb", buffering=0) as raw_fp:
         whole: bytes | None = None
-        if on_whole_file is not None and h.n_frames == 1:
-            whole = _read_exact(raw_fp, os.fstat(raw_fp.fileno()).st_size)
+        size = os.fstat(raw_fp.fileno()).st_size
+        pixel_end = h.pixel_offset + 12 + frame_bytes
+        if (
+            on_whole_file is not None
+            and h.n_frames == 1
+            and size <= pixel_end + (MAX_DICOM_TRAILING_BYTES)
+        ):
+            # (a file with more after its pixels is hashed apart, streamed: see load_series)
+            whole = _read_exact(raw_fp, size)
             on_whole_file(h.file, whole)
 
         def read_at(pos: int, n: int) -> bytes | memoryview:
@@ -1276,6 +1333,7 @@ def _read_pydicom(h: SliceHeader, cache: dict[str, NDArray[Any]]) -> NDArray[Any
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             ds = dcmread(h.file)
+            _check_codestream(ds, h)
             plugin = _decoding_plugin(h.transfer_syntax)
             if plugin:
                 ds.pixel_array_options(decoding_plugin=plugin)
@@ -1298,6 +1356,29 @@ def _read_pydicom(h: SliceHeader, cache: dict[str, NDArray[Any]]) -> NDArray[Any
             f"decoded pixel array has shape {arr.shape}, header says {h.rows}x{h.columns}"
         )
     return arr
+
+
+def _check_codestream(ds: Any, h: SliceHeader) -> None:
+    """Refuse (drop) a compressed frame whose codestream gives other dimensions than the header,
+    before a decoder allocates what the codestream claims (:mod:`needlect.codestream`)."""
+    if not getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None):
+        return
+    if not ds.file_meta.TransferSyntaxUID.is_encapsulated:
+        return
+    from pydicom.encaps import generate_frames
+
+    from needlect.codestream import codestream_size
+
+    try:
+        first = next(generate_frames(ds.PixelData, number_of_frames=h.n_frames))
+    except Exception as exc:  # not an encapsulated pixel data after all: the decoder says
+        raise _BadSlice(f"cannot read the encapsulated pixel data ({exc})") from None
+    size = codestream_size(bytes(first[:65536]), h.transfer_syntax)
+    if size is not None and size != (h.rows, h.columns):
+        raise _BadSlice(
+            f"the codestream is {size[0]}x{size[1]} pixels, the header says "
+            f"{h.rows}x{h.columns}: not decoded"
+        )
 
 
 # stored pixel types OpenCV computes on (in the machine's byte order)

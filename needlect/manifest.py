@@ -33,7 +33,6 @@ import functools
 import hashlib
 import math
 import os
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -329,10 +328,9 @@ def _parse_scan(
 def parse_study(root: Path, text: str, manifest: Path | None = None) -> Study:
     """Validate manifest ``text`` for the study folder ``root`` (see the module docstring)."""
     manifest = manifest if manifest is not None else root / MANIFEST_NAME
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ManifestError(f"{manifest}: malformed TOML: {exc}") from None
+    from needlect.safeio import loads_toml
+
+    data = loads_toml(text, str(manifest), ManifestError)
     top = _Ctx(manifest, "", _top_lines(text))
     unknown = sorted(set(data) - _TOP_KEYS)
     if unknown:
@@ -365,6 +363,8 @@ def parse_study(root: Path, text: str, manifest: Path | None = None) -> Study:
         raise ManifestError(f"{manifest}: no [[scan]] entries")
     if not isinstance(raw_scans, list):
         raise top.fail("scan", "must be an array of tables written as [[scan]]")
+    if not raw_scans:
+        raise top.fail("scan", "is empty: a study needs [[scan]] entries")
     line_info = _scan_lines(text)
     scans = tuple(
         _parse_scan(root, manifest, i, t, line_info[i] if i < len(line_info) else None)
@@ -433,12 +433,25 @@ def load_study(folder: str | Path) -> Study:
     if not root.is_dir():
         raise InvalidInputError(f"{root}: is not a folder")
     manifest = root / MANIFEST_NAME
-    if not manifest.is_file():
+    if not manifest.exists() and not manifest.is_symlink():
         raise ManifestError(f"{root}: no {MANIFEST_NAME} (a study folder needs one)")
-    try:
-        raw = manifest.read_bytes()
-    except OSError as exc:
-        raise ManifestError(f"{manifest}: cannot be read: {exc.strerror or exc}") from None
+    if manifest.is_symlink():
+        try:
+            target = manifest.resolve(strict=True)
+            inside = root.resolve() in target.parents
+        except (OSError, RuntimeError):
+            raise ManifestError(f"{manifest}: is a symbolic link that cannot be resolved") from None
+        if not inside:
+            raise ManifestError(
+                f"{manifest}: is a symbolic link to {target}, outside the study; a study's "
+                "manifest must lie in it"
+            )
+    from needlect.limits import MAX_MANIFEST_BYTES
+    from needlect.safeio import read_regular_file
+
+    raw = read_regular_file(
+        manifest, limit_bytes=MAX_MANIFEST_BYTES, what="study manifest", error=ManifestError
+    )
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:

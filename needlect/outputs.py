@@ -64,7 +64,7 @@ def check_output_folder(folder: str | Path, option: str) -> Path:
     while True:
         try:
             st = probe.stat()  # links to folders are fine
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):
             parent = probe.parent
             if parent == probe:
                 break

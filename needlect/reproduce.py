@@ -14,20 +14,26 @@ not a failure.  Nothing is written: the result file and the study are only read.
 
 from __future__ import annotations
 
-import json
 import math
+import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from needlect import __version__
 from needlect.errors import InvalidInputError
+from needlect.limits import MAX_DICOM_HEADER_BYTES, MAX_PIXEL_BYTES_PER_FILE, MAX_RESULT_BYTES
 from needlect.report import (
     INPUT_DIGEST,
     INPUT_DIGEST_KEY,
     LEGACY_INPUT_DIGEST_KEY,
     digest_file,
 )
+from needlect.safeio import file_kind, loads_json, read_regular_file
+
+#: Largest input file ``--check`` hashes: what the loader accepts as one DICOM file.
+MAX_CHECKED_FILE_BYTES = MAX_PIXEL_BYTES_PER_FILE + MAX_DICOM_HEADER_BYTES
 
 #: How far θ_r may move (degrees) and a scan's z (mm) for a result to count as reproduced.  The
 #: computation is deterministic, so these only absorb floating-point differences between
@@ -66,25 +72,21 @@ class ReproductionCheck:
         return "\n".join(lines)
 
 
-def _fmt(x: float | None) -> str:
-    return "-" if x is None else f"{x:.6f}"
+def _fmt(x: object) -> str:
+    if isinstance(x, int | float) and not isinstance(x, bool):
+        return f"{x:.6f}"
+    return "-" if x is None else repr(x)[:40]
 
 
 def load_result(path: str | Path) -> dict[str, Any]:
     """Read a calibration result JSON (else :class:`InvalidInputError` naming the file)."""
     p = Path(path)
+    raw = read_regular_file(p, limit_bytes=MAX_RESULT_BYTES, what="result file")
     try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InvalidInputError(f"{p}: no such result file") from None
-    except (OSError, UnicodeDecodeError) as exc:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
         raise InvalidInputError(f"{p}: cannot be read: {exc}") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InvalidInputError(
-            f"{p}: not JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
-        ) from None
+    doc = loads_json(text, str(p))
     if not isinstance(doc, dict) or doc.get("kind") != "offset-sweep":
         raise InvalidInputError(f"{p}: not a needlect calibration result (no kind offset-sweep)")
     prov = doc.get("provenance")
@@ -98,8 +100,13 @@ def load_result(path: str | Path) -> dict[str, Any]:
     return doc
 
 
+def _options(prov: dict[str, Any]) -> dict[str, Any]:
+    options = prov.get("options")
+    return options if isinstance(options, dict) else {}
+
+
 def _recorded_study(doc: dict[str, Any], result_path: Path) -> Path:
-    options = doc["provenance"].get("options") or {}
+    options = _options(doc["provenance"])
     for candidate in (options.get("study_root"), doc.get("study")):
         if isinstance(candidate, str) and candidate:
             return Path(candidate)
@@ -116,6 +123,32 @@ def _close(a: Any, b: Any, tol: float) -> bool:
     return math.isfinite(x) and math.isfinite(y) and abs(x - y) <= tol
 
 
+def confined_input_paths(result_path: Path, root: Path, recorded: dict[str, Any]) -> None:
+    """Every file a result's provenance names lies in the study: a path relative to it, without
+    ``..`` or control characters, that stays inside it through symbolic links; its digest is a
+    string.  Else :class:`InvalidInputError` (the result file is not trusted: nothing it names
+    outside the study is opened, not even to say whether it exists)."""
+    base = os.path.realpath(root)
+    for rel, digest in recorded.items():
+        shown = repr(rel)[:120]
+        problem = None
+        if not isinstance(digest, str):
+            problem = f"has a digest that is not a string ({type(digest).__name__})"
+        elif not rel or rel.startswith(("/", "\\")) or Path(rel).is_absolute():
+            problem = "is not a path relative to the study"
+        elif ".." in Path(rel).parts or any(ord(c) < 0x20 or ord(c) == 0x7F for c in rel):
+            problem = "leaves the study ('..') or holds a control character"
+        else:
+            real = os.path.realpath(os.path.join(base, rel))  # noqa: PTH118
+            if os.path.commonpath([base, real]) != base:
+                problem = "resolves outside the study (a symbolic link?)"
+        if problem is not None:
+            raise InvalidInputError(
+                f"{result_path}: provenance names the input file {shown}, which {problem}; "
+                f"a result may only name files inside its study {root}"
+            )
+
+
 def _recorded_digests(prov: dict[str, Any]) -> tuple[str, dict[str, Any]] | None:
     """``(algorithm, digests by file)`` of a result's provenance: XXH3-128, or SHA-256 in the
     results written before needlect recorded XXH3-128."""
@@ -130,12 +163,26 @@ def _hash_problems(root: Path, recorded: dict[str, Any], algorithm: str) -> tupl
     changed: list[str] = []
     missing: list[str] = []
     for rel, digest in sorted(recorded.items()):
-        f = Path(rel) if Path(rel).is_absolute() else root / rel
+        f = root / rel
         try:
-            now = digest_file(f, algorithm)
+            st = f.stat()
         except FileNotFoundError:
             missing.append(rel)
             continue
+        except OSError as exc:
+            problems.append(f"input file {rel}: cannot be read ({exc.strerror or exc})")
+            continue
+        if not stat.S_ISREG(st.st_mode):
+            problems.append(f"input file {rel}: is {file_kind(st.st_mode)}, not read")
+            continue
+        if st.st_size > MAX_CHECKED_FILE_BYTES:
+            problems.append(
+                f"input file {rel}: is {st.st_size} bytes, over the limit of "
+                f"{MAX_CHECKED_FILE_BYTES} bytes for a DICOM file; not read"
+            )
+            continue
+        try:
+            now = digest_file(f, algorithm)
         except OSError as exc:
             problems.append(f"input file {rel}: cannot be read ({exc.strerror or exc})")
             continue
@@ -185,7 +232,7 @@ def check_calibration(
     doc = load_result(rpath)
     prov = doc["provenance"]
     root = Path(study_dir) if study_dir is not None else _recorded_study(doc, rpath)
-    options = prov.get("options") or {}
+    options = _options(prov)
     method = options.get("method", doc.get("method", "subslice"))
     if method not in METHODS:
         raise InvalidInputError(f"{rpath}: unknown method {method!r} in provenance.options")
@@ -203,6 +250,7 @@ def check_calibration(
     recorded = _recorded_digests(prov)
     assert recorded is not None  # checked when the result was read
     algorithm, digests = recorded
+    confined_input_paths(rpath, study.root, digests)
     hash_problems, n_checked = _hash_problems(study.root, digests, algorithm)
     problems += hash_problems
 

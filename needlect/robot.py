@@ -30,7 +30,6 @@ Frames and conventions
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -41,6 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from needlect.errors import InvalidInputError
+from needlect.limits import MAX_ABS_ROBOT_VALUE
 
 FloatArray = NDArray[np.float64]
 
@@ -167,6 +167,10 @@ def _number(value: Any, where: str) -> float:
     f = float(value)
     if not math.isfinite(f):
         raise InvalidInputError(f"{where}: expected a finite number, got {value!r}")
+    if abs(f) > MAX_ABS_ROBOT_VALUE:
+        raise InvalidInputError(
+            f"{where}: {f:g} is beyond the limit of ±{MAX_ABS_ROBOT_VALUE:g} (mm or degrees)"
+        )
     return f
 
 
@@ -270,18 +274,19 @@ def load_robot(path: str | Path | None = None) -> RobotDescription:
         text = ref.read_text(encoding="utf-8")
         source = "needlect/data/zerobot.toml"
     else:
+        from needlect.limits import MAX_ROBOT_BYTES
+        from needlect.safeio import read_regular_file
+
         p = Path(path)
         source = str(p)
+        raw = read_regular_file(p, limit_bytes=MAX_ROBOT_BYTES, what="robot description file")
         try:
-            text = p.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise InvalidInputError(f"{source}: robot description file not found") from None
-        except (OSError, UnicodeDecodeError) as exc:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
             raise InvalidInputError(f"{source}: cannot read robot description: {exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InvalidInputError(f"{source}: not valid TOML: {exc}") from None
+    from needlect.safeio import loads_toml
+
+    data = loads_toml(text, source, malformed="not valid TOML")
     return robot_from_mapping(data, source)
 
 
