@@ -116,9 +116,13 @@ def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
 
 
 def _jobs(args: argparse.Namespace) -> int:
-    from needlect.workers import default_workers
+    """``--jobs``, capped at the machine's cores and memory (said on stderr when it is)."""
+    from needlect.workers import capped_workers
 
-    return int(args.jobs) if args.jobs is not None else default_workers()
+    n, note = capped_workers(int(args.jobs) if args.jobs is not None else None)
+    if note is not None:
+        print(f"needlect {args.command}: note: {note}", file=sys.stderr)
+    return n
 
 
 def _progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
@@ -870,7 +874,8 @@ def _run_batch(args: argparse.Namespace) -> int:
             bar.update(1)
 
     try:
-        result = run_batch(jobs, n_jobs=args.jobs, scheduler=args.scheduler, on_done=done)
+        n_jobs = _jobs(args) if args.scheduler is None else None
+        result = run_batch(jobs, n_jobs=n_jobs, scheduler=args.scheduler, on_done=done)
     finally:
         if bar is not None:
             bar.close()

@@ -1046,7 +1046,8 @@ def _walk(root: Path) -> tuple[list[str], list[SkippedFile]]:
         try:
             with os.scandir(folder) as it:
                 entries = sorted(it, key=lambda e: e.name)
-        except OSError:
+        except OSError as exc:  # said, so that a scan whose folder cannot be read says why
+            skipped.append(SkippedFile(folder, f"folder cannot be read ({exc.strerror or exc})"))
             continue
         subfolders: list[str] = []
         for entry in entries:

@@ -566,7 +566,14 @@ def _skipped_note(study: Study, scan: Scan, skipped: Sequence[Any]) -> str:
     """Why no series matched: the skipped files under the scan's folder (or the study)."""
     if scan.path is not None:
         folder = _scan_folder(study, scan.path)
-        files = [k for k in skipped if _under(folder, str(k.file))]
+        # a symbolic link leading out lies under the folder by name, not once resolved
+        named = os.path.abspath(study.root / scan.path)  # noqa: PTH100
+        files = [
+            k
+            for k in skipped
+            if _under(folder, str(k.file))
+            or os.path.commonpath([named, os.path.abspath(k.file)]) == named  # noqa: PTH100
+        ]
         where = f"under {scan.path!r}"
     else:
         files = [

@@ -62,6 +62,42 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def available_memory_bytes() -> int | None:
+    """The memory the system can give without swapping (Linux: MemAvailable), else None."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:  # noqa: PTH123
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def capped_workers(requested: int | None) -> tuple[int, str | None]:
+    """How many worker processes to start for ``requested`` (None: as many as fit), and a note
+    when fewer than requested: at most the cores this process may run on, and as many as
+    :data:`~needlect.limits.WORKER_MEMORY_BYTES` each fit in the available memory."""
+    from needlect.limits import WORKER_MEMORY_BYTES
+
+    cores = default_workers()
+    cap, why = cores, f"{cores} core(s) here"
+    memory = available_memory_bytes()
+    if memory is not None:
+        by_memory = max(1, memory // WORKER_MEMORY_BYTES)
+        if by_memory < cap:
+            cap = by_memory
+            why = (
+                f"{memory / 2**30:.1f} GiB of memory available, "
+                f"{WORKER_MEMORY_BYTES / 2**20:.0f} MiB per worker"
+            )
+    if requested is None:
+        return cap, None
+    if requested <= cap:
+        return requested, None
+    return cap, f"--jobs {requested}: capped at {cap} worker(s) ({why})"
+
+
 def can_fork() -> bool:
     """Whether a forked worker pool is available and safe here: a POSIX system other than macOS
     (where system frameworks, e.g. an Accelerate-backed numpy, are not safe to use after a fork

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 import pytest
 from dicom_factory import truth_volume
+from hostile import run_hostile
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydicom import dcmread
@@ -551,3 +552,274 @@ def test_fuzz_raw_header_reader_agrees_with_pydicom(
 
     run()
     assert seen["usable"] >= min(EXAMPLES, 50) // 10 and seen["skipped"] > 0
+
+
+# --------------------------------------------------------------------------- hostile CLI runs
+# Whole commands on hostile studies, each in a forked child of one runner (tests/hostile.py):
+# every run must end with a documented exit code, no traceback, within the time limit and
+# below a peak RSS bound far under what the attacks reached (3-8 GiB).
+#: peak RSS (bytes) any hostile run may reach: a small study needs about 300 MiB
+HOSTILE_RSS_BOUND_BYTES = 1 << 30
+DOCUMENTED_EXITS = {0, 2, 3, 4}
+
+
+def _assert_clean(outcomes: list[Any], exits: set[int] = DOCUMENTED_EXITS) -> None:
+    for o in outcomes:
+        info = o.describe()
+        assert not o.timed_out, info
+        assert o.returncode in exits, info
+        assert "Traceback" not in o.stderr and "Traceback" not in o.stdout, info
+        assert o.peak_rss_bytes < HOSTILE_RSS_BOUND_BYTES, info
+
+
+def _tiny_study(root: Path, transfer_syntax: str = "1.2.840.10008.1.2.1") -> Path:
+    from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
+
+    plan = offset_sweep_plan(
+        -10.08, rows=128, cols=128, pixel_mm=1.8, n_slices=8, y_w_mm=(0.0, 60.0, 120.0), seed=3
+    )
+    return write_study(plan, root, StudyWriteOptions(seed=3, transfer_syntax=transfer_syntax)).root
+
+
+def _middle_file(study: Path) -> Path:
+    files = sorted(p for p in (study / "scan_00").iterdir() if p.is_file())
+    return files[len(files) // 2]
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _tiny_study(tmp_path_factory.mktemp("hostile") / "study")
+
+
+#: every numeric header field the loader reads, and extreme values for it
+EXTREME_FLOATS = ["1e300", "-1e300", "1e-300", "1e308", "0", "-1e15"]
+HEADER_FIELDS: dict[str, int] = {
+    "PixelSpacing": 2,
+    "SliceThickness": 1,
+    "RescaleSlope": 1,
+    "RescaleIntercept": 1,
+    "ImagePositionPatient": 3,
+    "ImageOrientationPatient": 6,
+}
+INTEGER_FIELDS: dict[str, list[Any]] = {
+    "Rows": [0, 65535],
+    "Columns": [0, 65535],
+    "BitsStored": [0, 16],
+    "PixelRepresentation": [1, 65535],
+    "NumberOfFrames": ["999999999999", "-1"],
+    "SeriesNumber": ["999999999999", "-99999999999"],
+    "InstanceNumber": ["999999999999"],
+}
+
+
+def _edited_copy(src: Path, dest: Path, keyword: str, value: Any) -> Path:
+    from pydicom import config
+
+    shutil.copytree(src, dest)
+    f = _middle_file(dest)
+    ds = dcmread(f)
+    mode = config.settings.writing_validation_mode
+    config.settings.writing_validation_mode = config.IGNORE
+    try:
+        setattr(ds, keyword, value)
+        ds.save_as(f)
+    finally:
+        config.settings.writing_validation_mode = mode
+    return dest
+
+
+def test_hostile_extreme_values_in_every_numeric_header_field(
+    tiny_study: Path, tmp_path: Path
+) -> None:
+    commands: list[list[str]] = []
+    k = 0
+    for keyword, n in HEADER_FIELDS.items():
+        for text in EXTREME_FLOATS:
+            value = [text] * n if n > 1 else text
+            if keyword == "ImageOrientationPatient":
+                value = ["1", "0", "0", "0", text, "0"]
+            study = _edited_copy(tiny_study, tmp_path / f"s{k}", keyword, value)
+            commands.append(
+                ["calibrate", str(study), "--out", str(tmp_path / f"o{k}"), "--jobs", "1"]
+            )
+            k += 1
+    for keyword, values in INTEGER_FIELDS.items():
+        for v in values:
+            study = _edited_copy(tiny_study, tmp_path / f"s{k}", keyword, v)
+            commands.append(
+                ["calibrate", str(study), "--out", str(tmp_path / f"o{k}"), "--jobs", "1"]
+            )
+            k += 1
+    outcomes = run_hostile(commands, tmp_path / "runs")
+    _assert_clean(outcomes)
+    by_value = dict(zip((c[1] for c in commands), outcomes, strict=True))
+    # an absurd spacing or position on one slice is named, not silently used
+    spacing = by_value[str(tmp_path / "s0")]  # PixelSpacing 1e300
+    assert "PixelSpacing" in spacing.stdout + spacing.stderr, spacing.describe()
+
+
+def _patch_codestream(f: Path, syntax: str) -> None:
+    data = bytearray(f.read_bytes())
+    if syntax == "jpeg-ls":
+        at = data.find(b"\xff\xf7")  # SOF55: length, precision, rows, columns
+        assert at > 0
+        data[at + 5 : at + 9] = (40000).to_bytes(2, "big") * 2
+    else:
+        at = data.find(b"\xff\x4f\xff\x51")  # SOC SIZ: Lsiz, Rsiz, Xsiz, Ysiz
+        assert at > 0
+        data[at + 8 : at + 16] = (16384).to_bytes(4, "big") * 2
+    f.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("syntax", ["jpeg-ls", "jpeg2000"])
+def test_hostile_codestream_dimensions_disagreeing_with_the_header(
+    tmp_path: Path, syntax: str
+) -> None:
+    study = _tiny_study(tmp_path / "study", TRANSFER_SYNTAXES[syntax])
+    victim = _middle_file(study)
+    _patch_codestream(victim, syntax)
+    from needlect.codestream import codestream_size
+
+    (outcome,) = run_hostile(
+        [["calibrate", str(study), "--out", str(tmp_path / "out"), "--jobs", "1"]],
+        tmp_path / "runs",
+    )
+    _assert_clean([outcome])
+    assert outcome.returncode == 0, outcome.describe()
+    assert "codestream is" in outcome.stdout + outcome.stderr, outcome.describe()
+    assert codestream_size(
+        b"\xff\xd8\xff\xf7\x00\x0b\x10\x00\x60\x00\x60\x01", "1.2.840.10008.1.2.4.80"
+    ) == (96, 96)
+
+
+def test_hostile_sparse_and_oversized_files(tiny_study: Path, tmp_path: Path) -> None:
+    commands: list[list[str]] = []
+    # a slice with a 4 GiB sparse tail
+    tail = shutil.copytree(tiny_study, tmp_path / "tail")
+    victim = _middle_file(tail)
+    os.truncate(victim, victim.stat().st_size + (4 << 30))
+    commands.append(["calibrate", str(tail), "--out", str(tmp_path / "o_tail"), "--jobs", "1"])
+    # a 2 GiB sparse study.toml
+    big = shutil.copytree(tiny_study, tmp_path / "big_manifest")
+    os.truncate(big / "study.toml", 2 << 30)
+    commands.append(["calibrate", str(big), "--out", str(tmp_path / "o_big")])
+    # study.toml a FIFO, a folder, a link out of the study
+    fifo = shutil.copytree(tiny_study, tmp_path / "fifo")
+    (fifo / "study.toml").unlink()
+    os.mkfifo(fifo / "study.toml")
+    commands.append(["calibrate", str(fifo), "--out", str(tmp_path / "o_fifo")])
+    folder = shutil.copytree(tiny_study, tmp_path / "folder")
+    (folder / "study.toml").unlink()
+    (folder / "study.toml").mkdir()
+    commands.append(["calibrate", str(folder), "--out", str(tmp_path / "o_folder")])
+    linked = shutil.copytree(tiny_study, tmp_path / "linked")
+    outside = tmp_path / "outside.toml"
+    shutil.move(linked / "study.toml", outside)
+    (linked / "study.toml").symlink_to(outside)
+    commands.append(["calibrate", str(linked), "--out", str(tmp_path / "o_linked")])
+    # --check on a device that never ends
+    commands.append(["calibrate", "--check", "/dev/zero"])
+    outcomes = run_hostile(commands, tmp_path / "runs")
+    _assert_clean(outcomes)
+    t, b, fi, fo, li, z = outcomes
+    assert t.returncode == 0 and "MiB of header" in t.stdout + t.stderr, t.describe()
+    for o, words in (
+        (b, "over the limit"),
+        (fi, "FIFO"),
+        (fo, "is a folder"),
+        (li, "outside the study"),
+        (z, "not a regular file"),
+    ):
+        assert o.returncode == 2 and words in o.stderr, o.describe()
+
+
+def test_hostile_text_inputs(tiny_study: Path, tmp_path: Path) -> None:
+    """Huge integers and deep nesting in study.toml and --robot; an empty scan list."""
+    manifest = (tiny_study / "study.toml").read_text(encoding="utf-8")
+    texts = {
+        "digits": manifest.replace("y_w_mm = 0.0", "y_w_mm = " + "9" * 5000, 1),
+        "long_int": manifest.replace("y_w_mm = 0.0", "y_w_mm = " + "9" * 200, 1),
+        "nesting": manifest + "\ndescription2 = " + "[" * 50000 + "\n",
+        "no_scans": 'kind = "offset-sweep"\nscan = []\n',
+    }
+    commands: list[list[str]] = []
+    for name, text in texts.items():
+        s = shutil.copytree(tiny_study, tmp_path / name)
+        (s / "study.toml").write_text(text, encoding="utf-8")
+        commands.append(["calibrate", str(s), "--out", str(tmp_path / f"o_{name}")])
+    for name, text in (
+        ("robot_digits", "l1_mm = " + "9" * 5000 + "\n"),
+        ("robot_nest", "x = " + "[" * 50000),
+    ):
+        robot = tmp_path / f"{name}.toml"
+        robot.write_text(text, encoding="utf-8")
+        commands.append(
+            [
+                "compensate",
+                "--theta-r",
+                "-10",
+                "--target-d",
+                "0",
+                "0",
+                "0",
+                "0",
+                "0",
+                "--robot",
+                str(robot),
+            ]
+        )
+    outcomes = run_hostile(commands, tmp_path / "runs")
+    _assert_clean(outcomes, {2})
+    assert "scan: is empty" in outcomes[3].stderr, outcomes[3].describe()
+
+
+def test_hostile_result_files_for_check(tiny_study: Path, tmp_path: Path) -> None:
+    import json
+
+    study = shutil.copytree(tiny_study, tmp_path / "study")
+    out = tmp_path / "out"
+    (first,) = run_hostile(
+        [["calibrate", str(study), "--out", str(out), "--jobs", "1"]], tmp_path / "r0"
+    )
+    assert first.returncode == 0, first.describe()
+    good = json.loads((out / "calibration.json").read_text(encoding="utf-8"))
+    (study / "scan_00" / "link_out").symlink_to("/etc/passwd")
+
+    def variant(name: str, edit: Any) -> list[str]:
+        doc = json.loads(json.dumps(good))
+        edit(doc)
+        p = tmp_path / f"{name}.json"
+        p.write_text(json.dumps(doc) if not isinstance(doc, str) else doc, encoding="utf-8")
+        return ["calibrate", "--check", str(p)]
+
+    def add_input(rel: str) -> Any:
+        return lambda d: d["provenance"]["input_xxh3_128"].update({rel: "0" * 32})
+
+    escapes = [
+        "/etc/shadow",
+        "../../etc/shadow",
+        "scan_00/../../x",
+        "scan_00/link_out",
+        "/dev/zero",
+    ]
+    commands = [variant(f"esc{i}", add_input(rel)) for i, rel in enumerate(escapes)]
+    commands += [
+        variant("abc", lambda d: d.update(theta_r_deg="abc")),
+        variant("scans", lambda d: d.update(scans={"a": 1})),
+        variant("options", lambda d: d["provenance"].update(options=[1, 2])),
+        variant("digests", lambda d: d["provenance"].update(input_xxh3_128={"scan_00": [1]})),
+        variant("big_int", lambda d: d.update(theta_r_deg=10**4000)),
+        variant("scan_entries", lambda d: d.update(scans=["x", None, 3.5])),
+    ]
+    nested = tmp_path / "nested.json"
+    nested.write_text("[" * 50000, encoding="utf-8")
+    commands.append(["calibrate", "--check", str(nested)])
+    digits = tmp_path / "digits.json"
+    digits.write_text(
+        '{"kind": "offset-sweep", "theta_r_deg": ' + "9" * 5000 + "}", encoding="utf-8"
+    )
+    commands.append(["calibrate", "--check", str(digits)])
+    outcomes = run_hostile(commands, tmp_path / "runs")
+    _assert_clean(outcomes, {0, 2, 4})  # a list as options: the defaults, which reproduce
+    for o in outcomes[: len(escapes)]:
+        assert o.returncode == 2 and "inside its study" in o.stderr, o.describe()
