@@ -309,7 +309,12 @@ def test_inputs_are_never_opened_for_writing(
     code = main([*argv, "--jobs", "1"])
     assert code == 0
     in_study = [(p, m) for p, m in opened if Path(p).is_relative_to(root)]
-    writes = [(p, m) for p, m in in_study if any(c in m for c in "wax+") or m == "flags:w"]
+    # an os.open mode is "flags:r" or "flags:w" (whose letters must not count as a mode's)
+    writes = [
+        (p, m)
+        for p, m in in_study
+        if m == "flags:w" or (not m.startswith("flags:") and any(c in m for c in "wax+"))
+    ]
     assert writes == []
     dicom_files = {str(p.resolve()) for p in study.rglob("*") if p.parent != study and p.is_file()}
     assert dicom_files <= {p for p, _ in in_study}
