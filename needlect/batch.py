@@ -33,6 +33,7 @@ import functools
 import io
 import os
 import signal
+import stat
 import threading
 import time
 import traceback
@@ -163,9 +164,20 @@ def input_fingerprint(
         "needlect_version": __version__,
         "needlect_code_sha256": code_fingerprint(),
         "options": dict(sorted(options.items())),
-        "manifest_sha256": sha256_file(manifest) if manifest.is_file() else None,
+        "manifest_sha256": sha256_file(manifest) if _small_regular_file(manifest) else None,
         "files": dict(sorted(files.items())),
     }
+
+
+def _small_regular_file(path: Path) -> bool:
+    """A regular file (not a link out, a FIFO, ...) no larger than a manifest may be."""
+    from needlect.limits import MAX_MANIFEST_BYTES
+
+    try:
+        st = path.lstat()
+    except OSError:
+        return False
+    return stat.S_ISREG(st.st_mode) and st.st_size <= MAX_MANIFEST_BYTES
 
 
 # --------------------------------------------------------------------------- one study
@@ -390,6 +402,10 @@ def run_study(job: StudyJob) -> StudyOutcome:
     kind = _kind_of(study_dir)
     written: list[str] = []
     try:
+        _check_study_outputs(job, kind)
+    except InvalidInputError as exc:  # nothing is measured, nothing written (no state either)
+        return StudyOutcome(job.key, kind, "invalid", EXIT_INVALID_INPUT, error=str(exc))
+    try:
         if kind in (None, "offset-sweep"):
             doc, code, written = _run_calibration(job, out_dir)
         else:
@@ -504,22 +520,63 @@ def _worker_init() -> None:
     reuse_freed_memory()
 
 
+def _worker_context() -> Any:
+    """The multiprocessing context the batch's workers start from, or None to run the studies
+    in this process.
+
+    The workers fork from a fork server, a clean process that has imported the pipeline once
+    (not from this process and its threads, e.g. a progress bar's).  multiprocessing starts
+    that server, and its resource tracker, as ``python -c ...``, and Python puts the working
+    folder first on the import path of a ``-c`` command: a ``needlect/`` (or ``multiprocessing/``)
+    folder there, e.g. a study's own ``needlect/`` output folder, would be imported instead of
+    the installed code.  So they are started here, at once, with ``PYTHONSAFEPATH=1`` (Python's
+    ``-P``: nothing is put before the installed paths); the workers then take this process's
+    import path.  Where the environment is ignored (``python -E`` without ``-P``) the workers
+    are forked from this process when that is safe (:func:`needlect.workers.can_fork`), else
+    the studies run here.
+    """
+    import multiprocessing as mp
+    import sys
+
+    from needlect.workers import can_fork
+
+    if "forkserver" not in mp.get_all_start_methods():  # pragma: no cover  (Windows)
+        return mp.get_context("spawn") if sys.flags.safe_path else None
+    if sys.flags.ignore_environment and not sys.flags.safe_path:
+        return mp.get_context("fork") if can_fork() else None
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
+    _start_forkserver_safely()
+    return ctx
+
+
+def _start_forkserver_safely() -> None:
+    """Start multiprocessing's fork server (and resource tracker) now, with the working folder
+    off their import path (``PYTHONSAFEPATH=1`` in the environment they start with); a server
+    already running is kept.  See :func:`_worker_context`."""
+    from multiprocessing import forkserver
+
+    before = os.environ.get("PYTHONSAFEPATH")
+    os.environ["PYTHONSAFEPATH"] = "1"
+    try:
+        forkserver.ensure_running()
+    finally:
+        if before is None:
+            del os.environ["PYTHONSAFEPATH"]
+        else:
+            os.environ["PYTHONSAFEPATH"] = before
+
+
 def _iter_local(jobs: Sequence[StudyJob], n_jobs: int) -> Iterator[tuple[int, StudyOutcome]]:
     if n_jobs <= 1 or len(jobs) <= 1:
         for i, job in enumerate(jobs):
             yield i, run_study(job)
         return
-    import multiprocessing as mp
-
-    methods = mp.get_all_start_methods()
-    # forkserver: workers fork from a clean server that has imported the pipeline once (not
-    # from this process and its threads, e.g. a progress bar's); spawn where there is none
-    ctx: Any
-    if "forkserver" in methods:
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(list(_WORKER_PRELOAD))
-    else:  # pragma: no cover  (Windows)
-        ctx = mp.get_context("spawn")
+    ctx = _worker_context()
+    if ctx is None:  # no start method here keeps the working folder off the import path
+        for i, job in enumerate(jobs):
+            yield i, run_study(job)
+        return
     with ProcessPoolExecutor(
         max_workers=min(n_jobs, len(jobs)), mp_context=ctx, initializer=_worker_init
     ) as pool:
@@ -667,6 +724,40 @@ def _arrow_table(outcomes: Sequence[StudyOutcome]) -> Any:
     return pa.Table.from_pylist(rows, schema=schema)
 
 
+#: The batch summary's files in the output folder.
+SUMMARY_NAMES = ("summary.csv", "summary.parquet")
+
+
+def check_outputs(out_dir: str | Path, jobs: Sequence[StudyJob]) -> None:
+    """Refuse, before any study runs, a batch whose summary cannot be written: the output
+    folder is not one (nor creatable), a summary's name is taken by something other than a
+    regular file (:mod:`needlect.outputs`), or a study's output folder would take it (a study
+    folder named ``summary.csv`` right under ROOT)."""
+    from needlect.outputs import check_output_file, check_output_folder
+
+    out = check_output_folder(out_dir, "--out")
+    for job in jobs:
+        top = Path(job.key).parts[0] if job.key else ""
+        if top in SUMMARY_NAMES:
+            raise InvalidInputError(
+                f"{job.study_dir}: its results would go to {out / top}, the batch summary's "
+                f"name; rename the folder or move it one level down"
+            )
+    for name in SUMMARY_NAMES:
+        check_output_file(out / name, "--out")
+
+
+def _check_study_outputs(job: StudyJob, kind: str | None) -> None:
+    """The study's own outputs may be written (before it is measured)."""
+    from needlect.outputs import check_output_file, check_output_folder
+
+    out = check_output_folder(job.out_dir, "--out")
+    base = "calibration" if kind in (None, "offset-sweep") else "verification"
+    names = [f"{base}.json", STATE_NAME] + ([f"{base}.rrd"] if job.rrd else [])
+    for name in names:
+        check_output_file(out / name, "--out")
+
+
 def write_summary(out_dir: str | Path, outcomes: Sequence[StudyOutcome]) -> tuple[Path, Path]:
     """Write ``summary.csv`` and ``summary.parquet`` into ``out_dir`` (atomically)."""
     import pyarrow.parquet as pq
@@ -674,8 +765,8 @@ def write_summary(out_dir: str | Path, outcomes: Sequence[StudyOutcome]) -> tupl
     from needlect.report import atomic_path, write_text_atomic
 
     out = Path(out_dir)
-    csv_path = write_text_atomic(out / "summary.csv", summary_csv(outcomes))
-    pq_path = out / "summary.parquet"
+    csv_path = write_text_atomic(out / SUMMARY_NAMES[0], summary_csv(outcomes))
+    pq_path = out / SUMMARY_NAMES[1]
     with atomic_path(pq_path) as tmp:
         pq.write_table(_arrow_table(outcomes), tmp)
     return csv_path, pq_path
