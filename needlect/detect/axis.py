@@ -56,6 +56,12 @@ OUTLIER_SECTION = 2.5
 #: the ends are looked for, and the sections of the line fits taken, within this of the
 #: thresholded needle's extent along the axis
 END_SEARCH_MM = 3.0
+#: the Huber constant of a needle's depth along the slices (:func:`_robust_offset_at`), in
+#: robust standard deviations of its sections' depths
+ROBUST_DEPTH_K = 1.5
+#: ... and of the depth line of a needle that crosses the slices (wide: the sections' periodic
+#: slice-phase bias, a sine, has a robust spread of 0.7 of its amplitude)
+ROBUST_CROSSING_K = 2.5
 #: the background under an end from a tissue edge's line (:mod:`needlect.detect.ends`)
 EDGE_ENDS = True  # the rule is applied (off: the top-hat's background, for comparisons)
 
@@ -176,6 +182,25 @@ def _needle_span(
     ``END_SEARCH_MM`` at each end: where its ends are looked for and its sections taken."""
     t = (cand_points_mm - point) @ axis
     return float(t.min()) - END_SEARCH_MM, float(t.max()) + END_SEARCH_MM
+
+
+def _robust_offset_at(
+    slope: float, t: FloatArray, u: FloatArray, w: FloatArray, k: float = ROBUST_DEPTH_K
+) -> float:
+    """:func:`_offset_at` with Huber weights (a few reweightings), for a needle along the
+    slices: there every section samples the slice profile at the same phase, so the sections'
+    depths agree but where the background across the slices under one of them differs from the
+    shell's (a skull's surface running along the slices beside the needle), which pulls that
+    section's depth off the others'."""
+    off = _offset_at(slope, t, u, w)
+    for _ in range(5):
+        r = (u - slope * t - off) * np.sqrt(w / w.mean())
+        scale = 1.4826 * _median(np.abs(r - _median(r)))
+        if scale <= 0:
+            break
+        a = np.abs(r) / (k * scale)
+        off = _offset_at(slope, t, u, w * np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12)))
+    return off
 
 
 def _offset_at(slope: float, t: FloatArray, u: FloatArray, w: FloatArray) -> float:
@@ -380,17 +405,30 @@ def _refine_axis(
             near = w_t * _near_axis_window(u_t, v_t, sin_n, a_in, half_u, thickness, spacing, pix)
             slope_u = _section_slope(bins_t, n_bins, ok, design, near, u_t, ww)
         if slope_u is not None:
-            coef_u = np.array([_offset_at(slope_u, tc, uc, ww), slope_u])
+            coef_u = np.array([_robust_offset_at(slope_u, tc, uc, ww), slope_u])
         else:
             coef_u = _wls(design, uc, ww)
         e1_n = float(e1 @ normal)
+        hub = np.ones_like(ww)
+        if slope_u is None:
+            # a needle that crosses the slices: sections whose depth a background across the
+            # slices pulls off the line (bone under part of the needle) count less; the Huber
+            # constant is wide enough that the slices' periodic sampling bias keeps full weight
+            for _ in range(4):
+                r = (uc - design @ coef_u) * np.sqrt(ww / ww.mean())
+                scale = 1.4826 * _median(np.abs(r - _median(r)))
+                if scale <= 0:
+                    break
+                a = np.abs(r) / (ROBUST_CROSSING_K * scale)
+                hub = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
+                coef_u = _wls(design, uc, ww * hub)
         if grid is not None and slope_u is None:
             # a needle that crosses slice planes: the centroids' slice-phase bias changes along
             # it; fitted with the line where the data tell them apart
             corrected = _phase_corrected_line(
                 tc,
                 uc,
-                ww,
+                ww * hub,
                 float(fit_point @ normal),
                 float(fit_dir @ normal),
                 e1_n,
@@ -403,7 +441,10 @@ def _refine_axis(
         if flank is not None:
             # the depth from the unclipped columns, the tilt from all (see the docstring)
             usable, uc_f, w_f = flank
-            coef_u[0] = _offset_at(float(coef_u[1]), tc[usable], uc_f, w_f)
+            along = slope_u is not None
+            coef_u[0] = (_robust_offset_at if along else _offset_at)(
+                float(coef_u[1]), tc[usable], uc_f, w_f
+            )
         elif weak_flank is not None:
             # weak flanks: their depth only where the clipped columns' is significantly off it
             weak, uc_f, w_f = weak_flank

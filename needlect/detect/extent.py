@@ -53,6 +53,8 @@ SHELL_INNER_MM = 3.0
 SHELL_OUTER_MM = 7.0
 #: sections along the axis this far apart (mm)
 SECTION_STEP_MM = 0.5
+#: ... and this far apart inside the part already known to be the needle
+KNOWN_STEP_MM = 2.0
 #: an end's place on the needle's own signal (:func:`signal_end_mm`): sampled this finely (mm),
 #: from this far inside the end to this far beyond it
 END_STEP_MM = 0.1
@@ -169,7 +171,7 @@ def section_excess(
     # across the axis in the image plane: the core and the two sides' shells
     h = 0.5 * fine
     u_core = np.arange(-core, core + 1e-9, h)
-    u_shell = np.arange(SHELL_INNER_MM, SHELL_OUTER_MM + 1e-9, max(h, 0.5))
+    u_shell = np.arange(SHELL_INNER_MM, SHELL_OUTER_MM + 1e-9, 1.0)
     u_all = np.concatenate([u_core, -u_shell, u_shell])
     kind = np.concatenate(
         [np.zeros(len(u_core), np.int8), np.ones(len(u_shell), np.int8), np.full(len(u_shell), 2)]
@@ -178,20 +180,26 @@ def section_excess(
     # core's reach in the image plane
     tilt_through = abs(float(through @ volume.slice_normal))
     w_reach = max(core, tilt_through * slab + (1.0 - tilt_through) * core)
-    w_step = min(max(h, 0.25 * min(thickness, volume.slice_spacing_mm or thickness)), w_reach)
+    w_step = min(max(h, 0.5 * min(thickness, volume.slice_spacing_mm or thickness)), w_reach)
     w_all = np.arange(-w_reach, w_reach + 1e-9, w_step)
     offsets = (
         u_all[:, None, None] * across[None, None, :] + w_all[None, :, None] * through[None, None, :]
     ).reshape(-1, 3)
     kinds = np.repeat(kind, len(w_all))
     n_off = len(offsets)
-    pts = (point[None, :] + t_mm[:, None] * axis[None, :])[:, None, :] + offsets[None, :, :]
-    values = _trilinear(volume.hu, volume.patient_to_voxel(pts.reshape(-1, 3))).reshape(
-        len(t_mm), n_off
-    )
+    centres = point[None, :] + t_mm[:, None] * axis[None, :]
+    if volume.uniform_spacing:
+        # an affine map: the offsets' voxel steps once, added to each section's centre
+        centre_vox = volume.patient_to_voxel(centres)
+        linear = np.linalg.inv(volume.patient_from_voxel[:3, :3])
+        vox = centre_vox[:, None, :] + (offsets @ linear.T)[None, :, :]
+    else:
+        pts = centres[:, None, :] + offsets[None, :, :]
+        vox = volume.patient_to_voxel(pts.reshape(-1, 3)).reshape(len(t_mm), n_off, 3)
+        centre_vox = volume.patient_to_voxel(centres)
+    values = _trilinear(volume.hu, vox.reshape(-1, 3)).reshape(len(t_mm), n_off)
     # a section is inside the volume when its point on the axis is (the slab and the shells
     # are used as far as they reach)
-    centre_vox = volume.patient_to_voxel(point[None, :] + t_mm[:, None] * axis[None, :])
     shape = np.array(volume.shape, dtype=np.float64)
     whole = np.all((centre_vox >= 0.0) & (centre_vox <= shape - 1), axis=1)
     with np.errstate(all="ignore"), warnings.catch_warnings():
@@ -201,7 +209,11 @@ def section_excess(
         sides = []
         for k in (1, 2):
             side = values[:, kinds == k]
-            sides.append(np.nanmedian(np.where(np.isfinite(side), side, np.nan), axis=1))
+            med = np.median(side, axis=1)  # NaN where a sample lies outside the volume
+            partial = ~np.isfinite(med)
+            if partial.any():
+                med[partial] = np.nanmedian(side[partial], axis=1)
+            sides.append(med)
         background = np.fmax(sides[0], sides[1])
     background = np.where(np.isfinite(background), background, peak)
     with np.errstate(invalid="ignore"):
@@ -225,17 +237,21 @@ def needle_extent(
     axis = np.asarray(axis, dtype=np.float64) / float(np.linalg.norm(axis))
     step = SECTION_STEP_MM
     t_min, t_max = _line_in_volume(volume, point, axis, step)
-    t = np.arange(math.floor(t_min / step) * step, t_max + 1e-9, step)
-    peak, excess, whole = section_excess(volume, point, axis, t)
     k_lo, k_hi = sorted(known_t_mm)
+    # every SECTION_STEP_MM outside the known part, every KNOWN_STEP_MM inside it (where only
+    # its plateau is needed), keeping one grid
+    t = np.arange(math.floor(t_min / step) * step, t_max + 1e-9, step)
+    inner = (t > k_lo + KNOWN_STEP_MM) & (t < k_hi - KNOWN_STEP_MM)
+    every = max(1, round(KNOWN_STEP_MM / step))
+    inner &= (np.arange(len(t)) % every) != 0
+    t = t[~inner]
+    peak, excess, whole = section_excess(volume, point, axis, t)
     known = (t >= k_lo) & (t <= k_hi) & whole
     if not known.any():
         known = whole & (np.abs(t - 0.5 * (k_lo + k_hi)) <= 2.0)
     plateau = _median(excess[known]) if known.any() else 0.0
     level = max(PRESENT_FRACTION * plateau, floor_hu)
     present = whole & (excess >= level)
-    bridge = round(BRIDGE_MM / step)
-    resume = max(1, round(RESUME_MM / step))
     idx_known = np.flatnonzero(known)
     if idx_known.size == 0 or plateau <= 0:
         return Extent(k_lo, k_hi, False, False, plateau, 0.0, t, excess, present)
@@ -262,11 +278,13 @@ def needle_extent(
             if direction * (near - last) <= 1:
                 last = far  # continues it
                 continue
-            gap = abs(near - last) - 1
+            gap_mm = abs(float(t[near] - t[last])) - step
             reaches_edge = far in (first_whole, last_whole)
             lo_run, hi_run = min(near, far), max(near, far)
+            run_mm = float(t[hi_run] - t[lo_run]) + step
             strong = _median(excess[lo_run : hi_run + 1]) >= RESUME_FRACTION * plateau
-            if gap > bridge or not strong or (hi_run - lo_run + 1 < resume and not reaches_edge):
+            short = run_mm < RESUME_MM - 1e-9 and not reaches_edge
+            if gap_mm > BRIDGE_MM + 1e-9 or not strong or short:
                 break
             last = far
         return last, abs(last - (last_whole if direction > 0 else first_whole)) <= 1

@@ -114,6 +114,10 @@ class NeedleMeasurement:
     #: the needle's median excess over its surroundings along its followed extent (HU,
     #: :func:`needlect.detect.extent.needle_extent`)
     metal_excess_hu: float | None = None
+    #: the fitted axis' own point (LPS mm): the signal-weighted centre of its sections, where the
+    #: axis is placed best (``z_ct_se_mm`` is its z's standard error); ``centre_mm`` lies on the
+    #: axis through it, halfway between root and tip
+    axis_point_mm: FloatArray | None = None
 
     @property
     def n_needle_slices(self) -> int:
@@ -397,6 +401,7 @@ def measure_needle(
         root_at_edge=bool(root_at_edge),
         tip_at_edge=bool(tip_at_edge),
         metal_excess_hu=float(extent.plateau_hu),
+        axis_point_mm=np.asarray(fit.point, dtype=np.float64),
     )
 
 
