@@ -41,7 +41,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -71,6 +71,33 @@ ClipMode = Literal["12bit", "extended", "none"]
 CLIP_MODES: tuple[ClipMode, ...] = ("12bit", "extended", "none")
 
 _MAX_POINTS = 1_000_000  # sub-samples per chunk when intersecting rays with a solid
+
+
+class SliceStack(Protocol):
+    """The slice planes a solid is integrated over: a phantom's
+    :class:`~needlect.synth.phantom.ScanGeometry`, or a real series' planes
+    (:mod:`needlect.synth.background`).  Slice ``k``'s pixel ``(r, c)`` is centred at
+    ``slice_origins_mm[k] + r * pixel_mm[0] * row_axis + c * pixel_mm[1] * col_axis``; the
+    profile runs along ``normal``."""
+
+    @property
+    def rows(self) -> int: ...
+    @property
+    def cols(self) -> int: ...
+    @property
+    def n_slices(self) -> int: ...
+    @property
+    def pixel_mm(self) -> tuple[float, float]: ...
+    @property
+    def slice_thickness_mm(self) -> float: ...
+    @property
+    def slice_origins_mm(self) -> FloatArray: ...
+    @property
+    def row_axis(self) -> FloatArray: ...
+    @property
+    def col_axis(self) -> FloatArray: ...
+    @property
+    def normal(self) -> FloatArray: ...
 
 
 @dataclass(frozen=True)
@@ -218,7 +245,7 @@ def _sphere_chords(
 
 # --------------------------------------------------------------------------- occupancy
 def _occupancy(
-    geometry: ScanGeometry,
+    geometry: SliceStack,
     p0: FloatArray,
     p1: FloatArray,
     radius: float,
@@ -298,7 +325,7 @@ def _occupancy(
 
 
 def needle_occupancy(
-    geometry: ScanGeometry, needle: Needle, ssp: SspShape = "gaussian", supersample: int = 10
+    geometry: SliceStack, needle: Needle, ssp: SspShape = "gaussian", supersample: int = 10
 ) -> Occupancy:
     """Fractional occupancy of ``needle`` in every voxel of ``geometry`` (exact along the normal,
     ``supersample`` x ``supersample`` midpoint rule in-plane)."""
