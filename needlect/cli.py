@@ -570,8 +570,10 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument(
         "--needle-length-mm",
         type=float,
-        default=80.0,
-        help="verification kinds: rendered needle length (the field of view must hold it)",
+        default=None,
+        help="verification kinds: rendered needle length (the field of view must hold it; "
+        "default 80); --background: root to tip (default 120, shortened where the field of "
+        "view ends)",
     )
     p.add_argument("--robot", metavar="FILE", help="robot description TOML (default: placeholder)")
     p.add_argument("--rows", type=int, default=512, help="image rows")
@@ -587,7 +589,12 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument("--slices", type=int, default=16, help="slices per scan")
     p.add_argument("--ssp", choices=["gaussian", "rect", "triangle"], default="gaussian")
-    p.add_argument("--noise-hu", type=float, default=20.0, help="noise sigma (HU)")
+    p.add_argument(
+        "--noise-hu",
+        type=float,
+        default=None,
+        help="noise sigma (HU; default 20; not with --background: the series has its own)",
+    )
     clip = p.add_mutually_exclusive_group()
     clip.add_argument("--no-clip", action="store_true", help="do not clip HU at 3071")
     clip.add_argument("--extended-hu", action="store_true", help="clip at 32767 (extended HU)")
@@ -622,6 +629,128 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument("--seed", type=int, default=0, help="random seed (output is deterministic)")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty OUT_DIR")
+    bg = p.add_argument_group(
+        "real background (--background)",
+        "render the offset sweep's needle into copies of a real CT series: its geometry, "
+        "storage and headers are kept, with new UIDs (the series is only read); --ssp, "
+        "--streaks, --theta-r-deg, --needle-length-mm, --bevel-deg, --seed and --force apply",
+    )
+    bg.add_argument(
+        "--background",
+        metavar="SERIES_DIR",
+        help="folder holding one CT series (any geometry and transfer syntax needlect reads)",
+    )
+    bg.add_argument(
+        "--travel-mm",
+        type=float,
+        default=None,
+        help="y_W travel of the sweep (default: the longest of 200, 190, ... 20 mm that fits)",
+    )
+    bg.add_argument("--scans", type=int, default=11, help="scans in the sweep (default 11)")
+    bg.add_argument(
+        "--center-x-mm",
+        type=float,
+        default=None,
+        help="x_CT of the sweep's middle needle (default: the body's centre on the middle slice)",
+    )
+    bg.add_argument(
+        "--center-z-mm",
+        type=float,
+        default=None,
+        help="z_CT of the sweep's middle needle (default: the middle slice's)",
+    )
+    tip = bg.add_mutually_exclusive_group()
+    tip.add_argument(
+        "--tip-depth-mm",
+        type=float,
+        default=30.0,
+        help="tip depth below the deepest scan's skin (default 30)",
+    )
+    tip.add_argument(
+        "--tip-in-bone",
+        action="store_true",
+        help="put the tip at the height where the most scans' tips lie in bone (>= 300 HU)",
+    )
+    bg.add_argument(
+        "--kernel-sigma-mm",
+        type=float,
+        default=None,
+        help="in-plane blur of the needle (default: 0.35 mm, or 0.4 pixel where more)",
+    )
+
+
+#: ``needlect synth`` options that describe the phantom's scan and do not apply with
+#: ``--background`` (the series gives them), with their defaults.
+_PHANTOM_ONLY = {
+    "rows": 512,
+    "cols": 512,
+    "pixel_mm": 0.8,
+    "thickness_mm": 2.5,
+    "spacing_mm": None,
+    "slices": 16,
+    "tilt_deg": 0.0,
+    "specks": 0,
+    "no_clutter": False,
+    "no_clip": False,
+    "extended_hu": False,
+    "noise_hu": None,
+    "layout": "folders",
+    "scouts": False,
+    "transfer_syntax": "explicit",
+}
+
+
+def _run_synth_background(args: argparse.Namespace) -> int:
+    """``needlect synth OUT_DIR --background SERIES_DIR``."""
+    from needlect.errors import InvalidInputError
+    from needlect.synth.background import (
+        BackgroundRender,
+        BackgroundSweep,
+        BackgroundWriteOptions,
+        plan_background_sweep,
+        read_background,
+        write_background_study,
+    )
+
+    given = [k for k, v in _PHANTOM_ONLY.items() if getattr(args, k) != v]
+    if args.kind != "offset-sweep":
+        given.insert(0, "kind")
+    if given:
+        names = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise InvalidInputError(
+            f"needlect synth --background: {names} do not apply (the series gives the geometry, "
+            "storage and noise; the study is an offset sweep in one folder per scan)"
+        )
+    try:
+        sweep = BackgroundSweep(
+            theta_r_deg=args.theta_r_deg,
+            travel_mm=args.travel_mm,
+            n_scans=args.scans,
+            center_x_mm=args.center_x_mm,
+            center_z_mm=args.center_z_mm,
+            tip_depth_mm=args.tip_depth_mm,
+            tip_in_bone=args.tip_in_bone,
+            needle_length_mm=args.needle_length_mm if args.needle_length_mm is not None else 120.0,
+            bevel_deg=args.bevel_deg if args.bevel_deg is not None else 90.0,
+        )
+        render = BackgroundRender(
+            ssp=args.ssp, kernel_sigma_mm=args.kernel_sigma_mm, streaks=args.streaks
+        )
+    except ValueError as exc:
+        raise InvalidInputError(f"needlect synth --background: {exc}") from exc
+    background = read_background(args.background)
+    plan = plan_background_sweep(background.volume, sweep)
+    options = BackgroundWriteOptions(render=render, seed=args.seed, force=args.force)
+    written = write_background_study(background, plan, args.out_dir, options)
+    n_files = sum(len(f) for f in written.series_files)
+    travel = plan.truth["plan"]["travel_mm"]
+    print(
+        f"wrote offset-sweep study with {len(plan.scans)} scans ({n_files} files) on the "
+        f"background {args.background} to {written.root}\n"
+        f"  sweep:    y_W 0..{travel:g} mm, needle {plan.scans[0].needle.length_mm:.1f} mm\n"
+        f"  manifest: {written.manifest}\n  truth:    {written.truth}"
+    )
+    return 0
 
 
 def _run_synth(args: argparse.Namespace) -> int:
@@ -629,11 +758,13 @@ def _run_synth(args: argparse.Namespace) -> int:
     from needlect.synth.render import RenderOptions
     from needlect.synth.study import StudyWriteOptions, with_bevel, write_study
 
+    if args.background is not None:
+        return _run_synth_background(args)
     ts = _SYNTH_TRANSFER_SYNTAXES.get(args.transfer_syntax, args.transfer_syntax)
     try:
         render = RenderOptions(
             ssp=args.ssp,
-            noise_hu=args.noise_hu,
+            noise_hu=args.noise_hu if args.noise_hu is not None else 20.0,
             clip="none" if args.no_clip else ("extended" if args.extended_hu else "12bit"),
             streaks=args.streaks,
         )
@@ -683,7 +814,7 @@ def _synth_check_plan(args: argparse.Namespace) -> Any:
         theta_r_true_deg=args.theta_r_deg,
         theta_r_est_deg=est if args.compensated else None,
         robot=load_robot(args.robot),
-        render_length_mm=args.needle_length_mm,
+        render_length_mm=args.needle_length_mm if args.needle_length_mm is not None else 80.0,
     )
     geometry = CheckGeometry(
         rows=args.rows,
