@@ -707,6 +707,7 @@ def _run_synth_background(args: argparse.Namespace) -> int:
         BackgroundRender,
         BackgroundSweep,
         BackgroundWriteOptions,
+        check_destination,
         plan_background_sweep,
         read_background,
         write_background_study,
@@ -738,6 +739,7 @@ def _run_synth_background(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise InvalidInputError(f"needlect synth --background: {exc}") from exc
+    check_destination(args.background, args.out_dir)
     background = read_background(args.background)
     plan = plan_background_sweep(background.volume, sweep)
     options = BackgroundWriteOptions(render=render, seed=args.seed, force=args.force)

@@ -79,7 +79,7 @@ BONE_HU = 300.0
 BODY_HU = -400.0
 #: Air above the skin for the needle to enter from the air (mm).
 MIN_AIR_ABOVE_SKIN_MM = 5.0
-#: Distance kept between a needle's end and the edge of the image or the stack (mm).
+#: Distance kept between a needle's end and the edge of the image (mm).
 EDGE_MARGIN_MM = 3.0
 #: The phantom's reconstruction-kernel blur (mm); see :func:`default_kernel_sigma_mm`.
 PHANTOM_KERNEL_SIGMA_MM = 0.35
@@ -421,16 +421,18 @@ def _sample_line(volume: CTVolume, points: FloatArray) -> FloatArray:
 
 
 def _inside_mm(volume: CTVolume, point: FloatArray, margin_mm: float) -> bool:
-    """Whether ``point`` lies inside the image and the stack with ``margin_mm`` to spare."""
+    """Whether ``point`` lies inside the image with ``margin_mm`` to spare and inside the stack
+    with 1.5 slice thicknesses to spare."""
     s, r, c = volume.patient_to_voxel(point[None, :])[0]
     n, rows, cols = volume.shape
     sr, sc = volume.pixel_spacing_mm
     pos = volume.slice_positions_mm
     d = float(point @ volume.slice_normal)
+    along = 1.5 * float(volume.slice_thickness_mm or abs(volume.slice_spacing_mm) or 1.0)
     return bool(
         margin_mm / sr <= r <= rows - 1 - margin_mm / sr
         and margin_mm / sc <= c <= cols - 1 - margin_mm / sc
-        and pos[0] + margin_mm <= d <= pos[-1] - margin_mm
+        and pos[0] + along <= d <= pos[-1] - along
         and 0 <= s <= n - 1
     )
 
@@ -546,7 +548,8 @@ def _try_sweep(
             if not _inside_mm(volume, p, EDGE_MARGIN_MM):
                 return [], (
                     f"at y_W = {s['y_w_mm']:g} mm the needle's {name} ({p[0]:.1f}, {p[1]:.1f}, "
-                    f"{p[2]:.1f}) mm is not {EDGE_MARGIN_MM:g} mm inside the image and the stack"
+                    f"{p[2]:.1f}) mm is not {EDGE_MARGIN_MM:g} mm inside the image and 1.5 slice "
+                    "thicknesses inside the stack"
                 )
         s["tip"], s["root"] = tip, root
     return scans, None
@@ -653,6 +656,23 @@ class WrittenBackgroundStudy:
     transfer_syntaxes: tuple[str, ...]
 
 
+def check_destination(series_dir: str | Path, out_dir: str | Path) -> None:
+    """Refuse to write a study inside the background's folder or around it.
+
+    Raises
+    ------
+    InvalidInputError
+        when ``out_dir`` lies inside ``series_dir`` or holds it.
+    """
+    src_root, dest = Path(series_dir).resolve(), Path(out_dir).resolve()
+    if _inside(dest, src_root) or _inside(src_root, dest):
+        where = "inside" if _inside(dest, src_root) else "around"
+        raise InvalidInputError(
+            f"{out_dir}: the study would be written {where} the background series "
+            f"{series_dir}, which is never modified; choose another folder"
+        )
+
+
 def _inside(child: Path, parent: Path) -> bool:
     try:
         child.relative_to(parent)
@@ -745,14 +765,7 @@ def write_background_study(
 
     opts = options or BackgroundWriteOptions()
     root = Path(out_dir)
-    src_root = background.path.resolve()
-    dest = root.resolve()
-    if _inside(dest, src_root) or _inside(src_root, dest):
-        where = "inside" if _inside(dest, src_root) else "around"
-        raise InvalidInputError(
-            f"{root}: the study would be written {where} the background series "
-            f"{background.path}, which is never modified; choose another folder"
-        )
+    check_destination(background.path, root)
     _prepare_out_dir(root, opts.force, [s.name for s in plan.scans])
     info, volume = background.info, background.volume
     headers = list(info.slice_headers)
