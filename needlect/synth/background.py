@@ -28,15 +28,17 @@ The paper's offset sweep (:mod:`needlect.synth.study`): the robot, rotated by θ
 vertical, holds the needle vertical (root above, tip below: ``+y_CT``) and moves it along y_W in
 ``n_scans`` equal steps over ``travel_mm``, which moves it by ``Δx_CT = -cos θ_r Δy_W`` and
 ``Δz_CT = -sin θ_r Δy_W``.  The sweep's middle lies at ``center_x_mm, center_z_mm`` (default:
-the centre of the body - the largest connected region above -400 HU - on the middle slice).
+the centre of the body - the largest connected region above -400 HU - on the middle slice; where
+the needles do not fit the stack there, the middle moves along z, nearest first).
 Along each scan's vertical line the background is sampled: the skin is the first point above
 :data:`SKIN_HU` below at least 5 mm of air.  One needle, translated: the tip lies at the same
 height in every scan, ``tip_depth_mm`` below the deepest of the scans' skin points (so every tip
 is at least that deep inside), or with ``tip_in_bone`` at the height where the most tips lie in
 bone (:data:`BONE_HU`); the root lies ``needle_length_mm`` above the tip, lowered where the
 field of view ends, and must be in the air above every scan's skin: the needle enters from the
-air.  ``travel_mm`` None picks the longest of 200, 190, ... 20 mm for which every scan's needle
-finds the body's skin and lies whole inside the field of view and the stack.
+air.  ``travel_mm`` None picks the longest of 200, 190, ... 20 mm that moves the needle in x over at
+most 70 % of the body's width (it crosses the body's top, not its flanks) and for which every
+scan's needle finds the body's skin and lies whole inside the field of view and the stack.
 
 Truth
 -----
@@ -77,6 +79,8 @@ AIR_HU = -500.0
 BONE_HU = 300.0
 #: The body on a slice: connected regions above this HU (the largest is taken).
 BODY_HU = -400.0
+#: The longest automatic sweep moves the needle in x over this fraction of the body's width.
+MAX_TRAVEL_OF_WIDTH = 0.7
 #: Air above the skin for the needle to enter from the air (mm).
 MIN_AIR_ABOVE_SKIN_MM = 5.0
 #: Distance kept between a needle's end and the edge of the image (mm).
@@ -437,6 +441,15 @@ def _inside_mm(volume: CTVolume, point: FloatArray, margin_mm: float) -> bool:
     )
 
 
+def _stack_z_range(volume: CTVolume) -> tuple[float, float]:
+    """The z range (LPS mm) of the stack's slice centres."""
+    n, rows, cols = volume.shape
+    ends = volume.voxel_to_patient(
+        np.array([[0, (rows - 1) / 2, (cols - 1) / 2], [n - 1, (rows - 1) / 2, (cols - 1) / 2]])
+    )
+    return float(ends[:, 2].min()), float(ends[:, 2].max())
+
+
 def body_centre_mm(volume: CTVolume) -> tuple[FloatArray, float]:
     """The centre (LPS mm) of the largest region above :data:`BODY_HU` on the middle slice, and
     its width along x (mm)."""
@@ -563,24 +576,44 @@ def plan_background_sweep(volume: CTVolume, sweep: BackgroundSweep) -> Backgroun
     InvalidInputError
         when the sweep does not fit the series (the message says why and what to change).
     """
-    centre_body, _width = body_centre_mm(volume)
+    centre_body, width = body_centre_mm(volume)
     centre = centre_body.copy()
     if sweep.center_x_mm is not None:
         centre[0] = sweep.center_x_mm
     if sweep.center_z_mm is not None:
         centre[2] = sweep.center_z_mm
+    # the needles cross the body's top, not its flanks: x over at most 70 % of its width
+    widest = max(20.0, MAX_TRAVEL_OF_WIDTH * width / abs(math.cos(math.radians(sweep.theta_r_deg))))
     travels = (
         [float(sweep.travel_mm)]
         if sweep.travel_mm is not None
-        else [float(t) for t in range(200, 19, -10)]
+        else [float(t) for t in range(200, 19, -10) if t <= widest or t == 20]
     )
+    # without a given z, the sweep's middle may move along z from the body's centre (nearest
+    # first) until the needles fit the stack (a tilted stack holds a vertical line only over
+    # part of its height)
+    z_shifts = [0.0]
+    if sweep.center_z_mm is None:
+        step = 2.0 * float(volume.slice_thickness_mm or abs(volume.slice_spacing_mm) or 1.0)
+        z_lo, z_hi = _stack_z_range(volume)
+        z_shifts += [
+            sign * k * step
+            for k in range(1, 1 + math.ceil((z_hi - z_lo) / step))
+            for sign in (1.0, -1.0)
+            if z_lo <= centre[2] + sign * k * step <= z_hi
+        ]
     why = ""
     scans: list[dict[str, Any]] = []
     for travel in travels:
-        scans, problem = _try_sweep(volume, sweep, travel, centre)
-        if problem is None:
+        for dz in z_shifts:
+            scans, problem = _try_sweep(volume, sweep, travel, centre + np.array([0.0, 0.0, dz]))
+            if problem is None:
+                centre = centre + np.array([0.0, 0.0, dz])
+                break
+            if dz == 0.0:
+                why = problem or why
+        if scans:
             break
-        why = problem or why
     if not scans:
         raise InvalidInputError(
             f"--background {volume.identity.folder}: the sweep does not fit the series: {why}; "

@@ -1,0 +1,218 @@
+"""Accuracy on real CT backgrounds: offset sweeps rendered into real series (prints a table).
+
+Each row is one offset sweep written by ``needlect synth --background`` (the needle of the
+phantom's model rendered into copies of a real series, with known truth) and calibrated by
+``needlect calibrate`` (``needlect.pipeline.calibrate_study``, DICOM round trip included).  The
+series are the four of ``../shared/realct/`` (see its README; extracted into a temporary folder),
+each at its own slice thickness, geometry and storage:
+
+* ``philips 1mm``: Philips head phantom, 1 mm bone kernel, skull vertex (skull, air inside);
+* ``philips 2.5mm tilt``: Philips head phantom, 2.5 mm, +16.5° gantry tilt;
+* ``ge 4/7mm tilt``: GE human head, 4 and 7 mm slices, +18.5° tilt, uneven gaps (16-bit
+  signed storage: metal is not clipped at 3071 HU there);
+* ``pelvis 3mm``: human abdomen and pelvis, 3 mm pixels and slices, a metal hip implant
+  beside the sweep.
+
+Every needle is vertical and enters from the air above the body through the skin (and the
+skull or the abdomen's wall); ``tips in bone`` rows put the tip at the height where the most
+scans' tips lie in bone (shorter sweeps over flatter bone).  Columns:
+
+* ``θ err°``: |θ_r − truth|; ``z rms`` / ``z max``: the z the sweep fit used − the true z (mm);
+* ``tip max`` / ``root max``: worst distance of the tip / root calibration.json reports (after
+  the sweep's slice-phase correction where it applied one) from the truth (mm);
+* ``len max``: worst |measured − true| length root to tip (mm);
+* ``silent``: scans measured more than 1 mm short with no warning about their extent (a scan
+  warning that names its length, an end, its tip or root, an edge or a piece);
+* ``bone``: scans whose tip lies in bone (≥ 300 HU of the background) / scans; ``meas``: scans
+  measured / scans.
+
+Targets: θ_r ≤ 0.02° at 1 mm, ≤ 0.03° at 2.5 mm, ≤ 0.05° at 4–5 mm; z ≤ 0.05 / 0.10 / 0.15 mm
+at 1 / 2.5 / 5 mm; tip ≤ 0.5 mm; length ≤ 1 mm; silent pieces 0.
+
+    .venv/bin/python benchmarks/realbg.py                   # every row (about 3 minutes)
+    .venv/bin/python benchmarks/realbg.py --quick           # one row per series
+    .venv/bin/python benchmarks/realbg.py --series philips-1mm --keep out/realbg
+    .venv/bin/python benchmarks/realbg.py --realct DIR      # the series from elsewhere
+"""
+
+from __future__ import annotations
+
+from needlect.workers import one_blas_thread
+
+# as the needlect command does (cli.run), before anything loads numpy
+one_blas_thread()
+
+import argparse
+import json
+import math
+import sys
+import tarfile
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from needlect.errors import InvalidInputError
+from needlect.pipeline import calibrate_study, scan_warnings
+from needlect.synth.background import (
+    BackgroundSweep,
+    BackgroundWriteOptions,
+    plan_background_sweep,
+    read_background,
+    write_background_study,
+)
+
+REALCT = Path(__file__).resolve().parents[1].parent / "shared" / "realct"
+
+#: words of a scan warning that speaks of the needle's extent
+EXTENT_WORDS = ("length", "short", "end", "edge", "tip", "root", "piece", "whole", "field of view")
+
+
+@dataclass(frozen=True)
+class Row:
+    key: str
+    archive: str
+    label: str
+    sweep: BackgroundSweep = field(default_factory=BackgroundSweep)
+    quick: bool = True
+
+
+ROWS = (
+    Row("philips-1mm", "philips-head-bone-1mm", "philips 1mm skull"),
+    Row(
+        "philips-1mm-bone",
+        "philips-head-bone-1mm",
+        "philips 1mm tips in bone",
+        BackgroundSweep(travel_mm=30.0, tip_in_bone=True),
+        quick=False,
+    ),
+    Row("philips-2.5mm-tilt", "philips-head-tilt16.5", "philips 2.5mm tilt +16.5°"),
+    Row("ge-tilt", "ge-head-tilt18.5-uneven", "ge 4/7mm tilt +18.5° uneven"),
+    Row(
+        "ge-tilt-bone",
+        "ge-head-tilt18.5-uneven",
+        "ge 4/7mm tilt, tips in bone",
+        BackgroundSweep(travel_mm=40.0, tip_in_bone=True),
+        quick=False,
+    ),
+    Row("pelvis", "totalseg-pelvis-implant-3mm", "pelvis 3mm beside implant"),
+    Row(
+        "pelvis-bone",
+        "totalseg-pelvis-implant-3mm",
+        "pelvis 3mm tips in bone",
+        BackgroundSweep(travel_mm=30.0, tip_in_bone=True),
+        quick=False,
+    ),
+)
+
+
+def extract(realct: Path, archive: str, into: Path) -> Path:
+    """The series folder of ``archive`` (extracted into ``into`` once)."""
+    folder = into / archive
+    if not folder.is_dir():
+        with tarfile.open(realct / f"{archive}.tar.xz") as tar:
+            tar.extractall(into, filter="data")
+    return folder
+
+
+def extent_warned(warnings: list[str]) -> bool:
+    return any(any(w in text.lower() for w in EXTENT_WORDS) for text in warnings)
+
+
+def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
+    bg = read_background(series)
+    plan = plan_background_sweep(bg.volume, row.sweep)
+    write_background_study(bg, plan, out, BackgroundWriteOptions(force=True))
+    truth = json.loads((out / "truth.json").read_text())
+    result = calibrate_study(out)
+    theta = truth["theta_r_deg"]
+    z_err, tip_err, root_err, len_err = [], [], [], []
+    silent = measured = 0
+    for s, t in zip(result.scans, truth["scans"], strict=True):
+        m = s.measurement
+        if m is None:
+            continue
+        measured += 1
+        tip = np.array(s.tip_fit_mm if s.tip_fit_mm is not None else m.tip_mm)
+        root = np.array(s.root_fit_mm if s.root_fit_mm is not None else m.root_mm)
+        z = s.z_fit_mm if s.z_fit_mm is not None else m.z_ct_mm
+        z_err.append(z - t["z_ct_mm"])
+        tip_err.append(float(np.linalg.norm(tip - t["tip_mm"])))
+        root_err.append(float(np.linalg.norm(root - t["root_mm"])))
+        length = float(np.linalg.norm(np.asarray(m.tip_mm) - np.asarray(m.root_mm)))
+        len_err.append(length - t["length_mm"])
+        if length < t["length_mm"] - 1.0 and not extent_warned(scan_warnings(s)):
+            silent += 1
+    fit = result.fit
+    return {
+        "theta": abs(fit.theta_r_deg - theta) if fit is not None else math.nan,
+        "z_rms": float(np.sqrt(np.mean(np.square(z_err)))) if z_err else math.nan,
+        "z_max": float(np.max(np.abs(z_err))) if z_err else math.nan,
+        "tip_max": max(tip_err, default=math.nan),
+        "root_max": max(root_err, default=math.nan),
+        "len_max": float(np.max(np.abs(len_err))) if len_err else math.nan,
+        "silent": silent,
+        "bone": sum(bool(t["tip_in_bone"]) for t in truth["scans"]),
+        "measured": measured,
+        "n": len(truth["scans"]),
+        "thickness": bg.volume.slice_thickness_mm,
+        "travel": truth["plan"]["travel_mm"],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="one row per series")
+    parser.add_argument(
+        "--series", action="append", choices=[r.key for r in ROWS], help="only these rows"
+    )
+    parser.add_argument("--realct", type=Path, default=REALCT, help="folder of the archives")
+    parser.add_argument("--keep", type=Path, help="write the studies here (default: temporary)")
+    args = parser.parse_args(argv)
+    if not args.realct.is_dir():
+        print(f"realbg: {args.realct} is absent: no real backgrounds to measure on (skipped)")
+        return 0
+    rows = [r for r in ROWS if (r.key in args.series if args.series else r.quick or not args.quick)]
+    header = (
+        f"{'row':32s} {'T mm':>5s} {'travel':>6s} {'θ err°':>7s} {'z rms':>6s} {'z max':>6s} "
+        f"{'tip max':>7s} {'root max':>8s} {'len max':>7s} {'silent':>6s} {'bone':>5s} "
+        f"{'meas':>5s} {'s':>4s}"
+    )
+    print(f"real backgrounds from {args.realct}\n")
+    print(header)
+    print("-" * len(header))
+    t_all = time.time()
+    with tempfile.TemporaryDirectory(prefix="needlect-realbg-") as tmp:
+        work = Path(tmp)
+        for row in rows:
+            archive = args.realct / f"{row.archive}.tar.xz"
+            if not archive.is_file():
+                print(f"{row.label:32s} (skipped: {archive} is absent)")
+                continue
+            t0 = time.time()
+            series = extract(args.realct, row.archive, work / "series")
+            out = (args.keep or work / "studies") / row.key
+            try:
+                r = run_row(row, series, out)
+            except InvalidInputError as exc:
+                print(f"{row.label:32s} (does not fit: {exc})")
+                continue
+            print(
+                f"{row.label:32s} {r['thickness']:5.1f} {r['travel']:6.0f} {r['theta']:7.4f} "
+                f"{r['z_rms']:6.3f} {r['z_max']:6.3f} {r['tip_max']:7.2f} {r['root_max']:8.2f} "
+                f"{r['len_max']:7.2f} {r['silent']:6d} {r['bone']:2d}/{r['n']:<2d} "
+                f"{r['measured']:2d}/{r['n']:<2d} {time.time() - t0:4.0f}",
+                flush=True,
+            )
+    print(
+        f"\n(θ in degrees, the rest in mm; T: the series' slice thickness (median); travel: y_W "
+        f"mm; {time.time() - t_all:.0f} s)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
