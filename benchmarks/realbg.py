@@ -45,6 +45,7 @@ one_blas_thread()
 import argparse
 import json
 import math
+import re
 import sys
 import tarfile
 import tempfile
@@ -118,8 +119,12 @@ def extract(realct: Path, archive: str, into: Path) -> Path:
     return folder
 
 
+_EXTENT = re.compile(r"\b(" + "|".join(re.escape(w) for w in EXTENT_WORDS) + r")s?\b")
+
+
 def extent_warned(warnings: list[str]) -> bool:
-    return any(any(w in text.lower() for w in EXTENT_WORDS) for text in warnings)
+    """Whether one of a scan's warnings speaks of the needle's extent (whole words)."""
+    return any(_EXTENT.search(text.lower()) for text in warnings)
 
 
 def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
