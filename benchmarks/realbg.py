@@ -22,7 +22,7 @@ scans' tips lie in bone (shorter sweeps over flatter bone).  Columns:
   the sweep's slice-phase correction where it applied one) from the truth (mm);
 * ``len max``: worst |measured − true| length root to tip (mm);
 * ``silent``: scans measured more than 1 mm short with no warning about their extent (a scan
-  warning that names its length, an end, its tip or root, an edge or a piece);
+  warning that names its length, its tip or root, an edge, a piece or a cut);
 * ``bone``: scans whose tip lies in bone (≥ 300 HU of the background) / scans; ``meas``: scans
   measured / scans.
 
@@ -69,7 +69,7 @@ from needlect.synth.background import (
 REALCT = Path(__file__).resolve().parents[1].parent / "shared" / "realct"
 
 #: words of a scan warning that speaks of the needle's extent
-EXTENT_WORDS = ("length", "short", "end", "edge", "tip", "root", "piece", "whole", "field of view")
+EXTENT_WORDS = ("length", "short", "cut", "edge", "tip", "root", "piece", "whole", "field of view")
 
 
 @dataclass(frozen=True)
