@@ -714,14 +714,15 @@ def sweep_direction(
 
 
 #: The sweep checks itself (:func:`sweep_consistency`).  One needle, translated without turning:
-#: its visible length is the same in every scan and its tips and roots lie on lines in y_W.  A
-#: scan departing from the others by more than CONSISTENCY_SIGMAS of their scatter, and at least
-#: CONSISTENCY_MIN_MM, is warned of; one whose direction is more than CONTRADICT_ANGLE_DEG off
+#: its direction and visible length are the same in every scan and its tips and roots lie on
+#: lines in y_W.  A scan departing from the others by more than CONSISTENCY_SIGMAS of their
+#: scatter, and at least CONSISTENCY_MIN_MM (CONSISTENCY_MIN_DEG in direction), is warned of; one whose direction is more than CONTRADICT_ANGLE_DEG off
 #: the others', whose length is off by more than CONTRADICT_LENGTH_MM (or that share of it), or
 #: whose needle lies more than CONTRADICT_PLACE_MM off the others' line, measured something
 #: else than the sweep's needle and is left out of the fit.
 CONSISTENCY_SIGMAS = 4.0
 CONSISTENCY_MIN_MM = 1.0
+CONSISTENCY_MIN_DEG = 0.5
 CONTRADICT_ANGLE_DEG = 5.0
 CONTRADICT_LENGTH_MM = 10.0
 CONTRADICT_LENGTH_SHARE = 0.2
@@ -808,10 +809,17 @@ def sweep_consistency(
         if float(np.linalg.norm(ref)) < 1e-9 or float(np.linalg.norm(d[i])) < 1e-9:
             continue
         off = angle_error_deg(d[i], ref)
+        others_off = [angle_error_deg(o, ref) for o in others]
+        limit = max(CONSISTENCY_MIN_DEG, CONSISTENCY_SIGMAS * 1.4826 * float(np.median(others_off)))
         if off > CONTRADICT_ANGLE_DEG:
             reasons[i].append(
                 f"its needle points {off:.1f}° away from the sweep's other needles (the robot "
                 "translates one needle without turning it): it measured something else"
+            )
+        elif off > limit:
+            notes[i].append(
+                f"the needle points {off:.2f}° away from the sweep's other needles (they agree "
+                f"within {limit:.2f}°): its direction is off"
             )
     lengths = np.asarray(lengths_mm, dtype=np.float64)
     whole = np.asarray(tip_in_view, dtype=bool) & np.asarray(root_in_view, dtype=bool)

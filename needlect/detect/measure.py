@@ -49,6 +49,11 @@ EXTENT_REFIT_MM = 1.5
 #: an end fitted from the longitudinal profile more than this (mm) inside where the needle's
 #: signal on its axis ends (:func:`needlect.detect.extent.signal_end_mm`) is moved there
 END_AGREE_MM = 1.0
+#: the fitted axis has turned off the needle where the needle followed along the thresholded
+#: voxels' line reaches this much (mm) further than along the fitted axis
+AXIS_WALK_OFF_MM = 5.0
+#: ... and is warned of where it is turned more than this (deg) from that line
+AXIS_TURN_WARN_DEG = 1.5
 #: Not metal: what a metal needle stands above soft tissue at the least (HU), for an 18 G needle
 #: in 5 mm slices midway between two slice planes (the phantom's 18 G needle peaks at
 #: 1450-2000 HU there); :func:`expected_metal_excess_hu` scales it to other gauges and slices.
@@ -185,11 +190,26 @@ def measure_needle(
     # ends stop short of it (an interface the thresholded part or the profile stopped at), the
     # axis and the ends are fitted again over the whole needle
     extent = needle_extent(volume, fit.point, fit.direction, (fit.t_lo, fit.t_hi))
-    if extent.t_lo_mm < fit.t_lo - EXTENT_REFIT_MM or extent.t_hi_mm > fit.t_hi + EXTENT_REFIT_MM:
+    # ... and along the thresholded voxels' own line: a fitted axis turned off the needle (the
+    # slice-profile model of a gapped stack can turn it by degrees) follows it less far
+    t_whole = (whole.points_mm - whole.centre_mm) @ whole.axis
+    coarse = needle_extent(
+        volume, whole.centre_mm, whole.axis, (float(t_whole.min()), float(t_whole.max()))
+    )
+    walked_off = coarse.length_mm > extent.length_mm + AXIS_WALK_OFF_MM
+    if walked_off:
+        ends_mm = (
+            whole.centre_mm + coarse.t_lo_mm * whole.axis,
+            whole.centre_mm + coarse.t_hi_mm * whole.axis,
+        )
+    elif extent.t_lo_mm < fit.t_lo - EXTENT_REFIT_MM or extent.t_hi_mm > fit.t_hi + EXTENT_REFIT_MM:
         ends_mm = (
             fit.point + extent.t_lo_mm * fit.direction,
             fit.point + extent.t_hi_mm * fit.direction,
         )
+    if walked_off or (
+        extent.t_lo_mm < fit.t_lo - EXTENT_REFIT_MM or extent.t_hi_mm > fit.t_hi + EXTENT_REFIT_MM
+    ):
         box = _box(volume, excess, whole, margin, np.stack(ends_mm))
         fit = _refine_axis(
             volume,
@@ -203,6 +223,19 @@ def measure_needle(
             extent_mm=ends_mm,
         )
         extent = needle_extent(volume, fit.point, fit.direction, (fit.t_lo, fit.t_hi))
+    turn = math.degrees(math.acos(min(1.0, abs(float(fit.direction @ whole.axis)))))
+    if coarse.length_mm > extent.length_mm + AXIS_WALK_OFF_MM:
+        warnings.append(
+            f"the fitted axis follows the needle over {extent.length_mm:.0f} mm of the "
+            f"{coarse.length_mm:.0f} mm that its thresholded voxels' line shows, turned "
+            f"{turn:.1f}° from that line: its direction, root and tip are not trustworthy"
+        )
+    elif turn > AXIS_TURN_WARN_DEG:
+        warnings.append(
+            f"the fitted axis is turned {turn:.1f}° from the line of the needle's thresholded "
+            "voxels (which is good to a few tenths of a degree): its direction and the ends' "
+            "place across it may be off by as much"
+        )
     # each end against where the needle's own signal on its axis ends: the longitudinal profile
     # sums the needle's section over a planar background, which a bone surface or an edge that
     # touches the needle near its end bends, and the profile then falls short of the end
