@@ -716,10 +716,11 @@ def sweep_direction(
 #: The sweep checks itself (:func:`sweep_consistency`).  One needle, translated without turning:
 #: its direction and visible length are the same in every scan and its tips and roots lie on
 #: lines in y_W.  A scan departing from the others by more than CONSISTENCY_SIGMAS of their
-#: scatter, and at least CONSISTENCY_MIN_MM (CONSISTENCY_MIN_DEG in direction), is warned of; one whose direction is more than CONTRADICT_ANGLE_DEG off
-#: the others', whose length is off by more than CONTRADICT_LENGTH_MM (or that share of it), or
-#: whose needle lies more than CONTRADICT_PLACE_MM off the others' line, measured something
-#: else than the sweep's needle and is left out of the fit.
+#: scatter, and at least CONSISTENCY_MIN_MM (CONSISTENCY_MIN_DEG in direction), is warned of;
+#: one whose direction is more than CONTRADICT_ANGLE_DEG off the others', whose length is off
+#: by more than CONTRADICT_LENGTH_MM (or that share of it), or whose needle lies more than
+#: CONTRADICT_PLACE_MM off the others' line, measured something else than the sweep's needle
+#: and is left out of the fit.
 CONSISTENCY_SIGMAS = 4.0
 CONSISTENCY_MIN_MM = 1.0
 CONSISTENCY_MIN_DEG = 0.5
@@ -821,29 +822,12 @@ def sweep_consistency(
                 f"the needle points {off:.2f}° away from the sweep's other needles (they agree "
                 f"within {limit:.2f}°): its direction is off"
             )
-    lengths = np.asarray(lengths_mm, dtype=np.float64)
-    whole = np.asarray(tip_in_view, dtype=bool) & np.asarray(root_in_view, dtype=bool)
-    length = spread = None
-    if whole.sum() >= 3:
-        length = float(np.median(lengths[whole]))
-        spread = _robust_spread(lengths[whole])
-        for i in np.flatnonzero(whole).tolist():
-            others = lengths[whole & (np.arange(n) != i)]
-            ref_len = float(np.median(others))
-            dev = float(lengths[i] - ref_len)
-            limit = max(CONSISTENCY_MIN_MM, CONSISTENCY_SIGMAS * _robust_spread(others))
-            if abs(dev) > max(CONTRADICT_LENGTH_MM, CONTRADICT_LENGTH_SHARE * ref_len):
-                reasons[i].append(
-                    f"its needle is {lengths[i]:.1f} mm long where the sweep's other needles are "
-                    f"{ref_len:.1f} mm (median): it measured something else or a piece"
-                )
-            elif abs(dev) > limit:
-                notes[i].append(
-                    f"the needle is {lengths[i]:.1f} mm long, {abs(dev):.1f} mm "
-                    f"{'shorter' if dev < 0 else 'longer'} than the sweep's other needles "
-                    f"({ref_len:.1f} mm, median; they agree within {limit:.1f} mm): one of its "
-                    "ends is not where the others' are"
-                )
+    length, spread, n_whole, length_reasons, length_notes = length_consistency(
+        lengths_mm, np.asarray(tip_in_view, dtype=bool) & np.asarray(root_in_view, dtype=bool)
+    )
+    for i in range(n):
+        reasons[i] += length_reasons[i]
+        notes[i] += length_notes[i]
     for name, points, in_view in (("tip", tips_mm, tip_in_view), ("root", roots_mm, root_in_view)):
         seen = np.flatnonzero(np.asarray(in_view, dtype=bool))
         if seen.size < 4 or np.unique(np.round(y[seen], 3)).size < 3:
@@ -865,7 +849,47 @@ def sweep_consistency(
     return SweepConsistency(
         length,
         spread,
-        int(whole.sum()),
+        n_whole,
         tuple("; ".join(r) if r else None for r in reasons),
         tuple(tuple(x) for x in notes),
+    )
+
+
+def length_consistency(
+    lengths_mm: Sequence[float], whole: Sequence[bool]
+) -> tuple[float | None, float | None, int, list[list[str]], list[list[str]]]:
+    """One needle's visible length checked across a study's scans (those ``whole``: both ends
+    in view): the median length, the lengths' scatter (1.4826 MAD), how many scans gave one,
+    and per scan the reasons it contradicts the others and the notes where it departs from
+    them (see :func:`sweep_consistency`'s constants)."""
+    n = len(lengths_mm)
+    reasons: list[list[str]] = [[] for _ in range(n)]
+    notes: list[list[str]] = [[] for _ in range(n)]
+    lengths = np.asarray(lengths_mm, dtype=np.float64)
+    seen = np.asarray(whole, dtype=bool)
+    if seen.sum() < 3:
+        return None, None, int(seen.sum()), reasons, notes
+    for i in np.flatnonzero(seen).tolist():
+        others = lengths[seen & (np.arange(n) != i)]
+        ref_len = float(np.median(others))
+        dev = float(lengths[i] - ref_len)
+        limit = max(CONSISTENCY_MIN_MM, CONSISTENCY_SIGMAS * _robust_spread(others))
+        if abs(dev) > max(CONTRADICT_LENGTH_MM, CONTRADICT_LENGTH_SHARE * ref_len):
+            reasons[i].append(
+                f"its needle is {lengths[i]:.1f} mm long where the other scans' needles are "
+                f"{ref_len:.1f} mm (median): it measured something else or a piece"
+            )
+        elif abs(dev) > limit:
+            notes[i].append(
+                f"the needle is {lengths[i]:.1f} mm long, {abs(dev):.1f} mm "
+                f"{'shorter' if dev < 0 else 'longer'} than the other scans' needles "
+                f"({ref_len:.1f} mm, median; they agree within {limit:.1f} mm): one of its "
+                "ends is not where the others' are"
+            )
+    return (
+        float(np.median(lengths[seen])),
+        _robust_spread(lengths[seen]),
+        int(seen.sum()),
+        reasons,
+        notes,
     )

@@ -27,6 +27,7 @@ from needlect.calibrate import (
     SweepFit,
     angle_error_deg,
     fit_sweep,
+    length_consistency,
     motion_check,
     sweep_consistency,
     sweep_direction,
@@ -839,7 +840,26 @@ def verify_study(
     results = measure_study(
         study, observer=observer, progress=progress, last_step="verify", workers=workers
     )
+    results = check_lengths(results)
     return verify_results(study, results, tolerance_mm=tolerance_mm, tolerance_deg=tolerance_deg)
+
+
+def check_lengths(scans: list[ScanResult]) -> list[ScanResult]:
+    """A verification's measured needles checked against each other by their visible length
+    (:func:`needlect.calibrate.length_consistency`: one needle, moved and turned, keeps it):
+    a scan whose length departs from the others' gets a warning (its tip is what the position
+    check verifies)."""
+    measured = [i for i, s in enumerate(scans) if s.measurement is not None]
+    ms = [m for i in measured if (m := scans[i].measurement) is not None]
+    *_, reasons, notes = length_consistency(
+        [m.length_mm for m in ms], [not (m.tip_at_edge or m.root_at_edge) for m in ms]
+    )
+    out = list(scans)
+    for k, i in enumerate(measured):
+        found = [*notes[k], *(r.replace("its needle is", "the needle is", 1) for r in reasons[k])]
+        if found:
+            out[i] = replace(out[i], consistency_warnings=tuple(found))
+    return out
 
 
 def verification_input_files(result: VerificationResult) -> list[str]:

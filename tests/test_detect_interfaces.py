@@ -161,3 +161,16 @@ def test_a_scan_that_contradicts_the_sweep_is_left_out_and_the_run_is_not_ok(
     assert doc["scans"][2]["rejected"] and not doc["scans"][2]["used_in_fit"]
     assert doc["theta_r_deg"] == pytest.approx(-10.08, abs=0.1)
     assert doc["sweep_consistency"]["n_whole"] == 5
+
+
+def test_a_verification_needle_measured_short_is_named() -> None:
+    from needlect.calibrate import length_consistency
+
+    lengths = [80.0, 80.2, 79.9, 74.5, 80.1, 62.0, 40.0]
+    whole = [True, True, True, True, True, False, True]
+    length, _, n_whole, reasons, notes = length_consistency(lengths, whole)
+    assert length == pytest.approx(80.0, abs=0.1) and n_whole == 6
+    assert any("74.5 mm long, 5.5 mm shorter" in w for w in notes[3])
+    assert reasons[6] and "40.0 mm long" in reasons[6][0]
+    assert not notes[5] and not reasons[5]  # an end at the edge: its length is not the needle's
+    assert not any(notes[i] or reasons[i] for i in (0, 1, 2, 4))
