@@ -49,6 +49,8 @@ EXTENT_REFIT_MM = 1.5
 #: an end fitted from the longitudinal profile more than this (mm) inside where the needle's
 #: signal on its axis ends (:func:`needlect.detect.extent.signal_end_mm`) is moved there
 END_AGREE_MM = 1.0
+#: ... for a needle along the slices: the sine of its angle to them below this
+END_CHECK_MAX_SLOPE = 0.1
 #: the fitted axis has turned off the needle where the needle followed along the thresholded
 #: voxels' line reaches this much (mm) further than along the fitted axis
 AXIS_WALK_OFF_MM = 5.0
@@ -242,8 +244,11 @@ def measure_needle(
     t_ends = [fit.t_lo, fit.t_hi]
     followed = (extent.t_lo_mm, extent.t_hi_mm)
     moved: list[tuple[int, float]] = []
+    # only for a needle along the slices: across them, the slab a section reaches sees a needle
+    # that crosses them obliquely beyond its end, and the signal's end lies beyond the needle's
+    along_slices = abs(float(fit.direction @ volume.slice_normal)) < END_CHECK_MAX_SLOPE
     for i, (side, at_edge) in enumerate(((-1, extent.lo_at_edge), (1, extent.hi_at_edge))):
-        if at_edge:
+        if at_edge or not along_slices:
             continue
         # near the followed end where that reaches further than the fitted one, else near this
         start = followed[i] if side * (followed[i] - t_ends[i]) > END_AGREE_MM else t_ends[i]
