@@ -520,6 +520,8 @@ def _make_slice(
             f"of ±{MAX_ABS_POSITION_MM:g} mm"
         )
     ori = _floats(iop, "ImageOrientationPatient", 6)
+    if max(abs(v) for v in ori) > 1.1:  # no unit vector has it; and 1e300 squared overflows
+        raise _Skip(f"ImageOrientationPatient {list(ori)} is not two orthogonal unit vectors")
     r, c = np.asarray(ori[:3]), np.asarray(ori[3:])
     nr, nc = float(np.linalg.norm(r)), float(np.linalg.norm(c))
     if not (0.9 < nr < 1.1 and 0.9 < nc < 1.1) or abs(float(r @ c)) > 0.01:

@@ -569,6 +569,8 @@ def _assert_clean(outcomes: list[Any], exits: set[int] = DOCUMENTED_EXITS) -> No
         assert not o.timed_out, info
         assert o.returncode in exits, info
         assert "Traceback" not in o.stderr and "Traceback" not in o.stdout, info
+        # numpy's own warnings (overflow, invalid value, empty slice) never reach the user
+        assert "RuntimeWarning" not in o.stderr, info
         assert o.peak_rss_bytes < HOSTILE_RSS_BOUND_BYTES, info
 
 

@@ -1,7 +1,8 @@
 """Hardening: the limits of needlect.limits where input is read, and clearer answers.
 
 Absurd geometry on one scan (a PixelSpacing of 10 m, a position of 1e15 mm) is refused with
-the field and the limit named; a RescaleSlope of 1e300 on one slice drops that slice only;
+the field and the limit named; a RescaleSlope of 1e300 on one slice drops that slice only, and
+so does an ImageOrientationPatient of 1e300, without a numpy warning on stderr;
 ``--jobs`` beyond the machine is capped with a note; a scan whose files all lead out of the
 study, or whose folder cannot be listed, says so.
 """
@@ -59,6 +60,23 @@ def test_huge_rescale_slope_drops_only_that_slice(
     run = run_cli("calibrate", s, "--out", tmp_path / "out")
     assert_ok(run)
     assert "RescaleSlope" in run.stdout and victim.name in run.stdout
+
+
+@pytest.mark.parametrize("value", ["1e300", "-1e308"])
+def test_orientation_overflowing_its_norm_is_skipped_without_a_numpy_warning(
+    small_sweep: WrittenStudy, tmp_path: Path, value: str
+) -> None:
+    """An ImageOrientationPatient component whose square overflows a float is refused from its
+    size, before any norm is taken: stderr names the field, never a raw numpy RuntimeWarning
+    (run_cli shows every warning)."""
+    s = copy_study(small_sweep, tmp_path / "study")
+    victim = scan_files(s, "scan_01")[4]
+    _edit([victim], _set("ImageOrientationPatient", ["1", "0", "0", "0", value, "0"]))
+    run = run_cli("calibrate", s, "--out", tmp_path / "out")
+    assert_ok(run)
+    assert "RuntimeWarning" not in run.stderr, run.stderr
+    assert "Warning:" not in run.stderr, run.stderr
+    assert "ImageOrientationPatient" in run.stdout and victim.name in run.stdout
 
 
 def test_jobs_beyond_the_machine_are_capped(small_sweep: WrittenStudy, tmp_path: Path) -> None:
