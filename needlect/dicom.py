@@ -40,6 +40,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from needlect.deflated import InflateLimitError, read_deflated
+from needlect.deflated import limit_bytes as deflated_limit_bytes
 from needlect.dicomraw import ELEMENTS as RAW_ELEMENTS
 from needlect.dicomraw import (
     NOT_DECODED,
@@ -676,12 +678,19 @@ def _read_header_pydicom(path: str) -> FileHeader:
 
     try:
         with Path(path).open("rb") as fp:
-            ds = dcmread(fp, stop_before_pixels=True)
-            end = fp.tell()
-            fp.seek(end)
-            head = fp.read(4)
+            # a deflated dataset is inflated with a bound (pydicom's own inflates it whole)
+            deflated = read_deflated(fp, path, header_limit=_deflated_limit)
+            if deflated is None:
+                ds = dcmread(fp, stop_before_pixels=True)
+                end = fp.tell()
+                fp.seek(end)
+                head = fp.read(4)
+            else:
+                ds = deflated[0]
     except InvalidDicomError:
         return FileHeader([], None, _NOT_DICOM, {})
+    except InflateLimitError as exc:
+        return FileHeader([], None, f"{exc}: not read", {})
     except Exception as exc:  # any parser failure on an untrusted file
         return FileHeader([], None, f"unreadable DICOM header ({type(exc).__name__}: {exc})", {})
     ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "")
@@ -691,6 +700,23 @@ def _read_header_pydicom(path: str) -> FileHeader:
     if ts != DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN:
         pixel_offset = end if head in (_PIXEL_TAG_LE, _PIXEL_TAG_BE) else -1
     return _classify(ds, path, pixel_offset)
+
+
+def _deflated_limit(ds: Any) -> int | None:
+    """How far the deflated dataset whose header is ``ds`` may inflate: its pixels and a
+    header's allowance (None when the header describes no usable image: it is skipped)."""
+    try:
+        n_bytes = (
+            int(_get(ds, "Rows"))
+            * int(_get(ds, "Columns"))
+            * int(_get(ds, "NumberOfFrames", 1))
+            * (int(_get(ds, "BitsAllocated", 16)) // 8)
+        )
+    except Exception:
+        return None
+    if not 0 < n_bytes <= MAX_PIXEL_BYTES_PER_FILE:
+        return None
+    return deflated_limit_bytes(n_bytes)
 
 
 def _classify(ds: Any, path: str, pixel_offset: int | None) -> FileHeader:
@@ -1329,13 +1355,11 @@ def _decoding_plugin(transfer_syntax: str) -> str:
 
 def _read_pydicom(h: SliceHeader, cache: dict[str, NDArray[Any]]) -> NDArray[Any]:
     """Decode through pydicom (compressed/deflated syntaxes); caches multi-frame files."""
-    from pydicom import dcmread
-
     arr = cache.get(h.file)
     if arr is None:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            ds = dcmread(h.file)
+            ds = _dcmread_bounded(h)
             _check_codestream(ds, h)
             plugin = _decoding_plugin(h.transfer_syntax)
             if plugin:
@@ -1359,6 +1383,22 @@ def _read_pydicom(h: SliceHeader, cache: dict[str, NDArray[Any]]) -> NDArray[Any
             f"decoded pixel array has shape {arr.shape}, header says {h.rows}x{h.columns}"
         )
     return arr
+
+
+def _dcmread_bounded(h: SliceHeader) -> Any:
+    """``dcmread(h.file)``; a deflated dataset inflating past what the header allows (its
+    pixels and a header's allowance) is dropped before more is inflated."""
+    from pydicom import dcmread
+
+    if h.transfer_syntax != DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN:
+        return dcmread(h.file)
+    pixel_bytes = h.rows * h.columns * h.n_frames * (h.bits_allocated // 8)
+    with Path(h.file).open("rb") as fp:
+        try:
+            deflated = read_deflated(fp, h.file, limit=deflated_limit_bytes(pixel_bytes))
+        except InflateLimitError as exc:
+            raise _BadSlice(f"{exc}: not decoded") from None
+        return dcmread(fp) if deflated is None else deflated[0]
 
 
 def _check_codestream(ds: Any, h: SliceHeader) -> None:

@@ -735,6 +735,83 @@ def test_hostile_sparse_and_oversized_files(tiny_study: Path, tmp_path: Path) ->
         assert o.returncode == 2 and words in o.stderr, o.describe()
 
 
+def _deflate_bits(fields: list[tuple[int, int, bool]]) -> tuple[bytes, int]:
+    """Pack ``(value, n_bits, is_huffman_code)`` in deflate's bit order (least significant bit
+    first; a Huffman code most significant bit first): the bytes and the number of bits."""
+    acc = n = 0
+    for value, width, huffman in fields:
+        if huffman:
+            value = int(f"{value:0{width}b}"[::-1], 2)
+        acc |= value << n
+        n += width
+    return acc.to_bytes((n + 7) // 8, "little"), n
+
+
+#: a match of 258 bytes (length symbol 285) at distance 1, in deflate's fixed Huffman codes
+_MATCH_258 = [(0xC5, 8, True), (0, 5, True)]
+
+
+def _zeros_block(n_bytes: int) -> tuple[bytes, int]:
+    """A final fixed-Huffman deflate block inflating to at least ``n_bytes`` zeros, written
+    directly (deflating gigabytes would take seconds): a literal 0, then matches of 258 at
+    distance 1, 8 of them to every 13 bytes.  Returns the block and its inflated size."""
+    head, bits = _deflate_bits([(1, 1, False), (1, 2, False), (0x30, 8, True), *_MATCH_258])
+    unit, unit_bits = _deflate_bits(_MATCH_258 * 8)
+    assert (bits, unit_bits) == (24, 104)  # both end on a byte
+    k = max(0, -(-(n_bytes - 259) // 2064))
+    end_of_block, _ = _deflate_bits([(0, 7, True)])
+    return head + unit * k + end_of_block, 259 + 2064 * k
+
+
+def _deflate_bomb(f: Path, extra_bytes: int) -> None:
+    """Make the deflated file ``f`` inflate to its dataset and ``extra_bytes`` zeros after it."""
+    import zlib
+
+    data = f.read_bytes()
+    start = 144 + int.from_bytes(data[140:144], "little")  # past (0002,0000) and its group
+    dataset = zlib.decompress(data[start:], -zlib.MAX_WBITS)
+    c = zlib.compressobj(6, zlib.DEFLATED, -zlib.MAX_WBITS)
+    head = c.compress(dataset) + c.flush(zlib.Z_SYNC_FLUSH)
+    block, _ = _zeros_block(extra_bytes)
+    f.write_bytes(data[:start] + head + block)
+
+
+def test_zeros_block_inflates_to_what_it_says() -> None:
+    import zlib
+
+    block, n = _zeros_block(10_000)
+    assert n >= 10_000
+    assert zlib.decompress(block, -zlib.MAX_WBITS) == bytes(n)
+
+
+def test_hostile_deflate_bombs(tmp_path: Path) -> None:
+    """A deflated slice of a few MB that inflates to 1.5 GiB is skipped, from the inflated size
+    its header allows (its pixels and 64 MiB of header), without holding what it inflates to;
+    a scan made only of such slices is refused (exit 2) with the file and the limit named."""
+    study = _tiny_study(tmp_path / "study", TRANSFER_SYNTAXES["deflate"])
+    victim = _middle_file(study)
+    _deflate_bomb(victim, 1536 << 20)
+    whole = shutil.copytree(study, tmp_path / "whole_scan")
+    for f in (whole / "scan_01").iterdir():
+        if f.is_file():
+            _deflate_bomb(f, 80 << 20)
+    outcomes = run_hostile(
+        [
+            ["calibrate", str(study), "--out", str(tmp_path / "o1"), "--jobs", "1"],
+            ["calibrate", str(whole), "--out", str(tmp_path / "o2"), "--jobs", "1"],
+        ],
+        tmp_path / "runs",
+    )
+    _assert_clean(outcomes)
+    one, every = outcomes
+    assert one.returncode == 0, one.describe()
+    said = one.stdout + one.stderr
+    assert victim.name in said and "inflates to more than" in said, one.describe()
+    assert "MiB of header" in said, one.describe()
+    assert every.returncode == 2, every.describe()
+    assert "inflates to more than" in every.stderr and "scan_01" in every.stderr, every.describe()
+
+
 def test_hostile_text_inputs(tiny_study: Path, tmp_path: Path) -> None:
     """Huge integers and deep nesting in study.toml and --robot; an empty scan list."""
     manifest = (tiny_study / "study.toml").read_text(encoding="utf-8")
