@@ -97,7 +97,42 @@ def load_result(path: str | Path) -> dict[str, Any]:
         )
     if not isinstance(doc.get("scans"), list):
         raise InvalidInputError(f"{p}: has no scans list")
+    _check_options(doc, p)
     return doc
+
+
+#: The recorded options ``--check`` re-runs with, and the type each must have (``rrd`` and
+#: ``out`` are recorded but not used).
+_OPTION_TYPES: dict[str, tuple[type, ...]] = {
+    "method": (str,),
+    "exclude_outliers": (bool,),
+    "study_root": (str,),
+}
+
+
+def _check_options(doc: dict[str, Any], path: Path) -> None:
+    """``provenance.options`` is an object (or absent, in results that predate it) whose
+    options have their types; a document's own ``method`` and ``exclude_outliers`` too.  Else
+    :class:`InvalidInputError`: a malformed result is refused, never re-run with defaults that
+    may happen to reproduce it."""
+    options = doc["provenance"].get("options")
+    if options is not None and not isinstance(options, dict):
+        raise InvalidInputError(
+            f"{path}: provenance.options is {type(options).__name__}, not an object; "
+            "a malformed result"
+        )
+    for where, holder in (("provenance.options", options or {}), ("the result", doc)):
+        for key, types in _OPTION_TYPES.items():
+            value = holder.get(key)
+            if key == "study_root" and where == "the result":
+                continue
+            if value is not None and (
+                not isinstance(value, types) or (isinstance(value, str) and not value)
+            ):
+                raise InvalidInputError(
+                    f"{path}: {key} in {where} is {_fmt(value)} ({type(value).__name__}), "
+                    f"not {' or '.join(t.__name__ for t in types)}; a malformed result"
+                )
 
 
 def _options(prov: dict[str, Any]) -> dict[str, Any]:

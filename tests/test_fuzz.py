@@ -886,6 +886,10 @@ def test_hostile_result_files_for_check(tiny_study: Path, tmp_path: Path) -> Non
         variant("abc", lambda d: d.update(theta_r_deg="abc")),
         variant("scans", lambda d: d.update(scans={"a": 1})),
         variant("options", lambda d: d["provenance"].update(options=[1, 2])),
+        variant("options_str", lambda d: d["provenance"].update(options="subslice")),
+        variant("method", lambda d: d["provenance"]["options"].update(method=["subslice"])),
+        variant("exclude", lambda d: d["provenance"]["options"].update(exclude_outliers="no")),
+        variant("root", lambda d: d["provenance"]["options"].update(study_root=5)),
         variant("digests", lambda d: d["provenance"].update(input_xxh3_128={"scan_00": [1]})),
         variant("big_int", lambda d: d.update(theta_r_deg=10**4000)),
         variant("scan_entries", lambda d: d.update(scans=["x", None, 3.5])),
@@ -899,6 +903,15 @@ def test_hostile_result_files_for_check(tiny_study: Path, tmp_path: Path) -> Non
     )
     commands.append(["calibrate", "--check", str(digits)])
     outcomes = run_hostile(commands, tmp_path / "runs")
-    _assert_clean(outcomes, {0, 2, 4})  # a list as options: the defaults, which reproduce
+    _assert_clean(outcomes, {2, 4})
     for o in outcomes[: len(escapes)]:
         assert o.returncode == 2 and "inside its study" in o.stderr, o.describe()
+    # options of the wrong type are a malformed result, never replaced by the defaults
+    wrong_options = outcomes[len(escapes) + 2 : len(escapes) + 7]
+    for o, named in zip(
+        wrong_options,
+        ["provenance.options", "provenance.options", "method", "exclude_outliers", "study_root"],
+        strict=True,
+    ):
+        assert o.returncode == 2 and named in o.stderr, o.describe()
+        assert "REPRODUCES" not in o.stdout, o.describe()
