@@ -593,25 +593,59 @@ def tiny_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _tiny_study(tmp_path_factory.mktemp("hostile") / "study")
 
 
-#: every numeric header field the loader reads, and extreme values for it
-EXTREME_FLOATS = ["1e300", "-1e300", "1e-300", "1e308", "0", "-1e15"]
+#: Every numeric header field the two header readers (needlect.dicomraw's element walker and
+#: pydicom, through needlect.dicom._slices_from_header and _make_slice) use, and extreme values
+#: for it.  Decimal strings (DS) and integer strings (IS) get extreme floats; the binary US/SS
+#: fields cannot hold a float and get their extreme integers.
+EXTREME_FLOATS = [
+    "1e300",
+    "-1e300",
+    "1e-300",
+    "1e308",
+    "0",
+    "-1e15",
+    "nan",
+    "inf",
+    "-inf",
+    "5e-324",
+]
 HEADER_FIELDS: dict[str, int] = {
+    # DS
     "PixelSpacing": 2,
     "SliceThickness": 1,
     "RescaleSlope": 1,
     "RescaleIntercept": 1,
     "ImagePositionPatient": 3,
     "ImageOrientationPatient": 6,
+    # IS
+    "NumberOfFrames": 1,
+    "SeriesNumber": 1,
+    "InstanceNumber": 1,
 }
 INTEGER_FIELDS: dict[str, list[Any]] = {
+    # US (PixelPaddingValue and PixelPaddingRangeLimit: US or SS by PixelRepresentation)
     "Rows": [0, 65535],
     "Columns": [0, 65535],
+    "SamplesPerPixel": [0, 65535],
+    "BitsAllocated": [0, 65535],
     "BitsStored": [0, 16],
     "PixelRepresentation": [1, 65535],
+    "PixelPaddingValue": [0, 65535],
+    "PixelPaddingRangeLimit": [0, 65535],
+    # IS
     "NumberOfFrames": ["999999999999", "-1"],
     "SeriesNumber": ["999999999999", "-99999999999"],
     "InstanceNumber": ["999999999999"],
 }
+
+
+def test_the_fuzzed_header_fields_are_every_numeric_one_read() -> None:
+    """The raw reader's numeric elements (DS, IS, US and US/SS) are all fuzzed above."""
+    from needlect.dicomraw import AMBIGUOUS_US_SS, ELEMENTS
+
+    numeric = {k for k, (_, vr) in ELEMENTS.items() if vr in ("DS", "IS", "US")}
+    assert numeric | set(AMBIGUOUS_US_SS) == set(HEADER_FIELDS) | set(INTEGER_FIELDS)
+    assert {k for k in numeric if ELEMENTS[k][1] in ("DS", "IS")} == set(HEADER_FIELDS)
 
 
 def _edited_copy(src: Path, dest: Path, keyword: str, value: Any) -> Path:
@@ -620,13 +654,34 @@ def _edited_copy(src: Path, dest: Path, keyword: str, value: Any) -> Path:
     shutil.copytree(src, dest)
     f = _middle_file(dest)
     ds = dcmread(f)
-    mode = config.settings.writing_validation_mode
+    modes = config.settings.reading_validation_mode, config.settings.writing_validation_mode
+    config.settings.reading_validation_mode = config.IGNORE
     config.settings.writing_validation_mode = config.IGNORE
+    # pydicom refuses some values in an IS ("nan", "1e300"): write a placeholder of the same
+    # length, then put the text in its place in the file (explicit VR little endian)
+    text = "\\".join(value) if isinstance(value, list) else str(value)
+    text += " " * (len(text) % 2)
+    raw = keyword in ("NumberOfFrames", "SeriesNumber", "InstanceNumber") and isinstance(value, str)
     try:
-        setattr(ds, keyword, value)
-        ds.save_as(f)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # pydicom's "invalid value for VR DS: 'nan'"
+            if keyword.startswith("PixelPadding"):  # US or SS: the bit pattern is the same
+                ds.add_new(keyword, "US", value)
+            else:
+                setattr(ds, keyword, "7" * len(text) if raw else value)
+            ds.save_as(f)
     finally:
-        config.settings.writing_validation_mode = mode
+        config.settings.reading_validation_mode, config.settings.writing_validation_mode = modes
+    if raw:
+        from pydicom.datadict import tag_for_keyword
+
+        tag = tag_for_keyword(keyword)
+        assert tag is not None
+        element = (tag >> 16).to_bytes(2, "little") + (tag & 0xFFFF).to_bytes(2, "little") + b"IS"
+        element += len(text).to_bytes(2, "little")
+        data = f.read_bytes()
+        at = data.index(element + b"7" * len(text))
+        f.write_bytes(data[: at + 8] + text.encode("ascii") + data[at + 8 + len(text) :])
     return dest
 
 
