@@ -569,6 +569,8 @@ def _assert_clean(outcomes: list[Any], exits: set[int] = DOCUMENTED_EXITS) -> No
         assert not o.timed_out, info
         assert o.returncode in exits, info
         assert "Traceback" not in o.stderr and "Traceback" not in o.stdout, info
+        # numpy's own warnings (overflow, invalid value, empty slice) never reach the user
+        assert "RuntimeWarning" not in o.stderr, info
         assert o.peak_rss_bytes < HOSTILE_RSS_BOUND_BYTES, info
 
 
@@ -591,25 +593,59 @@ def tiny_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _tiny_study(tmp_path_factory.mktemp("hostile") / "study")
 
 
-#: every numeric header field the loader reads, and extreme values for it
-EXTREME_FLOATS = ["1e300", "-1e300", "1e-300", "1e308", "0", "-1e15"]
+#: Every numeric header field the two header readers (needlect.dicomraw's element walker and
+#: pydicom, through needlect.dicom._slices_from_header and _make_slice) use, and extreme values
+#: for it.  Decimal strings (DS) and integer strings (IS) get extreme floats; the binary US/SS
+#: fields cannot hold a float and get their extreme integers.
+EXTREME_FLOATS = [
+    "1e300",
+    "-1e300",
+    "1e-300",
+    "1e308",
+    "0",
+    "-1e15",
+    "nan",
+    "inf",
+    "-inf",
+    "5e-324",
+]
 HEADER_FIELDS: dict[str, int] = {
+    # DS
     "PixelSpacing": 2,
     "SliceThickness": 1,
     "RescaleSlope": 1,
     "RescaleIntercept": 1,
     "ImagePositionPatient": 3,
     "ImageOrientationPatient": 6,
+    # IS
+    "NumberOfFrames": 1,
+    "SeriesNumber": 1,
+    "InstanceNumber": 1,
 }
 INTEGER_FIELDS: dict[str, list[Any]] = {
+    # US (PixelPaddingValue and PixelPaddingRangeLimit: US or SS by PixelRepresentation)
     "Rows": [0, 65535],
     "Columns": [0, 65535],
+    "SamplesPerPixel": [0, 65535],
+    "BitsAllocated": [0, 65535],
     "BitsStored": [0, 16],
     "PixelRepresentation": [1, 65535],
+    "PixelPaddingValue": [0, 65535],
+    "PixelPaddingRangeLimit": [0, 65535],
+    # IS
     "NumberOfFrames": ["999999999999", "-1"],
     "SeriesNumber": ["999999999999", "-99999999999"],
     "InstanceNumber": ["999999999999"],
 }
+
+
+def test_the_fuzzed_header_fields_are_every_numeric_one_read() -> None:
+    """The raw reader's numeric elements (DS, IS, US and US/SS) are all fuzzed above."""
+    from needlect.dicomraw import AMBIGUOUS_US_SS, ELEMENTS
+
+    numeric = {k for k, (_, vr) in ELEMENTS.items() if vr in ("DS", "IS", "US")}
+    assert numeric | set(AMBIGUOUS_US_SS) == set(HEADER_FIELDS) | set(INTEGER_FIELDS)
+    assert {k for k in numeric if ELEMENTS[k][1] in ("DS", "IS")} == set(HEADER_FIELDS)
 
 
 def _edited_copy(src: Path, dest: Path, keyword: str, value: Any) -> Path:
@@ -618,13 +654,34 @@ def _edited_copy(src: Path, dest: Path, keyword: str, value: Any) -> Path:
     shutil.copytree(src, dest)
     f = _middle_file(dest)
     ds = dcmread(f)
-    mode = config.settings.writing_validation_mode
+    modes = config.settings.reading_validation_mode, config.settings.writing_validation_mode
+    config.settings.reading_validation_mode = config.IGNORE
     config.settings.writing_validation_mode = config.IGNORE
+    # pydicom refuses some values in an IS ("nan", "1e300"): write a placeholder of the same
+    # length, then put the text in its place in the file (explicit VR little endian)
+    text = "\\".join(value) if isinstance(value, list) else str(value)
+    text += " " * (len(text) % 2)
+    raw = keyword in ("NumberOfFrames", "SeriesNumber", "InstanceNumber") and isinstance(value, str)
     try:
-        setattr(ds, keyword, value)
-        ds.save_as(f)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # pydicom's "invalid value for VR DS: 'nan'"
+            if keyword.startswith("PixelPadding"):  # US or SS: the bit pattern is the same
+                ds.add_new(keyword, "US", value)
+            else:
+                setattr(ds, keyword, "7" * len(text) if raw else value)
+            ds.save_as(f)
     finally:
-        config.settings.writing_validation_mode = mode
+        config.settings.reading_validation_mode, config.settings.writing_validation_mode = modes
+    if raw:
+        from pydicom.datadict import tag_for_keyword
+
+        tag = tag_for_keyword(keyword)
+        assert tag is not None
+        element = (tag >> 16).to_bytes(2, "little") + (tag & 0xFFFF).to_bytes(2, "little") + b"IS"
+        element += len(text).to_bytes(2, "little")
+        data = f.read_bytes()
+        at = data.index(element + b"7" * len(text))
+        f.write_bytes(data[: at + 8] + text.encode("ascii") + data[at + 8 + len(text) :])
     return dest
 
 
@@ -733,6 +790,83 @@ def test_hostile_sparse_and_oversized_files(tiny_study: Path, tmp_path: Path) ->
         assert o.returncode == 2 and words in o.stderr, o.describe()
 
 
+def _deflate_bits(fields: list[tuple[int, int, bool]]) -> tuple[bytes, int]:
+    """Pack ``(value, n_bits, is_huffman_code)`` in deflate's bit order (least significant bit
+    first; a Huffman code most significant bit first): the bytes and the number of bits."""
+    acc = n = 0
+    for value, width, huffman in fields:
+        if huffman:
+            value = int(f"{value:0{width}b}"[::-1], 2)
+        acc |= value << n
+        n += width
+    return acc.to_bytes((n + 7) // 8, "little"), n
+
+
+#: a match of 258 bytes (length symbol 285) at distance 1, in deflate's fixed Huffman codes
+_MATCH_258 = [(0xC5, 8, True), (0, 5, True)]
+
+
+def _zeros_block(n_bytes: int) -> tuple[bytes, int]:
+    """A final fixed-Huffman deflate block inflating to at least ``n_bytes`` zeros, written
+    directly (deflating gigabytes would take seconds): a literal 0, then matches of 258 at
+    distance 1, 8 of them to every 13 bytes.  Returns the block and its inflated size."""
+    head, bits = _deflate_bits([(1, 1, False), (1, 2, False), (0x30, 8, True), *_MATCH_258])
+    unit, unit_bits = _deflate_bits(_MATCH_258 * 8)
+    assert (bits, unit_bits) == (24, 104)  # both end on a byte
+    k = max(0, -(-(n_bytes - 259) // 2064))
+    end_of_block, _ = _deflate_bits([(0, 7, True)])
+    return head + unit * k + end_of_block, 259 + 2064 * k
+
+
+def _deflate_bomb(f: Path, extra_bytes: int) -> None:
+    """Make the deflated file ``f`` inflate to its dataset and ``extra_bytes`` zeros after it."""
+    import zlib
+
+    data = f.read_bytes()
+    start = 144 + int.from_bytes(data[140:144], "little")  # past (0002,0000) and its group
+    dataset = zlib.decompress(data[start:], -zlib.MAX_WBITS)
+    c = zlib.compressobj(6, zlib.DEFLATED, -zlib.MAX_WBITS)
+    head = c.compress(dataset) + c.flush(zlib.Z_SYNC_FLUSH)
+    block, _ = _zeros_block(extra_bytes)
+    f.write_bytes(data[:start] + head + block)
+
+
+def test_zeros_block_inflates_to_what_it_says() -> None:
+    import zlib
+
+    block, n = _zeros_block(10_000)
+    assert n >= 10_000
+    assert zlib.decompress(block, -zlib.MAX_WBITS) == bytes(n)
+
+
+def test_hostile_deflate_bombs(tmp_path: Path) -> None:
+    """A deflated slice of a few MB that inflates to 1.5 GiB is skipped, from the inflated size
+    its header allows (its pixels and 64 MiB of header), without holding what it inflates to;
+    a scan made only of such slices is refused (exit 2) with the file and the limit named."""
+    study = _tiny_study(tmp_path / "study", TRANSFER_SYNTAXES["deflate"])
+    victim = _middle_file(study)
+    _deflate_bomb(victim, 1536 << 20)
+    whole = shutil.copytree(study, tmp_path / "whole_scan")
+    for f in (whole / "scan_01").iterdir():
+        if f.is_file():
+            _deflate_bomb(f, 80 << 20)
+    outcomes = run_hostile(
+        [
+            ["calibrate", str(study), "--out", str(tmp_path / "o1"), "--jobs", "1"],
+            ["calibrate", str(whole), "--out", str(tmp_path / "o2"), "--jobs", "1"],
+        ],
+        tmp_path / "runs",
+    )
+    _assert_clean(outcomes)
+    one, every = outcomes
+    assert one.returncode == 0, one.describe()
+    said = one.stdout + one.stderr
+    assert victim.name in said and "inflates to more than" in said, one.describe()
+    assert "MiB of header" in said, one.describe()
+    assert every.returncode == 2, every.describe()
+    assert "inflates to more than" in every.stderr and "scan_01" in every.stderr, every.describe()
+
+
 def test_hostile_text_inputs(tiny_study: Path, tmp_path: Path) -> None:
     """Huge integers and deep nesting in study.toml and --robot; an empty scan list."""
     manifest = (tiny_study / "study.toml").read_text(encoding="utf-8")
@@ -807,6 +941,10 @@ def test_hostile_result_files_for_check(tiny_study: Path, tmp_path: Path) -> Non
         variant("abc", lambda d: d.update(theta_r_deg="abc")),
         variant("scans", lambda d: d.update(scans={"a": 1})),
         variant("options", lambda d: d["provenance"].update(options=[1, 2])),
+        variant("options_str", lambda d: d["provenance"].update(options="subslice")),
+        variant("method", lambda d: d["provenance"]["options"].update(method=["subslice"])),
+        variant("exclude", lambda d: d["provenance"]["options"].update(exclude_outliers="no")),
+        variant("root", lambda d: d["provenance"]["options"].update(study_root=5)),
         variant("digests", lambda d: d["provenance"].update(input_xxh3_128={"scan_00": [1]})),
         variant("big_int", lambda d: d.update(theta_r_deg=10**4000)),
         variant("scan_entries", lambda d: d.update(scans=["x", None, 3.5])),
@@ -820,6 +958,15 @@ def test_hostile_result_files_for_check(tiny_study: Path, tmp_path: Path) -> Non
     )
     commands.append(["calibrate", "--check", str(digits)])
     outcomes = run_hostile(commands, tmp_path / "runs")
-    _assert_clean(outcomes, {0, 2, 4})  # a list as options: the defaults, which reproduce
+    _assert_clean(outcomes, {2, 4})
     for o in outcomes[: len(escapes)]:
         assert o.returncode == 2 and "inside its study" in o.stderr, o.describe()
+    # options of the wrong type are a malformed result, never replaced by the defaults
+    wrong_options = outcomes[len(escapes) + 2 : len(escapes) + 7]
+    for o, named in zip(
+        wrong_options,
+        ["provenance.options", "provenance.options", "method", "exclude_outliers", "study_root"],
+        strict=True,
+    ):
+        assert o.returncode == 2 and named in o.stderr, o.describe()
+        assert "REPRODUCES" not in o.stdout, o.describe()
