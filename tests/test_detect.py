@@ -190,6 +190,30 @@ def test_two_needles_are_ambiguous() -> None:
         measure_needle(vol)
 
 
+@pytest.mark.parametrize("rod_mm", [4.5, 5.0])
+def test_a_long_line_that_is_not_metal_does_not_compete_with_the_needle(rod_mm: float) -> None:
+    """A plastic rod of 100 HU in the air beside the body (a table's edge), nearly as long
+    as the stack: over the air its thin-structure excess is about the needle's, and being longer it
+    scores about as high (4.5 mm: two needle-like objects) or higher (5 mm: it was measured as
+    the needle, and its excess over the air passes as metal).  It stands about 60 HU above soft
+    tissue, metal a thousand: the needle is chosen."""
+    geo = ScanGeometry(
+        rows=80,
+        cols=80,
+        pixel_mm=(2.0, 2.0),
+        slice_thickness_mm=5.0,
+        slice_spacing_mm=5.0,
+        n_slices=36,
+        z_start_mm=-90.0,
+    )
+    needle = Needle.from_gauge((20.0, -15.0, 0.0), (20.0, -75.0, 0.0), 18)
+    rod = Needle((-40.0, -68.0, -80.0), (-40.0, -68.0, 80.0), diameter_mm=rod_mm, hu=100.0)
+    vol = render_volume(geo, [needle, rod], CLUTTER, RenderOptions(noise_hu=20.0, seed=3))
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 1.5
+    assert np.linalg.norm(m.root_mm - needle.root) < 1.5
+
+
 def test_needle_leaving_the_field_of_view_is_warned() -> None:
     needle = Needle.from_gauge((0.0, -15.0, 0.0), (0.0, -140.0, 0.0), 18)  # root beyond the FOV
     vol = render_volume(geometry(2.5, -12.0), needle, CLUTTER, RenderOptions(seed=9))

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from needlect.detect.axis import saturation_level
 from needlect.detect.box import _block_around
 from needlect.detect.common import (
     IN_PLANE_HALF_WIDTH_MM,
@@ -36,6 +37,14 @@ IN_PLANE_RMS_MM = 2.5
 MIN_LENGTH_MM = 10.0
 MIN_ASPECT = 8.0
 AMBIGUITY_RATIO = 0.7
+#: Metal first: a needle-like candidate whose metal signal (:func:`metal_signal_hu`) is below
+#: this share of what a metal needle stands above soft tissue at the least in the volume's
+#: slices (:func:`needlect.detect.measure.expected_metal_excess_hu`) is not metal (a table's
+#: or a bone's edge, a plastic line, a streak), and neither competes with nor makes ambiguous
+#: a candidate that is.  Half the share below which a measured needle is refused as not metal
+#: (``NOT_METAL_FRACTION``): the choice only sets aside what is clearly not metal, also on the
+#: binned copy, whose 2x2 averaging lowers a thin needle's peak.
+METAL_CHOICE_FRACTION = 0.15
 
 
 #: The needle is first looked for on a copy of the volume binned 2x2 in the image plane (a
@@ -528,15 +537,49 @@ def find_candidates(
     return _merge_collinear(cands, volume, excess)
 
 
+def metal_signal_hu(volume: CTVolume, cand: Candidate) -> float:
+    """What ``cand`` stands above soft tissue as metal would (HU): the median over its voxels
+    of its thin-structure excess, but at most its HU above soft tissue.  The excess alone
+    overstates it in air: anything denser than air, a 100 HU table edge or plastic line, stands
+    about 1100 HU above it, while metal stands far above soft tissue as well."""
+    from needlect.detect.measure import SOFT_TISSUE_HU  # measure.py imports this module
+
+    vx = cand.voxels
+    hu = volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]].astype(np.float64)
+    return _median(np.minimum(cand.excess, hu - SOFT_TISSUE_HU))
+
+
+def _metal_first(
+    volume: CTVolume, needles: list[Candidate], needle_diameter_mm: float
+) -> list[Candidate]:
+    """``needles`` without the ones that are not metal (``METAL_CHOICE_FRACTION``), when at
+    least one is; all of them when none is (the measurement then says why).  The scanner's clip
+    (which caps what metal can stand above soft tissue) is read off the candidates' own
+    voxels."""
+    from needlect.detect.measure import expected_metal_excess_hu  # (imports this module)
+
+    vx = np.concatenate([c.voxels for c in needles])
+    clip_top = saturation_level(volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]])
+    least = METAL_CHOICE_FRACTION * expected_metal_excess_hu(volume, needle_diameter_mm, clip_top)
+    metal = [c for c in needles if metal_signal_hu(volume, c) >= least]
+    return metal or needles
+
+
 def choose_needle(
-    volume: CTVolume, excess: ExcessArray | None = None, region: Region | None = None
+    volume: CTVolume,
+    excess: ExcessArray | None = None,
+    region: Region | None = None,
+    *,
+    needle_diameter_mm: float = 1.27,
 ) -> tuple[Candidate, float, Candidate]:
     """The needle-shaped candidate, the level it was found at, and the whole needle it belongs
     to (:func:`complete_needle` at half that level), or NeedleNotFoundError.  With ``region``
     the search is in that block (``excess`` is computed there only).
 
     Needle-like pieces that the whole needle contains are pieces of the same needle (split by a
-    dip of its signal between pixel or slice positions), not a second needle.
+    dip of its signal between pixel or slice positions), not a second needle, and candidates
+    that are not metal do not compete with one that is (:func:`_metal_first`, for a needle of
+    ``needle_diameter_mm``).
     """
     if excess is None:
         excess = thin_structure_excess(volume, region=region)
@@ -558,6 +601,8 @@ def choose_needle(
     for level in levels:
         cands = find_candidates(volume, level, excess, bright)
         needles = sorted((c for c in cands if c.is_needle_like), key=lambda c: -c.score)
+        if len(needles) > 1:
+            needles = _metal_first(volume, needles, needle_diameter_mm)
         if needles:
             whole = complete_needle(volume, excess, bright, needles[0], floor)
             if len(needles) > 1:
@@ -628,7 +673,7 @@ def binned_2x2(volume: CTVolume) -> CTVolume | None:
 
 
 def find_needle_near_binned(
-    volume: CTVolume, margin_mm: float
+    volume: CTVolume, margin_mm: float, *, needle_diameter_mm: float = 1.27
 ) -> tuple[ExcessArray, Candidate, float, Candidate] | None:
     """Find the needle on the binned volume (:func:`binned_2x2`), then at full resolution in the
     block around it: the excess (computed in that block only), and what :func:`choose_needle`
@@ -640,19 +685,22 @@ def find_needle_near_binned(
     measuring box) does not lie inside the block: it may go on outside it.  The block is the
     binned needle's extent widened by ``margin_mm + REGION_EXTRA_MM``, so a needle whose
     faint ends the binned search missed by up to ``REGION_EXTRA_MM`` is still whole there.
+    ``needle_diameter_mm``: the needle's, for :func:`choose_needle`.
     """
     coarse = binned_2x2(volume)
     if coarse is None:
         return None
     try:
-        _, _, rough = choose_needle(coarse)
+        _, _, rough = choose_needle(coarse, needle_diameter_mm=needle_diameter_mm)
     except NeedleNotFoundError:
         return None
     lo, hi = _block_around(volume, rough.points_mm, margin_mm + REGION_EXTRA_MM)
     region = _region(lo, hi)
     excess = thin_structure_excess(volume, region=region)
     try:
-        cand, level, whole = choose_needle(volume, excess, region)
+        cand, level, whole = choose_needle(
+            volume, excess, region, needle_diameter_mm=needle_diameter_mm
+        )
     except NeedleNotFoundError:
         return None
     box_lo, box_hi = _block_around(volume, whole.points_mm, margin_mm)
