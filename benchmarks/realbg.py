@@ -22,7 +22,8 @@ scans' tips lie in bone (shorter sweeps over flatter bone).  Columns:
   the sweep's slice-phase correction where it applied one) from the truth (mm);
 * ``len max``: worst |measured − true| length root to tip (mm);
 * ``silent``: scans measured more than 1 mm short with no warning about their extent (a scan
-  warning that names its length, its tip or root, an edge, a piece or a cut);
+  warning that names its tip or root, an edge, a piece or a cut, or a length shorter or longer
+  than the sweep's other needles);
 * ``bone``: scans whose tip lies in bone (≥ 300 HU of the background) / scans; ``meas``: scans
   measured / scans.
 
@@ -68,8 +69,23 @@ from needlect.synth.background import (
 
 REALCT = Path(__file__).resolve().parents[1].parent / "shared" / "realct"
 
-#: words of a scan warning that speaks of the needle's extent
-EXTENT_WORDS = ("length", "short", "cut", "edge", "tip", "root", "piece", "whole", "field of view")
+#: words (and phrases) of a scan warning that speaks of the needle's extent: its ends, an edge
+#: of the field of view or the stack ("may not cover it fully"), a piece or a cut, a length
+#: that departs from the sweep's ("X mm shorter than the sweep's other needles").  Not "length"
+#: alone: the direction's warning on gapped slices speaks of a rise over the needle's length.
+EXTENT_WORDS = (
+    "short",
+    "mm shorter",
+    "mm longer",
+    "cut",
+    "edge",
+    "tip",
+    "root",
+    "piece",
+    "whole",
+    "field of view",
+    "cover",
+)
 
 
 @dataclass(frozen=True)
