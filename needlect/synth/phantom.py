@@ -20,6 +20,15 @@ Clutter
     sandwich below the body) - all prisms along z described by 2-D shapes in the (x, y) plane -
     plus optional small metal specks (spheres) that are compact, not long.
 
+Interfaces
+    Optional 3-D solids (:class:`Rod`: finite cylinders, a bone's with a cortex around its
+    cancellous core) that a real needle meets: bone it crosses or ends in (:func:`bone_rod`), and
+    thin metal beside it: wires (:func:`wire_rods`, a polyline of thin rods; :func:`loop_points`
+    for a cerclage loop), a stent's mesh (:func:`stent_rods`) and clips (:func:`clip_rod`).
+    They are rendered with the needle's exact partial-volume integration;
+    :func:`axis_segments` lists what the needle's axis passes through, from root to tip (its
+    part in air, in tissue, in bone), and :func:`entry_angle_deg` how steeply it meets the skin.
+
 Scan geometry
     :class:`ScanGeometry` builds the slice planes of an axial or gantry-tilted stack.  The table
     moves along +z by ``slice_spacing_mm`` per slice; with a gantry tilt ``tau`` the image plane
@@ -34,6 +43,8 @@ Scan geometry
 
 from __future__ import annotations
 
+import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -255,6 +266,184 @@ class Rect2D:
 
 Shape2D = Ellipse2D | Rect2D
 
+#: HU of cortical bone (the shell of the bone rods) and of cancellous bone (their core).
+CORTICAL_HU = 1500.0
+CANCELLOUS_HU = 300.0
+
+
+@dataclass(frozen=True)
+class Rod:
+    """A finite straight cylinder from ``p0_mm`` to ``p1_mm`` (LPS mm, flat caps) of ``hu``.
+
+    With ``core_hu`` it is a bone: a shell ``wall_mm`` thick (the cortex, ``hu``) around a core
+    (``core_hu``) whose ends are closed by the shell too.  ``metal`` rods are the ones the
+    streak model projects beside the needle (wires, stents, clips, implants).
+    """
+
+    p0_mm: Vec3
+    p1_mm: Vec3
+    radius_mm: float
+    hu: float = METAL_HU
+    core_hu: float | None = None
+    wall_mm: float = 0.0
+    name: str = ""
+    metal: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "p0_mm", _vec3(self.p0_mm, "p0_mm"))
+        object.__setattr__(self, "p1_mm", _vec3(self.p1_mm, "p1_mm"))
+        if not (np.isfinite(self.radius_mm) and self.radius_mm > 0):
+            raise ValueError(f"rod radius_mm must be positive, got {self.radius_mm!r}")
+        if self.length_mm <= 0:
+            raise ValueError("rod p0_mm and p1_mm coincide")
+        if self.core_hu is not None and not (
+            0 < self.wall_mm < self.radius_mm and 2 * self.wall_mm < self.length_mm
+        ):
+            raise ValueError(
+                f"rod wall_mm {self.wall_mm!r} must be positive and leave a core inside "
+                f"radius {self.radius_mm!r} and length {self.length_mm!r}"
+            )
+
+    @property
+    def p0(self) -> FloatArray:
+        return np.asarray(self.p0_mm, dtype=np.float64)
+
+    @property
+    def p1(self) -> FloatArray:
+        return np.asarray(self.p1_mm, dtype=np.float64)
+
+    @property
+    def length_mm(self) -> float:
+        return float(np.linalg.norm(self.p1 - self.p0))
+
+    @property
+    def direction(self) -> FloatArray:
+        return (self.p1 - self.p0) / self.length_mm
+
+    def core(self) -> Rod | None:
+        """The core as a rod of its own (None for a uniform rod)."""
+        if self.core_hu is None:
+            return None
+        e = self.direction
+        return Rod(
+            tuple(self.p0 + self.wall_mm * e),
+            tuple(self.p1 - self.wall_mm * e),
+            self.radius_mm - self.wall_mm,
+            self.core_hu,
+            name=f"{self.name} core" if self.name else "core",
+            metal=False,
+        )
+
+    def contains(self, points_mm: FloatArray) -> NDArray[np.bool_]:
+        """Whether each of ``points_mm`` (``(N, 3)``) lies inside the cylinder."""
+        w = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3) - self.p0
+        t = w @ self.direction
+        perp = w - t[:, None] * self.direction[None, :]
+        r2 = np.einsum("ij,ij->i", perp, perp)
+        return np.asarray((t >= 0.0) & (t <= self.length_mm) & (r2 <= self.radius_mm**2))
+
+
+def bone_rod(
+    p0_mm: object,
+    p1_mm: object,
+    radius_mm: float,
+    *,
+    cortex_mm: float = 1.2,
+    cortex_hu: float = CORTICAL_HU,
+    core_hu: float = CANCELLOUS_HU,
+    name: str = "bone",
+) -> Rod:
+    """A bone (a rib, a vertebral body) as a rod: cortex around cancellous bone."""
+    return Rod(
+        _vec3(p0_mm, "p0_mm"),
+        _vec3(p1_mm, "p1_mm"),
+        float(radius_mm),
+        float(cortex_hu),
+        core_hu=float(core_hu),
+        wall_mm=float(cortex_mm),
+        name=name,
+        metal=False,
+    )
+
+
+def wire_rods(
+    points_mm: object, diameter_mm: float, *, hu: float = METAL_HU, name: str = "wire"
+) -> tuple[Rod, ...]:
+    """A thin wire through ``points_mm`` (``(N, 3)``, N >= 2) as a polyline of rods."""
+    pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    if pts.shape[0] < 2:
+        raise ValueError("a wire needs at least two points")
+    r = 0.5 * float(diameter_mm)
+    return tuple(
+        Rod(_vec3(a, "p0_mm"), _vec3(b, "p1_mm"), r, hu, name=name)
+        for a, b in itertools.pairwise(pts)
+        if float(np.linalg.norm(b - a)) > 1e-9
+    )
+
+
+def loop_points(center_mm: object, semi_axes_mm: tuple[float, float], n: int = 48) -> FloatArray:
+    """``(n + 1, 3)`` points of a closed elliptical loop in the axial plane (a cerclage wire)."""
+    c = np.asarray(_vec3(center_mm, "center_mm"))
+    phi = np.linspace(0.0, 2.0 * np.pi, int(n) + 1)
+    a, b = semi_axes_mm
+    return np.stack(
+        [c[0] + a * np.cos(phi), c[1] + b * np.sin(phi), np.full_like(phi, c[2])], axis=1
+    )
+
+
+def stent_rods(
+    p0_mm: object,
+    p1_mm: object,
+    radius_mm: float,
+    *,
+    cells_around: int = 8,
+    cell_length_mm: float = 8.0,
+    strut_mm: float = 0.4,
+    hu: float = METAL_HU,
+    name: str = "stent",
+) -> tuple[Rod, ...]:
+    """A stent's mesh: diamond cells of straight struts (``strut_mm`` thick) on the cylinder
+    of ``radius_mm`` from ``p0_mm`` to ``p1_mm``, ``cells_around`` of them around."""
+    p0 = np.asarray(_vec3(p0_mm, "p0_mm"))
+    p1 = np.asarray(_vec3(p1_mm, "p1_mm"))
+    e = (p1 - p0) / float(np.linalg.norm(p1 - p0))
+    u = bevel_side_default(e)
+    v = np.cross(e, u)
+    n_rings = max(1, round(float(np.linalg.norm(p1 - p0)) / cell_length_mm))
+    m = int(cells_around)
+
+    def node(i: float, j: float) -> FloatArray:
+        phi = 2.0 * np.pi * i / m
+        along = j / (2.0 * n_rings) * float(np.linalg.norm(p1 - p0))
+        return p0 + along * e + radius_mm * (np.cos(phi) * u + np.sin(phi) * v)
+
+    rods: list[Rod] = []
+    for j in range(2 * n_rings):
+        shift = 0.5 * (j % 2)
+        for i in range(m):
+            a = node(i + shift, j)
+            for di in (-0.5, 0.5):  # the zig and the zag of the diamond
+                b = node(i + shift + di, j + 1)
+                rods.append(Rod(_vec3(a, "p0"), _vec3(b, "p1"), 0.5 * strut_mm, hu, name=name))
+    return tuple(rods)
+
+
+def clip_rod(
+    center_mm: object,
+    direction: object,
+    length_mm: float = 7.0,
+    diameter_mm: float = 0.8,
+    *,
+    hu: float = METAL_HU,
+    name: str = "clip",
+) -> Rod:
+    """A surgical clip: a small elongated piece of metal centred on ``center_mm``."""
+    c = np.asarray(_vec3(center_mm, "center_mm"))
+    d = np.asarray(_vec3(direction, "direction"))
+    d = d / float(np.linalg.norm(d))
+    half = 0.5 * float(length_mm) * d
+    return Rod(_vec3(c - half, "p0"), _vec3(c + half, "p1"), 0.5 * diameter_mm, hu, name=name)
+
 
 @dataclass(frozen=True)
 class Clutter:
@@ -269,6 +458,8 @@ class Clutter:
     specks: tuple[Sphere, ...] = ()
     background_hu: float = AIR_HU
     body_top_y_mm: float | None = None
+    #: 3-D solids painted over the shapes and specks, in order (bone, wires, stents, clips)
+    solids: tuple[Rod, ...] = ()
 
     def hu_at(self, x: FloatArray, y: FloatArray) -> FloatArray:
         """HU of the z-invariant clutter at LPS ``(x, y)`` (point samples)."""
@@ -276,6 +467,36 @@ class Clutter:
         for shape in self.shapes:
             out[shape.inside(x, y)] = shape.hu
         return out
+
+    def material_at(self, points_mm: FloatArray) -> tuple[FloatArray, list[str]]:
+        """HU and the name of what lies at each of ``points_mm`` (``(N, 3)``, LPS mm): shapes,
+        then specks, then solids (and their cores), later ones covering earlier ones, as
+        rendered; ``"air"`` (or ``"background"``) where nothing is."""
+        pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        hu = np.full(pts.shape[0], self.background_hu, dtype=np.float64)
+        idx = np.full(pts.shape[0], -1, dtype=np.int64)
+        names: list[str] = ["air" if self.background_hu <= AIR_HU else "background"]
+        for shape in self.shapes:
+            inside = shape.inside(pts[:, 0], pts[:, 1])
+            names.append(shape.name or type(shape).__name__)
+            hu[inside], idx[inside] = shape.hu, len(names) - 2
+        for sp in self.specks:
+            inside = np.sum((pts - sp.center) ** 2, axis=1) <= sp.radius_mm**2
+            names.append("speck")
+            hu[inside], idx[inside] = sp.hu, len(names) - 2
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        for rod in self.solids:
+            r_lo = np.minimum(rod.p0, rod.p1) - rod.radius_mm
+            r_hi = np.maximum(rod.p0, rod.p1) + rod.radius_mm
+            if np.any(r_lo > hi) or np.any(r_hi < lo):
+                continue  # nowhere near the points
+            for part in (rod, rod.core()):
+                if part is None:
+                    continue
+                inside = part.contains(pts)
+                names.append(part.name or "rod")
+                hu[inside], idx[inside] = part.hu, len(names) - 2
+        return hu, [names[i + 1] for i in idx]
 
 
 EMPTY_CLUTTER = Clutter()
@@ -453,3 +674,71 @@ class ScanGeometry:
         y = cy + rr * self.row_axis[1]
         dz = rr * self.row_axis[2]
         return x, y, dz
+
+
+@dataclass(frozen=True)
+class AxisSegment:
+    """A run of one material along a needle's axis: from ``from_mm`` to ``to_mm`` (distance
+    from the root)."""
+
+    from_mm: float
+    to_mm: float
+    name: str
+    hu: float
+
+    @property
+    def length_mm(self) -> float:
+        return self.to_mm - self.from_mm
+
+
+def axis_segments(needle: Needle, clutter: Clutter, step_mm: float = 0.02) -> list[AxisSegment]:
+    """What the needle's axis passes through from root to tip, in runs of one material (point
+    samples every ``step_mm``; the run boundaries are good to ``step_mm``)."""
+    n = max(2, math.ceil(needle.length_mm / step_mm) + 1)
+    t = np.linspace(0.0, needle.length_mm, n)
+    pts = needle.root[None, :] + t[:, None] * needle.direction[None, :]
+    hu, names = clutter.material_at(pts)
+    segments: list[AxisSegment] = []
+    start = 0
+    for i in range(1, n + 1):
+        if i == n or names[i] != names[start] or hu[i] != hu[start]:
+            lo = 0.0 if start == 0 else 0.5 * (t[start - 1] + t[start])
+            hi = needle.length_mm if i == n else 0.5 * (t[i - 1] + t[i])
+            segments.append(AxisSegment(float(lo), float(hi), names[start], float(hu[start])))
+            start = i
+    return segments
+
+
+def entry_angle_deg(needle: Needle, skin: Ellipse2D) -> tuple[FloatArray, float] | None:
+    """Where the needle's axis first enters the elliptical outline ``skin`` going from root to
+    tip (LPS mm), and the angle (deg) between the axis and the outline's normal there (0: it
+    meets the skin square on); None if it never enters."""
+    root, e = needle.root, needle.direction
+    a, b = skin.semi_axes_mm
+    ang = math.radians(skin.angle_deg)
+    ca, sa = math.cos(ang), math.sin(ang)
+    cx, cy = skin.center_xy_mm
+
+    def local(px: float, py: float) -> tuple[float, float]:
+        dx, dy = px - cx, py - cy
+        return dx * ca + dy * sa, -dx * sa + dy * ca
+
+    u0, v0 = local(float(root[0]), float(root[1]))
+    du, dv = e[0] * ca + e[1] * sa, -e[0] * sa + e[1] * ca
+    qa = (du / a) ** 2 + (dv / b) ** 2
+    qb = 2.0 * (u0 * du / a**2 + v0 * dv / b**2)
+    qc = (u0 / a) ** 2 + (v0 / b) ** 2 - 1.0
+    if qc <= 0.0:
+        return None  # the root is already inside
+    disc = qb * qb - 4.0 * qa * qc
+    if qa < 1e-15 or disc < 0.0:
+        return None
+    t = (-qb - math.sqrt(disc)) / (2.0 * qa)
+    if not 0.0 <= t <= needle.length_mm:
+        return None
+    p = root + t * e
+    gu, gv = 2.0 * (u0 + t * du) / a**2, 2.0 * (v0 + t * dv) / b**2
+    normal = np.array([gu * ca - gv * sa, gu * sa + gv * ca, 0.0])
+    normal /= float(np.linalg.norm(normal))
+    cos = min(1.0, abs(float(normal @ e)))
+    return p, math.degrees(math.acos(cos))

@@ -15,6 +15,11 @@ becomes ``(1 - W) * background + W * solid_hu`` (the solid displaces what was th
 sampled along the normal, so a 1.27 mm needle in a 5 mm slice is never aliased.  Work is done
 only inside each solid's bounding box per slice.
 
+The clutter's 3-D solids (:class:`~needlect.synth.phantom.Rod`: bone, wires, stents, clips) are
+rendered the same way after the specks and before the needles, metal ones with ``supersample``,
+bone with ``clutter_supersample`` sub-samples; a bone's core replaces its cortex (``W_core *
+(core_hu - cortex_hu)``, exact for a core inside its shell).
+
 The clutter (:class:`~needlect.synth.phantom.Clutter` shapes) is invariant along z and the
 gantry tilts about x, so it is the same image on every slice: it is point-sampled once on a
 ``clutter_supersample``-fold finer grid and averaged (no SSP integration: it is background,
@@ -33,7 +38,9 @@ views: :attr:`RenderOptions.streak_views`), each line integral ``p`` passes a
 beam-hardening / photon-starvation saturation ``p_meas = P (1 - exp(-p / P))``, and the
 filtered back projection of ``p_meas - p`` is added: dark bands along the needle's long axis
 and around it, bright/dark streaks fanning out, as on a real scanner.  Scaled by
-:attr:`RenderOptions.streak_strength`.
+:attr:`RenderOptions.streak_strength`.  The clutter's metal rods (``Rod.metal``: implants,
+wires, stents, clips) are projected together with the needle in the slices it touches, so the
+streaks of other metal cross it (and the dark band between two metal objects shows).
 """
 
 from __future__ import annotations
@@ -46,7 +53,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from needlect.synth.phantom import EMPTY_CLUTTER, Clutter, Needle, ScanGeometry, Sphere
+from needlect.synth.phantom import EMPTY_CLUTTER, Clutter, Needle, Rod, ScanGeometry, Sphere
 from needlect.synth.ssp import SSP_SHAPES, SspShape, chord_weight, ssp_half_support_mm
 from needlect.volume import CTVolume, SeriesIdentity
 
@@ -334,6 +341,19 @@ def sphere_occupancy(
     return _occupancy(geometry, c, c, radius, chords, ssp, supersample)
 
 
+def rod_occupancy(
+    geometry: ScanGeometry, rod: Rod, ssp: SspShape = "gaussian", supersample: int = 10
+) -> Occupancy:
+    """Fractional occupancy of the (whole, uniform) cylinder of ``rod``."""
+    p0, e, length, radius = rod.p0, rod.direction, rod.length_mm, float(rod.radius_mm)
+    n = geometry.normal
+
+    def chords(q: FloatArray) -> tuple[FloatArray, FloatArray]:
+        return _cylinder_chords(q, n, p0, e, length, radius)
+
+    return _occupancy(geometry, p0, rod.p1, radius, chords, ssp, supersample)
+
+
 # --------------------------------------------------------------------------- clutter
 def render_clutter(geometry: ScanGeometry, clutter: Clutter, supersample: int = 3) -> FloatArray:
     """The z-invariant clutter as one ``(rows, cols)`` HU image (the same on every slice)."""
@@ -426,22 +446,45 @@ def render_volume(
     hu = np.empty(shape, dtype=np.float64)
     hu[:] = base[None, :, :]
 
-    solids: Iterable[tuple[Occupancy, float, bool]] = [
+    specks: Iterable[tuple[Occupancy, float, bool]] = [
         (sphere_occupancy(geometry, sp, opts.ssp, opts.supersample), sp.hu, False)
         for sp in clutter.specks
-    ] + [
+    ]
+    needles_occ: Iterable[tuple[Occupancy, float, bool]] = [
         (needle_occupancy(geometry, nd, opts.ssp, opts.supersample), nd.hu, True)
         for nd in needle_list
     ]
     excess: dict[int, FloatArray] = {}
-    for occ, solid_hu, is_needle in solids:
-        for k, r0, c0, w in occ.blocks:
+    other_metal: dict[int, FloatArray] = {}
+
+    def paint(solids: Iterable[tuple[Occupancy, float, bool]]) -> None:
+        for occ, solid_hu, is_needle in solids:
+            for k, r0, c0, w in occ.blocks:
+                view = hu[k, r0 : r0 + w.shape[0], c0 : c0 + w.shape[1]]
+                delta = w * (solid_hu - view)
+                view += delta
+                if opts.streaks and is_needle:
+                    img = excess.setdefault(k, np.zeros(shape[1:], dtype=np.float64))
+                    img[r0 : r0 + w.shape[0], c0 : c0 + w.shape[1]] += delta
+
+    paint(specks)
+    for rod in clutter.solids:
+        sub = opts.supersample if rod.metal else opts.clutter_supersample
+        for k, r0, c0, w in rod_occupancy(geometry, rod, opts.ssp, sub).blocks:
             view = hu[k, r0 : r0 + w.shape[0], c0 : c0 + w.shape[1]]
-            delta = w * (solid_hu - view)
+            delta = w * (rod.hu - view)
             view += delta
-            if opts.streaks and is_needle:
-                img = excess.setdefault(k, np.zeros(shape[1:], dtype=np.float64))
+            if opts.streaks and rod.metal:
+                img = other_metal.setdefault(k, np.zeros(shape[1:], dtype=np.float64))
                 img[r0 : r0 + w.shape[0], c0 : c0 + w.shape[1]] += delta
+        core = rod.core()
+        if core is not None:  # the core replaces the cortex it lies in
+            for k, r0, c0, w in rod_occupancy(geometry, core, opts.ssp, sub).blocks:
+                hu[k, r0 : r0 + w.shape[0], c0 : c0 + w.shape[1]] += w * (core.hu - rod.hu)
+    paint(needles_occ)
+    for k, img in excess.items():  # other metal in the needle's slices streaks with it
+        if k in other_metal:
+            img += other_metal[k]
 
     for k, img in sorted(excess.items()):
         hu[k] += metal_streaks_hu(img, geometry.pixel_mm, opts.streak_strength, opts.streak_views)
