@@ -17,10 +17,20 @@ known truth, measured by ``needlect.detect.measure_needle`` and fitted by
   its depth, where the fit applied one);
 * ``eq24 max``: worst |eq. 24 angle error − true angle error| (degrees);
 * ``rule``: scans where the paper's rule picked the slice nearest the true z, of those where
-  that is unambiguous (the two nearest slices differ by more than 20 % of the spacing).
+  that is unambiguous (the two nearest slices differ by more than 20 % of the spacing);
+* ``len max``: the needle's length error (measured root-to-tip length minus the true length, mm)
+  of the scan where it is largest in size; ``silent``: scans whose measured length is more than
+  1 mm short of the truth and whose measurement carries no warning about the needle's extent
+  (:func:`warned_of_extent`): a piece of the needle reported as the whole.
 
 Then 100 random phantoms with clutter (random geometry, needle pose, specks, noise, clipping,
 streaks) count detector failures.
+
+``--interfaces`` runs instead sweeps whose needle crosses what a real one does
+(``needlect.synth.study.SweepInterfaces``): entering from the air through oblique skin, crossing a
+rib, ending in a vertebral body, crossed by the streaks of two implants, with wires (ECG leads,
+cerclage loops), a stent's mesh or clips beside it, at 1, 2.5 and 5 mm slices (``--quick``: 2.5 mm
+only).
 
 ``--gapped`` runs instead 12 sweeps on gapped thick stacks (4-5 mm slices 1.2-1.5 thicknesses
 apart, Gaussian and triangular profiles, σ = 10-40 HU): the validation of the slice-profile fit.
@@ -30,6 +40,7 @@ Rendering happens in memory (no DICOM round trip, which only adds HU quantisatio
     .venv/bin/python benchmarks/accuracy.py            # the full matrix (a few minutes)
     .venv/bin/python benchmarks/accuracy.py --quick    # a handful of rows
     .venv/bin/python benchmarks/accuracy.py --gapped   # the gapped thick stacks (45-70 s)
+    .venv/bin/python benchmarks/accuracy.py --interfaces [--quick]   # interface sweeps
 """
 
 from __future__ import annotations
@@ -55,7 +66,13 @@ from needlect.errors import NeedleNotFoundError
 from needlect.pipeline import axis_after_sweep
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
-from needlect.synth.study import PlannedScan, ScanPlan, offset_sweep_plan
+from needlect.synth.study import (
+    NO_INTERFACES,
+    PlannedScan,
+    ScanPlan,
+    SweepInterfaces,
+    offset_sweep_plan,
+)
 from needlect.volume import CTVolume
 
 DOWN = np.array([0.0, 1.0, 0.0])
@@ -74,10 +91,11 @@ class Case:
     rows: int = 256
     pixel_mm: float = 1.0
     seed: int = 0
+    interfaces: SweepInterfaces = NO_INTERFACES
 
     @property
     def label(self) -> str:
-        extra = []
+        extra = [self.interfaces.label] if self.interfaces.any else []
         if self.clip != "12bit":
             extra.append("unclipped")
         if self.streaks:
@@ -120,32 +138,82 @@ def sweep_plan(case: Case) -> ScanPlan:
         n_slices=n_slices,
         tilt_deg=case.tilt_deg,
         seed=case.seed,
+        interfaces=case.interfaces,
     )
 
 
 def measured_sweep(
     case: Case, bevel_deg: float = 90.0, bevel_known: bool = False
-) -> Iterator[tuple[PlannedScan, Needle, CTVolume, NeedleMeasurement]]:
+) -> Iterator[tuple[PlannedScan, Needle, CTVolume, NeedleMeasurement | None]]:
     """Every scan of the sweep of ``case``, rendered in memory (scan ``k`` with noise seed
     ``100 seed + k``; the needle's tip cut square, or bevelled at ``bevel_deg``) and measured as
     ``needlect calibrate`` measures it (ideal direction: down; told the bevel, as the manifest's
     ``needle_bevel_deg`` tells it, when ``bevel_known``): the scan, its true needle, the volume
-    and the measurement."""
+    and the measurement (None where an interface sweep's needle is not found)."""
     plan = sweep_plan(case)
     for k, scan in enumerate(plan.scans):
         needle = replace(scan.needles[0], bevel_deg=bevel_deg)
         vol = render_volume(scan.geometry, needle, plan.clutter, render_options(case, k))
         face = needle.bevel_length_mm if bevel_known else 0.0
-        yield scan, needle, vol, measure_needle(vol, ideal_direction=DOWN, bevel_face_mm=face)
+        try:
+            m = measure_needle(vol, ideal_direction=DOWN, bevel_face_mm=face)
+        except NeedleNotFoundError:
+            if not case.interfaces.any:
+                raise
+            yield scan, needle, vol, None
+            continue
+        yield scan, needle, vol, m
+
+
+#: Warnings of ``measure_needle`` that say nothing about where the needle begins or ends (its
+#: HU clipped, its direction's bounds, its depth in one slice, its bend, the pixel grid's pull).
+#: Any other warning counts as one about its extent (the field of view's edge, the stack's
+#: ends, and whatever the detector says of a piece or a length).
+NOT_ABOUT_EXTENT = (
+    "voxels saturated",
+    "the direction across the slices may be off",
+    "signal is all in slice",
+    "the needle is bent",
+    "off the pixel",
+)
+
+#: How much shorter than the truth a measured needle may be before it is a piece (mm).
+PIECE_MM = 1.0
+
+
+def warned_of_extent(warnings: tuple[str, ...] | list[str]) -> bool:
+    """Whether any of a measurement's warnings may be about the needle's extent."""
+    return any(not any(u in w for u in NOT_ABOUT_EXTENT) for w in warnings)
+
+
+def length_error_mm(m: NeedleMeasurement, needle: Needle) -> float:
+    """Measured root-to-tip length minus the true one (mm)."""
+    return float(m.length_mm - needle.length_mm)
+
+
+def silent_piece(m: NeedleMeasurement, needle: Needle) -> bool:
+    """A measured needle more than :data:`PIECE_MM` short of the truth, with no warning that
+    may be about its extent."""
+    return length_error_mm(m, needle) < -PIECE_MM and not warned_of_extent(m.warnings)
+
+
+def worst(values: list[float]) -> float:
+    """The value largest in size (signed)."""
+    return max(values, key=abs) if values else math.nan
 
 
 def run_case(case: Case) -> dict[str, float]:
     y, z_sub, z_paper, z_err, dir_err, tip_err, eq24_err = [], [], [], [], [], [], []
+    len_err: list[float] = []
+    silent = 0
     x_ct: list[float] = []
     tip_y: list[float] = []
     grids, signals, measured, tips = [], [], [], []
     rule_ok = rule_n = 0
     for scan, needle, vol, m in measured_sweep(case):
+        if m is None:  # not found: counted, left out of the fit
+            len_err.append(math.nan)
+            continue
         z_true = float(needle.midpoint_mm[2])
         y.append(float(scan.manifest["y_w_mm"]))  # type: ignore[arg-type]
         z_sub.append(m.z_ct_mm)
@@ -159,6 +227,8 @@ def run_case(case: Case) -> dict[str, float]:
         z_err.append(m.z_ct_mm - z_true)
         dir_err.append(angle_error_deg(m.direction, needle.direction))
         tip_err.append(float(np.linalg.norm(m.tip_mm - needle.tip)))
+        len_err.append(length_error_mm(m, needle))
+        silent += silent_piece(m, needle)
         eq24_err.append(
             abs(angle_error_deg(m.direction, DOWN) - angle_error_deg(needle.direction, DOWN))
         )
@@ -198,6 +268,10 @@ def run_case(case: Case) -> dict[str, float]:
         "eq24_max": max(eq24_err),
         "rule_ok": rule_ok,
         "rule_n": rule_n,
+        "len_max": worst([v for v in len_err if math.isfinite(v)]),
+        "silent": silent,
+        "scans": len(len_err),
+        "not_found": sum(not math.isfinite(v) for v in len_err),
         # the motion check of calibration.json (the sweeps' steps are exact)
         "scale_off": motion.step_scale - 1.0,
         "scale_sigmas": abs(motion.step_scale - 1.0) / motion.step_scale_se,
@@ -235,6 +309,35 @@ def matrix(quick: bool) -> list[Case]:
         for tilt in (-20.0, 20.0):
             cases.append(Case(-10.08, t, t, tilt_deg=tilt, seed=base + int(tilt)))
     cases.append(Case(-10.08, 2.5, 2.5, rows=512, pixel_mm=0.8, seed=99))
+    return cases
+
+
+def interface_cases(quick: bool) -> list[Case]:
+    """Sweeps whose needle crosses interfaces (module docstring), each on the skin-entry body:
+    from the air through oblique skin alone, then with one more interface each, then all."""
+    skin = SweepInterfaces(skin_entry=True)
+    kinds = [
+        skin,
+        replace(skin, bone_crossing=True),
+        replace(skin, tip_in_bone=True),
+        replace(skin, crossing_metal=True),
+        replace(skin, wires=True),
+        replace(skin, stent=True, clips=12),
+        SweepInterfaces(True, True, False, True, True, True, 12),
+    ]
+    cases = []
+    for t in (2.5,) if quick else (1.0, 2.5, 5.0):
+        for j, itf in enumerate(kinds):
+            cases.append(
+                Case(
+                    (-10.08, 0.3, 4.0)[j % 3],
+                    t,
+                    t,
+                    streaks=itf.crossing_metal,
+                    seed=700 + 10 * j + int(2 * t),
+                    interfaces=itf,
+                )
+            )
     return cases
 
 
@@ -396,34 +499,50 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--phantoms", type=int, default=100, help="random phantoms (0: skip)")
     parser.add_argument("--gapped", action="store_true", help="the gapped thick stacks only")
     parser.add_argument(
+        "--interfaces", action="store_true", help="the interface sweeps only (skin, bone, metal)"
+    )
+    parser.add_argument(
         "--inplane", action="store_true", help="needles turned slightly off the pixel columns"
     )
     args = parser.parse_args(argv)
     if args.inplane:
         inplane_rows()
         return 0
+    if args.gapped:
+        cases = gapped_cases()
+    elif args.interfaces:
+        cases = interface_cases(args.quick)
+    else:
+        cases = matrix(args.quick)
+    width = max(58, *(len(c.label) for c in cases))
     header = (
-        f"{'case':58s} {'θ sub°':>7s} {'θ harm°':>7s} {'θ plain°':>8s} {'θ paper°':>8s} {'CI':>3s} "
+        f"{'case':{width}s} {'θ sub°':>7s} {'θ harm°':>7s} {'θ plain°':>8s} {'θ paper°':>8s} "
+        f"{'CI':>3s} "
         f"{'z rms':>6s} {'z fit':>6s} {'dir max°':>8s} {'tip max':>7s} {'tip fit':>7s} "
         f"{'eq24 max':>8s} "
-        f"{'rule':>6s}"
+        f"{'rule':>6s} {'len max':>7s} {'silent':>6s}"
     )
     print(header)
     print("-" * len(header))
     t0 = time.time()
     rows = []
-    for case in gapped_cases() if args.gapped else matrix(args.quick):
+    for case in cases:
         r = run_case(case)
         rows.append(r)
         print(
-            f"{case.label:58s} {r['theta_sub']:7.4f} {r['theta_harm']:7.4f} "
+            f"{case.label:{width}s} {r['theta_sub']:7.4f} {r['theta_harm']:7.4f} "
             f"{r['theta_plain']:8.4f} "
             f"{r['theta_paper']:8.4f} {'yes' if r['ci_covers'] else 'NO':>3s} "
             f"{r['z_rms']:6.3f} {r['z_fit_rms']:6.3f} {r['dir_max']:8.4f} {r['tip_max']:7.2f} "
             f"{r['tip_fit_max']:7.2f} {r['eq24_max']:8.4f} "
-            f"{int(r['rule_ok']):>2d}/{int(r['rule_n']):<2d}",
+            f"{int(r['rule_ok']):>2d}/{int(r['rule_n']):<2d} {r['len_max']:+7.2f} "
+            f"{int(r['silent']):>2d}/{int(r['scans']):<3d}",
             flush=True,
         )
+    lost = [(c.label, int(r["not_found"])) for c, r in zip(cases, rows, strict=True)]
+    for label, n in lost:
+        if n:
+            print(f"  {label}: {n} scans with no needle found (left out of the row)")
     off = [100.0 * r["scale_off"] for r in rows]
     print(
         f"\nmotion check (exact steps): step scale - 1 from {min(off):+.3f} to {max(off):+.3f} %, "
@@ -434,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{max(r['pitch'] for r in rows):.3f}°, {max(r['pitch_sigmas'] for r in rows):.1f} "
         "standard errors"
     )
-    if args.phantoms and not args.gapped:
+    if args.phantoms and not args.gapped and not args.interfaces:
         ok, failures = random_phantoms(args.phantoms if not args.quick else 10)
         total = ok + len(failures)
         print(

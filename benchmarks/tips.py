@@ -14,7 +14,18 @@ reach); the measured one is where the needle's signal falls to half, which a bev
 by about half its face, unless the detector is told the bevel (``told``: the manifest's
 ``needle_bevel_deg``), which moves the tip forward by half the face.
 
+Every table also gives the needle's length error (``len max``: measured root-to-tip length minus
+the true one, the scan where it is largest in size, mm) and the silent pieces (``silent``: scans
+measured more than 1 mm short with no warning about the needle's extent; see ``accuracy.py``).
+The default table ends with 100 random phantoms with interfaces
+(:func:`random_interface_phantom_cases`: the needle enters from the air through the skin at a
+random place and angle, and crosses a rib, ends in a vertebral body, has a wire or clips beside
+it, at random); ``--interfaces`` measures instead the interface sweeps of ``accuracy.py`` at 1,
+2.5 and 5 mm (from the air through oblique skin, across a rib, into a vertebral body) and the
+random phantoms with interfaces; ``--quick`` fewer groups and 20 random phantoms.
+
     .venv/bin/python benchmarks/tips.py [--bevel]    # 2-4 minutes on one core
+    .venv/bin/python benchmarks/tips.py --interfaces [--quick]
 """
 
 from __future__ import annotations
@@ -25,32 +36,230 @@ from needlect.workers import one_blas_thread
 # core would spin on the other core for nothing (needlect's linear algebra is tiny)
 one_blas_thread()
 
+import math
 import sys
 import time
+from collections.abc import Iterator
+from dataclasses import replace
 
 import numpy as np
-from accuracy import Case, measured_sweep, random_phantom_cases
+from accuracy import (
+    Case,
+    length_error_mm,
+    measured_sweep,
+    random_phantom_cases,
+    silent_piece,
+    worst,
+)
 
-from needlect.detect import measure_needle
-from needlect.synth.phantom import Needle
-from needlect.synth.render import render_volume
+from needlect.detect import NeedleMeasurement, measure_needle
+from needlect.errors import NeedleNotFoundError
+from needlect.synth.phantom import (
+    CANCELLOUS_HU,
+    Clutter,
+    Ellipse2D,
+    Needle,
+    Rod,
+    ScanGeometry,
+    body_clutter,
+    bone_rod,
+    clip_rod,
+    entry_angle_deg,
+    wire_rods,
+)
+from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.study import SweepInterfaces
+
+#: One scan's errors: the tip's along the needle and its distance (mm), the length error (mm,
+#: NaN where the needle was not found) and whether it is a silent piece.
+TipRow = tuple[float, float, float, bool]
+
+NOT_FOUND: TipRow = (math.nan, math.nan, math.nan, False)
+
+
+def tip_row(m: NeedleMeasurement, needle: Needle) -> TipRow:
+    err = m.tip_mm - needle.tip
+    return (
+        float(err @ needle.direction),
+        float(np.linalg.norm(err)),
+        length_error_mm(m, needle),
+        silent_piece(m, needle),
+    )
 
 
 def sweep_tip_errors(
     case: Case, bevel_deg: float = 90.0, bevel_known: bool = False
-) -> list[tuple[float, float]]:
-    """Every scan's tip error of the sweep of ``case``: along the needle, and the distance."""
-    out = []
+) -> list[TipRow]:
+    """Every scan's errors (:data:`TipRow`) of the sweep of ``case``."""
     # tilted: 60 mm deep (sweep_plan)
-    for _, needle, _, m in measured_sweep(case, bevel_deg, bevel_known):
-        err = m.tip_mm - needle.tip
-        out.append((float(err @ needle.direction), float(np.linalg.norm(err))))
-    return out
+    return [
+        NOT_FOUND if m is None else tip_row(m, needle)
+        for _, needle, _, m in measured_sweep(case, bevel_deg, bevel_known)
+    ]
 
 
-def groups() -> dict[str, list[tuple[float, float]]]:
-    result: dict[str, list[tuple[float, float]]] = {}
-    for thickness in (2.5, 1.0, 5.0):
+def random_interface_phantom_cases(
+    n: int, seed: int = 4321
+) -> Iterator[tuple[ScanGeometry, Needle, Clutter, RenderOptions, str]]:
+    """Random phantoms with interfaces, in order (deterministic for ``seed``): the geometry,
+    the needle, the clutter, the render options and what the needle crosses.
+
+    Each needle (40 % 0.9 mm, 1.27 mm or 1.65 mm, up to 80° off vertical in the image plane and
+    6° across it) enters the body (85 x 65 mm, 10 mm fat) from the air through the skin where
+    its line meets it (at any inclination), its root 10-35 mm out in the air and inside the
+    field of view and the stack; at random it crosses a rib (5 mm bone rod across it, 40 %),
+    ends 4-8 mm inside a vertebral body (a 15-20 mm bone cylinder along z, 30 %), has a wire
+    (0.3-1 mm, straight or bowed, 3-10 mm beside it, 50 %) or one to three clips (30 %) beside
+    it; slices 1-5 mm thick, noise 10-40 HU, streaks on 30 %.
+    """
+    rng = np.random.default_rng(seed)
+    half_fov = 96.0
+    for i in range(n):
+        thickness = float(rng.choice([1.0, 1.25, 2.5, 3.0, 5.0]))
+        spacing = thickness * float(rng.choice([0.5, 1.0, 1.0, 1.2]))
+        tilt = float(rng.choice([0.0, 0.0, 0.0, rng.uniform(-20, 20)]))
+        geo = ScanGeometry(
+            rows=192,
+            cols=192,
+            pixel_mm=(1.0, 1.0),
+            slice_thickness_mm=thickness,
+            slice_spacing_mm=spacing,
+            n_slices=math.ceil(44.0 / spacing),
+            z_start_mm=-22.0,
+            gantry_tilt_deg=tilt,
+        )
+        base = body_clutter(half_width_mm=85.0, half_height_mm=65.0, fat_mm=10.0)
+        skin = base.shapes[0]
+        assert isinstance(skin, Ellipse2D)
+        phi_a = math.radians(rng.uniform(-80, 80))
+        phi_b = math.radians(rng.uniform(-6, 6))
+        direction = np.array(
+            [math.sin(phi_a), math.cos(phi_a) * math.cos(phi_b), math.cos(phi_a) * math.sin(phi_b)]
+        )
+        tip = np.array([rng.uniform(-30, 30), rng.uniform(-25, 15), rng.uniform(-3, 3)])
+        diameter = float(rng.choice([0.9, 1.27, 1.65]))
+        probe = Needle.from_tip_direction(tip, direction, 400.0, diameter_mm=diameter)
+        entry = entry_angle_deg(probe, skin)
+        assert entry is not None  # the tip is inside the body, the probe's root far outside
+        depth = float(np.linalg.norm(tip - entry[0]))
+        air = float(rng.uniform(10.0, 35.0))
+        # keep the root inside the field of view and the stack (5 mm and 2 mm margins)
+        for axis, limit in ((0, half_fov - 5.0), (1, half_fov - 5.0), (2, 18.0)):
+            if abs(direction[axis]) > 1e-9:
+                room = (limit + math.copysign(1.0, direction[axis]) * tip[axis]) / abs(
+                    direction[axis]
+                )
+                air = min(air, room - depth)
+        needle = Needle.from_tip_direction(tip, direction, depth + max(air, 2.0), diameter)
+        crossed: list[str] = [f"skin {entry[1]:.0f}°"]
+        solids: list[Rod] = []
+        e = needle.direction
+        ref = np.array([0.0, 0.0, 1.0])
+        side = np.cross(e, ref)
+        side /= float(np.linalg.norm(side))
+        if rng.random() < 0.3:  # the tip 4-8 mm inside a vertebral body along z
+            radius = float(rng.uniform(15.0, 20.0))
+            inside = float(rng.uniform(4.0, 8.0))
+            in_plane = np.array([e[0], e[1], 0.0]) / float(np.hypot(e[0], e[1]))
+            c = tip + (radius - inside) * in_plane
+            solids.append(
+                bone_rod(
+                    (c[0], c[1], -14.0),
+                    (c[0], c[1], 14.0),
+                    radius,
+                    core_hu=CANCELLOUS_HU,
+                    name="vertebral body",
+                )
+            )
+            crossed.append("tip in bone")
+        if rng.random() < 0.4 and depth > 18.0:  # a rib across the needle, under the skin
+            at = tip - float(rng.uniform(10.0, depth - 8.0)) * e
+            d = side + float(rng.uniform(-0.3, 0.3)) * ref
+            d /= float(np.linalg.norm(d))
+            solids.insert(0, bone_rod(at - 45.0 * d, at + 45.0 * d, 5.0, name="rib"))
+            crossed.append("rib")
+        if rng.random() < 0.5:  # a wire beside the needle, straight or bowed
+            gap = float(rng.uniform(3.0, 10.0))
+            off = side if rng.random() < 0.5 else np.cross(side, e)
+            other = np.cross(off, e)  # tilted and bowed across the offset: never nearer
+            s = np.linspace(-0.5, 0.5, 25)[:, None]
+            w = e + float(rng.uniform(-0.3, 0.3)) * other
+            w /= float(np.linalg.norm(w))
+            bow = float(rng.choice([0.0, rng.uniform(-8.0, 8.0)]))
+            start = needle.midpoint_mm + gap * off
+            pts = start + s * 60.0 * w + bow * (1.0 - 4.0 * s**2) * other
+            wd = float(rng.uniform(0.3, 1.0))
+            solids += wire_rods(pts, wd, name="wire")
+            crossed.append(f"wire {wd:.1f} mm at {gap:.0f} mm")
+        if rng.random() < 0.3:  # clips beside the needle's part in the body
+            for _ in range(int(rng.integers(1, 4))):
+                at = tip - float(rng.uniform(2.0, depth)) * e
+                off = rng.standard_normal(3)
+                off -= float(off @ e) * e
+                off /= float(np.linalg.norm(off))
+                d = rng.standard_normal(3)
+                d -= float(d @ off) * off
+                solids.append(
+                    clip_rod(
+                        at + float(rng.uniform(3.0, 8.0)) * off,
+                        d,
+                        float(rng.uniform(5.0, 10.0)),
+                    )
+                )
+            crossed.append("clips")
+        clutter = replace(base, solids=tuple(solids))
+        opts = RenderOptions(
+            ssp=str(rng.choice(["gaussian", "triangle"])),  # type: ignore[arg-type]
+            noise_hu=float(rng.uniform(10, 40)),
+            clip=str(rng.choice(["12bit", "12bit", "extended"])),  # type: ignore[arg-type]
+            streaks=bool(rng.random() < 0.3),
+            seed=i,
+        )
+        yield geo, needle, clutter, opts, ", ".join(crossed)
+
+
+def random_interface_rows(n: int) -> tuple[list[TipRow], list[str]]:
+    """The random phantoms with interfaces measured: their rows and, per phantom off the
+    targets (not found, length off by more than 1 mm, tip off by more than 0.5 mm), a line."""
+    rows: list[TipRow] = []
+    misses: list[str] = []
+    for i, (geo, needle, clutter, opts, crossed) in enumerate(random_interface_phantom_cases(n)):
+        try:
+            m = measure_needle(render_volume(geo, needle, clutter, opts), needle.direction)
+        except NeedleNotFoundError as exc:
+            rows.append(NOT_FOUND)
+            misses.append(f"phantom {i} ({crossed}): not found: {exc}")
+            continue
+        row = tip_row(m, needle)
+        rows.append(row)
+        if abs(row[2]) > 1.0 or row[1] > 0.5:
+            misses.append(
+                f"phantom {i} ({crossed}): length {row[2]:+.1f} mm, tip {row[1]:.2f} mm"
+                f"{' (silent)' if row[3] else ''}"
+            )
+    return rows, misses
+
+
+def interface_groups(quick: bool) -> dict[str, list[TipRow]]:
+    """The interface sweeps' tips: from the air through oblique skin, across a rib, into a
+    vertebral body."""
+    result: dict[str, list[TipRow]] = {}
+    skin = SweepInterfaces(skin_entry=True)
+    kinds = (
+        ("skin", skin),
+        ("skin+rib", replace(skin, bone_crossing=True)),
+        ("skin+tip in bone", replace(skin, tip_in_bone=True)),
+    )
+    for thickness in (2.5,) if quick else (1.0, 2.5, 5.0):
+        for j, (name, itf) in enumerate(kinds):
+            case = Case(-10.08, thickness, thickness, seed=800 + j, interfaces=itf)
+            result[f"T={thickness:.1f} {name}"] = sweep_tip_errors(case)
+    return result
+
+
+def groups(quick: bool = False) -> dict[str, list[TipRow]]:
+    result: dict[str, list[TipRow]] = {}
+    for thickness in (2.5,) if quick else (2.5, 1.0, 5.0):
         for tilt in (-20.0, 20.0):
             rows = result.setdefault(f"T={thickness:.1f} tilt {tilt:+.0f}°", [])
             for s in (0, 1, 2) if thickness == 2.5 else (0, 1):
@@ -65,15 +274,14 @@ def groups() -> dict[str, list[tuple[float, float]]]:
                 )
                 rows.extend(sweep_tip_errors(case))
     rows = result.setdefault("random phantoms", [])
-    for geo, needle, clutter, opts in random_phantom_cases(100):
+    for geo, needle, clutter, opts in random_phantom_cases(20 if quick else 100):
         m = measure_needle(render_volume(geo, needle, clutter, opts), needle.direction)
-        err = m.tip_mm - needle.tip
-        rows.append((float(err @ needle.direction), float(np.linalg.norm(err))))
+        rows.append(tip_row(m, needle))
     return result
 
 
-def bevel_groups() -> dict[str, list[tuple[float, float]]]:
-    result: dict[str, list[tuple[float, float]]] = {}
+def bevel_groups() -> dict[str, list[TipRow]]:
+    result: dict[str, list[TipRow]] = {}
     for bevel in (90.0, 25.0, 15.0):
         face = Needle((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), bevel_deg=bevel).bevel_length_mm
         for thickness, ssp, rows in (
@@ -99,24 +307,48 @@ def bevel_groups() -> dict[str, list[tuple[float, float]]]:
 
 
 def main() -> int:
-    bevel = "--bevel" in sys.argv[1:]
-    width = 32 if bevel else 22
+    argv = sys.argv[1:]
+    bevel, quick, interfaces = "--bevel" in argv, "--quick" in argv, "--interfaces" in argv
+    width = 32 if bevel else 28
     t0 = time.time()
     header = (
         f"{'group':{width}s} {'scans':>5s} {'along mean':>10s} {'along rms':>9s} "
-        f"{'median':>6s} {'p90':>6s} {'max':>6s}"
+        f"{'median':>6s} {'p90':>6s} {'max':>6s} {'len max':>7s} {'silent':>6s}"
     )
     print(header)
     print("-" * len(header))
-    for name, rows in (bevel_groups() if bevel else groups()).items():
-        a = np.array(rows)
+    misses: list[str] = []
+
+    def table() -> Iterator[tuple[str, list[TipRow]]]:
+        if bevel:
+            yield from bevel_groups().items()
+            return
+        yield from (interface_groups(quick) if interfaces else groups(quick)).items()
+        rows, lost = random_interface_rows(20 if quick else 100)
+        misses.extend(lost)
+        yield "random, interfaces", rows
+
+    for name, rows in table():
+        a = np.array(rows, dtype=np.float64)
+        found = a[np.isfinite(a[:, 1])]
+        n_lost = len(a) - len(found)
         print(
-            f"{name:{width}s} {len(a):5d} {a[:, 0].mean():+10.3f} "
-            f"{np.sqrt(np.mean(a[:, 0] ** 2)):9.3f} "
-            f"{np.median(a[:, 1]):6.3f} {np.percentile(a[:, 1], 90):6.3f} {a[:, 1].max():6.3f}",
+            f"{name:{width}s} {len(a):5d} {found[:, 0].mean():+10.3f} "
+            f"{np.sqrt(np.mean(found[:, 0] ** 2)):9.3f} "
+            f"{np.median(found[:, 1]):6.3f} {np.percentile(found[:, 1], 90):6.3f} "
+            f"{found[:, 1].max():6.3f} {worst(list(found[:, 2])):+7.2f} "
+            f"{int(found[:, 3].sum()):>6d}" + (f"  ({n_lost} not found)" if n_lost else ""),
             flush=True,
         )
-    print(f"\n(tip errors in mm; {time.time() - t0:.0f} s)")
+        if name == "random, interfaces":
+            ok = int(np.sum((np.abs(found[:, 2]) <= 1.0) & (found[:, 1] <= 0.5)))
+            print(
+                f"\nrandom phantoms with interfaces: {len(found)}/{len(a)} measured, {ok}/{len(a)} "
+                "within the targets (length within 1 mm, tip within 0.5 mm)"
+            )
+            for line in misses:
+                print(f"  {line}")
+    print(f"\n(tip and length errors in mm; {time.time() - t0:.0f} s)")
     return 0
 
 

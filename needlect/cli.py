@@ -602,6 +602,24 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--tilt-deg", type=float, default=0.0, help="gantry tilt (deg)")
     p.add_argument("--specks", type=int, default=0, help="small metal specks in the clutter")
     p.add_argument("--no-clutter", action="store_true", help="needle in air, no body or bed")
+    # what a real needle crosses (offset-sweep only; needlect.synth.study.SweepInterfaces)
+    p.add_argument(
+        "--skin-entry",
+        action="store_true",
+        help="a narrower body: the needles enter it from the air where the skin is inclined",
+    )
+    p.add_argument("--bone-crossing", action="store_true", help="a rib every needle crosses")
+    p.add_argument("--tip-in-bone", action="store_true", help="every tip ends in a vertebral body")
+    p.add_argument(
+        "--crossing-metal",
+        action="store_true",
+        help="two metal implants whose streaks (with --streaks) cross the needles",
+    )
+    p.add_argument(
+        "--wires", action="store_true", help="ECG leads and cerclage wires beside the needles"
+    )
+    p.add_argument("--stent", action="store_true", help="a stent's mesh beside the tips")
+    p.add_argument("--clips", type=int, default=0, help="surgical clips beside the needles")
     p.add_argument(
         "--layout",
         choices=["folders", "flat"],
@@ -698,8 +716,31 @@ def _synth_check_plan(args: argparse.Namespace) -> Any:
         raise InvalidInputError(
             f"--tilt-deg and --specks are not supported for {args.kind} (offset-sweep only)"
         )
+    if _synth_interfaces(args).any:
+        raise InvalidInputError(
+            "--skin-entry, --bone-crossing, --tip-in-bone, --crossing-metal, --wires, --stent "
+            f"and --clips are not supported for {args.kind} (offset-sweep only)"
+        )
     return verification_plan(
         setup, args.kind, axis, geometry, stop=args.stop, step=args.step, seed=args.seed
+    )
+
+
+def _synth_interfaces(args: argparse.Namespace) -> Any:
+    """The interfaces ``needlect synth``'s options ask for."""
+    from needlect.errors import InvalidInputError
+    from needlect.synth.study import SweepInterfaces
+
+    if args.clips < 0:
+        raise InvalidInputError(f"--clips: must be >= 0, got {args.clips}")
+    return SweepInterfaces(
+        skin_entry=args.skin_entry,
+        bone_crossing=args.bone_crossing,
+        tip_in_bone=args.tip_in_bone,
+        crossing_metal=args.crossing_metal,
+        wires=args.wires,
+        stent=args.stent,
+        clips=args.clips,
     )
 
 
@@ -719,6 +760,7 @@ def _synth_sweep_plan(args: argparse.Namespace) -> Any:
         n_specks=args.specks,
         clutter=not args.no_clutter,
         seed=args.seed,
+        interfaces=_synth_interfaces(args),
     )
 
 

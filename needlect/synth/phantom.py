@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -691,22 +691,43 @@ class AxisSegment:
         return self.to_mm - self.from_mm
 
 
-def axis_segments(needle: Needle, clutter: Clutter, step_mm: float = 0.02) -> list[AxisSegment]:
-    """What the needle's axis passes through from root to tip, in runs of one material (point
-    samples every ``step_mm``; the run boundaries are good to ``step_mm``)."""
+def axis_segments(needle: Needle, clutter: Clutter, step_mm: float = 0.05) -> list[AxisSegment]:
+    """What the needle's axis passes through from root to tip, in runs of one material: point
+    samples every ``step_mm`` find the changes, bisection places each to 1e-6 mm (a layer
+    thinner than ``step_mm`` may be missed)."""
     n = max(2, math.ceil(needle.length_mm / step_mm) + 1)
     t = np.linspace(0.0, needle.length_mm, n)
-    pts = needle.root[None, :] + t[:, None] * needle.direction[None, :]
-    hu, names = clutter.material_at(pts)
-    segments: list[AxisSegment] = []
-    start = 0
-    for i in range(1, n + 1):
-        if i == n or names[i] != names[start] or hu[i] != hu[start]:
-            lo = 0.0 if start == 0 else 0.5 * (t[start - 1] + t[start])
-            hi = needle.length_mm if i == n else 0.5 * (t[i - 1] + t[i])
-            segments.append(AxisSegment(float(lo), float(hi), names[start], float(hu[start])))
-            start = i
-    return segments
+    root, e = needle.root, needle.direction
+    lo, hi = np.minimum(root, needle.tip), np.maximum(root, needle.tip)
+    near = tuple(
+        r
+        for r in clutter.solids
+        if np.all(np.minimum(r.p0, r.p1) - r.radius_mm <= hi)
+        and np.all(np.maximum(r.p0, r.p1) + r.radius_mm >= lo)
+    )
+    clutter = replace(clutter, solids=near)  # the solids the axis may meet
+
+    def at(ts: FloatArray) -> tuple[FloatArray, list[str]]:
+        return clutter.material_at(root[None, :] + ts[:, None] * e[None, :])
+
+    hu, names = at(t)
+    bounds = [0.0]
+    kinds = [(names[0], float(hu[0]))]
+    for i in range(1, n):
+        if names[i] == names[i - 1] and hu[i] == hu[i - 1]:
+            continue
+        lo, hi = float(t[i - 1]), float(t[i])
+        while hi - lo > 1e-6:
+            m = 0.5 * (lo + hi)
+            h, nm = at(np.array([m]))
+            if nm[0] == names[i - 1] and h[0] == hu[i - 1]:
+                lo = m
+            else:
+                hi = m
+        bounds.append(0.5 * (lo + hi))
+        kinds.append((names[i], float(hu[i])))
+    bounds.append(needle.length_mm)
+    return [AxisSegment(bounds[j], bounds[j + 1], name, h) for j, (name, h) in enumerate(kinds)]
 
 
 def entry_angle_deg(needle: Needle, skin: Ellipse2D) -> tuple[FloatArray, float] | None:

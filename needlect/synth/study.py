@@ -188,11 +188,20 @@ class SweepInterfaces:
 
     @property
     def label(self) -> str:
-        """The options that are on, comma-separated ("" for none)."""
-        on = [k.replace("_", " ") for k, v in asdict(self).items() if v and k != "clips"]
+        """The options that are on, in short ("" for none): skin, rib, tip-in-bone, implants,
+        wires, stent, clips N."""
+        short = {
+            "skin_entry": "skin",
+            "bone_crossing": "rib",
+            "tip_in_bone": "tip-in-bone",
+            "crossing_metal": "implants",
+            "wires": "wires",
+            "stent": "stent",
+        }
+        on = [short[k] for k, v in asdict(self).items() if v and k in short]
         if self.clips:
-            on.append(f"{self.clips} clips")
-        return ", ".join(on)
+            on.append(f"clips {self.clips}")
+        return " ".join(on)
 
 
 NO_INTERFACES = SweepInterfaces()
@@ -517,7 +526,8 @@ def _with_interfaces(
         off = rng.standard_normal(3)
         off -= float(off @ nd.direction) * nd.direction
         off /= float(np.linalg.norm(off))
-        d = rng.standard_normal(3)
+        d = rng.standard_normal(3)  # across the offset: the clip passes no nearer than it
+        d -= float(d @ off) * off
         solids.append(
             clip_rod(at + float(rng.uniform(3.0, 8.0)) * off, d, float(rng.uniform(5.0, 10.0)))
         )
