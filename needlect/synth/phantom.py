@@ -698,12 +698,12 @@ def axis_segments(needle: Needle, clutter: Clutter, step_mm: float = 0.05) -> li
     n = max(2, math.ceil(needle.length_mm / step_mm) + 1)
     t = np.linspace(0.0, needle.length_mm, n)
     root, e = needle.root, needle.direction
-    lo, hi = np.minimum(root, needle.tip), np.maximum(root, needle.tip)
+    box_lo, box_hi = np.minimum(root, needle.tip), np.maximum(root, needle.tip)
     near = tuple(
         r
         for r in clutter.solids
-        if np.all(np.minimum(r.p0, r.p1) - r.radius_mm <= hi)
-        and np.all(np.maximum(r.p0, r.p1) + r.radius_mm >= lo)
+        if np.all(np.minimum(r.p0, r.p1) - r.radius_mm <= box_hi)
+        and np.all(np.maximum(r.p0, r.p1) + r.radius_mm >= box_lo)
     )
     clutter = replace(clutter, solids=near)  # the solids the axis may meet
 
