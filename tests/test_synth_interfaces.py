@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from needlect.calibrate import angle_error_deg
 from needlect.cli import main
+from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.synth.phantom import (
     CANCELLOUS_HU,
     CORTICAL_HU,
@@ -312,3 +314,55 @@ def test_cli_synth_interface_options_write_their_truth(tmp_path: Path) -> None:
     assert all(s["tip_in"] == "vertebral body core" for s in truth["scans"])
     assert all(s["axis_segments"][0]["name"] == "air" for s in truth["scans"])
     assert main(["synth", str(tmp_path / "x"), "--kind", "position-check", "--wires"]) == 2
+
+
+# --------------------------------------------------------------------------- the detector
+def _measured(plan: ScanPlan, i: int, seed: int) -> tuple[Needle, NeedleMeasurement]:
+    """Scan ``i`` of ``plan`` rendered as the accuracy benchmark renders it (σ = 20 HU, noise
+    seed ``100 seed + i``) and measured as ``needlect calibrate`` measures it (ideal: down)."""
+    scan = plan.scans[i]
+    opts = RenderOptions(noise_hu=20.0, seed=100 * seed + i)
+    vol = render_volume(scan.geometry, scan.needles, plan.clutter, opts)
+    return scan.needles[0], measure_needle(vol, ideal_direction=np.array([0.0, 1.0, 0.0]))
+
+
+def test_detector_measures_a_needle_from_the_air_through_oblique_skin_whole() -> None:
+    """Today's detector does measure these whole (the guard for the xfail tests below: the
+    interfaces themselves do not break the measurement)."""
+    plan = offset_sweep_plan(-10.08, **SMALL, interfaces=SKIN, seed=5)  # type: ignore[arg-type]
+    for i in (0, 5):  # the steepest skin (51°) and square on
+        needle, m = _measured(plan, i, 5)
+        assert abs(m.length_mm - needle.length_mm) <= 1.0
+        assert float(np.linalg.norm(m.tip_mm - needle.tip)) <= 1.0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the detector ends the needle at the vertebral cortex: the 6 mm of it in "
+    "cancellous bone are dropped, with no warning",
+)
+def test_detector_measures_a_needle_whose_tip_is_in_bone_whole() -> None:
+    itf = SweepInterfaces(skin_entry=True, tip_in_bone=True)
+    plan = offset_sweep_plan(0.3, **SMALL, interfaces=itf, seed=5)  # type: ignore[arg-type]
+    needle, m = _measured(plan, 3, 5)
+    assert plan.scans[3].truth["tip_in"] == "vertebral body core"
+    assert abs(m.length_mm - needle.length_mm) <= 1.0
+    assert float(np.linalg.norm(m.tip_mm - needle.tip)) <= 1.0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the detector takes an ECG lead lying on the skin 4 mm beside the needle's plane "
+    "for the needle (or cannot tell them apart)",
+)
+@pytest.mark.parametrize("scan", [0, 5])
+def test_detector_chooses_the_needle_beside_an_ecg_lead(scan: int) -> None:
+    itf = SweepInterfaces(skin_entry=True, wires=True)
+    plan = offset_sweep_plan(
+        0.3, rows=256, cols=256, pixel_mm=1.0, thickness_mm=2.5, n_slices=10, seed=745,
+        interfaces=itf,
+    )  # fmt: skip
+    needle, m = _measured(plan, scan, 745)
+    assert angle_error_deg(m.direction, needle.direction) < 1.0
+    assert abs(m.length_mm - needle.length_mm) <= 1.0
+    assert float(np.linalg.norm(m.tip_mm - needle.tip)) <= 1.0
