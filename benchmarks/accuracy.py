@@ -30,7 +30,7 @@ streaks) count detector failures.
 (``needlect.synth.study.SweepInterfaces``): entering from the air through oblique skin, crossing a
 rib, ending in a vertebral body, crossed by the streaks of two implants, with wires (ECG leads,
 cerclage loops), a stent's mesh or clips beside it, at 1, 2.5 and 5 mm slices (``--quick``: 2.5 mm
-only).
+only, 6 scans a sweep).
 
 ``--gapped`` runs instead 12 sweeps on gapped thick stacks (4-5 mm slices 1.2-1.5 thicknesses
 apart, Gaussian and triangular profiles, σ = 10-40 HU): the validation of the slice-profile fit.
@@ -92,10 +92,14 @@ class Case:
     pixel_mm: float = 1.0
     seed: int = 0
     interfaces: SweepInterfaces = NO_INTERFACES
+    #: scans in the sweep, y_W evenly from 0 to 200 mm (11: every 20 mm)
+    n_scans: int = 11
 
     @property
     def label(self) -> str:
         extra = [self.interfaces.label] if self.interfaces.any else []
+        if self.n_scans != 11:
+            extra.append(f"{self.n_scans} scans")
         if self.clip != "12bit":
             extra.append("unclipped")
         if self.streaks:
@@ -139,6 +143,7 @@ def sweep_plan(case: Case) -> ScanPlan:
         tilt_deg=case.tilt_deg,
         seed=case.seed,
         interfaces=case.interfaces,
+        **({"y_w_mm": tuple(np.linspace(0.0, 200.0, case.n_scans))} if case.n_scans != 11 else {}),
     )
 
 
@@ -336,6 +341,7 @@ def interface_cases(quick: bool) -> list[Case]:
                     streaks=itf.crossing_metal,
                     seed=700 + 10 * j + int(2 * t),
                     interfaces=itf,
+                    n_scans=6 if quick else 11,
                 )
             )
     return cases
