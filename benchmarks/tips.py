@@ -104,7 +104,7 @@ def random_interface_phantom_cases(
     """Random phantoms with interfaces, in order (deterministic for ``seed``): the geometry,
     the needle, the clutter, the render options and what the needle crosses.
 
-    Each needle (40 % 0.9 mm, 1.27 mm or 1.65 mm, up to 80° off vertical in the image plane and
+    Each needle (0.9, 1.27 or 1.65 mm thick, up to 80° off vertical in the image plane and
     6° across it) enters the body (85 x 65 mm, 10 mm fat) from the air through the skin where
     its line meets it (at any inclination), its root 10-35 mm out in the air and inside the
     field of view and the stack; at random it crosses a rib (5 mm bone rod across it, 40 %),

@@ -25,6 +25,7 @@ from needlect.synth.phantom import (
     Rod,
     ScanGeometry,
     axis_segments,
+    body_clutter,
     bone_rod,
     clip_rod,
     entry_angle_deg,
@@ -366,3 +367,32 @@ def test_detector_chooses_the_needle_beside_an_ecg_lead(scan: int) -> None:
     assert angle_error_deg(m.direction, needle.direction) < 1.0
     assert abs(m.length_mm - needle.length_mm) <= 1.0
     assert float(np.linalg.norm(m.tip_mm - needle.tip)) <= 1.0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the detector drops the needle's 32 mm nearest its root (in the air, through the "
+    "skin and the fat) for some noise draws, with no warning",
+)
+@pytest.mark.parametrize("noise_seed", [9, 10])
+def test_detector_measures_a_thin_needle_from_the_air_through_the_skin_whole(
+    noise_seed: int,
+) -> None:
+    """A 20 G needle 70° off vertical, 13 mm of it in the air, entering the skin at 10° to its
+    normal, on gapped 3 mm slices (3.6 mm apart); 10 of 12 noise draws are measured whole."""
+    geo = ScanGeometry(
+        rows=192, cols=192, pixel_mm=1.0, slice_thickness_mm=3.0, slice_spacing_mm=3.6,
+        n_slices=13, z_start_mm=-22.0,
+    )  # fmt: skip
+    needle = Needle(
+        (21.442561742579834, -6.341711815783807, -1.392197464637119),
+        (91.0, -28.482577115208777, -2.8150218524451844),
+        diameter_mm=0.9,
+    )
+    body = body_clutter(half_width_mm=85.0, half_height_mm=65.0, fat_mm=10.0)
+    segments = axis_segments(needle, body)
+    assert segments[0].name == "air" and segments[0].length_mm > 12.0
+    opts = RenderOptions(noise_hu=17.097156899212056, seed=noise_seed)
+    m = measure_needle(render_volume(geo, needle, body, opts), needle.direction)
+    assert abs(m.length_mm - needle.length_mm) <= 1.0
+    assert float(np.linalg.norm(m.root_mm - needle.root)) <= 1.0
