@@ -692,7 +692,12 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="a narrower body: the needles enter it from the air where the skin is inclined",
     )
     p.add_argument("--bone-crossing", action="store_true", help="a rib every needle crosses")
-    p.add_argument("--tip-in-bone", action="store_true", help="every tip ends in a vertebral body")
+    p.add_argument(
+        "--tip-in-bone",
+        action="store_true",
+        help="every tip ends in a vertebral body; with --background: the tips at the height "
+        "where the most scans' tips lie in bone (>= 300 HU)",
+    )
     p.add_argument(
         "--crossing-metal",
         action="store_true",
@@ -753,17 +758,11 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default=None,
         help="z_CT of the sweep's middle needle (default: the middle slice's)",
     )
-    tip = bg.add_mutually_exclusive_group()
-    tip.add_argument(
+    bg.add_argument(
         "--tip-depth-mm",
         type=float,
-        default=30.0,
-        help="tip depth below the deepest scan's skin (default 30)",
-    )
-    tip.add_argument(
-        "--tip-in-bone",
-        action="store_true",
-        help="put the tip at the height where the most scans' tips lie in bone (>= 300 HU)",
+        default=None,
+        help="tip depth below the deepest scan's skin (default 30; not with --tip-in-bone)",
     )
     bg.add_argument(
         "--kernel-sigma-mm",
@@ -791,6 +790,23 @@ _PHANTOM_ONLY = {
     "layout": "folders",
     "scouts": False,
     "transfer_syntax": "explicit",
+    "skin_entry": False,
+    "bone_crossing": False,
+    "crossing_metal": False,
+    "wires": False,
+    "stent": False,
+    "clips": 0,
+}
+
+
+#: ``needlect synth`` options that apply only with ``--background``, with their defaults.
+_BACKGROUND_ONLY = {
+    "travel_mm": None,
+    "scans": 11,
+    "center_x_mm": None,
+    "center_z_mm": None,
+    "tip_depth_mm": None,
+    "kernel_sigma_mm": None,
 }
 
 
@@ -816,6 +832,11 @@ def _run_synth_background(args: argparse.Namespace) -> int:
             f"needlect synth --background: {names} do not apply (the series gives the geometry, "
             "storage and noise; the study is an offset sweep in one folder per scan)"
         )
+    if args.tip_in_bone and args.tip_depth_mm is not None:
+        raise InvalidInputError(
+            "needlect synth --background: --tip-depth-mm and --tip-in-bone place the tip two "
+            "ways; give one"
+        )
     try:
         sweep = BackgroundSweep(
             theta_r_deg=args.theta_r_deg,
@@ -823,7 +844,7 @@ def _run_synth_background(args: argparse.Namespace) -> int:
             n_scans=args.scans,
             center_x_mm=args.center_x_mm,
             center_z_mm=args.center_z_mm,
-            tip_depth_mm=args.tip_depth_mm,
+            tip_depth_mm=args.tip_depth_mm if args.tip_depth_mm is not None else 30.0,
             tip_in_bone=args.tip_in_bone,
             needle_length_mm=args.needle_length_mm if args.needle_length_mm is not None else 120.0,
             bevel_deg=args.bevel_deg if args.bevel_deg is not None else 90.0,
@@ -856,6 +877,10 @@ def _run_synth(args: argparse.Namespace) -> int:
 
     if args.background is not None:
         return _run_synth_background(args)
+    given = [k for k, v in _BACKGROUND_ONLY.items() if getattr(args, k) != v]
+    if given:
+        names = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise InvalidInputError(f"needlect synth: {names} apply only with --background SERIES_DIR")
     ts = _SYNTH_TRANSFER_SYNTAXES.get(args.transfer_syntax, args.transfer_syntax)
     try:
         render = RenderOptions(

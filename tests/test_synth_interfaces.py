@@ -1,6 +1,7 @@
 """The phantom's interfaces (skin entry, bone, other metal) against independent truths: the
 ellipse's geometry by hand, HU sampled where truth.json says each material is, conservation of
-partial volume, determinism per seed; and the detector on them (xfail where it fails today)."""
+partial volume, determinism per seed; and the detector on them (xfail where it fails today:
+an ECG lead beside the needle)."""
 
 from __future__ import annotations
 
@@ -328,8 +329,8 @@ def _measured(plan: ScanPlan, i: int, seed: int) -> tuple[Needle, NeedleMeasurem
 
 
 def test_detector_measures_a_needle_from_the_air_through_oblique_skin_whole() -> None:
-    """Today's detector does measure these whole (the guard for the xfail tests below: the
-    interfaces themselves do not break the measurement)."""
+    """The interfaces themselves do not break the measurement (the guard for the xfail test
+    below)."""
     plan = offset_sweep_plan(-10.08, **SMALL, interfaces=SKIN, seed=5)  # type: ignore[arg-type]
     for i in (0, 5):  # the steepest skin (51°) and square on
         needle, m = _measured(plan, i, 5)
@@ -337,11 +338,6 @@ def test_detector_measures_a_needle_from_the_air_through_oblique_skin_whole() ->
         assert float(np.linalg.norm(m.tip_mm - needle.tip)) <= 1.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the detector ends the needle at the vertebral cortex: the 6 mm of it in "
-    "cancellous bone are dropped, with no warning",
-)
 def test_detector_measures_a_needle_whose_tip_is_in_bone_whole() -> None:
     itf = SweepInterfaces(skin_entry=True, tip_in_bone=True)
     plan = offset_sweep_plan(0.3, **SMALL, interfaces=itf, seed=5)  # type: ignore[arg-type]
@@ -369,17 +365,12 @@ def test_detector_chooses_the_needle_beside_an_ecg_lead(scan: int) -> None:
     assert float(np.linalg.norm(m.tip_mm - needle.tip)) <= 1.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the detector drops the needle's 32 mm nearest its root (in the air, through the "
-    "skin and the fat) for some noise draws, with no warning",
-)
 @pytest.mark.parametrize("noise_seed", [9, 10])
 def test_detector_measures_a_thin_needle_from_the_air_through_the_skin_whole(
     noise_seed: int,
 ) -> None:
     """A 20 G needle 70° off vertical, 13 mm of it in the air, entering the skin at 10° to its
-    normal, on gapped 3 mm slices (3.6 mm apart); 10 of 12 noise draws are measured whole."""
+    normal, on gapped 3 mm slices (3.6 mm apart), is measured whole."""
     geo = ScanGeometry(
         rows=192, cols=192, pixel_mm=1.0, slice_thickness_mm=3.0, slice_spacing_mm=3.6,
         n_slices=13, z_start_mm=-22.0,
