@@ -1,7 +1,7 @@
 """The phantom's interfaces (skin entry, bone, other metal) against independent truths: the
 ellipse's geometry by hand, HU sampled where truth.json says each material is, conservation of
-partial volume, determinism per seed; and the detector on them (xfail where it fails today:
-an ECG lead beside the needle)."""
+partial volume, determinism per seed; and the detector on them (the whole needle,
+chosen beside an ECG lead)."""
 
 from __future__ import annotations
 
@@ -329,8 +329,7 @@ def _measured(plan: ScanPlan, i: int, seed: int) -> tuple[Needle, NeedleMeasurem
 
 
 def test_detector_measures_a_needle_from_the_air_through_oblique_skin_whole() -> None:
-    """The interfaces themselves do not break the measurement (the guard for the xfail test
-    below)."""
+    """The interfaces themselves do not break the measurement."""
     plan = offset_sweep_plan(-10.08, **SMALL, interfaces=SKIN, seed=5)  # type: ignore[arg-type]
     for i in (0, 5):  # the steepest skin (51°) and square on
         needle, m = _measured(plan, i, 5)
@@ -347,11 +346,6 @@ def test_detector_measures_a_needle_whose_tip_is_in_bone_whole() -> None:
     assert float(np.linalg.norm(m.tip_mm - needle.tip)) <= 1.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the detector takes an ECG lead lying on the skin 4 mm beside the needle's plane "
-    "for the needle (or cannot tell them apart)",
-)
 @pytest.mark.parametrize("scan", [0, 5])
 def test_detector_chooses_the_needle_beside_an_ecg_lead(scan: int) -> None:
     itf = SweepInterfaces(skin_entry=True, wires=True)

@@ -47,6 +47,20 @@ AMBIGUITY_RATIO = 0.7
 METAL_CHOICE_FRACTION = 0.15
 
 
+#: A component that is not needle-like as a whole but holds a straight line carrying at least
+#: this share of its signal is that line (:func:`_line_within`): a needle joined to what it
+#: touches (an ECG lead on the skin where the needle crosses it, a wire, a clip).  A plate or
+#: an extruded edge holds lines too, but each carries half of its signal or less, and fills the
+#: needle tube evenly across it: its RMS distance from the line is near the tube's half-width
+#: over sqrt(3) (0.58 of it), a needle's well inside it.  A line is taken only below
+#: ``LINE_FILL``.
+LINE_SHARE = 0.6
+LINE_FILL = 0.45
+#: Line hypotheses tried per component, scored on at most this many of its voxels.
+LINE_TRIALS = 64
+LINE_SAMPLE = 4000
+
+
 #: The needle is first looked for on a copy of the volume binned 2x2 in the image plane (a
 #: quarter of the pixels to filter and search), when its slices have at least this many pixels
 #: each way and pixels of at most this size (binned pixels of at most 2 mm: a 0.9 mm needle still
@@ -505,10 +519,17 @@ class Bright:
 
 
 def find_candidates(
-    volume: CTVolume, level: float, excess: ExcessArray, bright: Bright | None = None
+    volume: CTVolume,
+    level: float,
+    excess: ExcessArray,
+    bright: Bright | None = None,
+    *,
+    line_metal_hu: float | None = None,
 ) -> list[Candidate]:
     """Connected components of voxels whose thin-structure excess is at least ``level`` HU,
-    merged along lines (``bright``, when given, must hold every voxel at or above ``level``)."""
+    merged along lines (``bright``, when given, must hold every voxel at or above ``level``).
+    With ``line_metal_hu``, a component that is not needle-like is replaced by the metal line
+    it holds, if it holds one whose metal signal reaches that (:func:`_line_within`)."""
     if bright is None or level < bright.floor:
         bright = Bright.of(excess, level)
     sel = bright.voxels_at_least(level)
@@ -534,7 +555,80 @@ def find_candidates(
     cands = [
         _make_candidate(volume, excess, g.astype(np.int64), level) for g in groups if len(g) >= 2
     ]
+    if line_metal_hu is not None:
+        cands = [_line_within(volume, excess, c, line_metal_hu) or c for c in cands]
     return _merge_collinear(cands, volume, excess)
+
+
+def _in_tube(volume: CTVolume, points: FloatArray, centre: FloatArray, axis: FloatArray) -> Any:
+    """Which of ``points`` lie inside the needle tube (:func:`_tube_half_widths`) of the line
+    through ``centre`` along ``axis``."""
+    half_u, half_v = _tube_half_widths(volume, axis)
+    e1, e2 = _perp_basis(axis, volume.slice_normal)
+    rel = points - centre
+    return ((rel @ e1) / half_u) ** 2 + ((rel @ e2) / half_v) ** 2 <= 1.0
+
+
+def _line_within(
+    volume: CTVolume, excess: ExcessArray, cand: Candidate, least_metal_hu: float
+) -> Candidate | None:
+    """The needle-like metal line that ``cand``, not needle-like itself, holds, or None.
+
+    A needle that touches another bright object (an ECG lead lying on the skin where the needle
+    crosses it, a wire or a clip beside it) is one connected component with it, too wide to be
+    a needle.  The line through two of its brighter voxels whose needle tube holds the most
+    signal (``LINE_TRIALS`` deterministic tries), refined three times by the principal axis of
+    what the tube holds, is the needle when it is needle-like, metal (its
+    :func:`metal_signal_hu` at least ``least_metal_hu``), concentrated on its axis (``LINE_FILL``)
+    and carries at least ``LINE_SHARE`` of the component's signal above its level.
+    """
+    if cand.is_needle_like or cand.length_mm < MIN_LENGTH_MM or len(cand.voxels) < 10:
+        return None
+    pts = cand.points_mm
+    weight = np.clip(cand.excess - cand.level, 0.0, None) + 1.0
+    rng = np.random.default_rng(0)
+    n = len(pts)
+    sample = rng.choice(n, LINE_SAMPLE, replace=False) if n > LINE_SAMPLE else np.arange(n)
+    brighter = sample[np.argsort(-weight[sample], kind="stable")[: max(10, sample.size // 2)]]
+    best_signal, best_pair = -1.0, None
+    for _ in range(LINE_TRIALS):
+        i, j = rng.choice(brighter, 2, replace=False)
+        d = pts[j] - pts[i]
+        span = float(np.linalg.norm(d))
+        if span < 0.5 * MIN_LENGTH_MM:
+            continue
+        signal = float(weight[sample][_in_tube(volume, pts[sample], pts[i], d / span)].sum())
+        if signal > best_signal:
+            best_signal, best_pair = signal, (int(i), d / span)
+    if best_pair is None:
+        return None
+    inside = _in_tube(volume, pts, pts[best_pair[0]], best_pair[1])
+    for _ in range(3):
+        if np.count_nonzero(inside) < 2:
+            return None
+        line = _make_candidate(volume, excess, cand.voxels[inside], cand.level)
+        inside = _in_tube(volume, pts, line.centre_mm, line.axis)
+    if np.count_nonzero(inside) < 2:
+        return None
+    line = _make_candidate(volume, excess, cand.voxels[inside], cand.level)
+    if not line.is_needle_like or weight[inside].sum() < LINE_SHARE * weight.sum():
+        return None
+    if _tube_fill(volume, line) > LINE_FILL:
+        return None
+    return line if metal_signal_hu(volume, line) >= least_metal_hu else None
+
+
+def _tube_fill(volume: CTVolume, line: Candidate) -> float:
+    """How evenly ``line``'s signal fills its needle tube: the larger, over the two directions
+    across its axis, of its signal-weighted RMS distance from the axis over the tube's half-width
+    that way (0.58 for a tube filled evenly, as a plate fills it)."""
+    half_u, half_v = _tube_half_widths(volume, line.axis)
+    e1, e2 = _perp_basis(line.axis, volume.slice_normal)
+    rel = line.points_mm - line.centre_mm
+    w = np.clip(line.excess - line.level, 0.0, None) + 1.0
+    rms_u = math.sqrt(float(np.sum(w * (rel @ e1) ** 2) / w.sum()))
+    rms_v = math.sqrt(float(np.sum(w * (rel @ e2) ** 2) / w.sum()))
+    return max(rms_u / half_u, rms_v / half_v)
 
 
 def metal_signal_hu(volume: CTVolume, cand: Candidate) -> float:
@@ -556,13 +650,21 @@ def _metal_first(
     least one is; all of them when none is (the measurement then says why).  The scanner's clip
     (which caps what metal can stand above soft tissue) is read off the candidates' own
     voxels."""
-    from needlect.detect.measure import expected_metal_excess_hu  # (imports this module)
-
     vx = np.concatenate([c.voxels for c in needles])
-    clip_top = saturation_level(volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]])
-    least = METAL_CHOICE_FRACTION * expected_metal_excess_hu(volume, needle_diameter_mm, clip_top)
+    least = _least_metal_hu(volume, volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]], needle_diameter_mm)
     metal = [c for c in needles if metal_signal_hu(volume, c) >= least]
     return metal or needles
+
+
+def _least_metal_hu(
+    volume: CTVolume, hu: NDArray[np.floating[Any]], needle_diameter_mm: float
+) -> float:
+    """The metal signal below which a candidate is not metal (``METAL_CHOICE_FRACTION``), with
+    the scanner's clip read off ``hu``, the bright voxels' HU."""
+    from needlect.detect.measure import expected_metal_excess_hu  # (imports this module)
+
+    clip_top = saturation_level(hu)
+    return METAL_CHOICE_FRACTION * expected_metal_excess_hu(volume, needle_diameter_mm, clip_top)
 
 
 def choose_needle(
@@ -591,6 +693,7 @@ def choose_needle(
         row_max = maxima.reshape(-1)
     levels, floor = threshold_levels(excess, row_max, region)
     bright = Bright.of(excess, floor, row_max)
+    line_metal_hu = _least_metal_hu(volume, volume.hu.reshape(-1)[bright.flat], needle_diameter_mm)
     name = _name(volume)
     if not levels:
         raise NeedleNotFoundError(
@@ -599,7 +702,7 @@ def choose_needle(
         )
     best_rejected: Candidate | None = None
     for level in levels:
-        cands = find_candidates(volume, level, excess, bright)
+        cands = find_candidates(volume, level, excess, bright, line_metal_hu=line_metal_hu)
         needles = sorted((c for c in cands if c.is_needle_like), key=lambda c: -c.score)
         if len(needles) > 1:
             needles = _metal_first(volume, needles, needle_diameter_mm)
