@@ -48,6 +48,12 @@ RESUME_MM = 4.0
 #: ... at a median excess of at least this share of the plateau (what lies beyond the needle's
 #: end, a bone edge, a streak, is fainter than the needle)
 RESUME_FRACTION = 0.5
+#: an absence is bridged only where it is explained: the needle still stands out of the fainter
+#: side of its background, or the background has risen (over its median along the known part)
+#: by this share of what hides the needle (its plateau less the presence level); the signal may
+#: be gone, unexplained, for at most ``UNEXPLAINED_MM`` of it (more across gaps between slices)
+HIDDEN_RISE_FRACTION = 0.5
+UNEXPLAINED_MM = 1.5
 #: the background beside the needle: 3-7 mm from the axis in the image plane
 SHELL_INNER_MM = 3.0
 SHELL_OUTER_MM = 7.0
@@ -162,6 +168,31 @@ def section_excess(
     """For each position ``t_mm`` along ``point + t * axis``: the needle's brightest value in
     its core (HU), its excess over the background beside it (HU), and whether the section's
     point on the axis lies inside the volume (see the module docstring)."""
+    sections = _sections(volume, point, axis, t_mm, core_mm=core_mm)
+    return sections.peak_hu, sections.excess_hu, sections.whole
+
+
+@dataclass(frozen=True)
+class _Sections:
+    """:func:`section_excess`'s values, with the background's two sides."""
+
+    peak_hu: FloatArray
+    excess_hu: FloatArray
+    whole: NDArray[np.bool_]
+    #: the background beside the needle (HU): the brighter side's, and the fainter side's
+    background_hu: FloatArray
+    low_background_hu: FloatArray
+
+
+def _sections(
+    volume: CTVolume,
+    point: FloatArray,
+    axis: FloatArray,
+    t_mm: FloatArray,
+    *,
+    core_mm: float | None = None,
+) -> _Sections:
+    """:func:`section_excess`, with the background's sides."""
     pix = float(max(volume.pixel_spacing_mm))
     fine = float(min(volume.pixel_spacing_mm))
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
@@ -215,10 +246,12 @@ def section_excess(
                 med[partial] = np.nanmedian(side[partial], axis=1)
             sides.append(med)
         background = np.fmax(sides[0], sides[1])
+        low = np.fmin(sides[0], sides[1])
     background = np.where(np.isfinite(background), background, peak)
+    low = np.where(np.isfinite(low), low, background)
     with np.errstate(invalid="ignore"):
         excess = np.where(whole & np.isfinite(peak), peak - background, 0.0)
-    return np.where(np.isfinite(peak), peak, np.nan), excess, whole
+    return _Sections(np.where(np.isfinite(peak), peak, np.nan), excess, whole, background, low)
 
 
 def needle_extent(
@@ -245,7 +278,8 @@ def needle_extent(
     every = max(1, round(KNOWN_STEP_MM / step))
     inner &= (np.arange(len(t)) % every) != 0
     t = t[~inner]
-    peak, excess, whole = section_excess(volume, point, axis, t)
+    sections = _sections(volume, point, axis, t)
+    peak, excess, whole = sections.peak_hu, sections.excess_hu, sections.whole
     known = (t >= k_lo) & (t <= k_hi) & whole
     if not known.any():
         known = whole & (np.abs(t - 0.5 * (k_lo + k_hi)) <= 2.0)
@@ -255,6 +289,30 @@ def needle_extent(
     idx_known = np.flatnonzero(known)
     if idx_known.size == 0 or plateau <= 0:
         return Extent(k_lo, k_hi, False, False, plateau, 0.0, t, excess, present)
+    # where the needle is absent, is its absence explained: does it still stand out of the
+    # fainter side (an edge along one side raised the background), or has the background risen
+    # around it (bone, a streak)?  Where neither, its signal is gone.
+    with np.errstate(invalid="ignore"):
+        stands_out = present | (peak - sections.low_background_hu >= level)
+    hiding_rise = HIDDEN_RISE_FRACTION * (plateau - level)
+    unexplained_mm = _unexplained_allowance_mm(volume, axis)
+    background = sections.background_hu
+
+    def signal_gone(last: int, near: int) -> bool:
+        """Whether the needle's signal is gone, unexplained, for more than ``unexplained_mm``
+        between its last section ``last`` and ``near``, where it comes back: the background's
+        rise is over its median on the needle's last 2 mm before the absence."""
+        lo_gap, hi_gap = sorted((last, near))
+        gap = slice(lo_gap + 1, hi_gap)
+        before = (
+            present
+            & (np.abs(t - t[last]) <= 2.0)
+            & (np.sign(t - t[last]) != np.sign(t[near] - t[last]))
+        )
+        ref = _median(background[before]) if before.any() else float(background[last])
+        with np.errstate(invalid="ignore"):
+            explained = stands_out[gap] | (background[gap] - ref >= hiding_rise)
+        return _longest_run_mm(~explained, step) > unexplained_mm + 1e-9
 
     # runs of sections holding the needle: (first, last) indices
     edges = np.diff(np.concatenate([[0], present.astype(np.int8), [0]]))
@@ -279,6 +337,8 @@ def needle_extent(
                 last = far  # continues it
                 continue
             gap_mm = abs(float(t[near] - t[last])) - step
+            if signal_gone(last, near):
+                break  # what comes back is something else
             reaches_edge = far in (first_whole, last_whole)
             lo_run, hi_run = min(near, far), max(near, far)
             run_mm = float(t[hi_run] - t[lo_run]) + step
@@ -303,6 +363,25 @@ def needle_extent(
         excess,
         present,
     )
+
+
+def _longest_run_mm(mask: NDArray[np.bool_], step: float) -> float:
+    """The longest run of True in ``mask`` (sections ``step`` mm apart), in mm."""
+    if not mask.any():
+        return 0.0
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return float((ends - starts).max()) * step
+
+
+def _unexplained_allowance_mm(volume: CTVolume, axis: FloatArray) -> float:
+    """How long (mm along the axis) the needle's signal may be gone, unexplained by its
+    background, within a bridged absence: ``UNEXPLAINED_MM``, plus, for a needle that crosses
+    the slices of a stack with gaps between them, the length of its axis in one gap."""
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    between = max(0.0, float(volume.slice_spacing_mm or 0.0) - thickness)
+    cos_n = abs(float(np.asarray(axis, dtype=np.float64) @ volume.slice_normal))
+    return UNEXPLAINED_MM + (between / cos_n if cos_n > 0.1 else 0.0)
 
 
 def signal_end_mm(
