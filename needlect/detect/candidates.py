@@ -56,6 +56,13 @@ METAL_CHOICE_FRACTION = 0.15
 #: ``LINE_FILL``.
 LINE_SHARE = 0.6
 LINE_FILL = 0.45
+#: ... and what the line leaves of the component is another object: it reaches at least
+#: ``LINE_APART`` tube half-widths from the line (a wire leaving the needle; the fringe of a
+#: thick edge cut down to a line stays within 1.6 of them), and lies beside at most
+#: ``LINE_BESIDE`` of the line's length (2 mm bins along it: a wire touches the needle at one
+#: place, while the rest of a plate runs beside its line all along)
+LINE_APART = 2.5
+LINE_BESIDE = 0.35
 #: Line hypotheses tried per component, scored on at most this many of its voxels.
 LINE_TRIALS = 64
 LINE_SAMPLE = 4000
@@ -579,8 +586,9 @@ def _line_within(
     a needle.  The line through two of its brighter voxels whose needle tube holds the most
     signal (``LINE_TRIALS`` deterministic tries), refined three times by the principal axis of
     what the tube holds, is the needle when it is needle-like, metal (its
-    :func:`metal_signal_hu` at least ``least_metal_hu``), concentrated on its axis (``LINE_FILL``)
-    and carries at least ``LINE_SHARE`` of the component's signal above its level.
+    :func:`metal_signal_hu` at least ``least_metal_hu``), concentrated on its axis (``LINE_FILL``),
+    carries at least ``LINE_SHARE`` of the component's signal above its level, and what it leaves
+    of the component is another object (``LINE_APART``, ``LINE_BESIDE``).
     """
     if cand.is_needle_like or cand.length_mm < MIN_LENGTH_MM or len(cand.voxels) < 10:
         return None
@@ -615,7 +623,29 @@ def _line_within(
         return None
     if _tube_fill(volume, line) > LINE_FILL:
         return None
+    rest = pts[~inside]
+    rel = rest - line.centre_mm
+    apart = np.sqrt(np.sum((rel - np.outer(rel @ line.axis, line.axis)) ** 2, axis=1))
+    reach = float(apart.max()) if apart.size else 0.0
+    if reach < LINE_APART * max(_tube_half_widths(volume, line.axis)):
+        return None
+    if _beside(line, rest) > LINE_BESIDE:
+        return None
     return line if metal_signal_hu(volume, line) >= least_metal_hu else None
+
+
+def _beside(line: Candidate, rest_mm: FloatArray, bin_mm: float = 2.0) -> float:
+    """The share of ``line``'s length (in ``bin_mm`` bins along its axis) beside which lie some
+    of the points ``rest_mm``."""
+    t = (line.points_mm - line.centre_mm) @ line.axis
+    lo, hi = float(t.min()), float(t.max())
+    n_bins = max(1, math.ceil((hi - lo) / bin_mm))
+    t_rest = (rest_mm - line.centre_mm) @ line.axis
+    t_rest = t_rest[(t_rest >= lo) & (t_rest <= hi)]
+    if t_rest.size == 0:
+        return 0.0
+    bins = np.minimum(((t_rest - lo) / bin_mm).astype(np.int64), n_bins - 1)
+    return float(np.unique(bins).size) / n_bins
 
 
 def _tube_fill(volume: CTVolume, line: Candidate) -> float:
