@@ -720,7 +720,9 @@ def sweep_direction(
 #: one whose direction is more than CONTRADICT_ANGLE_DEG off the others', whose length is off
 #: by more than CONTRADICT_LENGTH_MM (or that share of it), or whose needle lies more than
 #: CONTRADICT_PLACE_MM off the others' line, measured something else than the sweep's needle
-#: and is left out of the fit.
+#: and is left out of the fit.  So is one whose direction departs from the others' beyond
+#: their scatter and by more than the paper's angle tolerance (eq. 25, ANGLE_TOLERANCE_DEG):
+#: its axis is measured turned, and its depth, taken on that axis, is not the needle's.
 CONSISTENCY_SIGMAS = 4.0
 CONSISTENCY_MIN_MM = 1.0
 CONSISTENCY_MIN_DEG = 0.5
@@ -816,6 +818,12 @@ def sweep_consistency(
             reasons[i].append(
                 f"its needle points {off:.1f}° away from the sweep's other needles (the robot "
                 "translates one needle without turning it): it measured something else"
+            )
+        elif off > max(limit, ANGLE_TOLERANCE_DEG):
+            reasons[i].append(
+                f"its needle points {off:.2f}° away from the sweep's other needles (they agree "
+                f"within {limit:.2f}°; the paper's tolerance is {ANGLE_TOLERANCE_DEG:.2f}°): its "
+                "axis is measured turned, and its depth on that axis is not the needle's"
             )
         elif off > limit:
             notes[i].append(

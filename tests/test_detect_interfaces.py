@@ -5,6 +5,7 @@ hand-made sweeps."""
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -126,6 +127,29 @@ def test_the_sweep_names_a_short_needle_an_end_off_its_line_and_a_contradiction(
     assert any("tip lies 4.0 mm off" in w for w in c.warnings[2])
     assert any("root lies 2.5 mm off" in w for w in c.warnings[5])
     assert not any(c.warnings[i] for i in (0, 1, 3, 4, 6, 7, 9, 10))
+
+
+def _about_x(direction: np.ndarray, deg: float) -> np.ndarray:
+    """``direction`` turned by ``deg`` about the CT's x axis."""
+    a = math.radians(deg)
+    rot = np.array(
+        [[1.0, 0.0, 0.0], [0.0, math.cos(a), -math.sin(a)], [0.0, math.sin(a), math.cos(a)]]
+    )
+    return rot @ direction
+
+
+def test_an_axis_turned_beyond_the_papers_tolerance_is_left_out() -> None:
+    """Of needles that agree exactly, one measured 3° turned (beyond eq. 25's 1.43°, short of
+    5°) is left out of the fit, one 1° turned is only warned of."""
+    s = _sweep()
+    s["directions"][7] = _about_x(DOWN, 3.0)
+    s["directions"][2] = _about_x(DOWN, 1.0)
+    c = sweep_consistency(**s)
+    assert [i for i, r in enumerate(c.contradictions) if r] == [7]
+    assert "3.00° away" in str(c.contradictions[7]) and "measured turned" in str(
+        c.contradictions[7]
+    )
+    assert any("1.00° away" in w for w in c.warnings[2])
 
 
 def test_a_piece_at_the_edge_is_not_held_against_the_sweep() -> None:

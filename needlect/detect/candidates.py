@@ -693,7 +693,7 @@ def _least_metal_hu(
     the scanner's clip read off ``hu``, the bright voxels' HU."""
     from needlect.detect.measure import expected_metal_excess_hu  # (imports this module)
 
-    clip_top = saturation_level(hu)
+    clip_top = saturation_level(hu) if hu.size else None
     return METAL_CHOICE_FRACTION * expected_metal_excess_hu(volume, needle_diameter_mm, clip_top)
 
 
