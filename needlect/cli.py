@@ -179,20 +179,35 @@ def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
     p.add_argument(
         "--rrd",
         metavar="PATH",
-        nargs="?",
-        const="",
-        help=f"save a Rerun recording (default path: OUT/{result}.rrd); no viewer needed",
+        help=f"save a Rerun recording to PATH (e.g. OUT/{result}.rrd); no viewer needed",
     )
     p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording")
 
 
 def _rrd_path(args: argparse.Namespace, out_dir: Any, default_name: str) -> Any:
-    """The recording's path: ``--rrd PATH``, ``--rrd`` alone (OUT/default_name), or None."""
+    """The recording's path: ``--rrd PATH``, or None."""
     from pathlib import Path
 
-    if args.rrd is None:
-        return None
-    return Path(args.rrd) if args.rrd else Path(out_dir) / default_name
+    return Path(args.rrd) if args.rrd is not None else None
+
+
+def _study_dir(args: argparse.Namespace, result: str, alternative: str = "") -> Any:
+    """``STUDY_DIR`` as a path; without it :class:`InvalidInputError`, which says so when
+    ``--rrd`` took a folder (``needlect calibrate --rrd sweep1``: sweep1 is the recording's
+    path there, not the study)."""
+    from pathlib import Path
+
+    from needlect.errors import InvalidInputError
+
+    if args.study is not None:
+        return Path(args.study)
+    message = f"give STUDY_DIR{alternative}"
+    if args.rrd is not None and Path(args.rrd).is_dir():
+        message += (
+            f": --rrd takes the recording's file and took {args.rrd}, a folder, for it; to "
+            f"record the study {args.rrd}: needlect {args.command} {args.rrd} --rrd {result}.rrd"
+        )
+    raise InvalidInputError(message)
 
 
 def _stdout_open() -> bool:
@@ -272,15 +287,13 @@ def _emit(args: argparse.Namespace, text: str, summary: str, out_json: Any, rrd_
 def _run_calibrate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK, InvalidInputError
+    from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK
     from needlect.runs import run_calibration
     from needlect.summary import format_calibration
 
     if args.check:
         return _check_calibration(args)
-    if args.study is None:
-        raise InvalidInputError("needlect calibrate: give STUDY_DIR (or --check RESULT.json)")
-    study_dir = Path(args.study)
+    study_dir = _study_dir(args, "calibration", " (or --check RESULT.json)")
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     rrd_path = _rrd_path(args, out_dir, "calibration.rrd")
     _check_outputs(args, out_dir, rrd_path, "calibration.json")
@@ -348,7 +361,9 @@ def _add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.set_defaults(_runner=_run_verify)
-    p.add_argument("study", metavar="STUDY_DIR", help="folder with study.toml and the DICOM files")
+    p.add_argument(
+        "study", metavar="STUDY_DIR", nargs="?", help="folder with study.toml and the DICOM files"
+    )
     _add_output_options(p, "verification")
     p.add_argument(
         "--tolerance-mm",
@@ -380,7 +395,7 @@ def _run_verify(args: argparse.Namespace) -> int:
             raise InvalidInputError(
                 f"--{name.replace('_', '-')}: must be a positive number, got {value}"
             )
-    study_dir = Path(args.study)
+    study_dir = _study_dir(args, "verification")
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     rrd_path = _rrd_path(args, out_dir, "verification.rrd")
     _check_outputs(args, out_dir, rrd_path, "verification.json")
@@ -829,13 +844,12 @@ def _run_synth_background(args: argparse.Namespace) -> int:
     if given:
         names = ", ".join("--" + k.replace("_", "-") for k in given)
         raise InvalidInputError(
-            f"needlect synth --background: {names} do not apply (the series gives the geometry, "
+            f"--background: {names} do not apply (the series gives the geometry, "
             "storage and noise; the study is an offset sweep in one folder per scan)"
         )
     if args.tip_in_bone and args.tip_depth_mm is not None:
         raise InvalidInputError(
-            "needlect synth --background: --tip-depth-mm and --tip-in-bone place the tip two "
-            "ways; give one"
+            "--background: --tip-depth-mm and --tip-in-bone place the tip two ways; give one"
         )
     try:
         sweep = BackgroundSweep(
@@ -853,7 +867,7 @@ def _run_synth_background(args: argparse.Namespace) -> int:
             ssp=args.ssp, kernel_sigma_mm=args.kernel_sigma_mm, streaks=args.streaks
         )
     except ValueError as exc:
-        raise InvalidInputError(f"needlect synth --background: {exc}") from exc
+        raise InvalidInputError(f"--background: {exc}") from exc
     check_destination(args.background, args.out_dir)
     background = read_background(args.background)
     plan = plan_background_sweep(background.volume, sweep)
@@ -880,7 +894,7 @@ def _run_synth(args: argparse.Namespace) -> int:
     given = [k for k, v in _BACKGROUND_ONLY.items() if getattr(args, k) != v]
     if given:
         names = ", ".join("--" + k.replace("_", "-") for k in given)
-        raise InvalidInputError(f"needlect synth: {names} apply only with --background SERIES_DIR")
+        raise InvalidInputError(f"{names} apply only with --background SERIES_DIR")
     ts = _SYNTH_TRANSFER_SYNTAXES.get(args.transfer_syntax, args.transfer_syntax)
     try:
         render = RenderOptions(
@@ -890,7 +904,7 @@ def _run_synth(args: argparse.Namespace) -> int:
             streaks=args.streaks,
         )
     except ValueError as exc:
-        raise InvalidInputError(f"needlect synth: {exc}") from exc
+        raise InvalidInputError(str(exc)) from exc
     plan = _synth_check_plan(args) if args.kind != "offset-sweep" else _synth_sweep_plan(args)
     if args.bevel_deg is not None:
         plan = with_bevel(plan, args.bevel_deg)
@@ -1168,6 +1182,16 @@ _SUBCOMMANDS.append(_add_snapshot)
 # --- end snapshot ---
 
 
+def _error_line(command: str, exc: BaseException) -> str:
+    """``needlect COMMAND: error: MESSAGE``, said once: a message that already starts with the
+    command's name (``needlect synth: ...``) loses it."""
+    message = str(exc)
+    prefix = f"needlect {command}"
+    if message.startswith(prefix + ":") or message.startswith(prefix + " "):
+        message = message[len(prefix) :].removeprefix(":").lstrip()
+    return f"{prefix}: error: {message}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI with ``argv`` (default ``sys.argv[1:]``) and return the exit code."""
     parser = _build_parser()
@@ -1186,7 +1210,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return runner(args)
     except NeedlectError as exc:
-        print(f"needlect {args.command}: error: {exc}", file=sys.stderr)
+        print(_error_line(args.command, exc), file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print(f"needlect {args.command}: interrupted", file=sys.stderr)
