@@ -3,9 +3,12 @@
 Exit codes (also in ``needlect --help`` and the README):
 
 * 0 success;
+* 1 a worker process died (killed, e.g. out of memory);
 * 2 the input is invalid (the message names the file, manifest entry or field);
 * 3 the input is valid but the measurement failed (no needle in a scan, fit impossible);
 * 4 ``calibrate --check``: the recorded result does not reproduce;
+* 5, 6 ``snapshot``: the renderer is unavailable; a view reported an error;
+* 7 ``--spawn``: the viewer could not be opened (the results and the recording are written);
 * 130 interrupted.
 
 Each subcommand is a pair of functions: ``_add_<name>(subparsers)`` declares its options and
@@ -21,7 +24,12 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from needlect import __version__
-from needlect.errors import EXIT_INVALID_INPUT, EXIT_NOT_REPRODUCED, NeedlectError
+from needlect.errors import (
+    EXIT_INVALID_INPUT,
+    EXIT_NO_VIEWER,
+    EXIT_NOT_REPRODUCED,
+    NeedlectError,
+)
 
 EPILOG = """\
 exit codes:
@@ -30,6 +38,8 @@ exit codes:
   2    invalid input (the message names the file, manifest entry or field)
   3    valid input but the measurement failed (no needle found, sweep cannot be fitted)
   4    calibrate --check: the recorded result does not reproduce
+  7    --spawn: the viewer could not be opened (no display, or it did not start); the
+       results and the recording are written, and the message says how to open it
   130  interrupted
 """
 
@@ -181,14 +191,41 @@ def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
         metavar="PATH",
         help=f"save a Rerun recording to PATH (e.g. OUT/{result}.rrd); no viewer needed",
     )
-    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording")
+    p.add_argument(
+        "--spawn",
+        action="store_true",
+        help=f"open the Rerun viewer on the recording, which is saved too (to --rrd PATH, else "
+        f"OUT/{result}.rrd); where the viewer cannot be opened (no display) the results and the "
+        f"recording are written and the exit code is {EXIT_NO_VIEWER}",
+    )
 
 
 def _rrd_path(args: argparse.Namespace, out_dir: Any, default_name: str) -> Any:
-    """The recording's path: ``--rrd PATH``, or None."""
+    """The recording's path: ``--rrd PATH``; with ``--spawn`` alone OUT/default_name (the
+    recording is kept whether or not the viewer opens); else None."""
     from pathlib import Path
 
-    return Path(args.rrd) if args.rrd is not None else None
+    if args.rrd is not None:
+        return Path(args.rrd)
+    return Path(out_dir) / default_name if args.spawn else None
+
+
+def _viewer_failed(args: argparse.Namespace, problems: list[str], rrd_path: Any) -> bool:
+    """Say, after the results, why ``--spawn``'s viewer could not be opened and how to open
+    the recording; whether it could not."""
+    import shlex
+
+    if not problems:
+        return False
+    rrd = shlex.quote(str(rrd_path))
+    print(
+        f"needlect {args.command}: error: --spawn: cannot show the recording: "
+        f"{problems[0]}\n"
+        f"needlect {args.command}: the recording is written: open it where there is a display "
+        f"with `rerun {rrd}`, or render it here with `needlect snapshot {rrd} OUT.png`",
+        file=sys.stderr,
+    )
+    return True
 
 
 def _study_dir(args: argparse.Namespace, result: str, alternative: str = "") -> Any:
@@ -297,6 +334,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     rrd_path = _rrd_path(args, out_dir, "calibration.rrd")
     _check_outputs(args, out_dir, rrd_path, "calibration.json")
+    viewer_problems: list[str] = []
     result, text = run_calibration(
         study_dir,
         out_dir,
@@ -307,6 +345,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
         spawn=args.spawn,
         progress=_progress_printer(sys.stderr.isatty()),
         workers=_jobs(args),
+        on_viewer_error=viewer_problems.append,
     )
     _emit(args, text, format_calibration(result), out_dir / "calibration.json", rrd_path)
     # a failed measurement is also said on stderr, whatever went to stdout
@@ -317,7 +356,10 @@ def _run_calibrate(args: argparse.Namespace) -> int:
             print(f"needlect calibrate: error: {s.rejected}", file=sys.stderr)
     if result.fit_error is not None:
         print(f"needlect calibrate: error: θ_r not determined: {result.fit_error}", file=sys.stderr)
-    return EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK
+    no_viewer = _viewer_failed(args, viewer_problems, rrd_path)
+    if result.failed:
+        return EXIT_MEASUREMENT_FAILED
+    return EXIT_NO_VIEWER if no_viewer else EXIT_OK
 
 
 def _check_calibration(args: argparse.Namespace) -> int:
@@ -344,6 +386,8 @@ exit codes:
   1    a worker process died (killed, e.g. out of memory); rerun with --jobs 1
   2    invalid input (the message names the file, manifest entry or field)
   3    a scan's needle could not be measured (the others are still verified and reported)
+  7    --spawn: the viewer could not be opened (no display, or it did not start); the
+       results and the recording are written, and the message says how to open it
   130  interrupted
 """
 
@@ -399,6 +443,7 @@ def _run_verify(args: argparse.Namespace) -> int:
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     rrd_path = _rrd_path(args, out_dir, "verification.rrd")
     _check_outputs(args, out_dir, rrd_path, "verification.json")
+    viewer_problems: list[str] = []
     result, text = run_verification(
         study_dir,
         out_dir,
@@ -409,9 +454,13 @@ def _run_verify(args: argparse.Namespace) -> int:
         spawn=args.spawn,
         progress=_progress_printer(sys.stderr.isatty()),
         workers=_jobs(args),
+        on_viewer_error=viewer_problems.append,
     )
     _emit(args, text, format_verification(result), out_dir / "verification.json", rrd_path)
-    return EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK
+    no_viewer = _viewer_failed(args, viewer_problems, rrd_path)
+    if result.failed:
+        return EXIT_MEASUREMENT_FAILED
+    return EXIT_NO_VIEWER if no_viewer else EXIT_OK
 
 
 _SUBCOMMANDS.append(_add_verify)

@@ -15,6 +15,9 @@ EXIT_INVALID_INPUT = 2
 EXIT_MEASUREMENT_FAILED = 3
 #: ``needlect calibrate --check``: the recorded result does not reproduce.
 EXIT_NOT_REPRODUCED = 4
+#: ``calibrate``/``verify --spawn``: the viewer could not be opened (no display, or it did not
+#: start); the results and the recording are written.  (5 and 6 are ``needlect snapshot``'s.)
+EXIT_NO_VIEWER = 7
 
 
 class NeedlectError(Exception):

@@ -9,7 +9,9 @@ Nothing of a volume is kept after ``observe`` returns except a few numbers per s
 It logs to its *own* :class:`rerun.RecordingStream` (never the global one), into an ``.rrd`` file
 (headless; written to a temporary file next to the destination and renamed over it when
 :meth:`~CalibrationRecording.finish` completes, so an interrupted run leaves no half-written
-recording) and/or a viewer it spawns bound to ``127.0.0.1`` only.
+recording) and/or a viewer it spawns bound to ``127.0.0.1`` only.  A viewer that cannot be
+opened (no display, or it does not start) does not stop a recording that also goes to a file:
+:attr:`~CalibrationRecording.viewer_error` says why, and the file is written all the same.
 
 Entity paths (``NN`` is the scan's 0-based position in the manifest)::
 
@@ -440,19 +442,38 @@ def viewer_command(port: int = DEFAULT_VIEWER_PORT) -> list[str]:
     ]
 
 
+def display_problem() -> str | None:
+    """Why a viewer window cannot open here (no display on an X11/Wayland system), or None.
+
+    macOS and Windows always have their own display; elsewhere a window needs ``DISPLAY`` (X11)
+    or ``WAYLAND_DISPLAY``."""
+    if sys.platform in ("darwin", "win32"):
+        return None
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return None
+    return "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
+
+
 def spawn_local_viewer(port: int = DEFAULT_VIEWER_PORT, timeout_s: float = 15.0) -> str:
     """Start a rerun viewer bound to 127.0.0.1 (unless one already listens there); its gRPC URL.
 
     ``rerun.spawn`` would start the viewer on rerun's default bind address, all interfaces, so
     the viewer is started here with ``--bind 127.0.0.1``, detached (its own session), and with
     ``RERUN_APP_ONLY=true`` (no analytics opt-in prompt).
+
+    Raises :class:`RuntimeError` at once without a display (:func:`display_problem`) or when
+    the viewer exits before it listens, else after ``timeout_s``; :class:`OSError` when its
+    binary is missing or cannot be run.
     """
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     if _port_open(port):
         return url
+    problem = display_problem()
+    if problem is not None:
+        raise RuntimeError(problem)
     env = {**os.environ, "RERUN_APP_ONLY": "true"}
     cmd = viewer_command(port)
-    subprocess.Popen(
+    viewer = subprocess.Popen(
         cmd,
         env=env,
         stdin=subprocess.DEVNULL,
@@ -464,6 +485,11 @@ def spawn_local_viewer(port: int = DEFAULT_VIEWER_PORT, timeout_s: float = 15.0)
     while time.monotonic() < deadline:
         if _port_open(port):
             return url
+        code = viewer.poll()
+        if code is not None:
+            raise RuntimeError(
+                f"the rerun viewer exited (code {code}) before it listened on 127.0.0.1:{port}"
+            )
         time.sleep(0.1)
     raise RuntimeError(f"the rerun viewer did not start listening on 127.0.0.1:{port}")
 
@@ -507,7 +533,9 @@ class CalibrationRecording:
         save the recording there (headless; no viewer needed).  Written atomically when
         :meth:`finish` completes.
     spawn:
-        also start a viewer (bound to 127.0.0.1) and stream to it.
+        also start a viewer (bound to 127.0.0.1) and stream to it.  With an ``rrd_path``, a
+        viewer that cannot be started leaves the recording to the file alone and
+        :attr:`viewer_error` says why; without one, the error is raised.
     application_id:
         rerun application id.
     recording_name:
@@ -550,6 +578,8 @@ class CalibrationRecording:
         self._spawn = spawn
         self._viewer_port = viewer_port
         self._sinks_open = False
+        #: why the viewer asked for (``spawn``) could not be opened, or None
+        self.viewer_error: str | None = None
 
     @property
     def _rec(self) -> rr.RecordingStream:
@@ -575,7 +605,14 @@ class CalibrationRecording:
                 tmp = self._stack.enter_context(atomic_path(self.rrd_path))
                 sinks.append(rr.FileSink(str(tmp)))
             if self._spawn:
-                sinks.append(rr.GrpcSink(spawn_local_viewer(self._viewer_port)))
+                try:
+                    url = spawn_local_viewer(self._viewer_port)
+                except (RuntimeError, OSError) as exc:
+                    if self.rrd_path is None:  # nowhere else to record to
+                        raise
+                    self.viewer_error = str(exc)
+                else:
+                    sinks.append(rr.GrpcSink(url))
             self._stream.set_sinks(*sinks)
         except BaseException:
             self._finished = True

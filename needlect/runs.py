@@ -3,7 +3,9 @@
 Each run measures the study (needlect.pipeline), optionally records it for Rerun while the volumes
 are alive, attaches provenance (version, command, options, manifest and input hashes), finishes
 the recording, and writes the JSON result atomically.  If anything fails on the way, the
-recording is aborted, so neither a half-written ``.rrd`` nor a result is left behind.
+recording is aborted, so neither a half-written ``.rrd`` nor a result is left behind.  A viewer
+(``spawn``) that cannot be opened is not such a failure when the recording also goes to a file:
+the run completes and ``on_viewer_error`` is told why.
 """
 
 from __future__ import annotations
@@ -40,6 +42,13 @@ def _provenance(argv: Sequence[str], options: dict[str, Any], result: Any, files
     )
 
 
+def _viewer_error(recording: Any, on_viewer_error: Callable[[str], None] | None) -> None:
+    """Tell ``on_viewer_error`` why the recording's viewer could not be opened, if it could not."""
+    error = getattr(recording, "viewer_error", None)
+    if error is not None and on_viewer_error is not None:
+        on_viewer_error(error)
+
+
 def run_calibration(
     study_dir: str | Path,
     out_dir: Path,
@@ -51,6 +60,7 @@ def run_calibration(
     spawn: bool = False,
     progress: Progress | None = None,
     workers: int = 1,
+    on_viewer_error: Callable[[str], None] | None = None,
 ) -> tuple[CalibrationResult, str]:
     """Calibrate ``study_dir``, write ``out_dir/calibration.json``; the result and its JSON text."""
     recording = None
@@ -83,6 +93,7 @@ def run_calibration(
         raise
     text = dumps(result.to_dict())
     write_text_atomic(out_dir / "calibration.json", text)
+    _viewer_error(recording, on_viewer_error)
     return result, text
 
 
@@ -97,6 +108,7 @@ def run_verification(
     spawn: bool = False,
     progress: Progress | None = None,
     workers: int = 1,
+    on_viewer_error: Callable[[str], None] | None = None,
 ) -> tuple[VerificationResult, str]:
     """Verify ``study_dir``, write ``out_dir/verification.json``; the result and its JSON text."""
     recording = None
@@ -131,4 +143,5 @@ def run_verification(
         raise
     text = dumps(result.to_dict())
     write_text_atomic(out_dir / "verification.json", text)
+    _viewer_error(recording, on_viewer_error)
     return result, text

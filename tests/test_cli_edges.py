@@ -3,12 +3,15 @@ argument, errors said twice, a viewer without a display, a closed pipe, Ctrl-C, 
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 from needlect.cli import _error_line, main
-from needlect.errors import EXIT_INVALID_INPUT, InvalidInputError
+from needlect.errors import EXIT_INVALID_INPUT, EXIT_NO_VIEWER, InvalidInputError
 from needlect.synth.study import WrittenStudy
 
 
@@ -60,3 +63,80 @@ def test_error_line_drops_a_repeated_prefix() -> None:
     assert line == "needlect synth: error: --background: no series"
     line = _error_line("verify", InvalidInputError("needlect synthetic study: bad"))
     assert line == "needlect verify: error: needlect synthetic study: bad"
+
+
+# --------------------------------------------------------------------------- --spawn, headless
+def _headless(monkeypatch: pytest.MonkeyPatch) -> dict[str, str]:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    return {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+
+
+@pytest.fixture(scope="module")
+def check_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 3-scan uncompensated position check, 128x128 px, 8 slices."""
+    out = tmp_path_factory.mktemp("check") / "study"
+    args = ["synth", str(out), "--kind", "position-check", "--uncompensated"]
+    args += ["--rows", "128", "--cols", "128", "--needle-length-mm", "60"]
+    args += ["--stop", "40", "--step", "20", "--slices", "8"]
+    assert main(args) == 0
+    return out
+
+
+@pytest.mark.skipif(sys.platform in ("darwin", "win32"), reason="a display is always there")
+def test_spawn_without_a_display_writes_the_recording_and_says_how_to_open_it(
+    small_sweep: WrittenStudy,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``--spawn`` alone saves the recording in OUT; with no display the results and the
+    recording are written, then the command fails with its own exit code and says how to open
+    the file."""
+    from rrd_helpers import read_rrd
+
+    _headless(monkeypatch)
+    out = tmp_path / "out"
+    code = main(["calibrate", str(small_sweep.root), "--out", str(out), "--spawn", "--jobs", "1"])
+    captured = capsys.readouterr()
+    assert code == EXIT_NO_VIEWER, captured.err
+    rrd = out / "calibration.rrd"
+    assert "/ct/scan_00/volume" in read_rrd(rrd) and (out / "calibration.json").is_file()
+    assert f"wrote {rrd}" in captured.out
+    assert captured.err.splitlines()[-2:] == [
+        "needlect calibrate: error: --spawn: cannot show the recording: no display "
+        "(DISPLAY and WAYLAND_DISPLAY are unset)",
+        f"needlect calibrate: the recording is written: open it where there is a display with "
+        f"`rerun {rrd}`, or render it here with `needlect snapshot {rrd} OUT.png`",
+    ]
+
+
+@pytest.mark.skipif(sys.platform in ("darwin", "win32"), reason="a display is always there")
+def test_verify_spawn_without_a_display_exits_with_its_code(
+    check_study: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The same as a command, through the process's own exit (``--rrd PATH`` names the file)."""
+    env = _headless(monkeypatch)
+    rrd = tmp_path / "check.rrd"
+    cmd = [sys.executable, "-m", "needlect", "verify", str(check_study), "--out", str(tmp_path)]
+    cmd += ["--spawn", "--rrd", str(rrd)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, check=False)
+    assert proc.returncode == EXIT_NO_VIEWER, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert "--spawn: cannot show the recording: no display" in proc.stderr
+    assert f"`rerun {rrd}`" in proc.stderr
+    assert rrd.stat().st_size > 0 and (tmp_path / "verification.json").is_file()
+
+
+def test_every_exit_code_is_documented(capsys: pytest.CaptureFixture[str]) -> None:
+    """Each exit code a command can end with is in the README's list and in the --help of the
+    commands that end with it."""
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    listed = readme[readme.index("Exit codes:") :].split("\n\n")[0]
+    for code in (0, 1, 2, 3, 4, 5, 6, EXIT_NO_VIEWER, 130):
+        assert f"**{code}**" in listed, code
+    for command in ("calibrate", "verify"):
+        assert main([command, "--help"]) == 0
+        assert f"\n  {EXIT_NO_VIEWER}    --spawn: the viewer could not be opened" in (
+            capsys.readouterr().out
+        )

@@ -461,7 +461,12 @@ def test_viewer_binds_loopback_only() -> None:
         assert spawn_local_viewer(port) == f"rerun+http://127.0.0.1:{port}/proxy"
 
 
-def test_viewer_failure_commits_no_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_viewer_that_fails_leaves_the_recording_to_its_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The viewer not starting (``spawn``) does not lose a recording that goes to a file too:
+    the file is written whole and ``viewer_error`` says why; with no file the error is raised
+    and nothing is left behind."""
     import needlect.review as review
 
     def no_viewer(port: int) -> str:
@@ -470,7 +475,35 @@ def test_viewer_failure_commits_no_file(tmp_path: Path, monkeypatch: pytest.Monk
     monkeypatch.setattr(review, "spawn_local_viewer", no_viewer)
     result, vols = _sweep(tmp_path)
     rec = CalibrationRecording(rrd_path=tmp_path / "x.rrd", spawn=True)
+    for i, (s, v) in enumerate(zip(result.scans, vols, strict=True)):
+        rec.observe(i, s, v)
+    rec.finish(result)
+    assert rec.viewer_error == "the rerun viewer did not start"
+    assert _read(tmp_path / "x.rrd")  # a whole recording
+    rec = CalibrationRecording(rrd_path=None, spawn=True)
     with pytest.raises(RuntimeError, match="did not start"):
         rec.observe(0, result.scans[0], vols[0])
-    assert not (tmp_path / "x.rrd").exists()
-    assert not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.rrd"]
+
+
+def test_no_display_fails_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without a display the viewer is not started and waited for: the error is immediate."""
+    import socket
+    import sys
+    import time
+
+    from needlect.review import display_problem, spawn_local_viewer
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if sys.platform in ("darwin", "win32"):
+        assert display_problem() is None
+        return
+    assert display_problem() == "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
+    with socket.socket() as free:  # a port nothing listens on
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+    start = time.monotonic()
+    with pytest.raises(RuntimeError, match="no display"):
+        spawn_local_viewer(port)
+    assert time.monotonic() - start < 2.0
