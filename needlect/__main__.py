@@ -1,5 +1,11 @@
 """``python -m needlect`` runs the command-line interface."""
 
-from needlect.cli import run
+try:
+    from needlect.cli import run
+except KeyboardInterrupt:  # Ctrl-C before the command's own handling is in place
+    import sys
+
+    sys.stderr.write("needlect: interrupted\n")
+    raise SystemExit(130) from None
 
 run()

@@ -9,7 +9,8 @@ Exit codes (also in ``needlect --help`` and the README):
 * 4 ``calibrate --check``: the recorded result does not reproduce;
 * 5, 6 ``snapshot``: the renderer is unavailable; a view reported an error;
 * 7 ``--spawn``: the viewer could not be opened (the results and the recording are written);
-* 130 interrupted.
+* 130 interrupted (Ctrl-C);
+* 141 the output's reader went away (a closed pipe).
 
 Each subcommand is a pair of functions: ``_add_<name>(subparsers)`` declares its options and
 ``_run_<name>(args) -> int`` runs it.  Heavy modules are imported inside the ``_run_`` functions so
@@ -19,12 +20,16 @@ Each subcommand is a pair of functions: ``_add_<name>(subparsers)`` declares its
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from needlect import __version__
 from needlect.errors import (
+    EXIT_CLOSED_PIPE,
+    EXIT_INTERRUPTED,
     EXIT_INVALID_INPUT,
     EXIT_NO_VIEWER,
     EXIT_NOT_REPRODUCED,
@@ -41,6 +46,7 @@ exit codes:
   7    --spawn: the viewer could not be opened (no display, or it did not start); the
        results and the recording are written, and the message says how to open it
   130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
 """
 
 Runner = Callable[[argparse.Namespace], int]
@@ -389,6 +395,7 @@ exit codes:
   7    --spawn: the viewer could not be opened (no display, or it did not start); the
        results and the recording are written, and the message says how to open it
   130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
 """
 
 
@@ -1079,6 +1086,7 @@ exit codes:
   2    some study is invalid input (and none hit an unexpected error)
   3    some study's measurement failed (and every other study succeeded)
   130  interrupted (studies being measured finish and keep their results; rerun to continue)
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
 """
 
 
@@ -1173,6 +1181,7 @@ exit codes:
        timed out); the message names what is missing
   6    the PNG is written but some view reported an error (listed)
   130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
 """
 
 
@@ -1242,28 +1251,89 @@ def _error_line(command: str, exc: BaseException) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI with ``argv`` (default ``sys.argv[1:]``) and return the exit code."""
-    parser = _build_parser()
-    try:
-        args = parser.parse_args(list(argv) if argv is not None else None)
-    except SystemExit as exc:  # argparse exits 2 on bad usage and 0 for --help/--version
-        return int(exc.code or 0)
-    args._argv = list(argv) if argv is not None else sys.argv[1:]
-    runner: Runner | None = getattr(args, "_runner", None)
-    if runner is None:
-        parser.print_help(sys.stderr)
-        return EXIT_INVALID_INPUT
-    from needlect.workers import reuse_freed_memory
+    """Run the CLI with ``argv`` (default ``sys.argv[1:]``) and return the exit code.
 
-    reuse_freed_memory()  # one volume after another: reuse their pages (see the function)
+    Whatever the command, Ctrl-C ends it with one line and exit 130, and a reader of its output
+    that went away (``needlect inspect DIR | head``) ends it quietly with exit 141: neither
+    traces back.  An error raised while an interrupt unwinds (a library that turns it into
+    another exception) counts as the interrupt.
+    """
+    with _interrupts_noted() as interrupted:
+        command = "needlect"
+        try:
+            parser = _build_parser()
+            try:
+                args = parser.parse_args(list(argv) if argv is not None else None)
+            except SystemExit as exc:  # argparse exits 2 on bad usage and 0 for --help/--version
+                return int(exc.code or 0)
+            args._argv = list(argv) if argv is not None else sys.argv[1:]
+            runner: Runner | None = getattr(args, "_runner", None)
+            if runner is None:
+                parser.print_help(sys.stderr)
+                return EXIT_INVALID_INPUT
+            command = f"needlect {args.command}"
+            from needlect.workers import reuse_freed_memory
+
+            reuse_freed_memory()  # one volume after another: reuse their pages (see the function)
+            return runner(args)
+        except KeyboardInterrupt:
+            return _interrupted(command)
+        except BrokenPipeError:
+            return _closed_pipe()
+        except NeedlectError as exc:
+            if interrupted:
+                return _interrupted(command)
+            print(_error_line(command.removeprefix("needlect "), exc), file=sys.stderr)
+            return exc.exit_code
+        except BaseException:
+            if interrupted:
+                return _interrupted(command)
+            raise
+
+
+def _interrupted(command: str) -> int:
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        print(f"{command}: interrupted", file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
+def _closed_pipe() -> int:
+    """The output's reader is gone: send what is still buffered for it, and all that follows,
+    to /dev/null, so that neither this nor the exit's flush of stdout reports the closed pipe."""
+    import os
+
+    with contextlib.suppress(OSError, ValueError, AttributeError, io.UnsupportedOperation):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    return EXIT_CLOSED_PIPE
+
+
+@contextlib.contextmanager
+def _interrupts_noted() -> Iterator[list[int]]:
+    """While a command runs, Ctrl-C raises KeyboardInterrupt as usual and is noted in the
+    list yielded (in the main thread, where Python's own handler is installed; elsewhere the
+    list stays empty)."""
+    import signal
+    import threading
+
+    hits: list[int] = []
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+    ):
+        yield hits
+        return
+
+    def note(signum: int, frame: Any) -> None:
+        hits.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, note)
     try:
-        return runner(args)
-    except NeedlectError as exc:
-        print(_error_line(args.command, exc), file=sys.stderr)
-        return exc.exit_code
-    except KeyboardInterrupt:
-        print(f"needlect {args.command}: interrupted", file=sys.stderr)
-        return 130
+        yield hits
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 #: Modules whose exit hooks must run: Rerun flushes and closes its sinks and connections, Dask
@@ -1292,17 +1362,20 @@ def run() -> None:
     of ``_NEEDS_ORDERLY_EXIT`` was imported, another thread is running, or a profiler or tracer
     watches the process (``python -m cProfile -o OUT -m needlect ...`` writes OUT at exit).  A
     flush that fails (stdout closed by the reader) takes the orderly exit, which reports it as
-    Python does.
+    Python does, except a closed pipe, which ends it quietly with exit 141.
 
     BLAS runs in one thread (:func:`needlect.workers.one_blas_thread`): numpy's OpenBLAS would
     otherwise keep a thread per core spinning, which halved the calibration's throughput here.
     """
-    import os
-    import threading
+    try:
+        import os
+        import threading
 
-    from needlect.workers import one_blas_thread
+        from needlect.workers import one_blas_thread
 
-    one_blas_thread()  # before numpy is imported (main imports it where a command needs it)
+        one_blas_thread()  # before numpy is imported (main imports it where a command needs it)
+    except KeyboardInterrupt:  # before main's own handling is in place
+        raise SystemExit(_interrupted("needlect")) from None
     code = main()
     watched = sys.gettrace() is not None or sys.getprofile() is not None
     if (
@@ -1312,12 +1385,23 @@ def run() -> None:
     ):
         _multiprocessing_exit()
         try:
-            sys.stdout.flush()
+            code = _stdout_flushed(code)
             sys.stderr.flush()
         except (OSError, ValueError, AttributeError):  # AttributeError: stdout closed (None)
             raise SystemExit(code) from None
         os._exit(code)
+    with contextlib.suppress(OSError, ValueError, AttributeError):  # the exit's flush says it
+        code = _stdout_flushed(code)
     raise SystemExit(code)
+
+
+def _stdout_flushed(code: int) -> int:
+    """Flush stdout; the exit code then: ``code``, or 141 when the output's reader is gone."""
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        return _closed_pipe()
+    return code
 
 
 if __name__ == "__main__":  # pragma: no cover

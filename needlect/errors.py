@@ -18,6 +18,11 @@ EXIT_NOT_REPRODUCED = 4
 #: ``calibrate``/``verify --spawn``: the viewer could not be opened (no display, or it did not
 #: start); the results and the recording are written.  (5 and 6 are ``needlect snapshot``'s.)
 EXIT_NO_VIEWER = 7
+#: Interrupted (Ctrl-C): 128 + SIGINT, as a shell reports it.
+EXIT_INTERRUPTED = 130
+#: The output's reader went away (a closed pipe): 128 + SIGPIPE, as a shell reports a command
+#: that a closed pipe ended.
+EXIT_CLOSED_PIPE = 141
 
 
 class NeedlectError(Exception):

@@ -9,6 +9,12 @@ runs in this process, one file and one scan at a time.  The results are the same
 workers run the same pure functions.
 
 ``needlect batch`` runs one study per worker and so measures each study with ``workers=1``.
+
+Ctrl-C is the parent's: a terminal sends SIGINT to the whole job, workers included, and a
+worker interrupted while it holds the pool's queue (waiting for work, or handing a result
+back) leaves the other workers, and the parent that waits for them, blocked for ever.  So the
+workers ignore it from the moment they are forked; the parent stops, cancels the scans not
+started and waits for the ones being measured.
 """
 
 from __future__ import annotations
@@ -150,7 +156,8 @@ class _StudyPool(ProcessPoolExecutor):
         self._submitted: list[Future[Any]] = []
 
     def submit(self, fn: Callable[..., T], /, *args: Any, **kwargs: Any) -> Future[T]:
-        future = super().submit(fn, *args, **kwargs)
+        with _sigint_deferred():  # the first submit forks the workers
+            future = super().submit(fn, *args, **kwargs)
         self._submitted.append(future)
         return future
 
@@ -159,6 +166,29 @@ class _StudyPool(ProcessPoolExecutor):
         for future in self._submitted:
             future.cancel()
         self._submitted.clear()
+
+
+@contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Hold Ctrl-C back until the block is done, then raise it (in the main thread; elsewhere
+    nothing changes).
+
+    A pool forks its workers as work is submitted: a KeyboardInterrupt raised there, in the
+    parent (inside multiprocessing's or logging's fork hooks, which swallow it, so the command
+    runs on) or in a worker before it ignores the signal (:func:`_init_worker`; a worker
+    inherits the handler of the moment), is lost or traces back.  While the block runs, the
+    handler only notes the signal."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    hits: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: hits.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if hits and callable(previous):
+        previous(signal.SIGINT, None)
 
 
 @contextmanager
@@ -197,8 +227,10 @@ def _init_worker(parent_pid: int) -> None:
     on: it holds a volume's worth of memory and the parent's output pipes.  On Linux the kernel
     kills it with the parent (PR_SET_PDEATHSIG); elsewhere a watchdog thread notices that the
     parent is gone within half a second.  OpenCV runs single-threaded: the workers already use
-    every core, and its own thread pool would oversubscribe them.
+    every core, and its own thread pool would oversubscribe them.  Ctrl-C is the parent's (see
+    the module's docstring): the worker ignores it.
     """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     single_threaded_opencv()
     if not _die_with_parent():
         threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()

@@ -11,7 +11,13 @@ from pathlib import Path
 import pytest
 
 from needlect.cli import _error_line, main
-from needlect.errors import EXIT_INVALID_INPUT, EXIT_NO_VIEWER, InvalidInputError
+from needlect.errors import (
+    EXIT_CLOSED_PIPE,
+    EXIT_INTERRUPTED,
+    EXIT_INVALID_INPUT,
+    EXIT_NO_VIEWER,
+    InvalidInputError,
+)
 from needlect.synth.study import WrittenStudy
 
 
@@ -140,3 +146,88 @@ def test_every_exit_code_is_documented(capsys: pytest.CaptureFixture[str]) -> No
         assert f"\n  {EXIT_NO_VIEWER}    --spawn: the viewer could not be opened" in (
             capsys.readouterr().out
         )
+
+
+# --------------------------------------------------------------------------- closed pipe, Ctrl-C
+def _closed_stdout(*args: str) -> subprocess.CompletedProcess[str]:
+    """Run ``needlect ARGS`` with its stdout a pipe whose reader is gone before it writes (as
+    ``needlect ... | head -1`` once head has its line)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "needlect", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()
+    with proc.stderr:
+        err = proc.stderr.read()
+    return subprocess.CompletedProcess(proc.args, proc.wait(timeout=120), "", err)
+
+
+def test_a_closed_pipe_ends_a_command_quietly(small_sweep: WrittenStudy, tmp_path: Path) -> None:
+    """``needlect inspect DIR | head``: no traceback, exit 141, on the quick exit (inspect) and
+    on the orderly one (with --rrd, Rerun's exit hooks run); the results are written."""
+    run = _closed_stdout("inspect", str(small_sweep.root))
+    assert (run.returncode, run.stderr) == (EXIT_CLOSED_PIPE, "")
+    rrd = tmp_path / "cal.rrd"
+    out = ["--out", str(tmp_path), "--rrd", str(rrd)]
+    run = _closed_stdout("calibrate", str(small_sweep.root), *out)
+    assert (run.returncode, run.stderr) == (EXIT_CLOSED_PIPE, "")
+    assert rrd.is_file() and (tmp_path / "calibration.json").is_file()
+
+
+def test_a_closed_pipe_in_process_is_exit_141(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import needlect.cli as cli
+
+    def writes_to_a_closed_pipe(args: object) -> int:
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(cli, "_run_inspect", writes_to_a_closed_pipe)
+    assert main(["inspect", "."]) == EXIT_CLOSED_PIPE
+    assert capsys.readouterr().err == ""
+
+
+def test_ctrl_c_is_one_line_and_exit_130(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Ctrl-C: one line and exit 130, also when a library turned the interrupt into another
+    error on its way up (numpy's import does: an ImportError)."""
+    import signal
+
+    import needlect.cli as cli
+
+    def interrupted(args: object) -> int:
+        signal.raise_signal(signal.SIGINT)
+        return 0
+
+    def interrupted_in_an_import(args: object) -> int:
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt as exc:
+            raise ImportError("Importing the numpy C-extensions failed.") from exc
+        return 0
+
+    for runner in (interrupted, interrupted_in_an_import):
+        monkeypatch.setattr(cli, "_run_inspect", runner)
+        assert main(["inspect", "."]) == EXIT_INTERRUPTED
+        assert capsys.readouterr().err == "needlect inspect: interrupted\n"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+
+
+def test_workers_leave_ctrl_c_to_the_parent() -> None:
+    """A forked worker ignores SIGINT (a worker interrupted while it holds the pool's queue
+    blocks the others and the parent for ever); the parent's handler is unchanged."""
+    import signal
+
+    from needlect.workers import can_fork, study_pool
+
+    if not can_fork():
+        pytest.skip("no forked workers here")
+    with study_pool(2) as pool:
+        assert pool is not None
+        handlers = [pool.submit(signal.getsignal, signal.SIGINT) for _ in range(4)]
+        assert {f.result() for f in handlers} == {signal.SIG_IGN}
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
