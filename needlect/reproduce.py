@@ -1,7 +1,8 @@
 """``needlect calibrate --check RESULT.json``: does a recorded calibration still reproduce?
 
 A calibration result records its provenance (:func:`needlect.report.provenance`): the needlect
-version, the command and options, the manifest's SHA-256 and the SHA-256 of every input file.
+version, the command and options, the manifest's SHA-256 and the XXH3-128 content digest of every
+input file (``input_xxh3_128``; a result that records ``input_sha256`` is checked with SHA-256).
 :func:`check_calibration` reads such a result, compares the recorded hashes with the files as they
 are now, re-runs the calibration with the recorded options on the same study, and compares
 θ_r and every scan's z (sub-slice and chosen-slice) within a tight tolerance.
@@ -57,19 +58,26 @@ class ReproductionCheck:
     theta_r_deg_now: float | None = None
     n_files_checked: int = 0
     rerun: Any = field(default=None, repr=False)  # the new CalibrationResult, if re-run
+    #: the digest the input files were checked with (:func:`needlect.report.digest_file`)
+    digest_algorithm: str = INPUT_DIGEST
 
     def format(self) -> str:
         """A readable report: verdict first, then every problem and note."""
         verdict = "REPRODUCES" if self.reproduces else "DOES NOT REPRODUCE"
         lines = [f"needlect calibrate --check {self.result_path}: {verdict}"]
         lines.append(f"  study: {self.study}")
-        lines.append(f"  input files checked: {self.n_files_checked} (SHA-256)")
+        digest = _DIGEST_NAMES.get(self.digest_algorithm, self.digest_algorithm)
+        lines.append(f"  input files checked: {self.n_files_checked} ({digest})")
         lines.append(
             f"  θ_r recorded {_fmt(self.theta_r_deg_recorded)}°, now {_fmt(self.theta_r_deg_now)}°"
         )
         lines.extend(f"  problem: {p}" for p in self.problems)
         lines.extend(f"  note: {n}" for n in self.notes)
         return "\n".join(lines)
+
+
+#: How :meth:`ReproductionCheck.format` names the digests.
+_DIGEST_NAMES = {"xxh3_128": "XXH3-128", "sha256": "SHA-256"}
 
 
 def _fmt(x: object) -> str:
@@ -302,6 +310,7 @@ def check_calibration(
             doc.get("theta_r_deg"),
             None,
             n_checked,
+            digest_algorithm=algorithm,
         )
     recorded_files = set(digests)
     base = study.root.resolve()
@@ -330,6 +339,7 @@ def check_calibration(
         theta_r_deg_now=new_doc.get("theta_r_deg"),
         n_files_checked=n_checked,
         rerun=new,
+        digest_algorithm=algorithm,
     )
 
 

@@ -231,3 +231,31 @@ def test_workers_leave_ctrl_c_to_the_parent() -> None:
         handlers = [pool.submit(signal.getsignal, signal.SIGINT) for _ in range(4)]
         assert {f.result() for f in handlers} == {signal.SIG_IGN}
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+# --------------------------------------------------------------------------- labels
+def test_check_names_the_digest_it_checked_with(
+    small_sweep: WrittenStudy, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``calibrate --check`` says which digest the input files were checked with: XXH3-128, as
+    the result records them (``input_xxh3_128``), or SHA-256 for a result with
+    ``input_sha256``."""
+    import hashlib
+    import json
+
+    out = tmp_path / "out"
+    assert main(["calibrate", str(small_sweep.root), "--out", str(out), "--jobs", "1"]) == 0
+    result = out / "calibration.json"
+    capsys.readouterr()
+    assert main(["calibrate", "--check", str(result)]) == 0
+    n = len(json.loads(result.read_text())["provenance"]["input_xxh3_128"])
+    assert f"  input files checked: {n} (XXH3-128)\n" in capsys.readouterr().out
+    doc = json.loads(result.read_text())
+    recorded = doc["provenance"].pop("input_xxh3_128")
+    doc["provenance"]["input_sha256"] = {
+        rel: hashlib.sha256((small_sweep.root / rel).read_bytes()).hexdigest() for rel in recorded
+    }
+    legacy = tmp_path / "legacy.json"
+    legacy.write_text(json.dumps(doc))
+    assert main(["calibrate", "--check", str(legacy)]) == 0
+    assert f"  input files checked: {n} (SHA-256)\n" in capsys.readouterr().out
