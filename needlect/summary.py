@@ -176,8 +176,8 @@ def format_calibration(result: CalibrationResult) -> str:
                 f"needle angle error (eq. 24): max {worst:.3f}° — {verdict} the {tol:.2f}° "
                 "tolerance (eq. 25)"
             )
-            checked = [s for s in result.scans if s.angle_error_deg is not None]
-            lines += _bias_bound_lines(checked)
+            checked = [(s, a) for s in result.scans if (a := s.angle_error_deg) is not None]
+            lines += _bias_bound_lines(checked, tol)
         if (mc := result.motion) is not None:
             lines.append(
                 f"motion check: the needle moved {mc.step_scale:.4f} ± {mc.step_scale_se:.4f} mm "
@@ -219,22 +219,55 @@ def _bevel_lines(study: Study) -> list[str]:
     ]
 
 
-def _bias_bound_lines(checked: Sequence[ScanResult]) -> list[str]:
-    """The note under an eq. 24 verdict when some of the scans it rests on (``checked``: those
-    whose angle error was computed) carry a bound on their direction's bias across the slices
-    (``direction_bias_bound_deg``, with a warning): the verdict holds for them only to that."""
-    bounds = [
-        s.measurement.direction_bias_bound_deg
-        for s in checked
-        if s.measurement is not None and s.measurement.direction_bias_bound_deg is not None
-    ]
+def _bias_bound(s: ScanResult) -> float | None:
+    """The bound on a scan's direction's bias across the slices, where it carries one."""
+    return None if s.measurement is None else s.measurement.direction_bias_bound_deg
+
+
+def _bias_bound_lines(checked: Sequence[tuple[ScanResult, float]], tol_deg: float) -> list[str]:
+    """The note under an eq. 24 verdict when some of the scans it rests on (``checked``: each
+    with its angle error) carry a bound on their direction's bias across the slices
+    (``direction_bias_bound_deg``, with a warning), and what that bound does to the verdict:
+    nothing where every such scan's angle error is farther than its bound from the tolerance;
+    else those scans are on the edge, and so is the verdict unless another scan is outside the
+    tolerance whatever its bias."""
+    bounds = [(s, err, b) for s, err in checked if (b := _bias_bound(s)) is not None]
     if not bounds:
         return []
-    return [
-        f"  but {len(bounds)} of {len(checked)} scans' directions across the slices "
-        f"are known only to within {max(bounds):.2f}° (see their warnings): the "
-        "verdict holds for them only to that"
-    ]
+    if len(bounds) == 1:
+        ((s, _, b),) = bounds
+        lines = [
+            f"  scan {s.scan.index + 1}'s direction across the slices is known only to within "
+            f"{b:.2f}° (see its warnings);"
+        ]
+        far = f"  its angle error is farther than that from the {tol_deg:.2f}° tolerance"
+    else:
+        lines = [
+            f"  {len(bounds)} of {len(checked)} scans' directions across the slices are known "
+            f"only to within {max(b for _, _, b in bounds):.2f}° (see their warnings);"
+        ]
+        far = (
+            f"  their angle errors are each farther than their bound from the {tol_deg:.2f}° "
+            "tolerance"
+        )
+    near = [str(s.scan.index + 1) for s, err, b in bounds if abs(err - tol_deg) <= b]
+    if not near:
+        lines.append(far + ", so the bound does not change the verdict")
+        return lines
+    if len(near) == 1:
+        edge = (
+            f"  scan {near[0]}'s angle error is within its bound of the {tol_deg:.2f}° tolerance, "
+            "so whether that scan is within the tolerance cannot be told"
+        )
+    else:
+        edge = (
+            f"  scans {', '.join(near)}' angle errors are within their bounds of the "
+            f"{tol_deg:.2f}° tolerance, so whether those scans are within it cannot be told"
+        )
+    outside_anyway = any(err - (_bias_bound(s) or 0.0) > tol_deg for s, err in checked)
+    tail = "; the verdict stands on the other scans" if outside_anyway else ", nor can the verdict"
+    lines.append(edge + tail)
+    return lines
 
 
 def _vec(v: Sequence[float] | None, fmt: str = "{:+.2f}") -> str:
@@ -314,10 +347,11 @@ def format_verification(result: VerificationResult) -> str:
             )
             lines += _bias_bound_lines(
                 [
-                    s
+                    (s, sv.angle_error_deg)
                     for s, sv in zip(result.scans, result.scan_verifications(), strict=True)
                     if sv is not None and sv.angle_error_deg is not None
-                ]
+                ],
+                tol_deg,
             )
         lines += [f"note: {n}" for n in v.notes]
         lines += [f"warning: {w}" for w in result.warnings]

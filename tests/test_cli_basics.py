@@ -158,7 +158,7 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path, caps
     assert 3 <= sum(unseen) <= len(unseen) - 3
     bounds = [s["direction_bias_bound_deg"] for s in result["scans"]]
     assert [b is not None for b in bounds] == unseen
-    assert f"but {sum(unseen)} of 11 scans' directions across the slices" in printed
+    assert f"  {sum(unseen)} of 11 scans' directions across the slices are known only" in printed
 
     # in one process with a recording: the same result, and the sweep plot shows the corrected
     # z the line was fitted to beside the scans' own (and the residuals are of the corrected z)

@@ -259,3 +259,74 @@ def test_check_names_the_digest_it_checked_with(
     legacy.write_text(json.dumps(doc))
     assert main(["calibrate", "--check", str(legacy)]) == 0
     assert f"  input files checked: {n} (SHA-256)\n" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def posture_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An uncompensated 5-scan φ_A posture check (±20°), 160x160 px of 1.5 mm: its tilted
+    needles rise too little across the 2.5 mm slices to tell their direction's bias there, so
+    four scans carry a bound on it, and their angle errors are degrees outside tolerance."""
+    out = tmp_path_factory.mktemp("posture") / "study"
+    args = ["synth", str(out), "--kind", "posture-check", "--uncompensated"]
+    args += ["--rows", "160", "--cols", "160", "--pixel-mm", "1.5", "--stop", "20", "--step", "10"]
+    assert main(args) == 0
+    return out
+
+
+def test_verify_says_what_a_direction_bound_does_to_the_verdict(
+    posture_study: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Under an uncompensated check's verdict, degrees outside tolerance, the note on the scans
+    whose direction is known only to a bound says, in whole sentences, that the bound does not
+    change the verdict."""
+    import json
+
+    capsys.readouterr()
+    assert main(["verify", str(posture_study), "--out", str(tmp_path), "--jobs", "1"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    doc = json.loads((tmp_path / "verification.json").read_text())
+    bounds = [s["direction_bias_bound_deg"] for s in doc["scans"]]
+    bounded = [b for b in bounds if b is not None]
+    assert bounded and doc["max_angle_error_deg"] > doc["tolerance_deg"] + 1.0
+    at = next(i for i, line in enumerate(lines) if line.startswith("angle error (eq. 24)"))
+    assert lines[at + 1 : at + 4] == [
+        f"  {len(bounded)} of {len(bounds)} scans' directions across the slices are known only to "
+        f"within {max(bounded):.2f}° (see their warnings);",
+        f"  their angle errors are each farther than their bound from the "
+        f"{doc['tolerance_deg']:.2f}° tolerance, so the bound does not change the verdict",
+        "verdict: OUTSIDE TOLERANCE",
+    ]
+
+
+def test_a_direction_bound_at_the_tolerance_leaves_the_verdict_open(posture_study: Path) -> None:
+    """Angle errors within their bound of the tolerance: those scans, and the verdict unless
+    another scan is outside the tolerance whatever its bias, cannot be told."""
+    from needlect.pipeline import verify_study
+    from needlect.summary import _bias_bound_lines
+
+    scans = verify_study(posture_study).scans
+    bound = [s.measurement.direction_bias_bound_deg if s.measurement else None for s in scans]
+    b = [i for i, x in enumerate(bound) if x is not None]
+    free = next(i for i, x in enumerate(bound) if x is None)
+    assert len(b) >= 2
+    tol = 1.43
+    head = (
+        f"  {len(b)} of {len(b)} scans' directions across the slices are known only to within "
+        f"{max(bound[i] for i in b):.2f}° (see their warnings);"
+    )
+    on_edge = [(scans[i], tol) for i in b]  # every bounded scan exactly at the tolerance
+    assert _bias_bound_lines(on_edge, tol) == [
+        head,
+        f"  scans {', '.join(str(i + 1) for i in b)}' angle errors are within their bounds of "
+        "the 1.43° tolerance, so whether those scans are within it cannot be told, nor can the "
+        "verdict",
+    ]
+    one = [(scans[b[0]], tol), *[(scans[i], 0.0) for i in b[1:]]]
+    assert _bias_bound_lines(one, tol)[1] == (
+        f"  scan {b[0] + 1}'s angle error is within its bound of the 1.43° tolerance, so "
+        "whether that scan is within the tolerance cannot be told, nor can the verdict"
+    )
+    outside = [*one, (scans[free], 5.0)]
+    lines = _bias_bound_lines(outside, tol)
+    assert lines[0].startswith(f"  {len(b)} of {len(b) + 1} scans'")
+    assert lines[1].endswith("cannot be told; the verdict stands on the other scans")

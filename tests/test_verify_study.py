@@ -182,11 +182,11 @@ def test_summary_says_when_a_direction_is_known_only_to_a_bound(studies: dict[st
     result = replace(result, scans=(result.scans[0], bounded, *result.scans[2:]))
     lines = format_verification(result).splitlines()
     at = next(i for i, line in enumerate(lines) if line.startswith("angle error (eq. 24)"))
-    n = len(result.scans)
-    assert lines[at + 1] == (
-        f"  but 1 of {n} scans' directions across the slices are known only to within 1.90° "
-        "(see their warnings): the verdict holds for them only to that"
-    )
+    assert lines[at + 1 : at + 3] == [
+        "  scan 2's direction across the slices is known only to within 1.90° (see its warnings);",
+        "  its angle error is farther than that from the 1.43° tolerance, so the bound does not "
+        "change the verdict",
+    ]
 
 
 def test_json_has_the_contract_keys(verified: Any) -> None:
