@@ -185,7 +185,8 @@ def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
     p.add_argument(
         "--out",
         metavar="DIR",
-        help=f"where {result}.json (and the .rrd) go (default: STUDY_DIR/needlect/)",
+        help=f"where {result}.json (and, with --spawn alone, the .rrd) go (default: "
+        "STUDY_DIR/needlect/)",
     )
     p.add_argument(
         "--json",
