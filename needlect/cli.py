@@ -3,10 +3,14 @@
 Exit codes (also in ``needlect --help`` and the README):
 
 * 0 success;
+* 1 a worker process died (killed, e.g. out of memory);
 * 2 the input is invalid (the message names the file, manifest entry or field);
 * 3 the input is valid but the measurement failed (no needle in a scan, fit impossible);
 * 4 ``calibrate --check``: the recorded result does not reproduce;
-* 130 interrupted.
+* 5, 6 ``snapshot``: the renderer is unavailable; a view reported an error;
+* 7 ``--spawn``: the viewer could not be opened (the results and the recording are written);
+* 130 interrupted (Ctrl-C);
+* 141 the output's reader went away (a closed pipe).
 
 Each subcommand is a pair of functions: ``_add_<name>(subparsers)`` declares its options and
 ``_run_<name>(args) -> int`` runs it.  Heavy modules are imported inside the ``_run_`` functions so
@@ -16,12 +20,21 @@ Each subcommand is a pair of functions: ``_add_<name>(subparsers)`` declares its
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from needlect import __version__
-from needlect.errors import EXIT_INVALID_INPUT, EXIT_NOT_REPRODUCED, NeedlectError
+from needlect.errors import (
+    EXIT_CLOSED_PIPE,
+    EXIT_INTERRUPTED,
+    EXIT_INVALID_INPUT,
+    EXIT_NO_VIEWER,
+    EXIT_NOT_REPRODUCED,
+    NeedlectError,
+)
 
 EPILOG = """\
 exit codes:
@@ -30,7 +43,10 @@ exit codes:
   2    invalid input (the message names the file, manifest entry or field)
   3    valid input but the measurement failed (no needle found, sweep cannot be fitted)
   4    calibrate --check: the recorded result does not reproduce
+  7    --spawn: the viewer could not be opened (no display, or it did not start); the
+       results and the recording are written, and the message says how to open it
   130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
 """
 
 Runner = Callable[[argparse.Namespace], int]
@@ -169,7 +185,8 @@ def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
     p.add_argument(
         "--out",
         metavar="DIR",
-        help=f"where {result}.json (and the .rrd) go (default: STUDY_DIR/needlect/)",
+        help=f"where {result}.json (and, with --spawn alone, the .rrd) go (default: "
+        "STUDY_DIR/needlect/)",
     )
     p.add_argument(
         "--json",
@@ -179,20 +196,62 @@ def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
     p.add_argument(
         "--rrd",
         metavar="PATH",
-        nargs="?",
-        const="",
-        help=f"save a Rerun recording (default path: OUT/{result}.rrd); no viewer needed",
+        help=f"save a Rerun recording to PATH (e.g. OUT/{result}.rrd); no viewer needed",
     )
-    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording")
+    p.add_argument(
+        "--spawn",
+        action="store_true",
+        help=f"open the Rerun viewer on the recording, which is saved too (to --rrd PATH, else "
+        f"OUT/{result}.rrd); where the viewer cannot be opened (no display) the results and the "
+        f"recording are written and the exit code is {EXIT_NO_VIEWER}",
+    )
 
 
 def _rrd_path(args: argparse.Namespace, out_dir: Any, default_name: str) -> Any:
-    """The recording's path: ``--rrd PATH``, ``--rrd`` alone (OUT/default_name), or None."""
+    """The recording's path: ``--rrd PATH``; with ``--spawn`` alone OUT/default_name (the
+    recording is kept whether or not the viewer opens); else None."""
     from pathlib import Path
 
-    if args.rrd is None:
-        return None
-    return Path(args.rrd) if args.rrd else Path(out_dir) / default_name
+    if args.rrd is not None:
+        return Path(args.rrd)
+    return Path(out_dir) / default_name if args.spawn else None
+
+
+def _viewer_failed(args: argparse.Namespace, problems: list[str], rrd_path: Any) -> bool:
+    """Say, after the results, why ``--spawn``'s viewer could not be opened and how to open
+    the recording; whether it could not."""
+    import shlex
+
+    if not problems:
+        return False
+    rrd = shlex.quote(str(rrd_path))
+    print(
+        f"needlect {args.command}: error: --spawn: cannot show the recording: "
+        f"{problems[0]}\n"
+        f"needlect {args.command}: the recording is written: open it where there is a display "
+        f"with `rerun {rrd}`, or render it here with `needlect snapshot {rrd} OUT.png`",
+        file=sys.stderr,
+    )
+    return True
+
+
+def _study_dir(args: argparse.Namespace, result: str, alternative: str = "") -> Any:
+    """``STUDY_DIR`` as a path; without it :class:`InvalidInputError`, which says so when
+    ``--rrd`` took a folder (``needlect calibrate --rrd sweep1``: sweep1 is the recording's
+    path there, not the study)."""
+    from pathlib import Path
+
+    from needlect.errors import InvalidInputError
+
+    if args.study is not None:
+        return Path(args.study)
+    message = f"give STUDY_DIR{alternative}"
+    if args.rrd is not None and Path(args.rrd).is_dir():
+        message += (
+            f": --rrd takes the recording's file and took {args.rrd}, a folder, for it; to "
+            f"record the study {args.rrd}: needlect {args.command} {args.rrd} --rrd {result}.rrd"
+        )
+    raise InvalidInputError(message)
 
 
 def _stdout_open() -> bool:
@@ -272,18 +331,17 @@ def _emit(args: argparse.Namespace, text: str, summary: str, out_json: Any, rrd_
 def _run_calibrate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK, InvalidInputError
+    from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK
     from needlect.runs import run_calibration
     from needlect.summary import format_calibration
 
     if args.check:
         return _check_calibration(args)
-    if args.study is None:
-        raise InvalidInputError("needlect calibrate: give STUDY_DIR (or --check RESULT.json)")
-    study_dir = Path(args.study)
+    study_dir = _study_dir(args, "calibration", " (or --check RESULT.json)")
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     rrd_path = _rrd_path(args, out_dir, "calibration.rrd")
     _check_outputs(args, out_dir, rrd_path, "calibration.json")
+    viewer_problems: list[str] = []
     result, text = run_calibration(
         study_dir,
         out_dir,
@@ -294,6 +352,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
         spawn=args.spawn,
         progress=_progress_printer(sys.stderr.isatty()),
         workers=_jobs(args),
+        on_viewer_error=viewer_problems.append,
     )
     _emit(args, text, format_calibration(result), out_dir / "calibration.json", rrd_path)
     # a failed measurement is also said on stderr, whatever went to stdout
@@ -304,7 +363,10 @@ def _run_calibrate(args: argparse.Namespace) -> int:
             print(f"needlect calibrate: error: {s.rejected}", file=sys.stderr)
     if result.fit_error is not None:
         print(f"needlect calibrate: error: θ_r not determined: {result.fit_error}", file=sys.stderr)
-    return EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK
+    no_viewer = _viewer_failed(args, viewer_problems, rrd_path)
+    if result.failed:
+        return EXIT_MEASUREMENT_FAILED
+    return EXIT_NO_VIEWER if no_viewer else EXIT_OK
 
 
 def _check_calibration(args: argparse.Namespace) -> int:
@@ -331,7 +393,10 @@ exit codes:
   1    a worker process died (killed, e.g. out of memory); rerun with --jobs 1
   2    invalid input (the message names the file, manifest entry or field)
   3    a scan's needle could not be measured (the others are still verified and reported)
+  7    --spawn: the viewer could not be opened (no display, or it did not start); the
+       results and the recording are written, and the message says how to open it
   130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
 """
 
 
@@ -348,7 +413,9 @@ def _add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.set_defaults(_runner=_run_verify)
-    p.add_argument("study", metavar="STUDY_DIR", help="folder with study.toml and the DICOM files")
+    p.add_argument(
+        "study", metavar="STUDY_DIR", nargs="?", help="folder with study.toml and the DICOM files"
+    )
     _add_output_options(p, "verification")
     p.add_argument(
         "--tolerance-mm",
@@ -380,10 +447,11 @@ def _run_verify(args: argparse.Namespace) -> int:
             raise InvalidInputError(
                 f"--{name.replace('_', '-')}: must be a positive number, got {value}"
             )
-    study_dir = Path(args.study)
+    study_dir = _study_dir(args, "verification")
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     rrd_path = _rrd_path(args, out_dir, "verification.rrd")
     _check_outputs(args, out_dir, rrd_path, "verification.json")
+    viewer_problems: list[str] = []
     result, text = run_verification(
         study_dir,
         out_dir,
@@ -394,9 +462,13 @@ def _run_verify(args: argparse.Namespace) -> int:
         spawn=args.spawn,
         progress=_progress_printer(sys.stderr.isatty()),
         workers=_jobs(args),
+        on_viewer_error=viewer_problems.append,
     )
     _emit(args, text, format_verification(result), out_dir / "verification.json", rrd_path)
-    return EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK
+    no_viewer = _viewer_failed(args, viewer_problems, rrd_path)
+    if result.failed:
+        return EXIT_MEASUREMENT_FAILED
+    return EXIT_NO_VIEWER if no_viewer else EXIT_OK
 
 
 _SUBCOMMANDS.append(_add_verify)
@@ -829,13 +901,12 @@ def _run_synth_background(args: argparse.Namespace) -> int:
     if given:
         names = ", ".join("--" + k.replace("_", "-") for k in given)
         raise InvalidInputError(
-            f"needlect synth --background: {names} do not apply (the series gives the geometry, "
+            f"--background: {names} do not apply (the series gives the geometry, "
             "storage and noise; the study is an offset sweep in one folder per scan)"
         )
     if args.tip_in_bone and args.tip_depth_mm is not None:
         raise InvalidInputError(
-            "needlect synth --background: --tip-depth-mm and --tip-in-bone place the tip two "
-            "ways; give one"
+            "--background: --tip-depth-mm and --tip-in-bone place the tip two ways; give one"
         )
     try:
         sweep = BackgroundSweep(
@@ -853,7 +924,7 @@ def _run_synth_background(args: argparse.Namespace) -> int:
             ssp=args.ssp, kernel_sigma_mm=args.kernel_sigma_mm, streaks=args.streaks
         )
     except ValueError as exc:
-        raise InvalidInputError(f"needlect synth --background: {exc}") from exc
+        raise InvalidInputError(f"--background: {exc}") from exc
     check_destination(args.background, args.out_dir)
     background = read_background(args.background)
     plan = plan_background_sweep(background.volume, sweep)
@@ -880,7 +951,7 @@ def _run_synth(args: argparse.Namespace) -> int:
     given = [k for k, v in _BACKGROUND_ONLY.items() if getattr(args, k) != v]
     if given:
         names = ", ".join("--" + k.replace("_", "-") for k in given)
-        raise InvalidInputError(f"needlect synth: {names} apply only with --background SERIES_DIR")
+        raise InvalidInputError(f"{names} apply only with --background SERIES_DIR")
     ts = _SYNTH_TRANSFER_SYNTAXES.get(args.transfer_syntax, args.transfer_syntax)
     try:
         render = RenderOptions(
@@ -890,7 +961,7 @@ def _run_synth(args: argparse.Namespace) -> int:
             streaks=args.streaks,
         )
     except ValueError as exc:
-        raise InvalidInputError(f"needlect synth: {exc}") from exc
+        raise InvalidInputError(str(exc)) from exc
     plan = _synth_check_plan(args) if args.kind != "offset-sweep" else _synth_sweep_plan(args)
     if args.bevel_deg is not None:
         plan = with_bevel(plan, args.bevel_deg)
@@ -1016,6 +1087,7 @@ exit codes:
   2    some study is invalid input (and none hit an unexpected error)
   3    some study's measurement failed (and every other study succeeded)
   130  interrupted (studies being measured finish and keep their results; rerun to continue)
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
 """
 
 
@@ -1110,6 +1182,7 @@ exit codes:
        timed out); the message names what is missing
   6    the PNG is written but some view reported an error (listed)
   130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
 """
 
 
@@ -1168,29 +1241,100 @@ _SUBCOMMANDS.append(_add_snapshot)
 # --- end snapshot ---
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI with ``argv`` (default ``sys.argv[1:]``) and return the exit code."""
-    parser = _build_parser()
-    try:
-        args = parser.parse_args(list(argv) if argv is not None else None)
-    except SystemExit as exc:  # argparse exits 2 on bad usage and 0 for --help/--version
-        return int(exc.code or 0)
-    args._argv = list(argv) if argv is not None else sys.argv[1:]
-    runner: Runner | None = getattr(args, "_runner", None)
-    if runner is None:
-        parser.print_help(sys.stderr)
-        return EXIT_INVALID_INPUT
-    from needlect.workers import reuse_freed_memory
+def _error_line(command: str, exc: BaseException) -> str:
+    """``needlect COMMAND: error: MESSAGE``, said once: a message that already starts with the
+    command's name (``needlect synth: ...``) loses it."""
+    message = str(exc)
+    prefix = f"needlect {command}"
+    if message.startswith(prefix + ":") or message.startswith(prefix + " "):
+        message = message[len(prefix) :].removeprefix(":").lstrip()
+    return f"{prefix}: error: {message}"
 
-    reuse_freed_memory()  # one volume after another: reuse their pages (see the function)
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI with ``argv`` (default ``sys.argv[1:]``) and return the exit code.
+
+    Whatever the command, Ctrl-C ends it with one line and exit 130, and a reader of its output
+    that went away (``needlect inspect DIR | head``) ends it quietly with exit 141: neither
+    traces back.  An error raised while an interrupt unwinds (a library that turns it into
+    another exception) counts as the interrupt.
+    """
+    with _interrupts_noted() as interrupted:
+        command = "needlect"
+        try:
+            parser = _build_parser()
+            try:
+                args = parser.parse_args(list(argv) if argv is not None else None)
+            except SystemExit as exc:  # argparse exits 2 on bad usage and 0 for --help/--version
+                return int(exc.code or 0)
+            args._argv = list(argv) if argv is not None else sys.argv[1:]
+            runner: Runner | None = getattr(args, "_runner", None)
+            if runner is None:
+                parser.print_help(sys.stderr)
+                return EXIT_INVALID_INPUT
+            command = f"needlect {args.command}"
+            from needlect.workers import reuse_freed_memory
+
+            reuse_freed_memory()  # one volume after another: reuse their pages (see the function)
+            return runner(args)
+        except KeyboardInterrupt:
+            return _interrupted(command)
+        except BrokenPipeError:
+            return _closed_pipe()
+        except NeedlectError as exc:
+            if interrupted:
+                return _interrupted(command)
+            print(_error_line(command.removeprefix("needlect "), exc), file=sys.stderr)
+            return exc.exit_code
+        except BaseException:
+            if interrupted:
+                return _interrupted(command)
+            raise
+
+
+def _interrupted(command: str) -> int:
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        print(f"{command}: interrupted", file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
+def _closed_pipe() -> int:
+    """The output's reader is gone: send what is still buffered for it, and all that follows,
+    to /dev/null, so that neither this nor the exit's flush of stdout reports the closed pipe."""
+    import os
+
+    with contextlib.suppress(OSError, ValueError, AttributeError, io.UnsupportedOperation):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    return EXIT_CLOSED_PIPE
+
+
+@contextlib.contextmanager
+def _interrupts_noted() -> Iterator[list[int]]:
+    """While a command runs, Ctrl-C raises KeyboardInterrupt as usual and is noted in the
+    list yielded (in the main thread, where Python's own handler is installed; elsewhere the
+    list stays empty)."""
+    import signal
+    import threading
+
+    hits: list[int] = []
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+    ):
+        yield hits
+        return
+
+    def note(signum: int, frame: Any) -> None:
+        hits.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, note)
     try:
-        return runner(args)
-    except NeedlectError as exc:
-        print(f"needlect {args.command}: error: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except KeyboardInterrupt:
-        print(f"needlect {args.command}: interrupted", file=sys.stderr)
-        return 130
+        yield hits
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 #: Modules whose exit hooks must run: Rerun flushes and closes its sinks and connections, Dask
@@ -1219,17 +1363,20 @@ def run() -> None:
     of ``_NEEDS_ORDERLY_EXIT`` was imported, another thread is running, or a profiler or tracer
     watches the process (``python -m cProfile -o OUT -m needlect ...`` writes OUT at exit).  A
     flush that fails (stdout closed by the reader) takes the orderly exit, which reports it as
-    Python does.
+    Python does, except a closed pipe, which ends it quietly with exit 141.
 
     BLAS runs in one thread (:func:`needlect.workers.one_blas_thread`): numpy's OpenBLAS would
     otherwise keep a thread per core spinning, which halved the calibration's throughput here.
     """
-    import os
-    import threading
+    try:
+        import os
+        import threading
 
-    from needlect.workers import one_blas_thread
+        from needlect.workers import one_blas_thread
 
-    one_blas_thread()  # before numpy is imported (main imports it where a command needs it)
+        one_blas_thread()  # before numpy is imported (main imports it where a command needs it)
+    except KeyboardInterrupt:  # before main's own handling is in place
+        raise SystemExit(_interrupted("needlect")) from None
     code = main()
     watched = sys.gettrace() is not None or sys.getprofile() is not None
     if (
@@ -1239,12 +1386,23 @@ def run() -> None:
     ):
         _multiprocessing_exit()
         try:
-            sys.stdout.flush()
+            code = _stdout_flushed(code)
             sys.stderr.flush()
         except (OSError, ValueError, AttributeError):  # AttributeError: stdout closed (None)
             raise SystemExit(code) from None
         os._exit(code)
+    with contextlib.suppress(OSError, ValueError, AttributeError):  # the exit's flush says it
+        code = _stdout_flushed(code)
     raise SystemExit(code)
+
+
+def _stdout_flushed(code: int) -> int:
+    """Flush stdout; the exit code then: ``code``, or 141 when the output's reader is gone."""
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        return _closed_pipe()
+    return code
 
 
 if __name__ == "__main__":  # pragma: no cover
