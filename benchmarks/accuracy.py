@@ -24,7 +24,8 @@ known truth, measured by ``needlect.detect.measure_needle`` and fitted by
   (:func:`warned_of_extent`): a piece of the needle reported as the whole.
 
 Then 100 random phantoms with clutter (random geometry, needle pose, specks, noise, clipping,
-streaks) count detector failures.
+streaks) count detector failures, and give the needle's length error where both its ends are in
+view (``needlect.synth.random_interfaces.end_in_view``).
 
 ``--interfaces`` runs instead sweeps whose needle crosses what a real one does
 (``needlect.synth.study.SweepInterfaces``): entering from the air through oblique skin, crossing a
@@ -56,7 +57,7 @@ import math
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -65,6 +66,7 @@ from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.pipeline import axis_after_sweep
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
+from needlect.synth.random_interfaces import end_in_view
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.study import (
     NO_INTERFACES,
@@ -480,8 +482,22 @@ def inplane_rows() -> None:
     )
 
 
-def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str]]:
+@dataclass
+class PhantomLengths:
+    """Length errors of the random phantoms: where both ends are in view and no end is said to
+    be at the edge (mm), how many of those have an end said to be at the edge, and the silent
+    pieces."""
+
+    errors: list[float]
+    edge_said: int = 0
+    silent: int = 0
+    #: the phantoms whose length is off by more than PIECE_MM, or that are silent pieces
+    off: list[str] = field(default_factory=list)
+
+
+def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str], PhantomLengths]:
     failures: list[str] = []
+    lengths = PhantomLengths([])
     for i, (geo, needle, clutter, opts) in enumerate(random_phantom_cases(n, seed)):
         vol = render_volume(geo, needle, clutter, opts)
         try:
@@ -496,7 +512,42 @@ def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str]]:
                 f"phantom {i}: off the bounds (direction {err:.2f}° of 1°, "
                 f"tip {tip_err:.1f} mm of 3 mm)"
             )
-    return n - len(failures), failures
+        silent = silent_piece(m, needle)
+        lengths.silent += silent
+        le = length_error_mm(m, needle)
+        if end_in_view(geo, needle.root) and end_in_view(geo, needle.tip):
+            if m.root_at_edge or m.tip_at_edge:
+                lengths.edge_said += 1
+            else:
+                lengths.errors.append(le)
+                if abs(le) > PIECE_MM and not silent:
+                    lengths.off.append(f"phantom {i}: length {le:+.2f} mm")
+        if silent:
+            lengths.off.append(f"phantom {i}: silent piece, length {le:+.2f} mm")
+    return n - len(failures), failures, lengths
+
+
+def random_phantom_summary(n: int) -> None:
+    """Measure the ``n`` random phantoms with clutter and print how many were measured
+    correctly, the failures, and the length error where both ends are in view."""
+    ok, failures, lengths = random_phantoms(n)
+    total = ok + len(failures)
+    print(
+        f"\nrandom phantoms with clutter: {ok}/{total} measured correctly "
+        "(direction within 1°, tip within 3 mm)"
+    )
+    for f in failures:
+        print(f"  {f}")
+    le = lengths.errors
+    if le:
+        print(
+            f"  length error (both ends in view, {len(le)} phantoms): median |error| "
+            f"{float(np.median(np.abs(le))):.2f} mm, worst {worst(le):+.2f} mm, "
+            f"{sum(abs(v) > PIECE_MM for v in le)} over {PIECE_MM:g} mm; an end said to be "
+            f"at the edge while in view: {lengths.edge_said}; silent pieces: {lengths.silent}"
+        )
+    for f in lengths.off:
+        print(f"  {f}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -560,14 +611,7 @@ def main(argv: list[str] | None = None) -> int:
         "standard errors"
     )
     if args.phantoms and not args.gapped and not args.interfaces:
-        ok, failures = random_phantoms(args.phantoms if not args.quick else 10)
-        total = ok + len(failures)
-        print(
-            f"\nrandom phantoms with clutter: {ok}/{total} measured correctly "
-            "(direction within 1°, tip within 3 mm)"
-        )
-        for f in failures:
-            print(f"  {f}")
+        random_phantom_summary(args.phantoms if not args.quick else 10)
     print(f"\n({time.time() - t0:.0f} s)")
     return 0
 
