@@ -33,6 +33,18 @@ rib, ending in a vertebral body, crossed by the streaks of two implants, with wi
 cerclage loops), a stent's mesh or clips beside it, at 1, 2.5 and 5 mm slices (``--quick``: 2.5 mm
 only, 6 scans a sweep).
 
+``--random-interfaces [N]`` runs instead N (100) random phantoms whose needle crosses interfaces
+(``needlect.synth.random_interfaces``: from the air through oblique skin, across a rib at random,
+its tip in a vertebral body at random, wires, a cerclage loop, a stent, clips or an implant
+beside it at random, some roots beyond the field of view or the stack) and prints, overall and
+per kind of phantom: how many were measured and not found; the length error where both ends are
+in view (``edge said``: scans among those whose measurement says an end is at the edge, counted
+apart and left out of the length figures); the tip error; the direction error; and ``silent``
+pieces (as above); then how many meet the targets (measured, length within 1 mm where both ends
+are in view, tip within 0.5 mm, no silent piece) and every failure: not found, a length off by
+more than 1 mm, a tip off by more than 0.5 mm, a direction off by more than 1°, an edge said of
+an end in view or not said of one out of view, a silent piece.
+
 ``--gapped`` runs instead 12 sweeps on gapped thick stacks (4-5 mm slices 1.2-1.5 thicknesses
 apart, Gaussian and triangular profiles, σ = 10-40 HU): the validation of the slice-profile fit.
 
@@ -42,6 +54,7 @@ Rendering happens in memory (no DICOM round trip, which only adds HU quantisatio
     .venv/bin/python benchmarks/accuracy.py --quick    # a handful of rows
     .venv/bin/python benchmarks/accuracy.py --gapped   # the gapped thick stacks (45-70 s)
     .venv/bin/python benchmarks/accuracy.py --interfaces [--quick]   # interface sweeps
+    .venv/bin/python benchmarks/accuracy.py --random-interfaces [N]  # random (about 2-3 min)
 """
 
 from __future__ import annotations
@@ -66,9 +79,14 @@ from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.pipeline import axis_after_sweep
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
-from needlect.synth.random_interfaces import end_in_view
+from needlect.synth.random_interfaces import (
+    RandomInterfacePhantom,
+    end_in_view,
+    random_interface_phantom,
+)
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.study import (
+    BONE_NAMES,
     NO_INTERFACES,
     PlannedScan,
     ScanPlan,
@@ -527,6 +545,232 @@ def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str], PhantomLe
     return n - len(failures), failures, lengths
 
 
+@dataclass(frozen=True)
+class InterfaceResult:
+    """One random interface phantom measured (None: not found, with the detector's message)."""
+
+    phantom: RandomInterfacePhantom
+    m: NeedleMeasurement | None
+    message: str = ""
+
+    @property
+    def both_in_view(self) -> bool:
+        return self.phantom.root_in_view and self.phantom.tip_in_view
+
+    @property
+    def edge_said(self) -> bool:
+        return self.m is not None and (self.m.root_at_edge or self.m.tip_at_edge)
+
+    @property
+    def length_err(self) -> float | None:
+        """Measured minus true length where both ends are in view and neither is said to be at
+        the edge."""
+        if self.m is None or not self.both_in_view or self.edge_said:
+            return None
+        return length_error_mm(self.m, self.phantom.needle)
+
+    @property
+    def tip_err(self) -> float | None:
+        if self.m is None or not self.phantom.tip_in_view:
+            return None
+        return float(np.linalg.norm(self.m.tip_mm - self.phantom.needle.tip))
+
+    @property
+    def dir_err(self) -> float | None:
+        return (
+            None
+            if self.m is None
+            else angle_error_deg(self.m.direction, self.phantom.needle.direction)
+        )
+
+    @property
+    def silent(self) -> bool:
+        return self.m is not None and silent_piece(self.m, self.phantom.needle)
+
+    def failures(self) -> list[str]:
+        """What is wrong with this measurement (module docstring), in words."""
+        if self.m is None:
+            return [f"not found: {self.message}"]
+        out = []
+        if self.silent:
+            out.append(
+                f"silent piece: {length_error_mm(self.m, self.phantom.needle):+.1f} mm "
+                "with no word of its extent"
+            )
+        le = self.length_err
+        if le is not None and abs(le) > PIECE_MM:
+            out.append(f"length {le:+.2f} mm")
+        if self.both_in_view and self.edge_said:
+            end = "root" if self.m.root_at_edge else "tip"
+            out.append(f"{end} said to be at the edge, in view")
+        if not self.phantom.root_in_view and not self.m.root_at_edge:
+            out.append("root beyond the edge not said to be there")
+        te = self.tip_err
+        if te is not None and te > TIP_MM:
+            out.append(f"tip {te:.2f} mm off ({self.tip_where()})")
+        de = self.dir_err
+        if de is not None and de > 1.0:
+            said = [w for w in self.m.warnings if any(d in w for d in DIRECTION_WARNINGS)]
+            out.append(f"direction {de:.2f}° off" + (" (warned)" if said else ""))
+        return out
+
+    def tip_where(self) -> str:
+        """Where the measured tip lies against the true one: along the axis (+ beyond it) and
+        across it, and in what along the true axis (how far into it)."""
+        assert self.m is not None
+        nd = self.phantom.needle
+        d = self.m.tip_mm - nd.tip
+        along = float(d @ nd.direction)
+        across = float(np.linalg.norm(d - along * nd.direction))
+        t = nd.length_mm + along
+        segments = self.phantom.truth["axis_segments"]
+        assert isinstance(segments, list)
+        inside = [g for g in segments if g["from_mm"] <= t <= g["to_mm"]]
+        where = (
+            f"{t - inside[0]['from_mm']:.1f} mm into {inside[0]['name']}"
+            if inside
+            else "beyond the needle"
+        )
+        return f"{along:+.2f} along, {across:.2f} across; ends {where}"
+
+
+#: what the detector says where it doubts the direction (its bound across the slices, an axis
+#: turned off the needle's voxels, a bend)
+DIRECTION_WARNINGS = ("may be off by up to", "fitted axis is turned", "the needle is bent")
+
+
+#: the tip's target on the random interface phantoms (mm)
+TIP_MM = 0.5
+
+
+def measure_interface_phantom(p: RandomInterfacePhantom) -> InterfaceResult:
+    """Render ``p`` and measure it (told the needle's direction and diameter, as a manifest
+    tells them)."""
+    vol = render_volume(p.geometry, p.needle, p.clutter, p.options)
+    try:
+        m = measure_needle(
+            vol, ideal_direction=p.needle.direction, needle_diameter_mm=p.needle.diameter_mm
+        )
+    except NeedleNotFoundError as exc:
+        return InterfaceResult(p, None, str(exc))
+    return InterfaceResult(p, m)
+
+
+#: the rows of the --random-interfaces summary, in order
+GROUPS = (
+    "all",
+    "crosses bone",
+    "tip in bone",
+    "ECG lead",
+    "cerclage wire",
+    "stent",
+    "clip",
+    "implant",
+    "no other metal",
+    "streaks",
+    "1-1.25 mm slices",
+    "2.5-3 mm slices",
+    "5 mm slices",
+    "gapped",
+    "tilted",
+    "root out of fov",
+    "root out of stack",
+)
+
+
+def interface_groups(r: InterfaceResult) -> list[str]:
+    """The rows of the summary that a phantom counts in."""
+    p, truth = r.phantom.params, r.phantom.truth
+    segments = truth["axis_segments"]
+    assert isinstance(segments, list)
+    groups = ["all"]
+    groups += ["crosses bone"] if any(g["name"] in BONE_NAMES for g in segments[:-1]) else []
+    groups += ["tip in bone"] if truth["tip_in"] in BONE_NAMES else []
+    groups += [f"{k}" for k in dict.fromkeys(p["metal"])]  # type: ignore[call-overload]
+    groups += ["no other metal"] if not p["metal"] else []
+    groups += ["streaks"] if p["streaks"] else []
+    groups += ["tilted"] if p["tilt_deg"] else []
+    t = float(p["thickness_mm"])  # type: ignore[arg-type]
+    groups.append(
+        "1-1.25 mm slices" if t < 2.0 else "2.5-3 mm slices" if t < 4.0 else "5 mm slices"
+    )
+    if float(p["spacing_mm"]) > t:  # type: ignore[arg-type]
+        groups.append("gapped")
+    groups += [f"root out of {p['root_out']}"] if p["root_out"] != "none" else []
+    return groups
+
+
+def random_interface_rows(n: int, seed: int = 2024) -> list[InterfaceResult]:
+    """``--random-interfaces``: measure phantoms ``0 .. n-1`` of the series for ``seed`` and print
+    the summary and the failures (module docstring)."""
+    results = []
+    t0 = time.time()
+    for i in range(n):
+        results.append(measure_interface_phantom(random_interface_phantom(i, seed)))
+    elapsed = time.time() - t0
+    order: dict[str, list[InterfaceResult]] = {g: [] for g in GROUPS}
+    for r in results:
+        for g in interface_groups(r):
+            order[g].append(r)
+
+    def med(v: list[float]) -> str:
+        return f"{float(np.median(v)):.2f}" if v else "-"
+
+    def top(v: list[float], signed: bool = False) -> str:
+        if not v:
+            return "-"
+        return f"{worst(v):+.2f}" if signed else f"{max(v):.2f}"
+
+    head = (
+        f"{'phantoms':18s} {'n':>3s} {'found':>5s} {'lost':>4s} {'len n':>5s} {'|len| med':>9s} "
+        f"{'len worst':>9s} {'>1mm':>4s} {'edge said':>9s} {'tip med':>7s} {'tip max':>7s} "
+        f"{'>0.5':>4s} {'dir med°':>8s} {'dir max°':>8s} {'>1°':>3s} {'silent':>6s}"
+    )
+    print(
+        f"random phantoms with interfaces: {n} (seed {seed}), 192 px of 1 mm\n\n{head}\n"
+        + "-" * len(head)
+    )
+    for name, rs in order.items():
+        if not rs:
+            continue
+        found = [r for r in rs if r.m is not None]
+        le = [v for r in rs if (v := r.length_err) is not None]
+        te = [v for r in rs if (v := r.tip_err) is not None]
+        de = [v for r in rs if (v := r.dir_err) is not None]
+        edge = sum(r.both_in_view and r.edge_said for r in rs)
+        print(
+            f"{name:18s} {len(rs):3d} {len(found):5d} {len(rs) - len(found):4d} {len(le):5d} "
+            f"{med([abs(v) for v in le]):>9s} {top(le, True):>9s} "
+            f"{sum(abs(v) > PIECE_MM for v in le):4d} {edge:9d} {med(te):>7s} {top(te):>7s} "
+            f"{sum(v > TIP_MM for v in te):4d} {med(de):>8s} {top(de):>8s} "
+            f"{sum(v > 1.0 for v in de):3d} {sum(r.silent for r in rs):6d}"
+        )
+    out_of_view = [r for r in results if not r.phantom.root_in_view and r.m is not None]
+    named = sum(bool(r.m is not None and r.m.root_at_edge) for r in out_of_view)
+    print(
+        f"\nroots out of view: {named} of {len(out_of_view)} measured said to be at the edge; "
+        f"length error: measured minus true, both ends in view and neither said to be at the "
+        f"edge; tip and direction of every phantom measured"
+    )
+    failed = [(r, f) for r in results if (f := r.failures())]
+    within = sum(
+        r.m is not None
+        and not r.silent
+        and ((le := r.length_err) is None or abs(le) <= PIECE_MM)
+        and ((te := r.tip_err) is None or te <= TIP_MM)
+        for r in results
+    )
+    print(
+        f"target (measured, length within {PIECE_MM:g} mm where both ends are in view, tip within "
+        f"{TIP_MM:g} mm, no silent piece): {within} of {n}"
+    )
+    print(f"\nfailures: {len(failed)} of {n} phantoms")
+    for r, fs in failed:
+        print(f"  phantom {r.phantom.index:3d} [{r.phantom.label}]: {'; '.join(fs)}")
+    print(f"\n({elapsed:.0f} s, {elapsed / max(n, 1):.1f} s a phantom)")
+    return results
+
+
 def random_phantom_summary(n: int) -> None:
     """Measure the ``n`` random phantoms with clutter and print how many were measured
     correctly, the failures, and the length error where both ends are in view."""
@@ -561,9 +805,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--inplane", action="store_true", help="needles turned slightly off the pixel columns"
     )
+    parser.add_argument(
+        "--random-interfaces",
+        type=int,
+        nargs="?",
+        const=100,
+        default=None,
+        metavar="N",
+        help="N (default 100) random phantoms whose needle crosses interfaces",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=2024, help="the series of --random-interfaces (2024)"
+    )
     args = parser.parse_args(argv)
     if args.inplane:
         inplane_rows()
+        return 0
+    if args.random_interfaces is not None:
+        random_interface_rows(args.random_interfaces, args.seed)
         return 0
     if args.gapped:
         cases = gapped_cases()
