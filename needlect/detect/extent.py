@@ -164,11 +164,14 @@ def section_excess(
     t_mm: FloatArray,
     *,
     core_mm: float | None = None,
+    through_mm: float | None = None,
 ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
     """For each position ``t_mm`` along ``point + t * axis``: the needle's brightest value in
     its core (HU), its excess over the background beside it (HU), and whether the section's
-    point on the axis lies inside the volume (see the module docstring)."""
-    sections = _sections(volume, point, axis, t_mm, core_mm=core_mm)
+    point on the axis lies inside the volume (see the module docstring).  ``through_mm`` caps
+    how far the section reaches across the axis towards the slice normal (default: the slices
+    the needle's slab reaches)."""
+    sections = _sections(volume, point, axis, t_mm, core_mm=core_mm, through_mm=through_mm)
     return sections.peak_hu, sections.excess_hu, sections.whole
 
 
@@ -191,6 +194,7 @@ def _sections(
     t_mm: FloatArray,
     *,
     core_mm: float | None = None,
+    through_mm: float | None = None,
 ) -> _Sections:
     """:func:`section_excess`, with the background's sides."""
     pix = float(max(volume.pixel_spacing_mm))
@@ -211,6 +215,8 @@ def _sections(
     # core's reach in the image plane
     tilt_through = abs(float(through @ volume.slice_normal))
     w_reach = max(core, tilt_through * slab + (1.0 - tilt_through) * core)
+    if through_mm is not None:
+        w_reach = min(w_reach, max(float(through_mm), 0.5 * fine))
     w_step = min(max(h, 0.5 * min(thickness, volume.slice_spacing_mm or thickness)), w_reach)
     w_all = np.arange(-w_reach, w_reach + 1e-9, w_step)
     offsets = (
@@ -385,18 +391,25 @@ def _unexplained_allowance_mm(volume: CTVolume, axis: FloatArray) -> float:
 
 
 def signal_end_mm(
-    volume: CTVolume, point: FloatArray, axis: FloatArray, t_end_mm: float, side: int
+    volume: CTVolume,
+    point: FloatArray,
+    axis: FloatArray,
+    t_end_mm: float,
+    side: int,
+    *,
+    through_mm: float | None = None,
 ) -> float | None:
     """Where the needle's own signal on its axis falls to half near the end at ``t_end_mm``
     (``side`` +1: the end at larger ``t``, -1: at smaller), in mm along ``point + t * axis``:
-    the excess of :func:`section_excess`, sampled every ``END_STEP_MM`` from ``END_INSIDE_MM``
-    inside the end to ``END_BEYOND_MM`` beyond it, crosses half of its median over the
-    needle's last millimetres (2-7 mm inside); None where it does not."""
+    the excess of :func:`section_excess` (``through_mm`` as there), sampled every
+    ``END_STEP_MM`` from ``END_INSIDE_MM`` inside the end to ``END_BEYOND_MM`` beyond it,
+    crosses half of its median over the needle's last millimetres (2-7 mm inside); None where
+    it does not."""
     point = np.asarray(point, dtype=np.float64)
     axis = np.asarray(axis, dtype=np.float64)
     offsets = np.arange(-END_INSIDE_MM, END_BEYOND_MM + 1e-9, END_STEP_MM)
     t = t_end_mm + side * offsets
-    _, excess, whole = section_excess(volume, point, axis, t)
+    _, excess, whole = section_excess(volume, point, axis, t, through_mm=through_mm)
     inside = (offsets >= -7.0) & (offsets <= -2.0) & whole
     if inside.sum() < 5:
         return None

@@ -14,7 +14,7 @@ from needlect.detect.box import _box
 from needlect.detect.candidates import choose_needle, find_needle_near_binned, thin_structure_excess
 from needlect.detect.common import FloatArray
 from needlect.detect.ends import _end_surroundings_hu
-from needlect.detect.extent import needle_extent, signal_end_mm
+from needlect.detect.extent import needle_extent, section_excess, signal_end_mm
 from needlect.detect.sampling import (
     FLAT_PROFILE_MAX_SECOND_SLICE,
     TILT_MAX_RISE,
@@ -49,8 +49,11 @@ EXTENT_REFIT_MM = 1.5
 #: an end fitted from the longitudinal profile more than this (mm) inside where the needle's
 #: signal on its axis ends (:func:`needlect.detect.extent.signal_end_mm`) is moved there
 END_AGREE_MM = 1.0
-#: ... for a needle along the slices: the sine of its angle to them below this
+#: ... for a needle along the slices: the sine of its angle to them below this; a needle across
+#: them is checked on its axis alone, and its end is moved only where the stretch it adds
+#: carries at least END_MOVE_FRACTION of the needle's plateau
 END_CHECK_MAX_SLOPE = 0.1
+END_MOVE_FRACTION = 0.5
 #: the fitted axis has turned off the needle where the needle followed along the thresholded
 #: voxels' line reaches this much (mm) further than along the fitted axis
 AXIS_WALK_OFF_MM = 5.0
@@ -244,15 +247,27 @@ def measure_needle(
     t_ends = [fit.t_lo, fit.t_hi]
     followed = (extent.t_lo_mm, extent.t_hi_mm)
     moved: list[tuple[int, float]] = []
-    # only for a needle along the slices: across them, the slab a section reaches sees a needle
-    # that crosses them obliquely beyond its end, and the signal's end lies beyond the needle's
+    # for a needle across the slices on its axis alone (the sections reach no further across it
+    # towards the slice normal than its core): the slab of the slices a section reaches sees a
+    # needle that crosses them obliquely beyond its end, and the signal's end would lie beyond
+    # the needle's
     along_slices = abs(float(fit.direction @ volume.slice_normal)) < END_CHECK_MAX_SLOPE
+    through = None if along_slices else 1.0 + float(max(volume.pixel_spacing_mm))
     for i, (side, at_edge) in enumerate(((-1, extent.lo_at_edge), (1, extent.hi_at_edge))):
-        if at_edge or not along_slices:
+        if at_edge:
             continue
         # near the followed end where that reaches further than the fitted one, else near this
         start = followed[i] if side * (followed[i] - t_ends[i]) > END_AGREE_MM else t_ends[i]
-        on_signal = signal_end_mm(volume, fit.point, fit.direction, start, side)
+        on_signal = signal_end_mm(volume, fit.point, fit.direction, start, side, through_mm=through)
+        if on_signal is not None and through is not None:
+            # across the slices, the added stretch must carry the needle's signal: a thick
+            # slice's smear of the needle beyond its end stands at a third of its plateau
+            added = np.linspace(t_ends[i], on_signal, 9)[1:-1]
+            _, added_hu, _ = section_excess(
+                volume, fit.point, fit.direction, added, through_mm=through
+            )
+            if float(np.median(added_hu)) < END_MOVE_FRACTION * extent.plateau_hu:
+                on_signal = None
         if on_signal is not None and side * (on_signal - t_ends[i]) > END_AGREE_MM:
             moved.append((side, side * (on_signal - t_ends[i])))
             t_ends[i] = on_signal
