@@ -66,6 +66,7 @@ from needlect.limits import (  # the loader's limits, re-exported
     MIN_ABS_RESCALE_SLOPE,
     MIN_PIXEL_SPACING_MM,
 )
+from needlect.notes import group_gaps, split_notes
 from needlect.volume import CTVolume, SeriesIdentity
 
 if TYPE_CHECKING:
@@ -1624,6 +1625,8 @@ def format_index(index: SeriesIndex, *, max_skipped: int = 20) -> str:
             f"{'spacing mm (r x c x s)':<24}  {'position range mm':<21}  {'tilt':>6}  warn"
         )
         lines.append(header)
+        # a gapped stack's gaps in one line; informational notes apart, and not counted
+        shown = {s.series_uid: split_notes(group_gaps(s.warnings)) for s in index.series}
         for s in index.series:
             pos = s.slice_positions_mm
             steps = np.diff(pos) if len(pos) > 1 else np.array([])
@@ -1631,20 +1634,23 @@ def format_index(index: SeriesIndex, *, max_skipped: int = 20) -> str:
             spacing = f"{s.pixel_spacing_mm[0]:.3g} x {s.pixel_spacing_mm[1]:.3g} x {step}"
             prange = f"{pos[0]:.2f} .. {pos[-1]:.2f}"
             number = "-" if s.series_number is None else str(s.series_number)
+            n_warned = len(shown[s.series_uid][0]) + (s.error is not None)
             lines.append(
                 f"{number:>5}  {_uid_tail(s.series_uid):<14}  {s.n_slices:>6}  "
                 f"{s.rows:>4}x{s.columns:<4}  {spacing:<24}  {prange:<21}  "
-                f"{s.gantry_tilt_deg:>5.1f}°  {len(s.warnings) + (s.error is not None):>4}"
+                f"{s.gantry_tilt_deg:>5.1f}°  {n_warned:>4}"
             )
         for s in index.series:
-            if not s.warnings and s.error is None:
+            warns, infos = shown[s.series_uid]
+            if not warns and not infos and s.error is None:
                 continue
             number = "-" if s.series_number is None else str(s.series_number)
             lines.append("")
             lines.append(f"series {number} ({s.series_uid}):")
             if s.error is not None:
                 lines.append(f"  ERROR: {s.error}")
-            lines.extend(f"  warning: {w}" for w in s.warnings)
+            lines.extend(f"  warning: {w}" for w in warns)
+            lines.extend(f"  note: {n}" for n in infos)
     if index.skipped:
         lines.append("")
         lines.append("skipped files:")

@@ -42,6 +42,7 @@ from needlect.manifest import (
     load_study,
     resolve_scans,
 )
+from needlect.notes import is_informational
 from needlect.report import digest_bytes, digest_file
 from needlect.volume import CTVolume
 
@@ -170,6 +171,7 @@ class CalibrationResult:
                 "used_in_fit": s.used_in_fit,
                 "rejected": s.rejected,
                 "warnings": scan_warnings(s),
+                "notes": scan_info_notes(s),
                 "error": s.error,
             }
             for s in self.scans
@@ -248,6 +250,13 @@ def scan_warnings(s: ScanResult) -> list[str]:
     """The load and measurement warnings of one scan, and where it departs from its study."""
     m = s.measurement
     return [*s.load_warnings, *(m.warnings if m else ()), *s.consistency_warnings]
+
+
+def scan_info_notes(s: ScanResult) -> list[str]:
+    """The scan's warnings that are informational notes, no problem in themselves (a needle
+    clipped at a 12-bit scanner's ceiling, a gantry tilt: :func:`needlect.notes.is_informational`);
+    they stay in ``warnings`` too."""
+    return [w for w in scan_warnings(s) if is_informational(w)]
 
 
 def consistency_record(c: SweepConsistency | None) -> dict[str, Any] | None:
@@ -724,6 +733,7 @@ class VerificationResult:
                 )
                 rec["within_tolerance"] = sv.within_tolerance
             rec["warnings"] = scan_warnings(s)
+            rec["notes"] = scan_info_notes(s)
             rec["error"] = s.error
             scans.append(rec)
         return {

@@ -286,6 +286,7 @@ def _scan_title(result: ScanResult) -> str:
 
 def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = None) -> str:
     """The review's Markdown summary: θ_r and its interval, the fit, the per-scan table, errors."""
+    from needlect.notes import group_gaps
     from needlect.pipeline import scan_warnings
 
     fit = result.fit
@@ -367,7 +368,7 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
             used = "**outlier**" + (" (excluded)" if not s.used_in_fit else "")
         else:
             used = "used" if s.used_in_fit else "—"
-        notes = scan_warnings(s)
+        notes = group_gaps(scan_warnings(s))
         if s.error:
             notes.insert(0, f"**error:** {s.error}")
         lines.append(
@@ -395,15 +396,17 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
     ]
     if result.fit_error:
         problems.append(f"- fit: {result.fit_error}")
-    from needlect.summary import scan_notes  # one grouping of the scans' warnings
+    from needlect.summary import scan_notes, shown_notes  # one grouping of the scans' notes
 
-    warnings = scan_notes(
-        [(i, w) for i, s in enumerate(result.scans) for w in scan_warnings(s)], prefix="- "
-    )
+    shown = [shown_notes(s) for s in result.scans]
+    warnings = scan_notes([(i, w) for i, (ws, _) in enumerate(shown) for w in ws], prefix="- ")
+    infos = scan_notes([(i, n) for i, (_, ns) in enumerate(shown) for n in ns], prefix="- ")
     if problems:
         lines += ["", "## Errors", "", *problems]
     if warnings:
         lines += ["", "## Warnings", "", *warnings]
+    if infos:
+        lines += ["", "## Notes (no problem in themselves)", "", *infos]
     lines.append("")
     return "\n".join(lines)
 

@@ -91,14 +91,13 @@ def verification_markdown(result: VerificationResult) -> str:
             f"{_fmt(sv.position_error_mm if sv else None)} | "
             f"{_fmt(sv.angle_error_deg if sv else None)} | {ok} |"
         )
-    from needlect.pipeline import scan_warnings
-    from needlect.summary import scan_notes  # one grouping of the scans' warnings
+    from needlect.summary import scan_notes, shown_notes  # one grouping of the scans' notes
 
+    shown = [(s.scan.index + 1, *shown_notes(s)) for s in result.scans]
     notes = [f"- {n}" for n in v.notes] if v is not None else []
+    notes += scan_notes([(k, n) for k, _, ns in shown for n in ns], prefix="- ")
     warnings = [f"- {w}" for w in result.warnings]
-    warnings += scan_notes(
-        [(s.scan.index + 1, w) for s in result.scans for w in scan_warnings(s)], prefix="- "
-    )
+    warnings += scan_notes([(k, w) for k, ws, _ in shown for w in ws], prefix="- ")
     errors = [f"- scan {s.scan.index + 1}: {s.error}" for s in result.scans if s.error]
     for title, items in (("Notes", notes), ("Errors", errors), ("Warnings", warnings)):
         if items:

@@ -6,6 +6,7 @@ import re
 from collections.abc import Sequence
 
 from needlect.manifest import Study
+from needlect.notes import group_gaps, split_notes
 from needlect.pipeline import (
     CalibrationResult,
     ScanResult,
@@ -26,12 +27,23 @@ _NUMBER = re.compile(r"\d+(?:\.\d+)?")
 GROUP_MIN_SCANS = 3
 
 
+def shown_notes(s: ScanResult) -> tuple[list[str], list[str]]:
+    """A scan's warnings as a reader is shown them: (its warnings, its informational notes),
+    a gapped stack's gaps told in one line (:mod:`needlect.notes`)."""
+    return split_notes(group_gaps(scan_warnings(s)))
+
+
+def _flag(warnings: Sequence[str]) -> list[str]:
+    """The flags column's count of a scan's warnings (its informational notes are not)."""
+    return [f"{len(warnings)} warning{'s' if len(warnings) > 1 else ''}"] if warnings else []
+
+
 def scan_notes(notes: Sequence[tuple[int, str]], prefix: str = "  ") -> list[str]:
     """The summary's lines for ``(scan number, warning)`` pairs: ``scan N: text`` each (after
-    ``prefix``), but a warning of one kind (its text with the numbers taken out) that
-    GROUP_MIN_SCANS or more scans carry once, as ``scans 1–5, 7: text`` with every number that
-    differs between them given as its range (``22–113 needle voxels saturated``), in the order
-    the kinds first appear."""
+    ``prefix``), but the same text in two or more scans once, as ``scans 2, 5: text``, and a
+    warning of one kind (its text with the numbers taken out) that GROUP_MIN_SCANS or more scans
+    carry once, as ``scans 1–5, 7: text`` with every number that differs between them given as
+    its range (``22–113 needle voxels saturated``), in the order the kinds first appear."""
     kinds: dict[str, list[tuple[int, str]]] = {}
     for scan, text in notes:
         kinds.setdefault(_NUMBER.sub("\x00", text), []).append((scan, text))
@@ -39,13 +51,26 @@ def scan_notes(notes: Sequence[tuple[int, str]], prefix: str = "  ") -> list[str
     for kind, members in kinds.items():
         scans = sorted({scan for scan, _ in members})
         if len(scans) < GROUP_MIN_SCANS:
-            lines += [f"{prefix}scan {scan}: {text}" for scan, text in members]
+            texts: dict[str, list[int]] = {}
+            for scan, text in members:
+                texts.setdefault(text, []).append(scan)
+            for text, where in texts.items():
+                if len(where) == 1:
+                    lines.append(f"{prefix}scan {where[0]}: {text}")
+                else:
+                    lines.append(f"{prefix}scans {scan_list(sorted(set(where)))}: {text}")
             continue
+        parts = kind.split("\x00")
+        columns = list(zip(*(_NUMBER.findall(text) for _, text in members), strict=True))
         slots = []
-        for values in zip(*(_NUMBER.findall(text) for _, text in members), strict=True):
+        for k, values in enumerate(columns):
+            if k and parts[k] == "–":  # a range's upper end: its range began in the last slot
+                continue
+            if k + 1 < len(columns) and parts[k + 1] == "–":  # ranges in a range: lo of lo,
+                values = (*values, *columns[k + 1])  # hi of hi
             lo, hi = min(values, key=float), max(values, key=float)
             slots.append(lo if float(lo) == float(hi) else f"{lo}–{hi}")
-        parts = kind.split("\x00")
+        parts = [p for k, p in enumerate(parts) if not (k and parts[k] == "–")]
         text = parts[0] + "".join(v + rest for v, rest in zip(slots, parts[1:], strict=True))
         lines.append(f"{prefix}scans {scan_list(scans)}: {text}")
     return lines
@@ -74,6 +99,7 @@ def format_calibration(result: CalibrationResult) -> str:
     tol = result.angle_tolerance_deg
     rows = []
     warned: list[tuple[int, str]] = []
+    noted: list[tuple[int, str]] = []
     errors: list[str] = []
     # the slice-profile fit gives each scan's depth a standard error of its own (a scan seen in
     # one clipped slice is placed only loosely); shown beside z_fit when there is one
@@ -85,10 +111,10 @@ def format_calibration(result: CalibrationResult) -> str:
             flags.append("OUTLIER" + ("" if s.used_in_fit else " (excluded)"))
         if s.angle_error_deg is not None and s.angle_error_deg > tol:
             flags.append("ANGLE>TOL")
-        warns = scan_warnings(s)
-        if warns:
-            flags.append(f"{len(warns)} warning{'s' if len(warns) > 1 else ''}")
-            warned += [(s.scan.index + 1, w) for w in warns]
+        warns, infos = shown_notes(s)
+        flags += _flag(warns)
+        warned += [(s.scan.index + 1, w) for w in warns]
+        noted += [(s.scan.index + 1, n) for n in infos]
         if s.error:
             flags.append("NO MEASUREMENT")
             errors.append(f"  scan {s.scan.index + 1}: {s.error}")
@@ -201,9 +227,20 @@ def format_calibration(result: CalibrationResult) -> str:
                 f"{y:+.4f}, {z:+.4f}) ± {sd.direction_se_deg:.3f}°{error}"
             )
     lines += [f"warning: {w}" for w in result.warnings]
-    if notes := [*scan_notes(warned), *errors]:
-        lines += ["", "warnings and errors:", *notes]
+    lines += _notes_lines(warned, noted, errors)
     return "\n".join(lines)
+
+
+def _notes_lines(
+    warned: Sequence[tuple[int, str]], noted: Sequence[tuple[int, str]], errors: Sequence[str]
+) -> list[str]:
+    """The scans' informational notes, then their warnings and errors, each grouped."""
+    lines = []
+    if noted:
+        lines += ["", "notes (no problem in themselves):", *scan_notes(noted)]
+    if problems := [*scan_notes(warned), *errors]:
+        lines += ["", "warnings and errors:", *problems]
+    return lines
 
 
 def _bevel_lines(study: Study) -> list[str]:
@@ -279,6 +316,7 @@ def format_verification(result: VerificationResult) -> str:
     tol_mm, tol_deg = result.tolerance_mm, result.tolerance_deg
     rows = []
     warned: list[tuple[int, str]] = []
+    noted: list[tuple[int, str]] = []
     errors: list[str] = []
     for s, sv in zip(result.scans, result.scan_verifications(), strict=True):
         flags = []
@@ -288,10 +326,10 @@ def format_verification(result: VerificationResult) -> str:
             flags.append("POS>TOL")
         if ang is not None and ang > tol_deg:
             flags.append("ANGLE>TOL")
-        warns = scan_warnings(s)
-        if warns:
-            flags.append(f"{len(warns)} warning{'s' if len(warns) > 1 else ''}")
-            warned += [(s.scan.index + 1, w) for w in warns]
+        warns, infos = shown_notes(s)
+        flags += _flag(warns)
+        warned += [(s.scan.index + 1, w) for w in warns]
+        noted += [(s.scan.index + 1, n) for n in infos]
         if s.error:
             flags.append("NO MEASUREMENT")
             errors.append(f"  scan {s.scan.index + 1}: {s.error}")
@@ -360,6 +398,5 @@ def format_verification(result: VerificationResult) -> str:
         if failed:
             verdict = f"INCOMPLETE ({failed} scan(s) not measured)"
         lines.append(f"verdict: {verdict}")
-    if notes := [*scan_notes(warned), *errors]:
-        lines += ["", "warnings and errors:", *notes]
+    lines += _notes_lines(warned, noted, errors)
     return "\n".join(lines)

@@ -365,7 +365,11 @@ def test_rerun_recording_has_errors_and_tolerance(cli_study: Path, tmp_path: Pat
     text = str(summary[0]) if isinstance(summary, list) else str(summary)
     # the study's notes and the scans' warnings are in the summary, as in the terminal's
     assert all(n in text for n in doc["notes"])
-    assert ("## Warnings" in text) == any(s["warnings"] for s in doc["scans"])
+    # (informational notes, such as a clipped needle, under the notes, not the warnings)
+    assert ("## Warnings" in text) == any(
+        len(s["warnings"]) > len(s["notes"]) for s in doc["scans"]
+    )
+    assert "## Notes" in text or not any(s["notes"] for s in doc["scans"])
 
 
 def test_twin_sweep_recovers_theta_r(tmp_path: Path) -> None:
