@@ -366,12 +366,20 @@ def parse_study(root: Path, text: str, manifest: Path | None = None) -> Study:
     if not raw_scans:
         raise top.fail("scan", "is empty: a study needs [[scan]] entries")
     line_info = _scan_lines(text)
-    scans = tuple(
-        _parse_scan(root, manifest, i, t, line_info[i] if i < len(line_info) else None)
-        for i, t in enumerate(raw_scans)
-    )
-    _check_kind_fields(manifest, kind, scans)
-    _check_duplicates(manifest, scans)
+    problems: list[str] = []  # every scan's, at once
+    parsed: list[Scan] = []
+    for i, t in enumerate(raw_scans):
+        try:
+            parsed.append(
+                _parse_scan(root, manifest, i, t, line_info[i] if i < len(line_info) else None)
+            )
+        except ManifestError as exc:
+            problems.append(str(exc))
+    scans = tuple(parsed)
+    problems += _kind_field_problems(manifest, kind, scans)
+    problems += _duplicate_problems(manifest, scans)
+    if problems:
+        raise ManifestError(joined_problems(manifest, problems))
     return Study(
         root=root,
         manifest_path=manifest,
@@ -386,28 +394,41 @@ def parse_study(root: Path, text: str, manifest: Path | None = None) -> Study:
     )
 
 
-def _check_kind_fields(manifest: Path, kind: str, scans: Sequence[Scan]) -> None:
+def joined_problems(manifest: Path, problems: Sequence[str]) -> str:
+    """One message for a manifest's problems: the problem itself when there is one, else
+    their count and each on a line of its own (without the manifest's path again)."""
+    if len(problems) == 1:
+        return problems[0]
+    name = str(manifest)
+    lines = [p[len(name) :].lstrip(",: ") if p.startswith(name) else p for p in problems]
+    return f"{manifest}: {len(problems)} problems:\n" + "\n".join(f"  {line}" for line in lines)
+
+
+def _kind_field_problems(manifest: Path, kind: str, scans: Sequence[Scan]) -> list[str]:
+    problems = []
     for s in scans:
         if kind == "offset-sweep" and s.y_w_mm is None:
-            raise ManifestError(f"{manifest}: {s.where}: y_w_mm: is required for an offset-sweep")
+            problems.append(f"{manifest}: {s.where}: y_w_mm: is required for an offset-sweep")
         if kind == "position-check" and s.commanded_d_mm is None:
-            raise ManifestError(
+            problems.append(
                 f"{manifest}: {s.where}: commanded_d_mm: is required for a position-check"
             )
         if kind == "posture-check":
             has_angles = s.phi_a_deg is not None and s.phi_b_deg is not None
             if not has_angles and s.ideal_direction_ct is None:
-                raise ManifestError(
+                problems.append(
                     f"{manifest}: {s.where}: a posture-check scan needs phi_a_deg and phi_b_deg "
                     "or ideal_direction_ct"
                 )
             if (s.phi_a_deg is None) != (s.phi_b_deg is None):
-                raise ManifestError(
+                problems.append(
                     f"{manifest}: {s.where}: give both phi_a_deg and phi_b_deg, or neither"
                 )
+    return problems
 
 
-def _check_duplicates(manifest: Path, scans: Sequence[Scan]) -> None:
+def _duplicate_problems(manifest: Path, scans: Sequence[Scan]) -> list[str]:
+    problems = []
     seen: dict[tuple[str, str], Scan] = {}
     for s in scans:
         sel = (
@@ -419,10 +440,39 @@ def _check_duplicates(manifest: Path, scans: Sequence[Scan]) -> None:
         )
         if sel in seen:
             first = seen[sel]
-            raise ManifestError(
-                f"{manifest}: {s.where}: duplicate scan: {s.key} is also {first.where}"
-            )
-        seen[sel] = s
+            problems.append(f"{manifest}: {s.where}: duplicate scan: {s.key} is also {first.where}")
+        else:
+            seen[sel] = s
+    return problems
+
+
+#: an offset sweep's fewest scans: eq. 17's line and its uncertainty need three
+MIN_SWEEP_SCANS = 3
+
+
+def sweep_problems(study: Study) -> list[str]:
+    """What makes an offset sweep unfit for calibration whatever its scans show: fewer than
+    MIN_SWEEP_SCANS scans, or every scan at the same y_W (eq. 17 has no slope to fit).  A
+    study with fewer scans still parses (``inspect`` lists it); ``calibrate`` refuses it
+    before anything is read."""
+    if study.kind != "offset-sweep":
+        return []
+    where = study.manifest_path
+    problems = []
+    n = len(study.scans)
+    if n < MIN_SWEEP_SCANS:
+        problems.append(
+            f"{where}: an offset-sweep needs at least {MIN_SWEEP_SCANS} [[scan]] entries (eq. 17's "
+            f"line and its uncertainty), got {n}"
+        )
+    ys = {s.y_w_mm for s in study.scans}
+    if n > 1 and len(ys) == 1:
+        (y,) = ys
+        problems.append(
+            f"{where}: every [[scan]] has y_w_mm = {y:g}: an offset-sweep moves the needle along "
+            "y_W between its scans; give each scan the y_W it was taken at"
+        )
+    return problems
 
 
 def load_study(folder: str | Path) -> Study:
@@ -532,6 +582,7 @@ def resolve_scan(
         raise ManifestError(
             f"{study.manifest_path}: {scan.where}: {scan.key} matches no CT series in the study"
             + _skipped_note(study, scan, skipped)
+            + ("" if scan.path is not None else _series_note(series, scan.series_uid is not None))
         )
     if len(matches) > 1:
         names = ", ".join(f"#{m.series_number} {m.series_uid}" for m in matches)
@@ -587,22 +638,57 @@ def _skipped_note(study: Study, scan: Scan, skipped: Sequence[Any]) -> str:
     return f" ({len(files)} file(s) {where} were skipped: {shown}{more})"
 
 
-def resolve_scans(
-    study: Study, series: Sequence[SeriesLike], skipped: Sequence[Any] = ()
-) -> list[ResolvedScan]:
-    """Match every manifest scan to exactly one series (else :class:`ManifestError`).
+def _series_note(series: Sequence[SeriesLike], by_uid: bool, most: int = 12) -> str:
+    """The series there are, for a scan that named none of them by number (or by UID:
+    then with their UIDs)."""
+    if not series:
+        return ""
+    shown = []
+    for x in series[:most]:
+        number = "-" if x.series_number is None else str(x.series_number)
+        description = str(getattr(x, "description", "") or "").strip()
+        name = f"#{number}" + (f" {description!r}" if description else "")
+        shown.append(f"{name} {x.series_uid}" if by_uid else name)
+    more = ""
+    if len(series) > most:
+        more = f"; and {len(series) - most} more (`needlect inspect` lists them)"
+    return f"; the study's series: {', '.join(shown)}{more}"
 
-    See :func:`resolve_scan`; in addition two scans may not name the same series.
-    """
+
+def resolution_problems(
+    study: Study, series: Sequence[SeriesLike], skipped: Sequence[Any] = ()
+) -> tuple[list[ResolvedScan], list[str]]:
+    """Every scan that matches exactly one series, and every scan's problem (see
+    :func:`resolve_scans`)."""
     out: list[ResolvedScan] = []
+    problems: list[str] = []
     used: dict[str, Scan] = {}
     for s in study.scans:
-        match = resolve_scan(study, s, series, skipped)
+        try:
+            match = resolve_scan(study, s, series, skipped)
+        except ManifestError as exc:
+            problems.append(str(exc))
+            continue
         if match.series_uid in used:
-            raise ManifestError(
+            problems.append(
                 f"{study.manifest_path}: {s.where}: {s.key} names the same series "
                 f"({match.series_uid}) as {used[match.series_uid].where}"
             )
+            continue
         used[match.series_uid] = s
         out.append(ResolvedScan(scan=s, series=match))
+    return out, problems
+
+
+def resolve_scans(
+    study: Study, series: Sequence[SeriesLike], skipped: Sequence[Any] = ()
+) -> list[ResolvedScan]:
+    """Match every manifest scan to exactly one series (else :class:`ManifestError`, naming
+    every scan that does not, at once).
+
+    See :func:`resolve_scan`; in addition two scans may not name the same series.
+    """
+    out, problems = resolution_problems(study, series, skipped)
+    if problems:
+        raise ManifestError(joined_problems(study.manifest_path, problems))
     return out

@@ -39,8 +39,11 @@ from needlect.manifest import (
     Scan,
     Study,
     files_by_scan_folder,
+    joined_problems,
     load_study,
+    resolution_problems,
     resolve_scans,
+    sweep_problems,
 )
 from needlect.notes import is_informational
 from needlect.report import digest_bytes, digest_file
@@ -610,6 +613,13 @@ def calibrate_study(
             f"{study.manifest_path}: kind: is {study.kind!r}; `needlect calibrate` needs an "
             "offset-sweep (use `needlect verify` for verification studies)"
         )
+    if problems := sweep_problems(study):  # before any pixel is read: with the scans' own
+        from needlect.dicom import index_folder
+        from needlect.errors import ManifestError
+
+        index = index_folder(study.root)
+        problems += resolution_problems(study, index.series, index.skipped)[1]
+        raise ManifestError(joined_problems(study.manifest_path, problems))
     results = measure_study(
         study,
         observer=observer,

@@ -48,7 +48,7 @@ def archive_src(tmp_path_factory: pytest.TempPathFactory) -> Path:
     bad = root / "site_b" / "broken"
     bad.mkdir(parents=True)
     (bad / "study.toml").write_text('kind = "offset-sweep"\n', encoding="utf-8")
-    # every scan at the same y_W: valid input, but the sweep cannot be fitted (exit 3)
+    # every scan at the same y_W: a manifest no sweep can be fitted from, refused (exit 2)
     flat = shutil.copytree(root / "site_a" / "sweep_1", root / "site_c" / "flat_sweep")
     text = (flat / "study.toml").read_text(encoding="utf-8")
     lines = ["y_w_mm = 0.0" if line.startswith("y_w_mm") else line for line in text.splitlines()]
@@ -93,7 +93,7 @@ def test_find_studies_root_itself_and_missing(tmp_path: Path) -> None:
 def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
     root, code = ran
     out = root / "needlect-batch"
-    assert code == 2  # one invalid study (exit 2 wins over the failed fit's 3)
+    assert code == 2  # two invalid studies
     rows = _rows(out)
     assert sorted(rows) == [
         "site_a/sweep_1",
@@ -120,7 +120,7 @@ def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
     assert rows["site_b/broken"]["status"] == "invalid"
     assert "no [[scan]]" in rows["site_b/broken"]["error"]
     flat = rows["site_c/flat_sweep"]
-    assert flat["status"] == "failed" and flat["exit_code"] == "3"
+    assert flat["status"] == "invalid" and flat["exit_code"] == "2"
     assert flat["theta_r_deg"] == "" and "y_W" in flat["error"]
     check = rows["site_c/position_check"]
     assert check["kind"] == "position-check" and check["status"] == "ok"
@@ -160,7 +160,7 @@ def test_parquet_matches_csv(ran: tuple[Path, int]) -> None:
     assert by["site_a/sweep_1"]["theta_r_deg"] == pytest.approx(
         float(_rows(out)["site_a/sweep_1"]["theta_r_deg"])
     )
-    assert by["site_c/flat_sweep"]["exit_code"] == 3
+    assert by["site_c/flat_sweep"]["exit_code"] == 2
 
 
 def test_resume_skips_unchanged_and_reruns_changed(

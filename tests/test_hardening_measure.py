@@ -17,7 +17,7 @@ import pytest
 from conftest import copy_study, small_sweep_with
 from hardening_helpers import assert_fails, run_cli
 
-from needlect.errors import EXIT_MEASUREMENT_FAILED
+from needlect.errors import EXIT_INVALID_INPUT, EXIT_MEASUREMENT_FAILED
 from needlect.synth.phantom import Needle
 from needlect.synth.study import PlannedScan, WrittenStudy
 
@@ -92,9 +92,9 @@ def test_fewer_than_three_scans(small_sweep: WrittenStudy, tmp_path: Path) -> No
     head, scans = _manifest_scans(root)
     (root / "study.toml").write_text(head + "[[scan]]" + "[[scan]]".join(scans[:2]))
     run = run_cli("calibrate", root, "--out", tmp_path / "out")
-    assert_fails(run, EXIT_MEASUREMENT_FAILED, "θ_r not determined", "at least 3 scans", "got 2")
-    doc = _result(tmp_path)
-    assert doc["ok"] is False and doc["theta_r_deg"] is None and "at least 3" in doc["fit_error"]
+    # a manifest no sweep can be fitted from: refused before anything is measured
+    assert_fails(run, EXIT_INVALID_INPUT, "needs at least 3 [[scan]] entries", "got 2")
+    assert not (tmp_path / "out").exists()
 
 
 def test_fewer_than_three_measured_scans(tmp_path: Path) -> None:
@@ -117,8 +117,8 @@ def test_all_y_w_equal(small_sweep: WrittenStudy, tmp_path: Path) -> None:
     text = (root / "study.toml").read_text()
     (root / "study.toml").write_text(re.sub(r"y_w_mm = [0-9.]+", "y_w_mm = 10.0", text))
     run = run_cli("calibrate", root, "--out", tmp_path / "out")
-    assert_fails(run, EXIT_MEASUREMENT_FAILED, "θ_r not determined", "same y_W", "10 mm")
-    assert _result(tmp_path)["theta_r_deg"] is None
+    assert_fails(run, EXIT_INVALID_INPUT, "every [[scan]] has y_w_mm = 10", "moves the needle")
+    assert not (tmp_path / "out").exists()
 
 
 def test_slope_of_one_or_more(small_sweep: WrittenStudy, tmp_path: Path) -> None:
