@@ -43,11 +43,75 @@ exit codes:
   2    invalid input (the message names the file, manifest entry or field)
   3    valid input but the measurement failed (no needle found, sweep cannot be fitted)
   4    calibrate --check: the recorded result does not reproduce
-  7    --spawn: the viewer could not be opened (no display, or it did not start); the
-       results and the recording are written, and the message says how to open it
+  5    snapshot: the renderer is unavailable (the message names what is missing)
+  6    snapshot: the picture is written but a view reported an error
+  7    calibrate/verify --spawn: the viewer could not be opened (no display, or it did not
+       start); the results and the recording are written, and the message says how to open it
+  130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
+
+each command's own codes: needlect COMMAND --help
+"""
+
+_TAIL_CODES = """\
   130  interrupted
   141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
 """
+
+_CALIBRATE_EPILOG = (
+    """\
+exit codes:
+  0    θ_r determined from every scan (with --check: the result reproduces)
+  1    a worker process died (killed, e.g. out of memory); rerun with --jobs 1
+  2    invalid input (the message names the file, manifest entry or field), including a
+       sweep of fewer than 3 scans or with every scan at one y_W
+  3    valid input but a measurement failed (no needle in a scan, a scan left out, a sweep
+       that cannot be fitted); the results are written
+  4    --check: the recorded result does not reproduce
+  7    --spawn: the viewer could not be opened (no display, or it did not start); the
+       results and the recording are written, and the message says how to open it
+"""
+    + _TAIL_CODES
+)
+
+_INSPECT_EPILOG = (
+    """\
+exit codes:
+  0    listed (series that cannot be used and scans that match no series are listed too)
+  2    invalid input: DIR is missing or not a folder, its study.toml is malformed, or
+       --json cannot be written
+"""
+    + _TAIL_CODES
+)
+
+_SYNTH_EPILOG = (
+    """\
+exit codes:
+  0    the study is written
+  2    invalid input: an option out of range or in conflict with another, OUT_DIR not
+       empty (without --force), an unreadable --background series or --robot file
+"""
+    + _TAIL_CODES
+)
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The description and epilog as written, and every option's default after its help
+    where it has one and the help does not already say it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        shown = (
+            action.option_strings
+            and action.nargs != 0  # a flag: its default is its absence
+            and default is not None
+            and default is not argparse.SUPPRESS
+            and "default" not in text
+            and "%(default)" not in text
+        )
+        return f"{text} (default: %(default)s)" if shown else text
+
 
 Runner = Callable[[argparse.Namespace], int]
 
@@ -60,7 +124,7 @@ def _build_parser() -> argparse.ArgumentParser:
             "installation angle offset from them."
         ),
         epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"needlect {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -74,13 +138,14 @@ def _new_command(
     name: str,
     help_text: str,
     runner: Runner,
+    epilog: str = EPILOG,
 ) -> argparse.ArgumentParser:
     p = sub.add_parser(
         name,
         help=help_text,
         description=help_text,
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=epilog,
+        formatter_class=_HelpFormatter,
     )
     p.set_defaults(_runner=runner)
     return p
@@ -103,6 +168,7 @@ def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         "Measure the needle in every scan of an offset-sweep study and derive the robot's "
         "installation offset θ_r (paper eqs. 17-18), with needle angle errors (eq. 24).",
         _run_calibrate,
+        _CALIBRATE_EPILOG,
     )
     p.add_argument(
         "study",
@@ -410,7 +476,7 @@ def _add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "the first scan) with the commanded one, and the measured needle direction with the "
         "ideal one (eq. 24); overall verdict against the tolerances.",
         epilog=_VERIFY_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.set_defaults(_runner=_run_verify)
     p.add_argument(
@@ -498,8 +564,8 @@ def _add_compensate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "Turn a doctor-frame needle target into a compensated robot world target and joint "
         "values q1..q6 (paper eqs. 19-23 and 12-16).",
         _run_compensate,
+        _COMPENSATE_EPILOG,
     )
-    p.epilog = _COMPENSATE_EPILOG
     theta = p.add_mutually_exclusive_group(required=True)
     theta.add_argument(
         "--theta-r",
@@ -679,6 +745,7 @@ def _add_inspect(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         "List the CT series found under a folder (headers only), the files skipped and why, "
         "and for a study how its scans map onto the series.",
         _run_inspect,
+        _INSPECT_EPILOG,
     )
     p.add_argument("folder", metavar="DIR", help="folder to scan recursively")
     p.add_argument(
@@ -802,6 +869,7 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "Write a synthetic phantom study (DICOM CT series, study.toml, truth.json) with a "
         "partial-volume needle in clutter, e.g. the paper's installation-offset sweep.",
         _run_synth,
+        _SYNTH_EPILOG,
     )
     p.add_argument("out_dir", metavar="OUT_DIR", help="study folder to create")
     p.add_argument("--kind", choices=_SYNTH_KINDS, default="offset-sweep", help="experiment")
@@ -863,7 +931,13 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "the thickness; smaller overlaps, larger leaves gaps)",
     )
     p.add_argument("--slices", type=int, default=16, help="slices per scan")
-    p.add_argument("--ssp", choices=["gaussian", "rect", "triangle"], default="gaussian")
+    p.add_argument(
+        "--ssp",
+        choices=["gaussian", "rect", "triangle"],
+        default="gaussian",
+        help="slice sensitivity profile: the shape of a slice's response along its normal, "
+        "its FWHM --thickness-mm",
+    )
     p.add_argument(
         "--noise-hu",
         type=float,
@@ -1226,7 +1300,7 @@ def _add_batch(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         description="Run calibrate (offset-sweep) or verify (other kinds) on every study under "
         "ROOT in parallel worker processes; a failing study does not stop the batch.",
         epilog=_BATCH_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.set_defaults(_runner=_run_batch)
     p.add_argument("root", metavar="ROOT", help="folder to search for studies")
@@ -1241,8 +1315,17 @@ def _add_batch(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         metavar="tcp://HOST:PORT",
         help="run the studies on this Dask distributed scheduler instead of local processes",
     )
-    p.add_argument("--method", choices=("subslice", "paper"), default="subslice")
-    p.add_argument("--exclude-outliers", action="store_true")
+    p.add_argument(
+        "--method",
+        choices=("subslice", "paper"),
+        default="subslice",
+        help="as calibrate's: fit the sub-slice z or the paper's chosen-slice z",
+    )
+    p.add_argument(
+        "--exclude-outliers",
+        action="store_true",
+        help="as calibrate's: refit each sweep without the scans the outlier check flags",
+    )
 
 
 def _run_batch(args: argparse.Namespace) -> int:
@@ -1321,7 +1404,7 @@ def _add_snapshot(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         description="Render REC.rrd to OUT.png with rerun's own viewer running headless "
         "(loopback only) and report every view's errors.",
         epilog=_SNAPSHOT_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.set_defaults(_runner=_run_snapshot)
     p.add_argument("rrd", metavar="REC.rrd", help="the recording")
