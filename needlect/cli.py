@@ -43,11 +43,75 @@ exit codes:
   2    invalid input (the message names the file, manifest entry or field)
   3    valid input but the measurement failed (no needle found, sweep cannot be fitted)
   4    calibrate --check: the recorded result does not reproduce
-  7    --spawn: the viewer could not be opened (no display, or it did not start); the
-       results and the recording are written, and the message says how to open it
+  5    snapshot: the renderer is unavailable (the message names what is missing)
+  6    snapshot: the picture is written but a view reported an error
+  7    calibrate/verify --spawn: the viewer could not be opened (no display, or it did not
+       start); the results and the recording are written, and the message says how to open it
+  130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
+
+each command's own codes: needlect COMMAND --help
+"""
+
+_TAIL_CODES = """\
   130  interrupted
   141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
 """
+
+_CALIBRATE_EPILOG = (
+    """\
+exit codes:
+  0    θ_r determined from every scan (with --check: the result reproduces)
+  1    a worker process died (killed, e.g. out of memory); rerun with --jobs 1
+  2    invalid input (the message names the file, manifest entry or field), including a
+       sweep of fewer than 3 scans or with every scan at one y_W
+  3    valid input but a measurement failed (no needle in a scan, a scan left out, a sweep
+       that cannot be fitted); the results are written
+  4    --check: the recorded result does not reproduce
+  7    --spawn: the viewer could not be opened (no display, or it did not start); the
+       results and the recording are written, and the message says how to open it
+"""
+    + _TAIL_CODES
+)
+
+_INSPECT_EPILOG = (
+    """\
+exit codes:
+  0    listed (series that cannot be used and scans that match no series are listed too)
+  2    invalid input: DIR is missing or not a folder, its study.toml is malformed, or
+       --json cannot be written
+"""
+    + _TAIL_CODES
+)
+
+_SYNTH_EPILOG = (
+    """\
+exit codes:
+  0    the study is written
+  2    invalid input: an option out of range or in conflict with another, OUT_DIR not
+       empty (without --force), an unreadable --background series or --robot file
+"""
+    + _TAIL_CODES
+)
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The description and epilog as written, and every option's default after its help
+    where it has one and the help does not already say it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        shown = (
+            action.option_strings
+            and action.nargs != 0  # a flag: its default is its absence
+            and default is not None
+            and default is not argparse.SUPPRESS
+            and "default" not in text
+            and "%(default)" not in text
+        )
+        return f"{text} (default: %(default)s)" if shown else text
+
 
 Runner = Callable[[argparse.Namespace], int]
 
@@ -60,7 +124,7 @@ def _build_parser() -> argparse.ArgumentParser:
             "installation angle offset from them."
         ),
         epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"needlect {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -74,13 +138,14 @@ def _new_command(
     name: str,
     help_text: str,
     runner: Runner,
+    epilog: str = EPILOG,
 ) -> argparse.ArgumentParser:
     p = sub.add_parser(
         name,
         help=help_text,
         description=help_text,
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=epilog,
+        formatter_class=_HelpFormatter,
     )
     p.set_defaults(_runner=runner)
     return p
@@ -103,6 +168,7 @@ def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         "Measure the needle in every scan of an offset-sweep study and derive the robot's "
         "installation offset θ_r (paper eqs. 17-18), with needle angle errors (eq. 24).",
         _run_calibrate,
+        _CALIBRATE_EPILOG,
     )
     p.add_argument(
         "study",
@@ -410,7 +476,7 @@ def _add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "the first scan) with the commanded one, and the measured needle direction with the "
         "ideal one (eq. 24); overall verdict against the tolerances.",
         epilog=_VERIFY_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.set_defaults(_runner=_run_verify)
     p.add_argument(
@@ -476,6 +542,21 @@ _SUBCOMMANDS.append(_add_verify)
 
 
 # --- compensate (needlect.compensation) ---
+#: |θ_r| at and beyond which compensation is refused (the robot would face sideways or back)
+THETA_R_LIMIT_DEG = 90.0
+#: |θ_r| beyond which a robot wheeled in by hand is implausible (a sign or unit mix-up?)
+THETA_R_PLAUSIBLE_DEG = 45.0
+
+_COMPENSATE_EPILOG = """\
+exit codes:
+  0    the target was compensated (a θ_r beyond ±45° is warned of on stderr)
+  2    invalid input: |θ_r| >= 90°, a calibration.json without θ_r, a bad robot file, a
+       target the robot cannot reach or outside its joint limits
+  130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`)
+"""
+
+
 def _add_compensate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = _new_command(
         sub,
@@ -483,9 +564,20 @@ def _add_compensate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "Turn a doctor-frame needle target into a compensated robot world target and joint "
         "values q1..q6 (paper eqs. 19-23 and 12-16).",
         _run_compensate,
+        _COMPENSATE_EPILOG,
     )
-    p.add_argument(
-        "--theta-r", type=float, required=True, metavar="DEG", help="installation angle (deg)"
+    theta = p.add_mutually_exclusive_group(required=True)
+    theta.add_argument(
+        "--theta-r",
+        type=float,
+        metavar="DEG",
+        help=f"installation angle θ_r in degrees (refused from ±{THETA_R_LIMIT_DEG:g}°, warned "
+        f"of beyond ±{THETA_R_PLAUSIBLE_DEG:g}°)",
+    )
+    theta.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="take θ_r from a calibration.json written by `needlect calibrate`",
     )
     p.add_argument(
         "--target-d",
@@ -495,9 +587,72 @@ def _add_compensate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         metavar=("X", "Y", "Z", "PHI_A", "PHI_B"),
         help="doctor-frame tip target in mm and physical posture angles in deg",
     )
-    p.add_argument("--robot", metavar="FILE", help="robot description TOML (default: placeholder)")
-    p.add_argument("--q6", type=float, default=0.0, metavar="MM", help="puncture axis q6 (mm)")
-    p.add_argument("--json", metavar="PATH", help="write the result as JSON ('-' for stdout)")
+    p.add_argument(
+        "--robot",
+        metavar="FILE",
+        help="robot description TOML (default: the packaged Zerobot file, whose link lengths "
+        "are placeholders until measured on the real robot)",
+    )
+    p.add_argument(
+        "--q6", type=float, default=0.0, metavar="MM", help="puncture axis q6 (mm; default: 0)"
+    )
+    p.add_argument(
+        "--json",
+        metavar="PATH|-",
+        help="also write the result as JSON to PATH; '-' prints it to stdout and nothing else "
+        "there",
+    )
+
+
+def _theta_from_calibration(path: str) -> tuple[float, str]:
+    """θ_r (deg) from a calibration.json, and how to name where it came from."""
+    import math
+    from pathlib import Path
+
+    from needlect.errors import InvalidInputError
+    from needlect.limits import MAX_RESULT_BYTES
+    from needlect.safeio import loads_json, read_regular_file
+
+    raw = read_regular_file(Path(path), limit_bytes=MAX_RESULT_BYTES, what="calibration result")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InvalidInputError(f"--calibration {path}: is not UTF-8 text ({exc.reason})") from None
+    doc = loads_json(text, f"--calibration {path}")
+    if not isinstance(doc, dict) or doc.get("kind") != "offset-sweep":
+        raise InvalidInputError(
+            f"--calibration {path}: not a calibration.json of `needlect calibrate` (no "
+            '"kind": "offset-sweep")'
+        )
+    theta = doc.get("theta_r_deg")
+    if theta is None:
+        why = doc.get("fit_error") or "no theta_r_deg"
+        raise InvalidInputError(f"--calibration {path}: the calibration gives no θ_r: {why}")
+    if isinstance(theta, bool) or not isinstance(theta, int | float) or not math.isfinite(theta):
+        raise InvalidInputError(f"--calibration {path}: theta_r_deg is not a number: {theta!r}")
+    note = path
+    ci = doc.get("theta_r_ci95_deg")
+    if isinstance(ci, list) and len(ci) == 2 and all(isinstance(v, int | float) for v in ci):
+        note += f", 95% CI [{ci[0]:+.3f}°, {ci[1]:+.3f}°]"
+    if doc.get("ok") is False:
+        print(
+            f"needlect compensate: warning: {path}: the calibration did not succeed in every "
+            "scan (its ok is false); check it before trusting its θ_r",
+            file=sys.stderr,
+        )
+    return float(theta), note
+
+
+def _rounded(value: Any, places: int = 9) -> Any:
+    """``value`` with every float rounded to ``places`` decimals (no 29.999999999999996 from a
+    degree-radian round trip; far finer than any length or angle here means)."""
+    if isinstance(value, float):
+        return round(value, places) + 0.0  # (no -0.0)
+    if isinstance(value, dict):
+        return {k: _rounded(v, places) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_rounded(v, places) for v in value]
+    return value
 
 
 def _run_compensate(args: argparse.Namespace) -> int:
@@ -508,35 +663,73 @@ def _run_compensate(args: argparse.Namespace) -> int:
     from needlect.report import dumps, write_json_atomic
     from needlect.robot import load_robot
 
-    values = [args.theta_r, *args.target_d, args.q6]
+    if args.calibration is not None:
+        theta_r, theta_from = _theta_from_calibration(args.calibration)
+    else:
+        theta_r, theta_from = args.theta_r, "--theta-r"
+    values = [theta_r, *args.target_d, args.q6]
     if not all(math.isfinite(v) for v in values):
         raise InvalidInputError("--theta-r, --target-d and --q6 must be finite numbers")
+    if abs(theta_r) >= THETA_R_LIMIT_DEG:
+        raise InvalidInputError(
+            f"θ_r = {theta_r:g}° ({theta_from}): its magnitude must be below "
+            f"{THETA_R_LIMIT_DEG:g}° (a robot turned that far faces sideways or backwards; is "
+            "it another angle, or in another unit?)"
+        )
+    if abs(theta_r) > THETA_R_PLAUSIBLE_DEG:
+        print(
+            f"needlect compensate: warning: θ_r = {theta_r:g}° is beyond ±"
+            f"{THETA_R_PLAUSIBLE_DEG:g}°, more than a robot wheeled in by hand stands turned; "
+            "check its sign, unit and source",
+            file=sys.stderr,
+        )
     if args.json and args.json != "-":
         from pathlib import Path
 
         from needlect.outputs import check_output_file
 
-        robot_files = [Path(args.robot)] if args.robot else []
-        check_output_file(Path(args.json), "--json", inputs=robot_files)
+        inputs = [Path(f) for f in (args.robot, args.calibration) if f]
+        check_output_file(Path(args.json), "--json", inputs=inputs)
     robot = load_robot(args.robot)
+    placeholder = args.robot is None
     x, y, z, phi_a, phi_b = args.target_d
     target = NeedleTarget.from_degrees([x, y, z], phi_a, phi_b, "doctor")
-    motion = compensate(robot, target, math.radians(args.theta_r), args.q6)
-    result = {"robot": robot.source, **motion.to_dict()}
+    motion = compensate(robot, target, math.radians(theta_r), args.q6)
+    result = _rounded(
+        {
+            "robot": robot.source,
+            "robot_placeholder": placeholder,
+            **motion.to_dict(),
+            "theta_r_deg": theta_r,
+        }
+    )
     if args.json == "-":
         sys.stdout.write(dumps(result))
         return 0
     if args.json:
         write_json_atomic(args.json, result)
     d, w = motion.target_d.to_dict(), motion.target_w.to_dict()
-    print(f"theta_r = {args.theta_r:.4f} deg   robot: {robot.source}")
-    print(f"{'':8}{'x_mm':>11}{'y_mm':>11}{'z_mm':>11}{'phi_a_deg':>11}{'phi_b_deg':>11}")
+    source = "" if args.calibration is None else f"   (from {theta_from})"
+    print(f"θ_r = {theta_r:+.4g}°{source}")
+    print(f"robot: {robot.source}")
+    if placeholder:
+        print(
+            "  its link lengths are placeholders until measured on the real robot: the world "
+            "target is right, the joint values q1..q6 are not the real robot's (pass --robot "
+            "FILE with the measured geometry)"
+        )
+    print()
+    print(f"{'':8}{'x mm':>10}{'y mm':>10}{'z mm':>10}{'φ_A°':>9}{'φ_B°':>9}")
     for label, t, f in (("doctor", d, "d"), ("world", w, "w")):
-        cells = [t[f"x_{f}_mm"], t[f"y_{f}_mm"], t[f"z_{f}_mm"], t["phi_a_deg"], t["phi_b_deg"]]
-        print(f"{label:8}" + "".join(f"{c:11.4f}" for c in cells))
+        mm = [t[f"x_{f}_mm"], t[f"y_{f}_mm"], t[f"z_{f}_mm"]]
+        deg = [t["phi_a_deg"], t["phi_b_deg"]]
+        print(f"{label:8}" + "".join(f"{c:10.2f}" for c in mm) + "".join(f"{c:9.2f}" for c in deg))
+    print()
     for name, val in motion.joints.to_dict().items():
         joint, unit = name.split("_")
-        print(f"{joint} = {val:10.4f} {unit}")
+        print(f"{joint} = {val:8.2f} {unit}")
+    if args.json:
+        print(f"\nwrote {args.json}")
     return 0
 
 
@@ -552,6 +745,7 @@ def _add_inspect(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         "List the CT series found under a folder (headers only), the files skipped and why, "
         "and for a study how its scans map onto the series.",
         _run_inspect,
+        _INSPECT_EPILOG,
     )
     p.add_argument("folder", metavar="DIR", help="folder to scan recursively")
     p.add_argument(
@@ -675,6 +869,7 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "Write a synthetic phantom study (DICOM CT series, study.toml, truth.json) with a "
         "partial-volume needle in clutter, e.g. the paper's installation-offset sweep.",
         _run_synth,
+        _SYNTH_EPILOG,
     )
     p.add_argument("out_dir", metavar="OUT_DIR", help="study folder to create")
     p.add_argument("--kind", choices=_SYNTH_KINDS, default="offset-sweep", help="experiment")
@@ -736,7 +931,13 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "the thickness; smaller overlaps, larger leaves gaps)",
     )
     p.add_argument("--slices", type=int, default=16, help="slices per scan")
-    p.add_argument("--ssp", choices=["gaussian", "rect", "triangle"], default="gaussian")
+    p.add_argument(
+        "--ssp",
+        choices=["gaussian", "rect", "triangle"],
+        default="gaussian",
+        help="slice sensitivity profile: the shape of a slice's response along its normal, "
+        "its FWHM --thickness-mm",
+    )
     p.add_argument(
         "--noise-hu",
         type=float,
@@ -1099,7 +1300,7 @@ def _add_batch(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         description="Run calibrate (offset-sweep) or verify (other kinds) on every study under "
         "ROOT in parallel worker processes; a failing study does not stop the batch.",
         epilog=_BATCH_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.set_defaults(_runner=_run_batch)
     p.add_argument("root", metavar="ROOT", help="folder to search for studies")
@@ -1114,8 +1315,17 @@ def _add_batch(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         metavar="tcp://HOST:PORT",
         help="run the studies on this Dask distributed scheduler instead of local processes",
     )
-    p.add_argument("--method", choices=("subslice", "paper"), default="subslice")
-    p.add_argument("--exclude-outliers", action="store_true")
+    p.add_argument(
+        "--method",
+        choices=("subslice", "paper"),
+        default="subslice",
+        help="as calibrate's: fit the sub-slice z or the paper's chosen-slice z",
+    )
+    p.add_argument(
+        "--exclude-outliers",
+        action="store_true",
+        help="as calibrate's: refit each sweep without the scans the outlier check flags",
+    )
 
 
 def _run_batch(args: argparse.Namespace) -> int:
@@ -1194,7 +1404,7 @@ def _add_snapshot(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         description="Render REC.rrd to OUT.png with rerun's own viewer running headless "
         "(loopback only) and report every view's errors.",
         epilog=_SNAPSHOT_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.set_defaults(_runner=_run_snapshot)
     p.add_argument("rrd", metavar="REC.rrd", help="the recording")

@@ -39,9 +39,13 @@ from needlect.manifest import (
     Scan,
     Study,
     files_by_scan_folder,
+    joined_problems,
     load_study,
+    resolution_problems,
     resolve_scans,
+    sweep_problems,
 )
+from needlect.notes import is_informational
 from needlect.report import digest_bytes, digest_file
 from needlect.volume import CTVolume
 
@@ -170,6 +174,7 @@ class CalibrationResult:
                 "used_in_fit": s.used_in_fit,
                 "rejected": s.rejected,
                 "warnings": scan_warnings(s),
+                "notes": scan_info_notes(s),
                 "error": s.error,
             }
             for s in self.scans
@@ -248,6 +253,13 @@ def scan_warnings(s: ScanResult) -> list[str]:
     """The load and measurement warnings of one scan, and where it departs from its study."""
     m = s.measurement
     return [*s.load_warnings, *(m.warnings if m else ()), *s.consistency_warnings]
+
+
+def scan_info_notes(s: ScanResult) -> list[str]:
+    """The scan's warnings that are informational notes, no problem in themselves (a needle
+    clipped at a 12-bit scanner's ceiling, a gantry tilt: :func:`needlect.notes.is_informational`);
+    they stay in ``warnings`` too."""
+    return [w for w in scan_warnings(s) if is_informational(w)]
 
 
 def consistency_record(c: SweepConsistency | None) -> dict[str, Any] | None:
@@ -601,6 +613,13 @@ def calibrate_study(
             f"{study.manifest_path}: kind: is {study.kind!r}; `needlect calibrate` needs an "
             "offset-sweep (use `needlect verify` for verification studies)"
         )
+    if problems := sweep_problems(study):  # before any pixel is read: with the scans' own
+        from needlect.dicom import index_folder
+        from needlect.errors import ManifestError
+
+        index = index_folder(study.root)
+        problems += resolution_problems(study, index.series, index.skipped)[1]
+        raise ManifestError(joined_problems(study.manifest_path, problems))
     results = measure_study(
         study,
         observer=observer,
@@ -724,6 +743,7 @@ class VerificationResult:
                 )
                 rec["within_tolerance"] = sv.within_tolerance
             rec["warnings"] = scan_warnings(s)
+            rec["notes"] = scan_info_notes(s)
             rec["error"] = s.error
             scans.append(rec)
         return {
