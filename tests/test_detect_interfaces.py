@@ -198,3 +198,22 @@ def test_a_verification_needle_measured_short_is_named() -> None:
     assert reasons[6] and "40.0 mm long" in reasons[6][0]
     assert not notes[5] and not reasons[5]  # an end at the edge: its length is not the needle's
     assert not any(notes[i] or reasons[i] for i in (0, 1, 2, 4))
+
+
+@pytest.mark.parametrize("index", [36, 85])
+def test_a_needle_cut_in_two_by_streaks_is_one_needle(index: int) -> None:
+    """Random interface phantoms 36 and 85: streaks cut the needle where it crosses the skin
+    and a rib (36: 1 mm slices; 85: 5 mm slices 7.5 mm apart, its root beyond the field of
+    view) into two collinear pieces, which are one needle, not two needle-like objects."""
+    from needlect.synth.random_interfaces import random_interface_phantom
+
+    p = random_interface_phantom(index)
+    vol = render_volume(p.geometry, p.needle, p.clutter, p.options)
+    m = measure_needle(
+        vol, ideal_direction=p.needle.direction, needle_diameter_mm=p.needle.diameter_mm
+    )
+    assert float(np.linalg.norm(m.tip_mm - p.needle.tip)) < 1.0
+    if p.root_in_view:
+        assert abs(m.length_mm - p.needle.length_mm) < 1.0
+    else:
+        assert m.root_at_edge

@@ -63,6 +63,10 @@ LINE_FILL = 0.45
 #: place, while the rest of a plate runs beside its line all along)
 LINE_APART = 2.5
 LINE_BESIDE = 0.35
+#: Two needle-like candidates whose axes agree within this (deg) and whose points lie in each
+#: other's needle tube are pieces of one needle
+#: (:func:`_same_line`).
+SAME_LINE_DEG = 3.0
 #: Line hypotheses tried per component, scored on at most this many of its voxels.
 LINE_TRIALS = 64
 LINE_SAMPLE = 4000
@@ -697,6 +701,18 @@ def _least_metal_hu(
     return METAL_CHOICE_FRACTION * expected_metal_excess_hu(volume, needle_diameter_mm, clip_top)
 
 
+def _same_line(volume: CTVolume, a: Candidate, b: Candidate) -> bool:
+    """Whether ``a`` and ``b`` lie on one line: their axes within ``SAME_LINE_DEG`` of each
+    other, and each's points inside the needle tube (:func:`_tube_half_widths`) of the other's
+    axis.  Two needles in one scan are not collinear to that: pieces of one needle are."""
+    if abs(float(a.axis @ b.axis)) < math.cos(math.radians(SAME_LINE_DEG)):
+        return False
+    return bool(
+        np.all(_in_tube(volume, b.points_mm, a.centre_mm, a.axis))
+        and np.all(_in_tube(volume, a.points_mm, b.centre_mm, b.axis))
+    )
+
+
 def choose_needle(
     volume: CTVolume,
     excess: ExcessArray | None = None,
@@ -745,6 +761,13 @@ def choose_needle(
                     for c in needles[1:]
                     if sum(tuple(v) in inside for v in c.voxels.tolist()) < 0.5 * len(c.voxels)
                 ]
+            while len(needles) > 1 and _same_line(volume, needles[0], needles[1]):
+                # two pieces of one needle that its completion did not join (a streak or an
+                # interface cut it for longer than a gap it bridges): one needle
+                joined = np.concatenate([needles[0].voxels, needles[1].voxels])
+                first = _make_candidate(volume, excess, joined, needles[0].level)
+                whole = complete_needle(volume, excess, bright, first, floor)
+                needles = [first, *needles[2:]]
             if len(needles) > 1 and needles[1].score >= AMBIGUITY_RATIO * needles[0].score:
                 a, b = needles[0], needles[1]
                 raise NeedleNotFoundError(
