@@ -381,3 +381,23 @@ def test_detector_measures_a_thin_needle_from_the_air_through_the_skin_whole(
     m = measure_needle(render_volume(geo, needle, body, opts), needle.direction)
     assert abs(m.length_mm - needle.length_mm) <= 1.0
     assert float(np.linalg.norm(m.root_mm - needle.root)) <= 1.0
+
+
+def test_detector_finds_a_needle_midway_between_thick_slices_beside_streak_bands() -> None:
+    """5 mm slices, the needle midway between two of them (each holds half of it), and two
+    implants whose streaks lay bright bands beside it: at the levels where the bands' pieces
+    are two needle-like objects the needle does not show yet; it shows whole, and far ahead of
+    them, at a lower one."""
+    itf = SweepInterfaces(skin_entry=True, crossing_metal=True)
+    plan = offset_sweep_plan(
+        -10.08, rows=256, cols=256, pixel_mm=1.0, thickness_mm=5.0, spacing_mm=5.0,
+        n_slices=8, seed=740, interfaces=itf,
+    )  # fmt: skip
+    scan = plan.scans[5]
+    opts = RenderOptions(noise_hu=20.0, streaks=True, seed=740 * 100 + 5)
+    vol = render_volume(scan.geometry, scan.needles, plan.clutter, opts)
+    needle = scan.needles[0]
+    m = measure_needle(vol, ideal_direction=np.array([0.0, 1.0, 0.0]))
+    assert angle_error_deg(m.direction, needle.direction) < 1.0
+    assert abs(m.length_mm - needle.length_mm) <= 1.0
+    assert float(np.linalg.norm(m.tip_mm - needle.tip)) <= 1.0

@@ -747,6 +747,7 @@ def choose_needle(
             f"the noise floor ({floor:.0f} HU)"
         )
     best_rejected: Candidate | None = None
+    ambiguous: NeedleNotFoundError | None = None
     for level in levels:
         cands = find_candidates(volume, level, excess, bright, line_metal_hu=line_metal_hu)
         needles = sorted((c for c in cands if c.is_needle_like), key=lambda c: -c.score)
@@ -769,17 +770,23 @@ def choose_needle(
                 whole = complete_needle(volume, excess, bright, first, floor)
                 needles = [first, *needles[2:]]
             if len(needles) > 1 and needles[1].score >= AMBIGUITY_RATIO * needles[0].score:
+                # ambiguous at this level: a needle that stands out less than the two (one
+                # midway between two thick slices, beside a metal streak's bright band) may
+                # show whole, and far ahead of them, at a lower one
                 a, b = needles[0], needles[1]
-                raise NeedleNotFoundError(
+                ambiguous = ambiguous or NeedleNotFoundError(
                     f"{name}: two needle-like objects, {a.length_mm:.0f} mm at "
                     f"{_fmt(a.centre_mm)} and {b.length_mm:.0f} mm at {_fmt(b.centre_mm)}; "
                     "cannot tell which is the needle"
                 )
+                continue
             return needles[0], level, whole
         if cands:
             top = max(cands, key=lambda c: c.score)
             if best_rejected is None or top.score > best_rejected.score:
                 best_rejected = top
+    if ambiguous is not None:
+        raise ambiguous
     detail = ""
     if best_rejected is not None:
         detail = (
