@@ -68,8 +68,8 @@ LINE_BESIDE = 0.35
 #: (:func:`_same_line`).
 SAME_LINE_DEG = 3.0
 #: Line hypotheses tried per component, scored on at most this many of its voxels.
-LINE_TRIALS = 24
-LINE_SAMPLE = 2000
+LINE_TRIALS = 16
+LINE_SAMPLE = 800
 
 
 #: The needle is first looked for on a copy of the volume binned 2x2 in the image plane (a

@@ -57,6 +57,8 @@ END_MOVE_FRACTION = 0.5
 #: the fitted axis has turned off the needle where the needle followed along the thresholded
 #: voxels' line reaches this much (mm) further than along the fitted axis
 AXIS_WALK_OFF_MM = 5.0
+#: ... which is followed only where the two lines part by more than this (mm) over the needle
+AXIS_SAME_LINE_MM = 0.5
 #: ... and is warned of where it is turned more than this (deg) from that line
 AXIS_TURN_WARN_DEG = 1.5
 #: Not metal: what a metal needle stands above soft tissue at the least (HU), for an 18 G needle
@@ -197,10 +199,17 @@ def measure_needle(
     extent = needle_extent(volume, fit.point, fit.direction, (fit.t_lo, fit.t_hi))
     # ... and along the thresholded voxels' own line: a fitted axis turned off the needle (the
     # slice-profile model of a gapped stack can turn it by degrees) follows it less far
+    # (not where the two lines stay within the needle's core of each other along it: they then
+    # follow the same needle, as far)
     t_whole = (whole.points_mm - whole.centre_mm) @ whole.axis
-    coarse = needle_extent(
-        volume, whole.centre_mm, whole.axis, (float(t_whole.min()), float(t_whole.max()))
+    turned_mm = float(np.linalg.norm(np.cross(fit.direction, whole.axis))) * (
+        float(np.max(np.abs(t_whole))) + extent.length_mm
     )
+    coarse = extent
+    if turned_mm > AXIS_SAME_LINE_MM:
+        coarse = needle_extent(
+            volume, whole.centre_mm, whole.axis, (float(t_whole.min()), float(t_whole.max()))
+        )
     walked_off = coarse.length_mm > extent.length_mm + AXIS_WALK_OFF_MM
     if walked_off:
         ends_mm = (
