@@ -21,23 +21,7 @@ from pathlib import Path
 
 from needlect.errors import InvalidInputError
 from needlect.manifest import MANIFEST_NAME
-
-_KINDS = (
-    (stat.S_ISDIR, "a folder"),
-    (stat.S_ISCHR, "a character device"),
-    (stat.S_ISBLK, "a block device"),
-    (stat.S_ISFIFO, "a FIFO (named pipe)"),
-    (stat.S_ISSOCK, "a socket"),
-)
-
-
-def _kind(mode: int) -> str:
-    if stat.S_ISREG(mode):
-        return "a regular file"
-    for test, name in _KINDS:
-        if test(mode):
-            return name
-    return "not a regular file"
+from needlect.safeio import file_kind
 
 
 def _is_dicom(path: Path) -> bool:
@@ -76,7 +60,7 @@ def check_output_folder(folder: str | Path, option: str) -> Path:
             ) from None
         if not stat.S_ISDIR(st.st_mode):
             raise InvalidInputError(
-                f"{option} {out}: cannot write results there: {probe} is {_kind(st.st_mode)}, "
+                f"{option} {out}: cannot write results there: {probe} is {file_kind(st.st_mode)}, "
                 "not a folder"
             )
         break
@@ -103,7 +87,7 @@ def check_output_file(path: str | Path, option: str, *, inputs: Iterable[Path] =
         )
     if not stat.S_ISREG(st.st_mode):
         raise InvalidInputError(
-            f"{option} {dest}: is {_kind(st.st_mode)}; a result only replaces a regular file "
+            f"{option} {dest}: is {file_kind(st.st_mode)}; a result only replaces a regular file "
             "or takes a new name"
         )
     if dest.name == MANIFEST_NAME:

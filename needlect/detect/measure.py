@@ -210,8 +210,8 @@ def measure_needle(
         coarse = needle_extent(
             volume, whole.centre_mm, whole.axis, (float(t_whole.min()), float(t_whole.max()))
         )
-    walked_off = coarse.length_mm > extent.length_mm + AXIS_WALK_OFF_MM
-    if walked_off:
+    ends_mm: tuple[FloatArray, FloatArray] | None = None
+    if coarse.length_mm > extent.length_mm + AXIS_WALK_OFF_MM:
         ends_mm = (
             whole.centre_mm + coarse.t_lo_mm * whole.axis,
             whole.centre_mm + coarse.t_hi_mm * whole.axis,
@@ -221,9 +221,7 @@ def measure_needle(
             fit.point + extent.t_lo_mm * fit.direction,
             fit.point + extent.t_hi_mm * fit.direction,
         )
-    if walked_off or (
-        extent.t_lo_mm < fit.t_lo - EXTENT_REFIT_MM or extent.t_hi_mm > fit.t_hi + EXTENT_REFIT_MM
-    ):
+    if ends_mm is not None:
         box = _box(volume, excess, whole, margin, np.stack(ends_mm))
         fit = _refine_axis(
             volume,
