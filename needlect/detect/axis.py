@@ -62,6 +62,9 @@ ROBUST_DEPTH_K = 1.5
 #: ... and of the depth line of a needle that crosses the slices (wide: the sections' periodic
 #: slice-phase bias, a sine, has a robust spread of 0.7 of its amplitude)
 ROBUST_CROSSING_K = 2.5
+#: the biweight constant of a needle's depth along the slices (:func:`_robust_offset_se`): 95 %
+#: efficiency for normal scatter
+ROBUST_DEPTH_C = 4.685
 #: the background under an end from a tissue edge's line (:mod:`needlect.detect.ends`)
 EDGE_ENDS = True  # the rule is applied (off: the top-hat's background, for comparisons)
 
@@ -187,20 +190,48 @@ def _needle_span(
 def _robust_offset_at(
     slope: float, t: FloatArray, u: FloatArray, w: FloatArray, k: float = ROBUST_DEPTH_K
 ) -> float:
-    """:func:`_offset_at` with Huber weights (a few reweightings), for a needle along the
-    slices: there every section samples the slice profile at the same phase, so the sections'
-    depths agree but where the background across the slices under one of them differs from the
-    shell's (a skull's surface running along the slices beside the needle), which pulls that
-    section's depth off the others'."""
+    """:func:`_offset_at`, robustly (:func:`_robust_offset_se`)."""
+    return _robust_offset_se(slope, t, u, w, k)[0]
+
+
+def _robust_offset_se(
+    slope: float, t: FloatArray, u: FloatArray, w: FloatArray, k: float = ROBUST_DEPTH_K
+) -> tuple[float, float]:
+    """The offset of the line ``u = offset + slope t`` through the sections' depths ``u``
+    (weights ``w``), robustly, and its standard error.
+
+    For a needle along the slices (``k`` is ``ROBUST_DEPTH_K``): there every section samples
+    the slice profile at the same phase, so the sections' depths agree but where the background
+    across the slices under one of them differs from the shell's (a skull's surface running
+    along the slices beside the needle, whose edges add several times the needle's own flank
+    signal to a section and pull its depth a millimetre off).  Huber weights give a robust
+    start, and Tukey's biweight (``ROBUST_DEPTH_C`` robust standard deviations) then leaves
+    those sections out: with Huber's bounded influence alone, a dozen of them moved a depth by
+    0.07 mm.  For a needle that crosses the slices (any other ``k``), Huber weights only: there
+    the sections' depths carry the slice-phase bias, a sine along the needle, which a
+    redescending weight would cut.  The standard error is the sections' residual scatter
+    under their final weights."""
     off = _offset_at(slope, t, u, w)
-    for _ in range(5):
+    wh = w
+    redescend = k == ROBUST_DEPTH_K
+    for step in range(10 if redescend else 5):
         r = (u - slope * t - off) * np.sqrt(w / w.mean())
         scale = 1.4826 * _median(np.abs(r - _median(r)))
         if scale <= 0:
             break
-        a = np.abs(r) / (k * scale)
-        off = _offset_at(slope, t, u, w * np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12)))
-    return off
+        if redescend and step >= 5:
+            a = r / (ROBUST_DEPTH_C * scale)
+            bw = np.where(np.abs(a) < 1.0, (1.0 - a * a) ** 2, 0.0)
+        else:
+            a = np.abs(r) / (k * scale)
+            bw = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
+        if not np.any(bw > 0):
+            break
+        wh = w * bw
+        off = _offset_at(slope, t, u, wh)
+    res = u - slope * t - off
+    se = float(np.sqrt(np.sum(wh * wh * res * res)) / np.sum(wh))
+    return off, se
 
 
 def _offset_at(slope: float, t: FloatArray, u: FloatArray, w: FloatArray) -> float:
@@ -447,10 +478,16 @@ def _refine_axis(
             )
         elif weak_flank is not None:
             # weak flanks: their depth only where the clipped columns' is significantly off it
+            # (robustly: where a skull's surface runs beside the needle, the weak flanks of a
+            # few sections lie millimetres off the others', and their plain mean by 0.1 mm)
             weak, uc_f, w_f = weak_flank
-            off_f = _offset_at(float(coef_u[1]), tc[weak], uc_f, w_f)
-            r_f = uc_f - (off_f + float(coef_u[1]) * tc[weak])
-            se_f = float(np.sqrt(np.sum(w_f * w_f * r_f * r_f)) / np.sum(w_f))
+            off_f, se_f = _robust_offset_se(
+                float(coef_u[1]),
+                tc[weak],
+                uc_f,
+                w_f,
+                ROBUST_DEPTH_K if slope_u is not None else ROBUST_CROSSING_K,
+            )
             if abs(off_f - float(coef_u[0])) > FLANK_WEAK_SIGMAS * se_f:
                 coef_u[0] = off_f
         res_u = uc - design @ coef_u
