@@ -69,6 +69,12 @@ class SweepFit:
     #: the standard error of every input scan's fitted z, where the slice-profile fit gives one
     #: (inf: its signals do not place it), else empty
     z_fit_se_mm: tuple[float, ...] = ()
+    #: how far θ_r could move (degrees) by a slice-phase bias the sweep could not correct, where
+    #: its scans share one regular slice grid and no correction was applied
+    #: (:func:`phase_alias_bound_deg`), else None
+    phase_alias_bound_deg: float | None = None
+    #: warnings about the fit as a whole (:func:`phase_alias_warning`)
+    warnings: tuple[str, ...] = ()
 
     @property
     def phase_corrected(self) -> bool:
@@ -201,6 +207,97 @@ def slice_phase_correction(
         if p_value >= 0.05:
             return z, (), f"not applied: no significant slice-phase bias (F test p = {p_value:.2f})"
     return z_corr, tuple(float(c) for c in coef), f"applied ({harmonics} harmonic(s))"
+
+
+def phase_bias_amplitude_mm(spacing_mm: float, thickness_mm: float | None = None) -> float:
+    """The first-harmonic amplitude (mm) of the slice-phase bias of a centroid, for a Gaussian
+    slice profile of FWHM ``thickness_mm`` (default: the spacing) sampled every ``spacing_mm``.
+
+    By Poisson summation the centroid of a Gaussian of standard deviation σ sampled at spacing
+    Δ is off by ``(4π σ² / Δ) exp(−2π² σ² / Δ²) sin(2π φ)`` to first order, φ the phase between
+    two slice planes: 0.064 Δ at contiguous slices (FWHM = Δ), less on overlapping ones.  A
+    needle's own width and a column's chord widen the profile and shrink the bias, so this is
+    the size to expect at most for bell-shaped profiles (a triangular one at contiguous spacing
+    has none; a flat-topped one more).
+    """
+    fwhm = float(thickness_mm) if thickness_mm else float(spacing_mm)
+    sigma2 = (fwhm / (2.0 * math.sqrt(2.0 * math.log(2.0)))) ** 2
+    d = float(spacing_mm)
+    return 4.0 * math.pi * sigma2 / d * math.exp(-2.0 * math.pi**2 * sigma2 / (d * d))
+
+
+def phase_alias_bound_deg(
+    y: FloatArray,
+    z: FloatArray,
+    grids: Sequence[tuple[float, float] | None],
+    used: NDArray[np.bool_],
+    slope: float,
+    thickness_mm: float | None = None,
+) -> float | None:
+    """How far θ_r could move by a slice-phase bias ``A sin(2π φ)`` with ``|A|`` up to
+    :func:`phase_bias_amplitude_mm`, given the sweep's phases; None without one regular grid.
+
+    The least-squares slope moves by ``A Σ c_i sin(2π φ_i)``, ``c_i = (y_i − ȳ) / Σ (y − ȳ)²``.
+    Where the phases spread over whole cycles, or alternate (a z step of half a spacing plus
+    whole ones), that sum is small; where they follow the line through less than a cycle (a z
+    step near a whole number of spacings), the bias looks like a slope, no fit can tell the two
+    apart (:func:`slice_phase_correction` refuses to try), and the bound is large.
+    """
+    if not grids or any(g is None for g in grids):
+        return None
+    spacing = np.array([g[1] for g in grids if g is not None], dtype=np.float64)
+    if np.any(spacing <= 0) or float(np.ptp(spacing)) > 0.01 * float(np.median(spacing)):
+        return None
+    z0 = np.array([g[0] for g in grids if g is not None], dtype=np.float64)
+    yu = y[used]
+    sxx = float(np.sum((yu - yu.mean()) ** 2))
+    if sxx <= 0 or not abs(slope) < 1.0:
+        return None
+    phase = np.mod((z[used] - z0[used]) / spacing[used], 1.0)
+    gain = abs(float(np.sum((yu - yu.mean()) * np.sin(2.0 * np.pi * phase)))) / sxx
+    amplitude = phase_bias_amplitude_mm(float(np.median(spacing)), thickness_mm)
+    return math.degrees(gain * amplitude / math.sqrt(1.0 - slope * slope))
+
+
+#: the sweep warns of its slice phases when they could move θ_r by more than this (degrees)
+#: and by more than its 95 % interval's half-width
+PHASE_ALIAS_WARN_DEG = 0.01
+
+
+def phase_alias_warning(
+    y: FloatArray,
+    z: FloatArray,
+    grids: Sequence[tuple[float, float] | None],
+    used: NDArray[np.bool_],
+    slope: float,
+    bound_deg: float,
+    ci_half_deg: float,
+) -> str | None:
+    """The warning of a sweep whose slice phases follow its line (:func:`phase_alias_bound_deg`
+    over ``PHASE_ALIAS_WARN_DEG`` and over ``ci_half_deg``), with a y_W step that avoids it:
+    the nearest one whose z step is half a spacing more than a whole number of spacings."""
+    if bound_deg <= max(PHASE_ALIAS_WARN_DEG, ci_half_deg):
+        return None
+    spacing = float(np.median([g[1] for g in grids if g is not None]))
+    yu = np.unique(y[used])
+    step = float(np.median(np.diff(yu))) if yu.size > 1 else 0.0
+    a = abs(slope)
+    hint = ""
+    if step > 0 and a > 0:
+        k = max(0, round(a * step / spacing - 0.5))
+        better = (k + 0.5) * spacing / a
+        hint = (
+            f"; y_W steps of {better:.1f} mm (z steps of {k + 0.5:g} spacings, so that the "
+            "phases alternate) or a sweep whose phases cover whole cycles keep it out of "
+            "the slope"
+        )
+    return (
+        f"the sweep's slice phases follow its line (z steps of {a * step:.2f} mm on "
+        f"{spacing:.2f} mm slices, near a whole number of spacings): the centroid's slice-phase "
+        f"bias, up to {phase_bias_amplitude_mm(spacing):.3f} mm for a bell-shaped slice profile, "
+        f"cannot be told from the slope and may move θ_r by up to {bound_deg:.3f}°, which its "
+        f"95 % interval does not include{hint}"
+    )
 
 
 PROFILE_MIN_SCANS = 6
@@ -454,6 +551,14 @@ def fit_sweep(
     theta = -math.degrees(math.asin(slope))
     ci = (-math.degrees(math.asin(hi_a)), -math.degrees(math.asin(lo_a)))
     residuals = z - (slope * y + intercept)
+    alias = None
+    fit_warnings: tuple[str, ...] = ()
+    if profile is None and not harmonics and slice_grids is not None:
+        alias = phase_alias_bound_deg(y, z, slice_grids, used, slope)
+        if alias is not None:
+            half = 0.5 * abs(ci[1] - ci[0])
+            text = phase_alias_warning(y, z, slice_grids, used, slope, alias, half)
+            fit_warnings = (text,) if text else ()
     return SweepFit(
         slope=slope,
         intercept_mm=intercept,
@@ -471,6 +576,8 @@ def fit_sweep(
         z_fit_mm=tuple(float(v) for v in z),
         slice_profile_fwhm_mm=profile.fwhm_mm if profile is not None else None,
         z_fit_se_mm=profile.z_se_mm if profile is not None else (),
+        phase_alias_bound_deg=alias,
+        warnings=fit_warnings,
     )
 
 

@@ -142,7 +142,8 @@ class CalibrationResult:
         motion = self.motion.warnings if self.motion is not None else ()
         direction = self.direction.warnings if self.direction is not None else ()
         frames = frames_of_reference_warnings(self.scans, "eq. 17")
-        return (*frames, *self._paper_rule_warnings(), *motion, *direction)
+        fit = self.fit.warnings if self.fit is not None else ()
+        return (*frames, *self._paper_rule_warnings(), *fit, *motion, *direction)
 
     def _paper_rule_warnings(self) -> tuple[str, ...]:
         """The paper's rule fitted to needles that cross the slices (``--method paper``)."""
@@ -194,6 +195,7 @@ class CalibrationResult:
                 "harmonics_mm": list(fit.phase_harmonics_mm) if fit else [],
                 "profile_fwhm_mm": fit.slice_profile_fwhm_mm if fit else None,
                 "detail": fit.phase_correction if fit else None,
+                "alias_bound_deg": fit.phase_alias_bound_deg if fit else None,
             },
             "motion_check": None if self.motion is None else asdict(self.motion),
             "sweep_direction": None if self.direction is None else asdict(self.direction),

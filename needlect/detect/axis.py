@@ -478,16 +478,10 @@ def _refine_axis(
             )
         elif weak_flank is not None:
             # weak flanks: their depth only where the clipped columns' is significantly off it
-            # (robustly: where a skull's surface runs beside the needle, the weak flanks of a
-            # few sections lie millimetres off the others', and their plain mean by 0.1 mm)
             weak, uc_f, w_f = weak_flank
-            off_f, se_f = _robust_offset_se(
-                float(coef_u[1]),
-                tc[weak],
-                uc_f,
-                w_f,
-                ROBUST_DEPTH_K if slope_u is not None else ROBUST_CROSSING_K,
-            )
+            off_f = _offset_at(float(coef_u[1]), tc[weak], uc_f, w_f)
+            r_f = uc_f - (off_f + float(coef_u[1]) * tc[weak])
+            se_f = float(np.sqrt(np.sum(w_f * w_f * r_f * r_f)) / np.sum(w_f))
             if abs(off_f - float(coef_u[0])) > FLANK_WEAK_SIGMAS * se_f:
                 coef_u[0] = off_f
         res_u = uc - design @ coef_u
