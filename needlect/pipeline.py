@@ -160,7 +160,7 @@ class CalibrationResult:
         )
 
     def to_dict(self) -> dict[str, Any]:
-        """The calibration JSON contract (see the README)."""
+        """The calibration JSON contract (docs/json.md)."""
         fit = self.fit
         scans = [
             {
@@ -717,7 +717,7 @@ class VerificationResult:
         return [by_id.get(_scan_id(s.scan)) for s in self.scans]
 
     def to_dict(self) -> dict[str, Any]:
-        """The verification JSON contract (see the README)."""
+        """The verification JSON contract (docs/json.md)."""
         v = self.verification
         scans = []
         for s, sv in zip(self.scans, self.scan_verifications(), strict=True):
