@@ -31,6 +31,13 @@ venv: $(VENV)/.installed-run
 
 demo: $(VENV)/.installed-run
 	$(BIN)/needlect calibrate $(DEMO_STUDY) --out $(DEMO_OUT) --rrd $(DEMO_OUT)/calibration.rrd
+	@echo
+	@echo "Next:"
+	@printf '  %-46s # %s\n' \
+	  "$(BIN)/rerun $(DEMO_OUT)/calibration.rrd" "open the recording in Rerun's viewer" \
+	  "source $(BIN)/activate" "put needlect on PATH in this shell" \
+	  "needlect inspect YOUR_EXPORT" "the CT series of your own scans" \
+	  "needlect calibrate YOUR_EXPORT" "after writing its study.toml (README: A study)"
 
 # needlect snapshot (tests/test_snapshot.py) renders with rerun's viewer on Vulkan; without a GPU
 # that is Mesa's software driver. Installed here when running as root and missing; never fails:
