@@ -17,7 +17,10 @@ Every needle is vertical and enters from the air above the body through the skin
 skull or the abdomen's wall); ``tips in bone`` rows put the tip at the height where the most
 scans' tips lie in bone (shorter sweeps over flatter bone).  Columns:
 
-* ``θ err°``: |θ_r − truth|; ``z rms`` / ``z max``: the z the sweep fit used − the true z (mm);
+* ``θ err°``: |θ_r − truth|; ``alias°``: how far a slice-phase bias could move θ_r where the
+  sweep's phases follow its line (``slice_phase_correction.alias_bound_deg``; ``nan`` where it
+  is not computed: tilted or uneven stacks, or a correction applied);
+* ``z rms`` / ``z max``: the z the sweep fit used − the true z (mm);
 * ``tip max`` / ``root max``: worst distance of the tip / root calibration.json reports (after
   the sweep's slice-phase correction where it applied one) from the truth (mm);
 * ``len max``: worst |measured − true| length root to tip (mm);
@@ -170,6 +173,11 @@ def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
     fit = result.fit
     return {
         "theta": abs(fit.theta_r_deg - theta) if fit is not None else math.nan,
+        "alias": (
+            fit.phase_alias_bound_deg
+            if fit is not None and fit.phase_alias_bound_deg is not None
+            else math.nan
+        ),
         "z_rms": float(np.sqrt(np.mean(np.square(z_err)))) if z_err else math.nan,
         "z_max": float(np.max(np.abs(z_err))) if z_err else math.nan,
         "tip_max": max(tip_err, default=math.nan),
@@ -198,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rows = [r for r in ROWS if (r.key in args.series if args.series else r.quick or not args.quick)]
     header = (
-        f"{'row':32s} {'T mm':>5s} {'travel':>6s} {'θ err°':>7s} {'z rms':>6s} {'z max':>6s} "
+        f"{'row':32s} {'T mm':>5s} {'travel':>6s} {'θ err°':>7s} {'alias°':>6s} {'z rms':>6s} "
+        f"{'z max':>6s} "
         f"{'tip max':>7s} {'root max':>8s} {'len max':>7s} {'silent':>6s} {'bone':>5s} "
         f"{'meas':>5s} {'s':>4s}"
     )
@@ -223,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             print(
                 f"{row.label:32s} {r['thickness']:5.1f} {r['travel']:6.0f} {r['theta']:7.4f} "
+                f"{r['alias']:6.3f} "
                 f"{r['z_rms']:6.3f} {r['z_max']:6.3f} {r['tip_max']:7.2f} {r['root_max']:8.2f} "
                 f"{r['len_max']:7.2f} {r['silent']:6d} {r['bone']:2d}/{r['n']:<2d} "
                 f"{r['measured']:2d}/{r['n']:<2d} {time.time() - t0:4.0f}",

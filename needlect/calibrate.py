@@ -228,10 +228,10 @@ def phase_bias_amplitude_mm(spacing_mm: float, thickness_mm: float | None = None
 
 def phase_alias_bound_deg(
     y: FloatArray,
-    z: FloatArray,
     grids: Sequence[tuple[float, float] | None],
     used: NDArray[np.bool_],
     slope: float,
+    intercept_mm: float,
     thickness_mm: float | None = None,
 ) -> float | None:
     """How far θ_r could move by a slice-phase bias ``A sin(2π φ)`` with ``|A|`` up to
@@ -241,22 +241,36 @@ def phase_alias_bound_deg(
     Where the phases spread over whole cycles, or alternate (a z step of half a spacing plus
     whole ones), that sum is small; where they follow the line through less than a cycle (a z
     step near a whole number of spacings), the bias looks like a slope, no fit can tell the two
-    apart (:func:`slice_phase_correction` refuses to try), and the bound is large.
+    apart (:func:`slice_phase_correction` refuses to try), and the bound is large.  The phases
+    are those of the scans on the fitted line, and of the lines turned about its centre by as
+    much as the bias may have turned it (a fixed point of the largest): the measured z carry
+    the bias, and phases taken from them put the bound a fifth below the slope error it bounds.
     """
     if not grids or any(g is None for g in grids):
         return None
     spacing = np.array([g[1] for g in grids if g is not None], dtype=np.float64)
     if np.any(spacing <= 0) or float(np.ptp(spacing)) > 0.01 * float(np.median(spacing)):
         return None
-    z0 = np.array([g[0] for g in grids if g is not None], dtype=np.float64)
-    yu = y[used]
-    sxx = float(np.sum((yu - yu.mean()) ** 2))
+    z0 = np.array([g[0] for g in grids if g is not None], dtype=np.float64)[used]
+    yu, du = y[used], spacing[used]
+    dy = yu - yu.mean()
+    sxx = float(np.sum(dy * dy))
     if sxx <= 0 or not abs(slope) < 1.0:
         return None
-    phase = np.mod((z[used] - z0[used]) / spacing[used], 1.0)
-    gain = abs(float(np.sum((yu - yu.mean()) * np.sin(2.0 * np.pi * phase)))) / sxx
     amplitude = phase_bias_amplitude_mm(float(np.median(spacing)), thickness_mm)
-    return math.degrees(gain * amplitude / math.sqrt(1.0 - slope * slope))
+    z_centre = slope * float(yu.mean()) + intercept_mm
+
+    def gain(a: float) -> float:
+        phase = np.mod((z_centre + a * dy - z0) / du, 1.0)
+        return abs(float(np.sum(dy * np.sin(2.0 * np.pi * phase)))) / sxx
+
+    turn = 0.0
+    for _ in range(8):
+        new = amplitude * max(gain(slope + s * turn) for s in (-1.0, 0.0, 1.0))
+        if abs(new - turn) < 1e-9:
+            break
+        turn = max(turn, new)
+    return math.degrees(turn / math.sqrt(1.0 - slope * slope))
 
 
 #: the sweep warns of its slice phases when they could move θ_r by more than this (degrees)
@@ -554,7 +568,7 @@ def fit_sweep(
     alias = None
     fit_warnings: tuple[str, ...] = ()
     if profile is None and not harmonics and slice_grids is not None:
-        alias = phase_alias_bound_deg(y, z, slice_grids, used, slope)
+        alias = phase_alias_bound_deg(y, slice_grids, used, slope, intercept)
         if alias is not None:
             half = 0.5 * abs(ci[1] - ci[0])
             text = phase_alias_warning(y, z, slice_grids, used, slope, alias, half)
