@@ -77,9 +77,10 @@ exit codes:
 _INSPECT_EPILOG = (
     """\
 exit codes:
-  0    listed (series that cannot be used and scans that match no series are listed too)
-  2    invalid input: DIR is missing or not a folder, its study.toml is malformed, or
-       --json cannot be written
+  0    listed (series that cannot be used and scans that match no series are listed too;
+       for one file, its series, or why it is skipped)
+  2    invalid input: DIR|FILE is missing or DIR empty, its study.toml is malformed,
+       or --json cannot be written
 """
     + _TAIL_CODES
 )
@@ -743,11 +744,15 @@ def _add_inspect(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         sub,
         "inspect",
         "List the CT series found under a folder (headers only), the files skipped and why, "
-        "and for a study how its scans map onto the series.",
+        "and for a study how its scans map onto the series; or what one file is.",
         _run_inspect,
         _INSPECT_EPILOG,
     )
-    p.add_argument("folder", metavar="DIR", help="folder to scan recursively")
+    p.add_argument(
+        "folder",
+        metavar="DIR|FILE",
+        help="folder to scan recursively, or one file (its series, or why it is not used)",
+    )
     p.add_argument(
         "--json",
         metavar="PATH",
@@ -818,16 +823,16 @@ def _format_scans(rows: list[dict[str, object]]) -> str:
 
 
 def _run_inspect(args: argparse.Namespace) -> int:
-    from needlect.dicom import format_index, index_folder
+    from pathlib import Path
+
+    from needlect.dicom import format_index, index_file, index_folder
     from needlect.report import dumps, write_json_atomic
 
     if args.json and args.json != "-":
-        from pathlib import Path
-
         from needlect.outputs import check_output_file
 
         check_output_file(Path(args.json), "--json")
-    index = index_folder(args.folder)
+    index = index_file(args.folder) if Path(args.folder).is_file() else index_folder(args.folder)
     result = {**index.to_json(), "scans": _inspect_scans(args.folder, index)}
     if args.json == "-":
         sys.stdout.write(dumps(result))

@@ -66,6 +66,7 @@ from needlect.limits import (  # the loader's limits, re-exported
     MIN_ABS_RESCALE_SLOPE,
     MIN_PIXEL_SPACING_MM,
 )
+from needlect.manifest import MANIFEST_NAME
 from needlect.notes import group_gaps, split_notes
 from needlect.volume import CTVolume, SeriesIdentity
 
@@ -94,7 +95,8 @@ DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN = "1.2.840.10008.1.2.1.99"
 _PIXEL_TAG_LE = b"\xe0\x7f\x10\x00"
 _PIXEL_TAG_BE = b"\x7f\xe0\x00\x10"
 
-_NOT_DICOM = "not a DICOM file (no DICM preamble)"
+_NOT_DICOM_PREFIX = "not a DICOM file"
+_NOT_DICOM = f"{_NOT_DICOM_PREFIX} (no DICM preamble)"
 _VENDOR_DIRECTORY_NAMES = {"DICOMDIR", "DIRFILE", "LOCKFILE", "VERSION"}
 _AIR_HU = -1024.0
 _ORIENTATION_TOL = 1e-3
@@ -227,11 +229,15 @@ class SeriesIndex:
     root: str
     series: tuple[SeriesInfo, ...]
     skipped: tuple[SkippedFile, ...]
+    #: the known non-DICOM files of a study (its study.toml, a phantom's truth.json), apart
+    #: from ``skipped``: ``reason`` says what each is
+    companions: tuple[SkippedFile, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         return {
             "series": [s.to_json() for s in self.series],
             "skipped": [{"file": s.file, "reason": s.reason} for s in self.skipped],
+            "companions": [{"file": c.file, "what": c.reason} for c in self.companions],
         }
 
 
@@ -735,6 +741,10 @@ def _classify(ds: Any, path: str, pixel_offset: int | None) -> FileHeader:
         if media_class == MEDIA_STORAGE_DIRECTORY_STORAGE or "DirectoryRecordSequence" in ds:
             return FileHeader([], None, "DICOMDIR (media directory), not an image", {})
         modality = str(_get(ds, "Modality", "") or "")
+        if not sop_class:  # a damaged header as often as an object of another kind
+            return FileHeader(
+                [], series_uid, f"no SOP Class UID (Modality {modality or '?'}): not usable", {}
+            )
         if sop_class not in CT_SOP_CLASSES:
             cls = _sop_class_name(sop_class)
             return FileHeader(
@@ -977,7 +987,7 @@ def _series_info(
         listing = "; ".join(f"{d.file}: {d.reason}" for d in beside[:3])
         more = f"; and {len(beside) - 3} more" if len(beside) > 3 else ""
         warn.append(
-            f"{len(beside)} unreadable file(s) beside this series' slices (its own slices?): "
+            f"{len(beside)} unusable file(s) beside this series' slices (its own slices?): "
             f"{listing}{more}"
         )
     warn += geom.warnings
@@ -1052,7 +1062,14 @@ _BENIGN_SKIP_REASONS = (
     "symbolic link",
     "localizer/scout",
     "derived secondary",
+    "not a CT image",  # a readable DICOM object of another kind (a report, a structure set)
 )
+
+#: The non-DICOM files a study holds by name (:func:`index_headers` lists them apart).
+STUDY_COMPANIONS: dict[str, str] = {
+    MANIFEST_NAME: "the study's manifest",
+    "truth.json": "the synthetic phantom's ground truth, from needlect synth",
+}
 
 
 def _name_files(files: Iterable[str], n: int = 5) -> str:
@@ -1172,6 +1189,13 @@ def index_folder(folder: str | Path, *, pool: Executor | None = None) -> SeriesI
     return index_headers(listing.root, files, headers, listing.skipped)
 
 
+def index_file(path: str | Path) -> SeriesIndex:
+    """The :class:`SeriesIndex` of one file (its ``root``): the series of which it is a slice,
+    or why it is skipped.  ``needlect inspect FILE`` shows it."""
+    f = str(Path(path).absolute())
+    return index_headers(f, [f], read_headers([f]))
+
+
 def index_headers(
     root: str,
     files: Sequence[str],
@@ -1181,6 +1205,7 @@ def index_headers(
     """The :class:`SeriesIndex` of ``files`` (in walk order) from their ``headers``
     (:func:`read_headers`, one per file); ``skipped`` are files the walk already set aside."""
     skipped = list(skipped)
+    companions: list[SkippedFile] = []
     by_series: dict[str, list[SliceHeader]] = {}
     meta: dict[str, dict[str, Any]] = {}
     notes: dict[str, list[SkippedFile]] = {}
@@ -1189,6 +1214,10 @@ def index_headers(
     orphans: dict[str, list[SkippedFile]] = {}
     for f, res in zip(files, headers, strict=True):
         if res.skip is not None:
+            what = STUDY_COMPANIONS.get(Path(f).name)
+            if what is not None and res.skip.startswith(_NOT_DICOM_PREFIX):
+                companions.append(SkippedFile(f, what))
+                continue
             sk = SkippedFile(f, res.skip)
             skipped.append(sk)
             if res.series_uid is not None:
@@ -1209,7 +1238,9 @@ def index_headers(
         skipped.extend(dropped)
     series.sort(key=lambda s: (s.series_number is None, s.series_number or 0, s.series_uid))
     skipped.sort(key=lambda s: s.file)
-    return SeriesIndex(root=root, series=tuple(series), skipped=tuple(skipped))
+    return SeriesIndex(
+        root=root, series=tuple(series), skipped=tuple(skipped), companions=tuple(companions)
+    )
 
 
 # ----------------------------------------------------------------------------- pixel decoding
@@ -1615,31 +1646,80 @@ def _uid_tail(uid: str, n: int = 14) -> str:
     return uid if len(uid) <= n else "…" + uid[-(n - 1) :]
 
 
+def _rel(path: str, root: str) -> str:
+    """``path`` relative to ``root`` when it lies under it (``.`` for ``root``), else as is."""
+    if path == root or path.startswith(root.rstrip(os.sep) + os.sep):
+        return os.path.relpath(path, root)
+    return path
+
+
+def _aligned(headers: Sequence[str], rows: Sequence[Sequence[str]], right: str) -> list[str]:
+    """``headers`` and ``rows`` in columns as wide as their widest cell; a column whose letter
+    in ``right`` is ``r`` is right-aligned, the others left-aligned."""
+    widths = [max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(headers)]
+
+    def line(cells: Sequence[str]) -> str:
+        out = [
+            c.rjust(w) if a == "r" else c.ljust(w)
+            for c, w, a in zip(cells, widths, right, strict=True)
+        ]
+        return "  ".join(out).rstrip()
+
+    return [line(headers), *(line(r) for r in rows)]
+
+
 def format_index(index: SeriesIndex, *, max_skipped: int = 20) -> str:
     """A readable table of the series in ``index``, their warnings and the skipped files."""
     lines = [f"{index.root}: {len(index.series)} CT series, {len(index.skipped)} file(s) skipped"]
+    if index.series and Path(index.root).is_file():
+        lines[0] += " (this file only: inspect its folder for the whole series)"
+
+    def name(file: str) -> str:  # a file as the listing names it (the one file by its name)
+        return Path(file).name if file == index.root else _rel(file, index.root)
+
+    if index.companions:
+        lines.append(
+            "study files: " + ", ".join(f"{name(c.file)} ({c.reason})" for c in index.companions)
+        )
     if index.series:
         lines.append("")
-        header = (
-            f"{'#':>5}  {'series UID':<14}  {'slices':>6}  {'size':>9}  "
-            f"{'spacing mm (r x c x s)':<24}  {'position range mm':<21}  {'tilt':>6}  warn"
-        )
-        lines.append(header)
         # a gapped stack's gaps in one line; informational notes apart, and not counted
         shown = {s.series_uid: split_notes(group_gaps(s.warnings)) for s in index.series}
+        rows = []
         for s in index.series:
             pos = s.slice_positions_mm
             steps = np.diff(pos) if len(pos) > 1 else np.array([])
             step = f"{float(np.median(steps)):.3g}" if steps.size else "-"
-            spacing = f"{s.pixel_spacing_mm[0]:.3g} x {s.pixel_spacing_mm[1]:.3g} x {step}"
-            prange = f"{pos[0]:.2f} .. {pos[-1]:.2f}"
-            number = "-" if s.series_number is None else str(s.series_number)
-            n_warned = len(shown[s.series_uid][0]) + (s.error is not None)
-            lines.append(
-                f"{number:>5}  {_uid_tail(s.series_uid):<14}  {s.n_slices:>6}  "
-                f"{s.rows:>4}x{s.columns:<4}  {spacing:<24}  {prange:<21}  "
-                f"{s.gantry_tilt_deg:>5.1f}°  {n_warned:>4}"
+            thick = s.slice_thickness_mm
+            rows.append(
+                [
+                    "-" if s.series_number is None else str(s.series_number),
+                    _uid_tail(s.series_uid),
+                    s.description or "-",
+                    _rel(s.folder, index.root),
+                    str(s.n_slices),
+                    f"{s.rows}x{s.columns}",
+                    f"{s.pixel_spacing_mm[0]:.3g} x {s.pixel_spacing_mm[1]:.3g} x {step}",
+                    "-" if thick is None else f"{thick:.3g}",
+                    f"{pos[0]:.2f} .. {pos[-1]:.2f}",
+                    f"{s.gantry_tilt_deg:.1f}",
+                    str(len(shown[s.series_uid][0]) + (s.error is not None)),
+                ]
             )
+        headers = [
+            "series",
+            "series UID",
+            "description",
+            "folder",
+            "slices",
+            "rows x cols",
+            "spacing mm (r x c x s)",
+            "thickness mm",
+            "positions mm",
+            "tilt °",
+            "warnings",
+        ]
+        lines += _aligned(headers, rows, "rlllrrlrrrr")
         for s in index.series:
             warns, infos = shown[s.series_uid]
             if not warns and not infos and s.error is None:
@@ -1655,10 +1735,7 @@ def format_index(index: SeriesIndex, *, max_skipped: int = 20) -> str:
         lines.append("")
         lines.append("skipped files:")
         for sk in index.skipped[:max_skipped]:
-            rel = (
-                os.path.relpath(sk.file, index.root) if sk.file.startswith(index.root) else sk.file
-            )
-            lines.append(f"  {rel}: {sk.reason}")
+            lines.append(f"  {name(sk.file)}: {sk.reason}")
         if len(index.skipped) > max_skipped:
             lines.append(
                 f"  ... and {len(index.skipped) - max_skipped} more (see --json - for all)"

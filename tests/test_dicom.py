@@ -523,7 +523,7 @@ def test_inspect_json_contract(tmp_path: Path, capsys: pytest.CaptureFixture[str
     write_junk(tmp_path)
     assert main(["inspect", str(tmp_path), "--json", "-"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out) == {"series", "skipped", "scans"} and out["scans"] == []
+    assert set(out) == {"series", "skipped", "companions", "scans"} and out["scans"] == []
     (s,) = out["series"]
     for key in (
         "series_uid",

@@ -185,6 +185,7 @@ def outputs(small_sweep: WrittenStudy, tmp_path_factory: pytest.TempPathFactory)
     target = ["--target-d", "10", "20", "30", "5", "-5", "--json", str(tmp / "c.json")]
     assert main(["compensate", "--calibration", str(calibration), *target]) == 0
     assert main(["inspect", str(small_sweep.root), "--json", str(tmp / "i.json")]) == 0
+    (tmp / "posture" / "notes.txt").write_text("a file inspect skips\n", encoding="utf-8")
     assert main(["inspect", str(tmp / "posture"), "--json", str(tmp / "i2.json")]) == 0
     archive = tmp / "archive"
     shutil.copytree(tmp / "position", archive / "position")
