@@ -1,0 +1,119 @@
+"""``needlect inspect`` as a newcomer meets it: one file, a study's own files, readable DICOM
+objects that are not CT images, and a series table whose columns say what they hold."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from dicom_factory import truth_volume
+from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+from needlect.cli import main
+from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series
+
+BASIC_TEXT_SR = "1.2.840.10008.5.1.4.1.1.88.11"
+
+
+def _report(path: Path) -> Path:
+    """A structured report of the console's, without a SeriesInstanceUID (as some write)."""
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = BASIC_TEXT_SR
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID = BASIC_TEXT_SR
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds.Modality = "SR"
+    ds.save_as(path, enforce_file_format=True)
+    return path
+
+
+def test_inspect_one_file_shows_its_series(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    files = write_ct_series(truth_volume(n=3), tmp_path / "s", DicomWriteOptions(series_number=4))
+    assert main(["inspect", str(files[0])]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"{files[0]}: 1 CT series, 0 file(s) skipped (this file only")
+    assert main(["inspect", str(files[0]), "--json", "-"]) == 0
+    (s,) = json.loads(capsys.readouterr().out)["series"]
+    assert s["series_number"] == 4 and s["n_slices"] == 1
+    # a file that is not a slice says why, by its name, and is no error
+    note = tmp_path / "notes.txt"
+    note.write_text("exported by the console\n", encoding="utf-8")
+    assert main(["inspect", str(note)]) == 0
+    out = capsys.readouterr().out
+    assert "0 CT series, 1 file(s) skipped" in out and "  notes.txt: not a DICOM file" in out
+
+
+def test_inspect_lists_a_studys_own_files_apart(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    write_ct_series(truth_volume(n=3), tmp_path / "scan_00")
+    (tmp_path / "notes.txt").write_text("a user's notes\n", encoding="utf-8")
+    # a study's own files, here in a study below the folder inspected (a batch archive)
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "study.toml").write_text("# the manifest\n", encoding="utf-8")
+    (tmp_path / "sub" / "truth.json").write_text("{}\n", encoding="utf-8")
+    assert main(["inspect", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "1 CT series, 1 file(s) skipped" in out
+    skipped = out.split("skipped files:\n")[1]
+    assert "notes.txt" in skipped and "study.toml" not in skipped and "truth.json" not in skipped
+    assert "study files: sub/study.toml (the study's manifest), sub/truth.json" in out
+    assert main(["inspect", str(tmp_path), "--json", "-"]) == 0
+    listing = json.loads(capsys.readouterr().out)
+    assert [Path(k["file"]).name for k in listing["skipped"]] == ["notes.txt"]
+    assert [(Path(c["file"]).name, c["what"]) for c in listing["companions"]] == [
+        ("study.toml", "the study's manifest"),
+        ("truth.json", "the synthetic phantom's ground truth, from needlect synth"),
+    ]
+
+
+def test_inspect_names_a_readable_non_ct_object_for_what_it_is(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    write_ct_series(truth_volume(n=3), tmp_path)
+    _report(tmp_path / "report.dcm")
+    assert main(["inspect", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "unreadable" not in out and "beside this series" not in out
+    assert "  report.dcm: not a CT image: SOP class Basic Text SR Storage" in out
+    assert "(Modality SR)" in out
+
+
+def test_inspect_table_labels_its_columns_and_aligns_them(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    long = "a very long series description, as long as a console writes it"
+    write_ct_series(
+        truth_volume(n=3),
+        tmp_path / "a",
+        DicomWriteOptions(series_number=3, series_description="short"),
+    )
+    write_ct_series(
+        truth_volume(n=4, tilt_deg=20.0),
+        tmp_path / "b" / "a deeper folder",
+        DicomWriteOptions(series_number=123456, series_description=long),
+    )
+    assert main(["inspect", str(tmp_path)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = lines[2]
+    rows = lines[3:5]
+    labels = ["series", "description", "folder", "slices", "rows x cols", "spacing mm"]
+    labels += ["thickness mm", "tilt °", "warnings"]
+    for label in labels:
+        assert label in header, header
+    assert "a deeper folder" in rows[1] and long in rows[1]
+    for label, cells in (("slices", ("3", "4")), ("tilt °", ("0.0", "20.0"))):
+        end = header.index(label) + len(label)  # right-aligned under their label
+        for row, cell in zip(rows, cells, strict=True):
+            assert row[:end].endswith(" " + cell) and row[end] == " ", (label, row)
+    for label, cells in (("folder", ("a", "b/a deeper folder")),):
+        start = header.index(label)  # left-aligned under theirs
+        for row, cell in zip(rows, cells, strict=True):
+            assert row[start:].startswith(cell + " ") and row[start - 1] == " ", (label, row)
