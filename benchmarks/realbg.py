@@ -102,6 +102,14 @@ class Row:
 
 ROWS = (
     Row("philips-1mm", "philips-head-bone-1mm", "philips 1mm skull"),
+    # the step the first row's warning names: z steps of 1.5 slice spacings (the phases alternate)
+    Row(
+        "philips-1mm-8.6",
+        "philips-head-bone-1mm",
+        "philips 1mm skull, 8.6 mm steps",
+        BackgroundSweep(travel_mm=86.0),
+        quick=False,
+    ),
     Row(
         "philips-1mm-bone",
         "philips-head-bone-1mm",
