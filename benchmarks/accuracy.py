@@ -2,7 +2,8 @@
 
 Each row is one offset sweep (11 scans, y_W = 0..200 mm) rendered by needlect's phantom with
 known truth, measured by ``needlect.detect.measure_needle`` and fitted by
-``needlect.calibrate.fit_sweep`` with both methods:
+``needlect.calibrate.calibrate_sweep`` (as ``needlect calibrate`` does) and, over the same
+scans, ``needlect.calibrate.fit_sweep`` with the other methods:
 
 * ``θ sub`` / ``θ harm`` / ``θ plain`` / ``θ paper``: |θ_r error| in degrees of the sub-slice
   method (the default: with the sweep's slice-phase correction, through the slice-profile fit on
@@ -71,13 +72,19 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
-from needlect.calibrate import angle_error_deg, fit_sweep, motion_check, sweep_direction
+from needlect.calibrate import (
+    angle_error_deg,
+    axis_after_sweep,
+    calibrate_sweep,
+    fit_sweep,
+    sweep_direction,
+)
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
-from needlect.pipeline import axis_after_sweep
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.random_interfaces import (
     RandomInterfacePhantom,
@@ -231,9 +238,7 @@ def run_case(case: Case) -> dict[str, float]:
     y, z_sub, z_paper, z_err, dir_err, tip_err, eq24_err = [], [], [], [], [], [], []
     len_err: list[float] = []
     silent = 0
-    x_ct: list[float] = []
-    tip_y: list[float] = []
-    grids, signals, measured, tips = [], [], [], []
+    grids, measured, tips = [], [], []
     rule_ok = rule_n = 0
     for scan, needle, vol, m in measured_sweep(case):
         if m is None:  # not found: counted, left out of the fit
@@ -242,12 +247,9 @@ def run_case(case: Case) -> dict[str, float]:
         z_true = float(needle.midpoint_mm[2])
         y.append(float(scan.manifest["y_w_mm"]))  # type: ignore[arg-type]
         z_sub.append(m.z_ct_mm)
-        x_ct.append(float(m.centre_mm[0]))
-        tip_y.append(float(m.tip_mm[1]))
         measured.append(m)
         tips.append(needle.tip)
         grids.append(m.slice_grid_z_mm)
-        signals.append(m.slice_signals)
         z_paper.append(m.z_ct_slice_mm)
         z_err.append(m.z_ct_mm - z_true)
         dir_err.append(angle_error_deg(m.direction, needle.direction))
@@ -265,19 +267,26 @@ def run_case(case: Case) -> dict[str, float]:
                 rule_n += 1
                 rule_ok += int(m.slice_index == int(np.argmin(np.abs(centres - z_true))))
     truth = case.theta_r_deg
-    sub = fit_sweep(y, z_sub, slice_grids=grids, slice_signals=signals)
-    harm = fit_sweep(y, z_sub, slice_grids=grids)
-    plain = fit_sweep(y, z_sub)
-    paper = fit_sweep(y, z_paper)
-    motion = motion_check(y, x_ct, sub, tip_y_ct_mm=tip_y)
-    assert motion is not None
-    z_true_all = np.array(z_sub) - np.array(z_err)
+    # the sweep as `needlect calibrate` calibrates it (scans contradicting it left out), and the
+    # other methods over the same scans
+    cal = calibrate_sweep(y, measured)
+    sub, motion = cal.fit, cal.motion
+    assert sub is not None and motion is not None, cal.fit_error
+    keep = list(cal.fitted)
+
+    def fitted(values: list[Any]) -> list[Any]:
+        return [values[i] for i in keep]
+
+    harm = fit_sweep(fitted(y), fitted(z_sub), slice_grids=fitted(grids))
+    plain = fit_sweep(fitted(y), fitted(z_sub))
+    paper = fit_sweep(fitted(y), fitted(z_paper))
+    z_true_all = (np.array(z_sub) - np.array(z_err))[keep]
     # the tip calibration.json gives after the sweep (tip_fit_mm where the fit corrected z)
     tip_fit_err = [
         float(np.linalg.norm(np.array(axis_after_sweep(m, zf)[0]) - tip))
         if sub.phase_corrected
         else float(np.linalg.norm(m.tip_mm - tip))
-        for m, zf, tip in zip(measured, sub.z_fit_mm, tips, strict=True)
+        for m, zf, tip in zip(fitted(measured), sub.z_fit_mm, fitted(tips), strict=True)
     ]
     return {
         "theta_sub": abs(sub.theta_r_deg - truth),

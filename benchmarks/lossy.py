@@ -37,8 +37,8 @@ from dataclasses import replace
 import numpy as np
 from accuracy import DOWN, Case, render_options, sweep_plan
 
-from needlect.calibrate import angle_error_deg, fit_sweep
-from needlect.detect import measure_needle
+from needlect.calibrate import angle_error_deg, calibrate_sweep
+from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.synth.render import render_volume
 from needlect.volume import CTVolume
 
@@ -144,7 +144,8 @@ def main() -> int:
             rendered.append((float(scan.manifest["y_w_mm"]), needle, vol))  # type: ignore[arg-type]
         label = case.label.replace(" σ=20", "")
         for name, codec in CODECS:
-            y, z, z_err, dirs, tips, eq24, grids = [], [], [], [], [], [], []
+            y, z, z_err, dirs, tips, eq24 = [], [], [], [], [], []
+            ms: list[NeedleMeasurement] = []
             stored_bytes = coded_bytes = err2 = n_vox = 0.0
             for y_w, needle, vol in rendered:
                 coded, n_bytes, e2 = coded_volume(vol, codec)
@@ -153,9 +154,9 @@ def main() -> int:
                 err2 += e2
                 n_vox += vol.hu.size
                 m = measure_needle(coded, ideal_direction=DOWN)
+                ms.append(m)
                 y.append(y_w)
                 z.append(m.z_ct_mm)
-                grids.append(m.slice_grid_z_mm)
                 z_err.append(m.z_ct_mm - float(needle.midpoint_mm[2]))
                 dirs.append(angle_error_deg(m.direction, needle.direction))
                 tips.append(float(np.linalg.norm(m.tip_mm - needle.tip)))
@@ -164,7 +165,8 @@ def main() -> int:
                         angle_error_deg(m.direction, DOWN) - angle_error_deg(needle.direction, DOWN)
                     )
                 )
-            fit = fit_sweep(y, z, slice_grids=grids)
+            fit = calibrate_sweep(y, ms).fit
+            assert fit is not None
             print(
                 f"{label:30s} {name:20s} {stored_bytes / coded_bytes:6.1f} "
                 f"{np.sqrt(err2 / n_vox):6.1f} {abs(fit.theta_r_deg - case.theta_r_deg):7.4f} "

@@ -11,29 +11,29 @@ says that a measurement failed.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from needlect import __version__
 from needlect.calibrate import (
+    METHODS,
+    Calibration,
+    Method,
     MotionCheck,
     SweepConsistency,
     SweepDirection,
     SweepFit,
     angle_error_deg,
-    fit_sweep,
+    axis_after_sweep,
+    calibrate_sweep,
     length_consistency,
-    motion_check,
-    sweep_consistency,
-    sweep_direction,
 )
-from needlect.detect import NeedleMeasurement, SliceSignal, measure_needle
-from needlect.errors import DicomError, FitError, MeasurementError
+from needlect.detect import NeedleMeasurement, measure_needle
+from needlect.errors import DicomError, MeasurementError
 from needlect.manifest import (
     ResolvedScan,
     Scan,
@@ -52,8 +52,6 @@ from needlect.volume import CTVolume
 if TYPE_CHECKING:
     from concurrent.futures import Executor, Future
 
-Method = Literal["subslice", "paper"]
-METHODS: tuple[Method, ...] = ("subslice", "paper")
 #: the paper's slice rule takes the z of one slice: a needle that rises across more slice
 #: spacings than this between root and tip is not in one slice, and the rule's z is not its z
 PAPER_MAX_RISE_SPACINGS = 1.0
@@ -271,33 +269,6 @@ def consistency_record(c: SweepConsistency | None) -> dict[str, Any] | None:
     return {"length_mm": c.length_mm, "length_spread_mm": c.length_spread_mm, "n_whole": c.n_whole}
 
 
-def check_consistency(scans: list[ScanResult]) -> tuple[list[ScanResult], SweepConsistency]:
-    """The measured scans checked against each other (:func:`needlect.calibrate.sweep_consistency`,
-    with the commanded y_W where there is one, else the scan order): contradicting ones are
-    marked ``rejected``, departing ones get their warnings."""
-    measured = [i for i, s in enumerate(scans) if s.measurement is not None]
-    ms = [scans[i].measurement for i in measured]
-    y = [float(k) if (yw := scans[i].scan.y_w_mm) is None else yw for k, i in enumerate(measured)]
-    c = sweep_consistency(
-        y,
-        [m.direction for m in ms if m is not None],
-        [m.length_mm for m in ms if m is not None],
-        [m.tip_mm for m in ms if m is not None],
-        [m.root_mm for m in ms if m is not None],
-        [not m.tip_at_edge for m in ms if m is not None],
-        [not m.root_at_edge for m in ms if m is not None],
-    )
-    out = list(scans)
-    for k, i in enumerate(measured):
-        reason = c.contradictions[k]
-        out[i] = replace(
-            out[i],
-            rejected=None if reason is None else f"{out[i].scan.where}: {reason}; left out",
-            consistency_warnings=c.warnings[k],
-        )
-    return out, c
-
-
 def scan_record(s: ScanResult, angle_tolerance_deg: float) -> dict[str, Any]:
     """The per-scan measurement fields shared by the calibration and verification JSON."""
     m = s.measurement
@@ -406,27 +377,25 @@ def _measure_in_worker(job: tuple[Study, ResolvedScan]) -> ScanResult:
     return result
 
 
-def axis_after_sweep(
-    m: NeedleMeasurement, z_fit_mm: float
-) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """The scan's tip and root moved along z by the sweep's correction of its depth
-    (``z_fit_mm - m.z_ct_mm``).
-
-    The slice-phase correction (harmonics or slice-profile fit) is only applied on axial stacks,
-    whose slices are normal to z, and the sweep's needle is vertical, along the slices: there the
-    scan's depth error is common to the whole axis (on gapped 5 mm stacks 0.66 mm RMS, which the
-    detector's tip carries), so the corrected axis is the measured one shifted along z by the
-    depth correction. Direction and length are unchanged.
-    """
-    dz = float(z_fit_mm) - float(m.z_ct_mm)
-    tip = (float(m.tip_mm[0]), float(m.tip_mm[1]), float(m.tip_mm[2]) + dz)
-    root = (float(m.root_mm[0]), float(m.root_mm[1]), float(m.root_mm[2]) + dz)
-    return tip, root
-
-
-def _with_fit(scans: list[ScanResult], fit: SweepFit, ok_index: list[int]) -> list[ScanResult]:
+def apply_calibration(scans: Sequence[ScanResult], cal: Calibration) -> list[ScanResult]:
+    """The study's scans with what the sweep's calibration says of each
+    (:func:`needlect.calibrate.calibrate_sweep`, given the scans in this order): a
+    contradicting one ``rejected``, departing ones their warnings, and the fitted ones their
+    place in the fit."""
     out = list(scans)
-    for k, i in enumerate(ok_index):
+    for i, s in enumerate(out):
+        if s.measurement is None:
+            continue
+        reason = cal.rejected[i]
+        out[i] = replace(
+            s,
+            rejected=None if reason is None else f"{s.scan.where}: {reason}; left out",
+            consistency_warnings=cal.consistency_warnings[i],
+        )
+    fit = cal.fit
+    if fit is None:
+        return out
+    for k, i in enumerate(cal.fitted):
         m = out[i].measurement
         tip_fit = root_fit = None
         if fit.phase_corrected and fit.z_fit_mm and m is not None:
@@ -562,39 +531,6 @@ def _measure_by_scan_folder(
             fut.cancel()
 
 
-def fit_results(
-    scans: list[ScanResult], method: Method, exclude_outliers: bool
-) -> tuple[list[ScanResult], SweepFit | None, str | None]:
-    """Fit the sweep over the measured scans; returns updated scans, the fit or its error."""
-    ok_index = [i for i, s in enumerate(scans) if s.usable]
-    y = np.array([scans[i].scan.y_w_mm for i in ok_index], dtype=np.float64)
-    z = np.array([scans[i].z_for(method) for i in ok_index], dtype=np.float64)
-    # the sub-slice z carries a small slice-phase sampling bias the sweep can model (see
-    # needlect.calibrate.slice_phase_correction); the paper's slice rule is fitted as it is
-    # (and on gapped thick stacks the needle's slice signals give the line through a model of
-    # the slice profile: needlect.calibrate.slice_profile_fit)
-    grids: list[tuple[float, float] | None] | None = None
-    signals: list[tuple[SliceSignal, ...]] | None = None
-    if method == "subslice":
-        grids, signals = [], []
-        for i in ok_index:
-            m = scans[i].measurement
-            grids.append(m.slice_grid_z_mm if m is not None else None)
-            signals.append(m.slice_signals if m is not None else ())
-    try:
-        fit = fit_sweep(
-            y, z, exclude_outliers=exclude_outliers, slice_grids=grids, slice_signals=signals
-        )
-    except FitError as exc:
-        failed = len(scans) - len(ok_index)
-        why = f" ({failed} of {len(scans)} scans had no measurement)" if failed else ""
-        return scans, None, f"{exc}{why}"
-    # map outlier indices (into the measured subset) back to the scan list
-    out = _with_fit(scans, fit, ok_index)
-    fit_all = replace(fit, outliers=tuple(ok_index[k] for k in fit.outliers))
-    return out, fit_all, None
-
-
 def calibrate_study(
     study_dir: str | Path,
     *,
@@ -629,37 +565,27 @@ def calibrate_study(
         last_step="fit",
         workers=workers,
     )
-    results, consistency = check_consistency(results)
-    scans, fit, fit_error = fit_results(results, method, exclude_outliers)
-    motion = direction = None
-    if fit is not None:  # over the scans the fit took, as the fit's ``used``
-        measured = [
-            (s.scan.y_w_mm, s.measurement) for s in scans if s.usable and s.measurement is not None
-        ]
-        motion = motion_check(
-            [math.nan if y is None else y for y, _ in measured],
-            [float(m.centre_mm[0]) for _, m in measured],
-            fit,
-            tip_y_ct_mm=[float(m.tip_mm[1]) for _, m in measured],
-        )
-        direction = sweep_direction(
-            [m.direction for _, m in measured],
-            fit.used,
-            ideal_directions=[s.ideal_direction for s in scans if s.usable],
-            grid_phases_px=[m.grid_phase_px for _, m in measured],
-            grid_angles_deg=[m.grid_angle_deg for _, m in measured],
-            clipped=[m.saturated_voxels > 0 for _, m in measured],
-        )
+    cal = calibrate_sweep(
+        [s.scan.y_w_mm for s in results],
+        [s.measurement for s in results],
+        method=method,
+        exclude_outliers=exclude_outliers,
+        ideal_directions=[s.ideal_direction for s in results],
+    )
+    scans = apply_calibration(results, cal)
+    fit = cal.fit
+    if fit is not None:  # the outliers index the scans, not the fitted ones
+        fit = replace(fit, outliers=tuple(cal.fitted[k] for k in fit.outliers))
     return CalibrationResult(
         study=study,
         method=method,
         scans=tuple(scans),
         fit=fit,
-        fit_error=fit_error,
+        fit_error=cal.fit_error,
         exclude_outliers=exclude_outliers,
-        motion=motion,
-        direction=direction,
-        consistency=consistency,
+        motion=cal.motion,
+        direction=cal.direction,
+        consistency=cal.consistency,
     )
 
 

@@ -13,9 +13,10 @@ import pytest
 from rrd_helpers import column as _column
 from rrd_helpers import read_rrd as _read
 
+from needlect.calibrate import calibrate_sweep
 from needlect.detect import NeedleMeasurement
 from needlect.manifest import Scan, Study
-from needlect.pipeline import CalibrationResult, ScanResult, fit_results
+from needlect.pipeline import CalibrationResult, ScanResult, apply_calibration
 from needlect.review import (
     MAX_VOLUME_VOXELS,
     TIMELINE_MM,
@@ -101,7 +102,8 @@ def _sweep(tmp: Path, y_w: tuple[float, ...] = Y_W) -> tuple[CalibrationResult, 
             warnings=("needle touches the field-of-view edge",) if i == 1 else (),
         )
         scans.append(ScanResult(scan, None, meas, None, (0.0, 1.0, 0.0), 0.0))
-    out, fit, err = fit_results(scans, "subslice", False)
+    cal = calibrate_sweep([s.scan.y_w_mm for s in scans], [s.measurement for s in scans])
+    out, fit, err = apply_calibration(scans, cal), cal.fit, cal.fit_error
     study = _study(tmp, tuple(s.scan for s in scans))
     return CalibrationResult(study, "subslice", tuple(out), fit, err, False), vols
 

@@ -1,0 +1,181 @@
+"""Eq. 17-18: the sweep fit and θ_r with its interval (pure)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from needlect.calibrate.line import (
+    MIN_OUTLIER_MM,
+    check_sweep_inputs,
+    least_squares_line,
+    studentized_outliers,
+)
+from needlect.calibrate.phase import (
+    ProfileFit,
+    phase_alias_bound_deg,
+    phase_alias_warning,
+    profile_outliers,
+    slice_phase_correction,
+    slice_profile_fit,
+)
+from needlect.errors import FitError
+from needlect.tdist import t_quantile
+
+
+@dataclass(frozen=True)
+class SweepFit:
+    """The least-squares line z_CT = slope·y_W + intercept and θ_r from it."""
+
+    slope: float
+    intercept_mm: float
+    slope_se: float
+    theta_r_deg: float
+    theta_r_ci95_deg: tuple[float, float]
+    r2: float
+    residuals_mm: tuple[float, ...]  # for every input scan (also the excluded ones)
+    residual_rms_mm: float  # over the scans used in the fit
+    used: tuple[bool, ...]
+    outliers: tuple[int, ...]  # indices (into the input) flagged as outliers
+    n_used: int
+    #: sine coefficients (mm) of the slice-phase sampling bias removed before the fit (empty when
+    #: no correction was applied) and why / why not
+    phase_harmonics_mm: tuple[float, ...] = ()
+    phase_correction: str = "not requested"
+    z_fit_mm: tuple[float, ...] = ()  # the z actually fitted, for every input scan
+    #: the FWHM (mm) of the slice profile fitted to the needle's slice signals when the line came
+    #: from :func:`slice_profile_fit` (gapped thick stacks), else None
+    slice_profile_fwhm_mm: float | None = None
+    #: the standard error of every input scan's fitted z, where the slice-profile fit gives one
+    #: (inf: its signals do not place it), else empty
+    z_fit_se_mm: tuple[float, ...] = ()
+    #: how far θ_r could move (degrees) by a slice-phase bias the sweep could not correct, where
+    #: its scans share one regular slice grid and no correction was applied
+    #: (:func:`phase_alias_bound_deg`), else None
+    phase_alias_bound_deg: float | None = None
+    #: warnings about the fit as a whole (:func:`phase_alias_warning`)
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def phase_corrected(self) -> bool:
+        """Whether the fitted z were corrected for the slices' sampling (harmonics or profile)."""
+        return bool(self.phase_harmonics_mm) or self.slice_profile_fwhm_mm is not None
+
+
+def fit_sweep(
+    y_w_mm: Sequence[float] | ArrayLike,
+    z_ct_mm: Sequence[float] | ArrayLike,
+    *,
+    exclude_outliers: bool = False,
+    min_outlier_mm: float = MIN_OUTLIER_MM,
+    slice_grids: Sequence[tuple[float, float] | None] | None = None,
+    slice_signals: Sequence[Sequence[tuple[float, float, bool]]] | None = None,
+) -> SweepFit:
+    """Fit eq. 17 and derive θ_r by eq. 18 (see the module docstring).
+
+    ``slice_grids``, one ``(z of the first slice plane, slice spacing)`` per scan (or None),
+    turns on :func:`slice_phase_correction`; the interval's degrees of freedom then drop by the
+    number of harmonics fitted.  ``slice_signals``, the needle's
+    ``(slice plane z, signal, clipped)`` triples per scan (empty where the detector gives
+    none), turns on :func:`slice_profile_fit` when every scan has them (gapped thick stacks):
+    then the line, the slope's standard error (with ``n - 4`` degrees of freedom) and the fitted
+    z are that fit's, and no harmonics are fitted.
+
+    Raises
+    ------
+    FitError
+        fewer than 3 scans, all y_W equal, non-finite values, or |slope| >= 1 (no angle).
+    """
+    y = np.asarray(y_w_mm, dtype=np.float64).reshape(-1)
+    z = np.asarray(z_ct_mm, dtype=np.float64).reshape(-1)
+    check_sweep_inputs(y, z)
+    outliers = studentized_outliers(y, z, min_outlier_mm)
+    used = np.ones(y.size, dtype=bool)
+    if exclude_outliers and outliers:
+        used[outliers] = False
+        check_sweep_inputs(y[used], z[used])
+    harmonics: tuple[float, ...] = ()
+    reason = "not requested"
+    profile: ProfileFit | None = None
+    if slice_grids is not None and len(slice_grids) != y.size:
+        raise FitError(f"sweep fit: {len(slice_grids)} slice grids for {y.size} scans")
+    if slice_signals is not None and len(slice_signals) != y.size:
+        raise FitError(f"sweep fit: {len(slice_signals)} signal lists for {y.size} scans")
+    if slice_signals is not None:
+        profile = slice_profile_fit(y, z, slice_signals, used)
+        if profile is not None:
+            outliers = profile_outliers(y, profile, min_outlier_mm)
+            if exclude_outliers and outliers:
+                used = np.ones(y.size, dtype=bool)
+                used[outliers] = False
+                check_sweep_inputs(y[used], z[used])
+                profile = slice_profile_fit(y, z, slice_signals, used)
+    if profile is not None:
+        z = np.array(profile.z_mm)
+        reason = profile.detail
+    elif slice_grids is not None:
+        z, harmonics, reason = slice_phase_correction(y, z, slice_grids, used)
+        if harmonics:
+            outliers = studentized_outliers(y, z, min_outlier_mm)
+            if exclude_outliers:
+                used = np.ones(y.size, dtype=bool)
+                used[outliers] = False
+                check_sweep_inputs(y[used], z[used])
+    yu, zu = y[used], z[used]
+    slope, intercept, res_used = least_squares_line(yu, zu)
+    if profile is not None:
+        slope, intercept = profile.slope, profile.intercept_mm
+        res_used = zu - (slope * yu + intercept)
+    if not abs(slope) < 1.0:
+        raise FitError(
+            f"sweep fit: slope {slope:.4g} has |a| >= 1, so θ_r = -asin(a) does not exist "
+            "(are y_W and the scans matched?)"
+        )
+    n = int(yu.size)
+    sxx = float(np.sum((yu - yu.mean()) ** 2))
+    ss_res = float(np.sum(res_used**2))
+    ss_tot = float(np.sum((zu - zu.mean()) ** 2))
+    r2 = 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0
+    dof = n - 2 - len(harmonics)
+    slope_se = math.sqrt(ss_res / dof / sxx) if dof > 0 else float("inf")
+    if profile is not None:
+        # the jackknife's, with the fit's four parameters off the degrees of freedom
+        dof, slope_se = n - 4, profile.slope_se
+    tcrit = t_quantile(0.975, dof) if dof > 0 else float("inf")
+    lo_a = max(-1.0, slope - tcrit * slope_se)
+    hi_a = min(1.0, slope + tcrit * slope_se)
+    theta = -math.degrees(math.asin(slope))
+    ci = (-math.degrees(math.asin(hi_a)), -math.degrees(math.asin(lo_a)))
+    residuals = z - (slope * y + intercept)
+    alias = None
+    fit_warnings: tuple[str, ...] = ()
+    if profile is None and not harmonics and slice_grids is not None:
+        alias = phase_alias_bound_deg(y, slice_grids, used, slope, intercept)
+        if alias is not None:
+            half = 0.5 * abs(ci[1] - ci[0])
+            text = phase_alias_warning(y, z, slice_grids, used, slope, alias, half)
+            fit_warnings = (text,) if text else ()
+    return SweepFit(
+        slope=slope,
+        intercept_mm=intercept,
+        slope_se=slope_se,
+        theta_r_deg=theta,
+        theta_r_ci95_deg=ci,
+        r2=r2,
+        residuals_mm=tuple(float(r) for r in residuals),
+        residual_rms_mm=math.sqrt(ss_res / n),
+        used=tuple(bool(u) for u in used),
+        outliers=tuple(outliers),
+        n_used=n,
+        phase_harmonics_mm=harmonics,
+        phase_correction=reason,
+        z_fit_mm=tuple(float(v) for v in z),
+        slice_profile_fwhm_mm=profile.fwhm_mm if profile is not None else None,
+        z_fit_se_mm=profile.z_se_mm if profile is not None else (),
+        phase_alias_bound_deg=alias,
+        warnings=fit_warnings,
+    )
