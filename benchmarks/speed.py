@@ -233,7 +233,7 @@ def bench_stages(study: Path) -> None:
             PY,
             "-c",
             "import time; t=time.perf_counter(); import needlect.cli, needlect.pipeline, "
-            "needlect.detect, needlect.dicom, needlect.report, needlect.summary, "
+            "needlect.detect, needlect.dicom, needlect.outputs.write, needlect.summary, "
             "needlect.workers, cv2, cc3d, xxhash; "
             "print(time.perf_counter()-t)",
         ],
@@ -245,7 +245,7 @@ def bench_stages(study: Path) -> None:
 
     from needlect import detect, dicom, manifest
     from needlect.calibrate import fit_sweep
-    from needlect.report import digest_file
+    from needlect.outputs.provenance import digest_file
 
     stages: dict[str, float] = {
         "imports (fresh interpreter: needlect, numpy, cv2, cc3d, xxhash)": float(imp.stdout)

@@ -15,7 +15,7 @@ Layout of the output folder ``OUT`` (default ``ROOT/needlect-batch``)::
 
 A study that fails (invalid input, a needle that cannot be measured, even an unexpected error)
 does not stop the batch: its row carries the error.  Every file is written atomically
-(:mod:`needlect.report`) and ``batch-state.json`` last, so a batch killed half way leaves no
+(:mod:`needlect.outputs.write`) and ``batch-state.json`` last, so a batch killed half way leaves no
 half-written file and the next run redoes only the studies without a complete state.
 
 **Resuming.**  A study is skipped when ``batch-state.json`` holds the same *fingerprint* as
@@ -145,7 +145,7 @@ def input_fingerprint(
     Files are listed relative to ``study_dir``; the study's ``needlect/`` output folder and the
     folders in ``exclude`` are left out.
     """
-    from needlect.report import sha256_file
+    from needlect.outputs.provenance import sha256_file
 
     skip = {p.resolve() for p in exclude} | {(study_dir / STUDY_OUTPUT_NAME).resolve()}
     files: dict[str, list[int]] = {}
@@ -431,7 +431,7 @@ def run_study(job: StudyJob) -> StudyOutcome:
             error=f"unexpected error: {tb}",
             seconds=round(time.perf_counter() - t0, 3),
         )
-    from needlect.report import write_json_atomic
+    from needlect.outputs.write import write_json_atomic
 
     try:
         write_json_atomic(
@@ -762,7 +762,7 @@ def write_summary(out_dir: str | Path, outcomes: Sequence[StudyOutcome]) -> tupl
     """Write ``summary.csv`` and ``summary.parquet`` into ``out_dir`` (atomically)."""
     import pyarrow.parquet as pq
 
-    from needlect.report import atomic_path, write_text_atomic
+    from needlect.outputs.write import atomic_path, write_text_atomic
 
     out = Path(out_dir)
     csv_path = write_text_atomic(out / SUMMARY_NAMES[0], summary_csv(outcomes))

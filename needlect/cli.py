@@ -375,7 +375,7 @@ def _emit(args: argparse.Namespace, text: str, summary: str, out_json: Any, rrd_
     from pathlib import Path
 
     from needlect.errors import InvalidInputError
-    from needlect.report import write_text_atomic
+    from needlect.outputs.write import write_text_atomic
 
     if args.json and args.json != "-":
         write_text_atomic(Path(args.json), text)
@@ -661,7 +661,7 @@ def _run_compensate(args: argparse.Namespace) -> int:
 
     from needlect.compensation import NeedleTarget, compensate
     from needlect.errors import InvalidInputError
-    from needlect.report import dumps, write_json_atomic
+    from needlect.outputs.write import dumps, write_json_atomic
     from needlect.robot import load_robot
 
     if args.calibration is not None:
@@ -826,7 +826,7 @@ def _run_inspect(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from needlect.dicom import format_index, index_file, index_folder
-    from needlect.report import dumps, write_json_atomic
+    from needlect.outputs.write import dumps, write_json_atomic
 
     if args.json and args.json != "-":
         from needlect.outputs import check_output_file

@@ -46,7 +46,7 @@ from needlect.manifest import (
     sweep_problems,
 )
 from needlect.notes import is_informational
-from needlect.report import digest_bytes, digest_file
+from needlect.outputs.provenance import digest_bytes, digest_file
 from needlect.volume import CTVolume
 
 if TYPE_CHECKING:

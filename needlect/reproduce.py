@@ -1,8 +1,9 @@
 """``needlect calibrate --check RESULT.json``: does a recorded calibration still reproduce?
 
-A calibration result records its provenance (:func:`needlect.report.provenance`): the needlect
-version, the command and options, the manifest's SHA-256 and the XXH3-128 content digest of every
-input file (``input_xxh3_128``; a result that records ``input_sha256`` is checked with SHA-256).
+A calibration result records its provenance (:func:`needlect.outputs.provenance.provenance`):
+the needlect version, the command and options, the manifest's SHA-256 and the XXH3-128 content
+digest of every input file (``input_xxh3_128``; a result that records ``input_sha256`` is
+checked with SHA-256).
 :func:`check_calibration` reads such a result, compares the recorded hashes with the files as they
 are now, re-runs the calibration with the recorded options on the same study, and compares
 θ_r and every scan's z (sub-slice and chosen-slice) within a tight tolerance.
@@ -25,7 +26,7 @@ from typing import Any
 from needlect import __version__
 from needlect.errors import InvalidInputError
 from needlect.limits import MAX_DICOM_HEADER_BYTES, MAX_PIXEL_BYTES_PER_FILE, MAX_RESULT_BYTES
-from needlect.report import (
+from needlect.outputs.provenance import (
     INPUT_DIGEST,
     INPUT_DIGEST_KEY,
     LEGACY_INPUT_DIGEST_KEY,
@@ -58,7 +59,8 @@ class ReproductionCheck:
     theta_r_deg_now: float | None = None
     n_files_checked: int = 0
     rerun: Any = field(default=None, repr=False)  # the new CalibrationResult, if re-run
-    #: the digest the input files were checked with (:func:`needlect.report.digest_file`)
+    #: the digest the input files were checked with
+    #: (:func:`needlect.outputs.provenance.digest_file`)
     digest_algorithm: str = INPUT_DIGEST
 
     def format(self) -> str:

@@ -603,7 +603,7 @@ class CalibrationRecording:
         sinks: list[Any] = []
         try:
             if self.rrd_path is not None:
-                from needlect.report import atomic_path
+                from needlect.outputs.write import atomic_path
 
                 tmp = self._stack.enter_context(atomic_path(self.rrd_path))
                 sinks.append(rr.FileSink(str(tmp)))

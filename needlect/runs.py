@@ -15,6 +15,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from needlect.outputs.provenance import provenance
+from needlect.outputs.write import dumps, write_text_atomic
 from needlect.pipeline import (
     CalibrationResult,
     Method,
@@ -25,7 +27,6 @@ from needlect.pipeline import (
     verification_input_files,
     verify_study,
 )
-from needlect.report import dumps, provenance, write_text_atomic
 
 Progress = Callable[[int, int, str], None]
 

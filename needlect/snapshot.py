@@ -395,7 +395,7 @@ def render_snapshot(
     RendererUnavailableError
         no viewer binary or Vulkan driver, the viewer crashed or did not answer in time.
     """
-    from needlect.report import atomic_path
+    from needlect.outputs.write import atomic_path
 
     rrd_path = check_rrd(rrd).resolve()
     if width < 64 or height < 64 or width > 8192 or height > 8192:

@@ -769,7 +769,7 @@ def test_load_series_records_the_digest_of_each_file_it_reads_whole(tmp_path: Pa
     be hashed apart; the volume is the same either way."""
     import xxhash
 
-    from needlect.report import digest_bytes
+    from needlect.outputs.provenance import digest_bytes
 
     truth = truth_volume(n=3, rows=16, cols=20)
     plain = write_ct_series(truth, tmp_path / "plain", DicomWriteOptions())

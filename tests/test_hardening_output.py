@@ -27,9 +27,9 @@ import pytest
 from conftest import copy_study
 from hardening_helpers import assert_fails, assert_ok, run_cli, tree_digest
 
-from needlect import report
 from needlect.cli import main
 from needlect.errors import EXIT_INVALID_INPUT
+from needlect.outputs import write as report
 from needlect.synth.study import WrittenStudy
 
 OLD_RESULT = '{"old": "result, must survive"}\n'
@@ -155,7 +155,7 @@ _SIGNAL_SELF = textwrap.dedent(
     """
     import os, signal, sys
     import needlect.dicom as dicom
-    import needlect.report as report
+    import needlect.outputs.write as report
     from needlect.cli import main
 
     # a Ctrl-C at a terminal: SIGINT is not ignored even when the test run itself was started

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from needlect.errors import InvalidInputError
-from needlect.report import atomic_path, dumps, provenance, write_json_atomic
+from needlect.outputs.provenance import provenance
+from needlect.outputs.write import atomic_path, dumps, write_json_atomic
 
 
 def test_json_encoding_of_numpy_and_nan() -> None:
@@ -104,7 +105,7 @@ def test_a_write_clears_only_the_temporaries_of_dead_writers(tmp_path: Path) -> 
     import subprocess
     import sys
 
-    from needlect.report import write_text_atomic
+    from needlect.outputs.write import write_text_atomic
 
     host = socket.gethostname()
     dead = subprocess.run(

@@ -202,7 +202,7 @@ import json, sys
 from needlect import pipeline
 from needlect.errors import NeedlectError
 from needlect.pipeline import calibrate_study, input_files
-from needlect.report import to_jsonable
+from needlect.outputs.write import to_jsonable
 
 def outcome(root, n_workers):
     # the calibration (JSON without provenance, each scan's slice files, the files read) or

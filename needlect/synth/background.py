@@ -792,7 +792,7 @@ def write_background_study(
     from pydicom import dcmread
     from pydicom.uid import UID
 
-    from needlect.report import atomic_path, write_json_atomic, write_text_atomic
+    from needlect.outputs.write import atomic_path, write_json_atomic, write_text_atomic
     from needlect.synth.dicom_writer import _set_pixels
     from needlect.synth.study import _prepare_out_dir, _uid, manifest_text
 

@@ -1,8 +1,8 @@
 """Where results may go: checked before anything is measured.
 
-A result is written atomically (:mod:`needlect.report`): a temporary file beside the destination
-is renamed over it, so whatever the destination was is replaced.  That is only right for a
-regular file holding an earlier result, or a new name.  :func:`check_output_file` refuses
+A result is written atomically (:mod:`needlect.outputs.write`): a temporary file beside the
+destination is renamed over it, so whatever the destination was is replaced.  That is only right
+for a regular file holding an earlier result, or a new name.  :func:`check_output_file` refuses
 anything else, with the option and the path named (exit code 2):
 
 * a symbolic link (renaming replaces the link, not what it points to: ``/dev/stdout``, an input);
