@@ -61,7 +61,8 @@ from typing import Any
 import numpy as np
 
 from needlect.errors import InvalidInputError
-from needlect.pipeline import calibrate_study, scan_warnings
+from needlect.pipeline import calibrate_study
+from needlect.results import scan_warnings
 from needlect.synth.background import (
     BackgroundSweep,
     BackgroundWriteOptions,

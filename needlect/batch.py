@@ -346,6 +346,7 @@ def _kind_of(study_dir: Path) -> str | None:
 
 
 def _run_calibration(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
+    from needlect.outputs.report import result_record
     from needlect.runs import run_calibration
 
     rrd_path = out_dir / "calibration.rrd" if job.rrd else None
@@ -358,16 +359,17 @@ def _run_calibration(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int,
         rrd_path=rrd_path,
     )
     written = ["calibration.json"] + (["calibration.rrd"] if rrd_path else [])
-    return result.to_dict(), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
+    return result_record(result), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
 
 
 def _run_verification(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
+    from needlect.outputs.report import result_record
     from needlect.runs import run_verification
 
     rrd_path = out_dir / "verification.rrd" if job.rrd else None
     result, _ = run_verification(job.study_dir, out_dir, argv=job.argv, rrd_path=rrd_path)
     written = ["verification.json"] + (["verification.rrd"] if rrd_path else [])
-    return result.to_dict(), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
+    return result_record(result), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
 
 
 def run_study(job: StudyJob) -> StudyOutcome:

@@ -12,27 +12,22 @@ says that a measurement failed.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from needlect import __version__
 from needlect.calibrate import (
     METHODS,
     Calibration,
     Method,
-    MotionCheck,
-    SweepConsistency,
-    SweepDirection,
-    SweepFit,
     angle_error_deg,
     axis_after_sweep,
     calibrate_sweep,
     length_consistency,
 )
-from needlect.detect import NeedleMeasurement, measure_needle
+from needlect.detect import measure_needle
 from needlect.errors import DicomError, MeasurementError
 from needlect.manifest import (
     ResolvedScan,
@@ -45,271 +40,15 @@ from needlect.manifest import (
     resolve_scans,
     sweep_problems,
 )
-from needlect.notes import is_informational
 from needlect.outputs.provenance import digest_bytes, digest_file
+from needlect.results import CalibrationResult, ScanResult, VerificationResult, scan_id
 from needlect.volume import CTVolume
 
 if TYPE_CHECKING:
     from concurrent.futures import Executor, Future
 
-#: the paper's slice rule takes the z of one slice: a needle that rises across more slice
-#: spacings than this between root and tip is not in one slice, and the rule's z is not its z
-PAPER_MAX_RISE_SPACINGS = 1.0
 #: The commanded needle of an offset sweep: vertical, root above, tip below (+y in LPS).
 SWEEP_IDEAL_DIRECTION_CT = (0.0, 1.0, 0.0)
-
-
-@dataclass(frozen=True)
-class ScanResult:
-    """One manifest scan: its series, its measurement (or the reason there is none)."""
-
-    scan: Scan
-    series: Any  # needlect.dicom.SeriesInfo
-    measurement: NeedleMeasurement | None
-    error: str | None
-    ideal_direction: tuple[float, float, float] | None
-    angle_error_deg: float | None
-    load_warnings: tuple[str, ...] = ()
-    residual_mm: float | None = None
-    outlier: bool = False
-    used_in_fit: bool = False
-    z_fit_mm: float | None = None  # the z the sweep fit used (after any slice-phase correction)
-    #: its standard error where the slice-profile fit gave it (needlect.calibrate.ProfileFit)
-    z_fit_se_mm: float | None = None
-    #: the needle's ends moved along z by the sweep's slice-phase correction of this scan's depth
-    #: (``z_fit_mm - z_ct_mm``), where the fit applied one; else None (see axis_after_sweep)
-    tip_fit_mm: tuple[float, float, float] | None = None
-    root_fit_mm: tuple[float, float, float] | None = None
-    #: content digest (report.digest_file) of every file the scan's series was read from, taken
-    #: where it was read
-    input_digests: tuple[tuple[str, str], ...] = ()
-    #: why the scan's measurement contradicts the rest of its study (a needle pointing
-    #: elsewhere, of another length, in another place: something else was measured), so that it
-    #: is left out of the fit; None when it agrees (needlect.calibrate.sweep_consistency)
-    rejected: str | None = None
-    #: where the scan departs from the rest of its study by more than their scatter
-    consistency_warnings: tuple[str, ...] = ()
-
-    @property
-    def ok(self) -> bool:
-        return self.measurement is not None
-
-    @property
-    def usable(self) -> bool:
-        """Measured, and not contradicting the rest of its study."""
-        return self.measurement is not None and self.rejected is None
-
-    def z_for(self, method: Method) -> float | None:
-        if self.measurement is None:
-            return None
-        m = self.measurement
-        return m.z_ct_mm if method == "subslice" else m.z_ct_slice_mm
-
-
-@dataclass(frozen=True)
-class CalibrationResult:
-    """A whole offset-sweep calibration."""
-
-    study: Study
-    method: Method
-    scans: tuple[ScanResult, ...]
-    fit: SweepFit | None  # its outliers index into ``scans``; residuals/used follow measured scans
-    fit_error: str | None
-    exclude_outliers: bool
-    provenance: dict[str, Any] = field(default_factory=dict)
-    #: the sweep's motion in the CT's horizontal plane (beyond the paper; None without a fit)
-    motion: MotionCheck | None = None
-    #: the needle's direction over the sweep's used scans (beyond the paper; None without a fit)
-    direction: SweepDirection | None = None
-    #: how the scans' needles agree with each other (beyond the paper)
-    consistency: SweepConsistency | None = None
-
-    @property
-    def failed(self) -> bool:
-        """True when any scan could not be measured or contradicts the sweep, or the sweep could
-        not be fitted."""
-        return self.fit is None or any(not s.usable for s in self.scans)
-
-    @property
-    def angle_tolerance_deg(self) -> float:
-        return self.study.tolerance_deg
-
-    @property
-    def warnings(self) -> tuple[str, ...]:
-        """Warnings about the calibration as a whole (the scans' own are in their records)."""
-        motion = self.motion.warnings if self.motion is not None else ()
-        direction = self.direction.warnings if self.direction is not None else ()
-        frames = frames_of_reference_warnings(self.scans, "eq. 17")
-        fit = self.fit.warnings if self.fit is not None else ()
-        return (*frames, *self._paper_rule_warnings(), *fit, *motion, *direction)
-
-    def _paper_rule_warnings(self) -> tuple[str, ...]:
-        """The paper's rule fitted to needles that cross the slices (``--method paper``)."""
-        measured = [s.measurement for s in self.scans if s.measurement is not None]
-        rises = [m.rise_spacings for m in measured if m.rise_spacings > PAPER_MAX_RISE_SPACINGS]
-        if self.method != "paper" or not rises:
-            return ()
-        lo, hi = f"{min(rises):.1f}", f"{max(rises):.1f}"
-        return (
-            f"the paper's slice rule assumes a needle along the slices, but in {len(rises)} of "
-            f"{len(measured)} scans the needle rises across {lo if lo == hi else f'{lo}-{hi}'} "
-            "slice spacings between root and tip (a gantry-tilted stack or an oblique needle): "
-            "z_ct_slice_mm is the z of the slice it is brightest in, not the needle's, and θ_r "
-            "by --method paper is not meaningful here; use --method subslice",
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        """The calibration JSON contract (docs/json.md)."""
-        fit = self.fit
-        scans = [
-            {
-                **scan_record(s, self.angle_tolerance_deg),
-                "z_ct_fit_mm": s.z_fit_mm,
-                "z_ct_fit_se_mm": s.z_fit_se_mm,
-                "tip_fit_mm": s.tip_fit_mm,
-                "root_fit_mm": s.root_fit_mm,
-                "residual_mm": s.residual_mm,
-                "outlier": s.outlier,
-                "used_in_fit": s.used_in_fit,
-                "rejected": s.rejected,
-                "warnings": scan_warnings(s),
-                "notes": scan_info_notes(s),
-                "error": s.error,
-            }
-            for s in self.scans
-        ]
-        return {
-            "kind": "offset-sweep",
-            "method": self.method,
-            "theta_r_deg": fit.theta_r_deg if fit else None,
-            "theta_r_ci95_deg": list(fit.theta_r_ci95_deg) if fit else None,
-            "slope": fit.slope if fit else None,
-            "slope_se": fit.slope_se if fit else None,
-            "intercept_mm": fit.intercept_mm if fit else None,
-            "r2": fit.r2 if fit else None,
-            "residual_rms_mm": fit.residual_rms_mm if fit else None,
-            "slice_phase_correction": {
-                "applied": fit.phase_corrected if fit else False,
-                "harmonics_mm": list(fit.phase_harmonics_mm) if fit else [],
-                "profile_fwhm_mm": fit.slice_profile_fwhm_mm if fit else None,
-                "detail": fit.phase_correction if fit else None,
-                "alias_bound_deg": fit.phase_alias_bound_deg if fit else None,
-            },
-            "motion_check": None if self.motion is None else asdict(self.motion),
-            "sweep_direction": None if self.direction is None else asdict(self.direction),
-            "sweep_consistency": consistency_record(self.consistency),
-            "n_scans": len(self.scans),
-            "n_used": fit.n_used if fit else 0,
-            "outliers": [self.scans[i].scan.index for i in fit.outliers] if fit else [],
-            "exclude_outliers": self.exclude_outliers,
-            "angle_tolerance_deg": self.angle_tolerance_deg,
-            "fit_error": self.fit_error,
-            "warnings": list(self.warnings),
-            "ok": not self.failed,
-            "needlect_version": __version__,
-            "study": str(self.study.root),
-            "scans": scans,
-            "provenance": self.provenance,
-        }
-
-
-def scan_list(numbers: Sequence[int]) -> str:
-    """``1–5, 7, 9–11`` for the scan numbers given (ascending)."""
-    runs: list[list[int]] = []
-    for n in numbers:
-        if runs and n == runs[-1][-1] + 1:
-            runs[-1].append(n)
-        else:
-            runs.append([n])
-    return ", ".join(f"{r[0]}–{r[-1]}" if len(r) > 2 else ", ".join(map(str, r)) for r in runs)
-
-
-def frames_of_reference_warnings(scans: Sequence[ScanResult], moves: str) -> tuple[str, ...]:
-    """Measured scans whose series lie in more than one frame of reference (FrameOfReferenceUID).
-
-    DICOM relates positions only within one frame of reference; a new one (a new exam, the table
-    registered again) may move the origin, and every scan's position with it, which the fit or
-    the verification would take for robot motion (``moves`` says which).
-    """
-    groups: dict[str, list[int]] = {}
-    for i, s in enumerate(scans, start=1):
-        uid = getattr(s.series, "frame_of_reference_uid", None)
-        if s.measurement is not None and uid:
-            groups.setdefault(uid, []).append(i)
-    if len(groups) < 2:
-        return ()
-    listing = "; ".join(
-        f"scans {scan_list(n)}" if len(n) > 1 else f"scan {n[0]}" for n in groups.values()
-    )
-    return (
-        f"the scans lie in {len(groups)} frames of reference (FrameOfReferenceUID: {listing}): "
-        "DICOM relates positions only within one, and a table registered again between scans "
-        f"(a new exam, a new landmark) moves the needle's coordinates by its offset, which "
-        f"{moves} takes for robot motion; scan a study in one exam",
-    )
-
-
-def scan_warnings(s: ScanResult) -> list[str]:
-    """The load and measurement warnings of one scan, and where it departs from its study."""
-    m = s.measurement
-    return [*s.load_warnings, *(m.warnings if m else ()), *s.consistency_warnings]
-
-
-def scan_info_notes(s: ScanResult) -> list[str]:
-    """The scan's warnings that are informational notes, no problem in themselves (a needle
-    clipped at a 12-bit scanner's ceiling, a gantry tilt: :func:`needlect.notes.is_informational`);
-    they stay in ``warnings`` too."""
-    return [w for w in scan_warnings(s) if is_informational(w)]
-
-
-def consistency_record(c: SweepConsistency | None) -> dict[str, Any] | None:
-    """The JSON of a study's consistency check (the per-scan findings are in the scans)."""
-    if c is None:
-        return None
-    return {"length_mm": c.length_mm, "length_spread_mm": c.length_spread_mm, "n_whole": c.n_whole}
-
-
-def scan_record(s: ScanResult, angle_tolerance_deg: float) -> dict[str, Any]:
-    """The per-scan measurement fields shared by the calibration and verification JSON."""
-    m = s.measurement
-    series = s.series
-    return {
-        "series_uid": getattr(series, "series_uid", None),
-        "series_number": getattr(series, "series_number", None),
-        "patient_position": getattr(series, "patient_position", None),
-        "path": s.scan.path,
-        "label": s.scan.label,
-        "y_w_mm": s.scan.y_w_mm,
-        "slice_index": m.slice_index if m else None,
-        "z_ct_slice_mm": m.z_ct_slice_mm if m else None,
-        "z_ct_mm": m.z_ct_mm if m else None,
-        "z_ct_se_mm": m.z_ct_se_mm if m else None,
-        "n_needle_slices": m.n_needle_slices if m else None,
-        "needle_slices": list(m.needle_slices) if m else None,
-        "length_mm": m.length_mm if m else None,
-        "tip_mm": m.tip_mm if m else None,
-        "root_mm": m.root_mm if m else None,
-        "direction": m.direction if m else None,
-        "direction_se_deg": m.direction_se_deg if m else None,
-        "direction_bias_bound_deg": m.direction_bias_bound_deg if m else None,
-        "rise_spacings": m.rise_spacings if m else None,
-        "tip_bevel_offset_mm": m.tip_bevel_offset_mm if m else None,
-        "bow_mm": m.bow_mm if m else None,
-        "bow_se_mm": m.bow_se_mm if m else None,
-        "saturated_voxels": m.saturated_voxels if m else None,
-        "grid_angle_deg": m.grid_angle_deg if m else None,
-        "grid_phase_px": m.grid_phase_px if m else None,
-        "tip_decided_by": m.tip_decided_by if m else None,
-        "root_at_edge": m.root_at_edge if m else None,
-        "tip_at_edge": m.tip_at_edge if m else None,
-        "metal_excess_hu": m.metal_excess_hu if m else None,
-        "threshold_hu": m.threshold_hu if m else None,
-        "ideal_direction": s.ideal_direction,
-        "angle_error_deg": s.angle_error_deg,
-        "within_angle_tolerance": (
-            None if s.angle_error_deg is None else bool(s.angle_error_deg <= angle_tolerance_deg)
-        ),
-    }
 
 
 Observer = Callable[[int, ScanResult, CTVolume | None], None]
@@ -589,120 +328,6 @@ def calibrate_study(
     )
 
 
-def input_files(result: CalibrationResult) -> list[str]:
-    """Every DICOM file the calibration read, for provenance."""
-    files: set[str] = set()
-    for s in result.scans:
-        files.update(getattr(s.series, "files", ()))
-    return sorted(files)
-
-
-def input_digests(result: CalibrationResult | VerificationResult) -> dict[str, str]:
-    """The content digests of the input files taken while they were read (by path)."""
-    return {f: d for s in result.scans for f, d in s.input_digests}
-
-
-# --------------------------------------------------------------------------- verification
-@dataclass(frozen=True)
-class VerificationResult:
-    """A whole verification study (``position-check`` or ``posture-check``).
-
-    ``verification`` is computed from the scans that were measured; a scan without a measurement
-    carries its error and makes :attr:`failed` true (exit 3).  The position reference is the
-    first *measured* scan with ``commanded_d_mm``.  ``verification`` is ``None`` (with
-    ``verify_error``) when no scan could be measured.
-    """
-
-    study: Study
-    scans: tuple[ScanResult, ...]
-    verification: Any  # needlect.verify.Verification | None
-    verify_error: str | None
-    tolerance_mm: float
-    tolerance_deg: float
-    provenance: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def failed(self) -> bool:
-        """True when a scan could not be measured or nothing could be verified."""
-        return self.verification is None or any(not s.ok for s in self.scans)
-
-    @property
-    def within_tolerance(self) -> bool:
-        """The verdict: every measured scan within tolerance, and no scan failed."""
-        return bool(
-            self.verification is not None and self.verification.within_tolerance and not self.failed
-        )
-
-    @property
-    def warnings(self) -> tuple[str, ...]:
-        """Warnings about the study as a whole (the scans' own are in their records)."""
-        return frames_of_reference_warnings(self.scans, "the position check")
-
-    def scan_verifications(self) -> list[Any]:
-        """Per manifest scan its :class:`~needlect.verify.ScanVerification`, or ``None``."""
-        v = self.verification
-        by_id = {sv.scan_id: sv for sv in v.scans} if v is not None else {}
-        return [by_id.get(_scan_id(s.scan)) for s in self.scans]
-
-    def to_dict(self) -> dict[str, Any]:
-        """The verification JSON contract (docs/json.md)."""
-        v = self.verification
-        scans = []
-        for s, sv in zip(self.scans, self.scan_verifications(), strict=True):
-            rec = {
-                **scan_record(s, self.tolerance_deg),
-                "phi_a_deg": s.scan.phi_a_deg,
-                "phi_b_deg": s.scan.phi_b_deg,
-                "commanded_d_mm": list(s.scan.commanded_d_mm) if s.scan.commanded_d_mm else None,
-                "measured_d_mm": None,
-                "position_error_d_mm": None,
-                "position_error_mm": None,
-                "within_position_tolerance": None,
-                "within_tolerance": None,
-            }
-            if sv is not None:
-                rec["measured_d_mm"] = _opt_list(sv.measured_d_mm)
-                rec["position_error_d_mm"] = _opt_list(sv.position_error_d_mm)
-                rec["position_error_mm"] = sv.position_error_mm
-                rec["within_position_tolerance"] = (
-                    None
-                    if sv.position_error_mm is None
-                    else bool(sv.position_error_mm <= self.tolerance_mm)
-                )
-                rec["within_tolerance"] = sv.within_tolerance
-            rec["warnings"] = scan_warnings(s)
-            rec["notes"] = scan_info_notes(s)
-            rec["error"] = s.error
-            scans.append(rec)
-        return {
-            "kind": self.study.kind,
-            "max_position_error_mm": v.max_position_error_mm if v is not None else None,
-            "max_angle_error_deg": v.max_angle_error_deg if v is not None else None,
-            "tolerance_mm": self.tolerance_mm,
-            "tolerance_deg": self.tolerance_deg,
-            "within_tolerance": self.within_tolerance,
-            "reference_scan": v.reference_scan if v is not None else None,
-            "n_scans": len(self.scans),
-            "n_measured": sum(s.ok for s in self.scans),
-            "verify_error": self.verify_error,
-            "notes": list(v.notes) if v is not None else [],
-            "warnings": list(self.warnings),
-            "ok": not self.failed,
-            "needlect_version": __version__,
-            "study": str(self.study.root),
-            "scans": scans,
-            "provenance": self.provenance,
-        }
-
-
-def _opt_list(v: tuple[float, ...] | None) -> list[float] | None:
-    return None if v is None else [float(x) for x in v]
-
-
-def _scan_id(scan: Scan) -> str:
-    return f"#{scan.index + 1} {scan.label or scan.path or scan.key}"
-
-
 def verify_results(
     study: Study,
     results: list[ScanResult],
@@ -730,7 +355,7 @@ def verify_results(
             raise InvalidInputError(f"{name}: must be a positive number, got {tol!r}")
     observations = [
         vf.observation(
-            _scan_id(s.scan),
+            scan_id(s.scan),
             tip_ct_mm=s.measurement.tip_mm,
             direction_ct=s.measurement.direction,
             commanded_d_mm=s.scan.commanded_d_mm,

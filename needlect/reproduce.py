@@ -269,9 +269,12 @@ def check_calibration(
         when the result file is unreadable or not a calibration result, or the study is
         unusable now (its manifest malformed, a scan matching no series, ...).
     """
+    from needlect.calibrate import METHODS
     from needlect.errors import NeedlectError
     from needlect.manifest import load_study
-    from needlect.pipeline import METHODS, calibrate_study, input_files
+    from needlect.outputs.report import result_record
+    from needlect.pipeline import calibrate_study
+    from needlect.results import input_files
 
     rpath = Path(result_path)
     doc = load_result(rpath)
@@ -329,7 +332,7 @@ def check_calibration(
             + ", ".join(added[:5])
             + (f" and {len(added) - 5} more" if len(added) > 5 else "")
         )
-    new_doc = new.to_dict()
+    new_doc = result_record(new)
     problems += _compare(doc, new_doc, theta_tol_deg, z_tol_mm)
     return ReproductionCheck(
         result_path=rpath,

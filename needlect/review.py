@@ -3,7 +3,7 @@
 :class:`CalibrationRecording` is an :data:`~needlect.pipeline.Observer`: the pipeline calls
 :meth:`~CalibrationRecording.observe` for every scan while that scan's volume is in memory,
 and :meth:`~CalibrationRecording.finish` once with the whole
-:class:`~needlect.pipeline.CalibrationResult`.
+:class:`~needlect.results.CalibrationResult`.
 Nothing of a volume is kept after ``observe`` returns except a few numbers per scan.
 
 It logs to its *own* :class:`rerun.RecordingStream` (never the global one), into an ``.rrd`` file
@@ -85,7 +85,7 @@ if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
     from needlect.detect import NeedleMeasurement
-    from needlect.pipeline import CalibrationResult, ScanResult, VerificationResult
+    from needlect.results import CalibrationResult, ScanResult, VerificationResult
 
 FloatArray = NDArray[np.float64]
 
@@ -287,7 +287,7 @@ def _scan_title(result: ScanResult) -> str:
 def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = None) -> str:
     """The review's Markdown summary: θ_r and its interval, the fit, the per-scan table, errors."""
     from needlect.notes import group_gaps
-    from needlect.pipeline import scan_warnings
+    from needlect.results import scan_warnings
 
     fit = result.fit
     lines = ["# needlect calibration", ""]
@@ -520,7 +520,7 @@ class _ScanInfo:
 
 
 def _calibration(result: CalibrationResult | VerificationResult) -> CalibrationResult:
-    from needlect.pipeline import CalibrationResult
+    from needlect.results import CalibrationResult
 
     if not isinstance(result, CalibrationResult):
         raise TypeError(f"a calibration recording cannot record a {type(result).__name__}")

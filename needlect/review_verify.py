@@ -3,7 +3,7 @@
 :class:`VerificationRecording` is a :class:`~needlect.review.CalibrationRecording` (same sinks,
 atomic ``.rrd``, spawned viewer, and the same per-scan logging of volume, chosen slice and
 measured needle axis while the scan's volume is in memory) whose :meth:`finish` takes a
-:class:`~needlect.pipeline.VerificationResult` and logs the verification instead of a sweep.
+:class:`~needlect.results.VerificationResult` and logs the verification instead of a sweep.
 
 Entity paths added (``NN`` is the scan's 0-based position in the manifest)::
 
@@ -33,7 +33,7 @@ from needlect.review import CalibrationRecording
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
-    from needlect.pipeline import CalibrationResult, VerificationResult
+    from needlect.results import CalibrationResult, VerificationResult
 
 TIMELINE_SCAN = "scan"
 _IDEAL_COLOUR = (44, 160, 44)
@@ -118,10 +118,10 @@ class VerificationRecording(CalibrationRecording):
 
     def _log_result(self, result: CalibrationResult | VerificationResult) -> None:
         """The ideal axes, the error plots and the summary of a verification (a
-        :class:`~needlect.pipeline.CalibrationResult` is recorded as a calibration)."""
+        :class:`~needlect.results.CalibrationResult` is recorded as a calibration)."""
         import rerun as rr
 
-        from needlect.pipeline import VerificationResult
+        from needlect.results import VerificationResult
 
         if not isinstance(result, VerificationResult):
             super()._log_result(result)
@@ -242,7 +242,7 @@ class VerificationRecording(CalibrationRecording):
         """The layout: 3-D CT with measured and ideal axes, error plots, slices, summary."""
         import rerun.blueprint as rrb
 
-        from needlect.pipeline import VerificationResult
+        from needlect.results import VerificationResult
 
         if not isinstance(result, VerificationResult):
             return super().blueprint(result)

@@ -15,18 +15,12 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from needlect.calibrate import Method
 from needlect.outputs.provenance import provenance
+from needlect.outputs.report import result_record
 from needlect.outputs.write import dumps, write_text_atomic
-from needlect.pipeline import (
-    CalibrationResult,
-    Method,
-    VerificationResult,
-    calibrate_study,
-    input_digests,
-    input_files,
-    verification_input_files,
-    verify_study,
-)
+from needlect.pipeline import calibrate_study, verify_study
+from needlect.results import CalibrationResult, VerificationResult, input_digests, input_files
 
 Progress = Callable[[int, int, str], None]
 
@@ -92,7 +86,7 @@ def run_calibration(
         if recording is not None:
             recording.abort()  # no half-written recording is left behind
         raise
-    text = dumps(result.to_dict())
+    text = dumps(result_record(result))
     write_text_atomic(out_dir / "calibration.json", text)
     _viewer_error(recording, on_viewer_error)
     return result, text
@@ -134,7 +128,7 @@ def run_verification(
         }
         result = replace(
             result,
-            provenance=_provenance(argv, options, result, verification_input_files(result)),
+            provenance=_provenance(argv, options, result, input_files(result)),
         )
         if recording is not None:
             recording.finish(result)
@@ -142,7 +136,7 @@ def run_verification(
         if recording is not None:
             recording.abort()
         raise
-    text = dumps(result.to_dict())
+    text = dumps(result_record(result))
     write_text_atomic(out_dir / "verification.json", text)
     _viewer_error(recording, on_viewer_error)
     return result, text

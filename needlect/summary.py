@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 from needlect.manifest import Study
 from needlect.notes import group_gaps, split_notes
-from needlect.pipeline import (
+from needlect.results import (
     CalibrationResult,
     ScanResult,
     VerificationResult,

@@ -134,11 +134,12 @@ def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
 
 
 def test_batch_result_is_the_calibrate_json(ran: tuple[Path, int]) -> None:
+    from needlect.outputs.report import result_record
     from needlect.pipeline import calibrate_study
 
     root, _ = ran
     doc = json.loads((root / "needlect-batch/site_a/sweep_1/calibration.json").read_text())
-    direct = calibrate_study(root / "site_a" / "sweep_1").to_dict()
+    direct = result_record(calibrate_study(root / "site_a" / "sweep_1"))
     assert doc["theta_r_deg"] == pytest.approx(direct["theta_r_deg"], abs=1e-12)
     assert set(doc) == set(direct)
     assert [s["z_ct_mm"] for s in doc["scans"]] == pytest.approx(

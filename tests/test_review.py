@@ -16,7 +16,8 @@ from rrd_helpers import read_rrd as _read
 from needlect.calibrate import calibrate_sweep
 from needlect.detect import NeedleMeasurement
 from needlect.manifest import Scan, Study
-from needlect.pipeline import CalibrationResult, ScanResult, apply_calibration
+from needlect.pipeline import apply_calibration
+from needlect.results import CalibrationResult, ScanResult
 from needlect.review import (
     MAX_VOLUME_VOXELS,
     TIMELINE_MM,

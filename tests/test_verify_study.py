@@ -20,6 +20,7 @@ from needlect import frames
 from needlect import robot as rb
 from needlect.cli import main
 from needlect.errors import InvalidInputError, ManifestError
+from needlect.outputs.report import result_record
 from needlect.pipeline import verify_study
 from needlect.synth.checks import CheckGeometry, verification_plan
 from needlect.synth.render import RenderOptions
@@ -88,7 +89,7 @@ def studies(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def verified(studies: dict[str, Path]) -> dict[str, dict[str, Any]]:
-    return {name: verify_study(path).to_dict() for name, path in studies.items()}
+    return {name: result_record(verify_study(path)) for name, path in studies.items()}
 
 
 def _truth(study: Path) -> dict[str, Any]:

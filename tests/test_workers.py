@@ -18,7 +18,8 @@ from conftest import WrittenStudy, copy_study
 
 from needlect import workers
 from needlect.manifest import files_by_scan_folder, load_study
-from needlect.pipeline import calibrate_study, input_files
+from needlect.pipeline import calibrate_study
+from needlect.results import input_files
 
 
 @pytest.mark.parametrize(("n", "k"), [(0, 3), (1, 3), (5, 2), (7, 3), (10, 4), (3, 8)])
@@ -201,7 +202,8 @@ _READ_APART = """
 import json, sys
 from needlect import pipeline
 from needlect.errors import NeedlectError
-from needlect.pipeline import calibrate_study, input_files
+from needlect.pipeline import calibrate_study
+from needlect.results import input_files
 from needlect.outputs.write import to_jsonable
 
 def outcome(root, n_workers):
@@ -211,7 +213,7 @@ def outcome(root, n_workers):
         result = calibrate_study(root, workers=n_workers)
     except NeedlectError as exc:
         return [type(exc).__name__, str(exc)]
-    data = to_jsonable(result.to_dict())
+    data = to_jsonable(result_record(result))
     data.pop("provenance")
     return [data, [list(s.series.files) for s in result.scans], input_files(result)]
 
