@@ -395,45 +395,68 @@ def _emit(args: argparse.Namespace, text: str, summary: str, out_json: Any, rrd_
         print(summary)
 
 
-def _run_calibrate(args: argparse.Namespace) -> int:
+def _run_kind(
+    args: argparse.Namespace,
+    kind: Any,
+    study_dir: Any,
+    summary: Callable[[Any], str],
+    errors: Callable[[Any], list[str]],
+) -> int:
+    """The one path of ``calibrate`` and ``verify``: check the outputs, run the study as ``kind``
+    (:func:`needlect.runs.run_study`), write and print its result, say its ``errors`` on
+    stderr; the exit code."""
     from pathlib import Path
 
     from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK
-    from needlect.runs import run_calibration
-    from needlect.summary import format_calibration
+    from needlect.runs import run_study
 
-    if args.check:
-        return _check_calibration(args)
-    study_dir = _study_dir(args, "calibration", " (or --check RESULT.json)")
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
-    rrd_path = _rrd_path(args, out_dir, "calibration.rrd")
-    _check_outputs(args, out_dir, rrd_path, "calibration.json")
+    rrd_path = _rrd_path(args, out_dir, f"{kind.name}.rrd")
+    _check_outputs(args, out_dir, rrd_path, kind.json_name)
     viewer_problems: list[str] = []
-    result, text = run_calibration(
+    result, text = run_study(
+        kind,
         study_dir,
         out_dir,
         argv=args._argv,
-        method=args.method,
-        exclude_outliers=args.exclude_outliers,
         rrd_path=rrd_path,
         spawn=args.spawn,
         progress=_progress_printer(sys.stderr.isatty()),
         workers=_jobs(args),
         on_viewer_error=viewer_problems.append,
     )
-    _emit(args, text, format_calibration(result), out_dir / "calibration.json", rrd_path)
+    _emit(args, text, summary(result), out_dir / kind.json_name, rrd_path)
     # a failed measurement is also said on stderr, whatever went to stdout
-    for s in result.scans:
-        if s.error is not None:
-            print(f"needlect calibrate: error: {s.error}", file=sys.stderr)
-        if s.rejected is not None:
-            print(f"needlect calibrate: error: {s.rejected}", file=sys.stderr)
-    if result.fit_error is not None:
-        print(f"needlect calibrate: error: θ_r not determined: {result.fit_error}", file=sys.stderr)
+    for line in errors(result):
+        print(f"needlect {args.command}: error: {line}", file=sys.stderr)
     no_viewer = _viewer_failed(args, viewer_problems, rrd_path)
     if result.failed:
         return EXIT_MEASUREMENT_FAILED
     return EXIT_NO_VIEWER if no_viewer else EXIT_OK
+
+
+def _calibration_errors(result: Any) -> list[str]:
+    """A calibration's failures for stderr: scans not measured, contradicting ones, no θ_r."""
+    lines: list[str] = []
+    for s in result.scans:
+        if s.error is not None:
+            lines.append(s.error)
+        if s.rejected is not None:
+            lines.append(s.rejected)
+    if result.fit_error is not None:
+        lines.append(f"θ_r not determined: {result.fit_error}")
+    return lines
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    from needlect.runs import calibration_kind
+    from needlect.summary import format_calibration
+
+    if args.check:
+        return _check_calibration(args)
+    study_dir = _study_dir(args, "calibration", " (or --check RESULT.json)")
+    kind = calibration_kind(args.method, args.exclude_outliers)
+    return _run_kind(args, kind, study_dir, format_calibration, _calibration_errors)
 
 
 def _check_calibration(args: argparse.Namespace) -> int:
@@ -502,10 +525,9 @@ def _add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 def _run_verify(args: argparse.Namespace) -> int:
     import math
-    from pathlib import Path
 
-    from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK, InvalidInputError
-    from needlect.runs import run_verification
+    from needlect.errors import InvalidInputError
+    from needlect.runs import verification_kind
     from needlect.summary import format_verification
 
     for name in ("tolerance_mm", "tolerance_deg"):
@@ -515,27 +537,8 @@ def _run_verify(args: argparse.Namespace) -> int:
                 f"--{name.replace('_', '-')}: must be a positive number, got {value}"
             )
     study_dir = _study_dir(args, "verification")
-    out_dir = Path(args.out) if args.out else study_dir / "needlect"
-    rrd_path = _rrd_path(args, out_dir, "verification.rrd")
-    _check_outputs(args, out_dir, rrd_path, "verification.json")
-    viewer_problems: list[str] = []
-    result, text = run_verification(
-        study_dir,
-        out_dir,
-        argv=args._argv,
-        tolerance_mm=args.tolerance_mm,
-        tolerance_deg=args.tolerance_deg,
-        rrd_path=rrd_path,
-        spawn=args.spawn,
-        progress=_progress_printer(sys.stderr.isatty()),
-        workers=_jobs(args),
-        on_viewer_error=viewer_problems.append,
-    )
-    _emit(args, text, format_verification(result), out_dir / "verification.json", rrd_path)
-    no_viewer = _viewer_failed(args, viewer_problems, rrd_path)
-    if result.failed:
-        return EXIT_MEASUREMENT_FAILED
-    return EXIT_NO_VIEWER if no_viewer else EXIT_OK
+    kind = verification_kind(args.tolerance_mm, args.tolerance_deg)
+    return _run_kind(args, kind, study_dir, format_verification, lambda result: [])
 
 
 _SUBCOMMANDS.append(_add_verify)

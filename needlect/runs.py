@@ -11,16 +11,23 @@ the run completes and ``on_viewer_error`` is told why.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, Protocol, TypeVar
 
 from needlect.calibrate import Method
 from needlect.outputs.provenance import provenance
 from needlect.outputs.report import result_record
 from needlect.outputs.write import dumps, write_text_atomic
-from needlect.pipeline import calibrate_study, verify_study
-from needlect.results import CalibrationResult, VerificationResult, input_digests, input_files
+from needlect.pipeline import Observer, calibrate_study, verify_study
+from needlect.results import (
+    CalibrationResult,
+    ScanResult,
+    VerificationResult,
+    input_digests,
+    input_files,
+)
+from needlect.volume import CTVolume
 
 Progress = Callable[[int, int, str], None]
 
@@ -44,6 +51,134 @@ def _viewer_error(recording: Any, on_viewer_error: Callable[[str], None] | None)
         on_viewer_error(error)
 
 
+Result = TypeVar("Result", CalibrationResult, VerificationResult)
+
+
+class Recording(Protocol):
+    """What the run path needs of a Rerun recording (:mod:`needlect.review`)."""
+
+    def observe(self, i: int, s: ScanResult, volume: CTVolume | None) -> None: ...
+    def finish(self, result: Any) -> None: ...
+    def abort(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class StudyKind(Generic[Result]):
+    """What one kind of study brings to the one run path (:func:`run_study`).
+
+    ``measure`` runs the study (``study_dir, observer, progress, workers``) to its result;
+    ``options`` gives the options its provenance records, from the result; ``recording`` makes
+    its Rerun recording (``rrd_path, spawn``); ``name`` names its files (``NAME.json``,
+    ``NAME.rrd``).
+    """
+
+    name: str
+    measure: Callable[[str | Path, Observer | None, Progress | None, int], Result]
+    options: Callable[[Result], dict[str, Any]]
+    recording: Callable[[Path | None, bool], Recording]
+
+    @property
+    def json_name(self) -> str:
+        return f"{self.name}.json"
+
+
+def calibration_kind(
+    method: Method = "subslice", exclude_outliers: bool = False
+) -> StudyKind[CalibrationResult]:
+    """An offset sweep calibrated (:func:`needlect.pipeline.calibrate_study`)."""
+
+    def measure(
+        study_dir: str | Path, observer: Observer | None, progress: Progress | None, workers: int
+    ) -> CalibrationResult:
+        return calibrate_study(
+            study_dir,
+            method=method,
+            exclude_outliers=exclude_outliers,
+            observer=observer,
+            progress=progress,
+            workers=workers,
+        )
+
+    def options(result: CalibrationResult) -> dict[str, Any]:
+        return {
+            "method": method,
+            "exclude_outliers": exclude_outliers,
+            "study_root": str(result.study.root.resolve()),
+        }
+
+    def recording(rrd_path: Path | None, spawn: bool) -> Recording:
+        from needlect.review import CalibrationRecording
+
+        return CalibrationRecording(rrd_path=rrd_path, spawn=spawn)
+
+    return StudyKind("calibration", measure, options, recording)
+
+
+def verification_kind(
+    tolerance_mm: float | None = None, tolerance_deg: float | None = None
+) -> StudyKind[VerificationResult]:
+    """A position or posture check verified (:func:`needlect.pipeline.verify_study`)."""
+
+    def measure(
+        study_dir: str | Path, observer: Observer | None, progress: Progress | None, workers: int
+    ) -> VerificationResult:
+        return verify_study(
+            study_dir,
+            tolerance_mm=tolerance_mm,
+            tolerance_deg=tolerance_deg,
+            observer=observer,
+            progress=progress,
+            workers=workers,
+        )
+
+    def options(result: VerificationResult) -> dict[str, Any]:
+        return {"tolerance_mm": tolerance_mm, "tolerance_deg": tolerance_deg}
+
+    def recording(rrd_path: Path | None, spawn: bool) -> Recording:
+        from needlect.review_verify import VerificationRecording
+
+        return VerificationRecording(rrd_path=rrd_path, spawn=spawn)
+
+    return StudyKind("verification", measure, options, recording)
+
+
+def run_study(
+    kind: StudyKind[Result],
+    study_dir: str | Path,
+    out_dir: Path,
+    *,
+    argv: Sequence[str],
+    rrd_path: Path | None = None,
+    spawn: bool = False,
+    progress: Progress | None = None,
+    workers: int = 1,
+    on_viewer_error: Callable[[str], None] | None = None,
+) -> tuple[Result, str]:
+    """Run ``study_dir`` as ``kind`` and write ``out_dir/NAME.json``; the result and its JSON
+    text (see the module docstring)."""
+    recording = kind.recording(rrd_path, spawn) if rrd_path is not None or spawn else None
+    try:
+        result = kind.measure(
+            study_dir, recording.observe if recording is not None else None, progress, workers
+        )
+        options = {
+            **kind.options(result),
+            "out": str(out_dir),
+            "rrd": str(rrd_path) if rrd_path else None,
+        }
+        result = replace(result, provenance=_provenance(argv, options, result, input_files(result)))
+        if recording is not None:
+            recording.finish(result)
+    except BaseException:
+        if recording is not None:
+            recording.abort()  # no half-written recording is left behind
+        raise
+    text = dumps(result_record(result))
+    write_text_atomic(out_dir / kind.json_name, text)
+    _viewer_error(recording, on_viewer_error)
+    return result, text
+
+
 def run_calibration(
     study_dir: str | Path,
     out_dir: Path,
@@ -58,38 +193,17 @@ def run_calibration(
     on_viewer_error: Callable[[str], None] | None = None,
 ) -> tuple[CalibrationResult, str]:
     """Calibrate ``study_dir``, write ``out_dir/calibration.json``; the result and its JSON text."""
-    recording = None
-    if rrd_path is not None or spawn:
-        from needlect.review import CalibrationRecording
-
-        recording = CalibrationRecording(rrd_path=rrd_path, spawn=spawn)
-    try:
-        result = calibrate_study(
-            study_dir,
-            method=method,
-            exclude_outliers=exclude_outliers,
-            observer=recording.observe if recording is not None else None,
-            progress=progress,
-            workers=workers,
-        )
-        options = {
-            "method": method,
-            "exclude_outliers": exclude_outliers,
-            "study_root": str(result.study.root.resolve()),
-            "out": str(out_dir),
-            "rrd": str(rrd_path) if rrd_path else None,
-        }
-        result = replace(result, provenance=_provenance(argv, options, result, input_files(result)))
-        if recording is not None:
-            recording.finish(result)
-    except BaseException:
-        if recording is not None:
-            recording.abort()  # no half-written recording is left behind
-        raise
-    text = dumps(result_record(result))
-    write_text_atomic(out_dir / "calibration.json", text)
-    _viewer_error(recording, on_viewer_error)
-    return result, text
+    return run_study(
+        calibration_kind(method, exclude_outliers),
+        study_dir,
+        out_dir,
+        argv=argv,
+        rrd_path=rrd_path,
+        spawn=spawn,
+        progress=progress,
+        workers=workers,
+        on_viewer_error=on_viewer_error,
+    )
 
 
 def run_verification(
@@ -106,37 +220,14 @@ def run_verification(
     on_viewer_error: Callable[[str], None] | None = None,
 ) -> tuple[VerificationResult, str]:
     """Verify ``study_dir``, write ``out_dir/verification.json``; the result and its JSON text."""
-    recording = None
-    if rrd_path is not None or spawn:
-        from needlect.review_verify import VerificationRecording
-
-        recording = VerificationRecording(rrd_path=rrd_path, spawn=spawn)
-    try:
-        result = verify_study(
-            study_dir,
-            tolerance_mm=tolerance_mm,
-            tolerance_deg=tolerance_deg,
-            observer=recording.observe if recording is not None else None,
-            progress=progress,
-            workers=workers,
-        )
-        options = {
-            "tolerance_mm": tolerance_mm,
-            "tolerance_deg": tolerance_deg,
-            "out": str(out_dir),
-            "rrd": str(rrd_path) if rrd_path else None,
-        }
-        result = replace(
-            result,
-            provenance=_provenance(argv, options, result, input_files(result)),
-        )
-        if recording is not None:
-            recording.finish(result)
-    except BaseException:
-        if recording is not None:
-            recording.abort()
-        raise
-    text = dumps(result_record(result))
-    write_text_atomic(out_dir / "verification.json", text)
-    _viewer_error(recording, on_viewer_error)
-    return result, text
+    return run_study(
+        verification_kind(tolerance_mm, tolerance_deg),
+        study_dir,
+        out_dir,
+        argv=argv,
+        rrd_path=rrd_path,
+        spawn=spawn,
+        progress=progress,
+        workers=workers,
+        on_viewer_error=on_viewer_error,
+    )
