@@ -527,8 +527,12 @@ def _calibration(result: CalibrationResult | VerificationResult) -> CalibrationR
     return result
 
 
-class CalibrationRecording:
-    """A Rerun recording of one calibration (see the module docstring for what is logged).
+class StudyRecording:
+    """A Rerun recording of one study: each scan's volume and needle while the pipeline has it
+    (:meth:`observe`), then the result and the layout (:meth:`finish`), which each kind of study
+    gives: :class:`CalibrationRecording` and
+    :class:`~needlect.review_verify.VerificationRecording` (see the module docstring for what is
+    logged).
 
     Parameters
     ----------
@@ -545,12 +549,6 @@ class CalibrationRecording:
         a human-readable name for the recording (shown in the viewer).
     viewer_port:
         port of the spawned viewer.
-
-    Examples
-    --------
-    >>> rec = CalibrationRecording(rrd_path=Path("out/calibration.rrd"))  # doctest: +SKIP
-    >>> result = calibrate_study(study_dir, observer=rec.observe)  # doctest: +SKIP
-    >>> rec.finish(result)  # doctest: +SKIP
     """
 
     def __init__(
@@ -565,7 +563,7 @@ class CalibrationRecording:
         import rerun as rr
 
         if rrd_path is None and not spawn:
-            raise ValueError("CalibrationRecording needs an rrd_path, spawn=True, or both")
+            raise ValueError(f"{type(self).__name__} needs an rrd_path, spawn=True, or both")
         self.rrd_path = Path(rrd_path) if rrd_path is not None else None
         self._scans: dict[int, _ScanInfo] = {}
         self._finished = False
@@ -585,7 +583,7 @@ class CalibrationRecording:
         self.viewer_error: str | None = None
 
     @property
-    def _rec(self) -> rr.RecordingStream:
+    def rec(self) -> rr.RecordingStream:
         """The stream, its sinks opened on first use.
 
         The file (and the viewer) are opened only when there is something to record, so a study
@@ -624,7 +622,7 @@ class CalibrationRecording:
             raise
 
     # ------------------------------------------------------------------ context manager
-    def __enter__(self) -> CalibrationRecording:
+    def __enter__(self) -> StudyRecording:
         return self
 
     def __exit__(
@@ -663,7 +661,7 @@ class CalibrationRecording:
 
         if self._finished:
             raise RuntimeError("observe() after finish()")
-        rec = self._rec
+        rec = self.rec
         name = f"scan_{index:02d}"
         base = f"ct/{name}"
         m = result.measurement
@@ -727,7 +725,7 @@ class CalibrationRecording:
         pooled = max_pool(crop, factors).astype(np.float16)
         m4 = pooled_patient_from_voxel(volume.patient_from_voxel, [b[0] for b in box], factors)
         mat, translation = volume3d_transform(m4)
-        self._rec.log(
+        self.rec.log(
             path,
             rr.Transform3D(mat3x3=mat, translation=translation),
             rr.Volume3D(
@@ -759,7 +757,7 @@ class CalibrationRecording:
                 ]
             )
         )
-        self._rec.log(
+        self.rec.log(
             path,
             rr.Mesh3D(
                 vertex_positions=corners,
@@ -780,14 +778,14 @@ class CalibrationRecording:
         ends = volume.patient_to_voxel(np.stack([m.root_mm, m.tip_mm]))
         # image pixel (col, row) has its centre at (col + 0.5, row + 0.5)
         px = ends[:, [2, 1]] + 0.5
-        self._rec.log(
+        self.rec.log(
             f"{path}/axis",
             rr.LineStrips2D(
                 [px], colors=[(255, 220, 0)], radii=rr.components.Radius.ui_points(1.5)
             ),
             static=True,
         )
-        self._rec.log(
+        self.rec.log(
             f"{path}/ends",
             rr.Points2D(
                 px,
@@ -813,7 +811,7 @@ class CalibrationRecording:
     def _log_needle(self, path: str, m: NeedleMeasurement, colour: tuple[int, int, int]) -> None:
         import rerun as rr
 
-        rec = self._rec
+        rec = self.rec
         pts = np.asarray(m.needle_voxels_mm, dtype=np.float64).reshape(-1, 3)
         if len(pts) > MAX_NEEDLE_POINTS:
             pts = pts[np.linspace(0, len(pts) - 1, MAX_NEEDLE_POINTS).astype(np.int64)]
@@ -840,7 +838,7 @@ class CalibrationRecording:
 
     # ------------------------------------------------------------------ the end
     def finish(self, result: CalibrationResult | VerificationResult) -> None:
-        """Log the result (:meth:`_log_result`), send the blueprint, and close the recording;
+        """Log the result (:meth:`log_result`), send the blueprint, and close the recording;
         on any failure the recording is aborted (nothing half-written is left).
 
         Scans the pipeline never passed to :meth:`observe` (e.g. because loading failed) still
@@ -849,8 +847,8 @@ class CalibrationRecording:
         if self._finished:
             raise RuntimeError("finish() called twice")
         try:
-            self._log_result(result)
-            rec = self._rec
+            self.log_result(result)
+            rec = self.rec
             rec.send_blueprint(self.blueprint(result), make_active=True, make_default=True)
             rec.flush()
             rec.disconnect()
@@ -860,8 +858,32 @@ class CalibrationRecording:
         self._finished = True
         self._stack.close()  # renames the temporary file over rrd_path
 
-    def _log_result(self, result: CalibrationResult | VerificationResult) -> None:
-        """The sweep, the fit and the summary (a subclass records its own kind of result)."""
+    def scan_infos(self) -> list[_ScanInfo]:
+        """What :meth:`observe` recorded of each scan, in scan order."""
+        return [self._scans[i] for i in sorted(self._scans)]
+
+    def log_result(self, result: Any) -> None:
+        """Log the study's result (each kind of study its own)."""
+        raise NotImplementedError
+
+    def blueprint(self, result: Any) -> rrb.Blueprint:
+        """The recording's layout for the study's result (each kind of study its own)."""
+        raise NotImplementedError
+
+
+class CalibrationRecording(StudyRecording):
+    """A Rerun recording of one calibration: the scans (:class:`StudyRecording`), then the sweep,
+    its fit and the summary.
+
+    Examples
+    --------
+    >>> rec = CalibrationRecording(rrd_path=Path("out/calibration.rrd"))  # doctest: +SKIP
+    >>> result = calibrate_study(study_dir, observer=rec.observe)  # doctest: +SKIP
+    >>> rec.finish(result)  # doctest: +SKIP
+    """
+
+    def log_result(self, result: CalibrationResult) -> None:
+        """The sweep, the fit and the summary."""
         import rerun as rr
 
         result = _calibration(result)
@@ -869,7 +891,7 @@ class CalibrationRecording:
         self._log_sweep(result)
         for index, s in enumerate(result.scans):
             if s.tip_fit_mm is not None and s.root_fit_mm is not None:
-                self._rec.log(
+                self.rec.log(
                     f"ct/scan_{index:02d}/needle/axis_fit",
                     rr.LineStrips3D(
                         [np.array([s.root_fit_mm, s.tip_fit_mm])],
@@ -880,7 +902,7 @@ class CalibrationRecording:
                 )
         titles = [_scan_title(s) for s in result.scans]
         fit = result.fit
-        self._rec.log(
+        self.rec.log(
             "summary",
             rr.TextDocument(summary_markdown(result, titles), media_type=rr.MediaType.MARKDOWN),
             rr.AnyValues(
@@ -899,14 +921,10 @@ class CalibrationRecording:
             static=True,
         )
 
-    def scan_infos(self) -> list[_ScanInfo]:
-        """What :meth:`observe` recorded of each scan, in scan order."""
-        return [self._scans[i] for i in sorted(self._scans)]
-
     def _log_sweep(self, result: CalibrationResult) -> None:
         import rerun as rr
 
-        rec = self._rec
+        rec = self.rec
         ys = [s.scan.y_w_mm for s in result.scans if s.scan.y_w_mm is not None]
         self.timeline, per_mm = sweep_timeline(ys)
         fit = result.fit
@@ -996,7 +1014,7 @@ class CalibrationRecording:
         finally:
             rec.reset_time()  # set_time is sticky: nothing after this lands on the y_W timeline
 
-    def blueprint(self, result: CalibrationResult | VerificationResult) -> rrb.Blueprint:
+    def blueprint(self, result: CalibrationResult) -> rrb.Blueprint:
         """The layout the recording opens on (3-D CT, slices, sweep plot, residuals, summary)."""
         import rerun as rr
         import rerun.blueprint as rrb

@@ -1,9 +1,10 @@
 """The Rerun recording of a verification (``needlect verify --rrd``).
 
-:class:`VerificationRecording` is a :class:`~needlect.review.CalibrationRecording` (same sinks,
-atomic ``.rrd``, spawned viewer, and the same per-scan logging of volume, chosen slice and
-measured needle axis while the scan's volume is in memory) whose :meth:`finish` takes a
-:class:`~needlect.results.VerificationResult` and logs the verification instead of a sweep.
+:class:`VerificationRecording` is a :class:`~needlect.review.StudyRecording`, as the
+calibration's recording is (the same sinks, atomic ``.rrd``, spawned viewer, and the same
+per-scan logging of volume, chosen slice and measured needle axis while the scan's volume is in
+memory), whose :meth:`finish` takes a :class:`~needlect.results.VerificationResult` and logs the
+verification.
 
 Entity paths added (``NN`` is the scan's 0-based position in the manifest)::
 
@@ -28,12 +29,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from needlect.review import CalibrationRecording
+from needlect.review import StudyRecording
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
-    from needlect.results import CalibrationResult, VerificationResult
+    from needlect.results import VerificationResult
 
 TIMELINE_SCAN = "scan"
 _IDEAL_COLOUR = (44, 160, 44)
@@ -105,7 +106,14 @@ def verification_markdown(result: VerificationResult) -> str:
     return "\n".join(lines) + "\n"
 
 
-class VerificationRecording(CalibrationRecording):
+def _verification(result: Any) -> None:
+    from needlect.results import VerificationResult
+
+    if not isinstance(result, VerificationResult):
+        raise TypeError(f"a verification recording cannot record a {type(result).__name__}")
+
+
+class VerificationRecording(StudyRecording):
     """A Rerun recording of a verification; see the module docstring.
 
     Use it like :class:`~needlect.review.CalibrationRecording`: pass :meth:`observe` as the
@@ -116,21 +124,16 @@ class VerificationRecording(CalibrationRecording):
     >>> rec.finish(result)  # doctest: +SKIP
     """
 
-    def _log_result(self, result: CalibrationResult | VerificationResult) -> None:
-        """The ideal axes, the error plots and the summary of a verification (a
-        :class:`~needlect.results.CalibrationResult` is recorded as a calibration)."""
+    def log_result(self, result: VerificationResult) -> None:
+        """The ideal axes, the error plots and the summary of a verification."""
         import rerun as rr
 
-        from needlect.results import VerificationResult
-
-        if not isinstance(result, VerificationResult):
-            super()._log_result(result)
-            return
+        _verification(result)
         self.timeline = TIMELINE_SCAN
         self._log_ideal_axes(result)
         self._log_errors(result)
         v = result.verification
-        self._rec.log(
+        self.rec.log(
             "summary",
             rr.TextDocument(verification_markdown(result), media_type=rr.MediaType.MARKDOWN),
             rr.AnyValues(
@@ -156,7 +159,7 @@ class VerificationRecording(CalibrationRecording):
             ideal = np.asarray(s.ideal_direction, dtype=np.float64)
             tip = np.asarray(m.tip_mm, dtype=np.float64)
             root = tip - float(m.length_mm) * ideal
-            self._rec.log(
+            self.rec.log(
                 f"ct/scan_{s.scan.index:02d}/ideal",
                 rr.LineStrips3D(
                     [np.stack([root, tip])], radii=0.3, colors=[_IDEAL_COLOUR], labels=["ideal"]
@@ -167,7 +170,7 @@ class VerificationRecording(CalibrationRecording):
     def _log_errors(self, result: VerificationResult) -> None:
         import rerun as rr
 
-        rec = self._rec
+        rec = self.rec
         svs = result.scan_verifications()
         has_pos = any(sv is not None and sv.position_error_mm is not None for sv in svs)
         has_ang = any(sv is not None and sv.angle_error_deg is not None for sv in svs)
@@ -238,14 +241,11 @@ class VerificationRecording(CalibrationRecording):
         finally:
             rec.reset_time()
 
-    def blueprint(self, result: CalibrationResult | VerificationResult) -> rrb.Blueprint:
+    def blueprint(self, result: VerificationResult) -> rrb.Blueprint:
         """The layout: 3-D CT with measured and ideal axes, error plots, slices, summary."""
         import rerun.blueprint as rrb
 
-        from needlect.results import VerificationResult
-
-        if not isinstance(result, VerificationResult):
-            return super().blueprint(result)
+        _verification(result)
         infos = self.scan_infos()
         contents = ["+ $origin/**"]
         # every scan's needle and ideal axis; the volume and quad of the first scan only
