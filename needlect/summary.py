@@ -94,6 +94,24 @@ def table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
+def _scan_flags(
+    s: ScanResult,
+    warned: list[tuple[int, str]],
+    noted: list[tuple[int, str]],
+    errors: list[str],
+) -> list[str]:
+    """The flags every kind of study shows for a scan (its warnings, no measurement), with its
+    warnings, notes and error added to the study's lists (by scan number)."""
+    warns, infos = shown_notes(s)
+    warned += [(s.scan.index + 1, w) for w in warns]
+    noted += [(s.scan.index + 1, n) for n in infos]
+    flags = _flag(warns)
+    if s.error:
+        flags.append("NO MEASUREMENT")
+        errors.append(f"  scan {s.scan.index + 1}: {s.error}")
+    return flags
+
+
 def format_calibration(result: CalibrationResult) -> str:
     """The per-scan table and θ_r with its interval."""
     tol = result.angle_tolerance_deg
@@ -111,13 +129,7 @@ def format_calibration(result: CalibrationResult) -> str:
             flags.append("OUTLIER" + ("" if s.used_in_fit else " (excluded)"))
         if s.angle_error_deg is not None and s.angle_error_deg > tol:
             flags.append("ANGLE>TOL")
-        warns, infos = shown_notes(s)
-        flags += _flag(warns)
-        warned += [(s.scan.index + 1, w) for w in warns]
-        noted += [(s.scan.index + 1, n) for n in infos]
-        if s.error:
-            flags.append("NO MEASUREMENT")
-            errors.append(f"  scan {s.scan.index + 1}: {s.error}")
+        flags += _scan_flags(s, warned, noted, errors)
         if s.rejected:
             flags.append("LEFT OUT")
             errors.append(f"  scan {s.scan.index + 1}: {s.rejected}")
@@ -326,13 +338,7 @@ def format_verification(result: VerificationResult) -> str:
             flags.append("POS>TOL")
         if ang is not None and ang > tol_deg:
             flags.append("ANGLE>TOL")
-        warns, infos = shown_notes(s)
-        flags += _flag(warns)
-        warned += [(s.scan.index + 1, w) for w in warns]
-        noted += [(s.scan.index + 1, n) for n in infos]
-        if s.error:
-            flags.append("NO MEASUREMENT")
-            errors.append(f"  scan {s.scan.index + 1}: {s.error}")
+        flags += _scan_flags(s, warned, noted, errors)
         sc = s.scan
         rows.append(
             [
