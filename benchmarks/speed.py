@@ -332,9 +332,26 @@ def bench_batch(base: Path, n_studies: int) -> None:
                 str(r["rc"]),
             ]
         )
+    # the same archive again, unchanged (no --force): every study re-checked and skipped
+    computed = min(float(r[2]) for r in rows)
+    r = run_measured([*NEEDLECT, "batch", str(root), "--out", str(base / "batch_out_2")])
+    wall = float(r["wall"])  # type: ignore[arg-type]
+    rows.append(
+        [
+            "2, unchanged",
+            str(n_studies),
+            f"{wall:.1f}",
+            f"{60.0 * n_studies / wall:.1f}",
+            "-",
+            str(r["rc"]),
+        ]
+    )
     print(f"\n## batch throughput ({n_studies} studies of 11 scans 256x256x40, --force)\n")
     print(table(["--jobs", "studies", "seconds", "studies/min", "CPU s", "exit"], rows))
-    print("(CPU s: user+sys at --jobs 1 only; wall time depends on the machine's load)")
+    print(
+        f"(CPU s: user+sys at --jobs 1 only; wall time depends on the machine's load; an "
+        f"unchanged archive is skipped {computed / wall:.0f}x faster than it is computed)"
+    )
 
 
 def main() -> int:

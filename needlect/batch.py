@@ -372,6 +372,39 @@ def _run_verification(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int
     return result_record(result), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
 
 
+def _stored_outcome(state_path: Path, out_dir: Path, fingerprint: Any) -> StudyOutcome | None:
+    """The row stored in ``state_path``, marked skipped, when it was written for the same
+    ``fingerprint`` and every file it wrote is still there; else None."""
+    state = _read_state(state_path)
+    if state is None or state.get("fingerprint") != fingerprint:
+        return None
+    try:
+        stored = StudyOutcome.from_row(dict(state.get("outcome") or {}))
+    except TypeError:  # a state from another version of the row: rerun
+        return None
+    written_before = state.get("written") or []
+    if not all((out_dir / f).is_file() for f in written_before):
+        return None
+    return StudyOutcome(**{**asdict(stored), "skipped": True})
+
+
+def unchanged_outcome(job: StudyJob) -> StudyOutcome | None:
+    """The stored row of a study whose inputs, options and needlect are unchanged since its
+    last run (marked skipped), or None when it must run (``job.force``, no state, a change, or
+    inputs that cannot be listed: running it says why).  Cheap (file sizes and times, the
+    manifest's hash), so the batch checks every study before it starts any worker."""
+    if job.force:
+        return None
+    try:
+        fingerprint = input_fingerprint(
+            Path(job.study_dir), options=job.options, exclude=[Path(e) for e in job.exclude]
+        )
+    except OSError:
+        return None
+    out_dir = Path(job.out_dir)
+    return _stored_outcome(out_dir / STATE_NAME, out_dir, fingerprint)
+
+
 def run_study(job: StudyJob) -> StudyOutcome:
     """Run one study (calibrate or verify by its kind), write its results, return its row.
 
@@ -391,16 +424,8 @@ def run_study(job: StudyJob) -> StudyOutcome:
         return StudyOutcome(
             job.key, None, "invalid", EXIT_INVALID_INPUT, error=f"{study_dir}: {exc}"
         )
-    if not job.force:
-        state = _read_state(state_path)
-        if state is not None and state.get("fingerprint") == fingerprint:
-            try:
-                stored = StudyOutcome.from_row(dict(state.get("outcome") or {}))
-            except TypeError:  # a state from another version of the row: rerun
-                stored = None
-            written_before = state.get("written") or []
-            if stored is not None and all((out_dir / f).is_file() for f in written_before):
-                return StudyOutcome(**{**asdict(stored), "skipped": True})
+    if not job.force and (stored := _stored_outcome(state_path, out_dir, fingerprint)):
+        return stored
     kind = _kind_of(study_dir)
     written: list[str] = []
     try:
@@ -683,12 +708,25 @@ def run_batch(
         called with every row as its study finishes (in completion order), e.g. a progress bar.
     """
     n = default_workers() if n_jobs is None else max(1, int(n_jobs))
-    it = _iter_dask(jobs, scheduler) if scheduler else _iter_local(jobs, n)
     rows: dict[int, StudyOutcome] = {}
-    for i, outcome in it:
-        rows[i] = outcome
+    # the unchanged studies are skipped here, before any worker starts (a worker pool takes
+    # longer to start than all the checks of an unchanged archive take)
+    todo: list[int] = []
+    for i, job in enumerate(jobs):
+        stored = unchanged_outcome(job)
+        if stored is None:
+            todo.append(i)
+            continue
+        rows[i] = stored
         if on_done is not None:
-            on_done(outcome)
+            on_done(stored)
+    pending = [jobs[i] for i in todo]
+    if pending:
+        it = _iter_dask(pending, scheduler) if scheduler else _iter_local(pending, n)
+        for k, outcome in it:
+            rows[todo[k]] = outcome
+            if on_done is not None:
+                on_done(outcome)
     return BatchResult([rows[i] for i in range(len(jobs))])
 
 

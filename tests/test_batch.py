@@ -203,6 +203,38 @@ def test_resume_skips_unchanged_and_reruns_changed(
     assert not any(o.skipped for o in by_method.outcomes)
 
 
+def test_unchanged_studies_are_skipped_before_any_worker_starts(
+    archive_src: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a worker pool takes longer to start than an unchanged archive takes to check: the checks
+    # happen in the batch's own process, and only the studies that changed go to workers
+    root = tmp_path / "archive"
+    shutil.copytree(archive_src / "site_a", root / "site_a")
+    shutil.copytree(archive_src / "site_b" / "sweep_2", root / "site_b" / "sweep_2")
+    out = tmp_path / "results"
+    run_batch(plan_jobs(root, out)[1], n_jobs=1)
+    sent: list[list[str]] = []
+    real = batch._iter_local
+
+    def spy(jobs: list[batch.StudyJob], n_jobs: int) -> object:
+        sent.append([j.key for j in jobs])
+        return real(jobs, n_jobs)
+
+    monkeypatch.setattr(batch, "_iter_local", spy)
+    done: list[str] = []
+    again = run_batch(plan_jobs(root, out)[1], n_jobs=2, on_done=lambda o: done.append(o.path))
+    assert [o.skipped for o in again.outcomes] == [True, True]
+    assert sent == [] and sorted(done) == ["site_a/sweep_1", "site_b/sweep_2"]
+    # one changed study goes to the workers alone, and its row keeps its place
+    dcm = next(p for p in (root / "site_b/sweep_2").rglob("*") if p.is_file() and not p.suffix)
+    st = dcm.stat()
+    os.utime(dcm, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    third = run_batch(plan_jobs(root, out)[1], n_jobs=2)
+    assert sent == [["site_b/sweep_2"]]
+    assert [o.path for o in third.outcomes] == ["site_a/sweep_1", "site_b/sweep_2"]
+    assert [o.skipped for o in third.outcomes] == [True, False]
+
+
 def test_unexpected_error_is_a_row_and_is_retried(
     archive_src: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
