@@ -837,10 +837,10 @@ def format_outcomes(outcomes: Sequence[StudyOutcome]) -> str:
                 num(o.max_position_error_mm),
                 o.verdict or "-",
                 str(o.n_warnings),
-                (o.error or "")[:80],
+                _short(o.error or ""),
             ]
         )
-    return table(
+    text = table(
         [
             "study",
             "kind",
@@ -855,3 +855,21 @@ def format_outcomes(outcomes: Sequence[StudyOutcome]) -> str:
         ],
         body,
     )
+    # the errors cut in the table, whole
+    cut = [o for o in outcomes if o.error and _short(o.error) != o.error]
+    if cut:
+        text += "\n\nerrors:\n" + "\n".join(f"  {o.path}: {o.error}" for o in cut)
+    return text
+
+
+#: the error column's width in the batch's table; longer errors follow the table whole
+ERROR_COLUMN_CHARS = 60
+
+
+def _short(text: str, n: int = ERROR_COLUMN_CHARS) -> str:
+    """``text`` cut to at most ``n`` characters at a word's end, with " …" where it was cut."""
+    if len(text) <= n:
+        return text
+    head = text[: n - 2]
+    cut = head.rsplit(" ", 1)[0] if " " in head else head
+    return cut.rstrip(" ,;:") + " …"

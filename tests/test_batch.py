@@ -424,3 +424,24 @@ def test_ctrl_c_stops_the_batch_without_half_written_results(
     again = run_batch(plan_jobs(root, out)[1], n_jobs=1)
     assert sum(o.skipped for o in again.outcomes) == len(results)
     assert again.exit_code == 0
+
+
+def test_long_errors_are_cut_at_a_word_and_shown_whole_below() -> None:
+    from needlect.batch import ERROR_COLUMN_CHARS, StudyOutcome, format_outcomes
+
+    error = (
+        "study.toml: scan 3: series_number = 99 matches no series; the series found are 1, 2 "
+        "and 4 (see needlect inspect)"
+    )
+    text = format_outcomes(
+        [
+            StudyOutcome("site_a/sweep_9", "offset-sweep", "invalid", 2, error=error),
+            StudyOutcome("site_b/sweep_1", "offset-sweep", "invalid", 2, error="too short"),
+        ]
+    )
+    row = next(line for line in text.splitlines() if line.startswith("site_a/sweep_9"))
+    shown = row.split("  ")[-1].strip()
+    assert shown.endswith(" …") and len(shown) <= ERROR_COLUMN_CHARS
+    assert error.startswith(shown[:-2]) and error[len(shown) - 2] in " ;,"  # cut at a word's end
+    assert f"  site_a/sweep_9: {error}" in text.splitlines()
+    assert "site_b/sweep_1: too short" not in text  # an error the table shows whole is not repeated
