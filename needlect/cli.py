@@ -1138,7 +1138,9 @@ def _run_synth_background(args: argparse.Namespace) -> int:
     background = read_background(args.background)
     plan = plan_background_sweep(background.volume, sweep)
     options = BackgroundWriteOptions(render=render, seed=args.seed, force=args.force)
-    written = write_background_study(background, plan, args.out_dir, options)
+    written = write_background_study(
+        background, plan, args.out_dir, options, progress=_progress_printer(sys.stderr.isatty())
+    )
     n_files = sum(len(f) for f in written.series_files)
     travel = plan.truth["plan"]["travel_mm"]
     print(
@@ -1183,7 +1185,9 @@ def _run_synth(args: argparse.Namespace) -> int:
         seed=args.seed,
         force=args.force,
     )
-    written = write_study(plan, args.out_dir, options)
+    written = write_study(
+        plan, args.out_dir, options, progress=_progress_printer(sys.stderr.isatty())
+    )
     n_files = sum(len(f) for f in written.series_files)
     print(
         f"wrote {plan.kind} study with {len(plan.scans)} scans ({n_files} files) to "

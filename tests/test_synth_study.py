@@ -219,3 +219,19 @@ def test_cli_synth_bevelled_needle_and_calibrate_places_its_point(
         assert s["tip_bevel_offset_mm"] == pytest.approx(face / 2)
         assert np.linalg.norm(np.subtract(s["tip_mm"], t["tip_mm"])) < 0.5
     assert main(["synth", str(tmp_path / "bad"), "--bevel-deg", "2"]) == 2
+
+
+def test_write_study_reports_its_progress_scan_by_scan(tmp_path: Path) -> None:
+    plan = offset_sweep_plan(-10.08, **SMALL)  # type: ignore[arg-type]
+    seen: list[tuple[int, int, str]] = []
+    written = write_study(
+        plan,
+        tmp_path / "study",
+        StudyWriteOptions(render=RenderOptions(noise_hu=0.0)),
+        progress=lambda done, total, what: seen.append((done, total, what)),
+    )
+    n = len(plan.scans)
+    # told before every scan (with its name) and once at the end, in order
+    assert seen == [(i, n, s.name) for i, s in enumerate(plan.scans)] + [(n, n, "")]
+    # and every scan it named was written by the time the next one was announced
+    assert len(written.series_files) == n

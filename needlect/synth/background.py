@@ -53,7 +53,7 @@ whether its tip lies in bone (``tip_in_bone``) and whether it crosses bone (``cr
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -776,12 +776,16 @@ def write_background_study(
     plan: BackgroundPlan,
     out_dir: str | Path,
     options: BackgroundWriteOptions | None = None,
+    *,
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> WrittenBackgroundStudy:
     """Render every scan's needle into a copy of ``background`` and write the study: one folder
     per scan with the series' files (same names, the source's headers, new UIDs), then
     ``truth.json`` and ``study.toml`` (each written atomically, ``study.toml`` last).
 
-    Deterministic for ``options.seed``.  The background's files are only read.
+    Deterministic for ``options.seed``.  The background's files are only read.  ``progress``
+    is told ``(scans written, scans, the scan being written)`` before every scan and once at
+    the end.
 
     Raises
     ------
@@ -814,6 +818,8 @@ def write_background_study(
     geometry = _truth_geometry(volume, thickness)
     stored_cache: dict[int, NDArray[Any]] = {}
     for i, scan in enumerate(plan.scans):
+        if progress is not None:
+            progress(i, len(plan.scans), scan.name)
         series_number = i + 1
         series_uid = _uid("background-series", seed, info.series_uid, i)
         excess = needle_excess_hu(volume, [scan.needle], thickness, opts.render)
@@ -926,6 +932,8 @@ def write_background_study(
         root / "study.toml",
         manifest_text(KIND, entries, plan.description, plan.manifest_top),
     )
+    if progress is not None:
+        progress(len(plan.scans), len(plan.scans), "")
     return WrittenBackgroundStudy(
         root, manifest, truth_path, tuple(all_files), tuple(sorted(syntaxes))
     )

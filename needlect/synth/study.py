@@ -60,7 +60,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -633,10 +633,18 @@ def _prepare_out_dir(root: Path, force: bool, names: Sequence[str]) -> None:
     root.mkdir(parents=True, exist_ok=True)
 
 
-def write_study(plan: ScanPlan, out_dir: str | Path, options: StudyWriteOptions) -> WrittenStudy:
+def write_study(
+    plan: ScanPlan,
+    out_dir: str | Path,
+    options: StudyWriteOptions,
+    *,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> WrittenStudy:
     """Render every scan of ``plan`` and write the study (DICOM, study.toml, truth.json).
 
     Deterministic for ``options.seed``: the same plan and options give the same bytes.
+    ``progress`` is told ``(scans written, scans, the scan being written)`` before every scan
+    and once at the end.
 
     Raises
     ------
@@ -666,6 +674,8 @@ def write_study(plan: ScanPlan, out_dir: str | Path, options: StudyWriteOptions)
     truth_scans: list[dict[str, object]] = []
     all_files: list[tuple[Path, ...]] = []
     for i, scan in enumerate(plan.scans):
+        if progress is not None:
+            progress(i, len(plan.scans), scan.name)
         series_number = i + 1
         series_uid = _uid("series", seed, plan.kind, i)
         folder = root / (scan.name if options.layout == "folders" else FLAT_FOLDER)
@@ -749,4 +759,6 @@ def write_study(plan: ScanPlan, out_dir: str | Path, options: StudyWriteOptions)
     }
     truth_path = root / "truth.json"
     truth_path.write_text(json.dumps(truth, indent=2) + "\n", encoding="utf-8")
+    if progress is not None:
+        progress(len(plan.scans), len(plan.scans), "")
     return WrittenStudy(root, manifest, truth_path, tuple(all_files))
