@@ -129,6 +129,24 @@ def test_the_sweep_names_a_short_needle_an_end_off_its_line_and_a_contradiction(
     assert not any(c.warnings[i] for i in (0, 1, 3, 4, 6, 7, 9, 10))
 
 
+def test_a_wrong_y_w_is_named_with_the_y_w_that_fits() -> None:
+    # scan 6's y_W mistyped (10 mm for 100 mm): its needle lies on the sweep's line, where
+    # y_W = 100 mm puts it; a needle 30 mm beside the line (across it) is something else
+    s = _sweep()
+    y = list(s["y_w_mm"])
+    y[5] = 10.0
+    c = sweep_consistency(**{**s, "y_w_mm": y})
+    assert [i for i, r in enumerate(c.contradictions) if r] == [5]
+    reason = str(c.contradictions[5])
+    assert "where y_W = 100.0 mm puts them, not at 10 mm" in reason and "y_w_mm" in reason
+    assert reason.count("y_W = 100.0 mm") == 1  # the root says the same: said once
+    s["roots_mm"][3] = s["roots_mm"][3] + np.array([0.0, 30.0, 0.0])
+    s["tips_mm"][3] = s["tips_mm"][3] + np.array([0.0, 30.0, 0.0])
+    c = sweep_consistency(**s)
+    assert "measured something else" in str(c.contradictions[3])
+    assert "y_w_mm" not in str(c.contradictions[3])
+
+
 def _about_x(direction: np.ndarray, deg: float) -> np.ndarray:
     """``direction`` turned by ``deg`` about the CT's x axis."""
     a = math.radians(deg)

@@ -302,6 +302,17 @@ def _line_fit(y: FloatArray, points: FloatArray) -> FloatArray:
     return np.asarray(coef, dtype=np.float64)
 
 
+def _place_on_line(y: FloatArray, points: FloatArray, q: FloatArray) -> tuple[float, float]:
+    """Where along the line in ``y`` through ``points`` the point ``q`` lies (the ``y`` of its
+    foot) and how far off the line it is (mm)."""
+    a, b = _line_fit(y, points)
+    bb = float(b @ b)
+    if bb <= 0.0:
+        return math.nan, math.inf
+    y_at = float((q - a) @ b) / bb
+    return y_at, float(np.linalg.norm(q - (a + b * y_at)))
+
+
 def _line_residuals(y: FloatArray, points: FloatArray) -> FloatArray:
     """Each point's distance (mm) from the straight line in ``y`` (each coordinate linear in
     ``y``) through the others that lie on it: the points furthest off are trimmed one at a time
@@ -381,6 +392,7 @@ def sweep_consistency(
     for i in range(n):
         reasons[i] += length_reasons[i]
         notes[i] += length_notes[i]
+    misplaced: list[list[float]] = [[] for _ in range(n)]
     for name, points, in_view in (("tip", tips_mm, tip_in_view), ("root", roots_mm, root_in_view)):
         seen = np.flatnonzero(np.asarray(in_view, dtype=bool))
         if seen.size < 4 or np.unique(np.round(y[seen], 3)).size < 3:
@@ -390,10 +402,24 @@ def sweep_consistency(
         for k, i in enumerate(seen.tolist()):
             limit = max(CONSISTENCY_MIN_MM, CONSISTENCY_SIGMAS * _robust_spread(np.delete(res, k)))
             if res[k] > CONTRADICT_PLACE_MM:
-                reasons[i].append(
-                    f"its needle's {name} lies {res[k]:.1f} mm off the line through the other "
-                    f"scans' {name}s: it measured something else"
-                )
+                rest = np.delete(np.arange(seen.size), k)
+                y_at, off_line = _place_on_line(y[seen][rest], p[rest], p[k])
+                if off_line <= max(CONSISTENCY_MIN_MM, 0.2 * res[k]):
+                    # on the others' line, at another y_W: the manifest's y_W is not the scan's
+                    # (said once, by the tip, when the root says the same)
+                    if any(abs(y_at - v) < CONSISTENCY_MIN_MM for v in misplaced[i]):
+                        continue
+                    misplaced[i].append(y_at)
+                    reasons[i].append(
+                        f"its needle's {name} lies {res[k]:.1f} mm off the line through the "
+                        f"other scans' {name}s, on it where y_W = {y_at:.1f} mm puts them, not "
+                        f"at {y[i]:g} mm: is its y_w_mm (or its series) this scan's?"
+                    )
+                else:
+                    reasons[i].append(
+                        f"its needle's {name} lies {res[k]:.1f} mm off the line through the "
+                        f"other scans' {name}s: it measured something else"
+                    )
             elif res[k] > limit:
                 notes[i].append(
                     f"the needle's {name} lies {res[k]:.1f} mm off the line through the other "
