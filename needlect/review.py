@@ -104,6 +104,8 @@ MAX_NEEDLE_POINTS = 20_000
 VOLUME_RANGE_HU = (300.0, 3000.0)
 #: Zoom of each 2-D slice view around its needle (mm beyond the needle's ends).
 SLICE_VIEW_MARGIN_MM = 25.0
+#: ... and at least this share of the needle's length
+SLICE_VIEW_MARGIN_SHARE = 0.7
 #: Default port of a spawned viewer (rerun's own default).
 DEFAULT_VIEWER_PORT = 9876
 
@@ -285,31 +287,93 @@ def _scan_title(result: ScanResult) -> str:
 
 
 def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = None) -> str:
-    """The review's Markdown summary: θ_r and its interval, the fit, the per-scan table, errors."""
-    from needlect.notes import group_gaps
-    from needlect.results import scan_warnings
+    """The review's Markdown summary: θ_r with its interval and the verdict first (what a
+    glance at the view, or its snapshot, must show), then the scans (numbered from 1, as in the
+    terminal), the fit's figures, and the errors, warnings and notes."""
+    from needlect.summary import scan_notes, shown_notes  # one grouping of the scans' notes
 
     fit = result.fit
-    lines = ["# needlect calibration", ""]
-    lines.append(f"Study: `{result.study.root}`  ")
+    tol = result.angle_tolerance_deg
     fitted = "z_ct_mm" if result.method == "subslice" else "z_ct_slice_mm"
-    lines.append(f"Method: **{result.method}** (fits `{fitted}`)")
-    lines.append("")
+    lines = ["# needlect calibration", ""]
+    angles = [s.angle_error_deg for s in result.scans if s.angle_error_deg is not None]
     if fit is not None:
         lo, hi = fit.theta_r_ci95_deg
+        lines += [f"## θ_r = {fit.theta_r_deg:.4f}°", "", f"95 % interval [{lo:.4f}°, {hi:.4f}°]  "]
+        line = (
+            f"{fit.n_used} of {len(result.scans)} scans fitted, residual RMS "
+            f"{fit.residual_rms_mm:.3f} mm"
+        )
+        if angles:
+            verdict = "within" if max(angles) <= tol else "**outside**"
+            line += f"; needle angle error (eq. 24) max {max(angles):.3f}°, {verdict} {tol:.2f}°"
+        lines += [line, ""]
+    else:
         lines += [
-            f"## θ_r = {fit.theta_r_deg:.4f}°",
+            "## θ_r: no fit",
             "",
-            f"95 % interval [{lo:.4f}°, {hi:.4f}°]",
+            f"**Fit failed:** {result.fit_error or 'unknown reason'}",
+            "",
+        ]
+    lines += [
+        f"Study: `{result.study.root}`; method **{result.method}** (fits `{fitted}`)"
+        + (f"; slice-phase correction {fit.phase_correction}" if fit is not None else ""),
+        "",
+    ]
+    if fit is not None:
+        lines += [line for w in result.warnings for line in (f"**Warning:** {w}.", "")]
+    paper = result.method == "paper"
+    lines += [
+        "## Scans",
+        "",
+        "| # | scan | y_W (mm) | "
+        + ("z_CT slice (mm) | " if paper else "")
+        + "z_CT (mm) | ± (mm) | residual (mm) | angle° | fit | warnings / error |",
+        "|---|---|---|" + ("---|" if paper else "") + "---|---|---|---|---|---|",
+    ]
+    shown = [shown_notes(s) for s in result.scans]
+    for i, s in enumerate(result.scans):
+        m = s.measurement
+        title = titles[i] if titles is not None and i < len(titles) else _scan_title(s)
+        if s.angle_error_deg is None:
+            angle = "—"
+        else:
+            angle = f"{s.angle_error_deg:.3f}" + ("" if s.angle_error_deg <= tol else " **over**")
+        if not s.ok:
+            used = "no needle"
+        elif s.rejected:
+            used = "**left out**"
+        elif s.outlier:
+            used = "**outlier**" + (" (excluded)" if not s.used_in_fit else "")
+        else:
+            used = "used" if s.used_in_fit else "—"
+        # the scan's warnings (its notes, no problem in themselves, are listed below, grouped)
+        notes = list(shown[i][0])
+        if s.error:
+            notes.insert(0, f"**error:** {s.error}")
+        cells = [
+            str(s.scan.index + 1),
+            _md_cell(title),
+            _fmt(s.scan.y_w_mm, 1),
+            *([_fmt(m.z_ct_slice_mm if m else None)] if paper else []),
+            _fmt(m.z_ct_mm if m else None),
+            _fmt(m.z_ct_se_mm if m else None),
+            _fmt(s.residual_mm),
+            angle,
+            used,
+            _md_cell("; ".join(notes)) if notes else "",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    if fit is not None:
+        lines += [
+            "",
+            "## Fit",
             "",
             "| quantity | value |",
             "|---|---|",
-            f"| θ_r (deg) | {fit.theta_r_deg:.4f} |",
-            f"| θ_r 95 % CI (deg) | [{lo:.4f}, {hi:.4f}] |",
             f"| slope a (z_CT per y_W) | {fit.slope:.6f} ± {fit.slope_se:.6f} |",
             f"| intercept b (mm) | {fit.intercept_mm:.3f} |",
             f"| R² | {fit.r2:.6f} |",
-            f"| residual RMS (mm) | {fit.residual_rms_mm:.4f} |",
             f"| scans used / measured / total | {fit.n_used} / {sum(s.ok for s in result.scans)}"
             f" / {len(result.scans)} |",
         ]
@@ -333,74 +397,24 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
             )
             if sd.angle_error_deg is not None:
                 lines.append(f"| its angle error, eq. 24 (deg) | {sd.angle_error_deg:.4f} |")
-        lines.append("")
-        if result.method == "subslice":
-            lines += [f"Slice-phase correction: {fit.phase_correction}.", ""]
-        lines += [line for w in result.warnings for line in (f"**Warning:** {w}.", "")]
-    else:
-        lines += [
-            "## θ_r: no fit",
-            "",
-            f"**Fit failed:** {result.fit_error or 'unknown reason'}",
-            "",
-        ]
-    tol = result.angle_tolerance_deg
-    lines += [
-        "## Scans",
-        "",
-        f"Angle error is eq. 24 against the ideal direction; tolerance {tol:.2f}° (eq. 25).",
-        "",
-        "| # | scan | y_W (mm) | slice | needle slices | z_CT slice (mm) | z_CT (mm) | ± (mm) "
-        "| residual (mm) | angle error (deg) | fit | warnings / error |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for i, s in enumerate(result.scans):
-        m = s.measurement
-        title = titles[i] if titles is not None and i < len(titles) else _scan_title(s)
-        if s.angle_error_deg is None:
-            angle = "—"
-        else:
-            mark = "ok" if s.angle_error_deg <= tol else "**over**"
-            angle = f"{s.angle_error_deg:.3f} {mark}"
-        if not s.ok:
-            used = "no needle"
-        elif s.outlier:
-            used = "**outlier**" + (" (excluded)" if not s.used_in_fit else "")
-        else:
-            used = "used" if s.used_in_fit else "—"
-        notes = group_gaps(scan_warnings(s))
-        if s.error:
-            notes.insert(0, f"**error:** {s.error}")
-        lines.append(
-            "| "
-            + " | ".join(
-                [
-                    str(i),
-                    _md_cell(title),
-                    _fmt(s.scan.y_w_mm, 2),
-                    str(m.slice_index) if m else "—",
-                    str(m.n_needle_slices) if m else "—",
-                    _fmt(m.z_ct_slice_mm if m else None),
-                    _fmt(m.z_ct_mm if m else None),
-                    _fmt(m.z_ct_se_mm if m else None),
-                    _fmt(s.residual_mm),
-                    angle,
-                    used,
-                    _md_cell("; ".join(notes)) if notes else "",
-                ]
-            )
-            + " |"
-        )
     problems = [
-        f"- scan {i} ({_scan_title(s)}): {s.error}" for i, s in enumerate(result.scans) if s.error
+        f"- scan {s.scan.index + 1} ({_scan_title(s)}): {s.error}" for s in result.scans if s.error
+    ]
+    problems += [
+        f"- scan {s.scan.index + 1} ({_scan_title(s)}): {s.rejected}"
+        for s in result.scans
+        if s.rejected
     ]
     if result.fit_error:
         problems.append(f"- fit: {result.fit_error}")
-    from needlect.summary import scan_notes, shown_notes  # one grouping of the scans' notes
-
-    shown = [shown_notes(s) for s in result.scans]
-    warnings = scan_notes([(i, w) for i, (ws, _) in enumerate(shown) for w in ws], prefix="- ")
-    infos = scan_notes([(i, n) for i, (_, ns) in enumerate(shown) for n in ns], prefix="- ")
+    warnings = scan_notes(
+        [(s.scan.index + 1, w) for s, (ws, _) in zip(result.scans, shown, strict=True) for w in ws],
+        prefix="- ",
+    )
+    infos = scan_notes(
+        [(s.scan.index + 1, n) for s, (_, ns) in zip(result.scans, shown, strict=True) for n in ns],
+        prefix="- ",
+    )
     if problems:
         lines += ["", "## Errors", "", *problems]
     if warnings:
@@ -797,7 +811,10 @@ class StudyRecording:
             static=True,
         )
         sr, sc = volume.pixel_spacing_mm
-        pad = np.array([SLICE_VIEW_MARGIN_MM / sc, SLICE_VIEW_MARGIN_MM / sr])
+        # the margin grows with the needle, so that its end labels (drawn beside the points, in
+        # screen units) stay inside a small thumbnail of a long needle
+        margin = max(SLICE_VIEW_MARGIN_MM, SLICE_VIEW_MARGIN_SHARE * float(m.length_mm))
+        pad = np.array([margin / sc, margin / sr])
         lo = np.clip(px.min(axis=0) - pad, 0.0, None)
         hi = px.max(axis=0) + pad
         # square-ish bounds so the slice is not stretched

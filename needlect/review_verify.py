@@ -243,6 +243,7 @@ class VerificationRecording(StudyRecording):
 
     def blueprint(self, result: VerificationResult) -> rrb.Blueprint:
         """The layout: 3-D CT with measured and ideal axes, error plots, slices, summary."""
+        import rerun as rr
         import rerun.blueprint as rrb
 
         _verification(result)
@@ -251,10 +252,22 @@ class VerificationRecording(StudyRecording):
         # every scan's needle and ideal axis; the volume and quad of the first scan only
         for info in infos[1:]:
             contents += [f"- ct/{info.name}/volume/**", f"- ct/{info.name}/slice/**"]
+        # the labels ("tip", "root", "ideal") on the first measured scan's needle only: a label
+        # per scan stacks into a block over the needles it names (a click shows the others)
+        first = next((info.index for info in infos if info.measured), None)
+        quiet_points = rr.Points3D.from_fields(show_labels=False)
+        quiet_line = rr.LineStrips3D.from_fields(show_labels=False)
+        overrides: dict[Any, Any] = {}
+        for info in infos:
+            if info.measured and info.index != first:
+                for end in ("tip", "root"):
+                    overrides[f"/ct/{info.name}/needle/{end}"] = quiet_points.visualizer()
+                overrides[f"/ct/{info.name}/ideal"] = quiet_line.visualizer()
         view3d = rrb.Spatial3DView(
             origin="ct",
             contents=contents,
             name="CT, patient LPS (mm): measured (yellow) and ideal (green) axes",
+            overrides=overrides or None,
             line_grid=rrb.LineGrid3D(visible=False),
         )
         n = max(1, len(result.scans))

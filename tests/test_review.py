@@ -259,8 +259,13 @@ def test_theta_r_logged(recorded: tuple[Path, CalibrationResult, Any]) -> None:
     assert f"[{lo:.4f}°, {hi:.4f}°]" in text
     assert "no needle found" in text  # the failed scan's error
     assert "field-of-view edge" in text  # a warning
-    assert f"Slice-phase correction: {result.fit.phase_correction}." in text  # type: ignore[union-attr]
+    assert f"slice-phase correction {result.fit.phase_correction}" in text  # type: ignore[union-attr]
     assert _one(ents["/summary"], "TextDocument:media_type") == "text/markdown"
+    # the key figures come first (a glance, or a snapshot, shows them), scans numbered from 1
+    # as in the terminal
+    assert text.index("θ_r =") < text.index("## Scans") < text.index("## Fit")
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "scan_" in line]
+    assert [row.split(" | ")[0] for row in rows] == [f"| {k}" for k in range(1, len(Y_W) + 1)]
 
 
 def test_blueprint_present(recorded: tuple[Path, CalibrationResult, Any]) -> None:

@@ -383,3 +383,31 @@ def test_twin_sweep_recovers_theta_r(tmp_path: Path) -> None:
     fit = calibrate_study(tmp_path / "sweep").fit
     assert fit is not None
     assert fit.theta_r_deg == pytest.approx(THETA, abs=0.1)
+
+
+def test_the_3d_view_labels_one_scans_needle(cli_study: Path, tmp_path: Path) -> None:
+    # a label per scan ("tip", "root", "ideal") stacks into a block over the needles: only the
+    # first measured scan keeps its labels in the opening view
+    from needlect.review_verify import VerificationRecording
+
+    rec = VerificationRecording(rrd_path=tmp_path / "v.rrd")
+    result = verify_study(cli_study, observer=rec.observe)
+    blueprint = rec.blueprint(result)
+    rec.abort()
+
+    def views(container: Any) -> Any:
+        for item in getattr(container, "contents", []):
+            if hasattr(item, "origin"):
+                yield item
+            else:
+                yield from views(item)
+
+    (view3d,) = [v for v in views(blueprint.root_container) if type(v).__name__ == "Spatial3DView"]
+    quiet = set(view3d.visualizer_overrides or {})
+    measured = [s.scan.index for s in result.scans if s.measurement is not None]
+    assert len(measured) > 2
+    first, *rest = measured
+    for k in rest:
+        assert {f"/ct/scan_{k:02d}/needle/tip", f"/ct/scan_{k:02d}/needle/root"} <= quiet
+        assert f"/ct/scan_{k:02d}/ideal" in quiet
+    assert not any(path.startswith(f"/ct/scan_{first:02d}/") for path in quiet)
