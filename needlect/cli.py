@@ -1430,7 +1430,12 @@ def _add_snapshot(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         metavar="Y",
         help="put the time cursor on this y_W (mm); default: the middle of the timeline",
     )
-    p.add_argument("--view", metavar="NAME", help="shoot only this view (its name or origin)")
+    p.add_argument(
+        "--view",
+        metavar="NAME",
+        help="shoot only this view (its name or origin), shown alone in the --width x --height "
+        "window",
+    )
     p.add_argument(
         "--timeout", type=float, default=120.0, metavar="S", help="give up after S seconds"
     )

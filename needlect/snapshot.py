@@ -491,6 +491,8 @@ def _drive(
             client.set_time(timeline, sequence=value, play_state="paused")
         views = _views(state)
         view_id = _find_view(views, view).view_id if view is not None else None
+        if view_id is not None:
+            _maximize(client, view_id)
         # the software renderer may need a few frames (textures, volumes): wait for two
         # identical frames in a row
         settled = False
@@ -513,6 +515,20 @@ def _drive(
             ) from None
         raise _renderer_problem(f"the rerun viewer failed: {exc}", log) from None
     return png, (timeline, value, views, settled)
+
+
+def _maximize(client: Any, view_id: Any) -> None:
+    """Show the view ``view_id`` alone, over the whole viewport (the blueprint's ``maximized``):
+    its picture then has the window's size, less the viewer's top bar, whatever room the
+    recording's layout gives it."""
+    bp = client.get_blueprint()
+    layout = dict(bp.blueprint)
+    viewport = dict(layout.get("/viewport", {}))
+    fields = dict(viewport.get("ViewportBlueprint", {}))
+    fields["maximized"] = str(view_id)
+    viewport["ViewportBlueprint"] = fields
+    layout["/viewport"] = viewport
+    client.set_blueprint(layout, store_id=bp.store_id)
 
 
 def format_snapshot(snap: Snapshot) -> str:

@@ -205,6 +205,9 @@ def test_one_view_and_another_time(demo_rrd: Path, tmp_path: Path) -> None:
     assert snap.time == 40
     img = _read_png(out)
     assert img.shape[0] < 600 and img.shape[1] < 900  # the view only, not the whole viewer
+    # shown alone over the viewport: the picture has about the size asked for (the viewer's
+    # top bar aside), not the few hundred pixels the recording's layout gives the view
+    assert img.shape[1] > 0.95 * 900 and img.shape[0] > 0.8 * 600
     assert _near(img, FIT_GREEN).sum() > 200
     assert not _near(img, AXIS_YELLOW, tol=20).any()  # no needle: that is the 3-D view
 
