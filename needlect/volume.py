@@ -54,6 +54,134 @@ def _unit(v: FloatArray) -> FloatArray:
 
 
 @dataclass(frozen=True, eq=False)
+class SliceGeometry:
+    """Where a stack of slices lies: what a series' index finds from its headers and what its
+    volume is built from (:func:`volume_from_geometry`), with the geometry derived from it.
+
+    ``slice_origins_mm`` is ``(n_slices, 3)`` ImagePositionPatient in slice order, ``row_axis``
+    and ``col_axis`` unit vectors (see :class:`CTVolume`), ``pixel_spacing_mm`` ``(row, col)``
+    and ``slice_thickness_mm`` the nominal SliceThickness (None when not recorded).  The arrays
+    are made read-only; use :meth:`normalized` to build one from raw directions.
+    """
+
+    slice_origins_mm: FloatArray
+    row_axis: FloatArray
+    col_axis: FloatArray
+    pixel_spacing_mm: tuple[float, float]
+    slice_thickness_mm: float | None
+
+    def __post_init__(self) -> None:
+        for name in ("slice_origins_mm", "row_axis", "col_axis"):
+            a = np.asarray(getattr(self, name), dtype=np.float64)
+            a.flags.writeable = False
+            object.__setattr__(self, name, a)
+
+    @classmethod
+    def normalized(
+        cls,
+        slice_origins_mm: ArrayLike,
+        row_axis: ArrayLike,
+        col_axis: ArrayLike,
+        pixel_spacing_mm: tuple[float, float],
+        slice_thickness_mm: float | None,
+    ) -> SliceGeometry:
+        """The geometry with ``row_axis`` and ``col_axis`` made unit vectors, as
+        :class:`CTVolume` takes them; raises ValueError where :class:`CTVolume` does."""
+        origins = np.asarray(slice_origins_mm, dtype=np.float64).reshape(-1, 3)
+        row = _unit(np.asarray(row_axis, dtype=np.float64).reshape(3))
+        col = _unit(np.asarray(col_axis, dtype=np.float64).reshape(3))
+        if abs(float(row @ col)) > 1e-3:
+            raise ValueError("row_axis and col_axis are not orthogonal")
+        sr, sc = (float(s) for s in pixel_spacing_mm)
+        if not (sr > 0 and sc > 0):
+            raise ValueError(f"pixel spacing must be positive, got {pixel_spacing_mm}")
+        return cls(origins, row, col, (sr, sc), slice_thickness_mm)
+
+    # (the geometry is immutable, so what is derived from it is computed once, on first use)
+    @property
+    def n_slices(self) -> int:
+        return int(self.slice_origins_mm.shape[0])
+
+    @cached_property
+    def slice_normal(self) -> FloatArray:
+        """Unit normal of the slice planes: DICOM row cosine x column cosine (``col x row``)."""
+        return _read_only(_unit(np.cross(self.col_axis, self.row_axis)))
+
+    @cached_property
+    def slice_positions_mm(self) -> FloatArray:
+        """ImagePositionPatient of each slice projected on the slice normal (ascending)."""
+        return _read_only(np.asarray(self.slice_origins_mm @ self.slice_normal, dtype=np.float64))
+
+    @cached_property
+    def slice_spacing_mm(self) -> float:
+        """Median distance between neighbouring slices along the normal (0 for one slice)."""
+        pos = self.slice_positions_mm
+        if pos.size < 2:
+            return 0.0
+        return float(np.median(np.diff(pos)))
+
+    @cached_property
+    def uniform_spacing(self) -> bool:
+        """True when every slice step matches the median within 1 % (and 0.01 mm)."""
+        pos = self.slice_positions_mm
+        if pos.size < 3:
+            return True
+        steps = np.diff(pos)
+        tol = max(0.01, 0.01 * abs(self.slice_spacing_mm))
+        return bool(np.all(np.abs(steps - self.slice_spacing_mm) <= tol))
+
+    @cached_property
+    def slice_step_mm(self) -> FloatArray:
+        """Mean step in LPS mm from one slice origin to the next (includes any gantry shear)."""
+        o = self.slice_origins_mm
+        if o.shape[0] < 2:
+            return _read_only(self.slice_normal * float(self.slice_thickness_mm or 1.0))
+        return _read_only(np.asarray((o[-1] - o[0]) / (o.shape[0] - 1), dtype=np.float64))
+
+    @cached_property
+    def gantry_tilt_deg(self) -> float:
+        """Angle between the slice step and the slice normal (0 for an ordinary axial stack)."""
+        if self.n_slices < 2:
+            return 0.0
+        step = _unit(self.slice_step_mm)
+        cosang = float(np.clip(abs(step @ self.slice_normal), -1.0, 1.0))
+        return float(np.degrees(np.arccos(cosang)))
+
+    @cached_property
+    def patient_from_voxel(self) -> FloatArray:
+        """4x4 matrix taking homogeneous ``(slice, row, col, 1)`` to LPS mm.
+
+        Exact for evenly spaced stacks (including gantry tilt); for uneven spacing it is the
+        least-squares affine through the slice origins and :attr:`uniform_spacing` is False.
+        """
+        sr, sc = self.pixel_spacing_mm
+        m = np.eye(4)
+        o = self.slice_origins_mm
+        if o.shape[0] >= 2:
+            idx = np.arange(o.shape[0], dtype=np.float64)
+            design = np.stack([idx, np.ones_like(idx)], axis=1)
+            coef, *_ = np.linalg.lstsq(design, o, rcond=None)
+            step, origin = coef[0], coef[1]
+        else:
+            step, origin = self.slice_step_mm, o[0]
+        m[:3, 0] = step
+        m[:3, 1] = self.row_axis * sr
+        m[:3, 2] = self.col_axis * sc
+        m[:3, 3] = origin
+        return _read_only(m)
+
+    def same_as(self, other: SliceGeometry) -> bool:
+        """Whether ``other`` holds the same numbers (every origin, axis, spacing, thickness)."""
+        return (
+            self.pixel_spacing_mm == other.pixel_spacing_mm
+            and self.slice_thickness_mm == other.slice_thickness_mm
+            and np.array_equal(self.slice_origins_mm, other.slice_origins_mm)
+            and np.array_equal(self.row_axis, other.row_axis)
+            and np.array_equal(self.col_axis, other.col_axis)
+        )
+
+
+@dataclass(frozen=True, eq=False)
 class CTVolume:
     """A CT volume in Hounsfield units with its geometry.
 
@@ -134,7 +262,6 @@ class CTVolume:
         object.__setattr__(self, "source_files", tuple(self.source_files))
 
     # ------------------------------------------------------------------ geometry
-    # (the volume is immutable, so the derived geometry is computed once, on first use)
     @property
     def shape(self) -> tuple[int, int, int]:
         s, r, c = self.hu.shape
@@ -145,72 +272,50 @@ class CTVolume:
         return self.shape[0]
 
     @cached_property
+    def geometry(self) -> SliceGeometry:
+        """Where the slices lie (the same arrays as the volume's own attributes)."""
+        return SliceGeometry(
+            self.slice_origins_mm,
+            self.row_axis,
+            self.col_axis,
+            self.pixel_spacing_mm,
+            self.slice_thickness_mm,
+        )
+
+    @property
     def slice_normal(self) -> FloatArray:
-        """Unit normal of the slice planes: DICOM row cosine x column cosine (``col x row``)."""
-        return _read_only(_unit(np.cross(self.col_axis, self.row_axis)))
+        """Unit normal of the slice planes (:attr:`SliceGeometry.slice_normal`)."""
+        return self.geometry.slice_normal
 
-    @cached_property
+    @property
     def slice_positions_mm(self) -> FloatArray:
-        """ImagePositionPatient of each slice projected on the slice normal (ascending)."""
-        return _read_only(np.asarray(self.slice_origins_mm @ self.slice_normal, dtype=np.float64))
+        """Slice positions along the normal (:attr:`SliceGeometry.slice_positions_mm`)."""
+        return self.geometry.slice_positions_mm
 
-    @cached_property
+    @property
     def slice_spacing_mm(self) -> float:
-        """Median distance between neighbouring slices along the normal (0 for one slice)."""
-        pos = self.slice_positions_mm
-        if pos.size < 2:
-            return 0.0
-        return float(np.median(np.diff(pos)))
+        """Median slice step along the normal (:attr:`SliceGeometry.slice_spacing_mm`)."""
+        return self.geometry.slice_spacing_mm
 
-    @cached_property
+    @property
     def uniform_spacing(self) -> bool:
-        """True when every slice step matches the median within 1 % (and 0.01 mm)."""
-        pos = self.slice_positions_mm
-        if pos.size < 3:
-            return True
-        steps = np.diff(pos)
-        tol = max(0.01, 0.01 * abs(self.slice_spacing_mm))
-        return bool(np.all(np.abs(steps - self.slice_spacing_mm) <= tol))
+        """Evenly spaced slices (:attr:`SliceGeometry.uniform_spacing`)."""
+        return self.geometry.uniform_spacing
 
-    @cached_property
+    @property
     def slice_step_mm(self) -> FloatArray:
-        """Mean step in LPS mm from one slice origin to the next (includes any gantry shear)."""
-        o = self.slice_origins_mm
-        if o.shape[0] < 2:
-            return _read_only(self.slice_normal * float(self.slice_thickness_mm or 1.0))
-        return _read_only(np.asarray((o[-1] - o[0]) / (o.shape[0] - 1), dtype=np.float64))
+        """Mean step between slice origins (:attr:`SliceGeometry.slice_step_mm`)."""
+        return self.geometry.slice_step_mm
 
-    @cached_property
+    @property
     def gantry_tilt_deg(self) -> float:
-        """Angle between the slice step and the slice normal (0 for an ordinary axial stack)."""
-        if self.n_slices < 2:
-            return 0.0
-        step = _unit(self.slice_step_mm)
-        cosang = float(np.clip(abs(step @ self.slice_normal), -1.0, 1.0))
-        return float(np.degrees(np.arccos(cosang)))
+        """Gantry tilt (:attr:`SliceGeometry.gantry_tilt_deg`)."""
+        return self.geometry.gantry_tilt_deg
 
-    @cached_property
+    @property
     def patient_from_voxel(self) -> FloatArray:
-        """4x4 matrix taking homogeneous ``(slice, row, col, 1)`` to LPS mm.
-
-        Exact for evenly spaced stacks (including gantry tilt); for uneven spacing it is the
-        least-squares affine through the slice origins and :attr:`uniform_spacing` is False.
-        """
-        sr, sc = self.pixel_spacing_mm
-        m = np.eye(4)
-        o = self.slice_origins_mm
-        if o.shape[0] >= 2:
-            idx = np.arange(o.shape[0], dtype=np.float64)
-            design = np.stack([idx, np.ones_like(idx)], axis=1)
-            coef, *_ = np.linalg.lstsq(design, o, rcond=None)
-            step, origin = coef[0], coef[1]
-        else:
-            step, origin = self.slice_step_mm, o[0]
-        m[:3, 0] = step
-        m[:3, 1] = self.row_axis * sr
-        m[:3, 2] = self.col_axis * sc
-        m[:3, 3] = origin
-        return _read_only(m)
+        """4x4 voxel-to-LPS matrix (:attr:`SliceGeometry.patient_from_voxel`)."""
+        return self.geometry.patient_from_voxel
 
     def _origin_at(self, s: FloatArray) -> FloatArray:
         """Slice origin (LPS mm) at fractional slice indices ``s``, linear between slices."""
@@ -294,6 +399,31 @@ class CTVolume:
         from dataclasses import replace
 
         return replace(self, warnings=(*self.warnings, *extra))
+
+
+def volume_from_geometry(
+    hu: NDArray[np.float32],
+    geometry: SliceGeometry,
+    identity: SeriesIdentity,
+    *,
+    source_files: tuple[str, ...] = (),
+    warnings: tuple[str, ...] = (),
+    integer_hu: bool = False,
+) -> CTVolume:
+    """The :class:`CTVolume` of ``hu`` (one image per slice of ``geometry``) where
+    ``geometry`` says its slices lie."""
+    return CTVolume(
+        hu=hu,
+        slice_origins_mm=geometry.slice_origins_mm,
+        row_axis=geometry.row_axis,
+        col_axis=geometry.col_axis,
+        pixel_spacing_mm=geometry.pixel_spacing_mm,
+        slice_thickness_mm=geometry.slice_thickness_mm,
+        identity=identity,
+        source_files=source_files,
+        warnings=warnings,
+        integer_hu=integer_hu,
+    )
 
 
 def from_affine(
