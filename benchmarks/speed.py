@@ -233,7 +233,7 @@ def bench_stages(study: Path) -> None:
             PY,
             "-c",
             "import time; t=time.perf_counter(); import needlect.cli, needlect.pipeline, "
-            "needlect.detect, needlect.dicom, needlect.report, needlect.summary, "
+            "needlect.detect, needlect.io.pixels, needlect.report, needlect.summary, "
             "needlect.workers, cv2, cc3d, xxhash; "
             "print(time.perf_counter()-t)",
         ],
@@ -243,8 +243,9 @@ def bench_stages(study: Path) -> None:
     )
     import numpy as np
 
-    from needlect import detect, dicom, manifest
+    from needlect import detect
     from needlect.calibrate import fit_sweep
+    from needlect.io import folder, manifest, pixels
     from needlect.report import digest_file
 
     stages: dict[str, float] = {
@@ -252,8 +253,8 @@ def bench_stages(study: Path) -> None:
     }
     t = time.perf_counter()
     st = manifest.load_study(study)
-    index = dicom.index_folder(st.root)
-    stages["index headers (needlect.dicomraw)"] = time.perf_counter() - t
+    index = folder.index_folder(st.root)
+    stages["index headers (needlect.io.dicomraw)"] = time.perf_counter() - t
     t = time.perf_counter()
     resolved = manifest.resolve_scans(st, index.series, index.skipped)
     stages["resolve manifest scans"] = time.perf_counter() - t
@@ -261,7 +262,7 @@ def bench_stages(study: Path) -> None:
     ys, zs = [], []
     for r in resolved:
         t = time.perf_counter()
-        vol = dicom.load_series(r.series)
+        vol = pixels.load_series(r.series)
         load += time.perf_counter() - t
         t = time.perf_counter()
         for f in r.series.files:
@@ -294,7 +295,7 @@ def bench_stages(study: Path) -> None:
     prof = cProfile.Profile()
     prof.enable()
     for r in resolved[:3]:
-        vol = dicom.load_series(r.series)
+        vol = pixels.load_series(r.series)
         detect.measure_needle(vol, ideal_direction=np.array([0.0, 1.0, 0.0]))
         del vol
     prof.disable()

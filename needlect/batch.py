@@ -52,7 +52,7 @@ from needlect.errors import (
     InvalidInputError,
     NeedlectError,
 )
-from needlect.manifest import MANIFEST_NAME
+from needlect.io.manifest import MANIFEST_NAME
 from needlect.workers import default_workers, reuse_freed_memory, single_threaded_opencv
 
 DEFAULT_OUT_NAME = "needlect-batch"
@@ -337,7 +337,7 @@ def _read_state(path: Path) -> dict[str, Any] | None:
 
 
 def _kind_of(study_dir: Path) -> str | None:
-    from needlect.manifest import load_study
+    from needlect.io.manifest import load_study
 
     try:
         return load_study(study_dir).kind
@@ -502,7 +502,7 @@ def plan_jobs(
 
 
 #: Modules the worker processes' fork server imports once, so each worker starts warm.
-_WORKER_PRELOAD = ("needlect.batch", "needlect.pipeline", "needlect.detect", "needlect.dicom")
+_WORKER_PRELOAD = ("needlect.batch", "needlect.pipeline", "needlect.detect", "needlect.io.pixels")
 
 
 def _worker_init() -> None:

@@ -738,7 +738,7 @@ _SUBCOMMANDS.append(_add_compensate)
 # --- end compensate ---
 
 
-# --- inspect (needlect.dicom) ---
+# --- inspect (needlect.io) ---
 def _add_inspect(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = _new_command(
         sub,
@@ -769,7 +769,7 @@ def _inspect_scans(folder: str, index: Any) -> list[dict[str, object]]:
     from pathlib import Path
 
     from needlect.errors import ManifestError
-    from needlect.manifest import MANIFEST_NAME, load_study, resolve_scan
+    from needlect.io.manifest import MANIFEST_NAME, load_study, resolve_scan
 
     if not (Path(folder) / MANIFEST_NAME).is_file():
         return []
@@ -825,7 +825,8 @@ def _format_scans(rows: list[dict[str, object]]) -> str:
 def _run_inspect(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from needlect.dicom import format_index, index_file, index_folder
+    from needlect.io.folder import index_file, index_folder
+    from needlect.io.inspect import format_index
     from needlect.report import dumps, write_json_atomic
 
     if args.json and args.json != "-":

@@ -40,7 +40,7 @@ def split_notes(texts: Sequence[str]) -> tuple[list[str], list[str]]:
     return warnings, notes
 
 
-#: one gap's warning as :func:`needlect.dicom` writes it
+#: one gap's warning as :func:`needlect.io.series.assemble` writes it
 _GAP = re.compile(
     r"gap of (?P<gap>[\d.]+) mm between slices at (?P<a>-?[\d.]+) and (?P<b>-?[\d.]+) mm along "
     r"the normal \(spacing (?P<spacing>[\d.]+) mm, about (?P<missing>\d+) slice\(s\) missing\)"

@@ -20,7 +20,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from needlect.errors import InvalidInputError
-from needlect.manifest import MANIFEST_NAME
+from needlect.io.manifest import MANIFEST_NAME
 from needlect.safeio import file_kind
 
 

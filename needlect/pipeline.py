@@ -34,7 +34,7 @@ from needlect.calibrate import (
 )
 from needlect.detect import NeedleMeasurement, SliceSignal, measure_needle
 from needlect.errors import DicomError, FitError, MeasurementError
-from needlect.manifest import (
+from needlect.io.manifest import (
     ResolvedScan,
     Scan,
     Study,
@@ -66,7 +66,7 @@ class ScanResult:
     """One manifest scan: its series, its measurement (or the reason there is none)."""
 
     scan: Scan
-    series: Any  # needlect.dicom.SeriesInfo
+    series: Any  # needlect.io.series.SeriesInfo
     measurement: NeedleMeasurement | None
     error: str | None
     ideal_direction: tuple[float, float, float] | None
@@ -398,7 +398,7 @@ def measure_scan(
 
 def _measure_in_worker(job: tuple[Study, ResolvedScan]) -> ScanResult:
     """One scan measured in a worker process: only the result travels back, not the volume."""
-    from needlect.dicom import load_series
+    from needlect.io.pixels import load_series
 
     result, _ = measure_scan(job[0], job[1], load_series)
     return result
@@ -460,7 +460,8 @@ def measure_study(
     first.  An observer needs the volumes here (and the Rerun recording it feeds runs threads a
     fork must not copy), so with one everything runs in this process, one scan at a time.
     """
-    from needlect.dicom import index_folder, load_series
+    from needlect.io.folder import index_folder
+    from needlect.io.pixels import load_series
     from needlect.workers import study_pool
 
     with study_pool(workers if observer is None else 1) as pool:
@@ -490,9 +491,10 @@ def measure_study(
 
 
 def _index_scan_folder_in_worker(job: tuple[str, list[str]]) -> tuple[list[Any], tuple[Any, ...]]:
-    """One scan folder's headers (:class:`~needlect.dicom.FileHeader`, one per file) and the
-    series they make on their own (:class:`~needlect.dicom.SeriesInfo`)."""
-    from needlect.dicom import index_headers, read_headers
+    """One scan folder's headers (:class:`~needlect.io.headers.FileHeader`, one per file) and the
+    series they make on their own (:class:`~needlect.io.series.SeriesInfo`)."""
+    from needlect.io.headers import read_headers
+    from needlect.io.series import index_headers
 
     root, files = job
     headers = read_headers(files)
@@ -508,16 +510,18 @@ def _measure_by_scan_folder(
     this process reads the study's other files and indexes the whole study.
 
     A scan is the series of the *whole* study's index that has a file under its folder
-    (:func:`~needlect.manifest.resolve_scan`), which the folder alone cannot tell: the series
+    (:func:`~needlect.io.manifest.resolve_scan`), which the folder alone cannot tell: the series
     may have files elsewhere too, or a file elsewhere may belong to it.  So the whole study is
     indexed and resolved as always (its errors are raised before any measurement is waited
     for), and a scan whose series differs from the one found in its folder
-    (:func:`~needlect.dicom.same_series`) is measured again with the right one.  The results,
+    (:func:`~needlect.io.series.same_series`) is measured again with the right one.  The results,
     warnings and errors are those of indexing first (tested).  None (index first) when a scan's
-    path is not a folder of its own (:func:`~needlect.manifest.files_by_scan_folder`) or a
+    path is not a folder of its own (:func:`~needlect.io.manifest.files_by_scan_folder`) or a
     folder does not hold exactly one series.
     """
-    from needlect.dicom import index_headers, list_files, read_headers, same_series
+    from needlect.io.folder import list_files
+    from needlect.io.headers import read_headers
+    from needlect.io.series import index_headers, same_series
 
     listing = list_files(study.root)
     split = files_by_scan_folder(study, listing.files)
@@ -614,8 +618,8 @@ def calibrate_study(
             "offset-sweep (use `needlect verify` for verification studies)"
         )
     if problems := sweep_problems(study):  # before any pixel is read: with the scans' own
-        from needlect.dicom import index_folder
         from needlect.errors import ManifestError
+        from needlect.io.folder import index_folder
 
         index = index_folder(study.root)
         problems += resolution_problems(study, index.series, index.skipped)[1]

@@ -268,7 +268,7 @@ def check_calibration(
         unusable now (its manifest malformed, a scan matching no series, ...).
     """
     from needlect.errors import NeedlectError
-    from needlect.manifest import load_study
+    from needlect.io.manifest import load_study
     from needlect.pipeline import METHODS, calibrate_study, input_files
 
     rpath = Path(result_path)

@@ -213,7 +213,7 @@ def _no_opencv_threads() -> Iterator[None]:
 def _import_worker_modules() -> None:
     """Import what the workers use before they are forked, so that they inherit it instead of
     each importing it again.  Not pydicom: plain files are read without it
-    (:mod:`needlect.dicomraw`), and a worker that meets another kind imports it then."""
+    (:mod:`needlect.io.dicomraw`), and a worker that meets another kind imports it then."""
     import cc3d  # noqa: F401
     import cv2  # noqa: F401
     import numpy.ma  # noqa: F401  (numpy imports it on the first np.median: 35 ms)

@@ -101,7 +101,7 @@ def _serve() -> None:  # pragma: no cover (a separate process)
     spec = json.load(sys.stdin)
     # imported once, before the forks
     import needlect.cli
-    import needlect.dicom
+    import needlect.io.pixels
     import needlect.pipeline  # noqa: F401
 
     workdir = Path(spec["workdir"])

@@ -36,7 +36,7 @@ def test_module_entry_point_runs():
 
 def test_calibrating_a_plain_study_imports_neither_pydicom_nor_scipy(small_sweep, tmp_path):
     """The start-up budget (issue 5): a study of plain uncompressed files is read by
-    needlect.dicomraw and fitted with needlect.tdist, so `calibrate` does not pay for importing
+    needlect.io.dicomraw and fitted with needlect.tdist, so `calibrate` does not pay for importing
     pydicom (its decoder plugins) or scipy.special (a fifth of the run each, here).  (The bundled
     demo study is JPEG-LS compressed, so it does import pydicom.)"""
     study = small_sweep.root

@@ -11,7 +11,7 @@ import pytest
 from conftest import copy_study
 
 from needlect.cli import main
-from needlect.dicom import index_folder
+from needlect.io.folder import index_folder
 from needlect.notes import group_gaps, is_informational, split_notes
 from needlect.summary import scan_notes
 from needlect.synth.study import WrittenStudy

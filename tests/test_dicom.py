@@ -20,16 +20,12 @@ from dicom_factory import (
 from pydicom import dcmread
 
 from needlect.cli import main
-from needlect.dicom import (
-    MAX_PIXEL_BYTES_PER_FILE,
-    SeriesInfo,
-    SliceHeader,
-    _to_hu,
-    index_folder,
-    load_series,
-    load_volume,
-)
 from needlect.errors import DicomError, InvalidInputError
+from needlect.io.folder import index_folder
+from needlect.io.pixels import _to_hu, load_series, load_volume
+from needlect.io.series import SeriesInfo
+from needlect.io.slices import SliceHeader
+from needlect.limits import MAX_PIXEL_BYTES_PER_FILE
 from needlect.synth.dicom_writer import (
     DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
     HTJ2K,
@@ -588,7 +584,7 @@ def test_raw_header_values_equal_pydicoms(tmp_path: Path, encoding: str) -> None
     from pydicom.dataset import Dataset, FileMetaDataset
     from pydicom.uid import ExplicitVRBigEndian, ExplicitVRLittleEndian, ImplicitVRLittleEndian
 
-    from needlect import dicom
+    from needlect.io import dicomraw, slices
 
     cases: list[dict[str, object]] = [
         {
@@ -645,7 +641,7 @@ def test_raw_header_values_equal_pydicoms(tmp_path: Path, encoding: str) -> None
             path = tmp_path / f"{encoding}_{i}.dcm"
             ds.save_as(path, implicit_vr=encoding == "implicit", little_endian=encoding != "big")
             path.write_bytes(path.read_bytes().replace(b"777", b"abc"))
-            for kw in dicom.RAW_ELEMENTS:
+            for kw in dicomraw.ELEMENTS:
                 fast = dcmread(path, stop_before_pixels=True, force=True)
                 slow = dcmread(path, stop_before_pixels=True, force=True)
                 try:
@@ -653,16 +649,16 @@ def test_raw_header_values_equal_pydicoms(tmp_path: Path, encoding: str) -> None
                 except Exception:
                     want = "error"
                 try:
-                    got: object = normal(dicom._get(fast, kw))
-                except dicom._Skip:
+                    got: object = normal(slices.header_value(fast, kw))
+                except slices.Unusable:
                     got = "error"
                 assert got == want, (encoding, i, kw)
     finally:
         config.settings.writing_validation_mode, config.settings.reading_validation_mode = modes
     # the fast path is taken for the ordinary values (not everything left to pydicom)
     ordinary = dcmread(tmp_path / f"{encoding}_0.dcm", stop_before_pixels=True, force=True)
-    decoded = dicom._raw_value(ordinary, "ImagePositionPatient")
-    assert (decoded is dicom.NOT_DECODED) == (encoding == "big")
+    decoded = slices._raw_value(ordinary, "ImagePositionPatient")
+    assert (decoded is dicomraw.NOT_DECODED) == (encoding == "big")
 
 
 @pytest.mark.parametrize("implicit", [False, True], ids=["explicit", "implicit"])
@@ -677,8 +673,8 @@ def test_raw_header_reader_skips_large_private_data_and_nested_sequences(
     from pydicom.sequence import Sequence
     from pydicom.uid import ImplicitVRLittleEndian
 
-    from needlect.dicom import _read_header
-    from needlect.dicomraw import read_raw_header
+    from needlect.io.dicomraw import read_raw_header
+    from needlect.io.headers import _read_header
 
     truth = truth_volume(n=3, rows=16, cols=20)
     files = write_ct_series(truth, tmp_path / "s", DicomWriteOptions())
@@ -712,7 +708,7 @@ def test_raw_header_reader_never_reads_more_than_the_file(tmp_path: Path) -> Non
     the raw reader sees that the file is shorter and leaves the file to pydicom."""
     import tracemalloc
 
-    from needlect.dicomraw import read_raw_header
+    from needlect.io.dicomraw import read_raw_header
 
     files = write_ct_series(truth_volume(n=2, rows=8, cols=8), tmp_path / "s", DicomWriteOptions())
     data = bytearray(files[0].read_bytes())
@@ -742,8 +738,8 @@ def test_raw_header_reader_reads_signed_padding_as_pydicom(tmp_path: Path, impli
     a negative padding of signed pixels is read the same way without pydicom, and masked."""
     from pydicom.uid import ImplicitVRLittleEndian
 
-    from needlect.dicom import _read_header
-    from needlect.dicomraw import read_raw_header
+    from needlect.io.dicomraw import read_raw_header
+    from needlect.io.headers import _read_header
 
     truth = truth_volume(n=3, rows=32, cols=32)
     files = write_ct_series(truth, tmp_path / "s", DicomWriteOptions(pixel_padding_value=-2000))

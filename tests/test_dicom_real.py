@@ -14,7 +14,8 @@ import pytest
 from pydicom import dcmread
 from pydicom.data import get_testdata_file
 
-from needlect.dicom import index_folder, load_series, load_volume
+from needlect.io.folder import index_folder
+from needlect.io.pixels import load_series, load_volume
 
 
 def _testfile(name: str) -> Path:
@@ -175,12 +176,12 @@ def test_enhanced_ct_multiframe_out_of_order(tmp_path: Path) -> None:
 def test_raw_header_reader_agrees_with_pydicom_on_pydicoms_test_files() -> None:
     """Every file of pydicom's own test corpus (real exports from many vendors, and files made
     to be awkward: odd sequences, private tags, deflate, big endian, truncations) gives the
-    same index entry whether its header is read without pydicom (needlect.dicomraw: the plain
+    same index entry whether its header is read without pydicom (needlect.io.dicomraw: the plain
     files) or through pydicom."""
     import pydicom
 
-    from needlect.dicom import _read_header
-    from needlect.dicomraw import read_raw_header
+    from needlect.io.dicomraw import read_raw_header
+    from needlect.io.headers import _read_header
 
     corpus = Path(pydicom.__file__).parent / "data" / "test_files"
     files = sorted(p for p in corpus.rglob("*") if p.is_file() and p.suffix not in (".py", ".pyc"))
@@ -210,8 +211,8 @@ JPEG_REFERENCES = {
 
 @pytest.mark.parametrize("name", sorted(JPEG_REFERENCES))
 def test_jpeg_extended_and_lossless_through_imagecodecs(name: str) -> None:
-    from needlect.dicom import _decoding_plugin
-    from needlect.jpeg_decoder import PLUGIN
+    from needlect.io.jpeg_decoder import PLUGIN
+    from needlect.io.pixels import _decoding_plugin
 
     ds = dcmread(_testfile(name))
     assert _decoding_plugin(ds.file_meta.TransferSyntaxUID) == PLUGIN  # not GDCM
@@ -226,8 +227,8 @@ def test_jpeg_extended_and_lossless_through_imagecodecs(name: str) -> None:
 @pytest.mark.parametrize("name", ["JPEG-LL.dcm", "JPGLosslessP14SV1_1s_1f_8b.dcm"])
 def test_jpeg_lossless_equals_gdcm(name: str) -> None:
     """The whole image, decoded by imagecodecs' libjpeg-turbo and by GDCM, is the same."""
-    from needlect.dicom import _add_jpeg_plugin
-    from needlect.jpeg_decoder import PLUGIN
+    from needlect.io.jpeg_decoder import PLUGIN
+    from needlect.io.pixels import _add_jpeg_plugin
 
     _add_jpeg_plugin()
     ds = dcmread(_testfile(name))

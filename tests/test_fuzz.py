@@ -7,11 +7,12 @@ exception, a hang or a memory blow-up.
   Lossless, 12-bit JPEG Extended) are
   mutated (byte flips, byte runs, truncations, splices of two files, header-field and
   element-length overwrites) and a small series with one or more mutated files goes through
-  :func:`~needlect.dicom.index_folder` and :func:`~needlect.dicom.load_series`.  A loaded volume
-  must be finite and have the header's shape; memory is checked through the process' peak RSS.
+  :func:`~needlect.io.folder.index_folder` and :func:`~needlect.io.pixels.load_series`.  A
+  loaded volume must be finite and have the header's shape; memory is checked through the
+  process' peak RSS.
 * Manifests: random documents over the manifest's vocabulary (any TOML value type, NaN/inf,
   paths with ``..``, absolute, symlinks out, unicode), random mutations of a valid
-  ``study.toml`` and raw bytes go through :func:`~needlect.manifest.load_study`; a study that
+  ``study.toml`` and raw bytes go through :func:`~needlect.io.manifest.load_study`; a study that
   parses has every scan confined to the study and finite numbers.
 
 The normal run is bounded (``NEEDLECT_FUZZ_EXAMPLES`` examples per test, default 600, well under a
@@ -47,9 +48,11 @@ from hypothesis import strategies as st
 from pydicom import dcmread
 from pydicom.uid import ImplicitVRLittleEndian
 
-from needlect.dicom import MAX_PIXEL_BYTES_PER_FILE, index_folder, load_series
 from needlect.errors import NeedlectError
-from needlect.manifest import Study, load_study
+from needlect.io.folder import index_folder
+from needlect.io.manifest import Study, load_study
+from needlect.io.pixels import load_series
+from needlect.limits import MAX_PIXEL_BYTES_PER_FILE
 from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series
 
 EXAMPLES = int(os.environ.get("NEEDLECT_FUZZ_EXAMPLES", "600"))
@@ -509,11 +512,11 @@ def test_rust_decoder_panic_drops_the_slice(
 ) -> None:
     """Found by the long fuzz run: pyo3's PanicException is a BaseException, not an Exception.
     Whichever RLE decoder is used, the slice is dropped with a warning naming it."""
-    import needlect.dicom as dicom
+    import needlect.io.pixels as pixels
 
     victim = _rle_panic_file(tmp_path)
-    for order in (dicom._SAFE_DECODERS, ("pylibjpeg",)):
-        monkeypatch.setattr(dicom, "_SAFE_DECODERS", order)
+    for order in (pixels._SAFE_DECODERS, ("pylibjpeg",)):
+        monkeypatch.setattr(pixels, "_SAFE_DECODERS", order)
         index = index_folder(victim.parent)
         try:
             vol = load_series(index.series[0])
@@ -527,11 +530,11 @@ def test_rust_decoder_panic_drops_the_slice(
 def test_fuzz_raw_header_reader_agrees_with_pydicom(
     seed_series: dict[str, list[bytes]], tmp_path: Path
 ) -> None:
-    """The header reader that bypasses pydicom for plain files (needlect.dicomraw) gives, on
+    """The header reader that bypasses pydicom for plain files (needlect.io.dicomraw) gives, on
     every mutated file, what reading it through pydicom gives: the same slices, series and skip
     reason.  (Where it is not sure, it leaves the file to pydicom; the count shows it is not
     simply always doing that.)"""
-    from needlect.dicom import _read_header
+    from needlect.io.headers import _read_header
 
     plain = {k: v for k, v in seed_series.items() if k in ("explicit", "implicit")}
     path = tmp_path / "f.dcm"
@@ -593,8 +596,8 @@ def tiny_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _tiny_study(tmp_path_factory.mktemp("hostile") / "study")
 
 
-#: Every numeric header field the two header readers (needlect.dicomraw's element walker and
-#: pydicom, through needlect.dicom._slices_from_header and _make_slice) use, and extreme values
+#: Every numeric header field the two header readers (needlect.io.dicomraw's element walker and
+#: pydicom, through needlect.io.slices.slices_from_header and _make_slice) use, and extreme values
 #: for it.  Decimal strings (DS) and integer strings (IS) get extreme floats; the binary US/SS
 #: fields cannot hold a float and get their extreme integers.
 EXTREME_FLOATS = [
@@ -641,7 +644,7 @@ INTEGER_FIELDS: dict[str, list[Any]] = {
 
 def test_the_fuzzed_header_fields_are_every_numeric_one_read() -> None:
     """The raw reader's numeric elements (DS, IS, US and US/SS) are all fuzzed above."""
-    from needlect.dicomraw import AMBIGUOUS_US_SS, ELEMENTS
+    from needlect.io.dicomraw import AMBIGUOUS_US_SS, ELEMENTS
 
     numeric = {k for k, (_, vr) in ELEMENTS.items() if vr in ("DS", "IS", "US")}
     assert numeric | set(AMBIGUOUS_US_SS) == set(HEADER_FIELDS) | set(INTEGER_FIELDS)
@@ -735,7 +738,7 @@ def test_hostile_codestream_dimensions_disagreeing_with_the_header(
     study = _tiny_study(tmp_path / "study", TRANSFER_SYNTAXES[syntax])
     victim = _middle_file(study)
     _patch_codestream(victim, syntax)
-    from needlect.codestream import codestream_size
+    from needlect.io.codestream import codestream_size
 
     (outcome,) = run_hostile(
         [["calibrate", str(study), "--out", str(tmp_path / "out"), "--jobs", "1"]],

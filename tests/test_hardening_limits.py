@@ -19,8 +19,9 @@ from hardening_helpers import assert_fails, assert_ok, run_cli, scan_files
 from pydicom import dcmread
 from pydicom.dataset import Dataset
 
-from needlect import dicom, limits
+from needlect import limits
 from needlect.errors import EXIT_INVALID_INPUT
+from needlect.io import folder
 from needlect.synth.study import WrittenStudy
 
 
@@ -109,8 +110,8 @@ def test_unreadable_scan_folder_is_named(
             raise PermissionError(13, "Permission denied", path)
         return real_scandir(path)
 
-    monkeypatch.setattr(dicom.os, "scandir", scandir)
-    index = dicom.index_folder(s)
+    monkeypatch.setattr(folder.os, "scandir", scandir)
+    index = folder.index_folder(s)
     (skip,) = [k for k in index.skipped if k.file == blocked]
     assert "folder cannot be read" in skip.reason and "Permission denied" in skip.reason
 

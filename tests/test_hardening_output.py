@@ -154,7 +154,7 @@ def test_file_size_limit_in_a_subprocess(small_sweep: WrittenStudy, tmp_path: Pa
 _SIGNAL_SELF = textwrap.dedent(
     """
     import os, signal, sys
-    import needlect.dicom as dicom
+    import needlect.io.pixels as pixels
     import needlect.report as report
     from needlect.cli import main
 
@@ -166,23 +166,23 @@ _SIGNAL_SELF = textwrap.dedent(
     main_pid = os.getpid()  # the CLI's process (scans may be loaded in forked workers)
     if when.startswith("scan"):
         n = int(when[4:])
-        real = dicom.load_series
+        real = pixels.load_series
 
         def load_series(info, **kw):
             if info.series_number == n:
                 os.kill(main_pid, sig)
             return real(info, **kw)
 
-        dicom.load_series = load_series
+        pixels.load_series = load_series
     elif when == "worker":
-        real = dicom.load_series
+        real = pixels.load_series
 
         def load_series(info, **kw):
             if os.getpid() != main_pid and info.series_number == 2:
                 os.kill(os.getpid(), sig)
             return real(info, **kw)
 
-        dicom.load_series = load_series
+        pixels.load_series = load_series
     else:
         real_fsync = report.os.fsync
 

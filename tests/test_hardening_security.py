@@ -16,9 +16,10 @@ import numpy as np
 import pytest
 
 import needlect
-from needlect import dicom
+from needlect import limits
 from needlect.errors import InvalidInputError
-from needlect.npz import load_npz
+from needlect.io.folder import index_folder
+from needlect.io.npz import load_npz
 
 PACKAGE = Path(needlect.__file__).parent
 SOURCES = sorted(PACKAGE.rglob("*.py"))
@@ -31,7 +32,7 @@ def _trees() -> list[tuple[Path, ast.AST]]:
 
 
 def test_sources_found() -> None:
-    assert len(SOURCES) > 20 and PACKAGE / "dicom.py" in SOURCES
+    assert len(SOURCES) > 20 and PACKAGE / "io" / "headers.py" in SOURCES
 
 
 def test_no_pickle_like_modules() -> None:
@@ -120,7 +121,7 @@ def test_header_limit_is_checked_before_pixels_are_read(tmp_path: Path) -> None:
     ds = dcmread(files[0])
     ds.Rows = ds.Columns = 60000
     ds.save_as(files[0])
-    index = dicom.index_folder(tmp_path / "s")
+    index = index_folder(tmp_path / "s")
     [skip] = [s for s in index.skipped if s.file == str(files[0])]
     assert "60000x60000" in skip.reason and "limit" in skip.reason
-    assert dicom.MAX_PIXEL_BYTES_PER_FILE < 60000 * 60000 * 2
+    assert limits.MAX_PIXEL_BYTES_PER_FILE < 60000 * 60000 * 2

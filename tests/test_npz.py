@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from dicom_factory import truth_volume
 
-from needlect.dicom import load_volume
 from needlect.errors import InvalidInputError
-from needlect.npz import load_npz, save_npz
+from needlect.io.npz import load_npz, save_npz
+from needlect.io.pixels import load_volume
 
 
 def _write(path: Path, **arrays: object) -> Path:

@@ -32,7 +32,7 @@ from pathlib import Path
 import pytest
 
 from needlect.cli import main
-from needlect.manifest import load_study, parse_study
+from needlect.io.manifest import load_study, parse_study
 
 REPO = Path(__file__).resolve().parents[1]
 GUIDE = REPO / "docs" / "own-robot.md"

@@ -14,7 +14,7 @@ from rrd_helpers import column as _column
 from rrd_helpers import read_rrd as _read
 
 from needlect.detect import NeedleMeasurement
-from needlect.manifest import Scan, Study
+from needlect.io.manifest import Scan, Study
 from needlect.pipeline import CalibrationResult, ScanResult, fit_results
 from needlect.review import (
     MAX_VOLUME_VOXELS,

@@ -18,7 +18,7 @@ import pydicom
 import pytest
 
 from needlect.cli import main
-from needlect.dicom import load_volume
+from needlect.io.pixels import load_volume
 from needlect.synth.background import (
     BackgroundPlan,
     BackgroundScan,

@@ -14,8 +14,9 @@ import pytest
 from pydicom import dcmread
 
 from needlect.cli import main
-from needlect.dicom import index_folder, load_volume
-from needlect.manifest import load_study
+from needlect.io.folder import index_folder
+from needlect.io.manifest import load_study
+from needlect.io.pixels import load_volume
 from needlect.synth.render import RenderOptions
 from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
 

@@ -17,7 +17,7 @@ import xxhash
 from conftest import WrittenStudy, copy_study
 
 from needlect import workers
-from needlect.manifest import files_by_scan_folder, load_study
+from needlect.io.manifest import files_by_scan_folder, load_study
 from needlect.pipeline import calibrate_study, input_files
 
 

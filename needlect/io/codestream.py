@@ -2,7 +2,7 @@
 
 A decoder allocates what the codestream says, not what the DICOM header says: a codestream of a
 few hundred bytes may claim 40000x40000 pixels inside a 96x96 header.  The loader compares the two
-before decoding (``needlect.dicom``) and drops the slice when they differ.  Only the frame
+before decoding (``needlect.io.pixels``) and drops the slice when they differ.  Only the frame
 header is parsed: JPEG (baseline, extended, lossless: a SOFn marker), JPEG-LS (SOF55) and
 JPEG 2000 / HTJ2K (the SIZ marker segment).  Other syntaxes (RLE: its size is the header's)
 give None, as does a codestream whose frame header cannot be found (its decoder then fails).

@@ -7,7 +7,7 @@ GDCM, which pydicom would otherwise use for these, refuses 12-bit JPEG Extended,
 JPEG Lossless data it can abort the whole process (an uncaught C++ exception: see
 docs/hardening.md); libjpeg-turbo reports corrupt data as an exception.
 
-:func:`needlect.dicom` registers this module with pydicom (label :data:`PLUGIN`) before it
+:mod:`needlect.io.pixels` registers this module with pydicom (label :data:`PLUGIN`) before it
 decodes a compressed file; pydicom then turns the returned frame into an array as for its own
 plugins (the pixel representation, the unused high bits).  This module is not meant to be used
 directly.

@@ -139,7 +139,7 @@ class Study:
 
 
 class SeriesLike(Protocol):
-    """What resolution needs to know of a series (``needlect.dicom.SeriesInfo`` fits)."""
+    """What resolution needs to know of a series (``needlect.io.series.SeriesInfo`` fits)."""
 
     @property
     def series_uid(self) -> str: ...
@@ -154,7 +154,7 @@ class ResolvedScan:
     """A manifest scan and the one series it names."""
 
     scan: Scan
-    series: Any  # needlect.dicom.SeriesInfo (kept loose to avoid an import cycle)
+    series: Any  # needlect.io.series.SeriesInfo (kept loose to avoid an import cycle)
 
 
 # --------------------------------------------------------------------------- parsing

@@ -3,7 +3,7 @@
 The real series is the background: its pixels, geometry (gantry tilt, uneven spacing, per-slice
 thickness), storage (BitsStored, PixelRepresentation, RescaleSlope/Intercept, padding) and
 headers (patient, study, equipment, kernel) are kept; only the needle is added, with the truth of
-where it is.  The series is read by needlect's own loader (:mod:`needlect.dicom`) and never
+where it is.  The series is read by needlect's own loader (:mod:`needlect.io`) and never
 modified: every file is written to the new study with new Study, Series and SOP Instance UIDs.
 
 The needle model is the phantom's (:mod:`needlect.synth.render`)
@@ -106,7 +106,7 @@ class Background:
     """A real CT series as the loader reads it: its index entry (headers, files) and volume."""
 
     path: Path
-    info: Any  # needlect.dicom.SeriesInfo
+    info: Any  # needlect.io.series.SeriesInfo
     volume: CTVolume
 
     @property
@@ -150,7 +150,8 @@ def read_background(path: str | Path) -> Background:
         when ``path`` is not a folder, holds no CT series or more than one, a series of
         multi-frame files, or a slice that cannot be decoded.
     """
-    from needlect.dicom import index_folder, load_series
+    from needlect.io.folder import index_folder
+    from needlect.io.pixels import load_series
 
     p = Path(path)
     what = f"--background {path}"
@@ -744,13 +745,13 @@ def _output_syntax(source: str) -> str:
 
 def _stored_pixels(header: Any) -> NDArray[Any]:
     """A slice's stored integers, read as the loader reads them."""
-    from needlect import dicom
+    from needlect.io import pixels
 
-    raw = dicom._read_native(header)
+    raw = pixels._read_native(header)
     if raw is None:
-        raw = dicom._read_pydicom(header, {})
+        raw = pixels._read_pydicom(header, {})
     kind = "i" if header.pixel_representation == 1 else "u"
-    return np.asarray(dicom._mask_bits(np.asarray(raw), header)).astype(f"{kind}2")
+    return np.asarray(pixels._mask_bits(np.asarray(raw), header)).astype(f"{kind}2")
 
 
 def _truth_geometry(volume: CTVolume, thickness: FloatArray) -> dict[str, Any]:

@@ -423,7 +423,7 @@ def _check_encoder(ts: UID) -> None:
             raise InvalidInputError(f"writing transfer syntax {ts} needs imagecodecs with OpenJPH")
         return
     if ts in _IMAGECODECS_SYNTAXES:
-        from needlect.jpeg_decoder import is_available
+        from needlect.io.jpeg_decoder import is_available
 
         # the library that reads them writes them
         if not is_available(ts):
