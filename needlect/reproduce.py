@@ -271,7 +271,7 @@ def check_calibration(
     """
     from needlect.calibrate import METHODS
     from needlect.errors import NeedlectError
-    from needlect.manifest import load_study
+    from needlect.io.manifest import load_study
     from needlect.outputs.report import result_record
     from needlect.pipeline import calibrate_study
     from needlect.results import input_files

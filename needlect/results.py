@@ -14,11 +14,11 @@ from typing import TYPE_CHECKING, Any
 
 from needlect.calibrate import Method, MotionCheck, SweepConsistency, SweepDirection, SweepFit
 from needlect.detect import NeedleMeasurement
-from needlect.manifest import Scan, Study
+from needlect.io.manifest import Scan, Study
 from needlect.notes import is_informational
 
 if TYPE_CHECKING:
-    from needlect.dicom import SeriesInfo
+    from needlect.io.series import SeriesInfo
     from needlect.verify import ScanVerification, Verification
 
 
