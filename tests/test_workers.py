@@ -204,6 +204,7 @@ from needlect import pipeline
 from needlect.errors import NeedlectError
 from needlect.pipeline import calibrate_study
 from needlect.results import input_files
+from needlect.outputs.report import result_record
 from needlect.outputs.write import to_jsonable
 
 def outcome(root, n_workers):
