@@ -10,6 +10,7 @@ Layout of the output folder ``OUT`` (default ``ROOT/needlect-batch``)::
     OUT/summary.csv, OUT/summary.parquet     one row per study (see SUMMARY_COLUMNS)
     OUT/<study path under ROOT>/calibration.json   (offset-sweep: as `needlect calibrate`)
     OUT/<study path under ROOT>/verification.json  (position-/posture-check: as `needlect verify`)
+    OUT/<study path under ROOT>/calibration.mrk.json  (or verification.mrk.json: 3D Slicer markups)
     OUT/<study path under ROOT>/calibration.rrd    (or verification.rrd, with --rrd)
     OUT/<study path under ROOT>/batch-state.json   fingerprint of the inputs and the summary row
 
@@ -346,6 +347,7 @@ def _kind_of(study_dir: Path) -> str | None:
 
 
 def _run_calibration(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
+    from needlect.outputs.markups import markups_name
     from needlect.outputs.report import result_record
     from needlect.runs import run_calibration
 
@@ -358,17 +360,20 @@ def _run_calibration(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int,
         exclude_outliers=job.exclude_outliers,
         rrd_path=rrd_path,
     )
-    written = ["calibration.json"] + (["calibration.rrd"] if rrd_path else [])
+    written = ["calibration.json", markups_name("calibration")]
+    written += ["calibration.rrd"] if rrd_path else []
     return result_record(result), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
 
 
 def _run_verification(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
+    from needlect.outputs.markups import markups_name
     from needlect.outputs.report import result_record
     from needlect.runs import run_verification
 
     rrd_path = out_dir / "verification.rrd" if job.rrd else None
     result, _ = run_verification(job.study_dir, out_dir, argv=job.argv, rrd_path=rrd_path)
-    written = ["verification.json"] + (["verification.rrd"] if rrd_path else [])
+    written = ["verification.json", markups_name("verification")]
+    written += ["verification.rrd"] if rrd_path else []
     return result_record(result), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
 
 
@@ -790,10 +795,11 @@ def check_outputs(out_dir: str | Path, jobs: Sequence[StudyJob]) -> None:
 def _check_study_outputs(job: StudyJob, kind: str | None) -> None:
     """The study's own outputs may be written (before it is measured)."""
     from needlect.outputs import check_output_file, check_output_folder
+    from needlect.outputs.markups import markups_name
 
     out = check_output_folder(job.out_dir, "--out")
     base = "calibration" if kind in (None, "offset-sweep") else "verification"
-    names = [f"{base}.json", STATE_NAME] + ([f"{base}.rrd"] if job.rrd else [])
+    names = [f"{base}.json", markups_name(base), STATE_NAME] + ([f"{base}.rrd"] if job.rrd else [])
     for name in names:
         check_output_file(out / name, "--out")
 

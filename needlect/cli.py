@@ -252,8 +252,8 @@ def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
     p.add_argument(
         "--out",
         metavar="DIR",
-        help=f"where {result}.json (and, with --spawn alone, the .rrd) go (default: "
-        "STUDY_DIR/needlect/)",
+        help=f"where {result}.json, its 3D Slicer markups {result}.mrk.json (docs/slicer.md) "
+        "and, with --spawn alone, the .rrd go (default: STUDY_DIR/needlect/)",
     )
     p.add_argument(
         "--json",
@@ -341,9 +341,12 @@ def _stdout_open() -> bool:
     return True
 
 
-def _check_outputs(args: argparse.Namespace, out_dir: Any, rrd_path: Any, result: str) -> None:
+def _check_outputs(
+    args: argparse.Namespace, out_dir: Any, rrd_path: Any, result: str, markups: str
+) -> None:
     """Refuse, before anything is read or measured, outputs that would replace an input or
-    anything but a regular file (:mod:`needlect.outputs`), and ``--json -`` without stdout."""
+    anything but a regular file (:mod:`needlect.outputs`), and ``--json -`` without stdout.
+    ``result`` and ``markups`` are the names of the JSON and the Slicer markups in OUT."""
     from pathlib import Path
 
     from needlect.errors import InvalidInputError
@@ -356,7 +359,10 @@ def _check_outputs(args: argparse.Namespace, out_dir: Any, rrd_path: Any, result
         raise InvalidInputError(f"{study}: is not a folder")
     out_option = "--out" if args.out else "output folder"
     check_output_folder(out_dir, out_option)
-    named = [(out_option, check_output_file(Path(out_dir) / result, out_option))]
+    named = [
+        (out_option, check_output_file(Path(out_dir) / name, out_option))
+        for name in (result, markups)
+    ]
     if rrd_path is not None:
         named.append(("--rrd", check_output_file(rrd_path, "--rrd")))
     check_distinct(named)
@@ -365,11 +371,18 @@ def _check_outputs(args: argparse.Namespace, out_dir: Any, rrd_path: Any, result
             raise InvalidInputError("--json -: standard output is closed; give --json PATH")
     elif args.json:
         json_path = check_output_file(Path(args.json), "--json")
-        if rrd_path is not None:
-            check_distinct([("--rrd", Path(rrd_path)), ("--json", json_path)])
+        # --json PATH may copy the result over OUT's own JSON, but not over its markups
+        check_distinct([*named[1:], ("--json", json_path)])
 
 
-def _emit(args: argparse.Namespace, text: str, summary: str, out_json: Any, rrd_path: Any) -> None:
+def _emit(
+    args: argparse.Namespace,
+    text: str,
+    summary: str,
+    out_json: Any,
+    rrd_path: Any,
+    out_markups: Any = None,
+) -> None:
     """Copy the JSON to ``--json PATH``, or print it alone on stdout for ``--json -`` (the
     summary then goes to stderr); otherwise print the summary."""
     from pathlib import Path
@@ -380,6 +393,8 @@ def _emit(args: argparse.Namespace, text: str, summary: str, out_json: Any, rrd_
     if args.json and args.json != "-":
         write_text_atomic(Path(args.json), text)
     summary += f"\n\nwrote {out_json}"
+    if out_markups is not None:
+        summary += f"\nwrote {out_markups} (3D Slicer markups)"
     if rrd_path is not None:
         summary += f"\nwrote {rrd_path}"
     if args.json == "-":
@@ -412,7 +427,7 @@ def _run_kind(
 
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     rrd_path = _rrd_path(args, out_dir, f"{kind.name}.rrd")
-    _check_outputs(args, out_dir, rrd_path, kind.json_name)
+    _check_outputs(args, out_dir, rrd_path, kind.json_name, kind.markups_name)
     viewer_problems: list[str] = []
     result, text = run_study(
         kind,
@@ -425,7 +440,8 @@ def _run_kind(
         workers=_jobs(args),
         on_viewer_error=viewer_problems.append,
     )
-    _emit(args, text, summary(result), out_dir / kind.json_name, rrd_path)
+    out_json, out_markups = out_dir / kind.json_name, out_dir / kind.markups_name
+    _emit(args, text, summary(result), out_json, rrd_path, out_markups)
     # a failed measurement is also said on stderr, whatever went to stdout
     for line in errors(result):
         print(f"needlect {args.command}: error: {line}", file=sys.stderr)
@@ -1292,6 +1308,7 @@ output (default ROOT/needlect-batch/):
   summary.csv, summary.parquet      one row per study: path, kind, status, θ_r and its 95% CI,
                                     max errors, verdict, warnings, error
   <study>/calibration.json          the same JSON as `needlect calibrate` (.rrd with --rrd)
+  <study>/calibration.mrk.json      its 3D Slicer markups (verification.* for a check)
   <study>/batch-state.json          input fingerprint: an unchanged study is skipped next time
 
 exit codes:

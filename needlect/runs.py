@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Generic, Protocol, TypeVar
 
 from needlect.calibrate import Method
+from needlect.outputs.markups import markups_document, markups_name
 from needlect.outputs.provenance import provenance
 from needlect.outputs.report import result_record
 from needlect.outputs.write import dumps, write_text_atomic
@@ -69,7 +70,7 @@ class StudyKind(Generic[Result]):
     ``measure`` runs the study (``study_dir, observer, progress, workers``) to its result;
     ``options`` gives the options its provenance records, from the result; ``recording`` makes
     its Rerun recording (``rrd_path, spawn``); ``name`` names its files (``NAME.json``,
-    ``NAME.rrd``).
+    ``NAME.mrk.json``, ``NAME.rrd``).
     """
 
     name: str
@@ -80,6 +81,11 @@ class StudyKind(Generic[Result]):
     @property
     def json_name(self) -> str:
         return f"{self.name}.json"
+
+    @property
+    def markups_name(self) -> str:
+        """The 3D Slicer markups file beside the JSON (:mod:`needlect.outputs.markups`)."""
+        return markups_name(self.name)
 
 
 def calibration_kind(
@@ -154,8 +160,9 @@ def run_study(
     workers: int = 1,
     on_viewer_error: Callable[[str], None] | None = None,
 ) -> tuple[Result, str]:
-    """Run ``study_dir`` as ``kind`` and write ``out_dir/NAME.json``; the result and its JSON
-    text (see the module docstring)."""
+    """Run ``study_dir`` as ``kind`` and write ``out_dir/NAME.json`` and the 3D Slicer markups
+    ``out_dir/NAME.mrk.json`` beside it; the result and its JSON text (see the module
+    docstring)."""
     recording = kind.recording(rrd_path, spawn) if rrd_path is not None or spawn else None
     try:
         result = kind.measure(
@@ -174,7 +181,9 @@ def run_study(
             recording.abort()  # no half-written recording is left behind
         raise
     text = dumps(result_record(result))
+    markups = dumps(markups_document(result))
     write_text_atomic(out_dir / kind.json_name, text)
+    write_text_atomic(out_dir / kind.markups_name, markups)
     _viewer_error(recording, on_viewer_error)
     return result, text
 
@@ -192,7 +201,8 @@ def run_calibration(
     workers: int = 1,
     on_viewer_error: Callable[[str], None] | None = None,
 ) -> tuple[CalibrationResult, str]:
-    """Calibrate ``study_dir``, write ``out_dir/calibration.json``; the result and its JSON text."""
+    """Calibrate ``study_dir``, write ``out_dir/calibration.json`` (and ``calibration.mrk.json``);
+    the result and its JSON text."""
     return run_study(
         calibration_kind(method, exclude_outliers),
         study_dir,
@@ -219,7 +229,8 @@ def run_verification(
     workers: int = 1,
     on_viewer_error: Callable[[str], None] | None = None,
 ) -> tuple[VerificationResult, str]:
-    """Verify ``study_dir``, write ``out_dir/verification.json``; the result and its JSON text."""
+    """Verify ``study_dir``, write ``out_dir/verification.json`` (and ``verification.mrk.json``);
+    the result and its JSON text."""
     return run_study(
         verification_kind(tolerance_mm, tolerance_deg),
         study_dir,

@@ -331,7 +331,7 @@ def test_rrd_per_study(archive_src: Path, tmp_path: Path) -> None:
     rrd = root / "needlect-batch/site_a/sweep_1/calibration.rrd"
     assert row.status == "ok" and rrd.is_file() and rrd.stat().st_size > 1000
     state = json.loads((rrd.parent / STATE_NAME).read_text())
-    assert state["written"] == ["calibration.json", "calibration.rrd"]
+    assert state["written"] == ["calibration.json", "calibration.mrk.json", "calibration.rrd"]
     # the recording is part of what was asked for: deleting it reruns the study
     rrd.unlink()
     (again,) = run_batch(plan_jobs(root, rrd=True)[1], n_jobs=1).outcomes

@@ -36,7 +36,9 @@ OLD_RESULT = '{"old": "result, must survive"}\n'
 
 
 def _leftovers(folder: Path) -> list[str]:
-    return sorted(p.name for p in folder.iterdir() if p.name != "calibration.json")
+    """What is in ``folder`` beside the results (the JSON and its Slicer markups)."""
+    results = ("calibration.json", "calibration.mrk.json")
+    return sorted(p.name for p in folder.iterdir() if p.name not in results)
 
 
 def test_output_folder_cannot_be_created(small_sweep: WrittenStudy, tmp_path: Path) -> None:
