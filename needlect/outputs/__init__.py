@@ -1,7 +1,8 @@
 """What needlect writes: where results may go (:mod:`~needlect.outputs.paths`), how they are
 written (:mod:`~needlect.outputs.write`: atomically, as JSON), what they record of their inputs
-(:mod:`~needlect.outputs.provenance`) and the JSON contract of a study's result
-(:mod:`~needlect.outputs.report`)."""
+(:mod:`~needlect.outputs.provenance`), the JSON contract of a study's result
+(:mod:`~needlect.outputs.report`) and its needles as 3D Slicer markups
+(:mod:`~needlect.outputs.markups`)."""
 
 from needlect.outputs.paths import check_distinct, check_output_file, check_output_folder
 
