@@ -1,13 +1,15 @@
 # The two quick-start commands (see README.md):
 #   make demo   set up .venv and calibrate the bundled phantom study
 #   make test   set up .venv with the test extras and run ruff, mypy and pytest
+# and, to open the notebooks:
+#   make notebooks   set up .venv with the notebooks extra and start JupyterLab on notebooks/
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 DEMO_STUDY := data/phantom_synth/study
 DEMO_OUT := out/demo
 
-.PHONY: demo test venv clean vulkan
+.PHONY: demo test notebooks venv clean vulkan
 
 $(BIN)/python:
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || \
@@ -24,6 +26,11 @@ $(VENV)/.installed-run: pyproject.toml | $(BIN)/python
 
 $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	$(BIN)/python -m compileall -q needlect
+	touch $@ $(VENV)/.installed-run
+
+$(VENV)/.installed-notebooks: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[notebooks]'
 	$(BIN)/python -m compileall -q needlect
 	touch $@ $(VENV)/.installed-run
 
@@ -57,6 +64,16 @@ test: $(VENV)/.installed-test vulkan
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 	$(BIN)/pytest
+
+# JupyterLab on notebooks/ with .venv's Python as the kernel. It prints the URL to open (with its
+# token) and opens a browser where it can; stop it with Ctrl-C. On a machine reached over SSH:
+#   make notebooks JUPYTER_ARGS=--no-browser     (on the remote machine)
+#   ssh -N -L 8888:localhost:8888 HOST           (on yours), then open the printed URL there
+JUPYTER_ARGS ?=
+notebooks: $(VENV)/.installed-notebooks
+	@echo "JupyterLab on notebooks/: open the http://localhost:8888/lab?token=... URL printed below"
+	@echo "(over SSH: make notebooks JUPYTER_ARGS=--no-browser, and ssh -N -L 8888:localhost:8888 HOST)"
+	$(BIN)/jupyter lab --notebook-dir=notebooks $(JUPYTER_ARGS)
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache
