@@ -346,34 +346,23 @@ def _kind_of(study_dir: Path) -> str | None:
         return None
 
 
-def _run_calibration(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
-    from needlect.outputs.markups import markups_name
+def _run_kind(
+    job: StudyJob, kind_name: str | None, out_dir: Path
+) -> tuple[dict[str, Any], int, list[str]]:
+    """Run one study on the run path of its kind (calibrate an offset sweep, verify the other
+    kinds): its JSON, exit code and the files written."""
     from needlect.outputs.report import result_record
-    from needlect.runs import run_calibration
+    from needlect.runs import calibration_kind, run_study, verification_kind
 
-    rrd_path = out_dir / "calibration.rrd" if job.rrd else None
-    result, _ = run_calibration(
-        job.study_dir,
-        out_dir,
-        argv=job.argv,
-        method=job.method,  # type: ignore[arg-type]
-        exclude_outliers=job.exclude_outliers,
-        rrd_path=rrd_path,
+    kind: Any = (
+        calibration_kind(job.method, job.exclude_outliers)  # type: ignore[arg-type]
+        if kind_name in (None, "offset-sweep")
+        else verification_kind()
     )
-    written = ["calibration.json", markups_name("calibration")]
-    written += ["calibration.rrd"] if rrd_path else []
-    return result_record(result), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
-
-
-def _run_verification(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
-    from needlect.outputs.markups import markups_name
-    from needlect.outputs.report import result_record
-    from needlect.runs import run_verification
-
-    rrd_path = out_dir / "verification.rrd" if job.rrd else None
-    result, _ = run_verification(job.study_dir, out_dir, argv=job.argv, rrd_path=rrd_path)
-    written = ["verification.json", markups_name("verification")]
-    written += ["verification.rrd"] if rrd_path else []
+    rrd_path = out_dir / f"{kind.name}.rrd" if job.rrd else None
+    result, _ = run_study(kind, job.study_dir, out_dir, argv=job.argv, rrd_path=rrd_path)
+    written = [kind.json_name, kind.markups_name]
+    written += [rrd_path.name] if rrd_path else []
     return result_record(result), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
 
 
@@ -438,10 +427,7 @@ def run_study(job: StudyJob) -> StudyOutcome:
     except InvalidInputError as exc:  # nothing is measured, nothing written (no state either)
         return StudyOutcome(job.key, kind, "invalid", EXIT_INVALID_INPUT, error=str(exc))
     try:
-        if kind in (None, "offset-sweep"):
-            doc, code, written = _run_calibration(job, out_dir)
-        else:
-            doc, code, written = _run_verification(job, out_dir)
+        doc, code, written = _run_kind(job, kind, out_dir)
         rel = (Path(job.key) / written[0]).as_posix() if written else None
         outcome = outcome_from_result(job.key, doc, code, time.perf_counter() - t0, rel)
     except NeedlectError as exc:
