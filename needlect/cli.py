@@ -239,8 +239,8 @@ def _positive_int(text: str) -> int:
 
 
 def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
-    """``--out``, ``--json``, ``--rrd``, ``--spawn`` and ``--jobs``, shared by calibrate and
-    verify."""
+    """``--out``, ``--json``, ``--rrd``, ``--spawn``, ``--sr`` and ``--jobs``, shared by calibrate
+    and verify."""
     p.add_argument(
         "--jobs",
         type=_positive_int,
@@ -252,8 +252,9 @@ def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
     p.add_argument(
         "--out",
         metavar="DIR",
-        help=f"where {result}.json, its 3D Slicer markups {result}.mrk.json (docs/slicer.md) "
-        "and, with --spawn alone, the .rrd go (default: STUDY_DIR/needlect/)",
+        help=f"where {result}.json, its 3D Slicer markups {result}.mrk.json (docs/slicer.md), "
+        f"with --sr its DICOM SR {result}.sr.dcm (docs/pacs.md) and, with --spawn alone, the "
+        ".rrd go (default: STUDY_DIR/needlect/)",
     )
     p.add_argument(
         "--json",
@@ -271,6 +272,14 @@ def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
         help=f"open the Rerun viewer on the recording, which is saved too (to --rrd PATH, else "
         f"OUT/{result}.rrd); where the viewer cannot be opened (no display) the results and the "
         f"recording are written and the exit code is {EXIT_NO_VIEWER}",
+    )
+    p.add_argument(
+        "--sr",
+        action="store_true",
+        help=f"also write OUT/{result}.sr.dcm, a DICOM Comprehensive 3D SR (TID 1500) for PACS: "
+        "per scan the needle's axis and tip in the series' frame of reference with its length, "
+        "angle error and z, referencing the source images; the patient and study copied from "
+        "the series (docs/pacs.md; needs highdicom: pip install 'needlect[sr]')",
     )
 
 
@@ -342,11 +351,17 @@ def _stdout_open() -> bool:
 
 
 def _check_outputs(
-    args: argparse.Namespace, out_dir: Any, rrd_path: Any, result: str, markups: str
+    args: argparse.Namespace,
+    out_dir: Any,
+    rrd_path: Any,
+    result: str,
+    markups: str,
+    sr: str | None = None,
 ) -> None:
     """Refuse, before anything is read or measured, outputs that would replace an input or
-    anything but a regular file (:mod:`needlect.outputs`), and ``--json -`` without stdout.
-    ``result`` and ``markups`` are the names of the JSON and the Slicer markups in OUT."""
+    anything but a regular file (:mod:`needlect.outputs`), ``--json -`` without stdout, and
+    ``--sr`` without highdicom.  ``result``, ``markups`` and ``sr`` are the names of the JSON,
+    the Slicer markups and (with ``--sr``) the DICOM SR in OUT."""
     from pathlib import Path
 
     from needlect.errors import InvalidInputError
@@ -363,6 +378,11 @@ def _check_outputs(
         (out_option, check_output_file(Path(out_dir) / name, out_option))
         for name in (result, markups)
     ]
+    if sr is not None:
+        from needlect.outputs.sr import require_highdicom
+
+        require_highdicom()
+        named.append((out_option, check_output_file(Path(out_dir) / sr, out_option, sr=True)))
     if rrd_path is not None:
         named.append(("--rrd", check_output_file(rrd_path, "--rrd")))
     check_distinct(named)
@@ -371,7 +391,7 @@ def _check_outputs(
             raise InvalidInputError("--json -: standard output is closed; give --json PATH")
     elif args.json:
         json_path = check_output_file(Path(args.json), "--json")
-        # --json PATH may copy the result over OUT's own JSON, but not over its markups
+        # --json PATH may copy the result over OUT's own JSON, but not over its markups or SR
         check_distinct([*named[1:], ("--json", json_path)])
 
 
@@ -382,6 +402,7 @@ def _emit(
     out_json: Any,
     rrd_path: Any,
     out_markups: Any = None,
+    out_sr: Any = None,
 ) -> None:
     """Copy the JSON to ``--json PATH``, or print it alone on stdout for ``--json -`` (the
     summary then goes to stderr); otherwise print the summary."""
@@ -395,6 +416,11 @@ def _emit(
     summary += f"\n\nwrote {out_json}"
     if out_markups is not None:
         summary += f"\nwrote {out_markups} (3D Slicer markups)"
+    if out_sr is not None:
+        if out_sr.is_file():
+            summary += f"\nwrote {out_sr} (DICOM SR)"
+        else:
+            summary += f"\nno DICOM SR: no scan has a series to report on ({out_sr})"
     if rrd_path is not None:
         summary += f"\nwrote {rrd_path}"
     if args.json == "-":
@@ -427,7 +453,8 @@ def _run_kind(
 
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     rrd_path = _rrd_path(args, out_dir, f"{kind.name}.rrd")
-    _check_outputs(args, out_dir, rrd_path, kind.json_name, kind.markups_name)
+    sr_name = kind.sr_name if args.sr else None
+    _check_outputs(args, out_dir, rrd_path, kind.json_name, kind.markups_name, sr_name)
     viewer_problems: list[str] = []
     result, text = run_study(
         kind,
@@ -439,9 +466,11 @@ def _run_kind(
         progress=_progress_printer(sys.stderr.isatty()),
         workers=_jobs(args),
         on_viewer_error=viewer_problems.append,
+        sr=args.sr,
     )
     out_json, out_markups = out_dir / kind.json_name, out_dir / kind.markups_name
-    _emit(args, text, summary(result), out_json, rrd_path, out_markups)
+    out_sr = out_dir / sr_name if sr_name is not None else None
+    _emit(args, text, summary(result), out_json, rrd_path, out_markups, out_sr)
     # a failed measurement is also said on stderr, whatever went to stdout
     for line in errors(result):
         print(f"needlect {args.command}: error: {line}", file=sys.stderr)

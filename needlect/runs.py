@@ -19,6 +19,7 @@ from needlect.calibrate import Method
 from needlect.outputs.markups import markups_document, markups_name
 from needlect.outputs.provenance import provenance
 from needlect.outputs.report import result_record
+from needlect.outputs.sr import sr_name
 from needlect.outputs.write import dumps, write_text_atomic
 from needlect.pipeline import Observer, calibrate_study, verify_study
 from needlect.results import (
@@ -70,7 +71,7 @@ class StudyKind(Generic[Result]):
     ``measure`` runs the study (``study_dir, observer, progress, workers``) to its result;
     ``options`` gives the options its provenance records, from the result; ``recording`` makes
     its Rerun recording (``rrd_path, spawn``); ``name`` names its files (``NAME.json``,
-    ``NAME.mrk.json``, ``NAME.rrd``).
+    ``NAME.mrk.json``, ``NAME.sr.dcm``, ``NAME.rrd``).
     """
 
     name: str
@@ -86,6 +87,11 @@ class StudyKind(Generic[Result]):
     def markups_name(self) -> str:
         """The 3D Slicer markups file beside the JSON (:mod:`needlect.outputs.markups`)."""
         return markups_name(self.name)
+
+    @property
+    def sr_name(self) -> str:
+        """The DICOM SR beside the JSON with ``--sr`` (:mod:`needlect.outputs.sr`)."""
+        return sr_name(self.name)
 
 
 def calibration_kind(
@@ -159,10 +165,16 @@ def run_study(
     progress: Progress | None = None,
     workers: int = 1,
     on_viewer_error: Callable[[str], None] | None = None,
+    sr: bool = False,
 ) -> tuple[Result, str]:
     """Run ``study_dir`` as ``kind`` and write ``out_dir/NAME.json`` and the 3D Slicer markups
-    ``out_dir/NAME.mrk.json`` beside it; the result and its JSON text (see the module
-    docstring)."""
+    ``out_dir/NAME.mrk.json`` beside it, and with ``sr`` the DICOM SR ``out_dir/NAME.sr.dcm``
+    (highdicom is needed: checked before anything is measured); the result and its JSON text
+    (see the module docstring)."""
+    if sr:
+        from needlect.outputs.sr import require_highdicom
+
+        require_highdicom()
     recording = kind.recording(rrd_path, spawn) if rrd_path is not None or spawn else None
     try:
         result = kind.measure(
@@ -182,7 +194,19 @@ def run_study(
         raise
     text = dumps(result_record(result))
     markups = dumps(markups_document(result))
+    document = None
+    if sr:
+        from needlect.outputs.sr import sr_document
+
+        document = sr_document(result)
     write_text_atomic(out_dir / kind.json_name, text)
     write_text_atomic(out_dir / kind.markups_name, markups)
+    if sr:
+        from needlect.outputs.sr import write_sr
+
+        if document is not None:
+            write_sr(out_dir / kind.sr_name, document)
+        else:  # no scan has a series to report on: no earlier run's SR is left beside it
+            (out_dir / kind.sr_name).unlink(missing_ok=True)
     _viewer_error(recording, on_viewer_error)
     return result, text

@@ -46,7 +46,7 @@ def markups_name(name: str) -> str:
     return f"{name}.mrk.json"
 
 
-def _patient_from_scanner(s: ScanResult) -> np.ndarray:
+def patient_from_scanner(s: ScanResult) -> np.ndarray:
     """The rotation from needlect's CT frame back to the series' patient LPS (identity for HFS,
     no PatientPosition, or a code needlect did not turn)."""
     position = getattr(s.series, "patient_position", None)
@@ -116,7 +116,7 @@ def scan_markups(
     m = s.measurement
     if m is None:
         return []
-    turn = _patient_from_scanner(s)
+    turn = patient_from_scanner(s)
     root = np.asarray(m.root_mm, dtype=np.float64)
     tip = np.asarray(m.tip_mm, dtype=np.float64)
     sid = scan_id(s.scan)

@@ -8,7 +8,8 @@ anything else, with the option and the path named (exit code 2):
 * a symbolic link (renaming replaces the link, not what it points to: ``/dev/stdout``, an input);
 * a folder, a device (``/dev/full``), a FIFO, a socket;
 * an input: a study manifest (``study.toml``) or a DICOM file (``DICM`` at byte 128), wherever it
-  lies, and the files a command reads (``inputs``);
+  lies, and the files a command reads (``inputs``); only the DICOM SR a ``--sr`` run wrote
+  earlier (``sr=True``: a Comprehensive 3D SR whose Manufacturer is needlect) may be replaced;
 * a path under something that is not a folder.
 """
 
@@ -31,6 +32,26 @@ def _is_dicom(path: Path) -> bool:
             return fh.read(4) == b"DICM"
     except OSError:
         return False
+
+
+#: Comprehensive 3D SR Storage, what ``--sr`` writes (needlect.outputs.sr)
+COMPREHENSIVE_3D_SR = "1.2.840.10008.5.1.4.1.1.88.34"
+
+
+def _is_needlect_sr(path: Path) -> bool:
+    """Whether ``path`` is a DICOM SR needlect wrote (``--sr``), never a source image."""
+    import pydicom
+
+    try:
+        ds = pydicom.dcmread(
+            path, stop_before_pixels=True, specific_tags=["SOPClassUID", "Manufacturer"]
+        )
+    except Exception:  # any unreadable file is not one
+        return False
+    return (
+        str(ds.get("SOPClassUID", "")) == COMPREHENSIVE_3D_SR
+        and str(ds.get("Manufacturer", "")) == "needlect"
+    )
 
 
 def _same_file(a: Path, b: Path) -> bool:
@@ -67,9 +88,11 @@ def check_output_folder(folder: str | Path, option: str) -> Path:
     return out
 
 
-def check_output_file(path: str | Path, option: str, *, inputs: Iterable[Path] = ()) -> Path:
-    """``path`` may be replaced by a result (see the module docstring); else
-    :class:`InvalidInputError` naming ``option`` and what the path is."""
+def check_output_file(
+    path: str | Path, option: str, *, inputs: Iterable[Path] = (), sr: bool = False
+) -> Path:
+    """``path`` may be replaced by a result (see the module docstring; ``sr``: it is a DICOM SR's
+    destination); else :class:`InvalidInputError` naming ``option`` and what the path is."""
     dest = Path(path)
     check_output_folder(dest.parent if str(dest.parent) else Path(), option)
     try:
@@ -94,7 +117,7 @@ def check_output_file(path: str | Path, option: str, *, inputs: Iterable[Path] =
         raise InvalidInputError(
             f"{option} {dest}: is a study manifest; needlect never replaces its inputs"
         )
-    if _is_dicom(dest):
+    if _is_dicom(dest) and not (sr and _is_needlect_sr(dest)):
         raise InvalidInputError(
             f"{option} {dest}: is a DICOM file; needlect never replaces its inputs"
         )

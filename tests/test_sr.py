@@ -1,0 +1,234 @@
+"""The DICOM Comprehensive 3D SR ``--sr`` writes beside a calibration or a verification
+(needlect.outputs.sr, docs/pacs.md): read back with highdicom and pydicom, every value true to
+the JSON result, every coordinate in the series' own frame, every image reference one of the
+series' files, and the patient and study those of the source."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pydicom
+import pytest
+
+from needlect.cli import main
+from needlect.frames import scanner_from_patient
+from needlect.outputs.sr import PATIENT_STUDY_KEYWORDS, sr_document
+from needlect.pipeline import calibrate_study
+from needlect.synth.study import WrittenStudy
+
+hd = pytest.importorskip("highdicom")
+from highdicom.sr import MeasurementReport  # noqa: E402
+
+SMALL = ["--rows", "128", "--cols", "128", "--pixel-mm", "0.8", "--noise-hu", "20"]
+COMPREHENSIVE_3D_SR = "1.2.840.10008.5.1.4.1.1.88.34"
+#: what a coordinate within 1 m of the origin keeps as a 32-bit float (FL), in mm
+F32_MM = 1e-4
+
+
+def _read(path: Path) -> Any:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def _report(path: Path) -> tuple[Any, MeasurementReport]:
+    sr = hd.sr.srread(path)
+    return sr, MeasurementReport.from_sequence(sr.content)
+
+
+def _series_files(root: Path) -> dict[str, pydicom.Dataset]:
+    """Every DICOM file under ``root`` (the study) by SOP Instance UID, header only."""
+    out: dict[str, pydicom.Dataset] = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and "needlect" not in p.relative_to(root).parts:
+            try:
+                ds = pydicom.dcmread(p, stop_before_pixels=True)
+            except pydicom.errors.InvalidDicomError:
+                continue
+            out[str(ds.SOPInstanceUID)] = ds
+    return out
+
+
+def _is_dicom(path: Path) -> bool:
+    with path.open("rb") as fh:
+        return fh.read(132)[128:] == b"DICM"
+
+
+def _measurements(group: Any) -> dict[str, Any]:
+    return {m.name.meaning: m for m in group.get_measurements()}
+
+
+def check_sr(path: Path, result: dict[str, Any], study: Path) -> None:
+    """The SR at ``path`` against its result's JSON and the study's files (HFS series)."""
+    _, report = _report(path)
+    ds = pydicom.dcmread(path)
+    assert ds.SOPClassUID == COMPREHENSIVE_3D_SR
+    assert ds.Modality == "SR"
+    sources = _series_files(study)
+    # the patient and study are the source's (the first measured scan's series), not invented
+    first_uid = next(s["series_uid"] for s in result["scans"] if s["tip_mm"] is not None)
+    source = next(d for d in sources.values() if d.SeriesInstanceUID == first_uid)
+    for keyword in PATIENT_STUDY_KEYWORDS:
+        assert str(ds.get(keyword, "")) == str(source.get(keyword, "")), keyword
+    assert ds.SeriesInstanceUID not in {str(d.SeriesInstanceUID) for d in sources.values()}
+    assert ds.SOPInstanceUID not in sources
+
+    groups = report.get_planar_roi_measurement_groups()
+    by_name = {g.tracking_identifier: g for g in groups}
+    assert len(by_name) == len(groups)
+    measured = [(i, s) for i, s in enumerate(result["scans"], start=1) if s["tip_mm"] is not None]
+    assert len(groups) == 2 * len(measured)  # the axis and the tip of each measured scan
+    for i, s in measured:
+        (axis_name,) = [n for n in by_name if n.startswith(f"needle #{i} ")]
+        (tip_name,) = [n for n in by_name if n.startswith(f"needle tip #{i} ")]
+        axis, tip = by_name[axis_name], by_name[tip_name]
+        series = [d for d in sources.values() if d.SeriesInstanceUID == s["series_uid"]]
+        frame_uid = str(series[0].FrameOfReferenceUID)
+        root_mm, tip_mm = np.asarray(s["root_mm"]), np.asarray(s["tip_mm"])
+        assert axis.roi is not None and tip.roi is not None
+        assert axis.roi.graphic_type == hd.sr.GraphicTypeValues3D.POLYLINE
+        assert axis.roi.frame_of_reference_uid == frame_uid
+        # SCOORD3D's GraphicData is 32-bit float (FL): a few µm at 100 mm from the origin
+        assert axis.roi.value == pytest.approx(np.stack([root_mm, tip_mm]), abs=F32_MM)
+        assert tip.roi.graphic_type == hd.sr.GraphicTypeValues3D.POINT
+        assert tip.roi.frame_of_reference_uid == frame_uid
+        assert tip.roi.value == pytest.approx(tip_mm.reshape(1, 3), abs=F32_MM)
+        assert tip.get_measurements() == []
+        got = _measurements(axis)
+        assert got["Length"].value == pytest.approx(s["length_mm"], rel=1e-12)
+        assert got["Length"].unit.value == "mm"
+        assert got["Needle z in the CT frame"].value == pytest.approx(s["z_ct_mm"], rel=1e-12)
+        assert got["Needle z in the CT frame"].unit.value == "mm"
+        angle = got.get("Needle angle error (eq. 24)")
+        if s["angle_error_deg"] is None:
+            assert angle is None
+        else:
+            assert angle.value == pytest.approx(s["angle_error_deg"], rel=1e-9, abs=1e-15)
+            assert angle.unit.value == "deg"
+        position = got.get("Needle tip position error (eq. 25)")
+        if s.get("position_error_mm") is None:
+            assert position is None
+        else:
+            assert position.value == pytest.approx(s["position_error_mm"], rel=1e-12)
+        # the images it was measured in: the series' slices in needle_slices, and nothing else
+        ordered = sorted(series, key=lambda d: float(d.ImagePositionPatient[2]))
+        slice_uids = {str(d.SOPInstanceUID) for d in ordered}
+        expected = {str(ordered[k].SOPInstanceUID) for k in s["needle_slices"]}
+        for m in got.values():
+            refs = {r.referenced_sop_instance_uid for r in m.referenced_images}
+            assert refs == expected
+            assert refs <= slice_uids
+            for r in m.referenced_images:
+                src = sources[r.referenced_sop_instance_uid]
+                assert r.referenced_sop_class_uid == src.SOPClassUID
+    # every image the content references is in the evidence, and is one of the study's files
+    evidence = {
+        str(ref.ReferencedSOPInstanceUID): str(ref.ReferencedSOPClassUID)
+        for item in ds.CurrentRequestedProcedureEvidenceSequence
+        for series_item in item.ReferencedSeriesSequence
+        for ref in series_item.ReferencedSOPSequence
+    }
+    for uid, cls in evidence.items():
+        assert uid in sources and cls == sources[uid].SOPClassUID
+
+
+@pytest.fixture(scope="module")
+def calibrated(small_sweep: WrittenStudy, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sr") / "cal"
+    args = ["calibrate", str(small_sweep.root), "--out", str(out), "--jobs", "1", "--sr"]
+    assert main(args) == 0
+    return out
+
+
+def test_calibrate_sr_round_trips_every_value_and_reference(
+    calibrated: Path, small_sweep: WrittenStudy
+) -> None:
+    result = _read(calibrated / "calibration.json")
+    check_sr(calibrated / "calibration.sr.dcm", result, small_sweep.root)
+    _, report = _report(calibrated / "calibration.sr.dcm")
+    (study_level,) = report.get_image_measurement_groups()
+    (theta,) = study_level.get_measurements()
+    assert theta.name.meaning == "Robot installation offset theta_r"
+    assert theta.value == pytest.approx(result["theta_r_deg"], rel=1e-12)
+    assert theta.unit.value == "deg"
+
+
+def test_a_scan_without_a_measurement_contributes_no_group(small_sweep: WrittenStudy) -> None:
+    result = calibrate_study(small_sweep.root, workers=1)
+    scans = list(result.scans)
+    scans[1] = replace(scans[1], measurement=None, error="no needle")
+    doc = sr_document(replace(result, scans=tuple(scans)))
+    assert doc is not None
+    report = MeasurementReport.from_sequence(hd.sr.Comprehensive3DSR.from_dataset(doc).content)
+    names = [g.tracking_identifier for g in report.get_planar_roi_measurement_groups()]
+    assert len(names) == 2 * (len(scans) - 1)
+    assert not [n for n in names if " #2 " in n]
+
+
+def test_a_series_in_another_position_is_reported_in_its_own_frame(
+    small_sweep: WrittenStudy,
+) -> None:
+    result = calibrate_study(small_sweep.root, workers=1)
+    s = result.scans[0]
+    assert s.series is not None and s.measurement is not None
+    ffs = replace(s, series=replace(s.series, patient_position="FFS"))
+    doc = sr_document(replace(result, scans=(ffs, *result.scans[1:])))
+    assert doc is not None
+    report = MeasurementReport.from_sequence(hd.sr.Comprehensive3DSR.from_dataset(doc).content)
+    groups = {g.tracking_identifier: g for g in report.get_planar_roi_measurement_groups()}
+    (tip,) = [g for n, g in groups.items() if n.startswith("needle tip #1 ")]
+    back = scanner_from_patient("FFS").T
+    assert tip.roi.value[0] == pytest.approx(back @ s.measurement.tip_mm, abs=F32_MM)
+    assert tip.roi.value[0] == pytest.approx(s.measurement.tip_mm * [-1, 1, -1], abs=F32_MM)
+
+
+def test_verify_sr_holds_the_position_errors(tmp_path: Path) -> None:
+    study = tmp_path / "position"
+    kind = ["--kind", "position-check", "--stop", "40", "--step", "20"]
+    assert main(["synth", str(study), *kind, *SMALL]) == 0
+    out = tmp_path / "ver"
+    assert main(["verify", str(study), "--out", str(out), "--jobs", "1", "--sr"]) == 0
+    result = _read(out / "verification.json")
+    check_sr(out / "verification.sr.dcm", result, study)
+    _, report = _report(out / "verification.sr.dcm")
+    assert report.get_image_measurement_groups() == []  # no θ_r in a verification
+    errors = [
+        _measurements(g).get("Needle tip position error (eq. 25)")
+        for g in report.get_planar_roi_measurement_groups()
+    ]
+    assert any(e is not None for e in errors)
+
+
+def test_json_to_stdout_is_unchanged_and_the_summary_names_the_sr(
+    small_sweep: WrittenStudy, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "cal"
+    args = ["calibrate", str(small_sweep.root), "--out", str(out), "--json", "-", "--sr"]
+    assert main(args) == 0
+    captured = capsys.readouterr()
+    assert captured.out == (out / "calibration.json").read_text(encoding="utf-8")
+    assert f"wrote {out / 'calibration.sr.dcm'} (DICOM SR)" in captured.err
+    # a second run replaces its own SR, but never a source image put in its place
+    assert main(["calibrate", str(small_sweep.root), "--out", str(out), "--sr"]) == 0
+    source = next(p for p in sorted(small_sweep.root.rglob("*")) if p.is_file() and _is_dicom(p))
+    shutil.copyfile(source, out / "calibration.sr.dcm")
+    assert main(["calibrate", str(small_sweep.root), "--out", str(out), "--sr"]) == 2
+    assert "calibration.sr.dcm: is a DICOM file" in capsys.readouterr().err
+
+
+def test_sr_without_highdicom_fails_before_measuring(
+    small_sweep: WrittenStudy,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setitem(sys.modules, "highdicom", None)  # import highdicom: ImportError
+    out = tmp_path / "cal"
+    assert main(["calibrate", str(small_sweep.root), "--out", str(out), "--sr"]) == 2
+    err = capsys.readouterr().err
+    assert "--sr needs highdicom: pip install 'needlect[sr]'" in err
+    assert not out.exists()
