@@ -2,7 +2,8 @@
 written (:mod:`~needlect.outputs.write`: atomically, as JSON), what they record of their inputs
 (:mod:`~needlect.outputs.provenance`), the JSON contract of a study's result
 (:mod:`~needlect.outputs.report`) and its needles as 3D Slicer markups
-(:mod:`~needlect.outputs.markups`)."""
+(:mod:`~needlect.outputs.markups`) and, with ``--sr``, as a DICOM SR
+(:mod:`~needlect.outputs.sr`)."""
 
 from needlect.outputs.paths import check_distinct, check_output_file, check_output_folder
 
