@@ -458,74 +458,74 @@ def test_off_axis_nodes_follow_the_needles_path() -> None:
     """Hand-made profiles (1 mm pixels): a node whose centroid jumps 1.7 mm off the path of the
     nodes before it is off, wherever the path is; a path that drifts by 0.3 mm a node (a bent
     needle, 6 mm off the axis at its ends) is not; weak nodes never move the path."""
-    from needlect.detect.ends import _off_axis_nodes
+    from needlect.detect.ends import off_axis_nodes
 
     n = 21
     profile = np.full(n, 100.0)
     offset = np.zeros(n)
     offset[18:] = -1.7  # a ridge beside the axis beyond one end
-    off = _off_axis_nodes(profile, profile * offset, 1.0)
+    off = off_axis_nodes(profile, profile * offset, 1.0)
     assert off.tolist() == [False] * 18 + [True] * 3
     drift = 0.3 * (np.arange(n) - 10.0)  # bent: up to 3 mm each side of the straight axis
-    assert not _off_axis_nodes(profile, profile * drift, 1.0).any()
+    assert not off_axis_nodes(profile, profile * drift, 1.0).any()
     drift[18:] += 1.7  # the same ridge on the bent needle
-    assert _off_axis_nodes(profile, profile * drift, 1.0).tolist() == [False] * 18 + [True] * 3
+    assert off_axis_nodes(profile, profile * drift, 1.0).tolist() == [False] * 18 + [True] * 3
     weak = profile.copy()
     weak[5] = 10.0  # a weak node 3 mm off: flagged itself, but the path goes on from the others
     offset = np.zeros(n)
     offset[5] = 3.0
-    assert np.flatnonzero(_off_axis_nodes(weak, weak * offset, 1.0)).tolist() == [5]
+    assert np.flatnonzero(off_axis_nodes(weak, weak * offset, 1.0)).tolist() == [5]
     # a coarser pixel widens the limit to a pixel
     offset = np.zeros(n)
     offset[20] = 1.5
-    assert not _off_axis_nodes(profile, profile * offset, 2.0).any()
-    assert _off_axis_nodes(profile, profile * offset, 1.0)[20]
+    assert not off_axis_nodes(profile, profile * offset, 2.0).any()
+    assert off_axis_nodes(profile, profile * offset, 1.0)[20]
 
 
 def test_median_of_few_is_numpys_median() -> None:
     """The off-path rule's median of the last nodes, in plain Python, equals ``np.median`` (for
     two numbers, their mean) on random values of every scale, ties included."""
-    from needlect.detect.common import _median_of_few
+    from needlect.detect.common import median_of_few
 
     rng = np.random.default_rng(5)
     for _ in range(3000):
         values = (rng.normal(size=int(rng.integers(1, 4))) * 10 ** rng.uniform(-3, 3)).tolist()
-        assert _median_of_few(values) == float(np.median(values))
-    assert _median_of_few([2.0, 2.0, -1.0]) == 2.0
-    assert _median_of_few([3.0, 1.0]) == 2.0
+        assert median_of_few(values) == float(np.median(values))
+    assert median_of_few([2.0, 2.0, -1.0]) == 2.0
+    assert median_of_few([3.0, 1.0]) == 2.0
 
 
 def test_median_is_numpys_median() -> None:
     """The detector's median (a sort for small arrays) equals ``np.median`` exactly, float64 and
     float32, odd and even sizes, small and large arrays, ties included."""
-    from needlect.detect.common import _median
+    from needlect.detect.common import median
 
     rng = np.random.default_rng(6)
     for n in [1, 2, 3, 4, 5, 10, 11, 99, 100, 999, 1000, 1001, 1002, 5000]:
         for dtype in (np.float64, np.float32):
             values = (rng.normal(size=n) * 10 ** rng.uniform(-3, 4)).astype(dtype)
-            assert _median(values) == float(np.median(values)), (n, dtype)
+            assert median(values) == float(np.median(values)), (n, dtype)
             ties = np.round(values[: max(1, n // 2)])  # many equal values
-            assert _median(ties) == float(np.median(ties)), (n, dtype)
+            assert median(ties) == float(np.median(ties)), (n, dtype)
         large = rng.integers(20000, 32767, size=n).astype(np.int16)  # a sum would overflow
-        assert _median(large) == float(np.median(large)), n
+        assert median(large) == float(np.median(large)), n
 
 
 def test_small_array_helpers_are_numpys_numbers() -> None:
     """The detector's 3-vector cross product and column extremes give numpy's numbers exactly."""
-    from needlect.detect.common import _column_max, _column_min, _cross
+    from needlect.detect.common import column_max, column_min, cross3
 
     rng = np.random.default_rng(7)
     for _ in range(2000):
         a, b = rng.normal(size=3) * 10 ** rng.uniform(-6, 3), rng.normal(size=3)
-        assert np.array_equal(_cross(a, b), np.cross(a, b))
-    assert np.array_equal(_cross([0.0, 1.0, 0.0], [1.0, 0.0, 0.0]), [0.0, 0.0, -1.0])
+        assert np.array_equal(cross3(a, b), np.cross(a, b))
+    assert np.array_equal(cross3([0.0, 1.0, 0.0], [1.0, 0.0, 0.0]), [0.0, 0.0, -1.0])
     voxels = rng.integers(-50, 500, size=(5000, 3))
     points = rng.normal(size=(300, 3))
     for arr in (voxels, points):
-        assert np.array_equal(_column_min(arr), arr.min(axis=0))
-        assert np.array_equal(_column_max(arr), arr.max(axis=0))
-        assert _column_min(arr).dtype == arr.dtype
+        assert np.array_equal(column_min(arr), arr.min(axis=0))
+        assert np.array_equal(column_max(arr), arr.max(axis=0))
+        assert column_min(arr).dtype == arr.dtype
     from needlect.detect.candidates import _unique_voxels
 
     shape = (40, 64, 64)
@@ -668,8 +668,8 @@ def test_tip_on_a_gantry_tilted_sweep_is_within_a_third_of_a_millimetre(
     """Scans of tilted offset sweeps (as benchmarks/accuracy.py renders them) whose tip came out
     0.86-0.90 mm long or 2.9 mm short: binned by section, the sheared voxels left a section
     nearly empty next to the tip (a dip the end search stopped at, or a bump beyond the tip).
-    A profile shared between nodes (:func:`detect.ends._end_profile`) mends those; on the 5 mm stack
-    the last case also needs where each voxel sees the needle (:func:`detect.ends._seen_along`): the
+    A profile shared between nodes (:func:`detect.ends.end_profile`) mends those; on the 5 mm stack
+    the last case also needs where each voxel sees the needle (:func:`detect.ends.seen_along`): the
     shared profile alone puts its tip 0.93 mm long.  Both together: within 0.15 mm."""
     vol, needle = _accuracy_sweep_scan(theta_deg, thickness, ssp, 20.0, seed, scan, tilt=tilt)
     m = measure_needle(vol, ideal_direction=DOWN)
@@ -709,14 +709,14 @@ def test_a_voxel_sees_an_oblique_needle_where_its_slice_normal_meets_the_axis() 
     """For a voxel long along the slice normal and narrow in the image plane (a thick slice of
     fine pixels), the needle point it sees is where the line through it along the normal
     crosses the axis: computed here by intersecting the two lines."""
-    from needlect.detect.ends import _seen_along
+    from needlect.detect.ends import seen_along
 
     normal = np.array([0.0, 0.0, 1.0])
     for elevation in (5.0, 20.0, 45.0, 70.0):
         e = math.radians(elevation)
         axis = np.array([math.cos(e), 0.0, math.sin(e)])  # rises through the slices
         voxels = np.array([[0.0, 0.0, dz] for dz in (-3.0, -1.0, 2.0)])  # straight above/below
-        m = _seen_along(voxels, np.ones(3), axis, normal, pixel_mm=0.01, thickness_mm=40.0)
+        m = seen_along(voxels, np.ones(3), axis, normal, pixel_mm=0.01, thickness_mm=40.0)
         # the vertical line through (0, 0, dz) meets the axis x = s cos e, z = s sin e where
         # x = 0, i.e. s = 0: every voxel sees the needle at t = 0, not at its own t = dz sin e
         assert voxels @ m == pytest.approx([0.0, 0.0, 0.0], abs=0.02 * 3.0)
@@ -725,21 +725,21 @@ def test_a_voxel_sees_an_oblique_needle_where_its_slice_normal_meets_the_axis() 
 
 
 def test_a_voxel_sees_a_needle_in_the_slice_plane_at_its_own_place_along_it() -> None:
-    from needlect.detect.ends import _seen_along
+    from needlect.detect.ends import seen_along
 
     normal = np.array([0.0, 0.0, 1.0])
     axis = np.array([0.6, 0.8, 0.0])
     rel = np.random.default_rng(0).normal(size=(50, 3))
-    m = _seen_along(rel, np.ones(50), axis, normal, pixel_mm=1.0, thickness_mm=5.0)
+    m = seen_along(rel, np.ones(50), axis, normal, pixel_mm=1.0, thickness_mm=5.0)
     np.testing.assert_allclose(rel @ m, rel @ axis, atol=1e-12)
 
 
 def test_end_profile_shares_each_voxel_between_its_two_nearest_nodes() -> None:
-    from needlect.detect.ends import _end_profile
+    from needlect.detect.ends import end_profile
 
     # nodes 1 mm apart from the first voxel's place on; the second voxel a quarter of the way
     # from the node at 1 to the one at 2: 3/4 and 1/4 of its weight
-    nodes, profile = _end_profile(np.array([0.0, 1.25]), np.array([1.0, 2.0]), 1.0)
+    nodes, profile = end_profile(np.array([0.0, 1.25]), np.array([1.0, 2.0]), 1.0)
     at = {round(float(n), 9): float(p) for n, p in zip(nodes, profile, strict=True)}
     assert at[0.0] == pytest.approx(1.0)
     assert at[1.0] == pytest.approx(1.5) and at[2.0] == pytest.approx(0.5)
@@ -747,7 +747,7 @@ def test_end_profile_shares_each_voxel_between_its_two_nearest_nodes() -> None:
     # a row of equal voxels 1.05 steps apart: binned by whole sections one section in twenty
     # gets none (a dip to zero); shared, every node inside the row gets 0.95-1 of one voxel
     t = 0.3 + 1.05 * np.arange(60)
-    nodes, profile = _end_profile(t, np.ones_like(t), 1.0)
+    nodes, profile = end_profile(t, np.ones_like(t), 1.0)
     inside = (nodes > t[0] + 1.0) & (nodes < t[-1] - 1.0)
     assert profile[inside].min() >= 0.95 - 1e-9 and profile[inside].max() <= 1.0 + 1e-9
     binned = np.bincount(np.floor(t - t[0]).astype(int))
@@ -768,7 +768,7 @@ def test_the_tilt_of_a_needle_along_the_slices_ignores_voxels_far_from_its_axis(
     needle profile reaches (two slices away, or 3 pixels aside).  The centroids of the whole
     tube tilt with it; the near-axis window leaves the slope exactly 0."""
     from needlect.detect.axis import _section_slope
-    from needlect.detect.sampling import _near_axis_window
+    from needlect.detect.sampling import near_axis_window
 
     n_sec = 40
     t, u, v = (
@@ -788,7 +788,7 @@ def test_the_tilt_of_a_needle_along_the_slices_ignores_voxels_far_from_its_axis(
     design = np.stack([np.ones(n_sec), np.arange(n_sec, dtype=float)], axis=1)
     signal = np.bincount(bins, weights=w)
     plain = _section_slope(bins, n_sec, ok, design, w, u, signal)
-    g = _near_axis_window(u, v, 1.0, 3.5, 11.0, thickness=5.0, spacing=5.0, pix=1.0)
+    g = near_axis_window(u, v, 1.0, 3.5, 11.0, thickness=5.0, spacing=5.0, pix=1.0)
     near = _section_slope(bins, n_sec, ok, design, w * g, u, signal)
     assert plain is not None and abs(plain) > 1e-3  # the premise: the stray signal tilts it
     assert near == pytest.approx(0.0, abs=1e-12)
@@ -844,14 +844,14 @@ def test_the_slice_phase_bias_along_a_needle_crossing_the_planes_is_fitted_out()
     """A needle rising one spacing over its 60 mm with a 0.12 mm slice-phase bias (a Gaussian
     profile at 2.5 mm, see the docstring) and 0.01 mm of noise: the plain line tilts by 0.19°;
     the line fitted with the harmonic is the true one (the slope's noise is 0.004°)."""
-    from needlect.detect.common import _wls
-    from needlect.detect.sampling import _phase_corrected_line
+    from needlect.detect.common import weighted_lstsq
+    from needlect.detect.sampling import phase_corrected_line
 
     slope = 2.5 / 60.0
     t, u, w, _ = _biased_sections(slope, -0.12, 0.01)
-    plain = _wls(np.stack([np.ones_like(t), t], axis=1), u, w)
+    plain = weighted_lstsq(np.stack([np.ones_like(t), t], axis=1), u, w)
     assert abs(math.degrees(math.atan(plain[1]) - math.atan(slope))) > 0.1
-    fitted = _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5)
+    fitted = phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5)
     assert fitted is not None
     assert abs(math.degrees(math.atan(fitted[1]) - math.atan(slope))) < 0.01
     assert abs(fitted[0] - 0.2) < 0.01
@@ -861,14 +861,14 @@ def test_the_slice_phase_line_is_left_alone_where_the_data_cannot_tell_it() -> N
     """No correction for a needle at one depth (one phase: its bias is an offset, the sweep's
     business), for centroids without a bias (nothing significant), and for a needle rising
     through part of a spacing with a CT's noise (the harmonic would trade for the slope)."""
-    from needlect.detect.sampling import _phase_corrected_line
+    from needlect.detect.sampling import phase_corrected_line
 
     t, u, w, _ = _biased_sections(0.0, -0.12, 0.01)
-    assert _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+    assert phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
     t, u, w, _ = _biased_sections(7.5 / 60.0, 0.0, 0.01, seed=3)
-    assert _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+    assert phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
     t, u, w, _ = _biased_sections(1.8 / 60.0, -0.12, 0.07, seed=4)
-    assert _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+    assert phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
 
 
 def test_a_slice_phase_bias_beyond_the_plausible_is_not_fitted(
@@ -879,9 +879,9 @@ def test_a_slice_phase_bias_beyond_the_plausible_is_not_fitted(
     from needlect.detect import sampling
 
     t, u, w, _ = _biased_sections(2.5 / 60.0, -0.3, 0.01)
-    assert sampling._phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is not None
+    assert sampling.phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is not None
     monkeypatch.setattr(sampling, "PHASE_MAX_BIAS", 0.1)
-    assert sampling._phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+    assert sampling.phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
 
 
 def _phantom_71_on_a_flat_background(tip_z: float, noise: float) -> tuple[CTVolume, Needle]:
@@ -916,11 +916,11 @@ def test_the_slice_phase_bias_along_a_needle_crossing_tilted_5mm_slices_is_fitte
 
 
 def test_a_bias_within_plus_minus_b_tilts_a_line_by_at_most_three_b_over_its_length() -> None:
-    """The bound the warning of :func:`needlect.detect.sampling._phase_tilt_bound_deg` states:
+    """The bound the warning of :func:`needlect.detect.sampling.phase_tilt_bound_deg` states:
     whatever part of a spacing, and whichever phases, a needle 59 mm long rises through, a
     slice-phase bias of ±0.12 mm moves its plain line's slope by at most 3 B / L (0.35°), and by
     more than half of that somewhere (the bound is not loose)."""
-    from needlect.detect.common import _wls
+    from needlect.detect.common import weighted_lstsq
 
     t = np.arange(-30.0, 30.0, 1.0)
     design = np.stack([np.ones_like(t), t], axis=1)
@@ -929,7 +929,7 @@ def test_a_bias_within_plus_minus_b_tilts_a_line_by_at_most_three_b_over_its_len
         for depth in np.linspace(0.0, 2.5, 6, endpoint=False):
             true = depth + rise / 60.0 * t
             u = true - 0.12 * np.sin(2 * np.pi * np.mod(true / 2.5, 1.0))
-            slope = _wls(design, u, np.ones_like(t))[1]
+            slope = weighted_lstsq(design, u, np.ones_like(t))[1]
             worst = max(worst, abs(math.atan(slope) - math.atan(rise / 60.0)))
     assert 0.5 * 3 * 0.12 / 59.0 < worst <= 3 * 0.12 / 59.0
 

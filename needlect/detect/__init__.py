@@ -41,10 +41,10 @@ The pipeline, for one scan:
    needle that crosses the slices, those within the shear of its ends, where one side of a
    section sees the needle and the other sees past its end (:func:`_without_end_shear`)).  For a
    needle that lies along the slices (rising by less than ``TILT_MAX_RISE`` spacings) the tilt
-   across them comes from the voxels near the axis only (:func:`_near_axis_window`): its
+   across them comes from the voxels near the axis only (:func:`near_axis_window`): its
    sampling bias is the same in every section there, and the far voxels only add noise.  On
    gapped 5 mm stacks a needle that rises through part of a spacing has its depth along the line
-   fitted through a Gaussian model of the slice profile instead (:func:`_profile_line`: there
+   fitted through a Gaussian model of the slice profile instead (:func:`profile_line`: there
    the centroid exaggerates the rise up to twice).  Along the slice
    normal this centroid is the first moment of the needle's sampled slice-sensitivity profile:
    exact for any symmetric profile up to the sampling error, an odd periodic function of the
@@ -53,7 +53,7 @@ The pipeline, for one scan:
    on 1 mm slices, 0.13 mm on 2.5 mm ones and 0.3 mm on 5 mm ones), whatever its shape.  On a
    needle that crosses slice planes that bias changes along it and would tilt the line, so on
    evenly spaced stacks the line across the slices is fitted together with the bias's first
-   harmonic where the data can tell the two apart (:func:`_phase_corrected_line`).  Clipping
+   harmonic where the data can tell the two apart (:func:`phase_corrected_line`).  Clipping
    breaks the symmetry argument: where the nearest slice saturates at
    3071 HU and the next one does not, the centroid leans to the far slice, by up to 0.3 mm on
    2.5 mm slices and by an amount that changes with where the needle sits on the pixel grid.
@@ -68,8 +68,8 @@ The pipeline, for one scan:
    2.5/3.125 mm triangular sweep).
 4. **Ends.**  The longitudinal profile falls to half its plateau at each end of the needle.  It
    is the tube's weights spread along the axis onto nodes one section apart, each voxel shared
-   between its two nearest nodes (:func:`_end_profile`), at the place along the axis where the
-   voxel sees the needle (:func:`_seen_along`): a voxel is narrow in the image plane and long
+   between its two nearest nodes (:func:`end_profile`), at the place along the axis where the
+   voxel sees the needle (:func:`seen_along`): a voxel is narrow in the image plane and long
    along the slice normal, so off the axis it sees a needle that crosses the slices obliquely
    further along than it lies.  Each end is refined to the steepest fall near that crossing (a
    streak continuing the needle moves the half-maximum, not the fall) that leads from the
@@ -77,7 +77,7 @@ The pipeline, for one scan:
    what lies beyond (the three outside below ``END_LEVEL``): the needle's own signal
    oscillates along it on sheared or coarsely sampled stacks, and those falls are not ends.
    Only nodes centred on the needle's own path in the image plane count
-   (:func:`_off_axis_nodes`): a bright ridge beside the needle's line beyond its tip is not
+   (:func:`off_axis_nodes`): a bright ridge beside the needle's line beyond its tip is not
    the needle.
 5. **Which end is the tip.**  If an ideal direction is given (the manifest's
    ``ideal_direction_ct``) the axis is oriented to agree with it.  Otherwise the tip is the end

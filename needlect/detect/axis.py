@@ -12,35 +12,35 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from needlect.detect.box import _Box
+from needlect.detect.box import MeasuringBox
 from needlect.detect.common import (
     IN_PLANE_HALF_WIDTH_MM,
     FloatArray,
-    _median,
-    _perp_basis,
-    _robust_line,
-    _wls,
+    median,
+    perp_basis,
+    robust_line,
+    weighted_lstsq,
 )
 from needlect.detect.ends import (
-    _edge_corrected_end_weights,
-    _end_profile,
-    _half_max_ends,
-    _off_axis_nodes,
-    _seen_along,
+    edge_corrected_end_weights,
+    end_profile,
+    half_max_ends,
+    off_axis_nodes,
+    seen_along,
 )
 from needlect.detect.sampling import (
     SSP_MODEL_MAX_ELEVATION_DEG,
     SSP_MODEL_SHAPE,
     TILT_MAX_RISE,
-    _effective_fwhm,
-    _near_axis_window,
-    _phase_corrected_line,
-    _PlaneGrid,
-    _profile_line,
+    PlaneGrid,
+    effective_fwhm,
+    near_axis_window,
+    phase_corrected_line,
+    profile_line,
 )
 from needlect.volume import CTVolume
 
-#: a section's depth across the slices is taken from its unclipped columns (see _refine_axis)
+#: a section's depth across the slices is taken from its unclipped columns (see refine_axis)
 #: when they hold at least this fraction of its signal
 FLANK_MIN_SIGNAL = 0.1
 #: ... and from weaker ones (at least this fraction: a needle centred between two pixel columns
@@ -70,19 +70,25 @@ EDGE_ENDS = True  # the rule is applied (off: the top-hat's background, for comp
 
 
 @dataclass(frozen=True)
-class _AxisFit:
-    point: FloatArray
-    direction: FloatArray
-    t_lo: float
+class AxisFit:
+    """The needle's sub-voxel axis as :func:`refine_axis` returns it, in LPS patient
+    coordinates (mm): the line ``point + t direction`` (``direction`` a unit vector from the
+    root towards the tip), its ends at ``t_lo`` and ``t_hi`` (mm along it), the uncertainty of
+    ``point`` and of ``direction``, and the per-voxel weights of the measuring box the fit used;
+    the flags say which fits gave the across-slice line."""
+
+    point: FloatArray  # (3,) a point of the axis (mm, LPS)
+    direction: FloatArray  # (3,) unit vector along the axis
+    t_lo: float  # the ends' positions along the axis from ``point`` (mm)
     t_hi: float
     point_cov: FloatArray  # covariance of the axis point at t=0 (3x3)
     direction_se_rad: float
     weights: FloatArray  # per box voxel, HU - background (0 outside the tube)
-    #: the across-slice line was fitted with the slice-phase bias (:func:`_phase_corrected_line`)
+    #: the across-slice line was fitted with the slice-phase bias (:func:`phase_corrected_line`)
     phase_fitted: bool = False
     #: the cap on the weights of a clipped scan (see the loop), None when none was applied
     weight_cap: float | None = None
-    #: the across-slice line came from the slice-profile model (:func:`_profile_line`)
+    #: the across-slice line came from the slice-profile model (:func:`profile_line`)
     profile_modelled: bool = False
     #: the in-plane bow of the section centroids and its standard error (:func:`_in_plane_bow`)
     bow_mm: float | None = None
@@ -216,7 +222,7 @@ def _robust_offset_se(
     redescend = k == ROBUST_DEPTH_K
     for step in range(10 if redescend else 5):
         r = (u - slope * t - off) * np.sqrt(w / w.mean())
-        scale = 1.4826 * _median(np.abs(r - _median(r)))
+        scale = 1.4826 * median(np.abs(r - median(r)))
         if scale <= 0:
             break
         if redescend and step >= 5:
@@ -256,7 +262,7 @@ def _section_slope(
     has = sw > 0.25 * section_signal
     if has.sum() < 2:
         return None
-    return float(_wls(design[has], swu[has] / sw[has], sw[has])[1])
+    return float(weighted_lstsq(design[has], swu[has] / sw[has], sw[has])[1])
 
 
 def _without_end_shear(
@@ -272,7 +278,7 @@ def _without_end_shear(
     A voxel is long along the slice normal, so one off the axis of a needle that crosses the
     slices at an angle sees it further along or back, by up to ``slice_width · cot`` of the
     angle between the needle and the normal over the needle's profile across the slices
-    (:func:`_seen_along`).  Within that distance of an end, one side of a section sees the
+    (:func:`seen_along`).  Within that distance of an end, one side of a section sees the
     needle and the other side sees past its end, and the section's centroid leans to the
     first: on ±20° gantry-tilted 5 mm stacks the two end sections, 1.7 and 3.1 mm off the
     axis, tilted it by 0.08-0.13°.  Those sections are left out (while at least half of the
@@ -289,18 +295,18 @@ def _without_end_shear(
     return keep if keep.sum() >= max(2, idx.size // 2) else ok
 
 
-def _refine_axis(
+def refine_axis(
     volume: CTVolume,
-    box: _Box,
+    box: MeasuringBox,
     point: FloatArray,
     direction: FloatArray,
     cand_points_mm: FloatArray,
     iterations: int = 4,
     clip_top_hu: float | None = None,
     planes: FloatArray | None = None,
-    grid: _PlaneGrid | None = None,
+    grid: PlaneGrid | None = None,
     extent_mm: tuple[FloatArray, FloatArray] | None = None,
-) -> _AxisFit:
+) -> AxisFit:
     """The needle's sub-voxel axis in ``box`` from the coarse ``point`` and ``direction``, with
     its ends (see :mod:`needlect.detect`, steps 3 and 4).  ``cand_points_mm``: the thresholded
     needle's points, whose span along the axis bounds the ends' search and the sections of the
@@ -341,7 +347,7 @@ def _refine_axis(
     profile_modelled = False
     weight_cap: float | None = None
     for _ in range(iterations):
-        e1, e2 = _perp_basis(fit_dir, normal)
+        e1, e2 = perp_basis(fit_dir, normal)
         # the voxels' coordinates along the axis (t) and across it (u, v), in one product
         basis = np.stack([fit_dir, e1, e2], axis=1)
         tuv = box.points_mm @ basis
@@ -388,7 +394,7 @@ def _refine_axis(
         swu = np.bincount(bins_t, weights=w_t * u_t, minlength=n_bins)
         swv = np.bincount(bins_t, weights=w_t * v_t, minlength=n_bins)
         swt = np.bincount(bins_t, weights=w_t * t_t, minlength=n_bins)
-        plateau = _median(sw[sw > 0]) if np.any(sw > 0) else 0.0
+        plateau = median(sw[sw > 0]) if np.any(sw > 0) else 0.0
         ok = (sw > 0.25 * plateau) & (sw < OUTLIER_SECTION * plateau)
         # and the sections beyond the thresholded needle's ends: what passes there is not the
         # needle (a thin bright edge 7 mm beyond a sweep's tip, with the signal of a section and
@@ -427,18 +433,18 @@ def _refine_axis(
         # plain: there the centroids carry the slice-phase bias, which a reweighting by residual
         # would turn into a tilt on a needle that crosses the slices.  On gapped thick stacks
         # (``planes`` given) a needle close to the slice plane has its across-slice line fitted
-        # through a model of the slice profile instead (:func:`_profile_line`).
+        # through a model of the slice profile instead (:func:`profile_line`).
         design = np.stack([np.ones_like(tc), tc], axis=1)
         # the tilt across the slices of a needle that lies along them, from the voxels near the
-        # axis (see :func:`_near_axis_window`)
+        # axis (see :func:`near_axis_window`)
         slope_u = None
         if abs(float(fit_dir @ normal)) * float(tc.max() - tc.min()) < TILT_MAX_RISE * spacing:
-            near = w_t * _near_axis_window(u_t, v_t, sin_n, a_in, half_u, thickness, spacing, pix)
+            near = w_t * near_axis_window(u_t, v_t, sin_n, a_in, half_u, thickness, spacing, pix)
             slope_u = _section_slope(bins_t, n_bins, ok, design, near, u_t, ww)
         if slope_u is not None:
             coef_u = np.array([_robust_offset_at(slope_u, tc, uc, ww), slope_u])
         else:
-            coef_u = _wls(design, uc, ww)
+            coef_u = weighted_lstsq(design, uc, ww)
         e1_n = float(e1 @ normal)
         hub = np.ones_like(ww)
         if slope_u is None:
@@ -447,16 +453,16 @@ def _refine_axis(
             # constant is wide enough that the slices' periodic sampling bias keeps full weight
             for _ in range(4):
                 r = (uc - design @ coef_u) * np.sqrt(ww / ww.mean())
-                scale = 1.4826 * _median(np.abs(r - _median(r)))
+                scale = 1.4826 * median(np.abs(r - median(r)))
                 if scale <= 0:
                     break
                 a = np.abs(r) / (ROBUST_CROSSING_K * scale)
                 hub = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
-                coef_u = _wls(design, uc, ww * hub)
+                coef_u = weighted_lstsq(design, uc, ww * hub)
         if grid is not None and slope_u is None:
             # a needle that crosses slice planes: the centroids' slice-phase bias changes along
             # it; fitted with the line where the data tell them apart
-            corrected = _phase_corrected_line(
+            corrected = phase_corrected_line(
                 tc,
                 uc,
                 ww * hub,
@@ -497,14 +503,14 @@ def _refine_axis(
                 np.bincount(key, weights=w_t, minlength=n_bins * n_k), dtype=np.float64
             ).reshape(n_bins, n_k)[ok]
             start = (zeta_fp + e1_n * coef_u[0], dzeta_dt + e1_n * coef_u[1])
-            modelled = _profile_line(
-                tc, cells, planes[k0 : k0 + n_k], _effective_fwhm(thickness), start, SSP_MODEL_SHAPE
+            modelled = profile_line(
+                tc, cells, planes[k0 : k0 + n_k], effective_fwhm(thickness), start, SSP_MODEL_SHAPE
             )
             if modelled is not None:
                 profile_modelled = True
                 alpha, beta = modelled
                 coef_u = np.array([(alpha - zeta_fp) / e1_n, (beta - dzeta_dt) / e1_n])
-        coef_v = _robust_line(design, vc, ww)
+        coef_v = robust_line(design, vc, ww)
         new_dir = fit_dir + coef_u[1] * e1 + coef_v[1] * e2
         new_dir /= np.linalg.norm(new_dir)
         new_point = fit_point + coef_u[0] * e1 + coef_v[0] * e2
@@ -532,33 +538,31 @@ def _refine_axis(
         weights[in_tube] = w_t
         # longitudinal ends at half of the plateau, within the thresholded needle's extent
         rel = box.points_mm[in_tube] - fit_point
-        seen = _seen_along(rel, w_t, fit_dir, normal, pix, thickness)
+        seen = seen_along(rel, w_t, fit_dir, normal, pix, thickness)
         t_seen = rel @ seen
-        centres, profile = _end_profile(t_seen, w_t, section)
-        # what lies off the needle's path is not the needle (see :func:`_off_axis_nodes`)
-        _, e2_end = _perp_basis(fit_dir, normal)
-        _, moment = _end_profile(t_seen, w_t * (rel @ e2_end), section)
-        off_axis = _off_axis_nodes(profile, moment, pix)
+        centres, profile = end_profile(t_seen, w_t, section)
+        # what lies off the needle's path is not the needle (see :func:`off_axis_nodes`)
+        _, e2_end = perp_basis(fit_dir, normal)
+        _, moment = end_profile(t_seen, w_t * (rel @ e2_end), section)
+        off_axis = off_axis_nodes(profile, moment, pix)
         t_range = _needle_span(cand_points_mm, fit_point, fit_dir)
         bridge = None
         if extent_mm is not None:
             e_lo, e_hi = sorted(float((p - fit_point) @ fit_dir) for p in extent_mm)
             bridge = (e_lo + 1.0, e_hi - 1.0)
-        plateau = _median(profile[profile > 0]) if np.any(profile > 0) else 0.0
-        t_lo, t_hi = _half_max_ends(centres, profile, plateau, t_range, off_axis, bridge)
+        plateau = median(profile[profile > 0]) if np.any(profile > 0) else 0.0
+        t_lo, t_hi = half_max_ends(centres, profile, plateau, t_range, off_axis, bridge)
         if EDGE_ENDS and abs(float(fit_dir @ normal)) < 0.1:
             # where a tissue edge crosses an end obliquely, its background from the edge's line
-            w_end = _edge_corrected_end_weights(
+            w_end = edge_corrected_end_weights(
                 box, in_tube, w_t, fit_point, fit_dir, e2_end, (t_lo, t_hi), a_in, pix, weight_cap
             )
             if not np.array_equal(w_end, w_t):
-                _, profile_end = _end_profile(t_seen, w_end, section)
-                t_lo, t_hi = _half_max_ends(
-                    centres, profile_end, plateau, t_range, off_axis, bridge
-                )
+                _, profile_end = end_profile(t_seen, w_end, section)
+                t_lo, t_hi = half_max_ends(centres, profile_end, plateau, t_range, off_axis, bridge)
     bow = _in_plane_bow(*sections) if sections is not None else None
     # the ends are along the final axis, from its point (t = 0 there)
-    return _AxisFit(
+    return AxisFit(
         fit_point,
         fit_dir,
         t_lo,
@@ -592,7 +596,7 @@ def _in_plane_bow(t: FloatArray, v: FloatArray, w: FloatArray) -> tuple[float, f
         return None
     x = (t - 0.5 * (t.max() + t.min())) / (0.5 * span)  # -1..1 over the sections
     design = np.stack([np.ones_like(x), x, x * x], axis=1)
-    coef = _robust_line(design, v, w)
+    coef = robust_line(design, v, w)
     res = v - design @ coef
     wn = w / w.mean()
     dof = max(1, len(t) - 3)

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from needlect.detect.common import ExcessArray, FloatArray, _column_max, _column_min, _region
+from needlect.detect.common import ExcessArray, FloatArray, column_max, column_min, region_between
 from needlect.volume import CTVolume
 
 if TYPE_CHECKING:
@@ -18,8 +18,11 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
-class _Box:
-    """The block of voxels around the needle that the axis is fitted in, in raster order."""
+class MeasuringBox:
+    """The block of voxels around the needle that the axis is fitted in, copied out of the
+    volume in raster order: per voxel its LPS centre (mm), HU and thin-structure excess (HU),
+    and its ``(slice, row, col)`` index; ``lo`` and ``hi`` are the block's first and last
+    voxels.  Built by :func:`measuring_box`."""
 
     points_mm: FloatArray  # (M, 3)
     hu: FloatArray  # (M,)
@@ -29,13 +32,14 @@ class _Box:
     hi: NDArray[np.int64]  # (3,) and its last (inclusive)
 
 
-def _block_around(
+def block_around(
     volume: CTVolume, points_mm: FloatArray, margin_mm: float
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """The first and last (inclusive) voxel indices of the block holding the LPS box around
-    ``points_mm`` widened by ``margin_mm`` (and a voxel more), clipped to the volume."""
-    lo_mm = _column_min(points_mm) - margin_mm
-    hi_mm = _column_max(points_mm) + margin_mm
+    """The first and last (inclusive) ``(slice, row, col)`` voxel indices of the block holding
+    the LPS box around ``points_mm`` (``(N, 3)``, mm) widened by ``margin_mm`` (and a voxel
+    more), clipped to the volume."""
+    lo_mm = column_min(points_mm) - margin_mm
+    hi_mm = column_max(points_mm) + margin_mm
     corners = np.array(
         [
             [x, y, z]
@@ -51,24 +55,26 @@ def _block_around(
     return lo, hi
 
 
-def _box(
+def measuring_box(
     volume: CTVolume,
     excess: ExcessArray,
     cand: Candidate,
     margin_mm: float,
     extra_points_mm: FloatArray | None = None,
-) -> _Box:
-    """The box around ``cand`` widened by ``margin_mm`` (and around ``extra_points_mm``: the
-    ends of the needle followed beyond the candidate)."""
+) -> MeasuringBox:
+    """The :class:`MeasuringBox` around the candidate ``cand`` widened by ``margin_mm`` (and
+    around ``extra_points_mm``, LPS mm: the ends of the needle followed beyond the candidate),
+    always holding every voxel of the candidate; ``excess`` is the volume's thin-structure
+    excess (HU), read with its HU."""
     points = (
         cand.points_mm
         if extra_points_mm is None
         else np.concatenate([cand.points_mm, extra_points_mm])
     )
-    lo, hi = _block_around(volume, points, margin_mm)
+    lo, hi = block_around(volume, points, margin_mm)
     # always include every candidate voxel
-    lo = np.minimum(lo, _column_min(cand.voxels))
-    hi = np.maximum(hi, _column_max(cand.voxels))
+    lo = np.minimum(lo, column_min(cand.voxels))
+    hi = np.maximum(hi, column_max(cand.voxels))
     grid = np.stack(
         np.meshgrid(
             np.arange(lo[0], hi[0] + 1),
@@ -79,9 +85,9 @@ def _box(
         axis=-1,
     ).reshape(-1, 3)
     pts = volume.voxel_grid_to_patient(lo, hi)
-    region = _region(lo, hi)
+    region = region_between(lo, hi)
     hu = volume.hu[region].reshape(-1).astype(np.float64)
     ex = excess[region].reshape(-1).astype(np.float64)
-    return _Box(
+    return MeasuringBox(
         pts, hu, ex, grid.astype(np.int64, copy=False), lo.astype(np.int64), hi.astype(np.int64)
     )

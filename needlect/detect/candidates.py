@@ -13,18 +13,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect.detect.axis import saturation_level
-from needlect.detect.box import _block_around
+from needlect.detect.box import block_around
 from needlect.detect.common import (
     IN_PLANE_HALF_WIDTH_MM,
     ExcessArray,
     FloatArray,
     Region,
-    _column_max,
-    _column_min,
-    _cross,
-    _median,
-    _perp_basis,
-    _region,
+    column_max,
+    column_min,
+    cross3,
+    median,
+    perp_basis,
+    region_between,
 )
 from needlect.errors import NeedleNotFoundError
 from needlect.volume import CTVolume
@@ -261,12 +261,12 @@ def _make_candidate(
     # Thin in both directions across the axis: in the image plane a needle is blurred by the
     # kernel only (RMS <= 2.5 mm), across the slices by the slice profile and its sampling.  A
     # plate (the bed's carbon skin, a table edge) is long and thin in one direction only.
-    e1, e2 = _perp_basis(axis, volume.slice_normal)
+    e1, e2 = perp_basis(axis, volume.slice_normal)
     rms1 = float(np.sqrt(np.mean((perp @ e1) ** 2)))
     rms2 = float(np.sqrt(np.mean((perp @ e2) ** 2)))
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     through = 0.5 * thickness + 0.85 * volume.slice_spacing_mm + 1.0
-    sin_n = float(np.linalg.norm(_cross(axis, volume.slice_normal)))
+    sin_n = float(np.linalg.norm(cross3(axis, volume.slice_normal)))
     limit1 = IN_PLANE_RMS_MM + max(0.0, through - IN_PLANE_RMS_MM) * sin_n
     thin = rms1 <= limit1 and rms2 <= IN_PLANE_RMS_MM
     # A straight bright line running through the whole stack close to the slice normal, from the
@@ -363,7 +363,7 @@ def _continues(a: Candidate, b: Candidate, off_limit: float, gap_limit: float) -
     off = np.linalg.norm(rel - np.outer(t, a.axis), axis=1)
     if 2 * int(np.count_nonzero(off <= off_limit)) < off.size:
         return False  # fewer than half within the limit: the median is beyond it
-    return _median(off) <= off_limit
+    return median(off) <= off_limit
 
 
 #: How far the bounds of :func:`_first_continuation`, computed for many candidates at once, are
@@ -408,7 +408,7 @@ def _tube_half_widths(volume: CTVolume, axis: FloatArray) -> tuple[float, float]
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     through = 0.5 * thickness + 0.85 * volume.slice_spacing_mm + 1.0
     a_in = IN_PLANE_HALF_WIDTH_MM + pix
-    sin_n = float(np.linalg.norm(_cross(axis, volume.slice_normal)))
+    sin_n = float(np.linalg.norm(cross3(axis, volume.slice_normal)))
     return a_in + max(0.0, through - a_in) * sin_n, a_in
 
 
@@ -439,7 +439,7 @@ def complete_needle(
     saturated needle more faintly: a metal streak along its line, the edge of a rib or of the
     bed lit by a streak.  ``low`` must not be below ``bright``'s floor.
     """
-    typical = _median(cand.excess)
+    typical = median(cand.excess)
     low = max(low, 0.5 * typical)
     idx = bright.voxels_at_least(low)
     if len(idx) <= len(cand.voxels):
@@ -454,7 +454,7 @@ def complete_needle(
         # apart (along the axis) where it crosses the slices
         cos_n = abs(float(current.axis @ volume.slice_normal))
         gap = 2.0 * pix + 1.0 + volume.slice_spacing_mm * cos_n
-        e1, e2 = _perp_basis(current.axis, volume.slice_normal)
+        e1, e2 = perp_basis(current.axis, volume.slice_normal)
         rel = pts - current.centre_mm
         t = rel @ current.axis
         inside = ((rel @ e1) / half_u) ** 2 + ((rel @ e2) / half_v) ** 2 <= 1.0
@@ -547,8 +547,8 @@ def find_candidates(
     if sel.size == 0:
         return []
     # label only the bounding box of the selected voxels (same components, a fraction of the work)
-    start = _column_min(sel)
-    size = _column_max(sel) - start + 1
+    start = column_min(sel)
+    size = column_max(sel) - start + 1
     mask = np.zeros(tuple(int(n) for n in size), dtype=bool)
     local = sel - start
     mask[local[:, 0], local[:, 1], local[:, 2]] = True
@@ -575,7 +575,7 @@ def _in_tube(volume: CTVolume, points: FloatArray, centre: FloatArray, axis: Flo
     """Which of ``points`` lie inside the needle tube (:func:`_tube_half_widths`) of the line
     through ``centre`` along ``axis``."""
     half_u, half_v = _tube_half_widths(volume, axis)
-    e1, e2 = _perp_basis(axis, volume.slice_normal)
+    e1, e2 = perp_basis(axis, volume.slice_normal)
     rel = points - centre
     return ((rel @ e1) / half_u) ** 2 + ((rel @ e2) / half_v) ** 2 <= 1.0
 
@@ -657,7 +657,7 @@ def _tube_fill(volume: CTVolume, line: Candidate) -> float:
     across its axis, of its signal-weighted RMS distance from the axis over the tube's half-width
     that way (0.58 for a tube filled evenly, as a plate fills it)."""
     half_u, half_v = _tube_half_widths(volume, line.axis)
-    e1, e2 = _perp_basis(line.axis, volume.slice_normal)
+    e1, e2 = perp_basis(line.axis, volume.slice_normal)
     rel = line.points_mm - line.centre_mm
     w = np.clip(line.excess - line.level, 0.0, None) + 1.0
     rms_u = math.sqrt(float(np.sum(w * (rel @ e1) ** 2) / w.sum()))
@@ -674,7 +674,7 @@ def metal_signal_hu(volume: CTVolume, cand: Candidate) -> float:
 
     vx = cand.voxels
     hu = volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]].astype(np.float64)
-    return _median(np.minimum(cand.excess, hu - SOFT_TISSUE_HU))
+    return median(np.minimum(cand.excess, hu - SOFT_TISSUE_HU))
 
 
 def _metal_first(
@@ -857,8 +857,8 @@ def find_needle_near_binned(
         _, _, rough = choose_needle(coarse, needle_diameter_mm=needle_diameter_mm)
     except NeedleNotFoundError:
         return None
-    lo, hi = _block_around(volume, rough.points_mm, margin_mm + REGION_EXTRA_MM)
-    region = _region(lo, hi)
+    lo, hi = block_around(volume, rough.points_mm, margin_mm + REGION_EXTRA_MM)
+    region = region_between(lo, hi)
     excess = thin_structure_excess(volume, region=region)
     try:
         cand, level, whole = choose_needle(
@@ -866,7 +866,7 @@ def find_needle_near_binned(
         )
     except NeedleNotFoundError:
         return None
-    box_lo, box_hi = _block_around(volume, whole.points_mm, margin_mm)
+    box_lo, box_hi = block_around(volume, whole.points_mm, margin_mm)
     shape = np.array(volume.shape)
     # inside: the box may reach the block's side only where that is the volume's own edge
     inside_lo = (box_lo > lo) | (lo == 0)

@@ -23,7 +23,7 @@ NEEDLE_WIDTH_MM = 1.0
 IN_PLANE_HALF_WIDTH_MM = 2.5
 
 
-def _median(values: NDArray[Any]) -> float:
+def median(values: NDArray[Any]) -> float:
     """``np.median`` of an array without NaNs: the same number, but for the few hundred
     values the detector takes medians of (sections, nodes, residuals) by a sort, without
     ``np.median``'s 20-40 us of overhead a call (larger arrays: ``np.median`` itself).  Whole
@@ -39,27 +39,28 @@ def _median(values: NDArray[Any]) -> float:
     return float(ordered[half]) if n % 2 else float((ordered[half - 1] + ordered[half]) / 2.0)
 
 
-def _column_min(a: NDArray[Any]) -> NDArray[Any]:
+def column_min(a: NDArray[Any]) -> NDArray[Any]:
     """``a.min(axis=0)`` of an ``(N, k)`` array, column by column: the same numbers, but numpy
     reduces over the long axis of a narrow array ten times slower (1.8 ms against 0.13 ms for
     64 000 voxel indices)."""
     return np.array([a[:, j].min() for j in range(a.shape[1])], dtype=a.dtype)
 
 
-def _column_max(a: NDArray[Any]) -> NDArray[Any]:
-    """``a.max(axis=0)`` of an ``(N, k)`` array, column by column (see :func:`_column_min`)."""
+def column_max(a: NDArray[Any]) -> NDArray[Any]:
+    """``a.max(axis=0)`` of an ``(N, k)`` array, column by column (see :func:`column_min`)."""
     return np.array([a[:, j].max() for j in range(a.shape[1])], dtype=a.dtype)
 
 
 Region = tuple[slice, slice, slice]  # a block of a volume: (slices, rows, cols)
 
 
-def _region(lo: NDArray[np.int64], hi: NDArray[np.int64]) -> Region:
-    """The block from voxel ``lo`` to voxel ``hi`` (both included)."""
+def region_between(lo: NDArray[np.int64], hi: NDArray[np.int64]) -> Region:
+    """The block of a volume from voxel ``lo`` to voxel ``hi`` (both included; ``(slice, row,
+    col)`` indices), as the slices that index ``volume.hu``."""
     return (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1), slice(lo[2], hi[2] + 1))
 
 
-def _cross(a: ArrayLike, b: ArrayLike) -> FloatArray:
+def cross3(a: ArrayLike, b: ArrayLike) -> FloatArray:
     """``np.cross`` of two 3-vectors, the same numbers (the same products and differences) without
     its general machinery, which takes 170 us a call."""
     a0, a1, a2 = (float(x) for x in np.asarray(a, dtype=np.float64))
@@ -67,42 +68,49 @@ def _cross(a: ArrayLike, b: ArrayLike) -> FloatArray:
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
-def _perp_basis(axis: FloatArray, normal: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Unit e1 (the slice normal's part perpendicular to the axis) and e2 = axis x e1."""
+def perp_basis(axis: FloatArray, normal: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Two unit vectors across the unit ``axis`` (both in LPS, like ``normal``, the slice
+    normal): ``e1``, the normal's part perpendicular to the axis (a fixed LPS axis's where the
+    needle runs along the normal), and ``e2 = axis x e1``, which lies in the image plane."""
     e1 = normal - (normal @ axis) * axis
     if float(np.linalg.norm(e1)) < 1e-6:  # axis along the normal
-        e1 = _cross(axis, [1.0, 0.0, 0.0])
+        e1 = cross3(axis, [1.0, 0.0, 0.0])
         if float(np.linalg.norm(e1)) < 1e-6:
-            e1 = _cross(axis, [0.0, 1.0, 0.0])
+            e1 = cross3(axis, [0.0, 1.0, 0.0])
     e1 = e1 / np.linalg.norm(e1)
-    e2 = _cross(axis, e1)
+    e2 = cross3(axis, e1)
     return e1, e2
 
 
-def _median_of_few(values: list[float]) -> float:
-    """The median of one to three numbers, as ``np.median`` gives it (two: their mean)."""
+def median_of_few(values: list[float]) -> float:
+    """The median of one to three numbers, as ``np.median`` gives it (two: their mean), without
+    numpy's overhead."""
     ordered = sorted(values)
     n = len(ordered)
     return ordered[n // 2] if n % 2 else (ordered[n // 2 - 1] + ordered[n // 2]) / 2.0
 
 
-def _wls(design: FloatArray, y: FloatArray, w: FloatArray) -> FloatArray:
+def weighted_lstsq(design: FloatArray, y: FloatArray, w: FloatArray) -> FloatArray:
+    """The coefficients ``c`` minimising ``Σ w (y - design @ c)²``: ``design`` is ``(N, k)``,
+    ``y`` and the non-negative weights ``w`` are ``(N,)``; returns the ``(k,)`` coefficients in
+    the units of ``y`` per unit of each design column."""
     sqw = np.sqrt(w)
     coef, *_ = np.linalg.lstsq(design * sqw[:, None], y * sqw, rcond=None)
     return np.asarray(coef, dtype=np.float64)
 
 
-def _robust_line(design: FloatArray, y: FloatArray, w: FloatArray, k: float = 2.0) -> FloatArray:
-    """Weighted least squares with Huber weights (a few reweightings): sections whose centroid a
-    local background error pulls off the line (where the needle crosses the skin, say) count
-    less, while normal scatter keeps full weight."""
-    coef = _wls(design, y, w)
+def robust_line(design: FloatArray, y: FloatArray, w: FloatArray, k: float = 2.0) -> FloatArray:
+    """:func:`weighted_lstsq` with Huber weights (a few reweightings, constant ``k`` robust
+    standard deviations): sections whose centroid a local background error pulls off the line
+    (where the needle crosses the skin, say) count less, while normal scatter keeps full weight.
+    Takes and returns what :func:`weighted_lstsq` does."""
+    coef = weighted_lstsq(design, y, w)
     for _ in range(4):
         r = (y - design @ coef) * np.sqrt(w / w.mean())
-        scale = 1.4826 * _median(np.abs(r - _median(r)))
+        scale = 1.4826 * median(np.abs(r - median(r)))
         if scale <= 0:
             break
         a = np.abs(r) / (k * scale)
         hub = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
-        coef = _wls(design, y, w * hub)
+        coef = weighted_lstsq(design, y, w * hub)
     return coef

@@ -12,19 +12,19 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from needlect.detect.box import _Box
+from needlect.detect.box import MeasuringBox
 from needlect.detect.common import (
     NEEDLE_WIDTH_MM,
     FloatArray,
-    _cross,
-    _median,
-    _median_of_few,
-    _region,
+    cross3,
+    median,
+    median_of_few,
+    region_between,
 )
 from needlect.volume import CTVolume
 
 #: the longest dip (mm) in the needle's longitudinal profile bridged as still the needle
-#: (:func:`_half_max_ends`), and how far inwards of the half-maximum the steepest fall is looked
+#: (:func:`half_max_ends`), and how far inwards of the half-maximum the steepest fall is looked
 #: for (:func:`_steepest_edge`)
 MAX_DIP_MM = 6.0
 #: an end is a fall from at least END_LEVEL_INSIDE of the plateau (the mean of 3 sections; a
@@ -32,13 +32,13 @@ MAX_DIP_MM = 6.0
 END_LEVEL_INSIDE = 0.6
 END_LEVEL = 0.8
 #: a node of the longitudinal profile centred further than this many pixels off the needle's
-#: path in the image plane is not the needle's (:func:`_off_axis_nodes`)
+#: path in the image plane is not the needle's (:func:`off_axis_nodes`)
 ON_AXIS_MAX = 1.0
 #: The background under a needle's end where a straight tissue edge crosses it obliquely (a tip
 #: on the skin): the edge is fitted in the end's surroundings, within EDGE_WINDOW_MM of the end
 #: (along and across the needle, in its slices), where their HU span at least EDGE_MIN_CONTRAST
 #: and a blurred straight step explains them to within EDGE_MAX_MISFIT of its contrast
-#: (see :func:`_edge_corrected_end_weights`).
+#: (see :func:`edge_corrected_end_weights`).
 EDGE_WINDOW_MM = 6.0
 EDGE_MIN_CONTRAST = 400.0
 EDGE_MAX_MISFIT = 0.08
@@ -86,7 +86,7 @@ def _straight_edge(t: FloatArray, v: FloatArray, hu: FloatArray, pix: float) -> 
         if np.max(np.abs(step[2:])) < 1e-6 and np.max(np.abs(step[:2])) < 1e-3:
             break
     contrast = abs(float(coef[1]))
-    misfit = 1.4826 * _median(np.abs(r - _median(r)))
+    misfit = 1.4826 * median(np.abs(r - median(r)))
     if (
         not np.all(np.isfinite(coef))
         or contrast < EDGE_MIN_CONTRAST
@@ -97,8 +97,8 @@ def _straight_edge(t: FloatArray, v: FloatArray, hu: FloatArray, pix: float) -> 
     return coef
 
 
-def _edge_corrected_end_weights(
-    box: _Box,
+def edge_corrected_end_weights(
+    box: MeasuringBox,
     in_tube: NDArray[np.intp],
     w_t: FloatArray,
     point: FloatArray,
@@ -158,7 +158,7 @@ def _edge_corrected_end_weights(
     return out
 
 
-def _seen_along(
+def seen_along(
     rel_mm: FloatArray,
     w: FloatArray,
     axis: FloatArray,
@@ -184,10 +184,10 @@ def _seen_along(
     in-plane distance from it: pixel, kernel and needle width together, at least a box
     pixel's ``pixel^2 / 12``), along the normal the slice profile (a Gaussian of FWHM the slice
     thickness), and across the axis the needle's width (taken as 1 mm, as in
-    :func:`_effective_fwhm`).  For a needle in the slice plane or along the normal, and for
+    :func:`effective_fwhm`).  For a needle in the slice plane or along the normal, and for
     isotropic voxels, ``m`` is the axis itself.
     """
-    in_plane = _cross(axis, normal)
+    in_plane = cross3(axis, normal)
     if float(np.linalg.norm(in_plane)) < 1e-6:  # along the normal: the slice profile places it
         return np.asarray(axis, dtype=np.float64)
     in_plane = in_plane / np.linalg.norm(in_plane)
@@ -207,7 +207,7 @@ def _seen_along(
     return np.asarray(m / float(axis @ m), dtype=np.float64)
 
 
-def _end_profile(t_seen: FloatArray, w: FloatArray, step: float) -> tuple[FloatArray, FloatArray]:
+def end_profile(t_seen: FloatArray, w: FloatArray, step: float) -> tuple[FloatArray, FloatArray]:
     """The needle's longitudinal profile: the weights ``w`` spread onto nodes ``step`` apart
     along the axis, each shared between its two nearest nodes in proportion to nearness
     (cloud-in-cell).
@@ -230,7 +230,7 @@ def _end_profile(t_seen: FloatArray, w: FloatArray, step: float) -> tuple[FloatA
     return origin + step * np.arange(n_nodes, dtype=np.float64), np.asarray(profile)
 
 
-def _off_axis_nodes(profile: FloatArray, moment: FloatArray, pixel_mm: float) -> NDArray[np.bool_]:
+def off_axis_nodes(profile: FloatArray, moment: FloatArray, pixel_mm: float) -> NDArray[np.bool_]:
     """The nodes of a longitudinal profile whose signal is centred off the needle's own path in
     the image plane: ``moment`` is the profile of the weights times their in-plane distance
     across the axis, so ``moment / profile`` is each node's centroid offset.  Walking out from
@@ -251,7 +251,7 @@ def _off_axis_nodes(profile: FloatArray, moment: FloatArray, pixel_mm: float) ->
     off = np.zeros(len(profile), dtype=bool)
     if positive.size == 0:
         return off
-    strong = profile >= 0.5 * _median(positive)
+    strong = profile >= 0.5 * median(positive)
     carrying = np.flatnonzero(strong)
     middle = int(carrying[len(carrying) // 2])
     # plain Python floats: a node at a time, numpy's per-call cost would be most of the time
@@ -260,7 +260,7 @@ def _off_axis_nodes(profile: FloatArray, moment: FloatArray, pixel_mm: float) ->
         recent = [offsets[middle]]
         k = middle + step
         while 0 <= k < len(signal):
-            if signal[k] > 0 and abs(offsets[k] - _median_of_few(recent[-3:])) > limit:
+            if signal[k] > 0 and abs(offsets[k] - median_of_few(recent[-3:])) > limit:
                 off[k] = True
             elif is_strong[k]:
                 recent.append(offsets[k])
@@ -268,7 +268,7 @@ def _off_axis_nodes(profile: FloatArray, moment: FloatArray, pixel_mm: float) ->
     return off
 
 
-def _half_max_ends(
+def half_max_ends(
     centres: FloatArray,
     sw: FloatArray,
     plateau: float,
@@ -282,7 +282,7 @@ def _half_max_ends(
     Only the longest run of sections above half within ``t_range`` (the thresholded needle's own
     extent plus a margin) counts, so anatomy touching the tip (a rib edge) does not lengthen it;
     and only sections centred on the needle's path (not ``off_axis``, see
-    :func:`_off_axis_nodes`), so a bright ridge beside the needle's line beyond its tip does not
+    :func:`off_axis_nodes`), so a bright ridge beside the needle's line beyond its tip does not
     either.  Dips of any length that lie inside ``bridge_range`` (the needle's extent followed
     on its own signal, :func:`needlect.detect.extent.needle_extent`) are bridged: there the
     background under the needle changes (the skin, a skull's table) and the planar background
@@ -300,7 +300,7 @@ def _half_max_ends(
     # longest run of sections above half, bridging short dips (where the needle crosses the
     # skin or another edge, the local background is uncertain for a few sections)
     idx = np.flatnonzero(above)
-    step = _median(np.diff(centres)) if centres.size > 1 else 1.0
+    step = median(np.diff(centres)) if centres.size > 1 else 1.0
     bridge = max(2, int(np.ceil(MAX_DIP_MM / max(step, 1e-6))))
     gaps = np.diff(idx) > bridge
     if bridge_range is not None and gaps.any():
@@ -391,8 +391,9 @@ def _steepest_edge(
     return float(centres[k] + offset * step)
 
 
-def _end_surroundings_hu(volume: CTVolume, end: FloatArray, axis: FloatArray) -> float:
-    """Median HU in a shell 3-8 mm around ``end``, outside the needle's tube."""
+def end_surroundings_hu(volume: CTVolume, end: FloatArray, axis: FloatArray) -> float:
+    """The median HU of the voxels 3-8 mm from ``end`` (an LPS point, mm) and outside the
+    needle's tube around the unit ``axis``: what the tissue around a needle's end reads."""
     radius = 8.0
     vox = volume.patient_to_voxel(end[None, :])[0]
     sr, sc = volume.pixel_spacing_mm
@@ -410,4 +411,4 @@ def _end_surroundings_hu(volume: CTVolume, end: FloatArray, axis: FloatArray) ->
     sel = (dist >= 3.0) & (dist <= radius) & (off >= 3.0)
     if not sel.any():
         return float("nan")
-    return _median(volume.hu[_region(lo, hi)].reshape(-1)[sel])
+    return median(volume.hu[region_between(lo, hi)].reshape(-1)[sel])

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from needlect.detect.common import FloatArray, _median
+from needlect.detect.common import FloatArray, median
 from needlect.volume import CTVolume
 
 #: a section holds the needle when its excess over the background beside it reaches this share
@@ -289,7 +289,7 @@ def needle_extent(
     known = (t >= k_lo) & (t <= k_hi) & whole
     if not known.any():
         known = whole & (np.abs(t - 0.5 * (k_lo + k_hi)) <= 2.0)
-    plateau = _median(excess[known]) if known.any() else 0.0
+    plateau = median(excess[known]) if known.any() else 0.0
     level = max(PRESENT_FRACTION * plateau, floor_hu)
     present = whole & (excess >= level)
     idx_known = np.flatnonzero(known)
@@ -315,7 +315,7 @@ def needle_extent(
             & (np.abs(t - t[last]) <= 2.0)
             & (np.sign(t - t[last]) != np.sign(t[near] - t[last]))
         )
-        ref = _median(background[before]) if before.any() else float(background[last])
+        ref = median(background[before]) if before.any() else float(background[last])
         with np.errstate(invalid="ignore"):
             explained = stands_out[gap] | (background[gap] - ref >= hiding_rise)
         return _longest_run_mm(~explained, step) > unexplained_mm + 1e-9
@@ -348,7 +348,7 @@ def needle_extent(
             reaches_edge = far in (first_whole, last_whole)
             lo_run, hi_run = min(near, far), max(near, far)
             run_mm = float(t[hi_run] - t[lo_run]) + step
-            strong = _median(excess[lo_run : hi_run + 1]) >= RESUME_FRACTION * plateau
+            strong = median(excess[lo_run : hi_run + 1]) >= RESUME_FRACTION * plateau
             short = run_mm < RESUME_MM - 1e-9 and not reaches_edge
             if gap_mm > BRIDGE_MM + 1e-9 or not strong or short:
                 break
@@ -363,8 +363,8 @@ def needle_extent(
         float(t[hi_idx]),
         bool(lo_edge),
         bool(hi_edge),
-        float(_median(excess[span][present[span]])) if present[span].any() else plateau,
-        float(_median(peak[span][present[span]])) if present[span].any() else 0.0,
+        float(median(excess[span][present[span]])) if present[span].any() else plateau,
+        float(median(peak[span][present[span]])) if present[span].any() else 0.0,
         t,
         excess,
         present,
@@ -413,7 +413,7 @@ def signal_end_mm(
     inside = (offsets >= -7.0) & (offsets <= -2.0) & whole
     if inside.sum() < 5:
         return None
-    half = 0.5 * _median(excess[inside])
+    half = 0.5 * median(excess[inside])
     if half <= 0:
         return None
     start = int(np.flatnonzero(inside)[-1])

@@ -9,22 +9,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from needlect.detect.axis import SSP_HALF_WIDTHS, _refine_axis, saturation_level
-from needlect.detect.box import _box
+from needlect.detect.axis import SSP_HALF_WIDTHS, refine_axis, saturation_level
+from needlect.detect.box import measuring_box
 from needlect.detect.candidates import choose_needle, find_needle_near_binned, thin_structure_excess
 from needlect.detect.common import FloatArray
-from needlect.detect.ends import _end_surroundings_hu
+from needlect.detect.ends import end_surroundings_hu
 from needlect.detect.extent import needle_extent, section_excess, signal_end_mm
 from needlect.detect.sampling import (
     FLAT_PROFILE_MAX_SECOND_SLICE,
     TILT_MAX_RISE,
-    _gapped_slice_planes,
-    _phase_tilt_bound_deg,
-    _plane_grid,
-    _second_slice_fraction,
-    _seen_in_one_slice,
+    gapped_slice_planes,
+    phase_tilt_bound_deg,
+    second_slice_fraction,
+    seen_in_one_slice,
+    slice_plane_grid,
 )
-from needlect.detect.slices import SliceSignal, _slice_plane_z, _slice_rule, needle_slice_signals
+from needlect.detect.slices import SliceSignal, needle_slice_signals, slice_plane_z, slice_rule
 from needlect.errors import NeedleNotFoundError
 from needlect.volume import CTVolume
 
@@ -177,13 +177,13 @@ def measure_needle(
         cand, level, whole = choose_needle(volume, excess)
     else:
         excess, cand, level, whole = found
-    box = _box(volume, excess, whole, margin)
+    box = measuring_box(volume, excess, whole, margin)
     clip_top = saturation_level(box.hu)
-    planes = _gapped_slice_planes(volume)
+    planes = gapped_slice_planes(volume)
     # the slice-phase bias along the needle is fitted (and, where it cannot be, bounded) where
     # the profile model does not give the line
-    plane_grid = _plane_grid(volume) if planes is None else None
-    fit = _refine_axis(
+    plane_grid = slice_plane_grid(volume) if planes is None else None
+    fit = refine_axis(
         volume,
         box,
         whole.centre_mm,
@@ -222,8 +222,8 @@ def measure_needle(
             fit.point + extent.t_hi_mm * fit.direction,
         )
     if ends_mm is not None:
-        box = _box(volume, excess, whole, margin, np.stack(ends_mm))
-        fit = _refine_axis(
+        box = measuring_box(volume, excess, whole, margin, np.stack(ends_mm))
+        fit = refine_axis(
             volume,
             box,
             whole.centre_mm,
@@ -290,8 +290,8 @@ def measure_needle(
         decided = "ideal direction"
         root, tip = p_lo, p_hi
     else:
-        hu_lo = _end_surroundings_hu(volume, p_lo, direction)
-        hu_hi = _end_surroundings_hu(volume, p_hi, direction)
+        hu_lo = end_surroundings_hu(volume, p_lo, direction)
+        hu_hi = end_surroundings_hu(volume, p_hi, direction)
         if np.isfinite(hu_lo) and np.isfinite(hu_hi) and abs(hu_lo - hu_hi) > 100.0:
             tip_is_hi = hu_hi > hu_lo
             decided = "deeper in the body"
@@ -306,10 +306,8 @@ def measure_needle(
     tip = tip + tip_offset * direction  # a bevel's point, past its half-signal mid-face
     mid = 0.5 * (root + tip)
     z_se = float(np.sqrt(max(fit.point_cov[2, 2], 0.0)))
-    slice_index, needle_slices, peaks, parts = _slice_rule(
-        volume, cand, direction, box, fit.weights
-    )
-    z_slice = _slice_plane_z(volume, slice_index, mid)
+    slice_index, needle_slices, peaks, parts = slice_rule(volume, cand, direction, box, fit.weights)
+    z_slice = slice_plane_z(volume, slice_index, mid)
     # warnings
     # the extent runs along the fitted axis (fit.direction, before any turn to the ideal)
     lo_is_root = bool(float((tip - root) @ fit.direction) > 0.0)
@@ -366,10 +364,10 @@ def measure_needle(
     # slice plane is seen by that slice alone, whose centroid does not follow its depth, so it
     # may rise unseen
     gapped_unmodelled = (
-        planes is not None and not fit.profile_modelled and _seen_in_one_slice(box, fit.weights)
+        planes is not None and not fit.profile_modelled and seen_in_one_slice(box, fit.weights)
     )
-    bound = _phase_tilt_bound_deg(
-        _plane_grid(volume) if gapped_unmodelled else plane_grid,
+    bound = phase_tilt_bound_deg(
+        slice_plane_grid(volume) if gapped_unmodelled else plane_grid,
         rise,
         length,
         fit.phase_fitted,
@@ -394,7 +392,7 @@ def measure_needle(
         planes is None
         and rise < TILT_MAX_RISE * volume.slice_spacing_mm
         and volume.slice_spacing_mm <= thickness * (1.0 + 1e-6)
-        and (second := _second_slice_fraction(box, fit.weights)) < FLAT_PROFILE_MAX_SECOND_SLICE
+        and (second := second_slice_fraction(box, fit.weights)) < FLAT_PROFILE_MAX_SECOND_SLICE
     ):
         warnings.append(
             f"the needle's signal is all in slice {slice_index} (the next holds "

@@ -11,23 +11,23 @@ from typing import NamedTuple
 
 import numpy as np
 
-from needlect.detect.box import _Box
-from needlect.detect.common import NEEDLE_WIDTH_MM, FloatArray, _wls
+from needlect.detect.box import MeasuringBox
+from needlect.detect.common import NEEDLE_WIDTH_MM, FloatArray, weighted_lstsq
 from needlect.tdist import f_sf
 from needlect.volume import CTVolume
 
-#: the window of the across-slice tilt of a needle along the slices (:func:`_near_axis_window`):
+#: the window of the across-slice tilt of a needle along the slices (:func:`near_axis_window`):
 #: flat to TILT_FLAT and zero from TILT_ZERO slice widths off the axis, for a needle that rises
 #: across the slices by less than TILT_MAX_RISE spacings over its length
 TILT_FLAT = 0.75
 TILT_ZERO = 1.5
 TILT_MAX_RISE = 0.25
 #: the slice-phase bias of the across-slice centroids along a needle that crosses slice planes
-#: (:func:`_phase_corrected_line`): one harmonic, fitted with the line where the needle's phases
+#: (:func:`phase_corrected_line`): one harmonic, fitted with the line where the needle's phases
 #: spread enough (the harmonic's standard deviation over the sections), the fit is conditioned,
 #: the harmonic is significant (F test) and plausible, and the slope stays precise with it
 PHASE_HARMONICS = 1
-PHASE_MIN_GAUSSIAN_BIAS = 0.02  # of the spacing (see _plane_grid)
+PHASE_MIN_GAUSSIAN_BIAS = 0.02  # of the spacing (see slice_plane_grid)
 PHASE_MIN_SPREAD = 0.3
 PHASE_MAX_COND = 1e3
 PHASE_MAX_P = 0.01
@@ -44,15 +44,15 @@ PHASE_WARN_MIN_DEG = 0.05
 #: within the slice is not measured (a flat-topped slice profile; a Gaussian or triangular one
 #: leaves at least 2-3 % in the next slice for an 18 G needle at a 5 mm slice's centre)
 FLAT_PROFILE_MAX_SECOND_SLICE = 0.01
-#: the slice-profile model of a needle's depth in gapped thick stacks (_gapped_slice_planes,
-#: _profile_line): when it applies, and what it assumes
+#: the slice-profile model of a needle's depth in gapped thick stacks (gapped_slice_planes,
+#: profile_line): when it applies, and what it assumes
 SSP_MODEL = True
 SSP_MODEL_MIN_BIAS = 0.1  # of the slice spacing, for a Gaussian profile
 SSP_MODEL_MAX_ELEVATION_DEG = 20.0
 SSP_MODEL_MIN_THICKNESS_MM = 4.0
 SSP_MODEL_MIN_SECOND_SLICE = 0.25
 SSP_MODEL_MIN_RISE = 0.25  # of the spacing, over the needle's length
-SSP_MODEL_SHAPE = 2.0  # the assumed slice profile: Gaussian (see _profile_line)
+SSP_MODEL_SHAPE = 2.0  # the assumed slice profile: Gaussian (see profile_line)
 
 
 def _taper(distance: FloatArray, flat: float, zero: float) -> FloatArray:
@@ -61,7 +61,7 @@ def _taper(distance: FloatArray, flat: float, zero: float) -> FloatArray:
     return np.asarray(0.5 * (1.0 + np.cos(np.pi * x)), dtype=np.float64)
 
 
-def _near_axis_window(
+def near_axis_window(
     u: FloatArray,
     v: FloatArray,
     sin_n: float,
@@ -103,14 +103,15 @@ def _in_one_slice(per_slice: FloatArray) -> bool:
     return ranked.size < 2 or bool(ranked[1] < SSP_MODEL_MIN_SECOND_SLICE * ranked[0])
 
 
-def _seen_in_one_slice(box: _Box, weights: FloatArray) -> bool:
-    """:func:`_in_one_slice` for the needle's weights over the box voxels."""
+def seen_in_one_slice(box: MeasuringBox, weights: FloatArray) -> bool:
+    """Whether the needle shows in one slice only (:func:`_in_one_slice`), from its
+    ``weights`` (HU above background) over the voxels of the measuring ``box``."""
     k = box.voxels[:, 0] - int(box.lo[0])
     per_slice = np.bincount(k, weights=np.clip(weights, 0.0, None))
     return _in_one_slice(np.asarray(per_slice, dtype=np.float64))
 
 
-def _second_slice_fraction(box: _Box, weights: FloatArray) -> float:
+def second_slice_fraction(box: MeasuringBox, weights: FloatArray) -> float:
     """The needle's signal in its next strongest slice as a fraction of its strongest slice's
     (0 when it shows in one slice only).  The sums are signed, so the tube's noise averages out
     instead of adding up."""
@@ -121,14 +122,14 @@ def _second_slice_fraction(box: _Box, weights: FloatArray) -> float:
     return float(max(float(ranked[1]), 0.0) / float(ranked[0]))
 
 
-def _gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
+def gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
     """The slice planes' positions along the normal when the needle's depth across the slices
-    is to be fitted through a model of the slice profile (:func:`_profile_line`), else None.
+    is to be fitted through a model of the slice profile (:func:`profile_line`), else None.
 
     That is for an axial stack (no gantry tilt) of slices at least ``SSP_MODEL_MIN_THICKNESS_MM``
     thick that sample a needle so coarsely that the across-slice centroid is off by a tenth of
     the spacing or more for a Gaussian profile of the nominal thickness (the needle's own width
-    added, :func:`_effective_fwhm`): in practice 5 mm slices with gaps between them (spacing
+    added, :func:`effective_fwhm`): in practice 5 mm slices with gaps between them (spacing
     >= ~1.2 x thickness).  Everywhere else the centroid line (model-free) is kept: contiguous
     and overlapping slices bias the centroid by a few hundredths of the spacing only, and on the
     benchmark's random phantoms the model did not help gapped 2.5-3 mm slices (better and worse
@@ -150,9 +151,9 @@ def _gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
 def _gaussian_centroid_bias(planes: FloatArray, thickness_mm: float | None) -> float:
     """The largest slice-phase bias, in spacings, of the across-slice centroid of a needle
     sampled by slice planes at ``planes`` (evenly spaced, along the normal) with a Gaussian
-    profile of the nominal thickness, the needle's width added (:func:`_effective_fwhm`)."""
+    profile of the nominal thickness, the needle's width added (:func:`effective_fwhm`)."""
     spacing = abs(float(planes[-1] - planes[0])) / (len(planes) - 1)
-    fwhm = _effective_fwhm(float(thickness_mm or spacing))
+    fwhm = effective_fwhm(float(thickness_mm or spacing))
     # the centroid of a needle at depths over one spacing in the middle of the stack
     zeta = planes[len(planes) // 2] + np.linspace(0.0, spacing, 64) * np.sign(
         planes[-1] - planes[0]
@@ -162,7 +163,7 @@ def _gaussian_centroid_bias(planes: FloatArray, thickness_mm: float | None) -> f
     return float(np.max(np.abs(centroid - zeta))) / spacing
 
 
-class _PlaneGrid(NamedTuple):
+class PlaneGrid(NamedTuple):
     """The slice planes along the normal: ``ζ = plane_0 + k step``, and the largest slice-phase
     bias of a Gaussian profile of the nominal thickness sampled by them (mm)."""
 
@@ -171,7 +172,7 @@ class _PlaneGrid(NamedTuple):
     gaussian_bias_mm: float
 
 
-def _plane_grid(volume: CTVolume) -> _PlaneGrid | None:
+def slice_plane_grid(volume: CTVolume) -> PlaneGrid | None:
     """The slice planes of a stack of at least 3 evenly spaced slices (gantry-tilted or not)
     whose sampling could bias the centroid by ``PHASE_MIN_GAUSSIAN_BIAS`` spacings or more (for
     a Gaussian profile of the nominal thickness, :func:`_gaussian_centroid_bias`), else None: on
@@ -186,11 +187,11 @@ def _plane_grid(volume: CTVolume) -> _PlaneGrid | None:
     bias = _gaussian_centroid_bias(zeta, volume.slice_thickness_mm)
     if bias < PHASE_MIN_GAUSSIAN_BIAS:
         return None
-    return _PlaneGrid(float(zeta[0]), step, bias * abs(step))
+    return PlaneGrid(float(zeta[0]), step, bias * abs(step))
 
 
-def _phase_tilt_bound_deg(
-    grid: _PlaneGrid | None,
+def phase_tilt_bound_deg(
+    grid: PlaneGrid | None,
     rise_mm: float,
     length_mm: float,
     fitted: bool,
@@ -200,7 +201,7 @@ def _phase_tilt_bound_deg(
     fitted without it, or None where that is not at stake.
 
     At stake on evenly spaced stacks whose sampling can bias the centroid (``grid``, from
-    :func:`_plane_grid`; None where it cannot, or where the profile model gives the line) for a
+    :func:`slice_plane_grid`; None where it cannot, or where the profile model gives the line) for a
     needle that rises (``rise_mm`` across the slices) through part of a spacing,
     ``TILT_MAX_RISE`` to ``PHASE_WARN_MAX_RISE`` spacings over its length (along the slices the
     bias is the same in every section and cannot tilt it; across many spacings it averages
@@ -225,7 +226,7 @@ def _phase_tilt_bound_deg(
     return bound if bound >= PHASE_WARN_MIN_DEG else None
 
 
-def _phase_corrected_line(
+def phase_corrected_line(
     t: FloatArray,
     u: FloatArray,
     w: FloatArray,
@@ -260,7 +261,7 @@ def _phase_corrected_line(
     qualifies: its bias is a constant offset, which the sweep fit removes.
     """
     design = np.stack([np.ones_like(t), t], axis=1)
-    line = _wls(design, u, w)
+    line = weighted_lstsq(design, u, w)
     sol = line.copy()
     full = design
     for _ in range(30):
@@ -268,7 +269,7 @@ def _phase_corrected_line(
         phase = np.mod((zeta - plane_0) / step, 1.0)
         sines = np.stack([np.sin(2.0 * np.pi * (m + 1) * phase) for m in range(harmonics)], 1)
         full = np.column_stack([design, sines])
-        new = _wls(full, u, w)
+        new = weighted_lstsq(full, u, w)
         moved = float(np.max(np.abs(new[:2] - sol[:2])))
         sol = new
         if moved < 1e-9:
@@ -295,7 +296,7 @@ def _phase_corrected_line(
     return np.asarray(sol[:2], dtype=np.float64)
 
 
-def _effective_fwhm(thickness_mm: float) -> float:
+def effective_fwhm(thickness_mm: float) -> float:
     """The FWHM of a needle's profile across the slices: the nominal slice thickness (DICOM's
     SliceThickness is the FWHM of the slice sensitivity profile) widened by the needle's own
     width across, ``NEEDLE_WIDTH_MM``, in quadrature."""
@@ -308,7 +309,7 @@ def _profile(x: FloatArray, fwhm: float, shape: float) -> FloatArray:
     return np.asarray(np.exp(-np.log(2.0) * np.abs(2.0 * x / fwhm) ** shape), dtype=np.float64)
 
 
-def _profile_line(
+def profile_line(
     t: FloatArray,
     cells: FloatArray,
     planes: FloatArray,

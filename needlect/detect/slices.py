@@ -8,8 +8,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from needlect.detect.axis import _AxisFit
-from needlect.detect.box import _Box
+from needlect.detect.axis import AxisFit
+from needlect.detect.box import MeasuringBox
 from needlect.detect.candidates import Candidate
 from needlect.detect.common import FloatArray
 from needlect.volume import CTVolume
@@ -23,8 +23,8 @@ class SliceSignal(NamedTuple):
     clipped: bool  # a voxel of it is clipped: the signal is only a lower bound
 
 
-def _slice_rule(
-    volume: CTVolume, cand: Candidate, direction: FloatArray, box: _Box, weights: FloatArray
+def slice_rule(
+    volume: CTVolume, cand: Candidate, direction: FloatArray, box: MeasuringBox, weights: FloatArray
 ) -> tuple[int, tuple[int, ...], tuple[float, ...], tuple[float, ...]]:
     """The paper's slice rule (§V.A, Fig. 11); returns the chosen slice, the needle slices, and
     per needle slice its brightness (summed HU above background) and needle-part length (mm).
@@ -59,7 +59,7 @@ SIGNAL_MIDDLE = 0.8
 
 
 def needle_slice_signals(
-    volume: CTVolume, box: _Box, fit: _AxisFit, clip_top_hu: float | None = None
+    volume: CTVolume, box: MeasuringBox, fit: AxisFit, clip_top_hu: float | None = None
 ) -> tuple[SliceSignal, ...]:
     """The needle's signal in every slice its tube reaches: the weights (excess above the
     section's background) of the tube's voxels in that slice over the middle ``SIGNAL_MIDDLE`` of
@@ -98,7 +98,7 @@ def needle_slice_signals(
     )
 
 
-def _slice_plane_z(volume: CTVolume, index: int, point: FloatArray) -> float:
+def slice_plane_z(volume: CTVolume, index: int, point: FloatArray) -> float:
     """LPS z of ``point`` moved along the slice normal onto the centre plane of slice ``index``.
 
     For an axial stack this is the slice's z position; for a tilted stack it is the z of the
