@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from needlect.calibrate import SweepDirection, angle_error_deg, sweep_direction
-from needlect.detect import NeedleMeasurement, measure_needle
+from needlect.detect import DetectorSettings, NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
@@ -1161,11 +1161,14 @@ def test_the_tilt_of_a_needle_in_noisy_5mm_slices_comes_from_near_its_axis() -> 
 
 
 def _rising_in_gapped_slices(
-    ssp: str, elevation_deg: float, centre_z_mm: float
+    ssp: str,
+    elevation_deg: float,
+    centre_z_mm: float,
+    settings: DetectorSettings | None = None,
 ) -> tuple[Needle, NeedleMeasurement]:
     """A 60 mm needle at 40° in the slice plane and ``elevation_deg`` out of it, centred at
     ``z = centre_z_mm``, in 5 mm slices every 6 mm (planes at z = -20 + 6 k), σ = 20 HU; and its
-    measurement (ideal direction: its own)."""
+    measurement (ideal direction: its own; the detector's ``settings``)."""
     geo = ScanGeometry(
         rows=160,
         cols=160,
@@ -1180,7 +1183,7 @@ def _rising_in_gapped_slices(
     centre = np.array([0.0, -20.0, centre_z_mm])
     needle = Needle.from_tip_direction(centre + 30.0 * direction, direction, 60.0)
     vol = render_volume(geo, needle, CLUTTER, RenderOptions(ssp=ssp, noise_hu=20.0, seed=1))  # type: ignore[arg-type]
-    return needle, measure_needle(vol, ideal_direction=direction)
+    return needle, measure_needle(vol, ideal_direction=direction, settings=settings)
 
 
 @pytest.mark.parametrize(
@@ -1204,6 +1207,13 @@ def test_needle_rising_through_gapped_thick_slices(
     assert m.direction_bias_bound_deg is None
 
 
+def test_without_the_slice_profile_model_a_rising_needle_is_too_steep() -> None:
+    """The same needle with the slice-profile model switched off (``DetectorSettings``): the
+    across-slice centroid line gives its depth, and its rise comes out too steep."""
+    needle, m = _rising_in_gapped_slices("gaussian", -3.0, 1.0, DetectorSettings(ssp_model=False))
+    assert angle_error_deg(m.direction, needle.direction) > 0.5
+
+
 @pytest.mark.parametrize(("ssp", "elevation_deg"), [("gaussian", 2.5), ("triangle", 3.0)])
 def test_a_needle_rising_on_a_gapped_slice_plane_is_warned_about(
     ssp: str, elevation_deg: float
@@ -1221,13 +1231,6 @@ def test_a_needle_rising_on_a_gapped_slice_plane_is_warned_about(
     bound = float(warning.split("up to ")[1].split("°")[0])
     assert err <= bound
     assert m.direction_bias_bound_deg == pytest.approx(bound, abs=0.005)
-
-
-def _whole_volume_search(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Make measure_needle search the whole volume at full resolution (the reference)."""
-    from needlect.detect import measure
-
-    monkeypatch.setattr(measure, "find_needle_near_binned", lambda volume, margin_mm: None)
 
 
 @pytest.mark.parametrize("integer", [False, True])
@@ -1297,7 +1300,7 @@ def replace_geometry(g: ScanGeometry, **changes: object) -> ScanGeometry:
     ("thickness", "tilt", "phi_a"), [(1.0, 0.0, 0.0), (5.0, 0.0, 30.0), (2.5, 20.0, 0.0)]
 )
 def test_searching_near_the_binned_needle_measures_what_the_whole_search_does(
-    monkeypatch: pytest.MonkeyPatch, thickness: float, tilt: float, phi_a: float
+    thickness: float, tilt: float, phi_a: float
 ) -> None:
     """The needle found on the binned volume and then in the block around it is measured as
     the whole-volume search measures it, on straight, oblique and gantry-tilted stacks, with a
@@ -1316,8 +1319,9 @@ def test_searching_near_the_binned_needle_measures_what_the_whole_search_does(
     margin = 1.5 * thickness + 6.0
     assert detect.find_needle_near_binned(vol, margin) is not None  # the binned way is taken
     near = measure_needle(vol, ideal_direction=needle.direction)
-    _whole_volume_search(monkeypatch)
-    whole = measure_needle(vol, ideal_direction=needle.direction)
+    whole = measure_needle(
+        vol, ideal_direction=needle.direction, settings=DetectorSettings(binned_search=False)
+    )
     np.testing.assert_allclose(near.tip_mm, whole.tip_mm, atol=1e-6)
     np.testing.assert_allclose(near.direction, whole.direction, atol=1e-9)
     assert near.z_ct_mm == pytest.approx(whole.z_ct_mm, abs=1e-6)
@@ -1605,19 +1609,16 @@ def test_straight_edge_is_fitted_or_refused() -> None:
     assert _straight_edge(t, v, spot, 1.0) is None
 
 
-def test_a_tip_on_an_oblique_skin_edge_keeps_its_length(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_tip_on_an_oblique_skin_edge_keeps_its_length() -> None:
     """Scan 1 of the unclipped 5 mm sweep of benchmarks/accuracy.py: its tip ends where the skin
     crosses the needle at 45 degrees, air on one side of the needle and fat on the other.  The
     top-hat's opening reached under the needle from the fat and took fat for the background of
     pixels over air, and the tip came out 0.53 mm short; with the skin edge's own line continued
     under the needle it is within 0.25 mm."""
-    from needlect.detect import axis
-
     vol, needle = _accuracy_sweep_scan(0.05, 5.0, "gaussian", 20.0, 68, 1, clip="none")
     m = measure_needle(vol, ideal_direction=DOWN)
     assert abs(float((m.tip_mm - needle.tip) @ needle.direction)) < 0.25
-    monkeypatch.setattr(axis, "EDGE_ENDS", False)
-    plain = measure_needle(vol, ideal_direction=DOWN)
+    plain = measure_needle(vol, ideal_direction=DOWN, settings=DetectorSettings(edge_ends=False))
     assert float((plain.tip_mm - needle.tip) @ needle.direction) < -0.4
 
 

@@ -115,11 +115,13 @@ from needlect.detect.candidates import (
     threshold_levels,
 )
 from needlect.detect.measure import NeedleMeasurement, measure_needle
+from needlect.detect.settings import DetectorSettings
 from needlect.detect.slices import SliceSignal, needle_slice_signals
 
 __all__ = [
     "Bright",
     "Candidate",
+    "DetectorSettings",
     "NeedleMeasurement",
     "SliceSignal",
     "binned_2x2",

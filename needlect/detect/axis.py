@@ -38,6 +38,7 @@ from needlect.detect.sampling import (
     phase_corrected_line,
     profile_line,
 )
+from needlect.detect.settings import DEFAULT_SETTINGS, DetectorSettings
 from needlect.volume import CTVolume
 
 #: a section's depth across the slices is taken from its unclipped columns (see refine_axis)
@@ -65,8 +66,6 @@ ROBUST_CROSSING_K = 2.5
 #: the biweight constant of a needle's depth along the slices (:func:`_robust_offset_se`): 95 %
 #: efficiency for normal scatter
 ROBUST_DEPTH_C = 4.685
-#: the background under an end from a tissue edge's line (:mod:`needlect.detect.ends`)
-EDGE_ENDS = True  # the rule is applied (off: the top-hat's background, for comparisons)
 
 
 @dataclass(frozen=True)
@@ -306,13 +305,15 @@ def refine_axis(
     planes: FloatArray | None = None,
     grid: PlaneGrid | None = None,
     extent_mm: tuple[FloatArray, FloatArray] | None = None,
+    settings: DetectorSettings = DEFAULT_SETTINGS,
 ) -> AxisFit:
     """The needle's sub-voxel axis in ``box`` from the coarse ``point`` and ``direction``, with
     its ends (see :mod:`needlect.detect`, steps 3 and 4).  ``cand_points_mm``: the thresholded
     needle's points, whose span along the axis bounds the ends' search and the sections of the
     line fits; ``extent_mm``: the ends of the needle as followed on its own signal
     (:func:`needlect.detect.extent.needle_extent`), between which the longitudinal profile's dips
-    are bridged and which widen that span."""
+    are bridged and which widen that span; ``settings``: which optional rules apply
+    (``edge_ends``)."""
     if extent_mm is not None:
         cand_points_mm = np.concatenate([cand_points_mm, np.stack(extent_mm)])
     normal = volume.slice_normal
@@ -552,7 +553,7 @@ def refine_axis(
             bridge = (e_lo + 1.0, e_hi - 1.0)
         plateau = median(profile[profile > 0]) if np.any(profile > 0) else 0.0
         t_lo, t_hi = half_max_ends(centres, profile, plateau, t_range, off_axis, bridge)
-        if EDGE_ENDS and abs(float(fit_dir @ normal)) < 0.1:
+        if settings.edge_ends and abs(float(fit_dir @ normal)) < 0.1:
             # where a tissue edge crosses an end obliquely, its background from the edge's line
             w_end = edge_corrected_end_weights(
                 box, in_tube, w_t, fit_point, fit_dir, e2_end, (t_lo, t_hi), a_in, pix, weight_cap

@@ -24,6 +24,7 @@ from needlect.detect.sampling import (
     seen_in_one_slice,
     slice_plane_grid,
 )
+from needlect.detect.settings import DEFAULT_SETTINGS, DetectorSettings
 from needlect.detect.slices import SliceSignal, needle_slice_signals, slice_plane_z, slice_rule
 from needlect.errors import NeedleNotFoundError
 from needlect.volume import CTVolume
@@ -146,6 +147,7 @@ def measure_needle(
     *,
     bevel_face_mm: float = 0.0,
     needle_diameter_mm: float = 1.27,
+    settings: DetectorSettings | None = None,
 ) -> NeedleMeasurement:
     """Find the needle in ``volume`` and measure it (see the module docstring).
 
@@ -162,16 +164,20 @@ def measure_needle(
     needle_diameter_mm:
         the needle's outer diameter: what it stands above its surroundings at the least, as
         metal (:func:`expected_metal_excess_hu`).
+    settings:
+        which of the detector's optional rules apply (:class:`DetectorSettings`; None: the
+        defaults, the detector's method).
 
     Raises
     ------
     NeedleNotFoundError
         no needle-shaped object, or two equally needle-like objects.
     """
+    settings = DEFAULT_SETTINGS if settings is None else settings
     warnings: list[str] = []
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
-    found = find_needle_near_binned(volume, margin)
+    found = find_needle_near_binned(volume, margin) if settings.binned_search else None
     if found is None:
         excess = thin_structure_excess(volume)
         cand, level, whole = choose_needle(volume, excess)
@@ -179,7 +185,7 @@ def measure_needle(
         excess, cand, level, whole = found
     box = measuring_box(volume, excess, whole, margin)
     clip_top = saturation_level(box.hu)
-    planes = gapped_slice_planes(volume)
+    planes = gapped_slice_planes(volume, settings)
     # the slice-phase bias along the needle is fitted (and, where it cannot be, bounded) where
     # the profile model does not give the line
     plane_grid = slice_plane_grid(volume) if planes is None else None
@@ -192,6 +198,7 @@ def measure_needle(
         clip_top_hu=clip_top,
         planes=planes,
         grid=plane_grid,
+        settings=settings,
     )
     # the needle's whole extent, followed along the axis on its own signal: where the fitted
     # ends stop short of it (an interface the thresholded part or the profile stopped at), the
@@ -233,6 +240,7 @@ def measure_needle(
             planes=planes,
             grid=plane_grid,
             extent_mm=ends_mm,
+            settings=settings,
         )
         extent = needle_extent(volume, fit.point, fit.direction, (fit.t_lo, fit.t_hi))
     turn = math.degrees(math.acos(min(1.0, abs(float(fit.direction @ whole.axis)))))

@@ -13,6 +13,7 @@ import numpy as np
 
 from needlect.detect.box import MeasuringBox
 from needlect.detect.common import NEEDLE_WIDTH_MM, FloatArray, weighted_lstsq
+from needlect.detect.settings import DEFAULT_SETTINGS, DetectorSettings
 from needlect.tdist import f_sf
 from needlect.volume import CTVolume
 
@@ -45,8 +46,7 @@ PHASE_WARN_MIN_DEG = 0.05
 #: leaves at least 2-3 % in the next slice for an 18 G needle at a 5 mm slice's centre)
 FLAT_PROFILE_MAX_SECOND_SLICE = 0.01
 #: the slice-profile model of a needle's depth in gapped thick stacks (gapped_slice_planes,
-#: profile_line): when it applies, and what it assumes
-SSP_MODEL = True
+#: profile_line; DetectorSettings.ssp_model): when it applies, and what it assumes
 SSP_MODEL_MIN_BIAS = 0.1  # of the slice spacing, for a Gaussian profile
 SSP_MODEL_MAX_ELEVATION_DEG = 20.0
 SSP_MODEL_MIN_THICKNESS_MM = 4.0
@@ -122,7 +122,9 @@ def second_slice_fraction(box: MeasuringBox, weights: FloatArray) -> float:
     return float(max(float(ranked[1]), 0.0) / float(ranked[0]))
 
 
-def gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
+def gapped_slice_planes(
+    volume: CTVolume, settings: DetectorSettings = DEFAULT_SETTINGS
+) -> FloatArray | None:
     """The slice planes' positions along the normal when the needle's depth across the slices
     is to be fitted through a model of the slice profile (:func:`profile_line`), else None.
 
@@ -134,9 +136,9 @@ def gapped_slice_planes(volume: CTVolume) -> FloatArray | None:
     and overlapping slices bias the centroid by a few hundredths of the spacing only, and on the
     benchmark's random phantoms the model did not help gapped 2.5-3 mm slices (better and worse
     about equally often: there the needle's own width and a clipped top weigh more on the
-    profile's shape) nor gantry-tilted stacks.
+    profile's shape) nor gantry-tilted stacks.  Always None when ``settings.ssp_model`` is off.
     """
-    if not SSP_MODEL or volume.n_slices < 3 or not volume.uniform_spacing:
+    if not settings.ssp_model or volume.n_slices < 3 or not volume.uniform_spacing:
         return None
     if (volume.slice_thickness_mm or 0.0) < SSP_MODEL_MIN_THICKNESS_MM:
         return None
