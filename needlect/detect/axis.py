@@ -398,14 +398,14 @@ def refine_axis(
         plateau = median(sw[sw > 0]) if np.any(sw > 0) else 0.0
         ok = (sw > 0.25 * plateau) & (sw < OUTLIER_SECTION * plateau)
         # and the sections beyond the thresholded needle's ends: what passes there is not the
-        # needle (a thin bright edge 7 mm beyond a sweep's tip, with the signal of a section and
-        # its centroid 0.6 mm off the axis, tilted it by 0.05°; noise on a faint needle)
+        # needle (a thin bright edge crossing the needle's line beyond its tip carries a
+        # section's worth of signal off the axis, which tilts the line; noise on a faint needle)
         span_lo, span_hi = _needle_span(cand_points_mm, fit_point, fit_dir)
         mid = 0.5 * (edges[:-1] + edges[1:])
         ok &= (mid >= span_lo) & (mid <= span_hi)
         # and, on a needle that crosses the slices, the sections within the end shear of its ends
         # (not where the slice-profile model may give the depth line: it needs the needle's
-        # whole extent; two end sections fewer moved a gapped phantom's rise by 6 %, 0.4°)
+        # whole extent, and its fitted rise depends on the end sections)
         if planes is None:
             ok = _without_end_shear(ok, mid, fit_dir, normal, max(thickness, spacing), section)
         if ok.sum() < 2:

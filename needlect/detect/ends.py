@@ -242,8 +242,8 @@ def off_axis_nodes(profile: FloatArray, moment: FloatArray, pixel_mm: float) -> 
     leave a dark ray on the axis and a bright ridge of fat beside it, which the top-hat keeps
     whole: as much signal as the needle's, for 4 mm past the tip, but centred 1.7 pixels off
     the axis.  Along the needle the centroid moves by a tenth of a pixel from node to node, on
-    a straight needle as on a bent one (compared with the straight axis instead, the ends of a
-    needle bowed by 2 mm were cut 5-10 mm short).
+    a straight needle as on a bent one; compared with the straight axis instead, the ends of a
+    bent needle would be cut short where it bows away from that axis.
     """
     limit = max(ON_AXIS_MAX * pixel_mm, NEEDLE_WIDTH_MM)
     offset = np.where(profile > 0, moment / np.where(profile > 0, profile, 1.0), 0.0)

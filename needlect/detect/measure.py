@@ -39,9 +39,10 @@ BOW_WARN_SIGMAS = 4.0
 #: pull that depends on that place (see needlect.calibrate.sweep_direction)
 GRID_PHASE_MAX_DEG = 5.0
 #: a clipped needle measured this far (deg) off a pixel axis in the image plane is warned of:
-#: the clipped core's pull tilts one 0.25-1° off by up to 0.3° on the phantom's 1 mm pixels
-#: and one 2° off by up to 0.06° (accuracy.py --inplane), so that one 0.25° off is measured
-#: 0.09-0.50° off; one exactly along the axis is moved, not tilted
+#: the clipped core's pull towards the boundary between its pixel columns tilts a needle that
+#: runs slightly off a pixel axis by up to tenths of a degree, the less the further off it runs
+#: (``benchmarks/accuracy.py --inplane`` measures it); one exactly along the axis is moved, not
+#: tilted
 GRID_PULL_MIN_DEG = 0.02
 GRID_PULL_MAX_DEG = 2.0
 #: the axis and the ends are fitted again over the needle's followed extent where it reaches
@@ -63,8 +64,8 @@ AXIS_SAME_LINE_MM = 0.5
 #: ... and is warned of where it is turned more than this (deg) from that line
 AXIS_TURN_WARN_DEG = 1.5
 #: Not metal: what a metal needle stands above soft tissue at the least (HU), for an 18 G needle
-#: in 5 mm slices midway between two slice planes (the phantom's 18 G needle peaks at
-#: 1450-2000 HU there); :func:`expected_metal_excess_hu` scales it to other gauges and slices.
+#: in 5 mm slices midway between two slice planes (a margin below where the phantom's 18 G
+#: needle peaks there); :func:`expected_metal_excess_hu` scales it to other gauges and slices.
 #: An object that stands less than NOT_METAL_FRACTION of that above its surroundings is refused.
 METAL_EXCESS_5MM_HU = 1400.0
 SOFT_TISSUE_HU = 40.0

@@ -84,7 +84,7 @@ def near_axis_window(
     ``TILT_ZERO`` slice widths (plus half the needle's width), in the image plane from half a
     pixel to one and a half pixels beyond the needle's half-width.  It is centred on the
     current axis and so follows the fit.  On 5 mm slices the slope then carries a third to a
-    half of the noise (worst direction of a σ = 40 HU triangular sweep 0.126° -> 0.049°).
+    half of the noise it carries without the window.
     """
     half_needle = 0.5 * NEEDLE_WIDTH_MM
     width = max(thickness, spacing)
@@ -133,10 +133,10 @@ def gapped_slice_planes(
     the spacing or more for a Gaussian profile of the nominal thickness (the needle's own width
     added, :func:`effective_fwhm`): in practice 5 mm slices with gaps between them (spacing
     >= ~1.2 x thickness).  Everywhere else the centroid line (model-free) is kept: contiguous
-    and overlapping slices bias the centroid by a few hundredths of the spacing only, and on the
-    benchmark's random phantoms the model did not help gapped 2.5-3 mm slices (better and worse
-    about equally often: there the needle's own width and a clipped top weigh more on the
-    profile's shape) nor gantry-tilted stacks.  Always None when ``settings.ssp_model`` is off.
+    and overlapping slices bias the centroid by a few hundredths of the spacing only, and on
+    gapped 2.5-3 mm slices and gantry-tilted stacks the model makes the depth no better (there
+    the needle's own width and a clipped top weigh more on the profile's shape than the model
+    assumes).  Always None when ``settings.ssp_model`` is off.
     """
     if not settings.ssp_model or volume.n_slices < 3 or not volume.uniform_spacing:
         return None
