@@ -339,7 +339,7 @@ def test_bright_voxels_and_noise_sigma_are_the_plain_numpy_ones() -> None:
 
 
 def test_planar_background_matches_per_section_least_squares() -> None:
-    from needlect.detect.axis import _planar_background
+    from needlect.detect.tube import _planar_background
 
     rng = np.random.default_rng(12)
     n, n_bins = 4000, 12
@@ -799,7 +799,7 @@ def test_the_end_shear_of_a_needle_crossing_the_slices_is_left_out_of_its_line()
     5 mm x cot(70°) = 1.82 mm further along or back, so the sections whose centres lie within
     1.82 - 0.5 mm of the first and last are left out; one along the slices keeps them all, and
     none are left out when fewer than half would remain."""
-    from needlect.detect.axis import _without_end_shear
+    from needlect.detect.tube import _without_end_shear
 
     normal = np.array([0.0, 0.0, 1.0])
     e = math.radians(20.0)
@@ -1461,7 +1461,7 @@ def test_a_piece_that_continues_a_candidate_only_once_merged_is_merged_with_it(
 def test_sections_along_the_axis_are_what_digitize_gives() -> None:
     """The axis fit's sections from the step are digitize's, at the edges and a rounding error
     either side of them too."""
-    from needlect.detect.axis import _section_of
+    from needlect.detect.tube import _section_of
 
     rng = np.random.default_rng(3)
     for _ in range(300):

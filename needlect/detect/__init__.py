@@ -9,8 +9,9 @@ and the modules that hold them:
 2. choice by shape: the long, thin, metal component, completed along its axis
    (:mod:`~needlect.detect.candidates`);
 3. the sub-voxel axis: section centroids over a planar background in the measuring box, fitted
-   by weighted lines (:mod:`~needlect.detect.box`, :mod:`~needlect.detect.axis`, with
-   :mod:`~needlect.detect.sampling` for the slice sampling's bias);
+   by weighted lines (:mod:`~needlect.detect.box`, :mod:`~needlect.detect.tube`,
+   :mod:`~needlect.detect.axis`, with :mod:`~needlect.detect.sampling` for the slice sampling's
+   bias);
 4. the ends: where the longitudinal profile falls to half (:mod:`~needlect.detect.ends`), and
    the whole extent followed along the axis (:mod:`~needlect.detect.extent`);
 5. which end is the tip: the ideal direction, else the end deeper in the body;

@@ -19,6 +19,7 @@ from needlect.detect.common import (
     cross3,
     median,
     median_of_few,
+    perp_basis,
     region_between,
 )
 from needlect.volume import CTVolume
@@ -412,3 +413,53 @@ def end_surroundings_hu(volume: CTVolume, end: FloatArray, axis: FloatArray) -> 
     if not sel.any():
         return float("nan")
     return median(volume.hu[region_between(lo, hi)].reshape(-1)[sel])
+
+
+def fit_ends(
+    box: MeasuringBox,
+    in_tube: NDArray[np.intp],
+    w_t: FloatArray,
+    point: FloatArray,
+    axis: FloatArray,
+    normal: FloatArray,
+    sizes: tuple[float, float, float, float],
+    t_range: tuple[float, float],
+    extent_mm: tuple[FloatArray, FloatArray] | None,
+    weight_cap: float | None,
+    edge_ends: bool,
+) -> tuple[float, float]:
+    """The needle's ends along the fitted axis ``point + t axis`` (LPS mm, ``axis`` a unit
+    vector), as ``t`` (mm from ``point``, ascending): where its longitudinal profile falls to
+    half of its plateau (:func:`half_max_ends`) within ``t_range``, the profile built from the
+    weights ``w_t`` (HU above background) of the tube voxels ``in_tube`` of ``box``
+    (:func:`end_profile`, each voxel where it sees the needle, :func:`seen_along`), only on the
+    needle's own path (:func:`off_axis_nodes`), its dips bridged between the ends followed on the
+    needle's own signal (``extent_mm``); with ``edge_ends``, an end that a straight tissue edge
+    crosses is found again over that edge's background (:func:`edge_corrected_end_weights`).
+    ``sizes``: the pixel, the slice thickness, the profile's node spacing and the tube's in-plane
+    half-width (mm); ``weight_cap``: the cap on a clipped scan's weights, if any."""
+    pix, thickness, section, a_in = sizes
+    # longitudinal ends at half of the plateau, within the thresholded needle's extent
+    rel = box.points_mm[in_tube] - point
+    seen = seen_along(rel, w_t, axis, normal, pix, thickness)
+    t_seen = rel @ seen
+    centres, profile = end_profile(t_seen, w_t, section)
+    # what lies off the needle's path is not the needle (see :func:`off_axis_nodes`)
+    _, e2_end = perp_basis(axis, normal)
+    _, moment = end_profile(t_seen, w_t * (rel @ e2_end), section)
+    off_axis = off_axis_nodes(profile, moment, pix)
+    bridge = None
+    if extent_mm is not None:
+        e_lo, e_hi = sorted(float((p - point) @ axis) for p in extent_mm)
+        bridge = (e_lo + 1.0, e_hi - 1.0)
+    plateau = median(profile[profile > 0]) if np.any(profile > 0) else 0.0
+    t_lo, t_hi = half_max_ends(centres, profile, plateau, t_range, off_axis, bridge)
+    if edge_ends and abs(float(axis @ normal)) < 0.1:
+        # where a tissue edge crosses an end obliquely, its background from the edge's line
+        w_end = edge_corrected_end_weights(
+            box, in_tube, w_t, point, axis, e2_end, (t_lo, t_hi), a_in, pix, weight_cap
+        )
+        if not np.array_equal(w_end, w_t):
+            _, profile_end = end_profile(t_seen, w_end, section)
+            t_lo, t_hi = half_max_ends(centres, profile_end, plateau, t_range, off_axis, bridge)
+    return t_lo, t_hi
