@@ -15,6 +15,7 @@ from needlect.detect.box import MeasuringBox
 from needlect.detect.common import (
     IN_PLANE_HALF_WIDTH_MM,
     FloatArray,
+    huber_lstsq,
     median,
     perp_basis,
     robust_line,
@@ -236,21 +237,12 @@ def _across_slice_line(
         slope_u = _section_slope(s.bins_t, s.n_bins, s.ok, design, s.w_t * window, s.u_t, ww)
     if slope_u is not None:
         coef_u = np.array([_robust_offset_at(slope_u, tc, uc, ww), slope_u])
+        hub = np.ones_like(ww)
     else:
-        coef_u = weighted_lstsq(design, uc, ww)
-    hub = np.ones_like(ww)
-    if slope_u is None:
         # a needle that crosses the slices: sections whose depth a background across the
         # slices pulls off the line (bone under part of the needle) count less; the Huber
         # constant is wide enough that the slices' periodic sampling bias keeps full weight
-        for _ in range(4):
-            r = (uc - design @ coef_u) * np.sqrt(ww / ww.mean())
-            scale = 1.4826 * median(np.abs(r - median(r)))
-            if scale <= 0:
-                break
-            a = np.abs(r) / (ROBUST_CROSSING_K * scale)
-            hub = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
-            coef_u = weighted_lstsq(design, uc, ww * hub)
+        coef_u, hub = huber_lstsq(design, uc, ww, ROBUST_CROSSING_K)
     phase_fitted = None
     if grid is not None and slope_u is None:
         # a needle that crosses slice planes: the centroids' slice-phase bias changes along

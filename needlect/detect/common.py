@@ -99,12 +99,14 @@ def weighted_lstsq(design: FloatArray, y: FloatArray, w: FloatArray) -> FloatArr
     return np.asarray(coef, dtype=np.float64)
 
 
-def robust_line(design: FloatArray, y: FloatArray, w: FloatArray, k: float = 2.0) -> FloatArray:
+def huber_lstsq(
+    design: FloatArray, y: FloatArray, w: FloatArray, k: float = 2.0
+) -> tuple[FloatArray, FloatArray]:
     """:func:`weighted_lstsq` with Huber weights (a few reweightings, constant ``k`` robust
-    standard deviations): sections whose centroid a local background error pulls off the line
-    (where the needle crosses the skin, say) count less, while normal scatter keeps full weight.
-    Takes and returns what :func:`weighted_lstsq` does."""
+    standard deviations): the coefficients, and the Huber factors (``(N,)``, 1 for full weight)
+    that the last fit multiplied ``w`` by."""
     coef = weighted_lstsq(design, y, w)
+    hub = np.ones_like(w)
     for _ in range(4):
         r = (y - design @ coef) * np.sqrt(w / w.mean())
         scale = 1.4826 * median(np.abs(r - median(r)))
@@ -113,4 +115,11 @@ def robust_line(design: FloatArray, y: FloatArray, w: FloatArray, k: float = 2.0
         a = np.abs(r) / (k * scale)
         hub = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
         coef = weighted_lstsq(design, y, w * hub)
-    return coef
+    return coef, hub
+
+
+def robust_line(design: FloatArray, y: FloatArray, w: FloatArray, k: float = 2.0) -> FloatArray:
+    """The coefficients of :func:`huber_lstsq`: sections whose centroid a local background error
+    pulls off the line (where the needle crosses the skin, say) count less, while normal scatter
+    keeps full weight.  Takes and returns what :func:`weighted_lstsq` does."""
+    return huber_lstsq(design, y, w, k)[0]
