@@ -208,6 +208,7 @@ class StudyJob:
 SUMMARY_COLUMNS = (
     "path",
     "kind",
+    "acquisition_date",
     "status",
     "exit_code",
     "theta_r_deg",
@@ -242,6 +243,8 @@ class StudyOutcome:
     kind: str | None
     status: Status
     exit_code: int
+    #: the result's ``acquisition_date`` (ISO ``YYYY-MM-DD``), None when it has none
+    acquisition_date: str | None = None
     theta_r_deg: float | None = None
     theta_r_ci95_lo_deg: float | None = None
     theta_r_ci95_hi_deg: float | None = None
@@ -308,6 +311,7 @@ def outcome_from_result(
     return StudyOutcome(
         path=key,
         kind=doc.get("kind"),
+        acquisition_date=doc.get("acquisition_date"),
         status=_STATUS_OF_EXIT.get(exit_code, "error"),  # type: ignore[arg-type]
         exit_code=exit_code,
         theta_r_deg=doc.get("theta_r_deg"),
@@ -740,6 +744,7 @@ def _arrow_table(outcomes: Sequence[StudyOutcome]) -> Any:
     types = {
         "path": pa.string(),
         "kind": pa.string(),
+        "acquisition_date": pa.string(),
         "status": pa.string(),
         "exit_code": pa.int32(),
         "verdict": pa.string(),

@@ -228,6 +228,18 @@ def _progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
     return update
 
 
+def _iso_date(text: str) -> Any:
+    """An argparse type: an ISO date ``YYYY-MM-DD`` as a :class:`datetime.date`."""
+    import datetime
+
+    try:
+        if len(text) != 10:
+            raise ValueError
+        return datetime.date.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD, got {text!r}") from None
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -1024,6 +1036,14 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default="explicit",
         help=f"{', '.join(_SYNTH_TRANSFER_SYNTAXES)} or a transfer syntax UID",
     )
+    p.add_argument(
+        "--acquisition-date",
+        type=_iso_date,
+        default=None,
+        metavar="YYYY-MM-DD",
+        help="the scans' AcquisitionDate (also their StudyDate and SeriesDate; default: "
+        "StudyDate and SeriesDate 2024-01-01, no AcquisitionDate)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (output is deterministic)")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty OUT_DIR")
     bg = p.add_argument_group(
@@ -1094,6 +1114,7 @@ _PHANTOM_ONLY = {
     "wires": False,
     "stent": False,
     "clips": 0,
+    "acquisition_date": None,
 }
 
 
@@ -1201,6 +1222,9 @@ def _run_synth(args: argparse.Namespace) -> int:
         transfer_syntax=ts,
         seed=args.seed,
         force=args.force,
+        acquisition_date=(
+            None if args.acquisition_date is None else args.acquisition_date.strftime("%Y%m%d")
+        ),
     )
     written = write_study(
         plan, args.out_dir, options, progress=_progress_printer(sys.stderr.isatty())

@@ -176,6 +176,16 @@ def scan_info_notes(s: ScanResult) -> list[str]:
     return [w for w in scan_warnings(s) if is_informational(w)]
 
 
+def acquisition_date(result: CalibrationResult | VerificationResult) -> str | None:
+    """The acquisition date (ISO ``YYYY-MM-DD``) of the study's first measured scan, in
+    manifest order (:attr:`~needlect.io.series.SeriesInfo.acquisition_date`); None when no scan
+    was measured or its series gives no date."""
+    for s in result.scans:
+        if s.measurement is not None:
+            return getattr(s.series, "acquisition_date", None)
+    return None
+
+
 def input_files(result: CalibrationResult | VerificationResult) -> list[str]:
     """Every DICOM file the study's scans read, for provenance."""
     files: set[str] = set()

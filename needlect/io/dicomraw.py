@@ -36,6 +36,9 @@ from typing import Any
 ELEMENTS: dict[str, tuple[int, str]] = {
     "ImageType": (0x00080008, "CS"),
     "SOPClassUID": (0x00080016, "UI"),
+    "StudyDate": (0x00080020, "DA"),
+    "SeriesDate": (0x00080021, "DA"),
+    "AcquisitionDate": (0x00080022, "DA"),
     "Modality": (0x00080060, "CS"),
     "SeriesDescription": (0x0008103E, "LO"),
     "SliceThickness": (0x00180050, "DS"),
@@ -306,7 +309,7 @@ def decode_value(raw: bytes, vr: str) -> Any:
     :data:`NOT_DECODED` when pydicom must convert it (text that is not plain ASCII, a number
     that does not parse, several values where one is expected).  ``None`` for an empty value,
     an ``int`` (US, SS, IS), a ``float`` or a list of them (DS), a ``str`` or a list (CS), a
-    ``str`` (UI, LO)."""
+    ``str`` (UI, LO, DA)."""
     if not raw:
         return None
     if vr in ("US", "SS"):
@@ -326,7 +329,7 @@ def decode_value(raw: bytes, vr: str) -> Any:
             values = [int(v) for v in parts]
         elif vr == "CS":
             values = [v.strip(" \x00") for v in parts]
-        elif len(parts) == 1:  # LO
+        elif len(parts) == 1:  # LO, DA
             return text.strip(" \x00") or None
         else:
             return NOT_DECODED

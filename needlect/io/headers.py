@@ -10,6 +10,8 @@ skipped with a reason.
 
 from __future__ import annotations
 
+import datetime
+import re
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -221,6 +223,7 @@ def _classify(ds: Any, path: str, pixel_offset: int | None) -> FileHeader:
             "frame_of_reference_uid": header_value(ds, "FrameOfReferenceUID"),
             "description": str(header_value(ds, "SeriesDescription", "") or ""),
             "modality": modality,
+            "acquisition_date": acquisition_date(ds),
         }
         return FileHeader(slices, series_uid, None, info)
     except Unusable as exc:
@@ -233,6 +236,39 @@ def _classify(ds: Any, path: str, pixel_offset: int | None) -> FileHeader:
         return FileHeader(
             [], series_uid, f"unreadable DICOM header ({type(exc).__name__}: {exc})", {}
         )
+
+
+#: The header's dates, in the order :func:`acquisition_date` takes the first usable one.
+DATE_KEYWORDS = ("AcquisitionDate", "SeriesDate", "StudyDate")
+_DA = re.compile(r"(\d{4})\.?(\d{2})\.?(\d{2})")
+
+
+def dicom_date(value: Any) -> str | None:
+    """A DICOM DA value (``YYYYMMDD``, or the old ``YYYY.MM.DD``) as an ISO date
+    ``YYYY-MM-DD``; None when it is empty or not a calendar date."""
+    if value is None:
+        return None
+    m = _DA.fullmatch(str(value).strip(" \x00"))
+    if m is None:
+        return None
+    try:
+        return datetime.date(int(m[1]), int(m[2]), int(m[3])).isoformat()
+    except ValueError:
+        return None
+
+
+def acquisition_date(ds: Any) -> str | None:
+    """The date the header's image was acquired, as an ISO date: its AcquisitionDate, else its
+    SeriesDate, else its StudyDate (the first that is a date); None when none is.  A date is
+    never a reason to skip a file: an unreadable one counts as absent."""
+    for keyword in DATE_KEYWORDS:
+        try:
+            date = dicom_date(header_value(ds, keyword))
+        except Unusable:
+            continue
+        if date is not None:
+            return date
+    return None
 
 
 def _sop_class_name(uid: str) -> str:

@@ -65,6 +65,9 @@ class SeriesInfo:
     #: (absent: needlect assumes HFS).  The geometry above is in the scanner's frame: the
     #: patient's LPS for HFS, turned for the other standard codes (needlect.frames)
     patient_position: str | None = None
+    #: the acquisition date of the series' first file read (its AcquisitionDate, else
+    #: SeriesDate, else StudyDate) as an ISO date ``YYYY-MM-DD``; None when it has none
+    acquisition_date: str | None = None
 
     @property
     def n_slices(self) -> int:
@@ -165,6 +168,7 @@ def same_series(a: SeriesInfo, b: SeriesInfo) -> bool:
         == (b.series_uid, b.series_number, b.frame_of_reference_uid, b.folder)
         and (a.description, a.modality, a.rows, a.columns, a.patient_position)
         == (b.description, b.modality, b.rows, b.columns, b.patient_position)
+        and a.acquisition_date == b.acquisition_date
         and a.warnings == b.warnings
         and a.error == b.error
     )
@@ -423,6 +427,7 @@ def _series_info(
         error=geom.error,
         slice_headers=tuple(geom.slices),
         patient_position=positions[0] if len(positions) == 1 else None,
+        acquisition_date=meta.get("acquisition_date"),
     )
     return info, geom.dropped
 

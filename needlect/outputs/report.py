@@ -12,6 +12,7 @@ from needlect.results import (
     CalibrationResult,
     ScanResult,
     VerificationResult,
+    acquisition_date,
     scan_info_notes,
     scan_warnings,
 )
@@ -127,6 +128,7 @@ def calibration_record(result: CalibrationResult) -> dict[str, Any]:
         "warnings": list(result.warnings),
         "ok": not result.failed,
         "needlect_version": __version__,
+        "acquisition_date": acquisition_date(result),
         "study": str(result.study.root),
         "scans": scans,
         "provenance": result.provenance,
@@ -178,6 +180,7 @@ def verification_record(result: VerificationResult) -> dict[str, Any]:
         "warnings": list(result.warnings),
         "ok": not result.failed,
         "needlect_version": __version__,
+        "acquisition_date": acquisition_date(result),
         "study": str(result.study.root),
         "scans": scans,
         "provenance": result.provenance,

@@ -113,6 +113,9 @@ class DicomWriteOptions:
         when set, PixelPaddingValue written and used outside the circular field of view.
     transfer_syntax:
         one of :data:`SUPPORTED_TRANSFER_SYNTAXES`.
+    acquisition_date:
+        when set (a DICOM date, ``YYYYMMDD``), written as AcquisitionDate and as the StudyDate,
+        SeriesDate and ContentDate; else those three are 20240101 and AcquisitionDate absent.
     """
 
     series_number: int = 1
@@ -128,6 +131,7 @@ class DicomWriteOptions:
     rescale_slope: float = 1.0
     pixel_padding_value: int | None = None
     transfer_syntax: str = EXPLICIT_VR_LITTLE_ENDIAN
+    acquisition_date: str | None = None
 
 
 def _uid(*parts: object) -> str:
@@ -175,6 +179,11 @@ def _validate(options: DicomWriteOptions) -> None:
             "DicomWriteOptions.storage must be 'uint16' and bits_stored 12, got "
             f"{options.storage!r} and {options.bits_stored}"
         )
+    if options.acquisition_date is not None and not _is_dicom_date(options.acquisition_date):
+        raise InvalidInputError(
+            "DicomWriteOptions.acquisition_date must be a DICOM date YYYYMMDD, "
+            f"got {options.acquisition_date!r}"
+        )
     if options.pixel_padding_value is not None:
         lo, hi = _stored_range(options.storage, options.bits_stored)
         if not lo <= int(options.pixel_padding_value) <= hi:
@@ -183,6 +192,15 @@ def _validate(options: DicomWriteOptions) -> None:
                 f"fit {options.storage} storage with {options.bits_stored} bits stored "
                 f"({lo}..{hi})"
             )
+
+
+def _is_dicom_date(text: str) -> bool:
+    import datetime
+
+    try:
+        return len(text) == 8 and text.isdigit() and bool(datetime.date.fromisoformat(text))
+    except ValueError:
+        return False
 
 
 def _quantise(
@@ -258,6 +276,7 @@ def _base_dataset(
     series_number: int,
     description: str,
     transfer_syntax: str,
+    acquisition_date: str | None = None,
 ) -> Dataset:
     meta = FileMetaDataset()
     meta.MediaStorageSOPClassUID = UID(sop_class_uid)
@@ -271,7 +290,7 @@ def _base_dataset(
     ds.SpecificCharacterSet = "ISO_IR 100"
     ds.SOPClassUID = sop_class_uid
     ds.SOPInstanceUID = sop_instance_uid
-    ds.StudyDate = ds.SeriesDate = ds.ContentDate = "20240101"
+    ds.StudyDate = ds.SeriesDate = ds.ContentDate = acquisition_date or "20240101"
     ds.StudyTime = ds.SeriesTime = ds.ContentTime = "120000"
     ds.AccessionNumber = ""
     ds.Modality = "CT"
@@ -368,9 +387,12 @@ def write_ct_series(
             series_number=opts.series_number,
             description=opts.series_description,
             transfer_syntax=EXPLICIT_VR_LITTLE_ENDIAN if compressed else opts.transfer_syntax,
+            acquisition_date=opts.acquisition_date,
         )
         d = ds
         d.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
+        if opts.acquisition_date is not None:
+            d.AcquisitionDate = opts.acquisition_date
         d.AcquisitionNumber = 1
         d.InstanceNumber = instance_numbers[i]
         d.KVP = "120"

@@ -157,6 +157,8 @@ class StudyWriteOptions:
     transfer_syntax: str = "1.2.840.10008.1.2.1"
     seed: int = 0
     force: bool = False
+    #: the scans' acquisition date (DICOM ``YYYYMMDD``; see DicomWriteOptions.acquisition_date)
+    acquisition_date: str | None = None
 
 
 @dataclass(frozen=True)
@@ -696,6 +698,7 @@ def write_study(
             series_description=f"needlect {plan.kind} {scan.name}",
             seed=seed,
             transfer_syntax=options.transfer_syntax,
+            acquisition_date=options.acquisition_date,
         )
         if options.transfer_syntax == JPEG_EXTENDED_12BIT:
             # 12-bit unsigned samples (a 12-bit scanner's -1024..3071 HU)
