@@ -92,6 +92,7 @@ def draw_trend(t: Trend, destination: str | Path, width_px: int, height_px: int)
                 fontsize="small",
                 color="tab:red",
             )
+    ax.margins(x=0.08)  # room for the last flagged point's label
     ax.set_xlabel("acquisition date")
     ax.set_ylabel("θ_r (deg)")
     ax.set_title(f"θ_r over time: {len(pts)} calibrations, {len(flagged)} flagged")

@@ -1,11 +1,14 @@
 """``needlect trend``: the rules on hand-made numbers (needlect.trend), the command's outputs and
-its refusals, and the acquisition date it orders by (read from the DICOM headers)."""
+its refusals, the acquisition date it orders by (read from the DICOM headers), and the drift of
+the synthetic archive (pipelines/trend_archive.py) found."""
 
 from __future__ import annotations
 
 import csv
 import datetime
+import importlib.util
 import struct
+import subprocess
 import sys
 import warnings
 from pathlib import Path
@@ -17,6 +20,7 @@ from needlect.cli import main
 from needlect.errors import InvalidInputError
 
 ROOT = Path(__file__).resolve().parents[1]
+ARCHIVE_SCRIPT = ROOT / "pipelines" / "trend_archive.py"
 D = datetime.date
 
 HEADER = "path,kind,acquisition_date,status,theta_r_deg,theta_r_ci95_lo_deg,theta_r_ci95_hi_deg\n"
@@ -219,3 +223,29 @@ def test_trend_refuses_bad_input_with_exit_2(
     assert main(["trend", str(src), "--png", str(png)]) == 2
     assert "pip install 'needlect[plot]'" in capsys.readouterr().err
     assert not png.exists()
+
+
+# --------------------------------------------------------------------------- the archive
+@pytest.mark.slow
+def test_the_synthetic_archive_drift_is_found(tmp_path: Path) -> None:
+    spec = importlib.util.spec_from_file_location("trend_archive", ARCHIVE_SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    archive = tmp_path / "archive"
+    run = subprocess.run(
+        [sys.executable, str(ARCHIVE_SCRIPT), str(archive), "--jobs", "2"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    out = archive / "needlect-batch"
+    with (out / "trend.csv").open(encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["path"] for r in rows] == list(module.STUDIES)
+    assert [r["acquisition_date"] for r in rows] == [d for d, _ in module.STUDIES.values()]
+    assert [r["path"] for r in rows if r["flagged"] == "True"] == [module.DRIFT_STUDY]
+    assert _png_size(out / "trend.png") == (1200, 600)
+    assert "8 calibrations, 1 flagged" in run.stdout
