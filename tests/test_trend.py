@@ -225,6 +225,14 @@ def test_trend_refuses_bad_input_with_exit_2(
     assert not png.exists()
 
 
+def test_the_csv_columns_and_the_extra_are_documented() -> None:
+    doc = (ROOT / "docs" / "trend.md").read_text(encoding="utf-8")
+    csv_part = doc.split("## The CSV", 1)[1]
+    assert [c for c in tr.TREND_COLUMNS if f"`{c}`" not in csv_part] == []
+    assert "needlect trend SUMMARY.csv" in (ROOT / "README.md").read_text(encoding="utf-8")
+    assert 'plot = ["matplotlib>=3.8"]' in (ROOT / "pyproject.toml").read_text(encoding="utf-8")
+
+
 # --------------------------------------------------------------------------- the archive
 @pytest.mark.slow
 def test_the_synthetic_archive_drift_is_found(tmp_path: Path) -> None:
