@@ -61,7 +61,8 @@ from typing import Any
 import numpy as np
 
 from needlect.errors import InvalidInputError
-from needlect.pipeline import calibrate_study, scan_warnings
+from needlect.pipeline import calibrate_study
+from needlect.results import scan_warnings
 from needlect.synth.background import (
     BackgroundSweep,
     BackgroundWriteOptions,
@@ -102,6 +103,14 @@ class Row:
 
 ROWS = (
     Row("philips-1mm", "philips-head-bone-1mm", "philips 1mm skull"),
+    # the step the first row's warning names: z steps of 1.5 slice spacings (the phases alternate)
+    Row(
+        "philips-1mm-8.6",
+        "philips-head-bone-1mm",
+        "philips 1mm skull, 8.6 mm steps",
+        BackgroundSweep(travel_mm=86.0),
+        quick=False,
+    ),
     Row(
         "philips-1mm-bone",
         "philips-head-bone-1mm",

@@ -10,12 +10,13 @@ Layout of the output folder ``OUT`` (default ``ROOT/needlect-batch``)::
     OUT/summary.csv, OUT/summary.parquet     one row per study (see SUMMARY_COLUMNS)
     OUT/<study path under ROOT>/calibration.json   (offset-sweep: as `needlect calibrate`)
     OUT/<study path under ROOT>/verification.json  (position-/posture-check: as `needlect verify`)
+    OUT/<study path under ROOT>/calibration.mrk.json  (or verification.mrk.json: 3D Slicer markups)
     OUT/<study path under ROOT>/calibration.rrd    (or verification.rrd, with --rrd)
     OUT/<study path under ROOT>/batch-state.json   fingerprint of the inputs and the summary row
 
 A study that fails (invalid input, a needle that cannot be measured, even an unexpected error)
 does not stop the batch: its row carries the error.  Every file is written atomically
-(:mod:`needlect.report`) and ``batch-state.json`` last, so a batch killed half way leaves no
+(:mod:`needlect.outputs.write`) and ``batch-state.json`` last, so a batch killed half way leaves no
 half-written file and the next run redoes only the studies without a complete state.
 
 **Resuming.**  A study is skipped when ``batch-state.json`` holds the same *fingerprint* as
@@ -145,7 +146,7 @@ def input_fingerprint(
     Files are listed relative to ``study_dir``; the study's ``needlect/`` output folder and the
     folders in ``exclude`` are left out.
     """
-    from needlect.report import sha256_file
+    from needlect.outputs.provenance import sha256_file
 
     skip = {p.resolve() for p in exclude} | {(study_dir / STUDY_OUTPUT_NAME).resolve()}
     files: dict[str, list[int]] = {}
@@ -207,6 +208,7 @@ class StudyJob:
 SUMMARY_COLUMNS = (
     "path",
     "kind",
+    "acquisition_date",
     "status",
     "exit_code",
     "theta_r_deg",
@@ -241,6 +243,8 @@ class StudyOutcome:
     kind: str | None
     status: Status
     exit_code: int
+    #: the result's ``acquisition_date`` (ISO ``YYYY-MM-DD``), None when it has none
+    acquisition_date: str | None = None
     theta_r_deg: float | None = None
     theta_r_ci95_lo_deg: float | None = None
     theta_r_ci95_hi_deg: float | None = None
@@ -307,6 +311,7 @@ def outcome_from_result(
     return StudyOutcome(
         path=key,
         kind=doc.get("kind"),
+        acquisition_date=doc.get("acquisition_date"),
         status=_STATUS_OF_EXIT.get(exit_code, "error"),  # type: ignore[arg-type]
         exit_code=exit_code,
         theta_r_deg=doc.get("theta_r_deg"),
@@ -345,29 +350,57 @@ def _kind_of(study_dir: Path) -> str | None:
         return None
 
 
-def _run_calibration(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
-    from needlect.runs import run_calibration
+def _run_kind(
+    job: StudyJob, kind_name: str | None, out_dir: Path
+) -> tuple[dict[str, Any], int, list[str]]:
+    """Run one study on the run path of its kind (calibrate an offset sweep, verify the other
+    kinds): its JSON, exit code and the files written."""
+    from needlect.outputs.report import result_record
+    from needlect.runs import calibration_kind, run_study, verification_kind
 
-    rrd_path = out_dir / "calibration.rrd" if job.rrd else None
-    result, _ = run_calibration(
-        job.study_dir,
-        out_dir,
-        argv=job.argv,
-        method=job.method,  # type: ignore[arg-type]
-        exclude_outliers=job.exclude_outliers,
-        rrd_path=rrd_path,
+    kind: Any = (
+        calibration_kind(job.method, job.exclude_outliers)  # type: ignore[arg-type]
+        if kind_name in (None, "offset-sweep")
+        else verification_kind()
     )
-    written = ["calibration.json"] + (["calibration.rrd"] if rrd_path else [])
-    return result.to_dict(), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
+    rrd_path = out_dir / f"{kind.name}.rrd" if job.rrd else None
+    result, _ = run_study(kind, job.study_dir, out_dir, argv=job.argv, rrd_path=rrd_path)
+    written = [kind.json_name, kind.markups_name]
+    written += [rrd_path.name] if rrd_path else []
+    return result_record(result), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
 
 
-def _run_verification(job: StudyJob, out_dir: Path) -> tuple[dict[str, Any], int, list[str]]:
-    from needlect.runs import run_verification
+def _stored_outcome(state_path: Path, out_dir: Path, fingerprint: Any) -> StudyOutcome | None:
+    """The row stored in ``state_path``, marked skipped, when it was written for the same
+    ``fingerprint`` and every file it wrote is still there; else None."""
+    state = _read_state(state_path)
+    if state is None or state.get("fingerprint") != fingerprint:
+        return None
+    try:
+        stored = StudyOutcome.from_row(dict(state.get("outcome") or {}))
+    except TypeError:  # a state from another version of the row: rerun
+        return None
+    written_before = state.get("written") or []
+    if not all((out_dir / f).is_file() for f in written_before):
+        return None
+    return StudyOutcome(**{**asdict(stored), "skipped": True})
 
-    rrd_path = out_dir / "verification.rrd" if job.rrd else None
-    result, _ = run_verification(job.study_dir, out_dir, argv=job.argv, rrd_path=rrd_path)
-    written = ["verification.json"] + (["verification.rrd"] if rrd_path else [])
-    return result.to_dict(), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
+
+def unchanged_outcome(job: StudyJob) -> StudyOutcome | None:
+    """The stored row of a study whose inputs, options and needlect are unchanged since its
+    last run (marked skipped), or None when it must run (``job.force``, no state, a change, or
+    inputs that cannot be listed: running it says why).  Cheap (file sizes and times, the
+    manifest's hash), so the batch checks every study before it starts any worker."""
+    if job.force:
+        return None
+    try:
+        fingerprint = input_fingerprint(
+            Path(job.study_dir), options=job.options, exclude=[Path(e) for e in job.exclude]
+        )
+    except OSError:
+        return None
+    out_dir = Path(job.out_dir)
+    return _stored_outcome(out_dir / STATE_NAME, out_dir, fingerprint)
 
 
 def run_study(job: StudyJob) -> StudyOutcome:
@@ -389,16 +422,8 @@ def run_study(job: StudyJob) -> StudyOutcome:
         return StudyOutcome(
             job.key, None, "invalid", EXIT_INVALID_INPUT, error=f"{study_dir}: {exc}"
         )
-    if not job.force:
-        state = _read_state(state_path)
-        if state is not None and state.get("fingerprint") == fingerprint:
-            try:
-                stored = StudyOutcome.from_row(dict(state.get("outcome") or {}))
-            except TypeError:  # a state from another version of the row: rerun
-                stored = None
-            written_before = state.get("written") or []
-            if stored is not None and all((out_dir / f).is_file() for f in written_before):
-                return StudyOutcome(**{**asdict(stored), "skipped": True})
+    if not job.force and (stored := _stored_outcome(state_path, out_dir, fingerprint)):
+        return stored
     kind = _kind_of(study_dir)
     written: list[str] = []
     try:
@@ -406,10 +431,7 @@ def run_study(job: StudyJob) -> StudyOutcome:
     except InvalidInputError as exc:  # nothing is measured, nothing written (no state either)
         return StudyOutcome(job.key, kind, "invalid", EXIT_INVALID_INPUT, error=str(exc))
     try:
-        if kind in (None, "offset-sweep"):
-            doc, code, written = _run_calibration(job, out_dir)
-        else:
-            doc, code, written = _run_verification(job, out_dir)
+        doc, code, written = _run_kind(job, kind, out_dir)
         rel = (Path(job.key) / written[0]).as_posix() if written else None
         outcome = outcome_from_result(job.key, doc, code, time.perf_counter() - t0, rel)
     except NeedlectError as exc:
@@ -431,7 +453,7 @@ def run_study(job: StudyJob) -> StudyOutcome:
             error=f"unexpected error: {tb}",
             seconds=round(time.perf_counter() - t0, 3),
         )
-    from needlect.report import write_json_atomic
+    from needlect.outputs.write import write_json_atomic
 
     try:
         write_json_atomic(
@@ -681,12 +703,25 @@ def run_batch(
         called with every row as its study finishes (in completion order), e.g. a progress bar.
     """
     n = default_workers() if n_jobs is None else max(1, int(n_jobs))
-    it = _iter_dask(jobs, scheduler) if scheduler else _iter_local(jobs, n)
     rows: dict[int, StudyOutcome] = {}
-    for i, outcome in it:
-        rows[i] = outcome
+    # the unchanged studies are skipped here, before any worker starts (a worker pool takes
+    # longer to start than all the checks of an unchanged archive take)
+    todo: list[int] = []
+    for i, job in enumerate(jobs):
+        stored = unchanged_outcome(job)
+        if stored is None:
+            todo.append(i)
+            continue
+        rows[i] = stored
         if on_done is not None:
-            on_done(outcome)
+            on_done(stored)
+    pending = [jobs[i] for i in todo]
+    if pending:
+        it = _iter_dask(pending, scheduler) if scheduler else _iter_local(pending, n)
+        for k, outcome in it:
+            rows[todo[k]] = outcome
+            if on_done is not None:
+                on_done(outcome)
     return BatchResult([rows[i] for i in range(len(jobs))])
 
 
@@ -709,6 +744,7 @@ def _arrow_table(outcomes: Sequence[StudyOutcome]) -> Any:
     types = {
         "path": pa.string(),
         "kind": pa.string(),
+        "acquisition_date": pa.string(),
         "status": pa.string(),
         "exit_code": pa.int32(),
         "verdict": pa.string(),
@@ -750,10 +786,11 @@ def check_outputs(out_dir: str | Path, jobs: Sequence[StudyJob]) -> None:
 def _check_study_outputs(job: StudyJob, kind: str | None) -> None:
     """The study's own outputs may be written (before it is measured)."""
     from needlect.outputs import check_output_file, check_output_folder
+    from needlect.outputs.markups import markups_name
 
     out = check_output_folder(job.out_dir, "--out")
     base = "calibration" if kind in (None, "offset-sweep") else "verification"
-    names = [f"{base}.json", STATE_NAME] + ([f"{base}.rrd"] if job.rrd else [])
+    names = [f"{base}.json", markups_name(base), STATE_NAME] + ([f"{base}.rrd"] if job.rrd else [])
     for name in names:
         check_output_file(out / name, "--out")
 
@@ -762,7 +799,7 @@ def write_summary(out_dir: str | Path, outcomes: Sequence[StudyOutcome]) -> tupl
     """Write ``summary.csv`` and ``summary.parquet`` into ``out_dir`` (atomically)."""
     import pyarrow.parquet as pq
 
-    from needlect.report import atomic_path, write_text_atomic
+    from needlect.outputs.write import atomic_path, write_text_atomic
 
     out = Path(out_dir)
     csv_path = write_text_atomic(out / SUMMARY_NAMES[0], summary_csv(outcomes))
@@ -797,10 +834,10 @@ def format_outcomes(outcomes: Sequence[StudyOutcome]) -> str:
                 num(o.max_position_error_mm),
                 o.verdict or "-",
                 str(o.n_warnings),
-                (o.error or "")[:80],
+                _short(o.error or ""),
             ]
         )
-    return table(
+    text = table(
         [
             "study",
             "kind",
@@ -815,3 +852,21 @@ def format_outcomes(outcomes: Sequence[StudyOutcome]) -> str:
         ],
         body,
     )
+    # the errors cut in the table, whole
+    cut = [o for o in outcomes if o.error and _short(o.error) != o.error]
+    if cut:
+        text += "\n\nerrors:\n" + "\n".join(f"  {o.path}: {o.error}" for o in cut)
+    return text
+
+
+#: the error column's width in the batch's table; longer errors follow the table whole
+ERROR_COLUMN_CHARS = 60
+
+
+def _short(text: str, n: int = ERROR_COLUMN_CHARS) -> str:
+    """``text`` cut to at most ``n`` characters at a word's end, with " …" where it was cut."""
+    if len(text) <= n:
+        return text
+    head = text[: n - 2]
+    cut = head.rsplit(" ", 1)[0] if " " in head else head
+    return cut.rstrip(" ,;:") + " …"

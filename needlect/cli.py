@@ -228,6 +228,18 @@ def _progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
     return update
 
 
+def _iso_date(text: str) -> Any:
+    """An argparse type: an ISO date ``YYYY-MM-DD`` as a :class:`datetime.date`."""
+    import datetime
+
+    try:
+        if len(text) != 10:
+            raise ValueError
+        return datetime.date.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD, got {text!r}") from None
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -239,8 +251,8 @@ def _positive_int(text: str) -> int:
 
 
 def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
-    """``--out``, ``--json``, ``--rrd``, ``--spawn`` and ``--jobs``, shared by calibrate and
-    verify."""
+    """``--out``, ``--json``, ``--rrd``, ``--spawn``, ``--sr`` and ``--jobs``, shared by calibrate
+    and verify."""
     p.add_argument(
         "--jobs",
         type=_positive_int,
@@ -252,8 +264,9 @@ def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
     p.add_argument(
         "--out",
         metavar="DIR",
-        help=f"where {result}.json (and, with --spawn alone, the .rrd) go (default: "
-        "STUDY_DIR/needlect/)",
+        help=f"where {result}.json, its 3D Slicer markups {result}.mrk.json (docs/slicer.md), "
+        f"with --sr its DICOM SR {result}.sr.dcm (docs/pacs.md) and, with --spawn alone, the "
+        ".rrd go (default: STUDY_DIR/needlect/)",
     )
     p.add_argument(
         "--json",
@@ -271,6 +284,14 @@ def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
         help=f"open the Rerun viewer on the recording, which is saved too (to --rrd PATH, else "
         f"OUT/{result}.rrd); where the viewer cannot be opened (no display) the results and the "
         f"recording are written and the exit code is {EXIT_NO_VIEWER}",
+    )
+    p.add_argument(
+        "--sr",
+        action="store_true",
+        help=f"also write OUT/{result}.sr.dcm, a DICOM Comprehensive 3D SR (TID 1500) for PACS: "
+        "per scan the needle's axis and tip in the series' frame of reference with its length, "
+        "angle error and z, referencing the source images; the patient and study copied from "
+        "the series (docs/pacs.md; needs highdicom: pip install 'needlect[sr]')",
     )
 
 
@@ -341,9 +362,18 @@ def _stdout_open() -> bool:
     return True
 
 
-def _check_outputs(args: argparse.Namespace, out_dir: Any, rrd_path: Any, result: str) -> None:
+def _check_outputs(
+    args: argparse.Namespace,
+    out_dir: Any,
+    rrd_path: Any,
+    result: str,
+    markups: str,
+    sr: str | None = None,
+) -> None:
     """Refuse, before anything is read or measured, outputs that would replace an input or
-    anything but a regular file (:mod:`needlect.outputs`), and ``--json -`` without stdout."""
+    anything but a regular file (:mod:`needlect.outputs`), ``--json -`` without stdout, and
+    ``--sr`` without highdicom.  ``result``, ``markups`` and ``sr`` are the names of the JSON,
+    the Slicer markups and (with ``--sr``) the DICOM SR in OUT."""
     from pathlib import Path
 
     from needlect.errors import InvalidInputError
@@ -356,7 +386,15 @@ def _check_outputs(args: argparse.Namespace, out_dir: Any, rrd_path: Any, result
         raise InvalidInputError(f"{study}: is not a folder")
     out_option = "--out" if args.out else "output folder"
     check_output_folder(out_dir, out_option)
-    named = [(out_option, check_output_file(Path(out_dir) / result, out_option))]
+    named = [
+        (out_option, check_output_file(Path(out_dir) / name, out_option))
+        for name in (result, markups)
+    ]
+    if sr is not None:
+        from needlect.outputs.sr import require_highdicom
+
+        require_highdicom()
+        named.append((out_option, check_output_file(Path(out_dir) / sr, out_option, sr=True)))
     if rrd_path is not None:
         named.append(("--rrd", check_output_file(rrd_path, "--rrd")))
     check_distinct(named)
@@ -365,21 +403,36 @@ def _check_outputs(args: argparse.Namespace, out_dir: Any, rrd_path: Any, result
             raise InvalidInputError("--json -: standard output is closed; give --json PATH")
     elif args.json:
         json_path = check_output_file(Path(args.json), "--json")
-        if rrd_path is not None:
-            check_distinct([("--rrd", Path(rrd_path)), ("--json", json_path)])
+        # --json PATH may copy the result over OUT's own JSON, but not over its markups or SR
+        check_distinct([*named[1:], ("--json", json_path)])
 
 
-def _emit(args: argparse.Namespace, text: str, summary: str, out_json: Any, rrd_path: Any) -> None:
+def _emit(
+    args: argparse.Namespace,
+    text: str,
+    summary: str,
+    out_json: Any,
+    rrd_path: Any,
+    out_markups: Any = None,
+    out_sr: Any = None,
+) -> None:
     """Copy the JSON to ``--json PATH``, or print it alone on stdout for ``--json -`` (the
     summary then goes to stderr); otherwise print the summary."""
     from pathlib import Path
 
     from needlect.errors import InvalidInputError
-    from needlect.report import write_text_atomic
+    from needlect.outputs.write import write_text_atomic
 
     if args.json and args.json != "-":
         write_text_atomic(Path(args.json), text)
     summary += f"\n\nwrote {out_json}"
+    if out_markups is not None:
+        summary += f"\nwrote {out_markups} (3D Slicer markups)"
+    if out_sr is not None:
+        if out_sr.is_file():
+            summary += f"\nwrote {out_sr} (DICOM SR)"
+        else:
+            summary += f"\nno DICOM SR: no scan has a series to report on ({out_sr})"
     if rrd_path is not None:
         summary += f"\nwrote {rrd_path}"
     if args.json == "-":
@@ -395,45 +448,72 @@ def _emit(args: argparse.Namespace, text: str, summary: str, out_json: Any, rrd_
         print(summary)
 
 
-def _run_calibrate(args: argparse.Namespace) -> int:
+def _run_kind(
+    args: argparse.Namespace,
+    kind: Any,
+    study_dir: Any,
+    summary: Callable[[Any], str],
+    errors: Callable[[Any], list[str]],
+) -> int:
+    """The one path of ``calibrate`` and ``verify``: check the outputs, run the study as ``kind``
+    (:func:`needlect.runs.run_study`), write and print its result, say its ``errors`` on
+    stderr; the exit code."""
     from pathlib import Path
 
     from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK
-    from needlect.runs import run_calibration
-    from needlect.summary import format_calibration
+    from needlect.runs import run_study
 
-    if args.check:
-        return _check_calibration(args)
-    study_dir = _study_dir(args, "calibration", " (or --check RESULT.json)")
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
-    rrd_path = _rrd_path(args, out_dir, "calibration.rrd")
-    _check_outputs(args, out_dir, rrd_path, "calibration.json")
+    rrd_path = _rrd_path(args, out_dir, f"{kind.name}.rrd")
+    sr_name = kind.sr_name if args.sr else None
+    _check_outputs(args, out_dir, rrd_path, kind.json_name, kind.markups_name, sr_name)
     viewer_problems: list[str] = []
-    result, text = run_calibration(
+    result, text = run_study(
+        kind,
         study_dir,
         out_dir,
         argv=args._argv,
-        method=args.method,
-        exclude_outliers=args.exclude_outliers,
         rrd_path=rrd_path,
         spawn=args.spawn,
         progress=_progress_printer(sys.stderr.isatty()),
         workers=_jobs(args),
         on_viewer_error=viewer_problems.append,
+        sr=args.sr,
     )
-    _emit(args, text, format_calibration(result), out_dir / "calibration.json", rrd_path)
+    out_json, out_markups = out_dir / kind.json_name, out_dir / kind.markups_name
+    out_sr = out_dir / sr_name if sr_name is not None else None
+    _emit(args, text, summary(result), out_json, rrd_path, out_markups, out_sr)
     # a failed measurement is also said on stderr, whatever went to stdout
-    for s in result.scans:
-        if s.error is not None:
-            print(f"needlect calibrate: error: {s.error}", file=sys.stderr)
-        if s.rejected is not None:
-            print(f"needlect calibrate: error: {s.rejected}", file=sys.stderr)
-    if result.fit_error is not None:
-        print(f"needlect calibrate: error: θ_r not determined: {result.fit_error}", file=sys.stderr)
+    for line in errors(result):
+        print(f"needlect {args.command}: error: {line}", file=sys.stderr)
     no_viewer = _viewer_failed(args, viewer_problems, rrd_path)
     if result.failed:
         return EXIT_MEASUREMENT_FAILED
     return EXIT_NO_VIEWER if no_viewer else EXIT_OK
+
+
+def _calibration_errors(result: Any) -> list[str]:
+    """A calibration's failures for stderr: scans not measured, contradicting ones, no θ_r."""
+    lines: list[str] = []
+    for s in result.scans:
+        if s.error is not None:
+            lines.append(s.error)
+        if s.rejected is not None:
+            lines.append(s.rejected)
+    if result.fit_error is not None:
+        lines.append(f"θ_r not determined: {result.fit_error}")
+    return lines
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    from needlect.runs import calibration_kind
+    from needlect.summary import format_calibration
+
+    if args.check:
+        return _check_calibration(args)
+    study_dir = _study_dir(args, "calibration", " (or --check RESULT.json)")
+    kind = calibration_kind(args.method, args.exclude_outliers)
+    return _run_kind(args, kind, study_dir, format_calibration, _calibration_errors)
 
 
 def _check_calibration(args: argparse.Namespace) -> int:
@@ -502,10 +582,9 @@ def _add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 def _run_verify(args: argparse.Namespace) -> int:
     import math
-    from pathlib import Path
 
-    from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK, InvalidInputError
-    from needlect.runs import run_verification
+    from needlect.errors import InvalidInputError
+    from needlect.runs import verification_kind
     from needlect.summary import format_verification
 
     for name in ("tolerance_mm", "tolerance_deg"):
@@ -515,27 +594,8 @@ def _run_verify(args: argparse.Namespace) -> int:
                 f"--{name.replace('_', '-')}: must be a positive number, got {value}"
             )
     study_dir = _study_dir(args, "verification")
-    out_dir = Path(args.out) if args.out else study_dir / "needlect"
-    rrd_path = _rrd_path(args, out_dir, "verification.rrd")
-    _check_outputs(args, out_dir, rrd_path, "verification.json")
-    viewer_problems: list[str] = []
-    result, text = run_verification(
-        study_dir,
-        out_dir,
-        argv=args._argv,
-        tolerance_mm=args.tolerance_mm,
-        tolerance_deg=args.tolerance_deg,
-        rrd_path=rrd_path,
-        spawn=args.spawn,
-        progress=_progress_printer(sys.stderr.isatty()),
-        workers=_jobs(args),
-        on_viewer_error=viewer_problems.append,
-    )
-    _emit(args, text, format_verification(result), out_dir / "verification.json", rrd_path)
-    no_viewer = _viewer_failed(args, viewer_problems, rrd_path)
-    if result.failed:
-        return EXIT_MEASUREMENT_FAILED
-    return EXIT_NO_VIEWER if no_viewer else EXIT_OK
+    kind = verification_kind(args.tolerance_mm, args.tolerance_deg)
+    return _run_kind(args, kind, study_dir, format_verification, lambda result: [])
 
 
 _SUBCOMMANDS.append(_add_verify)
@@ -661,7 +721,7 @@ def _run_compensate(args: argparse.Namespace) -> int:
 
     from needlect.compensation import NeedleTarget, compensate
     from needlect.errors import InvalidInputError
-    from needlect.report import dumps, write_json_atomic
+    from needlect.outputs.write import dumps, write_json_atomic
     from needlect.robot import load_robot
 
     if args.calibration is not None:
@@ -827,7 +887,7 @@ def _run_inspect(args: argparse.Namespace) -> int:
 
     from needlect.io.folder import index_file, index_folder
     from needlect.io.inspect import format_index
-    from needlect.report import dumps, write_json_atomic
+    from needlect.outputs.write import dumps, write_json_atomic
 
     if args.json and args.json != "-":
         from needlect.outputs import check_output_file
@@ -1005,6 +1065,14 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default="explicit",
         help=f"{', '.join(_SYNTH_TRANSFER_SYNTAXES)} or a transfer syntax UID",
     )
+    p.add_argument(
+        "--acquisition-date",
+        type=_iso_date,
+        default=None,
+        metavar="YYYY-MM-DD",
+        help="the scans' AcquisitionDate (also their StudyDate and SeriesDate; default: "
+        "StudyDate and SeriesDate 2024-01-01, no AcquisitionDate)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (output is deterministic)")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty OUT_DIR")
     bg = p.add_argument_group(
@@ -1075,6 +1143,7 @@ _PHANTOM_ONLY = {
     "wires": False,
     "stent": False,
     "clips": 0,
+    "acquisition_date": None,
 }
 
 
@@ -1136,7 +1205,9 @@ def _run_synth_background(args: argparse.Namespace) -> int:
     background = read_background(args.background)
     plan = plan_background_sweep(background.volume, sweep)
     options = BackgroundWriteOptions(render=render, seed=args.seed, force=args.force)
-    written = write_background_study(background, plan, args.out_dir, options)
+    written = write_background_study(
+        background, plan, args.out_dir, options, progress=_progress_printer(sys.stderr.isatty())
+    )
     n_files = sum(len(f) for f in written.series_files)
     travel = plan.truth["plan"]["travel_mm"]
     print(
@@ -1180,8 +1251,13 @@ def _run_synth(args: argparse.Namespace) -> int:
         transfer_syntax=ts,
         seed=args.seed,
         force=args.force,
+        acquisition_date=(
+            None if args.acquisition_date is None else args.acquisition_date.strftime("%Y%m%d")
+        ),
     )
-    written = write_study(plan, args.out_dir, options)
+    written = write_study(
+        plan, args.out_dir, options, progress=_progress_printer(sys.stderr.isatty())
+    )
     n_files = sum(len(f) for f in written.series_files)
     print(
         f"wrote {plan.kind} study with {len(plan.scans)} scans ({n_files} files) to "
@@ -1286,6 +1362,7 @@ output (default ROOT/needlect-batch/):
   summary.csv, summary.parquet      one row per study: path, kind, status, θ_r and its 95% CI,
                                     max errors, verdict, warnings, error
   <study>/calibration.json          the same JSON as `needlect calibrate` (.rrd with --rrd)
+  <study>/calibration.mrk.json      its 3D Slicer markups (verification.* for a check)
   <study>/batch-state.json          input fingerprint: an unchanged study is skipped next time
 
 exit codes:
@@ -1386,6 +1463,116 @@ _SUBCOMMANDS.append(_add_batch)
 # --- end batch ---
 
 
+# --- trend (needlect.trend) ---
+_TREND_EPILOG = (
+    """\
+rules (docs/trend.md):
+  calibrations   the summary's offset-sweep rows with a θ_r, by acquisition_date (rows
+                 without a date are left out, with a note)
+  limits         mean ± 3 SD of θ_r over the reference: the calibrations on or before
+                 --reference-until, else the ones before each calibration; a reference of
+                 fewer than 3 gives no limits
+  flag           θ_r outside the limits, or moved from the previous calibration by more than
+                 --step-tolerance-deg (default asin(2.5/100) = 1.43°: 2.5 mm at 100 mm)
+
+exit codes:
+  0    the trend is printed (and written); flagged calibrations do not change the exit code
+  2    invalid input: SUMMARY missing or not a batch summary (the missing column is named),
+       a bad value (file, line and column named), no calibration, too short a reference,
+       an output that cannot be written, or --png without matplotlib
+       (pip install 'needlect[plot]')
+"""
+    + _TAIL_CODES
+)
+
+
+def _add_trend(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = _new_command(
+        sub,
+        "trend",
+        "θ_r of every calibration in a batch summary by acquisition date, with control limits "
+        "and each calibration's own interval; flags a calibration that leaves the limits or "
+        "moves by more than the tolerance.",
+        _run_trend,
+        _TREND_EPILOG,
+    )
+    p.add_argument("summary", metavar="SUMMARY.csv", help="a `needlect batch` summary.csv")
+    p.add_argument(
+        "--reference-until",
+        type=_iso_date,
+        default=None,
+        metavar="YYYY-MM-DD",
+        help="limits from the calibrations acquired on or before this date (default: each "
+        "calibration against the ones before it)",
+    )
+    from needlect.trend import DEFAULT_STEP_TOLERANCE_DEG
+
+    p.add_argument(
+        "--step-tolerance-deg",
+        type=float,
+        default=DEFAULT_STEP_TOLERANCE_DEG,
+        help="flag a change of θ_r from the previous calibration larger than this (deg; "
+        f"default {DEFAULT_STEP_TOLERANCE_DEG:.4f} = asin(2.5/100): 2.5 mm at 100 mm)",
+    )
+    p.add_argument("--csv", metavar="PATH", help="write the trend table as CSV")
+    p.add_argument("--png", metavar="PATH", help="draw the chart as PNG (needs matplotlib)")
+    p.add_argument("--width", type=_positive_int, default=1200, help="PNG width (pixels)")
+    p.add_argument("--height", type=_positive_int, default=600, help="PNG height (pixels)")
+
+
+def _run_trend(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from needlect.errors import InvalidInputError
+    from needlect.outputs import check_distinct, check_output_file
+    from needlect.outputs.write import write_text_atomic
+    from needlect.trend import format_trend, parse_summary, trend, trend_csv
+
+    src = Path(args.summary)
+    outputs = [(opt, Path(v)) for opt, v in (("--csv", args.csv), ("--png", args.png)) if v]
+    for option, path in outputs:
+        check_output_file(path, option, inputs=[src])
+    check_distinct(outputs)
+    if args.png:
+        from needlect.trend_plot import require_matplotlib
+
+        require_matplotlib()
+    if args.png and (args.width < 200 or args.height < 150):
+        raise InvalidInputError(
+            f"--width {args.width} --height {args.height}: the chart needs at least 200×150 pixels"
+        )
+    try:
+        text = src.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise InvalidInputError(f"{src}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{src}: cannot be read as a CSV summary ({exc})") from None
+    calibrations, notes = parse_summary(text, str(src))
+    if not calibrations:
+        raise InvalidInputError(
+            f"{src}: no calibration (an offset-sweep row with theta_r_deg and acquisition_date)"
+            + "".join(f"; {n}" for n in notes)
+        )
+    t = trend(
+        calibrations,
+        reference_until=args.reference_until,
+        step_tolerance_deg=args.step_tolerance_deg,
+        notes=notes,
+    )
+    print(format_trend(t))
+    if args.csv:
+        print(f"wrote {write_text_atomic(args.csv, trend_csv(t))}")
+    if args.png:
+        from needlect.trend_plot import draw_trend
+
+        print(f"wrote {draw_trend(t, args.png, args.width, args.height)}")
+    return 0
+
+
+_SUBCOMMANDS.append(_add_trend)
+# --- end trend ---
+
+
 # --- snapshot (needlect.snapshot) ---
 _SNAPSHOT_EPILOG = """\
 needs Vulkan (no X server): on a machine without a GPU, Mesa's software driver
@@ -1424,7 +1611,12 @@ def _add_snapshot(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         metavar="Y",
         help="put the time cursor on this y_W (mm); default: the middle of the timeline",
     )
-    p.add_argument("--view", metavar="NAME", help="shoot only this view (its name or origin)")
+    p.add_argument(
+        "--view",
+        metavar="NAME",
+        help="shoot only this view (its name or origin), shown alone in the --width x --height "
+        "window",
+    )
     p.add_argument(
         "--timeout", type=float, default=120.0, metavar="S", help="give up after S seconds"
     )

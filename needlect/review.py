@@ -3,7 +3,7 @@
 :class:`CalibrationRecording` is an :data:`~needlect.pipeline.Observer`: the pipeline calls
 :meth:`~CalibrationRecording.observe` for every scan while that scan's volume is in memory,
 and :meth:`~CalibrationRecording.finish` once with the whole
-:class:`~needlect.pipeline.CalibrationResult`.
+:class:`~needlect.results.CalibrationResult`.
 Nothing of a volume is kept after ``observe`` returns except a few numbers per scan.
 
 It logs to its *own* :class:`rerun.RecordingStream` (never the global one), into an ``.rrd`` file
@@ -85,7 +85,7 @@ if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
     from needlect.detect import NeedleMeasurement
-    from needlect.pipeline import CalibrationResult, ScanResult, VerificationResult
+    from needlect.results import CalibrationResult, ScanResult, VerificationResult
 
 FloatArray = NDArray[np.float64]
 
@@ -104,6 +104,8 @@ MAX_NEEDLE_POINTS = 20_000
 VOLUME_RANGE_HU = (300.0, 3000.0)
 #: Zoom of each 2-D slice view around its needle (mm beyond the needle's ends).
 SLICE_VIEW_MARGIN_MM = 25.0
+#: ... and at least this share of the needle's length
+SLICE_VIEW_MARGIN_SHARE = 0.7
 #: Default port of a spawned viewer (rerun's own default).
 DEFAULT_VIEWER_PORT = 9876
 
@@ -285,31 +287,93 @@ def _scan_title(result: ScanResult) -> str:
 
 
 def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = None) -> str:
-    """The review's Markdown summary: θ_r and its interval, the fit, the per-scan table, errors."""
-    from needlect.notes import group_gaps
-    from needlect.pipeline import scan_warnings
+    """The review's Markdown summary: θ_r with its interval and the verdict first (what a
+    glance at the view, or its snapshot, must show), then the scans (numbered from 1, as in the
+    terminal), the fit's figures, and the errors, warnings and notes."""
+    from needlect.summary import scan_notes, shown_notes  # one grouping of the scans' notes
 
     fit = result.fit
-    lines = ["# needlect calibration", ""]
-    lines.append(f"Study: `{result.study.root}`  ")
+    tol = result.angle_tolerance_deg
     fitted = "z_ct_mm" if result.method == "subslice" else "z_ct_slice_mm"
-    lines.append(f"Method: **{result.method}** (fits `{fitted}`)")
-    lines.append("")
+    lines = ["# needlect calibration", ""]
+    angles = [s.angle_error_deg for s in result.scans if s.angle_error_deg is not None]
     if fit is not None:
         lo, hi = fit.theta_r_ci95_deg
+        lines += [f"## θ_r = {fit.theta_r_deg:.4f}°", "", f"95 % interval [{lo:.4f}°, {hi:.4f}°]  "]
+        line = (
+            f"{fit.n_used} of {len(result.scans)} scans fitted, residual RMS "
+            f"{fit.residual_rms_mm:.3f} mm"
+        )
+        if angles:
+            verdict = "within" if max(angles) <= tol else "**outside**"
+            line += f"; needle angle error (eq. 24) max {max(angles):.3f}°, {verdict} {tol:.2f}°"
+        lines += [line, ""]
+    else:
         lines += [
-            f"## θ_r = {fit.theta_r_deg:.4f}°",
+            "## θ_r: no fit",
             "",
-            f"95 % interval [{lo:.4f}°, {hi:.4f}°]",
+            f"**Fit failed:** {result.fit_error or 'unknown reason'}",
+            "",
+        ]
+    lines += [
+        f"Study: `{result.study.root}`; method **{result.method}** (fits `{fitted}`)"
+        + (f"; slice-phase correction {fit.phase_correction}" if fit is not None else ""),
+        "",
+    ]
+    if fit is not None:
+        lines += [line for w in result.warnings for line in (f"**Warning:** {w}.", "")]
+    paper = result.method == "paper"
+    lines += [
+        "## Scans",
+        "",
+        "| # | scan | y_W (mm) | "
+        + ("z_CT slice (mm) | " if paper else "")
+        + "z_CT (mm) | ± (mm) | residual (mm) | angle° | fit | warnings / error |",
+        "|---|---|---|" + ("---|" if paper else "") + "---|---|---|---|---|---|",
+    ]
+    shown = [shown_notes(s) for s in result.scans]
+    for i, s in enumerate(result.scans):
+        m = s.measurement
+        title = titles[i] if titles is not None and i < len(titles) else _scan_title(s)
+        if s.angle_error_deg is None:
+            angle = "—"
+        else:
+            angle = f"{s.angle_error_deg:.3f}" + ("" if s.angle_error_deg <= tol else " **over**")
+        if not s.ok:
+            used = "no needle"
+        elif s.rejected:
+            used = "**left out**"
+        elif s.outlier:
+            used = "**outlier**" + (" (excluded)" if not s.used_in_fit else "")
+        else:
+            used = "used" if s.used_in_fit else "—"
+        # the scan's warnings (its notes, no problem in themselves, are listed below, grouped)
+        notes = list(shown[i][0])
+        if s.error:
+            notes.insert(0, f"**error:** {s.error}")
+        cells = [
+            str(s.scan.index + 1),
+            _md_cell(title),
+            _fmt(s.scan.y_w_mm, 1),
+            *([_fmt(m.z_ct_slice_mm if m else None)] if paper else []),
+            _fmt(m.z_ct_mm if m else None),
+            _fmt(m.z_ct_se_mm if m else None),
+            _fmt(s.residual_mm),
+            angle,
+            used,
+            _md_cell("; ".join(notes)) if notes else "",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    if fit is not None:
+        lines += [
+            "",
+            "## Fit",
             "",
             "| quantity | value |",
             "|---|---|",
-            f"| θ_r (deg) | {fit.theta_r_deg:.4f} |",
-            f"| θ_r 95 % CI (deg) | [{lo:.4f}, {hi:.4f}] |",
             f"| slope a (z_CT per y_W) | {fit.slope:.6f} ± {fit.slope_se:.6f} |",
             f"| intercept b (mm) | {fit.intercept_mm:.3f} |",
             f"| R² | {fit.r2:.6f} |",
-            f"| residual RMS (mm) | {fit.residual_rms_mm:.4f} |",
             f"| scans used / measured / total | {fit.n_used} / {sum(s.ok for s in result.scans)}"
             f" / {len(result.scans)} |",
         ]
@@ -333,74 +397,24 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
             )
             if sd.angle_error_deg is not None:
                 lines.append(f"| its angle error, eq. 24 (deg) | {sd.angle_error_deg:.4f} |")
-        lines.append("")
-        if result.method == "subslice":
-            lines += [f"Slice-phase correction: {fit.phase_correction}.", ""]
-        lines += [line for w in result.warnings for line in (f"**Warning:** {w}.", "")]
-    else:
-        lines += [
-            "## θ_r: no fit",
-            "",
-            f"**Fit failed:** {result.fit_error or 'unknown reason'}",
-            "",
-        ]
-    tol = result.angle_tolerance_deg
-    lines += [
-        "## Scans",
-        "",
-        f"Angle error is eq. 24 against the ideal direction; tolerance {tol:.2f}° (eq. 25).",
-        "",
-        "| # | scan | y_W (mm) | slice | needle slices | z_CT slice (mm) | z_CT (mm) | ± (mm) "
-        "| residual (mm) | angle error (deg) | fit | warnings / error |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for i, s in enumerate(result.scans):
-        m = s.measurement
-        title = titles[i] if titles is not None and i < len(titles) else _scan_title(s)
-        if s.angle_error_deg is None:
-            angle = "—"
-        else:
-            mark = "ok" if s.angle_error_deg <= tol else "**over**"
-            angle = f"{s.angle_error_deg:.3f} {mark}"
-        if not s.ok:
-            used = "no needle"
-        elif s.outlier:
-            used = "**outlier**" + (" (excluded)" if not s.used_in_fit else "")
-        else:
-            used = "used" if s.used_in_fit else "—"
-        notes = group_gaps(scan_warnings(s))
-        if s.error:
-            notes.insert(0, f"**error:** {s.error}")
-        lines.append(
-            "| "
-            + " | ".join(
-                [
-                    str(i),
-                    _md_cell(title),
-                    _fmt(s.scan.y_w_mm, 2),
-                    str(m.slice_index) if m else "—",
-                    str(m.n_needle_slices) if m else "—",
-                    _fmt(m.z_ct_slice_mm if m else None),
-                    _fmt(m.z_ct_mm if m else None),
-                    _fmt(m.z_ct_se_mm if m else None),
-                    _fmt(s.residual_mm),
-                    angle,
-                    used,
-                    _md_cell("; ".join(notes)) if notes else "",
-                ]
-            )
-            + " |"
-        )
     problems = [
-        f"- scan {i} ({_scan_title(s)}): {s.error}" for i, s in enumerate(result.scans) if s.error
+        f"- scan {s.scan.index + 1} ({_scan_title(s)}): {s.error}" for s in result.scans if s.error
+    ]
+    problems += [
+        f"- scan {s.scan.index + 1} ({_scan_title(s)}): {s.rejected}"
+        for s in result.scans
+        if s.rejected
     ]
     if result.fit_error:
         problems.append(f"- fit: {result.fit_error}")
-    from needlect.summary import scan_notes, shown_notes  # one grouping of the scans' notes
-
-    shown = [shown_notes(s) for s in result.scans]
-    warnings = scan_notes([(i, w) for i, (ws, _) in enumerate(shown) for w in ws], prefix="- ")
-    infos = scan_notes([(i, n) for i, (_, ns) in enumerate(shown) for n in ns], prefix="- ")
+    warnings = scan_notes(
+        [(s.scan.index + 1, w) for s, (ws, _) in zip(result.scans, shown, strict=True) for w in ws],
+        prefix="- ",
+    )
+    infos = scan_notes(
+        [(s.scan.index + 1, n) for s, (_, ns) in zip(result.scans, shown, strict=True) for n in ns],
+        prefix="- ",
+    )
     if problems:
         lines += ["", "## Errors", "", *problems]
     if warnings:
@@ -520,15 +534,19 @@ class _ScanInfo:
 
 
 def _calibration(result: CalibrationResult | VerificationResult) -> CalibrationResult:
-    from needlect.pipeline import CalibrationResult
+    from needlect.results import CalibrationResult
 
     if not isinstance(result, CalibrationResult):
         raise TypeError(f"a calibration recording cannot record a {type(result).__name__}")
     return result
 
 
-class CalibrationRecording:
-    """A Rerun recording of one calibration (see the module docstring for what is logged).
+class StudyRecording:
+    """A Rerun recording of one study: each scan's volume and needle while the pipeline has it
+    (:meth:`observe`), then the result and the layout (:meth:`finish`), which each kind of study
+    gives: :class:`CalibrationRecording` and
+    :class:`~needlect.review_verify.VerificationRecording` (see the module docstring for what is
+    logged).
 
     Parameters
     ----------
@@ -545,12 +563,6 @@ class CalibrationRecording:
         a human-readable name for the recording (shown in the viewer).
     viewer_port:
         port of the spawned viewer.
-
-    Examples
-    --------
-    >>> rec = CalibrationRecording(rrd_path=Path("out/calibration.rrd"))  # doctest: +SKIP
-    >>> result = calibrate_study(study_dir, observer=rec.observe)  # doctest: +SKIP
-    >>> rec.finish(result)  # doctest: +SKIP
     """
 
     def __init__(
@@ -565,7 +577,7 @@ class CalibrationRecording:
         import rerun as rr
 
         if rrd_path is None and not spawn:
-            raise ValueError("CalibrationRecording needs an rrd_path, spawn=True, or both")
+            raise ValueError(f"{type(self).__name__} needs an rrd_path, spawn=True, or both")
         self.rrd_path = Path(rrd_path) if rrd_path is not None else None
         self._scans: dict[int, _ScanInfo] = {}
         self._finished = False
@@ -585,7 +597,7 @@ class CalibrationRecording:
         self.viewer_error: str | None = None
 
     @property
-    def _rec(self) -> rr.RecordingStream:
+    def rec(self) -> rr.RecordingStream:
         """The stream, its sinks opened on first use.
 
         The file (and the viewer) are opened only when there is something to record, so a study
@@ -603,7 +615,7 @@ class CalibrationRecording:
         sinks: list[Any] = []
         try:
             if self.rrd_path is not None:
-                from needlect.report import atomic_path
+                from needlect.outputs.write import atomic_path
 
                 tmp = self._stack.enter_context(atomic_path(self.rrd_path))
                 sinks.append(rr.FileSink(str(tmp)))
@@ -624,7 +636,7 @@ class CalibrationRecording:
             raise
 
     # ------------------------------------------------------------------ context manager
-    def __enter__(self) -> CalibrationRecording:
+    def __enter__(self) -> StudyRecording:
         return self
 
     def __exit__(
@@ -663,7 +675,7 @@ class CalibrationRecording:
 
         if self._finished:
             raise RuntimeError("observe() after finish()")
-        rec = self._rec
+        rec = self.rec
         name = f"scan_{index:02d}"
         base = f"ct/{name}"
         m = result.measurement
@@ -727,7 +739,7 @@ class CalibrationRecording:
         pooled = max_pool(crop, factors).astype(np.float16)
         m4 = pooled_patient_from_voxel(volume.patient_from_voxel, [b[0] for b in box], factors)
         mat, translation = volume3d_transform(m4)
-        self._rec.log(
+        self.rec.log(
             path,
             rr.Transform3D(mat3x3=mat, translation=translation),
             rr.Volume3D(
@@ -759,7 +771,7 @@ class CalibrationRecording:
                 ]
             )
         )
-        self._rec.log(
+        self.rec.log(
             path,
             rr.Mesh3D(
                 vertex_positions=corners,
@@ -780,14 +792,14 @@ class CalibrationRecording:
         ends = volume.patient_to_voxel(np.stack([m.root_mm, m.tip_mm]))
         # image pixel (col, row) has its centre at (col + 0.5, row + 0.5)
         px = ends[:, [2, 1]] + 0.5
-        self._rec.log(
+        self.rec.log(
             f"{path}/axis",
             rr.LineStrips2D(
                 [px], colors=[(255, 220, 0)], radii=rr.components.Radius.ui_points(1.5)
             ),
             static=True,
         )
-        self._rec.log(
+        self.rec.log(
             f"{path}/ends",
             rr.Points2D(
                 px,
@@ -799,7 +811,10 @@ class CalibrationRecording:
             static=True,
         )
         sr, sc = volume.pixel_spacing_mm
-        pad = np.array([SLICE_VIEW_MARGIN_MM / sc, SLICE_VIEW_MARGIN_MM / sr])
+        # the margin grows with the needle, so that its end labels (drawn beside the points, in
+        # screen units) stay inside a small thumbnail of a long needle
+        margin = max(SLICE_VIEW_MARGIN_MM, SLICE_VIEW_MARGIN_SHARE * float(m.length_mm))
+        pad = np.array([margin / sc, margin / sr])
         lo = np.clip(px.min(axis=0) - pad, 0.0, None)
         hi = px.max(axis=0) + pad
         # square-ish bounds so the slice is not stretched
@@ -813,7 +828,7 @@ class CalibrationRecording:
     def _log_needle(self, path: str, m: NeedleMeasurement, colour: tuple[int, int, int]) -> None:
         import rerun as rr
 
-        rec = self._rec
+        rec = self.rec
         pts = np.asarray(m.needle_voxels_mm, dtype=np.float64).reshape(-1, 3)
         if len(pts) > MAX_NEEDLE_POINTS:
             pts = pts[np.linspace(0, len(pts) - 1, MAX_NEEDLE_POINTS).astype(np.int64)]
@@ -840,7 +855,7 @@ class CalibrationRecording:
 
     # ------------------------------------------------------------------ the end
     def finish(self, result: CalibrationResult | VerificationResult) -> None:
-        """Log the result (:meth:`_log_result`), send the blueprint, and close the recording;
+        """Log the result (:meth:`log_result`), send the blueprint, and close the recording;
         on any failure the recording is aborted (nothing half-written is left).
 
         Scans the pipeline never passed to :meth:`observe` (e.g. because loading failed) still
@@ -849,8 +864,8 @@ class CalibrationRecording:
         if self._finished:
             raise RuntimeError("finish() called twice")
         try:
-            self._log_result(result)
-            rec = self._rec
+            self.log_result(result)
+            rec = self.rec
             rec.send_blueprint(self.blueprint(result), make_active=True, make_default=True)
             rec.flush()
             rec.disconnect()
@@ -860,8 +875,32 @@ class CalibrationRecording:
         self._finished = True
         self._stack.close()  # renames the temporary file over rrd_path
 
-    def _log_result(self, result: CalibrationResult | VerificationResult) -> None:
-        """The sweep, the fit and the summary (a subclass records its own kind of result)."""
+    def scan_infos(self) -> list[_ScanInfo]:
+        """What :meth:`observe` recorded of each scan, in scan order."""
+        return [self._scans[i] for i in sorted(self._scans)]
+
+    def log_result(self, result: Any) -> None:
+        """Log the study's result (each kind of study its own)."""
+        raise NotImplementedError
+
+    def blueprint(self, result: Any) -> rrb.Blueprint:
+        """The recording's layout for the study's result (each kind of study its own)."""
+        raise NotImplementedError
+
+
+class CalibrationRecording(StudyRecording):
+    """A Rerun recording of one calibration: the scans (:class:`StudyRecording`), then the sweep,
+    its fit and the summary.
+
+    Examples
+    --------
+    >>> rec = CalibrationRecording(rrd_path=Path("out/calibration.rrd"))  # doctest: +SKIP
+    >>> result = calibrate_study(study_dir, observer=rec.observe)  # doctest: +SKIP
+    >>> rec.finish(result)  # doctest: +SKIP
+    """
+
+    def log_result(self, result: CalibrationResult) -> None:
+        """The sweep, the fit and the summary."""
         import rerun as rr
 
         result = _calibration(result)
@@ -869,7 +908,7 @@ class CalibrationRecording:
         self._log_sweep(result)
         for index, s in enumerate(result.scans):
             if s.tip_fit_mm is not None and s.root_fit_mm is not None:
-                self._rec.log(
+                self.rec.log(
                     f"ct/scan_{index:02d}/needle/axis_fit",
                     rr.LineStrips3D(
                         [np.array([s.root_fit_mm, s.tip_fit_mm])],
@@ -880,7 +919,7 @@ class CalibrationRecording:
                 )
         titles = [_scan_title(s) for s in result.scans]
         fit = result.fit
-        self._rec.log(
+        self.rec.log(
             "summary",
             rr.TextDocument(summary_markdown(result, titles), media_type=rr.MediaType.MARKDOWN),
             rr.AnyValues(
@@ -899,14 +938,10 @@ class CalibrationRecording:
             static=True,
         )
 
-    def scan_infos(self) -> list[_ScanInfo]:
-        """What :meth:`observe` recorded of each scan, in scan order."""
-        return [self._scans[i] for i in sorted(self._scans)]
-
     def _log_sweep(self, result: CalibrationResult) -> None:
         import rerun as rr
 
-        rec = self._rec
+        rec = self.rec
         ys = [s.scan.y_w_mm for s in result.scans if s.scan.y_w_mm is not None]
         self.timeline, per_mm = sweep_timeline(ys)
         fit = result.fit
@@ -996,7 +1031,7 @@ class CalibrationRecording:
         finally:
             rec.reset_time()  # set_time is sticky: nothing after this lands on the y_W timeline
 
-    def blueprint(self, result: CalibrationResult | VerificationResult) -> rrb.Blueprint:
+    def blueprint(self, result: CalibrationResult) -> rrb.Blueprint:
         """The layout the recording opens on (3-D CT, slices, sweep plot, residuals, summary)."""
         import rerun as rr
         import rerun.blueprint as rrb

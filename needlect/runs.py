@@ -11,21 +11,25 @@ the run completes and ``on_viewer_error`` is told why.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, Protocol, TypeVar
 
-from needlect.pipeline import (
+from needlect.calibrate import Method
+from needlect.outputs.markups import markups_document, markups_name
+from needlect.outputs.provenance import provenance
+from needlect.outputs.report import result_record
+from needlect.outputs.sr import sr_name
+from needlect.outputs.write import dumps, write_text_atomic
+from needlect.pipeline import Observer, calibrate_study, verify_study
+from needlect.results import (
     CalibrationResult,
-    Method,
+    ScanResult,
     VerificationResult,
-    calibrate_study,
     input_digests,
     input_files,
-    verification_input_files,
-    verify_study,
 )
-from needlect.report import dumps, provenance, write_text_atomic
+from needlect.volume import CTVolume
 
 Progress = Callable[[int, int, str], None]
 
@@ -49,38 +53,135 @@ def _viewer_error(recording: Any, on_viewer_error: Callable[[str], None] | None)
         on_viewer_error(error)
 
 
-def run_calibration(
+Result = TypeVar("Result", CalibrationResult, VerificationResult)
+
+
+class Recording(Protocol):
+    """What the run path needs of a Rerun recording (:mod:`needlect.review`)."""
+
+    def observe(self, i: int, s: ScanResult, volume: CTVolume | None) -> None: ...
+    def finish(self, result: Any) -> None: ...
+    def abort(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class StudyKind(Generic[Result]):
+    """What one kind of study brings to the one run path (:func:`run_study`).
+
+    ``measure`` runs the study (``study_dir, observer, progress, workers``) to its result;
+    ``options`` gives the options its provenance records, from the result; ``recording`` makes
+    its Rerun recording (``rrd_path, spawn``); ``name`` names its files (``NAME.json``,
+    ``NAME.mrk.json``, ``NAME.sr.dcm``, ``NAME.rrd``).
+    """
+
+    name: str
+    measure: Callable[[str | Path, Observer | None, Progress | None, int], Result]
+    options: Callable[[Result], dict[str, Any]]
+    recording: Callable[[Path | None, bool], Recording]
+
+    @property
+    def json_name(self) -> str:
+        return f"{self.name}.json"
+
+    @property
+    def markups_name(self) -> str:
+        """The 3D Slicer markups file beside the JSON (:mod:`needlect.outputs.markups`)."""
+        return markups_name(self.name)
+
+    @property
+    def sr_name(self) -> str:
+        """The DICOM SR beside the JSON with ``--sr`` (:mod:`needlect.outputs.sr`)."""
+        return sr_name(self.name)
+
+
+def calibration_kind(
+    method: Method = "subslice", exclude_outliers: bool = False
+) -> StudyKind[CalibrationResult]:
+    """An offset sweep calibrated (:func:`needlect.pipeline.calibrate_study`)."""
+
+    def measure(
+        study_dir: str | Path, observer: Observer | None, progress: Progress | None, workers: int
+    ) -> CalibrationResult:
+        return calibrate_study(
+            study_dir,
+            method=method,
+            exclude_outliers=exclude_outliers,
+            observer=observer,
+            progress=progress,
+            workers=workers,
+        )
+
+    def options(result: CalibrationResult) -> dict[str, Any]:
+        return {
+            "method": method,
+            "exclude_outliers": exclude_outliers,
+            "study_root": str(result.study.root.resolve()),
+        }
+
+    def recording(rrd_path: Path | None, spawn: bool) -> Recording:
+        from needlect.review import CalibrationRecording
+
+        return CalibrationRecording(rrd_path=rrd_path, spawn=spawn)
+
+    return StudyKind("calibration", measure, options, recording)
+
+
+def verification_kind(
+    tolerance_mm: float | None = None, tolerance_deg: float | None = None
+) -> StudyKind[VerificationResult]:
+    """A position or posture check verified (:func:`needlect.pipeline.verify_study`)."""
+
+    def measure(
+        study_dir: str | Path, observer: Observer | None, progress: Progress | None, workers: int
+    ) -> VerificationResult:
+        return verify_study(
+            study_dir,
+            tolerance_mm=tolerance_mm,
+            tolerance_deg=tolerance_deg,
+            observer=observer,
+            progress=progress,
+            workers=workers,
+        )
+
+    def options(result: VerificationResult) -> dict[str, Any]:
+        return {"tolerance_mm": tolerance_mm, "tolerance_deg": tolerance_deg}
+
+    def recording(rrd_path: Path | None, spawn: bool) -> Recording:
+        from needlect.review_verify import VerificationRecording
+
+        return VerificationRecording(rrd_path=rrd_path, spawn=spawn)
+
+    return StudyKind("verification", measure, options, recording)
+
+
+def run_study(
+    kind: StudyKind[Result],
     study_dir: str | Path,
     out_dir: Path,
     *,
     argv: Sequence[str],
-    method: Method = "subslice",
-    exclude_outliers: bool = False,
     rrd_path: Path | None = None,
     spawn: bool = False,
     progress: Progress | None = None,
     workers: int = 1,
     on_viewer_error: Callable[[str], None] | None = None,
-) -> tuple[CalibrationResult, str]:
-    """Calibrate ``study_dir``, write ``out_dir/calibration.json``; the result and its JSON text."""
-    recording = None
-    if rrd_path is not None or spawn:
-        from needlect.review import CalibrationRecording
+    sr: bool = False,
+) -> tuple[Result, str]:
+    """Run ``study_dir`` as ``kind`` and write ``out_dir/NAME.json`` and the 3D Slicer markups
+    ``out_dir/NAME.mrk.json`` beside it, and with ``sr`` the DICOM SR ``out_dir/NAME.sr.dcm``
+    (highdicom is needed: checked before anything is measured); the result and its JSON text
+    (see the module docstring)."""
+    if sr:
+        from needlect.outputs.sr import require_highdicom
 
-        recording = CalibrationRecording(rrd_path=rrd_path, spawn=spawn)
+        require_highdicom()
+    recording = kind.recording(rrd_path, spawn) if rrd_path is not None or spawn else None
     try:
-        result = calibrate_study(
-            study_dir,
-            method=method,
-            exclude_outliers=exclude_outliers,
-            observer=recording.observe if recording is not None else None,
-            progress=progress,
-            workers=workers,
+        result = kind.measure(
+            study_dir, recording.observe if recording is not None else None, progress, workers
         )
         options = {
-            "method": method,
-            "exclude_outliers": exclude_outliers,
-            "study_root": str(result.study.root.resolve()),
+            **kind.options(result),
             "out": str(out_dir),
             "rrd": str(rrd_path) if rrd_path else None,
         }
@@ -91,57 +192,21 @@ def run_calibration(
         if recording is not None:
             recording.abort()  # no half-written recording is left behind
         raise
-    text = dumps(result.to_dict())
-    write_text_atomic(out_dir / "calibration.json", text)
-    _viewer_error(recording, on_viewer_error)
-    return result, text
+    text = dumps(result_record(result))
+    markups = dumps(markups_document(result))
+    document = None
+    if sr:
+        from needlect.outputs.sr import sr_document
 
+        document = sr_document(result)
+    write_text_atomic(out_dir / kind.json_name, text)
+    write_text_atomic(out_dir / kind.markups_name, markups)
+    if sr:
+        from needlect.outputs.sr import write_sr
 
-def run_verification(
-    study_dir: str | Path,
-    out_dir: Path,
-    *,
-    argv: Sequence[str],
-    tolerance_mm: float | None = None,
-    tolerance_deg: float | None = None,
-    rrd_path: Path | None = None,
-    spawn: bool = False,
-    progress: Progress | None = None,
-    workers: int = 1,
-    on_viewer_error: Callable[[str], None] | None = None,
-) -> tuple[VerificationResult, str]:
-    """Verify ``study_dir``, write ``out_dir/verification.json``; the result and its JSON text."""
-    recording = None
-    if rrd_path is not None or spawn:
-        from needlect.review_verify import VerificationRecording
-
-        recording = VerificationRecording(rrd_path=rrd_path, spawn=spawn)
-    try:
-        result = verify_study(
-            study_dir,
-            tolerance_mm=tolerance_mm,
-            tolerance_deg=tolerance_deg,
-            observer=recording.observe if recording is not None else None,
-            progress=progress,
-            workers=workers,
-        )
-        options = {
-            "tolerance_mm": tolerance_mm,
-            "tolerance_deg": tolerance_deg,
-            "out": str(out_dir),
-            "rrd": str(rrd_path) if rrd_path else None,
-        }
-        result = replace(
-            result,
-            provenance=_provenance(argv, options, result, verification_input_files(result)),
-        )
-        if recording is not None:
-            recording.finish(result)
-    except BaseException:
-        if recording is not None:
-            recording.abort()
-        raise
-    text = dumps(result.to_dict())
-    write_text_atomic(out_dir / "verification.json", text)
+        if document is not None:
+            write_sr(out_dir / kind.sr_name, document)
+        else:  # no scan has a series to report on: no earlier run's SR is left beside it
+            (out_dir / kind.sr_name).unlink(missing_ok=True)
     _viewer_error(recording, on_viewer_error)
     return result, text

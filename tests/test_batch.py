@@ -134,11 +134,12 @@ def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
 
 
 def test_batch_result_is_the_calibrate_json(ran: tuple[Path, int]) -> None:
+    from needlect.outputs.report import result_record
     from needlect.pipeline import calibrate_study
 
     root, _ = ran
     doc = json.loads((root / "needlect-batch/site_a/sweep_1/calibration.json").read_text())
-    direct = calibrate_study(root / "site_a" / "sweep_1").to_dict()
+    direct = result_record(calibrate_study(root / "site_a" / "sweep_1"))
     assert doc["theta_r_deg"] == pytest.approx(direct["theta_r_deg"], abs=1e-12)
     assert set(doc) == set(direct)
     assert [s["z_ct_mm"] for s in doc["scans"]] == pytest.approx(
@@ -200,6 +201,38 @@ def test_resume_skips_unchanged_and_reruns_changed(
     assert not any(o.skipped for o in forced.outcomes)
     by_method = run_batch(plan_jobs(root, out, method="paper")[1], n_jobs=1)
     assert not any(o.skipped for o in by_method.outcomes)
+
+
+def test_unchanged_studies_are_skipped_before_any_worker_starts(
+    archive_src: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a worker pool takes longer to start than an unchanged archive takes to check: the checks
+    # happen in the batch's own process, and only the studies that changed go to workers
+    root = tmp_path / "archive"
+    shutil.copytree(archive_src / "site_a", root / "site_a")
+    shutil.copytree(archive_src / "site_b" / "sweep_2", root / "site_b" / "sweep_2")
+    out = tmp_path / "results"
+    run_batch(plan_jobs(root, out)[1], n_jobs=1)
+    sent: list[list[str]] = []
+    real = batch._iter_local
+
+    def spy(jobs: list[batch.StudyJob], n_jobs: int) -> object:
+        sent.append([j.key for j in jobs])
+        return real(jobs, n_jobs)
+
+    monkeypatch.setattr(batch, "_iter_local", spy)
+    done: list[str] = []
+    again = run_batch(plan_jobs(root, out)[1], n_jobs=2, on_done=lambda o: done.append(o.path))
+    assert [o.skipped for o in again.outcomes] == [True, True]
+    assert sent == [] and sorted(done) == ["site_a/sweep_1", "site_b/sweep_2"]
+    # one changed study goes to the workers alone, and its row keeps its place
+    dcm = next(p for p in (root / "site_b/sweep_2").rglob("*") if p.is_file() and not p.suffix)
+    st = dcm.stat()
+    os.utime(dcm, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    third = run_batch(plan_jobs(root, out)[1], n_jobs=2)
+    assert sent == [["site_b/sweep_2"]]
+    assert [o.path for o in third.outcomes] == ["site_a/sweep_1", "site_b/sweep_2"]
+    assert [o.skipped for o in third.outcomes] == [True, False]
 
 
 def test_unexpected_error_is_a_row_and_is_retried(
@@ -298,7 +331,7 @@ def test_rrd_per_study(archive_src: Path, tmp_path: Path) -> None:
     rrd = root / "needlect-batch/site_a/sweep_1/calibration.rrd"
     assert row.status == "ok" and rrd.is_file() and rrd.stat().st_size > 1000
     state = json.loads((rrd.parent / STATE_NAME).read_text())
-    assert state["written"] == ["calibration.json", "calibration.rrd"]
+    assert state["written"] == ["calibration.json", "calibration.mrk.json", "calibration.rrd"]
     # the recording is part of what was asked for: deleting it reruns the study
     rrd.unlink()
     (again,) = run_batch(plan_jobs(root, rrd=True)[1], n_jobs=1).outcomes
@@ -391,3 +424,24 @@ def test_ctrl_c_stops_the_batch_without_half_written_results(
     again = run_batch(plan_jobs(root, out)[1], n_jobs=1)
     assert sum(o.skipped for o in again.outcomes) == len(results)
     assert again.exit_code == 0
+
+
+def test_long_errors_are_cut_at_a_word_and_shown_whole_below() -> None:
+    from needlect.batch import ERROR_COLUMN_CHARS, StudyOutcome, format_outcomes
+
+    error = (
+        "study.toml: scan 3: series_number = 99 matches no series; the series found are 1, 2 "
+        "and 4 (see needlect inspect)"
+    )
+    text = format_outcomes(
+        [
+            StudyOutcome("site_a/sweep_9", "offset-sweep", "invalid", 2, error=error),
+            StudyOutcome("site_b/sweep_1", "offset-sweep", "invalid", 2, error="too short"),
+        ]
+    )
+    row = next(line for line in text.splitlines() if line.startswith("site_a/sweep_9"))
+    shown = row.split("  ")[-1].strip()
+    assert shown.endswith(" …") and len(shown) <= ERROR_COLUMN_CHARS
+    assert error.startswith(shown[:-2]) and error[len(shown) - 2] in " ;,"  # cut at a word's end
+    assert f"  site_a/sweep_9: {error}" in text.splitlines()
+    assert "site_b/sweep_1: too short" not in text  # an error the table shows whole is not repeated

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from needlect.calibrate import SweepDirection, angle_error_deg, sweep_direction
-from needlect.detect import NeedleMeasurement, measure_needle
+from needlect.detect import DetectorSettings, NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
@@ -339,7 +339,7 @@ def test_bright_voxels_and_noise_sigma_are_the_plain_numpy_ones() -> None:
 
 
 def test_planar_background_matches_per_section_least_squares() -> None:
-    from needlect.detect.axis import _planar_background
+    from needlect.detect.tube import _planar_background
 
     rng = np.random.default_rng(12)
     n, n_bins = 4000, 12
@@ -458,74 +458,74 @@ def test_off_axis_nodes_follow_the_needles_path() -> None:
     """Hand-made profiles (1 mm pixels): a node whose centroid jumps 1.7 mm off the path of the
     nodes before it is off, wherever the path is; a path that drifts by 0.3 mm a node (a bent
     needle, 6 mm off the axis at its ends) is not; weak nodes never move the path."""
-    from needlect.detect.ends import _off_axis_nodes
+    from needlect.detect.ends import off_axis_nodes
 
     n = 21
     profile = np.full(n, 100.0)
     offset = np.zeros(n)
     offset[18:] = -1.7  # a ridge beside the axis beyond one end
-    off = _off_axis_nodes(profile, profile * offset, 1.0)
+    off = off_axis_nodes(profile, profile * offset, 1.0)
     assert off.tolist() == [False] * 18 + [True] * 3
     drift = 0.3 * (np.arange(n) - 10.0)  # bent: up to 3 mm each side of the straight axis
-    assert not _off_axis_nodes(profile, profile * drift, 1.0).any()
+    assert not off_axis_nodes(profile, profile * drift, 1.0).any()
     drift[18:] += 1.7  # the same ridge on the bent needle
-    assert _off_axis_nodes(profile, profile * drift, 1.0).tolist() == [False] * 18 + [True] * 3
+    assert off_axis_nodes(profile, profile * drift, 1.0).tolist() == [False] * 18 + [True] * 3
     weak = profile.copy()
     weak[5] = 10.0  # a weak node 3 mm off: flagged itself, but the path goes on from the others
     offset = np.zeros(n)
     offset[5] = 3.0
-    assert np.flatnonzero(_off_axis_nodes(weak, weak * offset, 1.0)).tolist() == [5]
+    assert np.flatnonzero(off_axis_nodes(weak, weak * offset, 1.0)).tolist() == [5]
     # a coarser pixel widens the limit to a pixel
     offset = np.zeros(n)
     offset[20] = 1.5
-    assert not _off_axis_nodes(profile, profile * offset, 2.0).any()
-    assert _off_axis_nodes(profile, profile * offset, 1.0)[20]
+    assert not off_axis_nodes(profile, profile * offset, 2.0).any()
+    assert off_axis_nodes(profile, profile * offset, 1.0)[20]
 
 
 def test_median_of_few_is_numpys_median() -> None:
     """The off-path rule's median of the last nodes, in plain Python, equals ``np.median`` (for
     two numbers, their mean) on random values of every scale, ties included."""
-    from needlect.detect.common import _median_of_few
+    from needlect.detect.common import median_of_few
 
     rng = np.random.default_rng(5)
     for _ in range(3000):
         values = (rng.normal(size=int(rng.integers(1, 4))) * 10 ** rng.uniform(-3, 3)).tolist()
-        assert _median_of_few(values) == float(np.median(values))
-    assert _median_of_few([2.0, 2.0, -1.0]) == 2.0
-    assert _median_of_few([3.0, 1.0]) == 2.0
+        assert median_of_few(values) == float(np.median(values))
+    assert median_of_few([2.0, 2.0, -1.0]) == 2.0
+    assert median_of_few([3.0, 1.0]) == 2.0
 
 
 def test_median_is_numpys_median() -> None:
     """The detector's median (a sort for small arrays) equals ``np.median`` exactly, float64 and
     float32, odd and even sizes, small and large arrays, ties included."""
-    from needlect.detect.common import _median
+    from needlect.detect.common import median
 
     rng = np.random.default_rng(6)
     for n in [1, 2, 3, 4, 5, 10, 11, 99, 100, 999, 1000, 1001, 1002, 5000]:
         for dtype in (np.float64, np.float32):
             values = (rng.normal(size=n) * 10 ** rng.uniform(-3, 4)).astype(dtype)
-            assert _median(values) == float(np.median(values)), (n, dtype)
+            assert median(values) == float(np.median(values)), (n, dtype)
             ties = np.round(values[: max(1, n // 2)])  # many equal values
-            assert _median(ties) == float(np.median(ties)), (n, dtype)
+            assert median(ties) == float(np.median(ties)), (n, dtype)
         large = rng.integers(20000, 32767, size=n).astype(np.int16)  # a sum would overflow
-        assert _median(large) == float(np.median(large)), n
+        assert median(large) == float(np.median(large)), n
 
 
 def test_small_array_helpers_are_numpys_numbers() -> None:
     """The detector's 3-vector cross product and column extremes give numpy's numbers exactly."""
-    from needlect.detect.common import _column_max, _column_min, _cross
+    from needlect.detect.common import column_max, column_min, cross3
 
     rng = np.random.default_rng(7)
     for _ in range(2000):
         a, b = rng.normal(size=3) * 10 ** rng.uniform(-6, 3), rng.normal(size=3)
-        assert np.array_equal(_cross(a, b), np.cross(a, b))
-    assert np.array_equal(_cross([0.0, 1.0, 0.0], [1.0, 0.0, 0.0]), [0.0, 0.0, -1.0])
+        assert np.array_equal(cross3(a, b), np.cross(a, b))
+    assert np.array_equal(cross3([0.0, 1.0, 0.0], [1.0, 0.0, 0.0]), [0.0, 0.0, -1.0])
     voxels = rng.integers(-50, 500, size=(5000, 3))
     points = rng.normal(size=(300, 3))
     for arr in (voxels, points):
-        assert np.array_equal(_column_min(arr), arr.min(axis=0))
-        assert np.array_equal(_column_max(arr), arr.max(axis=0))
-        assert _column_min(arr).dtype == arr.dtype
+        assert np.array_equal(column_min(arr), arr.min(axis=0))
+        assert np.array_equal(column_max(arr), arr.max(axis=0))
+        assert column_min(arr).dtype == arr.dtype
     from needlect.detect.candidates import _unique_voxels
 
     shape = (40, 64, 64)
@@ -668,8 +668,8 @@ def test_tip_on_a_gantry_tilted_sweep_is_within_a_third_of_a_millimetre(
     """Scans of tilted offset sweeps (as benchmarks/accuracy.py renders them) whose tip came out
     0.86-0.90 mm long or 2.9 mm short: binned by section, the sheared voxels left a section
     nearly empty next to the tip (a dip the end search stopped at, or a bump beyond the tip).
-    A profile shared between nodes (:func:`detect.ends._end_profile`) mends those; on the 5 mm stack
-    the last case also needs where each voxel sees the needle (:func:`detect.ends._seen_along`): the
+    A profile shared between nodes (:func:`detect.ends.end_profile`) mends those; on the 5 mm stack
+    the last case also needs where each voxel sees the needle (:func:`detect.ends.seen_along`): the
     shared profile alone puts its tip 0.93 mm long.  Both together: within 0.15 mm."""
     vol, needle = _accuracy_sweep_scan(theta_deg, thickness, ssp, 20.0, seed, scan, tilt=tilt)
     m = measure_needle(vol, ideal_direction=DOWN)
@@ -709,14 +709,14 @@ def test_a_voxel_sees_an_oblique_needle_where_its_slice_normal_meets_the_axis() 
     """For a voxel long along the slice normal and narrow in the image plane (a thick slice of
     fine pixels), the needle point it sees is where the line through it along the normal
     crosses the axis: computed here by intersecting the two lines."""
-    from needlect.detect.ends import _seen_along
+    from needlect.detect.ends import seen_along
 
     normal = np.array([0.0, 0.0, 1.0])
     for elevation in (5.0, 20.0, 45.0, 70.0):
         e = math.radians(elevation)
         axis = np.array([math.cos(e), 0.0, math.sin(e)])  # rises through the slices
         voxels = np.array([[0.0, 0.0, dz] for dz in (-3.0, -1.0, 2.0)])  # straight above/below
-        m = _seen_along(voxels, np.ones(3), axis, normal, pixel_mm=0.01, thickness_mm=40.0)
+        m = seen_along(voxels, np.ones(3), axis, normal, pixel_mm=0.01, thickness_mm=40.0)
         # the vertical line through (0, 0, dz) meets the axis x = s cos e, z = s sin e where
         # x = 0, i.e. s = 0: every voxel sees the needle at t = 0, not at its own t = dz sin e
         assert voxels @ m == pytest.approx([0.0, 0.0, 0.0], abs=0.02 * 3.0)
@@ -725,21 +725,21 @@ def test_a_voxel_sees_an_oblique_needle_where_its_slice_normal_meets_the_axis() 
 
 
 def test_a_voxel_sees_a_needle_in_the_slice_plane_at_its_own_place_along_it() -> None:
-    from needlect.detect.ends import _seen_along
+    from needlect.detect.ends import seen_along
 
     normal = np.array([0.0, 0.0, 1.0])
     axis = np.array([0.6, 0.8, 0.0])
     rel = np.random.default_rng(0).normal(size=(50, 3))
-    m = _seen_along(rel, np.ones(50), axis, normal, pixel_mm=1.0, thickness_mm=5.0)
+    m = seen_along(rel, np.ones(50), axis, normal, pixel_mm=1.0, thickness_mm=5.0)
     np.testing.assert_allclose(rel @ m, rel @ axis, atol=1e-12)
 
 
 def test_end_profile_shares_each_voxel_between_its_two_nearest_nodes() -> None:
-    from needlect.detect.ends import _end_profile
+    from needlect.detect.ends import end_profile
 
     # nodes 1 mm apart from the first voxel's place on; the second voxel a quarter of the way
     # from the node at 1 to the one at 2: 3/4 and 1/4 of its weight
-    nodes, profile = _end_profile(np.array([0.0, 1.25]), np.array([1.0, 2.0]), 1.0)
+    nodes, profile = end_profile(np.array([0.0, 1.25]), np.array([1.0, 2.0]), 1.0)
     at = {round(float(n), 9): float(p) for n, p in zip(nodes, profile, strict=True)}
     assert at[0.0] == pytest.approx(1.0)
     assert at[1.0] == pytest.approx(1.5) and at[2.0] == pytest.approx(0.5)
@@ -747,7 +747,7 @@ def test_end_profile_shares_each_voxel_between_its_two_nearest_nodes() -> None:
     # a row of equal voxels 1.05 steps apart: binned by whole sections one section in twenty
     # gets none (a dip to zero); shared, every node inside the row gets 0.95-1 of one voxel
     t = 0.3 + 1.05 * np.arange(60)
-    nodes, profile = _end_profile(t, np.ones_like(t), 1.0)
+    nodes, profile = end_profile(t, np.ones_like(t), 1.0)
     inside = (nodes > t[0] + 1.0) & (nodes < t[-1] - 1.0)
     assert profile[inside].min() >= 0.95 - 1e-9 and profile[inside].max() <= 1.0 + 1e-9
     binned = np.bincount(np.floor(t - t[0]).astype(int))
@@ -768,7 +768,7 @@ def test_the_tilt_of_a_needle_along_the_slices_ignores_voxels_far_from_its_axis(
     needle profile reaches (two slices away, or 3 pixels aside).  The centroids of the whole
     tube tilt with it; the near-axis window leaves the slope exactly 0."""
     from needlect.detect.axis import _section_slope
-    from needlect.detect.sampling import _near_axis_window
+    from needlect.detect.sampling import near_axis_window
 
     n_sec = 40
     t, u, v = (
@@ -788,7 +788,7 @@ def test_the_tilt_of_a_needle_along_the_slices_ignores_voxels_far_from_its_axis(
     design = np.stack([np.ones(n_sec), np.arange(n_sec, dtype=float)], axis=1)
     signal = np.bincount(bins, weights=w)
     plain = _section_slope(bins, n_sec, ok, design, w, u, signal)
-    g = _near_axis_window(u, v, 1.0, 3.5, 11.0, thickness=5.0, spacing=5.0, pix=1.0)
+    g = near_axis_window(u, v, 1.0, 3.5, 11.0, thickness=5.0, spacing=5.0, pix=1.0)
     near = _section_slope(bins, n_sec, ok, design, w * g, u, signal)
     assert plain is not None and abs(plain) > 1e-3  # the premise: the stray signal tilts it
     assert near == pytest.approx(0.0, abs=1e-12)
@@ -799,7 +799,7 @@ def test_the_end_shear_of_a_needle_crossing_the_slices_is_left_out_of_its_line()
     5 mm x cot(70°) = 1.82 mm further along or back, so the sections whose centres lie within
     1.82 - 0.5 mm of the first and last are left out; one along the slices keeps them all, and
     none are left out when fewer than half would remain."""
-    from needlect.detect.axis import _without_end_shear
+    from needlect.detect.tube import _without_end_shear
 
     normal = np.array([0.0, 0.0, 1.0])
     e = math.radians(20.0)
@@ -844,14 +844,14 @@ def test_the_slice_phase_bias_along_a_needle_crossing_the_planes_is_fitted_out()
     """A needle rising one spacing over its 60 mm with a 0.12 mm slice-phase bias (a Gaussian
     profile at 2.5 mm, see the docstring) and 0.01 mm of noise: the plain line tilts by 0.19°;
     the line fitted with the harmonic is the true one (the slope's noise is 0.004°)."""
-    from needlect.detect.common import _wls
-    from needlect.detect.sampling import _phase_corrected_line
+    from needlect.detect.common import weighted_lstsq
+    from needlect.detect.sampling import phase_corrected_line
 
     slope = 2.5 / 60.0
     t, u, w, _ = _biased_sections(slope, -0.12, 0.01)
-    plain = _wls(np.stack([np.ones_like(t), t], axis=1), u, w)
+    plain = weighted_lstsq(np.stack([np.ones_like(t), t], axis=1), u, w)
     assert abs(math.degrees(math.atan(plain[1]) - math.atan(slope))) > 0.1
-    fitted = _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5)
+    fitted = phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5)
     assert fitted is not None
     assert abs(math.degrees(math.atan(fitted[1]) - math.atan(slope))) < 0.01
     assert abs(fitted[0] - 0.2) < 0.01
@@ -861,14 +861,14 @@ def test_the_slice_phase_line_is_left_alone_where_the_data_cannot_tell_it() -> N
     """No correction for a needle at one depth (one phase: its bias is an offset, the sweep's
     business), for centroids without a bias (nothing significant), and for a needle rising
     through part of a spacing with a CT's noise (the harmonic would trade for the slope)."""
-    from needlect.detect.sampling import _phase_corrected_line
+    from needlect.detect.sampling import phase_corrected_line
 
     t, u, w, _ = _biased_sections(0.0, -0.12, 0.01)
-    assert _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+    assert phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
     t, u, w, _ = _biased_sections(7.5 / 60.0, 0.0, 0.01, seed=3)
-    assert _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+    assert phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
     t, u, w, _ = _biased_sections(1.8 / 60.0, -0.12, 0.07, seed=4)
-    assert _phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+    assert phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
 
 
 def test_a_slice_phase_bias_beyond_the_plausible_is_not_fitted(
@@ -879,9 +879,9 @@ def test_a_slice_phase_bias_beyond_the_plausible_is_not_fitted(
     from needlect.detect import sampling
 
     t, u, w, _ = _biased_sections(2.5 / 60.0, -0.3, 0.01)
-    assert sampling._phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is not None
+    assert sampling.phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is not None
     monkeypatch.setattr(sampling, "PHASE_MAX_BIAS", 0.1)
-    assert sampling._phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
+    assert sampling.phase_corrected_line(t, u, w, 0.0, 0.0, 1.0, 0.0, 2.5) is None
 
 
 def _phantom_71_on_a_flat_background(tip_z: float, noise: float) -> tuple[CTVolume, Needle]:
@@ -916,11 +916,11 @@ def test_the_slice_phase_bias_along_a_needle_crossing_tilted_5mm_slices_is_fitte
 
 
 def test_a_bias_within_plus_minus_b_tilts_a_line_by_at_most_three_b_over_its_length() -> None:
-    """The bound the warning of :func:`needlect.detect.sampling._phase_tilt_bound_deg` states:
+    """The bound the warning of :func:`needlect.detect.sampling.phase_tilt_bound_deg` states:
     whatever part of a spacing, and whichever phases, a needle 59 mm long rises through, a
     slice-phase bias of ±0.12 mm moves its plain line's slope by at most 3 B / L (0.35°), and by
     more than half of that somewhere (the bound is not loose)."""
-    from needlect.detect.common import _wls
+    from needlect.detect.common import weighted_lstsq
 
     t = np.arange(-30.0, 30.0, 1.0)
     design = np.stack([np.ones_like(t), t], axis=1)
@@ -929,7 +929,7 @@ def test_a_bias_within_plus_minus_b_tilts_a_line_by_at_most_three_b_over_its_len
         for depth in np.linspace(0.0, 2.5, 6, endpoint=False):
             true = depth + rise / 60.0 * t
             u = true - 0.12 * np.sin(2 * np.pi * np.mod(true / 2.5, 1.0))
-            slope = _wls(design, u, np.ones_like(t))[1]
+            slope = weighted_lstsq(design, u, np.ones_like(t))[1]
             worst = max(worst, abs(math.atan(slope) - math.atan(rise / 60.0)))
     assert 0.5 * 3 * 0.12 / 59.0 < worst <= 3 * 0.12 / 59.0
 
@@ -1161,11 +1161,14 @@ def test_the_tilt_of_a_needle_in_noisy_5mm_slices_comes_from_near_its_axis() -> 
 
 
 def _rising_in_gapped_slices(
-    ssp: str, elevation_deg: float, centre_z_mm: float
+    ssp: str,
+    elevation_deg: float,
+    centre_z_mm: float,
+    settings: DetectorSettings | None = None,
 ) -> tuple[Needle, NeedleMeasurement]:
     """A 60 mm needle at 40° in the slice plane and ``elevation_deg`` out of it, centred at
     ``z = centre_z_mm``, in 5 mm slices every 6 mm (planes at z = -20 + 6 k), σ = 20 HU; and its
-    measurement (ideal direction: its own)."""
+    measurement (ideal direction: its own; the detector's ``settings``)."""
     geo = ScanGeometry(
         rows=160,
         cols=160,
@@ -1180,7 +1183,7 @@ def _rising_in_gapped_slices(
     centre = np.array([0.0, -20.0, centre_z_mm])
     needle = Needle.from_tip_direction(centre + 30.0 * direction, direction, 60.0)
     vol = render_volume(geo, needle, CLUTTER, RenderOptions(ssp=ssp, noise_hu=20.0, seed=1))  # type: ignore[arg-type]
-    return needle, measure_needle(vol, ideal_direction=direction)
+    return needle, measure_needle(vol, ideal_direction=direction, settings=settings)
 
 
 @pytest.mark.parametrize(
@@ -1204,6 +1207,13 @@ def test_needle_rising_through_gapped_thick_slices(
     assert m.direction_bias_bound_deg is None
 
 
+def test_without_the_slice_profile_model_a_rising_needle_is_too_steep() -> None:
+    """The same needle with the slice-profile model switched off (``DetectorSettings``): the
+    across-slice centroid line gives its depth, and its rise comes out too steep."""
+    needle, m = _rising_in_gapped_slices("gaussian", -3.0, 1.0, DetectorSettings(ssp_model=False))
+    assert angle_error_deg(m.direction, needle.direction) > 0.5
+
+
 @pytest.mark.parametrize(("ssp", "elevation_deg"), [("gaussian", 2.5), ("triangle", 3.0)])
 def test_a_needle_rising_on_a_gapped_slice_plane_is_warned_about(
     ssp: str, elevation_deg: float
@@ -1221,13 +1231,6 @@ def test_a_needle_rising_on_a_gapped_slice_plane_is_warned_about(
     bound = float(warning.split("up to ")[1].split("°")[0])
     assert err <= bound
     assert m.direction_bias_bound_deg == pytest.approx(bound, abs=0.005)
-
-
-def _whole_volume_search(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Make measure_needle search the whole volume at full resolution (the reference)."""
-    from needlect.detect import measure
-
-    monkeypatch.setattr(measure, "find_needle_near_binned", lambda volume, margin_mm: None)
 
 
 @pytest.mark.parametrize("integer", [False, True])
@@ -1297,7 +1300,7 @@ def replace_geometry(g: ScanGeometry, **changes: object) -> ScanGeometry:
     ("thickness", "tilt", "phi_a"), [(1.0, 0.0, 0.0), (5.0, 0.0, 30.0), (2.5, 20.0, 0.0)]
 )
 def test_searching_near_the_binned_needle_measures_what_the_whole_search_does(
-    monkeypatch: pytest.MonkeyPatch, thickness: float, tilt: float, phi_a: float
+    thickness: float, tilt: float, phi_a: float
 ) -> None:
     """The needle found on the binned volume and then in the block around it is measured as
     the whole-volume search measures it, on straight, oblique and gantry-tilted stacks, with a
@@ -1316,8 +1319,9 @@ def test_searching_near_the_binned_needle_measures_what_the_whole_search_does(
     margin = 1.5 * thickness + 6.0
     assert detect.find_needle_near_binned(vol, margin) is not None  # the binned way is taken
     near = measure_needle(vol, ideal_direction=needle.direction)
-    _whole_volume_search(monkeypatch)
-    whole = measure_needle(vol, ideal_direction=needle.direction)
+    whole = measure_needle(
+        vol, ideal_direction=needle.direction, settings=DetectorSettings(binned_search=False)
+    )
     np.testing.assert_allclose(near.tip_mm, whole.tip_mm, atol=1e-6)
     np.testing.assert_allclose(near.direction, whole.direction, atol=1e-9)
     assert near.z_ct_mm == pytest.approx(whole.z_ct_mm, abs=1e-6)
@@ -1457,7 +1461,7 @@ def test_a_piece_that_continues_a_candidate_only_once_merged_is_merged_with_it(
 def test_sections_along_the_axis_are_what_digitize_gives() -> None:
     """The axis fit's sections from the step are digitize's, at the edges and a rounding error
     either side of them too."""
-    from needlect.detect.axis import _section_of
+    from needlect.detect.tube import _section_of
 
     rng = np.random.default_rng(3)
     for _ in range(300):
@@ -1605,19 +1609,16 @@ def test_straight_edge_is_fitted_or_refused() -> None:
     assert _straight_edge(t, v, spot, 1.0) is None
 
 
-def test_a_tip_on_an_oblique_skin_edge_keeps_its_length(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_tip_on_an_oblique_skin_edge_keeps_its_length() -> None:
     """Scan 1 of the unclipped 5 mm sweep of benchmarks/accuracy.py: its tip ends where the skin
     crosses the needle at 45 degrees, air on one side of the needle and fat on the other.  The
     top-hat's opening reached under the needle from the fat and took fat for the background of
     pixels over air, and the tip came out 0.53 mm short; with the skin edge's own line continued
     under the needle it is within 0.25 mm."""
-    from needlect.detect import axis
-
     vol, needle = _accuracy_sweep_scan(0.05, 5.0, "gaussian", 20.0, 68, 1, clip="none")
     m = measure_needle(vol, ideal_direction=DOWN)
     assert abs(float((m.tip_mm - needle.tip) @ needle.direction)) < 0.25
-    monkeypatch.setattr(axis, "EDGE_ENDS", False)
-    plain = measure_needle(vol, ideal_direction=DOWN)
+    plain = measure_needle(vol, ideal_direction=DOWN, settings=DetectorSettings(edge_ends=False))
     assert float((plain.tip_mm - needle.tip) @ needle.direction) < -0.4
 
 

@@ -27,16 +27,18 @@ import pytest
 from conftest import copy_study
 from hardening_helpers import assert_fails, assert_ok, run_cli, tree_digest
 
-from needlect import report
 from needlect.cli import main
 from needlect.errors import EXIT_INVALID_INPUT
+from needlect.outputs import write as report
 from needlect.synth.study import WrittenStudy
 
 OLD_RESULT = '{"old": "result, must survive"}\n'
 
 
 def _leftovers(folder: Path) -> list[str]:
-    return sorted(p.name for p in folder.iterdir() if p.name != "calibration.json")
+    """What is in ``folder`` beside the results (the JSON and its Slicer markups)."""
+    results = ("calibration.json", "calibration.mrk.json")
+    return sorted(p.name for p in folder.iterdir() if p.name not in results)
 
 
 def test_output_folder_cannot_be_created(small_sweep: WrittenStudy, tmp_path: Path) -> None:
@@ -155,7 +157,7 @@ _SIGNAL_SELF = textwrap.dedent(
     """
     import os, signal, sys
     import needlect.io.pixels as pixels
-    import needlect.report as report
+    import needlect.outputs.write as report
     from needlect.cli import main
 
     # a Ctrl-C at a terminal: SIGINT is not ignored even when the test run itself was started

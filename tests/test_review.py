@@ -13,9 +13,11 @@ import pytest
 from rrd_helpers import column as _column
 from rrd_helpers import read_rrd as _read
 
+from needlect.calibrate import calibrate_sweep
 from needlect.detect import NeedleMeasurement
 from needlect.io.manifest import Scan, Study
-from needlect.pipeline import CalibrationResult, ScanResult, fit_results
+from needlect.pipeline import apply_calibration
+from needlect.results import CalibrationResult, ScanResult
 from needlect.review import (
     MAX_VOLUME_VOXELS,
     TIMELINE_MM,
@@ -101,7 +103,8 @@ def _sweep(tmp: Path, y_w: tuple[float, ...] = Y_W) -> tuple[CalibrationResult, 
             warnings=("needle touches the field-of-view edge",) if i == 1 else (),
         )
         scans.append(ScanResult(scan, None, meas, None, (0.0, 1.0, 0.0), 0.0))
-    out, fit, err = fit_results(scans, "subslice", False)
+    cal = calibrate_sweep([s.scan.y_w_mm for s in scans], [s.measurement for s in scans])
+    out, fit, err = apply_calibration(scans, cal), cal.fit, cal.fit_error
     study = _study(tmp, tuple(s.scan for s in scans))
     return CalibrationResult(study, "subslice", tuple(out), fit, err, False), vols
 
@@ -256,8 +259,13 @@ def test_theta_r_logged(recorded: tuple[Path, CalibrationResult, Any]) -> None:
     assert f"[{lo:.4f}°, {hi:.4f}°]" in text
     assert "no needle found" in text  # the failed scan's error
     assert "field-of-view edge" in text  # a warning
-    assert f"Slice-phase correction: {result.fit.phase_correction}." in text  # type: ignore[union-attr]
+    assert f"slice-phase correction {result.fit.phase_correction}" in text  # type: ignore[union-attr]
     assert _one(ents["/summary"], "TextDocument:media_type") == "text/markdown"
+    # the key figures come first (a glance, or a snapshot, shows them), scans numbered from 1
+    # as in the terminal
+    assert text.index("θ_r =") < text.index("## Scans") < text.index("## Fit")
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "scan_" in line]
+    assert [row.split(" | ")[0] for row in rows] == [f"| {k}" for k in range(1, len(Y_W) + 1)]
 
 
 def test_blueprint_present(recorded: tuple[Path, CalibrationResult, Any]) -> None:

@@ -9,22 +9,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from needlect.detect.axis import SSP_HALF_WIDTHS, _refine_axis, saturation_level
-from needlect.detect.box import _box
+from needlect.detect.axis import SSP_HALF_WIDTHS, refine_axis, saturation_level
+from needlect.detect.box import measuring_box
 from needlect.detect.candidates import choose_needle, find_needle_near_binned, thin_structure_excess
 from needlect.detect.common import FloatArray
-from needlect.detect.ends import _end_surroundings_hu
+from needlect.detect.ends import end_surroundings_hu
 from needlect.detect.extent import needle_extent, section_excess, signal_end_mm
 from needlect.detect.sampling import (
     FLAT_PROFILE_MAX_SECOND_SLICE,
     TILT_MAX_RISE,
-    _gapped_slice_planes,
-    _phase_tilt_bound_deg,
-    _plane_grid,
-    _second_slice_fraction,
-    _seen_in_one_slice,
+    gapped_slice_planes,
+    phase_tilt_bound_deg,
+    second_slice_fraction,
+    seen_in_one_slice,
+    slice_plane_grid,
 )
-from needlect.detect.slices import SliceSignal, _slice_plane_z, _slice_rule, needle_slice_signals
+from needlect.detect.settings import DEFAULT_SETTINGS, DetectorSettings
+from needlect.detect.slices import SliceSignal, needle_slice_signals, slice_plane_z, slice_rule
 from needlect.errors import NeedleNotFoundError
 from needlect.volume import CTVolume
 
@@ -38,9 +39,10 @@ BOW_WARN_SIGMAS = 4.0
 #: pull that depends on that place (see needlect.calibrate.sweep_direction)
 GRID_PHASE_MAX_DEG = 5.0
 #: a clipped needle measured this far (deg) off a pixel axis in the image plane is warned of:
-#: the clipped core's pull tilts one 0.25-1° off by up to 0.3° on the phantom's 1 mm pixels
-#: and one 2° off by up to 0.06° (accuracy.py --inplane), so that one 0.25° off is measured
-#: 0.09-0.50° off; one exactly along the axis is moved, not tilted
+#: the clipped core's pull towards the boundary between its pixel columns tilts a needle that
+#: runs slightly off a pixel axis by up to tenths of a degree, the less the further off it runs
+#: (``benchmarks/accuracy.py --inplane`` measures it); one exactly along the axis is moved, not
+#: tilted
 GRID_PULL_MIN_DEG = 0.02
 GRID_PULL_MAX_DEG = 2.0
 #: the axis and the ends are fitted again over the needle's followed extent where it reaches
@@ -62,8 +64,8 @@ AXIS_SAME_LINE_MM = 0.5
 #: ... and is warned of where it is turned more than this (deg) from that line
 AXIS_TURN_WARN_DEG = 1.5
 #: Not metal: what a metal needle stands above soft tissue at the least (HU), for an 18 G needle
-#: in 5 mm slices midway between two slice planes (the phantom's 18 G needle peaks at
-#: 1450-2000 HU there); :func:`expected_metal_excess_hu` scales it to other gauges and slices.
+#: in 5 mm slices midway between two slice planes (a margin below where the phantom's 18 G
+#: needle peaks there); :func:`expected_metal_excess_hu` scales it to other gauges and slices.
 #: An object that stands less than NOT_METAL_FRACTION of that above its surroundings is refused.
 METAL_EXCESS_5MM_HU = 1400.0
 SOFT_TISSUE_HU = 40.0
@@ -146,6 +148,7 @@ def measure_needle(
     *,
     bevel_face_mm: float = 0.0,
     needle_diameter_mm: float = 1.27,
+    settings: DetectorSettings | None = None,
 ) -> NeedleMeasurement:
     """Find the needle in ``volume`` and measure it (see the module docstring).
 
@@ -162,28 +165,32 @@ def measure_needle(
     needle_diameter_mm:
         the needle's outer diameter: what it stands above its surroundings at the least, as
         metal (:func:`expected_metal_excess_hu`).
+    settings:
+        which of the detector's optional rules apply (:class:`DetectorSettings`; None: the
+        defaults, the detector's method).
 
     Raises
     ------
     NeedleNotFoundError
         no needle-shaped object, or two equally needle-like objects.
     """
+    settings = DEFAULT_SETTINGS if settings is None else settings
     warnings: list[str] = []
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
-    found = find_needle_near_binned(volume, margin)
+    found = find_needle_near_binned(volume, margin) if settings.binned_search else None
     if found is None:
         excess = thin_structure_excess(volume)
         cand, level, whole = choose_needle(volume, excess)
     else:
         excess, cand, level, whole = found
-    box = _box(volume, excess, whole, margin)
+    box = measuring_box(volume, excess, whole, margin)
     clip_top = saturation_level(box.hu)
-    planes = _gapped_slice_planes(volume)
+    planes = gapped_slice_planes(volume, settings)
     # the slice-phase bias along the needle is fitted (and, where it cannot be, bounded) where
     # the profile model does not give the line
-    plane_grid = _plane_grid(volume) if planes is None else None
-    fit = _refine_axis(
+    plane_grid = slice_plane_grid(volume) if planes is None else None
+    fit = refine_axis(
         volume,
         box,
         whole.centre_mm,
@@ -192,6 +199,7 @@ def measure_needle(
         clip_top_hu=clip_top,
         planes=planes,
         grid=plane_grid,
+        settings=settings,
     )
     # the needle's whole extent, followed along the axis on its own signal: where the fitted
     # ends stop short of it (an interface the thresholded part or the profile stopped at), the
@@ -222,8 +230,8 @@ def measure_needle(
             fit.point + extent.t_hi_mm * fit.direction,
         )
     if ends_mm is not None:
-        box = _box(volume, excess, whole, margin, np.stack(ends_mm))
-        fit = _refine_axis(
+        box = measuring_box(volume, excess, whole, margin, np.stack(ends_mm))
+        fit = refine_axis(
             volume,
             box,
             whole.centre_mm,
@@ -233,6 +241,7 @@ def measure_needle(
             planes=planes,
             grid=plane_grid,
             extent_mm=ends_mm,
+            settings=settings,
         )
         extent = needle_extent(volume, fit.point, fit.direction, (fit.t_lo, fit.t_hi))
     turn = math.degrees(math.acos(min(1.0, abs(float(fit.direction @ whole.axis)))))
@@ -290,8 +299,8 @@ def measure_needle(
         decided = "ideal direction"
         root, tip = p_lo, p_hi
     else:
-        hu_lo = _end_surroundings_hu(volume, p_lo, direction)
-        hu_hi = _end_surroundings_hu(volume, p_hi, direction)
+        hu_lo = end_surroundings_hu(volume, p_lo, direction)
+        hu_hi = end_surroundings_hu(volume, p_hi, direction)
         if np.isfinite(hu_lo) and np.isfinite(hu_hi) and abs(hu_lo - hu_hi) > 100.0:
             tip_is_hi = hu_hi > hu_lo
             decided = "deeper in the body"
@@ -306,10 +315,8 @@ def measure_needle(
     tip = tip + tip_offset * direction  # a bevel's point, past its half-signal mid-face
     mid = 0.5 * (root + tip)
     z_se = float(np.sqrt(max(fit.point_cov[2, 2], 0.0)))
-    slice_index, needle_slices, peaks, parts = _slice_rule(
-        volume, cand, direction, box, fit.weights
-    )
-    z_slice = _slice_plane_z(volume, slice_index, mid)
+    slice_index, needle_slices, peaks, parts = slice_rule(volume, cand, direction, box, fit.weights)
+    z_slice = slice_plane_z(volume, slice_index, mid)
     # warnings
     # the extent runs along the fitted axis (fit.direction, before any turn to the ideal)
     lo_is_root = bool(float((tip - root) @ fit.direction) > 0.0)
@@ -366,10 +373,10 @@ def measure_needle(
     # slice plane is seen by that slice alone, whose centroid does not follow its depth, so it
     # may rise unseen
     gapped_unmodelled = (
-        planes is not None and not fit.profile_modelled and _seen_in_one_slice(box, fit.weights)
+        planes is not None and not fit.profile_modelled and seen_in_one_slice(box, fit.weights)
     )
-    bound = _phase_tilt_bound_deg(
-        _plane_grid(volume) if gapped_unmodelled else plane_grid,
+    bound = phase_tilt_bound_deg(
+        slice_plane_grid(volume) if gapped_unmodelled else plane_grid,
         rise,
         length,
         fit.phase_fitted,
@@ -394,7 +401,7 @@ def measure_needle(
         planes is None
         and rise < TILT_MAX_RISE * volume.slice_spacing_mm
         and volume.slice_spacing_mm <= thickness * (1.0 + 1e-6)
-        and (second := _second_slice_fraction(box, fit.weights)) < FLAT_PROFILE_MAX_SECOND_SLICE
+        and (second := second_slice_fraction(box, fit.weights)) < FLAT_PROFILE_MAX_SECOND_SLICE
     ):
         warnings.append(
             f"the needle's signal is all in slice {slice_index} (the next holds "
