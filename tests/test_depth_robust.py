@@ -53,3 +53,30 @@ def test_clean_sections_keep_their_weighted_mean() -> None:
     mean = float(np.sum(w[keep] * u[keep]) / np.sum(w[keep]))
     assert off == pytest.approx(mean, abs=0.3 * se)
     assert off == pytest.approx(TRUE_DEPTH_MM, abs=4.0 * se)
+
+
+def test_a_needle_across_the_slices_leaves_out_a_skulls_sections() -> None:
+    # a needle crossing tilted slices: its sections' depths follow a line plus the slices'
+    # periodic sampling bias (a sine of 0.05 mm); a run of sections where a skull's edges pull
+    # the depth 0.5-1 mm off with several times the signal is left out by the biweight, the
+    # sine keeps its weight, and the line is the one without the skull's sections
+    from needlect.detect.axis import ROBUST_CROSSING_K, _biweight_refit
+    from needlect.detect.common import huber_lstsq, weighted_lstsq
+
+    rng = np.random.default_rng(1)
+    t = np.arange(120, dtype=np.float64) - 60.0
+    u = 0.3 + 0.002 * t + 0.05 * np.sin(2 * np.pi * t / 9.5) + rng.normal(0.0, 0.01, t.size)
+    w = np.full(t.size, 7000.0)
+    skull = np.arange(20, 34)
+    u[skull] += np.linspace(1.0, 0.5, skull.size)
+    w[skull] *= 4.0
+    design = np.stack([np.ones_like(t), t], axis=1)
+    keep = np.ones(t.size, dtype=bool)
+    keep[skull] = False
+    clean = weighted_lstsq(design[keep], u[keep], w[keep])
+    huber, hub = huber_lstsq(design, u, w, ROBUST_CROSSING_K)
+    coef, factors = _biweight_refit(design, u, w, huber, hub)
+    assert np.all(factors[skull] == 0.0)
+    assert np.all(factors[keep] > 0.5)  # the sine's sections keep (almost all) their weight
+    assert abs(coef[0] - clean[0]) < 0.002 and abs(coef[1] - clean[1]) < 2e-5
+    assert abs(huber[1] - clean[1]) > 5 * abs(coef[1] - clean[1])  # Huber alone is tilted

@@ -56,6 +56,9 @@ ROBUST_DEPTH_K = 1.5
 #: ... and of the depth line of a needle that crosses the slices (wide: the sections' periodic
 #: slice-phase bias, a sine, has a robust spread of 0.7 of its amplitude)
 ROBUST_CROSSING_K = 2.5
+#: ... and the biweight constant that then leaves out the sections far off it
+#: (:func:`_biweight_refit`)
+ROBUST_CROSSING_C = 6.0
 #: the biweight constant of a needle's depth along the slices (:func:`_robust_offset_se`): 95 %
 #: efficiency for normal scatter
 ROBUST_DEPTH_C = 4.685
@@ -207,6 +210,31 @@ def _flank_centroids(s: TubeSections) -> tuple[_Flank | None, _Flank | None]:
     return flank, weak_flank
 
 
+def _biweight_refit(
+    design: FloatArray, y: FloatArray, w: FloatArray, coef: FloatArray, hub: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The line through the sections' depths ``y`` (weights ``w``) refitted from the Huber fit
+    ``coef`` with Tukey's biweight at ``ROBUST_CROSSING_C`` robust standard deviations: the
+    coefficients and the factors the weights were multiplied by.
+
+    Where a tilted stack's needle crosses a skull, the bone's edges pull a run of sections'
+    depths far off the line with several times the needle's flank signal, and Huber's bounded
+    influence still lets them tilt it; the biweight gives them no weight.  Its constant is wide
+    enough that the slices' periodic sampling bias, a sine along the needle, keeps its weight."""
+    for _ in range(5):
+        r = (y - design @ coef) * np.sqrt(w / w.mean())
+        scale = 1.4826 * median(np.abs(r - median(r)))
+        if scale <= 0:
+            break
+        a = r / (ROBUST_CROSSING_C * scale)
+        factors = np.where(np.abs(a) < 1.0, (1.0 - a * a) ** 2, 0.0)
+        if np.count_nonzero(factors) <= design.shape[1]:
+            break
+        hub = factors
+        coef = weighted_lstsq(design, y, w * hub)
+    return coef, hub
+
+
 def _across_slice_line(
     s: TubeSections,
     design: FloatArray,
@@ -216,11 +244,16 @@ def _across_slice_line(
     normal: FloatArray,
     sampling: tuple[float, float, float, float],
     grid: PlaneGrid | None,
+    redescend: bool = False,
 ) -> tuple[FloatArray, bool | None]:
     """The line ``u = u0 + su t`` across the slices through the sections' centroids: the
     coefficients (mm, mm per mm), and whether the slice-phase bias was fitted with it (None
     where that was not tried).  ``sampling``: the slice thickness and spacing, the tube's
-    in-plane half-width and the pixel (mm); ``grid``: :func:`slice_plane_grid`.
+    in-plane half-width and the pixel (mm); ``grid``: :func:`slice_plane_grid`; ``redescend``:
+    a needle that crosses the slices has the sections its background pulls far off the line
+    left out (:func:`_biweight_refit`), where the slices are evenly sampled enough that the
+    sections' depths scatter about the line (not on gapped stacks, whose sections seen in one
+    slice sit at its plane: the slice-profile model carries those).
 
     Plain least squares, since the centroids carry the slice-phase bias, which a reweighting by
     residual would turn into a tilt on a needle that crosses the slices; for a needle that lies
@@ -243,6 +276,8 @@ def _across_slice_line(
         # slices pulls off the line (bone under part of the needle) count less; the Huber
         # constant is wide enough that the slices' periodic sampling bias keeps full weight
         coef_u, hub = huber_lstsq(design, uc, ww, ROBUST_CROSSING_K)
+        if redescend:
+            coef_u, hub = _biweight_refit(design, uc, ww, coef_u, hub)
     phase_fitted = None
     if grid is not None and slope_u is None:
         # a needle that crosses slice planes: the centroids' slice-phase bias changes along
@@ -406,7 +441,7 @@ def refine_axis(
         e1_n = float(e1 @ normal)
         sampling = (thickness, spacing, a_in, pix)
         coef_u, phase = _across_slice_line(
-            s, design, fit_point, fit_dir, e1_n, normal, sampling, grid
+            s, design, fit_point, fit_dir, e1_n, normal, sampling, grid, grid is not None
         )
         if phase is not None:
             phase_fitted = phase
