@@ -149,7 +149,7 @@ class ScanVerification:
     within_tolerance: bool
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (issue 4 field names)."""
+        """JSON-ready dict, with the field names of ``verification.json`` (docs/json.md)."""
         return {
             "scan": self.scan_id,
             "commanded_d_mm": _list(self.commanded_d_mm),
@@ -182,7 +182,7 @@ class Verification:
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (issue 4 field names)."""
+        """JSON-ready dict, with the field names of ``verification.json`` (docs/json.md)."""
         return {
             "kind": self.kind,
             "max_position_error_mm": self.max_position_error_mm,

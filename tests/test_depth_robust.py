@@ -38,8 +38,10 @@ def test_sections_off_the_needle_are_left_out(seed: int) -> None:
     clean, clean_se = _robust_offset_se(0.0, t[keep], u[keep], w[keep], ROBUST_DEPTH_K)
     assert off == pytest.approx(clean, abs=0.25 * clean_se)
     assert se == pytest.approx(clean_se, rel=0.05)
-    huber, _ = _robust_offset_se(0.0, t, u, w, ROBUST_CROSSING_K)
-    huber_clean, _ = _robust_offset_se(0.0, t[keep], u[keep], w[keep], ROBUST_CROSSING_K)
+    huber, _ = _robust_offset_se(0.0, t, u, w, ROBUST_CROSSING_K, redescend=False)
+    huber_clean, _ = _robust_offset_se(
+        0.0, t[keep], u[keep], w[keep], ROBUST_CROSSING_K, redescend=False
+    )
     assert abs(huber - huber_clean) > 0.5 * clean_se
 
 

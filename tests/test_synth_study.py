@@ -234,5 +234,5 @@ def test_write_study_reports_its_progress_scan_by_scan(tmp_path: Path) -> None:
     n = len(plan.scans)
     # told before every scan (with its name) and once at the end, in order
     assert seen == [(i, n, s.name) for i, s in enumerate(plan.scans)] + [(n, n, "")]
-    # and every scan it named was written by the time the next one was announced
+    # and every scan it announced was written
     assert len(written.series_files) == n

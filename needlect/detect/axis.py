@@ -15,6 +15,7 @@ from needlect.detect.box import MeasuringBox
 from needlect.detect.common import (
     IN_PLANE_HALF_WIDTH_MM,
     FloatArray,
+    biweight_factors,
     huber_lstsq,
     median,
     perp_basis,
@@ -111,41 +112,42 @@ def _needle_span(
     return float(t.min()) - END_SEARCH_MM, float(t.max()) + END_SEARCH_MM
 
 
-def _robust_offset_at(
-    slope: float, t: FloatArray, u: FloatArray, w: FloatArray, k: float = ROBUST_DEPTH_K
-) -> float:
-    """:func:`_offset_at`, robustly (:func:`_robust_offset_se`)."""
-    return _robust_offset_se(slope, t, u, w, k)[0]
+def _robust_offset_at(slope: float, t: FloatArray, u: FloatArray, w: FloatArray) -> float:
+    """:func:`_offset_at`, robustly, for a needle along the slices (:func:`_robust_offset_se`)."""
+    return _robust_offset_se(slope, t, u, w)[0]
 
 
 def _robust_offset_se(
-    slope: float, t: FloatArray, u: FloatArray, w: FloatArray, k: float = ROBUST_DEPTH_K
+    slope: float,
+    t: FloatArray,
+    u: FloatArray,
+    w: FloatArray,
+    k: float = ROBUST_DEPTH_K,
+    redescend: bool = True,
 ) -> tuple[float, float]:
     """The offset of the line ``u = offset + slope t`` through the sections' depths ``u``
     (weights ``w``), robustly, and its standard error.
 
-    For a needle along the slices (``k`` is ``ROBUST_DEPTH_K``): there every section samples
+    For a needle along the slices (``redescend``): there every section samples
     the slice profile at the same phase, so the sections' depths agree but where the background
     across the slices under one of them differs from the shell's (a skull's surface running
     along the slices beside the needle, whose edges add several times the needle's own flank
     signal to a section and pull its depth a millimetre off).  Huber weights give a robust
     start, and Tukey's biweight (``ROBUST_DEPTH_C`` robust standard deviations) then leaves
-    those sections out: with Huber's bounded influence alone, a dozen of them moved a depth by
-    0.07 mm.  For a needle that crosses the slices (any other ``k``), Huber weights only: there
-    the sections' depths carry the slice-phase bias, a sine along the needle, which a
-    redescending weight would cut.  The standard error is the sections' residual scatter
-    under their final weights."""
+    those sections out (Huber's bounded influence alone still lets a dozen of them move the
+    depth by hundredths of a millimetre).  Without ``redescend``, Huber weights (constant
+    ``k``) only: bounded influence, which keeps a sine of the slices' sampling bias along the
+    needle at full weight.  The standard error is the sections' residual scatter under their
+    final weights."""
     off = _offset_at(slope, t, u, w)
     wh = w
-    redescend = k == ROBUST_DEPTH_K
     for step in range(10 if redescend else 5):
         r = (u - slope * t - off) * np.sqrt(w / w.mean())
         scale = 1.4826 * median(np.abs(r - median(r)))
         if scale <= 0:
             break
         if redescend and step >= 5:
-            a = r / (ROBUST_DEPTH_C * scale)
-            bw = np.where(np.abs(a) < 1.0, (1.0 - a * a) ** 2, 0.0)
+            bw = biweight_factors(r / scale, ROBUST_DEPTH_C)
         else:
             a = np.abs(r) / (k * scale)
             bw = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
@@ -226,8 +228,7 @@ def _biweight_refit(
         scale = 1.4826 * median(np.abs(r - median(r)))
         if scale <= 0:
             break
-        a = r / (ROBUST_CROSSING_C * scale)
-        factors = np.where(np.abs(a) < 1.0, (1.0 - a * a) ** 2, 0.0)
+        factors = biweight_factors(r / scale, ROBUST_CROSSING_C)
         if np.count_nonzero(factors) <= design.shape[1]:
             break
         hub = factors

@@ -99,6 +99,13 @@ def weighted_lstsq(design: FloatArray, y: FloatArray, w: FloatArray) -> FloatArr
     return np.asarray(coef, dtype=np.float64)
 
 
+def biweight_factors(r: FloatArray, c: float) -> FloatArray:
+    """Tukey's biweight of residuals ``r`` already divided by their robust scale, at ``c``
+    of them: 1 at 0, falling to 0 at ``|r| = c`` and beyond."""
+    a = r / c
+    return np.asarray(np.where(np.abs(a) < 1.0, (1.0 - a * a) ** 2, 0.0), dtype=np.float64)
+
+
 def huber_lstsq(
     design: FloatArray, y: FloatArray, w: FloatArray, k: float = 2.0
 ) -> tuple[FloatArray, FloatArray]:

@@ -112,7 +112,7 @@ class SeriesInfo:
         return self.geometry.patient_from_voxel if self.uniform_spacing else None
 
     def to_json(self) -> dict[str, Any]:
-        """The series entry of the ``needlect inspect --json`` contract (issue 2)."""
+        """The series entry of the ``needlect inspect --json`` contract (docs/json.md)."""
         pfv = self.patient_from_voxel
         return {
             "series_uid": self.series_uid,
