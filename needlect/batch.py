@@ -39,7 +39,13 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import (
+    FIRST_COMPLETED,
+    BrokenExecutor,
+    Future,
+    ProcessPoolExecutor,
+    wait,
+)
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -599,25 +605,37 @@ def _iter_local(jobs: Sequence[StudyJob], n_jobs: int) -> Iterator[tuple[int, St
         for i, job in enumerate(jobs):
             yield i, run_study(job)
         return
+    n_workers = min(n_jobs, len(jobs))
     with ProcessPoolExecutor(
-        max_workers=min(n_jobs, len(jobs)), mp_context=ctx, initializer=_worker_init
+        max_workers=n_workers, mp_context=ctx, initializer=_worker_init
     ) as pool:
-        futures: dict[Future[StudyOutcome], int] = {
-            pool.submit(run_study, job): i for i, job in enumerate(jobs)
-        }
-        try:
-            with _sigint_as_flag() as interrupted:
-                pending = set(futures)
-                while pending:
-                    done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                    for fut in sorted(done, key=futures.__getitem__):
-                        yield futures[fut], _outcome_of(fut, jobs[futures[fut]])
-                    if interrupted():
-                        raise KeyboardInterrupt
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+        # At most one study per worker is handed over at a time: a study given to the pool is
+        # queued for a worker and can no longer be cancelled, so Ctrl-C stops the batch after
+        # the studies being measured, not after a queue of others as well.
+        futures: dict[Future[StudyOutcome], int] = {}
+        waiting = iter(enumerate(jobs))
+        with _sigint_as_flag() as interrupted:
+            pending: set[Future[StudyOutcome]] = set()
+            while True:
+                while len(pending) < n_workers and not interrupted():
+                    nxt = next(waiting, None)
+                    if nxt is None:
+                        break
+                    i, job = nxt
+                    try:
+                        fut = pool.submit(run_study, job)
+                    except BrokenExecutor as exc:  # a worker died: the rest cannot start
+                        yield i, _worker_failed(job, exc)
+                        continue
+                    futures[fut] = i
+                    pending.add(fut)
+                if not pending:
+                    break
+                done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                for fut in sorted(done, key=futures.__getitem__):
+                    yield futures[fut], _outcome_of(fut, jobs[futures[fut]])
+            if interrupted():
+                raise KeyboardInterrupt
 
 
 @contextmanager
@@ -645,14 +663,18 @@ def _outcome_of(fut: Any, job: StudyJob) -> StudyOutcome:
     try:
         result: StudyOutcome = fut.result()
     except Exception as exc:
-        return StudyOutcome(
-            job.key,
-            None,
-            "error",
-            EXIT_INTERNAL_ERROR,
-            error=f"worker failed: {type(exc).__name__}: {exc}",
-        )
+        return _worker_failed(job, exc)
     return result
+
+
+def _worker_failed(job: StudyJob, exc: BaseException) -> StudyOutcome:
+    return StudyOutcome(
+        job.key,
+        None,
+        "error",
+        EXIT_INTERNAL_ERROR,
+        error=f"worker failed: {type(exc).__name__}: {exc}",
+    )
 
 
 def _iter_dask(jobs: Sequence[StudyJob], scheduler: str) -> Iterator[tuple[int, StudyOutcome]]:

@@ -417,7 +417,9 @@ def test_ctrl_c_stops_the_batch_without_half_written_results(
     assert code == 130, text
     assert "interrupted" in text and "Traceback" not in text
     results = sorted(out.glob("s*/calibration.json"))
-    assert 1 <= len(results) < 8
+    # the study shown done, and the two being measured when Ctrl-C came (one more if another
+    # finished while the signal was on its way); none of the studies still waiting
+    assert 1 <= len(results) <= 4, len(results)
     for r in results:
         json.loads(r.read_text())  # whole
     assert not [p for p in out.rglob("*.tmp")]
