@@ -233,8 +233,8 @@ def bench_stages(study: Path) -> None:
             PY,
             "-c",
             "import time; t=time.perf_counter(); import needlect.cli, needlect.pipeline, "
-            "needlect.detect, needlect.io.pixels, needlect.outputs.write, needlect.summary, "
-            "needlect.workers, cv2, cc3d, xxhash; "
+            "needlect.detect, needlect.io.pixels, needlect.outputs.write, "
+            "needlect.outputs.summary, needlect.workers, cv2, cc3d, xxhash; "
             "print(time.perf_counter()-t)",
         ],
         capture_output=True,

@@ -833,7 +833,7 @@ def write_summary(out_dir: str | Path, outcomes: Sequence[StudyOutcome]) -> tupl
 
 def format_outcomes(outcomes: Sequence[StudyOutcome]) -> str:
     """A terminal table of the batch (one line per study)."""
-    from needlect.summary import table
+    from needlect.outputs.summary import table
 
     def num(x: float | None, digits: int = 3) -> str:
         return "-" if x is None else f"{x:.{digits}f}"

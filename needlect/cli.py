@@ -506,8 +506,8 @@ def _calibration_errors(result: Any) -> list[str]:
 
 
 def _run_calibrate(args: argparse.Namespace) -> int:
+    from needlect.outputs.summary import format_calibration
     from needlect.runs import calibration_kind
-    from needlect.summary import format_calibration
 
     if args.check:
         return _check_calibration(args)
@@ -584,8 +584,8 @@ def _run_verify(args: argparse.Namespace) -> int:
     import math
 
     from needlect.errors import InvalidInputError
+    from needlect.outputs.summary import format_verification
     from needlect.runs import verification_kind
-    from needlect.summary import format_verification
 
     for name in ("tolerance_mm", "tolerance_deg"):
         value = getattr(args, name)
@@ -866,7 +866,7 @@ def _inspect_scans(folder: str, index: Any) -> list[dict[str, object]]:
 
 
 def _format_scans(rows: list[dict[str, object]]) -> str:
-    from needlect.summary import table
+    from needlect.outputs.summary import table
 
     body = [
         [
@@ -1534,7 +1534,7 @@ def _run_trend(args: argparse.Namespace) -> int:
         check_output_file(path, option, inputs=[src])
     check_distinct(outputs)
     if args.png:
-        from needlect.trend_plot import require_matplotlib
+        from needlect.outputs.trend_plot import require_matplotlib
 
         require_matplotlib()
     if args.png and (args.width < 200 or args.height < 150):
@@ -1563,7 +1563,7 @@ def _run_trend(args: argparse.Namespace) -> int:
     if args.csv:
         print(f"wrote {write_text_atomic(args.csv, trend_csv(t))}")
     if args.png:
-        from needlect.trend_plot import draw_trend
+        from needlect.outputs.trend_plot import draw_trend
 
         print(f"wrote {draw_trend(t, args.png, args.width, args.height)}")
     return 0
@@ -1626,7 +1626,7 @@ def _run_snapshot(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from needlect.outputs import check_output_file
-    from needlect.snapshot import ViewErrorsError, format_snapshot, render_snapshot
+    from needlect.outputs.snapshot import ViewErrorsError, format_snapshot, render_snapshot
 
     check_output_file(Path(args.out_png), "OUT.png", inputs=[Path(args.rrd)])
     snap = render_snapshot(

@@ -290,7 +290,7 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
     """The review's Markdown summary: θ_r with its interval and the verdict first (what a
     glance at the view, or its snapshot, must show), then the scans (numbered from 1, as in the
     terminal), the fit's figures, and the errors, warnings and notes."""
-    from needlect.summary import scan_notes, shown_notes  # one grouping of the scans' notes
+    from needlect.outputs.summary import scan_notes, shown_notes  # one grouping of the scans' notes
 
     fit = result.fit
     tol = result.angle_tolerance_deg

@@ -92,7 +92,7 @@ def verification_markdown(result: VerificationResult) -> str:
             f"{_fmt(sv.position_error_mm if sv else None)} | "
             f"{_fmt(sv.angle_error_deg if sv else None)} | {ok} |"
         )
-    from needlect.summary import scan_notes, shown_notes  # one grouping of the scans' notes
+    from needlect.outputs.summary import scan_notes, shown_notes  # one grouping of the scans' notes
 
     shown = [(s.scan.index + 1, *shown_notes(s)) for s in result.scans]
     notes = [f"- {n}" for n in v.notes] if v is not None else []

@@ -304,7 +304,7 @@ def test_the_summary_lists_a_warning_that_many_scans_share_once() -> None:
     """Warnings of one kind (their text but the numbers) in three or more scans are one line
     with the scans and each differing number's range; fewer stay a line per scan, and the
     kinds keep the order they first appear in."""
-    from needlect.summary import scan_notes
+    from needlect.outputs.summary import scan_notes
 
     notes = [
         (1, "91 needle voxels saturated at 3071 HU (clipped)"),

@@ -13,7 +13,7 @@ from conftest import copy_study
 from needlect.cli import main
 from needlect.io.folder import index_folder
 from needlect.notes import group_gaps, is_informational, split_notes
-from needlect.summary import scan_notes
+from needlect.outputs.summary import scan_notes
 from needlect.synth.study import WrittenStudy
 
 

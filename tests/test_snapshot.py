@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from needlect import snapshot
-from needlect.snapshot import Snapshot, render_snapshot
+from needlect.outputs import snapshot
+from needlect.outputs.snapshot import Snapshot, render_snapshot
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_STUDY = ROOT / "data" / "phantom_synth" / "study"

@@ -173,7 +173,7 @@ def test_summary_says_when_a_direction_is_known_only_to_a_bound(studies: dict[st
     """A scan whose direction across the slices carries a bound (a needle seen by one gapped
     slice: ``direction_bias_bound_deg`` with its warning) qualifies the eq. 24 verdict in the
     verification's summary as in the calibration's."""
-    from needlect.summary import format_verification
+    from needlect.outputs.summary import format_verification
 
     result = verify_study(studies["phia_unc"])
     assert "known only to within" not in format_verification(result)
