@@ -119,7 +119,7 @@ def calibration_kind(
         }
 
     def recording(rrd_path: Path | None, spawn: bool) -> Recording:
-        from needlect.review import CalibrationRecording
+        from needlect.outputs.review.calibration import CalibrationRecording
 
         return CalibrationRecording(rrd_path=rrd_path, spawn=spawn)
 
@@ -147,7 +147,7 @@ def verification_kind(
         return {"tolerance_mm": tolerance_mm, "tolerance_deg": tolerance_deg}
 
     def recording(rrd_path: Path | None, spawn: bool) -> Recording:
-        from needlect.review_verify import VerificationRecording
+        from needlect.outputs.review.verification import VerificationRecording
 
         return VerificationRecording(rrd_path=rrd_path, spawn=spawn)
 

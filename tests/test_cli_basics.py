@@ -170,7 +170,7 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path, caps
     assert again["theta_r_deg"] == result["theta_r_deg"] and again["scans"] == result["scans"]
     from rrd_helpers import column, read_rrd
 
-    from needlect.review import TIMELINE_MM
+    from needlect.outputs.review.calibration import TIMELINE_MM
 
     ents = read_rrd(rrd)
     y = [int(s["y_w_mm"]) for s in result["scans"]]
@@ -219,8 +219,8 @@ def test_the_paper_rule_on_a_tilted_stack_says_it_does_not_apply(small_sweep, tm
         capsys.readouterr().out
     )
     # and the review's summary (the recording's Markdown) says it too
+    from needlect.outputs.review.calibration import summary_markdown
     from needlect.pipeline import calibrate_study
-    from needlect.review import summary_markdown
 
     assert f"**Warning:** {warning}." in summary_markdown(calibrate_study(study, method="paper"))
     assert main(["calibrate", str(study), "--json", "-", "--jobs", "1"]) == 0

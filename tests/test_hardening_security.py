@@ -89,13 +89,16 @@ def test_numpy_load_never_allows_pickle() -> None:
 
 
 def test_rerun_viewer_binds_to_localhost() -> None:
-    from needlect import review
+    from needlect.outputs.review.calibration import viewer_command
 
-    argv = review.viewer_command(9876)
+    argv = viewer_command(9876)
     assert argv[argv.index("--bind") + 1] == "127.0.0.1"
-    source = (PACKAGE / "review.py").read_text()
-    assert "0.0.0.0" not in source
-    assert "rr.spawn(" not in source and "rerun.spawn(" not in source  # binds all interfaces
+    sources = sorted((PACKAGE / "outputs" / "review").glob("*.py"))
+    assert sources
+    for path in sources:
+        source = path.read_text()
+        assert "0.0.0.0" not in source, path
+        assert "rr.spawn(" not in source and "rerun.spawn(" not in source, path  # all interfaces
 
 
 def test_pickled_npz_is_refused(tmp_path: Path) -> None:

@@ -16,9 +16,7 @@ from rrd_helpers import read_rrd as _read
 from needlect.calibrate import calibrate_sweep
 from needlect.detect import NeedleMeasurement
 from needlect.io.manifest import Scan, Study
-from needlect.pipeline import apply_calibration
-from needlect.results import CalibrationResult, ScanResult
-from needlect.review import (
+from needlect.outputs.review.calibration import (
     MAX_VOLUME_VOXELS,
     TIMELINE_MM,
     TIMELINE_UM,
@@ -33,6 +31,8 @@ from needlect.review import (
     volume3d_transform,
     window_to_uint8,
 )
+from needlect.pipeline import apply_calibration
+from needlect.results import CalibrationResult, ScanResult
 from needlect.volume import CTVolume, SeriesIdentity, from_affine
 
 THETA_DEG = 3.0
@@ -455,7 +455,7 @@ def test_real_small_sweep_end_to_end(small_sweep: Any, tmp_path: Path) -> None:
 def test_viewer_binds_loopback_only() -> None:
     import socket
 
-    from needlect.review import spawn_local_viewer, viewer_command
+    from needlect.outputs.review.calibration import spawn_local_viewer, viewer_command
 
     cmd = viewer_command(9999)
     assert cmd[cmd.index("--bind") + 1] == "127.0.0.1"
@@ -475,7 +475,7 @@ def test_a_viewer_that_fails_leaves_the_recording_to_its_file(
     """The viewer not starting (``spawn``) does not lose a recording that goes to a file too:
     the file is written whole and ``viewer_error`` says why; with no file the error is raised
     and nothing is left behind."""
-    import needlect.review as review
+    import needlect.outputs.review.calibration as review
 
     def no_viewer(port: int) -> str:
         raise RuntimeError("the rerun viewer did not start")
@@ -500,7 +500,7 @@ def test_no_display_fails_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
     import sys
     import time
 
-    from needlect.review import display_problem, spawn_local_viewer
+    from needlect.outputs.review.calibration import display_problem, spawn_local_viewer
 
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)

@@ -26,7 +26,7 @@ DEMO_STUDY = ROOT / "data" / "phantom_synth" / "study"
 WIDTH, HEIGHT = 1600, 1000
 _CLI = (sys.executable, "-m", "needlect")
 
-# colours the recording uses (needlect.review): the needle axis, the sweep plot's series
+# colours the recording uses (needlect.outputs.review): the needle axis, the sweep plot's series
 AXIS_YELLOW = (255, 220, 0)
 TIP_RED = (255, 60, 60)
 ROOT_BLUE = (60, 200, 255)
@@ -74,8 +74,8 @@ def _near(img: NDArray[np.uint8], colour: tuple[int, int, int], tol: int = 12) -
 @pytest.fixture(scope="module")
 def demo_rrd(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The demo's recording: ``needlect calibrate`` of the bundled study with ``--rrd``."""
+    from needlect.outputs.review.calibration import CalibrationRecording
     from needlect.pipeline import calibrate_study
-    from needlect.review import CalibrationRecording
 
     path = tmp_path_factory.mktemp("demo") / "calibration.rrd"
     rec = CalibrationRecording(rrd_path=path)
@@ -100,7 +100,7 @@ def demo_snapshot(demo_rrd: Path, tmp_path_factory: pytest.TempPathFactory) -> S
 def _view_boxes(img: NDArray[np.uint8]) -> dict[str, tuple[slice, slice]]:
     """Where the blueprint puts the views in a WIDTHxHEIGHT picture (rows, cols)."""
     h, w = img.shape[:2]
-    # needlect.review: left 3/5 (3-D on top 3/5, plots below), right 2/5 (slices, summary)
+    # needlect.outputs.review: left 3/5 (3-D on top 3/5, plots below), right 2/5 (slices, summary)
     left = int(0.6 * w)
     top = int(0.6 * (h - 60)) + 35
     return {

@@ -388,7 +388,7 @@ def test_twin_sweep_recovers_theta_r(tmp_path: Path) -> None:
 def test_the_3d_view_labels_one_scans_needle(cli_study: Path, tmp_path: Path) -> None:
     # a label per scan ("tip", "root", "ideal") stacks into a block over the needles: only the
     # first measured scan keeps its labels in the opening view
-    from needlect.review_verify import VerificationRecording
+    from needlect.outputs.review.verification import VerificationRecording
 
     rec = VerificationRecording(rrd_path=tmp_path / "v.rrd")
     result = verify_study(cli_study, observer=rec.observe)

@@ -1,10 +1,10 @@
 """The Rerun recording of a verification (``needlect verify --rrd``).
 
-:class:`VerificationRecording` is a :class:`~needlect.review.StudyRecording`, as the
-calibration's recording is (the same sinks, atomic ``.rrd``, spawned viewer, and the same
-per-scan logging of volume, chosen slice and measured needle axis while the scan's volume is in
-memory), whose :meth:`finish` takes a :class:`~needlect.results.VerificationResult` and logs the
-verification.
+:class:`VerificationRecording` is a
+:class:`~needlect.outputs.review.calibration.StudyRecording`, as the calibration's recording is
+(the same sinks, atomic ``.rrd``, spawned viewer, and the same per-scan logging of volume, chosen
+slice and measured needle axis while the scan's volume is in memory), whose :meth:`finish` takes
+a :class:`~needlect.results.VerificationResult` and logs the verification.
 
 Entity paths added (``NN`` is the scan's 0-based position in the manifest)::
 
@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from needlect.review import StudyRecording
+from needlect.outputs.review.calibration import StudyRecording
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
@@ -116,8 +116,8 @@ def _verification(result: Any) -> None:
 class VerificationRecording(StudyRecording):
     """A Rerun recording of a verification; see the module docstring.
 
-    Use it like :class:`~needlect.review.CalibrationRecording`: pass :meth:`observe` as the
-    pipeline's observer and call :meth:`finish` once with the result.
+    Use it like :class:`~needlect.outputs.review.calibration.CalibrationRecording`: pass
+    :meth:`observe` as the pipeline's observer and call :meth:`finish` once with the result.
 
     >>> rec = VerificationRecording(rrd_path=Path("out/verification.rrd"))  # doctest: +SKIP
     >>> result = verify_study(study_dir, observer=rec.observe)  # doctest: +SKIP

@@ -545,8 +545,8 @@ class StudyRecording:
     """A Rerun recording of one study: each scan's volume and needle while the pipeline has it
     (:meth:`observe`), then the result and the layout (:meth:`finish`), which each kind of study
     gives: :class:`CalibrationRecording` and
-    :class:`~needlect.review_verify.VerificationRecording` (see the module docstring for what is
-    logged).
+    :class:`~needlect.outputs.review.verification.VerificationRecording` (see the module
+    docstring for what is logged).
 
     Parameters
     ----------

@@ -1,0 +1,1 @@
+"""The Rerun recording of a study: what a person opens to review its result."""
