@@ -170,7 +170,7 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path, caps
     assert again["theta_r_deg"] == result["theta_r_deg"] and again["scans"] == result["scans"]
     from rrd_helpers import column, read_rrd
 
-    from needlect.outputs.review.calibration import TIMELINE_MM
+    from needlect.outputs.review.timelines import TIMELINE_MM
 
     ents = read_rrd(rrd)
     y = [int(s["y_w_mm"]) for s in result["scans"]]

@@ -89,7 +89,7 @@ def test_numpy_load_never_allows_pickle() -> None:
 
 
 def test_rerun_viewer_binds_to_localhost() -> None:
-    from needlect.outputs.review.calibration import viewer_command
+    from needlect.outputs.review.viewer import viewer_command
 
     argv = viewer_command(9876)
     assert argv[argv.index("--bind") + 1] == "127.0.0.1"

@@ -16,21 +16,18 @@ from rrd_helpers import read_rrd as _read
 from needlect.calibrate import calibrate_sweep
 from needlect.detect import NeedleMeasurement
 from needlect.io.manifest import Scan, Study
-from needlect.outputs.review.calibration import (
+from needlect.outputs.review.calibration import CalibrationRecording, summary_markdown
+from needlect.outputs.review.imaging import (
     MAX_VOLUME_VOXELS,
-    TIMELINE_MM,
-    TIMELINE_UM,
-    CalibrationRecording,
     crop_box,
     downsample_factors,
     max_pool,
     pooled_patient_from_voxel,
-    rerun_cli_binary,
-    summary_markdown,
-    sweep_timeline,
     volume3d_transform,
     window_to_uint8,
 )
+from needlect.outputs.review.timelines import TIMELINE_MM, TIMELINE_UM, sweep_timeline
+from needlect.outputs.review.viewer import rerun_cli_binary
 from needlect.pipeline import apply_calibration
 from needlect.results import CalibrationResult, ScanResult
 from needlect.volume import CTVolume, SeriesIdentity, from_affine
@@ -455,7 +452,7 @@ def test_real_small_sweep_end_to_end(small_sweep: Any, tmp_path: Path) -> None:
 def test_viewer_binds_loopback_only() -> None:
     import socket
 
-    from needlect.outputs.review.calibration import spawn_local_viewer, viewer_command
+    from needlect.outputs.review.viewer import spawn_local_viewer, viewer_command
 
     cmd = viewer_command(9999)
     assert cmd[cmd.index("--bind") + 1] == "127.0.0.1"
@@ -475,12 +472,12 @@ def test_a_viewer_that_fails_leaves_the_recording_to_its_file(
     """The viewer not starting (``spawn``) does not lose a recording that goes to a file too:
     the file is written whole and ``viewer_error`` says why; with no file the error is raised
     and nothing is left behind."""
-    import needlect.outputs.review.calibration as review
+    from needlect.outputs.review import viewer
 
     def no_viewer(port: int) -> str:
         raise RuntimeError("the rerun viewer did not start")
 
-    monkeypatch.setattr(review, "spawn_local_viewer", no_viewer)
+    monkeypatch.setattr(viewer, "spawn_local_viewer", no_viewer)
     result, vols = _sweep(tmp_path)
     rec = CalibrationRecording(rrd_path=tmp_path / "x.rrd", spawn=True)
     for i, (s, v) in enumerate(zip(result.scans, vols, strict=True)):
@@ -500,7 +497,7 @@ def test_no_display_fails_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
     import sys
     import time
 
-    from needlect.outputs.review.calibration import display_problem, spawn_local_viewer
+    from needlect.outputs.review.viewer import display_problem, spawn_local_viewer
 
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)

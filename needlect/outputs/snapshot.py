@@ -180,7 +180,7 @@ def viewer_binary() -> Path:
     RendererUnavailableError
         when the package or its binary is missing.
     """
-    from needlect.outputs.review.calibration import rerun_cli_binary
+    from needlect.outputs.review.viewer import rerun_cli_binary
 
     try:
         return rerun_cli_binary()
@@ -317,7 +317,7 @@ def _views(state: Any) -> tuple[ViewStatus, ...]:
 
 def _time_value(recording: Any, time_y_w_mm: float | None) -> tuple[str | None, int | None]:
     """The timeline and sequence value to put the time cursor on."""
-    from needlect.outputs.review.calibration import TIMELINE_MM, TIMELINE_UM
+    from needlect.outputs.review.timelines import TIMELINE_MM, TIMELINE_UM
 
     timelines = {t.name: t for t in recording.timelines}
     if time_y_w_mm is not None:

@@ -1,10 +1,10 @@
 """The Rerun recording of a verification (``needlect verify --rrd``).
 
-:class:`VerificationRecording` is a
-:class:`~needlect.outputs.review.calibration.StudyRecording`, as the calibration's recording is
-(the same sinks, atomic ``.rrd``, spawned viewer, and the same per-scan logging of volume, chosen
-slice and measured needle axis while the scan's volume is in memory), whose :meth:`finish` takes
-a :class:`~needlect.results.VerificationResult` and logs the verification.
+:class:`VerificationRecording` is a :class:`~needlect.outputs.review.recording.StudyRecording`,
+as the calibration's recording is (the same sinks, atomic ``.rrd``, spawned viewer, and the same
+per-scan logging of volume, chosen slice and measured needle axis while the scan's volume is in
+memory: :mod:`~needlect.outputs.review.scans`), whose :meth:`finish` takes a
+:class:`~needlect.results.VerificationResult` and logs the verification.
 
 Entity paths added (``NN`` is the scan's 0-based position in the manifest)::
 
@@ -18,9 +18,9 @@ Entity paths added (``NN`` is the scan's 0-based position in the manifest)::
     angle/tolerance_deg             Scalars: the eq. 25 tolerance
     summary                         TextDocument (Markdown) + AnyValues: maxima, verdict
 
-The ``scan`` timeline is a sequence timeline of the scans' 0-based manifest positions (the
-commanded motions differ per kind, so the scan order is the one axis every study shares; each
-scan's command is in its summary row).
+The ``scan`` timeline is a sequence timeline of the scans' 0-based manifest positions
+(:data:`~needlect.outputs.review.timelines.TIMELINE_SCAN`; each scan's command is in its summary
+row).
 """
 
 from __future__ import annotations
@@ -29,14 +29,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from needlect.outputs.review.calibration import StudyRecording
+from needlect.outputs.review.recording import StudyRecording
+from needlect.outputs.review.timelines import TIMELINE_SCAN
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
     from needlect.results import VerificationResult
 
-TIMELINE_SCAN = "scan"
 _IDEAL_COLOUR = (44, 160, 44)
 _ERROR_COLOURS = {
     "error_mm": (31, 119, 180),
