@@ -114,11 +114,35 @@ def _scan_flags(
 
 def format_calibration(result: CalibrationResult) -> str:
     """The per-scan table and θ_r with its interval."""
-    tol = result.angle_tolerance_deg
-    rows = []
     warned: list[tuple[int, str]] = []
     noted: list[tuple[int, str]] = []
     errors: list[str] = []
+    table_text = _calibration_table(result, warned, noted, errors)
+    lines = [
+        f"needlect calibrate: {result.study.root}  (method: {result.method}, "
+        f"{len(result.scans)} scans)",
+        *_bevel_lines(result.study),
+        "",
+        table_text,
+        "",
+        *_phase_lines(result),
+        *_fit_lines(result),
+    ]
+    lines += [f"warning: {w}" for w in result.warnings]
+    lines += _notes_lines(warned, noted, errors)
+    return "\n".join(lines)
+
+
+def _calibration_table(
+    result: CalibrationResult,
+    warned: list[tuple[int, str]],
+    noted: list[tuple[int, str]],
+    errors: list[str],
+) -> str:
+    """The per-scan table of a calibration, with each scan's warnings, notes and errors added
+    to the study's lists (by scan number)."""
+    tol = result.angle_tolerance_deg
+    rows = []
     # the slice-profile fit gives each scan's depth a standard error of its own (a scan seen in
     # one clipped slice is placed only loosely); shown beside z_fit when there is one
     fit_se = any(s.z_fit_se_mm is not None for s in result.scans)
@@ -165,14 +189,12 @@ def format_calibration(result: CalibrationResult) -> str:
         "angle°",
         "flags",
     ]
-    lines = [
-        f"needlect calibrate: {result.study.root}  (method: {result.method}, "
-        f"{len(result.scans)} scans)",
-        *_bevel_lines(result.study),
-        "",
-        table(headers, rows),
-        "",
-    ]
+    return table(headers, rows)
+
+
+def _phase_lines(result: CalibrationResult) -> list[str]:
+    """What the slice-phase correction did, under the table."""
+    lines: list[str] = []
     fit = result.fit
     if fit is not None and fit.phase_harmonics_mm:
         amps = ", ".join(f"{c:+.3f}" for c in fit.phase_harmonics_mm)
@@ -188,59 +210,64 @@ def format_calibration(result: CalibrationResult) -> str:
         )
     elif fit is not None and result.method == "subslice":
         lines.append(f"slice-phase correction {fit.phase_correction}")
+    return lines
+
+
+def _fit_lines(result: CalibrationResult) -> list[str]:
+    """θ_r with its interval (or why there is none), the outliers, the eq. 24 verdict, the
+    motion check and the sweep's direction."""
+    tol = result.angle_tolerance_deg
+    fit = result.fit
     if fit is None:
-        lines.append(f"θ_r: not determined: {result.fit_error}")
-    else:
-        lo, hi = fit.theta_r_ci95_deg
-        lines.append(
-            f"θ_r = {fit.theta_r_deg:+.3f}°   95% CI [{lo:+.3f}°, {hi:+.3f}°]   "
-            f"(eq. 18 from z_CT = {fit.slope:+.5f}·y_W {fit.intercept_mm:+.3f} mm, "
-            f"R² = {fit.r2:.6f}, residual RMS {fit.residual_rms_mm:.3f} mm, "
-            f"{fit.n_used} scans)"
+        return [f"θ_r: not determined: {result.fit_error}"]
+    lo, hi = fit.theta_r_ci95_deg
+    lines = [
+        f"θ_r = {fit.theta_r_deg:+.3f}°   95% CI [{lo:+.3f}°, {hi:+.3f}°]   "
+        f"(eq. 18 from z_CT = {fit.slope:+.5f}·y_W {fit.intercept_mm:+.3f} mm, "
+        f"R² = {fit.r2:.6f}, residual RMS {fit.residual_rms_mm:.3f} mm, "
+        f"{fit.n_used} scans)"
+    ]
+    if fit.outliers:
+        which = ", ".join(str(result.scans[i].scan.index + 1) for i in fit.outliers)
+        action = (
+            "excluded from the fit"
+            if result.exclude_outliers
+            else "kept in the fit; rerun with --exclude-outliers to refit without"
         )
-        if fit.outliers:
-            which = ", ".join(str(result.scans[i].scan.index + 1) for i in fit.outliers)
-            action = (
-                "excluded from the fit"
-                if result.exclude_outliers
-                else "kept in the fit; rerun with --exclude-outliers to refit without"
-            )
-            lines.append(f"outlier scan(s): {which} ({action})")
-        angles = [s.angle_error_deg for s in result.scans if s.angle_error_deg is not None]
-        if angles:
-            worst = max(angles)
-            verdict = "within" if worst <= tol else "OUTSIDE"
-            lines.append(
-                f"needle angle error (eq. 24): max {worst:.3f}° — {verdict} the {tol:.2f}° "
-                "tolerance (eq. 25)"
-            )
-            checked = [(s, a) for s in result.scans if (a := s.angle_error_deg) is not None]
-            lines += _bias_bound_lines(checked, tol)
-        if (mc := result.motion) is not None:
-            lines.append(
-                f"motion check: the needle moved {mc.step_scale:.4f} ± {mc.step_scale_se:.4f} mm "
-                "in the CT's horizontal plane per mm of y_W (1 for exact steps); θ_r from the x "
-                f"and z slopes {mc.theta_r_deg:+.3f}° ± {mc.theta_r_se_deg:.3f}°"
-                + (
-                    ""
-                    if mc.pitch_deg is None or mc.pitch_se_deg is None
-                    else f"; pitch {mc.pitch_deg:+.2f}° ± {mc.pitch_se_deg:.2f}°"
-                )
-            )
-        if (sd := result.direction) is not None:
-            x, y, z = sd.direction
-            error = (
+        lines.append(f"outlier scan(s): {which} ({action})")
+    angles = [s.angle_error_deg for s in result.scans if s.angle_error_deg is not None]
+    if angles:
+        worst = max(angles)
+        verdict = "within" if worst <= tol else "OUTSIDE"
+        lines.append(
+            f"needle angle error (eq. 24): max {worst:.3f}° — {verdict} the {tol:.2f}° "
+            "tolerance (eq. 25)"
+        )
+        checked = [(s, a) for s in result.scans if (a := s.angle_error_deg) is not None]
+        lines += _bias_bound_lines(checked, tol)
+    if (mc := result.motion) is not None:
+        lines.append(
+            f"motion check: the needle moved {mc.step_scale:.4f} ± {mc.step_scale_se:.4f} mm "
+            "in the CT's horizontal plane per mm of y_W (1 for exact steps); θ_r from the x "
+            f"and z slopes {mc.theta_r_deg:+.3f}° ± {mc.theta_r_se_deg:.3f}°"
+            + (
                 ""
-                if sd.angle_error_deg is None
-                else f"; its angle error (eq. 24) {sd.angle_error_deg:.3f}°"
+                if mc.pitch_deg is None or mc.pitch_se_deg is None
+                else f"; pitch {mc.pitch_deg:+.2f}° ± {mc.pitch_se_deg:.2f}°"
             )
-            lines.append(
-                f"needle direction over the sweep ({sd.n_scans} scans, mean): ({x:+.4f}, "
-                f"{y:+.4f}, {z:+.4f}) ± {sd.direction_se_deg:.3f}°{error}"
-            )
-    lines += [f"warning: {w}" for w in result.warnings]
-    lines += _notes_lines(warned, noted, errors)
-    return "\n".join(lines)
+        )
+    if (sd := result.direction) is not None:
+        x, y, z = sd.direction
+        error = (
+            ""
+            if sd.angle_error_deg is None
+            else f"; its angle error (eq. 24) {sd.angle_error_deg:.3f}°"
+        )
+        lines.append(
+            f"needle direction over the sweep ({sd.n_scans} scans, mean): ({x:+.4f}, "
+            f"{y:+.4f}, {z:+.4f}) ± {sd.direction_se_deg:.3f}°{error}"
+        )
+    return lines
 
 
 def _notes_lines(

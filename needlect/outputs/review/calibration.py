@@ -47,6 +47,7 @@ from needlect.outputs.review.timelines import TIMELINE_MM, sweep_timeline
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
+    from needlect.calibrate import SweepFit
     from needlect.results import CalibrationResult, VerificationResult
 
 #: the axis after the sweep: thinner than the scan's own (yellow), so both show where they meet
@@ -67,12 +68,25 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
     """The review's Markdown summary: θ_r with its interval and the verdict first (what a
     glance at the view, or its snapshot, must show), then the scans (numbered from 1, as in the
     terminal), the fit's figures, and the errors, warnings and notes."""
-    from needlect.outputs.summary import scan_notes, shown_notes  # one grouping of the scans' notes
+    from needlect.outputs.summary import shown_notes  # one grouping of the scans' notes
 
+    shown = [shown_notes(s) for s in result.scans]
+    lines = ["# needlect calibration", "", *_md_headline(result)]
+    lines += _md_scans(result, titles, shown)
+    if result.fit is not None:
+        lines += _md_fit(result, result.fit)
+    lines += _md_problems(result, shown)
+    lines.append("")
+    return "\n".join(lines)
+
+
+def _md_headline(result: CalibrationResult) -> list[str]:
+    """θ_r with its interval and the verdict (or why there is no fit), the study and method,
+    and the sweep's warnings."""
     fit = result.fit
     tol = result.angle_tolerance_deg
     fitted = "z_ct_mm" if result.method == "subslice" else "z_ct_slice_mm"
-    lines = ["# needlect calibration", ""]
+    lines: list[str] = []
     angles = [s.angle_error_deg for s in result.scans if s.angle_error_deg is not None]
     if fit is not None:
         lo, hi = fit.theta_r_ci95_deg
@@ -99,8 +113,19 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
     ]
     if fit is not None:
         lines += [line for w in result.warnings for line in (f"**Warning:** {w}.", "")]
+    return lines
+
+
+def _md_scans(
+    result: CalibrationResult,
+    titles: Sequence[str] | None,
+    shown: Sequence[tuple[list[str], list[str]]],
+) -> list[str]:
+    """The table of the scans, a row each: y_W, z_CT, residual, angle, use in the fit and the
+    scan's warnings (``shown``: each scan's warnings and notes) or error."""
+    tol = result.angle_tolerance_deg
     paper = result.method == "paper"
-    lines += [
+    lines = [
         "## Scans",
         "",
         "| # | scan | y_W (mm) | "
@@ -108,7 +133,6 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
         + "z_CT (mm) | ± (mm) | residual (mm) | angle° | fit | warnings / error |",
         "|---|---|---|" + ("---|" if paper else "") + "---|---|---|---|---|---|",
     ]
-    shown = [shown_notes(s) for s in result.scans]
     for i, s in enumerate(result.scans):
         m = s.measurement
         title = titles[i] if titles is not None and i < len(titles) else scan_title(s)
@@ -141,39 +165,53 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
             _md_cell("; ".join(notes)) if notes else "",
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    if fit is not None:
+    return lines
+
+
+def _md_fit(result: CalibrationResult, fit: SweepFit) -> list[str]:
+    """The table of the fit's figures, the motion check's and the sweep direction's."""
+    lines = [
+        "",
+        "## Fit",
+        "",
+        "| quantity | value |",
+        "|---|---|",
+        f"| slope a (z_CT per y_W) | {fit.slope:.6f} ± {fit.slope_se:.6f} |",
+        f"| intercept b (mm) | {fit.intercept_mm:.3f} |",
+        f"| R² | {fit.r2:.6f} |",
+        f"| scans used / measured / total | {fit.n_used} / {sum(s.ok for s in result.scans)}"
+        f" / {len(result.scans)} |",
+    ]
+    if (mc := result.motion) is not None:
         lines += [
-            "",
-            "## Fit",
-            "",
-            "| quantity | value |",
-            "|---|---|",
-            f"| slope a (z_CT per y_W) | {fit.slope:.6f} ± {fit.slope_se:.6f} |",
-            f"| intercept b (mm) | {fit.intercept_mm:.3f} |",
-            f"| R² | {fit.r2:.6f} |",
-            f"| scans used / measured / total | {fit.n_used} / {sum(s.ok for s in result.scans)}"
-            f" / {len(result.scans)} |",
+            f"| needle's motion per mm of y_W (mm, x and z) | {mc.step_scale:.4f} ± "
+            f"{mc.step_scale_se:.4f} |",
+            f"| θ_r from the x and z slopes (deg) | {mc.theta_r_deg:.4f} ± "
+            f"{mc.theta_r_se_deg:.4f} |",
         ]
-        if (mc := result.motion) is not None:
-            lines += [
-                f"| needle's motion per mm of y_W (mm, x and z) | {mc.step_scale:.4f} ± "
-                f"{mc.step_scale_se:.4f} |",
-                f"| θ_r from the x and z slopes (deg) | {mc.theta_r_deg:.4f} ± "
-                f"{mc.theta_r_se_deg:.4f} |",
-            ]
-            if mc.pitch_deg is not None and mc.pitch_se_deg is not None:
-                lines.append(
-                    f"| pitch of y_W below horizontal (deg) | {mc.pitch_deg:.3f} ± "
-                    f"{mc.pitch_se_deg:.3f} |"
-                )
-        if (sd := result.direction) is not None:
-            x, y, z = sd.direction
+        if mc.pitch_deg is not None and mc.pitch_se_deg is not None:
             lines.append(
-                f"| needle direction over the sweep (mean of {sd.n_scans}) | ({x:+.4f}, "
-                f"{y:+.4f}, {z:+.4f}) ± {sd.direction_se_deg:.3f}° |"
+                f"| pitch of y_W below horizontal (deg) | {mc.pitch_deg:.3f} ± "
+                f"{mc.pitch_se_deg:.3f} |"
             )
-            if sd.angle_error_deg is not None:
-                lines.append(f"| its angle error, eq. 24 (deg) | {sd.angle_error_deg:.4f} |")
+    if (sd := result.direction) is not None:
+        x, y, z = sd.direction
+        lines.append(
+            f"| needle direction over the sweep (mean of {sd.n_scans}) | ({x:+.4f}, "
+            f"{y:+.4f}, {z:+.4f}) ± {sd.direction_se_deg:.3f}° |"
+        )
+        if sd.angle_error_deg is not None:
+            lines.append(f"| its angle error, eq. 24 (deg) | {sd.angle_error_deg:.4f} |")
+    return lines
+
+
+def _md_problems(
+    result: CalibrationResult, shown: Sequence[tuple[list[str], list[str]]]
+) -> list[str]:
+    """The errors (scans not measured or left out, the fit's), then the scans' warnings and
+    their notes, each grouped (``shown``: each scan's warnings and notes)."""
+    from needlect.outputs.summary import scan_notes  # one grouping of the scans' notes
+
     problems = [
         f"- scan {s.scan.index + 1} ({scan_title(s)}): {s.error}" for s in result.scans if s.error
     ]
@@ -192,14 +230,14 @@ def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = N
         [(s.scan.index + 1, n) for s, (_, ns) in zip(result.scans, shown, strict=True) for n in ns],
         prefix="- ",
     )
+    lines: list[str] = []
     if problems:
         lines += ["", "## Errors", "", *problems]
     if warnings:
         lines += ["", "## Warnings", "", *warnings]
     if infos:
         lines += ["", "## Notes (no problem in themselves)", "", *infos]
-    lines.append("")
-    return "\n".join(lines)
+    return lines
 
 
 def _calibration(result: CalibrationResult | VerificationResult) -> CalibrationResult:
@@ -355,98 +393,13 @@ class CalibrationRecording(StudyRecording):
 
     def blueprint(self, result: CalibrationResult) -> rrb.Blueprint:
         """The layout the recording opens on (3-D CT, slices, sweep plot, residuals, summary)."""
-        import rerun as rr
         import rerun.blueprint as rrb
 
         result = _calibration(result)
         infos = self.scan_infos()
-        ref = _reference_scan(infos)
-        contents = ["+ $origin/**"]
-        # the axes after the sweep lie within a millimetre of the scans' own (on the demo's
-        # contiguous slices within 0.1 mm, where the two lines z-fight): in the recording, and
-        # switched on in the viewer's blueprint panel, not in the opening view
-        contents += [f"- ct/{info.name}/needle/axis_fit" for info in infos]
-        for info in infos:
-            if ref is not None and info.index == ref.index:
-                continue
-            contents += [f"- ct/{info.name}/volume/**", f"- ct/{info.name}/slice/**"]
-        eye = None
-        ends = [np.reshape(i.ends_mm, (2, 3)) for i in infos if i.ends_mm is not None]
-        if ends:
-            pts = np.vstack(ends)
-            lo, hi = pts.min(axis=0), pts.max(axis=0)
-            target = 0.5 * (lo + hi)
-            # far enough to hold every scan's needle and some of its surroundings
-            distance = 1.4 * (float(np.linalg.norm(hi - lo)) + CROP_MARGIN_MM)
-            # from the feet, anterior up, patient's left on the right: the radiological view of
-            # an axial slice, so a sweep's needles stand side by side; a slight tilt shows depth
-            view_dir = np.array([0.15, -0.3, -1.0])
-            eye = rrb.EyeControls3D(
-                kind=rrb.Eye3DKind.Orbital,
-                position=target + distance * view_dir / np.linalg.norm(view_dir),
-                look_target=target,
-                eye_up=[0.0, -1.0, 0.0],
-            )
-        # "tip"/"root" labels on the reference scan's needle only: eleven pairs of labels hide
-        # the needles they name (the points stay; a click on one shows its label)
-        quiet = rr.Points3D.from_fields(show_labels=False)
-        overrides: dict[Any, Any] = {
-            f"/ct/{info.name}/needle/{end}": quiet.visualizer()
-            for info in infos
-            if info.measured and (ref is None or info.index != ref.index)
-            for end in ("tip", "root")
-        }
-        view3d = rrb.Spatial3DView(
-            origin="ct",
-            contents=contents,
-            name="CT, patient LPS (mm)",
-            overrides=overrides or None,
-            eye_controls=eye,
-            line_grid=rrb.LineGrid3D(visible=False),
-        )
-        slice_views: list[rrb.View] = []
-        for info in infos:
-            if not info.has_slice:
-                continue
-            title = f"{info.name}: slice {info.slice_index}" + (
-                "" if info.measured else " (no needle)"
-            )
-            bounds = None
-            if info.bounds_px is not None:
-                bounds = rrb.VisualBounds2D(x_range=info.bounds_px[0], y_range=info.bounds_px[1])
-            slice_views.append(
-                rrb.Spatial2DView(origin=f"slices/{info.name}", name=title, visual_bounds=bounds)
-            )
-        axis_unit = "mm" if self.timeline == TIMELINE_MM else "µm"
-        z_range, res_range, t_range = _plot_ranges(result, self.timeline)
-        x_axis = None
-        if t_range is not None:
-            x_axis = rrb.TimeAxis(
-                view_range=rrb.TimeRange(
-                    start=rrb.TimeRangeBoundary.absolute(seq=t_range[0]),
-                    end=rrb.TimeRangeBoundary.absolute(seq=t_range[1]),
-                )
-            )
-        # the legend in the corner the fitted line stays away from
-        rising = result.fit is None or result.fit.slope >= 0.0
-        legend = rrb.Corner2D.RightBottom if rising else rrb.Corner2D.RightTop
-        plots = rrb.Horizontal(
-            rrb.TimeSeriesView(
-                origin="sweep",
-                name=f"z_CT (mm) vs y_W ({axis_unit})",
-                plot_legend=legend,
-                axis_x=x_axis,
-                axis_y=None if z_range is None else rrb.ScalarAxis(range=z_range),
-            ),
-            rrb.TimeSeriesView(
-                origin="residuals",
-                name="residual (mm)",
-                axis_x=x_axis,
-                axis_y=None if res_range is None else rrb.ScalarAxis(range=res_range),
-            ),
-            column_shares=[3, 2],
-        )
-        left = rrb.Vertical(view3d, plots, row_shares=[3, 2])
+        view3d = _ct_view(infos)
+        slice_views = _slice_views(infos)
+        left = rrb.Vertical(view3d, _sweep_plots(result, self.timeline), row_shares=[3, 2])
         text = rrb.TextDocumentView(origin="summary", name="Summary")
         right_parts: list[rrb.Container | rrb.View] = []
         if slice_views:
@@ -461,6 +414,111 @@ class CalibrationRecording(StudyRecording):
             auto_layout=False,
             auto_views=False,
         )
+
+
+def _ct_view(infos: Sequence[ScanInfo]) -> rrb.Spatial3DView:
+    """The 3-D CT view: every scan's needle, the reference scan's volume and slice quad, seen
+    from the feet."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    ref = _reference_scan(infos)
+    contents = ["+ $origin/**"]
+    # the axes after the sweep lie within a millimetre of the scans' own (on the demo's
+    # contiguous slices within 0.1 mm, where the two lines z-fight): in the recording, and
+    # switched on in the viewer's blueprint panel, not in the opening view
+    contents += [f"- ct/{info.name}/needle/axis_fit" for info in infos]
+    for info in infos:
+        if ref is not None and info.index == ref.index:
+            continue
+        contents += [f"- ct/{info.name}/volume/**", f"- ct/{info.name}/slice/**"]
+    eye = None
+    ends = [np.reshape(i.ends_mm, (2, 3)) for i in infos if i.ends_mm is not None]
+    if ends:
+        pts = np.vstack(ends)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        target = 0.5 * (lo + hi)
+        # far enough to hold every scan's needle and some of its surroundings
+        distance = 1.4 * (float(np.linalg.norm(hi - lo)) + CROP_MARGIN_MM)
+        # from the feet, anterior up, patient's left on the right: the radiological view of
+        # an axial slice, so a sweep's needles stand side by side; a slight tilt shows depth
+        view_dir = np.array([0.15, -0.3, -1.0])
+        eye = rrb.EyeControls3D(
+            kind=rrb.Eye3DKind.Orbital,
+            position=target + distance * view_dir / np.linalg.norm(view_dir),
+            look_target=target,
+            eye_up=[0.0, -1.0, 0.0],
+        )
+    # "tip"/"root" labels on the reference scan's needle only: eleven pairs of labels hide
+    # the needles they name (the points stay; a click on one shows its label)
+    quiet = rr.Points3D.from_fields(show_labels=False)
+    overrides: dict[Any, Any] = {
+        f"/ct/{info.name}/needle/{end}": quiet.visualizer()
+        for info in infos
+        if info.measured and (ref is None or info.index != ref.index)
+        for end in ("tip", "root")
+    }
+    return rrb.Spatial3DView(
+        origin="ct",
+        contents=contents,
+        name="CT, patient LPS (mm)",
+        overrides=overrides or None,
+        eye_controls=eye,
+        line_grid=rrb.LineGrid3D(visible=False),
+    )
+
+
+def _slice_views(infos: Sequence[ScanInfo]) -> list[rrb.View]:
+    """A 2-D view of each scan's chosen slice, zoomed to its needle."""
+    import rerun.blueprint as rrb
+
+    slice_views: list[rrb.View] = []
+    for info in infos:
+        if not info.has_slice:
+            continue
+        title = f"{info.name}: slice {info.slice_index}" + ("" if info.measured else " (no needle)")
+        bounds = None
+        if info.bounds_px is not None:
+            bounds = rrb.VisualBounds2D(x_range=info.bounds_px[0], y_range=info.bounds_px[1])
+        slice_views.append(
+            rrb.Spatial2DView(origin=f"slices/{info.name}", name=title, visual_bounds=bounds)
+        )
+    return slice_views
+
+
+def _sweep_plots(result: CalibrationResult, timeline: str) -> rrb.Horizontal:
+    """The sweep plot (z_CT and the fit over y_W) beside the residual plot, on fixed ranges."""
+    import rerun.blueprint as rrb
+
+    axis_unit = "mm" if timeline == TIMELINE_MM else "µm"
+    z_range, res_range, t_range = _plot_ranges(result, timeline)
+    x_axis = None
+    if t_range is not None:
+        x_axis = rrb.TimeAxis(
+            view_range=rrb.TimeRange(
+                start=rrb.TimeRangeBoundary.absolute(seq=t_range[0]),
+                end=rrb.TimeRangeBoundary.absolute(seq=t_range[1]),
+            )
+        )
+    # the legend in the corner the fitted line stays away from
+    rising = result.fit is None or result.fit.slope >= 0.0
+    legend = rrb.Corner2D.RightBottom if rising else rrb.Corner2D.RightTop
+    return rrb.Horizontal(
+        rrb.TimeSeriesView(
+            origin="sweep",
+            name=f"z_CT (mm) vs y_W ({axis_unit})",
+            plot_legend=legend,
+            axis_x=x_axis,
+            axis_y=None if z_range is None else rrb.ScalarAxis(range=z_range),
+        ),
+        rrb.TimeSeriesView(
+            origin="residuals",
+            name="residual (mm)",
+            axis_x=x_axis,
+            axis_y=None if res_range is None else rrb.ScalarAxis(range=res_range),
+        ),
+        column_shares=[3, 2],
+    )
 
 
 def _plot_ranges(
