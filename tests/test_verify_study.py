@@ -173,7 +173,7 @@ def test_summary_says_when_a_direction_is_known_only_to_a_bound(studies: dict[st
     """A scan whose direction across the slices carries a bound (a needle seen by one gapped
     slice: ``direction_bias_bound_deg`` with its warning) qualifies the eq. 24 verdict in the
     verification's summary as in the calibration's."""
-    from needlect.summary import format_verification
+    from needlect.outputs.summary import format_verification
 
     result = verify_study(studies["phia_unc"])
     assert "known only to within" not in format_verification(result)
@@ -388,7 +388,7 @@ def test_twin_sweep_recovers_theta_r(tmp_path: Path) -> None:
 def test_the_3d_view_labels_one_scans_needle(cli_study: Path, tmp_path: Path) -> None:
     # a label per scan ("tip", "root", "ideal") stacks into a block over the needles: only the
     # first measured scan keeps its labels in the opening view
-    from needlect.review_verify import VerificationRecording
+    from needlect.outputs.review.verification import VerificationRecording
 
     rec = VerificationRecording(rrd_path=tmp_path / "v.rrd")
     result = verify_study(cli_study, observer=rec.observe)
