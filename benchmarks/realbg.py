@@ -2,7 +2,7 @@
 
 Each row is one offset sweep written by ``needlect synth --background`` (the needle of the
 phantom's model rendered into copies of a real series, with known truth) and calibrated by
-``needlect calibrate`` (``needlect.pipeline.calibrate_study``, DICOM round trip included).  The
+``needlect calibrate`` (``needlect.app.pipeline.calibrate_study``, DICOM round trip included).  The
 series are the four of ``../shared/realct/`` (see its README; extracted into a temporary folder),
 each at its own slice thickness, geometry and storage:
 
@@ -60,8 +60,8 @@ from typing import Any
 
 import numpy as np
 
+from needlect.app.pipeline import calibrate_study
 from needlect.errors import InvalidInputError
-from needlect.pipeline import calibrate_study
 from needlect.results import scan_warnings
 from needlect.synth.background import (
     BackgroundSweep,

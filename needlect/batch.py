@@ -361,8 +361,8 @@ def _run_kind(
 ) -> tuple[dict[str, Any], int, list[str]]:
     """Run one study on the run path of its kind (calibrate an offset sweep, verify the other
     kinds): its JSON, exit code and the files written."""
+    from needlect.app.runs import calibration_kind, run_study, verification_kind
     from needlect.outputs.report import result_record
-    from needlect.runs import calibration_kind, run_study, verification_kind
 
     kind: Any = (
         calibration_kind(job.method, job.exclude_outliers)  # type: ignore[arg-type]
@@ -530,7 +530,12 @@ def plan_jobs(
 
 
 #: Modules the worker processes' fork server imports once, so each worker starts warm.
-_WORKER_PRELOAD = ("needlect.batch", "needlect.pipeline", "needlect.detect", "needlect.io.pixels")
+_WORKER_PRELOAD = (
+    "needlect.batch",
+    "needlect.app.pipeline",
+    "needlect.detect",
+    "needlect.io.pixels",
+)
 
 
 def _worker_init() -> None:

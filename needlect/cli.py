@@ -456,12 +456,12 @@ def _run_kind(
     errors: Callable[[Any], list[str]],
 ) -> int:
     """The one path of ``calibrate`` and ``verify``: check the outputs, run the study as ``kind``
-    (:func:`needlect.runs.run_study`), write and print its result, say its ``errors`` on
+    (:func:`needlect.app.runs.run_study`), write and print its result, say its ``errors`` on
     stderr; the exit code."""
     from pathlib import Path
 
+    from needlect.app.runs import run_study
     from needlect.errors import EXIT_MEASUREMENT_FAILED, EXIT_OK
-    from needlect.runs import run_study
 
     out_dir = Path(args.out) if args.out else study_dir / "needlect"
     rrd_path = _rrd_path(args, out_dir, f"{kind.name}.rrd")
@@ -506,7 +506,7 @@ def _calibration_errors(result: Any) -> list[str]:
 
 
 def _run_calibrate(args: argparse.Namespace) -> int:
-    from needlect.runs import calibration_kind
+    from needlect.app.runs import calibration_kind
     from needlect.summary import format_calibration
 
     if args.check:
@@ -518,7 +518,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
 
 def _check_calibration(args: argparse.Namespace) -> int:
     """``needlect calibrate --check RESULT.json [STUDY_DIR]``: 0 reproduces, 4 does not."""
-    from needlect.reproduce import check_calibration
+    from needlect.app.reproduce import check_calibration
 
     check = check_calibration(args.check, args.study)
     print(check.format())
@@ -532,7 +532,7 @@ def _check_calibration(args: argparse.Namespace) -> int:
 _SUBCOMMANDS.append(_add_calibrate)
 
 
-# --- verify (needlect.pipeline.verify_study) ---
+# --- verify (needlect.app.pipeline.verify_study) ---
 _VERIFY_EPILOG = """\
 exit codes:
   0    every scan was measured; the verdict (within_tolerance) is in the output, so a
@@ -583,8 +583,8 @@ def _add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 def _run_verify(args: argparse.Namespace) -> int:
     import math
 
+    from needlect.app.runs import verification_kind
     from needlect.errors import InvalidInputError
-    from needlect.runs import verification_kind
     from needlect.summary import format_verification
 
     for name in ("tolerance_mm", "tolerance_deg"):

@@ -3,7 +3,7 @@
 A :class:`ScanResult` is one manifest scan: its series, its measured needle (or why there is
 none) and what its study says of it.  A :class:`CalibrationResult` is an offset sweep
 calibrated, a :class:`VerificationResult` a position or posture check verified.  Their JSON is
-:mod:`needlect.outputs.report`'s; the runner that makes them is :mod:`needlect.pipeline`.
+:mod:`needlect.outputs.report`'s; the runner that makes them is :mod:`needlect.app.pipeline`.
 """
 
 from __future__ import annotations

@@ -100,9 +100,6 @@ def _serve() -> None:  # pragma: no cover (a separate process)
 
     spec = json.load(sys.stdin)
     # imported once, before the forks
-    import needlect.cli
-    import needlect.io.pixels
-    import needlect.pipeline  # noqa: F401
 
     workdir = Path(spec["workdir"])
     results = []

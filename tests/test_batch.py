@@ -134,8 +134,8 @@ def test_batch_rows_and_exit_code(ran: tuple[Path, int]) -> None:
 
 
 def test_batch_result_is_the_calibrate_json(ran: tuple[Path, int]) -> None:
+    from needlect.app.pipeline import calibrate_study
     from needlect.outputs.report import result_record
-    from needlect.pipeline import calibrate_study
 
     root, _ = ran
     doc = json.loads((root / "needlect-batch/site_a/sweep_1/calibration.json").read_text())
@@ -238,7 +238,7 @@ def test_unchanged_studies_are_skipped_before_any_worker_starts(
 def test_unexpected_error_is_a_row_and_is_retried(
     archive_src: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import needlect.runs
+    import needlect.app.runs
 
     root = tmp_path / "archive"
     shutil.copytree(archive_src / "site_a", root / "site_a")
@@ -246,7 +246,7 @@ def test_unexpected_error_is_a_row_and_is_retried(
     def boom(*args: object, **kwargs: object) -> None:
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setattr(needlect.runs, "calibrate_study", boom)
+    monkeypatch.setattr(needlect.app.runs, "calibrate_study", boom)
     res = run_batch(plan_jobs(root)[1], n_jobs=1)
     (row,) = res.outcomes
     assert row.status == "error" and res.exit_code == 1 and "disk on fire" in (row.error or "")

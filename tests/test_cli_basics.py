@@ -219,7 +219,7 @@ def test_the_paper_rule_on_a_tilted_stack_says_it_does_not_apply(small_sweep, tm
         capsys.readouterr().out
     )
     # and the review's summary (the recording's Markdown) says it too
-    from needlect.pipeline import calibrate_study
+    from needlect.app.pipeline import calibrate_study
     from needlect.review import summary_markdown
 
     assert f"**Warning:** {warning}." in summary_markdown(calibrate_study(study, method="paper"))

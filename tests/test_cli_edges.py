@@ -301,7 +301,7 @@ def test_verify_says_what_a_direction_bound_does_to_the_verdict(
 def test_a_direction_bound_at_the_tolerance_leaves_the_verdict_open(posture_study: Path) -> None:
     """Angle errors within their bound of the tolerance: those scans, and the verdict unless
     another scan is outside the tolerance whatever its bias, cannot be told."""
-    from needlect.pipeline import verify_study
+    from needlect.app.pipeline import verify_study
     from needlect.summary import _bias_bound_lines
 
     scans = verify_study(posture_study).scans

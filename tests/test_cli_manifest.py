@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from conftest import copy_study
 
-import needlect.pipeline
+import needlect.app.pipeline
 from needlect.cli import main
 from needlect.errors import EXIT_INVALID_INPUT
 from needlect.synth.study import WrittenStudy
@@ -20,7 +20,7 @@ def _nothing_measured(monkeypatch: pytest.MonkeyPatch) -> None:
     def measure(*args: object, **kw: object) -> None:
         raise AssertionError("a scan was measured")
 
-    monkeypatch.setattr(needlect.pipeline, "measure_study", measure)
+    monkeypatch.setattr(needlect.app.pipeline, "measure_study", measure)
 
 
 def _scans(root: Path) -> tuple[str, list[str]]:

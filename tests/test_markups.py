@@ -16,10 +16,10 @@ import jsonschema
 import numpy as np
 import pytest
 
+from needlect.app.pipeline import calibrate_study
 from needlect.cli import main
 from needlect.frames import scanner_from_patient
 from needlect.outputs.markups import markups_document
-from needlect.pipeline import calibrate_study
 from needlect.synth.study import WrittenStudy
 
 SCHEMA_PATH = Path(__file__).parent / "data" / "slicer" / "markups-schema-v1.0.3.json"

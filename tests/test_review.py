@@ -13,10 +13,10 @@ import pytest
 from rrd_helpers import column as _column
 from rrd_helpers import read_rrd as _read
 
+from needlect.app.pipeline import apply_calibration
 from needlect.calibrate import calibrate_sweep
 from needlect.detect import NeedleMeasurement
 from needlect.io.manifest import Scan, Study
-from needlect.pipeline import apply_calibration
 from needlect.results import CalibrationResult, ScanResult
 from needlect.review import (
     MAX_VOLUME_VOXELS,
@@ -430,7 +430,7 @@ def test_sweep_timeline_choice() -> None:
 
 def test_real_small_sweep_end_to_end(small_sweep: Any, tmp_path: Path) -> None:
     """The pipeline drives the recording as its observer on a synthetic DICOM study."""
-    from needlect.pipeline import calibrate_study
+    from needlect.app.pipeline import calibrate_study
 
     path = tmp_path / "cal.rrd"
     with CalibrationRecording(rrd_path=path) as rec:

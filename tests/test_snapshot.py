@@ -74,7 +74,7 @@ def _near(img: NDArray[np.uint8], colour: tuple[int, int, int], tol: int = 12) -
 @pytest.fixture(scope="module")
 def demo_rrd(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The demo's recording: ``needlect calibrate`` of the bundled study with ``--rrd``."""
-    from needlect.pipeline import calibrate_study
+    from needlect.app.pipeline import calibrate_study
     from needlect.review import CalibrationRecording
 
     path = tmp_path_factory.mktemp("demo") / "calibration.rrd"

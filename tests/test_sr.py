@@ -16,10 +16,10 @@ import numpy as np
 import pydicom
 import pytest
 
+from needlect.app.pipeline import calibrate_study
 from needlect.cli import main
 from needlect.frames import scanner_from_patient
 from needlect.outputs.sr import PATIENT_STUDY_KEYWORDS, sr_document
-from needlect.pipeline import calibrate_study
 from needlect.synth.study import WrittenStudy
 
 hd = pytest.importorskip("highdicom")

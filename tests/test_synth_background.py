@@ -181,7 +181,7 @@ def test_background_copies_the_headers_with_new_uids(
 
 
 def test_background_study_calibrates(head_study: tuple[Path, dict[str, str]]) -> None:
-    from needlect.pipeline import calibrate_study
+    from needlect.app.pipeline import calibrate_study
 
     out, _ = head_study
     truth = json.loads((out / "truth.json").read_text())

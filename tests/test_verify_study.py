@@ -18,10 +18,10 @@ import pytest
 
 from needlect import frames
 from needlect import robot as rb
+from needlect.app.pipeline import verify_study
 from needlect.cli import main
 from needlect.errors import InvalidInputError, ManifestError
 from needlect.outputs.report import result_record
-from needlect.pipeline import verify_study
 from needlect.synth.checks import CheckGeometry, verification_plan
 from needlect.synth.render import RenderOptions
 from needlect.synth.study import StudyWriteOptions, write_study
@@ -374,7 +374,7 @@ def test_rerun_recording_has_errors_and_tolerance(cli_study: Path, tmp_path: Pat
 
 
 def test_twin_sweep_recovers_theta_r(tmp_path: Path) -> None:
-    from needlect.pipeline import calibrate_study
+    from needlect.app.pipeline import calibrate_study
     from needlect.synth.checks import twin_sweep_plan
 
     plan = twin_sweep_plan(_setup(None), GEOMETRY, stop_mm=200.0, step_mm=100.0, seed=2)

@@ -17,8 +17,8 @@ import xxhash
 from conftest import WrittenStudy, copy_study
 
 from needlect import workers
+from needlect.app.pipeline import calibrate_study
 from needlect.io.manifest import files_by_scan_folder, load_study
-from needlect.pipeline import calibrate_study
 from needlect.results import input_files
 
 
@@ -67,7 +67,7 @@ def test_two_workers_give_exactly_the_one_process_result(
 _DIGESTS = """
 import json, sys
 from needlect import workers
-from needlect.pipeline import calibrate_study
+from needlect.app.pipeline import calibrate_study
 assert workers.can_fork()
 result = calibrate_study(sys.argv[1], workers=2)
 print(json.dumps({f: d for s in result.scans for f, d in s.input_digests}))
@@ -169,7 +169,7 @@ def test_a_freed_volume_is_reused_without_faulting_in_new_pages() -> None:
 
 _OPENCV_THEN_WORKERS = """
 import sys, numpy as np, cv2
-from needlect.pipeline import calibrate_study
+from needlect.app.pipeline import calibrate_study
 cv2.setNumThreads(2)
 img = np.zeros((2048, 2048), np.float32)
 for _ in range(5):  # parallel OpenCV work in this process: its thread pool is running
@@ -200,9 +200,9 @@ _FORKS = "fork" in multiprocessing.get_all_start_methods() and sys.platform != "
 
 _READ_APART = """
 import json, sys
-from needlect import pipeline
+from needlect.app import pipeline
 from needlect.errors import NeedlectError
-from needlect.pipeline import calibrate_study
+from needlect.app.pipeline import calibrate_study
 from needlect.results import input_files
 from needlect.outputs.report import result_record
 from needlect.outputs.write import to_jsonable

@@ -1,11 +1,11 @@
 """Running a study end to end and writing its result: what `calibrate`, `verify` and `batch` share.
 
-Each run measures the study (needlect.pipeline), optionally records it for Rerun while the volumes
-are alive, attaches provenance (version, command, options, manifest and input hashes), finishes
-the recording, and writes the JSON result atomically.  If anything fails on the way, the
-recording is aborted, so neither a half-written ``.rrd`` nor a result is left behind.  A viewer
-(``spawn``) that cannot be opened is not such a failure when the recording also goes to a file:
-the run completes and ``on_viewer_error`` is told why.
+Each run measures the study (:mod:`needlect.app.pipeline`), optionally records it for Rerun
+while the volumes are alive, attaches provenance (version, command, options, manifest and input
+hashes), finishes the recording, and writes the JSON result atomically.  If anything fails on
+the way, the recording is aborted, so neither a half-written ``.rrd`` nor a result is left
+behind.  A viewer (``spawn``) that cannot be opened is not such a failure when the recording
+also goes to a file: the run completes and ``on_viewer_error`` is told why.
 """
 
 from __future__ import annotations
@@ -15,13 +15,13 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Generic, Protocol, TypeVar
 
+from needlect.app.pipeline import Observer, calibrate_study, verify_study
 from needlect.calibrate import Method
 from needlect.outputs.markups import markups_document, markups_name
 from needlect.outputs.provenance import provenance
 from needlect.outputs.report import result_record
 from needlect.outputs.sr import sr_name
 from needlect.outputs.write import dumps, write_text_atomic
-from needlect.pipeline import Observer, calibrate_study, verify_study
 from needlect.results import (
     CalibrationResult,
     ScanResult,
@@ -97,7 +97,7 @@ class StudyKind(Generic[Result]):
 def calibration_kind(
     method: Method = "subslice", exclude_outliers: bool = False
 ) -> StudyKind[CalibrationResult]:
-    """An offset sweep calibrated (:func:`needlect.pipeline.calibrate_study`)."""
+    """An offset sweep calibrated (:func:`needlect.app.pipeline.calibrate_study`)."""
 
     def measure(
         study_dir: str | Path, observer: Observer | None, progress: Progress | None, workers: int
@@ -129,7 +129,7 @@ def calibration_kind(
 def verification_kind(
     tolerance_mm: float | None = None, tolerance_deg: float | None = None
 ) -> StudyKind[VerificationResult]:
-    """A position or posture check verified (:func:`needlect.pipeline.verify_study`)."""
+    """A position or posture check verified (:func:`needlect.app.pipeline.verify_study`)."""
 
     def measure(
         study_dir: str | Path, observer: Observer | None, progress: Progress | None, workers: int

@@ -269,11 +269,11 @@ def check_calibration(
         when the result file is unreadable or not a calibration result, or the study is
         unusable now (its manifest malformed, a scan matching no series, ...).
     """
+    from needlect.app.pipeline import calibrate_study
     from needlect.calibrate import METHODS
     from needlect.errors import NeedlectError
     from needlect.io.manifest import load_study
     from needlect.outputs.report import result_record
-    from needlect.pipeline import calibrate_study
     from needlect.results import input_files
 
     rpath = Path(result_path)
