@@ -232,7 +232,7 @@ def bench_stages(study: Path) -> None:
         [
             PY,
             "-c",
-            "import time; t=time.perf_counter(); import needlect.cli, needlect.app.pipeline, "
+            "import time; t=time.perf_counter(); import needlect.app.cli, needlect.app.pipeline, "
             "needlect.detect, needlect.io.pixels, needlect.outputs.write, needlect.summary, "
             "needlect.workers, cv2, cc3d, xxhash; "
             "print(time.perf_counter()-t)",

@@ -1,7 +1,7 @@
 """``python -m needlect`` runs the command-line interface."""
 
 try:
-    from needlect.cli import run
+    from needlect.app.cli import run
 except KeyboardInterrupt:  # Ctrl-C before the command's own handling is in place
     import sys
 

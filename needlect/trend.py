@@ -2,7 +2,8 @@
 
 Pure computation (no files, no drawing): :func:`parse_summary` reads the text of a batch
 ``summary.csv``, :func:`trend` judges its calibrations; the ``needlect trend`` command
-(:mod:`needlect.cli`) writes the table, the CSV and the chart (:mod:`needlect.trend_plot`).
+(:mod:`needlect.app.cli.trend`) writes the table, the CSV and the chart
+(:mod:`needlect.trend_plot`).
 
 The rules (docs/trend.md):
 

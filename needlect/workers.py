@@ -54,7 +54,8 @@ def one_blas_thread() -> None:
     one process, ``--jobs 1``: 1.5 s against 1.2 s).  Parallelism comes from the workers
     (:func:`study_pool`); OpenCV's own pool is kept to one thread there as well
     (:func:`single_threaded_opencv`).  The ``needlect`` command calls this first
-    (:func:`needlect.cli.run`); a notebook or a program that imports needlect decides for itself.
+    (:func:`needlect.app.cli.run`); a notebook or a program that imports needlect decides for
+    itself.
     """
     for name in BLAS_THREAD_VARIABLES:
         os.environ.setdefault(name, "1")

@@ -2,7 +2,7 @@
 
 :func:`run_hostile` starts one fresh interpreter (this file as a script) that imports needlect
 once and then forks a child per command: the child caps its address space (``RLIMIT_AS``: a
-runaway allocation fails instead of taking the machine), runs ``needlect.cli.main(argv)`` with
+runaway allocation fails instead of taking the machine), runs ``needlect.app.cli.main(argv)`` with
 stdout and stderr in files, and leaves with its exit code; an exception escaping ``main`` is
 printed as a traceback and exits 1, as the command would.  The parent collects each child's exit
 code, its peak RSS (``wait4``'s ``ru_maxrss``, the child's own) and kills a child that runs past
@@ -80,7 +80,7 @@ def _child(argv: list[str], out: Path, err: Path) -> None:  # pragma: no cover (
         resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
         sys.stdout = out.open("w", encoding="utf-8")
         sys.stderr = err.open("w", encoding="utf-8")
-        from needlect.cli import main
+        from needlect.app.cli import main
 
         code = main(argv)
     except BaseException:

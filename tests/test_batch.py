@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from needlect import batch
+from needlect.app.cli import main
 from needlect.batch import (
     STATE_NAME,
     StudyOutcome,
@@ -19,7 +20,6 @@ from needlect.batch import (
     run_batch,
     write_summary,
 )
-from needlect.cli import main
 from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
 
 THETA_R_DEG = (-6.0, -12.0)

@@ -7,8 +7,8 @@ import pytest
 from conftest import copy_study
 
 from needlect import __version__
+from needlect.app.cli import main
 from needlect.calibrate import angle_error_deg
-from needlect.cli import main
 
 
 def test_version(capsys):
@@ -41,7 +41,7 @@ def test_calibrating_a_plain_study_imports_neither_pydicom_nor_scipy(small_sweep
     demo study is JPEG-LS compressed, so it does import pydicom.)"""
     study = small_sweep.root
     code = (
-        "import sys; from needlect.cli import main; "
+        "import sys; from needlect.app.cli import main; "
         f"rc = main(['calibrate', {str(study)!r}, '--out', {str(tmp_path)!r}, '--jobs', '1']); "
         "print(rc, sorted(m for m in ('pydicom', 'scipy', 'skimage', 'rerun') if m in sys.modules))"
     )

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.errors import EXIT_INVALID_INPUT
 
 TARGET = ["--target-d", "10", "20", "30", "15", "-5"]

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from needlect.cli import _error_line, main
+from needlect.app.cli import _error_line, main
 from needlect.errors import (
     EXIT_CLOSED_PIPE,
     EXIT_INTERRUPTED,
@@ -180,12 +180,12 @@ def test_a_closed_pipe_ends_a_command_quietly(small_sweep: WrittenStudy, tmp_pat
 def test_a_closed_pipe_in_process_is_exit_141(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import needlect.cli as cli
+    from needlect.app.cli import inspect as inspect_command
 
     def writes_to_a_closed_pipe(args: object) -> int:
         raise BrokenPipeError(32, "Broken pipe")
 
-    monkeypatch.setattr(cli, "_run_inspect", writes_to_a_closed_pipe)
+    monkeypatch.setattr(inspect_command, "run", writes_to_a_closed_pipe)
     assert main(["inspect", "."]) == EXIT_CLOSED_PIPE
     assert capsys.readouterr().err == ""
 
@@ -197,7 +197,7 @@ def test_ctrl_c_is_one_line_and_exit_130(
     error on its way up (numpy's import does: an ImportError)."""
     import signal
 
-    import needlect.cli as cli
+    from needlect.app.cli import inspect as inspect_command
 
     def interrupted(args: object) -> int:
         signal.raise_signal(signal.SIGINT)
@@ -211,7 +211,7 @@ def test_ctrl_c_is_one_line_and_exit_130(
         return 0
 
     for runner in (interrupted, interrupted_in_an_import):
-        monkeypatch.setattr(cli, "_run_inspect", runner)
+        monkeypatch.setattr(inspect_command, "run", runner)
         assert main(["inspect", "."]) == EXIT_INTERRUPTED
         assert capsys.readouterr().err == "needlect inspect: interrupted\n"
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back

@@ -8,7 +8,7 @@ import re
 
 import pytest
 
-from needlect.cli import _build_parser, main
+from needlect.app.cli import _build_parser, main
 
 COMMANDS = ("calibrate", "verify", "compensate", "inspect", "synth", "batch", "snapshot")
 

@@ -11,7 +11,7 @@ import pytest
 from conftest import copy_study
 
 import needlect.app.pipeline
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.errors import EXIT_INVALID_INPUT
 from needlect.synth.study import WrittenStudy
 

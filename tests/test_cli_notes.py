@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from conftest import copy_study
 
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.io.folder import index_folder
 from needlect.notes import group_gaps, is_informational, split_notes
 from needlect.summary import scan_notes

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from needlect import compensation as cp
 from needlect import frames
 from needlect import robot as rb
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.errors import InvalidInputError
 
 BASE = rb.default_robot()

@@ -19,7 +19,7 @@ from dicom_factory import (
 )
 from pydicom import dcmread
 
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.errors import DicomError, InvalidInputError
 from needlect.io.folder import index_folder
 from needlect.io.pixels import _to_hu, load_series, load_volume

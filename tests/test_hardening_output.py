@@ -27,7 +27,7 @@ import pytest
 from conftest import copy_study
 from hardening_helpers import assert_fails, assert_ok, run_cli, tree_digest
 
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.errors import EXIT_INVALID_INPUT
 from needlect.outputs import write as report
 from needlect.synth.study import WrittenStudy
@@ -158,7 +158,7 @@ _SIGNAL_SELF = textwrap.dedent(
     import os, signal, sys
     import needlect.io.pixels as pixels
     import needlect.outputs.write as report
-    from needlect.cli import main
+    from needlect.app.cli import main
 
     # a Ctrl-C at a terminal: SIGINT is not ignored even when the test run itself was started
     # in the background of a non-interactive shell (which ignores SIGINT for its children)

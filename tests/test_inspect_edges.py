@@ -11,7 +11,7 @@ from dicom_factory import truth_volume
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series
 
 BASIC_TEXT_SR = "1.2.840.10008.5.1.4.1.1.88.11"

@@ -20,7 +20,7 @@ from typing import Any
 
 import pytest
 
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.synth.study import WrittenStudy
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "json.md"

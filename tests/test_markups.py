@@ -16,8 +16,8 @@ import jsonschema
 import numpy as np
 import pytest
 
+from needlect.app.cli import main
 from needlect.app.pipeline import calibrate_study
-from needlect.cli import main
 from needlect.frames import scanner_from_patient
 from needlect.outputs.markups import markups_document
 from needlect.synth.study import WrittenStudy

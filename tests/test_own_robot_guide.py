@@ -31,7 +31,7 @@ from pathlib import Path
 
 import pytest
 
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.io.manifest import load_study, parse_study
 
 REPO = Path(__file__).resolve().parents[1]

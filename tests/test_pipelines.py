@@ -17,8 +17,8 @@ from types import ModuleType
 
 import pytest
 
+from needlect.app.cli import main
 from needlect.batch import SUMMARY_COLUMNS
-from needlect.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "pipelines" / "synthetic_archive.py"

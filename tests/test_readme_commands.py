@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from needlect.cli import _build_parser
+from needlect.app.cli import _build_parser
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

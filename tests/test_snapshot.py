@@ -250,7 +250,7 @@ def test_missing_vulkan_driver_is_named(demo_rrd: Path, tmp_path: Path) -> None:
 
 
 def test_missing_and_invalid_recordings_exit_2(tmp_path: Path) -> None:
-    from needlect.cli import main
+    from needlect.app.cli import main
 
     bad = tmp_path / "bad.rrd"
     bad.write_text("not a recording")

@@ -17,7 +17,7 @@ import numpy as np
 import pydicom
 import pytest
 
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.io.pixels import load_volume
 from needlect.synth.background import (
     BackgroundPlan,

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from needlect.app.cli import main
 from needlect.calibrate import angle_error_deg
-from needlect.cli import main
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.synth.phantom import (
     CANCELLOUS_HU,

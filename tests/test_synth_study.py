@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from pydicom import dcmread
 
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.io.folder import index_folder
 from needlect.io.manifest import load_study
 from needlect.io.pixels import load_volume

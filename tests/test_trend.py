@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from needlect import trend as tr
-from needlect.cli import main
+from needlect.app.cli import main
 from needlect.errors import InvalidInputError
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -18,8 +18,8 @@ import pytest
 
 from needlect import frames
 from needlect import robot as rb
+from needlect.app.cli import main
 from needlect.app.pipeline import verify_study
-from needlect.cli import main
 from needlect.errors import InvalidInputError, ManifestError
 from needlect.outputs.report import result_record
 from needlect.synth.checks import CheckGeometry, verification_plan

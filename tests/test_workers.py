@@ -393,7 +393,7 @@ def test_the_needlect_command_limits_blas_before_anything_imports_numpy() -> Non
         "def report(*_):\n"
         "    print(os.environ.get('OPENBLAS_NUM_THREADS'), 'numpy' in sys.modules, flush=True)\n"
         "os._exit = report  # run() leaves through it\n"
-        "from needlect import cli\n"
+        "from needlect.app import cli\n"
         "try:\n"
         "    cli.run()\n"
         "except SystemExit:\n"

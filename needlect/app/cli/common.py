@@ -1,0 +1,122 @@
+"""What the commands share: the help's layout and exit codes, the parser of a command, and the
+option types and helpers more than one command uses (``--jobs``, a progress bar, dates)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from typing import Any
+
+EPILOG = """\
+exit codes:
+  0    success
+  1    a worker process died (killed, e.g. out of memory); rerun with --jobs 1
+  2    invalid input (the message names the file, manifest entry or field)
+  3    valid input but the measurement failed (no needle found, sweep cannot be fitted)
+  4    calibrate --check: the recorded result does not reproduce
+  5    snapshot: the renderer is unavailable (the message names what is missing)
+  6    snapshot: the picture is written but a view reported an error
+  7    calibrate/verify --spawn: the viewer could not be opened (no display, or it did not
+       start); the results and the recording are written, and the message says how to open it
+  130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
+
+each command's own codes: needlect COMMAND --help
+"""
+
+TAIL_CODES = """\
+  130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`); nothing more is printed
+"""
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The description and epilog as written, and every option's default after its help
+    where it has one and the help does not already say it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        shown = (
+            action.option_strings
+            and action.nargs != 0  # a flag: its default is its absence
+            and default is not None
+            and default is not argparse.SUPPRESS
+            and "default" not in text
+            and "%(default)" not in text
+        )
+        return f"{text} (default: %(default)s)" if shown else text
+
+
+Runner = Callable[[argparse.Namespace], int]
+
+
+def new_command(
+    sub: argparse._SubParsersAction[argparse.ArgumentParser],
+    name: str,
+    help_text: str,
+    runner: Runner,
+    epilog: str = EPILOG,
+) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        name,
+        help=help_text,
+        description=help_text,
+        epilog=epilog,
+        formatter_class=HelpFormatter,
+    )
+    p.set_defaults(_runner=runner)
+    return p
+
+
+def capped_jobs(args: argparse.Namespace) -> int:
+    """``--jobs``, capped at the machine's cores and memory (said on stderr when it is)."""
+    from needlect.workers import capped_workers
+
+    n, note = capped_workers(int(args.jobs) if args.jobs is not None else None)
+    if note is not None:
+        print(f"needlect {args.command}: note: {note}", file=sys.stderr)
+    return n
+
+
+def progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    bar: list[Any] = []
+
+    def update(done: int, total: int, what: str) -> None:
+        if not bar:
+            bar.append(tqdm(total=total, desc="scans", unit="scan", file=sys.stderr, leave=False))
+        b = bar[0]
+        b.set_postfix_str(what[:40])
+        b.n = done
+        b.refresh()
+        if done >= total:
+            b.close()
+
+    return update
+
+
+def iso_date(text: str) -> Any:
+    """An argparse type: an ISO date ``YYYY-MM-DD`` as a :class:`datetime.date`."""
+    import datetime
+
+    try:
+        if len(text) != 10:
+            raise ValueError
+        return datetime.date.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD, got {text!r}") from None
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value

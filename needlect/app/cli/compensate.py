@@ -1,0 +1,200 @@
+"""``needlect compensate``: a doctor-frame target turned into the compensated world target and
+joint values (:mod:`needlect.compensation`), θ_r given or read from a calibration."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from needlect.app.cli.common import new_command
+
+#: |θ_r| at and beyond which compensation is refused (the robot would face sideways or back)
+THETA_R_LIMIT_DEG = 90.0
+#: |θ_r| beyond which a robot wheeled in by hand is implausible (a sign or unit mix-up?)
+THETA_R_PLAUSIBLE_DEG = 45.0
+
+EPILOG = """\
+exit codes:
+  0    the target was compensated (a θ_r beyond ±45° is warned of on stderr)
+  2    invalid input: |θ_r| >= 90°, a calibration.json without θ_r, a bad robot file, a
+       target the robot cannot reach or outside its joint limits
+  130  interrupted
+  141  the output's reader went away (a closed pipe, e.g. `| head`)
+"""
+
+
+def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = new_command(
+        sub,
+        "compensate",
+        "Turn a doctor-frame needle target into a compensated robot world target and joint "
+        "values q1..q6 (paper eqs. 19-23 and 12-16).",
+        run,
+        EPILOG,
+    )
+    theta = p.add_mutually_exclusive_group(required=True)
+    theta.add_argument(
+        "--theta-r",
+        type=float,
+        metavar="DEG",
+        help=f"installation angle θ_r in degrees (refused from ±{THETA_R_LIMIT_DEG:g}°, warned "
+        f"of beyond ±{THETA_R_PLAUSIBLE_DEG:g}°)",
+    )
+    theta.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="take θ_r from a calibration.json written by `needlect calibrate`",
+    )
+    p.add_argument(
+        "--target-d",
+        type=float,
+        nargs=5,
+        required=True,
+        metavar=("X", "Y", "Z", "PHI_A", "PHI_B"),
+        help="doctor-frame tip target in mm and physical posture angles in deg",
+    )
+    p.add_argument(
+        "--robot",
+        metavar="FILE",
+        help="robot description TOML (default: the packaged Zerobot file, whose link lengths "
+        "are placeholders until measured on the real robot)",
+    )
+    p.add_argument(
+        "--q6", type=float, default=0.0, metavar="MM", help="puncture axis q6 (mm; default: 0)"
+    )
+    p.add_argument(
+        "--json",
+        metavar="PATH|-",
+        help="also write the result as JSON to PATH; '-' prints it to stdout and nothing else "
+        "there",
+    )
+
+
+def _theta_from_calibration(path: str) -> tuple[float, str]:
+    """θ_r (deg) from a calibration.json, and how to name where it came from."""
+    import math
+    from pathlib import Path
+
+    from needlect.errors import InvalidInputError
+    from needlect.limits import MAX_RESULT_BYTES
+    from needlect.safeio import loads_json, read_regular_file
+
+    raw = read_regular_file(Path(path), limit_bytes=MAX_RESULT_BYTES, what="calibration result")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InvalidInputError(f"--calibration {path}: is not UTF-8 text ({exc.reason})") from None
+    doc = loads_json(text, f"--calibration {path}")
+    if not isinstance(doc, dict) or doc.get("kind") != "offset-sweep":
+        raise InvalidInputError(
+            f"--calibration {path}: not a calibration.json of `needlect calibrate` (no "
+            '"kind": "offset-sweep")'
+        )
+    theta = doc.get("theta_r_deg")
+    if theta is None:
+        why = doc.get("fit_error") or "no theta_r_deg"
+        raise InvalidInputError(f"--calibration {path}: the calibration gives no θ_r: {why}")
+    if isinstance(theta, bool) or not isinstance(theta, int | float) or not math.isfinite(theta):
+        raise InvalidInputError(f"--calibration {path}: theta_r_deg is not a number: {theta!r}")
+    note = path
+    ci = doc.get("theta_r_ci95_deg")
+    if isinstance(ci, list) and len(ci) == 2 and all(isinstance(v, int | float) for v in ci):
+        note += f", 95% CI [{ci[0]:+.3f}°, {ci[1]:+.3f}°]"
+    if doc.get("ok") is False:
+        print(
+            f"needlect compensate: warning: {path}: the calibration did not succeed in every "
+            "scan (its ok is false); check it before trusting its θ_r",
+            file=sys.stderr,
+        )
+    return float(theta), note
+
+
+def _rounded(value: Any, places: int = 9) -> Any:
+    """``value`` with every float rounded to ``places`` decimals (no 29.999999999999996 from a
+    degree-radian round trip; far finer than any length or angle here means)."""
+    if isinstance(value, float):
+        return round(value, places) + 0.0  # (no -0.0)
+    if isinstance(value, dict):
+        return {k: _rounded(v, places) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_rounded(v, places) for v in value]
+    return value
+
+
+def run(args: argparse.Namespace) -> int:
+    import math
+
+    from needlect.compensation import NeedleTarget, compensate
+    from needlect.errors import InvalidInputError
+    from needlect.outputs.write import dumps, write_json_atomic
+    from needlect.robot import load_robot
+
+    if args.calibration is not None:
+        theta_r, theta_from = _theta_from_calibration(args.calibration)
+    else:
+        theta_r, theta_from = args.theta_r, "--theta-r"
+    values = [theta_r, *args.target_d, args.q6]
+    if not all(math.isfinite(v) for v in values):
+        raise InvalidInputError("--theta-r, --target-d and --q6 must be finite numbers")
+    if abs(theta_r) >= THETA_R_LIMIT_DEG:
+        raise InvalidInputError(
+            f"θ_r = {theta_r:g}° ({theta_from}): its magnitude must be below "
+            f"{THETA_R_LIMIT_DEG:g}° (a robot turned that far faces sideways or backwards; is "
+            "it another angle, or in another unit?)"
+        )
+    if abs(theta_r) > THETA_R_PLAUSIBLE_DEG:
+        print(
+            f"needlect compensate: warning: θ_r = {theta_r:g}° is beyond ±"
+            f"{THETA_R_PLAUSIBLE_DEG:g}°, more than a robot wheeled in by hand stands turned; "
+            "check its sign, unit and source",
+            file=sys.stderr,
+        )
+    if args.json and args.json != "-":
+        from pathlib import Path
+
+        from needlect.outputs import check_output_file
+
+        inputs = [Path(f) for f in (args.robot, args.calibration) if f]
+        check_output_file(Path(args.json), "--json", inputs=inputs)
+    robot = load_robot(args.robot)
+    placeholder = args.robot is None
+    x, y, z, phi_a, phi_b = args.target_d
+    target = NeedleTarget.from_degrees([x, y, z], phi_a, phi_b, "doctor")
+    motion = compensate(robot, target, math.radians(theta_r), args.q6)
+    result = _rounded(
+        {
+            "robot": robot.source,
+            "robot_placeholder": placeholder,
+            **motion.to_dict(),
+            "theta_r_deg": theta_r,
+        }
+    )
+    if args.json == "-":
+        sys.stdout.write(dumps(result))
+        return 0
+    if args.json:
+        write_json_atomic(args.json, result)
+    d, w = motion.target_d.to_dict(), motion.target_w.to_dict()
+    source = "" if args.calibration is None else f"   (from {theta_from})"
+    print(f"θ_r = {theta_r:+.4g}°{source}")
+    print(f"robot: {robot.source}")
+    if placeholder:
+        print(
+            "  its link lengths are placeholders until measured on the real robot: the world "
+            "target is right, the joint values q1..q6 are not the real robot's (pass --robot "
+            "FILE with the measured geometry)"
+        )
+    print()
+    print(f"{'':8}{'x mm':>10}{'y mm':>10}{'z mm':>10}{'φ_A°':>9}{'φ_B°':>9}")
+    for label, t, f in (("doctor", d, "d"), ("world", w, "w")):
+        mm = [t[f"x_{f}_mm"], t[f"y_{f}_mm"], t[f"z_{f}_mm"]]
+        deg = [t["phi_a_deg"], t["phi_b_deg"]]
+        print(f"{label:8}" + "".join(f"{c:10.2f}" for c in mm) + "".join(f"{c:9.2f}" for c in deg))
+    print()
+    for name, val in motion.joints.to_dict().items():
+        joint, unit = name.split("_")
+        print(f"{joint} = {val:8.2f} {unit}")
+    if args.json:
+        print(f"\nwrote {args.json}")
+    return 0

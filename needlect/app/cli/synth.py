@@ -1,0 +1,485 @@
+"""``needlect synth``: a synthetic phantom study (:mod:`needlect.synth`), or the offset sweep's
+needle rendered into copies of a real series (``--background``)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from needlect.app.cli.common import TAIL_CODES, iso_date, new_command, progress_printer
+
+EPILOG = (
+    """\
+exit codes:
+  0    the study is written
+  2    invalid input: an option out of range or in conflict with another, OUT_DIR not
+       empty (without --force), an unreadable --background series or --robot file
+"""
+    + TAIL_CODES
+)
+
+
+#: Transfer syntax short names accepted by ``needlect synth --transfer-syntax`` (or a UID).
+TRANSFER_SYNTAXES = {
+    "explicit": "1.2.840.10008.1.2.1",
+    "deflate": "1.2.840.10008.1.2.1.99",
+    "rle": "1.2.840.10008.1.2.5",
+    "jpeg-ls": "1.2.840.10008.1.2.4.80",
+    "jpeg2000": "1.2.840.10008.1.2.4.90",
+    "jpeg-lossless": "1.2.840.10008.1.2.4.70",
+    "jpeg-12bit": "1.2.840.10008.1.2.4.51",  # lossy, 12-bit unsigned samples
+    "htj2k": "1.2.840.10008.1.2.4.201",  # High-Throughput JPEG 2000, lossless
+    "htj2k-lossy": "1.2.840.10008.1.2.4.203",  # High-Throughput JPEG 2000, written lossy
+}
+#: Study kinds ``needlect synth`` can plan; each maps to a ``needlect.synth`` plan builder.
+KINDS = ["offset-sweep", "position-check", "posture-check"]
+
+
+def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = new_command(
+        sub,
+        "synth",
+        "Write a synthetic phantom study (DICOM CT series, study.toml, truth.json) with a "
+        "partial-volume needle in clutter, e.g. the paper's installation-offset sweep.",
+        run,
+        EPILOG,
+    )
+    p.add_argument("out_dir", metavar="OUT_DIR", help="study folder to create")
+    p.add_argument("--kind", choices=KINDS, default="offset-sweep", help="experiment")
+    p.add_argument("--theta-r-deg", type=float, default=-10.08, help="true θ_r (deg)")
+    _add_check_options(p)
+    _add_scan_options(p)
+    _add_interface_options(p)
+    _add_storage_options(p)
+    _add_background_options(p)
+
+
+def _add_check_options(p: argparse.ArgumentParser) -> None:
+    """The verification kinds' options (position-check, posture-check): the digital twin
+    (:mod:`needlect.synth.checks`)."""
+    p.add_argument(
+        "--axis",
+        choices=["y_d", "x_d", "phi_a", "phi_b"],
+        default=None,
+        help="position-check: move along y_d (default) or x_d; posture-check: rotate phi_a "
+        "(default) or phi_b",
+    )
+    p.add_argument(
+        "--theta-r-est-deg",
+        type=float,
+        default=None,
+        help="estimated θ_r used to compensate the motion (default: the true θ_r)",
+    )
+    comp = p.add_mutually_exclusive_group()
+    comp.add_argument(
+        "--compensated",
+        dest="compensated",
+        action="store_true",
+        default=True,
+        help="compensate the motion with --theta-r-est-deg (default)",
+    )
+    comp.add_argument(
+        "--uncompensated",
+        dest="compensated",
+        action="store_false",
+        help="command the doctor-frame motion as if the robot were not rotated",
+    )
+    p.add_argument(
+        "--stop",
+        type=float,
+        default=None,
+        help="verification kinds: distance in mm (position) or ± limit in deg (posture) "
+        "instead of the paper's",
+    )
+    p.add_argument("--step", type=float, default=None, help="verification kinds: step in mm or deg")
+    p.add_argument(
+        "--needle-length-mm",
+        type=float,
+        default=None,
+        help="verification kinds: rendered needle length (the field of view must hold it; "
+        "default 80); --background: root to tip (default 120, shortened where the field of "
+        "view ends)",
+    )
+    p.add_argument("--robot", metavar="FILE", help="robot description TOML (default: placeholder)")
+
+
+def _add_scan_options(p: argparse.ArgumentParser) -> None:
+    """The phantom scan's geometry, slice profile, noise, clipping and clutter."""
+    p.add_argument("--rows", type=int, default=512, help="image rows")
+    p.add_argument("--cols", type=int, default=512, help="image columns")
+    p.add_argument("--pixel-mm", type=float, default=0.8, help="pixel spacing (mm)")
+    p.add_argument("--thickness-mm", type=float, default=2.5, help="slice thickness: SSP FWHM")
+    p.add_argument(
+        "--spacing-mm",
+        type=float,
+        default=None,
+        help="table step between slices (default: "
+        "the thickness; smaller overlaps, larger leaves gaps)",
+    )
+    p.add_argument("--slices", type=int, default=16, help="slices per scan")
+    p.add_argument(
+        "--ssp",
+        choices=["gaussian", "rect", "triangle"],
+        default="gaussian",
+        help="slice sensitivity profile: the shape of a slice's response along its normal, "
+        "its FWHM --thickness-mm",
+    )
+    p.add_argument(
+        "--noise-hu",
+        type=float,
+        default=None,
+        help="noise sigma (HU; default 20; not with --background: the series has its own)",
+    )
+    clip = p.add_mutually_exclusive_group()
+    clip.add_argument("--no-clip", action="store_true", help="do not clip HU at 3071")
+    clip.add_argument("--extended-hu", action="store_true", help="clip at 32767 (extended HU)")
+    p.add_argument("--streaks", action="store_true", help="add metal streak artefacts")
+    p.add_argument(
+        "--bevel-deg",
+        type=float,
+        default=None,
+        help="bevel the needle's tip at this angle of its face to the axis (90: cut square, "
+        "the default) and say so in study.toml",
+    )
+    p.add_argument("--tilt-deg", type=float, default=0.0, help="gantry tilt (deg)")
+    p.add_argument("--specks", type=int, default=0, help="small metal specks in the clutter")
+    p.add_argument("--no-clutter", action="store_true", help="needle in air, no body or bed")
+
+
+def _add_interface_options(p: argparse.ArgumentParser) -> None:
+    """What a real needle crosses (offset-sweep only;
+    :class:`needlect.synth.study.SweepInterfaces`)."""
+    p.add_argument(
+        "--skin-entry",
+        action="store_true",
+        help="a narrower body: the needles enter it from the air where the skin is inclined",
+    )
+    p.add_argument("--bone-crossing", action="store_true", help="a rib every needle crosses")
+    p.add_argument(
+        "--tip-in-bone",
+        action="store_true",
+        help="every tip ends in a vertebral body; with --background: the tips at the height "
+        "where the most scans' tips lie in bone (>= 300 HU)",
+    )
+    p.add_argument(
+        "--crossing-metal",
+        action="store_true",
+        help="two metal implants whose streaks (with --streaks) cross the needles",
+    )
+    p.add_argument(
+        "--wires", action="store_true", help="ECG leads and cerclage wires beside the needles"
+    )
+    p.add_argument("--stent", action="store_true", help="a stent's mesh beside the tips")
+    p.add_argument("--clips", type=int, default=0, help="surgical clips beside the needles")
+
+
+def _add_storage_options(p: argparse.ArgumentParser) -> None:
+    """How the study is stored (layout, scouts, transfer syntax, dates), its seed and --force."""
+    p.add_argument(
+        "--layout",
+        choices=["folders", "flat"],
+        default="folders",
+        help="one folder per scan, or every series mixed in one folder",
+    )
+    p.add_argument(
+        "--flat-key",
+        choices=["series_uid", "series_number"],
+        default="series_uid",
+        help="how study.toml names a scan in the flat layout",
+    )
+    p.add_argument("--scouts", action="store_true", help="put a scout image inside each series")
+    p.add_argument(
+        "--transfer-syntax",
+        default="explicit",
+        help=f"{', '.join(TRANSFER_SYNTAXES)} or a transfer syntax UID",
+    )
+    p.add_argument(
+        "--acquisition-date",
+        type=iso_date,
+        default=None,
+        metavar="YYYY-MM-DD",
+        help="the scans' AcquisitionDate (also their StudyDate and SeriesDate; default: "
+        "StudyDate and SeriesDate 2024-01-01, no AcquisitionDate)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed (output is deterministic)")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty OUT_DIR")
+
+
+def _add_background_options(p: argparse.ArgumentParser) -> None:
+    """``--background SERIES_DIR`` and the options that apply only with it."""
+    bg = p.add_argument_group(
+        "real background (--background)",
+        "render the offset sweep's needle into copies of a real CT series: its geometry, "
+        "storage and headers are kept, with new UIDs (the series is only read); --ssp, "
+        "--streaks, --theta-r-deg, --needle-length-mm, --bevel-deg, --seed and --force apply",
+    )
+    bg.add_argument(
+        "--background",
+        metavar="SERIES_DIR",
+        help="folder holding one CT series (any geometry and transfer syntax needlect reads)",
+    )
+    bg.add_argument(
+        "--travel-mm",
+        type=float,
+        default=None,
+        help="y_W travel of the sweep (default: the longest of 200, 190, ... 20 mm that fits)",
+    )
+    bg.add_argument("--scans", type=int, default=11, help="scans in the sweep (default 11)")
+    bg.add_argument(
+        "--center-x-mm",
+        type=float,
+        default=None,
+        help="x_CT of the sweep's middle needle (default: the body's centre on the middle slice)",
+    )
+    bg.add_argument(
+        "--center-z-mm",
+        type=float,
+        default=None,
+        help="z_CT of the sweep's middle needle (default: the middle slice's)",
+    )
+    bg.add_argument(
+        "--tip-depth-mm",
+        type=float,
+        default=None,
+        help="tip depth below the deepest scan's skin (default 30; not with --tip-in-bone)",
+    )
+    bg.add_argument(
+        "--kernel-sigma-mm",
+        type=float,
+        default=None,
+        help="in-plane blur of the needle (default: 0.35 mm, or 0.4 pixel where more)",
+    )
+
+
+#: ``needlect synth`` options that describe the phantom's scan and do not apply with
+#: ``--background`` (the series gives them), with their defaults.
+_PHANTOM_ONLY = {
+    "rows": 512,
+    "cols": 512,
+    "pixel_mm": 0.8,
+    "thickness_mm": 2.5,
+    "spacing_mm": None,
+    "slices": 16,
+    "tilt_deg": 0.0,
+    "specks": 0,
+    "no_clutter": False,
+    "no_clip": False,
+    "extended_hu": False,
+    "noise_hu": None,
+    "layout": "folders",
+    "scouts": False,
+    "transfer_syntax": "explicit",
+    "skin_entry": False,
+    "bone_crossing": False,
+    "crossing_metal": False,
+    "wires": False,
+    "stent": False,
+    "clips": 0,
+    "acquisition_date": None,
+}
+
+
+#: ``needlect synth`` options that apply only with ``--background``, with their defaults.
+_BACKGROUND_ONLY = {
+    "travel_mm": None,
+    "scans": 11,
+    "center_x_mm": None,
+    "center_z_mm": None,
+    "tip_depth_mm": None,
+    "kernel_sigma_mm": None,
+}
+
+
+def _run_synth_background(args: argparse.Namespace) -> int:
+    """``needlect synth OUT_DIR --background SERIES_DIR``."""
+    from needlect.errors import InvalidInputError
+    from needlect.synth.background import (
+        BackgroundRender,
+        BackgroundSweep,
+        BackgroundWriteOptions,
+        check_destination,
+        plan_background_sweep,
+        read_background,
+        write_background_study,
+    )
+
+    given = [k for k, v in _PHANTOM_ONLY.items() if getattr(args, k) != v]
+    if args.kind != "offset-sweep":
+        given.insert(0, "kind")
+    if given:
+        names = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise InvalidInputError(
+            f"--background: {names} do not apply (the series gives the geometry, "
+            "storage and noise; the study is an offset sweep in one folder per scan)"
+        )
+    if args.tip_in_bone and args.tip_depth_mm is not None:
+        raise InvalidInputError(
+            "--background: --tip-depth-mm and --tip-in-bone place the tip two ways; give one"
+        )
+    try:
+        sweep = BackgroundSweep(
+            theta_r_deg=args.theta_r_deg,
+            travel_mm=args.travel_mm,
+            n_scans=args.scans,
+            center_x_mm=args.center_x_mm,
+            center_z_mm=args.center_z_mm,
+            tip_depth_mm=args.tip_depth_mm if args.tip_depth_mm is not None else 30.0,
+            tip_in_bone=args.tip_in_bone,
+            needle_length_mm=args.needle_length_mm if args.needle_length_mm is not None else 120.0,
+            bevel_deg=args.bevel_deg if args.bevel_deg is not None else 90.0,
+        )
+        render = BackgroundRender(
+            ssp=args.ssp, kernel_sigma_mm=args.kernel_sigma_mm, streaks=args.streaks
+        )
+    except ValueError as exc:
+        raise InvalidInputError(f"--background: {exc}") from exc
+    check_destination(args.background, args.out_dir)
+    background = read_background(args.background)
+    plan = plan_background_sweep(background.volume, sweep)
+    options = BackgroundWriteOptions(render=render, seed=args.seed, force=args.force)
+    written = write_background_study(
+        background, plan, args.out_dir, options, progress=progress_printer(sys.stderr.isatty())
+    )
+    n_files = sum(len(f) for f in written.series_files)
+    travel = plan.truth["plan"]["travel_mm"]
+    print(
+        f"wrote offset-sweep study with {len(plan.scans)} scans ({n_files} files) on the "
+        f"background {args.background} to {written.root}\n"
+        f"  sweep:    y_W 0..{travel:g} mm, needle {plan.scans[0].needle.length_mm:.1f} mm\n"
+        f"  manifest: {written.manifest}\n  truth:    {written.truth}"
+    )
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    from needlect.errors import InvalidInputError
+    from needlect.synth.render import RenderOptions
+    from needlect.synth.study import StudyWriteOptions, with_bevel, write_study
+
+    if args.background is not None:
+        return _run_synth_background(args)
+    given = [k for k, v in _BACKGROUND_ONLY.items() if getattr(args, k) != v]
+    if given:
+        names = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise InvalidInputError(f"{names} apply only with --background SERIES_DIR")
+    ts = TRANSFER_SYNTAXES.get(args.transfer_syntax, args.transfer_syntax)
+    try:
+        render = RenderOptions(
+            ssp=args.ssp,
+            noise_hu=args.noise_hu if args.noise_hu is not None else 20.0,
+            clip="none" if args.no_clip else ("extended" if args.extended_hu else "12bit"),
+            streaks=args.streaks,
+        )
+    except ValueError as exc:
+        raise InvalidInputError(str(exc)) from exc
+    plan = _synth_check_plan(args) if args.kind != "offset-sweep" else _synth_sweep_plan(args)
+    if args.bevel_deg is not None:
+        plan = with_bevel(plan, args.bevel_deg)
+    options = StudyWriteOptions(
+        render=render,
+        layout=args.layout,
+        flat_key=args.flat_key,
+        scouts=args.scouts,
+        transfer_syntax=ts,
+        seed=args.seed,
+        force=args.force,
+        acquisition_date=(
+            None if args.acquisition_date is None else args.acquisition_date.strftime("%Y%m%d")
+        ),
+    )
+    written = write_study(
+        plan, args.out_dir, options, progress=progress_printer(sys.stderr.isatty())
+    )
+    n_files = sum(len(f) for f in written.series_files)
+    print(
+        f"wrote {plan.kind} study with {len(plan.scans)} scans ({n_files} files) to "
+        f"{written.root}\n  manifest: {written.manifest}\n  truth:    {written.truth}"
+    )
+    return 0
+
+
+def _synth_check_plan(args: argparse.Namespace) -> Any:
+    """The digital twin's position-check / posture-check plan for ``needlect synth``."""
+    import math
+
+    from needlect.errors import InvalidInputError
+    from needlect.robot import load_robot
+    from needlect.synth.checks import CHECK_AXES, CheckGeometry, verification_plan
+    from needlect.synth.twin import TwinSetup
+
+    axis = args.axis or CHECK_AXES[args.kind][0]
+    if axis not in CHECK_AXES[args.kind]:
+        raise InvalidInputError(
+            f"--axis: a {args.kind} moves {' or '.join(CHECK_AXES[args.kind])}, got {axis!r}"
+        )
+    for name in ("theta_r_deg", "theta_r_est_deg", "needle_length_mm", "stop", "step"):
+        value = getattr(args, name)
+        if value is not None and not math.isfinite(value):
+            raise InvalidInputError(f"--{name.replace('_', '-')}: must be finite, got {value}")
+    est = args.theta_r_est_deg if args.theta_r_est_deg is not None else args.theta_r_deg
+    setup = TwinSetup(
+        theta_r_true_deg=args.theta_r_deg,
+        theta_r_est_deg=est if args.compensated else None,
+        robot=load_robot(args.robot),
+        render_length_mm=args.needle_length_mm if args.needle_length_mm is not None else 80.0,
+    )
+    geometry = CheckGeometry(
+        rows=args.rows,
+        cols=args.cols,
+        pixel_mm=args.pixel_mm,
+        thickness_mm=args.thickness_mm,
+        spacing_mm=args.spacing_mm,
+        min_slices=args.slices,
+        clutter=not args.no_clutter,
+    )
+    if args.tilt_deg or args.specks:
+        raise InvalidInputError(
+            f"--tilt-deg and --specks are not supported for {args.kind} (offset-sweep only)"
+        )
+    if _synth_interfaces(args).any:
+        raise InvalidInputError(
+            "--skin-entry, --bone-crossing, --tip-in-bone, --crossing-metal, --wires, --stent "
+            f"and --clips are not supported for {args.kind} (offset-sweep only)"
+        )
+    return verification_plan(
+        setup, args.kind, axis, geometry, stop=args.stop, step=args.step, seed=args.seed
+    )
+
+
+def _synth_interfaces(args: argparse.Namespace) -> Any:
+    """The interfaces ``needlect synth``'s options ask for."""
+    from needlect.errors import InvalidInputError
+    from needlect.synth.study import SweepInterfaces
+
+    if args.clips < 0:
+        raise InvalidInputError(f"--clips: must be >= 0, got {args.clips}")
+    return SweepInterfaces(
+        skin_entry=args.skin_entry,
+        bone_crossing=args.bone_crossing,
+        tip_in_bone=args.tip_in_bone,
+        crossing_metal=args.crossing_metal,
+        wires=args.wires,
+        stent=args.stent,
+        clips=args.clips,
+    )
+
+
+def _synth_sweep_plan(args: argparse.Namespace) -> Any:
+    """The offset-sweep plan for ``needlect synth``."""
+    from needlect.synth.study import offset_sweep_plan
+
+    return offset_sweep_plan(
+        args.theta_r_deg,
+        rows=args.rows,
+        cols=args.cols,
+        pixel_mm=args.pixel_mm,
+        thickness_mm=args.thickness_mm,
+        spacing_mm=args.spacing_mm,
+        n_slices=args.slices,
+        tilt_deg=args.tilt_deg,
+        n_specks=args.specks,
+        clutter=not args.no_clutter,
+        seed=args.seed,
+        interfaces=_synth_interfaces(args),
+    )
