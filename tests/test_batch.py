@@ -10,16 +10,12 @@ from pathlib import Path
 
 import pytest
 
-from needlect import batch
+from needlect.app.batch import plan, pool
+from needlect.app.batch.plan import find_studies, plan_jobs
+from needlect.app.batch.pool import run_batch
+from needlect.app.batch.study import STATE_NAME
+from needlect.app.batch.summary import SUMMARY_COLUMNS, BatchResult, StudyOutcome, write_summary
 from needlect.app.cli import main
-from needlect.batch import (
-    STATE_NAME,
-    StudyOutcome,
-    find_studies,
-    plan_jobs,
-    run_batch,
-    write_summary,
-)
 from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
 
 THETA_R_DEG = (-6.0, -12.0)
@@ -86,7 +82,7 @@ def test_find_studies_prunes_studies_hidden_and_excluded(tmp_path: Path) -> None
 def test_find_studies_root_itself_and_missing(tmp_path: Path) -> None:
     (tmp_path / "study.toml").write_text("", encoding="utf-8")
     assert find_studies(tmp_path) == [tmp_path]
-    assert batch.study_key(tmp_path, tmp_path) == tmp_path.name
+    assert plan.study_key(tmp_path, tmp_path) == tmp_path.name
     assert main(["batch", str(tmp_path / "nope")]) == 2
 
 
@@ -195,7 +191,7 @@ def test_resume_skips_unchanged_and_reruns_changed(
     assert [o.skipped for o in fourth.outcomes] == [False, True]
 
     # another needlect version or other options rerun; --force reruns everything
-    monkeypatch.setattr(batch, "__version__", "999.0")
+    monkeypatch.setattr(plan, "__version__", "999.0")
     assert not any(o.skipped for o in run_batch(plan_jobs(root, out)[1], n_jobs=1).outcomes)
     forced = run_batch(plan_jobs(root, out, force=True)[1], n_jobs=1)
     assert not any(o.skipped for o in forced.outcomes)
@@ -214,13 +210,13 @@ def test_unchanged_studies_are_skipped_before_any_worker_starts(
     out = tmp_path / "results"
     run_batch(plan_jobs(root, out)[1], n_jobs=1)
     sent: list[list[str]] = []
-    real = batch._iter_local
+    real = pool._iter_local
 
-    def spy(jobs: list[batch.StudyJob], n_jobs: int) -> object:
+    def spy(jobs: list[plan.StudyJob], n_jobs: int) -> object:
         sent.append([j.key for j in jobs])
         return real(jobs, n_jobs)
 
-    monkeypatch.setattr(batch, "_iter_local", spy)
+    monkeypatch.setattr(pool, "_iter_local", spy)
     done: list[str] = []
     again = run_batch(plan_jobs(root, out)[1], n_jobs=2, on_done=lambda o: done.append(o.path))
     assert [o.skipped for o in again.outcomes] == [True, True]
@@ -302,7 +298,7 @@ def test_dask_local_cluster(ran: tuple[Path, int], tmp_path: Path) -> None:
 
 
 def test_bad_scheduler_is_invalid_input(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(batch, "DASK_CONNECT_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(pool, "DASK_CONNECT_TIMEOUT_S", 0.5)
     (tmp_path / "s").mkdir()
     (tmp_path / "s" / "study.toml").write_text("", encoding="utf-8")
     assert main(["batch", str(tmp_path), "--scheduler", "tcp://127.0.0.1:9"]) == 2
@@ -314,12 +310,12 @@ def test_summary_roundtrip_and_exit_precedence(tmp_path: Path) -> None:
         StudyOutcome("b", None, "failed", 3, error="no needle"),
     ]
     csv_path, pq_path = write_summary(tmp_path, rows)
-    assert csv_path.read_text().splitlines()[0].split(",") == list(batch.SUMMARY_COLUMNS)
+    assert csv_path.read_text().splitlines()[0].split(",") == list(SUMMARY_COLUMNS)
     assert pq_path.is_file()
     assert StudyOutcome.from_row(rows[1].to_row()) == rows[1]
-    assert batch.BatchResult(rows).exit_code == 3
-    assert batch.BatchResult([*rows, StudyOutcome("c", None, "invalid", 2)]).exit_code == 2
-    assert batch.BatchResult(rows[:1]).exit_code == 0
+    assert BatchResult(rows).exit_code == 3
+    assert BatchResult([*rows, StudyOutcome("c", None, "invalid", 2)]).exit_code == 2
+    assert BatchResult(rows[:1]).exit_code == 0
     assert not list(tmp_path.glob(".*.tmp"))
 
 
@@ -429,7 +425,7 @@ def test_ctrl_c_stops_the_batch_without_half_written_results(
 
 
 def test_long_errors_are_cut_at_a_word_and_shown_whole_below() -> None:
-    from needlect.batch import ERROR_COLUMN_CHARS, StudyOutcome, format_outcomes
+    from needlect.app.batch.summary import ERROR_COLUMN_CHARS, format_outcomes
 
     error = (
         "study.toml: scan 3: series_number = 99 matches no series; the series found are 1, 2 "

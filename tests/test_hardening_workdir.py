@@ -31,7 +31,8 @@ with open({marker!r}, "a") as fh:
 
 def _plant(folder: Path, marker: Path) -> None:
     """Packages that run code when imported: needlect (whole and half), multiprocessing."""
-    for rel in ("needlect/__init__.py", "needlect/batch.py", "multiprocessing/__init__.py"):
+    planted = ("needlect/__init__.py", "needlect/app/batch/study.py", "multiprocessing/__init__.py")
+    for rel in planted:
         f = folder / rel
         f.parent.mkdir(parents=True, exist_ok=True)
         f.write_text(PAYLOAD.format(marker=str(marker)), encoding="utf-8")

@@ -17,8 +17,8 @@ from types import ModuleType
 
 import pytest
 
+from needlect.app.batch.summary import SUMMARY_COLUMNS
 from needlect.app.cli import main
-from needlect.batch import SUMMARY_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "pipelines" / "synthetic_archive.py"

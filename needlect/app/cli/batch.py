@@ -64,7 +64,9 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from needlect.batch import check_outputs, format_outcomes, plan_jobs, run_batch, write_summary
+    from needlect.app.batch.plan import check_outputs, plan_jobs
+    from needlect.app.batch.pool import run_batch
+    from needlect.app.batch.summary import format_outcomes, write_summary
     from needlect.errors import InvalidInputError
 
     if args.jobs is not None and args.jobs < 1:
