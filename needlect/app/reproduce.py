@@ -317,21 +317,7 @@ def check_calibration(
             n_checked,
             digest_algorithm=algorithm,
         )
-    recorded_files = set(digests)
-    base = study.root.resolve()
-    now_files = set()
-    for f in input_files(new):
-        try:
-            now_files.add(Path(f).resolve().relative_to(base).as_posix())
-        except ValueError:
-            now_files.add(str(f))
-    added = sorted(now_files - recorded_files)
-    if added:
-        problems.append(
-            f"{len(added)} input file(s) now in the scans' series but not in the run: "
-            + ", ".join(added[:5])
-            + (f" and {len(added) - 5} more" if len(added) > 5 else "")
-        )
+    problems += _added_files(input_files(new), study.root, set(digests))
     new_doc = result_record(new)
     problems += _compare(doc, new_doc, theta_tol_deg, z_tol_mm)
     return ReproductionCheck(
@@ -346,6 +332,26 @@ def check_calibration(
         rerun=new,
         digest_algorithm=algorithm,
     )
+
+
+def _added_files(files: list[str], root: Path, recorded: set[str]) -> list[str]:
+    """The problem of input files in the re-run's series (``files``) that the run did not
+    record (``recorded``, relative to the study ``root``), if there are any."""
+    base = root.resolve()
+    now_files = set()
+    for f in files:
+        try:
+            now_files.add(Path(f).resolve().relative_to(base).as_posix())
+        except ValueError:
+            now_files.add(str(f))
+    added = sorted(now_files - recorded)
+    if not added:
+        return []
+    return [
+        f"{len(added)} input file(s) now in the scans' series but not in the run: "
+        + ", ".join(added[:5])
+        + (f" and {len(added) - 5} more" if len(added) > 5 else "")
+    ]
 
 
 def _compare(
