@@ -7,8 +7,8 @@ import pytest
 from conftest import copy_study
 
 from needlect import __version__
+from needlect.app.cli import main
 from needlect.calibrate import angle_error_deg
-from needlect.cli import main
 
 
 def test_version(capsys):
@@ -41,7 +41,7 @@ def test_calibrating_a_plain_study_imports_neither_pydicom_nor_scipy(small_sweep
     demo study is JPEG-LS compressed, so it does import pydicom.)"""
     study = small_sweep.root
     code = (
-        "import sys; from needlect.cli import main; "
+        "import sys; from needlect.app.cli import main; "
         f"rc = main(['calibrate', {str(study)!r}, '--out', {str(tmp_path)!r}, '--jobs', '1']); "
         "print(rc, sorted(m for m in ('pydicom', 'scipy', 'skimage', 'rerun') if m in sys.modules))"
     )
@@ -219,8 +219,8 @@ def test_the_paper_rule_on_a_tilted_stack_says_it_does_not_apply(small_sweep, tm
         capsys.readouterr().out
     )
     # and the review's summary (the recording's Markdown) says it too
+    from needlect.app.pipeline import calibrate_study
     from needlect.outputs.review.calibration import summary_markdown
-    from needlect.pipeline import calibrate_study
 
     assert f"**Warning:** {warning}." in summary_markdown(calibrate_study(study, method="paper"))
     assert main(["calibrate", str(study), "--json", "-", "--jobs", "1"]) == 0

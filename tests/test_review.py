@@ -13,6 +13,7 @@ import pytest
 from rrd_helpers import column as _column
 from rrd_helpers import read_rrd as _read
 
+from needlect.app.pipeline import apply_calibration
 from needlect.calibrate import calibrate_sweep
 from needlect.detect import NeedleMeasurement
 from needlect.io.manifest import Scan, Study
@@ -28,7 +29,6 @@ from needlect.outputs.review.imaging import (
 )
 from needlect.outputs.review.timelines import TIMELINE_MM, TIMELINE_UM, sweep_timeline
 from needlect.outputs.review.viewer import rerun_cli_binary
-from needlect.pipeline import apply_calibration
 from needlect.results import CalibrationResult, ScanResult
 from needlect.volume import CTVolume, SeriesIdentity, from_affine
 
@@ -427,7 +427,7 @@ def test_sweep_timeline_choice() -> None:
 
 def test_real_small_sweep_end_to_end(small_sweep: Any, tmp_path: Path) -> None:
     """The pipeline drives the recording as its observer on a synthetic DICOM study."""
-    from needlect.pipeline import calibrate_study
+    from needlect.app.pipeline import calibrate_study
 
     path = tmp_path / "cal.rrd"
     with CalibrationRecording(rrd_path=path) as rec:

@@ -74,8 +74,8 @@ def _near(img: NDArray[np.uint8], colour: tuple[int, int, int], tol: int = 12) -
 @pytest.fixture(scope="module")
 def demo_rrd(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The demo's recording: ``needlect calibrate`` of the bundled study with ``--rrd``."""
+    from needlect.app.pipeline import calibrate_study
     from needlect.outputs.review.calibration import CalibrationRecording
-    from needlect.pipeline import calibrate_study
 
     path = tmp_path_factory.mktemp("demo") / "calibration.rrd"
     rec = CalibrationRecording(rrd_path=path)
@@ -250,7 +250,7 @@ def test_missing_vulkan_driver_is_named(demo_rrd: Path, tmp_path: Path) -> None:
 
 
 def test_missing_and_invalid_recordings_exit_2(tmp_path: Path) -> None:
-    from needlect.cli import main
+    from needlect.app.cli import main
 
     bad = tmp_path / "bad.rrd"
     bad.write_text("not a recording")

@@ -1,6 +1,6 @@
 """The base of every study's Rerun recording: its stream, its sinks, its life.
 
-A :class:`StudyRecording` is an :data:`~needlect.pipeline.Observer`: the pipeline calls
+A :class:`StudyRecording` is an :data:`~needlect.app.pipeline.Observer`: the pipeline calls
 :meth:`~StudyRecording.observe` for every scan while that scan's volume is in memory (which logs
 it: :func:`~needlect.outputs.review.scans.log_scan`), and :meth:`~StudyRecording.finish` once
 with the study's result, which the kind of study logs (:meth:`~StudyRecording.log_result`) and
@@ -160,7 +160,7 @@ class StudyRecording:
 
     # ------------------------------------------------------------------ per scan
     def observe(self, index: int, result: ScanResult, volume: CTVolume | None) -> None:
-        """Log one scan while its volume is in memory (an :data:`~needlect.pipeline.Observer`).
+        """Log one scan while its volume is in memory (an :data:`~needlect.app.pipeline.Observer`).
 
         Parameters
         ----------
