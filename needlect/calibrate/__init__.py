@@ -27,7 +27,9 @@ The package's modules: :mod:`~needlect.calibrate.line` (the least-squares line, 
 eq. 24), :mod:`~needlect.calibrate.phase` (the slices' sampling bias),
 :mod:`~needlect.calibrate.fit` (eqs. 17-18), :mod:`~needlect.calibrate.checks` (motion,
 direction, consistency) and :mod:`~needlect.calibrate.sweep`, which runs them all for one sweep
-of measured needles (:func:`calibrate_sweep`).
+of measured needles (:func:`calibrate_sweep`); :mod:`~needlect.calibrate.predict` (the error to
+expect at a commanded target) and :mod:`~needlect.calibrate.plan` (a sweep planned before it is
+scanned) use what the fit gives.
 """
 
 from needlect.calibrate.checks import (
@@ -67,6 +69,16 @@ from needlect.calibrate.phase import (
     slice_phase_correction,
     slice_profile_fit,
 )
+from needlect.calibrate.plan import SweepPlan, detector_z_sd_mm, plan_sweep, smallest_sweep
+from needlect.calibrate.predict import (
+    ErrorExplanation,
+    TargetErrorPrediction,
+    ThetaRUncertainty,
+    explain_observed_error,
+    predict_target_error,
+    theta_r_uncertainty_from_fit,
+    theta_r_uncertainty_from_json,
+)
 from needlect.calibrate.sweep import (
     METHODS,
     Calibration,
@@ -94,25 +106,36 @@ __all__ = [
     "PROFILE_MIN_SCANS",
     "STEP_SCALE_TOLERANCE",
     "Calibration",
+    "ErrorExplanation",
     "Method",
     "MotionCheck",
     "ProfileFit",
     "SweepConsistency",
     "SweepDirection",
     "SweepFit",
+    "SweepPlan",
+    "TargetErrorPrediction",
+    "ThetaRUncertainty",
     "angle_error_deg",
     "axis_after_sweep",
     "calibrate_sweep",
     "check_sweep",
+    "detector_z_sd_mm",
+    "explain_observed_error",
     "fit_sweep",
     "length_consistency",
     "motion_check",
     "phase_alias_bound_deg",
     "phase_alias_warning",
     "phase_bias_amplitude_mm",
+    "plan_sweep",
+    "predict_target_error",
     "slice_phase_correction",
     "slice_profile_fit",
+    "smallest_sweep",
     "studentized_outliers",
     "sweep_consistency",
     "sweep_direction",
+    "theta_r_uncertainty_from_fit",
+    "theta_r_uncertainty_from_json",
 ]
