@@ -298,7 +298,7 @@ def test_streak_along_the_needle_line_does_not_lengthen_it() -> None:
 
 
 def test_robust_peak_is_the_exact_kth_largest() -> None:
-    from needlect.detect.candidates import _robust_peak
+    from needlect.detect.excess import _robust_peak
 
     rng = np.random.default_rng(11)
     for shape in [(6, 64, 64), (2, 3, 5), (1, 1, 4)]:
@@ -314,7 +314,7 @@ def test_bright_voxels_and_noise_sigma_are_the_plain_numpy_ones() -> None:
     comparisons and medians for an int16 excess) select and estimate exactly what the plain
     numpy expressions do."""
     from needlect.detect import Bright
-    from needlect.detect.candidates import _noise_sigma
+    from needlect.detect.excess import _noise_sigma
 
     rng = np.random.default_rng(13)
     for dtype in (np.int16, np.float32):
@@ -1335,14 +1335,14 @@ def test_a_needle_going_on_past_the_searched_block_is_searched_for_in_the_whole_
 ) -> None:
     """When the needle's measuring box does not fit in the block searched at full resolution
     (here: a block made too small), the whole volume is searched instead: same result."""
-    from needlect.detect import candidates
+    from needlect.detect import choice
 
     vol = render_volume(
         geometry(2.5, -12.0), vertical_needle(7.0, 0.4), CLUTTER, RenderOptions(seed=7)
     )
     expected = measure_needle(vol, ideal_direction=DOWN)
-    monkeypatch.setattr(candidates, "REGION_EXTRA_MM", -8.0)
-    assert candidates.find_needle_near_binned(vol, 1.5 * 2.5 + 6.0) is None
+    monkeypatch.setattr(choice, "REGION_EXTRA_MM", -8.0)
+    assert choice.find_needle_near_binned(vol, 1.5 * 2.5 + 6.0) is None
     got = measure_needle(vol, ideal_direction=DOWN)
     assert got.z_ct_mm == expected.z_ct_mm and np.array_equal(got.tip_mm, expected.tip_mm)
 
@@ -1351,7 +1351,7 @@ def _merge_testing_every_pair_again(cands: list, volume: CTVolume) -> list:  # t
     """The definition of needlect.detect.candidates._merge_collinear: after every merge, sort by
     length and test every pair again in order, the first candidate (of at least 3 mm) with a
     continuation merging with the first one that continues it."""
-    from needlect.detect.candidates import _make_candidate
+    from needlect.detect.candidates import make_candidate
 
     excess = volume.hu
     gap_limit = 2.0 * max(volume.slice_spacing_mm, *volume.pixel_spacing_mm) + 1.0
@@ -1375,7 +1375,7 @@ def _merge_testing_every_pair_again(cands: list, volume: CTVolume) -> list:  # t
                 if gap > gap_limit:
                     continue
                 vox = np.concatenate([a.voxels, b.voxels])
-                cands[i] = _make_candidate(volume, excess, vox, a.level)
+                cands[i] = make_candidate(volume, excess, vox, a.level)
                 del cands[j]
                 merged = True
                 break

@@ -5,9 +5,10 @@
 and the modules that hold them:
 
 1. candidates: a per-slice top-hat keeps thin structures, thresholded at levels taken from the
-   data and grouped into components along lines (:mod:`~needlect.detect.candidates`);
-2. choice by shape: the long, thin, metal component, completed along its axis
+   data (:mod:`~needlect.detect.excess`) and grouped into components along lines
    (:mod:`~needlect.detect.candidates`);
+2. choice by shape: the long, thin, metal component, completed along its axis
+   (:mod:`~needlect.detect.choice`);
 3. the sub-voxel axis: section centroids over a planar background in the measuring box, fitted
    by weighted lines (:mod:`~needlect.detect.box`, :mod:`~needlect.detect.tube`,
    :mod:`~needlect.detect.axis`, with :mod:`~needlect.detect.sampling` for the slice sampling's
@@ -22,17 +23,9 @@ what they share.  The method, step by step, is described in ``docs/method.md``.
 """
 
 from needlect.detect.axis import saturation_level
-from needlect.detect.candidates import (
-    Bright,
-    Candidate,
-    binned_2x2,
-    choose_needle,
-    complete_needle,
-    find_candidates,
-    find_needle_near_binned,
-    thin_structure_excess,
-    threshold_levels,
-)
+from needlect.detect.candidates import Candidate, complete_needle, find_candidates
+from needlect.detect.choice import binned_2x2, choose_needle, find_needle_near_binned
+from needlect.detect.excess import Bright, thin_structure_excess, threshold_levels
 from needlect.detect.measure import NeedleMeasurement, measure_needle
 from needlect.detect.settings import DetectorSettings
 from needlect.detect.slices import SliceSignal, needle_slice_signals

@@ -11,9 +11,10 @@ import numpy as np
 
 from needlect.detect.axis import SSP_HALF_WIDTHS, refine_axis, saturation_level
 from needlect.detect.box import measuring_box
-from needlect.detect.candidates import choose_needle, find_needle_near_binned, thin_structure_excess
+from needlect.detect.choice import choose_needle, find_needle_near_binned
 from needlect.detect.common import FloatArray
 from needlect.detect.ends import end_surroundings_hu
+from needlect.detect.excess import thin_structure_excess
 from needlect.detect.extent import needle_extent, section_excess, signal_end_mm
 from needlect.detect.sampling import (
     FLAT_PROFILE_MAX_SECOND_SLICE,

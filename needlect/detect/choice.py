@@ -1,0 +1,265 @@
+"""Step 2 of :mod:`needlect.detect`: the needle chosen among the candidates by its shape and its
+metal signal, level by level, and completed along its axis; and the search on a copy of the
+volume binned 2x2 first, then at full resolution in the block around what it finds.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from needlect.detect.axis import saturation_level
+from needlect.detect.box import block_around
+from needlect.detect.candidates import (
+    MIN_ASPECT,
+    MIN_LENGTH_MM,
+    Candidate,
+    complete_needle,
+    find_candidates,
+    in_tube,
+    make_candidate,
+    metal_signal_hu,
+)
+from needlect.detect.common import ExcessArray, FloatArray, Region, region_between
+from needlect.detect.excess import Bright, thin_structure_excess, threshold_levels
+from needlect.errors import NeedleNotFoundError
+from needlect.volume import CTVolume
+
+AMBIGUITY_RATIO = 0.7
+#: Metal first: a needle-like candidate whose metal signal (:func:`metal_signal_hu`) is below
+#: this share of what a metal needle stands above soft tissue at the least in the volume's
+#: slices (:func:`needlect.detect.measure.expected_metal_excess_hu`) is not metal (a table's
+#: or a bone's edge, a plastic line, a streak), and neither competes with nor makes ambiguous
+#: a candidate that is.  Half the share below which a measured needle is refused as not metal
+#: (``NOT_METAL_FRACTION``): the choice only sets aside what is clearly not metal, also on the
+#: binned copy, whose 2x2 averaging lowers a thin needle's peak.
+METAL_CHOICE_FRACTION = 0.15
+#: Two needle-like candidates whose axes agree within this (deg) and whose points lie in each
+#: other's needle tube are pieces of one needle
+#: (:func:`_same_line`).
+SAME_LINE_DEG = 3.0
+
+
+#: The needle is first looked for on a copy of the volume binned 2x2 in the image plane (a
+#: quarter of the pixels to filter and search), when its slices have at least this many pixels
+#: each way and pixels of at most this size (binned pixels of at most 2 mm: a 0.9 mm needle still
+#: stands out, and the shortest needle, MIN_LENGTH_MM, is five of them).
+COARSE_MIN_PIXELS = 128
+COARSE_MAX_PIXEL_MM = 1.0
+#: How far beyond the measuring box (the needle's extent plus the box margin) the full-resolution
+#: search around the needle found on the binned copy reaches.
+REGION_EXTRA_MM = 10.0
+
+
+def _metal_first(
+    volume: CTVolume, needles: list[Candidate], needle_diameter_mm: float
+) -> list[Candidate]:
+    """``needles`` without the ones that are not metal (``METAL_CHOICE_FRACTION``), when at
+    least one is; all of them when none is (the measurement then says why).  The scanner's clip
+    (which caps what metal can stand above soft tissue) is read off the candidates' own
+    voxels."""
+    vx = np.concatenate([c.voxels for c in needles])
+    least = _least_metal_hu(volume, volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]], needle_diameter_mm)
+    metal = [c for c in needles if metal_signal_hu(volume, c) >= least]
+    return metal or needles
+
+
+def _least_metal_hu(
+    volume: CTVolume, hu: NDArray[np.floating[Any]], needle_diameter_mm: float
+) -> float:
+    """The metal signal below which a candidate is not metal (``METAL_CHOICE_FRACTION``), with
+    the scanner's clip read off ``hu``, the bright voxels' HU."""
+    from needlect.detect.measure import expected_metal_excess_hu  # (imports this module)
+
+    clip_top = saturation_level(hu) if hu.size else None
+    return METAL_CHOICE_FRACTION * expected_metal_excess_hu(volume, needle_diameter_mm, clip_top)
+
+
+def _same_line(volume: CTVolume, a: Candidate, b: Candidate) -> bool:
+    """Whether ``a`` and ``b`` lie on one line: their axes within ``SAME_LINE_DEG`` of each
+    other, and each's points inside the needle tube (:func:`~needlect.detect.candidates.in_tube`)
+    of the other's axis.  Two needles in one scan are not collinear to that: pieces of one needle
+    are."""
+    if abs(float(a.axis @ b.axis)) < math.cos(math.radians(SAME_LINE_DEG)):
+        return False
+    return bool(
+        np.all(in_tube(volume, b.points_mm, a.centre_mm, a.axis))
+        and np.all(in_tube(volume, a.points_mm, b.centre_mm, b.axis))
+    )
+
+
+def choose_needle(
+    volume: CTVolume,
+    excess: ExcessArray | None = None,
+    region: Region | None = None,
+    *,
+    needle_diameter_mm: float = 1.27,
+) -> tuple[Candidate, float, Candidate]:
+    """The needle-shaped candidate, the level it was found at, and the whole needle it belongs
+    to (:func:`complete_needle` at half that level), or NeedleNotFoundError.  With ``region``
+    the search is in that block (``excess`` is computed there only).
+
+    Needle-like pieces that the whole needle contains are pieces of the same needle (split by a
+    dip of its signal between pixel or slice positions), not a second needle, and candidates
+    that are not metal do not compete with one that is (:func:`_metal_first`, for a needle of
+    ``needle_diameter_mm``).
+    """
+    if excess is None:
+        excess = thin_structure_excess(volume, region=region)
+    if region is None:
+        row_max = excess.reshape(-1, excess.shape[-1]).max(axis=1)
+    else:  # outside the block the excess is 0 (and a top-hat is never negative)
+        maxima = np.zeros(excess.shape[:2], dtype=excess.dtype)
+        maxima[region[:2]] = excess[region].max(axis=2)
+        row_max = maxima.reshape(-1)
+    levels, floor = threshold_levels(excess, row_max, region)
+    bright = Bright.of(excess, floor, row_max)
+    line_metal_hu = _least_metal_hu(volume, volume.hu.reshape(-1)[bright.flat], needle_diameter_mm)
+    name = _name(volume)
+    if not levels:
+        raise NeedleNotFoundError(
+            f"{name}: no needle: no thin structure stands out of its surroundings by more than "
+            f"the noise floor ({floor:.0f} HU)"
+        )
+    best_rejected: Candidate | None = None
+    ambiguous: NeedleNotFoundError | None = None
+    for level in levels:
+        cands = find_candidates(volume, level, excess, bright, line_metal_hu=line_metal_hu)
+        needles = sorted((c for c in cands if c.is_needle_like), key=lambda c: -c.score)
+        if len(needles) > 1:
+            needles = _metal_first(volume, needles, needle_diameter_mm)
+        if needles:
+            whole = complete_needle(volume, excess, bright, needles[0], floor)
+            if len(needles) > 1:
+                inside = {tuple(v) for v in whole.voxels.tolist()}
+                needles = needles[:1] + [
+                    c
+                    for c in needles[1:]
+                    if sum(tuple(v) in inside for v in c.voxels.tolist()) < 0.5 * len(c.voxels)
+                ]
+            while len(needles) > 1 and _same_line(volume, needles[0], needles[1]):
+                # two pieces of one needle that its completion did not join (a streak or an
+                # interface cut it for longer than a gap it bridges): one needle
+                joined = np.concatenate([needles[0].voxels, needles[1].voxels])
+                first = make_candidate(volume, excess, joined, needles[0].level)
+                whole = complete_needle(volume, excess, bright, first, floor)
+                needles = [first, *needles[2:]]
+            if len(needles) > 1 and needles[1].score >= AMBIGUITY_RATIO * needles[0].score:
+                # ambiguous at this level: a needle that stands out less than the two (one
+                # midway between two thick slices, beside a metal streak's bright band) may
+                # show whole, and far ahead of them, at a lower one
+                a, b = needles[0], needles[1]
+                ambiguous = ambiguous or NeedleNotFoundError(
+                    f"{name}: two needle-like objects, {a.length_mm:.0f} mm at "
+                    f"{_fmt(a.centre_mm)} and {b.length_mm:.0f} mm at {_fmt(b.centre_mm)}; "
+                    "cannot tell which is the needle"
+                )
+                continue
+            return needles[0], level, whole
+        if cands:
+            top = max(cands, key=lambda c: c.score)
+            if best_rejected is None or top.score > best_rejected.score:
+                best_rejected = top
+    if ambiguous is not None:
+        raise ambiguous
+    detail = ""
+    if best_rejected is not None:
+        detail = (
+            f"; the most needle-like bright object is {best_rejected.length_mm:.1f} mm long and "
+            f"{best_rejected.width_mm:.1f} mm wide at {_fmt(best_rejected.centre_mm)}"
+        )
+    raise NeedleNotFoundError(
+        f"{name}: no needle: no long thin bright object (>= {MIN_LENGTH_MM:.0f} mm, "
+        f"length/width >= {MIN_ASPECT:.0f}) at thresholds "
+        f"{', '.join(f'{lv:.0f}' for lv in levels)} HU{detail}"
+    )
+
+
+def binned_2x2(volume: CTVolume) -> CTVolume | None:
+    """The volume with every 2x2 block of pixels averaged into one and rounded to whole HU
+    (slices unchanged; an odd last row or column is left out), or None when it is too small or
+    too coarse for that (``COARSE_MIN_PIXELS``, ``COARSE_MAX_PIXEL_MM``).  A binned pixel sits
+    at the centre of its four: half a pixel along the rows and the columns from the first.
+
+    It is only searched, never measured, and whole HU let the search run in integers
+    (``CTVolume.integer_hu``); the rounding's noise (1/12 HU^2) is nothing beside a CT's."""
+    import cv2
+
+    n, n_rows, n_cols = volume.shape
+    sr, sc = volume.pixel_spacing_mm
+    if min(n_rows, n_cols) < COARSE_MIN_PIXELS or max(sr, sc) > COARSE_MAX_PIXEL_MM:
+        return None
+    half_rows, half_cols = n_rows // 2, n_cols // 2
+    # an area resize by exactly one half is the mean of each 2x2 block; the slices stacked
+    # into one image of n * 2 * half_rows rows (pairs of rows never straddle two slices) are
+    # resized in one call instead of n
+    src = volume.hu[:, : 2 * half_rows, : 2 * half_cols].reshape(n * 2 * half_rows, -1)
+    resized = cv2.resize(src, (half_cols, n * half_rows), interpolation=cv2.INTER_AREA)
+    hu = np.asarray(resized, dtype=np.float32).reshape(n, half_rows, half_cols)
+    np.rint(hu, out=hu)
+    shift = 0.5 * sr * volume.row_axis + 0.5 * sc * volume.col_axis
+    return CTVolume(
+        hu=hu,
+        slice_origins_mm=volume.slice_origins_mm + shift,
+        row_axis=volume.row_axis,
+        col_axis=volume.col_axis,
+        pixel_spacing_mm=(2.0 * sr, 2.0 * sc),
+        slice_thickness_mm=volume.slice_thickness_mm,
+        identity=volume.identity,
+        integer_hu=True,
+    )
+
+
+def find_needle_near_binned(
+    volume: CTVolume, margin_mm: float, *, needle_diameter_mm: float = 1.27
+) -> tuple[ExcessArray, Candidate, float, Candidate] | None:
+    """Find the needle on the binned volume (:func:`binned_2x2`), then at full resolution in the
+    block around it: the excess (computed in that block only), and what :func:`choose_needle`
+    gives there.  A quarter of the pixels to filter and search, then a small block.
+
+    None, and the caller searches the whole volume at full resolution, when the volume is not
+    binned, when the binned search finds no needle or two, when the full-resolution search in
+    the block finds none, or when the needle found there with ``margin_mm`` around it (the
+    measuring box) does not lie inside the block: it may go on outside it.  The block is the
+    binned needle's extent widened by ``margin_mm + REGION_EXTRA_MM``, so a needle whose
+    faint ends the binned search missed by up to ``REGION_EXTRA_MM`` is still whole there.
+    ``needle_diameter_mm``: the needle's, for :func:`choose_needle`.
+    """
+    coarse = binned_2x2(volume)
+    if coarse is None:
+        return None
+    try:
+        _, _, rough = choose_needle(coarse, needle_diameter_mm=needle_diameter_mm)
+    except NeedleNotFoundError:
+        return None
+    lo, hi = block_around(volume, rough.points_mm, margin_mm + REGION_EXTRA_MM)
+    region = region_between(lo, hi)
+    excess = thin_structure_excess(volume, region=region)
+    try:
+        cand, level, whole = choose_needle(
+            volume, excess, region, needle_diameter_mm=needle_diameter_mm
+        )
+    except NeedleNotFoundError:
+        return None
+    box_lo, box_hi = block_around(volume, whole.points_mm, margin_mm)
+    shape = np.array(volume.shape)
+    # inside: the box may reach the block's side only where that is the volume's own edge
+    inside_lo = (box_lo > lo) | (lo == 0)
+    inside_hi = (box_hi < hi) | (hi == shape - 1)
+    if not (np.all(inside_lo) and np.all(inside_hi)):
+        return None
+    return excess, cand, level, whole
+
+
+def _name(volume: CTVolume) -> str:
+    ident = volume.identity
+    num = f"series {ident.series_number} " if ident.series_number is not None else ""
+    where = ident.folder or ident.series_uid
+    return f"{num}({where})" if num else where
+
+
+def _fmt(p: FloatArray) -> str:
+    return "(" + ", ".join(f"{v:.1f}" for v in p) + ") mm"
