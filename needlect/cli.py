@@ -829,7 +829,8 @@ def _inspect_scans(folder: str, index: Any) -> list[dict[str, object]]:
     from pathlib import Path
 
     from needlect.errors import ManifestError
-    from needlect.io.manifest import MANIFEST_NAME, load_study, resolve_scan
+    from needlect.io.manifest import MANIFEST_NAME, load_study
+    from needlect.io.resolve import resolve_scan
 
     if not (Path(folder) / MANIFEST_NAME).is_file():
         return []

@@ -29,17 +29,9 @@ from needlect.calibrate import (
 )
 from needlect.detect import measure_needle
 from needlect.errors import DicomError, MeasurementError
-from needlect.io.manifest import (
-    ResolvedScan,
-    Scan,
-    Study,
-    files_by_scan_folder,
-    joined_problems,
-    load_study,
-    resolution_problems,
-    resolve_scans,
-    sweep_problems,
-)
+from needlect.io.manifest import joined_problems, load_study, sweep_problems
+from needlect.io.resolve import files_by_scan_folder, resolution_problems, resolve_scans
+from needlect.io.study import ResolvedScan, Scan, Study
 from needlect.outputs.provenance import digest_bytes, digest_file
 from needlect.results import CalibrationResult, ScanResult, VerificationResult, scan_id
 from needlect.volume import CTVolume
@@ -220,13 +212,13 @@ def _measure_by_scan_folder(
     this process reads the study's other files and indexes the whole study.
 
     A scan is the series of the *whole* study's index that has a file under its folder
-    (:func:`~needlect.io.manifest.resolve_scan`), which the folder alone cannot tell: the series
+    (:func:`~needlect.io.resolve.resolve_scan`), which the folder alone cannot tell: the series
     may have files elsewhere too, or a file elsewhere may belong to it.  So the whole study is
     indexed and resolved as always (its errors are raised before any measurement is waited
     for), and a scan whose series differs from the one found in its folder
     (:func:`~needlect.io.series.same_series`) is measured again with the right one.  The results,
     warnings and errors are those of indexing first (tested).  None (index first) when a scan's
-    path is not a folder of its own (:func:`~needlect.io.manifest.files_by_scan_folder`) or a
+    path is not a folder of its own (:func:`~needlect.io.resolve.files_by_scan_folder`) or a
     folder does not hold exactly one series.
     """
     from needlect.io.folder import list_files

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from needlect.calibrate import Method, MotionCheck, SweepConsistency, SweepDirection, SweepFit
 from needlect.detect import NeedleMeasurement
-from needlect.io.manifest import Scan, Study
+from needlect.io.study import Scan, Study
 from needlect.notes import is_informational
 
 if TYPE_CHECKING:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 
-from needlect.io.manifest import Study
+from needlect.io.study import Study
 from needlect.notes import group_gaps, split_notes
 from needlect.results import (
     CalibrationResult,

@@ -50,8 +50,9 @@ from pydicom.uid import ImplicitVRLittleEndian
 
 from needlect.errors import NeedlectError
 from needlect.io.folder import index_folder
-from needlect.io.manifest import Study, load_study
+from needlect.io.manifest import load_study
 from needlect.io.pixels import load_series
+from needlect.io.study import Study
 from needlect.limits import MAX_PIXEL_BYTES_PER_FILE
 from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series
 

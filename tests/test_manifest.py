@@ -11,7 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from needlect.errors import InvalidInputError, ManifestError
-from needlect.io.manifest import load_study, parse_study, resolve_scans
+from needlect.io.manifest import load_study, parse_study
+from needlect.io.resolve import resolve_scans
 
 
 def _study(tmp_path: Path, text: str, folders: tuple[str, ...] = ("scan_00", "scan_01")) -> Path:
@@ -291,7 +292,7 @@ def test_resolved_path_is_pathlibs_resolve_through_links_and_dots(
 ) -> None:
     """The per-folder shortcut of resolved_path gives what Path.resolve gives: through a linked
     folder, for a linked file, with '..' in the path, for a relative path and a missing file."""
-    from needlect.io.manifest import resolved_path
+    from needlect.io.resolve import resolved_path
 
     real = tmp_path / "real"
     (real / "sub").mkdir(parents=True)

@@ -15,7 +15,7 @@ from rrd_helpers import read_rrd as _read
 
 from needlect.calibrate import calibrate_sweep
 from needlect.detect import NeedleMeasurement
-from needlect.io.manifest import Scan, Study
+from needlect.io.study import Scan, Study
 from needlect.pipeline import apply_calibration
 from needlect.results import CalibrationResult, ScanResult
 from needlect.review import (

@@ -17,7 +17,8 @@ import xxhash
 from conftest import WrittenStudy, copy_study
 
 from needlect import workers
-from needlect.io.manifest import files_by_scan_folder, load_study
+from needlect.io.manifest import load_study
+from needlect.io.resolve import files_by_scan_folder
 from needlect.pipeline import calibrate_study
 from needlect.results import input_files
 

@@ -23,7 +23,10 @@ The modules, from the bytes up:
   :func:`load_volume`), with :mod:`~needlect.io.codestream` and
   :mod:`~needlect.io.jpeg_decoder` for compressed frames;
 * :mod:`~needlect.io.inspect`: the terminal table of ``needlect inspect``;
-* :mod:`~needlect.io.npz`: ``.npz`` volumes; :mod:`~needlect.io.manifest`: ``study.toml``.
+* :mod:`~needlect.io.npz`: ``.npz`` volumes;
+* :mod:`~needlect.io.study`: the study's records (:class:`Study`, :class:`Scan`);
+  :mod:`~needlect.io.manifest`: ``study.toml`` read and validated into them;
+  :mod:`~needlect.io.resolve`: every scan matched to the one series it names.
 
 Limits (:mod:`needlect.limits`): a file whose header claims more than
 ``MAX_PIXEL_BYTES_PER_FILE`` bytes of pixel data, or a series of more than ``MAX_VOLUME_VOXELS``

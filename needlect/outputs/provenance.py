@@ -76,7 +76,7 @@ def provenance(
     relative to ``root`` when given; ``known_digests`` holds digests already taken, by path,
     when the files were read).
     """
-    from needlect.io.manifest import path_within  # cached: the scans' files were resolved
+    from needlect.io.resolve import path_within  # cached: the scans' files were resolved
 
     files: dict[str, str] = {}
     for f in sorted({str(Path(p)) for p in input_files}):

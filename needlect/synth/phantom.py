@@ -50,7 +50,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from needlect.io.manifest import bevel_face_mm
+from needlect.io.study import bevel_face_mm
 
 FloatArray = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
