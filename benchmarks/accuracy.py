@@ -29,7 +29,7 @@ streaks) count detector failures, and give the needle's length error where both 
 view (``needlect.synth.random_interfaces.end_in_view``).
 
 ``--interfaces`` runs instead sweeps whose needle crosses what a real one does
-(``needlect.synth.study.SweepInterfaces``): entering from the air through oblique skin, crossing a
+(``needlect.synth.sweep.SweepInterfaces``): entering from the air through oblique skin, crossing a
 rib, ending in a vertebral body, crossed by the streaks of two implants, with wires (ECG leads,
 cerclage loops), a stent's mesh or clips beside it, at 1, 2.5 and 5 mm slices (``--quick``: 2.5 mm
 only, 6 scans a sweep).
@@ -92,14 +92,8 @@ from needlect.synth.random_interfaces import (
     random_interface_phantom,
 )
 from needlect.synth.render import RenderOptions, render_volume
-from needlect.synth.study import (
-    BONE_NAMES,
-    NO_INTERFACES,
-    PlannedScan,
-    ScanPlan,
-    SweepInterfaces,
-    offset_sweep_plan,
-)
+from needlect.synth.study import PlannedScan, ScanPlan
+from needlect.synth.sweep import BONE_NAMES, NO_INTERFACES, SweepInterfaces, offset_sweep_plan
 from needlect.volume import CTVolume
 
 DOWN = np.array([0.0, 1.0, 0.0])

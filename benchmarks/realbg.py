@@ -63,13 +63,9 @@ import numpy as np
 from needlect.errors import InvalidInputError
 from needlect.pipeline import calibrate_study
 from needlect.results import scan_warnings
-from needlect.synth.background import (
-    BackgroundSweep,
-    BackgroundWriteOptions,
-    plan_background_sweep,
-    read_background,
-    write_background_study,
-)
+from needlect.synth.background import read_background
+from needlect.synth.background_study import BackgroundWriteOptions, write_background_study
+from needlect.synth.background_sweep import BackgroundSweep, plan_background_sweep
 
 REALCT = Path(__file__).resolve().parents[1].parent / "shared" / "realct"
 

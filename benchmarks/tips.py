@@ -68,7 +68,7 @@ from needlect.synth.phantom import (
     wire_rods,
 )
 from needlect.synth.render import RenderOptions, render_volume
-from needlect.synth.study import SweepInterfaces
+from needlect.synth.sweep import SweepInterfaces
 
 #: One scan's errors: the tip's along the needle and its distance (mm), the length error (mm,
 #: NaN where the needle was not found) and whether it is a silent piece.

@@ -1162,15 +1162,13 @@ _BACKGROUND_ONLY = {
 def _run_synth_background(args: argparse.Namespace) -> int:
     """``needlect synth OUT_DIR --background SERIES_DIR``."""
     from needlect.errors import InvalidInputError
-    from needlect.synth.background import (
-        BackgroundRender,
-        BackgroundSweep,
+    from needlect.synth.background import BackgroundRender, read_background
+    from needlect.synth.background_study import (
         BackgroundWriteOptions,
         check_destination,
-        plan_background_sweep,
-        read_background,
         write_background_study,
     )
+    from needlect.synth.background_sweep import BackgroundSweep, plan_background_sweep
 
     given = [k for k, v in _PHANTOM_ONLY.items() if getattr(args, k) != v]
     if args.kind != "offset-sweep":
@@ -1318,7 +1316,7 @@ def _synth_check_plan(args: argparse.Namespace) -> Any:
 def _synth_interfaces(args: argparse.Namespace) -> Any:
     """The interfaces ``needlect synth``'s options ask for."""
     from needlect.errors import InvalidInputError
-    from needlect.synth.study import SweepInterfaces
+    from needlect.synth.sweep import SweepInterfaces
 
     if args.clips < 0:
         raise InvalidInputError(f"--clips: must be >= 0, got {args.clips}")
@@ -1335,7 +1333,7 @@ def _synth_interfaces(args: argparse.Namespace) -> Any:
 
 def _synth_sweep_plan(args: argparse.Namespace) -> Any:
     """The offset-sweep plan for ``needlect synth``."""
-    from needlect.synth.study import offset_sweep_plan
+    from needlect.synth.sweep import offset_sweep_plan
 
     return offset_sweep_plan(
         args.theta_r_deg,

@@ -19,13 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from needlect.synth.study import (
-    PlannedScan,
-    StudyWriteOptions,
-    WrittenStudy,
-    offset_sweep_plan,
-    write_study,
-)
+from needlect.synth.study import PlannedScan, StudyWriteOptions, WrittenStudy, write_study
+from needlect.synth.sweep import offset_sweep_plan
 
 #: y_W of the small hardening sweep (5 scans: fast, and still a fit with 2 degrees of freedom).
 SMALL_SWEEP_Y_W_MM = (0.0, 50.0, 100.0, 150.0, 200.0)

@@ -20,7 +20,8 @@ from needlect.batch import (
     write_summary,
 )
 from needlect.cli import main
-from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
+from needlect.synth.study import StudyWriteOptions, write_study
+from needlect.synth.sweep import offset_sweep_plan
 
 THETA_R_DEG = (-6.0, -12.0)
 

@@ -17,7 +17,8 @@ from needlect.detect import DetectorSettings, NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
-from needlect.synth.study import ScanPlan, offset_sweep_plan
+from needlect.synth.study import ScanPlan
+from needlect.synth.sweep import offset_sweep_plan
 from needlect.volume import CTVolume
 
 CLUTTER = body_clutter(half_width_mm=70.0, half_height_mm=55.0, fat_mm=8.0)
@@ -400,7 +401,7 @@ def test_streaks_beside_the_needle_do_not_turn_its_axis_in_the_image_plane() -> 
     """Two scans of a 5 mm sweep with metal streaks beside the needle, which spoil a few
     sections' in-plane centroids: the robust in-plane fit keeps the direction within 0.08° (a
     plain least-squares fit gave 0.12° and 0.2° here)."""
-    from needlect.synth.study import offset_sweep_plan
+    from needlect.synth.sweep import offset_sweep_plan
 
     plan = offset_sweep_plan(
         -15.0,

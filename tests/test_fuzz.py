@@ -579,7 +579,8 @@ def _assert_clean(outcomes: list[Any], exits: set[int] = DOCUMENTED_EXITS) -> No
 
 
 def _tiny_study(root: Path, transfer_syntax: str = "1.2.840.10008.1.2.1") -> Path:
-    from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
+    from needlect.synth.study import StudyWriteOptions, write_study
+    from needlect.synth.sweep import offset_sweep_plan
 
     plan = offset_sweep_plan(
         -10.08, rows=128, cols=128, pixel_mm=1.8, n_slices=8, y_w_mm=(0.0, 60.0, 120.0), seed=3

@@ -19,13 +19,9 @@ import pytest
 
 from needlect.cli import main
 from needlect.io.pixels import load_volume
-from needlect.synth.background import (
-    BackgroundPlan,
-    BackgroundScan,
-    add_to_stored,
-    read_background,
-    write_background_study,
-)
+from needlect.synth.background import add_to_stored, read_background
+from needlect.synth.background_study import write_background_study
+from needlect.synth.background_sweep import BackgroundPlan, BackgroundScan
 from needlect.synth.phantom import Needle
 
 DATA = Path(__file__).parent / "data" / "realct"

@@ -35,13 +35,8 @@ from needlect.synth.phantom import (
     wire_rods,
 )
 from needlect.synth.render import RenderOptions, render_volume, rod_occupancy
-from needlect.synth.study import (
-    BONE_NAMES,
-    PlannedScan,
-    ScanPlan,
-    SweepInterfaces,
-    offset_sweep_plan,
-)
+from needlect.synth.study import PlannedScan, ScanPlan
+from needlect.synth.sweep import BONE_NAMES, SweepInterfaces, offset_sweep_plan
 from needlect.volume import CTVolume
 
 #: a sweep small enough to render in a second per scan: 160 px of 1.6 mm (256 mm across)

@@ -18,7 +18,8 @@ from needlect.io.folder import index_folder
 from needlect.io.manifest import load_study
 from needlect.io.pixels import load_volume
 from needlect.synth.render import RenderOptions
-from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
+from needlect.synth.study import StudyWriteOptions, write_study
+from needlect.synth.sweep import offset_sweep_plan
 
 SMALL = {"rows": 160, "cols": 160, "pixel_mm": 1.6, "n_slices": 8, "y_w_mm": (0.0, 100.0, 200.0)}
 

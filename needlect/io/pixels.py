@@ -309,6 +309,26 @@ def _as_stored(value: int, dtype: np.dtype[Any], bits: int) -> int:
     return int(pattern.view(np.dtype(f"{dtype.kind}{bits // 8}")))
 
 
+def stored_pixels(h: SliceHeader) -> NDArray[Any]:
+    """A slice's stored integers as :func:`load_series` reads them, before the rescale: the
+    BitsStored low bits (sign-extended for signed data) in the header's allocated type.
+
+    Raises
+    ------
+    OSError
+        when the file cannot be read.
+    DicomError
+        when its pixels cannot be decoded.
+    """
+    try:
+        raw = _read_native(h)
+        if raw is None:
+            raw = _read_pydicom(h, {})
+    except _BadSlice as exc:
+        raise DicomError(f"{h.file}: {exc}") from None
+    return _mask_bits(np.asarray(raw), h)
+
+
 def load_series(
     info: SeriesInfo, *, on_whole_file: Callable[[str, bytes], None] | None = None
 ) -> CTVolume:

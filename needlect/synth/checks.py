@@ -55,7 +55,7 @@ from needlect import frames
 from needlect import verify as vf
 from needlect.errors import InvalidInputError
 from needlect.synth.phantom import Clutter, Needle, ScanGeometry, body_clutter, gauge_diameter_mm
-from needlect.synth.study import ManifestValue, PlannedScan, ScanPlan, _seed_int
+from needlect.synth.study import ManifestValue, PlannedScan, ScanPlan, seed_int
 from needlect.synth.twin import (
     TwinScan,
     TwinSetup,
@@ -263,7 +263,7 @@ def verification_plan(
     g = geometry or CheckGeometry()
     _check_geometry(g)
     scans = twin_scans(setup, kind, axis, stop=stop, step=step)
-    rng = np.random.default_rng(_seed_int(seed, 4))
+    rng = np.random.default_rng(seed_int(seed, 4))
     try:
         diameter = gauge_diameter_mm(g.gauge)
     except ValueError as exc:
@@ -342,7 +342,7 @@ def twin_sweep_plan(
 ) -> ScanPlan:
     """The §IV.B offset sweep on the twin's kinematics, as a renderable ``offset-sweep`` plan.
 
-    Unlike :func:`needlect.synth.study.offset_sweep_plan` (one fixed field of view, the needle
+    Unlike :func:`needlect.synth.sweep.offset_sweep_plan` (one fixed field of view, the needle
     placed by eq. 18 directly), the poses come from :func:`needlect.synth.twin.offset_sweep_plan`
     (FK of the start pose with q2 moved, true installation rotation into the CT), imaged like
     the verification scans (see the module docstring), so sweep -> θ_r -> compensation ->
@@ -352,7 +352,7 @@ def twin_sweep_plan(
     g = geometry or CheckGeometry()
     _check_geometry(g)
     scans = offset_sweep_plan(setup, stop_mm=stop_mm, step_mm=step_mm)
-    rng = np.random.default_rng(_seed_int(seed, 5))
+    rng = np.random.default_rng(seed_int(seed, 5))
     try:
         diameter = gauge_diameter_mm(g.gauge)
     except ValueError as exc:

@@ -368,7 +368,7 @@ def write_ct_series(
     compressed = ts.is_compressed
 
     if compressed:
-        _check_encoder(ts)
+        check_encoder(ts)
     if ts == JPEG_2000_LOSSLESS and min(rows, cols) < 32:
         raise InvalidInputError(
             f"JPEG 2000 needs images of at least 32x32 pixels (openjpeg's default 6 "
@@ -421,7 +421,7 @@ def write_ct_series(
         if outside is not None and opts.pixel_padding_value is not None:
             _set_padding(d, opts)
             stored[outside] = opts.pixel_padding_value
-        _set_pixels(d, stored, ts)
+        set_pixels(d, stored, ts)
         path = out / names[i]
         d.save_as(path, enforce_file_format=True)
         written.append(path)
@@ -435,7 +435,7 @@ def _set_padding(ds: Dataset, opts: DicomWriteOptions) -> None:
     ds[0x00280120] = DataElement(0x00280120, vr, int(opts.pixel_padding_value or 0))
 
 
-def _check_encoder(ts: UID) -> None:
+def check_encoder(ts: UID) -> None:
     from pydicom.pixels import get_encoder
 
     if ts in (HTJ2K_LOSSLESS, HTJ2K):
@@ -465,7 +465,7 @@ def _check_encoder(ts: UID) -> None:
         )
 
 
-def _set_pixels(ds: Dataset, stored: NDArray[np.int16] | NDArray[np.uint16], ts: UID) -> None:
+def set_pixels(ds: Dataset, stored: NDArray[np.int16] | NDArray[np.uint16], ts: UID) -> None:
     d = ds
     if ts in _IMAGECODECS_SYNTAXES:
         import imagecodecs

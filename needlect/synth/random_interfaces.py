@@ -36,7 +36,7 @@ Rendering
     :data:`STREAK_VIEWS` projection angles, 0-3 metal specks.
 
 Truth (:attr:`RandomInterfacePhantom.truth`): what the needle's axis passes through
-(:func:`~needlect.synth.study.interface_truth`) and which ends lie in view: an end in view lies
+(:func:`~needlect.synth.sweep.interface_truth`) and which ends lie in view: an end in view lies
 at least :data:`IN_VIEW_PLANE_MM` inside the field of view and a slice thickness (or spacing,
 the larger) and :data:`IN_VIEW_NORMAL_MM` inside the stack's first and last slice planes; an
 end out of view lies at least :data:`OUT_OF_VIEW_MM` beyond the field of view's edge or as far
@@ -67,7 +67,7 @@ from needlect.synth.phantom import (
     wire_rods,
 )
 from needlect.synth.render import RenderOptions
-from needlect.synth.study import BONE_NAMES, interface_truth
+from needlect.synth.sweep import BONE_NAMES, interface_truth
 
 #: image size (pixels of 1 mm)
 SIZE_PX = 192
