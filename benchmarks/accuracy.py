@@ -85,13 +85,14 @@ from needlect.calibrate import (
 )
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
-from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
+from needlect.synth.phantom import Clutter, Needle, Sphere, body_clutter
 from needlect.synth.random_interfaces import (
     RandomInterfacePhantom,
     end_in_view,
     random_interface_phantom,
 )
 from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.study import PlannedScan, ScanPlan
 from needlect.synth.sweep import BONE_NAMES, NO_INTERFACES, SweepInterfaces, offset_sweep_plan
 from needlect.volume import CTVolume

@@ -54,20 +54,10 @@ from accuracy import (
 
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
-from needlect.synth.phantom import (
-    CANCELLOUS_HU,
-    Clutter,
-    Ellipse2D,
-    Needle,
-    Rod,
-    ScanGeometry,
-    body_clutter,
-    bone_rod,
-    clip_rod,
-    entry_angle_deg,
-    wire_rods,
-)
+from needlect.synth.phantom import Clutter, Ellipse2D, Needle, body_clutter, entry_angle_deg
 from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.solids import CANCELLOUS_HU, Rod, bone_rod, clip_rod, wire_rods
 from needlect.synth.sweep import SweepInterfaces
 
 #: One scan's errors: the tip's along the needle and its distance (mm), the length error (mm,

@@ -15,8 +15,9 @@ import pytest
 from needlect.calibrate import SweepDirection, angle_error_deg, sweep_direction
 from needlect.detect import DetectorSettings, NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
-from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
+from needlect.synth.phantom import Clutter, Needle, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.study import ScanPlan
 from needlect.synth.sweep import offset_sweep_plan
 from needlect.volume import CTVolume

@@ -17,8 +17,9 @@ from hardening_helpers import run_cli
 from needlect.calibrate import sweep_consistency
 from needlect.detect import measure_needle
 from needlect.errors import EXIT_MEASUREMENT_FAILED, NeedleNotFoundError
-from needlect.synth.phantom import Clutter, Ellipse2D, Needle, ScanGeometry
+from needlect.synth.phantom import Clutter, Ellipse2D, Needle
 from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.study import PlannedScan
 
 DOWN = np.array([0.0, 1.0, 0.0])

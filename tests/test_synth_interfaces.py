@@ -17,24 +17,26 @@ from needlect.calibrate import angle_error_deg
 from needlect.cli import main
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.synth.phantom import (
-    CANCELLOUS_HU,
-    CORTICAL_HU,
     Clutter,
     Ellipse2D,
     Needle,
     Rect2D,
-    Rod,
-    ScanGeometry,
     axis_segments,
     body_clutter,
+    entry_angle_deg,
+)
+from needlect.synth.render import RenderOptions, render_volume, rod_occupancy
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.solids import (
+    CANCELLOUS_HU,
+    CORTICAL_HU,
+    Rod,
     bone_rod,
     clip_rod,
-    entry_angle_deg,
     loop_points,
     stent_rods,
     wire_rods,
 )
-from needlect.synth.render import RenderOptions, render_volume, rod_occupancy
 from needlect.synth.study import PlannedScan, ScanPlan
 from needlect.synth.sweep import BONE_NAMES, SweepInterfaces, offset_sweep_plan
 from needlect.volume import CTVolume

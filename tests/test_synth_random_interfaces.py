@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from needlect.synth.phantom import Ellipse2D, Needle, Rod
+from needlect.synth.phantom import Ellipse2D, Needle
 from needlect.synth.random_interfaces import (
     METAL_GAP_MM,
     RandomInterfacePhantom,
@@ -18,6 +18,7 @@ from needlect.synth.random_interfaces import (
     random_interface_phantoms,
 )
 from needlect.synth.render import volume_from_geometry
+from needlect.synth.solids import Rod
 
 N = 20
 

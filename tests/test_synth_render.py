@@ -10,15 +10,7 @@ import pytest
 from scipy.integrate import quad
 from scipy.special import j1
 
-from needlect.synth.phantom import (
-    Clutter,
-    Needle,
-    Rect2D,
-    ScanGeometry,
-    Sphere,
-    body_clutter,
-    gauge_diameter_mm,
-)
+from needlect.synth.phantom import Clutter, Needle, Rect2D, Sphere, body_clutter, gauge_diameter_mm
 from needlect.synth.render import (
     HU_MAX_12BIT,
     RenderOptions,
@@ -27,6 +19,7 @@ from needlect.synth.render import (
     sphere_occupancy,
     volume_from_geometry,
 )
+from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.ssp import FWHM_PER_SIGMA, SSP_SHAPES, ssp_cdf, ssp_half_support_mm, ssp_pdf
 
 # --------------------------------------------------------------------------- SSP

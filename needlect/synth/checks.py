@@ -54,7 +54,8 @@ import numpy as np
 from needlect import frames
 from needlect import verify as vf
 from needlect.errors import InvalidInputError
-from needlect.synth.phantom import Clutter, Needle, ScanGeometry, body_clutter, gauge_diameter_mm
+from needlect.synth.phantom import Clutter, Needle, body_clutter, gauge_diameter_mm
+from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.study import ManifestValue, PlannedScan, ScanPlan, seed_int
 from needlect.synth.twin import (
     TwinScan,

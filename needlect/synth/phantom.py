@@ -21,7 +21,8 @@ Clutter
     plus optional small metal specks (spheres) that are compact, not long.
 
 Interfaces
-    Optional 3-D solids (:class:`Rod`: finite cylinders, a bone's with a cortex around its
+    Optional 3-D solids (:class:`~needlect.synth.solids.Rod`, in :mod:`needlect.synth.solids`:
+    finite cylinders, a bone's with a cortex around its
     cancellous core) that a real needle meets: bone it crosses or ends in (:func:`bone_rod`), and
     thin metal beside it: wires (:func:`wire_rods`, a polyline of thin rods; :func:`loop_points`
     for a cerclage loop), a stent's mesh (:func:`stent_rods`) and clips (:func:`clip_rod`).
@@ -29,28 +30,23 @@ Interfaces
     :func:`axis_segments` lists what the needle's axis passes through, from root to tip (its
     part in air, in tissue, in bone), and :func:`entry_angle_deg` how steeply it meets the skin.
 
-Scan geometry
-    :class:`ScanGeometry` builds the slice planes of an axial or gantry-tilted stack.  The table
-    moves along +z by ``slice_spacing_mm`` per slice; with a gantry tilt ``tau`` the image plane
-    is rotated about the x axis: ``row_axis = (0, cos tau, sin tau)``, ``col_axis = (1, 0, 0)``,
-    so the stack is sheared (positions step along z, the plane normal is
-    ``(0, -sin tau, cos tau)``), and the distance between planes along their normal is
-    ``slice_spacing_mm * cos tau``.  A positive tilt makes the slice step lean along +row_axis,
-    which is also the sign the DICOM writer puts in GantryDetectorTilt.  Slice thickness (the
-    SSP's FWHM along the normal) is independent of the spacing, so overlapping (spacing <
-    thickness) and gapped (spacing > thickness) stacks exist.
+The scan that images them is a :class:`~needlect.synth.scan_geometry.ScanGeometry`.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from needlect.io.study import bevel_face_mm
+
+if TYPE_CHECKING:
+    from needlect.synth.solids import Rod
+
 
 FloatArray = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -77,7 +73,7 @@ METAL_HU = 20000.0
 AIR_HU = -1000.0
 
 
-def _vec3(v: object, name: str) -> Vec3:
+def vec3(v: object, name: str) -> Vec3:
     arr = np.asarray(v, dtype=np.float64).reshape(-1)
     if arr.shape != (3,) or not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be three finite numbers (LPS mm), got {v!r}")
@@ -113,8 +109,8 @@ class Needle:
     bevel_side: Vec3 | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "tip_mm", _vec3(self.tip_mm, "tip_mm"))
-        object.__setattr__(self, "root_mm", _vec3(self.root_mm, "root_mm"))
+        object.__setattr__(self, "tip_mm", vec3(self.tip_mm, "tip_mm"))
+        object.__setattr__(self, "root_mm", vec3(self.root_mm, "root_mm"))
         if not (np.isfinite(self.diameter_mm) and self.diameter_mm > 0):
             raise ValueError(f"needle diameter_mm must be positive, got {self.diameter_mm!r}")
         if self.length_mm <= 0:
@@ -122,7 +118,7 @@ class Needle:
         if not (np.isfinite(self.bevel_deg) and 5.0 <= self.bevel_deg <= 90.0):
             raise ValueError(f"needle bevel_deg must be within 5..90, got {self.bevel_deg!r}")
         if self.bevel_side is not None:
-            side = np.asarray(_vec3(self.bevel_side, "bevel_side"))
+            side = np.asarray(vec3(self.bevel_side, "bevel_side"))
             across = side - float(side @ self.direction) * self.direction
             if float(np.linalg.norm(across)) < 1e-6:
                 raise ValueError("needle bevel_side must not be along the needle")
@@ -150,8 +146,8 @@ class Needle:
     ) -> Needle:
         """A needle whose diameter comes from its gauge."""
         return cls(
-            tip_mm=_vec3(tip_mm, "tip_mm"),
-            root_mm=_vec3(root_mm, "root_mm"),
+            tip_mm=vec3(tip_mm, "tip_mm"),
+            root_mm=vec3(root_mm, "root_mm"),
             diameter_mm=gauge_diameter_mm(gauge),
             hu=hu,
         )
@@ -166,11 +162,11 @@ class Needle:
         hu: float = METAL_HU,
     ) -> Needle:
         """A needle with its tip at ``tip_mm`` pointing along ``direction`` (root -> tip)."""
-        d = np.asarray(_vec3(direction, "direction"))
+        d = np.asarray(vec3(direction, "direction"))
         d = d / np.linalg.norm(d)
-        tip = np.asarray(_vec3(tip_mm, "tip_mm"))
+        tip = np.asarray(vec3(tip_mm, "tip_mm"))
         root = tip - float(length_mm) * d
-        return cls(_vec3(tip, "tip_mm"), _vec3(root, "root_mm"), diameter_mm, hu)
+        return cls(vec3(tip, "tip_mm"), vec3(root, "root_mm"), diameter_mm, hu)
 
     @property
     def tip(self) -> FloatArray:
@@ -222,7 +218,7 @@ class Sphere:
     hu: float = METAL_HU
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center_mm", _vec3(self.center_mm, "center_mm"))
+        object.__setattr__(self, "center_mm", vec3(self.center_mm, "center_mm"))
         if not (np.isfinite(self.radius_mm) and self.radius_mm > 0):
             raise ValueError(f"sphere radius_mm must be positive, got {self.radius_mm!r}")
 
@@ -265,184 +261,6 @@ class Rect2D:
 
 
 Shape2D = Ellipse2D | Rect2D
-
-#: HU of cortical bone (the shell of the bone rods) and of cancellous bone (their core).
-CORTICAL_HU = 1500.0
-CANCELLOUS_HU = 300.0
-
-
-@dataclass(frozen=True)
-class Rod:
-    """A finite straight cylinder from ``p0_mm`` to ``p1_mm`` (LPS mm, flat caps) of ``hu``.
-
-    With ``core_hu`` it is a bone: a shell ``wall_mm`` thick (the cortex, ``hu``) around a core
-    (``core_hu``) whose ends are closed by the shell too.  ``metal`` rods are the ones the
-    streak model projects beside the needle (wires, stents, clips, implants).
-    """
-
-    p0_mm: Vec3
-    p1_mm: Vec3
-    radius_mm: float
-    hu: float = METAL_HU
-    core_hu: float | None = None
-    wall_mm: float = 0.0
-    name: str = ""
-    metal: bool = True
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "p0_mm", _vec3(self.p0_mm, "p0_mm"))
-        object.__setattr__(self, "p1_mm", _vec3(self.p1_mm, "p1_mm"))
-        if not (np.isfinite(self.radius_mm) and self.radius_mm > 0):
-            raise ValueError(f"rod radius_mm must be positive, got {self.radius_mm!r}")
-        if self.length_mm <= 0:
-            raise ValueError("rod p0_mm and p1_mm coincide")
-        if self.core_hu is not None and not (
-            0 < self.wall_mm < self.radius_mm and 2 * self.wall_mm < self.length_mm
-        ):
-            raise ValueError(
-                f"rod wall_mm {self.wall_mm!r} must be positive and leave a core inside "
-                f"radius {self.radius_mm!r} and length {self.length_mm!r}"
-            )
-
-    @property
-    def p0(self) -> FloatArray:
-        return np.asarray(self.p0_mm, dtype=np.float64)
-
-    @property
-    def p1(self) -> FloatArray:
-        return np.asarray(self.p1_mm, dtype=np.float64)
-
-    @property
-    def length_mm(self) -> float:
-        return float(np.linalg.norm(self.p1 - self.p0))
-
-    @property
-    def direction(self) -> FloatArray:
-        return (self.p1 - self.p0) / self.length_mm
-
-    def core(self) -> Rod | None:
-        """The core as a rod of its own (None for a uniform rod)."""
-        if self.core_hu is None:
-            return None
-        e = self.direction
-        return Rod(
-            tuple(self.p0 + self.wall_mm * e),
-            tuple(self.p1 - self.wall_mm * e),
-            self.radius_mm - self.wall_mm,
-            self.core_hu,
-            name=f"{self.name} core" if self.name else "core",
-            metal=False,
-        )
-
-    def contains(self, points_mm: FloatArray) -> NDArray[np.bool_]:
-        """Whether each of ``points_mm`` (``(N, 3)``) lies inside the cylinder."""
-        w = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3) - self.p0
-        t = w @ self.direction
-        perp = w - t[:, None] * self.direction[None, :]
-        r2 = np.einsum("ij,ij->i", perp, perp)
-        return np.asarray((t >= 0.0) & (t <= self.length_mm) & (r2 <= self.radius_mm**2))
-
-
-def bone_rod(
-    p0_mm: object,
-    p1_mm: object,
-    radius_mm: float,
-    *,
-    cortex_mm: float = 1.2,
-    cortex_hu: float = CORTICAL_HU,
-    core_hu: float = CANCELLOUS_HU,
-    name: str = "bone",
-) -> Rod:
-    """A bone (a rib, a vertebral body) as a rod: cortex around cancellous bone."""
-    return Rod(
-        _vec3(p0_mm, "p0_mm"),
-        _vec3(p1_mm, "p1_mm"),
-        float(radius_mm),
-        float(cortex_hu),
-        core_hu=float(core_hu),
-        wall_mm=float(cortex_mm),
-        name=name,
-        metal=False,
-    )
-
-
-def wire_rods(
-    points_mm: object, diameter_mm: float, *, hu: float = METAL_HU, name: str = "wire"
-) -> tuple[Rod, ...]:
-    """A thin wire through ``points_mm`` (``(N, 3)``, N >= 2) as a polyline of rods."""
-    pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-    if pts.shape[0] < 2:
-        raise ValueError("a wire needs at least two points")
-    r = 0.5 * float(diameter_mm)
-    return tuple(
-        Rod(_vec3(a, "p0_mm"), _vec3(b, "p1_mm"), r, hu, name=name)
-        for a, b in itertools.pairwise(pts)
-        if float(np.linalg.norm(b - a)) > 1e-9
-    )
-
-
-def loop_points(center_mm: object, semi_axes_mm: tuple[float, float], n: int = 48) -> FloatArray:
-    """``(n + 1, 3)`` points of a closed elliptical loop in the axial plane (a cerclage wire)."""
-    c = np.asarray(_vec3(center_mm, "center_mm"))
-    phi = np.linspace(0.0, 2.0 * np.pi, int(n) + 1)
-    a, b = semi_axes_mm
-    return np.stack(
-        [c[0] + a * np.cos(phi), c[1] + b * np.sin(phi), np.full_like(phi, c[2])], axis=1
-    )
-
-
-def stent_rods(
-    p0_mm: object,
-    p1_mm: object,
-    radius_mm: float,
-    *,
-    cells_around: int = 8,
-    cell_length_mm: float = 8.0,
-    strut_mm: float = 0.4,
-    hu: float = METAL_HU,
-    name: str = "stent",
-) -> tuple[Rod, ...]:
-    """A stent's mesh: diamond cells of straight struts (``strut_mm`` thick) on the cylinder
-    of ``radius_mm`` from ``p0_mm`` to ``p1_mm``, ``cells_around`` of them around."""
-    p0 = np.asarray(_vec3(p0_mm, "p0_mm"))
-    p1 = np.asarray(_vec3(p1_mm, "p1_mm"))
-    e = (p1 - p0) / float(np.linalg.norm(p1 - p0))
-    u = bevel_side_default(e)
-    v = np.cross(e, u)
-    n_rings = max(1, round(float(np.linalg.norm(p1 - p0)) / cell_length_mm))
-    m = int(cells_around)
-
-    def node(i: float, j: float) -> FloatArray:
-        phi = 2.0 * np.pi * i / m
-        along = j / (2.0 * n_rings) * float(np.linalg.norm(p1 - p0))
-        return p0 + along * e + radius_mm * (np.cos(phi) * u + np.sin(phi) * v)
-
-    rods: list[Rod] = []
-    for j in range(2 * n_rings):
-        shift = 0.5 * (j % 2)
-        for i in range(m):
-            a = node(i + shift, j)
-            for di in (-0.5, 0.5):  # the zig and the zag of the diamond
-                b = node(i + shift + di, j + 1)
-                rods.append(Rod(_vec3(a, "p0"), _vec3(b, "p1"), 0.5 * strut_mm, hu, name=name))
-    return tuple(rods)
-
-
-def clip_rod(
-    center_mm: object,
-    direction: object,
-    length_mm: float = 7.0,
-    diameter_mm: float = 0.8,
-    *,
-    hu: float = METAL_HU,
-    name: str = "clip",
-) -> Rod:
-    """A surgical clip: a small elongated piece of metal centred on ``center_mm``."""
-    c = np.asarray(_vec3(center_mm, "center_mm"))
-    d = np.asarray(_vec3(direction, "direction"))
-    d = d / float(np.linalg.norm(d))
-    half = 0.5 * float(length_mm) * d
-    return Rod(_vec3(c - half, "p0"), _vec3(c + half, "p1"), 0.5 * diameter_mm, hu, name=name)
 
 
 @dataclass(frozen=True)
@@ -553,127 +371,6 @@ def body_clutter(
             Rect2D((cx - 1.4 * a + 3, cx + 1.4 * a - 3), (top + 3.0, top + 17.0), -900.0, "bed"),
         ]
     return Clutter(tuple(shapes), tuple(specks), AIR_HU, body_top_y_mm=cy - b)
-
-
-@dataclass(frozen=True)
-class ScanGeometry:
-    """An axial or gantry-tilted slice stack (see the module docstring for the frame).
-
-    Attributes
-    ----------
-    rows, cols:
-        image size in pixels.
-    pixel_mm:
-        ``(row_spacing, col_spacing)`` in mm (DICOM PixelSpacing order).
-    slice_thickness_mm:
-        nominal thickness: the FWHM of the slice sensitivity profile along the plane normal.
-    slice_spacing_mm:
-        table increment along +z between consecutive slices (defaults to the thickness).
-    n_slices:
-        number of slices.
-    z_start_mm:
-        z of the first slice's image centre.
-    gantry_tilt_deg:
-        rotation of the image plane about the x axis (0 for an axial stack).
-    center_xy_mm:
-        LPS (x, y) of the image centre (the isocentre).
-    """
-
-    rows: int = 512
-    cols: int = 512
-    pixel_mm: tuple[float, float] = (0.8, 0.8)
-    slice_thickness_mm: float = 2.5
-    slice_spacing_mm: float | None = None
-    n_slices: int = 16
-    z_start_mm: float = 0.0
-    gantry_tilt_deg: float = 0.0
-    center_xy_mm: tuple[float, float] = (0.0, 0.0)
-
-    def __post_init__(self) -> None:
-        px = np.broadcast_to(np.asarray(self.pixel_mm, dtype=np.float64), (2,))
-        object.__setattr__(self, "pixel_mm", (float(px[0]), float(px[1])))
-        if self.slice_spacing_mm is None:
-            object.__setattr__(self, "slice_spacing_mm", float(self.slice_thickness_mm))
-        checks: list[tuple[bool, str]] = [
-            (int(self.rows) >= 1 and int(self.cols) >= 1, f"rows/cols {self.rows}x{self.cols}"),
-            (bool(np.all(px > 0)) and bool(np.all(np.isfinite(px))), f"pixel_mm {self.pixel_mm}"),
-            (self.slice_thickness_mm > 0, f"slice_thickness_mm {self.slice_thickness_mm}"),
-            (self.spacing_mm > 0, f"slice_spacing_mm {self.slice_spacing_mm}"),
-            (int(self.n_slices) >= 1, f"n_slices {self.n_slices}"),
-            (abs(self.gantry_tilt_deg) < 45.0, f"gantry_tilt_deg {self.gantry_tilt_deg}"),
-        ]
-        for ok, what in checks:
-            if not ok:
-                raise ValueError(f"invalid scan geometry: {what}")
-
-    @property
-    def spacing_mm(self) -> float:
-        """Table increment along z between slices (never None after construction)."""
-        return float(self.slice_spacing_mm or self.slice_thickness_mm)
-
-    @property
-    def normal_spacing_mm(self) -> float:
-        """Distance between neighbouring slice planes along their normal."""
-        return self.spacing_mm * float(np.cos(np.radians(self.gantry_tilt_deg)))
-
-    @property
-    def col_axis(self) -> FloatArray:
-        return np.array([1.0, 0.0, 0.0])
-
-    @property
-    def row_axis(self) -> FloatArray:
-        t = np.radians(self.gantry_tilt_deg)
-        return np.array([0.0, np.cos(t), np.sin(t)])
-
-    @property
-    def normal(self) -> FloatArray:
-        """Unit slice normal ``col_axis x row_axis`` (points towards +z)."""
-        return np.cross(self.col_axis, self.row_axis)
-
-    @property
-    def fov_mm(self) -> tuple[float, float]:
-        """Field of view (height along rows, width along cols) in mm."""
-        return self.rows * self.pixel_mm[0], self.cols * self.pixel_mm[1]
-
-    @property
-    def slice_centers_mm(self) -> FloatArray:
-        """``(n, 3)`` image centre of every slice (LPS mm)."""
-        z = self.z_start_mm + self.spacing_mm * np.arange(self.n_slices, dtype=np.float64)
-        cx, cy = self.center_xy_mm
-        return np.stack([np.full_like(z, cx), np.full_like(z, cy), z], axis=1)
-
-    @property
-    def slice_origins_mm(self) -> FloatArray:
-        """``(n, 3)`` ImagePositionPatient (centre of the first pixel) of every slice."""
-        sr, sc = self.pixel_mm
-        half = ((self.cols - 1) / 2.0) * sc * self.col_axis + (
-            (self.rows - 1) / 2.0
-        ) * sr * self.row_axis
-        return self.slice_centers_mm - half[None, :]
-
-    @property
-    def z_range_mm(self) -> tuple[float, float]:
-        """z of the first and last slice centres."""
-        return self.z_start_mm, self.z_start_mm + self.spacing_mm * (self.n_slices - 1)
-
-    def pixel_xy_mm(self, supersample: int = 1) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """LPS (x, y, z - z_centre) of sub-pixel sample points of one slice.
-
-        Returns three arrays of shape ``(rows * s, cols * s)`` (``s = supersample``): sample
-        centres on a regular ``s x s`` grid inside each pixel.  Because the tilt is about x,
-        (x, y) are the same for every slice; only z shifts by the slice's table position.
-        """
-        s = int(supersample)
-        sr, sc = self.pixel_mm
-        sub = (np.arange(s) + 0.5) / s - 0.5
-        r = (np.arange(self.rows)[:, None] + sub[None, :]).reshape(-1) - (self.rows - 1) / 2.0
-        c = (np.arange(self.cols)[:, None] + sub[None, :]).reshape(-1) - (self.cols - 1) / 2.0
-        rr, cc = np.meshgrid(r * sr, c * sc, indexing="ij")
-        cx, cy = self.center_xy_mm
-        x = cx + cc * self.col_axis[0]
-        y = cy + rr * self.row_axis[1]
-        dz = rr * self.row_axis[2]
-        return x, y, dz
 
 
 @dataclass(frozen=True)

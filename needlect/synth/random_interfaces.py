@@ -55,18 +55,13 @@ from needlect.synth.phantom import (
     Ellipse2D,
     FloatArray,
     Needle,
-    Rod,
-    ScanGeometry,
     Sphere,
     body_clutter,
-    bone_rod,
-    clip_rod,
     gauge_diameter_mm,
-    loop_points,
-    stent_rods,
-    wire_rods,
 )
 from needlect.synth.render import RenderOptions
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.solids import Rod, bone_rod, clip_rod, loop_points, stent_rods, wire_rods
 from needlect.synth.sweep import BONE_NAMES, interface_truth
 
 #: image size (pixels of 1 mm)

@@ -15,7 +15,7 @@ becomes ``(1 - W) * background + W * solid_hu`` (the solid displaces what was th
 sampled along the normal, so a 1.27 mm needle in a 5 mm slice is never aliased.  Work is done
 only inside each solid's bounding box per slice.
 
-The clutter's 3-D solids (:class:`~needlect.synth.phantom.Rod`: bone, wires, stents, clips) are
+The clutter's 3-D solids (:class:`~needlect.synth.solids.Rod`: bone, wires, stents, clips) are
 rendered the same way after the specks and before the needles, metal ones with ``supersample``,
 bone with ``clutter_supersample`` sub-samples; a bone's core replaces its cortex (``W_core *
 (core_hu - cortex_hu)``, exact for a core inside its shell).
@@ -53,7 +53,9 @@ from typing import Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from needlect.synth.phantom import EMPTY_CLUTTER, Clutter, Needle, Rod, ScanGeometry, Sphere
+from needlect.synth.phantom import EMPTY_CLUTTER, Clutter, Needle, Sphere
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.solids import Rod
 from needlect.synth.ssp import SSP_SHAPES, SspShape, chord_weight, ssp_half_support_mm
 from needlect.volume import CTVolume, SeriesIdentity
 
@@ -82,7 +84,7 @@ _MAX_POINTS = 1_000_000  # sub-samples per chunk when intersecting rays with a s
 
 class SliceStack(Protocol):
     """The slice planes a solid is integrated over: a phantom's
-    :class:`~needlect.synth.phantom.ScanGeometry`, or a real series' planes
+    :class:`~needlect.synth.scan_geometry.ScanGeometry`, or a real series' planes
     (:mod:`needlect.synth.background`).  Slice ``k``'s pixel ``(r, c)`` is centred at
     ``slice_origins_mm[k] + r * pixel_mm[0] * row_axis + c * pixel_mm[1] * col_axis``; the
     profile runs along ``normal``."""

@@ -26,12 +26,9 @@ import numpy as np
 
 from needlect import __version__
 from needlect.errors import InvalidInputError
-from needlect.synth.phantom import (
-    Clutter,
-    Needle,
-    ScanGeometry,
-)
+from needlect.synth.phantom import Clutter, Needle
 from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.scan_geometry import ScanGeometry
 from needlect.volume import SeriesIdentity
 
 ManifestValue = str | int | float | list[float]

@@ -61,19 +61,14 @@ from needlect.synth.phantom import (
     Clutter,
     Ellipse2D,
     Needle,
-    Rod,
-    ScanGeometry,
     Sphere,
     axis_segments,
     body_clutter,
-    bone_rod,
-    clip_rod,
     entry_angle_deg,
     gauge_diameter_mm,
-    loop_points,
-    stent_rods,
-    wire_rods,
 )
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.solids import Rod, bone_rod, clip_rod, loop_points, stent_rods, wire_rods
 from needlect.synth.study import ManifestValue, PlannedScan, ScanPlan, seed_int
 
 DEFAULT_Y_W_MM: tuple[float, ...] = tuple(float(v) for v in range(0, 201, 20))
