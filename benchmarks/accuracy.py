@@ -26,7 +26,7 @@ scans, ``needlect.calibrate.fit_sweep`` with the other methods:
 
 Then 100 random phantoms with clutter (random geometry, needle pose, specks, noise, clipping,
 streaks) count detector failures, and give the needle's length error where both its ends are in
-view (``needlect.synth.random_interfaces.end_in_view``).
+view (``needlect.synth.random_draws.end_in_view``).
 
 ``--interfaces`` runs instead sweeps whose needle crosses what a real one does
 (``needlect.synth.sweep.SweepInterfaces``): entering from the air through oblique skin, crossing a
@@ -86,11 +86,8 @@ from needlect.calibrate import (
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Needle, Sphere, body_clutter
-from needlect.synth.random_interfaces import (
-    RandomInterfacePhantom,
-    end_in_view,
-    random_interface_phantom,
-)
+from needlect.synth.random_draws import end_in_view
+from needlect.synth.random_interfaces import RandomInterfacePhantom, random_interface_phantom
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.study import PlannedScan, ScanPlan

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from needlect.synth.phantom import Ellipse2D, Needle
+from needlect.synth.random_draws import METAL_GAP_MM
 from needlect.synth.random_interfaces import (
-    METAL_GAP_MM,
     RandomInterfacePhantom,
     random_interface_phantom,
     random_interface_phantoms,
