@@ -26,7 +26,8 @@ from needlect.detect.axis import saturation_level
 from needlect.detect.candidates import Candidate, complete_needle, find_candidates
 from needlect.detect.choice import binned_2x2, choose_needle, find_needle_near_binned
 from needlect.detect.excess import Bright, thin_structure_excess, threshold_levels
-from needlect.detect.measure import NeedleMeasurement, measure_needle
+from needlect.detect.measure import measure_needle
+from needlect.detect.measurement import NeedleMeasurement
 from needlect.detect.settings import DetectorSettings
 from needlect.detect.slices import SliceSignal, needle_slice_signals
 

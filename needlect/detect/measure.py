@@ -5,20 +5,23 @@ warnings, and the result (:class:`NeedleMeasurement`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from needlect.detect.axis import SSP_HALF_WIDTHS, refine_axis, saturation_level
-from needlect.detect.box import measuring_box
+from needlect.detect.axis import SSP_HALF_WIDTHS, AxisFit, refine_axis, saturation_level
+from needlect.detect.box import MeasuringBox, measuring_box
+from needlect.detect.candidates import Candidate
 from needlect.detect.choice import choose_needle, find_needle_near_binned
-from needlect.detect.common import FloatArray
+from needlect.detect.common import ExcessArray, FloatArray
 from needlect.detect.ends import end_surroundings_hu
 from needlect.detect.excess import thin_structure_excess
-from needlect.detect.extent import needle_extent, section_excess, signal_end_mm
+from needlect.detect.extent import Extent, needle_extent, section_excess, signal_end_mm
+from needlect.detect.measurement import NeedleMeasurement
 from needlect.detect.sampling import (
     FLAT_PROFILE_MAX_SECOND_SLICE,
     TILT_MAX_RISE,
+    PlaneGrid,
     gapped_slice_planes,
     phase_tilt_bound_deg,
     second_slice_fraction,
@@ -74,137 +77,88 @@ NOT_METAL_FRACTION = 0.3
 
 
 @dataclass(frozen=True)
-class NeedleMeasurement:
-    """Everything measured of the needle in one scan (LPS mm, unit root->tip direction)."""
+class _Found:
+    """The needle found in a scan: the thin-structure excess searched, the needle-like candidate,
+    the excess level it was found at and the whole needle it belongs to."""
 
-    slice_index: int
-    z_ct_slice_mm: float
-    z_ct_mm: float
-    z_ct_se_mm: float
-    tip_mm: FloatArray
-    root_mm: FloatArray
+    excess: ExcessArray
+    cand: Candidate
+    level: float
+    whole: Candidate
+
+
+@dataclass(frozen=True)
+class _FittedAxis:
+    """The needle's axis fitted in its measuring box, and the needle followed along it.
+
+    ``clip_top_hu`` is the scanner's clip read in the box (None: unclipped); ``planes`` the
+    gapped stack's slice planes where the slice-profile model applies, else None, and
+    ``plane_grid`` the slice planes' grid where the slice-phase bias is fitted instead;
+    ``extent`` is the needle followed along the fitted axis, ``coarse`` along the thresholded
+    voxels' own line (``extent`` itself where the two lines stay within the needle's core of
+    each other)."""
+
+    box: MeasuringBox
+    clip_top_hu: float | None
+    planes: FloatArray | None
+    plane_grid: PlaneGrid | None
+    fit: AxisFit
+    extent: Extent
+    coarse: Extent
+
+
+@dataclass(frozen=True)
+class _Ends:
+    """The needle's ends, its direction root->tip and how the tip was told from the root."""
+
+    root: FloatArray
+    tip: FloatArray
     direction: FloatArray
-    direction_se_deg: float
-    length_mm: float
-    needle_slices: tuple[int, ...]
-    slice_signal_hu: tuple[float, ...]  # per needle slice: summed HU above background
-    slice_part_length_mm: tuple[float, ...]
-    threshold_hu: float
-    needle_voxels_mm: FloatArray
-    tip_decided_by: str
-    warnings: tuple[str, ...] = field(default_factory=tuple)
-    #: ``(z of the first slice plane, slice spacing)`` in mm for a regular axial stack (no gantry
-    #: tilt, even spacing), else None: what the sweep fit needs to model the slice-phase bias
-    slice_grid_z_mm: tuple[float, float] | None = None
-    #: the needle's signal in every slice its tube reaches, on the gapped thick axial stacks
-    #: where the sweep fits the slice profile (:func:`needle_slice_signals`), else empty
-    slice_signals: tuple[SliceSignal, ...] = ()
-    #: the most the slices' sampling bias may tilt the direction across the slices where that
-    #: is at stake and was not fitted (the "may be off by up to" warning; not in
-    #: direction_se_deg), in degrees, else None
-    direction_bias_bound_deg: float | None = None
-    #: how far the needle bows from a straight line in the image plane over its length (mm, the
-    #: sagitta of a parabola through its section centroids; :func:`_in_plane_bow`), and that
-    #: value's standard error
-    bow_mm: float | None = None
-    bow_se_mm: float | None = None
-    #: how many slice spacings the axis rises across the slices between root and tip (0 for a
-    #: needle along the slices; the paper's slice rule assumes one that rises less than one)
-    rise_spacings: float = 0.0
-    #: how far the tip was moved forward along the axis, from where the needle's signal falls
-    #: to half to the point of its bevel (half the bevel's face; 0 for a needle cut square)
-    tip_bevel_offset_mm: float = 0.0
-    #: needle voxels at the scanner's clip (the "saturated" warning), 0 on an unclipped needle
-    saturated_voxels: int = 0
-    #: for a needle along the slices within GRID_PHASE_MAX_DEG of a pixel axis in the image
-    #: plane (else None): that angle (deg), and where the needle's centre sits across it on the
-    #: pixel grid, as the fractional part of its pixel index across the needle (-0.5 to 0.5, 0
-    #: on a pixel's centre, +-0.5 on the boundary between two)
-    grid_angle_deg: float | None = None
-    grid_phase_px: float | None = None
-    #: the needle's signal reaches the edge of the volume (the field of view or the stack) at
-    #: that end: ``root_mm`` / ``tip_mm`` there is the edge, not the needle's end
-    root_at_edge: bool = False
-    tip_at_edge: bool = False
-    #: the needle's median excess over its surroundings along its followed extent (HU,
-    #: :func:`needlect.detect.extent.needle_extent`)
-    metal_excess_hu: float | None = None
-    #: the fitted axis' own point (LPS mm): the signal-weighted centre of its sections, where the
-    #: axis is placed best (``z_ct_se_mm`` is its z's standard error); ``centre_mm`` lies on the
-    #: axis through it, halfway between root and tip
-    axis_point_mm: FloatArray | None = None
-
-    @property
-    def n_needle_slices(self) -> int:
-        return len(self.needle_slices)
-
-    @property
-    def centre_mm(self) -> FloatArray:
-        return np.asarray(0.5 * (self.tip_mm + self.root_mm), dtype=np.float64)
+    decided: str
 
 
-def measure_needle(
-    volume: CTVolume,
-    ideal_direction: FloatArray | None = None,
-    *,
-    bevel_face_mm: float = 0.0,
-    needle_diameter_mm: float = 1.27,
-    settings: DetectorSettings | None = None,
-) -> NeedleMeasurement:
-    """Find the needle in ``volume`` and measure it (see the module docstring).
-
-    Parameters
-    ----------
-    volume:
-        the CT volume.
-    ideal_direction:
-        optional ideal root->tip unit vector (LPS); the measured axis is oriented to agree.
-    bevel_face_mm:
-        how far back along the axis the needle's bevelled face reaches from its point (0: cut
-        square).  The end found is where the needle's signal falls to half, about mid-face on
-        a bevelled needle, so the tip is moved forward by half the face, to the point.
-    needle_diameter_mm:
-        the needle's outer diameter: what it stands above its surroundings at the least, as
-        metal (:func:`expected_metal_excess_hu`).
-    settings:
-        which of the detector's optional rules apply (:class:`DetectorSettings`; None: the
-        defaults, the detector's method).
-
-    Raises
-    ------
-    NeedleNotFoundError
-        no needle-shaped object, or two equally needle-like objects.
-    """
-    settings = DEFAULT_SETTINGS if settings is None else settings
-    warnings: list[str] = []
-    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
-    margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
-    found = find_needle_near_binned(volume, margin) if settings.binned_search else None
+def _find_needle(volume: CTVolume, margin_mm: float, settings: DetectorSettings) -> _Found:
+    """Finds the needle: on the copy binned 2x2 first where the settings allow it, else (or
+    where that finds none) in the whole volume at full resolution."""
+    found = find_needle_near_binned(volume, margin_mm) if settings.binned_search else None
     if found is None:
         excess = thin_structure_excess(volume)
         cand, level, whole = choose_needle(volume, excess)
-    else:
-        excess, cand, level, whole = found
-    box = measuring_box(volume, excess, whole, margin)
+        return _Found(excess, cand, level, whole)
+    excess, cand, level, whole = found
+    return _Found(excess, cand, level, whole)
+
+
+def _fit_axis(
+    volume: CTVolume, found: _Found, margin_mm: float, settings: DetectorSettings
+) -> _FittedAxis:
+    """Fits the needle's axis in its measuring box and follows the needle along it; where the
+    fitted ends stop short of the needle's whole extent (an interface the thresholded part or
+    the profile stopped at), or the fitted axis has turned off the needle, fits the axis and the
+    ends again over the whole needle."""
+    whole = found.whole
+    box = measuring_box(volume, found.excess, whole, margin_mm)
     clip_top = saturation_level(box.hu)
     planes = gapped_slice_planes(volume, settings)
     # the slice-phase bias along the needle is fitted (and, where it cannot be, bounded) where
     # the profile model does not give the line
     plane_grid = slice_plane_grid(volume) if planes is None else None
-    fit = refine_axis(
-        volume,
-        box,
-        whole.centre_mm,
-        whole.axis,
-        whole.points_mm,
-        clip_top_hu=clip_top,
-        planes=planes,
-        grid=plane_grid,
-        settings=settings,
-    )
-    # the needle's whole extent, followed along the axis on its own signal: where the fitted
-    # ends stop short of it (an interface the thresholded part or the profile stopped at), the
-    # axis and the ends are fitted again over the whole needle
+
+    def refit(box: MeasuringBox, extent_mm: tuple[FloatArray, FloatArray] | None) -> AxisFit:
+        return refine_axis(
+            volume,
+            box,
+            whole.centre_mm,
+            whole.axis,
+            whole.points_mm,
+            clip_top_hu=clip_top,
+            planes=planes,
+            grid=plane_grid,
+            extent_mm=extent_mm,
+            settings=settings,
+        )
+
+    fit = refit(box, None)
     extent = needle_extent(volume, fit.point, fit.direction, (fit.t_lo, fit.t_hi))
     # ... and along the thresholded voxels' own line: a fitted axis turned off the needle (the
     # slice-profile model of a gapped stack can turn it by degrees) follows it less far
@@ -231,36 +185,41 @@ def measure_needle(
             fit.point + extent.t_hi_mm * fit.direction,
         )
     if ends_mm is not None:
-        box = measuring_box(volume, excess, whole, margin, np.stack(ends_mm))
-        fit = refine_axis(
-            volume,
-            box,
-            whole.centre_mm,
-            whole.axis,
-            whole.points_mm,
-            clip_top_hu=clip_top,
-            planes=planes,
-            grid=plane_grid,
-            extent_mm=ends_mm,
-            settings=settings,
-        )
+        box = measuring_box(volume, found.excess, whole, margin_mm, np.stack(ends_mm))
+        fit = refit(box, ends_mm)
         extent = needle_extent(volume, fit.point, fit.direction, (fit.t_lo, fit.t_hi))
+    return _FittedAxis(box, clip_top, planes, plane_grid, fit, extent, coarse)
+
+
+def _axis_turn_warnings(axis: _FittedAxis, whole: Candidate) -> list[str]:
+    """Warns where the fitted axis follows the needle less far than the thresholded voxels'
+    line does, or is turned from that line by more than ``AXIS_TURN_WARN_DEG``."""
+    fit, extent, coarse = axis.fit, axis.extent, axis.coarse
     turn = math.degrees(math.acos(min(1.0, abs(float(fit.direction @ whole.axis)))))
     if coarse.length_mm > extent.length_mm + AXIS_WALK_OFF_MM:
-        warnings.append(
+        return [
             f"the fitted axis follows the needle over {extent.length_mm:.0f} mm of the "
             f"{coarse.length_mm:.0f} mm that its thresholded voxels' line shows, turned "
             f"{turn:.1f}° from that line: its direction, root and tip are not trustworthy"
-        )
-    elif turn > AXIS_TURN_WARN_DEG:
-        warnings.append(
+        ]
+    if turn > AXIS_TURN_WARN_DEG:
+        return [
             f"the fitted axis is turned {turn:.1f}° from the line of the needle's thresholded "
             "voxels (which is good to a few tenths of a degree): its direction and the ends' "
             "place across it may be off by as much"
-        )
-    # each end against where the needle's own signal on its axis ends: the longitudinal profile
-    # sums the needle's section over a planar background, which a bone surface or an edge that
-    # touches the needle near its end bends, and the profile then falls short of the end
+        ]
+    return []
+
+
+def _ends_on_signal(
+    volume: CTVolume, fit: AxisFit, extent: Extent
+) -> tuple[list[float], list[tuple[int, float]]]:
+    """The ends along the fitted axis (``t`` from ``fit.point``, low end first), each moved to
+    where the needle's own signal on the axis ends where that lies more than
+    ``END_AGREE_MM`` beyond it; and the ends moved (side -1 or +1, by how much)."""
+    # the longitudinal profile sums the needle's section over a planar background, which a bone
+    # surface or an edge that touches the needle near its end bends, and the profile then falls
+    # short of the end
     t_ends = [fit.t_lo, fit.t_hi]
     followed = (extent.t_lo_mm, extent.t_hi_mm)
     moved: list[tuple[int, float]] = []
@@ -288,39 +247,51 @@ def measure_needle(
         if on_signal is not None and side * (on_signal - t_ends[i]) > END_AGREE_MM:
             moved.append((side, side * (on_signal - t_ends[i])))
             t_ends[i] = on_signal
+    return t_ends, moved
+
+
+def _orient(
+    volume: CTVolume, fit: AxisFit, t_ends: list[float], ideal_direction: FloatArray | None
+) -> _Ends:
+    """Tells the tip from the root: by the ideal direction where there is one, else the end
+    deeper in the body (higher HU around it), else the posterior end."""
     p_lo = fit.point + t_ends[0] * fit.direction
     p_hi = fit.point + t_ends[1] * fit.direction
     direction = fit.direction
-    # orientation
     if ideal_direction is not None:
         ideal = np.asarray(ideal_direction, dtype=np.float64)
         if float(direction @ ideal) < 0:
             direction = -direction
             p_lo, p_hi = p_hi, p_lo
-        decided = "ideal direction"
-        root, tip = p_lo, p_hi
+        return _Ends(p_lo, p_hi, direction, "ideal direction")
+    hu_lo = end_surroundings_hu(volume, p_lo, direction)
+    hu_hi = end_surroundings_hu(volume, p_hi, direction)
+    if np.isfinite(hu_lo) and np.isfinite(hu_hi) and abs(hu_lo - hu_hi) > 100.0:
+        tip_is_hi = hu_hi > hu_lo
+        decided = "deeper in the body"
     else:
-        hu_lo = end_surroundings_hu(volume, p_lo, direction)
-        hu_hi = end_surroundings_hu(volume, p_hi, direction)
-        if np.isfinite(hu_lo) and np.isfinite(hu_hi) and abs(hu_lo - hu_hi) > 100.0:
-            tip_is_hi = hu_hi > hu_lo
-            decided = "deeper in the body"
-        else:
-            tip_is_hi = bool(p_hi[1] >= p_lo[1])
-            decided = "posterior end (no body contrast between the ends)"
-        root, tip = (p_lo, p_hi) if tip_is_hi else (p_hi, p_lo)
-        direction = (tip - root) / max(float(np.linalg.norm(tip - root)), 1e-9)
-    if not (math.isfinite(bevel_face_mm) and bevel_face_mm >= 0.0):
-        raise ValueError(f"bevel_face_mm must be finite and >= 0, got {bevel_face_mm!r}")
-    tip_offset = 0.5 * bevel_face_mm
-    tip = tip + tip_offset * direction  # a bevel's point, past its half-signal mid-face
-    mid = 0.5 * (root + tip)
-    z_se = float(np.sqrt(max(fit.point_cov[2, 2], 0.0)))
-    slice_index, needle_slices, peaks, parts = slice_rule(volume, cand, direction, box, fit.weights)
-    z_slice = slice_plane_z(volume, slice_index, mid)
-    # warnings
+        tip_is_hi = bool(p_hi[1] >= p_lo[1])
+        decided = "posterior end (no body contrast between the ends)"
+    root, tip = (p_lo, p_hi) if tip_is_hi else (p_hi, p_lo)
+    direction = (tip - root) / max(float(np.linalg.norm(tip - root)), 1e-9)
+    return _Ends(root, tip, direction, decided)
+
+
+def _edge_warnings(
+    volume: CTVolume,
+    cand: Candidate,
+    extent: Extent,
+    ends: tuple[FloatArray, FloatArray],
+    fit_direction: FloatArray,
+    moved: list[tuple[int, float]],
+) -> tuple[bool, bool, list[str]]:
+    """Whether the root and the tip lie at the volume's edge, and the warnings: an end at the
+    edge of the stack or the field of view, the needle's voxels touching either, an end moved to
+    where the needle's signal on its axis ends."""
+    root, tip = ends
+    warnings: list[str] = []
     # the extent runs along the fitted axis (fit.direction, before any turn to the ideal)
-    lo_is_root = bool(float((tip - root) @ fit.direction) > 0.0)
+    lo_is_root = bool(float((tip - root) @ fit_direction) > 0.0)
     root_at_edge = extent.lo_at_edge if lo_is_root else extent.hi_at_edge
     tip_at_edge = extent.hi_at_edge if lo_is_root else extent.lo_at_edge
     shape = np.array(volume.shape)
@@ -352,7 +323,16 @@ def measure_needle(
             f"the axis ends at its {name} (the background beside it changes there: bone or an "
             f"edge touching the needle): {name}_mm is where the signal ends"
         )
-    expected = expected_metal_excess_hu(volume, needle_diameter_mm, clip_top)
+    return bool(root_at_edge), bool(tip_at_edge), warnings
+
+
+def _refuse_not_metal(
+    volume: CTVolume, extent: Extent, needle_diameter_mm: float, clip_top_hu: float | None
+) -> None:
+    """Raises NeedleNotFoundError where the needle stands less than ``NOT_METAL_FRACTION`` of
+    what metal would above its surroundings (:func:`expected_metal_excess_hu`)."""
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    expected = expected_metal_excess_hu(volume, needle_diameter_mm, clip_top_hu)
     if extent.plateau_hu < NOT_METAL_FRACTION * expected:
         raise NeedleNotFoundError(
             f"no metal needle: the most needle-like object stands {extent.plateau_hu:.0f} HU "
@@ -361,14 +341,17 @@ def measure_needle(
             f"above soft tissue (refused below {NOT_METAL_FRACTION * expected:.0f} HU; "
             "needle_diameter_mm in study.toml sets the diameter)"
         )
-    n_sat = 0
-    if clip_top is not None:
-        vx = cand.voxels
-        n_sat = int(np.sum(volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]] >= clip_top - 0.5))
-        if n_sat:
-            warnings.append(f"{n_sat} needle voxels saturated at {clip_top:.0f} HU (clipped)")
-    length = float(np.linalg.norm(tip - root))
-    rise = abs(float(direction @ volume.slice_normal)) * length
+
+
+def _sampling_warnings(
+    volume: CTVolume, axis: _FittedAxis, rise_mm: float, length_mm: float, slice_index: int
+) -> tuple[float | None, list[str]]:
+    """The bound on the direction's tilt by the slices' sampling where it is at stake and was
+    not fitted (None elsewhere), and the warnings of it and of a needle whose signal lies all
+    in one slice of a flat-topped profile."""
+    fit, box, planes = axis.fit, axis.box, axis.planes
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    warnings: list[str] = []
     # on gapped thick stacks the bias is bounded too where the slice-profile model did not give
     # the line and the needle shows in one slice, whatever the measured rise: a needle near a
     # slice plane is seen by that slice alone, whose centroid does not follow its depth, so it
@@ -377,9 +360,9 @@ def measure_needle(
         planes is not None and not fit.profile_modelled and seen_in_one_slice(box, fit.weights)
     )
     bound = phase_tilt_bound_deg(
-        slice_plane_grid(volume) if gapped_unmodelled else plane_grid,
-        rise,
-        length,
+        slice_plane_grid(volume) if gapped_unmodelled else axis.plane_grid,
+        rise_mm,
+        length_mm,
         fit.phase_fitted,
         min_rise_spacings=0.0 if gapped_unmodelled else TILT_MAX_RISE,
     )
@@ -388,19 +371,19 @@ def measure_needle(
             f"the direction across the slices may be off by up to {bound:.2f}°: on these gapped "
             f"slices ({volume.slice_spacing_mm:.2f} mm apart) a needle near a slice plane is seen "
             "by that slice alone, whose centroid does not follow the needle's depth, so a rise "
-            f"of up to {length * math.tan(math.radians(bound)):.1f} mm over its length can go "
+            f"of up to {length_mm * math.tan(math.radians(bound)):.1f} mm over its length can go "
             "unseen "
             "(not included in direction_se_deg)"
         )
     elif bound is not None:
         warnings.append(
             f"the direction across the slices may be off by up to {bound:.2f}°: the needle rises "
-            f"{rise:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "
+            f"{rise_mm:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "
             "the slices' sampling bias from its tilt (not included in direction_se_deg)"
         )
     if (
         planes is None
-        and rise < TILT_MAX_RISE * volume.slice_spacing_mm
+        and rise_mm < TILT_MAX_RISE * volume.slice_spacing_mm
         and volume.slice_spacing_mm <= thickness * (1.0 + 1e-6)
         and (second := second_slice_fraction(box, fit.weights)) < FLAT_PROFILE_MAX_SECOND_SLICE
     ):
@@ -411,39 +394,131 @@ def measure_needle(
             "flat-topped slice profile, as of an axial step-and-shoot scan, has no tails to "
             "place it by; reconstruct with overlapping slices)"
         )
+    return bound, warnings
+
+
+def _bow_warnings(fit: AxisFit) -> list[str]:
+    """Warns of a needle that bows at least ``BOW_WARN_MM`` from a straight line in the image
+    plane, by at least ``BOW_WARN_SIGMAS`` of the bow's standard error."""
     if (
         fit.bow_mm is not None
         and fit.bow_se_mm is not None
         and fit.bow_mm >= BOW_WARN_MM
         and fit.bow_mm > BOW_WARN_SIGMAS * fit.bow_se_mm
     ):
-        warnings.append(
+        return [
             f"the needle is bent: it bows {fit.bow_mm:.1f} mm from a straight line in the image "
             "plane; its axis is the straight line through it, with the ends up to about "
             f"{2.0 * fit.bow_mm / 3.0:.1f} mm off it across the needle, and eq. 24 checks that "
             "line's direction"
-        )
-    signals: tuple[SliceSignal, ...] = ()
-    if planes is not None and rise < TILT_MAX_RISE * volume.slice_spacing_mm:
-        signals = needle_slice_signals(volume, box, fit, clip_top)
-    grid = None
+        ]
+    return []
+
+
+def _saturated_voxels(volume: CTVolume, cand: Candidate, clip_top_hu: float | None) -> int:
+    """How many of the candidate's voxels lie at the scanner's clip (0 when unclipped)."""
+    if clip_top_hu is None:
+        return 0
+    vx = cand.voxels
+    return int(np.sum(volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]] >= clip_top_hu - 0.5))
+
+
+def _grid_pull_warnings(place: tuple[float, float, bool] | None, n_saturated: int) -> list[str]:
+    """Warns of a clipped needle that lies ``GRID_PULL_MIN_DEG`` to ``GRID_PULL_MAX_DEG`` off a
+    pixel axis (``place``: :func:`_pixel_grid_place`), whose clipped core's pull tilts it."""
+    if place is None or not n_saturated or not GRID_PULL_MIN_DEG <= place[0] <= GRID_PULL_MAX_DEG:
+        return []
+    lines = "columns" if place[2] else "rows"
+    return [
+        f"the clipped needle lies {place[0]:.2f}° off the pixel {lines}, where its clipped "
+        "core's pull towards a pixel boundary can tilt its direction by a few tenths of a "
+        "degree (not in direction_se_deg; the sweep direction averages it out)"
+    ]
+
+
+def _slice_grid_z_mm(volume: CTVolume) -> tuple[float, float] | None:
+    """``(z of the first slice plane, slice spacing)`` in mm of a regular axial stack (even
+    spacing, slices within 0.5° of axial), else None."""
     normal_z = float(volume.slice_normal[2])
     if volume.n_slices >= 2 and volume.uniform_spacing and abs(normal_z) > np.cos(np.radians(0.5)):
         z_planes = volume.slice_origins_mm[:, 2]
-        grid = (float(z_planes.min()), float(abs(volume.slice_spacing_mm * normal_z)))
+        return (float(z_planes.min()), float(abs(volume.slice_spacing_mm * normal_z)))
+    return None
+
+
+def measure_needle(
+    volume: CTVolume,
+    ideal_direction: FloatArray | None = None,
+    *,
+    bevel_face_mm: float = 0.0,
+    needle_diameter_mm: float = 1.27,
+    settings: DetectorSettings | None = None,
+) -> NeedleMeasurement:
+    """Finds the needle in ``volume`` and measures it (see the module docstring).
+
+    Parameters
+    ----------
+    volume:
+        the CT volume.
+    ideal_direction:
+        optional ideal root->tip unit vector (LPS); the measured axis is oriented to agree.
+    bevel_face_mm:
+        how far back along the axis the needle's bevelled face reaches from its point (0: cut
+        square).  The end found is where the needle's signal falls to half, about mid-face on
+        a bevelled needle, so the tip is moved forward by half the face, to the point.
+    needle_diameter_mm:
+        the needle's outer diameter: what it stands above its surroundings at the least, as
+        metal (:func:`expected_metal_excess_hu`).
+    settings:
+        which of the detector's optional rules apply (:class:`DetectorSettings`; None: the
+        defaults, the detector's method).
+
+    Raises
+    ------
+    NeedleNotFoundError
+        no needle-shaped object, or two equally needle-like objects.
+    """
+    settings = DEFAULT_SETTINGS if settings is None else settings
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
+    found = _find_needle(volume, margin, settings)
+    axis = _fit_axis(volume, found, margin, settings)
+    fit, extent, cand = axis.fit, axis.extent, found.cand
+    warnings = _axis_turn_warnings(axis, found.whole)
+    t_ends, moved = _ends_on_signal(volume, fit, extent)
+    ends = _orient(volume, fit, t_ends, ideal_direction)
+    if not (math.isfinite(bevel_face_mm) and bevel_face_mm >= 0.0):
+        raise ValueError(f"bevel_face_mm must be finite and >= 0, got {bevel_face_mm!r}")
+    tip_offset = 0.5 * bevel_face_mm
+    root, direction = ends.root, ends.direction
+    tip = ends.tip + tip_offset * direction  # a bevel's point, past its half-signal mid-face
+    mid = 0.5 * (root + tip)
+    slice_index, needle_slices, peaks, parts = slice_rule(
+        volume, cand, direction, axis.box, fit.weights
+    )
+    z_slice = slice_plane_z(volume, slice_index, mid)
+    root_at_edge, tip_at_edge, edge_warnings = _edge_warnings(
+        volume, cand, extent, (root, tip), fit.direction, moved
+    )
+    warnings += edge_warnings
+    _refuse_not_metal(volume, extent, needle_diameter_mm, axis.clip_top_hu)
+    n_sat = _saturated_voxels(volume, cand, axis.clip_top_hu)
+    if n_sat:
+        warnings.append(f"{n_sat} needle voxels saturated at {axis.clip_top_hu:.0f} HU (clipped)")
+    length = float(np.linalg.norm(tip - root))
+    rise = abs(float(direction @ volume.slice_normal)) * length
+    bound, sampling_warnings = _sampling_warnings(volume, axis, rise, length, slice_index)
+    warnings += sampling_warnings + _bow_warnings(fit)
+    signals: tuple[SliceSignal, ...] = ()
+    if axis.planes is not None and rise < TILT_MAX_RISE * volume.slice_spacing_mm:
+        signals = needle_slice_signals(volume, axis.box, fit, axis.clip_top_hu)
     place = _pixel_grid_place(volume, mid, direction)
-    if place is not None and n_sat and GRID_PULL_MIN_DEG <= place[0] <= GRID_PULL_MAX_DEG:
-        lines = "columns" if place[2] else "rows"
-        warnings.append(
-            f"the clipped needle lies {place[0]:.2f}° off the pixel {lines}, where its clipped "
-            "core's pull towards a pixel boundary can tilt its direction by a few tenths of a "
-            "degree (not in direction_se_deg; the sweep direction averages it out)"
-        )
+    warnings += _grid_pull_warnings(place, n_sat)
     return NeedleMeasurement(
         slice_index=slice_index,
         z_ct_slice_mm=z_slice,
         z_ct_mm=float(mid[2]),
-        z_ct_se_mm=z_se,
+        z_ct_se_mm=float(np.sqrt(max(fit.point_cov[2, 2], 0.0))),
         tip_mm=np.asarray(tip, dtype=np.float64),
         root_mm=np.asarray(root, dtype=np.float64),
         direction=np.asarray(direction, dtype=np.float64),
@@ -452,11 +527,11 @@ def measure_needle(
         needle_slices=needle_slices,
         slice_signal_hu=peaks,
         slice_part_length_mm=parts,
-        threshold_hu=float(level),
+        threshold_hu=float(found.level),
         needle_voxels_mm=cand.points_mm,
-        tip_decided_by=decided,
+        tip_decided_by=ends.decided,
         warnings=tuple(warnings),
-        slice_grid_z_mm=grid,
+        slice_grid_z_mm=_slice_grid_z_mm(volume),
         slice_signals=signals,
         direction_bias_bound_deg=bound,
         rise_spacings=rise / volume.slice_spacing_mm if volume.slice_spacing_mm > 0 else 0.0,
@@ -466,8 +541,8 @@ def measure_needle(
         saturated_voxels=n_sat,
         grid_angle_deg=None if place is None else place[0],
         grid_phase_px=None if place is None else place[1],
-        root_at_edge=bool(root_at_edge),
-        tip_at_edge=bool(tip_at_edge),
+        root_at_edge=root_at_edge,
+        tip_at_edge=tip_at_edge,
         metal_excess_hu=float(extent.plateau_hu),
         axis_point_mm=np.asarray(fit.point, dtype=np.float64),
     )
