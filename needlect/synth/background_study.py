@@ -32,7 +32,7 @@ from needlect.synth.background import (
     default_kernel_sigma_mm,
     needle_excess_hu,
 )
-from needlect.synth.background_sweep import BackgroundPlan
+from needlect.synth.background_sweep import BackgroundPlan, BackgroundScan
 from needlect.synth.phantom import Needle
 from needlect.volume import CTVolume
 
@@ -136,145 +136,177 @@ def _truth_geometry(volume: CTVolume, thickness: FloatArray) -> dict[str, Any]:
     }
 
 
-def write_background_study(
-    background: Background,
-    plan: BackgroundPlan,
-    out_dir: str | Path,
-    options: BackgroundWriteOptions | None = None,
-    *,
-    progress: Callable[[int, int, str], None] | None = None,
-) -> WrittenBackgroundStudy:
-    """Render every scan's needle into a copy of ``background`` and write the study: one folder
-    per scan with the series' files (same names, the source's headers, new UIDs), then
-    ``truth.json`` and ``study.toml`` (each written atomically, ``study.toml`` last).
+@dataclass(frozen=True)
+class _ScanSeries:
+    """Where one scan's series is written and what identifies it: its folder, its scan's name,
+    its number and UID, the UIDs of the study and the frame of reference (every scan's), and the
+    seed the UIDs derive from."""
 
-    Deterministic for ``options.seed``.  The background's files are only read.  ``progress``
-    is told ``(scans written, scans, the scan being written)`` before every scan and once at
-    the end.
+    folder: Path
+    name: str
+    series_number: int
+    series_uid: str
+    study_uid: str
+    frame_uid: str
+    seed: int
 
-    Raises
-    ------
-    InvalidInputError
-        when ``out_dir`` is a non-empty folder (without ``force``), lies inside the background's
-        folder or holds it.
-    """
+
+@dataclass(frozen=True)
+class _WrittenSlice:
+    """A slice written: its file, the transfer syntax it is stored in, and the highest HU of the
+    pixels the needle changed in it (-inf where it changed none)."""
+
+    path: Path
+    transfer_syntax: str
+    peak_hu: float
+
+
+def _needle_pixels(
+    h: Any,
+    hu: NDArray[Any],
+    excess_hu: FloatArray,
+    stored: NDArray[Any],
+) -> tuple[NDArray[Any], float]:
+    """A slice's stored integers ``stored`` (header ``h``, HU ``hu``) with the needle's
+    ``excess_hu`` added (:func:`add_to_stored`, off the padding range), and the highest HU of
+    the pixels it changed (-inf where it changed none)."""
+    padding = None
+    if h.padding_value is not None:
+        lim = h.padding_limit if h.padding_limit is not None else h.padding_value
+        padding = (min(h.padding_value, lim), max(h.padding_value, lim))
+    new = add_to_stored(
+        stored,
+        hu,
+        excess_hu,
+        slope=h.rescale_slope,
+        intercept=h.rescale_intercept,
+        bits_stored=h.bits_stored,
+        pixel_representation=h.pixel_representation,
+        padding=padding,
+    )
+    changed = new != stored
+    peak = -math.inf
+    if changed.any():
+        peak = float(new[changed].max()) * h.rescale_slope + h.rescale_intercept
+    return new, peak
+
+
+def _write_slice(
+    series: _ScanSeries,
+    k: int,
+    h: Any,
+    volume: CTVolume,
+    excess: dict[int, FloatArray],
+    stored_cache: dict[int, NDArray[Any]],
+    src_folder: Path,
+) -> _WrittenSlice:
+    """Writes slice ``k`` of the background (header ``h``) into the scan's series, under the
+    same relative path: the source's headers with the series' UIDs, number and description,
+    and the needle's pixels where it adds to them (a big-endian source is written again in
+    the writer's syntax).  ``stored_cache`` keeps each slice's stored integers across scans."""
     from pydicom import dcmread
     from pydicom.uid import UID
 
-    from needlect.outputs.write import atomic_path, write_json_atomic, write_text_atomic
+    from needlect.outputs.write import atomic_path
     from needlect.synth.dicom_writer import set_pixels
-    from needlect.synth.study import manifest_text, prepare_out_dir, seeded_uid
+    from needlect.synth.study import seeded_uid
 
-    opts = options or BackgroundWriteOptions()
-    root = Path(out_dir)
-    check_destination(background.path, root)
-    prepare_out_dir(root, opts.force, [s.name for s in plan.scans])
+    ds = dcmread(h.file)
+    ds.StudyInstanceUID = series.study_uid
+    ds.SeriesInstanceUID = series.series_uid
+    ds.FrameOfReferenceUID = series.frame_uid
+    sop_uid = seeded_uid("background-instance", series.seed, series.series_uid, k)
+    ds.SOPInstanceUID = sop_uid
+    ds.file_meta.MediaStorageSOPInstanceUID = UID(sop_uid)
+    ds.SeriesNumber = series.series_number
+    description = f"needlect {KIND} {series.name}"
+    src_desc = str(ds.get("SeriesDescription", "") or "")
+    ds.SeriesDescription = (f"{description} on {src_desc}" if src_desc else description)[:64]
+    ds.DerivationDescription = "needlect synth --background: a rendered needle added"
+    syntax, peak = h.transfer_syntax, -math.inf
+    if k in excess or h.transfer_syntax == "1.2.840.10008.1.2.2":
+        if k not in stored_cache:
+            stored_cache[k] = _stored_pixels(h)
+        stored, peak = _needle_pixels(
+            h, volume.hu[k], excess.get(k, np.zeros(volume.shape[1:])), stored_cache[k]
+        )
+        syntax = _output_syntax(h.transfer_syntax)
+        if "PixelData" in ds:
+            del ds.PixelData
+        set_pixels(ds, stored, UID(syntax))
+        if not UID(syntax).is_compressed:
+            ds["PixelData"].VR = "OW"
+        if syntax != h.transfer_syntax:
+            ds.file_meta.TransferSyntaxUID = UID(syntax)
+    rel = Path(h.file).resolve().relative_to(src_folder.resolve())
+    path = series.folder / rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        ds.save_as(tmp, enforce_file_format=True)
+    return _WrittenSlice(path, syntax, peak)
+
+
+def _write_scan(
+    background: Background,
+    scan: BackgroundScan,
+    series: _ScanSeries,
+    render: BackgroundRender,
+    geometry: dict[str, Any],
+    stored_cache: dict[int, NDArray[Any]],
+) -> tuple[tuple[_WrittenSlice, ...], dict[str, Any]]:
+    """Renders ``scan``'s needle into the background and writes every slice as the scan's
+    series; the slices written and the scan's truth."""
+    volume = background.volume
+    thickness = background.thickness_per_slice_mm
+    excess = needle_excess_hu(volume, [scan.needle], thickness, render)
+    src_folder = Path(background.info.folder)
+    written = tuple(
+        _write_slice(series, k, h, volume, excess, stored_cache, src_folder)
+        for k, h in enumerate(background.info.slice_headers)
+    )
+    record: dict[str, Any] = {
+        "name": scan.name,
+        "path": scan.name,
+        "series_uid": series.series_uid,
+        "series_number": series.series_number,
+        **scan.truth,
+        **_needle_record(scan.needle),
+        "needles": [_needle_record(scan.needle)],
+        "needle_peak_hu": max((w.peak_hu for w in written), default=-math.inf),
+        "slices_with_needle": sorted(excess),
+        "geometry": geometry,
+    }
+    return written, record
+
+
+def _study_truth(
+    background: Background,
+    plan: BackgroundPlan,
+    options: BackgroundWriteOptions,
+    uids: tuple[str, str],
+    syntaxes: set[str],
+    truth_scans: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """``truth.json`` of the study: the plan's truth, the study's and the frame of reference's
+    UIDs (``uids``), how it was written, the background series and every scan's truth."""
+    from pydicom import dcmread
+
     info, volume = background.info, background.volume
     headers = list(info.slice_headers)
-    src_folder = Path(info.folder)
-    thickness = background.thickness_per_slice_mm
-    seed = int(opts.seed)
-    study_uid = seeded_uid("background-study", seed, info.series_uid)
-    frame_uid = seeded_uid("background-frame", seed, info.series_uid)
-    entries: list[dict[str, Any]] = []
-    truth_scans: list[dict[str, Any]] = []
-    all_files: list[tuple[Path, ...]] = []
-    syntaxes: set[str] = set()
-    geometry = _truth_geometry(volume, thickness)
-    stored_cache: dict[int, NDArray[Any]] = {}
-    for i, scan in enumerate(plan.scans):
-        if progress is not None:
-            progress(i, len(plan.scans), scan.name)
-        series_number = i + 1
-        series_uid = seeded_uid("background-series", seed, info.series_uid, i)
-        excess = needle_excess_hu(volume, [scan.needle], thickness, opts.render)
-        folder = root / scan.name
-        files: list[Path] = []
-        peak = -math.inf
-        for k, h in enumerate(headers):
-            ds = dcmread(h.file)
-            ds.StudyInstanceUID = study_uid
-            ds.SeriesInstanceUID = series_uid
-            ds.FrameOfReferenceUID = frame_uid
-            sop_uid = seeded_uid("background-instance", seed, series_uid, k)
-            ds.SOPInstanceUID = sop_uid
-            ds.file_meta.MediaStorageSOPInstanceUID = UID(sop_uid)
-            ds.SeriesNumber = series_number
-            description = f"needlect {KIND} {scan.name}"
-            src_desc = str(ds.get("SeriesDescription", "") or "")
-            ds.SeriesDescription = (f"{description} on {src_desc}" if src_desc else description)[
-                :64
-            ]
-            ds.DerivationDescription = "needlect synth --background: a rendered needle added"
-            rewrite = k in excess or h.transfer_syntax == "1.2.840.10008.1.2.2"
-            if rewrite:
-                if k not in stored_cache:
-                    stored_cache[k] = _stored_pixels(h)
-                padding = None
-                if h.padding_value is not None:
-                    lim = h.padding_limit if h.padding_limit is not None else h.padding_value
-                    padding = (min(h.padding_value, lim), max(h.padding_value, lim))
-                stored = add_to_stored(
-                    stored_cache[k],
-                    volume.hu[k],
-                    excess.get(k, np.zeros(volume.shape[1:])),
-                    slope=h.rescale_slope,
-                    intercept=h.rescale_intercept,
-                    bits_stored=h.bits_stored,
-                    pixel_representation=h.pixel_representation,
-                    padding=padding,
-                )
-                changed = stored != stored_cache[k]
-                if changed.any():
-                    top = float(stored[changed].max()) * h.rescale_slope + h.rescale_intercept
-                    peak = max(peak, top)
-                ts = _output_syntax(h.transfer_syntax)
-                if "PixelData" in ds:
-                    del ds.PixelData
-                set_pixels(ds, stored, UID(ts))
-                if not UID(ts).is_compressed:
-                    ds["PixelData"].VR = "OW"
-                if ts != h.transfer_syntax:
-                    ds.file_meta.TransferSyntaxUID = UID(ts)
-                syntaxes.add(ts)
-            else:
-                syntaxes.add(h.transfer_syntax)
-            rel = Path(h.file).resolve().relative_to(src_folder.resolve())
-            path = folder / rel
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_path(path) as tmp:
-                ds.save_as(tmp, enforce_file_format=True)
-            files.append(path)
-        all_files.append(tuple(files))
-        needle = scan.needle
-        record: dict[str, Any] = {
-            "name": scan.name,
-            "path": scan.name,
-            "series_uid": series_uid,
-            "series_number": series_number,
-            **scan.truth,
-            **_needle_record(needle),
-            "needles": [_needle_record(needle)],
-            "needle_peak_hu": peak,
-            "slices_with_needle": sorted(excess),
-            "geometry": geometry,
-        }
-        truth_scans.append(record)
-        entries.append({"path": scan.name, **scan.manifest})
     src0 = dcmread(headers[0].file, stop_before_pixels=True)
-    truth = {
+    return {
         "kind": KIND,
         **plan.truth,
         "needlect_version": __version__,
-        "study_uid": study_uid,
-        "frame_of_reference_uid": frame_uid,
+        "study_uid": uids[0],
+        "frame_of_reference_uid": uids[1],
         "write": {
             "layout": "folders",
-            "seed": seed,
-            "render": asdict(opts.render),
+            "seed": int(options.seed),
+            "render": asdict(options.render),
             "kernel_sigma_mm": (
-                opts.render.kernel_sigma_mm
-                if opts.render.kernel_sigma_mm is not None
+                options.render.kernel_sigma_mm
+                if options.render.kernel_sigma_mm is not None
                 else default_kernel_sigma_mm(volume.pixel_spacing_mm)
             ),
             "transfer_syntaxes": sorted(syntaxes),
@@ -292,6 +324,60 @@ def write_background_study(
         },
         "scans": truth_scans,
     }
+
+
+def write_background_study(
+    background: Background,
+    plan: BackgroundPlan,
+    out_dir: str | Path,
+    options: BackgroundWriteOptions | None = None,
+    *,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> WrittenBackgroundStudy:
+    """Renders every scan's needle into a copy of ``background`` and writes the study: one
+    folder per scan with the series' files (same names, the source's headers, new UIDs), then
+    ``truth.json`` and ``study.toml`` (each written atomically, ``study.toml`` last).
+
+    Deterministic for ``options.seed``.  The background's files are only read.  ``progress``
+    is told ``(scans written, scans, the scan being written)`` before every scan and once at
+    the end.
+
+    Raises
+    ------
+    InvalidInputError
+        when ``out_dir`` is a non-empty folder (without ``force``), lies inside the background's
+        folder or holds it.
+    """
+    from needlect.outputs.write import write_json_atomic, write_text_atomic
+    from needlect.synth.study import manifest_text, prepare_out_dir, seeded_uid
+
+    opts = options or BackgroundWriteOptions()
+    root = Path(out_dir)
+    check_destination(background.path, root)
+    prepare_out_dir(root, opts.force, [s.name for s in plan.scans])
+    source_uid = background.info.series_uid
+    seed = int(opts.seed)
+    study_uid = seeded_uid("background-study", seed, source_uid)
+    frame_uid = seeded_uid("background-frame", seed, source_uid)
+    geometry = _truth_geometry(background.volume, background.thickness_per_slice_mm)
+    stored_cache: dict[int, NDArray[Any]] = {}
+    entries: list[dict[str, Any]] = []
+    truth_scans: list[dict[str, Any]] = []
+    all_files: list[tuple[Path, ...]] = []
+    syntaxes: set[str] = set()
+    for i, scan in enumerate(plan.scans):
+        if progress is not None:
+            progress(i, len(plan.scans), scan.name)
+        series_uid = seeded_uid("background-series", seed, source_uid, i)
+        series = _ScanSeries(
+            root / scan.name, scan.name, i + 1, series_uid, study_uid, frame_uid, seed
+        )
+        written, record = _write_scan(background, scan, series, opts.render, geometry, stored_cache)
+        all_files.append(tuple(w.path for w in written))
+        syntaxes.update(w.transfer_syntax for w in written)
+        truth_scans.append(record)
+        entries.append({"path": scan.name, **scan.manifest})
+    truth = _study_truth(background, plan, opts, (study_uid, frame_uid), syntaxes, truth_scans)
     truth_path = write_json_atomic(root / "truth.json", truth)
     manifest = write_text_atomic(
         root / "study.toml",

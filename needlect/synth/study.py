@@ -191,6 +191,140 @@ def prepare_out_dir(root: Path, force: bool, names: Sequence[str]) -> None:
     root.mkdir(parents=True, exist_ok=True)
 
 
+@dataclass(frozen=True)
+class _SeriesIds:
+    """What identifies one scan's series in a written study: its number and UID, and the UIDs
+    of the study and of the frame of reference (every scan's)."""
+
+    series_number: int
+    series_uid: str
+    study_uid: str
+    frame_uid: str
+
+
+def _check_layout(options: StudyWriteOptions) -> None:
+    """Raises InvalidInputError for a layout or a flat key that is not one of the known."""
+    if options.layout not in ("folders", "flat"):
+        raise InvalidInputError(f"layout must be 'folders' or 'flat', got {options.layout!r}")
+    if options.flat_key not in ("series_uid", "series_number"):
+        raise InvalidInputError(
+            f"flat_key must be 'series_uid' or 'series_number', got {options.flat_key!r}"
+        )
+
+
+def _write_scan_series(
+    plan: ScanPlan, i: int, folder: Path, ids: _SeriesIds, options: StudyWriteOptions
+) -> tuple[Path, ...]:
+    """Renders scan ``i`` of ``plan`` and writes it as a DICOM series into ``folder`` (with a
+    scout beside it where ``options.scouts``); its files."""
+    from needlect.synth.dicom_writer import (
+        JPEG_EXTENDED_12BIT,
+        DicomWriteOptions,
+        write_ct_series,
+        write_scout,
+    )
+
+    scan = plan.scans[i]
+    seed = int(options.seed)
+    render_opts = replace(options.render, seed=seed_int(seed, options.render.seed, i, 2))
+    identity = SeriesIdentity(
+        series_uid=ids.series_uid,
+        series_number=ids.series_number,
+        frame_of_reference_uid=ids.frame_uid,
+        folder=str(folder),
+        description=f"{plan.kind} {scan.name}",
+    )
+    volume = render_volume(scan.geometry, scan.needles, plan.clutter, render_opts, identity)
+    dicom_opts = DicomWriteOptions(
+        series_number=ids.series_number,
+        series_uid=ids.series_uid,
+        study_uid=ids.study_uid,
+        frame_of_reference_uid=ids.frame_uid,
+        series_description=f"needlect {plan.kind} {scan.name}",
+        seed=seed,
+        transfer_syntax=options.transfer_syntax,
+        acquisition_date=options.acquisition_date,
+    )
+    if options.transfer_syntax == JPEG_EXTENDED_12BIT:
+        # 12-bit unsigned samples (a 12-bit scanner's -1024..3071 HU)
+        dicom_opts = replace(dicom_opts, storage="uint16", bits_stored=12)
+    files = write_ct_series(volume, folder, dicom_opts)
+    del volume
+    if options.scouts:
+        files = [*files, write_scout(folder, files[0])]
+    return tuple(files)
+
+
+def _manifest_entry(
+    scan: PlannedScan, ids: _SeriesIds, options: StudyWriteOptions
+) -> dict[str, ManifestValue]:
+    """The scan's ``[[scan]]`` entry: how it names its series (by folder, UID or number, as the
+    layout asks), then its own fields."""
+    entry: dict[str, ManifestValue] = {}
+    if options.layout == "folders":
+        entry["path"] = scan.name
+    elif options.flat_key == "series_uid":
+        entry["series_uid"] = ids.series_uid
+    else:
+        entry["series_number"] = ids.series_number
+    entry.update(scan.manifest)
+    return entry
+
+
+def _scan_truth(
+    scan: PlannedScan, ids: _SeriesIds, options: StudyWriteOptions
+) -> dict[str, object]:
+    """The scan's record in ``truth.json``: its series, its own truth, its needles and its
+    geometry."""
+    g = scan.geometry
+    needles = [needle_truth(nd) for nd in scan.needles]
+    return {
+        "name": scan.name,
+        **({"path": scan.name} if options.layout == "folders" else {}),
+        "series_uid": ids.series_uid,
+        "series_number": ids.series_number,
+        **scan.truth,
+        **(needles[0] if len(needles) == 1 else {}),
+        "needles": needles,
+        "geometry": {
+            **asdict(g),
+            "slice_positions_mm": [float(v) for v in g.slice_origins_mm @ g.normal],
+        },
+    }
+
+
+def _study_truth(
+    plan: ScanPlan,
+    options: StudyWriteOptions,
+    uids: tuple[str, str],
+    truth_scans: list[dict[str, object]],
+) -> dict[str, object]:
+    """``truth.json`` of the study: the plan's truth, the study's and the frame of reference's
+    UIDs (``uids``), how it was written, the clutter and every scan's truth."""
+    return {
+        "kind": plan.kind,
+        **plan.truth,
+        "needlect_version": __version__,
+        "study_uid": uids[0],
+        "frame_of_reference_uid": uids[1],
+        "write": {
+            "layout": options.layout,
+            "flat_key": options.flat_key if options.layout == "flat" else None,
+            "scouts": options.scouts,
+            "transfer_syntax": options.transfer_syntax,
+            "seed": int(options.seed),
+            "render": asdict(options.render),
+        },
+        "clutter": {
+            "shapes": [{"type": type(s).__name__, **asdict(s)} for s in plan.clutter.shapes],
+            "specks": [asdict(s) for s in plan.clutter.specks],
+            "background_hu": plan.clutter.background_hu,
+            **({"solids": [asdict(r) for r in plan.clutter.solids]} if plan.clutter.solids else {}),
+        },
+        "scans": truth_scans,
+    }
+
+
 def write_study(
     plan: ScanPlan,
     out_dir: str | Path,
@@ -198,7 +332,7 @@ def write_study(
     *,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> WrittenStudy:
-    """Render every scan of ``plan`` and write the study (DICOM, study.toml, truth.json).
+    """Renders every scan of ``plan`` and writes the study (DICOM, study.toml, truth.json).
 
     Deterministic for ``options.seed``: the same plan and options give the same bytes.
     ``progress`` is told ``(scans written, scans, the scan being written)`` before every scan
@@ -210,19 +344,7 @@ def write_study(
         when ``out_dir`` is a non-empty folder and ``options.force`` is False, or the options
         are invalid.
     """
-    from needlect.synth.dicom_writer import (
-        JPEG_EXTENDED_12BIT,
-        DicomWriteOptions,
-        write_ct_series,
-        write_scout,
-    )
-
-    if options.layout not in ("folders", "flat"):
-        raise InvalidInputError(f"layout must be 'folders' or 'flat', got {options.layout!r}")
-    if options.flat_key not in ("series_uid", "series_number"):
-        raise InvalidInputError(
-            f"flat_key must be 'series_uid' or 'series_number', got {options.flat_key!r}"
-        )
+    _check_layout(options)
     root = Path(out_dir)
     prepare_out_dir(root, options.force, [s.name for s in plan.scans])
     seed = int(options.seed)
@@ -234,88 +356,16 @@ def write_study(
     for i, scan in enumerate(plan.scans):
         if progress is not None:
             progress(i, len(plan.scans), scan.name)
-        series_number = i + 1
-        series_uid = seeded_uid("series", seed, plan.kind, i)
+        ids = _SeriesIds(i + 1, seeded_uid("series", seed, plan.kind, i), study_uid, frame_uid)
         folder = root / (scan.name if options.layout == "folders" else FLAT_FOLDER)
-        render_opts = replace(options.render, seed=seed_int(seed, options.render.seed, i, 2))
-        identity = SeriesIdentity(
-            series_uid=series_uid,
-            series_number=series_number,
-            frame_of_reference_uid=frame_uid,
-            folder=str(folder),
-            description=f"{plan.kind} {scan.name}",
-        )
-        volume = render_volume(scan.geometry, scan.needles, plan.clutter, render_opts, identity)
-        dicom_opts = DicomWriteOptions(
-            series_number=series_number,
-            series_uid=series_uid,
-            study_uid=study_uid,
-            frame_of_reference_uid=frame_uid,
-            series_description=f"needlect {plan.kind} {scan.name}",
-            seed=seed,
-            transfer_syntax=options.transfer_syntax,
-            acquisition_date=options.acquisition_date,
-        )
-        if options.transfer_syntax == JPEG_EXTENDED_12BIT:
-            # 12-bit unsigned samples (a 12-bit scanner's -1024..3071 HU)
-            dicom_opts = replace(dicom_opts, storage="uint16", bits_stored=12)
-        files = write_ct_series(volume, folder, dicom_opts)
-        del volume
-        if options.scouts:
-            files = [*files, write_scout(folder, files[0])]
-        all_files.append(tuple(files))
-        entry: dict[str, ManifestValue] = {}
-        if options.layout == "folders":
-            entry["path"] = scan.name
-        elif options.flat_key == "series_uid":
-            entry["series_uid"] = series_uid
-        else:
-            entry["series_number"] = series_number
-        entry.update(scan.manifest)
-        entries.append(entry)
-        g = scan.geometry
-        needles = [needle_truth(nd) for nd in scan.needles]
-        record: dict[str, object] = {
-            "name": scan.name,
-            **({"path": scan.name} if options.layout == "folders" else {}),
-            "series_uid": series_uid,
-            "series_number": series_number,
-            **scan.truth,
-            **(needles[0] if len(needles) == 1 else {}),
-            "needles": needles,
-            "geometry": {
-                **asdict(g),
-                "slice_positions_mm": [float(v) for v in g.slice_origins_mm @ g.normal],
-            },
-        }
-        truth_scans.append(record)
-
+        all_files.append(_write_scan_series(plan, i, folder, ids, options))
+        entries.append(_manifest_entry(scan, ids, options))
+        truth_scans.append(_scan_truth(scan, ids, options))
     manifest = root / "study.toml"
     manifest.write_text(
         manifest_text(plan.kind, entries, plan.description, plan.manifest_top), encoding="utf-8"
     )
-    truth = {
-        "kind": plan.kind,
-        **plan.truth,
-        "needlect_version": __version__,
-        "study_uid": study_uid,
-        "frame_of_reference_uid": frame_uid,
-        "write": {
-            "layout": options.layout,
-            "flat_key": options.flat_key if options.layout == "flat" else None,
-            "scouts": options.scouts,
-            "transfer_syntax": options.transfer_syntax,
-            "seed": seed,
-            "render": asdict(options.render),
-        },
-        "clutter": {
-            "shapes": [{"type": type(s).__name__, **asdict(s)} for s in plan.clutter.shapes],
-            "specks": [asdict(s) for s in plan.clutter.specks],
-            "background_hu": plan.clutter.background_hu,
-            **({"solids": [asdict(r) for r in plan.clutter.solids]} if plan.clutter.solids else {}),
-        },
-        "scans": truth_scans,
-    }
+    truth = _study_truth(plan, options, (study_uid, frame_uid), truth_scans)
     truth_path = root / "truth.json"
     truth_path.write_text(json.dumps(truth, indent=2) + "\n", encoding="utf-8")
     if progress is not None:
