@@ -29,10 +29,10 @@ streaks) count detector failures, and give the needle's length error where both 
 view (``needlect.synth.random_draws.end_in_view``).
 
 ``--interfaces`` runs instead sweeps whose needle crosses what a real one does
-(``needlect.synth.sweep.SweepInterfaces``): entering from the air through oblique skin, crossing a
-rib, ending in a vertebral body, crossed by the streaks of two implants, with wires (ECG leads,
-cerclage loops), a stent's mesh or clips beside it, at 1, 2.5 and 5 mm slices (``--quick``: 2.5 mm
-only, 6 scans a sweep).
+(``needlect.synth.sweep_interfaces.SweepInterfaces``): entering from the air through oblique skin,
+crossing a rib, ending in a vertebral body, crossed by the streaks of two implants, with wires
+(ECG leads, cerclage loops), a stent's mesh or clips beside it, at 1, 2.5 and 5 mm slices
+(``--quick``: 2.5 mm only, 6 scans a sweep).
 
 ``--random-interfaces [N]`` runs instead N (100) random phantoms whose needle crosses interfaces
 (``needlect.synth.random_interfaces``: from the air through oblique skin, across a rib at random,
@@ -91,7 +91,8 @@ from needlect.synth.random_interfaces import RandomInterfacePhantom, random_inte
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.study import PlannedScan, ScanPlan
-from needlect.synth.sweep import BONE_NAMES, NO_INTERFACES, SweepInterfaces, offset_sweep_plan
+from needlect.synth.sweep import offset_sweep_plan
+from needlect.synth.sweep_interfaces import BONE_NAMES, NO_INTERFACES, SweepInterfaces
 from needlect.volume import CTVolume
 
 DOWN = np.array([0.0, 1.0, 0.0])

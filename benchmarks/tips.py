@@ -58,7 +58,7 @@ from needlect.synth.phantom import Clutter, Ellipse2D, Needle, body_clutter, ent
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.solids import CANCELLOUS_HU, Rod, bone_rod, clip_rod, wire_rods
-from needlect.synth.sweep import SweepInterfaces
+from needlect.synth.sweep_interfaces import SweepInterfaces
 
 #: One scan's errors: the tip's along the needle and its distance (mm), the length error (mm,
 #: NaN where the needle was not found) and whether it is a silent piece.

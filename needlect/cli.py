@@ -1316,7 +1316,7 @@ def _synth_check_plan(args: argparse.Namespace) -> Any:
 def _synth_interfaces(args: argparse.Namespace) -> Any:
     """The interfaces ``needlect synth``'s options ask for."""
     from needlect.errors import InvalidInputError
-    from needlect.synth.sweep import SweepInterfaces
+    from needlect.synth.sweep_interfaces import SweepInterfaces
 
     if args.clips < 0:
         raise InvalidInputError(f"--clips: must be >= 0, got {args.clips}")

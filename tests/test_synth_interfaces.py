@@ -38,7 +38,8 @@ from needlect.synth.solids import (
     wire_rods,
 )
 from needlect.synth.study import PlannedScan, ScanPlan
-from needlect.synth.sweep import BONE_NAMES, SweepInterfaces, offset_sweep_plan
+from needlect.synth.sweep import offset_sweep_plan
+from needlect.synth.sweep_interfaces import BONE_NAMES, SweepInterfaces
 from needlect.volume import CTVolume
 
 #: a sweep small enough to render in a second per scan: 160 px of 1.6 mm (256 mm across)

@@ -37,9 +37,9 @@ Rendering
     :data:`STREAK_VIEWS` projection angles, 0-3 metal specks.
 
 Truth (:attr:`RandomInterfacePhantom.truth`): what the needle's axis passes through
-(:func:`~needlect.synth.sweep.interface_truth`) and which ends lie in view: an end in view lies
-at least :data:`~needlect.synth.random_draws.IN_VIEW_PLANE_MM` inside the field of view and a
-slice thickness (or spacing, the larger) and
+(:func:`~needlect.synth.sweep_interfaces.interface_truth`) and which ends lie in view: an end in
+view lies at least :data:`~needlect.synth.random_draws.IN_VIEW_PLANE_MM` inside the field of
+view and a slice thickness (or spacing, the larger) and
 :data:`~needlect.synth.random_draws.IN_VIEW_NORMAL_MM` inside the stack's first and last slice
 planes; an end out of view lies at least :data:`~needlect.synth.random_draws.OUT_OF_VIEW_MM`
 beyond the field of view's edge or as far beyond the stack's.
@@ -70,7 +70,7 @@ from needlect.synth.random_draws import (
 from needlect.synth.render import RenderOptions
 from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.solids import Rod
-from needlect.synth.sweep import BONE_NAMES, interface_truth
+from needlect.synth.sweep_interfaces import BONE_NAMES, interface_truth
 
 #: image size (pixels of 1 mm)
 SIZE_PX = 192
