@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from needlect.calibrate.line import (
     MIN_OUTLIER_MM,
@@ -66,33 +66,48 @@ class SweepFit:
         return bool(self.phase_harmonics_mm) or self.slice_profile_fwhm_mm is not None
 
 
-def fit_sweep(
-    y_w_mm: Sequence[float] | ArrayLike,
-    z_ct_mm: Sequence[float] | ArrayLike,
+@dataclass(frozen=True)
+class _FittedZ:
+    """The z a sweep's line is fitted to (corrected for the slices' sampling where that is
+    asked for and possible), which scans it is fitted over, the outliers flagged, the
+    slice-phase harmonics removed and why, and the slice-profile fit that gave them, if one
+    did."""
+
+    z: NDArray[np.float64]
+    used: NDArray[np.bool_]
+    outliers: list[int]
+    harmonics: tuple[float, ...]
+    reason: str
+    profile: ProfileFit | None
+
+
+@dataclass(frozen=True)
+class _Line:
+    """The fitted line over the used scans and its statistics: the slope's standard error and
+    degrees of freedom, R², the residual sum of squares and the number of scans."""
+
+    slope: float
+    intercept_mm: float
+    slope_se: float
+    dof: int
+    r2: float
+    ss_res: float
+    n: int
+
+
+def _fitted_z(
+    y: NDArray[np.float64],
+    z: NDArray[np.float64],
     *,
-    exclude_outliers: bool = False,
-    min_outlier_mm: float = MIN_OUTLIER_MM,
-    slice_grids: Sequence[tuple[float, float] | None] | None = None,
-    slice_signals: Sequence[Sequence[tuple[float, float, bool]]] | None = None,
-) -> SweepFit:
-    """Fit eq. 17 and derive θ_r by eq. 18 (see the module docstring).
-
-    ``slice_grids``, one ``(z of the first slice plane, slice spacing)`` per scan (or None),
-    turns on :func:`slice_phase_correction`; the interval's degrees of freedom then drop by the
-    number of harmonics fitted.  ``slice_signals``, the needle's
-    ``(slice plane z, signal, clipped)`` triples per scan (empty where the detector gives
-    none), turns on :func:`slice_profile_fit` when every scan has them (gapped thick stacks):
-    then the line, the slope's standard error (with ``n - 4`` degrees of freedom) and the fitted
-    z are that fit's, and no harmonics are fitted.
-
-    Raises
-    ------
-    FitError
-        fewer than 3 scans, all y_W equal, non-finite values, or |slope| >= 1 (no angle).
-    """
-    y = np.asarray(y_w_mm, dtype=np.float64).reshape(-1)
-    z = np.asarray(z_ct_mm, dtype=np.float64).reshape(-1)
-    check_sweep_inputs(y, z)
+    exclude_outliers: bool,
+    min_outlier_mm: float,
+    slice_grids: Sequence[tuple[float, float] | None] | None,
+    slice_signals: Sequence[Sequence[tuple[float, float, bool]]] | None,
+) -> _FittedZ:
+    """Flags the outliers (and leaves them out with ``exclude_outliers``), then corrects z for
+    the slices' sampling: by the slice-profile fit where every scan has slice signals and it
+    succeeds, else by the slice-phase harmonics where slice grids are given; the outliers are
+    flagged again on the corrected z."""
     outliers = studentized_outliers(y, z, min_outlier_mm)
     used = np.ones(y.size, dtype=bool)
     if exclude_outliers and outliers:
@@ -125,7 +140,14 @@ def fit_sweep(
                 used = np.ones(y.size, dtype=bool)
                 used[outliers] = False
                 check_sweep_inputs(y[used], z[used])
-    yu, zu = y[used], z[used]
+    return _FittedZ(z, used, outliers, harmonics, reason, profile)
+
+
+def _fit_line(y: NDArray[np.float64], fz: _FittedZ) -> _Line:
+    """Fits the line over the used scans (the slice-profile fit's line, where it gave one) and
+    its slope's standard error; FitError where |slope| >= 1."""
+    used, profile = fz.used, fz.profile
+    yu, zu = y[used], fz.z[used]
     slope, intercept, res_used = least_squares_line(yu, zu)
     if profile is not None:
         slope, intercept = profile.slope, profile.intercept_mm
@@ -140,40 +162,80 @@ def fit_sweep(
     ss_res = float(np.sum(res_used**2))
     ss_tot = float(np.sum((zu - zu.mean()) ** 2))
     r2 = 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0
-    dof = n - 2 - len(harmonics)
+    dof = n - 2 - len(fz.harmonics)
     slope_se = math.sqrt(ss_res / dof / sxx) if dof > 0 else float("inf")
     if profile is not None:
         # the jackknife's, with the fit's four parameters off the degrees of freedom
         dof, slope_se = n - 4, profile.slope_se
-    tcrit = t_quantile(0.975, dof) if dof > 0 else float("inf")
-    lo_a = max(-1.0, slope - tcrit * slope_se)
-    hi_a = min(1.0, slope + tcrit * slope_se)
+    return _Line(slope, intercept, slope_se, dof, r2, ss_res, n)
+
+
+def fit_sweep(
+    y_w_mm: Sequence[float] | ArrayLike,
+    z_ct_mm: Sequence[float] | ArrayLike,
+    *,
+    exclude_outliers: bool = False,
+    min_outlier_mm: float = MIN_OUTLIER_MM,
+    slice_grids: Sequence[tuple[float, float] | None] | None = None,
+    slice_signals: Sequence[Sequence[tuple[float, float, bool]]] | None = None,
+) -> SweepFit:
+    """Fits eq. 17 and derives θ_r by eq. 18 (see the module docstring).
+
+    ``slice_grids``, one ``(z of the first slice plane, slice spacing)`` per scan (or None),
+    turns on :func:`slice_phase_correction`; the interval's degrees of freedom then drop by the
+    number of harmonics fitted.  ``slice_signals``, the needle's
+    ``(slice plane z, signal, clipped)`` triples per scan (empty where the detector gives
+    none), turns on :func:`slice_profile_fit` when every scan has them (gapped thick stacks):
+    then the line, the slope's standard error (with ``n - 4`` degrees of freedom) and the fitted
+    z are that fit's, and no harmonics are fitted.
+
+    Raises
+    ------
+    FitError
+        fewer than 3 scans, all y_W equal, non-finite values, or |slope| >= 1 (no angle).
+    """
+    y = np.asarray(y_w_mm, dtype=np.float64).reshape(-1)
+    z = np.asarray(z_ct_mm, dtype=np.float64).reshape(-1)
+    check_sweep_inputs(y, z)
+    fz = _fitted_z(
+        y,
+        z,
+        exclude_outliers=exclude_outliers,
+        min_outlier_mm=min_outlier_mm,
+        slice_grids=slice_grids,
+        slice_signals=slice_signals,
+    )
+    line = _fit_line(y, fz)
+    slope, intercept, profile = line.slope, line.intercept_mm, fz.profile
+    tcrit = t_quantile(0.975, line.dof) if line.dof > 0 else float("inf")
+    lo_a = max(-1.0, slope - tcrit * line.slope_se)
+    hi_a = min(1.0, slope + tcrit * line.slope_se)
     theta = -math.degrees(math.asin(slope))
     ci = (-math.degrees(math.asin(hi_a)), -math.degrees(math.asin(lo_a)))
-    residuals = z - (slope * y + intercept)
+    residuals = fz.z - (slope * y + intercept)
     alias = None
     fit_warnings: tuple[str, ...] = ()
-    if profile is None and not harmonics and slice_grids is not None:
-        alias = phase_alias_bound_deg(y, slice_grids, used, slope, intercept)
+    if profile is None and not fz.harmonics and slice_grids is not None:
+        alias = phase_alias_bound_deg(y, slice_grids, fz.used, slope, intercept)
         if alias is not None:
             half = 0.5 * abs(ci[1] - ci[0])
-            text = phase_alias_warning(y, z, slice_grids, used, slope, alias, half)
+            text = phase_alias_warning(y, fz.z, slice_grids, fz.used, slope, alias, half)
             fit_warnings = (text,) if text else ()
     return SweepFit(
         slope=slope,
         intercept_mm=intercept,
-        slope_se=slope_se,
+        slope_se=line.slope_se,
         theta_r_deg=theta,
         theta_r_ci95_deg=ci,
-        r2=r2,
+        r2=line.r2,
         residuals_mm=tuple(float(r) for r in residuals),
-        residual_rms_mm=math.sqrt(ss_res / n),
-        used=tuple(bool(u) for u in used),
-        outliers=tuple(outliers),
-        n_used=n,
-        phase_harmonics_mm=harmonics,
-        phase_correction=reason,
-        z_fit_mm=tuple(float(v) for v in z),
+        residual_rms_mm=math.sqrt(line.ss_res / line.n),
+        used=tuple(bool(u) for u in fz.used),
+        outliers=tuple(fz.outliers),
+        n_used=line.n,
+        phase_harmonics_mm=fz.harmonics,
+        phase_correction=fz.reason,
+        z_fit_mm=tuple(float(v) for v in fz.z),
         slice_profile_fwhm_mm=profile.fwhm_mm if profile is not None else None,
         z_fit_se_mm=profile.z_se_mm if profile is not None else (),
         phase_alias_bound_deg=alias,

@@ -209,13 +209,104 @@ class ProfileFit:
     detail: str
 
 
+@dataclass(frozen=True)
+class _SliceSignals:
+    """Every scan's slice signals in ascending z: each slice's plane z (mm), the needle's
+    signal there and whether it is clipped (a lower bound); and the slices' spacing (mm)."""
+
+    planes: list[FloatArray]
+    values: list[FloatArray]
+    bound: list[NDArray[np.bool_]]
+    spacing_mm: float
+
+    def misfit(self, i: int, depth: float, amp: float, scale: float) -> FloatArray:
+        """Scan ``i``'s signals less a Gaussian profile ``amp exp(-scale (depth - z)^2)`` at
+        its slices (a clipped slice's only where the model exceeds it)."""
+        r = amp * np.exp(-scale * (depth - self.planes[i]) ** 2) - self.values[i]
+        return np.where(self.bound[i], np.minimum(r, 0.0), r)
+
+
+def _ordered_signals(
+    signals: Sequence[Sequence[tuple[float, float, bool]]], idx: list[int]
+) -> _SliceSignals | None:
+    """The scans' signals ordered by z (:class:`_SliceSignals`); None where a scan in ``idx``
+    holds a non-finite value or its slice planes do not ascend."""
+    # each scan's slices in ascending z (a stack whose normal points down lists them downwards)
+    ordered = [sorted(sig, key=lambda t: t[0]) for sig in signals]
+    planes = [np.array([p for p, _, _ in sig], dtype=np.float64) for sig in ordered]
+    values = [np.array([v for _, v, _ in sig], dtype=np.float64) for sig in ordered]
+    bound = [np.array([c for _, _, c in sig], dtype=bool) for sig in ordered]
+    if not all(np.isfinite(planes[i]).all() and np.isfinite(values[i]).all() for i in idx):
+        return None
+    steps = np.concatenate([np.diff(planes[i]) for i in idx])
+    if steps.size == 0 or np.any(steps <= 0):
+        return None
+    return _SliceSignals(planes, values, bound, float(np.median(steps)))
+
+
+def _joint_fit(
+    sig: _SliceSignals, y: FloatArray, scans: list[int], starts: list[FloatArray]
+) -> Any:
+    """Fits the line ``a y + b`` and the Gaussian profile (log FWHM, log amplitude) to the
+    signals of ``scans`` from each of ``starts``; scipy's best successful solution, or None."""
+    from scipy.optimize import least_squares  # only here: a calibration's start-up has no scipy
+
+    def residuals(p: FloatArray) -> FloatArray:
+        a, b, log_f, log_amp = p
+        scale = _FOUR_LN2 / math.exp(2.0 * log_f)
+        amp = math.exp(log_amp)
+        return np.concatenate([sig.misfit(i, a * y[i] + b, amp, scale) for i in scans])
+
+    best = None
+    for start in starts:
+        sol = least_squares(residuals, start, x_scale="jac")
+        if sol.success and (best is None or sol.cost < best.cost):
+            best = sol
+    return best
+
+
+def _scan_depths(
+    sig: _SliceSignals,
+    y: FloatArray,
+    z: FloatArray,
+    line: tuple[float, float],
+    amp: float,
+    fwhm_mm: float,
+    signal_var: float,
+) -> tuple[FloatArray, FloatArray]:
+    """Every scan's depth under the fitted profile, searched within half a spacing of the
+    line's, and its standard error from ``signal_var`` and the search's Jacobian (inf where the
+    signals do not place it; a scan without signals keeps its ``z``)."""
+    from scipy.optimize import least_squares
+
+    a, b = line
+    scale = _FOUR_LN2 / fwhm_mm**2
+    z_fit = np.asarray(z, dtype=np.float64).copy()
+    z_se = np.full(len(y), math.inf)
+    for i in range(len(y)):
+        if sig.planes[i].size == 0:
+            continue
+        centre = a * float(y[i]) + b
+
+        def one(q: FloatArray, i: int = i) -> FloatArray:
+            return sig.misfit(i, float(q[0]), amp, scale)
+
+        lo, hi = centre - 0.5 * sig.spacing_mm, centre + 0.5 * sig.spacing_mm
+        sol = least_squares(one, [centre], bounds=([lo], [hi]))
+        z_fit[i] = float(sol.x[0])
+        jtj = float(np.sum(sol.jac**2))
+        if jtj > 0:
+            z_se[i] = math.sqrt(signal_var / jtj)
+    return z_fit, z_se
+
+
 def slice_profile_fit(
     y: FloatArray,
     z: FloatArray,
     signals: Sequence[Sequence[tuple[float, float, bool]]],
     use: NDArray[np.bool_],
 ) -> ProfileFit | None:
-    """Fit the line and the slice profile together to the needle's signal in every slice of
+    """Fits the line and the slice profile together to the needle's signal in every slice of
     every scan, or None where that cannot be done.
 
     On gapped thick stacks (5 mm slices 6 mm apart, say) a needle that lies along the slices is
@@ -254,42 +345,17 @@ def slice_profile_fit(
     idx = [int(i) for i in np.flatnonzero(use)]
     if len(idx) < PROFILE_MIN_SCANS or any(not signals[i] for i in idx):
         return None
-    # each scan's slices in ascending z (a stack whose normal points down lists them downwards)
-    ordered = [sorted(sig, key=lambda t: t[0]) for sig in signals]
-    planes = [np.array([p for p, _, _ in sig], dtype=np.float64) for sig in ordered]
-    values = [np.array([v for _, v, _ in sig], dtype=np.float64) for sig in ordered]
-    bound = [np.array([c for _, _, c in sig], dtype=bool) for sig in ordered]
-    if not all(np.isfinite(planes[i]).all() and np.isfinite(values[i]).all() for i in idx):
+    sig = _ordered_signals(signals, idx)
+    if sig is None:
         return None
-    steps = np.concatenate([np.diff(planes[i]) for i in idx])
-    if steps.size == 0 or np.any(steps <= 0):
-        return None
-    spacing = float(np.median(steps))
-    from scipy.optimize import least_squares  # only here: a calibration's start-up has no scipy
-
-    def misfit(i: int, depth: float, amp: float, scale: float) -> FloatArray:
-        r = amp * np.exp(-scale * (depth - planes[i]) ** 2) - values[i]
-        return np.where(bound[i], np.minimum(r, 0.0), r)
-
-    def joint(scans: list[int], starts: list[FloatArray]) -> Any:
-        def residuals(p: FloatArray) -> FloatArray:
-            a, b, log_f, log_amp = p
-            scale = _FOUR_LN2 / math.exp(2.0 * log_f)
-            amp = math.exp(log_amp)
-            return np.concatenate([misfit(i, a * y[i] + b, amp, scale) for i in scans])
-
-        best = None
-        for start in starts:
-            sol = least_squares(residuals, start, x_scale="jac")
-            if sol.success and (best is None or sol.cost < best.cost):
-                best = sol
-        return best
-
+    spacing = sig.spacing_mm
     slope0, intercept0, _ = least_squares_line(y[use], z[use])
-    amp0 = max(float(values[i].max()) for i in idx)  # (a clipped one is at least that)
+    amp0 = max(float(sig.values[i].max()) for i in idx)  # (a clipped one is at least that)
     if not amp0 > 0:
         return None
-    best = joint(
+    best = _joint_fit(
+        sig,
+        y,
         idx,
         [
             np.array([slope0, intercept0, math.log(fwhm0), math.log(amp0)])
@@ -303,30 +369,14 @@ def slice_profile_fit(
     m = int(best.fun.size)
     if m <= 4 or not abs(a) < 1.0 or not 0.25 * spacing <= fwhm <= 4.0 * spacing:
         return None
-    left_out = [joint([j for j in idx if j != i], [best.x]) for i in idx]
+    left_out = [_joint_fit(sig, y, [j for j in idx if j != i], [best.x]) for i in idx]
     if any(sol is None for sol in left_out):
         return None
     slopes = np.array([float(sol.x[0]) for sol in left_out])
     n = len(idx)
     slope_se = math.sqrt((n - 1) / n * float(np.sum((slopes - slopes.mean()) ** 2)))
-    scale = _FOUR_LN2 / fwhm**2
     signal_var = 2.0 * float(best.cost) / (m - 4)
-    z_fit = np.asarray(z, dtype=np.float64).copy()
-    z_se = np.full(len(y), math.inf)
-    for i in range(len(y)):
-        if planes[i].size == 0:
-            continue
-        centre = a * float(y[i]) + b
-
-        def one(q: FloatArray, i: int = i) -> FloatArray:
-            return misfit(i, float(q[0]), amp, scale)
-
-        lo, hi = centre - 0.5 * spacing, centre + 0.5 * spacing
-        sol = least_squares(one, [centre], bounds=([lo], [hi]))
-        z_fit[i] = float(sol.x[0])
-        jtj = float(np.sum(sol.jac**2))
-        if jtj > 0:
-            z_se[i] = math.sqrt(signal_var / jtj)
+    z_fit, z_se = _scan_depths(sig, y, z, (a, b), amp, fwhm, signal_var)
     detail = (
         f"applied (slice-profile model: a Gaussian of FWHM {fwhm:.2f} mm fitted with the line "
         f"to the needle's signal in {m} slices of {len(idx)} scans)"
