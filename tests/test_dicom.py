@@ -26,7 +26,7 @@ from needlect.io.pixels import _to_hu, load_series, load_volume
 from needlect.io.series import SeriesInfo
 from needlect.io.slices import SliceHeader
 from needlect.limits import MAX_PIXEL_BYTES_PER_FILE
-from needlect.synth.dicom_writer import (
+from needlect.synth.dicom_encode import (
     DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
     HTJ2K,
     HTJ2K_LOSSLESS,
@@ -36,10 +36,8 @@ from needlect.synth.dicom_writer import (
     JPEG_LOSSLESS_SV1,
     JPEG_LS_LOSSLESS,
     RLE_LOSSLESS,
-    DicomWriteOptions,
-    write_ct_series,
-    write_scout,
 )
+from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series, write_scout
 from needlect.volume import CTVolume
 
 

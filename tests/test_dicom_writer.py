@@ -10,8 +10,7 @@ import pytest
 from pydicom import dcmread
 
 from needlect.errors import InvalidInputError
-from needlect.synth.dicom_writer import (
-    CT_IMAGE_STORAGE,
+from needlect.synth.dicom_encode import (
     DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
     EXPLICIT_VR_LITTLE_ENDIAN,
     HTJ2K_LOSSLESS,
@@ -20,6 +19,9 @@ from needlect.synth.dicom_writer import (
     JPEG_LOSSLESS_SV1,
     JPEG_LS_LOSSLESS,
     RLE_LOSSLESS,
+)
+from needlect.synth.dicom_writer import (
+    CT_IMAGE_STORAGE,
     DicomWriteOptions,
     write_ct_series,
     write_scout,

@@ -86,7 +86,7 @@ def _output_syntax(source: str) -> str:
     """The transfer syntax a slice with a needle is written in: the source's where it is
     uncompressed or a lossless syntax the writer encodes, else Explicit VR Little Endian (a
     lossy source is not compressed again)."""
-    from needlect.synth import dicom_writer as dw
+    from needlect.synth import dicom_encode as dw
 
     lossless = {
         dw.DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
@@ -208,7 +208,7 @@ def _write_slice(
     from pydicom.uid import UID
 
     from needlect.outputs.write import atomic_path
-    from needlect.synth.dicom_writer import set_pixels
+    from needlect.synth.dicom_encode import set_pixels
     from needlect.synth.study import seeded_uid
 
     ds = dcmread(h.file)

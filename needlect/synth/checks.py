@@ -225,6 +225,82 @@ def twin_scans(
     return posture_check_plan(setup, axis, limit_deg=stop, step_deg=step)  # type: ignore[arg-type]
 
 
+def _planned_scan(
+    i: int,
+    s: TwinScan,
+    e: vf.ScanVerification,
+    g: CheckGeometry,
+    rng: np.random.Generator,
+    diameter_mm: float,
+    *,
+    keep_positions: bool,
+) -> PlannedScan:
+    """Scan ``i`` of a verification plan: the twin's needle in a stack drawn around it, the
+    manifest entry (without ``commanded_d_mm`` unless ``keep_positions``) and its truth, with
+    the errors the exact needle gives (``e``)."""
+    manifest: dict[str, ManifestValue] = dict(s.manifest_fields())
+    if not keep_positions:
+        del manifest["commanded_d_mm"]
+    needle = Needle(s.tip_ct_mm, s.root_ct_mm, diameter_mm)
+    truth: dict[str, object] = {
+        **s.truth(),
+        "commanded_d_mm": list(s.commanded_d_mm),
+        "phi_a_deg": s.phi_a_deg,
+        "phi_b_deg": s.phi_b_deg,
+        "ideal_direction_ct": list(s.ideal_direction_ct),
+        "exact_position_error_mm": e.position_error_mm,
+        "exact_angle_error_deg": e.angle_error_deg,
+    }
+    return PlannedScan(f"scan_{i:02d}", _scan_geometry(s, g, rng), (needle,), manifest, truth)
+
+
+def _plan_truth(
+    setup: TwinSetup,
+    axis: str,
+    g: CheckGeometry,
+    exact: vf.Verification,
+    diameter: float,
+    *,
+    stop: float | None,
+    step: float | None,
+    posture_positions: bool,
+    seed: int,
+) -> dict[str, object]:
+    """The top-level truth of a verification plan: the twin, the exact needles' verdict and
+    the plan's parameters."""
+    est = setup.theta_r_est_deg
+    return {
+        "theta_r_deg": setup.theta_r_true_deg,
+        "theta_r_est_deg": est,
+        "compensated": setup.compensated,
+        "axis": axis,
+        "home_d_mm": list(setup.home_d_mm),
+        "doctor_origin_ct_mm": [float(v) for v in setup.doctor_origin_ct_mm],
+        "ct_from_doctor": frames.ct_from_doctor().tolist(),
+        "robot": setup.robot.source,
+        "render_length_mm": setup.render_length_mm,
+        "exact_max_position_error_mm": exact.max_position_error_mm,
+        "exact_max_angle_error_deg": exact.max_angle_error_deg,
+        "exact_within_tolerance": exact.within_tolerance,
+        "plan": {
+            "rows": g.rows,
+            "cols": g.cols,
+            "pixel_mm": g.pixel_mm,
+            "thickness_mm": g.thickness_mm,
+            "spacing_mm": g.spacing,
+            "min_slices": g.min_slices,
+            "gauge": g.gauge,
+            "diameter_mm": diameter,
+            "insertion_depth_mm": g.insertion_depth_mm,
+            "clutter": g.clutter,
+            "stop": stop,
+            "step": step,
+            "posture_positions": posture_positions,
+            "seed": int(seed),
+        },
+    }
+
+
 def verification_plan(
     setup: TwinSetup,
     kind: str,
@@ -271,56 +347,24 @@ def verification_plan(
         raise InvalidInputError(f"needlect synth: {exc}") from exc
     scene = _body(scans, g) if g.clutter else Clutter()
     exact = _exact_errors(kind, scans, posture_positions)
-    planned: list[PlannedScan] = []
-    for i, (s, e) in enumerate(zip(scans, exact.scans, strict=True)):
-        manifest: dict[str, ManifestValue] = dict(s.manifest_fields())
-        if kind == "posture-check" and not posture_positions:
-            del manifest["commanded_d_mm"]
-        needle = Needle(s.tip_ct_mm, s.root_ct_mm, diameter)
-        truth: dict[str, object] = {
-            **s.truth(),
-            "commanded_d_mm": list(s.commanded_d_mm),
-            "phi_a_deg": s.phi_a_deg,
-            "phi_b_deg": s.phi_b_deg,
-            "ideal_direction_ct": list(s.ideal_direction_ct),
-            "exact_position_error_mm": e.position_error_mm,
-            "exact_angle_error_deg": e.angle_error_deg,
-        }
-        planned.append(
-            PlannedScan(f"scan_{i:02d}", _scan_geometry(s, g, rng), (needle,), manifest, truth)
-        )
+    keep_positions = not (kind == "posture-check" and not posture_positions)
+    planned = [
+        _planned_scan(i, s, e, g, rng, diameter, keep_positions=keep_positions)
+        for i, (s, e) in enumerate(zip(scans, exact.scans, strict=True))
+    ]
     est = setup.theta_r_est_deg
     how = f"compensated with theta_r = {est:g} deg" if est is not None else "uncompensated"
-    top_truth: dict[str, object] = {
-        "theta_r_deg": setup.theta_r_true_deg,
-        "theta_r_est_deg": est,
-        "compensated": setup.compensated,
-        "axis": axis,
-        "home_d_mm": list(setup.home_d_mm),
-        "doctor_origin_ct_mm": [float(v) for v in setup.doctor_origin_ct_mm],
-        "ct_from_doctor": frames.ct_from_doctor().tolist(),
-        "robot": setup.robot.source,
-        "render_length_mm": setup.render_length_mm,
-        "exact_max_position_error_mm": exact.max_position_error_mm,
-        "exact_max_angle_error_deg": exact.max_angle_error_deg,
-        "exact_within_tolerance": exact.within_tolerance,
-        "plan": {
-            "rows": g.rows,
-            "cols": g.cols,
-            "pixel_mm": g.pixel_mm,
-            "thickness_mm": g.thickness_mm,
-            "spacing_mm": g.spacing,
-            "min_slices": g.min_slices,
-            "gauge": g.gauge,
-            "diameter_mm": diameter,
-            "insertion_depth_mm": g.insertion_depth_mm,
-            "clutter": g.clutter,
-            "stop": stop,
-            "step": step,
-            "posture_positions": posture_positions,
-            "seed": int(seed),
-        },
-    }
+    top_truth = _plan_truth(
+        setup,
+        axis,
+        g,
+        exact,
+        diameter,
+        stop=stop,
+        step=step,
+        posture_positions=posture_positions,
+        seed=seed,
+    )
     return ScanPlan(
         kind=kind,
         scans=tuple(planned),

@@ -17,6 +17,8 @@ Storage conventions
   inscribed in the image) hold that value; tissue values never take the padding value.
 
 HU round-trip through the loader within ``0.5 * rescale_slope`` wherever the value was storable.
+
+The transfer syntaxes and the pixel data's encoding are in :mod:`needlect.synth.dicom_encode`.
 """
 
 from __future__ import annotations
@@ -32,51 +34,17 @@ from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import PYDICOM_IMPLEMENTATION_UID, UID
 
 from needlect.errors import InvalidInputError
+from needlect.synth.dicom_encode import (
+    EXPLICIT_VR_LITTLE_ENDIAN,
+    JPEG_2000_LOSSLESS,
+    JPEG_EXTENDED_12BIT,
+    SUPPORTED_TRANSFER_SYNTAXES,
+    check_encoder,
+    set_pixels,
+)
 from needlect.volume import CTVolume
 
-EXPLICIT_VR_LITTLE_ENDIAN = "1.2.840.10008.1.2.1"
-DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN = "1.2.840.10008.1.2.1.99"
-RLE_LOSSLESS = "1.2.840.10008.1.2.5"
-JPEG_LS_LOSSLESS = "1.2.840.10008.1.2.4.80"
-JPEG_2000_LOSSLESS = "1.2.840.10008.1.2.4.90"
-JPEG_LOSSLESS_SV1 = "1.2.840.10008.1.2.4.70"
-JPEG_LOSSLESS = "1.2.840.10008.1.2.4.57"
-JPEG_EXTENDED_12BIT = "1.2.840.10008.1.2.4.51"
-HTJ2K_LOSSLESS = "1.2.840.10008.1.2.4.201"
-#: High-Throughput JPEG 2000 "lossless or lossy", written lossy (irreversible wavelet at
-#: OpenJPH's default quantisation: within a few HU of the truth on the phantom)
-HTJ2K = "1.2.840.10008.1.2.4.203"
-#: written through imagecodecs' libjpeg-turbo (pydicom has no encoder for them): JPEG Lossless
-#: with selection value 1, JPEG Lossless with this predictor (any of 1-7 is allowed; 6 uses
-#: all three neighbours), and JPEG Extended, lossy, 12-bit samples at this quality
-JPEG_LOSSLESS_PREDICTOR = 6
-JPEG_EXTENDED_QUALITY = 95
-#: High-Throughput JPEG 2000 (lossless only) is written through imagecodecs' OpenJPH; pydicom
-#: reads it through pylibjpeg-openjpeg, another codec library
-_IMAGECODECS_SYNTAXES = (
-    JPEG_LOSSLESS_SV1,
-    JPEG_LOSSLESS,
-    JPEG_EXTENDED_12BIT,
-    HTJ2K_LOSSLESS,
-    HTJ2K,
-)
-
 CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
-
-#: Transfer syntaxes :func:`write_ct_series` can produce (uncompressed, deflated, and the
-#: lossless encoders pydicom ships or finds through its plugins).
-SUPPORTED_TRANSFER_SYNTAXES: tuple[str, ...] = (
-    EXPLICIT_VR_LITTLE_ENDIAN,
-    DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
-    RLE_LOSSLESS,
-    JPEG_LS_LOSSLESS,
-    JPEG_2000_LOSSLESS,
-    JPEG_LOSSLESS_SV1,
-    JPEG_LOSSLESS,
-    JPEG_EXTENDED_12BIT,
-    HTJ2K_LOSSLESS,
-    HTJ2K,
-)
 
 _UID_PREFIX = "1.2.826.0.1.3680043.8.498."  # pydicom's root, as generate_uid uses by default
 
@@ -314,10 +282,122 @@ def _base_dataset(
     return ds
 
 
+@dataclass(frozen=True)
+class _SeriesLayout:
+    """What every slice of a written series shares or is given in order: the UIDs, the rescale
+    intercept, the file names and instance numbers, the slice positions, spacing, thickness and
+    gantry tilt as written, the padded pixels outside the field of view (None: no padding) and
+    the transfer syntax."""
+
+    study_uid: str
+    frame_uid: str
+    series_uid: str
+    intercept: float
+    names: list[str]
+    instance_numbers: list[int]
+    positions: NDArray[np.float64]
+    spacing: float | None
+    thickness: float
+    tilt_deg: float
+    outside: NDArray[np.bool_] | None
+    transfer_syntax: UID
+
+
+def _series_layout(volume: CTVolume, opts: DicomWriteOptions) -> _SeriesLayout:
+    """The series' layout (:class:`_SeriesLayout`); InvalidInputError where no installed encoder
+    produces the transfer syntax or JPEG 2000 is asked of images under 32x32 pixels."""
+    seed = opts.seed
+    study_uid = opts.study_uid or _uid("study", seed)
+    frame_uid = opts.frame_of_reference_uid or _uid("frame", seed)
+    series_uid = opts.series_uid or _uid("series", seed, opts.series_number)
+    n, rows, cols = volume.shape
+    intercept = 0.0 if opts.storage == "int16" else -1024.0
+    names = _file_names(n, opts, series_uid)
+    rng = np.random.default_rng([seed, opts.series_number, 7])
+    if opts.shuffle_instance_numbers:
+        instance_numbers = (rng.permutation(n) + 1).tolist()
+    else:
+        instance_numbers = list(range(1, n + 1))
+    spacing = abs(volume.slice_spacing_mm) if n > 1 else None
+    thickness = volume.slice_thickness_mm
+    if thickness is None:
+        thickness = spacing if spacing else 1.0
+    outside = _fov_mask(rows, cols) if opts.pixel_padding_value is not None else None
+    ts = UID(opts.transfer_syntax)
+    if ts.is_compressed:
+        check_encoder(ts)
+    if ts == JPEG_2000_LOSSLESS and min(rows, cols) < 32:
+        raise InvalidInputError(
+            f"JPEG 2000 needs images of at least 32x32 pixels (openjpeg's default 6 "
+            f"resolutions), got {rows}x{cols}"
+        )
+    return _SeriesLayout(
+        study_uid,
+        frame_uid,
+        series_uid,
+        intercept,
+        names,
+        instance_numbers,
+        volume.slice_positions_mm,
+        spacing,
+        thickness,
+        _signed_tilt_deg(volume),
+        outside,
+        ts,
+    )
+
+
+def _slice_dataset(
+    volume: CTVolume, i: int, opts: DicomWriteOptions, lay: _SeriesLayout
+) -> Dataset:
+    """Slice ``i``'s dataset without its pixels: the series' and the slice's headers (its
+    place, orientation, sampling, storage and rescale)."""
+    _, rows, cols = volume.shape
+    compressed = lay.transfer_syntax.is_compressed
+    d = _base_dataset(
+        sop_class_uid=CT_IMAGE_STORAGE,
+        sop_instance_uid=_uid("instance", lay.series_uid, i),
+        study_uid=lay.study_uid,
+        series_uid=lay.series_uid,
+        frame_uid=lay.frame_uid,
+        series_number=opts.series_number,
+        description=opts.series_description,
+        transfer_syntax=EXPLICIT_VR_LITTLE_ENDIAN if compressed else opts.transfer_syntax,
+        acquisition_date=opts.acquisition_date,
+    )
+    d.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
+    if opts.acquisition_date is not None:
+        d.AcquisitionDate = opts.acquisition_date
+    d.AcquisitionNumber = 1
+    d.InstanceNumber = lay.instance_numbers[i]
+    d.KVP = "120"
+    d.ImagePositionPatient = [_fmt(v) for v in volume.slice_origins_mm[i]]
+    d.ImageOrientationPatient = [_fmt(v) for v in (*volume.col_axis, *volume.row_axis)]
+    d.SliceLocation = _fmt(float(lay.positions[i]))
+    d.SliceThickness = _fmt(float(lay.thickness))
+    if lay.spacing:
+        d.SpacingBetweenSlices = _fmt(lay.spacing)
+    if lay.tilt_deg != 0.0:
+        d.GantryDetectorTilt = _fmt(lay.tilt_deg)
+    d.PixelSpacing = [_fmt(v) for v in volume.pixel_spacing_mm]
+    d.Rows = rows
+    d.Columns = cols
+    d.BitsAllocated = 16
+    d.BitsStored = opts.bits_stored
+    d.HighBit = opts.bits_stored - 1
+    d.PixelRepresentation = 1 if opts.storage == "int16" else 0
+    d.RescaleIntercept = _fmt(lay.intercept)
+    d.RescaleSlope = _fmt(opts.rescale_slope)
+    d.RescaleType = "HU"
+    d.WindowCenter = "40"
+    d.WindowWidth = "400"
+    return d
+
+
 def write_ct_series(
     volume: CTVolume, folder: str | Path, options: DicomWriteOptions | None = None
 ) -> list[Path]:
-    """Write ``volume`` as one CT Image Storage file per slice into ``folder``.
+    """Writes ``volume`` as one CT Image Storage file per slice into ``folder``.
 
     Parameters
     ----------
@@ -343,86 +423,16 @@ def write_ct_series(
     _validate(opts)
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
-
-    seed = opts.seed
-    study_uid = opts.study_uid or _uid("study", seed)
-    frame_uid = opts.frame_of_reference_uid or _uid("frame", seed)
-    series_uid = opts.series_uid or _uid("series", seed, opts.series_number)
-    n, rows, cols = volume.shape
-    intercept = 0.0 if opts.storage == "int16" else -1024.0
-    names = _file_names(n, opts, series_uid)
-    rng = np.random.default_rng([seed, opts.series_number, 7])
-    if opts.shuffle_instance_numbers:
-        instance_numbers = (rng.permutation(n) + 1).tolist()
-    else:
-        instance_numbers = list(range(1, n + 1))
-
-    positions = volume.slice_positions_mm
-    spacing = abs(volume.slice_spacing_mm) if n > 1 else None
-    thickness = volume.slice_thickness_mm
-    if thickness is None:
-        thickness = spacing if spacing else 1.0
-    tilt = _signed_tilt_deg(volume)
-    outside = _fov_mask(rows, cols) if opts.pixel_padding_value is not None else None
-    ts = UID(opts.transfer_syntax)
-    compressed = ts.is_compressed
-
-    if compressed:
-        check_encoder(ts)
-    if ts == JPEG_2000_LOSSLESS and min(rows, cols) < 32:
-        raise InvalidInputError(
-            f"JPEG 2000 needs images of at least 32x32 pixels (openjpeg's default 6 "
-            f"resolutions), got {rows}x{cols}"
-        )
-
+    lay = _series_layout(volume, opts)
     written: list[Path] = []
-    for i in range(n):
-        sop_uid = _uid("instance", series_uid, i)
-        ds = _base_dataset(
-            sop_class_uid=CT_IMAGE_STORAGE,
-            sop_instance_uid=sop_uid,
-            study_uid=study_uid,
-            series_uid=series_uid,
-            frame_uid=frame_uid,
-            series_number=opts.series_number,
-            description=opts.series_description,
-            transfer_syntax=EXPLICIT_VR_LITTLE_ENDIAN if compressed else opts.transfer_syntax,
-            acquisition_date=opts.acquisition_date,
-        )
-        d = ds
-        d.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
-        if opts.acquisition_date is not None:
-            d.AcquisitionDate = opts.acquisition_date
-        d.AcquisitionNumber = 1
-        d.InstanceNumber = instance_numbers[i]
-        d.KVP = "120"
-        d.ImagePositionPatient = [_fmt(v) for v in volume.slice_origins_mm[i]]
-        d.ImageOrientationPatient = [_fmt(v) for v in (*volume.col_axis, *volume.row_axis)]
-        d.SliceLocation = _fmt(float(positions[i]))
-        d.SliceThickness = _fmt(float(thickness))
-        if spacing:
-            d.SpacingBetweenSlices = _fmt(spacing)
-        if tilt != 0.0:
-            d.GantryDetectorTilt = _fmt(tilt)
-        d.PixelSpacing = [_fmt(v) for v in volume.pixel_spacing_mm]
-        d.Rows = rows
-        d.Columns = cols
-        d.BitsAllocated = 16
-        d.BitsStored = opts.bits_stored
-        d.HighBit = opts.bits_stored - 1
-        d.PixelRepresentation = 1 if opts.storage == "int16" else 0
-        d.RescaleIntercept = _fmt(intercept)
-        d.RescaleSlope = _fmt(opts.rescale_slope)
-        d.RescaleType = "HU"
-        d.WindowCenter = "40"
-        d.WindowWidth = "400"
-
-        stored = _quantise(volume.hu[i], opts, intercept)
-        if outside is not None and opts.pixel_padding_value is not None:
+    for i in range(volume.shape[0]):
+        d = _slice_dataset(volume, i, opts, lay)
+        stored = _quantise(volume.hu[i], opts, lay.intercept)
+        if lay.outside is not None and opts.pixel_padding_value is not None:
             _set_padding(d, opts)
-            stored[outside] = opts.pixel_padding_value
-        set_pixels(d, stored, ts)
-        path = out / names[i]
+            stored[lay.outside] = opts.pixel_padding_value
+        set_pixels(d, stored, lay.transfer_syntax)
+        path = out / lay.names[i]
         d.save_as(path, enforce_file_format=True)
         written.append(path)
     return written
@@ -433,76 +443,6 @@ def _set_padding(ds: Dataset, opts: DicomWriteOptions) -> None:
 
     vr = "SS" if opts.storage == "int16" else "US"
     ds[0x00280120] = DataElement(0x00280120, vr, int(opts.pixel_padding_value or 0))
-
-
-def check_encoder(ts: UID) -> None:
-    from pydicom.pixels import get_encoder
-
-    if ts in (HTJ2K_LOSSLESS, HTJ2K):
-        import imagecodecs
-
-        if not imagecodecs.HTJ2K.available:
-            raise InvalidInputError(f"writing transfer syntax {ts} needs imagecodecs with OpenJPH")
-        return
-    if ts in _IMAGECODECS_SYNTAXES:
-        from needlect.io.jpeg_decoder import is_available
-
-        # the library that reads them writes them
-        if not is_available(ts):
-            raise InvalidInputError(
-                f"writing transfer syntax {ts} needs imagecodecs with a libjpeg-turbo for "
-                "12- and 16-bit samples (3.x)"
-            )
-        return
-    try:
-        encoder = get_encoder(ts)
-    except (NotImplementedError, ValueError) as exc:
-        raise InvalidInputError(f"no pydicom encoder for transfer syntax {ts}: {exc}") from exc
-    if not encoder.is_available:
-        missing = "; ".join(encoder.missing_dependencies)
-        raise InvalidInputError(
-            f"the encoder for transfer syntax {ts} is not available ({missing})"
-        )
-
-
-def set_pixels(ds: Dataset, stored: NDArray[np.int16] | NDArray[np.uint16], ts: UID) -> None:
-    d = ds
-    if ts in _IMAGECODECS_SYNTAXES:
-        import imagecodecs
-        from pydicom.encaps import encapsulate
-
-        if ts in (HTJ2K_LOSSLESS, HTJ2K):
-            # signed samples are coded as signed (the codestream's sign matches the header's
-            # PixelRepresentation); reversibly (lossless) for .201, irreversibly for .203
-            lossless = ts == HTJ2K_LOSSLESS
-            frame = imagecodecs.htj2k_encode(np.ascontiguousarray(stored), reversible=lossless)
-            if not lossless:
-                d.LossyImageCompression = "01"
-        else:
-            # JPEG codes the samples' bit patterns in BitsStored bits (a signed image's two's
-            # complement in 12 bits, as a 12-bit scanner writes it, or in 16)
-            bits = int(ds.BitsStored)
-            samples = np.ascontiguousarray(stored).view(np.uint16) & np.uint16((1 << bits) - 1)
-            if ts in (JPEG_LOSSLESS_SV1, JPEG_LOSSLESS):
-                predictor = 1 if ts == JPEG_LOSSLESS_SV1 else JPEG_LOSSLESS_PREDICTOR
-                frame = imagecodecs.jpeg8_encode(
-                    samples, lossless=True, predictor=predictor, bitspersample=bits
-                )
-            else:
-                frame = imagecodecs.jpeg8_encode(
-                    samples, level=JPEG_EXTENDED_QUALITY, bitspersample=12
-                )
-                d.LossyImageCompression = "01"
-        d.PixelData = encapsulate([bytes(frame)])
-        d["PixelData"].VR = "OB"
-        d["PixelData"].is_undefined_length = True
-        d.file_meta.TransferSyntaxUID = ts
-        return
-    if ts.is_compressed:
-        d.PixelData = stored.tobytes()
-        d.compress(ts, stored, generate_instance_uid=False)
-    else:
-        d.PixelData = np.ascontiguousarray(stored).astype(stored.dtype.newbyteorder("<")).tobytes()
 
 
 def write_scout(folder: str | Path, like: str | Path, *, name: str | None = None) -> Path:

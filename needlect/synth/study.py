@@ -217,12 +217,8 @@ def _write_scan_series(
 ) -> tuple[Path, ...]:
     """Renders scan ``i`` of ``plan`` and writes it as a DICOM series into ``folder`` (with a
     scout beside it where ``options.scouts``); its files."""
-    from needlect.synth.dicom_writer import (
-        JPEG_EXTENDED_12BIT,
-        DicomWriteOptions,
-        write_ct_series,
-        write_scout,
-    )
+    from needlect.synth.dicom_encode import JPEG_EXTENDED_12BIT
+    from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series, write_scout
 
     scan = plan.scans[i]
     seed = int(options.seed)
