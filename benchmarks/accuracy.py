@@ -26,13 +26,13 @@ scans, ``needlect.calibrate.fit_sweep`` with the other methods:
 
 Then 100 random phantoms with clutter (random geometry, needle pose, specks, noise, clipping,
 streaks) count detector failures, and give the needle's length error where both its ends are in
-view (``needlect.synth.random_interfaces.end_in_view``).
+view (``needlect.synth.random_draws.end_in_view``).
 
 ``--interfaces`` runs instead sweeps whose needle crosses what a real one does
-(``needlect.synth.study.SweepInterfaces``): entering from the air through oblique skin, crossing a
-rib, ending in a vertebral body, crossed by the streaks of two implants, with wires (ECG leads,
-cerclage loops), a stent's mesh or clips beside it, at 1, 2.5 and 5 mm slices (``--quick``: 2.5 mm
-only, 6 scans a sweep).
+(``needlect.synth.sweep_interfaces.SweepInterfaces``): entering from the air through oblique skin,
+crossing a rib, ending in a vertebral body, crossed by the streaks of two implants, with wires
+(ECG leads, cerclage loops), a stent's mesh or clips beside it, at 1, 2.5 and 5 mm slices
+(``--quick``: 2.5 mm only, 6 scans a sweep).
 
 ``--random-interfaces [N]`` runs instead N (100) random phantoms whose needle crosses interfaces
 (``needlect.synth.random_interfaces``: from the air through oblique skin, across a rib at random,
@@ -85,21 +85,14 @@ from needlect.calibrate import (
 )
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
-from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
-from needlect.synth.random_interfaces import (
-    RandomInterfacePhantom,
-    end_in_view,
-    random_interface_phantom,
-)
+from needlect.synth.phantom import Clutter, Needle, Sphere, body_clutter
+from needlect.synth.random_draws import end_in_view
+from needlect.synth.random_interfaces import RandomInterfacePhantom, random_interface_phantom
 from needlect.synth.render import RenderOptions, render_volume
-from needlect.synth.study import (
-    BONE_NAMES,
-    NO_INTERFACES,
-    PlannedScan,
-    ScanPlan,
-    SweepInterfaces,
-    offset_sweep_plan,
-)
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.study import PlannedScan, ScanPlan
+from needlect.synth.sweep import offset_sweep_plan
+from needlect.synth.sweep_interfaces import BONE_NAMES, NO_INTERFACES, SweepInterfaces
 from needlect.volume import CTVolume
 
 DOWN = np.array([0.0, 1.0, 0.0])

@@ -16,7 +16,8 @@ from needlect.app.batch.pool import run_batch
 from needlect.app.batch.study import STATE_NAME
 from needlect.app.batch.summary import SUMMARY_COLUMNS, BatchResult, StudyOutcome, write_summary
 from needlect.app.cli import main
-from needlect.synth.study import StudyWriteOptions, offset_sweep_plan, write_study
+from needlect.synth.study import StudyWriteOptions, write_study
+from needlect.synth.sweep import offset_sweep_plan
 
 THETA_R_DEG = (-6.0, -12.0)
 

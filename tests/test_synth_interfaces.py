@@ -17,31 +17,29 @@ from needlect.app.cli import main
 from needlect.calibrate import angle_error_deg
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.synth.phantom import (
-    CANCELLOUS_HU,
-    CORTICAL_HU,
     Clutter,
     Ellipse2D,
     Needle,
     Rect2D,
-    Rod,
-    ScanGeometry,
     axis_segments,
     body_clutter,
+    entry_angle_deg,
+)
+from needlect.synth.render import RenderOptions, render_volume, rod_occupancy
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.solids import (
+    CANCELLOUS_HU,
+    CORTICAL_HU,
+    Rod,
     bone_rod,
     clip_rod,
-    entry_angle_deg,
     loop_points,
     stent_rods,
     wire_rods,
 )
-from needlect.synth.render import RenderOptions, render_volume, rod_occupancy
-from needlect.synth.study import (
-    BONE_NAMES,
-    PlannedScan,
-    ScanPlan,
-    SweepInterfaces,
-    offset_sweep_plan,
-)
+from needlect.synth.study import PlannedScan, ScanPlan
+from needlect.synth.sweep import offset_sweep_plan
+from needlect.synth.sweep_interfaces import BONE_NAMES, SweepInterfaces
 from needlect.volume import CTVolume
 
 #: a sweep small enough to render in a second per scan: 160 px of 1.6 mm (256 mm across)

@@ -10,14 +10,15 @@ import math
 import numpy as np
 import pytest
 
-from needlect.synth.phantom import Ellipse2D, Needle, Rod
+from needlect.synth.phantom import Ellipse2D, Needle
+from needlect.synth.random_draws import METAL_GAP_MM
 from needlect.synth.random_interfaces import (
-    METAL_GAP_MM,
     RandomInterfacePhantom,
     random_interface_phantom,
     random_interface_phantoms,
 )
 from needlect.synth.render import volume_from_geometry
+from needlect.synth.solids import Rod
 
 N = 20
 

@@ -149,7 +149,7 @@ def _add_scan_options(p: argparse.ArgumentParser) -> None:
 
 def _add_interface_options(p: argparse.ArgumentParser) -> None:
     """What a real needle crosses (offset-sweep only;
-    :class:`needlect.synth.study.SweepInterfaces`)."""
+    :class:`needlect.synth.sweep_interfaces.SweepInterfaces`)."""
     p.add_argument(
         "--skin-entry",
         action="store_true",
@@ -294,15 +294,13 @@ _BACKGROUND_ONLY = {
 def _run_synth_background(args: argparse.Namespace) -> int:
     """``needlect synth OUT_DIR --background SERIES_DIR``."""
     from needlect.errors import InvalidInputError
-    from needlect.synth.background import (
-        BackgroundRender,
-        BackgroundSweep,
+    from needlect.synth.background import BackgroundRender, read_background
+    from needlect.synth.background_study import (
         BackgroundWriteOptions,
         check_destination,
-        plan_background_sweep,
-        read_background,
         write_background_study,
     )
+    from needlect.synth.background_sweep import BackgroundSweep, plan_background_sweep
 
     given = [k for k, v in _PHANTOM_ONLY.items() if getattr(args, k) != v]
     if args.kind != "offset-sweep":
@@ -450,7 +448,7 @@ def _synth_check_plan(args: argparse.Namespace) -> Any:
 def _synth_interfaces(args: argparse.Namespace) -> Any:
     """The interfaces ``needlect synth``'s options ask for."""
     from needlect.errors import InvalidInputError
-    from needlect.synth.study import SweepInterfaces
+    from needlect.synth.sweep_interfaces import SweepInterfaces
 
     if args.clips < 0:
         raise InvalidInputError(f"--clips: must be >= 0, got {args.clips}")
@@ -467,7 +465,7 @@ def _synth_interfaces(args: argparse.Namespace) -> Any:
 
 def _synth_sweep_plan(args: argparse.Namespace) -> Any:
     """The offset-sweep plan for ``needlect synth``."""
-    from needlect.synth.study import offset_sweep_plan
+    from needlect.synth.sweep import offset_sweep_plan
 
     return offset_sweep_plan(
         args.theta_r_deg,
