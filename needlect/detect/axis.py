@@ -22,7 +22,7 @@ from needlect.detect.common import (
     robust_line,
     weighted_lstsq,
 )
-from needlect.detect.ends import fit_ends
+from needlect.detect.ends import end_clutter_share, fit_ends
 from needlect.detect.sampling import (
     SSP_MODEL_MAX_ELEVATION_DEG,
     SSP_MODEL_SHAPE,
@@ -89,6 +89,9 @@ class AxisFit:
     #: the in-plane bow of the section centroids and its standard error (:func:`_in_plane_bow`)
     bow_mm: float | None = None
     bow_se_mm: float | None = None
+    #: per end (at ``t_lo``, at ``t_hi``): the share of the needle's signal per section that the
+    #: thin structures beside it may hide or add (:func:`needlect.detect.ends.end_clutter_share`)
+    end_clutter: tuple[float, float] = (0.0, 0.0)
 
 
 def saturation_level(hu: NDArray[np.floating], min_voxels: int = 5) -> float | None:
@@ -471,6 +474,7 @@ def refine_axis(
             break
     weights = np.zeros_like(box.hu)
     t_lo = t_hi = 0.0
+    clutter = (0.0, 0.0)
     if last is not None:
         weights[last.in_tube] = last.w_t
         t_lo, t_hi = fit_ends(
@@ -485,6 +489,12 @@ def refine_axis(
             extent_mm,
             weight_cap,
             settings.edge_ends,
+        )
+        widths = (a_in, last.half_u, section)
+        plateau = median(last.ww)
+        clutter = (
+            end_clutter_share(box, fit_point, fit_dir, normal, t_lo, widths, plateau),
+            end_clutter_share(box, fit_point, fit_dir, normal, t_hi, widths, plateau),
         )
     bow = _in_plane_bow(last.tc, last.vc, last.ww) if last is not None else None
     # the ends are along the final axis, from its point (t = 0 there)
@@ -501,6 +511,7 @@ def refine_axis(
         profile_modelled,
         None if bow is None else bow[0],
         None if bow is None else bow[1],
+        clutter,
     )
 
 

@@ -22,6 +22,7 @@ from needlect.detect.common import (
     perp_basis,
     region_between,
 )
+from needlect.detect.tube import _planar_background, _section_of
 from needlect.volume import CTVolume
 
 #: the longest dip (mm) in the needle's longitudinal profile bridged as still the needle
@@ -43,6 +44,15 @@ ON_AXIS_MAX = 1.0
 EDGE_WINDOW_MM = 6.0
 EDGE_MIN_CONTRAST = 400.0
 EDGE_MAX_MISFIT = 0.08
+#: An end is not found for sure where thin structures beside it (bone's cortex, a skull's
+#: table, crossing the needle near its end) leave a background the tube's planar one does not
+#: follow: per section within CLUTTER_REACH_MM of the end, the shell's residuals about its plane,
+#: averaged over CLUTTER_SECTORS sectors around the axis (so that noise averages out and a
+#: structure does not), and scaled to the tube's voxels, reach CLUTTER_WARN of the needle's own
+#: signal per section (median over those sections; see :func:`end_clutter_share`).
+CLUTTER_REACH_MM = 4.0
+CLUTTER_SECTORS = 8
+CLUTTER_WARN = 0.25
 
 
 def _straight_edge(t: FloatArray, v: FloatArray, hu: FloatArray, pix: float) -> FloatArray | None:
@@ -390,6 +400,63 @@ def _steepest_edge(
     offset = float(np.clip(offset, -0.5, 0.5))
     step = 0.5 * (centres[k + 1] - centres[k - 1])
     return float(centres[k] + offset * step)
+
+
+def end_clutter_share(
+    box: MeasuringBox,
+    point: FloatArray,
+    axis: FloatArray,
+    normal: FloatArray,
+    t_end: float,
+    widths: tuple[float, float, float],
+    plateau: float,
+) -> float:
+    """How much of the needle's own signal per section (``plateau``, the longitudinal profile's)
+    the background around the end at ``t_end`` (mm along ``point + t axis``) may hide or add:
+    the share :data:`CLUTTER_WARN` warns of.
+
+    The profile's weights are the excess over a plane fitted, section by section, to the shell
+    around the tube (:func:`needlect.detect.tube.tube_sections`); a straight edge or a smooth
+    background is such a plane, a thin bright structure crossing the needle near its end (bone's
+    cortex: the top-hat keeps it) is not, and the tube's share of it is unknown, for the needle
+    hides it.  What the shell shows of it is its residual about the plane: per section, its mean
+    in each of :data:`CLUTTER_SECTORS` sectors around the axis, their root mean square times the
+    tube's voxels in the section.  Returned: that over ``plateau``, the median over the sections
+    within :data:`CLUTTER_REACH_MM` of the end (0 where there are none).  ``widths``: the tube's
+    half-widths in the image plane and across the slices and the section length (mm)."""
+    a_in, half_u, section = widths
+    if plateau <= 0:
+        return 0.0
+    e1, e2 = perp_basis(axis, normal)
+    rel = box.points_mm - point
+    t = rel @ axis - t_end
+    near = np.flatnonzero(np.abs(t) <= CLUTTER_REACH_MM)
+    u, v = rel[near] @ e1, rel[near] @ e2
+    r2 = (u / half_u) ** 2 + (v / a_in) ** 2
+    keep = r2 <= 4.0
+    near, t, u, v, r2 = near[keep], t[near][keep], u[keep], v[keep], r2[keep]
+    shell, tube = r2 > 1.5, r2 <= 1.0
+    if not shell.any() or not tube.any():
+        return 0.0
+    edges = np.arange(-CLUTTER_REACH_MM, CLUTTER_REACH_MM + section, section)
+    n_bins = len(edges) - 1
+    bins = _section_of(t, edges, section)
+    residual = box.excess[near] - _planar_background(box.excess[near], bins, n_bins, shell, u, v)
+    angle = np.arctan2(v / a_in, u / half_u)
+    sector = np.floor((angle + np.pi) / (2.0 * np.pi) * CLUTTER_SECTORS).astype(np.intp)
+    sector = np.minimum(sector, CLUTTER_SECTORS - 1)
+    key = bins * CLUTTER_SECTORS + sector
+    n_keys = n_bins * CLUTTER_SECTORS
+    count = np.bincount(key[shell], minlength=n_keys).reshape(n_bins, CLUTTER_SECTORS)
+    total = np.bincount(key[shell], weights=residual[shell], minlength=n_keys)
+    means = np.where(count >= 2, total.reshape(n_bins, CLUTTER_SECTORS) / np.maximum(count, 1), 0)
+    used = count >= 2
+    n_tube = np.bincount(bins[tube], minlength=n_bins)
+    ok = (count.sum(axis=1) > 8) & (n_tube > 0) & used.any(axis=1)
+    if not ok.any():
+        return 0.0
+    rms = np.sqrt((means[ok] ** 2).sum(axis=1) / used[ok].sum(axis=1))
+    return float(median(n_tube[ok] * rms) / plateau)
 
 
 def end_surroundings_hu(volume: CTVolume, end: FloatArray, axis: FloatArray) -> float:

@@ -13,7 +13,7 @@ from needlect.detect.axis import SSP_HALF_WIDTHS, refine_axis, saturation_level
 from needlect.detect.box import measuring_box
 from needlect.detect.candidates import choose_needle, find_needle_near_binned, thin_structure_excess
 from needlect.detect.common import FloatArray
-from needlect.detect.ends import end_surroundings_hu
+from needlect.detect.ends import CLUTTER_WARN, end_surroundings_hu
 from needlect.detect.extent import needle_extent, section_excess, signal_end_mm
 from needlect.detect.sampling import (
     FLAT_PROFILE_MAX_SECOND_SLICE,
@@ -351,6 +351,18 @@ def measure_needle(
             f"the axis ends at its {name} (the background beside it changes there: bone or an "
             f"edge touching the needle): {name}_mm is where the signal ends"
         )
+    clutter = fit.end_clutter if lo_is_root else fit.end_clutter[::-1]
+    for name, share, at_edge in (
+        ("root", clutter[0], root_at_edge),
+        ("tip", clutter[1], tip_at_edge),
+    ):
+        if share >= CLUTTER_WARN and not at_edge:
+            warnings.append(
+                f"the needle's {name} is not found for sure: thin structures beside it (bone, "
+                f"an edge) carry {100.0 * share:.0f} % of the needle's own signal per section "
+                f"there, which the background under the needle does not follow, so {name}_mm "
+                "may be off along the needle by millimetres"
+            )
     expected = expected_metal_excess_hu(volume, needle_diameter_mm, clip_top)
     if extent.plateau_hu < NOT_METAL_FRACTION * expected:
         raise NeedleNotFoundError(
