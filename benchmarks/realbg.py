@@ -27,6 +27,8 @@ scans' tips lie in bone (shorter sweeps over flatter bone).  Columns:
 * ``silent``: scans measured more than 1 mm short with no warning about their extent (a scan
   warning that names its tip or root, an edge, a piece or a cut, or a length shorter or longer
   than the sweep's other needles);
+* ``warned``: scans with a warning about their extent (as for ``silent``), whatever their
+  length;
 * ``bone``: scans whose tip lies in bone (≥ 300 HU of the background) / scans; ``meas``: scans
   measured / scans.
 
@@ -163,7 +165,7 @@ def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
     result = calibrate_study(out)
     theta = truth["theta_r_deg"]
     z_err, tip_err, root_err, len_err = [], [], [], []
-    silent = measured = 0
+    silent = measured = warned = 0
     for s, t in zip(result.scans, truth["scans"], strict=True):
         m = s.measurement
         if m is None:
@@ -177,7 +179,9 @@ def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
         root_err.append(float(np.linalg.norm(root - t["root_mm"])))
         length = float(np.linalg.norm(np.asarray(m.tip_mm) - np.asarray(m.root_mm)))
         len_err.append(length - t["length_mm"])
-        if length < t["length_mm"] - 1.0 and not extent_warned(scan_warnings(s)):
+        if extent_warned(scan_warnings(s)):
+            warned += 1
+        elif length < t["length_mm"] - 1.0:
             silent += 1
     fit = result.fit
     return {
@@ -193,6 +197,7 @@ def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
         "root_max": max(root_err, default=math.nan),
         "len_max": float(np.max(np.abs(len_err))) if len_err else math.nan,
         "silent": silent,
+        "warned": warned,
         "bone": sum(bool(t["tip_in_bone"]) for t in truth["scans"]),
         "measured": measured,
         "n": len(truth["scans"]),
@@ -217,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     header = (
         f"{'row':32s} {'T mm':>5s} {'travel':>6s} {'θ err°':>7s} {'alias°':>6s} {'z rms':>6s} "
         f"{'z max':>6s} "
-        f"{'tip max':>7s} {'root max':>8s} {'len max':>7s} {'silent':>6s} {'bone':>5s} "
+        f"{'tip max':>7s} {'root max':>8s} {'len max':>7s} {'silent':>6s} {'warned':>6s} "
+        f"{'bone':>5s} "
         f"{'meas':>5s} {'s':>4s}"
     )
     print(f"real backgrounds from {args.realct}\n")
@@ -243,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{row.label:32s} {r['thickness']:5.1f} {r['travel']:6.0f} {r['theta']:7.4f} "
                 f"{r['alias']:6.3f} "
                 f"{r['z_rms']:6.3f} {r['z_max']:6.3f} {r['tip_max']:7.2f} {r['root_max']:8.2f} "
-                f"{r['len_max']:7.2f} {r['silent']:6d} {r['bone']:2d}/{r['n']:<2d} "
+                f"{r['len_max']:7.2f} {r['silent']:6d} {r['warned']:6d} "
+                f"{r['bone']:2d}/{r['n']:<2d} "
                 f"{r['measured']:2d}/{r['n']:<2d} {time.time() - t0:4.0f}",
                 flush=True,
             )
