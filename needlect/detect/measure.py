@@ -14,7 +14,7 @@ from needlect.detect.box import MeasuringBox, measuring_box
 from needlect.detect.candidates import Candidate
 from needlect.detect.choice import choose_needle, find_needle_near_binned
 from needlect.detect.common import ExcessArray, FloatArray
-from needlect.detect.ends import end_surroundings_hu
+from needlect.detect.ends import CLUTTER_WARN, end_surroundings_hu
 from needlect.detect.excess import thin_structure_excess
 from needlect.detect.extent import Extent, needle_extent, section_excess, signal_end_mm
 from needlect.detect.measurement import NeedleMeasurement
@@ -284,10 +284,13 @@ def _edge_warnings(
     ends: tuple[FloatArray, FloatArray],
     fit_direction: FloatArray,
     moved: list[tuple[int, float]],
+    end_clutter: tuple[float, float],
 ) -> tuple[bool, bool, list[str]]:
     """Whether the root and the tip lie at the volume's edge, and the warnings: an end at the
     edge of the stack or the field of view, the needle's voxels touching either, an end moved to
-    where the needle's signal on its axis ends."""
+    where the needle's signal on its axis ends, an end whose surroundings carry thin structures
+    (``end_clutter``: their share of the needle's signal at the low and high end of the fitted
+    axis, :func:`needlect.detect.ends.end_clutter_share`) the background does not follow."""
     root, tip = ends
     warnings: list[str] = []
     # the extent runs along the fitted axis (fit.direction, before any turn to the ideal)
@@ -323,6 +326,18 @@ def _edge_warnings(
             f"the axis ends at its {name} (the background beside it changes there: bone or an "
             f"edge touching the needle): {name}_mm is where the signal ends"
         )
+    clutter = end_clutter if lo_is_root else end_clutter[::-1]
+    for name, share, at_edge in (
+        ("root", clutter[0], root_at_edge),
+        ("tip", clutter[1], tip_at_edge),
+    ):
+        if share >= CLUTTER_WARN and not at_edge:
+            warnings.append(
+                f"the needle's {name} is not found for sure: thin structures beside it (bone, "
+                f"an edge) carry {100.0 * share:.0f} % of the needle's own signal per section "
+                f"there, which the background under the needle does not follow, so {name}_mm "
+                "may be off along the needle by millimetres"
+            )
     return bool(root_at_edge), bool(tip_at_edge), warnings
 
 
@@ -498,7 +513,7 @@ def measure_needle(
     )
     z_slice = slice_plane_z(volume, slice_index, mid)
     root_at_edge, tip_at_edge, edge_warnings = _edge_warnings(
-        volume, cand, extent, (root, tip), fit.direction, moved
+        volume, cand, extent, (root, tip), fit.direction, moved, fit.end_clutter
     )
     warnings += edge_warnings
     _refuse_not_metal(volume, extent, needle_diameter_mm, axis.clip_top_hu)
