@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from needlect.detect import measure_needle
-from needlect.synth.phantom import Clutter, Ellipse2D, Needle, ScanGeometry
+from needlect.synth.phantom import Clutter, Ellipse2D, Needle
+from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.render import RenderOptions, render_volume
 
 DOWN = np.array([0.0, 1.0, 0.0])
