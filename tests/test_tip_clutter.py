@@ -8,8 +8,8 @@ import pytest
 
 from needlect.detect import measure_needle
 from needlect.synth.phantom import Clutter, Ellipse2D, Needle
-from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.scan_geometry import ScanGeometry
 
 DOWN = np.array([0.0, 1.0, 0.0])
 #: the tips target (docs/accuracy.md)
