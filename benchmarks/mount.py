@@ -39,6 +39,10 @@ class Row:
     noise_hu: float = 20.0
 
 
+def _covers(interval: tuple[float, float], truth: float) -> float:
+    return float(interval[0] <= truth <= interval[1])
+
+
 def run(row: Row, seed: int) -> dict[str, float]:
     plan = mount_sweep_plan(
         row.theta_r_deg,
@@ -72,15 +76,45 @@ def run(row: Row, seed: int) -> dict[str, float]:
         "tilt_y": fit.tilt_y_deg - row.tilt_y_deg,
         "rot_err": rotation_error_deg(fit.ct_from_world, truth_rot),
         "rot_bound": fit.rotation_ci95_deg,
-        "theta_cover": float(fit.theta_r_ci95_deg[0] <= row.theta_r_deg <= fit.theta_r_ci95_deg[1]),
-        "tilt_x_cover": float(fit.tilt_x_ci95_deg[0] <= row.tilt_x_deg <= fit.tilt_x_ci95_deg[1]),
-        "tilt_y_cover": float(fit.tilt_y_ci95_deg[0] <= row.tilt_y_deg <= fit.tilt_y_ci95_deg[1]),
-        "square": (fit.squareness[0].deviation_deg - row.squareness_deg) if fit.squareness else math.nan,
+        "theta_cover": _covers(fit.theta_r_ci95_deg, row.theta_r_deg),
+        "tilt_x_cover": _covers(fit.tilt_x_ci95_deg, row.tilt_x_deg),
+        "tilt_y_cover": _covers(fit.tilt_y_ci95_deg, row.tilt_y_deg),
+        "square": fit.squareness[0].deviation_deg - row.squareness_deg,
         "sigma_across": fit.sigma_across_mm,
         "sigma_along": fit.sigma_along_mm,
         "theta_y_only": (sweep.fit.theta_r_deg - row.theta_r_deg) if sweep.fit else math.nan,
     }
     return out
+
+
+def summary_line(row: Row, rs: list[dict[str, float]]) -> str:
+    """One table row: the worst errors over the seeds, the share of seeds covered."""
+
+    def worst(key: str) -> float:
+        return max(abs(r[key]) for r in rs)
+
+    def share(key: str) -> float:
+        return float(np.mean([r[key] for r in rs]))
+
+    cover_rot = float(np.mean([r["rot_err"] <= r["rot_bound"] for r in rs]))
+    covers = "/".join(
+        f"{v:.2f}" for v in (share("theta_cover"), share("tilt_x_cover"), share("tilt_y_cover"))
+    )
+    return (
+        f"{row.thickness_mm:6.1f}  {row.squareness_deg:7.2f}  {len(rs):5d}  "
+        f"{worst('theta'):9.4f}  {worst('tilt_x'):8.4f}  {worst('tilt_y'):8.4f}  "
+        f"{worst('rot_err'):8.4f}  {np.median([r['rot_bound'] for r in rs]):7.4f}  "
+        f"{covers}/{cover_rot:.2f}  {worst('square'):8.4f}  "
+        f"{np.median([r['sigma_across'] for r in rs]):6.3f}  "
+        f"{np.median([r['sigma_along'] for r in rs]):6.3f}  {worst('theta_y_only'):13.4f}"
+    )
+
+
+HEADER = (
+    f"{'slices':>6}  {'square°':>7}  {'seeds':>5}  {'θ_r err°':>9}  {'tilt_x°':>8}  "
+    f"{'tilt_y°':>8}  {'rot err°':>8}  {'bound°':>7}  {'cover θ/x/y/rot':>15}  {'sq err°':>8}  "
+    f"{'σ⊥ mm':>6}  {'σ∥ mm':>6}  {'θ_r y_W only°':>13}"
+)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,34 +123,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="the 1 mm square row only")
     args = parser.parse_args(argv)
     one_blas_thread()
-    print(
-        f"{'slices':>6}  {'square°':>7}  {'seeds':>5}  {'θ_r err°':>9}  {'tilt_x°':>8}  {'tilt_y°':>8}  "
-        f"{'rot err°':>8}  {'bound°':>7}  {'cover θ/x/y/rot':>15}  {'sq err°':>8}  "
-        f"{'σ⊥ mm':>6}  {'σ∥ mm':>6}  {'θ_r y_W only°':>13}"
-    )
+    print(HEADER)
     rows = [Row(1.0)] if args.quick else [Row(1.0), Row(2.5), Row(1.0, squareness_deg=0.1)]
     for row in rows:
-        t = row.thickness_mm
-        rs = [run(row, s) for s in range(args.seeds)]
-
-        def rms(key: str) -> float:
-            return math.sqrt(float(np.mean([r[key] ** 2 for r in rs])))
-
-        def worst(key: str) -> float:
-            return max(abs(r[key]) for r in rs)
-
-        cover = [np.mean([r[k] for r in rs]) for k in ("theta_cover", "tilt_x_cover", "tilt_y_cover")]
-        cover_rot = np.mean([r["rot_err"] <= r["rot_bound"] for r in rs])
-        print(
-            f"{t:6.1f}  {row.squareness_deg:7.2f}  {len(rs):5d}  {worst('theta'):9.4f}  {worst('tilt_x'):8.4f}  "
-            f"{worst('tilt_y'):8.4f}  {worst('rot_err'):8.4f}  "
-            f"{np.median([r['rot_bound'] for r in rs]):7.4f}  "
-            f"{cover[0]:.2f}/{cover[1]:.2f}/{cover[2]:.2f}/{cover_rot:.2f}  "
-            f"{worst('square'):8.4f}  {np.median([r['sigma_across'] for r in rs]):6.3f}  "
-            f"{np.median([r['sigma_along'] for r in rs]):6.3f}  {worst('theta_y_only'):13.4f}"
-        )
+        print(summary_line(row, [run(row, s) for s in range(args.seeds)]))
         sys.stdout.flush()
-    print("errors: the worst over the seeds; cover: share of seeds whose 95 % interval holds the truth")
+    print("errors: the worst over the seeds; cover: the share of seeds whose 95 % interval")
+    print("holds the truth (θ_r, tilt_x, tilt_y, and the rotation's error bound)")
     return 0
 
 

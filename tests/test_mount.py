@@ -100,7 +100,7 @@ def test_the_95_percent_bounds_cover_the_truth() -> None:
 def test_a_sweep_along_one_axis_is_refused_by_name() -> None:
     pos = [(0.0, y, 0.0) for y in range(0, 101, 20)]
     tips = np.array(pos) + 1.0
-    with pytest.raises(InvalidInputError, match="at least two robot axes.*moved here: y_w"):
+    with pytest.raises(InvalidInputError, match=r"at least two robot axes.*moved here: y_w"):
         fit_mount(pos, tips, [(0.0, 1.0, 0.0)] * len(pos))
 
 
