@@ -362,11 +362,13 @@ def _run_kind(
     """Run one study on the run path of its kind (calibrate an offset sweep, verify the other
     kinds): its JSON, exit code and the files written."""
     from needlect.outputs.report import result_record
-    from needlect.runs import calibration_kind, run_study, verification_kind
+    from needlect.runs import calibration_kind, mount_kind, run_study, verification_kind
 
     kind: Any = (
         calibration_kind(job.method, job.exclude_outliers)  # type: ignore[arg-type]
         if kind_name in (None, "offset-sweep")
+        else mount_kind()
+        if kind_name == "mount-sweep"
         else verification_kind()
     )
     rrd_path = out_dir / f"{kind.name}.rrd" if job.rrd else None

@@ -512,8 +512,35 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     if args.check:
         return _check_calibration(args)
     study_dir = _study_dir(args, "calibration", " (or --check RESULT.json)")
+    if _manifest_kind(study_dir) == "mount-sweep":
+        return _run_mount(args, study_dir)
     kind = calibration_kind(args.method, args.exclude_outliers)
     return _run_kind(args, kind, study_dir, format_calibration, _calibration_errors)
+
+
+def _manifest_kind(study_dir: Any) -> str | None:
+    """The study's kind, or None when its manifest does not read (the run then says why)."""
+    from needlect.errors import NeedlectError
+    from needlect.io.manifest import load_study
+
+    try:
+        return load_study(study_dir).kind
+    except NeedlectError:
+        return None
+
+
+def _run_mount(args: argparse.Namespace, study_dir: Any) -> int:
+    """``needlect calibrate`` on a mount sweep: the whole mount rotation."""
+    from needlect.errors import InvalidInputError
+    from needlect.runs import mount_kind
+    from needlect.summary import format_mount
+
+    if args.method != "subslice" or args.exclude_outliers:
+        raise InvalidInputError(
+            f"{study_dir}: is a mount-sweep; --method and --exclude-outliers apply to an "
+            "offset-sweep's line fit (eq. 17), not to the mount's rotation fit"
+        )
+    return _run_kind(args, mount_kind(), study_dir, format_mount, _calibration_errors)
 
 
 def _check_calibration(args: argparse.Namespace) -> int:
@@ -925,7 +952,7 @@ _SYNTH_TRANSFER_SYNTAXES = {
     "htj2k-lossy": "1.2.840.10008.1.2.4.203",  # High-Throughput JPEG 2000, written lossy
 }
 #: Study kinds ``needlect synth`` can plan; each maps to a ``needlect.synth`` plan builder.
-_SYNTH_KINDS = ["offset-sweep", "position-check", "posture-check"]
+_SYNTH_KINDS = ["offset-sweep", "mount-sweep", "position-check", "posture-check"]
 
 
 def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -1022,6 +1049,31 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "the default) and say so in study.toml",
     )
     p.add_argument("--tilt-deg", type=float, default=0.0, help="gantry tilt (deg)")
+    # the mount sweep (needlect.synth.mount): the robot's mount besides θ_r
+    p.add_argument(
+        "--mount-tilt-x-deg",
+        type=float,
+        default=0.0,
+        help="mount-sweep: the robot's tilt about its x_W axis (deg; docs/mount.md)",
+    )
+    p.add_argument(
+        "--mount-tilt-y-deg",
+        type=float,
+        default=0.0,
+        help="mount-sweep: the robot's tilt about its y_W axis (deg)",
+    )
+    p.add_argument(
+        "--squareness-deg",
+        type=float,
+        default=0.0,
+        help="mount-sweep: how far the x_W-y_W angle is from 90° (deg)",
+    )
+    p.add_argument(
+        "--needle-tilt-deg",
+        type=float,
+        default=30.0,
+        help="mount-sweep: the needle's tilt from the vertical in the axial plane (deg)",
+    )
     p.add_argument("--specks", type=int, default=0, help="small metal specks in the clutter")
     p.add_argument("--no-clutter", action="store_true", help="needle in air, no body or bed")
     # what a real needle crosses (offset-sweep only; needlect.synth.study.SweepInterfaces)
@@ -1240,7 +1292,13 @@ def _run_synth(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise InvalidInputError(str(exc)) from exc
-    plan = _synth_check_plan(args) if args.kind != "offset-sweep" else _synth_sweep_plan(args)
+    plan = (
+        _synth_sweep_plan(args)
+        if args.kind == "offset-sweep"
+        else _synth_mount_plan(args)
+        if args.kind == "mount-sweep"
+        else _synth_check_plan(args)
+    )
     if args.bevel_deg is not None:
         plan = with_bevel(plan, args.bevel_deg)
     options = StudyWriteOptions(
@@ -1349,6 +1407,32 @@ def _synth_sweep_plan(args: argparse.Namespace) -> Any:
         clutter=not args.no_clutter,
         seed=args.seed,
         interfaces=_synth_interfaces(args),
+    )
+
+
+def _synth_mount_plan(args: argparse.Namespace) -> Any:
+    """The mount-sweep plan for ``needlect synth`` (x_W 0..100 and y_W 0..200 mm per 20 mm)."""
+    from needlect.errors import InvalidInputError
+    from needlect.synth.mount import mount_sweep_plan
+
+    if args.tilt_deg or args.specks or _synth_interfaces(args).any:
+        raise InvalidInputError(
+            "--tilt-deg, --specks and the interface options are not supported for mount-sweep"
+        )
+    return mount_sweep_plan(
+        args.theta_r_deg,
+        tilt_x_deg=args.mount_tilt_x_deg,
+        tilt_y_deg=args.mount_tilt_y_deg,
+        squareness_deg=args.squareness_deg,
+        needle_tilt_deg=args.needle_tilt_deg,
+        rows=args.rows,
+        cols=args.cols,
+        pixel_mm=args.pixel_mm,
+        thickness_mm=args.thickness_mm,
+        spacing_mm=args.spacing_mm,
+        n_slices=args.slices,
+        clutter=not args.no_clutter,
+        seed=args.seed,
     )
 
 

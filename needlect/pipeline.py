@@ -28,7 +28,7 @@ from needlect.calibrate import (
     length_consistency,
 )
 from needlect.detect import measure_needle
-from needlect.errors import DicomError, MeasurementError
+from needlect.errors import DicomError, InvalidInputError, MeasurementError
 from needlect.io.manifest import (
     ResolvedScan,
     Scan,
@@ -36,12 +36,19 @@ from needlect.io.manifest import (
     files_by_scan_folder,
     joined_problems,
     load_study,
+    mount_problems,
     resolution_problems,
     resolve_scans,
     sweep_problems,
 )
 from needlect.outputs.provenance import digest_bytes, digest_file
-from needlect.results import CalibrationResult, ScanResult, VerificationResult, scan_id
+from needlect.results import (
+    CalibrationResult,
+    MountCalibrationResult,
+    ScanResult,
+    VerificationResult,
+    scan_id,
+)
 from needlect.volume import CTVolume
 
 if TYPE_CHECKING:
@@ -329,6 +336,80 @@ def calibrate_study(
         motion=cal.motion,
         direction=cal.direction,
         consistency=cal.consistency,
+    )
+
+
+def calibrate_mount_study(
+    study_dir: str | Path,
+    *,
+    observer: Observer | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+    workers: int = 1,
+) -> MountCalibrationResult:
+    """Fit the mount rotation to the mount sweep in ``study_dir``
+    (:func:`needlect.calibrate.mount.fit_mount`): every scan measured, the needles checked
+    against each other (one needle, translated: the same direction and length), and the
+    rotation fitted to the scans that agree."""
+    from needlect.calibrate import sweep_consistency
+    from needlect.calibrate.mount import fit_mount
+    from needlect.errors import ManifestError
+
+    study = load_study(study_dir)
+    if study.kind != "mount-sweep":
+        raise ManifestError(f"{study.manifest_path}: kind: is {study.kind!r}, not a mount-sweep")
+    if problems := mount_problems(study):
+        raise ManifestError(joined_problems(study.manifest_path, problems))
+    results = measure_study(
+        study, observer=observer, progress=progress, last_step="fit", workers=workers
+    )
+    measured = [i for i, s in enumerate(results) if s.measurement is not None]
+    ms = [results[i].measurement for i in measured]
+    consistency = sweep_consistency(
+        [results[i].scan.y_w_mm or 0.0 for i in measured],
+        [m.direction for m in ms if m is not None],
+        [m.length_mm for m in ms if m is not None],
+        [m.tip_mm for m in ms if m is not None],
+        [m.root_mm for m in ms if m is not None],
+        [m is not None and not m.tip_at_edge for m in ms],
+        [m is not None and not m.root_at_edge for m in ms],
+        check_ends=False,
+    )
+    scans = list(results)
+    for k, i in enumerate(measured):
+        reason = consistency.contradictions[k]
+        scans[i] = replace(
+            scans[i],
+            rejected=None if reason is None else f"{scans[i].scan.where}: {reason}; left out",
+            consistency_warnings=consistency.warnings[k],
+        )
+    fitted = tuple(i for i in measured if scans[i].rejected is None)
+    mount = None
+    error = None
+    positions = [
+        (scans[i].scan.x_w_mm or 0.0, scans[i].scan.y_w_mm or 0.0, scans[i].scan.z_w_mm or 0.0)
+        for i in fitted
+    ]
+    fitted_ms = [scans[i].measurement for i in fitted]
+    try:
+        mount = fit_mount(
+            positions,
+            [m.tip_mm for m in fitted_ms if m is not None],
+            [m.direction for m in fitted_ms if m is not None],
+            axis_points_ct_mm=[
+                m.axis_point_mm if m.axis_point_mm is not None else m.tip_mm
+                for m in fitted_ms
+                if m is not None
+            ],
+        )
+    except InvalidInputError as exc:
+        error = f"the {len(fitted)} scans measured and agreeing cannot give the mount: {exc}"
+    return MountCalibrationResult(
+        study=study,
+        scans=tuple(scans),
+        mount=mount,
+        fit_error=error,
+        fitted=fitted,
+        consistency=consistency,
     )
 
 

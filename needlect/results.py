@@ -2,7 +2,8 @@
 
 A :class:`ScanResult` is one manifest scan: its series, its measured needle (or why there is
 none) and what its study says of it.  A :class:`CalibrationResult` is an offset sweep
-calibrated, a :class:`VerificationResult` a position or posture check verified.  Their JSON is
+calibrated, a :class:`MountCalibrationResult` a mount sweep's whole rotation fitted, a
+:class:`VerificationResult` a position or posture check verified.  Their JSON is
 :mod:`needlect.outputs.report`'s; the runner that makes them is :mod:`needlect.pipeline`.
 """
 
@@ -18,6 +19,7 @@ from needlect.io.manifest import Scan, Study
 from needlect.notes import is_informational
 
 if TYPE_CHECKING:
+    from needlect.calibrate.mount import MountFit
     from needlect.io.series import SeriesInfo
     from needlect.verify import ScanVerification, Verification
 
@@ -127,6 +129,54 @@ class CalibrationResult:
         )
 
 
+@dataclass(frozen=True)
+class MountCalibrationResult:
+    """A mount sweep: the rotation CT ← robot world fitted to the scans' measured needles
+    (:func:`needlect.calibrate.mount.fit_mount`).  ``fitted`` lists the scans (indices into
+    ``scans``) the fit was given, in the order of the fit's per-scan residuals."""
+
+    study: Study
+    scans: tuple[ScanResult, ...]
+    mount: MountFit | None
+    fit_error: str | None
+    fitted: tuple[int, ...] = ()
+    provenance: dict[str, Any] = field(default_factory=dict)
+    consistency: SweepConsistency | None = None
+
+    @property
+    def failed(self) -> bool:
+        """True when any scan could not be measured or contradicts the sweep, or the mount
+        could not be fitted."""
+        return self.mount is None or any(not s.usable for s in self.scans)
+
+    @property
+    def angle_tolerance_deg(self) -> float:
+        return self.study.tolerance_deg
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """Warnings about the fit as a whole (the scans' own are in their records)."""
+        out = list(frames_of_reference_warnings(self.scans, "the mount fit"))
+        m = self.mount
+        if m is not None:
+            for pair in m.squareness:
+                if abs(pair.deviation_deg) > 3.0 * pair.se_deg + 0.01:
+                    out.append(
+                        f"the robot's {pair.axes[0]} and {pair.axes[1]} axes are "
+                        f"{90.0 + pair.deviation_deg:.3f}° apart (± {pair.se_deg:.3f}°), not "
+                        "square: the rotation fit assumes square axes, and its tilts absorb "
+                        "part of the difference"
+                    )
+            for ax in m.axes:
+                if abs(ax.scale - 1.0) > max(3.0 * ax.scale_se, 0.002):
+                    out.append(
+                        f"the needle moved {ax.scale:.4f} mm per commanded mm along {ax.name} "
+                        f"(± {ax.scale_se:.4f}): is the robot's {ax.name} axis scaled as "
+                        "commanded, and are the x_w_mm/y_w_mm/z_w_mm values this scan's?"
+                    )
+        return tuple(out)
+
+
 def scan_list(numbers: Sequence[int]) -> str:
     """``1–5, 7, 9–11`` for the scan numbers given (ascending)."""
     runs: list[list[int]] = []
@@ -176,7 +226,7 @@ def scan_info_notes(s: ScanResult) -> list[str]:
     return [w for w in scan_warnings(s) if is_informational(w)]
 
 
-def acquisition_date(result: CalibrationResult | VerificationResult) -> str | None:
+def acquisition_date(result: AnyResult) -> str | None:
     """The acquisition date (ISO ``YYYY-MM-DD``) of the study's first measured scan, in
     manifest order (:attr:`~needlect.io.series.SeriesInfo.acquisition_date`); None when no scan
     was measured or its series gives no date."""
@@ -186,7 +236,7 @@ def acquisition_date(result: CalibrationResult | VerificationResult) -> str | No
     return None
 
 
-def input_files(result: CalibrationResult | VerificationResult) -> list[str]:
+def input_files(result: AnyResult) -> list[str]:
     """Every DICOM file the study's scans read, for provenance."""
     files: set[str] = set()
     for s in result.scans:
@@ -194,7 +244,7 @@ def input_files(result: CalibrationResult | VerificationResult) -> list[str]:
     return sorted(files)
 
 
-def input_digests(result: CalibrationResult | VerificationResult) -> dict[str, str]:
+def input_digests(result: AnyResult) -> dict[str, str]:
     """The content digests of the input files taken while they were read (by path)."""
     return {f: d for s in result.scans for f, d in s.input_digests}
 
@@ -240,6 +290,10 @@ class VerificationResult:
         v = self.verification
         by_id = {sv.scan_id: sv for sv in v.scans} if v is not None else {}
         return [by_id.get(scan_id(s.scan)) for s in self.scans]
+
+
+#: a result of any study kind
+AnyResult = CalibrationResult | MountCalibrationResult | VerificationResult
 
 
 def scan_id(scan: Scan) -> str:

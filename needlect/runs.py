@@ -21,9 +21,10 @@ from needlect.outputs.provenance import provenance
 from needlect.outputs.report import result_record
 from needlect.outputs.sr import sr_name
 from needlect.outputs.write import dumps, write_text_atomic
-from needlect.pipeline import Observer, calibrate_study, verify_study
+from needlect.pipeline import Observer, calibrate_mount_study, calibrate_study, verify_study
 from needlect.results import (
     CalibrationResult,
+    MountCalibrationResult,
     ScanResult,
     VerificationResult,
     input_digests,
@@ -53,7 +54,7 @@ def _viewer_error(recording: Any, on_viewer_error: Callable[[str], None] | None)
         on_viewer_error(error)
 
 
-Result = TypeVar("Result", CalibrationResult, VerificationResult)
+Result = TypeVar("Result", CalibrationResult, MountCalibrationResult, VerificationResult)
 
 
 class Recording(Protocol):
@@ -122,6 +123,28 @@ def calibration_kind(
         from needlect.review import CalibrationRecording
 
         return CalibrationRecording(rrd_path=rrd_path, spawn=spawn)
+
+    return StudyKind("calibration", measure, options, recording)
+
+
+def mount_kind() -> StudyKind[MountCalibrationResult]:
+    """A mount sweep calibrated: the whole rotation CT ← robot world
+    (:func:`needlect.pipeline.calibrate_mount_study`); its files are ``calibration.*``."""
+
+    def measure(
+        study_dir: str | Path, observer: Observer | None, progress: Progress | None, workers: int
+    ) -> MountCalibrationResult:
+        return calibrate_mount_study(
+            study_dir, observer=observer, progress=progress, workers=workers
+        )
+
+    def options(result: MountCalibrationResult) -> dict[str, Any]:
+        return {"study_root": str(result.study.root.resolve())}
+
+    def recording(rrd_path: Path | None, spawn: bool) -> Recording:
+        from needlect.review_mount import MountRecording
+
+        return MountRecording(rrd_path=rrd_path, spawn=spawn)
 
     return StudyKind("calibration", measure, options, recording)
 

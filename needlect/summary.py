@@ -9,6 +9,7 @@ from needlect.io.manifest import Study
 from needlect.notes import group_gaps, split_notes
 from needlect.results import (
     CalibrationResult,
+    MountCalibrationResult,
     ScanResult,
     VerificationResult,
     scan_list,
@@ -404,5 +405,86 @@ def format_verification(result: VerificationResult) -> str:
         if failed:
             verdict = f"INCOMPLETE ({failed} scan(s) not measured)"
         lines.append(f"verdict: {verdict}")
+    lines += _notes_lines(warned, noted, errors)
+    return "\n".join(lines)
+
+
+def format_mount(result: MountCalibrationResult) -> str:
+    """The per-scan table of a mount sweep and the whole mount rotation with its intervals."""
+    fit = result.mount
+    where = {i: k for k, i in enumerate(result.fitted)} if fit is not None else {}
+    rows = []
+    warned: list[tuple[int, str]] = []
+    noted: list[tuple[int, str]] = []
+    errors: list[str] = []
+    for i, s in enumerate(result.scans):
+        m = s.measurement
+        flags = _scan_flags(s, warned, noted, errors)
+        if s.rejected:
+            flags.append("REJECTED")
+        k = where.get(i)
+        rows.append(
+            [
+                str(s.scan.index + 1),
+                _f(s.scan.x_w_mm, "{:.1f}"),
+                _f(s.scan.y_w_mm, "{:.1f}"),
+                _f(s.scan.z_w_mm, "{:.1f}"),
+                "-" if m is None else "({:+.1f}, {:+.1f}, {:+.1f})".format(*m.tip_mm),
+                _f(None if m is None else m.length_mm, "{:.1f}"),
+                _f(None if k is None or fit is None else float(fit.residual_across_mm[k])),
+                _f(None if k is None or fit is None else float(fit.residual_along_mm[k])),
+                " ".join(flags),
+            ]
+        )
+    lines = [
+        f"needlect calibrate: {result.study.root}  (mount sweep, {len(result.scans)} scans)",
+        "",
+        table(
+            [
+                "#",
+                "x_W mm",
+                "y_W mm",
+                "z_W mm",
+                "tip (LPS mm)",
+                "len mm",
+                "across mm",
+                "along mm",
+                "flags",
+            ],
+            rows,
+        ),
+        "",
+    ]
+    if fit is None:
+        lines.append(f"mount: not fitted: {result.fit_error}")
+    else:
+        lo, hi = fit.theta_r_ci95_deg
+        lines.append(
+            f"θ_r = {fit.theta_r_deg:+.4f}°  (95 % CI {lo:+.4f} .. {hi:+.4f}°, "
+            f"se {fit.theta_r_se_deg:.4f}°)"
+        )
+        for name, value, se in (
+            ("tilt_x", fit.tilt_x_deg, fit.tilt_x_se_deg),
+            ("tilt_y", fit.tilt_y_deg, fit.tilt_y_se_deg),
+        ):
+            lines.append(f"{name} = {value:+.4f}° ± {se:.4f}° (se)")
+        lines.append(
+            f"rotation CT ← world within {fit.rotation_ci95_deg:.4f}° (95 %); scatter "
+            f"{fit.sigma_across_mm:.3f} mm across the needle, {fit.sigma_along_mm:.3f} mm along "
+            f"it; {fit.dof} degrees of freedom"
+        )
+        for pair in fit.squareness:
+            lines.append(
+                f"squareness {pair.axes[0]}–{pair.axes[1]}: {90.0 + pair.deviation_deg:.3f}° "
+                f"± {pair.se_deg:.3f}° (a check; the rotation assumes 90°)"
+            )
+        lines.append(
+            "ct_from_world = ["
+            + ", ".join(
+                "[" + ", ".join(f"{v:+.6f}" for v in row) + "]" for row in fit.ct_from_world
+            )
+            + "]"
+        )
+    lines += [f"warning: {w}" for w in result.warnings]
     lines += _notes_lines(warned, noted, errors)
     return "\n".join(lines)

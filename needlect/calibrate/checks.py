@@ -349,11 +349,14 @@ def sweep_consistency(
     roots_mm: Sequence[ArrayLike],
     tip_in_view: Sequence[bool],
     root_in_view: Sequence[bool],
+    *,
+    check_ends: bool = True,
 ) -> SweepConsistency:
     """Check a sweep's measured needles against each other (see the constants above): the
     direction against the median of the others', the length (of scans with both ends in view)
-    against the sweep's median, each end (in view) against the line in ``y_w_mm`` through the
-    others' ends.  Needs at least four scans; fewer are not checked."""
+    against the sweep's median, and with ``check_ends`` each end (in view) against the line in
+    ``y_w_mm`` through the others' ends (a mount sweep, whose needle moves along several axes,
+    checks direction and length only).  Needs at least four scans; fewer are not checked."""
     n = len(y_w_mm)
     reasons: list[list[str]] = [[] for _ in range(n)]
     notes: list[list[str]] = [[] for _ in range(n)]
@@ -393,7 +396,8 @@ def sweep_consistency(
         reasons[i] += length_reasons[i]
         notes[i] += length_notes[i]
     misplaced: list[list[float]] = [[] for _ in range(n)]
-    for name, points, in_view in (("tip", tips_mm, tip_in_view), ("root", roots_mm, root_in_view)):
+    ends = (("tip", tips_mm, tip_in_view), ("root", roots_mm, root_in_view)) if check_ends else ()
+    for name, points, in_view in ends:
         seen = np.flatnonzero(np.asarray(in_view, dtype=bool))
         if seen.size < 4 or np.unique(np.round(y[seen], 3)).size < 3:
             continue  # too few ends, or too few places along y_W to draw a line through

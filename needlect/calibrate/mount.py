@@ -212,21 +212,34 @@ def _moved_axes(p: FloatArray) -> tuple[list[int], list[float]]:
     return moved, travel
 
 
-def _check_design(p: FloatArray, moved: list[int]) -> None:
+def design_problems(positions_w_mm: ArrayLike) -> list[str]:
+    """Why commanded positions cannot give a mount rotation, whatever the scans show: fewer
+    than :data:`MIN_MOUNT_SCANS` scans, fewer than two robot axes moved, or axes that always
+    move together.  Empty when they can."""
+    p = _as_rows(positions_w_mm, None, "commanded positions")
+    problems = []
+    if p.shape[0] < MIN_MOUNT_SCANS:
+        problems.append(
+            f"a mount sweep needs at least {MIN_MOUNT_SCANS} scans (three residuals each for six "
+            f"parameters), got {p.shape[0]}"
+        )
+    moved, _ = _moved_axes(p)
     if len(moved) < 2:
         names = ", ".join(AXIS_NAMES[k] for k in moved) or "none"
-        raise InvalidInputError(
-            "a mount sweep needs scans along at least two robot axes (moved by at least "
+        problems.append(
+            "a mount sweep needs scans along at least two robot axes (each moved by at least "
             f"{MIN_AXIS_TRAVEL_MM:g} mm); moved here: {names}"
         )
-    centred = p[:, moved] - p[:, moved].mean(axis=0)
-    sv = np.linalg.svd(centred, compute_uv=False)
-    if sv[-1] < 1e-6 * max(sv[0], 1.0):
-        raise InvalidInputError(
-            "a mount sweep's commanded positions must move the axes independently: here "
-            + " and ".join(AXIS_NAMES[k] for k in moved)
-            + " always move together (every position lies on one line)"
-        )
+    elif p.shape[0] >= 2:
+        centred = p[:, moved] - p[:, moved].mean(axis=0)
+        sv = np.linalg.svd(centred, compute_uv=False)
+        if sv[-1] < 1e-6 * max(float(sv[0]), 1.0):
+            problems.append(
+                "a mount sweep's commanded positions must move the axes independently: here "
+                + " and ".join(AXIS_NAMES[k] for k in moved)
+                + " always move together (every position lies on one line)"
+            )
+    return problems
 
 
 @dataclass(frozen=True)
@@ -389,13 +402,12 @@ def fit_mount(
     """
     p = _as_rows(positions_w_mm, None, "positions_w_mm")
     n = p.shape[0]
-    if n < MIN_MOUNT_SCANS:
-        raise InvalidInputError(f"a mount sweep needs at least {MIN_MOUNT_SCANS} scans, got {n}")
+    if problems := design_problems(p):
+        raise InvalidInputError("; ".join(problems))
     tips = _as_rows(tips_ct_mm, n, "tips_ct_mm")
     dirs = _as_rows(directions_ct, n, "directions_ct")
     across = tips if axis_points_ct_mm is None else _as_rows(axis_points_ct_mm, n, "axis_points")
     moved, _ = _moved_axes(p)
-    _check_design(p, moved)
 
     dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
     dirs = dirs * np.sign(dirs @ dirs[0])[:, None]

@@ -2,7 +2,7 @@
 
 A study is a folder holding ``study.toml`` and DICOM files in any layout under it::
 
-    kind = "offset-sweep"            # or "position-check", "posture-check"
+    kind = "offset-sweep"            # or "mount-sweep", "position-check", "posture-check"
     description = "optional free text"
     tolerance_mm = 2.5               # optional (verification kinds), default 2.5
     tolerance_deg = 1.43             # optional (verification kinds), default asin(2.5/100)
@@ -15,6 +15,8 @@ A study is a folder holding ``study.toml`` and DICOM files in any layout under i
     # series_uid = "1.2.…"           #   series_uid,
     # series_number = 3              #   series_number
     y_w_mm = 0.0                     # robot y_W position (offset-sweep: required)
+    x_w_mm = 0.0                     # mount-sweep: the commanded robot-world position
+    z_w_mm = 0.0                     #   (x_w_mm, y_w_mm, z_w_mm all required)
     ideal_direction_ct = [0.0, 1.0, 0.0]  # optional ideal needle direction, root->tip, LPS
     commanded_d_mm = [0.0, 20.0, 0.0]     # position-check: doctor-frame commanded position
     phi_a_deg = 0.0                  # posture-check: commanded angles (doctor frame)
@@ -41,7 +43,7 @@ from typing import Any, Protocol
 from needlect.errors import InvalidInputError, ManifestError
 
 MANIFEST_NAME = "study.toml"
-KINDS = ("offset-sweep", "position-check", "posture-check")
+KINDS = ("offset-sweep", "mount-sweep", "position-check", "posture-check")
 DEFAULT_TOLERANCE_MM = 2.5
 DEFAULT_TOLERANCE_DEG = math.degrees(math.asin(2.5 / 100.0))  # eq. 25: 1.4325...
 
@@ -71,7 +73,9 @@ _SCAN_KEYS = {
     "path",
     "series_uid",
     "series_number",
+    "x_w_mm",
     "y_w_mm",
+    "z_w_mm",
     "ideal_direction_ct",
     "commanded_d_mm",
     "phi_a_deg",
@@ -95,6 +99,9 @@ class Scan:
     series_number: int | None = None
     y_w_mm: float | None = None
     ideal_direction_ct: tuple[float, float, float] | None = None
+    #: a mount sweep's commanded robot-world position besides y_w_mm (mm)
+    x_w_mm: float | None = None
+    z_w_mm: float | None = None
     commanded_d_mm: tuple[float, float, float] | None = None
     phi_a_deg: float | None = None
     phi_b_deg: float | None = None
@@ -317,6 +324,8 @@ def _parse_scan(
         series_uid=series_uid,
         series_number=series_number,
         y_w_mm=ctx.number(table, "y_w_mm", limit=_MAX_ABS_MM),
+        x_w_mm=ctx.number(table, "x_w_mm", limit=_MAX_ABS_MM),
+        z_w_mm=ctx.number(table, "z_w_mm", limit=_MAX_ABS_MM),
         ideal_direction_ct=ctx.vector(table, "ideal_direction_ct", unit=True),
         commanded_d_mm=ctx.vector(table, "commanded_d_mm", unit=False),
         phi_a_deg=ctx.number(table, "phi_a_deg", limit=_MAX_ABS_ANGLE_DEG),
@@ -409,6 +418,10 @@ def _kind_field_problems(manifest: Path, kind: str, scans: Sequence[Scan]) -> li
     for s in scans:
         if kind == "offset-sweep" and s.y_w_mm is None:
             problems.append(f"{manifest}: {s.where}: y_w_mm: is required for an offset-sweep")
+        if kind == "mount-sweep":
+            for key in ("x_w_mm", "y_w_mm", "z_w_mm"):
+                if getattr(s, key) is None:
+                    problems.append(f"{manifest}: {s.where}: {key}: is required for a mount-sweep")
         if kind == "position-check" and s.commanded_d_mm is None:
             problems.append(
                 f"{manifest}: {s.where}: commanded_d_mm: is required for a position-check"
@@ -473,6 +486,20 @@ def sweep_problems(study: Study) -> list[str]:
             "y_W between its scans; give each scan the y_W it was taken at"
         )
     return problems
+
+
+def mount_problems(study: Study) -> list[str]:
+    """What makes a mount sweep unfit for calibration whatever its scans show: too few scans,
+    fewer than two robot axes moved, or axes that always move together
+    (:func:`needlect.calibrate.mount.design_problems`)."""
+    if study.kind != "mount-sweep":
+        return []
+    from needlect.calibrate.mount import design_problems
+
+    positions = [(s.x_w_mm, s.y_w_mm, s.z_w_mm) for s in study.scans]
+    if any(v is None for p in positions for v in p):
+        return []  # reported per scan by the field checks
+    return [f"{study.manifest_path}: {p}" for p in design_problems(positions)]  # type: ignore[arg-type]
 
 
 def load_study(folder: str | Path) -> Study:

@@ -26,7 +26,13 @@ from typing import Any
 import numpy as np
 
 from needlect.frames import PATIENT_POSITIONS, scanner_from_patient
-from needlect.results import CalibrationResult, ScanResult, VerificationResult, scan_id
+from needlect.results import (
+    AnyResult,
+    CalibrationResult,
+    MountCalibrationResult,
+    ScanResult,
+    scan_id,
+)
 
 #: what Slicer writes as ``@schema`` and reads back: its reader accepts any ``@schema`` that ends
 #: in ``markups-schema-v1.M.P.json`` (vtkMRMLMarkupsJsonStorageNode), which the ``$id`` inside the
@@ -186,12 +192,13 @@ def scan_markups(
     return lines
 
 
-def markups_document(result: CalibrationResult | VerificationResult) -> dict[str, Any]:
+def markups_document(result: AnyResult) -> dict[str, Any]:
     """The Slicer markups document of a calibration or a verification (one per study)."""
     markups: list[dict[str, Any]] = []
-    if isinstance(result, CalibrationResult):
+    if isinstance(result, CalibrationResult | MountCalibrationResult):
+        kind = "calibration" if isinstance(result, CalibrationResult) else "mount calibration"
         for s in result.scans:
-            markups.extend(scan_markups(s, kind="calibration"))
+            markups.extend(scan_markups(s, kind=kind))
     else:
         for s, sv in zip(result.scans, result.scan_verifications(), strict=True):
             error = sv.position_error_mm if sv is not None else None

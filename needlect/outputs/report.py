@@ -9,7 +9,9 @@ from typing import Any
 from needlect import __version__
 from needlect.calibrate import SweepConsistency
 from needlect.results import (
+    AnyResult,
     CalibrationResult,
+    MountCalibrationResult,
     ScanResult,
     VerificationResult,
     acquisition_date,
@@ -18,10 +20,12 @@ from needlect.results import (
 )
 
 
-def result_record(result: CalibrationResult | VerificationResult) -> dict[str, Any]:
-    """The JSON of a calibration or a verification."""
+def result_record(result: AnyResult) -> dict[str, Any]:
+    """The JSON of a calibration, a mount calibration or a verification."""
     if isinstance(result, CalibrationResult):
         return calibration_record(result)
+    if isinstance(result, MountCalibrationResult):
+        return mount_record(result)
     return verification_record(result)
 
 
@@ -123,6 +127,101 @@ def calibration_record(result: CalibrationResult) -> dict[str, Any]:
         "n_used": fit.n_used if fit else 0,
         "outliers": [result.scans[i].scan.index for i in fit.outliers] if fit else [],
         "exclude_outliers": result.exclude_outliers,
+        "angle_tolerance_deg": result.angle_tolerance_deg,
+        "fit_error": result.fit_error,
+        "warnings": list(result.warnings),
+        "ok": not result.failed,
+        "needlect_version": __version__,
+        "acquisition_date": acquisition_date(result),
+        "study": str(result.study.root),
+        "scans": scans,
+        "provenance": result.provenance,
+    }
+
+
+def _rows(matrix: Any) -> list[list[float]]:
+    return [[float(v) for v in row] for row in matrix]
+
+
+def mount_record(result: MountCalibrationResult) -> dict[str, Any]:
+    """The mount-sweep calibration JSON contract (docs/json.md)."""
+    fit = result.mount
+    where = {i: k for k, i in enumerate(result.fitted)} if fit is not None else {}
+    scans = []
+    for i, s in enumerate(result.scans):
+        k = where.get(i)
+        m = s.measurement
+        scans.append(
+            {
+                **scan_record(s, result.angle_tolerance_deg),
+                "x_w_mm": s.scan.x_w_mm,
+                "z_w_mm": s.scan.z_w_mm,
+                "axis_point_mm": (
+                    None if m is None or m.axis_point_mm is None else list(m.axis_point_mm)
+                ),
+                "residual_ct_mm": (
+                    None if k is None or fit is None else list(fit.residuals_ct_mm[k])
+                ),
+                "residual_across_mm": (
+                    None if k is None or fit is None else float(fit.residual_across_mm[k])
+                ),
+                "residual_along_mm": (
+                    None if k is None or fit is None else float(fit.residual_along_mm[k])
+                ),
+                "used_in_fit": k is not None,
+                "rejected": s.rejected,
+                "warnings": scan_warnings(s),
+                "notes": scan_info_notes(s),
+                "error": s.error,
+            }
+        )
+    return {
+        "kind": "mount-sweep",
+        "ct_from_world": _rows(fit.ct_from_world) if fit else None,
+        "doctor_from_world": _rows(fit.doctor_from_world) if fit else None,
+        "rotation_ci95_deg": fit.rotation_ci95_deg if fit else None,
+        "rotation_cov_doctor_rad2": _rows(fit.rotation_cov_doctor_rad2) if fit else None,
+        "theta_r_deg": fit.theta_r_deg if fit else None,
+        "theta_r_se_deg": fit.theta_r_se_deg if fit else None,
+        "theta_r_ci95_deg": list(fit.theta_r_ci95_deg) if fit else None,
+        "tilt_x_deg": fit.tilt_x_deg if fit else None,
+        "tilt_x_se_deg": fit.tilt_x_se_deg if fit else None,
+        "tilt_x_ci95_deg": list(fit.tilt_x_ci95_deg) if fit else None,
+        "tilt_y_deg": fit.tilt_y_deg if fit else None,
+        "tilt_y_se_deg": fit.tilt_y_se_deg if fit else None,
+        "tilt_y_ci95_deg": list(fit.tilt_y_ci95_deg) if fit else None,
+        "squareness_deg": fit.squareness_deg if fit else None,
+        "axis_pairs": (
+            [
+                {"axes": list(p.axes), "deviation_deg": p.deviation_deg, "se_deg": p.se_deg}
+                for p in fit.squareness
+            ]
+            if fit
+            else []
+        ),
+        "axes": (
+            [
+                {
+                    "name": a.name,
+                    "direction_ct": [float(v) for v in a.direction_ct],
+                    "off_rotation_deg": a.off_rotation_deg,
+                    "scale": a.scale,
+                    "scale_se": a.scale_se,
+                    "travel_mm": a.travel_mm,
+                }
+                for a in fit.axes
+            ]
+            if fit
+            else []
+        ),
+        "origin_ct_mm": [float(v) for v in fit.origin_ct_mm] if fit else None,
+        "needle_direction_ct": [float(v) for v in fit.needle_direction_ct] if fit else None,
+        "sigma_across_mm": fit.sigma_across_mm if fit else None,
+        "sigma_along_mm": fit.sigma_along_mm if fit else None,
+        "dof": fit.dof if fit else None,
+        "sweep_consistency": consistency_record(result.consistency),
+        "n_scans": len(result.scans),
+        "n_used": len(result.fitted) if fit else 0,
         "angle_tolerance_deg": result.angle_tolerance_deg,
         "fit_error": result.fit_error,
         "warnings": list(result.warnings),

@@ -37,7 +37,14 @@ import numpy as np
 from needlect import __version__
 from needlect.errors import InvalidInputError
 from needlect.outputs.markups import patient_from_scanner
-from needlect.results import CalibrationResult, ScanResult, VerificationResult, scan_id
+from needlect.results import (
+    AnyResult,
+    CalibrationResult,
+    MountCalibrationResult,
+    ScanResult,
+    VerificationResult,
+    scan_id,
+)
 
 if TYPE_CHECKING:
     from pydicom.dataset import Dataset
@@ -253,7 +260,7 @@ def _evidence(ds: Dataset) -> Dataset:
     return out
 
 
-def sr_document(result: CalibrationResult | VerificationResult) -> Dataset | None:
+def sr_document(result: AnyResult) -> Dataset | None:
     """The Comprehensive 3D SR of a calibration or a verification; None when no scan has a
     series (there is no source to copy the patient and study from)."""
     import highdicom
@@ -272,7 +279,7 @@ def sr_document(result: CalibrationResult | VerificationResult) -> Dataset | Non
 
     headers: dict[str, Dataset] = {}
     algorithm = AlgorithmIdentification(name="needlect", version=__version__)
-    if isinstance(result, CalibrationResult):
+    if isinstance(result, CalibrationResult | MountCalibrationResult):
         pairs: list[tuple[ScanResult, float | None]] = [(s, None) for s in result.scans]
     else:
         pairs = [
@@ -293,13 +300,18 @@ def sr_document(result: CalibrationResult | VerificationResult) -> Dataset | Non
         sources.extend(scan_src)
     if first_file is None:
         return None
-    if isinstance(result, CalibrationResult) and result.fit is not None:
+    theta_r_deg = (
+        result.fit.theta_r_deg
+        if isinstance(result, CalibrationResult) and result.fit is not None
+        else result.mount.theta_r_deg
+        if isinstance(result, MountCalibrationResult) and result.mount is not None
+        else None
+    )
+    if theta_r_deg is not None:
         theta = MeasurementsAndQualitativeEvaluations(
             tracking_identifier=TrackingIdentifier(uid=highdicom.UID(), identifier="calibration"),
             algorithm_id=algorithm,
-            measurements=[
-                _measurement(concepts()["theta_r"], result.fit.theta_r_deg, codes.UCUM.Degree, [])
-            ],
+            measurements=[_measurement(concepts()["theta_r"], theta_r_deg, codes.UCUM.Degree, [])],
         )
         groups.append(theta)
     first = _patient_and_study(first_file, headers)
@@ -319,7 +331,7 @@ def sr_document(result: CalibrationResult | VerificationResult) -> Dataset | Non
         procedure_reported=codes.LN.CTUnspecifiedBodyRegion,
         imaging_measurements=groups,
     )
-    kind = "calibration" if isinstance(result, CalibrationResult) else "verification"
+    kind = "verification" if isinstance(result, VerificationResult) else "calibration"
     sr = Comprehensive3DSR(
         evidence=[first, *(_evidence(ds) for ds in evidence[1:])],
         content=report[0],
