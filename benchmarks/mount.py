@@ -67,7 +67,9 @@ def run(row: Row, seed: int) -> dict[str, float]:
         meas.append(m)
         if p[0] == 0.0 and p[2] == 0.0:
             y_only.append((p[1], m))
-    fit = fit_mount(pos, tips, dirs, axis_points_ct_mm=points)
+    fit = fit_mount(
+        pos, tips, dirs, axis_points_ct_mm=points, slice_grids=[m.slice_grid_z_mm for m in meas]
+    )
     truth_rot = np.asarray(plan.truth["ct_from_world"])
     sweep = calibrate_sweep([y for y, _ in y_only], [m for _, m in y_only])
     out = {
@@ -82,6 +84,8 @@ def run(row: Row, seed: int) -> dict[str, float]:
         "square": fit.squareness[0].deviation_deg - row.squareness_deg,
         "sigma_across": fit.sigma_across_mm,
         "sigma_along": fit.sigma_along_mm,
+        "phase": float(bool(fit.phase_harmonics_mm)),
+        "sheared": float(fit.squareness_fitted),
         "theta_y_only": (sweep.fit.theta_r_deg - row.theta_r_deg) if sweep.fit else math.nan,
     }
     return out

@@ -1000,15 +1000,21 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         type=float,
         default=None,
         help="verification kinds: distance in mm (position) or ± limit in deg (posture) "
-        "instead of the paper's",
+        "instead of the paper's; mount-sweep: the travel of x_W and y_W each (default 100 "
+        "and 200 mm)",
     )
-    p.add_argument("--step", type=float, default=None, help="verification kinds: step in mm or deg")
+    p.add_argument(
+        "--step",
+        type=float,
+        default=None,
+        help="verification kinds: step in mm or deg; mount-sweep: step in mm (default 20)",
+    )
     p.add_argument(
         "--needle-length-mm",
         type=float,
         default=None,
         help="verification kinds: rendered needle length (the field of view must hold it; "
-        "default 80); --background: root to tip (default 120, shortened where the field of "
+        "default 80; mount-sweep 100); --background: root to tip (default 120, shortened where the field of "
         "view ends)",
     )
     p.add_argument("--robot", metavar="FILE", help="robot description TOML (default: placeholder)")
@@ -1419,8 +1425,17 @@ def _synth_mount_plan(args: argparse.Namespace) -> Any:
         raise InvalidInputError(
             "--tilt-deg, --specks and the interface options are not supported for mount-sweep"
         )
+    from needlect.synth.mount import DEFAULT_TRAVEL_MM, mount_positions
+
+    step = 20.0 if args.step is None else args.step
+    travel = {
+        axis: (stop if args.stop is None else args.stop, step)
+        for axis, (stop, _) in DEFAULT_TRAVEL_MM.items()
+    }
     return mount_sweep_plan(
         args.theta_r_deg,
+        positions_w_mm=mount_positions(travel),
+        needle_length_mm=100.0 if args.needle_length_mm is None else args.needle_length_mm,
         tilt_x_deg=args.mount_tilt_x_deg,
         tilt_y_deg=args.mount_tilt_y_deg,
         squareness_deg=args.squareness_deg,

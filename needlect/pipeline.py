@@ -400,6 +400,7 @@ def calibrate_mount_study(
                 for m in fitted_ms
                 if m is not None
             ],
+            slice_grids=[m.slice_grid_z_mm for m in fitted_ms if m is not None],
         )
     except InvalidInputError as exc:
         error = f"the {len(fitted)} scans measured and agreeing cannot give the mount: {exc}"

@@ -129,6 +129,12 @@ class CalibrationResult:
         )
 
 
+#: a mount sweep's axis whose measured scale departs from 1 by more than this is warned of (on
+#: thick slices the slices' sampling alone moves a short sweep's scale by a few tenths of a
+#: percent)
+SCALE_WARN = 0.01
+
+
 @dataclass(frozen=True)
 class MountCalibrationResult:
     """A mount sweep: the rotation CT ← robot world fitted to the scans' measured needles
@@ -164,15 +170,16 @@ class MountCalibrationResult:
                     out.append(
                         f"the robot's {pair.axes[0]} and {pair.axes[1]} axes are "
                         f"{90.0 + pair.deviation_deg:.3f}° apart (± {pair.se_deg:.3f}°), not "
-                        "square: the rotation fit assumes square axes, and its tilts absorb "
-                        "part of the difference"
+                        "square: the mount is fitted as the rotation nearest to the axes, with "
+                        "their squareness; a compensation by the rotation alone leaves it"
                     )
             for ax in m.axes:
-                if abs(ax.scale - 1.0) > max(3.0 * ax.scale_se, 0.002):
+                if abs(ax.scale - 1.0) > max(3.0 * ax.scale_se, SCALE_WARN):
                     out.append(
                         f"the needle moved {ax.scale:.4f} mm per commanded mm along {ax.name} "
                         f"(± {ax.scale_se:.4f}): is the robot's {ax.name} axis scaled as "
-                        "commanded, and are the x_w_mm/y_w_mm/z_w_mm values this scan's?"
+                        "commanded, and are the scans' x_w_mm/y_w_mm/z_w_mm the positions "
+                        "they were taken at?"
                     )
         return tuple(out)
 

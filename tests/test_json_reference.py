@@ -182,6 +182,11 @@ def outputs(small_sweep: WrittenStudy, tmp_path_factory: pytest.TempPathFactory)
         out = tmp / f"{name}-v"
         assert main(["verify", str(tmp / name), "--out", str(out), "--jobs", "1"]) == 0
         verifications.append(_read_json(out / "verification.json"))
+    mount = ["--kind", "mount-sweep", "--stop", "40", "--needle-length-mm", "40"]
+    assert main(["synth", str(tmp / "mount"), *mount, "--rows", "192", "--cols", "192"]) == 0
+    assert (
+        main(["calibrate", str(tmp / "mount"), "--out", str(tmp / "mount-c"), "--jobs", "1"]) == 0
+    )
     target = ["--target-d", "10", "20", "30", "5", "-5", "--json", str(tmp / "c.json")]
     assert main(["compensate", "--calibration", str(calibration), *target]) == 0
     assert main(["inspect", str(small_sweep.root), "--json", str(tmp / "i.json")]) == 0
@@ -194,6 +199,7 @@ def outputs(small_sweep: WrittenStudy, tmp_path_factory: pytest.TempPathFactory)
         summary = list(csv.DictReader(f))
     return {
         "calibration.json": [_read_json(calibration)],
+        "calibration.json (mount-sweep)": [_read_json(tmp / "mount-c" / "calibration.json")],
         "verification.json": [
             *verifications,
             _read_json(tmp / "batch" / "position" / "verification.json"),

@@ -69,6 +69,13 @@ def test_free_axes_see_a_robot_that_is_not_square() -> None:
     pos, tips, dirs = _plan_arrays(plan)
     fit = fit_mount(pos, tips, dirs)
     assert fit.squareness_deg == pytest.approx(0.5, abs=1e-6)
+    # the axes are found not square, and the mount is the rotation nearest to them
+    assert fit.squareness_fitted
+    truth = np.asarray(plan.truth["ct_from_world"])
+    assert rotation_error_deg(fit.ct_from_world, truth) < 1e-5
+    forced = fit_mount(pos, tips, dirs, square_axes=True)
+    assert not forced.squareness_fitted
+    assert rotation_error_deg(forced.ct_from_world, truth) > 0.05  # square axes bend it
     a = mount_axes_matrix(0.5)
     assert math.degrees(math.acos(a[:, 0] @ a[:, 1])) == pytest.approx(90.5)
 

@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from needlect import frames
 from needlect.errors import InvalidInputError
-from needlect.tdist import t_quantile
+from needlect.tdist import f_sf, t_quantile
 
 FloatArray = NDArray[np.float64]
 
@@ -53,6 +53,10 @@ MIN_SIGMA_ALONG_MM = 0.01
 #: Starting scatters (mm) before the sweep's own residuals say better.
 PRIOR_SIGMA_ACROSS_MM = 0.05
 PRIOR_SIGMA_ALONG_MM = 0.5
+#: The axes count as not square when a pair's angle departs from 90° by more than this many
+#: of its standard errors and by more than SQUARENESS_MIN_DEG
+SQUARENESS_SIGMAS = 3.0
+SQUARENESS_MIN_DEG = 0.01
 #: Fewest scans a mount sweep needs (3 residuals each, 6 parameters).
 MIN_MOUNT_SCANS = 4
 #: Samples of the rotation error's distribution behind ``rotation_ci95_deg`` (fixed seed).
@@ -116,6 +120,13 @@ class MountFit:
     residual_along_mm: FloatArray  # (n,): its signed part along the needle (root -> tip)
     axes: tuple[MountAxis, ...]
     squareness: tuple[AxisPairSquareness, ...]
+    #: the axes' squareness was fitted with the rotation (the axes are not square: the
+    #: rotation is the nearest one to them), else they were taken as square
+    squareness_fitted: bool = False
+    #: the slices' sampling bias of the scans' z fitted with the rotation, ``Σ b_m sin(2π m φ)``
+    #: (:func:`needlect.calibrate.slice_phase_correction`'s model): its ``b_m`` in mm, or empty
+    #: where it was not fitted (no regular slice grid, or not significant)
+    phase_harmonics_mm: tuple[float, ...] = ()
 
     @property
     def squareness_deg(self) -> float | None:
@@ -242,34 +253,61 @@ def design_problems(positions_w_mm: ArrayLike) -> list[str]:
     return problems
 
 
+def shear_matrix(pairs: Sequence[tuple[int, int]], gamma_rad: ArrayLike) -> FloatArray:
+    """The robot's unit axes (columns, in a square frame) where each axis pair ``(j, k)`` in
+    ``pairs`` leans together by half of its ``gamma`` each, so that the angle between them is
+    ``90° + gamma``: a symmetric shear, whose nearest rotation is the identity."""
+    g = np.asarray(gamma_rad, dtype=np.float64).reshape(-1)
+    a = np.eye(3)
+    for (j, k), gamma in zip(pairs, g, strict=True):
+        a[k, j] -= math.sin(gamma / 2.0)
+        a[j, k] -= math.sin(gamma / 2.0)
+    return np.asarray(a / np.linalg.norm(a, axis=0), dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class _Problem:
-    """One weighted fit: commanded positions, observed points, the weights' rows."""
+    """One weighted fit: commanded positions, observed points, the weights' rows, and the axis
+    pairs whose squareness is fitted (none: square axes)."""
 
     p: FloatArray
     q: FloatArray
     weights: FloatArray
+    pairs: tuple[tuple[int, int], ...] = ()
+    #: ``(n, H)``: the slice-phase sines of each scan's z (none: no slice-phase term)
+    phase: FloatArray | None = None
+
+    @property
+    def n_extra(self) -> int:
+        return len(self.pairs) + (0 if self.phase is None else self.phase.shape[1])
+
+    def model(self, x: FloatArray, r0: FloatArray) -> FloatArray:
+        """The CT displacement per commanded mm (columns) for ``x = (δω in CT, c, γ..., b...)``."""
+        return _rotvec_matrix(x[:3]) @ r0 @ shear_matrix(self.pairs, x[6 : 6 + len(self.pairs)])
 
     def residuals(self, x: FloatArray, r0: FloatArray) -> FloatArray:
-        """Whitened residuals for ``x = (δω in CT, c)`` about the rotation ``r0``."""
-        r = _rotvec_matrix(x[:3]) @ r0
-        res = self.q - x[3:6] - self.p @ r.T
+        """Whitened residuals about the rotation ``r0``."""
+        res = self.q - x[3:6] - self.p @ self.model(x, r0).T
+        if self.phase is not None:
+            res[:, 2] -= self.phase @ x[6 + len(self.pairs) :]
         return np.asarray((res @ self.weights.T).ravel(), dtype=np.float64)
 
 
-def _solve_rotation(prob: _Problem, r0: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Weighted least squares for ``(δω, c)`` around ``r0``: returns the rotation, c and the
-    whitened Jacobian at the solution."""
+def _solve_rotation(
+    prob: _Problem, r0: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Weighted least squares for ``(δω, c, γ)`` around ``r0``: returns the rotation, c, the
+    squareness angles (rad) and the whitened Jacobian at the solution."""
     from scipy.optimize import least_squares
 
     c0 = prob.q.mean(axis=0) - r0 @ prob.p.mean(axis=0)
-    x0 = np.concatenate([np.zeros(3), c0])
+    x0 = np.concatenate([np.zeros(3), c0, np.zeros(prob.n_extra)])
     sol = least_squares(prob.residuals, x0, args=(r0,), method="lm", xtol=1e-15, ftol=1e-15)
     rot = _rotvec_matrix(sol.x[:3]) @ r0
     # the Jacobian about the solution itself (δω = 0 there), for the covariance
     x1 = np.concatenate([np.zeros(3), sol.x[3:]])
     jac = _numeric_jacobian(lambda x: prob.residuals(x, rot), x1)
-    return rot, np.asarray(sol.x[3:6]), jac
+    return rot, np.asarray(sol.x[3:6]), np.asarray(sol.x[6:]), jac
 
 
 def _numeric_jacobian(fun: Callable[[FloatArray], FloatArray], x: FloatArray) -> FloatArray:
@@ -379,6 +417,8 @@ def fit_mount(
     directions_ct: ArrayLike,
     *,
     axis_points_ct_mm: ArrayLike | None = None,
+    square_axes: bool | None = None,
+    slice_grids: Sequence[tuple[float, float] | None] | None = None,
 ) -> MountFit:
     """Fit the mount rotation to a mount sweep.
 
@@ -393,6 +433,16 @@ def fit_mount(
     axis_points_ct_mm:
         ``(n, 3)`` points on each scan's fitted axis where it is placed best (the measurement's
         ``axis_point_mm``): they say where the needle is across itself.  Default: the tips.
+    square_axes:
+        True: the robot's axes are square (the rotation alone is fitted); False: each moved
+        pair's squareness is fitted with it (a symmetric shear, so that the rotation is the
+        nearest one to the axes); None (default): square unless the free fit of the axes finds
+        them not square (:data:`SQUARENESS_SIGMAS`).
+    slice_grids:
+        per scan ``(z of the first slice plane, slice spacing)`` of a regular axial stack (the
+        measurement's ``slice_grid_z_mm``), or None: where every scan has one of the same
+        spacing, the slices' sampling bias of the scans' z is fitted with the rotation when an
+        F test finds it significant (p < 0.05).
 
     Raises
     ------
@@ -417,18 +467,33 @@ def fit_mount(
     # the tip's place along the needle with the axis' place across it
     q = across - np.outer((across - tips) @ u, u)
 
-    rot, c, jac, sigma = _fit_weighted(p, q, basis)
-    dof = 3 * n - 6
+    rot, c, _, jac, sigma = _fit_weighted(p, q, basis)
+    weights = np.diag([1 / sigma[0], 1 / sigma[0], 1 / sigma[1]]) @ basis
+    axes, squareness = _free_axes(p, q, weights, moved, rot)
+    pairs: tuple[tuple[int, int], ...] = ()
+    if square_axes is False or (square_axes is None and _not_square(squareness)):
+        pairs = tuple((j, k) for i, j in enumerate(moved) for k in moved[i + 1 :])
+    phase = _phase_basis(q[:, 2], slice_grids)
+    if phase is not None and not _phase_significant(p, q, basis, pairs, phase):
+        phase = None
+    if pairs or phase is not None:
+        rot, c, extra, jac, sigma = _fit_weighted(p, q, basis, pairs, phase)
+        weights = np.diag([1 / sigma[0], 1 / sigma[0], 1 / sigma[1]]) @ basis
+        axes, squareness = _free_axes(p, q, weights, moved, rot)
+    else:
+        extra = np.zeros(0)
+    gamma, harmonics = extra[: len(pairs)], extra[len(pairs) :]
+    dof = 3 * n - 6 - len(extra)
     cov_full = np.linalg.pinv(jac.T @ jac)
     d_from_ct = frames.doctor_from_ct()
     cov_rot_d = d_from_ct @ cov_full[:3, :3] @ d_from_ct.T
     d_from_w = d_from_ct @ rot
     deg, se_deg = _angles_with_se(d_from_w, cov_rot_d)
     t95 = _t95(dof)
-    residuals = q - c - p @ rot.T
+    residuals = q - c - p @ (rot @ shear_matrix(pairs, gamma)).T
+    if phase is not None:
+        residuals[:, 2] -= phase @ harmonics
     res_b = residuals @ basis.T
-    weights = np.diag([1 / sigma[0], 1 / sigma[0], 1 / sigma[1]]) @ basis
-    axes, squareness = _free_axes(p, q, weights, moved, rot)
     return MountFit(
         ct_from_world=rot,
         doctor_from_world=d_from_w,
@@ -453,20 +518,28 @@ def fit_mount(
         residual_along_mm=res_b[:, 2].copy(),
         axes=axes,
         squareness=squareness,
+        squareness_fitted=bool(pairs),
+        phase_harmonics_mm=tuple(float(b) for b in harmonics),
     )
 
 
 def _fit_weighted(
-    p: FloatArray, q: FloatArray, basis: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray, tuple[float, float]]:
-    """The rotation, origin and whitened Jacobian, with the across and along scatters
-    re-estimated from the residuals until they settle."""
+    p: FloatArray,
+    q: FloatArray,
+    basis: FloatArray,
+    pairs: tuple[tuple[int, int], ...] = (),
+    phase: FloatArray | None = None,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, tuple[float, float]]:
+    """The rotation, origin, extra parameters (squareness angles in rad, then slice-phase
+    harmonics in mm) and whitened Jacobian, with the across and along scatters re-estimated
+    from the residuals until they settle."""
     r0 = _kabsch(p, q)
     sigma = (PRIOR_SIGMA_ACROSS_MM, PRIOR_SIGMA_ALONG_MM)
     for _ in range(8):
         scale = np.array([sigma[0], sigma[0], sigma[1]])
-        rot, c, jac = _solve_rotation(_Problem(p, q, np.diag(1.0 / scale) @ basis), r0)
-        res_w = (q - c - p @ rot.T) @ basis.T / scale
+        prob = _Problem(p, q, np.diag(1.0 / scale) @ basis, pairs, phase)
+        rot, c, gamma, jac = _solve_rotation(prob, r0)
+        res_w = prob.residuals(np.concatenate([np.zeros(3), c, gamma]), rot).reshape(-1, 3)
         s_across, s_along = _group_scatter(res_w, jac)
         new = (
             max(MIN_SIGMA_ACROSS_MM, sigma[0] * s_across) if s_across is not None else sigma[0],
@@ -478,8 +551,9 @@ def _fit_weighted(
         if settled:
             break
     scale = np.array([sigma[0], sigma[0], sigma[1]])
-    rot, c, jac = _solve_rotation(_Problem(p, q, np.diag(1.0 / scale) @ basis), r0)
-    return rot, c, jac, sigma
+    prob = _Problem(p, q, np.diag(1.0 / scale) @ basis, pairs, phase)
+    rot, c, extra, jac = _solve_rotation(prob, r0)
+    return rot, c, extra, jac, sigma
 
 
 def _angles_with_se(
@@ -495,6 +569,52 @@ def _angles_with_se(
     cov = grad @ cov_rot_d @ grad.T
     deg = np.degrees(np.array(mount_angles(doctor_from_world)))
     return deg, np.degrees(np.sqrt(np.clip(np.diag(cov), 0.0, None)))
+
+
+def _phase_basis(
+    z_mm: FloatArray, grids: Sequence[tuple[float, float] | None] | None
+) -> FloatArray | None:
+    """The slice-phase sines ``sin(2π m φ_i)`` of each scan's z (one harmonic below 10 scans,
+    two from 10), or None without a regular slice grid of one spacing on every scan."""
+    if grids is None or len(grids) != len(z_mm) or any(g is None for g in grids):
+        return None
+    spacings = [g[1] for g in grids if g is not None]
+    if max(spacings) - min(spacings) > 1e-6 * max(spacings):
+        return None
+    z0 = np.array([g[0] for g in grids if g is not None])
+    phase = np.mod((z_mm - z0) / spacings[0], 1.0)
+    harmonics = 1 if len(z_mm) < 10 else 2
+    return np.column_stack([np.sin(2 * math.pi * m * phase) for m in range(1, harmonics + 1)])
+
+
+def _phase_significant(
+    p: FloatArray,
+    q: FloatArray,
+    basis: FloatArray,
+    pairs: tuple[tuple[int, int], ...],
+    phase: FloatArray,
+) -> bool:
+    """A nested-model F test (p < 0.05) of the slice-phase term, both fits weighted alike."""
+    rot, c, extra, _, sigma = _fit_weighted(p, q, basis, pairs)
+    weights = np.diag([1 / sigma[0], 1 / sigma[0], 1 / sigma[1]]) @ basis
+    base = _Problem(p, q, weights, pairs)
+    x0 = np.concatenate([np.zeros(3), c, extra])
+    rss0 = float(np.sum(base.residuals(x0, rot) ** 2))
+    rot1, c1, extra1, _ = _solve_rotation(_Problem(p, q, weights, pairs, phase), rot)
+    full = _Problem(p, q, weights, pairs, phase)
+    rss1 = float(np.sum(full.residuals(np.concatenate([np.zeros(3), c1, extra1]), rot1) ** 2))
+    h = phase.shape[1]
+    dof1 = 3 * p.shape[0] - 6 - len(pairs) - h
+    if dof1 <= 0 or rss1 <= 0.0:
+        return False
+    f = ((rss0 - rss1) / h) / (rss1 / dof1)
+    return f > 0 and f_sf(f, h, dof1) < 0.05
+
+
+def _not_square(pairs: Sequence[AxisPairSquareness]) -> bool:
+    return any(
+        abs(p.deviation_deg) > max(SQUARENESS_SIGMAS * p.se_deg, SQUARENESS_MIN_DEG) for p in pairs
+    )
 
 
 def _interval(value: float, se: float, t95: float) -> tuple[float, float]:

@@ -191,6 +191,8 @@ def mount_record(result: MountCalibrationResult) -> dict[str, Any]:
         "tilt_y_se_deg": fit.tilt_y_se_deg if fit else None,
         "tilt_y_ci95_deg": list(fit.tilt_y_ci95_deg) if fit else None,
         "squareness_deg": fit.squareness_deg if fit else None,
+        "squareness_fitted": fit.squareness_fitted if fit else None,
+        "phase_harmonics_mm": list(fit.phase_harmonics_mm) if fit else [],
         "axis_pairs": (
             [
                 {"axes": list(p.axes), "deviation_deg": p.deviation_deg, "se_deg": p.se_deg}
