@@ -1,0 +1,145 @@
+"""A mount sweep end to end: synth -> calibrate -> calibration.json, markups, recording, batch,
+checked against the synthetic robot's known mount (truth.json)."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from needlect.cli import main
+from tests.rrd_helpers import read_rrd
+from tests.test_markups import SCHEMA_PATH, problems
+
+SMALL = ["--rows", "192", "--cols", "192", "--thickness-mm", "1", "--slices", "12"]
+
+
+@pytest.fixture(scope="module")
+def mount_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("mount") / "study"
+    args = ["--kind", "mount-sweep", "--stop", "60", "--needle-length-mm", "40"]
+    tilts = ["--mount-tilt-x-deg", "0.4", "--mount-tilt-y-deg", "-0.3", "--seed", "5"]
+    assert main(["synth", str(root), *args, *tilts, *SMALL]) == 0
+    return root
+
+
+@pytest.fixture(scope="module")
+def calibrated(mount_study: Path) -> Path:
+    out = mount_study.parent / "out"
+    rrd = out / "calibration.rrd"
+    assert main(["calibrate", str(mount_study), "--out", str(out), "--rrd", str(rrd)]) == 0
+    return out
+
+
+def _read(path: Path) -> Any:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def test_calibrate_finds_the_true_mount(mount_study: Path, calibrated: Path) -> None:
+    truth = _read(mount_study / "truth.json")
+    result = _read(calibrated / "calibration.json")
+    assert result["kind"] == "mount-sweep" and result["ok"]
+    for key in ("theta_r_deg", "tilt_x_deg", "tilt_y_deg"):
+        assert result[key] == pytest.approx(truth[key], abs=0.03), key
+        lo, hi = result[key.replace("_deg", "_ci95_deg")]
+        assert lo < result[key] < hi
+    rot = np.asarray(result["ct_from_world"])
+    assert rot @ rot.T == pytest.approx(np.eye(3), abs=1e-9)
+    assert np.linalg.det(rot) == pytest.approx(1.0)
+
+
+def test_ct_from_world_maps_commanded_moves_onto_the_measured_tips(calibrated: Path) -> None:
+    """The documented contract: a displacement d_w in robot-world mm is ct_from_world @ d_w in
+    CT mm, checked on the scans' own commanded positions and measured axes."""
+    result = _read(calibrated / "calibration.json")
+    rot = np.asarray(result["ct_from_world"])
+    scans = result["scans"]
+    u = np.asarray(result["needle_direction_ct"])
+    first = scans[0]
+    for s in scans[1:]:
+        d_w = np.array([s["x_w_mm"], s["y_w_mm"], s["z_w_mm"]]) - np.array(
+            [first["x_w_mm"], first["y_w_mm"], first["z_w_mm"]]
+        )
+        moved = np.asarray(s["axis_point_mm"]) - np.asarray(first["axis_point_mm"])
+        off = moved - rot @ d_w
+        across = off - (off @ u) * u  # the axis point's place along the needle is its own
+        assert np.linalg.norm(across) < 0.1
+
+
+def test_the_markups_validate_against_slicers_schema(calibrated: Path) -> None:
+    import jsonschema
+
+    doc = _read(calibrated / "calibration.mrk.json")
+    assert problems(doc, jsonschema.Draft7Validator(_read(SCHEMA_PATH))) == []
+    assert len(doc["markups"]) == len(_read(calibrated / "calibration.json")["scans"])
+
+
+def test_the_recording_shows_the_fit(calibrated: Path) -> None:
+    logged = read_rrd(calibrated / "calibration.rrd")
+    for path in ("/ct/mount/fitted_tips", "/ct/mount/residuals", "/ct/mount/axes", "/summary"):
+        assert path in logged, sorted(logged)
+
+
+def test_the_summary_names_the_angles(mount_study: Path, tmp_path: Path, capsys: Any) -> None:
+    assert main(["calibrate", str(mount_study), "--out", str(tmp_path / "o")]) == 0
+    text = capsys.readouterr().out
+    assert "mount sweep" in text and "θ_r =" in text and "tilt_x =" in text
+    assert "squareness x_w–y_w" in text
+
+
+def _manifest_with(study: Path, dest: Path, edit: Any) -> Path:
+    shutil.copytree(study, dest)
+    manifest = dest / "study.toml"
+    manifest.write_text(edit(manifest.read_text(encoding="utf-8")), encoding="utf-8")
+    return dest
+
+
+def test_a_sweep_along_one_axis_is_refused_before_anything_is_read(
+    mount_study: Path, tmp_path: Path, capsys: Any
+) -> None:
+    def y_only(text: str) -> str:
+        return (
+            text.replace("x_w_mm = 20.0", "x_w_mm = 0.0")
+            .replace("x_w_mm = 40.0", "x_w_mm = 0.0")
+            .replace("x_w_mm = 60.0", "x_w_mm = 0.0")
+        )
+
+    study = _manifest_with(mount_study, tmp_path / "s", y_only)
+    assert main(["calibrate", str(study), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "study.toml" in err and "at least two robot axes" in err and "moved here: y_w" in err
+    assert not (tmp_path / "o" / "calibration.json").exists()
+
+
+def test_a_scan_without_its_position_is_named(
+    mount_study: Path, tmp_path: Path, capsys: Any
+) -> None:
+    study = _manifest_with(
+        mount_study, tmp_path / "s", lambda t: t.replace("z_w_mm = 0.0\n", "", 1)
+    )
+    assert main(["calibrate", str(study), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "[[scan]] #1" in err and "z_w_mm: is required for a mount-sweep" in err
+
+
+def test_the_line_fit_options_are_refused(mount_study: Path, tmp_path: Path, capsys: Any) -> None:
+    code = main(["calibrate", str(mount_study), "--out", str(tmp_path / "o"), "--method", "paper"])
+    assert code == 2
+    assert "mount-sweep" in capsys.readouterr().err
+
+
+def test_batch_calibrates_a_mount_sweep(mount_study: Path, tmp_path: Path) -> None:
+    archive = tmp_path / "archive"
+    shutil.copytree(mount_study, archive / "mount")
+    assert main(["batch", str(archive), "--out", str(tmp_path / "b"), "--jobs", "1"]) == 0
+    result = _read(tmp_path / "b" / "mount" / "calibration.json")
+    assert result["kind"] == "mount-sweep"
+    summary = (tmp_path / "b" / "summary.csv").read_text(encoding="utf-8")
+    assert "mount-sweep" in summary
+    theta = result["theta_r_deg"]
+    assert math.isfinite(theta) and f"{theta:.4f}"[:6] in summary
