@@ -692,12 +692,16 @@ def _add_compensate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
 
 
-def _theta_from_calibration(path: str) -> tuple[float, str]:
-    """θ_r (deg) from a calibration.json, and how to name where it came from."""
+def _theta_from_calibration(path: str) -> tuple[float, str, Any]:
+    """θ_r (deg) from a calibration.json, how to name where it came from, and a mount sweep's
+    whole rotation ``doctor_from_world`` (None for an offset sweep's θ_r alone)."""
     import math
     from pathlib import Path
 
+    import numpy as np
+
     from needlect.errors import InvalidInputError
+    from needlect.frames import is_rotation
     from needlect.limits import MAX_RESULT_BYTES
     from needlect.safeio import loads_json, read_regular_file
 
@@ -707,10 +711,10 @@ def _theta_from_calibration(path: str) -> tuple[float, str]:
     except UnicodeDecodeError as exc:
         raise InvalidInputError(f"--calibration {path}: is not UTF-8 text ({exc.reason})") from None
     doc = loads_json(text, f"--calibration {path}")
-    if not isinstance(doc, dict) or doc.get("kind") != "offset-sweep":
+    if not isinstance(doc, dict) or doc.get("kind") not in ("offset-sweep", "mount-sweep"):
         raise InvalidInputError(
             f"--calibration {path}: not a calibration.json of `needlect calibrate` (no "
-            '"kind": "offset-sweep")'
+            '"kind": "offset-sweep" or "mount-sweep")'
         )
     theta = doc.get("theta_r_deg")
     if theta is None:
@@ -718,17 +722,32 @@ def _theta_from_calibration(path: str) -> tuple[float, str]:
         raise InvalidInputError(f"--calibration {path}: the calibration gives no θ_r: {why}")
     if isinstance(theta, bool) or not isinstance(theta, int | float) or not math.isfinite(theta):
         raise InvalidInputError(f"--calibration {path}: theta_r_deg is not a number: {theta!r}")
+    mount = None
+    if doc["kind"] == "mount-sweep":
+        try:
+            mount = np.asarray(doc.get("doctor_from_world"), dtype=np.float64)
+        except (TypeError, ValueError):
+            mount = None
+        if mount is None or mount.shape != (3, 3) or not is_rotation(mount, atol=1e-6):
+            raise InvalidInputError(
+                f"--calibration {path}: doctor_from_world is not a 3x3 rotation"
+            )
     note = path
     ci = doc.get("theta_r_ci95_deg")
     if isinstance(ci, list) and len(ci) == 2 and all(isinstance(v, int | float) for v in ci):
         note += f", 95% CI [{ci[0]:+.3f}°, {ci[1]:+.3f}°]"
+    if mount is not None:
+        note += (
+            f"; the whole mount: tilts {doc.get('tilt_x_deg', 0.0):+.3f}° about x_W, "
+            f"{doc.get('tilt_y_deg', 0.0):+.3f}° about y_W"
+        )
     if doc.get("ok") is False:
         print(
             f"needlect compensate: warning: {path}: the calibration did not succeed in every "
             "scan (its ok is false); check it before trusting its θ_r",
             file=sys.stderr,
         )
-    return float(theta), note
+    return float(theta), note, mount
 
 
 def _rounded(value: Any, places: int = 9) -> Any:
@@ -751,8 +770,9 @@ def _run_compensate(args: argparse.Namespace) -> int:
     from needlect.outputs.write import dumps, write_json_atomic
     from needlect.robot import load_robot
 
+    mount = None
     if args.calibration is not None:
-        theta_r, theta_from = _theta_from_calibration(args.calibration)
+        theta_r, theta_from, mount = _theta_from_calibration(args.calibration)
     else:
         theta_r, theta_from = args.theta_r, "--theta-r"
     values = [theta_r, *args.target_d, args.q6]
@@ -782,7 +802,7 @@ def _run_compensate(args: argparse.Namespace) -> int:
     placeholder = args.robot is None
     x, y, z, phi_a, phi_b = args.target_d
     target = NeedleTarget.from_degrees([x, y, z], phi_a, phi_b, "doctor")
-    motion = compensate(robot, target, math.radians(theta_r), args.q6)
+    motion = compensate(robot, target, math.radians(theta_r), args.q6, doctor_from_world=mount)
     result = _rounded(
         {
             "robot": robot.source,
@@ -1014,8 +1034,8 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         type=float,
         default=None,
         help="verification kinds: rendered needle length (the field of view must hold it; "
-        "default 80; mount-sweep 100); --background: root to tip (default 120, shortened where the field of "
-        "view ends)",
+        "default 80; mount-sweep 100); --background: root to tip (default 120, shortened "
+        "where the field of view ends)",
     )
     p.add_argument("--robot", metavar="FILE", help="robot description TOML (default: placeholder)")
     p.add_argument("--rows", type=int, default=512, help="image rows")

@@ -100,17 +100,32 @@ class NeedleTarget:
         }
 
 
-def world_target_from_doctor(target_d: NeedleTarget, theta_r_rad: float) -> NeedleTarget:
+def _checked_rotation(matrix: ArrayLike) -> FloatArray:
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (3, 3) or not frames.is_rotation(m, atol=1e-6):
+        raise InvalidInputError("doctor_from_world: expected a 3x3 rotation (orthonormal, det +1)")
+    return m
+
+
+def world_target_from_doctor(
+    target_d: NeedleTarget, theta_r_rad: float, *, doctor_from_world: ArrayLike | None = None
+) -> NeedleTarget:
     """Eqs. 20-23: a doctor-frame target seen from the robot world frame.
 
-    Position and direction are rotated by ``world_from_doctor(θ_r)``; φ_A*, φ_B* are recovered
-    from the rotated direction in the same physical convention.
+    Position and direction are rotated by ``world_from_doctor(θ_r)`` (or, for a whole mount
+    calibrated by a mount sweep, by the transpose of its ``doctor_from_world``,
+    :mod:`needlect.calibrate.mount`); φ_A*, φ_B* are recovered from the rotated direction in
+    the same physical convention.
     """
     if target_d.frame != "doctor":
         raise InvalidInputError(f"expected a doctor-frame target, got a {target_d.frame} target")
     if not math.isfinite(theta_r_rad):
         raise InvalidInputError(f"theta_r: expected a finite angle, got {theta_r_rad}")
-    w_from_d = frames.world_from_doctor(theta_r_rad)
+    w_from_d = (
+        frames.world_from_doctor(theta_r_rad)
+        if doctor_from_world is None
+        else _checked_rotation(doctor_from_world).T
+    )
     position_w = w_from_d @ target_d.position_mm  # eq. 20
     direction_w = w_from_d @ target_d.direction  # eq. 21
     phi_a, phi_b = frames.angles_from_direction(direction_w, "world")  # eqs. 22-23
@@ -140,6 +155,8 @@ class CompensatedMotion:
         the world target's posture in the robot's eq. 3 convention (what eqs. 12-13 take).
     joints:
         the joint targets q1...q6.
+    doctor_from_world:
+        the whole mount rotation used instead of ``Rz(θ_r)`` (a mount sweep's), else None.
     """
 
     theta_r_rad: float
@@ -148,6 +165,7 @@ class CompensatedMotion:
     phi_a_eq3_rad: float
     phi_b_eq3_rad: float
     joints: rb.Joints
+    doctor_from_world: FloatArray | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (degrees, units and frames in the names)."""
@@ -160,6 +178,11 @@ class CompensatedMotion:
                 "phi_b_eq3_deg": math.degrees(self.phi_b_eq3_rad),
             },
             "joints": self.joints.to_dict(),
+            "doctor_from_world": (
+                None
+                if self.doctor_from_world is None
+                else [[float(v) for v in row] for row in self.doctor_from_world]
+            ),
         }
 
 
@@ -170,6 +193,7 @@ def compensate(
     q6_mm: float = 0.0,
     *,
     check_limits: bool = True,
+    doctor_from_world: ArrayLike | None = None,
 ) -> CompensatedMotion:
     """Doctor-frame target -> world-frame target (eqs. 20-23) -> joint targets (eqs. 12-16).
 
@@ -185,19 +209,30 @@ def compensate(
         the puncture axis (fixed, known).
     check_limits:
         raise :class:`InvalidInputError` naming the joint when a joint leaves its limits.
+    doctor_from_world:
+        the whole mount rotation (a mount sweep's ``doctor_from_world``), used instead of
+        ``Rz(θ_r)``; ``theta_r_rad`` is then only reported.
     """
-    target_w = world_target_from_doctor(target_d, theta_r_rad)
+    mount = None if doctor_from_world is None else _checked_rotation(doctor_from_world)
+    target_w = world_target_from_doctor(target_d, theta_r_rad, doctor_from_world=mount)
     phi_a_eq3, phi_b_eq3 = rb.eq3_angles_from_direction(robot.alpha3_sign, target_w.direction)
     joints = rb.inverse(
         robot, target_w.position_mm, phi_a_eq3, phi_b_eq3, q6_mm, check_limits=check_limits
     )
-    return CompensatedMotion(theta_r_rad, target_d, target_w, phi_a_eq3, phi_b_eq3, joints)
+    return CompensatedMotion(
+        theta_r_rad, target_d, target_w, phi_a_eq3, phi_b_eq3, joints, doctor_from_world=mount
+    )
 
 
 def doctor_pose_from_joints(
-    robot: rb.RobotDescription, q: rb.Joints, theta_r_rad: float
+    robot: rb.RobotDescription,
+    q: rb.Joints,
+    theta_r_rad: float,
+    *,
+    doctor_from_world: ArrayLike | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """Where the needle really is in Σ_D for joints ``q`` when the robot sits at ``θ_r``.
+    """Where the needle really is in Σ_D for joints ``q`` when the robot sits at ``θ_r`` (or on
+    a mount rotated by ``doctor_from_world``).
 
     Returns
     -------
@@ -205,5 +240,9 @@ def doctor_pose_from_joints(
         FK tip and unit direction (root -> tip), rotated by ``doctor_from_world(θ_r)``.
     """
     pose = rb.forward(robot, q)
-    d_from_w = frames.doctor_from_world(theta_r_rad)
+    d_from_w = (
+        frames.doctor_from_world(theta_r_rad)
+        if doctor_from_world is None
+        else _checked_rotation(doctor_from_world)
+    )
     return d_from_w @ pose.tip_mm, d_from_w @ pose.direction
