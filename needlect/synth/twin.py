@@ -67,6 +67,12 @@ class TwinSetup:
         the puncture axis, fixed.
     render_length_mm:
         root-to-tip length of the needle to render.
+    tilt_x_true_deg, tilt_y_true_deg:
+        the robot's real tilts about its x_W and y_W axes (a mount that does not stand level;
+        :func:`needlect.calibrate.mount.doctor_from_world_mount`).
+    mount_est:
+        the estimated whole mount rotation ``doctor_from_world`` (a mount sweep's) used for
+        compensation instead of ``theta_r_est_deg`` alone, or ``None``.
     """
 
     theta_r_true_deg: float
@@ -76,6 +82,9 @@ class TwinSetup:
     start_tip_ct_mm: Vec3 = (0.0, 0.0, 0.0)
     q6_mm: float = 0.0
     render_length_mm: float = 100.0
+    tilt_x_true_deg: float = 0.0
+    tilt_y_true_deg: float = 0.0
+    mount_est: tuple[Vec3, Vec3, Vec3] | None = None
 
     def __post_init__(self) -> None:
         for name in ("theta_r_true_deg", "q6_mm", "render_length_mm"):
@@ -89,11 +98,27 @@ class TwinSetup:
             )
         object.__setattr__(self, "home_d_mm", _v3(self.home_d_mm))
         object.__setattr__(self, "start_tip_ct_mm", _v3(self.start_tip_ct_mm))
+        if self.mount_est is not None:
+            rows = np.asarray(self.mount_est, dtype=np.float64)
+            if rows.shape != (3, 3) or not frames.is_rotation(rows, atol=1e-6):
+                raise InvalidInputError("twin setup: mount_est must be a 3x3 rotation")
+            object.__setattr__(self, "mount_est", tuple(_v3(r) for r in rows))
+
+    @property
+    def doctor_from_world_true(self) -> FloatArray:
+        """The robot's real mount: ``Rz(θ_r) · Ry(tilt_y) · Rx(tilt_x)``."""
+        from needlect.calibrate.mount import doctor_from_world_mount
+
+        return doctor_from_world_mount(
+            math.radians(self.theta_r_true_deg),
+            math.radians(self.tilt_x_true_deg),
+            math.radians(self.tilt_y_true_deg),
+        )
 
     @property
     def compensated(self) -> bool:
-        """True when motions are compensated with an estimated θ_r."""
-        return self.theta_r_est_deg is not None
+        """True when motions are compensated with an estimated θ_r or mount."""
+        return self.theta_r_est_deg is not None or self.mount_est is not None
 
     @property
     def doctor_origin_ct_mm(self) -> FloatArray:
@@ -154,9 +179,14 @@ def plan_scan(
     """
     target_d = cp.NeedleTarget.from_degrees(commanded_d_mm, phi_a_deg, phi_b_deg, "doctor")
     theta_cmd = math.radians(setup.theta_r_est_deg) if setup.theta_r_est_deg is not None else 0.0
-    motion = cp.compensate(setup.robot, target_d, theta_cmd, setup.q6_mm)
+    motion = cp.compensate(
+        setup.robot, target_d, theta_cmd, setup.q6_mm, doctor_from_world=setup.mount_est
+    )
     tip_d, dir_d = cp.doctor_pose_from_joints(
-        setup.robot, motion.joints, math.radians(setup.theta_r_true_deg)
+        setup.robot,
+        motion.joints,
+        math.radians(setup.theta_r_true_deg),
+        doctor_from_world=setup.doctor_from_world_true,
     )
     ct_from_d = frames.ct_from_doctor()
     tip_ct = setup.doctor_origin_ct_mm + ct_from_d @ tip_d
