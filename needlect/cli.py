@@ -1001,6 +1001,13 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default=None,
         help="estimated θ_r used to compensate the motion (default: the true θ_r)",
     )
+    p.add_argument(
+        "--calibration",
+        metavar="CALIBRATION.json",
+        default=None,
+        help="verification kinds: compensate the motion with this calibration's θ_r (a mount "
+        "sweep's: its whole mount) instead of --theta-r-est-deg",
+    )
     comp = p.add_mutually_exclusive_group()
     comp.add_argument(
         "--compensated",
@@ -1080,13 +1087,14 @@ def _add_synth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--mount-tilt-x-deg",
         type=float,
         default=0.0,
-        help="mount-sweep: the robot's tilt about its x_W axis (deg; docs/mount.md)",
+        help="mount-sweep and verification kinds: the robot's true tilt about its x_W axis "
+        "(deg; docs/mount.md)",
     )
     p.add_argument(
         "--mount-tilt-y-deg",
         type=float,
         default=0.0,
-        help="mount-sweep: the robot's tilt about its y_W axis (deg)",
+        help="mount-sweep and verification kinds: the robot's true tilt about its y_W axis (deg)",
     )
     p.add_argument(
         "--squareness-deg",
@@ -1369,11 +1377,22 @@ def _synth_check_plan(args: argparse.Namespace) -> Any:
         if value is not None and not math.isfinite(value):
             raise InvalidInputError(f"--{name.replace('_', '-')}: must be finite, got {value}")
     est = args.theta_r_est_deg if args.theta_r_est_deg is not None else args.theta_r_deg
+    mount = None
+    if args.calibration is not None:
+        if args.theta_r_est_deg is not None or not args.compensated:
+            raise InvalidInputError(
+                "--calibration compensates the motion by the calibration's θ_r (or a mount "
+                "sweep's whole mount): give it without --theta-r-est-deg and --uncompensated"
+            )
+        est, _, mount = _theta_from_calibration(args.calibration)
     setup = TwinSetup(
         theta_r_true_deg=args.theta_r_deg,
-        theta_r_est_deg=est if args.compensated else None,
+        theta_r_est_deg=est if args.compensated and mount is None else None,
         robot=load_robot(args.robot),
         render_length_mm=args.needle_length_mm if args.needle_length_mm is not None else 80.0,
+        tilt_x_true_deg=args.mount_tilt_x_deg,
+        tilt_y_true_deg=args.mount_tilt_y_deg,
+        mount_est=None if mount is None else tuple(map(tuple, mount)),
     )
     geometry = CheckGeometry(
         rows=args.rows,

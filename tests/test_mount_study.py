@@ -143,3 +143,31 @@ def test_batch_calibrates_a_mount_sweep(mount_study: Path, tmp_path: Path) -> No
     assert "mount-sweep" in summary
     theta = result["theta_r_deg"]
     assert math.isfinite(theta) and f"{theta:.4f}"[:6] in summary
+
+
+def test_a_check_compensated_by_the_mount_stays_where_theta_r_alone_drifts(
+    calibrated: Path, mount_study: Path, tmp_path: Path
+) -> None:
+    """The twin's position check on the same tilted robot, compensated by the mount sweep's
+    calibration, against θ_r alone (the paper's): the tilts' drift is gone."""
+    truth = _read(mount_study / "truth.json")
+    tilts = [
+        "--mount-tilt-x-deg",
+        str(truth["tilt_x_deg"]),
+        "--mount-tilt-y-deg",
+        str(truth["tilt_y_deg"]),
+    ]
+    small = ["--rows", "256", "--cols", "256", "--stop", "100", "--step", "50"]
+    worst = {}
+    for name, how in (
+        ("theta", ["--theta-r-est-deg", str(truth["theta_r_deg"])]),
+        ("mount", ["--calibration", str(calibrated / "calibration.json")]),
+    ):
+        study = tmp_path / name
+        assert main(["synth", str(study), "--kind", "position-check", *tilts, *how, *small]) == 0
+        assert main(["verify", str(study), "--out", str(tmp_path / f"{name}-v")]) == 0
+        result = _read(tmp_path / f"{name}-v" / "verification.json")
+        worst[name] = result["max_angle_error_deg"]
+    tilt = math.hypot(truth["tilt_x_deg"], truth["tilt_y_deg"])
+    assert worst["theta"] == pytest.approx(tilt, abs=0.1)
+    assert worst["mount"] < 0.1

@@ -84,7 +84,7 @@ class TwinSetup:
     render_length_mm: float = 100.0
     tilt_x_true_deg: float = 0.0
     tilt_y_true_deg: float = 0.0
-    mount_est: tuple[Vec3, Vec3, Vec3] | None = None
+    mount_est: tuple[Vec3, ...] | None = None
 
     def __post_init__(self) -> None:
         for name in ("theta_r_true_deg", "q6_mm", "render_length_mm"):
