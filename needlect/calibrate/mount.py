@@ -436,8 +436,8 @@ def fit_mount(
     square_axes:
         True: the robot's axes are square (the rotation alone is fitted); False: each moved
         pair's squareness is fitted with it (a symmetric shear, so that the rotation is the
-        nearest one to the axes); None (default): square unless the free fit of the axes finds
-        them not square (:data:`SQUARENESS_SIGMAS`).
+        nearest one to the axes); None (default): square unless the fit with the squareness
+        free finds them not square (:data:`SQUARENESS_SIGMAS`).
     slice_grids:
         per scan ``(z of the first slice plane, slice spacing)`` of a regular axial stack (the
         measurement's ``slice_grid_z_mm``), or None: where every scan has one of the same
@@ -470,9 +470,12 @@ def fit_mount(
     rot, c, _, jac, sigma = _fit_weighted(p, q, basis)
     weights = np.diag([1 / sigma[0], 1 / sigma[0], 1 / sigma[1]]) @ basis
     axes, squareness = _free_axes(p, q, weights, moved, rot)
+    all_pairs = tuple((j, k) for i, j in enumerate(moved) for k in moved[i + 1 :])
     pairs: tuple[tuple[int, int], ...] = ()
-    if square_axes is False or (square_axes is None and _not_square(squareness)):
-        pairs = tuple((j, k) for i, j in enumerate(moved) for k in moved[i + 1 :])
+    if square_axes is False or (
+        square_axes is None and _sheared_fit_not_square(p, q, basis, all_pairs)
+    ):
+        pairs = all_pairs
     phase = _phase_basis(q[:, 2], slice_grids)
     if phase is not None and not _phase_significant(p, q, basis, pairs, phase):
         phase = None
@@ -611,9 +614,18 @@ def _phase_significant(
     return f > 0 and f_sf(f, h, dof1) < 0.05
 
 
-def _not_square(pairs: Sequence[AxisPairSquareness]) -> bool:
+def _sheared_fit_not_square(
+    p: FloatArray, q: FloatArray, basis: FloatArray, pairs: tuple[tuple[int, int], ...]
+) -> bool:
+    """Whether the fit with each pair's squareness free finds a pair that is not square: its
+    angle off 90° by more than :data:`SQUARENESS_SIGMAS` of its standard errors (that fit's,
+    whose scatter a bent rigid fit does not inflate) and by more than SQUARENESS_MIN_DEG."""
+    _, _, gamma, jac, _ = _fit_weighted(p, q, basis, pairs)
+    cov = np.linalg.pinv(jac.T @ jac)
+    se = np.sqrt(np.clip(np.diag(cov)[6 : 6 + len(pairs)], 0.0, None))
     return any(
-        abs(p.deviation_deg) > max(SQUARENESS_SIGMAS * p.se_deg, SQUARENESS_MIN_DEG) for p in pairs
+        abs(math.degrees(g)) > max(SQUARENESS_SIGMAS * math.degrees(e), SQUARENESS_MIN_DEG)
+        for g, e in zip(gamma, se, strict=True)
     )
 
 
