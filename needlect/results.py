@@ -4,7 +4,7 @@ A :class:`ScanResult` is one manifest scan: its series, its measured needle (or 
 none) and what its study says of it.  A :class:`CalibrationResult` is an offset sweep
 calibrated, a :class:`MountCalibrationResult` a mount sweep's whole rotation fitted, a
 :class:`VerificationResult` a position or posture check verified.  Their JSON is
-:mod:`needlect.outputs.report`'s; the runner that makes them is :mod:`needlect.pipeline`.
+:mod:`needlect.outputs.report`'s; the runner that makes them is :mod:`needlect.app.pipeline`.
 """
 
 from __future__ import annotations

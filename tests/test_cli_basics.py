@@ -7,8 +7,8 @@ import pytest
 from conftest import copy_study
 
 from needlect import __version__
+from needlect.app.cli import main
 from needlect.calibrate import angle_error_deg
-from needlect.cli import main
 
 
 def test_version(capsys):
@@ -41,7 +41,7 @@ def test_calibrating_a_plain_study_imports_neither_pydicom_nor_scipy(small_sweep
     demo study is JPEG-LS compressed, so it does import pydicom.)"""
     study = small_sweep.root
     code = (
-        "import sys; from needlect.cli import main; "
+        "import sys; from needlect.app.cli import main; "
         f"rc = main(['calibrate', {str(study)!r}, '--out', {str(tmp_path)!r}, '--jobs', '1']); "
         "print(rc, sorted(m for m in ('pydicom', 'scipy', 'skimage', 'rerun') if m in sys.modules))"
     )
@@ -170,7 +170,7 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path, caps
     assert again["theta_r_deg"] == result["theta_r_deg"] and again["scans"] == result["scans"]
     from rrd_helpers import column, read_rrd
 
-    from needlect.review import TIMELINE_MM
+    from needlect.outputs.review.timelines import TIMELINE_MM
 
     ents = read_rrd(rrd)
     y = [int(s["y_w_mm"]) for s in result["scans"]]
@@ -219,8 +219,8 @@ def test_the_paper_rule_on_a_tilted_stack_says_it_does_not_apply(small_sweep, tm
         capsys.readouterr().out
     )
     # and the review's summary (the recording's Markdown) says it too
-    from needlect.pipeline import calibrate_study
-    from needlect.review import summary_markdown
+    from needlect.app.pipeline import calibrate_study
+    from needlect.outputs.review.calibration import summary_markdown
 
     assert f"**Warning:** {warning}." in summary_markdown(calibrate_study(study, method="paper"))
     assert main(["calibrate", str(study), "--json", "-", "--jobs", "1"]) == 0
@@ -304,7 +304,7 @@ def test_the_summary_lists_a_warning_that_many_scans_share_once() -> None:
     """Warnings of one kind (their text but the numbers) in three or more scans are one line
     with the scans and each differing number's range; fewer stay a line per scan, and the
     kinds keep the order they first appear in."""
-    from needlect.summary import scan_notes
+    from needlect.outputs.summary import scan_notes
 
     notes = [
         (1, "91 needle voxels saturated at 3071 HU (clipped)"),

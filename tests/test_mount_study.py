@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from needlect.cli import main
+from needlect.app.cli import main
 from tests.rrd_helpers import read_rrd
 from tests.test_markups import SCHEMA_PATH, problems
 

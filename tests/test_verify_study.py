@@ -18,10 +18,10 @@ import pytest
 
 from needlect import frames
 from needlect import robot as rb
-from needlect.cli import main
+from needlect.app.cli import main
+from needlect.app.pipeline import verify_study
 from needlect.errors import InvalidInputError, ManifestError
 from needlect.outputs.report import result_record
-from needlect.pipeline import verify_study
 from needlect.synth.checks import CheckGeometry, verification_plan
 from needlect.synth.render import RenderOptions
 from needlect.synth.study import StudyWriteOptions, write_study
@@ -173,7 +173,7 @@ def test_summary_says_when_a_direction_is_known_only_to_a_bound(studies: dict[st
     """A scan whose direction across the slices carries a bound (a needle seen by one gapped
     slice: ``direction_bias_bound_deg`` with its warning) qualifies the eq. 24 verdict in the
     verification's summary as in the calibration's."""
-    from needlect.summary import format_verification
+    from needlect.outputs.summary import format_verification
 
     result = verify_study(studies["phia_unc"])
     assert "known only to within" not in format_verification(result)
@@ -374,7 +374,7 @@ def test_rerun_recording_has_errors_and_tolerance(cli_study: Path, tmp_path: Pat
 
 
 def test_twin_sweep_recovers_theta_r(tmp_path: Path) -> None:
-    from needlect.pipeline import calibrate_study
+    from needlect.app.pipeline import calibrate_study
     from needlect.synth.checks import twin_sweep_plan
 
     plan = twin_sweep_plan(_setup(None), GEOMETRY, stop_mm=200.0, step_mm=100.0, seed=2)
@@ -388,7 +388,7 @@ def test_twin_sweep_recovers_theta_r(tmp_path: Path) -> None:
 def test_the_3d_view_labels_one_scans_needle(cli_study: Path, tmp_path: Path) -> None:
     # a label per scan ("tip", "root", "ideal") stacks into a block over the needles: only the
     # first measured scan keeps its labels in the opening view
-    from needlect.review_verify import VerificationRecording
+    from needlect.outputs.review.verification import VerificationRecording
 
     rec = VerificationRecording(rrd_path=tmp_path / "v.rrd")
     result = verify_study(cli_study, observer=rec.observe)

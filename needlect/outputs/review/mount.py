@@ -1,8 +1,8 @@
 """The Rerun recording of a mount sweep (``needlect calibrate --rrd`` on a ``mount-sweep``).
 
-:class:`MountRecording` is a :class:`~needlect.review.StudyRecording` (the same sinks, atomic
-``.rrd``, spawned viewer, and per-scan logging of volume, chosen slice and measured needle while
-the scan's volume is in memory), whose :meth:`finish` takes a
+:class:`MountRecording` is a :class:`~needlect.outputs.review.recording.StudyRecording` (the
+same sinks, atomic ``.rrd``, spawned viewer, and per-scan logging of volume, chosen slice and
+measured needle while the scan's volume is in memory), whose :meth:`finish` takes a
 :class:`~needlect.results.MountCalibrationResult` and logs the fitted mount.
 
 Entity paths added (``NN`` is the scan's 0-based position in the manifest)::
@@ -22,14 +22,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from needlect.review import StudyRecording
+from needlect.outputs.review.recording import StudyRecording
+from needlect.outputs.review.timelines import TIMELINE_SCAN
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
     from needlect.results import MountCalibrationResult
 
-TIMELINE_SCAN = "scan"
 _FITTED_COLOUR = (44, 160, 44)
 _RESIDUAL_COLOUR = (214, 39, 40)
 _AXIS_COLOURS = {"x_w": (255, 127, 14), "y_w": (31, 119, 180), "z_w": (148, 103, 189)}
