@@ -171,3 +171,28 @@ def test_a_check_compensated_by_the_mount_stays_where_theta_r_alone_drifts(
     tilt = math.hypot(truth["tilt_x_deg"], truth["tilt_y_deg"])
     assert worst["theta"] == pytest.approx(tilt, abs=0.1)
     assert worst["mount"] < 0.1
+
+
+def test_compensate_takes_the_whole_mount_and_says_the_error_to_expect(
+    calibrated: Path, tmp_path: Path
+) -> None:
+    calibration = calibrated / "calibration.json"
+    cal = _read(calibration)
+    bounds = []
+    for x in (50.0, 250.0):
+        out = tmp_path / f"c{x:.0f}.json"
+        target = ["--target-d", str(x), "-40", "-200", "0", "0"]
+        assert (
+            main(["compensate", "--calibration", str(calibration), *target, "--json", str(out)])
+            == 0
+        )
+        doc = _read(out)
+        assert np.asarray(doc["doctor_from_world"]) == pytest.approx(
+            np.asarray(cal["doctor_from_world"]), abs=1e-8
+        )
+        # the world target is the doctor target turned back by the whole mount
+        w = doc["target_w"]
+        back = np.asarray(cal["doctor_from_world"]) @ [w["x_w_mm"], w["y_w_mm"], w["z_w_mm"]]
+        assert back == pytest.approx([x, -40.0, -200.0], abs=1e-6)
+        bounds.append(doc["predicted_error"]["position_95_mm"])
+    assert 0.0 < bounds[0] < bounds[1]  # further from the base, more error to expect

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 EPILOG = """\
@@ -122,14 +123,28 @@ def positive_int(text: str) -> int:
     return value
 
 
-def theta_from_calibration(path: str, command: str = "compensate") -> tuple[float, str, Any]:
-    """θ_r (deg) from a calibration.json, how to name where it came from, and a mount sweep's
-    whole rotation ``doctor_from_world`` (None for an offset sweep's θ_r alone)."""
+@dataclass(frozen=True)
+class CalibrationRead:
+    """What ``--calibration FILE`` gives: θ_r, where it came from (for messages), a mount
+    sweep's whole rotation, and the calibration's uncertainty (a rotation-vector covariance in
+    Σ_D, rad², with its degrees of freedom; None where the file gives none)."""
+
+    theta_r_deg: float
+    note: str
+    doctor_from_world: Any  # 3x3 ndarray or None
+    rotation_cov_rad2: Any  # 3x3 ndarray or None
+    dof: int | None
+
+
+def read_calibration(path: str, command: str = "compensate") -> CalibrationRead:
+    """Read a ``calibration.json`` of an offset sweep (θ_r) or a mount sweep (the whole mount)
+    for ``--calibration``; a file that is neither, or gives no θ_r, is refused by name."""
     import math
     from pathlib import Path
 
     import numpy as np
 
+    from needlect.calibrate import theta_r_uncertainty_from_json
     from needlect.errors import InvalidInputError
     from needlect.frames import is_rotation
     from needlect.limits import MAX_RESULT_BYTES
@@ -152,16 +167,25 @@ def theta_from_calibration(path: str, command: str = "compensate") -> tuple[floa
         raise InvalidInputError(f"--calibration {path}: the calibration gives no θ_r: {why}")
     if isinstance(theta, bool) or not isinstance(theta, int | float) or not math.isfinite(theta):
         raise InvalidInputError(f"--calibration {path}: theta_r_deg is not a number: {theta!r}")
-    mount = None
+    mount = cov = None
+    dof: int | None = None
     if doc["kind"] == "mount-sweep":
-        try:
-            mount = np.asarray(doc.get("doctor_from_world"), dtype=np.float64)
-        except (TypeError, ValueError):
-            mount = None
-        if mount is None or mount.shape != (3, 3) or not is_rotation(mount, atol=1e-6):
+        mount = _matrix(doc.get("doctor_from_world"))
+        if mount is None or not is_rotation(mount, atol=1e-6):
             raise InvalidInputError(
                 f"--calibration {path}: doctor_from_world is not a 3x3 rotation"
             )
+        cov = _matrix(doc.get("rotation_cov_doctor_rad2"))
+        n = doc.get("dof")
+        dof = n if isinstance(n, int) and not isinstance(n, bool) and n >= 1 else None
+        if cov is None or not np.all(np.isfinite(cov)) or dof is None:
+            cov, dof = None, None
+    else:
+        try:
+            unc = theta_r_uncertainty_from_json(doc)
+            cov, dof = unc.rotation_cov_rad2, unc.dof
+        except InvalidInputError:
+            cov, dof = None, None
     note = path
     ci = doc.get("theta_r_ci95_deg")
     if isinstance(ci, list) and len(ci) == 2 and all(isinstance(v, int | float) for v in ci):
@@ -177,4 +201,15 @@ def theta_from_calibration(path: str, command: str = "compensate") -> tuple[floa
             "scan (its ok is false); check it before trusting its θ_r",
             file=sys.stderr,
         )
-    return float(theta), note, mount
+    return CalibrationRead(float(theta), note, mount, cov, dof)
+
+
+def _matrix(value: Any) -> Any:
+    """A 3x3 float array from nested lists, or None."""
+    import numpy as np
+
+    try:
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    return m if m.shape == (3, 3) else None

@@ -7,7 +7,7 @@ import argparse
 import sys
 from typing import Any
 
-from needlect.app.cli.common import new_command, theta_from_calibration
+from needlect.app.cli.common import new_command, read_calibration
 
 #: |θ_r| at and beyond which compensation is refused (the robot would face sideways or back)
 THETA_R_LIMIT_DEG = 90.0
@@ -83,6 +83,22 @@ def _rounded(value: Any, places: int = 9) -> Any:
     return value
 
 
+def _prediction(calibration: Any, target: Any, phi_a: float, phi_b: float) -> Any:
+    """The error to expect at ``target`` from the calibration's uncertainty
+    (:func:`needlect.calibrate.predict_target_error`), or None without one."""
+    if calibration is None or calibration.rotation_cov_rad2 is None:
+        return None
+    from needlect.calibrate import predict_target_error
+
+    return predict_target_error(
+        target.position_mm,
+        rotation_cov_rad2=calibration.rotation_cov_rad2,
+        dof=calibration.dof,
+        phi_a_deg=phi_a,
+        phi_b_deg=phi_b,
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     import math
 
@@ -91,11 +107,12 @@ def run(args: argparse.Namespace) -> int:
     from needlect.outputs.write import dumps, write_json_atomic
     from needlect.robot import load_robot
 
-    mount = None
-    if args.calibration is not None:
-        theta_r, theta_from, mount = theta_from_calibration(args.calibration)
+    calibration = read_calibration(args.calibration) if args.calibration is not None else None
+    if calibration is not None:
+        theta_r, theta_from = calibration.theta_r_deg, calibration.note
     else:
         theta_r, theta_from = args.theta_r, "--theta-r"
+    mount = None if calibration is None else calibration.doctor_from_world
     values = [theta_r, *args.target_d, args.q6]
     if not all(math.isfinite(v) for v in values):
         raise InvalidInputError("--theta-r, --target-d and --q6 must be finite numbers")
@@ -124,12 +141,14 @@ def run(args: argparse.Namespace) -> int:
     x, y, z, phi_a, phi_b = args.target_d
     target = NeedleTarget.from_degrees([x, y, z], phi_a, phi_b, "doctor")
     motion = compensate(robot, target, math.radians(theta_r), args.q6, doctor_from_world=mount)
+    prediction = _prediction(calibration, target, phi_a, phi_b)
     result = _rounded(
         {
             "robot": robot.source,
             "robot_placeholder": placeholder,
             **motion.to_dict(),
             "theta_r_deg": theta_r,
+            "predicted_error": None if prediction is None else prediction.to_dict(),
         }
     )
     if args.json == "-":
@@ -157,6 +176,19 @@ def run(args: argparse.Namespace) -> int:
     for name, val in motion.joints.to_dict().items():
         joint, unit = name.split("_")
         print(f"{joint} = {val:8.2f} {unit}")
+    print()
+    if prediction is None:
+        print(
+            "error to expect at this target: not known (θ_r given without its uncertainty; "
+            "--calibration CALIBRATION.json gives it)"
+        )
+    else:
+        print(
+            f"error to expect at this target (95 %, from the calibration's uncertainty): "
+            f"position {prediction.position_95_calibration_mm:.3f} mm, angle "
+            f"{prediction.angle_95_calibration_deg:.4f}° (the lever arm from the robot base's "
+            f"vertical: {prediction.horizontal_lever_arm_mm:.0f} mm)"
+        )
     if args.json:
         print(f"\nwrote {args.json}")
     return 0

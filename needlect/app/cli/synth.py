@@ -12,7 +12,7 @@ from needlect.app.cli.common import (
     iso_date,
     new_command,
     progress_printer,
-    theta_from_calibration,
+    read_calibration,
 )
 
 EPILOG = (
@@ -481,7 +481,8 @@ def _synth_check_plan(args: argparse.Namespace) -> Any:
                 "--calibration compensates the motion by the calibration's θ_r (or a mount "
                 "sweep's whole mount): give it without --theta-r-est-deg and --uncompensated"
             )
-        est, _, mount = theta_from_calibration(args.calibration, "synth")
+        read = read_calibration(args.calibration, "synth")
+        est, mount = read.theta_r_deg, read.doctor_from_world
     setup = TwinSetup(
         theta_r_true_deg=args.theta_r_deg,
         theta_r_est_deg=est if args.compensated and mount is None else None,
