@@ -274,6 +274,11 @@ class VerificationResult:
     tolerance_mm: float
     tolerance_deg: float
     provenance: dict[str, Any] = field(default_factory=dict)
+    #: with a calibration to judge against (``verify --calibration``): where it came from, and
+    #: per scan of ``verification`` whether its errors are explained by the calibration's
+    #: uncertainty and the measurement's (:func:`needlect.verify.expected_errors`)
+    calibration_source: str | None = None
+    expected: tuple[Any, ...] = ()
 
     @property
     def failed(self) -> bool:
@@ -291,6 +296,22 @@ class VerificationResult:
     def warnings(self) -> tuple[str, ...]:
         """Warnings about the study as a whole (the scans' own are in their records)."""
         return frames_of_reference_warnings(self.scans, "the position check")
+
+    @property
+    def calibration_explains(self) -> bool | None:
+        """Every verified scan's errors within what the calibration's uncertainty and the
+        measurement's leave (None without a calibration)."""
+        if self.calibration_source is None:
+            return None
+        return all(e.explained for e in self.expected if e is not None)
+
+    def scan_expected(self) -> list[Any]:
+        """Per manifest scan its expected-error explanation, or None."""
+        v = self.verification
+        if v is None or not self.expected:
+            return [None] * len(self.scans)
+        by_id = {sv.scan_id: e for sv, e in zip(v.scans, self.expected, strict=True)}
+        return [by_id.get(scan_id(s.scan)) for s in self.scans]
 
     def scan_verifications(self) -> list[ScanVerification | None]:
         """Per manifest scan its :class:`~needlect.verify.ScanVerification`, or ``None``."""

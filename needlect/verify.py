@@ -301,3 +301,64 @@ def verify(
         reference_scan=None if ref is None else ref.scan_id,
         notes=tuple(notes),
     )
+
+
+# --------------------------------------------------------------------------- expected errors
+
+
+@dataclass(frozen=True)
+class CalibrationUncertainty:
+    """What a calibration says of its own error, for :func:`expected_errors`: its rotation
+    vector's covariance in Σ_D (rad²; θ_r alone turns about Z_D) and its degrees of freedom,
+    and where it came from (for messages)."""
+
+    rotation_cov_rad2: Any  # 3x3
+    dof: int | None
+    source: str
+
+
+def expected_errors(
+    v: Verification,
+    calibration: CalibrationUncertainty,
+    *,
+    tip_se_mm: float,
+    direction_se_deg: Sequence[float | None],
+) -> tuple[Any, ...]:
+    """Per scan of ``v`` whether its observed errors are explained by the calibration's
+    uncertainty and the measurement's (a :class:`~needlect.calibrate.predict.ErrorExplanation`,
+    or None for a scan without a commanded position or direction).
+
+    The position error is a displacement from the reference scan, so its lever arm is the
+    commanded offset from the reference scan's command and both tips' measurement errors count
+    (``tip_se_mm`` per axis); the angle error takes each scan's own ``direction_se_deg``.
+    """
+    from needlect.calibrate.predict import explain_observed_error, predict_target_error
+
+    by_id = {sv.scan_id: sv for sv in v.scans}
+    ref = by_id.get(v.reference_scan) if v.reference_scan is not None else None
+    reference_d = None if ref is None else ref.commanded_d_mm
+    out: list[Any] = []
+    for sv, dir_se in zip(v.scans, direction_se_deg, strict=True):
+        target = sv.commanded_d_mm if sv.commanded_d_mm is not None else reference_d
+        if target is None or sv.ideal_direction_ct is None:
+            out.append(None)
+            continue
+        phi_a, phi_b = frames.angles_from_direction(sv.ideal_direction_ct, "ct")
+        prediction = predict_target_error(
+            target,
+            rotation_cov_rad2=calibration.rotation_cov_rad2,
+            dof=calibration.dof,
+            phi_a_deg=math.degrees(phi_a),
+            phi_b_deg=math.degrees(phi_b),
+            reference_d_mm=reference_d if sv.position_error_mm is not None else None,
+            measurement_tip_se_mm=tip_se_mm if sv.position_error_mm is not None else 0.0,
+            measurement_direction_se_deg=dir_se or 0.0,
+        )
+        out.append(
+            explain_observed_error(
+                prediction,
+                position_error_mm=sv.position_error_mm,
+                angle_error_deg=sv.angle_error_deg,
+            )
+        )
+    return tuple(out)

@@ -54,6 +54,8 @@ from needlect.volume import CTVolume
 if TYPE_CHECKING:
     from concurrent.futures import Executor, Future
 
+    from needlect.verify import CalibrationUncertainty
+
 #: The commanded needle of an offset sweep: vertical, root above, tip below (+y in LPS).
 SWEEP_IDEAL_DIRECTION_CT = (0.0, 1.0, 0.0)
 
@@ -476,8 +478,14 @@ def verify_study(
     observer: Observer | None = None,
     progress: Callable[[int, int, str], None] | None = None,
     workers: int = 1,
+    calibration: CalibrationUncertainty | None = None,
+    tip_se_mm: float = 0.2,
 ) -> VerificationResult:
     """Measure every scan of a ``position-check``/``posture-check`` study and verify it.
+
+    With a ``calibration``, every scan's errors are also judged against what its uncertainty
+    and the measurement's (``tip_se_mm`` per axis of each tip) leave
+    (:func:`needlect.verify.expected_errors`).
 
     Per scan: the measured tip displacement in Σ_D relative to the reference scan against the
     commanded one, and the eq. 24 angle between the measured and the ideal needle direction
@@ -500,7 +508,20 @@ def verify_study(
         study, observer=observer, progress=progress, last_step="verify", workers=workers
     )
     results = check_lengths(results)
-    return verify_results(study, results, tolerance_mm=tolerance_mm, tolerance_deg=tolerance_deg)
+    result = verify_results(study, results, tolerance_mm=tolerance_mm, tolerance_deg=tolerance_deg)
+    if calibration is None or result.verification is None:
+        return result
+    from needlect import verify as vf
+
+    by_id = {scan_id(s.scan): s.measurement for s in results}
+    dir_se = [
+        None if (m := by_id.get(sv.scan_id)) is None else m.direction_se_deg
+        for sv in result.verification.scans
+    ]
+    expected = vf.expected_errors(
+        result.verification, calibration, tip_se_mm=tip_se_mm, direction_se_deg=dir_se
+    )
+    return replace(result, calibration_source=calibration.source, expected=expected)
 
 
 def check_lengths(scans: list[ScanResult]) -> list[ScanResult]:

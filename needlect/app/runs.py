@@ -30,6 +30,7 @@ from needlect.results import (
     input_digests,
     input_files,
 )
+from needlect.verify import CalibrationUncertainty
 from needlect.volume import CTVolume
 
 Progress = Callable[[int, int, str], None]
@@ -150,9 +151,13 @@ def mount_kind() -> StudyKind[MountCalibrationResult]:
 
 
 def verification_kind(
-    tolerance_mm: float | None = None, tolerance_deg: float | None = None
+    tolerance_mm: float | None = None,
+    tolerance_deg: float | None = None,
+    calibration: CalibrationUncertainty | None = None,
+    tip_se_mm: float = 0.2,
 ) -> StudyKind[VerificationResult]:
-    """A position or posture check verified (:func:`needlect.app.pipeline.verify_study`)."""
+    """A position or posture check verified (:func:`needlect.app.pipeline.verify_study`),
+    with a ``calibration`` judged against its expected errors."""
 
     def measure(
         study_dir: str | Path, observer: Observer | None, progress: Progress | None, workers: int
@@ -164,10 +169,15 @@ def verification_kind(
             observer=observer,
             progress=progress,
             workers=workers,
+            calibration=calibration,
+            tip_se_mm=tip_se_mm,
         )
 
     def options(result: VerificationResult) -> dict[str, Any]:
-        return {"tolerance_mm": tolerance_mm, "tolerance_deg": tolerance_deg}
+        base: dict[str, Any] = {"tolerance_mm": tolerance_mm, "tolerance_deg": tolerance_deg}
+        if calibration is not None:  # a plain verify's options stay as they were
+            base |= {"calibration": calibration.source, "tip_se_mm": tip_se_mm}
+        return base
 
     def recording(rrd_path: Path | None, spawn: bool) -> Recording:
         from needlect.outputs.review.verification import VerificationRecording

@@ -240,7 +240,9 @@ def verification_record(result: VerificationResult) -> dict[str, Any]:
     """The verification JSON contract (docs/json.md)."""
     v = result.verification
     scans = []
-    for s, sv in zip(result.scans, result.scan_verifications(), strict=True):
+    judged = result.calibration_source is not None
+    pairs = zip(result.scans, result.scan_verifications(), result.scan_expected(), strict=True)
+    for s, sv, expected in pairs:
         rec = {
             **scan_record(s, result.tolerance_deg),
             "phi_a_deg": s.scan.phi_a_deg,
@@ -262,10 +264,20 @@ def verification_record(result: VerificationResult) -> dict[str, Any]:
                 else bool(sv.position_error_mm <= result.tolerance_mm)
             )
             rec["within_tolerance"] = sv.within_tolerance
+        if judged:
+            rec["expected_error"] = None if expected is None else expected.to_dict()
         rec["warnings"] = scan_warnings(s)
         rec["notes"] = scan_info_notes(s)
         rec["error"] = s.error
         scans.append(rec)
+    against = (
+        {
+            "calibration": result.calibration_source,
+            "calibration_explains": result.calibration_explains,
+        }
+        if judged
+        else {}
+    )
     return {
         "kind": result.study.kind,
         "max_position_error_mm": v.max_position_error_mm if v is not None else None,
@@ -277,6 +289,7 @@ def verification_record(result: VerificationResult) -> dict[str, Any]:
         "n_scans": len(result.scans),
         "n_measured": sum(s.ok for s in result.scans),
         "verify_error": result.verify_error,
+        **against,
         "notes": list(v.notes) if v is not None else [],
         "warnings": list(result.warnings),
         "ok": not result.failed,

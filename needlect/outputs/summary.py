@@ -432,8 +432,46 @@ def format_verification(result: VerificationResult) -> str:
         if failed:
             verdict = f"INCOMPLETE ({failed} scan(s) not measured)"
         lines.append(f"verdict: {verdict}")
+        lines += _expected_lines(result)
     lines += _notes_lines(warned, noted, errors)
     return "\n".join(lines)
+
+
+def _expected_lines(result: VerificationResult) -> list[str]:
+    """With ``verify --calibration``: whether the calibration's uncertainty (and the
+    measurement's) explains every scan's errors, and the scans it does not."""
+    if result.calibration_source is None:
+        return []
+    rows = [
+        (s, e) for s, e in zip(result.scans, result.scan_expected(), strict=True) if e is not None
+    ]
+    if not rows:
+        return [f"against {result.calibration_source}: no scan to judge"]
+    unexplained = [(s, e) for s, e in rows if not e.explained]
+    if not unexplained:
+        worst = max(
+            max(x for x in (e.position_sigmas, e.angle_sigmas) if x is not None) for _, e in rows
+        )
+        return [
+            f"against {result.calibration_source}: every scan's errors are within what its "
+            f"uncertainty and the measurement's leave (95 %; the worst at {worst:.1f} σ)"
+        ]
+    lines = [
+        f"against {result.calibration_source}: {len(unexplained)} of {len(rows)} scans err more "
+        "than its uncertainty and the measurement's explain (95 %): the robot is not where the "
+        "calibration puts it (moved since, commanded without this calibration, or a calibration "
+        "that misses a tilt)"
+    ]
+    for s, e in unexplained:
+        parts = []
+        if e.position_explained is False:
+            parts.append(
+                f"position {e.position_error_mm:.3f} mm where {e.position_95_mm:.3f} mm is expected"
+            )
+        if e.angle_explained is False:
+            parts.append(f"angle {e.angle_error_deg:.3f}° where {e.angle_95_deg:.3f}° is expected")
+        lines.append(f"  scan {s.scan.index + 1}: " + "; ".join(parts))
+    return lines
 
 
 def format_mount(result: MountCalibrationResult) -> str:

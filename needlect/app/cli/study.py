@@ -423,6 +423,21 @@ def add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         metavar="Y",
         help="angle tolerance (default: the manifest's tolerance_deg, else 1.43°, eq. 25)",
     )
+    p.add_argument(
+        "--calibration",
+        metavar="CALIBRATION.json",
+        default=None,
+        help="also judge every scan's errors against what this calibration's uncertainty "
+        "(θ_r's interval, or a mount sweep's rotation) and the measurement's leave "
+        "(docs/prediction.md)",
+    )
+    p.add_argument(
+        "--tip-se-mm",
+        type=float,
+        default=0.2,
+        metavar="MM",
+        help="with --calibration: each measured tip's standard error per axis (mm)",
+    )
 
 
 def run_verify(args: argparse.Namespace) -> int:
@@ -438,6 +453,20 @@ def run_verify(args: argparse.Namespace) -> int:
             raise InvalidInputError(
                 f"--{name.replace('_', '-')}: must be a positive number, got {value}"
             )
+    if not (math.isfinite(args.tip_se_mm) and args.tip_se_mm >= 0):
+        raise InvalidInputError(f"--tip-se-mm: must be a number >= 0, got {args.tip_se_mm}")
+    calibration = None
+    if args.calibration is not None:
+        from needlect.app.cli.common import read_calibration
+        from needlect.verify import CalibrationUncertainty
+
+        read = read_calibration(args.calibration, "verify")
+        if read.rotation_cov_rad2 is None:
+            raise InvalidInputError(
+                f"--calibration {args.calibration}: gives no uncertainty to judge against "
+                "(no fitted θ_r with its standard error)"
+            )
+        calibration = CalibrationUncertainty(read.rotation_cov_rad2, read.dof, args.calibration)
     study_dir = _study_dir(args, "verification")
-    kind = verification_kind(args.tolerance_mm, args.tolerance_deg)
+    kind = verification_kind(args.tolerance_mm, args.tolerance_deg, calibration, args.tip_se_mm)
     return _run_kind(args, kind, study_dir, format_verification, lambda result: [])
