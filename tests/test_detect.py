@@ -15,9 +15,11 @@ import pytest
 from needlect.calibrate import SweepDirection, angle_error_deg, sweep_direction
 from needlect.detect import DetectorSettings, NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
-from needlect.synth.phantom import Clutter, Needle, ScanGeometry, Sphere, body_clutter
+from needlect.synth.phantom import Clutter, Needle, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
-from needlect.synth.study import ScanPlan, offset_sweep_plan
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.study import ScanPlan
+from needlect.synth.sweep import offset_sweep_plan
 from needlect.volume import CTVolume
 
 CLUTTER = body_clutter(half_width_mm=70.0, half_height_mm=55.0, fat_mm=8.0)
@@ -298,7 +300,7 @@ def test_streak_along_the_needle_line_does_not_lengthen_it() -> None:
 
 
 def test_robust_peak_is_the_exact_kth_largest() -> None:
-    from needlect.detect.candidates import _robust_peak
+    from needlect.detect.excess import _robust_peak
 
     rng = np.random.default_rng(11)
     for shape in [(6, 64, 64), (2, 3, 5), (1, 1, 4)]:
@@ -314,7 +316,7 @@ def test_bright_voxels_and_noise_sigma_are_the_plain_numpy_ones() -> None:
     comparisons and medians for an int16 excess) select and estimate exactly what the plain
     numpy expressions do."""
     from needlect.detect import Bright
-    from needlect.detect.candidates import _noise_sigma
+    from needlect.detect.excess import _noise_sigma
 
     rng = np.random.default_rng(13)
     for dtype in (np.int16, np.float32):
@@ -400,7 +402,7 @@ def test_streaks_beside_the_needle_do_not_turn_its_axis_in_the_image_plane() -> 
     """Two scans of a 5 mm sweep with metal streaks beside the needle, which spoil a few
     sections' in-plane centroids: the robust in-plane fit keeps the direction within 0.08° (a
     plain least-squares fit gave 0.12° and 0.2° here)."""
-    from needlect.synth.study import offset_sweep_plan
+    from needlect.synth.sweep import offset_sweep_plan
 
     plan = offset_sweep_plan(
         -15.0,
@@ -1335,14 +1337,14 @@ def test_a_needle_going_on_past_the_searched_block_is_searched_for_in_the_whole_
 ) -> None:
     """When the needle's measuring box does not fit in the block searched at full resolution
     (here: a block made too small), the whole volume is searched instead: same result."""
-    from needlect.detect import candidates
+    from needlect.detect import choice
 
     vol = render_volume(
         geometry(2.5, -12.0), vertical_needle(7.0, 0.4), CLUTTER, RenderOptions(seed=7)
     )
     expected = measure_needle(vol, ideal_direction=DOWN)
-    monkeypatch.setattr(candidates, "REGION_EXTRA_MM", -8.0)
-    assert candidates.find_needle_near_binned(vol, 1.5 * 2.5 + 6.0) is None
+    monkeypatch.setattr(choice, "REGION_EXTRA_MM", -8.0)
+    assert choice.find_needle_near_binned(vol, 1.5 * 2.5 + 6.0) is None
     got = measure_needle(vol, ideal_direction=DOWN)
     assert got.z_ct_mm == expected.z_ct_mm and np.array_equal(got.tip_mm, expected.tip_mm)
 
@@ -1351,7 +1353,7 @@ def _merge_testing_every_pair_again(cands: list, volume: CTVolume) -> list:  # t
     """The definition of needlect.detect.candidates._merge_collinear: after every merge, sort by
     length and test every pair again in order, the first candidate (of at least 3 mm) with a
     continuation merging with the first one that continues it."""
-    from needlect.detect.candidates import _make_candidate
+    from needlect.detect.candidates import make_candidate
 
     excess = volume.hu
     gap_limit = 2.0 * max(volume.slice_spacing_mm, *volume.pixel_spacing_mm) + 1.0
@@ -1375,7 +1377,7 @@ def _merge_testing_every_pair_again(cands: list, volume: CTVolume) -> list:  # t
                 if gap > gap_limit:
                     continue
                 vox = np.concatenate([a.voxels, b.voxels])
-                cands[i] = _make_candidate(volume, excess, vox, a.level)
+                cands[i] = make_candidate(volume, excess, vox, a.level)
                 del cands[j]
                 merged = True
                 break

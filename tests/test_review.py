@@ -16,7 +16,7 @@ from rrd_helpers import read_rrd as _read
 from needlect.app.pipeline import apply_calibration
 from needlect.calibrate import calibrate_sweep
 from needlect.detect import NeedleMeasurement
-from needlect.io.manifest import Scan, Study
+from needlect.io.study import Scan, Study
 from needlect.outputs.review.calibration import CalibrationRecording, summary_markdown
 from needlect.outputs.review.imaging import (
     MAX_VOLUME_VOXELS,

@@ -20,8 +20,10 @@ import numpy as np
 
 from needlect.calibrate.mount import AXIS_NAMES, ct_from_world_mount
 from needlect.errors import InvalidInputError
-from needlect.synth.phantom import Clutter, Needle, ScanGeometry, gauge_diameter_mm
-from needlect.synth.study import ManifestValue, PlannedScan, ScanPlan, default_body
+from needlect.synth.phantom import Clutter, Needle, gauge_diameter_mm
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.study import ManifestValue, PlannedScan, ScanPlan
+from needlect.synth.sweep import default_body
 
 #: Default commanded travel per axis (mm): x_W 0 -> 100 per 20, y_W 0 -> 200 per 20.
 DEFAULT_TRAVEL_MM: dict[str, tuple[float, float]] = {"x_w": (100.0, 20.0), "y_w": (200.0, 20.0)}
