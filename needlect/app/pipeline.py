@@ -28,16 +28,24 @@ from needlect.calibrate import (
     length_consistency,
 )
 from needlect.detect import measure_needle
-from needlect.errors import DicomError, MeasurementError
-from needlect.io.manifest import joined_problems, load_study, sweep_problems
+from needlect.errors import DicomError, InvalidInputError, MeasurementError
+from needlect.io.manifest import joined_problems, load_study, mount_problems, sweep_problems
 from needlect.io.resolve import files_by_scan_folder, resolution_problems, resolve_scans
 from needlect.io.study import ResolvedScan, Scan, Study
 from needlect.outputs.provenance import digest_bytes, digest_file
-from needlect.results import CalibrationResult, ScanResult, VerificationResult, scan_id
+from needlect.results import (
+    CalibrationResult,
+    MountCalibrationResult,
+    ScanResult,
+    VerificationResult,
+    scan_id,
+)
 from needlect.volume import CTVolume
 
 if TYPE_CHECKING:
     from concurrent.futures import Executor, Future
+
+    from needlect.verify import CalibrationUncertainty
 
 #: The commanded needle of an offset sweep: vertical, root above, tip below (+y in LPS).
 SWEEP_IDEAL_DIRECTION_CT = (0.0, 1.0, 0.0)
@@ -324,6 +332,81 @@ def calibrate_study(
     )
 
 
+def calibrate_mount_study(
+    study_dir: str | Path,
+    *,
+    observer: Observer | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+    workers: int = 1,
+) -> MountCalibrationResult:
+    """Fit the mount rotation to the mount sweep in ``study_dir``
+    (:func:`needlect.calibrate.mount.fit_mount`): every scan measured, the needles checked
+    against each other (one needle, translated: the same direction and length), and the
+    rotation fitted to the scans that agree."""
+    from needlect.calibrate import sweep_consistency
+    from needlect.calibrate.mount import fit_mount
+    from needlect.errors import ManifestError
+
+    study = load_study(study_dir)
+    if study.kind != "mount-sweep":
+        raise ManifestError(f"{study.manifest_path}: kind: is {study.kind!r}, not a mount-sweep")
+    if problems := mount_problems(study):
+        raise ManifestError(joined_problems(study.manifest_path, problems))
+    results = measure_study(
+        study, observer=observer, progress=progress, last_step="fit", workers=workers
+    )
+    measured = [i for i, s in enumerate(results) if s.measurement is not None]
+    ms = [results[i].measurement for i in measured]
+    consistency = sweep_consistency(
+        [results[i].scan.y_w_mm or 0.0 for i in measured],
+        [m.direction for m in ms if m is not None],
+        [m.length_mm for m in ms if m is not None],
+        [m.tip_mm for m in ms if m is not None],
+        [m.root_mm for m in ms if m is not None],
+        [m is not None and not m.tip_at_edge for m in ms],
+        [m is not None and not m.root_at_edge for m in ms],
+        check_ends=False,
+    )
+    scans = list(results)
+    for k, i in enumerate(measured):
+        reason = consistency.contradictions[k]
+        scans[i] = replace(
+            scans[i],
+            rejected=None if reason is None else f"{scans[i].scan.where}: {reason}; left out",
+            consistency_warnings=consistency.warnings[k],
+        )
+    fitted = tuple(i for i in measured if scans[i].rejected is None)
+    mount = None
+    error = None
+    positions = [
+        (scans[i].scan.x_w_mm or 0.0, scans[i].scan.y_w_mm or 0.0, scans[i].scan.z_w_mm or 0.0)
+        for i in fitted
+    ]
+    fitted_ms = [scans[i].measurement for i in fitted]
+    try:
+        mount = fit_mount(
+            positions,
+            [m.tip_mm for m in fitted_ms if m is not None],
+            [m.direction for m in fitted_ms if m is not None],
+            axis_points_ct_mm=[
+                m.axis_point_mm if m.axis_point_mm is not None else m.tip_mm
+                for m in fitted_ms
+                if m is not None
+            ],
+            slice_grids=[m.slice_grid_z_mm for m in fitted_ms if m is not None],
+        )
+    except InvalidInputError as exc:
+        error = f"the {len(fitted)} scans measured and agreeing cannot give the mount: {exc}"
+    return MountCalibrationResult(
+        study=study,
+        scans=tuple(scans),
+        mount=mount,
+        fit_error=error,
+        fitted=fitted,
+        consistency=consistency,
+    )
+
+
 def verify_results(
     study: Study,
     results: list[ScanResult],
@@ -386,8 +469,14 @@ def verify_study(
     observer: Observer | None = None,
     progress: Callable[[int, int, str], None] | None = None,
     workers: int = 1,
+    calibration: CalibrationUncertainty | None = None,
+    tip_se_mm: float = 0.2,
 ) -> VerificationResult:
     """Measure every scan of a ``position-check``/``posture-check`` study and verify it.
+
+    With a ``calibration``, every scan's errors are also judged against what its uncertainty
+    and the measurement's (``tip_se_mm`` per axis of each tip) leave
+    (:func:`needlect.verify.expected_errors`).
 
     Per scan: the measured tip displacement in Σ_D relative to the reference scan against the
     commanded one, and the eq. 24 angle between the measured and the ideal needle direction
@@ -410,7 +499,20 @@ def verify_study(
         study, observer=observer, progress=progress, last_step="verify", workers=workers
     )
     results = check_lengths(results)
-    return verify_results(study, results, tolerance_mm=tolerance_mm, tolerance_deg=tolerance_deg)
+    result = verify_results(study, results, tolerance_mm=tolerance_mm, tolerance_deg=tolerance_deg)
+    if calibration is None or result.verification is None:
+        return result
+    from needlect import verify as vf
+
+    by_id = {scan_id(s.scan): s.measurement for s in results}
+    dir_se = [
+        None if (m := by_id.get(sv.scan_id)) is None else m.direction_se_deg
+        for sv in result.verification.scans
+    ]
+    expected = vf.expected_errors(
+        result.verification, calibration, tip_se_mm=tip_se_mm, direction_se_deg=dir_se
+    )
+    return replace(result, calibration_source=calibration.source, expected=expected)
 
 
 def check_lengths(scans: list[ScanResult]) -> list[ScanResult]:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Generic, Protocol, TypeVar
 
-from needlect.app.pipeline import Observer, calibrate_study, verify_study
+from needlect.app.pipeline import Observer, calibrate_mount_study, calibrate_study, verify_study
 from needlect.calibrate import Method
 from needlect.outputs.markups import markups_document, markups_name
 from needlect.outputs.provenance import provenance
@@ -24,11 +24,13 @@ from needlect.outputs.sr import sr_name
 from needlect.outputs.write import dumps, write_text_atomic
 from needlect.results import (
     CalibrationResult,
+    MountCalibrationResult,
     ScanResult,
     VerificationResult,
     input_digests,
     input_files,
 )
+from needlect.verify import CalibrationUncertainty
 from needlect.volume import CTVolume
 
 Progress = Callable[[int, int, str], None]
@@ -53,7 +55,7 @@ def _viewer_error(recording: Any, on_viewer_error: Callable[[str], None] | None)
         on_viewer_error(error)
 
 
-Result = TypeVar("Result", CalibrationResult, VerificationResult)
+Result = TypeVar("Result", CalibrationResult, MountCalibrationResult, VerificationResult)
 
 
 class Recording(Protocol):
@@ -126,10 +128,36 @@ def calibration_kind(
     return StudyKind("calibration", measure, options, recording)
 
 
+def mount_kind() -> StudyKind[MountCalibrationResult]:
+    """A mount sweep calibrated: the whole rotation CT ← robot world
+    (:func:`needlect.app.pipeline.calibrate_mount_study`); its files are ``calibration.*``."""
+
+    def measure(
+        study_dir: str | Path, observer: Observer | None, progress: Progress | None, workers: int
+    ) -> MountCalibrationResult:
+        return calibrate_mount_study(
+            study_dir, observer=observer, progress=progress, workers=workers
+        )
+
+    def options(result: MountCalibrationResult) -> dict[str, Any]:
+        return {"study_root": str(result.study.root.resolve())}
+
+    def recording(rrd_path: Path | None, spawn: bool) -> Recording:
+        from needlect.outputs.review.mount import MountRecording
+
+        return MountRecording(rrd_path=rrd_path, spawn=spawn)
+
+    return StudyKind("calibration", measure, options, recording)
+
+
 def verification_kind(
-    tolerance_mm: float | None = None, tolerance_deg: float | None = None
+    tolerance_mm: float | None = None,
+    tolerance_deg: float | None = None,
+    calibration: CalibrationUncertainty | None = None,
+    tip_se_mm: float = 0.2,
 ) -> StudyKind[VerificationResult]:
-    """A position or posture check verified (:func:`needlect.app.pipeline.verify_study`)."""
+    """A position or posture check verified (:func:`needlect.app.pipeline.verify_study`),
+    with a ``calibration`` judged against its expected errors."""
 
     def measure(
         study_dir: str | Path, observer: Observer | None, progress: Progress | None, workers: int
@@ -141,10 +169,15 @@ def verification_kind(
             observer=observer,
             progress=progress,
             workers=workers,
+            calibration=calibration,
+            tip_se_mm=tip_se_mm,
         )
 
     def options(result: VerificationResult) -> dict[str, Any]:
-        return {"tolerance_mm": tolerance_mm, "tolerance_deg": tolerance_deg}
+        base: dict[str, Any] = {"tolerance_mm": tolerance_mm, "tolerance_deg": tolerance_deg}
+        if calibration is not None:  # a plain verify's options stay as they were
+            base |= {"calibration": calibration.source, "tip_se_mm": tip_se_mm}
+        return base
 
     def recording(rrd_path: Path | None, spawn: bool) -> Recording:
         from needlect.outputs.review.verification import VerificationRecording

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-KINDS = ("offset-sweep", "position-check", "posture-check")
+KINDS = ("offset-sweep", "mount-sweep", "position-check", "posture-check")
 DEFAULT_TOLERANCE_MM = 2.5
 DEFAULT_TOLERANCE_DEG = math.degrees(math.asin(2.5 / 100.0))  # eq. 25: 1.4325...
 #: the needle's outer diameter where the manifest gives a bevel but no diameter (18 G)
@@ -38,6 +38,9 @@ class Scan:
     series_number: int | None = None
     y_w_mm: float | None = None
     ideal_direction_ct: tuple[float, float, float] | None = None
+    #: a mount sweep's commanded robot-world position besides y_w_mm (mm)
+    x_w_mm: float | None = None
+    z_w_mm: float | None = None
     commanded_d_mm: tuple[float, float, float] | None = None
     phi_a_deg: float | None = None
     phi_b_deg: float | None = None

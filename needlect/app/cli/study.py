@@ -334,8 +334,35 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if args.check:
         return _check_calibration(args)
     study_dir = _study_dir(args, "calibration", " (or --check RESULT.json)")
+    if _manifest_kind(study_dir) == "mount-sweep":
+        return _run_mount(args, study_dir)
     kind = calibration_kind(args.method, args.exclude_outliers)
     return _run_kind(args, kind, study_dir, format_calibration, _calibration_errors)
+
+
+def _manifest_kind(study_dir: Any) -> str | None:
+    """The study's kind, or None when its manifest does not read (the run then says why)."""
+    from needlect.errors import NeedlectError
+    from needlect.io.manifest import load_study
+
+    try:
+        return load_study(study_dir).kind
+    except NeedlectError:
+        return None
+
+
+def _run_mount(args: argparse.Namespace, study_dir: Any) -> int:
+    """``needlect calibrate`` on a mount sweep: the whole mount rotation."""
+    from needlect.app.runs import mount_kind
+    from needlect.errors import InvalidInputError
+    from needlect.outputs.summary import format_mount
+
+    if args.method != "subslice" or args.exclude_outliers:
+        raise InvalidInputError(
+            f"{study_dir}: is a mount-sweep; --method and --exclude-outliers apply to an "
+            "offset-sweep's line fit (eq. 17), not to the mount's rotation fit"
+        )
+    return _run_kind(args, mount_kind(), study_dir, format_mount, _calibration_errors)
 
 
 def _check_calibration(args: argparse.Namespace) -> int:
@@ -396,6 +423,21 @@ def add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         metavar="Y",
         help="angle tolerance (default: the manifest's tolerance_deg, else 1.43°, eq. 25)",
     )
+    p.add_argument(
+        "--calibration",
+        metavar="CALIBRATION.json",
+        default=None,
+        help="also judge every scan's errors against what this calibration's uncertainty "
+        "(θ_r's interval, or a mount sweep's rotation) and the measurement's leave "
+        "(docs/prediction.md)",
+    )
+    p.add_argument(
+        "--tip-se-mm",
+        type=float,
+        default=0.2,
+        metavar="MM",
+        help="with --calibration: each measured tip's standard error per axis (mm)",
+    )
 
 
 def run_verify(args: argparse.Namespace) -> int:
@@ -411,6 +453,20 @@ def run_verify(args: argparse.Namespace) -> int:
             raise InvalidInputError(
                 f"--{name.replace('_', '-')}: must be a positive number, got {value}"
             )
+    if not (math.isfinite(args.tip_se_mm) and args.tip_se_mm >= 0):
+        raise InvalidInputError(f"--tip-se-mm: must be a number >= 0, got {args.tip_se_mm}")
+    calibration = None
+    if args.calibration is not None:
+        from needlect.app.cli.common import read_calibration
+        from needlect.verify import CalibrationUncertainty
+
+        read = read_calibration(args.calibration, "verify")
+        if read.rotation_cov_rad2 is None:
+            raise InvalidInputError(
+                f"--calibration {args.calibration}: gives no uncertainty to judge against "
+                "(no fitted θ_r with its standard error)"
+            )
+        calibration = CalibrationUncertainty(read.rotation_cov_rad2, read.dof, args.calibration)
     study_dir = _study_dir(args, "verification")
-    kind = verification_kind(args.tolerance_mm, args.tolerance_deg)
+    kind = verification_kind(args.tolerance_mm, args.tolerance_deg, calibration, args.tip_se_mm)
     return _run_kind(args, kind, study_dir, format_verification, lambda result: [])

@@ -7,7 +7,13 @@ import argparse
 import sys
 from typing import Any
 
-from needlect.app.cli.common import TAIL_CODES, iso_date, new_command, progress_printer
+from needlect.app.cli.common import (
+    TAIL_CODES,
+    iso_date,
+    new_command,
+    progress_printer,
+    read_calibration,
+)
 
 EPILOG = (
     """\
@@ -33,7 +39,7 @@ TRANSFER_SYNTAXES = {
     "htj2k-lossy": "1.2.840.10008.1.2.4.203",  # High-Throughput JPEG 2000, written lossy
 }
 #: Study kinds ``needlect synth`` can plan; each maps to a ``needlect.synth`` plan builder.
-KINDS = ["offset-sweep", "position-check", "posture-check"]
+KINDS = ["offset-sweep", "mount-sweep", "position-check", "posture-check"]
 
 
 def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -49,10 +55,41 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--kind", choices=KINDS, default="offset-sweep", help="experiment")
     p.add_argument("--theta-r-deg", type=float, default=-10.08, help="true θ_r (deg)")
     _add_check_options(p)
+    _add_mount_options(p)
     _add_scan_options(p)
     _add_interface_options(p)
     _add_storage_options(p)
     _add_background_options(p)
+
+
+def _add_mount_options(p: argparse.ArgumentParser) -> None:
+    """The robot's mount besides θ_r (the mount sweep, :mod:`needlect.synth.mount`; the
+    verification twins stand on it too)."""
+    p.add_argument(
+        "--mount-tilt-x-deg",
+        type=float,
+        default=0.0,
+        help="mount-sweep and verification kinds: the robot's true tilt about its x_W axis "
+        "(deg; docs/mount.md)",
+    )
+    p.add_argument(
+        "--mount-tilt-y-deg",
+        type=float,
+        default=0.0,
+        help="mount-sweep and verification kinds: the robot's true tilt about its y_W axis (deg)",
+    )
+    p.add_argument(
+        "--squareness-deg",
+        type=float,
+        default=0.0,
+        help="mount-sweep: how far the x_W-y_W angle is from 90° (deg)",
+    )
+    p.add_argument(
+        "--needle-tilt-deg",
+        type=float,
+        default=30.0,
+        help="mount-sweep: the needle's tilt from the vertical in the axial plane (deg)",
+    )
 
 
 def _add_check_options(p: argparse.ArgumentParser) -> None:
@@ -70,6 +107,13 @@ def _add_check_options(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="estimated θ_r used to compensate the motion (default: the true θ_r)",
+    )
+    p.add_argument(
+        "--calibration",
+        metavar="CALIBRATION.json",
+        default=None,
+        help="verification kinds: compensate the motion with this calibration's θ_r (a mount "
+        "sweep's: its whole mount) instead of --theta-r-est-deg",
     )
     comp = p.add_mutually_exclusive_group()
     comp.add_argument(
@@ -90,16 +134,22 @@ def _add_check_options(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="verification kinds: distance in mm (position) or ± limit in deg (posture) "
-        "instead of the paper's",
+        "instead of the paper's; mount-sweep: the travel of x_W and y_W each (default 100 "
+        "and 200 mm)",
     )
-    p.add_argument("--step", type=float, default=None, help="verification kinds: step in mm or deg")
+    p.add_argument(
+        "--step",
+        type=float,
+        default=None,
+        help="verification kinds: step in mm or deg; mount-sweep: step in mm (default 20)",
+    )
     p.add_argument(
         "--needle-length-mm",
         type=float,
         default=None,
         help="verification kinds: rendered needle length (the field of view must hold it; "
-        "default 80); --background: root to tip (default 120, shortened where the field of "
-        "view ends)",
+        "default 80; mount-sweep 100); --background: root to tip (default 120, shortened "
+        "where the field of view ends)",
     )
     p.add_argument("--robot", metavar="FILE", help="robot description TOML (default: placeholder)")
 
@@ -371,7 +421,13 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise InvalidInputError(str(exc)) from exc
-    plan = _synth_check_plan(args) if args.kind != "offset-sweep" else _synth_sweep_plan(args)
+    plan = (
+        _synth_sweep_plan(args)
+        if args.kind == "offset-sweep"
+        else _synth_mount_plan(args)
+        if args.kind == "mount-sweep"
+        else _synth_check_plan(args)
+    )
     if args.bevel_deg is not None:
         plan = with_bevel(plan, args.bevel_deg)
     options = StudyWriteOptions(
@@ -416,11 +472,23 @@ def _synth_check_plan(args: argparse.Namespace) -> Any:
         if value is not None and not math.isfinite(value):
             raise InvalidInputError(f"--{name.replace('_', '-')}: must be finite, got {value}")
     est = args.theta_r_est_deg if args.theta_r_est_deg is not None else args.theta_r_deg
+    mount = None
+    if args.calibration is not None:
+        if args.theta_r_est_deg is not None or not args.compensated:
+            raise InvalidInputError(
+                "--calibration compensates the motion by the calibration's θ_r (or a mount "
+                "sweep's whole mount): give it without --theta-r-est-deg and --uncompensated"
+            )
+        read = read_calibration(args.calibration, "synth")
+        est, mount = read.theta_r_deg, read.doctor_from_world
     setup = TwinSetup(
         theta_r_true_deg=args.theta_r_deg,
-        theta_r_est_deg=est if args.compensated else None,
+        theta_r_est_deg=est if args.compensated and mount is None else None,
         robot=load_robot(args.robot),
         render_length_mm=args.needle_length_mm if args.needle_length_mm is not None else 80.0,
+        tilt_x_true_deg=args.mount_tilt_x_deg,
+        tilt_y_true_deg=args.mount_tilt_y_deg,
+        mount_est=None if mount is None else tuple(map(tuple, mount)),
     )
     geometry = CheckGeometry(
         rows=args.rows,
@@ -480,4 +548,39 @@ def _synth_sweep_plan(args: argparse.Namespace) -> Any:
         clutter=not args.no_clutter,
         seed=args.seed,
         interfaces=_synth_interfaces(args),
+    )
+
+
+def _synth_mount_plan(args: argparse.Namespace) -> Any:
+    """The mount-sweep plan for ``needlect synth`` (x_W 0..100 and y_W 0..200 mm per 20 mm)."""
+    from needlect.errors import InvalidInputError
+    from needlect.synth.mount import mount_sweep_plan
+
+    if args.tilt_deg or args.specks or _synth_interfaces(args).any:
+        raise InvalidInputError(
+            "--tilt-deg, --specks and the interface options are not supported for mount-sweep"
+        )
+    from needlect.synth.mount import DEFAULT_TRAVEL_MM, mount_positions
+
+    step = 20.0 if args.step is None else args.step
+    travel = {
+        axis: (stop if args.stop is None else args.stop, step)
+        for axis, (stop, _) in DEFAULT_TRAVEL_MM.items()
+    }
+    return mount_sweep_plan(
+        args.theta_r_deg,
+        positions_w_mm=mount_positions(travel),
+        needle_length_mm=100.0 if args.needle_length_mm is None else args.needle_length_mm,
+        tilt_x_deg=args.mount_tilt_x_deg,
+        tilt_y_deg=args.mount_tilt_y_deg,
+        squareness_deg=args.squareness_deg,
+        needle_tilt_deg=args.needle_tilt_deg,
+        rows=args.rows,
+        cols=args.cols,
+        pixel_mm=args.pixel_mm,
+        thickness_mm=args.thickness_mm,
+        spacing_mm=args.spacing_mm,
+        n_slices=args.slices,
+        clutter=not args.no_clutter,
+        seed=args.seed,
     )

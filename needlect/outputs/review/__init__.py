@@ -13,7 +13,8 @@ One base and one module per kind of study:
 * :mod:`~needlect.outputs.review.calibration` (:class:`CalibrationRecording`: the sweep, its fit,
   the summary, the layout) and :mod:`~needlect.outputs.review.verification`
   (:class:`VerificationRecording`: ideal axes, errors against tolerance, the summary, the
-  layout).
+  layout) and :mod:`~needlect.outputs.review.mount` (:class:`MountRecording`: a mount sweep's
+  fitted tips, residuals and robot axes, the summary, the layout).
 
 A kind of study's recording subclasses :class:`StudyRecording` and gives its
 ``log_result(result)`` and ``blueprint(result)``, working through the base's ``rec``,
