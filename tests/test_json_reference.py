@@ -182,6 +182,10 @@ def outputs(small_sweep: WrittenStudy, tmp_path_factory: pytest.TempPathFactory)
         out = tmp / f"{name}-v"
         assert main(["verify", str(tmp / name), "--out", str(out), "--jobs", "1"]) == 0
         verifications.append(_read_json(out / "verification.json"))
+        judged = tmp / f"{name}-j"
+        against = ["--calibration", str(calibration), "--jobs", "1"]
+        assert main(["verify", str(tmp / name), "--out", str(judged), *against]) == 0
+        verifications.append(_read_json(judged / "verification.json"))
     mount = ["--kind", "mount-sweep", "--stop", "40", "--needle-length-mm", "40"]
     assert main(["synth", str(tmp / "mount"), *mount, "--rows", "192", "--cols", "192"]) == 0
     assert (
@@ -189,6 +193,9 @@ def outputs(small_sweep: WrittenStudy, tmp_path_factory: pytest.TempPathFactory)
     )
     target = ["--target-d", "10", "20", "30", "5", "-5", "--json", str(tmp / "c.json")]
     assert main(["compensate", "--calibration", str(calibration), *target]) == 0
+    plan = ["plan", "--thickness-mm", "2.5", "--json", str(tmp / "p.json")]
+    assert main(plan) == 0
+    assert main([*plan[:-1], str(tmp / "p2.json"), "--lever-arm-mm", "200"]) == 0
     assert main(["inspect", str(small_sweep.root), "--json", str(tmp / "i.json")]) == 0
     (tmp / "posture" / "notes.txt").write_text("a file inspect skips\n", encoding="utf-8")
     assert main(["inspect", str(tmp / "posture"), "--json", str(tmp / "i2.json")]) == 0
@@ -199,6 +206,7 @@ def outputs(small_sweep: WrittenStudy, tmp_path_factory: pytest.TempPathFactory)
         summary = list(csv.DictReader(f))
     return {
         "calibration.json": [_read_json(calibration)],
+        "plan --json": [_read_json(tmp / "p.json"), _read_json(tmp / "p2.json")],
         "calibration.json (mount-sweep)": [_read_json(tmp / "mount-c" / "calibration.json")],
         "verification.json": [
             *verifications,

@@ -165,9 +165,13 @@ def test_a_check_compensated_by_the_mount_stays_where_theta_r_alone_drifts(
     ):
         study = tmp_path / name
         assert main(["synth", str(study), "--kind", "position-check", *tilts, *how, *small]) == 0
-        assert main(["verify", str(study), "--out", str(tmp_path / f"{name}-v")]) == 0
+        judge = ["--calibration", str(calibrated / "calibration.json")]
+        assert main(["verify", str(study), "--out", str(tmp_path / f"{name}-v"), *judge]) == 0
         result = _read(tmp_path / f"{name}-v" / "verification.json")
         worst[name] = result["max_angle_error_deg"]
+        # judged against the mount sweep's calibration: its uncertainty explains the motion it
+        # compensated, not the tilt θ_r alone leaves
+        assert result["calibration_explains"] is (name == "mount"), name
     tilt = math.hypot(truth["tilt_x_deg"], truth["tilt_y_deg"])
     assert worst["theta"] == pytest.approx(tilt, abs=0.1)
     assert worst["mount"] < 0.1

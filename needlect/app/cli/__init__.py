@@ -30,7 +30,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from needlect import __version__
-from needlect.app.cli import batch, compensate, inspect, snapshot, study, synth, trend
+from needlect.app.cli import batch, compensate, inspect, plan, snapshot, study, synth, trend
 from needlect.app.cli.common import EPILOG, HelpFormatter, Runner
 from needlect.errors import (
     EXIT_CLOSED_PIPE,
@@ -44,6 +44,7 @@ _SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction[argparse.ArgumentParser
     study.add_calibrate,
     study.add_verify,
     compensate.add,
+    plan.add,
     inspect.add,
     synth.add,
     batch.add,
