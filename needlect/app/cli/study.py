@@ -22,10 +22,12 @@ from needlect.errors import EXIT_NO_VIEWER, EXIT_NOT_REPRODUCED
 CALIBRATE_EPILOG = (
     """\
 exit codes:
-  0    θ_r determined from every scan (with --check: the result reproduces)
+  0    θ_r (a mount sweep: the mount) determined from every scan (with --check: the
+       result reproduces)
   1    a worker process died (killed, e.g. out of memory); rerun with --jobs 1
   2    invalid input (the message names the file, manifest entry or field), including a
-       sweep of fewer than 3 scans or with every scan at one y_W
+       sweep of fewer than 3 scans or with every scan at one y_W, and a mount sweep of
+       fewer than 4 scans or along fewer than two axes
   3    valid input but a measurement failed (no needle in a scan, a scan left out, a sweep
        that cannot be fitted); the results are written
   4    --check: the recorded result does not reproduce
@@ -41,7 +43,8 @@ def add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         sub,
         "calibrate",
         "Measure the needle in every scan of an offset-sweep study and derive the robot's "
-        "installation offset θ_r (paper eqs. 17-18), with needle angle errors (eq. 24).",
+        "installation offset θ_r (paper eqs. 17-18), with needle angle errors (eq. 24); of a "
+        "mount-sweep study, the robot's whole mount rotation (θ_r and two tilts).",
         run_calibrate,
         CALIBRATE_EPILOG,
     )
