@@ -200,3 +200,15 @@ def test_compensate_takes_the_whole_mount_and_says_the_error_to_expect(
         assert back == pytest.approx([x, -40.0, -200.0], abs=1e-6)
         bounds.append(doc["predicted_error"]["position_95_mm"])
     assert 0.0 < bounds[0] < bounds[1]  # further from the base, more error to expect
+
+
+def test_check_reproduces_a_mount_calibration_and_catches_a_changed_tilt(
+    calibrated: Path, mount_study: Path, tmp_path: Path
+) -> None:
+    result = calibrated / "calibration.json"
+    assert main(["calibrate", "--check", str(result), str(mount_study)]) == 0
+    doc = _read(result)
+    doc["tilt_y_deg"] += 0.01
+    changed = tmp_path / "calibration.json"
+    changed.write_text(json.dumps(doc), encoding="utf-8")
+    assert main(["calibrate", "--check", str(changed), str(mount_study)]) == 4

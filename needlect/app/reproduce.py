@@ -44,6 +44,10 @@ THETA_TOL_DEG = 1e-6
 Z_TOL_MM = 1e-6
 
 _Z_FIELDS = ("z_ct_mm", "z_ct_slice_mm")
+#: the study kinds ``calibrate`` writes a calibration.json of, and re-runs
+CALIBRATION_KINDS = ("offset-sweep", "mount-sweep")
+#: a mount sweep's angles besides θ_r, checked with θ_r's tolerance
+_MOUNT_ANGLES = ("tilt_x_deg", "tilt_y_deg")
 
 
 @dataclass(frozen=True)
@@ -97,8 +101,10 @@ def load_result(path: str | Path) -> dict[str, Any]:
     except UnicodeDecodeError as exc:
         raise InvalidInputError(f"{p}: cannot be read: {exc}") from None
     doc = loads_json(text, str(p))
-    if not isinstance(doc, dict) or doc.get("kind") != "offset-sweep":
-        raise InvalidInputError(f"{p}: not a needlect calibration result (no kind offset-sweep)")
+    if not isinstance(doc, dict) or doc.get("kind") not in CALIBRATION_KINDS:
+        raise InvalidInputError(
+            f"{p}: not a needlect calibration result (no kind offset-sweep or mount-sweep)"
+        )
     prov = doc.get("provenance")
     if not isinstance(prov, dict) or _recorded_digests(prov) is None:
         raise InvalidInputError(
@@ -252,7 +258,8 @@ def check_calibration(
     Parameters
     ----------
     result_path:
-        a ``calibration.json`` written by ``needlect calibrate``.
+        a ``calibration.json`` written by ``needlect calibrate`` (an offset sweep's or a mount
+        sweep's; a mount sweep's tilts are checked with θ_r's tolerance).
     study_dir:
         the study folder (default: the one the result records).
     theta_tol_deg, z_tol_mm:
@@ -269,7 +276,7 @@ def check_calibration(
         when the result file is unreadable or not a calibration result, or the study is
         unusable now (its manifest malformed, a scan matching no series, ...).
     """
-    from needlect.app.pipeline import calibrate_study
+    from needlect.app.pipeline import calibrate_mount_study, calibrate_study
     from needlect.calibrate import METHODS
     from needlect.errors import NeedlectError
     from needlect.io.manifest import load_study
@@ -303,7 +310,10 @@ def check_calibration(
     problems += hash_problems
 
     try:
-        new = calibrate_study(root, method=method, exclude_outliers=exclude)
+        if doc["kind"] == "mount-sweep":
+            new: Any = calibrate_mount_study(root)
+        else:
+            new = calibrate_study(root, method=method, exclude_outliers=exclude)
     except NeedlectError as exc:
         problems.append(f"the re-run fails: {exc}")
         return ReproductionCheck(
@@ -364,6 +374,12 @@ def _compare(
             f"θ_r: recorded {old.get('theta_r_deg')}°, re-run gives {new.get('theta_r_deg')}° "
             f"(tolerance {theta_tol_deg:g}°)"
         )
+    for key in _MOUNT_ANGLES:
+        if key in old and not _close(old.get(key), new.get(key), theta_tol_deg):
+            problems.append(
+                f"{key}: recorded {old.get(key)}°, re-run gives {new.get(key)}° "
+                f"(tolerance {theta_tol_deg:g}°)"
+            )
     if old.get("ok") != new.get("ok"):
         problems.append(f"ok: recorded {old.get('ok')}, re-run gives {new.get('ok')}")
     if old.get("fit_error") != new.get("fit_error"):
