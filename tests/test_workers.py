@@ -14,13 +14,14 @@ from typing import Any
 
 import pytest
 import xxhash
-from conftest import WrittenStudy, copy_study
 
 from needlect import workers
 from needlect.app.pipeline import calibrate_study
 from needlect.io.manifest import load_study
 from needlect.io.resolve import files_by_scan_folder
 from needlect.results import input_files
+from needlect.synth.study import WrittenStudy
+from tests.helpers.studies import copy_study
 
 
 @pytest.mark.parametrize(("n", "k"), [(0, 3), (1, 3), (5, 2), (7, 3), (10, 4), (3, 8)])

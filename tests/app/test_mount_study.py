@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from needlect.app.cli import main
-from tests.rrd_helpers import read_rrd
-from tests.test_markups import SCHEMA_PATH, problems
+from tests.helpers.markups import SCHEMA_PATH, problems
+from tests.helpers.rrd import read_rrd
 
 SMALL = ["--rows", "192", "--cols", "192", "--thickness-mm", "1", "--slices", "12"]
 

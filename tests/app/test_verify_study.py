@@ -341,8 +341,8 @@ def test_cli_invalid_input_exits_2(
 
 
 def test_rerun_recording_has_errors_and_tolerance(cli_study: Path, tmp_path: Path) -> None:
-    from rrd_helpers import column as column_of
-    from rrd_helpers import read_rrd
+    from tests.helpers.rrd import column as column_of
+    from tests.helpers.rrd import read_rrd
 
     rrd = tmp_path / "v.rrd"
     assert main(["verify", str(cli_study), "--out", str(tmp_path), "--rrd", str(rrd)]) == 0

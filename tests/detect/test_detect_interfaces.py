@@ -11,8 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import small_sweep_with
-from hardening_helpers import run_cli
 
 from needlect.calibrate import sweep_consistency
 from needlect.detect import measure_needle
@@ -21,6 +19,8 @@ from needlect.synth.phantom import Clutter, Ellipse2D, Needle
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.study import PlannedScan
+from tests.helpers.hardening import run_cli
+from tests.helpers.studies import small_sweep_with
 
 DOWN = np.array([0.0, 1.0, 0.0])
 # an elliptical body under a 6 mm dense (800 HU) shell whose surface is steeply inclined where

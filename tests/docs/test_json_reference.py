@@ -23,7 +23,7 @@ import pytest
 from needlect.app.cli import main
 from needlect.synth.study import WrittenStudy
 
-DOC = Path(__file__).resolve().parents[1] / "docs" / "json.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "json.md"
 README = DOC.parents[1] / "README.md"
 
 #: the JSON types a row's type cell may name (``number`` includes integers)

@@ -34,7 +34,7 @@ import pytest
 from needlect.app.cli import main
 from needlect.io.manifest import load_study, parse_study
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 GUIDE = REPO / "docs" / "own-robot.md"
 README = REPO / "README.md"
 

@@ -20,7 +20,7 @@ import pytest
 from needlect.app.batch.summary import SUMMARY_COLUMNS
 from needlect.app.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "pipelines" / "synthetic_archive.py"
 README = ROOT / "pipelines" / "README.md"
 #: the studies the test reruns: a sweep (θ_r and its interval) and a check that fails its verdict

@@ -12,7 +12,7 @@ import pytest
 
 from needlect.app.cli import _build_parser
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[2] / "README.md"
 
 
 def _subparsers() -> dict[str, argparse.ArgumentParser]:

@@ -18,7 +18,7 @@ exception, a hang or a memory blow-up.
 The normal run is bounded (``NEEDLECT_FUZZ_EXAMPLES`` examples per test, default 600, well under a
 minute in all).  The long run (docs/hardening.md)::
 
-    NEEDLECT_FUZZ_EXAMPLES=20000 .venv/bin/pytest tests/test_fuzz.py -p no:cacheprovider
+    NEEDLECT_FUZZ_EXAMPLES=20000 .venv/bin/pytest tests/hardening/test_fuzz.py -p no:cacheprovider
 
 A hang guard (faulthandler) kills the run with a traceback if one example takes minutes.
 """
@@ -41,8 +41,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from dicom_factory import truth_volume
-from hostile import run_hostile
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydicom import dcmread
@@ -55,6 +53,8 @@ from needlect.io.pixels import load_series
 from needlect.io.study import Study
 from needlect.limits import MAX_PIXEL_BYTES_PER_FILE
 from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series
+from tests.helpers.dicom_factory import truth_volume
+from tests.helpers.hostile import run_hostile
 
 EXAMPLES = int(os.environ.get("NEEDLECT_FUZZ_EXAMPLES", "600"))
 #: The loader's design bound: a header may claim up to MAX_PIXEL_BYTES_PER_FILE of pixels, which
@@ -559,9 +559,9 @@ def test_fuzz_raw_header_reader_agrees_with_pydicom(
 
 
 # --------------------------------------------------------------------------- hostile CLI runs
-# Whole commands on hostile studies, each in a forked child of one runner (tests/hostile.py):
-# every run must end with a documented exit code, no traceback, within the time limit and
-# below a peak RSS bound far under what the attacks reached (3-8 GiB).
+# Whole commands on hostile studies, each in a forked child of one runner
+# (tests/helpers/hostile.py): every run must end with a documented exit code, no traceback,
+# within the time limit and below a peak RSS bound far under what the attacks reached (3-8 GiB).
 #: peak RSS (bytes) any hostile run may reach: a small study needs about 300 MiB
 HOSTILE_RSS_BOUND_BYTES = 1 << 30
 DOCUMENTED_EXITS = {0, 2, 3, 4}

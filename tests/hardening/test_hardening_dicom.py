@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import copy_study
-from hardening_helpers import Run, assert_fails, run_cli, scan_files
 from pydicom import dcmread
 from pydicom.dataset import Dataset
 
 from needlect.errors import EXIT_INVALID_INPUT
 from needlect.synth.study import WrittenStudy
+from tests.helpers.hardening import Run, assert_fails, run_cli, scan_files
+from tests.helpers.studies import copy_study
 
 MR_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.4"
 

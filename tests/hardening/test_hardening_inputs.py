@@ -10,11 +10,11 @@ import re
 from pathlib import Path
 
 import pytest
-from conftest import copy_study
-from hardening_helpers import assert_fails, run_cli
 
 from needlect.errors import EXIT_INVALID_INPUT
 from needlect.synth.study import WrittenStudy
+from tests.helpers.hardening import assert_fails, run_cli
+from tests.helpers.studies import copy_study
 
 
 def _study_with(small_sweep: WrittenStudy, tmp_path: Path, edit: object) -> Path:

@@ -14,8 +14,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from conftest import copy_study
-from hardening_helpers import assert_fails, assert_ok, run_cli, scan_files
 from pydicom import dcmread
 from pydicom.dataset import Dataset
 
@@ -23,6 +21,8 @@ from needlect import limits
 from needlect.errors import EXIT_INVALID_INPUT
 from needlect.io import folder
 from needlect.synth.study import WrittenStudy
+from tests.helpers.hardening import assert_fails, assert_ok, run_cli, scan_files
+from tests.helpers.studies import copy_study
 
 
 def _edit(files: list[Path], edit: Callable[[Dataset], None]) -> None:
@@ -117,7 +117,7 @@ def test_unreadable_scan_folder_is_named(
 
 
 def test_limits_are_where_the_docs_say() -> None:
-    doc = (Path(__file__).parents[1] / "docs" / "hardening.md").read_text(encoding="utf-8")
+    doc = (Path(__file__).parents[2] / "docs" / "hardening.md").read_text(encoding="utf-8")
     names = [n for n in dir(limits) if n.isupper()]
     assert len(names) > 10
     missing = [n for n in names if n not in doc]

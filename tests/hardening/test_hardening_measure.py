@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import copy_study, small_sweep_with
-from hardening_helpers import assert_fails, run_cli
 
 from needlect.errors import EXIT_INVALID_INPUT, EXIT_MEASUREMENT_FAILED
 from needlect.synth.phantom import Needle
 from needlect.synth.study import PlannedScan, WrittenStudy
+from tests.helpers.hardening import assert_fails, run_cli
+from tests.helpers.studies import copy_study, small_sweep_with
 
 
 def _shifted(n: Needle, dx_mm: tuple[float, float, float]) -> Needle:

@@ -24,13 +24,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import copy_study
-from hardening_helpers import assert_fails, assert_ok, run_cli, tree_digest
 
 from needlect.app.cli import main
 from needlect.errors import EXIT_INVALID_INPUT
 from needlect.outputs import write as report
 from needlect.synth.study import WrittenStudy
+from tests.helpers.hardening import assert_fails, assert_ok, run_cli, tree_digest
+from tests.helpers.studies import copy_study
 
 OLD_RESULT = '{"old": "result, must survive"}\n'
 

@@ -16,11 +16,11 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import copy_study
-from hardening_helpers import assert_fails, run_cli, scan_files
 
 from needlect.errors import EXIT_INVALID_INPUT
 from needlect.synth.study import WrittenStudy
+from tests.helpers.hardening import assert_fails, run_cli, scan_files
+from tests.helpers.studies import copy_study
 
 
 def _study(small_sweep: WrittenStudy, tmp_path: Path) -> Path:

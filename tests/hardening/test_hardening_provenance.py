@@ -14,12 +14,12 @@ from typing import Any
 
 import pytest
 import xxhash
-from conftest import copy_study
-from hardening_helpers import assert_fails, assert_ok, run_cli
 
 from needlect import __version__
 from needlect.errors import EXIT_INVALID_INPUT, EXIT_NOT_REPRODUCED
 from needlect.synth.study import WrittenStudy
+from tests.helpers.hardening import assert_fails, assert_ok, run_cli
+from tests.helpers.studies import copy_study
 
 
 @pytest.fixture(scope="module")

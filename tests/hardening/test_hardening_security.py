@@ -112,13 +112,10 @@ def test_pickled_npz_is_refused(tmp_path: Path) -> None:
 def test_header_limit_is_checked_before_pixels_are_read(tmp_path: Path) -> None:
     """A header claiming 60000x60000 is skipped while indexing (headers only); the file holds
     no more than a normal slice, so nothing big is ever read or allocated."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from dicom_factory import truth_volume
     from pydicom import dcmread
 
     from needlect.synth.dicom_writer import write_ct_series
+    from tests.helpers.dicom_factory import truth_volume
 
     files = write_ct_series(truth_volume(n=2), tmp_path / "s")
     ds = dcmread(files[0])

@@ -14,9 +14,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import copy_study
 
 from needlect.synth.study import WrittenStudy
+from tests.helpers.studies import copy_study
 
 #: the installed ``needlect`` command (a console script: its own folder, not the working
 #: folder, is first on its import path)

@@ -10,13 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dicom_factory import (
-    copy_dicomdir,
-    rewrite,
-    truth_volume,
-    write_dose_screenshot,
-    write_junk,
-)
 from pydicom import dcmread
 
 from needlect.app.cli import main
@@ -39,6 +32,13 @@ from needlect.synth.dicom_encode import (
 )
 from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series, write_scout
 from needlect.volume import CTVolume
+from tests.helpers.dicom_factory import (
+    copy_dicomdir,
+    rewrite,
+    truth_volume,
+    write_dose_screenshot,
+    write_junk,
+)
 
 
 def _only(folder: Path) -> SeriesInfo:

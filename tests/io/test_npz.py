@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dicom_factory import truth_volume
 
 from needlect.errors import InvalidInputError
 from needlect.io.npz import load_npz, save_npz
 from needlect.io.pixels import load_volume
+from tests.helpers.dicom_factory import truth_volume
 
 
 def _write(path: Path, **arrays: object) -> Path:

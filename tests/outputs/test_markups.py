@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import copy
 import json
-import re
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -21,10 +20,8 @@ from needlect.app.pipeline import calibrate_study
 from needlect.frames import scanner_from_patient
 from needlect.outputs.markups import markups_document
 from needlect.synth.study import WrittenStudy
+from tests.helpers.markups import SCHEMA_PATH, problems
 
-SCHEMA_PATH = Path(__file__).parent / "data" / "slicer" / "markups-schema-v1.0.3.json"
-#: what Slicer's reader accepts as @schema (vtkMRMLMarkupsJsonStorageNode, lower-cased)
-SLICER_ACCEPTED_SCHEMA = re.compile(r".*markups-schema-v1\.[0-9]+\.[0-9]+\.json#*$")
 SMALL = ["--rows", "128", "--cols", "128", "--pixel-mm", "0.8", "--noise-hu", "20"]
 
 
@@ -37,25 +34,6 @@ def validator() -> jsonschema.Draft7Validator:
     schema = _read(SCHEMA_PATH)
     jsonschema.Draft7Validator.check_schema(schema)
     return jsonschema.Draft7Validator(schema)
-
-
-def problems(doc: Any, validator: jsonschema.Draft7Validator) -> list[str]:
-    """Why ``doc`` is not a markups file Slicer reads as needlect means it: its schema's
-    errors, and what the schema leaves optional but needlect states (the frame, the unit) or
-    Slicer's reader requires beyond it (an @schema it accepts)."""
-    found = [f"{list(e.absolute_path)}: {e.message}" for e in validator.iter_errors(doc)]
-    if isinstance(doc, dict):
-        schema = doc.get("@schema")
-        if not isinstance(schema, str) or not SLICER_ACCEPTED_SCHEMA.match(schema.lower()):
-            found.append(f"@schema {schema!r}: Slicer's reader refuses it")
-        for i, m in enumerate(doc.get("markups") or []):
-            if not isinstance(m, dict):
-                continue
-            if m.get("coordinateSystem") != "LPS":
-                found.append(f"markup {i}: coordinateSystem {m.get('coordinateSystem')!r}")
-            if m.get("coordinateUnits") != "mm":
-                found.append(f"markup {i}: coordinateUnits {m.get('coordinateUnits')!r}")
-    return found
 
 
 def _lines(doc: dict[str, Any], prefix: str) -> dict[str, dict[str, Any]]:

@@ -10,8 +10,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from rrd_helpers import column as _column
-from rrd_helpers import read_rrd as _read
 
 from needlect.app.pipeline import apply_calibration
 from needlect.calibrate import calibrate_sweep
@@ -31,6 +29,8 @@ from needlect.outputs.review.timelines import TIMELINE_MM, TIMELINE_UM, sweep_ti
 from needlect.outputs.review.viewer import rerun_cli_binary
 from needlect.results import CalibrationResult, ScanResult
 from needlect.volume import CTVolume, SeriesIdentity, from_affine
+from tests.helpers.rrd import column as _column
+from tests.helpers.rrd import read_rrd as _read
 
 THETA_DEG = 3.0
 Y_W = (0.0, 20.0, 40.0, 60.0, 80.0)

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from needlect.outputs import snapshot
 from needlect.outputs.snapshot import Snapshot, render_snapshot
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEMO_STUDY = ROOT / "data" / "phantom_synth" / "study"
 WIDTH, HEIGHT = 1600, 1000
 _CLI = (sys.executable, "-m", "needlect")

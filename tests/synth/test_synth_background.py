@@ -24,7 +24,7 @@ from needlect.synth.background_study import write_background_study
 from needlect.synth.background_sweep import BackgroundPlan, BackgroundScan
 from needlect.synth.phantom import Needle
 
-DATA = Path(__file__).parent / "data" / "realct"
+DATA = Path(__file__).parents[1] / "data" / "realct"
 HEAD_1MM = DATA / "philips-head-bone-1mm-crop"
 HEAD_TILT = DATA / "philips-head-tilt16.5-crop"
 THETA_R_DEG = -10.08

@@ -4,11 +4,11 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import copy_study
 
 from needlect import __version__
 from needlect.app.cli import main
 from needlect.calibrate import angle_error_deg
+from tests.helpers.studies import copy_study
 
 
 def test_version(capsys):
@@ -168,9 +168,8 @@ def test_a_gapped_thick_study_is_fitted_through_the_slice_profile(tmp_path, caps
     assert main(args) == 0
     again = json.loads((out1 / "calibration.json").read_text(encoding="utf-8"))
     assert again["theta_r_deg"] == result["theta_r_deg"] and again["scans"] == result["scans"]
-    from rrd_helpers import column, read_rrd
-
     from needlect.outputs.review.timelines import TIMELINE_MM
+    from tests.helpers.rrd import column, read_rrd
 
     ents = read_rrd(rrd)
     y = [int(s["y_w_mm"]) for s in result["scans"]]
@@ -349,8 +348,9 @@ def test_a_sweep_scanned_in_another_position_calibrates_the_same(
     warning; every scan names its position and says its coordinates were turned."""
     import json
 
-    from dicom_factory import rewrite
     from pydicom import dcmread
+
+    from tests.helpers.dicom_factory import rewrite
 
     hfs = copy_study(small_sweep, tmp_path / "hfs")
     assert main(["calibrate", str(hfs), "--json", "-", "--jobs", "1"]) == 0
@@ -385,8 +385,9 @@ def test_scans_in_two_frames_of_reference_are_warned_of(small_sweep, tmp_path, c
     exam would): the calibration says which scans lie in which frame, once, at the top."""
     import json
 
-    from dicom_factory import rewrite
     from pydicom import dcmread
+
+    from tests.helpers.dicom_factory import rewrite
 
     study = copy_study(small_sweep, tmp_path / "s")
     assert main(["calibrate", str(study), "--json", "-", "--jobs", "1"]) == 0

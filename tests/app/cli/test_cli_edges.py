@@ -99,7 +99,7 @@ def test_spawn_without_a_display_writes_the_recording_and_says_how_to_open_it(
     """``--spawn`` alone saves the recording in OUT; with no display the results and the
     recording are written, then the command fails with its own exit code and says how to open
     the file."""
-    from rrd_helpers import read_rrd
+    from tests.helpers.rrd import read_rrd
 
     _headless(monkeypatch)
     out = tmp_path / "out"
@@ -137,7 +137,7 @@ def test_verify_spawn_without_a_display_exits_with_its_code(
 def test_every_exit_code_is_documented(capsys: pytest.CaptureFixture[str]) -> None:
     """Each exit code a command can end with is in the README's list and in the --help of the
     commands that end with it."""
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    readme = (Path(__file__).parents[3] / "README.md").read_text()
     listed = readme[readme.index("Exit codes:") :].split("\n\n")[0]
     for code in (0, 1, 2, 3, 4, 5, 6, EXIT_NO_VIEWER, 130):
         assert f"**{code}**" in listed, code

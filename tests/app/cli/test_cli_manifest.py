@@ -8,12 +8,12 @@ import re
 from pathlib import Path
 
 import pytest
-from conftest import copy_study
 
 import needlect.app.pipeline
 from needlect.app.cli import main
 from needlect.errors import EXIT_INVALID_INPUT
 from needlect.synth.study import WrittenStudy
+from tests.helpers.studies import copy_study
 
 
 def _nothing_measured(monkeypatch: pytest.MonkeyPatch) -> None:

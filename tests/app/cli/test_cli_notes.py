@@ -8,13 +8,13 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import copy_study
 
 from needlect.app.cli import main
 from needlect.io.folder import index_folder
 from needlect.notes import group_gaps, is_informational, split_notes
 from needlect.outputs.summary import scan_notes
 from needlect.synth.study import WrittenStudy
+from tests.helpers.studies import copy_study
 
 
 @pytest.fixture(scope="module")

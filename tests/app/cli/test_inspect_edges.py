@@ -7,12 +7,12 @@ import json
 from pathlib import Path
 
 import pytest
-from dicom_factory import truth_volume
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
 from needlect.app.cli import main
 from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series
+from tests.helpers.dicom_factory import truth_volume
 
 BASIC_TEXT_SR = "1.2.840.10008.5.1.4.1.1.88.11"
 

@@ -1,0 +1,1 @@
+"""Helpers the tests share: import them as ``from tests.helpers.<module> import ...``."""
