@@ -46,9 +46,9 @@ demo: $(VENV)/.installed-run
 	  "needlect inspect YOUR_EXPORT" "the CT series of your own scans" \
 	  "needlect calibrate YOUR_EXPORT" "after writing its study.toml (README: A study)"
 
-# needlect snapshot (tests/test_snapshot.py) renders with rerun's viewer on Vulkan; without a GPU
-# that is Mesa's software driver. Installed here when running as root and missing; never fails:
-# without root or apt the snapshot tests skip and say why.
+# needlect snapshot (tests/outputs/test_snapshot.py) renders with rerun's viewer on Vulkan; without
+# a GPU that is Mesa's software driver. Installed here when running as root and missing; never
+# fails: without root or apt the snapshot tests skip and say why.
 vulkan:
 	@if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 && [ "$$(id -u)" = 0 ] && \
 	  command -v apt-get >/dev/null 2>&1; then \

@@ -16,7 +16,7 @@ Running it again without ``--regenerate`` keeps the studies, so ``needlect batch
 unchanged study (resume); ``--force`` is passed through to rerun them all.  ``--readme`` writes
 the table it prints into ``pipelines/README.md`` (between its ``synthetic_archive`` markers), so
 the README shows what the script prints today; ``--only NAME`` writes just some of the studies
-(each with the seed it has in the whole archive), which ``tests/test_pipelines.py`` uses to
+(each with the seed it has in the whole archive), which ``tests/docs/test_pipelines.py`` uses to
 check that README table against a run.
 """
 

@@ -1,7 +1,8 @@
 """Shared by the detector's steps: array types, the needle's assumed size, and exact shortcuts
 for the small arrays the axis fit works on (numpy's per-call overhead dominates there: a numpy
 median of a hundred numbers costs 20-40 us, ``np.cross`` of two 3-vectors 170 us), plus the
-weighted and robust line fits.  Each shortcut gives numpy's numbers (``tests/test_detect.py``).
+weighted and robust line fits.  Each shortcut gives numpy's numbers
+(``tests/detect/test_detect.py``).
 """
 
 from __future__ import annotations

@@ -263,7 +263,7 @@ def _to_hu(raw: NDArray[Any], h: SliceHeader, out: NDArray[np.float32]) -> None:
 
     Common pixel types go through OpenCV, in one pass, three times faster than numpy's multiply
     and add: the same HU for whole-number rescales, and within float32 rounding of the exact
-    value otherwise, as numpy's (tests/test_dicom.py)."""
+    value otherwise, as numpy's (tests/io/test_dicom.py)."""
     fast = raw.dtype in _CV2_DTYPES and raw.ndim == 2 and raw.flags.c_contiguous
     slope, intercept = float(h.rescale_slope), float(h.rescale_intercept)
     if fast:

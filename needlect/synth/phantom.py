@@ -11,7 +11,7 @@ Needle
     two 5 mm slices, peaks near 2000 HU in each of them when its axis is centred on a pixel
     column (~1450 HU when it straddles two columns), while a 1 mm slice through its axis
     reaches ~14000 HU and is clipped at 3071 (in air the same needle peaks near 1000 HU); see
-    ``tests/test_synth_render.py::test_metal_hu_calibration``.  Real
+    ``tests/synth/test_synth_render.py::test_metal_hu_calibration``.  Real
     stainless steel is far denser than that; the value stands for what a scanner reconstructs.
 
 Clutter
