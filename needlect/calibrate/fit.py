@@ -20,7 +20,7 @@ from needlect.calibrate.phase import (
     phase_alias_bound_deg,
     phase_alias_warning,
     profile_outliers,
-    slice_phase_correction,
+    slice_phase_fit,
     slice_profile_fit,
 )
 from needlect.errors import FitError
@@ -70,8 +70,8 @@ class SweepFit:
 class _FittedZ:
     """The z a sweep's line is fitted to (corrected for the slices' sampling where that is
     asked for and possible), which scans it is fitted over, the outliers flagged, the
-    slice-phase harmonics removed and why, and the slice-profile fit that gave them, if one
-    did."""
+    slice-phase harmonics removed and why with the sine columns they were fitted with (one row
+    per scan, None without harmonics), and the slice-profile fit that gave them, if one did."""
 
     z: NDArray[np.float64]
     used: NDArray[np.bool_]
@@ -79,6 +79,7 @@ class _FittedZ:
     harmonics: tuple[float, ...]
     reason: str
     profile: ProfileFit | None
+    sines: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)
@@ -116,6 +117,7 @@ def _fitted_z(
     harmonics: tuple[float, ...] = ()
     reason = "not requested"
     profile: ProfileFit | None = None
+    sines: NDArray[np.float64] | None = None
     if slice_grids is not None and len(slice_grids) != y.size:
         raise FitError(f"sweep fit: {len(slice_grids)} slice grids for {y.size} scans")
     if slice_signals is not None and len(slice_signals) != y.size:
@@ -133,19 +135,37 @@ def _fitted_z(
         z = np.array(profile.z_mm)
         reason = profile.detail
     elif slice_grids is not None:
-        z, harmonics, reason = slice_phase_correction(y, z, slice_grids, used)
+        z, harmonics, reason, sines = slice_phase_fit(y, z, slice_grids, used)
         if harmonics:
             outliers = studentized_outliers(y, z, min_outlier_mm)
             if exclude_outliers:
                 used = np.ones(y.size, dtype=bool)
                 used[outliers] = False
                 check_sweep_inputs(y[used], z[used])
-    return _FittedZ(z, used, outliers, harmonics, reason, profile)
+    return _FittedZ(z, used, outliers, harmonics, reason, profile, sines)
+
+
+def _slope_se(
+    y: NDArray[np.float64], sines: NDArray[np.float64] | None, ss_res: float, dof: int
+) -> float:
+    """The slope's standard error from the covariance of the whole fitted design, the line's
+    columns and the slice-phase sines (where harmonics were fitted): ``sqrt(s² [(XᵀX)⁻¹]_aa)``
+    with ``s² = Σ r² / dof``.  The sines correlate with y_W through the scans' phases, which
+    widens it over the line's own ``sqrt(s² / Σ (y − ȳ)²)``."""
+    if dof <= 0:
+        return float("inf")
+    dy = y - y.mean()
+    if sines is None:  # the line alone: [(XᵀX)⁻¹]_aa = 1 / Σ (y − ȳ)²
+        return math.sqrt(ss_res / dof / float(np.sum(dy**2)))
+    design = np.column_stack([np.ones_like(y), dy, sines])
+    cov_unscaled = np.linalg.pinv(design.T @ design)
+    return math.sqrt(ss_res / dof * float(cov_unscaled[1, 1]))
 
 
 def _fit_line(y: NDArray[np.float64], fz: _FittedZ) -> _Line:
     """Fits the line over the used scans (the slice-profile fit's line, where it gave one) and
-    its slope's standard error; FitError where |slope| >= 1."""
+    its slope's standard error (of the whole design, :func:`_slope_se`); FitError where
+    |slope| >= 1."""
     used, profile = fz.used, fz.profile
     yu, zu = y[used], fz.z[used]
     slope, intercept, res_used = least_squares_line(yu, zu)
@@ -158,12 +178,12 @@ def _fit_line(y: NDArray[np.float64], fz: _FittedZ) -> _Line:
             "(are y_W and the scans matched?)"
         )
     n = int(yu.size)
-    sxx = float(np.sum((yu - yu.mean()) ** 2))
     ss_res = float(np.sum(res_used**2))
     ss_tot = float(np.sum((zu - zu.mean()) ** 2))
     r2 = 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0
     dof = n - 2 - len(fz.harmonics)
-    slope_se = math.sqrt(ss_res / dof / sxx) if dof > 0 else float("inf")
+    sines = fz.sines[used] if fz.sines is not None and fz.harmonics else None
+    slope_se = _slope_se(yu, sines, ss_res, dof)
     if profile is not None:
         # the jackknife's, with the fit's four parameters off the degrees of freedom
         dof, slope_se = n - 4, profile.slope_se
@@ -182,8 +202,9 @@ def fit_sweep(
     """Fits eq. 17 and derives θ_r by eq. 18 (see the module docstring).
 
     ``slice_grids``, one ``(z of the first slice plane, slice spacing)`` per scan (or None),
-    turns on :func:`slice_phase_correction`; the interval's degrees of freedom then drop by the
-    number of harmonics fitted.  ``slice_signals``, the needle's
+    turns on :func:`slice_phase_correction`; the slope's standard error is then that of the
+    whole design (line and sines) and the interval's degrees of freedom drop by the number of
+    harmonics fitted.  ``slice_signals``, the needle's
     ``(slice plane z, signal, clipped)`` triples per scan (empty where the detector gives
     none), turns on :func:`slice_profile_fit` when every scan has them (gapped thick stacks):
     then the line, the slope's standard error (with ``n - 4`` degrees of freedom) and the fitted

@@ -36,26 +36,45 @@ def slice_phase_correction(
 
     Returns the corrected z, the coefficients (mm) and a one-line reason.
     """
+    z_corr, coef, reason, _ = slice_phase_fit(y, z, grids, use)
+    return z_corr, coef, reason
+
+
+def slice_phase_fit(
+    y: FloatArray,
+    z: FloatArray,
+    grids: Sequence[tuple[float, float] | None],
+    use: NDArray[np.bool_],
+) -> tuple[FloatArray, tuple[float, ...], str, FloatArray | None]:
+    """:func:`slice_phase_correction`, and with it the sine columns ``sin(2π m φ_i)`` the
+    harmonics were fitted with, one row per scan (None where no correction was applied): with
+    the line's they make the fit's design, whose covariance gives the slope's standard error
+    (the sines correlate with y_W through the phases)."""
     if any(g is None for g in grids):
-        return z, (), "not applied: a scan has no regular axial slice grid (tilt, uneven spacing)"
+        return (
+            z,
+            (),
+            "not applied: a scan has no regular axial slice grid (tilt, uneven spacing)",
+            None,
+        )
     z0 = np.array([g[0] for g in grids if g is not None], dtype=np.float64)
     dz = np.array([g[1] for g in grids if g is not None], dtype=np.float64)
     if np.any(dz <= 0) or float(np.ptp(dz)) > 0.01 * float(np.median(dz)):
-        return z, (), "not applied: the scans' slice spacings differ"
+        return z, (), "not applied: the scans' slice spacings differ", None
     n = int(use.sum())
     harmonics = 2 if n >= 10 else 1 if n >= 6 else 0
     if harmonics == 0:
-        return z, (), "not applied: fewer than 6 scans"
+        return z, (), "not applied: fewer than 6 scans", None
     z_corr = z.copy()
     coef = np.zeros(harmonics)
     for _ in range(20):
         phase = np.mod((z_corr - z0) / dz, 1.0)
         sines = np.stack([np.sin(2 * np.pi * (m + 1) * phase) for m in range(harmonics)], axis=1)
         if float(np.std(sines[use, 0])) < 0.3:
-            return z, (), "not applied: the scans' slice phases are too alike to separate"
+            return z, (), "not applied: the scans' slice phases are too alike to separate", None
         design = np.column_stack([np.ones_like(y), y, sines])
         if np.linalg.cond(design[use] / np.maximum(np.abs(design[use]).max(axis=0), 1e-12)) > 1e3:
-            return z, (), "not applied: the slice-phase terms are not separable from the line"
+            return z, (), "not applied: the slice-phase terms are not separable from the line", None
         sol, *_ = np.linalg.lstsq(design[use], z[use], rcond=None)
         new_coef = sol[2:]
         z_corr = z - sines @ new_coef
@@ -64,7 +83,8 @@ def slice_phase_correction(
             break
         coef = new_coef
     if float(np.max(np.abs(coef))) > 0.5 * float(np.median(dz)):
-        return z, (), "not applied: the fitted bias is implausibly large"
+        return z, (), "not applied: the fitted bias is implausibly large", None
+    fitted_sines = sines  # the columns z_corr was corrected with
     # keep the correction only when the data ask for it: a nested-model F test of the line plus
     # harmonics against the line alone (p < 0.05); otherwise the sine terms only fit noise
     _, _, res_line = least_squares_line(y[use], z[use])
@@ -76,13 +96,23 @@ def slice_phase_correction(
     ss_full = float(np.sum((z[use] - full @ sol) ** 2))
     dof = n - 2 - harmonics
     if dof < 1:
-        return z, (), "not applied: too few scans for the harmonics"
+        return z, (), "not applied: too few scans for the harmonics", None
     if ss_full > 0.0:
         f_stat = ((ss_line - ss_full) / harmonics) / (ss_full / dof)
         p_value = f_sf(max(f_stat, 0.0), harmonics, dof)
         if p_value >= 0.05:
-            return z, (), f"not applied: no significant slice-phase bias (F test p = {p_value:.2f})"
-    return z_corr, tuple(float(c) for c in coef), f"applied ({harmonics} harmonic(s))"
+            return (
+                z,
+                (),
+                f"not applied: no significant slice-phase bias (F test p = {p_value:.2f})",
+                None,
+            )
+    return (
+        z_corr,
+        tuple(float(c) for c in coef),
+        f"applied ({harmonics} harmonic(s))",
+        fitted_sines,
+    )
 
 
 def phase_bias_amplitude_mm(spacing_mm: float, thickness_mm: float | None = None) -> float:
