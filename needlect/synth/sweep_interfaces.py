@@ -264,6 +264,8 @@ def _draw_clips(
         lo = 0.2
         if skin is not None and (entry := entry_angle_deg(nd, skin)) is not None:
             lo = float(np.linalg.norm(entry[0] - nd.root)) / nd.length_mm + 0.05
+        if lo >= 0.97:  # the needle enters the body at its tip: the clip beside the tip
+            lo = 0.96
         at = nd.root + float(rng.uniform(lo, 0.97)) * nd.length_mm * nd.direction
         off = rng.standard_normal(3)
         off -= float(off @ nd.direction) * nd.direction

@@ -399,3 +399,12 @@ def test_detector_finds_a_needle_midway_between_thick_slices_beside_streak_bands
     assert angle_error_deg(m.direction, needle.direction) < 1.0
     assert abs(m.length_mm - needle.length_mm) <= 1.0
     assert float(np.linalg.norm(m.tip_mm - needle.tip)) <= 1.0
+
+
+def test_clips_beside_a_needle_that_enters_the_body_at_its_tip_are_placed() -> None:
+    """A tilted stack and the bone crossing put a needle's skin entry within 3 % of its tip;
+    its clip goes beside the tip (the plan used to fail with numpy's "high - low < 0")."""
+    itf = SweepInterfaces(bone_crossing=True, stent=True, clips=2)
+    plan = offset_sweep_plan(-10.08, n_specks=2, seed=11, tilt_deg=-5.0, interfaces=itf)
+    clips = [s for s in plan.clutter.solids if "clip" in getattr(s, "name", "")]
+    assert len(clips) == 2
