@@ -22,7 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from needlect.calibrate import calibrate_sweep
-from needlect.calibrate.mount import fit_mount, rotation_error_deg
+from needlect.calibrate.mount import fit_mount
+from needlect.calibrate.rotations import rotation_error_deg
 from needlect.detect import measure_needle
 from needlect.synth.mount import mount_sweep_plan
 from needlect.synth.render import RenderOptions, render_volume

@@ -16,15 +16,17 @@ tenths).  The two scatters are estimated from the residuals (each with the degre
 rows leave), so the weights and the uncertainty come from the sweep itself.
 
 Each moved axis' direction is also fitted freely (``q_i = c + Σ_k p_ik m_k``): the angles
-between the measured axes, less 90°, are the robot's squareness, a check that the rotation
-model holds.
+between the measured axes, less 90°, are the robot's squareness.  Where the fit with each pair's
+squareness free (a symmetric shear) finds a pair not square, the mount is that fit's rotation,
+the nearest one to the axes.  Where every scan has one regular slice grid, the slices' sampling
+bias of the scans' z is fitted too when an F test finds it.
 
-Frames and angles (docs/mount.md): ``doctor_from_world = Rz(θ_r) · Ry(tilt_y) · Rx(tilt_x)``
-with Σ_D's axes (X_D along the table towards the head, Y_D to the patient's right, Z_D up):
-θ_r about the vertical as in eq. 19, ``tilt_y`` about the robot's y_W axis (it lifts the x_W
-axis: +x_W rises towards −Z_D... see the docs for signs), ``tilt_x`` about its x_W axis.  At zero
-tilts ``ct_from_world`` is :func:`needlect.frames.ct_from_world` of θ_r.  A rotation's error is
-the small rotation vector ``δω`` (doctor frame, radians) with
+Frames and angles (docs/mount.md, :mod:`needlect.calibrate.rotations`):
+``doctor_from_world = Rz(θ_r) · Ry(tilt_y) · Rx(tilt_x)`` with Σ_D's axes (X_D along the table
+towards the head, Y_D to the patient's right, Z_D up): θ_r about the vertical as in eq. 19,
+``tilt_y > 0`` dips the robot's +x_W axis (towards −Z_D), ``tilt_x > 0`` raises its +y_W axis
+(towards +Z_D).  At zero tilts ``ct_from_world`` is :func:`needlect.frames.ct_from_world` of
+θ_r.  A rotation's error is the small rotation vector ``δω`` (doctor frame, radians) with
 ``doctor_from_world_true = exp([δω]×) · doctor_from_world_estimated``.
 """
 
@@ -38,6 +40,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from needlect import frames
+from needlect.calibrate.rotations import (
+    mount_angles,
+    rotvec_matrix,
+    shear_matrix,
+)
 from needlect.errors import InvalidInputError
 from needlect.tdist import f_sf, t_quantile
 
@@ -137,54 +144,6 @@ class MountFit:
         return max(abs(s.deviation_deg) for s in self.squareness)
 
 
-# --------------------------------------------------------------------------- angles
-
-
-def rot_x(angle_rad: float) -> FloatArray:
-    """Active rotation about +x by ``angle_rad``."""
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(angle_rad: float) -> FloatArray:
-    """Active rotation about +y by ``angle_rad``."""
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def doctor_from_world_mount(theta_r_rad: float, tilt_x_rad: float, tilt_y_rad: float) -> FloatArray:
-    """``Rz(θ_r) · Ry(tilt_y) · Rx(tilt_x)``: robot world to doctor frame."""
-    return frames.rot_z(theta_r_rad) @ rot_y(tilt_y_rad) @ rot_x(tilt_x_rad)
-
-
-def ct_from_world_mount(theta_r_rad: float, tilt_x_rad: float, tilt_y_rad: float) -> FloatArray:
-    """Robot world to CT (LPS) for a tilted mount: ``ct_from_doctor · doctor_from_world``."""
-    return frames.ct_from_doctor() @ doctor_from_world_mount(theta_r_rad, tilt_x_rad, tilt_y_rad)
-
-
-def mount_angles(doctor_from_world: ArrayLike) -> tuple[float, float, float]:
-    """``(θ_r, tilt_x, tilt_y)`` in radians of ``Rz(θ_r)·Ry(tilt_y)·Rx(tilt_x)``.
-
-    The inverse of :func:`doctor_from_world_mount` for ``|tilt_y| < 90°``.
-    """
-    m = np.asarray(doctor_from_world, dtype=np.float64)
-    theta = math.atan2(m[1, 0], m[0, 0])
-    tilt_y = -math.asin(max(-1.0, min(1.0, float(m[2, 0]))))
-    tilt_x = math.atan2(m[2, 1], m[2, 2])
-    return theta, tilt_x, tilt_y
-
-
-def _rotvec_matrix(omega: ArrayLike) -> FloatArray:
-    """``exp([ω]×)`` (Rodrigues)."""
-    w = np.asarray(omega, dtype=np.float64).reshape(3)
-    angle = float(np.linalg.norm(w))
-    if angle < 1e-15:
-        return np.eye(3)
-    k = w / angle
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
-
-
 # --------------------------------------------------------------------------- the fit
 
 
@@ -253,18 +212,6 @@ def design_problems(positions_w_mm: ArrayLike) -> list[str]:
     return problems
 
 
-def shear_matrix(pairs: Sequence[tuple[int, int]], gamma_rad: ArrayLike) -> FloatArray:
-    """The robot's unit axes (columns, in a square frame) where each axis pair ``(j, k)`` in
-    ``pairs`` leans together by half of its ``gamma`` each, so that the angle between them is
-    ``90° + gamma``: a symmetric shear, whose nearest rotation is the identity."""
-    g = np.asarray(gamma_rad, dtype=np.float64).reshape(-1)
-    a = np.eye(3)
-    for (j, k), gamma in zip(pairs, g, strict=True):
-        a[k, j] -= math.sin(gamma / 2.0)
-        a[j, k] -= math.sin(gamma / 2.0)
-    return np.asarray(a / np.linalg.norm(a, axis=0), dtype=np.float64)
-
-
 @dataclass(frozen=True)
 class _Problem:
     """One weighted fit: commanded positions, observed points, the weights' rows, and the axis
@@ -283,7 +230,7 @@ class _Problem:
 
     def model(self, x: FloatArray, r0: FloatArray) -> FloatArray:
         """The CT displacement per commanded mm (columns) for ``x = (δω in CT, c, γ..., b...)``."""
-        return _rotvec_matrix(x[:3]) @ r0 @ shear_matrix(self.pairs, x[6 : 6 + len(self.pairs)])
+        return rotvec_matrix(x[:3]) @ r0 @ shear_matrix(self.pairs, x[6 : 6 + len(self.pairs)])
 
     def residuals(self, x: FloatArray, r0: FloatArray) -> FloatArray:
         """Whitened residuals about the rotation ``r0``."""
@@ -303,7 +250,7 @@ def _solve_rotation(
     c0 = prob.q.mean(axis=0) - r0 @ prob.p.mean(axis=0)
     x0 = np.concatenate([np.zeros(3), c0, np.zeros(prob.n_extra)])
     sol = least_squares(prob.residuals, x0, args=(r0,), method="lm", xtol=1e-15, ftol=1e-15)
-    rot = _rotvec_matrix(sol.x[:3]) @ r0
+    rot = rotvec_matrix(sol.x[:3]) @ r0
     # the Jacobian about the solution itself (δω = 0 there), for the covariance
     x1 = np.concatenate([np.zeros(3), sol.x[3:]])
     jac = _numeric_jacobian(lambda x: prob.residuals(x, rot), x1)
@@ -566,7 +513,7 @@ def _angles_with_se(
     error's covariance (doctor frame) through :func:`mount_angles`."""
 
     def angles_after(dw: FloatArray) -> FloatArray:
-        return np.array(mount_angles(_rotvec_matrix(dw) @ doctor_from_world))
+        return np.array(mount_angles(rotvec_matrix(dw) @ doctor_from_world))
 
     grad = _numeric_jacobian(angles_after, np.zeros(3))
     cov = grad @ cov_rot_d @ grad.T
@@ -631,16 +578,3 @@ def _sheared_fit_not_square(
 
 def _interval(value: float, se: float, t95: float) -> tuple[float, float]:
     return (float(value - t95 * se), float(value + t95 * se))
-
-
-def rotation_error_deg(estimated: ArrayLike, truth: ArrayLike) -> float:
-    """The angle (deg) of the rotation taking ``estimated`` to ``truth`` (both 3x3)."""
-    rel = np.asarray(truth, dtype=np.float64) @ np.asarray(estimated, dtype=np.float64).T
-    cos = (float(np.trace(rel)) - 1.0) / 2.0
-    axis = np.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
-    return math.degrees(math.atan2(0.5 * float(np.linalg.norm(axis)), cos))
-
-
-def commanded_positions(scans: Sequence[Sequence[float]]) -> FloatArray:
-    """The ``(n, 3)`` array of commanded ``(x_W, y_W, z_W)`` positions (mm), checked."""
-    return _as_rows(np.asarray(scans, dtype=np.float64), None, "commanded positions")

@@ -22,7 +22,7 @@ from needlect.detect.common import (
     perp_basis,
     region_between,
 )
-from needlect.detect.tube import _planar_background, _section_of
+from needlect.detect.tube import planar_background, section_of
 from needlect.volume import CTVolume
 
 #: the longest dip (mm) in the needle's longitudinal profile bridged as still the needle
@@ -440,8 +440,8 @@ def end_clutter_share(
         return 0.0
     edges = np.arange(-CLUTTER_REACH_MM, CLUTTER_REACH_MM + section, section)
     n_bins = len(edges) - 1
-    bins = _section_of(t, edges, section)
-    residual = box.excess[near] - _planar_background(box.excess[near], bins, n_bins, shell, u, v)
+    bins = section_of(t, edges, section)
+    residual = box.excess[near] - planar_background(box.excess[near], bins, n_bins, shell, u, v)
     angle = np.arctan2(v / a_in, u / half_u)
     sector = np.floor((angle + np.pi) / (2.0 * np.pi) * CLUTTER_SECTORS).astype(np.intp)
     sector = np.minimum(sector, CLUTTER_SECTORS - 1)

@@ -20,7 +20,7 @@ from needlect.volume import CTVolume
 OUTLIER_SECTION = 2.5
 
 
-def _planar_background(
+def planar_background(
     hu: FloatArray,
     bins: NDArray[np.intp],
     n_bins: int,
@@ -70,7 +70,7 @@ def _planar_background(
     return np.asarray(c0[bins] + c1[bins] * u + c2[bins] * v, dtype=np.float64)
 
 
-def _section_of(t: FloatArray, edges: FloatArray, step: float) -> NDArray[np.intp]:
+def section_of(t: FloatArray, edges: FloatArray, step: float) -> NDArray[np.intp]:
     """``np.clip(np.digitize(t, edges) - 1, 0, len(edges) - 2)`` for the edges
     ``np.arange(edges[0], ..., step)``, without digitize's search: the section from the step,
     then moved by one where rounding put a value on the wrong side of an edge, so that the
@@ -215,7 +215,7 @@ def tube_sections(
     # sections along the axis
     t_min, t_max = float(t_n[tube_n].min()), float(t_n[tube_n].max())
     edges = np.arange(t_min, t_max + section, section)
-    bins_n = _section_of(t_n, edges, section)
+    bins_n = section_of(t_n, edges, section)
     n_bins = len(edges) - 1
     # the weights live in the tube (0 outside it): everything below is computed on the
     # tube's voxels only (``in_tube``: their box indices)
@@ -224,7 +224,7 @@ def tube_sections(
     bins_t, t_t, u_t, v_t = bins_n[at], t_n[at], u_n[at], v_n[at]
     # the weights: the excess above a background, for the top-hat leaves a small smooth
     # residual (noise floor, edges), removed per section
-    w_t = box.excess[in_tube] - _planar_background(
+    w_t = box.excess[in_tube] - planar_background(
         box.excess[reach], bins_n, n_bins, shell_n, u_n, v_n, at=at
     )
     weight_cap = None

@@ -18,7 +18,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from needlect.calibrate.mount import AXIS_NAMES, ct_from_world_mount
+from needlect.calibrate.mount import AXIS_NAMES
+from needlect.calibrate.rotations import ct_from_world_mount
 from needlect.errors import InvalidInputError
 from needlect.synth.phantom import Clutter, Needle, gauge_diameter_mm
 from needlect.synth.scan_geometry import ScanGeometry

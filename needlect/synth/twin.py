@@ -107,7 +107,7 @@ class TwinSetup:
     @property
     def doctor_from_world_true(self) -> FloatArray:
         """The robot's real mount: ``Rz(θ_r) · Ry(tilt_y) · Rx(tilt_x)``."""
-        from needlect.calibrate.mount import doctor_from_world_mount
+        from needlect.calibrate.rotations import doctor_from_world_mount
 
         return doctor_from_world_mount(
             math.radians(self.theta_r_true_deg),

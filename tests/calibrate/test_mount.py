@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from needlect import frames
-from needlect.calibrate.mount import (
+from needlect.calibrate.mount import fit_mount
+from needlect.calibrate.rotations import (
     ct_from_world_mount,
     doctor_from_world_mount,
-    fit_mount,
     mount_angles,
     rotation_error_deg,
 )

@@ -9,7 +9,7 @@ import pytest
 
 from needlect import frames
 from needlect import robot as rb
-from needlect.calibrate.mount import doctor_from_world_mount
+from needlect.calibrate.rotations import doctor_from_world_mount
 from needlect.synth import twin
 
 ROBOT = rb.default_robot()

@@ -341,7 +341,7 @@ def test_bright_voxels_and_noise_sigma_are_the_plain_numpy_ones() -> None:
 
 
 def test_planar_background_matches_per_section_least_squares() -> None:
-    from needlect.detect.tube import _planar_background
+    from needlect.detect.tube import planar_background
 
     rng = np.random.default_rng(12)
     n, n_bins = 4000, 12
@@ -351,7 +351,7 @@ def test_planar_background_matches_per_section_least_squares() -> None:
     truth = rng.normal(0, 50, (n_bins, 3))
     hu = truth[bins, 0] + truth[bins, 1] * u + truth[bins, 2] * v + rng.normal(0, 5, n)
     shell = rng.random(n) < 0.6
-    got = _planar_background(hu, bins, n_bins, shell, u, v)
+    got = planar_background(hu, bins, n_bins, shell, u, v)
     for b in (0, 3, 11):
         sel = shell & (bins == b)
         design = np.stack([np.ones(sel.sum()), u[sel], v[sel]], axis=1)
@@ -1463,7 +1463,7 @@ def test_a_piece_that_continues_a_candidate_only_once_merged_is_merged_with_it(
 def test_sections_along_the_axis_are_what_digitize_gives() -> None:
     """The axis fit's sections from the step are digitize's, at the edges and a rounding error
     either side of them too."""
-    from needlect.detect.tube import _section_of
+    from needlect.detect.tube import section_of
 
     rng = np.random.default_rng(3)
     for _ in range(300):
@@ -1480,7 +1480,7 @@ def test_sections_along_the_axis_are_what_digitize_gives() -> None:
             ]
         )
         want = np.clip(np.digitize(t, edges) - 1, 0, len(edges) - 2)
-        np.testing.assert_array_equal(_section_of(t, edges, step), want)
+        np.testing.assert_array_equal(section_of(t, edges, step), want)
 
 
 @pytest.mark.parametrize("tilt", [0.0, 20.0])
