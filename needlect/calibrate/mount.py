@@ -414,24 +414,21 @@ def fit_mount(
     # the tip's place along the needle with the axis' place across it
     q = across - np.outer((across - tips) @ u, u)
 
-    rot, c, _, jac, sigma = _fit_weighted(p, q, basis)
+    rigid = _fit_weighted(p, q, basis)
+    all_pairs = tuple((j, k) for i, j in enumerate(moved) for k in moved[i + 1 :])
+    sheared = _fit_weighted(p, q, basis, all_pairs) if square_axes is not True else None
+    pairs: tuple[tuple[int, int], ...] = ()
+    fitted = rigid
+    if sheared is not None and (square_axes is False or _not_square(sheared, len(all_pairs))):
+        pairs, fitted = all_pairs, sheared
+    phase = _phase_basis(q[:, 2], slice_grids)
+    if phase is not None and _phase_significant(p, q, basis, pairs, phase, fitted):
+        fitted = _fit_weighted(p, q, basis, pairs, phase)
+    else:
+        phase = None
+    rot, c, extra, jac, sigma = fitted
     weights = np.diag([1 / sigma[0], 1 / sigma[0], 1 / sigma[1]]) @ basis
     axes, squareness = _free_axes(p, q, weights, moved, rot)
-    all_pairs = tuple((j, k) for i, j in enumerate(moved) for k in moved[i + 1 :])
-    pairs: tuple[tuple[int, int], ...] = ()
-    if square_axes is False or (
-        square_axes is None and _sheared_fit_not_square(p, q, basis, all_pairs)
-    ):
-        pairs = all_pairs
-    phase = _phase_basis(q[:, 2], slice_grids)
-    if phase is not None and not _phase_significant(p, q, basis, pairs, phase):
-        phase = None
-    if pairs or phase is not None:
-        rot, c, extra, jac, sigma = _fit_weighted(p, q, basis, pairs, phase)
-        weights = np.diag([1 / sigma[0], 1 / sigma[0], 1 / sigma[1]]) @ basis
-        axes, squareness = _free_axes(p, q, weights, moved, rot)
-    else:
-        extra = np.zeros(0)
     gamma, harmonics = extra[: len(pairs)], extra[len(pairs) :]
     dof = 3 * n - 6 - len(extra)
     cov_full = np.linalg.pinv(jac.T @ jac)
@@ -473,13 +470,17 @@ def fit_mount(
     )
 
 
+#: a weighted fit: rotation, origin, extra parameters, whitened Jacobian, (σ_across, σ_along)
+_WeightedFit = tuple[FloatArray, FloatArray, FloatArray, FloatArray, tuple[float, float]]
+
+
 def _fit_weighted(
     p: FloatArray,
     q: FloatArray,
     basis: FloatArray,
     pairs: tuple[tuple[int, int], ...] = (),
     phase: FloatArray | None = None,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, tuple[float, float]]:
+) -> _WeightedFit:
     """The rotation, origin, extra parameters (squareness angles in rad, then slice-phase
     harmonics in mm) and whitened Jacobian, with the across and along scatters re-estimated
     from the residuals until they settle."""
@@ -543,15 +544,16 @@ def _phase_significant(
     basis: FloatArray,
     pairs: tuple[tuple[int, int], ...],
     phase: FloatArray,
+    base: _WeightedFit,
 ) -> bool:
-    """A nested-model F test (p < 0.05) of the slice-phase term, both fits weighted alike."""
-    rot, c, extra, _, sigma = _fit_weighted(p, q, basis, pairs)
+    """A nested-model F test (p < 0.05) of the slice-phase term against ``base`` (the fit
+    without it, of the same axis pairs), both weighted alike."""
+    rot, c, extra, _, sigma = base
     weights = np.diag([1 / sigma[0], 1 / sigma[0], 1 / sigma[1]]) @ basis
-    base = _Problem(p, q, weights, pairs)
     x0 = np.concatenate([np.zeros(3), c, extra])
-    rss0 = float(np.sum(base.residuals(x0, rot) ** 2))
-    rot1, c1, extra1, _ = _solve_rotation(_Problem(p, q, weights, pairs, phase), rot)
+    rss0 = float(np.sum(_Problem(p, q, weights, pairs).residuals(x0, rot) ** 2))
     full = _Problem(p, q, weights, pairs, phase)
+    rot1, c1, extra1, _ = _solve_rotation(full, rot)
     rss1 = float(np.sum(full.residuals(np.concatenate([np.zeros(3), c1, extra1]), rot1) ** 2))
     h = phase.shape[1]
     dof1 = 3 * p.shape[0] - 6 - len(pairs) - h
@@ -561,15 +563,13 @@ def _phase_significant(
     return f > 0 and f_sf(f, h, dof1) < 0.05
 
 
-def _sheared_fit_not_square(
-    p: FloatArray, q: FloatArray, basis: FloatArray, pairs: tuple[tuple[int, int], ...]
-) -> bool:
+def _not_square(sheared: _WeightedFit, n_pairs: int) -> bool:
     """Whether the fit with each pair's squareness free finds a pair that is not square: its
     angle off 90° by more than :data:`SQUARENESS_SIGMAS` of its standard errors (that fit's,
     whose scatter a bent rigid fit does not inflate) and by more than SQUARENESS_MIN_DEG."""
-    _, _, gamma, jac, _ = _fit_weighted(p, q, basis, pairs)
+    _, _, gamma, jac, _ = sheared
     cov = np.linalg.pinv(jac.T @ jac)
-    se = np.sqrt(np.clip(np.diag(cov)[6 : 6 + len(pairs)], 0.0, None))
+    se = np.sqrt(np.clip(np.diag(cov)[6 : 6 + n_pairs], 0.0, None))
     return any(
         abs(math.degrees(g)) > max(SQUARENESS_SIGMAS * math.degrees(e), SQUARENESS_MIN_DEG)
         for g, e in zip(gamma, se, strict=True)

@@ -79,6 +79,20 @@ def scan_record(s: ScanResult, angle_tolerance_deg: float) -> dict[str, Any]:
     }
 
 
+def _study_record(result: AnyResult, scans: list[dict[str, Any]]) -> dict[str, Any]:
+    """The keys every study kind's JSON ends with: its warnings, verdict, version, date, study,
+    scans and provenance."""
+    return {
+        "warnings": list(result.warnings),
+        "ok": not result.failed,
+        "needlect_version": __version__,
+        "acquisition_date": acquisition_date(result),
+        "study": str(result.study.root),
+        "scans": scans,
+        "provenance": result.provenance,
+    }
+
+
 def _opt_list(v: tuple[float, ...] | None) -> list[float] | None:
     return None if v is None else [float(x) for x in v]
 
@@ -129,13 +143,7 @@ def calibration_record(result: CalibrationResult) -> dict[str, Any]:
         "exclude_outliers": result.exclude_outliers,
         "angle_tolerance_deg": result.angle_tolerance_deg,
         "fit_error": result.fit_error,
-        "warnings": list(result.warnings),
-        "ok": not result.failed,
-        "needlect_version": __version__,
-        "acquisition_date": acquisition_date(result),
-        "study": str(result.study.root),
-        "scans": scans,
-        "provenance": result.provenance,
+        **_study_record(result, scans),
     }
 
 
@@ -226,13 +234,7 @@ def mount_record(result: MountCalibrationResult) -> dict[str, Any]:
         "n_used": len(result.fitted) if fit else 0,
         "angle_tolerance_deg": result.angle_tolerance_deg,
         "fit_error": result.fit_error,
-        "warnings": list(result.warnings),
-        "ok": not result.failed,
-        "needlect_version": __version__,
-        "acquisition_date": acquisition_date(result),
-        "study": str(result.study.root),
-        "scans": scans,
-        "provenance": result.provenance,
+        **_study_record(result, scans),
     }
 
 
@@ -291,11 +293,5 @@ def verification_record(result: VerificationResult) -> dict[str, Any]:
         "verify_error": result.verify_error,
         **against,
         "notes": list(v.notes) if v is not None else [],
-        "warnings": list(result.warnings),
-        "ok": not result.failed,
-        "needlect_version": __version__,
-        "acquisition_date": acquisition_date(result),
-        "study": str(result.study.root),
-        "scans": scans,
-        "provenance": result.provenance,
+        **_study_record(result, scans),
     }

@@ -21,10 +21,9 @@ import numpy as np
 from needlect.calibrate.mount import AXIS_NAMES
 from needlect.calibrate.rotations import ct_from_world_mount
 from needlect.errors import InvalidInputError
-from needlect.synth.phantom import Clutter, Needle, gauge_diameter_mm
-from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.phantom import Clutter, Needle
 from needlect.synth.study import ManifestValue, PlannedScan, ScanPlan
-from needlect.synth.sweep import default_body
+from needlect.synth.sweep import default_body, sweep_stack
 
 #: Default commanded travel per axis (mm): x_W 0 -> 100 per 20, y_W 0 -> 200 per 20.
 DEFAULT_TRAVEL_MM: dict[str, tuple[float, float]] = {"x_w": (100.0, 20.0), "y_w": (200.0, 20.0)}
@@ -100,18 +99,7 @@ def mount_sweep_plan(
     if positions.ndim != 2 or positions.shape[1] != 3 or len(positions) < 4:
         raise InvalidInputError("a mount sweep needs at least 4 positions (x_W, y_W, z_W) in mm")
     spacing = float(spacing_mm if spacing_mm is not None else thickness_mm)
-    try:
-        base = ScanGeometry(
-            rows=rows,
-            cols=cols,
-            pixel_mm=(pixel_mm, pixel_mm),
-            slice_thickness_mm=thickness_mm,
-            slice_spacing_mm=spacing,
-            n_slices=n_slices,
-        )
-        diameter = gauge_diameter_mm(gauge)
-    except ValueError as exc:
-        raise InvalidInputError(f"needlect synth: {exc}") from exc
+    base, diameter = sweep_stack(rows, cols, pixel_mm, thickness_mm, spacing, n_slices, 0.0, gauge)
     rot = ct_from_world_mount(
         math.radians(theta_r_deg), math.radians(tilt_x_deg), math.radians(tilt_y_deg)
     )

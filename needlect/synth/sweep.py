@@ -71,7 +71,7 @@ def default_body(geometry: ScanGeometry, *, specks: tuple[Sphere, ...] = ()) -> 
     )
 
 
-def _sweep_stack(
+def sweep_stack(
     rows: int,
     cols: int,
     pixel_mm: float,
@@ -249,7 +249,7 @@ def offset_sweep_plan(
     if len(y_w_mm) < 2:
         raise InvalidInputError("an offset sweep needs at least two y_W positions")
     spacing = float(spacing_mm if spacing_mm is not None else thickness_mm)
-    base_geometry, diameter = _sweep_stack(
+    base_geometry, diameter = sweep_stack(
         rows, cols, pixel_mm, thickness_mm, spacing, n_slices, tilt_deg, gauge
     )
     rng = np.random.default_rng(seed_int(seed, 1))

@@ -136,17 +136,12 @@ class CalibrationRead:
     dof: int | None
 
 
-def read_calibration(path: str, command: str = "compensate") -> CalibrationRead:
-    """Read a ``calibration.json`` of an offset sweep (θ_r) or a mount sweep (the whole mount)
-    for ``--calibration``; a file that is neither, or gives no θ_r, is refused by name."""
-    import math
+def load_calibration_json(path: str, option: str) -> dict[str, Any]:
+    """The JSON object of a calibration result named by ``option`` (read within the size limit,
+    UTF-8); InvalidInputError naming the option and file otherwise."""
     from pathlib import Path
 
-    import numpy as np
-
-    from needlect.calibrate import theta_r_uncertainty_from_json
     from needlect.errors import InvalidInputError
-    from needlect.frames import is_rotation
     from needlect.limits import MAX_RESULT_BYTES
     from needlect.safeio import loads_json, read_regular_file
 
@@ -154,9 +149,26 @@ def read_calibration(path: str, command: str = "compensate") -> CalibrationRead:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise InvalidInputError(f"--calibration {path}: is not UTF-8 text ({exc.reason})") from None
-    doc = loads_json(text, f"--calibration {path}")
-    if not isinstance(doc, dict) or doc.get("kind") not in ("offset-sweep", "mount-sweep"):
+        raise InvalidInputError(f"{option} {path}: is not UTF-8 text ({exc.reason})") from None
+    doc = loads_json(text, f"{option} {path}")
+    if not isinstance(doc, dict):
+        raise InvalidInputError(f"{option} {path}: not a calibration.json of `needlect calibrate`")
+    return doc
+
+
+def read_calibration(path: str, command: str = "compensate") -> CalibrationRead:
+    """Read a ``calibration.json`` of an offset sweep (θ_r) or a mount sweep (the whole mount)
+    for ``--calibration``; a file that is neither, or gives no θ_r, is refused by name."""
+    import math
+
+    import numpy as np
+
+    from needlect.calibrate import theta_r_uncertainty_from_json
+    from needlect.errors import InvalidInputError
+    from needlect.frames import is_rotation
+
+    doc = load_calibration_json(path, "--calibration")
+    if doc.get("kind") not in ("offset-sweep", "mount-sweep"):
         raise InvalidInputError(
             f"--calibration {path}: not a calibration.json of `needlect calibrate` (no "
             '"kind": "offset-sweep" or "mount-sweep")'

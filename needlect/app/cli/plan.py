@@ -81,16 +81,13 @@ def _z_sd_from(path: str) -> float:
     """An earlier calibration's per-scan residual SD (mm), from its ``residual_rms_mm`` over
     the fit's degrees of freedom."""
     import math
-    from pathlib import Path
 
+    from needlect.app.cli.common import load_calibration_json
     from needlect.calibrate.predict import fit_dof
     from needlect.errors import InvalidInputError
-    from needlect.limits import MAX_RESULT_BYTES
-    from needlect.safeio import loads_json, read_regular_file
 
-    raw = read_regular_file(Path(path), limit_bytes=MAX_RESULT_BYTES, what="calibration result")
-    doc = loads_json(raw.decode("utf-8", errors="replace"), f"--from {path}")
-    if not isinstance(doc, dict) or doc.get("kind") != "offset-sweep":
+    doc = load_calibration_json(path, "--from")
+    if doc.get("kind") != "offset-sweep":
         raise InvalidInputError(f"--from {path}: not an offset sweep's calibration.json")
     rms, n = doc.get("residual_rms_mm"), doc.get("n_used")
     spc = doc.get("slice_phase_correction") or {}

@@ -537,30 +537,36 @@ def _synth_sweep_plan(args: argparse.Namespace) -> Any:
 
     return offset_sweep_plan(
         args.theta_r_deg,
-        rows=args.rows,
-        cols=args.cols,
-        pixel_mm=args.pixel_mm,
-        thickness_mm=args.thickness_mm,
-        spacing_mm=args.spacing_mm,
-        n_slices=args.slices,
+        **_stack_options(args),
         tilt_deg=args.tilt_deg,
         n_specks=args.specks,
-        clutter=not args.no_clutter,
-        seed=args.seed,
         interfaces=_synth_interfaces(args),
     )
+
+
+def _stack_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The slice stack, body and seed options the sweep plans share."""
+    return {
+        "rows": args.rows,
+        "cols": args.cols,
+        "pixel_mm": args.pixel_mm,
+        "thickness_mm": args.thickness_mm,
+        "spacing_mm": args.spacing_mm,
+        "n_slices": args.slices,
+        "clutter": not args.no_clutter,
+        "seed": args.seed,
+    }
 
 
 def _synth_mount_plan(args: argparse.Namespace) -> Any:
     """The mount-sweep plan for ``needlect synth`` (x_W 0..100 and y_W 0..200 mm per 20 mm)."""
     from needlect.errors import InvalidInputError
-    from needlect.synth.mount import mount_sweep_plan
+    from needlect.synth.mount import DEFAULT_TRAVEL_MM, mount_positions, mount_sweep_plan
 
     if args.tilt_deg or args.specks or _synth_interfaces(args).any:
         raise InvalidInputError(
             "--tilt-deg, --specks and the interface options are not supported for mount-sweep"
         )
-    from needlect.synth.mount import DEFAULT_TRAVEL_MM, mount_positions
 
     step = 20.0 if args.step is None else args.step
     travel = {
@@ -575,12 +581,5 @@ def _synth_mount_plan(args: argparse.Namespace) -> Any:
         tilt_y_deg=args.mount_tilt_y_deg,
         squareness_deg=args.squareness_deg,
         needle_tilt_deg=args.needle_tilt_deg,
-        rows=args.rows,
-        cols=args.cols,
-        pixel_mm=args.pixel_mm,
-        thickness_mm=args.thickness_mm,
-        spacing_mm=args.spacing_mm,
-        n_slices=args.slices,
-        clutter=not args.no_clutter,
-        seed=args.seed,
+        **_stack_options(args),
     )
