@@ -264,7 +264,9 @@ def _emit(
         try:
             sys.stdout.write(text)
             sys.stdout.flush()
-        except (OSError, ValueError, AttributeError) as exc:  # closed, or a reader gone
+        except BrokenPipeError:  # the reader went away (`| head`): exit 141, said by main
+            raise
+        except (OSError, ValueError, AttributeError) as exc:  # closed, or not writable
             raise InvalidInputError(
                 f"--json -: cannot write to standard output ({exc}); the result is in {out_json}"
             ) from None

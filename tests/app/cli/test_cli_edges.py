@@ -330,3 +330,18 @@ def test_a_direction_bound_at_the_tolerance_leaves_the_verdict_open(posture_stud
     lines = _bias_bound_lines(outside, tol)
     assert lines[0].startswith(f"  {len(b)} of {len(b) + 1} scans'")
     assert lines[1].endswith("cannot be told; the verdict stands on the other scans")
+
+
+@pytest.mark.parametrize("command", ["calibrate", "inspect"])
+def test_json_to_a_closed_pipe_is_exit_141_and_the_result_written(
+    small_sweep: WrittenStudy, tmp_path: Path, command: str
+) -> None:
+    """``needlect calibrate STUDY --json - | head -1``: the reader's going away is the closed
+    pipe of every command (141, nothing said), not invalid input; the result file is whole."""
+    out = ["--out", str(tmp_path)] if command == "calibrate" else []
+    run = _closed_stdout(command, str(small_sweep.root), "--json", "-", *out)
+    assert (run.returncode, run.stderr) == (EXIT_CLOSED_PIPE, "")
+    if command == "calibrate":
+        import json
+
+        json.loads((tmp_path / "calibration.json").read_text())
