@@ -6,8 +6,9 @@ review group and sort them here:
 
 * :func:`is_informational`: a note that describes the data and is no problem in itself (a needle
   clipped at a 12-bit scanner's ceiling, a gantry-tilted stack, a series turned into the
-  scanner's frame by its PatientPosition).  What such data does to a measurement, where it
-  does something, is warned of by a warning of its own.
+  scanner's frame by its PatientPosition, a scout or screenshot left out of a series).  What
+  such data does to a measurement, where it does something, is warned of by a warning of its
+  own.
 * :func:`group_gaps`: the one-per-gap warnings of a gapped stack (a series with 26 gaps gives 26)
   as one line per series.
 """
@@ -28,9 +29,35 @@ _INFORMATIONAL = (
 )
 
 
+#: how :func:`needlect.io.series.assemble`'s caller tells the files it left out of a series
+_SKIPPED_OF_SERIES = re.compile(r"skipped \d+ file\(s\) of this series: (?P<listing>[^(]+) \(")
+#: files a series may hold that are rightly left out of its volume: no problem in themselves
+_BENIGN_IN_SERIES = re.compile(
+    r"\d+ (?:localizer/scout image|derived secondary image, e\.g\. a reformat or screenshot)"
+)
+
+
+def _only_benign_skipped(text: str) -> bool:
+    """Whether ``text`` is a series' skipped files and every one of them is a scout or a derived
+    image (a screenshot), which a console puts into a series and which are no slices of it."""
+    m = _SKIPPED_OF_SERIES.match(text)
+    return m is not None and all(
+        _BENIGN_IN_SERIES.fullmatch(part) for part in m["listing"].split("; ")
+    )
+
+
 def is_informational(text: str) -> bool:
     """Whether a warning's text is an informational note (see the module docstring)."""
-    return any(p.match(text) for p in _INFORMATIONAL)
+    return any(p.match(text) for p in _INFORMATIONAL) or _only_benign_skipped(text)
+
+
+def without_file_names(text: str) -> str:
+    """A note on a series' skipped scouts without the files' names (which differ in every
+    scan, so that the scans' notes are told once); the JSON's warnings keep them."""
+    m = _SKIPPED_OF_SERIES.match(text)
+    if m is None or not _only_benign_skipped(text):
+        return text
+    return text[: m.end() - 2]
 
 
 def split_notes(texts: Sequence[str]) -> tuple[list[str], list[str]]:

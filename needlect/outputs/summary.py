@@ -6,7 +6,7 @@ import re
 from collections.abc import Sequence
 
 from needlect.io.study import Study
-from needlect.notes import group_gaps, split_notes
+from needlect.notes import group_gaps, split_notes, without_file_names
 from needlect.results import (
     CalibrationResult,
     MountCalibrationResult,
@@ -31,7 +31,8 @@ GROUP_MIN_SCANS = 3
 def shown_notes(s: ScanResult) -> tuple[list[str], list[str]]:
     """A scan's warnings as a reader is shown them: (its warnings, its informational notes),
     a gapped stack's gaps told in one line (:mod:`needlect.notes`)."""
-    return split_notes(group_gaps(scan_warnings(s)))
+    warns, notes = split_notes(group_gaps(scan_warnings(s)))
+    return warns, [without_file_names(n) for n in notes]
 
 
 def _flag(warnings: Sequence[str]) -> list[str]:

@@ -273,11 +273,13 @@ def test_the_summary_has_the_lines_the_guide_explains(guide_run):
         "motion check",
         "needle direction over the sweep",
         "notes (no problem in themselves)",
-        "warnings and errors",
     ):
         assert f"**`{phrase.strip()}" in text, phrase
         assert phrase in summary, phrase
-    assert "LEFT OUT" in text and "LEFT OUT" in guide_run.output_of("needlect calibrate typo ")
+    assert "scout image" in summary.split("notes (no problem in themselves)")[1]
+    assert "**`warnings and errors`**" in text and "warnings and errors" not in summary
+    typo = guide_run.output_of("needlect calibrate typo ")
+    assert "LEFT OUT" in text and "LEFT OUT" in typo and "warnings and errors" in typo
     assert "REPRODUCES" in guide_run.output_of("needlect calibrate --check ")
     for study in ("position", "posture"):
         assert "verdict: WITHIN TOLERANCE" in guide_run.output_of(f"needlect verify {study} ")

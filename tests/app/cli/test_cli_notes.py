@@ -131,3 +131,53 @@ def test_the_same_note_of_two_scans_is_one_line() -> None:
         "  scans 1–3: gaps of 3.00–9.00 mm"
     ]
     assert scan_notes(ranges) == [f"  scan {k}: {t}" for k, t in ranges]
+
+
+def test_a_scout_in_every_series_is_one_note_not_a_warning_per_scan(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A console that puts a scout into each series: the scout is rightly left out of the
+    volume, which is no problem; the table flags no scan, and the notes say it once for all
+    the scans (without the files' names, which differ in each); the JSON keeps every name."""
+    from needlect.synth.study import StudyWriteOptions, write_study
+    from needlect.synth.sweep import offset_sweep_plan
+    from tests.helpers.studies import SMALL_SWEEP_Y_W_MM
+
+    plan = offset_sweep_plan(
+        -10.08, rows=128, cols=128, pixel_mm=1.8, n_slices=10, y_w_mm=SMALL_SWEEP_Y_W_MM
+    )
+    root = write_study(plan, tmp_path / "study", StudyWriteOptions(scouts=True)).root
+    out = tmp_path / "out"
+    assert main(["calibrate", str(root), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    n = len(SMALL_SWEEP_Y_W_MM)
+    result = json.loads((out / "calibration.json").read_text(encoding="utf-8"))
+    table = printed.split("\n\n")[1].splitlines()[2:]
+    for row, s in zip(table, result["scans"], strict=True):  # the flags count no scout
+        k = len([w for w in s["warnings"] if "scout" not in w and w not in s["notes"]])
+        assert ("1 warning" in row) == (k == 1) and ("warning" in row) == (k > 0), row
+    scout_lines = [line for line in printed.splitlines() if "scout image" in line]
+    assert scout_lines == [
+        f"  scans 1–{n}: skipped 1 file(s) of this series: 1 localizer/scout image"
+    ]
+    names = set()
+    for s in result["scans"]:
+        (scout,) = [w for w in s["warnings"] if "scout" in w]
+        assert s["notes"].count(scout) == 1
+        names.add(scout.rsplit("(", 1)[1])
+    assert len(names) == n  # each scan's own scout file is named in its JSON
+
+
+def test_a_skipped_slice_of_another_kind_stays_a_warning() -> None:
+    scouts = "skipped 2 file(s) of this series: 2 localizer/scout image (a, b)"
+    screenshot = (
+        "skipped 1 file(s) of this series: 1 derived secondary image, e.g. a reformat or "
+        "screenshot (c)"
+    )
+    mixed = (
+        "skipped 2 file(s) of this series: 1 localizer/scout image; 1 slice with another "
+        "orientation (a, d)"
+    )
+    assert is_informational(scouts) and is_informational(screenshot)
+    assert not is_informational(mixed)
+    assert not is_informational("skipped 1 file(s) of this series: 1 unreadable pixel data (e)")
