@@ -78,17 +78,28 @@ def scan_notes(notes: Sequence[tuple[int, str]], prefix: str = "  ") -> list[str
     return lines
 
 
+_NUMERIC_CELL = re.compile(r"\[?[+-]?\.?\d")
+
+
 def table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     """A left/right aligned text table (numbers right-aligned)."""
     widths = [
         max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)
     ]
 
+    def numeric(cell: str) -> bool:  # a number, or an interval of numbers
+        return _NUMERIC_CELL.match(cell) is not None
+
+    # a missing value ("-") is aligned as its column's values are (a text column's to the left)
+    text_column = [
+        any(not numeric(r[i]) and r[i] != "-" for r in rows) for i in range(len(headers))
+    ]
+
     def fmt_row(cells: Sequence[str]) -> str:
         out = []
-        for cell, w in zip(cells, widths, strict=True):
-            numeric = cell[:1] in "+-0123456789" and cell not in ("-",)
-            out.append(cell.rjust(w) if numeric or cell == "-" else cell.ljust(w))
+        for i, (cell, w) in enumerate(zip(cells, widths, strict=True)):
+            right = numeric(cell) or (cell == "-" and not text_column[i])
+            out.append(cell.rjust(w) if right else cell.ljust(w))
         return "  ".join(out).rstrip()
 
     lines = [fmt_row(headers), "  ".join("-" * w for w in widths)]

@@ -444,3 +444,57 @@ def test_long_errors_are_cut_at_a_word_and_shown_whole_below() -> None:
     assert error.startswith(shown[:-2]) and error[len(shown) - 2] in " ;,"  # cut at a word's end
     assert f"  site_a/sweep_9: {error}" in text.splitlines()
     assert "site_b/sweep_1: too short" not in text  # an error the table shows whole is not repeated
+
+
+def test_n_warnings_counts_problems_not_the_informational_notes(ran: tuple[Path, int]) -> None:
+    """A needle clipped at 3071 HU (every scan of these sweeps) is a note, not a warning: the
+    summary's ``n_warnings`` is the count of each result's warnings that are not its notes."""
+    root, _ = ran
+    rows = _rows(root / "needlect-batch")
+    clipped = 0
+    for key in ("site_a/sweep_1", "site_b/sweep_2", "site_c/position_check"):
+        doc = json.loads((root / "needlect-batch" / rows[key]["result"]).read_text())
+        notes = sum(len(s["notes"]) for s in doc["scans"])
+        problems = sum(len(s["warnings"]) for s in doc["scans"]) - notes
+        assert int(rows[key]["n_warnings"]) == problems + len(doc.get("warnings") or [])
+        clipped += notes
+    assert clipped > 0, "the archive's needles are clipped, so the count leaves notes out"
+
+
+def test_the_table_keeps_its_columns_and_says_each_error_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A missing value sits where its column's values do (a text column's at the left); the
+    error column drops the study's own folder (its row names it); an error of several lines is
+    shown whole once, below the table, its lines indented under its study, not again after
+    the totals."""
+    root = tmp_path / "archive"
+    bad = root / "site_a" / "two_problems"
+    bad.mkdir(parents=True)
+    (bad / "study.toml").write_text(
+        'kind = "offset-sweep"\n[[scan]]\npath = "a"\ny_w_mm = 0.0\n'
+        '[[scan]]\npath = "b"\ny_w_mm = 10.0\n[[scan]]\npath = "c"\ny_w_mm = 20.0\n',
+        encoding="utf-8",
+    )
+    empty = root / "site_b" / "empty"
+    empty.mkdir(parents=True)
+    (empty / "study.toml").write_text('kind = "offset-sweep"\n', encoding="utf-8")
+    _tiny_sweep(root / "site_c" / "sweep", THETA_R_DEG[0], 1)
+    assert main(["batch", str(root), "--jobs", "1"]) == 2
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    header, rule = lines[0], lines[1]
+    starts = [0] + [k + 2 for k in range(len(rule) - 1) if rule[k : k + 2] == "  "]
+    kind_at = starts[1]
+    by_study = {line.split()[0]: line for line in lines[2:5]}
+    assert by_study["site_c/sweep"][kind_at:].startswith("offset-sweep")
+    assert by_study["site_b/empty"][kind_at:].startswith("- ")  # no kind: at the column's left
+    error_at = header.index("error")
+    assert by_study["site_b/empty"][error_at:] == "study.toml: no [[scan]] entries"
+    assert by_study["site_a/two_problems"][error_at:].startswith("study.toml: 3 problems:")
+    # the three problems, whole and once, each on its own indented line
+    for scan in ("#1", "#2", "#3"):
+        found = [line for line in lines if f"[[scan]] {scan}" in line and "does not exist" in line]
+        assert len(found) == 1 and found[0].startswith("      "), found
+    assert out.count("no [[scan]] entries") == 1
+    assert "  site_a/two_problems: invalid" in lines and "  site_b/empty: invalid" in lines

@@ -16,6 +16,7 @@ from needlect.errors import (
     EXIT_MEASUREMENT_FAILED,
     EXIT_OK,
 )
+from needlect.notes import is_informational
 
 #: Exit code of a study that raised an unexpected (non-needlect) error: a bug, please report it.
 EXIT_INTERNAL_ERROR = 1
@@ -109,7 +110,10 @@ def outcome_from_result(
     """The summary row of a finished study from its result JSON (calibration or verification)."""
     scans = doc.get("scans") or []
     n_failed = sum(1 for s in scans if s.get("error"))
-    n_warn = sum(len(s.get("warnings") or []) for s in scans) + len(doc.get("warnings") or [])
+    # the informational notes (a clipped needle, a scout left out) are no problem: not counted
+    n_warn = sum(
+        sum(not is_informational(w) for w in s.get("warnings") or []) for s in scans
+    ) + len(doc.get("warnings") or [])
     ci = doc.get("theta_r_ci95_deg") or [None, None]
     errors = [s.get("error") for s in scans if s.get("error")]
     if doc.get("fit_error"):
@@ -252,7 +256,7 @@ def format_outcomes(outcomes: Sequence[StudyOutcome]) -> str:
                 num(o.max_position_error_mm),
                 o.verdict or "-",
                 str(o.n_warnings),
-                _short(o.error or ""),
+                _short(_in_row(o)),
             ]
         )
     text = table(
@@ -270,10 +274,24 @@ def format_outcomes(outcomes: Sequence[StudyOutcome]) -> str:
         ],
         body,
     )
-    # the errors cut in the table, whole
-    cut = [o for o in outcomes if o.error and _short(o.error) != o.error]
+    # the errors cut in the table, whole (a message of several lines indented under its study)
+    cut = [o for o in outcomes if o.error and _short(_in_row(o)) != _in_row(o)]
     if cut:
-        text += "\n\nerrors:\n" + "\n".join(f"  {o.path}: {o.error}" for o in cut)
+        text += "\n\nerrors:\n" + "\n".join(
+            f"  {o.path}: " + (o.error or "").replace("\n", "\n    ") for o in cut
+        )
+    return text
+
+
+def _in_row(o: StudyOutcome) -> str:
+    """The study's error as its row shows it: on one line, and without the study's own folder
+    where the message starts with it (the row names the study)."""
+    text = " ".join((o.error or "").split())
+    folder = o.path.rstrip("/") + "/"
+    at = text.find(folder)
+    # the message's first word is a path in the study (its folder whole, not a name's end)
+    if at >= 0 and " " not in text[:at] and (at == 0 or text[at - 1] == "/"):
+        text = text[at + len(folder) :]
     return text
 
 

@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         f"\n{len(result.outcomes)} studies: {len(result.outcomes) - len(result.failed)} ok, "
         f"{len(result.failed)} not ok, {n_skip} unchanged (skipped)"
     )
-    for o in result.failed:
-        print(f"  {o.path}: {o.status}: {o.error}")
+    for o in result.failed:  # their errors are in the table, or whole below it
+        print(f"  {o.path}: {o.status}")
     print(f"wrote {csv_path}\nwrote {pq_path}")
     return result.exit_code
