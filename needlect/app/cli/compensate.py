@@ -158,7 +158,9 @@ def run(args: argparse.Namespace) -> int:
         write_json_atomic(args.json, result)
     d, w = motion.target_d.to_dict(), motion.target_w.to_dict()
     source = "" if args.calibration is None else f"   (from {theta_from})"
-    print(f"θ_r = {theta_r:+.4g}°{source}")
+    # as given, or as the calibration's interval is printed (to a thousandth of a degree)
+    shown = f"{theta_r:+g}" if args.calibration is None else f"{theta_r:+.3f}"
+    print(f"θ_r = {shown}°{source}")
     print(f"robot: {robot.source}")
     if placeholder:
         print(
@@ -171,11 +173,15 @@ def run(args: argparse.Namespace) -> int:
     for label, t, f in (("doctor", d, "d"), ("world", w, "w")):
         mm = [t[f"x_{f}_mm"], t[f"y_{f}_mm"], t[f"z_{f}_mm"]]
         deg = [t["phi_a_deg"], t["phi_b_deg"]]
-        print(f"{label:8}" + "".join(f"{c:10.2f}" for c in mm) + "".join(f"{c:9.2f}" for c in deg))
+        print(
+            f"{label:8}"
+            + "".join(f"{_hundredths(c):>10}" for c in mm)
+            + "".join(f"{_hundredths(c):>9}" for c in deg)
+        )
     print()
     for name, val in motion.joints.to_dict().items():
         joint, unit = name.split("_")
-        print(f"{joint} = {val:8.2f} {unit}")
+        print(f"{joint} = {_hundredths(val):>8} {unit}")
     print()
     if prediction is None:
         print(
@@ -192,3 +198,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(f"\nwrote {args.json}")
     return 0
+
+
+def _hundredths(x: float) -> str:
+    """``x`` to two decimals, a value that rounds to zero as ``0.00`` (not ``-0.00``)."""
+    return f"{round(x, 2) + 0.0:.2f}"

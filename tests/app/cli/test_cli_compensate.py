@@ -50,6 +50,18 @@ def test_the_placeholder_robot_is_said_and_values_are_rounded(
     assert "999" not in out
 
 
+def test_a_value_that_rounds_to_zero_is_printed_without_a_sign(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The home target straight down: every posture angle is 0 in both frames (a rotation about
+    the vertical leaves a vertical needle vertical), and is printed as 0.00, not -0.00."""
+    assert main(["compensate", "--theta-r", "10", "--target-d", "0", "0", "0", "0", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "-0.00" not in out
+    world = next(line for line in out.splitlines() if line.startswith("world"))
+    assert world.split()[4:] == ["0.00", "0.00"]
+
+
 def test_a_measured_robot_is_not_called_a_placeholder(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -73,7 +85,8 @@ def test_theta_r_from_a_calibration(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert json.loads(capsys.readouterr().out)["theta_r_deg"] == -10.0779876
     assert main(["compensate", "--calibration", str(cal), *TARGET]) == 0
     out = capsys.readouterr().out
-    assert out.startswith(f"θ_r = -10.08°   (from {cal}, 95% CI [-10.110°, -10.046°])\n")
+    # to the thousandth its interval is printed to, as `needlect calibrate` prints it
+    assert out.startswith(f"θ_r = -10.078°   (from {cal}, 95% CI [-10.110°, -10.046°])\n")
     # a calibration without θ_r says why; both sources at once, or neither, are refused
     cal.write_text(json.dumps({"kind": "offset-sweep", "theta_r_deg": None, "fit_error": "x"}))
     assert main(["compensate", "--calibration", str(cal), *TARGET]) == EXIT_INVALID_INPUT
