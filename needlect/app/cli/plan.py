@@ -42,8 +42,15 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--scans", type=positive_int, default=None, help="scans (default 11)")
     p.add_argument("--step-mm", type=float, default=20.0, help="y_W step (mm; default 20)")
-    p.add_argument("--thickness-mm", type=float, default=None, help="slice thickness (mm)")
-    p.add_argument("--spacing-mm", type=float, default=None, help="slice spacing (mm)")
+    p.add_argument(
+        "--thickness-mm",
+        type=float,
+        default=None,
+        help="slice thickness (mm); the protocol's, unless --from or --z-sd-mm gives the z SD",
+    )
+    p.add_argument(
+        "--spacing-mm", type=float, default=None, help="slice spacing (mm) (default: the thickness)"
+    )
     p.add_argument("--pixel-mm", type=float, default=0.8, help="pixel spacing (mm)")
     p.add_argument("--noise-hu", type=float, default=20.0, help="image noise SD (HU)")
     p.add_argument(
@@ -53,12 +60,18 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=None,
         help="take the per-scan z SD from an earlier calibration's residuals (same protocol)",
     )
-    p.add_argument("--z-sd-mm", type=float, default=None, help="the per-scan z SD (mm)")
+    p.add_argument(
+        "--z-sd-mm",
+        type=float,
+        default=None,
+        help="the per-scan z SD (mm), instead of the protocol's or --from's",
+    )
     p.add_argument(
         "--lever-arm-mm",
         type=float,
         default=None,
-        help="the target's horizontal distance from the robot base's vertical (mm)",
+        help="the target's horizontal distance from the robot base's vertical (mm); without it "
+        "no tip error is given",
     )
     want = p.add_mutually_exclusive_group()
     want.add_argument(
@@ -74,7 +87,12 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="find the smallest sweep whose tip error at --lever-arm-mm is this small (mm)",
     )
     p.add_argument("--max-scans", type=positive_int, default=101, help="the most scans to try")
-    p.add_argument("--json", metavar="PATH|-", default=None, help="write the plan as JSON")
+    p.add_argument(
+        "--json",
+        metavar="PATH|-",
+        default=None,
+        help="also write the plan as JSON to PATH; '-' prints it to stdout and nothing else there",
+    )
 
 
 def _z_sd_from(path: str) -> float:

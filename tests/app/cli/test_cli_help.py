@@ -10,7 +10,17 @@ import pytest
 
 from needlect.app.cli import _build_parser, main
 
-COMMANDS = ("calibrate", "verify", "compensate", "inspect", "synth", "batch", "snapshot")
+COMMANDS = (
+    "calibrate",
+    "verify",
+    "compensate",
+    "plan",
+    "inspect",
+    "synth",
+    "batch",
+    "trend",
+    "snapshot",
+)
 
 
 def _subparsers() -> dict[str, argparse.ArgumentParser]:
