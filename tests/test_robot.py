@@ -135,7 +135,7 @@ def test_ik_of_fk_with_offsets(q, sign, l7, l9):
     assert np.allclose(back.as_array(), q.as_array(), atol=1e-7)
 
 
-def test_erratum_example_from_issue_4():
+def test_erratum_example():
     q4, q5 = math.radians(25.0), math.radians(-12.0)
     phi_a, phi_b = rb.eq3_angles_from_joints(q4, q5)
     # hand-computed: φ_B = atan(tan(-12°)/cos 25°), φ_A = atan(cos φ_B tan 25°)
