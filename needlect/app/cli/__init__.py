@@ -70,6 +70,29 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _parsed(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
+    """``argv`` parsed; an option the command does not know is its command's error (with its
+    usage, and the option meant where one is close), not the top-level parser's."""
+    import difflib
+
+    args, extras = parser.parse_known_args(argv)
+    if not extras:
+        return args
+    (sub,) = (a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    command = sub.choices.get(getattr(args, "command", None) or "", parser)
+    known = [o for a in command._actions for o in a.option_strings]
+    hints = []
+    for extra in extras:
+        option = extra.split("=", 1)[0]
+        close = difflib.get_close_matches(option, known, 1, 0.75) if option[:1] == "-" else []
+        if close:
+            hints.append(f"{option}: did you mean {close[0]}?")
+    command.error(
+        f"unrecognized arguments: {' '.join(extras)}" + (f" ({'; '.join(hints)})" if hints else "")
+    )
+    raise AssertionError("unreachable")  # error() exits
+
+
 def _error_line(command: str, exc: BaseException) -> str:
     """``needlect COMMAND: error: MESSAGE``, said once: a message that already starts with the
     command's name (``needlect synth: ...``) loses it."""
@@ -93,7 +116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             parser = _build_parser()
             try:
-                args = parser.parse_args(list(argv) if argv is not None else None)
+                args = _parsed(parser, list(argv) if argv is not None else sys.argv[1:])
             except SystemExit as exc:  # argparse exits 2 on bad usage and 0 for --help/--version
                 return int(exc.code or 0)
             args._argv = list(argv) if argv is not None else sys.argv[1:]

@@ -345,3 +345,21 @@ def test_json_to_a_closed_pipe_is_exit_141_and_the_result_written(
         import json
 
         json.loads((tmp_path / "calibration.json").read_text())
+
+
+def test_an_option_the_command_lacks_is_its_error_with_the_option_meant(
+    small_sweep: WrittenStudy, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A typo of an option (``--jbos 2``) is the command's usage error, with that command's
+    usage and name, and names the option meant; one close to none is named alone."""
+    study = str(small_sweep.root)
+    assert main(["calibrate", study, "--jbos", "2"]) == EXIT_INVALID_INPUT
+    err = capsys.readouterr().err
+    assert err.startswith("usage: needlect calibrate ")
+    assert "needlect calibrate: error: unrecognized arguments: --jbos 2" in err
+    assert "did you mean --jobs?" in err and "needlect: error" not in err
+    assert main(["verify", study, "--tolerence-mm", "3"]) == EXIT_INVALID_INPUT
+    assert "did you mean --tolerance-mm?" in capsys.readouterr().err
+    assert main(["calibrate", study, "--bogus"]) == EXIT_INVALID_INPUT
+    err = capsys.readouterr().err
+    assert err.rstrip().endswith("needlect calibrate: error: unrecognized arguments: --bogus")
