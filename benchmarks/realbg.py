@@ -8,8 +8,8 @@ each at its own slice thickness, geometry and storage:
 
 * ``philips 1mm``: Philips head phantom, 1 mm bone kernel, skull vertex (skull, air inside);
 * ``philips 2.5mm tilt``: Philips head phantom, 2.5 mm, +16.5° gantry tilt;
-* ``ge 4/7mm tilt``: GE human head, 4 and 7 mm slices, +18.5° tilt, uneven gaps (16-bit
-  signed storage: metal is not clipped at 3071 HU there);
+* ``ge 4/7mm tilt``: GE human head, +18.5° tilt, 4 mm slices every 4 mm then 7 mm ones every
+  7 mm (16-bit signed storage: metal is not clipped at 3071 HU there);
 * ``pelvis 3mm``: human abdomen and pelvis, 3 mm pixels and slices, a metal hip implant
   beside the sweep.
 

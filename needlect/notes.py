@@ -6,10 +6,11 @@ review group and sort them here:
 
 * :func:`is_informational`: a note that describes the data and is no problem in itself (a needle
   clipped at a 12-bit scanner's ceiling, a gantry-tilted stack, a series turned into the
-  scanner's frame by its PatientPosition).  What such data does to a measurement, where it
-  does something, is warned of by a warning of its own.
-* :func:`group_gaps`: the one-per-gap warnings of a gapped stack (a series with 26 gaps gives 26)
-  as one line per series.
+  scanner's frame by its PatientPosition, slices whose thickness changes along the stack).
+  What such data does to a measurement, where it does something, is warned of by a warning of
+  its own.
+* :func:`group_gaps`: the one-per-gap warnings of a gapped stack (a series with 26 gaps gives 26
+  of them) as one line per series.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ _INFORMATIONAL = (
     re.compile(r"gantry tilt of [\d.]+ deg \(.*coordinates in mm stay exact\)"),
     # a series acquired in a standard position other than HFS, turned into the scanner's frame
     re.compile(r"the series was acquired .* \(PatientPosition [A-Z]+\): its coordinates are "),
+    # a stack reconstructed in parts of different thickness (a head's base and its top)
+    re.compile(r"slice thickness changes along the stack: .*"),
 )
 
 

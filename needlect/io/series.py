@@ -10,6 +10,7 @@ are reported in the series' warnings.
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections import Counter
 from collections.abc import Iterable, Sequence
@@ -288,7 +289,11 @@ def assemble(slices: list[SliceHeader]) -> Assembly:
     if len(keep) == 1:
         warn.append("single slice: no slice spacing can be measured")
     else:
-        warn += _spacing_warnings(geometry, origins, positions, normal, first.pixel_spacing_mm)
+        per_slice = [s.slice_thickness_mm for s in keep]
+        warn += _thickness_warnings(per_slice, thickness)
+        warn += _spacing_warnings(
+            geometry, origins, positions, normal, first.pixel_spacing_mm, per_slice
+        )
     slopes = {(s.rescale_slope, s.rescale_intercept) for s in keep}
     if len(slopes) > 1:
         warn.append(
@@ -298,28 +303,82 @@ def assemble(slices: list[SliceHeader]) -> Assembly:
     return Assembly(keep, geometry, warn, dropped, error)
 
 
+def _thickness_warnings(per_slice: Sequence[float | None], median_mm: float | None) -> list[str]:
+    """A note where the slices' nominal thickness changes along the stack (a head reconstructed
+    as 4 mm slices at the skull base and 7 mm ones above): the detector models every slice
+    with the median thickness."""
+    known = [round(float(t), 3) for t in per_slice if t is not None]
+    counts = Counter(known)
+    if len(counts) < 2 or median_mm is None:
+        return []
+    parts = ", ".join(f"{t:.2f} mm ({n} slices)" for t, n in sorted(counts.items()))
+    return [
+        f"slice thickness changes along the stack: {parts}; the needle is measured with the "
+        f"median, {median_mm:.2f} mm"
+    ]
+
+
+def _step_kinds(per_slice: Sequence[float | None]) -> list[float | str | None]:
+    """For each step between neighbouring slices, the nominal thickness both slices share
+    (None where neither records one), or ``"mixed"`` where the thickness changes there."""
+    kinds: list[float | str | None] = []
+    for a, b in itertools.pairwise(per_slice):
+        same = (a is None and b is None) or (
+            a is not None and b is not None and abs(a - b) <= _POSITION_TOL_MM
+        )
+        kinds.append((None if a is None else round(float(a), 3)) if same else "mixed")
+    return kinds
+
+
 def _spacing_warnings(
     geometry: SliceGeometry,
     origins: NDArray[np.float64],
     positions: NDArray[np.float64],
     normal: NDArray[np.float64],
     pixel_spacing_mm: tuple[float, float],
+    thickness_per_slice_mm: Sequence[float | None] | None = None,
 ) -> list[str]:
     """What is unusual about the spacing of two or more slices at ``positions`` along
-    ``normal``: gaps, uneven steps, a gantry tilt, origins off one line."""
+    ``normal``: gaps, uneven steps, a gantry tilt, origins off one line.
+
+    A gap is a step of more than 1.5 regular steps, told with how many slices it misses.  The
+    regular step is that of the slices of the same nominal thickness
+    (``thickness_per_slice_mm``): a stack reconstructed in two parts (4 mm slices every 4 mm,
+    then 7 mm ones every 7 mm) has no gap where its step changes with its thickness.  Where the
+    thickness changes between two slices, their step is a gap when it is over 1.5 times their
+    mean thickness."""
     warn: list[str] = []
     steps = np.diff(positions)
-    ref = float(np.min(steps))
-    regular = steps[steps <= 1.5 * ref]
-    ref = float(np.median(regular))
-    tol = max(_POSITION_TOL_MM, 0.01 * ref)
-    for i in np.nonzero(steps > 1.5 * ref)[0]:
-        missing = round(float(steps[i]) / ref) - 1
+    per_slice = (
+        list(thickness_per_slice_mm)
+        if thickness_per_slice_mm is not None and len(thickness_per_slice_mm) == len(positions)
+        else [None] * len(positions)
+    )
+    kinds = _step_kinds(per_slice)
+    # per kind of step, its regular step: the median of those within 1.5 of the smallest
+    refs = np.zeros_like(steps)
+    for kind in set(kinds):
+        idx = np.array([k == kind for k in kinds])
+        if kind == "mixed":
+            for i in np.flatnonzero(idx):
+                known = [float(t) for t in per_slice[i : i + 2] if t is not None]
+                refs[i] = sum(known) / len(known)
+            continue
+        smallest = float(np.min(steps[idx]))
+        refs[idx] = float(np.median(steps[idx][steps[idx] <= 1.5 * smallest]))
+    gap = steps > 1.5 * refs
+    for i in np.nonzero(gap)[0]:
+        missing = max(1, round(float(steps[i]) / refs[i]) - 1)
         warn.append(
             f"gap of {steps[i]:.2f} mm between slices at {_fmt_mm(positions[i])} and "
-            f"{_fmt_mm(positions[i + 1])} mm along the normal (spacing {ref:.2f} mm, "
+            f"{_fmt_mm(positions[i + 1])} mm along the normal (spacing {refs[i]:.2f} mm, "
             f"about {missing} slice(s) missing)"
         )
+    regular = steps[~gap]
+    if regular.size == 0:
+        regular = steps
+    ref = float(np.median(regular))
+    tol = max(_POSITION_TOL_MM, 0.01 * ref)
     uneven = np.abs(regular - ref) > tol
     if uneven.any():
         warn.append(

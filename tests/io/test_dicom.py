@@ -19,6 +19,7 @@ from needlect.io.pixels import _to_hu, load_series, load_volume
 from needlect.io.series import SeriesInfo
 from needlect.io.slices import SliceHeader
 from needlect.limits import MAX_PIXEL_BYTES_PER_FILE
+from needlect.notes import is_informational
 from needlect.synth.dicom_encode import (
     DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN,
     HTJ2K,
@@ -379,6 +380,50 @@ def test_gantry_tilt(tmp_path: Path, tilt: float) -> None:
     np.testing.assert_allclose(
         vol.voxel_grid_to_patient(lo, hi), vol.voxel_to_patient(grid.astype(float)), atol=1e-9
     )
+
+
+def _two_part_stack(folder: Path, *, drop: int | None = None) -> None:
+    """A stack reconstructed in two parts, as a head is at its base and above: five 2.5 mm
+    slices every 2.5 mm, then, 1 mm on (they overlap there), four 5 mm slices every 5 mm;
+    without the slice ``drop`` where given."""
+    truth = truth_volume(n=9, step_mm=2.5)
+    files = write_ct_series(truth, folder)
+    z0 = float(truth.slice_origins_mm[0, 2])
+    z = [z0 + 2.5 * i for i in range(5)] + [z0 + 11.0 + 5.0 * i for i in range(4)]
+    thick = [2.5] * 5 + [5.0] * 4
+    for i, f in enumerate(files):
+        ds = dcmread(f)
+        x, y, _ = (float(v) for v in ds.ImagePositionPatient)
+        ds.ImagePositionPatient = [x, y, z[i]]
+        ds.SliceThickness = thick[i]
+        ds.SliceLocation = z[i]
+        ds.save_as(f)
+    if drop is not None:
+        files[drop].unlink()
+
+
+def test_stack_in_two_thicknesses_has_no_gaps(tmp_path: Path) -> None:
+    """Steps that change with the slices' thickness are no gaps (measured against the
+    smallest step, 1 mm at the junction, every other step looked like one); the thickness's
+    change is told once, as a note, and the steps' unevenness as before."""
+    _two_part_stack(tmp_path)
+    info = _only(tmp_path)
+    assert info.n_slices == 9
+    assert not [w for w in info.warnings if w.startswith("gap of")], info.warnings
+    note = [w for w in info.warnings if w.startswith("slice thickness changes")]
+    assert len(note) == 1 and "2.50 mm (5 slices), 5.00 mm (4 slices)" in note[0], note
+    assert "median, 2.50 mm" in note[0]
+    assert is_informational(note[0])
+    assert any(
+        w.startswith("uneven slice spacing: steps from 1.000 to 5.000") for w in info.warnings
+    )
+
+
+def test_gap_in_the_thicker_part_is_measured_against_its_own_step(tmp_path: Path) -> None:
+    _two_part_stack(tmp_path, drop=7)
+    gaps = [w for w in _only(tmp_path).warnings if w.startswith("gap of")]
+    assert len(gaps) == 1, gaps
+    assert "gap of 10.00 mm" in gaps[0] and "(spacing 5.00 mm, about 1 slice(s) missing)" in gaps[0]
 
 
 def test_gap_is_reported_with_its_size(tmp_path: Path) -> None:
