@@ -424,3 +424,86 @@ def signal_end_mm(
             f = (excess[a] - half) / (excess[a] - excess[a + 1])
             return float(t[a] + f * (t[a + 1] - t[a]))
     return None
+
+
+#: An end whose signal falls in two steps (:func:`end_shoulder_mm`): sampled this finely (mm)
+#: from SHOULDER_INSIDE_MM inside the end; the step between holds at SHOULDER_LOW to
+#: SHOULDER_HIGH of the needle's plateau for at least SHOULDER_MIN_MM, after the signal stood at
+#: SHOULDER_FULL of it or more within SHOULDER_RISE_MM further in
+SHOULDER_STEP_MM = 0.25
+SHOULDER_INSIDE_MM = 12.0
+SHOULDER_LOW = 0.25
+SHOULDER_HIGH = 0.7
+SHOULDER_FULL = 0.85
+SHOULDER_MIN_MM = 2.0
+SHOULDER_RISE_MM = 1.5
+SHOULDER_NEAR_END_MM = 1.0
+#: ... where the needle's brightest value falls at the first step by at least this share of its
+#: excess's fall (the background beside it stays)
+SHOULDER_PEAK_SHARE = 0.5
+
+
+def end_shoulder_mm(
+    volume: CTVolume,
+    point: FloatArray,
+    axis: FloatArray,
+    t_end_mm: float,
+    side: int,
+    plateau_hu: float,
+) -> float | None:
+    """How far inside the end at ``t_end_mm`` (``side`` +1: the end at larger ``t``) the
+    needle's signal on its axis first falls, where it falls in two steps: from the needle's
+    plateau ``plateau_hu`` to a shoulder at about half of it, held for millimetres, and from
+    there to nothing at the end; None where it falls once.
+
+    A needle's own signal ends in one step, as sharp as the image plane's blur.  A shoulder is
+    something bright that goes on along the axis past one of the steps: bone narrower than the
+    background's shell (a rib that the tip ends in, on thick slices), whose excess over the soft
+    tissue beside it is half the needle's.  The end is then at either step, and which one the
+    signal alone cannot say."""
+    point = np.asarray(point, dtype=np.float64)
+    axis = np.asarray(axis, dtype=np.float64)
+    if plateau_hu <= 0:
+        return None
+    inside = np.arange(0.0, SHOULDER_INSIDE_MM + 1e-9, SHOULDER_STEP_MM)
+    t = t_end_mm - side * inside
+    sections = _sections(volume, point, axis, t)
+    excess, whole = sections.excess_hu, sections.whole
+    level = np.where(whole, excess / plateau_hu, np.nan)
+    # the shoulder's outer edge: within SHOULDER_NEAR_END_MM of the end, the first section at
+    # the shoulder's level (what lies beyond the end has fallen below it)
+    near = np.flatnonzero(inside <= SHOULDER_NEAR_END_MM)
+    start = next((int(i) for i in near if SHOULDER_LOW <= level[i] <= SHOULDER_HIGH), None)
+    if start is None:
+        return None
+    stop = start
+    while stop + 1 < len(t) and SHOULDER_LOW <= level[stop + 1] <= SHOULDER_HIGH:
+        stop += 1
+    run_mm = float(inside[stop] - inside[start])
+    if run_mm < SHOULDER_MIN_MM:
+        return None
+    rise = (inside > inside[stop]) & (inside <= inside[stop] + SHOULDER_RISE_MM)
+    with np.errstate(invalid="ignore"):
+        if not np.any(level[rise] >= SHOULDER_FULL):
+            return None
+        # the first step: where the signal crosses midway between the shoulder and the
+        # needle's level just inside it (over the millimetres past the rise)
+        full_at = int(np.flatnonzero(rise & (level >= SHOULDER_FULL))[0])
+        beyond = (inside >= inside[full_at]) & (inside <= inside[full_at] + 2.0)
+        full = float(np.nanmedian(level[beyond]))
+        shoulder = slice(start, stop + 1)
+        mid = 0.5 * (float(np.median(level[shoulder])) + full)
+        # the needle's own signal falls at the first step (its brightest value), not only its
+        # excess: where the needle passes from the air into the body a clipped needle's excess
+        # halves as the background rises under it, and its peak stays
+        peak_drop = float(np.nanmedian(sections.peak_hu[beyond])) - float(
+            np.nanmedian(sections.peak_hu[shoulder])
+        )
+        excess_drop = (full - float(np.median(level[shoulder]))) * plateau_hu
+        if not peak_drop >= SHOULDER_PEAK_SHARE * excess_drop:
+            return None
+    for a in range(stop, full_at):
+        if level[a] < mid <= level[a + 1]:
+            f = (mid - level[a]) / (level[a + 1] - level[a])
+            return float(inside[a] + f * (inside[a + 1] - inside[a]))
+    return float(inside[full_at])

@@ -16,7 +16,13 @@ from needlect.detect.choice import choose_needle, find_needle_near_binned
 from needlect.detect.common import ExcessArray, FloatArray
 from needlect.detect.ends import CLUTTER_WARN, end_surroundings_hu
 from needlect.detect.excess import thin_structure_excess
-from needlect.detect.extent import Extent, needle_extent, section_excess, signal_end_mm
+from needlect.detect.extent import (
+    Extent,
+    end_shoulder_mm,
+    needle_extent,
+    section_excess,
+    signal_end_mm,
+)
 from needlect.detect.measurement import NeedleMeasurement
 from needlect.detect.sampling import (
     FLAT_PROFILE_MAX_SECOND_SLICE,
@@ -341,6 +347,34 @@ def _edge_warnings(
     return bool(root_at_edge), bool(tip_at_edge), warnings
 
 
+def _shoulder_warnings(
+    volume: CTVolume,
+    extent: Extent,
+    ends: tuple[FloatArray, FloatArray],
+    at_edge: tuple[bool, bool],
+) -> list[str]:
+    """A warning for each end (not at the volume's edge) whose signal falls in two steps
+    (:func:`needlect.detect.extent.end_shoulder_mm`): the end may be at the first."""
+    root, tip = ends
+    length = float(np.linalg.norm(tip - root))
+    if length <= 0:
+        return []
+    direction = (tip - root) / length
+    warnings = []
+    for name, end, side, edge in (("root", root, -1, at_edge[0]), ("tip", tip, 1, at_edge[1])):
+        if edge:
+            continue
+        inside = end_shoulder_mm(volume, end, direction, 0.0, side, extent.plateau_hu)
+        if inside is not None:
+            warnings.append(
+                f"the needle's {name} is not found for sure: its signal falls in two steps "
+                f"there, to about half for {inside:.1f} mm and then to nothing (bone that goes "
+                f"on past the {name}, or the needle in it), so the {name} may be about "
+                f"{inside:.1f} mm further in than {name}_mm, at the first step"
+            )
+    return warnings
+
+
 def _refuse_not_metal(
     volume: CTVolume, extent: Extent, needle_diameter_mm: float, clip_top_hu: float | None
 ) -> None:
@@ -516,6 +550,7 @@ def measure_needle(
         volume, cand, extent, (root, tip), fit.direction, moved, fit.end_clutter
     )
     warnings += edge_warnings
+    warnings += _shoulder_warnings(volume, extent, (root, tip), (root_at_edge, tip_at_edge))
     _refuse_not_metal(volume, extent, needle_diameter_mm, axis.clip_top_hu)
     n_sat = _saturated_voxels(volume, cand, axis.clip_top_hu)
     if n_sat:

@@ -236,3 +236,25 @@ def test_a_needle_cut_in_two_by_streaks_is_one_needle(index: int) -> None:
         assert abs(m.length_mm - p.needle.length_mm) < 1.0
     else:
         assert m.root_at_edge
+
+
+def test_a_tip_in_a_rib_whose_signal_falls_in_two_steps_is_warned_of() -> None:
+    """On 5 mm slices a tip that ends inside a rib: the rib goes on past the tip, narrower than
+    the background's shell, at half the needle's excess over the tissue beside it, and the
+    signal on the axis ends at the rib's far side, 4.2 mm past the tip.  Which step is the
+    end the signal cannot say; it is warned of, with how far in the first step lies."""
+    from needlect.synth.random_interfaces import random_interface_phantom
+
+    p = random_interface_phantom(16)
+    assert p.truth["tip_in"] == "rib" and p.params["thickness_mm"] == 5.0
+    vol = render_volume(p.geometry, p.needle, p.clutter, p.options)
+    m = measure_needle(
+        vol, ideal_direction=p.needle.direction, needle_diameter_mm=p.needle.diameter_mm
+    )
+    (warning,) = [w for w in m.warnings if "falls in two steps" in w]
+    assert warning.startswith("the needle's tip is not found for sure")
+    inside = float(warning.split("to about half for ")[1].split(" mm")[0])
+    # the true tip lies at the first step, about as far in as the warning says
+    t_true = float((p.needle.tip - m.tip_mm) @ m.direction)
+    assert t_true < -3.0
+    assert abs(-t_true - inside) < 1.0
