@@ -441,6 +441,10 @@ SHOULDER_NEAR_END_MM = 1.0
 #: ... where the needle's brightest value falls at the first step by at least this share of its
 #: excess's fall (the background beside it stays)
 SHOULDER_PEAK_SHARE = 0.5
+#: ... and the background beside it changes there by at most this share of the excess's fall
+#: (at the skin a needle across thick tilted slices, whose signal the slices modulate along it,
+#: can show both steps at once)
+SHOULDER_BACKGROUND_SHARE = 0.3
 
 
 def end_shoulder_mm(
@@ -494,13 +498,20 @@ def end_shoulder_mm(
         shoulder = slice(start, stop + 1)
         mid = 0.5 * (float(np.median(level[shoulder])) + full)
         # the needle's own signal falls at the first step (its brightest value), not only its
-        # excess: where the needle passes from the air into the body a clipped needle's excess
-        # halves as the background rises under it, and its peak stays
+        # excess, and the background beside it stays: where the needle passes from the air into
+        # the body a clipped needle's excess halves as the background rises under it, and its
+        # peak stays
         peak_drop = float(np.nanmedian(sections.peak_hu[beyond])) - float(
             np.nanmedian(sections.peak_hu[shoulder])
         )
         excess_drop = (full - float(np.median(level[shoulder]))) * plateau_hu
+        background_change = abs(
+            float(np.nanmedian(sections.background_hu[beyond]))
+            - float(np.nanmedian(sections.background_hu[shoulder]))
+        )
         if not peak_drop >= SHOULDER_PEAK_SHARE * excess_drop:
+            return None
+        if not background_change <= SHOULDER_BACKGROUND_SHARE * excess_drop:
             return None
     for a in range(stop, full_at):
         if level[a] < mid <= level[a + 1]:
