@@ -1,5 +1,5 @@
-"""``needlect trend``: θ_r of a batch summary's calibrations over time, against control limits
-(:mod:`needlect.trend`)."""
+"""``needlect trend``: θ_r of the calibrations of a batch summary or an archive over time,
+against control limits (:mod:`needlect.trend`, :mod:`needlect.trend_input`)."""
 
 from __future__ import annotations
 
@@ -9,19 +9,27 @@ from needlect.app.cli.common import TAIL_CODES, iso_date, new_command, positive_
 
 EPILOG = (
     """\
+SOURCE:
+  summary.csv, summary.parquet   a `needlect batch` summary (its folder's files)
+  a folder                       an archive of results: every calibration.json under it (a
+                                 batch's output folder, or studies calibrated into STUDY/needlect/)
+
 rules (docs/trend.md):
-  calibrations   the summary's offset-sweep rows with a θ_r, by acquisition_date (rows
-                 without a date are left out, with a note)
+  calibrations   the offset sweeps with a θ_r, by acquisition_date (those without a date are
+                 left out, with a note)
   limits         mean ± 3 SD of θ_r over the reference: the calibrations on or before
                  --reference-until, else the ones before each calibration; a reference of
-                 fewer than 3 gives no limits
+                 fewer than 3 gives no limits.  The SD is at least the RMS of the reference's
+                 own standard uncertainties (95 % half-width / 1.96) and at least 0.0477°
+                 (3 SD: 0.25 mm at 100 mm)
   flag           θ_r outside the limits, or moved from the previous calibration by more than
                  --step-tolerance-deg (default asin(2.5/100) = 1.43°: 2.5 mm at 100 mm)
 
 exit codes:
   0    the trend is printed (and written); flagged calibrations do not change the exit code
-  2    invalid input: SUMMARY missing or not a batch summary (the missing column is named),
-       a bad value (file, line and column named), no calibration, too short a reference,
+  2    invalid input: SOURCE missing, not a batch summary (the missing column is named) or a
+       folder without calibration.json, a result that is not JSON, a bad value (file and
+       line, row or key named), no calibration, too short a reference,
        an output that cannot be written, or --png without matplotlib
        (pip install 'needlect[plot]')
 """
@@ -33,13 +41,19 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = new_command(
         sub,
         "trend",
-        "θ_r of every calibration in a batch summary by acquisition date, with control limits "
+        "θ_r of every calibration in a batch summary or an archive by acquisition date, with "
+        "control limits "
         "and each calibration's own interval; flags a calibration that leaves the limits or "
         "moves by more than the tolerance.",
         run,
         EPILOG,
     )
-    p.add_argument("summary", metavar="SUMMARY.csv", help="a `needlect batch` summary.csv")
+    p.add_argument(
+        "summary",
+        metavar="SOURCE",
+        help="a `needlect batch` summary.csv or summary.parquet, or a folder of calibration.json "
+        "results",
+    )
     p.add_argument(
         "--reference-until",
         type=iso_date,
@@ -69,12 +83,14 @@ def run(args: argparse.Namespace) -> int:
     from needlect.errors import InvalidInputError
     from needlect.outputs import check_distinct, check_output_file
     from needlect.outputs.write import write_text_atomic
-    from needlect.trend import format_trend, parse_summary, trend, trend_csv
+    from needlect.trend import format_trend, trend, trend_csv
+    from needlect.trend_input import input_files, read_calibrations
 
     src = Path(args.summary)
     outputs = [(opt, Path(v)) for opt, v in (("--csv", args.csv), ("--png", args.png)) if v]
+    inputs = input_files(src)
     for option, path in outputs:
-        check_output_file(path, option, inputs=[src])
+        check_output_file(path, option, inputs=inputs)
     check_distinct(outputs)
     if args.png:
         from needlect.outputs.trend_plot import require_matplotlib
@@ -84,16 +100,10 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidInputError(
             f"--width {args.width} --height {args.height}: the chart needs at least 200×150 pixels"
         )
-    try:
-        text = src.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InvalidInputError(f"{src}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InvalidInputError(f"{src}: cannot be read as a CSV summary ({exc})") from None
-    calibrations, notes = parse_summary(text, str(src))
+    calibrations, notes = read_calibrations(src)
     if not calibrations:
         raise InvalidInputError(
-            f"{src}: no calibration (an offset-sweep row with theta_r_deg and acquisition_date)"
+            f"{src}: no calibration (an offset sweep with theta_r_deg and acquisition_date)"
             + "".join(f"; {n}" for n in notes)
         )
     t = trend(
