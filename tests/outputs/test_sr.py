@@ -5,6 +5,7 @@ series' files, and the patient and study those of the source."""
 
 from __future__ import annotations
 
+import csv
 import json
 import shutil
 import sys
@@ -203,6 +204,31 @@ def test_verify_sr_holds_the_position_errors(tmp_path: Path) -> None:
     assert any(e is not None for e in errors)
 
 
+def test_batch_sr_writes_one_per_study_and_reruns_a_study_that_lost_it(
+    small_sweep: WrittenStudy, tmp_path: Path
+) -> None:
+    archive = tmp_path / "archive"
+    shutil.copytree(small_sweep.root, archive / "sweep")
+    out = tmp_path / "batch"
+    assert main(["batch", str(archive), "--out", str(out), "--jobs", "1", "--sr"]) == 0
+    sr = out / "sweep" / "calibration.sr.dcm"
+    check_sr(sr, _read(out / "sweep" / "calibration.json"), archive / "sweep")
+    state = _read(out / "sweep" / "batch-state.json")
+    assert "calibration.sr.dcm" in state["written"]
+    sr.unlink()
+    assert main(["batch", str(archive), "--out", str(out), "--jobs", "1", "--sr"]) == 0
+    assert sr.is_file()  # not skipped: the study was run again
+    # a source image in the SR's place is refused before the study is measured
+    source = next(p for p in sorted(archive.rglob("*")) if p.is_file() and _is_dicom(p))
+    shutil.copyfile(source, sr)
+    args = ["batch", str(archive), "--out", str(out), "--jobs", "1", "--sr", "--force"]
+    assert main(args) == 2
+    with (out / "summary.csv").open(encoding="utf-8") as fh:
+        (row,) = list(csv.DictReader(fh))
+    assert row["status"] == "invalid" and "calibration.sr.dcm: is a DICOM file" in row["error"]
+    assert sr.read_bytes() == source.read_bytes()  # left as it was
+
+
 def test_json_to_stdout_is_unchanged_and_the_summary_names_the_sr(
     small_sweep: WrittenStudy, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -232,3 +258,8 @@ def test_sr_without_highdicom_fails_before_measuring(
     err = capsys.readouterr().err
     assert "--sr needs highdicom: pip install 'needlect[sr]'" in err
     assert not out.exists()
+    batch_out = tmp_path / "batch"
+    args = ["batch", str(small_sweep.root), "--out", str(batch_out), "--sr"]
+    assert main(args) == 2
+    assert "--sr needs highdicom" in capsys.readouterr().err
+    assert not batch_out.exists()  # no study was run

@@ -142,6 +142,7 @@ class StudyJob:
     method: str = "subslice"
     exclude_outliers: bool = False
     rrd: bool = False
+    sr: bool = False
     force: bool = False
     exclude: tuple[str, ...] = ()
     argv: tuple[str, ...] = ()
@@ -149,7 +150,12 @@ class StudyJob:
     @property
     def options(self) -> dict[str, Any]:
         """The options that change a study's result (part of its fingerprint)."""
-        return {"method": self.method, "exclude_outliers": self.exclude_outliers, "rrd": self.rrd}
+        return {
+            "method": self.method,
+            "exclude_outliers": self.exclude_outliers,
+            "rrd": self.rrd,
+            "sr": self.sr,
+        }
 
 
 def plan_jobs(
@@ -159,6 +165,7 @@ def plan_jobs(
     method: str = "subslice",
     exclude_outliers: bool = False,
     rrd: bool = False,
+    sr: bool = False,
     force: bool = False,
     argv: Sequence[str] = (),
 ) -> tuple[Path, list[StudyJob]]:
@@ -177,6 +184,7 @@ def plan_jobs(
                 method=method,
                 exclude_outliers=exclude_outliers,
                 rrd=rrd,
+                sr=sr,
                 force=force,
                 exclude=(str(out_dir),),
                 argv=tuple(argv),

@@ -63,9 +63,11 @@ def _run_kind(
         else verification_kind()
     )
     rrd_path = out_dir / f"{kind.name}.rrd" if job.rrd else None
-    result, _ = run_study(kind, job.study_dir, out_dir, argv=job.argv, rrd_path=rrd_path)
+    result, _ = run_study(kind, job.study_dir, out_dir, argv=job.argv, rrd_path=rrd_path, sr=job.sr)
     written = [kind.json_name, kind.markups_name]
     written += [rrd_path.name] if rrd_path else []
+    # with --sr: the SR, unless no scan had a series to report on (then there is none)
+    written += [kind.sr_name] if job.sr and (out_dir / kind.sr_name).is_file() else []
     return result_record(result), EXIT_MEASUREMENT_FAILED if result.failed else EXIT_OK, written
 
 
@@ -168,9 +170,12 @@ def _check_study_outputs(job: StudyJob, kind: str | None) -> None:
     """The study's own outputs may be written (before it is measured)."""
     from needlect.outputs import check_output_file, check_output_folder
     from needlect.outputs.markups import markups_name
+    from needlect.outputs.sr import sr_name
 
     out = check_output_folder(job.out_dir, "--out")
-    base = "calibration" if kind in (None, "offset-sweep") else "verification"
+    base = "calibration" if kind in (None, "offset-sweep", "mount-sweep") else "verification"
     names = [f"{base}.json", markups_name(base), STATE_NAME] + ([f"{base}.rrd"] if job.rrd else [])
     for name in names:
         check_output_file(out / name, "--out")
+    if job.sr:
+        check_output_file(out / sr_name(base), "--out", sr=True)

@@ -15,6 +15,7 @@ output (default ROOT/needlect-batch/):
                                     max errors, verdict, warnings, error
   <study>/calibration.json          the same JSON as `needlect calibrate` (.rrd with --rrd)
   <study>/calibration.mrk.json      its 3D Slicer markups (verification.* for a check)
+  <study>/calibration.sr.dcm        with --sr, its DICOM SR (docs/pacs.md)
   <study>/batch-state.json          input fingerprint: an unchanged study is skipped next time
 
 exit codes:
@@ -46,6 +47,12 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--rrd", action="store_true", help="also save each study's Rerun recording")
     p.add_argument("--force", action="store_true", help="rerun studies even if unchanged")
     p.add_argument(
+        "--sr",
+        action="store_true",
+        help="also write each study's DICOM Comprehensive 3D SR (calibration.sr.dcm or "
+        "verification.sr.dcm; docs/pacs.md; needs highdicom: pip install 'needlect[sr]')",
+    )
+    p.add_argument(
         "--scheduler",
         metavar="tcp://HOST:PORT",
         help="run the studies on this Dask distributed scheduler instead of local processes",
@@ -71,12 +78,17 @@ def run(args: argparse.Namespace) -> int:
 
     if args.jobs is not None and args.jobs < 1:
         raise InvalidInputError(f"--jobs: expected a positive number, got {args.jobs}")
+    if args.sr:
+        from needlect.outputs.sr import require_highdicom
+
+        require_highdicom()  # before any study runs
     out_dir, jobs = plan_jobs(
         args.root,
         args.out,
         method=args.method,
         exclude_outliers=args.exclude_outliers,
         rrd=args.rrd,
+        sr=args.sr,
         force=args.force,
         argv=args._argv,
     )
