@@ -10,16 +10,25 @@ the needle was measured in (the scan's ``needle_slices``) by SOP Class and SOP I
 scan without a measurement has no group.  A calibration's θ_r is a study-level measurement
 (TID 1501).
 
+**Codes** (:data:`MEASUREMENTS`).  Every measurement is named by a standard concept where one
+exists, SNOMED CT's *Length* and *Angle*, DICOM's *Distance*, in UCUM units, and where what it
+measures needs saying beyond that (the angle is to the ideal direction, the distance to the
+commanded tip, the angle is θ_r) by a *Measurement Method* (TID 300) from needlect's private
+coding scheme :data:`SCHEME`; the needle's z in the scanner's frame has no standard concept
+and is that scheme's own.  The scheme is declared in the CodingSchemeIdentificationSequence.
+
 **Frame.** The coordinates are in the series' FrameOfReferenceUID and its own patient
 coordinates (LPS, mm): for a series not acquired head first supine they are turned back from
 needlect's scanner frame, as the Slicer markups are (:func:`needlect.outputs.markups.
 patient_from_scanner`).  DICOM stores them as 32-bit floats (SCOORD3D GraphicData is FL): within
 a few µm of ``root_mm`` / ``tip_mm``; the numeric measurements (DS) keep their digits.
 
-**No patient data is invented.** The patient and study modules are copied from the header of
-the first file of the first measured scan's series (of the first scan with a series when none
-was measured); an attribute it lacks is left empty (they
-are type 2 in an SR).  The series and SOP instance UIDs are new.
+**No patient data is invented.** The Patient, General Study and Patient Study modules are
+copied from the header of the first file of the first measured scan's series (of the first
+scan with a series when none was measured): every attribute of :data:`COPIED_KEYWORDS` it
+holds, as it holds it (a de-identified source's PatientIdentityRemoved too).  Of
+:data:`PATIENT_STUDY_KEYWORDS` (type 2 in an SR) one it lacks is present and empty; nothing
+else is added.  The series and SOP instance UIDs are new.
 
 highdicom is an optional dependency (``pip install 'needlect[sr]'``): :func:`require_highdicom`
 says so before anything is measured.
@@ -27,6 +36,7 @@ says so before anything is measured.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,8 +76,128 @@ PATIENT_STUDY_KEYWORDS = (
     "StudyID",
 )
 
-#: the coding scheme of needlect's own concepts (a private "99" designator, PS3.16 8.2)
+#: the Patient (PS3.3 C.7.1.1), General Study (C.7.2.1) and Patient Study (C.7.2.2) modules'
+#: attributes, copied from the source when it holds them
+COPIED_KEYWORDS = (
+    # Patient
+    *[
+        "PatientName",
+        "PatientID",
+        "IssuerOfPatientID",
+        "IssuerOfPatientIDQualifiersSequence",
+        "TypeOfPatientID",
+        "PatientBirthDate",
+        "PatientBirthTime",
+        "PatientBirthDateInAlternativeCalendar",
+        "PatientDeathDateInAlternativeCalendar",
+        "PatientAlternativeCalendar",
+        "PatientSex",
+        "QualityControlSubject",
+        "ReferencedPatientPhotoSequence",
+        "ReferencedPatientSequence",
+        "OtherPatientIDsSequence",
+        "OtherPatientNames",
+        "EthnicGroup",
+        "EthnicGroupCodeSequence",
+        "PatientComments",
+        "PatientSpeciesDescription",
+        "PatientSpeciesCodeSequence",
+        "PatientBreedDescription",
+        "PatientBreedCodeSequence",
+        "BreedRegistrationSequence",
+        "StrainDescription",
+        "StrainNomenclature",
+        "StrainCodeSequence",
+        "StrainAdditionalInformation",
+        "StrainStockSequence",
+        "GeneticModificationsSequence",
+        "ResponsiblePerson",
+        "ResponsiblePersonRole",
+        "ResponsibleOrganization",
+        "PatientIdentityRemoved",
+        "DeidentificationMethod",
+        "DeidentificationMethodCodeSequence",
+        "SourcePatientGroupIdentificationSequence",
+        "GroupOfPatientsIdentificationSequence",
+    ],
+    # General Study
+    *[
+        "StudyInstanceUID",
+        "StudyDate",
+        "StudyTime",
+        "ReferringPhysicianName",
+        "ReferringPhysicianIdentificationSequence",
+        "ConsultingPhysicianName",
+        "ConsultingPhysicianIdentificationSequence",
+        "StudyID",
+        "AccessionNumber",
+        "IssuerOfAccessionNumberSequence",
+        "StudyDescription",
+        "PhysiciansOfRecord",
+        "PhysiciansOfRecordIdentificationSequence",
+        "NameOfPhysiciansReadingStudy",
+        "PhysiciansReadingStudyIdentificationSequence",
+        "RequestingServiceCodeSequence",
+        "ReferencedStudySequence",
+        "ProcedureCodeSequence",
+        "ReasonForPerformedProcedureCodeSequence",
+    ],
+    # Patient Study
+    *[
+        "AdmittingDiagnosesDescription",
+        "AdmittingDiagnosesCodeSequence",
+        "PatientAge",
+        "PatientSize",
+        "PatientWeight",
+        "PatientBodyMassIndex",
+        "MeasuredAPDimension",
+        "MeasuredLateralDimension",
+        "PatientSizeCodeSequence",
+        "MedicalAlerts",
+        "Allergies",
+        "SmokingStatus",
+        "PregnancyStatus",
+        "LastMenstrualDate",
+        "PatientState",
+        "AdmissionID",
+        "IssuerOfAdmissionIDSequence",
+        "ServiceEpisodeID",
+        "ServiceEpisodeDescription",
+        "IssuerOfServiceEpisodeIDSequence",
+        "PatientSexNeutered",
+        "Occupation",
+        "AdditionalPatientHistory",
+        "ReasonForVisit",
+        "ReasonForVisitCodeSequence",
+    ],
+)
+
+#: needlect's private coding scheme (a "99" designator, PS3.16 8.2), declared in the SR
 SCHEME = "99NEEDLECT"
+SCHEME_NAME = "needlect measurement concepts"
+SCHEME_ORGANIZATION = "needlect developers"
+#: the standard codes the measurements use: (scheme, value) -> meaning (PS3.16)
+STANDARD_CODES = {
+    ("SCT", "410668003"): "Length",
+    ("SCT", "1483009"): "Angle",
+    ("DCM", "121206"): "Distance",
+}
+#: needlect's own codes: value -> meaning (CodeMeaning: at most 64 characters)
+PRIVATE_CODES = {
+    "ANGLE-TO-IDEAL": "Angle of measured to ideal needle direction (eq. 24)",
+    "TIP-TO-COMMANDED": "Distance of measured to commanded needle tip (eq. 25)",
+    "Z-CT": "Needle z in the CT scanner frame",
+    "THETA-R": "Robot installation offset theta_r (offset sweep fit)",
+}
+#: each measurement by needlect's key: (concept name, measurement method or None, unit), as
+#: (scheme, value) pairs (UCUM units)
+MEASUREMENTS = {
+    "length": (("SCT", "410668003"), None, "mm"),
+    "angle_error": (("SCT", "1483009"), (SCHEME, "ANGLE-TO-IDEAL"), "deg"),
+    "z_ct": ((SCHEME, "Z-CT"), None, "mm"),
+    "position_error": (("DCM", "121206"), (SCHEME, "TIP-TO-COMMANDED"), "mm"),
+    "theta_r": (("SCT", "1483009"), (SCHEME, "THETA-R"), "deg"),
+}
 #: the SR's series number (a series of its own in the study)
 SR_SERIES_NUMBER = 9900
 
@@ -85,23 +215,36 @@ def require_highdicom() -> None:
         raise InvalidInputError(INSTALL_HINT) from None
 
 
-def _code(value: str, meaning: str) -> Any:
+def _code(scheme: str, value: str) -> Any:
     from highdicom.sr import CodedConcept
 
-    return CodedConcept(value=value, scheme_designator=SCHEME, meaning=meaning)
+    meaning = PRIVATE_CODES[value] if scheme == SCHEME else STANDARD_CODES[(scheme, value)]
+    return CodedConcept(value=value, scheme_designator=scheme, meaning=meaning)
 
 
-def concepts() -> dict[str, Any]:
-    """The measurement names the SR uses (by needlect's key)."""
+def _unit(ucum: str) -> Any:
     from pydicom.sr.codedict import codes
 
+    return {"mm": codes.UCUM.Millimeter, "deg": codes.UCUM.Degree}[ucum]
+
+
+def concepts() -> dict[str, tuple[Any, Any, Any]]:
+    """Each measurement's concept name, method (None: none) and unit (by needlect's key)."""
     return {
-        "length": codes.SCT.Length,
-        "angle_error": _code("ANGLE-ERROR", "Needle angle error (eq. 24)"),
-        "z_ct": _code("Z-CT", "Needle z in the CT frame"),
-        "position_error": _code("POSITION-ERROR", "Needle tip position error (eq. 25)"),
-        "theta_r": _code("THETA-R", "Robot installation offset theta_r"),
+        key: (_code(*name), None if method is None else _code(*method), _unit(unit))
+        for key, (name, method, unit) in MEASUREMENTS.items()
     }
+
+
+def coding_schemes() -> list[Any]:
+    """The CodingSchemeIdentificationSequence's item declaring :data:`SCHEME`."""
+    from highdicom.coding_schemes import CodingSchemeIdentificationItem
+
+    return [
+        CodingSchemeIdentificationItem(
+            designator=SCHEME, name=SCHEME_NAME, responsible_organization=SCHEME_ORGANIZATION
+        )
+    ]
 
 
 @dataclass(frozen=True)
@@ -166,13 +309,15 @@ def _referenced(sources: Sequence[SourceImage]) -> list[Any]:
     ]
 
 
-def _measurement(name: Any, value: float, unit: Any, sources: Sequence[SourceImage]) -> Any:
+def _measurement(key: str, value: float, sources: Sequence[SourceImage]) -> Any:
     from highdicom.sr import Measurement
 
+    name, method, unit = concepts()[key]
     return Measurement(
         name=name,
         value=float(value),
         unit=unit,
+        method=method,
         referenced_images=_referenced(sources) or None,
     )
 
@@ -201,14 +346,12 @@ def scan_groups(
     turn = patient_from_scanner(s)
     root = turn @ np.asarray(m.root_mm, dtype=np.float64)
     tip = turn @ np.asarray(m.tip_mm, dtype=np.float64)
-    c = concepts()
-    mm, deg = codes.UCUM.Millimeter, codes.UCUM.Degree
-    measurements = [_measurement(c["length"], m.length_mm, mm, sources)]
+    measurements = [_measurement("length", m.length_mm, sources)]
     if s.angle_error_deg is not None:
-        measurements.append(_measurement(c["angle_error"], s.angle_error_deg, deg, sources))
-    measurements.append(_measurement(c["z_ct"], m.z_ct_mm, mm, sources))
+        measurements.append(_measurement("angle_error", s.angle_error_deg, sources))
+    measurements.append(_measurement("z_ct", m.z_ct_mm, sources))
     if position_error_mm is not None:
-        measurements.append(_measurement(c["position_error"], position_error_mm, mm, sources))
+        measurements.append(_measurement("position_error", position_error_mm, sources))
     sid = scan_id(s.scan)
     axis = PlanarROIMeasurementsAndQualitativeEvaluations(
         tracking_identifier=TrackingIdentifier(uid=UID(), identifier=f"needle {sid}"),
@@ -311,7 +454,7 @@ def sr_document(result: AnyResult) -> Dataset | None:
         theta = MeasurementsAndQualitativeEvaluations(
             tracking_identifier=TrackingIdentifier(uid=highdicom.UID(), identifier="calibration"),
             algorithm_id=algorithm,
-            measurements=[_measurement(concepts()["theta_r"], theta_r_deg, codes.UCUM.Degree, [])],
+            measurements=[_measurement("theta_r", theta_r_deg, [])],
         )
         groups.append(theta)
     first = _patient_and_study(first_file, headers)
@@ -342,7 +485,11 @@ def sr_document(result: AnyResult) -> Dataset | None:
         manufacturer="needlect",
         series_description=f"needlect {kind}",
         is_complete=True,
+        coding_schemes=coding_schemes(),
     )
+    for keyword in COPIED_KEYWORDS:  # the modules whole, beyond the attributes highdicom sets
+        if keyword in first:
+            sr[keyword] = copy.deepcopy(first[keyword])
     return sr
 
 

@@ -16,11 +16,13 @@ from typing import Any
 import numpy as np
 import pydicom
 import pytest
+from pydicom.sr.codedict import codes
+from pydicom.sr.coding import Code
 
 from needlect.app.cli import main
 from needlect.app.pipeline import calibrate_study
 from needlect.frames import scanner_from_patient
-from needlect.outputs.sr import PATIENT_STUDY_KEYWORDS, sr_document
+from needlect.outputs.sr import COPIED_KEYWORDS, PATIENT_STUDY_KEYWORDS, sr_document
 from needlect.synth.study import WrittenStudy
 
 hd = pytest.importorskip("highdicom")
@@ -59,8 +61,49 @@ def _is_dicom(path: Path) -> bool:
         return fh.read(132)[128:] == b"DICM"
 
 
+#: what each measurement must be coded as: its name (a standard concept from pydicom's own
+#: dictionary where there is one), its Measurement Method (needlect's scheme) and UCUM unit
+EXPECTED_CODES = {
+    "length": (codes.SCT.Length, None, "mm"),
+    "angle_error": (codes.SCT.Angle, "ANGLE-TO-IDEAL", "deg"),
+    "z_ct": (Code("Z-CT", "99NEEDLECT", "Needle z in the CT scanner frame"), None, "mm"),
+    "position_error": (codes.DCM.Distance, "TIP-TO-COMMANDED", "mm"),
+    "theta_r": (codes.SCT.Angle, "THETA-R", "deg"),
+}
+
+
+def _key(m: Any) -> str:
+    """needlect's key of a measurement read back, by its name and method codes."""
+    method = m.method.value if m.method is not None else None
+    for key, (name, want_method, _) in EXPECTED_CODES.items():
+        if (m.name.value, m.name.scheme_designator) == (name.value, name.scheme_designator) and (
+            method == want_method
+        ):
+            return key
+    raise AssertionError(f"unexpected measurement {m.name} method {m.method}")
+
+
 def _measurements(group: Any) -> dict[str, Any]:
-    return {m.name.meaning: m for m in group.get_measurements()}
+    out: dict[str, Any] = {}
+    for m in group.get_measurements():
+        key = _key(m)
+        assert key not in out, key
+        name, method, unit = EXPECTED_CODES[key]
+        assert m.name.meaning == name.meaning
+        if method is not None:
+            assert m.method.scheme_designator == "99NEEDLECT"
+        assert (m.unit.value, m.unit.scheme_designator) == (unit, "UCUM")
+        out[key] = m
+    return out
+
+
+def _designators(ds: pydicom.Dataset) -> set[str]:
+    """Every CodingSchemeDesignator anywhere in ``ds``."""
+    found: set[str] = set()
+    for elem in ds.iterall():
+        if elem.keyword == "CodingSchemeDesignator":
+            found.add(str(elem.value))
+    return found
 
 
 def check_sr(path: Path, result: dict[str, Any], study: Path) -> None:
@@ -73,8 +116,21 @@ def check_sr(path: Path, result: dict[str, Any], study: Path) -> None:
     # the patient and study are the source's (the first measured scan's series), not invented
     first_uid = next(s["series_uid"] for s in result["scans"] if s["tip_mm"] is not None)
     source = next(d for d in sources.values() if d.SeriesInstanceUID == first_uid)
-    for keyword in PATIENT_STUDY_KEYWORDS:
-        assert str(ds.get(keyword, "")) == str(source.get(keyword, "")), keyword
+    for keyword in COPIED_KEYWORDS:
+        if keyword in source:
+            assert ds[keyword].value == source[keyword].value, keyword
+        elif keyword in ds:  # nothing invented: only the SR's type 2 attributes, and empty
+            assert keyword in PATIENT_STUDY_KEYWORDS and not ds[keyword].value, keyword
+    # every code is standard or declared: the private scheme in CodingSchemeIdentification
+    declared = {str(i.CodingSchemeDesignator) for i in ds.CodingSchemeIdentificationSequence}
+    assert "99NEEDLECT" in declared
+    (item,) = [
+        i for i in ds.CodingSchemeIdentificationSequence if i.CodingSchemeDesignator == "99NEEDLECT"
+    ]
+    assert item.CodingSchemeName and item.CodingSchemeResponsibleOrganization
+    used = _designators(ds)
+    assert {d for d in used if d.startswith("99")} <= declared
+    assert used - declared <= {"DCM", "SCT", "UCUM", "LN", "RFC5646"}  # PS3.16 8.1
     assert ds.SeriesInstanceUID not in {str(d.SeriesInstanceUID) for d in sources.values()}
     assert ds.SOPInstanceUID not in sources
 
@@ -100,17 +156,14 @@ def check_sr(path: Path, result: dict[str, Any], study: Path) -> None:
         assert tip.roi.value == pytest.approx(tip_mm.reshape(1, 3), abs=F32_MM)
         assert tip.get_measurements() == []
         got = _measurements(axis)
-        assert got["Length"].value == pytest.approx(s["length_mm"], rel=1e-12)
-        assert got["Length"].unit.value == "mm"
-        assert got["Needle z in the CT frame"].value == pytest.approx(s["z_ct_mm"], rel=1e-12)
-        assert got["Needle z in the CT frame"].unit.value == "mm"
-        angle = got.get("Needle angle error (eq. 24)")
+        assert got["length"].value == pytest.approx(s["length_mm"], rel=1e-12)
+        assert got["z_ct"].value == pytest.approx(s["z_ct_mm"], rel=1e-12)
+        angle = got.get("angle_error")
         if s["angle_error_deg"] is None:
             assert angle is None
         else:
             assert angle.value == pytest.approx(s["angle_error_deg"], rel=1e-9, abs=1e-15)
-            assert angle.unit.value == "deg"
-        position = got.get("Needle tip position error (eq. 25)")
+        position = got.get("position_error")
         if s.get("position_error_mm") is None:
             assert position is None
         else:
@@ -152,10 +205,42 @@ def test_calibrate_sr_round_trips_every_value_and_reference(
     check_sr(calibrated / "calibration.sr.dcm", result, small_sweep.root)
     _, report = _report(calibrated / "calibration.sr.dcm")
     (study_level,) = report.get_image_measurement_groups()
-    (theta,) = study_level.get_measurements()
-    assert theta.name.meaning == "Robot installation offset theta_r"
+    (theta,) = _measurements(study_level).values()
+    assert _key(theta) == "theta_r"
     assert theta.value == pytest.approx(result["theta_r_deg"], rel=1e-12)
-    assert theta.unit.value == "deg"
+
+
+def test_the_patient_and_study_modules_are_copied_whole_and_nothing_added(
+    small_sweep: WrittenStudy, tmp_path: Path
+) -> None:
+    """A de-identified source with more of the modules than highdicom sets itself: the SR
+    carries each attribute as the source does (its PatientIdentityRemoved too)."""
+    study = tmp_path / "study"
+    shutil.copytree(small_sweep.root, study, ignore=shutil.ignore_patterns("needlect"))
+    for f in sorted(study.rglob("*")):
+        if f.is_file() and _is_dicom(f):
+            ds = pydicom.dcmread(f)
+            ds.PatientIdentityRemoved = "YES"
+            ds.DeidentificationMethod = "needlect test"
+            ds.StudyDescription = "needle phantom"
+            ds.PatientAge = "042Y"
+            ds.PatientComments = "copied, not invented"
+            ds.save_as(f)
+    out = tmp_path / "cal"
+    assert main(["calibrate", str(study), "--out", str(out), "--jobs", "1", "--sr"]) == 0
+    check_sr(out / "calibration.sr.dcm", _read(out / "calibration.json"), study)
+    ds = pydicom.dcmread(out / "calibration.sr.dcm")
+    assert ds.PatientIdentityRemoved == "YES" and ds.DeidentificationMethod == "needlect test"
+    assert ds.StudyDescription == "needle phantom" and ds.PatientAge == "042Y"
+    assert ds.PatientComments == "copied, not invented"
+    assert "PatientWeight" not in ds and "EthnicGroup" not in ds  # the source has neither
+
+
+def test_every_copied_keyword_is_a_dicom_attribute() -> None:
+    from pydicom.datadict import tag_for_keyword
+
+    assert [k for k in COPIED_KEYWORDS if tag_for_keyword(k) is None] == []
+    assert set(PATIENT_STUDY_KEYWORDS) <= set(COPIED_KEYWORDS)
 
 
 def test_a_scan_without_a_measurement_contributes_no_group(small_sweep: WrittenStudy) -> None:
@@ -198,8 +283,7 @@ def test_verify_sr_holds_the_position_errors(tmp_path: Path) -> None:
     _, report = _report(out / "verification.sr.dcm")
     assert report.get_image_measurement_groups() == []  # no θ_r in a verification
     errors = [
-        _measurements(g).get("Needle tip position error (eq. 25)")
-        for g in report.get_planar_roi_measurement_groups()
+        _measurements(g).get("position_error") for g in report.get_planar_roi_measurement_groups()
     ]
     assert any(e is not None for e in errors)
 
