@@ -188,6 +188,36 @@ def test_verify_writes_markups_with_the_position_errors(
     assert any(e is not None for e in errors)
 
 
+def test_a_posture_check_draws_every_scan_s_ideal_direction(
+    tmp_path: Path, validator: jsonschema.Draft7Validator
+) -> None:
+    """Each measured scan of a posture check has its ideal line: from the tip back along the
+    commanded direction the synthetic study was rendered for, and parting from the needle's
+    line by the angle error its measurements give."""
+    study = tmp_path / "posture"
+    assert main(["synth", str(study), "--kind", "posture-check", *SMALL]) == 0
+    out = tmp_path / "ver"
+    assert main(["verify", str(study), "--out", str(out), "--jobs", "1"]) == 0
+    doc = _read(out / "verification.mrk.json")
+    assert problems(doc, validator) == []
+    result = _read(out / "verification.json")
+    _check_against_result(doc, result)
+    truth = {s["path"]: s for s in _read(study / "truth.json")["scans"]}
+    measured = [(i, s) for i, s in enumerate(result["scans"], start=1) if s["tip_mm"] is not None]
+    assert len(measured) >= 3
+    for i, s in measured:
+        (needle,) = [m for m in doc["markups"] if m["name"].startswith(f"needle #{i} ")]
+        (ideal,) = [m for m in doc["markups"] if m["name"].startswith(f"ideal #{i} ")]
+        n, d = _points(needle), _points(ideal)
+        true = truth[s["path"]]
+        along = (d["tip"] - d["ideal"]) / np.linalg.norm(d["tip"] - d["ideal"])
+        assert along == pytest.approx(np.asarray(true["ideal_direction_ct"]), abs=1e-9)
+        assert float(np.linalg.norm(d["tip"] - true["tip_mm"])) < 1.5
+        needle_dir = (n["tip"] - n["root"]) / np.linalg.norm(n["tip"] - n["root"])
+        parting = float(np.degrees(np.arccos(np.clip(needle_dir @ along, -1.0, 1.0))))
+        assert parting == pytest.approx(_measurements(needle)["angle error"], abs=1e-6)
+
+
 def test_batch_writes_markups_per_study_and_reruns_a_study_that_lost_them(
     position_check: Path, tmp_path: Path, validator: jsonschema.Draft7Validator
 ) -> None:
