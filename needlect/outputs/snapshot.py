@@ -5,13 +5,14 @@
 
     rerun --headless --bind 127.0.0.1 --port PORT --hide-welcome-screen --window-size WxH REC.rrd
 
-with ``RERUN_APP_ONLY=true`` in its own process group, then drives it with
-:class:`rerun.experimental.ViewerClient`: it waits until the recording is loaded, puts the time
-cursor on the requested y_W, waits until two consecutive frames are identical (the software
-renderer has finished), reads every view's error reports and takes the screenshot.  The viewer's
-own ``--screenshot-to`` is not used: it shoots the first frame, before the recording is loaded,
-so the picture would be empty.  The process group is killed (SIGTERM, then SIGKILL) whatever
-happens, and the PNG is written atomically.
+with ``RERUN_APP_ONLY=true`` in its own process group (for a single view, ``--window-size`` is
+larger than the picture by the viewer's chrome, so that the view itself has the size asked for),
+then drives it with :class:`rerun.experimental.ViewerClient`: it waits until the recording is
+loaded, puts the time cursor on the requested y_W, waits until two consecutive frames are
+identical (the software renderer has finished), reads every view's error reports and takes the
+screenshot.  The viewer's own ``--screenshot-to`` is not used: it shoots the first frame, before
+the recording is loaded, so the picture would be empty.  The process group is killed (SIGTERM,
+then SIGKILL) whatever happens, and the PNG is written atomically.
 
 No X server is needed, but Vulkan is: on a machine without a GPU, Mesa's software driver
 (lavapipe, ``apt-get install mesa-vulkan-drivers``).
@@ -49,6 +50,10 @@ EXIT_VIEW_ERRORS = 6
 #: Default picture size in logical points (the PNG has this many pixels).
 DEFAULT_WIDTH = 1600
 DEFAULT_HEIGHT = 1000
+#: What the viewer's chrome (its top bar, the view's title, the time panel) takes of the window
+#: around a view shown alone (``--view``), in points: the first guess of how much larger than
+#: the picture the window must be
+VIEW_CHROME_PX = (7, 100)
 #: Default budget for the whole snapshot (start, load, settle, shoot), seconds.
 DEFAULT_TIMEOUT_S = 120.0
 #: Where the Vulkan loader looks for drivers (ICD manifests) on Linux.
@@ -124,6 +129,9 @@ class Snapshot:
         the name of the single view shot, or ``None`` for the whole viewer.
     settled:
         whether two consecutive frames were identical before the shot.
+    requested_px:
+        the size asked for, ``(width, height)``; the picture has it unless the viewer could not
+        be given a window that makes the view that size.
     """
 
     path: Path
@@ -134,6 +142,7 @@ class Snapshot:
     views: tuple[ViewStatus, ...]
     view: str | None
     settled: bool
+    requested_px: tuple[int, int] | None = None
 
     @property
     def errors(self) -> list[tuple[str, ViewReport]]:
@@ -374,7 +383,9 @@ def render_snapshot(
     out_png:
         the picture to write (atomically: a failed snapshot leaves it untouched).
     width, height:
-        the viewer's size in logical points (= the PNG's pixels).
+        the PNG's size in pixels (logical points of the viewer).  The whole viewer is shot in a
+        window of that size; a single ``view`` is shown alone in a window larger by the viewer's
+        chrome, so that the view itself has that size.
     time_y_w_mm:
         put the time cursor on this y_W (mm); default: the middle of the active timeline.
     view:
@@ -403,10 +414,50 @@ def render_snapshot(
     if not timeout_s > 0:
         raise InvalidInputError(f"timeout must be positive, got {timeout_s}")
     deadline = time.monotonic() + timeout_s
+    if view is None:
+        png, snap = _shoot(rrd_path, (width, height), deadline, time_y_w_mm, view)
+    else:
+        # a view shown alone fills the window less the viewer's chrome (top bar, the view's
+        # title, the time panel), which is known only once drawn: start the window that much
+        # larger, and once more with the difference when the first guess was off
+        window = (width + VIEW_CHROME_PX[0], height + VIEW_CHROME_PX[1])
+        for _attempt in range(3):
+            png, snap = _shoot(rrd_path, window, deadline, time_y_w_mm, view)
+            got = _png_size(png)
+            if got == (width, height):
+                break
+            window = (window[0] + width - got[0], window[1] + height - got[1])
+            if min(window) < 64 or max(window) > 2 * 8192:
+                break
+    out = Path(out_png)
+    with atomic_path(out) as tmp_png:
+        tmp_png.write_bytes(png)
+    w, h = _png_size(png)
+    return Snapshot(
+        path=out,
+        width_px=w,
+        height_px=h,
+        timeline=snap[0],
+        time=snap[1],
+        views=snap[2],
+        view=view,
+        settled=snap[3],
+        requested_px=(width, height),
+    )
+
+
+def _shoot(
+    rrd_path: Path,
+    window: tuple[int, int],
+    deadline: float,
+    time_y_w_mm: float | None,
+    view: str | None,
+) -> tuple[bytes, tuple[str | None, int | None, tuple[ViewStatus, ...], bool]]:
+    """Start the viewer with a ``window``-sized window on ``rrd_path``, shoot, kill it."""
     with tempfile.TemporaryDirectory(prefix="needlect-snapshot-") as tmp_name:
         tmp = Path(tmp_name)
         port = _free_port()
-        cmd = snapshot_command(rrd_path, port, width, height)
+        cmd = snapshot_command(rrd_path, port, *window)
         env = {
             **os.environ,
             "RERUN_APP_ONLY": "true",
@@ -435,23 +486,9 @@ def render_snapshot(
                     f"{cmd[0]}: cannot start the rerun viewer: {exc.strerror or exc}"
                 ) from None
         try:
-            png, snap = _drive(proc, port, log, deadline, time_y_w_mm, view)
+            return _drive(proc, port, log, deadline, time_y_w_mm, view)
         finally:
             _kill_group(proc)
-    out = Path(out_png)
-    with atomic_path(out) as tmp_png:
-        tmp_png.write_bytes(png)
-    w, h = _png_size(png)
-    return Snapshot(
-        path=out,
-        width_px=w,
-        height_px=h,
-        timeline=snap[0],
-        time=snap[1],
-        views=snap[2],
-        view=view,
-        settled=snap[3],
-    )
 
 
 def _drive(
@@ -519,8 +556,8 @@ def _drive(
 
 def _maximize(client: Any, view_id: Any) -> None:
     """Show the view ``view_id`` alone, over the whole viewport (the blueprint's ``maximized``):
-    its picture then has the window's size, less the viewer's top bar, whatever room the
-    recording's layout gives it."""
+    its picture then has the window's size less the viewer's chrome (top bar, the view's title,
+    time panel), whatever room the recording's layout gives it."""
     bp = client.get_blueprint()
     layout = dict(bp.blueprint)
     viewport = dict(layout.get("/viewport", {}))
@@ -536,6 +573,11 @@ def format_snapshot(snap: Snapshot) -> str:
     lines = [f"wrote {snap.path} ({snap.width_px}x{snap.height_px} px)"]
     if snap.timeline is not None:
         lines.append(f"  time cursor: {snap.timeline} = {snap.time}")
+    if snap.requested_px is not None and snap.requested_px != (snap.width_px, snap.height_px):
+        w, h = snap.requested_px
+        lines.append(
+            f"  warning: {w}x{h} px was asked for; the viewer could not make the view that size"
+        )
     if not snap.settled:
         lines.append("  warning: the picture did not settle (frames kept changing) before the shot")
     for v in snap.views:

@@ -204,12 +204,31 @@ def test_one_view_and_another_time(demo_rrd: Path, tmp_path: Path) -> None:
     )
     assert snap.time == 40
     img = _read_png(out)
-    assert img.shape[0] < 600 and img.shape[1] < 900  # the view only, not the whole viewer
-    # shown alone over the viewport: the picture has about the size asked for (the viewer's
-    # top bar aside), not the few hundred pixels the recording's layout gives the view
-    assert img.shape[1] > 0.95 * 900 and img.shape[0] > 0.8 * 600
+    # shown alone in a window larger by the viewer's chrome: the picture is the view, at the
+    # size asked for, not the few hundred pixels the recording's layout gives the view
+    assert img.shape[:2] == (600, 900)
+    assert (snap.width_px, snap.height_px) == (900, 600) == snap.requested_px
+    assert "warning" not in snapshot.format_snapshot(snap)
     assert _near(img, FIT_GREEN).sum() > 200
     assert not _near(img, AXIS_YELLOW, tol=20).any()  # no needle: that is the 3-D view
+
+
+@needs_renderer
+def test_cli_view_is_the_size_asked_for(demo_rrd: Path, tmp_path: Path) -> None:
+    """``--view`` with ``--width``/``--height``: the PNG (its own header, read back) has that
+    size, for a view the layout gives a small corner and for a tall narrow picture."""
+    for view, (w, h) in (("Summary", (700, 900)), ("CT, patient LPS (mm)", (640, 360))):
+        out = tmp_path / f"{w}x{h}.png"
+        size = ["--width", str(w), "--height", str(h)]
+        proc = subprocess.run(
+            [*_CLI, "snapshot", str(demo_rrd), str(out), "--view", view, *size],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert proc.returncode == 0, proc.stderr
+        assert _read_png(out).shape[:2] == (h, w), view
+        assert f"({w}x{h} px)" in proc.stdout and "warning" not in proc.stdout
 
 
 @needs_renderer

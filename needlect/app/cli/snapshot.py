@@ -47,8 +47,8 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--view",
         metavar="NAME",
-        help="shoot only this view (its name or origin), shown alone in the --width x --height "
-        "window",
+        help="shoot only this view (its name or origin), shown alone: the picture is the view, "
+        "--width x --height px (the viewer's window is larger by its top bar and time panel)",
     )
     p.add_argument(
         "--timeout", type=float, default=120.0, metavar="S", help="give up after S seconds"
