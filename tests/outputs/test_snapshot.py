@@ -19,6 +19,7 @@ import pytest
 from numpy.typing import NDArray
 
 from needlect.outputs import snapshot
+from needlect.outputs.review.layout import COLUMN_SHARES, SLICE_GRID_COLUMNS
 from needlect.outputs.snapshot import Snapshot, render_snapshot
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -97,18 +98,28 @@ def demo_snapshot(demo_rrd: Path, tmp_path_factory: pytest.TempPathFactory) -> S
     return snap
 
 
+#: the viewer's top bar and its collapsed time panel (points)
+_TOP_BAR, _TIME_PANEL = 36, 30
+
+
+def _columns(w: int) -> tuple[int, int]:
+    """Where the layout's three columns meet (x of the slices' and the summary's left edge)."""
+    total = sum(COLUMN_SHARES)
+    return int(COLUMN_SHARES[0] / total * w), int(sum(COLUMN_SHARES[:2]) / total * w)
+
+
 def _view_boxes(img: NDArray[np.uint8]) -> dict[str, tuple[slice, slice]]:
     """Where the blueprint puts the views in a WIDTHxHEIGHT picture (rows, cols)."""
     h, w = img.shape[:2]
-    # needlect.outputs.review: left 3/5 (3-D on top 3/5, plots below), right 2/5 (slices, summary)
-    left = int(0.6 * w)
-    top = int(0.6 * (h - 60)) + 35
+    # needlect.outputs.review.layout: 3-D over the plots (3:2), the slices, the summary
+    left, right = _columns(w)
+    top = int(0.6 * (h - _TOP_BAR - _TIME_PANEL)) + _TOP_BAR
     return {
         "3d": (slice(60, top - 10), slice(10, left - 10)),
-        "slices": (slice(60, top - 10), slice(left + 10, w - 10)),
-        "sweep": (slice(top + 40, h - 50), slice(10, int(0.36 * w))),
-        "residuals": (slice(top + 40, h - 50), slice(int(0.37 * w), left - 10)),
-        "summary": (slice(top + 40, h - 50), slice(left + 10, w - 10)),
+        "slices": (slice(60, h - 50), slice(left + 10, right - 10)),
+        "sweep": (slice(top + 40, h - 50), slice(10, int(0.58 * left))),
+        "residuals": (slice(top + 40, h - 50), slice(int(0.62 * left), left - 10)),
+        "summary": (slice(60, h - 50), slice(right + 10, w - 10)),
     }
 
 
@@ -130,6 +141,10 @@ def test_no_view_reports_an_error(demo_snapshot: Snapshot) -> None:
     assert "Summary" in names
     assert any(n.startswith("z_CT (mm) vs y_W") for n in names)
     assert sum(v.view_class == "2D" for v in demo_snapshot.views) == 11  # one per scan
+    # the thumbnails are named by the scans' numbers in the summary's table, first (what a
+    # small thumbnail's title still shows)
+    titles = [v.name for v in demo_snapshot.views if v.view_class == "2D"]
+    assert sorted(t.split(":")[0] for t in titles) == sorted(f"#{k}" for k in range(1, 12))
     assert all(v.visible for v in demo_snapshot.views)
     assert demo_snapshot.errors == []
 
@@ -160,7 +175,7 @@ def _picture_problems(img: NDArray[np.uint8]) -> list[str]:
     if (img[boxes["3d"]].min(axis=2) > 140).sum() <= 100:
         problems.append("3d view: no bright (needle or bone) voxels")
     # every chosen slice shows its needle's axis in yellow
-    count("slices", AXIS_YELLOW, 11 * 100, tol=40)
+    count("slices", AXIS_YELLOW, 11 * 25, tol=40)
     # the sweep plot: the fit, the sub-slice and the paper's z; the residual plot's points
     count("sweep", FIT_GREEN, 300)
     count("sweep", SUBSLICE_BLUE, 100)
@@ -179,6 +194,48 @@ def _picture_problems(img: NDArray[np.uint8]) -> list[str]:
 @needs_renderer
 def test_picture_shows_needle_slices_and_sweep_plot(demo_snapshot: Snapshot) -> None:
     assert _picture_problems(_read_png(demo_snapshot.path)) == []
+
+
+@needs_renderer
+def test_summary_is_not_cut_off(demo_snapshot: Snapshot) -> None:
+    """The whole summary of the eleven-scan demo shows at the default size: its text ends
+    above the view's bottom (a summary longer than its view runs to the bottom edge), and
+    every scan's row is there (the row numbers' column holds 11 text lines below the header)."""
+    img = _read_png(demo_snapshot.path)
+    h, w = img.shape[:2]
+    right = _columns(w)[1]
+    grey = img[_TOP_BAR + 30 : h - _TIME_PANEL - 2, right + 4 : w - 4].mean(axis=2)
+    text_rows = np.flatnonzero((grey > 120).any(axis=1))
+    assert len(text_rows), "the summary shows no text"
+    # at least 40 px (two lines) of empty view under the last line of text
+    assert text_rows[-1] < grey.shape[0] - 40, (text_rows[-1], grey.shape[0])
+
+
+def _thumbnail_edges(h: int, n_scans: int = 11) -> list[int]:
+    """The y of each thumbnail's bottom edge in the slices' grid."""
+    rows = -(-n_scans // SLICE_GRID_COLUMNS)
+    top, bottom = _TOP_BAR, h - _TIME_PANEL
+    return [round(top + (k + 1) * (bottom - top) / rows) for k in range(rows)]
+
+
+@needs_renderer
+@pytest.mark.parametrize("size", [(800, 500), (1600, 1000)])
+def test_thumbnails_keep_their_tip_labels_inside(
+    demo_rrd: Path, tmp_path: Path, size: tuple[int, int]
+) -> None:
+    """The red "tip" labels of the chosen slices' thumbnails do not run into the bottom edge of
+    their view (clipped there, the label's red text would touch it), at the small size too."""
+    w, h = size
+    out = tmp_path / "small.png"
+    render_snapshot(demo_rrd, out, width=w, height=h)
+    img = _read_png(out)
+    left, right = _columns(w)
+    slices = img[:, left + 2 : right - 2]
+    red = _near(slices, TIP_RED, tol=60)
+    assert red.sum() > 11 * 5  # the labels (and tip points) are there
+    for edge in _thumbnail_edges(h)[:-1]:
+        band = red[edge - 3 : edge - 1]  # the rows just above the edge
+        assert not band.any(), f"a tip label touches the thumbnails' edge at y={edge}"
 
 
 @needs_renderer

@@ -25,10 +25,10 @@ The y_W timeline is ``y_W_mm`` or ``y_W_um``
 :attr:`CalibrationRecording.timeline` names the one used.  Everything but the sweep plot is
 static, so every view shows its data wherever the time cursor is.
 
-The blueprint opens on: the 3-D CT view (all scans' needles; the volume and slice quad of one
-reference scan, the measured one with the median y_W; the others' volumes can be switched on in
-the viewer), the sweep plot and the residual plot over y_W, a grid of the chosen slices (each
-zoomed to its needle), and the summary.
+The blueprint (:mod:`~needlect.outputs.review.layout`) opens on: the 3-D CT view (all scans'
+needles; the volume and slice quad of one reference scan, the measured one with the median y_W;
+the others' volumes can be switched on in the viewer) over the sweep plot and the residual plot
+over y_W, a grid of the chosen slices (each zoomed to its needle), and the summary.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from needlect.outputs.review.imaging import CROP_MARGIN_MM
+from needlect.outputs.review.layout import ct_eye, review_blueprint, slice_views
 from needlect.outputs.review.recording import StudyRecording
 from needlect.outputs.review.scans import ScanInfo, scan_title
 from needlect.outputs.review.timelines import TIMELINE_MM, sweep_timeline
@@ -67,11 +67,14 @@ def _md_cell(text: str) -> str:
 def summary_markdown(result: CalibrationResult, titles: Sequence[str] | None = None) -> str:
     """The review's Markdown summary: θ_r with its interval and the verdict first (what a
     glance at the view, or its snapshot, must show), then the scans (numbered from 1, as in the
-    terminal), the fit's figures, and the errors, warnings and notes."""
+    terminal), the fit's figures, and the errors, warnings and notes.
+
+    Compact, so that the whole of it fits the view at the default snapshot size: one table row
+    per scan, the fit's figures a line each, no title above θ_r (the view is the summary)."""
     from needlect.outputs.summary import shown_notes  # one grouping of the scans' notes
 
     shown = [shown_notes(s) for s in result.scans]
-    lines = ["# needlect calibration", "", *_md_headline(result)]
+    lines = _md_headline(result)
     lines += _md_scans(result, titles, shown)
     if result.fit is not None:
         lines += _md_fit(result, result.fit)
@@ -107,7 +110,7 @@ def _md_headline(result: CalibrationResult) -> list[str]:
             "",
         ]
     lines += [
-        f"Study: `{result.study.root}`; method **{result.method}** (fits `{fitted}`)"
+        f"Calibration of `{result.study.root}`; method **{result.method}** (fits `{fitted}`)"
         + (f"; slice-phase correction {fit.phase_correction}" if fit is not None else ""),
         "",
     ]
@@ -126,11 +129,11 @@ def _md_scans(
     tol = result.angle_tolerance_deg
     paper = result.method == "paper"
     lines = [
-        "## Scans",
+        "### Scans",
         "",
         "| # | scan | y_W (mm) | "
         + ("z_CT slice (mm) | " if paper else "")
-        + "z_CT (mm) | ± (mm) | residual (mm) | angle° | fit | warnings / error |",
+        + "z_CT (mm) | ± (mm) | resid. (mm) | angle° | fit | warnings |",
         "|---|---|---|" + ("---|" if paper else "") + "---|---|---|---|---|---|",
     ]
     for i, s in enumerate(result.scans):
@@ -169,40 +172,33 @@ def _md_scans(
 
 
 def _md_fit(result: CalibrationResult, fit: SweepFit) -> list[str]:
-    """The table of the fit's figures, the motion check's and the sweep direction's."""
-    lines = [
-        "",
-        "## Fit",
-        "",
-        "| quantity | value |",
-        "|---|---|",
-        f"| slope a (z_CT per y_W) | {fit.slope:.6f} ± {fit.slope_se:.6f} |",
-        f"| intercept b (mm) | {fit.intercept_mm:.3f} |",
-        f"| R² | {fit.r2:.6f} |",
-        f"| scans used / measured / total | {fit.n_used} / {sum(s.ok for s in result.scans)}"
-        f" / {len(result.scans)} |",
+    """The fit's figures, the motion check's and the sweep direction's: a line each."""
+    n_ok = sum(s.ok for s in result.scans)
+    figures = [
+        f"slope a (z_CT per y_W) {fit.slope:.6f} ± {fit.slope_se:.6f}; intercept b "
+        f"{fit.intercept_mm:.3f} mm; R² {fit.r2:.6f}",
+        f"scans used / measured / total: {fit.n_used} / {n_ok} / {len(result.scans)}",
     ]
     if (mc := result.motion) is not None:
-        lines += [
-            f"| needle's motion per mm of y_W (mm, x and z) | {mc.step_scale:.4f} ± "
-            f"{mc.step_scale_se:.4f} |",
-            f"| θ_r from the x and z slopes (deg) | {mc.theta_r_deg:.4f} ± "
-            f"{mc.theta_r_se_deg:.4f} |",
+        figures += [
+            f"needle's motion per mm of y_W (x and z): {mc.step_scale:.4f} ± "
+            f"{mc.step_scale_se:.4f} mm",
+            f"θ_r from the x and z slopes: {mc.theta_r_deg:.4f}° ± {mc.theta_r_se_deg:.4f}°",
         ]
         if mc.pitch_deg is not None and mc.pitch_se_deg is not None:
-            lines.append(
-                f"| pitch of y_W below horizontal (deg) | {mc.pitch_deg:.3f} ± "
-                f"{mc.pitch_se_deg:.3f} |"
+            figures.append(
+                f"pitch of y_W below horizontal: {mc.pitch_deg:.3f}° ± {mc.pitch_se_deg:.3f}°"
             )
     if (sd := result.direction) is not None:
         x, y, z = sd.direction
-        lines.append(
-            f"| needle direction over the sweep (mean of {sd.n_scans}) | ({x:+.4f}, "
-            f"{y:+.4f}, {z:+.4f}) ± {sd.direction_se_deg:.3f}° |"
+        line = (
+            f"needle direction over the sweep (mean of {sd.n_scans}): ({x:+.4f}, {y:+.4f}, "
+            f"{z:+.4f}) ± {sd.direction_se_deg:.3f}°"
         )
         if sd.angle_error_deg is not None:
-            lines.append(f"| its angle error, eq. 24 (deg) | {sd.angle_error_deg:.4f} |")
-    return lines
+            line += f"; its angle error (eq. 24) {sd.angle_error_deg:.4f}°"
+        figures.append(line)
+    return ["", "### Fit", "", *(f"- {f}" for f in figures)]
 
 
 def _md_problems(
@@ -232,11 +228,11 @@ def _md_problems(
     )
     lines: list[str] = []
     if problems:
-        lines += ["", "## Errors", "", *problems]
+        lines += ["", "### Errors", "", *problems]
     if warnings:
-        lines += ["", "## Warnings", "", *warnings]
+        lines += ["", "### Warnings", "", *warnings]
     if infos:
-        lines += ["", "## Notes (no problem in themselves)", "", *infos]
+        lines += ["", "### Notes (no problem in themselves)", "", *infos]
     return lines
 
 
@@ -393,27 +389,10 @@ class CalibrationRecording(StudyRecording):
 
     def blueprint(self, result: CalibrationResult) -> rrb.Blueprint:
         """The layout the recording opens on (3-D CT, slices, sweep plot, residuals, summary)."""
-        import rerun.blueprint as rrb
-
         result = _calibration(result)
         infos = self.scan_infos()
-        view3d = _ct_view(infos)
-        slice_views = _slice_views(infos)
-        left = rrb.Vertical(view3d, _sweep_plots(result, self.timeline), row_shares=[3, 2])
-        text = rrb.TextDocumentView(origin="summary", name="Summary")
-        right_parts: list[rrb.Container | rrb.View] = []
-        if slice_views:
-            right_parts.append(rrb.Grid(*slice_views, name="chosen slices"))
-        right_parts.append(text)
-        right = rrb.Vertical(*right_parts, row_shares=[3, 2] if slice_views else None)
-        return rrb.Blueprint(
-            rrb.Horizontal(left, right, column_shares=[3, 2]),
-            rrb.TimePanel(timeline=self.timeline, state="collapsed", play_state="paused"),
-            rrb.SelectionPanel(state="collapsed"),
-            rrb.BlueprintPanel(state="collapsed"),
-            auto_layout=False,
-            auto_views=False,
-        )
+        plots = _sweep_plots(result, self.timeline)
+        return review_blueprint(_ct_view(infos), plots, slice_views(infos), self.timeline)
 
 
 def _ct_view(infos: Sequence[ScanInfo]) -> rrb.Spatial3DView:
@@ -432,23 +411,7 @@ def _ct_view(infos: Sequence[ScanInfo]) -> rrb.Spatial3DView:
         if ref is not None and info.index == ref.index:
             continue
         contents += [f"- ct/{info.name}/volume/**", f"- ct/{info.name}/slice/**"]
-    eye = None
-    ends = [np.reshape(i.ends_mm, (2, 3)) for i in infos if i.ends_mm is not None]
-    if ends:
-        pts = np.vstack(ends)
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        target = 0.5 * (lo + hi)
-        # far enough to hold every scan's needle and some of its surroundings
-        distance = 1.4 * (float(np.linalg.norm(hi - lo)) + CROP_MARGIN_MM)
-        # from the feet, anterior up, patient's left on the right: the radiological view of
-        # an axial slice, so a sweep's needles stand side by side; a slight tilt shows depth
-        view_dir = np.array([0.15, -0.3, -1.0])
-        eye = rrb.EyeControls3D(
-            kind=rrb.Eye3DKind.Orbital,
-            position=target + distance * view_dir / np.linalg.norm(view_dir),
-            look_target=target,
-            eye_up=[0.0, -1.0, 0.0],
-        )
+    eye = ct_eye(infos)
     # "tip"/"root" labels on the reference scan's needle only: eleven pairs of labels hide
     # the needles they name (the points stay; a click on one shows its label)
     quiet = rr.Points3D.from_fields(show_labels=False)
@@ -466,24 +429,6 @@ def _ct_view(infos: Sequence[ScanInfo]) -> rrb.Spatial3DView:
         eye_controls=eye,
         line_grid=rrb.LineGrid3D(visible=False),
     )
-
-
-def _slice_views(infos: Sequence[ScanInfo]) -> list[rrb.View]:
-    """A 2-D view of each scan's chosen slice, zoomed to its needle."""
-    import rerun.blueprint as rrb
-
-    slice_views: list[rrb.View] = []
-    for info in infos:
-        if not info.has_slice:
-            continue
-        title = f"{info.name}: slice {info.slice_index}" + ("" if info.measured else " (no needle)")
-        bounds = None
-        if info.bounds_px is not None:
-            bounds = rrb.VisualBounds2D(x_range=info.bounds_px[0], y_range=info.bounds_px[1])
-        slice_views.append(
-            rrb.Spatial2DView(origin=f"slices/{info.name}", name=title, visual_bounds=bounds)
-        )
-    return slice_views
 
 
 def _sweep_plots(result: CalibrationResult, timeline: str) -> rrb.Horizontal:

@@ -61,10 +61,12 @@ MAX_TEXTURE_PX = 192
 MAX_NEEDLE_POINTS = 20_000
 #: HU mapped to the Volume3D's transparent..opaque range: only bone and metal are dense.
 VOLUME_RANGE_HU = (300.0, 3000.0)
-#: Zoom of each 2-D slice view around its needle (mm beyond the needle's ends).
+#: Zoom of each 2-D slice view around its needle: at least this far (mm) from its edges ...
 SLICE_VIEW_MARGIN_MM = 25.0
-#: ... and at least this share of the needle's length
-SLICE_VIEW_MARGIN_SHARE = 0.7
+#: ... and the needle from this share of the view's height from its top to this one (the rest
+#: below holds the labels drawn under the needle's ends)
+SLICE_VIEW_NEEDLE_TOP = 0.1
+SLICE_VIEW_NEEDLE_BOTTOM = 0.45
 
 PALETTE = (
     (31, 119, 180),
@@ -265,20 +267,31 @@ def _log_slice_needle(
         ),
         static=True,
     )
-    sr, sc = volume.pixel_spacing_mm
-    # the margin grows with the needle, so that its end labels (drawn beside the points, in
-    # screen units) stay inside a small thumbnail of a long needle
-    margin = max(SLICE_VIEW_MARGIN_MM, SLICE_VIEW_MARGIN_SHARE * float(m.length_mm))
-    pad = np.array([margin / sc, margin / sr])
-    lo = np.clip(px.min(axis=0) - pad, 0.0, None)
-    hi = px.max(axis=0) + pad
-    # square-ish bounds so the slice is not stretched
-    half = 0.5 * float(max(hi - lo))
-    mid = 0.5 * (lo + hi)
-    return (
-        (float(mid[0] - half), float(mid[0] + half)),
-        (float(mid[1] - half), float(mid[1] + half)),
-    )
+    return slice_view_bounds(px, volume.pixel_spacing_mm)
+
+
+def slice_view_bounds(
+    ends_px: NDArray[np.float64], pixel_spacing_mm: tuple[float, float]
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """A slice view's square bounds (x then y, image pixels) around the needle's ends
+    ``ends_px`` (``(col, row)`` each).
+
+    The labels "root" and "tip" are drawn below their points in screen units, so a small
+    thumbnail needs room below the needle's lower end: the needle spans
+    :data:`SLICE_VIEW_NEEDLE_TOP` .. :data:`SLICE_VIEW_NEEDLE_BOTTOM` of the view's height, at
+    least :data:`SLICE_VIEW_MARGIN_MM` from either edge, and stands in the middle across.
+    """
+    sr, sc = pixel_spacing_mm
+    px = np.asarray(ends_px, dtype=np.float64).reshape(-1, 2)
+    lo, hi = px.min(axis=0), px.max(axis=0)
+    span = float(max(hi - lo))
+    share = SLICE_VIEW_NEEDLE_BOTTOM - SLICE_VIEW_NEEDLE_TOP
+    margin_px = SLICE_VIEW_MARGIN_MM / min(sr, sc)
+    side = max(span / share, span + 2.0 * margin_px, 1.0)
+    top = float(lo[1]) - SLICE_VIEW_NEEDLE_TOP * side
+    top = min(top, float(lo[1]) - margin_px)
+    mid_x = 0.5 * float(lo[0] + hi[0])
+    return (mid_x - 0.5 * side, mid_x + 0.5 * side), (top, top + side)
 
 
 def _log_needle(

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from needlect.outputs.review.layout import ct_eye, review_blueprint, slice_views
 from needlect.outputs.review.recording import StudyRecording
 from needlect.outputs.review.timelines import TIMELINE_SCAN
 
@@ -52,15 +53,18 @@ def _fmt(x: float | None, digits: int = 3) -> str:
 
 
 def verification_markdown(result: VerificationResult) -> str:
-    """The recording's summary: verdict, maxima against tolerance, and a per-scan table."""
+    """The recording's summary: verdict, maxima against tolerance, and a per-scan table.
+
+    Compact, so that it fits the view at the default snapshot size: the verdict is the heading,
+    and a column whose value is the same for every scan (the angles φ_A, φ_B of a position
+    check, say) is said once above the table instead."""
     v = result.verification
+    verdict = "within" if result.within_tolerance else "OUTSIDE"
     lines = [
-        f"# needlect verify: {result.study.kind}",
-        "",
-        f"Study: `{result.study.root}`",
-        "",
-        f"**Verdict: {'within' if result.within_tolerance else 'OUTSIDE'} tolerance**"
+        f"## {result.study.kind}: {verdict} tolerance"
         + ("" if not result.failed else " (some scans could not be measured)"),
+        "",
+        f"Verification of `{result.study.root}`",
         "",
         f"- max position error: {_fmt(v.max_position_error_mm if v else None)} mm "
         f"(tolerance {result.tolerance_mm:.2f} mm)",
@@ -71,11 +75,16 @@ def verification_markdown(result: VerificationResult) -> str:
         lines.append(f"- positions relative to scan {v.reference_scan}")
     if result.verify_error:
         lines.append(f"- not verified: {result.verify_error}")
-    lines += [
-        "",
-        "| # | scan | φ_A° | φ_B° | commanded Σ_D mm | measured Σ_D mm | pos. err mm | angle° "
-        "| ok |",
-        "|---|---|---|---|---|---|---|---|---|",
+    columns: list[tuple[str, list[str]]] = [
+        ("#", []),
+        ("scan", []),
+        ("φ_A°", []),
+        ("φ_B°", []),
+        ("command Σ_D (mm)", []),
+        ("measured Σ_D (mm)", []),
+        ("pos. err (mm)", []),
+        ("angle°", []),
+        ("ok", []),
     ]
     for s, sv in zip(result.scans, result.scan_verifications(), strict=True):
         sc = s.scan
@@ -86,12 +95,40 @@ def verification_markdown(result: VerificationResult) -> str:
             else "–"
         )
         ok = "no measurement" if s.error else ("yes" if sv and sv.within_tolerance else "NO")
-        lines.append(
-            f"| {sc.index + 1} | {sc.label or sc.path or sc.key} | {_fmt(sc.phi_a_deg, 1)} | "
-            f"{_fmt(sc.phi_b_deg, 1)} | {cmd} | {meas} | "
-            f"{_fmt(sv.position_error_mm if sv else None)} | "
-            f"{_fmt(sv.angle_error_deg if sv else None)} | {ok} |"
+        cells = (
+            str(sc.index + 1),
+            str(sc.label or sc.path or sc.key),
+            _fmt(sc.phi_a_deg, 1),
+            _fmt(sc.phi_b_deg, 1),
+            cmd,
+            meas,
+            _fmt(sv.position_error_mm if sv else None),
+            _fmt(sv.angle_error_deg if sv else None),
+            ok,
         )
+        for (_, values), cell in zip(columns, cells, strict=True):
+            values.append(cell.replace("|", "\\|"))
+    # the commanded angles and positions, and a verdict every scan shares: said once
+    said = {
+        "φ_A°": lambda v: f"φ_A {v}°",
+        "φ_B°": lambda v: f"φ_B {v}°",
+        "command Σ_D (mm)": lambda v: f"command Σ_D {v} mm",
+        "ok": lambda v: "within tolerance" if v == "yes" else v,
+    }
+    constant = {
+        name: values[0]
+        for name, values in columns
+        if name in said and len(values) > 1 and len(set(values)) == 1
+    }
+    if constant:
+        lines.append("- every scan: " + ", ".join(said[n](v) for n, v in constant.items()))
+    table = [(name, values) for name, values in columns if name not in constant]
+    lines += [
+        "",
+        "| " + " | ".join(name for name, _ in table) + " |",
+        "|" + "---|" * len(table),
+    ]
+    lines += ["| " + " | ".join(row) + " |" for row in zip(*(v for _, v in table), strict=True)]
     from needlect.outputs.summary import scan_notes, shown_notes  # one grouping of the scans' notes
 
     shown = [(s.scan.index + 1, *shown_notes(s)) for s in result.scans]
@@ -102,7 +139,7 @@ def verification_markdown(result: VerificationResult) -> str:
     errors = [f"- scan {s.scan.index + 1}: {s.error}" for s in result.scans if s.error]
     for title, items in (("Notes", notes), ("Errors", errors), ("Warnings", warnings)):
         if items:
-            lines += ["", f"## {title}", "", *items]
+            lines += ["", f"### {title}", "", *items]
     return "\n".join(lines) + "\n"
 
 
@@ -268,6 +305,7 @@ class VerificationRecording(StudyRecording):
             contents=contents,
             name="CT, patient LPS (mm): measured (yellow) and ideal (green) axes",
             overrides=overrides or None,
+            eye_controls=ct_eye(infos),
             line_grid=rrb.LineGrid3D(visible=False),
         )
         n = max(1, len(result.scans))
@@ -301,25 +339,5 @@ class VerificationRecording(StudyRecording):
                     axis_y=rrb.ScalarAxis(range=(0.0, top)),
                 )
             )
-        slice_views: list[rrb.View] = [
-            rrb.Spatial2DView(origin=f"slices/{info.name}", name=info.name)
-            for info in infos
-            if info.has_slice
-        ]
-        left_parts: list[rrb.Container | rrb.View] = [view3d]
-        if plots:
-            left_parts.append(rrb.Horizontal(*plots))
-        left = rrb.Vertical(*left_parts, row_shares=[3, 2] if plots else None)
-        right_parts: list[rrb.Container | rrb.View] = []
-        if slice_views:
-            right_parts.append(rrb.Grid(*slice_views, name="chosen slices"))
-        right_parts.append(rrb.TextDocumentView(origin="summary", name="Summary"))
-        right = rrb.Vertical(*right_parts, row_shares=[3, 2] if slice_views else None)
-        return rrb.Blueprint(
-            rrb.Horizontal(left, right, column_shares=[3, 2]),
-            rrb.TimePanel(timeline=TIMELINE_SCAN, state="collapsed", play_state="paused"),
-            rrb.SelectionPanel(state="collapsed"),
-            rrb.BlueprintPanel(state="collapsed"),
-            auto_layout=False,
-            auto_views=False,
-        )
+        plot_row = rrb.Horizontal(*plots) if plots else None
+        return review_blueprint(view3d, plot_row, slice_views(infos), TIMELINE_SCAN)
