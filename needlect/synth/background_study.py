@@ -1,10 +1,14 @@
-"""A background offset sweep written as a study: every scan's needle rendered into a copy of the
-real series (:mod:`needlect.synth.background`), with new UIDs, ``truth.json`` and ``study.toml``.
+"""A study on a real background written: every scan's needle rendered into a copy of the real
+series (:mod:`needlect.synth.background`), with new UIDs, ``truth.json`` and ``study.toml``.  The
+plan is an offset sweep's (:mod:`needlect.synth.background_sweep`) or a verification study's
+(:mod:`needlect.synth.background_checks`); the study's kind is the plan's.
 
 Truth
 -----
-``truth.json`` has the phantom's keys (``theta_r_deg``, and per scan ``z_ct_mm``, ``tip_mm``,
-``root_mm``, ``direction``, ``y_w_mm``, ``geometry`` as the loader reads the series) in the frame
+``truth.json`` has the phantom's keys of the same kind (an offset sweep's ``theta_r_deg``, and
+per scan ``z_ct_mm``, ``tip_mm``, ``root_mm``, ``direction``, ``y_w_mm``; a verification
+study's twin, exact errors and per scan command and pose; ``geometry`` as the loader reads the
+series) in the frame
 needlect reads the series in (the patient's LPS mm for a head-first-supine series; see
 docs/frames.md), plus the background (the source series and its geometry) and per scan where the
 needle enters the skin (``entry_mm``), the background HU at its tip (``tip_background_hu``),
@@ -35,8 +39,6 @@ from needlect.synth.background import (
 from needlect.synth.background_sweep import BackgroundPlan, BackgroundScan
 from needlect.synth.phantom import Needle
 from needlect.volume import CTVolume
-
-KIND = "offset-sweep"
 
 
 @dataclass(frozen=True)
@@ -149,6 +151,7 @@ class _ScanSeries:
     study_uid: str
     frame_uid: str
     seed: int
+    kind: str
 
 
 @dataclass(frozen=True)
@@ -219,7 +222,7 @@ def _write_slice(
     ds.SOPInstanceUID = sop_uid
     ds.file_meta.MediaStorageSOPInstanceUID = UID(sop_uid)
     ds.SeriesNumber = series.series_number
-    description = f"needlect {KIND} {series.name}"
+    description = f"needlect {series.kind} {series.name}"
     src_desc = str(ds.get("SeriesDescription", "") or "")
     ds.SeriesDescription = (f"{description} on {src_desc}" if src_desc else description)[:64]
     ds.DerivationDescription = "needlect synth --background: a rendered needle added"
@@ -295,7 +298,7 @@ def _study_truth(
     headers = list(info.slice_headers)
     src0 = dcmread(headers[0].file, stop_before_pixels=True)
     return {
-        "kind": KIND,
+        "kind": plan.kind,
         **plan.truth,
         "needlect_version": __version__,
         "study_uid": uids[0],
@@ -355,7 +358,10 @@ def write_background_study(
     root = Path(out_dir)
     check_destination(background.path, root)
     prepare_out_dir(root, opts.force, [s.name for s in plan.scans])
+    # (a verification study's UIDs differ from the offset sweep's on the same series and seed)
     source_uid = background.info.series_uid
+    if plan.kind != "offset-sweep":
+        source_uid = f"{source_uid}/{plan.kind}"
     seed = int(opts.seed)
     study_uid = seeded_uid("background-study", seed, source_uid)
     frame_uid = seeded_uid("background-frame", seed, source_uid)
@@ -370,7 +376,7 @@ def write_background_study(
             progress(i, len(plan.scans), scan.name)
         series_uid = seeded_uid("background-series", seed, source_uid, i)
         series = _ScanSeries(
-            root / scan.name, scan.name, i + 1, series_uid, study_uid, frame_uid, seed
+            root / scan.name, scan.name, i + 1, series_uid, study_uid, frame_uid, seed, plan.kind
         )
         written, record = _write_scan(background, scan, series, opts.render, geometry, stored_cache)
         all_files.append(tuple(w.path for w in written))
@@ -381,7 +387,7 @@ def write_background_study(
     truth_path = write_json_atomic(root / "truth.json", truth)
     manifest = write_text_atomic(
         root / "study.toml",
-        manifest_text(KIND, entries, plan.description, plan.manifest_top),
+        manifest_text(plan.kind, entries, plan.description, plan.manifest_top),
     )
     if progress is not None:
         progress(len(plan.scans), len(plan.scans), "")

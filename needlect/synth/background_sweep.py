@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from needlect.errors import InvalidInputError
 from needlect.synth.background import FloatArray
@@ -102,12 +103,16 @@ class BackgroundScan:
 
 @dataclass(frozen=True)
 class BackgroundPlan:
-    """A background offset sweep: the scans and the top-level truth."""
+    """A study on a real background (an offset sweep, or a verification study): the scans and
+    the top-level truth."""
 
     scans: tuple[BackgroundScan, ...]
     truth: dict[str, Any] = field(default_factory=dict)
     manifest_top: dict[str, Any] = field(default_factory=dict)
     description: str = ""
+    #: the study's kind: ``offset-sweep``, or a verification kind
+    #: (:mod:`needlect.synth.background_checks`)
+    kind: str = "offset-sweep"
 
 
 def _sample_line(volume: CTVolume, points: FloatArray) -> FloatArray:
@@ -128,21 +133,34 @@ def _sample_line(volume: CTVolume, points: FloatArray) -> FloatArray:
     return np.where(inside, hu, np.nan)
 
 
-def _inside_mm(volume: CTVolume, point: FloatArray, margin_mm: float) -> bool:
-    """Whether ``point`` lies inside the image with ``margin_mm`` to spare and inside the stack
-    with 1.5 slice thicknesses to spare."""
-    s, r, c = volume.patient_to_voxel(point[None, :])[0]
+def inside_many(volume: CTVolume, points: FloatArray, margin_mm: float) -> NDArray[np.bool_]:
+    """Per LPS point of ``points`` (``(n, 3)``), whether it lies inside the image with
+    ``margin_mm`` to spare and inside the stack with 1.5 slice thicknesses to spare."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    ijk = volume.patient_to_voxel(pts)
+    s, r, c = ijk[:, 0], ijk[:, 1], ijk[:, 2]
     n, rows, cols = volume.shape
     sr, sc = volume.pixel_spacing_mm
     pos = volume.slice_positions_mm
-    d = float(point @ volume.slice_normal)
+    d = pts @ volume.slice_normal
     along = 1.5 * float(volume.slice_thickness_mm or abs(volume.slice_spacing_mm) or 1.0)
-    return bool(
-        margin_mm / sr <= r <= rows - 1 - margin_mm / sr
-        and margin_mm / sc <= c <= cols - 1 - margin_mm / sc
-        and pos[0] + along <= d <= pos[-1] - along
-        and 0 <= s <= n - 1
+    return np.asarray(
+        (margin_mm / sr <= r)
+        & (r <= rows - 1 - margin_mm / sr)
+        & (margin_mm / sc <= c)
+        & (c <= cols - 1 - margin_mm / sc)
+        & (pos[0] + along <= d)
+        & (d <= pos[-1] - along)
+        & (s >= 0)
+        & (s <= n - 1),
+        dtype=np.bool_,
     )
+
+
+def _inside_mm(volume: CTVolume, point: FloatArray, margin_mm: float) -> bool:
+    """Whether ``point`` lies inside the image with ``margin_mm`` to spare and inside the stack
+    with 1.5 slice thicknesses to spare."""
+    return bool(inside_many(volume, np.asarray(point)[None, :], margin_mm)[0])
 
 
 def _stack_z_range(volume: CTVolume) -> tuple[float, float]:
@@ -171,6 +189,35 @@ def body_centre_mm(volume: CTVolume) -> tuple[FloatArray, float]:
     rr, cc = np.nonzero(labels == 1 + int(np.argmax(sizes)))
     pts = volume.voxel_to_patient(np.stack([np.full(rr.size, k), rr, cc], axis=1).astype(float))
     return pts.mean(axis=0), float(pts[:, 0].max() - pts[:, 0].min())
+
+
+def skin_entry_index(hu: FloatArray, step_mm: float) -> int | None:
+    """Where a line sampled every ``step_mm`` from outside the body (``hu``, NaN outside the
+    series) enters it: the first sample above :data:`SKIN_HU` if at least
+    :data:`MIN_AIR_ABOVE_SKIN_MM` of air (in view) lies before it, else None."""
+    air_run = math.ceil(MIN_AIR_ABOVE_SKIN_MM / step_mm)
+    for j in np.flatnonzero(np.isfinite(hu)):
+        if hu[j] > SKIN_HU:
+            above = hu[max(0, j - air_run) : j]
+            # (the last millimetre above the skin is partial volume: the median is air)
+            if above.size == air_run and float(np.median(above)) < AIR_HU:
+                return int(j)
+            return None
+    return None
+
+
+def centre_z_shifts(volume: CTVolume, centre_z_mm: float) -> list[float]:
+    """The shifts along z (mm) a placement's middle may take from ``centre_z_mm`` until its
+    needles fit the stack (a tilted stack holds a vertical line only over part of its
+    height): 0, then ±2 slice thicknesses at a time, nearest first, inside the stack's z."""
+    step = 2.0 * float(volume.slice_thickness_mm or abs(volume.slice_spacing_mm) or 1.0)
+    z_lo, z_hi = _stack_z_range(volume)
+    return [0.0] + [
+        sign * k * step
+        for k in range(1, 1 + math.ceil((z_hi - z_lo) / step))
+        for sign in (1.0, -1.0)
+        if z_lo <= centre_z_mm + sign * k * step <= z_hi
+    ]
 
 
 def _try_sweep(
@@ -209,15 +256,7 @@ def _try_sweep(
                 f"at y_W = {yw:g} mm the needle (x = {x:.1f}, z = {z:.1f} mm) is outside the "
                 "series",
             )
-        air_run = math.ceil(MIN_AIR_ABOVE_SKIN_MM / step)
-        entry = None
-        for j in valid:
-            if hu[j] > SKIN_HU:
-                above = hu[max(0, j - air_run) : j]
-                # (the last millimetre above the skin is partial volume: the median is air)
-                if above.size == air_run and float(np.median(above)) < AIR_HU:
-                    entry = int(j)
-                break
+        entry = skin_entry_index(hu, step)
         if entry is None:
             return [], (
                 f"at y_W = {yw:g} mm the vertical line x = {x:.1f}, z = {z:.1f} mm does not enter "
@@ -296,16 +335,7 @@ def plan_background_sweep(volume: CTVolume, sweep: BackgroundSweep) -> Backgroun
     # without a given z, the sweep's middle may move along z from the body's centre (nearest
     # first) until the needles fit the stack (a tilted stack holds a vertical line only over
     # part of its height)
-    z_shifts = [0.0]
-    if sweep.center_z_mm is None:
-        step = 2.0 * float(volume.slice_thickness_mm or abs(volume.slice_spacing_mm) or 1.0)
-        z_lo, z_hi = _stack_z_range(volume)
-        z_shifts += [
-            sign * k * step
-            for k in range(1, 1 + math.ceil((z_hi - z_lo) / step))
-            for sign in (1.0, -1.0)
-            if z_lo <= centre[2] + sign * k * step <= z_hi
-        ]
+    z_shifts = [0.0] if sweep.center_z_mm is not None else centre_z_shifts(volume, centre[2])
     why = ""
     scans: list[dict[str, Any]] = []
     for travel in travels:

@@ -187,7 +187,7 @@ def _scan_geometry(scan: _Posed, geometry: CheckGeometry, rng: np.random.Generat
     )
 
 
-def _exact_errors(kind: str, scans: Sequence[TwinScan], posture_positions: bool) -> vf.Verification:
+def exact_errors(kind: str, scans: Sequence[TwinScan], posture_positions: bool) -> vf.Verification:
     obs = [
         vf.ScanObservation(
             s.label,
@@ -225,6 +225,28 @@ def twin_scans(
     return posture_check_plan(setup, axis, limit_deg=stop, step_deg=step)  # type: ignore[arg-type]
 
 
+def check_scan_fields(
+    s: TwinScan, e: vf.ScanVerification, *, keep_positions: bool
+) -> tuple[dict[str, ManifestValue], dict[str, object]]:
+    """A verification scan's manifest entry (without ``commanded_d_mm`` unless
+    ``keep_positions``) and its truth, with the errors the exact needle gives (``e``); shared
+    by the phantom's checks and the checks on a real background
+    (:mod:`needlect.synth.background_checks`)."""
+    manifest: dict[str, ManifestValue] = dict(s.manifest_fields())
+    if not keep_positions:
+        del manifest["commanded_d_mm"]
+    truth: dict[str, object] = {
+        **s.truth(),
+        "commanded_d_mm": list(s.commanded_d_mm),
+        "phi_a_deg": s.phi_a_deg,
+        "phi_b_deg": s.phi_b_deg,
+        "ideal_direction_ct": list(s.ideal_direction_ct),
+        "exact_position_error_mm": e.position_error_mm,
+        "exact_angle_error_deg": e.angle_error_deg,
+    }
+    return manifest, truth
+
+
 def _planned_scan(
     i: int,
     s: TwinScan,
@@ -236,22 +258,29 @@ def _planned_scan(
     keep_positions: bool,
 ) -> PlannedScan:
     """Scan ``i`` of a verification plan: the twin's needle in a stack drawn around it, the
-    manifest entry (without ``commanded_d_mm`` unless ``keep_positions``) and its truth, with
-    the errors the exact needle gives (``e``)."""
-    manifest: dict[str, ManifestValue] = dict(s.manifest_fields())
-    if not keep_positions:
-        del manifest["commanded_d_mm"]
+    manifest entry and its truth (:func:`check_scan_fields`)."""
+    manifest, truth = check_scan_fields(s, e, keep_positions=keep_positions)
     needle = Needle(s.tip_ct_mm, s.root_ct_mm, diameter_mm)
-    truth: dict[str, object] = {
-        **s.truth(),
-        "commanded_d_mm": list(s.commanded_d_mm),
-        "phi_a_deg": s.phi_a_deg,
-        "phi_b_deg": s.phi_b_deg,
-        "ideal_direction_ct": list(s.ideal_direction_ct),
-        "exact_position_error_mm": e.position_error_mm,
-        "exact_angle_error_deg": e.angle_error_deg,
-    }
     return PlannedScan(f"scan_{i:02d}", _scan_geometry(s, g, rng), (needle,), manifest, truth)
+
+
+def setup_truth(setup: TwinSetup, axis: str, exact: vf.Verification) -> dict[str, object]:
+    """The top-level truth of a verification plan but its ``plan``: the twin and the exact
+    needles' verdict."""
+    return {
+        "theta_r_deg": setup.theta_r_true_deg,
+        "theta_r_est_deg": setup.theta_r_est_deg,
+        "compensated": setup.compensated,
+        "axis": axis,
+        "home_d_mm": list(setup.home_d_mm),
+        "doctor_origin_ct_mm": [float(v) for v in setup.doctor_origin_ct_mm],
+        "ct_from_doctor": frames.ct_from_doctor().tolist(),
+        "robot": setup.robot.source,
+        "render_length_mm": setup.render_length_mm,
+        "exact_max_position_error_mm": exact.max_position_error_mm,
+        "exact_max_angle_error_deg": exact.max_angle_error_deg,
+        "exact_within_tolerance": exact.within_tolerance,
+    }
 
 
 def _plan_truth(
@@ -268,20 +297,8 @@ def _plan_truth(
 ) -> dict[str, object]:
     """The top-level truth of a verification plan: the twin, the exact needles' verdict and
     the plan's parameters."""
-    est = setup.theta_r_est_deg
     return {
-        "theta_r_deg": setup.theta_r_true_deg,
-        "theta_r_est_deg": est,
-        "compensated": setup.compensated,
-        "axis": axis,
-        "home_d_mm": list(setup.home_d_mm),
-        "doctor_origin_ct_mm": [float(v) for v in setup.doctor_origin_ct_mm],
-        "ct_from_doctor": frames.ct_from_doctor().tolist(),
-        "robot": setup.robot.source,
-        "render_length_mm": setup.render_length_mm,
-        "exact_max_position_error_mm": exact.max_position_error_mm,
-        "exact_max_angle_error_deg": exact.max_angle_error_deg,
-        "exact_within_tolerance": exact.within_tolerance,
+        **setup_truth(setup, axis, exact),
         "plan": {
             "rows": g.rows,
             "cols": g.cols,
@@ -346,7 +363,7 @@ def verification_plan(
     except ValueError as exc:
         raise InvalidInputError(f"needlect synth: {exc}") from exc
     scene = _body(scans, g) if g.clutter else Clutter()
-    exact = _exact_errors(kind, scans, posture_positions)
+    exact = exact_errors(kind, scans, posture_positions)
     keep_positions = not (kind == "posture-check" and not posture_positions)
     planned = [
         _planned_scan(i, s, e, g, rng, diameter, keep_positions=keep_positions)
