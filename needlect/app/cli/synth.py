@@ -1,5 +1,5 @@
-"""``needlect synth``: a synthetic phantom study (:mod:`needlect.synth`), or the offset sweep's
-needle rendered into copies of a real series (``--background``)."""
+"""``needlect synth``: a synthetic phantom study (:mod:`needlect.synth`), or an offset sweep's or
+a verification study's needles rendered into copies of a real series (``--background``)."""
 
 from __future__ import annotations
 
@@ -20,7 +20,8 @@ EPILOG = (
 exit codes:
   0    the study is written
   2    invalid input: an option out of range or in conflict with another, OUT_DIR not
-       empty (without --force), an unreadable --background series or --robot file
+       empty (without --force), an unreadable --background series or --robot file, a
+       --background motion that does not fit the series
 """
     + TAIL_CODES
 )
@@ -149,7 +150,7 @@ def _add_check_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="verification kinds: rendered needle length (the field of view must hold it; "
         "default 80; mount-sweep 100); --background: root to tip (default 120, shortened "
-        "where the field of view ends)",
+        "where the field of view ends; one length for a check's scans)",
     )
     p.add_argument("--robot", metavar="FILE", help="robot description TOML (default: placeholder)")
 
@@ -260,9 +261,12 @@ def _add_background_options(p: argparse.ArgumentParser) -> None:
     """``--background SERIES_DIR`` and the options that apply only with it."""
     bg = p.add_argument_group(
         "real background (--background)",
-        "render the offset sweep's needle into copies of a real CT series: its geometry, "
-        "storage and headers are kept, with new UIDs (the series is only read); --ssp, "
-        "--streaks, --theta-r-deg, --needle-length-mm, --bevel-deg, --seed and --force apply",
+        "render the needles of an offset sweep, a position-check or a posture-check into "
+        "copies of a real CT series: its geometry, storage and headers are kept, with new UIDs "
+        "(the series is only read); --ssp, --streaks, --theta-r-deg, --needle-length-mm, "
+        "--bevel-deg, --seed and --force apply, and for the verification kinds their own "
+        "options (--axis, --stop, --step, --theta-r-est-deg, --uncompensated, ...); a motion "
+        "range not given is the paper's, shrunk where the body is small",
     )
     bg.add_argument(
         "--background",
@@ -280,19 +284,22 @@ def _add_background_options(p: argparse.ArgumentParser) -> None:
         "--center-x-mm",
         type=float,
         default=None,
-        help="x_CT of the sweep's middle needle (default: the body's centre on the middle slice)",
+        help="x_CT of the sweep's middle needle or the check's tips' middle (default: the "
+        "body's centre on the middle slice)",
     )
     bg.add_argument(
         "--center-z-mm",
         type=float,
         default=None,
-        help="z_CT of the sweep's middle needle (default: the middle slice's)",
+        help="z_CT of the sweep's middle needle or the check's tips' middle (default: the "
+        "middle slice's, moved where the needles do not fit the stack)",
     )
     bg.add_argument(
         "--tip-depth-mm",
         type=float,
         default=None,
-        help="tip depth below the deepest scan's skin (default 30; not with --tip-in-bone)",
+        help="tip depth below the skin above it, for the deepest-lying tip (default 30; not "
+        "with --tip-in-bone)",
     )
     bg.add_argument(
         "--kernel-sigma-mm",
@@ -341,32 +348,87 @@ _BACKGROUND_ONLY = {
 }
 
 
-def _run_synth_background(args: argparse.Namespace) -> int:
-    """``needlect synth OUT_DIR --background SERIES_DIR``."""
-    from needlect.errors import InvalidInputError
-    from needlect.synth.background import BackgroundRender, read_background
-    from needlect.synth.background_study import (
-        BackgroundWriteOptions,
-        check_destination,
-        write_background_study,
-    )
-    from needlect.synth.background_sweep import BackgroundSweep, plan_background_sweep
+#: ``needlect synth`` options of the verification kinds (the digital twin), with their
+#: defaults: with ``--background`` they do not apply to an offset sweep.
+_CHECK_ONLY = {
+    "axis": None,
+    "theta_r_est_deg": None,
+    "calibration": None,
+    "compensated": True,
+    "stop": None,
+    "step": None,
+    "robot": None,
+    "mount_tilt_x_deg": 0.0,
+    "mount_tilt_y_deg": 0.0,
+}
 
+
+def _background_options(args: argparse.Namespace) -> None:
+    """Refuses the options that do not apply with ``--background`` for ``args.kind``."""
+    from needlect.errors import InvalidInputError
+
+    if args.kind not in ("offset-sweep", "position-check", "posture-check"):
+        raise InvalidInputError(
+            f"--background: --kind {args.kind} is not written on a real background; give "
+            "offset-sweep, position-check or posture-check"
+        )
     given = [k for k, v in _PHANTOM_ONLY.items() if getattr(args, k) != v]
-    if args.kind != "offset-sweep":
-        given.insert(0, "kind")
     if given:
         names = ", ".join("--" + k.replace("_", "-") for k in given)
         raise InvalidInputError(
             f"--background: {names} do not apply (the series gives the geometry, "
-            "storage and noise; the study is an offset sweep in one folder per scan)"
+            "storage and noise; the study is written in one folder per scan)"
         )
+    if args.kind == "offset-sweep":
+        given = [
+            "uncompensated" if k == "compensated" else k
+            for k, v in _CHECK_ONLY.items()
+            if getattr(args, k) != v
+        ]
+        reason = "they set up the verification kinds (position-check, posture-check)"
+    else:
+        given = [k for k in ("travel_mm", "scans") if getattr(args, k) != _BACKGROUND_ONLY[k]]
+        given += ["tip_in_bone"] if args.tip_in_bone else []
+        reason = f"they shape the offset sweep; a {args.kind}'s motion is --axis, --stop and --step"
+    if given:
+        names = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise InvalidInputError(f"--background --kind {args.kind}: {names} do not apply ({reason})")
     if args.tip_in_bone and args.tip_depth_mm is not None:
         raise InvalidInputError(
             "--background: --tip-depth-mm and --tip-in-bone place the tip two ways; give one"
         )
+
+
+def _background_check_plan(args: argparse.Namespace, volume: Any) -> Any:
+    """The verification study's plan on the background ``volume``."""
+    from needlect.errors import InvalidInputError
+    from needlect.synth.background_checks import BackgroundCheck, plan_background_check
+
+    setup, axis = _check_setup(args, 120.0)
     try:
-        sweep = BackgroundSweep(
+        check = BackgroundCheck(
+            kind=args.kind,
+            axis=axis,
+            stop=args.stop,
+            step=args.step,
+            center_x_mm=args.center_x_mm,
+            center_z_mm=args.center_z_mm,
+            tip_depth_mm=args.tip_depth_mm if args.tip_depth_mm is not None else 30.0,
+            needle_length_mm=setup.render_length_mm,
+            bevel_deg=args.bevel_deg if args.bevel_deg is not None else 90.0,
+        )
+    except ValueError as exc:
+        raise InvalidInputError(f"--background: {exc}") from exc
+    return plan_background_check(volume, setup, check)
+
+
+def _background_sweep(args: argparse.Namespace) -> Any:
+    """The offset sweep's placement options on a background."""
+    from needlect.errors import InvalidInputError
+    from needlect.synth.background_sweep import BackgroundSweep
+
+    try:
+        return BackgroundSweep(
             theta_r_deg=args.theta_r_deg,
             travel_mm=args.travel_mm,
             n_scans=args.scans,
@@ -377,6 +439,37 @@ def _run_synth_background(args: argparse.Namespace) -> int:
             needle_length_mm=args.needle_length_mm if args.needle_length_mm is not None else 120.0,
             bevel_deg=args.bevel_deg if args.bevel_deg is not None else 90.0,
         )
+    except ValueError as exc:
+        raise InvalidInputError(f"--background: {exc}") from exc
+
+
+def _motion_line(plan: Any) -> str:
+    """What a verification study on a background moves, and whether its range was shrunk."""
+    r = plan.truth["range"]
+    axis, unit = plan.truth["axis"], r["unit"]
+    span = f"0..{r['stop']:g}" if unit == "mm" else f"±{r['stop']:g}"
+    line = f"  motion:   {axis} {span} {unit} per {r['step']:g} {unit}"
+    if r["shrunk"]:
+        line += (
+            f" (the paper's {r['paper_stop']:g} {unit} shrunk to fit the series: {r['why_shrunk']})"
+        )
+    return line
+
+
+def _run_synth_background(args: argparse.Namespace) -> int:
+    """``needlect synth OUT_DIR --background SERIES_DIR [--kind ...]``."""
+    from needlect.errors import InvalidInputError
+    from needlect.synth.background import BackgroundRender, read_background
+    from needlect.synth.background_study import (
+        BackgroundWriteOptions,
+        check_destination,
+        write_background_study,
+    )
+    from needlect.synth.background_sweep import plan_background_sweep
+
+    _background_options(args)
+    sweep = _background_sweep(args) if args.kind == "offset-sweep" else None
+    try:
         render = BackgroundRender(
             ssp=args.ssp, kernel_sigma_mm=args.kernel_sigma_mm, streaks=args.streaks
         )
@@ -384,17 +477,25 @@ def _run_synth_background(args: argparse.Namespace) -> int:
         raise InvalidInputError(f"--background: {exc}") from exc
     check_destination(args.background, args.out_dir)
     background = read_background(args.background)
-    plan = plan_background_sweep(background.volume, sweep)
+    plan = (
+        plan_background_sweep(background.volume, sweep)
+        if sweep is not None
+        else _background_check_plan(args, background.volume)
+    )
     options = BackgroundWriteOptions(render=render, seed=args.seed, force=args.force)
     written = write_background_study(
         background, plan, args.out_dir, options, progress=progress_printer(sys.stderr.isatty())
     )
     n_files = sum(len(f) for f in written.series_files)
-    travel = plan.truth["plan"]["travel_mm"]
+    length = plan.scans[0].needle.length_mm
+    if sweep is not None:
+        travel = plan.truth["plan"]["travel_mm"]
+        what = f"  sweep:    y_W 0..{travel:g} mm, needle {length:.1f} mm"
+    else:
+        what = f"{_motion_line(plan)}\n  needle:   {length:.1f} mm"
     print(
-        f"wrote offset-sweep study with {len(plan.scans)} scans ({n_files} files) on the "
-        f"background {args.background} to {written.root}\n"
-        f"  sweep:    y_W 0..{travel:g} mm, needle {plan.scans[0].needle.length_mm:.1f} mm\n"
+        f"wrote {plan.kind} study with {len(plan.scans)} scans ({n_files} files) on the "
+        f"background {args.background} to {written.root}\n{what}\n"
         f"  manifest: {written.manifest}\n  truth:    {written.truth}"
     )
     return 0
@@ -453,13 +554,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _synth_check_plan(args: argparse.Namespace) -> Any:
-    """The digital twin's position-check / posture-check plan for ``needlect synth``."""
+def _check_setup(args: argparse.Namespace, default_length_mm: float) -> tuple[Any, str]:
+    """The digital twin (:class:`needlect.synth.twin.TwinSetup`) and the axis of a
+    position-check / posture-check for ``needlect synth``, on the phantom or a background."""
     import math
 
     from needlect.errors import InvalidInputError
     from needlect.robot import load_robot
-    from needlect.synth.checks import CHECK_AXES, CheckGeometry, verification_plan
+    from needlect.synth.checks import CHECK_AXES
     from needlect.synth.twin import TwinSetup
 
     axis = args.axis or CHECK_AXES[args.kind][0]
@@ -485,11 +587,22 @@ def _synth_check_plan(args: argparse.Namespace) -> Any:
         theta_r_true_deg=args.theta_r_deg,
         theta_r_est_deg=est if args.compensated and mount is None else None,
         robot=load_robot(args.robot),
-        render_length_mm=args.needle_length_mm if args.needle_length_mm is not None else 80.0,
+        render_length_mm=(
+            args.needle_length_mm if args.needle_length_mm is not None else default_length_mm
+        ),
         tilt_x_true_deg=args.mount_tilt_x_deg,
         tilt_y_true_deg=args.mount_tilt_y_deg,
         mount_est=None if mount is None else tuple(map(tuple, mount)),
     )
+    return setup, axis
+
+
+def _synth_check_plan(args: argparse.Namespace) -> Any:
+    """The digital twin's position-check / posture-check plan for ``needlect synth``."""
+    from needlect.errors import InvalidInputError
+    from needlect.synth.checks import CheckGeometry, verification_plan
+
+    setup, axis = _check_setup(args, 80.0)
     geometry = CheckGeometry(
         rows=args.rows,
         cols=args.cols,

@@ -1,0 +1,63 @@
+"""A small synthetic "real" CT series for the ``--background`` tests: a body in air, written as a
+scanner writes one (12-bit unsigned storage at intercept -1024, one file per slice), with no
+needle in it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series
+from needlect.synth.phantom import body_clutter
+from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.volume import SeriesIdentity
+
+#: 96 x 96 pixels of 1.6 mm (a 154 mm field of view), 16 slices of 3 mm every 3 mm
+BACKGROUND_GEOMETRY = ScanGeometry(
+    rows=96,
+    cols=96,
+    pixel_mm=(1.6, 1.6),
+    slice_thickness_mm=3.0,
+    slice_spacing_mm=3.0,
+    n_slices=16,
+    z_start_mm=-22.5,
+    center_xy_mm=(0.0, 0.0),
+)
+#: the body's top lies at y = -10 mm at its centre (x = 0), 66 mm of air above it in view
+BODY_TOP_Y_MM = -10.0
+BODY_HALF_WIDTH_MM = 60.0
+
+
+def write_background_series(folder: Path, *, seed: int = 5) -> Path:
+    """Writes the series (a torso 120 mm wide under 66 mm of air, spine and ribs, 15 HU noise)
+    into ``folder`` and returns it."""
+    half_height = 45.0
+    body = body_clutter(
+        (0.0, BODY_TOP_Y_MM + half_height),
+        BODY_HALF_WIDTH_MM,
+        half_height,
+        fat_mm=8.0,
+        bed=False,
+    )
+    identity = SeriesIdentity(
+        series_uid="1.2.826.0.1.3680043.8.498.1001",
+        series_number=3,
+        frame_of_reference_uid="1.2.826.0.1.3680043.8.498.1002",
+        folder=str(folder),
+        description="synthetic background",
+    )
+    volume = render_volume(
+        BACKGROUND_GEOMETRY, (), body, RenderOptions(noise_hu=15.0, seed=seed), identity
+    )
+    options = DicomWriteOptions(
+        series_number=3,
+        series_uid=identity.series_uid,
+        study_uid="1.2.826.0.1.3680043.8.498.1003",
+        frame_of_reference_uid=identity.frame_of_reference_uid,
+        series_description="synthetic background",
+        seed=seed,
+        storage="uint16",
+        bits_stored=12,
+    )
+    write_ct_series(volume, folder, options)
+    return folder
