@@ -35,10 +35,26 @@ scans' tips lie in bone (shorter sweeps over flatter bone).  Columns:
 Targets: θ_r ≤ 0.02° at 1 mm, ≤ 0.03° at 2.5 mm, ≤ 0.05° at 4–5 mm; z ≤ 0.05 / 0.10 / 0.15 mm
 at 1 / 2.5 / 5 mm; tip ≤ 0.5 mm; length ≤ 1 mm; silent pieces 0.
 
+``--verification`` prints instead, per series, a position check (y_d) and a posture check
+(φ_A) written by ``needlect synth --background --kind ...`` (compensated with the true θ_r;
+the paper's range, shrunk where the body is small) and verified by ``needlect verify``
+(``needlect.app.pipeline.verify_study``).  Columns:
+
+* ``range``: the motion's range (mm, or ± deg), ``*`` where the paper's was shrunk to fit;
+  ``L``: the needle's length root to tip (mm);
+* ``meas``: scans measured / scans;
+* ``pos err``: worst |measured − true| doctor-frame position (mm): the reference command plus
+  the true tip motion is what a perfect measurement reads; ``ang err``: worst eq. 24 angle
+  between the measured and the true needle direction (deg);
+* ``verdict``: ``needlect verify``'s (``in``/``OUT`` of tolerance) and whether it is the
+  exact needles' (the phantom check's: ``=``) or not (``≠``);
+* ``tip max``: worst distance of the measured tip from the truth (mm); ``silent``: as above.
+
     .venv/bin/python benchmarks/realbg.py                   # every row (about 3 minutes)
     .venv/bin/python benchmarks/realbg.py --quick           # one row per series
     .venv/bin/python benchmarks/realbg.py --series philips-1mm --keep out/realbg
     .venv/bin/python benchmarks/realbg.py --realct DIR      # the series from elsewhere
+    .venv/bin/python benchmarks/realbg.py --verification    # the verification rows
 """
 
 from __future__ import annotations
@@ -62,12 +78,16 @@ from typing import Any
 
 import numpy as np
 
-from needlect.app.pipeline import calibrate_study
+from needlect import frames
+from needlect.app.pipeline import calibrate_study, verify_study
 from needlect.errors import InvalidInputError
-from needlect.results import scan_warnings
+from needlect.results import scan_id, scan_warnings
+from needlect.robot import default_robot
 from needlect.synth.background import read_background
+from needlect.synth.background_checks import BackgroundCheck, plan_background_check
 from needlect.synth.background_study import BackgroundWriteOptions, write_background_study
 from needlect.synth.background_sweep import BackgroundSweep, plan_background_sweep
+from needlect.synth.twin import TwinSetup
 
 REALCT = Path(__file__).resolve().parents[1].parent / "shared" / "realct"
 
@@ -136,6 +156,31 @@ ROWS = (
 )
 
 
+@dataclass(frozen=True)
+class VerificationRow:
+    key: str
+    archive: str
+    label: str
+    check: BackgroundCheck
+
+
+#: per series a position check along Y_D and a posture check of φ_A, compensated
+VERIFICATION_ROWS = tuple(
+    VerificationRow(f"{key}-{what}", archive, f"{label} {what}", BackgroundCheck(kind, axis))
+    for key, archive, label in (
+        ("philips-1mm", "philips-head-bone-1mm", "philips 1mm"),
+        ("philips-2.5mm-tilt", "philips-head-tilt16.5", "philips 2.5mm tilt"),
+        ("ge-tilt", "ge-head-tilt18.5-uneven", "ge 4/7mm tilt"),
+        ("pelvis", "totalseg-pelvis-implant-3mm", "pelvis 3mm"),
+    )
+    for what, kind, axis in (
+        ("position", "position-check", "y_d"),
+        ("posture", "posture-check", "phi_a"),
+    )
+)
+THETA_R_DEG = -10.08
+
+
 def extract(realct: Path, archive: str, into: Path) -> Path:
     """The series folder of ``archive`` (extracted into ``into`` once)."""
     folder = into / archive
@@ -202,17 +247,121 @@ def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
     }
 
 
+def run_verification_row(row: VerificationRow, series: Path, out: Path) -> dict[str, Any]:
+    bg = read_background(series)
+    setup = TwinSetup(THETA_R_DEG, THETA_R_DEG, default_robot())
+    plan = plan_background_check(bg.volume, setup, row.check)
+    write_background_study(bg, plan, out, BackgroundWriteOptions(force=True))
+    truth = json.loads((out / "truth.json").read_text())
+    result = verify_study(out)
+    tscans = truth["scans"]
+    d_from_ct = frames.doctor_from_ct()
+    pos_err, ang_err, tip_err = [], [], []
+    silent = measured = 0
+    by_id = {} if result.verification is None else {v.scan_id: v for v in result.verification.scans}
+    ref = None if result.verification is None else result.verification.reference_scan
+    ids = [scan_id(s.scan) for s in result.scans]
+    ref_truth = next((t for i, t in zip(ids, tscans, strict=True) if i == ref), None)
+    for s, t, sid in zip(result.scans, tscans, ids, strict=True):
+        m = s.measurement
+        if m is None:
+            continue
+        measured += 1
+        tip_err.append(float(np.linalg.norm(np.asarray(m.tip_mm) - t["tip_ct_mm"])))
+        cos = float(np.clip(np.dot(m.direction, t["direction_ct"]), -1.0, 1.0))
+        ang_err.append(math.degrees(math.acos(cos)))
+        v = by_id.get(sid)
+        if v is not None and v.measured_d_mm is not None and ref_truth is not None:
+            expect = np.asarray(ref_truth["commanded_d_mm"]) + d_from_ct @ (
+                np.asarray(t["tip_ct_mm"]) - ref_truth["tip_ct_mm"]
+            )
+            pos_err.append(float(np.linalg.norm(np.asarray(v.measured_d_mm) - expect)))
+        length = float(np.linalg.norm(np.asarray(m.tip_mm) - np.asarray(m.root_mm)))
+        if not extent_warned(scan_warnings(s)) and length < t["length_mm"] - 1.0:
+            silent += 1
+    r = truth["range"]
+    return {
+        "range": f"{'' if r['unit'] == 'mm' else '±'}{r['stop']:g}{'*' if r['shrunk'] else ''}",
+        "length": truth["render_length_mm"],
+        "pos_err": max(pos_err, default=math.nan),
+        "ang_err": max(ang_err, default=math.nan),
+        "verdict": ("in" if result.within_tolerance else "OUT")
+        + ("=" if result.within_tolerance == truth["exact_within_tolerance"] else "≠"),
+        "tip_max": max(tip_err, default=math.nan),
+        "silent": silent,
+        "measured": measured,
+        "n": len(tscans),
+        "thickness": bg.volume.slice_thickness_mm,
+    }
+
+
+def _num(value: float, width: int, decimals: int) -> str:
+    """``value`` in ``width`` characters, or ``-`` where there is none (NaN)."""
+    return f"{'-':>{width}s}" if math.isnan(value) else f"{value:{width}.{decimals}f}"
+
+
+def verification_table(args: argparse.Namespace) -> None:
+    rows = [r for r in VERIFICATION_ROWS if not args.series or r.key in args.series]
+    header = (
+        f"{'row':28s} {'T mm':>5s} {'range':>6s} {'L':>5s} {'meas':>5s} {'pos err':>7s} "
+        f"{'ang err':>7s} {'verdict':>7s} {'tip max':>7s} {'silent':>6s} {'s':>4s}"
+    )
+    print(f"verification on real backgrounds from {args.realct}\n")
+    print(header)
+    print("-" * len(header))
+    t_all = time.time()
+    with tempfile.TemporaryDirectory(prefix="needlect-realbg-") as tmp:
+        work = Path(tmp)
+        for row in rows:
+            archive = args.realct / f"{row.archive}.tar.xz"
+            if not archive.is_file():
+                print(f"{row.label:28s} (skipped: {archive} is absent)")
+                continue
+            t0 = time.time()
+            series = extract(args.realct, row.archive, work / "series")
+            out = (args.keep or work / "studies") / row.key
+            try:
+                r = run_verification_row(row, series, out)
+            except InvalidInputError as exc:
+                print(f"{row.label:28s} (does not fit: {exc})")
+                continue
+            print(
+                f"{row.label:28s} {r['thickness']:5.1f} {r['range']:>6s} {r['length']:5.1f} "
+                f"{r['measured']:2d}/{r['n']:<2d} {_num(r['pos_err'], 7, 2)} {r['ang_err']:7.3f} "
+                f"{r['verdict']:>7s} {r['tip_max']:7.2f} {r['silent']:6d} "
+                f"{time.time() - t0:4.0f}",
+                flush=True,
+            )
+    print(
+        f"\n(compensated with the true θ_r = {THETA_R_DEG:g}°; range: y_d mm or φ_A ± deg, * "
+        f"shrunk from the paper's to fit the body; errors against the truth, pos err - where "
+        f"a posture check commands no position; "
+        f"{time.time() - t_all:.0f} s)"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="one row per series")
     parser.add_argument(
-        "--series", action="append", choices=[r.key for r in ROWS], help="only these rows"
+        "--series",
+        action="append",
+        choices=[r.key for r in ROWS] + [r.key for r in VERIFICATION_ROWS],
+        help="only these rows",
+    )
+    parser.add_argument(
+        "--verification",
+        action="store_true",
+        help="the verification rows (a position and a posture check per series) instead",
     )
     parser.add_argument("--realct", type=Path, default=REALCT, help="folder of the archives")
     parser.add_argument("--keep", type=Path, help="write the studies here (default: temporary)")
     args = parser.parse_args(argv)
     if not args.realct.is_dir():
         print(f"realbg: {args.realct} is absent: no real backgrounds to measure on (skipped)")
+        return 0
+    if args.verification:
+        verification_table(args)
         return 0
     rows = [r for r in ROWS if (r.key in args.series if args.series else r.quick or not args.quick)]
     header = (
