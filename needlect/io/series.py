@@ -290,9 +290,8 @@ def assemble(slices: list[SliceHeader]) -> Assembly:
         warn.append("single slice: no slice spacing can be measured")
     else:
         per_slice = [s.slice_thickness_mm for s in keep]
-        warn += _thickness_warnings(per_slice, thickness)
         warn += _spacing_warnings(
-            geometry, origins, positions, normal, first.pixel_spacing_mm, per_slice
+            geometry, origins, positions, normal, first.pixel_spacing_mm, per_slice, thickness
         )
     slopes = {(s.rescale_slope, s.rescale_intercept) for s in keep}
     if len(slopes) > 1:
@@ -303,15 +302,22 @@ def assemble(slices: list[SliceHeader]) -> Assembly:
     return Assembly(keep, geometry, warn, dropped, error)
 
 
-def _thickness_warnings(per_slice: Sequence[float | None], median_mm: float | None) -> list[str]:
+def _thickness_note(
+    per_slice: Sequence[float | None], median_mm: float | None, part_step_mm: dict[float, float]
+) -> list[str]:
     """A note where the slices' nominal thickness changes along the stack (a head reconstructed
-    as 4 mm slices at the skull base and 7 mm ones above): the detector models every slice
-    with the median thickness."""
+    as 4 mm slices at the skull base and 7 mm ones above), with each part's step where it has
+    one (``part_step_mm``): the detector models every slice with the median thickness."""
     known = [round(float(t), 3) for t in per_slice if t is not None]
     counts = Counter(known)
     if len(counts) < 2 or median_mm is None:
         return []
-    parts = ", ".join(f"{t:.2f} mm ({n} slices)" for t, n in sorted(counts.items()))
+    parts = ", ".join(
+        f"{t:.2f} mm ({n} slices"
+        + (f", every {part_step_mm[t]:.2f} mm" if t in part_step_mm else "")
+        + ")"
+        for t, n in sorted(counts.items())
+    )
     return [
         f"slice thickness changes along the stack: {parts}; the needle is measured with the "
         f"median, {median_mm:.2f} mm"
@@ -337,6 +343,7 @@ def _spacing_warnings(
     normal: NDArray[np.float64],
     pixel_spacing_mm: tuple[float, float],
     thickness_per_slice_mm: Sequence[float | None] | None = None,
+    median_thickness_mm: float | None = None,
 ) -> list[str]:
     """What is unusual about the spacing of two or more slices at ``positions`` along
     ``normal``: gaps, uneven steps, a gantry tilt, origins off one line.
@@ -346,7 +353,8 @@ def _spacing_warnings(
     (``thickness_per_slice_mm``): a stack reconstructed in two parts (4 mm slices every 4 mm,
     then 7 mm ones every 7 mm) has no gap where its step changes with its thickness.  Where the
     thickness changes between two slices, their step is a gap when it is over 1.5 times their
-    mean thickness."""
+    mean thickness.  Uneven steps are warned of within a part of one thickness; a stack whose
+    step changes only with its thickness, evenly within each part, is told as one note."""
     warn: list[str] = []
     steps = np.diff(positions)
     per_slice = (
@@ -379,8 +387,21 @@ def _spacing_warnings(
         regular = steps
     ref = float(np.median(regular))
     tol = max(_POSITION_TOL_MM, 0.01 * ref)
+    # each part of one thickness: even within itself?
+    part_step: dict[float, float] = {}
+    parts_even = True
+    for kind in set(kinds) - {"mixed", None}:
+        assert isinstance(kind, float)
+        idx = np.array([k == kind for k in kinds]) & ~gap
+        if idx.any():
+            part_ref = float(np.median(steps[idx]))
+            part_step[kind] = part_ref
+            part_tol = max(_POSITION_TOL_MM, 0.01 * part_ref)
+            parts_even &= bool(np.all(np.abs(steps[idx] - part_ref) <= part_tol))
+    in_parts = len(part_step) >= 2 and parts_even and None not in kinds
+    warn += _thickness_note(per_slice, median_thickness_mm, part_step if parts_even else {})
     uneven = np.abs(regular - ref) > tol
-    if uneven.any():
+    if uneven.any() and not in_parts:
         warn.append(
             f"uneven slice spacing: steps from {float(regular.min()):.3f} to "
             f"{float(regular.max()):.3f} mm"

@@ -382,15 +382,19 @@ def test_gantry_tilt(tmp_path: Path, tilt: float) -> None:
     )
 
 
-def _two_part_stack(folder: Path, *, drop: int | None = None) -> None:
+def _two_part_stack(
+    folder: Path, *, drop: int | None = None, shift_mm: tuple[int, float] | None = None
+) -> None:
     """A stack reconstructed in two parts, as a head is at its base and above: five 2.5 mm
     slices every 2.5 mm, then, 1 mm on (they overlap there), four 5 mm slices every 5 mm;
-    without the slice ``drop`` where given."""
+    without the slice ``drop`` where given; with slice ``shift_mm[0]`` moved by ``shift_mm[1]``."""
     truth = truth_volume(n=9, step_mm=2.5)
     files = write_ct_series(truth, folder)
     z0 = float(truth.slice_origins_mm[0, 2])
     z = [z0 + 2.5 * i for i in range(5)] + [z0 + 11.0 + 5.0 * i for i in range(4)]
     thick = [2.5] * 5 + [5.0] * 4
+    if shift_mm is not None:
+        z[shift_mm[0]] += shift_mm[1]
     for i, f in enumerate(files):
         ds = dcmread(f)
         x, y, _ = (float(v) for v in ds.ImagePositionPatient)
@@ -404,19 +408,25 @@ def _two_part_stack(folder: Path, *, drop: int | None = None) -> None:
 
 def test_stack_in_two_thicknesses_has_no_gaps(tmp_path: Path) -> None:
     """Steps that change with the slices' thickness are no gaps (measured against the
-    smallest step, 1 mm at the junction, every other step looked like one); the thickness's
-    change is told once, as a note, and the steps' unevenness as before."""
+    smallest step, 1 mm at the junction, every other step looked like one), and, even within
+    each part, not uneven either: the parts are told once, as a note."""
     _two_part_stack(tmp_path)
     info = _only(tmp_path)
     assert info.n_slices == 9
-    assert not [w for w in info.warnings if w.startswith("gap of")], info.warnings
+    assert not [w for w in info.warnings if w.startswith(("gap of", "uneven"))], info.warnings
     note = [w for w in info.warnings if w.startswith("slice thickness changes")]
-    assert len(note) == 1 and "2.50 mm (5 slices), 5.00 mm (4 slices)" in note[0], note
+    assert len(note) == 1, info.warnings
+    assert "2.50 mm (5 slices, every 2.50 mm), 5.00 mm (4 slices, every 5.00 mm)" in note[0]
     assert "median, 2.50 mm" in note[0]
     assert is_informational(note[0])
-    assert any(
-        w.startswith("uneven slice spacing: steps from 1.000 to 5.000") for w in info.warnings
-    )
+
+
+def test_uneven_steps_within_a_part_are_warned_of(tmp_path: Path) -> None:
+    _two_part_stack(tmp_path, shift_mm=(7, 1.0))
+    warnings = _only(tmp_path).warnings
+    assert any(w.startswith("uneven slice spacing") for w in warnings), warnings
+    note = [w for w in warnings if w.startswith("slice thickness changes")]
+    assert len(note) == 1 and "every" not in note[0]
 
 
 def test_gap_in_the_thicker_part_is_measured_against_its_own_step(tmp_path: Path) -> None:
