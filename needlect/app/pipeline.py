@@ -29,8 +29,8 @@ from needlect.calibrate import (
 )
 from needlect.detect import measure_needle
 from needlect.errors import DicomError, InvalidInputError, MeasurementError
-from needlect.io.manifest import joined_problems, load_study, mount_problems, sweep_problems
-from needlect.io.resolve import files_by_scan_folder, resolution_problems, resolve_scans
+from needlect.io.manifest import load_study, mount_problems, sweep_problems
+from needlect.io.resolve import files_by_scan_folder, resolve_scans
 from needlect.io.study import ResolvedScan, Scan, Study
 from needlect.outputs.provenance import digest_bytes, digest_file
 from needlect.results import (
@@ -286,7 +286,9 @@ def calibrate_study(
     """Calibrate the offset sweep in ``study_dir`` (see the module docstring)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    study = load_study(study_dir)
+    # a sweep no fit can come from is refused before any pixel is read, with the scans' own
+    # problems (every one of the manifest's, and the scans that match no series)
+    study = load_study(study_dir, design=sweep_problems)
     if study.kind != "offset-sweep":
         from needlect.errors import ManifestError
 
@@ -294,13 +296,6 @@ def calibrate_study(
             f"{study.manifest_path}: kind: is {study.kind!r}; `needlect calibrate` needs an "
             "offset-sweep (use `needlect verify` for verification studies)"
         )
-    if problems := sweep_problems(study):  # before any pixel is read: with the scans' own
-        from needlect.errors import ManifestError
-        from needlect.io.folder import index_folder
-
-        index = index_folder(study.root)
-        problems += resolution_problems(study, index.series, index.skipped)[1]
-        raise ManifestError(joined_problems(study.manifest_path, problems))
     results = measure_study(
         study,
         observer=observer,
@@ -347,11 +342,9 @@ def calibrate_mount_study(
     from needlect.calibrate.mount import fit_mount
     from needlect.errors import ManifestError
 
-    study = load_study(study_dir)
+    study = load_study(study_dir, design=mount_problems)
     if study.kind != "mount-sweep":
         raise ManifestError(f"{study.manifest_path}: kind: is {study.kind!r}, not a mount-sweep")
-    if problems := mount_problems(study):
-        raise ManifestError(joined_problems(study.manifest_path, problems))
     results = measure_study(
         study, observer=observer, progress=progress, last_step="fit", workers=workers
     )

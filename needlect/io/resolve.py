@@ -163,19 +163,30 @@ def resolution_problems(
 ) -> tuple[list[ResolvedScan], list[str]]:
     """Every scan that matches exactly one series, and every scan's problem (see
     :func:`resolve_scans`)."""
+    out, problems = scan_resolution(study, series, skipped)
+    return out, [problem for _, problem in problems]
+
+
+def scan_resolution(
+    study: Study, series: Sequence[SeriesLike], skipped: Sequence[Any] = ()
+) -> tuple[list[ResolvedScan], list[tuple[Scan, str]]]:
+    """:func:`resolution_problems` with each problem's scan."""
     out: list[ResolvedScan] = []
-    problems: list[str] = []
+    problems: list[tuple[Scan, str]] = []
     used: dict[str, Scan] = {}
     for s in study.scans:
         try:
             match = resolve_scan(study, s, series, skipped)
         except ManifestError as exc:
-            problems.append(str(exc))
+            problems.append((s, str(exc)))
             continue
         if match.series_uid in used:
             problems.append(
-                f"{study.manifest_path}: {s.where}: {s.key} names the same series "
-                f"({match.series_uid}) as {used[match.series_uid].where}"
+                (
+                    s,
+                    f"{study.manifest_path}: {s.where}: {s.key} names the same series "
+                    f"({match.series_uid}) as {used[match.series_uid].where}",
+                )
             )
             continue
         used[match.series_uid] = s

@@ -45,11 +45,14 @@ def test_every_option_in_the_commands_table_exists(command: str, usage: str) -> 
 
 
 def _shown_commands() -> list[str]:
-    """The concrete commands the README shows: in code blocks, and inline in backquotes those
-    with a path (``needlect batch --force`` inline names an option, not a command)."""
+    """The concrete commands the README shows: in code blocks (but ``text`` ones, which show
+    what a command prints), and inline in backquotes those with a path (``needlect batch
+    --force`` inline names an option, not a command)."""
     text = README.read_text(encoding="utf-8")
     found: list[str] = []
-    for block in re.findall(r"```[a-z]*\n(.*?)```", text, re.S):
+    for language, block in re.findall(r"```([a-z]*)\n(.*?)```", text, re.S):
+        if language == "text":
+            continue
         for line in block.splitlines():
             line = line.split("#", 1)[0].strip().removeprefix("$ ")
             if line.startswith(("needlect ", ".venv/bin/needlect ")):

@@ -169,6 +169,36 @@ def test_bad_manifest_names_the_culprit(tmp_path: Path, text: str, needles: list
         assert needle in message, f"{needle!r} not in {message!r}"
 
 
+def test_every_problem_of_a_scan_is_told_at_once(tmp_path: Path) -> None:
+    """Each bad field of one [[scan]], and the top level's, each placed in one form: the
+    entry (none at the top level), then the line."""
+    text = (
+        'kind = "offset-sweep"\ncolour = 1\n[[scan]]\npath = "missing"\ny_w_mm = "forty"\n'
+        "phi_a_deg = 100\nlabel = 3\n"
+    )
+    root = _study(tmp_path, text)
+    with pytest.raises(ManifestError) as info:
+        load_study(root)
+    top = "description, kind, needle_bevel_deg, needle_diameter_mm, scan, tolerance_deg, "
+    assert str(info.value) == (
+        f"{root / 'study.toml'}: 5 problems:\n"
+        f"  line 2: colour: unknown top-level key colour (allowed: {top}tolerance_mm)\n"
+        f"  [[scan]] #1, line 4: path: 'missing' does not exist under {root}\n"
+        "  [[scan]] #1, line 5: y_w_mm: must be a number, got str 'forty'\n"
+        "  [[scan]] #1, line 6: phi_a_deg: 100 is outside the plausible range [-90, 90]\n"
+        "  [[scan]] #1, line 7: label: must be a string, got 3"
+    )
+    # one problem alone: the manifest, then the same place
+    with pytest.raises(ManifestError) as info:
+        parse_study(root, 'kind = "offset-sweep"\n[[scan]]\npath = "scan_00"\ny_w_mm = "forty"\n')
+    assert str(info.value) == (
+        f"{root / 'study.toml'}: [[scan]] #1, line 4: y_w_mm: must be a number, got str 'forty'"
+    )
+    with pytest.raises(ManifestError) as info:
+        parse_study(root, 'kind = "sweep"\n[[scan]]\npath = "scan_00"\ny_w_mm = 0\n')
+    assert str(info.value).startswith(f"{root / 'study.toml'}: line 1: kind: must be one of ")
+
+
 def test_symlink_out_of_study_is_refused(tmp_path: Path) -> None:
     outside = tmp_path / "outside"
     outside.mkdir()

@@ -53,12 +53,13 @@ def _inspect_scans(folder: str, index: Any) -> list[dict[str, object]]:
     from needlect.errors import ManifestError
     from needlect.io.manifest import MANIFEST_NAME, load_study
     from needlect.io.resolve import resolve_scan
+    from needlect.io.study import Scan
 
     if not (Path(folder) / MANIFEST_NAME).is_file():
         return []
-    study = load_study(folder)
+    study = load_study(folder, index=index)
     rows: list[dict[str, object]] = []
-    seen: dict[str, int] = {}
+    seen: dict[str, Scan] = {}
     for scan in study.scans:
         row: dict[str, object] = {
             "index": scan.index,
@@ -82,8 +83,8 @@ def _inspect_scans(folder: str, index: Any) -> list[dict[str, object]]:
             row["series_uid"] = series.series_uid
             row["series_number"] = series.series_number
             if series.series_uid in seen:
-                row["error"] = f"names the same series as [[scan]] #{seen[series.series_uid] + 1}"
-            seen.setdefault(series.series_uid, scan.index)
+                row["error"] = f"names the same series as {seen[series.series_uid].where}"
+            seen.setdefault(series.series_uid, scan)
         rows.append(row)
     return rows
 

@@ -351,7 +351,7 @@ def _manifest_kind(study_dir: Any) -> str | None:
     from needlect.io.manifest import load_study
 
     try:
-        return load_study(study_dir).kind
+        return load_study(study_dir, match=False).kind
     except NeedlectError:
         return None
 
