@@ -39,11 +39,22 @@ def _aligned(headers: Sequence[str], rows: Sequence[Sequence[str]], right: str) 
     return [line(headers), *(line(r) for r in rows)]
 
 
-def format_index(index: SeriesIndex, *, max_skipped: int = 20) -> str:
-    """A readable table of the series in ``index``, their warnings and the skipped files."""
-    lines = [f"{index.root}: {len(index.series)} CT series, {len(index.skipped)} file(s) skipped"]
-    if index.series and Path(index.root).is_file():
+def format_index(index: SeriesIndex, *, max_skipped: int = 20, given: str | None = None) -> str:
+    """A readable table of the series in ``index``, their warnings and the skipped files.
+
+    ``given`` is the folder or file as the user gave it (a relative path stays relative): the
+    listing names it so, and the one file's folder as the folder of it; the files and folders
+    under a folder are named relative to it."""
+    one_file = Path(index.root).is_file()
+    root = index.root if given is None else given
+    lines = [f"{root}: {len(index.series)} CT series, {len(index.skipped)} file(s) skipped"]
+    if index.series and one_file:
         lines[0] += " (this file only: inspect its folder for the whole series)"
+
+    def folder(path: str) -> str:  # a series' folder as the listing names it
+        if given is not None and one_file and path == os.path.dirname(index.root):  # noqa: PTH120
+            return os.path.dirname(given) or "."  # noqa: PTH120
+        return _rel(path, index.root)
 
     def name(file: str) -> str:  # a file as the listing names it (the one file by its name)
         return Path(file).name if file == index.root else _rel(file, index.root)
@@ -67,7 +78,7 @@ def format_index(index: SeriesIndex, *, max_skipped: int = 20) -> str:
                     "-" if s.series_number is None else str(s.series_number),
                     _uid_tail(s.series_uid),
                     s.description or "-",
-                    _rel(s.folder, index.root),
+                    folder(s.folder),
                     str(s.n_slices),
                     f"{s.rows}x{s.columns}",
                     f"{s.pixel_spacing_mm[0]:.3g} x {s.pixel_spacing_mm[1]:.3g} x {step}",

@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.json:
         write_json_atomic(args.json, result)
-    print(format_index(index))
+    print(format_index(index, given=args.folder))
     if result["scans"]:
         print()
         print(f"study.toml scans -> series ({len(result['scans'])} scans):")

@@ -117,3 +117,27 @@ def test_inspect_table_labels_its_columns_and_aligns_them(
         start = header.index(label)  # left-aligned under theirs
         for row, cell in zip(rows, cells, strict=True):
             assert row[start:].startswith(cell + " ") and row[start - 1] == " ", (label, row)
+
+
+def test_inspect_names_paths_as_they_were_given(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A relative file or folder stays relative: the listing's first line names it as typed,
+    and the one file's folder is the folder of the path typed."""
+    files = write_ct_series(truth_volume(n=3), tmp_path / "study" / "scan_00")
+    monkeypatch.chdir(tmp_path)
+    typed = f"study/scan_00/{files[0].name}"
+    for given, folder in ((typed, "study/scan_00"), (f"./{files[0].name}", ".")):
+        if given.startswith("./"):
+            monkeypatch.chdir(tmp_path / "study" / "scan_00")
+        assert main(["inspect", given]) == 0
+        lines = capsys.readouterr().out.splitlines()
+        assert lines[0].startswith(f"{given}: 1 CT series, 0 file(s) skipped"), lines[0]
+        start = lines[2].index("folder")
+        assert lines[3][start:].split("  ")[0] == folder, lines[3]
+        assert str(tmp_path) not in "\n".join(lines[:4])
+    monkeypatch.chdir(tmp_path)
+    assert main(["inspect", "study"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "study: 1 CT series, 0 file(s) skipped"
+    assert lines[3][lines[2].index("folder") :].startswith("scan_00 ")
