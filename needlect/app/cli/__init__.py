@@ -71,14 +71,20 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def _parsed(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
-    """``argv`` parsed; an option the command does not know is its command's error (with its
-    usage, and the option meant where one is close), not the top-level parser's."""
+    """``argv`` parsed; a command there is not names the one meant where one is close
+    (``calibrat``: calibrate); an option the command does not know is its command's error
+    (with its usage, and the option meant where one is close), not the top-level parser's."""
     import difflib
 
+    (sub,) = (a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    if argv and not argv[0].startswith("-") and argv[0] not in sub.choices:
+        close = difflib.get_close_matches(argv[0], list(sub.choices), 1, 0.6)
+        hint = f"did you mean {close[0]}? " if close else ""
+        choices = ", ".join(repr(c) for c in sub.choices)
+        parser.error(f"argument COMMAND: invalid choice: {argv[0]!r} ({hint}choose from {choices})")
     args, extras = parser.parse_known_args(argv)
     if not extras:
         return args
-    (sub,) = (a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     command = sub.choices.get(getattr(args, "command", None) or "", parser)
     known = [o for a in command._actions for o in a.option_strings]
     hints = []

@@ -26,6 +26,23 @@ def test_no_command_is_usage_error(capsys):
     assert main([]) == 2
 
 
+def test_a_mistyped_command_names_the_one_meant(capsys):
+    commands = "'calibrate', 'verify', 'compensate', 'plan', 'inspect', 'synth', 'batch', "
+    commands += "'trend', 'snapshot'"
+    assert main(["calibrat", "sweep"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == [
+        "usage: needlect [-h] [--version] COMMAND ...",
+        "needlect: error: argument COMMAND: invalid choice: 'calibrat' (did you mean calibrate? "
+        f"choose from {commands})",
+    ]
+    assert main(["inspekt", "sweep"]) == 2
+    assert "(did you mean inspect? choose from " in capsys.readouterr().err
+    # nothing close: the choices alone
+    assert main(["frobnicate"]) == 2
+    assert f"invalid choice: 'frobnicate' (choose from {commands})\n" in capsys.readouterr().err
+
+
 def test_module_entry_point_runs():
     proc = subprocess.run(
         [sys.executable, "-m", "needlect", "--version"], capture_output=True, text=True, check=False
