@@ -141,3 +141,16 @@ def test_inspect_names_paths_as_they_were_given(
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "study: 1 CT series, 0 file(s) skipped"
     assert lines[3][lines[2].index("folder") :].startswith("scan_00 ")
+
+
+def test_inspect_counts_warnings_only_and_lists_the_notes_apart(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A gantry-tilted stack is an informational note (needlect.notes.is_informational): its
+    row counts no warning, and the note is listed under its series as a note."""
+    write_ct_series(truth_volume(n=4, tilt_deg=20.0), tmp_path / "tilted")
+    assert main(["inspect", str(tmp_path)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[2].endswith("warnings") and lines[3].endswith(" 0"), lines[3]
+    notes = [line for line in lines if line.startswith("  note: gantry tilt of 20.00 deg")]
+    assert len(notes) == 1 and not any(line.startswith("  warning:") for line in lines)
