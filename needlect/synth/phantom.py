@@ -340,8 +340,8 @@ def body_clutter(
     a, b = float(half_width_mm), float(half_height_mm)
     if not (fat_mm >= 0 and min(a, b) > fat_mm + 12.0):
         raise ValueError(
-            f"body half width/height ({a}, {b}) mm must exceed the fat layer ({fat_mm} mm) "
-            "by more than 12 mm"
+            f"the body's half width and height ({a:.1f}, {b:.1f} mm) must exceed its fat "
+            f"layer ({fat_mm:.1f} mm) by more than 12 mm"
         )
     shapes: list[Shape2D] = [
         Ellipse2D((cx, cy), (a, b), -100.0, name="fat"),

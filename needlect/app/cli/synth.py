@@ -522,13 +522,20 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise InvalidInputError(str(exc)) from exc
-    plan = (
-        _synth_sweep_plan(args)
-        if args.kind == "offset-sweep"
-        else _synth_mount_plan(args)
-        if args.kind == "mount-sweep"
-        else _synth_check_plan(args)
-    )
+    try:
+        plan = (
+            _synth_sweep_plan(args)
+            if args.kind == "offset-sweep"
+            else _synth_mount_plan(args)
+            if args.kind == "mount-sweep"
+            else _synth_check_plan(args)
+        )
+    except ValueError as exc:  # the phantom's scene does not fit what the options ask for
+        fov = f"{args.rows * args.pixel_mm:.0f} x {args.cols * args.pixel_mm:.0f} mm"
+        raise InvalidInputError(
+            f"--rows {args.rows} --cols {args.cols} --pixel-mm {args.pixel_mm:g} (a field of "
+            f"view of {fov}): the phantom does not fit: {exc}"
+        ) from None
     if args.bevel_deg is not None:
         plan = with_bevel(plan, args.bevel_deg)
     options = StudyWriteOptions(

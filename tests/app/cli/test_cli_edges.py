@@ -363,3 +363,15 @@ def test_an_option_the_command_lacks_is_its_error_with_the_option_meant(
     assert main(["calibrate", study, "--bogus"]) == EXIT_INVALID_INPUT
     err = capsys.readouterr().err
     assert err.rstrip().endswith("needlect calibrate: error: unrecognized arguments: --bogus")
+
+
+def test_synth_with_a_field_of_view_too_small_for_the_phantom_is_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "small"
+    assert main(["synth", str(out), "--rows", "64", "--cols", "64"]) == EXIT_INVALID_INPUT
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert "--rows 64 --cols 64 --pixel-mm 0.8 (a field of view of 51 x 51 mm)" in err
+    assert "the phantom does not fit" in err
+    assert not out.exists()
