@@ -369,8 +369,8 @@ def _shoulder_warnings(
             warnings.append(
                 f"the needle's {name} is not found for sure: its signal falls in two steps "
                 f"there, to about half for {inside:.1f} mm and then to nothing (bone that goes "
-                f"on past the {name}, or the needle in it), so the {name} may be about "
-                f"{inside:.1f} mm further in than {name}_mm, at the first step"
+                f"on past the {name}, or the needle in it), so the {name} may lie anywhere from "
+                f"{name}_mm to about {inside:.1f} mm further in (the first step)"
             )
     return warnings
 
