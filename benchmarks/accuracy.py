@@ -599,6 +599,8 @@ class InterfaceResult:
                 f"silent piece: {length_error_mm(self.m, self.phantom.needle):+.1f} mm "
                 "with no word of its extent"
             )
+        # what the detector says of the tip's place (not found for sure, an edge, moved)
+        tip_said = " (warned)" if any("tip" in w for w in self.m.warnings) else ""
         le = self.length_err
         if le is not None and abs(le) > PIECE_MM:
             out.append(f"length {le:+.2f} mm")
@@ -609,7 +611,7 @@ class InterfaceResult:
             out.append("root beyond the edge not said to be there")
         te = self.tip_err
         if te is not None and te > TIP_MM:
-            out.append(f"tip {te:.2f} mm off ({self.tip_where()})")
+            out.append(f"tip {te:.2f} mm off ({self.tip_where()}){tip_said}")
         de = self.dir_err
         if de is not None and de > 1.0:
             said = [w for w in self.m.warnings if any(d in w for d in DIRECTION_WARNINGS)]
