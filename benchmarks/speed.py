@@ -246,6 +246,7 @@ def bench_stages(study: Path) -> None:
     from needlect import detect
     from needlect.calibrate import fit_sweep
     from needlect.io import folder, manifest, pixels
+    from needlect.io.resolve import resolve_scans
     from needlect.outputs.provenance import digest_file
 
     stages: dict[str, float] = {
@@ -256,7 +257,7 @@ def bench_stages(study: Path) -> None:
     index = folder.index_folder(st.root)
     stages["index headers (needlect.io.dicomraw)"] = time.perf_counter() - t
     t = time.perf_counter()
-    resolved = manifest.resolve_scans(st, index.series, index.skipped)
+    resolved = resolve_scans(st, index.series, index.skipped)
     stages["resolve manifest scans"] = time.perf_counter() - t
     load = det = digest = 0.0
     ys, zs = [], []
