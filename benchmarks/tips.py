@@ -24,8 +24,15 @@ it, at random); ``--interfaces`` measures instead the interface sweeps of ``accu
 2.5 and 5 mm (from the air through oblique skin, across a rib, into a vertebral body) and the
 random phantoms with interfaces; ``--quick`` fewer groups and 20 random phantoms.
 
+``--realbg`` measures instead the offset sweeps of ``realbg.py`` on the real CT series of
+``../shared/realct/`` (``--realct DIR`` for another folder; skipped where it is absent): per
+row, every scan's tip as ``needlect calibrate`` measures it (before the sweep's slice-phase
+correction) against the truth, and ``warned``: the scans whose tip is said to be uncertain or
+moved (a warning naming the tip: not found for sure, at an edge, moved to its signal).
+
     .venv/bin/python benchmarks/tips.py [--bevel]    # 2-4 minutes on one core
     .venv/bin/python benchmarks/tips.py --interfaces [--quick]
+    .venv/bin/python benchmarks/tips.py --realbg [--realct DIR]   # about a minute
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 from accuracy import (
@@ -65,6 +73,9 @@ from needlect.synth.sweep_interfaces import SweepInterfaces
 TipRow = tuple[float, float, float, bool]
 
 NOT_FOUND: TipRow = (math.nan, math.nan, math.nan, False)
+
+#: the real series of ``realbg.py`` (``--realbg``)
+REALCT = Path(__file__).resolve().parents[1].parent / "shared" / "realct"
 
 
 def tip_row(m: NeedleMeasurement, needle: Needle) -> TipRow:
@@ -296,14 +307,68 @@ def bevel_groups() -> dict[str, list[TipRow]]:
     return result
 
 
+def realbg_groups(realct: Path) -> tuple[dict[str, list[TipRow]], dict[str, int]]:
+    """Per real-background row of ``realbg.py``: every scan's errors (:data:`TipRow`; the
+    silent piece as ``realbg.py`` counts it) and how many scans warn of their tip."""
+    import json
+    import tempfile
+
+    from realbg import ROWS, extent_warned, extract
+
+    from needlect.app.pipeline import calibrate_study
+    from needlect.results import scan_warnings
+    from needlect.synth.background import read_background
+    from needlect.synth.background_study import BackgroundWriteOptions, write_background_study
+    from needlect.synth.background_sweep import plan_background_sweep
+
+    out: dict[str, list[TipRow]] = {}
+    warned: dict[str, int] = {}
+    with tempfile.TemporaryDirectory(prefix="needlect-tips-") as tmp:
+        work = Path(tmp)
+        for row in ROWS:
+            if not (realct / f"{row.archive}.tar.xz").is_file():
+                continue
+            bg = read_background(extract(realct, row.archive, work / "series"))
+            study = work / "studies" / row.key
+            plan = plan_background_sweep(bg.volume, row.sweep)
+            write_background_study(bg, plan, study, BackgroundWriteOptions(force=True))
+            truth = json.loads((study / "truth.json").read_text())
+            rows: list[TipRow] = []
+            n_warned = 0
+            for s, t in zip(calibrate_study(study).scans, truth["scans"], strict=True):
+                m = s.measurement
+                if m is None:
+                    rows.append(NOT_FOUND)
+                    continue
+                direction = np.asarray(t["direction"], dtype=np.float64)
+                err = np.asarray(m.tip_mm) - np.asarray(t["tip_mm"])
+                length_err = float(np.linalg.norm(m.tip_mm - m.root_mm)) - t["length_mm"]
+                warnings = scan_warnings(s)
+                silent = not extent_warned(warnings) and length_err < -1.0
+                rows.append(
+                    (float(err @ direction), float(np.linalg.norm(err)), length_err, silent)
+                )
+                n_warned += any("tip" in w for w in warnings)
+            out[row.label] = rows
+            warned[row.label] = n_warned
+    return out, warned
+
+
 def main() -> int:
     argv = sys.argv[1:]
     bevel, quick, interfaces = "--bevel" in argv, "--quick" in argv, "--interfaces" in argv
-    width = 32 if bevel else 28
+    realbg = "--realbg" in argv
+    realct = Path(argv[argv.index("--realct") + 1]) if "--realct" in argv else REALCT
+    if realbg and not realct.is_dir():
+        print(f"tips: {realct} is absent: no real backgrounds to measure on (skipped)")
+        return 0
+    warned: dict[str, int] = {}
+    width = 32 if bevel or realbg else 28
     t0 = time.time()
     header = (
         f"{'group':{width}s} {'scans':>5s} {'along mean':>10s} {'along rms':>9s} "
         f"{'median':>6s} {'p90':>6s} {'max':>6s} {'len max':>7s} {'silent':>6s}"
+        + (f" {'warned':>6s}" if realbg else "")
     )
     print(header)
     print("-" * len(header))
@@ -312,6 +377,11 @@ def main() -> int:
     def table() -> Iterator[tuple[str, list[TipRow]]]:
         if bevel:
             yield from bevel_groups().items()
+            return
+        if realbg:
+            rows, said = realbg_groups(realct)
+            warned.update(said)
+            yield from rows.items()
             return
         yield from (interface_groups(quick) if interfaces else groups(quick)).items()
         rows, lost = random_interface_rows(20 if quick else 100)
@@ -327,7 +397,9 @@ def main() -> int:
             f"{np.sqrt(np.mean(found[:, 0] ** 2)):9.3f} "
             f"{np.median(found[:, 1]):6.3f} {np.percentile(found[:, 1], 90):6.3f} "
             f"{found[:, 1].max():6.3f} {worst(list(found[:, 2])):+7.2f} "
-            f"{int(found[:, 3].sum()):>6d}" + (f"  ({n_lost} not found)" if n_lost else ""),
+            f"{int(found[:, 3].sum()):>6d}"
+            + (f" {warned[name]:>6d}" if name in warned else "")
+            + (f"  ({n_lost} not found)" if n_lost else ""),
             flush=True,
         )
         if name == "random, interfaces":
