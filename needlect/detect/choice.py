@@ -41,6 +41,13 @@ METAL_CHOICE_FRACTION = 0.15
 #: other's needle tube are pieces of one needle
 #: (:func:`_same_line`).
 SAME_LINE_DEG = 3.0
+#: Where two needle-like candidates are ambiguous and the needle's ideal direction is known (the
+#: manifest's, or the posture a verification scan commands), the one within IDEAL_NEAR_DEG of it
+#: is the needle when every other is at least IDEAL_MARGIN_DEG further from it: a robot's needle
+#: points within a few degrees of where it is sent (an uncompensated installation's error is of
+#: the order of θ_r, about 10°), a wire or a bone's edge anywhere.
+IDEAL_NEAR_DEG = 15.0
+IDEAL_MARGIN_DEG = 15.0
 
 
 #: The needle is first looked for on a copy of the volume binned 2x2 in the image plane (a
@@ -91,16 +98,54 @@ def _same_line(volume: CTVolume, a: Candidate, b: Candidate) -> bool:
     )
 
 
+def _angle_deg(axis: FloatArray, direction: FloatArray) -> float:
+    return math.degrees(math.acos(min(1.0, abs(float(np.asarray(axis) @ direction)))))
+
+
+def _along_ideal(rivals: list[Candidate], ideal: FloatArray | None) -> Candidate | None:
+    """Of candidates that stand out alike, the one along ``ideal`` (within ``IDEAL_NEAR_DEG``,
+    every other at least ``IDEAL_MARGIN_DEG`` further from it), or None."""
+    if ideal is None:
+        return None
+    ideal = np.asarray(ideal, dtype=np.float64) / float(np.linalg.norm(ideal))
+    ranked = sorted(rivals, key=lambda c: _angle_deg(c.axis, ideal))
+    best = _angle_deg(ranked[0].axis, ideal)
+    if best > IDEAL_NEAR_DEG or _angle_deg(ranked[1].axis, ideal) < best + IDEAL_MARGIN_DEG:
+        return None
+    return ranked[0]
+
+
+def _set_aside_note(chosen: Candidate, rivals: list[Candidate], ideal: FloatArray | None) -> str:
+    assert ideal is not None
+    ideal = np.asarray(ideal, dtype=np.float64) / float(np.linalg.norm(ideal))
+    others = "; ".join(
+        f"{c.length_mm:.0f} mm at {_fmt(c.centre_mm)}, {_angle_deg(c.axis, ideal):.0f}° off it"
+        for c in rivals
+        if c is not chosen
+    )
+    return (
+        f"another needle-like object stands out as much as the needle ({others}): the one "
+        f"along the ideal direction ({_angle_deg(chosen.axis, ideal):.0f}° off it) is taken; "
+        "if the robot's needle may point that far off, check which it is"
+    )
+
+
 def choose_needle(
     volume: CTVolume,
     excess: ExcessArray | None = None,
     region: Region | None = None,
     *,
     needle_diameter_mm: float = 1.27,
+    ideal_direction: FloatArray | None = None,
+    notes: list[str] | None = None,
 ) -> tuple[Candidate, float, Candidate]:
     """The needle-shaped candidate, the level it was found at, and the whole needle it belongs
     to (:func:`complete_needle` at half that level), or NeedleNotFoundError.  With ``region``
     the search is in that block (``excess`` is computed there only).
+
+    Two candidates that stand out alike are ambiguous, unless ``ideal_direction`` (a unit
+    vector) tells them apart (:func:`_along_ideal`); then what was set aside is said in
+    ``notes``.
 
     Needle-like pieces that the whole needle contains are pieces of the same needle (split by a
     dip of its signal between pixel or slice positions), not a second needle, and candidates
@@ -147,6 +192,14 @@ def choose_needle(
                 first = make_candidate(volume, excess, joined, needles[0].level)
                 whole = complete_needle(volume, excess, bright, first, floor)
                 needles = [first, *needles[2:]]
+            rivals = [c for c in needles if c.score >= AMBIGUITY_RATIO * needles[0].score]
+            along = _along_ideal(rivals, ideal_direction) if len(rivals) > 1 else None
+            if along is not None:
+                if notes is not None:
+                    notes.append(_set_aside_note(along, rivals, ideal_direction))
+                if along is not needles[0]:
+                    whole = complete_needle(volume, excess, bright, along, floor)
+                return along, level, whole
             if len(needles) > 1 and needles[1].score >= AMBIGUITY_RATIO * needles[0].score:
                 # ambiguous at this level: a needle that stands out less than the two (one
                 # midway between two thick slices, beside a metal streak's bright band) may
@@ -214,7 +267,12 @@ def binned_2x2(volume: CTVolume) -> CTVolume | None:
 
 
 def find_needle_near_binned(
-    volume: CTVolume, margin_mm: float, *, needle_diameter_mm: float = 1.27
+    volume: CTVolume,
+    margin_mm: float,
+    *,
+    needle_diameter_mm: float = 1.27,
+    ideal_direction: FloatArray | None = None,
+    notes: list[str] | None = None,
 ) -> tuple[ExcessArray, Candidate, float, Candidate] | None:
     """Find the needle on the binned volume (:func:`binned_2x2`), then at full resolution in the
     block around it: the excess (computed in that block only), and what :func:`choose_needle`
@@ -226,13 +284,21 @@ def find_needle_near_binned(
     measuring box) does not lie inside the block: it may go on outside it.  The block is the
     binned needle's extent widened by ``margin_mm + REGION_EXTRA_MM``, so a needle whose
     faint ends the binned search missed by up to ``REGION_EXTRA_MM`` is still whole there.
-    ``needle_diameter_mm``: the needle's, for :func:`choose_needle`.
+    ``needle_diameter_mm``, ``ideal_direction`` and ``notes``: as for :func:`choose_needle`
+    (the notes of both searches).
     """
     coarse = binned_2x2(volume)
     if coarse is None:
         return None
+    # what the choice sets aside on the binned copy is set aside: its notes are the search's
+    found_notes: list[str] = []
     try:
-        _, _, rough = choose_needle(coarse, needle_diameter_mm=needle_diameter_mm)
+        _, _, rough = choose_needle(
+            coarse,
+            needle_diameter_mm=needle_diameter_mm,
+            ideal_direction=ideal_direction,
+            notes=found_notes,
+        )
     except NeedleNotFoundError:
         return None
     lo, hi = block_around(volume, rough.points_mm, margin_mm + REGION_EXTRA_MM)
@@ -240,7 +306,12 @@ def find_needle_near_binned(
     excess = thin_structure_excess(volume, region=region)
     try:
         cand, level, whole = choose_needle(
-            volume, excess, region, needle_diameter_mm=needle_diameter_mm
+            volume,
+            excess,
+            region,
+            needle_diameter_mm=needle_diameter_mm,
+            ideal_direction=ideal_direction,
+            notes=found_notes,
         )
     except NeedleNotFoundError:
         return None
@@ -251,6 +322,8 @@ def find_needle_near_binned(
     inside_hi = (box_hi < hi) | (hi == shape - 1)
     if not (np.all(inside_lo) and np.all(inside_hi)):
         return None
+    if notes is not None:
+        notes.extend(found_notes)
     return excess, cand, level, whole
 
 

@@ -85,12 +85,14 @@ NOT_METAL_FRACTION = 0.3
 @dataclass(frozen=True)
 class _Found:
     """The needle found in a scan: the thin-structure excess searched, the needle-like candidate,
-    the excess level it was found at and the whole needle it belongs to."""
+    the excess level it was found at, the whole needle it belongs to, and what the choice says
+    (another needle-like object set aside by the ideal direction)."""
 
     excess: ExcessArray
     cand: Candidate
     level: float
     whole: Candidate
+    notes: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -123,16 +125,30 @@ class _Ends:
     decided: str
 
 
-def _find_needle(volume: CTVolume, margin_mm: float, settings: DetectorSettings) -> _Found:
+def _find_needle(
+    volume: CTVolume,
+    margin_mm: float,
+    settings: DetectorSettings,
+    ideal_direction: FloatArray | None = None,
+) -> _Found:
     """Finds the needle: on the copy binned 2x2 first where the settings allow it, else (or
-    where that finds none) in the whole volume at full resolution."""
-    found = find_needle_near_binned(volume, margin_mm) if settings.binned_search else None
+    where that finds none) in the whole volume at full resolution; ``ideal_direction`` tells
+    two needle-like objects apart where it can (:func:`needlect.detect.choice.choose_needle`)."""
+    notes: list[str] = []
+    found = (
+        find_needle_near_binned(volume, margin_mm, ideal_direction=ideal_direction, notes=notes)
+        if settings.binned_search
+        else None
+    )
     if found is None:
+        notes.clear()
         excess = thin_structure_excess(volume)
-        cand, level, whole = choose_needle(volume, excess)
-        return _Found(excess, cand, level, whole)
+        cand, level, whole = choose_needle(
+            volume, excess, ideal_direction=ideal_direction, notes=notes
+        )
+        return _Found(excess, cand, level, whole, tuple(notes))
     excess, cand, level, whole = found
-    return _Found(excess, cand, level, whole)
+    return _Found(excess, cand, level, whole, tuple(notes))
 
 
 def _fit_axis(
@@ -530,10 +546,11 @@ def measure_needle(
     settings = DEFAULT_SETTINGS if settings is None else settings
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
-    found = _find_needle(volume, margin, settings)
+    ideal = None if ideal_direction is None else np.asarray(ideal_direction, dtype=np.float64)
+    found = _find_needle(volume, margin, settings, ideal)
     axis = _fit_axis(volume, found, margin, settings)
     fit, extent, cand = axis.fit, axis.extent, found.cand
-    warnings = _axis_turn_warnings(axis, found.whole)
+    warnings = [*found.notes, *_axis_turn_warnings(axis, found.whole)]
     t_ends, moved = _ends_on_signal(volume, fit, extent)
     ends = _orient(volume, fit, t_ends, ideal_direction)
     if not (math.isfinite(bevel_face_mm) and bevel_face_mm >= 0.0):

@@ -18,6 +18,7 @@ from needlect.errors import EXIT_MEASUREMENT_FAILED, NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Ellipse2D, Needle
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.solids import Rod
 from needlect.synth.study import PlannedScan
 from tests.helpers.hardening import run_cli
 from tests.helpers.studies import small_sweep_with
@@ -258,3 +259,42 @@ def test_a_tip_in_a_rib_whose_signal_falls_in_two_steps_is_warned_of() -> None:
     t_true = float((p.needle.tip - m.tip_mm) @ m.direction)
     assert t_true < -3.0
     assert abs(-t_true - inside) < 1.0
+
+
+def test_two_needle_like_objects_told_apart_by_the_ideal_direction() -> None:
+    """A straight wire as long and as bright as the needle, 40° off it: alone the two are
+    ambiguous; told the needle's ideal direction (the robot's, within a few degrees), the
+    detector takes the needle and says what it set aside."""
+    geometry = ScanGeometry(
+        rows=256,
+        cols=256,
+        pixel_mm=(0.8, 0.8),
+        slice_thickness_mm=2.5,
+        slice_spacing_mm=2.5,
+        n_slices=12,
+        z_start_mm=-15.0,
+    )
+    needle = Needle.from_gauge((-30.0, 40.0, 0.3), (-30.0, -50.0, 0.3), 18)
+    a = math.radians(40.0)
+    d = np.array([math.sin(a), math.cos(a), 0.0])
+    c = np.array([35.0, 0.0, 0.3])
+    wire = Rod(tuple(c - 42.0 * d), tuple(c + 42.0 * d), 0.635, name="wire")
+    body = Clutter(
+        shapes=(Ellipse2D((0.0, 10.0), (90.0, 60.0), 40.0, name="tissue"),), solids=(wire,)
+    )
+    vol = render_volume(geometry, needle, body, RenderOptions(noise_hu=15.0, seed=1))
+    with pytest.raises(NeedleNotFoundError, match="two needle-like objects"):
+        measure_needle(vol)
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
+    assert np.linalg.norm(m.root_mm - needle.root) < 0.5
+    (note,) = [w for w in m.warnings if w.startswith("another needle-like object")]
+    assert "40° off it" in note and "(0° off it) is taken" in note
+    # a wire only 10° off the needle is not told apart by the direction: still ambiguous
+    a = math.radians(10.0)
+    d = np.array([math.sin(a), math.cos(a), 0.0])
+    near = Rod(tuple(c - 42.0 * d), tuple(c + 42.0 * d), 0.635, name="wire")
+    body = replace(body, solids=(near,))
+    vol = render_volume(geometry, needle, body, RenderOptions(noise_hu=15.0, seed=1))
+    with pytest.raises(NeedleNotFoundError, match="two needle-like objects"):
+        measure_needle(vol, ideal_direction=DOWN)
