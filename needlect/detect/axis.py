@@ -318,6 +318,22 @@ def _across_slice_line(
     return coef_u, phase_fitted
 
 
+def _stack_length_factor(volume: CTVolume, slices: NDArray[np.int64]) -> FloatArray | float:
+    """Per voxel of ``slices`` (slice indices), the length of the stack its slice stands for
+    over the median one: 1 on an evenly spaced stack.  On a stack in parts of different
+    spacing (4 mm slices, then 7 mm ones) a voxel of a 7 mm slice holds the needle's signal
+    of 7/4 the length, and the longitudinal profile, a sum over voxels, falls by that much
+    where the needle passes into the wider slices: its ends are found on the profile counted
+    by length instead."""
+    if volume.uniform_spacing or volume.n_slices < 2:
+        return 1.0
+    pos = np.asarray(volume.slice_positions_mm, dtype=np.float64)
+    step = np.empty_like(pos)
+    step[1:-1] = 0.5 * (pos[2:] - pos[:-2])
+    step[0], step[-1] = pos[1] - pos[0], pos[-1] - pos[-2]
+    return np.asarray(step[slices] / float(np.median(step)), dtype=np.float64)
+
+
 def _modelled_line(
     box: MeasuringBox,
     s: TubeSections,
@@ -480,7 +496,7 @@ def refine_axis(
         t_lo, t_hi = fit_ends(
             box,
             last.in_tube,
-            last.w_t,
+            last.w_t * _stack_length_factor(volume, box.voxels[last.in_tube, 0]),
             fit_point,
             fit_dir,
             normal,

@@ -447,6 +447,19 @@ SHOULDER_PEAK_SHARE = 0.5
 SHOULDER_BACKGROUND_SHARE = 0.3
 
 
+def _slice_step_at(volume: CTVolume, points_mm: FloatArray) -> FloatArray:
+    """The slice step (mm along the normal) at each of ``points_mm``: of the nearest slice,
+    half the distance between its neighbours (the spacing on an evenly spaced stack)."""
+    pos = np.asarray(volume.slice_positions_mm, dtype=np.float64)
+    if pos.size < 2:
+        return np.full(len(points_mm), float(volume.slice_thickness_mm or 1.0))
+    step = np.empty_like(pos)
+    step[1:-1] = 0.5 * (pos[2:] - pos[:-2])
+    step[0], step[-1] = pos[1] - pos[0], pos[-1] - pos[-2]
+    k = np.clip(np.rint(volume.patient_to_voxel(points_mm)[:, 0]), 0, pos.size - 1)
+    return np.asarray(step[k.astype(np.int64)], dtype=np.float64)
+
+
 def end_shoulder_mm(
     volume: CTVolume,
     point: FloatArray,
@@ -512,6 +525,13 @@ def end_shoulder_mm(
         if not peak_drop >= SHOULDER_PEAK_SHARE * excess_drop:
             return None
         if not background_change <= SHOULDER_BACKGROUND_SHARE * excess_drop:
+            return None
+        # nor where the slices change there (thicker slices past the first step show the
+        # needle fainter): the step of the slices at the shoulder and past the rise the same
+        steps = _slice_step_at(volume, point[None, :] + t[:, None] * axis[None, :])
+        if not np.isclose(
+            float(np.median(steps[shoulder])), float(np.median(steps[beyond])), rtol=0.1
+        ):
             return None
     for a in range(stop, full_at):
         if level[a] < mid <= level[a + 1]:

@@ -17,6 +17,7 @@ from needlect.detect.common import ExcessArray, FloatArray
 from needlect.detect.ends import CLUTTER_WARN, end_surroundings_hu
 from needlect.detect.excess import thin_structure_excess
 from needlect.detect.extent import (
+    SHOULDER_HIGH,
     Extent,
     end_shoulder_mm,
     needle_extent,
@@ -363,6 +364,28 @@ def _edge_warnings(
     return bool(root_at_edge), bool(tip_at_edge), warnings
 
 
+#: a two-step end is told of only where the needle's own signal does not fall to its shoulder's
+#: level elsewhere along it: on more than this share of its sections away from both ends
+SHOULDER_DIPS_SHARE = 0.1
+
+
+def _dips_like(extent: Extent, inside_mm: float) -> bool:
+    """Whether the needle's signal along ``extent`` (its sections more than ``inside_mm`` and
+    3 mm from both ends) falls to a shoulder's level (``SHOULDER_HIGH`` of its plateau) on more
+    than ``SHOULDER_DIPS_SHARE`` of them: a needle across thick slices, which the slices
+    modulate along it, or one whose signal bone under it lowers, dips like a shoulder anyway."""
+    margin = inside_mm + 3.0
+    interior = (
+        (extent.present | ((extent.t_mm >= extent.t_lo_mm) & (extent.t_mm <= extent.t_hi_mm)))
+        & (extent.t_mm > extent.t_lo_mm + margin)
+        & (extent.t_mm < extent.t_hi_mm - margin)
+    )
+    if not interior.any() or extent.plateau_hu <= 0:
+        return False
+    low = extent.excess_hu[interior] <= SHOULDER_HIGH * extent.plateau_hu
+    return float(np.mean(low)) > SHOULDER_DIPS_SHARE
+
+
 def _shoulder_warnings(
     volume: CTVolume,
     extent: Extent,
@@ -381,7 +404,7 @@ def _shoulder_warnings(
         if edge:
             continue
         inside = end_shoulder_mm(volume, end, direction, 0.0, side, extent.plateau_hu)
-        if inside is not None:
+        if inside is not None and not _dips_like(extent, inside):
             warnings.append(
                 f"the needle's {name} is not found for sure: its signal falls in two steps "
                 f"there, to about half for {inside:.1f} mm and then to nothing (bone that goes "

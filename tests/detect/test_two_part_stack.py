@@ -1,0 +1,92 @@
+"""A stack reconstructed in two parts of different thickness and spacing, gantry-tilted (as the
+GE head of ``../shared/realct``: 4 mm slices every 4 mm, then 7 mm ones every 7 mm, +18.5°):
+a vertical needle crosses the slices obliquely from the thin part into the thick one.  The
+needle is rendered into a synthetic series (``needlect.synth.background``, each slice with its
+own thickness's profile), so its truth is known."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pydicom
+import pytest
+
+from needlect.detect import NeedleMeasurement, measure_needle
+from needlect.io.pixels import load_volume
+from needlect.synth.background import read_background
+from needlect.synth.background_study import write_background_study
+from needlect.synth.background_sweep import BackgroundPlan, BackgroundScan
+from needlect.synth.phantom import Needle
+from tests.helpers.backgrounds import write_background_series
+
+TILT = math.radians(18.5)
+
+
+def _two_part_series(folder: Path, thick_mm: float) -> Path:
+    """The background series re-stacked: eight 2 mm slices every 2 mm along the normal, then,
+    2 mm past the thin part's last slice plus half the thick one, eight ``thick_mm`` slices every
+    ``thick_mm``, tilted by ``TILT`` about x."""
+    series = write_background_series(folder)
+    files = sorted(
+        series.iterdir(),
+        key=lambda f: float(pydicom.dcmread(f, stop_before_pixels=True).ImagePositionPatient[2]),
+    )
+    s, c = math.sin(TILT), math.cos(TILT)
+    x0, y0, _ = (float(v) for v in pydicom.dcmread(files[0]).ImagePositionPatient)
+    start = 14.0 + 1.0 + 0.5 * thick_mm
+    along = [2.0 * k for k in range(8)] + [start + thick_mm * k for k in range(8)]
+    for f, p, t in zip(files, along, [2.0] * 8 + [thick_mm] * 8, strict=True):
+        ds = pydicom.dcmread(f)
+        z = (p - s * y0) / c
+        ds.ImagePositionPatient = [x0, y0, z]
+        ds.ImageOrientationPatient = [1.0, 0.0, 0.0, 0.0, c, -s]
+        ds.SliceThickness = t
+        ds.SliceLocation = z
+        ds.save_as(f)
+    return series
+
+
+def _measured(series: Path, out: Path, root_along_mm: float) -> tuple[Needle, NeedleMeasurement]:
+    """A vertical needle 60 mm long whose root lies ``root_along_mm`` along the normal (in the
+    thin part, which starts at 0), rendered and measured."""
+    s, c = math.sin(TILT), math.cos(TILT)
+    z = (root_along_mm + 40.0 * s) / c
+    needle = Needle((0.0, 20.0, z), (0.0, -40.0, z))
+    plan = BackgroundPlan(
+        scans=(BackgroundScan("scan_00", needle, {"y_w_mm": 0.0}, {"y_w_mm": 0.0}),),
+        truth={"theta_r_deg": 0.0},
+    )
+    write_background_study(read_background(series), plan, out)
+    return needle, measure_needle(load_volume(out / "scan_00"), ideal_direction=needle.direction)
+
+
+@pytest.mark.parametrize("root_along_mm", [1.0, 2.0, 3.0])
+def test_a_tip_in_the_thicker_part_is_where_the_needle_ends(
+    tmp_path: Path, root_along_mm: float
+) -> None:
+    """The longitudinal profile sums the needle's signal over voxels, and a voxel of a 6 mm slice
+    stands for three times the needle a 2 mm one does: counted by voxels, the profile fell to a
+    third where the needle passed into the thick slices, and the tip came out up to 1.6 mm short
+    (once without a word).  Counted by the stack's length each voxel stands for, the tip is
+    where the needle ends."""
+    series = _two_part_series(tmp_path / "series", 6.0)
+    needle, m = _measured(series, tmp_path / "study", root_along_mm)
+    tip_along = float((m.tip_mm - needle.tip) @ needle.direction)
+    root_along = float((m.root_mm - needle.root) @ needle.direction)
+    assert abs(tip_along) < 0.35, m.warnings
+    assert abs(root_along) < 0.35
+
+
+@pytest.mark.parametrize("root_along_mm", [6.0, 7.0])
+def test_slices_that_modulate_the_needle_make_no_two_step_end(
+    tmp_path: Path, root_along_mm: float
+) -> None:
+    """Across 5 mm tilted slices the needle's signal rises and falls with the slices along it; its
+    tip, measured right, is not warned of as an end in two steps: the needle dips as low
+    elsewhere along it."""
+    series = _two_part_series(tmp_path / "series", 5.0)
+    needle, m = _measured(series, tmp_path / "study", root_along_mm)
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
+    assert not [w for w in m.warnings if "two steps" in w]
