@@ -72,6 +72,7 @@ import sys
 import tarfile
 import tempfile
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -300,6 +301,34 @@ def _num(value: float, width: int, decimals: int) -> str:
     return f"{'-':>{width}s}" if math.isnan(value) else f"{value:{width}.{decimals}f}"
 
 
+def _run_rows(
+    args: argparse.Namespace,
+    rows: Sequence[Any],
+    width: int,
+    run: Callable[[Any, Path, Path], dict[str, Any]],
+    line: Callable[[dict[str, Any]], str],
+) -> None:
+    """Each of ``rows`` written into its series (extracted once into a temporary folder) and
+    measured by ``run``, printed as its label, ``line`` of the result and the seconds it took;
+    a row whose archive is absent or whose study does not fit its series says so."""
+    with tempfile.TemporaryDirectory(prefix="needlect-realbg-") as tmp:
+        work = Path(tmp)
+        for row in rows:
+            archive = args.realct / f"{row.archive}.tar.xz"
+            if not archive.is_file():
+                print(f"{row.label:{width}s} (skipped: {archive} is absent)")
+                continue
+            t0 = time.time()
+            series = extract(args.realct, row.archive, work / "series")
+            out = (args.keep or work / "studies") / row.key
+            try:
+                r = run(row, series, out)
+            except InvalidInputError as exc:
+                print(f"{row.label:{width}s} (does not fit: {exc})")
+                continue
+            print(f"{row.label:{width}s} {line(r)} {time.time() - t0:4.0f}", flush=True)
+
+
 def verification_table(args: argparse.Namespace) -> None:
     rows = [r for r in VERIFICATION_ROWS if not args.series or r.key in args.series]
     header = (
@@ -310,28 +339,17 @@ def verification_table(args: argparse.Namespace) -> None:
     print(header)
     print("-" * len(header))
     t_all = time.time()
-    with tempfile.TemporaryDirectory(prefix="needlect-realbg-") as tmp:
-        work = Path(tmp)
-        for row in rows:
-            archive = args.realct / f"{row.archive}.tar.xz"
-            if not archive.is_file():
-                print(f"{row.label:28s} (skipped: {archive} is absent)")
-                continue
-            t0 = time.time()
-            series = extract(args.realct, row.archive, work / "series")
-            out = (args.keep or work / "studies") / row.key
-            try:
-                r = run_verification_row(row, series, out)
-            except InvalidInputError as exc:
-                print(f"{row.label:28s} (does not fit: {exc})")
-                continue
-            print(
-                f"{row.label:28s} {r['thickness']:5.1f} {r['range']:>6s} {r['length']:5.1f} "
-                f"{r['measured']:2d}/{r['n']:<2d} {_num(r['pos_err'], 7, 2)} {r['ang_err']:7.3f} "
-                f"{r['verdict']:>7s} {r['tip_max']:7.2f} {r['silent']:6d} "
-                f"{time.time() - t0:4.0f}",
-                flush=True,
-            )
+    _run_rows(
+        args,
+        rows,
+        28,
+        run_verification_row,
+        lambda r: (
+            f"{r['thickness']:5.1f} {r['range']:>6s} {r['length']:5.1f} "
+            f"{r['measured']:2d}/{r['n']:<2d} {_num(r['pos_err'], 7, 2)} {r['ang_err']:7.3f} "
+            f"{r['verdict']:>7s} {r['tip_max']:7.2f} {r['silent']:6d}"
+        ),
+    )
     print(
         f"\n(compensated with the true θ_r = {THETA_R_DEG:g}°; range: y_d mm or φ_A ± deg, * "
         f"shrunk from the paper's to fit the body; errors against the truth, pos err - where "
@@ -375,30 +393,18 @@ def main(argv: list[str] | None = None) -> int:
     print(header)
     print("-" * len(header))
     t_all = time.time()
-    with tempfile.TemporaryDirectory(prefix="needlect-realbg-") as tmp:
-        work = Path(tmp)
-        for row in rows:
-            archive = args.realct / f"{row.archive}.tar.xz"
-            if not archive.is_file():
-                print(f"{row.label:32s} (skipped: {archive} is absent)")
-                continue
-            t0 = time.time()
-            series = extract(args.realct, row.archive, work / "series")
-            out = (args.keep or work / "studies") / row.key
-            try:
-                r = run_row(row, series, out)
-            except InvalidInputError as exc:
-                print(f"{row.label:32s} (does not fit: {exc})")
-                continue
-            print(
-                f"{row.label:32s} {r['thickness']:5.1f} {r['travel']:6.0f} {r['theta']:7.4f} "
-                f"{r['alias']:6.3f} "
-                f"{r['z_rms']:6.3f} {r['z_max']:6.3f} {r['tip_max']:7.2f} {r['root_max']:8.2f} "
-                f"{r['len_max']:7.2f} {r['silent']:6d} {r['warned']:6d} "
-                f"{r['bone']:2d}/{r['n']:<2d} "
-                f"{r['measured']:2d}/{r['n']:<2d} {time.time() - t0:4.0f}",
-                flush=True,
-            )
+    _run_rows(
+        args,
+        rows,
+        32,
+        run_row,
+        lambda r: (
+            f"{r['thickness']:5.1f} {r['travel']:6.0f} {r['theta']:7.4f} {r['alias']:6.3f} "
+            f"{r['z_rms']:6.3f} {r['z_max']:6.3f} {r['tip_max']:7.2f} {r['root_max']:8.2f} "
+            f"{r['len_max']:7.2f} {r['silent']:6d} {r['warned']:6d} "
+            f"{r['bone']:2d}/{r['n']:<2d} {r['measured']:2d}/{r['n']:<2d}"
+        ),
+    )
     print(
         f"\n(θ in degrees, the rest in mm; T: the series' slice thickness (median); travel: y_W "
         f"mm; {time.time() - t_all:.0f} s)"

@@ -51,6 +51,8 @@ from needlect.synth.background_sweep import (
     body_centre_mm,
     centre_z_shifts,
     inside_many,
+    needle_checks,
+    raise_if_invalid,
     skin_entry_index,
 )
 from needlect.synth.checks import (
@@ -106,22 +108,8 @@ class BackgroundCheck:
                 self.step is None or (math.isfinite(self.step) and self.step > 0),
                 f"step {self.step} (> 0)",
             ),
-            (
-                math.isfinite(self.tip_depth_mm) and self.tip_depth_mm >= 0,
-                f"tip_depth_mm {self.tip_depth_mm} (>= 0)",
-            ),
-            (
-                math.isfinite(self.needle_length_mm) and self.needle_length_mm > 10,
-                f"needle_length_mm {self.needle_length_mm} (> 10)",
-            ),
-            (5.0 <= self.bevel_deg <= 90.0, f"bevel_deg {self.bevel_deg} (5..90)"),
         ]
-        for value in (self.center_x_mm, self.center_z_mm):
-            checks.append((value is None or math.isfinite(value), f"centre {value} (finite)"))
-        for ok, what in checks:
-            if not ok:
-                raise ValueError(f"invalid background check: {what}")
-        gauge_diameter_mm(self.gauge)  # raises ValueError for an unknown gauge
+        raise_if_invalid("background check", checks + needle_checks(self))
 
     @property
     def motion_axis(self) -> str:

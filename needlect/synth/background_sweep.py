@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,6 +46,53 @@ MAX_TRAVEL_OF_WIDTH = 0.7
 MIN_AIR_ABOVE_SKIN_MM = 5.0
 #: Distance kept between a needle's end and the edge of the image (mm).
 EDGE_MARGIN_MM = 3.0
+
+
+class _NeedlePlacement(Protocol):
+    """What a background study's needle is placed and made by (read only)."""
+
+    @property
+    def center_x_mm(self) -> float | None: ...
+    @property
+    def center_z_mm(self) -> float | None: ...
+    @property
+    def tip_depth_mm(self) -> float: ...
+    @property
+    def needle_length_mm(self) -> float: ...
+    @property
+    def gauge(self) -> int: ...
+    @property
+    def bevel_deg(self) -> float: ...
+
+
+def needle_checks(spec: _NeedlePlacement) -> list[tuple[bool, str]]:
+    """The checks of the needle's placement and make that an offset sweep and a verification
+    study on a real background share: (whether it holds, what is checked)."""
+    checks = [
+        (
+            math.isfinite(spec.tip_depth_mm) and spec.tip_depth_mm >= 0,
+            f"tip_depth_mm {spec.tip_depth_mm} (>= 0)",
+        ),
+        (
+            math.isfinite(spec.needle_length_mm) and spec.needle_length_mm > 10,
+            f"needle_length_mm {spec.needle_length_mm} (> 10)",
+        ),
+        (5.0 <= spec.bevel_deg <= 90.0, f"bevel_deg {spec.bevel_deg} (5..90)"),
+    ]
+    for value in (spec.center_x_mm, spec.center_z_mm):
+        checks.append((value is None or math.isfinite(value), f"centre {value} (finite)"))
+    try:
+        gauge_diameter_mm(spec.gauge)
+    except ValueError as exc:
+        checks.append((False, str(exc)))
+    return checks
+
+
+def raise_if_invalid(what: str, checks: list[tuple[bool, str]]) -> None:
+    """ValueError naming the first of ``checks`` that does not hold."""
+    for ok, checked in checks:
+        if not ok:
+            raise ValueError(f"invalid {what}: {checked}")
 
 
 @dataclass(frozen=True)
@@ -73,22 +120,8 @@ class BackgroundSweep:
                 f"travel_mm {self.travel_mm} (> 0)",
             ),
             (int(self.n_scans) >= 2, f"n_scans {self.n_scans} (>= 2)"),
-            (
-                math.isfinite(self.tip_depth_mm) and self.tip_depth_mm >= 0,
-                f"tip_depth_mm {self.tip_depth_mm} (>= 0)",
-            ),
-            (
-                math.isfinite(self.needle_length_mm) and self.needle_length_mm > 10,
-                f"needle_length_mm {self.needle_length_mm} (> 10)",
-            ),
-            (5.0 <= self.bevel_deg <= 90.0, f"bevel_deg {self.bevel_deg} (5..90)"),
         ]
-        for value in (self.center_x_mm, self.center_z_mm):
-            checks.append((value is None or math.isfinite(value), f"centre {value} (finite)"))
-        for ok, what in checks:
-            if not ok:
-                raise ValueError(f"invalid background sweep: {what}")
-        gauge_diameter_mm(self.gauge)  # raises ValueError for an unknown gauge
+        raise_if_invalid("background sweep", checks + needle_checks(self))
 
 
 @dataclass(frozen=True)
