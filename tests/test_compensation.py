@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given, reject, settings
 from hypothesis import strategies as st
 
 from needlect import compensation as cp
@@ -28,7 +28,8 @@ theta = st.floats(min_value=-20.0, max_value=20.0).map(math.radians)
 
 @st.composite
 def doctor_targets(draw: st.DrawFn) -> cp.NeedleTarget:
-    # around the placeholder robot's home tip, so every joint stays within its limits
+    # around the placeholder robot's home tip (most such targets are within its joints' limits;
+    # one that is not is refused as unreachable, as tests/test_robot.py checks)
     home = rb.forward(BASE, rb.Joints(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)).tip_mm
     offset = np.array([draw(pos), draw(pos), draw(pos)])
     return cp.NeedleTarget(home + offset, draw(phi_a), draw(phi_b), "doctor")
@@ -38,7 +39,12 @@ def doctor_targets(draw: st.DrawFn) -> cp.NeedleTarget:
 @given(doctor_targets(), theta, st.sampled_from([1, -1]), st.floats(0.0, 100.0))
 def test_round_trip_lands_on_doctor_target(target, th, sign, q6):
     robot = ROBOTS[sign]
-    motion = cp.compensate(robot, target, th, q6)
+    try:
+        motion = cp.compensate(robot, target, th, q6)
+    except InvalidInputError as exc:
+        if "outside its joint limits" in str(exc):
+            reject()  # e.g. 100 mm off home at φ_A = 60° and θ_r = 20°: q2 = -500.14 mm
+        raise
     tip_d, dir_d = cp.doctor_pose_from_joints(robot, motion.joints, th)
     assert np.allclose(tip_d, target.position_mm, atol=1e-7)
     assert np.allclose(dir_d, target.direction, atol=1e-9)
