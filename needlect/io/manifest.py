@@ -502,12 +502,17 @@ def sweep_problems(study: Study) -> list[str]:
             f"{where}: an offset-sweep needs at least {MIN_SWEEP_SCANS} [[scan]] entries (eq. 17's "
             f"line and its uncertainty), got {n}"
         )
-    ys = {s.y_w_mm for s in study.scans}
-    if n > 1 and len(ys) == 1 and None not in ys:  # a scan without its y_W: told by the scan
-        (y,) = ys
+    # a scan without a valid y_W is told by its own field's problem; the others are checked
+    given = [s.y_w_mm for s in study.scans if s.y_w_mm is not None]
+    if len(given) > 1 and len(set(given)) == 1:
+        which = (
+            "every [[scan]]"
+            if len(given) == n
+            else f"every [[scan]] that gives it ({len(given)} of {n})"
+        )
         problems.append(
-            f"{where}: every [[scan]] has y_w_mm = {y:g}: an offset-sweep moves the needle along "
-            "y_W between its scans; give each scan the y_W it was taken at"
+            f"{where}: {which} has y_w_mm = {given[0]:g}: an offset-sweep moves the needle "
+            "along y_W between its scans; give each scan the y_W it was taken at"
         )
     return problems
 

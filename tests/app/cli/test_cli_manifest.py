@@ -67,6 +67,25 @@ def test_every_manifest_problem_is_said_at_once(
     assert f"the study's series: {names}\n" in err, err
 
 
+def test_equal_y_w_is_said_beside_a_scan_whose_y_w_is_bad(
+    small_sweep: WrittenStudy,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Every other scan at one y_W and one scan's y_W not a number: one run says both."""
+    root = copy_study(small_sweep, tmp_path / "study")
+    text = re.sub(r"y_w_mm = [0-9.]+", "y_w_mm = 10.0", (root / "study.toml").read_text())
+    text = text.replace("y_w_mm = 10.0", 'y_w_mm = "ten"', 1)
+    (root / "study.toml").write_text(text)
+    _nothing_measured(monkeypatch)
+    assert main(["calibrate", str(root), "--out", str(tmp_path / "out")]) == EXIT_INVALID_INPUT
+    err = capsys.readouterr().err
+    assert f"{root / 'study.toml'}: 2 problems:\n" in err, err
+    assert "every [[scan]] that gives it (4 of 5) has y_w_mm = 10" in err
+    assert re.search(r"\[\[scan\]\] #1, line \d+: y_w_mm: must be a number", err), err
+
+
 def test_every_parse_error_is_said_at_once(
     small_sweep: WrittenStudy, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
