@@ -84,8 +84,8 @@ def resolve_scan(
     if not matches:
         raise ManifestError(
             f"{study.manifest_path}: {scan.where}: {scan.key} matches no CT series in the study"
-            + _skipped_note(study, scan, skipped)
             + ("" if scan.path is not None else _series_note(series, scan.series_uid is not None))
+            + _skipped_note(study, scan, skipped)
         )
     if len(matches) > 1:
         names = ", ".join(f"#{m.series_number} {m.series_uid}" for m in matches)
@@ -130,8 +130,13 @@ def _skipped_note(study: Study, scan: Scan, skipped: Sequence[Any]) -> str:
         ]
         where = f"under {scan.path!r}"
     else:
+        # a scout or a screenshot is no series a scan could have meant by its number or UID
         files = [
-            k for k in skipped if not str(k.reason).startswith(("not a DICOM file", "DICOMDIR"))
+            k
+            for k in skipped
+            if not str(k.reason).startswith(
+                ("not a DICOM file", "DICOMDIR", "localizer/scout image", "derived secondary")
+            )
         ]
         where = "in the study"
     if not files:

@@ -86,6 +86,24 @@ def test_equal_y_w_is_said_beside_a_scan_whose_y_w_is_bad(
     assert re.search(r"\[\[scan\]\] #1, line \d+: y_w_mm: must be a number", err), err
 
 
+def test_a_series_number_that_matches_none_lists_the_series_not_the_scouts(
+    small_sweep: WrittenStudy, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A scout in every scan's folder is no series a number could have meant: the message
+    lists the series that exist, and no scout."""
+    from needlect.synth.dicom_writer import write_scout
+
+    root = copy_study(small_sweep, tmp_path / "study")
+    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+        write_scout(folder, next(f for f in sorted(folder.iterdir()) if f.is_file()))
+    text = (root / "study.toml").read_text().replace('path = "scan_02"', "series_number = 99", 1)
+    (root / "study.toml").write_text(text)
+    assert main(["calibrate", str(root), "--out", str(tmp_path / "out")]) == EXIT_INVALID_INPUT
+    err = capsys.readouterr().err
+    assert "series_number = 99 matches no CT series in the study; the study's series: #1" in err
+    assert "localizer" not in err, err
+
+
 def test_every_parse_error_is_said_at_once(
     small_sweep: WrittenStudy, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
