@@ -111,8 +111,8 @@ def format_index(index: SeriesIndex, *, max_skipped: int = 20, given: str | None
             lines.append(f"series {number} ({s.series_uid}):")
             if s.error is not None:
                 lines.append(f"  ERROR: {s.error}")
-            lines.extend(f"  warning: {w}" for w in warns)
-            lines.extend(f"  note: {n}" for n in infos)
+            lines.extend(f"  warning: {_under_root(w, index.root)}" for w in warns)
+            lines.extend(f"  note: {_under_root(n, index.root)}" for n in infos)
     if index.skipped:
         lines.append("")
         lines.append("skipped files:")
@@ -123,3 +123,11 @@ def format_index(index: SeriesIndex, *, max_skipped: int = 20, given: str | None
                 f"  ... and {len(index.skipped) - max_skipped} more (see --json - for all)"
             )
     return "\n".join(lines)
+
+
+def _under_root(text: str, root: str) -> str:
+    """``text`` with the files under the listed folder ``root`` named from it, as the listing
+    names them (a series' notes name its skipped files by their whole path)."""
+    folder = root if os.path.isdir(root) else os.path.dirname(root)  # noqa: PTH112, PTH120
+    prefix = os.path.join(os.path.abspath(folder), "")  # noqa: PTH118, PTH100
+    return text.replace(prefix, "")

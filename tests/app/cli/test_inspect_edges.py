@@ -154,3 +154,19 @@ def test_inspect_counts_warnings_only_and_lists_the_notes_apart(
     assert lines[2].endswith("warnings") and lines[3].endswith(" 0"), lines[3]
     notes = [line for line in lines if line.startswith("  note: gantry tilt of 20.00 deg")]
     assert len(notes) == 1 and not any(line.startswith("  warning:") for line in lines)
+
+
+def test_inspect_names_a_series_skipped_files_from_the_listed_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A scout in the series: its note names the file as the rest of the listing does, from the
+    folder listed, not by its whole path."""
+    from needlect.synth.dicom_writer import write_scout
+
+    folder = tmp_path / "export" / "ct"
+    files = write_ct_series(truth_volume(n=6), folder, DicomWriteOptions())
+    write_scout(folder, files[0], name="scout.dcm")
+    assert main(["inspect", str(tmp_path / "export")]) == 0
+    notes = [line for line in capsys.readouterr().out.splitlines() if "note:" in line]
+    assert any("localizer/scout image (ct/scout.dcm)" in line for line in notes), notes
+    assert not any(str(tmp_path) in line for line in notes), notes
