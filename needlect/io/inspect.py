@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from needlect.io.series import SeriesIndex
 from needlect.notes import group_gaps, split_notes
@@ -71,8 +72,9 @@ def format_index(index: SeriesIndex, *, max_skipped: int = 20, given: str | None
         for s in index.series:
             pos = s.slice_positions_mm
             steps = np.diff(pos) if len(pos) > 1 else np.array([])
-            step = f"{float(np.median(steps)):.3g}" if steps.size else "-"
-            thick = s.slice_thickness_mm
+            step = _span_cell(steps) if steps.size else "-"
+            thicknesses = [h.slice_thickness_mm for h in s.slice_headers]
+            known = np.array([t for t in thicknesses if t is not None], dtype=np.float64)
             rows.append(
                 [
                     "-" if s.series_number is None else str(s.series_number),
@@ -82,7 +84,7 @@ def format_index(index: SeriesIndex, *, max_skipped: int = 20, given: str | None
                     str(s.n_slices),
                     f"{s.rows}x{s.columns}",
                     f"{s.pixel_spacing_mm[0]:.3g} x {s.pixel_spacing_mm[1]:.3g} x {step}",
-                    "-" if thick is None else f"{thick:.3g}",
+                    _span_cell(known) if known.size else _thickness_cell(s.slice_thickness_mm),
                     f"{pos[0]:.2f} .. {pos[-1]:.2f}",
                     f"{s.gantry_tilt_deg:.1f}",
                     str(len(shown[s.series_uid][0]) + (s.error is not None)),
@@ -131,3 +133,16 @@ def _under_root(text: str, root: str) -> str:
     folder = root if os.path.isdir(root) else os.path.dirname(root)  # noqa: PTH112, PTH120
     prefix = os.path.join(os.path.abspath(folder), "")  # noqa: PTH118, PTH100
     return text.replace(prefix, "")
+
+
+def _thickness_cell(thickness_mm: float | None) -> str:
+    return "-" if thickness_mm is None else f"{thickness_mm:.3g}"
+
+
+def _span_cell(values_mm: NDArray[np.float64]) -> str:
+    """A table cell for values that should be one (a stack's steps, its slices' thickness):
+    the one, or ``lo–hi`` where they differ by more than 1 %."""
+    lo, hi = float(np.min(values_mm)), float(np.max(values_mm))
+    if hi - lo <= 0.01 * max(abs(hi), 1e-9):
+        return f"{float(np.median(values_mm)):.3g}"
+    return f"{lo:.3g}–{hi:.3g}"

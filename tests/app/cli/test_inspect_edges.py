@@ -170,3 +170,29 @@ def test_inspect_names_a_series_skipped_files_from_the_listed_folder(
     notes = [line for line in capsys.readouterr().out.splitlines() if "note:" in line]
     assert any("localizer/scout image (ct/scout.dcm)" in line for line in notes), notes
     assert not any(str(tmp_path) in line for line in notes), notes
+
+
+def test_inspect_gives_a_two_part_stacks_steps_and_thickness_as_ranges(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Four 2.5 mm slices every 2.5 mm, then four 5 mm ones every 5 mm: the table shows both
+    (not the median of each), the note beside it says how the parts lie."""
+    from pydicom import dcmread
+
+    folder = tmp_path / "ct"
+    files = write_ct_series(truth_volume(n=8, step_mm=2.5), folder, DicomWriteOptions())
+    z = [0.0, 2.5, 5.0, 7.5, 11.25, 16.25, 21.25, 26.25]
+    for f, zz, t in zip(files, z, [2.5] * 4 + [5.0] * 4, strict=True):
+        ds = dcmread(f)
+        x, y, _ = (float(v) for v in ds.ImagePositionPatient)
+        ds.ImagePositionPatient = [x, y, zz]
+        ds.SliceThickness = t
+        ds.save_as(f)
+    assert main(["inspect", str(folder)]) == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    row = lines[next(i for i, line in enumerate(lines) if line.startswith("series  ")) + 1]
+    # the steps along the normal (2.5 and 3.75 where the parts meet, then 5) and the thickness
+    assert "x 2.5–5 " in row, row
+    assert " 2.5–5 " in row.split("x 2.5–5 ", 1)[1], row
+    assert "2.50 mm (4 slices, every 2.50 mm), 5.00 mm (4 slices, every 5.00 mm)" in out
