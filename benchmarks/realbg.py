@@ -199,12 +199,18 @@ def extent_warned(warnings: list[str]) -> bool:
     return any(_EXTENT.search(text.lower()) for text in warnings)
 
 
-def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
+def calibrated_row(row: Row, series: Path, out: Path) -> tuple[Any, dict[str, Any], Any]:
+    """The offset sweep of ``row`` written into ``series`` at ``out`` and calibrated: the
+    background read, the study's truth and the calibration (``calibrate_study``'s result)."""
     bg = read_background(series)
     plan = plan_background_sweep(bg.volume, row.sweep)
     write_background_study(bg, plan, out, BackgroundWriteOptions(force=True))
     truth = json.loads((out / "truth.json").read_text())
-    result = calibrate_study(out)
+    return bg, truth, calibrate_study(out)
+
+
+def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
+    bg, truth, result = calibrated_row(row, series, out)
     theta = truth["theta_r_deg"]
     z_err, tip_err, root_err, len_err = [], [], [], []
     silent = measured = warned = 0

@@ -310,16 +310,11 @@ def bevel_groups() -> dict[str, list[TipRow]]:
 def realbg_groups(realct: Path) -> tuple[dict[str, list[TipRow]], dict[str, int]]:
     """Per real-background row of ``realbg.py``: every scan's errors (:data:`TipRow`; the
     silent piece as ``realbg.py`` counts it) and how many scans warn of their tip."""
-    import json
     import tempfile
 
-    from realbg import ROWS, extent_warned, extract
+    from realbg import ROWS, calibrated_row, extent_warned, extract
 
-    from needlect.app.pipeline import calibrate_study
     from needlect.results import scan_warnings
-    from needlect.synth.background import read_background
-    from needlect.synth.background_study import BackgroundWriteOptions, write_background_study
-    from needlect.synth.background_sweep import plan_background_sweep
 
     out: dict[str, list[TipRow]] = {}
     warned: dict[str, int] = {}
@@ -328,14 +323,11 @@ def realbg_groups(realct: Path) -> tuple[dict[str, list[TipRow]], dict[str, int]
         for row in ROWS:
             if not (realct / f"{row.archive}.tar.xz").is_file():
                 continue
-            bg = read_background(extract(realct, row.archive, work / "series"))
-            study = work / "studies" / row.key
-            plan = plan_background_sweep(bg.volume, row.sweep)
-            write_background_study(bg, plan, study, BackgroundWriteOptions(force=True))
-            truth = json.loads((study / "truth.json").read_text())
+            series = extract(realct, row.archive, work / "series")
+            _, truth, result = calibrated_row(row, series, work / "studies" / row.key)
             rows: list[TipRow] = []
             n_warned = 0
-            for s, t in zip(calibrate_study(study).scans, truth["scans"], strict=True):
+            for s, t in zip(result.scans, truth["scans"], strict=True):
                 m = s.measurement
                 if m is None:
                     rows.append(NOT_FOUND)

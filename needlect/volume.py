@@ -121,6 +121,19 @@ class SliceGeometry:
         return float(np.median(np.diff(pos)))
 
     @cached_property
+    def slice_length_mm(self) -> FloatArray:
+        """Per slice, the length of the stack along the normal it stands for: half the distance
+        between its neighbours (to its one neighbour at either end; the nominal thickness, else
+        1 mm, for a single slice).  The spacing on an evenly spaced stack."""
+        pos = self.slice_positions_mm
+        if pos.size < 2:
+            return _read_only(np.full(pos.size, float(self.slice_thickness_mm or 1.0)))
+        length = np.empty_like(pos)
+        length[1:-1] = 0.5 * (pos[2:] - pos[:-2])
+        length[0], length[-1] = pos[1] - pos[0], pos[-1] - pos[-2]
+        return _read_only(np.asarray(length, dtype=np.float64))
+
+    @cached_property
     def uniform_spacing(self) -> bool:
         """True when every slice step matches the median within 1 % (and 0.01 mm)."""
         pos = self.slice_positions_mm
@@ -296,6 +309,11 @@ class CTVolume:
     def slice_spacing_mm(self) -> float:
         """Median slice step along the normal (:attr:`SliceGeometry.slice_spacing_mm`)."""
         return self.geometry.slice_spacing_mm
+
+    @property
+    def slice_length_mm(self) -> FloatArray:
+        """Per slice, the stack length it stands for (:attr:`SliceGeometry.slice_length_mm`)."""
+        return self.geometry.slice_length_mm
 
     @property
     def uniform_spacing(self) -> bool:

@@ -327,11 +327,8 @@ def _stack_length_factor(volume: CTVolume, slices: NDArray[np.int64]) -> FloatAr
     by length instead."""
     if volume.uniform_spacing or volume.n_slices < 2:
         return 1.0
-    pos = np.asarray(volume.slice_positions_mm, dtype=np.float64)
-    step = np.empty_like(pos)
-    step[1:-1] = 0.5 * (pos[2:] - pos[:-2])
-    step[0], step[-1] = pos[1] - pos[0], pos[-1] - pos[-2]
-    return np.asarray(step[slices] / float(np.median(step)), dtype=np.float64)
+    length = volume.slice_length_mm
+    return np.asarray(length[slices] / float(np.median(length)), dtype=np.float64)
 
 
 def _modelled_line(

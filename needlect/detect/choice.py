@@ -103,11 +103,10 @@ def _angle_deg(axis: FloatArray, direction: FloatArray) -> float:
 
 
 def _along_ideal(rivals: list[Candidate], ideal: FloatArray | None) -> Candidate | None:
-    """Of candidates that stand out alike, the one along ``ideal`` (within ``IDEAL_NEAR_DEG``,
-    every other at least ``IDEAL_MARGIN_DEG`` further from it), or None."""
+    """Of candidates that stand out alike, the one along ``ideal`` (a unit vector; within
+    ``IDEAL_NEAR_DEG``, every other at least ``IDEAL_MARGIN_DEG`` further from it), or None."""
     if ideal is None:
         return None
-    ideal = np.asarray(ideal, dtype=np.float64) / float(np.linalg.norm(ideal))
     ranked = sorted(rivals, key=lambda c: _angle_deg(c.axis, ideal))
     best = _angle_deg(ranked[0].axis, ideal)
     if best > IDEAL_NEAR_DEG or _angle_deg(ranked[1].axis, ideal) < best + IDEAL_MARGIN_DEG:
@@ -117,7 +116,6 @@ def _along_ideal(rivals: list[Candidate], ideal: FloatArray | None) -> Candidate
 
 def _set_aside_note(chosen: Candidate, rivals: list[Candidate], ideal: FloatArray | None) -> str:
     assert ideal is not None
-    ideal = np.asarray(ideal, dtype=np.float64) / float(np.linalg.norm(ideal))
     others = "; ".join(
         f"{c.length_mm:.0f} mm at {_fmt(c.centre_mm)}, {_angle_deg(c.axis, ideal):.0f}° off it"
         for c in rivals
@@ -143,8 +141,8 @@ def choose_needle(
     to (:func:`complete_needle` at half that level), or NeedleNotFoundError.  With ``region``
     the search is in that block (``excess`` is computed there only).
 
-    Two candidates that stand out alike are ambiguous, unless ``ideal_direction`` (a unit
-    vector) tells them apart (:func:`_along_ideal`); then what was set aside is said in
+    Two candidates that stand out alike are ambiguous, unless ``ideal_direction`` (of any
+    length) tells them apart (:func:`_along_ideal`); then what was set aside is said in
     ``notes``.
 
     Needle-like pieces that the whole needle contains are pieces of the same needle (split by a
@@ -152,6 +150,9 @@ def choose_needle(
     that are not metal do not compete with one that is (:func:`_metal_first`, for a needle of
     ``needle_diameter_mm``).
     """
+    if ideal_direction is not None:  # a unit vector from here on
+        ideal_direction = np.asarray(ideal_direction, dtype=np.float64)
+        ideal_direction = ideal_direction / float(np.linalg.norm(ideal_direction))
     if excess is None:
         excess = thin_structure_excess(volume, region=region)
     if region is None:

@@ -448,16 +448,11 @@ SHOULDER_BACKGROUND_SHARE = 0.3
 
 
 def _slice_step_at(volume: CTVolume, points_mm: FloatArray) -> FloatArray:
-    """The slice step (mm along the normal) at each of ``points_mm``: of the nearest slice,
-    half the distance between its neighbours (the spacing on an evenly spaced stack)."""
-    pos = np.asarray(volume.slice_positions_mm, dtype=np.float64)
-    if pos.size < 2:
-        return np.full(len(points_mm), float(volume.slice_thickness_mm or 1.0))
-    step = np.empty_like(pos)
-    step[1:-1] = 0.5 * (pos[2:] - pos[:-2])
-    step[0], step[-1] = pos[1] - pos[0], pos[-1] - pos[-2]
-    k = np.clip(np.rint(volume.patient_to_voxel(points_mm)[:, 0]), 0, pos.size - 1)
-    return np.asarray(step[k.astype(np.int64)], dtype=np.float64)
+    """The slice step (mm along the normal) at each of ``points_mm``: the stack length its
+    nearest slice stands for (:attr:`~needlect.volume.CTVolume.slice_length_mm`)."""
+    length = volume.slice_length_mm
+    k = np.clip(np.rint(volume.patient_to_voxel(points_mm)[:, 0]), 0, length.size - 1)
+    return np.asarray(length[k.astype(np.int64)], dtype=np.float64)
 
 
 def end_shoulder_mm(

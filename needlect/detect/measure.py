@@ -375,11 +375,7 @@ def _dips_like(extent: Extent, inside_mm: float) -> bool:
     than ``SHOULDER_DIPS_SHARE`` of them: a needle across thick slices, which the slices
     modulate along it, or one whose signal bone under it lowers, dips like a shoulder anyway."""
     margin = inside_mm + 3.0
-    interior = (
-        (extent.present | ((extent.t_mm >= extent.t_lo_mm) & (extent.t_mm <= extent.t_hi_mm)))
-        & (extent.t_mm > extent.t_lo_mm + margin)
-        & (extent.t_mm < extent.t_hi_mm - margin)
-    )
+    interior = (extent.t_mm > extent.t_lo_mm + margin) & (extent.t_mm < extent.t_hi_mm - margin)
     if not interior.any() or extent.plateau_hu <= 0:
         return False
     low = extent.excess_hu[interior] <= SHOULDER_HIGH * extent.plateau_hu
