@@ -46,8 +46,15 @@ FLANK_MIN_SIGNAL = 0.1
 #: columns' centroid is biased (up to 0.12 mm on 1 mm slices), the weak flanks' is noisy
 FLANK_WEAK_SIGNAL = 0.015
 FLANK_WEAK_SIGMAS = 3.0
-#: the tube's half-width across the slices, in slice thicknesses (or spacings, if larger)
+#: the measuring box's margin across the slices, in slice thicknesses (or spacings, if larger)
 SSP_HALF_WIDTHS = 1.5
+#: The tube's half-width across the slices: TUBE_SLICE_WIDTHS slice thicknesses (or spacings,
+#: if larger) beyond half a spacing and a millimetre (the needle's width and the axis's
+#: uncertainty).  The slices beyond see under 1-3 % of the needle through a Gaussian profile
+#: (none through a rectangular or triangular one), but what lies there is still summed into the
+#: sections: bone 6-10 mm across the slices from a needle (a skull base beside it on a tilted
+#: 4 mm stack) pulled the sections' depth by up to 0.8 mm and turned the axis by 3°.
+TUBE_SLICE_WIDTHS = 0.8
 #: the ends are looked for, and the sections of the line fits taken, within this of the
 #: thresholded needle's extent along the axis
 END_SEARCH_MM = 3.0
@@ -422,7 +429,7 @@ def refine_axis(
     spacing = max(volume.slice_spacing_mm, 1e-3)
     pix = float(max(volume.pixel_spacing_mm))
     a_in = IN_PLANE_HALF_WIDTH_MM + pix
-    through = SSP_HALF_WIDTHS * max(thickness, spacing) + 0.5 * spacing + 1.0
+    through = TUBE_SLICE_WIDTHS * max(thickness, spacing) + 0.5 * spacing + 1.0
     section = max(pix, 1.0)
     end_shear = (max(thickness, spacing), section) if planes is None else None
     clipped = clipped_columns(volume, box, clip_top_hu)

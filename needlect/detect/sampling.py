@@ -73,9 +73,10 @@ def near_axis_window(
 ) -> FloatArray:
     """Weights near the axis for the across-slice tilt of a needle that lies along the slices.
 
-    The tube reaches 1.5 slice widths across the slices and several pixels in the image plane,
-    so that a section's centroid holds all of the needle's sampled slice profile, which its
-    depth needs.  The tilt does not: where the needle rises across the slices by less than a
+    The tube reaches across the slices as far as the needle's slice profile (0.8 slice widths
+    beyond half a spacing and a millimetre) and several pixels in the image plane, so that a
+    section's centroid holds all of the needle's sampled slice profile, which its depth needs.
+    The tilt does not: where the needle rises across the slices by less than a
     quarter spacing (``TILT_MAX_RISE``), every section samples the profile at nearly the same
     phase, so its sampling bias is the same along the needle and leaves the slope alone, while
     the far voxels add noise with a long lever arm and no signal.  This window is flat near the
@@ -83,8 +84,9 @@ def near_axis_window(
     the needle does not step the centroid): across the slices from ``TILT_FLAT`` to
     ``TILT_ZERO`` slice widths (plus half the needle's width), in the image plane from half a
     pixel to one and a half pixels beyond the needle's half-width.  It is centred on the
-    current axis and so follows the fit.  On 5 mm slices the slope then carries a third to a
-    half of the noise it carries without the window.
+    current axis and so follows the fit.  Where the tube ends before ``TILT_ZERO`` (on slices
+    thicker than about 2 mm, see :data:`needlect.detect.axis.TUBE_SLICE_WIDTHS`) its edge is
+    the window across the slices, and only the image plane's taper applies.
     """
     half_needle = 0.5 * NEEDLE_WIDTH_MM
     width = max(thickness, spacing)

@@ -1507,14 +1507,16 @@ def test_slice_signals_of_a_level_needle_are_symmetric_about_it(
 ) -> None:
     """Midway between two planes the two slices see the needle equally and most; on a plane
     its own slice sees it most and its two neighbours equally (unclipped: the signals are
-    samples of a symmetric profile; the noise of one slice's signal is ~4 HU mm here)."""
+    samples of a symmetric profile; the noise of one slice's signal is ~4 HU mm here).  Every
+    slice within 1.5 thicknesses of the needle (which sees over 0.2 % of its peak) is there."""
     opts = RenderOptions(clip="none", noise_hu=10.0, seed=3)
     vol = render_volume(_gapped(), vertical_needle(5.0, z_needle), CLUTTER, opts)
     m = measure_needle(vol, ideal_direction=np.array([0.0, 1.0, 0.0]))
     planes = vol.slice_origins_mm[:, 2]
     got = {z: v for z, v, _ in m.slice_signals}
     assert not any(c for _, _, c in m.slice_signals)
-    assert set(got) <= set(planes.tolist()) and len(got) >= 4
+    seeing = {float(z) for z in planes if abs(z - z_needle) <= 1.5 * 5.0}
+    assert seeing <= set(got) <= set(planes.tolist())
     a, b = got[planes[pair[0]]], got[planes[pair[1]]]
     peak = max(got.values())
     assert abs(a - b) <= 0.01 * peak + 12.0

@@ -15,7 +15,7 @@ import pytest
 from needlect.calibrate import sweep_consistency
 from needlect.detect import measure_needle
 from needlect.errors import EXIT_MEASUREMENT_FAILED, NeedleNotFoundError
-from needlect.synth.phantom import Clutter, Ellipse2D, Needle
+from needlect.synth.phantom import Clutter, Ellipse2D, Needle, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.solids import Rod
@@ -239,11 +239,12 @@ def test_a_needle_cut_in_two_by_streaks_is_one_needle(index: int) -> None:
         assert m.root_at_edge
 
 
-def test_a_tip_in_a_rib_whose_signal_falls_in_two_steps_is_warned_of() -> None:
-    """On 5 mm slices a tip that ends inside a rib: the rib goes on past the tip, narrower than
-    the background's shell, at half the needle's excess over the tissue beside it, and the
-    signal on the axis ends at the rib's far side, 4.2 mm past the tip.  Which step is the
-    end the signal cannot say; it is warned of, with how far in the first step lies."""
+def test_a_tip_in_a_rib_on_thick_slices_is_where_the_needle_ends() -> None:
+    """On 5 mm slices a tip that ends 3.7 mm inside a rib: the rib goes on past the tip at half
+    the needle's excess over the tissue beside it.  A tube reaching 1.5 slice thicknesses across
+    the slices held the rib whole, its shell beyond it, and the tip came out at the rib's far
+    side, 4.2 mm long; reaching as far as the needle's slice profile, the tube's shell holds the
+    rib and its planar background takes it away."""
     from needlect.synth.random_interfaces import random_interface_phantom
 
     p = random_interface_phantom(16)
@@ -252,11 +253,36 @@ def test_a_tip_in_a_rib_whose_signal_falls_in_two_steps_is_warned_of() -> None:
     m = measure_needle(
         vol, ideal_direction=p.needle.direction, needle_diameter_mm=p.needle.diameter_mm
     )
+    assert float(np.linalg.norm(m.tip_mm - p.needle.tip)) < 0.5, m.warnings
+    assert not [w for w in m.warnings if "two steps" in w]
+
+
+def test_a_tip_whose_signal_falls_in_two_steps_is_warned_of() -> None:
+    """The needle's line goes on past its tip as something thin at 55 % of its excess for 4 mm
+    (the needle's own partial volume in bone, or a bony ridge along it): the signal falls in two
+    steps, the half-maximum lies at the second, and which step is the tip the signal cannot say.
+    It is warned of, with how far in the first step lies."""
+    needle = Needle.from_gauge((5.0, -15.0, 0.3), (5.0, -75.0, 0.3), 18)
+    beyond = replace(needle, root_mm=needle.tip_mm, tip_mm=(5.0, -11.0, 0.3), hu=0.55 * needle.hu)
+    geometry = ScanGeometry(
+        rows=160,
+        cols=160,
+        pixel_mm=(1.0, 1.0),
+        slice_thickness_mm=2.5,
+        slice_spacing_mm=2.5,
+        n_slices=16,
+        z_start_mm=-20.0,
+        center_xy_mm=(0.0, -20.0),
+    )
+    body = body_clutter(half_width_mm=70.0, half_height_mm=55.0, fat_mm=8.0)
+    options = RenderOptions(noise_hu=10.0, seed=3, clip="none")
+    vol = render_volume(geometry, (needle, beyond), body, options)
+    m = measure_needle(vol, ideal_direction=needle.direction)
     (warning,) = [w for w in m.warnings if "falls in two steps" in w]
     assert warning.startswith("the needle's tip is not found for sure")
     inside = float(warning.split("to about half for ")[1].split(" mm")[0])
     # the true tip lies at the first step, about as far in as the warning says
-    t_true = float((p.needle.tip - m.tip_mm) @ m.direction)
+    t_true = float((np.asarray(needle.tip_mm) - m.tip_mm) @ m.direction)
     assert t_true < -3.0
     assert abs(-t_true - inside) < 1.0
 
