@@ -420,9 +420,14 @@ def test_ctrl_c_stops_the_batch_without_half_written_results(
     for r in results:
         json.loads(r.read_text())  # whole
     assert not [p for p in out.rglob("*.tmp")]
+    # a study's state is written last, so one whose result was written as Ctrl-C came may have
+    # none: it is redone, the ones with a state are skipped (the one shown done has its state)
+    states = sorted(out.glob(f"s*/{STATE_NAME}"))
+    assert 1 <= len(states) <= len(results)
     again = run_batch(plan_jobs(root, out)[1], n_jobs=1)
-    assert sum(o.skipped for o in again.outcomes) == len(results)
+    assert sum(o.skipped for o in again.outcomes) == len(states)
     assert again.exit_code == 0
+    assert len(sorted(out.glob("s*/calibration.json"))) == 8
 
 
 def test_long_errors_are_cut_at_a_word_and_shown_whole_below() -> None:
