@@ -469,9 +469,9 @@ def end_shoulder_mm(
     there to nothing at the end; None where it falls once.
 
     A needle's own signal ends in one step, as sharp as the image plane's blur.  A shoulder is
-    something bright that goes on along the axis past one of the steps: bone narrower than the
-    background's shell (a rib that the tip ends in, on thick slices), whose excess over the soft
-    tissue beside it is half the needle's.  The end is then at either step, and which one the
+    something thin that goes on along the axis past one of the steps (a bony ridge along the
+    needle, or the needle's own partial volume in bone), whose excess over the soft tissue beside
+    it is about half the needle's.  The end is then at either step, and which one the
     signal alone cannot say."""
     point = np.asarray(point, dtype=np.float64)
     axis = np.asarray(axis, dtype=np.float64)
