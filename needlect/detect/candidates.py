@@ -6,7 +6,7 @@ the metal line that a wider component holds, and a needle completed along its ax
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -92,6 +92,87 @@ def _principal(
     cov = (d * w[:, None]).T @ d / w.sum()
     evals, evecs = np.linalg.eigh(cov)
     return centre, evecs[:, -1], evals[::-1]
+
+
+#: The thresholded needle's line where something touching it joined its component
+#: (:func:`core_line`): a voxel lies on a line within CORE_IN_PLANE_MM and a pixel of it in the
+#: image plane and within half a slice width and CORE_ACROSS_MM across the slices; the lines
+#: tried pass through two of the CORE_TRIED brightest voxels, at least half the component's
+#: length apart.
+CORE_IN_PLANE_MM = 0.5
+CORE_ACROSS_MM = 0.25
+CORE_TRIED = 48
+#: ... looked for only where the voxels on the principal line carry less than
+#: CORE_MAX_ON_SHARE of the component's excess, and taken only where it carries more and is
+#: turned more than CORE_MIN_TURN_DEG from the principal line: the axis fit finds the needle
+#: from a start that close (bone or a skull around the needle leaves voxels off the line without
+#: turning it)
+CORE_MAX_ON_SHARE = 0.8
+CORE_MIN_TURN_DEG = 1.0
+
+
+def _off_line(
+    volume: CTVolume,
+    points: FloatArray,
+    centre: FloatArray,
+    axis: FloatArray,
+    half: tuple[float, float],
+) -> NDArray[np.bool_]:
+    """Which of ``points`` (LPS mm) lie off the line ``centre + t axis``: outside the ellipse of
+    half-widths ``half`` (across the slices, in the image plane; mm) around it."""
+    e1, e2 = perp_basis(axis, volume.slice_normal)
+    rel = points - centre
+    return np.asarray(((rel @ e1) / half[0]) ** 2 + ((rel @ e2) / half[1]) ** 2 > 1.0)
+
+
+def core_line(volume: CTVolume, cand: Candidate) -> Candidate:
+    """``cand`` with its centre and axis those of its core, where much of its signal lies off its
+    principal line: of the lines through two of its brightest voxels, the one whose voxels on it
+    carry the most excess, fitted again (principal line, by excess) to the voxels on it.
+
+    A thin wire or a clip that touches the needle at the threshold joins its component and turns
+    the component's principal line towards itself (by 7° where a wire as bright as the needle
+    crosses over it 4 mm across 3 mm slices); the axis fit starts from that line and may not find
+    its way back onto the needle.  The needle is the most of the component's signal along one
+    line.  Where the principal line holds ``CORE_MAX_ON_SHARE`` of the signal, or the core's
+    holds no more or is within ``CORE_MIN_TURN_DEG`` of it, this is ``cand`` itself."""
+    points, weights = cand.points_mm, np.asarray(cand.excess, dtype=np.float64)
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    half = (
+        0.5 * max(thickness, volume.slice_spacing_mm) + CORE_ACROSS_MM,
+        CORE_IN_PLANE_MM + float(max(volume.pixel_spacing_mm)),
+    )
+    off = _off_line(volume, points, cand.centre_mm, cand.axis, half)
+    total = float(weights.sum())
+    if total <= 0 or float(weights[~off].sum()) >= CORE_MAX_ON_SHARE * total:
+        return cand
+    t = (points - cand.centre_mm) @ cand.axis
+    tried = np.argsort(weights)[::-1][:CORE_TRIED]
+    best, best_score = None, -1.0
+    for k, i in enumerate(tried):
+        for j in tried[k + 1 :]:
+            if abs(t[i] - t[j]) < 0.5 * cand.length_mm:
+                continue
+            axis = points[j] - points[i]
+            axis = axis / float(np.linalg.norm(axis))
+            on = ~_off_line(volume, points, points[i], axis, half)
+            score = float(weights[on].sum())
+            if score > best_score:
+                best, best_score = on, score
+    if best is None or best.sum() < 3:
+        return cand
+    centre, axis, _ = _principal(points[best], weights[best])
+    for _ in range(3):
+        on = ~_off_line(volume, points, centre, axis, half)
+        if on.sum() < 3 or np.array_equal(on, best):
+            break
+        best = on
+        centre, axis, _ = _principal(points[best], weights[best])
+    turn_deg = math.degrees(math.acos(min(1.0, abs(float(axis @ cand.axis)))))
+    gained = float(weights[best].sum()) > float(weights[~off].sum())
+    if turn_deg <= CORE_MIN_TURN_DEG or not gained:
+        return cand
+    return replace(cand, centre_mm=centre, axis=axis)
 
 
 def make_candidate(

@@ -11,7 +11,7 @@ import numpy as np
 
 from needlect.detect.axis import SSP_HALF_WIDTHS, AxisFit, refine_axis, saturation_level
 from needlect.detect.box import MeasuringBox, measuring_box
-from needlect.detect.candidates import Candidate
+from needlect.detect.candidates import Candidate, core_line
 from needlect.detect.choice import choose_needle, find_needle_near_binned
 from needlect.detect.common import ExcessArray, FloatArray
 from needlect.detect.ends import CLUTTER_WARN, end_surroundings_hu
@@ -147,9 +147,9 @@ def _find_needle(
         cand, level, whole = choose_needle(
             volume, excess, ideal_direction=ideal_direction, notes=notes
         )
-        return _Found(excess, cand, level, whole, tuple(notes))
+        return _Found(excess, cand, level, core_line(volume, whole), tuple(notes))
     excess, cand, level, whole = found
-    return _Found(excess, cand, level, whole, tuple(notes))
+    return _Found(excess, cand, level, core_line(volume, whole), tuple(notes))
 
 
 def _fit_axis(
