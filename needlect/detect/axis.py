@@ -51,9 +51,11 @@ SSP_HALF_WIDTHS = 1.5
 #: The tube's half-width across the slices: TUBE_SLICE_WIDTHS slice thicknesses (or spacings,
 #: if larger) beyond half a spacing and a millimetre (the needle's width and the axis's
 #: uncertainty).  The slices beyond see under 1-3 % of the needle through a Gaussian profile
-#: (none through a rectangular or triangular one), but what lies there is still summed into the
-#: sections: bone 6-10 mm across the slices from a needle (a skull base beside it on a tilted
-#: 4 mm stack) pulled the sections' depth by up to 0.8 mm and turned the axis by 3°.
+#: (none through a rectangular or triangular one), but a tube reaching them sums what lies there
+#: into the sections: at 1.5 widths, bone 6-10 mm across the slices from a needle (a skull base
+#: beside it on a tilted 4 mm stack) pulls the depth by 0.8 mm and turns the axis by 3°
+#: (``tests/detect/test_bone_beside_needle.py``); at 0.7, 5 mm sweeps begin to lose their
+#: intervals.
 TUBE_SLICE_WIDTHS = 0.8
 #: the ends are looked for, and the sections of the line fits taken, within this of the
 #: thresholded needle's extent along the axis
