@@ -20,7 +20,7 @@ from needlect.synth.background import read_background
 from needlect.synth.background_study import write_background_study
 from needlect.synth.background_sweep import BackgroundPlan, BackgroundScan
 from needlect.synth.phantom import Needle
-from tests.helpers.backgrounds import write_background_series
+from tests.helpers.backgrounds import restack_tilted, write_background_series
 
 TILT = math.radians(18.5)
 BONE_HU = 1000.0
@@ -30,20 +30,10 @@ def _tilted_with_bone(folder: Path, tip: np.ndarray, dz_mm: tuple[float, float])
     """The background series re-stacked as 4 mm slices every 4 mm tilted by ``TILT`` about x,
     with bone wherever a pixel lies ``dz_mm`` (from, to) along z from ``tip``, within 4 mm of it
     in x and from 12 mm before it to 2 mm past it along the needle (y)."""
-    series = write_background_series(folder)
-    files = sorted(
-        series.iterdir(),
-        key=lambda f: float(pydicom.dcmread(f, stop_before_pixels=True).ImagePositionPatient[2]),
-    )
     s, c = math.sin(TILT), math.cos(TILT)
-    x0, y0, _ = (float(v) for v in pydicom.dcmread(files[0]).ImagePositionPatient)
-    for k, f in enumerate(files):
-        ds = pydicom.dcmread(f)
-        z0 = (4.0 * k - 20.0 - s * y0) / c
-        ds.ImagePositionPatient = [x0, y0, z0]
-        ds.ImageOrientationPatient = [1.0, 0.0, 0.0, 0.0, c, -s]
-        ds.SliceThickness = 4.0
-        ds.SliceLocation = z0
+
+    def add_bone(ds: pydicom.Dataset) -> None:
+        x0, y0, z0 = (float(v) for v in ds.ImagePositionPatient)
         stored = ds.pixel_array.astype(np.int32)
         dr, dc = (float(v) for v in ds.PixelSpacing)
         col, row = np.meshgrid(np.arange(stored.shape[1]), np.arange(stored.shape[0]))
@@ -57,8 +47,9 @@ def _tilted_with_bone(folder: Path, tip: np.ndarray, dz_mm: tuple[float, float])
         )
         stored[bone] = int(BONE_HU - float(ds.RescaleIntercept))
         ds.PixelData = stored.astype(np.uint16).tobytes()
-        ds.save_as(f)
-    return series
+
+    along = [4.0 * k - 20.0 for k in range(16)]
+    return restack_tilted(write_background_series(folder), along, [4.0] * 16, TILT, add_bone)
 
 
 @pytest.mark.parametrize("dz_mm", [(-9.5, -6.5), (6.5, 9.5)])

@@ -10,7 +10,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-import pydicom
 import pytest
 
 from needlect.detect import NeedleMeasurement, measure_needle
@@ -19,7 +18,7 @@ from needlect.synth.background import read_background
 from needlect.synth.background_study import write_background_study
 from needlect.synth.background_sweep import BackgroundPlan, BackgroundScan
 from needlect.synth.phantom import Needle
-from tests.helpers.backgrounds import write_background_series
+from tests.helpers.backgrounds import restack_tilted, write_background_series
 
 TILT = math.radians(18.5)
 
@@ -28,24 +27,10 @@ def _two_part_series(folder: Path, thick_mm: float) -> Path:
     """The background series re-stacked: eight 2 mm slices every 2 mm along the normal, then,
     2 mm past the thin part's last slice plus half the thick one, eight ``thick_mm`` slices every
     ``thick_mm``, tilted by ``TILT`` about x."""
-    series = write_background_series(folder)
-    files = sorted(
-        series.iterdir(),
-        key=lambda f: float(pydicom.dcmread(f, stop_before_pixels=True).ImagePositionPatient[2]),
-    )
-    s, c = math.sin(TILT), math.cos(TILT)
-    x0, y0, _ = (float(v) for v in pydicom.dcmread(files[0]).ImagePositionPatient)
     start = 14.0 + 1.0 + 0.5 * thick_mm
     along = [2.0 * k for k in range(8)] + [start + thick_mm * k for k in range(8)]
-    for f, p, t in zip(files, along, [2.0] * 8 + [thick_mm] * 8, strict=True):
-        ds = pydicom.dcmread(f)
-        z = (p - s * y0) / c
-        ds.ImagePositionPatient = [x0, y0, z]
-        ds.ImageOrientationPatient = [1.0, 0.0, 0.0, 0.0, c, -s]
-        ds.SliceThickness = t
-        ds.SliceLocation = z
-        ds.save_as(f)
-    return series
+    thickness = [2.0] * 8 + [thick_mm] * 8
+    return restack_tilted(write_background_series(folder), along, thickness, TILT)
 
 
 def _measured(series: Path, out: Path, root_along_mm: float) -> tuple[Needle, NeedleMeasurement]:

@@ -4,7 +4,12 @@ needle in it."""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable, Sequence
 from pathlib import Path
+
+import pydicom
+from pydicom.dataset import Dataset
 
 from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series
 from needlect.synth.phantom import body_clutter
@@ -61,3 +66,32 @@ def write_background_series(folder: Path, *, seed: int = 5) -> Path:
     )
     write_ct_series(volume, folder, options)
     return folder
+
+
+def restack_tilted(
+    series: Path,
+    along_mm: Sequence[float],
+    thickness_mm: Sequence[float],
+    tilt_rad: float,
+    edit: Callable[[Dataset], None] | None = None,
+) -> Path:
+    """The series' slices (in order of z) moved to ``along_mm`` along the normal of a stack
+    tilted by ``tilt_rad`` about x, each with its ``thickness_mm``; ``edit`` may change each
+    slice's dataset (its pixels) after it is moved, before it is saved."""
+    files = sorted(
+        series.iterdir(),
+        key=lambda f: float(pydicom.dcmread(f, stop_before_pixels=True).ImagePositionPatient[2]),
+    )
+    s, c = math.sin(tilt_rad), math.cos(tilt_rad)
+    x0, y0, _ = (float(v) for v in pydicom.dcmread(files[0]).ImagePositionPatient)
+    for f, p, t in zip(files, along_mm, thickness_mm, strict=True):
+        ds = pydicom.dcmread(f)
+        z = (p - s * y0) / c
+        ds.ImagePositionPatient = [x0, y0, z]
+        ds.ImageOrientationPatient = [1.0, 0.0, 0.0, 0.0, c, -s]
+        ds.SliceThickness = t
+        ds.SliceLocation = z
+        if edit is not None:
+            edit(ds)
+        ds.save_as(f)
+    return series
