@@ -309,14 +309,23 @@ def _num(value: float, width: int, decimals: int) -> str:
 
 def _run_rows(
     args: argparse.Namespace,
-    rows: Sequence[Any],
+    title: str,
+    header: str,
     width: int,
+    rows: Sequence[Any],
     run: Callable[[Any, Path, Path], dict[str, Any]],
     line: Callable[[dict[str, Any]], str],
+    footer: Callable[[float], str],
 ) -> None:
-    """Each of ``rows`` written into its series (extracted once into a temporary folder) and
-    measured by ``run``, printed as its label, ``line`` of the result and the seconds it took;
-    a row whose archive is absent or whose study does not fit its series says so."""
+    """The table: ``title``, ``header`` (its first column ``width`` wide, as the labels), then
+    each of ``rows`` written into its series (extracted once into a temporary folder) and
+    measured by ``run``, printed as its label, ``line`` of the result and the seconds it took (a
+    row whose archive is absent or whose study does not fit its series says so), and ``footer``
+    of the seconds it all took."""
+    print(f"{title}\n")
+    print(header)
+    print("-" * len(header))
+    t_all = time.time()
     with tempfile.TemporaryDirectory(prefix="needlect-realbg-") as tmp:
         work = Path(tmp)
         for row in rows:
@@ -333,6 +342,7 @@ def _run_rows(
                 print(f"{row.label:{width}s} (does not fit: {exc})")
                 continue
             print(f"{row.label:{width}s} {line(r)} {time.time() - t0:4.0f}", flush=True)
+    print(footer(time.time() - t_all))
 
 
 def verification_table(args: argparse.Namespace) -> None:
@@ -341,26 +351,23 @@ def verification_table(args: argparse.Namespace) -> None:
         f"{'row':28s} {'T mm':>5s} {'range':>6s} {'L':>5s} {'meas':>5s} {'pos err':>7s} "
         f"{'ang err':>7s} {'verdict':>7s} {'tip max':>7s} {'silent':>6s} {'s':>4s}"
     )
-    print(f"verification on real backgrounds from {args.realct}\n")
-    print(header)
-    print("-" * len(header))
-    t_all = time.time()
     _run_rows(
         args,
-        rows,
+        f"verification on real backgrounds from {args.realct}",
+        header,
         28,
+        rows,
         run_verification_row,
         lambda r: (
             f"{r['thickness']:5.1f} {r['range']:>6s} {r['length']:5.1f} "
             f"{r['measured']:2d}/{r['n']:<2d} {_num(r['pos_err'], 7, 2)} {r['ang_err']:7.3f} "
             f"{r['verdict']:>7s} {r['tip_max']:7.2f} {r['silent']:6d}"
         ),
-    )
-    print(
-        f"\n(compensated with the true θ_r = {THETA_R_DEG:g}°; range: y_d mm or φ_A ± deg, * "
-        f"shrunk from the paper's to fit the body; errors against the truth, pos err - where "
-        f"a posture check commands no position; "
-        f"{time.time() - t_all:.0f} s)"
+        lambda seconds: (
+            f"\n(compensated with the true θ_r = {THETA_R_DEG:g}°; range: y_d mm or φ_A ± deg, "
+            f"* shrunk from the paper's to fit the body; errors against the truth, pos err - "
+            f"where a posture check commands no position; {seconds:.0f} s)"
+        ),
     )
 
 
@@ -395,14 +402,12 @@ def main(argv: list[str] | None = None) -> int:
         f"{'bone':>5s} "
         f"{'meas':>5s} {'s':>4s}"
     )
-    print(f"real backgrounds from {args.realct}\n")
-    print(header)
-    print("-" * len(header))
-    t_all = time.time()
     _run_rows(
         args,
-        rows,
+        f"real backgrounds from {args.realct}",
+        header,
         32,
+        rows,
         run_row,
         lambda r: (
             f"{r['thickness']:5.1f} {r['travel']:6.0f} {r['theta']:7.4f} {r['alias']:6.3f} "
@@ -410,10 +415,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['len_max']:7.2f} {r['silent']:6d} {r['warned']:6d} "
             f"{r['bone']:2d}/{r['n']:<2d} {r['measured']:2d}/{r['n']:<2d}"
         ),
-    )
-    print(
-        f"\n(θ in degrees, the rest in mm; T: the series' slice thickness (median); travel: y_W "
-        f"mm; {time.time() - t_all:.0f} s)"
+        lambda seconds: (
+            f"\n(θ in degrees, the rest in mm; T: the series' slice thickness (median); travel: "
+            f"y_W mm; {seconds:.0f} s)"
+        ),
     )
     return 0
 

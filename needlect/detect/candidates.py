@@ -111,18 +111,19 @@ CORE_MAX_ON_SHARE = 0.8
 CORE_MIN_TURN_DEG = 1.0
 
 
-def _off_line(
+def _within(
     volume: CTVolume,
     points: FloatArray,
     centre: FloatArray,
     axis: FloatArray,
     half: tuple[float, float],
 ) -> NDArray[np.bool_]:
-    """Which of ``points`` (LPS mm) lie off the line ``centre + t axis``: outside the ellipse of
-    half-widths ``half`` (across the slices, in the image plane; mm) around it."""
+    """Which of ``points`` (LPS mm) lie within the ellipse of half-widths ``half`` (across the
+    axis towards the slice normal, and in the image plane; mm) around the line ``centre + t
+    axis``."""
     e1, e2 = perp_basis(axis, volume.slice_normal)
     rel = points - centre
-    return np.asarray(((rel @ e1) / half[0]) ** 2 + ((rel @ e2) / half[1]) ** 2 > 1.0)
+    return np.asarray(((rel @ e1) / half[0]) ** 2 + ((rel @ e2) / half[1]) ** 2 <= 1.0)
 
 
 def core_line(volume: CTVolume, cand: Candidate) -> Candidate:
@@ -142,7 +143,7 @@ def core_line(volume: CTVolume, cand: Candidate) -> Candidate:
         0.5 * max(thickness, volume.slice_spacing_mm) + CORE_ACROSS_MM,
         CORE_IN_PLANE_MM + float(max(volume.pixel_spacing_mm)),
     )
-    off = _off_line(volume, points, cand.centre_mm, cand.axis, half)
+    off = ~_within(volume, points, cand.centre_mm, cand.axis, half)
     total = float(weights.sum())
     if total <= 0 or float(weights[~off].sum()) >= CORE_MAX_ON_SHARE * total:
         return cand
@@ -155,7 +156,7 @@ def core_line(volume: CTVolume, cand: Candidate) -> Candidate:
                 continue
             axis = points[j] - points[i]
             axis = axis / float(np.linalg.norm(axis))
-            on = ~_off_line(volume, points, points[i], axis, half)
+            on = _within(volume, points, points[i], axis, half)
             score = float(weights[on].sum())
             if score > best_score:
                 best, best_score = on, score
@@ -163,7 +164,7 @@ def core_line(volume: CTVolume, cand: Candidate) -> Candidate:
         return cand
     centre, axis, _ = _principal(points[best], weights[best])
     for _ in range(3):
-        on = ~_off_line(volume, points, centre, axis, half)
+        on = _within(volume, points, centre, axis, half)
         if on.sum() < 3 or np.array_equal(on, best):
             break
         best = on
@@ -455,10 +456,7 @@ def find_candidates(
 def in_tube(volume: CTVolume, points: FloatArray, centre: FloatArray, axis: FloatArray) -> Any:
     """Which of ``points`` lie inside the needle tube (:func:`_tube_half_widths`) of the line
     through ``centre`` along ``axis``."""
-    half_u, half_v = _tube_half_widths(volume, axis)
-    e1, e2 = perp_basis(axis, volume.slice_normal)
-    rel = points - centre
-    return ((rel @ e1) / half_u) ** 2 + ((rel @ e2) / half_v) ** 2 <= 1.0
+    return _within(volume, points, centre, axis, _tube_half_widths(volume, axis))
 
 
 def _line_within(

@@ -48,10 +48,9 @@ from needlect.synth.background_sweep import (
     BackgroundPlan,
     BackgroundScan,
     _sample_line,
-    body_centre_mm,
-    centre_z_shifts,
     inside_many,
     needle_checks,
+    placement_centre_mm,
     raise_if_invalid,
     skin_entry_index,
 )
@@ -258,13 +257,7 @@ def plan_background_check(
         a command lies outside the robot's joint limits.
     """
     axis = check.motion_axis
-    centre_body, width = body_centre_mm(volume)
-    centre = centre_body.copy()
-    if check.center_x_mm is not None:
-        centre[0] = check.center_x_mm
-    if check.center_z_mm is not None:
-        centre[2] = check.center_z_mm
-    z_shifts = [0.0] if check.center_z_mm is not None else centre_z_shifts(volume, centre[2])
+    centre, width, z_shifts = placement_centre_mm(volume, check.center_x_mm, check.center_z_mm)
     widest_x = max(20.0, MAX_TRAVEL_OF_WIDTH * width)
     origin = replace(setup, start_tip_ct_mm=(0.0, 0.0, 0.0))
     ranges = _ranges(check)

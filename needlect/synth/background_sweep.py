@@ -224,6 +224,23 @@ def body_centre_mm(volume: CTVolume) -> tuple[FloatArray, float]:
     return pts.mean(axis=0), float(pts[:, 0].max() - pts[:, 0].min())
 
 
+def placement_centre_mm(
+    volume: CTVolume, center_x_mm: float | None, center_z_mm: float | None
+) -> tuple[FloatArray, float, list[float]]:
+    """Where a placement's middle starts (LPS mm): the body's centre (:func:`body_centre_mm`)
+    with the given x and z put in its place; the body's width along x (mm); and the shifts
+    along z the middle may take until the needles fit the stack (:func:`centre_z_shifts`; none
+    where z is given)."""
+    centre_body, width = body_centre_mm(volume)
+    centre = centre_body.copy()
+    if center_x_mm is not None:
+        centre[0] = center_x_mm
+    if center_z_mm is not None:
+        centre[2] = center_z_mm
+    z_shifts = [0.0] if center_z_mm is not None else centre_z_shifts(volume, float(centre[2]))
+    return centre, width, z_shifts
+
+
 def skin_entry_index(hu: FloatArray, step_mm: float) -> int | None:
     """Where a line sampled every ``step_mm`` from outside the body (``hu``, NaN outside the
     series) enters it: the first sample above :data:`SKIN_HU` if at least
@@ -352,12 +369,10 @@ def plan_background_sweep(volume: CTVolume, sweep: BackgroundSweep) -> Backgroun
     InvalidInputError
         when the sweep does not fit the series (the message says why and what to change).
     """
-    centre_body, width = body_centre_mm(volume)
-    centre = centre_body.copy()
-    if sweep.center_x_mm is not None:
-        centre[0] = sweep.center_x_mm
-    if sweep.center_z_mm is not None:
-        centre[2] = sweep.center_z_mm
+    # without a given z, the sweep's middle may move along z from the body's centre (nearest
+    # first) until the needles fit the stack (a tilted stack holds a vertical line only over
+    # part of its height)
+    centre, width, z_shifts = placement_centre_mm(volume, sweep.center_x_mm, sweep.center_z_mm)
     # the needles cross the body's top, not its flanks: x over at most 70 % of its width
     widest = max(20.0, MAX_TRAVEL_OF_WIDTH * width / abs(math.cos(math.radians(sweep.theta_r_deg))))
     travels = (
@@ -365,10 +380,6 @@ def plan_background_sweep(volume: CTVolume, sweep: BackgroundSweep) -> Backgroun
         if sweep.travel_mm is not None
         else [float(t) for t in range(200, 19, -10) if t <= widest or t == 20]
     )
-    # without a given z, the sweep's middle may move along z from the body's centre (nearest
-    # first) until the needles fit the stack (a tilted stack holds a vertical line only over
-    # part of its height)
-    z_shifts = [0.0] if sweep.center_z_mm is not None else centre_z_shifts(volume, centre[2])
     why = ""
     scans: list[dict[str, Any]] = []
     for travel in travels:

@@ -9,7 +9,6 @@ the files' own headers read with pydicom, the geometry the loader reads, the sto
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from needlect.synth.background import add_to_stored, read_background
 from needlect.synth.background_study import write_background_study
 from needlect.synth.background_sweep import BackgroundPlan, BackgroundScan
 from needlect.synth.phantom import Needle
+from tests.helpers.hardening import tree_digest
 
 DATA = Path(__file__).parents[1] / "data" / "realct"
 HEAD_1MM = DATA / "philips-head-bone-1mm-crop"
@@ -42,18 +42,10 @@ CHANGED = {
 }
 
 
-def _digests(folder: Path) -> dict[str, str]:
-    return {
-        f.name: hashlib.sha256(f.read_bytes()).hexdigest()
-        for f in sorted(folder.iterdir())
-        if f.is_file()
-    }
-
-
 @pytest.fixture(scope="module")
-def head_study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str]]:
+def head_study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, tuple[str, int]]]:
     """A 6-scan sweep over 30 mm on the 1 mm crop, and the crop's file digests from before."""
-    before = _digests(HEAD_1MM)
+    before = tree_digest(HEAD_1MM)
     out = tmp_path_factory.mktemp("bg") / "study"
     argv = [
         "synth",
@@ -77,13 +69,15 @@ def head_study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str
     return out, before
 
 
-def test_background_leaves_the_series_untouched(head_study: tuple[Path, dict[str, str]]) -> None:
+def test_background_leaves_the_series_untouched(
+    head_study: tuple[Path, dict[str, tuple[str, int]]],
+) -> None:
     _, before = head_study
-    assert _digests(HEAD_1MM) == before
+    assert tree_digest(HEAD_1MM) == before
 
 
 def test_background_truth_geometry_is_what_the_loader_reads(
-    head_study: tuple[Path, dict[str, str]],
+    head_study: tuple[Path, dict[str, tuple[str, int]]],
 ) -> None:
     out, _ = head_study
     truth = json.loads((out / "truth.json").read_text())
@@ -117,7 +111,7 @@ def test_background_truth_geometry_is_what_the_loader_reads(
 
 
 def test_background_needle_is_where_the_truth_says_and_clipped(
-    head_study: tuple[Path, dict[str, str]],
+    head_study: tuple[Path, dict[str, tuple[str, int]]],
 ) -> None:
     out, _ = head_study
     truth = json.loads((out / "truth.json").read_text())
@@ -151,7 +145,7 @@ def test_background_needle_is_where_the_truth_says_and_clipped(
 
 
 def test_background_copies_the_headers_with_new_uids(
-    head_study: tuple[Path, dict[str, str]],
+    head_study: tuple[Path, dict[str, tuple[str, int]]],
 ) -> None:
     out, _ = head_study
     sops: set[str] = set()
@@ -176,7 +170,7 @@ def test_background_copies_the_headers_with_new_uids(
     assert len(sops) == 6 * 10 and len(series) == 6 and len(studies) == 1
 
 
-def test_background_study_calibrates(head_study: tuple[Path, dict[str, str]]) -> None:
+def test_background_study_calibrates(head_study: tuple[Path, dict[str, tuple[str, int]]]) -> None:
     from needlect.app.pipeline import calibrate_study
 
     out, _ = head_study
@@ -295,7 +289,7 @@ def test_background_refuses_phantom_options_and_writing_into_the_series(
 ) -> None:
     assert main(["synth", str(tmp_path / "o"), "--background", str(HEAD_1MM), "--rows", "64"]) == 2
     assert "--rows" in capsys.readouterr().err
-    before = _digests(HEAD_1MM)
+    before = tree_digest(HEAD_1MM)
     assert main(["synth", str(HEAD_1MM / "study"), "--background", str(HEAD_1MM)]) == 2
     assert "never modified" in capsys.readouterr().err
-    assert _digests(HEAD_1MM) == before and not (HEAD_1MM / "study").exists()
+    assert tree_digest(HEAD_1MM) == before and not (HEAD_1MM / "study").exists()

@@ -11,7 +11,6 @@ the truth: half a pixel for a tip, the angle half a pixel subtends over the need
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import io
 import json
 import math
@@ -29,22 +28,15 @@ from needlect.io.pixels import load_volume
 from needlect.synth.background_sweep import AIR_HU, SKIN_HU
 from needlect.synth.twin import POSITION_DEFAULTS, POSTURE_DEFAULTS
 from tests.helpers.backgrounds import BODY_HALF_WIDTH_MM, write_background_series
+from tests.helpers.hardening import tree_digest
 
 THETA = -10.08
 
 
-def _digests(folder: Path) -> dict[str, str]:
-    return {
-        f.name: hashlib.sha256(f.read_bytes()).hexdigest()
-        for f in sorted(folder.iterdir())
-        if f.is_file()
-    }
-
-
 @pytest.fixture(scope="module")
-def background(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str]]:
+def background(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, tuple[str, int]]]:
     folder = write_background_series(tmp_path_factory.mktemp("bgsrc") / "series")
-    return folder, _digests(folder)
+    return folder, tree_digest(folder)
 
 
 SPECS = {
@@ -58,7 +50,7 @@ SPECS = {
 
 @pytest.fixture(scope="module")
 def studies(
-    background: tuple[Path, dict[str, str]], tmp_path_factory: pytest.TempPathFactory
+    background: tuple[Path, dict[str, tuple[str, int]]], tmp_path_factory: pytest.TempPathFactory
 ) -> dict[str, tuple[Path, str]]:
     """Each study written and verified by the CLI in-process (exit 0 both), with synth's
     output."""
@@ -92,10 +84,10 @@ def _tolerances(truth: dict[str, Any]) -> tuple[float, float]:
 
 
 def test_the_source_series_is_never_modified(
-    background: tuple[Path, dict[str, str]], studies: dict[str, tuple[Path, str]]
+    background: tuple[Path, dict[str, tuple[str, int]]], studies: dict[str, tuple[Path, str]]
 ) -> None:
     series, before = background
-    assert studies and _digests(series) == before
+    assert studies and tree_digest(series) == before
 
 
 @pytest.mark.parametrize("name", ["pos_comp", "posx_comp", "pos_unc"])
@@ -159,7 +151,9 @@ def test_angle_errors_match_truth(name: str, studies: dict[str, tuple[Path, str]
 
 @pytest.mark.parametrize("name", list(SPECS))
 def test_needles_enter_from_the_air_and_stay_in_the_field_of_view(
-    name: str, studies: dict[str, tuple[Path, str]], background: tuple[Path, dict[str, str]]
+    name: str,
+    studies: dict[str, tuple[Path, str]],
+    background: tuple[Path, dict[str, tuple[str, int]]],
 ) -> None:
     study, _ = studies[name]
     truth = _truth(study)
@@ -245,7 +239,7 @@ def test_study_toml_and_truth_are_the_phantoms_checks(
 
 
 def test_files_keep_the_series_headers_with_new_uids(
-    studies: dict[str, tuple[Path, str]], background: tuple[Path, dict[str, str]]
+    studies: dict[str, tuple[Path, str]], background: tuple[Path, dict[str, tuple[str, int]]]
 ) -> None:
     study, _ = studies["phia_comp"]
     series, _ = background
@@ -279,7 +273,7 @@ def test_files_keep_the_series_headers_with_new_uids(
 def test_bad_combinations_exit_2_with_a_clear_message(
     extra: list[str],
     expect: str,
-    background: tuple[Path, dict[str, str]],
+    background: tuple[Path, dict[str, tuple[str, int]]],
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
@@ -289,4 +283,4 @@ def test_bad_combinations_exit_2_with_a_clear_message(
     err = capsys.readouterr().err
     assert expect in err and "Traceback" not in err
     assert not (out / "study.toml").exists()
-    assert _digests(series) == before
+    assert tree_digest(series) == before

@@ -399,48 +399,53 @@ def _background_options(args: argparse.Namespace) -> None:
         )
 
 
+def _background_config(cls: Any, **fields: Any) -> Any:
+    """``cls(**fields)`` with the options left unset (None) at the class's defaults, and a value
+    the class refuses as invalid input of ``--background``."""
+    from needlect.errors import InvalidInputError
+
+    try:
+        return cls(**{name: value for name, value in fields.items() if value is not None})
+    except ValueError as exc:
+        raise InvalidInputError(f"--background: {exc}") from exc
+
+
 def _background_check_plan(args: argparse.Namespace, volume: Any) -> Any:
     """The verification study's plan on the background ``volume``."""
-    from needlect.errors import InvalidInputError
     from needlect.synth.background_checks import BackgroundCheck, plan_background_check
 
     setup, axis = _check_setup(args, 120.0)
-    try:
-        check = BackgroundCheck(
-            kind=args.kind,
-            axis=axis,
-            stop=args.stop,
-            step=args.step,
-            center_x_mm=args.center_x_mm,
-            center_z_mm=args.center_z_mm,
-            tip_depth_mm=args.tip_depth_mm if args.tip_depth_mm is not None else 30.0,
-            needle_length_mm=setup.render_length_mm,
-            bevel_deg=args.bevel_deg if args.bevel_deg is not None else 90.0,
-        )
-    except ValueError as exc:
-        raise InvalidInputError(f"--background: {exc}") from exc
+    check = _background_config(
+        BackgroundCheck,
+        kind=args.kind,
+        axis=axis,
+        stop=args.stop,
+        step=args.step,
+        center_x_mm=args.center_x_mm,
+        center_z_mm=args.center_z_mm,
+        tip_depth_mm=args.tip_depth_mm,
+        needle_length_mm=setup.render_length_mm,
+        bevel_deg=args.bevel_deg,
+    )
     return plan_background_check(volume, setup, check)
 
 
 def _background_sweep(args: argparse.Namespace) -> Any:
     """The offset sweep's placement options on a background."""
-    from needlect.errors import InvalidInputError
     from needlect.synth.background_sweep import BackgroundSweep
 
-    try:
-        return BackgroundSweep(
-            theta_r_deg=args.theta_r_deg,
-            travel_mm=args.travel_mm,
-            n_scans=args.scans,
-            center_x_mm=args.center_x_mm,
-            center_z_mm=args.center_z_mm,
-            tip_depth_mm=args.tip_depth_mm if args.tip_depth_mm is not None else 30.0,
-            tip_in_bone=args.tip_in_bone,
-            needle_length_mm=args.needle_length_mm if args.needle_length_mm is not None else 120.0,
-            bevel_deg=args.bevel_deg if args.bevel_deg is not None else 90.0,
-        )
-    except ValueError as exc:
-        raise InvalidInputError(f"--background: {exc}") from exc
+    return _background_config(
+        BackgroundSweep,
+        theta_r_deg=args.theta_r_deg,
+        travel_mm=args.travel_mm,
+        n_scans=args.scans,
+        center_x_mm=args.center_x_mm,
+        center_z_mm=args.center_z_mm,
+        tip_depth_mm=args.tip_depth_mm,
+        tip_in_bone=args.tip_in_bone,
+        needle_length_mm=args.needle_length_mm,
+        bevel_deg=args.bevel_deg,
+    )
 
 
 def _motion_line(plan: Any) -> str:
