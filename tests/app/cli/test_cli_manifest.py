@@ -23,6 +23,16 @@ def _nothing_measured(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(needlect.app.pipeline, "measure_study", measure)
 
 
+def _refused(
+    root: Path, out: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> str:
+    """``needlect calibrate root --out out``, which must refuse the study as invalid input
+    before anything is measured; what it said on stderr."""
+    _nothing_measured(monkeypatch)
+    assert main(["calibrate", str(root), "--out", str(out)]) == EXIT_INVALID_INPUT
+    return capsys.readouterr().err
+
+
 def _scans(root: Path) -> tuple[str, list[str]]:
     head, *scans = (root / "study.toml").read_text(encoding="utf-8").split("[[scan]]")
     return head, scans
@@ -37,9 +47,7 @@ def test_two_scans_are_refused_before_anything_is_measured(
     root = copy_study(small_sweep, tmp_path / "study")
     head, scans = _scans(root)
     (root / "study.toml").write_text(head + "[[scan]]" + "[[scan]]".join(scans[:2]))
-    _nothing_measured(monkeypatch)
-    assert main(["calibrate", str(root), "--out", str(tmp_path / "out")]) == EXIT_INVALID_INPUT
-    err = capsys.readouterr().err
+    err = _refused(root, tmp_path / "out", monkeypatch, capsys)
     assert "an offset-sweep needs at least 3 [[scan]] entries" in err and "got 2" in err
     assert err.count("error:") == 1
     assert not (tmp_path / "out" / "calibration.json").exists()
@@ -57,9 +65,7 @@ def test_every_manifest_problem_is_said_at_once(
     text = re.sub(r"y_w_mm = [0-9.]+", "y_w_mm = 10.0", (root / "study.toml").read_text())
     text = text.replace('path = "scan_02"', "series_number = 99", 1)
     (root / "study.toml").write_text(text)
-    _nothing_measured(monkeypatch)
-    assert main(["calibrate", str(root), "--out", str(tmp_path / "out")]) == EXIT_INVALID_INPUT
-    err = capsys.readouterr().err
+    err = _refused(root, tmp_path / "out", monkeypatch, capsys)
     assert f"{root / 'study.toml'}: 2 problems:\n" in err, err
     assert "\n  every [[scan]] has y_w_mm = 10" in err
     assert re.search(r"\n  \[\[scan\]\] #3, line \d+: series_number = 99 matches no CT", err)
@@ -78,9 +84,7 @@ def test_equal_y_w_is_said_beside_a_scan_whose_y_w_is_bad(
     text = re.sub(r"y_w_mm = [0-9.]+", "y_w_mm = 10.0", (root / "study.toml").read_text())
     text = text.replace("y_w_mm = 10.0", 'y_w_mm = "ten"', 1)
     (root / "study.toml").write_text(text)
-    _nothing_measured(monkeypatch)
-    assert main(["calibrate", str(root), "--out", str(tmp_path / "out")]) == EXIT_INVALID_INPUT
-    err = capsys.readouterr().err
+    err = _refused(root, tmp_path / "out", monkeypatch, capsys)
     assert f"{root / 'study.toml'}: 2 problems:\n" in err, err
     assert "every [[scan]] that gives it (4 of 5) has y_w_mm = 10" in err
     assert re.search(r"\[\[scan\]\] #1, line \d+: y_w_mm: must be a number", err), err
@@ -159,12 +163,11 @@ def test_every_field_and_every_match_is_said_in_one_run(
     root = copy_study(small_sweep, tmp_path / "study")
     (root / "study.toml").write_text(BROKEN, encoding="utf-8")
     (root / "empty").mkdir()
-    _nothing_measured(monkeypatch)
-    assert main(["calibrate", str(root), "--out", str(tmp_path / "out")]) == EXIT_INVALID_INPUT
+    err = _refused(root, tmp_path / "out", monkeypatch, capsys)
     series = ", ".join(f"#{k + 1} 'needlect offset-sweep scan_{k:02d}'" for k in range(5))
     keys = "commanded_d_mm, ideal_direction_ct, label, path, phi_a_deg, phi_b_deg, "
     keys += "series_number, series_uid, x_w_mm, y_w_mm, z_w_mm"
-    assert capsys.readouterr().err == (
+    assert err == (
         f"needlect calibrate: error: {root / 'study.toml'}: 6 problems:\n"
         "  [[scan]] #1, line 5: y_w_mm: must be a number, got str 'zero'\n"
         f"  [[scan]] #1, line 6: colour: unknown key colour (allowed: {keys})\n"
