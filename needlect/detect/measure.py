@@ -28,8 +28,11 @@ from needlect.detect.measurement import NeedleMeasurement
 from needlect.detect.sampling import (
     FLAT_PROFILE_MAX_SECOND_SLICE,
     TILT_MAX_RISE,
+    UNRESOLVED_MAX_NEIGHBOURS,
+    UNRESOLVED_MIN_ROOM_MM,
     PlaneGrid,
     gapped_slice_planes,
+    neighbour_column_share,
     phase_tilt_bound_deg,
     second_slice_fraction,
     seen_in_one_slice,
@@ -520,6 +523,43 @@ def _grid_pull_warnings(place: tuple[float, float, bool] | None, n_saturated: in
     ]
 
 
+def _unresolved_warnings(
+    volume: CTVolume,
+    axis: _FittedAxis,
+    place: tuple[float, float, bool] | None,
+    length_mm: float,
+    needle_diameter_mm: float,
+) -> list[str]:
+    """Warns of a needle that pixels much wider than it do not resolve across its axis: one along
+    a pixel axis (``place``: :func:`_pixel_grid_place`) of pixels at least
+    ``UNRESOLVED_MIN_ROOM_MM`` wider than the needle on each side, that drifts across less than
+    a pixel over its length, and whose neighbouring pixel columns hold less than
+    ``UNRESOLVED_MAX_NEIGHBOURS`` of its central column's signal
+    (:func:`needlect.detect.sampling.neighbour_column_share`)."""
+    if place is None:
+        return []
+    angle_deg, _, along_columns = place
+    pixel = float(volume.pixel_spacing_mm[1] if along_columns else volume.pixel_spacing_mm[0])
+    room = 0.5 * (pixel - needle_diameter_mm)
+    drift_px = length_mm * math.tan(math.radians(angle_deg)) / pixel
+    if room < UNRESOLVED_MIN_ROOM_MM or drift_px >= 1.0:
+        return []
+    fit = axis.fit
+    share = neighbour_column_share(
+        volume, axis.box, fit.weights, (fit.point, fit.direction), along_columns
+    )
+    if not share < UNRESOLVED_MAX_NEIGHBOURS:  # NaN: nothing to say
+        return []
+    lines = "column" if along_columns else "row"
+    return [
+        f"the needle lies along one {pixel:.1f} mm pixel {lines} (the two beside it hold "
+        f"{100.0 * max(share, 0.0):.0f} % of its signal): a {needle_diameter_mm:.2f} mm needle "
+        f"gives much the same image anywhere within it, so the axis, tip_mm and root_mm may be "
+        f"off by up to {room:.1f} mm across the needle in the image plane (not in the "
+        "standard errors; a finer reconstruction matrix resolves it)"
+    ]
+
+
 def _slice_grid_z_mm(volume: CTVolume) -> tuple[float, float] | None:
     """``(z of the first slice plane, slice spacing)`` in mm of a regular axial stack (even
     spacing, slices within 0.5° of axial), else None."""
@@ -600,6 +640,7 @@ def measure_needle(
         signals = needle_slice_signals(volume, axis.box, fit, axis.clip_top_hu)
     place = _pixel_grid_place(volume, mid, direction)
     warnings += _grid_pull_warnings(place, n_sat)
+    warnings += _unresolved_warnings(volume, axis, place, length, needle_diameter_mm)
     return NeedleMeasurement(
         slice_index=slice_index,
         z_ct_slice_mm=z_slice,

@@ -1,7 +1,8 @@
 """How the slices sample a needle across them (step 3 of :mod:`needlect.detect`): the near-axis
 window of the tilt of a needle along the slices, the slice-phase bias of the across-slice
 centroids and its harmonic fitted with the line, and the Gaussian slice-profile model of the
-depth on gapped thick stacks (with the tests of when each applies).
+depth on gapped thick stacks (with the tests of when each applies); and whether pixels much
+wider than the needle resolve its place across them.
 """
 
 from __future__ import annotations
@@ -122,6 +123,46 @@ def second_slice_fraction(box: MeasuringBox, weights: FloatArray) -> float:
     if ranked.size < 2 or ranked[0] <= 0:
         return 0.0
     return float(max(float(ranked[1]), 0.0) / float(ranked[0]))
+
+
+#: a needle along a pixel axis of pixels at least UNRESOLVED_MIN_ROOM_MM wider than the needle
+#: on each side (the tip's 0.5 mm target: less room moves it less), that stays within one
+#: pixel's drift across them over its length, is not resolved across the pixels where its two
+#: neighbouring pixel columns together hold less than UNRESOLVED_MAX_NEIGHBOURS of its central
+#: column's signal (see :func:`neighbour_column_share`)
+UNRESOLVED_MIN_ROOM_MM = 0.5
+UNRESOLVED_MAX_NEIGHBOURS = 0.5
+
+
+def neighbour_column_share(
+    volume: CTVolume,
+    box: MeasuringBox,
+    weights: FloatArray,
+    axis_mm: tuple[FloatArray, FloatArray],
+    along_columns: bool,
+) -> float:
+    """The needle's signal in the two pixel columns beside the one its axis runs in, as a
+    fraction of that column's (rows for a needle along the rows); NaN where that column holds
+    none.  ``axis_mm``: a point of the axis and its unit direction (LPS mm); ``weights``: the
+    needle's HU above background over the voxels of ``box``.  The sums are signed, so the
+    noise averages out.
+
+    A pixel integrates what lies in it: a needle narrower than the pixel that lies wholly within
+    one column gives the same image wherever it lies in it, and one that just crosses into the
+    next gives a centroid pulled towards the column's centre (by up to 0.6 mm on 3 mm pixels).
+    Its neighbours then hold little of its signal: only a blur's tail, or the part that crosses
+    over.  A needle that the pixels resolve (a point spread at least about half a pixel wide)
+    has half or more of the central column's signal beside it.
+    """
+    across = 2 if along_columns else 1
+    point, direction = axis_mm
+    t = (box.points_mm - point) @ direction
+    axis_index = volume.patient_to_voxel(point + np.outer(t, direction))[:, across]
+    offset = box.voxels[:, across] - np.floor(axis_index + 0.5).astype(np.int64)
+    central = float(weights[offset == 0].sum())
+    if central <= 0:
+        return float("nan")
+    return float(weights[np.abs(offset) == 1].sum()) / central
 
 
 def gapped_slice_planes(

@@ -1,0 +1,78 @@
+"""A needle on pixels much wider than itself, along a pixel column (as on the 3 mm pelvis of
+``../shared/realct``): a pixel integrates what lies in it, so a 1.27 mm needle anywhere within
+the middle of a 3 mm column gives the same image, and its place across the axis is not in the
+image.  The phantom's truth says where it is; the measurement must say that it cannot tell."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from needlect.detect import measure_needle
+from needlect.synth.phantom import Needle, body_clutter
+from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.volume import CTVolume
+
+BODY = body_clutter((0.0, 35.0), 60.0, 45.0, fat_mm=8.0, bed=False)
+OPTIONS = RenderOptions(noise_hu=15.0, seed=1)
+
+
+def _column_centre_x_mm(volume: CTVolume) -> float:
+    """The x of the pixel column centre nearest x = 0."""
+    col = float(volume.patient_to_voxel(np.array([[0.0, 0.0, 0.7]]))[0][2])
+    x = volume.voxel_to_patient(np.array([[0.0, 0.0, float(round(col))]]))[0][0]
+    return float(x)
+
+
+def _measured(pixel_mm: float, phase_px: float) -> tuple[float, tuple[str, ...]]:
+    """A vertical 1.27 mm needle ``phase_px`` pixels off a column centre, on ``pixel_mm``
+    pixels: the tip's error across the needle (mm) and the warnings."""
+    n = round(150.0 / pixel_mm)
+    geometry = ScanGeometry(
+        rows=n,
+        cols=n,
+        pixel_mm=(pixel_mm, pixel_mm),
+        slice_thickness_mm=3.0,
+        slice_spacing_mm=3.0,
+        n_slices=12,
+        z_start_mm=-16.5,
+        center_xy_mm=(0.0, 0.0),
+    )
+    x = _column_centre_x_mm(render_volume(geometry, (), BODY, OPTIONS)) + phase_px * pixel_mm
+    needle = Needle((x, 30.0, 0.7), (x, -50.0, 0.7))
+    m = measure_needle(render_volume(geometry, needle, BODY, OPTIONS), needle.direction)
+    return float(m.tip_mm[0] - needle.tip_mm[0]), m.warnings
+
+
+def _unresolved(warnings: tuple[str, ...]) -> list[str]:
+    return [w for w in warnings if "gives much the same image anywhere within it" in w]
+
+
+def test_a_needle_within_one_wide_pixel_column_is_warned_of_with_its_bound() -> None:
+    """0.9 mm off the centre of a 3 mm column, the needle is measured at the centre (0.9 mm
+    off, with nothing in the standard errors to say so): the warning says that it may be off by
+    up to half of what the column leaves beside it, and that bound holds."""
+    across, warnings = _measured(3.0, 0.3)
+    assert abs(across) > 0.5  # the image does not hold its place: the fault is there
+    said = _unresolved(warnings)
+    assert len(said) == 1, warnings
+    assert "off by up to 0.9 mm across the needle" in said[0]
+    assert abs(across) <= 0.5 * (3.0 - 1.27) + 0.05
+
+
+@pytest.mark.parametrize("phase_px", [0.0, 0.3])
+def test_pixels_that_resolve_the_needle_give_no_such_warning(phase_px: float) -> None:
+    """On the phantom's 0.8 mm pixels the needle spreads over several columns: its place is
+    measured, to well within the tip's 0.5 mm target, and nothing is said."""
+    across, warnings = _measured(0.8, phase_px)
+    assert abs(across) < 0.15
+    assert not _unresolved(warnings), warnings
+
+
+def test_pixels_that_leave_less_room_than_the_tip_target_give_no_such_warning() -> None:
+    """On 2 mm pixels the needle has 0.37 mm of room either side in a column: it is measured
+    within the tip's 0.5 mm target wherever it lies there, and nothing is said."""
+    across, warnings = _measured(2.0, 0.15)
+    assert 0.2 < abs(across) < 0.5
+    assert not _unresolved(warnings), warnings
