@@ -161,14 +161,20 @@ class Trend:
         return tuple(p for p in self.points if p.flagged)
 
 
+def iso_date(text: str) -> datetime.date | None:
+    """The ISO date ``YYYY-MM-DD`` that ``text`` is, exactly (None when it is not one)."""
+    try:
+        return datetime.date.fromisoformat(text) if len(text) == 10 else None
+    except ValueError:
+        return None
+
+
 def parse_date(text: str, what: str) -> datetime.date:
     """An ISO date ``YYYY-MM-DD`` (else InvalidInputError naming ``what``)."""
-    try:
-        if len(text) != 10:
-            raise ValueError
-        return datetime.date.fromisoformat(text)
-    except ValueError:
-        raise InvalidInputError(f"{what}: expected a date YYYY-MM-DD, got {text!r}") from None
+    date = iso_date(text)
+    if date is None:
+        raise InvalidInputError(f"{what}: expected a date YYYY-MM-DD, got {text!r}")
+    return date
 
 
 def _number(value: object, what: str) -> float | None:

@@ -163,12 +163,10 @@ def _validate(options: DicomWriteOptions) -> None:
 
 
 def _is_dicom_date(text: str) -> bool:
-    import datetime
+    """Whether ``text`` is a DICOM DA value as written today: ``YYYYMMDD``, a calendar date."""
+    from needlect.io.headers import dicom_date
 
-    try:
-        return len(text) == 8 and text.isdigit() and bool(datetime.date.fromisoformat(text))
-    except ValueError:
-        return False
+    return len(text) == 8 and text.isdigit() and dicom_date(text) is not None
 
 
 def _quantise(

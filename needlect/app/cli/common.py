@@ -103,14 +103,12 @@ def progress_printer(enabled: bool) -> Callable[[int, int, str], None] | None:
 
 def iso_date(text: str) -> Any:
     """An argparse type: an ISO date ``YYYY-MM-DD`` as a :class:`datetime.date`."""
-    import datetime
+    from needlect.trend import iso_date as parsed
 
-    try:
-        if len(text) != 10:
-            raise ValueError
-        return datetime.date.fromisoformat(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD, got {text!r}") from None
+    date = parsed(text)
+    if date is None:
+        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD, got {text!r}")
+    return date
 
 
 def positive_int(text: str) -> int:
