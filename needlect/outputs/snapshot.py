@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from needlect.errors import InvalidInputError, NeedlectError
+from needlect.outputs.review.viewer import port_open
 
 EXIT_RENDERER_UNAVAILABLE = 5
 EXIT_VIEW_ERRORS = 6
@@ -246,12 +247,6 @@ def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
-
-
-def _port_open(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.settimeout(0.2)
-        return sock.connect_ex(("127.0.0.1", port)) == 0
 
 
 def _kill_group(proc: subprocess.Popen[bytes], grace_s: float = 3.0) -> None:
@@ -507,7 +502,7 @@ def _drive(
         if time.monotonic() > deadline:
             raise _renderer_problem("the rerun viewer did not finish in time", log)
 
-    while not _port_open(port):
+    while not port_open(port):
         alive()
         time.sleep(_POLL_S)
     from rerun.experimental import ViewerClient

@@ -397,7 +397,7 @@ def test_timeout_kills_the_viewer_process_group(
     monkeypatch.setattr(snapshot.subprocess, "Popen", recording_popen)
     # the viewer never becomes reachable, so the deadline must be what ends the wait
     # (deterministic: a real viewer may already answer within a short timeout)
-    monkeypatch.setattr(snapshot, "_port_open", lambda _port: False)
+    monkeypatch.setattr(snapshot, "port_open", lambda _port: False)
     out = tmp_path / "late.png"
     with pytest.raises(snapshot.RendererUnavailableError, match="did not finish in time"):
         render_snapshot(demo_rrd, out, timeout_s=0.5)

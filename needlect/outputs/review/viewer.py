@@ -31,7 +31,8 @@ def rerun_cli_binary() -> Path:
     return exe
 
 
-def _port_open(port: int) -> bool:
+def port_open(port: int) -> bool:
+    """Whether something listens on ``port`` of 127.0.0.1 (a viewer, once it is up)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.settimeout(0.2)
         return sock.connect_ex(("127.0.0.1", port)) == 0
@@ -73,7 +74,7 @@ def spawn_local_viewer(port: int = DEFAULT_VIEWER_PORT, timeout_s: float = 15.0)
     binary is missing or cannot be run.
     """
     url = f"rerun+http://127.0.0.1:{port}/proxy"
-    if _port_open(port):
+    if port_open(port):
         return url
     problem = display_problem()
     if problem is not None:
@@ -90,7 +91,7 @@ def spawn_local_viewer(port: int = DEFAULT_VIEWER_PORT, timeout_s: float = 15.0)
     )
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if _port_open(port):
+        if port_open(port):
             return url
         code = viewer.poll()
         if code is not None:
