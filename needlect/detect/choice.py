@@ -61,6 +61,25 @@ COARSE_MAX_PIXEL_MM = 1.0
 REGION_EXTRA_MM = 10.0
 
 
+#: Below the levels set by the brightest thin structures (:func:`threshold_levels`), the
+#: search goes on in steps of LOWER_LEVEL_STEP down to LOWEST_METAL_SHARE of what a metal
+#: needle stands above soft tissue (``expected_metal_excess_hu``): an implant or a stent ten
+#: times brighter than a 0.9 mm needle on 5 mm slices sets levels that all lie above it.
+LOWER_LEVEL_STEP = 0.7
+LOWEST_METAL_SHARE = 0.5
+
+
+def _down_to_metal(levels: list[float], floor: float, metal_hu: float) -> list[float]:
+    """``levels`` (descending) and more below them, each ``LOWER_LEVEL_STEP`` of the last,
+    down to ``LOWEST_METAL_SHARE`` of ``metal_hu`` (what a metal needle stands above soft
+    tissue) and never below ``floor``."""
+    out = list(levels)
+    lowest = max(floor, LOWEST_METAL_SHARE * metal_hu)
+    while out and out[-1] * LOWER_LEVEL_STEP >= lowest:
+        out.append(out[-1] * LOWER_LEVEL_STEP)
+    return out
+
+
 def _metal_first(
     volume: CTVolume, needles: list[Candidate], needle_diameter_mm: float
 ) -> list[Candidate]:
@@ -114,6 +133,42 @@ def _along_ideal(rivals: list[Candidate], ideal: FloatArray | None) -> Candidate
     return ranked[0]
 
 
+def _deferred(
+    deferred: list[tuple[Candidate, float, Candidate]],
+    chosen: Candidate,
+    ideal: FloatArray | None,
+    least_metal_hu: float,
+    volume: CTVolume,
+) -> bool:
+    """Whether the needle ``chosen`` at a level is passed over for now: it lies more than
+    ``IDEAL_NEAR_DEG`` off the ``ideal`` direction (a wire along the slices, an ECG lead, where
+    the robot's needle is thinner in the slices than it and shows needle-like only at a lower
+    level), or something was already passed over and ``chosen``, along the ideal direction
+    further down, is not metal (it does not set aside a metal one: the first found is then
+    taken).  What is passed over is taken if nothing along the ideal direction follows."""
+    if ideal is None:
+        return False
+    if _angle_deg(chosen.axis, ideal) > IDEAL_NEAR_DEG:
+        return True
+    return bool(deferred) and metal_signal_hu(volume, chosen) < least_metal_hu
+
+
+def _deferred_notes(
+    deferred: list[tuple[Candidate, float, Candidate]], chosen: Candidate, ideal: FloatArray | None
+) -> list[str]:
+    """The note of what was passed over (:func:`_deferred`) for ``chosen``, along ``ideal``."""
+    if not deferred or ideal is None:
+        return []
+    first = deferred[0][0]
+    return [
+        f"a needle-like object stands out more than the needle ({first.length_mm:.0f} mm at "
+        f"{_fmt(first.centre_mm)}, {_angle_deg(first.axis, ideal):.0f}° off the ideal "
+        f"direction): the one along it ({_angle_deg(chosen.axis, ideal):.0f}° off it), which "
+        "shows at a lower threshold, is taken; if the robot's needle may point that far off, "
+        "check which it is"
+    ]
+
+
 def _set_aside_note(chosen: Candidate, rivals: list[Candidate], ideal: FloatArray | None) -> str:
     assert ideal is not None
     others = "; ".join(
@@ -164,6 +219,7 @@ def choose_needle(
     levels, floor = threshold_levels(excess, row_max, region)
     bright = Bright.of(excess, floor, row_max)
     line_metal_hu = _least_metal_hu(volume, volume.hu.reshape(-1)[bright.flat], needle_diameter_mm)
+    levels = _down_to_metal(levels, floor, line_metal_hu / METAL_CHOICE_FRACTION)
     name = _name(volume)
     if not levels:
         raise NeedleNotFoundError(
@@ -172,6 +228,7 @@ def choose_needle(
         )
     best_rejected: Candidate | None = None
     ambiguous: NeedleNotFoundError | None = None
+    deferred: list[tuple[Candidate, float, Candidate]] = []
     for level in levels:
         cands = find_candidates(volume, level, excess, bright, line_metal_hu=line_metal_hu)
         needles = sorted((c for c in cands if c.is_needle_like), key=lambda c: -c.score)
@@ -196,10 +253,13 @@ def choose_needle(
             rivals = [c for c in needles if c.score >= AMBIGUITY_RATIO * needles[0].score]
             along = _along_ideal(rivals, ideal_direction) if len(rivals) > 1 else None
             if along is not None:
-                if notes is not None:
-                    notes.append(_set_aside_note(along, rivals, ideal_direction))
                 if along is not needles[0]:
                     whole = complete_needle(volume, excess, bright, along, floor)
+                if _deferred(deferred, along, ideal_direction, line_metal_hu, volume):
+                    continue
+                if notes is not None:
+                    notes.append(_set_aside_note(along, rivals, ideal_direction))
+                    notes += _deferred_notes(deferred, along, ideal_direction)
                 return along, level, whole
             if len(needles) > 1 and needles[1].score >= AMBIGUITY_RATIO * needles[0].score:
                 # ambiguous at this level: a needle that stands out less than the two (one
@@ -212,11 +272,25 @@ def choose_needle(
                     "cannot tell which is the needle"
                 )
                 continue
+            if _deferred(deferred, needles[0], ideal_direction, line_metal_hu, volume):
+                deferred.append((needles[0], level, whole))
+                continue
+            if notes is not None:
+                notes += _deferred_notes(deferred, needles[0], ideal_direction)
             return needles[0], level, whole
         if cands:
             top = max(cands, key=lambda c: c.score)
             if best_rejected is None or top.score > best_rejected.score:
                 best_rejected = top
+    if deferred:  # nothing along the ideal direction further down: the first one found
+        first = deferred[0][0]
+        if notes is not None and ideal_direction is not None:
+            notes.append(
+                f"no needle-like metal object lies within {IDEAL_NEAR_DEG:.0f}° of the ideal "
+                f"direction: the one taken points {_angle_deg(first.axis, ideal_direction):.0f}° "
+                "off it; check that it is the needle"
+            )
+        return deferred[0]
     if ambiguous is not None:
         raise ambiguous
     detail = ""
