@@ -141,16 +141,23 @@ def _deferred(
     volume: CTVolume,
 ) -> bool:
     """Whether the needle ``chosen`` at a level is passed over for now: it lies more than
-    ``IDEAL_NEAR_DEG`` off the ``ideal`` direction (a wire along the slices, an ECG lead, where
-    the robot's needle is thinner in the slices than it and shows needle-like only at a lower
-    level), or something was already passed over and ``chosen``, along the ideal direction
-    further down, is not metal (it does not set aside a metal one: the first found is then
-    taken).  What is passed over is taken if nothing along the ideal direction follows."""
+    ``IDEAL_NEAR_DEG`` off the ``ideal`` direction (an ECG lead along z, where the robot's needle
+    is thinner in the slices than it and shows needle-like only at a lower level), or something
+    was passed over already and ``chosen``, further down, does not set it aside: it is not metal
+    or not at least ``IDEAL_MARGIN_DEG`` nearer the ideal direction than what was passed over
+    (as two that stand out alike are told apart, :func:`_along_ideal`; the brightest piece of a
+    needle that crosses thick slices obliquely has an axis of its own, 16° off the ideal
+    direction on a GE head's 7 mm slices, and a skull's edge below it lay at 11°).  What is
+    passed over is taken, the first of it, if nothing that sets it aside follows."""
     if ideal is None:
         return False
-    if _angle_deg(chosen.axis, ideal) > IDEAL_NEAR_DEG:
+    angle = _angle_deg(chosen.axis, ideal)
+    if angle > IDEAL_NEAR_DEG:
         return True
-    return bool(deferred) and metal_signal_hu(volume, chosen) < least_metal_hu
+    if not deferred:
+        return False
+    nearest = min(_angle_deg(c.axis, ideal) for c, _, _ in deferred)
+    return angle > nearest - IDEAL_MARGIN_DEG or metal_signal_hu(volume, chosen) < least_metal_hu
 
 
 def _deferred_notes(
@@ -273,7 +280,9 @@ def choose_needle(
                 )
                 continue
             if _deferred(deferred, needles[0], ideal_direction, line_metal_hu, volume):
-                deferred.append((needles[0], level, whole))
+                assert ideal_direction is not None  # nothing is passed over without it
+                if _angle_deg(needles[0].axis, ideal_direction) > IDEAL_NEAR_DEG:
+                    deferred.append((needles[0], level, whole))
                 continue
             if notes is not None:
                 notes += _deferred_notes(deferred, needles[0], ideal_direction)

@@ -1,0 +1,70 @@
+"""The choice looks on below what first looks like a needle when that lies far off the ideal
+direction, and below the levels the brightest metal sets.  Two random interface phantoms of
+``needlect.synth.random_interfaces`` (seed 7, not the seed of the benchmark's tables) showed
+each fault: their truth says where the needle is."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from needlect.detect import measure_needle
+from needlect.detect.choice import LOWER_LEVEL_STEP, LOWEST_METAL_SHARE, _down_to_metal
+from needlect.synth.random_interfaces import random_interface_phantom
+from needlect.synth.render import render_volume
+
+
+def _measured(index: int) -> tuple[float, float, tuple[str, ...]]:
+    """Phantom ``index`` of seed 7 measured as a manifest tells it (ideal direction and
+    diameter): the direction's error (deg), the tip's (mm) and the warnings."""
+    p = random_interface_phantom(index, 7)
+    nd = p.needle
+    vol = render_volume(p.geometry, nd, p.clutter, p.options)
+    m = measure_needle(vol, nd.direction, needle_diameter_mm=nd.diameter_mm)
+    angle = math.degrees(math.acos(min(1.0, abs(float(m.direction @ nd.direction)))))
+    return angle, float(np.linalg.norm(m.tip_mm - np.asarray(nd.tip_mm))), m.warnings
+
+
+def test_an_ecg_lead_off_the_ideal_direction_does_not_stand_in_for_the_needle() -> None:
+    """An ECG lead along z on the skin looks like a needle at a level where the needle, crossing
+    3 mm slices 1.5 mm apart, is still in pieces: it was measured instead, 87° off the ideal
+    direction, its tip 44 mm off.  The needle shows one level lower and is taken, with a note
+    of what was passed over."""
+    angle, tip_err, warnings = _measured(33)
+    assert angle < 0.5
+    assert tip_err < 0.5
+    assert any("stands out more than the needle" in w and "90° off" in w for w in warnings)
+
+
+@pytest.mark.parametrize("index", [6, 69])
+def test_a_thin_needle_beside_bright_metal_is_found(index: int) -> None:
+    """A 0.9 mm needle on 3-5 mm slices beside a stent and an implant: every level the
+    brightest structures set lay above the needle, and the scan was refused as holding no
+    needle.  The levels go on down to half of what such a needle stands above soft tissue."""
+    angle, tip_err, _ = _measured(index)
+    assert angle < 1.0
+    assert tip_err < 0.5
+
+
+@pytest.mark.parametrize("index", [8, 33])
+def test_an_object_far_off_the_ideal_direction_is_never_taken_without_a_word(index: int) -> None:
+    """Phantom 8 of seed 7 (a rib, an ECG lead and a stent beside a needle on 5 mm slices 6 mm
+    apart) holds nothing needle-like along the ideal direction: the stent's struts along z are
+    taken, as before, and the measurement now says how far off the ideal direction they point.
+    Whatever is taken, it is within 15° of the ideal direction or said not to be."""
+    angle, _, warnings = _measured(index)
+    said = any("no needle-like metal object lies within 15°" in w for w in warnings)
+    assert angle < 15.0 or said, warnings
+
+
+def test_the_levels_go_on_down_to_half_of_a_needles_metal() -> None:
+    """Hand-computed: from 2000 HU in steps of 0.7 down to half of 1000 HU (500), never below
+    the floor."""
+    assert LOWER_LEVEL_STEP == 0.7 and LOWEST_METAL_SHARE == 0.5
+    assert _down_to_metal([4000.0, 2000.0], 100.0, 1000.0) == pytest.approx(
+        [4000.0, 2000.0, 1400.0, 980.0, 686.0]
+    )
+    assert _down_to_metal([4000.0, 2000.0], 1500.0, 1000.0) == [4000.0, 2000.0]
+    assert _down_to_metal([], 100.0, 1000.0) == []
