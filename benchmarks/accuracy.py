@@ -639,8 +639,13 @@ class InterfaceResult:
 
 
 #: what the detector says where it doubts the direction (its bound across the slices, an axis
-#: turned off the needle's voxels, a bend)
-DIRECTION_WARNINGS = ("may be off by up to", "fitted axis is turned", "the needle is bent")
+#: turned off the needle's voxels, a bend, a needle that reaches the stack's first or last slice)
+DIRECTION_WARNINGS = (
+    "may be off by up to",
+    "fitted axis is turned",
+    "the needle is bent",
+    "direction across the slices may be biased",
+)
 
 
 #: the tip's target on the random interface phantoms (mm)

@@ -342,8 +342,9 @@ def _edge_warnings(
         warnings.append("needle touches the edge of the field of view: its end there is the edge")
     if in_stack_edge:
         warnings.append(
-            "needle signal reaches the first or last slice: the scan may not cover it fully "
-            "and z may be biased"
+            "needle signal reaches the first or last slice: the scan may not cover it fully, "
+            "and z and the direction across the slices may be biased (no slice beyond it sees "
+            "the needle's far side)"
         )
     for side, by_mm in moved:
         name = "tip" if (side > 0) == lo_is_root else "root"
