@@ -42,8 +42,10 @@ MIN_ASPECT = 8.0
 LINE_SHARE = 0.6
 LINE_FILL = 0.45
 #: ... and what the line leaves of the component is another object: it reaches at least
-#: ``LINE_APART`` tube half-widths from the line (a wire leaving the needle; the fringe of a
-#: thick edge cut down to a line stays within 1.6 of them), and lies beside at most
+#: ``LINE_APART`` tube half-widths from the line, each direction across it in its own
+#: half-width (:func:`_tube_radius`: a wire leaving the needle, the cortex of a vertebral body
+#: that a needle's tip lies in; the fringe of a thick edge cut down to a line stays within 1.6 of
+#: them), and lies beside at most
 #: ``LINE_BESIDE`` of the line's length (2 mm bins along it: a wire touches the needle at one
 #: place, while the rest of a plate runs beside its line all along)
 LINE_APART = 2.5
@@ -111,6 +113,21 @@ CORE_MAX_ON_SHARE = 0.8
 CORE_MIN_TURN_DEG = 1.0
 
 
+def _tube_radius(
+    volume: CTVolume,
+    points: FloatArray,
+    centre: FloatArray,
+    axis: FloatArray,
+    half: tuple[float, float],
+) -> FloatArray:
+    """How far ``points`` (LPS mm) lie from the line ``centre + t axis`` in units of the
+    ellipse of half-widths ``half`` (across the axis towards the slice normal, and in the image
+    plane; mm): 1 on the ellipse."""
+    e1, e2 = perp_basis(axis, volume.slice_normal)
+    rel = points - centre
+    return np.asarray(np.sqrt(((rel @ e1) / half[0]) ** 2 + ((rel @ e2) / half[1]) ** 2))
+
+
 def _within(
     volume: CTVolume,
     points: FloatArray,
@@ -118,12 +135,9 @@ def _within(
     axis: FloatArray,
     half: tuple[float, float],
 ) -> NDArray[np.bool_]:
-    """Which of ``points`` (LPS mm) lie within the ellipse of half-widths ``half`` (across the
-    axis towards the slice normal, and in the image plane; mm) around the line ``centre + t
-    axis``."""
-    e1, e2 = perp_basis(axis, volume.slice_normal)
-    rel = points - centre
-    return np.asarray(((rel @ e1) / half[0]) ** 2 + ((rel @ e2) / half[1]) ** 2 <= 1.0)
+    """Which of ``points`` (LPS mm) lie within the ellipse of half-widths ``half`` around the
+    line ``centre + t axis`` (:func:`_tube_radius`)."""
+    return np.asarray(_tube_radius(volume, points, centre, axis, half) <= 1.0)
 
 
 def core_line(volume: CTVolume, cand: Candidate) -> Candidate:
@@ -507,10 +521,9 @@ def _line_within(
     if _tube_fill(volume, line) > LINE_FILL:
         return None
     rest = pts[~inside]
-    rel = rest - line.centre_mm
-    apart = np.sqrt(np.sum((rel - np.outer(rel @ line.axis, line.axis)) ** 2, axis=1))
-    reach = float(apart.max()) if apart.size else 0.0
-    if reach < LINE_APART * max(_tube_half_widths(volume, line.axis)):
+    half = _tube_half_widths(volume, line.axis)
+    apart = _tube_radius(volume, rest, line.centre_mm, line.axis, half)
+    if (float(apart.max()) if apart.size else 0.0) < LINE_APART:
         return None
     if _beside(line, rest) > LINE_BESIDE:
         return None

@@ -406,8 +406,8 @@ def find_needle_near_binned(
     inside_hi = (box_hi < hi) | (hi == shape - 1)
     if not (np.all(inside_lo) and np.all(inside_hi)):
         return None
-    if notes is not None:
-        notes.extend(found_notes)
+    if notes is not None:  # what both searches say alike is said once
+        notes.extend(n for n in dict.fromkeys(found_notes) if n not in notes)
     return excess, cand, level, whole
 
 

@@ -6,14 +6,18 @@ each fault: their truth says where the needle is."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from needlect.detect import measure_needle
 from needlect.detect.choice import LOWER_LEVEL_STEP, LOWEST_METAL_SHARE, _down_to_metal
+from needlect.synth.phantom import body_clutter
 from needlect.synth.random_interfaces import random_interface_phantom
-from needlect.synth.render import render_volume
+from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.scan_geometry import ScanGeometry
+from needlect.synth.solids import wire_rods
 
 
 def _measured(index: int) -> tuple[float, float, tuple[str, ...]]:
@@ -50,13 +54,34 @@ def test_a_thin_needle_beside_bright_metal_is_found(index: int) -> None:
 
 @pytest.mark.parametrize("index", [8, 33])
 def test_an_object_far_off_the_ideal_direction_is_never_taken_without_a_word(index: int) -> None:
-    """Phantom 8 of seed 7 (a rib, an ECG lead and a stent beside a needle on 5 mm slices 6 mm
-    apart) holds nothing needle-like along the ideal direction: the stent's struts along z are
-    taken, as before, and the measurement now says how far off the ideal direction they point.
-    Whatever is taken, it is within 15° of the ideal direction or said not to be."""
+    """Phantom 8 (a rib, an ECG lead and a stent beside a needle on 5 mm slices 6 mm apart) and
+    33 of seed 7: whatever is taken is within 15° of the ideal direction or said not to be."""
     angle, _, warnings = _measured(index)
     said = any("no needle-like metal object lies within 15°" in w for w in warnings)
     assert angle < 15.0 or said, warnings
+
+
+def test_what_is_taken_far_off_the_ideal_direction_is_said_once() -> None:
+    """An ECG lead along z and no needle: the lead is still taken (as the first found), and the
+    scan says, once, how far off the ideal direction it points."""
+    geometry = ScanGeometry(
+        rows=160,
+        cols=160,
+        pixel_mm=(1.0, 1.0),
+        slice_thickness_mm=3.0,
+        slice_spacing_mm=1.5,
+        n_slices=18,
+        z_start_mm=-12.75,
+    )
+    lead = wire_rods(np.array([[-20.0, 0.0, -5.0], [-20.0, 0.0, 8.0]]), 0.8, name="ECG lead")
+    body = body_clutter((0.0, 35.0), 60.0, 45.0, fat_mm=8.0, bed=False)
+    vol = render_volume(
+        geometry, (), replace(body, solids=lead), RenderOptions(noise_hu=15.0, seed=3)
+    )
+    m = measure_needle(vol, np.array([0.0, 1.0, 0.0]), needle_diameter_mm=0.8)
+    assert abs(float(m.direction[2])) > 0.99  # the lead, along z
+    said = [w for w in m.warnings if "no needle-like metal object lies within 15°" in w]
+    assert len(said) == 1 and "points 90° off it" in said[0], m.warnings
 
 
 def test_the_levels_go_on_down_to_half_of_a_needles_metal() -> None:
