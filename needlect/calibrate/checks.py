@@ -17,7 +17,7 @@ from needlect.calibrate.line import (
     angle_error_deg,
     least_squares_line,
 )
-from needlect.detect.measure import GRID_PULL_MIN_DEG
+from needlect.detect.scan_warnings import GRID_PULL_MIN_DEG
 
 #: The motion check flags a sweep whose needle moved, per mm of y_W, more than this fraction
 #: more or less than 1 mm in the CT's horizontal plane, and by more than MOTION_SIGMAS of that
@@ -164,7 +164,7 @@ class SweepDirection:
     φ)|`` over the scans' grid phases (NeedleMeasurement.grid_phase_px; None unless every used
     scan has one); 0 for an even spread, 1 for one place.  A clipped sweep near the
     grid with a resultant over GRID_PHASE_MAX_RESULTANT whose needle is off the pixel axis
-    (needlect.detect.measure.GRID_PULL_MIN_DEG, the angle from which a scan is warned of the
+    (needlect.detect.scan_warnings.GRID_PULL_MIN_DEG, the angle from which a scan is warned of the
     pull: one exactly along a pixel column is moved by it, not tilted) is warned of: its mean
     keeps the pull.  The phases come from the
     measured centres, which the pull moves too (towards a pixel's centre or edge), so spread

@@ -18,8 +18,10 @@ and the modules that hold them:
 5. which end is the tip: the ideal direction, else the end deeper in the body;
 6. the paper's slice rule and the needle's signal per slice (:mod:`~needlect.detect.slices`).
 
-:mod:`~needlect.detect.measure` runs them for one scan; :mod:`~needlect.detect.common` holds
-what they share.  The method, step by step, is described in ``docs/method.md``.
+:mod:`~needlect.detect.measure` runs them for one scan, and
+:mod:`~needlect.detect.scan_warnings` words what they leave in doubt;
+:mod:`~needlect.detect.common` holds what they share.  The method, step by step, is described
+in ``docs/method.md``.
 """
 
 from needlect.detect.axis import saturation_level

@@ -56,7 +56,7 @@ class NeedleMeasurement:
     tip_bevel_offset_mm: float = 0.0
     #: needle voxels at the scanner's clip (the "saturated" warning), 0 on an unclipped needle
     saturated_voxels: int = 0
-    #: for a needle along the slices within ``measure.GRID_PHASE_MAX_DEG`` of a pixel axis in
+    #: for a needle along the slices within ``scan_warnings.GRID_PHASE_MAX_DEG`` of a pixel axis in
     #: the image plane (else None): that angle (deg), and where the needle's centre sits across
     #: it on the pixel grid, as the fractional part of its pixel index across the needle (-0.5
     #: to 0.5, 0 on a pixel's centre, +-0.5 on the boundary between two)
