@@ -133,37 +133,40 @@ def _along_ideal(rivals: list[Candidate], ideal: FloatArray | None) -> Candidate
     return ranked[0]
 
 
-def _deferred(
+def _far_off(chosen: Candidate, ideal: FloatArray | None) -> bool:
+    """Whether ``chosen`` lies more than ``IDEAL_NEAR_DEG`` off the ``ideal`` direction: passed
+    over for now (an ECG lead along z, where the robot's needle is thinner in the slices than it
+    and shows needle-like only at a lower level), and taken, the first of what is passed over,
+    if nothing that sets it aside (:func:`_sets_aside`) follows."""
+    return ideal is not None and _angle_deg(chosen.axis, ideal) > IDEAL_NEAR_DEG
+
+
+def _sets_aside(
     deferred: list[tuple[Candidate, float, Candidate]],
     chosen: Candidate,
     ideal: FloatArray | None,
     least_metal_hu: float,
     volume: CTVolume,
 ) -> bool:
-    """Whether the needle ``chosen`` at a level is passed over for now: it lies more than
-    ``IDEAL_NEAR_DEG`` off the ``ideal`` direction (an ECG lead along z, where the robot's needle
-    is thinner in the slices than it and shows needle-like only at a lower level), or something
-    was passed over already and ``chosen``, further down, does not set it aside: it is not metal
-    or not at least ``IDEAL_MARGIN_DEG`` nearer the ideal direction than what was passed over
-    (as two that stand out alike are told apart, :func:`_along_ideal`; the brightest piece of a
-    needle that crosses thick slices obliquely has an axis of its own, 16° off the ideal
-    direction on a GE head's 7 mm slices, and a skull's edge below it lay at 11°).  What is
-    passed over is taken, the first of it, if nothing that sets it aside follows."""
-    if ideal is None:
-        return False
-    angle = _angle_deg(chosen.axis, ideal)
-    if angle > IDEAL_NEAR_DEG:
+    """Whether ``chosen``, within ``IDEAL_NEAR_DEG`` of the ``ideal`` direction, found below what
+    was passed over (``deferred``, none: it does), is taken instead: it is metal and at least
+    ``IDEAL_MARGIN_DEG`` nearer the ideal direction than anything passed over (as two that stand
+    out alike are told apart, :func:`_along_ideal`; the brightest piece of a needle that crosses
+    thick slices obliquely has an axis of its own, 16° off the ideal direction on a GE head's
+    7 mm slices, and a skull's edge below it lay at 11°)."""
+    if not deferred or ideal is None:
         return True
-    if not deferred:
-        return False
     nearest = min(_angle_deg(c.axis, ideal) for c, _, _ in deferred)
-    return angle > nearest - IDEAL_MARGIN_DEG or metal_signal_hu(volume, chosen) < least_metal_hu
+    return (
+        _angle_deg(chosen.axis, ideal) <= nearest - IDEAL_MARGIN_DEG
+        and metal_signal_hu(volume, chosen) >= least_metal_hu
+    )
 
 
 def _deferred_notes(
     deferred: list[tuple[Candidate, float, Candidate]], chosen: Candidate, ideal: FloatArray | None
 ) -> list[str]:
-    """The note of what was passed over (:func:`_deferred`) for ``chosen``, along ``ideal``."""
+    """The note of what was passed over (:func:`_far_off`) for ``chosen``, along ``ideal``."""
     if not deferred or ideal is None:
         return []
     first = deferred[0][0]
@@ -259,11 +262,11 @@ def choose_needle(
                 needles = [first, *needles[2:]]
             rivals = [c for c in needles if c.score >= AMBIGUITY_RATIO * needles[0].score]
             along = _along_ideal(rivals, ideal_direction) if len(rivals) > 1 else None
-            if along is not None:
+            if along is not None:  # within IDEAL_NEAR_DEG of the ideal direction
+                if not _sets_aside(deferred, along, ideal_direction, line_metal_hu, volume):
+                    continue
                 if along is not needles[0]:
                     whole = complete_needle(volume, excess, bright, along, floor)
-                if _deferred(deferred, along, ideal_direction, line_metal_hu, volume):
-                    continue
                 if notes is not None:
                     notes.append(_set_aside_note(along, rivals, ideal_direction))
                     notes += _deferred_notes(deferred, along, ideal_direction)
@@ -279,10 +282,10 @@ def choose_needle(
                     "cannot tell which is the needle"
                 )
                 continue
-            if _deferred(deferred, needles[0], ideal_direction, line_metal_hu, volume):
-                assert ideal_direction is not None  # nothing is passed over without it
-                if _angle_deg(needles[0].axis, ideal_direction) > IDEAL_NEAR_DEG:
-                    deferred.append((needles[0], level, whole))
+            if _far_off(needles[0], ideal_direction):
+                deferred.append((needles[0], level, whole))
+                continue
+            if not _sets_aside(deferred, needles[0], ideal_direction, line_metal_hu, volume):
                 continue
             if notes is not None:
                 notes += _deferred_notes(deferred, needles[0], ideal_direction)
