@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect.detect.box import MeasuringBox
+from needlect.detect.clipped_ends import ClipShifts
 from needlect.detect.common import (
     IN_PLANE_HALF_WIDTH_MM,
     FloatArray,
@@ -101,6 +102,10 @@ class AxisFit:
     #: per end (at ``t_lo``, at ``t_hi``): the share of the needle's signal per section that the
     #: thin structures beside it may hide or add (:func:`needlect.detect.ends.end_clutter_share`)
     end_clutter: tuple[float, float] = (0.0, 0.0)
+    #: per end (at ``t_lo``, at ``t_hi``): how far the scanner's clip moves the end of the
+    #: needle's signal on its axis outwards (:mod:`needlect.detect.clipped_ends`; the ends above
+    #: are already without the shift of their own)
+    end_clip_shift_mm: tuple[float, float] = (0.0, 0.0)
 
 
 def saturation_level(hu: NDArray[np.floating], min_voxels: int = 5) -> float | None:
@@ -327,6 +332,21 @@ def _across_slice_line(
     return coef_u, phase_fitted
 
 
+def _voxel_caps(
+    box: MeasuringBox,
+    sections: TubeSections,
+    clip_top_hu: float | None,
+    weight_cap: float | None,
+) -> FloatArray | None:
+    """On a clipped scan, the most weight each of the tube's voxels can show (its weight at
+    the clip, at most the weights' cap), for the ends' clip shift; None where the scan is not
+    clipped."""
+    if clip_top_hu is None or weight_cap is None:
+        return None
+    hu = box.hu[sections.in_tube]
+    return np.asarray(np.minimum(weight_cap, sections.w_t + (clip_top_hu - hu)), np.float64)
+
+
 def _stack_length_factor(volume: CTVolume, slices: NDArray[np.int64]) -> FloatArray | float:
     """Per voxel of ``slices`` (slice indices), the length of the stack its slice stands for
     over the median one: 1 on an evenly spaced stack.  On a stack in parts of different
@@ -407,6 +427,7 @@ def refine_axis(
     grid: PlaneGrid | None = None,
     extent_mm: tuple[FloatArray, FloatArray] | None = None,
     settings: DetectorSettings = DEFAULT_SETTINGS,
+    needle_diameter_mm: float = 1.27,
 ) -> AxisFit:
     """The needle's sub-voxel axis in ``box`` from the coarse ``point`` and ``direction``, with
     its ends (see docs/method.md, steps 3 and 4).  ``cand_points_mm``: the thresholded
@@ -414,7 +435,9 @@ def refine_axis(
     line fits; ``extent_mm``: the ends of the needle as followed on its own signal
     (:func:`needlect.detect.extent.needle_extent`), between which the longitudinal profile's dips
     are bridged and which widen that span; ``settings``: which optional rules apply
-    (``edge_ends``).
+    (``edge_ends``, ``clip_ends``); ``needle_diameter_mm``: the needle's diameter, the width of the
+    cross-section the clip shift of the ends is modelled with
+    (:mod:`needlect.detect.clipped_ends`).
 
     Each iteration cuts the tube around the current axis into sections
     (:func:`tube_sections`) and fits two weighted lines through their centroids: in the image
@@ -497,12 +520,15 @@ def refine_axis(
     weights = np.zeros_like(box.hu)
     t_lo = t_hi = 0.0
     clutter = (0.0, 0.0)
+    clip_shifts = ClipShifts()
     if last is not None:
         weights[last.in_tube] = last.w_t
-        t_lo, t_hi = fit_ends(
+        by_length = _stack_length_factor(volume, box.voxels[last.in_tube, 0])
+        caps = _voxel_caps(box, last, clip_top_hu, weight_cap) if settings.clip_ends else None
+        t_lo, t_hi, clip_shifts = fit_ends(
             box,
             last.in_tube,
-            last.w_t * _stack_length_factor(volume, box.voxels[last.in_tube, 0]),
+            last.w_t * by_length,
             fit_point,
             fit_dir,
             normal,
@@ -511,6 +537,7 @@ def refine_axis(
             extent_mm,
             weight_cap,
             settings.edge_ends,
+            None if caps is None else (caps * by_length, needle_diameter_mm),
         )
         widths = (a_in, last.half_u, section)
         plateau = median(last.ww)
@@ -534,6 +561,7 @@ def refine_axis(
         None if bow is None else bow[0],
         None if bow is None else bow[1],
         clutter,
+        clip_shifts.on_axis_mm,
     )
 
 

@@ -7,12 +7,14 @@ the body).
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 from numpy.typing import NDArray
 
 from needlect.detect.box import MeasuringBox
+from needlect.detect.clipped_ends import ClipShifts, clip_shifts_mm
 from needlect.detect.common import (
     NEEDLE_WIDTH_MM,
     FloatArray,
@@ -494,7 +496,8 @@ def fit_ends(
     extent_mm: tuple[FloatArray, FloatArray] | None,
     weight_cap: float | None,
     edge_ends: bool,
-) -> tuple[float, float]:
+    clip: tuple[FloatArray, float] | None = None,
+) -> tuple[float, float, ClipShifts]:
     """The needle's ends along the fitted axis ``point + t axis`` (LPS mm, ``axis`` a unit
     vector), as ``t`` (mm from ``point``, ascending): where its longitudinal profile falls to
     half of its plateau (:func:`half_max_ends`) within ``t_range``, the profile built from the
@@ -504,7 +507,10 @@ def fit_ends(
     needle's own signal (``extent_mm``); with ``edge_ends``, an end that a straight tissue edge
     crosses is found again over that edge's background (:func:`edge_corrected_end_weights`).
     ``sizes``: the pixel, the slice thickness, the profile's node spacing and the tube's in-plane
-    half-width (mm); ``weight_cap``: the cap on a clipped scan's weights, if any."""
+    half-width (mm); ``weight_cap``: the cap on a clipped scan's weights, if any; ``clip``: on a
+    clipped scan, the most weight each voxel can show and the needle's diameter (mm), by which
+    each end is moved back by the shift the clip gives it
+    (:func:`needlect.detect.clipped_ends.clip_shifts_mm`, also returned: no shift elsewhere)."""
     pix, thickness, section, a_in = sizes
     # longitudinal ends at half of the plateau, within the thresholded needle's extent
     rel = box.points_mm[in_tube] - point
@@ -529,4 +535,38 @@ def fit_ends(
         if not np.array_equal(w_end, w_t):
             _, profile_end = end_profile(t_seen, w_end, section)
             t_lo, t_hi = half_max_ends(centres, profile_end, plateau, t_range, off_axis, bridge)
-    return t_lo, t_hi
+    shifts = ClipShifts()
+    if clip is not None:
+        caps, diameter = clip
+        shifts = clip_shifts_mm(
+            rel,
+            t_seen,
+            w_t,
+            caps,
+            (axis, normal),
+            (pix, thickness, diameter),
+            (t_lo, t_hi),
+            profile_end_at,
+            lambda t, v: end_profile(t, v, section),
+        )
+        t_lo, t_hi = t_lo + shifts.profile_mm[0], t_hi - shifts.profile_mm[1]
+    return t_lo, t_hi, shifts
+
+
+def profile_end_at(
+    nodes: FloatArray, profile: FloatArray, plateau: float, guess: float, side: int
+) -> float:
+    """An end of a longitudinal profile without clutter (``side`` +1: the end at larger ``t``,
+    near ``guess``): where it falls through half of ``plateau`` walking out from 3 mm inside
+    ``guess``, refined to its steepest fall (:func:`_steepest_edge`), as :func:`half_max_ends`
+    finds it."""
+    half = 0.5 * plateau
+    order = np.argsort(side * nodes)  # from the inside outwards
+    for a, b in itertools.pairwise(order):
+        if side * (guess - nodes[a]) > 3.0:
+            continue  # deeper inside than where the walk starts
+        if profile[a] >= half > profile[b]:
+            f = (profile[a] - half) / (profile[a] - profile[b])
+            crossing = float(nodes[a] + f * (nodes[b] - nodes[a]))
+            return _steepest_edge(nodes, profile, crossing, side, plateau)
+    return guess

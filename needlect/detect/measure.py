@@ -141,7 +141,11 @@ def _find_needle(
 
 
 def _fit_axis(
-    volume: CTVolume, found: _Found, margin_mm: float, settings: DetectorSettings
+    volume: CTVolume,
+    found: _Found,
+    margin_mm: float,
+    settings: DetectorSettings,
+    needle_diameter_mm: float = 1.27,
 ) -> _FittedAxis:
     """Fits the needle's axis in its measuring box and follows the needle along it; where the
     fitted ends stop short of the needle's whole extent (an interface the thresholded part or
@@ -167,6 +171,7 @@ def _fit_axis(
             grid=plane_grid,
             extent_mm=extent_mm,
             settings=settings,
+            needle_diameter_mm=needle_diameter_mm,
         )
 
     fit = refit(box, None)
@@ -246,6 +251,8 @@ def _ends_on_signal(
         # near the followed end where that reaches further than the fitted one, else near this
         start = followed[i] if side * (followed[i] - t_ends[i]) > END_AGREE_MM else t_ends[i]
         on_signal = signal_end_mm(volume, fit.point, fit.direction, start, side, through_mm=through)
+        if on_signal is not None:
+            on_signal -= side * fit.end_clip_shift_mm[i]  # a clipped core ends past the needle
         if on_signal is not None and through is not None:
             # across the slices, the added stretch must carry the needle's signal: a thick
             # slice's smear of the needle beyond its end stands at a third of its plateau
@@ -360,7 +367,7 @@ def measure_needle(
     margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
     ideal = None if ideal_direction is None else np.asarray(ideal_direction, dtype=np.float64)
     found = _find_needle(volume, margin, settings, ideal)
-    axis = _fit_axis(volume, found, margin, settings)
+    axis = _fit_axis(volume, found, margin, settings, needle_diameter_mm)
     fit, extent, cand = axis.fit, axis.extent, found.cand
     warnings = [*found.notes, *_axis_turn_warnings(axis, found.whole)]
     t_ends, moved = _ends_on_signal(volume, fit, extent)

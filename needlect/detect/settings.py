@@ -20,11 +20,14 @@ class DetectorSettings:
     everywhere).  ``binned_search``: the needle is first looked for on the 2x2-binned volume
     and then in the block around it (:func:`needlect.detect.find_needle_near_binned`; off: the
     whole volume is searched at full resolution, the reference the binned search matches).
+    ``clip_ends``: on a clipped scan each end is moved back by the shift the clip gives it
+    (:mod:`needlect.detect.clipped_ends`; off: the ends of the clipped profile).
     """
 
     edge_ends: bool = True
     ssp_model: bool = True
     binned_search: bool = True
+    clip_ends: bool = True
 
 
 #: the detector's method
