@@ -25,11 +25,10 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
-from scipy.special import ndtr, ndtri
 
 from needlect.detect.common import FloatArray, median, perp_basis
 
@@ -65,6 +64,14 @@ class ClipShifts:
 
 #: an end estimator: ``(nodes, profile, plateau, end_guess, side) -> end``
 EndEstimator = Callable[[FloatArray, FloatArray, float, float, int], float]
+
+
+_ERFC = np.frompyfunc(math.erfc, 1, 1)
+
+
+def _normal_cdf(x: FloatArray) -> FloatArray:
+    """The standard normal distribution function at ``x``."""
+    return np.asarray(0.5 * _ERFC(-np.asarray(x, dtype=np.float64) / math.sqrt(2.0)), np.float64)
 
 
 def _disk_points(radius_mm: float) -> FloatArray:
@@ -123,20 +130,65 @@ def _fit_section(
     p0 = np.array([math.log(max(peak, 1.0) * area * 2.0), 0.0, 0.0, math.log(start)])
     lower = [-np.inf, -np.inf, -np.inf, math.log(finest)]
     upper = [np.inf, np.inf, np.inf, math.log(3.0 * pixel_mm)]
-    try:
-        fit = least_squares(
-            residual, p0, method="trf", x_scale="jac", max_nfev=200, bounds=(lower, upper)
-        )
-    except (ValueError, np.linalg.LinAlgError):
+    fitted = _levenberg_marquardt(residual, p0, np.array(lower), np.array(upper))
+    if fitted is None:
         return None
-    if not fit.success and fit.status <= 0:
-        return None
+    p, fun = fitted
     free = ~censored
     if free.sum() < 10:
         return None
     signal = float(np.sqrt(np.sum(value[free] ** 2)))
-    misfit = float(np.sqrt(np.sum(fit.fun[free] ** 2))) / max(signal, 1e-9)
-    return np.asarray(fit.x, dtype=np.float64), misfit
+    misfit = float(np.sqrt(np.sum(fun[free] ** 2))) / max(signal, 1e-9)
+    return p, misfit
+
+
+def _levenberg_marquardt(
+    residual: Callable[[FloatArray], FloatArray],
+    p0: FloatArray,
+    lower: FloatArray,
+    upper: FloatArray,
+    iterations: int = 60,
+) -> tuple[FloatArray, FloatArray] | None:
+    """The parameters within ``lower .. upper`` that minimise ``|residual(p)|^2`` from ``p0``,
+    and the residuals there: Levenberg-Marquardt with Marquardt's scaling and a forward-difference
+    Jacobian, each step clamped to the bounds (a few parameters and a thousand residuals; the
+    detector does without SciPy, whose import would cost a plain ``calibrate`` a fifth of its
+    run).  None where the residuals are not finite."""
+    p = np.clip(np.asarray(p0, dtype=np.float64), lower, upper)
+    r = residual(p)
+    if not np.all(np.isfinite(r)):
+        return None
+    cost = float(r @ r)
+    damping = 1e-3
+    for _ in range(iterations):
+        jac = np.empty((r.size, p.size))
+        for k in range(p.size):
+            h = 1e-6 * max(1.0, abs(float(p[k])))
+            q = p.copy()
+            q[k] += h
+            jac[:, k] = (residual(q) - r) / h
+        normal = jac.T @ jac
+        gradient = jac.T @ r
+        scale = np.diag(normal) + 1e-12
+        for _ in range(12):
+            try:
+                step = np.linalg.solve(normal + damping * np.diag(scale), -gradient)
+            except np.linalg.LinAlgError:
+                return None
+            trial = np.clip(p + step, lower, upper)
+            r_trial = residual(trial)
+            c_trial = float(r_trial @ r_trial) if np.all(np.isfinite(r_trial)) else math.inf
+            if c_trial < cost:
+                break
+            damping *= 10.0
+        else:
+            return p, r  # no step lowers the cost: a minimum
+        gain = cost - c_trial
+        p, r, cost = trial, r_trial, c_trial
+        damping = max(damping * 0.3, 1e-9)
+        if gain <= 1e-10 * max(cost, 1e-30):
+            break
+    return p, r
 
 
 @dataclass(frozen=True)
@@ -169,7 +221,7 @@ def clip_shifts_mm(
     the module docstring): the ends of the longitudinal profile, and where the needle's signal
     on its axis falls to half (:func:`needlect.detect.extent.signal_end_mm`), which the model's
     value on its axis gives: capped at ``c`` from ``c0``, it falls to half of the cap
-    ``sigma ndtri(1 - c / (2 c0))`` beyond the end (``sigma``: the blur along the axis).
+    ``sigma Phi^-1(1 - c / (2 c0))`` beyond the end (``sigma``: the blur along the axis).
 
     ``rel_mm``, ``t_seen``, ``weights``: the needle's tube voxels' offsets from the axis point,
     where along the axis each sees the needle, and their signal; ``caps``: the most signal each
@@ -239,13 +291,13 @@ def _end_shifts(
     cap = median(v.caps[near & v.clipped]) if np.any(near & v.clipped) else math.inf
     on_axis_shift = 0.0
     if on_axis > cap:
-        falls = sigma_along * float(ndtri(1.0 - cap / (2.0 * on_axis)))
+        falls = sigma_along * NormalDist().inv_cdf(1.0 - cap / (2.0 * on_axis))
         on_axis_shift = float(min(max(falls, 0.0), CLIP_MAX_SHIFT_MM))
     # the profile: the model needle's end found as it is and clipped at the voxels' caps
     section = np.exp(log_signal) * blurred_disk(
         v.u[near] - u0, v.w[near] - w0, radius, sigma_u, sigma_slice
     )
-    model = section * ndtr(inward[near] / max(sigma_along, 1e-3))
+    model = section * _normal_cdf(inward[near] / max(sigma_along, 1e-3))
     found = []
     for values in (model, np.minimum(model, v.caps[near])):
         nodes, profile = profile_of(v.t_seen[near], values)
