@@ -106,6 +106,20 @@ def _in_one_slice(per_slice: FloatArray) -> bool:
     return ranked.size < 2 or bool(ranked[1] < SSP_MODEL_MIN_SECOND_SLICE * ranked[0])
 
 
+def one_slice_depth_bound_mm(thickness_mm: float, spacing_mm: float) -> float:
+    """How far from its slice's plane a needle that slice alone sees (:func:`_in_one_slice`)
+    can lie, in mm: with a Gaussian slice profile of FWHM ``thickness_mm`` (its standard
+    deviation ``s``), the next plane, ``spacing_mm`` away, sees a needle ``d`` from this one with
+    ``exp(-((spacing - d)^2 - d^2) / (2 s^2))`` of this one's signal, under
+    ``SSP_MODEL_MIN_SECOND_SLICE`` for ``d < spacing / 2 - s^2 ln(1 / fraction) / spacing``.  A
+    triangular profile of the same FWHM gives as much within 0.1 mm on 5 mm slices 6-7.5 mm
+    apart."""
+    sigma = thickness_mm / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+    spacing = max(spacing_mm, 1e-6)
+    bound = 0.5 * spacing - sigma**2 * math.log(1.0 / SSP_MODEL_MIN_SECOND_SLICE) / spacing
+    return float(min(max(bound, 0.0), 0.5 * spacing))
+
+
 def seen_in_one_slice(box: MeasuringBox, weights: FloatArray) -> bool:
     """Whether the needle shows in one slice only (:func:`_in_one_slice`), from its
     ``weights`` (HU above background) over the voxels of the measuring ``box``."""

@@ -25,6 +25,7 @@ from needlect.detect.sampling import (
     UNRESOLVED_MIN_ROOM_MM,
     PlaneGrid,
     neighbour_column_share,
+    one_slice_depth_bound_mm,
     phase_tilt_bound_deg,
     second_slice_fraction,
     seen_in_one_slice,
@@ -196,13 +197,16 @@ def sampling_warnings(
         min_rise_spacings=0.0 if gapped_unmodelled else TILT_MAX_RISE,
     )
     if bound is not None and gapped_unmodelled:
+        depth = one_slice_depth_bound_mm(thickness, volume.slice_spacing_mm)
         warnings.append(
             f"the direction across the slices may be off by up to {bound:.2f}°: on these gapped "
             f"slices ({volume.slice_spacing_mm:.2f} mm apart) a needle near a slice plane is seen "
             "by that slice alone, whose centroid does not follow the needle's depth, so a rise "
             f"of up to {length_mm * math.tan(math.radians(bound)):.1f} mm over its length can go "
             "unseen "
-            "(not included in direction_se_deg)"
+            "(not included in direction_se_deg); nor is its depth measured: it may lie up to "
+            f"{depth:.1f} mm from that slice's plane, and z_ct_mm, tip_mm and root_mm as far off "
+            "across the slices (not included in z_ct_se_mm)"
         )
     elif bound is not None:
         warnings.append(

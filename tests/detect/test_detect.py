@@ -1167,17 +1167,19 @@ def _rising_in_gapped_slices(
     elevation_deg: float,
     centre_z_mm: float,
     settings: DetectorSettings | None = None,
+    spacing_mm: float = 6.0,
 ) -> tuple[Needle, NeedleMeasurement]:
     """A 60 mm needle at 40° in the slice plane and ``elevation_deg`` out of it, centred at
-    ``z = centre_z_mm``, in 5 mm slices every 6 mm (planes at z = -20 + 6 k), σ = 20 HU; and its
-    measurement (ideal direction: its own; the detector's ``settings``)."""
+    ``z = centre_z_mm``, in 5 mm slices every ``spacing_mm`` (planes at z = -20 + 6 k for the
+    default 6 mm), σ = 20 HU; and its measurement (ideal direction: its own; the detector's
+    ``settings``)."""
     geo = ScanGeometry(
         rows=160,
         cols=160,
         pixel_mm=(1.0, 1.0),
         slice_thickness_mm=5.0,
-        slice_spacing_mm=6.0,
-        n_slices=8,
+        slice_spacing_mm=spacing_mm,
+        n_slices=round(48.0 / spacing_mm),
         z_start_mm=-20.0,
     )
     a, b = math.radians(40.0), math.radians(elevation_deg)
@@ -1233,6 +1235,26 @@ def test_a_needle_rising_on_a_gapped_slice_plane_is_warned_about(
     bound = float(warning.split("up to ")[1].split("°")[0])
     assert err <= bound
     assert m.direction_bias_bound_deg == pytest.approx(bound, abs=0.005)
+    # its depth is not measured either, and the bound the warning gives for it holds
+    depth = float(warning.split("it may lie up to ")[1].split(" mm")[0])
+    assert max(abs(m.tip_mm[2] - needle.tip_mm[2]), abs(m.root_mm[2] - needle.root_mm[2])) > 0.5
+    assert abs(m.tip_mm[2] - needle.tip_mm[2]) <= depth
+    assert abs(m.root_mm[2] - needle.root_mm[2]) <= depth
+
+
+def test_a_level_needle_off_a_gapped_slice_plane_is_warned_of_its_depth() -> None:
+    """5 mm slices 7.5 mm apart and a level needle 2.2 mm off a slice plane (z = 2.5 - 20 + 15):
+    that slice alone sees it, its centroid stays near the plane, and the needle's depth comes
+    out 1.7 mm off, with a z_ct_se_mm of hundredths.  The warning says that the depth is
+    not measured and bounds it (2.9 mm: where the next slice would see a quarter of the
+    signal), and the bound holds."""
+    needle, m = _rising_in_gapped_slices("gaussian", 0.0, -20.0 + 15.0 + 2.2, spacing_mm=7.5)
+    z_err = abs(m.z_ct_mm - needle.midpoint_mm[2])
+    assert z_err > 1.5 and z_err > 10 * m.z_ct_se_mm  # what the warning is for
+    (warning,) = [w for w in m.warnings if "seen by that slice alone" in w]
+    depth = float(warning.split("it may lie up to ")[1].split(" mm")[0])
+    assert depth == pytest.approx(2.9, abs=0.05)
+    assert z_err <= depth
 
 
 @pytest.mark.parametrize("integer", [False, True])
