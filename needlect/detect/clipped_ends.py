@@ -91,6 +91,15 @@ def blurred_disk(
     and ``sigma_w_mm`` along ``w``, at the offsets ``(u_mm, w_mm)``: the needle's
     cross-section in a voxel per unit of its signal.  The disk is a grid of points, so a blur
     finer than their spacing is taken as that spacing."""
+    return _blurred_disk_terms(u_mm, w_mm, radius_mm, sigma_u_mm, sigma_w_mm)[0]
+
+
+def _blurred_disk_terms(
+    u_mm: FloatArray, w_mm: FloatArray, radius_mm: float, sigma_u_mm: float, sigma_w_mm: float
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`blurred_disk` and its derivatives with respect to a shift of the disk along ``u``
+    and along ``w`` and to the log of ``sigma_u_mm`` (0 where that is below the points'
+    spacing)."""
     radius = max(radius_mm, 1e-3)
     pts = _disk_points(radius)
     finest = 2.0 * radius / _DISK_GRID
@@ -98,19 +107,23 @@ def blurred_disk(
     du = (u_mm[:, None] - pts[None, :, 0]) / su
     dw = (w_mm[:, None] - pts[None, :, 1]) / sw
     g = np.exp(-0.5 * (du**2 + dw**2)) / (2.0 * math.pi * su * sw)
-    return np.asarray(g.mean(axis=1), dtype=np.float64)
+    value = g.mean(axis=1)
+    by_u = (g * du).mean(axis=1) / su
+    by_w = (g * dw).mean(axis=1) / sw
+    by_log_su = (g * (du**2 - 1.0)).mean(axis=1) if sigma_u_mm > finest else np.zeros_like(value)
+    return value, by_u, by_w, by_log_su
 
 
 def _fit_section(
     u: FloatArray,
     w: FloatArray,
-    value: FloatArray,
+    value_hu: FloatArray,
     censored: NDArray[np.bool_],
     radius_mm: float,
     sigmas: tuple[float, float],
     pixel_mm: float,
 ) -> tuple[FloatArray, float] | None:
-    """The blurred disk ``(log signal, u0, w0, log sigma_u)`` that fits the voxels' ``value``
+    """The blurred disk ``(log signal, u0, w0, log sigma_u)`` that fits the voxels' ``value_hu``
     at offsets ``(u, w)`` (mm), ``censored`` ones as lower bounds, with the blur across the
     slices the slice profile's (``sigmas``: the start of the blur in the image plane and the
     slice profile's) and the blur in the image plane at least a pixel's own (a pixel holds the
@@ -119,13 +132,20 @@ def _fit_section(
     sigma_w = sigmas[1]
     finest = pixel_mm / math.sqrt(12.0)
 
-    def residual(p: FloatArray) -> FloatArray:
-        m = np.exp(p[0]) * blurred_disk(u - p[1], w - p[2], radius_mm, np.exp(p[3]), sigma_w)
-        r = m - value
-        return np.asarray(np.where(censored, np.minimum(r, 0.0), r), dtype=np.float64)
+    def residual(p: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The residuals at ``p`` and their Jacobian."""
+        signal = math.exp(p[0])
+        value, by_u, by_w, by_log_su = _blurred_disk_terms(
+            u - p[1], w - p[2], radius_mm, math.exp(p[3]), sigma_w
+        )
+        r = signal * value - value_hu
+        jac = signal * np.stack([value, by_u, by_w, by_log_su], axis=1)
+        # a clipped voxel's model may exceed its value: no residual, no gradient there
+        free = ~(censored & (r > 0.0))
+        return np.where(free, r, 0.0), jac * free[:, None]
 
     area = math.pi * radius_mm**2
-    peak = float(np.max(value))
+    peak = float(np.max(value_hu))
     start = min(max(sigmas[0], 1.01 * finest), 2.9 * pixel_mm)
     p0 = np.array([math.log(max(peak, 1.0) * area * 2.0), 0.0, 0.0, math.log(start)])
     lower = [-np.inf, -np.inf, -np.inf, math.log(finest)]
@@ -137,36 +157,30 @@ def _fit_section(
     free = ~censored
     if free.sum() < 10:
         return None
-    signal = float(np.sqrt(np.sum(value[free] ** 2)))
+    signal = float(np.sqrt(np.sum(value_hu[free] ** 2)))
     misfit = float(np.sqrt(np.sum(fun[free] ** 2))) / max(signal, 1e-9)
     return p, misfit
 
 
 def _levenberg_marquardt(
-    residual: Callable[[FloatArray], FloatArray],
+    residual: Callable[[FloatArray], tuple[FloatArray, FloatArray]],
     p0: FloatArray,
     lower: FloatArray,
     upper: FloatArray,
     iterations: int = 60,
 ) -> tuple[FloatArray, FloatArray] | None:
-    """The parameters within ``lower .. upper`` that minimise ``|residual(p)|^2`` from ``p0``,
-    and the residuals there: Levenberg-Marquardt with Marquardt's scaling and a forward-difference
-    Jacobian, each step clamped to the bounds (a few parameters and a thousand residuals; the
-    detector does without SciPy, whose import would cost a plain ``calibrate`` a fifth of its
-    run).  None where the residuals are not finite."""
+    """The parameters within ``lower .. upper`` that minimise ``|r(p)|^2`` from ``p0``, and the
+    residuals there, where ``residual(p)`` gives ``r(p)`` and its Jacobian: Levenberg-Marquardt
+    with Marquardt's scaling, each step clamped to the bounds (a few parameters and a thousand
+    residuals; the detector does without SciPy, whose import would cost a plain ``calibrate`` a
+    fifth of its run).  None where the residuals are not finite."""
     p = np.clip(np.asarray(p0, dtype=np.float64), lower, upper)
-    r = residual(p)
+    r, jac = residual(p)
     if not np.all(np.isfinite(r)):
         return None
     cost = float(r @ r)
     damping = 1e-3
     for _ in range(iterations):
-        jac = np.empty((r.size, p.size))
-        for k in range(p.size):
-            h = 1e-6 * max(1.0, abs(float(p[k])))
-            q = p.copy()
-            q[k] += h
-            jac[:, k] = (residual(q) - r) / h
         normal = jac.T @ jac
         gradient = jac.T @ r
         scale = np.diag(normal) + 1e-12
@@ -176,7 +190,7 @@ def _levenberg_marquardt(
             except np.linalg.LinAlgError:
                 return None
             trial = np.clip(p + step, lower, upper)
-            r_trial = residual(trial)
+            r_trial, jac_trial = residual(trial)
             c_trial = float(r_trial @ r_trial) if np.all(np.isfinite(r_trial)) else math.inf
             if c_trial < cost:
                 break
@@ -184,7 +198,7 @@ def _levenberg_marquardt(
         else:
             return p, r  # no step lowers the cost: a minimum
         gain = cost - c_trial
-        p, r, cost = trial, r_trial, c_trial
+        p, r, jac, cost = trial, r_trial, jac_trial, c_trial
         damping = max(damping * 0.3, 1e-9)
         if gain <= 1e-10 * max(cost, 1e-30):
             break
