@@ -22,6 +22,7 @@ signal and the shift lies within ``0 .. CLIP_MAX_SHIFT_MM`` (a clip only lengthe
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,7 +31,7 @@ from statistics import NormalDist
 import numpy as np
 from numpy.typing import NDArray
 
-from needlect.detect.common import FloatArray, median, perp_basis
+from needlect.detect.common import FWHM_PER_SIGMA, FloatArray, median, perp_basis
 
 #: an end is corrected where a clipped voxel lies within this far of it along the axis (mm)
 CLIP_END_REACH_MM = 2.0
@@ -74,14 +75,18 @@ def _normal_cdf(x: FloatArray) -> FloatArray:
     return np.asarray(0.5 * _ERFC(-np.asarray(x, dtype=np.float64) / math.sqrt(2.0)), np.float64)
 
 
+@functools.lru_cache(maxsize=8)
 def _disk_points(radius_mm: float) -> FloatArray:
     """Points spread evenly over a disk of ``radius_mm`` (a square grid cut to the disk, drawn
-    together so that the points' cells cover the disk's area), as ``(n, 2)`` offsets."""
+    together so that the points' cells cover the disk's area), as ``(n, 2)`` offsets (read-only:
+    one array per radius, for every evaluation of the fit)."""
     g = (np.arange(_DISK_GRID) + 0.5) / _DISK_GRID * 2.0 - 1.0
     uu, ww = np.meshgrid(g, g, indexing="ij")
     keep = uu**2 + ww**2 <= 1.0
     cells = float(keep.sum()) * (2.0 / _DISK_GRID) ** 2
-    return np.stack([uu[keep], ww[keep]], axis=1) * radius_mm * math.sqrt(math.pi / cells)
+    pts = np.stack([uu[keep], ww[keep]], axis=1) * radius_mm * math.sqrt(math.pi / cells)
+    pts.flags.writeable = False
+    return pts
 
 
 def blurred_disk(
@@ -279,7 +284,7 @@ def _end_shifts(
     if body.sum() < 30 or not np.any(v.clipped & body) or np.all(v.clipped[body]):
         return 0.0, 0.0
     radius = 0.5 * diameter
-    sigma_slice = thickness / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+    sigma_slice = thickness / FWHM_PER_SIGMA
     sigma_start = math.hypot(KERNEL_SIGMA_START_MM, pix / math.sqrt(12.0))
     fitted = _fit_section(
         v.u[body],

@@ -7,6 +7,7 @@ weighted and robust line fits.  Each shortcut gives numpy's numbers
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,9 @@ ExcessArray = NDArray[Any]
 
 #: the needle's width assumed where the data cannot tell it (about an 18 G needle's 1.27 mm)
 NEEDLE_WIDTH_MM = 1.0
+#: a Gaussian's full width at half maximum over its standard deviation (a slice profile of FWHM
+#: the slice thickness has the standard deviation thickness / FWHM_PER_SIGMA)
+FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 #: the in-plane half-width (mm, plus a pixel) of the tube around the axis that holds the needle's
 #: signal: where its pieces are completed and where its axis is fitted
 IN_PLANE_HALF_WIDTH_MM = 2.5

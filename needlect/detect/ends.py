@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from needlect.detect.box import MeasuringBox
 from needlect.detect.clipped_ends import ClipShifts, clip_shifts_mm
 from needlect.detect.common import (
+    FWHM_PER_SIGMA,
     NEEDLE_WIDTH_MM,
     FloatArray,
     cross3,
@@ -209,7 +210,7 @@ def seen_along(
     needle_var = NEEDLE_WIDTH_MM**2 / 16.0  # a disk of diameter D: D^2 / 16 along each line
     spread = float(positive @ (rel_mm @ in_plane) ** 2) / total if total > 0 else 0.0
     pixel_var = max(spread - needle_var, pixel_mm**2 / 12.0)
-    slice_var = (thickness_mm / (2.0 * math.sqrt(2.0 * math.log(2.0)))) ** 2
+    slice_var = (thickness_mm / FWHM_PER_SIGMA) ** 2
     eye = np.eye(3)
     cov = (
         pixel_var * eye

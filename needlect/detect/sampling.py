@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from needlect.detect.box import MeasuringBox
-from needlect.detect.common import NEEDLE_WIDTH_MM, FloatArray, weighted_lstsq
+from needlect.detect.common import FWHM_PER_SIGMA, NEEDLE_WIDTH_MM, FloatArray, weighted_lstsq
 from needlect.detect.settings import DEFAULT_SETTINGS, DetectorSettings
 from needlect.tdist import f_sf
 from needlect.volume import CTVolume
@@ -114,7 +114,7 @@ def one_slice_depth_bound_mm(thickness_mm: float, spacing_mm: float) -> float:
     ``SSP_MODEL_MIN_SECOND_SLICE`` for ``d < spacing / 2 - s^2 ln(1 / fraction) / spacing``.  A
     triangular profile of the same FWHM gives as much within 0.1 mm on 5 mm slices 6-7.5 mm
     apart."""
-    sigma = thickness_mm / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+    sigma = thickness_mm / FWHM_PER_SIGMA
     spacing = max(spacing_mm, 1e-6)
     bound = 0.5 * spacing - sigma**2 * math.log(1.0 / SSP_MODEL_MIN_SECOND_SLICE) / spacing
     return float(min(max(bound, 0.0), 0.5 * spacing))

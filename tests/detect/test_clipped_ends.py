@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.special import ndtr
 
 from needlect.detect import measure_needle
 from needlect.detect.clipped_ends import blurred_disk, clip_shifts_mm
@@ -99,20 +100,15 @@ def _model_needle(cap: float, stop_mm: float = 6.0) -> tuple:
     )
     rel = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
     section = 1e4 * blurred_disk(rel[:, 1], rel[:, 2], 0.635, 0.4, 0.4)
-    from scipy.special import ndtr
-
     signal = section * ndtr(-rel[:, 0] / 0.4)
     caps = np.full(len(signal), cap)
     return rel, np.minimum(signal, caps), caps
 
 
-@pytest.mark.parametrize("cap", [1500.0, 1e9])
-def test_the_shift_is_what_the_clip_adds_to_the_profile_s_end(cap: float) -> None:
-    """A model needle ending at x = 0, on a grid fine enough to show its profile: capped at
-    1500 HU (a quarter of its unclipped peak) its profile's end lies beyond 0, and the shift found
-    is that excess, to 0.05 mm; the signal on its axis falls to half of the cap further out,
-    and the shift found for it is that, to 0.02 mm.  Uncapped, there is nothing to take off."""
-    rel, w, caps = _model_needle(cap)
+def _measured_end_and_shifts(rel: np.ndarray, w: np.ndarray, caps: np.ndarray) -> tuple:
+    """A model needle along x (its voxels' offsets ``rel``, signal ``w`` and caps): its
+    profile's end near x = 0, as the detector finds it, and the shifts the clip gives its ends
+    (:class:`~needlect.detect.clipped_ends.ClipShifts`)."""
     axis, normal = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
     t = rel @ axis
     nodes, profile = end_profile(t, w, 0.5)
@@ -129,11 +125,19 @@ def test_the_shift_is_what_the_clip_adds_to_the_profile_s_end(cap: float) -> Non
         profile_end_at,
         lambda tt, v: end_profile(tt, v, 0.5),
     )
+    return end, shifts
+
+
+@pytest.mark.parametrize("cap", [1500.0, 1e9])
+def test_the_shift_is_what_the_clip_adds_to_the_profile_s_end(cap: float) -> None:
+    """A model needle ending at x = 0, on a grid fine enough to show its profile: capped at
+    1500 HU (a quarter of its unclipped peak) its profile's end lies beyond 0, and the shift found
+    is that excess, to 0.05 mm; the signal on its axis falls to half of the cap further out,
+    and the shift found for it is that, to 0.02 mm.  Uncapped, there is nothing to take off."""
+    end, shifts = _measured_end_and_shifts(*_model_needle(cap))
     shift, on_axis = shifts.profile_mm[1], shifts.on_axis_mm[1]
     # where the model's value on its axis, capped, falls to half of the cap (finely sampled)
     x = np.arange(-3.0, 3.0, 0.001)
-    from scipy.special import ndtr
-
     peak = 1e4 * float(blurred_disk(np.zeros(1), np.zeros(1), 0.635, 0.4, 0.4)[0])
     on_axis_value = np.minimum(cap, peak * ndtr(-x / 0.4))
     half_of_cap = float(x[np.argmax(on_axis_value < 0.5 * min(cap, peak))])
@@ -151,20 +155,5 @@ def test_an_end_where_the_image_stops_keeps_its_place() -> None:
     """The same clipped model needle, its voxels stopping 0.13 mm past its end (the field of
     view's edge): there is nothing beyond to tell an end from an edge, and nothing is taken
     off."""
-    rel, w, caps = _model_needle(1500.0, stop_mm=0.3)
-    axis, normal = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
-    t = rel @ axis
-    nodes, profile = end_profile(t, w, 0.5)
-    plateau = float(np.median(profile[(nodes > -15.0) & (nodes < -5.0)]))
-    shifts = clip_shifts_mm(
-        rel,
-        t,
-        w,
-        caps,
-        (axis, normal),
-        (0.5, SLICE_FWHM_MM, 1.27),
-        (-20.0, profile_end_at(nodes, profile, plateau, 0.0, 1)),
-        profile_end_at,
-        lambda tt, v: end_profile(tt, v, 0.5),
-    )
+    _, shifts = _measured_end_and_shifts(*_model_needle(1500.0, stop_mm=0.3))
     assert shifts.profile_mm[1] == 0.0 and shifts.on_axis_mm[1] == 0.0
