@@ -483,6 +483,7 @@ def refine_axis(
             clipped,
             span,
             end_shear,
+            (pix, 0.5 * needle_diameter_mm),
         )
         if s is None:
             break
@@ -540,10 +541,11 @@ def refine_axis(
             None if caps is None else (caps * by_length, needle_diameter_mm),
         )
         widths = (a_in, last.half_u, section)
+        metal_sizes = (pix, 0.5 * needle_diameter_mm)
         plateau = median(last.ww)
         clutter = (
-            end_clutter_share(box, fit_point, fit_dir, normal, t_lo, widths, plateau),
-            end_clutter_share(box, fit_point, fit_dir, normal, t_hi, widths, plateau),
+            end_clutter_share(box, fit_point, fit_dir, normal, t_lo, widths, plateau, metal_sizes),
+            end_clutter_share(box, fit_point, fit_dir, normal, t_hi, widths, plateau, metal_sizes),
         )
     bow = _in_plane_bow(last.tc, last.vc, last.ww) if last is not None else None
     # the ends are along the final axis, from its point (t = 0 there)

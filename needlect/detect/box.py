@@ -4,6 +4,7 @@ copied out of the volume once with its patient coordinates, HU and excess.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -15,6 +16,10 @@ from needlect.volume import CTVolume
 
 if TYPE_CHECKING:
     from needlect.detect.candidates import Candidate
+
+#: what only metal reads (HU): above the densest bone (cortex reads up to about 2100 HU, on the
+#: real series of ``benchmarks/realbg.py`` included) and below a 12-bit scanner's clip
+METAL_HU = 2500.0
 
 
 @dataclass(frozen=True)
@@ -30,6 +35,26 @@ class MeasuringBox:
     voxels: NDArray[np.int64]  # (M, 3) (slice, row, col), from lo to hi
     lo: NDArray[np.int64]  # (3,) the block's first voxel
     hi: NDArray[np.int64]  # (3,) and its last (inclusive)
+
+    @functools.cached_property
+    def metal(self) -> NDArray[np.bool_]:
+        """(M,) the voxels at or above :data:`METAL_HU`: metal, for no tissue reads that
+        bright."""
+        return np.asarray(self.hu >= METAL_HU)
+
+    def grown_in_plane(self, at: NDArray[np.intp], seed: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        """Which of the voxels ``at`` (box indices) are, or are in-plane neighbours (8-connected)
+        of, the voxels ``at[seed]``."""
+        shape = tuple(int(n) for n in self.hi - self.lo + 1)
+        grid = np.zeros(shape, dtype=bool)
+        grid.reshape(-1)[at[seed]] = True
+        grown = grid.copy()
+        grown[:, 1:, :] |= grid[:, :-1, :]
+        grown[:, :-1, :] |= grid[:, 1:, :]
+        near = grown.copy()
+        near[:, :, 1:] |= grown[:, :, :-1]
+        near[:, :, :-1] |= grown[:, :, 1:]
+        return np.asarray(near.reshape(-1)[at])
 
 
 def block_around(

@@ -25,7 +25,7 @@ from needlect.detect.common import (
     perp_basis,
     region_between,
 )
-from needlect.detect.tube import planar_background, section_of
+from needlect.detect.tube import other_metal, planar_background, section_of
 from needlect.volume import CTVolume
 
 #: the longest dip (mm) in the needle's longitudinal profile bridged as still the needle
@@ -413,6 +413,7 @@ def end_clutter_share(
     t_end: float,
     widths: tuple[float, float, float],
     plateau: float,
+    metal_sizes_mm: tuple[float, float] = (1.0, 0.635),
 ) -> float:
     """How much of the needle's own signal per section (``plateau``, the longitudinal profile's)
     the background around the end at ``t_end`` (mm along ``point + t axis``) may hide or add:
@@ -426,7 +427,9 @@ def end_clutter_share(
     in each of :data:`CLUTTER_SECTORS` sectors around the axis, their root mean square times the
     tube's voxels in the section.  Returned: that over ``plateau``, the median over the sections
     within :data:`CLUTTER_REACH_MM` of the end (0 where there are none).  ``widths``: the tube's
-    half-widths in the image plane and across the slices and the section length (mm)."""
+    half-widths in the image plane and across the slices and the section length (mm);
+    ``metal_sizes_mm``: the pixel and the needle's radius, by which other metal is left out of
+    the tube and the shell (:func:`needlect.detect.tube.other_metal`)."""
     a_in, half_u, section = widths
     if plateau <= 0:
         return 0.0
@@ -438,7 +441,8 @@ def end_clutter_share(
     r2 = (u / half_u) ** 2 + (v / a_in) ** 2
     keep = r2 <= 4.0
     near, t, u, v, r2 = near[keep], t[near][keep], u[keep], v[keep], r2[keep]
-    shell, tube = r2 > 1.5, r2 <= 1.0
+    other = other_metal(box, near, v, *metal_sizes_mm)
+    shell, tube = (r2 > 1.5) & ~other, (r2 <= 1.0) & ~other
     if not shell.any() or not tube.any():
         return 0.0
     edges = np.arange(-CLUTTER_REACH_MM, CLUTTER_REACH_MM + section, section)

@@ -16,6 +16,12 @@ from needlect.detect.box import MeasuringBox
 from needlect.detect.common import FloatArray, median
 from needlect.volume import CTVolume
 
+#: Metal beside the needle: a voxel that reads metal (:data:`~needlect.detect.box.METAL_HU`)
+#: further across the axis in the image plane than the needle's own metal can reach (its radius,
+#: half a pixel and OTHER_METAL_MARGIN_MM for the blur and a bend) is another object's, and so is
+#: its blurred rim (its in-plane neighbours) outside the needle's own footprint (its radius and
+#: half a pixel): see :func:`other_metal`.
+OTHER_METAL_MARGIN_MM = 1.0
 #: a section with more than this times the needle's median signal is left out of the line fits
 OUTLIER_SECTION = 2.5
 
@@ -68,6 +74,25 @@ def planar_background(
             coef[:, k] = np.interp(idx, idx[good], coef[good, k])
     c0, c1, c2 = (np.ascontiguousarray(coef[:, k]) for k in range(3))
     return np.asarray(c0[bins] + c1[bins] * u + c2[bins] * v, dtype=np.float64)
+
+
+def other_metal(
+    box: MeasuringBox,
+    at: NDArray[np.intp],
+    v_mm: FloatArray,
+    pix_mm: float,
+    needle_radius_mm: float,
+) -> NDArray[np.bool_]:
+    """Which of the voxels ``at`` (box indices, at ``v_mm`` across the axis in the image plane)
+    belong to metal other than the needle: a wire or a clip beside it, whose signal in the tube
+    would pull the needle's centroid and carry its end along, and in the shell would raise its
+    background (see :data:`OTHER_METAL_MARGIN_MM`)."""
+    footprint = needle_radius_mm + 0.5 * pix_mm
+    far = np.abs(v_mm) > footprint + OTHER_METAL_MARGIN_MM
+    seed = box.metal[at] & far
+    if not seed.any():
+        return np.zeros(len(at), dtype=bool)
+    return box.grown_in_plane(at, seed) & (np.abs(v_mm) > footprint)
 
 
 def section_of(t: FloatArray, edges: FloatArray, step: float) -> NDArray[np.intp]:
@@ -190,6 +215,7 @@ def tube_sections(
     clipped: tuple[NDArray[np.int64] | None, NDArray[np.bool_] | None],
     span: tuple[float, float],
     end_shear: tuple[float, float] | None,
+    metal_sizes_mm: tuple[float, float] = (1.0, 0.635),
 ) -> tuple[TubeSections | None, float | None]:
     """The tube around the axis ``fit_point + t fit_dir`` (``basis``: the axis, e1 and e2 as
     columns) cut into sections, with the weights and the sections the line fits use; None when
@@ -197,7 +223,9 @@ def tube_sections(
     across the slices and the section length (mm); ``clipped``: :func:`clipped_columns`;
     ``span``: the thresholded needle's span along the axis (widened at each end);
     ``end_shear``: the slice width and the section length for :func:`_without_end_shear`, None
-    where the end sections are kept.  Also returns the cap on the weights of a clipped scan."""
+    where the end sections are kept; ``metal_sizes_mm``: the pixel and the needle's radius, by
+    which other metal beside the needle is told from its own (:func:`other_metal`), and left out
+    of the tube and the shell.  Also returns the cap on the weights of a clipped scan."""
     a_in, through, section = widths
     tuv = box.points_mm @ basis
     origin = fit_point @ basis
@@ -210,8 +238,10 @@ def tube_sections(
     # box order (so every sum adds the same terms in the same order as over the box)
     reach = np.flatnonzero(r2 <= 4.0)
     r2_n, t_n, u_n, v_n = r2[reach], t[reach], u[reach], v[reach]
-    tube_n = r2_n <= 1.0
-    shell_n = r2_n > 1.5
+    # other metal beside the needle (a wire, a clip) is neither the needle nor its background
+    other = other_metal(box, reach, v_n, *metal_sizes_mm)
+    tube_n = (r2_n <= 1.0) & ~other
+    shell_n = (r2_n > 1.5) & ~other
     # sections along the axis
     t_min, t_max = float(t_n[tube_n].min()), float(t_n[tube_n].max())
     edges = np.arange(t_min, t_max + section, section)
