@@ -426,6 +426,30 @@ def signal_end_mm(
     return None
 
 
+def end_fall_mm(volume: CTVolume, end_mm: FloatArray, outward: FloatArray) -> float | None:
+    """How far along the needle (mm) its signal on the axis takes to fall from three quarters
+    to a quarter of its level 3-8 mm inside the end at ``end_mm`` (LPS), walking out along the
+    unit ``outward`` from 3 mm inside (the excess of :func:`section_excess`, every
+    ``END_STEP_MM``, to ``END_BEYOND_MM`` beyond the end); None where it does not fall so far.
+    An end the image plane sees falls within a millimetre or so; a needle fading out of a
+    slice as it crosses it falls over the slice profile's width divided by its slope."""
+    offsets = np.arange(-END_INSIDE_MM, END_BEYOND_MM + 1e-9, END_STEP_MM)
+    end = np.asarray(end_mm, dtype=np.float64)
+    _, excess, whole = section_excess(volume, end, np.asarray(outward, dtype=np.float64), offsets)
+    inside = (offsets <= -3.0) & whole
+    if inside.sum() < 5:
+        return None
+    level = median(excess[inside])
+    if level <= 0:
+        return None
+    walk = offsets >= -3.0
+    below_3q = np.flatnonzero(walk & (excess < 0.75 * level))
+    below_1q = np.flatnonzero(walk & (excess < 0.25 * level))
+    if below_3q.size == 0 or below_1q.size == 0:
+        return None
+    return float(offsets[below_1q[0]] - offsets[below_3q[0]])
+
+
 #: An end whose signal falls in two steps (:func:`end_shoulder_mm`): sampled this finely (mm)
 #: from SHOULDER_INSIDE_MM inside the end; the step between holds at SHOULDER_LOW to
 #: SHOULDER_HIGH of the needle's plateau for at least SHOULDER_MIN_MM, after the signal stood at

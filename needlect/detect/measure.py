@@ -33,6 +33,7 @@ from needlect.detect.sampling import (
 from needlect.detect.scan_warnings import (
     bow_warnings,
     edge_warnings,
+    gap_end_warnings,
     grid_pull_warnings,
     pixel_grid_place,
     sampling_warnings,
@@ -387,6 +388,7 @@ def measure_needle(
     )
     warnings += edge_said
     warnings += shoulder_warnings(volume, extent, (root, tip), (root_at_edge, tip_at_edge))
+    warnings += gap_end_warnings(volume, (root, tip), direction, (root_at_edge, tip_at_edge))
     _refuse_not_metal(volume, extent, needle_diameter_mm, axis.clip_top_hu)
     n_sat = _saturated_voxels(volume, cand, axis.clip_top_hu)
     if n_sat:

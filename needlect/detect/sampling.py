@@ -8,6 +8,7 @@ wider than the needle resolve its place across them.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -118,6 +119,79 @@ def one_slice_depth_bound_mm(thickness_mm: float, spacing_mm: float) -> float:
     spacing = max(spacing_mm, 1e-6)
     bound = 0.5 * spacing - sigma**2 * math.log(1.0 / SSP_MODEL_MIN_SECOND_SLICE) / spacing
     return float(min(max(bound, 0.0), 0.5 * spacing))
+
+
+#: An end on a gapped stack lies in the gap after the last slice that sees it (see
+#: :func:`gap_after_end`) where it is at least GAP_END_FRACTION of a half slice thickness from
+#: that slice's plane, moving away from it, on a needle that crosses the slices at a slope of at
+#: least GAP_END_MIN_RISE (along the slices no end fades out of a slice), and the needle can go
+#: on unseen for at least GAP_END_MIN_MM along its axis.
+GAP_END_FRACTION = 0.6
+GAP_END_MIN_RISE = 0.05
+GAP_END_MIN_MM = 1.0
+#: ... and the end is taken to be the needle fading out of its slice where its signal falls
+#: from three quarters to a quarter (:func:`needlect.detect.extent.end_fall_mm`) over at least
+#: GAP_FADE_SHARE of the width a Gaussian slice profile gives that fall along a needle of its
+#: slope (:func:`fade_width_mm`); a sharper fall is the needle's own end, which a slice sees.
+#: On the random interface phantoms the ends a slice sees fall within 0.3 of that width and
+#: the fades over 0.42-0.8 of it (the next slice's tail shortens the fall).
+GAP_FADE_SHARE = 0.4
+
+
+def fade_width_mm(thickness_mm: float, rise: float) -> float:
+    """How far along a needle crossing the slices at ``rise`` (mm across per mm along) a
+    Gaussian slice profile of FWHM ``thickness_mm`` (standard deviation s) takes to fall from
+    three quarters to a quarter of its peak: from ``s sqrt(2 ln(4/3))`` to ``s sqrt(2 ln 4)``
+    across the slices, 0.91 s, divided by the slope."""
+    sigma = thickness_mm / FWHM_PER_SIGMA
+    across = sigma * (math.sqrt(2.0 * math.log(4.0)) - math.sqrt(2.0 * math.log(4.0 / 3.0)))
+    return float(across / max(abs(rise), 1e-6))
+
+
+@dataclass(frozen=True)
+class GapAfterEnd:
+    """An end in the gap after the last slice that sees it: how far it lies from that slice's
+    plane and how far apart that plane and the next are (mm across the slices), and how far
+    along its axis the needle may go on unseen beyond the end (mm)."""
+
+    from_plane_mm: float
+    planes_apart_mm: float
+    unseen_along_mm: float
+
+
+def gap_after_end(
+    planes_mm: FloatArray, thickness_mm: float, end_mm: float, outward_rise: float
+) -> GapAfterEnd | None:
+    """Whether a needle's end at ``end_mm`` across the slices (along the slice normal, as the
+    slice planes ``planes_mm``) lies where the needle fades out of the last slice that sees it
+    into a gap before the next, and if so by how much (:class:`GapAfterEnd`).
+
+    ``outward_rise`` is how far the needle moves across the slices per mm along its axis
+    beyond the end.  Leaving a slice's profile, the needle's signal falls to half where it is
+    half a slice thickness from the plane, whether it ends there or goes on into the gap, where
+    no slice sees it until it comes within half a slice thickness of the next plane: its end
+    may lie anywhere in that stretch, ``(next plane - end - thickness / 2) / |outward_rise|``
+    along its axis.  None where the end lies deeper in its slice (within
+    :data:`GAP_END_FRACTION` of a half thickness), moves towards its slice's plane, crosses
+    the slices at a slope under :data:`GAP_END_MIN_RISE`, has no next slice beyond (the stack's
+    end) or none a gap away, or could go on unseen for less than :data:`GAP_END_MIN_MM`."""
+    if abs(outward_rise) < GAP_END_MIN_RISE or len(planes_mm) < 2:
+        return None
+    planes = np.sort(np.asarray(planes_mm, dtype=np.float64))
+    k = int(np.argmin(np.abs(planes - end_mm)))
+    offset = float(end_mm - planes[k])
+    if offset * outward_rise < 0.0 or abs(offset) < GAP_END_FRACTION * 0.5 * thickness_mm:
+        return None  # moving towards its plane, or deep inside its slice
+    step = 1 if outward_rise > 0 else -1
+    if not 0 <= k + step < len(planes):
+        return None
+    apart = abs(float(planes[k + step] - planes[k]))
+    if apart <= thickness_mm:
+        return None  # no gap: the next slice sees the needle as this one lets it go
+    unseen = (apart - abs(offset) - 0.5 * thickness_mm) / abs(outward_rise)
+    if unseen < GAP_END_MIN_MM:
+        return None
+    return GapAfterEnd(abs(offset), apart, float(unseen))
 
 
 def seen_in_one_slice(box: MeasuringBox, weights: FloatArray) -> bool:

@@ -17,13 +17,16 @@ from needlect.detect.box import MeasuringBox
 from needlect.detect.candidates import Candidate
 from needlect.detect.common import FloatArray
 from needlect.detect.ends import CLUTTER_WARN
-from needlect.detect.extent import SHOULDER_HIGH, Extent, end_shoulder_mm
+from needlect.detect.extent import SHOULDER_HIGH, Extent, end_fall_mm, end_shoulder_mm
 from needlect.detect.sampling import (
     FLAT_PROFILE_MAX_SECOND_SLICE,
+    GAP_FADE_SHARE,
     TILT_MAX_RISE,
     UNRESOLVED_MAX_NEIGHBOURS,
     UNRESOLVED_MIN_ROOM_MM,
     PlaneGrid,
+    fade_width_mm,
+    gap_after_end,
     neighbour_column_share,
     one_slice_depth_bound_mm,
     phase_tilt_bound_deg,
@@ -228,6 +231,47 @@ def sampling_warnings(
             "place it by; reconstruct with overlapping slices)"
         )
     return bound, warnings
+
+
+def gap_end_warnings(
+    volume: CTVolume,
+    ends_mm: tuple[FloatArray, FloatArray],
+    direction: FloatArray,
+    at_edge: tuple[bool, bool],
+) -> list[str]:
+    """Warns of an end (``ends_mm``: the root and the tip, LPS mm; ``direction`` root to tip)
+    that lies where the needle fades out of the last slice that sees it into a gap between the
+    slices (:func:`needlect.detect.sampling.gap_after_end`) and whose signal falls there as
+    gradually as the slice profile lets the needle go (``GAP_FADE_SHARE``): there the signal
+    fades whether the needle ends or goes on, unseen, so the end's place along it is not
+    measured.  Ends at the volume's edge (``at_edge``) are warned of as such."""
+    thickness = volume.slice_thickness_mm
+    planes = volume.slice_positions_mm
+    if thickness is None or len(planes) < 2 or float(np.max(np.diff(np.sort(planes)))) <= thickness:
+        return []
+    normal = volume.slice_normal
+    rise = float(direction @ normal)
+    warnings = []
+    for name, end, outward, edge in (
+        ("root", ends_mm[0], -rise, at_edge[0]),
+        ("tip", ends_mm[1], rise, at_edge[1]),
+    ):
+        gap = None if edge else gap_after_end(planes, thickness, float(end @ normal), outward)
+        if gap is None:
+            continue
+        # a sharp fall is the needle's own end, seen by its slice; the fade is gradual
+        fall = end_fall_mm(volume, end, (1.0 if name == "tip" else -1.0) * direction)
+        if fall is None or fall < GAP_FADE_SHARE * fade_width_mm(thickness, outward):
+            continue
+        warnings.append(
+            f"the {name} lies {gap.from_plane_mm:.1f} mm from the plane of the last slice that "
+            f"sees it, with {gap.planes_apart_mm:.1f} mm to the next slice's plane "
+            f"({thickness:.1f} mm slices): the needle fades out of a slice there whether it ends "
+            f"or goes on unseen into the gap, so the {name} may lie up to "
+            f"{gap.unseen_along_mm:.1f} mm further along the needle, and {name}_mm and "
+            "length_mm be as far off (not measured; thinner or overlapping slices see it)"
+        )
+    return warnings
 
 
 def bow_warnings(fit: AxisFit) -> list[str]:
