@@ -4,6 +4,8 @@ shell that gives each section's background (:func:`needlect.detect.tube.other_me
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -11,7 +13,12 @@ from needlect.detect import measure_needle
 from needlect.detect.box import METAL_HU, MeasuringBox
 from needlect.detect.tube import OTHER_METAL_MARGIN_MM, other_metal
 from needlect.synth.random_interfaces import random_interface_phantom
-from needlect.synth.render import render_volume
+from needlect.synth.render import RenderOptions, render_volume
+from needlect.synth.sweep import offset_sweep_plan
+from needlect.synth.sweep_interfaces import SweepInterfaces
+
+#: the names of the metal solids an interface sweep places beside the needle
+METAL_NAMES = ("stent", "clip")
 
 
 @pytest.mark.parametrize(
@@ -87,3 +94,34 @@ def test_the_needle_s_own_metal_a_little_off_a_straight_axis_is_its_own() -> Non
     box = _box(hu)
     v = box.points_mm[:, 1] - 10.0
     assert not other_metal(box, np.arange(hu.size), v, 1.0, 0.45).any()
+
+
+@pytest.mark.parametrize("k", [0, 2, 7])
+def test_a_stent_and_clips_beside_the_needle_leave_its_depth(k: int) -> None:
+    """Scans of the interface sweep with a stent's mesh and 12 clips (1 mm slices, clipped):
+    the needle's depth with the metal in the scan is its depth without it, to within the
+    noise.  With the stent's struts in the needle's tube, scan 2's came out 0.16 mm off."""
+    plan = offset_sweep_plan(
+        4.0,
+        rows=256,
+        cols=256,
+        pixel_mm=1.0,
+        thickness_mm=1.0,
+        spacing_mm=1.0,
+        n_slices=24,
+        seed=752,
+        interfaces=SweepInterfaces(skin_entry=True, stent=True, clips=12),
+    )
+    scan = plan.scans[k]
+    needle = scan.needles[0]
+    metal_free = replace(
+        plan.clutter, solids=tuple(s for s in plan.clutter.solids if s.name not in METAL_NAMES)
+    )
+    options = RenderOptions(noise_hu=20.0, clip="12bit", seed=75200 + k)
+    down = np.array([0.0, 1.0, 0.0])
+    z = [
+        measure_needle(render_volume(scan.geometry, needle, clutter, options), down).z_ct_mm
+        for clutter in (plan.clutter, metal_free)
+    ]
+    assert len(metal_free.solids) < len(plan.clutter.solids)
+    assert abs(z[0] - z[1]) < 0.05
