@@ -52,10 +52,12 @@ EDGE_MAX_MISFIT = 0.08
 #: follow: per section within CLUTTER_REACH_MM of the end, the shell's residuals about its plane,
 #: averaged over CLUTTER_SECTORS sectors around the axis (so that noise averages out and a
 #: structure does not), and scaled to the tube's voxels, reach CLUTTER_WARN of the needle's own
-#: signal per section (median over those sections; see :func:`end_clutter_share`).
+#: signal per section (median over those sections; see :func:`end_clutter_share`).  On the
+#: random interface phantoms (seeds 2024, 7, 11) a quarter of the ends from a fifth on are over
+#: 0.5 mm off, in the band from a fifth to a quarter as above it.
 CLUTTER_REACH_MM = 4.0
 CLUTTER_SECTORS = 8
-CLUTTER_WARN = 0.25
+CLUTTER_WARN = 0.2
 
 
 def _straight_edge(t: FloatArray, v: FloatArray, hu: FloatArray, pix: float) -> FloatArray | None:

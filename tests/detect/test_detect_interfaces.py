@@ -16,6 +16,7 @@ from needlect.calibrate import sweep_consistency
 from needlect.detect import measure_needle
 from needlect.errors import EXIT_MEASUREMENT_FAILED, NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Ellipse2D, Needle, body_clutter
+from needlect.synth.random_interfaces import random_interface_phantom
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.solids import Rod
@@ -324,3 +325,22 @@ def test_two_needle_like_objects_told_apart_by_the_ideal_direction() -> None:
     vol = render_volume(geometry, needle, body, RenderOptions(noise_hu=15.0, seed=1))
     with pytest.raises(NeedleNotFoundError, match="two needle-like objects"):
         measure_needle(vol, ideal_direction=DOWN)
+
+
+@pytest.mark.parametrize(("seed", "index"), [(11, 39), (7, 66), (2024, 44)])
+def test_a_tip_whose_bony_surroundings_the_background_misses_is_warned_of(
+    seed: int, index: int
+) -> None:
+    """Random interface phantoms whose tip is 0.55-1.35 mm off along the needle, in a rib or a
+    vertebral body: the bone beside the tip leaves 20-24 % of the needle's own signal per
+    section that the tube's planar background does not follow, and the scan says that the tip
+    is not found for sure."""
+    p = random_interface_phantom(index, seed)
+    vol = render_volume(p.geometry, p.needle, p.clutter, p.options)
+    m = measure_needle(
+        vol, ideal_direction=p.needle.direction, needle_diameter_mm=p.needle.diameter_mm
+    )
+    off = float(np.linalg.norm(m.tip_mm - p.needle.tip))
+    assert off > 0.5  # the case this guards: a tip the surroundings move
+    said = "the needle's tip is not found for sure: thin structures beside it"
+    assert any(w.startswith(said) for w in m.warnings), m.warnings
