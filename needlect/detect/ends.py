@@ -53,8 +53,8 @@ EDGE_MAX_MISFIT = 0.08
 #: averaged over CLUTTER_SECTORS sectors around the axis (so that noise averages out and a
 #: structure does not), and scaled to the tube's voxels, reach CLUTTER_WARN of the needle's own
 #: signal per section (median over those sections; see :func:`end_clutter_share`).  On the
-#: random interface phantoms (seeds 2024, 7, 11) a quarter of the ends from a fifth on are over
-#: 0.5 mm off, in the band from a fifth to a quarter as above it.
+#: random interface phantoms (seeds 2024, 7 and 11, 520 ends in view) 16 of the 66 ends from a
+#: quarter on are over 0.5 mm off, and 5 of the 11 from a fifth to a quarter.
 CLUTTER_REACH_MM = 4.0
 CLUTTER_SECTORS = 8
 CLUTTER_WARN = 0.2
@@ -415,7 +415,7 @@ def end_clutter_share(
     t_end: float,
     widths: tuple[float, float, float],
     plateau: float,
-    metal_sizes_mm: tuple[float, float] = (1.0, 0.635),
+    metal_sizes_mm: tuple[float, float],
 ) -> float:
     """How much of the needle's own signal per section (``plateau``, the longitudinal profile's)
     the background around the end at ``t_end`` (mm along ``point + t axis``) may hide or add:

@@ -215,7 +215,7 @@ def tube_sections(
     clipped: tuple[NDArray[np.int64] | None, NDArray[np.bool_] | None],
     span: tuple[float, float],
     end_shear: tuple[float, float] | None,
-    metal_sizes_mm: tuple[float, float] = (1.0, 0.635),
+    metal_sizes_mm: tuple[float, float],
 ) -> tuple[TubeSections | None, float | None]:
     """The tube around the axis ``fit_point + t fit_dir`` (``basis``: the axis, e1 and e2 as
     columns) cut into sections, with the weights and the sections the line fits use; None when
