@@ -68,6 +68,7 @@ one_blas_thread()
 
 import argparse
 import math
+import re
 import sys
 import time
 from collections.abc import Iterator
@@ -599,8 +600,9 @@ class InterfaceResult:
                 f"silent piece: {length_error_mm(self.m, self.phantom.needle):+.1f} mm "
                 "with no word of its extent"
             )
-        # what the detector says of the tip's place (not found for sure, an edge, moved)
-        tip_said = " (warned)" if any("tip" in w for w in self.m.warnings) else ""
+        # what the detector says of the tip's place (not found for sure, an edge, moved, or
+        # the ends' place across a turned or bent axis)
+        tip_said = " (warned)" if any(ABOUT_THE_TIP.search(w) for w in self.m.warnings) else ""
         le = self.length_err
         if le is not None and abs(le) > PIECE_MM:
             out.append(f"length {le:+.2f} mm")
@@ -650,6 +652,8 @@ DIRECTION_WARNINGS = (
 
 #: the tip's target on the random interface phantoms (mm)
 TIP_MM = 0.5
+#: a warning that speaks of the tip's place: by name, or of both ends' (a turned or bent axis)
+ABOUT_THE_TIP = re.compile(r"tip|\bthe ends\b")
 
 
 def measure_interface_phantom(p: RandomInterfacePhantom) -> InterfaceResult:
