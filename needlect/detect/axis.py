@@ -454,6 +454,7 @@ def refine_axis(
     spacing = max(volume.slice_spacing_mm, 1e-3)
     pix = float(max(volume.pixel_spacing_mm))
     a_in = IN_PLANE_HALF_WIDTH_MM + pix
+    metal_sizes = (pix, 0.5 * needle_diameter_mm)  # other metal is told from the needle's by them
     through = TUBE_SLICE_WIDTHS * max(thickness, spacing) + 0.5 * spacing + 1.0
     section = max(pix, 1.0)
     end_shear = (max(thickness, spacing), section) if planes is None else None
@@ -483,7 +484,7 @@ def refine_axis(
             clipped,
             span,
             end_shear,
-            (pix, 0.5 * needle_diameter_mm),
+            metal_sizes,
         )
         if s is None:
             break
@@ -541,7 +542,6 @@ def refine_axis(
             None if caps is None else (caps * by_length, needle_diameter_mm),
         )
         widths = (a_in, last.half_u, section)
-        metal_sizes = (pix, 0.5 * needle_diameter_mm)
         plateau = median(last.ww)
         clutter = (
             end_clutter_share(box, fit_point, fit_dir, normal, t_lo, widths, plateau, metal_sizes),

@@ -252,15 +252,16 @@ def gap_end_warnings(
     normal = volume.slice_normal
     rise = float(direction @ normal)
     warnings = []
-    for name, end, outward, edge in (
-        ("root", ends_mm[0], -rise, at_edge[0]),
-        ("tip", ends_mm[1], rise, at_edge[1]),
+    for name, end, sign, edge in (
+        ("root", ends_mm[0], -1.0, at_edge[0]),
+        ("tip", ends_mm[1], 1.0, at_edge[1]),
     ):
+        outward = sign * rise  # across the slices per mm along the needle beyond the end
         gap = None if edge else gap_after_end(planes, thickness, float(end @ normal), outward)
         if gap is None:
             continue
         # a sharp fall is the needle's own end, seen by its slice; the fade is gradual
-        fall = end_fall_mm(volume, end, (1.0 if name == "tip" else -1.0) * direction)
+        fall = end_fall_mm(volume, end, sign * direction)
         if fall is None or fall < GAP_FADE_SHARE * fade_width_mm(thickness, outward):
             continue
         warnings.append(
