@@ -47,6 +47,11 @@ ON_AXIS_MAX = 1.0
 EDGE_WINDOW_MM = 6.0
 EDGE_MIN_CONTRAST = 400.0
 EDGE_MAX_MISFIT = 0.08
+#: On a clipped scan an edge whose bright side reads above EDGE_MAX_BRIGHT_HU (bone: a skull's
+#: table, a vertebra's cortex) is not continued under the needle: there the clip has already
+#: taken from the end's core what the bone's level would take again (see
+#: :func:`edge_corrected_end_weights`).
+EDGE_MAX_BRIGHT_HU = 300.0
 #: An end is not found for sure where thin structures beside it (bone's cortex, a skull's
 #: table, crossing the needle near its end) leave a background the tube's planar one does not
 #: follow: per section within CLUTTER_REACH_MM of the end, the shell's residuals about its plane,
@@ -137,6 +142,14 @@ def edge_corrected_end_weights(
     and only in the slices that carry the end's signal (elsewhere the line would be continued
     across the whole tube for no signal, and its small misfit summed over it); voxels within
     ``exclude_mm`` of the axis are the needle's and left out of the fit, except beyond the end.
+
+    On a clipped scan (``weight_cap`` given) an edge whose bright side is bone (above
+    ``EDGE_MAX_BRIGHT_HU``) is left alone.  The needle's core there reads the clip, which stands
+    only the clip less the bone's level above it (2300 HU over a skull's table against 3000 over
+    soft tissue): the end's sections already carry less than the plateau, and taking the bone's
+    level as their background as well leaves them at half of it millimetres inside the end (the
+    Philips head phantom's tips in the skull, `benchmarks/realbg.py`: one 0.57 mm short, 0.10 mm
+    with the tube's planar background).
     """
     out = w_t.copy()
     t_all = box.points_mm @ axis - float(point @ axis)
@@ -162,6 +175,8 @@ def edge_corrected_end_weights(
             if edge is None:
                 continue
             a, b, phi, c, s = (float(x) for x in edge)
+            if weight_cap is not None and max(a, a + b) > EDGE_MAX_BRIGHT_HU:
+                continue  # bone under a clipped core: see the docstring
             # the edge must cross the needle near its end, not lie beside it
             if abs(t_end * math.cos(phi) - c) > 0.5 * EDGE_WINDOW_MM * max(abs(math.cos(phi)), 0.2):
                 continue

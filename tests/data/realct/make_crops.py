@@ -23,6 +23,8 @@ HERE = Path(__file__).parent
 CROPS = {
     "philips-head-bone-1mm-crop": ("philips-head-bone-1mm", 15, 10, 80, 112, 209, 96),
     "philips-head-tilt16.5-crop": ("philips-head-tilt16.5", 26, 8, 24, 64, 224, 64),
+    # the skull's posterior table, where the 1 mm series' tips in bone end
+    "philips-head-bone-1mm-table-crop": ("philips-head-bone-1mm", 16, 8, 264, 96, 213, 72),
 }
 
 
