@@ -212,10 +212,14 @@ def sampling_warnings(
             "across the slices (not included in z_ct_se_mm)"
         )
     elif bound is not None:
+        # the depth is measured over the whole needle: a tilt turns it about its middle
+        ends_mm = 0.5 * length_mm * math.tan(math.radians(bound))
         warnings.append(
             f"the direction across the slices may be off by up to {bound:.2f}°: the needle rises "
             f"{rise_mm:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "
-            "the slices' sampling bias from its tilt (not included in direction_se_deg)"
+            "the slices' sampling bias from its tilt (not included in direction_se_deg), so the "
+            f"tip and the root may each lie up to {ends_mm:.1f} mm off across the slices, in "
+            "opposite senses"
         )
     if (
         planes is None

@@ -344,3 +344,23 @@ def test_a_tip_whose_bony_surroundings_the_background_misses_is_warned_of(
     assert off > 0.5  # the case this guards: a tip the surroundings move
     said = "the needle's tip is not found for sure: thin structures beside it"
     assert any(w.startswith(said) for w in m.warnings), m.warnings
+
+
+@pytest.mark.parametrize(("seed", "index"), [(7, 85), (7, 15)])
+def test_a_tilt_the_slices_cannot_tell_bounds_the_ends_across_them(seed: int, index: int) -> None:
+    """Random interface phantoms on 3-5 mm gapped slices whose needle rises too little across
+    them for their sampling bias to be told from its tilt: the direction is 0.4-1.1° off across
+    the slices and the tip 0.7-1.3 mm off across them.  The direction's warning gives the bound
+    its tilt puts on the ends' place across the slices, and the tip lies within it."""
+    p = random_interface_phantom(index, seed)
+    vol = render_volume(p.geometry, p.needle, p.clutter, p.options)
+    m = measure_needle(
+        vol, ideal_direction=p.needle.direction, needle_diameter_mm=p.needle.diameter_mm
+    )
+    said = [w for w in m.warnings if "the tip and the root may each lie up to" in w]
+    assert len(said) == 1, m.warnings
+    bound_mm = float(said[0].split("may each lie up to ")[1].split(" mm")[0])
+    normal = vol.slice_normal
+    across = abs(float((m.tip_mm - p.needle.tip) @ normal))
+    assert across > 0.5  # the case this guards: a tip off across the slices
+    assert across <= bound_mm
