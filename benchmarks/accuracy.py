@@ -77,6 +77,7 @@ from typing import Any
 
 import numpy as np
 
+from needlect.app.pipeline import SWEEP_IDEAL_WITHIN_DEG
 from needlect.calibrate import (
     angle_error_deg,
     axis_after_sweep,
@@ -182,7 +183,13 @@ def measured_sweep(
         vol = render_volume(scan.geometry, needle, plan.clutter, render_options(case, k))
         face = needle.bevel_length_mm if bevel_known else 0.0
         try:
-            m = measure_needle(vol, ideal_direction=DOWN, bevel_face_mm=face)
+            # as `needlect calibrate` measures an offset sweep's scan (sent straight down)
+            m = measure_needle(
+                vol,
+                ideal_direction=DOWN,
+                bevel_face_mm=face,
+                ideal_within_deg=SWEEP_IDEAL_WITHIN_DEG,
+            )
         except NeedleNotFoundError:
             if not case.interfaces.any:
                 raise

@@ -49,6 +49,13 @@ if TYPE_CHECKING:
 
 #: The commanded needle of an offset sweep: vertical, root above, tip below (+y in LPS).
 SWEEP_IDEAL_DIRECTION_CT = (0.0, 1.0, 0.0)
+#: ... which the needle points within (deg): it hangs down the robot's vertical, which θ_r turns
+#: about, so only the robot's stand (its tilt off level, a fraction of a degree on a CT room's
+#: floor) turns it.  Of two needle-like objects that stand out alike (a cerclage wire or an ECG
+#: lead beside the needle), the one within it is the needle where the other lies at least as
+#: much further off (:func:`needlect.detect.choice.choose_needle`; 15° elsewhere, where an
+#: uncompensated robot's needle may point θ_r off its command).
+SWEEP_IDEAL_WITHIN_DEG = 5.0
 
 
 Observer = Callable[[int, ScanResult, CTVolume | None], None]
@@ -65,6 +72,16 @@ def _ideal_direction(study: Study, scan: Scan) -> tuple[float, float, float] | N
     if study.kind == "offset-sweep":
         return SWEEP_IDEAL_DIRECTION_CT
     return None
+
+
+def _ideal_within_deg(study: Study, ideal: tuple[float, float, float] | None) -> float | None:
+    """How close to its ``ideal`` direction a scan's needle is known to point: an offset
+    sweep's needle sent down the sweep's vertical, ``SWEEP_IDEAL_WITHIN_DEG``; None elsewhere."""
+    if study.kind != "offset-sweep" or ideal is None:
+        return None
+    d = np.asarray(ideal, dtype=np.float64)
+    sent_down = float(d @ SWEEP_IDEAL_DIRECTION_CT) >= (1.0 - 1e-9) * float(np.linalg.norm(d))
+    return SWEEP_IDEAL_WITHIN_DEG if sent_down else None
 
 
 def measure_scan(
@@ -94,6 +111,7 @@ def measure_scan(
             ideal_direction=np.asarray(ideal) if ideal is not None else None,
             bevel_face_mm=study.bevel_face_mm,
             needle_diameter_mm=study.needle_diameter_mm,
+            ideal_within_deg=_ideal_within_deg(study, ideal),
         )
     except MeasurementError as exc:
         error = f"{scan.where}: {exc}"

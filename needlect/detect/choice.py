@@ -45,7 +45,10 @@ SAME_LINE_DEG = 3.0
 #: manifest's, or the posture a verification scan commands), the one within IDEAL_NEAR_DEG of it
 #: is the needle when every other is at least IDEAL_MARGIN_DEG further from it: a robot's needle
 #: points within a few degrees of where it is sent (an uncompensated installation's error is of
-#: the order of θ_r, about 10°), a wire or a bone's edge anywhere.
+#: the order of θ_r, about 10°), a wire or a bone's edge anywhere.  A caller that knows the
+#: needle points closer to its ideal direction says how close (``ideal_within_deg`` of
+#: :func:`choose_needle`), which is then both: an offset sweep's needle hangs straight down the
+#: robot's vertical, which θ_r turns about (see ``needlect.app.pipeline``).
 IDEAL_NEAR_DEG = 15.0
 IDEAL_MARGIN_DEG = 15.0
 
@@ -121,24 +124,36 @@ def _angle_deg(axis: FloatArray, direction: FloatArray) -> float:
     return math.degrees(math.acos(min(1.0, abs(float(np.asarray(axis) @ direction)))))
 
 
-def _along_ideal(rivals: list[Candidate], ideal: FloatArray | None) -> Candidate | None:
-    """Of candidates that stand out alike, the one along ``ideal`` (a unit vector; within
-    ``IDEAL_NEAR_DEG``, every other at least ``IDEAL_MARGIN_DEG`` further from it), or None."""
+def _ideal_limits(within_deg: float | None) -> tuple[float, float]:
+    """How near the ideal direction the needle lies and how much further off anything else must
+    lie to be told from it (deg): ``IDEAL_NEAR_DEG`` and ``IDEAL_MARGIN_DEG``, or ``within_deg``
+    for both where the caller knows the needle points that close."""
+    return (IDEAL_NEAR_DEG, IDEAL_MARGIN_DEG) if within_deg is None else (within_deg, within_deg)
+
+
+def _along_ideal(
+    rivals: list[Candidate], ideal: FloatArray | None, within_deg: float | None = None
+) -> Candidate | None:
+    """Of candidates that stand out alike, the one along ``ideal`` (a unit vector; within the
+    near limit of :func:`_ideal_limits`, every other at least its margin further from it), or
+    None."""
     if ideal is None:
         return None
+    near, margin = _ideal_limits(within_deg)
     ranked = sorted(rivals, key=lambda c: _angle_deg(c.axis, ideal))
     best = _angle_deg(ranked[0].axis, ideal)
-    if best > IDEAL_NEAR_DEG or _angle_deg(ranked[1].axis, ideal) < best + IDEAL_MARGIN_DEG:
+    if best > near or _angle_deg(ranked[1].axis, ideal) < best + margin:
         return None
     return ranked[0]
 
 
-def _far_off(chosen: Candidate, ideal: FloatArray | None) -> bool:
-    """Whether ``chosen`` lies more than ``IDEAL_NEAR_DEG`` off the ``ideal`` direction: passed
+def _far_off(chosen: Candidate, ideal: FloatArray | None, within_deg: float | None = None) -> bool:
+    """Whether ``chosen`` lies further off the ``ideal`` direction than the near limit of
+    :func:`_ideal_limits` (``IDEAL_NEAR_DEG``, or ``within_deg``): passed
     over for now (an ECG lead along z, where the robot's needle is thinner in the slices than it
     and shows needle-like only at a lower level), and taken, the first of what is passed over,
     if nothing that sets it aside (:func:`_sets_aside`) follows."""
-    return ideal is not None and _angle_deg(chosen.axis, ideal) > IDEAL_NEAR_DEG
+    return ideal is not None and _angle_deg(chosen.axis, ideal) > _ideal_limits(within_deg)[0]
 
 
 def _sets_aside(
@@ -147,10 +162,12 @@ def _sets_aside(
     ideal: FloatArray | None,
     least_metal_hu: float,
     volume: CTVolume,
+    within_deg: float | None = None,
 ) -> bool:
-    """Whether ``chosen``, within ``IDEAL_NEAR_DEG`` of the ``ideal`` direction, found below what
-    was passed over (``deferred``, none: it does), is taken instead: it is metal and at least
-    ``IDEAL_MARGIN_DEG`` nearer the ideal direction than anything passed over (as two that stand
+    """Whether ``chosen``, near the ``ideal`` direction, found below what was passed over
+    (``deferred``, none: it does), is taken instead: it is metal and at least the margin of
+    :func:`_ideal_limits` (``IDEAL_MARGIN_DEG``, or ``within_deg``) nearer the ideal direction
+    than anything passed over (as two that stand
     out alike are told apart, :func:`_along_ideal`; the brightest piece of a needle that crosses
     thick slices obliquely has an axis of its own, 16° off the ideal direction on a GE head's
     7 mm slices, and a skull's edge below it lay at 11°)."""
@@ -158,7 +175,7 @@ def _sets_aside(
         return True
     nearest = min(_angle_deg(c.axis, ideal) for c, _, _ in deferred)
     return (
-        _angle_deg(chosen.axis, ideal) <= nearest - IDEAL_MARGIN_DEG
+        _angle_deg(chosen.axis, ideal) <= nearest - _ideal_limits(within_deg)[1]
         and metal_signal_hu(volume, chosen) >= least_metal_hu
     )
 
@@ -200,6 +217,7 @@ def choose_needle(
     *,
     needle_diameter_mm: float = 1.27,
     ideal_direction: FloatArray | None = None,
+    ideal_within_deg: float | None = None,
     notes: list[str] | None = None,
 ) -> tuple[Candidate, float, Candidate]:
     """The needle-shaped candidate, the level it was found at, and the whole needle it belongs
@@ -207,7 +225,8 @@ def choose_needle(
     the search is in that block (``excess`` is computed there only).
 
     Two candidates that stand out alike are ambiguous, unless ``ideal_direction`` (of any
-    length) tells them apart (:func:`_along_ideal`); then what was set aside is said in
+    length) tells them apart (:func:`_along_ideal`; ``ideal_within_deg``: how close to it the
+    needle is known to point, None: ``IDEAL_NEAR_DEG``); then what was set aside is said in
     ``notes``.
 
     Needle-like pieces that the whole needle contains are pieces of the same needle (split by a
@@ -261,9 +280,13 @@ def choose_needle(
                 whole = complete_needle(volume, excess, bright, first, floor)
                 needles = [first, *needles[2:]]
             rivals = [c for c in needles if c.score >= AMBIGUITY_RATIO * needles[0].score]
-            along = _along_ideal(rivals, ideal_direction) if len(rivals) > 1 else None
-            if along is not None:  # within IDEAL_NEAR_DEG of the ideal direction
-                if not _sets_aside(deferred, along, ideal_direction, line_metal_hu, volume):
+            along = (
+                _along_ideal(rivals, ideal_direction, ideal_within_deg) if len(rivals) > 1 else None
+            )
+            if along is not None:  # near the ideal direction (_ideal_limits)
+                if not _sets_aside(
+                    deferred, along, ideal_direction, line_metal_hu, volume, ideal_within_deg
+                ):
                     continue
                 if along is not needles[0]:
                     whole = complete_needle(volume, excess, bright, along, floor)
@@ -282,10 +305,12 @@ def choose_needle(
                     "cannot tell which is the needle"
                 )
                 continue
-            if _far_off(needles[0], ideal_direction):
+            if _far_off(needles[0], ideal_direction, ideal_within_deg):
                 deferred.append((needles[0], level, whole))
                 continue
-            if not _sets_aside(deferred, needles[0], ideal_direction, line_metal_hu, volume):
+            if not _sets_aside(
+                deferred, needles[0], ideal_direction, line_metal_hu, volume, ideal_within_deg
+            ):
                 continue
             if notes is not None:
                 notes += _deferred_notes(deferred, needles[0], ideal_direction)
@@ -298,7 +323,8 @@ def choose_needle(
         first = deferred[0][0]
         if notes is not None and ideal_direction is not None:
             notes.append(
-                f"no needle-like metal object lies within {IDEAL_NEAR_DEG:.0f}° of the ideal "
+                f"no needle-like metal object lies within "
+                f"{_ideal_limits(ideal_within_deg)[0]:.0f}° of the ideal "
                 f"direction: the one taken points {_angle_deg(first.axis, ideal_direction):.0f}° "
                 "off it; check that it is the needle"
             )
@@ -359,6 +385,7 @@ def find_needle_near_binned(
     *,
     needle_diameter_mm: float = 1.27,
     ideal_direction: FloatArray | None = None,
+    ideal_within_deg: float | None = None,
     notes: list[str] | None = None,
 ) -> tuple[ExcessArray, Candidate, float, Candidate] | None:
     """Find the needle on the binned volume (:func:`binned_2x2`), then at full resolution in the
@@ -371,7 +398,8 @@ def find_needle_near_binned(
     measuring box) does not lie inside the block: it may go on outside it.  The block is the
     binned needle's extent widened by ``margin_mm + REGION_EXTRA_MM``, so a needle whose
     faint ends the binned search missed by up to ``REGION_EXTRA_MM`` is still whole there.
-    ``needle_diameter_mm``, ``ideal_direction`` and ``notes``: as for :func:`choose_needle`
+    ``needle_diameter_mm``, ``ideal_direction``, ``ideal_within_deg`` and ``notes``: as for
+    :func:`choose_needle`
     (the notes of both searches).
     """
     coarse = binned_2x2(volume)
@@ -384,6 +412,7 @@ def find_needle_near_binned(
             coarse,
             needle_diameter_mm=needle_diameter_mm,
             ideal_direction=ideal_direction,
+            ideal_within_deg=ideal_within_deg,
             notes=found_notes,
         )
     except NeedleNotFoundError:
@@ -398,6 +427,7 @@ def find_needle_near_binned(
             region,
             needle_diameter_mm=needle_diameter_mm,
             ideal_direction=ideal_direction,
+            ideal_within_deg=ideal_within_deg,
             notes=found_notes,
         )
     except NeedleNotFoundError:

@@ -120,13 +120,21 @@ def _find_needle(
     margin_mm: float,
     settings: DetectorSettings,
     ideal_direction: FloatArray | None = None,
+    ideal_within_deg: float | None = None,
 ) -> _Found:
     """Finds the needle: on the copy binned 2x2 first where the settings allow it, else (or
-    where that finds none) in the whole volume at full resolution; ``ideal_direction`` tells
-    two needle-like objects apart where it can (:func:`needlect.detect.choice.choose_needle`)."""
+    where that finds none) in the whole volume at full resolution; ``ideal_direction`` (with
+    ``ideal_within_deg``) tells two needle-like objects apart where it can
+    (:func:`needlect.detect.choice.choose_needle`)."""
     notes: list[str] = []
     found = (
-        find_needle_near_binned(volume, margin_mm, ideal_direction=ideal_direction, notes=notes)
+        find_needle_near_binned(
+            volume,
+            margin_mm,
+            ideal_direction=ideal_direction,
+            ideal_within_deg=ideal_within_deg,
+            notes=notes,
+        )
         if settings.binned_search
         else None
     )
@@ -134,7 +142,11 @@ def _find_needle(
         notes.clear()
         excess = thin_structure_excess(volume)
         cand, level, whole = choose_needle(
-            volume, excess, ideal_direction=ideal_direction, notes=notes
+            volume,
+            excess,
+            ideal_direction=ideal_direction,
+            ideal_within_deg=ideal_within_deg,
+            notes=notes,
         )
         return _Found(excess, cand, level, core_line(volume, whole), tuple(notes))
     excess, cand, level, whole = found
@@ -338,6 +350,7 @@ def measure_needle(
     bevel_face_mm: float = 0.0,
     needle_diameter_mm: float = 1.27,
     settings: DetectorSettings | None = None,
+    ideal_within_deg: float | None = None,
 ) -> NeedleMeasurement:
     """Finds the needle in ``volume`` and measures it (see the module docstring).
 
@@ -346,7 +359,9 @@ def measure_needle(
     volume:
         the CT volume.
     ideal_direction:
-        optional ideal root->tip unit vector (LPS); the measured axis is oriented to agree.
+        optional ideal root->tip unit vector (LPS); the measured axis is oriented to agree,
+        and of two needle-like objects that stand out alike the one along it is the needle
+        (within 15°, the other at least 15° further: :func:`needlect.detect.choice.choose_needle`).
     bevel_face_mm:
         how far back along the axis the needle's bevelled face reaches from its point (0: cut
         square).  The end found is where the needle's signal falls to half, about mid-face on
@@ -357,6 +372,10 @@ def measure_needle(
     settings:
         which of the detector's optional rules apply (:class:`DetectorSettings`; None: the
         defaults, the detector's method).
+    ideal_within_deg:
+        how close to ``ideal_direction`` the needle is known to point (deg; None: 15°): of two
+        needle-like objects that stand out alike, the one within it is the needle where the
+        other lies at least as much further off.
 
     Raises
     ------
@@ -367,7 +386,7 @@ def measure_needle(
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
     ideal = None if ideal_direction is None else np.asarray(ideal_direction, dtype=np.float64)
-    found = _find_needle(volume, margin, settings, ideal)
+    found = _find_needle(volume, margin, settings, ideal, ideal_within_deg)
     axis = _fit_axis(volume, found, margin, settings, needle_diameter_mm)
     fit, extent, cand = axis.fit, axis.extent, found.cand
     warnings = [*found.notes, *_axis_turn_warnings(axis, found.whole)]
