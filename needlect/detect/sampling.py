@@ -194,6 +194,52 @@ def gap_after_end(
     return GapAfterEnd(abs(offset), apart, float(unseen))
 
 
+@dataclass(frozen=True)
+class GapBeforeSlice:
+    """An end in the gap before the slice the needle runs into: how far it lies short of that
+    slice's plane and how far apart that plane and the last one before it are (mm across the
+    slices), and how far along its axis the needle may go on into that slice (mm)."""
+
+    to_plane_mm: float
+    planes_apart_mm: float
+    unseen_along_mm: float
+
+
+def gap_before_slice(
+    planes_mm: FloatArray, thickness_mm: float, end_mm: float, outward_rise: float
+) -> GapBeforeSlice | None:
+    """Whether a needle's end at ``end_mm`` across the slices lies in a gap, at least
+    :data:`GAP_END_FRACTION` of a half slice thickness short of the nearest plane, which the
+    needle moves towards beyond the end (``outward_rise``, as for :func:`gap_after_end`), with
+    a gap behind it (the planes before it further apart than a slice thickness), and if so by
+    how much (:class:`GapBeforeSlice`).
+
+    There the needle's signal is low whether it ends or runs on into that slice: the slice sees
+    only its last part, at under half of what its plane sees, and the longitudinal profile
+    falls to half in the gap (seed 7's random interface phantom 81, 1 mm slices 1.5 mm apart:
+    the tip 0.57 mm short, 0.29 mm from the next plane).  Beyond that plane the slice would
+    see the needle whole, so it may go on ``(plane - end) / |outward_rise|`` along its axis.
+    None where that is under :data:`GAP_END_MIN_MM`, or under the conditions of
+    :func:`gap_after_end`'s slope."""
+    if abs(outward_rise) < GAP_END_MIN_RISE or len(planes_mm) < 2:
+        return None
+    planes = np.sort(np.asarray(planes_mm, dtype=np.float64))
+    k = int(np.argmin(np.abs(planes - end_mm)))
+    offset = float(end_mm - planes[k])
+    if offset * outward_rise >= 0.0 or abs(offset) < GAP_END_FRACTION * 0.5 * thickness_mm:
+        return None  # moving away from its plane, or deep inside its slice
+    back = k - (1 if outward_rise > 0 else -1)
+    if not 0 <= back < len(planes):
+        return None
+    apart = abs(float(planes[k] - planes[back]))
+    if apart <= thickness_mm:
+        return None  # no gap: the slice before sees the needle up to this one
+    unseen = abs(offset) / abs(outward_rise)
+    if unseen < GAP_END_MIN_MM:
+        return None
+    return GapBeforeSlice(abs(offset), apart, float(unseen))
+
+
 def seen_in_one_slice(box: MeasuringBox, weights: FloatArray) -> bool:
     """Whether the needle shows in one slice only (:func:`_in_one_slice`), from its
     ``weights`` (HU above background) over the voxels of the measuring ``box``."""

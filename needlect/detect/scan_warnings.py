@@ -27,6 +27,7 @@ from needlect.detect.sampling import (
     PlaneGrid,
     fade_width_mm,
     gap_after_end,
+    gap_before_slice,
     neighbour_column_share,
     one_slice_depth_bound_mm,
     phase_tilt_bound_deg,
@@ -261,20 +262,36 @@ def gap_end_warnings(
         ("tip", ends_mm[1], 1.0, at_edge[1]),
     ):
         outward = sign * rise  # across the slices per mm along the needle beyond the end
-        gap = None if edge else gap_after_end(planes, thickness, float(end @ normal), outward)
-        if gap is None:
+        across = float(end @ normal)
+        gap = None if edge else gap_after_end(planes, thickness, across, outward)
+        before = None if edge or gap else gap_before_slice(planes, thickness, across, outward)
+        if gap is None and before is None:
             continue
         # a sharp fall is the needle's own end, seen by its slice; the fade is gradual
         fall = end_fall_mm(volume, end, sign * direction)
         if fall is None or fall < GAP_FADE_SHARE * fade_width_mm(thickness, outward):
             continue
+        if gap is not None:
+            where = (
+                f"the {name} lies {gap.from_plane_mm:.1f} mm from the plane of the last slice "
+                f"that sees it, with {gap.planes_apart_mm:.1f} mm to the next slice's plane "
+                f"({thickness:.1f} mm slices): the needle fades out of a slice there whether it "
+                "ends or goes on unseen into the gap"
+            )
+            unseen = gap.unseen_along_mm
+        else:
+            assert before is not None
+            where = (
+                f"the {name} lies in the gap {before.to_plane_mm:.1f} mm short of the plane of "
+                f"the slice the needle runs into, {before.planes_apart_mm:.1f} mm from the one "
+                f"before ({thickness:.1f} mm slices): that slice sees only the needle's last "
+                "part there, whether it ends in the gap or runs on into the slice"
+            )
+            unseen = before.unseen_along_mm
         warnings.append(
-            f"the {name} lies {gap.from_plane_mm:.1f} mm from the plane of the last slice that "
-            f"sees it, with {gap.planes_apart_mm:.1f} mm to the next slice's plane "
-            f"({thickness:.1f} mm slices): the needle fades out of a slice there whether it ends "
-            f"or goes on unseen into the gap, so the {name} may lie up to "
-            f"{gap.unseen_along_mm:.1f} mm further along the needle, and {name}_mm and "
-            "length_mm be as far off (not measured; thinner or overlapping slices see it)"
+            f"{where}, so the {name} may lie up to {unseen:.1f} mm further along the needle, "
+            f"and {name}_mm and length_mm be as far off (not measured; thinner or overlapping "
+            "slices see it)"
         )
     return warnings
 

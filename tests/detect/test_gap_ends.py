@@ -10,7 +10,12 @@ import numpy as np
 import pytest
 
 from needlect.detect import measure_needle
-from needlect.detect.sampling import GAP_END_FRACTION, fade_width_mm, gap_after_end
+from needlect.detect.sampling import (
+    GAP_END_FRACTION,
+    fade_width_mm,
+    gap_after_end,
+    gap_before_slice,
+)
 from needlect.synth.random_interfaces import random_interface_phantom
 from needlect.synth.render import render_volume
 
@@ -43,6 +48,57 @@ def test_an_end_leaving_its_slice_may_go_on_to_the_next_slice_s_reach() -> None:
 )
 def test_no_gap_after_an_end_that_a_slice_sees(end_mm: float, outward: float) -> None:
     assert gap_after_end(PLANES, 3.0, end_mm, outward) is None
+
+
+def test_an_end_short_of_the_slice_it_runs_into_may_go_on_to_that_plane() -> None:
+    """2.0 mm short of plane 4.5, moving 0.214 mm across the slices per mm along the needle
+    towards it, 4.5 mm from plane 0 behind: it may run on (4.5 - 2.5) / 0.214 = 9.35 mm into
+    that slice before its plane sees it whole."""
+    before = gap_before_slice(PLANES, 3.0, 2.5, 0.214)
+    assert before is not None
+    assert before.to_plane_mm == pytest.approx(2.0)
+    assert before.planes_apart_mm == pytest.approx(4.5)
+    assert before.unseen_along_mm == pytest.approx(2.0 / 0.214)
+    # the same moving down towards plane 4.5 from above
+    below = gap_before_slice(PLANES, 3.0, 6.5, -0.214)
+    assert below is not None and below.unseen_along_mm == pytest.approx(2.0 / 0.214)
+
+
+@pytest.mark.parametrize(
+    ("planes", "end_mm", "outward"),
+    [
+        (PLANES, 4.5 - 0.5 * 3.0 * GAP_END_FRACTION + 0.05, 0.214),  # deep inside the slice
+        (PLANES, 2.5, -0.214),  # moving away from the nearest plane: gap_after_end's case
+        (PLANES, 2.5, 0.01),  # along the slices
+        (PLANES, -2.0, 0.214),  # no slice before the first plane
+        (np.array([0.0, 3.0, 6.0]), 2.0, 0.214),  # contiguous: the slice before sees it
+        (PLANES, 3.5, 1.2),  # under GAP_END_MIN_MM to the plane (1.0 / 1.2 = 0.83 mm)
+    ],
+)
+def test_no_gap_before_a_slice_that_sees_the_end(
+    planes: np.ndarray, end_mm: float, outward: float
+) -> None:
+    assert gap_before_slice(planes, 3.0, end_mm, outward) is None
+
+
+def test_a_tip_in_the_gap_before_a_slice_is_warned_of_with_a_bound_that_holds() -> None:
+    """A 18 G needle crossing 1 mm slices 1.5 mm apart at 24° (seed 7's random interface
+    phantom 81, beside a cerclage wire and clips): its tip lies 0.29 mm short of a slice's
+    plane, which sees only its last half millimetre, and the profile falls to half in the gap
+    before it, 0.57 mm short of the truth.  The warning's bound holds."""
+    p = random_interface_phantom(81, 7)
+    vol = render_volume(p.geometry, p.needle, p.clutter, p.options)
+    m = measure_needle(
+        vol, ideal_direction=p.needle.direction, needle_diameter_mm=p.needle.diameter_mm
+    )
+    said = [
+        float(found.group(1))
+        for w in m.warnings
+        if (found := re.match(r"the tip lies in the gap .* may lie up to ([0-9.]+) mm further", w))
+    ]
+    assert len(said) == 1, m.warnings
+    tip_short = float((p.needle.tip - m.tip_mm) @ p.needle.direction)
+    assert 0.4 < tip_short <= said[0]
 
 
 def test_contiguous_slices_leave_no_gap() -> None:
