@@ -15,10 +15,10 @@ by about half its face, unless the detector is told the bevel (``told``: the man
 ``needle_bevel_deg``), which moves the tip forward by half the face.
 
 Every table also gives the needle's length error (``len max``: measured root-to-tip length minus
-the true one, the scan where it is largest in size, mm; scans with an end said to be at the
-edge of the field of view or the stack left out, whose length is not the needle's) and the
-silent pieces (``silent``: scans
-measured more than 1 mm short with no warning about the needle's extent; see ``accuracy.py``).
+the true one, the scan where it is largest in size, mm; scans whose true needle reaches beyond
+the stack or the field of view left out, which no scan sees whole) and the silent pieces
+(``silent``: scans measured more than 1 mm short with no warning about the needle's extent; see
+``accuracy.py``).
 The default table ends with 100 random phantoms with interfaces
 (:func:`random_interface_phantom_cases`: the needle enters from the air through the skin at a
 random place and angle, and crosses a rib, ends in a vertebral body, has a wire or clips beside
@@ -66,15 +66,16 @@ from accuracy import (
 from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import NeedleNotFoundError
 from needlect.synth.phantom import Clutter, Ellipse2D, Needle, body_clutter, entry_angle_deg
+from needlect.synth.random_draws import in_plane_margin_mm, normal_margin_mm
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
 from needlect.synth.solids import CANCELLOUS_HU, Rod, bone_rod, clip_rod, wire_rods
 from needlect.synth.sweep_interfaces import SweepInterfaces
 
 #: One scan's errors: the tip's along the needle and its distance (mm), the length error (mm,
-#: NaN where the needle was not found or an end is said to be at the edge of the field of view
-#: or the stack: there the length is not the needle's, and the scan says so) and whether it is a
-#: silent piece.
+#: NaN where the needle was not found or where an end of the true needle lies beyond the stack's
+#: outer slice planes or more than :data:`OUT_OF_FOV_MM` outside the field of view: no scan sees
+#: that needle whole) and whether it is a silent piece.
 TipRow = tuple[float, float, float, bool]
 
 NOT_FOUND: TipRow = (math.nan, math.nan, math.nan, False)
@@ -83,13 +84,21 @@ NOT_FOUND: TipRow = (math.nan, math.nan, math.nan, False)
 REALCT = Path(__file__).resolve().parents[1].parent / "shared" / "realct"
 
 
-def tip_row(m: NeedleMeasurement, needle: Needle) -> TipRow:
+#: an end this far outside the field of view (mm) is out of it (the sweeps' needles run to its
+#: edge, 0.04 mm beyond it, and their truth is the part in view)
+OUT_OF_FOV_MM = 0.5
+
+
+def tip_row(m: NeedleMeasurement, needle: Needle, geometry: ScanGeometry) -> TipRow:
     err = m.tip_mm - needle.tip
-    at_edge = m.root_at_edge or m.tip_at_edge
+    seen_whole = all(
+        in_plane_margin_mm(geometry, end) >= -OUT_OF_FOV_MM and normal_margin_mm(geometry, end) >= 0
+        for end in (needle.root, needle.tip)
+    )
     return (
         float(err @ needle.direction),
         float(np.linalg.norm(err)),
-        math.nan if at_edge else length_error_mm(m, needle),
+        length_error_mm(m, needle) if seen_whole else math.nan,
         silent_piece(m, needle),
     )
 
@@ -100,8 +109,8 @@ def sweep_tip_errors(
     """Every scan's errors (:data:`TipRow`) of the sweep of ``case``."""
     # tilted: 60 mm deep (sweep_plan)
     return [
-        NOT_FOUND if m is None else tip_row(m, needle)
-        for _, needle, _, m in measured_sweep(case, bevel_deg, bevel_known)
+        NOT_FOUND if m is None else tip_row(m, needle, scan.geometry)
+        for scan, needle, _, m in measured_sweep(case, bevel_deg, bevel_known)
     ]
 
 
@@ -242,7 +251,7 @@ def random_interface_rows(n: int) -> tuple[list[TipRow], list[str]]:
             rows.append(NOT_FOUND)
             misses.append(f"phantom {i} ({crossed}): not found: {exc}")
             continue
-        row = tip_row(m, needle)
+        row = tip_row(m, needle, geo)
         rows.append(row)
         if abs(row[2]) > 1.0 or row[1] > 0.5:
             misses.append(
@@ -288,7 +297,7 @@ def groups(quick: bool = False) -> dict[str, list[TipRow]]:
     rows = result.setdefault("random phantoms", [])
     for geo, needle, clutter, opts in random_phantom_cases(20 if quick else 100):
         m = measure_needle(render_volume(geo, needle, clutter, opts), needle.direction)
-        rows.append(tip_row(m, needle))
+        rows.append(tip_row(m, needle, geo))
     return result
 
 
