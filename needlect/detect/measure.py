@@ -121,16 +121,19 @@ def _find_needle(
     settings: DetectorSettings,
     ideal_direction: FloatArray | None = None,
     ideal_within_deg: float | None = None,
+    needle_diameter_mm: float = 1.27,
 ) -> _Found:
     """Finds the needle: on the copy binned 2x2 first where the settings allow it, else (or
     where that finds none) in the whole volume at full resolution; ``ideal_direction`` (with
-    ``ideal_within_deg``) tells two needle-like objects apart where it can
+    ``ideal_within_deg``) tells two needle-like objects apart where it can, and what is not
+    metal for a needle of ``needle_diameter_mm`` does not compete
     (:func:`needlect.detect.choice.choose_needle`)."""
     notes: list[str] = []
     found = (
         find_needle_near_binned(
             volume,
             margin_mm,
+            needle_diameter_mm=needle_diameter_mm,
             ideal_direction=ideal_direction,
             ideal_within_deg=ideal_within_deg,
             notes=notes,
@@ -144,6 +147,7 @@ def _find_needle(
         cand, level, whole = choose_needle(
             volume,
             excess,
+            needle_diameter_mm=needle_diameter_mm,
             ideal_direction=ideal_direction,
             ideal_within_deg=ideal_within_deg,
             notes=notes,
@@ -368,7 +372,8 @@ def measure_needle(
         a bevelled needle, so the tip is moved forward by half the face, to the point.
     needle_diameter_mm:
         the needle's outer diameter: what it stands above its surroundings at the least, as
-        metal (:func:`expected_metal_excess_hu`).
+        metal (:func:`expected_metal_excess_hu`), for the refusal of what is not metal and for
+        the choice, where what is not metal does not compete.
     settings:
         which of the detector's optional rules apply (:class:`DetectorSettings`; None: the
         defaults, the detector's method).
@@ -386,7 +391,7 @@ def measure_needle(
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     margin = SSP_HALF_WIDTHS * max(thickness, volume.slice_spacing_mm) + 6.0
     ideal = None if ideal_direction is None else np.asarray(ideal_direction, dtype=np.float64)
-    found = _find_needle(volume, margin, settings, ideal, ideal_within_deg)
+    found = _find_needle(volume, margin, settings, ideal, ideal_within_deg, needle_diameter_mm)
     axis = _fit_axis(volume, found, margin, settings, needle_diameter_mm)
     fit, extent, cand = axis.fit, axis.extent, found.cand
     warnings = [*found.notes, *_axis_turn_warnings(axis, found.whole)]
