@@ -148,7 +148,7 @@ def edge_corrected_end_weights(
     only the clip less the bone's level above it (2300 HU over a skull's table against 3000 over
     soft tissue): the end's sections already carry less than the plateau, and taking the bone's
     level as their background as well leaves them at half of it millimetres inside the end (the
-    Philips head phantom's tips in the skull, `benchmarks/realbg.py`: one 0.57 mm short, 0.10 mm
+    Philips head phantom's tips in the skull, `benchmarks/realbg.py`: one 0.57 mm short, 0.15 mm
     with the tube's planar background).
     """
     out = w_t.copy()

@@ -215,7 +215,7 @@ def gap_before_slice(
     how much (:class:`GapBeforeSlice`).
 
     There the needle's signal is low whether it ends or runs on into that slice: the slice sees
-    only its last part, at under half of what its plane sees, and the longitudinal profile
+    only its last part, at a fraction of what its plane sees, and the longitudinal profile
     falls to half in the gap (seed 7's random interface phantom 81, 1 mm slices 1.5 mm apart:
     the tip 0.57 mm short, 0.29 mm from the next plane).  Beyond that plane the slice would
     see the needle whole, so it may go on ``(plane - end) / |outward_rise|`` along its axis.

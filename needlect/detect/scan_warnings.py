@@ -246,7 +246,8 @@ def gap_end_warnings(
 ) -> list[str]:
     """Warns of an end (``ends_mm``: the root and the tip, LPS mm; ``direction`` root to tip)
     that lies where the needle fades out of the last slice that sees it into a gap between the
-    slices (:func:`needlect.detect.sampling.gap_after_end`) and whose signal falls there as
+    slices (:func:`needlect.detect.sampling.gap_after_end`), or in the gap short of the slice it
+    runs into (:func:`needlect.detect.sampling.gap_before_slice`), and whose signal falls there as
     gradually as the slice profile lets the needle go (``GAP_FADE_SHARE``): there the signal
     fades whether the needle ends or goes on, unseen, so the end's place along it is not
     measured.  Ends at the volume's edge (``at_edge``) are warned of as such."""
