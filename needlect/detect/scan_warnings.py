@@ -186,35 +186,38 @@ def sampling_warnings(
     rise_mm, length_mm = rise_length_mm
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     warnings: list[str] = []
-    # on gapped thick stacks the bias is bounded too where the slice-profile model did not give
-    # the line and the needle shows in one slice, whatever the measured rise: a needle near a
-    # slice plane is seen by that slice alone, whose centroid does not follow its depth, so it
-    # may rise unseen
-    gapped_unmodelled = (
-        planes is not None and not fit.profile_modelled and seen_in_one_slice(box, fit.weights)
-    )
+    # on gapped stacks the centroid of a needle near a slice plane sticks to it, so its
+    # measured rise is flattened and a needle measured level may not be; at the extreme that
+    # slice alone sees it.  There the bias is bounded whatever the measured rise: on the stacks
+    # the slice-profile model is for (``planes``) where it did not give the line and the needle
+    # shows in one slice (one the next slice sees as well is placed by the ratio between the
+    # two), on other gapped stacks always (random interface phantoms on 2.5-3 mm slices 1.5
+    # spacings apart: measured rises of 0.18-0.24 spacings, directions 0.6-1.0° off)
+    gapped = volume.uniform_spacing and volume.slice_spacing_mm > thickness * (1.0 + 1e-6)
+    in_one_slice = gapped and not fit.profile_modelled and seen_in_one_slice(box, fit.weights)
+    flattened = in_one_slice if planes is not None else gapped
     bound = phase_tilt_bound_deg(
-        slice_plane_grid(volume) if gapped_unmodelled else plane_grid,
+        slice_plane_grid(volume) if flattened else plane_grid,
         rise_mm,
         length_mm,
         fit.phase_fitted,
-        min_rise_spacings=0.0 if gapped_unmodelled else TILT_MAX_RISE,
+        min_rise_spacings=0.0 if flattened else TILT_MAX_RISE,
     )
-    if bound is not None and gapped_unmodelled:
+    # a tilt turns the needle about its middle, where the depth is measured
+    ends_mm = None if bound is None else 0.5 * length_mm * math.tan(math.radians(bound))
+    if ends_mm is not None and in_one_slice:
         depth = one_slice_depth_bound_mm(thickness, volume.slice_spacing_mm)
         warnings.append(
             f"the direction across the slices may be off by up to {bound:.2f}°: on these gapped "
             f"slices ({volume.slice_spacing_mm:.2f} mm apart) a needle near a slice plane is seen "
             "by that slice alone, whose centroid does not follow the needle's depth, so a rise "
-            f"of up to {length_mm * math.tan(math.radians(bound)):.1f} mm over its length can go "
-            "unseen "
+            f"of up to {2.0 * ends_mm:.1f} mm over its length can go unseen "
             "(not included in direction_se_deg); nor is its depth measured: it may lie up to "
-            f"{depth:.1f} mm from that slice's plane, and z_ct_mm, tip_mm and root_mm as far off "
-            "across the slices (not included in z_ct_se_mm)"
+            f"{depth:.1f} mm from that slice's plane, and z_ct_mm as far off across the slices, "
+            f"so the tip and the root may each lie up to {depth + ends_mm:.1f} mm off across "
+            "them (not included in z_ct_se_mm)"
         )
-    elif bound is not None:
-        # the depth is measured over the whole needle: a tilt turns it about its middle
-        ends_mm = 0.5 * length_mm * math.tan(math.radians(bound))
+    elif ends_mm is not None:
         warnings.append(
             f"the direction across the slices may be off by up to {bound:.2f}°: the needle rises "
             f"{rise_mm:.1f} mm across {volume.slice_spacing_mm:.2f} mm slices, too little to tell "

@@ -364,3 +364,21 @@ def test_a_tilt_the_slices_cannot_tell_bounds_the_ends_across_them(seed: int, in
     across = abs(float((m.tip_mm - p.needle.tip) @ normal))
     assert across > 0.5  # the case this guards: a tip off across the slices
     assert across <= bound_mm
+
+
+@pytest.mark.parametrize(("seed", "index"), [(2024, 60), (2024, 73), (11, 20)])
+def test_a_flattened_rise_on_gapped_thin_slices_is_bounded(seed: int, index: int) -> None:
+    """Random interface phantoms on 2.5-3 mm slices 1.5 spacings apart, where the slice-profile
+    model is not used: the centroid of a needle near a slice plane sticks to it, the rise is
+    measured at 0.18-0.24 spacings, under the quarter from which the slices' sampling bias was
+    bounded, and the direction came out 0.6-1.0° off at 4-9 of its own standard errors, without
+    a word.  On a gapped stack the bound is given whatever the measured rise, and it holds."""
+    p = random_interface_phantom(index, seed)
+    vol = render_volume(p.geometry, p.needle, p.clutter, p.options)
+    m = measure_needle(
+        vol, ideal_direction=p.needle.direction, needle_diameter_mm=p.needle.diameter_mm
+    )
+    err = math.degrees(math.acos(min(1.0, float(m.direction @ p.needle.direction))))
+    assert err > 3.0 * m.direction_se_deg and m.rise_spacings < 0.25  # the case
+    assert m.direction_bias_bound_deg is not None and err <= m.direction_bias_bound_deg
+    assert any(w.startswith("the direction across the slices may be off") for w in m.warnings)
