@@ -45,15 +45,12 @@ class MeasuringBox:
     def grown_in_plane(self, at: NDArray[np.intp], seed: NDArray[np.bool_]) -> NDArray[np.bool_]:
         """Which of the voxels ``at`` (box indices) are, or are in-plane neighbours (8-connected)
         of, the voxels ``at[seed]``."""
+        from scipy.ndimage import binary_dilation
+
         shape = tuple(int(n) for n in self.hi - self.lo + 1)
         grid = np.zeros(shape, dtype=bool)
         grid.reshape(-1)[at[seed]] = True
-        grown = grid.copy()
-        grown[:, 1:, :] |= grid[:, :-1, :]
-        grown[:, :-1, :] |= grid[:, 1:, :]
-        near = grown.copy()
-        near[:, :, 1:] |= grown[:, :, :-1]
-        near[:, :, :-1] |= grown[:, :, 1:]
+        near = binary_dilation(grid, structure=np.ones((1, 3, 3), dtype=bool))
         return np.asarray(near.reshape(-1)[at])
 
 

@@ -175,23 +175,43 @@ def gap_after_end(
     :data:`GAP_END_FRACTION` of a half thickness), moves towards its slice's plane, crosses
     the slices at a slope under :data:`GAP_END_MIN_RISE`, has no next slice beyond (the stack's
     end) or none a gap away, or could go on unseen for less than :data:`GAP_END_MIN_MM`."""
+    found = _gap_beside_plane(planes_mm, thickness_mm, end_mm, outward_rise, leaving=True)
+    if found is None:
+        return None
+    from_plane, apart = found
+    unseen = (apart - from_plane - 0.5 * thickness_mm) / abs(outward_rise)
+    if unseen < GAP_END_MIN_MM:
+        return None
+    return GapAfterEnd(from_plane, apart, float(unseen))
+
+
+def _gap_beside_plane(
+    planes_mm: FloatArray, thickness_mm: float, end_mm: float, outward_rise: float, leaving: bool
+) -> tuple[float, float] | None:
+    """For :func:`gap_after_end` (``leaving``) and :func:`gap_before_slice`: how far the end
+    lies from its nearest plane and how far apart that plane and its neighbour on the gap's
+    side are (mm across the slices), where the needle crosses the slices at a slope of at least
+    :data:`GAP_END_MIN_RISE`, moves away from that plane beyond the end (``leaving``; else
+    towards it), lies at least :data:`GAP_END_FRACTION` of a half thickness from it, and a gap
+    (the planes further apart than a slice thickness) lies ahead of it (``leaving``) or behind
+    it; else None."""
     if abs(outward_rise) < GAP_END_MIN_RISE or len(planes_mm) < 2:
         return None
     planes = np.sort(np.asarray(planes_mm, dtype=np.float64))
     k = int(np.argmin(np.abs(planes - end_mm)))
     offset = float(end_mm - planes[k])
-    if offset * outward_rise < 0.0 or abs(offset) < GAP_END_FRACTION * 0.5 * thickness_mm:
-        return None  # moving towards its plane, or deep inside its slice
-    step = 1 if outward_rise > 0 else -1
-    if not 0 <= k + step < len(planes):
+    if (offset * outward_rise >= 0.0) != leaving:
+        return None  # leaving a plane it should run into, or the other way round
+    if abs(offset) < GAP_END_FRACTION * 0.5 * thickness_mm:
+        return None  # deep inside its slice
+    ahead = 1 if outward_rise > 0 else -1
+    other = k + ahead if leaving else k - ahead
+    if not 0 <= other < len(planes):
         return None
-    apart = abs(float(planes[k + step] - planes[k]))
+    apart = abs(float(planes[other] - planes[k]))
     if apart <= thickness_mm:
-        return None  # no gap: the next slice sees the needle as this one lets it go
-    unseen = (apart - abs(offset) - 0.5 * thickness_mm) / abs(outward_rise)
-    if unseen < GAP_END_MIN_MM:
-        return None
-    return GapAfterEnd(abs(offset), apart, float(unseen))
+        return None  # no gap: the neighbouring slice sees the needle where this one does not
+    return abs(offset), apart
 
 
 @dataclass(frozen=True)
@@ -221,23 +241,14 @@ def gap_before_slice(
     see the needle whole, so it may go on ``(plane - end) / |outward_rise|`` along its axis.
     None where that is under :data:`GAP_END_MIN_MM`, or under the conditions of
     :func:`gap_after_end`'s slope."""
-    if abs(outward_rise) < GAP_END_MIN_RISE or len(planes_mm) < 2:
+    found = _gap_beside_plane(planes_mm, thickness_mm, end_mm, outward_rise, leaving=False)
+    if found is None:
         return None
-    planes = np.sort(np.asarray(planes_mm, dtype=np.float64))
-    k = int(np.argmin(np.abs(planes - end_mm)))
-    offset = float(end_mm - planes[k])
-    if offset * outward_rise >= 0.0 or abs(offset) < GAP_END_FRACTION * 0.5 * thickness_mm:
-        return None  # moving away from its plane, or deep inside its slice
-    back = k - (1 if outward_rise > 0 else -1)
-    if not 0 <= back < len(planes):
-        return None
-    apart = abs(float(planes[k] - planes[back]))
-    if apart <= thickness_mm:
-        return None  # no gap: the slice before sees the needle up to this one
-    unseen = abs(offset) / abs(outward_rise)
+    to_plane, apart = found
+    unseen = to_plane / abs(outward_rise)
     if unseen < GAP_END_MIN_MM:
         return None
-    return GapBeforeSlice(abs(offset), apart, float(unseen))
+    return GapBeforeSlice(to_plane, apart, float(unseen))
 
 
 def seen_in_one_slice(box: MeasuringBox, weights: FloatArray) -> bool:
