@@ -61,6 +61,12 @@ TUBE_SLICE_WIDTHS = 0.8
 #: the ends are looked for, and the sections of the line fits taken, within this of the
 #: thresholded needle's extent along the axis
 END_SEARCH_MM = 3.0
+#: the ceilings scanners clip at (HU): the top of a 12-bit range at intercept -1024 or 0, of a
+#: signed 16-bit one at -1024 or 0 (:func:`saturation_level`)
+CLIP_CEILINGS_HU = (3071.0, 4095.0, 31743.0, 32767.0)
+#: ... and a flat top at any other maximum: its voxels in a slice spread across their line by at
+#: least this (RMS, pixels); one line of voxels is a noise-free needle along the pixel grid
+PLATEAU_MIN_WIDTH_PX = 0.3
 #: the Huber constant of a needle's depth along the slices (:func:`_robust_offset_at`), in
 #: robust standard deviations of its sections' depths
 ROBUST_DEPTH_K = 1.5
@@ -108,16 +114,47 @@ class AxisFit:
     end_clip_shift_mm: tuple[float, float] = (0.0, 0.0)
 
 
-def saturation_level(hu: NDArray[np.floating], min_voxels: int = 5) -> float | None:
+def saturation_level(
+    hu: NDArray[np.floating],
+    voxels: NDArray[np.int64] | None = None,
+    pixel_mm: tuple[float, float] | None = None,
+    min_voxels: int = 5,
+) -> float | None:
     """The HU at which the scanner clipped ``hu`` (the needle's surroundings), if it did.
 
-    A reconstructed float image almost never attains its maximum in several voxels; a clipped one
-    (12-bit 3071, or any other ceiling) does.  Only the region around the needle is looked at:
-    clipping elsewhere (another metal object) does not change the needle's profile.
+    A reconstructed image with noise almost never attains its maximum in several voxels; a
+    clipped one (12-bit 3071, or any other ceiling) does.  Only the region around the needle is
+    looked at: clipping elsewhere (another metal object) does not change the needle's profile.
+
+    A noise-free image attains its maximum along a needle that lies along the pixel grid (or at
+    any angle whose sampling repeats along it), on one line of voxels.  So where ``voxels``
+    (their ``(slice, row, col)`` indices) and ``pixel_mm`` are given, a maximum that is not one
+    of the usual ceilings (:data:`CLIP_CEILINGS_HU`) is a clip only where it is a flat top
+    across the needle: in some slice, the voxels at it do not lie on one line
+    (:data:`PLATEAU_MIN_WIDTH_PX`).
     """
     top = float(hu.max())
-    n_top = int(np.count_nonzero(hu >= top - 0.5))
-    return top if n_top >= min_voxels else None
+    at_top = hu >= top - 0.5
+    if int(np.count_nonzero(at_top)) < min_voxels:
+        return None
+    if voxels is None or pixel_mm is None or any(abs(top - c) <= 0.5 for c in CLIP_CEILINGS_HU):
+        return top
+    return top if _flat_across(voxels[at_top], pixel_mm) else None
+
+
+def _flat_across(voxels: NDArray[np.int64], pixel_mm: tuple[float, float]) -> bool:
+    """Whether the voxels (``(slice, row, col)`` indices) of some slice spread across the line
+    through them by at least :data:`PLATEAU_MIN_WIDTH_PX` (RMS, in the finer pixel)."""
+    scale = np.array(pixel_mm, dtype=np.float64)
+    least = PLATEAU_MIN_WIDTH_PX * float(scale.min())
+    for k in np.unique(voxels[:, 0]):
+        pts = voxels[voxels[:, 0] == k, 1:] * scale
+        if len(pts) < 3:
+            continue
+        pts = pts - pts.mean(axis=0)
+        if float(np.linalg.svd(pts, compute_uv=False)[-1]) / np.sqrt(len(pts)) >= least:
+            return True
+    return False
 
 
 def _needle_span(

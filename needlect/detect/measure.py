@@ -170,7 +170,7 @@ def _fit_axis(
     ends again over the whole needle."""
     whole = found.whole
     box = measuring_box(volume, found.excess, whole, margin_mm)
-    clip_top = saturation_level(box.hu)
+    clip_top = saturation_level(box.hu, box.voxels, volume.pixel_spacing_mm)
     planes = gapped_slice_planes(volume, settings)
     # the slice-phase bias along the needle is fitted (and, where it cannot be, bounded) where
     # the profile model does not give the line
