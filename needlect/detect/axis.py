@@ -65,8 +65,9 @@ END_SEARCH_MM = 3.0
 #: signed 16-bit one at -1024 or 0 (:func:`saturation_level`)
 CLIP_CEILINGS_HU = (3071.0, 4095.0, 31743.0, 32767.0)
 #: ... and a flat top at any other maximum: its voxels in a slice spread across their line by at
-#: least this (RMS, pixels); one line of voxels is a noise-free needle along the pixel grid
-PLATEAU_MIN_WIDTH_PX = 0.3
+#: least this (RMS, pixels), three columns or more; one line of voxels is a noise-free needle
+#: along the pixel grid, two are one centred between two columns
+PLATEAU_MIN_WIDTH_PX = 0.6
 #: the Huber constant of a needle's depth along the slices (:func:`_robust_offset_at`), in
 #: robust standard deviations of its sections' depths
 ROBUST_DEPTH_K = 1.5
@@ -127,7 +128,8 @@ def saturation_level(
     looked at: clipping elsewhere (another metal object) does not change the needle's profile.
 
     A noise-free image attains its maximum along a needle that lies along the pixel grid (or at
-    any angle whose sampling repeats along it), on one line of voxels.  So where ``voxels``
+    any angle whose sampling repeats along it), on one line of voxels, or on two where it is
+    centred between two columns.  So where ``voxels``
     (their ``(slice, row, col)`` indices) and ``pixel_mm`` are given, a maximum that is not one
     of the usual ceilings (:data:`CLIP_CEILINGS_HU`) is a clip only where it is a flat top
     across the needle: in some slice, the voxels at it do not lie on one line

@@ -51,9 +51,10 @@ def test_a_noise_free_needle_along_the_pixel_grid_is_not_clipped(
     assert abs(m.z_ct_mm - z_mm) < 0.02
 
 
-@pytest.mark.parametrize("ceiling_hu", [3071.0, 2600.0])
+@pytest.mark.parametrize("ceiling_hu", [3071.0, 2000.0])
 def test_a_noise_free_clipped_needle_is_clipped(ceiling_hu: float) -> None:
-    # the usual 12-bit ceiling, and another one that only the flat top across the needle shows
+    # the usual 12-bit ceiling, and another one that only the flat top across the needle (three
+    # columns wide in its slice) shows
     needle = _needle(5.3, 0.3)
     vol = render_volume(GEOMETRY, needle, CLUTTER, RenderOptions(noise_hu=0.0, clip="extended"))
     vol = replace(vol, hu=np.minimum(vol.hu, np.float32(ceiling_hu)))
@@ -62,12 +63,23 @@ def test_a_noise_free_clipped_needle_is_clipped(ceiling_hu: float) -> None:
     assert any(f"saturated at {ceiling_hu:.0f} HU" in w for w in m.warnings)
 
 
-def test_a_line_of_equal_maxima_is_not_a_clip_but_a_band_is() -> None:
-    # hand-made: five voxels at the maximum along one row of one slice, then a 2-by-3 patch
+def test_lines_of_equal_maxima_are_not_a_clip_but_a_band_is() -> None:
+    # hand-made: five voxels at the maximum along one row of one slice, then along two rows
+    # (a noise-free needle centred between them), then along three (a flat top)
     hu = np.zeros((2, 6, 6))
     hu[1, 2, 0:5] = 9000.0
     vox = np.argwhere(np.ones(hu.shape, dtype=bool))
     assert saturation_level(hu.reshape(-1), vox, (0.8, 0.8)) is None
     assert saturation_level(hu.reshape(-1)) == 9000.0  # without the voxels: the count alone
-    hu[1, 3, 1:4] = 9000.0
+    hu[1, 3, 0:5] = 9000.0
+    assert saturation_level(hu.reshape(-1), vox, (0.8, 0.8)) is None
+    hu[1, 4, 0:5] = 9000.0
     assert saturation_level(hu.reshape(-1), vox, (0.8, 0.8)) == 9000.0
+
+
+def test_a_noise_free_needle_between_two_pixel_columns_is_not_clipped() -> None:
+    needle = _needle(0.0, 0.3)  # the image's centre lies between two pixel columns
+    vol = render_volume(GEOMETRY, needle, CLUTTER, RenderOptions(noise_hu=0.0, clip="extended"))
+    top = float(vol.hu.max())
+    assert len(np.unique(np.argwhere(vol.hu >= top - 0.5)[:, 2])) == 2
+    assert measure_needle(vol, ideal_direction=DOWN).saturated_voxels == 0

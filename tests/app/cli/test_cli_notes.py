@@ -54,7 +54,7 @@ def test_a_clipped_needle_is_a_note_not_a_warning(
     start = lines.index("notes (no problem in themselves):")
     assert "needle voxels saturated at " in lines[start + 1]
     assert sum("saturated" in line for line in lines) == 1
-    assert lines[start + 1].startswith("  scans 1")
+    assert lines[start + 1].startswith("  scan")
 
 
 def test_a_gapped_stacks_gaps_are_one_line_per_series(
