@@ -128,7 +128,7 @@ class Case:
             extra.append("streaks")
         if self.tilt_deg:
             extra.append(f"tilt {self.tilt_deg:+.0f}°")
-        if self.rows != 256:
+        if self.rows != 256 or self.pixel_mm != 1.0:
             extra.append(f"{self.rows}px@{self.pixel_mm}")
         return (
             f"θ={self.theta_r_deg:+6.2f} T={self.thickness_mm:.1f} Δ={self.spacing_mm:.2f} "
@@ -344,6 +344,10 @@ def matrix(quick: bool) -> list[Case]:
         for tilt in (-20.0, 20.0):
             cases.append(Case(-10.08, t, t, tilt_deg=tilt, seed=base + int(tilt)))
     cases.append(Case(-10.08, 2.5, 2.5, rows=512, pixel_mm=0.8, seed=99))
+    # pixels as wide as the needle (a 256 matrix over 307 mm): both columns clip where it lies
+    # between them
+    for ssp in ("gaussian", "triangle"):
+        cases.append(Case(-10.08, 1.0, 1.0, ssp=ssp, pixel_mm=1.2, seed=97))
     return cases
 
 

@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect.detect.box import MeasuringBox
-from needlect.detect.clipped_ends import ClipShifts
+from needlect.detect.clipped_ends import ClipShifts, clipped_depth_mm
 from needlect.detect.common import (
     IN_PLANE_HALF_WIDTH_MM,
     FloatArray,
@@ -47,6 +47,14 @@ FLANK_MIN_SIGNAL = 0.1
 #: columns' centroid is biased (up to 0.12 mm on 1 mm slices), the weak flanks' is noisy
 FLANK_WEAK_SIGNAL = 0.015
 FLANK_WEAK_SIGMAS = 3.0
+#: the depth of a clipped needle along the slices comes from its cross-section
+#: (:func:`_clipped_depth`) where the pixel is at least CLIP_DEPTH_MIN_PIXEL of the needle's
+#: diameter (finer pixels leave it strong flanks, or weak ones whose depth the clipped columns'
+#: is checked against) and the slice thickness at most CLIP_DEPTH_MAX_THICKNESS of it (the
+#: needle's own width then shapes its profile across the slices more than the slice profile
+#: does, whose shape the model assumes: Gaussian)
+CLIP_DEPTH_MIN_PIXEL = 0.9
+CLIP_DEPTH_MAX_THICKNESS = 1.2
 #: the measuring box's margin across the slices, in slice thicknesses (or spacings, if larger)
 SSP_HALF_WIDTHS = 1.5
 #: The tube's half-width across the slices: TUBE_SLICE_WIDTHS slice thicknesses (or spacings,
@@ -371,6 +379,42 @@ def _across_slice_line(
     return coef_u, phase_fitted
 
 
+def _clipped_depth(
+    box: MeasuringBox,
+    s: TubeSections,
+    point: FloatArray,
+    direction: FloatArray,
+    normal: FloatArray,
+    clip_top_hu: float,
+    weight_cap: float | None,
+    sizes: tuple[float, float, float],
+    spacing: float,
+) -> float | None:
+    """How far across the slices (along e1) a clipped needle that lies along the slices lies off
+    the line through its sections' centroids, where its unclipped columns are no strong flanks
+    (:func:`_flank_centroids`), from its cross-section fitted to the tube's voxels away from its
+    ends (:func:`needlect.detect.clipped_ends.clipped_depth_mm`); None elsewhere."""
+    pix, thickness, diameter = sizes
+    if pix < CLIP_DEPTH_MIN_PIXEL * diameter or thickness > CLIP_DEPTH_MAX_THICKNESS * diameter:
+        return None
+    if spacing > 1.01 * thickness:  # gaps: the model's slice profile is not the stack's
+        return None
+    span = float(s.tc.max() - s.tc.min())
+    if abs(float(direction @ normal)) * span >= TILT_MAX_RISE * spacing:
+        return None
+    if _flank_centroids(s)[0] is not None:
+        return None
+    e1, e2 = perp_basis(direction, normal)
+    rel = box.points_mm[s.in_tube] - point
+    t = rel @ direction
+    lo, hi = float(s.tc.min()) + 0.2 * span, float(s.tc.max()) - 0.2 * span
+    body = np.flatnonzero((t >= lo) & (t <= hi))
+    censored = box.hu[s.in_tube[body]] >= clip_top_hu - 0.5
+    if weight_cap is not None:
+        censored |= s.w_t[body] >= weight_cap - 1e-6
+    return clipped_depth_mm(rel[body] @ e2, rel[body] @ e1, s.w_t[body], censored, sizes, spacing)
+
+
 def _voxel_caps(
     box: MeasuringBox,
     sections: TubeSections,
@@ -558,6 +602,22 @@ def refine_axis(
         fit_point, fit_dir = new_point, new_dir
         if shift < 1e-4:
             break
+    if last is not None and clip_top_hu is not None and planes is None:
+        # a clipped needle along the slices without strong flanks: its depth from its
+        # cross-section (see :func:`needlect.detect.clipped_ends.clipped_depth_mm`)
+        depth = _clipped_depth(
+            box,
+            last,
+            fit_point,
+            fit_dir,
+            normal,
+            clip_top_hu,
+            weight_cap,
+            (pix, thickness, needle_diameter_mm),
+            spacing,
+        )
+        if depth is not None:
+            fit_point = fit_point + depth * perp_basis(fit_dir, normal)[0]
     weights = np.zeros_like(box.hu)
     t_lo = t_hi = 0.0
     clutter = (0.0, 0.0)

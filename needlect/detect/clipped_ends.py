@@ -48,6 +48,11 @@ CLIP_EDGE_MM = 3.0
 CLIP_EDGE_SHARE = 0.5
 #: the largest shift taken off an end (mm)
 CLIP_MAX_SHIFT_MM = 2.0
+#: the depth of a clipped needle without strong flanks (:func:`clipped_depth_mm`): the
+#: cross-section is fitted to at most this many of its voxels (every n-th), and its depth taken
+#: where it lies within this share of a slice spacing of the centroids' line
+CLIP_DEPTH_MAX_VOXELS = 1500
+CLIP_DEPTH_MAX_SHIFT = 0.5
 #: the fit of the blur in the image plane starts from a common kernel's (mm) and the pixel's
 KERNEL_SIGMA_START_MM = 0.35
 #: points across the needle's disk of the blurred-disk model, per side of its square grid
@@ -208,6 +213,50 @@ def _levenberg_marquardt(
         if gain <= 1e-10 * max(cost, 1e-30):
             break
     return p, r
+
+
+def clipped_depth_mm(
+    u_mm: FloatArray,
+    w_mm: FloatArray,
+    weights: FloatArray,
+    censored: NDArray[np.bool_],
+    sizes: tuple[float, float, float],
+    spacing_mm: float,
+) -> float | None:
+    """How far the centre of a clipped needle that lies along the slices is from its axis across
+    the slices (mm, along ``w``), from its cross-section: the blurred disk fitted to the voxels
+    at offsets ``(u_mm, w_mm)`` from the axis (in the image plane and across the slices) with
+    their ``weights``, the ``censored`` ones (at the clip, or at the weights' cap) as lower
+    bounds (:func:`_fit_section`).  ``sizes``: the pixel, the slice thickness and the needle's
+    diameter (mm).  None where the fit does not converge, does not explain the unclipped voxels
+    (``CLIP_MAX_MISFIT``) or moves the axis by more than ``CLIP_DEPTH_MAX_SHIFT`` spacings.
+
+    Where the unclipped columns hold under a tenth of the needle's signal (pixels as wide as
+    the needle: it fills one or two columns, and both clip where it lies between them), the
+    centroid of the clipped columns across the slices leans towards the slice beside the clipped
+    one by up to 0.13 mm on 1 mm slices, by an amount that depends on where the needle lies on
+    the pixel grid as well as between the slices; the clipped voxels' flanks across the slices
+    and the neighbouring columns carry its depth, which the model reads through the slice
+    profile (a Gaussian of the nominal thickness)."""
+    if len(weights) < 30 or not censored.any() or censored.all():
+        return None
+    pix, thickness, diameter = sizes
+    stride = max(1, math.ceil(len(weights) / CLIP_DEPTH_MAX_VOXELS))
+    sigma_slice = thickness / FWHM_PER_SIGMA
+    sigma_start = math.hypot(KERNEL_SIGMA_START_MM, pix / math.sqrt(12.0))
+    fitted = _fit_section(
+        u_mm[::stride],
+        w_mm[::stride],
+        weights[::stride],
+        censored[::stride],
+        0.5 * diameter,
+        (sigma_start, sigma_slice),
+        pix,
+    )
+    if fitted is None or fitted[1] > CLIP_MAX_MISFIT:
+        return None
+    depth = float(fitted[0][2])
+    return depth if abs(depth) <= CLIP_DEPTH_MAX_SHIFT * spacing_mm else None
 
 
 @dataclass(frozen=True)
