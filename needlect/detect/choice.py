@@ -33,8 +33,8 @@ AMBIGUITY_RATIO = 0.7
 #: this share of what a metal needle stands above soft tissue at the least in the volume's
 #: slices (:func:`needlect.detect.measure.expected_metal_excess_hu`) is not metal (a table's
 #: or a bone's edge, a plastic line, a streak), and neither competes with nor makes ambiguous
-#: a candidate that is.  Half the share below which a measured needle is refused as not metal
-#: (``NOT_METAL_FRACTION``): the choice only sets aside what is clearly not metal, also on the
+#: a candidate that is.  Half the share below which a measured needle is warned of as faint
+#: (``WEAK_METAL_FRACTION``): the choice only sets aside what is clearly not metal, also on the
 #: binned copy, whose 2x2 averaging lowers a thin needle's peak.
 METAL_CHOICE_FRACTION = 0.15
 #: Two needle-like candidates whose axes agree within this (deg) and whose points lie in each

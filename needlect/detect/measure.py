@@ -66,10 +66,13 @@ AXIS_TURN_WARN_DEG = 1.5
 #: Not metal: what a metal needle stands above soft tissue at the least (HU), for an 18 G needle
 #: in 5 mm slices midway between two slice planes (a margin below where the phantom's 18 G
 #: needle peaks there); :func:`expected_metal_excess_hu` scales it to other gauges and slices.
-#: An object that stands less than NOT_METAL_FRACTION of that above its surroundings is refused.
+#: An object that stands less than NOT_METAL_FRACTION of that above its surroundings is refused,
+#: one that stands less than WEAK_METAL_FRACTION of it is measured and warned of (a metal
+#: artefact reduction lowers a needle's HU; so does a phantom's needle of too little density).
 METAL_EXCESS_5MM_HU = 1400.0
 SOFT_TISSUE_HU = 40.0
-NOT_METAL_FRACTION = 0.3
+NOT_METAL_FRACTION = 0.15
+WEAK_METAL_FRACTION = 0.3
 
 
 @dataclass(frozen=True)
@@ -312,21 +315,31 @@ def _orient(
     return _Ends(root, tip, direction, decided)
 
 
-def _refuse_not_metal(
+def _metal_check(
     volume: CTVolume, extent: Extent, needle_diameter_mm: float, clip_top_hu: float | None
-) -> None:
+) -> list[str]:
     """Raises NeedleNotFoundError where the needle stands less than ``NOT_METAL_FRACTION`` of
-    what metal would above its surroundings (:func:`expected_metal_excess_hu`)."""
+    what metal would above its surroundings (:func:`expected_metal_excess_hu`); returns the
+    warning where it stands less than ``WEAK_METAL_FRACTION`` of it (else nothing)."""
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     expected = expected_metal_excess_hu(volume, needle_diameter_mm, clip_top_hu)
+    what = (
+        f"the most needle-like object stands {extent.plateau_hu:.0f} HU above its surroundings "
+        f"(median along it), where a {needle_diameter_mm:.2f} mm metal needle at "
+        f"{thickness:.1f} mm slices stands about {expected:.0f} HU or more above soft tissue"
+    )
     if extent.plateau_hu < NOT_METAL_FRACTION * expected:
         raise NeedleNotFoundError(
-            f"no metal needle: the most needle-like object stands {extent.plateau_hu:.0f} HU "
-            f"above its surroundings (median along it), where a {needle_diameter_mm:.2f} mm "
-            f"metal needle at {thickness:.1f} mm slices stands about {expected:.0f} HU or more "
-            f"above soft tissue (refused below {NOT_METAL_FRACTION * expected:.0f} HU; "
+            f"no metal needle: {what} (refused below {NOT_METAL_FRACTION * expected:.0f} HU; "
             "needle_diameter_mm in study.toml sets the diameter)"
         )
+    if extent.plateau_hu < WEAK_METAL_FRACTION * expected:
+        return [
+            f"faint for a metal needle: {what}; it may not be metal (a catheter, contrast, an "
+            "edge of bone), or a metal-artefact reduction or a thinner needle than "
+            "needle_diameter_mm says has lowered it: check that the needle was measured"
+        ]
+    return []
 
 
 def _saturated_voxels(volume: CTVolume, cand: Candidate, clip_top_hu: float | None) -> int:
@@ -413,7 +426,7 @@ def measure_needle(
     warnings += edge_said
     warnings += shoulder_warnings(volume, extent, (root, tip), (root_at_edge, tip_at_edge))
     warnings += gap_end_warnings(volume, (root, tip), direction, (root_at_edge, tip_at_edge))
-    _refuse_not_metal(volume, extent, needle_diameter_mm, axis.clip_top_hu)
+    warnings += _metal_check(volume, extent, needle_diameter_mm, axis.clip_top_hu)
     n_sat = _saturated_voxels(volume, cand, axis.clip_top_hu)
     if n_sat:
         warnings.append(f"{n_sat} needle voxels saturated at {axis.clip_top_hu:.0f} HU (clipped)")

@@ -89,6 +89,22 @@ def test_a_faint_ghost_of_a_needle_is_not_metal() -> None:
         measure_needle(vol, ideal_direction=DOWN)
 
 
+@pytest.mark.parametrize("thickness_mm", [2.5, 5.0])
+def test_a_needle_fainter_than_metal_is_measured_and_warned_of(thickness_mm: float) -> None:
+    # a needle of 3000 HU (a phantom's plastic-and-steel stand-in, or a metal-artefact
+    # reduction's output) stands 0.2-0.3 of what steel stands above its surroundings there
+    needle = replace(Needle.from_gauge((76.0, 5.0, 0.3), (76.0, -100.0, 0.3), 18), hu=3000.0)
+    geo = replace(
+        _geometry(0), slice_thickness_mm=thickness_mm, slice_spacing_mm=thickness_mm, n_slices=8
+    )
+    geo = replace(geo, z_start_mm=-3.5 * thickness_mm)
+    vol = render_volume(geo, needle, SHELL_BODY, RenderOptions(noise_hu=10.0, seed=7))
+    m = measure_needle(vol, ideal_direction=DOWN)
+    assert any(w.startswith("faint for a metal needle") for w in m.warnings)
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 1.0
+    assert abs(m.z_ct_mm - 0.3) < 0.25 * thickness_mm
+
+
 def _sweep(n: int = 11) -> dict[str, list]:  # type: ignore[type-arg]
     """A hand-made sweep: one 120 mm vertical needle translated along y_W (x, z move with it)."""
     y = [20.0 * k for k in range(n)]
