@@ -121,6 +121,9 @@ class AxisFit:
     #: needle's signal on its axis outwards (:mod:`needlect.detect.clipped_ends`; the ends above
     #: are already without the shift of their own)
     end_clip_shift_mm: tuple[float, float] = (0.0, 0.0)
+    #: per end: clipped voxels reach it, and the clip's shift was not taken off it (its model
+    #: does not fit: :class:`~needlect.detect.clipped_ends.ClipShifts`)
+    end_clip_unmodelled: tuple[bool, bool] = (False, False)
 
 
 def saturation_level(
@@ -663,6 +666,7 @@ def refine_axis(
         None if bow is None else bow[1],
         clutter,
         clip_shifts.on_axis_mm,
+        clip_shifts.unmodelled,
     )
 
 

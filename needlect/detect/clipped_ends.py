@@ -66,6 +66,9 @@ class ClipShifts:
 
     profile_mm: tuple[float, float] = (0.0, 0.0)
     on_axis_mm: tuple[float, float] = (0.0, 0.0)
+    #: per end: clipped voxels reach it, but the model did not give its shift (it does not
+    #: explain the voxels, or the shift lies outside its range), so the end keeps it
+    unmodelled: tuple[bool, bool] = (False, False)
 
 
 #: an end estimator: ``(nodes, profile, plateau, end_guess, side) -> end``
@@ -305,7 +308,9 @@ def clip_shifts_mm(
         _end_shifts(voxels, ends[i], side, rise, sizes, estimate_end, profile_of)
         for i, side in enumerate((-1, 1))
     ]
-    return ClipShifts((shifts[0][0], shifts[1][0]), (shifts[0][1], shifts[1][1]))
+    return ClipShifts(
+        (shifts[0][0], shifts[1][0]), (shifts[0][1], shifts[1][1]), (shifts[0][2], shifts[1][2])
+    )
 
 
 def _end_shifts(
@@ -316,22 +321,25 @@ def _end_shifts(
     sizes: tuple[float, float, float],
     estimate_end: EndEstimator,
     profile_of: Callable[[FloatArray, FloatArray], tuple[FloatArray, FloatArray]],
-) -> tuple[float, float]:
+) -> tuple[float, float, bool]:
     """:func:`clip_shifts_mm` at one end (``side`` -1: the low one, +1: the high one; ``rise``:
-    the axis's part along the slice normal): the profile's shift and the signal's on the axis."""
+    the axis's part along the slice normal): the profile's shift, the signal's on the axis, and
+    whether clipped voxels reach the end without the model giving its shift."""
     pix, thickness, diameter = sizes
     inward = side * (end - v.t_seen)  # mm inside this end
     if not np.any(v.clipped & (np.abs(inward) <= CLIP_END_REACH_MM)):
-        return 0.0, 0.0
+        return 0.0, 0.0, False
     # an end at the edge of the field of view or the stack has no voxels beyond it: it is where
     # the image stops, not where the needle does
     beyond = int(np.count_nonzero((inward < 0.0) & (inward >= -CLIP_EDGE_MM)))
     within = int(np.count_nonzero((inward >= 0.0) & (inward <= CLIP_EDGE_MM)))
     if beyond < CLIP_EDGE_SHARE * within:
-        return 0.0, 0.0
+        return 0.0, 0.0, False
     body = (inward >= CLIP_BODY_MM[0]) & (inward <= CLIP_BODY_MM[1])
-    if body.sum() < 30 or not np.any(v.clipped & body) or np.all(v.clipped[body]):
-        return 0.0, 0.0
+    if body.sum() < 30 or not np.any(v.clipped & body):
+        return 0.0, 0.0, False
+    if np.all(v.clipped[body]):
+        return 0.0, 0.0, True
     radius = 0.5 * diameter
     sigma_slice = thickness / FWHM_PER_SIGMA
     sigma_start = math.hypot(KERNEL_SIGMA_START_MM, pix / math.sqrt(12.0))
@@ -345,7 +353,7 @@ def _end_shifts(
         pix,
     )
     if fitted is None or fitted[1] > CLIP_MAX_MISFIT:
-        return 0.0, 0.0
+        return 0.0, 0.0, True
     log_signal, u0, w0, log_sigma_u = fitted[0]
     sigma_u = math.exp(log_sigma_u)
     # the blur along the axis: the image plane's, turned towards the slice profile's as the
@@ -372,7 +380,9 @@ def _end_shifts(
         depth = side * (end - nodes)
         inside = (depth >= 3.0) & (depth <= CLIP_NEAR_MM[0] - 1.0)
         if not inside.any():
-            return 0.0, on_axis_shift
+            return 0.0, on_axis_shift, True
         found.append(estimate_end(nodes, profile, median(profile[inside]), end, side))
     shift = side * (found[1] - found[0])
-    return (float(shift) if 0.0 <= shift <= CLIP_MAX_SHIFT_MM else 0.0), on_axis_shift
+    if not 0.0 <= shift <= CLIP_MAX_SHIFT_MM:
+        return 0.0, on_axis_shift, True
+    return float(shift), on_axis_shift, False

@@ -10,7 +10,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needlect.detect.axis import SSP_HALF_WIDTHS, AxisFit, refine_axis, saturation_level
+from needlect.detect.axis import (
+    CLIP_DEPTH_MIN_PIXEL,
+    SSP_HALF_WIDTHS,
+    AxisFit,
+    refine_axis,
+    saturation_level,
+)
 from needlect.detect.box import MeasuringBox, measuring_box
 from needlect.detect.candidates import Candidate, core_line
 from needlect.detect.choice import choose_needle, find_needle_near_binned
@@ -342,6 +348,37 @@ def _metal_check(
     return []
 
 
+def _clip_kept_warnings(
+    volume: CTVolume,
+    fit: AxisFit,
+    ends: _Ends,
+    at_edge: tuple[bool, bool],
+    needle_diameter_mm: float,
+) -> list[str]:
+    """On pixels as wide as the needle (:data:`~needlect.detect.axis.CLIP_DEPTH_MIN_PIXEL` of
+    its diameter), the ends (root, tip) that keep the clip's lengthening: the clipped ends'
+    model does not fit a needle that fills one pixel column (its blur in the image plane stands
+    for the pixel's square by a Gaussian), and the end lies up to a pixel too far out."""
+    pix = float(max(volume.pixel_spacing_mm))
+    if pix < CLIP_DEPTH_MIN_PIXEL * needle_diameter_mm:
+        return []
+    hi_is_tip = float(ends.direction @ fit.direction) > 0.0
+    kept = {
+        "tip": fit.end_clip_unmodelled[1 if hi_is_tip else 0],
+        "root": fit.end_clip_unmodelled[0 if hi_is_tip else 1],
+    }
+    said = []
+    for name, edge in (("root", at_edge[0]), ("tip", at_edge[1])):
+        if kept[name] and not edge:
+            said.append(
+                f"the scanner's clip lengthens the needle at its {name} (its saturated core "
+                f"ends past the needle), and on pixels as wide as the needle ({pix:.2f} mm) the "
+                f"model that takes that off does not fit: {name}_mm may lie up to {pix:.1f} mm "
+                "too far out along the needle, and length_mm be as much too long"
+            )
+    return said
+
+
 def _saturated_voxels(volume: CTVolume, cand: Candidate, clip_top_hu: float | None) -> int:
     """How many of the candidate's voxels lie at the scanner's clip (0 when unclipped)."""
     if clip_top_hu is None:
@@ -427,6 +464,9 @@ def measure_needle(
     warnings += shoulder_warnings(volume, extent, (root, tip), (root_at_edge, tip_at_edge))
     warnings += gap_end_warnings(volume, (root, tip), direction, (root_at_edge, tip_at_edge))
     warnings += _metal_check(volume, extent, needle_diameter_mm, axis.clip_top_hu)
+    warnings += _clip_kept_warnings(
+        volume, fit, ends, (root_at_edge, tip_at_edge), needle_diameter_mm
+    )
     n_sat = _saturated_voxels(volume, cand, axis.clip_top_hu)
     if n_sat:
         warnings.append(f"{n_sat} needle voxels saturated at {axis.clip_top_hu:.0f} HU (clipped)")

@@ -49,3 +49,22 @@ def test_a_clipped_needle_between_two_pixel_columns_keeps_its_depth(ssp: str) ->
         for slice_phase in (0.2, 0.3, 0.7, 0.8)
     ]
     assert max(abs(e) for e in errors) < 0.04
+
+
+def test_a_clipped_end_the_model_does_not_fit_on_coarse_pixels_is_warned_of() -> None:
+    # centred on a pixel column, the needle fills it alone: the clipped ends' model spreads it
+    # into the next columns and does not fit, so both ends keep the clip's lengthening
+    needle = Needle.from_gauge((0.0, -60.0, 0.3), (0.0, 20.0, 0.3), 18)
+    vol = render_volume(GEOMETRY, needle, CLUTTER, RenderOptions(noise_hu=10.0, seed=3))
+    m = measure_needle(vol, ideal_direction=DOWN)
+    kept = [w for w in m.warnings if "clip lengthens the needle" in w]
+    assert len(kept) == 2 and any("tip_mm" in w for w in kept) and any("root_mm" in w for w in kept)
+    too_long = m.length_mm - needle.length_mm
+    assert 0.8 < too_long <= 2 * PIXEL_MM  # within the warnings' bounds, one pixel an end
+    # under a softer kernel the model fits: the shift is taken off, nothing to say
+    soft = render_volume(
+        GEOMETRY, needle, CLUTTER, RenderOptions(noise_hu=10.0, seed=3, kernel_sigma_mm=0.6)
+    )
+    m = measure_needle(soft, ideal_direction=DOWN)
+    assert not any("clip lengthens the needle" in w for w in m.warnings)
+    assert abs(m.length_mm - needle.length_mm) < 1.0
