@@ -371,7 +371,7 @@ def _clip_kept_warnings(
     for name, edge in (("root", at_edge[0]), ("tip", at_edge[1])):
         if kept[name] and not edge:
             said.append(
-                f"the scanner's clip lengthens the needle at its {name} (its saturated core "
+                f"the scanner's clip lengthens the needle at its {name} (its clipped core "
                 f"ends past the needle), and on pixels as wide as the needle ({pix:.2f} mm) the "
                 f"model that takes that off does not fit: {name}_mm may lie up to {pix:.1f} mm "
                 "too far out along the needle, and length_mm be as much too long"

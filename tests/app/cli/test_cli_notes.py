@@ -49,7 +49,9 @@ def test_a_clipped_needle_is_a_note_not_a_warning(
         assert row.endswith({0: "  0.000", 1: "1 warning"}.get(n, f"{n} warnings")) or (
             n == 0 and "warning" not in row
         ), (row, s["warnings"])
-    assert any(s["notes"] and s["notes"] == s["warnings"] for s in result["scans"])
+    # (the clipped scan's note is left out of its row's count above; on the sweep's 1.8 mm
+    # pixels that scan is also warned of its clipped ends, which the count keeps)
+    assert any("clip lengthens the needle" in w for s in clipped for w in s["warnings"])
     lines = printed.splitlines()
     start = lines.index("notes (no problem in themselves):")
     assert "needle voxels saturated at " in lines[start + 1]
