@@ -55,6 +55,15 @@ FLANK_WEAK_SIGMAS = 3.0
 #: does, whose shape the model assumes: Gaussian)
 CLIP_DEPTH_MIN_PIXEL = 0.9
 CLIP_DEPTH_MAX_THICKNESS = 1.2
+
+
+def pixels_as_wide_as_needle(pixel_mm: float, needle_diameter_mm: float) -> bool:
+    """Whether pixels of ``pixel_mm`` (the wider side) are at least ``CLIP_DEPTH_MIN_PIXEL`` of
+    the needle's diameter: it fills one or two columns, where its clipped core's model does not
+    always fit (the depth from its cross-section; the ends that keep the clip's shift)."""
+    return pixel_mm >= CLIP_DEPTH_MIN_PIXEL * needle_diameter_mm
+
+
 #: the measuring box's margin across the slices, in slice thicknesses (or spacings, if larger)
 SSP_HALF_WIDTHS = 1.5
 #: The tube's half-width across the slices: TUBE_SLICE_WIDTHS slice thicknesses (or spacings,
@@ -392,13 +401,15 @@ def _clipped_depth(
     weight_cap: float | None,
     sizes: tuple[float, float, float],
     spacing: float,
-) -> float | None:
-    """How far across the slices (along e1) a clipped needle that lies along the slices lies off
-    the line through its sections' centroids, where its unclipped columns are no strong flanks
-    (:func:`_flank_centroids`), from its cross-section fitted to the tube's voxels away from its
-    ends (:func:`needlect.detect.clipped_ends.clipped_depth_mm`); None elsewhere."""
+) -> FloatArray | None:
+    """How far across the slices (the offset, mm) a clipped needle that lies along the slices
+    lies off the line through its sections' centroids, where its unclipped columns are no strong
+    flanks (:func:`_flank_centroids`), from its cross-section fitted to the tube's voxels away
+    from its ends (:func:`needlect.detect.clipped_ends.clipped_depth_mm`); None elsewhere."""
     pix, thickness, diameter = sizes
-    if pix < CLIP_DEPTH_MIN_PIXEL * diameter or thickness > CLIP_DEPTH_MAX_THICKNESS * diameter:
+    if not pixels_as_wide_as_needle(pix, diameter):
+        return None
+    if thickness > CLIP_DEPTH_MAX_THICKNESS * diameter:
         return None
     if spacing > 1.01 * thickness:  # gaps: the model's slice profile is not the stack's
         return None
@@ -415,7 +426,8 @@ def _clipped_depth(
     censored = box.hu[s.in_tube[body]] >= clip_top_hu - 0.5
     if weight_cap is not None:
         censored |= s.w_t[body] >= weight_cap - 1e-6
-    return clipped_depth_mm(rel[body] @ e2, rel[body] @ e1, s.w_t[body], censored, sizes, spacing)
+    depth = clipped_depth_mm(rel[body] @ e2, rel[body] @ e1, s.w_t[body], censored, sizes, spacing)
+    return None if depth is None else depth * e1
 
 
 def _voxel_caps(
@@ -620,7 +632,7 @@ def refine_axis(
             spacing,
         )
         if depth is not None:
-            fit_point = fit_point + depth * perp_basis(fit_dir, normal)[0]
+            fit_point = fit_point + depth
     weights = np.zeros_like(box.hu)
     t_lo = t_hi = 0.0
     clutter = (0.0, 0.0)

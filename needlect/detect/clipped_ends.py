@@ -127,6 +127,15 @@ def _blurred_disk_terms(
     return value, by_u, by_w, by_log_su
 
 
+def _section_sigmas(pixel_mm: float, thickness_mm: float) -> tuple[float, float]:
+    """The blurs :func:`_fit_section` starts from (mm): in the image plane a common kernel's
+    and the pixel's, across the slices the slice profile's (a Gaussian of the thickness)."""
+    return (
+        math.hypot(KERNEL_SIGMA_START_MM, pixel_mm / math.sqrt(12.0)),
+        thickness_mm / FWHM_PER_SIGMA,
+    )
+
+
 def _fit_section(
     u: FloatArray,
     w: FloatArray,
@@ -245,15 +254,13 @@ def clipped_depth_mm(
         return None
     pix, thickness, diameter = sizes
     stride = max(1, math.ceil(len(weights) / CLIP_DEPTH_MAX_VOXELS))
-    sigma_slice = thickness / FWHM_PER_SIGMA
-    sigma_start = math.hypot(KERNEL_SIGMA_START_MM, pix / math.sqrt(12.0))
     fitted = _fit_section(
         u_mm[::stride],
         w_mm[::stride],
         weights[::stride],
         censored[::stride],
         0.5 * diameter,
-        (sigma_start, sigma_slice),
+        _section_sigmas(pix, thickness),
         pix,
     )
     if fitted is None or fitted[1] > CLIP_MAX_MISFIT:
@@ -341,8 +348,7 @@ def _end_shifts(
     if np.all(v.clipped[body]):
         return 0.0, 0.0, True
     radius = 0.5 * diameter
-    sigma_slice = thickness / FWHM_PER_SIGMA
-    sigma_start = math.hypot(KERNEL_SIGMA_START_MM, pix / math.sqrt(12.0))
+    sigma_start, sigma_slice = _section_sigmas(pix, thickness)
     fitted = _fit_section(
         v.u[body],
         v.w[body],

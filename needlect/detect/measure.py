@@ -11,9 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from needlect.detect.axis import (
-    CLIP_DEPTH_MIN_PIXEL,
     SSP_HALF_WIDTHS,
     AxisFit,
+    pixels_as_wide_as_needle,
     refine_axis,
     saturation_level,
 )
@@ -355,21 +355,18 @@ def _clip_kept_warnings(
     at_edge: tuple[bool, bool],
     needle_diameter_mm: float,
 ) -> list[str]:
-    """On pixels as wide as the needle (:data:`~needlect.detect.axis.CLIP_DEPTH_MIN_PIXEL` of
-    its diameter), the ends (root, tip) that keep the clip's lengthening: the clipped ends'
-    model does not fit a needle that fills one pixel column (its blur in the image plane stands
-    for the pixel's square by a Gaussian), and the end lies up to a pixel too far out."""
+    """On pixels as wide as the needle (:func:`~needlect.detect.axis.pixels_as_wide_as_needle`),
+    the ends (root, tip) that keep the clip's lengthening: the clipped ends' model does not fit
+    a needle that fills one pixel column (its blur in the image plane stands for the pixel's
+    square by a Gaussian), and the end lies up to a pixel too far out."""
     pix = float(max(volume.pixel_spacing_mm))
-    if pix < CLIP_DEPTH_MIN_PIXEL * needle_diameter_mm:
+    if not pixels_as_wide_as_needle(pix, needle_diameter_mm):
         return []
-    hi_is_tip = float(ends.direction @ fit.direction) > 0.0
-    kept = {
-        "tip": fit.end_clip_unmodelled[1 if hi_is_tip else 0],
-        "root": fit.end_clip_unmodelled[0 if hi_is_tip else 1],
-    }
+    lo, hi = fit.end_clip_unmodelled  # along the fitted axis: root first where it points at the tip
+    kept = (lo, hi) if float(ends.direction @ fit.direction) > 0.0 else (hi, lo)
     said = []
-    for name, edge in (("root", at_edge[0]), ("tip", at_edge[1])):
-        if kept[name] and not edge:
+    for name, unmodelled, edge in zip(("root", "tip"), kept, at_edge, strict=True):
+        if unmodelled and not edge:
             said.append(
                 f"the scanner's clip lengthens the needle at its {name} (its clipped core "
                 f"ends past the needle), and on pixels as wide as the needle ({pix:.2f} mm) the "
