@@ -46,6 +46,22 @@ def _read_only(a: FloatArray) -> FloatArray:
     return a
 
 
+def _thicknesses(values: ArrayLike | None, n_slices: int) -> FloatArray | None:
+    """``values`` as a read-only array of ``n_slices`` positive thicknesses (mm), or None."""
+    if values is None:
+        return None
+    a = np.array(values, dtype=np.float64).reshape(-1)
+    if a.size != n_slices:
+        raise ValueError(f"slice_thicknesses_mm has {a.size} entries for {n_slices} slices")
+    if not bool(np.all(np.isfinite(a) & (a > 0))):
+        raise ValueError("slice_thicknesses_mm must be positive numbers")
+    return _read_only(a)
+
+
+def _same_thicknesses(a: FloatArray | None, b: FloatArray | None) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+
+
 def _unit(v: FloatArray) -> FloatArray:
     norm = float(np.linalg.norm(v))
     if norm == 0.0:
@@ -60,8 +76,10 @@ class SliceGeometry:
 
     ``slice_origins_mm`` is ``(n_slices, 3)`` ImagePositionPatient in slice order, ``row_axis``
     and ``col_axis`` unit vectors (see :class:`CTVolume`), ``pixel_spacing_mm`` ``(row, col)``
-    and ``slice_thickness_mm`` the nominal SliceThickness (None when not recorded).  The arrays
-    are made read-only; use :meth:`normalized` to build one from raw directions.
+    and ``slice_thickness_mm`` the nominal SliceThickness (None when not recorded);
+    ``slice_thicknesses_mm`` each slice's own where the slices record it and it changes along
+    the stack (else None).  The arrays are made read-only; use :meth:`normalized` to build one
+    from raw directions.
     """
 
     slice_origins_mm: FloatArray
@@ -69,12 +87,18 @@ class SliceGeometry:
     col_axis: FloatArray
     pixel_spacing_mm: tuple[float, float]
     slice_thickness_mm: float | None
+    slice_thicknesses_mm: FloatArray | None = None
 
     def __post_init__(self) -> None:
         for name in ("slice_origins_mm", "row_axis", "col_axis"):
             a = np.asarray(getattr(self, name), dtype=np.float64)
             a.flags.writeable = False
             object.__setattr__(self, name, a)
+        object.__setattr__(
+            self,
+            "slice_thicknesses_mm",
+            _thicknesses(self.slice_thicknesses_mm, self.slice_origins_mm.reshape(-1, 3).shape[0]),
+        )
 
     @classmethod
     def normalized(
@@ -84,6 +108,7 @@ class SliceGeometry:
         col_axis: ArrayLike,
         pixel_spacing_mm: tuple[float, float],
         slice_thickness_mm: float | None,
+        slice_thicknesses_mm: ArrayLike | None = None,
     ) -> SliceGeometry:
         """The geometry with ``row_axis`` and ``col_axis`` made unit vectors, as
         :class:`CTVolume` takes them; raises ValueError where :class:`CTVolume` does."""
@@ -95,7 +120,8 @@ class SliceGeometry:
         sr, sc = (float(s) for s in pixel_spacing_mm)
         if not (sr > 0 and sc > 0):
             raise ValueError(f"pixel spacing must be positive, got {pixel_spacing_mm}")
-        return cls(origins, row, col, (sr, sc), slice_thickness_mm)
+        thicknesses = None if slice_thicknesses_mm is None else np.asarray(slice_thicknesses_mm)
+        return cls(origins, row, col, (sr, sc), slice_thickness_mm, thicknesses)
 
     # (the geometry is immutable, so what is derived from it is computed once, on first use)
     @property
@@ -188,6 +214,7 @@ class SliceGeometry:
         return (
             self.pixel_spacing_mm == other.pixel_spacing_mm
             and self.slice_thickness_mm == other.slice_thickness_mm
+            and _same_thicknesses(self.slice_thicknesses_mm, other.slice_thicknesses_mm)
             and np.array_equal(self.slice_origins_mm, other.slice_origins_mm)
             and np.array_equal(self.row_axis, other.row_axis)
             and np.array_equal(self.col_axis, other.col_axis)
@@ -214,7 +241,10 @@ class CTVolume:
         between columns.
     slice_thickness_mm:
         nominal reconstructed thickness (SliceThickness), or ``None`` when not recorded.  Not
-        used for geometry.
+        used for geometry.  On a stack reconstructed in parts of different thickness, the
+        median of the slices'.
+    slice_thicknesses_mm:
+        each slice's own SliceThickness where it changes along the stack, else ``None``.
     identity:
         the series this volume came from.
     source_files:
@@ -237,6 +267,7 @@ class CTVolume:
     source_files: tuple[str, ...] = ()
     warnings: tuple[str, ...] = field(default_factory=tuple)
     integer_hu: bool = False
+    slice_thicknesses_mm: FloatArray | None = None
 
     def __post_init__(self) -> None:
         hu = np.asarray(self.hu)
@@ -273,6 +304,9 @@ class CTVolume:
         object.__setattr__(self, "pixel_spacing_mm", (sr, sc))
         object.__setattr__(self, "warnings", tuple(self.warnings))
         object.__setattr__(self, "source_files", tuple(self.source_files))
+        object.__setattr__(
+            self, "slice_thicknesses_mm", _thicknesses(self.slice_thicknesses_mm, hu.shape[0])
+        )
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -293,6 +327,7 @@ class CTVolume:
             self.col_axis,
             self.pixel_spacing_mm,
             self.slice_thickness_mm,
+            self.slice_thicknesses_mm,
         )
 
     @property
@@ -441,6 +476,7 @@ def volume_from_geometry(
         source_files=source_files,
         warnings=warnings,
         integer_hu=integer_hu,
+        slice_thicknesses_mm=geometry.slice_thicknesses_mm,
     )
 
 

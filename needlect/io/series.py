@@ -283,8 +283,15 @@ def assemble(slices: list[SliceHeader]) -> Assembly:
     origins = np.array([s.position_mm for s in keep], dtype=np.float64)
     thicknesses = [s.slice_thickness_mm for s in keep if s.slice_thickness_mm is not None]
     thickness = float(np.median(thicknesses)) if thicknesses else None
+    # each slice's own, where every slice records one and they differ (a head's 4 mm base and
+    # 7 mm top): two 7 mm slices 7 mm apart leave no gap, whatever the median
+    own = (
+        thicknesses
+        if len(thicknesses) == len(keep) and max(thicknesses) - min(thicknesses) > _POSITION_TOL_MM
+        else None
+    )
     geometry = SliceGeometry.normalized(
-        origins, row_axis, col_axis, first.pixel_spacing_mm, thickness
+        origins, row_axis, col_axis, first.pixel_spacing_mm, thickness, own
     )
     if len(keep) == 1:
         warn.append("single slice: no slice spacing can be measured")
@@ -307,7 +314,8 @@ def _thickness_note(
 ) -> list[str]:
     """A note where the slices' nominal thickness changes along the stack (a head reconstructed
     as 4 mm slices at the skull base and 7 mm ones above), with each part's step where it has
-    one (``part_step_mm``): the detector models every slice with the median thickness."""
+    one (``part_step_mm``): the detector models every slice with the median thickness, and tells
+    a gap between two slices by their own."""
     known = [round(float(t), 3) for t in per_slice if t is not None]
     counts = Counter(known)
     if len(counts) < 2 or median_mm is None:
@@ -320,7 +328,7 @@ def _thickness_note(
     )
     return [
         f"slice thickness changes along the stack: {parts}; the needle is measured with the "
-        f"median, {median_mm:.2f} mm"
+        f"median thickness, {median_mm:.2f} mm (and gaps between slices told by their own)"
     ]
 
 

@@ -417,8 +417,21 @@ def test_stack_in_two_thicknesses_has_no_gaps(tmp_path: Path) -> None:
     note = [w for w in info.warnings if w.startswith("slice thickness changes")]
     assert len(note) == 1, info.warnings
     assert "2.50 mm (5 slices, every 2.50 mm), 5.00 mm (4 slices, every 5.00 mm)" in note[0]
-    assert "median, 2.50 mm" in note[0]
+    assert "median thickness, 2.50 mm" in note[0]
     assert is_informational(note[0])
+
+
+def test_stack_in_two_thicknesses_keeps_each_slices_thickness(tmp_path: Path) -> None:
+    """The volume keeps each slice's own thickness where it changes along the stack, and the
+    median as its nominal thickness; a stack of one thickness keeps the nominal alone."""
+    _two_part_stack(tmp_path / "two")
+    vol = load_volume(tmp_path / "two")
+    assert vol.slice_thickness_mm == pytest.approx(2.5)  # the median
+    assert vol.slice_thicknesses_mm is not None
+    assert vol.slice_thicknesses_mm.tolist() == [2.5] * 5 + [5.0] * 4
+    assert vol.geometry.slice_thicknesses_mm is not None
+    write_ct_series(truth_volume(n=4, step_mm=2.5), tmp_path / "one")
+    assert load_volume(tmp_path / "one").slice_thicknesses_mm is None
 
 
 def test_uneven_steps_within_a_part_are_warned_of(tmp_path: Path) -> None:
