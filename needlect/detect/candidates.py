@@ -243,9 +243,12 @@ def _merge_collinear(
     and a candidate's first test against all later ones is done at once, with bounds that set
     aside exactly the ones that cannot pass (:func:`_first_continuation`).  The merges are those
     of testing every pair in order after every merge.
+
+    The limits grow with the slice spacing where ``a`` lies (:func:`_local_spacing_mm`): a
+    needle that crosses the slices obliquely continues in the next slice by up to a spacing off
+    the axis of its piece in one slice.
     """
-    gap_limit = 2.0 * max(volume.slice_spacing_mm, *volume.pixel_spacing_mm) + 1.0
-    off_limit = 2.0 + volume.slice_spacing_mm
+    pixel_mm = max(volume.pixel_spacing_mm)
     made = 0  # merges so far
     serial: dict[int, int] = {}  # id of a merged candidate in ``cands`` -> merges when made
     scanned: dict[int, int] = {}  # id -> merges when no later candidate continued it
@@ -260,6 +263,7 @@ def _merge_collinear(
         for i, a in enumerate(cands):
             if a.length_mm < 3.0:
                 continue
+            off_limit, gap_limit = _merge_limits(volume, a, pixel_mm)
             if id(a) in scanned:
                 since = scanned[id(a)]
                 later_new = []
@@ -293,6 +297,25 @@ def _merge_collinear(
         cands[i] = merged
         del cands[j]
     return cands
+
+
+def _local_spacing_mm(volume: CTVolume, cand: Candidate) -> float:
+    """The slice spacing where ``cand`` lies: the median on an evenly spaced stack, else the
+    largest length along the normal that a slice stands for (``slice_length_mm``) over its slices
+    and their neighbours (a head reconstructed as 4 mm slices every 4 mm and 7 mm ones every
+    7 mm: a needle in the 7 mm part steps 7 mm from slice to slice)."""
+    if volume.uniform_spacing:
+        return volume.slice_spacing_mm
+    k = cand.voxels[:, 0]
+    lo, hi = max(int(k.min()) - 1, 0), min(int(k.max()) + 1, volume.n_slices - 1)
+    return float(np.max(volume.slice_length_mm[lo : hi + 1]))
+
+
+def _merge_limits(volume: CTVolume, a: Candidate, pixel_mm: float) -> tuple[float, float]:
+    """:func:`_merge_collinear`'s limits for a continuation of ``a`` (mm): how far off its axis
+    (``2 + spacing``) and how far beyond it along the axis (``2 * max(spacing, pixel) + 1``)."""
+    spacing = _local_spacing_mm(volume, a)
+    return 2.0 + spacing, 2.0 * max(spacing, pixel_mm) + 1.0
 
 
 def _continues(a: Candidate, b: Candidate, off_limit: float, gap_limit: float) -> bool:

@@ -26,6 +26,16 @@ FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 #: the in-plane half-width (mm, plus a pixel) of the tube around the axis that holds the needle's
 #: signal: where its pieces are completed and where its axis is fitted
 IN_PLANE_HALF_WIDTH_MM = 2.5
+#: slices whose planes lie at most this fraction of a slice thickness further apart than they are
+#: thick are contiguous (:func:`contiguous`): a scanner that writes 4 mm slices every 4.0019 mm
+#: leaves no gap between them
+CONTIGUOUS_FRACTION = 0.01
+
+
+def contiguous(apart_mm: float, thickness_mm: float) -> bool:
+    """Whether slices ``thickness_mm`` thick whose planes lie ``apart_mm`` apart leave no gap
+    between them (``CONTIGUOUS_FRACTION``): they touch or overlap."""
+    return apart_mm <= thickness_mm * (1.0 + CONTIGUOUS_FRACTION)
 
 
 def median(values: NDArray[Any]) -> float:

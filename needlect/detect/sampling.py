@@ -14,7 +14,13 @@ from typing import NamedTuple
 import numpy as np
 
 from needlect.detect.box import MeasuringBox
-from needlect.detect.common import FWHM_PER_SIGMA, NEEDLE_WIDTH_MM, FloatArray, weighted_lstsq
+from needlect.detect.common import (
+    FWHM_PER_SIGMA,
+    NEEDLE_WIDTH_MM,
+    FloatArray,
+    contiguous,
+    weighted_lstsq,
+)
 from needlect.detect.settings import DEFAULT_SETTINGS, DetectorSettings
 from needlect.tdist import f_sf
 from needlect.volume import CTVolume
@@ -209,7 +215,7 @@ def _gap_beside_plane(
     if not 0 <= other < len(planes):
         return None
     apart = abs(float(planes[other] - planes[k]))
-    if apart <= thickness_mm:
+    if contiguous(apart, thickness_mm):
         return None  # no gap: the neighbouring slice sees the needle where this one does not
     return abs(offset), apart
 

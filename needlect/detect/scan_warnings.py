@@ -15,7 +15,7 @@ import numpy as np
 from needlect.detect.axis import AxisFit
 from needlect.detect.box import MeasuringBox
 from needlect.detect.candidates import Candidate
-from needlect.detect.common import FloatArray
+from needlect.detect.common import FloatArray, contiguous
 from needlect.detect.ends import CLUTTER_WARN
 from needlect.detect.extent import SHOULDER_HIGH, Extent, end_fall_mm, end_shoulder_mm
 from needlect.detect.sampling import (
@@ -193,7 +193,7 @@ def sampling_warnings(
     # shows in one slice (one the next slice sees as well is placed by the ratio between the
     # two), on other gapped stacks always (random interface phantoms on 2.5-3 mm slices 1.5
     # spacings apart: measured rises of 0.18-0.24 spacings, directions 0.6-1.0° off)
-    gapped = volume.uniform_spacing and volume.slice_spacing_mm > thickness * (1.0 + 1e-6)
+    gapped = volume.uniform_spacing and not contiguous(volume.slice_spacing_mm, thickness)
     in_one_slice = gapped and not fit.profile_modelled and seen_in_one_slice(box, fit.weights)
     flattened = in_one_slice if planes is not None else gapped
     bound = phase_tilt_bound_deg(
@@ -228,7 +228,7 @@ def sampling_warnings(
     if (
         planes is None
         and rise_mm < TILT_MAX_RISE * volume.slice_spacing_mm
-        and volume.slice_spacing_mm <= thickness * (1.0 + 1e-6)
+        and contiguous(volume.slice_spacing_mm, thickness)
         and (second := second_slice_fraction(box, fit.weights)) < FLAT_PROFILE_MAX_SECOND_SLICE
     ):
         warnings.append(
@@ -239,6 +239,18 @@ def sampling_warnings(
             "place it by; reconstruct with overlapping slices)"
         )
     return bound, warnings
+
+
+def _thickness_around(volume: CTVolume, across_mm: float) -> float:
+    """The slices' thickness about ``across_mm`` along the normal: the nominal thickness, or,
+    where the slices record their own, the larger of the two whose planes lie either side of it
+    (a stack in parts of 4 mm and 7 mm slices has no gap between two 7 mm slices 7 mm apart)."""
+    own = volume.slice_thicknesses_mm
+    if own is None:
+        return float(volume.slice_thickness_mm or 0.0)
+    planes = volume.slice_positions_mm
+    k = int(np.clip(np.searchsorted(planes, across_mm), 1, len(planes) - 1))
+    return float(max(own[k - 1], own[k]))
 
 
 def gap_end_warnings(
@@ -254,9 +266,12 @@ def gap_end_warnings(
     gradually as the slice profile lets the needle go (``GAP_FADE_SHARE``): there the signal
     fades whether the needle ends or goes on, unseen, so the end's place along it is not
     measured.  Ends at the volume's edge (``at_edge``) are warned of as such."""
-    thickness = volume.slice_thickness_mm
+    nominal = volume.slice_thickness_mm
     planes = volume.slice_positions_mm
-    if thickness is None or len(planes) < 2 or float(np.max(np.diff(np.sort(planes)))) <= thickness:
+    if nominal is None or len(planes) < 2:
+        return []
+    own = volume.slice_thicknesses_mm
+    if contiguous(float(np.max(np.diff(planes))), nominal if own is None else float(own.min())):
         return []
     normal = volume.slice_normal
     rise = float(direction @ normal)
@@ -267,6 +282,7 @@ def gap_end_warnings(
     ):
         outward = sign * rise  # across the slices per mm along the needle beyond the end
         across = float(end @ normal)
+        thickness = _thickness_around(volume, across)
         gap = None if edge else gap_after_end(planes, thickness, across, outward)
         before = None if edge or gap else gap_before_slice(planes, thickness, across, outward)
         if gap is None and before is None:

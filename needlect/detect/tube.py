@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect.detect.box import MeasuringBox
-from needlect.detect.common import FloatArray, median
+from needlect.detect.common import FloatArray, contiguous, median
 from needlect.volume import CTVolume
 
 #: Metal beside the needle: a voxel that reads metal (:data:`~needlect.detect.box.METAL_HU`)
@@ -193,9 +193,7 @@ def clipped_columns(
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     spacing = max(volume.slice_spacing_mm, 1e-3)
     flank_depth = (
-        clip_top_hu is not None
-        and spacing <= thickness * (1.0 + 1e-6)
-        and volume.gantry_tilt_deg < 0.5
+        clip_top_hu is not None and contiguous(spacing, thickness) and volume.gantry_tilt_deg < 0.5
     )
     if not (flank_depth and clip_top_hu is not None):
         return None, None

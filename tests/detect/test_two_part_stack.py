@@ -75,3 +75,46 @@ def test_slices_that_modulate_the_needle_make_no_two_step_end(
     needle, m = _measured(series, tmp_path / "study", root_along_mm)
     assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
     assert not [w for w in m.warnings if "two steps" in w]
+
+
+def _ge_like_series(folder: Path) -> tuple[Path, float]:
+    """The background series re-stacked as the GE head is: eight 4 mm slices every 4 mm, then,
+    1 mm past the thin part's last slice plus half a thick one, eight 7 mm slices every 7 mm,
+    tilted by ``TILT``; and where along the normal the thick part's first slice lies."""
+    start = 7 * 4.0 + 1.0 + 3.5
+    along = [4.0 * k for k in range(8)] + [start + 7.0 * k for k in range(8)]
+    series = restack_tilted(write_background_series(folder), along, [4.0] * 8 + [7.0] * 8, TILT)
+    return series, start
+
+
+@pytest.mark.parametrize("into_thick_mm", [3.5, 6.0, 13.5])
+def test_a_needle_in_the_thick_part_is_one_needle_without_gaps(
+    tmp_path: Path, into_thick_mm: float
+) -> None:
+    """A needle wholly in the 7 mm part of a stack reconstructed as 4 mm and 7 mm slices,
+    crossing the tilted slices at 18.5°, shows in each slice as a piece along the slice's plane.
+    Its pieces in neighbouring slices lie 7 mm apart across their own axes: joined only as far
+    as the stack's median spacing (4 mm), they stayed apart, and the needle's brightest piece
+    was said to be another object that stood out more than the needle.  Its ends lie in no gap:
+    the gaps between the stack's median thickness (5.5 mm) slices every 7 mm were warned of,
+    which two 7 mm slices 7 mm apart do not leave."""
+    series, start = _ge_like_series(tmp_path / "series")
+    needle, m = _measured(series, tmp_path / "study", start + into_thick_mm)
+    assert not [w for w in m.warnings if "stands out more than the needle" in w], m.warnings
+    assert not [w for w in m.warnings if "gap" in w], m.warnings
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
+    assert np.linalg.norm(m.root_mm - needle.root) < 0.5
+
+
+@pytest.mark.parametrize("root_along_mm", [16.5, 24.0, 26.5])
+def test_a_needle_from_the_thin_part_into_the_thick_one_is_one_needle_without_gaps(
+    tmp_path: Path, root_along_mm: float
+) -> None:
+    """A needle that runs from the 4 mm part into the 7 mm one, the same: its pieces in the
+    7 mm slices are one needle, and neither end lies in a gap."""
+    series, _ = _ge_like_series(tmp_path / "series")
+    needle, m = _measured(series, tmp_path / "study", root_along_mm)
+    assert not [w for w in m.warnings if "stands out more than the needle" in w], m.warnings
+    assert not [w for w in m.warnings if "gap" in w], m.warnings
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
+    assert np.linalg.norm(m.root_mm - needle.root) < 0.5
