@@ -37,6 +37,11 @@ AMBIGUITY_RATIO = 0.7
 #: (``WEAK_METAL_FRACTION``): the choice only sets aside what is clearly not metal, also on the
 #: binned copy, whose 2x2 averaging lowers a thin needle's peak.
 METAL_CHOICE_FRACTION = 0.15
+#: A needle's piece kept below objects far off the ideal direction (:func:`_near_below`) peaks
+#: at least this share of what a metal needle stands above soft tissue at the least: a GE
+#: head's 7 mm pieces peak 1.9-2.1 of it (0.99 on the binned copy), the skin's edge over the
+#: air that ran along the ideal direction there 0.27
+NEAR_BELOW_PEAK_SHARE = 0.5
 #: Two needle-like candidates whose axes agree within this (deg) and whose points lie in each
 #: other's needle tube are pieces of one needle
 #: (:func:`_same_line`).
@@ -180,19 +185,67 @@ def _sets_aside(
     )
 
 
+def _near_below(
+    volume: CTVolume,
+    needles: list[Candidate],
+    deferred: list[tuple[Candidate, float, Candidate]],
+    ideal: FloatArray | None,
+    least_metal_hu: float,
+    within_deg: float | None,
+) -> Candidate | None:
+    """Where the needle-like candidates that stand out most at a level (``needles``, by score)
+    all lie far off the ``ideal`` direction (:func:`_far_off`), the first one after them that
+    lies near it, is metal and lies the margin of :func:`_ideal_limits` nearer it than each of
+    them and than what was passed over above (``deferred``; :func:`_sets_aside`), else None.
+
+    A needle that crosses thick slices obliquely shows as pieces, one per slice, each standing
+    out less than a skull's edges do (a GE head's 7 mm slices at 18.5° tilt): its piece at this
+    level is the needle where nothing along the ideal direction follows further down, where it
+    joins the bone (:func:`choose_needle` takes it then)."""
+    if ideal is None or not needles or not _far_off(needles[0], ideal, within_deg):
+        return None
+    for k, c in enumerate(needles[1:], start=1):
+        if _far_off(c, ideal, within_deg):
+            continue
+        above = [*deferred, *((a, 0.0, a) for a in needles[:k])]
+        if _sets_aside(above, c, ideal, least_metal_hu, volume, within_deg) and _peaks_as_metal(
+            volume, c, least_metal_hu
+        ):
+            return c
+        return None
+    return None
+
+
+def _peaks_as_metal(volume: CTVolume, cand: Candidate, least_metal_hu: float) -> bool:
+    """Whether ``cand``'s brightest voxel stands ``NEAR_BELOW_PEAK_SHARE`` of what a metal
+    needle stands above soft tissue at the least (``least_metal_hu`` is
+    ``METAL_CHOICE_FRACTION`` of it) above soft tissue: a needle's piece does, even on the binned
+    copy, where a skin's edge over the air, whose excess is as high, peaks a few hundred HU."""
+    from needlect.detect.measure import SOFT_TISSUE_HU  # measure.py imports this module
+
+    vx = cand.voxels
+    peak = float(volume.hu[vx[:, 0], vx[:, 1], vx[:, 2]].max()) - SOFT_TISSUE_HU
+    return peak >= NEAR_BELOW_PEAK_SHARE * least_metal_hu / METAL_CHOICE_FRACTION
+
+
 def _deferred_notes(
-    deferred: list[tuple[Candidate, float, Candidate]], chosen: Candidate, ideal: FloatArray | None
+    deferred: list[tuple[Candidate, float, Candidate]],
+    chosen: Candidate,
+    ideal: FloatArray | None,
+    *,
+    lower: bool = True,
 ) -> list[str]:
-    """The note of what was passed over (:func:`_far_off`) for ``chosen``, along ``ideal``."""
+    """The note of what was passed over (:func:`_far_off`) for ``chosen``, along ``ideal``
+    (``lower``: ``chosen`` was found at a lower level than the first of them)."""
     if not deferred or ideal is None:
         return []
     first = deferred[0][0]
+    found = "which shows at a lower threshold, " if lower else ""
     return [
         f"a needle-like object stands out more than the needle ({first.length_mm:.0f} mm at "
         f"{_fmt(first.centre_mm)}, {_angle_deg(first.axis, ideal):.0f}° off the ideal "
-        f"direction): the one along it ({_angle_deg(chosen.axis, ideal):.0f}° off it), which "
-        "shows at a lower threshold, is taken; if the robot's needle may point that far off, "
-        "check which it is"
+        f"direction): the one along it ({_angle_deg(chosen.axis, ideal):.0f}° off it), {found}"
+        "is taken; if the robot's needle may point that far off, check which it is"
     ]
 
 
@@ -219,10 +272,15 @@ def choose_needle(
     ideal_direction: FloatArray | None = None,
     ideal_within_deg: float | None = None,
     notes: list[str] | None = None,
+    keep_refusal: bool = False,
 ) -> tuple[Candidate, float, Candidate]:
     """The needle-shaped candidate, the level it was found at, and the whole needle it belongs
     to (:func:`complete_needle` at half that level), or NeedleNotFoundError.  With ``region``
-    the search is in that block (``excess`` is computed there only).
+    the search is in that block (``excess`` is computed there only).  ``keep_refusal``: where
+    nothing else than a needle's piece near the ideal direction, kept below objects far off it
+    (:func:`_near_below`), would be taken, the search is refused instead: the searches on the
+    binned copy and in its block, where a refusal sends the search to the whole volume at full
+    resolution, which decides.
 
     Two candidates that stand out alike are ambiguous, unless ``ideal_direction`` (of any
     length) tells them apart (:func:`_along_ideal`; ``ideal_within_deg``: how close to it the
@@ -258,6 +316,10 @@ def choose_needle(
     best_rejected: Candidate | None = None
     ambiguous: NeedleNotFoundError | None = None
     deferred: list[tuple[Candidate, float, Candidate]] = []
+    # a needle's piece near the ideal direction below far-off objects at one level
+    # (_near_below): taken where nothing along the ideal direction follows further down
+    fallback: tuple[Candidate, float, Candidate] | None = None
+    fallback_notes: list[str] = []
     for level in levels:
         cands = find_candidates(volume, level, excess, bright, line_metal_hu=line_metal_hu)
         needles = sorted((c for c in cands if c.is_needle_like), key=lambda c: -c.score)
@@ -294,6 +356,18 @@ def choose_needle(
                     notes.append(_set_aside_note(along, rivals, ideal_direction))
                     notes += _deferred_notes(deferred, along, ideal_direction)
                 return along, level, whole
+            below = (
+                _near_below(
+                    volume, needles, deferred, ideal_direction, line_metal_hu, ideal_within_deg
+                )
+                if fallback is None
+                else None
+            )
+            if below is not None:  # kept in case nothing along the ideal direction follows
+                outstood = deferred or [(needles[0], level, needles[0])]
+                said = _deferred_notes(outstood, below, ideal_direction, lower=bool(deferred))
+                fallback = (below, level, complete_needle(volume, excess, bright, below, floor))
+                fallback_notes = said
             if len(needles) > 1 and needles[1].score >= AMBIGUITY_RATIO * needles[0].score:
                 # ambiguous at this level: a needle that stands out less than the two (one
                 # midway between two thick slices, beside a metal streak's bright band) may
@@ -319,6 +393,14 @@ def choose_needle(
             top = max(cands, key=lambda c: c.score)
             if best_rejected is None or top.score > best_rejected.score:
                 best_rejected = top
+    if fallback is not None:
+        if keep_refusal:  # a search before the whole volume's, which decides
+            raise NeedleNotFoundError(
+                f"{name}: only a piece near the ideal direction, below objects far off it"
+            )
+        if notes is not None:
+            notes += fallback_notes
+        return fallback
     if deferred:  # nothing along the ideal direction further down: the first one found
         first = deferred[0][0]
         if notes is not None and ideal_direction is not None:
@@ -414,6 +496,7 @@ def find_needle_near_binned(
             ideal_direction=ideal_direction,
             ideal_within_deg=ideal_within_deg,
             notes=found_notes,
+            keep_refusal=True,
         )
     except NeedleNotFoundError:
         return None
@@ -429,6 +512,7 @@ def find_needle_near_binned(
             ideal_direction=ideal_direction,
             ideal_within_deg=ideal_within_deg,
             notes=found_notes,
+            keep_refusal=True,
         )
     except NeedleNotFoundError:
         return None

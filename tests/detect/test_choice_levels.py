@@ -13,11 +13,11 @@ import pytest
 
 from needlect.detect import measure_needle
 from needlect.detect.choice import LOWER_LEVEL_STEP, LOWEST_METAL_SHARE, _down_to_metal
-from needlect.synth.phantom import body_clutter
+from needlect.synth.phantom import Needle, body_clutter
 from needlect.synth.random_interfaces import random_interface_phantom
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
-from needlect.synth.solids import wire_rods
+from needlect.synth.solids import Rod, loop_points, wire_rods
 
 
 def _measured(index: int) -> tuple[float, float, tuple[str, ...]]:
@@ -93,3 +93,45 @@ def test_the_levels_go_on_down_to_half_of_a_needles_metal() -> None:
     )
     assert _down_to_metal([4000.0, 2000.0], 1500.0, 1000.0) == [4000.0, 2000.0]
     assert _down_to_metal([], 100.0, 1000.0) == []
+
+
+def test_a_piece_of_the_needle_below_far_off_bone_edges_is_the_needle() -> None:
+    """7 mm slices at 18.5° tilt, as a GE head's top: the vertical needle crosses them and
+    shows as a piece in each, standing out less than three sheets of cortical bone (2.5 mm thick
+    in the image plane, across many slices) that lie 88° off the ideal direction, and its tip
+    touches a bony shell.  The edges were passed over and looked below, where the needle joins
+    the shell and is no needle-like object any more: the scan was refused as holding two
+    needle-like objects (the edges), or, on a GE head, a skull's edge 50° off was taken.  The
+    needle's piece near the ideal direction, at the level where the edges stand out, is taken."""
+    geometry = ScanGeometry(
+        rows=256,
+        cols=256,
+        pixel_mm=(0.8, 0.8),
+        slice_thickness_mm=7.0,
+        slice_spacing_mm=7.0,
+        n_slices=14,
+        z_start_mm=-45.0,
+        gantry_tilt_deg=18.5,
+    )
+    body = body_clutter((0.0, 35.0), 80.0, 60.0, fat_mm=8.0, bed=False)
+    z = 3.0
+    needle = Needle.from_gauge((5.0, 10.0, z), (5.0, -50.0, z), 18)
+    sheets: list[Rod] = []
+    for y0, z0 in [(40.0, -20.0), (50.0, 10.0), (30.0, 25.0)]:  # bone edges along x
+        for dz in np.arange(-12.0, 12.1, 1.0):
+            line = np.array([[-60.0, y0, z0 + dz], [60.0, y0 + 5.0, z0 + 3.0 + dz]])
+            sheets += wire_rods(line, 2.0, hu=2500.0, name="bone edge")
+    for dz in np.arange(-12.0, 12.1, 1.0):  # the shell the tip touches
+        loop = loop_points((5.0, 14.0, z + dz), (12.0, 4.0), n=16)
+        sheets += wire_rods(loop, 2.0, hu=2500.0, name="shell")
+    bone = tuple(replace(r, metal=False) for r in sheets)
+    vol = render_volume(
+        geometry, needle, replace(body, solids=bone), RenderOptions(noise_hu=15.0, seed=4)
+    )
+    m = measure_needle(vol, ideal_direction=needle.direction, ideal_within_deg=5.0)
+    angle = math.degrees(math.acos(min(1.0, abs(float(m.direction @ needle.direction)))))
+    assert angle < 0.5
+    assert any("stands out more than the needle" in w and "88° off" in w for w in m.warnings)
+    # the tip against the shell: found within a few millimetres, and said to be unsure
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 3.0
+    assert any("tip is not found for sure" in w for w in m.warnings), m.warnings
