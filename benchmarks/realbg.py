@@ -9,7 +9,8 @@ each at its own slice thickness, geometry and storage:
 * ``philips 1mm``: Philips head phantom, 1 mm bone kernel, skull vertex (skull, air inside);
 * ``philips 2.5mm tilt``: Philips head phantom, 2.5 mm, +16.5° gantry tilt;
 * ``ge 4/7mm tilt``: GE human head, +18.5° tilt, 4 mm slices every 4 mm then 7 mm ones every
-  7 mm (16-bit signed storage: metal is not clipped at 3071 HU there);
+  7 mm (16-bit signed storage: metal is not clipped at 3071 HU there); ``ge 7mm part`` puts
+  the sweep in the 7 mm slices of the head's top;
 * ``pelvis 3mm``: human abdomen and pelvis, 3 mm pixels and slices, a metal hip implant
   beside the sweep.
 
@@ -139,6 +140,15 @@ ROWS = (
     ),
     Row("philips-2.5mm-tilt", "philips-head-tilt16.5", "philips 2.5mm tilt +16.5°"),
     Row("ge-tilt", "ge-head-tilt18.5-uneven", "ge 4/7mm tilt +18.5° uneven"),
+    # the needle wholly in the 7 mm slices (the head's top): it crosses them at 18.5° and shows
+    # as a piece in each, below the skull's edges
+    Row(
+        "ge-tilt-7mm",
+        "ge-head-tilt18.5-uneven",
+        "ge 7mm part, tilt +18.5°",
+        BackgroundSweep(travel_mm=40.0, center_x_mm=0.0, center_z_mm=75.0),
+        quick=False,
+    ),
     Row(
         "ge-tilt-bone",
         "ge-head-tilt18.5-uneven",
