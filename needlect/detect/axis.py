@@ -17,6 +17,7 @@ from needlect.detect.common import (
     IN_PLANE_HALF_WIDTH_MM,
     FloatArray,
     biweight_factors,
+    contiguous,
     huber_lstsq,
     median,
     perp_basis,
@@ -411,7 +412,7 @@ def _clipped_depth(
         return None
     if thickness > CLIP_DEPTH_MAX_THICKNESS * diameter:
         return None
-    if spacing > 1.01 * thickness:  # gaps: the model's slice profile is not the stack's
+    if not contiguous(spacing, thickness):  # gaps: the model's slice profile is not the stack's
         return None
     span = float(s.tc.max() - s.tc.min())
     if abs(float(direction @ normal)) * span >= TILT_MAX_RISE * spacing:
