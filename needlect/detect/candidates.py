@@ -34,12 +34,13 @@ MIN_ASPECT = 8.0
 
 #: A component that is not needle-like as a whole but holds a straight line carrying at least
 #: this share of its signal is that line (:func:`_line_within`): a needle joined to what it
-#: touches (an ECG lead on the skin where the needle crosses it, a wire, a clip).  A plate or
-#: an extruded edge holds lines too, but each carries half of its signal or less, and fills the
+#: touches (an ECG lead on the skin where the needle crosses it, a wire, a clip, a bone's shell
+#: at its tip: across 7-10 mm slices a shell of cortical bone holds more signal than the needle,
+#: whose line holds 30-41 % of it).  A plate or an extruded edge holds lines too, but fills the
 #: needle tube evenly across it: its RMS distance from the line is near the tube's half-width
 #: over sqrt(3) (0.58 of it), a needle's well inside it.  A line is taken only below
 #: ``LINE_FILL``.
-LINE_SHARE = 0.6
+LINE_SHARE = 0.3
 LINE_FILL = 0.45
 #: ... and what the line leaves of the component is another object: it reaches at least
 #: ``LINE_APART`` tube half-widths from the line, each direction across it in its own
@@ -440,6 +441,64 @@ def complete_needle(
     return current
 
 
+#: The whole needle's ends are where its voxels lie on its line: a stretch at an end whose
+#: voxels spread across the line in the image plane (their signal-weighted standard deviation
+#: across it, in ``END_BIN_MM`` bins along it, over ``SPREAD_MM`` plus ``SPREAD_PIXELS``
+#: pixels) is what the needle touches there, a bone's wall or a shell that crosses its line,
+#: not the needle (:func:`without_spread_ends`).  A needle's voxels lie within a pixel of its
+#: line (a standard deviation of 0.2-0.5 mm on 0.8 mm pixels), a wall across it fills the
+#: needle tube (1.6-1.8 mm).
+END_BIN_MM = 2.0
+SPREAD_MM = 0.6
+SPREAD_PIXELS = 0.6
+#: ... and a stretch at an end that spreads ends where at least this many narrow bins follow
+#: (a few voxels of a shell's far side may lie narrow beyond it)
+END_RUN_BINS = 3
+
+
+def without_spread_ends(volume: CTVolume, excess: ExcessArray, cand: Candidate) -> Candidate:
+    """``cand`` without the stretches at its ends whose voxels spread across its line in the
+    image plane (``SPREAD_MM``, ``SPREAD_PIXELS``): completed along its axis at half its level
+    (:func:`complete_needle`), a needle whose tip touches a bone's shell goes on through the
+    shell's walls, which cross its line, as far as they reach.  Where its signal goes on, the
+    needle's extent (:func:`needlect.detect.extent.needle_extent`) follows it from here.
+
+    ``cand`` itself where no end spreads, or where what would be left is shorter than half of it
+    or than ``MIN_LENGTH_MM``."""
+    pts = cand.points_mm
+    _, e2 = perp_basis(cand.axis, volume.slice_normal)
+    rel = pts - cand.centre_mm
+    t = rel @ cand.axis
+    u = rel @ e2
+    w = np.clip(cand.excess - cand.level, 0.0, None) + 1.0
+    lo = float(t.min())
+    n_bins = max(1, math.ceil((float(t.max()) - lo) / END_BIN_MM))
+    bins = np.minimum(((t - lo) / END_BIN_MM).astype(np.int64), n_bins - 1)
+    sw = np.bincount(bins, w, n_bins)
+    filled = sw > 0
+    mean = np.bincount(bins, w * u, n_bins) / np.where(filled, sw, 1.0)
+    var = np.bincount(bins, w * (u - mean[bins]) ** 2, n_bins) / np.where(filled, sw, 1.0)
+    limit = SPREAD_MM + SPREAD_PIXELS * float(max(volume.pixel_spacing_mm))
+    # runs of narrow bins among the filled ones (a needle across thick slices leaves bins
+    # empty between its pieces); the needle is from the first run of END_RUN_BINS to the last
+    order = np.flatnonzero(filled)
+    narrow = np.sqrt(var[order]) <= limit
+    edges = np.diff(np.concatenate([[0], narrow.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    long_runs = (stops - starts) >= END_RUN_BINS
+    if not long_runs.any():
+        return cand
+    first, last = int(order[starts[long_runs][0]]), int(order[stops[long_runs][-1] - 1])
+    if first == int(order[0]) and last == int(order[-1]):
+        return cand
+    keep = (bins >= first) & (bins <= last)
+    kept = t[keep]
+    span = float(kept.max() - kept.min())
+    if span < max(MIN_LENGTH_MM, 0.5 * cand.length_mm) or np.count_nonzero(keep) < 3:
+        return cand
+    return make_candidate(volume, excess, cand.voxels[keep], cand.level)
+
+
 def _unique_voxels(voxels: NDArray[np.int64], shape: tuple[int, ...]) -> NDArray[np.int64]:
     """``np.unique(voxels, axis=0)`` of ``(M, 3)`` voxel indices inside a volume of ``shape``:
     the same rows in the same (raster) order, through their flat indices (numpy's row-wise
@@ -455,6 +514,7 @@ def find_candidates(
     bright: Bright | None = None,
     *,
     line_metal_hu: float | None = None,
+    ideal_direction: FloatArray | None = None,
 ) -> list[Candidate]:
     """Connected components of voxels whose thin-structure excess is at least ``level`` HU,
     merged along lines (``bright``, when given, must hold every voxel at or above ``level``).
@@ -486,7 +546,9 @@ def find_candidates(
         make_candidate(volume, excess, g.astype(np.int64), level) for g in groups if len(g) >= 2
     ]
     if line_metal_hu is not None:
-        cands = [_line_within(volume, excess, c, line_metal_hu) or c for c in cands]
+        cands = [
+            _line_within(volume, excess, c, line_metal_hu, ideal_direction) or c for c in cands
+        ]
     return _merge_collinear(cands, volume, excess)
 
 
@@ -497,18 +559,25 @@ def in_tube(volume: CTVolume, points: FloatArray, centre: FloatArray, axis: Floa
 
 
 def _line_within(
-    volume: CTVolume, excess: ExcessArray, cand: Candidate, least_metal_hu: float
+    volume: CTVolume,
+    excess: ExcessArray,
+    cand: Candidate,
+    least_metal_hu: float,
+    ideal_direction: FloatArray | None = None,
 ) -> Candidate | None:
     """The needle-like metal line that ``cand``, not needle-like itself, holds, or None.
 
     A needle that touches another bright object (an ECG lead lying on the skin where the needle
-    crosses it, a wire or a clip beside it) is one connected component with it, too wide to be
-    a needle.  The line through two of its brighter voxels whose needle tube holds the most
-    signal (``LINE_TRIALS`` deterministic tries), refined three times by the principal axis of
-    what the tube holds, is the needle when it is needle-like, metal (its
-    :func:`metal_signal_hu` at least ``least_metal_hu``), concentrated on its axis (``LINE_FILL``),
-    carries at least ``LINE_SHARE`` of the component's signal above its level, and what it leaves
-    of the component is another object (``LINE_APART``, ``LINE_BESIDE``).
+    crosses it, a wire or a clip beside it, a bone's shell at its tip) is one connected component
+    with it, too wide to be a needle.  The line through two of its brighter voxels whose needle
+    tube holds the most signal (``LINE_TRIALS`` deterministic tries), refined three times by the
+    principal axis of what the tube holds, is the needle when it is needle-like, metal (its
+    :func:`metal_signal_hu` at least ``least_metal_hu``), concentrated on its axis
+    (``LINE_FILL``), carries at least ``LINE_SHARE`` of the component's signal above its level,
+    and what it leaves of the component is another object (``LINE_APART``, ``LINE_BESIDE``).
+    Where that line is not, and ``ideal_direction`` (a unit vector) is known, the line along it
+    through one of the brighter voxels whose tube holds the most signal is tried the same way:
+    a bone's shell that holds more signal than the needle holds lines of its own.
     """
     if cand.is_needle_like or cand.length_mm < MIN_LENGTH_MM or len(cand.voxels) < 10:
         return None
@@ -528,9 +597,29 @@ def _line_within(
         signal = float(weight[sample][in_tube(volume, pts[sample], pts[i], d / span)].sum())
         if signal > best_signal:
             best_signal, best_pair = signal, (int(i), d / span)
-    if best_pair is None:
-        return None
-    inside = in_tube(volume, pts, pts[best_pair[0]], best_pair[1])
+    starts = [best_pair] if best_pair is not None else []
+    if ideal_direction is not None:
+        seeds = brighter[:: max(1, brighter.size // LINE_TRIALS)][:LINE_TRIALS]
+        signals = [
+            float(weight[sample][in_tube(volume, pts[sample], pts[i], ideal_direction)].sum())
+            for i in seeds
+        ]
+        starts.append((int(seeds[int(np.argmax(signals))]), ideal_direction))
+    for i, direction in starts:
+        found = _line_from(volume, excess, cand, pts[i], direction)
+        if found is not None and _is_line_within(volume, cand, *found, weight, least_metal_hu):
+            return found[0]
+    return None
+
+
+def _line_from(
+    volume: CTVolume, excess: ExcessArray, cand: Candidate, point: FloatArray, axis: FloatArray
+) -> tuple[Candidate, NDArray[np.bool_]] | None:
+    """What the needle tube of the line ``point + t axis`` holds of ``cand``, refined three
+    times by its principal axis, and which of ``cand``'s voxels that is; None where it holds
+    less than two voxels."""
+    pts = cand.points_mm
+    inside = in_tube(volume, pts, point, axis)
     for _ in range(3):
         if np.count_nonzero(inside) < 2:
             return None
@@ -538,19 +627,32 @@ def _line_within(
         inside = in_tube(volume, pts, line.centre_mm, line.axis)
     if np.count_nonzero(inside) < 2:
         return None
-    line = make_candidate(volume, excess, cand.voxels[inside], cand.level)
+    return make_candidate(volume, excess, cand.voxels[inside], cand.level), inside
+
+
+def _is_line_within(
+    volume: CTVolume,
+    cand: Candidate,
+    line: Candidate,
+    inside: NDArray[np.bool_],
+    weight: FloatArray,
+    least_metal_hu: float,
+) -> bool:
+    """Whether ``line``, cut from ``cand`` (its voxels ``inside``; ``cand``'s weigh
+    ``weight``), is the needle it holds: the tests of :func:`_line_within`."""
+    pts = cand.points_mm
     if not line.is_needle_like or weight[inside].sum() < LINE_SHARE * weight.sum():
-        return None
+        return False
     if _tube_fill(volume, line) > LINE_FILL:
-        return None
+        return False
     rest = pts[~inside]
     half = _tube_half_widths(volume, line.axis)
     apart = _tube_radius(volume, rest, line.centre_mm, line.axis, half)
     if (float(apart.max()) if apart.size else 0.0) < LINE_APART:
-        return None
+        return False
     if _beside(line, rest) > LINE_BESIDE:
-        return None
-    return line if metal_signal_hu(volume, line) >= least_metal_hu else None
+        return False
+    return metal_signal_hu(volume, line) >= least_metal_hu
 
 
 def _beside(line: Candidate, rest_mm: FloatArray, bin_mm: float = 2.0) -> float:

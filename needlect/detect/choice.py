@@ -201,19 +201,42 @@ def _near_below(
     A needle that crosses thick slices obliquely shows as pieces, one per slice, each standing
     out less than a skull's edges do (a GE head's 7 mm slices at 18.5° tilt): its piece at this
     level is the needle where nothing along the ideal direction follows further down, where it
-    joins the bone (:func:`choose_needle` takes it then)."""
+    joins the bone (:func:`choose_needle` takes it then).  Not where a piece that may be the
+    needle's lies above it (:func:`_in_slice_along_ideal`)."""
     if ideal is None or not needles or not _far_off(needles[0], ideal, within_deg):
         return None
     for k, c in enumerate(needles[1:], start=1):
         if _far_off(c, ideal, within_deg):
             continue
         above = [*deferred, *((a, 0.0, a) for a in needles[:k])]
+        if any(_in_slice_along_ideal(volume, a, ideal, within_deg) for a, _, _ in above):
+            return None
         if _sets_aside(above, c, ideal, least_metal_hu, volume, within_deg) and _peaks_as_metal(
             volume, c, least_metal_hu
         ):
             return c
         return None
     return None
+
+
+def _in_slice_along_ideal(
+    volume: CTVolume, cand: Candidate, ideal: FloatArray, within_deg: float | None
+) -> bool:
+    """Whether ``cand`` lies in one slice along the ``ideal`` direction's projection onto the
+    slice plane (within the near limit of :func:`_ideal_limits`): the piece a needle along the
+    ideal direction shows in one thick slice it crosses obliquely, far off the ideal direction
+    itself by as much as the ideal direction is off the slice plane (a GE head's 7 mm slices at
+    18.5° tilt: 18.5°).  What stands out less than such a piece below it is not taken for the
+    needle (:func:`_near_below`): a skull's edge 4° off the ideal direction, 40 times fainter
+    than the needle's piece, was."""
+    if len(np.unique(cand.voxels[:, 0])) != 1:
+        return False
+    normal = volume.slice_normal
+    in_plane = ideal - float(ideal @ normal) * normal
+    size = float(np.linalg.norm(in_plane))
+    if size < 1e-6:
+        return False
+    return _angle_deg(cand.axis, in_plane / size) <= _ideal_limits(within_deg)[0]
 
 
 def _peaks_as_metal(volume: CTVolume, cand: Candidate, least_metal_hu: float) -> bool:
@@ -278,9 +301,10 @@ def choose_needle(
     to (:func:`complete_needle` at half that level), or NeedleNotFoundError.  With ``region``
     the search is in that block (``excess`` is computed there only).  ``keep_refusal``: where
     nothing else than a needle's piece near the ideal direction, kept below objects far off it
-    (:func:`_near_below`), would be taken, the search is refused instead: the searches on the
-    binned copy and in its block, where a refusal sends the search to the whole volume at full
-    resolution, which decides.
+    (:func:`_near_below`), or than an object far off it would be taken, the search is refused
+    instead: the searches on the binned copy and in its block, where a refusal sends the search
+    to the whole volume at full resolution, which decides (a binned thin needle's pieces across
+    thick slices may not be needle-like where the full resolution's are).
 
     Two candidates that stand out alike are ambiguous, unless ``ideal_direction`` (of any
     length) tells them apart (:func:`_along_ideal`; ``ideal_within_deg``: how close to it the
@@ -321,7 +345,14 @@ def choose_needle(
     fallback: tuple[Candidate, float, Candidate] | None = None
     fallback_notes: list[str] = []
     for level in levels:
-        cands = find_candidates(volume, level, excess, bright, line_metal_hu=line_metal_hu)
+        cands = find_candidates(
+            volume,
+            level,
+            excess,
+            bright,
+            line_metal_hu=line_metal_hu,
+            ideal_direction=ideal_direction,
+        )
         needles = sorted((c for c in cands if c.is_needle_like), key=lambda c: -c.score)
         if len(needles) > 1:
             needles = _metal_first(volume, needles, needle_diameter_mm)
@@ -402,6 +433,10 @@ def choose_needle(
             notes += fallback_notes
         return fallback
     if deferred:  # nothing along the ideal direction further down: the first one found
+        if keep_refusal:  # ... here; the whole volume at full resolution may show the needle
+            raise NeedleNotFoundError(
+                f"{name}: only needle-like objects far off the ideal direction"
+            )
         first = deferred[0][0]
         if notes is not None and ideal_direction is not None:
             notes.append(

@@ -18,7 +18,7 @@ from needlect.detect.axis import (
     saturation_level,
 )
 from needlect.detect.box import MeasuringBox, measuring_box
-from needlect.detect.candidates import Candidate, core_line
+from needlect.detect.candidates import Candidate, core_line, without_spread_ends
 from needlect.detect.choice import choose_needle, find_needle_near_binned
 from needlect.detect.common import ExcessArray, FloatArray
 from needlect.detect.ends import end_surroundings_hu
@@ -84,13 +84,17 @@ WEAK_METAL_FRACTION = 0.3
 @dataclass(frozen=True)
 class _Found:
     """The needle found in a scan: the thin-structure excess searched, the needle-like candidate,
-    the excess level it was found at, the whole needle it belongs to, and what the choice says
-    (another needle-like object set aside by the ideal direction)."""
+    the excess level it was found at, the whole needle it belongs to (on its core's line, without
+    what it touches at its ends: :func:`_needle_line`), that whole with what it touches
+    (``thresholded``: all of its thresholded voxels, whose line the fitted axis is checked
+    against), and what the choice says (another needle-like object set aside by the ideal
+    direction)."""
 
     excess: ExcessArray
     cand: Candidate
     level: float
     whole: Candidate
+    thresholded: Candidate
     notes: tuple[str, ...] = ()
 
 
@@ -161,9 +165,11 @@ def _find_needle(
             ideal_within_deg=ideal_within_deg,
             notes=notes,
         )
-        return _Found(excess, cand, level, core_line(volume, whole), tuple(notes))
-    excess, cand, level, whole = found
-    return _Found(excess, cand, level, core_line(volume, whole), tuple(notes))
+    else:
+        excess, cand, level, whole = found
+    thresholded = core_line(volume, whole)
+    needle = without_spread_ends(volume, excess, thresholded)
+    return _Found(excess, cand, level, needle, thresholded, tuple(notes))
 
 
 def _fit_axis(
@@ -233,11 +239,12 @@ def _fit_axis(
     return _FittedAxis(box, clip_top, planes, plane_grid, fit, extent, coarse)
 
 
-def _axis_turn_warnings(axis: _FittedAxis, whole: Candidate) -> list[str]:
+def _axis_turn_warnings(axis: _FittedAxis, thresholded: Candidate) -> list[str]:
     """Warns where the fitted axis follows the needle less far than the thresholded voxels'
-    line does, or is turned from that line by more than ``AXIS_TURN_WARN_DEG``."""
+    line does, or is turned from that line (``thresholded``'s axis: with what the needle touches
+    at its ends) by more than ``AXIS_TURN_WARN_DEG``."""
     fit, extent, coarse = axis.fit, axis.extent, axis.coarse
-    turn = math.degrees(math.acos(min(1.0, abs(float(fit.direction @ whole.axis)))))
+    turn = math.degrees(math.acos(min(1.0, abs(float(fit.direction @ thresholded.axis)))))
     if coarse.length_mm > extent.length_mm + AXIS_WALK_OFF_MM:
         return [
             f"the fitted axis follows the needle over {extent.length_mm:.0f} mm of the "
@@ -441,7 +448,7 @@ def measure_needle(
     found = _find_needle(volume, margin, settings, ideal, ideal_within_deg, needle_diameter_mm)
     axis = _fit_axis(volume, found, margin, settings, needle_diameter_mm)
     fit, extent, cand = axis.fit, axis.extent, found.cand
-    warnings = [*found.notes, *_axis_turn_warnings(axis, found.whole)]
+    warnings = [*found.notes, *_axis_turn_warnings(axis, found.thresholded)]
     t_ends, moved = _ends_on_signal(volume, fit, extent)
     ends = _orient(volume, fit, t_ends, ideal_direction)
     if not (math.isfinite(bevel_face_mm) and bevel_face_mm >= 0.0):
