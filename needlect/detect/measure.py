@@ -20,10 +20,12 @@ from needlect.detect.axis import (
 from needlect.detect.box import MeasuringBox, measuring_box
 from needlect.detect.candidates import Candidate, core_line, without_spread_ends
 from needlect.detect.choice import choose_needle, find_needle_near_binned
-from needlect.detect.common import ExcessArray, FloatArray
+from needlect.detect.common import ExcessArray, FloatArray, contiguous, median
 from needlect.detect.ends import end_surroundings_hu
 from needlect.detect.excess import thin_structure_excess
 from needlect.detect.extent import (
+    END_INSIDE_MM,
+    END_STEP_MM,
     Extent,
     needle_extent,
     section_excess,
@@ -62,6 +64,16 @@ END_AGREE_MM = 1.0
 #: carries at least END_MOVE_FRACTION of the needle's plateau
 END_CHECK_MAX_SLOPE = 0.1
 END_MOVE_FRACTION = 0.5
+#: an end fitted from the longitudinal profile beyond where the needle's signal on its axis
+#: falls to half is moved back there where the stretch between carries under
+#: END_GONE_FRACTION of the needle's plateau (the needle is gone from it) and END_HELD_MM
+#: inside it carry half of it (:func:`_signal_end_inside`)
+END_GONE_FRACTION = 0.25
+END_HELD_MM = 2.0
+#: ... and where the background beside the needle rises over that stretch by this much (HU)
+#: above what it is inside: bone (a thick tilted slice's smear of a needle past its end, in
+#: soft tissue, stands at a fifth of its plateau there too)
+END_BONE_RISE_HU = 300.0
 #: the fitted axis has turned off the needle where the needle followed along the thresholded
 #: voxels' line reaches this much (mm) further than along the fitted axis
 AXIS_WALK_OFF_MM = 5.0
@@ -265,7 +277,9 @@ def _ends_on_signal(
 ) -> tuple[list[float], list[tuple[int, float]]]:
     """The ends along the fitted axis (``t`` from ``fit.point``, low end first), each moved to
     where the needle's own signal on the axis ends where that lies more than
-    ``END_AGREE_MM`` beyond it; and the ends moved (side -1 or +1, by how much)."""
+    ``END_AGREE_MM`` beyond it, or inside it with none of the needle's signal between
+    (:func:`_signal_end_inside`); and the ends moved (side -1 or +1, by how much: outwards
+    positive, back inside negative)."""
     # the longitudinal profile sums the needle's section over a planar background, which a bone
     # surface or an edge that touches the needle near its end bends, and the profile then falls
     # short of the end
@@ -298,7 +312,58 @@ def _ends_on_signal(
         if on_signal is not None and side * (on_signal - t_ends[i]) > END_AGREE_MM:
             moved.append((side, side * (on_signal - t_ends[i])))
             t_ends[i] = on_signal
+            continue
+        back = _signal_end_inside(volume, fit, t_ends[i], side, extent.plateau_hu, through)
+        if back is not None:
+            back -= side * fit.end_clip_shift_mm[i]
+            if side * (t_ends[i] - back) > END_AGREE_MM:
+                moved.append((side, -side * (t_ends[i] - back)))
+                t_ends[i] = back
     return t_ends, moved
+
+
+def _signal_end_inside(
+    volume: CTVolume,
+    fit: AxisFit,
+    t_end_mm: float,
+    side: int,
+    plateau_hu: float,
+    through_mm: float | None,
+) -> float | None:
+    """Where the needle's own signal on the fitted axis falls to half of its plateau
+    (``plateau_hu``) inside the end at ``t_end_mm`` (``side`` as for
+    :func:`~needlect.detect.extent.signal_end_mm`), where the stretch from there to the end
+    carries none of it (its median excess under ``END_GONE_FRACTION`` of the plateau), at
+    least ``END_HELD_MM`` inside it do (their median at half of it or more) and the background
+    beside the needle has risen over the stretch by ``END_BONE_RISE_HU``; else None.
+
+    Bone beyond the tip (a skull's diploe under the needle's end) bends the longitudinal
+    profile's background, and its fitted end can lie millimetres beyond the needle's signal.
+    Only on stacks without gaps: across a gap the needle's signal on its axis is gone between
+    the slices, not beyond its end."""
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    if plateau_hu <= 0 or not contiguous(float(volume.slice_spacing_mm or thickness), thickness):
+        return None
+    offsets = np.arange(0.0, END_INSIDE_MM + 1e-9, END_STEP_MM)
+    t = t_end_mm - side * offsets
+    peak, excess, whole = section_excess(volume, fit.point, fit.direction, t, through_mm=through_mm)
+    half = 0.5 * plateau_hu
+    held = np.flatnonzero(whole & (excess >= half))
+    if held.size == 0 or held[0] == 0:
+        return None
+    k = int(held[0])  # the first section inside the end that holds half the plateau
+    if offsets[k] + END_HELD_MM > END_INSIDE_MM:
+        return None
+    inside = slice(k, k + round(END_HELD_MM / END_STEP_MM))
+    if median(excess[inside]) < half:
+        return None
+    if median(excess[:k]) >= END_GONE_FRACTION * plateau_hu:
+        return None
+    background = peak - excess  # the background beside the needle (HU)
+    if median(background[:k]) - median(background[inside]) < END_BONE_RISE_HU:
+        return None  # no bone beyond: a thick slice's smear of the needle past its end
+    f = (excess[k] - half) / max(excess[k] - excess[k - 1], 1e-9)
+    return float(t[k] + side * f * END_STEP_MM)
 
 
 def _orient(

@@ -107,6 +107,13 @@ def edge_warnings(
         )
     for side, by_mm in moved:
         name = "tip" if (side > 0) == lo_is_root else "root"
+        if by_mm < 0:  # moved back inside the fitted end
+            warnings.append(
+                f"the needle's longitudinal profile ends {-by_mm:.1f} mm beyond where its signal "
+                f"on the axis ends at its {name} (bone or an edge beyond it bends the "
+                f"profile's background): {name}_mm is where the signal ends"
+            )
+            continue
         warnings.append(
             f"the needle's longitudinal profile ends {by_mm:.1f} mm short of where its signal on "
             f"the axis ends at its {name} (the background beside it changes there: bone or an "

@@ -3,8 +3,8 @@
 Each crop is a few consecutive slices of one real series with a window of rows and columns
 cut out: the files keep every header the scanner wrote except Rows, Columns and
 ImagePositionPatient (moved to the window's first pixel), and the pixels are the stored
-integers of that window, unchanged.  Both are Philips Ingenuity CT head phantom series of
-dcm_qa_ct (BSD 2-Clause, see LICENSE here).
+integers of that window, unchanged.  The Philips Ingenuity CT head phantom series and the GE
+HiSpeed Dual human head series are from dcm_qa_ct (BSD 2-Clause, see LICENSE here).
 
     .venv/bin/python tests/data/realct/make_crops.py /path/to/extracted/realct
 """
@@ -25,6 +25,8 @@ CROPS = {
     "philips-head-tilt16.5-crop": ("philips-head-tilt16.5", 26, 8, 24, 64, 224, 64),
     # the skull's posterior table, where the 1 mm series' tips in bone end
     "philips-head-bone-1mm-table-crop": ("philips-head-bone-1mm", 16, 8, 264, 96, 213, 72),
+    # the GE head's 4 mm slices at 18.5° tilt where the tips-in-bone row's last tip ends
+    "ge-head-tilt18.5-bone-crop": ("ge-head-tilt18.5-uneven", 3, 11, 0, 105, 176, 70),
 }
 
 
