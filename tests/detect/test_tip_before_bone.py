@@ -18,10 +18,8 @@ import pytest
 
 from needlect.detect import measure_needle
 from needlect.io.pixels import load_volume
-from needlect.synth.background import read_background
-from needlect.synth.background_study import write_background_study
-from needlect.synth.background_sweep import BackgroundPlan, BackgroundScan
 from needlect.synth.phantom import Needle
+from tests.helpers.backgrounds import needle_in_crop
 
 CROP = Path(__file__).parents[1] / "data" / "realct" / "ge-head-tilt18.5-bone-crop"
 #: scan 11 of the tips-in-bone row: straight down (+y), 33.5 mm long
@@ -33,13 +31,7 @@ NEEDLE = Needle(
 
 @pytest.fixture(scope="module")
 def measured(tmp_path_factory: pytest.TempPathFactory) -> tuple[np.ndarray, list[str]]:
-    out = tmp_path_factory.mktemp("skull") / "study"
-    plan = BackgroundPlan(
-        scans=(BackgroundScan("scan_00", NEEDLE, {"y_w_mm": 0.0}, {"y_w_mm": 0.0}),),
-        truth={"theta_r_deg": 0.0},
-    )
-    write_background_study(read_background(CROP), plan, out)
-    vol = load_volume(out / "scan_00")
+    vol = needle_in_crop(CROP, NEEDLE, tmp_path_factory.mktemp("skull") / "study")
     assert vol.gantry_tilt_deg == pytest.approx(18.5, abs=0.01)
     # an offset sweep's scan: the needle hangs within 5° of the vertical
     m = measure_needle(vol, NEEDLE.direction, ideal_within_deg=5.0)

@@ -20,10 +20,8 @@ import pytest
 from needlect.detect import measure_needle
 from needlect.detect.ends import EDGE_MAX_BRIGHT_HU
 from needlect.io.pixels import load_volume
-from needlect.synth.background import read_background
-from needlect.synth.background_study import write_background_study
-from needlect.synth.background_sweep import BackgroundPlan, BackgroundScan
 from needlect.synth.phantom import Needle
+from tests.helpers.backgrounds import needle_in_crop
 
 TABLE = Path(__file__).parents[1] / "data" / "realct" / "philips-head-bone-1mm-table-crop"
 #: scan 5 of the tips-in-bone row: straight down (+y), its tip 4 mm into the table
@@ -32,13 +30,7 @@ NEEDLE = Needle((-3.18906, 146.24717, 814.21), (-3.18906, 26.24717, 814.21))
 
 @pytest.fixture(scope="module")
 def measured(tmp_path_factory: pytest.TempPathFactory) -> tuple[np.ndarray, float, list[str]]:
-    out = tmp_path_factory.mktemp("table") / "study"
-    plan = BackgroundPlan(
-        scans=(BackgroundScan("scan_00", NEEDLE, {"y_w_mm": 0.0}, {"y_w_mm": 0.0}),),
-        truth={"theta_r_deg": 0.0},
-    )
-    write_background_study(read_background(TABLE), plan, out)
-    vol = load_volume(out / "scan_00")
+    vol = needle_in_crop(TABLE, NEEDLE, tmp_path_factory.mktemp("table") / "study")
     assert vol.hu.max() >= 3071.0  # the core is clipped
     m = measure_needle(vol, NEEDLE.direction)
     return m.tip_mm, m.length_mm, list(m.warnings)

@@ -1,6 +1,6 @@
 """A small synthetic "real" CT series for the ``--background`` tests: a body in air, written as a
 scanner writes one (12-bit unsigned storage at intercept -1024, one file per slice), with no
-needle in it."""
+needle in it; and a needle rendered into one of the real crops of ``tests/data/realct``."""
 
 from __future__ import annotations
 
@@ -11,11 +11,15 @@ from pathlib import Path
 import pydicom
 from pydicom.dataset import Dataset
 
+from needlect.io.pixels import load_volume
+from needlect.synth.background import read_background
+from needlect.synth.background_study import write_background_study
+from needlect.synth.background_sweep import BackgroundPlan, BackgroundScan
 from needlect.synth.dicom_writer import DicomWriteOptions, write_ct_series
-from needlect.synth.phantom import body_clutter
+from needlect.synth.phantom import Needle, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
-from needlect.volume import SeriesIdentity
+from needlect.volume import CTVolume, SeriesIdentity
 
 #: 96 x 96 pixels of 1.6 mm (a 154 mm field of view), 16 slices of 3 mm every 3 mm
 BACKGROUND_GEOMETRY = ScanGeometry(
@@ -95,3 +99,14 @@ def restack_tilted(
             edit(ds)
         ds.save_as(f)
     return series
+
+
+def needle_in_crop(crop: Path, needle: Needle, out: Path) -> CTVolume:
+    """``needle`` rendered into the real series ``crop`` (a folder of ``tests/data/realct``) by
+    the background writer, as one scan written to ``out``, read back: its truth is the needle."""
+    plan = BackgroundPlan(
+        scans=(BackgroundScan("scan_00", needle, {"y_w_mm": 0.0}, {"y_w_mm": 0.0}),),
+        truth={"theta_r_deg": 0.0},
+    )
+    write_background_study(read_background(crop), plan, out)
+    return load_volume(out / "scan_00")
