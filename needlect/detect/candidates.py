@@ -21,6 +21,7 @@ from needlect.detect.common import (
     cross3,
     median,
     perp_basis,
+    true_runs,
 )
 from needlect.detect.excess import Bright
 from needlect.volume import CTVolume
@@ -483,8 +484,7 @@ def without_spread_ends(volume: CTVolume, excess: ExcessArray, cand: Candidate) 
     # empty between its pieces); the needle is from the first run of END_RUN_BINS to the last
     order = np.flatnonzero(filled)
     narrow = np.sqrt(var[order]) <= limit
-    edges = np.diff(np.concatenate([[0], narrow.astype(np.int8), [0]]))
-    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    starts, stops = true_runs(narrow)
     long_runs = (stops - starts) >= END_RUN_BINS
     if not long_runs.any():
         return cand

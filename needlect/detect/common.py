@@ -38,6 +38,13 @@ def contiguous(apart_mm: float, thickness_mm: float) -> bool:
     return apart_mm <= thickness_mm * (1.0 + CONTIGUOUS_FRACTION)
 
 
+def true_runs(mask: NDArray[np.bool_]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The runs of True in the 1-D ``mask``: their first indices and the indices just past
+    their last, in order."""
+    edges = np.diff(np.concatenate([[0], np.asarray(mask).astype(np.int8), [0]]))
+    return np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+
+
 def median(values: NDArray[Any]) -> float:
     """``np.median`` of an array without NaNs: the same number, but for the few hundred
     values the detector takes medians of (sections, nodes, residuals) by a sort, without

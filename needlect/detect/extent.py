@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from needlect.detect.common import FloatArray, median
+from needlect.detect.common import FloatArray, median, true_runs
 from needlect.volume import CTVolume
 
 #: a section holds the needle when its excess over the background beside it reaches this share
@@ -321,14 +321,8 @@ def needle_extent(
         return _longest_run_mm(~explained, step) > unexplained_mm + 1e-9
 
     # runs of sections holding the needle: (first, last) indices
-    edges = np.diff(np.concatenate([[0], present.astype(np.int8), [0]]))
-    runs = list(
-        zip(
-            np.flatnonzero(edges == 1).tolist(),
-            (np.flatnonzero(edges == -1) - 1).tolist(),
-            strict=True,
-        )
-    )
+    run_starts, run_stops = true_runs(present)
+    runs = list(zip(run_starts.tolist(), (run_stops - 1).tolist(), strict=True))
     first_whole, last_whole = int(np.flatnonzero(whole)[0]), int(np.flatnonzero(whole)[-1])
 
     def follow(start: int, direction: int) -> tuple[int, bool]:
@@ -375,8 +369,7 @@ def _longest_run_mm(mask: NDArray[np.bool_], step: float) -> float:
     """The longest run of True in ``mask`` (sections ``step`` mm apart), in mm."""
     if not mask.any():
         return 0.0
-    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
-    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    starts, ends = true_runs(mask)
     return float((ends - starts).max()) * step
 
 
