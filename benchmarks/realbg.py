@@ -25,6 +25,9 @@ scans' tips lie in bone (shorter sweeps over flatter bone).  Columns:
 * ``tip max`` / ``root max``: worst distance of the tip / root calibration.json reports (after
   the sweep's slice-phase correction where it applied one) from the truth (mm);
 * ``len max``: worst |measured − true| length root to tip (mm);
+* ``tip swp``: worst distance of the tip the sweep's parallel tip and root lines place at each
+  scan (``tip_sweep_mm``) from the truth (mm); ``len swp``: |the lines' distance
+  (``sweep_ends.length_mm``) − the true length| (mm);
 * ``silent``: scans measured more than 1 mm short with no warning about their extent (a scan
   warning that names its tip or root, an edge, a piece or a cut, or a length shorter or longer
   than the sweep's other needles);
@@ -222,7 +225,7 @@ def calibrated_row(row: Row, series: Path, out: Path) -> tuple[Any, dict[str, An
 def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
     bg, truth, result = calibrated_row(row, series, out)
     theta = truth["theta_r_deg"]
-    z_err, tip_err, root_err, len_err = [], [], [], []
+    z_err, tip_err, root_err, len_err, sweep_err = [], [], [], [], []
     silent = measured = warned = 0
     for s, t in zip(result.scans, truth["scans"], strict=True):
         m = s.measurement
@@ -234,6 +237,8 @@ def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
         z = s.z_fit_mm if s.z_fit_mm is not None else m.z_ct_mm
         z_err.append(z - t["z_ct_mm"])
         tip_err.append(float(np.linalg.norm(tip - t["tip_mm"])))
+        if s.tip_sweep_mm is not None:
+            sweep_err.append(float(np.linalg.norm(np.asarray(s.tip_sweep_mm) - t["tip_mm"])))
         root_err.append(float(np.linalg.norm(root - t["root_mm"])))
         length = float(np.linalg.norm(np.asarray(m.tip_mm) - np.asarray(m.root_mm)))
         len_err.append(length - t["length_mm"])
@@ -254,6 +259,12 @@ def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
         "tip_max": max(tip_err, default=math.nan),
         "root_max": max(root_err, default=math.nan),
         "len_max": float(np.max(np.abs(len_err))) if len_err else math.nan,
+        "tip_sweep": max(sweep_err, default=math.nan),
+        "len_sweep": (
+            abs(result.ends.length_mm - float(np.median([t["length_mm"] for t in truth["scans"]])))
+            if result.ends is not None and result.ends.length_mm is not None
+            else math.nan
+        ),
         "silent": silent,
         "warned": warned,
         "bone": sum(bool(t["tip_in_bone"]) for t in truth["scans"]),
@@ -408,8 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     header = (
         f"{'row':32s} {'T mm':>5s} {'travel':>6s} {'θ err°':>7s} {'alias°':>6s} {'z rms':>6s} "
         f"{'z max':>6s} "
-        f"{'tip max':>7s} {'root max':>8s} {'len max':>7s} {'silent':>6s} {'warned':>6s} "
-        f"{'bone':>5s} "
+        f"{'tip max':>7s} {'root max':>8s} {'len max':>7s} {'tip swp':>7s} {'len swp':>7s} "
+        f"{'silent':>6s} {'warned':>6s} {'bone':>5s} "
         f"{'meas':>5s} {'s':>4s}"
     )
     _run_rows(
@@ -422,7 +433,8 @@ def main(argv: list[str] | None = None) -> int:
         lambda r: (
             f"{r['thickness']:5.1f} {r['travel']:6.0f} {r['theta']:7.4f} {r['alias']:6.3f} "
             f"{r['z_rms']:6.3f} {r['z_max']:6.3f} {r['tip_max']:7.2f} {r['root_max']:8.2f} "
-            f"{r['len_max']:7.2f} {r['silent']:6d} {r['warned']:6d} "
+            f"{r['len_max']:7.2f} {_num(r['tip_sweep'], 7, 2)} {_num(r['len_sweep'], 7, 2)} "
+            f"{r['silent']:6d} {r['warned']:6d} "
             f"{r['bone']:2d}/{r['n']:<2d} {r['measured']:2d}/{r['n']:<2d}"
         ),
         lambda seconds: (

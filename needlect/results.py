@@ -13,7 +13,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from needlect.calibrate import Method, MotionCheck, SweepConsistency, SweepDirection, SweepFit
+from needlect.calibrate import (
+    Method,
+    MotionCheck,
+    SweepConsistency,
+    SweepDirection,
+    SweepEnds,
+    SweepFit,
+)
 from needlect.detect import NeedleMeasurement
 from needlect.io.study import Scan, Study
 from needlect.notes import is_informational
@@ -50,6 +57,10 @@ class ScanResult:
     #: (``z_fit_mm - z_ct_mm``), where the fit applied one; else None (see axis_after_sweep)
     tip_fit_mm: tuple[float, float, float] | None = None
     root_fit_mm: tuple[float, float, float] | None = None
+    #: the needle's ends where the sweep's parallel tip and root lines put them at this scan's
+    #: y_W (needlect.calibrate.sweep_ends); None where the end is out of view or no line fits
+    tip_sweep_mm: tuple[float, float, float] | None = None
+    root_sweep_mm: tuple[float, float, float] | None = None
     #: content digest (report.digest_file) of every file the scan's series was read from, taken
     #: where it was read
     input_digests: tuple[tuple[str, str], ...] = ()
@@ -93,6 +104,8 @@ class CalibrationResult:
     direction: SweepDirection | None = None
     #: how the scans' needles agree with each other (beyond the paper)
     consistency: SweepConsistency | None = None
+    #: the needle's ends on the sweep's tip and root lines (beyond the paper; None without a fit)
+    ends: SweepEnds | None = None
 
     @property
     def failed(self) -> bool:

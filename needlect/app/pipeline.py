@@ -157,6 +157,7 @@ def apply_calibration(scans: Sequence[ScanResult], cal: Calibration) -> list[Sca
         tip_fit = root_fit = None
         if fit.phase_corrected and fit.z_fit_mm and m is not None:
             tip_fit, root_fit = axis_after_sweep(m, fit.z_fit_mm[k])
+        ends = cal.ends
         out[i] = replace(
             out[i],
             residual_mm=fit.residuals_mm[k],
@@ -164,6 +165,8 @@ def apply_calibration(scans: Sequence[ScanResult], cal: Calibration) -> list[Sca
             z_fit_se_mm=fit.z_fit_se_mm[k] if fit.z_fit_se_mm else None,
             tip_fit_mm=tip_fit,
             root_fit_mm=root_fit,
+            tip_sweep_mm=ends.tips_mm[k] if ends is not None else None,
+            root_sweep_mm=ends.roots_mm[k] if ends is not None else None,
             outlier=k in fit.outliers,
             used_in_fit=fit.used[k],
         )
@@ -332,6 +335,13 @@ def calibrate_study(
     fit = cal.fit
     if fit is not None:  # the outliers index the scans, not the fitted ones
         fit = replace(fit, outliers=tuple(cal.fitted[k] for k in fit.outliers))
+    ends = cal.ends
+    if ends is not None:  # so do the ends left out
+        ends = replace(
+            ends,
+            tips_left_out=tuple(cal.fitted[k] for k in ends.tips_left_out),
+            roots_left_out=tuple(cal.fitted[k] for k in ends.roots_left_out),
+        )
     return CalibrationResult(
         study=study,
         method=method,
@@ -342,6 +352,7 @@ def calibrate_study(
         motion=cal.motion,
         direction=cal.direction,
         consistency=cal.consistency,
+        ends=ends,
     )
 
 

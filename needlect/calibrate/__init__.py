@@ -26,7 +26,8 @@ when asked (``exclude_outliers=True``).
 The package's modules: :mod:`~needlect.calibrate.line` (the least-squares line, outliers,
 eq. 24), :mod:`~needlect.calibrate.phase` (the slices' sampling bias),
 :mod:`~needlect.calibrate.fit` (eqs. 17-18), :mod:`~needlect.calibrate.checks` (motion,
-direction, consistency) and :mod:`~needlect.calibrate.sweep`, which runs them all for one sweep
+direction, consistency), :mod:`~needlect.calibrate.ends` (the needle's ends on the sweep's
+lines) and :mod:`~needlect.calibrate.sweep`, which runs them all for one sweep
 of measured needles (:func:`calibrate_sweep`); :mod:`~needlect.calibrate.predict` (the error to
 expect at a commanded target) and :mod:`~needlect.calibrate.plan` (a sweep planned before it is
 scanned) use what the fit gives.
@@ -52,6 +53,7 @@ from needlect.calibrate.checks import (
     sweep_consistency,
     sweep_direction,
 )
+from needlect.calibrate.ends import SweepEnds, sweep_ends
 from needlect.calibrate.fit import SweepFit, fit_sweep
 from needlect.calibrate.line import (
     ANGLE_TOLERANCE_DEG,
@@ -112,6 +114,7 @@ __all__ = [
     "ProfileFit",
     "SweepConsistency",
     "SweepDirection",
+    "SweepEnds",
     "SweepFit",
     "SweepPlan",
     "TargetErrorPrediction",
@@ -136,6 +139,7 @@ __all__ = [
     "studentized_outliers",
     "sweep_consistency",
     "sweep_direction",
+    "sweep_ends",
     "theta_r_uncertainty_from_fit",
     "theta_r_uncertainty_from_json",
 ]

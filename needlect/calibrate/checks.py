@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from needlect.calibrate.fit import SweepFit
 from needlect.calibrate.line import (
@@ -313,31 +313,38 @@ def _place_on_line(y: FloatArray, points: FloatArray, q: FloatArray) -> tuple[fl
     return y_at, float(np.linalg.norm(q - (a + b * y_at)))
 
 
-def _line_residuals(y: FloatArray, points: FloatArray) -> FloatArray:
-    """Each point's distance (mm) from the straight line in ``y`` (each coordinate linear in
-    ``y``) through the others that lie on it: the points furthest off are trimmed one at a time
-    while they lie beyond CONSISTENCY_SIGMAS of the rest's scatter (at least 3 points stay);
-    a trimmed point is measured against the kept points' line, a kept one against the line
-    through the other kept points (leave one out)."""
+def _distances(y: FloatArray, points: FloatArray, coef: FloatArray) -> FloatArray:
+    fitted = np.stack([np.ones(len(y)), y], axis=1) @ coef
+    return np.asarray(np.linalg.norm(points - fitted, axis=1), dtype=np.float64)
+
+
+def trimmed_line(y: FloatArray, points: FloatArray) -> NDArray[np.bool_]:
+    """Which ``points`` lie on one straight line in ``y`` (each coordinate linear in ``y``):
+    the points furthest off it are trimmed one at a time while they lie beyond
+    CONSISTENCY_SIGMAS of the rest's scatter and CONSISTENCY_MIN_MM (at least 3 points stay)."""
     n = len(y)
     kept = np.ones(n, dtype=bool)
-
-    def distances(coef: FloatArray) -> FloatArray:
-        fitted = np.stack([np.ones(n), y], axis=1) @ coef
-        return np.asarray(np.linalg.norm(points - fitted, axis=1), dtype=np.float64)
-
     while kept.sum() > 3:
-        r = distances(_line_fit(y[kept], points[kept]))
+        r = _distances(y, points, _line_fit(y[kept], points[kept]))
         idx = np.flatnonzero(kept)
         worst = int(idx[np.argmax(r[idx])])
         rest = r[kept & (np.arange(n) != worst)]
         if r[worst] <= max(CONSISTENCY_MIN_MM, CONSISTENCY_SIGMAS * _robust_spread(rest)):
             break
         kept[worst] = False
-    out = distances(_line_fit(y[kept], points[kept]))
+    return kept
+
+
+def _line_residuals(y: FloatArray, points: FloatArray) -> FloatArray:
+    """Each point's distance (mm) from the straight line in ``y`` through the others that lie
+    on it (:func:`trimmed_line`): a trimmed point is measured against the kept points' line, a
+    kept one against the line through the other kept points (leave one out)."""
+    n = len(y)
+    kept = trimmed_line(y, points)
+    out = _distances(y, points, _line_fit(y[kept], points[kept]))
     for i in np.flatnonzero(kept):
         others = kept & (np.arange(n) != i)
-        out[i] = distances(_line_fit(y[others], points[others]))[i]
+        out[i] = _distances(y, points, _line_fit(y[others], points[others]))[i]
     return out
 
 

@@ -6,8 +6,9 @@ sweep is left out; the rest are fitted (eqs. 17-18, :func:`~needlect.calibrate.f
 with the slices' sampling modelled for the sub-slice method); and the fit's scans are checked
 for the sweep's motion in the CT's horizontal plane
 (:func:`~needlect.calibrate.checks.motion_check`) and its needles' common direction
-(:func:`~needlect.calibrate.checks.sweep_direction`).  ``needlect calibrate``, the benchmarks
-and the notebooks all calibrate through it.
+(:func:`~needlect.calibrate.checks.sweep_direction`); last, the needle's ends are placed on the
+sweep's parallel tip and root lines (:func:`~needlect.calibrate.ends.sweep_ends`).
+``needlect calibrate``, the benchmarks and the notebooks all calibrate through it.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from needlect.calibrate.checks import (
     sweep_consistency,
     sweep_direction,
 )
+from needlect.calibrate.ends import SweepEnds, sweep_ends
 from needlect.calibrate.fit import SweepFit, fit_sweep
 from needlect.errors import FitError
 
@@ -57,6 +59,8 @@ class Calibration:
     fit_error: str | None
     motion: MotionCheck | None = None
     direction: SweepDirection | None = None
+    #: the needle's ends on the sweep's lines, per fitted measurement (None without a fit)
+    ends: SweepEnds | None = None
 
 
 def axis_after_sweep(m: NeedleMeasurement, z_fit_mm: float) -> tuple[Vector, Vector]:
@@ -160,4 +164,17 @@ def calibrate_sweep(
         grid_angles_deg=[m.grid_angle_deg for m in ms],
         clipped=[m.saturated_voxels > 0 for m in ms],
     )
-    return Calibration(consistency, rejected, departs, fitted, fit, None, motion, direction)
+    # the ends as the fit's z places them (moved along z by its correction where it applied one)
+    axes = [
+        axis_after_sweep(m, zf) if fit.phase_corrected and fit.z_fit_mm else (m.tip_mm, m.root_mm)
+        for m, zf in zip(ms, fit.z_fit_mm or [math.nan] * len(ms), strict=True)
+    ]
+    ends = sweep_ends(
+        y,
+        [a[0] for a in axes],
+        [a[1] for a in axes],
+        [not m.tip_at_edge for m in ms],
+        [not m.root_at_edge for m in ms],
+        use=fit.used,
+    )
+    return Calibration(consistency, rejected, departs, fitted, fit, None, motion, direction, ends)

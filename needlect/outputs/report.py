@@ -36,6 +36,25 @@ def consistency_record(c: SweepConsistency | None) -> dict[str, Any] | None:
     return {"length_mm": c.length_mm, "length_spread_mm": c.length_spread_mm, "n_whole": c.n_whole}
 
 
+def ends_record(result: CalibrationResult) -> dict[str, Any] | None:
+    """The JSON of the sweep's tip and root lines (the per-scan points are in the scans)."""
+    e = result.ends
+    if e is None:
+        return None
+    return {
+        "length_mm": e.length_mm,
+        "step_per_mm": e.step_per_mm,
+        "tip_scatter_mm": e.tip_scatter_mm,
+        "root_scatter_mm": e.root_scatter_mm,
+        "tip_se_mm": e.tip_se_mm,
+        "root_se_mm": e.root_se_mm,
+        "n_tips": e.n_tips,
+        "n_roots": e.n_roots,
+        "tips_left_out": [result.scans[i].scan.index for i in e.tips_left_out],
+        "roots_left_out": [result.scans[i].scan.index for i in e.roots_left_out],
+    }
+
+
 def scan_record(s: ScanResult, angle_tolerance_deg: float) -> dict[str, Any]:
     """The per-scan measurement fields shared by the calibration and verification JSON."""
     m = s.measurement
@@ -107,6 +126,8 @@ def calibration_record(result: CalibrationResult) -> dict[str, Any]:
             "z_ct_fit_se_mm": s.z_fit_se_mm,
             "tip_fit_mm": s.tip_fit_mm,
             "root_fit_mm": s.root_fit_mm,
+            "tip_sweep_mm": s.tip_sweep_mm,
+            "root_sweep_mm": s.root_sweep_mm,
             "residual_mm": s.residual_mm,
             "outlier": s.outlier,
             "used_in_fit": s.used_in_fit,
@@ -137,6 +158,7 @@ def calibration_record(result: CalibrationResult) -> dict[str, Any]:
         "motion_check": None if result.motion is None else asdict(result.motion),
         "sweep_direction": None if result.direction is None else asdict(result.direction),
         "sweep_consistency": consistency_record(result.consistency),
+        "sweep_ends": ends_record(result),
         "n_scans": len(result.scans),
         "n_used": fit.n_used if fit else 0,
         "outliers": [result.scans[i].scan.index for i in fit.outliers] if fit else [],

@@ -280,7 +280,31 @@ def _fit_lines(result: CalibrationResult) -> list[str]:
             f"needle direction over the sweep ({sd.n_scans} scans, mean): ({x:+.4f}, "
             f"{y:+.4f}, {z:+.4f}) ± {sd.direction_se_deg:.3f}°{error}"
         )
+    lines += _ends_lines(result)
     return lines
+
+
+def _ends_lines(result: CalibrationResult) -> list[str]:
+    """The sweep's tip and root lines: how far the scans' own ends lie from them, which were
+    left out, how well the lines place each end, and the length between them."""
+    e = result.ends
+    if e is None or (e.tip_scatter_mm is None and e.root_scatter_mm is None):
+        return []
+    parts = []
+    for name, scatter, se, n, left in (
+        ("tips", e.tip_scatter_mm, e.tip_se_mm, e.n_tips, e.tips_left_out),
+        ("roots", e.root_scatter_mm, e.root_se_mm, e.n_roots, e.roots_left_out),
+    ):
+        if scatter is None or se is None:
+            continue
+        which = ", ".join(str(result.scans[i].scan.index + 1) for i in left)
+        out = f"; scan(s) {which} left out" if left else ""
+        parts.append(
+            f"{name} {scatter:.2f} mm RMS off their line ({n} scans{out}), which places each to "
+            f"± {se:.2f} mm"
+        )
+    apart = "" if e.length_mm is None else f"; the lines are parallel, {e.length_mm:.1f} mm apart"
+    return [f"needle ends over the sweep: {'; '.join(parts)}{apart} (tip_sweep_mm, root_sweep_mm)"]
 
 
 def _notes_lines(
