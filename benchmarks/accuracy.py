@@ -15,7 +15,8 @@ scans, ``needlect.calibrate.fit_sweep`` with the other methods:
 * ``dir max``: worst axis direction error (degrees); ``tip max``: worst tip error (mm) of the
   scans' own measurements; ``tip fit``: the same for the tips after the sweep fit
   (``tip_fit_mm`` of calibration.json: each axis moved along z by the slice-phase correction of
-  its depth, where the fit applied one);
+  its depth, where the fit applied one); ``tip swp``: the same for the tips the sweep's parallel
+  tip and root lines place (``tip_sweep_mm``, ``needlect.calibrate.sweep_ends``);
 * ``eq24 max``: worst |eq. 24 angle error − true angle error| (degrees);
 * ``rule``: scans where the paper's rule picked the slice nearest the true z, of those where
   that is unambiguous (the two nearest slices differ by more than 20 % of the spacing);
@@ -289,6 +290,13 @@ def run_case(case: Case) -> dict[str, float]:
         else float(np.linalg.norm(m.tip_mm - tip))
         for m, zf, tip in zip(fitted(measured), sub.z_fit_mm, fitted(tips), strict=True)
     ]
+    # the tip the sweep's lines place (tip_sweep_mm)
+    ends = cal.ends
+    tip_sweep_err = [
+        float(np.linalg.norm(np.array(p) - tip))
+        for p, tip in zip(ends.tips_mm if ends else (), fitted(tips), strict=False)
+        if p is not None
+    ]
     return {
         "theta_sub": abs(sub.theta_r_deg - truth),
         "theta_harm": abs(harm.theta_r_deg - truth),
@@ -300,6 +308,7 @@ def run_case(case: Case) -> dict[str, float]:
         "dir_max": max(dir_err),
         "tip_max": max(tip_err),
         "tip_fit_max": max(tip_fit_err),
+        "tip_sweep_max": max(tip_sweep_err, default=math.nan),
         "eq24_max": max(eq24_err),
         "rule_ok": rule_ok,
         "rule_n": rule_n,
@@ -859,7 +868,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{'case':{width}s} {'θ sub°':>7s} {'θ harm°':>7s} {'θ plain°':>8s} {'θ paper°':>8s} "
         f"{'CI':>3s} "
         f"{'z rms':>6s} {'z fit':>6s} {'dir max°':>8s} {'tip max':>7s} {'tip fit':>7s} "
-        f"{'eq24 max':>8s} "
+        f"{'tip swp':>7s} {'eq24 max':>8s} "
         f"{'rule':>6s} {'len max':>7s} {'silent':>6s}"
     )
     print(header)
@@ -874,7 +883,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['theta_plain']:8.4f} "
             f"{r['theta_paper']:8.4f} {'yes' if r['ci_covers'] else 'NO':>3s} "
             f"{r['z_rms']:6.3f} {r['z_fit_rms']:6.3f} {r['dir_max']:8.4f} {r['tip_max']:7.2f} "
-            f"{r['tip_fit_max']:7.2f} {r['eq24_max']:8.4f} "
+            f"{r['tip_fit_max']:7.2f} {r['tip_sweep_max']:7.2f} {r['eq24_max']:8.4f} "
             f"{int(r['rule_ok']):>2d}/{int(r['rule_n']):<2d} {r['len_max']:+7.2f} "
             f"{int(r['silent']):>2d}/{int(r['scans']):<3d}",
             flush=True,

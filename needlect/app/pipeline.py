@@ -138,7 +138,7 @@ def apply_calibration(scans: Sequence[ScanResult], cal: Calibration) -> list[Sca
     """The study's scans with what the sweep's calibration says of each
     (:func:`needlect.calibrate.calibrate_sweep`, given the scans in this order): a
     contradicting one ``rejected``, departing ones their warnings, and the fitted ones their
-    place in the fit."""
+    place in the fit and their ends on the sweep's lines."""
     out = list(scans)
     for i, s in enumerate(out):
         if s.measurement is None:
@@ -157,7 +157,6 @@ def apply_calibration(scans: Sequence[ScanResult], cal: Calibration) -> list[Sca
         tip_fit = root_fit = None
         if fit.phase_corrected and fit.z_fit_mm and m is not None:
             tip_fit, root_fit = axis_after_sweep(m, fit.z_fit_mm[k])
-        ends = cal.ends
         out[i] = replace(
             out[i],
             residual_mm=fit.residuals_mm[k],
@@ -165,8 +164,8 @@ def apply_calibration(scans: Sequence[ScanResult], cal: Calibration) -> list[Sca
             z_fit_se_mm=fit.z_fit_se_mm[k] if fit.z_fit_se_mm else None,
             tip_fit_mm=tip_fit,
             root_fit_mm=root_fit,
-            tip_sweep_mm=ends.tips_mm[k] if ends is not None else None,
-            root_sweep_mm=ends.roots_mm[k] if ends is not None else None,
+            tip_sweep_mm=cal.ends.tips_mm[k] if cal.ends is not None else None,
+            root_sweep_mm=cal.ends.roots_mm[k] if cal.ends is not None else None,
             outlier=k in fit.outliers,
             used_in_fit=fit.used[k],
         )

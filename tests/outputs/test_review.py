@@ -176,6 +176,23 @@ def test_needle_points_and_axis(recorded: tuple[Path, CalibrationResult, Any]) -
         assert _column(ents[f"/ct/scan_{i:02d}/needle/root"], "Points3D:labels") == [["root"]]
 
 
+def test_sweep_ends_lines_and_points(recorded: tuple[Path, CalibrationResult, Any]) -> None:
+    """The sweep's tip and root lines run from the first scan's points to the last's, and
+    every scan's points on them are logged (the failed scan has none)."""
+    _, result, ents = recorded
+    for name, attr in (("tips", "tip_sweep_mm"), ("roots", "root_sweep_mm")):
+        want = [getattr(s, attr) for s in result.scans if getattr(s, attr) is not None]
+        assert len(want) == len(Y_W) - 1
+        (pts,) = _column(ents[f"/ct/sweep_ends/{name}"], "Points3D:positions")
+        np.testing.assert_allclose(pts, want, atol=1e-4)
+    (strips,) = _column(ents["/ct/sweep_ends"], "LineStrips3D:strips")
+    tips = [s.tip_sweep_mm for s in result.scans if s.tip_sweep_mm is not None]
+    np.testing.assert_allclose(strips[0], [tips[0], tips[-1]], atol=1e-4)
+    assert _column(ents["/ct/sweep_ends"], "LineStrips3D:labels") == [
+        ["the tips' line", "the roots' line"]
+    ]
+
+
 def test_slice_image_is_windowed_uint8_and_overlay_hits_needle(
     recorded: tuple[Path, CalibrationResult, Any],
 ) -> None:
@@ -296,6 +313,7 @@ def test_blueprint_present(recorded: tuple[Path, CalibrationResult, Any]) -> Non
     assert not any("scan_01/volume" in r or "scan_01/slice" in r for r in q3d)
     # the axes after the sweep are in the recording, not in the opening view
     assert all(f"- ct/scan_{k:02d}/needle/axis_fit" in q3d for k in range(len(Y_W)))
+    assert "- ct/sweep_ends/**" in q3d
 
 
 def test_rerun_rrd_verify_accepts_file(
