@@ -161,6 +161,9 @@ class MountCalibrationResult:
     fitted: tuple[int, ...] = ()
     provenance: dict[str, Any] = field(default_factory=dict)
     consistency: SweepConsistency | None = None
+    #: the needle's ends on the sweep's tip and root lines in its commanded axes (beyond the
+    #: paper; None where no axis changes)
+    ends: SweepEnds | None = None
 
     @property
     def failed(self) -> bool:

@@ -22,12 +22,14 @@ from needlect.calibrate import (
     METHODS,
     Calibration,
     Method,
+    SweepEnds,
     angle_error_deg,
     axis_after_sweep,
     calibrate_sweep,
     length_consistency,
+    sweep_ends,
 )
-from needlect.detect import measure_needle
+from needlect.detect import NeedleMeasurement, measure_needle
 from needlect.errors import DicomError, InvalidInputError, MeasurementError
 from needlect.io.manifest import load_study, mount_problems, sweep_problems
 from needlect.io.resolve import files_by_scan_folder, resolve_scans
@@ -418,6 +420,17 @@ def calibrate_mount_study(
         )
     except InvalidInputError as exc:
         error = f"the {len(fitted)} scans measured and agreeing cannot give the mount: {exc}"
+    ends = _mount_ends(positions, [m for m in fitted_ms if m is not None], fitted)
+    if ends is not None:
+        for k, i in enumerate(fitted):
+            scans[i] = replace(
+                scans[i], tip_sweep_mm=ends.tips_mm[k], root_sweep_mm=ends.roots_mm[k]
+            )
+        ends = replace(
+            ends,
+            tips_left_out=tuple(fitted[k] for k in ends.tips_left_out),
+            roots_left_out=tuple(fitted[k] for k in ends.roots_left_out),
+        )
     return MountCalibrationResult(
         study=study,
         scans=tuple(scans),
@@ -425,6 +438,31 @@ def calibrate_mount_study(
         fit_error=error,
         fitted=fitted,
         consistency=consistency,
+        ends=ends,
+    )
+
+
+def _mount_ends(
+    positions: Sequence[tuple[float, float, float]],
+    ms: Sequence[NeedleMeasurement],
+    fitted: Sequence[int],
+) -> SweepEnds | None:
+    """A mount sweep's needle ends on its parallel tip and root lines
+    (:func:`needlect.calibrate.sweep_ends`), in the commanded axes that change over its scans;
+    None where none does."""
+    if len(fitted) != len(ms):
+        raise ValueError(f"{len(ms)} measurements for {len(fitted)} scans")
+    p = np.asarray(positions, dtype=np.float64).reshape(len(ms), 3)
+    moving = [j for j in range(3) if len(ms) and float(np.ptp(p[:, j])) > 1e-9]
+    if not moving:
+        return None
+    return sweep_ends(
+        p[:, moving],
+        [m.tip_mm for m in ms],
+        [m.root_mm for m in ms],
+        [not m.tip_at_edge for m in ms],
+        [not m.root_at_edge for m in ms],
+        axes=[("x_w_mm", "y_w_mm", "z_w_mm")[j] for j in moving],
     )
 
 

@@ -296,9 +296,14 @@ def _robust_spread(values: FloatArray) -> float:
     return float(1.4826 * np.median(np.abs(values - np.median(values))))
 
 
+def _design(y: FloatArray) -> FloatArray:
+    """``[1, y]`` per row: ``y`` one position per point, or several (a column each)."""
+    y = np.asarray(y, dtype=np.float64)
+    return np.column_stack([np.ones(len(y)), y.reshape(len(y), -1)])
+
+
 def _line_fit(y: FloatArray, points: FloatArray) -> FloatArray:
-    design = np.stack([np.ones(len(y)), y], axis=1)
-    coef, *_ = np.linalg.lstsq(design, points, rcond=None)
+    coef, *_ = np.linalg.lstsq(_design(y), points, rcond=None)
     return np.asarray(coef, dtype=np.float64)
 
 
@@ -314,17 +319,20 @@ def _place_on_line(y: FloatArray, points: FloatArray, q: FloatArray) -> tuple[fl
 
 
 def _distances(y: FloatArray, points: FloatArray, coef: FloatArray) -> FloatArray:
-    fitted = np.stack([np.ones(len(y)), y], axis=1) @ coef
+    fitted = _design(y) @ coef
     return np.asarray(np.linalg.norm(points - fitted, axis=1), dtype=np.float64)
 
 
 def trimmed_line(y: FloatArray, points: FloatArray) -> NDArray[np.bool_]:
-    """Which ``points`` lie on one straight line in ``y`` (each coordinate linear in ``y``):
-    the points furthest off it are trimmed one at a time while they lie beyond
-    CONSISTENCY_SIGMAS of the rest's scatter and CONSISTENCY_MIN_MM (at least 3 points stay)."""
+    """Which ``points`` lie on one straight line in ``y`` (each coordinate linear in ``y``; with
+    several positions per point, ``y`` a column each, linear in all of them): the points
+    furthest off it are trimmed one at a time while they lie beyond CONSISTENCY_SIGMAS of the
+    rest's scatter and CONSISTENCY_MIN_MM (at least 3 points stay, one more per position
+    beyond the first)."""
     n = len(y)
     kept = np.ones(n, dtype=bool)
-    while kept.sum() > 3:
+    least = _design(y).shape[1] + 1
+    while kept.sum() > least:
         r = _distances(y, points, _line_fit(y[kept], points[kept]))
         idx = np.flatnonzero(kept)
         worst = int(idx[np.argmax(r[idx])])

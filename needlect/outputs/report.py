@@ -36,14 +36,15 @@ def consistency_record(c: SweepConsistency | None) -> dict[str, Any] | None:
     return {"length_mm": c.length_mm, "length_spread_mm": c.length_spread_mm, "n_whole": c.n_whole}
 
 
-def ends_record(result: CalibrationResult) -> dict[str, Any] | None:
+def ends_record(result: CalibrationResult | MountCalibrationResult) -> dict[str, Any] | None:
     """The JSON of the sweep's tip and root lines (the per-scan points are in the scans)."""
     e = result.ends
     if e is None:
         return None
     return {
         "length_mm": e.length_mm,
-        "step_per_mm": e.step_per_mm,
+        "axes": list(e.axes),
+        "steps_per_mm": [list(v) for v in e.steps_per_mm],
         "tip_scatter_mm": e.tip_scatter_mm,
         "root_scatter_mm": e.root_scatter_mm,
         "tip_se_mm": e.tip_se_mm,
@@ -186,6 +187,8 @@ def mount_record(result: MountCalibrationResult) -> dict[str, Any]:
                 **scan_record(s, result.angle_tolerance_deg),
                 "x_w_mm": s.scan.x_w_mm,
                 "z_w_mm": s.scan.z_w_mm,
+                "tip_sweep_mm": s.tip_sweep_mm,
+                "root_sweep_mm": s.root_sweep_mm,
                 "axis_point_mm": (
                     None if m is None or m.axis_point_mm is None else list(m.axis_point_mm)
                 ),
@@ -252,6 +255,7 @@ def mount_record(result: MountCalibrationResult) -> dict[str, Any]:
         "sigma_along_mm": fit.sigma_along_mm if fit else None,
         "dof": fit.dof if fit else None,
         "sweep_consistency": consistency_record(result.consistency),
+        "sweep_ends": ends_record(result),
         "n_scans": len(result.scans),
         "n_used": len(result.fitted) if fit else 0,
         "angle_tolerance_deg": result.angle_tolerance_deg,

@@ -284,12 +284,14 @@ def _fit_lines(result: CalibrationResult) -> list[str]:
     return lines
 
 
-def _ends_lines(result: CalibrationResult) -> list[str]:
+def _ends_lines(result: CalibrationResult | MountCalibrationResult) -> list[str]:
     """The sweep's tip and root lines: how far the scans' own ends lie from them, which were
     left out, how well the lines place each end, and the length between them."""
     e = result.ends
     if e is None or (e.tip_scatter_mm is None and e.root_scatter_mm is None):
         return []
+    # an offset sweep's ends move on lines, a mount sweep's on planes (or through space)
+    shape = {1: "line", 2: "plane"}.get(len(e.axes), "fit")
     parts = []
     for name, scatter, se, n, left in (
         ("tips", e.tip_scatter_mm, e.tip_se_mm, e.n_tips, e.tips_left_out),
@@ -300,10 +302,12 @@ def _ends_lines(result: CalibrationResult) -> list[str]:
         which = ", ".join(str(result.scans[i].scan.index + 1) for i in left)
         out = f"; scan(s) {which} left out" if left else ""
         parts.append(
-            f"{name} {scatter:.2f} mm RMS off their line ({n} scans{out}), which places each to "
-            f"± {se:.2f} mm"
+            f"{name} {scatter:.2f} mm RMS off their {shape} ({n} scans{out}), which places each "
+            f"to ± {se:.2f} mm"
         )
-    apart = "" if e.length_mm is None else f"; the lines are parallel, {e.length_mm:.1f} mm apart"
+    apart = (
+        "" if e.length_mm is None else f"; the {shape}s are parallel, {e.length_mm:.1f} mm apart"
+    )
     return [f"needle ends over the sweep: {'; '.join(parts)}{apart} (tip_sweep_mm, root_sweep_mm)"]
 
 
@@ -586,6 +590,7 @@ def format_mount(result: MountCalibrationResult) -> str:
             )
             + "]"
         )
+    lines += _ends_lines(result)
     lines += [f"warning: {w}" for w in result.warnings]
     lines += _notes_lines(warned, noted, errors)
     return "\n".join(lines)

@@ -71,6 +71,28 @@ def test_ct_from_world_maps_commanded_moves_onto_the_measured_tips(calibrated: P
         assert np.linalg.norm(across) < 0.1
 
 
+def test_the_ends_lie_on_parallel_planes_in_the_commanded_axes(
+    mount_study: Path, calibrated: Path
+) -> None:
+    """The needle's ends over the sweep: affine in the two axes the sweep moves along, the same
+    motion for tips and roots, which is ct_from_world's columns for those axes; the points are
+    as near the true ends as the scans' own, or nearer, and the planes lie the needle's length
+    apart."""
+    truth = _read(mount_study / "truth.json")["scans"]
+    result = _read(calibrated / "calibration.json")
+    ends = result["sweep_ends"]
+    assert ends["axes"] == ["x_w_mm", "y_w_mm"]
+    assert ends["n_tips"] == ends["n_roots"] == len(result["scans"])
+    rot = np.asarray(result["ct_from_world"])
+    for axis, step in zip((0, 1), ends["steps_per_mm"], strict=True):
+        assert np.linalg.norm(np.asarray(step) - rot[:, axis]) < 2e-3
+    assert abs(ends["length_mm"] - 40.0) < 0.2
+    pairs = list(zip(result["scans"], truth, strict=True))
+    own = [math.dist(s["tip_mm"], t["tip_mm"]) for s, t in pairs]
+    placed = [math.dist(s["tip_sweep_mm"], t["tip_mm"]) for s, t in pairs]
+    assert max(placed) < 0.2 and sum(placed) <= sum(own)
+
+
 def test_the_markups_validate_against_slicers_schema(calibrated: Path) -> None:
     import jsonschema
 

@@ -31,7 +31,7 @@ def test_exact_ends_are_kept_exactly() -> None:
     for got, want in zip(e.roots_mm, roots, strict=True):
         assert got is not None and np.allclose(got, want, atol=1e-9)
     assert e.length_mm == pytest.approx(float(np.linalg.norm(NEEDLE)), abs=1e-9)
-    assert e.step_per_mm is not None and np.allclose(e.step_per_mm, STEP, atol=1e-12)
+    assert e.axes == ("y_w_mm",) and np.allclose(e.steps_per_mm, [STEP], atol=1e-12)
 
 
 def test_scattered_tips_are_placed_by_the_roots_slope_and_the_sweep() -> None:
@@ -47,12 +47,12 @@ def test_scattered_tips_are_placed_by_the_roots_slope_and_the_sweep() -> None:
         tips_seen = tips + rng.normal(0.0, 0.8 / math.sqrt(3.0), (n, 3))
         roots_seen = roots + rng.normal(0.0, 0.05 / math.sqrt(3.0), (n, 3))
         e = sweep_ends(Y_W, tips_seen, roots_seen, [True] * n, [True] * n)
-        assert e.tip_se_mm is not None and e.step_per_mm is not None
+        assert e.tip_se_mm is not None and len(e.steps_per_mm) == 1
         got = np.linalg.norm(np.array(e.tips_mm, dtype=float) - tips, axis=1)
         own += np.linalg.norm(tips_seen - tips, axis=1).tolist()
         placed += got.tolist()
         ratio.append(float(np.sqrt(np.mean(got**2))) / e.tip_se_mm)
-        slope_err.append(float(np.linalg.norm(np.asarray(e.step_per_mm) - STEP)))
+        slope_err.append(float(np.linalg.norm(np.asarray(e.steps_per_mm[0]) - STEP)))
 
     def rms(v: list[float]) -> float:
         return math.sqrt(float(np.mean(np.square(v))))
@@ -108,7 +108,7 @@ def test_scans_left_out_of_the_sweep_and_too_few_ends() -> None:
     assert few.tips_mm == (None,) * 3 and few.length_mm is None and few.n_tips == 0
     # nor do four scans at two places along y_W
     same = sweep_ends([0.0, 0.0, 20.0, 20.0], tips[:4], roots[:4], [True] * 4, [True] * 4)
-    assert same.step_per_mm is None and same.roots_mm == (None,) * 4
+    assert same.steps_per_mm == () and same.roots_mm == (None,) * 4
 
 
 def test_tips_alone_place_their_own_line() -> None:
@@ -118,3 +118,30 @@ def test_tips_alone_place_their_own_line() -> None:
     e = sweep_ends(Y_W, tips, roots, [True] * n, [False] * n)
     assert e.length_mm is None and e.n_roots == 0 and e.roots_mm == (None,) * n
     assert all(math.dist(p, t) < 1e-9 for p, t in zip(e.tips_mm, tips, strict=True))  # type: ignore[arg-type]
+
+
+def test_a_needle_moved_along_two_axes_has_its_ends_on_parallel_planes() -> None:
+    """A mount sweep: the needle moved along x_W and y_W; each end is affine in both, with one
+    motion per axis for tips and roots alike."""
+    step_x = np.array([0.17, 0.0, 0.985])
+    grid = [(x, 0.0) for x in range(0, 101, 20)] + [(0.0, y) for y in range(20, 201, 20)]
+    pos = np.array(grid, dtype=float)
+    roots = ROOT0 + np.outer(pos[:, 0], step_x) + np.outer(pos[:, 1], STEP)
+    tips = roots + NEEDLE
+    rng = np.random.default_rng(1)
+    n = len(pos)
+    tips_seen = tips + rng.normal(0.0, 0.2, (n, 3))
+    e = sweep_ends(pos, tips_seen, roots, [True] * n, [True] * n, axes=("x_w_mm", "y_w_mm"))
+    assert e.axes == ("x_w_mm", "y_w_mm") and e.n_tips == e.n_roots == n
+    # the exact roots set the motion (weighted as if they scattered 0.02 mm, the tips 0.35 mm)
+    np.testing.assert_allclose(e.steps_per_mm, [step_x, STEP], atol=2e-4)
+    placed = np.linalg.norm(np.array(e.tips_mm, dtype=float) - tips, axis=1)
+    own = np.linalg.norm(tips_seen - tips, axis=1)
+    assert math.sqrt(np.mean(placed**2)) < 0.5 * math.sqrt(np.mean(own**2))
+    assert e.length_mm == pytest.approx(float(np.linalg.norm(NEEDLE)), abs=0.2)
+    # two axes that move together cannot be told apart: no plane
+    together = np.column_stack([pos[:, 1], 2.0 * pos[:, 1]])
+    none = sweep_ends(together, tips, roots, [True] * n, [True] * n, axes=("x_w_mm", "y_w_mm"))
+    assert none.tips_mm == (None,) * n and none.steps_per_mm == ()
+    with pytest.raises(ValueError, match="2 position axes"):
+        sweep_ends(pos, tips, roots, [True] * n, [True] * n)
