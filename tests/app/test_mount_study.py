@@ -14,7 +14,7 @@ import pytest
 
 from needlect.app.cli import main
 from tests.helpers.markups import SCHEMA_PATH, problems
-from tests.helpers.rrd import read_rrd
+from tests.helpers.rrd import column, read_rrd
 
 SMALL = ["--rows", "192", "--cols", "192", "--thickness-mm", "1", "--slices", "12"]
 
@@ -105,6 +105,12 @@ def test_the_recording_shows_the_fit(calibrated: Path) -> None:
     logged = read_rrd(calibrated / "calibration.rrd")
     for path in ("/ct/mount/fitted_tips", "/ct/mount/residuals", "/ct/mount/axes", "/summary"):
         assert path in logged, sorted(logged)
+    # the ends on the sweep's planes: points, no lines (a plane has no first and last point)
+    result = _read(calibrated / "calibration.json")
+    for name, key in (("tips", "tip_sweep_mm"), ("roots", "root_sweep_mm")):
+        (points,) = column(logged[f"/ct/sweep_ends/{name}"], "Points3D:positions")
+        assert np.allclose(points, [s[key] for s in result["scans"]], atol=1e-4)
+    assert "/ct/sweep_ends" not in logged
 
 
 def test_the_summary_names_the_angles(mount_study: Path, tmp_path: Path, capsys: Any) -> None:

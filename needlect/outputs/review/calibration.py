@@ -11,9 +11,9 @@ Entity paths added (``NN`` is the scan's 0-based position in the manifest)::
                                     ``root_fit_mm``: moved along z by the sweep's correction of
                                     the scan's depth), where the fit corrected it; left out of
                                     the opening 3-D view (switch it on in the viewer)
-    ct/sweep_ends                   LineStrips3D: the sweep's tip line and root line over its
-                                    y_W (``sweep_ends``); also left out of the opening view
-    ct/sweep_ends/tips, /roots      Points3D: each scan's ``tip_sweep_mm``, ``root_sweep_mm``
+    ct/sweep_ends/**                the needle's ends on the sweep's lines
+                                    (:func:`~needlect.outputs.review.scans.log_sweep_ends`);
+                                    also left out of the opening view
     sweep/z_ct_mm                   Scalars on the y_W timeline: sub-slice z_CT per scan
     sweep/z_ct_slice_mm             Scalars: the paper's slice z_CT per scan
     sweep/z_ct_fit_mm               Scalars: the z the line was fitted to, where the fit
@@ -44,7 +44,7 @@ import numpy as np
 
 from needlect.outputs.review.layout import ct_eye, review_blueprint, slice_views
 from needlect.outputs.review.recording import StudyRecording
-from needlect.outputs.review.scans import ScanInfo, scan_title
+from needlect.outputs.review.scans import ScanInfo, log_sweep_ends, scan_title
 from needlect.outputs.review.timelines import TIMELINE_MM, sweep_timeline
 
 if TYPE_CHECKING:
@@ -55,8 +55,6 @@ if TYPE_CHECKING:
 
 #: the axis after the sweep: thinner than the scan's own (yellow), so both show where they meet
 _FIT_AXIS_COLOUR = (255, 0, 200)
-#: the sweep's tip and root lines and their points (ct/sweep_ends)
-_SWEEP_ENDS_COLOUR = (0, 200, 255)
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
@@ -278,7 +276,7 @@ class CalibrationRecording(StudyRecording):
                     ),
                     static=True,
                 )
-        self._log_ends(result)
+        log_sweep_ends(self.rec, result.scans, along_y_w=True)
         titles = [scan_title(s) for s in result.scans]
         fit = result.fit
         self.rec.log(
@@ -299,36 +297,6 @@ class CalibrationRecording(StudyRecording):
             ),
             static=True,
         )
-
-    def _log_ends(self, result: CalibrationResult) -> None:
-        """The sweep's tip and root lines, from its first scan's points to its last's, and
-        every scan's points on them."""
-        import rerun as rr
-
-        lines, labels = [], []
-        for name, points in (
-            ("tips", [s.tip_sweep_mm for s in result.scans]),
-            ("roots", [s.root_sweep_mm for s in result.scans]),
-        ):
-            placed = [(s.scan.y_w_mm, p) for s, p in zip(result.scans, points, strict=True) if p]
-            if len(placed) < 2:
-                continue
-            placed.sort(key=lambda yp: yp[0] if yp[0] is not None else 0.0)
-            lines.append(np.array([placed[0][1], placed[-1][1]]))
-            labels.append(f"the {name}' line")
-            self.rec.log(
-                f"ct/sweep_ends/{name}",
-                rr.Points3D(
-                    np.array([p for _, p in placed]), radii=0.4, colors=[_SWEEP_ENDS_COLOUR]
-                ),
-                static=True,
-            )
-        if lines:
-            self.rec.log(
-                "ct/sweep_ends",
-                rr.LineStrips3D(lines, radii=0.15, colors=[_SWEEP_ENDS_COLOUR], labels=labels),
-                static=True,
-            )
 
     def _log_sweep(self, result: CalibrationResult) -> None:
         import rerun as rr

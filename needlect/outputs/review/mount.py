@@ -11,6 +11,9 @@ Entity paths added (``NN`` is the scan's 0-based position in the manifest)::
     ct/mount/residuals          LineStrips3D: measured tip (across the needle: its axis) to fitted
     ct/mount/axes               Arrows3D: each moved robot axis, fitted freely, 100 mm long from
                                 the commanded origin's tip
+    ct/sweep_ends/tips, /roots  Points3D: each scan's ends on the sweep's planes
+                                (:func:`~needlect.outputs.review.scans.log_sweep_ends`), left
+                                out of the opening 3-D view (switch them on in the viewer)
     residuals/across_mm         Scalars on the ``scan`` timeline: the residual across the needle
     residuals/along_mm          Scalars: its signed part along the needle
     summary                     TextDocument (Markdown) + AnyValues: θ_r, the tilts, the bound
@@ -23,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from needlect.outputs.review.recording import StudyRecording
+from needlect.outputs.review.scans import log_sweep_ends
 from needlect.outputs.review.timelines import TIMELINE_SCAN
 
 if TYPE_CHECKING:
@@ -102,6 +106,7 @@ class MountRecording(StudyRecording):
         fit = result.mount
         if fit is not None:
             self._log_fit(result)
+        log_sweep_ends(self.rec, result.scans, along_y_w=False)
         self.rec.log(
             "summary",
             rr.TextDocument(mount_markdown(result), media_type=rr.MediaType.MARKDOWN),
@@ -190,7 +195,7 @@ class MountRecording(StudyRecording):
 
         result = _mount(result)
         infos = self.scan_infos()
-        contents = ["+ $origin/**"]
+        contents = ["+ $origin/**", "- ct/sweep_ends/**"]
         for info in infos[1:]:
             contents += [f"- ct/{info.name}/volume/**", f"- ct/{info.name}/slice/**"]
         view3d = rrb.Spatial3DView(

@@ -18,6 +18,11 @@ Entity paths (``NN`` is the scan's 0-based position in the manifest)::
     slices/scan_NN/needle/axis      LineStrips2D: the axis projected on that slice (pixels)
     slices/scan_NN/needle/ends      labelled Points2D: tip and root projected
 
+and, once a sweep is calibrated (:func:`log_sweep_ends`)::
+
+    ct/sweep_ends/tips, /roots      Points3D: each scan's ``tip_sweep_mm``, ``root_sweep_mm``
+    ct/sweep_ends                   LineStrips3D: an offset sweep's tip line and root line
+
 Size budget, per scan: the volume is cropped and pooled to at most
 :data:`~needlect.outputs.review.imaging.MAX_VOLUME_VOXELS` voxels (512 KiB as float16;
 :mod:`~needlect.outputs.review.imaging`); the 2-D slice is the scan's own matrix as uint8
@@ -31,6 +36,7 @@ screenshots.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -102,6 +108,43 @@ class ScanInfo:
     ends_mm: tuple[float, ...] | None  # root then tip, LPS mm
     extent_mm: float | None
     y_w_mm: float | None
+
+
+#: the sweep's tip and root lines and their points (ct/sweep_ends)
+SWEEP_ENDS_COLOUR = (0, 200, 255)
+
+
+def log_sweep_ends(
+    rec: rr.RecordingStream, scans: Sequence[ScanResult], *, along_y_w: bool
+) -> None:
+    """Every scan's tip and root on the sweep's lines (``tip_sweep_mm``, ``root_sweep_mm``) as
+    points and, ``along_y_w`` (an offset sweep), the two lines from the first scan's points to
+    the last's; a mount sweep's ends lie on planes, shown by their points alone."""
+    import rerun as rr
+
+    lines, labels = [], []
+    for name, points in (
+        ("tips", [s.tip_sweep_mm for s in scans]),
+        ("roots", [s.root_sweep_mm for s in scans]),
+    ):
+        placed = [(s.scan.y_w_mm, p) for s, p in zip(scans, points, strict=True) if p]
+        if len(placed) < 2:
+            continue
+        rec.log(
+            f"ct/sweep_ends/{name}",
+            rr.Points3D(np.array([p for _, p in placed]), radii=0.4, colors=[SWEEP_ENDS_COLOUR]),
+            static=True,
+        )
+        if along_y_w:
+            placed.sort(key=lambda yp: yp[0] if yp[0] is not None else 0.0)
+            lines.append(np.array([placed[0][1], placed[-1][1]]))
+            labels.append(f"the {name}' line")
+    if lines:
+        rec.log(
+            "ct/sweep_ends",
+            rr.LineStrips3D(lines, radii=0.15, colors=[SWEEP_ENDS_COLOUR], labels=labels),
+            static=True,
+        )
 
 
 def scan_title(result: ScanResult) -> str:
