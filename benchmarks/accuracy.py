@@ -155,6 +155,10 @@ def sweep_plan(case: Case) -> ScanPlan:
     n_slices = max(8, math.ceil(24.0 / case.spacing_mm))
     if case.tilt_deg:
         n_slices = max(n_slices, math.ceil(60.0 / case.spacing_mm))
+    # the paper's 11 scans to 200 mm are the plan's own; other counts over the same travel
+    steps: dict[str, Any] = (
+        {"y_w_mm": tuple(np.linspace(0.0, 200.0, case.n_scans))} if case.n_scans != 11 else {}
+    )
     return offset_sweep_plan(
         case.theta_r_deg,
         rows=case.rows,
@@ -166,7 +170,7 @@ def sweep_plan(case: Case) -> ScanPlan:
         tilt_deg=case.tilt_deg,
         seed=case.seed,
         interfaces=case.interfaces,
-        **({"y_w_mm": tuple(np.linspace(0.0, 200.0, case.n_scans))} if case.n_scans != 11 else {}),
+        **steps,
     )
 
 
@@ -789,8 +793,8 @@ def random_interface_rows(n: int, seed: int = 2024) -> list[InterfaceResult]:
     within = sum(
         r.m is not None
         and not r.silent
-        and ((le := r.length_err) is None or abs(le) <= PIECE_MM)
-        and ((te := r.tip_err) is None or te <= TIP_MM)
+        and ((length_e := r.length_err) is None or abs(length_e) <= PIECE_MM)
+        and ((tip_e := r.tip_err) is None or tip_e <= TIP_MM)
         for r in results
     )
     print(

@@ -81,7 +81,11 @@ def _jpeg2000_12(psnr: float) -> Codec:
 
     def run(stored: np.ndarray) -> tuple[np.ndarray, int]:
         coded = imagecodecs.jpeg2k_encode(
-            _as_12bit(stored), level=psnr, reversible=False, bitspersample=12
+            # OpenJPEG takes the target PSNR as a float; imagecodecs' annotation says int
+            _as_12bit(stored),
+            level=psnr,  # type: ignore[arg-type]
+            reversible=False,
+            bitspersample=12,
         )
         return _from_12bit(imagecodecs.jpeg2k_decode(coded)), len(coded)
 

@@ -21,13 +21,14 @@ import argparse
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 from plan_runs import THETA_R_DEG, Setting, measure
 
 from needlect.calibrate.plan import detector_z_sd_mm, plan_sweep
 
 
-def _pooled_sd(rows: list[dict]) -> tuple[float, int]:  # type: ignore[type-arg]
+def _pooled_sd(rows: list[dict[str, Any]]) -> tuple[float, int]:
     rows = [r for r in rows if r["subset"] == "all"]
     dof = sum(r["dof"] for r in rows)
     return math.sqrt(sum(r["dof"] * r["residual_sd_mm"] ** 2 for r in rows) / dof), dof

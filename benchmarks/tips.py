@@ -391,9 +391,9 @@ def main() -> int:
             yield from bevel_groups().items()
             return
         if realbg:
-            rows, said = realbg_groups(realct)
+            by_row, said = realbg_groups(realct)
             warned.update(said)
-            yield from rows.items()
+            yield from by_row.items()
             return
         yield from (interface_groups(quick) if interfaces else groups(quick)).items()
         rows, lost = random_interface_rows(20 if quick else 100)
