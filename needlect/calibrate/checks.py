@@ -3,6 +3,7 @@ agree with each other (pure)."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -323,15 +324,53 @@ def _distances(y: FloatArray, points: FloatArray, coef: FloatArray) -> FloatArra
     return np.asarray(np.linalg.norm(points - fitted, axis=1), dtype=np.float64)
 
 
+def _least_median_line(y: FloatArray, points: FloatArray) -> NDArray[np.bool_] | None:
+    """The points near the line through a minimal subset of ``points`` (two for one position,
+    one more per further position) whose residuals' median is the least: those within
+    CONSISTENCY_SIGMAS of that median's scatter (1.4826 × median) and CONSISTENCY_MIN_MM.  A
+    least-squares line is pulled off by every point that lies far from it, so that a third of
+    the scans measuring something else moves it away from the rest; the median is not moved
+    while more than half lie on the line.  None where no subset spans the positions."""
+    design = _design(y)
+    n, m = design.shape
+    if n <= m:
+        return None
+    best: tuple[float, FloatArray] | None = None
+    for subset in itertools.combinations(range(n), m):
+        rows = list(subset)
+        if np.linalg.matrix_rank(design[rows]) < m:
+            continue
+        coef = np.asarray(np.linalg.solve(design[rows], points[rows]), dtype=np.float64)
+        r = _distances(y, points, coef)
+        med = float(np.median(r))
+        if best is None or med < best[0]:
+            best = (med, r)
+    if best is None:
+        return None
+    med, r = best
+    return np.asarray(
+        r <= max(CONSISTENCY_MIN_MM, CONSISTENCY_SIGMAS * 1.4826 * med), dtype=np.bool_
+    )
+
+
+#: at most this many points are started from a least-median line (its subsets grow as n^(m))
+LEAST_MEDIAN_MAX_POINTS = 60
+
+
 def trimmed_line(y: FloatArray, points: FloatArray) -> NDArray[np.bool_]:
     """Which ``points`` lie on one straight line in ``y`` (each coordinate linear in ``y``; with
-    several positions per point, ``y`` a column each, linear in all of them): the points
-    furthest off it are trimmed one at a time while they lie beyond CONSISTENCY_SIGMAS of the
-    rest's scatter and CONSISTENCY_MIN_MM (at least 3 points stay, one more per position
-    beyond the first)."""
+    several positions per point, ``y`` a column each, linear in all of them): the points that
+    lie on the least-median line (:func:`_least_median_line`) first, then the points furthest
+    off the kept points' least-squares line trimmed one at a time while they lie beyond
+    CONSISTENCY_SIGMAS of the rest's scatter and CONSISTENCY_MIN_MM (at least 3 points stay,
+    one more per position beyond the first)."""
     n = len(y)
-    kept = np.ones(n, dtype=bool)
     least = _design(y).shape[1] + 1
+    kept = np.ones(n, dtype=bool)
+    if least < n <= LEAST_MEDIAN_MAX_POINTS:
+        start = _least_median_line(y, points)
+        if start is not None and start.sum() >= least:
+            kept = start
     while kept.sum() > least:
         r = _distances(y, points, _line_fit(y[kept], points[kept]))
         idx = np.flatnonzero(kept)

@@ -166,6 +166,24 @@ def test_a_wrong_y_w_is_named_with_the_y_w_that_fits() -> None:
     assert "y_w_mm" not in str(c.contradictions[3])
 
 
+def test_four_scans_of_eleven_that_measured_something_else_leave_the_seven_standing() -> None:
+    """Four scans whose tips and roots lie 40-130 mm off (a skull edge taken, as on a 2.5 mm
+    tilted head series where only a 9 mm stub of a 20 G needle is in view): a least-squares line
+    through all eleven ends lies far from every one, and trimmed from it, each scan lay more
+    than 10 mm off and the whole sweep was left out. From the line the median of the ends
+    gives, the four are the ones left out."""
+    s = _sweep()
+    rng = np.random.default_rng(5)
+    for i, off in zip((1, 2, 6, 7), (120.0, 125.0, 65.0, 45.0), strict=True):
+        shift = off * np.array([0.6, 0.6, 0.0]) + rng.normal(0.0, 5.0, 3)
+        s["tips_mm"][i] = s["tips_mm"][i] + shift
+        s["roots_mm"][i] = s["roots_mm"][i] + 0.9 * shift
+    c = sweep_consistency(**s)
+    assert [i for i, r in enumerate(c.contradictions) if r] == [1, 2, 6, 7]
+    assert all("measured something else" in str(c.contradictions[i]) for i in (1, 2, 6, 7))
+    assert not any(c.warnings[i] for i in (0, 3, 4, 5, 8, 9, 10))
+
+
 def _about_x(direction: np.ndarray, deg: float) -> np.ndarray:
     """``direction`` turned by ``deg`` about the CT's x axis."""
     a = math.radians(deg)
