@@ -39,6 +39,17 @@ scans' tips lie in bone (shorter sweeps over flatter bone).  Columns:
 Targets: θ_r ≤ 0.02° at 1 mm, ≤ 0.03° at 2.5 mm, ≤ 0.05° at 4–5 mm; z ≤ 0.05 / 0.10 / 0.15 mm
 at 1 / 2.5 / 5 mm; tip ≤ 0.5 mm; length ≤ 1 mm; silent pieces 0.
 
+``--random N`` draws instead N sweeps a series (``--seed``): θ_r from −20° to 20°, an 18, 16 or
+20 G needle, half of them with the middle needle at an x_CT from −30 to 30 mm (the rest over
+the body's centre), three in ten with tips in bone and the rest 10–60 mm deep; the travel is
+the longest that fits, as for the rows (a draw the series cannot hold is drawn again).  Per
+series: the sweeps and those fitted; θ_r's error (median, 90th percentile, worst), how many
+are beyond the series' target (3 mm: 0.035°, between the 2.5 and 4 mm ones), and how many
+intervals hold the truth; the sweeps' worst tips (``tip``: the scans' own, after the sweep's
+depth correction; ``swp``: ``tip_sweep_mm``), median and worst; the worst length; the silent
+pieces, the scans not measured, and the scans left out as contradicting their sweep.
+Then each sweep beyond a target, or with scans not measured or left out, by its draw.
+
 ``--verification`` prints instead, per series, a position check (y_d) and a posture check
 (φ_A) written by ``needlect synth --background --kind ...`` (compensated with the true θ_r;
 the paper's range, shrunk where the body is small) and verified by ``needlect verify``
@@ -59,6 +70,7 @@ the paper's range, shrunk where the body is small) and verified by ``needlect ve
     .venv/bin/python benchmarks/realbg.py --series philips-1mm --keep out/realbg
     .venv/bin/python benchmarks/realbg.py --realct DIR      # the series from elsewhere
     .venv/bin/python benchmarks/realbg.py --verification    # the verification rows
+    .venv/bin/python benchmarks/realbg.py --random 10       # random sweeps (about 5 minutes)
 """
 
 from __future__ import annotations
@@ -249,6 +261,8 @@ def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
     fit = result.fit
     return {
         "theta": abs(fit.theta_r_deg - theta) if fit is not None else math.nan,
+        "covers": fit is not None and fit.theta_r_ci95_deg[0] <= theta <= fit.theta_r_ci95_deg[1],
+        "rejected": sum(s.rejected is not None for s in result.scans),
         "alias": (
             fit.phase_alias_bound_deg
             if fit is not None and fit.phase_alias_bound_deg is not None
@@ -392,6 +406,112 @@ def verification_table(args: argparse.Namespace) -> None:
     )
 
 
+#: the series ``--random`` draws its sweeps on, and the θ_r target at their slice thickness
+RANDOM_SERIES = (
+    ("philips-head-bone-1mm", "philips 1mm", 0.02),
+    ("philips-head-tilt16.5", "philips 2.5mm tilt", 0.03),
+    ("ge-head-tilt18.5-uneven", "ge 4/7mm tilt", 0.05),
+    ("totalseg-pelvis-implant-3mm", "pelvis 3mm", 0.035),
+)
+
+
+def random_sweep(rng: np.random.Generator) -> BackgroundSweep:
+    """A random placement of the offset sweep's needle (see ``--random`` in the module
+    docstring): θ_r, gauge, place across the body, and the tip's depth or a tip in bone."""
+    draw: dict[str, Any] = {
+        "theta_r_deg": float(rng.uniform(-20.0, 20.0)),
+        "gauge": int(rng.choice([16, 18, 20])),
+    }
+    if rng.random() < 0.5:
+        draw["center_x_mm"] = float(rng.uniform(-30.0, 30.0))
+    if rng.random() < 0.3:
+        draw["tip_in_bone"] = True
+    else:
+        draw["tip_depth_mm"] = float(rng.uniform(10.0, 60.0))
+    return BackgroundSweep(**draw)
+
+
+def _sweep_label(sweep: BackgroundSweep) -> str:
+    where = "" if sweep.center_x_mm is None else f" x {sweep.center_x_mm:+.0f} mm"
+    tip = "tips in bone" if sweep.tip_in_bone else f"tip {sweep.tip_depth_mm:.0f} mm deep"
+    return f"θ_r {sweep.theta_r_deg:+.1f}° {sweep.gauge} G{where} {tip}"
+
+
+def random_table(args: argparse.Namespace) -> None:
+    """``--random N``: N random sweeps a series (:func:`random_sweep`), each written and
+    calibrated as the rows are; per series the spread of the rows' figures, then the sweeps
+    beyond a target."""
+    n, seed = int(args.random), int(args.seed)
+    header = (
+        f"{'series':20s} {'sweeps':>6s} {'fit':>4s} {'θ med°':>7s} {'θ p90°':>7s} {'θ max°':>7s} "
+        f"{'>tgt':>4s} {'CI':>5s} {'tip med':>7s} {'tip max':>7s} {'swp med':>7s} {'swp max':>7s} "
+        f"{'len max':>7s} {'silent':>6s} {'unmeas':>6s} {'rej':>4s}"
+    )
+    print(f"random real-background sweeps from {args.realct} (seed {seed}, {n} a series)\n")
+    print(header)
+    print("-" * len(header))
+    misses: list[str] = []
+    t_all = time.time()
+    with tempfile.TemporaryDirectory(prefix="needlect-realbg-") as tmp:
+        work = Path(tmp)
+        for j, (archive, label, target) in enumerate(RANDOM_SERIES):
+            if not (args.realct / f"{archive}.tar.xz").is_file():
+                print(f"{label:20s} (skipped: its archive is absent)")
+                continue
+            series = extract(args.realct, archive, work / "series")
+            rng = np.random.default_rng([seed, j])
+            rows: list[dict[str, Any]] = []
+            for k in range(n):
+                for _attempt in range(5):  # a placement the series cannot hold is drawn again
+                    sweep = random_sweep(rng)
+                    row = Row(f"r{k}", archive, f"{label} {_sweep_label(sweep)}", sweep)
+                    try:
+                        r = run_row(row, series, (args.keep or work / "studies") / f"{j}-{k}")
+                    except InvalidInputError:
+                        continue
+                    r["label"] = row.label
+                    rows.append(r)
+                    break
+            fitted = [r for r in rows if not math.isnan(r["theta"])]
+            theta = np.array([r["theta"] for r in fitted])
+            over = [r for r in fitted if r["theta"] > target]
+
+            def q(v: list[float], p: float) -> float:
+                return float(np.percentile(v, p)) if v else math.nan
+
+            tips = [r["tip_max"] for r in rows]
+            swp = [r["tip_sweep"] for r in rows if not math.isnan(r["tip_sweep"])]
+            print(
+                f"{label:20s} {len(rows):6d} {len(fitted):4d} {_num(q(list(theta), 50), 7, 4)} "
+                f"{_num(q(list(theta), 90), 7, 4)} {_num(q(list(theta), 100), 7, 4)} "
+                f"{len(over):4d} {sum(r['covers'] for r in fitted):2d}/{len(fitted):<2d} "
+                f"{_num(q(tips, 50), 7, 2)} {_num(q(tips, 100), 7, 2)} {_num(q(swp, 50), 7, 2)} "
+                f"{_num(q(swp, 100), 7, 2)} {_num(q([r['len_max'] for r in rows], 100), 7, 2)} "
+                f"{sum(r['silent'] for r in rows):6d} "
+                f"{sum(r['n'] - r['measured'] for r in rows):6d} "
+                f"{sum(r['rejected'] for r in rows):4d}",
+                flush=True,
+            )
+            for r in rows:
+                said = []
+                if math.isnan(r["theta"]):
+                    said.append("no θ_r")
+                elif r["theta"] > target:
+                    said.append(f"θ_r {r['theta']:.4f}° off (target {target:g}°)")
+                if r["measured"] < r["n"]:
+                    said.append(f"{r['n'] - r['measured']} scans not measured")
+                if r["rejected"]:
+                    said.append(f"{r['rejected']} scans left out")
+                if r["silent"]:
+                    said.append(f"{r['silent']} silent pieces")
+                if said:
+                    travel = f"travel {r['travel']:.0f} mm"
+                    misses.append(f"  {r['label']} ({travel}): {'; '.join(said)}")
+    print(f"\nsweeps beyond a target, or with scans not measured or left out: {len(misses)}")
+    print("\n".join(misses))
+    print(f"\n(θ in degrees, the rest in mm; {time.time() - t_all:.0f} s)")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="one row per series")
@@ -406,6 +526,10 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="the verification rows (a position and a posture check per series) instead",
     )
+    parser.add_argument(
+        "--random", type=int, metavar="N", help="N random sweeps a series instead (see above)"
+    )
+    parser.add_argument("--seed", type=int, default=1, help="the draws of --random (1)")
     parser.add_argument("--realct", type=Path, default=REALCT, help="folder of the archives")
     parser.add_argument("--keep", type=Path, help="write the studies here (default: temporary)")
     args = parser.parse_args(argv)
@@ -414,6 +538,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.verification:
         verification_table(args)
+        return 0
+    if args.random:
+        random_table(args)
         return 0
     rows = [r for r in ROWS if (r.key in args.series if args.series else r.quick or not args.quick)]
     header = (
