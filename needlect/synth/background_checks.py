@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from needlect.errors import InvalidInputError
+from needlect.io.study import DEFAULT_NEEDLE_DIAMETER_MM
 from needlect.synth.background import FloatArray
 from needlect.synth.background_sweep import (
     BONE_HU,
@@ -338,9 +339,12 @@ def _plan(
     defaults = POSITION_DEFAULTS if check.kind == "position-check" else POSTURE_DEFAULTS
     paper_stop, paper_step = defaults[axis]
     shrunk = check.stop is None and stop < paper_stop - 1e-9
+    # the needle as a lab that knows it writes it: its bevel, and a gauge not the default's
     top: dict[str, Any] = {}
     if check.bevel_deg < 90.0:
         top = {"needle_bevel_deg": float(check.bevel_deg), "needle_diameter_mm": diameter}
+    elif abs(diameter - DEFAULT_NEEDLE_DIAMETER_MM) > 1e-9:
+        top = {"needle_diameter_mm": diameter}
     est = setup.theta_r_est_deg
     how = f"compensated with theta_r = {est:g} deg" if est is not None else "uncompensated"
     if setup.mount_est is not None:

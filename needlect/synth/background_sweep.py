@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect.errors import InvalidInputError
+from needlect.io.study import DEFAULT_NEEDLE_DIAMETER_MM
 from needlect.synth.background import FloatArray
 from needlect.synth.phantom import METAL_HU, Needle, gauge_diameter_mm
 from needlect.volume import CTVolume
@@ -435,9 +436,12 @@ def plan_background_sweep(volume: CTVolume, sweep: BackgroundSweep) -> Backgroun
         "diameter_mm": diameter,
         "needle_length_mm": planned[0].needle.length_mm,
     }
+    # the needle as a lab that knows it writes it: its bevel, and a gauge not the default's
     top: dict[str, Any] = {}
     if sweep.bevel_deg < 90.0:
         top = {"needle_bevel_deg": float(sweep.bevel_deg), "needle_diameter_mm": diameter}
+    elif abs(diameter - DEFAULT_NEEDLE_DIAMETER_MM) > 1e-9:
+        top = {"needle_diameter_mm": diameter}
     return BackgroundPlan(
         scans=tuple(planned),
         truth={"theta_r_deg": float(sweep.theta_r_deg), "plan": params},

@@ -293,3 +293,21 @@ def test_background_refuses_phantom_options_and_writing_into_the_series(
     assert main(["synth", str(HEAD_1MM / "study"), "--background", str(HEAD_1MM)]) == 2
     assert "never modified" in capsys.readouterr().err
     assert tree_digest(HEAD_1MM) == before and not (HEAD_1MM / "study").exists()
+
+
+def test_a_needle_of_another_gauge_is_named_in_study_toml() -> None:
+    """A study says what its needle is, as a lab that knows it writes it: an 18 G needle is the
+    manifest's default and needs no word, a 20 G one its diameter (without it the detector
+    looks for an 18 G needle's signal and refuses the thinner one as not metal)."""
+    from needlect.io.study import DEFAULT_NEEDLE_DIAMETER_MM
+    from needlect.synth.background_sweep import BackgroundSweep, plan_background_sweep
+    from needlect.synth.phantom import gauge_diameter_mm
+
+    volume = read_background(HEAD_1MM).volume
+    where = {"travel_mm": 30.0, "n_scans": 4, "tip_depth_mm": 12.0, "center_x_mm": 0.0}
+    plan = plan_background_sweep(volume, BackgroundSweep(gauge=18, center_z_mm=813.7, **where))
+    assert gauge_diameter_mm(18) == pytest.approx(DEFAULT_NEEDLE_DIAMETER_MM)
+    assert "needle_diameter_mm" not in plan.manifest_top
+    plan = plan_background_sweep(volume, BackgroundSweep(gauge=20, center_z_mm=813.7, **where))
+    assert plan.manifest_top == {"needle_diameter_mm": pytest.approx(gauge_diameter_mm(20))}
+    assert plan.manifest_top["needle_diameter_mm"] < 1.0
