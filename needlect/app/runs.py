@@ -97,7 +97,7 @@ class StudyKind(Generic[Result]):
 
 
 def calibration_kind(
-    method: Method = "subslice", exclude_outliers: bool = False
+    method: Method = "subslice", exclude_outliers: bool = True
 ) -> StudyKind[CalibrationResult]:
     """An offset sweep calibrated (:func:`needlect.app.pipeline.calibrate_study`)."""
 

@@ -20,8 +20,9 @@ Outliers: each scan's externally studentised residual (its residual against the 
 without it) is compared with the two-sided Bonferroni critical value at α = 0.05
 (``t(1 − 0.025/n, n − 3)``).  A scan is flagged only when it is also off the line by more than
 ``min_outlier_mm`` (default 0.2 mm), so that a sweep measured to a few hundredths of a millimetre
-does not flag harmless scatter.  Flagged scans are reported; they are left out of the fit only
-when asked (``exclude_outliers=True``).
+does not flag harmless scatter.  Flagged scans are reported; :func:`fit_sweep` leaves them out
+when asked (``exclude_outliers=True``), :func:`calibrate_sweep` (and ``needlect calibrate``)
+unless asked to keep them.
 
 The package's modules: :mod:`~needlect.calibrate.line` (the least-squares line, outliers,
 eq. 24), :mod:`~needlect.calibrate.phase` (the slices' sampling bias),
@@ -83,6 +84,7 @@ from needlect.calibrate.predict import (
 )
 from needlect.calibrate.sweep import (
     METHODS,
+    OUTLIER_EXCLUDE_MIN_SCANS,
     Calibration,
     Method,
     axis_after_sweep,
@@ -103,6 +105,7 @@ __all__ = [
     "METHODS",
     "MIN_OUTLIER_MM",
     "MOTION_SIGMAS",
+    "OUTLIER_EXCLUDE_MIN_SCANS",
     "PHASE_ALIAS_WARN_DEG",
     "PITCH_TOLERANCE_DEG",
     "PROFILE_MIN_SCANS",

@@ -37,6 +37,11 @@ if TYPE_CHECKING:
 #: paper's slice rule (``z_ct_slice_mm``, §V.A)
 Method = Literal["subslice", "paper"]
 METHODS: tuple[Method, ...] = ("subslice", "paper")
+#: the fewest measured scans whose flagged outliers are left out of the fit: with fewer, the
+#: line through the others (three or four scans, one or two degrees of freedom) can fit them by
+#: chance to a micrometre, and the test flags a scan that is not off (the outliers are still
+#: reported, and kept)
+OUTLIER_EXCLUDE_MIN_SCANS = 6
 
 Vector = tuple[float, float, float]
 
@@ -61,6 +66,8 @@ class Calibration:
     direction: SweepDirection | None = None
     #: the needle's ends on the sweep's lines, per fitted measurement (None without a fit)
     ends: SweepEnds | None = None
+    #: whether the fit left its flagged outliers out (asked, with enough scans to test them)
+    outliers_excluded: bool = False
 
 
 def axis_after_sweep(m: NeedleMeasurement, z_fit_mm: float) -> tuple[Vector, Vector]:
@@ -111,16 +118,17 @@ def calibrate_sweep(
     measurements: Sequence[NeedleMeasurement | None],
     *,
     method: Method = "subslice",
-    exclude_outliers: bool = False,
+    exclude_outliers: bool = True,
     ideal_directions: Sequence[Vector | None] | None = None,
 ) -> Calibration:
     """Calibrate one offset sweep: the commanded ``y_w_mm`` of every scan and its measured
     needle (None where none was measured), in the manifest's order (see the module docstring).
 
     A y_W of None cannot be fitted (a verification study's scans have none).  ``method``
-    chooses the z fitted; ``exclude_outliers`` leaves the fit's flagged outliers out
-    of it; ``ideal_directions``, one per scan, the manifest's ``ideal_direction_ct`` (None where
-    it gives none), gives the sweep direction its angle error.  A sweep that cannot be fitted
+    chooses the z fitted; ``exclude_outliers`` (the default) leaves the fit's flagged outliers
+    out of it where OUTLIER_EXCLUDE_MIN_SCANS or more scans are measured;
+    ``ideal_directions``, one per scan, the manifest's ``ideal_direction_ct`` (None where it
+    gives none), gives the sweep direction its angle error.  A sweep that cannot be fitted
     (fewer than three scans left, all y_W equal, no angle) has ``fit`` None and says why in
     ``fit_error``.
     """
@@ -139,10 +147,10 @@ def calibrate_sweep(
     else:
         z = [m.z_ct_slice_mm for m in ms]
         grids = signals = None
+    # too few scans leave the outlier test a line the rest fit by chance: kept, reported
+    exclude = exclude_outliers and len(ms) >= OUTLIER_EXCLUDE_MIN_SCANS
     try:
-        fit = fit_sweep(
-            y, z, exclude_outliers=exclude_outliers, slice_grids=grids, slice_signals=signals
-        )
+        fit = fit_sweep(y, z, exclude_outliers=exclude, slice_grids=grids, slice_signals=signals)
     except FitError as exc:
         failed = len(measurements) - len(fitted)
         why = f" ({failed} of {len(measurements)} scans had no measurement)" if failed else ""
@@ -177,4 +185,6 @@ def calibrate_sweep(
         [not m.root_at_edge for m in ms],
         use=fit.used,
     )
-    return Calibration(consistency, rejected, departs, fitted, fit, None, motion, direction, ends)
+    return Calibration(
+        consistency, rejected, departs, fitted, fit, None, motion, direction, ends, exclude
+    )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 
+from needlect.calibrate import OUTLIER_EXCLUDE_MIN_SCANS
 from needlect.io.study import Study
 from needlect.notes import group_gaps, split_notes, without_file_names
 from needlect.results import (
@@ -242,11 +243,15 @@ def _fit_lines(result: CalibrationResult) -> list[str]:
     ]
     if fit.outliers:
         which = ", ".join(str(result.scans[i].scan.index + 1) for i in fit.outliers)
-        action = (
-            "excluded from the fit"
-            if result.exclude_outliers
-            else "kept in the fit; rerun with --exclude-outliers to refit without"
-        )
+        if result.exclude_outliers:
+            action = "excluded from the fit; --keep-outliers fits them too"
+        elif fit.n_used < OUTLIER_EXCLUDE_MIN_SCANS:
+            action = (
+                f"kept in the fit: with fewer than {OUTLIER_EXCLUDE_MIN_SCANS} scans the others "
+                "can lie on a line by chance, and the check is too weak to leave one out"
+            )
+        else:
+            action = "kept in the fit (--keep-outliers); without it they are excluded"
         lines.append(f"outlier scan(s): {which} ({action})")
     angles = [s.angle_error_deg for s in result.scans if s.angle_error_deg is not None]
     if angles:

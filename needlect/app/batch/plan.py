@@ -140,7 +140,7 @@ class StudyJob:
     study_dir: str
     out_dir: str
     method: str = "subslice"
-    exclude_outliers: bool = False
+    exclude_outliers: bool = True
     rrd: bool = False
     sr: bool = False
     force: bool = False
@@ -163,7 +163,7 @@ def plan_jobs(
     out: str | Path | None = None,
     *,
     method: str = "subslice",
-    exclude_outliers: bool = False,
+    exclude_outliers: bool = True,
     rrd: bool = False,
     sr: bool = False,
     force: bool = False,

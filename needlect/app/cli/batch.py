@@ -7,7 +7,7 @@ import argparse
 import sys
 from typing import Any
 
-from needlect.app.cli.common import HelpFormatter, capped_jobs
+from needlect.app.cli.common import HelpFormatter, add_outlier_options, capped_jobs
 
 EPILOG = """\
 output (default ROOT/needlect-batch/):
@@ -63,11 +63,7 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default="subslice",
         help="as calibrate's: fit the sub-slice z or the paper's chosen-slice z",
     )
-    p.add_argument(
-        "--exclude-outliers",
-        action="store_true",
-        help="as calibrate's: refit each sweep without the scans the outlier check flags",
-    )
+    add_outlier_options(p, "as calibrate's: ")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -86,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         args.root,
         args.out,
         method=args.method,
-        exclude_outliers=args.exclude_outliers,
+        exclude_outliers=args.exclude_outliers is not False,
         rrd=args.rrd,
         sr=args.sr,
         force=args.force,

@@ -223,3 +223,26 @@ def _matrix(value: Any) -> Any:
     except (TypeError, ValueError):
         return None
     return m if m.shape == (3, 3) else None
+
+
+def add_outlier_options(p: argparse.ArgumentParser, prefix: str) -> None:
+    """``--exclude-outliers`` (the default) and ``--keep-outliers``, shared by calibrate and
+    batch; ``exclude_outliers`` is None where neither is given."""
+    group = p.add_mutually_exclusive_group()
+    group.add_argument(
+        "--exclude-outliers",
+        dest="exclude_outliers",
+        action="store_const",
+        const=True,
+        default=None,
+        help=f"{prefix}fit the line without the scans the outlier check flags (the default; "
+        "they are always reported)",
+    )
+    group.add_argument(
+        "--keep-outliers",
+        dest="exclude_outliers",
+        action="store_const",
+        const=False,
+        help=f"{prefix}fit every measured scan that agrees with the sweep, the outliers too "
+        "(the paper's plain eq. 17)",
+    )

@@ -12,6 +12,7 @@ from typing import Any
 from needlect.app.cli.common import (
     TAIL_CODES,
     HelpFormatter,
+    add_outlier_options,
     capped_jobs,
     new_command,
     positive_int,
@@ -68,11 +69,7 @@ def add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         default="subslice",
         help="fit the sub-slice z (default) or the paper's chosen-slice z",
     )
-    p.add_argument(
-        "--exclude-outliers",
-        action="store_true",
-        help="refit without the scans the outlier check flags (they are always reported)",
-    )
+    add_outlier_options(p, "")
 
 
 def _add_output_options(p: argparse.ArgumentParser, result: str) -> None:
@@ -341,7 +338,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     study_dir = _study_dir(args, "calibration", " (or --check RESULT.json)")
     if _manifest_kind(study_dir) == "mount-sweep":
         return _run_mount(args, study_dir)
-    kind = calibration_kind(args.method, args.exclude_outliers)
+    kind = calibration_kind(args.method, args.exclude_outliers is not False)
     return _run_kind(args, kind, study_dir, format_calibration, _calibration_errors)
 
 
@@ -362,10 +359,10 @@ def _run_mount(args: argparse.Namespace, study_dir: Any) -> int:
     from needlect.errors import InvalidInputError
     from needlect.outputs.summary import format_mount
 
-    if args.method != "subslice" or args.exclude_outliers:
+    if args.method != "subslice" or args.exclude_outliers is not None:
         raise InvalidInputError(
-            f"{study_dir}: is a mount-sweep; --method and --exclude-outliers apply to an "
-            "offset-sweep's line fit (eq. 17), not to the mount's rotation fit"
+            f"{study_dir}: is a mount-sweep; --method and --exclude-outliers / --keep-outliers "
+            "apply to an offset-sweep's line fit (eq. 17), not to the mount's rotation fit"
         )
     return _run_kind(args, mount_kind(), study_dir, format_mount, _calibration_errors)
 
