@@ -42,12 +42,13 @@ at 1 / 2.5 / 5 mm; tip ≤ 0.5 mm; length ≤ 1 mm; silent pieces 0.
 ``--random N`` draws instead N sweeps a series (``--seed``): θ_r from −20° to 20°, an 18, 16 or
 20 G needle, half of them with the middle needle at an x_CT from −30 to 30 mm (the rest over
 the body's centre), three in ten with tips in bone and the rest 10–60 mm deep; the travel is
-the longest that fits, as for the rows (a draw the series cannot hold is drawn again).  Per
-series: the sweeps and those fitted; θ_r's error (median, 90th percentile, worst), how many
-are beyond the series' target (3 mm: 0.035°, between the 2.5 and 4 mm ones), and how many
-intervals hold the truth; the sweeps' worst tips (``tip``: the scans' own, after the sweep's
-depth correction; ``swp``: ``tip_sweep_mm``), median and worst; the worst length; the silent
-pieces, the scans not measured, and the scans left out as contradicting their sweep.
+the longest that fits, as for the rows (a draw the series cannot hold, or whose needle shows
+less than 30 mm in the field of view, is drawn again).  Per series: the sweeps and those
+fitted; θ_r's error (median, 90th percentile, worst), how many are beyond the series' target
+(3 mm: 0.035°, between the 2.5 and 4 mm ones), and how many intervals hold the truth; the
+sweeps' worst tips (``tip``: the scans' own, after the sweep's depth correction; ``swp``:
+``tip_sweep_mm``), median and worst; the worst length; the silent pieces, the scans not
+measured, and the scans left out as contradicting their sweep.
 Then each sweep beyond a target, or with scans not measured or left out, by its draw.
 
 ``--verification`` prints instead, per series, a position check (y_d) and a posture check
@@ -415,6 +416,12 @@ RANDOM_SERIES = (
 )
 
 
+#: a random draw whose needle shows less than this in the field of view is drawn again (the
+#: Philips 2.5 mm series' top ends 9 mm above the skull where most tips lie in bone: a needle
+#: stub no lab calibrates with, which every scan loses to the skull's edges)
+RANDOM_MIN_NEEDLE_MM = 30.0
+
+
 def random_sweep(rng: np.random.Generator) -> BackgroundSweep:
     """A random placement of the offset sweep's needle (see ``--random`` in the module
     docstring): θ_r, gauge, place across the body, and the tip's depth or a tip in bone."""
@@ -459,11 +466,18 @@ def random_table(args: argparse.Namespace) -> None:
                 print(f"{label:20s} (skipped: its archive is absent)")
                 continue
             series = extract(args.realct, archive, work / "series")
+            volume = read_background(series).volume
             rng = np.random.default_rng([seed, j])
             rows: list[dict[str, Any]] = []
             for k in range(n):
-                for _attempt in range(5):  # a placement the series cannot hold is drawn again
+                for _attempt in range(10):  # a placement the series cannot hold is drawn again
                     sweep = random_sweep(rng)
+                    try:
+                        shown = plan_background_sweep(volume, sweep).scans[0].needle.length_mm
+                    except InvalidInputError:
+                        continue
+                    if shown < RANDOM_MIN_NEEDLE_MM:
+                        continue
                     row = Row(f"r{k}", archive, f"{label} {_sweep_label(sweep)}", sweep)
                     try:
                         r = run_row(row, series, (args.keep or work / "studies") / f"{j}-{k}")
