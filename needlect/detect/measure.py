@@ -88,6 +88,8 @@ AXIS_TURN_WARN_DEG = 1.5
 #: one that stands less than WEAK_METAL_FRACTION of it is measured and warned of (a metal
 #: artefact reduction lowers a needle's HU; so does a phantom's needle of too little density).
 METAL_EXCESS_5MM_HU = 1400.0
+#: the width a needle's image adds to its diameter in the image plane (mm): the scanner's blur
+METAL_SPREAD_MM = 1.0
 SOFT_TISSUE_HU = 40.0
 NOT_METAL_FRACTION = 0.15
 WEAK_METAL_FRACTION = 0.3
@@ -593,10 +595,16 @@ def expected_metal_excess_hu(
     ``volume``'s slices (HU): ``METAL_EXCESS_5MM_HU`` for an 18 G (1.27 mm) needle in 5 mm
     slices, scaled with the needle's cross-section and inversely with the slice thickness (the
     share of a slice the needle fills; at most 4x, thin slices), capped at the scanner's clip
-    above soft tissue."""
+    above soft tissue; on pixels wider than the needle's footprint (its diameter and
+    METAL_SPREAD_MM of blur) a pixel holds half of it at worst, so the value falls with the
+    pixel: to 0.38 of it on 3 mm pixels for an 18 G needle (the pelvis of ``../shared/realct``,
+    where an 18 G needle in the air stands 230 HU above soft tissue and was refused)."""
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     d = max(float(needle_diameter_mm), 0.1)
     value = METAL_EXCESS_5MM_HU * (d / 1.27) ** 2 * min(4.0, 5.0 / max(thickness, 0.1))
+    # pixels wider than the needle's blurred footprint share it between two columns at worst
+    pixel = float(max(volume.pixel_spacing_mm))
+    value *= min(1.0, (d + METAL_SPREAD_MM) / (2.0 * pixel))
     if clip_top_hu is not None:
         value = min(value, clip_top_hu - SOFT_TISSUE_HU)
     return float(value)

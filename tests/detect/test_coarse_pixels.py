@@ -76,3 +76,33 @@ def test_pixels_that_leave_less_room_than_the_tip_target_give_no_such_warning() 
     across, warnings = _measured(2.0, 0.15)
     assert 0.2 < abs(across) < 0.5
     assert not _unresolved(warnings), warnings
+
+
+def test_a_needle_in_the_air_between_two_wide_columns_is_metal() -> None:
+    """An 18 G needle mostly in the air, straddling two 3 mm pixel columns on 3 mm slices: its
+    pixels are mostly air, and it stands little above soft tissue, far less than a needle on
+    fine pixels does; it is measured whole, as metal.  (On the pelvis of ``../shared/realct`` one
+    scan's needle so placed was refused as not metal, measured against the fine pixels' figure,
+    where a bony edge competed with it; this scene has no such rival, and passes either way: it
+    guards the measurement, the real sweep of ``benchmarks/realbg.py --random`` shows the
+    fault.)"""
+    pixel_mm = 3.0
+    n = round(150.0 / pixel_mm)
+    geometry = ScanGeometry(
+        rows=n,
+        cols=n,
+        pixel_mm=(pixel_mm, pixel_mm),
+        slice_thickness_mm=3.0,
+        slice_spacing_mm=3.0,
+        n_slices=12,
+        z_start_mm=-16.5,
+        center_xy_mm=(0.0, 0.0),
+    )
+    x = _column_centre_x_mm(render_volume(geometry, (), BODY, OPTIONS)) + 0.5 * pixel_mm
+    needle = Needle((x, 0.0, 0.7), (x, -70.0, 0.7))  # the body's top is at y = -10 mm
+    # a coarse matrix's kernel blurs by a fraction of its pixel (synth --background: 0.4 pixel)
+    blurred = RenderOptions(noise_hu=15.0, seed=1, kernel_sigma_mm=0.4 * pixel_mm)
+    volume = render_volume(geometry, needle, BODY, blurred)
+    m = measure_needle(volume, needle.direction)
+    assert abs(m.length_mm - needle.length_mm) < 3.0
+    assert not any(w.startswith("faint for a metal needle") for w in m.warnings)
