@@ -25,11 +25,10 @@ def _column_centre_x_mm(volume: CTVolume) -> float:
     return float(x)
 
 
-def _measured(pixel_mm: float, phase_px: float) -> tuple[float, tuple[str, ...]]:
-    """A vertical 1.27 mm needle ``phase_px`` pixels off a column centre, on ``pixel_mm``
-    pixels: the tip's error across the needle (mm) and the warnings."""
+def _geometry(pixel_mm: float) -> ScanGeometry:
+    """150 mm across on ``pixel_mm`` pixels, twelve 3 mm slices."""
     n = round(150.0 / pixel_mm)
-    geometry = ScanGeometry(
+    return ScanGeometry(
         rows=n,
         cols=n,
         pixel_mm=(pixel_mm, pixel_mm),
@@ -39,6 +38,12 @@ def _measured(pixel_mm: float, phase_px: float) -> tuple[float, tuple[str, ...]]
         z_start_mm=-16.5,
         center_xy_mm=(0.0, 0.0),
     )
+
+
+def _measured(pixel_mm: float, phase_px: float) -> tuple[float, tuple[str, ...]]:
+    """A vertical 1.27 mm needle ``phase_px`` pixels off a column centre, on ``pixel_mm``
+    pixels: the tip's error across the needle (mm) and the warnings."""
+    geometry = _geometry(pixel_mm)
     x = _column_centre_x_mm(render_volume(geometry, (), BODY, OPTIONS)) + phase_px * pixel_mm
     needle = Needle((x, 30.0, 0.7), (x, -50.0, 0.7))
     m = measure_needle(render_volume(geometry, needle, BODY, OPTIONS), needle.direction)
@@ -87,17 +92,7 @@ def test_a_needle_in_the_air_between_two_wide_columns_is_metal() -> None:
     guards the measurement, the real sweep of ``benchmarks/realbg.py --random`` shows the
     fault.)"""
     pixel_mm = 3.0
-    n = round(150.0 / pixel_mm)
-    geometry = ScanGeometry(
-        rows=n,
-        cols=n,
-        pixel_mm=(pixel_mm, pixel_mm),
-        slice_thickness_mm=3.0,
-        slice_spacing_mm=3.0,
-        n_slices=12,
-        z_start_mm=-16.5,
-        center_xy_mm=(0.0, 0.0),
-    )
+    geometry = _geometry(pixel_mm)
     x = _column_centre_x_mm(render_volume(geometry, (), BODY, OPTIONS)) + 0.5 * pixel_mm
     needle = Needle((x, 0.0, 0.7), (x, -70.0, 0.7))  # the body's top is at y = -10 mm
     # a coarse matrix's kernel blurs by a fraction of its pixel (synth --background: 0.4 pixel)
