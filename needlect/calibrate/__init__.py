@@ -85,6 +85,7 @@ from needlect.calibrate.predict import (
 from needlect.calibrate.sweep import (
     METHODS,
     OUTLIER_EXCLUDE_MIN_SCANS,
+    OUTLIER_THICKNESS_SHARE,
     Calibration,
     Method,
     axis_after_sweep,
@@ -106,6 +107,7 @@ __all__ = [
     "MIN_OUTLIER_MM",
     "MOTION_SIGMAS",
     "OUTLIER_EXCLUDE_MIN_SCANS",
+    "OUTLIER_THICKNESS_SHARE",
     "PHASE_ALIAS_WARN_DEG",
     "PITCH_TOLERANCE_DEG",
     "PROFILE_MIN_SCANS",

@@ -18,6 +18,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
+import numpy as np
+
 from needlect.calibrate.checks import (
     MotionCheck,
     SweepConsistency,
@@ -28,6 +30,7 @@ from needlect.calibrate.checks import (
 )
 from needlect.calibrate.ends import SweepEnds, sweep_ends
 from needlect.calibrate.fit import SweepFit, fit_sweep
+from needlect.calibrate.line import MIN_OUTLIER_MM
 from needlect.errors import FitError
 
 if TYPE_CHECKING:
@@ -42,6 +45,11 @@ METHODS: tuple[Method, ...] = ("subslice", "paper")
 #: chance to a micrometre, and the test flags a scan that is not off (the outliers are still
 #: reported, and kept)
 OUTLIER_EXCLUDE_MIN_SCANS = 6
+#: a scan is an outlier only where it lies off the line by more than this share of the slice
+#: thickness too (and MIN_OUTLIER_MM): thick slices scatter the scans' depths by a tenth of a
+#: slice and more (the GE head's 5.5 mm: 0.1-0.15 mm RMS), and a scan 0.2 mm off there is
+#: within that scatter, which leaving it out only moves
+OUTLIER_THICKNESS_SHARE = 0.1
 
 Vector = tuple[float, float, float]
 
@@ -149,8 +157,17 @@ def calibrate_sweep(
         grids = signals = None
     # too few scans leave the outlier test a line the rest fit by chance: kept, reported
     exclude = exclude_outliers and len(ms) >= OUTLIER_EXCLUDE_MIN_SCANS
+    thick = [t for m in ms if (t := m.slice_thickness_mm) is not None and math.isfinite(t)]
+    floor = max(MIN_OUTLIER_MM, OUTLIER_THICKNESS_SHARE * float(np.median(thick)) if thick else 0.0)
     try:
-        fit = fit_sweep(y, z, exclude_outliers=exclude, slice_grids=grids, slice_signals=signals)
+        fit = fit_sweep(
+            y,
+            z,
+            exclude_outliers=exclude,
+            min_outlier_mm=floor,
+            slice_grids=grids,
+            slice_signals=signals,
+        )
     except FitError as exc:
         failed = len(measurements) - len(fitted)
         why = f" ({failed} of {len(measurements)} scans had no measurement)" if failed else ""

@@ -585,6 +585,7 @@ def measure_needle(
         tip_at_edge=tip_at_edge,
         metal_excess_hu=float(extent.plateau_hu),
         axis_point_mm=np.asarray(fit.point, dtype=np.float64),
+        slice_thickness_mm=volume.slice_thickness_mm,
     )
 
 

@@ -73,6 +73,9 @@ class NeedleMeasurement:
     #: axis is placed best (``z_ct_se_mm`` is its z's standard error); ``centre_mm`` lies on the
     #: axis through it, halfway between root and tip
     axis_point_mm: FloatArray | None = None
+    #: the slices' thickness (mm; their median where it changes along the stack), None where
+    #: the volume gives none
+    slice_thickness_mm: float | None = None
 
     @property
     def n_needle_slices(self) -> int:

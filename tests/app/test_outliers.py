@@ -66,3 +66,21 @@ def test_the_cli_says_what_it_did_with_the_outlier(tmp_path: Path, capsys) -> No
     both = ["calibrate", str(STUDY), "--exclude-outliers", "--keep-outliers"]
     assert main(both) == 2
     assert "not allowed with argument --exclude-outliers" in capsys.readouterr().err
+
+
+def test_on_thick_slices_a_scan_within_their_scatter_is_no_outlier(measured) -> None:
+    """Thick slices scatter the scans' depths by a tenth of a slice and more: a scan 0.35 mm
+    off is an outlier among 1 mm slices (the sweep's other scans lie within 0.05 mm of their
+    line), not among 5 mm ones, where 0.5 mm is; 1 mm off is one on both."""
+    y, ms, _ = measured
+
+    def flagged(thickness_mm: float, off_mm: float) -> tuple[int, ...]:
+        scans = [replace(m, slice_thickness_mm=thickness_mm) for m in ms]
+        scans[9] = replace(scans[9], z_ct_mm=scans[9].z_ct_mm + off_mm)
+        fit = calibrate_sweep(y, scans).fit
+        assert fit is not None
+        return fit.outliers
+
+    assert flagged(1.0, 0.35) == (9,)
+    assert flagged(5.0, 0.35) == ()
+    assert flagged(5.0, 1.0) == (9,)
