@@ -225,18 +225,24 @@ def extent_warned(warnings: list[str]) -> bool:
     return any(_EXTENT.search(text.lower()) for text in warnings)
 
 
-def calibrated_row(row: Row, series: Path, out: Path) -> tuple[Any, dict[str, Any], Any]:
+def calibrated_row(
+    row: Row, series: Path, out: Path, planned: tuple[Any, Any] | None = None
+) -> tuple[Any, dict[str, Any], Any]:
     """The offset sweep of ``row`` written into ``series`` at ``out`` and calibrated: the
-    background read, the study's truth and the calibration (``calibrate_study``'s result)."""
-    bg = read_background(series)
-    plan = plan_background_sweep(bg.volume, row.sweep)
+    background read, the study's truth and the calibration (``calibrate_study``'s result).
+    ``planned``: the background already read and the sweep already planned on it."""
+    bg, plan = planned if planned is not None else (read_background(series), None)
+    if plan is None:
+        plan = plan_background_sweep(bg.volume, row.sweep)
     write_background_study(bg, plan, out, BackgroundWriteOptions(force=True))
     truth = json.loads((out / "truth.json").read_text())
     return bg, truth, calibrate_study(out)
 
 
-def run_row(row: Row, series: Path, out: Path) -> dict[str, Any]:
-    bg, truth, result = calibrated_row(row, series, out)
+def run_row(
+    row: Row, series: Path, out: Path, planned: tuple[Any, Any] | None = None
+) -> dict[str, Any]:
+    bg, truth, result = calibrated_row(row, series, out, planned)
     theta = truth["theta_r_deg"]
     z_err, tip_err, root_err, len_err, sweep_err = [], [], [], [], []
     silent = measured = warned = 0
@@ -466,21 +472,22 @@ def random_table(args: argparse.Namespace) -> None:
                 print(f"{label:20s} (skipped: its archive is absent)")
                 continue
             series = extract(args.realct, archive, work / "series")
-            volume = read_background(series).volume
+            bg = read_background(series)
             rng = np.random.default_rng([seed, j])
             rows: list[dict[str, Any]] = []
             for k in range(n):
                 for _attempt in range(10):  # a placement the series cannot hold is drawn again
                     sweep = random_sweep(rng)
                     try:
-                        shown = plan_background_sweep(volume, sweep).scans[0].needle.length_mm
+                        plan = plan_background_sweep(bg.volume, sweep)
                     except InvalidInputError:
                         continue
-                    if shown < RANDOM_MIN_NEEDLE_MM:
+                    if plan.scans[0].needle.length_mm < RANDOM_MIN_NEEDLE_MM:
                         continue
                     row = Row(f"r{k}", archive, f"{label} {_sweep_label(sweep)}", sweep)
+                    out = (args.keep or work / "studies") / f"{j}-{k}"
                     try:
-                        r = run_row(row, series, (args.keep or work / "studies") / f"{j}-{k}")
+                        r = run_row(row, series, out, (bg, plan))
                     except InvalidInputError:
                         continue
                     r["label"] = row.label

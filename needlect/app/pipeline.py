@@ -336,13 +336,7 @@ def calibrate_study(
     fit = cal.fit
     if fit is not None:  # the outliers index the scans, not the fitted ones
         fit = replace(fit, outliers=tuple(cal.fitted[k] for k in fit.outliers))
-    ends = cal.ends
-    if ends is not None:  # so do the ends left out
-        ends = replace(
-            ends,
-            tips_left_out=tuple(cal.fitted[k] for k in ends.tips_left_out),
-            roots_left_out=tuple(cal.fitted[k] for k in ends.roots_left_out),
-        )
+    ends = None if cal.ends is None else _ends_by_scan(cal.ends, cal.fitted)  # so do these
     return CalibrationResult(
         study=study,
         method=method,
@@ -426,11 +420,7 @@ def calibrate_mount_study(
             scans[i] = replace(
                 scans[i], tip_sweep_mm=ends.tips_mm[k], root_sweep_mm=ends.roots_mm[k]
             )
-        ends = replace(
-            ends,
-            tips_left_out=tuple(fitted[k] for k in ends.tips_left_out),
-            roots_left_out=tuple(fitted[k] for k in ends.roots_left_out),
-        )
+        ends = _ends_by_scan(ends, fitted)
     return MountCalibrationResult(
         study=study,
         scans=tuple(scans),
@@ -439,6 +429,15 @@ def calibrate_mount_study(
         fitted=fitted,
         consistency=consistency,
         ends=ends,
+    )
+
+
+def _ends_by_scan(ends: SweepEnds, fitted: Sequence[int]) -> SweepEnds:
+    """``ends`` with the ends it left out indexing the study's scans, not the ``fitted`` ones."""
+    return replace(
+        ends,
+        tips_left_out=tuple(fitted[k] for k in ends.tips_left_out),
+        roots_left_out=tuple(fitted[k] for k in ends.roots_left_out),
     )
 
 

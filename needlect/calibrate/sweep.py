@@ -158,7 +158,8 @@ def calibrate_sweep(
     # too few scans leave the outlier test a line the rest fit by chance: kept, reported
     exclude = exclude_outliers and len(ms) >= OUTLIER_EXCLUDE_MIN_SCANS
     thick = [t for m in ms if (t := m.slice_thickness_mm) is not None and math.isfinite(t)]
-    floor = max(MIN_OUTLIER_MM, OUTLIER_THICKNESS_SHARE * float(np.median(thick)) if thick else 0.0)
+    thick_mm = float(np.median(thick)) if thick else 0.0
+    floor = max(MIN_OUTLIER_MM, OUTLIER_THICKNESS_SHARE * thick_mm)
     try:
         fit = fit_sweep(
             y,

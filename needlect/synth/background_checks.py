@@ -35,12 +35,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, replace
-from typing import Any
 
 import numpy as np
 
 from needlect.errors import InvalidInputError
-from needlect.io.study import DEFAULT_NEEDLE_DIAMETER_MM
 from needlect.synth.background import FloatArray
 from needlect.synth.background_sweep import (
     BONE_HU,
@@ -51,6 +49,7 @@ from needlect.synth.background_sweep import (
     _sample_line,
     inside_many,
     needle_checks,
+    needle_manifest_keys,
     placement_centre_mm,
     raise_if_invalid,
     skin_entry_index,
@@ -339,12 +338,7 @@ def _plan(
     defaults = POSITION_DEFAULTS if check.kind == "position-check" else POSTURE_DEFAULTS
     paper_stop, paper_step = defaults[axis]
     shrunk = check.stop is None and stop < paper_stop - 1e-9
-    # the needle as a lab that knows it writes it: its bevel, and a gauge not the default's
-    top: dict[str, Any] = {}
-    if check.bevel_deg < 90.0:
-        top = {"needle_bevel_deg": float(check.bevel_deg), "needle_diameter_mm": diameter}
-    elif abs(diameter - DEFAULT_NEEDLE_DIAMETER_MM) > 1e-9:
-        top = {"needle_diameter_mm": diameter}
+    top = needle_manifest_keys(check.bevel_deg, diameter)
     est = setup.theta_r_est_deg
     how = f"compensated with theta_r = {est:g} deg" if est is not None else "uncompensated"
     if setup.mount_est is not None:

@@ -362,6 +362,16 @@ def _try_sweep(
     return scans, None
 
 
+def needle_manifest_keys(bevel_deg: float, diameter_mm: float) -> dict[str, Any]:
+    """The study.toml keys that describe the needle, as a lab that knows it writes them: a
+    bevel with the diameter, or a diameter that is not the manifest's default."""
+    if bevel_deg < 90.0:
+        return {"needle_bevel_deg": float(bevel_deg), "needle_diameter_mm": diameter_mm}
+    if abs(diameter_mm - DEFAULT_NEEDLE_DIAMETER_MM) > 1e-9:
+        return {"needle_diameter_mm": diameter_mm}
+    return {}
+
+
 def plan_background_sweep(volume: CTVolume, sweep: BackgroundSweep) -> BackgroundPlan:
     """The needles of an offset sweep in ``volume`` (see the module docstring).
 
@@ -436,12 +446,7 @@ def plan_background_sweep(volume: CTVolume, sweep: BackgroundSweep) -> Backgroun
         "diameter_mm": diameter,
         "needle_length_mm": planned[0].needle.length_mm,
     }
-    # the needle as a lab that knows it writes it: its bevel, and a gauge not the default's
-    top: dict[str, Any] = {}
-    if sweep.bevel_deg < 90.0:
-        top = {"needle_bevel_deg": float(sweep.bevel_deg), "needle_diameter_mm": diameter}
-    elif abs(diameter - DEFAULT_NEEDLE_DIAMETER_MM) > 1e-9:
-        top = {"needle_diameter_mm": diameter}
+    top = needle_manifest_keys(sweep.bevel_deg, diameter)
     return BackgroundPlan(
         scans=tuple(planned),
         truth={"theta_r_deg": float(sweep.theta_r_deg), "plan": params},
