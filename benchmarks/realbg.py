@@ -42,8 +42,8 @@ at 1 / 2.5 / 5 mm; tip ≤ 0.5 mm; length ≤ 1 mm; silent pieces 0.
 ``--random N`` draws instead N sweeps a series (``--seed``): θ_r from −20° to 20°, an 18, 16 or
 20 G needle, half of them with the middle needle at an x_CT from −30 to 30 mm (the rest over
 the body's centre), three in ten with tips in bone and the rest 10–60 mm deep; the travel is
-the longest that fits, as for the rows (a draw the series cannot hold, or whose needle shows
-less than 30 mm in the field of view, is drawn again).  Per series: the sweeps and those
+the longest that fits, as for the rows (a draw the series cannot hold is drawn again: the
+planner refuses one whose needle would show less than 30 mm).  Per series: the sweeps and those
 fitted; θ_r's error (median, 90th percentile, worst), how many are beyond the series' target
 (3 mm: 0.035°, between the 2.5 and 4 mm ones), and how many intervals hold the truth; the
 sweeps' worst tips (``tip``: the scans' own, after the sweep's depth correction; ``swp``:
@@ -422,12 +422,6 @@ RANDOM_SERIES = (
 )
 
 
-#: a random draw whose needle shows less than this in the field of view is drawn again (the
-#: Philips 2.5 mm series' top ends 9 mm above the skull where most tips lie in bone: a needle
-#: stub no lab calibrates with, which every scan loses to the skull's edges)
-RANDOM_MIN_NEEDLE_MM = 30.0
-
-
 def random_sweep(rng: np.random.Generator) -> BackgroundSweep:
     """A random placement of the offset sweep's needle (see ``--random`` in the module
     docstring): θ_r, gauge, place across the body, and the tip's depth or a tip in bone."""
@@ -481,8 +475,6 @@ def random_table(args: argparse.Namespace) -> None:
                     try:
                         plan = plan_background_sweep(bg.volume, sweep)
                     except InvalidInputError:
-                        continue
-                    if plan.scans[0].needle.length_mm < RANDOM_MIN_NEEDLE_MM:
                         continue
                     row = Row(f"r{k}", archive, f"{label} {_sweep_label(sweep)}", sweep)
                     out = (args.keep or work / "studies") / f"{j}-{k}"

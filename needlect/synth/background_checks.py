@@ -44,6 +44,7 @@ from needlect.synth.background_sweep import (
     BONE_HU,
     EDGE_MARGIN_MM,
     MAX_TRAVEL_OF_WIDTH,
+    MIN_NEEDLE_MM,
     BackgroundPlan,
     BackgroundScan,
     _sample_line,
@@ -227,6 +228,11 @@ def _try_place(
             )
         entries.append(float(t[n_in - 1 - entry]))
     length = min(float(check.needle_length_mm), longest)
+    if length < MIN_NEEDLE_MM:
+        return None, (
+            f"only {length:.1f} mm of needle fits the field of view and the stack from its tip, "
+            f"under the {MIN_NEEDLE_MM:g} mm a needle must show to be measured"
+        )
     for s, e in zip(scans, entries, strict=True):
         if length < e + ROOT_AIR_MM:
             return None, (

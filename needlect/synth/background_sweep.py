@@ -47,6 +47,10 @@ MAX_TRAVEL_OF_WIDTH = 0.7
 MIN_AIR_ABOVE_SKIN_MM = 5.0
 #: Distance kept between a needle's end and the edge of the image (mm).
 EDGE_MARGIN_MM = 3.0
+#: The least length of needle (mm) a planned study shows: a shorter stub (a tip in bone just
+#: below the field of view's top edge, say) is mostly its own ends and whatever it touches, no
+#: lab calibrates with one, and the detector loses it to the bone around it.
+MIN_NEEDLE_MM = 30.0
 
 
 class _NeedlePlacement(Protocol):
@@ -343,6 +347,12 @@ def _try_sweep(
     top = max(float(y_grid[s["first_valid"]]) for s in scans) + EDGE_MARGIN_MM
     root_y = max(tip_y - sweep.needle_length_mm, top)
     highest_skin = min(float(y_grid[s["entry"]]) for s in scans)
+    if tip_y - root_y < MIN_NEEDLE_MM:
+        return [], (
+            f"only {tip_y - root_y:.1f} mm of needle would show (the tip at y = {tip_y:.1f} mm, "
+            f"the field of view's top at y = {top:.1f} mm), under the {MIN_NEEDLE_MM:g} mm a "
+            "needle must show to be measured"
+        )
     if root_y >= highest_skin - 1.0:
         return [], (
             f"the root (y = {root_y:.1f} mm) would not be in the air above every scan's skin "

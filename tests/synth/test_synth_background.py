@@ -311,3 +311,23 @@ def test_a_needle_of_another_gauge_is_named_in_study_toml() -> None:
     plan = plan_background_sweep(volume, BackgroundSweep(gauge=20, center_z_mm=813.7, **where))
     assert plan.manifest_top == {"needle_diameter_mm": pytest.approx(gauge_diameter_mm(20))}
     assert plan.manifest_top["needle_diameter_mm"] < 1.0
+
+
+def test_a_needle_stub_is_refused_by_its_length() -> None:
+    """A tip in the 1 mm crop's skull lies 26 mm under the field of view's top: a stub that is
+    mostly its ends and the bone around them, which the planner refuses with the length it
+    would show rather than writing a study no scan of which can be measured whole.  Its tip
+    12 mm under the skin leaves 37 mm in view, which it plans."""
+    from needlect.errors import InvalidInputError
+    from needlect.synth.background_sweep import (
+        MIN_NEEDLE_MM,
+        BackgroundSweep,
+        plan_background_sweep,
+    )
+
+    volume = read_background(HEAD_1MM).volume
+    where = {"travel_mm": 30.0, "n_scans": 4, "center_x_mm": 0.0, "center_z_mm": 813.7}
+    with pytest.raises(InvalidInputError, match=r"only 2\d\.\d mm of needle would show"):
+        plan_background_sweep(volume, BackgroundSweep(tip_in_bone=True, **where))
+    plan = plan_background_sweep(volume, BackgroundSweep(tip_depth_mm=12.0, **where))
+    assert all(s.needle.length_mm >= MIN_NEEDLE_MM for s in plan.scans)
