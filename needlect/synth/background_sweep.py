@@ -349,9 +349,9 @@ def _try_sweep(
     highest_skin = min(float(y_grid[s["entry"]]) for s in scans)
     if tip_y - root_y < MIN_NEEDLE_MM:
         return [], (
-            f"only {tip_y - root_y:.1f} mm of needle would show (the tip at y = {tip_y:.1f} mm, "
-            f"the field of view's top at y = {top:.1f} mm), under the {MIN_NEEDLE_MM:g} mm a "
-            "needle must show to be measured"
+            f"only {tip_y - root_y:.1f} mm of needle would show (the root at y = {root_y:.1f} "
+            f"mm, the tip at y = {tip_y:.1f} mm), under the {MIN_NEEDLE_MM:g} mm a needle must "
+            "show to be measured"
         )
     if root_y >= highest_skin - 1.0:
         return [], (
