@@ -468,12 +468,13 @@ def _modelled_line(
     fit_dir: FloatArray,
     e1_n: float,
     normal: FloatArray,
-    thickness: float,
+    thickness_diameter_mm: tuple[float, float],
 ) -> FloatArray | None:
     """The across-slice line (as :func:`_across_slice_line` gives it, which ``coef_u`` is and
     which starts the fit) from the slice-profile model on a gapped thick stack
-    (:func:`profile_line`, ``planes``: the slice planes along the normal), or None where the
-    model does not give it."""
+    (:func:`profile_line`, ``planes``: the slice planes along the normal; the profile's FWHM
+    from the slice thickness and the needle's diameter, :func:`effective_fwhm`), or None where
+    the model does not give it."""
     zeta_fp, dzeta_dt = float(fit_point @ normal), float(fit_dir @ normal)
     # per section and slice, the needle's summed signal
     k_t = box.voxels[s.in_tube, 0]
@@ -485,7 +486,12 @@ def _modelled_line(
     ).reshape(s.n_bins, n_k)[s.ok]
     start = (zeta_fp + e1_n * coef_u[0], dzeta_dt + e1_n * coef_u[1])
     modelled = profile_line(
-        s.tc, cells, planes[k0 : k0 + n_k], effective_fwhm(thickness), start, SSP_MODEL_SHAPE
+        s.tc,
+        cells,
+        planes[k0 : k0 + n_k],
+        effective_fwhm(*thickness_diameter_mm),
+        start,
+        SSP_MODEL_SHAPE,
     )
     if modelled is None:
         return None
@@ -599,7 +605,15 @@ def refine_axis(
         profile_modelled = False
         if planes is not None and abs(e1_n) > np.cos(np.radians(SSP_MODEL_MAX_ELEVATION_DEG)):
             modelled = _modelled_line(
-                box, s, planes, coef_u, fit_point, fit_dir, e1_n, normal, thickness
+                box,
+                s,
+                planes,
+                coef_u,
+                fit_point,
+                fit_dir,
+                e1_n,
+                normal,
+                (thickness, needle_diameter_mm),
             )
             if modelled is not None:
                 profile_modelled = True

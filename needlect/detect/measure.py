@@ -203,7 +203,7 @@ def _fit_axis(
     planes = gapped_slice_planes(volume, settings)
     # the slice-phase bias along the needle is fitted (and, where it cannot be, bounded) where
     # the profile model does not give the line
-    plane_grid = slice_plane_grid(volume) if planes is None else None
+    plane_grid = slice_plane_grid(volume, needle_diameter_mm) if planes is None else None
 
     def refit(box: MeasuringBox, extent_mm: tuple[FloatArray, FloatArray] | None) -> AxisFit:
         return refine_axis(
@@ -545,7 +545,7 @@ def measure_needle(
     rise = abs(float(direction @ volume.slice_normal)) * length
     grids = (axis.planes, axis.plane_grid)
     bound, sampling_said = sampling_warnings(
-        volume, fit, axis.box, grids, (rise, length), slice_index
+        volume, fit, axis.box, grids, (rise, length, needle_diameter_mm), slice_index
     )
     warnings += sampling_said + bow_warnings(fit)
     signals: tuple[SliceSignal, ...] = ()

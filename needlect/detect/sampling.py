@@ -344,12 +344,14 @@ def gapped_slice_planes(
     return planes
 
 
-def _gaussian_centroid_bias(planes: FloatArray, thickness_mm: float | None) -> float:
+def _gaussian_centroid_bias(
+    planes: FloatArray, thickness_mm: float | None, needle_diameter_mm: float = NEEDLE_WIDTH_MM
+) -> float:
     """The largest slice-phase bias, in spacings, of the across-slice centroid of a needle
     sampled by slice planes at ``planes`` (evenly spaced, along the normal) with a Gaussian
     profile of the nominal thickness, the needle's width added (:func:`effective_fwhm`)."""
     spacing = abs(float(planes[-1] - planes[0])) / (len(planes) - 1)
-    fwhm = effective_fwhm(float(thickness_mm or spacing))
+    fwhm = effective_fwhm(float(thickness_mm or spacing), needle_diameter_mm)
     # the centroid of a needle at depths over one spacing in the middle of the stack
     zeta = planes[len(planes) // 2] + np.linspace(0.0, spacing, 64) * np.sign(
         planes[-1] - planes[0]
@@ -368,19 +370,24 @@ class PlaneGrid(NamedTuple):
     gaussian_bias_mm: float
 
 
-def slice_plane_grid(volume: CTVolume) -> PlaneGrid | None:
+def slice_plane_grid(
+    volume: CTVolume, needle_diameter_mm: float = NEEDLE_WIDTH_MM
+) -> PlaneGrid | None:
     """The slice planes of a stack of at least 3 evenly spaced slices (gantry-tilted or not)
-    whose sampling could bias the centroid by ``PHASE_MIN_GAUSSIAN_BIAS`` spacings or more (for
-    a Gaussian profile of the nominal thickness, :func:`_gaussian_centroid_bias`), else None: on
-    1 mm and on overlapping slices the bias is a few thousandths of a millimetre, and a
-    harmonic would only fit noise there."""
+    whose sampling could bias the centroid of a needle of ``needle_diameter_mm`` by
+    ``PHASE_MIN_GAUSSIAN_BIAS`` spacings or more (for a Gaussian profile of the nominal
+    thickness, :func:`_gaussian_centroid_bias`), else None: on overlapping slices and on
+    contiguous ones under 1 mm the bias is a few thousandths of a millimetre (for a 1 mm needle
+    0.002 mm on 1 mm slices every 0.8 mm, 0.003 mm on 0.625 mm contiguous ones), and a harmonic
+    would only fit noise there.  On contiguous slices of 1, 1.25 and 2.5 mm it is 0.025, 0.045
+    and 0.14 mm for a 1 mm needle, less for a wider one."""
     if volume.n_slices < 3 or not volume.uniform_spacing:
         return None
     zeta = np.asarray(volume.slice_origins_mm @ volume.slice_normal, dtype=np.float64)
     step = float(zeta[-1] - zeta[0]) / (volume.n_slices - 1)
     if abs(step) < 1e-6:
         return None
-    bias = _gaussian_centroid_bias(zeta, volume.slice_thickness_mm)
+    bias = _gaussian_centroid_bias(zeta, volume.slice_thickness_mm, needle_diameter_mm)
     if bias < PHASE_MIN_GAUSSIAN_BIAS:
         return None
     return PlaneGrid(float(zeta[0]), step, bias * abs(step))
@@ -492,11 +499,15 @@ def phase_corrected_line(
     return np.asarray(sol[:2], dtype=np.float64)
 
 
-def effective_fwhm(thickness_mm: float) -> float:
+def effective_fwhm(thickness_mm: float, needle_diameter_mm: float = NEEDLE_WIDTH_MM) -> float:
     """The FWHM of a needle's profile across the slices: the nominal slice thickness (DICOM's
-    SliceThickness is the FWHM of the slice sensitivity profile) widened by the needle's own
-    width across, ``NEEDLE_WIDTH_MM``, in quadrature."""
-    return float(np.hypot(thickness_mm, NEEDLE_WIDTH_MM))
+    SliceThickness is the FWHM of the slice sensitivity profile) widened in quadrature by the
+    needle's own width across.  A disk of diameter ``D`` spreads its chords with the variance
+    ``D² / 16`` along any line, as a Gaussian of FWHM ``FWHM_PER_SIGMA · D / 4`` (0.59 D) does.
+    A Gaussian of that variance stands for the disk well at the slices' lowest frequencies, and
+    overstates the bias where the spacing nears the disk's first spectral zero (``D`` about 1.2
+    spacings: an 18 G needle on 1 mm slices, whose bias is 0.005 mm, not 0.014)."""
+    return float(np.hypot(thickness_mm, FWHM_PER_SIGMA * needle_diameter_mm / 4.0))
 
 
 def _profile(x: FloatArray, fwhm: float, shape: float) -> FloatArray:

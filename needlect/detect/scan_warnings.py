@@ -180,17 +180,18 @@ def sampling_warnings(
     fit: AxisFit,
     box: MeasuringBox,
     grids: tuple[FloatArray | None, PlaneGrid | None],
-    rise_length_mm: tuple[float, float],
+    rise_length_diameter_mm: tuple[float, float, float],
     slice_index: int,
 ) -> tuple[float | None, list[str]]:
     """The bound on the direction's tilt by the slices' sampling where it is at stake and was
     not fitted (None elsewhere), and the warnings of it and of a needle whose signal lies all
     in one slice of a flat-topped profile.  ``fit`` in ``box``: the fitted axis; ``grids``: the
     gapped stack's slice planes where the slice-profile model applies and the slice planes'
-    grid where the slice-phase bias is fitted (each None elsewhere); ``rise_length_mm``: how
-    far the needle rises across the slices over its length, and that length."""
+    grid where the slice-phase bias is fitted (each None elsewhere);
+    ``rise_length_diameter_mm``: how far the needle rises across the slices over its length,
+    that length and the needle's diameter."""
     planes, plane_grid = grids
-    rise_mm, length_mm = rise_length_mm
+    rise_mm, length_mm, diameter_mm = rise_length_diameter_mm
     thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
     warnings: list[str] = []
     # on gapped stacks the centroid of a needle near a slice plane sticks to it, so its
@@ -204,7 +205,7 @@ def sampling_warnings(
     in_one_slice = gapped and not fit.profile_modelled and seen_in_one_slice(box, fit.weights)
     flattened = in_one_slice if planes is not None else gapped
     bound = phase_tilt_bound_deg(
-        slice_plane_grid(volume) if flattened else plane_grid,
+        slice_plane_grid(volume, diameter_mm) if flattened else plane_grid,
         rise_mm,
         length_mm,
         fit.phase_fitted,

@@ -917,6 +917,37 @@ def test_the_slice_phase_bias_along_a_needle_crossing_tilted_5mm_slices_is_fitte
     assert angle_error_deg(m.direction, needle.direction) < 0.035
 
 
+@pytest.mark.parametrize(
+    ("thickness_mm", "diameter_mm"),
+    [(1.0, 1.0), (1.25, 1.0), (1.5, 1.0), (2.5, 1.0), (1.0, 0.908), (1.25, 0.908), (2.5, 1.65)],
+)
+def test_the_slice_grid_expects_the_centroid_bias_of_a_needle_through_gaussian_slices(
+    thickness_mm: float, diameter_mm: float
+) -> None:
+    """The slice-phase bias :func:`needlect.detect.sampling.slice_plane_grid` expects on
+    contiguous slices is the one a needle of that diameter gives: the across-slice centroid of a
+    disk, each slice weighing its chords by a Gaussian slice profile (the renderer's
+    :func:`needlect.synth.ssp.chord_weight`), worst over the phases.  For a 20 G needle on 1 mm
+    slices that is 0.026 mm; with a 1 mm needle width taken as a FWHM it came out 0.004."""
+    from needlect.detect.sampling import slice_plane_grid
+    from needlect.synth.ssp import chord_weight
+    from tests.helpers.dicom_factory import truth_volume
+
+    grid = slice_plane_grid(truth_volume(n=12, step_mm=thickness_mm), diameter_mm)
+    assert grid is not None
+    radius = 0.5 * diameter_mm
+    u = np.linspace(-radius, radius, 4001)[1:-1]  # across the needle in the image plane
+    half_chord = np.sqrt(radius**2 - u**2)  # along the slice normal, at each u
+    planes = thickness_mm * np.arange(-8, 9)
+    worst = 0.0
+    for depth in np.linspace(0.0, thickness_mm, 41):
+        lo, hi = depth - planes[:, None] - half_chord, depth - planes[:, None] + half_chord
+        signal = chord_weight(lo, hi, "gaussian", thickness_mm).sum(axis=1)
+        worst = max(worst, abs(float(signal @ planes / signal.sum()) - depth))
+    assert worst > 0.015 * thickness_mm  # the bias is there to be expected
+    assert grid.gaussian_bias_mm == pytest.approx(worst, rel=0.3)
+
+
 def test_a_bias_within_plus_minus_b_tilts_a_line_by_at_most_three_b_over_its_length() -> None:
     """The bound the warning of :func:`needlect.detect.sampling.phase_tilt_bound_deg` states:
     whatever part of a spacing, and whichever phases, a needle 59 mm long rises through, a
