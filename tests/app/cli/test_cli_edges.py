@@ -263,12 +263,13 @@ def test_check_names_the_digest_it_checked_with(
 
 @pytest.fixture(scope="module")
 def posture_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An uncompensated 5-scan φ_A posture check (±20°), 160x160 px of 1.5 mm: its tilted
-    needles rise too little across the 2.5 mm slices to tell their direction's bias there, so
-    four scans carry a bound on it, and their angle errors are degrees outside tolerance."""
+    """An uncompensated 3-scan φ_A posture check (-20°, 0°, 20°), 160x160 px of 1.5 mm: its
+    tilted needles rise too little across the 2.5 mm slices to tell their direction's bias
+    there, so two scans carry a bound on it (0.27°), and their angle errors are 2° outside
+    tolerance.  (At ±10° the errors, 0.26-0.34° outside it, lie within their bound of it.)"""
     out = tmp_path_factory.mktemp("posture") / "study"
     args = ["synth", str(out), "--kind", "posture-check", "--uncompensated"]
-    args += ["--rows", "160", "--cols", "160", "--pixel-mm", "1.5", "--stop", "20", "--step", "10"]
+    args += ["--rows", "160", "--cols", "160", "--pixel-mm", "1.5", "--stop", "20", "--step", "20"]
     assert main(args) == 0
     return out
 
