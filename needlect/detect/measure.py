@@ -40,6 +40,7 @@ from needlect.detect.sampling import (
 )
 from needlect.detect.scan_warnings import (
     bow_warnings,
+    coarse_end_warnings,
     edge_warnings,
     gap_end_warnings,
     grid_pull_warnings,
@@ -554,6 +555,7 @@ def measure_needle(
     place = pixel_grid_place(volume, mid, direction)
     warnings += grid_pull_warnings(place, n_sat)
     warnings += unresolved_warnings(volume, fit, axis.box, place, (length, needle_diameter_mm))
+    warnings += coarse_end_warnings(volume, direction, needle_diameter_mm)
     return NeedleMeasurement(
         slice_index=slice_index,
         z_ct_slice_mm=z_slice,

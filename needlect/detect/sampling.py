@@ -283,6 +283,15 @@ def second_slice_fraction(box: MeasuringBox, weights: FloatArray) -> float:
 #: column's signal (see :func:`neighbour_column_share`)
 UNRESOLVED_MIN_ROOM_MM = 0.5
 UNRESOLVED_MAX_NEIGHBOURS = 0.5
+#: pixels at least COARSE_END_MIN_RATIO times as wide as the needle place its ends along it only
+#: to about COARSE_END_PIXELS of a pixel: a pixel holding an end is mostly what lies around the
+#: needle, and where the needle's signal falls to half there moves with what that is (fat, gas,
+#: bone).  On the 3 mm pelvis of ``../shared/realct`` (``benchmarks/realbg.py --random``, 172 ends
+#: of 88 scans): 20 G needles (3.3 times narrower than the pixels) 90 % within 0.73 mm, the
+#: worst 1.15 mm; 18 G (2.4 times) the worst 1.23 mm, an end in a gas pocket; 16 G (1.8 times)
+#: all within 0.44 mm
+COARSE_END_MIN_RATIO = 2.0
+COARSE_END_PIXELS = 0.45
 
 
 def neighbour_column_share(

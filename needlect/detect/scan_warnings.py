@@ -19,6 +19,8 @@ from needlect.detect.common import FloatArray, contiguous
 from needlect.detect.ends import CLUTTER_WARN
 from needlect.detect.extent import SHOULDER_HIGH, Extent, end_fall_mm, end_shoulder_mm
 from needlect.detect.sampling import (
+    COARSE_END_MIN_RATIO,
+    COARSE_END_PIXELS,
     FLAT_PROFILE_MAX_SECOND_SLICE,
     GAP_FADE_SHARE,
     TILT_MAX_RISE,
@@ -390,6 +392,27 @@ def unresolved_warnings(
         f"gives much the same image anywhere within it, so the axis, tip_mm and root_mm may be "
         f"off by up to {room:.1f} mm across the needle in the image plane (not in the "
         "standard errors; a finer reconstruction matrix resolves it)"
+    ]
+
+
+def coarse_end_warnings(
+    volume: CTVolume, direction: FloatArray, needle_diameter_mm: float
+) -> list[str]:
+    """Warns that pixels at least ``COARSE_END_MIN_RATIO`` times as wide as the needle place its
+    ends along it to about ``COARSE_END_PIXELS`` of a pixel only (for a needle within 30° of the
+    image plane, whose ends the pixels, not the slices, resolve)."""
+    pixel = float(max(volume.pixel_spacing_mm))
+    ratio = pixel / needle_diameter_mm
+    if ratio < COARSE_END_MIN_RATIO or abs(float(direction @ volume.slice_normal)) > 0.5:
+        return []
+    off_mm = COARSE_END_PIXELS * pixel
+    return [
+        f"the pixels are {pixel:.1f} mm wide, {ratio:.1f} times the {needle_diameter_mm:.2f} mm "
+        "needle: a pixel that holds an end is mostly what lies around it (fat, gas, bone), and "
+        "where the needle's signal falls to half there moves with it, so its tip and root "
+        f"(tip_mm, root_mm) may each lie up to about {off_mm:.1f} mm off along the needle, and "
+        "its length twice that (not in the standard errors; a finer reconstruction matrix "
+        "resolves it)"
     ]
 
 

@@ -5,11 +5,13 @@ image.  The phantom's truth says where it is; the measurement must say that it c
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from needlect.detect import measure_needle
-from needlect.synth.phantom import Needle, body_clutter
+from needlect.detect import NeedleMeasurement, measure_needle
+from needlect.synth.phantom import Needle, Sphere, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
 from needlect.volume import CTVolume
@@ -101,3 +103,46 @@ def test_a_needle_in_the_air_between_two_wide_columns_is_metal() -> None:
     m = measure_needle(volume, needle.direction)
     assert abs(m.length_mm - needle.length_mm) < 3.0
     assert not any(w.startswith("faint for a metal needle") for w in m.warnings)
+
+
+def _needle_by_gas(pixel_mm: float, diameter_mm: float) -> tuple[Needle, NeedleMeasurement]:
+    """A vertical needle from the air 20 mm into the body, its tip in a gas pocket (a 2.5 mm
+    sphere of -700 HU centred 1 mm beside the tip) on ``pixel_mm`` pixels and 3 mm slices, the
+    kernel's blur a coarse matrix's (0.4 pixel), and its measurement (told its diameter)."""
+    geometry = _geometry(pixel_mm)
+    x = _column_centre_x_mm(render_volume(geometry, (), BODY, OPTIONS))
+    needle = Needle((x, 10.0, 0.7), (x, -70.0, 0.7), diameter_mm=diameter_mm)
+    gas = Sphere((x + 1.0, 10.0, 0.7), 2.5, hu=-700.0)
+    blurred = RenderOptions(noise_hu=15.0, seed=1, kernel_sigma_mm=0.4 * pixel_mm)
+    volume = render_volume(geometry, needle, replace(BODY, specks=(gas,)), blurred)
+    return needle, measure_needle(volume, needle.direction, needle_diameter_mm=diameter_mm)
+
+
+def _about_the_ends(warnings: tuple[str, ...]) -> list[str]:
+    return [w for w in warnings if "off along the needle, and its length twice that" in w]
+
+
+def test_a_tip_in_a_gas_pocket_on_wide_pixels_is_warned_of_along_the_needle() -> None:
+    """On 3 mm pixels an 18 G needle's tip in a gas pocket: the tip's pixel is mostly gas, the
+    needle's signal falls to half a millimetre early and the needle is measured more than 1 mm
+    short (a piece, as on the pelvis of ``../shared/realct``).  The scan says that its ends are
+    placed only to about 0.45 of a pixel along the needle, and that bound holds."""
+    needle, m = _needle_by_gas(3.0, 1.27)
+    along = float((m.tip_mm - needle.tip) @ needle.direction)
+    assert along < -0.5 and m.length_mm < needle.length_mm - 1.0  # the fault is there
+    said = _about_the_ends(m.warnings)
+    assert len(said) == 1, m.warnings
+    assert "up to about 1.4 mm off along the needle" in said[0]
+    assert abs(along) <= 1.35 and abs(m.length_mm - needle.length_mm) <= 2.7
+
+
+@pytest.mark.parametrize(("pixel_mm", "diameter_mm"), [(3.0, 1.65), (0.8, 1.27)])
+def test_pixels_under_twice_the_needle_say_nothing_of_its_ends(
+    pixel_mm: float, diameter_mm: float
+) -> None:
+    """A 16 G needle on 3 mm pixels (1.8 times narrower: on the pelvis its ends lie within
+    0.44 mm) and an 18 G needle on the phantom's 0.8 mm pixels, each tip in the same gas pocket:
+    the tip is within the 0.5 mm target along the needle, and nothing is said of the ends."""
+    needle, m = _needle_by_gas(pixel_mm, diameter_mm)
+    assert abs(float((m.tip_mm - needle.tip) @ needle.direction)) < 0.5
+    assert not _about_the_ends(m.warnings), m.warnings
