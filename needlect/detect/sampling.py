@@ -289,9 +289,11 @@ UNRESOLVED_MAX_NEIGHBOURS = 0.5
 #: bone).  On the 3 mm pelvis of ``../shared/realct`` (``benchmarks/realbg.py --random``, 172 ends
 #: of 88 scans): 20 G needles (3.3 times narrower than the pixels) 90 % within 0.73 mm, the
 #: worst 1.15 mm; 18 G (2.4 times) the worst 1.23 mm, an end in a gas pocket; 16 G (1.8 times)
-#: all within 0.44 mm
+#: all within 0.44 mm.  For a needle within COARSE_END_MAX_ELEVATION_DEG of the image plane,
+#: whose ends the pixels, not the slices, resolve.
 COARSE_END_MIN_RATIO = 2.0
 COARSE_END_PIXELS = 0.45
+COARSE_END_MAX_ELEVATION_DEG = 30.0
 
 
 def neighbour_column_share(

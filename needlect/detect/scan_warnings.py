@@ -19,6 +19,7 @@ from needlect.detect.common import FloatArray, contiguous
 from needlect.detect.ends import CLUTTER_WARN
 from needlect.detect.extent import SHOULDER_HIGH, Extent, end_fall_mm, end_shoulder_mm
 from needlect.detect.sampling import (
+    COARSE_END_MAX_ELEVATION_DEG,
     COARSE_END_MIN_RATIO,
     COARSE_END_PIXELS,
     FLAT_PROFILE_MAX_SECOND_SLICE,
@@ -399,11 +400,15 @@ def coarse_end_warnings(
     volume: CTVolume, direction: FloatArray, needle_diameter_mm: float
 ) -> list[str]:
     """Warns that pixels at least ``COARSE_END_MIN_RATIO`` times as wide as the needle place its
-    ends along it to about ``COARSE_END_PIXELS`` of a pixel only (for a needle within 30° of the
-    image plane, whose ends the pixels, not the slices, resolve)."""
+    ends along it to about ``COARSE_END_PIXELS`` of a pixel only (for a needle within
+    ``COARSE_END_MAX_ELEVATION_DEG`` of the image plane, whose ends the pixels, not the slices,
+    resolve)."""
     pixel = float(max(volume.pixel_spacing_mm))
     ratio = pixel / needle_diameter_mm
-    if ratio < COARSE_END_MIN_RATIO or abs(float(direction @ volume.slice_normal)) > 0.5:
+    elevation = abs(float(direction @ volume.slice_normal))
+    if ratio < COARSE_END_MIN_RATIO or elevation > math.sin(
+        math.radians(COARSE_END_MAX_ELEVATION_DEG)
+    ):
         return []
     off_mm = COARSE_END_PIXELS * pixel
     return [
