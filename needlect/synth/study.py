@@ -26,6 +26,7 @@ import numpy as np
 
 from needlect import __version__
 from needlect.errors import InvalidInputError
+from needlect.io.study import DEFAULT_NEEDLE_DIAMETER_MM
 from needlect.synth.phantom import Clutter, Needle
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
@@ -84,6 +85,19 @@ def with_bevel(plan: ScanPlan, bevel_deg: float) -> ScanPlan:
         truth={**plan.truth, "bevel_deg": float(bevel_deg)},
         manifest_top={**plan.manifest_top, **top},
     )
+
+
+def _manifest_top(plan: ScanPlan) -> dict[str, ManifestValue]:
+    """``plan``'s top-level study.toml keys, with the needle's diameter where every needle has
+    the same one and it is not the manifest's default (a 20 G sweep says it is 0.908 mm, as a lab
+    that knows its needle writes it)."""
+    diameters = {float(n.diameter_mm) for s in plan.scans for n in s.needles}
+    if "needle_diameter_mm" in plan.manifest_top or len(diameters) != 1:
+        return dict(plan.manifest_top)
+    (diameter,) = diameters
+    if abs(diameter - DEFAULT_NEEDLE_DIAMETER_MM) <= 1e-9:
+        return dict(plan.manifest_top)
+    return {**plan.manifest_top, "needle_diameter_mm": diameter}
 
 
 @dataclass(frozen=True)
@@ -359,7 +373,7 @@ def write_study(
         truth_scans.append(_scan_truth(scan, ids, options))
     manifest = root / "study.toml"
     manifest.write_text(
-        manifest_text(plan.kind, entries, plan.description, plan.manifest_top), encoding="utf-8"
+        manifest_text(plan.kind, entries, plan.description, _manifest_top(plan)), encoding="utf-8"
     )
     truth = _study_truth(plan, options, (study_uid, frame_uid), truth_scans)
     truth_path = root / "truth.json"

@@ -313,6 +313,27 @@ def test_a_needle_of_another_gauge_is_named_in_study_toml() -> None:
     assert plan.manifest_top["needle_diameter_mm"] < 1.0
 
 
+def test_cli_background_gauge_renders_that_needle_and_names_it(tmp_path: Path) -> None:
+    """`needlect synth --background ... --gauge 16` renders a 16 G needle (1.651 mm, in the
+    truth) and study.toml says its diameter, which the study's reader returns."""
+    import tomllib
+
+    from needlect.io.manifest import load_study
+
+    out = tmp_path / "g16"
+    argv = [
+        "synth", str(out), "--background", str(HEAD_1MM), "--gauge", "16",
+        "--travel-mm", "30", "--scans", "4", "--tip-depth-mm", "12",
+        "--center-x-mm", "0", "--center-z-mm", "813.7",
+    ]  # fmt: skip
+    assert main(argv) == 0
+    truth = json.loads((out / "truth.json").read_text(encoding="utf-8"))
+    assert [s["diameter_mm"] for s in truth["scans"]] == [pytest.approx(1.651)] * 4
+    top = tomllib.loads((out / "study.toml").read_text(encoding="utf-8"))
+    assert top["needle_diameter_mm"] == pytest.approx(1.651)
+    assert load_study(out).needle_diameter_mm == pytest.approx(1.651)
+
+
 def test_a_needle_stub_is_refused_by_its_length() -> None:
     """A tip in the 1 mm crop's skull lies 26 mm under the field of view's top: a stub that is
     mostly its ends and the bone around them, which the planner refuses with the length it

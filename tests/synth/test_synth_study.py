@@ -237,3 +237,43 @@ def test_write_study_reports_its_progress_scan_by_scan(tmp_path: Path) -> None:
     assert seen == [(i, n, s.name) for i, s in enumerate(plan.scans)] + [(n, n, "")]
     # and every scan it announced was written
     assert len(written.series_files) == n
+
+
+def _needle_section_hu_mm2(study: Path) -> float:
+    """The needle's excess over air integrated across it (HU mm²), the median over the image
+    rows it crosses in the middle scan: metal's excess times the needle's cross-section."""
+    vol = load_volume(study / "scan_05")
+    excess = np.asarray(vol.hu, dtype=float) + 1000.0  # (slice, row, col): air is 0
+    per_row = excess.sum(axis=(0, 2)) * vol.geometry.pixel_spacing_mm[1] * vol.slice_spacing_mm
+    lit = per_row > 0.5 * per_row.max()
+    return float(np.median(per_row[lit]))
+
+
+def test_cli_synth_gauge_renders_that_needle_and_says_its_diameter(tmp_path: Path) -> None:
+    """`needlect synth --gauge G` renders a needle of G's outer diameter (its cross-section, in
+    metal's excess integrated across it, scales as the diameter squared: 16 G against 20 G is
+    (1.651 / 0.908)² = 3.31) and study.toml says the diameter where it is not 18 G's default,
+    so that `needlect calibrate` measures the needle the study holds; an unknown gauge exits 2."""
+    common = [
+        "--rows", "256", "--cols", "256", "--pixel-mm", "1.0", "--thickness-mm", "1.0",
+        "--slices", "12", "--no-clutter", "--no-clip", "--noise-hu", "0",
+    ]  # fmt: skip
+    sections = {}
+    for gauge in (16, 18, 20):
+        out = tmp_path / f"g{gauge}"
+        assert main(["synth", str(out), "--gauge", str(gauge), *common]) == 0
+        sections[gauge] = _needle_section_hu_mm2(out)
+        top = tomllib.loads((out / "study.toml").read_text(encoding="utf-8"))
+        truth = json.loads((out / "truth.json").read_text(encoding="utf-8"))
+        diameter = {16: 1.651, 18: 1.27, 20: 0.908}[gauge]
+        assert [s["diameter_mm"] for s in truth["scans"]] == [pytest.approx(diameter)] * 11
+        if gauge == 18:
+            assert "needle_diameter_mm" not in top
+        else:
+            assert top["needle_diameter_mm"] == pytest.approx(diameter)
+            assert load_study(out).needle_diameter_mm == pytest.approx(diameter)
+    assert sections[16] / sections[20] == pytest.approx((1.651 / 0.908) ** 2, rel=0.03)
+    area_18 = math.pi * (1.27 / 2) ** 2
+    assert sections[18] == pytest.approx((20000.0 + 1000.0) * area_18, rel=0.05)
+    assert main(["synth", str(tmp_path / "bad"), "--gauge", "24", *common]) == 2
+    assert not (tmp_path / "bad").exists()

@@ -193,6 +193,14 @@ def _add_scan_options(p: argparse.ArgumentParser) -> None:
         help="bevel the needle's tip at this angle of its face to the axis (90: cut square, "
         "the default) and say so in study.toml",
     )
+    p.add_argument(
+        "--gauge",
+        type=int,
+        default=18,
+        metavar="G",
+        help="the needle's gauge: its outer diameter by the Birmingham gauge, 14 to 25 (16: "
+        "1.651 mm, 20: 0.908 mm); study.toml says the diameter where it is not 18 G's 1.27 mm",
+    )
     p.add_argument("--tilt-deg", type=float, default=0.0, help="gantry tilt (deg)")
     p.add_argument("--specks", type=int, default=0, help="small metal specks in the clutter")
     p.add_argument("--no-clutter", action="store_true", help="needle in air, no body or bed")
@@ -264,7 +272,7 @@ def _add_background_options(p: argparse.ArgumentParser) -> None:
         "render the needles of an offset sweep, a position-check or a posture-check into "
         "copies of a real CT series: its geometry, storage and headers are kept, with new UIDs "
         "(the series is only read); --ssp, --streaks, --theta-r-deg, --needle-length-mm, "
-        "--bevel-deg, --seed and --force apply, and for the verification kinds their own "
+        "--bevel-deg, --gauge, --seed and --force apply, and for the verification kinds their own "
         "options (--axis, --stop, --step, --theta-r-est-deg, --uncompensated, ...); a motion "
         "range not given is the paper's, shrunk where the body is small",
     )
@@ -426,6 +434,7 @@ def _background_check_plan(args: argparse.Namespace, volume: Any) -> Any:
         tip_depth_mm=args.tip_depth_mm,
         needle_length_mm=setup.render_length_mm,
         bevel_deg=args.bevel_deg,
+        gauge=args.gauge,
     )
     return plan_background_check(volume, setup, check)
 
@@ -445,6 +454,7 @@ def _background_sweep(args: argparse.Namespace) -> Any:
         tip_in_bone=args.tip_in_bone,
         needle_length_mm=args.needle_length_mm,
         bevel_deg=args.bevel_deg,
+        gauge=args.gauge,
     )
 
 
@@ -508,9 +518,14 @@ def _run_synth_background(args: argparse.Namespace) -> int:
 
 def run(args: argparse.Namespace) -> int:
     from needlect.errors import InvalidInputError
+    from needlect.synth.phantom import gauge_diameter_mm
     from needlect.synth.render import RenderOptions
     from needlect.synth.study import StudyWriteOptions, with_bevel, write_study
 
+    try:
+        gauge_diameter_mm(args.gauge)
+    except ValueError as exc:
+        raise InvalidInputError(f"--gauge: {exc}") from None
     if args.background is not None:
         return _run_synth_background(args)
     given = [k for k, v in _BACKGROUND_ONLY.items() if getattr(args, k) != v]
@@ -623,6 +638,7 @@ def _synth_check_plan(args: argparse.Namespace) -> Any:
         spacing_mm=args.spacing_mm,
         min_slices=args.slices,
         clutter=not args.no_clutter,
+        gauge=args.gauge,
     )
     if args.tilt_deg or args.specks:
         raise InvalidInputError(
@@ -680,6 +696,7 @@ def _stack_options(args: argparse.Namespace) -> dict[str, Any]:
         "n_slices": args.slices,
         "clutter": not args.no_clutter,
         "seed": args.seed,
+        "gauge": args.gauge,
     }
 
 
