@@ -546,7 +546,9 @@ def random_phantoms(n: int, seed: int = 1234) -> tuple[int, list[str], PhantomLe
     for i, (geo, needle, clutter, opts) in enumerate(random_phantom_cases(n, seed)):
         vol = render_volume(geo, needle, clutter, opts)
         try:
-            m = measure_needle(vol, ideal_direction=needle.direction)
+            m = measure_needle(
+                vol, ideal_direction=needle.direction, needle_diameter_mm=needle.diameter_mm
+            )
         except NeedleNotFoundError as exc:
             failures.append(f"phantom {i}: {exc}")
             continue

@@ -296,7 +296,8 @@ def groups(quick: bool = False) -> dict[str, list[TipRow]]:
                 rows.extend(sweep_tip_errors(case))
     rows = result.setdefault("random phantoms", [])
     for geo, needle, clutter, opts in random_phantom_cases(20 if quick else 100):
-        m = measure_needle(render_volume(geo, needle, clutter, opts), needle.direction)
+        vol = render_volume(geo, needle, clutter, opts)
+        m = measure_needle(vol, needle.direction, needle_diameter_mm=needle.diameter_mm)
         rows.append(tip_row(m, needle, geo))
     return result
 
