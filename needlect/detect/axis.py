@@ -76,6 +76,14 @@ SSP_HALF_WIDTHS = 1.5
 #: (``tests/detect/test_bone_beside_needle.py``); at 0.7, 5 mm sweeps begin to lose their
 #: intervals.
 TUBE_SLICE_WIDTHS = 0.8
+#: On a stack in parts of different thickness, a needle whose tube holds slices of both is
+#: fitted across the slices through the slice-profile model with each slice's own profile
+#: (:func:`_parts_model`) up to this elevation from the slice plane: the centroid of sections
+#: that 4 mm and 7 mm slices sample together (the GE head's junction, two planes 1.1 mm apart)
+#: swings by a millimetre along the needle and turned a vertical needle across an 18.5° tilted
+#: stack by 2-3° (``tests/detect/test_two_part_stack.py``).  Beyond the gapped stacks' 20°: the
+#: centroid line that starts the fit is turned by as much, and may start it at 21°.
+PARTS_MODEL_MAX_ELEVATION_DEG = 30.0
 #: the ends are looked for, and the sections of the line fits taken, within this of the
 #: thresholded needle's extent along the axis
 END_SEARCH_MM = 3.0
@@ -468,7 +476,7 @@ def _modelled_line(
     fit_dir: FloatArray,
     e1_n: float,
     normal: FloatArray,
-    thickness_diameter_mm: tuple[float, float],
+    thickness_diameter_mm: tuple[float | FloatArray, float],
 ) -> FloatArray | None:
     """The across-slice line (as :func:`_across_slice_line` gives it, which ``coef_u`` is and
     which starts the fit) from the slice-profile model on a gapped thick stack
@@ -485,18 +493,35 @@ def _modelled_line(
         np.bincount(key, weights=s.w_t, minlength=s.n_bins * n_k), dtype=np.float64
     ).reshape(s.n_bins, n_k)[s.ok]
     start = (zeta_fp + e1_n * coef_u[0], dzeta_dt + e1_n * coef_u[1])
-    modelled = profile_line(
-        s.tc,
-        cells,
-        planes[k0 : k0 + n_k],
-        effective_fwhm(*thickness_diameter_mm),
-        start,
-        SSP_MODEL_SHAPE,
+    thickness, diameter = thickness_diameter_mm
+    own = np.asarray(thickness, dtype=np.float64)
+    fwhm = (
+        effective_fwhm(float(own), diameter)
+        if own.ndim == 0
+        else np.hypot(own[k0 : k0 + n_k], effective_fwhm(0.0, diameter))
     )
+    modelled = profile_line(s.tc, cells, planes[k0 : k0 + n_k], fwhm, start, SSP_MODEL_SHAPE)
     if modelled is None:
         return None
     alpha, beta = modelled
     return np.array([(alpha - zeta_fp) / e1_n, (beta - dzeta_dt) / e1_n])
+
+
+def _parts_model(
+    volume: CTVolume, box: MeasuringBox, s: TubeSections
+) -> tuple[FloatArray | None, FloatArray]:
+    """On a stack reconstructed in parts of different thickness (4 mm slices, then 7 mm ones),
+    where the needle's tube holds slices of both: the slice planes along the normal and each
+    slice's thickness, for the slice-profile model with a profile per slice; else None."""
+    own = volume.slice_thicknesses_mm
+    if own is None:
+        return None, np.zeros(0)
+    k_t = box.voxels[s.in_tube, 0]
+    seen = own[int(k_t.min()) : int(k_t.max()) + 1]
+    if float(seen.max()) <= float(seen.min()) + 1e-6:
+        return None, np.zeros(0)
+    planes = np.asarray(volume.slice_origins_mm @ volume.slice_normal, dtype=np.float64)
+    return planes, np.asarray(own, dtype=np.float64)
 
 
 def _axis_uncertainty(
@@ -603,17 +628,23 @@ def refine_axis(
             phase_fitted = phase
         res_u = s.uc - design @ coef_u
         profile_modelled = False
-        if planes is not None and abs(e1_n) > np.cos(np.radians(SSP_MODEL_MAX_ELEVATION_DEG)):
+        model_planes, model_thickness = (
+            (planes, thickness) if planes is not None else _parts_model(volume, box, s)
+        )
+        max_elevation = (
+            SSP_MODEL_MAX_ELEVATION_DEG if planes is not None else PARTS_MODEL_MAX_ELEVATION_DEG
+        )
+        if model_planes is not None and abs(e1_n) > np.cos(np.radians(max_elevation)):
             modelled = _modelled_line(
                 box,
                 s,
-                planes,
+                model_planes,
                 coef_u,
                 fit_point,
                 fit_dir,
                 e1_n,
                 normal,
-                (thickness, needle_diameter_mm),
+                (model_thickness, needle_diameter_mm),
             )
             if modelled is not None:
                 profile_modelled = True

@@ -344,8 +344,13 @@ def needle_extent(
             run_mm = float(t[hi_run] - t[lo_run]) + step
             strong = median(excess[lo_run : hi_run + 1]) >= RESUME_FRACTION * plateau
             short = run_mm < RESUME_MM - 1e-9 and not reaches_edge
-            if gap_mm > BRIDGE_MM + 1e-9 or not strong or short:
+            if gap_mm > BRIDGE_MM + 1e-9:
                 break
+            if not strong or short:
+                # a blip of the needle's level within an absence is part of the absence: the
+                # needle resumes beyond it, or nowhere (without it, the absence would be
+                # bridged to the same run)
+                continue
             last = far
         return last, abs(last - (last_whole if direction > 0 else first_whole)) <= 1
 

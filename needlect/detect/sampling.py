@@ -521,7 +521,7 @@ def effective_fwhm(thickness_mm: float, needle_diameter_mm: float = NEEDLE_WIDTH
     return float(np.hypot(thickness_mm, FWHM_PER_SIGMA * needle_diameter_mm / 4.0))
 
 
-def _profile(x: FloatArray, fwhm: float, shape: float) -> FloatArray:
+def _profile(x: FloatArray, fwhm: float | FloatArray, shape: float) -> FloatArray:
     """A symmetric slice profile, 1 at 0 and 1/2 at ``+-fwhm / 2``: the generalised Gaussian
     ``exp(-ln2 |2x / fwhm|^shape)`` (``shape`` 2: a Gaussian)."""
     return np.asarray(np.exp(-np.log(2.0) * np.abs(2.0 * x / fwhm) ** shape), dtype=np.float64)
@@ -531,7 +531,7 @@ def profile_line(
     t: FloatArray,
     cells: FloatArray,
     planes: FloatArray,
-    fwhm: float,
+    fwhm: float | FloatArray,
     start: tuple[float, float],
     shape: float = 2.0,
 ) -> tuple[float, float] | None:
@@ -566,8 +566,14 @@ def profile_line(
     y = cells / scale
     tn = (t - t.mean()) / max(float(np.ptp(t)), 1e-6)
 
+    # one FWHM: the profile's scale is A's; a FWHM per slice (a stack in parts of different
+    # thickness): each slice's profile has unit area, as a slice's response does
+    widths = np.asarray(fwhm, dtype=np.float64)
+    area = 1.0 if widths.ndim == 0 else float(widths.mean()) / widths[None, :]
+
     def residual(coef: FloatArray) -> FloatArray:
-        prof = _profile((coef[0] + coef[1] * t)[:, None] - planes[None, :], fwhm, shape)
+        x = (coef[0] + coef[1] * t)[:, None] - planes[None, :]
+        prof = _profile(x, widths if widths.ndim == 0 else widths[None, :], shape) * area
         basis = np.stack([prof, prof * tn[:, None]], axis=2).reshape(-1, 2)
         a, *_ = np.linalg.lstsq(basis, y.ravel(), rcond=None)
         return np.asarray((y - (a[0] + a[1] * tn)[:, None] * prof).ravel(), dtype=np.float64)

@@ -33,12 +33,14 @@ def _two_part_series(folder: Path, thick_mm: float) -> Path:
     return restack_tilted(write_background_series(folder), along, thickness, TILT)
 
 
-def _measured(series: Path, out: Path, root_along_mm: float) -> tuple[Needle, NeedleMeasurement]:
-    """A vertical needle 60 mm long whose root lies ``root_along_mm`` along the normal (in the
-    thin part, which starts at 0), rendered and measured."""
+def _measured(
+    series: Path, out: Path, root_along_mm: float, length_mm: float = 60.0
+) -> tuple[Needle, NeedleMeasurement]:
+    """A vertical needle ``length_mm`` long whose root lies ``root_along_mm`` along the normal
+    (in the thin part, which starts at 0), rendered and measured."""
     s, c = math.sin(TILT), math.cos(TILT)
     z = (root_along_mm + 40.0 * s) / c
-    needle = Needle((0.0, 20.0, z), (0.0, -40.0, z))
+    needle = Needle((0.0, length_mm - 40.0, z), (0.0, -40.0, z))
     plan = BackgroundPlan(
         scans=(BackgroundScan("scan_00", needle, {"y_w_mm": 0.0}, {"y_w_mm": 0.0}),),
         truth={"theta_r_deg": 0.0},
@@ -116,5 +118,27 @@ def test_a_needle_from_the_thin_part_into_the_thick_one_is_one_needle_without_ga
     needle, m = _measured(series, tmp_path / "study", root_along_mm)
     assert not [w for w in m.warnings if "stands out more than the needle" in w], m.warnings
     assert not [w for w in m.warnings if "gap" in w], m.warnings
+    assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
+    assert np.linalg.norm(m.root_mm - needle.root) < 0.5
+
+
+@pytest.mark.parametrize("root_along_mm", [15.0, 20.0, 29.0, 30.0])
+def test_a_needle_across_the_junction_is_not_turned_by_it(
+    tmp_path: Path, root_along_mm: float
+) -> None:
+    """Where the GE head's 4 mm part meets its 7 mm one, the planes of the last thin slice and
+    the first thick one lie 1.1 mm apart, and the two parts' slices sample the needle together:
+    the sections' centroid across the slices swings by a millimetre along it, and a 40 mm needle
+    running from one part into the other came out turned by 1.3-2.4°, without a word (on the
+    real head, 2-3°: left out of their sweeps as contradicting them).  With a profile for each
+    slice's own thickness (the slice-profile model), the line across the slices is the
+    needle's."""
+    start = 7 * 4.0 + 1.08
+    along = [4.0 * k for k in range(8)] + [start + 7.0 * k for k in range(8)]
+    thickness = [4.0] * 8 + [7.0] * 8
+    series = restack_tilted(write_background_series(tmp_path / "series"), along, thickness, TILT)
+    needle, m = _measured(series, tmp_path / "study", root_along_mm, length_mm=40.0)
+    turned = math.degrees(math.acos(min(1.0, abs(float(m.direction @ needle.direction)))))
+    assert turned < 0.6, m.warnings
     assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
     assert np.linalg.norm(m.root_mm - needle.root) < 0.5
