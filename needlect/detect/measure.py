@@ -254,10 +254,12 @@ def _fit_axis(
     return _FittedAxis(box, clip_top, planes, plane_grid, fit, extent, coarse)
 
 
-def _axis_turn_warnings(axis: _FittedAxis, thresholded: Candidate) -> list[str]:
+def _axis_turn_warnings(volume: CTVolume, axis: _FittedAxis, thresholded: Candidate) -> list[str]:
     """Warns where the fitted axis follows the needle less far than the thresholded voxels'
     line does, or is turned from that line (``thresholded``'s axis: with what the needle touches
-    at its ends) by more than ``AXIS_TURN_WARN_DEG``."""
+    at its ends) by more than ``AXIS_TURN_WARN_DEG``.  Across the junction of a stack in parts
+    (the axis from each slice's profile, :func:`needlect.detect.axis.refine_axis`) the
+    thresholded line is turned by the two parts' sampling as well, and the warning says so."""
     fit, extent, coarse = axis.fit, axis.extent, axis.coarse
     turn = math.degrees(math.acos(min(1.0, abs(float(fit.direction @ thresholded.axis)))))
     if coarse.length_mm > extent.length_mm + AXIS_WALK_OFF_MM:
@@ -266,13 +268,34 @@ def _axis_turn_warnings(axis: _FittedAxis, thresholded: Candidate) -> list[str]:
             f"{coarse.length_mm:.0f} mm that its thresholded voxels' line shows, turned "
             f"{turn:.1f}° from that line: its direction, root and tip are not trustworthy"
         ]
-    if turn > AXIS_TURN_WARN_DEG:
+    if turn <= AXIS_TURN_WARN_DEG:
+        return []
+    parts = _junction_thicknesses(volume, axis)
+    if parts is not None:
         return [
             f"the fitted axis is turned {turn:.1f}° from the line of the needle's thresholded "
-            "voxels (which is good to a few tenths of a degree): its direction and the ends' "
-            "place across it may be off by as much"
+            f"voxels, which the stack's {parts[0]:g} mm and {parts[1]:g} mm slices, sampling "
+            "the needle together where it passes from one part into the other, turn by "
+            "degrees: the axis is fitted there with each slice's own profile (a Gaussian of "
+            "its thickness), and its direction and the ends' place across it may be off by as "
+            "much where the slices' profile is not Gaussian"
         ]
-    return []
+    return [
+        f"the fitted axis is turned {turn:.1f}° from the line of the needle's thresholded "
+        "voxels (which is good to a few tenths of a degree): its direction and the ends' "
+        "place across it may be off by as much"
+    ]
+
+
+def _junction_thicknesses(volume: CTVolume, axis: _FittedAxis) -> tuple[float, float] | None:
+    """The thinner and the thicker slices of a stack in parts whose junction the needle's axis
+    was fitted across with each slice's own profile, else None."""
+    own = volume.slice_thicknesses_mm
+    if own is None or axis.planes is not None or not axis.fit.profile_modelled:
+        return None
+    k = axis.box.voxels[:, 0]
+    seen = own[int(k.min()) : int(k.max()) + 1]
+    return float(seen.min()), float(seen.max())
 
 
 def _ends_on_signal(
@@ -516,7 +539,7 @@ def measure_needle(
     found = _find_needle(volume, margin, settings, ideal, ideal_within_deg, needle_diameter_mm)
     axis = _fit_axis(volume, found, margin, settings, needle_diameter_mm)
     fit, extent, cand = axis.fit, axis.extent, found.cand
-    warnings = [*found.notes, *_axis_turn_warnings(axis, found.thresholded)]
+    warnings = [*found.notes, *_axis_turn_warnings(volume, axis, found.thresholded)]
     t_ends, moved = _ends_on_signal(volume, fit, extent)
     ends = _orient(volume, fit, t_ends, ideal_direction)
     if not (math.isfinite(bevel_face_mm) and bevel_face_mm >= 0.0):

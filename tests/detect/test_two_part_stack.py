@@ -132,7 +132,8 @@ def test_a_needle_across_the_junction_is_not_turned_by_it(
     running from one part into the other came out turned by 1.3-2.4°, without a word (on the
     real head, 2-3°: left out of their sweeps as contradicting them).  With a profile for each
     slice's own thickness (the slice-profile model), the line across the slices is the
-    needle's."""
+    needle's.  The thresholded voxels' line is turned by the junction too: where the axis is
+    warned of as turned from it, the warning says that the junction turns that line."""
     start = 7 * 4.0 + 1.08
     along = [4.0 * k for k in range(8)] + [start + 7.0 * k for k in range(8)]
     thickness = [4.0] * 8 + [7.0] * 8
@@ -140,5 +141,7 @@ def test_a_needle_across_the_junction_is_not_turned_by_it(
     needle, m = _measured(series, tmp_path / "study", root_along_mm, length_mm=40.0)
     turned = math.degrees(math.acos(min(1.0, abs(float(m.direction @ needle.direction)))))
     assert turned < 0.6, m.warnings
+    for w in (w for w in m.warnings if "thresholded voxels" in w):
+        assert "4 mm and 7 mm slices" in w and "good to a few tenths" not in w
     assert np.linalg.norm(m.tip_mm - needle.tip) < 0.5
     assert np.linalg.norm(m.root_mm - needle.root) < 0.5
