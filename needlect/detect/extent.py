@@ -18,8 +18,8 @@ followed along the whole line instead, section by section across the axis:
 * from the thresholded part the needle is followed outwards, across absences of up to
   ``BRIDGE_MM`` (bone or a streak under the needle lowers its excess for a few millimetres) as
   long as the signal comes back, at ``RESUME_FRACTION`` of the plateau, for at least
-  ``RESUME_MM``; it ends where the signal is gone for good, or where the line leaves the volume
-  (an *edge*, not an end).
+  ``RESUME_MM`` (a shorter or fainter return within the absence is part of it); it ends where
+  the signal is gone for good, or where the line leaves the volume (an *edge*, not an end).
 
 Everything is sampled by trilinear interpolation in voxel coordinates (the exact per-slice
 origins of :meth:`~needlect.volume.CTVolume.patient_to_voxel`, so tilted and unevenly spaced
