@@ -26,6 +26,7 @@ from needlect.detect.excess import thin_structure_excess
 from needlect.detect.extent import (
     END_INSIDE_MM,
     END_STEP_MM,
+    RESUME_FRACTION,
     Extent,
     needle_extent,
     section_excess,
@@ -75,6 +76,11 @@ END_HELD_MM = 2.0
 #: above what it is inside: bone (a thick tilted slice's smear of a needle past its end, in
 #: soft tissue, stands at a fifth of its plateau there too)
 END_BONE_RISE_HU = 300.0
+#: an end is moved back to where the needle's brightest value falls (:func:`_end_where_dimmed`)
+#: where past there it keeps its excess only because the background beside it fell, at a
+#: brightest value under this share of the needle's (metal in the air stays as bright; bone
+#: that stands out of the air does not)
+FALL_PEAK_FRACTION = 0.5
 #: the fitted axis has turned off the needle where the needle followed along the thresholded
 #: voxels' line reaches this much (mm) further than along the fitted axis
 AXIS_WALK_OFF_MM = 5.0
@@ -299,17 +305,20 @@ def _junction_thicknesses(volume: CTVolume, axis: _FittedAxis) -> tuple[float, f
 
 
 def _ends_on_signal(
-    volume: CTVolume, fit: AxisFit, extent: Extent
+    volume: CTVolume, fit: AxisFit, extent: Extent, needle_diameter_mm: float
 ) -> tuple[list[float], list[tuple[int, float]]]:
     """The ends along the fitted axis (``t`` from ``fit.point``, low end first), each moved to
     where the needle's own signal on the axis ends where that lies more than
     ``END_AGREE_MM`` beyond it, or inside it with none of the needle's signal between
-    (:func:`_signal_end_inside`); and the ends moved (side -1 or +1, by how much: outwards
+    (:func:`_signal_end_inside`), and then back to where the needle's brightest value falls
+    where only a fall of the background beside it keeps its excess past there
+    (:func:`_end_where_dimmed`); and the ends moved (side -1 or +1, by how much: outwards
     positive, back inside negative)."""
     # the longitudinal profile sums the needle's section over a planar background, which a bone
     # surface or an edge that touches the needle near its end bends, and the profile then falls
     # short of the end
     t_ends = [fit.t_lo, fit.t_hi]
+    fitted = (fit.t_lo, fit.t_hi)
     followed = (extent.t_lo_mm, extent.t_hi_mm)
     moved: list[tuple[int, float]] = []
     # for a needle across the slices on its axis alone (the sections reach no further across it
@@ -338,14 +347,70 @@ def _ends_on_signal(
         if on_signal is not None and side * (on_signal - t_ends[i]) > END_AGREE_MM:
             moved.append((side, side * (on_signal - t_ends[i])))
             t_ends[i] = on_signal
-            continue
-        back = _signal_end_inside(volume, fit, t_ends[i], side, extent.plateau_hu, through)
-        if back is not None:
-            back -= side * fit.end_clip_shift_mm[i]
-            if side * (t_ends[i] - back) > END_AGREE_MM:
-                moved.append((side, -side * (t_ends[i] - back)))
-                t_ends[i] = back
+        else:
+            back = _signal_end_inside(volume, fit, t_ends[i], side, extent.plateau_hu, through)
+            if back is not None:
+                back -= side * fit.end_clip_shift_mm[i]
+                if side * (t_ends[i] - back) > END_AGREE_MM:
+                    moved.append((side, -side * (t_ends[i] - back)))
+                    t_ends[i] = back
+        dimmed = (
+            None
+            if pixels_as_wide_as_needle(float(max(volume.pixel_spacing_mm)), needle_diameter_mm)
+            else _end_where_dimmed(volume, fit, t_ends[i], side, extent.plateau_hu)
+        )
+        if dimmed is not None:  # one move, from the fitted end
+            moved = [(s, by) for s, by in moved if s != side]
+            moved.append((side, side * (dimmed - fitted[i])))
+            t_ends[i] = dimmed
     return t_ends, moved
+
+
+def _end_where_dimmed(
+    volume: CTVolume, fit: AxisFit, t_end_mm: float, side: int, plateau_hu: float
+) -> float | None:
+    """Where the needle's brightest value on the fitted axis falls, inside the end at
+    ``t_end_mm`` (``side`` as for :func:`~needlect.detect.extent.signal_end_mm`), where the
+    stretch from there to the end (more than ``END_AGREE_MM``) keeps the needle's excess only
+    because the background beside it fell (by ``RESUME_FRACTION`` of the plateau
+    ``plateau_hu``: into the air), while its brightest value stays under ``FALL_PEAK_FRACTION``
+    of the needle's (its median 10-14 mm inside the end); else None.
+
+    A thin bone plate past a tip in a skull phantom's bone (air inside the skull) stands out of
+    the air as much as the needle out of the bone, and the thresholded needle and the
+    longitudinal profile run on along it; metal in the air stays as bright as in the bone.
+    Only on stacks without gaps (across a gap the needle's brightest value falls between the
+    slices, not beyond its end), and where the pixels are finer than the needle (on pixels as
+    wide, :func:`_ends_on_signal` does not ask: its brightest value changes with its place in
+    its pixel column)."""
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    if plateau_hu <= 0 or not contiguous(float(volume.slice_spacing_mm or thickness), thickness):
+        return None
+    offsets = np.arange(0.0, END_INSIDE_MM + 6.0 + 1e-9, END_STEP_MM)
+    t = t_end_mm - side * offsets
+    peak, excess, whole = section_excess(volume, fit.point, fit.direction, t)
+    if not whole.all():
+        return None
+    ref = offsets >= END_INSIDE_MM + 2.0
+    bright = median(peak[ref])
+    held = np.flatnonzero(peak >= FALL_PEAK_FRACTION * bright)
+    if held.size == 0 or offsets[held[0]] <= END_AGREE_MM:
+        return None
+    k = int(held[0])
+    stretch = slice(0, k)
+    fell = median((peak - excess)[ref]) - median((peak - excess)[stretch])
+    if fell < RESUME_FRACTION * plateau_hu or median(excess[stretch]) < 0.25 * plateau_hu:
+        return None
+    # the needle's end: where its brightest value falls midway to the stretch's
+    mid = 0.5 * (bright + median(peak[stretch]))
+    above = np.flatnonzero(peak[k:] >= mid)
+    if above.size == 0:
+        return None
+    for a in range(k + int(above[0]), 0, -1):
+        if peak[a] >= mid > peak[a - 1]:
+            f = (peak[a] - mid) / (peak[a] - peak[a - 1])
+            return float(t[a] + f * (t[a - 1] - t[a]))
+    return None
 
 
 def _signal_end_inside(
@@ -540,7 +605,7 @@ def measure_needle(
     axis = _fit_axis(volume, found, margin, settings, needle_diameter_mm)
     fit, extent, cand = axis.fit, axis.extent, found.cand
     warnings = [*found.notes, *_axis_turn_warnings(volume, axis, found.thresholded)]
-    t_ends, moved = _ends_on_signal(volume, fit, extent)
+    t_ends, moved = _ends_on_signal(volume, fit, extent, needle_diameter_mm)
     ends = _orient(volume, fit, t_ends, ideal_direction)
     if not (math.isfinite(bevel_face_mm) and bevel_face_mm >= 0.0):
         raise ValueError(f"bevel_face_mm must be finite and >= 0, got {bevel_face_mm!r}")

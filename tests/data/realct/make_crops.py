@@ -25,6 +25,8 @@ CROPS = {
     "philips-head-tilt16.5-crop": ("philips-head-tilt16.5", 26, 8, 24, 64, 224, 64),
     # the skull's posterior table, where the 1 mm series' tips in bone end
     "philips-head-bone-1mm-table-crop": ("philips-head-bone-1mm", 16, 8, 264, 96, 213, 72),
+    # the 2.5 mm tilted series' skull, with air inside, where a random sweep's tip ends in it
+    "philips-head-tilt16.5-skull-crop": ("philips-head-tilt16.5", 22, 12, 60, 120, 316, 80),
     # the GE head's 4 mm slices at 18.5° tilt where the tips-in-bone row's last tip ends
     "ge-head-tilt18.5-bone-crop": ("ge-head-tilt18.5-uneven", 3, 11, 0, 105, 176, 70),
 }
