@@ -142,6 +142,9 @@ class AxisFit:
     #: per end: clipped voxels reach it, and the clip's shift was not taken off it (its model
     #: does not fit: :class:`~needlect.detect.clipped_ends.ClipShifts`)
     end_clip_unmodelled: tuple[bool, bool] = (False, False)
+    #: the thinner and the thicker slices of a stack in parts whose junction the across-slice
+    #: line was fitted across with each slice's own profile (:func:`_parts_model`), else None
+    parts_mm: tuple[float, float] | None = None
 
 
 def saturation_level(
@@ -509,19 +512,18 @@ def _modelled_line(
 
 def _parts_model(
     volume: CTVolume, box: MeasuringBox, s: TubeSections
-) -> tuple[FloatArray | None, FloatArray]:
+) -> tuple[float, float] | None:
     """On a stack reconstructed in parts of different thickness (4 mm slices, then 7 mm ones),
-    where the needle's tube holds slices of both: the slice planes along the normal and each
-    slice's thickness, for the slice-profile model with a profile per slice; else None."""
+    where the needle's tube holds slices of both: the thinner and the thicker of them, for the
+    slice-profile model with a profile per slice; else None."""
     own = volume.slice_thicknesses_mm
     if own is None:
-        return None, np.zeros(0)
+        return None
     k_t = box.voxels[s.in_tube, 0]
     seen = own[int(k_t.min()) : int(k_t.max()) + 1]
     if float(seen.max()) <= float(seen.min()) + 1e-6:
-        return None, np.zeros(0)
-    planes = np.asarray(volume.slice_origins_mm @ volume.slice_normal, dtype=np.float64)
-    return planes, np.asarray(own, dtype=np.float64)
+        return None
+    return float(seen.min()), float(seen.max())
 
 
 def _axis_uncertainty(
@@ -597,6 +599,7 @@ def refine_axis(
     last: TubeSections | None = None
     phase_fitted = False
     profile_modelled = False
+    parts_mm: tuple[float, float] | None = None
     weight_cap: float | None = None
     for _ in range(iterations):
         e1, e2 = perp_basis(fit_dir, normal)
@@ -628,27 +631,31 @@ def refine_axis(
             phase_fitted = phase
         res_u = s.uc - design @ coef_u
         profile_modelled = False
-        model_planes, model_thickness = (
-            (planes, thickness) if planes is not None else _parts_model(volume, box, s)
-        )
-        max_elevation = (
-            SSP_MODEL_MAX_ELEVATION_DEG if planes is not None else PARTS_MODEL_MAX_ELEVATION_DEG
-        )
-        if model_planes is not None and abs(e1_n) > np.cos(np.radians(max_elevation)):
+        # the slice-profile model: on a gapped thick stack with the nominal thickness, across a
+        # stack's parts with each slice's own
+        parts = None if planes is not None else _parts_model(volume, box, s)
+        model: tuple[FloatArray, float | FloatArray, float] | None = None
+        if planes is not None:
+            model = (planes, thickness, SSP_MODEL_MAX_ELEVATION_DEG)
+        elif parts is not None:
+            own = np.asarray(volume.slice_thicknesses_mm, dtype=np.float64)
+            model = (volume.slice_positions_mm, own, PARTS_MODEL_MAX_ELEVATION_DEG)
+        if model is not None and abs(e1_n) > np.cos(np.radians(model[2])):
             modelled = _modelled_line(
                 box,
                 s,
-                model_planes,
+                model[0],
                 coef_u,
                 fit_point,
                 fit_dir,
                 e1_n,
                 normal,
-                (model_thickness, needle_diameter_mm),
+                (model[1], needle_diameter_mm),
             )
             if modelled is not None:
                 profile_modelled = True
                 coef_u = modelled
+        parts_mm = parts if profile_modelled else None
         coef_v = robust_line(design, s.vc, s.ww)
         new_dir = fit_dir + coef_u[1] * e1 + coef_v[1] * e2
         new_dir /= np.linalg.norm(new_dir)
@@ -725,6 +732,7 @@ def refine_axis(
         clutter,
         clip_shifts.on_axis_mm,
         clip_shifts.unmodelled,
+        parts_mm,
     )
 
 

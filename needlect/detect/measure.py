@@ -26,6 +26,7 @@ from needlect.detect.excess import thin_structure_excess
 from needlect.detect.extent import (
     END_INSIDE_MM,
     END_STEP_MM,
+    PRESENT_FRACTION,
     RESUME_FRACTION,
     Extent,
     needle_extent,
@@ -260,7 +261,7 @@ def _fit_axis(
     return _FittedAxis(box, clip_top, planes, plane_grid, fit, extent, coarse)
 
 
-def _axis_turn_warnings(volume: CTVolume, axis: _FittedAxis, thresholded: Candidate) -> list[str]:
+def _axis_turn_warnings(axis: _FittedAxis, thresholded: Candidate) -> list[str]:
     """Warns where the fitted axis follows the needle less far than the thresholded voxels'
     line does, or is turned from that line (``thresholded``'s axis: with what the needle touches
     at its ends) by more than ``AXIS_TURN_WARN_DEG``.  Across the junction of a stack in parts
@@ -276,7 +277,7 @@ def _axis_turn_warnings(volume: CTVolume, axis: _FittedAxis, thresholded: Candid
         ]
     if turn <= AXIS_TURN_WARN_DEG:
         return []
-    parts = _junction_thicknesses(volume, axis)
+    parts = axis.fit.parts_mm
     if parts is not None:
         return [
             f"the fitted axis is turned {turn:.1f}° from the line of the needle's thresholded "
@@ -291,17 +292,6 @@ def _axis_turn_warnings(volume: CTVolume, axis: _FittedAxis, thresholded: Candid
         "voxels (which is good to a few tenths of a degree): its direction and the ends' "
         "place across it may be off by as much"
     ]
-
-
-def _junction_thicknesses(volume: CTVolume, axis: _FittedAxis) -> tuple[float, float] | None:
-    """The thinner and the thicker slices of a stack in parts whose junction the needle's axis
-    was fitted across with each slice's own profile, else None."""
-    own = volume.slice_thicknesses_mm
-    if own is None or axis.planes is not None or not axis.fit.profile_modelled:
-        return None
-    k = axis.box.voxels[:, 0]
-    seen = own[int(k.min()) : int(k.max()) + 1]
-    return float(seen.min()), float(seen.max())
 
 
 def _ends_on_signal(
@@ -354,10 +344,8 @@ def _ends_on_signal(
                 if side * (t_ends[i] - back) > END_AGREE_MM:
                     moved.append((side, -side * (t_ends[i] - back)))
                     t_ends[i] = back
-        dimmed = (
-            None
-            if pixels_as_wide_as_needle(float(max(volume.pixel_spacing_mm)), needle_diameter_mm)
-            else _end_where_dimmed(volume, fit, t_ends[i], side, extent.plateau_hu)
+        dimmed = _end_where_dimmed(
+            volume, fit, t_ends[i], side, (extent.plateau_hu, needle_diameter_mm)
         )
         if dimmed is not None:  # one move, from the fitted end
             moved = [(s, by) for s, by in moved if s != side]
@@ -367,24 +355,33 @@ def _ends_on_signal(
 
 
 def _end_where_dimmed(
-    volume: CTVolume, fit: AxisFit, t_end_mm: float, side: int, plateau_hu: float
+    volume: CTVolume,
+    fit: AxisFit,
+    t_end_mm: float,
+    side: int,
+    plateau_diameter: tuple[float, float],
 ) -> float | None:
     """Where the needle's brightest value on the fitted axis falls, inside the end at
     ``t_end_mm`` (``side`` as for :func:`~needlect.detect.extent.signal_end_mm`), where the
     stretch from there to the end (more than ``END_AGREE_MM``) keeps the needle's excess only
-    because the background beside it fell (by ``RESUME_FRACTION`` of the plateau
-    ``plateau_hu``: into the air), while its brightest value stays under ``FALL_PEAK_FRACTION``
-    of the needle's (its median 10-14 mm inside the end); else None.
+    because the background beside it fell (by ``RESUME_FRACTION`` of the needle's plateau, the
+    first of ``plateau_diameter``: into the air), while its brightest value stays under
+    ``FALL_PEAK_FRACTION`` of the needle's (its median 10-14 mm inside the end); else None.
 
     A thin bone plate past a tip in a skull phantom's bone (air inside the skull) stands out of
     the air as much as the needle out of the bone, and the thresholded needle and the
     longitudinal profile run on along it; metal in the air stays as bright as in the bone.
     Only on stacks without gaps (across a gap the needle's brightest value falls between the
-    slices, not beyond its end), and where the pixels are finer than the needle (on pixels as
-    wide, :func:`_ends_on_signal` does not ask: its brightest value changes with its place in
-    its pixel column)."""
-    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
-    if plateau_hu <= 0 or not contiguous(float(volume.slice_spacing_mm or thickness), thickness):
+    slices, not beyond its end), and where the pixels are finer than the needle (of
+    ``plateau_diameter``'s diameter; on pixels as wide its brightest value changes with its
+    place in its pixel column)."""
+    plateau_hu, diameter_mm = plateau_diameter
+    pixel_mm = float(max(volume.pixel_spacing_mm))
+    if (
+        plateau_hu <= 0
+        or not _without_gaps(volume)
+        or pixels_as_wide_as_needle(pixel_mm, diameter_mm)
+    ):
         return None
     offsets = np.arange(0.0, END_INSIDE_MM + 6.0 + 1e-9, END_STEP_MM)
     t = t_end_mm - side * offsets
@@ -399,7 +396,10 @@ def _end_where_dimmed(
     k = int(held[0])
     stretch = slice(0, k)
     fell = median((peak - excess)[ref]) - median((peak - excess)[stretch])
-    if fell < RESUME_FRACTION * plateau_hu or median(excess[stretch]) < 0.25 * plateau_hu:
+    if (
+        fell < RESUME_FRACTION * plateau_hu
+        or median(excess[stretch]) < PRESENT_FRACTION * plateau_hu
+    ):
         return None
     # the needle's end: where its brightest value falls midway to the stretch's
     mid = 0.5 * (bright + median(peak[stretch]))
@@ -411,6 +411,13 @@ def _end_where_dimmed(
             f = (peak[a] - mid) / (peak[a] - peak[a - 1])
             return float(t[a] + f * (t[a - 1] - t[a]))
     return None
+
+
+def _without_gaps(volume: CTVolume) -> bool:
+    """Whether the stack's slices are contiguous or overlap (no gaps between them): across a
+    gap the needle's signal on its axis falls between the slices, not beyond its end."""
+    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
+    return contiguous(float(volume.slice_spacing_mm or thickness), thickness)
 
 
 def _signal_end_inside(
@@ -432,8 +439,7 @@ def _signal_end_inside(
     profile's background, and its fitted end can lie millimetres beyond the needle's signal.
     Only on stacks without gaps: across a gap the needle's signal on its axis is gone between
     the slices, not beyond its end."""
-    thickness = float(volume.slice_thickness_mm or volume.slice_spacing_mm or 1.0)
-    if plateau_hu <= 0 or not contiguous(float(volume.slice_spacing_mm or thickness), thickness):
+    if plateau_hu <= 0 or not _without_gaps(volume):
         return None
     offsets = np.arange(0.0, END_INSIDE_MM + 1e-9, END_STEP_MM)
     t = t_end_mm - side * offsets
@@ -604,7 +610,7 @@ def measure_needle(
     found = _find_needle(volume, margin, settings, ideal, ideal_within_deg, needle_diameter_mm)
     axis = _fit_axis(volume, found, margin, settings, needle_diameter_mm)
     fit, extent, cand = axis.fit, axis.extent, found.cand
-    warnings = [*found.notes, *_axis_turn_warnings(volume, axis, found.thresholded)]
+    warnings = [*found.notes, *_axis_turn_warnings(axis, found.thresholded)]
     t_ends, moved = _ends_on_signal(volume, fit, extent, needle_diameter_mm)
     ends = _orient(volume, fit, t_ends, ideal_direction)
     if not (math.isfinite(bevel_face_mm) and bevel_face_mm >= 0.0):

@@ -50,7 +50,6 @@ from needlect.synth.background_sweep import (
     _sample_line,
     inside_many,
     needle_checks,
-    needle_manifest_keys,
     placement_centre_mm,
     raise_if_invalid,
     skin_entry_index,
@@ -63,6 +62,7 @@ from needlect.synth.checks import (
     twin_scans,
 )
 from needlect.synth.phantom import METAL_HU, Needle, gauge_diameter_mm
+from needlect.synth.study import needle_manifest_keys
 from needlect.synth.twin import POSITION_DEFAULTS, POSTURE_DEFAULTS, TwinScan, TwinSetup
 from needlect.volume import CTVolume
 

@@ -27,9 +27,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect.errors import InvalidInputError
-from needlect.io.study import DEFAULT_NEEDLE_DIAMETER_MM
 from needlect.synth.background import FloatArray
 from needlect.synth.phantom import METAL_HU, Needle, gauge_diameter_mm
+from needlect.synth.study import needle_manifest_keys
 from needlect.volume import CTVolume
 
 #: The first HU above this along a needle's line, below air, is the skin.
@@ -370,16 +370,6 @@ def _try_sweep(
                 )
         s["tip"], s["root"] = tip, root
     return scans, None
-
-
-def needle_manifest_keys(bevel_deg: float, diameter_mm: float) -> dict[str, Any]:
-    """The study.toml keys that describe the needle, as a lab that knows it writes them: a
-    bevel with the diameter, or a diameter that is not the manifest's default."""
-    if bevel_deg < 90.0:
-        return {"needle_bevel_deg": float(bevel_deg), "needle_diameter_mm": diameter_mm}
-    if abs(diameter_mm - DEFAULT_NEEDLE_DIAMETER_MM) > 1e-9:
-        return {"needle_diameter_mm": diameter_mm}
-    return {}
 
 
 def plan_background_sweep(volume: CTVolume, sweep: BackgroundSweep) -> BackgroundPlan:

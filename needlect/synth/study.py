@@ -87,17 +87,24 @@ def with_bevel(plan: ScanPlan, bevel_deg: float) -> ScanPlan:
     )
 
 
+def needle_manifest_keys(bevel_deg: float, diameter_mm: float) -> dict[str, ManifestValue]:
+    """The study.toml keys that describe the needle, as a lab that knows it writes them: a
+    bevel with the diameter, or a diameter that is not the manifest's default."""
+    if bevel_deg < 90.0:
+        return {"needle_bevel_deg": float(bevel_deg), "needle_diameter_mm": diameter_mm}
+    if abs(diameter_mm - DEFAULT_NEEDLE_DIAMETER_MM) > 1e-9:
+        return {"needle_diameter_mm": diameter_mm}
+    return {}
+
+
 def _manifest_top(plan: ScanPlan) -> dict[str, ManifestValue]:
     """``plan``'s top-level study.toml keys, with the needle's diameter where every needle has
-    the same one and it is not the manifest's default (a 20 G sweep says it is 0.908 mm, as a lab
-    that knows its needle writes it)."""
+    the same one and the plan does not say it (:func:`needle_manifest_keys`: a 20 G sweep says
+    it is 0.908 mm)."""
     diameters = {float(n.diameter_mm) for s in plan.scans for n in s.needles}
     if "needle_diameter_mm" in plan.manifest_top or len(diameters) != 1:
         return dict(plan.manifest_top)
-    (diameter,) = diameters
-    if abs(diameter - DEFAULT_NEEDLE_DIAMETER_MM) <= 1e-9:
-        return dict(plan.manifest_top)
-    return {**plan.manifest_top, "needle_diameter_mm": diameter}
+    return {**plan.manifest_top, **needle_manifest_keys(90.0, next(iter(diameters)))}
 
 
 @dataclass(frozen=True)
