@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -338,7 +339,7 @@ def test_rrd_per_study(archive_src: Path, tmp_path: Path) -> None:
 def _run_on_a_terminal(args: list[str], *, interrupt_after: str | None = None) -> tuple[int, str]:
     """Run the CLI with stderr on a pseudo-terminal (as a user at a console sees it); returns
     the exit code and everything written to the terminal.  ``interrupt_after``: send SIGINT (a
-    Ctrl-C) once this text has appeared."""
+    Ctrl-C) once text matching this regular expression has appeared."""
     import fcntl
     import pty
     import signal
@@ -371,7 +372,11 @@ def _run_on_a_terminal(args: list[str], *, interrupt_after: str | None = None) -
             break
         chunks.append(data)
         text = b"".join(chunks).decode(errors="replace")
-        if interrupt_after is not None and not interrupted and interrupt_after in text:
+        if (
+            interrupt_after is not None
+            and not interrupted
+            and re.search(interrupt_after, text) is not None
+        ):
             os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole job, workers too
             interrupted = True
     code = proc.wait(timeout=120)
@@ -408,15 +413,21 @@ def test_ctrl_c_stops_the_batch_without_half_written_results(
     for i in range(8):
         shutil.copytree(archive_src / "site_a" / "sweep_1", root / f"s{i}")
     out = tmp_path / "out"
+    # the first count of studies done that the bar shows: a bar redrawn at most every tenth of
+    # a second may go from 0/8 straight to 2/8
+    shown = r"\b([1-8])/8\b"
     code, text = _run_on_a_terminal(
-        ["batch", str(root), "--out", str(out), "--jobs", "2"], interrupt_after="1/8"
+        ["batch", str(root), "--out", str(out), "--jobs", "2"], interrupt_after=shown
     )
     assert code == 130, text
     assert "interrupted" in text and "Traceback" not in text
+    first = re.search(shown, text)
+    assert first is not None
+    n_shown = int(first.group(1))
     results = sorted(out.glob("s*/calibration.json"))
-    # the study shown done, and the two being measured when Ctrl-C came (one more if another
+    # the studies shown done, and the two being measured when Ctrl-C came (one more if another
     # finished while the signal was on its way); none of the studies still waiting
-    assert 1 <= len(results) <= 4, len(results)
+    assert 1 <= len(results) <= n_shown + 3, (len(results), n_shown)
     for r in results:
         json.loads(r.read_text())  # whole
     assert not [p for p in out.rglob("*.tmp")]
