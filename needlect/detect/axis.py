@@ -393,13 +393,25 @@ def _across_slice_line(
             float(coef_u[1]), tc[usable], uc_f, w_f
         )
     elif weak_flank is not None:
-        # weak flanks: their depth only where the clipped columns' is significantly off it
+        # weak flanks: their depth only where the clipped columns' is significantly off it,
+        # and, for a needle along the slices, where their sections agree: a skull's surface
+        # along the slices beside the needle adds its edges to the unclipped columns, 1-2 mm
+        # off, with several times their weight in the air, and pulls their mean off their
+        # robust depth (a robust depth in its place, Huber's or the biweight's, passes the
+        # test in other scans than the mean and switches more of a sweep's scans between the
+        # two depths, whose slice-phase biases differ)
         weak, uc_f, w_f = weak_flank
-        off_f = _offset_at(float(coef_u[1]), tc[weak], uc_f, w_f)
-        r_f = uc_f - (off_f + float(coef_u[1]) * tc[weak])
+        slope = float(coef_u[1])
+        off_f = _offset_at(slope, tc[weak], uc_f, w_f)
+        r_f = uc_f - (off_f + slope * tc[weak])
         se_f = float(np.sqrt(np.sum(w_f * w_f * r_f * r_f)) / np.sum(w_f))
         if abs(off_f - float(coef_u[0])) > FLANK_WEAK_SIGMAS * se_f:
-            coef_u[0] = off_f
+            agree = True
+            if slope_u is not None:
+                robust = _robust_offset_at(slope, tc[weak], uc_f, w_f)
+                agree = abs(robust - off_f) <= FLANK_WEAK_SIGMAS * se_f
+            if agree:
+                coef_u[0] = off_f
     return coef_u, phase_fitted
 
 
