@@ -82,6 +82,11 @@ END_BONE_RISE_HU = 300.0
 #: brightest value under this share of the needle's (metal in the air stays as bright; bone
 #: that stands out of the air does not)
 FALL_PEAK_FRACTION = 0.5
+#: ... over a stretch longer than this (mm): the needle's own end, its partial-volume edge,
+#: keeps its brightest value under that share for up to 1.3 mm (a root in the air above a
+#: skull on 2.5 mm slices tilted 16.5°, where the brightest value inside is the skull's clip
+#: and in the air the needle's own, a third lower); bone past a tip runs on for 3 mm or more
+DIMMED_MIN_STRETCH_MM = 2.0
 #: the fitted axis has turned off the needle where the needle followed along the thresholded
 #: voxels' line reaches this much (mm) further than along the fitted axis
 AXIS_WALK_OFF_MM = 5.0
@@ -363,10 +368,11 @@ def _end_where_dimmed(
 ) -> float | None:
     """Where the needle's brightest value on the fitted axis falls, inside the end at
     ``t_end_mm`` (``side`` as for :func:`~needlect.detect.extent.signal_end_mm`), where the
-    stretch from there to the end (more than ``END_AGREE_MM``) keeps the needle's excess only
-    because the background beside it fell (by ``RESUME_FRACTION`` of the needle's plateau, the
-    first of ``plateau_diameter``: into the air), while its brightest value stays under
-    ``FALL_PEAK_FRACTION`` of the needle's (its median 10-14 mm inside the end); else None.
+    stretch from there to the end (more than ``DIMMED_MIN_STRETCH_MM``) keeps the needle's
+    excess only because the background beside it fell (by ``RESUME_FRACTION`` of the needle's
+    plateau, the first of ``plateau_diameter``: into the air), while its brightest value stays
+    under ``FALL_PEAK_FRACTION`` of the needle's (its median 10-14 mm inside the end); else
+    None.
 
     A thin bone plate past a tip in a skull phantom's bone (air inside the skull) stands out of
     the air as much as the needle out of the bone, and the thresholded needle and the
@@ -391,7 +397,7 @@ def _end_where_dimmed(
     ref = offsets >= END_INSIDE_MM + 2.0
     bright = median(peak[ref])
     held = np.flatnonzero(peak >= FALL_PEAK_FRACTION * bright)
-    if held.size == 0 or offsets[held[0]] <= END_AGREE_MM:
+    if held.size == 0 or offsets[held[0]] <= DIMMED_MIN_STRETCH_MM:
         return None
     k = int(held[0])
     stretch = slice(0, k)

@@ -27,6 +27,8 @@ CROPS = {
     "philips-head-bone-1mm-table-crop": ("philips-head-bone-1mm", 16, 8, 264, 96, 213, 72),
     # the 2.5 mm tilted series' skull, with air inside, where a random sweep's tip ends in it
     "philips-head-tilt16.5-skull-crop": ("philips-head-tilt16.5", 22, 12, 60, 120, 316, 80),
+    # the 2.5 mm tilted series' air over the skull, where a random sweep's needle has its root
+    "philips-head-tilt16.5-root-crop": ("philips-head-tilt16.5", 32, 12, 0, 80, 170, 64),
     # the 1 mm series' skull under a needle along the slices, from the air above the head to
     # its tip in the skull's air inside, where a random sweep's scan lost 0.5 mm of depth
     "philips-head-bone-1mm-skull-crop": ("philips-head-bone-1mm", 19, 10, 0, 250, 174, 48),
