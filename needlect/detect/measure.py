@@ -391,13 +391,23 @@ def _end_where_dimmed(
         return None
     offsets = np.arange(0.0, END_INSIDE_MM + 6.0 + 1e-9, END_STEP_MM)
     t = t_end_mm - side * offsets
+    ref = offsets >= END_INSIDE_MM + 2.0
+    # at most ends the brightest value is back within the shortest stretch: sampled first with
+    # the reference alone (each section is sampled on its own, so the same numbers), the
+    # other sections only where it is not
+    near = offsets <= DIMMED_MIN_STRETCH_MM
+    first = near | ref
+    peak_first, _, whole_first = section_excess(volume, fit.point, fit.direction, t[first])
+    if not whole_first.all():
+        return None
+    bright = median(peak_first[ref[first]])
+    if np.any(peak_first[near[first]] >= FALL_PEAK_FRACTION * bright):
+        return None
     peak, excess, whole = section_excess(volume, fit.point, fit.direction, t)
     if not whole.all():
         return None
-    ref = offsets >= END_INSIDE_MM + 2.0
-    bright = median(peak[ref])
     held = np.flatnonzero(peak >= FALL_PEAK_FRACTION * bright)
-    if held.size == 0 or offsets[held[0]] <= DIMMED_MIN_STRETCH_MM:
+    if held.size == 0:
         return None
     k = int(held[0])
     stretch = slice(0, k)
