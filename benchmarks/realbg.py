@@ -16,7 +16,10 @@ each at its own slice thickness, geometry and storage:
 
 Every needle is vertical and enters from the air above the body through the skin (and the
 skull or the abdomen's wall); ``tips in bone`` rows put the tip at the height where the most
-scans' tips lie in bone (shorter sweeps over flatter bone).  Columns:
+scans' tips lie in bone (shorter sweeps over flatter bone).  The needle is rendered through a
+Gaussian slice profile (``needlect synth --ssp``); the ``triangle SSP`` and ``rect SSP`` rows
+render the Philips 1 mm skull's two sweeps through a triangular and a flat profile of the same
+FWHM, since the scanner's is not known and the slice-phase bias depends on it.  Columns:
 
 * ``θ err°``: |θ_r − truth|; ``alias°``: how far a slice-phase bias could move θ_r where the
   sweep's phases follow its line (``slice_phase_correction.alias_bound_deg``; ``nan`` where it
@@ -101,7 +104,7 @@ from needlect.app.pipeline import calibrate_study, verify_study
 from needlect.errors import InvalidInputError
 from needlect.results import scan_id, scan_warnings
 from needlect.robot import default_robot
-from needlect.synth.background import read_background
+from needlect.synth.background import BackgroundRender, read_background
 from needlect.synth.background_checks import BackgroundCheck, plan_background_check
 from needlect.synth.background_study import BackgroundWriteOptions, write_background_study
 from needlect.synth.background_sweep import BackgroundSweep, plan_background_sweep
@@ -135,6 +138,8 @@ class Row:
     label: str
     sweep: BackgroundSweep = field(default_factory=BackgroundSweep)
     quick: bool = True
+    #: how the needle is rendered: the slice profile's shape (Gaussian unless said)
+    render: BackgroundRender = field(default_factory=BackgroundRender)
 
 
 ROWS = (
@@ -145,6 +150,39 @@ ROWS = (
         "philips-head-bone-1mm",
         "philips 1mm skull, 8.6 mm steps",
         BackgroundSweep(travel_mm=86.0),
+        quick=False,
+    ),
+    # the first two rows with the needle seen through a triangular and a flat (rect) slice
+    # profile of the same FWHM: the scanner's profile is not known, and the slice-phase bias
+    # that the first row's steps cannot tell from the slope depends on its shape
+    Row(
+        "philips-1mm-triangle",
+        "philips-head-bone-1mm",
+        "philips 1mm skull, triangle SSP",
+        render=BackgroundRender(ssp="triangle"),
+        quick=False,
+    ),
+    Row(
+        "philips-1mm-rect",
+        "philips-head-bone-1mm",
+        "philips 1mm skull, rect SSP",
+        render=BackgroundRender(ssp="rect"),
+        quick=False,
+    ),
+    Row(
+        "philips-1mm-8.6-triangle",
+        "philips-head-bone-1mm",
+        "philips 1mm 8.6 mm, triangle SSP",
+        BackgroundSweep(travel_mm=86.0),
+        render=BackgroundRender(ssp="triangle"),
+        quick=False,
+    ),
+    Row(
+        "philips-1mm-8.6-rect",
+        "philips-head-bone-1mm",
+        "philips 1mm 8.6 mm, rect SSP",
+        BackgroundSweep(travel_mm=86.0),
+        render=BackgroundRender(ssp="rect"),
         quick=False,
     ),
     Row(
@@ -234,7 +272,7 @@ def calibrated_row(
     bg, plan = planned if planned is not None else (read_background(series), None)
     if plan is None:
         plan = plan_background_sweep(bg.volume, row.sweep)
-    write_background_study(bg, plan, out, BackgroundWriteOptions(force=True))
+    write_background_study(bg, plan, out, BackgroundWriteOptions(render=row.render, force=True))
     truth = json.loads((out / "truth.json").read_text())
     return bg, truth, calibrate_study(out)
 
