@@ -215,8 +215,8 @@ def phase_alias_warning(
         f"the sweep's slice phases follow its line (z steps of {a * step:.2f} mm on "
         f"{spacing:.2f} mm slices, near a whole number of spacings): the centroid's slice-phase "
         f"bias, up to {phase_bias_amplitude_mm(spacing):.3f} mm for a bell-shaped slice profile, "
-        f"cannot be told from the slope and may move θ_r by up to {bound_deg:.3f}°, which its "
-        f"95 % interval does not include{hint}"
+        f"cannot be told from the slope and may move θ_r by up to {bound_deg:.3f}° (by more "
+        f"through a flat-topped profile), which its 95 % interval does not include{hint}"
     )
 
 
