@@ -210,11 +210,17 @@ def test_ctrl_c_is_one_line_and_exit_130(
             raise ImportError("Importing the numpy C-extensions failed.") from exc
         return 0
 
-    for runner in (interrupted, interrupted_in_an_import):
-        monkeypatch.setattr(inspect_command, "run", runner)
-        assert main(["inspect", "."]) == EXIT_INTERRUPTED
-        assert capsys.readouterr().err == "needlect inspect: interrupted\n"
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+    # a shell's background job starts with SIGINT ignored, and Python keeps that: give the
+    # test Python's usual handler, as an interactive shell does
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        for runner in (interrupted, interrupted_in_an_import):
+            monkeypatch.setattr(inspect_command, "run", runner)
+            assert main(["inspect", "."]) == EXIT_INTERRUPTED
+            assert capsys.readouterr().err == "needlect inspect: interrupted\n"
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+    finally:
+        signal.signal(signal.SIGINT, inherited)
 
 
 def test_workers_leave_ctrl_c_to_the_parent() -> None:
@@ -226,11 +232,12 @@ def test_workers_leave_ctrl_c_to_the_parent() -> None:
 
     if not can_fork():
         pytest.skip("no forked workers here")
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN in a shell's background job
     with study_pool(2) as pool:
         assert pool is not None
         handlers = [pool.submit(signal.getsignal, signal.SIGINT) for _ in range(4)]
         assert {f.result() for f in handlers} == {signal.SIG_IGN}
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 # --------------------------------------------------------------------------- labels
