@@ -56,6 +56,10 @@ FLANK_WEAK_SIGMAS = 3.0
 #: does, whose shape the model assumes: Gaussian)
 CLIP_DEPTH_MIN_PIXEL = 0.9
 CLIP_DEPTH_MAX_THICKNESS = 1.2
+#: ... and where the needle is at least this many pixels wide: its clipped core then spans three
+#: columns or more and its flanks are the kernel's blur of its edge, whose depth the bone or
+#: air around the needle moves (see :func:`_clipped_depth`)
+CLIP_DEPTH_FINE_PIXELS = 2.5
 
 
 def pixels_as_wide_as_needle(pixel_mm: float, needle_diameter_mm: float) -> bool:
@@ -428,10 +432,15 @@ def _clipped_depth(
 ) -> FloatArray | None:
     """How far across the slices (the offset, mm) a clipped needle that lies along the slices
     lies off the line through its sections' centroids, where its unclipped columns are no strong
-    flanks (:func:`_flank_centroids`), from its cross-section fitted to the tube's voxels away
-    from its ends (:func:`needlect.detect.clipped_ends.clipped_depth_mm`); None elsewhere."""
+    flanks (:func:`_flank_centroids`) on pixels as wide as the needle or at most
+    1 / ``CLIP_DEPTH_FINE_PIXELS`` of it, from its cross-section fitted to the tube's voxels away
+    from its ends (:func:`needlect.detect.clipped_ends.clipped_depth_mm`); None elsewhere.  On
+    pixels in between, a needle between two clipped columns keeps its weak flanks, whose
+    depth :func:`_across_slice_line` checks against the clipped columns' (on the phantom's
+    0.8 mm pixels the cross-section in their place left its 1 mm sweeps up to 0.018° off)."""
     pix, thickness, diameter = sizes
-    if not pixels_as_wide_as_needle(pix, diameter):
+    fine = diameter >= CLIP_DEPTH_FINE_PIXELS * pix
+    if not (fine or pixels_as_wide_as_needle(pix, diameter)):
         return None
     if thickness > CLIP_DEPTH_MAX_THICKNESS * diameter:
         return None
@@ -450,7 +459,9 @@ def _clipped_depth(
     censored = box.hu[s.in_tube[body]] >= clip_top_hu - 0.5
     if weight_cap is not None:
         censored |= s.w_t[body] >= weight_cap - 1e-6
-    depth = clipped_depth_mm(rel[body] @ e2, rel[body] @ e1, s.w_t[body], censored, sizes, spacing)
+    depth = clipped_depth_mm(
+        rel[body] @ e2, rel[body] @ e1, s.w_t[body], censored, sizes, spacing, fine
+    )
     return None if depth is None else depth * e1
 
 

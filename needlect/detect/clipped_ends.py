@@ -53,6 +53,8 @@ CLIP_MAX_SHIFT_MM = 2.0
 #: where it lies within this share of a slice spacing of the centroids' line
 CLIP_DEPTH_MAX_VOXELS = 1500
 CLIP_DEPTH_MAX_SHIFT = 0.5
+#: ... and, on pixels much finer than the needle (``fine``), within this share of their signal
+CLIP_DEPTH_FINE_MISFIT = 0.5
 #: the fit of the blur in the image plane starts from a common kernel's (mm) and the pixel's
 KERNEL_SIGMA_START_MM = 0.35
 #: points across the needle's disk of the blurred-disk model, per side of its square grid
@@ -234,6 +236,7 @@ def clipped_depth_mm(
     censored: NDArray[np.bool_],
     sizes: tuple[float, float, float],
     spacing_mm: float,
+    fine: bool = False,
 ) -> float | None:
     """How far the centre of a clipped needle that lies along the slices is from its axis across
     the slices (mm, along ``w``), from its cross-section: the blurred disk fitted to the voxels
@@ -263,7 +266,7 @@ def clipped_depth_mm(
         _section_sigmas(pix, thickness),
         pix,
     )
-    if fitted is None or fitted[1] > CLIP_MAX_MISFIT:
+    if fitted is None or fitted[1] > (CLIP_DEPTH_FINE_MISFIT if fine else CLIP_MAX_MISFIT):
         return None
     depth = float(fitted[0][2])
     return depth if abs(depth) <= CLIP_DEPTH_MAX_SHIFT * spacing_mm else None
