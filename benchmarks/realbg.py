@@ -155,35 +155,20 @@ ROWS = (
     # the first two rows with the needle seen through a triangular and a flat (rect) slice
     # profile of the same FWHM: the scanner's profile is not known, and the slice-phase bias
     # that the first row's steps cannot tell from the slope depends on its shape
-    Row(
-        "philips-1mm-triangle",
-        "philips-head-bone-1mm",
-        "philips 1mm skull, triangle SSP",
-        render=BackgroundRender(ssp="triangle"),
-        quick=False,
-    ),
-    Row(
-        "philips-1mm-rect",
-        "philips-head-bone-1mm",
-        "philips 1mm skull, rect SSP",
-        render=BackgroundRender(ssp="rect"),
-        quick=False,
-    ),
-    Row(
-        "philips-1mm-8.6-triangle",
-        "philips-head-bone-1mm",
-        "philips 1mm 8.6 mm, triangle SSP",
-        BackgroundSweep(travel_mm=86.0),
-        render=BackgroundRender(ssp="triangle"),
-        quick=False,
-    ),
-    Row(
-        "philips-1mm-8.6-rect",
-        "philips-head-bone-1mm",
-        "philips 1mm 8.6 mm, rect SSP",
-        BackgroundSweep(travel_mm=86.0),
-        render=BackgroundRender(ssp="rect"),
-        quick=False,
+    *(
+        Row(
+            f"philips-1mm{key}-{ssp}",
+            "philips-head-bone-1mm",
+            f"{label}, {ssp} SSP",
+            sweep,
+            render=BackgroundRender(ssp=ssp),
+            quick=False,
+        )
+        for key, label, sweep in (
+            ("", "philips 1mm skull", BackgroundSweep()),
+            ("-8.6", "philips 1mm 8.6 mm", BackgroundSweep(travel_mm=86.0)),
+        )
+        for ssp in ("triangle", "rect")
     ),
     Row(
         "philips-1mm-bone",
