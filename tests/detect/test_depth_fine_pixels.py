@@ -4,9 +4,13 @@ more, and the columns beside it hold only the kernel's blur of its edge, a few p
 signal (weak flanks), whose centroid across the slices was 0.04-0.06 mm off on 1 mm slices.
 There the depth comes from the needle's cross-section
 (:func:`needlect.detect.clipped_ends.clipped_depth_mm`).  Against rendered needles whose depth is
-known."""
+known: on the phantom, and on real pixels (a crop of the Philips head phantom's 1 mm series of
+``../shared/realct``, ``tests/data/realct``, with a ``benchmarks/realbg.py --random 8`` sweep's
+needle rendered in by the background writer)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +19,7 @@ from needlect.detect import measure_needle
 from needlect.synth.phantom import Needle, body_clutter
 from needlect.synth.render import RenderOptions, render_volume
 from needlect.synth.scan_geometry import ScanGeometry
+from tests.helpers.backgrounds import needle_in_crop
 
 PIXEL_MM = 0.5  # a 512 matrix over 256 mm: an 18 G needle is 2.5 pixels wide
 GEOMETRY = ScanGeometry(
@@ -44,3 +49,18 @@ def test_a_clipped_needle_on_fine_pixels_keeps_its_depth(ssp: str) -> None:
         assert m.saturated_voxels > 100
         errors.append(m.z_ct_mm - slice_phase)
     assert max(abs(e) for e in errors) < 0.025
+
+
+VERTEX = Path(__file__).parents[1] / "data" / "realct" / "philips-head-bone-1mm-vertex-crop"
+#: the sweep's scan: an 18 G needle straight down (+y) through 45 mm of air and the skull's
+#: vertex, its tip 56 mm inside, on the series' 0.45 mm pixels
+VERTEX_NEEDLE = Needle((14.168, 153.837, 807.440), (14.168, 33.837, 807.440))
+
+
+def test_a_clipped_needle_through_the_skull_s_vertex_keeps_its_depth(tmp_path: Path) -> None:
+    # its weak flanks' depth was 0.056 mm off in this crop (0.071 mm in the whole series)
+    vol = needle_in_crop(VERTEX, VERTEX_NEEDLE, tmp_path / "study")
+    m = measure_needle(vol, VERTEX_NEEDLE.direction)
+    assert m.saturated_voxels > 1000  # the core clipped along its whole length
+    assert abs(m.z_ct_mm - VERTEX_NEEDLE.tip[2]) < 0.025
+    assert abs(m.length_mm - VERTEX_NEEDLE.length_mm) < 0.5

@@ -32,6 +32,9 @@ CROPS = {
     # the 1 mm series' skull under a needle along the slices, from the air above the head to
     # its tip in the skull's air inside, where a random sweep's scan lost 0.5 mm of depth
     "philips-head-bone-1mm-skull-crop": ("philips-head-bone-1mm", 19, 10, 0, 250, 174, 48),
+    # the 1 mm series' skull vertex under an 18 G needle along the slices, from the air above
+    # the head to its tip inside, whose three middle columns clip and whose flanks are weak
+    "philips-head-bone-1mm-vertex-crop": ("philips-head-bone-1mm", 9, 10, 60, 300, 263, 48),
     # the GE head's 4 mm slices at 18.5° tilt where the tips-in-bone row's last tip ends
     "ge-head-tilt18.5-bone-crop": ("ge-head-tilt18.5-uneven", 3, 11, 0, 105, 176, 70),
 }
