@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlect.detect.box import MeasuringBox
-from needlect.detect.clipped_ends import ClipShifts, clipped_depth_mm
+from needlect.detect.clipped_ends import CLIP_MAX_MISFIT, ClipShifts, clipped_depth_mm
 from needlect.detect.common import (
     IN_PLANE_HALF_WIDTH_MM,
     FloatArray,
@@ -60,6 +60,10 @@ CLIP_DEPTH_MAX_THICKNESS = 1.2
 #: columns or more and its flanks are the kernel's blur of its edge, whose depth the bone or
 #: air around the needle moves (see :func:`_clipped_depth`)
 CLIP_DEPTH_FINE_PIXELS = 2.5
+#: ... where the cross-section is taken if it explains the unclipped voxels to within this share
+#: of their signal (elsewhere CLIP_MAX_MISFIT): the bone or the air around the needle leaves
+#: more of their signal unexplained than the slices' sampling does
+CLIP_DEPTH_FINE_MISFIT = 0.5
 
 
 def pixels_as_wide_as_needle(pixel_mm: float, needle_diameter_mm: float) -> bool:
@@ -460,7 +464,13 @@ def _clipped_depth(
     if weight_cap is not None:
         censored |= s.w_t[body] >= weight_cap - 1e-6
     depth = clipped_depth_mm(
-        rel[body] @ e2, rel[body] @ e1, s.w_t[body], censored, sizes, spacing, fine
+        rel[body] @ e2,
+        rel[body] @ e1,
+        s.w_t[body],
+        censored,
+        sizes,
+        spacing,
+        CLIP_DEPTH_FINE_MISFIT if fine else CLIP_MAX_MISFIT,
     )
     return None if depth is None else depth * e1
 

@@ -53,10 +53,6 @@ CLIP_MAX_SHIFT_MM = 2.0
 #: where it lies within this share of a slice spacing of the centroids' line
 CLIP_DEPTH_MAX_VOXELS = 1500
 CLIP_DEPTH_MAX_SHIFT = 0.5
-#: ... and, on pixels much finer than the needle (``fine``), it explains the unclipped voxels
-#: to within this share of their signal (elsewhere CLIP_MAX_MISFIT): the bone or the air
-#: around the needle leaves more of their signal unexplained than the slices' sampling does
-CLIP_DEPTH_FINE_MISFIT = 0.5
 #: the fit of the blur in the image plane starts from a common kernel's (mm) and the pixel's
 KERNEL_SIGMA_START_MM = 0.35
 #: points across the needle's disk of the blurred-disk model, per side of its square grid
@@ -238,7 +234,7 @@ def clipped_depth_mm(
     censored: NDArray[np.bool_],
     sizes: tuple[float, float, float],
     spacing_mm: float,
-    fine: bool = False,
+    max_misfit: float = CLIP_MAX_MISFIT,
 ) -> float | None:
     """How far the centre of a clipped needle that lies along the slices is from its axis across
     the slices (mm, along ``w``), from its cross-section: the blurred disk fitted to the voxels
@@ -246,8 +242,8 @@ def clipped_depth_mm(
     their ``weights``, the ``censored`` ones (at the clip, or at the weights' cap) as lower
     bounds (:func:`_fit_section`).  ``sizes``: the pixel, the slice thickness and the needle's
     diameter (mm).  None where the fit does not converge, does not explain the unclipped voxels
-    (``CLIP_MAX_MISFIT``, or ``CLIP_DEPTH_FINE_MISFIT`` on pixels much finer than the needle:
-    ``fine``) or moves the axis by more than ``CLIP_DEPTH_MAX_SHIFT`` spacings.
+    (to within ``max_misfit`` of their signal) or moves the axis by more than
+    ``CLIP_DEPTH_MAX_SHIFT`` spacings.
 
     Where the unclipped columns hold under a tenth of the needle's signal (pixels as wide as
     the needle: it fills one or two columns, and both clip where it lies between them), the
@@ -269,7 +265,7 @@ def clipped_depth_mm(
         _section_sigmas(pix, thickness),
         pix,
     )
-    if fitted is None or fitted[1] > (CLIP_DEPTH_FINE_MISFIT if fine else CLIP_MAX_MISFIT):
+    if fitted is None or fitted[1] > max_misfit:
         return None
     depth = float(fitted[0][2])
     return depth if abs(depth) <= CLIP_DEPTH_MAX_SHIFT * spacing_mm else None

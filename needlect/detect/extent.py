@@ -96,9 +96,10 @@ def _trilinear(hu: NDArray[np.generic], vox: FloatArray) -> FloatArray:
     """``hu`` at fractional voxel coordinates ``vox`` (N, 3) by trilinear interpolation; NaN
     outside the volume.
 
-    The eight corners are gathered from the flat array at one base index plus fixed offsets,
-    two and a half times faster than indexing by three index arrays, with the same weights,
-    products and sums in the same order (so the same numbers)."""
+    The eight corners are gathered from the flat array at one base index plus fixed offsets
+    (none along an axis of one voxel, whose two corners are the same), two and a half times
+    faster than indexing by three index arrays, with the same weights, products and sums in the
+    same order (so the same numbers)."""
     shape = np.array(hu.shape)
     inside = np.all((vox >= 0.0) & (vox <= shape - 1), axis=1)
     out = np.full(len(vox), np.nan)
@@ -109,26 +110,15 @@ def _trilinear(hu: NDArray[np.generic], vox: FloatArray) -> FloatArray:
     f = v - i0
     g = 1.0 - f
     acc = np.zeros(len(v))
-    if (shape < 2).any() or not hu.flags.c_contiguous:
-        for dk in (0, 1):
-            wk = f[:, 0] if dk else g[:, 0]
-            kk = np.minimum(i0[:, 0] + dk, shape[0] - 1)
-            for dr in (0, 1):
-                wr = f[:, 1] if dr else g[:, 1]
-                rr = np.minimum(i0[:, 1] + dr, shape[1] - 1)
-                for dc in (0, 1):
-                    wc = f[:, 2] if dc else g[:, 2]
-                    cc = np.minimum(i0[:, 2] + dc, shape[2] - 1)
-                    acc += wk * wr * wc * hu[kk, rr, cc].astype(np.float64)
-    else:
-        flat = hu.reshape(-1)  # a view: C-contiguous
-        row, plane = int(shape[2]), int(shape[1] * shape[2])
-        base = i0[:, 0] * plane + i0[:, 1] * row + i0[:, 2]
-        for wk, ok in ((g[:, 0], 0), (f[:, 0], plane)):
-            for wr, o_r in ((g[:, 1], 0), (f[:, 1], row)):
-                wkr = wk * wr
-                for wc, oc in ((g[:, 2], 0), (f[:, 2], 1)):
-                    acc += wkr * wc * flat.take(base + (ok + o_r + oc)).astype(np.float64)
+    flat = np.ascontiguousarray(hu).reshape(-1)  # a view where hu is C-contiguous, as volumes are
+    row, plane = int(shape[2]), int(shape[1] * shape[2])
+    base = i0[:, 0] * plane + i0[:, 1] * row + i0[:, 2]
+    step = np.where(shape > 1, [plane, row, 1], 0)  # an axis of one voxel: one corner
+    for wk, ok in ((g[:, 0], 0), (f[:, 0], step[0])):
+        for wr, o_r in ((g[:, 1], 0), (f[:, 1], step[1])):
+            wkr = wk * wr
+            for wc, oc in ((g[:, 2], 0), (f[:, 2], step[2])):
+                acc += wkr * wc * flat.take(base + (ok + o_r + oc)).astype(np.float64)
     out[inside] = acc
     return out
 

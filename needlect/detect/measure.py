@@ -397,15 +397,17 @@ def _end_where_dimmed(
     # other sections only where it is not
     near = offsets <= DIMMED_MIN_STRETCH_MM
     first = near | ref
-    peak_first, _, whole_first = section_excess(volume, fit.point, fit.direction, t[first])
-    if not whole_first.all():
-        return None
-    bright = median(peak_first[ref[first]])
-    if np.any(peak_first[near[first]] >= FALL_PEAK_FRACTION * bright):
-        return None
-    peak, excess, whole = section_excess(volume, fit.point, fit.direction, t)
-    if not whole.all():
-        return None
+    peak, excess = np.empty(len(t)), np.empty(len(t))
+    for sampled in (first, ~first):
+        peak[sampled], excess[sampled], whole = section_excess(
+            volume, fit.point, fit.direction, t[sampled]
+        )
+        if not whole.all():
+            return None
+        if sampled is first:
+            bright = median(peak[ref])
+            if np.any(peak[near] >= FALL_PEAK_FRACTION * bright):
+                return None
     held = np.flatnonzero(peak >= FALL_PEAK_FRACTION * bright)
     if held.size == 0:
         return None
